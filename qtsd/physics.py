@@ -1,0 +1,193 @@
+"""The modified quadruple-tank plant: eq. (1), its steady state (5) and linear model (9).
+
+Pure functions, SI units throughout (m, m^2, m^3/s, s). The printed
+linear model of the paper is wrong; rows 2 and 4 follow ERRATA.md and are
+checked against a finite-difference Jacobian of (1) in the tests.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm
+
+# Below this level difference the orifice law sqrt(2 g dh) has an infinite
+# slope; the simulator uses a straight line through zero there so that a
+# fixed-step integrator stays accurate when two levels meet. 0.1 mm is far
+# below the sensors' resolution of interest and changes no steady state.
+LAMINAR_BAND_M = 1e-4
+
+
+@dataclass(frozen=True)
+class TankParameters:
+    """Geometry and split ratios of the four-tank rig (Table I of the paper)."""
+
+    tank_areas_m2: tuple[float, float, float, float]
+    outlet_areas_m2: tuple[float, float, float, float]  # a1, a3 in the walls; a2, a4 to the reservoir
+    gamma_a: float  # share of pump A going to T4 (1 - gamma_a to T1)
+    gamma_b: float  # share of pump B going to T2 (1 - gamma_b to T3)
+    gravity_m_s2: float = 9.8
+    tank_height_m: float = 0.20
+
+    def with_changes(self, **changes) -> "TankParameters":
+        values = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        values.update(changes)
+        return TankParameters(**values)
+
+
+def level_rates(flows_m3s, p: TankParameters, leak_areas_m2=(0.0, 0.0, 0.0, 0.0)):
+    """Eq. (1) at fixed pump flows, as a function f(h1, h2, h3, h4) -> dh/dt.
+
+    Reverse flow between the coupled tanks follows ERRATA.md; ``leak_areas_m2``
+    are extra holes from each tank to the reservoir. Constants are computed
+    once here because the simulator calls f tens of times per cycle; plain
+    floats because numpy's per-call overhead dwarfs four values.
+    """
+    A1, A2, A3, A4 = p.tank_areas_m2
+    a1, a2, a3, a4 = p.outlet_areas_m2
+    l1, l2, l3, l4 = leak_areas_m2
+    q1, q2 = flows_m3s
+    g2 = 2.0 * p.gravity_m_s2
+    band, slope, sqrt = LAMINAR_BAND_M, math.sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M), math.sqrt
+
+    def v(dh):  # signed orifice velocity sign(dh) sqrt(2 g |dh|), linear inside the laminar band
+        if dh >= band:
+            return sqrt(g2 * dh)
+        if dh <= -band:
+            return -sqrt(-g2 * dh)
+        return dh * slope
+
+    in1, in2 = (1.0 - p.gamma_a) * q1, p.gamma_b * q2
+    in3, in4 = (1.0 - p.gamma_b) * q2, p.gamma_a * q1
+    out2, out4 = a2 + l2, a4 + l4
+
+    def f(h1, h2, h3, h4):
+        q12 = a1 * v(h1 - h2)
+        q34 = a3 * v(h3 - h4)
+        return (
+            (in1 - q12 - (l1 * v(h1) if l1 and h1 > 0 else 0.0)) / A1,
+            (in2 + q12 - out2 * v(h2 if h2 > 0 else 0.0)) / A2,
+            (in3 - q34 - (l3 * v(h3) if l3 and h3 > 0 else 0.0)) / A3,
+            (in4 + q34 - out4 * v(h4 if h4 > 0 else 0.0)) / A4,
+        )
+
+    return f
+
+
+def level_derivatives(levels_m, flows_m3s, p: TankParameters, leak_areas_m2=(0.0, 0.0, 0.0, 0.0)):
+    """Eq. (1): dh/dt at the given levels and flows, as a tuple of floats."""
+    return level_rates(flows_m3s, p, leak_areas_m2)(*(float(h) for h in levels_m))
+
+
+def steady_state_levels(flows_m3s, p: TankParameters) -> np.ndarray:
+    """Eq. (5): the levels (h1..h4) that constant pump flows settle to."""
+    q1, q2 = flows_m3s
+    a1, a2, a3, a4 = p.outlet_areas_m2
+    two_g = 2.0 * p.gravity_m_s2
+    into_t2 = (1.0 - p.gamma_a) * q1 + p.gamma_b * q2
+    into_t4 = p.gamma_a * q1 + (1.0 - p.gamma_b) * q2
+    h2 = (into_t2 / a2) ** 2 / two_g
+    h4 = (into_t4 / a4) ** 2 / two_g
+    h1 = h2 + ((1.0 - p.gamma_a) * q1 / a1) ** 2 / two_g
+    h3 = h4 + ((1.0 - p.gamma_b) * q2 / a3) ** 2 / two_g
+    return np.array([h1, h2, h3, h4])
+
+
+def split_matrix(p: TankParameters) -> np.ndarray:
+    """Rows: total inflow to T2 and to T4 per unit of (q1, q2)."""
+    return np.array([[1.0 - p.gamma_a, p.gamma_b], [p.gamma_a, 1.0 - p.gamma_b]])
+
+
+def flows_for_setpoint(h2_m: float, h4_m: float, p: TankParameters):
+    """Inverse of (5): the pump flows that hold (h2, h4), and the levels they give.
+
+    Returns (flows_m3s, levels_m). Raises ValueError when the split makes the
+    map singular (gamma_a + gamma_b = 1: the two outputs cannot be set apart).
+    A negative flow in the result means the setpoint is not a steady state of
+    this plant.
+    """
+    if h2_m < 0 or h4_m < 0:
+        raise ValueError("levels must be >= 0")
+    g = p.gravity_m_s2
+    a1, a2, a3, a4 = p.outlet_areas_m2
+    outflow = np.array([a2 * math.sqrt(2 * g * h2_m), a4 * math.sqrt(2 * g * h4_m)])
+    split = split_matrix(p)
+    if abs(np.linalg.det(split)) < 1e-9:
+        raise ValueError("gamma_a + gamma_b = 1: h2 and h4 cannot be set independently")
+    q = np.linalg.solve(split, outflow)
+    levels = np.array([
+        h2_m + (max((1.0 - p.gamma_a) * q[0], 0.0) / a1) ** 2 / (2 * g),
+        h2_m,
+        h4_m + (max((1.0 - p.gamma_b) * q[1], 0.0) / a3) ** 2 / (2 * g),
+        h4_m,
+    ])
+    return q, levels
+
+
+def linearise(levels_m, p: TankParameters):
+    """Continuous model (9), corrected per ERRATA.md, at a steady state h0.
+
+    Returns (A, B) for x = h - h0, u = q - q0. Needs h1 > h2 > 0 and
+    h3 > h4 > 0, which every steady state with positive flows satisfies.
+    """
+    h1, h2, h3, h4 = levels_m
+    A1, A2, A3, A4 = p.tank_areas_m2
+    a1, a2, a3, a4 = p.outlet_areas_m2
+    g = p.gravity_m_s2
+    if not (h1 > h2 > 0 and h3 > h4 > 0):
+        raise ValueError("the operating point needs h1 > h2 > 0 and h3 > h4 > 0")
+    tau1 = A1 / a1 * math.sqrt(2 * (h1 - h2) / g)
+    tau2 = A2 / a2 * math.sqrt(2 * h2 / g)
+    tau3 = A3 / a3 * math.sqrt(2 * (h3 - h4) / g)
+    tau4 = A4 / a4 * math.sqrt(2 * h4 / g)
+    A = np.array([
+        [-1 / tau1, 1 / tau1, 0, 0],
+        [A1 / (A2 * tau1), -1 / tau2 - A1 / (A2 * tau1), 0, 0],
+        [0, 0, -1 / tau3, 1 / tau3],
+        [0, 0, A3 / (A4 * tau3), -1 / tau4 - A3 / (A4 * tau3)],
+    ])
+    B = np.array([
+        [(1 - p.gamma_a) / A1, 0],
+        [0, p.gamma_b / A2],
+        [0, (1 - p.gamma_b) / A3],
+        [p.gamma_a / A4, 0],
+    ])
+    return A, B
+
+
+def discretise(A: np.ndarray, B: np.ndarray, period_s: float):
+    """Exact zero-order-hold discretisation through one matrix exponential."""
+    n, m = B.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n] = A * period_s
+    block[:n, n:] = B * period_s
+    phi = expm(block)
+    return phi[:n, :n], phi[:n, n:]
+
+
+def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_areas_m2=(0.0,) * 4,
+              max_step_s: float = 0.5):
+    """Advance eq. (1) by ``duration_s`` with classical RK4 (fixed steps <= max_step_s).
+
+    0.5 s keeps RK4 stable inside the laminar band (there the coupled tanks
+    have a rate of about 2.3 /s; RK4 is stable to dt ~ 1.2 s). Levels are held
+    between the tank floor and the top: water above the top overflows and is
+    lost; a tank cannot hold less than nothing. Returns the new levels.
+    """
+    steps = max(1, math.ceil(duration_s / max_step_s - 1e-9))
+    dt = duration_s / steps
+    half, sixth, top = 0.5 * dt, dt / 6.0, p.tank_height_m
+    f = level_rates(flows_m3s, p, leak_areas_m2)
+    h1, h2, h3, h4 = (float(x) for x in levels_m)
+    for _ in range(steps):
+        k1 = f(h1, h2, h3, h4)
+        k2 = f(h1 + half * k1[0], h2 + half * k1[1], h3 + half * k1[2], h4 + half * k1[3])
+        k3 = f(h1 + half * k2[0], h2 + half * k2[1], h3 + half * k2[2], h4 + half * k2[3])
+        k4 = f(h1 + dt * k3[0], h2 + dt * k3[1], h3 + dt * k3[2], h4 + dt * k3[3])
+        h1 = min(max(h1 + sixth * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]), 0.0), top)
+        h2 = min(max(h2 + sixth * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]), 0.0), top)
+        h3 = min(max(h3 + sixth * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]), 0.0), top)
+        h4 = min(max(h4 + sixth * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]), 0.0), top)
+    return (h1, h2, h3, h4)
