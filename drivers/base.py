@@ -1,0 +1,43 @@
+"""The one interface every DAQ driver implements.
+
+A driver knows wires and volts: it reads the four level channels as the
+voltage across each transmitter's shunt and writes the two pump outputs as
+voltages. It knows nothing of levels, flows or the controller; the loop
+converts with qtsd.signals.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Sequence
+
+
+class DriverError(Exception):
+    """A read, write, open or close of the DAQ failed; the loop's safety layer handles it."""
+
+
+class Driver(ABC):
+    name: str = "driver"
+
+    @abstractmethod
+    def open(self) -> None:
+        """Acquire the device. Raises DriverError with the device and the cause."""
+
+    @abstractmethod
+    def read_channels_v(self) -> tuple[float, float, float, float]:
+        """The voltage across each of the four transmitter shunts, in channel order h1..h4."""
+
+    @abstractmethod
+    def write_outputs_v(self, volts: Sequence[float]) -> None:
+        """Set the two pump drive outputs (pump A, pump B), in volts."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the device; safe to call twice."""
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

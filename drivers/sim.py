@@ -1,0 +1,217 @@
+"""The simulated plant behind the Driver interface (in the spirit of pyvisa-sim).
+
+A program cannot tell this DAQ from a real one except by its name: it reads
+shunt volts quantised by an ADC and takes pump drive volts. Behind it, eq. (1)
+of ``qtsd.physics`` runs with the scenario's *true* plant, and the scenario's
+events (valves, leaks, sensor and pump faults, DAQ errors) take effect at
+their times.
+
+The hardware (transmitter, ADC, pump) is modelled here in a few lines of its
+own rather than through qtsd.signals: this is the physical world, signals is
+the controller's calibration of it. Both use the same config numbers, so a
+dry run is calibrated perfectly.
+
+The driver never reads a clock: ``clock()`` is the loop's time (virtual in a
+dry run, monotonic in real time), and the plant is advanced to it before
+every read or write.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from qtsd.config import Config
+from qtsd.physics import TankParameters, integrate
+from qtsd.scenario import DaqError, Leak, OutletArea, PumpFail, Scenario, SensorBias, SensorOpen, SensorStuck
+
+from .base import Driver, DriverError
+
+# A real NE43 transmitter saturates here instead of following the level.
+TRANSMITTER_MIN_A = 3.8e-3
+TRANSMITTER_MAX_A = 20.5e-3
+
+
+@dataclass
+class SimulatedPlant:
+    """The true tanks: parameters, levels, extra leak holes and pump flows (SI)."""
+
+    params: TankParameters
+    levels_m: tuple[float, float, float, float]
+    leak_areas_m2: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    flows_m3s: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, config: Config) -> "SimulatedPlant":
+        """The controller's geometry with the scenario's true split ratios and holes."""
+        truth = scenario.plant
+        params = config.model.tanks().with_changes(
+            gamma_a=truth.gamma_a, gamma_b=truth.gamma_b, outlet_areas_m2=tuple(truth.outlet_areas_m2)
+        )
+        # Water above the top would already have overflowed.
+        levels = tuple(min(float(h), params.tank_height_m) for h in truth.initial_levels_m)
+        return cls(params=params, levels_m=levels)
+
+    def advance(self, duration_s: float) -> None:
+        if duration_s > 0.0:
+            self.levels_m = integrate(self.levels_m, self.flows_m3s, self.params, duration_s, self.leak_areas_m2)
+
+
+def _active(event, t_s: float) -> bool:
+    return event.at_s <= t_s < event.at_s + event.duration_s
+
+
+class SimDriver(Driver):
+    """Simulated DAQ: four shunt-voltage inputs, two pump-drive outputs."""
+
+    name = "sim"
+
+    def __init__(self, scenario: Scenario, config: Config, clock: Callable[[], float]):
+        self._clock = clock
+        self._sensors = config.sensors
+        self._level_lo_m = tuple(config.sensors.level_at_4ma_m)
+        self._level_hi_m = tuple(config.sensors.level_at_20ma_m)
+        self._pumps = config.pumps
+        self.plant = SimulatedPlant.from_scenario(scenario, config)
+        self._t_s = 0.0
+        self._open = False
+        self._noise_std_m = scenario.plant.sensor_noise_std_m
+        self._rng = np.random.default_rng(scenario.seed)
+        self._noise: list[float] = []  # drawn in blocks: one numpy call per 256 reads, same stream
+        lo_v, hi_v = config.driver.adc_range_v
+        self._adc_lo_v = lo_v
+        self._adc_step_v = (hi_v - lo_v) / 2 ** config.driver.adc_bits
+        self._adc_max_code = 2 ** config.driver.adc_bits - 1
+        # A DAQ powers up with its outputs at 0 V.
+        self._commanded_v = (0.0, 0.0)
+
+        events = sorted(scenario.event, key=lambda e: e.at_s)
+        # Events that change the water's physics, applied once at their time.
+        self._steps = [e for e in events if isinstance(e, (OutletArea, Leak))]
+        self._next_step = 0
+        self._pump_fails = [e for e in events if isinstance(e, PumpFail)]
+        self._daq_errors = [e for e in events if isinstance(e, DaqError)]
+        self._opens = [e for e in events if isinstance(e, SensorOpen)]
+        self._stucks = [e for e in events if isinstance(e, SensorStuck)]
+        self._biases = [e for e in events if isinstance(e, SensorBias)]
+        # The integration is split wherever the flows or the holes change.
+        breaks = {e.at_s for e in self._steps}
+        breaks |= {t for e in self._pump_fails for t in (e.at_s, e.at_s + e.duration_s)}
+        self._breaks = sorted(breaks)
+        self._next_break = 0
+        self._last_current_a = [self._transmitter_a(i, h) for i, h in enumerate(self.plant.levels_m)]
+
+    # -- Driver interface -------------------------------------------------
+
+    def open(self) -> None:
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+    def read_channels_v(self) -> tuple[float, float, float, float]:
+        self._require_open("read")
+        t = self._advance_to_clock()
+        for e in self._daq_errors:
+            if _active(e, t):
+                raise DriverError(
+                    f"sim: DAQ read failed (injected daq_error until t={e.at_s + e.duration_s:g} s)"
+                )
+        levels = list(self.plant.levels_m)
+        for e in self._biases:
+            if e.at_s <= t:
+                levels[e.channel - 1] += e.bias_m
+        if self._noise_std_m > 0.0:
+            if not self._noise:
+                self._noise = self._rng.standard_normal(1024).tolist()[::-1]
+            levels = [h + self._noise_std_m * self._noise.pop() for h in levels]
+        currents = [self._transmitter_a(i, h) for i, h in enumerate(levels)]
+        for e in self._stucks:
+            if _active(e, t):
+                currents[e.channel - 1] = self._last_current_a[e.channel - 1]
+        self._last_current_a = currents
+        currents = list(currents)
+        for e in self._opens:
+            if _active(e, t):
+                currents[e.channel - 1] = 0.0
+        r = self._sensors.shunt_resistance_ohm
+        v = [self._adc_v(i * r) for i in currents]
+        return (v[0], v[1], v[2], v[3])
+
+    def write_outputs_v(self, volts: Sequence[float]) -> None:
+        self._require_open("write")
+        if len(volts) != 2:
+            raise ValueError(f"sim: expected 2 output voltages, got {len(volts)}")
+        volts = tuple(float(v) for v in volts)
+        if not all(math.isfinite(v) for v in volts):
+            raise DriverError(f"sim: refused to write non-finite output voltages {volts}")
+        t = self._advance_to_clock()
+        self._commanded_v = volts
+        self._set_flows(t)
+
+    # -- for the log ------------------------------------------------------
+
+    def plant_state(self) -> dict:
+        """The true plant now, for the log topic /qtsd/sim/plant."""
+        t = self._advance_to_clock()
+        return {"t_s": t, "levels_m": list(self.plant.levels_m), "flow_m3s": list(self.plant.flows_m3s)}
+
+    # -- the physical world -----------------------------------------------
+
+    def _require_open(self, what: str) -> None:
+        if not self._open:
+            raise DriverError(f"sim: cannot {what}: the device is not open")
+
+    def _advance_to_clock(self) -> float:
+        t = float(self._clock())
+        if t < self._t_s:
+            raise DriverError(f"sim: clock went backwards from t={self._t_s:g} s to t={t:g} s")
+        while self._next_break < len(self._breaks) and self._breaks[self._next_break] <= t:
+            tb = self._breaks[self._next_break]
+            self.plant.advance(tb - self._t_s)
+            self._t_s = tb
+            self._apply_steps(tb)
+            self._set_flows(tb)
+            self._next_break += 1
+        self.plant.advance(t - self._t_s)
+        self._t_s = t
+        return t
+
+    def _apply_steps(self, t_s: float) -> None:
+        while self._next_step < len(self._steps) and self._steps[self._next_step].at_s <= t_s:
+            e = self._steps[self._next_step]
+            i = e.tank - 1
+            if isinstance(e, OutletArea):
+                areas = list(self.plant.params.outlet_areas_m2)
+                areas[i] = e.area_m2
+                self.plant.params = self.plant.params.with_changes(outlet_areas_m2=tuple(areas))
+            else:
+                leaks = list(self.plant.leak_areas_m2)
+                leaks[i] += e.area_m2
+                self.plant.leak_areas_m2 = tuple(leaks)
+            self._next_step += 1
+
+    def _set_flows(self, t_s: float) -> None:
+        p = self._pumps
+        flows = []
+        for j, v in enumerate(self._commanded_v):
+            v = min(max(v, p.output_min_v), p.output_max_v)  # what the output stage can drive
+            q = p.flow_per_volt_m3s[j] * (v - p.zero_flow_voltage_v[j]) if v > p.zero_flow_voltage_v[j] else 0.0
+            if any(e.pump == j + 1 and _active(e, t_s) for e in self._pump_fails):
+                q = 0.0
+            flows.append(q)
+        self.plant.flows_m3s = (flows[0], flows[1])
+
+    def _transmitter_a(self, channel: int, level_m: float) -> float:
+        lo = self._level_lo_m[channel]
+        hi = self._level_hi_m[channel]
+        i = 4.0e-3 + 16.0e-3 * (level_m - lo) / (hi - lo)
+        return min(max(i, TRANSMITTER_MIN_A), TRANSMITTER_MAX_A)
+
+    def _adc_v(self, volts: float) -> float:
+        code = round((volts - self._adc_lo_v) / self._adc_step_v)
+        code = min(max(code, 0), self._adc_max_code)
+        return self._adc_lo_v + code * self._adc_step_v
