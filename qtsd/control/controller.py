@@ -1,0 +1,170 @@
+"""The controller: measured levels and a setpoint in, pump flows out, with all it computed.
+
+One object per configured controller (offset-free MPC or the paper's LQR),
+both with ``step(levels_m, setpoint_m, applied_flows_m3s=None)``. No I/O, no
+clock: the loop times it and decides what reaches the pumps.
+
+``applied_flows_m3s`` is what really reached the pumps during the period that
+ends now (the safety layer or an operator may have overridden the last
+command); the observer must predict with that, not with what it asked for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from ..config import Config
+from .model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, build_linear_model
+from .mpc import MpcQp, MpcWeights
+from .observer import Observer, design_observer
+from .target import TargetCalculator
+
+
+@dataclass(frozen=True)
+class StepResult:
+    flows_m3s: np.ndarray  # the 2 pump flows this cycle asks for, always within the flow limits
+    estimate_m: np.ndarray  # estimated levels h1..h4
+    disturbance_m: np.ndarray  # d_hat, metres per period entering the state equation
+    target_levels_m: np.ndarray
+    target_flows_m3s: np.ndarray
+    target_clipped: bool
+    qp_status: str  # PIQP status, "not_used" for the LQR
+    qp_iterations: int = 0
+    qp_solve_s: float = 0.0
+    # the free moves of the plan; the input is held at the last one to the end of the horizon
+    planned_flows_m3s: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    fallback: str | None = None  # why the flows did not come from this cycle's QP
+
+
+def weights_from_config(config: Config) -> MpcWeights:
+    c = config.controller
+    q = (1.0 / (np.array(c.level_error_scale_m) * LEVEL_SCALE)) ** 2
+    r = (1.0 / (c.flow_scale_m3s * FLOW_SCALE)) ** 2
+    s = (1.0 / (c.flow_change_scale_m3s * FLOW_SCALE)) ** 2
+    return MpcWeights(
+        Q=np.diag(q), R=r * np.eye(2), S=s * np.eye(2),
+        slack_linear=c.level_limit_penalty_per_m / LEVEL_SCALE,
+    )
+
+
+def _measurement(model: LinearModel, levels_m):
+    levels = np.asarray(levels_m, dtype=float)
+    valid = np.isfinite(levels)
+    return np.where(valid, model.x_from_levels(np.where(valid, levels, 0.0)), np.nan), valid
+
+
+class OffsetFreeMpc:
+    """Observer (14) -> target (17) -> QP (19)-(20), per Section III's algorithm."""
+
+    kind = "mpc"
+
+    def __init__(self, config: Config, model: LinearModel | None = None):
+        self.config = config
+        self.model = model or build_linear_model(config)
+        self.weights = weights_from_config(config)
+        self.observer_design = design_observer(self.model, config.observer)
+        self.observer = Observer(self.observer_design)
+        self.targets = TargetCalculator(self.model, np.diag(self.weights.Q)[list(CONTROLLED)])
+        c = config.controller
+        self.qp = MpcQp(self.model, c.horizon, c.control_horizon, self.weights, c.solver_max_iter)
+        self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
+        self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
+        self._plan_age = 0
+
+    def reset(self) -> None:
+        self.observer.z = None
+        self._u_last = None
+        self._plan = None
+
+    def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
+        m = self.model
+        y, valid = _measurement(m, levels_m)
+        if applied_flows_m3s is not None:
+            u_prev = m.u_from_flows(applied_flows_m3s)
+        elif self._u_last is not None:
+            u_prev = self._u_last
+        else:
+            u_prev = np.zeros(2)  # first cycle: the operating point
+        z = self.observer.update(y, valid, u_prev)
+        x_hat, d_hat = z[:4], z[4:]
+        target = self.targets.compute(d_hat, m.r_from_setpoint(setpoint_m))
+        sol = self.qp.solve(x_hat - target.x, target.x, target.u, u_prev)
+        fallback = None
+        if sol.solved:
+            plan = sol.du + target.u
+            self._plan, self._plan_age = plan, 0
+            u = plan[0]
+        elif self._plan is not None and self._plan_age + 1 < len(self._plan):
+            # A failed solve never reaches the pumps: continue the last good plan.
+            self._plan_age += 1
+            u = self._plan[self._plan_age]
+            plan = self._plan[self._plan_age:]
+            fallback = f"qp {sol.status}: shifted plan of {self._plan_age} cycle(s) ago"
+        else:
+            u = target.u
+            plan = np.tile(target.u, (1, 1))
+            fallback = f"qp {sol.status}: target input"
+        u = np.clip(u, m.u_min, m.u_max)
+        self._u_last = u
+        return StepResult(
+            flows_m3s=m.flows_from_u(u),
+            estimate_m=m.levels_from_x(x_hat),
+            disturbance_m=d_hat / LEVEL_SCALE,
+            target_levels_m=m.levels_from_x(target.x),
+            target_flows_m3s=m.flows_from_u(target.u),
+            target_clipped=target.clipped,
+            qp_status=sol.status,
+            qp_iterations=sol.iterations,
+            qp_solve_s=sol.solve_time_s,
+            planned_flows_m3s=m.flows_from_u(np.clip(plan[:self.qp.Nc], m.u_min, m.u_max)),
+            fallback=fallback,
+        )
+
+
+class SaturatedLqr:
+    """The paper's comparison: state feedback to the nominal target, no disturbance model.
+
+    u = u_bar - K (y - x_bar) with (x_bar, u_bar) from (17) with d = 0, saturated
+    at the pump limits. All four levels are measured, so no observer; a failed
+    channel is taken to sit at its target (no feedback from it).
+    """
+
+    kind = "lqr"
+
+    def __init__(self, config: Config, model: LinearModel | None = None):
+        self.config = config
+        self.model = model or build_linear_model(config)
+        self.weights = weights_from_config(config)
+        m, w = self.model, self.weights
+        P = solve_discrete_are(m.A, m.B, w.Q, w.R)
+        self.K = np.linalg.solve(w.R + m.B.T @ P @ m.B, m.B.T @ P @ m.A)
+        self.targets = TargetCalculator(m, np.diag(w.Q)[list(CONTROLLED)])
+        self._zero_d = np.zeros(m.n_disturbances)
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
+        m = self.model
+        y, valid = _measurement(m, levels_m)
+        x_bar, u_bar = self.targets.exact(self._zero_d, m.r_from_setpoint(setpoint_m))
+        x = np.where(valid, y, x_bar)
+        u = np.clip(u_bar - self.K @ (x - x_bar), m.u_min, m.u_max)
+        return StepResult(
+            flows_m3s=m.flows_from_u(u),
+            estimate_m=m.levels_from_x(x),
+            disturbance_m=np.zeros(m.n_disturbances),
+            target_levels_m=m.levels_from_x(x_bar),
+            target_flows_m3s=m.flows_from_u(u_bar),
+            target_clipped=False,
+            qp_status="not_used",
+        )
+
+
+def build_controller(config: Config, kind: str | None = None):
+    """The configured controller (or ``kind`` = "mpc" / "lqr"); raises DesignError."""
+    kind = kind or config.controller.kind
+    return OffsetFreeMpc(config) if kind == "mpc" else SaturatedLqr(config)

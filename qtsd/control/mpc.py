@@ -1,0 +1,161 @@
+"""The MPC of (19)-(20) as one condensed QP, built once and updated each cycle (PIQP).
+
+Decision variables, in internal units (mm, ml/s):
+    V = [dv_0 .. dv_{Nc-1}]   free moves relative to the target input over the
+                              control horizon Nc; the input is held at dv_{Nc-1}
+                              from step Nc to the end of the prediction horizon N
+                              (dU = T V). Nc = 10 of N = 30 keeps the QP small
+                              enough for a sub-millisecond solve; the plant's
+                              time constants (30-80 s, 8-20 periods) gain little
+                              from later free moves.
+    s_lo, s_hi (4 each)       worst violation of each tank's lower/upper level
+                              limit over the horizon (exact-penalty slacks)
+Cost: sum ||dx_i||_Q + ||du_i||_R + ||u_i - u_{i-1}||_S over the horizon,
+||dx_N||_P with P from the discrete Riccati equation, rho * sum(s) + small s^2.
+Flow limits are hard bounds on dU; level limits are soft, so the QP is
+feasible whatever the measurement says. Only c, the constraint bounds and the
+variable bounds change between cycles: the Hessian and G are fixed at setup.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+from scipy.linalg import block_diag, solve_discrete_are
+
+from .model import LinearModel
+
+SLACK_QUADRATIC = 1.0  # per mm^2, only to make the Hessian definite in s
+
+
+@dataclass(frozen=True)
+class MpcWeights:
+    Q: np.ndarray  # 4x4 per mm^2
+    R: np.ndarray  # 2x2 per (ml/s)^2
+    S: np.ndarray  # 2x2 per (ml/s)^2 of change between cycles
+    slack_linear: float  # per mm
+
+
+@dataclass(frozen=True)
+class QpSolution:
+    status: str  # PIQP's status name, e.g. "PIQP_SOLVED"
+    solved: bool
+    iterations: int
+    solve_time_s: float  # as measured by PIQP itself
+    du: np.ndarray | None  # N x 2 planned moves relative to the target (None when not solved)
+    slack: np.ndarray | None
+
+
+def terminal_weight(A, B, Q, R) -> np.ndarray:
+    return solve_discrete_are(A, B, Q, R)
+
+
+class MpcQp:
+    def __init__(self, model: LinearModel, horizon: int, control_horizon: int, weights: MpcWeights,
+                 max_iter: int = 100):
+        A, B = model.A, model.B
+        n, m, N = 4, 2, horizon
+        Nc = min(control_horizon, horizon)
+        self.model, self.N, self.Nc = model, N, Nc
+        # Blocking: step i uses free move min(i, Nc - 1).
+        T = np.zeros((m * N, m * Nc))
+        for i in range(N):
+            j = min(i, Nc - 1)
+            T[m * i:m * (i + 1), m * j:m * (j + 1)] = np.eye(m)
+        self.T = T
+        P = terminal_weight(A, B, weights.Q, weights.R)
+        # Predictions dx_1..dx_N = Phi dx_0 + Gamma dU
+        powers = [np.eye(n)]
+        for _ in range(N):
+            powers.append(A @ powers[-1])
+        self.Phi = np.vstack(powers[1:])
+        Gamma = np.zeros((n * N, m * N))
+        for i in range(N):
+            for j in range(i + 1):
+                Gamma[n * i:n * (i + 1), m * j:m * (j + 1)] = powers[i - j] @ B
+        self.Gamma = Gamma
+        GammaT = Gamma @ T
+        Qbar = block_diag(*([weights.Q] * (N - 1) + [P]))
+        Rbar = block_diag(*([weights.R] * N))
+        Sbar = block_diag(*([weights.S] * N))
+        D = np.eye(m * N) - np.eye(m * N, k=-m)  # Delta u_i = du_i - du_{i-1}
+        self.D, self.Sbar = D, Sbar
+        Huu = T.T @ (Gamma.T @ Qbar @ Gamma + Rbar + D.T @ Sbar @ D) @ T
+        self._f_x0 = GammaT.T @ Qbar @ self.Phi  # linear term per unit dx_0
+        self._f_e0 = -T.T @ D.T @ Sbar[:, :m]  # linear term per unit of u_prev - u_target
+        nu, ns = m * Nc, 8
+        # PIQP minimises 1/2 z'Pz + c'z: P is twice the Hessian of the cost above.
+        self.Hq = 2 * block_diag(Huu, SLACK_QUADRATIC * np.eye(ns))
+        self._c_slack = np.full(ns, weights.slack_linear)
+        # Level limits are checked at every step while moves are free, then at
+        # every second step: the held input gives a smooth approach there, and
+        # the QP's cost grows with the number of rows far more than with its
+        # variables (measured with PIQP: 240 rows 0.42 ms, 120 rows 0.25 ms).
+        steps = sorted(set(range(Nc)) | set(range(Nc + 1, N, 2)) | {N - 1})
+        self.checked_steps = [k + 1 for k in steps]
+        rows_idx = np.concatenate([np.arange(n * k, n * (k + 1)) for k in steps])
+        GammaC, PhiC = GammaT[rows_idx], self.Phi[rows_idx]
+        nr = len(rows_idx)
+        E = np.tile(np.eye(n), (len(steps), 1))
+        G = np.zeros((2 * nr, nu + ns))
+        G[:nr, :nu] = GammaC
+        G[:nr, nu:nu + 4] = E  # Gamma T V + s_lo >= lo
+        G[nr:, :nu] = GammaC
+        G[nr:, nu + 4:] = -E  # Gamma T V - s_hi <= hi
+        self._PhiC = PhiC
+        self.G = G
+        self._E = E
+        self._x_min_stack = np.tile(model.x_min, len(steps))
+        self._x_max_stack = np.tile(model.x_max, len(steps))
+        self._c = np.concatenate([np.zeros(nu), self._c_slack])
+        self._h_l = np.full(2 * nr, -np.inf)
+        self._h_u = np.full(2 * nr, np.inf)
+        self._x_l = np.zeros(nu + ns)
+        self._x_u = np.full(nu + ns, np.inf)
+        self.terminal_P = P
+        self.weights = weights
+        self._solver = piqp.DenseSolver()
+        s = self._solver.settings
+        s.verbose = False
+        s.max_iter = max_iter
+        s.compute_timings = True
+        # Set up once at start with neutral vectors; every cycle only updates.
+        c, h_l, h_u, x_l, x_u = self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
+        self._solver.setup(np.asfortranarray(self.Hq), c, None, None, np.asfortranarray(self.G), h_l, h_u, x_l, x_u)
+        # PIQP's duality-gap test stays on: without it the solve is two of ~13
+        # iterations shorter but moves differ by up to 0.04 ml/s (measured).
+
+    def _vectors(self, dx0, x_target, u_target, u_prev):
+        # Preallocated buffers: this runs every cycle, and numpy's small-array
+        # overhead is a large share of a sub-millisecond step.
+        m, nv = self.model, 2 * self.Nc
+        c = self._c
+        c[:nv] = 2 * (self._f_x0 @ dx0 + self._f_e0 @ (u_prev - u_target))
+        shift = self._E @ x_target + self._PhiC @ dx0
+        rows = shift.shape[0]
+        np.subtract(self._x_min_stack, shift, out=self._h_l[:rows])
+        np.subtract(self._x_max_stack, shift, out=self._h_u[rows:])
+        self._x_l[:nv] = np.tile(m.u_min - u_target, self.Nc)
+        self._x_u[:nv] = np.tile(m.u_max - u_target, self.Nc)
+        return c, self._h_l, self._h_u, self._x_l, self._x_u
+
+    def solve(self, dx0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, u_prev: np.ndarray) -> QpSolution:
+        """Plan the moves from dx0 = x_hat - x_target; u_prev is the input applied last cycle."""
+        c, h_l, h_u, x_l, x_u = self._vectors(dx0, x_target, u_target, u_prev)
+        self._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
+        status = self._solver.solve()
+        info = self._solver.result.info
+        solved = status == piqp.PIQP_SOLVED
+        z = self._solver.result.x
+        nv = 2 * self.Nc
+        du = (self.T @ z[:nv]).reshape(self.N, 2) if solved and np.all(np.isfinite(z)) else None
+        return QpSolution(
+            status=status.name,
+            solved=du is not None,
+            iterations=int(info.iter),
+            solve_time_s=float(info.run_time),
+            du=du,
+            slack=z[nv:].copy() if du is not None else None,
+        )
