@@ -1,0 +1,106 @@
+"""`qtsd bench`: figures, not assertions. Controller step, the same QP in OSQP, dry-run speed."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import load_config
+from .control import OffsetFreeMpc
+from .physics import integrate
+from .scenario import DEFAULT_SCENARIO
+from .simulate import run_scenario
+
+
+def _stats(seconds) -> str:
+    a = np.asarray(seconds) * 1e6
+    return f"median {np.median(a):8.1f} us   p99 {np.percentile(a, 99):8.1f} us   max {a.max():8.1f} us"
+
+
+def _closed_loop_problems(config, cycles: int):
+    """Time controller steps on the paper's scenario (nonlinear plant, noise) and keep each QP's data."""
+    ctl = OffsetFreeMpc(config)
+    sc = DEFAULT_SCENARIO
+    truth = config.model.tanks().with_changes(gamma_a=sc.plant.gamma_a, gamma_b=sc.plant.gamma_b)
+    rng = np.random.default_rng(sc.seed)
+    period = config.controller.period_s
+    h, step_s, problems = tuple(sc.plant.initial_levels_m), [], []
+    for k in range(cycles):
+        t = (k * period) % sc.duration_s
+        if t == 0.0:  # restart the scenario so the sample holds transients as well as steady tracking
+            h = tuple(sc.plant.initial_levels_m)
+            ctl.reset()
+        sp = sc.setpoint_at(t)
+        y = np.array(h) + rng.normal(0.0, sc.plant.sensor_noise_std_m, 4)
+        started = time.perf_counter()
+        r = ctl.step(y, (sp.h2_m, sp.h4_m))
+        step_s.append(time.perf_counter() - started)
+        qp = ctl.qp  # the vectors PIQP was given this step, kept to replay the same QPs
+        problems.append(tuple(np.copy(v) for v in (qp._c, qp._h_l, qp._h_u, qp._x_l, qp._x_u)))
+        h = integrate(h, r.flows_m3s, truth, period)
+    return ctl, step_s, problems
+
+
+def _time_piqp(ctl, problems):
+    out = []
+    for c, h_l, h_u, x_l, x_u in problems:
+        started = time.perf_counter()
+        ctl.qp._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
+        ctl.qp._solver.solve()
+        out.append(time.perf_counter() - started)
+    return out
+
+
+def _time_osqp(ctl, problems):
+    try:
+        import osqp
+        import scipy.sparse as sp
+    except ImportError:
+        return None
+    qp = ctl.qp
+    nz = qp.Hq.shape[0]
+    A = sp.vstack([sp.csc_matrix(qp.G), sp.identity(nz, format="csc")], format="csc")
+    big = 1e20  # OSQP takes +-inf, but finite sentinels keep it in its documented range
+    c, h_l, h_u, x_l, x_u = problems[0]
+    solver = osqp.OSQP()
+    solver.setup(P=sp.triu(sp.csc_matrix(qp.Hq), format="csc"), q=c, A=A,
+                 l=np.clip(np.concatenate([h_l, x_l]), -big, big), u=np.clip(np.concatenate([h_u, x_u]), -big, big),
+                 verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=True)
+    out, statuses = [], {}
+    for c, h_l, h_u, x_l, x_u in problems:
+        started = time.perf_counter()
+        solver.update(q=c, l=np.clip(np.concatenate([h_l, x_l]), -big, big),
+                      u=np.clip(np.concatenate([h_u, x_u]), -big, big))
+        result = solver.solve()
+        out.append(time.perf_counter() - started)
+        statuses[result.info.status] = statuses.get(result.info.status, 0) + 1
+    print(f"  OSQP outcomes: {statuses}")
+    return out
+
+
+def run_bench(config_path, cycles: int) -> None:
+    config = load_config(config_path)
+    c = config.controller
+    print(f"qtsd bench: horizon {c.horizon}, {c.control_horizon} free moves, period {c.period_s:g} s, "
+          f"{cycles} steps on the paper's Table II scenario")
+    ctl, step_s, problems = _closed_loop_problems(config, cycles)
+    print(f"controller step (observer + target + QP):  {_stats(step_s)}")
+    piqp_s = _time_piqp(ctl, problems)
+    print(f"QP alone, PIQP (update + solve):           {_stats(piqp_s)}")
+    osqp_s = _time_osqp(ctl, problems)
+    if osqp_s is None:
+        print("QP alone, OSQP: not installed (pip install 'qtsd[bench]')")
+    else:
+        print(f"QP alone, OSQP (update + solve, eps 1e-6): {_stats(osqp_s)}")
+        print(f"  OSQP / PIQP time ratio: median {np.median(osqp_s) / np.median(piqp_s):.2f}, "
+              f"p99 {np.percentile(osqp_s, 99) / np.percentile(piqp_s, 99):.2f}")
+    speeds = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(5):
+            summary = run_scenario(DEFAULT_SCENARIO, config, "mpc", Path(tmp) / f"bench-{i}.mcap")
+            speeds.append(summary.speed)
+    print(f"dry run with logging ({DEFAULT_SCENARIO.duration_s:g} s scenario, 5 runs): "
+          f"median {np.median(speeds):,.0f}x real time, slowest {min(speeds):,.0f}x")

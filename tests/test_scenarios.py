@@ -1,0 +1,157 @@
+"""The Done-when of the core issue: the paper's Table II result, and scenarios that must not crash."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import pytest
+from mcap.reader import make_reader
+
+from qtsd.cli import main
+from qtsd.config import Config
+from qtsd.scenario import DEFAULT_SCENARIO, load_scenario
+from qtsd.simulate import run_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "config" / "scenarios"
+LIMITS = Config().limits
+
+
+@pytest.fixture(scope="module")
+def table2_runs(tmp_path_factory):
+    log = tmp_path_factory.mktemp("logs") / "mpc.mcap"
+    scenario = load_scenario(SCENARIOS / "paper-table2.toml")
+    return {
+        "mpc": run_scenario(scenario, Config(), "mpc", log),
+        "lqr": run_scenario(scenario, Config(), "lqr"),
+        "log": log,
+    }
+
+
+def test_shipped_table2_file_is_the_builtin_default():
+    assert load_scenario(SCENARIOS / "paper-table2.toml") == DEFAULT_SCENARIO
+    assert DEFAULT_SCENARIO.plant.gamma_a == 0.40 and DEFAULT_SCENARIO.plant.gamma_b == 0.35
+
+
+def test_mpc_is_offset_free_on_table2(table2_runs):
+    run = table2_runs["mpc"]
+    assert len(run.segments) == 2  # the setpoint moves at 500 s
+    for seg in run.segments:
+        assert seg.offset_h2_m < 0.5e-3, seg
+        assert seg.offset_h4_m < 0.5e-3, seg
+    assert run.failed_solves == 0
+
+
+def test_lqr_keeps_an_offset_on_table2(table2_runs):
+    worst = max(max(s.offset_h2_m, s.offset_h4_m) for s in table2_runs["lqr"].segments)
+    assert worst > 2e-3
+
+
+@pytest.mark.parametrize("kind", ["mpc", "lqr"])
+def test_neither_controller_breaks_the_flow_limits(table2_runs, kind):
+    flows = table2_runs[kind].flows_m3s
+    assert flows.min() >= LIMITS.flow_min_m3s - 1e-15
+    assert flows.max() <= LIMITS.flow_max_m3s + 1e-15
+    assert table2_runs[kind].worst_flow_violation_m3s == 0.0
+
+
+def test_mpc_keeps_every_true_level_within_limits(table2_runs):
+    levels = table2_runs["mpc"].true_levels_m[1:]  # the first sample is the given initial state
+    assert levels.min() >= LIMITS.level_min_m
+    assert levels.max() <= LIMITS.level_max_m
+
+
+def _messages(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        schemas = {}
+        out = []
+        for schema, channel, message in reader.iter_messages():
+            schemas[channel.topic] = json.loads(schema.data)
+            out.append((channel.topic, json.loads(message.data), message.log_time))
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    return schemas, out, metadata
+
+
+def test_log_contract(table2_runs):
+    schemas, messages, metadata = _messages(table2_runs["log"])
+    cycles = [m for t, m, _ in messages if t == "/qtsd/cycle"]
+    plant = [m for t, m, _ in messages if t == "/qtsd/sim/plant"]
+    assert len(cycles) == len(plant) == table2_runs["mpc"].cycles == 375
+    for topic, message, _ in messages:
+        jsonschema.validate(message, schemas[topic])
+    for c in cycles:
+        assert len(c["levels_m"]) == 4 and len(c["setpoint_m"]) == 2 and len(c["pump_flow_m3s"]) == 2
+        assert c["mode"] == "auto" and c["qp_status"] == "PIQP_SOLVED"
+    times = [lt for t, _, lt in messages if t == "/qtsd/cycle"]
+    assert all(b - a == 4_000_000_000 for a, b in zip(times, times[1:]))  # 4 s apart, in ns
+    assert json.loads(metadata["qtsd"]["scenario"])["plant"]["gamma_a"] == 0.40
+    assert json.loads(metadata["qtsd"]["config"])["controller"]["period_s"] == 4.0
+
+
+@pytest.mark.parametrize("name", ["leak-and-valve", "unreachable-setpoint", "sensor-faults"])
+def test_other_scenarios_run_to_the_end_and_log_what_happened(tmp_path, name):
+    scenario = load_scenario(SCENARIOS / f"{name}.toml")
+    log = tmp_path / "run.mcap"
+    run = run_scenario(scenario, Config(), "mpc", log)
+    assert run.cycles == int(scenario.duration_s / 4.0)
+    schemas, messages, _ = _messages(log)
+    events = [m for t, m, _ in messages if t == "/qtsd/event"]
+    logged_kinds = {e["kind"] for e in events}
+    assert {e.kind for e in scenario.event} <= logged_kinds
+    assert {"start", "stop"} <= logged_kinds
+    flows = run.flows_m3s
+    running = flows[flows != 0.0]  # 0 is the safe state during a DAQ failure
+    assert running.min() >= LIMITS.flow_min_m3s - 1e-15 and running.max() <= LIMITS.flow_max_m3s + 1e-15
+    if name == "unreachable-setpoint":
+        assert run.clipped_targets > 0
+        assert run.segments[-1].offset_h2_m < 0.5e-3 and run.segments[-1].offset_h4_m < 0.5e-3
+    if name == "leak-and-valve":
+        assert run.segments[-1].offset_h2_m < 0.5e-3 and run.segments[-1].offset_h4_m < 0.5e-3
+    if name == "sensor-faults":
+        cycles = [m for t, m, _ in messages if t == "/qtsd/cycle"]
+        daq = [c for c in cycles if 800 <= c["t_s"] < 820]
+        assert daq and all(c["mode"] == "safe" and c["pump_flow_m3s"] == [0.0, 0.0] for c in daq)
+        opened = [c for c in cycles if 200 <= c["t_s"] < 240]
+        assert opened and all(c["sensor_status"][1] == "failed" and c["levels_m"][1] is None for c in opened)
+
+
+def test_other_mismatches_stay_offset_free():
+    base = DEFAULT_SCENARIO.model_dump()
+    for ga, gb in [(0.15, 0.15), (0.30, 0.40), (0.35, 0.20)]:
+        base["plant"].update(gamma_a=ga, gamma_b=gb)
+        run = run_scenario(type(DEFAULT_SCENARIO).model_validate(base), Config(), "mpc")
+        for seg in run.segments:
+            assert seg.offset_h2_m < 0.5e-3 and seg.offset_h4_m < 0.5e-3, (ga, gb, seg)
+
+
+def test_sim_command_prints_summary_and_writes_log(tmp_path, capsys):
+    log = tmp_path / "out.mcap"
+    assert main(["sim", str(SCENARIOS / "paper-table2.toml"), "--log", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert "offset h2/h4" in out and "failed solves 0" in out
+    assert log.stat().st_size > 0
+
+
+@pytest.mark.parametrize("body, needle", [
+    ("duration_s = 100\n[[setpoint]]\nat_s = 0\nh2_m = 0.09\nh4_m = 0.07\n[[event]]\nkind = 'flood'\nat_s = 1\n",
+     "event.0"),
+    ("duration_s = -5\n", "duration_s"),
+    ("duration_s = 100\n[plant]\ngamma_c = 0.3\n", "gamma_c"),
+    ("duration_s = 100\n[[setpoint]]\nat_s = 50\nh2_m = 0.09\nh4_m = 0.07\n", "at_s = 0"),
+])
+def test_bad_scenario_gives_one_clear_error(tmp_path, capsys, body, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    assert main(["sim", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err and str(path) in err
+
+
+def test_compare_writes_table_and_figure(tmp_path):
+    assert main(["compare", str(SCENARIOS / "paper-table2.toml"), "--out", str(tmp_path)]) == 0
+    table = (tmp_path / "comparison.md").read_text()
+    assert "| mpc |" in table and "| lqr |" in table
+    assert (tmp_path / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
