@@ -1,0 +1,214 @@
+"""qtsd.config and `qtsd check`: defaults, example files, and every refusal as one line.
+
+Defaults are compared with the paper (Table I, eq. (12), the 4 s sampling of
+ERRATA.md). Bad files go through the CLI as a user would run it: exit
+status 2, one "qtsd check:" line on stderr (continuation lines only when
+several keys are wrong), never a traceback.
+"""
+
+from pathlib import Path
+
+import pytest
+
+from qtsd.cli import main
+from qtsd.config import Config, load_config, parse_config
+from qtsd.errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+
+
+def run_check(capsys, path):
+    status = main(["check", str(path)])
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def assert_one_error(status, err):
+    assert status == 2
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert lines and lines[0].startswith("qtsd check: ")
+    assert err.count("qtsd check:") == 1
+    return err
+
+
+def write(tmp_path, text, name="bad.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+# --- defaults and the example files --------------------------------------------
+
+
+def test_defaults_are_the_papers_rig():
+    c = Config()
+    assert c.model.tank_areas_m2 == [0.0033] * 4
+    assert c.model.outlet_areas_m2 == [8.5e-6, 6.0e-6, 8.5e-6, 6.7e-6]
+    assert (c.model.gamma_a, c.model.gamma_b) == (0.25, 0.25)
+    assert c.model.gravity_m_s2 == 9.8
+    assert c.model.operating_flows_m3s == [8.33e-6, 7.5e-6]
+    assert (c.limits.level_min_m, c.limits.level_max_m) == (0.02, 0.19)
+    assert (c.limits.flow_min_m3s, c.limits.flow_max_m3s) == (4.15e-6, 13.85e-6)
+    assert c.controller.period_s == 4.0
+    assert load_config(None) == c
+    assert parse_config({}) == c  # an empty file is the paper's rig
+
+
+def test_sim_toml_spells_out_the_defaults():
+    # sim.toml says every key is optional and equal to its default.
+    assert load_config(CONFIG_DIR / "sim.toml") == Config()
+
+
+def test_lab_toml_loads():
+    c = load_config(CONFIG_DIR / "lab.toml")
+    assert c.controller.period_s == 4.0
+    assert c.observer.measurement_noise_std_m == 1.5e-3
+
+
+@pytest.mark.parametrize("name", ["sim.toml", "lab.toml"])
+def test_check_prints_operating_point_and_poles(capsys, name):
+    status, out, err = run_check(capsys, CONFIG_DIR / name)
+    assert status == 0, err
+    assert err == ""
+    # ERRATA.md's steady state at Table I: (0.1211, 0.0935, 0.0899, 0.0675) m.
+    for level in ("0.1211", "0.0935", "0.0899", "0.0675"):
+        assert level in out
+    assert "poles" in out
+
+
+def test_check_without_a_file_uses_the_builtin_rig(capsys):
+    assert main(["check"]) == 0
+    assert "0.0935" in capsys.readouterr().out
+
+
+# --- files that are not a valid configuration ------------------------------------
+
+
+def test_unknown_key_is_named(tmp_path, capsys):
+    status, _, err = run_check(capsys, write(tmp_path, "[controller]\nhorizonn = 10\n"))
+    assert "controller.horizonn" in assert_one_error(status, err)
+
+
+@pytest.mark.parametrize(
+    "text, key, value",
+    [
+        ("[controller]\nhorizon = 0\n", "controller.horizon", "0"),
+        ('[controller]\nhorizon = "ten"\n', "controller.horizon", "ten"),
+        ("[controller]\nperiod_s = -1.0\n", "controller.period_s", "-1.0"),
+        ("[model]\ngamma_a = 1.5\n", "model.gamma_a", "1.5"),
+        ('[controller]\nkind = "pid"\n', "controller.kind", "pid"),
+        ("[model]\ntank_areas_m2 = [0.0033, 0.0033, 0.0033]\n", "model.tank_areas_m2", "0.0033"),
+    ],
+)
+def test_wrong_value_names_key_and_value(tmp_path, capsys, text, key, value):
+    status, _, err = run_check(capsys, write(tmp_path, text))
+    assert_one_error(status, err)
+    assert key in err and value in err
+
+
+def test_limits_out_of_order_are_refused(tmp_path, capsys):
+    status, _, err = run_check(capsys, write(tmp_path, "[limits]\nlevel_min_m = 0.2\nlevel_max_m = 0.1\n"))
+    assert "level_min_m" in assert_one_error(status, err)
+
+
+def test_several_errors_give_one_report_with_continuation_lines(tmp_path, capsys):
+    status, _, err = run_check(capsys, write(tmp_path, "[controller]\nperiod_s = -1.0\n[foo]\nx = 1\n"))
+    assert_one_error(status, err)
+    assert "controller.period_s" in err and "`foo`" in err
+    assert len(err.strip().splitlines()) == 2
+
+
+def test_malformed_toml(tmp_path, capsys):
+    path = write(tmp_path, "[controller\nhorizon = 3\n")
+    status, _, err = run_check(capsys, path)
+    assert_one_error(status, err)
+    assert str(path) in err and "TOML" in err
+
+
+def test_missing_file(tmp_path, capsys):
+    path = tmp_path / "nope.toml"
+    status, _, err = run_check(capsys, path)
+    assert "no such file" in assert_one_error(status, err)
+
+
+def test_directory_instead_of_file(tmp_path, capsys):
+    status, _, err = run_check(capsys, tmp_path)
+    assert "directory" in assert_one_error(status, err)
+
+
+def test_parse_config_raises_config_error_not_pydantic():
+    with pytest.raises(ConfigError, match="controller.horizon"):
+        parse_config({"controller": {"horizon": 0}})
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize(
+    "text",
+    [
+        "[controller]\nperiod_s = inf\n",
+        "[model]\ntank_areas_m2 = [inf, 0.0033, 0.0033, 0.0033]\n",
+        "[observer]\ndisturbance_matrix = [[1, 0, 0, nan], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n",
+        "[limits]\nflow_max_m3s = inf\n",
+    ],
+    ids=["period-inf", "area-inf", "bd-nan", "flow-max-inf"],
+)
+def test_non_finite_numbers_are_refused(tmp_path, capsys, text):
+    status, _, err = run_check(capsys, write(tmp_path, text))
+    assert_one_error(status, err)
+
+
+# --- configurations that cannot give an offset-free controller ----------------------
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        # 3e-6 m^3/s is below the 4.15e-6 pump minimum of eq. (12).
+        ("[model]\noperating_flows_m3s = [3e-6, 7.5e-6]\n", "outside the flow limits"),
+        # 13 ml/s each: h2 = (13/6)^2 / 19.6 = 0.24 m, above the 0.19 m limit.
+        ("[model]\noperating_flows_m3s = [13e-6, 13e-6]\n", "leave the level limits"),
+        # gamma_a + gamma_b = 1: both outputs get the same mix of the pumps.
+        ("[model]\ngamma_a = 0.5\ngamma_b = 0.5\n", "singular"),
+        ("[model]\ngamma_a = 0.6\ngamma_b = 0.4\n", "singular"),
+        (
+            "[observer]\ndisturbance_matrix = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]]\n",
+            "Proposition 1",
+        ),
+        ("[observer]\ndisturbance_matrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]]\n", "n_d = p"),
+        (
+            '[observer]\ndesign = "poles"\npoles = [0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 1.2]\n',
+            "unit circle",
+        ),
+        ('[observer]\ndesign = "poles"\n', "needs poles"),
+        ('[observer]\ndesign = "poles"\npoles = [0.5, 0.6]\n', "8 entries"),
+    ],
+    ids=["flows-low", "levels-high", "gamma-0.5-0.5", "gamma-0.6-0.4", "bd-zero-column", "bd-3-columns",
+         "pole-outside", "poles-missing", "poles-too-few"],
+)
+def test_design_refusals(tmp_path, capsys, text, expected):
+    status, out, err = run_check(capsys, write(tmp_path, text))
+    assert expected in assert_one_error(status, err)
+    assert "configuration valid" not in out
+
+
+def test_singular_split_message_names_the_cause(tmp_path, capsys):
+    status, _, err = run_check(capsys, write(tmp_path, "[model]\ngamma_a = 0.5\ngamma_b = 0.5\n"))
+    assert "gamma_a + gamma_b = 1" in assert_one_error(status, err)
+
+
+def test_placeable_poles_are_accepted(tmp_path, capsys):
+    text = '[observer]\ndesign = "poles"\npoles = [0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85]\n'
+    status, out, err = run_check(capsys, write(tmp_path, text))
+    assert status == 0, err
+    assert "observer (poles) poles" in out and "0.8500" in out
+
+
+def test_empty_disturbance_matrix_is_refused(tmp_path, capsys):
+    status, _, err = run_check(capsys, write(tmp_path, "[observer]\ndisturbance_matrix = [[], [], [], []]\n"))
+    assert_one_error(status, err)
+
+
+def test_operating_point_above_the_tank_top_is_refused(tmp_path, capsys):
+    status, _, err = run_check(capsys, write(tmp_path, "[model]\ntank_height_m = 0.10\n"))
+    assert_one_error(status, err)
