@@ -23,7 +23,8 @@ Two = Annotated[list[Positive], Field(min_length=2, max_length=2)]
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # inf and nan are valid TOML floats but never a valid plant number
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class ModelSection(Section):
@@ -108,8 +109,9 @@ class ObserverSection(Section):
 
     @model_validator(mode="after")
     def _shapes(self):
-        if len(self.disturbance_matrix) != 4 or len({len(r) for r in self.disturbance_matrix}) != 1:
-            raise ValueError("disturbance_matrix must have 4 rows of equal length")
+        widths = {len(r) for r in self.disturbance_matrix}
+        if len(self.disturbance_matrix) != 4 or len(widths) != 1 or 0 in widths:
+            raise ValueError("disturbance_matrix must have 4 non-empty rows of equal length")
         if self.design == "poles":
             if self.poles is None:
                 raise ValueError("design = 'poles' needs poles = [... 8 values ...]")
@@ -151,6 +153,15 @@ class Config(Section):
     sensors: SensorsSection = SensorsSection()
     pumps: PumpsSection = PumpsSection()
     driver: DriverSection = DriverSection()
+
+    @model_validator(mode="after")
+    def _limits_inside_tanks(self):
+        if self.limits.level_max_m >= self.model.tank_height_m:
+            raise ValueError(
+                f"limits.level_max_m ({self.limits.level_max_m}) must be below model.tank_height_m "
+                f"({self.model.tank_height_m}): the tanks overflow there"
+            )
+        return self
 
 
 def format_validation_error(err: ValidationError, where: str) -> str:

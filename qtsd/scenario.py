@@ -22,7 +22,7 @@ Pump = Annotated[int, Field(ge=1, le=2)]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class PlantTruth(Strict):
