@@ -44,6 +44,7 @@ class ControlCycle:
         try:
             raw = self.driver.read_channels_v()
         except DriverError as e:
+            self.controller.coast(self.applied_flows_m3s)
             volts, applied, write_fault = self._write(SAFE_FLOWS_M3S)
             self.applied_flows_m3s = applied if write_fault is None else None
             record.update(

@@ -73,24 +73,43 @@ class OffsetFreeMpc:
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
+        self._setpoint_m: np.ndarray | None = None  # the last finite setpoint
 
     def reset(self) -> None:
         self.observer.z = None
         self._u_last = None
         self._plan = None
+        self._plan_age = 0
+        self._setpoint_m = None
+
+    def _previous_input(self, applied_flows_m3s) -> np.ndarray:
+        if applied_flows_m3s is not None and np.all(np.isfinite(applied_flows_m3s)):
+            return self.model.u_from_flows(applied_flows_m3s)
+        if self._u_last is not None:
+            return self._u_last
+        return np.zeros(2)  # first cycle: the operating point
+
+    def coast(self, applied_flows_m3s=None) -> None:
+        """No measurement this cycle: carry the estimate one period on the model."""
+        self.observer.coast(self._previous_input(applied_flows_m3s))
+
+    def _finite_setpoint(self, setpoint_m) -> tuple[np.ndarray, str | None]:
+        """A non-finite setpoint never reaches the target: hold the last good one (or h0)."""
+        sp = np.asarray(setpoint_m, dtype=float)
+        if np.all(np.isfinite(sp)):
+            self._setpoint_m = sp
+            return sp, None
+        held = self._setpoint_m if self._setpoint_m is not None else self.model.operating_levels_m[list(CONTROLLED)]
+        return held, f"setpoint {sp.tolist()} is not finite: held {held.tolist()} m"
 
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
         m = self.model
         y, valid = _measurement(m, levels_m)
-        if applied_flows_m3s is not None:
-            u_prev = m.u_from_flows(applied_flows_m3s)
-        elif self._u_last is not None:
-            u_prev = self._u_last
-        else:
-            u_prev = np.zeros(2)  # first cycle: the operating point
+        setpoint, setpoint_note = self._finite_setpoint(setpoint_m)
+        u_prev = self._previous_input(applied_flows_m3s)
         z = self.observer.update(y, valid, u_prev)
         x_hat, d_hat = z[:4], z[4:]
-        target = self.targets.compute(d_hat, m.r_from_setpoint(setpoint_m))
+        target = self.targets.compute(d_hat, m.r_from_setpoint(setpoint))
         sol = self.qp.solve(x_hat - target.x, target.x, target.u, u_prev)
         fallback = None
         if sol.solved:
@@ -109,6 +128,8 @@ class OffsetFreeMpc:
             fallback = f"qp {sol.status}: target input"
         u = np.clip(u, m.u_min, m.u_max)
         self._u_last = u
+        if setpoint_note:
+            fallback = setpoint_note if fallback is None else f"{setpoint_note}; {fallback}"
         return StepResult(
             flows_m3s=m.flows_from_u(u),
             estimate_m=m.levels_from_x(x_hat),
@@ -146,6 +167,9 @@ class SaturatedLqr:
 
     def reset(self) -> None:
         pass
+
+    def coast(self, applied_flows_m3s=None) -> None:
+        pass  # no state
 
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
         m = self.model

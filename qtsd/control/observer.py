@@ -103,6 +103,11 @@ class Observer:
         self.z = prior + d.M @ innovation
         return self.z
 
+    def coast(self, u_applied: np.ndarray) -> None:
+        """A cycle with no measurement (DAQ read failed): predict only, so no period is lost."""
+        if self.z is not None:
+            self.z = self.design.Aa @ self.z + self.design.Ba @ u_applied
+
     @property
     def x_hat(self) -> np.ndarray:
         return self.z[:4]
