@@ -75,13 +75,11 @@ class MpcQp:
         for i in range(N):
             for j in range(i + 1):
                 Gamma[n * i:n * (i + 1), m * j:m * (j + 1)] = powers[i - j] @ B
-        self.Gamma = Gamma
         GammaT = Gamma @ T
         Qbar = block_diag(*([weights.Q] * (N - 1) + [P]))
         Rbar = block_diag(*([weights.R] * N))
         Sbar = block_diag(*([weights.S] * N))
         D = np.eye(m * N) - np.eye(m * N, k=-m)  # Delta u_i = du_i - du_{i-1}
-        self.D, self.Sbar = D, Sbar
         Huu = T.T @ (Gamma.T @ Qbar @ Gamma + Rbar + D.T @ Sbar @ D) @ T
         self._f_x0 = GammaT.T @ Qbar @ self.Phi  # linear term per unit dx_0
         self._f_e0 = -T.T @ D.T @ Sbar[:, :m]  # linear term per unit of u_prev - u_target
