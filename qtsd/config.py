@@ -145,6 +145,59 @@ class DriverSection(Section):
     adc_range_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 5.0]
 
 
+class SafetySection(Section):
+    """The safety layer's rules: it runs after the controller and decides what reaches the pumps.
+
+    Levels per tank T1..T4. A level at or above ``trip_level_m`` stops every
+    pump that feeds that tank (directly, or through the tank that drains into
+    it) and latches until an operator resets it below ``trip_level_m -
+    trip_deadband_m``. Alarms warn and do not act.
+    """
+
+    trip_level_m: Four = [0.195] * 4
+    trip_deadband_m: Positive = 0.01
+    high_alarm_m: Four = [0.19] * 4
+    low_alarm_m: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=4, max_length=4)] = [0.015] * 4
+    alarm_deadband_m: Positive = 0.002
+    # Per pump: 0 stops it, anything else is a fixed flow within the flow limits.
+    safe_flows_m3s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=2, max_length=2)] = [0.0, 0.0]
+    # No level moves faster than the pumps can fill or the outlets drain a tank
+    # (about 5 mm/s on the paper's rig); a faster change is a broken reading.
+    max_level_rate_m_s: Positive = 0.01
+    level_jump_margin_m: Positive = 0.005  # noise allowance on top of the rate bound
+    stuck_cycles: Annotated[int, Field(ge=2)] = 15  # identical raw readings in a row = a stuck sensor
+    divergence_m: Positive = 0.02  # |estimate - measurement| beyond this ...
+    divergence_cycles: Annotated[int, Field(ge=1)] = 5  # ... for this many cycles reinitialises the estimator
+    solver_fallback_cycles: Annotated[int, Field(ge=1)] = 8  # fallbacks in a row before the safe state
+    stall_s: Positive | None = None  # a cycle slower than this writes the safe state (default: one period)
+    reopen_backoff_s: Annotated[list[Positive], Field(min_length=2, max_length=2)] = [1.0, 30.0]  # first, max
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        for i in range(4):
+            if not self.low_alarm_m[i] < self.high_alarm_m[i] <= self.trip_level_m[i]:
+                raise ValueError(
+                    f"tank T{i + 1}: need low_alarm_m < high_alarm_m <= trip_level_m, got "
+                    f"{self.low_alarm_m[i]}, {self.high_alarm_m[i]}, {self.trip_level_m[i]}"
+                )
+        if self.reopen_backoff_s[0] > self.reopen_backoff_s[1]:
+            raise ValueError("reopen_backoff_s = [first, max] needs first <= max")
+        return self
+
+
+class ServiceSection(Section):
+    """The daemon: its control socket and what it starts with."""
+
+    socket_path: str = "/run/qtsd/control.sock"
+    socket_mode: Annotated[str, Field(pattern=r"^0?[0-7]{3}$")] = "0660"  # octal file permissions
+    socket_group: str | None = None  # chgrp the socket to this group (e.g. "qtsd-operators")
+    max_request_bytes: Annotated[int, Field(ge=64, le=1 << 20)] = 4096
+    max_clients: Annotated[int, Field(ge=1, le=256)] = 16
+    client_idle_s: Positive = 30.0  # a client silent this long is disconnected
+    initial_setpoint_m: Annotated[list[Positive], Field(min_length=2, max_length=2)] | None = None  # h2, h4
+    log_every_cycle: bool = False  # one service-log line per cycle (else one per event)
+
+
 class Config(Section):
     model: ModelSection = ModelSection()
     limits: LimitsSection = LimitsSection()
@@ -153,6 +206,8 @@ class Config(Section):
     sensors: SensorsSection = SensorsSection()
     pumps: PumpsSection = PumpsSection()
     driver: DriverSection = DriverSection()
+    safety: SafetySection = SafetySection()
+    service: ServiceSection = ServiceSection()
 
     @model_validator(mode="after")
     def _limits_inside_tanks(self):
@@ -161,6 +216,19 @@ class Config(Section):
                 f"limits.level_max_m ({self.limits.level_max_m}) must be below model.tank_height_m "
                 f"({self.model.tank_height_m}): the tanks overflow there"
             )
+        lim, saf = self.limits, self.safety
+        for i, h in enumerate(saf.trip_level_m):
+            if not lim.level_max_m < h < self.model.tank_height_m:
+                raise ValueError(
+                    f"safety.trip_level_m[{i}] ({h}) must lie between limits.level_max_m ({lim.level_max_m}) "
+                    f"and model.tank_height_m ({self.model.tank_height_m})"
+                )
+        for j, q in enumerate(saf.safe_flows_m3s):
+            if q != 0.0 and not lim.flow_min_m3s <= q <= lim.flow_max_m3s:
+                raise ValueError(
+                    f"safety.safe_flows_m3s[{j}] ({q}) must be 0 (pump off) or within the flow limits "
+                    f"[{lim.flow_min_m3s}, {lim.flow_max_m3s}]"
+                )
         return self
 
 

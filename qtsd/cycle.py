@@ -1,10 +1,14 @@
-"""One control cycle: read -> convert -> control -> decide -> write -> record.
+"""One control cycle: read -> convert -> screen -> control -> safety -> write -> record.
 
-Shared by the dry-run simulator and the daemon; the caller owns the clock and
-passes the cycle's time in. What reaches the pumps is decided here, after the
-controller: a non-finite or out-of-limit command never reaches a pump, and a
-DAQ that fails puts the pumps in the safe state (stopped) for that cycle.
-The full safety layer (trips, alarms, NE43 latches) belongs to the daemon.
+Shared by the dry-run simulator, the daemon and (in reverse) the replay; the
+caller owns the clock and passes the cycle's time in. The controller never
+writes to the driver: the safety layer decides what reaches the pumps
+(qtsd.safety), and a DAQ that fails puts them in the safe state.
+
+The record returned is the /qtsd/cycle message; the events of the cycle
+(alarms, trips, estimator resets) are left in ``events`` for the caller.
+``estimator_levels_m`` in the record is what the estimator was fed (NaN for
+a channel the safety layer did not trust), so a replay feeds it the same.
 """
 
 from __future__ import annotations
@@ -12,22 +16,25 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
-
 from drivers import Driver, DriverError
 
 from .config import Config
+from .safety import SafetyLayer
 from .signals import convert_channels, flow_for_volts, volts_for_flow
 
-SAFE_FLOWS_M3S = (0.0, 0.0)  # pumps stopped
+NAN4 = [math.nan] * 4
+SOLVED = ("PIQP_SOLVED", "not_used")
 
 
 class ControlCycle:
-    def __init__(self, config: Config, driver: Driver, controller):
+    def __init__(self, config: Config, driver: Driver, controller, safety: SafetyLayer | None = None):
         self.config = config
         self.driver = driver
         self.controller = controller
+        self.safety = safety or SafetyLayer(config)
         self.applied_flows_m3s: tuple[float, float] | None = None  # what the pumps got last cycle
+        self.events: list[tuple[str, str]] = []
+        self.driver_failed = False  # the last cycle's read or write raised DriverError
 
     def _write(self, flows_m3s) -> tuple[tuple[float, float], tuple[float, float], str | None]:
         volts = volts_for_flow(flows_m3s, self.config.pumps)
@@ -35,57 +42,62 @@ class ControlCycle:
             self.driver.write_outputs_v(volts)
         except DriverError as e:
             return volts, (math.nan, math.nan), f"write failed: {e}"
-        return volts, tuple(flow_for_volts(volts, self.config.pumps)), None
+        return volts, flow_for_volts(volts, self.config.pumps), None
 
-    def run(self, t_s: float, setpoint_m: tuple[float, float]) -> dict:
-        """Run one cycle at time t_s and return its record (the /qtsd/cycle message)."""
-        lim = self.config.limits
-        record: dict = {"t_s": t_s, "setpoint_m": list(setpoint_m), "fault": None, "fallback": None}
+    def run(self, t_s: float, setpoint_m, mode: str = "auto", manual_flows_m3s=None,
+            forced_safe: str | None = None) -> dict:
+        """Run one cycle at time t_s and return its record.
+
+        ``mode``: "auto" (the controller), "manual" (``manual_flows_m3s``) or
+        "safe"; ``forced_safe`` names a reason the loop has for the safe state.
+        """
+        safety, controller = self.safety, self.controller
+        record: dict = {"t_s": t_s, "setpoint_m": list(setpoint_m), "fault": None, "fallback": None,
+                        "controller_reset": False}
+        started = time.perf_counter()
         try:
             raw = self.driver.read_channels_v()
+            read_fault = None
         except DriverError as e:
-            self.controller.coast(self.applied_flows_m3s)
-            volts, applied, write_fault = self._write(SAFE_FLOWS_M3S)
-            self.applied_flows_m3s = applied if write_fault is None else None
-            record.update(
-                raw_v=[math.nan] * 4, currents_a=[math.nan] * 4, sensor_status=["failed"] * 4,
-                levels_m=[math.nan] * 4, mode="safe", qp_status="not_run", compute_s=0.0,
-                pump_flow_m3s=list(applied), output_v=list(volts),
-                fault=f"read failed: {e}" + (f"; {write_fault}" if write_fault else ""),
-            )
-            return record
-        reading = convert_channels(raw, self.config.sensors)
-        started = time.perf_counter()
-        result = self.controller.step(reading.levels_m, setpoint_m, self.applied_flows_m3s)
-        compute_s = time.perf_counter() - started
-        command = result.flows_m3s
-        if not np.all(np.isfinite(command)):
-            command, record["fault"] = SAFE_FLOWS_M3S, "controller gave a non-finite flow"
+            raw, read_fault = None, f"read failed: {e}"
+        record["read_s"] = time.perf_counter() - started
+        if read_fault is not None:
+            controller.coast(self.applied_flows_m3s)
+            safety.forget_levels()
+            decision = safety.decide(mode, (0.0, 0.0), NAN4, False, read_fault)
+            record.update(raw_v=NAN4, currents_a=NAN4, sensor_status=["failed"] * 4, levels_m=NAN4,
+                          estimator_levels_m=NAN4, qp_status="not_run", compute_s=0.0, fault=read_fault)
         else:
-            command = np.clip(command, lim.flow_min_m3s, lim.flow_max_m3s)
-        volts, applied, write_fault = self._write(command)
+            reading = convert_channels(raw, self.config.sensors)
+            screened = safety.screen(t_s, raw, reading, self.applied_flows_m3s)
+            t0 = time.perf_counter()
+            result = controller.step(screened, setpoint_m, self.applied_flows_m3s)
+            compute_s = time.perf_counter() - t0
+            if safety.settle(t_s, screened, result.estimate_m):
+                controller.reset()  # the next step starts the estimate from the measurement
+                record["controller_reset"] = True
+            judged = [h if math.isfinite(h) else float(e) for h, e in zip(screened, result.estimate_m)]
+            requested = result.flows_m3s if mode == "auto" else (manual_flows_m3s or (0.0, 0.0))
+            decision = safety.decide(mode, requested, judged, result.qp_status not in SOLVED, forced_safe)
+            record.update(
+                raw_v=list(raw), currents_a=list(reading.currents_a), sensor_status=list(reading.status),
+                levels_m=list(reading.levels_m), estimator_levels_m=list(screened),
+                estimate_m=result.estimate_m.tolist(), disturbance_m=result.disturbance_m.tolist(),
+                target_levels_m=result.target_levels_m.tolist(), target_flows_m3s=result.target_flows_m3s.tolist(),
+                target_clipped=result.target_clipped, qp_status=result.qp_status,
+                qp_iterations=result.qp_iterations, qp_solve_s=result.qp_solve_s,
+                planned_flows_m3s=result.planned_flows_m3s.tolist(), controller_flows_m3s=result.flows_m3s.tolist(),
+                fallback=result.fallback, compute_s=compute_s,
+            )
+        t0 = time.perf_counter()
+        volts, applied, write_fault = self._write(decision.flows_m3s)
+        record["write_s"] = time.perf_counter() - t0
         self.applied_flows_m3s = applied if write_fault is None else None
-        record.update(
-            raw_v=list(raw),
-            currents_a=list(reading.currents_a),
-            sensor_status=list(reading.status),
-            levels_m=list(reading.levels_m),
-            estimate_m=result.estimate_m.tolist(),
-            disturbance_m=result.disturbance_m.tolist(),
-            target_levels_m=result.target_levels_m.tolist(),
-            target_flows_m3s=result.target_flows_m3s.tolist(),
-            target_clipped=result.target_clipped,
-            qp_status=result.qp_status,
-            qp_iterations=result.qp_iterations,
-            qp_solve_s=result.qp_solve_s,
-            planned_flows_m3s=result.planned_flows_m3s.tolist(),
-            controller_flows_m3s=result.flows_m3s.tolist(),
-            pump_flow_m3s=list(applied),
-            output_v=list(volts),
-            mode="auto" if record["fault"] is None else "safe",
-            fallback=result.fallback,
-            compute_s=compute_s,
-        )
+        self.driver_failed = read_fault is not None or write_fault is not None
         if write_fault:
-            record["fault"], record["mode"] = write_fault, "safe"
+            record["fault"] = write_fault if record["fault"] is None else f"{record['fault']}; {write_fault}"
+        record.update(pump_flow_m3s=list(applied), output_v=list(volts),
+                      mode="safe" if self.driver_failed else decision.mode,
+                      alarms=decision.alarms, trips=decision.trips)
+        self.events.extend(decision.events)
         return record

@@ -36,6 +36,7 @@ CYCLE_SCHEMA = {
         "currents_a": _number_array(4, nullable=True),
         "sensor_status": {"type": "array", "items": {"type": "string"}, "minItems": 4, "maxItems": 4},
         "levels_m": _number_array(4, nullable=True),
+        "estimator_levels_m": _number_array(4, nullable=True),  # null: not trusted by the safety layer
         "setpoint_m": _number_array(2),
         "estimate_m": _number_array(4),
         "disturbance_m": _number_array(4),
@@ -49,7 +50,12 @@ CYCLE_SCHEMA = {
         "controller_flows_m3s": _number_array(2),
         "pump_flow_m3s": _number_array(2, nullable=True),  # null: the write failed
         "output_v": _number_array(2),
-        "mode": {"type": "string", "enum": ["auto", "safe"]},
+        "mode": {"type": "string", "enum": ["auto", "manual", "safe"]},
+        "alarms": {"type": "array", "items": {"type": "string"}},
+        "trips": {"type": "array", "items": {"type": "string"}},
+        "controller_reset": {"type": "boolean"},
+        "read_s": NUM,
+        "write_s": NUM,
         "fault": STR_OR_NULL,
         "fallback": STR_OR_NULL,
         "compute_s": NUM,
@@ -80,7 +86,7 @@ TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/e
 
 # Fields that may hold NaN (a failed channel, a failed write). JSON has no
 # NaN: they are written as null. Only these are scanned, to keep recording cheap.
-NULLABLE = ("raw_v", "currents_a", "levels_m", "pump_flow_m3s")
+NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_m3s")
 
 
 def _nulls_for_nan(values):

@@ -146,6 +146,10 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
             clipped += bool(record.get("target_clipped"))
             faults += record["fault"] is not None
             if recorder:
+                for event_kind, detail in cycle.events:
+                    recorder.event(t, event_kind, detail)
+            cycle.events.clear()
+            if recorder:
                 recorder.write("/qtsd/cycle", t, record)
                 recorder.write("/qtsd/sim/plant", t, plant)
                 if record["fault"] != last_fault:

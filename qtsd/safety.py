@@ -1,0 +1,281 @@
+"""The safety layer: runs after the controller every cycle and has the last word on the pumps.
+
+Pure: no I/O and no clock. The loop hands it the cycle's time, the reading and
+what the controller and the operator asked for; it answers with what may be
+fed to the estimator, what reaches the pumps, and the alarms, trips and
+events that explain why.
+
+Rules (thresholds in ``[safety]`` of the configuration):
+- Sensor health per channel: NE43 failed or out of range, a raw value that
+  repeats ``stuck_cycles`` times (a live transmitter always shows some
+  noise), or a reading that disagrees with the physics (eq. (1) run one period
+  from the last good levels with the flows the pumps really had) by more than
+  ``level_jump_margin_m``. Such a channel is never fed to the estimator; a
+  jump that persists ``jump_hold_cycles`` is then accepted as the new level
+  (a re-zeroed transmitter, a real step), with its alarm in the log. A bias
+  smaller than the margin cannot be told from a level change by any check on
+  one sensor.
+- High-high trip per tank: stops every pump that feeds the tank, directly or
+  through the tank that drains into it, and latches until an operator resets
+  it below the trip level minus the deadband. A tank whose sensor is not
+  usable is judged on the estimate.
+- High and low alarms per tank, with hysteresis; they warn and do not act.
+- Whole-plant safe state (each pump to its configured safe flow): the operator
+  asked for it, the driver failed, the cycle stalled, or the solver has failed
+  ``solver_fallback_cycles`` cycles in a row.
+- Every command is clamped to the flow limits; 0 (pump off) is the one value
+  outside them that is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from .config import Config
+from .physics import level_derivatives
+from .signals import FAILED, OK, ChannelReading
+
+TANKS = ("T1", "T2", "T3", "T4")
+PUMPS = ("A", "B")
+JUMP_HOLD_CYCLES = 3
+
+
+def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]:
+    """Per tank, the pumps (0 = A, 1 = B) that put water into it.
+
+    Pump A splits between T1 (1 - gamma_a) and T4 (gamma_a), pump B between
+    T3 (1 - gamma_b) and T2 (gamma_b); T1 drains into T2 and T3 into T4, so
+    what feeds T1 also feeds T2, and what feeds T3 also feeds T4.
+    """
+    direct = (
+        {0} if gamma_a < 1 else set(),
+        {1} if gamma_b > 0 else set(),
+        {1} if gamma_b < 1 else set(),
+        {0} if gamma_a > 0 else set(),
+    )
+    fed = (direct[0], direct[1] | direct[0], direct[2], direct[3] | direct[2])
+    return tuple(tuple(sorted(s)) for s in fed)
+
+
+@dataclass
+class Decision:
+    flows_m3s: tuple[float, float]  # what the pumps get this cycle
+    mode: str  # auto | manual | safe: what actually decided the outputs
+    alarms: list[str]
+    trips: list[str]
+    events: list[tuple[str, str]] = field(default_factory=list)  # (kind, detail) that happened this cycle
+
+
+class SafetyLayer:
+    def __init__(self, config: Config):
+        self.config = config
+        s, lim = config.safety, config.limits
+        self.rules = s
+        self.flow_min_m3s, self.flow_max_m3s = lim.flow_min_m3s, lim.flow_max_m3s
+        self.safe_flows_m3s = tuple(s.safe_flows_m3s)
+        self.tanks = config.model.tanks()  # the controller's model: the best physics qtsd knows
+        self.feeders = feeding_pumps(config.model.gamma_a, config.model.gamma_b)
+        self.trips: set[int] = set()  # latched tank indices
+        self.alarms: dict[str, str] = {}  # active alarm -> why
+        self._pending: list[tuple[str, str]] = []
+        self._last_raw = [math.nan] * 4
+        self._repeats = [0] * 4
+        self._held = [0] * 4  # cycles a jump has been held back
+        self._jump_ref_m: list[float | None] = [None] * 4  # the reading a held jump jumped to
+        self._mismatch = [False] * 4  # the tank keeps drifting from the physics: a flow fault
+        self._best_m: list[float] | None = None  # last good level per tank (measurement, else estimate)
+        self._best_t_s = 0.0
+        self._diverged = 0
+        self._fallbacks = 0
+
+    # -- sensors ------------------------------------------------------------
+
+    def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s) -> tuple[float, ...]:
+        """The levels the estimator may use this cycle: NaN for a channel that is not a measurement."""
+        s = self.rules
+        predicted = None
+        if self._best_m is not None and applied_flows_m3s is not None and all(map(math.isfinite, applied_flows_m3s)):
+            # One Euler step of eq. (1): within a few tenths of a mm of RK4 over a period, and
+            # bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
+            dt = max(t_s - self._best_t_s, 0.0)
+            top = self.tanks.tank_height_m
+            rates = level_derivatives(self._best_m, applied_flows_m3s, self.tanks)
+            predicted = [min(max(h + r * dt, 0.0), top) for h, r in zip(self._best_m, rates)]
+        out = []
+        for i in range(4):
+            name = f"h{i + 1}"
+            status, level, raw = reading.status[i], reading.levels_m[i], raw_v[i]
+            self._repeats[i] = self._repeats[i] + 1 if raw == self._last_raw[i] else 0
+            self._last_raw[i] = raw
+            self._set(f"sensor_failed:{name}", status == FAILED,
+                      f"{name} loop current {reading.currents_a[i] * 1e3:.2f} mA: NE43 failed sensor or wire")
+            self._set(f"sensor_out_of_range:{name}", status not in (OK, FAILED),
+                      f"{name} loop current {reading.currents_a[i] * 1e3:.2f} mA: outside 3.8-20.5 mA")
+            stuck = status != FAILED and self._repeats[i] + 1 >= s.stuck_cycles
+            self._set(f"sensor_stuck:{name}", stuck,
+                      f"{name} has read exactly {raw!r} V for {self._repeats[i] + 1} cycles")
+            usable = status == OK and math.isfinite(level) and not stuck
+            held = False
+            if usable and predicted is not None:
+                held = self._check_physics(i, level, predicted[i])
+            else:
+                self._jump_ref_m[i] = None
+            self._set(f"sensor_implausible:h{i + 1}", held,
+                      f"h{i + 1} jumped to {level:.4f} m, the physics says {predicted[i] if predicted else 0:.4f} m")
+            out.append(level if usable and not held else math.nan)
+        return tuple(out)
+
+    def _check_physics(self, i: int, level: float, predicted: float) -> bool:
+        """True when channel i is held back this cycle as a jump the physics cannot explain.
+
+        A sensor step moves the reading once and then follows the physics from
+        its new value: held for a few cycles, then accepted. A pump that does
+        not deliver or a leak keeps the reading drifting from the physics every
+        cycle: that is real water, so it is fed to the estimator and alarmed.
+        """
+        margin = self.rules.level_jump_margin_m
+        off = level - predicted
+        t = TANKS[i]
+        if self._mismatch[i]:
+            if abs(off) <= margin:
+                self._mismatch[i] = False
+                self._set(f"flow_mismatch:{t}", False, "")
+            return False
+        ref = self._jump_ref_m[i]
+        if ref is None:
+            if abs(off) <= margin:
+                return False
+            self._jump_ref_m[i], self._held[i] = level, 1
+            return True
+        step = predicted - self._best_m[i]  # what the physics moved the tank by this period
+        off_ref = level - (ref + step)
+        if abs(off) <= margin:  # a one-cycle glitch
+            self._jump_ref_m[i] = None
+            return False
+        if abs(off_ref) > margin and (off_ref > 0) == (off > 0):  # drifting on: a flow, not a sensor
+            self._jump_ref_m[i] = None
+            self._mismatch[i] = True
+            self._set(f"flow_mismatch:{t}", True, self._mismatch_cause(i, off))
+            return False
+        self._jump_ref_m[i], self._held[i] = level, self._held[i] + 1
+        if self._held[i] <= JUMP_HOLD_CYCLES:
+            return True
+        self._jump_ref_m[i] = None
+        self._pending.append(("alarm", f"h{i + 1} stepped {off * 1e3:+.1f} mm away from the physics and stayed: "
+                                       f"accepted as the new level after {JUMP_HOLD_CYCLES} cycles; "
+                                       f"check the transmitter"))
+        return False
+
+    def _mismatch_cause(self, i: int, off: float) -> str:
+        t = TANKS[i]
+        slower = off < 0
+        direct = {0: 0, 2: 1}.get(i)  # T1 and T3 are fed by one pump and nothing else
+        if direct is not None and slower:
+            return (f"{t} fills {-off * 1e3:.1f} mm per cycle slower than pump {PUMPS[direct]}'s commanded flow "
+                    f"allows: the pump does not deliver, or {t} leaks")
+        return f"{t} moves {off * 1e3:+.1f} mm per cycle away from the model: a leak, a valve or model error"
+
+    def settle(self, t_s: float, screened_m, estimate_m) -> bool:
+        """After the controller: keep the levels for next cycle's physics check.
+
+        Returns True when the estimate has diverged from the measurements for
+        ``divergence_cycles`` cycles: the loop then reinitialises the estimator.
+        """
+        best = [h if math.isfinite(h) else float(e) for h, e in zip(screened_m, estimate_m)]
+        self._best_m, self._best_t_s = best, t_s
+        worst = max((abs(h - e) for h, e in zip(screened_m, estimate_m) if math.isfinite(h)), default=0.0)
+        self._diverged = self._diverged + 1 if worst > self.rules.divergence_m else 0
+        if self._diverged >= self.rules.divergence_cycles:
+            self._diverged = 0
+            self._pending.append(("controller_reset", f"estimate {worst * 1e3:.1f} mm from the measurements for "
+                                                     f"{self.rules.divergence_cycles} cycles: reinitialised"))
+            return True
+        return False
+
+    def forget_levels(self) -> None:
+        """No trustworthy levels (the DAQ failed): the next reading starts the physics check afresh."""
+        self._best_m = None
+
+    # -- outputs ------------------------------------------------------------
+
+    def decide(self, mode: str, requested_m3s, levels_m, solver_failed: bool, forced_safe: str | None = None
+               ) -> Decision:
+        """What reaches the pumps. ``requested_m3s`` comes from the controller (auto) or the operator
+        (manual); ``levels_m`` are the levels to judge trips and alarms on (NaN where unknown)."""
+        s = self.rules
+        self._fallbacks = self._fallbacks + 1 if solver_failed else 0
+        self._set("solver_fallback", solver_failed, f"QP not solved for {self._fallbacks} cycle(s)")
+        for i, h in enumerate(levels_m):
+            if not math.isfinite(h):
+                continue
+            t = TANKS[i]
+            hi_on = f"high:{t}" in self.alarms
+            lo_on = f"low:{t}" in self.alarms
+            self._set(f"high:{t}", h >= s.high_alarm_m[i] or (hi_on and h > s.high_alarm_m[i] - s.alarm_deadband_m),
+                      f"{t} at {h:.4f} m, high alarm {s.high_alarm_m[i]} m")
+            self._set(f"low:{t}", h <= s.low_alarm_m[i] or (lo_on and h < s.low_alarm_m[i] + s.alarm_deadband_m),
+                      f"{t} at {h:.4f} m, low alarm {s.low_alarm_m[i]} m")
+            if h >= s.trip_level_m[i] and i not in self.trips:
+                self.trips.add(i)
+                pumps = ", ".join(PUMPS[j] for j in self.feeders[i])
+                self._pending.append(("trip", f"{t} at {h:.4f} m >= trip level {s.trip_level_m[i]} m: "
+                                              f"pump(s) {pumps} stopped until an operator resets the trip"))
+        if forced_safe is None and mode == "safe":
+            forced_safe = "operator selected the safe state"
+        if forced_safe is None and self._fallbacks >= s.solver_fallback_cycles:
+            forced_safe = f"QP failed {self._fallbacks} cycles in a row"
+        self._set("safe_state", forced_safe is not None, forced_safe or "")
+        if forced_safe is not None:
+            flows, mode = list(self.safe_flows_m3s), "safe"
+        else:
+            flows = [self._clamp(q, j) for j, q in enumerate(requested_m3s)]
+        for i in self.trips:
+            for j in self.feeders[i]:
+                flows[j] = 0.0
+        events, self._pending = self._pending, []
+        return Decision((flows[0], flows[1]), mode, sorted(self.alarms), [f"high_high:{TANKS[i]}" for i in sorted(self.trips)],
+                        events)
+
+    def _clamp(self, q: float, pump: int) -> float:
+        if not math.isfinite(q):
+            return self.safe_flows_m3s[pump]
+        if q == 0.0:
+            return 0.0  # pump off
+        return min(max(q, self.flow_min_m3s), self.flow_max_m3s)
+
+    # -- operator -----------------------------------------------------------
+
+    def reset_trip(self, tank: str | None, levels_m) -> str:
+        """Reset the latched trip of ``tank`` ("T1".."T4", None = all). Returns what was done or raises
+        ValueError with the reason it was refused."""
+        wanted = sorted(self.trips) if tank is None else [TANKS.index(tank)] if tank in TANKS else None
+        if wanted is None:
+            raise ValueError(f"unknown tank {tank!r}: expected one of {', '.join(TANKS)}")
+        if not wanted or (tank is not None and TANKS.index(tank) not in self.trips):
+            raise ValueError(f"no latched trip on {tank or 'any tank'}")
+        s = self.rules
+        for i in wanted:
+            below = s.trip_level_m[i] - s.trip_deadband_m
+            h = levels_m[i] if levels_m is not None else math.nan
+            if not (math.isfinite(h) and h < below):
+                raise ValueError(f"{TANKS[i]} is at {h:.4f} m: a trip resets only below {below:.4f} m")
+        for i in wanted:
+            self.trips.discard(i)
+        done = ", ".join(TANKS[i] for i in wanted)
+        self._pending.append(("trip_reset", f"trip on {done} reset by the operator"))
+        return f"trip on {done} reset"
+
+    def set_alarm(self, key: str, active: bool, detail: str) -> None:
+        """Alarms raised by the loop itself (driver, recorder, overrun)."""
+        self._set(key, active, detail)
+
+    def _set(self, key: str, active: bool, detail: str) -> None:
+        if active and key not in self.alarms:
+            self.alarms[key] = detail
+            self._pending.append(("alarm", f"{key}: {detail}"))
+        elif not active and key in self.alarms:
+            del self.alarms[key]
+            self._pending.append(("alarm_cleared", key))
+        elif active:
+            self.alarms[key] = detail
