@@ -47,6 +47,24 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_run(args) -> int:
+    from .config import load_config
+    from .service.journal import configure
+    from .service.loop import Options, serve
+
+    config = load_config(args.config)
+    if args.speed <= 0:
+        raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
+    options = Options(speed=args.speed, log_path=args.log, socket_path=args.socket, max_cycles=args.cycles)
+    return serve(config, options, args.scenario, configure())
+
+
+def _cmd_ctl(args) -> int:
+    from .ctl import run_ctl
+
+    return run_ctl(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
@@ -67,6 +85,19 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", required=True, help="output directory")
     m.add_argument("--config")
     m.set_defaults(func=_cmd_compare)
+
+    r = sub.add_parser("run", help="the daemon: control the plant every period until stopped (SIGTERM)")
+    r.add_argument("config", nargs="?", help="TOML configuration (default: the built-in paper rig on the simulated plant)")
+    r.add_argument("--scenario", help="simulated driver only: the plant truth and events to follow")
+    r.add_argument("--speed", type=float, default=1.0, help="simulated driver only: run this many times faster than real time")
+    r.add_argument("--log", help="write the run to this MCAP file")
+    r.add_argument("--socket", help="control socket path (default: service.socket_path, or $QTSD_SOCKET)")
+    r.add_argument("--cycles", type=int, help="stop after this many cycles")
+    r.set_defaults(func=_cmd_run)
+
+    from .ctl import add_ctl_parser
+
+    add_ctl_parser(sub, _cmd_ctl)
 
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")

@@ -45,11 +45,13 @@ class ControlCycle:
         return volts, flow_for_volts(volts, self.config.pumps), None
 
     def run(self, t_s: float, setpoint_m, mode: str = "auto", manual_flows_m3s=None,
-            forced_safe: str | None = None) -> dict:
+            forced_safe: str | None = None, stall_s: float | None = None) -> dict:
         """Run one cycle at time t_s and return its record.
 
         ``mode``: "auto" (the controller), "manual" (``manual_flows_m3s``) or
         "safe"; ``forced_safe`` names a reason the loop has for the safe state.
+        A cycle that has taken longer than ``stall_s`` before its write writes
+        the safe state instead: its command comes from a stale measurement.
         """
         safety, controller = self.safety, self.controller
         record: dict = {"t_s": t_s, "setpoint_m": list(setpoint_m), "fault": None, "fallback": None,
@@ -89,15 +91,20 @@ class ControlCycle:
                 planned_flows_m3s=result.planned_flows_m3s.tolist(), controller_flows_m3s=result.flows_m3s.tolist(),
                 fallback=result.fallback, compute_s=compute_s,
             )
+        flows, mode = decision.flows_m3s, decision.mode
+        elapsed = time.perf_counter() - started
+        if stall_s is not None and elapsed > stall_s:
+            flows, mode = safety.safe_flows_m3s, "safe"
+            record["fault"] = f"cycle stalled {elapsed:.3f} s before its write (limit {stall_s:.3f} s)"
         t0 = time.perf_counter()
-        volts, applied, write_fault = self._write(decision.flows_m3s)
+        volts, applied, write_fault = self._write(flows)
         record["write_s"] = time.perf_counter() - t0
         self.applied_flows_m3s = applied if write_fault is None else None
         self.driver_failed = read_fault is not None or write_fault is not None
         if write_fault:
             record["fault"] = write_fault if record["fault"] is None else f"{record['fault']}; {write_fault}"
         record.update(pump_flow_m3s=list(applied), output_v=list(volts),
-                      mode="safe" if self.driver_failed else decision.mode,
+                      mode="safe" if self.driver_failed else mode,
                       alarms=decision.alarms, trips=decision.trips)
         self.events.extend(decision.events)
         return record

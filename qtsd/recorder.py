@@ -55,6 +55,10 @@ CYCLE_SCHEMA = {
         "trips": {"type": "array", "items": {"type": "string"}},
         "controller_reset": {"type": "boolean"},
         "read_s": NUM,
+        "cycle": {"type": "integer"},  # the daemon's cycle number k (start deadline t0 + k * period)
+        "start_error_s": NUM,
+        "cycle_s": NUM,
+        "overrun": {"type": "boolean"},
         "write_s": NUM,
         "fault": STR_OR_NULL,
         "fallback": STR_OR_NULL,

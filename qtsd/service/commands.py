@@ -1,0 +1,134 @@
+"""The control protocol's requests, checked before anything reaches the loop.
+
+Pure: a request (a dict from one JSON line) becomes a typed command or a
+``ValueError`` whose message is the reply's ``error``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..check import setpoint_feasible
+from ..config import Config
+from ..physics import steady_state_levels
+from ..safety import TANKS
+
+MODES = ("auto", "manual", "safe")
+MAX_EXPERIMENT_STEPS = 100
+MAX_HOLD_S = 86400.0
+
+
+@dataclass(frozen=True)
+class Status:
+    pass
+
+
+@dataclass(frozen=True)
+class SetSetpoint:
+    setpoint_m: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class SetMode:
+    mode: str
+    flows_m3s: tuple[float, float] | None  # manual only; None = hold what the pumps get now (bumpless)
+    warning: str | None = None
+
+
+@dataclass(frozen=True)
+class ResetTrip:
+    tank: str | None  # None: every latched trip
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """Identification experiment: the pumps in manual through a list of (flows, hold) steps."""
+
+    name: str
+    steps: tuple[tuple[tuple[float, float], float], ...]
+
+
+COMMANDS = {
+    "status": (),
+    "setpoint": ("h2_m", "h4_m"),
+    "mode": ("mode", "flows_m3s"),
+    "reset": ("tank",),
+    "experiment": ("name", "steps"),
+}
+
+
+def _number(value, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _pump_flows(value, config: Config, what: str = "flows_m3s") -> tuple[float, float]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise ValueError(f"{what} must be [pump A, pump B] in m^3/s, got {value!r}")
+    lim = config.limits
+    flows = tuple(_number(q, f"{what}[{j}]") for j, q in enumerate(value))
+    for j, q in enumerate(flows):
+        if q != 0.0 and not lim.flow_min_m3s <= q <= lim.flow_max_m3s:
+            raise ValueError(f"{what}[{j}] = {q:g} m^3/s: a pump runs at 0 (off) or within "
+                             f"[{lim.flow_min_m3s:g}, {lim.flow_max_m3s:g}] m^3/s")
+    return flows  # type: ignore[return-value]
+
+
+def overflow_warning(flows_m3s, config: Config) -> str | None:
+    """Say so when holding these flows would take a tank above its trip level (the trip will act)."""
+    levels = steady_state_levels(flows_m3s, config.model.tanks())
+    over = [f"{TANKS[i]} ({h:.3f} m)" for i, h in enumerate(levels) if h >= config.safety.trip_level_m[i]]
+    if over:
+        return f"held long enough these flows fill {', '.join(over)} past the trip level: the high-high trip will stop the pumps"
+    return None
+
+
+def parse(request: dict, config: Config):
+    cmd = request.get("cmd")
+    if cmd not in COMMANDS:
+        raise ValueError(f"unknown cmd {cmd!r}: expected one of {', '.join(COMMANDS)}")
+    unknown = sorted(set(request) - {"cmd", *COMMANDS[cmd]})
+    if unknown:
+        raise ValueError(f"{cmd}: unknown key(s) {', '.join(unknown)}")
+    if cmd == "status":
+        return Status()
+    if cmd == "setpoint":
+        for key in ("h2_m", "h4_m"):
+            if key not in request:
+                raise ValueError(f"setpoint: missing {key}")
+        sp = (_number(request["h2_m"], "h2_m"), _number(request["h4_m"], "h4_m"))
+        why = setpoint_feasible(sp[0], sp[1], config.model.tanks(), config)
+        if why is not None:
+            raise ValueError(f"setpoint h2={sp[0]:g} m, h4={sp[1]:g} m refused: {why}")
+        return SetSetpoint(sp)
+    if cmd == "mode":
+        mode = request.get("mode")
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+        flows = request.get("flows_m3s")
+        if flows is not None and mode != "manual":
+            raise ValueError("flows_m3s goes with mode manual only")
+        flows = _pump_flows(flows, config) if flows is not None else None
+        return SetMode(mode, flows, overflow_warning(flows, config) if flows else None)
+    if cmd == "reset":
+        tank = request.get("tank")
+        if tank is not None and tank not in TANKS:
+            raise ValueError(f"reset: tank must be one of {', '.join(TANKS)} (or absent for all), got {tank!r}")
+        return ResetTrip(tank)
+    name, steps = request.get("name"), request.get("steps")
+    if not isinstance(name, str) or not 0 < len(name) <= 64:
+        raise ValueError("experiment: name must be a string of 1-64 characters")
+    if not isinstance(steps, list) or not 0 < len(steps) <= MAX_EXPERIMENT_STEPS:
+        raise ValueError(f"experiment: steps must be a list of 1-{MAX_EXPERIMENT_STEPS} "
+                         "{\"flows_m3s\": [A, B], \"hold_s\": s} objects")
+    parsed = []
+    for n, step in enumerate(steps):
+        if not isinstance(step, dict) or set(step) != {"flows_m3s", "hold_s"}:
+            raise ValueError(f"experiment: step {n} must be {{\"flows_m3s\": [A, B], \"hold_s\": s}}, got {step!r}")
+        hold = _number(step["hold_s"], f"step {n} hold_s")
+        if not 0 < hold <= MAX_HOLD_S:
+            raise ValueError(f"experiment: step {n} hold_s must be in (0, {MAX_HOLD_S:g}] s, got {hold:g}")
+        parsed.append((_pump_flows(step["flows_m3s"], config, f"step {n} flows_m3s"), hold))
+    return Experiment(name, tuple(parsed))

@@ -1,0 +1,218 @@
+"""The operator's control socket: a Unix stream socket speaking line-delimited JSON.
+
+One request per line, one reply per line: ``{"cmd": "status"}`` ->
+``{"ok": true, ...}`` or ``{"ok": false, "error": "..."}``. Everything is
+non-blocking and served by the loop between cycles, so a client that
+connects and stalls, sends garbage or never reads its replies cannot delay a
+cycle: it is answered with an error, and dropped when it exceeds a bound.
+"""
+
+from __future__ import annotations
+
+import grp
+import json
+import os
+import selectors
+import socket
+import stat
+import time
+from pathlib import Path
+from typing import Callable
+
+from ..errors import QtsdError
+
+MAX_PENDING_REPLY_BYTES = 256 * 1024  # a client that does not read its replies is dropped beyond this
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, now: float):
+        self.sock = sock
+        self.inbox = b""
+        self.outbox = b""
+        self.last_active = now
+        self.closing = False  # close once the outbox is sent
+
+
+class ControlServer:
+    def __init__(self, path: str | Path, mode: str, group: str | None, max_request_bytes: int, max_clients: int,
+                 idle_s: float, handle: Callable[[dict], dict], selector: selectors.BaseSelector,
+                 log: Callable[..., None]):
+        self.path = Path(path)
+        self.max_request_bytes = max_request_bytes
+        self.max_clients = max_clients
+        self.idle_s = idle_s
+        self._handle = handle
+        self._sel = selector
+        self._log = log
+        self._clients: dict[int, _Client] = {}
+        self._sock = self._bind(mode, group)
+        self._sel.register(self._sock, selectors.EVENT_READ, self._accept)
+
+    def _bind(self, mode: str, group: str | None) -> socket.socket:
+        path = self.path
+        if path.exists() or path.is_symlink():
+            if not stat.S_ISSOCK(path.lstat().st_mode):
+                raise QtsdError(f"control socket {path}: exists and is not a socket; refusing to replace it")
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                probe.connect(str(path))
+                raise QtsdError(f"control socket {path}: another qtsd is already serving it")
+            except (ConnectionRefusedError, FileNotFoundError):
+                path.unlink()  # stale, left by a process that died
+            finally:
+                probe.close()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+            old_umask = os.umask(0o177)  # never visible with wider permissions than asked, even for an instant
+            try:
+                sock.bind(str(path))
+            finally:
+                os.umask(old_umask)
+            if group is not None:
+                os.chown(path, -1, grp.getgrnam(group).gr_gid)
+            os.chmod(path, int(mode, 8))
+            sock.listen(16)
+            sock.setblocking(False)
+        except KeyError:
+            raise QtsdError(f"control socket {path}: service.socket_group {group!r} is not a group on this machine") from None
+        except OSError as e:
+            raise QtsdError(f"control socket {path}: {e.strerror or e}") from None
+        return sock
+
+    # -- served by the loop ------------------------------------------------
+
+    def _accept(self, now: float) -> None:
+        try:
+            sock, _ = self._sock.accept()
+        except (BlockingIOError, InterruptedError):
+            return
+        sock.setblocking(False)
+        if len(self._clients) >= self.max_clients:
+            try:
+                sock.send(_reply_bytes({"ok": False, "error": f"too many clients (max {self.max_clients})"}))
+            except OSError:
+                pass
+            sock.close()
+            return
+        client = _Client(sock, now)
+        self._clients[sock.fileno()] = client
+        self._sel.register(sock, selectors.EVENT_READ, lambda t, c=client: self._service(c, t))
+
+    def _service(self, c: _Client, now: float) -> None:
+        try:
+            data = c.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            data = None
+        except OSError:
+            return self._drop(c)
+        if data == b"":
+            return self._drop(c)
+        if data:
+            c.last_active = now
+            c.inbox += data
+            while b"\n" in c.inbox and not c.closing:
+                line, c.inbox = c.inbox.split(b"\n", 1)
+                self._queue(c, self._answer(line))
+            if len(c.inbox) > self.max_request_bytes:
+                self._queue(c, {"ok": False, "error": f"request longer than {self.max_request_bytes} bytes"})
+                c.inbox, c.closing = b"", True
+        self._flush(c)
+
+    def _answer(self, line: bytes) -> dict:
+        if len(line) > self.max_request_bytes:
+            return {"ok": False, "error": f"request longer than {self.max_request_bytes} bytes"}
+        try:
+            request = json.loads(line)
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            return {"ok": False, "error": f"not a JSON request: {e}"}
+        if not isinstance(request, dict):
+            return {"ok": False, "error": "a request is a JSON object, e.g. {\"cmd\": \"status\"}"}
+        try:
+            return self._handle(request)
+        except Exception as e:  # a bug in one command must never reach the loop
+            self._log("control_error", error=repr(e))
+            return {"ok": False, "error": f"internal error: {e!r}"}
+
+    def _queue(self, c: _Client, reply: dict) -> None:
+        c.outbox += _reply_bytes(reply)
+
+    def _flush(self, c: _Client) -> None:
+        if c.outbox:
+            try:
+                sent = c.sock.send(c.outbox)
+                c.outbox = c.outbox[sent:]
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError:
+                return self._drop(c)
+        if len(c.outbox) > MAX_PENDING_REPLY_BYTES or (c.closing and not c.outbox):
+            return self._drop(c)
+        events = selectors.EVENT_READ | (selectors.EVENT_WRITE if c.outbox else 0)
+        self._sel.modify(c.sock, events, lambda t, cl=c: self._service(cl, t))
+
+    def sweep(self, now: float) -> None:
+        """Drop clients that have been silent too long (a stalled client holds nothing, but a slot)."""
+        for c in list(self._clients.values()):
+            if now - c.last_active > self.idle_s:
+                self._drop(c)
+
+    def _drop(self, c: _Client) -> None:
+        self._clients.pop(c.sock.fileno(), None)
+        try:
+            self._sel.unregister(c.sock)
+        except (KeyError, ValueError):
+            pass
+        c.sock.close()
+
+    def close(self) -> None:
+        for c in list(self._clients.values()):
+            self._drop(c)
+        try:
+            self._sel.unregister(self._sock)
+        except (KeyError, ValueError):
+            pass
+        self._sock.close()
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+def _reply_bytes(reply: dict) -> bytes:
+    return json.dumps(reply, allow_nan=False, default=str).encode() + b"\n"
+
+
+def request(path: str | Path, message: dict, timeout_s: float = 5.0) -> dict:
+    """Client side (qtsd ctl): send one request, wait for its reply."""
+    path = Path(path)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.settimeout(timeout_s)
+    try:
+        sock.connect(str(path))
+        sock.sendall(json.dumps(message).encode() + b"\n")
+        data = b""
+        deadline = time.monotonic() + timeout_s
+        while not data.endswith(b"\n"):
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+            if time.monotonic() > deadline:
+                raise TimeoutError
+    except FileNotFoundError:
+        raise QtsdError(f"{path}: no control socket (is qtsd running? is service.socket_path right?)") from None
+    except ConnectionRefusedError:
+        raise QtsdError(f"{path}: nobody is listening (qtsd is not running)") from None
+    except PermissionError:
+        raise QtsdError(f"{path}: permission denied (are you in the socket's group?)") from None
+    except (TimeoutError, socket.timeout):
+        raise QtsdError(f"{path}: no reply within {timeout_s:g} s") from None
+    except OSError as e:
+        raise QtsdError(f"{path}: {e.strerror or e}") from None
+    finally:
+        sock.close()
+    try:
+        return json.loads(data)
+    except json.JSONDecodeError:
+        raise QtsdError(f"{path}: the daemon's reply is not JSON: {data[:200]!r}") from None

@@ -1,0 +1,394 @@
+"""`qtsd run`: the fixed-period loop, the one place where time and I/O meet.
+
+The k-th cycle starts at t0 + k * period on the monotonic clock (absolute
+deadlines: no drift over weeks). Between cycles the loop serves the control
+socket. A cycle that overruns is recorded and the next deadline is the next
+one in the future, so there is never a burst of catch-up cycles.
+
+A dry run on the simulated plant runs the same loop, in real time or
+``speed`` times faster: then the plant's clock is speed x the wall clock and
+the period on the wall is period_s / speed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import selectors
+import signal
+import socket
+import time
+from dataclasses import dataclass
+
+from drivers import Driver, DriverError
+
+from .. import __version__
+from ..config import Config
+from ..control import build_controller
+from ..cycle import ControlCycle
+from ..errors import QtsdError
+from ..recorder import Recorder
+from ..safety import SafetyLayer
+from ..signals import OK, convert_channels, volts_for_flow
+from . import commands
+from .control_socket import ControlServer
+from .notify import Notifier
+
+FINAL_SLEEP_S = 0.002  # select() wakes with ms resolution; the last 2 ms are slept precisely
+
+
+@dataclass
+class Options:
+    speed: float = 1.0
+    log_path: str | None = None
+    socket_path: str | None = None
+    max_cycles: int | None = None  # stop after this many cycles (tests, benchmarks)
+
+
+class Daemon:
+    def __init__(self, config: Config, driver: Driver, options: Options, log, metadata: dict[str, str],
+                 notifier: Notifier | None = None, monotonic=time.monotonic):
+        self.config = config
+        self.driver = driver
+        self.options = options
+        self.log = log
+        self.metadata = metadata
+        self.notifier = notifier or Notifier()
+        self.monotonic = monotonic
+        self.period_s = config.controller.period_s
+        self.period_wall_s = self.period_s / options.speed
+        self.controller = build_controller(config)
+        self.safety = SafetyLayer(config)
+        self.cycle = ControlCycle(config, driver, self.controller, self.safety)
+        initial = config.service.initial_setpoint_m
+        ops = self.controller.model.operating_levels_m
+        self.setpoint_m = tuple(initial) if initial else (float(ops[1]), float(ops[3]))
+        self.mode = "auto"
+        self.manual_flows_m3s: tuple[float, float] | None = None
+        self.experiment: commands.Experiment | None = None
+        self._experiment_step = -1
+        self._step_ends_s = 0.0
+        self.stopping = False
+        self.k = 0
+        self.t_s = 0.0
+        self.last_record: dict | None = None
+        self.last_timing = {"start_error_s": 0.0, "cycle_s": 0.0, "overrun": False}
+        self.t0 = None
+        self.recorder = None
+        self.server = None
+        self._sel = selectors.DefaultSelector()
+        self._driver_open = False
+        self._reopen_at_s = 0.0
+        self._backoff_s = config.safety.reopen_backoff_s[0]
+        self._wake_r = self._wake_w = None
+
+    # -- start-up ------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start-up checks, then READY: driver open, outputs safe, every channel read and checked."""
+        c = self.config
+        safe = volts_for_flow(c.safety.safe_flows_m3s, c.pumps)
+        try:
+            self.driver.open()
+            self._driver_open = True
+            self.driver.write_outputs_v(safe)
+            raw = self.driver.read_channels_v()
+        except DriverError as e:
+            raise QtsdError(f"start-up: driver {c.driver.kind}: {e}") from None
+        reading = convert_channels(raw, c.sensors)
+        bad = [f"h{i + 1} {reading.currents_a[i] * 1e3:.2f} mA ({s})" for i, s in enumerate(reading.status) if s != OK]
+        if bad:
+            raise QtsdError(f"start-up: channel(s) not measuring: {', '.join(bad)}; check the transmitters and wiring")
+        self.cycle.applied_flows_m3s = tuple(c.safety.safe_flows_m3s)
+        self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
+        if self.options.log_path:
+            self.recorder = Recorder(self.options.log_path, time.time_ns(), self.metadata)
+        path = self.options.socket_path or os.environ.get("QTSD_SOCKET") or c.service.socket_path
+        s = c.service
+        self.server = ControlServer(path, s.socket_mode, s.socket_group, s.max_request_bytes, s.max_clients,
+                                    s.client_idle_s, self.handle, self._sel, self._log_error)
+        self._install_signals()
+        self.t0 = self.monotonic()
+        self.event("start", f"qtsd {__version__}, driver {c.driver.kind}, period {self.period_s:g} s, "
+                            f"speed {self.options.speed:g}, socket {path}")
+        self.notifier.ready(self.status_line())
+
+    def plant_time_s(self) -> float:
+        """The loop's time since start in plant seconds (the sim driver's clock)."""
+        return 0.0 if self.t0 is None else (self.monotonic() - self.t0) * self.options.speed
+
+    def _install_signals(self) -> None:
+        self._wake_r, self._wake_w = socket.socketpair()
+        for s in (self._wake_r, self._wake_w):
+            s.setblocking(False)
+        signal.set_wakeup_fd(self._wake_w.fileno(), warn_on_full_buffer=False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, self._drain_wakeup)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        self.stopping = True
+        self._stop_reason = signal.Signals(signum).name
+
+    def _drain_wakeup(self, now: float) -> None:
+        try:
+            self._wake_r.recv(4096)
+        except BlockingIOError:
+            pass
+
+    # -- the loop --------------------------------------------------------------
+
+    def run(self) -> None:
+        self._stop_reason = "max_cycles"
+        while not self.stopping:
+            deadline = self.t0 + self.k * self.period_wall_s
+            self._wait_until(deadline)
+            if self.stopping:
+                break
+            started = self.monotonic()
+            self._one_cycle(started, started - deadline)
+            self.k += 1
+            next_deadline = self.t0 + self.k * self.period_wall_s
+            if next_deadline <= self.monotonic():
+                missed = math.floor((self.monotonic() - next_deadline) / self.period_wall_s) + 1
+                self.k += missed
+                self.safety.set_alarm("cycle_overrun", True, f"a cycle took {self.last_timing['cycle_s']:.3f} s, "
+                                                             f"longer than the period; {missed} deadline(s) skipped")
+                self.last_timing["overrun"] = True
+            else:
+                self.safety.set_alarm("cycle_overrun", False, "")
+            if self.options.max_cycles is not None and self.k >= self.options.max_cycles:
+                break
+
+    def _wait_until(self, deadline: float) -> None:
+        """Serve the control socket until the deadline, then sleep the last stretch precisely."""
+        while not self.stopping:
+            now = self.monotonic()
+            remaining = deadline - now
+            if remaining <= FINAL_SLEEP_S:
+                if remaining > 0:
+                    time.sleep(remaining)
+                return
+            for key, _ in self._sel.select(remaining - FINAL_SLEEP_S):
+                key.data(self.monotonic())
+            self.server.sweep(self.monotonic())
+
+    def _one_cycle(self, started: float, start_error_s: float) -> None:
+        t_s = self.t_s = (started - self.t0) * self.options.speed
+        self._advance_experiment(t_s)
+        if not self._driver_open and t_s >= self._reopen_at_s:
+            self._reopen(t_s)
+        stall_s = self.config.safety.stall_s or self.period_s
+        record = self.cycle.run(t_s, self.setpoint_m, self.mode, self.manual_flows_m3s,
+                                stall_s=stall_s / self.options.speed)
+        if self.cycle.driver_failed and self._driver_open:
+            self._close_driver(t_s, record["fault"])
+        if record.get("controller_reset"):
+            self.event("controller_reset", "estimate reinitialised from the measurement", t_s)
+        cycle_s = self.monotonic() - started
+        self.last_timing = {"start_error_s": start_error_s, "cycle_s": cycle_s, "overrun": False}
+        record.update(self.last_timing, cycle=self.k)
+        previous_fault = self.last_record.get("fault") if self.last_record else None
+        self.last_record = record
+        for kind, detail in self.cycle.events:
+            self.event(kind, detail, t_s)
+        self.cycle.events.clear()
+        if record["fault"] != previous_fault:
+            self.event("fault" if record["fault"] else "fault_cleared", record["fault"] or previous_fault, t_s)
+        if self.recorder is not None:
+            self.recorder.write("/qtsd/cycle", t_s, record)
+            plant_state = getattr(self.driver, "plant_state", None)
+            if plant_state is not None:
+                self.recorder.write("/qtsd/sim/plant", t_s, plant_state())
+            commit = getattr(self.recorder, "commit", None)
+            if commit is not None:
+                commit()
+        if self.config.service.log_every_cycle:
+            self.log.info("cycle", t_s=round(t_s, 3), levels_m=record["levels_m"], flows_m3s=record["pump_flow_m3s"],
+                          mode=record["mode"])
+        self.notifier.watchdog()  # the loop is alive: a hung loop stops these and systemd restarts it
+        self.notifier.status(self.status_line())
+
+    # -- the driver ------------------------------------------------------------
+
+    def _close_driver(self, t_s: float, why: str) -> None:
+        try:
+            self.driver.close()
+        except DriverError:
+            pass
+        self._driver_open = False
+        self._reopen_at_s = t_s + self._backoff_s * self.options.speed
+        self.event("driver_closed", f"{why}; reopening in {self._backoff_s:g} s", t_s)
+
+    def _reopen(self, t_s: float) -> None:
+        try:
+            self.driver.open()
+        except DriverError as e:
+            self._backoff_s = min(self._backoff_s * 2, self.config.safety.reopen_backoff_s[1])
+            self._reopen_at_s = t_s + self._backoff_s * self.options.speed
+            self.event("reconnect_failed", f"{e}; next try in {self._backoff_s:g} s", t_s)
+            return
+        self._driver_open = True
+        self._backoff_s = self.config.safety.reopen_backoff_s[0]
+        self.event("reconnect", f"driver {self.config.driver.kind} reopened", t_s)
+
+    # -- operator commands -----------------------------------------------------
+
+    def handle(self, request: dict) -> dict:
+        try:
+            cmd = commands.parse(request, self.config)
+        except ValueError as e:
+            return {"ok": False, "error": str(e)}
+        if isinstance(cmd, commands.Status):
+            return self.status()
+        detail = json.dumps(request, sort_keys=True)
+        if isinstance(cmd, commands.SetSetpoint):
+            self.setpoint_m = cmd.setpoint_m
+            self.event("command", f"setpoint {detail}")
+            return {"ok": True, "setpoint_m": list(cmd.setpoint_m)}
+        if isinstance(cmd, commands.SetMode):
+            self._end_experiment("cancelled by a mode command")
+            reply = self._set_mode(cmd.mode, cmd.flows_m3s)
+            self.event("command", f"mode {detail}")
+            if cmd.warning:
+                reply["warning"] = cmd.warning
+            return reply
+        if isinstance(cmd, commands.ResetTrip):
+            levels = self.last_record.get("estimator_levels_m") if self.last_record else None
+            estimate = self.last_record.get("estimate_m") if self.last_record else None
+            if levels is not None and estimate is not None:
+                levels = [h if h == h else e for h, e in zip(levels, estimate)]
+            try:
+                done = self.safety.reset_trip(cmd.tank, levels)
+            except ValueError as e:
+                return {"ok": False, "error": str(e)}
+            self.event("command", f"reset {detail}")
+            return {"ok": True, "done": done}
+        self._end_experiment("replaced by a new experiment")
+        self.experiment, self._experiment_step, self._step_ends_s = cmd, -1, self.t_s
+        self._set_mode("manual", cmd.steps[0][0])
+        self.event("experiment_start", json.dumps({"name": cmd.name, "steps": [
+            {"flows_m3s": list(f), "hold_s": h} for f, h in cmd.steps]}))
+        return {"ok": True, "experiment": cmd.name, "steps": len(cmd.steps),
+                "duration_s": sum(h for _, h in cmd.steps)}
+
+    def _set_mode(self, mode: str, flows) -> dict:
+        if mode == "manual" and flows is None:  # bumpless: hold what the pumps get now
+            applied = self.cycle.applied_flows_m3s
+            flows = tuple(applied) if applied and all(map(math.isfinite, applied)) else tuple(
+                self.config.safety.safe_flows_m3s)
+        self.mode = mode
+        self.manual_flows_m3s = flows if mode == "manual" else None
+        return {"ok": True, "mode": mode, "flows_m3s": list(flows) if flows else None}
+
+    def _advance_experiment(self, t_s: float) -> None:
+        ex = self.experiment
+        if ex is None or t_s < self._step_ends_s:
+            return
+        self._experiment_step += 1
+        if self._experiment_step >= len(ex.steps):
+            self._end_experiment("complete", t_s)
+            return
+        flows, hold = ex.steps[self._experiment_step]
+        self.manual_flows_m3s, self._step_ends_s = flows, t_s + hold
+        self.event("experiment_step", json.dumps({"name": ex.name, "step": self._experiment_step,
+                                                  "flows_m3s": list(flows), "hold_s": hold}), t_s)
+
+    def _end_experiment(self, why: str, t_s: float | None = None) -> None:
+        if self.experiment is None:
+            return
+        self.event("experiment_end", json.dumps({"name": self.experiment.name, "why": why}), t_s)
+        self.experiment = None  # the pumps stay in manual at the last step's flows
+
+    def status(self) -> dict:
+        r = self.last_record or {}
+        return {
+            "ok": True, "version": __version__, "mode": self.mode, "cycle": self.k, "t_s": self.t_s,
+            "setpoint_m": list(self.setpoint_m), "manual_flows_m3s": list(self.manual_flows_m3s or []) or None,
+            "levels_m": r.get("levels_m"), "estimate_m": r.get("estimate_m"), "pump_flow_m3s": r.get("pump_flow_m3s"),
+            "output_mode": r.get("mode"), "alarms": dict(self.safety.alarms),
+            "trips": [f"high_high:{t}" for t in sorted(f"T{i + 1}" for i in self.safety.trips)],
+            "fault": r.get("fault"), "last_cycle": self.last_timing, "driver_open": self._driver_open,
+            "experiment": self.experiment.name if self.experiment else None,
+        }
+
+    def status_line(self) -> str:
+        r = self.last_record
+        if not r:
+            return f"{self.mode}: starting, setpoint h2 {self.setpoint_m[0] * 1e3:.1f} mm, h4 {self.setpoint_m[1] * 1e3:.1f} mm"
+        h, q = r["levels_m"], r["pump_flow_m3s"]
+        mm = lambda v: "--" if v is None or v != v else f"{v * 1e3:.1f}"  # noqa: E731
+        ml = lambda v: "--" if v is None or v != v else f"{v * 1e6:.2f}"  # noqa: E731
+        return (f"{r['mode']}: h2 {mm(h[1])}/{mm(self.setpoint_m[0])} mm, h4 {mm(h[3])}/{mm(self.setpoint_m[1])} mm, "
+                f"pumps {ml(q[0])} {ml(q[1])} ml/s, {len(self.safety.alarms)} alarm(s), "
+                f"{len(self.safety.trips)} trip(s)")
+
+    # -- events and shutdown ---------------------------------------------------
+
+    def event(self, kind: str, detail: str, t_s: float | None = None) -> None:
+        t = self.plant_time_s() if t_s is None else t_s
+        if self.recorder is not None:
+            self.recorder.event(t, kind, detail)
+        level = "warning" if kind in ("alarm", "trip", "fault", "driver_closed", "reconnect_failed") else "info"
+        getattr(self.log, level)(kind, detail=detail, t_s=round(t, 3))
+
+    def _log_error(self, kind: str, **fields) -> None:
+        self.log.error(kind, **fields)
+
+    def shutdown(self) -> None:
+        """Outputs to the safe state, log closed, socket removed. Safe to call after a failed start."""
+        reason = getattr(self, "_stop_reason", "stopped")
+        self.notifier.stopping(f"stopping ({reason})")
+        safe = volts_for_flow(self.config.safety.safe_flows_m3s, self.config.pumps)
+        if self._driver_open:
+            try:
+                self.driver.write_outputs_v(safe)
+            except DriverError as e:
+                self.log.error("fault", detail=f"could not write the safe state on the way out: {e}")
+            try:
+                self.driver.close()
+            except DriverError:
+                pass
+            self._driver_open = False
+        if self.t0 is not None:
+            self.event("stop", f"{reason}: outputs in the safe state after {self.k} cycle(s)")
+        if self.recorder is not None:
+            self.recorder.close()
+        if self.server is not None:
+            self.server.close()
+        self.notifier.close()
+
+
+def make_driver(config: Config, scenario_path: str | None, clock) -> Driver:
+    """The configured driver; the simulated plant follows ``scenario_path`` (default: the paper's Table II plant)."""
+    if config.driver.kind == "sim":
+        from drivers.sim import SimDriver
+
+        from ..scenario import load_scenario
+
+        return SimDriver(load_scenario(scenario_path), config, clock)
+    from drivers import make_driver as make_hardware_driver
+
+    return make_hardware_driver(config)
+
+
+def serve(config: Config, options: Options, scenario_path: str | None, log) -> int:
+    """Run the daemon until SIGTERM/SIGINT (or ``options.max_cycles``); returns the exit status."""
+    if config.driver.kind != "sim" and (scenario_path or options.speed != 1.0):
+        raise QtsdError("--scenario and --speed are for the simulated driver (driver.kind = \"sim\") only")
+    holder: dict = {}
+    driver = make_driver(config, scenario_path, lambda: holder["daemon"].plant_time_s())
+    metadata = {"version": __version__, "controller": config.controller.kind, "config": config.model_dump_json(),
+                "mode": "daemon"}
+    if scenario_path is not None or config.driver.kind == "sim":
+        from ..scenario import load_scenario
+
+        metadata["scenario"] = load_scenario(scenario_path).model_dump_json()
+    daemon = holder["daemon"] = Daemon(config, driver, options, log, metadata)
+    try:
+        daemon.start()
+        daemon.run()
+    finally:
+        daemon.shutdown()
+    return 0
