@@ -55,7 +55,7 @@ def _cmd_run(args) -> int:
     config = load_config(args.config)
     if args.speed <= 0:
         raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
-    options = Options(speed=args.speed, log_path=args.log, socket_path=args.socket, max_cycles=args.cycles)
+    options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket, max_cycles=args.cycles)
     return serve(config, options, args.scenario, configure())
 
 
@@ -91,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--scenario", help="simulated driver only: the plant truth and events to follow")
     r.add_argument("--speed", type=float, default=1.0, help="simulated driver only: run this many times faster than real time")
     r.add_argument("--log", help="write the run to this MCAP file")
+    r.add_argument("--log-dir", help="write the run to a new MCAP file in this directory, named by its start time")
     r.add_argument("--socket", help="control socket path (default: service.socket_path, or $QTSD_SOCKET)")
     r.add_argument("--cycles", type=int, help="stop after this many cycles")
     r.set_defaults(func=_cmd_run)

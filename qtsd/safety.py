@@ -38,7 +38,8 @@ from .signals import FAILED, OK, ChannelReading
 
 TANKS = ("T1", "T2", "T3", "T4")
 PUMPS = ("A", "B")
-JUMP_HOLD_CYCLES = 3
+JUMP_HOLD_CYCLES = 1  # a one-cycle spike is rejected; a step that stays is accepted the cycle after
+TREND_GAIN = 0.2  # how fast the physics check learns a tank's steady deviation from eq. (1), per cycle
 
 
 def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]:
@@ -84,6 +85,7 @@ class SafetyLayer:
         self._held = [0] * 4  # cycles a jump has been held back
         self._jump_ref_m: list[float | None] = [None] * 4  # the reading a held jump jumped to
         self._mismatch = [False] * 4  # the tank keeps drifting from the physics: a flow fault
+        self._trend_m = [0.0] * 4  # learnt per-cycle deviation of each tank from eq. (1)
         self._best_m: list[float] | None = None  # last good level per tank (measurement, else estimate)
         self._best_t_s = 0.0
         self._diverged = 0
@@ -126,15 +128,19 @@ class SafetyLayer:
             out.append(level if usable and not held else math.nan)
         return tuple(out)
 
-    def _check_physics(self, i: int, level: float, predicted: float) -> bool:
+    def _check_physics(self, i: int, level: float, physics: float) -> bool:
         """True when channel i is held back this cycle as a jump the physics cannot explain.
 
-        A sensor step moves the reading once and then follows the physics from
-        its new value: held for a few cycles, then accepted. A pump that does
-        not deliver or a leak keeps the reading drifting from the physics every
-        cycle: that is real water, so it is fed to the estimator and alarmed.
+        The prediction is eq. (1) plus a slowly learnt per-tank trend (model
+        mismatch, a small leak), so only sudden changes stand out. A sensor
+        step moves the reading once and then follows the physics from its new
+        value: held for a few cycles, then accepted. A pump that stops
+        delivering or a new leak keeps the reading drifting every cycle: that
+        is real water, so it is fed to the estimator and alarmed (and the trend
+        is not learnt while it lasts, so the alarm clears when the flow comes back).
         """
         margin = self.rules.level_jump_margin_m
+        predicted = physics + self._trend_m[i]
         off = level - predicted
         t = TANKS[i]
         if self._mismatch[i]:
@@ -145,18 +151,19 @@ class SafetyLayer:
         ref = self._jump_ref_m[i]
         if ref is None:
             if abs(off) <= margin:
+                self._trend_m[i] += TREND_GAIN * off
                 return False
             self._jump_ref_m[i], self._held[i] = level, 1
             return True
-        step = predicted - self._best_m[i]  # what the physics moved the tank by this period
-        off_ref = level - (ref + step)
+        step = physics - self._best_m[i]  # what the physics moved the tank by this period
+        off_ref = level - (ref + step + self._trend_m[i])
         if abs(off) <= margin:  # a one-cycle glitch
             self._jump_ref_m[i] = None
             return False
         if abs(off_ref) > margin and (off_ref > 0) == (off > 0):  # drifting on: a flow, not a sensor
             self._jump_ref_m[i] = None
             self._mismatch[i] = True
-            self._set(f"flow_mismatch:{t}", True, self._mismatch_cause(i, off))
+            self._set(f"flow_mismatch:{t}", True, self._mismatch_cause(i, off_ref))
             return False
         self._jump_ref_m[i], self._held[i] = level, self._held[i] + 1
         if self._held[i] <= JUMP_HOLD_CYCLES:
@@ -174,7 +181,7 @@ class SafetyLayer:
         if direct is not None and slower:
             return (f"{t} fills {-off * 1e3:.1f} mm per cycle slower than pump {PUMPS[direct]}'s commanded flow "
                     f"allows: the pump does not deliver, or {t} leaks")
-        return f"{t} moves {off * 1e3:+.1f} mm per cycle away from the model: a leak, a valve or model error"
+        return f"{t} moves {off * 1e3:+.1f} mm per cycle away from what it did before: a leak, a valve or a pump"
 
     def settle(self, t_s: float, screened_m, estimate_m) -> bool:
         """After the controller: keep the levels for next cycle's physics check.

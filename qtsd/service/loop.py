@@ -41,7 +41,8 @@ FINAL_SLEEP_S = 0.002  # select() wakes with ms resolution; the last 2 ms are sl
 @dataclass
 class Options:
     speed: float = 1.0
-    log_path: str | None = None
+    log_path: str | None = None  # one MCAP file
+    log_dir: str | None = None  # or a directory: a file per run, named by its UTC start time
     socket_path: str | None = None
     max_cycles: int | None = None  # stop after this many cycles (tests, benchmarks)
 
@@ -102,8 +103,7 @@ class Daemon:
             raise QtsdError(f"start-up: channel(s) not measuring: {', '.join(bad)}; check the transmitters and wiring")
         self.cycle.applied_flows_m3s = tuple(c.safety.safe_flows_m3s)
         self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
-        if self.options.log_path:
-            self.recorder = Recorder(self.options.log_path, time.time_ns(), self.metadata)
+        self.recorder = self._open_recorder()
         path = self.options.socket_path or os.environ.get("QTSD_SOCKET") or c.service.socket_path
         s = c.service
         self.server = ControlServer(path, s.socket_mode, s.socket_group, s.max_request_bytes, s.max_clients,
@@ -113,6 +113,18 @@ class Daemon:
         self.event("start", f"qtsd {__version__}, driver {c.driver.kind}, period {self.period_s:g} s, "
                             f"speed {self.options.speed:g}, socket {path}")
         self.notifier.ready(self.status_line())
+
+    def _open_recorder(self):
+        path = self.options.log_path
+        if self.options.log_dir:
+            stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+            path = os.path.join(self.options.log_dir, f"qtsd-{stamp}.mcap")
+        if path is None:
+            return None
+        try:
+            return Recorder(path, time.time_ns(), self.metadata)
+        except OSError as e:
+            raise QtsdError(f"log {path}: {e.strerror or e}") from None
 
     def plant_time_s(self) -> float:
         """The loop's time since start in plant seconds (the sim driver's clock)."""
@@ -184,6 +196,8 @@ class Daemon:
                                 stall_s=stall_s / self.options.speed)
         if self.cycle.driver_failed and self._driver_open:
             self._close_driver(t_s, record["fault"])
+        elif not self.cycle.driver_failed:
+            self._backoff_s = self.config.safety.reopen_backoff_s[0]
         if record.get("controller_reset"):
             self.event("controller_reset", "estimate reinitialised from the measurement", t_s)
         cycle_s = self.monotonic() - started
@@ -218,19 +232,20 @@ class Daemon:
         except DriverError:
             pass
         self._driver_open = False
-        self._reopen_at_s = t_s + self._backoff_s * self.options.speed
+        # Back-off in plant seconds: a simulated DAQ lives on the plant's clock (the same as the wall's at speed 1).
+        self._reopen_at_s = t_s + self._backoff_s
         self.event("driver_closed", f"{why}; reopening in {self._backoff_s:g} s", t_s)
+        self._backoff_s = min(self._backoff_s * 2, self.config.safety.reopen_backoff_s[1])
 
     def _reopen(self, t_s: float) -> None:
         try:
             self.driver.open()
         except DriverError as e:
-            self._backoff_s = min(self._backoff_s * 2, self.config.safety.reopen_backoff_s[1])
-            self._reopen_at_s = t_s + self._backoff_s * self.options.speed
+            self._reopen_at_s = t_s + self._backoff_s
             self.event("reconnect_failed", f"{e}; next try in {self._backoff_s:g} s", t_s)
+            self._backoff_s = min(self._backoff_s * 2, self.config.safety.reopen_backoff_s[1])
             return
         self._driver_open = True
-        self._backoff_s = self.config.safety.reopen_backoff_s[0]
         self.event("reconnect", f"driver {self.config.driver.kind} reopened", t_s)
 
     # -- operator commands -----------------------------------------------------
@@ -346,6 +361,10 @@ class Daemon:
                 self.driver.write_outputs_v(safe)
             except DriverError as e:
                 self.log.error("fault", detail=f"could not write the safe state on the way out: {e}")
+            plant_state = getattr(self.driver, "plant_state", None)
+            if plant_state is not None and self.recorder is not None:  # the plant's own view of the stop
+                state = plant_state()
+                self.recorder.write("/qtsd/sim/plant", state["t_s"], state)
             try:
                 self.driver.close()
             except DriverError:

@@ -1,0 +1,94 @@
+"""Start `qtsd run` as a real subprocess on the simulated plant and talk to it like an operator."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mcap.reader import make_reader
+
+from qtsd.service.control_socket import request
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class DaemonProcess:
+    def __init__(self, tmp_path: Path, config: str | None = None, scenario: str | None = None, speed: float = 50.0,
+                 extra_env: dict | None = None, args: tuple = ()):
+        self.socket = tmp_path / "ctl.sock"
+        self.log = tmp_path / "run.mcap"
+        cmd = [sys.executable, "-m", "qtsd.cli", "run", "--speed", str(speed), "--socket", str(self.socket),
+               "--log", str(self.log), *args]
+        if config:
+            cmd.insert(4, str(config))
+        if scenario:
+            cmd += ["--scenario", str(scenario)]
+        env = dict(os.environ, PYTHONPATH=str(ROOT), **(extra_env or {}))
+        self.stderr_path = tmp_path / "stderr.log"
+        self._stderr = open(self.stderr_path, "wb")
+        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=self._stderr, cwd=tmp_path)
+
+    def wait_ready(self, timeout_s: float = 20.0) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"qtsd run exited {self.proc.returncode}: {self.stderr()}")
+            if self.socket.exists():
+                try:
+                    return self.ctl({"cmd": "status"})
+                except Exception:
+                    pass
+            time.sleep(0.05)
+        raise AssertionError(f"qtsd run not ready after {timeout_s} s: {self.stderr()}")
+
+    def ctl(self, message: dict) -> dict:
+        return request(self.socket, message, timeout_s=5.0)
+
+    def wait_plant_time(self, t_s: float, timeout_s: float = 60.0) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            status = self.ctl({"cmd": "status"})
+            if status["t_s"] >= t_s:
+                return status
+            time.sleep(0.05)
+        raise AssertionError(f"plant time {t_s} s not reached: {self.stderr()}")
+
+    def stop(self, timeout_s: float = 10.0) -> float:
+        """SIGTERM; returns how long the daemon took to exit."""
+        started = time.monotonic()
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout_s)
+        self._stderr.close()
+        return time.monotonic() - started
+
+    def stderr(self) -> str:
+        try:
+            return self.stderr_path.read_text()
+        except OSError:
+            return ""
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        if not self._stderr.closed:
+            self._stderr.close()
+
+
+def read_log(path: Path) -> dict[str, list[dict]]:
+    """Every message of the log by topic, in log order (the official reader, with its summary)."""
+    topics: dict[str, list[dict]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _, channel, message in reader.iter_messages(log_time_order=True):
+            topics.setdefault(channel.topic, []).append(json.loads(message.data))
+    return topics
+
+
+def events_of(log: dict, kind: str) -> list[dict]:
+    return [e for e in log.get("/qtsd/event", []) if e["kind"] == kind]
