@@ -259,3 +259,28 @@ def test_unit_file_hardening_rated_at_most_2(tmp_path):
     assert line, out.stdout + out.stderr
     exposure = float(line[0].split(":")[1].split()[0])
     assert exposure <= 2.0, line[0]
+
+
+def test_identification_experiment_steps_the_pumps_in_manual_and_marks_the_log(daemon_factory):
+    d = daemon_factory(scenario=SCENARIOS / "paper-table2.toml", speed=100)
+    d.wait_ready()
+    steps = [{"flows_m3s": [6e-6, 5e-6], "hold_s": 60.0}, {"flows_m3s": [0.0, 0.0], "hold_s": 40.0}]
+    reply = d.ctl({"cmd": "experiment", "name": "drain-test", "steps": steps})
+    assert reply == {"ok": True, "experiment": "drain-test", "steps": 2, "duration_s": 100.0}
+    started = d.ctl({"cmd": "status"})["t_s"]
+    d.wait_plant_time(started + 130)
+    d.stop()
+    log = read_log(d.log)
+    step_events = events_of(log, "experiment_step")
+    assert [json.loads(e["detail"])["flows_m3s"] for e in step_events] == [[6e-6, 5e-6], [0.0, 0.0]]
+    end = events_of(log, "experiment_end")
+    assert end and json.loads(end[0]["detail"])["why"] == "complete"
+    t1, t2 = step_events[0]["t_s"], step_events[1]["t_s"]
+    assert 56 <= t2 - t1 <= 64  # held for its hold_s, to the cycle
+    first = _cycles_between(log, t1, t2)
+    second = _cycles_between(log, t2, end[0]["t_s"])
+    assert all(c["mode"] == "manual" and c["pump_flow_m3s"] == pytest.approx([6e-6, 5e-6], abs=1e-12) for c in first)
+    assert all(c["pump_flow_m3s"] == [0.0, 0.0] for c in second)
+    # the true plant got exactly that (pumps off: no flow at all)
+    plant = [p for p in log["/qtsd/sim/plant"] if t2 + 1 <= p["t_s"] < end[0]["t_s"]]
+    assert plant and all(p["flow_m3s"] == [0.0, 0.0] for p in plant)

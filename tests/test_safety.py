@@ -1,0 +1,163 @@
+"""The safety layer alone: pure rules, checked against the plant's piping and the configured limits."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from qtsd.config import Config
+from qtsd.physics import level_derivatives
+from qtsd.safety import SafetyLayer, feeding_pumps
+from qtsd.signals import convert_channels
+
+CONFIG = Config()
+LIM = CONFIG.limits
+OPERATING_FLOWS = (8.33e-6, 7.5e-6)
+
+
+def volts_for_levels(levels_m):
+    """What the 220 ohm shunts show for these levels (4 mA at 0 m, 20 mA at 0.25 m, the default calibration)."""
+    return tuple((4e-3 + 16e-3 * h / 0.25) * 220.0 for h in levels_m)
+
+
+def screen(layer, t_s, levels_m, flows=OPERATING_FLOWS):
+    raw = volts_for_levels(levels_m)
+    return layer.screen(t_s, raw, convert_channels(raw, CONFIG.sensors), flows)
+
+
+def test_each_tank_is_fed_by_the_pumps_the_piping_says():
+    # pump A: T1 (which drains into T2) and T4; pump B: T3 (which drains into T4) and T2
+    assert feeding_pumps(0.25, 0.25) == ((0,), (0, 1), (1,), (0, 1))
+    # all of A to T4 and all of B to T2: T1 and T3 get nothing, T2 only B, T4 only A
+    assert feeding_pumps(1.0, 1.0) == ((), (1,), (), (0,))
+
+
+def test_high_high_trip_stops_the_feeding_pumps_latches_and_resets_only_below_the_deadband():
+    s = SafetyLayer(CONFIG)
+    levels = [0.10, 0.196, 0.10, 0.07]
+    d = s.decide("auto", (1e-5, 1e-5), levels, False)
+    assert d.flows_m3s == (0.0, 0.0) and d.trips == ["high_high:T2"]
+    assert any(kind == "trip" for kind, _ in d.events)
+    # back below the trip level: still latched
+    d = s.decide("auto", (1e-5, 1e-5), [0.10, 0.19, 0.10, 0.07], False)
+    assert d.flows_m3s == (0.0, 0.0)
+    with pytest.raises(ValueError, match="resets only below 0.1850"):
+        s.reset_trip("T2", [0.10, 0.19, 0.10, 0.07])
+    with pytest.raises(ValueError, match="no latched trip on T3"):
+        s.reset_trip("T3", [0.10, 0.18, 0.10, 0.07])
+    assert s.reset_trip("T2", [0.10, 0.18, 0.10, 0.07]) == "trip on T2 reset"
+    d = s.decide("auto", (1e-5, 6e-6), [0.10, 0.18, 0.10, 0.07], False)
+    assert d.flows_m3s == (1e-5, 6e-6) and d.trips == []
+
+
+def test_a_trip_on_t3_stops_only_pump_b():
+    s = SafetyLayer(CONFIG)
+    d = s.decide("auto", (1e-5, 1e-5), [0.10, 0.10, 0.197, 0.07], False)
+    assert d.flows_m3s == (1e-5, 0.0)
+
+
+def test_every_command_is_clamped_to_the_flow_limits_and_nan_gets_the_safe_flow():
+    s = SafetyLayer(CONFIG)
+    levels = [0.1, 0.09, 0.08, 0.07]
+    assert s.decide("auto", (2e-5, 1e-6), levels, False).flows_m3s == (LIM.flow_max_m3s, LIM.flow_min_m3s)
+    assert s.decide("manual", (0.0, math.nan), levels, False).flows_m3s == (0.0, 0.0)
+
+
+def test_safe_state_from_the_operator_and_after_repeated_solver_failures():
+    s = SafetyLayer(Config.model_validate({"safety": {"safe_flows_m3s": [0.0, 5e-6]}}))
+    levels = [0.1, 0.09, 0.08, 0.07]
+    d = s.decide("safe", (1e-5, 1e-5), levels, False)
+    assert (d.flows_m3s, d.mode) == ((0.0, 5e-6), "safe")
+    n = CONFIG.safety.solver_fallback_cycles
+    modes = [s.decide("auto", (1e-5, 1e-5), levels, True).mode for _ in range(n)]
+    assert modes == ["auto"] * (n - 1) + ["safe"]
+    assert "solver_fallback" in s.alarms
+    assert s.decide("auto", (1e-5, 1e-5), levels, False).mode == "auto"
+
+
+def test_a_failed_sensor_is_never_a_measurement():
+    s = SafetyLayer(CONFIG)
+    raw = (0.0,) + volts_for_levels([0.09, 0.08, 0.07])  # h1: 0 mA, an open loop
+    out = s.screen(0.0, raw, convert_channels(raw, CONFIG.sensors), OPERATING_FLOWS)
+    assert math.isnan(out[0]) and out[1:] == pytest.approx((0.09, 0.08, 0.07), abs=1e-9)
+    assert "sensor_failed:h1" in s.alarms
+
+
+def test_a_frozen_reading_is_stuck_after_the_configured_cycles():
+    s = SafetyLayer(CONFIG)
+    n = CONFIG.safety.stuck_cycles
+    levels = [0.1, 0.09, 0.08, 0.07]
+    outs = []
+    for k in range(n):
+        outs.append(screen(s, 4.0 * k, levels, None))  # no flows: the physics check is off
+    assert all(not math.isnan(o[0]) for o in outs[:-1]) and all(math.isnan(h) for h in outs[-1])
+    assert "sensor_stuck:h1" in s.alarms
+
+
+def _steady(s, t_s, levels, cycles):
+    """Feed a steady state of eq. (1) so the physics check has a history; returns the next time."""
+    for _ in range(cycles):
+        out = screen(s, t_s, levels)
+        s.settle(t_s, out, levels)
+        t_s += 4.0
+    return t_s
+
+
+def _moving_levels(levels, dt):
+    rates = level_derivatives(levels, OPERATING_FLOWS, CONFIG.model.tanks())
+    return [h + r * dt for h, r in zip(levels, rates)]
+
+
+def test_a_one_cycle_spike_is_rejected_and_a_step_that_stays_is_accepted_the_cycle_after():
+    s = SafetyLayer(CONFIG)
+    levels = [0.12, 0.10, 0.09, 0.07]
+    t = _steady(s, 0.0, levels, 3)
+    # the physics allows a few mm per 4 s period; 20 mm is a broken reading
+    predicted = _moving_levels(levels, 4.0)
+    spike = list(predicted)
+    spike[1] += 0.02
+    out = screen(s, t, spike)
+    assert math.isnan(out[1]) and "sensor_implausible:h2" in s.alarms
+    s.settle(t, out, predicted)
+    back = _moving_levels(predicted, 4.0)
+    out = screen(s, t + 4, back)
+    assert out[1] == pytest.approx(back[1], abs=1e-6) and "sensor_implausible:h2" not in s.alarms
+
+
+def test_flows_that_do_not_match_the_levels_raise_a_flow_alarm_not_a_sensor_one():
+    s = SafetyLayer(CONFIG)
+    levels = [0.12, 0.10, 0.09, 0.07]
+    t = _steady(s, 0.0, levels, 3)
+    # pump A delivers nothing while the layer is told it runs: T1 falls 8-9 mm a cycle short of the physics
+    tanks = CONFIG.model.tanks()
+    true = list(levels)
+    accepted = []
+    for k in range(3):
+        rates = level_derivatives(true, (0.0, OPERATING_FLOWS[1]), tanks)
+        true = [h + r * 4.0 for h, r in zip(true, rates)]
+        out = screen(s, t, true)
+        accepted.append(out[0])
+        s.settle(t, out, true)
+        t += 4.0
+    assert "flow_mismatch:T1" in s.alarms and "pump A" in s.alarms["flow_mismatch:T1"]
+    assert not math.isnan(accepted[-1])  # it is real water: the estimator gets it
+
+
+def test_high_alarm_has_hysteresis_and_does_not_act():
+    s = SafetyLayer(CONFIG)
+    base = [0.10, 0.10, 0.10, 0.10]
+    d = s.decide("auto", (1e-5, 1e-5), [0.191, 0.10, 0.10, 0.10], False)
+    assert "high:T1" in d.alarms and d.flows_m3s == (1e-5, 1e-5)
+    assert "high:T1" in s.decide("auto", (1e-5, 1e-5), [0.1895, 0.10, 0.10, 0.10], False).alarms
+    assert "high:T1" not in s.decide("auto", (1e-5, 1e-5), base, False).alarms
+
+
+def test_a_trip_level_above_the_tank_top_or_a_safe_flow_outside_the_limits_is_refused():
+    from qtsd.config import parse_config
+    from qtsd.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"safety.trip_level_m\[2\] \(0.21\) must lie between"):
+        parse_config({"safety": {"trip_level_m": [0.195, 0.195, 0.21, 0.195]}})
+    with pytest.raises(ConfigError, match=r"safe_flows_m3s\[1\] \(1e-06\) must be 0 \(pump off\) or within"):
+        parse_config({"safety": {"safe_flows_m3s": [0.0, 1e-6]}})
