@@ -41,6 +41,11 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    if args.loop:
+        from .service.bench_loop import run_loop_bench
+
+        run_loop_bench(args.loop_cycles, args.service_s)
+        return 0
     from .bench import run_bench
 
     run_bench(args.config, args.cycles)
@@ -103,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")
     b.add_argument("--cycles", type=int, default=2000, help="controller steps to time (default 2000)")
+    b.add_argument("--loop", action="store_true", help="time the daemon's loop: start-time error, drift, CPU, memory")
+    b.add_argument("--loop-cycles", type=int, default=10000, help="cycles per --loop timing run (default 10000)")
+    b.add_argument("--service-s", type=float, default=60.0, help="seconds of the 4 s period run of --loop")
     b.set_defaults(func=_cmd_bench)
     return p
 

@@ -36,6 +36,9 @@ from .control_socket import ControlServer
 from .notify import Notifier
 
 FINAL_SLEEP_S = 0.002  # select() wakes with ms resolution; the last 2 ms are slept precisely
+# Linux lets a poll/select timeout fire late by 0.1 % of its length (4 ms on a 4 s wait):
+# waiting in slices of at most this long keeps that slack below 0.25 ms.
+MAX_SELECT_S = 0.25
 
 
 @dataclass
@@ -182,7 +185,7 @@ class Daemon:
                 if remaining > 0:
                     time.sleep(remaining)
                 return
-            for key, _ in self._sel.select(remaining - FINAL_SLEEP_S):
+            for key, _ in self._sel.select(min(remaining - FINAL_SLEEP_S, MAX_SELECT_S)):
                 key.data(self.monotonic())
             self.server.sweep(self.monotonic())
 
