@@ -284,3 +284,25 @@ def test_identification_experiment_steps_the_pumps_in_manual_and_marks_the_log(d
     # the true plant got exactly that (pumps off: no flow at all)
     plant = [p for p in log["/qtsd/sim/plant"] if t2 + 1 <= p["t_s"] < end[0]["t_s"]]
     assert plant and all(p["flow_m3s"] == [0.0, 0.0] for p in plant)
+
+
+def _ctl(*args, socket_path):
+    return subprocess.run([sys.executable, "-m", "qtsd.cli", "ctl", "--socket", str(socket_path), *args],
+                          capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=30)
+
+
+def test_qtsd_ctl_speaks_for_the_operator_and_the_socket_has_the_configured_permissions(daemon_factory, tmp_path):
+    config = _config(tmp_path, '[service]\nsocket_mode = "0600"\n')
+    d = daemon_factory(config=config, speed=50)
+    d.wait_ready()
+    assert oct(d.socket.stat().st_mode & 0o777) == "0o600"
+    out = _ctl("status", socket_path=d.socket)
+    assert out.returncode == 0 and "mode auto" in out.stdout and "alarms         none" in out.stdout
+    out = _ctl("setpoint", "0.25", "0.08", socket_path=d.socket)
+    assert out.returncode == 2 and "outside the level limits" in out.stderr and "Traceback" not in out.stderr
+    out = _ctl("mode", "manual", "--flows", "1e-5", "0", socket_path=d.socket)
+    assert out.returncode == 0 and "manual" in out.stdout
+    assert d.ctl({"cmd": "status"})["mode"] == "manual"
+    d.stop()
+    out = _ctl("status", socket_path=d.socket)
+    assert out.returncode == 2 and ("qtsd is not running" in out.stderr or "no control socket" in out.stderr)
