@@ -196,6 +196,9 @@ class ServiceSection(Section):
     client_idle_s: Positive = 30.0  # a client silent this long is disconnected
     initial_setpoint_m: Annotated[list[Positive], Field(min_length=2, max_length=2)] | None = None  # h2, h4
     log_every_cycle: bool = False  # one service-log line per cycle (else one per event)
+    # SCHED_FIFO priority for the loop (1-99), so a busy machine cannot delay a cycle; needs
+    # CAP_SYS_NICE (the unit file sets the policy itself instead). None: the normal scheduler.
+    realtime_priority: Annotated[int, Field(ge=1, le=99)] | None = None
 
 
 class Config(Section):

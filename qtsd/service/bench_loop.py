@@ -31,9 +31,11 @@ def _burn(stop_at: float) -> None:
         x += 1
 
 
-def _run_service(workdir: Path, speed: float, cycles: int, sample_proc: bool = False) -> dict:
-    log = workdir / f"bench-{speed:g}-{cycles}.mcap"
-    cmd = [sys.executable, "-m", "qtsd.cli", "run", "--speed", str(speed), "--cycles", str(cycles),
+def _run_service(workdir: Path, speed: float, cycles: int, sample_proc: bool = False, realtime: bool = False) -> dict:
+    log = workdir / f"bench-{speed:g}-{cycles}-{realtime}.mcap"
+    config = workdir / ("rt.toml" if realtime else "normal.toml")
+    config.write_text("[service]\nrealtime_priority = 20\n" if realtime else "")
+    cmd = [sys.executable, "-m", "qtsd.cli", "run", str(config), "--speed", str(speed), "--cycles", str(cycles),
            "--log", str(log), "--socket", str(workdir / "bench.sock")]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -61,6 +63,16 @@ def _run_service(workdir: Path, speed: float, cycles: int, sample_proc: bool = F
     return {"errors_s": np.array(errors), "k": np.array(ks), "samples": samples}
 
 
+def _realtime_allowed() -> bool:
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, before[0], before[1])
+        return True
+    except OSError:
+        return False
+
+
 def _timing_line(name: str, r: dict, period_s: float) -> str:
     e = r["errors_s"][1:]  # the first cycle starts at t0 by definition
     # Drift: deadlines are absolute, so a start error must not grow with time; compare
@@ -83,17 +95,22 @@ def run_loop_bench(cycles: int = 10000, service_s: float = 60.0) -> None:
         idle = _run_service(work, speed, cycles)
         print(_timing_line("idle", idle, period_wall_s))
         burners = max(1, (os.cpu_count() or 2) - 1)
-        stop_at = time.monotonic() + cycles * period_wall_s + 30
+        stop_at = time.monotonic() + 2 * cycles * period_wall_s + 60
         procs = [multiprocessing.Process(target=_burn, args=(stop_at,)) for _ in range(burners)]
         for p in procs:
             p.start()
         try:
             loaded = _run_service(work, speed, cycles)
+            print(_timing_line("loaded", loaded, period_wall_s) + f"  ({burners} busy process(es))")
+            if _realtime_allowed():
+                fifo = _run_service(work, speed, cycles, realtime=True)
+                print(_timing_line("loaded", fifo, period_wall_s) + "  SCHED_FIFO 20 (as the unit file runs it)")
+            else:
+                print("  (SCHED_FIFO not permitted here: run as root for the figure the unit file gives)")
         finally:
             for p in procs:
                 p.terminate()
                 p.join()
-        print(_timing_line("loaded", loaded, period_wall_s) + f"  ({burners} busy process(es))")
         n = max(3, int(service_s / 4.0))
         real = _run_service(work, 1.0, n, sample_proc=True)
         s = real["samples"]

@@ -112,9 +112,10 @@ class Daemon:
         self.server = ControlServer(path, s.socket_mode, s.socket_group, s.max_request_bytes, s.max_clients,
                                     s.client_idle_s, self.handle, self._sel, self._log_error)
         self._install_signals()
+        scheduling = self._realtime(c.service.realtime_priority)
         self.t0 = self.monotonic()
         self.event("start", f"qtsd {__version__}, driver {c.driver.kind}, period {self.period_s:g} s, "
-                            f"speed {self.options.speed:g}, socket {path}")
+                            f"speed {self.options.speed:g}, socket {path}, scheduler {scheduling}")
         self.notifier.ready(self.status_line())
 
     def _open_recorder(self):
@@ -128,6 +129,19 @@ class Daemon:
             return Recorder(path, time.time_ns(), self.metadata)
         except OSError as e:
             raise QtsdError(f"log {path}: {e.strerror or e}") from None
+
+    def _realtime(self, priority: int | None) -> str:
+        """Ask for SCHED_FIFO if configured; say which scheduler the loop runs under."""
+        if priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except OSError as e:
+                self.log.warning("realtime_refused", detail=f"SCHED_FIFO {priority}: {e.strerror or e}; "
+                                                            "running on the normal scheduler")
+        policy = os.sched_getscheduler(0)
+        if policy == os.SCHED_FIFO:
+            return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+        return "SCHED_RR" if policy == os.SCHED_RR else "normal"
 
     def plant_time_s(self) -> float:
         """The loop's time since start in plant seconds (the sim driver's clock)."""
