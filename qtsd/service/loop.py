@@ -215,8 +215,6 @@ class Daemon:
             self._close_driver(t_s, record["fault"])
         elif not self.cycle.driver_failed:
             self._backoff_s = self.config.safety.reopen_backoff_s[0]
-        if record.get("controller_reset"):
-            self.event("controller_reset", "estimate reinitialised from the measurement", t_s)
         cycle_s = self.monotonic() - started
         self.last_timing = {"start_error_s": start_error_s, "cycle_s": cycle_s, "overrun": False}
         record.update(self.last_timing, cycle=self.k)
