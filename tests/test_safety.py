@@ -161,3 +161,12 @@ def test_a_trip_level_above_the_tank_top_or_a_safe_flow_outside_the_limits_is_re
         parse_config({"safety": {"trip_level_m": [0.195, 0.195, 0.21, 0.195]}})
     with pytest.raises(ConfigError, match=r"safe_flows_m3s\[1\] \(1e-06\) must be 0 \(pump off\) or within"):
         parse_config({"safety": {"safe_flows_m3s": [0.0, 1e-6]}})
+
+
+def test_an_estimate_that_stays_away_from_the_measurements_asks_for_a_reset():
+    s = SafetyLayer(CONFIG)
+    measured = (0.12, 0.10, 0.09, 0.07)
+    far = (0.12, 0.10 + 0.03, 0.09, 0.07)  # 30 mm beyond the 20 mm bound
+    n = CONFIG.safety.divergence_cycles
+    assert [s.settle(4.0 * k, measured, far) for k in range(n)] == [False] * (n - 1) + [True]
+    assert not s.settle(4.0 * n, measured, measured)
