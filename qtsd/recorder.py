@@ -8,6 +8,7 @@ a dry run on a virtual clock lays out like a real one.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
@@ -49,10 +50,18 @@ CYCLE_SCHEMA = {
         "controller_flows_m3s": _number_array(2),
         "pump_flow_m3s": _number_array(2, nullable=True),  # null: the write failed
         "output_v": _number_array(2),
-        "mode": {"type": "string", "enum": ["auto", "safe"]},
+        "mode": {"type": "string", "enum": ["auto", "manual", "safe"]},
         "fault": STR_OR_NULL,
         "fallback": STR_OR_NULL,
         "compute_s": NUM,
+        # Written by the daemon (not by a dry run): the safety layer and the cycle's timing.
+        "alarms": {"type": "array", "items": {"type": "string"}},
+        "trips": {"type": "array", "items": {"type": "string"}},
+        "start_error_s": NUM,  # how late (+) or early (-) the cycle started against its schedule
+        "cycle_s": NUM,  # wall time of the whole cycle
+        "overrun": {"type": "boolean"},
+        "read_s": NUM,  # driver time of the read
+        "write_s": NUM,  # driver time of the write
     },
     "required": ["t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s"],
     "additionalProperties": False,
@@ -82,32 +91,62 @@ TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/e
 # NaN: they are written as null. Only these are scanned, to keep recording cheap.
 NULLABLE = ("raw_v", "currents_a", "levels_m", "pump_flow_m3s")
 
+RUN_METADATA = "qtsd"  # version, controller, config, scenario: the same in every file of a run
+FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
 
-def _nulls_for_nan(values):
-    return [v if v == v else None for v in values]
+
+def _without_nan(message: dict) -> dict:
+    """The message with NaN as null in the nullable fields; a copy only when there is a NaN."""
+    for key in NULLABLE:
+        values = message.get(key)
+        if values is not None and any(v != v for v in values):
+            message = {**message, key: [v if v == v else None for v in values]}
+    return message
 
 
 class Recorder:
-    def __init__(self, path: str | Path, start_epoch_ns: int, metadata: dict[str, str]):
-        self._file = open(path, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"qtsd {__version__}")
-        self._start_ns = start_epoch_ns
-        self._channels: dict[str, int] = {}
-        self._sequence = 0
-        for topic, schema in TOPICS.items():
-            sid = self._writer.register_schema(
-                name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-            )
-            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        self._writer.add_metadata("qtsd", metadata)
+    """One MCAP log file.
+
+    ``write`` adds a message to the chunk being built in memory; ``commit``
+    closes that chunk, writes it and flushes the file, so that what was
+    written so far survives a SIGKILL of the process (the kernel keeps the
+    page cache). With ``fsync`` it also survives a power cut, at the cost of
+    a disk write per commit. Between commits a chunk is also closed when it
+    passes ``chunk_size_bytes``. A killed file has no footer and no summary:
+    qtsd.logs reads it to its last complete chunk.
+
+    Errors of the file (OSError) are raised to the caller; RotatingRecorder
+    is the one that turns them into a fault instead.
+    """
+
+    def __init__(self, path: str | Path, start_epoch_ns: int, metadata: dict[str, str], *,
+                 fsync: bool = False, file_metadata: dict[str, str] | None = None,
+                 chunk_size_bytes: int = 1024 * 1024):
+        self.path = Path(path)
+        self._fsync = fsync
+        self._file = open(self.path, "wb")
+        try:
+            self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
+            self._writer.start(profile="", library=f"qtsd {__version__}")
+            self._start_ns = start_epoch_ns
+            self._channels: dict[str, int] = {}
+            self._sequence = 0
+            for topic, schema in TOPICS.items():
+                sid = self._writer.register_schema(
+                    name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+                )
+                self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
+                                                                      schema_id=sid)
+            self._writer.add_metadata(RUN_METADATA, metadata)
+            if file_metadata:
+                self._writer.add_metadata(FILE_METADATA, file_metadata)
+        except BaseException:
+            self._file.close()
+            raise
 
     def write(self, topic: str, t_s: float, message: dict) -> None:
         stamp = self._start_ns + int(round(t_s * 1e9))
-        for key in NULLABLE:
-            if key in message:
-                message[key] = _nulls_for_nan(message[key])
-        data = json.dumps(message, allow_nan=False).encode()
+        data = json.dumps(_without_nan(message), allow_nan=False, separators=(",", ":")).encode()
         self._sequence += 1
         self._writer.add_message(self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
                                  sequence=self._sequence)
@@ -115,11 +154,34 @@ class Recorder:
     def event(self, t_s: float, kind: str, detail: str) -> None:
         self.write("/qtsd/event", t_s, {"t_s": t_s, "kind": kind, "detail": detail})
 
+    def commit(self) -> None:
+        """The cycle is complete: make everything written so far readable after a SIGKILL."""
+        self._writer.flush()  # closes the open chunk (one zstd frame) and flushes the file object
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes in the file so far (the open chunk not counted)."""
+        return self._file.tell()
+
     def close(self) -> None:
         if self._file.closed:
             return
-        self._writer.finish()
-        self._file.close()
+        try:
+            self._writer.finish()
+            self._file.flush()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+
+    def abandon(self) -> None:
+        """Close the file after a write error, without the footer; what was committed stays readable."""
+        try:
+            self._file.close()
+        except OSError:
+            pass  # the buffered tail that failed to write fails again: it is lost either way
 
     def __enter__(self):
         return self
