@@ -145,6 +145,30 @@ class DriverSection(Section):
     adc_range_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 5.0]
 
 
+class RecorderSection(Section):
+    """The daemon's flight recorder: a directory of MCAP files, one run per subdirectory.
+
+    A new file every ``rotate_interval_s`` or when a file passes
+    ``rotate_size_bytes``; files older than ``retain_age_s`` are deleted, and
+    the oldest go first while all of them together exceed ``retain_total_bytes``.
+    ``fsync`` makes each cycle survive a power cut as well as a killed process.
+    """
+
+    directory: str = "/var/lib/qtsd/logs"
+    rotate_interval_s: Positive = 3600.0
+    rotate_size_bytes: Annotated[int, Field(ge=64 * 1024)] = 64 * 1024 * 1024
+    retain_age_s: Positive = 30 * 86400.0
+    retain_total_bytes: Annotated[int, Field(ge=1024 * 1024)] = 2 * 1024**3
+    fsync: bool = True
+
+    @model_validator(mode="after")
+    def _budget_holds_a_file(self):
+        if self.retain_total_bytes < 2 * self.rotate_size_bytes:
+            raise ValueError(f"retain_total_bytes ({self.retain_total_bytes}) must hold at least two files of "
+                             f"rotate_size_bytes ({self.rotate_size_bytes})")
+        return self
+
+
 class Config(Section):
     model: ModelSection = ModelSection()
     limits: LimitsSection = LimitsSection()
@@ -153,6 +177,7 @@ class Config(Section):
     sensors: SensorsSection = SensorsSection()
     pumps: PumpsSection = PumpsSection()
     driver: DriverSection = DriverSection()
+    recorder: RecorderSection = RecorderSection()
 
     @model_validator(mode="after")
     def _limits_inside_tanks(self):

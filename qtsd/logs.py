@@ -126,9 +126,15 @@ def log_files(path: str | Path) -> list[Path]:
     path = Path(path)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix == ".mcap" and p.is_file())
-        if not files:
-            raise QtsdError(f"{path}: a directory with no .mcap files")
-        return files
+        if files:
+            return files
+        runs = sorted(p for p in path.glob("run-*") if p.is_dir() and any(p.glob("*.mcap")))
+        if len(runs) == 1:  # the recorder's directory, with a single run in it
+            return log_files(runs[0])
+        if runs:
+            raise QtsdError(f"{path}: holds {len(runs)} runs ({runs[0].name} ... {runs[-1].name}); "
+                            "give the directory of one run")
+        raise QtsdError(f"{path}: a directory with no .mcap files")
     if not path.exists():
         raise QtsdError(f"{path}: no such file or directory")
     return [path]

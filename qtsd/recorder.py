@@ -91,6 +91,8 @@ TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/e
 # NaN: they are written as null. Only these are scanned, to keep recording cheap.
 NULLABLE = ("raw_v", "currents_a", "levels_m", "pump_flow_m3s")
 
+# The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
+INDEX_BYTES_PER_CHUNK = 128
 RUN_METADATA = "qtsd"  # version, controller, config, scenario: the same in every file of a run
 FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
 
@@ -131,6 +133,7 @@ class Recorder:
             self._start_ns = start_epoch_ns
             self._channels: dict[str, int] = {}
             self._sequence = 0
+            self._chunks = 0
             for topic, schema in TOPICS.items():
                 sid = self._writer.register_schema(
                     name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
@@ -157,13 +160,15 @@ class Recorder:
     def commit(self) -> None:
         """The cycle is complete: make everything written so far readable after a SIGKILL."""
         self._writer.flush()  # closes the open chunk (one zstd frame) and flushes the file object
+        self._chunks += 1
         if self._fsync:
             os.fsync(self._file.fileno())
 
     @property
     def size_bytes(self) -> int:
-        """Bytes in the file so far (the open chunk not counted)."""
-        return self._file.tell()
+        """What the file will hold once closed: its bytes so far plus the index that close() adds."""
+        return self._file.tell() + INDEX_BYTES_PER_CHUNK * self._chunks
+
 
     def close(self) -> None:
         if self._file.closed:

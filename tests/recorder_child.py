@@ -1,0 +1,77 @@
+"""A stand-in for the daemon's loop, run by the tests as a subprocess: write a cycle, commit, repeat.
+
+    python recorder_child.py kill DIR          # cycles forever; prints "committed K" after each commit
+    python recorder_child.py diskfull DIR LIMIT  # RLIMIT_FSIZE = LIMIT bytes until a fault, 0 for 5 cycles, then lifted
+
+It uses RotatingRecorder exactly as the daemon will: write() the cycle's
+messages, then commit() once per cycle, and never a try/except around them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import resource
+import signal
+import sys
+import time
+
+from qtsd.config import Config, RecorderSection
+from qtsd.rotating_recorder import RotatingRecorder
+
+PERIOD_S = 4.0
+START_NS = 1_800_000_000_000_000_000
+
+
+def cycle(k: int) -> dict:
+    # plausible numbers that differ every cycle, so that each cycle can be recognised in the log
+    return {"t_s": k * PERIOD_S, "levels_m": [0.1 + 1e-6 * k, 0.12, 0.09, math.nan], "setpoint_m": [0.12, 0.1],
+            "pump_flow_m3s": [8e-6 + 1e-12 * k, 7.5e-6], "mode": "auto", "qp_status": "solved",
+            "compute_s": 0.001, "alarms": [], "trips": [], "cycle_s": 0.002}
+
+
+def recorder(directory: str, **overrides) -> RotatingRecorder:
+    settings = {"directory": directory, "fsync": False, **overrides}
+    return RotatingRecorder(directory, RecorderSection(**settings), START_NS,
+                            {"version": "test", "controller": "mpc", "config": Config().model_dump_json()})
+
+
+def kill(directory: str) -> None:
+    rec = recorder(directory)
+    k = 0
+    while True:
+        rec.write("/qtsd/cycle", k * PERIOD_S, cycle(k))
+        rec.commit()
+        print(f"committed {k}", flush=True)
+        k += 1
+        time.sleep(0.002)
+
+
+def diskfull(directory: str, limit_bytes: int) -> None:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel kills us; ignored, write() gets EFBIG
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, hard))
+    rec = recorder(directory)
+    faults = []
+    first_fault = lifted_at = None
+    for k in range(200):
+        rec.write("/qtsd/cycle", k * PERIOD_S, cycle(k))
+        rec.commit()
+        faults.append(rec.fault)
+        if rec.fault and first_fault is None:
+            first_fault = k
+            # the disk is now full for every file, the new ones the recorder will try included
+            resource.setrlimit(resource.RLIMIT_FSIZE, (0, hard))
+        if first_fault is not None and lifted_at is None and k >= first_fault + 5:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))  # space again
+            lifted_at = k
+    rec.close()
+    print(json.dumps({"faults": faults, "first_fault": first_fault, "lifted_at": lifted_at,
+                      "files": [str(f) for f in rec.files]}))
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "kill":
+        kill(sys.argv[2])
+    else:
+        diskfull(sys.argv[2], int(sys.argv[3]))
