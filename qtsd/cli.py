@@ -41,9 +41,42 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    if args.recorder:
+        from .bench_recorder import run_recorder_bench
+
+        run_recorder_bench(args.config, args.cycles)
+        return 0
     from .bench import run_bench
 
     run_bench(args.config, args.cycles)
+    return 0
+
+
+def _cmd_replay(args) -> int:
+    from .config import load_config
+    from .logs import read_run
+    from .replay import format_report, replay, write_replay_log
+
+    run = read_run(args.log_in)
+    config = load_config(args.config) if args.config else None
+    report = replay(run, config, str(args.log_in))
+    if run.truncated:
+        print(f"note: {args.log_in} ends without its footer (its writer was killed); replayed what it holds")
+    print(format_report(report))
+    if args.log:
+        write_replay_log(args.log, run, report, config or run.config)
+        print(f"replayed log written to {args.log}")
+    # a determinism check that fails is a failure of the command
+    return 1 if report.same_config and report.compared and not report.reproduced else 0
+
+
+def _cmd_export(args) -> int:
+    from .export import export_csv
+    from .logs import read_run
+
+    run = read_run(args.log_in)
+    for path in export_csv(run, args.csv):
+        print(path)
     return 0
 
 
@@ -71,7 +104,20 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")
     b.add_argument("--cycles", type=int, default=2000, help="controller steps to time (default 2000)")
+    b.add_argument("--recorder", action="store_true",
+                   help="instead: the recording cost per cycle, the log size per day and the replay speed")
     b.set_defaults(func=_cmd_bench)
+
+    r = sub.add_parser("replay", help="run the controller again on a log's measurements; compare the commands")
+    r.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
+    r.add_argument("--config", help="replay with this configuration instead of the recorded one")
+    r.add_argument("--log", help="write the replayed cycles to this MCAP file")
+    r.set_defaults(func=_cmd_replay)
+
+    e = sub.add_parser("export", help="write a log as one CSV per topic, plus its metadata")
+    e.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
+    e.add_argument("--csv", required=True, metavar="DIR", help="output directory")
+    e.set_defaults(func=_cmd_export)
     return p
 
 

@@ -18,7 +18,7 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import McapError
+from mcap.exceptions import InvalidMagic, McapError
 from mcap.records import Channel, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader
 
@@ -48,6 +48,7 @@ class Run:
     plant: list[dict] = field(default_factory=list)  # /qtsd/sim/plant (dry runs only)
     # Every message in log order as (topic, message): replay needs events and cycles interleaved.
     messages: list[tuple[str, dict]] = field(default_factory=list, repr=False)
+    start_epoch_ns: int = 0  # wall-clock time of t_s = 0: log_time = start_epoch_ns + t_s * 1e9
 
     @property
     def controller(self) -> str:
@@ -110,6 +111,8 @@ def _read_file(path: Path) -> _File:
                     footer = True
         except QtsdError:
             raise
+        except InvalidMagic:
+            raise QtsdError(f"{path}: not an MCAP file (it does not start with the MCAP magic)") from None
         except _TORN as e:
             if records == 0:  # not even a header: this is no MCAP file at all
                 raise QtsdError(f"{path}: not an MCAP file ({e})") from None
@@ -161,7 +164,9 @@ def read_run(path: str | Path) -> Run:
     per_topic = {"/qtsd/cycle": run.cycles, "/qtsd/event": run.events, "/qtsd/sim/plant": run.plant}
     # Files are in start-time order and each is written in time order: concatenating keeps log order.
     for f in files:
-        for _, topic, message in f.messages:
+        for log_time_ns, topic, message in f.messages:
+            if not run.messages and isinstance(message.get("t_s"), (int, float)):
+                run.start_epoch_ns = log_time_ns - int(round(message["t_s"] * 1e9))
             run.messages.append((topic, message))
             if topic in per_topic:
                 per_topic[topic].append(message)

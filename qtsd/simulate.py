@@ -23,6 +23,10 @@ from .recorder import Recorder
 from .scenario import Scenario
 
 SETTLED_WINDOW_S = 100.0  # offsets are judged over the last 100 s of each setpoint segment
+# A dry run commits its log every 75 cycles (5 min of plant time at 4 s), not every cycle as the
+# daemon does: a dry run can be run again from its scenario and seed, so a crash loses nothing
+# that cannot be had back, and larger chunks compress to half the size at less cost per cycle.
+DRY_RUN_COMMIT_CYCLES = 75
 
 
 class VirtualClock:
@@ -150,6 +154,8 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
                 recorder.write("/qtsd/sim/plant", t, plant)
                 if record["fault"] != last_fault:
                     recorder.event(t, "fault" if record["fault"] else "fault_cleared", record["fault"] or last_fault)
+                if (k + 1) % DRY_RUN_COMMIT_CYCLES == 0:
+                    recorder.commit()
             last_fault = record["fault"]
         if recorder:
             recorder.event(n_cycles * period, "stop", "end of scenario")

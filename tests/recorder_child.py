@@ -2,6 +2,8 @@
 
     python recorder_child.py kill DIR          # cycles forever; prints "committed K" after each commit
     python recorder_child.py diskfull DIR LIMIT  # RLIMIT_FSIZE = LIMIT bytes until a fault, 0 for 5 cycles, then lifted
+    python recorder_child.py sim DIR           # the real control cycle on the simulated plant, files rotated
+                                               # every 200 s; prints "committed K" after each commit
 
 It uses RotatingRecorder exactly as the daemon will: write() the cycle's
 messages, then commit() once per cycle, and never a try/except around them.
@@ -70,8 +72,37 @@ def diskfull(directory: str, limit_bytes: int) -> None:
                       "files": [str(f) for f in rec.files]}))
 
 
+def sim(directory: str) -> None:
+    """The loop the daemon will run, on the simulated plant and a virtual clock, never ending."""
+    from drivers.sim import SimDriver
+    from qtsd.control import build_controller
+    from qtsd.cycle import ControlCycle
+    from qtsd.scenario import DEFAULT_SCENARIO
+    from qtsd.simulate import VirtualClock
+
+    config = Config()
+    clock = VirtualClock()
+    driver = SimDriver(DEFAULT_SCENARIO, config, clock)
+    driver.open()
+    loop = ControlCycle(config, driver, build_controller(config))
+    rec = recorder(directory, rotate_interval_s=200.0)
+    k = 0
+    while True:
+        clock.t_s = t = k * PERIOD_S
+        sp = DEFAULT_SCENARIO.setpoint_at(t % DEFAULT_SCENARIO.duration_s)
+        rec.write("/qtsd/cycle", t, loop.run(t, (sp.h2_m, sp.h4_m)))
+        if k == 60:  # the daemon's word that it reinitialised the estimator
+            loop.controller.reset()
+            rec.event(t, "controller_reset", "test: estimator reinitialised")
+        rec.commit()
+        print(f"committed {k}", flush=True)
+        k += 1
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "kill":
         kill(sys.argv[2])
+    elif sys.argv[1] == "sim":
+        sim(sys.argv[2])
     else:
         diskfull(sys.argv[2], int(sys.argv[3]))

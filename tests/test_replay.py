@@ -1,0 +1,171 @@
+"""qtsd replay and qtsd export on real logs: dry runs, a tampered log, a killed rotated run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from qtsd.cli import main
+from qtsd.config import Config
+from qtsd.logs import read_run
+from qtsd.recorder import Recorder
+from qtsd.replay import DETERMINISM_TOLERANCE_M3S, replay
+from qtsd.scenario import load_scenario
+from qtsd.simulate import run_scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "config" / "scenarios"
+CHILD = Path(__file__).resolve().parent / "recorder_child.py"
+ENV = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("logs")
+    out = {}
+    for name in ("sensor-faults", "paper-table2"):
+        out[name] = d / f"{name}.mcap"
+        run_scenario(load_scenario(SCENARIOS / f"{name}.toml"), Config(), "mpc", out[name])
+    return out
+
+
+def test_replay_with_the_recorded_config_reproduces_every_command(logs, capsys):
+    run = read_run(logs["sensor-faults"])
+    report = replay(run)
+    # the scenario's DAQ error fails every read for its duration: those cycles coast, the rest step
+    daq = next(e for e in load_scenario(SCENARIOS / "sensor-faults.toml").event if e.kind == "daq_error")
+    assert report.coasted == math.ceil(daq.duration_s / 4.0)
+    assert report.compared == len(run.cycles) - report.coasted
+    assert report.reproduced and max(report.max_abs_diff_m3s) <= DETERMINISM_TOLERANCE_M3S
+    assert main(["replay", str(logs["sensor-faults"])]) == 0
+    out = capsys.readouterr().out
+    assert "determinism check: reproduced" in out and "max difference" in out
+
+
+def _rewrite(src: Path, dst: Path, change) -> None:
+    """Copy a log message by message, letting ``change`` edit the cycle records."""
+    run = read_run(src)
+    with Recorder(dst, run.start_epoch_ns, run.metadata) as rec:
+        for topic, message in run.messages:
+            rec.write(topic, message["t_s"], change(dict(message)) if topic == "/qtsd/cycle" else message)
+
+
+def test_a_command_that_the_controller_would_not_give_is_caught(logs, tmp_path, capsys):
+    tampered = tmp_path / "tampered.mcap"
+
+    def nudge(c):
+        if c["t_s"] == 400.0:  # 2e-9 m^3/s: twice the tolerance, 0.002 ml/s
+            c["controller_flows_m3s"] = [c["controller_flows_m3s"][0] + 2e-9, c["controller_flows_m3s"][1]]
+        return c
+
+    _rewrite(logs["paper-table2"], tampered, nudge)
+    report = replay(read_run(tampered))
+    assert report.differing_cycles == 1 and report.first_difference_s == 400.0
+    assert report.max_abs_diff_m3s[0] == pytest.approx(2e-9, rel=1e-3) and report.max_abs_diff_m3s[1] == 0.0
+    assert main(["replay", str(tampered)]) == 1
+    assert "NOT reproduced" in capsys.readouterr().out
+
+
+def test_another_config_reports_how_the_commands_differ(logs, tmp_path, capsys):
+    run = read_run(logs["paper-table2"])
+    recorded_max = max(c["controller_flows_m3s"][0] for c in run.cycles)
+    assert recorded_max > 12e-6  # Table II's mismatch drives pump A hard
+    narrower = tmp_path / "narrow.toml"
+    narrower.write_text("[limits]\nflow_max_m3s = 10e-6\n")
+    out_log = tmp_path / "replayed.mcap"
+    assert main(["replay", str(logs["paper-table2"]), "--config", str(narrower), "--log", str(out_log)]) == 0
+    text = capsys.readouterr().out
+    assert "another configuration" in text and "pump A: max |difference|" in text
+    replayed = read_run(out_log)
+    # flow limits are hard: no replayed command passes the new 10 ml/s, so pump A differs by at least the rest
+    assert max(c["controller_flows_m3s"][0] for c in replayed.cycles) <= 10e-6 + 1e-15
+    report = replay(run, replayed.config)
+    assert report.max_abs_diff_m3s[0] >= recorded_max - 10e-6 - 1e-15
+    assert report.differing_cycles > 0 and not report.same_config
+    # the replayed log keeps the recorded time line and measurements, with the new configuration
+    assert replayed.config.limits.flow_max_m3s == 10e-6 and replayed.metadata["replay_of"] == str(logs["paper-table2"])
+    assert [c["t_s"] for c in replayed.cycles] == [c["t_s"] for c in run.cycles]
+    assert [c["levels_m"] for c in replayed.cycles] == [c["levels_m"] for c in run.cycles]
+    assert [c["controller_flows_m3s"] for c in replayed.cycles] == [c["controller_flows_m3s"] for c in report.replayed]
+
+
+def test_a_killed_rotated_run_of_the_real_loop_replays(tmp_path, capsys):
+    child = subprocess.Popen([sys.executable, str(CHILD), "sim", str(tmp_path)], env=ENV,
+                             stdout=subprocess.PIPE, text=True)
+    last = -1
+    try:
+        for line in child.stdout:
+            last = int(line.split()[1])
+            if last >= 130:  # 520 s: files started at 0, 200 and 400 s
+                break
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    run = read_run(tmp_path)
+    assert run.truncated and len(run.files) >= 3
+    assert len(run.cycles) >= last + 1
+    assert [e["kind"] for e in run.events] == ["controller_reset"]
+    report = replay(run)
+    assert report.resets == 1 and report.compared == len(run.cycles)
+    assert report.reproduced, report
+    assert main(["replay", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "writer was killed" in out and "reproduced" in out
+
+
+def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
+    # the same killed-run layout, but the reset event is dropped: replay must then disagree after it
+    child = subprocess.Popen([sys.executable, str(CHILD), "sim", str(tmp_path)], env=ENV,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        for line in child.stdout:
+            if int(line.split()[1]) >= 80:
+                break
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    run = read_run(tmp_path)
+    run.messages = [(t, m) for t, m in run.messages if t != "/qtsd/event"]
+    report = replay(run)
+    assert report.differing_cycles > 0 and report.first_difference_s == 61 * 4.0
+
+
+def test_export_writes_csvs_whose_rows_are_the_cycles(logs, tmp_path):
+    out = tmp_path / "csv"
+    assert main(["export", str(logs["sensor-faults"]), "--csv", str(out)]) == 0
+    run = read_run(logs["sensor-faults"])
+    with open(out / "cycle.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(run.cycles)
+    for row, c in zip(rows, run.cycles):
+        assert float(row["t_s"]) == c["t_s"]
+        for i in range(4):
+            v = c["levels_m"][i]
+            assert row[f"levels_m_{i + 1}"] == "" if math.isnan(v) else float(row[f"levels_m_{i + 1}"]) == v
+        assert [float(row["pump_flow_m3s_1"]), float(row["pump_flow_m3s_2"])] == c["pump_flow_m3s"]
+        assert row["mode"] == c["mode"] and row["qp_status"] == c["qp_status"]
+    assert any(row["levels_m_2"] == "" for row in rows)  # the open loop of channel 2
+    with open(out / "event.csv", newline="") as f:
+        assert [r["kind"] for r in csv.DictReader(f)] == [e["kind"] for e in run.events]
+    with open(out / "sim_plant.csv", newline="") as f:
+        assert sum(1 for _ in csv.DictReader(f)) == len(run.plant)
+    meta = json.loads((out / "metadata.json").read_text())
+    assert Config.model_validate(meta["config"]) == Config() and meta["controller"] == "mpc"
+    assert meta["scenario"]["duration_s"] == 1600.0
+
+
+@pytest.mark.parametrize("command", ["replay", "export"])
+def test_a_bad_log_is_one_line_and_status_2(tmp_path, capsys, command):
+    bad = tmp_path / "notes.mcap"
+    bad.write_text("this is not a log\n")
+    argv = [command, str(bad)] + (["--csv", str(tmp_path / "out")] if command == "export" else [])
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(bad) in err and "not an MCAP file" in err
