@@ -152,6 +152,7 @@ class RecorderSection(Section):
     ``rotate_size_bytes``; files older than ``retain_age_s`` are deleted, and
     the oldest go first while all of them together exceed ``retain_total_bytes``.
     ``fsync`` makes each cycle survive a power cut as well as a killed process.
+    ``compact`` rewrites each closed file with large chunks (about half the size).
     """
 
     directory: str = "/var/lib/qtsd/logs"
@@ -160,6 +161,7 @@ class RecorderSection(Section):
     retain_age_s: Positive = 30 * 86400.0
     retain_total_bytes: Annotated[int, Field(ge=1024 * 1024)] = 2 * 1024**3
     fsync: bool = True
+    compact: bool = True
 
     @model_validator(mode="after")
     def _budget_holds_a_file(self):

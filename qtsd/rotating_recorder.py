@@ -1,7 +1,8 @@
 """The daemon's recorder: rotated MCAP files, retention, and a full disk that never stops control.
 
 Layout: ``DIRECTORY/run-<run start>/qtsd-<file start>-<part>.mcap``, times
-in UTC (``20261213T181500.000Z``), so that name order is time order. Every file
+in UTC (``20261213T181500.000Z``), so that name order is time order. A
+file that has been closed is compacted (qtsd.compact) in a child process. Every file
 repeats the run's metadata and carries ``qtsd.file`` (run start, part
 number); qtsd.logs reads a run's directory back as one run.
 
@@ -15,14 +16,19 @@ had a chance to free space. The daemon turns ``fault`` into an alarm.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from .compact import TMP_SUFFIX
 from .config import RecorderSection
 from .recorder import Recorder
 
 RETRY_S = 10.0  # after a write error, how long (run time) before a new file is tried
+COMPACT_WAIT_S = 30.0  # close() waits this long for the compaction of the last files
+_PACKAGE_ROOT = str(Path(__file__).resolve().parent.parent)
 
 
 def utc_stamp(epoch_ns: int) -> str:
@@ -41,6 +47,11 @@ def apply_retention(directory: Path, retain_age_s: float, budget_bytes: int, now
 
     ``keep`` (the file being written) is never deleted. Returns what was deleted.
     """
+    for stale in directory.glob(f"run-*/*{TMP_SUFFIX}"):  # a compaction that was killed
+        try:
+            stale.unlink()
+        except OSError:
+            pass
     files = sorted(directory.glob("run-*/qtsd-*.mcap"))  # names are UTC times: oldest first
     deleted = []
     sizes = {}
@@ -88,6 +99,7 @@ class RotatingRecorder:
         self._last_t_s = 0.0
         self._retry_at_s = 0.0
         self._resumed_after: str | None = None
+        self._compactions: list[subprocess.Popen] = []
         self._open(0.0)
 
     # -- files -------------------------------------------------------------
@@ -128,6 +140,20 @@ class RotatingRecorder:
         self.fault = f"recording to {where} failed: {_error_text(e)}"
         self._retry_at_s = t_s + RETRY_S
 
+    def _compact(self, path: Path) -> None:
+        """Rewrite a closed file with large chunks, in a child process: the loop never waits for it."""
+        self._compactions = [p for p in self._compactions if p.poll() is None]
+        if not self.config.compact:
+            return
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [_PACKAGE_ROOT, env.get("PYTHONPATH")]))
+        try:
+            self._compactions.append(subprocess.Popen(
+                [sys.executable, "-m", "qtsd.compact", str(path)], env=env, stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL, close_fds=True))
+        except OSError:
+            pass  # no compaction: the file is complete and readable as it is, only larger
+
     def _rotate_due(self, t_s: float) -> bool:
         return (t_s - self._file_start_s >= self.config.rotate_interval_s
                 or self._recorder.size_bytes >= self.config.rotate_size_bytes)
@@ -166,19 +192,27 @@ class RotatingRecorder:
             self._recorder.commit()
             if self._rotate_due(t_s):
                 self._recorder.close()
+                self._compact(self._recorder.path)
                 self._recorder = None
                 self._open(t_s)
         except OSError as e:
             self._failed(t_s, e)
 
     def close(self) -> None:
-        if self._recorder is None:
-            return
-        try:
-            self._recorder.close()
-        except OSError as e:
-            self._failed(self._last_t_s, e)
-        self._recorder = None
+        if self._recorder is not None:
+            try:
+                self._recorder.close()
+                self._compact(self._recorder.path)
+            except OSError as e:
+                self._failed(self._last_t_s, e)
+            self._recorder = None
+        deadline = time.monotonic() + COMPACT_WAIT_S
+        for p in self._compactions:
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass  # it goes on alone; the original stays until it replaces it whole
+        self._compactions = []
 
     def __enter__(self):
         return self

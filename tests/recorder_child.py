@@ -33,7 +33,7 @@ def cycle(k: int) -> dict:
 
 
 def recorder(directory: str, **overrides) -> RotatingRecorder:
-    settings = {"directory": directory, "fsync": False, **overrides}
+    settings = {"directory": directory, "fsync": False, "compact": False, **overrides}
     return RotatingRecorder(directory, RecorderSection(**settings), START_NS,
                             {"version": "test", "controller": "mpc", "config": Config().model_dump_json()})
 
@@ -85,7 +85,7 @@ def sim(directory: str) -> None:
     driver = SimDriver(DEFAULT_SCENARIO, config, clock)
     driver.open()
     loop = ControlCycle(config, driver, build_controller(config))
-    rec = recorder(directory, rotate_interval_s=200.0)
+    rec = recorder(directory, rotate_interval_s=200.0, compact=True)  # as the daemon: compact closed files
     k = 0
     while True:
         clock.t_s = t = k * PERIOD_S

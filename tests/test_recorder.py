@@ -222,3 +222,34 @@ def test_recorder_configuration():
         parse_config({"recorder": {"rotate_size_bytes": 2**30, "retain_total_bytes": 2**30}})
     with pytest.raises(ConfigError, match="unknown key `recorder.rotate_every`"):
         parse_config({"recorder": {"rotate_every": 5}})
+
+
+def test_closed_files_are_compacted_to_fewer_bytes_with_the_same_messages(tmp_path):
+    plain = recorder(str(tmp_path / "plain"), rotate_interval_s=200.0)
+    packed = recorder(str(tmp_path / "packed"), rotate_interval_s=200.0, compact=True)
+    _run_cycles(plain, 120)
+    _run_cycles(packed, 120)  # close() waits for the compactions
+    assert len(packed.files) == len(plain.files) == 3
+    assert read_run(packed.run_directory).cycles == read_run(plain.run_directory).cycles
+    for f in packed.files:
+        with open(f, "rb") as stream:
+            assert make_reader(stream).get_summary().statistics.chunk_count == 1  # was one chunk a cycle
+    size = sum(f.stat().st_size for f in packed.files)
+    assert size < 0.8 * sum(f.stat().st_size for f in plain.files)
+    assert not list(packed.run_directory.glob("*.compacting"))
+
+
+def test_a_file_without_its_footer_is_not_compacted(tmp_path):
+    from qtsd.compact import compact
+
+    whole = tmp_path / "w.mcap"
+    with Recorder(whole, 0, {"config": Config().model_dump_json()}) as rec:
+        for k in range(10):
+            rec.write("/qtsd/cycle", k * PERIOD_S, cycle(k))
+            rec.commit()
+    torn = tmp_path / "t.mcap"
+    torn.write_bytes(whole.read_bytes()[:-200])
+    before = torn.read_bytes()
+    assert compact(torn) is False and torn.read_bytes() == before
+    assert read_run(torn).truncated
+    assert compact(whole) is True and not read_run(whole).truncated and len(read_run(whole).cycles) == 10
