@@ -16,7 +16,7 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
 from qtsd.config import Config, RecorderSection, parse_config
-from qtsd.errors import ConfigError
+from qtsd.errors import ConfigError, QtsdError
 from qtsd.logs import read_run
 from qtsd.recorder import TOPICS, Recorder
 from qtsd.rotating_recorder import RETRY_S, RotatingRecorder, apply_retention
@@ -144,7 +144,7 @@ def test_two_runs_in_one_directory_must_be_chosen(tmp_path):
     other = RotatingRecorder(tmp_path, RecorderSection(fsync=False), 1_900_000_000_000_000_000,
                              {"config": Config().model_dump_json()})
     _run_cycles(other, 3)
-    with pytest.raises(Exception, match="holds 2 runs"):
+    with pytest.raises(QtsdError, match="holds 2 runs"):
         read_run(tmp_path)
     assert len(read_run(other.run_directory).cycles) == 3
 
@@ -253,3 +253,16 @@ def test_a_file_without_its_footer_is_not_compacted(tmp_path):
     assert compact(torn) is False and torn.read_bytes() == before
     assert read_run(torn).truncated
     assert compact(whole) is True and not read_run(whole).truncated and len(read_run(whole).cycles) == 10
+
+
+def test_a_message_json_cannot_hold_is_dropped_with_an_event_not_raised(tmp_path):
+    rec = recorder(str(tmp_path))
+    bad = {**cycle(0), "estimate_m": [float("nan")] * 4}  # NaN outside the nullable fields
+    rec.write("/qtsd/cycle", 0.0, bad)
+    rec.write("/qtsd/cycle", 4.0, cycle(1))
+    rec.commit()
+    rec.close()
+    run = read_run(rec.run_directory)
+    assert [c["t_s"] for c in run.cycles] == [4.0]
+    assert [e["kind"] for e in run.events] == ["recording_error"] and "/qtsd/cycle" in run.events[0]["detail"]
+    assert rec.fault is None

@@ -169,3 +169,13 @@ def test_a_bad_log_is_one_line_and_status_2(tmp_path, capsys, command):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and str(bad) in err and "not an MCAP file" in err
+
+
+@pytest.mark.parametrize("name, kind", [("leak-and-valve", "mpc"), ("unreachable-setpoint", "mpc"),
+                                        ("paper-table2", "lqr")])
+def test_every_shipped_scenario_replays_exactly(tmp_path, name, kind):
+    log = tmp_path / f"{name}-{kind}.mcap"
+    run_scenario(load_scenario(SCENARIOS / f"{name}.toml"), Config(), kind, log)
+    report = replay(read_run(log))
+    assert report.controller == kind and report.compared == report.cycles
+    assert report.reproduced, report
