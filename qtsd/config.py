@@ -161,10 +161,9 @@ class SafetySection(Section):
     alarm_deadband_m: Positive = 0.002
     # Per pump: 0 stops it, anything else is a fixed flow within the flow limits.
     safe_flows_m3s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=2, max_length=2)] = [0.0, 0.0]
-    # No level moves faster than the pumps can fill or the outlets drain a tank
-    # (about 5 mm/s on the paper's rig); a faster change is a broken reading.
-    max_level_rate_m_s: Positive = 0.01
-    level_jump_margin_m: Positive = 0.005  # noise allowance on top of the rate bound
+    # A reading further than this from eq. (1)'s one-period prediction (plus the learnt
+    # trend) moved faster than the tank can: held back as implausible.
+    level_jump_margin_m: Positive = 0.005
     stuck_cycles: Annotated[int, Field(ge=2)] = 15  # identical raw readings in a row = a stuck sensor
     divergence_m: Positive = 0.02  # |estimate - measurement| beyond this ...
     divergence_cycles: Annotated[int, Field(ge=1)] = 5  # ... for this many cycles reinitialises the estimator
@@ -201,6 +200,32 @@ class ServiceSection(Section):
     realtime_priority: Annotated[int, Field(ge=1, le=99)] | None = None
 
 
+class RecorderSection(Section):
+    """The daemon's flight recorder: a directory of MCAP files, one run per subdirectory.
+
+    A new file every ``rotate_interval_s`` or when a file passes
+    ``rotate_size_bytes``; files older than ``retain_age_s`` are deleted, and
+    the oldest go first while all of them together exceed ``retain_total_bytes``.
+    ``fsync`` makes each cycle survive a power cut as well as a killed process.
+    ``compact`` rewrites each closed file with large chunks (about half the size).
+    """
+
+    directory: str = "/var/lib/qtsd/logs"
+    rotate_interval_s: Positive = 3600.0
+    rotate_size_bytes: Annotated[int, Field(ge=64 * 1024)] = 64 * 1024 * 1024
+    retain_age_s: Positive = 30 * 86400.0
+    retain_total_bytes: Annotated[int, Field(ge=1024 * 1024)] = 2 * 1024**3
+    fsync: bool = True
+    compact: bool = True
+
+    @model_validator(mode="after")
+    def _budget_holds_a_file(self):
+        if self.retain_total_bytes < 2 * self.rotate_size_bytes:
+            raise ValueError(f"retain_total_bytes ({self.retain_total_bytes}) must hold at least two files of "
+                             f"rotate_size_bytes ({self.rotate_size_bytes})")
+        return self
+
+
 class Config(Section):
     model: ModelSection = ModelSection()
     limits: LimitsSection = LimitsSection()
@@ -211,9 +236,10 @@ class Config(Section):
     driver: DriverSection = DriverSection()
     safety: SafetySection = SafetySection()
     service: ServiceSection = ServiceSection()
+    recorder: RecorderSection = RecorderSection()
 
     @model_validator(mode="after")
-    def _limits_inside_tanks(self):
+    def _rules_across_sections(self):
         if self.limits.level_max_m >= self.model.tank_height_m:
             raise ValueError(
                 f"limits.level_max_m ({self.limits.level_max_m}) must be below model.tank_height_m "

@@ -54,8 +54,11 @@ class ControlCycle:
         the safe state instead: its command comes from a stale measurement.
         """
         safety, controller = self.safety, self.controller
+        applied = self.applied_flows_m3s
         record: dict = {"t_s": t_s, "setpoint_m": list(setpoint_m), "fault": None, "fallback": None,
-                        "controller_reset": False}
+                        "controller_reset": False,
+                        # what the controller is told the pumps got last period (a replay tells it the same)
+                        "previous_flows_m3s": None if applied is None else list(applied)}
         started = time.perf_counter()
         try:
             raw = self.driver.read_channels_v()

@@ -19,11 +19,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 class DaemonProcess:
     def __init__(self, tmp_path: Path, config: str | None = None, scenario: str | None = None, speed: float = 50.0,
-                 extra_env: dict | None = None, args: tuple = ()):
+                 extra_env: dict | None = None, args: tuple = (), log_dir: Path | None = None):
         self.socket = tmp_path / "ctl.sock"
         self.log = tmp_path / "run.mcap"
+        log_args = ["--log-dir", str(log_dir)] if log_dir else ["--log", str(self.log)]
         cmd = [sys.executable, "-m", "qtsd.cli", "run", "--speed", str(speed), "--socket", str(self.socket),
-               "--log", str(self.log), *args]
+               *log_args, *args]
         if config:
             cmd.insert(4, str(config))
         if scenario:

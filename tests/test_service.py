@@ -306,3 +306,24 @@ def test_qtsd_ctl_speaks_for_the_operator_and_the_socket_has_the_configured_perm
     d.stop()
     out = _ctl("status", socket_path=d.socket)
     assert out.returncode == 2 and ("qtsd is not running" in out.stderr or "no control socket" in out.stderr)
+
+
+def test_a_sigkilled_daemon_leaves_every_cycle_but_the_last_and_its_log_replays(daemon_factory, tmp_path):
+    from qtsd.logs import read_run
+    from qtsd.replay import replay
+
+    logs = tmp_path / "logs"
+    d = daemon_factory(scenario=SCENARIOS / "fault-drill.toml", speed=100, log_dir=logs)
+    d.wait_ready()
+    d.wait_plant_time(260)  # past the open h2 sensor: coasting and NaN channels are in the log
+    completed = d.ctl({"cmd": "status"})["cycle"]
+    d.proc.kill()
+    d.proc.wait()
+    (run_dir,) = logs.glob("run-*")
+    run = read_run(run_dir)
+    assert run.truncated  # no footer: the writer was killed
+    numbers = [c["cycle"] for c in run.cycles]
+    assert numbers == list(range(len(numbers)))  # in order, none missing
+    assert len(numbers) >= completed - 1  # at most the cycle in progress is lost
+    report = replay(run)
+    assert report.reproduced and report.compared >= completed - 2, report

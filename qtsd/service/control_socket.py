@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import grp
 import json
+import math
 import os
 import selectors
 import socket
@@ -157,6 +158,12 @@ class ControlServer:
             if now - c.last_active > self.idle_s:
                 self._drop(c)
 
+    def drop(self, sock) -> None:
+        """Drop the client on ``sock`` (after an error serving it); the listening socket stays."""
+        client = self._clients.get(sock.fileno()) if hasattr(sock, "fileno") else None
+        if client is not None:
+            self._drop(client)
+
     def _drop(self, c: _Client) -> None:
         self._clients.pop(c.sock.fileno(), None)
         try:
@@ -179,8 +186,19 @@ class ControlServer:
             pass
 
 
+def _json_safe(value):
+    """NaN and infinities (a failed channel) as null: JSON has no NaN, and a reply must always encode."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def _reply_bytes(reply: dict) -> bytes:
-    return json.dumps(reply, allow_nan=False, default=str).encode() + b"\n"
+    return json.dumps(_json_safe(reply), allow_nan=False, default=str).encode() + b"\n"
 
 
 def request(path: str | Path, message: dict, timeout_s: float = 5.0) -> dict:

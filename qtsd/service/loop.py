@@ -29,6 +29,7 @@ from ..control import build_controller
 from ..cycle import ControlCycle
 from ..errors import QtsdError
 from ..recorder import Recorder
+from ..rotating_recorder import RotatingRecorder
 from ..safety import SafetyLayer
 from ..signals import OK, convert_channels, volts_for_flow
 from . import commands
@@ -119,16 +120,21 @@ class Daemon:
         self.notifier.ready(self.status_line())
 
     def _open_recorder(self):
-        path = self.options.log_path
-        if self.options.log_dir:
-            stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-            path = os.path.join(self.options.log_dir, f"qtsd-{stamp}.mcap")
-        if path is None:
-            return None
-        try:
-            return Recorder(path, time.time_ns(), self.metadata)
-        except OSError as e:
-            raise QtsdError(f"log {path}: {e.strerror or e}") from None
+        """``--log FILE``: one file. Otherwise the rotating recorder in ``--log-dir`` or recorder.directory.
+
+        Either way a write error never reaches the loop: it becomes the alarm
+        ``recorder_fault`` and recording degrades (qtsd.rotating_recorder).
+        """
+        if self.options.log_path:
+            try:
+                return _SingleFile(Recorder(self.options.log_path, time.time_ns(), self.metadata))
+            except OSError as e:
+                raise QtsdError(f"log {self.options.log_path}: {e.strerror or e}") from None
+        directory = self.options.log_dir or self.config.recorder.directory
+        recorder = RotatingRecorder(directory, self.config.recorder, time.time_ns(), self.metadata)
+        if recorder.fault is not None:
+            self.log.warning("alarm", detail=f"recorder_fault: {recorder.fault}")
+        return recorder
 
     def _realtime(self, priority: int | None) -> str:
         """Ask for SCHED_FIFO if configured; say which scheduler the loop runs under."""
@@ -200,7 +206,11 @@ class Daemon:
                     time.sleep(remaining)
                 return
             for key, _ in self._sel.select(min(remaining - FINAL_SLEEP_S, MAX_SELECT_S)):
-                key.data(self.monotonic())
+                try:
+                    key.data(self.monotonic())
+                except Exception as e:  # a bug in serving one client must never stop the loop
+                    self.log.error("control_error", error=repr(e))
+                    self.server.drop(key.fileobj)
             self.server.sweep(self.monotonic())
 
     def _one_cycle(self, started: float, start_error_s: float) -> None:
@@ -225,14 +235,13 @@ class Daemon:
         self.cycle.events.clear()
         if record["fault"] != previous_fault:
             self.event("fault" if record["fault"] else "fault_cleared", record["fault"] or previous_fault, t_s)
-        if self.recorder is not None:
-            self.recorder.write("/qtsd/cycle", t_s, record)
-            plant_state = getattr(self.driver, "plant_state", None)
-            if plant_state is not None:
-                self.recorder.write("/qtsd/sim/plant", t_s, plant_state())
-            commit = getattr(self.recorder, "commit", None)
-            if commit is not None:
-                commit()
+        self.recorder.write("/qtsd/cycle", t_s, record)
+        plant_state = getattr(self.driver, "plant_state", None)
+        if plant_state is not None:
+            self.recorder.write("/qtsd/sim/plant", t_s, plant_state())
+        self.recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
+        fault = self.recorder.fault
+        self.safety.set_alarm("recorder_fault", fault is not None, f"recording degraded: {fault}")
         if self.config.service.log_every_cycle:
             self.log.info("cycle", t_s=round(t_s, 3), levels_m=record["levels_m"], flows_m3s=record["pump_flow_m3s"],
                           mode=record["mode"])
@@ -426,3 +435,33 @@ def serve(config: Config, options: Options, scenario_path: str | None, log) -> i
     finally:
         daemon.shutdown()
     return 0
+
+
+class _SingleFile:
+    """One Recorder file with the rotating recorder's promise: a write error sets ``fault``, never raises."""
+
+    def __init__(self, recorder: Recorder):
+        self._recorder: Recorder | None = recorder
+        self.fault: str | None = None
+
+    def _guard(self, call, *args) -> None:
+        if self._recorder is None:
+            return
+        try:
+            call(*args)
+        except OSError as e:
+            self.fault = f"{self._recorder.path}: {e.strerror or e}; recording stopped"
+            self._recorder.abandon()  # what was committed stays readable
+            self._recorder = None
+
+    def write(self, topic: str, t_s: float, message: dict) -> None:
+        self._guard(lambda: self._recorder.write(topic, t_s, message))
+
+    def event(self, t_s: float, kind: str, detail: str) -> None:
+        self._guard(lambda: self._recorder.event(t_s, kind, detail))
+
+    def commit(self) -> None:
+        self._guard(lambda: self._recorder.commit())
+
+    def close(self) -> None:
+        self._guard(lambda: self._recorder.close())
