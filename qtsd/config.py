@@ -11,10 +11,12 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, model_validator
 
 from .errors import ConfigError
 from .physics import TankParameters
+
+NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (NAMUR NE43)
 
 Positive = Annotated[float, Field(gt=0)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
@@ -122,27 +124,176 @@ class ObserverSection(Section):
 
 
 class SensorsSection(Section):
-    """Pressure transmitters: 4-20 mA across a shunt, two-point calibration per channel."""
+    """Pressure transmitters: 4-20 mA across a shunt, a calibration per channel.
+
+    The two-point zero/span is the default. A channel with a non-empty
+    ``level_polynomial_ma_to_m`` entry uses that fitted polynomial instead:
+    level in m = c0 + c1*I + c2*I^2 + ... with I the loop current in mA.
+    """
 
     shunt_resistance_ohm: Positive = 220.0
     level_at_4ma_m: Annotated[list[float], Field(min_length=4, max_length=4)] = [0.0] * 4
     level_at_20ma_m: Four = [0.25] * 4
+    level_polynomial_ma_to_m: Annotated[list[list[float]], Field(min_length=4, max_length=4)] = [[], [], [], []]
+
+    @model_validator(mode="after")
+    def _monotone_polynomials(self):
+        for ch, coeffs in enumerate(self.level_polynomial_ma_to_m, start=1):
+            if not coeffs:
+                continue
+            if len(coeffs) < 2:
+                raise ValueError(f"level_polynomial_ma_to_m of channel {ch} needs at least 2 coefficients (c0, c1)")
+            # The NE43 clamp and the observer assume a level that rises with the current.
+            grid = [NE43_MIN_MA + (NE43_MAX_MA - NE43_MIN_MA) * k / 200 for k in range(201)]
+            levels = [sum(c * i**p for p, c in enumerate(coeffs)) for i in grid]
+            if any(b <= a for a, b in zip(levels, levels[1:])):
+                raise ValueError(
+                    f"level_polynomial_ma_to_m of channel {ch} is not increasing over "
+                    f"{NE43_MIN_MA}-{NE43_MAX_MA} mA: a level must rise with the loop current"
+                )
+        return self
 
 
 class PumpsSection(Section):
-    """Pump drive: flow = flow_per_volt * (V - zero_flow_voltage) above the dead zone."""
+    """Pump drive: flow = flow_per_volt * (V - zero_flow_voltage) above the dead zone.
+
+    A pump with a non-empty measured table (``flow_table_v`` and
+    ``flow_table_m3s``, same length, volts increasing) uses piecewise-linear
+    interpolation of the table instead; flows may stay at 0 over the dead
+    zone at the start and must rise strictly after it, so the table inverts.
+    """
 
     zero_flow_voltage_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.5, 0.5]
     flow_per_volt_m3s: Two = [4.0e-6, 4.0e-6]
     output_min_v: float = 0.0
     output_max_v: float = 5.0
+    flow_table_v: Annotated[list[list[float]], Field(min_length=2, max_length=2)] = [[], []]
+    flow_table_m3s: Annotated[list[list[Annotated[float, Field(ge=0)]]], Field(min_length=2, max_length=2)] = [[], []]
+
+    @model_validator(mode="after")
+    def _monotone_tables(self):
+        if self.output_min_v >= self.output_max_v:
+            raise ValueError(f"output_min_v ({self.output_min_v}) must be below output_max_v ({self.output_max_v})")
+        for pump, (vs, qs) in enumerate(zip(self.flow_table_v, self.flow_table_m3s), start=1):
+            if not vs and not qs:
+                continue
+            if len(vs) != len(qs) or len(vs) < 2:
+                raise ValueError(
+                    f"pump {pump}: flow_table_v and flow_table_m3s need the same number of points, at least 2 "
+                    f"(got {len(vs)} and {len(qs)})"
+                )
+            if any(b <= a for a, b in zip(vs, vs[1:])):
+                raise ValueError(f"pump {pump}: flow_table_v must be strictly increasing, got {vs}")
+            running = [q for q in qs if q > 0.0]
+            dead = qs[: len(qs) - len(running)]
+            if any(q != 0.0 for q in dead) or any(b <= a for a, b in zip(running, running[1:])) or not running:
+                raise ValueError(
+                    f"pump {pump}: flow_table_m3s must be 0 over the dead zone and then strictly increasing, got {qs}"
+                )
+        return self
 
 
 class DriverSection(Section):
+    """The simulated DAQ (kind = "sim")."""
+
     kind: Literal["sim"] = "sim"
     # ADC of the simulated DAQ (the USB-4716: 16 bit over 0-5 V at the gain used).
     adc_bits: Annotated[int, Field(ge=8, le=24)] = 16
     adc_range_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 5.0]
+
+
+SimDriverSection = DriverSection
+Channel = Annotated[int, Field(ge=0, le=255)]
+FourChannels = Annotated[list[Channel], Field(min_length=4, max_length=4)]
+TwoChannels = Annotated[list[Channel], Field(min_length=2, max_length=2)]
+
+
+class HardwareDriverSection(Section):
+    """What every hardware driver shares: oversampling of the four inputs."""
+
+    # Reads per channel per cycle, combined by ``oversampling_filter``; 1 = no oversampling.
+    oversampling: Annotated[int, Field(ge=1, le=1000)] = 1
+    oversampling_filter: Literal["mean", "median"] = "median"
+
+    @model_validator(mode="after")
+    def _distinct_channels(self):
+        for name in ("input_channels", "output_channels"):
+            chans = getattr(self, name, None)
+            if chans is not None and len(set(chans)) != len(chans):
+                raise ValueError(f"{name} must be distinct, got {chans}")
+        return self
+
+
+class DaqNaviDriverSection(HardwareDriverSection):
+    """An Advantech DAQ (the paper's USB-4716) through DAQNavi's libbiodaq.so."""
+
+    kind: Literal["daqnavi"]
+    device: Annotated[str, Field(min_length=1, max_length=63)] = "USB-4716,BID#0"
+    input_channels: FourChannels = [0, 1, 2, 3]  # AI of h1..h4
+    output_channels: TwoChannels = [0, 1]  # AO of pump A, pump B
+    # DAQNavi ValueRange of each input: 4-20 mA x 220 ohm = 0.88-4.4 V fits 0-5 V.
+    input_range: Literal["0-5V", "0-10V", "+-5V", "+-10V"] = "0-5V"
+    output_range: Literal["0-5V", "0-10V"] = "0-5V"
+    library: Annotated[str, Field(min_length=1)] = "libbiodaq.so"
+
+
+class ComediDriverSection(HardwareDriverSection):
+    """Any Comedi-supported board (e.g. PCI-1716 under adv_pci1710) through comedilib."""
+
+    kind: Literal["comedi"]
+    device: Annotated[str, Field(min_length=1)] = "/dev/comedi0"
+    # Subdevice numbers; -1 = the first analog input / output subdevice the board has.
+    input_subdevice: Annotated[int, Field(ge=-1, le=255)] = -1
+    output_subdevice: Annotated[int, Field(ge=-1, le=255)] = -1
+    input_channels: FourChannels = [0, 1, 2, 3]
+    output_channels: TwoChannels = [0, 1]
+    # The narrowest input range that covers [0, this] volts is picked at open.
+    input_max_v: Positive = 5.0
+    analog_reference: Literal["ground", "common", "diff"] = "ground"
+    library: Annotated[str, Field(min_length=1)] = "libcomedi.so.0"
+
+
+class AdamDriverSection(HardwareDriverSection):
+    """ADAM-4017+ (inputs, 4-20 mA range) and ADAM-4024 (outputs) on RS-485, ASCII protocol."""
+
+    kind: Literal["adam"]
+    port: Annotated[str, Field(min_length=1)] = "/dev/ttyUSB0"
+    baudrate: Literal[1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200] = 9600
+    input_address: Annotated[int, Field(ge=0, le=255)] = 1  # ADAM-4017+
+    output_address: Annotated[int, Field(ge=0, le=255)] = 2  # ADAM-4024
+    input_channels: Annotated[list[Annotated[int, Field(ge=0, le=7)]], Field(min_length=4, max_length=4)] = [0, 1, 2, 3]
+    output_channels: Annotated[list[Annotated[int, Field(ge=0, le=3)]], Field(min_length=2, max_length=2)] = [0, 1]
+    checksum: bool = False
+    timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.1
+    retries: Annotated[int, Field(ge=0, le=10)] = 2
+    # The ADAM-4024 puts its outputs at safe_output_v if qtsd is silent this long.
+    host_watchdog_s: Annotated[float, Field(ge=0.1, le=999.9)] = 10.0
+    safe_output_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.0]
+
+    @model_validator(mode="after")
+    def _distinct_modules(self):
+        if self.input_address == self.output_address:
+            raise ValueError(f"input_address and output_address must differ (both {self.input_address})")
+        return self
+
+
+DRIVER_KINDS = ("sim", "daqnavi", "comedi", "adam")
+
+
+def _driver_kind(value) -> str:
+    # A [driver] table without `kind` is the simulated DAQ, as it always was.
+    if isinstance(value, dict):
+        return value.get("kind", "sim")
+    return getattr(value, "kind", "sim")
+
+
+AnyDriverSection = Annotated[
+    Annotated[DriverSection, Tag("sim")]
+    | Annotated[DaqNaviDriverSection, Tag("daqnavi")]
+    | Annotated[ComediDriverSection, Tag("comedi")]
+    | Annotated[AdamDriverSection, Tag("adam")],
+    Discriminator(_driver_kind),
+]
 
 
 class Config(Section):
@@ -152,7 +303,7 @@ class Config(Section):
     observer: ObserverSection = ObserverSection()
     sensors: SensorsSection = SensorsSection()
     pumps: PumpsSection = PumpsSection()
-    driver: DriverSection = DriverSection()
+    driver: AnyDriverSection = DriverSection()
 
     @model_validator(mode="after")
     def _limits_inside_tanks(self):
@@ -167,9 +318,15 @@ class Config(Section):
 def format_validation_error(err: ValidationError, where: str) -> str:
     lines = []
     for e in err.errors():
-        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        loc = list(e["loc"])
+        if len(loc) >= 2 and loc[0] == "driver" and loc[1] in DRIVER_KINDS:
+            del loc[1]  # the union's tag, not a key of the file
+        key = ".".join(str(p) for p in loc) or "(top level)"
         msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
+        if e["type"] == "union_tag_invalid":
+            kinds = ", ".join(DRIVER_KINDS)
+            lines.append(f"{where}: `{key}.kind` = {e['input'].get('kind')!r}: unknown driver kind; use one of {kinds}")
+        elif e["type"] == "extra_forbidden":
             lines.append(f"{where}: unknown key `{key}`")
         elif e["type"] == "missing":
             lines.append(f"{where}: missing key `{key}`")

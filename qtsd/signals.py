@@ -5,7 +5,8 @@ ADAM) hands its volts to these, so they take config sections, not a driver.
 
 Level channels: voltage across the shunt -> loop current -> NAMUR NE43
 status -> level through the two-point calibration of each transmitter.
-Pump outputs: flow -> drive voltage and back through the pump's dead zone.
+Pump outputs: flow -> drive voltage and back through the pump's dead zone,
+linear or through a measured monotone table.
 
 Plain Python floats throughout: for 4 values they are about ten times
 faster than numpy (measured: 1.7 us against 17 us per conversion), and
@@ -66,6 +67,22 @@ def level_from_current_m(current_a: float, level_at_4ma_m: float, level_at_20ma_
     return level_at_4ma_m + (current_a - LOOP_ZERO_A) / LOOP_SPAN_A * (level_at_20ma_m - level_at_4ma_m)
 
 
+def level_from_polynomial_m(current_a: float, coeffs_ma_to_m: Sequence[float]) -> float:
+    """Level of one channel through a fitted polynomial in the loop current in mA; NaN for a failed sensor.
+
+    An out-of-range current is clamped to the NE43 measuring limits, as in
+    the two-point calibration (the polynomial is validated increasing there).
+    """
+    status = classify_current(current_a)
+    if status == FAILED:
+        return math.nan
+    current_ma = 1e3 * min(max(current_a, NE43_MEASURE_MIN_A), NE43_MEASURE_MAX_A)
+    level = 0.0
+    for c in reversed(coeffs_ma_to_m):  # Horner
+        level = level * current_ma + c
+    return level
+
+
 @dataclass(frozen=True)
 class ChannelReading:
     """One cycle's four level channels, in channel order h1..h4."""
@@ -87,10 +104,52 @@ def convert_channels(volts: Sequence[float], sensors: SensorsSection) -> Channel
     currents = shunt_currents_a(volts, sensors.shunt_resistance_ohm)
     status = tuple(classify_current(i) for i in currents)
     levels = tuple(
-        level_from_current_m(i, lo, hi)
-        for i, lo, hi in zip(currents, sensors.level_at_4ma_m, sensors.level_at_20ma_m)
+        level_from_polynomial_m(i, poly) if poly else level_from_current_m(i, lo, hi)
+        for i, lo, hi, poly in zip(
+            currents, sensors.level_at_4ma_m, sensors.level_at_20ma_m, sensors.level_polynomial_ma_to_m
+        )
     )
     return ChannelReading(currents, status, levels)
+
+
+def combine_samples_v(samples: Sequence[Sequence[float]], method: str) -> tuple[float, ...]:
+    """One value per channel from several reads of all channels (oversampling): ``mean`` or ``median``.
+
+    A NaN in any sample of a channel makes that channel NaN: a wire that
+    drops out during the burst is a fault, not something to average away.
+    """
+    out = []
+    for values in zip(*samples):
+        values = sorted(float(v) for v in values)
+        if not all(math.isfinite(v) for v in values):
+            out.append(math.nan)
+        elif method == "mean":
+            out.append(math.fsum(values) / len(values))
+        elif method == "median":
+            n = len(values)
+            out.append(values[n // 2] if n % 2 else 0.5 * (values[n // 2 - 1] + values[n // 2]))
+        else:
+            raise ValueError(f"unknown oversampling filter {method!r}; use mean or median")
+    return tuple(out)
+
+
+def _interpolate(x: float, xs: Sequence[float], ys: Sequence[float]) -> float:
+    """Piecewise-linear y(x) through the points, held at the end values outside them."""
+    if x <= xs[0]:
+        return ys[0]
+    for x0, x1, y0, y1 in zip(xs, xs[1:], ys, ys[1:]):
+        if x <= x1:
+            return y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+    return ys[-1]
+
+
+def _table_volts(q: float, table_v: Sequence[float], table_q: Sequence[float]) -> float:
+    """The drive voltage of a measured pump table for flow q (> 0); the start of the dead zone for q <= 0."""
+    running = [k for k, f in enumerate(table_q) if f > 0.0]
+    if not (math.isfinite(q) and q > 0.0):
+        return table_v[running[0] - 1] if running[0] > 0 else table_v[0]
+    first = max(running[0] - 1, 0)  # interpolate from the last zero-flow point up
+    return _interpolate(q, table_q[first:], table_v[first:])
 
 
 def volts_for_flow(flows_m3s: Sequence[float], pumps: PumpsSection) -> tuple[float, float]:
@@ -103,9 +162,13 @@ def volts_for_flow(flows_m3s: Sequence[float], pumps: PumpsSection) -> tuple[flo
         raise ValueError(f"expected 2 pump flows, got {len(flows_m3s)}")
     lo, hi = pumps.output_min_v, pumps.output_max_v
     out = []
-    for q, v0, k in zip(flows_m3s, pumps.zero_flow_voltage_v, pumps.flow_per_volt_m3s):
+    for q, v0, k, tv, tq in zip(flows_m3s, pumps.zero_flow_voltage_v, pumps.flow_per_volt_m3s,
+                                pumps.flow_table_v, pumps.flow_table_m3s):
         q = float(q)
-        v = v0 + q / k if math.isfinite(q) and q > 0.0 else v0
+        if tv:
+            v = _table_volts(q, tv, tq)
+        else:
+            v = v0 + q / k if math.isfinite(q) and q > 0.0 else v0
         out.append(min(max(v, lo), hi))
     return (out[0], out[1])
 
@@ -120,11 +183,15 @@ def flow_for_volts(volts: Sequence[float], pumps: PumpsSection) -> tuple[float, 
         raise ValueError(f"expected 2 pump voltages, got {len(volts)}")
     lo, hi = pumps.output_min_v, pumps.output_max_v
     out = []
-    for v, v0, k in zip(volts, pumps.zero_flow_voltage_v, pumps.flow_per_volt_m3s):
+    for v, v0, k, tv, tq in zip(volts, pumps.zero_flow_voltage_v, pumps.flow_per_volt_m3s,
+                                pumps.flow_table_v, pumps.flow_table_m3s):
         v = float(v)
         if not math.isfinite(v):
             out.append(math.nan)
             continue
         v = min(max(v, lo), hi)
-        out.append(k * (v - v0) if v > v0 else 0.0)
+        if tv:
+            out.append(_interpolate(v, tv, tq))
+        else:
+            out.append(k * (v - v0) if v > v0 else 0.0)
     return (out[0], out[1])
