@@ -1,0 +1,132 @@
+"""drivers.daqnavi against a C double of DAQNavi's libbiodaq.so compiled by the test.
+
+The double (tests/doubles/daqnavi_double.c) exports the functions Advantech's
+Python wrapper binds, with their signatures, for a USB-4716-like device with
+16-bit converters; the device present is the description the test writes.
+One ADC code over 0-5 V is 5/65535 V; 4-20 mA across 220 ohm is 0.88-4.40 V.
+"""
+
+import math
+
+import pytest
+
+from doubles.loop import SETPOINT_M, run_closed_loop
+from drivers import DriverError, make_driver
+from qtsd.config import Config, parse_config
+from qtsd.signals import convert_channels
+
+CODE_V = 5.0 / 65535
+DEVICE = "USB-4716,BID#0"
+V_0TO5 = 8  # DAQNavi ValueRange code of 0-5 V
+
+
+@pytest.fixture
+def device(region, monkeypatch):
+    region.set_description(DEVICE)
+    monkeypatch.setenv("QTSD_DAQNAVI_REGION", str(region.path))
+    return region
+
+
+def config_for(library, **driver):
+    return parse_config({"driver": {"kind": "daqnavi", "device": DEVICE, "library": str(library), **driver}})
+
+
+@pytest.fixture
+def driver(device, daqnavi_library):
+    d = make_driver(config_for(daqnavi_library))
+    d.open()
+    yield d
+    d.close()
+
+
+def test_reads_four_channels_in_one_call_with_the_configured_value_range(device, daqnavi_library):
+    d = make_driver(config_for(daqnavi_library, input_channels=[2, 4, 3, 5]))
+    d.open()
+    device.serve([2, 4, 3, 5], [0.88, 2.64, 4.40, 1.76])
+    reads = device.s.ai_reads
+    v = d.read_channels_v()
+    assert v == pytest.approx([0.88, 2.64, 4.40, 1.76], abs=CODE_V / 2 + 1e-12)
+    assert device.s.ai_reads - reads == 1  # one ReadAny for all four
+    assert [device.s.ai_range[ch] for ch in (2, 3, 4, 5)] == [V_0TO5] * 4
+    assert convert_channels(v, Config().sensors).levels_m == pytest.approx([0.0, 0.125, 0.25, 0.0625], abs=1e-4)
+    d.close()
+
+
+def test_writes_both_pumps_and_clamps_to_the_output_range(driver, device):
+    driver.write_outputs_v([2.5, 1.25])
+    assert list(device.s.ao_v[:2]) == [2.5, 1.25]
+    assert list(device.s.ao_range[:2]) == [V_0TO5, V_0TO5]
+    driver.write_outputs_v([6.0, -1.0])  # the double refuses out-of-range volts: the driver must clamp
+    assert list(device.s.ao_v[:2]) == [5.0, 0.0]
+    with pytest.raises(DriverError, match="non-finite"):
+        driver.write_outputs_v([math.inf, 1.0])
+
+
+def test_swapped_outputs_go_to_the_right_pumps(device, daqnavi_library):
+    d = make_driver(config_for(daqnavi_library, output_channels=[1, 0]))
+    d.open()
+    d.write_outputs_v([2.0, 3.0])  # pump A on AO1, pump B on AO0
+    assert list(device.s.ao_v[:2]) == [3.0, 2.0]
+    d.close()
+
+
+def test_saturated_input_reads_nan(driver, device):
+    device.serve([0, 1, 2, 3], [5.5, 2.64, 2.64, 2.64])
+    assert math.isnan(driver.read_channels_v()[0])
+
+
+def test_vendor_error_code_is_named_and_the_next_read_recovers(driver, device):
+    device.serve([0, 1, 2, 3], [2.64] * 4)
+    device.fail(at_io=1, code=0xE0000008)
+    with pytest.raises(DriverError) as e:
+        driver.read_channels_v()
+    assert str(e.value) == f"daqnavi: {DEVICE}: TInstantAiCtrl_ReadAny failed: ErrorFuncNotSpted (0xE0000008)"
+    device.fail(at_io=1, code=0xE0000123)
+    with pytest.raises(DriverError, match=r"WriteAny failed: unknown error code \(0xE0000123\)"):
+        driver.write_outputs_v([1.0, 1.0])
+    assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
+
+
+def test_a_warning_code_is_not_a_failure(driver, device):
+    device.serve([0, 1, 2, 3], [2.64] * 4)
+    device.fail(at_io=1, code=0xA0000001)  # WarningParamOutOfRange: the call still delivered its data
+    assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
+
+
+def test_unplugged_device_fails_then_reopens_when_it_returns(driver, device):
+    device.serve([0, 1, 2, 3], [2.64] * 4)
+    device.s.vanished = 1
+    with pytest.raises(DriverError, match=r"ErrorDeviceNotExist \(0xE0000015\)"):
+        driver.read_channels_v()
+    driver.close()
+    with pytest.raises(DriverError, match=r"cannot open the device for its analog inputs: ErrorDeviceNotExist.*plugged in"):
+        driver.open()
+    device.s.vanished = 0
+    driver.open()
+    assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
+    assert device.s.opens == 2
+
+
+def test_wrong_description_missing_library_and_missing_channel(device, daqnavi_library, tmp_path):
+    d = make_driver(parse_config({"driver": {"kind": "daqnavi", "device": "USB-4716,BID#1",
+                                             "library": str(daqnavi_library)}}))
+    with pytest.raises(DriverError, match=r"^daqnavi: USB-4716,BID#1: cannot open the device .*ErrorDeviceNotExist"):
+        d.open()
+    d = make_driver(config_for(tmp_path / "libbiodaq.so"))
+    with pytest.raises(DriverError, match=r"^daqnavi: USB-4716,BID#0: cannot load .*DAQNavi"):
+        d.open()
+    d = make_driver(config_for(daqnavi_library, output_channels=[0, 3]))
+    with pytest.raises(DriverError, match="has 2 analog output channels, channel 3 does not exist"):
+        d.open()
+
+
+def test_closed_loop_on_the_simulated_plant_settles_within_half_a_millimetre(device, daqnavi_library):
+    config = config_for(daqnavi_library)
+    driver = make_driver(config)
+    driver.open()
+    plant, records = run_closed_loop(config, driver, lambda v: device.serve([0, 1, 2, 3], v),
+                                     lambda: tuple(device.s.ao_v[:2]), cycles=150)
+    driver.close()
+    assert all(r["fault"] is None for r in records)
+    assert abs(plant.levels_m[1] - SETPOINT_M[0]) < 0.5e-3
+    assert abs(plant.levels_m[3] - SETPOINT_M[1]) < 0.5e-3
