@@ -1,0 +1,198 @@
+"""drivers.adam over a real pseudo-terminal against drivers.adam_emulator (ADAM-4017+ and ADAM-4024).
+
+Expected volts: the 4017+ reports mA; the driver gives I x 220 ohm, so
+4, 12, 20 and 8 mA are 0.88, 2.64, 4.40 and 1.76 V. The emulator formats
++dd.ddd, so a reading is exact to 0.5 uA (0.11 mV across 220 ohm).
+"""
+
+import os
+import time
+
+import pytest
+
+from doubles.loop import SETPOINT_M, run_closed_loop
+from drivers import DriverError, make_driver
+from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, BusServer, PtyPort
+from drivers.adam_protocol import checksum, frame, unframe
+from qtsd.config import parse_config
+
+R = 220.0
+
+
+class Rig:
+    """The two modules on a bus behind a pty, served by a thread."""
+
+    def __init__(self, checksum_on=False, in_addr=1, out_addr=2):
+        self.currents_ma = [4.0, 12.0, 20.0, 8.0, 0.0, 0.0, 0.0, 0.0]
+        self.ai = Adam4017(in_addr, lambda: self.currents_ma)
+        self.ao = Adam4024(out_addr, now=time.monotonic())
+        self.bus = AdamBus([self.ai, self.ao], checksum=checksum_on)
+        self.pty = PtyPort()
+        self.server = BusServer(self.bus, self.pty.master_fd).start()
+
+    def unplug(self):
+        self.server.stop()
+        self.pty.close()
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.unplug()
+
+
+def config_for(port, **driver):
+    return parse_config({"driver": {"kind": "adam", "port": str(port), "timeout_s": 0.05, "retries": 2, **driver}})
+
+
+@pytest.fixture
+def driver(rig):
+    d = make_driver(config_for(rig.pty.slave_path))
+    d.open()
+    yield d
+    d.close()
+
+
+def test_protocol_checksum_is_the_byte_sum_modulo_256():
+    # '#' 0x23 + '0' 0x30 + '1' 0x31 = 0x84
+    assert checksum("#01") == "84"
+    assert frame("#01", True) == b"#0184\r"
+    assert unframe(b"#0184\r", True) == "#01"
+    assert unframe(b"#0185\r", True) is None
+
+
+def test_reads_the_four_transmitters_as_shunt_volts(driver, rig):
+    assert driver.read_channels_v() == pytest.approx([0.88, 2.64, 4.40, 1.76], abs=1e-9)
+    rig.currents_ma[1] = 0.0  # an open loop reads 0 mA: 0 V, which NE43 calls failed
+    assert driver.read_channels_v()[1] == 0.0
+
+
+def test_open_stores_safe_values_and_arms_the_host_watchdog(rig):
+    d = make_driver(config_for(rig.pty.slave_path, host_watchdog_s=12.5, safe_output_v=[0.4, 0.6]))
+    d.open()
+    assert rig.ao.watchdog_s == pytest.approx(12.5)
+    assert rig.ao.safe_v[:2] == [0.4, 0.6]
+    d.close()
+
+
+def test_writes_the_pump_outputs_and_clamps_to_the_module_range(driver, rig):
+    driver.write_outputs_v([2.5, 1.25])
+    assert rig.ao.outputs_v == [2.5, 1.25, 0.0, 0.0]
+    driver.write_outputs_v([12.0, -1.0])
+    assert rig.ao.outputs_v[:2] == [10.0, 0.0]
+
+
+def test_output_channels_map_to_the_configured_module_outputs(rig):
+    d = make_driver(config_for(rig.pty.slave_path, output_channels=[3, 1]))
+    d.open()
+    d.write_outputs_v([2.0, 3.0])
+    assert rig.ao.outputs_v == [0.0, 3.0, 0.0, 2.0]
+    d.close()
+
+
+def test_with_checksums_on_both_ends(rig):
+    rig.bus.checksum = True
+    d = make_driver(config_for(rig.pty.slave_path, checksum=True))
+    d.open()
+    assert d.read_channels_v() == pytest.approx([0.88, 2.64, 4.40, 1.76], abs=1e-9)
+    d.close()
+
+
+def test_a_checksum_mismatch_gets_silence_and_a_clear_error(rig):
+    rig.bus.checksum = True  # the modules expect checksums, the driver sends none
+    d = make_driver(config_for(rig.pty.slave_path))
+    with pytest.raises(DriverError, match=r"^adam: .*no valid reply from module 01 to '\$01M' after 3 tries \(last: timeout\)"):
+        d.open()
+    assert rig.bus.silent == 3 and rig.bus.frames == 3
+
+
+def test_garbled_replies_are_asked_again(driver, rig):
+    rig.bus.garble_replies = 2
+    assert driver.read_channels_v() == pytest.approx([0.88, 2.64, 4.40, 1.76], abs=1e-9)
+    assert driver.retried == 2
+    rig.bus.garble_replies = 3
+    with pytest.raises(DriverError, match=r"after 3 tries \(last: (garbled|malformed|timeout)"):
+        driver.read_channels_v()
+
+
+def test_resynchronises_after_a_line_of_noise_before_the_reply(driver, rig):
+    rig.bus.noise_before_replies = 1
+    os.write(rig.pty.master_fd, b"\x13junk\r\x00")  # stale bytes on the line before the command
+    assert driver.read_channels_v() == pytest.approx([0.88, 2.64, 4.40, 1.76], abs=1e-9)
+    assert driver.retried == 0  # skipped within the same exchange, not asked again
+
+
+def test_timeouts_are_retried_then_reported(driver, rig):
+    rig.bus.drop_replies = 2
+    driver.write_outputs_v([1.0, 1.0])
+    assert driver.retried == 2 and rig.ao.outputs_v[:2] == [1.0, 1.0]
+    rig.bus.drop_replies = 3
+    with pytest.raises(DriverError, match=r"no valid reply from module 01 to '#01' after 3 tries \(last: timeout\)"):
+        driver.read_channels_v()
+
+
+def test_a_wrong_module_at_the_input_address_is_named(rig):
+    d = make_driver(config_for(rig.pty.slave_path, input_address=2, output_address=1))
+    with pytest.raises(DriverError, match="module at address 02 is an ADAM-4024, expected an ADAM-4017"):
+        d.open()
+
+
+def test_missing_port_is_one_clear_error(tmp_path):
+    d = make_driver(config_for(tmp_path / "ttyUSB9"))
+    with pytest.raises(DriverError, match=r"^adam: .*ttyUSB9: cannot open the serial port: .*No such file"):
+        d.open()
+
+
+def test_the_module_watchdog_puts_the_pumps_at_their_safe_values_when_the_host_goes_silent(rig):
+    d = make_driver(config_for(rig.pty.slave_path, host_watchdog_s=0.3, safe_output_v=[0.2, 0.3]))
+    d.open()
+    d.write_outputs_v([2.5, 2.0])
+    time.sleep(0.2)
+    assert rig.ao.outputs_v[:2] == [2.5, 2.0]  # 0.2 s of silence is within the 0.3 s watchdog
+    time.sleep(0.4)
+    assert rig.ao.watchdog_tripped and rig.ao.outputs_v[:2] == [0.2, 0.3]
+    d.write_outputs_v([2.5, 2.0])  # the host is back
+    assert not rig.ao.watchdog_tripped and rig.ao.outputs_v[:2] == [2.5, 2.0]
+    d.close()
+
+
+def test_unplugging_fails_the_driver_and_it_reopens_on_a_new_pty_behind_the_same_link(tmp_path):
+    link = tmp_path / "ttyQTSD"
+    first = Rig()
+    os.symlink(first.pty.slave_path, link)
+    d = make_driver(config_for(link))
+    d.open()
+    assert d.read_channels_v()[0] == pytest.approx(0.88)
+    first.unplug()
+    with pytest.raises(DriverError, match=r"^adam: "):
+        d.read_channels_v()
+    d.close()
+    with pytest.raises(DriverError, match="cannot open the serial port|no valid reply"):
+        d.open()
+    second = Rig()
+    second.currents_ma[0] = 5.0
+    tmp = tmp_path / "ttyQTSD.new"
+    os.symlink(second.pty.slave_path, tmp)
+    os.replace(tmp, link)
+    try:
+        d.open()
+        assert d.read_channels_v()[0] == pytest.approx(5.0e-3 * R)
+        d.close()
+    finally:
+        second.unplug()
+
+
+def test_closed_loop_over_the_pty_settles_within_half_a_millimetre(rig):
+    config = config_for(rig.pty.slave_path)
+    driver = make_driver(config)
+    driver.open()
+
+    def serve(volts):
+        rig.currents_ma[:4] = [v / R * 1e3 for v in volts]
+
+    plant, records = run_closed_loop(config, driver, serve, lambda: tuple(rig.ao.outputs_v[:2]), cycles=150)
+    driver.close()
+    assert all(r["fault"] is None for r in records)
+    assert abs(plant.levels_m[1] - SETPOINT_M[0]) < 0.5e-3
+    assert abs(plant.levels_m[3] - SETPOINT_M[1]) < 0.5e-3
