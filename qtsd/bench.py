@@ -104,3 +104,69 @@ def run_bench(config_path, cycles: int) -> None:
             speeds.append(summary.speed)
     print(f"dry run with logging ({DEFAULT_SCENARIO.duration_s:g} s scenario, 5 runs): "
           f"median {np.median(speeds):,.0f}x real time, slowest {min(speeds):,.0f}x")
+
+
+def _time_driver(driver, cycles: int):
+    reads, writes = [], []
+    for k in range(cycles):
+        started = time.perf_counter()
+        driver.read_channels_v()
+        reads.append(time.perf_counter() - started)
+        started = time.perf_counter()
+        driver.write_outputs_v([1.0 + (k % 100) * 0.01, 2.0])
+        writes.append(time.perf_counter() - started)
+    return reads, writes
+
+
+def run_driver_bench(cycles: int) -> None:
+    """Per-cycle read and write time of each hardware driver against its test double or emulator.
+
+    The C doubles are compiled from the source checkout's tests/doubles (gcc
+    needed); the ADAM driver talks to the emulator over a real pty, which
+    is instant where a 9600 baud RS-485 line takes about 1 ms per character.
+    """
+    import os
+    import sys
+
+    from drivers import make_driver
+    from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, BusServer, PtyPort
+    from .config import parse_config
+
+    doubles = Path(__file__).resolve().parents[1] / "tests" / "doubles"
+    print(f"qtsd bench --drivers: {cycles} cycles of one read (4 inputs) and one write (2 outputs) per driver")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        rows = []
+        if (doubles / "shared.py").exists():
+            sys.path.insert(0, str(doubles.parent))
+            from doubles.shared import Region, build_double
+
+            region = Region(tmp / "region")
+            region.set_description("USB-4716,BID#0")
+            region.serve(range(16), [2.64] * 16)
+            os.environ["QTSD_DAQNAVI_REGION"] = str(region.path)
+            for kind, source, soname, extra in [
+                ("daqnavi", "daqnavi_double.c", "libbiodaq.so", {}),
+                ("comedi", "comedi_double.c", "libcomedi.so.0", {"device": str(region.path)}),
+            ]:
+                lib = build_double(source, tmp, soname)
+                for n in (1, 8):
+                    d = make_driver(parse_config({"driver": {"kind": kind, "library": str(lib), "oversampling": n,
+                                                             **extra}}))
+                    d.open()
+                    rows.append((f"{kind} (C double){', oversampling ' + str(n) if n > 1 else ''}",
+                                 *_time_driver(d, cycles)))
+                    d.close()
+        else:
+            print("  daqnavi, comedi: skipped, the C doubles need a source checkout (tests/doubles)")
+        pty = PtyPort()
+        bus = AdamBus([Adam4017(1, lambda: [12.0] * 8), Adam4024(2)], checksum=True)
+        server = BusServer(bus, pty.master_fd).start()
+        d = make_driver(parse_config({"driver": {"kind": "adam", "port": pty.slave_path, "checksum": True}}))
+        d.open()
+        rows.append(("adam (emulator over a pty, checksums)", *_time_driver(d, min(cycles, 1000))))
+        d.close()
+        server.stop()
+        pty.close()
+    for label, reads, writes in rows:
+        print(f"{label}:\n  read  {_stats(reads)}\n  write {_stats(writes)}")

@@ -43,7 +43,23 @@ def _cmd_compare(args) -> int:
 def _cmd_bench(args) -> int:
     from .bench import run_bench
 
+    if args.drivers:
+        from .bench import run_driver_bench
+
+        run_driver_bench(args.cycles)
+        return 0
     run_bench(args.config, args.cycles)
+    return 0
+
+
+def _cmd_plant(args) -> int:
+    from .config import load_config
+    from .plant import run_plant
+    from .scenario import load_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    run_plant(args, scenario, config)
     return 0
 
 
@@ -71,7 +87,21 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")
     b.add_argument("--cycles", type=int, default=2000, help="controller steps to time (default 2000)")
+    b.add_argument("--drivers", action="store_true",
+                   help="instead: time each hardware driver's read and write against its test double or emulator")
     b.set_defaults(func=_cmd_bench)
+
+    pl = sub.add_parser("plant", help="the simulated plant in real time behind emulated ADAM modules on a serial line")
+    pl.add_argument("scenario", nargs="?", help="scenario TOML: the plant's truth and events (default: Table II)")
+    line = pl.add_mutually_exclusive_group(required=True)
+    line.add_argument("--port", help="serial port to serve on (e.g. a USB-RS485 adapter)")
+    line.add_argument("--pty", action="store_true", help="make a pseudo-terminal and print its path")
+    pl.add_argument("--link", help="also symlink the port at this stable path (replaced on each start)")
+    pl.add_argument("--baudrate", type=int, default=9600, help="for --port (default 9600)")
+    pl.add_argument("--config", help="configuration: calibration, and the [driver] adam addresses and checksum")
+    pl.add_argument("--log", help="write the plant's true state to this MCAP file (/qtsd/sim/plant)")
+    pl.add_argument("--duration-s", type=float, help="stop after this long (default: the scenario's duration)")
+    pl.set_defaults(func=_cmd_plant)
     return p
 
 

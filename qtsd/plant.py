@@ -1,0 +1,152 @@
+"""`qtsd plant`: the simulated plant in real time behind emulated ADAM modules on a serial line.
+
+A hardware-in-the-loop dry run: `qtsd run` with the `adam` driver on the
+other end of the line cannot tell this from the lab rig. The plant's
+transmitters feed the emulated ADAM-4017+, the emulated ADAM-4024 drives
+its pumps, the scenario's events (leaks, valves, pump and sensor faults)
+happen here on the plant side, and its true state can be logged. Module
+addresses, channels and checksums come from the configuration's [driver]
+table when it is an `adam` one (the defaults otherwise), so both ends agree.
+Closing the port (stopping this command) is unplugging the modules.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import time
+from pathlib import Path
+
+from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, PtyPort
+from drivers.base import DriverError
+from drivers.sim import SimDriver
+
+from . import __version__
+from .config import AdamDriverSection, Config, DriverSection
+from .errors import QtsdError
+from .scenario import Scenario
+
+LOG_PERIOD_S = 1.0  # the plant's true state is logged once a second
+
+
+class EmulatedRig:
+    """The simulated plant wired to an ADAM-4017+ and an ADAM-4024 on one bus (no I/O of its own)."""
+
+    def __init__(self, scenario: Scenario, config: Config, clock=time.monotonic):
+        self.adam = config.driver if config.driver.kind == "adam" else AdamDriverSection(kind="adam")
+        self._clock = clock
+        self.t0 = clock()
+        sim_config = config.model_copy(update={"driver": DriverSection()})
+        self.plant = SimDriver(scenario, sim_config, self.t_s)
+        self.plant.open()
+        self._shunt_ohm = config.sensors.shunt_resistance_ohm
+        self.ai = Adam4017(self.adam.input_address, self._currents_ma)
+        self.ao = Adam4024(self.adam.output_address, self._drive_pumps, now=clock())
+        self.bus = AdamBus([self.ai, self.ao], self.adam.checksum, clock)
+
+    def t_s(self) -> float:
+        return self._clock() - self.t0
+
+    def _currents_ma(self) -> list[float]:
+        volts = self.plant.read_channels_v()  # a scenario daq_error raises: the module goes silent
+        ma = [0.0] * 8
+        for ch, v in zip(self.adam.input_channels, volts):
+            ma[ch] = v / self._shunt_ohm * 1e3
+        return ma
+
+    def _drive_pumps(self, outputs_v: list[float]) -> None:
+        try:
+            self.plant.write_outputs_v([outputs_v[ch] for ch in self.adam.output_channels])
+        except DriverError:
+            pass  # a non-finite value cannot come from the +dd.ddd protocol; nothing to drive
+
+
+def _open_line(args):
+    """(fd, path shown to the user, cleanup) for --pty or --port."""
+    if args.pty:
+        pty = PtyPort()
+        return pty.master_fd, pty.slave_path, pty.close
+    import serial
+
+    try:
+        port = serial.Serial(args.port, args.baudrate, timeout=0)
+    except (serial.SerialException, OSError, ValueError) as e:
+        raise QtsdError(f"{args.port}: cannot open the serial port: {e}") from None
+    return port.fileno(), args.port, port.close
+
+
+def _link(target: str, link: Path) -> None:
+    """Point ``link`` at ``target`` atomically (a restarted plant replaces the old link)."""
+    if link.exists() and not link.is_symlink():
+        raise QtsdError(f"{link}: exists and is not a symlink; refusing to replace it")
+    tmp = link.with_name(link.name + f".{os.getpid()}.tmp")
+    try:
+        os.symlink(target, tmp)
+        os.replace(tmp, link)
+    except OSError as e:
+        raise QtsdError(f"{link}: cannot create the link: {e.strerror or e}") from None
+
+
+def run_plant(args, scenario: Scenario, config: Config) -> None:
+    rig = EmulatedRig(scenario, config)
+    duration_s = args.duration_s if args.duration_s is not None else scenario.duration_s
+    recorder = None
+    if args.log:
+        from .recorder import Recorder
+
+        recorder = Recorder(args.log, time.time_ns(), {
+            "version": __version__, "controller": "none (plant side)",
+            "config": config.model_dump_json(), "scenario": scenario.model_dump_json(),
+        })
+    fd, path, close_line = _open_line(args)
+    link = Path(args.link) if args.link else None
+    stop = {"now": False}
+
+    def _stop(*_):
+        stop["now"] = True
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    try:
+        if link is not None:
+            _link(path, link)
+        print(path, flush=True)  # first line: the port to give `qtsd run` (scripts read it)
+        a = rig.adam
+        print(f"qtsd plant: ADAM-4017+ at {a.input_address:02X}, ADAM-4024 at {a.output_address:02X}, "
+              f"checksum {'on' if a.checksum else 'off'}" + (f", linked at {link}" if link else "")
+              + f"; running {duration_s:g} s (Ctrl-C stops)", flush=True)
+        if recorder:
+            recorder.event(0.0, "start", json.dumps({"port": path}))
+        next_log, tripped = 0.0, False
+        while not stop["now"] and rig.t_s() < duration_s:
+            ready, _, _ = select.select([fd], [], [], 0.02)
+            if ready:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError as e:
+                    raise QtsdError(f"{path}: the line failed: {e.strerror or e}") from None
+                reply = rig.bus.feed(data)
+                if reply:
+                    os.write(fd, reply)
+            rig.bus.tick()
+            t = rig.t_s()
+            if rig.ao.watchdog_tripped != tripped:
+                tripped = rig.ao.watchdog_tripped
+                what = "host silent: pumps at their safe values" if tripped else "host back: pumps driven again"
+                print(f"qtsd plant: t={t:.1f} s: {what}", flush=True)
+                if recorder:
+                    recorder.event(t, "watchdog_tripped" if tripped else "watchdog_cleared", "{}")
+            if recorder and t >= next_log:
+                recorder.write("/qtsd/sim/plant", t, rig.plant.plant_state())
+                next_log += LOG_PERIOD_S
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        close_line()  # unplugged
+        if link is not None and link.is_symlink() and os.readlink(link) == path:
+            link.unlink()
+        if recorder:
+            recorder.event(rig.t_s(), "stop", "{}")
+            recorder.close()
