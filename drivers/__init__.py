@@ -10,7 +10,11 @@ HARDWARE_KINDS = ("daqnavi", "comedi", "adam")
 
 
 def make_driver(config) -> Driver:
-    """The (not yet opened) hardware driver that ``config.driver`` names, oversampled if configured.
+    """The (not yet opened) hardware driver that ``config.driver`` names.
+
+    It comes wrapped in ``drivers.oversampling.Oversampled``: N reads per
+    cycle if configured, and always ``last_read_s`` / ``last_write_s``, the
+    wall time of the last read and write.
 
     The simulated DAQ is not built here: it needs a scenario and the loop's
     clock, which only the caller has (``drivers.sim.SimDriver(scenario, config, clock)``).
@@ -35,8 +39,6 @@ def make_driver(config) -> Driver:
         driver = AdamDriver(section, config.sensors.shunt_resistance_ohm)
     else:  # the config's union refuses any other kind; this is a programming error
         raise ConfigError(f"driver.kind = {section.kind!r}: no such driver")
-    if section.oversampling > 1:
-        from .oversampling import Oversampled
+    from .oversampling import Oversampled
 
-        driver = Oversampled(driver, section.oversampling, section.oversampling_filter)
-    return driver
+    return Oversampled(driver, section.oversampling, section.oversampling_filter)

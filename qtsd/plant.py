@@ -92,6 +92,7 @@ def _link(target: str, link: Path) -> None:
 def run_plant(args, scenario: Scenario, config: Config) -> None:
     rig = EmulatedRig(scenario, config)
     duration_s = args.duration_s if args.duration_s is not None else scenario.duration_s
+    fd, path, close_line = _open_line(args)  # first: a missing port must not leave a log behind
     recorder = None
     if args.log:
         from .recorder import Recorder
@@ -100,7 +101,6 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
             "version": __version__, "controller": "none (plant side)",
             "config": config.model_dump_json(), "scenario": scenario.model_dump_json(),
         })
-    fd, path, close_line = _open_line(args)
     link = Path(args.link) if args.link else None
     stop = {"now": False}
 

@@ -54,6 +54,7 @@ def test_a_lower_input_max_picks_a_narrower_range(region, comedi_library):
 
 def test_writes_the_pump_drive_volts_as_codes_of_the_0_to_5_v_range(driver, region):
     driver.write_outputs_v([2.5, 1.25])
+    assert driver.last_write_s > 0.0  # make_driver's driver records the cost of each write
     assert region.s.ao_range[0] == 0 and region.s.ao_range[1] == 0  # 0-5 V covers the pumps' 0-5 V
     assert list(region.s.ao_raw[:2]) == [32768, 16384]  # 2.5/5 and 1.25/5 of 65535, rounded
     assert list(region.s.ao_v[:2]) == pytest.approx([2.5, 1.25], abs=CODE_V)
