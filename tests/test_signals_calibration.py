@@ -9,7 +9,7 @@ import math
 import pytest
 
 from qtsd.config import ConfigError, PumpsSection, SensorsSection, parse_config
-from qtsd.signals import FAILED, OK, OUT_OF_RANGE, combine_samples_v, convert_channels, flow_for_volts, volts_for_flow
+from qtsd.signals import FAILED, OUT_OF_RANGE, combine_samples_v, convert_channels, flow_for_volts, volts_for_flow
 
 R = 220.0
 
