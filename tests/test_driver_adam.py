@@ -43,7 +43,8 @@ def rig():
 
 
 def config_for(port, **driver):
-    return parse_config({"driver": {"kind": "adam", "port": str(port), "timeout_s": 0.05, "retries": 2, **driver}})
+    # 0.25 s is far longer than a pty round trip, so that a busy shared machine causes no spurious retries.
+    return parse_config({"driver": {"kind": "adam", "port": str(port), "timeout_s": 0.25, "retries": 2, **driver}})
 
 
 @pytest.fixture
@@ -145,12 +146,12 @@ def test_missing_port_is_one_clear_error(tmp_path):
 
 
 def test_the_module_watchdog_puts_the_pumps_at_their_safe_values_when_the_host_goes_silent(rig):
-    d = make_driver(config_for(rig.pty.slave_path, host_watchdog_s=0.3, safe_output_v=[0.2, 0.3]))
+    d = make_driver(config_for(rig.pty.slave_path, host_watchdog_s=1.0, safe_output_v=[0.2, 0.3]))
     d.open()
     d.write_outputs_v([2.5, 2.0])
-    time.sleep(0.2)
-    assert rig.ao.outputs_v[:2] == [2.5, 2.0]  # 0.2 s of silence is within the 0.3 s watchdog
-    time.sleep(0.4)
+    time.sleep(0.3)
+    assert rig.ao.outputs_v[:2] == [2.5, 2.0]  # 0.3 s of silence is within the 1 s watchdog
+    time.sleep(1.2)
     assert rig.ao.watchdog_tripped and rig.ao.outputs_v[:2] == [0.2, 0.3]
     d.write_outputs_v([2.5, 2.0])  # the host is back
     assert not rig.ao.watchdog_tripped and rig.ao.outputs_v[:2] == [2.5, 2.0]

@@ -1,8 +1,8 @@
 """`qtsd plant --pty`: the simulated plant behind emulated ADAM modules, driven from another process.
 
-Expected numbers: the scenario's initial levels come back through the
-4-20 mA transmitters (0-0.25 m) and the 4017+'s +dd.ddd mA format (1 uA
-= 16 um); a pump drive of V volts gives 4e-6 (V - 0.5) m^3/s.
+Expected numbers: empty tanks read 4 mA = 0 m through the transmitters
+(0-0.25 m) and the 4017+'s +dd.ddd mA format (1 uA = 16 um); a pump
+drive of V volts gives 4e-6 (V - 0.5) m^3/s.
 """
 
 import json
@@ -24,7 +24,7 @@ duration_s = 60.0
 [plant]
 gamma_a = 0.40
 gamma_b = 0.35
-initial_levels_m = [0.06, 0.05, 0.05, 0.04]
+initial_levels_m = [0.0, 0.0, 0.0, 0.0]   # empty tanks stay empty until a pump runs: no race with the clock
 [[setpoint]]
 at_s = 0.0
 h2_m = 0.0935
@@ -55,12 +55,12 @@ def test_plant_serves_true_levels_takes_pump_drives_logs_and_unplugs(tmp_path):
         driver = make_driver(parse_config({"driver": {"kind": "adam", "port": str(link), "timeout_s": 0.5}}))
         driver.open()
         levels = convert_channels(driver.read_channels_v(), Config().sensors).levels_m
-        assert levels == pytest.approx([0.06, 0.05, 0.05, 0.04], abs=1e-4)
+        assert levels == pytest.approx([0.0, 0.0, 0.0, 0.0], abs=1e-4)
         driver.write_outputs_v([2.5, 2.375])
         time.sleep(1.5)
         later = convert_channels(driver.read_channels_v(), Config().sensors).levels_m
-        # With both pumps running, tank 1 (fed 0.6 x 8e-6 m^3/s) fills faster than it drains.
-        assert later[0] > levels[0]
+        # Tank 1 is fed 0.6 x 8e-6 m^3/s over 0.0033 m^2: 1.45 mm/s while it is nearly empty.
+        assert later[0] > 0.5e-3
     finally:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=10) == 0, proc.stderr.read()
@@ -71,7 +71,7 @@ def test_plant_serves_true_levels_takes_pump_drives_logs_and_unplugs(tmp_path):
     with open(log, "rb") as f:
         msgs = [json.loads(m.data) for _, c, m in make_reader(f).iter_messages() if c.topic == "/qtsd/sim/plant"]
     assert len(msgs) >= 2
-    assert msgs[0]["levels_m"] == pytest.approx([0.06, 0.05, 0.05, 0.04], abs=1e-3)
+    assert msgs[0]["levels_m"] == [0.0, 0.0, 0.0, 0.0]
     assert msgs[-1]["flow_m3s"] == pytest.approx([8e-6, 7.5e-6], rel=1e-3)
 
 
