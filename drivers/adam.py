@@ -60,12 +60,10 @@ class AdamDriver(Driver):
             try:
                 self._port.reset_input_buffer()  # a late reply to an earlier try is not this one's
                 self._port.write(wire)
+                # Each read waits up to timeout_s (set once at open: changing it reconfigures the tty);
+                # frames of noise are skipped until the deadline.
                 deadline = time.monotonic() + self.cfg.timeout_s
-                while True:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        break
-                    self._port.timeout = left
+                while time.monotonic() < deadline:
                     raw = self._port.read_until(b"\r")
                     if not raw.endswith(b"\r"):
                         last = "timeout" if not raw else f"incomplete reply {raw!r}"
