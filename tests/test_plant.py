@@ -48,6 +48,7 @@ def start_plant(tmp_path, *extra):
 
 def test_plant_serves_true_levels_takes_pump_drives_logs_and_unplugs(tmp_path):
     link = tmp_path / "ttyPLANT"
+    os.symlink("/dev/pts/does-not-exist", link)  # left by a plant that was killed: replaced on start
     log = tmp_path / "plant.mcap"
     proc, path = start_plant(tmp_path, "--link", str(link), "--log", str(log))
     try:
