@@ -45,15 +45,18 @@ def _cmd_bench(args) -> int:
         from .service.bench_loop import run_loop_bench
 
         run_loop_bench(args.loop_cycles, args.service_s)
-        return 0
-    if args.recorder:
+    elif args.recorder:
         from .bench_recorder import run_recorder_bench
 
         run_recorder_bench(args.config, args.cycles)
-        return 0
-    from .bench import run_bench
+    elif args.drivers:
+        from .bench import run_driver_bench
 
-    run_bench(args.config, args.cycles)
+        run_driver_bench(args.cycles)
+    else:
+        from .bench import run_bench
+
+        run_bench(args.config, args.cycles)
     return 0
 
 
@@ -103,6 +106,17 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_plant(args) -> int:
+    from .config import load_config
+    from .plant import run_plant
+    from .scenario import load_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    run_plant(args, scenario, config)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
@@ -146,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--service-s", type=float, default=60.0, help="seconds of the 4 s period run of --loop")
     b.add_argument("--recorder", action="store_true",
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
+    b.add_argument("--drivers", action="store_true",
+                   help="instead: time each hardware driver's read and write against its test double or emulator")
     b.set_defaults(func=_cmd_bench)
 
     r = sub.add_parser("replay", help="run the controller again on a log's measurements; compare the commands")
@@ -158,6 +174,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
     e.add_argument("--csv", required=True, metavar="DIR", help="output directory")
     e.set_defaults(func=_cmd_export)
+
+    pl = sub.add_parser("plant", help="the simulated plant in real time behind emulated ADAM modules on a serial line")
+    pl.add_argument("scenario", nargs="?", help="scenario TOML: the plant's truth and events (default: Table II)")
+    line = pl.add_mutually_exclusive_group(required=True)
+    line.add_argument("--port", help="serial port to serve on (e.g. a USB-RS485 adapter)")
+    line.add_argument("--pty", action="store_true", help="make a pseudo-terminal and print its path")
+    pl.add_argument("--link", help="also symlink the port at this stable path (replaced on each start)")
+    pl.add_argument("--baudrate", type=int, default=9600, help="for --port (default 9600)")
+    pl.add_argument("--config", help="configuration: calibration, and the [driver] adam addresses and checksum")
+    pl.add_argument("--log", help="write the plant's true state to this MCAP file (/qtsd/sim/plant)")
+    pl.add_argument("--duration-s", type=float, help="stop after this long (default: the scenario's duration)")
+    pl.set_defaults(func=_cmd_plant)
     return p
 
 
