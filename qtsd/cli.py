@@ -68,7 +68,8 @@ def _cmd_run(args) -> int:
     config = load_config(args.config)
     if args.speed <= 0:
         raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
-    options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket, max_cycles=args.cycles)
+    options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket,
+                      max_cycles=args.cycles, hil_dry_run=args.hil_dry_run)
     return serve(config, options, args.scenario, configure())
 
 
@@ -146,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log-dir", help="write the run to a new MCAP file in this directory, named by its start time")
     r.add_argument("--socket", help="control socket path (default: service.socket_path, or $QTSD_SOCKET)")
     r.add_argument("--cycles", type=int, help="stop after this many cycles")
+    r.add_argument("--hil-dry-run", action="store_true",
+                   help="allow --speed with a hardware driver: only against `qtsd plant --speed` on the other end")
     r.set_defaults(func=_cmd_run)
 
     from .ctl import add_ctl_parser
@@ -185,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--config", help="configuration: calibration, and the [driver] adam addresses and checksum")
     pl.add_argument("--log", help="write the plant's true state to this MCAP file (/qtsd/sim/plant)")
     pl.add_argument("--duration-s", type=float, help="stop after this long (default: the scenario's duration)")
+    pl.add_argument("--speed", type=float, default=1.0,
+                    help="run the plant this many times faster than real time (with `qtsd run --speed` the same)")
     pl.set_defaults(func=_cmd_plant)
     return p
 

@@ -34,9 +34,10 @@ LOG_PERIOD_S = 1.0  # the plant's true state is logged once a second
 class EmulatedRig:
     """The simulated plant wired to an ADAM-4017+ and an ADAM-4024 on one bus (no I/O of its own)."""
 
-    def __init__(self, scenario: Scenario, config: Config, clock=time.monotonic):
+    def __init__(self, scenario: Scenario, config: Config, clock=time.monotonic, speed: float = 1.0):
         self.adam = config.driver if config.driver.kind == "adam" else AdamDriverSection(kind="adam")
         self._clock = clock
+        self.speed = speed  # plant seconds per wall second (the modules' watchdog keeps wall time)
         self.t0 = clock()
         sim_config = config.model_copy(update={"driver": DriverSection()})
         self.plant = SimDriver(scenario, sim_config, self.t_s)
@@ -47,7 +48,7 @@ class EmulatedRig:
         self.bus = AdamBus([self.ai, self.ao], self.adam.checksum, clock)
 
     def t_s(self) -> float:
-        return self._clock() - self.t0
+        return (self._clock() - self.t0) * self.speed
 
     def _currents_ma(self) -> list[float]:
         volts = self.plant.read_channels_v()  # a scenario daq_error raises: the module goes silent
@@ -90,7 +91,9 @@ def _link(target: str, link: Path) -> None:
 
 
 def run_plant(args, scenario: Scenario, config: Config) -> None:
-    rig = EmulatedRig(scenario, config)
+    if args.speed <= 0:
+        raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
+    rig = EmulatedRig(scenario, config, speed=args.speed)
     duration_s = args.duration_s if args.duration_s is not None else scenario.duration_s
     fd, path, close_line = _open_line(args)  # first: a missing port must not leave a log behind
     recorder = None

@@ -327,3 +327,10 @@ def test_a_sigkilled_daemon_leaves_every_cycle_but_the_last_and_its_log_replays(
     assert len(numbers) >= completed - 1  # at most the cycle in progress is lost
     report = replay(run)
     assert report.reproduced and report.compared >= completed - 2, report
+
+
+def test_speed_on_a_hardware_driver_is_refused_without_the_hil_flag(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "qtsd.cli", "run", str(ROOT / "config" / "lab-adam.toml"),
+                          "--speed", "10", "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=60)
+    assert out.returncode == 2 and "--hil-dry-run" in out.stderr and "Traceback" not in out.stderr

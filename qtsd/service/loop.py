@@ -49,6 +49,7 @@ class Options:
     log_dir: str | None = None  # or a directory: a file per run, named by its UTC start time
     socket_path: str | None = None
     max_cycles: int | None = None  # stop after this many cycles (tests, benchmarks)
+    hil_dry_run: bool = False  # a hardware driver talks to `qtsd plant`: --speed is allowed
 
 
 class Daemon:
@@ -418,8 +419,11 @@ def make_driver(config: Config, scenario_path: str | None, clock) -> Driver:
 
 def serve(config: Config, options: Options, scenario_path: str | None, log) -> int:
     """Run the daemon until SIGTERM/SIGINT (or ``options.max_cycles``); returns the exit status."""
-    if config.driver.kind != "sim" and (scenario_path or options.speed != 1.0):
-        raise QtsdError("--scenario and --speed are for the simulated driver (driver.kind = \"sim\") only")
+    if config.driver.kind != "sim" and scenario_path:
+        raise QtsdError("--scenario is for the simulated driver (driver.kind = \"sim\") only")
+    if config.driver.kind != "sim" and options.speed != 1.0 and not options.hil_dry_run:
+        raise QtsdError(f"--speed with driver {config.driver.kind!r} would run a real plant's controller "
+                        f"{options.speed:g} times too fast; add --hil-dry-run if the far end is `qtsd plant --speed`")
     holder: dict = {}
     driver = make_driver(config, scenario_path, lambda: holder["daemon"].plant_time_s())
     metadata = {"version": __version__, "controller": config.controller.kind, "config": config.model_dump_json(),
