@@ -64,13 +64,19 @@ def level_rates(flows_m3s, p: TankParameters, leak_areas_m2=(0.0, 0.0, 0.0, 0.0)
     out2, out4 = a2 + l2, a4 + l4
 
     def f(h1, h2, h3, h4):
-        q12 = a1 * v(h1 - h2)
-        q34 = a3 * v(h3 - h4)
+        # v() written out for the four flows every call has: the integrator calls f 32 times a
+        # cycle and a Python call costs as much as the arithmetic. Same expressions as v().
+        dh = h1 - h2
+        q12 = a1 * (sqrt(g2 * dh) if dh >= band else (-sqrt(-g2 * dh) if dh <= -band else dh * slope))
+        dh = h3 - h4
+        q34 = a3 * (sqrt(g2 * dh) if dh >= band else (-sqrt(-g2 * dh) if dh <= -band else dh * slope))
+        o2 = out2 * (sqrt(g2 * h2) if h2 >= band else (h2 * slope if h2 > 0 else 0.0))
+        o4 = out4 * (sqrt(g2 * h4) if h4 >= band else (h4 * slope if h4 > 0 else 0.0))
         return (
             (in1 - q12 - (l1 * v(h1) if l1 and h1 > 0 else 0.0)) / A1,
-            (in2 + q12 - out2 * v(h2 if h2 > 0 else 0.0)) / A2,
+            (in2 + q12 - o2) / A2,
             (in3 - q34 - (l3 * v(h3) if l3 and h3 > 0 else 0.0)) / A3,
-            (in4 + q34 - out4 * v(h4 if h4 > 0 else 0.0)) / A4,
+            (in4 + q34 - o4) / A4,
         )
 
     return f
@@ -182,12 +188,18 @@ def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_ar
     f = level_rates(flows_m3s, p, leak_areas_m2)
     h1, h2, h3, h4 = (float(x) for x in levels_m)
     for _ in range(steps):
-        k1 = f(h1, h2, h3, h4)
-        k2 = f(h1 + half * k1[0], h2 + half * k1[1], h3 + half * k1[2], h4 + half * k1[3])
-        k3 = f(h1 + half * k2[0], h2 + half * k2[1], h3 + half * k2[2], h4 + half * k2[3])
-        k4 = f(h1 + dt * k3[0], h2 + dt * k3[1], h3 + dt * k3[2], h4 + dt * k3[3])
-        h1 = min(max(h1 + sixth * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]), 0.0), top)
-        h2 = min(max(h2 + sixth * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]), 0.0), top)
-        h3 = min(max(h3 + sixth * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]), 0.0), top)
-        h4 = min(max(h4 + sixth * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]), 0.0), top)
+        # The stages as unpacked floats (indexing tuples costs more than the arithmetic).
+        a1, a2, a3, a4 = f(h1, h2, h3, h4)
+        b1, b2, b3, b4 = f(h1 + half * a1, h2 + half * a2, h3 + half * a3, h4 + half * a4)
+        c1, c2, c3, c4 = f(h1 + half * b1, h2 + half * b2, h3 + half * b3, h4 + half * b4)
+        d1, d2, d3, d4 = f(h1 + dt * c1, h2 + dt * c2, h3 + dt * c3, h4 + dt * c4)
+        h1 = h1 + sixth * (a1 + 2 * b1 + 2 * c1 + d1)
+        h2 = h2 + sixth * (a2 + 2 * b2 + 2 * c2 + d2)
+        h3 = h3 + sixth * (a3 + 2 * b3 + 2 * c3 + d3)
+        h4 = h4 + sixth * (a4 + 2 * b4 + 2 * c4 + d4)
+        # Between the floor and the top; the comparisons are cheaper than min(max()).
+        h1 = 0.0 if h1 < 0.0 else (top if h1 > top else h1)
+        h2 = 0.0 if h2 < 0.0 else (top if h2 > top else h2)
+        h3 = 0.0 if h3 < 0.0 else (top if h3 > top else h3)
+        h4 = 0.0 if h4 < 0.0 else (top if h4 > top else h4)
     return (h1, h2, h3, h4)
