@@ -233,3 +233,49 @@ def test_nan_setpoint_holds_the_last_good_setpoint(ctl):
     twin = OffsetFreeMpc(Config())  # the same history with the good setpoint throughout
     twin.step(h0, (0.100, 0.072))
     np.testing.assert_allclose(res.flows_m3s, twin.step(h0, (0.100, 0.072)).flows_m3s, rtol=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["mpc", "lqr"])
+def test_nan_setpoint_before_any_good_one_holds_the_operating_point(kind):
+    ctl, twin = build_controller(CONFIG, kind), build_controller(CONFIG, kind)
+    h0 = ctl.model.operating_levels_m
+    res = ctl.step(h0, (np.nan, 0.072))
+    assert_flows_ok(res.flows_m3s)
+    assert "not finite" in res.fallback
+    # Held: the setpoint of the operating point (h2, h4 of h0), as if it had been asked for.
+    np.testing.assert_allclose(res.target_levels_m[[1, 3]], h0[[1, 3]], rtol=1e-9)
+    np.testing.assert_allclose(res.flows_m3s, twin.step(h0, h0[[1, 3]]).flows_m3s, rtol=1e-9)
+
+
+def test_lqr_holds_the_last_good_setpoint():
+    lqr = SaturatedLqr(CONFIG)
+    h = lqr.model.operating_levels_m + np.array([0.004, 0.002, -0.003, -0.001])
+    good = lqr.step(h, (0.100, 0.072))
+    assert good.fallback is None
+    for bad in [(0.100, np.inf), (np.nan, np.nan)]:
+        res = lqr.step(h, bad)
+        assert_flows_ok(res.flows_m3s)  # it used to return NaN flows
+        assert "not finite" in res.fallback
+        np.testing.assert_allclose(res.target_levels_m[[1, 3]], (0.100, 0.072), rtol=1e-9)
+        np.testing.assert_allclose(res.flows_m3s, good.flows_m3s, rtol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["mpc", "lqr"])
+def test_same_inputs_give_bit_identical_flows(kind):
+    # Replay of a log depends on it: two controllers, and one after reset(), fed the same
+    # measurements (noisy, with a failed channel and a setpoint move) ask for the same flows.
+    rng = np.random.default_rng(11)
+    h0 = SaturatedLqr(CONFIG).model.operating_levels_m  # near it, neither controller saturates
+    levels = [h0 + rng.normal(0.0, 5e-4, 4) for _ in range(60)]
+    levels[20][2] = np.nan
+    setpoints = [(h0[1], h0[3])] * 30 + [(h0[1] + 0.001, h0[3] - 0.001)] * 30
+
+    def run(ctl):
+        return np.array([ctl.step(y, sp).flows_m3s for y, sp in zip(levels, setpoints)])
+
+    first, second = build_controller(CONFIG, kind), build_controller(CONFIG, kind)
+    a = run(first)
+    np.testing.assert_array_equal(a, run(second))
+    first.reset()
+    np.testing.assert_array_equal(a, run(first))
+    assert np.ptp(a[:, 0]) > 1e-8 and np.ptp(a[:, 1]) > 1e-8  # the flows really moved (> 0.01 ml/s)

@@ -34,7 +34,9 @@ class StepResult:
     qp_status: str  # PIQP status, "not_used" for the LQR
     qp_iterations: int = 0
     qp_solve_s: float = 0.0
-    # the free moves of the plan; the input is held at the last one to the end of the horizon
+    # Only the Nc free moves of the plan (control_horizon x 2), clipped to the flow limits; the
+    # QP holds the input at the last of them to the end of the prediction horizon, so the
+    # remaining N - Nc rows would repeat it. Empty for the LQR, which plans nothing.
     planned_flows_m3s: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     fallback: str | None = None  # why the flows did not come from this cycle's QP
 
@@ -51,9 +53,34 @@ def weights_from_config(config: Config) -> MpcWeights:
 
 
 def _measurement(model: LinearModel, levels_m):
-    levels = np.asarray(levels_m, dtype=float)
-    valid = np.isfinite(levels)
-    return np.where(valid, model.x_from_levels(np.where(valid, levels, 0.0)), np.nan), valid
+    """Scaled measurement and which channels hold a number (a NaN or inf level stays non-finite)."""
+    x = model.x_from_levels(levels_m)
+    return x, np.isfinite(x)
+
+
+def _clip(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    # np.clip's Python wrapper costs ~4 us on a 2-vector; this is the same for finite bounds.
+    return np.minimum(np.maximum(u, lo), hi)
+
+
+class SetpointHold:
+    """A non-finite setpoint never reaches the target: hold the last finite one (at first, h0's)."""
+
+    def __init__(self, model: LinearModel):
+        self._initial_m = model.operating_levels_m[list(CONTROLLED)]
+        self._last_m: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._last_m = None
+
+    def __call__(self, setpoint_m) -> tuple[np.ndarray, str | None]:
+        """The setpoint to use and, when the given one was not finite, a note saying what was held."""
+        sp = np.array(setpoint_m, dtype=float)
+        if np.isfinite(sp).all():
+            self._last_m = sp
+            return sp, None
+        held = self._last_m if self._last_m is not None else self._initial_m
+        return held, f"setpoint {sp.tolist()} is not finite: held {held.tolist()} m"
 
 
 class OffsetFreeMpc:
@@ -73,18 +100,22 @@ class OffsetFreeMpc:
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
-        self._setpoint_m: np.ndarray | None = None  # the last finite setpoint
+        self._setpoint = SetpointHold(self.model)
 
     def reset(self) -> None:
         self.observer.z = None
+        self.targets.reset()
+        self.qp.reset()
         self._u_last = None
         self._plan = None
         self._plan_age = 0
-        self._setpoint_m = None
+        self._setpoint.reset()
 
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
-        if applied_flows_m3s is not None and np.all(np.isfinite(applied_flows_m3s)):
-            return self.model.u_from_flows(applied_flows_m3s)
+        if applied_flows_m3s is not None:
+            u = self.model.u_from_flows(applied_flows_m3s)
+            if np.isfinite(u).all():
+                return u
         if self._u_last is not None:
             return self._u_last
         return np.zeros(2)  # first cycle: the operating point
@@ -93,19 +124,10 @@ class OffsetFreeMpc:
         """No measurement this cycle: carry the estimate one period on the model."""
         self.observer.coast(self._previous_input(applied_flows_m3s))
 
-    def _finite_setpoint(self, setpoint_m) -> tuple[np.ndarray, str | None]:
-        """A non-finite setpoint never reaches the target: hold the last good one (or h0)."""
-        sp = np.asarray(setpoint_m, dtype=float)
-        if np.all(np.isfinite(sp)):
-            self._setpoint_m = sp
-            return sp, None
-        held = self._setpoint_m if self._setpoint_m is not None else self.model.operating_levels_m[list(CONTROLLED)]
-        return held, f"setpoint {sp.tolist()} is not finite: held {held.tolist()} m"
-
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
         m = self.model
         y, valid = _measurement(m, levels_m)
-        setpoint, setpoint_note = self._finite_setpoint(setpoint_m)
+        setpoint, setpoint_note = self._setpoint(setpoint_m)
         u_prev = self._previous_input(applied_flows_m3s)
         z = self.observer.update(y, valid, u_prev)
         x_hat, d_hat = z[:4], z[4:]
@@ -124,9 +146,9 @@ class OffsetFreeMpc:
             fallback = f"qp {sol.status}: shifted plan of {self._plan_age} cycle(s) ago"
         else:
             u = target.u
-            plan = np.tile(target.u, (1, 1))
+            plan = target.u.reshape(1, 2)
             fallback = f"qp {sol.status}: target input"
-        u = np.clip(u, m.u_min, m.u_max)
+        u = _clip(u, m.u_min, m.u_max)
         self._u_last = u
         if setpoint_note:
             fallback = setpoint_note if fallback is None else f"{setpoint_note}; {fallback}"
@@ -140,7 +162,7 @@ class OffsetFreeMpc:
             qp_status=sol.status,
             qp_iterations=sol.iterations,
             qp_solve_s=sol.solve_time_s,
-            planned_flows_m3s=m.flows_from_u(np.clip(plan[:self.qp.Nc], m.u_min, m.u_max)),
+            planned_flows_m3s=m.flows_from_u(_clip(plan[:self.qp.Nc], m.u_min, m.u_max)),
             fallback=fallback,
         )
 
@@ -164,9 +186,11 @@ class SaturatedLqr:
         self.K = np.linalg.solve(w.R + m.B.T @ P @ m.B, m.B.T @ P @ m.A)
         self.targets = TargetCalculator(m, np.diag(w.Q)[list(CONTROLLED)])
         self._zero_d = np.zeros(m.n_disturbances)
+        self._setpoint = SetpointHold(m)
 
     def reset(self) -> None:
-        pass
+        self._setpoint.reset()
+        self.targets.reset()
 
     def coast(self, applied_flows_m3s=None) -> None:
         pass  # no state
@@ -174,9 +198,10 @@ class SaturatedLqr:
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
         m = self.model
         y, valid = _measurement(m, levels_m)
-        x_bar, u_bar = self.targets.exact(self._zero_d, m.r_from_setpoint(setpoint_m))
+        setpoint, setpoint_note = self._setpoint(setpoint_m)
+        x_bar, u_bar = self.targets.exact(self._zero_d, m.r_from_setpoint(setpoint))
         x = np.where(valid, y, x_bar)
-        u = np.clip(u_bar - self.K @ (x - x_bar), m.u_min, m.u_max)
+        u = _clip(u_bar - self.K @ (x - x_bar), m.u_min, m.u_max)
         return StepResult(
             flows_m3s=m.flows_from_u(u),
             estimate_m=m.levels_from_x(x),
@@ -185,6 +210,7 @@ class SaturatedLqr:
             target_flows_m3s=m.flows_from_u(u_bar),
             target_clipped=False,
             qp_status="not_used",
+            fallback=setpoint_note,
         )
 
 

@@ -81,8 +81,9 @@ class MpcQp:
         Sbar = block_diag(*([weights.S] * N))
         D = np.eye(m * N) - np.eye(m * N, k=-m)  # Delta u_i = du_i - du_{i-1}
         Huu = T.T @ (Gamma.T @ Qbar @ Gamma + Rbar + D.T @ Sbar @ D) @ T
-        self._f_x0 = GammaT.T @ Qbar @ self.Phi  # linear term per unit dx_0
-        self._f_e0 = -T.T @ D.T @ Sbar[:, :m]  # linear term per unit of u_prev - u_target
+        # PIQP's c (twice the cost's linear term, see Hq) per unit dx_0 and per unit u_prev - u_target
+        self._c_per_x0 = 2 * GammaT.T @ Qbar @ self.Phi
+        self._c_per_e0 = -2 * T.T @ D.T @ Sbar[:, :m]
         nu, ns = m * Nc, 8
         # PIQP minimises 1/2 z'Pz + c'z: P is twice the Hessian of the cost above.
         self.Hq = 2 * block_diag(Huu, SLACK_QUADRATIC * np.eye(ns))
@@ -104,22 +105,36 @@ class MpcQp:
         G[nr:, nu + 4:] = -E  # Gamma T V - s_hi <= hi
         self._PhiC = PhiC
         self.G = G
-        self._E = E
-        self._x_min_stack = np.tile(model.x_min, len(steps))
-        self._x_max_stack = np.tile(model.x_max, len(steps))
         self._c = np.concatenate([np.zeros(nu), self._c_slack])
         self._h_l = np.full(2 * nr, -np.inf)
         self._h_u = np.full(2 * nr, np.inf)
         self._x_l = np.zeros(nu + ns)
         self._x_u = np.full(nu + ns, np.inf)
+        # Views into the buffers above, one row per checked step (levels) or free move (flows),
+        # so that a cycle fills them by broadcasting instead of np.tile.
+        self._level_lo = self._h_l[:nr].reshape(len(steps), n)
+        self._level_hi = self._h_u[nr:].reshape(len(steps), n)
+        self._flow_lo = self._x_l[:nu].reshape(Nc, m)
+        self._flow_hi = self._x_u[:nu].reshape(Nc, m)
         self.terminal_P = P
         self.weights = weights
+        self._max_iter = max_iter
+        self.reset()
+
+    def reset(self) -> None:
+        """A new PIQP solver, set up with neutral vectors; every cycle after it only updates.
+
+        PIQP's answer depends in its last bits on what the solver solved before (measured:
+        the same QP solved twice in a row differs by ~4e-16). A fresh solver after each
+        reset makes a controller's flows depend only on its inputs since start or reset,
+        so a replay from either point reproduces them bit for bit.
+        """
+        n, m = 4, 2
         self._solver = piqp.DenseSolver()
         s = self._solver.settings
         s.verbose = False
-        s.max_iter = max_iter
+        s.max_iter = self._max_iter
         s.compute_timings = True
-        # Set up once at start with neutral vectors; every cycle only updates.
         c, h_l, h_u, x_l, x_u = self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
         self._solver.setup(np.asfortranarray(self.Hq), c, None, None, np.asfortranarray(self.G), h_l, h_u, x_l, x_u)
         # PIQP's duality-gap test stays on: without it the solve is two of ~13
@@ -129,15 +144,14 @@ class MpcQp:
         # Preallocated buffers: this runs every cycle, and numpy's small-array
         # overhead is a large share of a sub-millisecond step.
         m, nv = self.model, 2 * self.Nc
-        c = self._c
-        c[:nv] = 2 * (self._f_x0 @ dx0 + self._f_e0 @ (u_prev - u_target))
-        shift = self._E @ x_target + self._PhiC @ dx0
-        rows = shift.shape[0]
-        np.subtract(self._x_min_stack, shift, out=self._h_l[:rows])
-        np.subtract(self._x_max_stack, shift, out=self._h_u[rows:])
-        self._x_l[:nv] = np.tile(m.u_min - u_target, self.Nc)
-        self._x_u[:nv] = np.tile(m.u_max - u_target, self.Nc)
-        return c, self._h_l, self._h_u, self._x_l, self._x_u
+        self._c[:nv] = self._c_per_x0 @ dx0 + self._c_per_e0 @ (u_prev - u_target)
+        # Level limit of each checked step, less the target and the free response to dx0.
+        free = (self._PhiC @ dx0).reshape(self._level_lo.shape)
+        np.subtract(m.x_min - x_target, free, out=self._level_lo)
+        np.subtract(m.x_max - x_target, free, out=self._level_hi)
+        np.subtract(m.u_min, u_target, out=self._flow_lo)
+        np.subtract(m.u_max, u_target, out=self._flow_hi)
+        return self._c, self._h_l, self._h_u, self._x_l, self._x_u
 
     def solve(self, dx0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, u_prev: np.ndarray) -> QpSolution:
         """Plan the moves from dx0 = x_hat - x_target; u_prev is the input applied last cycle."""
@@ -148,7 +162,7 @@ class MpcQp:
         solved = status == piqp.PIQP_SOLVED
         z = self._solver.result.x
         nv = 2 * self.Nc
-        du = (self.T @ z[:nv]).reshape(self.N, 2) if solved and np.all(np.isfinite(z)) else None
+        du = (self.T @ z[:nv]).reshape(self.N, 2) if solved and np.isfinite(z).all() else None
         return QpSolution(
             status=status.name,
             solved=du is not None,

@@ -99,7 +99,9 @@ class Observer:
             prior = self.z
         else:
             prior = d.Aa @ self.z + d.Ba @ u_applied
-        innovation = np.where(valid, x_measured - d.Ca @ prior, 0.0)
+        innovation = x_measured - d.Ca @ prior
+        if not valid.all():
+            innovation = np.where(valid, innovation, 0.0)
         self.z = prior + d.M @ innovation
         return self.z
 

@@ -35,57 +35,66 @@ class TargetCalculator:
         n = 4
         A, B = model.A, model.B
         square = np.block([[A - np.eye(n), B], [model.H @ model.C, np.zeros((2, 2))]])
-        self._square_inv = np.linalg.inv(square)
+        square_inv = np.linalg.inv(square)
+        # [x; u] = square_inv [-B_d d; r], split once so a cycle does two small products.
+        self._from_d = -square_inv[:, :n] @ model.Bd
+        self._from_r = square_inv[:, n:]
+        # The limits of [x; u] as one vector each, widened by the tolerance.
+        self._lower = np.concatenate([model.x_min, model.u_min]) - LIMIT_TOLERANCE
+        self._upper = np.concatenate([model.x_max, model.u_max]) + LIMIT_TOLERANCE
         # Steady state as a function of the flows alone: x = G u + g(d).
         self._steady_inv = np.linalg.inv(np.eye(n) - A)
         self._G = self._steady_inv @ B
         self._tracking_weight = np.asarray(tracking_weight)  # on (h2, h4) errors
-        self._solver = None
-
-    def exact(self, d_hat: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        sol = self._square_inv @ np.concatenate([-self.model.Bd @ d_hat, r])
-        return sol[:4], sol[4:]
-
-    def _within_limits(self, x, u) -> bool:
-        m = self.model
-        tol = LIMIT_TOLERANCE
-        return bool(
-            np.all(u >= m.u_min - tol) and np.all(u <= m.u_max + tol)
-            and np.all(x >= m.x_min - tol) and np.all(x <= m.x_max + tol)
-        )
-
-    def compute(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
-        x, u = self.exact(d_hat, r)
-        if self._within_limits(x, u):
-            return Target(x=x, u=u, clipped=False)
-        return self._constrained(d_hat, r)
-
-    def _constrained(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
-        """min ||H x - r||_W^2 + rho * sum(s)  s.t.  x = G u + g, u in limits, x_min - s <= x <= x_max + s."""
-        m = self.model
-        g = self._steady_inv @ (m.Bd @ d_hat)
-        HG = m.H @ self._G
-        W = np.diag(self._tracking_weight)
-        # variables: u (2), s (4); a tiny quadratic on s keeps the Hessian definite
+        # The constrained problem's Hessian, G and flow bounds never change: set up at start
+        # and again by reset(), updated in between (see MpcQp.reset for why).
+        HG = model.H @ self._G
+        self._HGW = HG.T @ np.diag(self._tracking_weight)
         P = np.zeros((6, 6))
-        P[:2, :2] = 2 * HG.T @ W @ HG + 1e-9 * np.eye(2)
+        P[:2, :2] = 2 * self._HGW @ HG + 1e-9 * np.eye(2)
         P[2:, 2:] = 1e-6 * np.eye(4)
-        c = np.concatenate([2 * HG.T @ W @ (m.H @ g - r), np.full(4, LEVEL_SLACK_PENALTY)])
         Gm = np.zeros((8, 6))
         Gm[:4, :2] = self._G
         Gm[:4, 2:] = np.eye(4)  # G u + s >= x_min - g
         Gm[4:, :2] = self._G
         Gm[4:, 2:] = -np.eye(4)  # G u - s <= x_max - g
+        self._problem = (np.asfortranarray(P), np.asfortranarray(Gm),
+                         np.concatenate([model.u_min, np.zeros(4)]), np.concatenate([model.u_max, np.full(4, np.inf)]))
+        self.reset()
+
+    def reset(self) -> None:
+        """A new PIQP solver for the constrained target, set up with neutral vectors."""
+        P, Gm, x_l, x_u = self._problem
+        self._solver = piqp.DenseSolver()
+        self._solver.settings.verbose = False
+        c, h_l, h_u = self._vectors(np.zeros(self.model.n_disturbances), np.zeros(2))
+        self._solver.setup(P, c, None, None, Gm, h_l, h_u, x_l, x_u)
+
+    def exact(self, d_hat: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        sol = self._from_d @ d_hat + self._from_r @ r
+        return sol[:4], sol[4:]
+
+    def compute(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
+        sol = self._from_d @ d_hat + self._from_r @ r
+        # NaN compares False, so a non-finite target goes to the constrained problem too.
+        if ((sol >= self._lower) & (sol <= self._upper)).all():
+            return Target(x=sol[:4], u=sol[4:], clipped=False)
+        return self._constrained(d_hat, r)
+
+    def _vectors(self, d_hat: np.ndarray, r: np.ndarray):
+        m = self.model
+        g = self._steady_inv @ (m.Bd @ d_hat)
+        c = np.concatenate([2 * self._HGW @ (m.H @ g - r), np.full(4, LEVEL_SLACK_PENALTY)])
         h_l = np.concatenate([m.x_min - g, np.full(4, -np.inf)])
         h_u = np.concatenate([np.full(4, np.inf), m.x_max - g])
-        x_l = np.concatenate([m.u_min, np.zeros(4)])
-        x_u = np.concatenate([m.u_max, np.full(4, np.inf)])
-        if self._solver is None:
-            self._solver = piqp.DenseSolver()
-            self._solver.settings.verbose = False
-            self._solver.setup(np.asfortranarray(P), c, None, None, np.asfortranarray(Gm), h_l, h_u, x_l, x_u)
-        else:
-            self._solver.update(c=c, h_l=h_l, h_u=h_u)  # P, G and the flow bounds never change
+        return c, h_l, h_u
+
+    def _constrained(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
+        """min ||H x - r||_W^2 + rho * sum(s)  s.t.  x = G u + g, u in limits, x_min - s <= x <= x_max + s."""
+        m = self.model
+        # variables: u (2), s (4); a tiny quadratic on s keeps the Hessian definite
+        c, h_l, h_u = self._vectors(d_hat, r)
+        self._solver.update(c=c, h_l=h_l, h_u=h_u)
         status = self._solver.solve()
         if status == piqp.PIQP_SOLVED:
             u = np.clip(self._solver.result.x[:2], m.u_min, m.u_max)
@@ -93,4 +102,5 @@ class TargetCalculator:
             # Cannot happen for a convex box-constrained problem, but never pass garbage on:
             # hold the flows of the exact target, clipped to the pump limits.
             u = np.clip(self.exact(d_hat, r)[1], m.u_min, m.u_max)
+        g = self._steady_inv @ (m.Bd @ d_hat)
         return Target(x=self._G @ u + g, u=u, clipped=True)
