@@ -27,7 +27,7 @@ def _closed_loop_problems(config, cycles: int):
     truth = config.model.tanks().with_changes(gamma_a=sc.plant.gamma_a, gamma_b=sc.plant.gamma_b)
     rng = np.random.default_rng(sc.seed)
     period = config.controller.period_s
-    h, step_s, problems = tuple(sc.plant.initial_levels_m), [], []
+    h, step_s, problems, statuses = tuple(sc.plant.initial_levels_m), [], [], []
     for k in range(cycles):
         t = (k * period) % sc.duration_s
         if t == 0.0:  # restart the scenario so the sample holds transients as well as steady tracking
@@ -38,10 +38,11 @@ def _closed_loop_problems(config, cycles: int):
         started = time.perf_counter()
         r = ctl.step(y, (sp.h2_m, sp.h4_m))
         step_s.append(time.perf_counter() - started)
+        statuses.append(r.qp_status)
         qp = ctl.qp  # the vectors PIQP was given this step, kept to replay the same QPs
         problems.append(tuple(np.copy(v) for v in (qp._c, qp._h_l, qp._h_u, qp._x_l, qp._x_u)))
         h = integrate(h, r.flows_m3s, truth, period)
-    return ctl, step_s, problems
+    return ctl, step_s, problems, statuses
 
 
 def _time_piqp(ctl, problems):
@@ -86,10 +87,15 @@ def run_bench(config_path, cycles: int) -> None:
     c = config.controller
     print(f"qtsd bench: horizon {c.horizon}, {c.control_horizon} free moves, period {c.period_s:g} s, "
           f"{cycles} steps on the paper's Table II scenario")
-    ctl, step_s, problems = _closed_loop_problems(config, cycles)
+    ctl, step_s, problems, statuses = _closed_loop_problems(config, cycles)
     print(f"controller step (observer + target + QP):  {_stats(step_s)}")
+    # Most steps find the QP's solution without PIQP (no limit active); the ones that need it
+    # set the worst case, so both are printed.
+    for status in sorted(set(statuses)):
+        part = [t for t, s in zip(step_s, statuses) if s == status]
+        print(f"  {len(part):5d} steps {status + ':':15s}        {_stats(part)}")
     piqp_s = _time_piqp(ctl, problems)
-    print(f"QP alone, PIQP (update + solve):           {_stats(piqp_s)}")
+    print(f"QP alone, PIQP (update + solve, every step's QP): {_stats(piqp_s)}")
     osqp_s = _time_osqp(ctl, problems)
     if osqp_s is None:
         print("QP alone, OSQP: not installed (pip install 'qtsd[bench]')")

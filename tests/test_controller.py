@@ -8,6 +8,7 @@ from a brute-force search, or from the pump limits of eq. (12).
 """
 
 import numpy as np
+import piqp
 import pytest
 
 from qtsd.config import Config
@@ -135,10 +136,61 @@ def test_qp_solves_in_normal_operation(ctl):
     h0 = ctl.model.operating_levels_m
     for _ in range(20):
         res = ctl.step(h0 + rng.normal(0.0, 0.003, 4), (0.100, 0.072))
-        assert res.qp_status == "PIQP_SOLVED"
+        assert res.qp_status in ("PIQP_SOLVED", "UNCONSTRAINED")
         assert res.fallback is None
         assert res.planned_flows_m3s.shape == (ctl.qp.Nc, 2)
         np.testing.assert_array_equal(res.flows_m3s, res.planned_flows_m3s[0])
+
+
+def _piqp_reference(qp, vectors):
+    """The same QP solved by a PIQP solver of its own, set up from scratch on these vectors."""
+    c, h_l, h_u, x_l, x_u = (np.array(v) for v in vectors)
+    solver = piqp.DenseSolver()
+    solver.settings.verbose = False
+    solver.setup(np.asfortranarray(qp.Hq), c, None, None, np.asfortranarray(qp.G), h_l, h_u, x_l, x_u)
+    assert solver.solve() == piqp.PIQP_SOLVED
+    return solver.result.x
+
+
+def test_unconstrained_shortcut_gives_the_qps_solution(ctl):
+    # States from the operating point to near the level limits, setpoints inside and at the
+    # edge of the feasible region: some cycles have no active limit, some a flow bound, some
+    # a level limit. In each, the plan must be PIQP's solution of the same QP.
+    rng = np.random.default_rng(5)
+    m, qp = ctl.model, ctl.qp
+    nv, nr = 2 * qp.Nc, qp.G.shape[0] // 2
+    paths = {"UNCONSTRAINED": 0, "flow bound": 0, "level limit": 0}
+    for k in range(150):
+        dx0 = rng.normal(0.0, [2.0, 1.0, 2.0, 1.0]) * (1 + k % 5 * 6)  # mm, up to ~50 mm away
+        x_t = rng.uniform(m.x_min + 2, m.x_max - 2) * (k % 3 != 0)
+        u_t = rng.uniform(m.u_min + 0.5, m.u_max - 0.5) * (k % 3 != 0)
+        if k % 10 == 0:  # h1 starts 0.5-3 mm above its 0.19 m limit, its target 5 mm below it
+            x_t[0] = m.x_max[0] - 5.0
+            dx0[0] = 5.0 + rng.uniform(0.5, 3.0)
+        u_prev = u_t + rng.normal(0.0, 0.5, 2)
+        sol = qp.solve(dx0, x_t, u_t, u_prev)
+        assert sol.solved
+        ref = _piqp_reference(qp, qp._vectors(dx0, x_t, u_t, u_prev))
+        # ml/s: PIQP meets itself (set up afresh) to ~1e-6, and to ~5e-5 when a level limit is
+        # active (1e4 per mm of slack); 2e-4 ml/s is far below what a pump can resolve.
+        np.testing.assert_allclose(sol.du, (qp.T @ ref[:nv]).reshape(qp.N, 2), rtol=0, atol=2e-4)
+        if sol.status == "UNCONSTRAINED":
+            paths["UNCONSTRAINED"] += 1
+            v = sol.du[:qp.Nc].ravel()
+            c = qp._c[:nv]
+            # exact: the cost's gradient in the moves is zero, and PIQP finds no violated level limit
+            assert np.abs(qp.Hq[:nv, :nv] @ v + c).max() < 1e-9 * np.abs(c).max()
+            assert np.all(ref[nv:] < 1e-6)
+        else:
+            assert sol.status == "PIQP_SOLVED"
+            x_l, x_u = qp._x_l[:nv], qp._x_u[:nv]
+            on_bound = np.any(np.isclose(ref[:nv], x_l, atol=1e-6) | np.isclose(ref[:nv], x_u, atol=1e-6))
+            rows = qp.G[:nr, :nv] @ ref[:nv]
+            level_active = np.any(rows <= qp._h_l[:nr] + 1e-6) or np.any(rows >= qp._h_u[nr:] - 1e-6)
+            assert on_bound or level_active  # PIQP ran only because some limit is active
+            paths["flow bound"] += on_bound
+            paths["level limit"] += level_active
+    assert all(n > 0 for n in paths.values()), paths
 
 
 def test_first_step_does_not_kick(ctl):

@@ -31,7 +31,9 @@ class StepResult:
     target_levels_m: np.ndarray
     target_flows_m3s: np.ndarray
     target_clipped: bool
-    qp_status: str  # PIQP status, "not_used" for the LQR
+    # PIQP's status name; "UNCONSTRAINED" when no limit was active and the unconstrained optimum,
+    # which is then the QP's solution, was used without calling PIQP (mpc.py); "not_used" for the LQR
+    qp_status: str
     qp_iterations: int = 0
     qp_solve_s: float = 0.0
     # Only the Nc free moves of the plan (control_horizon x 2), clipped to the flow limits; the

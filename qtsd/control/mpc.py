@@ -15,6 +15,15 @@ Cost: sum ||dx_i||_Q + ||du_i||_R + ||u_i - u_{i-1}||_S over the horizon,
 Flow limits are hard bounds on dU; level limits are soft, so the QP is
 feasible whatever the measurement says. Only c, the constraint bounds and the
 variable bounds change between cycles: the Hessian and G are fixed at setup.
+
+Most cycles no limit is active (at a setpoint, always; in the Table II run
+322 of 375 cycles). Then the unconstrained optimum V = -H^-1 c with zero
+slacks meets every limit, and a point that is optimal without the limits
+and satisfies them is the QP's solution (KKT with all multipliers zero but
+the slacks' bounds). solve() checks that first, in two small products, and
+calls PIQP only when some limit would be broken; status UNCONSTRAINED says
+which way a cycle went. It is the same QP's exact solution, where PIQP's
+agrees to its tolerance (1e-8 in mm and ml/s), and it saves ~0.35 ms.
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ from scipy.linalg import block_diag, solve_discrete_are
 from .model import LinearModel
 
 SLACK_QUADRATIC = 1.0  # per mm^2, only to make the Hessian definite in s
+UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP was not needed
 
 
 @dataclass(frozen=True)
@@ -40,10 +50,10 @@ class MpcWeights:
 
 @dataclass(frozen=True)
 class QpSolution:
-    status: str  # PIQP's status name, e.g. "PIQP_SOLVED"
+    status: str  # PIQP's status name, e.g. "PIQP_SOLVED", or UNCONSTRAINED
     solved: bool
     iterations: int
-    solve_time_s: float  # as measured by PIQP itself
+    solve_time_s: float  # as measured by PIQP itself; 0 when PIQP was not called
     du: np.ndarray | None  # N x 2 planned moves relative to the target (None when not solved)
     slack: np.ndarray | None
 
@@ -105,6 +115,9 @@ class MpcQp:
         G[nr:, nu + 4:] = -E  # Gamma T V - s_hi <= hi
         self._PhiC = PhiC
         self.G = G
+        # For the unconstrained optimum of the moves (PIQP's c is the linear term of 1/2 z'Hq z).
+        self._unconstrained_per_c = -np.linalg.inv(self.Hq[:nu, :nu])
+        self._GammaC = GammaC
         self._c = np.concatenate([np.zeros(nu), self._c_slack])
         self._h_l = np.full(2 * nr, -np.inf)
         self._h_u = np.full(2 * nr, np.inf)
@@ -156,12 +169,19 @@ class MpcQp:
     def solve(self, dx0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, u_prev: np.ndarray) -> QpSolution:
         """Plan the moves from dx0 = x_hat - x_target; u_prev is the input applied last cycle."""
         c, h_l, h_u, x_l, x_u = self._vectors(dx0, x_target, u_target, u_prev)
+        nv, nr = 2 * self.Nc, self._GammaC.shape[0]
+        v = self._unconstrained_per_c @ c[:nv]
+        # Strict tests (NaN fails them): a point on or outside a limit goes to PIQP.
+        if ((v > x_l[:nv]) & (v < x_u[:nv])).all():
+            levels = self._GammaC @ v
+            if ((levels > h_l[:nr]) & (levels < h_u[nr:])).all():
+                return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
+                                  du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(c.shape[0] - nv))
         self._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
         status = self._solver.solve()
         info = self._solver.result.info
         solved = status == piqp.PIQP_SOLVED
         z = self._solver.result.x
-        nv = 2 * self.Nc
         du = (self.T @ z[:nv]).reshape(self.N, 2) if solved and np.isfinite(z).all() else None
         return QpSolution(
             status=status.name,
