@@ -12,8 +12,6 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
-
 from drivers import Driver, DriverError
 
 from .config import Config
@@ -58,11 +56,13 @@ class ControlCycle:
         started = time.perf_counter()
         result = self.controller.step(reading.levels_m, setpoint_m, self.applied_flows_m3s)
         compute_s = time.perf_counter() - started
-        command = result.flows_m3s
-        if not np.all(np.isfinite(command)):
+        # Two plain floats: numpy's per-call overhead is most of the cost on two values.
+        q1, q2 = (float(q) for q in result.flows_m3s)
+        if not (math.isfinite(q1) and math.isfinite(q2)):
             command, record["fault"] = SAFE_FLOWS_M3S, "controller gave a non-finite flow"
         else:
-            command = np.clip(command, lim.flow_min_m3s, lim.flow_max_m3s)
+            lo, hi = lim.flow_min_m3s, lim.flow_max_m3s
+            command = (min(max(q1, lo), hi), min(max(q2, lo), hi))
         volts, applied, write_fault = self._write(command)
         self.applied_flows_m3s = applied if write_fault is None else None
         record.update(
