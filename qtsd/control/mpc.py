@@ -4,7 +4,7 @@ Decision variables, in internal units (mm, ml/s):
     V = [dv_0 .. dv_{Nc-1}]   free moves relative to the target input over the
                               control horizon Nc; the input is held at dv_{Nc-1}
                               from step Nc to the end of the prediction horizon N
-                              (dU = T V). Nc = 10 of N = 30 keeps the QP small
+                              (dU = T V). Nc = 8 of N = 30 (the defaults) keeps the QP small
                               enough for a sub-millisecond solve; the plant's
                               time constants (30-80 s, 8-20 periods) gain little
                               from later free moves.
@@ -22,8 +22,9 @@ slacks meets every limit, and a point that is optimal without the limits
 and satisfies them is the QP's solution (KKT with all multipliers zero but
 the slacks' bounds). solve() checks that first, in two small products, and
 calls PIQP only when some limit would be broken; status UNCONSTRAINED says
-which way a cycle went. It is the same QP's exact solution, where PIQP's
-agrees to its tolerance (1e-8 in mm and ml/s), and it saves ~0.35 ms.
+which way a cycle went. It is the same QP's exact solution; PIQP's agrees
+with it to ~1e-6 ml/s (in the Table II run the flows moved by at most
+1.4e-8 ml/s against PIQP in every cycle), and it saves ~0.35 ms a cycle.
 """
 
 from __future__ import annotations
