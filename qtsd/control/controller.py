@@ -17,7 +17,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from ..config import Config
-from .model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, build_linear_model
+from .model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model
 from .mpc import MpcQp, MpcWeights
 from .observer import Observer, design_observer
 from .target import TargetCalculator
@@ -78,7 +78,7 @@ class SetpointHold:
     def __call__(self, setpoint_m) -> tuple[np.ndarray, str | None]:
         """The setpoint to use and, when the given one was not finite, a note saying what was held."""
         sp = np.array(setpoint_m, dtype=float)
-        if np.isfinite(sp).all():
+        if all_true(np.isfinite(sp)):
             self._last_m = sp
             return sp, None
         held = self._last_m if self._last_m is not None else self._initial_m
@@ -116,7 +116,7 @@ class OffsetFreeMpc:
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
             u = self.model.u_from_flows(applied_flows_m3s)
-            if np.isfinite(u).all():
+            if all_true(np.isfinite(u)):
                 return u
         if self._u_last is not None:
             return self._u_last
@@ -139,23 +139,22 @@ class OffsetFreeMpc:
         if sol.solved:
             plan = sol.du + target.u
             self._plan, self._plan_age = plan, 0
-            u = plan[0]
         elif self._plan is not None and self._plan_age + 1 < len(self._plan):
             # A failed solve never reaches the pumps: continue the last good plan.
             self._plan_age += 1
-            u = self._plan[self._plan_age]
             plan = self._plan[self._plan_age:]
             fallback = f"qp {sol.status}: shifted plan of {self._plan_age} cycle(s) ago"
         else:
-            u = target.u
             plan = target.u.reshape(1, 2)
             fallback = f"qp {sol.status}: target input"
-        u = _clip(u, m.u_min, m.u_max)
-        self._u_last = u
+        # This cycle's move is the first of the (clipped) moves the log shows.
+        moves = _clip(plan[:self.qp.Nc], m.u_min, m.u_max)
+        planned_flows = m.flows_from_u(moves)
+        self._u_last = moves[0]
         if setpoint_note:
             fallback = setpoint_note if fallback is None else f"{setpoint_note}; {fallback}"
         return StepResult(
-            flows_m3s=m.flows_from_u(u),
+            flows_m3s=planned_flows[0],
             estimate_m=m.levels_from_x(x_hat),
             disturbance_m=d_hat / LEVEL_SCALE,
             target_levels_m=m.levels_from_x(target.x),
@@ -164,7 +163,7 @@ class OffsetFreeMpc:
             qp_status=sol.status,
             qp_iterations=sol.iterations,
             qp_solve_s=sol.solve_time_s,
-            planned_flows_m3s=m.flows_from_u(_clip(plan[:self.qp.Nc], m.u_min, m.u_max)),
+            planned_flows_m3s=planned_flows,
             fallback=fallback,
         )
 

@@ -60,6 +60,12 @@ class LinearModel:
         return self.Bd.shape[1]
 
 
+def all_true(mask: np.ndarray) -> bool:
+    """mask.all() for the controller's hot path: the method's Python wrapper costs ~2 us a
+    call, count_nonzero ~0.8 us, and a cycle makes eight such tests."""
+    return np.count_nonzero(mask) == mask.size
+
+
 def _rank(m: np.ndarray) -> int:
     return int(np.linalg.matrix_rank(m, tol=1e-9 * max(1.0, np.abs(m).max())))
 

@@ -35,7 +35,7 @@ import numpy as np
 import piqp
 from scipy.linalg import block_diag, solve_discrete_are
 
-from .model import LinearModel
+from .model import LinearModel, all_true
 
 SLACK_QUADRATIC = 1.0  # per mm^2, only to make the Hessian definite in s
 UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP was not needed
@@ -173,9 +173,9 @@ class MpcQp:
         nv, nr = 2 * self.Nc, self._GammaC.shape[0]
         v = self._unconstrained_per_c @ c[:nv]
         # Strict tests (NaN fails them): a point on or outside a limit goes to PIQP.
-        if ((v > x_l[:nv]) & (v < x_u[:nv])).all():
+        if all_true((v > x_l[:nv]) & (v < x_u[:nv])):
             levels = self._GammaC @ v
-            if ((levels > h_l[:nr]) & (levels < h_u[nr:])).all():
+            if all_true((levels > h_l[:nr]) & (levels < h_u[nr:])):
                 return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
                                   du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(c.shape[0] - nv))
         self._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
@@ -183,7 +183,7 @@ class MpcQp:
         info = self._solver.result.info
         solved = status == piqp.PIQP_SOLVED
         z = self._solver.result.x
-        du = (self.T @ z[:nv]).reshape(self.N, 2) if solved and np.isfinite(z).all() else None
+        du = (self.T @ z[:nv]).reshape(self.N, 2) if solved and all_true(np.isfinite(z)) else None
         return QpSolution(
             status=status.name,
             solved=du is not None,

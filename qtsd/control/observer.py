@@ -19,7 +19,7 @@ from scipy.linalg import solve_discrete_are
 
 from ..config import ObserverSection
 from ..errors import DesignError
-from .model import LEVEL_SCALE, LinearModel
+from .model import LEVEL_SCALE, LinearModel, all_true
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ class Observer:
         else:
             prior = d.Aa @ self.z + d.Ba @ u_applied
         innovation = x_measured - d.Ca @ prior
-        if not valid.all():
+        if not all_true(valid):
             innovation = np.where(valid, innovation, 0.0)
         self.z = prior + d.M @ innovation
         return self.z

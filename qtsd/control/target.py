@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import piqp
 
-from .model import LinearModel
+from .model import LinearModel, all_true
 
 # A target within this much (internal units: mm, ml/s) of a limit counts as inside.
 LIMIT_TOLERANCE = 1e-9
@@ -77,7 +77,7 @@ class TargetCalculator:
     def compute(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
         sol = self._from_d @ d_hat + self._from_r @ r
         # NaN compares False, so a non-finite target goes to the constrained problem too.
-        if ((sol >= self._lower) & (sol <= self._upper)).all():
+        if all_true((sol >= self._lower) & (sol <= self._upper)):
             return Target(x=sol[:4], u=sol[4:], clipped=False)
         return self._constrained(d_hat, r)
 
