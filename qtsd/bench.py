@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -75,7 +76,7 @@ def _time_osqp(ctl, problems):
         started = time.perf_counter()
         solver.update(q=c, l=np.clip(np.concatenate([h_l, x_l]), -big, big),
                       u=np.clip(np.concatenate([h_u, x_u]), -big, big))
-        result = solver.solve()
+        result = solver.solve(raise_error=False)  # a failed solve is counted, not raised
         out.append(time.perf_counter() - started)
         statuses[result.info.status] = statuses.get(result.info.status, 0) + 1
     print(f"  OSQP outcomes: {statuses}")
@@ -109,4 +110,7 @@ def run_bench(config_path, cycles: int) -> None:
             summary = run_scenario(DEFAULT_SCENARIO, config, "mpc", Path(tmp) / f"bench-{i}.mcap")
             speeds.append(summary.speed)
     print(f"dry run with logging ({DEFAULT_SCENARIO.duration_s:g} s scenario, 5 runs): "
-          f"median {np.median(speeds):,.0f}x real time, slowest {min(speeds):,.0f}x")
+          f"median {np.median(speeds):,.0f}x real time, fastest {max(speeds):,.0f}x, slowest {min(speeds):,.0f}x")
+    # Timings on a shared machine move with its load; say what it was.
+    load_1min = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"conditions: load average {load_1min:.2f} over the last minute, {os.cpu_count()} CPUs")
