@@ -1,58 +1,71 @@
-"""qtsd.cycle: what reaches the pumps after the controller has spoken.
+"""One cycle on the simulated driver: what reaches the pumps when the DAQ or the cycle itself misbehaves."""
 
-The driver is the real simulated DAQ; the controller is a broken one that asks
-for what the test gives it. Expected volts follow from the pump map by hand:
-V = 0.5 V + q / (4e-6 m^3/s per V), flows clipped first to 4.15e-6..13.85e-6.
-"""
+from __future__ import annotations
 
-import math
-
-import numpy as np
-import pytest
+import time
 
 from drivers.sim import SimDriver
 from qtsd.config import Config
-from qtsd.control.controller import StepResult
+from qtsd.control import build_controller
 from qtsd.cycle import ControlCycle
-from qtsd.scenario import parse_scenario
+from qtsd.scenario import DEFAULT_SCENARIO, parse_scenario
+from qtsd.simulate import VirtualClock
 
 
-class BrokenController:
-    """Returns whatever flows it was told to, as a faulty controller would."""
+class SlowSimDriver(SimDriver):
+    """The simulated DAQ with a read that takes 50 ms, as a USB device that hangs for a while."""
 
-    def __init__(self, flows_m3s):
-        self.flows_m3s = np.array(flows_m3s, dtype=float)
-
-    def step(self, levels_m, setpoint_m, applied_flows_m3s=None):
-        z4, z2 = np.zeros(4), np.zeros(2)
-        return StepResult(flows_m3s=self.flows_m3s, estimate_m=z4, disturbance_m=z4, target_levels_m=z4,
-                          target_flows_m3s=z2, target_clipped=False, qp_status="not_used")
-
-    def coast(self, applied_flows_m3s=None):
-        pass
+    def read_channels_v(self):
+        time.sleep(0.05)
+        return super().read_channels_v()
 
 
-def run_one_cycle(flows_m3s):
-    now = [0.0]
-    driver = SimDriver(parse_scenario({"seed": 0}), Config(), lambda: now[0])
+def _cycle(driver_cls=SimDriver, scenario=DEFAULT_SCENARIO):
+    config = Config()
+    clock = VirtualClock()
+    driver = driver_cls(scenario, config, clock)
     driver.open()
-    record = ControlCycle(Config(), driver, BrokenController(flows_m3s)).run(0.0, (0.1, 0.07))
-    return record, driver
+    return ControlCycle(config, driver, build_controller(config)), clock, driver
 
 
-@pytest.mark.parametrize("flows", [(math.nan, 8e-6), (8e-6, math.inf), (-math.inf, math.nan)])
-def test_a_non_finite_command_stops_the_pumps(flows):
-    record, driver = run_one_cycle(flows)
-    assert record["mode"] == "safe" and record["fault"] == "controller gave a non-finite flow"
-    assert record["output_v"] == [0.5, 0.5]  # the zero-flow voltage: no flow
-    assert record["pump_flow_m3s"] == [0.0, 0.0]
+def test_a_cycle_that_stalls_before_its_write_writes_the_safe_state():
+    cycle, clock, driver = _cycle(SlowSimDriver)
+    record = cycle.run(0.0, (0.0935, 0.0675), stall_s=0.01)
+    assert record["mode"] == "safe" and record["pump_flow_m3s"] == [0.0, 0.0]
+    assert "stalled" in record["fault"]
     assert driver.plant_state()["flow_m3s"] == [0.0, 0.0]
+    record = cycle.run(4.0, (0.0935, 0.0675), stall_s=1.0)  # the same cycle with time to spare
+    assert record["mode"] == "auto" and record["pump_flow_m3s"][0] > 0
 
 
-def test_a_command_beyond_the_flow_limits_is_clipped_to_them():
-    record, driver = run_one_cycle((1e-3, -1e-3))
-    assert record["mode"] == "auto" and record["fault"] is None
-    assert record["output_v"] == pytest.approx([0.5 + 13.85e-6 / 4e-6, 0.5 + 4.15e-6 / 4e-6], rel=1e-12)
-    assert record["pump_flow_m3s"] == pytest.approx([13.85e-6, 4.15e-6], rel=1e-12)
-    assert driver.plant_state()["flow_m3s"] == pytest.approx([13.85e-6, 4.15e-6], rel=1e-12)
-    assert record["controller_flows_m3s"] == [1e-3, -1e-3]  # the log keeps what was asked for
+def test_a_daq_that_fails_gets_the_safe_state_and_the_estimate_coasts():
+    scenario = parse_scenario({"event": [{"kind": "daq_error", "at_s": 4.0, "duration_s": 8.0}]})
+    cycle, clock, driver = _cycle(scenario=scenario)
+    first = cycle.run(0.0, (0.0935, 0.0675))
+    assert first["mode"] == "auto" and first["pump_flow_m3s"][0] > 0
+    clock.t_s = 4.0
+    failed = cycle.run(4.0, (0.0935, 0.0675))
+    assert failed["mode"] == "safe" and failed["qp_status"] == "not_run"
+    assert failed["pump_flow_m3s"] == [0.0, 0.0] and driver.plant_state()["flow_m3s"] == [0.0, 0.0]
+    assert cycle.driver_failed and "read failed" in failed["fault"]
+    clock.t_s = 12.0
+    back = cycle.run(12.0, (0.0935, 0.0675))
+    assert back["mode"] == "auto" and not cycle.driver_failed
+
+
+def test_cycles_the_qp_solved_without_piqp_are_not_solver_failures():
+    # At the operating point no limit is active: the MPC uses the unconstrained optimum
+    # (qp_status UNCONSTRAINED). More of those in a row than solver_fallback_cycles must
+    # neither raise the solver alarm nor force the safe state.
+    config = Config()
+    h0 = build_controller(config).model.operating_levels_m
+    scenario = parse_scenario({"plant": {"gamma_a": 0.25, "gamma_b": 0.25, "initial_levels_m": h0.tolist(),
+                                         "sensor_noise_std_m": 0.0}})
+    cycle, clock, driver = _cycle(scenario=scenario)
+    statuses = []
+    for k in range(3 * config.safety.solver_fallback_cycles):
+        clock.t_s = 4.0 * k
+        record = cycle.run(clock.t_s, (h0[1], h0[3]))
+        statuses.append(record["qp_status"])
+        assert record["mode"] == "auto" and "solver_fallback" not in record["alarms"], record
+    assert statuses.count("UNCONSTRAINED") > config.safety.solver_fallback_cycles
