@@ -19,11 +19,13 @@ import time
 from drivers import Driver, DriverError
 
 from .config import Config
+from .control.mpc import UNCONSTRAINED
 from .safety import SafetyLayer
 from .signals import convert_channels, flow_for_volts, volts_for_flow
 
 NAN4 = [math.nan] * 4
-SOLVED = ("PIQP_SOLVED", "not_used")
+# Statuses of a step whose flows came from this cycle's own plan (UNCONSTRAINED: see control/mpc.py).
+SOLVED = ("PIQP_SOLVED", UNCONSTRAINED, "not_used")
 
 
 class ControlCycle:

@@ -51,3 +51,21 @@ def test_a_daq_that_fails_gets_the_safe_state_and_the_estimate_coasts():
     clock.t_s = 12.0
     back = cycle.run(12.0, (0.0935, 0.0675))
     assert back["mode"] == "auto" and not cycle.driver_failed
+
+
+def test_cycles_the_qp_solved_without_piqp_are_not_solver_failures():
+    # At the operating point no limit is active: the MPC uses the unconstrained optimum
+    # (qp_status UNCONSTRAINED). More of those in a row than solver_fallback_cycles must
+    # neither raise the solver alarm nor force the safe state.
+    config = Config()
+    h0 = build_controller(config).model.operating_levels_m
+    scenario = parse_scenario({"plant": {"gamma_a": 0.25, "gamma_b": 0.25, "initial_levels_m": h0.tolist(),
+                                         "sensor_noise_std_m": 0.0}})
+    cycle, clock, driver = _cycle(scenario=scenario)
+    statuses = []
+    for k in range(3 * config.safety.solver_fallback_cycles):
+        clock.t_s = 4.0 * k
+        record = cycle.run(clock.t_s, (h0[1], h0[3]))
+        statuses.append(record["qp_status"])
+        assert record["mode"] == "auto" and "solver_fallback" not in record["alarms"], record
+    assert statuses.count("UNCONSTRAINED") > config.safety.solver_fallback_cycles

@@ -276,7 +276,7 @@ def test_identification_experiment_steps_the_pumps_in_manual_and_marks_the_log(d
     end = events_of(log, "experiment_end")
     assert end and json.loads(end[0]["detail"])["why"] == "complete"
     t1, t2 = step_events[0]["t_s"], step_events[1]["t_s"]
-    assert 56 <= t2 - t1 <= 64  # held for its hold_s, to the cycle
+    assert 60 - 1 <= t2 - t1 <= 64 + 1  # held for its hold_s, to the next 4 s cycle (plus start jitter)
     first = _cycles_between(log, t1, t2)
     second = _cycles_between(log, t2, end[0]["t_s"])
     assert all(c["mode"] == "manual" and c["pump_flow_m3s"] == pytest.approx([6e-6, 5e-6], abs=1e-12) for c in first)
