@@ -39,6 +39,11 @@ from .signals import FAILED, OK, ChannelReading
 TANKS = ("T1", "T2", "T3", "T4")
 PUMPS = ("A", "B")
 JUMP_HOLD_CYCLES = 1  # a one-cycle spike is rejected; a step that stays is accepted the cycle after
+CHANNELS = ("h1", "h2", "h3", "h4")
+SENSOR_KEYS = {what: tuple(f"sensor_{what}:{c}" for c in CHANNELS)
+               for what in ("failed", "out_of_range", "stuck", "implausible")}
+HIGH_KEYS = tuple(f"high:{t}" for t in TANKS)
+LOW_KEYS = tuple(f"low:{t}" for t in TANKS)
 TREND_GAIN = 0.2  # how fast the physics check learns a tank's steady deviation from eq. (1), per cycle
 
 
@@ -106,25 +111,27 @@ class SafetyLayer:
             predicted = [min(max(h + r * dt, 0.0), top) for h, r in zip(self._best_m, rates)]
         out = []
         for i in range(4):
-            name = f"h{i + 1}"
+            name = CHANNELS[i]
             status, level, raw = reading.status[i], reading.levels_m[i], raw_v[i]
             self._repeats[i] = self._repeats[i] + 1 if raw == self._last_raw[i] else 0
             self._last_raw[i] = raw
-            self._set(f"sensor_failed:{name}", status == FAILED,
-                      f"{name} loop current {reading.currents_a[i] * 1e3:.2f} mA: NE43 failed sensor or wire")
-            self._set(f"sensor_out_of_range:{name}", status not in (OK, FAILED),
-                      f"{name} loop current {reading.currents_a[i] * 1e3:.2f} mA: outside 3.8-20.5 mA")
+            current_ma = reading.currents_a[i] * 1e3
+            self._set(SENSOR_KEYS["failed"][i], status == FAILED,
+                      lambda: f"{name} loop current {current_ma:.2f} mA: NE43 failed sensor or wire")
+            self._set(SENSOR_KEYS["out_of_range"][i], status not in (OK, FAILED),
+                      lambda: f"{name} loop current {current_ma:.2f} mA: outside 3.8-20.5 mA")
             stuck = status != FAILED and self._repeats[i] + 1 >= s.stuck_cycles
-            self._set(f"sensor_stuck:{name}", stuck,
-                      f"{name} has read exactly {raw!r} V for {self._repeats[i] + 1} cycles")
+            repeats = self._repeats[i] + 1
+            self._set(SENSOR_KEYS["stuck"][i], stuck, lambda: f"{name} has read exactly {raw!r} V for {repeats} cycles")
             usable = status == OK and math.isfinite(level) and not stuck
             held = False
             if usable and predicted is not None:
                 held = self._check_physics(i, level, predicted[i])
             else:
                 self._jump_ref_m[i] = None
-            self._set(f"sensor_implausible:h{i + 1}", held,
-                      f"h{i + 1} jumped to {level:.4f} m, the physics says {predicted[i] if predicted else 0:.4f} m")
+            expected = predicted[i] if predicted else math.nan
+            self._set(SENSOR_KEYS["implausible"][i], held,
+                      lambda: f"{name} jumped to {level:.4f} m, the physics says {expected:.4f} m")
             out.append(level if usable and not held else math.nan)
         return tuple(out)
 
@@ -212,17 +219,17 @@ class SafetyLayer:
         (manual); ``levels_m`` are the levels to judge trips and alarms on (NaN where unknown)."""
         s = self.rules
         self._fallbacks = self._fallbacks + 1 if solver_failed else 0
-        self._set("solver_fallback", solver_failed, f"QP not solved for {self._fallbacks} cycle(s)")
+        self._set("solver_fallback", solver_failed, lambda: f"QP not solved for {self._fallbacks} cycle(s)")
         for i, h in enumerate(levels_m):
             if not math.isfinite(h):
                 continue
-            t = TANKS[i]
-            hi_on = f"high:{t}" in self.alarms
-            lo_on = f"low:{t}" in self.alarms
-            self._set(f"high:{t}", h >= s.high_alarm_m[i] or (hi_on and h > s.high_alarm_m[i] - s.alarm_deadband_m),
-                      f"{t} at {h:.4f} m, high alarm {s.high_alarm_m[i]} m")
-            self._set(f"low:{t}", h <= s.low_alarm_m[i] or (lo_on and h < s.low_alarm_m[i] + s.alarm_deadband_m),
-                      f"{t} at {h:.4f} m, low alarm {s.low_alarm_m[i]} m")
+            t, hi, lo = TANKS[i], s.high_alarm_m[i], s.low_alarm_m[i]
+            hi_key, lo_key = HIGH_KEYS[i], LOW_KEYS[i]
+            hi_on, lo_on = hi_key in self.alarms, lo_key in self.alarms
+            self._set(hi_key, h >= hi or (hi_on and h > hi - s.alarm_deadband_m),
+                      lambda: f"{t} at {h:.4f} m, high alarm {hi} m")
+            self._set(lo_key, h <= lo or (lo_on and h < lo + s.alarm_deadband_m),
+                      lambda: f"{t} at {h:.4f} m, low alarm {lo} m")
             if h >= s.trip_level_m[i] and i not in self.trips:
                 self.trips.add(i)
                 pumps = ", ".join(PUMPS[j] for j in self.feeders[i])
@@ -277,12 +284,18 @@ class SafetyLayer:
         """Alarms raised by the loop itself (driver, recorder, overrun)."""
         self._set(key, active, detail)
 
-    def _set(self, key: str, active: bool, detail: str) -> None:
-        if active and key not in self.alarms:
+    def _set(self, key: str, active: bool, detail) -> None:
+        """Raise or clear alarm ``key``. ``detail`` (a string, or a function giving one: formatted only
+        when the alarm is on, since most alarms are off in most cycles) says why."""
+        if not active:
+            if key in self.alarms:
+                del self.alarms[key]
+                self._pending.append(("alarm_cleared", key))
+            return
+        if callable(detail):
+            detail = detail()
+        if key not in self.alarms:
             self.alarms[key] = detail
             self._pending.append(("alarm", f"{key}: {detail}"))
-        elif not active and key in self.alarms:
-            del self.alarms[key]
-            self._pending.append(("alarm_cleared", key))
-        elif active:
+        else:
             self.alarms[key] = detail
