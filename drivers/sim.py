@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from qtsd.config import Config
-from qtsd.physics import TankParameters, integrate
+from qtsd.physics import TankParameters, integrate, merge_levels
 from qtsd.scenario import DaqError, Leak, OutletArea, PumpFail, Scenario, SensorBias, SensorOpen, SensorStuck
 
 from .base import Driver, DriverError
@@ -49,11 +49,12 @@ class SimulatedPlant:
         """The controller's geometry with the scenario's true split ratios and holes."""
         truth = scenario.plant
         params = config.model.tanks().with_changes(
-            gamma_a=truth.gamma_a, gamma_b=truth.gamma_b, outlet_areas_m2=tuple(truth.outlet_areas_m2)
+            gamma_a=truth.gamma_a, gamma_b=truth.gamma_b, outlet_areas_m2=tuple(truth.outlet_areas_m2),
+            walls_removed=(truth.wall_removed_t1_t2, truth.wall_removed_t3_t4),
         )
         # Water above the top would already have overflowed.
         levels = tuple(min(float(h), params.tank_height_m) for h in truth.initial_levels_m)
-        return cls(params=params, levels_m=levels)
+        return cls(params=params, levels_m=merge_levels(levels, params))
 
     def advance(self, duration_s: float) -> None:
         if duration_s > 0.0:
@@ -75,6 +76,9 @@ class SimDriver(Driver):
         self._level_lo_m = tuple(config.sensors.level_at_4ma_m)
         self._level_hi_m = tuple(config.sensors.level_at_20ma_m)
         self._pumps = config.pumps
+        truth = scenario.plant
+        self._pump_k_m3s = tuple(truth.pump_flow_per_volt_m3s or config.pumps.flow_per_volt_m3s)
+        self._pump_v0_v = tuple(truth.pump_zero_flow_voltage_v or config.pumps.zero_flow_voltage_v)
         self.plant = SimulatedPlant.from_scenario(scenario, config)
         self._t_s = 0.0
         self._open = False
@@ -199,7 +203,8 @@ class SimDriver(Driver):
         flows = []
         for j, v in enumerate(self._commanded_v):
             v = min(max(v, p.output_min_v), p.output_max_v)  # what the output stage can drive
-            q = p.flow_per_volt_m3s[j] * (v - p.zero_flow_voltage_v[j]) if v > p.zero_flow_voltage_v[j] else 0.0
+            k, v0 = self._pump_k_m3s[j], self._pump_v0_v[j]  # the real pump, not the calibration
+            q = k * (v - v0) if v > v0 else 0.0
             if any(e.pump == j + 1 and _active(e, t_s) for e in self._pump_fails):
                 q = 0.0
             flows.append(q)

@@ -30,6 +30,11 @@ class TankParameters:
     gamma_b: float  # share of pump B going to T2 (1 - gamma_b to T3)
     gravity_m_s2: float = 9.8
     tank_height_m: float = 0.20
+    # Identification set-ups of Section II.B: the common wall between T1 and T2
+    # (first) or T3 and T4 (second) taken out, so that the pair is one tank of
+    # area A1 + A2 (A3 + A4) draining through a2 (a4). The controller's model
+    # never has a wall removed.
+    walls_removed: tuple[bool, bool] = (False, False)
 
     def with_changes(self, **changes) -> "TankParameters":
         values = {f: getattr(self, f) for f in self.__dataclass_fields__}
@@ -62,18 +67,37 @@ def level_rates(flows_m3s, p: TankParameters, leak_areas_m2=(0.0, 0.0, 0.0, 0.0)
     in1, in2 = (1.0 - p.gamma_a) * q1, p.gamma_b * q2
     in3, in4 = (1.0 - p.gamma_b) * q2, p.gamma_a * q1
     out2, out4 = a2 + l2, a4 + l4
+    merged_12, merged_34 = p.walls_removed
 
     def f(h1, h2, h3, h4):
-        q12 = a1 * v(h1 - h2)
-        q34 = a3 * v(h3 - h4)
-        return (
-            (in1 - q12 - (l1 * v(h1) if l1 and h1 > 0 else 0.0)) / A1,
-            (in2 + q12 - out2 * v(h2 if h2 > 0 else 0.0)) / A2,
-            (in3 - q34 - (l3 * v(h3) if l3 and h3 > 0 else 0.0)) / A3,
-            (in4 + q34 - out4 * v(h4 if h4 > 0 else 0.0)) / A4,
-        )
+        leak1 = l1 * v(h1) if l1 and h1 > 0 else 0.0
+        leak3 = l3 * v(h3) if l3 and h3 > 0 else 0.0
+        drain2 = out2 * v(h2 if h2 > 0 else 0.0)
+        drain4 = out4 * v(h4 if h4 > 0 else 0.0)
+        if merged_12:  # one tank: both levels move together (they start equal, see merge_levels)
+            r1 = r2 = (in1 + in2 - leak1 - drain2) / (A1 + A2)
+        else:
+            q12 = a1 * v(h1 - h2)
+            r1, r2 = (in1 - q12 - leak1) / A1, (in2 + q12 - drain2) / A2
+        if merged_34:
+            r3 = r4 = (in3 + in4 - leak3 - drain4) / (A3 + A4)
+        else:
+            q34 = a3 * v(h3 - h4)
+            r3, r4 = (in3 - q34 - leak3) / A3, (in4 + q34 - drain4) / A4
+        return (r1, r2, r3, r4)
 
     return f
+
+
+def merge_levels(levels_m, p: TankParameters) -> tuple[float, float, float, float]:
+    """The levels once the water of a pair with its wall removed has evened out (volume kept)."""
+    A1, A2, A3, A4 = p.tank_areas_m2
+    h1, h2, h3, h4 = (float(h) for h in levels_m)
+    if p.walls_removed[0]:
+        h1 = h2 = (A1 * h1 + A2 * h2) / (A1 + A2)
+    if p.walls_removed[1]:
+        h3 = h4 = (A3 * h3 + A4 * h4) / (A3 + A4)
+    return (h1, h2, h3, h4)
 
 
 def level_derivatives(levels_m, flows_m3s, p: TankParameters, leak_areas_m2=(0.0, 0.0, 0.0, 0.0)):

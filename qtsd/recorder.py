@@ -49,7 +49,7 @@ CYCLE_SCHEMA = {
         "controller_flows_m3s": _number_array(2),
         "pump_flow_m3s": _number_array(2, nullable=True),  # null: the write failed
         "output_v": _number_array(2),
-        "mode": {"type": "string", "enum": ["auto", "safe"]},
+        "mode": {"type": "string", "enum": ["auto", "manual", "safe"]},
         "fault": STR_OR_NULL,
         "fallback": STR_OR_NULL,
         "compute_s": NUM,

@@ -30,9 +30,17 @@ class PlantTruth(Strict):
 
     gamma_a: Annotated[float, Field(ge=0, le=1)] = 0.25
     gamma_b: Annotated[float, Field(ge=0, le=1)] = 0.25
-    outlet_areas_m2: Annotated[list[Positive], Field(min_length=4, max_length=4)] = [8.5e-6, 6.0e-6, 8.5e-6, 6.7e-6]
+    # 0 is a shut valve (the identification experiments shut the T2 or T4 outlet).
+    outlet_areas_m2: Annotated[list[NonNeg], Field(min_length=4, max_length=4)] = [8.5e-6, 6.0e-6, 8.5e-6, 6.7e-6]
     initial_levels_m: Annotated[list[NonNeg], Field(min_length=4, max_length=4)] = [0.05, 0.03, 0.05, 0.03]
     sensor_noise_std_m: NonNeg = 0.0
+    # Section II.B: the common wall taken out, the pair is one tank (initial levels even out).
+    wall_removed_t1_t2: bool = False
+    wall_removed_t3_t4: bool = False
+    # The true pump drive (pump A, pump B); None: exactly the configuration's [pumps].
+    # Lets a dry run rehearse the pump calibration against a pump the config has wrong.
+    pump_flow_per_volt_m3s: Annotated[list[Positive], Field(min_length=2, max_length=2)] | None = None
+    pump_zero_flow_voltage_v: Annotated[list[float], Field(min_length=2, max_length=2)] | None = None
 
 
 class Setpoint(Strict):

@@ -1,0 +1,352 @@
+"""Section II.B from logs: the outlet areas, the split ratios and the pump calibration.
+
+Each fit works on the stretches of a log where the pumps held one manual
+command, reads the levels in SI and returns estimates with a confidence
+interval and the fit's residual. A log that cannot hold the experiment (the
+pumps were running, the wall was in, the outlet open, too few readings, no
+working sensor) is refused with one QtsdError that says what was wrong.
+
+Physics (ERRATA.md):
+- drain test, wall removed: sqrt(h) = sqrt(h0) - a2 sqrt(2g) t / (2 (A1 + A2)), eq. (2);
+- wall test, pump A off: dh1/dt = -(a1/A1) sqrt(2g (h1 - h2)), eq. (3), fitted
+  in its integral form (see fit_wall for why the outlet of T2 stays open);
+- pump calibration, both outlets shut: the water in the rig, sum A_i h_i,
+  rises at exactly the pump flow whatever the splits and holes are;
+- steady state (5): the flow through each hole follows from the levels, and
+  the mass balance of each tank gives (1 - ga) q1 = f1, ga q1 = f4 - f3,
+  (1 - gb) q2 = f3, gb q2 = f2 - f1: two equations per state for each gamma.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import Config
+from ..errors import QtsdError
+from .fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of, shared_slope_fit
+
+DRAIN_MIN_LEVEL_M = 0.010  # below 10 mm the noise of sqrt(h) and the outlet's entry losses dominate
+WALL_MIN_DIFF_M = 0.005  # h1 - h2 below 5 mm is within a few sensor noise levels of zero
+MERGED_GAP_M = 0.003  # with the wall out, both sensors see one water surface (noise ~0.5 mm each)
+MIN_READINGS = 10  # fewer readings than this give no trustworthy interval
+SETTLE_WINDOW_S = 200.0  # a steady state is judged, and averaged, over the last 200 s of a hold
+SETTLED_DRIFT_M = 0.001  # a level that still moves 1 mm over that window has not settled
+STILL_DRIFT_M = 0.002  # the water of the rig may move this little with both pumps stopped
+OVERFLOW_MARGIN_M = 0.002
+
+
+@dataclass(frozen=True)
+class Result:
+    """One identified number, ready for the report and the TOML snippet."""
+
+    name: str  # a1..a4, gamma_a, gamma_b, flow_per_volt_A/B, zero_flow_voltage_A/B
+    estimate: Estimate
+    unit: str
+    residual_rms: float  # RMS of the fit's residual, in residual_unit
+    residual_unit: str
+    readings: int
+    source: str  # the log(s) and the experiment
+
+
+@dataclass
+class Series:
+    """The manual-mode cycles of one log as arrays (SI)."""
+
+    where: str
+    config: Config
+    t_s: np.ndarray
+    levels_m: np.ndarray  # n x 4, NaN where a sensor failed
+    output_v: np.ndarray  # n x 2, what the outputs were told
+    flows_m3s: np.ndarray  # n x 2, the commanded flows under the log's pump calibration
+    manual: np.ndarray  # n, bool
+
+
+@dataclass(frozen=True)
+class Stretch:
+    """Readings that one constant manual command governed (its cycles and the next reading)."""
+
+    rows: np.ndarray
+    output_v: tuple[float, float]
+    flows_m3s: tuple[float, float]
+
+
+def _array(cycles, key, width):
+    out = np.full((len(cycles), width), np.nan)
+    for i, c in enumerate(cycles):
+        v = c.get(key)
+        if isinstance(v, list) and len(v) == width:
+            out[i] = [np.nan if x is None else x for x in v]
+    return out
+
+
+def series_of(run, where: str) -> Series:
+    cycles = run.cycles
+    if not cycles:
+        raise QtsdError(f"{where}: the log has no cycles")
+    manual = np.array([c.get("mode") == "manual" for c in cycles])
+    if not manual.any():
+        raise QtsdError(f"{where}: no cycle in manual mode; the identification experiments run with the pumps "
+                        "set by the operator (qtsd ctl mode manual --flows A B)")
+    return Series(where, run.config, np.array([c["t_s"] for c in cycles], float), _array(cycles, "levels_m", 4),
+                  _array(cycles, "output_v", 2), _array(cycles, "pump_flow_m3s", 2), manual)
+
+
+def stretches(s: Series) -> list[Stretch]:
+    """Runs of manual cycles with one output command. The reading of the cycle after the
+    last one is included: it was taken before the next command reached the pumps."""
+    out, i, n = [], 0, len(s.t_s)
+    while i < n:
+        if not s.manual[i] or not np.all(np.isfinite(s.output_v[i])):
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and s.manual[j + 1] and np.array_equal(s.output_v[j + 1], s.output_v[i]):
+            j += 1
+        rows = np.arange(i, min(j + 2, n))
+        out.append(Stretch(rows, tuple(s.output_v[i]), tuple(s.flows_m3s[i])))
+        i = j + 1
+    return out
+
+
+def _pumps_off(s: Series, what: str) -> list[Stretch]:
+    off = [st for st in stretches(s) if st.flows_m3s == (0.0, 0.0)]
+    if not off:
+        raise QtsdError(f"{s.where}: no stretch with both pumps stopped in manual mode; {what} runs with the pumps off")
+    return off
+
+
+def _check_no_overflow(s: Series, rows, tanks):
+    top = s.config.model.tank_height_m
+    for i in tanks:
+        h = s.levels_m[rows, i]
+        if np.any(h >= top - OVERFLOW_MARGIN_M):
+            t = s.t_s[rows][np.argmax(h >= top - OVERFLOW_MARGIN_M)]
+            raise QtsdError(f"{s.where}: T{i + 1} reached the top ({top * 1e3:.0f} mm) at t = {t:.0f} s; water was "
+                            "lost over the rim, so the test is void: fill less")
+
+
+def _sqrt_fit_result(name, segments, factor, unit, source):
+    """Shared-slope fit of sqrt(y) in t; the estimate is factor * slope; residual in metres."""
+    fit = shared_slope_fit(segments)
+    level_residual = np.concatenate([
+        y**2 - np.maximum(b + fit.slope.value * t, 0.0) ** 2  # back from sqrt(h) to h
+        for (t, y, _), b in zip(segments, fit.intercepts)
+    ])
+    return fit, Result(name, fit.slope.scaled(factor), unit, float(np.sqrt(np.mean(level_residual**2))), "m",
+                       fit.samples, source)
+
+
+def fit_drain(series: list[Series], name: str) -> Result:
+    """a2 (tanks 1+2) or a4 (tanks 3+4) from a drain of the merged tank, eq. (2)."""
+    up, low = (0, 1) if name == "a2" else (2, 3)
+    kind = f"drain-{name}"
+    segments, gaps = [], []
+    A, g = series[0].config.model.tank_areas_m2, series[0].config.model.gravity_m_s2  # one rig
+    area = A[up] + A[low]
+    for s in series:
+        usable = 0
+        for st in _pumps_off(s, f"a drain test ({kind})"):
+            h = s.levels_m[st.rows][:, [up, low]]
+            t = s.t_s[st.rows]
+            counts = np.sum(np.isfinite(h), axis=1)
+            keep = counts > 0
+            level = np.full(len(t), np.nan)
+            level[keep] = np.nanmean(h[keep], axis=1)  # one water surface: average the sensors that work
+            usable += int(keep.sum())
+            t, level, counts, h = t[keep], level[keep], counts[keep], h[keep]
+            below = np.nonzero(level < DRAIN_MIN_LEVEL_M)[0]
+            end = int(below[0]) if below.size else len(level)
+            both = counts[:end] == 2
+            gaps.extend(np.abs(h[:end][both, 0] - h[:end][both, 1]).tolist())
+            if end >= 3:
+                # var(sqrt(h)) = var(h) / (4 h): weight by h, and by the number of sensors averaged
+                segments.append((t[:end], np.sqrt(level[:end]), level[:end] * counts[:end]))
+        if usable == 0:
+            raise QtsdError(f"{s.where}: no usable reading of T{up + 1} or T{low + 1} with the pumps off "
+                            "(every sensor reading failed)")
+    n = sum(len(seg[0]) for seg in segments)
+    if n < MIN_READINGS:
+        raise QtsdError(f"{series[0].where}: only {n} readings of T{up + 1}/T{low + 1} above "
+                        f"{DRAIN_MIN_LEVEL_M * 1e3:.0f} mm with the pumps off; a drain test needs {MIN_READINGS} "
+                        "or more: fill the merged tank higher, log longer or sample faster")
+    if gaps and float(np.median(gaps)) > MERGED_GAP_M:
+        raise QtsdError(f"{series[0].where}: T{up + 1} and T{low + 1} differ by {np.median(gaps) * 1e3:.1f} mm "
+                        f"(median) during the drain; with the common wall removed they are one tank. Take out the "
+                        f"wall for {kind}, or this log is not a drain test")
+    fit, result = _sqrt_fit_result(name, segments, -2.0 * area / math.sqrt(2.0 * g), "m^2",
+                                   ", ".join(s.where for s in series) + f" ({kind})")
+    if fit.slope.value >= 0:
+        raise QtsdError(f"{series[0].where}: the level of T{up + 1}/T{low + 1} does not fall with the pumps off; "
+                        "is the outlet open?")
+    return result
+
+
+def fit_wall(series: list[Series], name: str) -> Result:
+    """a1 (T1 -> T2) or a3 (T3 -> T4) from the upper tank emptying into the lower one, eq. (3).
+
+    With its pump stopped, T1 has one way in or out, the hole in the wall:
+    dh1/dt = -(a1 / A1) sqrt(2 g (h1 - h2)), whatever the outlet of T2 does.
+    Integrated, h1(t) - h1(t0) = -(a1 / A1) * integral of sqrt(2 g (h1 - h2)) dt,
+    a straight line through the measured integral (trapezoids over the
+    readings) with a slope -a1 / A1: no derivative of noisy data is taken.
+    """
+    up, low = (0, 1) if name == "a1" else (2, 3)
+    kind, pump = f"wall-{name}", "A" if name == "a1" else "B"
+    j = 0 if name == "a1" else 1
+    segments = []
+    A, g = series[0].config.model.tank_areas_m2, series[0].config.model.gravity_m_s2  # one rig
+    for s in series:
+        stopped = [st for st in stretches(s) if st.flows_m3s[j] == 0.0]
+        if not stopped:
+            raise QtsdError(f"{s.where}: pump {pump} never stops in manual mode; for {kind} fill T{up + 1} with "
+                            f"pump {pump}, then stop it and log until h{up + 1} meets h{low + 1}")
+        usable = 0
+        for st in stopped:
+            rows = st.rows[np.all(np.isfinite(s.levels_m[st.rows][:, [up, low]]), axis=1)]
+            usable += len(rows)
+            if len(rows) < 3:
+                continue
+            _check_no_overflow(s, rows, (up, low))
+            t, h_up, h_low = s.t_s[rows], s.levels_m[rows, up], s.levels_m[rows, low]
+            diff = h_up - h_low
+            below = np.nonzero(diff < WALL_MIN_DIFF_M)[0]
+            end = int(below[0]) if below.size else len(diff)
+            if end < 3:
+                continue
+            t, diff, h_up = t[:end], diff[:end], h_up[:end]
+            speed = np.sqrt(2.0 * g * diff)
+            flowed = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
+            segments.append((flowed, h_up, np.ones_like(h_up)))
+        if usable == 0:
+            raise QtsdError(f"{s.where}: no usable reading of both T{up + 1} and T{low + 1} with pump {pump} "
+                            "stopped (the sensor readings failed)")
+    if not segments:
+        raise QtsdError(f"{series[0].where}: h{up + 1} - h{low + 1} never starts above {WALL_MIN_DIFF_M * 1e3:.0f} mm "
+                        f"with pump {pump} stopped; for {kind}, fill T{up + 1} with pump {pump} (wall in place), "
+                        "then stop the pump")
+    n = sum(len(seg[0]) for seg in segments)
+    if n < MIN_READINGS:
+        raise QtsdError(f"{series[0].where}: only {n} readings while h{up + 1} - h{low + 1} evens out; {kind} needs "
+                        f"{MIN_READINGS} or more: repeat the fill and stop, or sample faster (period_s = 1)")
+    fit = shared_slope_fit(segments)
+    if fit.slope.value >= 0:
+        raise QtsdError(f"{series[0].where}: T{up + 1} does not empty into T{low + 1} with pump {pump} stopped")
+    return Result(name, fit.slope.scaled(-A[up]), "m^2", float(np.sqrt(np.mean(fit.residuals**2))), "m",
+                  fit.samples, ", ".join(s.where for s in series) + f" ({kind})")
+
+
+def fit_pumps(series: list[Series], pump: str) -> list[Result]:
+    """The flow per volt and zero-flow voltage of pump A or B from the rise of the rig's water.
+
+    With both outlets shut no water leaves the rig, so sum(A_i h_i) rises at
+    exactly the pump's flow, whatever the splits and the wall holes do. Over
+    the steps at drive voltages V_s: volume = b_s + (k V_s + c) (t - t_s),
+    one intercept per step and one line q(V) = k V + c for all of them:
+    k is the flow per volt, V0 = -c / k the zero-flow voltage.
+    """
+    j = "AB".index(pump)
+    kind = f"pump-{pump.lower()}"
+    steps = []
+    A = np.array(series[0].config.model.tank_areas_m2)  # one rig
+    for s in series:
+        volume = s.levels_m @ A  # NaN where any sensor failed
+        usable = 0
+        for st in stretches(s):
+            rows = st.rows[np.isfinite(volume[st.rows])]
+            usable += len(rows)
+            if len(rows) < 3:
+                continue
+            _check_no_overflow(s, rows, range(4))
+            t = s.t_s[rows]
+            if st.flows_m3s == (0.0, 0.0):
+                trend = line_fit(t, volume[rows]).slope
+                fall = -trend.value * np.ptp(t) / A.sum()
+                if fall > max(STILL_DRIFT_M, 4 * trend.std_error * np.ptp(t) / A.sum()):
+                    raise QtsdError(f"{s.where}: the water in the rig fell by {fall * 1e3:.1f} mm in {np.ptp(t):.0f} s "
+                                    f"with both pumps stopped; shut the outlets of T2 and T4 for {kind}")
+            elif st.flows_m3s[j] > 0.0 and st.flows_m3s[1 - j] == 0.0:
+                steps.append((t - t[0], volume[rows], st.output_v[j]))
+        if usable == 0:
+            raise QtsdError(f"{s.where}: no cycle with all four levels readable; {kind} needs all four sensors")
+    volts = {round(step[2], 9) for step in steps}
+    if len(volts) < 2:
+        raise QtsdError(f"{series[0].where}: pump {pump} ran alone at {len(volts)} drive voltage(s); {kind} needs "
+                        f"pump {pump} alone (the other stopped) at two or more flows, better four")
+    n = sum(len(x[0]) for x in steps)
+    X = np.zeros((n, len(steps) + 2))
+    r = 0
+    for k, (dt, _, v) in enumerate(steps):
+        X[r:r + len(dt), k] = 1.0
+        X[r:r + len(dt), -2] = dt * v
+        X[r:r + len(dt), -1] = dt
+        r += len(dt)
+    try:
+        beta, cov, residuals, dof = least_squares(X, np.concatenate([x[1] for x in steps]))
+    except ValueError as e:
+        raise QtsdError(f"{series[0].where}: {kind}: {e}") from None
+    k_est = Estimate(float(beta[-2]), math.sqrt(cov[-2, -2]), dof)
+    if k_est.value <= 0:
+        raise QtsdError(f"{series[0].where}: the rig's water does not rise faster at a higher drive voltage of "
+                        f"pump {pump}; is this a {kind} log with the outlets shut?")
+    minus_c = Estimate(-float(beta[-1]), math.sqrt(cov[-1, -1]), dof)
+    v0 = ratio_of(minus_c, k_est, -float(cov[-2, -1]), dof)
+    rms_m = float(np.sqrt(np.mean(residuals**2))) / A.sum()  # as a level of the whole rig
+    source = ", ".join(s.where for s in series) + f" ({kind})"
+    return [Result(f"flow_per_volt_{pump}", k_est, "m^3/s per V", rms_m, "m", n, source),
+            Result(f"zero_flow_voltage_{pump}", v0, "V", rms_m, "m", n, source)]
+
+
+def pump_flows(volts, k_m3s_per_v, v0_v) -> np.ndarray:
+    """The pump law of [pumps]: q = k (V - V0) above the dead zone."""
+    v = np.asarray(volts, float)
+    return np.where(v > v0_v, np.asarray(k_m3s_per_v) * (v - np.asarray(v0_v)), 0.0)
+
+
+def fit_gammas(series: list[Series], outlet_areas_m2, k_m3s_per_v, v0_v) -> list[Result]:
+    """gamma_a and gamma_b from settled levels at several pump flow pairs, eq. (5)."""
+    a1, a2, a3, a4 = outlet_areas_m2
+    xa, ya, xb, yb, readings = [], [], [], [], 0
+    for s in series:
+        g2 = 2.0 * s.config.model.gravity_m_s2
+        for st in stretches(s):
+            t = s.t_s[st.rows]
+            if not (st.flows_m3s[0] > 0 and st.flows_m3s[1] > 0) or np.ptp(t) < 2 * SETTLE_WINDOW_S:
+                continue  # a fill or a short hold: not a steady state
+            rows = st.rows[t >= t[-1] - SETTLE_WINDOW_S]
+            means = []
+            for i in range(4):
+                ok = rows[np.isfinite(s.levels_m[rows, i])]
+                if len(ok) < MIN_READINGS:
+                    raise QtsdError(f"{s.where}: T{i + 1} has only {len(ok)} usable readings at the end of the hold "
+                                    f"from t = {t[0]:.0f} s; the steady state needs all four levels")
+                trend = line_fit(s.t_s[ok], s.levels_m[ok, i]).slope
+                drift = abs(trend.value) * SETTLE_WINDOW_S
+                if drift > max(SETTLED_DRIFT_M, 4 * trend.std_error * SETTLE_WINDOW_S):
+                    raise QtsdError(f"{s.where}: h{i + 1} still moved {drift * 1e3:.1f} mm over the last "
+                                    f"{SETTLE_WINDOW_S:.0f} s of the hold from t = {t[0]:.0f} s; hold each flow pair "
+                                    "until the levels settle (about 15 min)")
+                means.append(float(np.mean(s.levels_m[ok, i])))
+                readings += len(ok)
+            h1, h2, h3, h4 = means
+            q1, q2 = pump_flows(st.output_v, k_m3s_per_v, v0_v)
+
+            def v(dh):  # signed orifice velocity, as in eq. (1)
+                return math.copysign(math.sqrt(g2 * abs(dh)), dh)
+
+            f1, f2, f3, f4 = a1 * v(h1 - h2), a2 * v(h2), a3 * v(h3 - h4), a4 * v(h4)
+            xa += [q1, q1]
+            ya += [q1 - f1, f4 - f3]
+            xb += [q2, q2]
+            yb += [q2 - f3, f2 - f1]
+    if len(xa) < 4:
+        raise QtsdError(f"{series[0].where}: {len(xa) // 2} settled flow pair(s) with both pumps running; the split "
+                        f"ratios need two or more, each held {2 * SETTLE_WINDOW_S:.0f} s or longer")
+    source = ", ".join(s.where for s in series) + " (steady-states)"
+    out = []
+    for name, x, y in (("gamma_a", xa, ya), ("gamma_b", xb, yb)):
+        est, residuals = proportional_fit(np.array(x), np.array(y))
+        out.append(Result(name, est, "", float(np.sqrt(np.mean(residuals**2))), "m^3/s", readings, source))
+    return out

@@ -1,0 +1,127 @@
+"""Least-squares fits with confidence intervals: the statistics of the identification.
+
+Pure functions on numpy arrays. Every estimate comes with its standard error
+from the regression and a two-sided confidence interval from Student's t with
+the fit's degrees of freedom (scipy.stats), so that a short or noisy
+experiment shows a wide interval instead of a confident wrong number.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+CONFIDENCE = 0.95
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One identified number: value, standard error and its confidence interval."""
+
+    value: float
+    std_error: float
+    dof: int  # degrees of freedom of the t distribution behind the interval
+
+    @property
+    def half_width(self) -> float:
+        return float(stats.t.ppf(0.5 + CONFIDENCE / 2, self.dof)) * self.std_error
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return (self.value - self.half_width, self.value + self.half_width)
+
+    def scaled(self, factor: float) -> "Estimate":
+        """The estimate of factor * x (the interval scales with |factor|)."""
+        return Estimate(self.value * factor, self.std_error * abs(factor), self.dof)
+
+
+@dataclass(frozen=True)
+class SharedSlopeFit:
+    """y = intercept_k + slope * t over several segments k (repeats of one experiment)."""
+
+    slope: Estimate
+    intercepts: tuple[float, ...]
+    residuals: np.ndarray  # y - fit, all segments concatenated
+    samples: int
+
+
+def least_squares(X: np.ndarray, y: np.ndarray, w: np.ndarray | None = None):
+    """Weighted linear least squares: (beta, covariance, residuals, dof).
+
+    Weights are relative (inverse variances up to one common factor); the
+    covariance takes that factor from the weighted residuals.
+    """
+    n, p = X.shape
+    dof = n - p
+    if dof < 1:
+        raise ValueError(f"{n} samples cannot fit {p} parameters with a residual")
+    w = np.ones(n) if w is None else np.asarray(w, float)
+    sw = np.sqrt(w)
+    beta, *_ = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)
+    residuals = y - X @ beta
+    sigma2 = float(np.sum(w * residuals**2) / dof)
+    cov = sigma2 * np.linalg.inv((X * w[:, None]).T @ X)
+    return beta, cov, residuals, dof
+
+
+def shared_slope_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> SharedSlopeFit:
+    """Weighted least squares of straight lines that share one slope.
+
+    ``segments`` holds (t, y, weight) per segment. Each segment keeps its own
+    intercept (every repeat of a drain starts at its own level) while the
+    slope, the physical constant, is common.
+    """
+    t = np.concatenate([s[0] for s in segments])
+    y = np.concatenate([s[1] for s in segments])
+    w = np.concatenate([s[2] for s in segments])
+    X = np.zeros((len(t), len(segments) + 1))
+    X[:, 0] = t
+    start = 0
+    for k, s in enumerate(segments):
+        X[start:start + len(s[0]), k + 1] = 1.0
+        start += len(s[0])
+    beta, cov, residuals, dof = least_squares(X, y, w)
+    return SharedSlopeFit(Estimate(float(beta[0]), math.sqrt(cov[0, 0]), dof), tuple(beta[1:]), residuals, len(t))
+
+
+@dataclass(frozen=True)
+class LineFit:
+    """y = intercept + slope * x, with the covariance of the two."""
+
+    slope: Estimate
+    intercept: Estimate
+    covariance: np.ndarray  # 2 x 2 over (intercept, slope)
+    residuals: np.ndarray
+
+
+def line_fit(x: np.ndarray, y: np.ndarray) -> LineFit:
+    """Ordinary least squares of a straight line; needs three points or more for an interval."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if np.ptp(x) == 0.0:
+        raise ValueError("all points at one x cannot fit a line")
+    beta, cov, residuals, dof = least_squares(np.column_stack([np.ones_like(x), x]), y)
+    return LineFit(Estimate(float(beta[1]), math.sqrt(cov[1, 1]), dof),
+                   Estimate(float(beta[0]), math.sqrt(cov[0, 0]), dof), cov, residuals)
+
+
+def proportional_fit(x: np.ndarray, y: np.ndarray) -> tuple[Estimate, np.ndarray]:
+    """y = c * x through the origin; returns the estimate of c and the residuals."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    dof = len(x) - 1
+    if dof < 1:
+        raise ValueError(f"{len(x)} point(s) cannot fit a proportion with a residual")
+    sxx = float(x @ x)
+    c = float(x @ y) / sxx
+    residuals = y - c * x
+    sigma2 = float(residuals @ residuals / dof)
+    return Estimate(c, math.sqrt(sigma2 / sxx), dof), residuals
+
+
+def ratio_of(numerator: Estimate, denominator: Estimate, covariance: float, dof: int) -> Estimate:
+    """n / d with its standard error by the delta method (first-order propagation)."""
+    r = numerator.value / denominator.value
+    var = (numerator.std_error**2 - 2 * r * covariance + r**2 * denominator.std_error**2) / denominator.value**2
+    return Estimate(r, math.sqrt(max(var, 0.0)), dof)
