@@ -47,6 +47,51 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_rehearse(args) -> int:
+    from .config import load_config
+    from .identify import EXPERIMENTS, rehearse
+    from .scenario import load_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    if args.period_s is not None and not args.period_s > 0:
+        raise QtsdError(f"--period-s must be positive, got {args.period_s}")
+    r = rehearse(args.experiment, args.log, scenario, config, args.period_s)
+    e = EXPERIMENTS[args.experiment]
+    print(f"{e.kind}: {e.setup}")
+    print(f"  identifies {e.identifies}")
+    print(f"  {r.cycles} cycles every {r.plan.period_s:g} s in manual mode; true levels at the end "
+          f"{', '.join(f'{h * 1e3:.1f}' for h in r.final_levels_m)} mm")
+    print(f"log written to {args.log}; fit it with: qtsd identify {args.log}")
+    return 0
+
+
+def _cmd_identify(args) -> int:
+    from .identify import identify, toml_snippet
+    from .identify.report import describe
+
+    ident = identify(args.logs, args.experiment)
+    for r in ident.results.values():
+        print(describe(r))
+    snippet = toml_snippet(ident)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(snippet)
+        print(f"configuration snippet written to {args.out}")
+    else:
+        print()
+        print(snippet, end="")
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    from .plot import plot_log
+
+    plot_log(args.log, args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
@@ -72,6 +117,28 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--config")
     b.add_argument("--cycles", type=int, default=2000, help="controller steps to time (default 2000)")
     b.set_defaults(func=_cmd_bench)
+
+    from .identify.experiments import EXPERIMENTS
+
+    r = sub.add_parser("rehearse", help="dry run of an identification experiment (Section II.B) in manual mode")
+    r.add_argument("experiment", choices=list(EXPERIMENTS), help="which experiment")
+    r.add_argument("--log", required=True, help="write the run to this MCAP file")
+    r.add_argument("--scenario", help="scenario TOML whose [plant] is the simulated truth (default: Table II's)")
+    r.add_argument("--config", help="TOML configuration (default: the built-in paper rig)")
+    r.add_argument("--period-s", type=float, help="sampling period (default: the experiment's, else the config's)")
+    r.set_defaults(func=_cmd_rehearse)
+
+    i = sub.add_parser("identify", help="fit a1..a4, gamma_a, gamma_b and the pump calibration from experiment logs")
+    i.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs of the experiments")
+    i.add_argument("--experiment", choices=list(EXPERIMENTS),
+                   help="the experiment of the logs, for logs that do not record it")
+    i.add_argument("--out", help="write the configuration snippet (TOML) here instead of printing it")
+    i.set_defaults(func=_cmd_identify)
+
+    pl = sub.add_parser("plot", help="draw a log like the paper's figures: levels, pumps, disturbances, faults")
+    pl.add_argument("log", help="MCAP log")
+    pl.add_argument("-o", "--output", required=True, help="PNG file to write")
+    pl.set_defaults(func=_cmd_plot)
     return p
 
 

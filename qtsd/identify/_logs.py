@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,7 +50,7 @@ def read_run(path) -> Run:
                     topics[channel.topic].append(msg)
     except FileNotFoundError:
         raise QtsdError(f"{path}: no such file") from None
-    except (McapError, ValueError, EOFError, OSError) as e:
+    except (McapError, ValueError, EOFError, OSError, struct.error) as e:
         raise QtsdError(f"{path}: not a readable MCAP log: {e}") from None
     if "config" not in metadata:
         raise QtsdError(f"{path}: not a qtsd log (no qtsd metadata with the configuration)")

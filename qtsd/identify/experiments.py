@@ -96,7 +96,7 @@ def _schedule(config: Config, kind: str) -> tuple[list[Phase], float]:
         # Pumps off for 20 s (the water must stay put: outlets shut), then the pump alone at four
         # flows for 35 s each: the rig fills by about 0.1 m, clear of the top.
         phases, t = [Phase(0.0, off)], 20.0
-        for fraction in (0.1, 0.35, 0.6, 0.85):
+        for fraction in (0.05, 0.15, 0.85, 0.95):  # two low, two high: the most leverage for q(V)
             q = _flow(config, fraction)
             phases.append(Phase(t, (q, 0.0) if kind == "pump-a" else (0.0, q)))
             t += 35.0

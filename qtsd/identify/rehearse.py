@@ -59,7 +59,13 @@ class Rehearsal:
 
 
 def rehearse(kind: str, log_path, scenario: Scenario, config: Config, period_s: float | None = None) -> Rehearsal:
-    p = plan(kind, scenario, config, period_s)
+    """Dry run of experiment ``kind`` on the plant of ``scenario``, logged to ``log_path``."""
+    return run_plan(plan(kind, scenario, config, period_s), log_path, config)
+
+
+def run_plan(p: Plan, log_path, config: Config) -> Rehearsal:
+    """Dry run of a plan (also one changed by hand, e.g. to rehearse a mistake)."""
+    kind = p.experiment.kind
     config = config.model_copy(update={"controller": config.controller.model_copy(update={"period_s": p.period_s})})
     clock = VirtualClock()
     driver = SimDriver(p.scenario, config, clock)

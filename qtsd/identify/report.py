@@ -105,12 +105,12 @@ def toml_snippet(ident: Identification) -> str:
     lines = ["# Identified by `qtsd identify` (the paper's Section II.B) from:"]
     lines += [f"#   {path} ({kind})" for path, kind in ident.logs]
     lines.append(f"# Intervals: {CONFIDENCE:.0%} confidence, Student's t on the fit's residual.")
-    kept = f"not identified here: kept from the configuration recorded in {ident.base_source}"
+    kept = f"not identified, kept from the configuration recorded in {ident.base_source}"
     model, pumps = [], []
     areas = outlet_areas(r, base)
     if any(f"a{i}" in r for i in range(1, 5)):
         for i in range(1, 5):
-            model.append(f"# {describe(r[f'a{i}'])}" if f"a{i}" in r else f"# a{i} = {areas[i - 1]:.5g} m^2: {kept}")
+            model.append(f"# {describe(r[f'a{i}'])}" if f"a{i}" in r else f"# a{i} = {areas[i - 1]:.5g} m^2, {kept}")
         model.append(f"outlet_areas_m2 = [{', '.join(f'{a:.5g}' for a in areas)}]")
     for name in ("gamma_a", "gamma_b"):
         if name in r:
@@ -120,7 +120,7 @@ def toml_snippet(ident: Identification) -> str:
         for key, values, unit in (("flow_per_volt", k, "m^3/s per V"), ("zero_flow_voltage", v0, "V")):
             for p, value in zip("AB", values):
                 name = f"{key}_{p}"
-                pumps.append(f"# {describe(r[name])}" if name in r else f"# {name} = {value:.5g} {unit}: {kept}")
+                pumps.append(f"# {describe(r[name])}" if name in r else f"# {name} = {value:.5g} {unit}, {kept}")
         pumps.append(f"flow_per_volt_m3s = [{', '.join(f'{x:.5g}' for x in k)}]")
         pumps.append(f"zero_flow_voltage_v = [{', '.join(f'{x:.4f}' for x in v0)}]")
     out = lines
