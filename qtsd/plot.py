@@ -9,16 +9,10 @@ records (``fault``, ``trips``, ``alarms``) and from /qtsd/event.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .errors import QtsdError
-
-try:  # the shared log reader of qtsd (branch `recorder`); a stand-in until it is merged
-    from .logs import read_run
-except ImportError:  # pragma: no cover - depends on the merge order
-    from .identify._logs import read_run
+from .logs import read_run
 
 BAND_COLOURS = {"fault": "tab:red", "trip": "tab:orange", "alarm": "gold"}
 

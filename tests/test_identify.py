@@ -7,7 +7,6 @@ Expected values are that truth; tolerances are the Done-when of issue 5.
 """
 
 import json
-import math
 
 import jsonschema
 import pytest

@@ -15,14 +15,10 @@ from pathlib import Path
 
 from ..config import Config
 from ..errors import QtsdError
+from ..logs import read_run
 from .analyse import Result, fit_drain, fit_gammas, fit_pumps, fit_wall, series_of
 from .experiments import EXPERIMENTS
 from .fits import CONFIDENCE
-
-try:  # the shared log reader of qtsd (branch `recorder`); a stand-in until it is merged
-    from ..logs import read_run
-except ImportError:  # pragma: no cover - depends on the merge order
-    from ._logs import read_run
 
 
 @dataclass
