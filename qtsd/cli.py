@@ -165,8 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("identify", help="fit a1..a4, gamma_a, gamma_b and the pump calibration from experiment logs")
     i.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs of the experiments")
-    i.add_argument("--experiment", choices=list(EXPERIMENTS),
-                   help="the experiment of the logs, for logs that do not record it")
+    i.add_argument("--experiment", choices=list(EXPERIMENTS), action="append",
+                   help="the experiment of logs that do not record it: once for all logs, or once per LOG in order")
     i.add_argument("--out", help="write the configuration snippet (TOML) here instead of printing it")
     i.set_defaults(func=_cmd_identify)
 

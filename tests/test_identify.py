@@ -205,3 +205,37 @@ def test_the_cli_rehearses_and_writes_a_snippet(tmp_path, capsys):
     a4 = tomllib.loads(out.read_text())["model"]["outlet_areas_m2"][3]
     assert a4 == pytest.approx(6.7e-6, rel=0.02)
     assert "a4 = " in capsys.readouterr().out
+
+
+def test_a_log_that_does_not_record_its_experiment_takes_it_from_the_command_line(tmp_path):
+    """Logs of the daemon's manual mode carry no experiment: --experiment names it, once per log."""
+    from mcap.writer import Writer
+
+    from qtsd.logs import read_run
+
+    def strip(src, dst):  # the same log without the `experiment` metadata, as the daemon writes it
+        run = read_run(src)
+        with dst.open("wb") as f:
+            w = Writer(f)
+            w.start()
+            sid = w.register_schema("qtsd.Cycle", "jsonschema", json.dumps(CYCLE_SCHEMA).encode())
+            ch = w.register_channel("/qtsd/cycle", "json", sid)
+            w.add_metadata("qtsd", {k: v for k, v in run.metadata.items() if k != "experiment"})
+            for c in run.cycles:
+                c = {k: ([None if x != x else x for x in v] if isinstance(v, list) else v) for k, v in c.items()}
+                stamp = int(c["t_s"] * 1e9) + 1
+                w.add_message(ch, stamp, json.dumps(c).encode(), stamp)
+            w.finish()
+
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    rehearse("drain-a2", tmp_path / "a0.mcap", truth(seed=1), Config())
+    rehearse("drain-a4", tmp_path / "b0.mcap", truth(seed=2), Config())
+    strip(tmp_path / "a0.mcap", a)
+    strip(tmp_path / "b0.mcap", b)
+    assert "give --experiment" in _identify_error([a])
+    r = identify([a, b], ["drain-a2", "drain-a4"]).results
+    assert r["a2"].estimate.value == pytest.approx(TRUTH_AREAS_M2[1], rel=0.02)
+    assert r["a4"].estimate.value == pytest.approx(TRUTH_AREAS_M2[3], rel=0.02)
+    # The drain-a4 log called a drain-a2: T1 and T2 kept their wall, and that shows.
+    assert "with the common wall removed they are one tank" in _identify_error([a, b], ["drain-a2", "drain-a2"])
+    assert "2 --experiment for 1 logs" in _identify_error([a], ["drain-a2", "drain-a4"])

@@ -30,7 +30,7 @@ from .fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of,
 
 DRAIN_MIN_LEVEL_M = 0.010  # below 10 mm the noise of sqrt(h) and the outlet's entry losses dominate
 WALL_MIN_DIFF_M = 0.005  # h1 - h2 below 5 mm is within a few sensor noise levels of zero
-MERGED_GAP_M = 0.003  # with the wall out, both sensors see one water surface (noise ~0.5 mm each)
+MERGED_GAP_M = 0.003  # with the wall out, both sensors see one surface: 0.7 mm noise on the gap, ~1 mm offsets
 MIN_READINGS = 10  # fewer readings than this give no trustworthy interval
 SETTLE_WINDOW_S = 200.0  # a steady state is judged, and averaged, over the last 200 s of a hold
 SETTLED_DRIFT_M = 0.001  # a level that still moves 1 mm over that window has not settled
@@ -143,11 +143,11 @@ def fit_drain(series: list[Series], name: str) -> Result:
     """a2 (tanks 1+2) or a4 (tanks 3+4) from a drain of the merged tank, eq. (2)."""
     up, low = (0, 1) if name == "a2" else (2, 3)
     kind = f"drain-{name}"
-    segments, gaps = [], []
+    segments = []
     A, g = series[0].config.model.tank_areas_m2, series[0].config.model.gravity_m_s2  # one rig
     area = A[up] + A[low]
     for s in series:
-        usable = 0
+        usable, gaps = 0, []
         for st in _pumps_off(s, f"a drain test ({kind})"):
             h = s.levels_m[st.rows][:, [up, low]]
             t = s.t_s[st.rows]
@@ -160,22 +160,25 @@ def fit_drain(series: list[Series], name: str) -> Result:
             below = np.nonzero(level < DRAIN_MIN_LEVEL_M)[0]
             end = int(below[0]) if below.size else len(level)
             both = counts[:end] == 2
-            gaps.extend(np.abs(h[:end][both, 0] - h[:end][both, 1]).tolist())
+            gaps.extend((h[:end][both, 0] - h[:end][both, 1]).tolist())
             if end >= 3:
                 # var(sqrt(h)) = var(h) / (4 h): weight by h, and by the number of sensors averaged
                 segments.append((t[:end], np.sqrt(level[:end]), level[:end] * counts[:end]))
         if usable == 0:
             raise QtsdError(f"{s.where}: no usable reading of T{up + 1} or T{low + 1} with the pumps off "
                             "(every sensor reading failed)")
+        # One water surface: the two sensors differ by noise and offset only. With the wall in,
+        # they differ most right after the fill, so look at the large gaps, not the typical one.
+        if gaps and float(np.percentile(np.abs(gaps), 90)) > MERGED_GAP_M:
+            raise QtsdError(f"{s.where}: T{up + 1} and T{low + 1} differ by up to "
+                            f"{np.percentile(np.abs(gaps), 90) * 1e3:.1f} mm (90th percentile) during the drain; with "
+                            f"the common wall removed they are one tank. Take out the wall for {kind}, or this log "
+                            "is not a drain test")
     n = sum(len(seg[0]) for seg in segments)
     if n < MIN_READINGS:
         raise QtsdError(f"{series[0].where}: only {n} readings of T{up + 1}/T{low + 1} above "
                         f"{DRAIN_MIN_LEVEL_M * 1e3:.0f} mm with the pumps off; a drain test needs {MIN_READINGS} "
                         "or more: fill the merged tank higher, log longer or sample faster")
-    if gaps and float(np.median(gaps)) > MERGED_GAP_M:
-        raise QtsdError(f"{series[0].where}: T{up + 1} and T{low + 1} differ by {np.median(gaps) * 1e3:.1f} mm "
-                        f"(median) during the drain; with the common wall removed they are one tank. Take out the "
-                        f"wall for {kind}, or this log is not a drain test")
     fit, result = _sqrt_fit_result(name, segments, -2.0 * area / math.sqrt(2.0 * g), "m^2",
                                    ", ".join(s.where for s in series) + f" ({kind})")
     if fit.slope.value >= 0:

@@ -47,15 +47,21 @@ def experiment_of(run, where: str, given: str | None) -> str:
     return kind
 
 
-def identify(paths, experiment: str | None = None) -> Identification:
+def identify(paths, experiment: str | list[str] | None = None) -> Identification:
+    """Fit every experiment the logs hold. ``experiment``: one kind for all logs, or one per log."""
     if not paths:
         raise QtsdError("give at least one log")
+    kinds = experiment if isinstance(experiment, list) else [experiment] * len(paths)
+    if len(kinds) == 1:
+        kinds = kinds * len(paths)
+    if len(kinds) != len(paths):
+        raise QtsdError(f"{len(kinds)} --experiment for {len(paths)} logs: give one for all, or one per log in order")
     by_kind: dict[str, list] = {}
     logs, base, base_source = [], None, None
-    for path in paths:
+    for path, given in zip(paths, kinds):
         where = str(path)
         run = read_run(path)
-        kind = experiment_of(run, where, experiment)
+        kind = experiment_of(run, where, given)
         by_kind.setdefault(kind, []).append(series_of(run, where))
         logs.append((where, kind))
         if base is None:
