@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .config import load_config
-from .errors import QtsdError
+from .plot import draw_flow_limits, pyplot
 from .scenario import load_scenario
 from .simulate import RunSummary, run_scenario
 
@@ -29,13 +29,7 @@ def markdown_table(runs: list[RunSummary]) -> str:
 
 
 def plot_runs(runs: list[RunSummary], path: Path, limits) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise QtsdError("the figure needs matplotlib: pip install 'qtsd[plot]'") from None
+    plt = pyplot()
     fig, axes = plt.subplots(3, len(runs), figsize=(6 * len(runs), 9), sharex=True, squeeze=False)
     for col, r in enumerate(runs):
         t = r.times_s
@@ -50,8 +44,7 @@ def plot_runs(runs: list[RunSummary], path: Path, limits) -> None:
         ax = axes[2][col]
         ax.plot(t, r.flows_m3s[:, 0] * 1e6, label="pump A q1")
         ax.plot(t, r.flows_m3s[:, 1] * 1e6, label="pump B q2")
-        for lim in (limits.flow_min_m3s, limits.flow_max_m3s):
-            ax.axhline(lim * 1e6, color="k", linestyle=":", linewidth=1)
+        draw_flow_limits(ax, limits)
         ax.set_ylabel("flow [ml/s]")
         ax.set_xlabel("time [s]")
         ax.set_title(f"{r.controller.upper()}: pump commands and limits")

@@ -63,16 +63,30 @@ def bands(run) -> dict[str, list[tuple[float, float]]]:
     return {kind: _merge(v) for kind, v in out.items()}
 
 
-def figure_of_run(run, title: str = ""):
-    """The matplotlib Figure of one run (the caller saves or inspects it)."""
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend, or a QtsdError that says how to install it."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from matplotlib.patches import Patch
     except ImportError:
         raise QtsdError("plots need matplotlib: pip install 'qtsd[plot]'") from None
+    return plt
+
+
+def draw_flow_limits(ax, limits) -> None:
+    """The flow limits (12) as dotted lines on an axes in ml/s, with one legend entry."""
+    for value in (limits.flow_min_m3s, limits.flow_max_m3s):
+        ax.axhline(value * 1e6, color="k", linestyle=":", linewidth=1)
+    ax.plot([], [], "k:", linewidth=1, label="flow limits (12)")
+
+
+def figure_of_run(run, title: str = ""):
+    """The matplotlib Figure of one run (the caller saves or inspects it)."""
+    plt = pyplot()
+    from matplotlib.patches import Patch
+
     cycles = run.cycles
     if not cycles:
         raise QtsdError(f"{title or 'the log'}: no cycles to plot")
@@ -103,9 +117,7 @@ def figure_of_run(run, title: str = ""):
     ax = axes[2]
     ax.step(t, flows_mls[:, 0], where="post", color="tab:blue", label="pump A q1")
     ax.step(t, flows_mls[:, 1], where="post", color="tab:green", label="pump B q2")
-    for value in (lim.flow_min_m3s, lim.flow_max_m3s):
-        ax.axhline(value * 1e6, color="k", linestyle=":", linewidth=1)
-    ax.plot([], [], "k:", linewidth=1, label="flow limits (12)")
+    draw_flow_limits(ax, lim)
     ax.set_title("Pump commands against the flow limits")
     ax.set_ylabel("flow [ml/s]")
     ax = axes[3]
@@ -144,8 +156,7 @@ def plot_log(path, output):
     """Read ``path`` and write its figure to ``output`` (PNG); returns the Figure."""
     run = read_run(path)
     fig = figure_of_run(run, str(path))
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     try:
         fig.savefig(output, dpi=100)
     finally:
