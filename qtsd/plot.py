@@ -103,7 +103,8 @@ def figure_of_run(run, title: str = ""):
     ax = axes[0]
     for idx, col, colour in ((1, 0, "tab:blue"), (3, 1, "tab:green")):
         ax.plot(t, levels_mm[:, idx], color=colour, linewidth=1, label=f"h{idx + 1} measured")
-        ax.plot(t, setpoint_mm[:, col], "--", color=colour, linewidth=1.5, label=f"h{idx + 1} setpoint")
+        if np.isfinite(setpoint_mm[:, col]).any():
+            ax.plot(t, setpoint_mm[:, col], "--", color=colour, linewidth=1.5, label=f"h{idx + 1} setpoint")
     ax.set_title("Controlled levels: T2 and T4 against their setpoints")
     ax.set_ylabel("level [mm]")
     ax = axes[1]
@@ -142,9 +143,9 @@ def figure_of_run(run, title: str = ""):
     for a in axes:
         a.grid(True, alpha=0.3)
         if a.get_legend_handles_labels()[0]:
-            a.legend(loc="upper right", fontsize="small", ncol=2)
+            a.legend(loc="best", fontsize="small", ncol=2)
     if proxies:
-        axes[0].legend(handles=axes[0].get_legend_handles_labels()[0] + proxies, loc="upper right",
+        axes[0].legend(handles=axes[0].get_legend_handles_labels()[0] + proxies, loc="best",
                        fontsize="small", ncol=3)
     duration = t[-1] - t[0] if len(t) > 1 else 0.0
     fig.suptitle(f"{title}  ({len(cycles)} cycles, {duration:.0f} s, controller {run.metadata.get('controller', '?')})")

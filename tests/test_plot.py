@@ -70,3 +70,12 @@ def test_without_matplotlib_the_error_says_how_to_install_it(tmp_path, monkeypat
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(QtsdError, match=r"pip install 'qtsd\[plot\]'"):
         plot_log(path, tmp_path / "x.png")
+
+
+def test_a_manual_mode_log_shows_no_setpoint_it_did_not_track(tmp_path):
+    from qtsd.identify import rehearse
+
+    rehearse("drain-a2", tmp_path / "d.mcap", parse_scenario({}), Config())
+    fig = plot_log(tmp_path / "d.mcap", tmp_path / "d.png")
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert labels == ["h2 measured", "h4 measured"]
