@@ -308,6 +308,11 @@ def pump_flows(volts, k_m3s_per_v, v0_v) -> np.ndarray:
     return np.where(v > v0_v, np.asarray(k_m3s_per_v) * (v - np.asarray(v0_v)), 0.0)
 
 
+def _speed(dh_m: float, two_g: float) -> float:
+    """Signed orifice velocity sign(dh) sqrt(2 g |dh|)."""
+    return math.copysign(math.sqrt(two_g * abs(dh_m)), dh_m)
+
+
 def fit_gammas(series: list[Series], outlet_areas_m2, k_m3s_per_v, v0_v) -> list[Result]:
     """gamma_a and gamma_b from settled levels at several pump flow pairs, eq. (5)."""
     a1, a2, a3, a4 = outlet_areas_m2
@@ -330,16 +335,14 @@ def fit_gammas(series: list[Series], outlet_areas_m2, k_m3s_per_v, v0_v) -> list
                 if drift > max(SETTLED_DRIFT_M, 4 * trend.std_error * SETTLE_WINDOW_S):
                     raise QtsdError(f"{s.where}: h{i + 1} still moved {drift * 1e3:.1f} mm over the last "
                                     f"{SETTLE_WINDOW_S:.0f} s of the hold from t = {t[0]:.0f} s; hold each flow pair "
-                                    "until the levels settle (about 15 min)")
+                                    "until the levels settle (about 25 min)")
                 means.append(float(np.mean(s.levels_m[ok, i])))
                 readings += len(ok)
             h1, h2, h3, h4 = means
             q1, q2 = pump_flows(st.output_v, k_m3s_per_v, v0_v)
-
-            def v(dh):  # signed orifice velocity, as in eq. (1)
-                return math.copysign(math.sqrt(g2 * abs(dh)), dh)
-
-            f1, f2, f3, f4 = a1 * v(h1 - h2), a2 * v(h2), a3 * v(h3 - h4), a4 * v(h4)
+            # the flows through the holes, eq. (1) with the sign of ERRATA.md
+            f1, f2 = a1 * _speed(h1 - h2, g2), a2 * _speed(h2, g2)
+            f3, f4 = a3 * _speed(h3 - h4, g2), a4 * _speed(h4, g2)
             xa += [q1, q1]
             ya += [q1 - f1, f4 - f3]
             xb += [q2, q2]
