@@ -207,31 +207,36 @@ def test_the_cli_rehearses_and_writes_a_snippet(tmp_path, capsys):
     assert "a4 = " in capsys.readouterr().out
 
 
+def daemon_log(dst, parts):
+    """A log as the daemon writes it: no `experiment` metadata, the cycles of each
+    (rehearsal log, experiment name) one after the other, each part marked by the
+    daemon's experiment_start / experiment_end events (name None: not marked)."""
+    from qtsd.logs import read_run
+    from qtsd.recorder import Recorder
+
+    first = read_run(parts[0][0])
+    offset = 0.0
+    with Recorder(dst, 1_700_000_000_000_000_000, {k: v for k, v in first.metadata.items() if k != "experiment"}) as rec:
+        for src, name in parts:
+            cycles = read_run(src).cycles
+            if name:
+                rec.event(offset, "experiment_start", json.dumps({"name": name, "steps": []}))
+            for c in cycles:
+                c = dict(c, t_s=c["t_s"] + offset)
+                rec.write("/qtsd/cycle", c["t_s"], c)
+            end = cycles[-1]["t_s"] + offset
+            if name:
+                rec.event(end, "experiment_end", json.dumps({"name": name, "why": "complete"}))
+            offset = end + 100.0
+
+
 def test_a_log_that_does_not_record_its_experiment_takes_it_from_the_command_line(tmp_path):
     """Logs of the daemon's manual mode carry no experiment: --experiment names it, once per log."""
-    from mcap.writer import Writer
-
-    from qtsd.logs import read_run
-
-    def strip(src, dst):  # the same log without the `experiment` metadata, as the daemon writes it
-        run = read_run(src)
-        with dst.open("wb") as f:
-            w = Writer(f)
-            w.start()
-            sid = w.register_schema("qtsd.Cycle", "jsonschema", json.dumps(CYCLE_SCHEMA).encode())
-            ch = w.register_channel("/qtsd/cycle", "json", sid)
-            w.add_metadata("qtsd", {k: v for k, v in run.metadata.items() if k != "experiment"})
-            for c in run.cycles:
-                c = {k: ([None if x != x else x for x in v] if isinstance(v, list) else v) for k, v in c.items()}
-                stamp = int(c["t_s"] * 1e9) + 1
-                w.add_message(ch, stamp, json.dumps(c).encode(), stamp)
-            w.finish()
-
-    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
     rehearse("drain-a2", tmp_path / "a0.mcap", truth(seed=1), Config())
     rehearse("drain-a4", tmp_path / "b0.mcap", truth(seed=2), Config())
-    strip(tmp_path / "a0.mcap", a)
-    strip(tmp_path / "b0.mcap", b)
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    daemon_log(a, [(tmp_path / "a0.mcap", None)])
+    daemon_log(b, [(tmp_path / "b0.mcap", None)])
     assert "give --experiment" in _identify_error([a])
     r = identify([a, b], ["drain-a2", "drain-a4"]).results
     assert r["a2"].estimate.value == pytest.approx(TRUTH_AREAS_M2[1], rel=0.02)
@@ -239,3 +244,23 @@ def test_a_log_that_does_not_record_its_experiment_takes_it_from_the_command_lin
     # The drain-a4 log called a drain-a2: T1 and T2 kept their wall, and that shows.
     assert "with the common wall removed they are one tank" in _identify_error([a, b], ["drain-a2", "drain-a2"])
     assert "2 --experiment for 1 logs" in _identify_error([a], ["drain-a2", "drain-a4"])
+
+
+def test_one_daemon_log_holds_several_experiments_named_by_qtsd_ctl_experiment(tmp_path):
+    """`qtsd ctl experiment drain-a2 ...` then `... drain-a4 ...` in one run: each is fitted on its own part."""
+    rehearse("drain-a2", tmp_path / "a0.mcap", truth(seed=1), Config())
+    rehearse("drain-a4", tmp_path / "b0.mcap", truth(seed=2), Config())
+    rehearse("wall-a1", tmp_path / "c0.mcap", truth(seed=3), Config())
+    day = tmp_path / "day.mcap"
+    # Between the two drains, an unmarked stretch (the operator refilling, say) that no fit may use.
+    daemon_log(day, [(tmp_path / "a0.mcap", "drain-a2"), (tmp_path / "c0.mcap", None),
+                     (tmp_path / "b0.mcap", "drain-a4")])
+    ident = identify([day])
+    assert sorted(ident.results) == ["a2", "a4"]
+    assert ident.results["a2"].estimate.value == pytest.approx(TRUTH_AREAS_M2[1], rel=0.02)
+    assert ident.results["a4"].estimate.value == pytest.approx(TRUTH_AREAS_M2[3], rel=0.02)
+    assert [kind for _, kind in ident.logs] == ["drain-a2", "drain-a4"]
+    other = tmp_path / "other.mcap"
+    daemon_log(other, [(tmp_path / "a0.mcap", "drain-T2-T4")])
+    message = _identify_error([other])
+    assert "(it holds drain-T2-T4)" in message and "qtsd ctl experiment drain-a2" in message

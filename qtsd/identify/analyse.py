@@ -82,10 +82,12 @@ def _array(cycles, key, width):
     return out
 
 
-def series_of(run, where: str) -> Series:
-    cycles = run.cycles
+def series_of(run, where: str, from_s: float | None = None, to_s: float | None = None) -> Series:
+    """The cycles of a log, or of the part from_s..to_s (inclusive) that one experiment took."""
+    cycles = [c for c in run.cycles
+              if (from_s is None or c["t_s"] >= from_s) and (to_s is None or c["t_s"] <= to_s)]
     if not cycles:
-        raise QtsdError(f"{where}: the log has no cycles")
+        raise QtsdError(f"{where}: the log has no cycles" + ("" if from_s is None else " in that experiment"))
     manual = np.array([c.get("mode") == "manual" for c in cycles])
     if not manual.any():
         raise QtsdError(f"{where}: no cycle in manual mode; the identification experiments run with the pumps "

@@ -133,13 +133,6 @@ class Plan:
     phases: list[Phase]
     period_s: float
 
-    def flows_at(self, t_s: float) -> tuple[float, float]:
-        flows = self.phases[0].flows_m3s
-        for p in self.phases:
-            if p.start_s <= t_s:
-                flows = p.flows_m3s
-        return flows
-
 
 def plan(kind: str, scenario: Scenario, config: Config, period_s: float | None = None) -> Plan:
     """The dry run of experiment ``kind`` on the plant of ``scenario`` (its events are kept)."""

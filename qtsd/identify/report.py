@@ -29,7 +29,14 @@ class Identification:
     logs: list[tuple[str, str]]  # (path, experiment kind)
 
 
-def experiment_of(run, where: str, given: str | None) -> str:
+def experiments_of(run, where: str, given: str | None) -> list[tuple[str, float | None, float | None]]:
+    """(kind, from_s, to_s) of each experiment a log holds; None: the whole log.
+
+    In order: the kind given on the command line; the kind a rehearsal
+    records in its metadata; else each `qtsd ctl experiment NAME` of a
+    daemon's log whose NAME is a kind, from its experiment_start event to its
+    experiment_end (so one day's log can hold several experiments).
+    """
     recorded = None
     if "experiment" in run.metadata:
         try:
@@ -38,13 +45,33 @@ def experiment_of(run, where: str, given: str | None) -> str:
             raise QtsdError(f"{where}: the metadata `experiment` is not a JSON object with a `kind`") from None
     if given and recorded and given != recorded:
         raise QtsdError(f"{where}: the log holds the experiment {recorded!r}, not {given!r}")
-    kind = given or recorded
-    if kind is None:
-        raise QtsdError(f"{where}: the log does not say which experiment it holds; give --experiment "
-                        f"({'|'.join(EXPERIMENTS)})")
-    if kind not in EXPERIMENTS:
-        raise QtsdError(f"{where}: unknown experiment {kind!r}; one of: {', '.join(EXPERIMENTS)}")
-    return kind
+    if given or recorded:
+        kind = given or recorded
+        if kind not in EXPERIMENTS:
+            raise QtsdError(f"{where}: unknown experiment {kind!r}; one of: {', '.join(EXPERIMENTS)}")
+        return [(kind, None, None)]
+    windows, open_name, open_at = [], None, None
+    for e in run.events:
+        if e.get("kind") not in ("experiment_start", "experiment_end"):
+            continue
+        try:
+            name = json.loads(e["detail"])["name"]
+        except (ValueError, KeyError, TypeError):
+            raise QtsdError(f"{where}: an {e['kind']} event at t = {e['t_s']:g} s has no experiment name") from None
+        if open_name is not None:  # an end, or a start that replaces the running experiment
+            windows.append((open_name, open_at, float(e["t_s"])))
+            open_name = None
+        if e["kind"] == "experiment_start":
+            open_name, open_at = name, float(e["t_s"])
+    if open_name is not None:
+        windows.append((open_name, open_at, None))
+    known = [w for w in windows if w[0] in EXPERIMENTS]
+    if not known:
+        names = f" (it holds {', '.join(sorted({w[0] for w in windows}))})" if windows else ""
+        raise QtsdError(f"{where}: the log does not say which experiment it holds{names}; give --experiment "
+                        f"({'|'.join(EXPERIMENTS)}), or name the experiment after its kind: "
+                        "qtsd ctl experiment drain-a2 --step 0 0 300")
+    return known
 
 
 def identify(paths, experiment: str | list[str] | None = None) -> Identification:
@@ -61,9 +88,10 @@ def identify(paths, experiment: str | list[str] | None = None) -> Identification
     for path, given in zip(paths, kinds):
         where = str(path)
         run = read_run(path)
-        kind = experiment_of(run, where, given)
-        by_kind.setdefault(kind, []).append(series_of(run, where))
-        logs.append((where, kind))
+        for kind, from_s, to_s in experiments_of(run, where, given):
+            part = where if from_s is None else f"{where} [{from_s:.0f} s-{'end' if to_s is None else f'{to_s:.0f} s'}]"
+            by_kind.setdefault(kind, []).append(series_of(run, part, from_s, to_s))
+            logs.append((part, kind))
         if base is None:
             base, base_source = run.config, where
     results: dict[str, Result] = {}
