@@ -41,14 +41,22 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    if args.recorder:
+    if args.loop:
+        from .service.bench_loop import run_loop_bench
+
+        run_loop_bench(args.loop_cycles, args.service_s)
+    elif args.recorder:
         from .bench_recorder import run_recorder_bench
 
         run_recorder_bench(args.config, args.cycles)
-        return 0
-    from .bench import run_bench
+    elif args.drivers:
+        from .bench import run_driver_bench
 
-    run_bench(args.config, args.cycles)
+        run_driver_bench(args.cycles)
+    else:
+        from .bench import run_bench
+
+        run_bench(args.config, args.cycles)
     return 0
 
 
@@ -97,6 +105,24 @@ def _cmd_plot(args) -> int:
     return 0
 
 
+def _cmd_run(args) -> int:
+    from .config import load_config
+    from .service.journal import configure
+    from .service.loop import Options, serve
+
+    config = load_config(args.config)
+    if args.speed <= 0:
+        raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
+    options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket, max_cycles=args.cycles)
+    return serve(config, options, args.scenario, configure())
+
+
+def _cmd_ctl(args) -> int:
+    from .ctl import run_ctl
+
+    return run_ctl(args)
+
+
 def _cmd_replay(args) -> int:
     from .config import load_config
     from .logs import read_run
@@ -125,6 +151,17 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_plant(args) -> int:
+    from .config import load_config
+    from .plant import run_plant
+    from .scenario import load_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario)
+    run_plant(args, scenario, config)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
@@ -146,11 +183,30 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--config")
     m.set_defaults(func=_cmd_compare)
 
+    r = sub.add_parser("run", help="the daemon: control the plant every period until stopped (SIGTERM)")
+    r.add_argument("config", nargs="?", help="TOML configuration (default: the built-in paper rig on the simulated plant)")
+    r.add_argument("--scenario", help="simulated driver only: the plant truth and events to follow")
+    r.add_argument("--speed", type=float, default=1.0, help="simulated driver only: run this many times faster than real time")
+    r.add_argument("--log", help="write the run to this MCAP file")
+    r.add_argument("--log-dir", help="write the run to a new MCAP file in this directory, named by its start time")
+    r.add_argument("--socket", help="control socket path (default: service.socket_path, or $QTSD_SOCKET)")
+    r.add_argument("--cycles", type=int, help="stop after this many cycles")
+    r.set_defaults(func=_cmd_run)
+
+    from .ctl import add_ctl_parser
+
+    add_ctl_parser(sub, _cmd_ctl)
+
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")
     b.add_argument("--cycles", type=int, default=2000, help="controller steps to time (default 2000)")
+    b.add_argument("--loop", action="store_true", help="time the daemon's loop: start-time error, drift, CPU, memory")
+    b.add_argument("--loop-cycles", type=int, default=10000, help="cycles per --loop timing run (default 10000)")
+    b.add_argument("--service-s", type=float, default=60.0, help="seconds of the 4 s period run of --loop")
     b.add_argument("--recorder", action="store_true",
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
+    b.add_argument("--drivers", action="store_true",
+                   help="instead: time each hardware driver's read and write against its test double or emulator")
     b.set_defaults(func=_cmd_bench)
 
     from .identify.experiments import EXPERIMENTS
@@ -170,10 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--out", help="write the configuration snippet (TOML) here instead of printing it")
     i.set_defaults(func=_cmd_identify)
 
-    pl = sub.add_parser("plot", help="draw a log like the paper's figures: levels, pumps, disturbances, faults")
-    pl.add_argument("log", help="MCAP log")
-    pl.add_argument("-o", "--output", required=True, help="PNG file to write")
-    pl.set_defaults(func=_cmd_plot)
+    pt = sub.add_parser("plot", help="draw a log like the paper's figures: levels, pumps, disturbances, faults")
+    pt.add_argument("log", help="MCAP log")
+    pt.add_argument("-o", "--output", required=True, help="PNG file to write")
+    pt.set_defaults(func=_cmd_plot)
 
     r = sub.add_parser("replay", help="run the controller again on a log's measurements; compare the commands")
     r.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
@@ -185,6 +241,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
     e.add_argument("--csv", required=True, metavar="DIR", help="output directory")
     e.set_defaults(func=_cmd_export)
+
+    pl = sub.add_parser("plant", help="the simulated plant in real time behind emulated ADAM modules on a serial line")
+    pl.add_argument("scenario", nargs="?", help="scenario TOML: the plant's truth and events (default: Table II)")
+    line = pl.add_mutually_exclusive_group(required=True)
+    line.add_argument("--port", help="serial port to serve on (e.g. a USB-RS485 adapter)")
+    line.add_argument("--pty", action="store_true", help="make a pseudo-terminal and print its path")
+    pl.add_argument("--link", help="also symlink the port at this stable path (replaced on each start)")
+    pl.add_argument("--baudrate", type=int, default=9600, help="for --port (default 9600)")
+    pl.add_argument("--config", help="configuration: calibration, and the [driver] adam addresses and checksum")
+    pl.add_argument("--log", help="write the plant's true state to this MCAP file (/qtsd/sim/plant)")
+    pl.add_argument("--duration-s", type=float, help="stop after this long (default: the scenario's duration)")
+    pl.set_defaults(func=_cmd_plant)
     return p
 
 

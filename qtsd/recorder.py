@@ -37,6 +37,7 @@ CYCLE_SCHEMA = {
         "currents_a": _number_array(4, nullable=True),
         "sensor_status": {"type": "array", "items": {"type": "string"}, "minItems": 4, "maxItems": 4},
         "levels_m": _number_array(4, nullable=True),
+        "estimator_levels_m": _number_array(4, nullable=True),  # null: not trusted by the safety layer
         "setpoint_m": _number_array(2),
         "estimate_m": _number_array(4),
         "disturbance_m": _number_array(4),
@@ -49,14 +50,20 @@ CYCLE_SCHEMA = {
         "planned_flows_m3s": {"type": "array", "items": _number_array(2)},
         "controller_flows_m3s": _number_array(2),
         "pump_flow_m3s": _number_array(2, nullable=True),  # null: the write failed
+        # the flows the controller was told the pumps got in the period before (null: unknown)
+        "previous_flows_m3s": {"oneOf": [{"type": "null"}, _number_array(2, nullable=True)]},
         "output_v": _number_array(2),
         "mode": {"type": "string", "enum": ["auto", "manual", "safe"]},
         "fault": STR_OR_NULL,
         "fallback": STR_OR_NULL,
         "compute_s": NUM,
-        # Written by the daemon (not by a dry run): the safety layer and the cycle's timing.
+        # The safety layer's view (every run): active alarms and latched trips, and whether
+        # the estimator was reinitialised after this cycle (a replay resets there too).
         "alarms": {"type": "array", "items": {"type": "string"}},
         "trips": {"type": "array", "items": {"type": "string"}},
+        "controller_reset": {"type": "boolean"},
+        # Written by the daemon (not by a dry run): the cycle's timing.
+        "cycle": {"type": "integer"},  # k: the cycle's start deadline is t0 + k * period
         "start_error_s": NUM,  # how late (+) or early (-) the cycle started against its schedule
         "cycle_s": NUM,  # wall time of the whole cycle
         "overrun": {"type": "boolean"},
@@ -89,7 +96,7 @@ TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/e
 
 # Fields that may hold NaN (a failed channel, a failed write). JSON has no
 # NaN: they are written as null. Only these are scanned, to keep recording cheap.
-NULLABLE = ("raw_v", "currents_a", "levels_m", "pump_flow_m3s")
+NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_m3s", "previous_flows_m3s")
 
 # The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
 INDEX_BYTES_PER_CHUNK = 128

@@ -2,11 +2,14 @@
 
 Each /qtsd/cycle record is fed to a fresh controller in log order, as the
 loop fed it: a cycle whose read failed (``qp_status`` "not_run") coasts the
-observer; any other steps it with the recorded levels and setpoint. Either
-way the controller is told the flows the pumps got the cycle before (the
-previous record's ``pump_flow_m3s``; None when it is missing or failed, and
-for the first cycle). A ``controller_reset`` event resets it before the next
-cycle. With the recorded configuration this is a determinism check: every
+observer; any other steps it with the levels the estimator was fed
+(``estimator_levels_m``: NaN where the safety layer did not trust a channel;
+``levels_m`` in logs older than that field) and the setpoint. Either way the
+controller is told the flows the pumps got the cycle before (the previous
+record's ``pump_flow_m3s``; None when it is missing or failed, and for the
+first cycle). A record with ``controller_reset`` resets it after that cycle,
+as the loop did; in a log without that field, a ``controller_reset`` event
+resets it before the next cycle. With the recorded configuration this is a determinism check: every
 command must come back within ``DETERMINISM_TOLERANCE_M3S``.
 """
 
@@ -52,13 +55,15 @@ class ReplayReport:
         return self.cycles / self.wall_s if self.wall_s > 0 else math.inf
 
 
-def _previous_flows(record: dict | None):
-    if record is None:
-        return None
-    flows = record.get("pump_flow_m3s")
+def _applied(flows):
+    """Flows a controller can be told: None when unknown (missing, or a failed write)."""
     if flows is None or not all(math.isfinite(v) for v in flows):
         return None
     return tuple(flows)
+
+
+def _previous_flows(record: dict | None):
+    return None if record is None else _applied(record.get("pump_flow_m3s"))
 
 
 def _replayed_record(record: dict, result, compute_s: float) -> dict:
@@ -83,28 +88,36 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
     previous = None
     replayed, diffs, times = [], [], []
     coasted = resets = 0
+    flagged = False  # the records carry controller_reset themselves
     started = time.perf_counter()
     for topic, message in run.messages:
         if topic == "/qtsd/event":
-            if message.get("kind") == "controller_reset":
+            if message.get("kind") == "controller_reset" and not flagged:
                 controller.reset()
                 resets += 1
             continue
         if topic != "/qtsd/cycle":
             continue
-        applied = _previous_flows(previous)
+        # the record says what the controller was told; older logs: the previous record's flows
+        applied = _applied(message["previous_flows_m3s"]) if "previous_flows_m3s" in message else _previous_flows(previous)
         if message.get("qp_status") == "not_run":
             controller.coast(applied)
             coasted += 1
             replayed.append(dict(message))
         else:
             t0 = time.perf_counter()
-            result = controller.step(message["levels_m"], message["setpoint_m"], applied)
+            result = controller.step(message.get("estimator_levels_m", message["levels_m"]), message["setpoint_m"],
+                                     applied)
             replayed.append(_replayed_record(message, result, time.perf_counter() - t0))
             recorded = message.get("controller_flows_m3s")
             if recorded is not None:
                 diffs.append(np.asarray(result.flows_m3s, dtype=float) - np.asarray(recorded, dtype=float))
                 times.append(message["t_s"])
+        if "controller_reset" in message:
+            flagged = True
+            if message["controller_reset"]:
+                controller.reset()
+                resets += 1
         previous = message
     wall = time.perf_counter() - started
     d = np.array(diffs).reshape(-1, 2)

@@ -90,10 +90,12 @@ def sim(directory: str) -> None:
     while True:
         clock.t_s = t = k * PERIOD_S
         sp = DEFAULT_SCENARIO.setpoint_at(t % DEFAULT_SCENARIO.duration_s)
-        rec.write("/qtsd/cycle", t, loop.run(t, (sp.h2_m, sp.h4_m)))
-        if k == 60:  # the daemon's word that it reinitialised the estimator
+        record = loop.run(t, (sp.h2_m, sp.h4_m))
+        if k == 60:  # as the safety layer asks on a diverged estimate: reset after this cycle, and say so
             loop.controller.reset()
+            record["controller_reset"] = True
             rec.event(t, "controller_reset", "test: estimator reinitialised")
+        rec.write("/qtsd/cycle", t, record)
         rec.commit()
         print(f"committed {k}", flush=True)
         k += 1

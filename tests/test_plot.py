@@ -9,7 +9,9 @@ import pytest
 from qtsd.cli import main
 from qtsd.config import Config
 from qtsd.errors import QtsdError
-from qtsd.plot import bands, figure_of_run, plot_log
+from matplotlib.colors import to_rgb
+
+from qtsd.plot import BAND_COLOURS, bands, figure_of_run, plot_log
 from qtsd.scenario import parse_scenario
 from qtsd.simulate import run_scenario
 
@@ -49,7 +51,10 @@ def test_a_fault_is_a_shaded_band_on_every_panel_where_it_happened(tmp_path):
     # The DAQ fails from 100 s to 120 s: the cycles at 100..116 s are faulty (4 s period).
     fig = plot_log(dry_run(tmp_path, [{"kind": "daq_error", "at_s": 100.0, "duration_s": 20.0}]), tmp_path / "x.png")
     for ax in fig.axes:
-        assert spans(ax) == [(pytest.approx(100.0), pytest.approx(120.0))]
+        # the fault's band (the daemon's safety layer may add an alarm band over the same time)
+        assert {(round(a, 6), round(b, 6)) for a, b in spans(ax)} == {(100.0, 120.0)}
+        red = to_rgb(BAND_COLOURS["fault"])
+        assert any(tuple(p.get_facecolor()[:3]) == pytest.approx(red) for p in ax.patches)
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert "fault (1)" in labels
 

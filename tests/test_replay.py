@@ -121,7 +121,7 @@ def test_a_killed_rotated_run_of_the_real_loop_replays(tmp_path, capsys):
 
 
 def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
-    # the same killed-run layout, but the reset event is dropped: replay must then disagree after it
+    # the same killed-run layout, but the reset is taken out of the log: replay must then disagree after it
     child = subprocess.Popen([sys.executable, str(CHILD), "sim", str(tmp_path)], env=ENV,
                              stdout=subprocess.PIPE, text=True)
     try:
@@ -132,7 +132,8 @@ def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
         child.send_signal(signal.SIGKILL)
         child.wait()
     run = read_run(tmp_path)
-    run.messages = [(t, m) for t, m in run.messages if t != "/qtsd/event"]
+    run.messages = [(t, {**m, "controller_reset": False} if t == "/qtsd/cycle" else m)
+                    for t, m in run.messages if t != "/qtsd/event"]
     report = replay(run)
     assert report.differing_cycles > 0 and report.first_difference_s == 61 * 4.0
 
@@ -169,3 +170,13 @@ def test_a_bad_log_is_one_line_and_status_2(tmp_path, capsys, command):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and str(bad) in err and "not an MCAP file" in err
+
+
+@pytest.mark.parametrize("name, kind", [("leak-and-valve", "mpc"), ("unreachable-setpoint", "mpc"),
+                                        ("paper-table2", "lqr")])
+def test_every_shipped_scenario_replays_exactly(tmp_path, name, kind):
+    log = tmp_path / f"{name}-{kind}.mcap"
+    run_scenario(load_scenario(SCENARIOS / f"{name}.toml"), Config(), kind, log)
+    report = replay(read_run(log))
+    assert report.controller == kind and report.compared == report.cycles
+    assert report.reproduced, report
