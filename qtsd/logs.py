@@ -171,3 +171,15 @@ def read_run(path: str | Path) -> Run:
             if topic in per_topic:
                 per_topic[topic].append(message)
     return run
+
+
+def field_array(cycles: list[dict], key: str, width: int):
+    """One field of every cycle as a (cycles x width) numpy array; NaN where a cycle lacks it or has null."""
+    import numpy as np
+
+    out = np.full((len(cycles), width), np.nan)
+    for i, c in enumerate(cycles):
+        v = c.get(key)
+        if isinstance(v, list) and len(v) == width:
+            out[i] = [np.nan if x is None else x for x in v]
+    return out

@@ -12,18 +12,10 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import QtsdError
-from .logs import read_run
+from .logs import field_array, read_run
 
 BAND_COLOURS = {"fault": "tab:red", "trip": "tab:orange", "alarm": "gold"}
 
-
-def _column(cycles, key, width):
-    out = np.full((len(cycles), width), np.nan)
-    for i, c in enumerate(cycles):
-        v = c.get(key)
-        if isinstance(v, list) and len(v) == width:
-            out[i] = [np.nan if x is None else x for x in v]
-    return out
 
 
 def _merge(intervals):
@@ -92,12 +84,12 @@ def figure_of_run(run, title: str = ""):
         raise QtsdError(f"{title or 'the log'}: no cycles to plot")
     lim = run.config.limits
     t = np.array([c["t_s"] for c in cycles], float)
-    levels_mm = _column(cycles, "levels_m", 4) * 1e3
-    setpoint_mm = _column(cycles, "setpoint_m", 2) * 1e3
+    levels_mm = field_array(cycles, "levels_m", 4) * 1e3
+    setpoint_mm = field_array(cycles, "setpoint_m", 2) * 1e3
     auto = np.array([c.get("mode") == "auto" for c in cycles])
     setpoint_mm[~auto] = np.nan  # a setpoint is tracked only in auto mode
-    flows_mls = _column(cycles, "pump_flow_m3s", 2) * 1e6
-    disturbance_mm = _column(cycles, "disturbance_m", 4) * 1e3
+    flows_mls = field_array(cycles, "pump_flow_m3s", 2) * 1e6
+    disturbance_mm = field_array(cycles, "disturbance_m", 4) * 1e3
 
     fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True)
     ax = axes[0]

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..config import Config
 from ..errors import QtsdError
+from ..logs import field_array
 from .fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of, shared_slope_fit
 
 DRAIN_MIN_LEVEL_M = 0.010  # below 10 mm the noise of sqrt(h) and the outlet's entry losses dominate
@@ -73,14 +74,6 @@ class Stretch:
     flows_m3s: tuple[float, float]
 
 
-def _array(cycles, key, width):
-    out = np.full((len(cycles), width), np.nan)
-    for i, c in enumerate(cycles):
-        v = c.get(key)
-        if isinstance(v, list) and len(v) == width:
-            out[i] = [np.nan if x is None else x for x in v]
-    return out
-
 
 def series_of(run, where: str, from_s: float | None = None, to_s: float | None = None) -> Series:
     """The cycles of a log, or of the part from_s..to_s (inclusive) that one experiment took."""
@@ -92,8 +85,8 @@ def series_of(run, where: str, from_s: float | None = None, to_s: float | None =
     if not manual.any():
         raise QtsdError(f"{where}: no cycle in manual mode; the identification experiments run with the pumps "
                         "set by the operator (qtsd ctl mode manual --flows A B)")
-    return Series(where, run.config, np.array([c["t_s"] for c in cycles], float), _array(cycles, "levels_m", 4),
-                  _array(cycles, "output_v", 2), _array(cycles, "pump_flow_m3s", 2), manual)
+    return Series(where, run.config, np.array([c["t_s"] for c in cycles], float), field_array(cycles, "levels_m", 4),
+                  field_array(cycles, "output_v", 2), field_array(cycles, "pump_flow_m3s", 2), manual)
 
 
 def stretches(s: Series) -> list[Stretch]:
