@@ -198,7 +198,8 @@ class RotatingRecorder:
         except OSError as e:
             self._failed(t_s, e)
 
-    def close(self) -> None:
+    def close(self, wait_s: float = COMPACT_WAIT_S) -> None:
+        """Close the file being written; wait at most ``wait_s`` for compactions still running."""
         if self._recorder is not None:
             try:
                 self._recorder.close()
@@ -206,7 +207,7 @@ class RotatingRecorder:
             except OSError as e:
                 self._failed(self._last_t_s, e)
             self._recorder = None
-        deadline = time.monotonic() + COMPACT_WAIT_S
+        deadline = time.monotonic() + wait_s
         for p in self._compactions:
             try:
                 p.wait(timeout=max(0.0, deadline - time.monotonic()))

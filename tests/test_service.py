@@ -84,7 +84,10 @@ def test_notify_socket_gets_ready_watchdog_and_stopping(daemon_factory, tmp_path
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(notify_path))
     notify.settimeout(10)
-    d = daemon_factory(speed=100, extra_env={"NOTIFY_SOCKET": str(notify_path), "WATCHDOG_USEC": "2000000"})
+    # the rotating recorder, with files that rotate (and compact) every 100 s of plant time
+    config = _config(tmp_path, "[recorder]\nrotate_interval_s = 100.0\n")
+    d = daemon_factory(config=config, speed=100, log_dir=tmp_path / "logs",
+                       extra_env={"NOTIFY_SOCKET": str(notify_path), "WATCHDOG_USEC": "2000000"})
     messages = []
     while not any("READY=1" in m for m in messages):
         messages.append(notify.recv(4096).decode())
@@ -92,9 +95,9 @@ def test_notify_socket_gets_ready_watchdog_and_stopping(daemon_factory, tmp_path
     assert f"MAINPID={d.proc.pid}" in ready and "STATUS=" in ready
     assert d.socket.exists()  # READY comes after the start-up checks and the socket
     watchdogs = 0
-    while watchdogs < 5:
+    while watchdogs < 80:  # 320 s of plant time: three rotations behind us
         watchdogs += "WATCHDOG=1" in notify.recv(4096).decode()
-    d.stop()
+    assert d.stop() < 2.0 and d.proc.returncode == 0
     notify.settimeout(0.5)
     rest = []
     try:
@@ -104,6 +107,12 @@ def test_notify_socket_gets_ready_watchdog_and_stopping(daemon_factory, tmp_path
         pass
     assert any("STOPPING=1" in m for m in rest), rest
     notify.close()
+    from qtsd.logs import read_run
+
+    (run_dir,) = (tmp_path / "logs").glob("run-*")
+    run = read_run(run_dir)
+    assert len(run.files) >= 4 and not run.truncated  # closed cleanly, every file with its footer
+    assert [c["cycle"] for c in run.cycles] == list(range(len(run.cycles)))
 
 
 def test_fault_drill_alarms_safe_outputs_within_one_cycle_and_recovery(daemon_factory, tmp_path):

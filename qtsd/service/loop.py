@@ -40,6 +40,7 @@ FINAL_SLEEP_S = 0.002  # select() wakes with ms resolution; the last 2 ms are sl
 # Linux lets a poll/select timeout fire late by 0.1 % of its length (4 ms on a 4 s wait):
 # waiting in slices of at most this long keeps that slack below 0.25 ms.
 MAX_SELECT_S = 0.25
+SHUTDOWN_COMPACT_WAIT_S = 0.5
 
 
 @dataclass
@@ -398,7 +399,9 @@ class Daemon:
         if self.t0 is not None:
             self.event("stop", f"{reason}: outputs in the safe state after {self.k} cycle(s)")
         if self.recorder is not None:
-            self.recorder.close()
+            # SIGTERM must be done within 2 s: do not wait out the compaction of the last file (a
+            # compaction cut short leaves the file as it was, complete and readable, only larger).
+            self.recorder.close(wait_s=SHUTDOWN_COMPACT_WAIT_S)
         if self.server is not None:
             self.server.close()
         self.notifier.close()
@@ -467,5 +470,5 @@ class _SingleFile:
     def commit(self) -> None:
         self._guard(lambda: self._recorder.commit())
 
-    def close(self) -> None:
+    def close(self, wait_s: float = 0.0) -> None:
         self._guard(lambda: self._recorder.close())
