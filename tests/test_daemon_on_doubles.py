@@ -69,6 +69,7 @@ def test_the_daemon_tracks_a_setpoint_through_each_ctypes_driver(kind, tmp_path,
     try:
         d.wait_ready()
         d.wait_plant_time(700)
+        t_stop = plant.t_s()  # the plant's clock (it started before the daemon); after this the pumps stop
         d.stop()
     finally:
         d.kill()
@@ -77,6 +78,5 @@ def test_the_daemon_tracks_a_setpoint_through_each_ctypes_driver(kind, tmp_path,
     assert d.proc.returncode == 0, d.stderr()
     cycles = read_log(d.log)["/qtsd/cycle"]
     assert all(c["fault"] is None and c["mode"] == "auto" for c in cycles)
-    t_end = plant.history[-1][0]  # the plant's clock (it started before the daemon)
-    last = np.array([h for t, h in plant.history if t_end - 100 <= t <= t_end])
+    last = np.array([h for t, h in plant.history if t_stop - 100 <= t <= t_stop])
     assert np.abs(last[:, 1] - SETPOINT_M[0]).mean() < 0.5e-3 and np.abs(last[:, 3] - SETPOINT_M[1]).mean() < 0.5e-3
