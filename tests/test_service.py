@@ -343,3 +343,35 @@ def test_speed_on_a_hardware_driver_is_refused_without_the_hil_flag(tmp_path):
                           "--speed", "10", "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=60)
     assert out.returncode == 2 and "--hil-dry-run" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_mode_transfers_are_bumpless(daemon_factory, tmp_path):
+    config = _config(tmp_path, "[service]\ninitial_setpoint_m = [0.0935, 0.0675]\n")
+    d = daemon_factory(config=config, scenario=SCENARIOS / "paper-table2.toml", speed=100)
+    d.wait_ready()
+    d.wait_plant_time(500)
+    held = d.ctl({"cmd": "mode", "mode": "manual"})  # no flows: hold what the pumps get now
+    t_manual = d.ctl({"cmd": "status"})["t_s"]
+    d.wait_plant_time(t_manual + 40)
+    away = [held["flows_m3s"][0] + 1.5e-6, held["flows_m3s"][1] - 1.0e-6]  # the operator moves the pumps
+    assert d.ctl({"cmd": "mode", "mode": "manual", "flows_m3s": away})["ok"]
+    d.wait_plant_time(t_manual + 140)
+    assert d.ctl({"cmd": "mode", "mode": "auto"})["ok"]
+    t_auto = d.ctl({"cmd": "status"})["t_s"]
+    d.wait_plant_time(t_auto + 100)
+    d.stop()
+    cycles = read_log(d.log)["/qtsd/cycle"]
+    first_manual = next(i for i, c in enumerate(cycles) if c["mode"] == "manual")
+    last_manual = max(i for i, c in enumerate(cycles) if c["mode"] == "manual")
+    last_auto, back = cycles[first_manual - 1], cycles[last_manual + 1:]
+    # auto -> manual: the pumps keep exactly the flows they had
+    assert held["flows_m3s"] == last_auto["pump_flow_m3s"]
+    assert cycles[first_manual]["pump_flow_m3s"] == pytest.approx(held["flows_m3s"], abs=1e-12)
+    # manual -> auto: what makes the transfer bumpless is that the controller takes over from where
+    # the plant is. It was told every cycle the flows the pumps really had (its move penalty starts
+    # from the manual flows, not from its own command before manual), and its estimate followed the
+    # levels all through manual, so it does not act on a stale picture of the plant.
+    manual_flows = cycles[last_manual]["pump_flow_m3s"]
+    assert back[0]["mode"] == "auto" and back[0]["previous_flows_m3s"] == manual_flows
+    for c in cycles[first_manual:last_manual + 2]:
+        assert np.abs(np.subtract(c["estimate_m"], c["levels_m"])).max() < 2e-3  # 4 x the 0.5 mm noise
