@@ -146,9 +146,12 @@ class Daemon:
             except OSError as e:
                 self.log.warning("realtime_refused", detail=f"SCHED_FIFO {priority}: {e.strerror or e}; "
                                                             "running on the normal scheduler")
-        policy = os.sched_getscheduler(0)
-        if policy == os.SCHED_FIFO:
-            return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+        try:  # a seccomp filter (the unit's SystemCallFilter) may refuse even the question
+            policy = os.sched_getscheduler(0)
+            if policy == os.SCHED_FIFO:
+                return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+        except OSError:
+            return "unknown"
         return "SCHED_RR" if policy == os.SCHED_RR else "normal"
 
     def plant_time_s(self) -> float:
