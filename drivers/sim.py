@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from qtsd.config import Config
+from qtsd.config import Config, DriverSection
 from qtsd.physics import TankParameters, integrate, merge_levels
 from qtsd.scenario import DaqError, Leak, OutletArea, PumpFail, Scenario, SensorBias, SensorOpen, SensorStuck
 
@@ -85,10 +85,13 @@ class SimDriver(Driver):
         self._noise_std_m = scenario.plant.sensor_noise_std_m
         self._rng = np.random.default_rng(scenario.seed)
         self._noise: list[float] = []  # drawn in blocks: one numpy call per 256 reads, same stream
-        lo_v, hi_v = config.driver.adc_range_v
+        # A configuration of a hardware driver (a lab's own file, rehearsed in a dry run) has no
+        # simulated ADC: the sim section's defaults (the USB-4716's 16 bits over 0-5 V) stand in.
+        adc = config.driver if config.driver.kind == "sim" else DriverSection()
+        lo_v, hi_v = adc.adc_range_v
         self._adc_lo_v = lo_v
-        self._adc_step_v = (hi_v - lo_v) / 2 ** config.driver.adc_bits
-        self._adc_max_code = 2 ** config.driver.adc_bits - 1
+        self._adc_step_v = (hi_v - lo_v) / 2 ** adc.adc_bits
+        self._adc_max_code = 2 ** adc.adc_bits - 1
         # A DAQ powers up with its outputs at 0 V.
         self._commanded_v = (0.0, 0.0)
 

@@ -3,9 +3,32 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from .errors import QtsdError
+
+
+def _positive(text: str) -> float:
+    """An argparse type: a finite number above zero (a speed, a duration)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    """An argparse type: a whole number of at least 1 (cycles)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def _cmd_check(args) -> int:
@@ -111,8 +134,6 @@ def _cmd_run(args) -> int:
     from .service.loop import Options, serve
 
     config = load_config(args.config)
-    if args.speed <= 0:
-        raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
     options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket,
                       max_cycles=args.cycles, hil_dry_run=args.hil_dry_run)
     return serve(config, options, args.scenario, configure())
@@ -187,11 +208,11 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="the daemon: control the plant every period until stopped (SIGTERM)")
     r.add_argument("config", nargs="?", help="TOML configuration (default: the built-in paper rig on the simulated plant)")
     r.add_argument("--scenario", help="simulated driver only: the plant truth and events to follow")
-    r.add_argument("--speed", type=float, default=1.0, help="simulated driver only: run this many times faster than real time")
+    r.add_argument("--speed", type=_positive, default=1.0, help="simulated driver only: run this many times faster than real time")
     r.add_argument("--log", help="write the run to this MCAP file")
     r.add_argument("--log-dir", help="write the run to a new MCAP file in this directory, named by its start time")
     r.add_argument("--socket", help="control socket path (default: service.socket_path, or $QTSD_SOCKET)")
-    r.add_argument("--cycles", type=int, help="stop after this many cycles")
+    r.add_argument("--cycles", type=_count, help="stop after this many cycles")
     r.add_argument("--hil-dry-run", action="store_true",
                    help="allow --speed with a hardware driver: only against `qtsd plant --speed` on the other end")
     r.set_defaults(func=_cmd_run)
@@ -202,10 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")
-    b.add_argument("--cycles", type=int, default=2000, help="controller steps to time (default 2000)")
+    b.add_argument("--cycles", type=_count, default=2000, help="controller steps to time (default 2000)")
     b.add_argument("--loop", action="store_true", help="time the daemon's loop: start-time error, drift, CPU, memory")
-    b.add_argument("--loop-cycles", type=int, default=10000, help="cycles per --loop timing run (default 10000)")
-    b.add_argument("--service-s", type=float, default=60.0, help="seconds of the 4 s period run of --loop")
+    b.add_argument("--loop-cycles", type=_count, default=10000, help="cycles per --loop timing run (default 10000)")
+    b.add_argument("--service-s", type=_positive, default=60.0, help="seconds of the 4 s period run of --loop")
     b.add_argument("--recorder", action="store_true",
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
     b.add_argument("--drivers", action="store_true",
@@ -219,7 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     rh.add_argument("--log", required=True, help="write the run to this MCAP file")
     rh.add_argument("--scenario", help="scenario TOML whose [plant] is the simulated truth (default: Table II's)")
     rh.add_argument("--config", help="TOML configuration (default: the built-in paper rig)")
-    rh.add_argument("--period-s", type=float, help="sampling period (default: the experiment's, else the config's)")
+    rh.add_argument("--period-s", type=_positive, help="sampling period (default: the experiment's, else the config's)")
     rh.set_defaults(func=_cmd_rehearse)
 
     i = sub.add_parser("identify", help="fit a1..a4, gamma_a, gamma_b and the pump calibration from experiment logs")
@@ -251,11 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
     line.add_argument("--port", help="serial port to serve on (e.g. a USB-RS485 adapter)")
     line.add_argument("--pty", action="store_true", help="make a pseudo-terminal and print its path")
     pl.add_argument("--link", help="also symlink the port at this stable path (replaced on each start)")
-    pl.add_argument("--baudrate", type=int, default=9600, help="for --port (default 9600)")
+    pl.add_argument("--baudrate", type=_count, default=9600, help="for --port (default 9600)")
     pl.add_argument("--config", help="configuration: calibration, and the [driver] adam addresses and checksum")
     pl.add_argument("--log", help="write the plant's true state to this MCAP file (/qtsd/sim/plant)")
-    pl.add_argument("--duration-s", type=float, help="stop after this long (default: the scenario's duration)")
-    pl.add_argument("--speed", type=float, default=1.0,
+    pl.add_argument("--duration-s", type=_positive, help="stop after this long (default: the scenario's duration)")
+    pl.add_argument("--speed", type=_positive, default=1.0,
                     help="run the plant this many times faster than real time (with `qtsd run --speed` the same)")
     pl.set_defaults(func=_cmd_plant)
     return p

@@ -421,8 +421,13 @@ def format_validation_error(err: ValidationError, where: str) -> str:
         key = ".".join(str(p) for p in loc) or "(top level)"
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "union_tag_invalid":
-            kinds = ", ".join(DRIVER_KINDS)
-            lines.append(f"{where}: `{key}.kind` = {e['input'].get('kind')!r}: unknown driver kind; use one of {kinds}")
+            given = e["input"].get("kind") if isinstance(e["input"], dict) else e["input"]
+            if loc and loc[0] == "driver":
+                lines.append(f"{where}: `{key}.kind` = {given!r}: unknown driver kind; use one of "
+                             f"{', '.join(DRIVER_KINDS)}")
+            else:
+                expected = (e.get("ctx") or {}).get("expected_tags", "")
+                lines.append(f"{where}: `{key}.kind` = {given!r}: unknown kind; use one of {expected}")
         elif e["type"] == "extra_forbidden":
             lines.append(f"{where}: unknown key `{key}`")
         elif e["type"] == "missing":

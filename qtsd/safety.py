@@ -81,6 +81,7 @@ class SafetyLayer:
         self.flow_min_m3s, self.flow_max_m3s = lim.flow_min_m3s, lim.flow_max_m3s
         self.safe_flows_m3s = tuple(s.safe_flows_m3s)
         self.tanks = config.model.tanks()  # the controller's model: the best physics qtsd knows
+        self._max_check_s = 1.5 * config.controller.period_s  # the physics check spans one period
         self.feeders = feeding_pumps(config.model.gamma_a, config.model.gamma_b)
         self.trips: set[int] = set()  # latched tank indices
         self.alarms: dict[str, str] = {}  # active alarm -> why
@@ -102,10 +103,16 @@ class SafetyLayer:
         """The levels the estimator may use this cycle: NaN for a channel that is not a measurement."""
         s = self.rules
         predicted = None
+        dt = t_s - self._best_t_s
+        if self._best_m is not None and dt > self._max_check_s:
+            # A late cycle (an overrun, a stalled machine): one Euler step over that long is no
+            # prediction. Start the check afresh from this reading instead of calling it a jump.
+            self._best_m = None
+            self._jump_ref_m = [None] * 4
         if self._best_m is not None and applied_flows_m3s is not None and all(map(math.isfinite, applied_flows_m3s)):
             # One Euler step of eq. (1): within a few tenths of a mm of RK4 over a period, and
             # bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
-            dt = max(t_s - self._best_t_s, 0.0)
+            dt = max(dt, 0.0)
             top = self.tanks.tank_height_m
             rates = level_derivatives(self._best_m, applied_flows_m3s, self.tanks)
             predicted = [min(max(h + r * dt, 0.0), top) for h, r in zip(self._best_m, rates)]

@@ -170,3 +170,14 @@ def test_an_estimate_that_stays_away_from_the_measurements_asks_for_a_reset():
     n = CONFIG.safety.divergence_cycles
     assert [s.settle(4.0 * k, measured, far) for k in range(n)] == [False] * (n - 1) + [True]
     assert not s.settle(4.0 * n, measured, measured)
+
+
+def test_a_late_cycle_restarts_the_physics_check_instead_of_calling_every_reading_a_jump():
+    s = SafetyLayer(CONFIG)
+    levels = [0.12, 0.10, 0.09, 0.07]
+    t = _steady(s, 0.0, levels, 3)
+    # 40 s late (an overrun): one Euler step that long predicts nonsense; the real levels moved on
+    later = _moving_levels(levels, 4.0)
+    later[0] += 0.01
+    out = screen(s, t + 40.0, later)
+    assert not any(math.isnan(h) for h in out) and not any(k.startswith("sensor_implausible") for k in s.alarms)

@@ -375,3 +375,31 @@ def test_mode_transfers_are_bumpless(daemon_factory, tmp_path):
     assert back[0]["mode"] == "auto" and back[0]["previous_flows_m3s"] == manual_flows
     for c in cycles[first_manual:last_manual + 2]:
         assert np.abs(np.subtract(c["estimate_m"], c["levels_m"])).max() < 2e-3  # 4 x the 0.5 mm noise
+
+
+def test_a_client_that_floods_requests_and_never_reads_cannot_delay_a_cycle(daemon_factory):
+    d = daemon_factory(speed=50)  # an 80 ms period
+    d.wait_ready()
+    flood = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    flood.connect(str(d.socket))
+    flood.setblocking(False)
+    burst = b'{"cmd": "status"}\n' * 4000
+    sent, dropped = 0, False
+    until = time.monotonic() + 3.0
+    while time.monotonic() < until:  # keep sending; never read a reply
+        try:
+            sent += flood.send(burst)
+        except BlockingIOError:
+            time.sleep(0.001)
+        except (BrokenPipeError, ConnectionResetError):
+            dropped = True
+            break
+    status = d.ctl({"cmd": "status"})  # another operator still gets an answer
+    assert status["ok"] and status["mode"] == "auto"
+    d.stop()
+    flood.close()
+    assert dropped or sent > 1_000_000
+    cycles = read_log(d.log)["/qtsd/cycle"]
+    assert not any(c["overrun"] for c in cycles)
+    assert max(c["start_error_s"] for c in cycles) < 0.03, max(c["start_error_s"] for c in cycles)
+    assert not any(a.startswith("sensor_implausible") for c in cycles for a in c["alarms"])

@@ -87,7 +87,7 @@ def overflow_warning(flows_m3s, config: Config) -> str | None:
 
 def parse(request: dict, config: Config):
     cmd = request.get("cmd")
-    if cmd not in COMMANDS:
+    if not isinstance(cmd, str) or cmd not in COMMANDS:
         raise ValueError(f"unknown cmd {cmd!r}: expected one of {', '.join(COMMANDS)}")
     unknown = sorted(set(request) - {"cmd", *COMMANDS[cmd]})
     if unknown:

@@ -2,9 +2,11 @@
 
 One request per line, one reply per line: ``{"cmd": "status"}`` ->
 ``{"ok": true, ...}`` or ``{"ok": false, "error": "..."}``. Everything is
-non-blocking and served by the loop between cycles, so a client that
-connects and stalls, sends garbage or never reads its replies cannot delay a
-cycle: it is answered with an error, and dropped when it exceeds a bound.
+non-blocking and served by the loop between cycles, within a time budget
+that ends before the next cycle's deadline: requests left over wait for the
+next turn. So a client that connects and stalls, sends garbage, floods
+requests or never reads its replies cannot delay a cycle: it is answered
+with an error, and dropped when it exceeds a bound.
 """
 
 from __future__ import annotations
@@ -28,8 +30,8 @@ MAX_PENDING_REPLY_BYTES = 256 * 1024  # a client that does not read its replies 
 class _Client:
     def __init__(self, sock: socket.socket, now: float):
         self.sock = sock
-        self.inbox = b""
-        self.outbox = b""
+        self.inbox = bytearray()
+        self.outbox = bytearray()
         self.last_active = now
         self.closing = False  # close once the outbox is sent
 
@@ -46,6 +48,8 @@ class ControlServer:
         self._sel = selector
         self._log = log
         self._clients: dict[int, _Client] = {}
+        self._backlog: set[_Client] = set()  # clients with complete requests not yet answered
+        self._until = float("inf")
         self._sock = self._bind(mode, group)
         self._sel.register(self._sock, selectors.EVENT_READ, self._accept)
 
@@ -101,24 +105,60 @@ class ControlServer:
         self._sel.register(sock, selectors.EVENT_READ, lambda t, c=client: self._service(c, t))
 
     def _service(self, c: _Client, now: float) -> None:
-        try:
-            data = c.sock.recv(65536)
-        except (BlockingIOError, InterruptedError):
-            data = None
-        except OSError:
-            return self._drop(c)
-        if data == b"":
-            return self._drop(c)
-        if data:
-            c.last_active = now
-            c.inbox += data
-            while b"\n" in c.inbox and not c.closing:
-                line, c.inbox = c.inbox.split(b"\n", 1)
-                self._queue(c, self._answer(line))
-            if len(c.inbox) > self.max_request_bytes:
-                self._queue(c, {"ok": False, "error": f"request longer than {self.max_request_bytes} bytes"})
-                c.inbox, c.closing = b"", True
+        if c.inbox.find(b"\n") < 0:  # read more only once the requests already in hand are answered
+            try:
+                data = c.sock.recv(self.max_request_bytes + 1)
+            except (BlockingIOError, InterruptedError):
+                data = None
+            except OSError:
+                return self._drop(c)
+            if data == b"":
+                return self._drop(c)
+            if data:
+                c.last_active = now
+                c.inbox += data
+        if not self._answer_some(c):
+            return
         self._flush(c)
+
+    def _answer_some(self, c: _Client) -> bool:
+        """Answer the complete requests in hand until the loop's time is up; False if c was dropped."""
+        while not c.closing and time.monotonic() < self._until:
+            end = c.inbox.find(b"\n")
+            if end < 0:
+                break
+            line = bytes(c.inbox[:end])
+            del c.inbox[:end + 1]
+            c.outbox += _reply_bytes(self._answer(line))
+            if len(c.outbox) > MAX_PENDING_REPLY_BYTES:  # it sends and does not read: a flood
+                self._drop(c)
+                return False
+        if c.inbox.find(b"\n") < 0 and len(c.inbox) > self.max_request_bytes:
+            c.outbox += _reply_bytes({"ok": False, "error": f"request longer than {self.max_request_bytes} bytes"})
+            c.inbox.clear()
+            c.closing = True
+        if c.inbox.find(b"\n") >= 0 and not c.closing:
+            self._backlog.add(c)
+        else:
+            self._backlog.discard(c)
+        return True
+
+    @property
+    def busy(self) -> bool:
+        """Requests in hand that the time budget left unanswered: the loop should come back soon."""
+        return bool(self._backlog)
+
+    def serve_until(self, until: float) -> None:
+        """Answer requests only until ``until`` (monotonic s): the next cycle's deadline comes first."""
+        self._until = until
+
+    def work(self, now: float) -> None:
+        """Go on with the requests that a previous turn left unanswered."""
+        for c in list(self._backlog):
+            if c.sock.fileno() in self._clients:
+                self._service(c, now)
+            else:
+                self._backlog.discard(c)
 
     def _answer(self, line: bytes) -> dict:
         if len(line) > self.max_request_bytes:
@@ -135,14 +175,11 @@ class ControlServer:
             self._log("control_error", error=repr(e))
             return {"ok": False, "error": f"internal error: {e!r}"}
 
-    def _queue(self, c: _Client, reply: dict) -> None:
-        c.outbox += _reply_bytes(reply)
-
     def _flush(self, c: _Client) -> None:
         if c.outbox:
             try:
                 sent = c.sock.send(c.outbox)
-                c.outbox = c.outbox[sent:]
+                del c.outbox[:sent]
             except (BlockingIOError, InterruptedError):
                 pass
             except OSError:
@@ -165,6 +202,7 @@ class ControlServer:
             self._drop(client)
 
     def _drop(self, c: _Client) -> None:
+        self._backlog.discard(c)
         self._clients.pop(c.sock.fileno(), None)
         try:
             self._sel.unregister(c.sock)

@@ -210,12 +210,18 @@ class Daemon:
                 if remaining > 0:
                     time.sleep(remaining)
                 return
-            for key, _ in self._sel.select(min(remaining - FINAL_SLEEP_S, MAX_SELECT_S)):
+            self.server.serve_until(deadline - FINAL_SLEEP_S)
+            timeout = 0.0 if self.server.busy else min(remaining - FINAL_SLEEP_S, MAX_SELECT_S)
+            for key, _ in self._sel.select(timeout):
                 try:
                     key.data(self.monotonic())
                 except Exception as e:  # a bug in serving one client must never stop the loop
                     self.log.error("control_error", error=repr(e))
                     self.server.drop(key.fileobj)
+            try:
+                self.server.work(self.monotonic())
+            except Exception as e:
+                self.log.error("control_error", error=repr(e))
             self.server.sweep(self.monotonic())
 
     def _one_cycle(self, started: float, start_error_s: float) -> None:
