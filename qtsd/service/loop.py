@@ -471,7 +471,11 @@ class _SingleFile:
             self._recorder = None
 
     def write(self, topic: str, t_s: float, message: dict) -> None:
-        self._guard(lambda: self._recorder.write(topic, t_s, message))
+        try:
+            self._guard(lambda: self._recorder.write(topic, t_s, message))
+        except ValueError as e:  # a number JSON cannot hold: drop that message, say so, keep recording
+            if topic != "/qtsd/event":
+                self.event(t_s, "recording_error", f"a {topic} message was dropped: {e}")
 
     def event(self, t_s: float, kind: str, detail: str) -> None:
         self._guard(lambda: self._recorder.event(t_s, kind, detail))
