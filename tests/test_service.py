@@ -8,7 +8,6 @@ safety layer, the socket and the recorder of a real run.
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import socket
