@@ -8,9 +8,11 @@ a dry run on a virtual clock lays out like a real one.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from . import __version__
@@ -97,11 +99,35 @@ TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/e
 # Fields that may hold NaN (a failed channel, a failed write). JSON has no
 # NaN: they are written as null. Only these are scanned, to keep recording cheap.
 NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_m3s", "previous_flows_m3s")
+_NULLABLE_SET = frozenset(NULLABLE)
 
 # The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
 INDEX_BYTES_PER_CHUNK = 128
 RUN_METADATA = "qtsd"  # version, controller, config, scenario: the same in every file of a run
 FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
+
+
+def _require_finite(message: dict) -> None:
+    """ValueError for a NaN or infinity outside the nullable fields: JSON has no such number.
+
+    (orjson would write it as null, which the channel's schema does not allow there; the
+    rotating recorder drops such a message with a recording_error event instead.)
+    """
+    for key, value in message.items():
+        if key in _NULLABLE_SET:
+            continue
+        if type(value) is float:
+            if not math.isfinite(value):
+                raise ValueError(f"{key} = {value} is not a JSON number")
+        elif type(value) is list and value:
+            rows = value if type(value[0]) is list else (value,)
+            for row in rows:
+                try:
+                    total = math.fsum(row)  # NaN or inf anywhere makes the sum so: one C call a row
+                except TypeError:
+                    break  # strings (status, alarms): nothing to check
+                if not math.isfinite(total):
+                    raise ValueError(f"{key} = {value} holds a number JSON cannot hold")
 
 
 def _without_nan(message: dict) -> dict:
@@ -156,7 +182,9 @@ class Recorder:
 
     def write(self, topic: str, t_s: float, message: dict) -> None:
         stamp = self._start_ns + int(round(t_s * 1e9))
-        data = json.dumps(_without_nan(message), allow_nan=False, separators=(",", ":")).encode()
+        message = _without_nan(message)
+        _require_finite(message)
+        data = orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY)
         self._sequence += 1
         self._writer.add_message(self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
                                  sequence=self._sequence)
