@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 import os
 
+from .config import ServiceSection
 from .errors import QtsdError
 from .service.control_socket import request
 
-DEFAULT_SOCKET = "/run/qtsd/control.sock"
+DEFAULT_SOCKET = ServiceSection().socket_path  # the daemon's default, so the two cannot drift apart
 
 
 def add_ctl_parser(sub, func) -> None:

@@ -6,7 +6,8 @@ writes to the driver: the safety layer decides what reaches the pumps
 (qtsd.safety), and a DAQ that fails puts them in the safe state.
 
 The record returned is the /qtsd/cycle message; the events of the cycle
-(alarms, trips, estimator resets) are left in ``events`` for the caller.
+(alarms, trips, estimator resets, a fault starting or clearing) are left in
+``events`` for the caller.
 ``estimator_levels_m`` in the record is what the estimator was fed (NaN for
 a channel the safety layer did not trust), so a replay feeds it the same.
 """
@@ -37,6 +38,7 @@ class ControlCycle:
         self.applied_flows_m3s: tuple[float, float] | None = None  # what the pumps got last cycle
         self.events: list[tuple[str, str]] = []
         self.driver_failed = False  # the last cycle's read or write raised DriverError
+        self._last_fault: str | None = None
 
     def _write(self, flows_m3s) -> tuple[tuple[float, float], tuple[float, float], str | None]:
         volts = volts_for_flow(flows_m3s, self.config.pumps)
@@ -83,9 +85,9 @@ class ControlCycle:
             if safety.settle(t_s, screened, result.estimate_m):
                 controller.reset()  # the next step starts the estimate from the measurement
                 record["controller_reset"] = True
-            judged = [h if math.isfinite(h) else float(e) for h, e in zip(screened, result.estimate_m)]
             requested = result.flows_m3s if mode == "auto" else (manual_flows_m3s or (0.0, 0.0))
-            decision = safety.decide(mode, requested, judged, result.qp_status not in SOLVED, forced_safe)
+            decision = safety.decide(mode, requested, safety.last_levels_m, result.qp_status not in SOLVED,
+                                     forced_safe)
             record.update(
                 raw_v=list(raw), currents_a=list(reading.currents_a), sensor_status=list(reading.status),
                 levels_m=list(reading.levels_m), estimator_levels_m=list(screened),
@@ -112,4 +114,7 @@ class ControlCycle:
                       mode="safe" if self.driver_failed else mode,
                       alarms=decision.alarms, trips=decision.trips)
         self.events.extend(decision.events)
+        if record["fault"] != self._last_fault:
+            self.events.append(("fault", record["fault"]) if record["fault"] else ("fault_cleared", self._last_fault))
+            self._last_fault = record["fault"]
         return record

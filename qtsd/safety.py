@@ -94,6 +94,7 @@ class SafetyLayer:
         self._trend_m = [0.0] * 4  # learnt per-cycle deviation of each tank from eq. (1)
         self._best_m: list[float] | None = None  # last good level per tank (measurement, else estimate)
         self._best_t_s = 0.0
+        self.last_levels_m: list[float] | None = None  # what the last cycle judged trips and alarms on
         self._diverged = 0
         self._fallbacks = 0
 
@@ -107,8 +108,7 @@ class SafetyLayer:
         if self._best_m is not None and dt > self._max_check_s:
             # A late cycle (an overrun, a stalled machine): one Euler step over that long is no
             # prediction. Start the check afresh from this reading instead of calling it a jump.
-            self._best_m = None
-            self._jump_ref_m = [None] * 4
+            self.forget_levels()
         if self._best_m is not None and applied_flows_m3s is not None and all(map(math.isfinite, applied_flows_m3s)):
             # One Euler step of eq. (1): within a few tenths of a mm of RK4 over a period, and
             # bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
@@ -200,11 +200,15 @@ class SafetyLayer:
     def settle(self, t_s: float, screened_m, estimate_m) -> bool:
         """After the controller: keep the levels for next cycle's physics check.
 
+        They are the measurement where it was trusted, else the estimate; they
+        are also what trips and alarms are judged on (``last_levels_m``).
+
         Returns True when the estimate has diverged from the measurements for
         ``divergence_cycles`` cycles: the loop then reinitialises the estimator.
         """
         best = [h if math.isfinite(h) else float(e) for h, e in zip(screened_m, estimate_m)]
         self._best_m, self._best_t_s = best, t_s
+        self.last_levels_m = best
         worst = max((abs(h - e) for h, e in zip(screened_m, estimate_m) if math.isfinite(h)), default=0.0)
         self._diverged = self._diverged + 1 if worst > self.rules.divergence_m else 0
         if self._diverged >= self.rules.divergence_cycles:
@@ -215,8 +219,10 @@ class SafetyLayer:
         return False
 
     def forget_levels(self) -> None:
-        """No trustworthy levels (the DAQ failed): the next reading starts the physics check afresh."""
+        """No trustworthy levels (the DAQ failed): the next reading starts the physics check afresh,
+        and no trip can be reset until a reading says the tank is back down."""
         self._best_m = None
+        self.last_levels_m = None
 
     # -- outputs ------------------------------------------------------------
 
@@ -255,8 +261,11 @@ class SafetyLayer:
             for j in self.feeders[i]:
                 flows[j] = 0.0
         events, self._pending = self._pending, []
-        return Decision((flows[0], flows[1]), mode, sorted(self.alarms), [f"high_high:{TANKS[i]}" for i in sorted(self.trips)],
-                        events)
+        return Decision((flows[0], flows[1]), mode, sorted(self.alarms), self.trip_names(), events)
+
+    def trip_names(self) -> list[str]:
+        """The latched trips, as the log and the status reply name them."""
+        return [f"high_high:{TANKS[i]}" for i in sorted(self.trips)]
 
     def _clamp(self, q: float, pump: int) -> float:
         if not math.isfinite(q):
@@ -267,9 +276,12 @@ class SafetyLayer:
 
     # -- operator -----------------------------------------------------------
 
-    def reset_trip(self, tank: str | None, levels_m) -> str:
+    def reset_trip(self, tank: str | None, levels_m=None) -> str:
         """Reset the latched trip of ``tank`` ("T1".."T4", None = all). Returns what was done or raises
-        ValueError with the reason it was refused."""
+        ValueError with the reason it was refused. ``levels_m``: the levels to judge on (default: the
+        last cycle's, as its trips were judged)."""
+        if levels_m is None:
+            levels_m = self.last_levels_m
         wanted = sorted(self.trips) if tank is None else [TANKS.index(tank)] if tank in TANKS else None
         if wanted is None:
             raise ValueError(f"unknown tank {tank!r}: expected one of {', '.join(TANKS)}")

@@ -126,7 +126,6 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
     setpoints = np.empty((n_cycles, 2))
     failed = clipped = faults = 0
     pending_events = sorted(scenario.event, key=lambda e: e.at_s)
-    last_fault = None
     started = time.perf_counter()
     driver.open()
     try:
@@ -152,15 +151,11 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
             if recorder:
                 for event_kind, detail in cycle.events:
                     recorder.event(t, event_kind, detail)
-            cycle.events.clear()
-            if recorder:
                 recorder.write("/qtsd/cycle", t, record)
                 recorder.write("/qtsd/sim/plant", t, plant)
-                if record["fault"] != last_fault:
-                    recorder.event(t, "fault" if record["fault"] else "fault_cleared", record["fault"] or last_fault)
                 if (k + 1) % DRY_RUN_COMMIT_CYCLES == 0:
                     recorder.commit()
-            last_fault = record["fault"]
+            cycle.events.clear()
         if recorder:
             recorder.event(n_cycles * period, "stop", "end of scenario")
     finally:

@@ -239,13 +239,10 @@ class Daemon:
         cycle_s = self.monotonic() - started
         self.last_timing = {"start_error_s": start_error_s, "cycle_s": cycle_s, "overrun": False}
         record.update(self.last_timing, cycle=self.k)
-        previous_fault = self.last_record.get("fault") if self.last_record else None
         self.last_record = record
         for kind, detail in self.cycle.events:
             self.event(kind, detail, t_s)
         self.cycle.events.clear()
-        if record["fault"] != previous_fault:
-            self.event("fault" if record["fault"] else "fault_cleared", record["fault"] or previous_fault, t_s)
         self.recorder.write("/qtsd/cycle", t_s, record)
         plant_state = getattr(self.driver, "plant_state", None)
         if plant_state is not None:
@@ -305,12 +302,8 @@ class Daemon:
                 reply["warning"] = cmd.warning
             return reply
         if isinstance(cmd, commands.ResetTrip):
-            levels = self.last_record.get("estimator_levels_m") if self.last_record else None
-            estimate = self.last_record.get("estimate_m") if self.last_record else None
-            if levels is not None and estimate is not None:
-                levels = [h if h == h else e for h, e in zip(levels, estimate)]
             try:
-                done = self.safety.reset_trip(cmd.tank, levels)
+                done = self.safety.reset_trip(cmd.tank)  # judged on the levels the last cycle judged trips on
             except ValueError as e:
                 return {"ok": False, "error": str(e)}
             self.event("command", f"reset {detail}")
@@ -358,7 +351,7 @@ class Daemon:
             "setpoint_m": list(self.setpoint_m), "manual_flows_m3s": list(self.manual_flows_m3s or []) or None,
             "levels_m": r.get("levels_m"), "estimate_m": r.get("estimate_m"), "pump_flow_m3s": r.get("pump_flow_m3s"),
             "output_mode": r.get("mode"), "alarms": dict(self.safety.alarms),
-            "trips": [f"high_high:{t}" for t in sorted(f"T{i + 1}" for i in self.safety.trips)],
+            "trips": self.safety.trip_names(),
             "fault": r.get("fault"), "last_cycle": self.last_timing, "driver_open": self._driver_open,
             "experiment": self.experiment.name if self.experiment else None,
         }
