@@ -15,6 +15,7 @@ import json
 import math
 import resource
 import signal
+import subprocess
 import sys
 import time
 
@@ -23,6 +24,23 @@ from qtsd.rotating_recorder import RotatingRecorder
 
 PERIOD_S = 4.0
 START_NS = 1_800_000_000_000_000_000
+
+
+def kill_after(mode: str, directory, cycles: int, env: dict) -> int:
+    """Run this script's ``mode`` ("kill" or "sim") as a child and SIGKILL it as soon as it has
+    committed cycle ``cycles``; returns the last cycle it said it committed (-1 if none)."""
+    child = subprocess.Popen([sys.executable, __file__, mode, str(directory)], env=env, stdout=subprocess.PIPE,
+                             text=True)
+    last = -1
+    try:
+        for line in child.stdout:
+            last = int(line.split()[1])
+            if last >= cycles:
+                break
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    return last
 
 
 def cycle(k: int) -> dict:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -27,7 +26,7 @@ ROOT = Path(__file__).resolve().parent.parent
 CHILD = Path(__file__).resolve().parent / "recorder_child.py"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 sys.path.insert(0, str(CHILD.parent))
-from recorder_child import PERIOD_S, cycle, recorder  # noqa: E402
+from recorder_child import PERIOD_S, cycle, kill_after, recorder  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -66,17 +65,7 @@ def test_the_daemons_fields_validate_and_a_wrong_one_does_not():
 
 
 def test_a_killed_writer_loses_at_most_the_cycle_in_progress(tmp_path):
-    child = subprocess.Popen([sys.executable, str(CHILD), "kill", str(tmp_path)], env=ENV,
-                             stdout=subprocess.PIPE, text=True)
-    last = -1
-    try:
-        for line in child.stdout:
-            last = int(line.split()[1])
-            if last >= 40:
-                break
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
+    last = kill_after("kill", tmp_path, 40, ENV)
     assert last >= 40, "the writer never got going"
     run = read_run(tmp_path)
     assert run.truncated  # no footer: it was killed

@@ -5,9 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -19,10 +16,10 @@ from qtsd.recorder import Recorder
 from qtsd.replay import DETERMINISM_TOLERANCE_M3S, replay
 from qtsd.scenario import load_scenario
 from qtsd.simulate import run_scenario
+from recorder_child import kill_after
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "config" / "scenarios"
-CHILD = Path(__file__).resolve().parent / "recorder_child.py"
 ENV = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
 
 
@@ -97,17 +94,7 @@ def test_another_config_reports_how_the_commands_differ(logs, tmp_path, capsys):
 
 
 def test_a_killed_rotated_run_of_the_real_loop_replays(tmp_path, capsys):
-    child = subprocess.Popen([sys.executable, str(CHILD), "sim", str(tmp_path)], env=ENV,
-                             stdout=subprocess.PIPE, text=True)
-    last = -1
-    try:
-        for line in child.stdout:
-            last = int(line.split()[1])
-            if last >= 130:  # 520 s: files started at 0, 200 and 400 s
-                break
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
+    last = kill_after("sim", tmp_path, 130, ENV)  # 520 s: files started at 0, 200 and 400 s
     run = read_run(tmp_path)
     assert run.truncated and len(run.files) >= 3
     assert len(run.cycles) >= last + 1
@@ -122,15 +109,7 @@ def test_a_killed_rotated_run_of_the_real_loop_replays(tmp_path, capsys):
 
 def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
     # the same killed-run layout, but the reset is taken out of the log: replay must then disagree after it
-    child = subprocess.Popen([sys.executable, str(CHILD), "sim", str(tmp_path)], env=ENV,
-                             stdout=subprocess.PIPE, text=True)
-    try:
-        for line in child.stdout:
-            if int(line.split()[1]) >= 80:
-                break
-    finally:
-        child.send_signal(signal.SIGKILL)
-        child.wait()
+    kill_after("sim", tmp_path, 80, ENV)
     run = read_run(tmp_path)
     run.messages = [(t, {**m, "controller_reset": False} if t == "/qtsd/cycle" else m)
                     for t, m in run.messages if t != "/qtsd/event"]
