@@ -5,6 +5,7 @@ The exported functions are those Advantech's own Python wrapper
 _Dispose, TAiCtrlBase_getChannels, TArray_getItem, TAiChannel_setValueRange,
 TInstantAiCtrl_ReadAny, TInstantAoCtrl_WriteAny and their AO twins. The four
 inputs are read in one ReadAny over the span of their channel numbers.
+Error codes are named by the library's AdxEnumToString when it has it.
 """
 
 from __future__ import annotations
@@ -22,15 +23,28 @@ MODE_WRITE = 1  # AccessMode.ModeWrite: this process configures and drives the d
 MAX_DEVICE_DESC_LEN = 64
 # ValueRange codes of DAQNavi and the volts they span.
 VALUE_RANGES = {"+-10V": (1, -10.0, 10.0), "+-5V": (2, -5.0, 5.0), "0-10V": (7, 0.0, 10.0), "0-5V": (8, 0.0, 5.0)}
-ERROR_NAMES = {
-    0xE0000000: "ErrorHandleNotValid", 0xE0000001: "ErrorParamOutOfRange", 0xE0000002: "ErrorParamNotSpted",
-    0xE0000003: "ErrorParamFmtUnexpted", 0xE0000004: "ErrorMemoryNotEnough", 0xE0000005: "ErrorBufferIsNull",
-    0xE0000006: "ErrorBufferTooSmall", 0xE0000007: "ErrorDataLenExceedLimit", 0xE0000008: "ErrorFuncNotSpted",
-    0xE000000A: "ErrorPropNotSpted", 0xE000000D: "ErrorPropValueOutOfRange", 0xE000000E: "ErrorPropValueNotSpted",
-    0xE000000F: "ErrorPrivilegeNotHeld", 0xE0000010: "ErrorPrivilegeNotAvailable", 0xE0000011: "ErrorDriverNotFound",
-    0xE0000012: "ErrorDriverVerMismatch", 0xE0000014: "ErrorDeviceNotOpened", 0xE0000015: "ErrorDeviceNotExist",
-    0xE0000016: "ErrorDeviceUnrecognized", 0xE0000017: "ErrorConfigDataLost",
-}
+# Every ErrorCode of DAQNavi's bdaqctrl.h (DAQNavi 4.0, DAQ_NAVI_VER 0x400; the same 53 codes as
+# Advantech's Python wrapper Automation/BDaq/__init__.py, class ErrorCode). Both ranges are
+# contiguous in the header. The library's own AdxEnumToString names a code first; this table
+# is for a library without it, or one that cannot name the code.
+_WARNINGS = ("WarningIntrNotAvailable", "WarningParamOutOfRange", "WarningPropValueOutOfRange",
+             "WarningPropValueNotSpted", "WarningPropValueConflict", "WarningVrgOfGroupNotSame",
+             "WarningPropPartialFailed", "WarningFuncStopped", "WarningFuncTimeout", "WarningCacheOverflow",
+             "WarningBurnout", "WarningRecordEnd", "WarningProfileNotValid")  # from 0xA0000000
+_ERRORS = ("ErrorHandleNotValid", "ErrorParamOutOfRange", "ErrorParamNotSpted", "ErrorParamFmtUnexpted",
+           "ErrorMemoryNotEnough", "ErrorBufferIsNull", "ErrorBufferTooSmall", "ErrorDataLenExceedLimit",
+           "ErrorFuncNotSpted", "ErrorEventNotSpted", "ErrorPropNotSpted", "ErrorPropReadOnly",
+           "ErrorPropValueConflict", "ErrorPropValueOutOfRange", "ErrorPropValueNotSpted", "ErrorPrivilegeNotHeld",
+           "ErrorPrivilegeNotAvailable", "ErrorDriverNotFound", "ErrorDriverVerMismatch",
+           "ErrorDriverCountExceedLimit", "ErrorDeviceNotOpened", "ErrorDeviceNotExist", "ErrorDeviceUnrecognized",
+           "ErrorConfigDataLost", "ErrorFuncNotInited", "ErrorFuncBusy", "ErrorIntrNotAvailable",
+           "ErrorDmaNotAvailable", "ErrorDeviceIoTimeOut", "ErrorSignatureNotMatch", "ErrorFuncConflictWithBfdAi",
+           "ErrorVrgNotAvailableInSeMode", "ErrorVrgNotAvailableIn50ohmMode", "ErrorCouplingNotAvailableIn50ohmMode",
+           "ErrorCouplingNotAvailableInIEPEMode", "ErrorDeviceCommunicationFailed", "ErrorFixNumberConflict",
+           "ErrorTrigSrcConflict", "ErrorPropAllFailed")  # from 0xE0000000
+ERROR_NAMES = {**{0xA0000000 + i: n for i, n in enumerate(_WARNINGS)},
+               **{0xE0000000 + i: n for i, n in enumerate(_ERRORS)}, 0xE000FFFF: "ErrorUndefined"}
+ENUM_NAME_LEN = 256  # the buffer Advantech's examples give AdxEnumToString
 
 
 def failed(code: int) -> bool:
@@ -49,6 +63,7 @@ class DaqNaviDriver(Driver):
     def __init__(self, section):
         self.cfg = section
         self._f = None
+        self._enum_to_string = None
         self._ai = self._ao = None
         ins = section.input_channels
         self._ai_start, self._ai_count = min(ins), max(ins) - min(ins) + 1
@@ -80,10 +95,25 @@ class DaqNaviDriver(Driver):
             ("TInstantAiCtrl_ReadAny", u32, [h, i32, i32, ctypes.c_void_p, d]),
             ("TInstantAoCtrl_WriteAny", u32, [h, i32, i32, ctypes.c_void_p, d]),
         ]}
+        # bdaqctrl.h: ErrorCode AdxEnumToString(wchar_t const *enumName, int32 enumValue, int32 strLength,
+        # wchar_t *strBuffer). Only for naming errors, so a library without it still drives the device.
+        self._enum_to_string = getattr(lib, "AdxEnumToString", None)
+        if self._enum_to_string is not None:
+            self._enum_to_string.restype = u32
+            self._enum_to_string.argtypes = [ctypes.c_wchar_p, i32, i32, ctypes.c_wchar_p]
+
+    def _code_name(self, code: int) -> str:
+        """The library's name for an ErrorCode, else the header's, else 'unknown error code'."""
+        if self._enum_to_string is not None:
+            buf = ctypes.create_unicode_buffer(ENUM_NAME_LEN)
+            # enumValue is an int32 in the header: 0xE0000019 goes over as its two's complement.
+            status = self._enum_to_string("ErrorCode", ctypes.c_int32(code).value, ENUM_NAME_LEN, buf)
+            if not failed(status) and buf.value and buf.value.isprintable():
+                return buf.value
+        return ERROR_NAMES.get(code, "unknown error code")
 
     def _error(self, what: str, code: int) -> DriverError:
-        name = ERROR_NAMES.get(code, "unknown error code")
-        return DriverError(f"daqnavi: {self.cfg.device}: {what} failed: {name} (0x{code:08X})")
+        return DriverError(f"daqnavi: {self.cfg.device}: {what} failed: {self._code_name(code)} (0x{code:08X})")
 
     def _control(self, scenario: int, label: str, channels, kind: str, value_range: int):
         f = self._f
@@ -97,7 +127,7 @@ class DaqNaviDriver(Driver):
             hint = "; is it plugged in, and is the description right (e.g. USB-4716,BID#0)?" \
                 if code == 0xE0000015 else ""
             raise DriverError(f"daqnavi: {self.cfg.device}: cannot open the device for its {label}s: "
-                              f"{ERROR_NAMES.get(code, 'unknown error code')} (0x{code:08X}){hint}")
+                              f"{self._code_name(code)} (0x{code:08X}){hint}")
         count = f[f"T{kind.capitalize()}CtrlBase_getChannelCount"](ctrl)
         for ch in channels:
             if ch >= count:

@@ -11,7 +11,9 @@ import math
 import pytest
 
 from doubles.loop import SETPOINT_M, run_closed_loop
+from doubles.shared import build_double
 from drivers import DriverError, make_driver
+from drivers.daqnavi import ERROR_NAMES
 from qtsd.config import Config, parse_config
 from qtsd.signals import convert_channels
 
@@ -85,6 +87,62 @@ def test_vendor_error_code_is_named_and_the_next_read_recovers(driver, device):
     with pytest.raises(DriverError, match=r"WriteAny failed: unknown error code \(0xE0000123\)"):
         driver.write_outputs_v([1.0, 1.0])
     assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
+
+
+# ErrorCode values of DAQNavi's bdaqctrl.h (DAQNavi 4.0, MasterXuBoya/Mul-PopWil include/bdaqctrl.h,
+# typedef enum ErrorCode; the same in Advantech's Python wrapper Automation/BDaq/__init__.py,
+# EduCatCode/Advantech_iDAQ). A USB cable pull shows up as the first three.
+USB_FAULTS = {0xE0000019: "ErrorFuncBusy", 0xE000001C: "ErrorDeviceIoTimeOut",
+              0xE0000023: "ErrorDeviceCommunicationFailed"}
+NEWER_CODE = (0xE0000027, "ErrorDeviceNotFusionable")  # later than the 4.0 header; only the double's library knows it
+
+
+def _read_error(driver, device, code) -> str:
+    device.fail(at_io=1, code=code)
+    with pytest.raises(DriverError) as e:
+        driver.read_channels_v()
+    return str(e.value)
+
+
+def test_usb_fault_codes_are_named_by_the_library(driver, device):
+    for code, name in USB_FAULTS.items():
+        assert _read_error(driver, device, code) == \
+            f"daqnavi: {DEVICE}: TInstantAiCtrl_ReadAny failed: {name} (0x{code:08X})"
+    code, name = NEWER_CODE  # a name only AdxEnumToString can give: the library was asked
+    assert _read_error(driver, device, code).endswith(f"failed: {name} (0x{code:08X})")
+    assert _read_error(driver, device, 0xE0000123).endswith("failed: unknown error code (0xE0000123)")
+
+
+@pytest.fixture(scope="module")
+def library_without_enum_to_string(tmp_path_factory):
+    return build_double("daqnavi_double.c", tmp_path_factory.mktemp("daqnavi-old"), "libbiodaq.so",
+                        defines=["QTSD_NO_ENUM_TO_STRING"])
+
+
+def test_a_library_without_AdxEnumToString_drives_the_device_and_names_codes_from_the_header(
+        device, library_without_enum_to_string):
+    d = make_driver(config_for(library_without_enum_to_string))
+    d.open()
+    device.serve([0, 1, 2, 3], [2.64] * 4)
+    assert d.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
+    for code, name in USB_FAULTS.items():
+        assert _read_error(d, device, code).endswith(f"failed: {name} (0x{code:08X})")
+    code, _ = NEWER_CODE
+    assert _read_error(d, device, code).endswith(f"failed: unknown error code (0x{code:08X})")
+    device.s.vanished = 1
+    d.close()
+    with pytest.raises(DriverError, match=r"analog inputs: ErrorDeviceNotExist \(0xE0000015\)"):
+        d.open()
+
+
+def test_the_fallback_table_holds_every_code_of_the_header():
+    assert len(ERROR_NAMES) == 53  # 13 warnings from 0xA0000000, 39 errors from 0xE0000000, ErrorUndefined
+    assert len(set(ERROR_NAMES.values())) == 53
+    for code, name in {**USB_FAULTS, 0xA0000000: "WarningIntrNotAvailable", 0xA000000C: "WarningProfileNotValid",
+                       0xE0000000: "ErrorHandleNotValid", 0xE0000015: "ErrorDeviceNotExist",
+                       0xE0000026: "ErrorPropAllFailed", 0xE000FFFF: "ErrorUndefined"}.items():
+        assert ERROR_NAMES[code] == name
+    assert all(name.startswith("Warning") == (code < 0xC0000000) for code, name in ERROR_NAMES.items())
 
 
 def test_a_warning_code_is_not_a_failure(driver, device):

@@ -10,6 +10,7 @@
 
 typedef uint32_t ErrorCode;
 enum { Success = 0, ErrorHandleNotValid = 0xE0000000u, ErrorParamOutOfRange = 0xE0000001u,
+       ErrorParamNotSpted = 0xE0000002u, ErrorBufferIsNull = 0xE0000005u, ErrorBufferTooSmall = 0xE0000006u,
        ErrorPropValueNotSpted = 0xE000000Eu, ErrorDeviceNotOpened = 0xE0000014u,
        ErrorDeviceNotExist = 0xE0000015u };
 enum { SceInstantAi = 1, SceInstantAo = 8 };
@@ -146,3 +147,31 @@ ErrorCode TInstantAoCtrl_WriteAny(void *obj, int32_t chStart, int32_t chCount, v
     c->s->ao_writes++;
     return e;
 }
+
+#ifndef QTSD_NO_ENUM_TO_STRING
+/* bdaqctrl.h: ErrorCode AdxEnumToString(wchar_t const *enumName, int32 enumValue, int32 strLength,
+ * wchar_t *strBuffer). This library knows the codes the double returns, the USB faults, and one code
+ * of a newer DAQNavi release (0xE0000027) that the driver's own table from the 4.0 header lacks, so
+ * a test can tell the library's answer from the table's. Built with -DQTSD_NO_ENUM_TO_STRING it is
+ * an older library without the function. */
+static const struct { uint32_t value; const wchar_t *name; } error_names[] = {
+    { ErrorHandleNotValid, L"ErrorHandleNotValid" }, { ErrorParamOutOfRange, L"ErrorParamOutOfRange" },
+    { ErrorPropValueNotSpted, L"ErrorPropValueNotSpted" }, { ErrorDeviceNotOpened, L"ErrorDeviceNotOpened" },
+    { ErrorDeviceNotExist, L"ErrorDeviceNotExist" }, { 0xE0000008u, L"ErrorFuncNotSpted" },
+    { 0xE0000019u, L"ErrorFuncBusy" }, { 0xE000001Cu, L"ErrorDeviceIoTimeOut" },
+    { 0xE0000023u, L"ErrorDeviceCommunicationFailed" }, { 0xE0000027u, L"ErrorDeviceNotFusionable" },
+};
+
+ErrorCode AdxEnumToString(wchar_t const *enumName, int32_t enumValue, int32_t strLength, wchar_t *strBuffer) {
+    size_t i;
+    if (enumName == 0 || strBuffer == 0) return ErrorBufferIsNull;
+    if (wcscmp(enumName, L"ErrorCode") != 0) return ErrorParamNotSpted; /* only the enum this double knows */
+    for (i = 0; i < sizeof error_names / sizeof error_names[0]; i++) {
+        if (error_names[i].value != (uint32_t)enumValue) continue;
+        if ((int32_t)wcslen(error_names[i].name) >= strLength) return ErrorBufferTooSmall;
+        wcscpy(strBuffer, error_names[i].name);
+        return Success;
+    }
+    return ErrorParamOutOfRange; /* not a value of ErrorCode that this library knows */
+}
+#endif

@@ -30,11 +30,12 @@ class Shared(ctypes.Structure):
     ]
 
 
-def build_double(source: str, out_dir: Path, soname: str) -> Path:
-    """Compile tests/doubles/SOURCE into OUT_DIR/SONAME (a shared library)."""
+def build_double(source: str, out_dir: Path, soname: str, defines=()) -> Path:
+    """Compile tests/doubles/SOURCE into OUT_DIR/SONAME (a shared library), with -D for each of DEFINES."""
     out = Path(out_dir) / soname
     subprocess.run(
-        ["gcc", "-shared", "-fPIC", "-O1", "-Wall", "-Werror", "-o", str(out), str(HERE / source), "-lm"],
+        ["gcc", "-shared", "-fPIC", "-O1", "-Wall", "-Werror", *(f"-D{d}" for d in defines), "-o", str(out),
+         str(HERE / source), "-lm"],
         check=True, capture_output=True, text=True,
     )
     return out
