@@ -128,25 +128,47 @@ def _time_driver(driver, cycles: int):
     return reads, writes
 
 
+def _find_doubles() -> tuple[Path | None, Path, Path]:
+    """tests/doubles of the checkout this qtsd runs from, or else of the checkout the shell is in.
+
+    After `pip install .` the package no longer sits in its checkout, but a
+    bench run from the checkout (or a directory below it) still finds them.
+    """
+    here = Path(__file__).resolve().parents[1]
+    cwd = Path.cwd().resolve()
+    roots = [here, cwd, *cwd.parents]
+    for root in roots:
+        doubles = root / "tests" / "doubles"
+        if (doubles / "shared.py").is_file() and (root / "drivers" / "daqnavi.py").is_file():
+            return doubles, here, cwd
+    return None, here, cwd
+
+
 def run_driver_bench(cycles: int) -> None:
     """Per-cycle read and write time of each hardware driver against its test double or emulator.
 
-    The C doubles are compiled from the source checkout's tests/doubles (gcc
+    The C doubles are compiled from a source checkout's tests/doubles (gcc
     needed); the ADAM driver talks to the emulator over a real pty, which
     is instant where a 9600 baud RS-485 line takes about 1 ms per character.
     """
+    import shutil
     import sys
 
     from drivers import make_driver
     from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, BusServer, PtyPort
     from .config import parse_config
 
-    doubles = Path(__file__).resolve().parents[1] / "tests" / "doubles"
+    doubles, here, cwd = _find_doubles()
     print(f"qtsd bench --drivers: {cycles} cycles of one read (4 inputs) and one write (2 outputs) per driver")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rows = []
-        if (doubles / "shared.py").exists():
+        if doubles is None:
+            print(f"  daqnavi, comedi: skipped: their C doubles are in a qtsd source checkout's tests/doubles/; "
+                  f"run this from the checkout (looked in {here}, and in {cwd} and above)")
+        elif shutil.which("gcc") is None:
+            print(f"  daqnavi, comedi: skipped: compiling the C doubles in {doubles} needs gcc, not found on PATH")
+        else:
             sys.path.insert(0, str(doubles.parent))
             from doubles.shared import Region, build_double
 
@@ -166,8 +188,6 @@ def run_driver_bench(cycles: int) -> None:
                     rows.append((f"{kind} (C double){', oversampling ' + str(n) if n > 1 else ''}",
                                  *_time_driver(d, cycles)))
                     d.close()
-        else:
-            print("  daqnavi, comedi: skipped, the C doubles need a source checkout (tests/doubles)")
         pty = PtyPort()
         bus = AdamBus([Adam4017(1, lambda: [12.0] * 8), Adam4024(2)], checksum=True)
         server = BusServer(bus, pty.master_fd).start()
