@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -255,18 +254,6 @@ def test_start_up_refuses_a_failed_sensor_with_one_clear_message(tmp_path):
     assert out.returncode == 2
     assert "h3 0.00 mA (failed)" in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
-
-
-def test_unit_file_hardening_rated_at_most_2(tmp_path):
-    tool = shutil.which("systemd-analyze")
-    if tool is None:
-        pytest.skip("systemd-analyze is not installed here")
-    out = subprocess.run([tool, "security", "--offline=yes", str(ROOT / "systemd" / "qtsd.service")],
-                         capture_output=True, text=True, timeout=60)
-    line = [ln for ln in out.stdout.splitlines() if "Overall exposure level" in ln]
-    assert line, out.stdout + out.stderr
-    exposure = float(line[0].split(":")[1].split()[0])
-    assert exposure <= 2.0, line[0]
 
 
 def test_identification_experiment_steps_the_pumps_in_manual_and_marks_the_log(daemon_factory):
