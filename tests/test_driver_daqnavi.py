@@ -165,6 +165,19 @@ def test_unplugged_device_fails_then_reopens_when_it_returns(driver, device):
     assert device.s.opens == 2
 
 
+def test_an_unplugged_device_takes_no_safe_state_write_and_its_outputs_hold(driver, device):
+    # README "When the DAQ is lost": no DAQNavi call reaches a vanished device, and nothing in
+    # the API (bdaqctrl.h) makes the board drop its outputs; the double's AOs keep their value.
+    device.serve([0, 1, 2, 3], [2.64] * 4)
+    driver.write_outputs_v([3.0, 2.0])
+    device.s.vanished = 1
+    with pytest.raises(DriverError, match="ReadAny failed: ErrorDeviceNotExist"):
+        driver.read_channels_v()
+    with pytest.raises(DriverError, match="WriteAny failed: ErrorDeviceNotExist"):
+        driver.write_outputs_v([0.0, 0.0])  # the cycle's safe state
+    assert list(device.s.ao_v[:2]) == [3.0, 2.0]
+
+
 def test_wrong_description_missing_library_and_missing_channel(device, daqnavi_library, tmp_path):
     d = make_driver(parse_config({"driver": {"kind": "daqnavi", "device": "USB-4716,BID#1",
                                              "library": str(daqnavi_library)}}))
