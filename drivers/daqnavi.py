@@ -6,6 +6,8 @@ _Dispose, TAiCtrlBase_getChannels, TArray_getItem, TAiChannel_setValueRange,
 TInstantAiCtrl_ReadAny, TInstantAoCtrl_WriteAny and their AO twins. The four
 inputs are read in one ReadAny over the span of their channel numbers.
 Error codes are named by the library's AdxEnumToString when it has it.
+With heartbeat_do_channel, TInstantDoCtrl_WriteBit toggles that digital output
+line after every successful write, for a watchdog relay in the pump supply.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from ._native import bind, load_library
 
 SCE_INSTANT_AI = 1
 SCE_INSTANT_AO = 8
+SCE_INSTANT_DO = 64
 MODE_WRITE = 1  # AccessMode.ModeWrite: this process configures and drives the device
 MAX_DEVICE_DESC_LEN = 64
 # ValueRange codes of DAQNavi and the volts they span.
@@ -64,7 +67,8 @@ class DaqNaviDriver(Driver):
         self.cfg = section
         self._f = None
         self._enum_to_string = None
-        self._ai = self._ao = None
+        self._ai = self._ao = self._do = None
+        self._heartbeat_level = 0
         ins = section.input_channels
         self._ai_start, self._ai_count = min(ins), max(ins) - min(ins) + 1
         self._ai_buffer = (ctypes.c_double * self._ai_count)()
@@ -94,7 +98,9 @@ class DaqNaviDriver(Driver):
             ("TAoChannel_setValueRange", u32, [h, i32]),
             ("TInstantAiCtrl_ReadAny", u32, [h, i32, i32, ctypes.c_void_p, d]),
             ("TInstantAoCtrl_WriteAny", u32, [h, i32, i32, ctypes.c_void_p, d]),
-        ]}
+        ] + ([("TDioCtrlBase_getPortCount", i32, [h]),  # only for the heartbeat line, when there is one
+              ("TInstantDoCtrl_WriteBit", u32, [h, i32, i32, ctypes.c_uint8])]
+             if self.cfg.heartbeat_do_channel is not None else [])}
         # bdaqctrl.h: ErrorCode AdxEnumToString(wchar_t const *enumName, int32 enumValue, int32 strLength,
         # wchar_t *strBuffer). Only for naming errors, so a library without it still drives the device.
         self._enum_to_string = getattr(lib, "AdxEnumToString", None)
@@ -148,9 +154,35 @@ class DaqNaviDriver(Driver):
             self._control(SCE_INSTANT_AI, "analog input", ai_channels, "ai", VALUE_RANGES[self.cfg.input_range][0])
             self._control(SCE_INSTANT_AO, "analog output", self.cfg.output_channels, "ao",
                           VALUE_RANGES[self.cfg.output_range][0])
+            if self.cfg.heartbeat_do_channel is not None:
+                self._open_heartbeat()
         except DriverError:
             self.close()
             raise
+
+    def _open_heartbeat(self) -> None:
+        f, line = self._f, self.cfg.heartbeat_do_channel
+        self._do = f["TDaqCtrlBase_Create"](SCE_INSTANT_DO)
+        if not self._do:
+            raise DriverError(f"daqnavi: {self.cfg.device}: TDaqCtrlBase_Create of the digital output control failed")
+        info = DeviceInformation(-1, MODE_WRITE, 0, self.cfg.device)
+        code = f["TDaqCtrlBase_setSelectedDevice"](self._do, ctypes.byref(info))
+        if failed(code):
+            raise DriverError(f"daqnavi: {self.cfg.device}: cannot open the device for its digital outputs: "
+                              f"{self._code_name(code)} (0x{code:08X})")
+        ports = f["TDioCtrlBase_getPortCount"](self._do)
+        if line // 8 >= ports:
+            raise DriverError(f"daqnavi: {self.cfg.device}: the device has {ports * 8} digital output lines, "
+                              f"heartbeat_do_channel {line} does not exist")
+        self._heartbeat_level = 0
+
+    def _toggle_heartbeat(self) -> None:
+        """One edge per successful write: a watchdog relay on this line drops when the edges stop."""
+        line, level = self.cfg.heartbeat_do_channel, self._heartbeat_level ^ 1
+        code = self._f["TInstantDoCtrl_WriteBit"](self._do, line // 8, line % 8, level)
+        if failed(code):
+            raise self._error(f"TInstantDoCtrl_WriteBit of heartbeat line {line}", code)
+        self._heartbeat_level = level
 
     def read_channels_v(self) -> tuple[float, float, float, float]:
         if self._ai is None:
@@ -185,15 +217,17 @@ class DaqNaviDriver(Driver):
             code = write(self._ao, start, 2, None, self._ao_buffer)
             if failed(code):
                 raise self._error("TInstantAoCtrl_WriteAny", code)
-            return
-        for ch, v in zip(chans, values):
-            self._ao_buffer[0] = v
-            code = write(self._ao, ch, 1, None, self._ao_buffer)
-            if failed(code):
-                raise self._error(f"TInstantAoCtrl_WriteAny of output channel {ch}", code)
+        else:
+            for ch, v in zip(chans, values):
+                self._ao_buffer[0] = v
+                code = write(self._ao, ch, 1, None, self._ao_buffer)
+                if failed(code):
+                    raise self._error(f"TInstantAoCtrl_WriteAny of output channel {ch}", code)
+        if self._do is not None:
+            self._toggle_heartbeat()
 
     def close(self) -> None:
-        for attr in ("_ai", "_ao"):
+        for attr in ("_ai", "_ao", "_do"):
             ctrl = getattr(self, attr)
             if ctrl is not None:
                 setattr(self, attr, None)

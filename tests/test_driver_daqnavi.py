@@ -15,6 +15,7 @@ from doubles.shared import build_double
 from drivers import DriverError, make_driver
 from drivers.daqnavi import ERROR_NAMES
 from qtsd.config import Config, parse_config
+from qtsd.errors import ConfigError
 from qtsd.signals import convert_channels
 
 CODE_V = 5.0 / 65535
@@ -201,3 +202,63 @@ def test_closed_loop_on_the_simulated_plant_settles_within_half_a_millimetre(dev
     assert all(r["fault"] is None for r in records)
     assert abs(plant.levels_m[1] - SETPOINT_M[0]) < 0.5e-3
     assert abs(plant.levels_m[3] - SETPOINT_M[1]) < 0.5e-3
+
+
+# The heartbeat line for a watchdog relay (README "When the DAQ is lost"). The double has the
+# USB-4716's 16 digital outputs (two ports of 8) behind TInstantDoCtrl_WriteBit, the function
+# Advantech's Python wrapper binds (bdaqctrl.h: InstantDoCtrl_WriteBit(obj, port, bit, uint8 data)).
+HEARTBEAT_LINE = 10  # port 1, bit 2
+
+
+def _line(device, line=HEARTBEAT_LINE) -> int:
+    return device.s.do_ports[line // 8] >> (line % 8) & 1
+
+
+def test_the_heartbeat_line_toggles_once_per_successful_write_and_stops_when_the_device_goes(
+        device, daqnavi_library):
+    d = make_driver(config_for(daqnavi_library, heartbeat_do_channel=HEARTBEAT_LINE))
+    d.open()
+    levels = []
+    for k in range(4):
+        d.write_outputs_v([1.0 + k, 2.0])
+        levels.append(_line(device))
+    assert levels == [1, 0, 1, 0] and device.s.do_writes == 4
+    assert device.s.do_ports[0] == 0 and device.s.do_ports[1] & ~0b100 == 0  # no other line moved
+    device.fail(at_io=1, code=0xE0000023)  # the pumps' write fails: no edge for it
+    with pytest.raises(DriverError, match="WriteAny failed: ErrorDeviceCommunicationFailed"):
+        d.write_outputs_v([1.0, 1.0])
+    assert device.s.do_writes == 4
+    device.s.vanished = 1
+    for _ in range(3):
+        with pytest.raises(DriverError):
+            d.write_outputs_v([0.0, 0.0])
+    assert device.s.do_writes == 4 and _line(device) == 0  # the line holds still: the relay drops
+    d.close()
+
+
+def test_a_heartbeat_that_cannot_be_written_is_a_failed_write(device, daqnavi_library):
+    d = make_driver(config_for(daqnavi_library, heartbeat_do_channel=HEARTBEAT_LINE))
+    d.open()
+    device.fail(at_io=2, code=0xE000001C)  # io 1 is the pumps' write, io 2 the heartbeat's
+    with pytest.raises(DriverError, match=r"WriteBit of heartbeat line 10 failed: ErrorDeviceIoTimeOut"):
+        d.write_outputs_v([1.0, 1.0])
+    d.close()
+
+
+def test_a_heartbeat_line_the_device_lacks_is_refused_at_open(device, daqnavi_library):
+    d = make_driver(config_for(daqnavi_library, heartbeat_do_channel=16))
+    with pytest.raises(DriverError, match="has 16 digital output lines, heartbeat_do_channel 16 does not exist"):
+        d.open()
+    with pytest.raises(ConfigError, match="heartbeat_do_channel"):
+        config_for(daqnavi_library, heartbeat_do_channel=-1)
+
+
+def test_closed_loop_with_the_heartbeat_gives_one_edge_per_cycle(device, daqnavi_library):
+    config = config_for(daqnavi_library, heartbeat_do_channel=HEARTBEAT_LINE)
+    driver = make_driver(config)
+    driver.open()
+    plant, records = run_closed_loop(config, driver, lambda v: device.serve([0, 1, 2, 3], v),
+                                     lambda: tuple(device.s.ao_v[:2]), cycles=20)
+    driver.close()
+    assert all(r["fault"] is None for r in records)
+    assert device.s.do_writes == 20

@@ -13,7 +13,8 @@ enum { Success = 0, ErrorHandleNotValid = 0xE0000000u, ErrorParamOutOfRange = 0x
        ErrorParamNotSpted = 0xE0000002u, ErrorBufferIsNull = 0xE0000005u, ErrorBufferTooSmall = 0xE0000006u,
        ErrorPropValueNotSpted = 0xE000000Eu, ErrorDeviceNotOpened = 0xE0000014u,
        ErrorDeviceNotExist = 0xE0000015u };
-enum { SceInstantAi = 1, SceInstantAo = 8 };
+enum { SceInstantAi = 1, SceInstantAo = 8, SceInstantDo = 64 };
+enum { DO_PORTS = 2 }; /* the USB-4716's 16 digital outputs: two ports of 8 lines */
 enum { V_Neg10To10 = 1, V_Neg5To5 = 2, V_0To10 = 7, V_0To5 = 8 };
 
 typedef struct { int32_t DeviceNumber; int32_t DeviceMode; int32_t ModuleIndex; wchar_t Description[64]; } DeviceInformation;
@@ -36,7 +37,7 @@ static int range_limits(int32_t vr, double *lo, double *hi) {
 void *TDaqCtrlBase_Create(int32_t scenario) {
     ctrl *c;
     int i, n;
-    if (scenario != SceInstantAi && scenario != SceInstantAo) return 0;
+    if (scenario != SceInstantAi && scenario != SceInstantAo && scenario != SceInstantDo) return 0;
     c = calloc(1, sizeof *c);
     c->scenario = scenario;
     n = scenario == SceInstantAi ? 16 : 2;
@@ -69,7 +70,7 @@ ErrorCode TDaqCtrlBase_setSelectedDevice(void *obj, DeviceInformation *info) {
     }
     if (c->s) munmap(c->s, sizeof *c->s);
     c->s = s;
-    c->channels.length = c->scenario == SceInstantAi ? 16 : 2;
+    c->channels.length = c->scenario == SceInstantAi ? 16 : c->scenario == SceInstantAo ? 2 : 0;
     if (c->scenario == SceInstantAi) s->opens++;
     return Success;
 }
@@ -146,6 +147,26 @@ ErrorCode TInstantAoCtrl_WriteAny(void *obj, int32_t chStart, int32_t chCount, v
     for (i = chStart; i < chStart + chCount; i++) c->s->ao_v[i] = dataScaled[i - chStart];
     c->s->ao_writes++;
     return e;
+}
+
+/* Digital outputs, as Advantech's Python wrapper binds them: TDioCtrlBase_getPortCount(obj) and
+ * TInstantDoCtrl_WriteBit(obj, port, bit, uint8 data) (bdaqctrl.h: InstantDoCtrl_WriteBit). */
+int32_t TDioCtrlBase_getPortCount(void *obj) {
+    ctrl *c = obj;
+    return c && c->scenario == SceInstantDo && c->s ? DO_PORTS : 0;
+}
+
+ErrorCode TInstantDoCtrl_WriteBit(void *obj, int32_t port, int32_t bit, uint8_t data) {
+    ctrl *c = obj;
+    if (c == 0 || c->scenario != SceInstantDo) return ErrorHandleNotValid;
+    if (c->s == 0) return ErrorDeviceNotOpened;
+    if (port < 0 || port >= DO_PORTS || bit < 0 || bit > 7) return ErrorParamOutOfRange;
+    if (c->s->vanished) return ErrorDeviceNotExist;
+    if (qtsd_io_fails(c->s)) return c->s->fail_code;
+    if (data) c->s->do_ports[port] |= (uint8_t)(1u << bit);
+    else c->s->do_ports[port] &= (uint8_t)~(1u << bit);
+    c->s->do_writes++;
+    return Success;
 }
 
 #ifndef QTSD_NO_ENUM_TO_STRING

@@ -25,6 +25,8 @@ typedef struct {
     int32_t vanished;        /* 1: the device has gone (unplugged) */
     int32_t opens;           /* successful opens */
     int32_t closes;
+    int32_t do_writes;       /* successful digital output writes (daqnavi) */
+    uint8_t do_ports[4];     /* digital output ports, one bit per line, as last written */
 } qtsd_shared;
 
 static qtsd_shared *qtsd_map(const char *path) {

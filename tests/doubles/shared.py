@@ -27,6 +27,8 @@ class Shared(ctypes.Structure):
         ("vanished", ctypes.c_int32),
         ("opens", ctypes.c_int32),
         ("closes", ctypes.c_int32),
+        ("do_writes", ctypes.c_int32),
+        ("do_ports", ctypes.c_uint8 * 4),
     ]
 
 
