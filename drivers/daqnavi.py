@@ -5,6 +5,9 @@ The exported functions are those Advantech's own Python wrapper
 _Dispose, TAiCtrlBase_getChannels, TArray_getItem, TAiChannel_setValueRange,
 TInstantAiCtrl_ReadAny, TInstantAoCtrl_WriteAny and their AO twins. The four
 inputs are read in one ReadAny over the span of their channel numbers.
+Error codes are named by the library's AdxEnumToString when it has it.
+With heartbeat_do_channel, TInstantDoCtrl_WriteBit toggles that digital output
+line after every successful write, for a watchdog relay in the pump supply.
 """
 
 from __future__ import annotations
@@ -18,19 +21,33 @@ from ._native import bind, load_library
 
 SCE_INSTANT_AI = 1
 SCE_INSTANT_AO = 8
+SCE_INSTANT_DO = 64
 MODE_WRITE = 1  # AccessMode.ModeWrite: this process configures and drives the device
 MAX_DEVICE_DESC_LEN = 64
 # ValueRange codes of DAQNavi and the volts they span.
 VALUE_RANGES = {"+-10V": (1, -10.0, 10.0), "+-5V": (2, -5.0, 5.0), "0-10V": (7, 0.0, 10.0), "0-5V": (8, 0.0, 5.0)}
-ERROR_NAMES = {
-    0xE0000000: "ErrorHandleNotValid", 0xE0000001: "ErrorParamOutOfRange", 0xE0000002: "ErrorParamNotSpted",
-    0xE0000003: "ErrorParamFmtUnexpted", 0xE0000004: "ErrorMemoryNotEnough", 0xE0000005: "ErrorBufferIsNull",
-    0xE0000006: "ErrorBufferTooSmall", 0xE0000007: "ErrorDataLenExceedLimit", 0xE0000008: "ErrorFuncNotSpted",
-    0xE000000A: "ErrorPropNotSpted", 0xE000000D: "ErrorPropValueOutOfRange", 0xE000000E: "ErrorPropValueNotSpted",
-    0xE000000F: "ErrorPrivilegeNotHeld", 0xE0000010: "ErrorPrivilegeNotAvailable", 0xE0000011: "ErrorDriverNotFound",
-    0xE0000012: "ErrorDriverVerMismatch", 0xE0000014: "ErrorDeviceNotOpened", 0xE0000015: "ErrorDeviceNotExist",
-    0xE0000016: "ErrorDeviceUnrecognized", 0xE0000017: "ErrorConfigDataLost",
-}
+# Every ErrorCode of DAQNavi's bdaqctrl.h (DAQNavi 4.0, DAQ_NAVI_VER 0x400; the same 53 codes as
+# Advantech's Python wrapper Automation/BDaq/__init__.py, class ErrorCode). Both ranges are
+# contiguous in the header. The library's own AdxEnumToString names a code first; this table
+# is for a library without it, or one that cannot name the code.
+_WARNINGS = ("WarningIntrNotAvailable", "WarningParamOutOfRange", "WarningPropValueOutOfRange",
+             "WarningPropValueNotSpted", "WarningPropValueConflict", "WarningVrgOfGroupNotSame",
+             "WarningPropPartialFailed", "WarningFuncStopped", "WarningFuncTimeout", "WarningCacheOverflow",
+             "WarningBurnout", "WarningRecordEnd", "WarningProfileNotValid")  # from 0xA0000000
+_ERRORS = ("ErrorHandleNotValid", "ErrorParamOutOfRange", "ErrorParamNotSpted", "ErrorParamFmtUnexpted",
+           "ErrorMemoryNotEnough", "ErrorBufferIsNull", "ErrorBufferTooSmall", "ErrorDataLenExceedLimit",
+           "ErrorFuncNotSpted", "ErrorEventNotSpted", "ErrorPropNotSpted", "ErrorPropReadOnly",
+           "ErrorPropValueConflict", "ErrorPropValueOutOfRange", "ErrorPropValueNotSpted", "ErrorPrivilegeNotHeld",
+           "ErrorPrivilegeNotAvailable", "ErrorDriverNotFound", "ErrorDriverVerMismatch",
+           "ErrorDriverCountExceedLimit", "ErrorDeviceNotOpened", "ErrorDeviceNotExist", "ErrorDeviceUnrecognized",
+           "ErrorConfigDataLost", "ErrorFuncNotInited", "ErrorFuncBusy", "ErrorIntrNotAvailable",
+           "ErrorDmaNotAvailable", "ErrorDeviceIoTimeOut", "ErrorSignatureNotMatch", "ErrorFuncConflictWithBfdAi",
+           "ErrorVrgNotAvailableInSeMode", "ErrorVrgNotAvailableIn50ohmMode", "ErrorCouplingNotAvailableIn50ohmMode",
+           "ErrorCouplingNotAvailableInIEPEMode", "ErrorDeviceCommunicationFailed", "ErrorFixNumberConflict",
+           "ErrorTrigSrcConflict", "ErrorPropAllFailed")  # from 0xE0000000
+ERROR_NAMES = {**{0xA0000000 + i: n for i, n in enumerate(_WARNINGS)},
+               **{0xE0000000 + i: n for i, n in enumerate(_ERRORS)}, 0xE000FFFF: "ErrorUndefined"}
+ENUM_NAME_LEN = 256  # the buffer Advantech's examples give AdxEnumToString
 
 
 def failed(code: int) -> bool:
@@ -49,7 +66,9 @@ class DaqNaviDriver(Driver):
     def __init__(self, section):
         self.cfg = section
         self._f = None
-        self._ai = self._ao = None
+        self._enum_to_string = None
+        self._ai = self._ao = self._do = None
+        self._heartbeat_level = 0
         ins = section.input_channels
         self._ai_start, self._ai_count = min(ins), max(ins) - min(ins) + 1
         self._ai_buffer = (ctypes.c_double * self._ai_count)()
@@ -79,11 +98,28 @@ class DaqNaviDriver(Driver):
             ("TAoChannel_setValueRange", u32, [h, i32]),
             ("TInstantAiCtrl_ReadAny", u32, [h, i32, i32, ctypes.c_void_p, d]),
             ("TInstantAoCtrl_WriteAny", u32, [h, i32, i32, ctypes.c_void_p, d]),
-        ]}
+        ] + ([("TDioCtrlBase_getPortCount", i32, [h]),  # only for the heartbeat line, when there is one
+              ("TInstantDoCtrl_WriteBit", u32, [h, i32, i32, ctypes.c_uint8])]
+             if self.cfg.heartbeat_do_channel is not None else [])}
+        # bdaqctrl.h: ErrorCode AdxEnumToString(wchar_t const *enumName, int32 enumValue, int32 strLength,
+        # wchar_t *strBuffer). Only for naming errors, so a library without it still drives the device.
+        self._enum_to_string = getattr(lib, "AdxEnumToString", None)
+        if self._enum_to_string is not None:
+            self._enum_to_string.restype = u32
+            self._enum_to_string.argtypes = [ctypes.c_wchar_p, i32, i32, ctypes.c_wchar_p]
+
+    def _code_name(self, code: int) -> str:
+        """The library's name for an ErrorCode, else the header's, else 'unknown error code'."""
+        if self._enum_to_string is not None:
+            buf = ctypes.create_unicode_buffer(ENUM_NAME_LEN)
+            # enumValue is an int32 in the header: 0xE0000019 goes over as its two's complement.
+            status = self._enum_to_string("ErrorCode", ctypes.c_int32(code).value, ENUM_NAME_LEN, buf)
+            if not failed(status) and buf.value and buf.value.isprintable():
+                return buf.value
+        return ERROR_NAMES.get(code, "unknown error code")
 
     def _error(self, what: str, code: int) -> DriverError:
-        name = ERROR_NAMES.get(code, "unknown error code")
-        return DriverError(f"daqnavi: {self.cfg.device}: {what} failed: {name} (0x{code:08X})")
+        return DriverError(f"daqnavi: {self.cfg.device}: {what} failed: {self._code_name(code)} (0x{code:08X})")
 
     def _control(self, scenario: int, label: str, channels, kind: str, value_range: int):
         f = self._f
@@ -97,7 +133,7 @@ class DaqNaviDriver(Driver):
             hint = "; is it plugged in, and is the description right (e.g. USB-4716,BID#0)?" \
                 if code == 0xE0000015 else ""
             raise DriverError(f"daqnavi: {self.cfg.device}: cannot open the device for its {label}s: "
-                              f"{ERROR_NAMES.get(code, 'unknown error code')} (0x{code:08X}){hint}")
+                              f"{self._code_name(code)} (0x{code:08X}){hint}")
         count = f[f"T{kind.capitalize()}CtrlBase_getChannelCount"](ctrl)
         for ch in channels:
             if ch >= count:
@@ -118,9 +154,35 @@ class DaqNaviDriver(Driver):
             self._control(SCE_INSTANT_AI, "analog input", ai_channels, "ai", VALUE_RANGES[self.cfg.input_range][0])
             self._control(SCE_INSTANT_AO, "analog output", self.cfg.output_channels, "ao",
                           VALUE_RANGES[self.cfg.output_range][0])
+            if self.cfg.heartbeat_do_channel is not None:
+                self._open_heartbeat()
         except DriverError:
             self.close()
             raise
+
+    def _open_heartbeat(self) -> None:
+        f, line = self._f, self.cfg.heartbeat_do_channel
+        self._do = f["TDaqCtrlBase_Create"](SCE_INSTANT_DO)
+        if not self._do:
+            raise DriverError(f"daqnavi: {self.cfg.device}: TDaqCtrlBase_Create of the digital output control failed")
+        info = DeviceInformation(-1, MODE_WRITE, 0, self.cfg.device)
+        code = f["TDaqCtrlBase_setSelectedDevice"](self._do, ctypes.byref(info))
+        if failed(code):
+            raise DriverError(f"daqnavi: {self.cfg.device}: cannot open the device for its digital outputs: "
+                              f"{self._code_name(code)} (0x{code:08X})")
+        ports = f["TDioCtrlBase_getPortCount"](self._do)
+        if line // 8 >= ports:
+            raise DriverError(f"daqnavi: {self.cfg.device}: the device has {ports * 8} digital output lines, "
+                              f"heartbeat_do_channel {line} does not exist")
+        self._heartbeat_level = 0
+
+    def _toggle_heartbeat(self) -> None:
+        """One edge per successful write: a watchdog relay on this line drops when the edges stop."""
+        line, level = self.cfg.heartbeat_do_channel, self._heartbeat_level ^ 1
+        code = self._f["TInstantDoCtrl_WriteBit"](self._do, line // 8, line % 8, level)
+        if failed(code):
+            raise self._error(f"TInstantDoCtrl_WriteBit of heartbeat line {line}", code)
+        self._heartbeat_level = level
 
     def read_channels_v(self) -> tuple[float, float, float, float]:
         if self._ai is None:
@@ -155,15 +217,17 @@ class DaqNaviDriver(Driver):
             code = write(self._ao, start, 2, None, self._ao_buffer)
             if failed(code):
                 raise self._error("TInstantAoCtrl_WriteAny", code)
-            return
-        for ch, v in zip(chans, values):
-            self._ao_buffer[0] = v
-            code = write(self._ao, ch, 1, None, self._ao_buffer)
-            if failed(code):
-                raise self._error(f"TInstantAoCtrl_WriteAny of output channel {ch}", code)
+        else:
+            for ch, v in zip(chans, values):
+                self._ao_buffer[0] = v
+                code = write(self._ao, ch, 1, None, self._ao_buffer)
+                if failed(code):
+                    raise self._error(f"TInstantAoCtrl_WriteAny of output channel {ch}", code)
+        if self._do is not None:
+            self._toggle_heartbeat()
 
     def close(self) -> None:
-        for attr in ("_ai", "_ao"):
+        for attr in ("_ai", "_ao", "_do"):
             ctrl = getattr(self, attr)
             if ctrl is not None:
                 setattr(self, attr, None)

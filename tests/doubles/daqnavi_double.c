@@ -10,9 +10,11 @@
 
 typedef uint32_t ErrorCode;
 enum { Success = 0, ErrorHandleNotValid = 0xE0000000u, ErrorParamOutOfRange = 0xE0000001u,
+       ErrorParamNotSpted = 0xE0000002u, ErrorBufferIsNull = 0xE0000005u, ErrorBufferTooSmall = 0xE0000006u,
        ErrorPropValueNotSpted = 0xE000000Eu, ErrorDeviceNotOpened = 0xE0000014u,
        ErrorDeviceNotExist = 0xE0000015u };
-enum { SceInstantAi = 1, SceInstantAo = 8 };
+enum { SceInstantAi = 1, SceInstantAo = 8, SceInstantDo = 64 };
+enum { DO_PORTS = 2 }; /* the USB-4716's 16 digital outputs: two ports of 8 lines */
 enum { V_Neg10To10 = 1, V_Neg5To5 = 2, V_0To10 = 7, V_0To5 = 8 };
 
 typedef struct { int32_t DeviceNumber; int32_t DeviceMode; int32_t ModuleIndex; wchar_t Description[64]; } DeviceInformation;
@@ -35,7 +37,7 @@ static int range_limits(int32_t vr, double *lo, double *hi) {
 void *TDaqCtrlBase_Create(int32_t scenario) {
     ctrl *c;
     int i, n;
-    if (scenario != SceInstantAi && scenario != SceInstantAo) return 0;
+    if (scenario != SceInstantAi && scenario != SceInstantAo && scenario != SceInstantDo) return 0;
     c = calloc(1, sizeof *c);
     c->scenario = scenario;
     n = scenario == SceInstantAi ? 16 : 2;
@@ -68,7 +70,7 @@ ErrorCode TDaqCtrlBase_setSelectedDevice(void *obj, DeviceInformation *info) {
     }
     if (c->s) munmap(c->s, sizeof *c->s);
     c->s = s;
-    c->channels.length = c->scenario == SceInstantAi ? 16 : 2;
+    c->channels.length = c->scenario == SceInstantAi ? 16 : c->scenario == SceInstantAo ? 2 : 0;
     if (c->scenario == SceInstantAi) s->opens++;
     return Success;
 }
@@ -146,3 +148,51 @@ ErrorCode TInstantAoCtrl_WriteAny(void *obj, int32_t chStart, int32_t chCount, v
     c->s->ao_writes++;
     return e;
 }
+
+/* Digital outputs, as Advantech's Python wrapper binds them: TDioCtrlBase_getPortCount(obj) and
+ * TInstantDoCtrl_WriteBit(obj, port, bit, uint8 data) (bdaqctrl.h: InstantDoCtrl_WriteBit). */
+int32_t TDioCtrlBase_getPortCount(void *obj) {
+    ctrl *c = obj;
+    return c && c->scenario == SceInstantDo && c->s ? DO_PORTS : 0;
+}
+
+ErrorCode TInstantDoCtrl_WriteBit(void *obj, int32_t port, int32_t bit, uint8_t data) {
+    ctrl *c = obj;
+    if (c == 0 || c->scenario != SceInstantDo) return ErrorHandleNotValid;
+    if (c->s == 0) return ErrorDeviceNotOpened;
+    if (port < 0 || port >= DO_PORTS || bit < 0 || bit > 7) return ErrorParamOutOfRange;
+    if (c->s->vanished) return ErrorDeviceNotExist;
+    if (qtsd_io_fails(c->s)) return c->s->fail_code;
+    if (data) c->s->do_ports[port] |= (uint8_t)(1u << bit);
+    else c->s->do_ports[port] &= (uint8_t)~(1u << bit);
+    c->s->do_writes++;
+    return Success;
+}
+
+#ifndef QTSD_NO_ENUM_TO_STRING
+/* bdaqctrl.h: ErrorCode AdxEnumToString(wchar_t const *enumName, int32 enumValue, int32 strLength,
+ * wchar_t *strBuffer). This library knows the codes the double returns, the USB faults, and one code
+ * of a newer DAQNavi release (0xE0000027) that the driver's own table from the 4.0 header lacks, so
+ * a test can tell the library's answer from the table's. Built with -DQTSD_NO_ENUM_TO_STRING it is
+ * an older library without the function. */
+static const struct { uint32_t value; const wchar_t *name; } error_names[] = {
+    { ErrorHandleNotValid, L"ErrorHandleNotValid" }, { ErrorParamOutOfRange, L"ErrorParamOutOfRange" },
+    { ErrorPropValueNotSpted, L"ErrorPropValueNotSpted" }, { ErrorDeviceNotOpened, L"ErrorDeviceNotOpened" },
+    { ErrorDeviceNotExist, L"ErrorDeviceNotExist" }, { 0xE0000008u, L"ErrorFuncNotSpted" },
+    { 0xE0000019u, L"ErrorFuncBusy" }, { 0xE000001Cu, L"ErrorDeviceIoTimeOut" },
+    { 0xE0000023u, L"ErrorDeviceCommunicationFailed" }, { 0xE0000027u, L"ErrorDeviceNotFusionable" },
+};
+
+ErrorCode AdxEnumToString(wchar_t const *enumName, int32_t enumValue, int32_t strLength, wchar_t *strBuffer) {
+    size_t i;
+    if (enumName == 0 || strBuffer == 0) return ErrorBufferIsNull;
+    if (wcscmp(enumName, L"ErrorCode") != 0) return ErrorParamNotSpted; /* only the enum this double knows */
+    for (i = 0; i < sizeof error_names / sizeof error_names[0]; i++) {
+        if (error_names[i].value != (uint32_t)enumValue) continue;
+        if ((int32_t)wcslen(error_names[i].name) >= strLength) return ErrorBufferTooSmall;
+        wcscpy(strBuffer, error_names[i].name);
+        return Success;
+    }
+    return ErrorParamOutOfRange; /* not a value of ErrorCode that this library knows */
+}
+#endif

@@ -27,14 +27,17 @@ class Shared(ctypes.Structure):
         ("vanished", ctypes.c_int32),
         ("opens", ctypes.c_int32),
         ("closes", ctypes.c_int32),
+        ("do_writes", ctypes.c_int32),
+        ("do_ports", ctypes.c_uint8 * 4),
     ]
 
 
-def build_double(source: str, out_dir: Path, soname: str) -> Path:
-    """Compile tests/doubles/SOURCE into OUT_DIR/SONAME (a shared library)."""
+def build_double(source: str, out_dir: Path, soname: str, defines=()) -> Path:
+    """Compile tests/doubles/SOURCE into OUT_DIR/SONAME (a shared library), with -D for each of DEFINES."""
     out = Path(out_dir) / soname
     subprocess.run(
-        ["gcc", "-shared", "-fPIC", "-O1", "-Wall", "-Werror", "-o", str(out), str(HERE / source), "-lm"],
+        ["gcc", "-shared", "-fPIC", "-O1", "-Wall", "-Werror", *(f"-D{d}" for d in defines), "-o", str(out),
+         str(HERE / source), "-lm"],
         check=True, capture_output=True, text=True,
     )
     return out
