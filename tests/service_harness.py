@@ -19,20 +19,24 @@ ROOT = Path(__file__).resolve().parent.parent
 
 class DaemonProcess:
     def __init__(self, tmp_path: Path, config: str | None = None, scenario: str | None = None, speed: float = 50.0,
-                 extra_env: dict | None = None, args: tuple = (), log_dir: Path | None = None):
+                 extra_env: dict | None = None, args: tuple = (), log_dir: Path | None = None, stderr=None,
+                 prefix: tuple = ()):
+        """``stderr``: where the daemon's journal goes (default: a file, see stderr());
+        ``prefix``: a command line to run it under (e.g. chrt)."""
         self.socket = tmp_path / "ctl.sock"
         self.log = tmp_path / "run.mcap"
         log_args = ["--log-dir", str(log_dir)] if log_dir else ["--log", str(self.log)]
-        cmd = [sys.executable, "-m", "qtsd.cli", "run", "--speed", str(speed), "--socket", str(self.socket),
+        cmd = [*prefix, sys.executable, "-m", "qtsd.cli", "run", "--speed", str(speed), "--socket", str(self.socket),
                *log_args, *args]
         if config:
-            cmd.insert(4, str(config))
+            cmd.insert(len(prefix) + 4, str(config))
         if scenario:
             cmd += ["--scenario", str(scenario)]
         env = dict(os.environ, PYTHONPATH=str(ROOT), **(extra_env or {}))
         self.stderr_path = tmp_path / "stderr.log"
         self._stderr = open(self.stderr_path, "wb")
-        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=self._stderr, cwd=tmp_path)
+        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                                     stderr=self._stderr if stderr is None else stderr, cwd=tmp_path)
 
     def wait_ready(self, timeout_s: float = 20.0) -> dict:
         deadline = time.monotonic() + timeout_s

@@ -34,6 +34,7 @@ from ..safety import SafetyLayer
 from ..signals import OK, convert_channels, volts_for_flow
 from . import commands
 from .control_socket import ControlServer
+from .journal import writer_of
 from .notify import Notifier
 
 FINAL_SLEEP_S = 0.002  # select() wakes with ms resolution; the last 2 ms are slept precisely
@@ -41,6 +42,14 @@ FINAL_SLEEP_S = 0.002  # select() wakes with ms resolution; the last 2 ms are sl
 # waiting in slices of at most this long keeps that slack below 0.25 ms.
 MAX_SELECT_S = 0.25
 SHUTDOWN_COMPACT_WAIT_S = 0.5
+JOURNAL_FLUSH_S = 0.3  # the last lines (the stop) get this long to reach the journal; within the 2 s of SIGTERM
+# The shortest wall period the loop keeps. Measured on the 2-core test machine (`qtsd run --cycles 400`
+# on the simulated plant, 4 s period): a cycle takes 1.1 ms (median), 4 ms (p99), up to 19 ms; at a 4 ms
+# wall period 5 % of the deadlines were skipped, at 1 ms 90 %. Below this the loop cannot keep its
+# period, and on the simulated plant every late cycle leaves more plant time to integrate (RK4 in
+# 0.5 s steps), so the cycles grow without bound and a SIGTERM waits for minutes. 10 ms is 2.5 x the
+# p99 cycle: the paper's 4 s period runs at most 400 x faster than real time.
+MIN_PERIOD_WALL_S = 0.01
 
 
 @dataclass
@@ -60,6 +69,8 @@ class Daemon:
         self.driver = driver
         self.options = options
         self.log = log
+        self.journal = writer_of(log)  # None for another logger (then nothing is counted)
+        self._journal_dropped_seen = 0
         self.metadata = metadata
         self.notifier = notifier or Notifier()
         self.monotonic = monotonic
@@ -78,6 +89,8 @@ class Daemon:
         self._step_ends_s = 0.0
         self.stopping = False
         self.k = 0
+        self.deadlines_skipped = 0  # in total; a record's skipped_deadlines: just before its cycle
+        self._skipped_before_next = 0
         self.t_s = 0.0
         self.last_record: dict | None = None
         self.last_timing = {"start_error_s": 0.0, "cycle_s": 0.0, "overrun": False}
@@ -166,6 +179,9 @@ class Daemon:
         self._sel.register(self._wake_r, selectors.EVENT_READ, self._drain_wakeup)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
+        # A vanished journal reader must be an EPIPE error the journal counts, never a signal that kills
+        # the loop (Python ignores SIGPIPE already; say so here, whoever embeds this).
+        signal.signal(signal.SIGPIPE, signal.SIG_IGN)
 
     def _on_signal(self, signum, frame) -> None:
         self.stopping = True
@@ -190,16 +206,30 @@ class Daemon:
             self._one_cycle(started, started - deadline)
             self.k += 1
             next_deadline = self.t0 + self.k * self.period_wall_s
-            if next_deadline <= self.monotonic():
-                missed = math.floor((self.monotonic() - next_deadline) / self.period_wall_s) + 1
+            now = self.monotonic()
+            if next_deadline <= now:
+                missed = math.floor((now - next_deadline) / self.period_wall_s) + 1
                 self.k += missed
-                self.safety.set_alarm("cycle_overrun", True, f"a cycle took {self.last_timing['cycle_s']:.3f} s, "
-                                                             f"longer than the period; {missed} deadline(s) skipped")
+                self.deadlines_skipped += missed
+                self._skipped_before_next = missed
+                self.safety.set_alarm("cycle_overrun", True, f"{self._overrun_cause(self.k - missed - 1)}; "
+                                                             f"{missed} deadline(s) skipped")
                 self.last_timing["overrun"] = True
             else:
                 self.safety.set_alarm("cycle_overrun", False, "")
             if self.options.max_cycles is not None and self.k >= self.options.max_cycles:
                 break
+
+    def _overrun_cause(self, k: int) -> str:
+        """Why cycle k ended past the next deadline: a long cycle, or a late start (the machine, a serve turn)."""
+        t = self.last_timing
+        if t["cycle_s"] > self.period_wall_s:
+            return f"cycle {k} took {t['cycle_s']:.3f} s, longer than the {self.period_wall_s:g} s period"
+        if t["overrun"]:
+            return (f"cycle {k} started {t['start_error_s']:.3f} s late (it took {t['cycle_s']:.3f} s), "
+                    f"so it ended past the next deadline")
+        return (f"cycle {k} started {t['start_error_s']:.3f} s late and took {t['cycle_s']:.3f} s; "
+                f"recording it ended past the next deadline")
 
     def _wait_until(self, deadline: float) -> None:
         """Serve the control socket until the deadline, then sleep the last stretch precisely."""
@@ -236,9 +266,13 @@ class Daemon:
             self._close_driver(t_s, record["fault"])
         elif not self.cycle.driver_failed:
             self._backoff_s = self.config.safety.reopen_backoff_s[0]
-        cycle_s = self.monotonic() - started
-        self.last_timing = {"start_error_s": start_error_s, "cycle_s": cycle_s, "overrun": False}
-        record.update(self.last_timing, cycle=self.k)
+        ended = self.monotonic()
+        cycle_s = ended - started
+        # overrun: this cycle ended after the next one's deadline (it started late, or took long)
+        overrun = ended >= self.t0 + (self.k + 1) * self.period_wall_s
+        self.last_timing = {"start_error_s": start_error_s, "cycle_s": cycle_s, "overrun": overrun}
+        record.update(self.last_timing, cycle=self.k, skipped_deadlines=self._skipped_before_next)
+        self._skipped_before_next = 0
         self.last_record = record
         for kind, detail in self.cycle.events:
             self.event(kind, detail, t_s)
@@ -248,6 +282,7 @@ class Daemon:
         if plant_state is not None:
             self.recorder.write("/qtsd/sim/plant", t_s, plant_state())
         self.recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
+        self._check_journal(t_s)
         fault = self.recorder.fault
         self.safety.set_alarm("recorder_fault", fault is not None, f"recording degraded: {fault}")
         if self.config.service.log_every_cycle:
@@ -255,6 +290,16 @@ class Daemon:
                           mode=record["mode"])
         self.notifier.watchdog()  # the loop is alive: a hung loop stops these and systemd restarts it
         self.notifier.status(self.status_line())
+
+    def _check_journal(self, t_s: float) -> None:
+        """The first line the journal drops is an event in the log (the journal itself cannot carry it)."""
+        j = self.journal
+        if j is None or j.dropped_lines == self._journal_dropped_seen:
+            return
+        if self._journal_dropped_seen == 0:
+            self.event("journal_degraded", f"{j.error or 'the journal reader stalled'}: service log lines are "
+                                           "dropped and counted (status journal_dropped_lines)", t_s)
+        self._journal_dropped_seen = j.dropped_lines
 
     # -- the driver ------------------------------------------------------------
 
@@ -352,7 +397,9 @@ class Daemon:
             "levels_m": r.get("levels_m"), "estimate_m": r.get("estimate_m"), "pump_flow_m3s": r.get("pump_flow_m3s"),
             "output_mode": r.get("mode"), "alarms": dict(self.safety.alarms),
             "trips": self.safety.trip_names(),
-            "fault": r.get("fault"), "last_cycle": self.last_timing, "driver_open": self._driver_open,
+            "fault": r.get("fault"), "last_cycle": self.last_timing, "deadlines_skipped": self.deadlines_skipped,
+            "journal_dropped_lines": self.journal.dropped_lines if self.journal else 0,
+            "driver_open": self._driver_open,
             "experiment": self.experiment.name if self.experiment else None,
         }
 
@@ -399,7 +446,9 @@ class Daemon:
                 pass
             self._driver_open = False
         if self.t0 is not None:
-            self.event("stop", f"{reason}: outputs in the safe state after {self.k} cycle(s)")
+            self.event("stop", f"{reason}: outputs in the safe state after {self.k} cycle(s), "
+                               f"{self.deadlines_skipped} deadline(s) skipped, "
+                               f"{self.journal.dropped_lines if self.journal else 0} journal line(s) dropped")
         if self.recorder is not None:
             # SIGTERM must be done within 2 s: do not wait out the compaction of the last file (a
             # compaction cut short leaves the file as it was, complete and readable, only larger).
@@ -407,6 +456,8 @@ class Daemon:
         if self.server is not None:
             self.server.close()
         self.notifier.close()
+        if self.journal is not None:
+            self.journal.flush(JOURNAL_FLUSH_S)
 
 
 def make_driver(config: Config, scenario_path: str | None, clock) -> Driver:
@@ -429,6 +480,11 @@ def serve(config: Config, options: Options, scenario_path: str | None, log) -> i
     if config.driver.kind != "sim" and options.speed != 1.0 and not options.hil_dry_run:
         raise QtsdError(f"--speed with driver {config.driver.kind!r} would run a real plant's controller "
                         f"{options.speed:g} times too fast; add --hil-dry-run if the far end is `qtsd plant --speed`")
+    period_wall_s = config.controller.period_s / options.speed
+    if not period_wall_s >= MIN_PERIOD_WALL_S:
+        raise QtsdError(f"--speed {options.speed:g} gives a wall period of {period_wall_s:.3g} s; the loop keeps "
+                        f"periods of {MIN_PERIOD_WALL_S:g} s and longer: with controller.period_s = "
+                        f"{config.controller.period_s:g} s, --speed at most {config.controller.period_s / MIN_PERIOD_WALL_S:g}")
     holder: dict = {}
     driver = make_driver(config, scenario_path, lambda: holder["daemon"].plant_time_s())
     metadata = {"version": __version__, "controller": config.controller.kind, "config": config.model_dump_json(),

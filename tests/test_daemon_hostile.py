@@ -1,0 +1,154 @@
+"""`qtsd run` under hostile conditions: absurd speeds, a broken journal, a full disk behind stderr.
+
+Each test runs the real daemon as a subprocess on the simulated plant and
+judges it by what an operator sees: its exit status, its stderr, its
+control socket and its MCAP log.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from qtsd.service.journal import MAX_QUEUED_LINES
+from qtsd.service.loop import MIN_PERIOD_WALL_S
+from service_harness import ROOT, DaemonProcess, events_of, read_log
+
+PERIOD_S = 4.0  # the built-in configuration's controller.period_s
+HIGHEST_SPEED = PERIOD_S / MIN_PERIOD_WALL_S
+
+
+@pytest.fixture
+def daemon_factory(tmp_path):
+    started = []
+
+    def start(**kwargs):
+        d = DaemonProcess(tmp_path, **kwargs)
+        started.append(d)
+        return d
+
+    yield start
+    for d in started:
+        d.kill()
+
+
+def _run(*args, tmp_path, timeout=60, **kw):
+    kw = kw or {"capture_output": True}
+    return subprocess.run([sys.executable, "-m", "qtsd.cli", "run", "--socket", str(tmp_path / "s.sock"),
+                           "--log", str(tmp_path / "x.mcap"), *args], text=True,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=timeout, **kw)
+
+
+def _config(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "qtsd.toml"
+    path.write_text(text)
+    return path
+
+
+# -- --speed ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("speed", ["1e6", "1e9", "1e300"])
+def test_a_speed_the_loop_cannot_keep_is_refused_at_start_naming_the_limit(tmp_path, speed):
+    # Before: 1e6 and 1e9 spun at 100 % CPU and ignored SIGTERM for minutes; 1e300 --cycles 3 too.
+    out = _run("--speed", speed, "--cycles", "3", tmp_path=tmp_path, timeout=30)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    assert f"{MIN_PERIOD_WALL_S:g} s" in lines[0] and f"at most {HIGHEST_SPEED:g}" in lines[0], lines[0]
+    assert not (tmp_path / "x.mcap").exists()  # refused before anything was started
+
+
+def test_the_limit_follows_the_configured_period(tmp_path):
+    config = _config(tmp_path, "[controller]\nperiod_s = 1.0\n")
+    out = _run(str(config), "--speed", str(HIGHEST_SPEED), "--cycles", "3", tmp_path=tmp_path)
+    assert out.returncode == 2 and f"at most {1.0 / MIN_PERIOD_WALL_S:g}" in out.stderr, out.stderr
+
+
+def test_the_highest_accepted_speed_keeps_its_period_and_stops_on_sigterm_within_2_s(daemon_factory):
+    d = daemon_factory(speed=HIGHEST_SPEED)
+    d.wait_ready()
+    d.wait_plant_time(400)  # 100 cycles at the shortest wall period
+    took_s = d.stop()
+    print(f"--speed {HIGHEST_SPEED:g}: SIGTERM to exit {took_s:.3f} s")
+    assert d.proc.returncode == 0, d.stderr()
+    assert took_s < 2.0  # the README's promise for SIGTERM
+    log = read_log(d.log)  # closed cleanly: the official reader with the summary
+    assert events_of(log, "stop")
+    cycles = log["/qtsd/cycle"]
+    # the loop keeps up: most deadlines are met (a loaded 2-core test machine may skip a few)
+    assert sum(c["skipped_deadlines"] for c in cycles) < len(cycles) / 10
+
+
+# -- the journal (stderr) -------------------------------------------------------
+
+
+def _sigpipe_ignored(pid: int) -> bool:
+    # proc(5): SigIgn is the mask of ignored signals, bit (n - 1) for signal n
+    mask = next(ln for ln in Path(f"/proc/{pid}/status").read_text().splitlines() if ln.startswith("SigIgn:"))
+    return bool(int(mask.split()[1], 16) >> (13 - 1) & 1)  # SIGPIPE is 13 on Linux (signal(7))
+
+
+def test_a_journal_reader_that_went_away_loses_no_command_no_stop_and_no_footer(daemon_factory):
+    r, w = os.pipe()
+    d = daemon_factory(speed=100, stderr=w)
+    os.close(w)
+    before = d.wait_ready()
+    os.close(r)  # the journal's reader is gone: every write to stderr is EPIPE from now on
+    assert _sigpipe_ignored(d.proc.pid)  # so EPIPE is an error the journal handles, not a fatal signal
+    # before the fix the next event, this command, raised BrokenPipeError and the daemon exited 1
+    assert d.ctl({"cmd": "setpoint", "h2_m": 0.110, "h4_m": 0.080})["ok"]
+    status = d.wait_plant_time(before["t_s"] + 80)
+    assert status["setpoint_m"] == [0.110, 0.080] and status["journal_dropped_lines"] >= 1
+    assert d.stop() < 2.0 and d.proc.returncode == 0
+    log = read_log(d.log)  # with its footer
+    assert [e for e in events_of(log, "command") if "setpoint" in e["detail"]]
+    degraded = events_of(log, "journal_degraded")
+    assert len(degraded) == 1 and "Broken pipe" in degraded[0]["detail"]
+    stop = events_of(log, "stop")[0]["detail"]
+    assert "journal line(s) dropped" in stop and not stop.endswith(" 0 journal line(s) dropped")
+    numbers = [c["cycle"] for c in log["/qtsd/cycle"]]
+    assert numbers == list(range(len(numbers)))  # it kept its period: no deadline skipped
+
+
+def test_stderr_on_a_full_disk_keeps_the_loop_and_counts_every_line(tmp_path):
+    # Before: with stderr on /dev/full (ENOSPC on every write) the daemon exited after 166 cycles.
+    config = _config(tmp_path, "[service]\nlog_every_cycle = true\n")
+    with open("/dev/full", "wb") as full:
+        out = _run(str(config), "--speed", "200", "--cycles", "300", tmp_path=tmp_path, stderr=full,
+                   stdout=subprocess.DEVNULL)
+    assert out.returncode == 0
+    log = read_log(tmp_path / "x.mcap")
+    assert len(log["/qtsd/cycle"]) + sum(c["skipped_deadlines"] for c in log["/qtsd/cycle"]) == 300
+    assert "No space left on device" in events_of(log, "journal_degraded")[0]["detail"]
+    dropped = int(events_of(log, "stop")[0]["detail"].split(" journal line")[0].rsplit(" ", 1)[1])
+    assert dropped >= 300  # one line per cycle, none written, every one counted
+
+
+def test_a_stalled_journal_reader_cannot_hold_the_loop_nor_the_stop(daemon_factory, tmp_path):
+    # a pipe nobody reads: once it is full a write to it blocks. F_SETPIPE_SZ (pipe(7), fcntl(2)) makes it
+    # one page, so that the journal's queue fills after a few hundred lines
+    r, w = os.pipe()
+    fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, 4096)
+    config = _config(tmp_path, "[service]\nlog_every_cycle = true\n")
+    d = daemon_factory(config=config, speed=HIGHEST_SPEED, stderr=w)
+    os.close(w)
+    try:
+        before = d.wait_ready()
+        status = d.wait_plant_time(before["t_s"] + 4 * (MAX_QUEUED_LINES + 100))  # a line per cycle
+        assert status["journal_dropped_lines"] > 0
+        assert d.ctl({"cmd": "mode", "mode": "safe"})["mode"] == "safe"
+        took_s = d.stop()
+        assert took_s < 2.0 and d.proc.returncode == 0
+    finally:
+        os.close(r)
+    log = read_log(d.log)
+    cycles = log["/qtsd/cycle"]
+    assert sum(c["skipped_deadlines"] for c in cycles) < len(cycles) / 10
+    assert events_of(log, "journal_degraded") and events_of(log, "stop")
