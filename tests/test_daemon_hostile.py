@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -152,3 +153,32 @@ def test_a_stalled_journal_reader_cannot_hold_the_loop_nor_the_stop(daemon_facto
     cycles = log["/qtsd/cycle"]
     assert sum(c["skipped_deadlines"] for c in cycles) < len(cycles) / 10
     assert events_of(log, "journal_degraded") and events_of(log, "stop")
+
+
+# -- the scheduler -------------------------------------------------------------
+
+
+def _fifo_allowed() -> bool:
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, *before)
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(shutil.which("chrt") is None or not _fifo_allowed(), reason="needs chrt and CAP_SYS_NICE")
+def test_a_daemon_started_under_sched_fifo_says_so_and_does_not_ask_again(daemon_factory, tmp_path):
+    # The unit sets CPUSchedulingPolicy=fifo itself (systemd.exec(5)), and its SystemCallFilter=~@resources
+    # refuses the daemon's own sched_setscheduler (EPERM): before, the daemon then logged realtime_refused
+    # while it ran under FIFO all along. chrt(1) starts it the way systemd does.
+    config = _config(tmp_path, "[service]\nrealtime_priority = 20\n")
+    d = daemon_factory(config=config, speed=100, prefix=("chrt", "--fifo", "10"))
+    d.wait_ready()
+    assert os.sched_getscheduler(d.proc.pid) == os.SCHED_FIFO
+    assert os.sched_getparam(d.proc.pid).sched_priority == 10  # the one it was given, not the configured 20
+    assert d.stop() < 2.0 and d.proc.returncode == 0
+    start = events_of(read_log(d.log), "start")[0]["detail"]
+    assert "scheduler SCHED_FIFO 10 (already set when started)" in start, start
+    assert "realtime_refused" not in d.stderr()

@@ -152,13 +152,24 @@ class Daemon:
         return recorder
 
     def _realtime(self, priority: int | None) -> str:
-        """Ask for SCHED_FIFO if configured; say which scheduler the loop runs under."""
+        """Ask for SCHED_FIFO if configured and not already so; say which scheduler the loop runs under.
+
+        Under the unit file systemd sets SCHED_FIFO itself (CPUSchedulingPolicy=) and its seccomp
+        filter refuses the daemon's own sched_setscheduler: so read the policy before asking.
+        """
+        before = self._scheduler()
+        if before.startswith("SCHED_FIFO"):
+            return f"{before} (already set when started)"
         if priority is not None:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             except OSError as e:
                 self.log.warning("realtime_refused", detail=f"SCHED_FIFO {priority}: {e.strerror or e}; "
-                                                            "running on the normal scheduler")
+                                                            f"running on the {before} scheduler")
+        return self._scheduler()
+
+    @staticmethod
+    def _scheduler() -> str:
         try:  # a seccomp filter (the unit's SystemCallFilter) may refuse even the question
             policy = os.sched_getscheduler(0)
             if policy == os.SCHED_FIFO:
