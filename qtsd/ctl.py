@@ -77,7 +77,9 @@ def format_status(s: dict) -> str:
 
 
 def run_ctl(args) -> int:
-    path = args.socket or os.environ.get("QTSD_SOCKET") or DEFAULT_SOCKET
+    if args.socket == "":
+        raise QtsdError("--socket: an empty path; give the daemon's control socket, e.g. " + DEFAULT_SOCKET)
+    path = args.socket if args.socket is not None else os.environ.get("QTSD_SOCKET") or DEFAULT_SOCKET
     reply = request(path, build_request(args))
     if not isinstance(reply, dict) or "ok" not in reply:
         raise QtsdError(f"{path}: unexpected reply {reply!r}")

@@ -182,3 +182,31 @@ def test_a_daemon_started_under_sched_fifo_says_so_and_does_not_ask_again(daemon
     start = events_of(read_log(d.log), "start")[0]["detail"]
     assert "scheduler SCHED_FIFO 10 (already set when started)" in start, start
     assert "realtime_refused" not in d.stderr()
+
+
+# -- qtsd ctl --socket -----------------------------------------------------------
+
+
+def _ctl(*args):
+    return subprocess.run([sys.executable, "-m", "qtsd.cli", "ctl", *args, "status"], capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=30)
+
+
+def test_ctl_says_a_socket_path_that_is_a_regular_file_is_not_a_socket(tmp_path):
+    regular = tmp_path / "control.sock"
+    regular.write_text("")
+    # connect(2) on a file that is not a socket fails with ECONNREFUSED, the error of a dead daemon;
+    # before, ctl said "nobody is listening"
+    for path, what in ((regular, "is a regular file, not a socket"), (tmp_path, "is a directory, not a socket")):
+        out = _ctl("--socket", str(path))
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert what in out.stderr and "nobody is listening" not in out.stderr, out.stderr
+
+
+def test_an_empty_socket_path_is_refused_not_replaced_by_the_default(tmp_path):
+    # before, `--socket ""` silently talked to /run/qtsd/control.sock
+    out = _ctl("--socket", "")
+    assert out.returncode == 2 and "--socket: an empty path" in out.stderr and "/run/qtsd" not in out.stderr.split(
+        "e.g.")[0], out.stderr
+    out = _run("--socket", "", "--cycles", "2", tmp_path=tmp_path)
+    assert out.returncode == 2 and "--socket: an empty path" in out.stderr and "Traceback" not in out.stderr

@@ -239,8 +239,21 @@ def _reply_bytes(reply: dict) -> bytes:
     return json.dumps(_json_safe(reply), allow_nan=False, default=str).encode() + b"\n"
 
 
+def _not_a_socket(path: Path) -> str | None:
+    """What ``path`` is when it is a file but not a socket ("a regular file", ...), else None."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    if stat.S_ISSOCK(mode):
+        return None
+    return "a directory" if stat.S_ISDIR(mode) else "a regular file" if stat.S_ISREG(mode) else "a special file"
+
+
 def request(path: str | Path, message: dict, timeout_s: float = 5.0) -> dict:
     """Client side (qtsd ctl): send one request, wait for its reply."""
+    if str(path) == "":
+        raise QtsdError("the control socket path is empty")
     path = Path(path)
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     sock.settimeout(timeout_s)
@@ -259,6 +272,9 @@ def request(path: str | Path, message: dict, timeout_s: float = 5.0) -> dict:
     except FileNotFoundError:
         raise QtsdError(f"{path}: no control socket (is qtsd running? is service.socket_path right?)") from None
     except ConnectionRefusedError:
+        what = _not_a_socket(path)  # connect(2) to a file that is not a socket is refused too
+        if what:
+            raise QtsdError(f"{path}: is {what}, not a socket (is --socket / service.socket_path right?)") from None
         raise QtsdError(f"{path}: nobody is listening (qtsd is not running)") from None
     except PermissionError:
         raise QtsdError(f"{path}: permission denied (are you in the socket's group?)") from None

@@ -123,7 +123,8 @@ class Daemon:
         self.cycle.applied_flows_m3s = tuple(c.safety.safe_flows_m3s)
         self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
         self.recorder = self._open_recorder()
-        path = self.options.socket_path or os.environ.get("QTSD_SOCKET") or c.service.socket_path
+        path = self.options.socket_path if self.options.socket_path is not None else (
+            os.environ.get("QTSD_SOCKET") or c.service.socket_path)
         s = c.service
         self.server = ControlServer(path, s.socket_mode, s.socket_group, s.max_request_bytes, s.max_clients,
                                     s.client_idle_s, self.handle, self._sel, self._log_error)
@@ -491,6 +492,9 @@ def serve(config: Config, options: Options, scenario_path: str | None, log) -> i
     if config.driver.kind != "sim" and options.speed != 1.0 and not options.hil_dry_run:
         raise QtsdError(f"--speed with driver {config.driver.kind!r} would run a real plant's controller "
                         f"{options.speed:g} times too fast; add --hil-dry-run if the far end is `qtsd plant --speed`")
+    if options.socket_path == "":
+        raise QtsdError("--socket: an empty path; give the control socket's path, or leave --socket out for "
+                        "$QTSD_SOCKET or service.socket_path")
     period_wall_s = config.controller.period_s / options.speed
     if not period_wall_s >= MIN_PERIOD_WALL_S:
         raise QtsdError(f"--speed {options.speed:g} gives a wall period of {period_wall_s:.3g} s; the loop keeps "
