@@ -7,6 +7,7 @@ Pure: a request (a dict from one JSON line) becomes a typed command or a
 from __future__ import annotations
 
 import math
+import reprlib
 from dataclasses import dataclass
 
 from ..check import setpoint_feasible
@@ -58,15 +59,32 @@ COMMANDS = {
 }
 
 
+_SHOWN = reprlib.Repr()  # a bad value quoted in a reply: short, however long or deep the request's was
+_SHOWN.maxstring = _SHOWN.maxother = 40
+_SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxdict = 2, 3, 3
+
+
+def shown(value) -> str:
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 128:
+        return f"an integer of {int(value.bit_length() * math.log10(2)) + 1} digits"  # repr() refuses > 4300
+    return _SHOWN.repr(value)
+
+
 def _number(value, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{what} must be a finite number, got {value!r}")
-    return float(value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{what} must be a finite number, got {shown(value)}")
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond a double (~1.8e308): "internal error: OverflowError" before
+        number = math.inf
+    if not math.isfinite(number):
+        raise ValueError(f"{what} must be a finite number, got {shown(value)}")
+    return number
 
 
 def _pump_flows(value, config: Config, what: str = "flows_m3s") -> tuple[float, float]:
     if not isinstance(value, list) or len(value) != 2:
-        raise ValueError(f"{what} must be [pump A, pump B] in m^3/s, got {value!r}")
+        raise ValueError(f"{what} must be [pump A, pump B] in m^3/s, got {shown(value)}")
     lim = config.limits
     flows = tuple(_number(q, f"{what}[{j}]") for j, q in enumerate(value))
     for j, q in enumerate(flows):
@@ -88,10 +106,10 @@ def overflow_warning(flows_m3s, config: Config) -> str | None:
 def parse(request: dict, config: Config):
     cmd = request.get("cmd")
     if not isinstance(cmd, str) or cmd not in COMMANDS:
-        raise ValueError(f"unknown cmd {cmd!r}: expected one of {', '.join(COMMANDS)}")
+        raise ValueError(f"unknown cmd {shown(cmd)}: expected one of {', '.join(COMMANDS)}")
     unknown = sorted(set(request) - {"cmd", *COMMANDS[cmd]})
     if unknown:
-        raise ValueError(f"{cmd}: unknown key(s) {', '.join(unknown)}")
+        raise ValueError(f"{cmd}: unknown key(s) {', '.join(shown(k) for k in unknown[:5])}")
     if cmd == "status":
         return Status()
     if cmd == "setpoint":
@@ -106,16 +124,16 @@ def parse(request: dict, config: Config):
     if cmd == "mode":
         mode = request.get("mode")
         if mode not in MODES:
-            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-        flows = request.get("flows_m3s")
-        if flows is not None and mode != "manual":
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {shown(mode)}")
+        if "flows_m3s" in request and mode != "manual":
             raise ValueError("flows_m3s goes with mode manual only")
-        flows = _pump_flows(flows, config) if flows is not None else None
+        # absent: hold what the pumps get now; an explicit null is a mistake, not a request to hold
+        flows = _pump_flows(request["flows_m3s"], config) if "flows_m3s" in request else None
         return SetMode(mode, flows, overflow_warning(flows, config) if flows else None)
     if cmd == "reset":
         tank = request.get("tank")
-        if tank is not None and tank not in TANKS:
-            raise ValueError(f"reset: tank must be one of {', '.join(TANKS)} (or absent for all), got {tank!r}")
+        if "tank" in request and tank not in TANKS:
+            raise ValueError(f"reset: tank must be one of {', '.join(TANKS)} (or absent for all), got {shown(tank)}")
         return ResetTrip(tank)
     name, steps = request.get("name"), request.get("steps")
     if not isinstance(name, str) or not 0 < len(name) <= 64:
@@ -126,7 +144,7 @@ def parse(request: dict, config: Config):
     parsed = []
     for n, step in enumerate(steps):
         if not isinstance(step, dict) or set(step) != {"flows_m3s", "hold_s"}:
-            raise ValueError(f"experiment: step {n} must be {{\"flows_m3s\": [A, B], \"hold_s\": s}}, got {step!r}")
+            raise ValueError(f"experiment: step {n} must be {{\"flows_m3s\": [A, B], \"hold_s\": s}}, got {shown(step)}")
         hold = _number(step["hold_s"], f"step {n} hold_s")
         if not 0 < hold <= MAX_HOLD_S:
             raise ValueError(f"experiment: step {n} hold_s must be in (0, {MAX_HOLD_S:g}] s, got {hold:g}")

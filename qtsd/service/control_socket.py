@@ -25,6 +25,8 @@ from typing import Callable
 from ..errors import QtsdError
 
 MAX_PENDING_REPLY_BYTES = 256 * 1024  # a client that does not read its replies is dropped beyond this
+REQUEST_TIMEOUT_S = 5.0  # an incomplete request older than this is dropped (a slow drip holds no slot)
+MAX_NESTING = 8  # the deepest request (experiment > steps > step > flows) is 4 levels
 
 
 class _Client:
@@ -33,7 +35,13 @@ class _Client:
         self.inbox = bytearray()
         self.outbox = bytearray()
         self.last_active = now
+        self.request_started: float | None = None  # when the incomplete request in the inbox began
         self.closing = False  # close once the outbox is sent
+
+    @property
+    def idle(self) -> bool:
+        """No complete request in hand and nothing left to send: dropping it loses no reply."""
+        return not self.outbox and not self.closing and b"\n" not in self.inbox
 
 
 class ControlServer:
@@ -94,12 +102,17 @@ class ControlServer:
             return
         sock.setblocking(False)
         if len(self._clients) >= self.max_clients:
-            try:
-                sock.send(_reply_bytes({"ok": False, "error": f"too many clients (max {self.max_clients})"}))
-            except OSError:
-                pass
-            sock.close()
-            return
+            # Keep a slot for a newcomer (an operator's `qtsd ctl`): drop the least recently active idle client.
+            # Else sixteen clients dripping a byte every few seconds lock every operator out.
+            idle = [c for c in self._clients.values() if c.idle]
+            if not idle:
+                _send_error(sock, f"too many clients (max {self.max_clients}), each with a request in hand")
+                sock.close()
+                return
+            oldest = min(idle, key=lambda c: c.last_active)
+            _send_error(oldest.sock, f"dropped: the least recently active of {self.max_clients} clients, "
+                                     "to make room for a new one")
+            self._drop(oldest)
         client = _Client(sock, now)
         self._clients[sock.fileno()] = client
         self._sel.register(sock, selectors.EVENT_READ, lambda t, c=client: self._service(c, t))
@@ -116,6 +129,8 @@ class ControlServer:
                 return self._drop(c)
             if data:
                 c.last_active = now
+                if not c.inbox:
+                    c.request_started = now
                 c.inbox += data
         if not self._answer_some(c):
             return
@@ -129,6 +144,7 @@ class ControlServer:
                 break
             line = bytes(c.inbox[:end])
             del c.inbox[:end + 1]
+            c.request_started = c.last_active  # what is left came with the last read
             c.outbox += _reply_bytes(self._answer(line))
             if len(c.outbox) > MAX_PENDING_REPLY_BYTES:  # it sends and does not read: a flood
                 self._drop(c)
@@ -164,9 +180,14 @@ class ControlServer:
         if len(line) > self.max_request_bytes:
             return {"ok": False, "error": f"request longer than {self.max_request_bytes} bytes"}
         try:
-            request = json.loads(line)
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            return {"ok": False, "error": f"not a JSON request: {e}"}
+            request = json.loads(line, parse_constant=_refuse_constant)
+        except RecursionError:  # Python's parser gives up near 1000 levels (a dropped connection before)
+            return {"ok": False, "error": f"request nested too deeply (a request is at most {MAX_NESTING} levels)"}
+        except ValueError as e:  # not UTF-8, not JSON, NaN/Infinity, an integer of more than 4300 digits
+            why = "a number with more digits than JSON numbers here may have" if "digits" in str(e) else str(e)
+            return {"ok": False, "error": f"not a JSON request: {why}"[:300]}
+        if _deeper_than(request, MAX_NESTING):
+            return {"ok": False, "error": f"request nested deeper than {MAX_NESTING} levels"}
         if not isinstance(request, dict):
             return {"ok": False, "error": "a request is a JSON object, e.g. {\"cmd\": \"status\"}"}
         try:
@@ -190,10 +211,17 @@ class ControlServer:
         self._sel.modify(c.sock, events, lambda t, cl=c: self._service(cl, t))
 
     def sweep(self, now: float) -> None:
-        """Drop clients that have been silent too long (a stalled client holds nothing, but a slot)."""
+        """Drop clients that have been silent too long (a stalled client holds nothing, but a slot),
+        and requests that have not ended within REQUEST_TIMEOUT_S however often they drip."""
         for c in list(self._clients.values()):
             if now - c.last_active > self.idle_s:
                 self._drop(c)
+            elif c.inbox and b"\n" not in c.inbox and not c.closing and now - c.request_started > REQUEST_TIMEOUT_S:
+                c.inbox.clear()
+                c.outbox += _reply_bytes({"ok": False, "error": f"incomplete request: no end of line within "
+                                                               f"{REQUEST_TIMEOUT_S:g} s"})
+                c.closing = True
+                self._flush(c)
 
     def drop(self, sock) -> None:
         """Drop the client on ``sock`` (after an error serving it); the listening socket stays."""
@@ -222,6 +250,30 @@ class ControlServer:
             self.path.unlink()
         except FileNotFoundError:
             pass
+
+
+def _send_error(sock: socket.socket, error: str) -> None:
+    """Best effort, never blocking: a client being turned away gets told why if its buffer has room."""
+    try:
+        sock.send(_reply_bytes({"ok": False, "error": error}))
+    except OSError:
+        pass
+
+
+def _refuse_constant(name: str):
+    # RFC 8259 section 6: Infinity and NaN are not permitted; Python's json accepts them unless told not to
+    raise ValueError(f"{name} is not a JSON number (RFC 8259 has no NaN or Infinity)")
+
+
+def _deeper_than(value, limit: int) -> bool:
+    stack = [(value, 1)]
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, (dict, list)):
+            if depth > limit:
+                return True
+            stack.extend((x, depth + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return False
 
 
 def _json_safe(value):
