@@ -66,6 +66,11 @@ def format_status(s: dict) -> str:
     t = s["last_cycle"]
     lines.append(f"  last cycle     start error {t['start_error_s'] * 1e3:.2f} ms, took {t['cycle_s'] * 1e3:.2f} ms"
                  + (", OVERRUN" if t.get("overrun") else ""))
+    if s.get("deadlines_skipped"):
+        lines.append(f"  deadlines      {s['deadlines_skipped']} skipped since start (cycles that overran)")
+    if s.get("journal_dropped_lines"):
+        lines.append(f"  journal        {s['journal_dropped_lines']} line(s) dropped: stderr is broken or stalled; "
+                     "the MCAP log has every event")
     lines.append(f"  trips          {', '.join(s['trips']) or 'none'}")
     lines.append("  alarms         " + ("none" if not s["alarms"] else ""))
     lines += [f"    {k}: {v}" for k, v in sorted(s["alarms"].items())]

@@ -107,6 +107,8 @@ def test_a_journal_reader_that_went_away_loses_no_command_no_stop_and_no_footer(
     assert d.ctl({"cmd": "setpoint", "h2_m": 0.110, "h4_m": 0.080})["ok"]
     status = d.wait_plant_time(before["t_s"] + 80)
     assert status["setpoint_m"] == [0.110, 0.080] and status["journal_dropped_lines"] >= 1
+    out = _ctl("--socket", str(d.socket))
+    assert out.returncode == 0 and "line(s) dropped: stderr is broken" in out.stdout, out.stdout + out.stderr
     assert d.stop() < 2.0 and d.proc.returncode == 0
     log = read_log(d.log)  # with its footer
     assert [e for e in events_of(log, "command") if "setpoint" in e["detail"]]
