@@ -184,8 +184,9 @@ def test_slow_drip_clients_cannot_lock_an_operator_out(daemon):
         s.sendall(b" ")  # still "active": each sent a byte just now
     reply = daemon.ctl({"cmd": "status"})  # a new client gets a slot: the least recently active was dropped
     assert reply["ok"] is True, reply
-    dropped = [s for s in drips if _closed_by_peer(s)]
-    assert len(dropped) >= 1
+    told = [_closed_by_peer(s) for s in drips]
+    dropped = [t for t in told if t is not None]
+    assert len(dropped) >= 1 and all("least recently active" in t for t in dropped), told
     # an incomplete request older than REQUEST_TIMEOUT_S is dropped however often it drips
     until = time.monotonic() + REQUEST_TIMEOUT_S + 2.0
     while time.monotonic() < until:
@@ -195,21 +196,26 @@ def test_slow_drip_clients_cannot_lock_an_operator_out(daemon):
             except OSError:
                 pass
         time.sleep(0.5)
-    assert all(_closed_by_peer(s) for s in drips)
+    told = [_closed_by_peer(s) for s in drips]
+    assert all(t is not None for t in told), told
+    assert sum("incomplete request: no end of line within" in t for t in told) >= len(drips) - len(dropped)
     for s in drips:
         s.close()
     assert daemon.ctl({"cmd": "status"})["ok"]
     assert daemon.stop() < 2.0
 
 
-def _closed_by_peer(s: socket.socket, timeout_s: float = 0.2) -> bool:
+def _closed_by_peer(s: socket.socket, timeout_s: float = 0.2) -> str | None:
+    """What the daemon said before it hung up on s; None if it has not hung up."""
     s.settimeout(timeout_s)
+    said = b""
     try:
         while True:
             data = s.recv(4096)
             if not data:
-                return True
+                return said.decode()
+            said += data
     except (ConnectionResetError, BrokenPipeError):
-        return True
+        return said.decode()
     except TimeoutError:
-        return False
+        return None
