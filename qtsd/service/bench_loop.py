@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
+from .loop import MIN_PERIOD_WALL_S
+
 
 def _burn(stop_at: float) -> None:
     x = 0
@@ -93,6 +95,11 @@ def run_loop_bench(cycles: int = 10000, service_s: float = 60.0) -> None:
         work = Path(tmp)
         idle = _run_service(work, speed, cycles)
         print(_timing_line("idle", idle, period_wall_s))
+        # the shortest wall period `qtsd run --speed` accepts (loop.MIN_PERIOD_WALL_S): does the loop keep it?
+        shortest = _run_service(work, 4.0 / MIN_PERIOD_WALL_S, cycles)
+        skipped = int(shortest["k"][-1] + 1 - len(shortest["k"]))
+        print(_timing_line(f"{MIN_PERIOD_WALL_S * 1e3:g} ms", shortest, MIN_PERIOD_WALL_S)
+              + f"  {skipped} deadline(s) skipped: the shortest period --speed accepts")
         burners = max(1, (os.cpu_count() or 2) - 1)
         stop_at = time.monotonic() + 2 * cycles * period_wall_s + 60
         procs = [multiprocessing.Process(target=_burn, args=(stop_at,)) for _ in range(burners)]
