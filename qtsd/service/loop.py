@@ -458,7 +458,8 @@ class Daemon:
                 pass
             self._driver_open = False
         if self.t0 is not None:
-            self.event("stop", f"{reason}: outputs in the safe state after {self.k} cycle(s), "
+            cycles = self.k - self.deadlines_skipped
+            self.event("stop", f"{reason}: outputs in the safe state after {cycles} cycle(s), "
                                f"{self.deadlines_skipped} deadline(s) skipped, "
                                f"{self.journal.dropped_lines if self.journal else 0} journal line(s) dropped")
         if self.recorder is not None:
