@@ -12,6 +12,7 @@ import time
 import pytest
 
 from qtsd.config import load_config
+from qtsd.ctl import format_status
 from qtsd.service.journal import configure
 from qtsd.service.loop import Daemon, Options, make_driver
 from service_harness import events_of, read_log
@@ -74,6 +75,7 @@ def test_a_cycle_longer_than_the_period_is_logged_overrun_and_its_skipped_deadli
     after = cycles[SLOW_CYCLE + 3]
     assert after["skipped_deadlines"] == 2 and not after["overrun"]
     assert sum(c["skipped_deadlines"] for c in cycles.values()) == 2 == status["deadlines_skipped"]
+    assert "deadlines      2 skipped since start" in format_status(status)  # what `qtsd ctl status` prints
     assert [k for k, c in cycles.items() if c["overrun"]] == [SLOW_CYCLE]
     alarm = [e["detail"] for e in events_of(log, "alarm") if e["detail"].startswith("cycle_overrun")]
     assert len(alarm) == 1
