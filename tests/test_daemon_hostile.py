@@ -213,3 +213,36 @@ def test_an_empty_socket_path_is_refused_not_replaced_by_the_default(tmp_path):
         "e.g.")[0], out.stderr
     out = _run("--socket", "", "--cycles", "2", tmp_path=tmp_path)
     assert out.returncode == 2 and "--socket: an empty path" in out.stderr and "Traceback" not in out.stderr
+
+
+def _syscall_group(tool: str, group: str) -> set[str]:
+    """The system calls of a systemd filter group, its nested groups expanded (systemd-analyze syscall-filter)."""
+    out = subprocess.run([tool, "syscall-filter", group], capture_output=True, text=True, timeout=60).stdout
+    names: set[str] = set()
+    for line in out.splitlines()[1:]:
+        name = line.strip()
+        if name.startswith("@"):
+            names |= _syscall_group(tool, name)
+        elif name and not name.startswith("#"):
+            names.add(name)
+    return names
+
+
+def test_the_unit_lets_the_daemon_read_its_scheduler_but_not_set_it():
+    # the premise of reading before asking: systemd.exec(5) SystemCallFilter=, with the groups as this
+    # systemd defines them. The unit allows @system-service, then takes away @privileged and @resources.
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze is not installed here")
+    unit = (ROOT / "systemd" / "qtsd.service").read_text().splitlines()
+    filters = [ln.split("=", 1)[1].split() for ln in unit if ln.startswith("SystemCallFilter=")]
+    assert filters and not filters[0][0].startswith("~"), filters  # an allow-list first
+    allowed: set[str] = set()
+    for names in filters:  # each line adds to the allow-list, or with "~" takes away from it
+        deny = names[0].startswith("~")
+        calls = set().union(*(_syscall_group(tool, n.lstrip("~")) if n.lstrip("~").startswith("@")
+                              else {n.lstrip("~")} for n in names))
+        allowed = allowed - calls if deny else allowed | calls
+    assert {"sched_getscheduler", "sched_getparam"} <= allowed
+    assert "sched_setscheduler" not in allowed
+    assert "CPUSchedulingPolicy=fifo" in unit
