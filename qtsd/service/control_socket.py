@@ -184,7 +184,7 @@ class ControlServer:
         except RecursionError:  # Python's parser gives up near 1000 levels (a dropped connection before)
             return {"ok": False, "error": f"request nested too deeply (a request is at most {MAX_NESTING} levels)"}
         except ValueError as e:  # not UTF-8, not JSON, NaN/Infinity, an integer of more than 4300 digits
-            why = "a number with more digits than JSON numbers here may have" if "digits" in str(e) else str(e)
+            why = "a number of more than 4300 digits" if "digits" in str(e) else str(e)
             return {"ok": False, "error": f"not a JSON request: {why}"[:300]}
         if _deeper_than(request, MAX_NESTING):
             return {"ok": False, "error": f"request nested deeper than {MAX_NESTING} levels"}
