@@ -219,3 +219,23 @@ def _closed_by_peer(s: socket.socket, timeout_s: float = 0.2) -> str | None:
         return said.decode()
     except TimeoutError:
         return None
+
+
+def test_a_number_beyond_pythons_digit_limit_is_refused_clearly(tmp_path):
+    # Python refuses to convert an integer of more than 4300 digits (sys.int_info.default_max_str_digits,
+    # CVE-2020-10735), so json.loads raises a ValueError that names a Python function; the reply must not.
+    config = tmp_path / "qtsd.toml"
+    config.write_text("[service]\nmax_request_bytes = 8192\n")
+    d = DaemonProcess(tmp_path, config=str(config), speed=50)
+    try:
+        d.wait_ready()
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as c:
+            c.connect(str(d.socket))
+            c.settimeout(10)
+            c.sendall(b'{"cmd": "setpoint", "h2_m": ' + b"7" * 5000 + b', "h4_m": 0.07}\n')
+            reply = json.loads(c.makefile("rb").readline())
+        assert reply["ok"] is False and "4300 digits" in reply["error"], reply
+        assert "sys." not in reply["error"] and "internal error" not in reply["error"], reply
+        assert d.ctl({"cmd": "status"})["ok"]
+    finally:
+        d.kill()
