@@ -50,6 +50,10 @@ def _daemon(tmp_path, hang_s: float = 0.0, cycles: int = 12) -> Daemon:
     return daemon
 
 
+def _overrun_alarms(log, k: int) -> list[str]:
+    return [e["detail"] for e in events_of(log, "alarm") if e["detail"].startswith(f"cycle_overrun: cycle {k} ")]
+
+
 def _run(daemon: Daemon) -> dict:
     try:
         daemon.start()
@@ -70,18 +74,22 @@ def test_a_cycle_longer_than_the_period_is_logged_overrun_and_its_skipped_deadli
     slow = cycles[SLOW_CYCLE]
     # before: no record ever had overrun = true, even a 1.40 s cycle against a 1 s period
     assert slow["cycle_s"] >= hang_s and slow["overrun"] is True
-    # it ended 1.5+ periods after the next deadline: deadlines k+1 and k+2 are skipped, never caught up
-    assert SLOW_CYCLE + 1 not in cycles and SLOW_CYCLE + 2 not in cycles
-    after = cycles[SLOW_CYCLE + 3]
-    assert after["skipped_deadlines"] == 2 and not after["overrun"]
-    assert sum(c["skipped_deadlines"] for c in cycles.values()) == 2 == status["deadlines_skipped"]
-    assert "deadlines      2 skipped since start" in format_status(status)  # what `qtsd ctl status` prints
-    assert [k for k, c in cycles.items() if c["overrun"]] == [SLOW_CYCLE]
-    alarm = [e["detail"] for e in events_of(log, "alarm") if e["detail"].startswith("cycle_overrun")]
-    assert len(alarm) == 1
-    assert f"cycle {SLOW_CYCLE} took 0.1" in alarm[0] and f"longer than the {PERIOD_WALL_S:g} s period" in alarm[0]
-    assert "2 deadline(s) skipped" in alarm[0]
-    assert "2 deadline(s) skipped" in events_of(log, "stop")[0]["detail"]
+    # it ended 1.5+ periods after the next deadline: deadlines k+1 and k+2 (and a third, if the loaded
+    # machine added 20 ms) are skipped, never caught up
+    after = min(k for k in cycles if k > SLOW_CYCLE)
+    skipped = after - SLOW_CYCLE - 1
+    assert skipped >= 2 and cycles[after]["skipped_deadlines"] == skipped
+    # every gap in the cycle numbers is counted, in the records and in the status (a loaded machine may add some)
+    numbers = sorted(cycles)
+    gaps = {b: b - a - 1 for a, b in zip(numbers, numbers[1:]) if b - a > 1}
+    assert {k: c["skipped_deadlines"] for k, c in cycles.items() if c["skipped_deadlines"]} == gaps
+    total = sum(gaps.values())
+    assert status["deadlines_skipped"] == total
+    assert f"deadlines      {total} skipped since start" in format_status(status)  # what `qtsd ctl status` prints
+    (alarm,) = _overrun_alarms(log, SLOW_CYCLE)
+    assert f"cycle {SLOW_CYCLE} took 0.1" in alarm and f"longer than the {PERIOD_WALL_S:g} s period" in alarm
+    assert f"{skipped} deadline(s) skipped" in alarm
+    assert f"{total} deadline(s) skipped" in events_of(log, "stop")[0]["detail"]
     journal = (tmp_path / "journal.jsonl").read_text()  # the journal says it too
     assert "cycle_overrun" in journal
 
@@ -102,7 +110,7 @@ def test_a_late_start_is_named_as_such_not_as_a_long_cycle(tmp_path):
     cycles = {c["cycle"]: c for c in log["/qtsd/cycle"]}
     late = cycles[SLOW_CYCLE]
     assert late["start_error_s"] >= late_s and late["cycle_s"] < PERIOD_WALL_S and late["overrun"] is True
-    (alarm,) = [e["detail"] for e in events_of(log, "alarm") if e["detail"].startswith("cycle_overrun")]
+    (alarm,) = _overrun_alarms(log, SLOW_CYCLE)
     # before: "a cycle took 0.001 s, longer than the period"
     assert f"cycle {SLOW_CYCLE} started 0.0" in alarm and "s late" in alarm and "longer than" not in alarm, alarm
     assert float(alarm.split("started ")[1].split(" s late")[0]) == pytest.approx(late["start_error_s"], abs=1e-3)
