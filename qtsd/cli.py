@@ -278,6 +278,17 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--duration-s", type=_positive, help="stop after this long (default: the scenario's duration)")
     pl.add_argument("--speed", type=_positive, default=1.0,
                     help="run the plant this many times faster than real time (with `qtsd run --speed` the same)")
+    em = pl.add_argument_group("the emulated modules (drivers/adam_emulator.py)")
+    em.add_argument("--watchdog-dialect", choices=("X0X1", "XY"), default="X0X1",
+                    help="the ADAM-4024's watchdog commands: $AAX0nnnn/$AAX1 (default) or $AAXnnnn/$AAY")
+    em.add_argument("--input-range", default="07", metavar="CODE",
+                    help="the ADAM-4017+ range code of every channel (default 07, 4-20 mA; 08 is +-10 V)")
+    em.add_argument("--late-replies-s", type=_positive, metavar="S",
+                    help="once the faults begin, every reply comes this many (wall) seconds late")
+    em.add_argument("--over-range", choices=("value", "marker"),
+                    help="once the faults begin, every input reads over range: +99.999 (value) or +999999 (marker)")
+    em.add_argument("--faults-from-s", type=float, metavar="T",
+                    help="plant time at which --late-replies-s and --over-range begin (default: on SIGUSR1)")
     pl.set_defaults(func=_cmd_plant)
     return p
 

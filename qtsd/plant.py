@@ -19,7 +19,7 @@ import signal
 import time
 from pathlib import Path
 
-from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, PtyPort
+from drivers.adam_emulator import INPUT_RANGES, Adam4017, Adam4024, AdamBus, PtyPort
 from drivers.base import DriverError
 from drivers.sim import SimDriver
 
@@ -34,7 +34,8 @@ LOG_PERIOD_S = 1.0  # the plant's true state is logged once a second
 class EmulatedRig:
     """The simulated plant wired to an ADAM-4017+ and an ADAM-4024 on one bus (no I/O of its own)."""
 
-    def __init__(self, scenario: Scenario, config: Config, clock=time.monotonic, speed: float = 1.0):
+    def __init__(self, scenario: Scenario, config: Config, clock=time.monotonic, speed: float = 1.0,
+                 watchdog_dialect: str = "X0X1", input_range: str = "07"):
         self.adam = config.driver if config.driver.kind == "adam" else AdamDriverSection(kind="adam")
         self._clock = clock
         self.speed = speed  # plant seconds per wall second (the modules' watchdog keeps wall time)
@@ -43,8 +44,8 @@ class EmulatedRig:
         self.plant = SimDriver(scenario, sim_config, self.t_s)
         self.plant.open()
         self._shunt_ohm = config.sensors.shunt_resistance_ohm
-        self.ai = Adam4017(self.adam.input_address, self._currents_ma)
-        self.ao = Adam4024(self.adam.output_address, self._drive_pumps, now=clock())
+        self.ai = Adam4017(self.adam.input_address, self._currents_ma, ranges=[input_range] * 8)
+        self.ao = Adam4024(self.adam.output_address, self._drive_pumps, now=clock(), watchdog_dialect=watchdog_dialect)
         self.bus = AdamBus([self.ai, self.ao], self.adam.checksum, clock)
 
     def t_s(self) -> float:
@@ -93,7 +94,13 @@ def _link(target: str, link: Path) -> None:
 def run_plant(args, scenario: Scenario, config: Config) -> None:
     if args.speed <= 0:
         raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
-    rig = EmulatedRig(scenario, config, speed=args.speed)
+    input_range = getattr(args, "input_range", "07").upper()
+    if input_range not in INPUT_RANGES:
+        raise QtsdError(f"--input-range {input_range!r}: not an ADAM-4017+ range code ({', '.join(INPUT_RANGES)})")
+    rig = EmulatedRig(scenario, config, speed=args.speed, watchdog_dialect=getattr(args, "watchdog_dialect", "X0X1"),
+                      input_range=input_range)
+    late_s, over_range = getattr(args, "late_replies_s", None), getattr(args, "over_range", None)
+    faults_from_s, faults_on = getattr(args, "faults_from_s", None), False
     duration_s = args.duration_s if args.duration_s is not None else scenario.duration_s
     fd, path, close_line = _open_line(args)  # first: a missing port must not leave a log behind
     recorder = None
@@ -110,14 +117,19 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
     def _stop(*_):
         stop["now"] = True
 
+    def _faults(*_):
+        stop["faults"] = True
+
     previous = signal.signal(signal.SIGTERM, _stop)
+    previous_usr1 = signal.signal(signal.SIGUSR1, _faults)
     try:
         if link is not None:
             _link(path, link)
         print(path, flush=True)  # first line: the port to give `qtsd run` (scripts read it)
         a = rig.adam
         print(f"qtsd plant: ADAM-4017+ at {a.input_address:02X}, ADAM-4024 at {a.output_address:02X}, "
-              f"checksum {'on' if a.checksum else 'off'}" + (f", linked at {link}" if link else "")
+              f"checksum {'on' if a.checksum else 'off'}, watchdog {rig.ao.watchdog_dialect}"
+              + (f", linked at {link}" if link else "")
               + f"; running {duration_s:g} s (Ctrl-C stops)", flush=True)
         if recorder:
             recorder.event(0.0, "start", json.dumps({"port": path}))
@@ -132,8 +144,20 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
                 reply = rig.bus.feed(data)
                 if reply:
                     os.write(fd, reply)
+            late = rig.bus.take_due()
+            if late:
+                os.write(fd, late)
             rig.bus.tick()
             t = rig.t_s()
+            begin = stop.get("faults") or (faults_from_s is not None and t >= faults_from_s)
+            if not faults_on and (late_s or over_range) and begin:
+                faults_on = True
+                rig.bus.reply_delay_s = late_s or 0.0
+                rig.ai.over_range = over_range
+                if recorder:
+                    recorder.event(t, "faults_on", json.dumps({"late_replies_s": late_s, "over_range": over_range}))
+                print(f"qtsd plant: t={t:.1f} s: faults on: replies {late_s or 0:g} s late, "
+                      f"over range {over_range or 'no'}", flush=True)
             if rig.ao.watchdog_tripped != tripped:
                 tripped = rig.ao.watchdog_tripped
                 what = "host silent: pumps at their safe values" if tripped else "host back: pumps driven again"
@@ -147,6 +171,7 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGUSR1, previous_usr1)
         close_line()  # unplugged
         if link is not None and link.is_symlink() and os.readlink(link) == path:
             link.unlink()
