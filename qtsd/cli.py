@@ -285,6 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the ADAM-4017+ range code of every channel (default 07, 4-20 mA; 08 is +-10 V)")
     em.add_argument("--late-replies-s", type=_positive, metavar="S",
                     help="once the faults begin, every reply comes this many (wall) seconds late")
+    em.add_argument("--late-module", choices=("both", "4017", "4024"), default="both",
+                    help="whose replies --late-replies-s delays (default both)")
     em.add_argument("--over-range", choices=("value", "marker"),
                     help="once the faults begin, every input reads over range: +99.999 (value) or +999999 (marker)")
     em.add_argument("--faults-from-s", type=float, metavar="T",

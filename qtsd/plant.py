@@ -152,11 +152,15 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
             begin = stop.get("faults") or (faults_from_s is not None and t >= faults_from_s)
             if not faults_on and (late_s or over_range) and begin:
                 faults_on = True
-                rig.bus.reply_delay_s = late_s or 0.0
+                late_module = getattr(args, "late_module", "both")
+                for module, name in ((rig.ai, "4017"), (rig.ao, "4024")):
+                    if late_module in ("both", name):
+                        module.reply_delay_s = late_s or 0.0
                 rig.ai.over_range = over_range
                 if recorder:
-                    recorder.event(t, "faults_on", json.dumps({"late_replies_s": late_s, "over_range": over_range}))
-                print(f"qtsd plant: t={t:.1f} s: faults on: replies {late_s or 0:g} s late, "
+                    recorder.event(t, "faults_on", json.dumps({"late_replies_s": late_s, "late_module": late_module,
+                                                               "over_range": over_range}))
+                print(f"qtsd plant: t={t:.1f} s: faults on: replies {late_s or 0:g} s late ({late_module}), "
                       f"over range {over_range or 'no'}", flush=True)
             if rig.ao.watchdog_tripped != tripped:
                 tripped = rig.ao.watchdog_tripped

@@ -114,31 +114,33 @@ def test_against_a_4017_left_on_the_10_v_range_qtsd_run_refuses_to_start_with_on
     assert "ADAM-4017+ at 01 channel 0 is on range 08 (+-10 V); qtsd needs range 07 (4-20 mA)" in lines[0]
 
 
-def test_with_late_replies_the_4024_reaches_its_safe_value_within_its_watchdog_time(tmp_path):
-    # Issue 10.5: replies later than timeout_s; the reconnect probes must not keep the 4024's watchdog fed.
+@pytest.mark.parametrize("late_module", ["both", "4024"])
+def test_with_late_replies_the_pumps_reach_their_safe_value_within_the_4024_watchdog_time(tmp_path, late_module):
+    # Issue 10.5: replies later than timeout_s; the reconnect probes must not keep the 4024's watchdog fed
+    # while the last output it holds is unconfirmed. 1.0 s is later than all three tries of an exchange.
+    # With only the 4024 late, a reopen's probe of the 4017+ succeeds, and the next would address the 4024.
+    late_s = 1.0
     link = tmp_path / "ttyQTSD"
-    watchdog_s, timeout_s, retries = 1.0, 0.2, 2
+    watchdog_s, timeout_s, retries = 1.0, 0.2, 2  # lab-adam.toml's timeout_s and retries
     config = _config(tmp_path, link, host_watchdog_s=watchdog_s)
     plant_log = tmp_path / "plant.mcap"
-    plant = _plant(tmp_path, config, link, plant_log, "--late-replies-s", "1.0")
+    plant = _plant(tmp_path, config, link, plant_log, "--late-replies-s", str(late_s),
+                   "--late-module", late_module)
     d = DaemonProcess(tmp_path, config=str(config), speed=SPEED, args=("--hil-dry-run",))
     try:
         d.wait_ready()
         d.wait_plant_time(100)
         plant.send_signal(signal.SIGUSR1)  # the faults begin
-        time.sleep(6.0)  # 300 s of plant time with every reply 1 s late
+        time.sleep(6.0)  # 300 s of plant time with every reply late
         d.stop()
     finally:
         d.kill()
         _stop(plant)
     plant_side = read_log(plant_log)
-    tripped = [e["t_s"] for e in events_of(plant_side, "watchdog_tripped")]
-    assert tripped, plant_side.get("/qtsd/event")
-    # The last frame the 4024 heard is at most one failing cycle after the faults began: a read and a
-    # write, each (retries + 1) x timeout_s of wall time. Then its watchdog, plus 0.5 s.
-    bound_wall_s = 2 * (retries + 1) * timeout_s + watchdog_s + 0.5
     faults_from_s = events_of(plant_side, "faults_on")[0]["t_s"]
-    assert (tripped[0] - faults_from_s) / SPEED < bound_wall_s
-    states = plant_side["/qtsd/sim/plant"]
-    after = [p for p in states if p["t_s"] > tripped[0] + SPEED * 0.5]
-    assert after and all(p["flow_m3s"] == [0.0, 0.0] for p in after)  # safe_output_v = [0, 0]: pumps stopped
+    # The last frame the 4024 hears before the driver holds off is at most one failing cycle after the
+    # faults began: a read and a write, each (retries + 1) x timeout_s of wall time. Then its watchdog.
+    bound_s = faults_from_s + SPEED * (2 * (retries + 1) * timeout_s + watchdog_s + 0.5)
+    states = [p for p in plant_side["/qtsd/sim/plant"] if p["t_s"] > faults_from_s]
+    late = [p for p in states if p["t_s"] > bound_s]
+    assert late and all(p["flow_m3s"] == [0.0, 0.0] for p in late), [(p["t_s"], p["flow_m3s"]) for p in states]
