@@ -347,7 +347,8 @@ class AdamDriverSection(HardwareDriverSection):
     checksum: bool = False
     timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.1
     retries: Annotated[int, Field(ge=0, le=10)] = 2
-    # The ADAM-4024 puts its outputs at safe_output_v if qtsd is silent this long.
+    # The ADAM-4024's communication watchdog period and emergency-stop data (README: what the manual
+    # documents of them, and what is assumed).
     host_watchdog_s: Annotated[float, Field(ge=0.1, le=999.9)] = 10.0
     safe_output_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.0]
 

@@ -89,7 +89,8 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
     t_end = plant_states[-1]["t_s"]
     last = np.array([p["levels_m"] for p in plant_states if t_end - 100 <= p["t_s"] <= t_end])
     offsets_mm = (np.abs(last[:, 1] - 0.110).mean() * 1e3, np.abs(last[:, 3] - 0.080).mean() * 1e3)
-    print(f"HIL, watchdog dialect {dialect}: mean |h2 - r2| = {offsets_mm[0]:.3f} mm, |h4 - r4| = {offsets_mm[1]:.3f} mm")
+    print(f"HIL, watchdog dialect {dialect}: mean |h2 - r2| = {offsets_mm[0]:.3f} mm, "
+          f"|h4 - r4| = {offsets_mm[1]:.3f} mm")
     assert offsets_mm[0] < 0.5 and offsets_mm[1] < 0.5
     cycles = log["/qtsd/cycle"]
     failed = [c for c in cycles if c["fault"]]
@@ -105,7 +106,8 @@ def test_against_a_4017_left_on_the_10_v_range_qtsd_run_refuses_to_start_with_on
     plant = _plant(tmp_path, config, link, tmp_path / "plant.mcap", "--input-range", "08")
     try:
         run = subprocess.run([sys.executable, "-m", "qtsd.cli", "run", str(config), "--speed", str(SPEED),
-                              "--hil-dry-run", "--socket", str(tmp_path / "ctl.sock"), "--log", str(tmp_path / "r.mcap")],
+                              "--hil-dry-run", "--socket", str(tmp_path / "ctl.sock"),
+                              "--log", str(tmp_path / "r.mcap")],
                              env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=60)
     finally:
         _stop(plant)
