@@ -98,8 +98,10 @@ class AdamDriver(Driver):
             raise self._fail(f"cannot send {command}: the port is not open")
         try:
             return self._ask(command, expect, parse, probe)
-        except DriverError:
-            if command[1:3] == self._out:
+        except DriverError as e:
+            # The 4024 heard a frame it did not (validly) answer. A line that failed (unplugged) delivered
+            # nothing, so it fed no watchdog.
+            if command[1:3] == self._out and not getattr(e, "line_failed", False):
                 self._out_failed_at = time.monotonic()
             raise
 
@@ -139,7 +141,9 @@ class AdamDriver(Driver):
                         return parsed
                     last = f"malformed reply {body!r}"
             except (serial.SerialException, OSError, termios.error) as e:  # termios.error: the line went away
-                raise self._fail(f"serial I/O failed: {e}") from None
+                error = self._fail(f"serial I/O failed: {e}")
+                error.line_failed = True
+                raise error from None
         if probe:
             if command[1:3] == self._out:
                 self._out_failed_at = time.monotonic()

@@ -313,3 +313,27 @@ def test_a_failed_safe_write_restarts_the_hold_off(rig):
     time.sleep(0.8)  # < 0.2 s + 1 s since the failure
     with pytest.raises(DriverError, match="not addressing it for another 0.[1-5] s"):
         d.open()
+
+
+def test_an_unplugged_line_does_not_hold_off_the_4024_after_it_is_plugged_back(tmp_path):
+    # Frames that never left the host fed no watchdog: reconnecting at once is safe.
+    link = tmp_path / "ttyQTSD"
+    first = Rig()
+    os.symlink(first.pty.slave_path, link)
+    d = make_driver(config_for(link, host_watchdog_s=5.0))
+    d.open()
+    first.unplug()
+    with pytest.raises(DriverError, match="serial I/O failed"):
+        d.write_outputs_v([1.0, 1.0])
+    d.close()
+    second = Rig()
+    tmp = tmp_path / "ttyQTSD.new"
+    os.symlink(second.pty.slave_path, tmp)
+    os.replace(tmp, link)
+    try:
+        d.open()
+        d.write_outputs_v([1.0, 1.0])
+        assert d.outputs_confirmed
+        d.close()
+    finally:
+        second.unplug()
