@@ -36,6 +36,13 @@ under-range one ``-000000``).
                  watchdog   dialect "X0X1" [B]: $AAX0nnnn -> !AA, $AAX1 -> !AAnnnn
                             dialect "XY"   [A]: $AAXnnnn  -> !AA, $AAY  -> !AAnnnn   (nnnn x 0.1 s, 0 = off)
 
+Where the manual disagrees with itself: the Command Table (p. 4-25) calls
+$AA8Cn "Current Readback", the Command Review (p. 6-21) "Read Back CHn Output
+Range -> !AACnxx"; the emulator follows the review, and the driver refuses a
+reply of another form. The review's response column for #AAECn(data) reads
+"!AAECn (data)" in the copies found; the emulator answers !AA, and the driver
+accepts any reply that starts with !AA to it.
+
 A command the module does not know gets ?AA (p. 5-28: "?AA(cr) if an invalid
 operation was entered"). A frame that is not ASCII, has a wrong checksum, or
 names no module on the bus gets no reply at all, as on the real bus.
