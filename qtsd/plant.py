@@ -48,6 +48,14 @@ class EmulatedRig:
         self.ao = Adam4024(self.adam.output_address, self._drive_pumps, now=clock(), watchdog_dialect=watchdog_dialect)
         self.bus = AdamBus([self.ai, self.ao], self.adam.checksum, clock)
 
+    def begin_faults(self, late_s: float | None, late_module: str, over_range: str | None) -> dict:
+        """Late replies (of "both", "4017" or "4024") and over-range readings from now on; returns what."""
+        for module, name in ((self.ai, "4017"), (self.ao, "4024")):
+            if late_module in ("both", name):
+                module.reply_delay_s = late_s or 0.0
+        self.ai.over_range = over_range
+        return {"late_replies_s": late_s, "late_module": late_module, "over_range": over_range}
+
     def t_s(self) -> float:
         return (self._clock() - self.t0) * self.speed
 
@@ -152,19 +160,14 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
             begin = stop.get("faults") or (faults_from_s is not None and t >= faults_from_s)
             if not faults_on and (late_s or over_range) and begin:
                 faults_on = True
-                late_module = getattr(args, "late_module", "both")
-                for module, name in ((rig.ai, "4017"), (rig.ao, "4024")):
-                    if late_module in ("both", name):
-                        module.reply_delay_s = late_s or 0.0
-                rig.ai.over_range = over_range
+                what = rig.begin_faults(late_s, getattr(args, "late_module", "both"), over_range)
                 if recorder:
-                    recorder.event(t, "faults_on", json.dumps({"late_replies_s": late_s, "late_module": late_module,
-                                                               "over_range": over_range}))
-                print(f"qtsd plant: t={t:.1f} s: faults on: replies {late_s or 0:g} s late ({late_module}), "
-                      f"over range {over_range or 'no'}", flush=True)
+                    recorder.event(t, "faults_on", json.dumps(what))
+                print(f"qtsd plant: t={t:.1f} s: faults on: {what}", flush=True)
             if rig.ao.watchdog_tripped != tripped:
                 tripped = rig.ao.watchdog_tripped
-                what = "host silent: pumps at their safe values" if tripped else "host back: pumps driven again"
+                what = ("host silent: watchdog expired, outputs at their emergency-stop data" if tripped
+                        else "host back: pumps driven again")
                 print(f"qtsd plant: t={t:.1f} s: {what}", flush=True)
                 if recorder:
                     recorder.event(t, "watchdog_tripped" if tripped else "watchdog_cleared", "{}")

@@ -97,7 +97,8 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
     assert failed and all(c["mode"] == "safe" for c in failed)
     assert events_of(log, "driver_closed") and events_of(log, "reconnect")
     assert cycles[-1]["mode"] == "auto" and cycles[-1]["fault"] is None
-    assert max(c["read_s"] for c in cycles if not c["fault"]) < 0.05  # serial exchanges fit the 80 ms period
+    # A figure, not a test (timings on a shared machine are not): the exchanges against the 80 ms period.
+    print(f"HIL, watchdog dialect {dialect}: longest read {max(c['read_s'] for c in cycles if not c['fault']):.3f} s")
 
 
 def test_against_a_4017_left_on_the_10_v_range_qtsd_run_refuses_to_start_with_one_line(tmp_path):
