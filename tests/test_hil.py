@@ -145,5 +145,10 @@ def test_with_late_replies_the_pumps_reach_their_safe_value_within_the_4024_watc
     # faults began: a read and a write, each (retries + 1) x timeout_s of wall time. Then its watchdog.
     bound_s = faults_from_s + SPEED * (2 * (retries + 1) * timeout_s + watchdog_s + 0.5)
     states = [p for p in plant_side["/qtsd/sim/plant"] if p["t_s"] > faults_from_s]
+    first_safe = next((p["t_s"] for p in states if p["flow_m3s"] == [0.0, 0.0]), None)
+    tripped = [e["t_s"] for e in events_of(plant_side, "watchdog_tripped") if e["t_s"] > faults_from_s]
+    print(f"HIL, replies of {late_module} {late_s:g} s late: pumps stopped "
+          f"{(first_safe - faults_from_s) / SPEED if first_safe else float('nan'):.2f} s (wall) after the faults began; "
+          f"4024 watchdog {'tripped' if tripped else 'did not trip'}; bound {(bound_s - faults_from_s) / SPEED:.1f} s")
     late = [p for p in states if p["t_s"] > bound_s]
     assert late and all(p["flow_m3s"] == [0.0, 0.0] for p in late), [(p["t_s"], p["flow_m3s"]) for p in states]
