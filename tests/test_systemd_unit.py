@@ -125,3 +125,15 @@ def test_every_readme_section_the_unit_names_exists():
     assert named
     for name in named:
         assert name in headings, f"the unit points to README section {name!r}, which does not exist"
+
+
+def test_restarts_leave_the_adam_4024_watchdog_time_to_act():
+    # A start-up addresses the ADAM-4024, and every frame it receives restarts its host watchdog
+    # (ADAM 4000 manual, 4024 command review): restarts closer together than the watchdog period
+    # would keep the pumps at their last output while start-ups keep failing (README, adam driver).
+    from qtsd.config import AdamDriverSection
+
+    (restart_sec,) = _unit()["RestartSec"]
+    assert restart_sec.endswith("s")
+    assert float(restart_sec[:-1]) > AdamDriverSection.model_fields["host_watchdog_s"].default + 1.0
+    assert f"`RestartSec` ({float(restart_sec[:-1]):g} s)" in README.read_text()  # the README says the same
