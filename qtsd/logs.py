@@ -24,7 +24,7 @@ from mcap.stream_reader import StreamReader
 
 from .config import Config, parse_config
 from .errors import ConfigError, QtsdError
-from .recorder import FILE_METADATA, NULLABLE, RUN_METADATA
+from .recorder import FILE_METADATA, LOG_FORMAT, LOG_FORMAT_KEY, OPTIONAL_NONE, ROWS, RUN_METADATA, VECTORS
 
 try:  # zstandard raises its own error type for a torn compressed chunk
     from zstandard import ZstdError
@@ -71,10 +71,39 @@ def _decode(topic: str, data: bytes, where: str) -> dict:
         raise QtsdError(f"{where}: a {topic} message is not JSON: {e}") from None
     if not isinstance(message, dict):
         raise QtsdError(f"{where}: a {topic} message is not a JSON object")
-    for key in NULLABLE:
-        values = message.get(key)
-        if isinstance(values, list):
-            message[key] = [math.nan if v is None else v for v in values]
+    return to_record(topic, message)
+
+
+def _numbers(values: list) -> list:
+    return [math.nan if v is None else v for v in values]
+
+
+def to_record(topic: str, message: dict) -> dict:
+    """A logged message of either form as the in-memory record: lists, NaN where unknown, None.
+
+    Form 2 (qtsd.recorder.LOG_FORMAT): per-tank and per-pump objects, a key left out where the
+    value is unknown, a field left out for None. Form 1 (qtsd 0.1.0): lists holding null.
+    """
+    nan = math.nan
+    vectors = VECTORS.get(topic, {})
+    form2 = isinstance(message.get("levels_m"), dict)
+    for key, keys in vectors.items():
+        value = message.get(key)
+        if isinstance(value, dict):
+            message[key] = [value.get(k, nan) for k in keys]
+        elif isinstance(value, list):
+            message[key] = _numbers(value)
+    for key, keys in ROWS.get(topic, {}).items():
+        value = message.get(key)
+        if isinstance(value, list):
+            message[key] = [[row.get(k, nan) for k in keys] if isinstance(row, dict) else _numbers(row)
+                            for row in value]
+    if form2 and topic == "/qtsd/cycle":
+        previous = message.get("previous_flows_m3s")
+        if previous is not None and all(v != v for v in previous):
+            message["previous_flows_m3s"] = None  # {}: not known, as the record had it
+        for key in OPTIONAL_NONE:
+            message.setdefault(key, None)
     return message
 
 
@@ -151,6 +180,10 @@ def read_run(path: str | Path) -> Run:
         raise QtsdError(f"{path}: holds files of {len(runs)} runs ({', '.join(sorted(runs))}); "
                         "give one file or the directory of one run")
     first = files[0]
+    for f in files:  # form 1 (qtsd 0.1.0) has no log_format; both forms decode to the same records
+        if f.metadata.get(LOG_FORMAT_KEY, "1") not in ("1", LOG_FORMAT):
+            raise QtsdError(f"{f.path}: log format {f.metadata[LOG_FORMAT_KEY]!r}, which this qtsd cannot read "
+                            f"(it reads formats 1 to {LOG_FORMAT}): a log of a newer qtsd?")
     try:
         config = parse_config(json.loads(first.metadata["config"]), f"{first.path}: recorded configuration")
     except KeyError:

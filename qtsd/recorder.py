@@ -18,51 +18,82 @@ from mcap.writer import CompressionType, Writer
 from . import __version__
 
 
-def _number_array(n: int | None = None, nullable: bool = False) -> dict:
-    item = {"type": ["number", "null"]} if nullable else {"type": "number"}
-    schema = {"type": "array", "items": item}
-    if n is not None:
-        schema.update(minItems=n, maxItems=n)
-    return schema
+# The message form (LOG_FORMAT, in the run's metadata). Form 2 uses only what the JSON Schema
+# parser of Foxglove and Lichtblick accepts (packages/mcap-support/src/parseJsonSchema.ts):
+# one `type` per field, never a list of types, no null, no arrays of arrays, no oneOf. So a
+# vector is an object with one number per tank or pump, and an unknown value (NaN in memory:
+# a failed sensor, a failed write) is a key left out: a plot has no point there, not a 0.
+# A None in memory (no fault, no fallback) is a field left out. qtsd 0.1.0 wrote form 1
+# (no log_format key): arrays holding null. qtsd.logs reads both back to the same records.
+LOG_FORMAT_KEY = "log_format"
+LOG_FORMAT = "2"
+
+TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
+PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump
+SETPOINT = ("h2", "h4")  # the controlled levels
+
+
+def _keyed(keys: tuple[str, ...], what: str) -> dict:
+    return {"type": "object", "description": what, "properties": {k: {"type": "number"} for k in keys},
+            "additionalProperties": False}
 
 
 NUM = {"type": "number"}
-STR_OR_NULL = {"type": ["string", "null"]}
+STR = {"type": "string"}
 
+# Per channel, the vector fields: the in-memory list's order is the order of the keys.
+VECTORS: dict[str, dict[str, tuple[str, ...]]] = {
+    "/qtsd/cycle": {
+        "raw_v": TANKS, "currents_a": TANKS, "levels_m": TANKS, "estimator_levels_m": TANKS,
+        "setpoint_m": SETPOINT, "estimate_m": TANKS, "disturbance_m": TANKS, "target_levels_m": TANKS,
+        "target_flows_m3s": PUMPS, "controller_flows_m3s": PUMPS, "pump_flow_m3s": PUMPS,
+        "previous_flows_m3s": PUMPS, "output_v": PUMPS,
+    },
+    "/qtsd/sim/plant": {"levels_m": TANKS, "flow_m3s": PUMPS},
+}
+# Per channel, the fields that are a list of vectors (the plan: one row per step of the horizon).
+ROWS: dict[str, dict[str, tuple[str, ...]]] = {"/qtsd/cycle": {"planned_flows_m3s": PUMPS}}
+# Fields that are None in memory when there is nothing to say: left out of the message.
+OPTIONAL_NONE = ("fault", "fallback")
+
+_V = VECTORS["/qtsd/cycle"]
 CYCLE_SCHEMA = {
     "title": "qtsd.Cycle",
-    "description": "One control cycle: what the controller saw, thought and did. Levels in m, flows in m^3/s.",
+    "description": "One control cycle: what the controller saw, thought and did. Levels in m, flows in m^3/s. "
+                   "A key left out of a per-tank or per-pump object is unknown (a failed sensor, a failed write).",
     "type": "object",
     "properties": {
         "t_s": NUM,
-        "raw_v": _number_array(4, nullable=True),
-        "currents_a": _number_array(4, nullable=True),
-        "sensor_status": {"type": "array", "items": {"type": "string"}, "minItems": 4, "maxItems": 4},
-        "levels_m": _number_array(4, nullable=True),
-        "estimator_levels_m": _number_array(4, nullable=True),  # null: not trusted by the safety layer
-        "setpoint_m": _number_array(2),
-        "estimate_m": _number_array(4),
-        "disturbance_m": _number_array(4),
-        "target_levels_m": _number_array(4),
-        "target_flows_m3s": _number_array(2),
+        "raw_v": _keyed(_V["raw_v"], "input voltage of each level transmitter's channel"),
+        "currents_a": _keyed(_V["currents_a"], "loop current of each level transmitter"),
+        "sensor_status": {"type": "array", "items": STR, "minItems": 4, "maxItems": 4},
+        "levels_m": _keyed(_V["levels_m"], "measured levels; a failed sensor's key is left out"),
+        # what the estimator was fed: a level the safety layer did not trust is left out
+        "estimator_levels_m": _keyed(_V["estimator_levels_m"], "levels fed to the estimator"),
+        "setpoint_m": _keyed(_V["setpoint_m"], "setpoints of the controlled levels"),
+        "estimate_m": _keyed(_V["estimate_m"], "estimated levels"),
+        "disturbance_m": _keyed(_V["disturbance_m"], "estimated disturbance on each tank, m per period"),
+        "target_levels_m": _keyed(_V["target_levels_m"], "steady-state target levels"),
+        "target_flows_m3s": _keyed(_V["target_flows_m3s"], "steady-state target flows"),
         "target_clipped": {"type": "boolean"},
-        "qp_status": {"type": "string"},
+        "qp_status": STR,
         "qp_iterations": {"type": "integer"},
         "qp_solve_s": NUM,
-        "planned_flows_m3s": {"type": "array", "items": _number_array(2)},
-        "controller_flows_m3s": _number_array(2),
-        "pump_flow_m3s": _number_array(2, nullable=True),  # null: the write failed
-        # the flows the controller was told the pumps got in the period before (null: unknown)
-        "previous_flows_m3s": {"oneOf": [{"type": "null"}, _number_array(2, nullable=True)]},
-        "output_v": _number_array(2),
+        "planned_flows_m3s": {"type": "array", "items": _keyed(PUMPS, "the planned flows of one step")},
+        "controller_flows_m3s": _keyed(_V["controller_flows_m3s"], "what the controller asked for"),
+        "pump_flow_m3s": _keyed(_V["pump_flow_m3s"], "what the pumps were given; left out: unknown"),
+        # the flows the controller was told the pumps got in the period before ({}: unknown)
+        "previous_flows_m3s": _keyed(_V["previous_flows_m3s"], "flows of the period before, as the controller "
+                                                                "was told; {}: unknown"),
+        "output_v": _keyed(_V["output_v"], "analog output voltage of each pump"),
         "mode": {"type": "string", "enum": ["auto", "manual", "safe"]},
-        "fault": STR_OR_NULL,
-        "fallback": STR_OR_NULL,
+        "fault": {"type": "string", "description": "left out: no fault"},
+        "fallback": {"type": "string", "description": "left out: the controller's own solution was used"},
         "compute_s": NUM,
         # The safety layer's view (every run): active alarms and latched trips, and whether
         # the estimator was reinitialised after this cycle (a replay resets there too).
-        "alarms": {"type": "array", "items": {"type": "string"}},
-        "trips": {"type": "array", "items": {"type": "string"}},
+        "alarms": {"type": "array", "items": STR},
+        "trips": {"type": "array", "items": STR},
         "controller_reset": {"type": "boolean"},
         # Written by the daemon (not by a dry run): the cycle's timing.
         "cycle": {"type": "integer"},  # k: the cycle's start deadline is t0 + k * period
@@ -80,7 +111,7 @@ PLANT_SCHEMA = {
     "title": "qtsd.SimPlant",
     "description": "True state of the simulated plant (not seen by the controller).",
     "type": "object",
-    "properties": {"t_s": NUM, "levels_m": _number_array(4), "flow_m3s": _number_array(2)},
+    "properties": {"t_s": NUM, "levels_m": _keyed(TANKS, "true levels"), "flow_m3s": _keyed(PUMPS, "true flows")},
     "required": ["t_s", "levels_m", "flow_m3s"],
     "additionalProperties": False,
 }
@@ -88,55 +119,70 @@ PLANT_SCHEMA = {
 EVENT_SCHEMA = {
     "title": "qtsd.Event",
     "type": "object",
-    "properties": {"t_s": NUM, "kind": {"type": "string"}, "detail": {"type": "string"}},
+    "properties": {"t_s": NUM, "kind": STR, "detail": STR},
     "required": ["t_s", "kind", "detail"],
     "additionalProperties": False,
 }
 
 TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/event": EVENT_SCHEMA}
+_REQUIRED = {topic: frozenset(schema["required"]) for topic, schema in TOPICS.items()}
 
-
-# Fields that may hold NaN (a failed channel, a failed write). JSON has no
-# NaN: they are written as null. Only these are scanned, to keep recording cheap.
+# Form 1 (qtsd 0.1.0): the fields whose arrays held null for NaN.
 NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_m3s", "previous_flows_m3s")
-_NULLABLE_SET = frozenset(NULLABLE)
 
 # The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
 INDEX_BYTES_PER_CHUNK = 128
-RUN_METADATA = "qtsd"  # version, controller, config, scenario: the same in every file of a run
+RUN_METADATA = "qtsd"  # version, controller, config, scenario, log_format: the same in every file of a run
 FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
 
+_INF = (math.inf, -math.inf)
 
-def _require_finite(message: dict) -> None:
-    """ValueError for a NaN or infinity outside the nullable fields: JSON has no such number.
 
-    (orjson would write it as null, which the channel's schema does not allow there; the
-    rotating recorder drops such a message with a recording_error event instead.)
+def _vector(keys: tuple[str, ...], values, key: str) -> dict:
+    """{key: value} for every known value: NaN (unknown) is left out; an infinity is an error."""
+    try:
+        if math.isfinite(math.fsum(values)):  # the usual case: every value known, one C call
+            return dict(zip(keys, values))
+    except TypeError:
+        raise ValueError(f"{key} = {values!r} is not a list of numbers") from None
+    except (ValueError, OverflowError):
+        pass  # +inf and -inf, or a sum too large for a float: look at each value
+    out = {}
+    for k, v in zip(keys, values):
+        if v in _INF:
+            raise ValueError(f"{key} = {list(values)} holds an infinity, which JSON cannot hold")
+        if v == v:
+            out[k] = v
+    return out
+
+
+def encode(topic: str, message: dict) -> dict:
+    """The in-memory record (lists, NaN, None) as the logged message of form 2.
+
+    ValueError for what JSON cannot hold (an infinity, NaN in a required number);
+    the rotating recorder drops such a message with a recording_error event.
     """
+    vectors = VECTORS.get(topic, {})
+    rows = ROWS.get(topic, {})
+    out = {}
     for key, value in message.items():
-        if key in _NULLABLE_SET:
-            continue
-        if type(value) is float:
-            if not math.isfinite(value):
-                raise ValueError(f"{key} = {value} is not a JSON number")
-        elif type(value) is list and value:
-            rows = value if type(value[0]) is list else (value,)
-            for row in rows:
-                try:
-                    total = math.fsum(row)  # NaN or inf anywhere makes the sum so: one C call a row
-                except TypeError:
-                    break  # strings (status, alarms): nothing to check
-                if not math.isfinite(total):
-                    raise ValueError(f"{key} = {value} holds a number JSON cannot hold")
-
-
-def _without_nan(message: dict) -> dict:
-    """The message with NaN as null in the nullable fields; a copy only when there is a NaN."""
-    for key in NULLABLE:
-        values = message.get(key)
-        if values is not None and any(v != v for v in values):
-            message = {**message, key: [v if v == v else None for v in values]}
-    return message
+        if value is None:
+            continue  # no fault, no fallback, flows not known: left out
+        keys = vectors.get(key)
+        if keys is not None:
+            if len(value) != len(keys):
+                raise ValueError(f"{key} has {len(value)} values, not {len(keys)}")
+            value = _vector(keys, value, key)
+        elif key in rows:
+            value = [_vector(rows[key], row, key) for row in value]
+        elif type(value) is float and not math.isfinite(value):
+            if value != value and key not in _REQUIRED.get(topic, ()):
+                continue  # an unknown optional number: left out
+            raise ValueError(f"{key} = {value} is not a JSON number")
+        out[key] = value
+    if topic == "/qtsd/cycle" and "previous_flows_m3s" in message and message["previous_flows_m3s"] is None:
+        out["previous_flows_m3s"] = {}  # unknown, which is not the same as a record without the field
+    return out
 
 
 class Recorder:
@@ -173,7 +219,7 @@ class Recorder:
                 )
                 self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
                                                                       schema_id=sid)
-            self._writer.add_metadata(RUN_METADATA, metadata)
+            self._writer.add_metadata(RUN_METADATA, {**metadata, LOG_FORMAT_KEY: LOG_FORMAT})
             if file_metadata:
                 self._writer.add_metadata(FILE_METADATA, file_metadata)
         except BaseException:
@@ -182,9 +228,7 @@ class Recorder:
 
     def write(self, topic: str, t_s: float, message: dict) -> None:
         stamp = self._start_ns + int(round(t_s * 1e9))
-        message = _without_nan(message)
-        _require_finite(message)
-        data = orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY)
+        data = orjson.dumps(encode(topic, message), option=orjson.OPT_SERIALIZE_NUMPY)
         self._sequence += 1
         self._writer.add_message(self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
                                  sequence=self._sequence)

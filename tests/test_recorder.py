@@ -17,7 +17,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from qtsd.config import Config, RecorderSection, parse_config
 from qtsd.errors import ConfigError, QtsdError
 from qtsd.logs import read_run
-from qtsd.recorder import TOPICS, Recorder
+from qtsd.recorder import TOPICS, Recorder, encode
 from qtsd.rotating_recorder import RETRY_S, RotatingRecorder, apply_retention
 from qtsd.scenario import load_scenario
 from qtsd.simulate import run_scenario
@@ -55,9 +55,11 @@ def test_every_message_validates_against_its_channels_schema(dry_run_log):
 
 def test_the_daemons_fields_validate_and_a_wrong_one_does_not():
     schema = TOPICS["/qtsd/cycle"]
-    daemon_cycle = {**cycle(3), "levels_m": [0.1, 0.12, 0.09, None], "mode": "manual",
+    daemon_cycle = {**cycle(3), "levels_m": [0.1, 0.12, 0.09, float("nan")], "mode": "manual",
                     "alarms": ["h2 high"], "trips": [], "start_error_s": 0.0004, "cycle_s": 0.003,
                     "overrun": False, "read_s": 0.0011, "write_s": 0.0002}
+    daemon_cycle = encode("/qtsd/cycle", daemon_cycle)  # as written: the unknown h4 is left out
+    assert daemon_cycle["levels_m"] == {"h1": 0.1, "h2": 0.12, "h3": 0.09}
     jsonschema.validate(daemon_cycle, schema)
     for wrong in ({"mode": "remote"}, {"alarms": "h2 high"}, {"overrun": 1.5}, {"flow": 1.0}):
         with pytest.raises(jsonschema.ValidationError):
@@ -246,7 +248,7 @@ def test_a_file_without_its_footer_is_not_compacted(tmp_path):
 
 def test_a_message_json_cannot_hold_is_dropped_with_an_event_not_raised(tmp_path):
     rec = recorder(str(tmp_path))
-    bad = {**cycle(0), "estimate_m": [float("nan")] * 4}  # NaN outside the nullable fields
+    bad = {**cycle(0), "estimate_m": [float("inf")] * 4}  # NaN would be unknown (left out); inf is no number
     rec.write("/qtsd/cycle", 0.0, bad)
     rec.write("/qtsd/cycle", 4.0, cycle(1))
     rec.commit()
