@@ -77,7 +77,8 @@ CYCLE_SCHEMA = {
         "target_flows_m3s": _keyed(_V["target_flows_m3s"], "steady-state target flows"),
         "target_clipped": {"type": "boolean"},
         "qp_status": STR,
-        "qp_iterations": {"type": "integer"},
+        # minimum 0: Lichtblick types it uint32 as Foxglove does (int32 without it)
+        "qp_iterations": {"type": "integer", "minimum": 0},
         "qp_solve_s": NUM,
         "planned_flows_m3s": {"type": "array", "items": _keyed(PUMPS, "the planned flows of one step")},
         "controller_flows_m3s": _keyed(_V["controller_flows_m3s"], "what the controller asked for"),
@@ -96,7 +97,7 @@ CYCLE_SCHEMA = {
         "trips": {"type": "array", "items": STR},
         "controller_reset": {"type": "boolean"},
         # Written by the daemon (not by a dry run): the cycle's timing.
-        "cycle": {"type": "integer"},  # k: the cycle's start deadline is t0 + k * period
+        "cycle": {"type": "integer", "minimum": 0},  # k: the cycle's start deadline is t0 + k * period
         "start_error_s": NUM,  # how late (+) or early (-) the cycle started against its schedule
         "cycle_s": NUM,  # wall time of the whole cycle
         "overrun": {"type": "boolean"},

@@ -11,12 +11,12 @@ import pytest
 
 from qtsd.config import Config
 from qtsd.logs import read_run
-from qtsd.recorder import TOPICS
+from qtsd.recorder import TOPICS, VECTORS
 from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.simulate import run_scenario
 
 LAYOUT = Path(__file__).resolve().parent.parent / "config" / "foxglove" / "qtsd-layout.json"
-PATH = re.compile(r"^(?P<topic>/[a-z/]+)\.(?P<field>[a-z0-9_]+)\[(?P<index>\d+)\]$")
+PATH = re.compile(r"^(?P<topic>/[a-z/]+)\.(?P<field>[a-z0-9_]+)\.(?P<key>[a-z0-9_]+)$")
 
 
 def _leaves(node):
@@ -53,7 +53,7 @@ def test_every_plotted_path_is_a_field_of_its_channels_schema(layout):
             continue
         m = PATH.match(value)
         schema = TOPICS[m["topic"]]["properties"][m["field"]]
-        assert schema["type"] == "array" and int(m["index"]) < schema["maxItems"], value
+        assert schema["type"] == "object" and m["key"] in schema["properties"], value
 
 
 def test_every_plotted_path_gives_a_number_from_a_real_log(layout, run):
@@ -61,16 +61,16 @@ def test_every_plotted_path_gives_a_number_from_a_real_log(layout, run):
     for value in _plot_paths(layout):
         m = PATH.match(value)
         if m:
-            v = per_topic[m["topic"]][m["field"]][int(m["index"])]
+            index = VECTORS[m["topic"]][m["field"]].index(m["key"])  # the record's list, in the keys' order
+            v = per_topic[m["topic"]][m["field"]][index]
             assert isinstance(v, float) and math.isfinite(v), value
 
 
 def test_the_level_panels_put_each_tank_against_its_own_setpoint(layout):
-    # setpoint_m is (h2, h4), levels_m is (h1..h4): T2 is levels_m[1] against setpoint_m[0]
     t2 = [p["value"] for p in layout["configById"]["Plot!h2"]["paths"]]
     t4 = [p["value"] for p in layout["configById"]["Plot!h4"]["paths"]]
-    assert "/qtsd/cycle.levels_m[1]" in t2 and "/qtsd/cycle.setpoint_m[0]" in t2
-    assert "/qtsd/cycle.levels_m[3]" in t4 and "/qtsd/cycle.setpoint_m[1]" in t4
+    assert "/qtsd/cycle.levels_m.h2" in t2 and "/qtsd/cycle.setpoint_m.h2" in t2
+    assert "/qtsd/cycle.levels_m.h4" in t4 and "/qtsd/cycle.setpoint_m.h4" in t4
     # the reference lines are the default limits of eq. (12)
     pumps = {p["value"] for p in layout["configById"]["Plot!pumps"]["paths"]}
     lim = Config().limits
