@@ -9,6 +9,8 @@ records (``fault``, ``trips``, ``alarms``) and from /qtsd/event.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from .errors import QtsdError
@@ -145,13 +147,29 @@ def figure_of_run(run, title: str = ""):
     return fig
 
 
+def output_format(output) -> str:
+    """The image format named by the output's extension, or a QtsdError listing the ones matplotlib writes."""
+    pyplot()
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    supported = sorted(FigureCanvasBase.get_supported_filetypes())
+    suffix = Path(output).suffix.lower().lstrip(".")
+    if suffix not in supported:
+        what = f"the extension .{suffix} is no image format" if suffix else "it has no extension to name the format"
+        raise QtsdError(f"{output}: {what}; give one of .{', .'.join(supported)}")
+    return suffix
+
+
 def plot_log(path, output):
-    """Read ``path`` and write its figure to ``output`` (PNG); returns the Figure."""
+    """Read ``path`` and write its figure to ``output`` (PNG, or the format its extension names); returns it."""
+    fmt = output_format(output)  # before the log is read: a wrong name is found at once
     run = read_run(path)
     fig = figure_of_run(run, str(path))
     plt = pyplot()
     try:
-        fig.savefig(output, dpi=100)
+        fig.savefig(output, dpi=100, format=fmt)
+    except (ValueError, RuntimeError) as e:  # e.g. pgf without LaTeX
+        raise QtsdError(f"{output}: matplotlib cannot write it: {e}") from None
     finally:
         plt.close(fig)
     return fig

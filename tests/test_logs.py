@@ -117,3 +117,104 @@ def test_missing_paths_and_empty_directories(tmp_path):
         read_run(tmp_path / "nothing.mcap")
     with pytest.raises(QtsdError, match="no .mcap files"):
         read_run(tmp_path)
+
+
+# --- Both forms of the log (qtsd.recorder.LOG_FORMAT): 0.1.0's arrays holding null, and form 2 ---
+
+OLD_LOG = ROOT / "tests" / "data" / "qtsd-0.1.0-drill.mcap"  # written by qtsd 0.1.0: see tests/data/README.md
+TIMING = {"read_s", "write_s", "compute_s", "qp_solve_s"}  # wall-clock measurements: differ run to run
+
+
+def _comparable(x, drop=TIMING):
+    if isinstance(x, float) and math.isnan(x):
+        return "NaN"
+    if isinstance(x, list):
+        return [_comparable(v, drop) for v in x]
+    if isinstance(x, dict):
+        return {k: _comparable(v, drop) for k, v in x.items() if k not in drop}
+    return x
+
+
+def _cli(*args, cwd=None):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
+                          env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, cwd=cwd, timeout=300)
+    return done.returncode, done.stdout, done.stderr
+
+
+def test_the_same_run_in_either_form_reads_back_to_the_same_records(tmp_path):
+    # the 0.1.0 log was made from this scenario; the dry run is deterministic, so a run of today's
+    # code must read back to the very records the 0.1.0 log reads back to, NaN and None included
+    new = tmp_path / "new.mcap"
+    assert _cli("sim", ROOT / "tests" / "data" / "qtsd-0.1.0-drill.toml", "--log", new)[0] == 0
+    old_run, new_run = read_run(OLD_LOG), read_run(new)
+    assert "log_format" not in old_run.metadata and new_run.metadata["log_format"] == "2"
+    assert len(old_run.cycles) == len(new_run.cycles) == 60
+    assert _comparable(new_run.cycles) == _comparable(old_run.cycles)
+    assert _comparable(new_run.plant) == _comparable(old_run.plant)
+    assert new_run.events == old_run.events
+    # and the unknowns are there: an open h2 loop, a DAQ that fails (no flows known the cycle after)
+    assert any(math.isnan(c["levels_m"][1]) and not math.isnan(c["levels_m"][0]) for c in new_run.cycles)
+    assert any(all(math.isnan(v) for v in c["levels_m"]) for c in new_run.cycles)
+    assert new_run.cycles[0]["previous_flows_m3s"] is None and new_run.cycles[0]["fault"] is None
+    assert any(c["fault"] for c in new_run.cycles)
+
+
+def test_a_qtsd_0_1_0_log_still_replays_exports_and_plots(tmp_path):
+    from mcap.reader import make_reader
+
+    with open(OLD_LOG, "rb") as f:  # the official reader, on the raw messages: what replay must redo
+        solved = sum(json.loads(m.data)["qp_status"] != "not_run"
+                     for _, _, m in make_reader(f).iter_messages(topics=["/qtsd/cycle"]))
+    code, out, err = _cli("replay", OLD_LOG)
+    assert code == 0, err
+    assert f"reproduced: {solved} of {solved} commands within 1e-09" in out
+    code, out, err = _cli("export", OLD_LOG, "--csv", tmp_path / "csv")
+    assert code == 0, err
+    import csv
+
+    with open(tmp_path / "csv" / "cycle.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 60
+    open_loop = [r for r in rows if r["sensor_status_2"] == "failed" and r["sensor_status_1"] == "ok"]
+    assert open_loop and all(r["levels_m_2"] == "" and r["levels_m_1"] != "" for r in open_loop)
+    code, out, err = _cli("plot", OLD_LOG, "-o", tmp_path / "old.png")
+    assert code == 0, err
+    assert (tmp_path / "old.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_log_of_an_unknown_format_is_refused_by_name(tmp_path):
+    from qtsd.recorder import Recorder as R
+
+    log = tmp_path / "future.mcap"
+    with R(log, 0, {"config": Config().model_dump_json()}) as rec:
+        rec._writer.add_metadata("qtsd", {"config": Config().model_dump_json(), "log_format": "99"})
+    with pytest.raises(QtsdError, match="log format '99'.*reads formats 1 to 2") as e:
+        read_run(log)
+    assert str(log) in str(e.value)
+
+
+def test_every_unknown_value_is_left_out_and_comes_back_as_nan(tmp_path):
+    from qtsd.recorder import encode
+
+    nan = math.nan
+    record = {"t_s": 8.0, "levels_m": [0.1, nan, 0.1, 0.1], "setpoint_m": [0.1, 0.08], "mode": "safe",
+              "qp_status": "not_run", "compute_s": 0.0, "pump_flow_m3s": [nan, nan], "output_v": [nan, 0.5],
+              "estimate_m": [nan] * 4, "planned_flows_m3s": [[1e-5, nan], [1e-5, 6e-6]],
+              "previous_flows_m3s": None, "fault": "write failed: x", "fallback": None, "qp_solve_s": nan}
+    written = encode("/qtsd/cycle", record)
+    assert written["levels_m"] == {"h1": 0.1, "h3": 0.1, "h4": 0.1}
+    assert written["pump_flow_m3s"] == {} and written["output_v"] == {"pump_b": 0.5}
+    assert written["planned_flows_m3s"] == [{"pump_a": 1e-5}, {"pump_a": 1e-5, "pump_b": 6e-6}]
+    assert "fallback" not in written and "qp_solve_s" not in written
+    assert written["previous_flows_m3s"] == {}  # unknown, not absent: a replay tells the controller so
+    log = tmp_path / "nan.mcap"
+    with Recorder(log, 0, {"config": Config().model_dump_json()}) as rec:
+        rec.write("/qtsd/cycle", 8.0, record)
+    (back,) = read_run(log).cycles
+    # the record as it was, but for the unknown qp_solve_s: left out, not made up
+    assert _comparable(back, ()) == _comparable({k: v for k, v in record.items() if k != "qp_solve_s"}, ())
+    with pytest.raises(ValueError, match="infinity"):
+        encode("/qtsd/cycle", {**record, "levels_m": [0.1, math.inf, 0.1, 0.1]})

@@ -84,3 +84,20 @@ def test_a_manual_mode_log_shows_no_setpoint_it_did_not_track(tmp_path):
     fig = plot_log(tmp_path / "d.mcap", tmp_path / "d.png")
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert labels == ["h2 measured", "h4 measured"]
+
+
+@pytest.mark.parametrize("name, words", [("x.txt", "the extension .txt is no image format"),
+                                         ("x", "it has no extension")])
+def test_an_output_of_no_image_format_is_one_line_naming_the_extension(tmp_path, capsys, name, words):
+    out = tmp_path / name
+    assert main(["plot", str(tmp_path / "never-read.mcap"), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and words in err and str(out) in err
+    assert ".png" in err and ".pdf" in err and ".svg" in err  # the formats it does write
+    assert not out.exists()
+
+
+def test_the_extension_names_the_format(tmp_path):
+    svg = tmp_path / "run.svg"
+    assert main(["plot", str(dry_run(tmp_path)), "-o", str(svg)]) == 0
+    assert svg.read_text().lstrip().startswith("<?xml") and "<svg" in svg.read_text()[:2000]
