@@ -12,6 +12,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
+from qtsd.logs import to_record
 from qtsd.service.control_socket import request
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -82,12 +83,16 @@ class DaemonProcess:
 
 
 def read_log(path: Path) -> dict[str, list[dict]]:
-    """Every message of the log by topic, in log order (the official reader, with its summary)."""
+    """Every message of the log by topic, in log order (the official reader, with its summary).
+
+    Decoded as qtsd.logs decodes them (lists, NaN where a value is unknown), so that the tests
+    read the cycle records whichever form the log has.
+    """
     topics: dict[str, list[dict]] = {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         for _, channel, message in reader.iter_messages(log_time_order=True):
-            topics.setdefault(channel.topic, []).append(json.loads(message.data))
+            topics.setdefault(channel.topic, []).append(to_record(channel.topic, json.loads(message.data)))
     return topics
 
 

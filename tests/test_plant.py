@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 
 from drivers import DriverError, make_driver
 from qtsd.config import Config, parse_config
+from qtsd.logs import to_record
 from qtsd.signals import convert_channels
 
 SCENARIO = """
@@ -70,7 +71,8 @@ def test_plant_serves_true_levels_takes_pump_drives_logs_and_unplugs(tmp_path):
     driver.close()
     assert not link.exists()  # the plant removes its link when it stops
     with open(log, "rb") as f:
-        msgs = [json.loads(m.data) for _, c, m in make_reader(f).iter_messages() if c.topic == "/qtsd/sim/plant"]
+        msgs = [to_record(c.topic, json.loads(m.data)) for _, c, m in make_reader(f).iter_messages()
+                if c.topic == "/qtsd/sim/plant"]
     assert len(msgs) >= 2
     assert msgs[0]["levels_m"] == [0.0, 0.0, 0.0, 0.0]
     assert msgs[-1]["flow_m3s"] == pytest.approx([8e-6, 7.5e-6], rel=1e-3)

@@ -11,6 +11,7 @@ from mcap.reader import make_reader
 
 from qtsd.cli import main
 from qtsd.config import Config
+from qtsd.logs import to_record
 from qtsd.scenario import DEFAULT_SCENARIO, load_scenario
 from qtsd.simulate import run_scenario
 
@@ -82,6 +83,7 @@ def test_log_contract(table2_runs):
     assert len(cycles) == len(plant) == table2_runs["mpc"].cycles == 375
     for topic, message, _ in messages:
         jsonschema.validate(message, schemas[topic])
+    cycles = [to_record("/qtsd/cycle", c) for c in cycles]  # as the qtsd tools read them: lists
     for c in cycles:
         assert len(c["levels_m"]) == 4 and len(c["setpoint_m"]) == 2 and len(c["pump_flow_m3s"]) == 2
         assert c["mode"] == "auto" and c["qp_status"] in ("PIQP_SOLVED", "UNCONSTRAINED")
@@ -121,9 +123,10 @@ def test_other_scenarios_run_to_the_end_and_log_what_happened(tmp_path, name):
     if name == "sensor-faults":
         cycles = [m for t, m, _ in messages if t == "/qtsd/cycle"]
         daq = [c for c in cycles if 800 <= c["t_s"] < 820]
-        assert daq and all(c["mode"] == "safe" and c["pump_flow_m3s"] == [0.0, 0.0] for c in daq)
-        opened = [c for c in cycles if 200 <= c["t_s"] < 240]
-        assert opened and all(c["sensor_status"][1] == "failed" and c["levels_m"][1] is None for c in opened)
+        assert daq and all(c["mode"] == "safe" and c["pump_flow_m3s"] == {"pump_a": 0.0, "pump_b": 0.0}
+                           for c in daq)
+        opened = [c for c in cycles if 200 <= c["t_s"] < 240]  # the open h2 loop: its level is left out
+        assert opened and all(c["sensor_status"][1] == "failed" and "h2" not in c["levels_m"] for c in opened)
 
 
 def test_other_mismatches_stay_offset_free():

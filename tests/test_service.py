@@ -8,6 +8,7 @@ safety layer, the socket and the recorder of a real run.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import socket
@@ -129,7 +130,7 @@ def test_fault_drill_alarms_safe_outputs_within_one_cycle_and_recovery(daemon_fa
     period = 4.0
     # a pulled cable (0 mA) is a failed sensor the next cycle, never fed to the estimator while it lasts
     assert raised("sensor_failed:h2", 200, 200 + period)
-    assert all(c["estimator_levels_m"][1] is None for c in _cycles_between(log, 200 + period, 240))
+    assert all(math.isnan(c["estimator_levels_m"][1]) for c in _cycles_between(log, 200 + period, 240))
     # a frozen transmitter is called stuck after stuck_cycles identical readings
     assert raised("sensor_stuck:h4", 400, 400 + 16 * period)
     # a pump that stops delivering shows as T1 filling slower than its commanded flow allows
