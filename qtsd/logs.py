@@ -96,11 +96,11 @@ def to_record(topic: str, message: dict) -> dict:
     for key, keys in ROWS.get(topic, {}).items():
         value = message.get(key)
         if isinstance(value, list):
-            message[key] = [[row.get(k, nan) for k in keys] if isinstance(row, dict) else _numbers(row)
-                            for row in value]
+            message[key] = [[row.get(k, nan) for k in keys] if isinstance(row, dict)
+                            else _numbers(row) if isinstance(row, list) else row for row in value]
     if form2 and topic == "/qtsd/cycle":
         previous = message.get("previous_flows_m3s")
-        if previous is not None and all(v != v for v in previous):
+        if isinstance(previous, list) and all(v != v for v in previous):
             message["previous_flows_m3s"] = None  # {}: not known, as the record had it
         for key in OPTIONAL_NONE:
             message.setdefault(key, None)

@@ -4,9 +4,10 @@ The viewers turn a channel's JSON Schema into datatypes with parseJsonSchema; wh
 player reports "Error in topic" and drops the channel (no plot, an empty Raw Messages panel). The
 rules below are written out here from the viewers' source, not from qtsd's schemas:
 
-- Lichtblick: github.com/lichtblick-suite/lichtblick at 66adecb9 (2026-08-07),
+- Lichtblick: github.com/lichtblick-suite/lichtblick at 66adecb99ca4363b1028c750919c9046609f5c85 (2026-08-07),
   packages/mcap-support/src/parseJsonSchema.ts and packages/mcap-support/src/parseChannel.ts.
-- Foxglove Studio, its origin: github.com/foxglove/studio at 9abf6653, the same two files.
+- Foxglove Studio, its origin: github.com/foxglove/studio at 9abf66535509a1bc62df53a3508e627415a620e3,
+  the same two files.
   The two differ twice and both are followed: Foxglove reads ``schema.properties`` with no default
   (an object without ``properties`` throws), and types every integer uint32, where Lichtblick gives
   int32 unless ``minimum`` or ``exclusiveMinimum`` is a number >= 0.
