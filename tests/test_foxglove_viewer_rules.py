@@ -227,9 +227,12 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("viewer")
     _qtsd("sim", "--log", str(tmp / "sim.mcap"))
     _qtsd("sim", str(DRILL), "--log", str(tmp / "drill.mcap"))
-    # 80 cycles of 4 s: the drill's open h2 sensor (200-240 s) falls inside
-    _qtsd("run", "--speed", "100", "--socket", str(tmp / "ctl.sock"), "--log-dir", str(tmp / "daemon"),
+    # 80 cycles of 4 s, a file every 100 s: the drill's open h2 sensor (200-240 s) falls inside
+    config = tmp / "qtsd.toml"
+    config.write_text("[recorder]\nrotate_interval_s = 100.0\n")
+    _qtsd("run", str(config), "--speed", "100", "--socket", str(tmp / "ctl.sock"), "--log-dir", str(tmp / "daemon"),
           "--scenario", str(DRILL), "--cycles", "80", cwd=tmp)
+    assert len(log_files(tmp / "daemon")) >= 3  # rotated: every file is checked
     return {"sim": tmp / "sim.mcap", "drill": tmp / "drill.mcap", "daemon": tmp / "daemon"}
 
 
