@@ -157,6 +157,13 @@ def _vector(keys: tuple[str, ...], values, key: str) -> dict:
     return out
 
 
+def _finite(values: list) -> bool:
+    try:
+        return math.isfinite(math.fsum(values))
+    except (TypeError, ValueError, OverflowError):  # not all numbers, or +inf and -inf: a closer look
+        return all(type(v) is not float or math.isfinite(v) for v in values)
+
+
 def encode(topic: str, message: dict) -> dict:
     """The in-memory record (lists, NaN, None) as the logged message of form 2.
 
@@ -180,6 +187,9 @@ def encode(topic: str, message: dict) -> dict:
             if value != value and key not in _REQUIRED.get(topic, ()):
                 continue  # an unknown optional number: left out
             raise ValueError(f"{key} = {value} is not a JSON number")
+        elif type(value) is list and value and type(value[0]) is float and not _finite(value):
+            # a list of numbers that is not a vector above has no way to say "unknown"
+            raise ValueError(f"{key} = {value} holds a number JSON cannot hold")
         out[key] = value
     if topic == "/qtsd/cycle" and "previous_flows_m3s" in message and message["previous_flows_m3s"] is None:
         out["previous_flows_m3s"] = {}  # unknown, which is not the same as a record without the field

@@ -218,3 +218,6 @@ def test_every_unknown_value_is_left_out_and_comes_back_as_nan(tmp_path):
     assert _comparable(back, ()) == _comparable({k: v for k, v in record.items() if k != "qp_solve_s"}, ())
     with pytest.raises(ValueError, match="infinity"):
         encode("/qtsd/cycle", {**record, "levels_m": [0.1, math.inf, 0.1, 0.1]})
+    # a list of numbers that is no per-tank or per-pump vector cannot leave a value out: refused
+    with pytest.raises(ValueError, match="JSON cannot hold"):
+        encode("/qtsd/cycle", {**record, "new_field_m": [0.1, nan]})
