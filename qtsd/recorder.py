@@ -100,7 +100,8 @@ CYCLE_SCHEMA = {
         "cycle": {"type": "integer", "minimum": 0},  # k: the cycle's start deadline is t0 + k * period
         "start_error_s": NUM,  # how late (+) or early (-) the cycle started against its schedule
         "cycle_s": NUM,  # wall time of the whole cycle
-        "overrun": {"type": "boolean"},
+        "overrun": {"type": "boolean"},  # this cycle ended after the next cycle's deadline
+        "skipped_deadlines": {"type": "integer", "minimum": 0},  # deadlines skipped just before this cycle
         "read_s": NUM,  # driver time of the read
         "write_s": NUM,  # driver time of the write
     },
