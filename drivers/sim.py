@@ -71,6 +71,7 @@ class SimDriver(Driver):
     name = "sim"
 
     def __init__(self, scenario: Scenario, config: Config, clock: Callable[[], float]):
+        scenario.check_fits(config)  # a level above the tank top or a hole wider than the tank
         self._clock = clock
         self._sensors = config.sensors
         self._level_lo_m = tuple(config.sensors.level_at_4ma_m)

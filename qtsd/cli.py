@@ -48,8 +48,9 @@ def _cmd_sim(args) -> int:
     from .simulate import format_summary, run_scenario
 
     config = load_config(args.config)
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, config)
     build_linear_model(config)  # refuse a bad design before anything is written
+    scenario.dry_run_cycles(config.controller.period_s, args.scenario or "built-in scenario")  # and a run of no cycles, or too many to hold
     summary = run_scenario(scenario, config, args.controller, args.log)
     print(format_summary(summary))
     print(f"log written to {args.log}" if args.log else "no log written (add --log OUT.mcap)")
@@ -89,7 +90,7 @@ def _cmd_rehearse(args) -> int:
     from .scenario import load_scenario
 
     config = load_config(args.config)
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, config)
     if args.period_s is not None and not args.period_s > 0:
         raise QtsdError(f"--period-s must be positive, got {args.period_s}")
     r = rehearse(args.experiment, args.log, scenario, config, args.period_s)
@@ -179,7 +180,7 @@ def _cmd_plant(args) -> int:
     from .scenario import load_scenario
 
     config = load_config(args.config)
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, config)
     run_plant(args, scenario, config)
     return 0
 
@@ -282,12 +283,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(message: str) -> str:
+    """An error message as the single line the CLI promises (a message of several lines is joined)."""
+    return "; ".join(part.strip() for part in message.splitlines() if part.strip())
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except QtsdError as e:
-        print(f"qtsd {args.command}: {e}", file=sys.stderr)
+        print(f"qtsd {args.command}: {_one_line(str(e))}", file=sys.stderr)
         return 2
     except OSError as e:  # an output file or directory that cannot be written
         print(f"qtsd {args.command}: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)

@@ -7,6 +7,8 @@ Errors become one ``ConfigError`` naming the key, the value and the rule.
 
 from __future__ import annotations
 
+import os
+import stat
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -18,28 +20,59 @@ from .physics import TankParameters
 
 NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (NAMUR NE43)
 
+# Limits on the file itself, checked before it is parsed: no shipped file comes near them, and
+# they keep a hostile or mistaken file (a log, a 35 MB array) from costing seconds and gigabytes.
+MAX_FILE_BYTES = 1 << 20
+MAX_NESTING = 16  # arrays and inline tables inside one another (the deepest key needs 2)
+MAX_PROBLEMS_SHOWN = 3
+
+# Physical bounds. Each keeps a number where the plant can be and where the numerics
+# (Bryson weights 1/scale^2, the exact discretisation, the Kalman DARE) stay finite.
+PERIOD_MIN_S, PERIOD_MAX_S = 0.1, 3600.0
+STALL_MIN_S = 0.05  # a hardware cycle's read and write alone take milliseconds (`qtsd bench --drivers`)
+OUTPUT_MIN_V, OUTPUT_MAX_V = -10.0, 10.0  # the widest analog output of the supported DAQs (+-10 V)
+FLOW_MAX_M3S = 1e-3  # 1 l/s: far above any laboratory pump
+LEVEL_MAX_M = 10.0  # a tank height or calibration span beyond this is not a laboratory tank
+
 Positive = Annotated[float, Field(gt=0)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
 Four = Annotated[list[Positive], Field(min_length=4, max_length=4)]
 Two = Annotated[list[Positive], Field(min_length=2, max_length=2)]
+Area = Annotated[float, Field(ge=1e-5, le=1.0)]  # a tank cross-section, m^2
+Hole = Annotated[float, Field(ge=1e-9, le=0.1)]  # an outlet or wall hole, m^2
+Flow = Annotated[float, Field(gt=0, le=FLOW_MAX_M3S)]
+Level = Annotated[float, Field(ge=0, le=LEVEL_MAX_M)]
+Volts = Annotated[float, Field(ge=OUTPUT_MIN_V, le=OUTPUT_MAX_V)]
+Noise = Annotated[float, Field(ge=1e-7, le=1.0)]  # a standard deviation in m per period
+FlowScale = Annotated[float, Field(ge=1e-9, le=FLOW_MAX_M3S)]
+Seconds = Annotated[float, Field(ge=0.001, le=86400.0)]
 
 
 class Section(BaseModel):
-    # inf and nan are valid TOML floats but never a valid plant number
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    # inf and nan are valid TOML floats but never a valid plant number. Strict: a string or a
+    # boolean is never taken for a number ("4", true), nor a number for a boolean; an integer
+    # is still a valid float (TOML writes `period_s = 4`).
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class ModelSection(Section):
     """The controller's model of the plant (Table I), and where it is linearised."""
 
-    tank_areas_m2: Four = [0.0033] * 4
-    outlet_areas_m2: Four = [8.5e-6, 6.0e-6, 8.5e-6, 6.7e-6]
+    tank_areas_m2: Annotated[list[Area], Field(min_length=4, max_length=4)] = [0.0033] * 4
+    outlet_areas_m2: Annotated[list[Hole], Field(min_length=4, max_length=4)] = [8.5e-6, 6.0e-6, 8.5e-6, 6.7e-6]
     gamma_a: Fraction = 0.25
     gamma_b: Fraction = 0.25
-    gravity_m_s2: Positive = 9.8
-    tank_height_m: Positive = 0.20
+    gravity_m_s2: Annotated[float, Field(ge=1.0, le=30.0)] = 9.8
+    tank_height_m: Annotated[float, Field(gt=0, le=LEVEL_MAX_M)] = 0.20
     # Linearisation point: the pump flows of eq. (10); the levels follow from (5).
-    operating_flows_m3s: Two = [8.33e-6, 7.5e-6]
+    operating_flows_m3s: Annotated[list[Flow], Field(min_length=2, max_length=2)] = [8.33e-6, 7.5e-6]
+
+    @model_validator(mode="after")
+    def _holes_smaller_than_tanks(self):
+        for i, (hole, area) in enumerate(zip(self.outlet_areas_m2, self.tank_areas_m2), start=1):
+            if hole >= area:
+                raise ValueError(f"outlet_areas_m2 of T{i} ({hole}) must be smaller than its tank_areas_m2 ({area})")
+        return self
 
     def tanks(self) -> TankParameters:
         return TankParameters(
@@ -55,10 +88,10 @@ class ModelSection(Section):
 class LimitsSection(Section):
     """Eq. (12): levels are soft limits of the MPC, flows are hard."""
 
-    level_min_m: Annotated[float, Field(ge=0)] = 0.02
-    level_max_m: Positive = 0.19
-    flow_min_m3s: Annotated[float, Field(ge=0)] = 4.15e-6
-    flow_max_m3s: Positive = 13.85e-6
+    level_min_m: Level = 0.02
+    level_max_m: Annotated[float, Field(gt=0, le=LEVEL_MAX_M)] = 0.19
+    flow_min_m3s: Annotated[float, Field(ge=0, le=FLOW_MAX_M3S)] = 4.15e-6
+    flow_max_m3s: Flow = 13.85e-6
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -79,17 +112,24 @@ class ControllerSection(Section):
     """
 
     kind: Literal["mpc", "lqr"] = "mpc"
-    period_s: Positive = 4.0
+    period_s: Annotated[float, Field(ge=PERIOD_MIN_S, le=PERIOD_MAX_S)] = 4.0
     horizon: Annotated[int, Field(ge=1, le=200)] = 30  # prediction horizon N, in periods
     control_horizon: Annotated[int, Field(ge=1, le=200)] = 8  # free moves; the input is held after them
-    level_error_scale_m: Four = [0.01, 0.002, 0.01, 0.002]
-    flow_scale_m3s: Positive = 2e-6
-    flow_change_scale_m3s: Positive = 2e-6
+    level_error_scale_m: Annotated[list[Annotated[float, Field(ge=1e-5, le=1.0)]],
+                                   Field(min_length=4, max_length=4)] = [0.01, 0.002, 0.01, 0.002]
+    flow_scale_m3s: FlowScale = 2e-6
+    flow_change_scale_m3s: FlowScale = 2e-6
     # Exact-penalty weight on the worst predicted level-limit violation,
     # as cost per metre of violation; large enough that the limits hold
     # whenever the QP can hold them.
-    level_limit_penalty_per_m: Positive = 1e7
+    level_limit_penalty_per_m: Annotated[float, Field(ge=1.0, le=1e12)] = 1e7
     solver_max_iter: Annotated[int, Field(ge=5, le=1000)] = 100
+
+    @model_validator(mode="after")
+    def _free_moves_within_horizon(self):
+        if self.control_horizon > self.horizon:
+            raise ValueError(f"control_horizon ({self.control_horizon}) must not exceed horizon ({self.horizon})")
+        return self
 
 
 class ObserverSection(Section):
@@ -100,14 +140,14 @@ class ObserverSection(Section):
     """
 
     design: Literal["kalman", "poles"] = "kalman"
-    process_noise_std_m: Positive = 2e-4
-    disturbance_noise_std_m: Positive = 1e-4
-    measurement_noise_std_m: Positive = 1e-3
-    poles: list[float] | None = None
+    process_noise_std_m: Noise = 2e-4
+    disturbance_noise_std_m: Noise = 1e-4
+    measurement_noise_std_m: Noise = 1e-3
+    poles: Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=16)] | None = None
     # B_d of (13), 4 x n_d; identity by default (n_d = p = 4).
-    disturbance_matrix: list[list[float]] = Field(
-        default_factory=lambda: [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)]
-    )
+    disturbance_matrix: Annotated[
+        list[Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=8)]], Field(max_length=8)
+    ] = Field(default_factory=lambda: [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)])
 
     @model_validator(mode="after")
     def _shapes(self):
@@ -131,13 +171,23 @@ class SensorsSection(Section):
     level in m = c0 + c1*I + c2*I^2 + ... with I the loop current in mA.
     """
 
-    shunt_resistance_ohm: Positive = 220.0
-    level_at_4ma_m: Annotated[list[float], Field(min_length=4, max_length=4)] = [0.0] * 4
-    level_at_20ma_m: Four = [0.25] * 4
-    level_polynomial_ma_to_m: Annotated[list[list[float]], Field(min_length=4, max_length=4)] = [[], [], [], []]
+    shunt_resistance_ohm: Annotated[float, Field(ge=1.0, le=10000.0)] = 220.0
+    level_at_4ma_m: Annotated[list[Annotated[float, Field(ge=-LEVEL_MAX_M, le=LEVEL_MAX_M)]],
+                              Field(min_length=4, max_length=4)] = [0.0] * 4
+    level_at_20ma_m: Annotated[list[Annotated[float, Field(ge=-LEVEL_MAX_M, le=LEVEL_MAX_M)]],
+                               Field(min_length=4, max_length=4)] = [0.25] * 4
+    # At most degree 7: a fit of a transmitter needs a few terms, and 20.5**301 overflows a double.
+    level_polynomial_ma_to_m: Annotated[
+        list[Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=8)]],
+        Field(min_length=4, max_length=4),
+    ] = [[], [], [], []]
 
     @model_validator(mode="after")
     def _monotone_polynomials(self):
+        for ch, (lo, hi) in enumerate(zip(self.level_at_4ma_m, self.level_at_20ma_m), start=1):
+            if hi <= lo:
+                raise ValueError(f"channel {ch}: level_at_20ma_m ({hi}) must be above level_at_4ma_m ({lo}): "
+                                 "a level must rise with the loop current")
         for ch, coeffs in enumerate(self.level_polynomial_ma_to_m, start=1):
             if not coeffs:
                 continue
@@ -163,12 +213,22 @@ class PumpsSection(Section):
     zone at the start and must rise strictly after it, so the table inverts.
     """
 
-    zero_flow_voltage_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.5, 0.5]
-    flow_per_volt_m3s: Two = [4.0e-6, 4.0e-6]
-    output_min_v: float = 0.0
-    output_max_v: float = 5.0
-    flow_table_v: Annotated[list[list[float]], Field(min_length=2, max_length=2)] = [[], []]
-    flow_table_m3s: Annotated[list[list[Annotated[float, Field(ge=0)]]], Field(min_length=2, max_length=2)] = [[], []]
+    zero_flow_voltage_v: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.5, 0.5]
+    flow_per_volt_m3s: Annotated[list[Flow], Field(min_length=2, max_length=2)] = [4.0e-6, 4.0e-6]
+    output_min_v: Volts = 0.0
+    output_max_v: Volts = 5.0
+    flow_table_v: Annotated[list[Annotated[list[Volts], Field(max_length=256)]],
+                            Field(min_length=2, max_length=2)] = [[], []]
+    flow_table_m3s: Annotated[list[Annotated[list[Annotated[float, Field(ge=0, le=FLOW_MAX_M3S)]],
+                                             Field(max_length=256)]],
+                              Field(min_length=2, max_length=2)] = [[], []]
+
+    def max_flow_m3s(self, pump: int) -> float:
+        """The flow of pump 0 (A) or 1 (B) at output_max_v."""
+        vs, qs = self.flow_table_v[pump], self.flow_table_m3s[pump]
+        if vs:
+            return max(q for v, q in zip(vs, qs) if v <= self.output_max_v) if vs[0] <= self.output_max_v else 0.0
+        return max(0.0, self.flow_per_volt_m3s[pump] * (self.output_max_v - self.zero_flow_voltage_v[pump]))
 
     @model_validator(mode="after")
     def _monotone_tables(self):
@@ -176,6 +236,10 @@ class PumpsSection(Section):
             raise ValueError(f"output_min_v ({self.output_min_v}) must be below output_max_v ({self.output_max_v})")
         for pump, (vs, qs) in enumerate(zip(self.flow_table_v, self.flow_table_m3s), start=1):
             if not vs and not qs:
+                v0 = self.zero_flow_voltage_v[pump - 1]
+                if not v0 < self.output_max_v:
+                    raise ValueError(f"pump {pump}: zero_flow_voltage_v ({v0}) must be below output_max_v "
+                                     f"({self.output_max_v}): the pump never runs above the output range")
                 continue
             if len(vs) != len(qs) or len(vs) < 2:
                 raise ValueError(
@@ -199,7 +263,13 @@ class DriverSection(Section):
     kind: Literal["sim"] = "sim"
     # ADC of the simulated DAQ (the USB-4716: 16 bit over 0-5 V at the gain used).
     adc_bits: Annotated[int, Field(ge=8, le=24)] = 16
-    adc_range_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 5.0]
+    adc_range_v: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.0, 5.0]
+
+    @model_validator(mode="after")
+    def _range_ordered(self):
+        if self.adc_range_v[0] >= self.adc_range_v[1]:
+            raise ValueError(f"adc_range_v = [low, high] needs low < high, got {self.adc_range_v}")
+        return self
 
 
 class SafetySection(Section):
@@ -211,22 +281,25 @@ class SafetySection(Section):
     trip_deadband_m``. Alarms warn and do not act.
     """
 
-    trip_level_m: Four = [0.195] * 4
-    trip_deadband_m: Positive = 0.01
-    high_alarm_m: Four = [0.19] * 4
-    low_alarm_m: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=4, max_length=4)] = [0.015] * 4
-    alarm_deadband_m: Positive = 0.002
+    trip_level_m: Annotated[list[Level], Field(min_length=4, max_length=4)] = [0.195] * 4
+    trip_deadband_m: Annotated[float, Field(gt=0, le=1.0)] = 0.01
+    high_alarm_m: Annotated[list[Level], Field(min_length=4, max_length=4)] = [0.19] * 4
+    low_alarm_m: Annotated[list[Level], Field(min_length=4, max_length=4)] = [0.015] * 4
+    alarm_deadband_m: Annotated[float, Field(gt=0, le=1.0)] = 0.002
     # Per pump: 0 stops it, anything else is a fixed flow within the flow limits.
-    safe_flows_m3s: Annotated[list[Annotated[float, Field(ge=0)]], Field(min_length=2, max_length=2)] = [0.0, 0.0]
+    safe_flows_m3s: Annotated[list[Annotated[float, Field(ge=0, le=FLOW_MAX_M3S)]],
+                              Field(min_length=2, max_length=2)] = [0.0, 0.0]
     # A reading further than this from eq. (1)'s one-period prediction (plus the learnt
     # trend) moved faster than the tank can: held back as implausible.
-    level_jump_margin_m: Positive = 0.005
-    stuck_cycles: Annotated[int, Field(ge=2)] = 15  # identical raw readings in a row = a stuck sensor
-    divergence_m: Positive = 0.02  # |estimate - measurement| beyond this ...
-    divergence_cycles: Annotated[int, Field(ge=1)] = 5  # ... for this many cycles reinitialises the estimator
-    solver_fallback_cycles: Annotated[int, Field(ge=1)] = 8  # fallbacks in a row before the safe state
-    stall_s: Positive | None = None  # a cycle slower than this writes the safe state (default: one period)
-    reopen_backoff_s: Annotated[list[Positive], Field(min_length=2, max_length=2)] = [1.0, 30.0]  # first, max
+    level_jump_margin_m: Annotated[float, Field(gt=0, le=1.0)] = 0.005
+    stuck_cycles: Annotated[int, Field(ge=2, le=1_000_000)] = 15  # identical raw readings in a row = a stuck sensor
+    divergence_m: Annotated[float, Field(gt=0, le=1.0)] = 0.02  # |estimate - measurement| beyond this ...
+    divergence_cycles: Annotated[int, Field(ge=1, le=1_000_000)] = 5  # ... this many cycles reinitialises the estimator
+    solver_fallback_cycles: Annotated[int, Field(ge=1, le=1_000_000)] = 8  # fallbacks in a row before the safe state
+    # A cycle slower than this writes the safe state (default: one period); at most one period.
+    stall_s: Annotated[float, Field(ge=STALL_MIN_S, le=PERIOD_MAX_S)] | None = None
+    reopen_backoff_s: Annotated[list[Annotated[float, Field(ge=0.01, le=3600.0)]],
+                                Field(min_length=2, max_length=2)] = [1.0, 30.0]  # first, max
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -249,8 +322,9 @@ class ServiceSection(Section):
     socket_group: str | None = None  # chgrp the socket to this group (e.g. "qtsd-operators")
     max_request_bytes: Annotated[int, Field(ge=64, le=1 << 20)] = 4096
     max_clients: Annotated[int, Field(ge=1, le=256)] = 16
-    client_idle_s: Positive = 30.0  # a client silent this long is disconnected
-    initial_setpoint_m: Annotated[list[Positive], Field(min_length=2, max_length=2)] | None = None  # h2, h4
+    client_idle_s: Seconds = 30.0  # a client silent this long is disconnected
+    # h2, h4; a feasible steady state, by the rule the socket's `setpoint` command applies
+    initial_setpoint_m: Annotated[list[Level], Field(min_length=2, max_length=2)] | None = None
     log_every_cycle: bool = False  # one service-log line per cycle (else one per event)
     # SCHED_FIFO priority for the loop (1-99), so a busy machine cannot delay a cycle; needs
     # CAP_SYS_NICE (the unit file sets the policy itself instead). None: the normal scheduler.
@@ -268,10 +342,10 @@ class RecorderSection(Section):
     """
 
     directory: str = "/var/lib/qtsd/logs"
-    rotate_interval_s: Positive = 3600.0
-    rotate_size_bytes: Annotated[int, Field(ge=64 * 1024)] = 64 * 1024 * 1024
-    retain_age_s: Positive = 30 * 86400.0
-    retain_total_bytes: Annotated[int, Field(ge=1024 * 1024)] = 2 * 1024**3
+    rotate_interval_s: Annotated[float, Field(ge=1.0, le=366 * 86400.0)] = 3600.0
+    rotate_size_bytes: Annotated[int, Field(ge=64 * 1024, le=1 << 40)] = 64 * 1024 * 1024
+    retain_age_s: Annotated[float, Field(ge=1.0, le=100 * 366 * 86400.0)] = 30 * 86400.0
+    retain_total_bytes: Annotated[int, Field(ge=1024 * 1024, le=1 << 50)] = 2 * 1024**3
     fsync: bool = True
     compact: bool = True
 
@@ -329,7 +403,7 @@ class ComediDriverSection(HardwareDriverSection):
     input_channels: FourChannels = [0, 1, 2, 3]
     output_channels: TwoChannels = [0, 1]
     # The narrowest input range that covers [0, this] volts is picked at open.
-    input_max_v: Positive = 5.0
+    input_max_v: Annotated[float, Field(gt=0, le=OUTPUT_MAX_V)] = 5.0
     analog_reference: Literal["ground", "common", "diff"] = "ground"
     library: Annotated[str, Field(min_length=1)] = "libcomedi.so.0"
 
@@ -349,7 +423,8 @@ class AdamDriverSection(HardwareDriverSection):
     retries: Annotated[int, Field(ge=0, le=10)] = 2
     # The ADAM-4024 puts its outputs at safe_output_v if qtsd is silent this long.
     host_watchdog_s: Annotated[float, Field(ge=0.1, le=999.9)] = 10.0
-    safe_output_v: Annotated[list[float], Field(min_length=2, max_length=2)] = [0.0, 0.0]
+    # Within the pumps' output range (checked across sections); the ADAM-4024 spans +-10 V.
+    safe_output_v: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.0, 0.0]
 
     @model_validator(mode="after")
     def _distinct_modules(self):
@@ -409,48 +484,162 @@ class Config(Section):
                     f"safety.safe_flows_m3s[{j}] ({q}) must be 0 (pump off) or within the flow limits "
                     f"[{lim.flow_min_m3s}, {lim.flow_max_m3s}]"
                 )
+        period_s = self.controller.period_s
+        if saf.stall_s is not None and saf.stall_s > period_s:
+            raise ValueError(f"safety.stall_s ({saf.stall_s}) must not exceed controller.period_s ({period_s})")
+        pumps = self.pumps
+        for j, name in enumerate("AB"):
+            if pumps.max_flow_m3s(j) < lim.flow_min_m3s:
+                raise ValueError(
+                    f"pump {name} gives {pumps.max_flow_m3s(j):.4g} m3/s at pumps.output_max_v "
+                    f"({pumps.output_max_v} V), below limits.flow_min_m3s ({lim.flow_min_m3s}): it cannot run "
+                    "(check pumps.zero_flow_voltage_v, flow_per_volt_m3s or the flow table)"
+                )
+        if isinstance(self.driver, AdamDriverSection):
+            for j, v in enumerate(self.driver.safe_output_v):
+                if not pumps.output_min_v <= v <= pumps.output_max_v:
+                    raise ValueError(
+                        f"driver.safe_output_v[{j}] ({v}) must lie within the pumps' output range "
+                        f"[{pumps.output_min_v}, {pumps.output_max_v}] V"
+                    )
+        if self.service.initial_setpoint_m is not None:
+            from .check import setpoint_feasible  # check.py builds on this module
+
+            h2, h4 = self.service.initial_setpoint_m
+            why = setpoint_feasible(h2, h4, self.model.tanks(), self)
+            if why is not None:
+                raise ValueError(f"service.initial_setpoint_m = [{h2:g}, {h4:g}] is not a steady state the "
+                                 f"plant can hold: {why}")
         return self
 
 
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _problem(e: dict) -> str:
+    loc = list(e["loc"])
+    if len(loc) >= 2 and loc[0] == "driver" and loc[1] in DRIVER_KINDS:
+        del loc[1]  # the union's tag, not a key of the file
+    key = ".".join(str(p) for p in loc) or "(top level)"
+    msg = e["msg"].removeprefix("Value error, ")
+    if e["type"] == "union_tag_invalid":
+        given = e["input"].get("kind") if isinstance(e["input"], dict) else e["input"]
+        if loc and loc[0] == "driver":
+            return f"`{key}.kind` = {_short(given)}: unknown driver kind; use one of {', '.join(DRIVER_KINDS)}"
+        expected = (e.get("ctx") or {}).get("expected_tags", "")
+        return f"`{key}.kind` = {_short(given)}: unknown kind; use one of {expected}"
+    if e["type"] == "extra_forbidden":
+        return f"unknown key `{key}`"
+    if e["type"] == "missing":
+        return f"missing key `{key}`"
+    if e["type"] == "value_error" and isinstance(e["input"], dict):
+        # a rule across the keys of a table: the message names them, the table itself says nothing
+        return msg if key == "(top level)" else f"`{key}`: {msg}"
+    return f"`{key}` = {_short(e['input'])}: {msg}"
+
+
 def format_validation_error(err: ValidationError, where: str) -> str:
-    lines = []
-    for e in err.errors():
-        loc = list(e["loc"])
-        if len(loc) >= 2 and loc[0] == "driver" and loc[1] in DRIVER_KINDS:
-            del loc[1]  # the union's tag, not a key of the file
-        key = ".".join(str(p) for p in loc) or "(top level)"
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "union_tag_invalid":
-            given = e["input"].get("kind") if isinstance(e["input"], dict) else e["input"]
-            if loc and loc[0] == "driver":
-                lines.append(f"{where}: `{key}.kind` = {given!r}: unknown driver kind; use one of "
-                             f"{', '.join(DRIVER_KINDS)}")
-            else:
-                expected = (e.get("ctx") or {}).get("expected_tags", "")
-                lines.append(f"{where}: `{key}.kind` = {given!r}: unknown kind; use one of {expected}")
-        elif e["type"] == "extra_forbidden":
-            lines.append(f"{where}: unknown key `{key}`")
-        elif e["type"] == "missing":
-            lines.append(f"{where}: missing key `{key}`")
-        else:
-            lines.append(f"{where}: `{key}` = {e['input']!r}: {msg}")
-    return "\n".join(lines)
+    """One line: the problem, or the count and the first few (a huge file must not make a huge message)."""
+    problems = [_problem(e) for e in err.errors(include_url=False)[:MAX_PROBLEMS_SHOWN]]
+    n = err.error_count()
+    if n == 1:
+        return f"{where}: {problems[0]}"
+    more = f"; and {n - len(problems)} more" if n > len(problems) else ""
+    return f"{where}: {n} problems: " + "; ".join(problems) + more
+
+
+def toml_nesting(text: str) -> int:
+    """The deepest nesting of arrays and inline tables in TOML ``text`` (strings and comments skipped).
+
+    tomllib recurses once per level, so a file of 5000 ``[`` would exhaust the stack;
+    this count runs in a loop and is checked before parsing.
+    """
+    depth = deepest = 0
+    i, n = 0, len(text)
+    while i < n:
+        c = text[i]
+        if c == "#":
+            j = text.find("\n", i)
+            i = n if j < 0 else j
+        elif c in "\"'":
+            triple = text.startswith(c * 3, i)
+            quote = c * 3 if triple else c
+            i += len(quote)
+            while i < n:
+                if c == '"' and text[i] == "\\":
+                    i += 2
+                    continue
+                if text.startswith(quote, i):
+                    i += len(quote)
+                    # a multi-line string may end with up to two more quotes of its own
+                    while triple and i < n and text[i] == c:
+                        i += 1
+                    break
+                if not triple and text[i] == "\n":
+                    break  # unterminated: tomllib reports it
+                i += 1
+            continue
+        elif c in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif c in "]}":
+            depth = max(0, depth - 1)
+        i += 1
+    return deepest
+
+
+def read_regular_file(path: str | Path, what: str = "TOML file") -> bytes:
+    """The bytes of a regular file of at most MAX_FILE_BYTES, or ConfigError.
+
+    Opened non-blocking and checked with fstat before reading: a FIFO or a device
+    given by mistake is refused instead of hanging the command.
+    """
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a {what}") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror or e}") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise ConfigError(f"{path}: is a directory, not a {what}")
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"{path}: not a regular file (a FIFO, socket or device), not a {what}")
+        if st.st_size > MAX_FILE_BYTES:
+            raise ConfigError(f"{path}: {st.st_size} bytes, more than the {MAX_FILE_BYTES} a {what} may have")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_FILE_BYTES:  # grew while being read
+        raise ConfigError(f"{path}: more than the {MAX_FILE_BYTES} bytes a {what} may have")
+    return data
 
 
 def load_toml(path: str | Path) -> dict:
     """Read a TOML file or raise ConfigError naming the file and the fault."""
-    path = Path(path)
+    data = read_regular_file(path)
     try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text (byte {e.start})") from None
+    depth = toml_nesting(text)
+    if depth > MAX_NESTING:
+        raise ConfigError(f"{path}: arrays or tables nested {depth} deep, more than the {MAX_NESTING} allowed")
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read: {e}") from None
+    except RecursionError:  # the nesting count above should make this unreachable
+        raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
 
 
 def parse_config(data: dict, where: str = "configuration") -> Config:

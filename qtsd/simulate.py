@@ -119,7 +119,7 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
         }
         recorder = Recorder(log_path, time.time_ns(), metadata)
     period = config.controller.period_s
-    n_cycles = int(np.floor(scenario.duration_s / period + 1e-9))
+    n_cycles = scenario.dry_run_cycles(period)  # refuses 0 cycles and a run too long to hold
     times = np.empty(n_cycles)
     levels = np.empty((n_cycles, 4))
     flows = np.empty((n_cycles, 2))

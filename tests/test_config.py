@@ -2,8 +2,8 @@
 
 Defaults are compared with the paper (Table I, eq. (12), the 4 s sampling of
 ERRATA.md). Bad files go through the CLI as a user would run it: exit
-status 2, one "qtsd check:" line on stderr (continuation lines only when
-several keys are wrong), never a traceback.
+status 2, exactly one "qtsd check:" line on stderr (several wrong keys: the
+count and the first few), never a traceback.
 """
 
 from pathlib import Path
@@ -27,8 +27,7 @@ def assert_one_error(status, err):
     assert status == 2
     assert "Traceback" not in err
     lines = err.strip().splitlines()
-    assert lines and lines[0].startswith("qtsd check: ")
-    assert err.count("qtsd check:") == 1
+    assert len(lines) == 1 and lines[0].startswith("qtsd check: "), err
     return err
 
 
@@ -112,11 +111,10 @@ def test_limits_out_of_order_are_refused(tmp_path, capsys):
     assert "level_min_m" in assert_one_error(status, err)
 
 
-def test_several_errors_give_one_report_with_continuation_lines(tmp_path, capsys):
+def test_several_errors_give_one_line_with_the_count(tmp_path, capsys):
     status, _, err = run_check(capsys, write(tmp_path, "[controller]\nperiod_s = -1.0\n[foo]\nx = 1\n"))
     assert_one_error(status, err)
-    assert "controller.period_s" in err and "`foo`" in err
-    assert len(err.strip().splitlines()) == 2
+    assert "2 problems" in err and "controller.period_s" in err and "`foo`" in err
 
 
 def test_malformed_toml(tmp_path, capsys):
