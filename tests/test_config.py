@@ -210,3 +210,139 @@ def test_empty_disturbance_matrix_is_refused(tmp_path, capsys):
 def test_operating_point_above_the_tank_top_is_refused(tmp_path, capsys):
     status, _, err = run_check(capsys, write(tmp_path, "[model]\ntank_height_m = 0.10\n"))
     assert_one_error(status, err)
+
+
+# --- issue 10: tracebacks and accepted nonsense ------------------------------------
+# Each case failed on the code before the strict configuration: a traceback (exit 1) or a run.
+
+POLY_302 = "[" + ", ".join(["0.0", "0.01"] + ["0.0"] * 300) + "]"
+
+
+@pytest.mark.parametrize(
+    "text, named",
+    [
+        # tracebacks
+        ("[controller]\nperiod_s = 1e300\n", "controller.period_s"),  # LinAlgError in the discretisation
+        (f"[sensors]\nlevel_polynomial_ma_to_m = [{POLY_302}, [], [], []]\n",  # OverflowError: 20.5**301
+         "sensors.level_polynomial_ma_to_m.0"),
+        ("[controller]\nflow_scale_m3s = 1e-320\n", "controller.flow_scale_m3s"),  # R = 1/scale^2 = inf
+        ("[controller]\nflow_scale_m3s = 1e-200\n", "controller.flow_scale_m3s"),  # OverflowError
+        ("[controller]\nlevel_error_scale_m = [1e-200, 0.002, 0.01, 0.002]\n", "controller.level_error_scale_m.0"),
+        ("[observer]\nprocess_noise_std_m = 1e200\n", "observer.process_noise_std_m"),  # OverflowError
+        # accepted nonsense
+        ("[service]\ninitial_setpoint_m = [5, 5]\n", "service.initial_setpoint_m"),
+        ("[pumps]\nzero_flow_voltage_v = [10, 10]\n", "zero_flow_voltage_v"),
+        ("[controller]\nperiod_s = true\n", "controller.period_s"),
+        ('[controller]\nperiod_s = "4"\n', "controller.period_s"),
+        ('[recorder]\nfsync = "yes"\n', "recorder.fsync"),
+        ("[recorder]\nfsync = 1\n", "recorder.fsync"),
+        ("[controller]\nhorizon = 30.0\n", "controller.horizon"),  # a float is not a count
+        ("[sensors]\nlevel_at_4ma_m = [0.25, 0.0, 0.0, 0.0]\nlevel_at_20ma_m = [0.01, 0.25, 0.25, 0.25]\n",
+         "level_at_20ma_m"),  # inverted transmitter calibration
+        ("[safety]\nstall_s = 1e-9\n", "safety.stall_s"),  # every cycle would be in the safe state
+        ("[safety]\nstall_s = 5.0\n", "safety.stall_s"),  # longer than the 4 s period
+        ('[driver]\nkind = "adam"\nsafe_output_v = [1e9, -1e9]\n', "driver.safe_output_v"),
+        ('[driver]\nkind = "adam"\nsafe_output_v = [6.0, 0.0]\n', "driver.safe_output_v"),  # above output_max_v
+        ("[controller]\nhorizon = 5\ncontrol_horizon = 10\n", "control_horizon"),
+        ("[model]\noutlet_areas_m2 = [0.004, 6e-6, 8.5e-6, 6.7e-6]\n", "outlet_areas_m2"),  # hole wider than tank
+        ("[pumps]\nflow_per_volt_m3s = [1e-7, 4e-6]\n", "pump A"),  # 0.45 ml/s at 5 V: below the 4.15 minimum
+    ],
+    ids=["period-1e300", "polynomial-302", "flow-scale-1e-320", "flow-scale-1e-200", "level-scale-1e-200",
+         "process-noise-1e200", "initial-setpoint-5m", "zero-flow-10V", "period-true", "period-string",
+         "fsync-string", "fsync-int", "horizon-float", "calibration-inverted", "stall-1e-9", "stall-over-period",
+         "adam-safe-1e9", "adam-safe-above-range", "control-horizon-over-horizon", "hole-wider-than-tank",
+         "pump-too-weak"],
+)
+def test_bad_values_are_one_line_naming_the_key(tmp_path, capsys, text, named):
+    status, out, err = run_check(capsys, write(tmp_path, text))
+    assert named in assert_one_error(status, err)
+    assert "configuration valid" not in out
+
+
+def test_a_long_period_names_period_s_and_its_bound_not_gamma(tmp_path, capsys):
+    # Before: "(A, B) is not controllable at the operating point (check gamma_a, gamma_b)".
+    status, _, err = run_check(capsys, write(tmp_path, "[controller]\nperiod_s = 1e6\n"))
+    assert_one_error(status, err)
+    assert "controller.period_s" in err and "3600" in err and "gamma" not in err
+
+
+def test_the_initial_setpoint_is_refused_by_the_sockets_own_rule(tmp_path, capsys):
+    # The socket's `setpoint` command (qtsd/service/commands.py) refuses through check.setpoint_feasible;
+    # the configuration gives the same reason. (0.18, 0.03) is within the level limits but not a steady state.
+    from qtsd.check import setpoint_feasible
+
+    config = Config()
+    why = setpoint_feasible(0.18, 0.03, config.model.tanks(), config)
+    assert why is not None
+    status, _, err = run_check(capsys, write(tmp_path, "[service]\ninitial_setpoint_m = [0.18, 0.03]\n"))
+    assert why in assert_one_error(status, err)
+
+
+def test_a_feasible_initial_setpoint_and_integer_floats_are_accepted(tmp_path, capsys):
+    # TOML writes `period_s = 4` (an integer, toml.io v1.0.0 "Integer"); it is a valid float.
+    text = "[controller]\nperiod_s = 4\n[service]\ninitial_setpoint_m = [0.0935, 0.0675]\n"
+    status, out, err = run_check(capsys, write(tmp_path, text))
+    assert status == 0, err
+    assert "period 4 s" in out
+
+
+def test_deep_nesting_is_refused_before_parsing(tmp_path, capsys):
+    # tomllib recurses once per level: 5000 levels was a RecursionError traceback.
+    status, _, err = run_check(capsys, write(tmp_path, "x = " + "[" * 5000 + "]" * 5000 + "\n"))
+    assert "nested 5000 deep" in assert_one_error(status, err)
+
+
+def test_brackets_inside_strings_and_comments_are_not_nesting(tmp_path, capsys):
+    text = ('# [[[[[[[[[[[[[[[[[[[[[[[[\n[service]\nsocket_path = "/tmp/[[[[[[[[[[[[[[[[[[[[[[.sock"\n'
+            "socket_group = '{{{{{{{{{{{{{{{{{{{{{{{{{{'\n")
+    status, out, err = run_check(capsys, write(tmp_path, text))
+    assert status == 0, err
+
+
+def test_an_oversized_file_is_refused_by_its_size(tmp_path, capsys):
+    # A 35 MB configuration made a 44 MB error message in 30 s and 900 MB of memory.
+    path = tmp_path / "huge.toml"
+    path.write_text("[model]\ntank_areas_m2 = [" + "0.0033, " * 4_500_000 + "]\n")
+    status, _, err = run_check(capsys, path)
+    assert "bytes" in assert_one_error(status, err)
+    assert len(err) < 300
+
+
+def test_many_problems_give_the_count_and_the_first_few(tmp_path, capsys):
+    # 100,000 wrong entries within the size limit: one short line with the count.
+    text = "[model]\ntank_areas_m2 = [" + '"x", ' * 100_000 + "]\n"
+    status, _, err = run_check(capsys, write(tmp_path, text))
+    assert_one_error(status, err)
+    assert len(err) < 600
+    assert "model.tank_areas_m2" in err
+
+
+@pytest.mark.parametrize("command", [["check"], ["sim", "--config"], ["sim"]])
+def test_a_fifo_is_refused_instead_of_hanging(tmp_path, capsys, command):
+    import os
+
+    fifo = tmp_path / "config.toml"
+    os.mkfifo(fifo)  # nobody writes to it: opening it for reading blocked the tools forever
+    status = main([*command, str(fifo)])
+    err = capsys.readouterr().err
+    assert status == 2 and "not a regular file" in err and len(err.strip().splitlines()) == 1
+
+
+def test_not_utf8_is_one_line(tmp_path, capsys):
+    path = tmp_path / "bin.toml"
+    path.write_bytes(b"\xff\xfe[controller]\n")
+    status, _, err = run_check(capsys, path)
+    assert "not valid TOML" in assert_one_error(status, err)
+
+
+def test_replay_with_a_bad_config_is_one_line(tmp_path, capsys):
+    # `qtsd replay --config` with the 302-coefficient polynomial was an OverflowError traceback.
+    scenario = write(tmp_path, "duration_s = 40.0\n", "short.toml")
+    log = tmp_path / "run.mcap"
+    assert main(["sim", str(scenario), "--log", str(log)]) == 0
+    capsys.readouterr()
+    bad = write(tmp_path, f"[sensors]\nlevel_polynomial_ma_to_m = [{POLY_302}, [], [], []]\n")
+    status = main(["replay", str(log), "--config", str(bad)])
+    err = capsys.readouterr().err
+    assert status == 2 and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1 and "level_polynomial_ma_to_m" in err

@@ -163,3 +163,53 @@ def test_compare_writes_table_and_figure(tmp_path):
     table = (tmp_path / "comparison.md").read_text()
     assert "| mpc |" in table and "| lqr |" in table
     assert (tmp_path / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- issue 10: scenarios that were a traceback or ran as nonsense -----------------------
+# Each was a traceback (exit 1) or a run before the strict scenario; now one line and exit 2.
+
+SP = "[[setpoint]]\nat_s = {}\nh2_m = 0.09\nh4_m = 0.07\n"
+
+
+@pytest.mark.parametrize("body, needle", [
+    ("seed = -5\n", "seed"),  # numpy: "expected non-negative integer"
+    ("duration_s = 3\n", "duration_s"),  # shorter than the 4 s period: 0 cycles, a reduction of nothing
+    ("duration_s = 1e-9\n", "duration_s"),
+    ("duration_s = 1e300\n", "duration_s"),  # "Maximum allowed dimension exceeded"
+    ("duration_s = 1e12\n", "duration_s"),  # tried to allocate 1.82 TiB
+    ("[plant]\ninitial_levels_m = [5, 5, 5, 5]\n", "initial_levels_m"),  # 5 m in a 0.2 m tank
+    ("[plant]\ninitial_levels_m = [0.25, 0.05, 0.05, 0.05]\n", "tank top"),  # above model.tank_height_m
+    ("duration_s = 200\n" + SP.format(0) + SP.format(100) + SP.format(100), "at_s = 100"),  # two at one time
+    ('seed = "1"\n', "seed"),  # no coercion of strings to numbers
+    ("duration_s = true\n", "duration_s"),
+    ("[plant]\nsensor_noise_std_m = 1e300\n", "sensor_noise_std_m"),
+    ("duration_s = 100\n[[event]]\nkind = 'leak'\nat_s = 1\ntank = 2\narea_m2 = 0.05\n", "not smaller than the tank"),
+], ids=["seed-negative", "duration-3", "duration-1e-9", "duration-1e300", "duration-1e12", "initial-5m",
+        "initial-above-top", "setpoints-same-time", "seed-string", "duration-bool", "noise-1e300",
+        "leak-wider-than-tank"])
+def test_bad_scenario_values_are_one_line(tmp_path, capsys, body, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    assert main(["sim", str(path)]) == 2
+    out, err = capsys.readouterr()
+    assert needle in err and str(path) in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "cycles" not in out  # nothing ran
+
+
+def test_a_scenario_fifo_is_refused_for_every_command(tmp_path, capsys):
+    import os
+
+    fifo = tmp_path / "scenario.toml"
+    os.mkfifo(fifo)
+    for argv in (["sim", str(fifo)], ["rehearse", "drain-a2", "--log", str(tmp_path / "x.mcap"),
+                                      "--scenario", str(fifo)]):
+        assert main(argv) == 2, argv
+        assert "not a regular file" in capsys.readouterr().err
+
+
+def test_a_short_scenario_that_holds_one_period_runs(tmp_path, capsys):
+    path = tmp_path / "short.toml"
+    path.write_text("duration_s = 4\n")
+    assert main(["sim", str(path)]) == 0
+    assert "1 cycles" in capsys.readouterr().out
