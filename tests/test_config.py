@@ -346,3 +346,46 @@ def test_replay_with_a_bad_config_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert status == 2 and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and "level_polynomial_ma_to_m" in err
+
+
+# One value just outside each bound of the README's bounds table ("Configuration reference"),
+# and one just inside, so that the table and the code cannot drift apart.
+BOUNDS = [
+    ("model", "tank_areas_m2", [0.0033] * 3 + [9e-6], [0.0033] * 3 + [1.0]),
+    ("model", "outlet_areas_m2", [8.5e-6, 6e-6, 8.5e-6, 5e-10], [8.5e-6, 6e-6, 8.5e-6, 1e-9]),
+    ("model", "gravity_m_s2", 31, 30),
+    ("model", "tank_height_m", 10.5, None),
+    ("limits", "flow_max_m3s", 1.1e-3, None),
+    ("controller", "period_s", 0.09, 0.1),
+    ("controller", "period_s", 3601, 3600),
+    ("controller", "horizon", 201, 200),
+    ("controller", "level_error_scale_m", [0.01, 0.002, 0.01, 9e-6], [0.01, 0.002, 0.01, 1e-5]),
+    ("controller", "flow_scale_m3s", 9e-10, 1e-9),
+    ("controller", "flow_change_scale_m3s", 1.1e-3, None),
+    ("controller", "level_limit_penalty_per_m", 1.1e12, 1e12),
+    ("controller", "level_limit_penalty_per_m", 0.9, None),
+    ("observer", "measurement_noise_std_m", 9e-8, 1e-7),
+    ("observer", "disturbance_noise_std_m", 1.1, 1.0),
+    ("sensors", "shunt_resistance_ohm", 10001, 10000),
+    ("sensors", "level_polynomial_ma_to_m", [[-0.0625, 0.015625] + [0.0] * 7, [], [], []],
+     [[-0.0625, 0.015625] + [0.0] * 6, [], [], []]),
+    ("pumps", "output_max_v", 10.5, 10),
+    ("pumps", "flow_per_volt_m3s", [4e-6, 1.1e-3], None),
+    ("safety", "stall_s", 0.049, 0.05),
+    ("safety", "stall_s", 4.1, 4.0),
+    ("safety", "reopen_backoff_s", [1.0, 3601], [1.0, 3600]),
+    ("safety", "stuck_cycles", 1_000_001, 1_000_000),
+    ("safety", "divergence_m", 1.1, 1.0),
+    ("service", "client_idle_s", 86401, 86400),
+    ("recorder", "rotate_interval_s", 0.5, 1.0),
+    ("recorder", "rotate_size_bytes", (1 << 40) + 1, None),
+]
+
+
+@pytest.mark.parametrize("section, key, outside, inside", BOUNDS,
+                         ids=[f"{s}.{k}={o}"[:60] for s, k, o, _ in BOUNDS])
+def test_each_documented_bound_is_enforced(section, key, outside, inside):
+    with pytest.raises(ConfigError, match=rf"{section}\.{key}"):
+        parse_config({section: {key: outside}})
+    if inside is not None:
+        assert getattr(getattr(parse_config({section: {key: inside}}), section), key) == inside

@@ -213,3 +213,35 @@ def test_a_short_scenario_that_holds_one_period_runs(tmp_path, capsys):
     path.write_text("duration_s = 4\n")
     assert main(["sim", str(path)]) == 0
     assert "1 cycles" in capsys.readouterr().out
+
+
+# One value just outside each bound of the README's scenario table (and, where given, one inside).
+SCENARIO_BOUNDS = [
+    ({"plant": {"gamma_a": 1.01}}, {"plant": {"gamma_a": 1.0}}, "plant.gamma_a"),
+    ({"plant": {"outlet_areas_m2": [0.11, 6e-6, 8.5e-6, 6.7e-6]}}, None, "plant.outlet_areas_m2"),
+    ({"plant": {"sensor_noise_std_m": 1.01}}, {"plant": {"sensor_noise_std_m": 1.0}}, "sensor_noise_std_m"),
+    ({"plant": {"pump_zero_flow_voltage_v": [0.5, 10.5]}}, {"plant": {"pump_zero_flow_voltage_v": [0.5, 10]}},
+     "pump_zero_flow_voltage_v"),
+    ({"plant": {"pump_flow_per_volt_m3s": [4e-6, 1.1e-3]}}, None, "pump_flow_per_volt_m3s"),
+    ({"setpoint": [{"at_s": 0, "h2_m": 0.25, "h4_m": 0.07}]}, {"setpoint": [{"at_s": 0, "h2_m": 0.2, "h4_m": 0.07}]},
+     "tank top"),
+    ({"event": [{"kind": "sensor_bias", "at_s": 1, "channel": 1, "bias_m": -1.01}]},
+     {"event": [{"kind": "sensor_bias", "at_s": 1, "channel": 1, "bias_m": -1.0}]}, "bias_m"),
+    ({"event": [{"kind": "daq_error", "at_s": 1, "duration_s": 1.1e7}]}, None, "event.0.daq_error.duration_s"),
+    ({"event": [{"kind": "daq_error", "at_s": 1.1e7, "duration_s": 1}]}, None, "at_s"),
+    ({"seed": 2**63}, {"seed": 2**63 - 1}, "seed"),
+    ({"duration_s": 0.09}, {"duration_s": 0.1}, "duration_s"),
+    ({"setpoint": [{"at_s": float(k), "h2_m": 0.09, "h4_m": 0.07} for k in range(10_001)], "duration_s": 2e4},
+     None, "setpoint"),
+]
+
+
+@pytest.mark.parametrize("outside, inside, named", SCENARIO_BOUNDS, ids=[n for _, _, n in SCENARIO_BOUNDS])
+def test_each_documented_scenario_bound_is_enforced(outside, inside, named):
+    from qtsd.errors import ConfigError
+    from qtsd.scenario import parse_scenario
+
+    with pytest.raises(ConfigError, match=named):
+        parse_scenario(outside).check_fits(Config())
+    if inside is not None:
+        parse_scenario(inside).check_fits(Config())
