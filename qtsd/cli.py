@@ -135,6 +135,10 @@ def _cmd_run(args) -> int:
     from .service.loop import Options, serve
 
     config = load_config(args.config)
+    if args.scenario:  # refused here with its path, before the daemon starts
+        from .scenario import load_scenario
+
+        load_scenario(args.scenario, config)
     options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket,
                       max_cycles=args.cycles, hil_dry_run=args.hil_dry_run)
     return serve(config, options, args.scenario, configure())

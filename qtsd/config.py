@@ -223,23 +223,12 @@ class PumpsSection(Section):
                                              Field(max_length=256)]],
                               Field(min_length=2, max_length=2)] = [[], []]
 
-    def max_flow_m3s(self, pump: int) -> float:
-        """The flow of pump 0 (A) or 1 (B) at output_max_v."""
-        vs, qs = self.flow_table_v[pump], self.flow_table_m3s[pump]
-        if vs:
-            return max(q for v, q in zip(vs, qs) if v <= self.output_max_v) if vs[0] <= self.output_max_v else 0.0
-        return max(0.0, self.flow_per_volt_m3s[pump] * (self.output_max_v - self.zero_flow_voltage_v[pump]))
-
     @model_validator(mode="after")
     def _monotone_tables(self):
         if self.output_min_v >= self.output_max_v:
             raise ValueError(f"output_min_v ({self.output_min_v}) must be below output_max_v ({self.output_max_v})")
         for pump, (vs, qs) in enumerate(zip(self.flow_table_v, self.flow_table_m3s), start=1):
             if not vs and not qs:
-                v0 = self.zero_flow_voltage_v[pump - 1]
-                if not v0 < self.output_max_v:
-                    raise ValueError(f"pump {pump}: zero_flow_voltage_v ({v0}) must be below output_max_v "
-                                     f"({self.output_max_v}): the pump never runs above the output range")
                 continue
             if len(vs) != len(qs) or len(vs) < 2:
                 raise ValueError(
@@ -487,11 +476,14 @@ class Config(Section):
         period_s = self.controller.period_s
         if saf.stall_s is not None and saf.stall_s > period_s:
             raise ValueError(f"safety.stall_s ({saf.stall_s}) must not exceed controller.period_s ({period_s})")
+        from .signals import flow_for_volts  # signals.py builds on this module
+
         pumps = self.pumps
-        for j, name in enumerate("AB"):
-            if pumps.max_flow_m3s(j) < lim.flow_min_m3s:
+        full_flows_m3s = flow_for_volts((pumps.output_max_v, pumps.output_max_v), pumps)
+        for name, q in zip("AB", full_flows_m3s):
+            if q < lim.flow_min_m3s:
                 raise ValueError(
-                    f"pump {name} gives {pumps.max_flow_m3s(j):.4g} m3/s at pumps.output_max_v "
+                    f"pump {name} gives {q:.4g} m3/s at pumps.output_max_v "
                     f"({pumps.output_max_v} V), below limits.flow_min_m3s ({lim.flow_min_m3s}): it cannot run "
                     "(check pumps.zero_flow_voltage_v, flow_per_volt_m3s or the flow table)"
                 )

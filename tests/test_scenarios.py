@@ -245,3 +245,12 @@ def test_each_documented_scenario_bound_is_enforced(outside, inside, named):
         parse_scenario(outside).check_fits(Config())
     if inside is not None:
         parse_scenario(inside).check_fits(Config())
+
+
+def test_the_daemon_refuses_a_scenario_that_does_not_fit_the_tanks(tmp_path, capsys):
+    path = tmp_path / "deep.toml"
+    path.write_text("[plant]\ninitial_levels_m = [5, 5, 5, 5]\n")
+    status = main(["run", "--scenario", str(path), "--cycles", "1", "--speed", "100",
+                   "--socket", str(tmp_path / "s.sock")])
+    err = capsys.readouterr().err
+    assert status == 2 and str(path) in err and "tank top" in err and len(err.strip().splitlines()) == 1
