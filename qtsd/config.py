@@ -8,6 +8,7 @@ Errors become one ``ConfigError`` naming the key, the value and the rule.
 from __future__ import annotations
 
 import os
+import re
 import stat
 import tomllib
 from pathlib import Path
@@ -22,7 +23,7 @@ NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (N
 
 # Limits on the file itself, checked before it is parsed: no shipped file comes near them, and
 # they keep a hostile or mistaken file (a log, a 35 MB array) from costing seconds and gigabytes.
-MAX_FILE_BYTES = 1 << 20
+MAX_FILE_BYTES = 256 * 1024  # the shipped files are under 4 KiB
 MAX_NESTING = 16  # arrays and inline tables inside one another (the deepest key needs 2)
 MAX_PROBLEMS_SHOWN = 3
 
@@ -542,43 +543,25 @@ def format_validation_error(err: ValidationError, where: str) -> str:
     return f"{where}: {n} problems: " + "; ".join(problems) + more
 
 
+# What can hide a bracket from the count: strings (multi-line first) and comments (TOML 1.0.0).
+_TOML_NOT_BRACKETS = re.compile(
+    r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'[^\'\n]*\'|#[^\n]*', re.DOTALL
+)
+
+
 def toml_nesting(text: str) -> int:
     """The deepest nesting of arrays and inline tables in TOML ``text`` (strings and comments skipped).
 
     tomllib recurses once per level, so a file of 5000 ``[`` would exhaust the stack;
-    this count runs in a loop and is checked before parsing.
+    this count is a loop, checked before parsing.
     """
     depth = deepest = 0
-    i, n = 0, len(text)
-    while i < n:
-        c = text[i]
-        if c == "#":
-            j = text.find("\n", i)
-            i = n if j < 0 else j
-        elif c in "\"'":
-            triple = text.startswith(c * 3, i)
-            quote = c * 3 if triple else c
-            i += len(quote)
-            while i < n:
-                if c == '"' and text[i] == "\\":
-                    i += 2
-                    continue
-                if text.startswith(quote, i):
-                    i += len(quote)
-                    # a multi-line string may end with up to two more quotes of its own
-                    while triple and i < n and text[i] == c:
-                        i += 1
-                    break
-                if not triple and text[i] == "\n":
-                    break  # unterminated: tomllib reports it
-                i += 1
-            continue
-        elif c in "[{":
+    for c in re.findall(r"[\[\]{}]", _TOML_NOT_BRACKETS.sub("", text)):
+        if c in "[{":
             depth += 1
             deepest = max(deepest, depth)
-        elif c in "]}":
+        else:
             depth = max(0, depth - 1)
-        i += 1
     return deepest
 
 

@@ -309,12 +309,12 @@ def test_an_oversized_file_is_refused_by_its_size(tmp_path, capsys):
 
 
 def test_many_problems_give_the_count_and_the_first_few(tmp_path, capsys):
-    # 100,000 wrong entries within the size limit: one short line with the count.
-    text = "[model]\ntank_areas_m2 = [" + '"x", ' * 100_000 + "]\n"
+    # 10,000 unknown keys within the size limit: one short line, the count and the first three.
+    text = "[model]\n" + "".join(f"bogus_{k} = 1\n" for k in range(10_000))
     status, _, err = run_check(capsys, write(tmp_path, text))
     assert_one_error(status, err)
-    assert len(err) < 600
-    assert "model.tank_areas_m2" in err
+    assert "10000 problems" in err and "and 9997 more" in err and len(err) < 400
+    assert "model.bogus_0" in err and "model.bogus_2`" in err and "model.bogus_3`" not in err
 
 
 @pytest.mark.parametrize("command", [["check"], ["sim", "--config"], ["sim"]])
