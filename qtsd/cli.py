@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 
@@ -189,6 +190,7 @@ def _cmd_plant(args) -> int:
     return 0
 
 
+@functools.cache  # parsing does not change a parser; building one costs 30 ms (argparse's gettext look-ups)
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
