@@ -51,7 +51,8 @@ def _cmd_sim(args) -> int:
     config = load_config(args.config)
     scenario = load_scenario(args.scenario, config)
     build_linear_model(config)  # refuse a bad design before anything is written
-    scenario.dry_run_cycles(config.controller.period_s, args.scenario or "built-in scenario")  # and a run of no cycles, or too many to hold
+    # and a run of no cycles, or of too many to hold
+    scenario.dry_run_cycles(config.controller.period_s, args.scenario or "built-in scenario")
     summary = run_scenario(scenario, config, args.controller, args.log)
     print(format_summary(summary))
     print(f"log written to {args.log}" if args.log else "no log written (add --log OUT.mcap)")

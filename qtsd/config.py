@@ -35,10 +35,7 @@ OUTPUT_MIN_V, OUTPUT_MAX_V = -10.0, 10.0  # the widest analog output of the supp
 FLOW_MAX_M3S = 1e-3  # 1 l/s: far above any laboratory pump
 LEVEL_MAX_M = 10.0  # a tank height or calibration span beyond this is not a laboratory tank
 
-Positive = Annotated[float, Field(gt=0)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
-Four = Annotated[list[Positive], Field(min_length=4, max_length=4)]
-Two = Annotated[list[Positive], Field(min_length=2, max_length=2)]
 Area = Annotated[float, Field(ge=1e-5, le=1.0)]  # a tank cross-section, m^2
 Hole = Annotated[float, Field(ge=1e-9, le=0.1)]  # an outlet or wall hole, m^2
 Flow = Annotated[float, Field(gt=0, le=FLOW_MAX_M3S)]
