@@ -254,3 +254,15 @@ def test_the_daemon_refuses_a_scenario_that_does_not_fit_the_tanks(tmp_path, cap
                    "--socket", str(tmp_path / "s.sock")])
     err = capsys.readouterr().err
     assert status == 2 and str(path) in err and "tank top" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_dry_run_too_long_to_hold_is_refused_before_it_starts(tmp_path, capsys):
+    # 1e7 s (the longest scenario) at a 1 s period is 10 million cycles: more than the 2.5 million a
+    # dry run keeps in memory (README, "Scenario reference"); before, 1e12 s tried to allocate 1.8 TiB.
+    path, config = tmp_path / "long.toml", tmp_path / "fast.toml"
+    path.write_text("duration_s = 1e7\n")
+    config.write_text("[controller]\nperiod_s = 1\n")
+    assert main(["sim", str(path), "--config", str(config), "--log", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "10000000 cycles" in err and "2500000" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.mcap").exists()  # refused before anything was written
