@@ -389,3 +389,9 @@ def test_each_documented_bound_is_enforced(section, key, outside, inside):
         parse_config({section: {key: outside}})
     if inside is not None:
         assert getattr(getattr(parse_config({section: {key: inside}}), section), key) == inside
+
+
+def test_a_device_is_refused_as_not_a_regular_file(capsys):
+    # /dev/null reads as an empty file, which would be the built-in rig: a mistake, not a configuration.
+    status, _, err = run_check(capsys, "/dev/null")
+    assert "not a regular file" in assert_one_error(status, err)
