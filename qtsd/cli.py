@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 
@@ -48,8 +49,10 @@ def _cmd_sim(args) -> int:
     from .simulate import format_summary, run_scenario
 
     config = load_config(args.config)
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, config)
     build_linear_model(config)  # refuse a bad design before anything is written
+    # and a run of no cycles, or of too many to hold
+    scenario.dry_run_cycles(config.controller.period_s, args.scenario or "built-in scenario")
     summary = run_scenario(scenario, config, args.controller, args.log)
     print(format_summary(summary))
     print(f"log written to {args.log}" if args.log else "no log written (add --log OUT.mcap)")
@@ -89,7 +92,7 @@ def _cmd_rehearse(args) -> int:
     from .scenario import load_scenario
 
     config = load_config(args.config)
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, config)
     if args.period_s is not None and not args.period_s > 0:
         raise QtsdError(f"--period-s must be positive, got {args.period_s}")
     r = rehearse(args.experiment, args.log, scenario, config, args.period_s)
@@ -134,6 +137,10 @@ def _cmd_run(args) -> int:
     from .service.loop import Options, serve
 
     config = load_config(args.config)
+    if args.scenario:  # refused here with its path, before the daemon starts
+        from .scenario import load_scenario
+
+        load_scenario(args.scenario, config)
     options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket,
                       max_cycles=args.cycles, hil_dry_run=args.hil_dry_run)
     return serve(config, options, args.scenario, configure())
@@ -179,11 +186,12 @@ def _cmd_plant(args) -> int:
     from .scenario import load_scenario
 
     config = load_config(args.config)
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario, config)
     run_plant(args, scenario, config)
     return 0
 
 
+@functools.cache  # parsing does not change a parser; building one costs 30 ms (argparse's gettext look-ups)
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
@@ -295,12 +303,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(message: str) -> str:
+    """An error message as the single line the CLI promises (a message of several lines is joined)."""
+    return "; ".join(part.strip() for part in message.splitlines() if part.strip())
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except QtsdError as e:
-        print(f"qtsd {args.command}: {e}", file=sys.stderr)
+        print(f"qtsd {args.command}: {_one_line(str(e))}", file=sys.stderr)
         return 2
     except OSError as e:  # an output file or directory that cannot be written
         print(f"qtsd {args.command}: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)

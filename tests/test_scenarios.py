@@ -166,3 +166,106 @@ def test_compare_writes_table_and_figure(tmp_path):
     table = (tmp_path / "comparison.md").read_text()
     assert "| mpc |" in table and "| lqr |" in table
     assert (tmp_path / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- issue 10: scenarios that were a traceback or ran as nonsense -----------------------
+# Each was a traceback (exit 1) or a run before the strict scenario; now one line and exit 2.
+
+SP = "[[setpoint]]\nat_s = {}\nh2_m = 0.09\nh4_m = 0.07\n"
+
+
+@pytest.mark.parametrize("body, needle", [
+    ("seed = -5\n", "seed"),  # numpy: "expected non-negative integer"
+    ("duration_s = 3\n", "duration_s"),  # shorter than the 4 s period: 0 cycles, a reduction of nothing
+    ("duration_s = 1e-9\n", "duration_s"),
+    ("duration_s = 1e300\n", "duration_s"),  # "Maximum allowed dimension exceeded"
+    ("duration_s = 1e12\n", "duration_s"),  # tried to allocate 1.82 TiB
+    ("[plant]\ninitial_levels_m = [5, 5, 5, 5]\n", "initial_levels_m"),  # 5 m in a 0.2 m tank
+    ("[plant]\ninitial_levels_m = [0.25, 0.05, 0.05, 0.05]\n", "tank top"),  # above model.tank_height_m
+    ("duration_s = 200\n" + SP.format(0) + SP.format(100) + SP.format(100), "at_s = 100"),  # two at one time
+    ('seed = "1"\n', "seed"),  # no coercion of strings to numbers
+    ("duration_s = true\n", "duration_s"),
+    ("[plant]\nsensor_noise_std_m = 1e300\n", "sensor_noise_std_m"),
+    ("duration_s = 100\n[[event]]\nkind = 'leak'\nat_s = 1\ntank = 2\narea_m2 = 0.05\n", "not smaller than the tank"),
+], ids=["seed-negative", "duration-3", "duration-1e-9", "duration-1e300", "duration-1e12", "initial-5m",
+        "initial-above-top", "setpoints-same-time", "seed-string", "duration-bool", "noise-1e300",
+        "leak-wider-than-tank"])
+def test_bad_scenario_values_are_one_line(tmp_path, capsys, body, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    assert main(["sim", str(path)]) == 2
+    out, err = capsys.readouterr()
+    assert needle in err and str(path) in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "cycles" not in out  # nothing ran
+
+
+def test_a_scenario_fifo_is_refused_for_every_command(tmp_path, capsys):
+    import os
+
+    fifo = tmp_path / "scenario.toml"
+    os.mkfifo(fifo)
+    for argv in (["sim", str(fifo)], ["rehearse", "drain-a2", "--log", str(tmp_path / "x.mcap"),
+                                      "--scenario", str(fifo)]):
+        assert main(argv) == 2, argv
+        assert "not a regular file" in capsys.readouterr().err
+
+
+def test_a_short_scenario_that_holds_one_period_runs(tmp_path, capsys):
+    path = tmp_path / "short.toml"
+    path.write_text("duration_s = 4\n")
+    assert main(["sim", str(path)]) == 0
+    assert "1 cycles" in capsys.readouterr().out
+
+
+# One value just outside each bound of the README's scenario table (and, where given, one inside).
+SCENARIO_BOUNDS = [
+    ({"plant": {"gamma_a": 1.01}}, {"plant": {"gamma_a": 1.0}}, "plant.gamma_a"),
+    ({"plant": {"outlet_areas_m2": [0.11, 6e-6, 8.5e-6, 6.7e-6]}}, None, "plant.outlet_areas_m2"),
+    ({"plant": {"sensor_noise_std_m": 1.01}}, {"plant": {"sensor_noise_std_m": 1.0}}, "sensor_noise_std_m"),
+    ({"plant": {"pump_zero_flow_voltage_v": [0.5, 10.5]}}, {"plant": {"pump_zero_flow_voltage_v": [0.5, 10]}},
+     "pump_zero_flow_voltage_v"),
+    ({"plant": {"pump_flow_per_volt_m3s": [4e-6, 1.1e-3]}}, None, "pump_flow_per_volt_m3s"),
+    ({"setpoint": [{"at_s": 0, "h2_m": 0.25, "h4_m": 0.07}]}, {"setpoint": [{"at_s": 0, "h2_m": 0.2, "h4_m": 0.07}]},
+     "tank top"),
+    ({"event": [{"kind": "sensor_bias", "at_s": 1, "channel": 1, "bias_m": -1.01}]},
+     {"event": [{"kind": "sensor_bias", "at_s": 1, "channel": 1, "bias_m": -1.0}]}, "bias_m"),
+    ({"event": [{"kind": "daq_error", "at_s": 1, "duration_s": 1.1e7}]}, None, "event.0.daq_error.duration_s"),
+    ({"event": [{"kind": "daq_error", "at_s": 1.1e7, "duration_s": 1}]}, None, "at_s"),
+    ({"seed": 2**63}, {"seed": 2**63 - 1}, "seed"),
+    ({"duration_s": 0.09}, {"duration_s": 0.1}, "duration_s"),
+    ({"setpoint": [{"at_s": float(k), "h2_m": 0.09, "h4_m": 0.07} for k in range(10_001)], "duration_s": 2e4},
+     None, "setpoint"),
+]
+
+
+@pytest.mark.parametrize("outside, inside, named", SCENARIO_BOUNDS, ids=[n for _, _, n in SCENARIO_BOUNDS])
+def test_each_documented_scenario_bound_is_enforced(outside, inside, named):
+    from qtsd.errors import ConfigError
+    from qtsd.scenario import parse_scenario
+
+    with pytest.raises(ConfigError, match=named):
+        parse_scenario(outside).check_fits(Config())
+    if inside is not None:
+        parse_scenario(inside).check_fits(Config())
+
+
+def test_the_daemon_refuses_a_scenario_that_does_not_fit_the_tanks(tmp_path, capsys):
+    path = tmp_path / "deep.toml"
+    path.write_text("[plant]\ninitial_levels_m = [5, 5, 5, 5]\n")
+    status = main(["run", "--scenario", str(path), "--cycles", "1", "--speed", "100",
+                   "--socket", str(tmp_path / "s.sock")])
+    err = capsys.readouterr().err
+    assert status == 2 and str(path) in err and "tank top" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_dry_run_too_long_to_hold_is_refused_before_it_starts(tmp_path, capsys):
+    # 1e7 s (the longest scenario) at a 1 s period is 10 million cycles: more than the 2.5 million a
+    # dry run keeps in memory (README, "Scenario reference"); before, 1e12 s tried to allocate 1.8 TiB.
+    path, config = tmp_path / "long.toml", tmp_path / "fast.toml"
+    path.write_text("duration_s = 1e7\n")
+    config.write_text("[controller]\nperiod_s = 1\n")
+    assert main(["sim", str(path), "--config", str(config), "--log", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "10000000 cycles" in err and "2500000" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.mcap").exists()  # refused before anything was written
