@@ -41,6 +41,15 @@ class ComediDriver(Driver):
         self._lib = None
         self._dev = None
 
+    @property
+    def input_resolution_v(self) -> float | None:
+        """The coarsest input step of the opened board (range / maxdata, as comedi_to_phys scales); None
+        before open. The safety layer's stuck-sensor check needs it."""
+        inputs = getattr(self, "_inputs", None)
+        if not inputs:
+            return None
+        return max((rng.max - rng.min) / maxdata for _, rng, maxdata in inputs)
+
     # -- helpers ----------------------------------------------------------
 
     def _load(self) -> None:

@@ -92,6 +92,7 @@ class SimDriver(Driver):
         self._adc_lo_v = lo_v
         self._adc_step_v = (hi_v - lo_v) / 2 ** adc.adc_bits
         self._adc_max_code = 2 ** adc.adc_bits - 1
+        self.input_resolution_v = self._adc_step_v  # one ADC code, for the safety layer's stuck check
         # A DAQ powers up with its outputs at 0 V.
         self._commanded_v = (0.0, 0.0)
 

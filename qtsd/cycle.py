@@ -10,6 +10,12 @@ The record returned is the /qtsd/cycle message; the events of the cycle
 ``events`` for the caller.
 ``estimator_levels_m`` in the record is what the estimator was fed (NaN for
 a channel the safety layer did not trust), so a replay feeds it the same.
+
+``mode`` in the record is ``safe`` only when the safe output was written and
+the driver acknowledged it. A write that failed leaves the outputs unknown:
+the mode is then ``safe_unconfirmed``, ``output_v`` and ``pump_flow_m3s`` are
+NaN (not the command that failed), and the alarm ``outputs_unconfirmed``
+stays until a write succeeds.
 """
 
 from __future__ import annotations
@@ -25,6 +31,32 @@ from .safety import SafetyLayer
 from .signals import convert_channels, flow_for_volts, volts_for_flow
 
 NAN4 = [math.nan] * 4
+NAN2 = [math.nan] * 2
+SAFE_UNCONFIRMED = "safe_unconfirmed"  # the safe state was asked for and the driver did not acknowledge it
+# Documented input steps of the drivers that do not report one themselves, in shunt volts:
+ADAM_4017_STEP_A = 1e-6  # the ADAM-4017+ reports mA as +dd.ddd (ADAM-4000 manual, data formats): 0.001 mA
+USB_4716_BITS = 16  # Advantech USB-4716 datasheet: 16-bit analog inputs
+
+
+def input_resolution_v(driver: Driver, config: Config) -> float | None:
+    """The smallest step of a level input, in shunt volts, for the safety layer's stuck check.
+
+    The driver's own figure if it has one (the simulated ADC; a Comedi board's range / maxdata,
+    known once it is open), else the module's documented one: 0.001 mA across the shunt for the
+    ADAM-4017+, the input range over 2^16 for the USB-4716. None: unknown.
+    """
+    known = getattr(driver, "input_resolution_v", None)
+    if known:
+        return float(known)
+    kind = config.driver.kind
+    if kind == "adam":
+        return ADAM_4017_STEP_A * config.sensors.shunt_resistance_ohm
+    if kind == "daqnavi":
+        from drivers.daqnavi import VALUE_RANGES
+
+        _, lo, hi = VALUE_RANGES[config.driver.input_range]
+        return (hi - lo) / 2 ** USB_4716_BITS
+    return None
 # Statuses of a step whose flows came from this cycle's own plan (UNCONSTRAINED: see control/mpc.py).
 SOLVED = ("PIQP_SOLVED", UNCONSTRAINED, "not_used")
 
@@ -39,6 +71,14 @@ class ControlCycle:
         self.events: list[tuple[str, str]] = []
         self.driver_failed = False  # the last cycle's read or write raised DriverError
         self._last_fault: str | None = None
+        # Upper bounds on what the pumps got while no write was acknowledged (a DAQ holds its outputs).
+        self._possible_flows_m3s: tuple[float, float] = (0.0, 0.0)
+
+    def _flows_since_last_cycle(self) -> tuple[float, float]:
+        """What the pumps delivered at most since the last cycle, for the blind-time budget."""
+        if self.applied_flows_m3s is not None:
+            return tuple(self.applied_flows_m3s)
+        return self._possible_flows_m3s
 
     def _write(self, flows_m3s) -> tuple[tuple[float, float], tuple[float, float], str | None]:
         volts = volts_for_flow(flows_m3s, self.config.pumps)
@@ -73,12 +113,15 @@ class ControlCycle:
         if read_fault is not None:
             controller.coast(self.applied_flows_m3s)
             safety.forget_levels()
+            safety.track_blind(t_s, NAN4, self._flows_since_last_cycle(), fresh=False)
             decision = safety.decide(mode, (0.0, 0.0), NAN4, False, read_fault)
             record.update(raw_v=NAN4, currents_a=NAN4, sensor_status=["failed"] * 4, levels_m=NAN4,
                           estimator_levels_m=NAN4, qp_status="not_run", compute_s=0.0, fault=read_fault)
         else:
             reading = convert_channels(raw, self.config.sensors)
-            screened = safety.screen(t_s, raw, reading, self.applied_flows_m3s)
+            screened = safety.screen(t_s, raw, reading, self.applied_flows_m3s,
+                                     input_resolution_v(self.driver, self.config))
+            safety.track_blind(t_s, screened, self._flows_since_last_cycle())
             t0 = time.perf_counter()
             result = controller.step(screened, setpoint_m, self.applied_flows_m3s)
             compute_s = time.perf_counter() - t0
@@ -104,16 +147,25 @@ class ControlCycle:
             flows, mode = safety.safe_flows_m3s, "safe"
             record["fault"] = f"cycle stalled {elapsed:.3f} s before its write (limit {stall_s:.3f} s)"
         t0 = time.perf_counter()
+        held = self._flows_since_last_cycle()
         volts, applied, write_fault = self._write(flows)
         record["write_s"] = time.perf_counter() - t0
         self.applied_flows_m3s = applied if write_fault is None else None
         self.driver_failed = read_fault is not None or write_fault is not None
         if write_fault:
             record["fault"] = write_fault if record["fault"] is None else f"{record['fault']}; {write_fault}"
-        record.update(pump_flow_m3s=list(applied), output_v=list(volts),
-                      mode="safe" if self.driver_failed else mode,
-                      alarms=decision.alarms, trips=decision.trips)
+            # The outputs hold the last acknowledged value or the one that failed: bound the pumps by both.
+            failed = flow_for_volts(volts, self.config.pumps)
+            self._possible_flows_m3s = (max(held[0], failed[0]), max(held[1], failed[1]))
+            mode = SAFE_UNCONFIRMED
+        elif self.driver_failed:
+            mode = "safe"
+        safety.set_alarm("outputs_unconfirmed", write_fault is not None,
+                         f"the pump outputs are unknown: {write_fault}")
+        record.update(pump_flow_m3s=list(applied), output_v=NAN2 if write_fault else list(volts), mode=mode,
+                      alarms=sorted(safety.alarms), trips=decision.trips)
         self.events.extend(decision.events)
+        self.events.extend(safety.take_events())
         if record["fault"] != self._last_fault:
             self.events.append(("fault", record["fault"]) if record["fault"] else ("fault_cleared", self._last_fault))
             self._last_fault = record["fault"]

@@ -54,8 +54,9 @@ CYCLE_SCHEMA = {
         "pump_flow_m3s": _number_array(2, nullable=True),  # null: the write failed
         # the flows the controller was told the pumps got in the period before (null: unknown)
         "previous_flows_m3s": {"oneOf": [{"type": "null"}, _number_array(2, nullable=True)]},
-        "output_v": _number_array(2),
-        "mode": {"type": "string", "enum": ["auto", "manual", "safe"]},
+        "output_v": _number_array(2, nullable=True),  # null: the write failed, the outputs are unknown
+        # safe_unconfirmed: the safe state was asked for and no write was acknowledged
+        "mode": {"type": "string", "enum": ["auto", "manual", "safe", "safe_unconfirmed"]},
         "fault": STR_OR_NULL,
         "fallback": STR_OR_NULL,
         "compute_s": NUM,
@@ -98,7 +99,8 @@ TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/e
 
 # Fields that may hold NaN (a failed channel, a failed write). JSON has no
 # NaN: they are written as null. Only these are scanned, to keep recording cheap.
-NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_m3s", "previous_flows_m3s")
+NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_m3s", "previous_flows_m3s",
+            "output_v")
 _NULLABLE_SET = frozenset(NULLABLE)
 
 # The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.

@@ -7,8 +7,9 @@ events that explain why.
 
 Rules (thresholds in ``[safety]`` of the configuration):
 - Sensor health per channel: NE43 failed or out of range, a raw value that
-  repeats ``stuck_cycles`` times (a live transmitter always shows some
-  noise), or a reading that disagrees with the physics (eq. (1) run one period
+  repeats ``stuck_cycles`` times while eq. (1) says the level should have
+  moved by more than the input's resolution (a quiet tank at a steady state
+  reads the same value for hours on a fine ADC; see ``_frozen``), or a reading that disagrees with the physics (eq. (1) run one period
   from the last good levels with the flows the pumps really had) by more than
   ``level_jump_margin_m``. Such a channel is never fed to the estimator; a
   jump that persists ``jump_hold_cycles`` is then accepted as the new level
@@ -18,7 +19,11 @@ Rules (thresholds in ``[safety]`` of the configuration):
 - High-high trip per tank: stops every pump that feeds the tank, directly or
   through the tank that drains into it, and latches until an operator resets
   it below the trip level minus the deadband. A tank whose sensor is not
-  usable is judged on the estimate.
+  usable is also judged on the estimate, but never on it alone: its feeding
+  pumps may run only for its blind-time budget, the time in which its last
+  trusted level could reach the trip level with every inflow and no outflow
+  (qtsd.blind). When that runs out they stop, latched (``trip_blind:Tn``).
+  With no level measured at all, the whole plant goes to the safe state.
 - High and low alarms per tank, with hysteresis; they warn and do not act.
 - Whole-plant safe state (each pump to its configured safe flow): the operator
   asked for it, the driver failed, the cycle stalled, or the solver has failed
@@ -32,9 +37,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from collections import deque
+
+from .blind import BlindLevels
 from .config import Config
 from .physics import level_derivatives
-from .signals import FAILED, OK, ChannelReading
+from .signals import FAILED, OK, ChannelReading, convert_channels
 
 TANKS = ("T1", "T2", "T3", "T4")
 PUMPS = ("A", "B")
@@ -45,6 +53,10 @@ SENSOR_KEYS = {what: tuple(f"sensor_{what}:{c}" for c in CHANNELS)
 HIGH_KEYS = tuple(f"high:{t}" for t in TANKS)
 LOW_KEYS = tuple(f"low:{t}" for t in TANKS)
 TREND_GAIN = 0.2  # how fast the physics check learns a tank's steady deviation from eq. (1), per cycle
+# A reading crosses at least one step of its input when the level moves by more than one step; the
+# rate measured before a freeze is known only to one step over the window. Two steps are therefore
+# what the physics must predict before an unchanged reading is called stuck.
+STUCK_STEPS = 2.0
 
 
 def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]:
@@ -67,7 +79,7 @@ def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]
 @dataclass
 class Decision:
     flows_m3s: tuple[float, float]  # what the pumps get this cycle
-    mode: str  # auto | manual | safe: what actually decided the outputs
+    mode: str  # auto | manual | safe: what actually decided the outputs (the cycle adds safe_unconfirmed)
     alarms: list[str]
     trips: list[str]
     events: list[tuple[str, str]] = field(default_factory=list)  # (kind, detail) that happened this cycle
@@ -88,6 +100,23 @@ class SafetyLayer:
         self._pending: list[tuple[str, str]] = []
         self._last_raw = [math.nan] * 4
         self._repeats = [0] * 4
+        # Per channel, while its raw reading repeats: where eq. (1) says the level went since the
+        # reading last changed (a window of stuck_cycles values), the model's step when it did, the
+        # rate the readings showed before, and the cycles with a prediction.
+        n = s.stuck_cycles
+        self._predicted_path = [deque([0.0], maxlen=n) for _ in range(4)]
+        self._step_ref: list[float | None] = [None] * 4
+        self._ramp_m = [0.0] * 4
+        self._predicted_cycles = [0] * 4
+        self._history = [deque(maxlen=n) for _ in range(4)]  # the last readings, for the rate before a freeze
+        self._stuck = [False] * 4  # latched until the reading changes
+        self.run_start = [True] * 4  # the raw reading changed this cycle
+        self.blind = BlindLevels(config.model.tank_areas_m2, config.model.gamma_a, config.model.gamma_b,
+                                 config.model.tank_height_m)
+        self._blind_trips: set[int] = set()
+        self._tracking = False  # track_blind has run: the blind bounds are current
+        self.measured_m: list[float] | None = None  # the levels fed to the estimator last cycle (NaN: not measured)
+        self.period_s = config.controller.period_s
         self._held = [0] * 4  # cycles a jump has been held back
         self._jump_ref_m: list[float | None] = [None] * 4  # the reading a held jump jumped to
         self._mismatch = [False] * 4  # the tank keeps drifting from the physics: a flow fault
@@ -100,8 +129,13 @@ class SafetyLayer:
 
     # -- sensors ------------------------------------------------------------
 
-    def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s) -> tuple[float, ...]:
-        """The levels the estimator may use this cycle: NaN for a channel that is not a measurement."""
+    def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s,
+               resolution_v: float | None = None) -> tuple[float, ...]:
+        """The levels the estimator may use this cycle: NaN for a channel that is not a measurement.
+
+        ``resolution_v``: the smallest step of an input reading, in shunt volts (the driver's ADC;
+        see qtsd.cycle.input_resolution_v). None: unknown, and any predicted movement counts.
+        """
         s = self.rules
         predicted = None
         dt = t_s - self._best_t_s
@@ -116,33 +150,79 @@ class SafetyLayer:
             top = self.tanks.tank_height_m
             rates = level_derivatives(self._best_m, applied_flows_m3s, self.tanks)
             predicted = [min(max(h + r * dt, 0.0), top) for h, r in zip(self._best_m, rates)]
+        same = [raw_v[i] == self._last_raw[i] for i in range(4)]
+        step_m = self._resolution_m(raw_v, reading, resolution_v) if any(same) else None
         out = []
         for i in range(4):
             name = CHANNELS[i]
             status, level, raw = reading.status[i], reading.levels_m[i], raw_v[i]
-            self._repeats[i] = self._repeats[i] + 1 if raw == self._last_raw[i] else 0
+            self._repeats[i] = self._repeats[i] + 1 if same[i] else 0
             self._last_raw[i] = raw
+            self.run_start[i] = not same[i]
+            model_step = None if predicted is None else predicted[i] - self._best_m[i]
+            moved_m = self._frozen(i, same[i], level, model_step)
             current_ma = reading.currents_a[i] * 1e3
             self._set(SENSOR_KEYS["failed"][i], status == FAILED,
                       lambda: f"{name} loop current {current_ma:.2f} mA: NE43 failed sensor or wire")
             self._set(SENSOR_KEYS["out_of_range"][i], status not in (OK, FAILED),
                       lambda: f"{name} loop current {current_ma:.2f} mA: outside 3.8-20.5 mA")
-            stuck = status != FAILED and self._repeats[i] + 1 >= s.stuck_cycles
             repeats = self._repeats[i] + 1
-            self._set(SENSOR_KEYS["stuck"][i], stuck, lambda: f"{name} has read exactly {raw!r} V for {repeats} cycles")
+            if not same[i]:
+                self._stuck[i] = False
+            elif status != FAILED and repeats >= s.stuck_cycles:
+                # Stuck only if the physics says it should have moved (or it cannot say: no prediction).
+                limit_m = STUCK_STEPS * step_m[i]
+                self._stuck[i] = self._stuck[i] or moved_m > limit_m or self._predicted_cycles[i] == 0
+            stuck = self._stuck[i]
+            self._set(SENSOR_KEYS["stuck"][i], stuck,
+                      lambda: f"{name} has read exactly {raw!r} V for {repeats} cycles while eq. (1) says the "
+                              f"level moved by {moved_m * 1e3:.3f} mm (the input resolves {step_m[i] * 1e3:.4f} mm)")
             usable = status == OK and math.isfinite(level) and not stuck
             held = False
             if usable and predicted is not None:
-                held = self._check_physics(i, level, predicted[i])
+                held = self._check_physics(i, level, predicted[i], learn=not same[i])
             else:
                 self._jump_ref_m[i] = None
             expected = predicted[i] if predicted else math.nan
             self._set(SENSOR_KEYS["implausible"][i], held,
                       lambda: f"{name} jumped to {level:.4f} m, the physics says {expected:.4f} m")
             out.append(level if usable and not held else math.nan)
+            if status == OK and math.isfinite(level):
+                self._history[i].append(level)
         return tuple(out)
 
-    def _check_physics(self, i: int, level: float, physics: float) -> bool:
+    def _frozen(self, i: int, same: bool, level: float, model_step: float | None) -> float:
+        """How far eq. (1) says tank i moved over the last ``stuck_cycles`` cycles of an unchanged reading.
+
+        Not the model's absolute rate, which carries the model's mismatch (a tank at a true steady
+        state is not one of the nominal model): the change of its step since the reading last
+        changed, caused by the flows or the other tanks, plus the rate the readings themselves
+        showed over the cycles before (a freeze in mid-ramp).
+        """
+        path = self._predicted_path[i]
+        if not same:
+            path.clear()
+            path.append(0.0)
+            hist = self._history[i]
+            self._ramp_m[i] = (level - hist[0]) / len(hist) if hist and math.isfinite(level) else 0.0
+            self._step_ref[i], self._predicted_cycles[i] = model_step, 0
+            return 0.0
+        if model_step is not None:
+            if self._step_ref[i] is None:
+                self._step_ref[i] = model_step
+            self._predicted_cycles[i] += 1
+            path.append(path[-1] + (model_step - self._step_ref[i]) + self._ramp_m[i])
+        return max(path) - min(path)
+
+    def _resolution_m(self, raw_v, reading: ChannelReading, resolution_v: float | None) -> list[float]:
+        """The level step of one input step at each channel's reading (0 where unknown)."""
+        if not resolution_v:
+            return [0.0] * 4
+        up = convert_channels([v + resolution_v for v in raw_v], self.config.sensors)
+        return [abs(b - a) if math.isfinite(a) and math.isfinite(b) else 0.0
+                for a, b in zip(reading.levels_m, up.levels_m)]
+
+    def _check_physics(self, i: int, level: float, physics: float, learn: bool = True) -> bool:
         """True when channel i is held back this cycle as a jump the physics cannot explain.
 
         The prediction is eq. (1) plus a slowly learnt per-tank trend (model
@@ -151,7 +231,8 @@ class SafetyLayer:
         value: held for a few cycles, then accepted. A pump that stops
         delivering or a new leak keeps the reading drifting every cycle: that
         is real water, so it is fed to the estimator and alarmed (and the trend
-        is not learnt while it lasts, so the alarm clears when the flow comes back).
+        is not learnt while it lasts, so the alarm clears when the flow comes back). Nor is it learnt
+        from a reading that did not change: that may be a frozen transmitter.
         """
         margin = self.rules.level_jump_margin_m
         predicted = physics + self._trend_m[i]
@@ -165,7 +246,8 @@ class SafetyLayer:
         ref = self._jump_ref_m[i]
         if ref is None:
             if abs(off) <= margin:
-                self._trend_m[i] += TREND_GAIN * off
+                if learn:
+                    self._trend_m[i] += TREND_GAIN * off
                 return False
             self._jump_ref_m[i], self._held[i] = level, 1
             return True
@@ -218,6 +300,17 @@ class SafetyLayer:
             return True
         return False
 
+    def track_blind(self, t_s: float, fed_m, flows_m3s, fresh: bool = True) -> None:
+        """After screening (or a failed read, ``fresh`` False, ``fed_m`` all NaN): bring the bounds on
+        the unmeasured levels to t_s. ``flows_m3s``: upper bounds on what the pumps delivered since the
+        last cycle (the applied flows; after a failed write, the larger of the last acknowledged and the
+        failed command)."""
+        run_start = self.run_start if fresh else [False] * 4
+        retract = self._stuck if fresh else [False] * 4
+        self.blind.update(t_s, fed_m, run_start, retract, flows_m3s)
+        self.measured_m = [float(h) for h in fed_m]
+        self._tracking = True
+
     def forget_levels(self) -> None:
         """No trustworthy levels (the DAQ failed): the next reading starts the physics check afresh,
         and no trip can be reset until a reading says the tank is back down."""
@@ -252,6 +345,8 @@ class SafetyLayer:
             forced_safe = "operator selected the safe state"
         if forced_safe is None and self._fallbacks >= s.solver_fallback_cycles:
             forced_safe = f"QP failed {self._fallbacks} cycles in a row"
+        if forced_safe is None and self._tracking and all(b is not None for b in self.blind.bound_m):
+            forced_safe = "no level channel is measured"
         self._set("safe_state", forced_safe is not None, forced_safe or "")
         if forced_safe is not None:
             flows, mode = list(self.safe_flows_m3s), "safe"
@@ -260,12 +355,53 @@ class SafetyLayer:
         for i in self.trips:
             for j in self.feeders[i]:
                 flows[j] = 0.0
+        if self._tracking:
+            self._spend_blind_budget(flows)
+        for i in range(4):
+            self._set(f"trip_blind:{TANKS[i]}", i in self._blind_trips,
+                      lambda: f"{TANKS[i]} was tripped while its level was not measured")
         events, self._pending = self._pending, []
         return Decision((flows[0], flows[1]), mode, sorted(self.alarms), self.trip_names(), events)
 
+    def _spend_blind_budget(self, flows: list[float]) -> None:
+        """Stop the pumps feeding a blind tank once its budget is less than a period: at the flows they
+        would get, its bound would pass the trip level before the next cycle can act. ``flows`` is
+        changed in place."""
+        bounds, s = self.blind.bound_m, self.rules
+        budget: list[float | None] = [None] * 4
+        tripped = True
+        while tripped:  # a trip stops pumps, which only slows the other tanks: repeat until none trips
+            tripped = False
+            for i in range(4):
+                if bounds[i] is None or i in self.trips:
+                    continue
+                rate = self.blind.rise_rate_m_s(i, flows)
+                room = s.trip_level_m[i] - bounds[i]
+                budget[i] = max(room, 0.0) / rate if rate > 0 else math.inf
+                if room > rate * self.period_s:
+                    continue
+                self.trips.add(i)
+                self._blind_trips.add(i)
+                tripped = True
+                for j in self.feeders[i]:
+                    flows[j] = 0.0
+                pumps = ", ".join(PUMPS[j] for j in self.feeders[i])
+                since = self.blind.since_s[i]
+                self._pending.append(("trip", f"trip_blind:{TANKS[i]}: {TANKS[i]} not measured since t={since:g} s; "
+                                              f"with every inflow and no outflow it may be at {bounds[i]:.4f} m, "
+                                              f"trip level {s.trip_level_m[i]} m: pump(s) {pumps} stopped until "
+                                              f"an operator resets the trip on a measured level"))
+        for i in range(4):
+            b, left = bounds[i], budget[i]
+            self._set(f"blind:{TANKS[i]}", b is not None,
+                      lambda: f"{TANKS[i]} not measured: at most {b:.4f} m; "
+                              + (f"its pumps may run {left:.0f} s more at these flows" if left is not None
+                                 else "its pumps are stopped by a trip"))
+
     def trip_names(self) -> list[str]:
         """The latched trips, as the log and the status reply name them."""
-        return [f"high_high:{TANKS[i]}" for i in sorted(self.trips)]
+        return [f"trip_blind:{TANKS[i]}" if i in self._blind_trips else f"high_high:{TANKS[i]}"
+                for i in sorted(self.trips)]
 
     def _clamp(self, q: float, pump: int) -> float:
         if not math.isfinite(q):
@@ -279,9 +415,9 @@ class SafetyLayer:
     def reset_trip(self, tank: str | None, levels_m=None) -> str:
         """Reset the latched trip of ``tank`` ("T1".."T4", None = all). Returns what was done or raises
         ValueError with the reason it was refused. ``levels_m``: the levels to judge on (default: the
-        last cycle's, as its trips were judged)."""
+        last cycle's measurements; a tank that is not measured cannot be reset)."""
         if levels_m is None:
-            levels_m = self.last_levels_m
+            levels_m = self.measured_m if self.measured_m is not None else self.last_levels_m
         wanted = sorted(self.trips) if tank is None else [TANKS.index(tank)] if tank in TANKS else None
         if wanted is None:
             raise ValueError(f"unknown tank {tank!r}: expected one of {', '.join(TANKS)}")
@@ -291,10 +427,14 @@ class SafetyLayer:
         for i in wanted:
             below = s.trip_level_m[i] - s.trip_deadband_m
             h = levels_m[i] if levels_m is not None else math.nan
-            if not (math.isfinite(h) and h < below):
+            if not math.isfinite(h):
+                raise ValueError(f"{TANKS[i]} is not measured: a trip resets only on a measured level "
+                                 f"below {below:.4f} m")
+            if h >= below:
                 raise ValueError(f"{TANKS[i]} is at {h:.4f} m: a trip resets only below {below:.4f} m")
         for i in wanted:
             self.trips.discard(i)
+            self._blind_trips.discard(i)
         done = ", ".join(TANKS[i] for i in wanted)
         self._pending.append(("trip_reset", f"trip on {done} reset by the operator"))
         return f"trip on {done} reset"
@@ -302,6 +442,11 @@ class SafetyLayer:
     def set_alarm(self, key: str, active: bool, detail: str) -> None:
         """Alarms raised by the loop itself (driver, recorder, overrun)."""
         self._set(key, active, detail)
+
+    def take_events(self) -> list[tuple[str, str]]:
+        """The events raised since the last decide (by set_alarm after the outputs were written)."""
+        events, self._pending = self._pending, []
+        return events
 
     def _set(self, key: str, active: bool, detail) -> None:
         """Raise or clear alarm ``key``. ``detail`` (a string, or a function giving one: formatted only

@@ -1,0 +1,144 @@
+"""How high can a tank be that is not measured? The safety layer's blind-time budget.
+
+When a level channel is lost (an open loop, a current out of range, a stuck
+transmitter), the estimator runs that tank on the model, and the model cannot
+see a closed outlet or a leak. So the safety layer never judges a blind tank
+on the estimate alone. It keeps a bound that only eq. (1)'s mass balance and
+the pump flows can give, with no outflow at all:
+
+- T1 (T3) gains at most its share of its pump, (1 - gamma_a) q_A
+  ((1 - gamma_b) q_B). Water from T2 (T4) can flow back into it only while T2
+  (T4) is the higher of the two, so its level stays below
+  max(last trusted level, highest level of T2 seen since) + inflow / A1.
+- T2 (T4) with T1 (T3) measured: whatever T2 gained came from its own share of
+  the pumps or from T1, and T1 passed on at most what it received minus what it
+  kept: V2(t) - V2(s) <= Q2 + Q1 - A1 (h1(t) - h1(s)), Q the inflow volumes
+  since s. A leak anywhere only makes the true level lower.
+- Both tanks of a pair blind: the higher of the two rises at most as fast as
+  the faster of the two direct inflows (water between them runs downhill), so
+  both stay below max(bounds when they were lost) + integral of
+  max(in1 / A1, in2 / A2).
+
+The flows are the ones that reached the pumps. When a write failed, a pump may
+hold either its last acknowledged output or the one that failed (a DAQ holds
+its outputs when unplugged), so the larger of the two is used.
+
+The bound starts from the last level the safety layer trusted: the last
+reading fed to the estimator, or, for a stuck transmitter, the reading at
+which it froze (its later readings are retracted). A tank lost with no
+trusted level at all is taken as full.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+PAIRS = ((0, 1), (2, 3))  # (upper, lower): T1 drains into T2, T3 into T4
+PARTNER = (1, 0, 3, 2)
+UPPER = (True, False, True, False)
+
+
+def tank_inflows_m3s(flows_m3s, gamma_a: float, gamma_b: float) -> tuple[float, float, float, float]:
+    """The direct inflow of each tank from the pumps: A to T1 and T4, B to T3 and T2 (eq. (1))."""
+    qa, qb = flows_m3s
+    return ((1.0 - gamma_a) * qa, gamma_b * qb, (1.0 - gamma_b) * qb, gamma_a * qa)
+
+
+@dataclass(frozen=True)
+class Anchor:
+    level_m: float  # the trusted level at the anchor's time
+    inflow_m3: tuple[float, float, float, float]  # the cumulative direct inflow of every tank then
+    # For T1/T3: the highest level of the tank below seen since. For T2/T4: an upper bound on the
+    # level of the tank above at the anchor's time.
+    partner_m: float
+
+
+class BlindLevels:
+    """Upper bounds on the true levels of the tanks that are not measured; pure, no clock."""
+
+    def __init__(self, areas_m2, gamma_a: float, gamma_b: float, top_m: float):
+        self.areas_m2 = tuple(areas_m2)
+        self.gamma_a, self.gamma_b, self.top_m = gamma_a, gamma_b, top_m
+        self.bound_m: list[float | None] = [None] * 4  # None: measured this cycle
+        self.since_s: list[float | None] = [None] * 4  # when each tank's bound started
+        self._inflow_m3 = [0.0] * 4  # cumulative direct inflow of each tank
+        self._anchor: list[Anchor | None] = [None] * 4
+        self._run_anchor: list[Anchor | None] = [None] * 4  # the anchor at the start of a run of equal readings
+        self._pair_m: list[float | None] = [None, None]  # bound on both levels of a blind pair
+        self._known_m: list[float | None] = [None] * 4
+        self._from_upper_m3s = [0.0] * 4  # lower tanks: what the tank above passed on last period (measured)
+        self._t_s: float | None = None
+
+    def update(self, t_s: float, fed_m, run_start, retract, flows_m3s) -> None:
+        """One cycle. ``fed_m``: the levels fed to the estimator (NaN: not measured); ``run_start[i]``:
+        channel i's raw reading changed this cycle; ``retract[i]``: channel i is stuck, so its readings
+        since its run started are not trusted; ``flows_m3s``: the pump flows (upper bounds) since the
+        last cycle."""
+        dt = 0.0 if self._t_s is None else max(t_s - self._t_s, 0.0)
+        self._t_s = t_s
+        inflow = tank_inflows_m3s(flows_m3s, self.gamma_a, self.gamma_b)
+        for i in range(4):
+            self._inflow_m3[i] += inflow[i] * dt
+        known = [float(h) if math.isfinite(h) and not retract[i] else None for i, h in enumerate(fed_m)]
+        prev_known = self._known_m
+        for i in range(4):
+            if retract[i] and self._run_anchor[i] is not None:
+                self._anchor[i] = self._run_anchor[i]
+        bound: list[float | None] = [None] * 4
+        for i in range(4):
+            if known[i] is None:
+                bound[i] = self._bound_from_anchor(i, known)
+        for p, (u, low) in enumerate(PAIRS):
+            if known[u] is None and known[low] is None:
+                if self._pair_m[p] is None:
+                    self._pair_m[p] = max(bound[u], bound[low])
+                else:
+                    a_u, a_l = self.areas_m2[u], self.areas_m2[low]
+                    self._pair_m[p] += max(inflow[u] / a_u, inflow[low] / a_l) * dt
+                bound[u] = min(bound[u], self._pair_m[p])
+                bound[low] = min(bound[low], self._pair_m[p])
+            else:
+                self._pair_m[p] = None
+            # What the tank above passed on last period, by its measured change (for the look-ahead).
+            if known[u] is not None and prev_known[u] is not None and dt > 0:
+                self._from_upper_m3s[low] = inflow[u] - self.areas_m2[u] * (known[u] - prev_known[u]) / dt
+        level_now = [k if k is not None else b for k, b in zip(known, bound)]
+        for i in range(4):
+            if UPPER[i]:  # keep the highest level the tank below reached, for the back-flow clause
+                for a in ("_anchor", "_run_anchor"):
+                    anchors = getattr(self, a)
+                    if anchors[i] is not None:
+                        anchors[i] = replace(anchors[i], partner_m=max(anchors[i].partner_m, level_now[PARTNER[i]]))
+        for i in range(4):
+            if known[i] is not None:
+                self._anchor[i] = Anchor(known[i], tuple(self._inflow_m3), level_now[PARTNER[i]])
+                if run_start[i]:
+                    self._run_anchor[i] = self._anchor[i]
+                self.since_s[i] = None
+            elif self.since_s[i] is None:
+                self.since_s[i] = t_s
+        self._known_m, self.bound_m = known, bound
+
+    def _bound_from_anchor(self, i: int, known) -> float:
+        a = self._anchor[i]
+        if a is None:
+            return self.top_m  # never trusted: it may be full
+        area = self.areas_m2[i]
+        gained_m3 = self._inflow_m3[i] - a.inflow_m3[i]
+        if UPPER[i]:
+            return max(a.level_m, a.partner_m) + gained_m3 / area
+        u = PARTNER[i]
+        upper_now_m = known[u] if known[u] is not None else 0.0  # lower bound on the tank above now
+        passed_m3 = self._inflow_m3[u] - a.inflow_m3[u] - self.areas_m2[u] * (upper_now_m - a.partner_m)
+        return a.level_m + (gained_m3 + passed_m3) / area
+
+    def rise_rate_m_s(self, i: int, flows_m3s) -> float:
+        """How fast blind tank i can rise at most with these pump flows (for the budget)."""
+        inflow = tank_inflows_m3s(flows_m3s, self.gamma_a, self.gamma_b)
+        p = PARTNER[i]
+        if self.bound_m[p] is not None:  # the pair is blind: the faster direct inflow
+            return max(inflow[i] / self.areas_m2[i], inflow[p] / self.areas_m2[p])
+        if UPPER[i]:
+            return inflow[i] / self.areas_m2[i]
+        return (inflow[i] + max(inflow[p], self._from_upper_m3s[i], 0.0)) / self.areas_m2[i]
