@@ -92,7 +92,7 @@ class BlindLevels:
         for p, (u, low) in enumerate(PAIRS):
             if known[u] is None and known[low] is None:
                 if self._pair_m[p] is None:
-                    self._pair_m[p] = max(bound[u], bound[low])
+                    self._pair_m[p] = min(max(bound[u], bound[low]), self._pair_start(u, low))
                 else:
                     a_u, a_l = self.areas_m2[u], self.areas_m2[low]
                     self._pair_m[p] += max(inflow[u] / a_u, inflow[low] / a_l) * dt
@@ -132,6 +132,16 @@ class BlindLevels:
         upper_now_m = known[u] if known[u] is not None else 0.0  # lower bound on the tank above now
         passed_m3 = self._inflow_m3[u] - a.inflow_m3[u] - self.areas_m2[u] * (upper_now_m - a.partner_m)
         return a.level_m + (gained_m3 + passed_m3) / area
+
+    def _pair_start(self, u: int, low: int) -> float:
+        """A bound on both levels of a pair that has just become blind: the higher of the two at either
+        tank's anchor, plus every direct inflow of both since (the integral of the faster one is less)."""
+        best = self.top_m
+        for a in (self._anchor[u], self._anchor[low]):
+            if a is not None:
+                gained_m = sum((self._inflow_m3[i] - a.inflow_m3[i]) / self.areas_m2[i] for i in (u, low))
+                best = min(best, max(a.level_m, a.partner_m) + gained_m)
+        return best
 
     def rise_rate_m_s(self, i: int, flows_m3s) -> float:
         """How fast blind tank i can rise at most with these pump flows (for the budget)."""

@@ -53,10 +53,13 @@ SENSOR_KEYS = {what: tuple(f"sensor_{what}:{c}" for c in CHANNELS)
 HIGH_KEYS = tuple(f"high:{t}" for t in TANKS)
 LOW_KEYS = tuple(f"low:{t}" for t in TANKS)
 TREND_GAIN = 0.2  # how fast the physics check learns a tank's steady deviation from eq. (1), per cycle
-# A reading crosses at least one step of its input when the level moves by more than one step; the
-# rate measured before a freeze is known only to one step over the window. Two steps are therefore
-# what the physics must predict before an unchanged reading is called stuck.
-STUCK_STEPS = 2.0
+# How far eq. (1) must say a tank moved, in input steps, before an unchanged reading is stuck: one
+# step for the reading to change at all, one because the rate before the freeze is known only to a
+# step, and three for the controller's dither: on noise-free readings the flows answer each one-step
+# change of a reading by a few nl/s, which eq. (1) turns into up to 2.8 steps over 14 periods
+# (measured over an hour at a steady state, ADCs of 10-16 bits, tests/test_cycle.py). A freeze
+# during a setpoint step or a pump change moves a tank by hundreds of steps in that time.
+STUCK_STEPS = 5.0
 
 
 def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]:
@@ -105,7 +108,7 @@ class SafetyLayer:
         # rate the readings showed before, and the cycles with a prediction.
         n = s.stuck_cycles
         self._predicted_path = [deque([0.0], maxlen=n) for _ in range(4)]
-        self._step_ref: list[float | None] = [None] * 4
+        self._frozen_ref: list[tuple | None] = [None] * 4  # (levels, flows, rate) when the prediction began
         self._ramp_m = [0.0] * 4
         self._predicted_cycles = [0] * 4
         self._history = [deque(maxlen=n) for _ in range(4)]  # the last readings, for the rate before a freeze
@@ -152,6 +155,7 @@ class SafetyLayer:
             predicted = [min(max(h + r * dt, 0.0), top) for h, r in zip(self._best_m, rates)]
         same = [raw_v[i] == self._last_raw[i] for i in range(4)]
         step_m = self._resolution_m(raw_v, reading, resolution_v) if any(same) else None
+        flows_known = applied_flows_m3s is not None and all(map(math.isfinite, applied_flows_m3s))
         out = []
         for i in range(4):
             name = CHANNELS[i]
@@ -159,8 +163,7 @@ class SafetyLayer:
             self._repeats[i] = self._repeats[i] + 1 if same[i] else 0
             self._last_raw[i] = raw
             self.run_start[i] = not same[i]
-            model_step = None if predicted is None else predicted[i] - self._best_m[i]
-            moved_m = self._frozen(i, same[i], level, model_step)
+            moved_m = self._frozen(i, same[i], level, applied_flows_m3s if flows_known else None, max(dt, 0.0), step_m)
             current_ma = reading.currents_a[i] * 1e3
             self._set(SENSOR_KEYS["failed"][i], status == FAILED,
                       lambda: f"{name} loop current {current_ma:.2f} mA: NE43 failed sensor or wire")
@@ -191,13 +194,16 @@ class SafetyLayer:
                 self._history[i].append(level)
         return tuple(out)
 
-    def _frozen(self, i: int, same: bool, level: float, model_step: float | None) -> float:
+    def _frozen(self, i: int, same: bool, level: float, flows_m3s, dt: float, step_m) -> float:
         """How far eq. (1) says tank i moved over the last ``stuck_cycles`` cycles of an unchanged reading.
 
-        Not the model's absolute rate, which carries the model's mismatch (a tank at a true steady
-        state is not one of the nominal model): the change of its step since the reading last
-        changed, caused by the flows or the other tanks, plus the rate the readings themselves
-        showed over the cycles before (a freeze in mid-ramp).
+        Not from the model's absolute rate, which carries the model's mismatch (a tank at a true
+        steady state is not at one of the nominal model): eq. (1) is run one period at a time for
+        tank i alone, from its frozen reading, and only the change of its rate since the reading
+        froze counts. That change comes from the applied pump flows and from the level of the tank
+        it shares a hole with; the latter counts only beyond two input steps, since a quantised
+        reading of the neighbour alone would otherwise make a quiet tank move. The rate the
+        readings showed over the cycles before the freeze is added (a freeze in mid-ramp).
         """
         path = self._predicted_path[i]
         if not same:
@@ -205,13 +211,26 @@ class SafetyLayer:
             path.append(0.0)
             hist = self._history[i]
             self._ramp_m[i] = (level - hist[0]) / len(hist) if hist and math.isfinite(level) else 0.0
-            self._step_ref[i], self._predicted_cycles[i] = model_step, 0
+            self._frozen_ref[i], self._predicted_cycles[i] = None, 0
             return 0.0
-        if model_step is not None:
-            if self._step_ref[i] is None:
-                self._step_ref[i] = model_step
-            self._predicted_cycles[i] += 1
-            path.append(path[-1] + (model_step - self._step_ref[i]) + self._ramp_m[i])
+        best = self._best_m
+        partner = (1, 0, 3, 2)[i]
+        if flows_m3s is None or best is None or not math.isfinite(level) or not math.isfinite(best[partner]):
+            return max(path) - min(path)  # no prediction this cycle
+        if self._frozen_ref[i] is None:
+            levels = list(best)
+            levels[i] = level
+            self._frozen_ref[i] = (levels, tuple(flows_m3s), level_derivatives(levels, flows_m3s, self.tanks)[i])
+            return max(path) - min(path)
+        ref_levels, ref_flows, ref_rate = self._frozen_ref[i]
+        levels = list(ref_levels)
+        levels[i] = ref_levels[i] + path[-1]
+        moved = best[partner] - ref_levels[partner]
+        deadband = STUCK_STEPS * step_m[partner]
+        levels[partner] = ref_levels[partner] + math.copysign(max(abs(moved) - deadband, 0.0), moved)
+        rate = level_derivatives(levels, flows_m3s, self.tanks)[i]
+        self._predicted_cycles[i] += 1
+        path.append(path[-1] + (rate - ref_rate) * dt + self._ramp_m[i])
         return max(path) - min(path)
 
     def _resolution_m(self, raw_v, reading: ChannelReading, resolution_v: float | None) -> list[float]:
@@ -378,8 +397,8 @@ class SafetyLayer:
                 rate = self.blind.rise_rate_m_s(i, flows)
                 room = s.trip_level_m[i] - bounds[i]
                 budget[i] = max(room, 0.0) / rate if rate > 0 else math.inf
-                if room > rate * self.period_s:
-                    continue
+                if room > rate * self.period_s or not any(flows[j] > 0 for j in self.feeders[i]):
+                    continue  # budget left, or no pump to stop (a tank above may still drain into it)
                 self.trips.add(i)
                 self._blind_trips.add(i)
                 tripped = True
@@ -395,8 +414,9 @@ class SafetyLayer:
             b, left = bounds[i], budget[i]
             self._set(f"blind:{TANKS[i]}", b is not None,
                       lambda: f"{TANKS[i]} not measured: at most {b:.4f} m; "
-                              + (f"its pumps may run {left:.0f} s more at these flows" if left is not None
-                                 else "its pumps are stopped by a trip"))
+                              + ("its pumps are stopped by a trip" if left is None else
+                                 "no inflow now" if left == math.inf else
+                                 f"its pumps may run {left:.0f} s more at these flows"))
 
     def trip_names(self) -> list[str]:
         """The latched trips, as the log and the status reply name them."""

@@ -52,11 +52,12 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
         d.wait_plant_time(moved + 600)
         _stop(plant)  # unplugged: the modules vanish
         unplugged = time.monotonic()
-        while d.ctl({"cmd": "status"})["output_mode"] != "safe":
-            assert time.monotonic() - unplugged < 1.0, "not safe within a cycle or so of the unplug"
+        # The modules are gone, so no write of the safe state can be acknowledged: the daemon says so.
+        while d.ctl({"cmd": "status"})["output_mode"] != "safe_unconfirmed":
+            assert time.monotonic() - unplugged < 1.0, "safe not asked for within a cycle or so of the unplug"
             time.sleep(0.01)
         status = d.ctl({"cmd": "status"})
-        assert status["fault"] and "adam" in status["fault"]
+        assert status["fault"] and "adam" in status["fault"] and "outputs_unconfirmed" in status["alarms"]
         time.sleep(1.0)  # 50 s of plant time without the plant: the loop keeps its period
         assert d.proc.poll() is None
         plant = _plant(tmp_path, config, link, tmp_path / "plant2.mcap")  # plugged back in
@@ -76,7 +77,7 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
     assert np.abs(last[:, 1] - 0.110).mean() < 0.5e-3 and np.abs(last[:, 3] - 0.080).mean() < 0.5e-3
     cycles = log["/qtsd/cycle"]
     failed = [c for c in cycles if c["fault"]]
-    assert failed and all(c["mode"] == "safe" for c in failed)
+    assert failed and all(c["mode"] == "safe_unconfirmed" and not any(c.get("output_v") or []) for c in failed)
     assert events_of(log, "driver_closed") and events_of(log, "reconnect")
     assert cycles[-1]["mode"] == "auto" and cycles[-1]["fault"] is None
     assert max(c["read_s"] for c in cycles if not c["fault"]) < 0.05  # serial exchanges fit the 80 ms period

@@ -384,9 +384,11 @@ class Daemon:
         reason = getattr(self, "_stop_reason", "stopped")
         self.notifier.stopping(f"stopping ({reason})")
         safe = volts_for_flow(self.config.safety.safe_flows_m3s, self.config.pumps)
+        confirmed = False  # the stop event says "safe" only when the driver acknowledged the safe outputs
         if self._driver_open:
             try:
                 self.driver.write_outputs_v(safe)
+                confirmed = True
             except DriverError as e:
                 self.log.error("fault", detail=f"could not write the safe state on the way out: {e}")
             plant_state = getattr(self.driver, "plant_state", None)
@@ -399,7 +401,9 @@ class Daemon:
                 pass
             self._driver_open = False
         if self.t0 is not None:
-            self.event("stop", f"{reason}: outputs in the safe state after {self.k} cycle(s)")
+            outputs = ("outputs in the safe state" if confirmed else
+                       "safe_unconfirmed: the safe outputs could not be written, the pump outputs are unknown")
+            self.event("stop", f"{reason}: {outputs} after {self.k} cycle(s)")
         if self.recorder is not None:
             # SIGTERM must be done within 2 s: do not wait out the compaction of the last file (a
             # compaction cut short leaves the file as it was, complete and readable, only larger).
