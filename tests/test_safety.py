@@ -7,7 +7,7 @@ import math
 import pytest
 
 from qtsd.config import Config
-from qtsd.physics import level_derivatives
+from qtsd.physics import level_derivatives, steady_state_levels
 from qtsd.safety import SafetyLayer, feeding_pumps
 from qtsd.signals import convert_channels
 
@@ -181,3 +181,99 @@ def test_a_late_cycle_restarts_the_physics_check_instead_of_calling_every_readin
     later[0] += 0.01
     out = screen(s, t + 40.0, later)
     assert not any(math.isnan(h) for h in out) and not any(k.startswith("sensor_implausible") for k in s.alarms)
+
+
+# -- blind tanks (issue 10.1) --------------------------------------------------------------------------
+
+NAN = math.nan
+
+
+def _blind_run(s, measured, lost, flows, cycles, estimate):
+    """Cycle 0 measures every tank; from cycle 1 the channels in ``lost`` are gone. Returns the decisions."""
+    decisions = []
+    for k in range(cycles):
+        fed = [NAN if (k > 0 and i in lost) else h for i, h in enumerate(measured)]
+        s.track_blind(4.0 * k, fed, flows)
+        decisions.append(s.decide("auto", flows, [e if math.isnan(f) else f for f, e in zip(fed, estimate)], False))
+    return decisions
+
+
+def _first_cycle_at_or_past(level_m, rate_m_s, trip_m):
+    """The first cycle k whose next period would take ``level_m`` (trusted at cycle 0) past the trip."""
+    k = 0
+    while level_m + rate_m_s * 4.0 * (k + 1) < trip_m:
+        k += 1
+    return k
+
+
+def test_a_blind_t2_is_fed_until_all_its_inflow_with_no_outflow_would_reach_the_trip():
+    # eq. (1): T2 gains gamma_b q_B directly and whatever T1 passes on; with T1's level measured and
+    # steady, T1 passes on all it gets, (1 - gamma_a) q_A. No outflow is assumed (a closed valve).
+    m = CONFIG.model
+    s = SafetyLayer(CONFIG)
+    flows = (1e-5, 6e-6)
+    levels = [0.12, 0.10, 0.09, 0.07]
+    rate = (m.gamma_b * flows[1] + (1 - m.gamma_a) * flows[0]) / m.tank_areas_m2[1]
+    expected = _first_cycle_at_or_past(0.10, rate, CONFIG.safety.trip_level_m[1])
+    decisions = _blind_run(s, levels, {1}, flows, expected + 3, estimate=levels)  # the estimate never moves
+    tripped = [k for k, d in enumerate(decisions) if d.trips]
+    assert tripped[0] == expected and 0 < expected < 12
+    d = decisions[expected]
+    assert d.trips == ["trip_blind:T2"] and d.flows_m3s == (0.0, 0.0) and "trip_blind:T2" in d.alarms
+    assert any(kind == "trip" and "not measured" in detail for kind, detail in d.events)
+    assert all(dd.flows_m3s == flows for dd in decisions[:expected])
+    with pytest.raises(ValueError, match="T2 is not measured"):
+        s.reset_trip("T2")
+    s.track_blind(4.0 * (expected + 3), [0.12, 0.18, 0.09, 0.07], flows)  # measured again, below 0.185 m
+    assert s.reset_trip("T2") == "trip on T2 reset"
+    assert s.decide("auto", flows, [0.12, 0.18, 0.09, 0.07], False).trips == []
+
+
+def test_a_blind_t1_counts_only_its_own_share_of_pump_a_and_stops_only_pump_a():
+    m = CONFIG.model
+    s = SafetyLayer(CONFIG)
+    flows = (1e-5, 6e-6)
+    levels = [0.12, 0.10, 0.09, 0.07]
+    expected = _first_cycle_at_or_past(0.12, (1 - m.gamma_a) * flows[0] / m.tank_areas_m2[0],
+                                       CONFIG.safety.trip_level_m[0])
+    decisions = _blind_run(s, levels, {0}, flows, expected + 2, estimate=levels)
+    assert [k for k, d in enumerate(decisions) if d.trips][0] == expected
+    assert decisions[expected].flows_m3s == (0.0, flows[1]) and decisions[expected].trips == ["trip_blind:T1"]
+
+
+def test_losing_every_channel_is_the_safe_state_in_that_cycle():
+    s = SafetyLayer(CONFIG)
+    decisions = _blind_run(s, [0.12, 0.10, 0.09, 0.07], {0, 1, 2, 3}, (1e-5, 6e-6), 2,
+                           estimate=[0.12, 0.10, 0.09, 0.07])
+    assert decisions[0].mode == "auto"
+    assert decisions[1].mode == "safe" and decisions[1].flows_m3s == tuple(CONFIG.safety.safe_flows_m3s)
+    assert "no level channel is measured" in s.alarms["safe_state"]
+
+
+def test_a_stopped_pump_feeds_no_budget_and_trips_nothing():
+    # T2 blind with both pumps off: nothing to stop, so no trip latches (T1 may still drain into it).
+    s = SafetyLayer(CONFIG)
+    decisions = _blind_run(s, [0.12, 0.10, 0.09, 0.07], {1}, (0.0, 0.0), 30, estimate=[0.12, 0.10, 0.09, 0.07])
+    assert all(not d.trips for d in decisions) and "blind:T2" in s.alarms
+
+
+def test_an_unchanged_reading_is_stuck_only_when_eq1_says_the_level_moved():
+    # The model's own steady state: eq. (1) says nothing moves, and the 16-bit reading repeats.
+    flows, levels = OPERATING_FLOWS, list(steady_state_levels(OPERATING_FLOWS, CONFIG.model.tanks()))
+    raw = volts_for_levels(levels)
+    step_v = 5.0 / 2 ** 16  # the USB-4716's 16 bits over 0-5 V
+    s = SafetyLayer(CONFIG)
+    for k in range(10 * CONFIG.safety.stuck_cycles):
+        out = s.screen(4.0 * k, raw, convert_channels(raw, CONFIG.sensors), flows, step_v)
+        s.settle(4.0 * k, out, levels)
+    assert not [a for a in s.alarms if a.startswith("sensor_stuck")]
+    # Pump B 1 ml/s up: T3 should rise (1 - gamma_b) 1e-6 / A3 = 0.23 mm/s; its reading does not.
+    t0 = 4.0 * k
+    flagged = None
+    for j in range(1, CONFIG.safety.stuck_cycles + 1):
+        out = s.screen(t0 + 4.0 * j, raw, convert_channels(raw, CONFIG.sensors), (flows[0], flows[1] + 1e-6), step_v)
+        s.settle(t0 + 4.0 * j, out, levels)
+        if "sensor_stuck:h3" in s.alarms:
+            flagged = j
+            break
+    assert flagged is not None and math.isnan(out[2])
