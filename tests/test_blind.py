@@ -40,10 +40,10 @@ def _highest_true_levels(run):
 @pytest.mark.parametrize("name", ["blind-every-channel", "blind-t2-t4"])
 def test_no_tank_ends_above_its_trip_level(runs, name):
     # The trip level plus 5 mm is the tank's top (0.200 m), where the simulated tank overflows and
-    # holds: a tank that reached the top has overflowed, so it must stay below it too.
+    # holds there, so "not above trip + 5 mm" alone cannot fail: the true level must not even reach
+    # the trip level (the bound it is held under assumes no outflow at all).
     highest = _highest_true_levels(runs[name])
-    top = CONFIG.model.tank_height_m
-    assert all(h <= trip + 0.005 and h < top - 1e-3 for h, trip in zip(highest, TRIP_M)), highest
+    assert all(h < trip for h, trip in zip(highest, TRIP_M)), highest
     assert runs[name].plant[-1]["t_s"] >= 2390.0  # the whole scenario ran
 
 
