@@ -11,11 +11,12 @@ The record returned is the /qtsd/cycle message; the events of the cycle
 ``estimator_levels_m`` in the record is what the estimator was fed (NaN for
 a channel the safety layer did not trust), so a replay feeds it the same.
 
-``mode`` in the record is ``safe`` only when the safe output was written and
-the driver acknowledged it. A write that failed leaves the outputs unknown:
-the mode is then ``safe_unconfirmed``, ``output_v`` and ``pump_flow_m3s`` are
-NaN (not the command that failed), and the alarm ``outputs_unconfirmed``
-stays until a write succeeds.
+``mode`` in the record is ``safe`` only when the outputs are known to hold the
+safe state: the driver acknowledged that write, and every write that failed
+since asked for the same. A failed write of anything else leaves the outputs
+unknown: the mode is then ``safe_unconfirmed``, ``output_v`` and
+``pump_flow_m3s`` are NaN (not the command that failed), and the alarm
+``outputs_unconfirmed`` stays until a write succeeds.
 """
 
 from __future__ import annotations
@@ -73,6 +74,9 @@ class ControlCycle:
         self._last_fault: str | None = None
         # Upper bounds on what the pumps got while no write was acknowledged (a DAQ holds its outputs).
         self._possible_flows_m3s: tuple[float, float] = (0.0, 0.0)
+        # What the outputs hold for certain: the last acknowledged write, as long as every write that
+        # failed since asked for the same; None: unknown. A DAQ powers up at 0 V.
+        self.outputs_held_v: list[float] | None = [0.0, 0.0]
 
     def _flows_since_last_cycle(self) -> tuple[float, float]:
         """What the pumps delivered at most since the last cycle, for the blind-time budget."""
@@ -152,17 +156,27 @@ class ControlCycle:
         record["write_s"] = time.perf_counter() - t0
         self.applied_flows_m3s = applied if write_fault is None else None
         self.driver_failed = read_fault is not None or write_fault is not None
-        if write_fault:
+        safe_v = list(volts_for_flow(safety.safe_flows_m3s, self.config.pumps))
+        if write_fault is None:
+            self.outputs_held_v = list(volts)
+        else:
             record["fault"] = write_fault if record["fault"] is None else f"{record['fault']}; {write_fault}"
-            # The outputs hold the last acknowledged value or the one that failed: bound the pumps by both.
-            failed = flow_for_volts(volts, self.config.pumps)
-            self._possible_flows_m3s = (max(held[0], failed[0]), max(held[1], failed[1]))
-            mode = SAFE_UNCONFIRMED
-        elif self.driver_failed:
-            mode = "safe"
-        safety.set_alarm("outputs_unconfirmed", write_fault is not None,
-                         f"the pump outputs are unknown: {write_fault}")
-        record.update(pump_flow_m3s=list(applied), output_v=NAN2 if write_fault else list(volts), mode=mode,
+            if self.outputs_held_v != list(volts):
+                # It may have reached some outputs or none: they hold the last acknowledged value or
+                # this one. The blind-time budget counts the larger of the two.
+                self.outputs_held_v = None
+                failed = flow_for_volts(volts, self.config.pumps)
+                self._possible_flows_m3s = (max(held[0], failed[0]), max(held[1], failed[1]))
+        held_v = self.outputs_held_v
+        if held_v is not None and write_fault is not None:
+            applied = flow_for_volts(held_v, self.config.pumps)  # known: what they were last told
+            self._possible_flows_m3s = applied
+        if self.driver_failed:
+            # safe only if the outputs are known to hold the safe state (acknowledged, and unchanged since)
+            mode = "safe" if held_v == safe_v else SAFE_UNCONFIRMED
+        safety.set_alarm("outputs_unconfirmed", held_v is None,
+                         f"the pump outputs are unknown since a write failed: {write_fault}")
+        record.update(pump_flow_m3s=list(applied), output_v=NAN2 if held_v is None else list(held_v), mode=mode,
                       alarms=sorted(safety.alarms), trips=decision.trips)
         self.events.extend(decision.events)
         self.events.extend(safety.take_events())

@@ -105,3 +105,26 @@ def test_the_daemon_on_an_unplugged_usb_4716_says_safe_unconfirmed_not_safe(tmp_
     assert all(not any(c.get("output_v") or []) for c in unplugged)
     stop = events_of(log, "stop")
     assert stop and "safe_unconfirmed" in stop[-1]["detail"] and "outputs in the safe state" not in stop[-1]["detail"]
+
+
+def test_outputs_known_to_hold_the_safe_state_stay_safe_while_writes_fail():
+    # The safe state was written and acknowledged; writes of that same state then fail (the DAQ is
+    # gone): the outputs still hold it, so it is `safe`. Asking for anything else is not confirmed.
+    config = Config()
+    clock = VirtualClock()
+    driver = UnpluggableSim(DEFAULT_SCENARIO, config, clock)
+    driver.open()
+    cycle = ControlCycle(config, driver, build_controller(config))
+    safe_v = [config.pumps.zero_flow_voltage_v[0], config.pumps.zero_flow_voltage_v[1]]  # safe flows 0: pumps off
+    modes = []
+    for k, (mode, unplugged) in enumerate([("auto", False), ("safe", False), ("safe", True), ("safe", True),
+                                           ("auto", True), ("auto", False)]):
+        clock.t_s = 4.0 * k
+        driver.unplugged = unplugged
+        r = cycle.run(clock.t_s, SETPOINT_M, mode)
+        modes.append(r["mode"])
+        if k in (2, 3):
+            assert r["output_v"] == safe_v and "outputs_unconfirmed" not in r["alarms"] and r["fault"]
+        if k == 4:
+            assert all(math.isnan(v) for v in r["output_v"]) and "outputs_unconfirmed" in r["alarms"]
+    assert modes == ["auto", "safe", "safe", "safe", "safe_unconfirmed", "auto"]

@@ -108,6 +108,7 @@ class Daemon:
         if bad:
             raise QtsdError(f"start-up: channel(s) not measuring: {', '.join(bad)}; check the transmitters and wiring")
         self.cycle.applied_flows_m3s = tuple(c.safety.safe_flows_m3s)
+        self.cycle.outputs_held_v = list(safe)  # acknowledged above
         self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
         self.recorder = self._open_recorder()
         path = self.options.socket_path or os.environ.get("QTSD_SOCKET") or c.service.socket_path
@@ -384,7 +385,9 @@ class Daemon:
         reason = getattr(self, "_stop_reason", "stopped")
         self.notifier.stopping(f"stopping ({reason})")
         safe = volts_for_flow(self.config.safety.safe_flows_m3s, self.config.pumps)
-        confirmed = False  # the stop event says "safe" only when the driver acknowledged the safe outputs
+        # The stop event says "safe" only when the driver acknowledged the safe outputs (now, or before the
+        # driver was closed with nothing else written since).
+        confirmed = self.cycle.outputs_held_v == list(safe)
         if self._driver_open:
             try:
                 self.driver.write_outputs_v(safe)
