@@ -8,8 +8,9 @@ events that explain why.
 Rules (thresholds in ``[safety]`` of the configuration):
 - Sensor health per channel: NE43 failed or out of range, a raw value that
   repeats ``stuck_cycles`` times while eq. (1) says the level should have
-  moved by more than the input's resolution (a quiet tank at a steady state
-  reads the same value for hours on a fine ADC; see ``_frozen``), or a reading that disagrees with the physics (eq. (1) run one period
+  moved by more than a few steps of the input (a quiet tank at a steady
+  state reads the same value for hours on a fine ADC; see ``_frozen``), or a
+  reading that disagrees with the physics (eq. (1) run one period
   from the last good levels with the flows the pumps really had) by more than
   ``level_jump_margin_m``. Such a channel is never fed to the estimator; a
   jump that persists ``jump_hold_cycles`` is then accepted as the new level
@@ -35,9 +36,8 @@ Rules (thresholds in ``[safety]`` of the configuration):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-
 from collections import deque
+from dataclasses import dataclass, field
 
 from .blind import BlindLevels
 from .config import Config
@@ -104,11 +104,11 @@ class SafetyLayer:
         self._last_raw = [math.nan] * 4
         self._repeats = [0] * 4
         # Per channel, while its raw reading repeats: where eq. (1) says the level went since the
-        # reading last changed (a window of stuck_cycles values), the model's step when it did, the
-        # rate the readings showed before, and the cycles with a prediction.
+        # reading last changed (a window of stuck_cycles values), the levels and rate it started from,
+        # the rate the readings showed before, and the cycles with a prediction.
         n = s.stuck_cycles
         self._predicted_path = [deque([0.0], maxlen=n) for _ in range(4)]
-        self._frozen_ref: list[tuple | None] = [None] * 4  # (levels, flows, rate) when the prediction began
+        self._frozen_ref: list[tuple | None] = [None] * 4  # (levels, rate) when the prediction began
         self._ramp_m = [0.0] * 4
         self._predicted_cycles = [0] * 4
         self._history = [deque(maxlen=n) for _ in range(4)]  # the last readings, for the rate before a freeze
@@ -201,7 +201,7 @@ class SafetyLayer:
         steady state is not at one of the nominal model): eq. (1) is run one period at a time for
         tank i alone, from its frozen reading, and only the change of its rate since the reading
         froze counts. That change comes from the applied pump flows and from the level of the tank
-        it shares a hole with; the latter counts only beyond two input steps, since a quantised
+        it shares a hole with; the latter counts only beyond STUCK_STEPS of its input, since a quantised
         reading of the neighbour alone would otherwise make a quiet tank move. The rate the
         readings showed over the cycles before the freeze is added (a freeze in mid-ramp).
         """
@@ -220,9 +220,9 @@ class SafetyLayer:
         if self._frozen_ref[i] is None:
             levels = list(best)
             levels[i] = level
-            self._frozen_ref[i] = (levels, tuple(flows_m3s), level_derivatives(levels, flows_m3s, self.tanks)[i])
+            self._frozen_ref[i] = (levels, level_derivatives(levels, flows_m3s, self.tanks)[i])
             return max(path) - min(path)
-        ref_levels, ref_flows, ref_rate = self._frozen_ref[i]
+        ref_levels, ref_rate = self._frozen_ref[i]
         levels = list(ref_levels)
         levels[i] = ref_levels[i] + path[-1]
         moved = best[partner] - ref_levels[partner]
