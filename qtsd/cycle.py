@@ -35,7 +35,7 @@ NAN4 = [math.nan] * 4
 NAN2 = [math.nan] * 2
 SAFE_UNCONFIRMED = "safe_unconfirmed"  # the safe state was asked for and the driver did not acknowledge it
 # Documented input steps of the drivers that do not report one themselves, in shunt volts:
-ADAM_4017_STEP_A = 1e-6  # the ADAM-4017+ reports mA as +dd.ddd (ADAM-4000 manual, data formats): 0.001 mA
+ADAM_4017_STEP_A = 1e-6  # the 4017+ reports mA as +dd.ddd: 1 uA at +-20 mA (ADAM-4000/5000 manuals, appendix B.1)
 USB_4716_BITS = 16  # Advantech USB-4716 datasheet: 16-bit analog inputs
 
 
