@@ -87,7 +87,8 @@ CYCLE_SCHEMA = {
         "previous_flows_m3s": _keyed(_V["previous_flows_m3s"], "flows of the period before, as the controller "
                                                                 "was told; {}: unknown"),
         "output_v": _keyed(_V["output_v"], "analog output voltage of each pump"),
-        "mode": {"type": "string", "enum": ["auto", "manual", "safe"]},
+        # safe_unconfirmed: the safe state was asked for and no write was acknowledged
+        "mode": {"type": "string", "enum": ["auto", "manual", "safe", "safe_unconfirmed"]},
         "fault": {"type": "string", "description": "left out: no fault"},
         "fallback": {"type": "string", "description": "left out: the controller's own solution was used"},
         "compute_s": NUM,

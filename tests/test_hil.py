@@ -67,11 +67,12 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
         d.wait_plant_time(moved + 600)
         _stop(plant)  # unplugged: the modules vanish
         unplugged = time.monotonic()
-        while d.ctl({"cmd": "status"})["output_mode"] != "safe":
-            assert time.monotonic() - unplugged < 1.0, "not safe within a cycle or so of the unplug"
+        # The modules are gone, so no write of the safe state can be acknowledged: the daemon says so.
+        while d.ctl({"cmd": "status"})["output_mode"] != "safe_unconfirmed":
+            assert time.monotonic() - unplugged < 1.0, "safe not asked for within a cycle or so of the unplug"
             time.sleep(0.01)
         status = d.ctl({"cmd": "status"})
-        assert status["fault"] and "adam" in status["fault"]
+        assert status["fault"] and "adam" in status["fault"] and "outputs_unconfirmed" in status["alarms"]
         time.sleep(1.0)  # 50 s of plant time without the plant: the loop keeps its period
         assert d.proc.poll() is None
         plant = _plant(tmp_path, config, link, tmp_path / "plant2.mcap", "--watchdog-dialect", dialect)  # back in
@@ -94,7 +95,7 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
     assert offsets_mm[0] < 0.5 and offsets_mm[1] < 0.5
     cycles = log["/qtsd/cycle"]
     failed = [c for c in cycles if c["fault"]]
-    assert failed and all(c["mode"] == "safe" for c in failed)
+    assert failed and all(c["mode"] == "safe_unconfirmed" and not any(c.get("output_v") or []) for c in failed)
     assert events_of(log, "driver_closed") and events_of(log, "reconnect")
     assert cycles[-1]["mode"] == "auto" and cycles[-1]["fault"] is None
     # A figure, not a test (timings on a shared machine are not): the exchanges against the 80 ms period.

@@ -121,6 +121,7 @@ class Daemon:
         if bad:
             raise QtsdError(f"start-up: channel(s) not measuring: {', '.join(bad)}; check the transmitters and wiring")
         self.cycle.applied_flows_m3s = tuple(c.safety.safe_flows_m3s)
+        self.cycle.outputs_held_v = list(safe)  # acknowledged above
         self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
         self.recorder = self._open_recorder()
         path = self.options.socket_path if self.options.socket_path is not None else (
@@ -443,9 +444,13 @@ class Daemon:
         reason = getattr(self, "_stop_reason", "stopped")
         self.notifier.stopping(f"stopping ({reason})")
         safe = volts_for_flow(self.config.safety.safe_flows_m3s, self.config.pumps)
+        # The stop event says "safe" only when the driver acknowledged the safe outputs (now, or before the
+        # driver was closed with nothing else written since).
+        confirmed = self.cycle.outputs_held_v == list(safe)
         if self._driver_open:
             try:
                 self.driver.write_outputs_v(safe)
+                confirmed = True
             except DriverError as e:
                 self.log.error("fault", detail=f"could not write the safe state on the way out: {e}")
             plant_state = getattr(self.driver, "plant_state", None)
@@ -459,7 +464,9 @@ class Daemon:
             self._driver_open = False
         if self.t0 is not None:
             cycles = self.k - self.deadlines_skipped
-            self.event("stop", f"{reason}: outputs in the safe state after {cycles} cycle(s), "
+            outputs = ("outputs in the safe state" if confirmed else
+                       "safe_unconfirmed: the safe outputs could not be written, the pump outputs are unknown")
+            self.event("stop", f"{reason}: {outputs} after {cycles} cycle(s), "
                                f"{self.deadlines_skipped} deadline(s) skipped, "
                                f"{self.journal.dropped_lines if self.journal else 0} journal line(s) dropped")
         if self.recorder is not None:
