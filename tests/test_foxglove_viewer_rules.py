@@ -316,8 +316,8 @@ def test_every_layout_series_resolves_to_a_number_in_every_log(logs, layout, vie
 def test_a_failed_sensors_level_is_a_gap_not_a_zero(logs, layout, which):
     cycles = read_log(logs[which], "lichtblick")["/qtsd/cycle"]["messages"]
     failed = [(c, i) for c in cycles for i, status in enumerate(c["sensor_status"]) if status == "failed"]
-    # the drill opens the h2 loop (200-240 s); the daemon's 80 cycles see it, the dry run sees the DAQ fail too
-    assert {i for _, i in failed} >= {1} and len(failed) >= 9
+    # the drill opens the h2 loop for 20 s (5 cycles of 4 s at 200 s); the dry run sees the DAQ fail too
+    assert {i for _, i in failed} >= {1} and len(failed) >= 5
     for c, i in failed:
         assert f"h{i + 1}" not in c["levels_m"], c["levels_m"]  # left out: not 0, not null
         assert f"h{i + 1}" not in c["estimator_levels_m"]

@@ -102,7 +102,7 @@ def test_the_daemon_on_an_unplugged_usb_4716_says_safe_unconfirmed_not_safe(tmp_
     log = read_log(d.log)
     unplugged = [c for c in log["/qtsd/cycle"] if c["fault"]]
     assert unplugged and all(c["mode"] == "safe_unconfirmed" for c in unplugged)
-    assert all(not any(c.get("output_v") or []) for c in unplugged)
+    assert all(all(map(math.isnan, c["output_v"])) for c in unplugged)  # unknown: left out of the log
     stop = events_of(log, "stop")
     assert stop and "safe_unconfirmed" in stop[-1]["detail"] and "outputs in the safe state" not in stop[-1]["detail"]
 
