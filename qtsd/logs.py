@@ -13,26 +13,17 @@ from __future__ import annotations
 
 import json
 import math
-import struct
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import InvalidMagic, McapError
-from mcap.records import Channel, Footer, Message, Metadata
-from mcap.stream_reader import StreamReader
-
 from .config import Config, parse_config
 from .errors import ConfigError, QtsdError
-from .recorder import FILE_METADATA, NULLABLE, RUN_METADATA
+from .logfile import Loss, regular_file, walk
+from .recorder import FILE_METADATA, NULLABLE, REPAIR_METADATA, RUN_METADATA, TOPICS
 
-try:  # zstandard raises its own error type for a torn compressed chunk
-    from zstandard import ZstdError
-except ImportError:  # pragma: no cover - zstandard is a dependency
-    ZstdError = McapError
-
-# What a torn tail of a killed file can raise inside the mcap reader.
-_TORN = (McapError, EOFError, struct.error, ZstdError, zlib.error, ValueError, UnicodeDecodeError)
+# What a Loss's kind means to a reader of the report.
+LOSS_KINDS = {"killed": "its writer was killed", "write_error": "a write error stopped the recording",
+              "corrupt": "corrupt bytes"}
 
 
 @dataclass
@@ -49,6 +40,7 @@ class Run:
     # Every message in log order as (topic, message): replay needs events and cycles interleaved.
     messages: list[tuple[str, dict]] = field(default_factory=list, repr=False)
     start_epoch_ns: int = 0  # wall-clock time of t_s = 0: log_time = start_epoch_ns + t_s * 1e9
+    losses: list["LostSpan"] = field(default_factory=list)  # what the files do not give back, and why
 
     @property
     def controller(self) -> str:
@@ -62,6 +54,25 @@ class _File:
     file_metadata: dict[str, str]
     messages: list[tuple[int, str, dict]]  # (log_time_ns, topic, message)
     truncated: bool
+    losses: list[Loss] = field(default_factory=list)
+
+
+@dataclass
+class LostSpan:
+    """Messages a run's files do not give back: after ``after_t_s`` and before ``before_t_s``."""
+
+    file: Path
+    kind: str  # "killed", "write_error", "corrupt"
+    why: str
+    after_t_s: float | None  # the last message read before it (None: the file's start)
+    before_t_s: float | None  # the first message read after it (None: the end of what was read)
+    missing_cycles: int | None = None  # cycles that fell in it, where the cycle numbers or period tell
+
+    def describe(self) -> str:
+        span = ("from the start" if self.after_t_s is None else f"after t = {self.after_t_s:g} s") + \
+               ("" if self.before_t_s is None else f" until t = {self.before_t_s:g} s")
+        n = "" if self.missing_cycles is None else f", {self.missing_cycles} cycles"
+        return f"{self.file.name}: lost {span}{n}: {self.why}"
 
 
 def _decode(topic: str, data: bytes, where: str) -> dict:
@@ -79,49 +90,95 @@ def _decode(topic: str, data: bytes, where: str) -> dict:
 
 
 def _read_file(path: Path) -> _File:
-    try:
-        stream = path.open("rb")
-    except FileNotFoundError:
-        raise QtsdError(f"{path}: no such file") from None
-    except OSError as e:
-        raise QtsdError(f"{path}: cannot read: {e.strerror or e}") from None
-    channels: dict[int, str] = {}
+    """Every message of one file that can be read, and a Loss for each span that cannot (qtsd.logfile)."""
+    walked = walk(path)
+    channels = {cid: c[0] for cid, c in walked.channels.items()}
     metadata: dict[str, str] | None = None
     file_metadata: dict[str, str] = {}
-    messages: list[tuple[int, str, dict]] = []
-    footer = False
-    records = 0
-    with stream:
-        try:
-            for record in StreamReader(stream, skip_magic=False, record_size_limit=1 << 28).records:
-                records += 1
-                if isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                elif isinstance(record, Message):
-                    topic = channels.get(record.channel_id)
-                    if topic is None:
-                        raise QtsdError(f"{path}: a message on channel {record.channel_id}, which was never declared")
-                    messages.append((record.log_time, topic, _decode(topic, record.data, str(path))))
-                elif isinstance(record, Metadata):
-                    if record.name == RUN_METADATA:
-                        metadata = dict(record.metadata)
-                    elif record.name == FILE_METADATA:
-                        file_metadata = dict(record.metadata)
-                elif isinstance(record, Footer):
-                    footer = True
-        except QtsdError:
-            raise
-        except InvalidMagic:
-            raise QtsdError(f"{path}: not an MCAP file (it does not start with the MCAP magic)") from None
-        except _TORN as e:
-            if records == 0:  # not even a header: this is no MCAP file at all
-                raise QtsdError(f"{path}: not an MCAP file ({e})") from None
-            # A killed writer leaves a torn tail: keep everything before it.
-        except OSError as e:
-            raise QtsdError(f"{path}: cannot read: {e.strerror or e}") from None
+    repaired: dict[str, str] = {}
+    for name, values in walked.metadata:
+        if name == RUN_METADATA:
+            metadata = dict(values)
+        elif name == FILE_METADATA:
+            file_metadata = dict(values)
+        elif name == REPAIR_METADATA:
+            repaired = dict(values)
     if metadata is None:
+        if walked.losses:
+            raise QtsdError(f"{path}: not a readable qtsd log ({walked.losses[0].why}, "
+                            f"and no '{RUN_METADATA}' metadata record before it)")
         raise QtsdError(f"{path}: not a qtsd log (no '{RUN_METADATA}' metadata record)")
-    return _File(path, metadata, file_metadata, messages, truncated=not footer)
+    if walked.messages and not channels:
+        # the chunk that declared them was lost and the file has no summary: qtsd declares its
+        # channels in TOPICS order, and the mcap writer numbers them from 1
+        channels = {i + 1: topic for i, topic in enumerate(TOPICS)}
+    messages: list[tuple[int, str, dict]] = []
+    for m in walked.messages:
+        topic = channels.get(m.channel_id)
+        if topic is None:
+            raise QtsdError(f"{path}: a message on channel {m.channel_id}, which was never declared")
+        where = f"{path}: the {topic} message at {m.log_time} ns"
+        try:
+            message = _decode(topic, m.data, str(path))
+        except RecursionError:
+            raise QtsdError(f"{where} is nested too deeply to be a qtsd message") from None
+        check_message(topic, message, where)
+        messages.append((m.log_time, topic, message))
+    losses = list(walked.losses)
+    if repaired:  # closed by `qtsd repair` or the next run: what it lost was recorded then
+        losses.append(Loss(repaired.get("kind", "killed"), repaired.get("why", "its writer was killed"),
+                           _int_or_none(repaired.get("after_ns")), None))
+    return _File(path, metadata, file_metadata, messages, truncated=not walked.closed or bool(repaired),
+                 losses=losses)
+
+
+def _int_or_none(text):
+    try:
+        return int(text)
+    except (TypeError, ValueError):
+        return None
+
+
+def _numbers(v, n: int, nullable: bool) -> bool:
+    return (isinstance(v, list) and len(v) == n
+            and all((type(x) is float or type(x) is int) and (math.isfinite(x) or (nullable and x != x)) for x in v))
+
+
+# What the tools rely on, per topic: field -> (width or None for a number, nullable, required). A log
+# that breaks it was not written by qtsd, and guessing around it could make a replay lie.
+_FIELDS = {
+    "/qtsd/cycle": {"t_s": (None, False, True), "levels_m": (4, True, True), "setpoint_m": (2, False, True),
+                    "pump_flow_m3s": (2, True, False), "estimator_levels_m": (4, True, False),
+                    "estimate_m": (4, False, False), "disturbance_m": (4, False, False),
+                    "controller_flows_m3s": (2, False, False), "output_v": (2, False, False),
+                    "raw_v": (4, True, False), "currents_a": (4, True, False)},
+    "/qtsd/sim/plant": {"t_s": (None, False, True), "levels_m": (4, False, True), "flow_m3s": (2, False, True)},
+    "/qtsd/event": {"t_s": (None, False, True)},
+}
+_STRINGS = {"/qtsd/cycle": ("mode", "qp_status"), "/qtsd/event": ("kind", "detail")}
+MAX_T_S = 1e10  # 300 years: a t_s beyond it cannot be a time of a run
+
+
+def check_message(topic: str, message: dict, where: str) -> None:
+    """QtsdError naming the field when a message does not hold what the tools read from it."""
+    for key, (width, nullable, required) in _FIELDS.get(topic, {}).items():
+        if key not in message:
+            if required:
+                raise QtsdError(f"{where} has no {key}")
+            continue
+        v = message[key]
+        if width is None:
+            if not (type(v) in (int, float) and math.isfinite(v) and abs(v) <= MAX_T_S):
+                raise QtsdError(f"{where}: {key} = {str(v)[:40]} is not a finite number of seconds")
+        elif not _numbers(v, width, nullable):
+            raise QtsdError(f"{where}: {key} = {str(v)[:60]} is not {width} "
+                            f"{'numbers or nulls' if nullable else 'finite numbers'}")
+    if topic == "/qtsd/cycle" and message.get("previous_flows_m3s") is not None \
+            and not _numbers(message["previous_flows_m3s"], 2, True):
+        raise QtsdError(f"{where}: previous_flows_m3s = {str(message['previous_flows_m3s'])[:60]} is not 2 numbers")
+    for key in _STRINGS.get(topic, ()):
+        if key in message and not isinstance(message[key], str):
+            raise QtsdError(f"{where}: {key} = {str(message[key])[:40]} is not a string")
 
 
 def log_files(path: str | Path) -> list[Path]:
@@ -140,6 +197,7 @@ def log_files(path: str | Path) -> list[Path]:
         raise QtsdError(f"{path}: a directory with no .mcap files")
     if not path.exists():
         raise QtsdError(f"{path}: no such file or directory")
+    regular_file(path)
     return [path]
 
 
@@ -155,7 +213,7 @@ def read_run(path: str | Path) -> Run:
         config = parse_config(json.loads(first.metadata["config"]), f"{first.path}: recorded configuration")
     except KeyError:
         raise QtsdError(f"{first.path}: the '{RUN_METADATA}' metadata has no 'config'") from None
-    except ValueError as e:  # not JSON
+    except (ValueError, RecursionError) as e:  # not JSON
         raise QtsdError(f"{first.path}: the recorded configuration is not JSON: {e}") from None
     except ConfigError as e:
         raise QtsdError(f"{e} (a log of another qtsd version?)") from None
@@ -170,7 +228,49 @@ def read_run(path: str | Path) -> Run:
             run.messages.append((topic, message))
             if topic in per_topic:
                 per_topic[topic].append(message)
+    run.losses = _lost_spans(files, run)
     return run
+
+
+def _lost_spans(files: list[_File], run: Run) -> list[LostSpan]:
+    """Each file's losses on the run's time line, with the cause the next file knows and the cycles in them."""
+    import bisect
+
+    def t(ns):
+        return None if ns is None else (ns - run.start_epoch_ns) / 1e9
+
+    cycle_t = [c["t_s"] for c in run.cycles]
+    period = run.config.controller.period_s
+    spans = []
+    for i, f in enumerate(files):
+        following = files[i + 1] if i + 1 < len(files) else None
+        for loss in f.losses:
+            kind, why, before = loss.kind, loss.why, t(loss.before_ns)
+            if loss.before_ns is None and following is not None and following.messages:
+                before = t(following.messages[0][0])
+                first_event = next((m for _, topic, m in following.messages if topic == "/qtsd/event"), None)
+                if kind == "killed" and first_event and first_event.get("kind") == "recording_resumed":
+                    # the recorder abandoned this file after a write error and said so in the next one
+                    kind, why = "write_error", f"the recorder abandoned it: {first_event.get('detail')}"
+            if kind == "killed" and why == "the file ends without its footer":
+                why = "its writer was killed (the file ends without its footer)"
+            span = LostSpan(f.path, kind, why, t(loss.after_ns), before)
+            if span.after_t_s is not None and span.before_t_s is not None:
+                j = bisect.bisect_right(cycle_t, span.after_t_s) - 1
+                k = bisect.bisect_left(cycle_t, span.before_t_s)
+                if 0 <= j < len(cycle_t) and k < len(cycle_t):
+                    a, b = run.cycles[j], run.cycles[k]
+                    if isinstance(a.get("cycle"), int) and isinstance(b.get("cycle"), int):
+                        span.missing_cycles = max(0, b["cycle"] - a["cycle"] - 1)
+                    else:
+                        span.missing_cycles = max(0, round((b["t_s"] - a["t_s"]) / period) - 1)
+            spans.append(span)
+    return spans
+
+
+def describe_losses(run: Run) -> list[str]:
+    """One line per span the log lost, for the tools to print before their results."""
+    return [f"note: {span.describe()}" for span in run.losses]
 
 
 def field_array(cycles: list[dict], key: str, width: int):

@@ -105,6 +105,7 @@ _NULLABLE_SET = frozenset(NULLABLE)
 INDEX_BYTES_PER_CHUNK = 128
 RUN_METADATA = "qtsd"  # version, controller, config, scenario: the same in every file of a run
 FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
+REPAIR_METADATA = "qtsd.repair"  # in a file closed after the fact: what was lost (kind, why, after_ns)
 
 
 def _require_finite(message: dict) -> None:
