@@ -173,6 +173,20 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_repair(args) -> int:
+    from .compact import repair
+
+    walked = repair(args.log_in, args.output)
+    out = args.output or args.log_in
+    if walked is None:
+        print(f"{args.log_in}: closed and whole, nothing to repair")
+        return 0
+    for loss in walked.losses:
+        print(f"note: {loss.why}")
+    print(f"{out}: {len(walked.messages)} messages kept, with summary and chunk index")
+    return 0
+
+
 def _cmd_plant(args) -> int:
     from .config import load_config
     from .plant import run_plant
@@ -265,6 +279,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
     e.add_argument("--csv", required=True, metavar="DIR", help="output directory")
     e.set_defaults(func=_cmd_export)
+
+    rp = sub.add_parser("repair", help="finish a log whose writer was killed: summary and index, so viewers open it")
+    rp.add_argument("log_in", metavar="LOG", help="an MCAP log file")
+    rp.add_argument("-o", "--output", help="write the repaired log here (default: replace LOG, via a temporary file)")
+    rp.set_defaults(func=_cmd_repair)
 
     pl = sub.add_parser("plant", help="the simulated plant in real time behind emulated ADAM modules on a serial line")
     pl.add_argument("scenario", nargs="?", help="scenario TOML: the plant's truth and events (default: Table II)")

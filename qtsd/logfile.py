@@ -208,7 +208,7 @@ class _Walk:
                 break
             pos = end
         if not f.closed:
-            self.lose("killed", "the file ends without its footer")
+            self.lose("killed", "its writer was killed (the file ends without its footer)")
         return f
 
 

@@ -21,9 +21,6 @@ from .errors import ConfigError, QtsdError
 from .logfile import Loss, regular_file, walk
 from .recorder import FILE_METADATA, NULLABLE, REPAIR_METADATA, RUN_METADATA, TOPICS
 
-# What a Loss's kind means to a reader of the report.
-LOSS_KINDS = {"killed": "its writer was killed", "write_error": "a write error stopped the recording",
-              "corrupt": "corrupt bytes"}
 
 
 @dataclass
@@ -69,10 +66,11 @@ class LostSpan:
     missing_cycles: int | None = None  # cycles that fell in it, where the cycle numbers or period tell
 
     def describe(self) -> str:
-        span = ("from the start" if self.after_t_s is None else f"after t = {self.after_t_s:g} s") + \
-               ("" if self.before_t_s is None else f" until t = {self.before_t_s:g} s")
-        n = "" if self.missing_cycles is None else f", {self.missing_cycles} cycles"
-        return f"{self.file.name}: lost {span}{n}: {self.why}"
+        start = "from its start" if self.after_t_s is None else f"after t = {self.after_t_s:g} s"
+        if self.before_t_s is None:  # nothing was read after it
+            return f"{self.file.name}: nothing {start}: {self.why}"
+        n = "" if self.missing_cycles is None else f" ({self.missing_cycles} cycles)"
+        return f"{self.file.name}: lost {start} until t = {self.before_t_s:g} s{n}: {self.why}"
 
 
 def _decode(topic: str, data: bytes, where: str) -> dict:
@@ -126,9 +124,13 @@ def _read_file(path: Path) -> _File:
         messages.append((m.log_time, topic, message))
     losses = list(walked.losses)
     if repaired:  # closed by `qtsd repair` or the next run: what it lost was recorded then
-        losses.append(Loss(repaired.get("kind", "killed"), repaired.get("why", "its writer was killed"),
-                           _int_or_none(repaired.get("after_ns")), None))
-    return _File(path, metadata, file_metadata, messages, truncated=not walked.closed or bool(repaired),
+        try:
+            recorded = json.loads(repaired.get("losses", "[]"))
+            losses += [Loss(str(r["kind"]), f"{r['why']} (repaired)", _int_or_none(r.get("after_ns")),
+                            _int_or_none(r.get("before_ns"))) for r in recorded]
+        except (ValueError, TypeError, KeyError, RecursionError):
+            raise QtsdError(f"{path}: its '{REPAIR_METADATA}' metadata is not what qtsd repair writes") from None
+    return _File(path, metadata, file_metadata, messages, truncated=any(x.kind in ("killed", "write_error") for x in losses),
                  losses=losses)
 
 
@@ -252,8 +254,6 @@ def _lost_spans(files: list[_File], run: Run) -> list[LostSpan]:
                 if kind == "killed" and first_event and first_event.get("kind") == "recording_resumed":
                     # the recorder abandoned this file after a write error and said so in the next one
                     kind, why = "write_error", f"the recorder abandoned it: {first_event.get('detail')}"
-            if kind == "killed" and why == "the file ends without its footer":
-                why = "its writer was killed (the file ends without its footer)"
             span = LostSpan(f.path, kind, why, t(loss.after_ns), before)
             if span.after_t_s is not None and span.before_t_s is not None:
                 j = bisect.bisect_right(cycle_t, span.after_t_s) - 1

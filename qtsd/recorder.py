@@ -7,6 +7,7 @@ a dry run on a virtual clock lays out like a real one.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -162,6 +163,8 @@ class Recorder:
         self._fsync = fsync
         self._file = open(self.path, "wb")
         try:
+            # held until close: `qtsd repair` and the next run's repair leave a file being written alone
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
             self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
             self._writer.start(profile="", library=f"qtsd {__version__}")
             self._start_ns = start_epoch_ns
@@ -199,6 +202,17 @@ class Recorder:
         self._chunks += 1
         if self._fsync:
             os.fsync(self._file.fileno())
+
+    def unlinked(self) -> bool:
+        """The file is no longer reachable by its path (deleted, or its directory removed or moved):
+        what is written to it now is lost the moment it is closed."""
+        st = os.fstat(self._file.fileno())
+        if st.st_nlink == 0:
+            return True
+        try:
+            return os.stat(self.path).st_ino != st.st_ino
+        except OSError:
+            return True
 
     @property
     def size_bytes(self) -> int:

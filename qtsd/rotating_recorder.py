@@ -10,7 +10,17 @@ A write error (a full disk, a removed directory, EFBIG) is caught here and
 never reaches the control loop: the file in use is abandoned (what was
 committed stays readable), messages are dropped while ``fault`` says why,
 and every ``RETRY_S`` of run time a new file is tried, after retention has
-had a chance to free space. The daemon turns ``fault`` into an alarm.
+had a chance to free space. The daemon turns ``fault`` into an alarm. Once a
+new file is open, the abandoned one is repaired (qtsd.compact: summary and
+index, and a note that a write error ended it) in a child process.
+
+A file whose path no longer leads to it (its directory was deleted or moved)
+is found after the commit of the cycle that noticed it: ``fault`` says so for
+that cycle, with how many cycles the lost file held, and recording goes on
+in a new file in a recreated directory.
+
+Files a killed daemon left without footer in the same log directory are
+repaired the same way when the next run starts.
 """
 
 from __future__ import annotations
@@ -22,7 +32,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .compact import TMP_SUFFIX
+from .compact import TMP_SUFFIX, needs_repair
 from .config import RecorderSection
 from .recorder import Recorder
 
@@ -99,8 +109,22 @@ class RotatingRecorder:
         self._last_t_s = 0.0
         self._retry_at_s = 0.0
         self._resumed_after: str | None = None
-        self._compactions: list[subprocess.Popen] = []
+        self._compactions: list[subprocess.Popen] = []  # compactions and repairs in child processes
+        self._cycles_in_file = 0
+        self._abandoned: list[tuple[Path, str]] = []  # files left after a write error, and why
+        self._fault_for_one_cycle = False
+        self.left_behind = self._repair_left_behind()
         self._open(0.0)
+
+    def _repair_left_behind(self) -> list[Path]:
+        """Files of earlier runs here without their footer (a killed daemon): repaired in a child."""
+        try:
+            files = [f for f in sorted(self.directory.glob("run-*/qtsd-*.mcap")) if needs_repair(f)]
+        except OSError:
+            return []
+        if files:
+            self._child(["--repair", *map(str, files)])
+        return files
 
     # -- files -------------------------------------------------------------
     def _open(self, t_s: float) -> None:
@@ -127,9 +151,13 @@ class RotatingRecorder:
             return
         self.files.append(path)
         self._file_start_s = t_s
+        self._cycles_in_file = 0
         if self.fault is not None:
             self._resumed_after = self.fault
             self.fault = None
+        for abandoned, why in self._abandoned:  # space again: give those files their summary
+            self._child(["--repair", "--write-error", why, str(abandoned)])
+        self._abandoned = []
 
     def _failed(self, t_s: float, e: OSError) -> None:
         where = self.directory
@@ -138,18 +166,35 @@ class RotatingRecorder:
             self._recorder.abandon()
             self._recorder = None
         self.fault = f"recording to {where} failed: {_error_text(e)}"
+        if where != self.directory:
+            self._abandoned.append((where, self.fault))
         self._retry_at_s = t_s + RETRY_S
+
+    def _lost_file(self, t_s: float) -> None:
+        """The file was deleted under us: say so this cycle, and go on in a new file right away."""
+        lost = self._recorder.path
+        self._recorder.abandon()
+        self._recorder = None
+        self.fault = (f"{lost} was deleted with {self._cycles_in_file} cycles in it (its directory went away?); "
+                      "they are lost, recording goes on in a new file")
+        self._open(t_s)
+        if self._recorder is not None:  # resumed: the alarm still stands for this one cycle
+            self.fault = self._resumed_after
+            self._fault_for_one_cycle = True
 
     def _compact(self, path: Path) -> None:
         """Rewrite a closed file with large chunks, in a child process: the loop never waits for it."""
+        if self.config.compact:
+            self._child([str(path)])
+
+    def _child(self, args: list[str]) -> None:
+        """``python -m qtsd.compact ARGS`` in a child process at low priority."""
         self._compactions = [p for p in self._compactions if p.poll() is None]
-        if not self.config.compact:
-            return
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [_PACKAGE_ROOT, env.get("PYTHONPATH")]))
         try:
             self._compactions.append(subprocess.Popen(
-                [sys.executable, "-m", "qtsd.compact", str(path)], env=env, stdin=subprocess.DEVNULL,
+                [sys.executable, "-m", "qtsd.compact", *args], env=env, stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL, close_fds=True))
         except OSError:
             pass  # no compaction: the file is complete and readable as it is, only larger
@@ -188,8 +233,15 @@ class RotatingRecorder:
             if t_s >= self._retry_at_s:
                 self._open(t_s)
             return
+        if self._fault_for_one_cycle:
+            self._fault_for_one_cycle = False
+            self.fault = None
         try:
             self._recorder.commit()
+            self._cycles_in_file += 1
+            if self._recorder.unlinked():
+                self._lost_file(t_s)
+                return
             if self._rotate_due(t_s):
                 self._recorder.close()
                 self._compact(self._recorder.path)

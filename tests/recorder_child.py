@@ -50,9 +50,10 @@ def cycle(k: int) -> dict:
             "compute_s": 0.001, "alarms": [], "trips": [], "cycle_s": 0.002}
 
 
-def recorder(directory: str, **overrides) -> RotatingRecorder:
+def recorder(directory: str, start_offset_s: float = 0.0, **overrides) -> RotatingRecorder:
+    """The daemon's recorder in ``directory``; a later run starts ``start_offset_s`` after the first."""
     settings = {"directory": directory, "fsync": False, "compact": False, **overrides}
-    return RotatingRecorder(directory, RecorderSection(**settings), START_NS,
+    return RotatingRecorder(directory, RecorderSection(**settings), START_NS + int(start_offset_s * 1e9),
                             {"version": "test", "controller": "mpc", "config": Config().model_dump_json()})
 
 

@@ -1,0 +1,153 @@
+"""Logs that survive the real world: a killed daemon, a deleted log directory, a copied killed file.
+
+What "indexed" means, and why a killed file needs finishing: Foxglove's and Lichtblick's
+player opens an MCAP file with McapIndexedReader.Initialize, which reads the footer and the
+summary section; a file without a summary is streamed as "unindexed" or fails, and with no
+chunk index or no channels it is not treated as indexed either (lichtblick-suite/lichtblick,
+packages/suite-base/src/players/IterablePlayer/Mcap/McapIterableSource.ts,
+tryCreateIndexedReader). The MCAP specification (foxglove/mcap, website/docs/spec/index.md,
+"Chunk Index", "Statistics", "Footer") asks for a Chunk Index per chunk and the Schema and
+Channel records in the summary. mcap's Python seeking reader (make_reader on a seekable
+file, get_summary) reads exactly that summary, from the footer's summary_start.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from qtsd.logs import read_run
+
+ROOT = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from recorder_child import PERIOD_S, cycle, kill_after, recorder  # noqa: E402
+from service_harness import DaemonProcess  # noqa: E402
+
+
+def _indexed_summary(path: Path):
+    """The summary an indexed viewer reads, or None; with the cycles the indexed reader gives back."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)  # seeking: footer -> summary_start -> summary records
+        try:
+            summary = reader.get_summary()
+        except McapError:  # no footer where the seeking reader looks for it
+            return None, []
+        if summary is None:
+            return None, []
+        cycles = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=["/qtsd/cycle"])]
+    return summary, cycles
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], env=ENV, capture_output=True,
+                          text=True, timeout=60, cwd=cwd)
+
+
+def test_the_next_run_on_the_directory_finishes_the_file_a_killed_daemon_left(tmp_path):
+    last = kill_after("kill", tmp_path, 40, ENV)
+    (killed,) = tmp_path.glob("run-*/*.mcap")
+    with open(killed, "rb") as f:  # as the viewer finds it: no footer, so no summary to seek to
+        assert not f.read().endswith(b"\x89MCAP0\r\n")
+    rec = recorder(str(tmp_path), start_offset_s=3600)  # the next run: a new run directory, same log directory
+    assert rec.left_behind == [killed]
+    rec.write("/qtsd/cycle", 0.0, cycle(0))
+    rec.commit()
+    rec.close()  # waits for the repair child, as it waits for compactions
+    summary, cycles = _indexed_summary(killed)
+    assert summary is not None, "the killed file has still no summary"
+    assert summary.chunk_indexes, "no chunk index: an indexed viewer would not treat it as indexed"
+    assert {c.topic for c in summary.channels.values()} >= {"/qtsd/cycle", "/qtsd/event"}
+    assert summary.statistics is not None and summary.statistics.message_count >= last + 1
+    # every committed cycle is in it, in order, as the indexed reader gives them
+    assert [c["t_s"] for c in cycles][: last + 1] == [k * PERIOD_S for k in range(last + 1)]
+    assert all(c["t_s"] == k * PERIOD_S for k, c in enumerate(cycles))
+    # and qtsd's own reader still says how it ended
+    run = read_run(killed)
+    assert run.truncated and "its writer was killed" in run.losses[-1].why
+
+
+def test_qtsd_repair_finishes_a_copied_file_and_keeps_every_cycle(tmp_path):
+    last = kill_after("kill", tmp_path / "logs", 30, ENV)
+    (killed,) = (tmp_path / "logs").glob("run-*/*.mcap")
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(killed, copy)
+    out = tmp_path / "repaired.mcap"
+    r = _cli("repair", copy, "-o", out)
+    assert r.returncode == 0, r.stderr
+    assert "its writer was killed" in r.stdout
+    summary, cycles = _indexed_summary(out)
+    assert summary is not None and summary.chunk_indexes
+    assert len(cycles) >= last + 1 and cycles[last]["pump_flow_m3s"][0] == cycle(last)["pump_flow_m3s"][0]
+    assert _indexed_summary(copy)[0] is None  # -o leaves the input as it was
+    # in place: through a temporary file and a rename, the same result
+    r = _cli("repair", copy)
+    assert r.returncode == 0, r.stderr
+    assert len(_indexed_summary(copy)[1]) == len(cycles)
+    assert not list(tmp_path.glob("*.compacting"))
+    r = _cli("repair", copy)  # a closed, whole file: nothing to do
+    assert r.returncode == 0 and "nothing to repair" in r.stdout
+
+
+def test_a_file_its_recorder_still_writes_is_not_repaired_in_place(tmp_path):
+    rec = recorder(str(tmp_path))
+    rec.write("/qtsd/cycle", 0.0, cycle(0))
+    rec.commit()
+    (live,) = tmp_path.glob("run-*/*.mcap")
+    r = _cli("repair", live)
+    assert r.returncode == 2 and "still writing it" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    rec.write("/qtsd/cycle", PERIOD_S, cycle(1))
+    rec.commit()
+    rec.close()
+    assert [c["t_s"] for c in read_run(live).cycles] == [0.0, PERIOD_S]
+
+
+def test_a_deleted_log_directory_is_a_fault_within_a_cycle_and_recording_goes_on(tmp_path):
+    rec = recorder(str(tmp_path / "logs"))
+    faults = []
+    for k in range(30):
+        if k == 12:
+            shutil.rmtree(tmp_path / "logs")  # rm -rf of --log-dir while running
+        rec.write("/qtsd/cycle", k * PERIOD_S, cycle(k))
+        rec.commit()
+        faults.append(rec.fault)
+    rec.close()
+    # the commit of cycle 12 went to the deleted file: the fault stands after it, and says how much was lost
+    assert faults[:12] == [None] * 12
+    assert faults[12] is not None and "was deleted with 13 cycles in it" in faults[12]
+    assert faults[13:] == [None] * 17  # one cycle of alarm, then recording works again
+    run = read_run(tmp_path / "logs")  # the directory is back, with a new file of the later cycles
+    assert [c["t_s"] for c in run.cycles] == [k * PERIOD_S for k in range(13, 30)]
+    resumed = [e for e in run.events if e["kind"] == "recording_resumed"]
+    assert resumed and "13 cycles" in resumed[0]["detail"]
+
+
+def test_deleting_the_log_directory_of_a_running_daemon(tmp_path):
+    logs = tmp_path / "logs"
+    d = DaemonProcess(tmp_path, speed=40, log_dir=logs)
+    try:
+        d.wait_ready()
+        d.wait_plant_time(40)
+        shutil.rmtree(logs)
+        gone_at = d.ctl({"cmd": "status"})["t_s"]
+        deadline = time.monotonic() + 20
+        while "recorder_fault" not in d.stderr() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        d.wait_plant_time(gone_at + 40)
+        d.stop()
+    finally:
+        d.kill()
+    alarm = next(json.loads(line) for line in d.stderr().splitlines() if "recorder_fault" in line)
+    assert "was deleted with" in alarm["detail"] and "cycles in it" in alarm["detail"]
+    run = read_run(logs)  # recording resumed in a new file: the later cycles are on disk after SIGTERM
+    assert run.cycles and run.cycles[0]["t_s"] <= gone_at + 2 * 4.0 and run.cycles[-1]["t_s"] >= gone_at + 40
+    # within one cycle: the first cycle of the new file follows the last one of the lost file
+    assert run.cycles[0]["cycle"] * 4.0 <= gone_at + 2 * 4.0
