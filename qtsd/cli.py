@@ -153,8 +153,6 @@ def _cmd_replay(args) -> int:
     run = read_run(args.log_in)
     config = load_config(args.config) if args.config else None
     report = replay(run, config, str(args.log_in))
-    if run.truncated:
-        print(f"note: {args.log_in} ends without its footer (its writer was killed); replayed what it holds")
     print(format_report(report))
     if args.log:
         write_replay_log(args.log, run, report, config or run.config)
@@ -302,7 +300,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from . import logs
+
     args = build_parser().parse_args(argv)
+    logs.loss_reporter = print  # every tool that reads a log says what it lost and why
     try:
         return args.func(args)
     except QtsdError as e:

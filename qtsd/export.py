@@ -79,6 +79,7 @@ def export_csv(run: Run, out_dir: str | Path) -> list[Path]:
             meta[key] = value
     meta["files"] = [str(f) for f in run.files]
     meta["truncated"] = run.truncated
+    meta["losses"] = [span.describe() for span in run.losses]
     path = out / "metadata.json"
     path.write_text(json.dumps(meta, indent=2) + "\n")
     written.append(path)

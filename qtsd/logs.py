@@ -231,7 +231,14 @@ def read_run(path: str | Path) -> Run:
             if topic in per_topic:
                 per_topic[topic].append(message)
     run.losses = _lost_spans(files, run)
+    if loss_reporter is not None:
+        for line in describe_losses(run):
+            loss_reporter(line)
     return run
+
+
+# The CLI sets this (to print): every tool that reads a log then says what the log lost, and why.
+loss_reporter = None
 
 
 def _lost_spans(files: list[_File], run: Run) -> list[LostSpan]:

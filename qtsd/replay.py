@@ -11,6 +11,15 @@ first cycle). A record with ``controller_reset`` resets it after that cycle,
 as the loop did; in a log without that field, a ``controller_reset`` event
 resets it before the next cycle. With the recorded configuration this is a determinism check: every
 command must come back within ``DETERMINISM_TOLERANCE_M3S``.
+
+A log need not begin where its run began: a later file of a rotated run, a
+run whose first files retention deleted, a killed file's remains. Its first
+cycle's step then depends on cycles it does not hold, so that record is not
+compared: the controller starts from the state it carries (``estimate_m``,
+``disturbance_m``, ``controller_flows_m3s``, ``setpoint_m``) and is checked
+from the next cycle on. A gap in the middle (a full disk, a corrupt chunk:
+the cycle numbers ``cycle`` jump, or ``t_s`` jumps by more than a period) is
+reported as a gap and crossed the same way; it is not a difference.
 """
 
 from __future__ import annotations
@@ -44,6 +53,8 @@ class ReplayReport:
     differing_cycles: int  # cycles where a pump differs by more than the tolerance
     first_difference_s: float | None  # t_s of the first such cycle
     wall_s: float
+    started_from_s: float | None = None  # t_s of the record whose state the replay started from (None: the run's start)
+    gaps: list[tuple[float, float, int]] = field(default_factory=list)  # (after t_s, resumed at t_s, cycles missing)
     replayed: list[dict] = field(repr=False, default_factory=list)  # the cycle records as the replay made them
 
     @property
@@ -79,24 +90,76 @@ def _replayed_record(record: dict, result, compute_s: float) -> dict:
     return out
 
 
+def _begins_the_run(record: dict, started: bool, period_s: float) -> bool:
+    """Whether a log's first cycle is its run's first: the daemon's cycle 0; without cycle numbers
+    (a dry run), one after a start event or at t = 0."""
+    if "cycle" in record:
+        return record["cycle"] == 0
+    return started or record["t_s"] < 0.5 * period_s
+
+
+def _gap(previous: dict, record: dict, period_s: float) -> int:
+    """How many cycles are missing between two consecutive records of a log (0: none)."""
+    if isinstance(previous.get("cycle"), int) and isinstance(record.get("cycle"), int):
+        return max(0, record["cycle"] - previous["cycle"] - 1)
+    missing = round((record["t_s"] - previous["t_s"]) / period_s) - 1
+    return missing if record["t_s"] - previous["t_s"] > 1.5 * period_s else 0
+
+
+def _state_of(record: dict):
+    """What a record says the controller stood at after it, or None when it does not say."""
+    keys = ("estimate_m", "disturbance_m", "controller_flows_m3s", "setpoint_m")
+    if record.get("qp_status") == "not_run" or any(not isinstance(record.get(k), list) for k in keys):
+        return None
+    values = [np.asarray(record[k], dtype=float) for k in keys]
+    return values if all(np.all(np.isfinite(v)) for v in values) else None
+
+
 def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayReport:
     """Replay ``run`` with ``config`` (None: the recorded configuration)."""
     same = config is None or config == run.config
     config = config or run.config
     kind = run.controller if same else config.controller.kind
     controller = build_controller(config, kind)
+    period_s = run.config.controller.period_s
     previous = None
     replayed, diffs, times = [], [], []
     coasted = resets = 0
     flagged = False  # the records carry controller_reset themselves
+    started_event = False  # a start event came before the first cycle: the log begins at the run's start
+    need_state = False  # the next record's step depends on cycles the log does not hold
+    started_from = None
+    gaps = []
     started = time.perf_counter()
     for topic, message in run.messages:
         if topic == "/qtsd/event":
+            if message.get("kind") == "start":
+                started_event = True
             if message.get("kind") == "controller_reset" and not flagged:
                 controller.reset()
                 resets += 1
             continue
         if topic != "/qtsd/cycle":
+            continue
+        if previous is None and not _begins_the_run(message, started_event, period_s):
+            need_state = True
+        elif previous is not None and (missing := _gap(previous, message, period_s)):
+            gaps.append((previous["t_s"], message["t_s"], missing))
+            need_state = True
+        if need_state:
+            state = _state_of(message)
+            replayed.append(dict(message))  # not compared: its step needed what the log lost
+            if state is not None:
+                controller.resume_from(*state)
+                need_state = False
+                if started_from is None and not gaps:
+                    started_from = message["t_s"]
+            previous = message
+            if message.get("controller_reset"):
+                controller.reset()
+                need_state = False
+            if "controller_reset" in message:
+                flagged = True
             continue
         # the record says what the controller was told; older logs: the previous record's flows
         applied = _applied(message["previous_flows_m3s"]) if "previous_flows_m3s" in message else _previous_flows(previous)
@@ -132,7 +195,7 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
         mean_abs_diff_m3s=tuple(mean_abs.tolist()), mean_diff_m3s=tuple(mean.tolist()),
         differing_cycles=int(differs.sum()),
         first_difference_s=float(np.asarray(times)[differs][0]) if differs.any() else None,
-        wall_s=wall, replayed=replayed,
+        wall_s=wall, replayed=replayed, started_from_s=started_from, gaps=gaps,
     )
 
 
@@ -160,6 +223,12 @@ def format_report(r: ReplayReport) -> str:
              f"controller {r.controller}, {'the recorded' if r.same_config else 'another'} configuration, "
              f"{r.cycles_per_s:,.0f} cycles/s"]
     worst = max(r.max_abs_diff_m3s)
+    if r.started_from_s is not None:
+        lines.append(f"  the log does not begin at its run's start: replayed from the state recorded at "
+                     f"t = {r.started_from_s:g} s")
+    for after_s, resumed_s, missing in r.gaps:
+        lines.append(f"  gap: {missing} cycles missing after t = {after_s:g} s; resumed from the state recorded at "
+                     f"t = {resumed_s:g} s")
     if r.compared == 0:
         lines.append("  no cycle carried a controller command: nothing to compare")
     elif r.same_config:

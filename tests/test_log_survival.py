@@ -25,6 +25,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from qtsd.logs import read_run
+from qtsd.replay import replay
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -137,7 +138,8 @@ def test_deleting_the_log_directory_of_a_running_daemon(tmp_path):
         d.wait_ready()
         d.wait_plant_time(40)
         shutil.rmtree(logs)
-        gone_at = d.ctl({"cmd": "status"})["t_s"]
+        status = d.ctl({"cmd": "status"})
+        gone_at, gone_cycle = status["t_s"], status["cycle"]
         deadline = time.monotonic() + 20
         while "recorder_fault" not in d.stderr() and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -148,6 +150,9 @@ def test_deleting_the_log_directory_of_a_running_daemon(tmp_path):
     alarm = next(json.loads(line) for line in d.stderr().splitlines() if "recorder_fault" in line)
     assert "was deleted with" in alarm["detail"] and "cycles in it" in alarm["detail"]
     run = read_run(logs)  # recording resumed in a new file: the later cycles are on disk after SIGTERM
-    assert run.cycles and run.cycles[0]["t_s"] <= gone_at + 2 * 4.0 and run.cycles[-1]["t_s"] >= gone_at + 40
-    # within one cycle: the first cycle of the new file follows the last one of the lost file
-    assert run.cycles[0]["cycle"] * 4.0 <= gone_at + 2 * 4.0
+    assert run.cycles and run.cycles[-1]["t_s"] >= gone_at + 40
+    # within one cycle: the commit after the deletion noticed it, and the next cycle is in the new file
+    assert run.cycles[0]["cycle"] <= gone_cycle + 2
+    # and what is left replays from the state its first record carries, not as a failure
+    report = replay(run)
+    assert report.started_from_s == run.cycles[0]["t_s"] and report.reproduced, report

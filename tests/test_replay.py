@@ -107,6 +107,32 @@ def test_a_killed_rotated_run_of_the_real_loop_replays(tmp_path, capsys):
     assert "writer was killed" in out and "reproduced" in out
 
 
+def test_any_part_of_a_rotated_run_replays_from_the_state_its_first_record_carries(tmp_path, capsys):
+    kill_after("sim", tmp_path, 170, ENV)  # files started at 0, 200, 400 and 600 s
+    files = sorted(next(tmp_path.glob("run-*")).glob("*.mcap"))
+    assert len(files) >= 4
+    for part in files[1:]:  # a later file on its own: its first step needed cycles it does not hold
+        run = read_run(part)
+        report = replay(run)
+        assert report.started_from_s == run.cycles[0]["t_s"] > 0
+        assert report.compared == len(run.cycles) - 1 and report.reproduced, report
+        assert main(["replay", str(part)]) == 0
+        assert "replayed from the state recorded at" in capsys.readouterr().out
+    last_before = read_run(files[1]).cycles[-1]["t_s"]
+    first_after = read_run(files[3]).cycles[0]["t_s"]
+    missing = round((first_after - last_before) / 4.0) - 1
+    files[0].unlink()  # retention deleted the first file
+    files[2].unlink()  # and a file in the middle is lost (as a full disk or a corrupt chunk loses cycles)
+    run = read_run(files[1].parent)
+    report = replay(run)
+    assert report.reproduced and report.started_from_s == run.cycles[0]["t_s"]
+    assert report.gaps == [(last_before, first_after, missing)] and missing > 40
+    assert report.compared == len(run.cycles) - 2  # the two records that start the replay are not compared
+    assert main(["replay", str(files[1].parent)]) == 0
+    out = capsys.readouterr().out
+    assert f"gap: {missing} cycles missing after t = {last_before:g} s" in out and "NOT" not in out
+
+
 def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
     # the same killed-run layout, but the reset is taken out of the log: replay must then disagree after it
     kill_after("sim", tmp_path, 80, ENV)

@@ -113,6 +113,16 @@ class OffsetFreeMpc:
         self._plan_age = 0
         self._setpoint.reset()
 
+    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m) -> None:
+        """Stand where the controller that logged a cycle stood after it (a replay of part of a log):
+        its estimate and disturbance estimate, the flows it asked for, and its setpoint."""
+        self.reset()
+        m = self.model
+        self.observer.z = np.concatenate([m.x_from_levels(estimate_m),
+                                          np.asarray(disturbance_m, dtype=float) * LEVEL_SCALE])
+        self._u_last = m.u_from_flows(flows_m3s)
+        self._setpoint(setpoint_m)
+
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
             u = self.model.u_from_flows(applied_flows_m3s)
@@ -192,6 +202,11 @@ class SaturatedLqr:
     def reset(self) -> None:
         self._setpoint.reset()
         self.targets.reset()
+
+    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m) -> None:
+        """The LQR has no state but the setpoint it holds."""
+        self.reset()
+        self._setpoint(setpoint_m)
 
     def coast(self, applied_flows_m3s=None) -> None:
         pass  # no state
