@@ -120,7 +120,8 @@ def repair(path: str | Path, out: str | Path | None = None, kind: str = "killed"
             raise QtsdError(f"{path}: a recorder is still writing it (repair a copy with -o)") from None
         losses = [{"kind": kind if loss.kind == "killed" else loss.kind,
                    "why": (why or loss.why) if loss.kind == "killed" else loss.why,
-                   "after_ns": loss.after_ns, "before_ns": loss.before_ns} for loss in walked.losses]
+                   "after_ns": loss.after_ns, "before_ns": loss.before_ns}
+                  for loss in walked.losses if loss.kind != "summary"]  # the rewrite fixes a bad index
         note = {"losses": json.dumps(losses), "repaired_by": f"qtsd {__version__}"}
         _replace(walked, path, Path(out) if out is not None else None, note)
     return walked

@@ -45,7 +45,7 @@ _ZSTD_FIELD = b"\x04\x00\x00\x00zstd"  # how a zstd chunk's compression field lo
 class Loss:
     """Messages a file does not give back: between two log times (ns; None = the file's start / end)."""
 
-    kind: str  # "killed", "write_error", "corrupt", "message"
+    kind: str  # "killed", "write_error", "corrupt", "summary" (the index only: no message lost)
     why: str
     after_ns: int | None  # the last message read before the loss
     before_ns: int | None = None  # the first message read after it (filled in once known)
@@ -179,12 +179,16 @@ class _Walk:
         f.closed = (len(data) >= 8 + FOOTER_RECORD_BYTES + 8 and data.endswith(MAGIC)
                     and data[-8 - FOOTER_RECORD_BYTES] == OP_FOOTER)
         pos = 8
+        in_summary = False  # past Data End: what follows is the index, which repeats the data section
         while pos < len(data):
             if pos + 9 > len(data):
                 break  # a torn record header
             op = data[pos]
             (length,) = struct.unpack_from("<Q", data, pos + 1)
             end = pos + 9 + length
+            if in_summary and (op not in KNOWN_OPS or end > len(data)):
+                self.lose("summary", f"an unreadable summary record at byte {pos}")
+                break
             if op not in KNOWN_OPS or end > len(data):
                 nxt = _next_chunk(data, pos + 1)
                 if nxt is None:
@@ -206,9 +210,15 @@ class _Walk:
                 self.lose("corrupt", f"{what} at byte {pos} cannot be read: {e}")
             if op == OP_FOOTER:
                 break
+            in_summary = in_summary or op == OP_DATA_END
             pos = end
         if not f.closed:
             self.lose("killed", "its writer was killed (the file ends without its footer)")
+        elif not any(loss.kind == "summary" for loss in f.losses):
+            summary_start, _, summary_crc = struct.unpack_from("<QQI", data, len(data) - 8 - 20)
+            if summary_crc and summary_start <= len(data) and \
+                    zlib.crc32(data[summary_start:len(data) - 8 - 4]) != summary_crc:
+                self.lose("summary", "the summary section does not match its CRC")
         return f
 
 

@@ -66,11 +66,15 @@ class LostSpan:
     missing_cycles: int | None = None  # cycles that fell in it, where the cycle numbers or period tell
 
     def describe(self) -> str:
+        if self.kind == "summary":
+            return (f"{self.file.name}: its index is corrupt ({self.why}); no message is lost, but a viewer "
+                    "cannot seek in it: `qtsd repair` rewrites it")
         start = "from its start" if self.after_t_s is None else f"after t = {self.after_t_s:g} s"
         if self.before_t_s is None:  # nothing was read after it
             return f"{self.file.name}: nothing {start}: {self.why}"
-        n = "" if self.missing_cycles is None else f" ({self.missing_cycles} cycles)"
-        return f"{self.file.name}: lost {start} until t = {self.before_t_s:g} s{n}: {self.why}"
+        n = "" if self.missing_cycles is None else \
+            f" ({self.missing_cycles} cycle{'' if self.missing_cycles == 1 else 's'})"
+        return f"{self.file.name}: lost {start} up to t = {self.before_t_s:g} s{n}: {self.why}"
 
 
 def _decode(topic: str, data: bytes, where: str) -> dict:
