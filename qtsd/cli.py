@@ -299,12 +299,34 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Per command: the option that writes, and the arguments it reads (an output must not be one of them).
+_OUTPUTS = {"replay": ("log", "--log", ("log_in", "config")), "export": ("csv", "--csv", ("log_in",)),
+            "plot": ("output", "-o", ("log",)), "compare": ("out", "--out", ("scenario", "config")),
+            "sim": ("log", "--log", ("scenario", "config")), "plant": ("log", "--log", ("scenario", "config")),
+            "identify": ("out", "--out", ("logs",)), "rehearse": ("log", "--log", ("scenario", "config")),
+            "run": ("log", "--log", ("config", "scenario"))}
+
+
+def _refuse_overwriting_inputs(args) -> None:
+    from .logfile import refuse_output_on_input
+
+    if args.command not in _OUTPUTS:
+        return  # `qtsd repair LOG` rewrites LOG on purpose, through a temporary file
+    dest, option, sources = _OUTPUTS[args.command]
+    inputs = []
+    for name in sources:
+        value = getattr(args, name, None)
+        inputs += value if isinstance(value, list) else [value]
+    refuse_output_on_input(getattr(args, dest, None), inputs, option)
+
+
 def main(argv: list[str] | None = None) -> int:
     from . import logs
 
     args = build_parser().parse_args(argv)
     logs.loss_reporter = print  # every tool that reads a log says what it lost and why
     try:
+        _refuse_overwriting_inputs(args)
         return args.func(args)
     except QtsdError as e:
         print(f"qtsd {args.command}: {e}", file=sys.stderr)

@@ -295,3 +295,19 @@ def walk(path: str | Path) -> WalkedFile:
             i = bisect.bisect_right(times, loss.after_ns)
             loss.before_ns = times[i] if i < len(times) else None
     return f
+
+
+def refuse_output_on_input(output: str | Path | None, inputs, option: str) -> None:
+    """QtsdError when ``output`` would overwrite an input, or land inside an input directory (a run's
+    directory, whose files a later read would take for part of the run)."""
+    if output is None:
+        return
+    out = Path(os.path.realpath(output))
+    for given in inputs:
+        if given is None:
+            continue
+        source = Path(os.path.realpath(given))
+        if out == source or (out.exists() and source.exists() and os.path.samefile(out, source)):
+            raise QtsdError(f"{option} {output}: that is the input {given}; give another path")
+        if source.is_dir() and source in out.parents:
+            raise QtsdError(f"{option} {output}: inside the input directory {given}; give a path outside it")

@@ -104,6 +104,7 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
             "version": __version__, "controller": "none (plant side)",
             "config": config.model_dump_json(), "scenario": scenario.model_dump_json(),
         })
+        recorder.commit()  # as the daemon's: what is committed survives a SIGKILL
     link = Path(args.link) if args.link else None
     stop = {"now": False}
 
@@ -121,6 +122,7 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
               + f"; running {duration_s:g} s (Ctrl-C stops)", flush=True)
         if recorder:
             recorder.event(0.0, "start", json.dumps({"port": path}))
+            recorder.commit()
         next_log, tripped = 0.0, False
         while not stop["now"] and rig.t_s() < duration_s:
             ready, _, _ = select.select([fd], [], [], 0.02)
@@ -140,8 +142,10 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
                 print(f"qtsd plant: t={t:.1f} s: {what}", flush=True)
                 if recorder:
                     recorder.event(t, "watchdog_tripped" if tripped else "watchdog_cleared", "{}")
+                    recorder.commit()
             if recorder and t >= next_log:
                 recorder.write("/qtsd/sim/plant", t, rig.plant.plant_state())
+                recorder.commit()  # once a second: a killed plant loses at most the last second
                 next_log += LOG_PERIOD_S
     except KeyboardInterrupt:
         pass

@@ -156,3 +156,67 @@ def test_deleting_the_log_directory_of_a_running_daemon(tmp_path):
     # and what is left replays from the state its first record carries, not as a failure
     report = replay(run)
     assert report.started_from_s == run.cycles[0]["t_s"] and report.reproduced, report
+
+
+def _one_line_refusal(capsys, argv, victim: Path):
+    from qtsd.cli import main
+
+    before = victim.read_bytes() if victim.is_file() else sorted(p.name for p in victim.iterdir())
+    assert main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and ("that is the input" in err or "inside the input directory" in err), err
+    after = victim.read_bytes() if victim.is_file() else sorted(p.name for p in victim.iterdir())
+    assert after == before  # untouched
+
+
+def test_no_tool_writes_over_its_input(tmp_path, capsys):
+    from qtsd.simulate import run_scenario
+    from qtsd.scenario import load_scenario
+    from qtsd.config import Config
+
+    scenario = tmp_path / "s.toml"
+    shutil.copy(ROOT / "config/scenarios/paper-table2.toml", scenario)
+    log = tmp_path / "dry.mcap"
+    run_scenario(load_scenario(scenario), Config(), "mpc", log)
+    kill_after("kill", tmp_path / "logs", 5, ENV)
+    (run_dir,) = (tmp_path / "logs").glob("run-*")
+    cases = [
+        (["replay", log, "--log", log], log),  # issue 10.6: this used to overwrite the log, /qtsd/sim/plant lost
+        (["replay", run_dir, "--log", run_dir / "replayed.mcap"], run_dir),
+        (["export", log, "--csv", log], log),
+        (["export", run_dir, "--csv", run_dir], run_dir),
+        (["plot", log, "-o", log], log),
+        (["identify", log, "--out", log], log),
+        (["sim", scenario, "--log", scenario], scenario),
+        (["compare", scenario, "--out", scenario], scenario),
+        (["plant", "--pty", scenario, "--log", scenario], scenario),
+        (["rehearse", "drain-a2", "--scenario", scenario, "--log", scenario], scenario),
+        (["run", "--scenario", scenario, "--log", tmp_path / "." / "s.toml"], scenario),
+    ]
+    for argv, victim in cases:
+        _one_line_refusal(capsys, argv, victim)
+
+
+def test_a_killed_plant_leaves_a_log_of_what_it_committed(tmp_path):
+    import signal
+
+    log = tmp_path / "plant.mcap"
+    plant = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--log", str(log), "--speed", "20"],
+                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert plant.stdout.readline().startswith("/dev/pts/")
+        deadline = time.monotonic() + 30
+        states = []
+        while len(states) < 5 and time.monotonic() < deadline:  # what a reader sees while it runs
+            time.sleep(0.2)
+            try:
+                states = read_run(log).plant
+            except Exception:  # noqa: BLE001 - not yet a whole chunk
+                states = []
+    finally:
+        plant.send_signal(signal.SIGKILL)
+        plant.wait()
+    run = read_run(log)
+    assert len(run.plant) >= 5 and run.truncated, "a killed plant must leave what it had committed"
+    assert [e["kind"] for e in run.events][:1] == ["start"]
+    assert all(len(s["levels_m"]) == 4 for s in run.plant)
