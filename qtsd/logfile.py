@@ -37,7 +37,7 @@ OP_METADATA, OP_DATA_END = 0x0C, 0x0F
 KNOWN_OPS = frozenset(range(0x01, 0x10))  # 0x01..0x0F in the spec; qtsd writes no private records
 FOOTER_RECORD_BYTES = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
 CHUNK_FIXED_BYTES = 8 + 8 + 8 + 4  # the fields before the compression string
-MAX_UNCOMPRESSED_BYTES = 1 << 28  # no chunk of a qtsd log comes near; a bigger claim is a flipped byte
+MAX_UNCOMPRESSED_BYTES = 1 << 26  # no chunk of a qtsd log comes near; a bigger claim is a flipped byte
 _ZSTD_FIELD = b"\x04\x00\x00\x00zstd"  # how a zstd chunk's compression field looks: the resync anchor
 
 

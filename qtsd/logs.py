@@ -145,9 +145,17 @@ def _int_or_none(text):
         return None
 
 
+MAX_MAGNITUDE = 1e6  # no quantity qtsd logs comes near, in SI units: beyond it a number is not one of ours
+
+
+def _plausible(x) -> bool:
+    # comparisons, not float(): an int of 400 digits is valid JSON and must not raise OverflowError
+    return (type(x) is float or type(x) is int) and -MAX_MAGNITUDE <= x <= MAX_MAGNITUDE
+
+
 def _numbers(v, n: int, nullable: bool) -> bool:
     return (isinstance(v, list) and len(v) == n
-            and all((type(x) is float or type(x) is int) and (math.isfinite(x) or (nullable and x != x)) for x in v))
+            and all(_plausible(x) or (nullable and type(x) is float and x != x) for x in v))
 
 
 # What the tools rely on, per topic: field -> (width or None for a number, nullable, required). A log
@@ -165,6 +173,11 @@ _STRINGS = {"/qtsd/cycle": ("mode", "qp_status"), "/qtsd/event": ("kind", "detai
 MAX_T_S = 1e10  # 300 years: a t_s beyond it cannot be a time of a run
 
 
+def _short(v) -> str:
+    text = json.dumps(v, default=str)[:60] if not isinstance(v, int) or abs(v) < 10 ** 20 else "a huge integer"
+    return text.replace("NaN", "null")
+
+
 def check_message(topic: str, message: dict, where: str) -> None:
     """QtsdError naming the field when a message does not hold what the tools read from it."""
     for key, (width, nullable, required) in _FIELDS.get(topic, {}).items():
@@ -174,17 +187,17 @@ def check_message(topic: str, message: dict, where: str) -> None:
             continue
         v = message[key]
         if width is None:
-            if not (type(v) in (int, float) and math.isfinite(v) and abs(v) <= MAX_T_S):
-                raise QtsdError(f"{where}: {key} = {str(v)[:40]} is not a finite number of seconds")
+            if not (type(v) in (int, float) and -MAX_T_S <= v <= MAX_T_S):
+                raise QtsdError(f"{where}: {key} = {_short(v)} is not a number of seconds within ±{MAX_T_S:g}")
         elif not _numbers(v, width, nullable):
-            raise QtsdError(f"{where}: {key} = {str(v)[:60]} is not {width} "
-                            f"{'numbers or nulls' if nullable else 'finite numbers'}")
+            raise QtsdError(f"{where}: {key} = {_short(v)} is not {width} "
+                            f"{'numbers or nulls' if nullable else 'numbers'} within ±{MAX_MAGNITUDE:g}")
     if topic == "/qtsd/cycle" and message.get("previous_flows_m3s") is not None \
             and not _numbers(message["previous_flows_m3s"], 2, True):
-        raise QtsdError(f"{where}: previous_flows_m3s = {str(message['previous_flows_m3s'])[:60]} is not 2 numbers")
+        raise QtsdError(f"{where}: previous_flows_m3s = {_short(message['previous_flows_m3s'])} is not 2 numbers")
     for key in _STRINGS.get(topic, ()):
         if key in message and not isinstance(message[key], str):
-            raise QtsdError(f"{where}: {key} = {str(message[key])[:40]} is not a string")
+            raise QtsdError(f"{where}: {key} = {_short(message[key])} is not a string")
 
 
 def log_files(path: str | Path) -> list[Path]:
