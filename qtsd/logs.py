@@ -154,8 +154,17 @@ def _plausible(x) -> bool:
 
 
 def _numbers(v, n: int, nullable: bool) -> bool:
-    return (isinstance(v, list) and len(v) == n
-            and all(_plausible(x) or (nullable and type(x) is float and x != x) for x in v))
+    if type(v) is not list or len(v) != n:
+        return False
+    try:  # one C call: TypeError for a string, a null or a list in it, OverflowError for a 400-digit int
+        total = math.fsum(v)
+    except (TypeError, OverflowError, ValueError):
+        return False
+    if total != total:  # a NaN in it: a null on a nullable field
+        if not nullable:
+            return False
+        v = [x for x in v if x == x]
+    return not v or (min(v) >= -MAX_MAGNITUDE and max(v) <= MAX_MAGNITUDE)
 
 
 # What the tools rely on, per topic: field -> (width or None for a number, nullable, required). A log
