@@ -22,6 +22,7 @@ against it before anything is allocated.
 
 from __future__ import annotations
 
+import bisect
 import os
 import stat
 import struct
@@ -286,8 +287,6 @@ def walk(path: str | Path) -> WalkedFile:
         raise QtsdError(f"{path}: not an MCAP file (nothing after the magic)")
     # each loss ends where the next message read begins
     times = sorted(m.log_time for m in f.messages)
-    import bisect
-
     for loss in f.losses:
         if loss.after_ns is None:
             loss.before_ns = times[0] if times else None

@@ -1,12 +1,12 @@
 """Reading qtsd logs: one MCAP file, or a directory of rotated files, as one run.
 
-Shared by replay, export, plot and identify. A file whose writer was killed
-(no footer, no summary, a torn last chunk) is read up to its last complete
-chunk and marks the run ``truncated``; anything else that is not a qtsd log
-is one ``QtsdError`` naming the file and the fault.
-
-Records are read in file order with the mcap StreamReader, which needs no
-summary section: that is what makes a killed file readable.
+Shared by replay, export, plot and identify. Files are walked record by
+record (qtsd.logfile), which needs no summary section: a file whose writer
+was killed is read up to its last complete chunk and marks the run
+``truncated``, and a chunk that fails its CRC is skipped. Each span that
+could not be read is a ``LostSpan`` in ``Run.losses``, with its cause. A
+message that does not hold what the tools read, and anything else that is
+not a qtsd log, is one ``QtsdError`` naming the file and the fault.
 """
 
 from __future__ import annotations
