@@ -259,6 +259,9 @@ class RotatingRecorder:
             except OSError as e:
                 self._failed(self._last_t_s, e)
             self._recorder = None
+        for abandoned, why in self._abandoned:  # stopped while the fault lasted: finish them if there is room
+            self._child(["--repair", "--write-error", why, str(abandoned)])
+        self._abandoned = []
         deadline = time.monotonic() + wait_s
         for p in self._compactions:
             try:
