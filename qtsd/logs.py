@@ -268,7 +268,8 @@ loss_reporter = None
 
 
 def _lost_spans(files: list[_File], run: Run) -> list[LostSpan]:
-    """Each file's losses on the run's time line, with the cause the next file knows and the cycles in them."""
+    """Each file's losses on the run's time line, with the cause the next file knows and the cycles in them;
+    and the files of the run that are not there (a part number skipped)."""
     import bisect
 
     def t(ns):
@@ -279,15 +280,23 @@ def _lost_spans(files: list[_File], run: Run) -> list[LostSpan]:
     spans = []
     for i, f in enumerate(files):
         following = files[i + 1] if i + 1 < len(files) else None
-        for loss in f.losses:
-            kind, why, before = loss.kind, loss.why, t(loss.before_ns)
-            if loss.before_ns is None and following is not None and following.messages:
+        found = [(loss.kind, loss.why, loss.after_ns, loss.before_ns) for loss in f.losses]
+        part, next_part = _int_or_none(f.file_metadata.get("part")), None
+        if following is not None:
+            next_part = _int_or_none(following.file_metadata.get("part"))
+        if part is not None and next_part is not None and next_part > part + 1 and f.messages:
+            gone = f"part {part + 1}" if next_part == part + 2 else f"parts {part + 1} to {next_part - 1}"
+            found.append(("missing_file", f"{gone} of the run is not in {f.path.parent} (deleted?)",
+                          f.messages[-1][0], None))
+        for kind, why, after_ns, before_ns in found:
+            before = t(before_ns)
+            if before_ns is None and following is not None and following.messages:
                 before = t(following.messages[0][0])
                 first_event = next((m for _, topic, m in following.messages if topic == "/qtsd/event"), None)
                 if kind == "killed" and first_event and first_event.get("kind") == "recording_resumed":
                     # the recorder abandoned this file after a write error and said so in the next one
                     kind, why = "write_error", f"the recorder abandoned it: {first_event.get('detail')}"
-            span = LostSpan(f.path, kind, why, t(loss.after_ns), before)
+            span = LostSpan(f.path, kind, why, t(after_ns), before)
             if span.after_t_s is not None and span.before_t_s is not None:
                 j = bisect.bisect_right(cycle_t, span.after_t_s) - 1
                 k = bisect.bisect_left(cycle_t, span.before_t_s)

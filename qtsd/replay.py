@@ -17,9 +17,9 @@ run whose first files retention deleted, a killed file's remains. Its first
 cycle's step then depends on cycles it does not hold, so that record is not
 compared: the controller starts from the state it carries (``estimate_m``,
 ``disturbance_m``, ``controller_flows_m3s``, ``setpoint_m``) and is checked
-from the next cycle on. A gap in the middle (a full disk, a corrupt chunk:
-the cycle numbers ``cycle`` jump, or ``t_s`` jumps by more than a period) is
-reported as a gap and crossed the same way; it is not a difference.
+from the next cycle on. A gap in the middle (a full disk, a corrupt chunk, a
+file of the run that is not there: ``Run.losses`` says where) is reported as
+a gap and crossed the same way; it is not a difference.
 """
 
 from __future__ import annotations
@@ -54,7 +54,8 @@ class ReplayReport:
     first_difference_s: float | None  # t_s of the first such cycle
     wall_s: float
     started_from_s: float | None = None  # t_s of the record whose state the replay started from (None: the run's start)
-    gaps: list[tuple[float, float, int]] = field(default_factory=list)  # (after t_s, resumed at t_s, cycles missing)
+    # (after t_s, resumed at t_s, cycles missing, why)
+    gaps: list[tuple[float, float, int, str]] = field(default_factory=list)
     replayed: list[dict] = field(repr=False, default_factory=list)  # the cycle records as the replay made them
 
     @property
@@ -98,12 +99,25 @@ def _begins_the_run(record: dict, started: bool, period_s: float) -> bool:
     return started or record["t_s"] < 0.5 * period_s
 
 
-def _gap(previous: dict, record: dict, period_s: float) -> int:
-    """How many cycles are missing between two consecutive records of a log (0: none)."""
-    if isinstance(previous.get("cycle"), int) and isinstance(record.get("cycle"), int):
-        return max(0, record["cycle"] - previous["cycle"] - 1)
-    missing = round((record["t_s"] - previous["t_s"]) / period_s) - 1
-    return missing if record["t_s"] - previous["t_s"] > 1.5 * period_s else 0
+def _gap(previous: dict, record: dict, period_s: float, losses) -> tuple[int, str] | None:
+    """(cycles missing, why) when the log lost cycles between two consecutive records, else None.
+
+    The log says so (a span it could not read, a file of the run that is not there). Without
+    cycle numbers (a dry run, which never skips a period) a jump in t_s says so too. The
+    daemon's cycle numbers alone do not: it skips the numbers of periods it missed, and its
+    controller stepped once per cycle all the same.
+    """
+    for span in losses:
+        if span.kind == "summary" or span.missing_cycles == 0:
+            continue
+        if (span.after_t_s is None or span.after_t_s < record["t_s"]) and \
+                (span.before_t_s is None or span.before_t_s > previous["t_s"]):
+            if isinstance(previous.get("cycle"), int) and isinstance(record.get("cycle"), int):
+                return max(0, record["cycle"] - previous["cycle"] - 1), span.why
+            return max(0, round((record["t_s"] - previous["t_s"]) / period_s) - 1), span.why
+    if "cycle" not in record and record["t_s"] - previous["t_s"] > 1.5 * period_s:
+        return round((record["t_s"] - previous["t_s"]) / period_s) - 1, "the log has no cycles in between"
+    return None
 
 
 def _state_of(record: dict):
@@ -143,8 +157,8 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
             continue
         if previous is None and not _begins_the_run(message, started_event, period_s):
             need_state = True
-        elif previous is not None and (missing := _gap(previous, message, period_s)):
-            gaps.append((previous["t_s"], message["t_s"], missing))
+        elif previous is not None and (gap := _gap(previous, message, period_s, run.losses)):
+            gaps.append((previous["t_s"], message["t_s"], *gap))
             need_state = True
         if need_state:
             state = _state_of(message)
@@ -226,9 +240,9 @@ def format_report(r: ReplayReport) -> str:
     if r.started_from_s is not None:
         lines.append(f"  the log does not begin at its run's start: replayed from the state recorded at "
                      f"t = {r.started_from_s:g} s")
-    for after_s, resumed_s, missing in r.gaps:
-        lines.append(f"  gap: {missing} cycles missing after t = {after_s:g} s; resumed from the state recorded at "
-                     f"t = {resumed_s:g} s")
+    for after_s, resumed_s, missing, why in r.gaps:
+        lines.append(f"  gap: {missing} cycles missing after t = {after_s:g} s ({why}); resumed from the state "
+                     f"recorded at t = {resumed_s:g} s, not compared")
     if r.compared == 0:
         lines.append("  no cycle carried a controller command: nothing to compare")
     elif r.same_config:

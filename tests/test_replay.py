@@ -126,11 +126,25 @@ def test_any_part_of_a_rotated_run_replays_from_the_state_its_first_record_carri
     run = read_run(files[1].parent)
     report = replay(run)
     assert report.reproduced and report.started_from_s == run.cycles[0]["t_s"]
-    assert report.gaps == [(last_before, first_after, missing)] and missing > 40
+    assert [g[:3] for g in report.gaps] == [(last_before, first_after, missing)] and missing > 40
+    assert "part 3 of the run is not in" in report.gaps[0][3]
     assert report.compared == len(run.cycles) - 2  # the two records that start the replay are not compared
     assert main(["replay", str(files[1].parent)]) == 0
     out = capsys.readouterr().out
     assert f"gap: {missing} cycles missing after t = {last_before:g} s" in out and "NOT" not in out
+
+
+def test_cycle_numbers_the_daemon_skipped_are_no_gap(tmp_path):
+    # a late daemon skips the numbers of the periods it missed (service/loop.py), but its controller
+    # stepped once per cycle: nothing is missing, and every command must still be compared
+    kill_after("sim", tmp_path, 60, ENV)
+    run = read_run(tmp_path)
+    numbered = iter(range(10_000))
+    run.messages = [(t, {**m, "cycle": (k := next(numbered)) + (3 if k >= 20 else 0)} if t == "/qtsd/cycle" else m)
+                    for t, m in run.messages]
+    run.cycles = [m for t, m in run.messages if t == "/qtsd/cycle"]
+    report = replay(run)
+    assert report.gaps == [] and report.compared == len(run.cycles) and report.reproduced, report
 
 
 def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
