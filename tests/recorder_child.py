@@ -4,6 +4,7 @@
     python recorder_child.py diskfull DIR LIMIT  # RLIMIT_FSIZE = LIMIT bytes until a fault, 0 for 5 cycles, then lifted
     python recorder_child.py sim DIR           # the real control cycle on the simulated plant, files rotated
                                                # every 200 s; prints "committed K" after each commit
+    python recorder_child.py simfull DIR LIMIT  # that cycle for 150 cycles, with diskfull's disk, then closes
 
 It uses RotatingRecorder exactly as the daemon will: write() the cycle's
 messages, then commit() once per cycle, and never a try/except around them.
@@ -91,8 +92,9 @@ def diskfull(directory: str, limit_bytes: int) -> None:
                       "files": [str(f) for f in rec.files]}))
 
 
-def sim(directory: str) -> None:
-    """The loop the daemon will run, on the simulated plant and a virtual clock, never ending."""
+def sim(directory: str, limit_bytes: int | None = None) -> None:
+    """The loop the daemon will run, on the simulated plant and a virtual clock, never ending; with
+    ``limit_bytes``, 150 cycles on a disk that fills up as diskfull's does, then a clean close."""
     from drivers.sim import SimDriver
     from qtsd.control import build_controller
     from qtsd.cycle import ControlCycle
@@ -104,9 +106,14 @@ def sim(directory: str) -> None:
     driver = SimDriver(DEFAULT_SCENARIO, config, clock)
     driver.open()
     loop = ControlCycle(config, driver, build_controller(config))
+    hard = first_fault = None
+    if limit_bytes is not None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, hard))
     rec = recorder(directory, rotate_interval_s=200.0, compact=True)  # as the daemon: compact closed files
     k = 0
-    while True:
+    while limit_bytes is None or k < 150:
         clock.t_s = t = k * PERIOD_S
         sp = DEFAULT_SCENARIO.setpoint_at(t % DEFAULT_SCENARIO.duration_s)
         record = loop.run(t, (sp.h2_m, sp.h4_m))
@@ -117,7 +124,14 @@ def sim(directory: str) -> None:
         rec.write("/qtsd/cycle", t, record)
         rec.commit()
         print(f"committed {k}", flush=True)
+        if limit_bytes is not None:
+            if rec.fault and first_fault is None:
+                first_fault = k
+                resource.setrlimit(resource.RLIMIT_FSIZE, (0, hard))  # full for the new files too
+            if first_fault is not None and k == first_fault + 5:
+                resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
         k += 1
+    rec.close()
 
 
 if __name__ == "__main__":
@@ -125,5 +139,7 @@ if __name__ == "__main__":
         kill(sys.argv[2])
     elif sys.argv[1] == "sim":
         sim(sys.argv[2])
+    elif sys.argv[1] == "simfull":
+        sim(sys.argv[2], int(sys.argv[3]))
     else:
         diskfull(sys.argv[2], int(sys.argv[3]))

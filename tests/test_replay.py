@@ -134,6 +134,24 @@ def test_any_part_of_a_rotated_run_replays_from_the_state_its_first_record_carri
     assert f"gap: {missing} cycles missing after t = {last_before:g} s" in out and "NOT" not in out
 
 
+def test_a_full_disk_gap_is_reported_as_a_gap_not_as_non_determinism(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    child = Path(__file__).resolve().parent / "recorder_child.py"
+    subprocess.run([sys.executable, str(child), "simfull", str(tmp_path), "25000"], env=ENV, check=True,
+                   stdout=subprocess.DEVNULL, timeout=120)
+    run = read_run(tmp_path)
+    assert len(run.cycles) < 150  # the disk was full for a while: cycles were dropped
+    report = replay(run)
+    (gap,) = report.gaps
+    assert gap[2] == 150 - len(run.cycles) and "File too large" in gap[3]
+    assert report.reproduced and report.compared == len(run.cycles) - 1, report
+    assert main(["replay", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"gap: {gap[2]} cycles missing" in out and "NOT reproduced" not in out
+
+
 def test_cycle_numbers_the_daemon_skipped_are_no_gap(tmp_path):
     # a late daemon skips the numbers of the periods it missed (service/loop.py), but its controller
     # stepped once per cycle: nothing is missing, and every command must still be compared
