@@ -160,8 +160,6 @@ def _cmd_replay(args) -> int:
     run = read_run(args.log_in)
     config = load_config(args.config) if args.config else None
     report = replay(run, config, str(args.log_in))
-    if run.truncated:
-        print(f"note: {args.log_in} ends without its footer (its writer was killed); replayed what it holds")
     print(format_report(report))
     if args.log:
         write_replay_log(args.log, run, report, config or run.config)
@@ -177,6 +175,20 @@ def _cmd_export(args) -> int:
     run = read_run(args.log_in)
     for path in export_csv(run, args.csv):
         print(path)
+    return 0
+
+
+def _cmd_repair(args) -> int:
+    from .compact import repair
+
+    walked = repair(args.log_in, args.output)
+    out = args.output or args.log_in
+    if walked is None:
+        print(f"{args.log_in}: closed and whole, nothing to repair")
+        return 0
+    for loss in walked.losses:
+        print(f"note: {loss.why}")
+    print(f"{out}: {len(walked.messages)} messages kept, with summary and chunk index")
     return 0
 
 
@@ -274,6 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--csv", required=True, metavar="DIR", help="output directory")
     e.set_defaults(func=_cmd_export)
 
+    rp = sub.add_parser("repair", help="finish a log whose writer was killed: summary and index, so viewers open it")
+    rp.add_argument("log_in", metavar="LOG", help="an MCAP log file")
+    rp.add_argument("-o", "--output", help="write the repaired log here (default: replace LOG, via a temporary file)")
+    rp.set_defaults(func=_cmd_repair)
+
     pl = sub.add_parser("plant", help="the simulated plant in real time behind emulated ADAM modules on a serial line")
     pl.add_argument("scenario", nargs="?", help="scenario TOML: the plant's truth and events (default: Table II)")
     line = pl.add_mutually_exclusive_group(required=True)
@@ -308,9 +325,34 @@ def _one_line(message: str) -> str:
     return "; ".join(part.strip() for part in message.splitlines() if part.strip())
 
 
+# Per command: the option that writes, and the arguments it reads (an output must not be one of them).
+_OUTPUTS = {"replay": ("log", "--log", ("log_in", "config")), "export": ("csv", "--csv", ("log_in",)),
+            "plot": ("output", "-o", ("log",)), "compare": ("out", "--out", ("scenario", "config")),
+            "sim": ("log", "--log", ("scenario", "config")), "plant": ("log", "--log", ("scenario", "config")),
+            "identify": ("out", "--out", ("logs",)), "rehearse": ("log", "--log", ("scenario", "config")),
+            "run": ("log", "--log", ("config", "scenario"))}
+
+
+def _refuse_overwriting_inputs(args) -> None:
+    from .logfile import refuse_output_on_input
+
+    if args.command not in _OUTPUTS:
+        return  # `qtsd repair LOG` rewrites LOG on purpose, through a temporary file
+    dest, option, sources = _OUTPUTS[args.command]
+    inputs = []
+    for name in sources:
+        value = getattr(args, name, None)
+        inputs += value if isinstance(value, list) else [value]
+    refuse_output_on_input(getattr(args, dest, None), inputs, option)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from . import logs
+
     args = build_parser().parse_args(argv)
+    logs.loss_reporter = print  # every tool that reads a log says what it lost and why
     try:
+        _refuse_overwriting_inputs(args)
         return args.func(args)
     except QtsdError as e:
         print(f"qtsd {args.command}: {_one_line(str(e))}", file=sys.stderr)

@@ -7,6 +7,7 @@ a dry run on a virtual clock lays out like a real one.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
@@ -137,6 +138,7 @@ NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_
 INDEX_BYTES_PER_CHUNK = 128
 RUN_METADATA = "qtsd"  # version, controller, config, scenario, log_format: the same in every file of a run
 FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
+REPAIR_METADATA = "qtsd.repair"  # in a file closed after the fact: what was lost (kind, why, after_ns)
 
 _INF = (math.inf, -math.inf)
 
@@ -220,6 +222,8 @@ class Recorder:
         self._fsync = fsync
         self._file = open(self.path, "wb")
         try:
+            # held until close: `qtsd repair` and the next run's repair leave a file being written alone
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
             self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
             self._writer.start(profile="", library=f"qtsd {__version__}")
             self._start_ns = start_epoch_ns
@@ -255,6 +259,17 @@ class Recorder:
         self._chunks += 1
         if self._fsync:
             os.fsync(self._file.fileno())
+
+    def unlinked(self) -> bool:
+        """The file is no longer reachable by its path (deleted, or its directory removed or moved):
+        what is written to it now is lost the moment it is closed."""
+        st = os.fstat(self._file.fileno())
+        if st.st_nlink == 0:
+            return True
+        try:
+            return os.stat(self.path).st_ino != st.st_ino
+        except OSError:
+            return True
 
     @property
     def size_bytes(self) -> int:

@@ -107,6 +107,64 @@ def test_a_killed_rotated_run_of_the_real_loop_replays(tmp_path, capsys):
     assert "writer was killed" in out and "reproduced" in out
 
 
+def test_any_part_of_a_rotated_run_replays_from_the_state_its_first_record_carries(tmp_path, capsys):
+    kill_after("sim", tmp_path, 170, ENV)  # files started at 0, 200, 400 and 600 s
+    files = sorted(next(tmp_path.glob("run-*")).glob("*.mcap"))
+    assert len(files) >= 4
+    for part in files[1:]:  # a later file on its own: its first step needed cycles it does not hold
+        run = read_run(part)
+        report = replay(run)
+        assert report.started_from_s == run.cycles[0]["t_s"] > 0
+        assert report.compared == len(run.cycles) - 1 and report.reproduced, report
+        assert main(["replay", str(part)]) == 0
+        assert "replayed from the state recorded at" in capsys.readouterr().out
+    last_before = read_run(files[1]).cycles[-1]["t_s"]
+    first_after = read_run(files[3]).cycles[0]["t_s"]
+    missing = round((first_after - last_before) / 4.0) - 1
+    files[0].unlink()  # retention deleted the first file
+    files[2].unlink()  # and a file in the middle is lost (as a full disk or a corrupt chunk loses cycles)
+    run = read_run(files[1].parent)
+    report = replay(run)
+    assert report.reproduced and report.started_from_s == run.cycles[0]["t_s"]
+    assert [g[:3] for g in report.gaps] == [(last_before, first_after, missing)] and missing > 40
+    assert "part 3 of the run is not in" in report.gaps[0][3]
+    assert report.compared == len(run.cycles) - 2  # the two records that start the replay are not compared
+    assert main(["replay", str(files[1].parent)]) == 0
+    out = capsys.readouterr().out
+    assert f"gap: {missing} cycles missing after t = {last_before:g} s" in out and "NOT" not in out
+
+
+def test_a_full_disk_gap_is_reported_as_a_gap_not_as_non_determinism(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    child = Path(__file__).resolve().parent / "recorder_child.py"
+    subprocess.run([sys.executable, str(child), "simfull", str(tmp_path), "25000"], env=ENV, check=True,
+                   stdout=subprocess.DEVNULL, timeout=120)
+    run = read_run(tmp_path)
+    assert len(run.cycles) < 150  # the disk was full for a while: cycles were dropped
+    report = replay(run)
+    (gap,) = report.gaps
+    assert gap[2] == 150 - len(run.cycles) and "File too large" in gap[3]
+    assert report.reproduced and report.compared == len(run.cycles) - 1, report
+    assert main(["replay", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"gap: {gap[2]} cycles missing" in out and "NOT reproduced" not in out
+
+
+def test_cycle_numbers_the_daemon_skipped_are_no_gap(tmp_path):
+    # a late daemon skips the numbers of the periods it missed (service/loop.py), but its controller
+    # stepped once per cycle: nothing is missing, and every command must still be compared
+    kill_after("sim", tmp_path, 60, ENV)
+    run = read_run(tmp_path)
+    numbered = iter(range(10_000))
+    run.messages = [(t, {**m, "cycle": (k := next(numbered)) + (3 if k >= 20 else 0)} if t == "/qtsd/cycle" else m)
+                    for t, m in run.messages]
+    run.cycles = [m for t, m in run.messages if t == "/qtsd/cycle"]
+    report = replay(run)
+    assert report.gaps == [] and report.compared == len(run.cycles) and report.reproduced, report
+
+
 def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
     # the same killed-run layout, but the reset is taken out of the log: replay must then disagree after it
     kill_after("sim", tmp_path, 80, ENV)
