@@ -7,6 +7,7 @@ ADAM-4017+ range codes are those of p. 4-16 (07 = 4-20 mA, 08 = +-10 V). Checksu
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -95,7 +96,7 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
     assert offsets_mm[0] < 0.5 and offsets_mm[1] < 0.5
     cycles = log["/qtsd/cycle"]
     failed = [c for c in cycles if c["fault"]]
-    assert failed and all(c["mode"] == "safe_unconfirmed" and not any(c.get("output_v") or []) for c in failed)
+    assert failed and all(c["mode"] == "safe_unconfirmed" and all(map(math.isnan, c["output_v"])) for c in failed)
     assert events_of(log, "driver_closed") and events_of(log, "reconnect")
     assert cycles[-1]["mode"] == "auto" and cycles[-1]["fault"] is None
     # A figure, not a test (timings on a shared machine are not): the exchanges against the 80 ms period.

@@ -64,13 +64,13 @@ def test_a_failed_write_is_safe_unconfirmed_with_unknown_outputs_until_a_write_s
     assert after[0]["mode"] in ("auto", "safe") and "outputs_unconfirmed" not in after[0]["alarms"]
     assert all(math.isfinite(v) for v in after[0]["output_v"])
     assert ("alarm_cleared", "outputs_unconfirmed") in cycle.events
-    # The log holds the unknown outputs as null, and every message still meets the channel's schema.
+    # The log leaves the unknown outputs out (no key per pump), and every message still meets the channel's schema.
     with open(log, "rb") as f:
         cycles = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
     for c in cycles:
         jsonschema.validate(c, TOPICS["/qtsd/cycle"])
     assert [c["mode"] for c in cycles[3:6]] == ["safe_unconfirmed"] * 3
-    assert all(not any(c.get("output_v") or []) for c in cycles[3:6])
+    assert all(c["output_v"] == {} and c["pump_flow_m3s"] == {} for c in cycles[3:6])
 
 
 def test_the_daemon_on_an_unplugged_usb_4716_says_safe_unconfirmed_not_safe(tmp_path, region, daqnavi_library):
