@@ -35,6 +35,13 @@ class Driver(ABC):
     def close(self) -> None:
         """Release the device; safe to call twice."""
 
+    def plant_truth(self) -> dict | None:
+        """The true plant state (``/qtsd/sim/plant``) where the driver has one (the simulated DAQ), else None.
+
+        A real DAQ cannot know the truth; the loop logs it when it is there, without asking what driver it has.
+        """
+        return None
+
     def __enter__(self):
         self.open()
         return self

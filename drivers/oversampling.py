@@ -33,6 +33,9 @@ class Oversampled(Driver):
             raise AttributeError(name)
         return getattr(self.inner, name)
 
+    def plant_truth(self) -> dict | None:
+        return self.inner.plant_truth()
+
     def open(self) -> None:
         self.inner.open()
 

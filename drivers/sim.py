@@ -168,6 +168,8 @@ class SimDriver(Driver):
         t = self._advance_to_clock()
         return {"t_s": t, "levels_m": list(self.plant.levels_m), "flow_m3s": list(self.plant.flows_m3s)}
 
+    plant_truth = plant_state  # the Driver interface: the loop logs the truth without sniffing for this driver
+
     # -- the physical world -----------------------------------------------
 
     def _require_open(self, what: str) -> None:

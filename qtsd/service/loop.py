@@ -291,9 +291,9 @@ class Daemon:
             self.event(kind, detail, t_s)
         self.cycle.events.clear()
         self.recorder.write("/qtsd/cycle", t_s, record)
-        plant_state = getattr(self.driver, "plant_state", None)
-        if plant_state is not None:
-            self.recorder.write("/qtsd/sim/plant", t_s, plant_state())
+        truth = self.driver.plant_truth()
+        if truth is not None:
+            self.recorder.write("/qtsd/sim/plant", t_s, truth)
         self.recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
         self._check_journal(t_s)
         fault = self.recorder.fault
@@ -453,10 +453,9 @@ class Daemon:
                 confirmed = True
             except DriverError as e:
                 self.log.error("fault", detail=f"could not write the safe state on the way out: {e}")
-            plant_state = getattr(self.driver, "plant_state", None)
-            if plant_state is not None and self.recorder is not None:  # the plant's own view of the stop
-                state = plant_state()
-                self.recorder.write("/qtsd/sim/plant", state["t_s"], state)
+            truth = self.driver.plant_truth()
+            if truth is not None and self.recorder is not None:  # the plant's own view of the stop
+                self.recorder.write("/qtsd/sim/plant", truth["t_s"], truth)
             try:
                 self.driver.close()
             except DriverError:
