@@ -200,10 +200,11 @@ def _numbers(v, n: int, nullable: bool) -> bool:
 # What the tools rely on, per topic: field -> (width or None for a number, nullable, required). A log
 # that breaks it was not written by qtsd, and guessing around it could make a replay lie.
 _FIELDS = {
+    # A cycle's vectors: form 2 can leave any of their keys out (unknown), so each may hold NaN.
     "/qtsd/cycle": {"t_s": (None, False, True), "levels_m": (4, True, True), "setpoint_m": (2, False, True),
                     "pump_flow_m3s": (2, True, False), "estimator_levels_m": (4, True, False),
-                    "estimate_m": (4, False, False), "disturbance_m": (4, False, False),
-                    "controller_flows_m3s": (2, False, False), "output_v": (2, True, False),
+                    "estimate_m": (4, True, False), "disturbance_m": (4, True, False),
+                    "controller_flows_m3s": (2, True, False), "output_v": (2, True, False),
                     "raw_v": (4, True, False), "currents_a": (4, True, False)},
     "/qtsd/sim/plant": {"t_s": (None, False, True), "levels_m": (4, False, True), "flow_m3s": (2, False, True)},
     "/qtsd/event": {"t_s": (None, False, True)},

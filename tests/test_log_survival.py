@@ -24,7 +24,7 @@ from pathlib import Path
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from qtsd.logs import read_run
+from qtsd.logs import read_run, to_record
 from qtsd.replay import replay
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,7 +44,8 @@ def _indexed_summary(path: Path):
             return None, []
         if summary is None:
             return None, []
-        cycles = [json.loads(m.data) for _, ch, m in reader.iter_messages(topics=["/qtsd/cycle"])]
+        cycles = [to_record("/qtsd/cycle", json.loads(m.data))
+                  for _, ch, m in reader.iter_messages(topics=["/qtsd/cycle"])]
     return summary, cycles
 
 

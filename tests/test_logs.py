@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from qtsd.config import Config
@@ -145,21 +146,31 @@ def _cli(*args, cwd=None):
 
 
 def test_the_same_run_in_either_form_reads_back_to_the_same_records(tmp_path):
-    # the 0.1.0 log was made from this scenario; the dry run is deterministic, so a run of today's
-    # code must read back to the very records the 0.1.0 log reads back to, NaN and None included
+    # The records of the 0.1.0 log, written again by today's recorder (form 2), must read back to the
+    # very records form 1 reads back to, NaN and None included. (Re-running the scenario would compare
+    # behaviour, which has changed since 0.1.0: the blind-time budget, safe_unconfirmed.)
+    old_run = read_run(OLD_LOG)
     new = tmp_path / "new.mcap"
-    assert _cli("sim", ROOT / "tests" / "data" / "qtsd-0.1.0-drill.toml", "--log", new)[0] == 0
-    old_run, new_run = read_run(OLD_LOG), read_run(new)
+    with Recorder(new, old_run.start_epoch_ns, dict(old_run.metadata)) as recorder:
+        for topic, message in old_run.messages:
+            if topic == "/qtsd/event":
+                recorder.event(message["t_s"], message["kind"], message["detail"])
+            else:
+                recorder.write(topic, message["t_s"], message)
+    new_run = read_run(new)
     assert "log_format" not in old_run.metadata and new_run.metadata["log_format"] == "2"
     assert len(old_run.cycles) == len(new_run.cycles) == 60
-    assert _comparable(new_run.cycles) == _comparable(old_run.cycles)
-    assert _comparable(new_run.plant) == _comparable(old_run.plant)
+    assert _comparable(new_run.cycles, drop=()) == _comparable(old_run.cycles, drop=())
+    assert _comparable(new_run.plant, drop=()) == _comparable(old_run.plant, drop=())
     assert new_run.events == old_run.events
     # and the unknowns are there: an open h2 loop, a DAQ that fails (no flows known the cycle after)
     assert any(math.isnan(c["levels_m"][1]) and not math.isnan(c["levels_m"][0]) for c in new_run.cycles)
     assert any(all(math.isnan(v) for v in c["levels_m"]) for c in new_run.cycles)
-    assert new_run.cycles[0]["previous_flows_m3s"] is None and new_run.cycles[0]["fault"] is None
-    assert any(c["fault"] for c in new_run.cycles)
+    # and the form-2 messages on disk leave the unknown keys out rather than writing null
+    with open(new, "rb") as f:
+        raw = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=["/qtsd/cycle"])]
+    assert any("h2" not in c["levels_m"] and "h1" in c["levels_m"] for c in raw)
+    assert not any(v is None for c in raw for key in ("levels_m", "pump_flow_m3s") for v in c[key].values())
 
 
 def test_a_qtsd_0_1_0_log_still_replays_exports_and_plots(tmp_path):
