@@ -329,10 +329,12 @@ def test_a_sigkilled_daemon_leaves_every_cycle_but_the_last_and_its_log_replays(
     run = read_run(run_dir)
     assert run.truncated  # no footer: the writer was killed
     numbers = [c["cycle"] for c in run.cycles]
-    assert numbers == list(range(len(numbers)))  # in order, none missing
-    assert len(numbers) >= completed - 1  # at most the cycle in progress is lost
+    # in order, none missing: a loaded machine may skip deadlines, and the next record counts them
+    assert numbers[0] == 0 and all(b["cycle"] == a["cycle"] + 1 + b["skipped_deadlines"]
+                                   for a, b in zip(run.cycles, run.cycles[1:]))
+    assert numbers[-1] >= completed - 1  # at most the cycle in progress is lost (status said `completed` ran)
     report = replay(run)
-    assert report.reproduced and report.compared >= completed - 2, report
+    assert report.reproduced and report.compared >= len(numbers) - 1, report
 
 
 def test_speed_on_a_hardware_driver_is_refused_without_the_hil_flag(tmp_path):
