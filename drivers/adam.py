@@ -43,12 +43,52 @@ import math
 import re
 import termios
 import time
-from typing import Sequence
+from typing import Annotated, Literal, Sequence
 
 import serial
+from pydantic import Field, model_validator
+
+from qtsd.section import Volts
 
 from .adam_protocol import format_value, frame, parse_readings, parse_values, unframe
 from .base import Driver, DriverError
+from .hardware import HardwareDriverSection
+
+
+class AdamDriverSection(HardwareDriverSection):
+    """ADAM-4017+ (inputs, 4-20 mA range) and ADAM-4024 (outputs) on RS-485, ASCII protocol."""
+
+    kind: Literal["adam"]
+    port: Annotated[str, Field(min_length=1)] = "/dev/ttyUSB0"
+    baudrate: Literal[1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200] = 9600
+    input_address: Annotated[int, Field(ge=0, le=255)] = 1  # ADAM-4017+
+    output_address: Annotated[int, Field(ge=0, le=255)] = 2  # ADAM-4024
+    input_channels: Annotated[list[Annotated[int, Field(ge=0, le=7)]], Field(min_length=4, max_length=4)] = [0, 1, 2, 3]
+    output_channels: Annotated[list[Annotated[int, Field(ge=0, le=3)]], Field(min_length=2, max_length=2)] = [0, 1]
+    checksum: bool = False
+    timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.1
+    retries: Annotated[int, Field(ge=0, le=10)] = 2
+    # The ADAM-4024's communication watchdog period and emergency-stop data (README: what the manual
+    # documents of them, and what is assumed).
+    host_watchdog_s: Annotated[float, Field(ge=0.1, le=999.9)] = 10.0
+    # Within the pumps' output range (checked across sections); the ADAM-4024 spans +-10 V.
+    safe_output_v: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.0, 0.0]
+
+    @model_validator(mode="after")
+    def _distinct_modules(self):
+        if self.input_address == self.output_address:
+            raise ValueError(f"input_address and output_address must differ (both {self.input_address})")
+        return self
+
+    def check_with(self, config) -> None:
+        pumps = config.pumps
+        for j, v in enumerate(self.safe_output_v):
+            if not pumps.output_min_v <= v <= pumps.output_max_v:
+                raise ValueError(
+                    f"driver.safe_output_v[{j}] ({v}) must lie within the pumps' output range "
+                    f"[{pumps.output_min_v}, {pumps.output_max_v}] V"
+                )
+
 
 INPUT_RANGE = "07"  # 4-20 mA (p. 4-16)
 INPUT_RANGES = {"07": "4-20 mA", "08": "+-10 V", "09": "+-5 V", "0A": "+-1 V", "0B": "+-500 mV", "0C": "+-150 mV",
@@ -277,3 +317,8 @@ class AdamDriver(Driver):
                 port.close()
             except (serial.SerialException, OSError, termios.error):
                 pass
+
+
+def build(config, scenario=None, clock=None) -> AdamDriver:
+    """The registry's factory (drivers.make_driver): the driver of ``config.driver``, not opened."""
+    return AdamDriver(config.driver, config.sensors.shunt_resistance_ohm)

@@ -13,10 +13,32 @@ from __future__ import annotations
 import ctypes
 import math
 import os
-from typing import Sequence
+from typing import Annotated, Literal, Sequence
+
+from pydantic import Field
+
+from qtsd.section import OUTPUT_MAX_V
 
 from .base import Driver, DriverError
+from .hardware import FourChannels, HardwareDriverSection, TwoChannels
 from ._native import bind, load_library
+
+
+class ComediDriverSection(HardwareDriverSection):
+    """Any Comedi-supported board (e.g. PCI-1716 under adv_pci1710) through comedilib."""
+
+    kind: Literal["comedi"]
+    device: Annotated[str, Field(min_length=1)] = "/dev/comedi0"
+    # Subdevice numbers; -1 = the first analog input / output subdevice the board has.
+    input_subdevice: Annotated[int, Field(ge=-1, le=255)] = -1
+    output_subdevice: Annotated[int, Field(ge=-1, le=255)] = -1
+    input_channels: FourChannels = [0, 1, 2, 3]
+    output_channels: TwoChannels = [0, 1]
+    # The narrowest input range that covers [0, this] volts is picked at open.
+    input_max_v: Annotated[float, Field(gt=0, le=OUTPUT_MAX_V)] = 5.0
+    analog_reference: Literal["ground", "common", "diff"] = "ground"
+    library: Annotated[str, Field(min_length=1)] = "libcomedi.so.0"
+
 
 COMEDI_SUBD_AI = 1
 COMEDI_SUBD_AO = 2
@@ -178,3 +200,8 @@ class ComediDriver(Driver):
         if self._dev is not None:
             dev, self._dev = self._dev, None
             self._f["comedi_close"](dev)
+
+
+def build(config, scenario=None, clock=None) -> ComediDriver:
+    """The registry's factory (drivers.make_driver): the driver of ``config.driver``, not opened."""
+    return ComediDriver(config.driver, (config.pumps.output_min_v, config.pumps.output_max_v))

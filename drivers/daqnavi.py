@@ -14,10 +14,30 @@ from __future__ import annotations
 
 import ctypes
 import math
-from typing import Sequence
+from typing import Annotated, Literal, Sequence
+
+from pydantic import Field
 
 from .base import Driver, DriverError
+from .hardware import FourChannels, HardwareDriverSection, TwoChannels
 from ._native import bind, load_library
+
+
+class DaqNaviDriverSection(HardwareDriverSection):
+    """An Advantech DAQ (the paper's USB-4716) through DAQNavi's libbiodaq.so."""
+
+    kind: Literal["daqnavi"]
+    device: Annotated[str, Field(min_length=1, max_length=63)] = "USB-4716,BID#0"
+    input_channels: FourChannels = [0, 1, 2, 3]  # AI of h1..h4
+    output_channels: TwoChannels = [0, 1]  # AO of pump A, pump B
+    # DAQNavi ValueRange of each input: 4-20 mA x 220 ohm = 0.88-4.4 V fits 0-5 V.
+    input_range: Literal["0-5V", "0-10V", "+-5V", "+-10V"] = "0-5V"
+    output_range: Literal["0-5V", "0-10V"] = "0-5V"
+    library: Annotated[str, Field(min_length=1)] = "libbiodaq.so"
+    # A digital output line (port = line // 8, bit = line % 8) toggled after every successful write
+    # of the pumps, for a watchdog relay in the pump supply (README "When the DAQ is lost"). None: off.
+    heartbeat_do_channel: Annotated[int, Field(ge=0, le=255)] | None = None
+
 
 SCE_INSTANT_AI = 1
 SCE_INSTANT_AO = 8
@@ -232,3 +252,8 @@ class DaqNaviDriver(Driver):
             if ctrl is not None:
                 setattr(self, attr, None)
                 self._f["TDaqCtrlBase_Dispose"](ctrl)
+
+
+def build(config, scenario=None, clock=None) -> DaqNaviDriver:
+    """The registry's factory (drivers.make_driver): the driver of ``config.driver``, not opened."""
+    return DaqNaviDriver(config.driver)

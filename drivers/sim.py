@@ -20,15 +20,34 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Annotated, Callable, Literal, Sequence
 
 import numpy as np
+from pydantic import Field, model_validator
 
-from qtsd.config import Config, DriverSection
 from qtsd.physics import TankParameters, integrate, merge_levels
-from qtsd.scenario import DaqError, Leak, OutletArea, PumpFail, Scenario, SensorBias, SensorOpen, SensorStuck
+from qtsd.section import BaseDriverSection, Volts
 
 from .base import Driver, DriverError
+
+if TYPE_CHECKING:  # qtsd.config and qtsd.scenario build on this module's section (the driver registry)
+    from qtsd.config import Config
+    from qtsd.scenario import Scenario
+
+
+class SimDriverSection(BaseDriverSection):
+    """The simulated DAQ (kind = "sim")."""
+
+    kind: Literal["sim"] = "sim"
+    # ADC of the simulated DAQ (the USB-4716: 16 bit over 0-5 V at the gain used).
+    adc_bits: Annotated[int, Field(ge=8, le=24)] = 16
+    adc_range_v: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.0, 5.0]
+
+    @model_validator(mode="after")
+    def _range_ordered(self):
+        if self.adc_range_v[0] >= self.adc_range_v[1]:
+            raise ValueError(f"adc_range_v = [low, high] needs low < high, got {self.adc_range_v}")
+        return self
 
 # A real NE43 transmitter saturates here instead of following the level.
 TRANSMITTER_MIN_A = 3.8e-3
@@ -71,6 +90,8 @@ class SimDriver(Driver):
     name = "sim"
 
     def __init__(self, scenario: Scenario, config: Config, clock: Callable[[], float]):
+        from qtsd.scenario import DaqError, Leak, OutletArea, PumpFail, SensorBias, SensorOpen, SensorStuck
+
         scenario.check_fits(config)  # a level above the tank top or a hole wider than the tank
         self._clock = clock
         self._sensors = config.sensors
@@ -88,7 +109,7 @@ class SimDriver(Driver):
         self._noise: list[float] = []  # drawn in blocks: one numpy call per 256 reads, same stream
         # A configuration of a hardware driver (a lab's own file, rehearsed in a dry run) has no
         # simulated ADC: the sim section's defaults (the USB-4716's 16 bits over 0-5 V) stand in.
-        adc = config.driver if config.driver.kind == "sim" else DriverSection()
+        adc = config.driver if config.driver.kind == "sim" else SimDriverSection()
         lo_v, hi_v = adc.adc_range_v
         self._adc_lo_v = lo_v
         self._adc_step_v = (hi_v - lo_v) / 2 ** adc.adc_bits
@@ -192,6 +213,8 @@ class SimDriver(Driver):
         return t
 
     def _apply_steps(self, t_s: float) -> None:
+        from qtsd.scenario import OutletArea
+
         while self._next_step < len(self._steps) and self._steps[self._next_step].at_s <= t_s:
             e = self._steps[self._next_step]
             i = e.tank - 1
@@ -227,3 +250,12 @@ class SimDriver(Driver):
         code = round((volts - self._adc_lo_v) / self._adc_step_v)
         code = min(max(code, 0), self._adc_max_code)
         return self._adc_lo_v + code * self._adc_step_v
+
+
+def build(config: Config, scenario: Scenario | None = None, clock: Callable[[], float] | None = None) -> SimDriver:
+    """The registry's factory (drivers.make_driver): the simulated DAQ on ``scenario``'s plant at ``clock``'s time."""
+    missing = [name for name, given in (("scenario", scenario), ("clock", clock)) if given is None]
+    if missing:
+        raise ValueError(f"driver.kind = 'sim': the simulated DAQ needs the loaded scenario and the loop's clock "
+                         f"(make_driver(config, scenario, clock)); not given: {', '.join(missing)}")
+    return SimDriver(scenario, config, clock)

@@ -12,12 +12,17 @@ import re
 import stat
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, model_validator
+from pydantic import Discriminator, Field, Tag, ValidationError, model_validator
+
+from drivers import driver_kinds, driver_section
 
 from .errors import ConfigError
 from .physics import TankParameters
+from .section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts
+
+__all__ = ["OUTPUT_MAX_V", "OUTPUT_MIN_V", "Section", "Volts"]  # qtsd.section's, for the code that took them from here
 
 NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (NAMUR NE43)
 
@@ -31,7 +36,6 @@ MAX_PROBLEMS_SHOWN = 3
 # (Bryson weights 1/scale^2, the exact discretisation, the Kalman DARE) stay finite.
 PERIOD_MIN_S, PERIOD_MAX_S = 0.1, 3600.0
 STALL_MIN_S = 0.05  # a hardware cycle's read and write alone take milliseconds (`qtsd bench --drivers`)
-OUTPUT_MIN_V, OUTPUT_MAX_V = -10.0, 10.0  # the widest analog output of the supported DAQs (+-10 V)
 FLOW_MAX_M3S = 1e-3  # 1 l/s: far above any laboratory pump
 LEVEL_MAX_M = 10.0  # a tank height or calibration span beyond this is not a laboratory tank
 
@@ -40,17 +44,9 @@ Area = Annotated[float, Field(ge=1e-5, le=1.0)]  # a tank cross-section, m^2
 Hole = Annotated[float, Field(ge=1e-9, le=0.1)]  # an outlet or wall hole, m^2
 Flow = Annotated[float, Field(gt=0, le=FLOW_MAX_M3S)]
 Level = Annotated[float, Field(ge=0, le=LEVEL_MAX_M)]
-Volts = Annotated[float, Field(ge=OUTPUT_MIN_V, le=OUTPUT_MAX_V)]
 Noise = Annotated[float, Field(ge=1e-7, le=1.0)]  # a standard deviation in m per period
 FlowScale = Annotated[float, Field(ge=1e-9, le=FLOW_MAX_M3S)]
 Seconds = Annotated[float, Field(ge=0.001, le=86400.0)]
-
-
-class Section(BaseModel):
-    # inf and nan are valid TOML floats but never a valid plant number. Strict: a string or a
-    # boolean is never taken for a number ("4", true), nor a number for a boolean; an integer
-    # is still a valid float (TOML writes `period_s = 4`).
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class ModelSection(Section):
@@ -244,21 +240,6 @@ class PumpsSection(Section):
         return self
 
 
-class DriverSection(Section):
-    """The simulated DAQ (kind = "sim")."""
-
-    kind: Literal["sim"] = "sim"
-    # ADC of the simulated DAQ (the USB-4716: 16 bit over 0-5 V at the gain used).
-    adc_bits: Annotated[int, Field(ge=8, le=24)] = 16
-    adc_range_v: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.0, 5.0]
-
-    @model_validator(mode="after")
-    def _range_ordered(self):
-        if self.adc_range_v[0] >= self.adc_range_v[1]:
-            raise ValueError(f"adc_range_v = [low, high] needs low < high, got {self.adc_range_v}")
-        return self
-
-
 class SafetySection(Section):
     """The safety layer's rules: it runs after the controller and decides what reaches the pumps.
 
@@ -344,87 +325,9 @@ class RecorderSection(Section):
         return self
 
 
-SimDriverSection = DriverSection
-Channel = Annotated[int, Field(ge=0, le=255)]
-FourChannels = Annotated[list[Channel], Field(min_length=4, max_length=4)]
-TwoChannels = Annotated[list[Channel], Field(min_length=2, max_length=2)]
-
-
-class HardwareDriverSection(Section):
-    """What every hardware driver shares: oversampling of the four inputs."""
-
-    # Reads per channel per cycle, combined by ``oversampling_filter``; 1 = no oversampling.
-    oversampling: Annotated[int, Field(ge=1, le=1000)] = 1
-    oversampling_filter: Literal["mean", "median"] = "median"
-
-    @model_validator(mode="after")
-    def _distinct_channels(self):
-        for name in ("input_channels", "output_channels"):
-            chans = getattr(self, name, None)
-            if chans is not None and len(set(chans)) != len(chans):
-                raise ValueError(f"{name} must be distinct, got {chans}")
-        return self
-
-
-class DaqNaviDriverSection(HardwareDriverSection):
-    """An Advantech DAQ (the paper's USB-4716) through DAQNavi's libbiodaq.so."""
-
-    kind: Literal["daqnavi"]
-    device: Annotated[str, Field(min_length=1, max_length=63)] = "USB-4716,BID#0"
-    input_channels: FourChannels = [0, 1, 2, 3]  # AI of h1..h4
-    output_channels: TwoChannels = [0, 1]  # AO of pump A, pump B
-    # DAQNavi ValueRange of each input: 4-20 mA x 220 ohm = 0.88-4.4 V fits 0-5 V.
-    input_range: Literal["0-5V", "0-10V", "+-5V", "+-10V"] = "0-5V"
-    output_range: Literal["0-5V", "0-10V"] = "0-5V"
-    library: Annotated[str, Field(min_length=1)] = "libbiodaq.so"
-    # A digital output line (port = line // 8, bit = line % 8) toggled after every successful write
-    # of the pumps, for a watchdog relay in the pump supply (README "When the DAQ is lost"). None: off.
-    heartbeat_do_channel: Annotated[int, Field(ge=0, le=255)] | None = None
-
-
-class ComediDriverSection(HardwareDriverSection):
-    """Any Comedi-supported board (e.g. PCI-1716 under adv_pci1710) through comedilib."""
-
-    kind: Literal["comedi"]
-    device: Annotated[str, Field(min_length=1)] = "/dev/comedi0"
-    # Subdevice numbers; -1 = the first analog input / output subdevice the board has.
-    input_subdevice: Annotated[int, Field(ge=-1, le=255)] = -1
-    output_subdevice: Annotated[int, Field(ge=-1, le=255)] = -1
-    input_channels: FourChannels = [0, 1, 2, 3]
-    output_channels: TwoChannels = [0, 1]
-    # The narrowest input range that covers [0, this] volts is picked at open.
-    input_max_v: Annotated[float, Field(gt=0, le=OUTPUT_MAX_V)] = 5.0
-    analog_reference: Literal["ground", "common", "diff"] = "ground"
-    library: Annotated[str, Field(min_length=1)] = "libcomedi.so.0"
-
-
-class AdamDriverSection(HardwareDriverSection):
-    """ADAM-4017+ (inputs, 4-20 mA range) and ADAM-4024 (outputs) on RS-485, ASCII protocol."""
-
-    kind: Literal["adam"]
-    port: Annotated[str, Field(min_length=1)] = "/dev/ttyUSB0"
-    baudrate: Literal[1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200] = 9600
-    input_address: Annotated[int, Field(ge=0, le=255)] = 1  # ADAM-4017+
-    output_address: Annotated[int, Field(ge=0, le=255)] = 2  # ADAM-4024
-    input_channels: Annotated[list[Annotated[int, Field(ge=0, le=7)]], Field(min_length=4, max_length=4)] = [0, 1, 2, 3]
-    output_channels: Annotated[list[Annotated[int, Field(ge=0, le=3)]], Field(min_length=2, max_length=2)] = [0, 1]
-    checksum: bool = False
-    timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.1
-    retries: Annotated[int, Field(ge=0, le=10)] = 2
-    # The ADAM-4024's communication watchdog period and emergency-stop data (README: what the manual
-    # documents of them, and what is assumed).
-    host_watchdog_s: Annotated[float, Field(ge=0.1, le=999.9)] = 10.0
-    # Within the pumps' output range (checked across sections); the ADAM-4024 spans +-10 V.
-    safe_output_v: Annotated[list[Volts], Field(min_length=2, max_length=2)] = [0.0, 0.0]
-
-    @model_validator(mode="after")
-    def _distinct_modules(self):
-        if self.input_address == self.output_address:
-            raise ValueError(f"input_address and output_address must differ (both {self.input_address})")
-        return self
-
-
-DRIVER_KINDS = ("sim", "daqnavi", "comedi", "adam")
+# The [driver] table: one section per registered driver, each in its own module (drivers.REGISTRY).
+DRIVER_KINDS = driver_kinds()
+DriverSection = SimDriverSection = driver_section("sim")  # the default: a file without [driver] runs the simulated DAQ
 
 
 def _driver_kind(value) -> str:
@@ -435,10 +338,7 @@ def _driver_kind(value) -> str:
 
 
 AnyDriverSection = Annotated[
-    Annotated[DriverSection, Tag("sim")]
-    | Annotated[DaqNaviDriverSection, Tag("daqnavi")]
-    | Annotated[ComediDriverSection, Tag("comedi")]
-    | Annotated[AdamDriverSection, Tag("adam")],
+    Union[tuple(Annotated[driver_section(kind), Tag(kind)] for kind in DRIVER_KINDS)],
     Discriminator(_driver_kind),
 ]
 
@@ -489,13 +389,7 @@ class Config(Section):
                     f"({pumps.output_max_v} V), below limits.flow_min_m3s ({lim.flow_min_m3s}): it cannot run "
                     "(check pumps.zero_flow_voltage_v, flow_per_volt_m3s or the flow table)"
                 )
-        if isinstance(self.driver, AdamDriverSection):
-            for j, v in enumerate(self.driver.safe_output_v):
-                if not pumps.output_min_v <= v <= pumps.output_max_v:
-                    raise ValueError(
-                        f"driver.safe_output_v[{j}] ({v}) must lie within the pumps' output range "
-                        f"[{pumps.output_min_v}, {pumps.output_max_v}] V"
-                    )
+        self.driver.check_with(self)  # a driver's own rules against the other sections
         if self.service.initial_setpoint_m is not None:
             from .check import setpoint_feasible  # check.py builds on this module
 

@@ -19,12 +19,13 @@ import signal
 import time
 from pathlib import Path
 
+from drivers.adam import AdamDriverSection
 from drivers.adam_emulator import INPUT_RANGES, Adam4017, Adam4024, AdamBus, PtyPort
 from drivers.base import DriverError
 from drivers.sim import SimDriver
 
 from . import __version__
-from .config import AdamDriverSection, Config, DriverSection
+from .config import Config, DriverSection
 from .errors import QtsdError
 from .scenario import Scenario
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.sim import SimDriver
+from drivers import make_driver
 
 from . import __version__
 from .config import Config
@@ -108,7 +108,7 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
     kind = controller_kind or config.controller.kind
     controller = build_controller(config, kind)
     clock = VirtualClock()
-    driver = SimDriver(scenario, config, clock)
+    driver = make_driver(config, scenario, clock, kind="sim")  # a lab's hardware config runs dry too
     recorder = None
     if log_path is not None:
         metadata = {

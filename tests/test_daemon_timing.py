@@ -11,10 +11,12 @@ import time
 
 import pytest
 
+from drivers import make_driver
 from qtsd.config import load_config
 from qtsd.ctl import format_status
 from qtsd.service.journal import configure
-from qtsd.service.loop import Daemon, Options, make_driver
+from qtsd.scenario import DEFAULT_SCENARIO
+from qtsd.service.loop import Daemon, Options
 from service_harness import events_of, read_log
 
 SPEED = 100.0  # the 4 s period in 40 ms of wall time
@@ -41,7 +43,7 @@ class SlowOnce:
 def _daemon(tmp_path, hang_s: float = 0.0, cycles: int = 12) -> Daemon:
     config = load_config(None)
     holder: dict = {}
-    driver = make_driver(config, None, lambda: holder["daemon"].plant_time_s())
+    driver = make_driver(config, DEFAULT_SCENARIO, lambda: holder["daemon"].plant_time_s())
     options = Options(speed=SPEED, log_path=str(tmp_path / "run.mcap"), socket_path=str(tmp_path / "s.sock"),
                       max_cycles=cycles)
     journal = open(tmp_path / "journal.jsonl", "w")

@@ -1,16 +1,21 @@
 """The [driver] table: one kind per driver, validated with messages that name the key; the factory."""
 
+import subprocess
+import sys
 from pathlib import Path
+from typing import Literal
 
 import pytest
 
-from drivers import make_driver
+from drivers import REGISTRY, driver_section, make_driver
 from drivers.adam import AdamDriver
 from drivers.comedi import ComediDriver
 from drivers.daqnavi import DaqNaviDriver
 from drivers.oversampling import Oversampled
-from qtsd.config import ConfigError, DriverSection, load_config, parse_config
-from qtsd.errors import QtsdError
+from drivers.sim import SimDriver
+from qtsd.config import DRIVER_KINDS, ConfigError, DriverSection, load_config, parse_config
+from qtsd.scenario import DEFAULT_SCENARIO
+from qtsd.section import BaseDriverSection
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
 
@@ -67,6 +72,33 @@ def test_bad_driver_settings_are_refused_by_key(driver, what):
         parse_config({"driver": driver})
 
 
-def test_make_driver_refuses_the_sim_kind_with_a_reason():
-    with pytest.raises(QtsdError, match="built by the caller with a scenario and a clock"):
+def test_make_driver_refuses_the_sim_kind_without_its_scenario_and_clock():
+    with pytest.raises(ValueError, match=r"needs the loaded scenario and the loop's clock .*not given: scenario, clock$"):
         make_driver(parse_config({}))
+    with pytest.raises(ValueError, match=r"not given: clock$"):
+        make_driver(parse_config({}), DEFAULT_SCENARIO)
+
+
+def test_make_driver_builds_the_simulated_daq_in_place_of_a_hardware_one_only_when_asked():
+    lab = load_config(CONFIG_DIR / "lab-adam.toml")
+    dry = make_driver(lab, DEFAULT_SCENARIO, lambda: 0.0, kind="sim")
+    assert isinstance(dry, SimDriver) and dry.input_resolution_v == 5.0 / 2 ** 16  # the sim section's default ADC
+    with pytest.raises(ValueError, match="kind 'comedi' needs its own \\[driver\\] table; this configuration's is 'adam'"):
+        make_driver(lab, kind="comedi")
+
+
+def test_every_registered_section_is_a_driver_section_whose_kind_is_its_name():
+    for kind in REGISTRY:
+        section = driver_section(kind)
+        assert issubclass(section, BaseDriverSection)
+        assert section.model_fields["kind"].annotation == Literal[kind]
+    assert DRIVER_KINDS == tuple(REGISTRY)
+
+
+def test_the_sections_and_the_drivers_import_in_either_order_without_a_cycle():
+    # qtsd.config imports every driver module for its section; a driver module importing qtsd.config
+    # or qtsd.scenario at its top would fail one of these orders.
+    for first in ["drivers.sim", "drivers.adam", "drivers.comedi", "drivers.daqnavi", "qtsd.scenario", "qtsd.config"]:
+        out = subprocess.run([sys.executable, "-c", f"import {first}, qtsd.config, drivers.sim"], capture_output=True,
+                             text=True, timeout=60)
+        assert out.returncode == 0, (first, out.stderr)

@@ -131,7 +131,7 @@ def test_restarts_leave_the_adam_4024_watchdog_time_to_act():
     # A start-up addresses the ADAM-4024, and every frame it receives restarts its host watchdog
     # (ADAM 4000 manual, 4024 command review): restarts closer together than the watchdog period
     # would keep the pumps at their last output while start-ups keep failing (README, adam driver).
-    from qtsd.config import AdamDriverSection
+    from drivers.adam import AdamDriverSection
 
     (restart_sec,) = _unit()["RestartSec"]
     assert restart_sec.endswith("s")

@@ -14,8 +14,7 @@ import math
 import time
 from dataclasses import dataclass
 
-from drivers import DriverError
-from drivers.sim import SimDriver
+from drivers import DriverError, make_driver
 
 from .. import __version__
 from ..config import Config
@@ -68,7 +67,7 @@ def run_plan(p: Plan, log_path, config: Config) -> Rehearsal:
     kind = p.experiment.kind
     config = config.model_copy(update={"controller": config.controller.model_copy(update={"period_s": p.period_s})})
     clock = VirtualClock()
-    driver = SimDriver(p.scenario, config, clock)
+    driver = make_driver(config, p.scenario, clock, kind="sim")
     metadata = {
         "version": __version__,
         "controller": "manual",

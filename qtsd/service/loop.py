@@ -21,7 +21,7 @@ import socket
 import time
 from dataclasses import dataclass
 
-from drivers import Driver, DriverError
+from drivers import Driver, DriverError, make_driver
 
 from .. import __version__
 from ..config import Config
@@ -31,6 +31,7 @@ from ..errors import QtsdError
 from ..recorder import Recorder
 from ..rotating_recorder import RotatingRecorder
 from ..safety import SafetyLayer
+from ..scenario import load_scenario
 from ..signals import OK, convert_channels, volts_for_flow
 from . import commands
 from .control_socket import ControlServer
@@ -479,19 +480,6 @@ class Daemon:
             self.journal.flush(JOURNAL_FLUSH_S)
 
 
-def make_driver(config: Config, scenario_path: str | None, clock) -> Driver:
-    """The configured driver; the simulated plant follows ``scenario_path`` (default: the paper's Table II plant)."""
-    if config.driver.kind == "sim":
-        from drivers.sim import SimDriver
-
-        from ..scenario import load_scenario
-
-        return SimDriver(load_scenario(scenario_path), config, clock)
-    from drivers import make_driver as make_hardware_driver
-
-    return make_hardware_driver(config)
-
-
 def serve(config: Config, options: Options, scenario_path: str | None, log) -> int:
     """Run the daemon until SIGTERM/SIGINT (or ``options.max_cycles``); returns the exit status."""
     if config.driver.kind != "sim" and scenario_path:
@@ -508,13 +496,12 @@ def serve(config: Config, options: Options, scenario_path: str | None, log) -> i
                         f"periods of {MIN_PERIOD_WALL_S:g} s and longer: with controller.period_s = "
                         f"{config.controller.period_s:g} s, --speed at most {config.controller.period_s / MIN_PERIOD_WALL_S:g}")
     holder: dict = {}
-    driver = make_driver(config, scenario_path, lambda: holder["daemon"].plant_time_s())
+    scenario = load_scenario(scenario_path) if config.driver.kind == "sim" else None
+    driver = make_driver(config, scenario, lambda: holder["daemon"].plant_time_s())
     metadata = {"version": __version__, "controller": config.controller.kind, "config": config.model_dump_json(),
                 "mode": "daemon"}
-    if scenario_path is not None or config.driver.kind == "sim":
-        from ..scenario import load_scenario
-
-        metadata["scenario"] = load_scenario(scenario_path).model_dump_json()
+    if scenario is not None:
+        metadata["scenario"] = scenario.model_dump_json()
     daemon = holder["daemon"] = Daemon(config, driver, options, log, metadata)
     try:
         daemon.start()
