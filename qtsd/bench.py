@@ -144,6 +144,20 @@ def _find_doubles() -> tuple[Path | None, Path, Path]:
     return None, here, cwd
 
 
+def _load_double_builder(doubles: Path):
+    """The checkout's tests/doubles/shared.py (the C doubles' builder and shared region), loaded by its path.
+
+    It is the tests' module, not a part of qtsd: loading the one file keeps
+    tests/ off the import path, where its names could shadow installed ones.
+    """
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("qtsd_bench_doubles_shared", doubles / "shared.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def run_driver_bench(cycles: int) -> None:
     """Per-cycle read and write time of each hardware driver against its test double or emulator.
 
@@ -152,7 +166,6 @@ def run_driver_bench(cycles: int) -> None:
     is instant where a 9600 baud RS-485 line takes about 1 ms per character.
     """
     import shutil
-    import sys
 
     from drivers import make_driver
     from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, BusServer, PtyPort
@@ -169,9 +182,8 @@ def run_driver_bench(cycles: int) -> None:
         elif shutil.which("gcc") is None:
             print(f"  daqnavi, comedi: skipped: compiling the C doubles in {doubles} needs gcc, not found on PATH")
         else:
-            sys.path.insert(0, str(doubles.parent))
-            from doubles.shared import Region, build_double
-
+            shared = _load_double_builder(doubles)
+            Region, build_double = shared.Region, shared.build_double
             region = Region(tmp / "region")
             region.set_description("USB-4716,BID#0")
             region.serve(range(16), [2.64] * 16)

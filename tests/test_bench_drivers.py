@@ -45,3 +45,14 @@ def test_installed_bench_run_elsewhere_says_in_one_line_where_the_doubles_are(in
     assert len(skipped) == 1
     assert "tests/doubles/" in skipped[0] and str(tmp_path) in skipped[0] and "run this from the checkout" in skipped[0]
     assert "adam (emulator over a pty, checksums):" in out.stdout  # the emulator needs no checkout
+
+
+def test_the_bench_leaves_the_import_path_as_it_was(capsys):
+    # The doubles' builder is loaded from its file: tests/ never joins sys.path, where its `doubles`
+    # package could shadow a module of the same name for the rest of the process.
+    from qtsd.bench import run_driver_bench
+
+    before = list(sys.path)
+    run_driver_bench(5)
+    assert sys.path == before
+    assert "daqnavi (C double):" in capsys.readouterr().out
