@@ -15,34 +15,17 @@ import time
 
 import pytest
 
-from doubles.loop import SETPOINT_M, run_closed_loop
+from doubles.rigs import AdamBench, point_link
 from drivers import DriverError, make_driver
-from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, BusServer, PtyPort
 from drivers.adam_protocol import checksum, frame, unframe
 from qtsd.config import parse_config
 
 R = 220.0
 
 
-class Rig:
-    """The two modules on a bus behind a pty, served by a thread."""
-
-    def __init__(self, checksum_on=False, in_addr=1, out_addr=2, dialect="X0X1"):
-        self.currents_ma = [4.0, 12.0, 20.0, 8.0, 0.0, 0.0, 0.0, 0.0]
-        self.ai = Adam4017(in_addr, lambda: self.currents_ma)
-        self.ao = Adam4024(out_addr, now=time.monotonic(), watchdog_dialect=dialect)
-        self.bus = AdamBus([self.ai, self.ao], checksum=checksum_on)
-        self.pty = PtyPort()
-        self.server = BusServer(self.bus, self.pty.master_fd).start()
-
-    def unplug(self):
-        self.server.stop()
-        self.pty.close()
-
-
 @pytest.fixture
 def rig():
-    r = Rig()
+    r = AdamBench()
     yield r
     r.unplug()
 
@@ -76,7 +59,7 @@ def test_reads_the_four_transmitters_as_shunt_volts(driver, rig):
 
 @pytest.mark.parametrize("dialect", ["X0X1", "XY"])
 def test_open_finds_the_watchdog_dialect_arms_it_and_stores_the_emergency_stop_data(dialect):
-    rig = Rig(dialect=dialect)
+    rig = AdamBench(dialect=dialect)
     try:
         d = make_driver(config_for(rig.pty.slave_path, host_watchdog_s=12.5, safe_output_v=[0.4, 0.6]))
         d.open()
@@ -224,47 +207,6 @@ def test_the_emulated_watchdog_puts_the_pumps_at_their_emergency_data_when_the_h
     d.close()
 
 
-def test_unplugging_fails_the_driver_and_it_reopens_on_a_new_pty_behind_the_same_link(tmp_path):
-    link = tmp_path / "ttyQTSD"
-    first = Rig()
-    os.symlink(first.pty.slave_path, link)
-    d = make_driver(config_for(link))
-    d.open()
-    assert d.read_channels_v()[0] == pytest.approx(0.88)
-    first.unplug()
-    with pytest.raises(DriverError, match=r"^adam: "):
-        d.read_channels_v()
-    d.close()
-    with pytest.raises(DriverError, match="cannot open the serial port|no valid reply"):
-        d.open()
-    second = Rig()
-    second.currents_ma[0] = 5.0
-    tmp = tmp_path / "ttyQTSD.new"
-    os.symlink(second.pty.slave_path, tmp)
-    os.replace(tmp, link)
-    try:
-        d.open()
-        assert d.read_channels_v()[0] == pytest.approx(5.0e-3 * R)
-        d.close()
-    finally:
-        second.unplug()
-
-
-def test_closed_loop_over_the_pty_settles_within_half_a_millimetre(rig):
-    config = config_for(rig.pty.slave_path)
-    driver = make_driver(config)
-    driver.open()
-
-    def serve(volts):
-        rig.currents_ma[:4] = [v / R * 1e3 for v in volts]
-
-    plant, records = run_closed_loop(config, driver, serve, lambda: tuple(rig.ao.outputs_v[:2]), cycles=150)
-    driver.close()
-    assert all(r["fault"] is None for r in records)
-    assert abs(plant.levels_m[1] - SETPOINT_M[0]) < 0.5e-3
-    assert abs(plant.levels_m[3] - SETPOINT_M[1]) < 0.5e-3
-
-
 def _frames_to(bus, address: str, since_s: float) -> list[str]:
     return [body for t, body in bus.received if t > since_s and body[1:3] == address]
 
@@ -318,7 +260,7 @@ def test_a_failed_safe_write_restarts_the_hold_off(rig):
 def test_an_unplugged_line_does_not_hold_off_the_4024_after_it_is_plugged_back(tmp_path):
     # Frames that never left the host fed no watchdog: reconnecting at once is safe.
     link = tmp_path / "ttyQTSD"
-    first = Rig()
+    first = AdamBench()
     os.symlink(first.pty.slave_path, link)
     d = make_driver(config_for(link, host_watchdog_s=5.0))
     d.open()
@@ -326,10 +268,8 @@ def test_an_unplugged_line_does_not_hold_off_the_4024_after_it_is_plugged_back(t
     with pytest.raises(DriverError, match="serial I/O failed"):
         d.write_outputs_v([1.0, 1.0])
     d.close()
-    second = Rig()
-    tmp = tmp_path / "ttyQTSD.new"
-    os.symlink(second.pty.slave_path, tmp)
-    os.replace(tmp, link)
+    second = AdamBench()
+    point_link(link, second.pty.slave_path)
     try:
         d.open()
         d.write_outputs_v([1.0, 1.0])

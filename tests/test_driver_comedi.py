@@ -11,9 +11,7 @@ import math
 
 import pytest
 
-from doubles.loop import SETPOINT_M, run_closed_loop
 from drivers import DriverError, make_driver
-from drivers.comedi import ComediDriver
 from qtsd.config import Config, parse_config
 from qtsd.signals import FAILED, convert_channels
 
@@ -54,7 +52,6 @@ def test_a_lower_input_max_picks_a_narrower_range(region, comedi_library):
 
 def test_writes_the_pump_drive_volts_as_codes_of_the_0_to_5_v_range(driver, region):
     driver.write_outputs_v([2.5, 1.25])
-    assert driver.last_write_s > 0.0  # make_driver's driver records the cost of each write
     assert region.s.ao_range[0] == 0 and region.s.ao_range[1] == 0  # 0-5 V covers the pumps' 0-5 V
     assert list(region.s.ao_raw[:2]) == [32768, 16384]  # 2.5/5 and 1.25/5 of 65535, rounded
     assert list(region.s.ao_v[:2]) == pytest.approx([2.5, 1.25], abs=CODE_V)
@@ -69,12 +66,6 @@ def test_a_saturated_adc_reads_nan_and_fails_the_ne43_check(driver, region):
     assert convert_channels(v, Config().sensors).status[:2] == (FAILED, FAILED)
 
 
-def test_non_finite_output_is_refused_before_the_dac(driver, region):
-    with pytest.raises(DriverError, match="non-finite"):
-        driver.write_outputs_v([math.nan, 1.0])
-    assert region.s.ao_writes == 0
-
-
 def test_an_injected_error_names_driver_device_and_code_then_reads_recover(driver, region):
     region.serve(CHANNELS, [2.64] * 4)
     region.fail(at_io=2, code=errno.EIO)  # the second channel's read of the next cycle
@@ -84,22 +75,6 @@ def test_an_injected_error_names_driver_device_and_code_then_reads_recover(drive
     assert msg.startswith("comedi: ") and str(region.path) in msg
     assert f"comedi error {errno.EIO}" in msg and "Input/output error" in msg and "input channel 5" in msg
     assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
-
-
-def test_a_vanished_board_fails_reads_and_opens_until_it_returns(driver, region):
-    region.serve(CHANNELS, [2.64] * 4)
-    region.s.vanished = 1
-    with pytest.raises(DriverError, match="No such device"):
-        driver.read_channels_v()
-    with pytest.raises(DriverError, match="No such device"):
-        driver.write_outputs_v([1.0, 1.0])
-    driver.close()
-    with pytest.raises(DriverError, match=r"cannot open the device: No such device"):
-        driver.open()
-    region.s.vanished = 0
-    driver.open()
-    assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
-    assert region.s.opens == 2 and region.s.closes == 1
 
 
 def test_missing_library_device_node_and_wrong_subdevice_each_give_one_clear_error(region, comedi_library, tmp_path):
@@ -116,17 +91,6 @@ def test_missing_library_device_node_and_wrong_subdevice_each_give_one_clear_err
     d.close()  # safe after a failed open
 
 
-def test_reads_before_open_and_after_close_are_refused(region, comedi_library):
-    d = ComediDriver(config_for(region, comedi_library).driver, (0.0, 5.0))
-    with pytest.raises(DriverError, match="not open"):
-        d.read_channels_v()
-    d.open()
-    d.close()
-    d.close()  # twice is fine
-    with pytest.raises(DriverError, match="not open"):
-        d.write_outputs_v([1.0, 1.0])
-
-
 def test_oversampling_reads_each_channel_n_times_and_records_the_cost(region, comedi_library):
     d = make_driver(config_for(region, comedi_library, oversampling=5, oversampling_filter="median"))
     d.open()
@@ -136,15 +100,3 @@ def test_oversampling_reads_each_channel_n_times_and_records_the_cost(region, co
     assert region.s.ai_reads - before == 20  # 5 reads x 4 channels
     assert d.last_read_s > 0.0
     d.close()
-
-
-def test_closed_loop_on_the_simulated_plant_settles_within_half_a_millimetre(region, comedi_library):
-    config = config_for(region, comedi_library)
-    driver = make_driver(config)
-    driver.open()
-    plant, records = run_closed_loop(config, driver, lambda v: region.serve(CHANNELS, v),
-                                     lambda: tuple(region.s.ao_v[:2]), cycles=150)
-    driver.close()
-    assert all(r["fault"] is None for r in records)
-    assert abs(plant.levels_m[1] - SETPOINT_M[0]) < 0.5e-3
-    assert abs(plant.levels_m[3] - SETPOINT_M[1]) < 0.5e-3

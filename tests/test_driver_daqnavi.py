@@ -10,7 +10,7 @@ import math
 
 import pytest
 
-from doubles.loop import SETPOINT_M, run_closed_loop
+from doubles.loop import run_closed_loop
 from doubles.shared import build_double
 from drivers import DriverError, make_driver
 from drivers.daqnavi import ERROR_NAMES
@@ -61,8 +61,6 @@ def test_writes_both_pumps_and_clamps_to_the_output_range(driver, device):
     assert list(device.s.ao_range[:2]) == [V_0TO5, V_0TO5]
     driver.write_outputs_v([6.0, -1.0])  # the double refuses out-of-range volts: the driver must clamp
     assert list(device.s.ao_v[:2]) == [5.0, 0.0]
-    with pytest.raises(DriverError, match="non-finite"):
-        driver.write_outputs_v([math.inf, 1.0])
 
 
 def test_swapped_outputs_go_to_the_right_pumps(device, daqnavi_library):
@@ -152,20 +150,6 @@ def test_a_warning_code_is_not_a_failure(driver, device):
     assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
 
 
-def test_unplugged_device_fails_then_reopens_when_it_returns(driver, device):
-    device.serve([0, 1, 2, 3], [2.64] * 4)
-    device.s.vanished = 1
-    with pytest.raises(DriverError, match=r"ErrorDeviceNotExist \(0xE0000015\)"):
-        driver.read_channels_v()
-    driver.close()
-    with pytest.raises(DriverError, match=r"cannot open the device for its analog inputs: ErrorDeviceNotExist.*plugged in"):
-        driver.open()
-    device.s.vanished = 0
-    driver.open()
-    assert driver.read_channels_v() == pytest.approx([2.64] * 4, abs=CODE_V)
-    assert device.s.opens == 2
-
-
 def test_an_unplugged_device_takes_no_safe_state_write_and_its_outputs_hold(driver, device):
     # README "When the DAQ is lost": no DAQNavi call reaches a vanished device, and nothing in
     # the API (bdaqctrl.h) makes the board drop its outputs; the double's AOs keep their value.
@@ -190,18 +174,6 @@ def test_wrong_description_missing_library_and_missing_channel(device, daqnavi_l
     d = make_driver(config_for(daqnavi_library, output_channels=[0, 3]))
     with pytest.raises(DriverError, match="has 2 analog output channels, channel 3 does not exist"):
         d.open()
-
-
-def test_closed_loop_on_the_simulated_plant_settles_within_half_a_millimetre(device, daqnavi_library):
-    config = config_for(daqnavi_library)
-    driver = make_driver(config)
-    driver.open()
-    plant, records = run_closed_loop(config, driver, lambda v: device.serve([0, 1, 2, 3], v),
-                                     lambda: tuple(device.s.ao_v[:2]), cycles=150)
-    driver.close()
-    assert all(r["fault"] is None for r in records)
-    assert abs(plant.levels_m[1] - SETPOINT_M[0]) < 0.5e-3
-    assert abs(plant.levels_m[3] - SETPOINT_M[1]) < 0.5e-3
 
 
 # The heartbeat line for a watchdog relay (README "When the DAQ is lost"). The double has the

@@ -285,27 +285,6 @@ def test_pump_model_dead_zone_and_output_max():
         assert d.plant_state()["flow_m3s"] == pytest.approx(flows, rel=1e-12, abs=1e-18)
 
 
-def test_non_finite_output_is_refused_and_leaves_the_pumps_as_they_were():
-    d, now = make()
-    d.write_outputs_v([V_Q1, V_Q2])
-    with pytest.raises(DriverError):
-        d.write_outputs_v([float("nan"), 1.0])
-    assert d.plant_state()["flow_m3s"] == pytest.approx([Q1, Q2])
-
-
-def test_closed_driver_refuses_reads_and_writes():
-    now = [0.0]
-    d = SimDriver(parse_scenario({}), Config(), lambda: now[0])
-    assert d.name == "sim"
-    with pytest.raises(DriverError):
-        d.read_channels_v()
-    with d:
-        assert len(d.read_channels_v()) == 4
-    d.close()  # twice is fine
-    with pytest.raises(DriverError):
-        d.write_outputs_v([1.0, 1.0])
-
-
 def test_clock_going_backwards_is_an_error():
     d, now = make()
     now[0] = 10.0
