@@ -20,9 +20,7 @@ from drivers import driver_kinds, driver_section
 
 from .errors import ConfigError
 from .physics import TankParameters
-from .section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts
-
-__all__ = ["OUTPUT_MAX_V", "OUTPUT_MIN_V", "Section", "Volts"]  # qtsd.section's, for the code that took them from here
+from .section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts  # also taken from here (qtsd.scenario)
 
 NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (NAMUR NE43)
 

@@ -102,3 +102,66 @@ def test_the_sections_and_the_drivers_import_in_either_order_without_a_cycle():
         out = subprocess.run([sys.executable, "-c", f"import {first}, qtsd.config, drivers.sim"], capture_output=True,
                              text=True, timeout=60)
         assert out.returncode == 0, (first, out.stderr)
+
+
+LOOPBACK_DRIVER = '''
+from typing import Literal
+
+from drivers.base import Driver
+from drivers.hardware import HardwareDriverSection
+
+
+class LoopbackDriverSection(HardwareDriverSection):
+    kind: Literal["loopback"]
+    gain: float = 1.0
+
+
+class LoopbackDriver(Driver):
+    name = "loopback"
+
+    def __init__(self, gain):
+        self.gain, self.out = gain, (0.0, 0.0)
+
+    def open(self):
+        pass
+
+    def close(self):
+        pass
+
+    def read_channels_v(self):
+        return (self.out[0] * self.gain, self.out[1] * self.gain, 0.0, 0.0)
+
+    def write_outputs_v(self, volts):
+        self.out = tuple(volts)
+
+
+def build(config, scenario, clock):
+    return LoopbackDriver(config.driver.gain)
+'''
+
+REGISTER_AND_USE = '''
+import drivers
+drivers.REGISTRY["loopback"] = ("loopback_driver", "LoopbackDriverSection")
+from qtsd.config import ConfigError, parse_config
+d = drivers.make_driver(parse_config({"driver": {"kind": "loopback", "gain": 2.0, "oversampling": 3}}))
+d.open(); d.write_outputs_v([1.0, 2.0])
+print(type(d).__name__, d.read_channels_v(), d.last_read_s > 0)
+for bad in ({"kind": "loopback", "gain": "2"}, {"kind": "nope"}):
+    try:
+        parse_config({"driver": bad}, "lab.toml")
+    except ConfigError as e:
+        print(e)
+'''
+
+
+def test_a_new_driver_is_one_module_and_one_registry_line(tmp_path):
+    (tmp_path / "loopback_driver.py").write_text(LOOPBACK_DRIVER)
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", REGISTER_AND_USE], capture_output=True, text=True, timeout=60,
+                         env={"PATH": "/usr/bin:/bin", "PYTHONPATH": f"{root}:{tmp_path}"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "Oversampled (2.0, 4.0, 0.0, 0.0) True",  # a hardware section: oversampled and timed like the others
+        "lab.toml: `driver.gain` = '2': Input should be a valid number",  # strict like every section
+        "lab.toml: `driver.kind` = 'nope': unknown driver kind; use one of sim, daqnavi, comedi, adam, loopback",
+    ]
