@@ -5,9 +5,8 @@ caller owns the clock and passes the cycle's time in. The controller never
 writes to the driver: the safety layer decides what reaches the pumps
 (qtsd.safety), and a DAQ that fails puts them in the safe state.
 
-The record returned is the /qtsd/cycle message; the events of the cycle
-(alarms, trips, estimator resets, a fault starting or clearing) are left in
-``events`` for the caller.
+A cycle returns a CycleOutcome: its record (the /qtsd/cycle message) and
+its events (alarms, trips, estimator resets, a fault starting or clearing).
 ``estimator_levels_m`` in the record is what the estimator was fed (NaN for
 a channel the safety layer did not trust), so a replay feeds it the same.
 
@@ -23,17 +22,20 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 from drivers import Driver, DriverError
 
 from .config import Config
+from .control.controller import OffsetFreeMpc, SaturatedLqr
 from .control.mpc import UNCONSTRAINED
+from .mode import Mode
 from .safety import SafetyLayer
 from .signals import convert_channels, flow_for_volts, volts_for_flow
 
 NAN4 = [math.nan] * 4
 NAN2 = [math.nan] * 2
-SAFE_UNCONFIRMED = "safe_unconfirmed"  # the safe state was asked for and the driver did not acknowledge it
+SAFE_UNCONFIRMED = Mode.SAFE_UNCONFIRMED  # the safe state was asked for and the driver did not acknowledge it
 # Documented input steps of the drivers that do not report one themselves, in shunt volts:
 ADAM_4017_STEP_A = 1e-6  # the 4017+ reports mA as +dd.ddd: 1 uA at +-20 mA (ADAM-4000/5000 manuals, appendix B.1)
 USB_4716_BITS = 16  # Advantech USB-4716 datasheet: 16-bit analog inputs
@@ -62,14 +64,21 @@ def input_resolution_v(driver: Driver, config: Config) -> float | None:
 SOLVED = ("PIQP_SOLVED", UNCONSTRAINED, "not_used")
 
 
+@dataclass(frozen=True)
+class CycleOutcome:
+    record: dict  # the /qtsd/cycle message
+    events: tuple[tuple[str, str], ...]  # (kind, detail) of what happened in this cycle, in order
+    driver_failed: bool  # the read or the write raised DriverError
+
+
 class ControlCycle:
-    def __init__(self, config: Config, driver: Driver, controller, safety: SafetyLayer | None = None):
+    def __init__(self, config: Config, driver: Driver, controller: OffsetFreeMpc | SaturatedLqr,
+                 safety: SafetyLayer | None = None):
         self.config = config
         self.driver = driver
         self.controller = controller
         self.safety = safety or SafetyLayer(config)
         self.applied_flows_m3s: tuple[float, float] | None = None  # what the pumps got last cycle
-        self.events: list[tuple[str, str]] = []
         self.driver_failed = False  # the last cycle's read or write raised DriverError
         self._last_fault: str | None = None
         # Upper bounds on what the pumps got while no write was acknowledged (a DAQ holds its outputs).
@@ -92,9 +101,9 @@ class ControlCycle:
             return volts, (math.nan, math.nan), f"write failed: {e}"
         return volts, flow_for_volts(volts, self.config.pumps), None
 
-    def run(self, t_s: float, setpoint_m, mode: str = "auto", manual_flows_m3s=None,
-            forced_safe: str | None = None, stall_s: float | None = None) -> dict:
-        """Run one cycle at time t_s and return its record.
+    def run(self, t_s: float, setpoint_m, mode: Mode = Mode.AUTO, manual_flows_m3s=None,
+            forced_safe: str | None = None, stall_s: float | None = None) -> CycleOutcome:
+        """Run one cycle at time t_s: its record and its events.
 
         ``mode``: "auto" (the controller), "manual" (``manual_flows_m3s``) or
         "safe"; ``forced_safe`` names a reason the loop has for the safe state.
@@ -132,23 +141,18 @@ class ControlCycle:
             if safety.settle(t_s, screened, result.estimate_m):
                 controller.reset()  # the next step starts the estimate from the measurement
                 record["controller_reset"] = True
-            requested = result.flows_m3s if mode == "auto" else (manual_flows_m3s or (0.0, 0.0))
+            requested = result.flows_m3s if mode == Mode.AUTO else (manual_flows_m3s or (0.0, 0.0))
             decision = safety.decide(mode, requested, safety.last_levels_m, result.qp_status not in SOLVED,
                                      forced_safe)
             record.update(
                 raw_v=list(raw), currents_a=list(reading.currents_a), sensor_status=list(reading.status),
-                levels_m=list(reading.levels_m), estimator_levels_m=list(screened),
-                estimate_m=result.estimate_m.tolist(), disturbance_m=result.disturbance_m.tolist(),
-                target_levels_m=result.target_levels_m.tolist(), target_flows_m3s=result.target_flows_m3s.tolist(),
-                target_clipped=result.target_clipped, qp_status=result.qp_status,
-                qp_iterations=result.qp_iterations, qp_solve_s=result.qp_solve_s,
-                planned_flows_m3s=result.planned_flows_m3s.tolist(), controller_flows_m3s=result.flows_m3s.tolist(),
-                fallback=result.fallback, compute_s=compute_s,
+                levels_m=list(reading.levels_m), estimator_levels_m=list(screened), compute_s=compute_s,
             )
+            record.update(result.record())
         flows, mode = decision.flows_m3s, decision.mode
         elapsed = time.perf_counter() - started
         if stall_s is not None and elapsed > stall_s:
-            flows, mode = safety.safe_flows_m3s, "safe"
+            flows, mode = safety.safe_flows_m3s, Mode.SAFE
             record["fault"] = f"cycle stalled {elapsed:.3f} s before its write (limit {stall_s:.3f} s)"
         t0 = time.perf_counter()
         held = self._flows_since_last_cycle()
@@ -173,14 +177,13 @@ class ControlCycle:
             self._possible_flows_m3s = applied
         if self.driver_failed:
             # safe only if the outputs are known to hold the safe state (acknowledged, and unchanged since)
-            mode = "safe" if held_v == safe_v else SAFE_UNCONFIRMED
+            mode = Mode.SAFE if held_v == safe_v else Mode.SAFE_UNCONFIRMED
         safety.set_alarm("outputs_unconfirmed", held_v is None,
                          f"the pump outputs are unknown since a write failed: {write_fault}")
         record.update(pump_flow_m3s=list(applied), output_v=NAN2 if held_v is None else list(held_v), mode=mode,
                       alarms=sorted(safety.alarms), trips=decision.trips)
-        self.events.extend(decision.events)
-        self.events.extend(safety.take_events())
+        events = [*decision.events, *safety.take_events()]
         if record["fault"] != self._last_fault:
-            self.events.append(("fault", record["fault"]) if record["fault"] else ("fault_cleared", self._last_fault))
+            events.append(("fault", record["fault"]) if record["fault"] else ("fault_cleared", self._last_fault))
             self._last_fault = record["fault"]
-        return record
+        return CycleOutcome(record, tuple(events), self.driver_failed)

@@ -29,85 +29,27 @@ from . import __version__
 LOG_FORMAT_KEY = "log_format"
 LOG_FORMAT = "2"
 
-TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
-PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump
-SETPOINT = ("h2", "h4")  # the controlled levels
-
-
-def _keyed(keys: tuple[str, ...], what: str) -> dict:
-    return {"type": "object", "description": what, "properties": {k: {"type": "number"} for k in keys},
-            "additionalProperties": False}
-
-
-NUM = {"type": "number"}
-STR = {"type": "string"}
+from .record import CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMPS, SETPOINT, STR, TANKS  # noqa: F401 (re-exported)
+from .record import keyed as _keyed
 
 # Per channel, the vector fields: the in-memory list's order is the order of the keys.
 VECTORS: dict[str, dict[str, tuple[str, ...]]] = {
-    "/qtsd/cycle": {
-        "raw_v": TANKS, "currents_a": TANKS, "levels_m": TANKS, "estimator_levels_m": TANKS,
-        "setpoint_m": SETPOINT, "estimate_m": TANKS, "disturbance_m": TANKS, "target_levels_m": TANKS,
-        "target_flows_m3s": PUMPS, "controller_flows_m3s": PUMPS, "pump_flow_m3s": PUMPS,
-        "previous_flows_m3s": PUMPS, "output_v": PUMPS,
-    },
+    "/qtsd/cycle": {f.name: f.vector for f in CYCLE_FIELDS if f.vector},
     "/qtsd/sim/plant": {"levels_m": TANKS, "flow_m3s": PUMPS},
 }
 # Per channel, the fields that are a list of vectors (the plan: one row per step of the horizon).
-ROWS: dict[str, dict[str, tuple[str, ...]]] = {"/qtsd/cycle": {"planned_flows_m3s": PUMPS}}
+ROWS: dict[str, dict[str, tuple[str, ...]]] = {"/qtsd/cycle": {f.name: f.rows for f in CYCLE_FIELDS if f.rows}}
 # Fields that are None in memory when there is nothing to say: left out of the message.
 OPTIONAL_NONE = ("fault", "fallback")
 
-_V = VECTORS["/qtsd/cycle"]
+# Built from qtsd.record.CYCLE_FIELDS: a field of the record is one row there.
 CYCLE_SCHEMA = {
     "title": "qtsd.Cycle",
     "description": "One control cycle: what the controller saw, thought and did. Levels in m, flows in m^3/s. "
                    "A key left out of a per-tank or per-pump object is unknown (a failed sensor, a failed write).",
     "type": "object",
-    "properties": {
-        "t_s": NUM,
-        "raw_v": _keyed(_V["raw_v"], "input voltage of each level transmitter's channel"),
-        "currents_a": _keyed(_V["currents_a"], "loop current of each level transmitter"),
-        "sensor_status": {"type": "array", "items": STR, "minItems": 4, "maxItems": 4},
-        "levels_m": _keyed(_V["levels_m"], "measured levels; a failed sensor's key is left out"),
-        # what the estimator was fed: a level the safety layer did not trust is left out
-        "estimator_levels_m": _keyed(_V["estimator_levels_m"], "levels fed to the estimator"),
-        "setpoint_m": _keyed(_V["setpoint_m"], "setpoints of the controlled levels"),
-        "estimate_m": _keyed(_V["estimate_m"], "estimated levels"),
-        "disturbance_m": _keyed(_V["disturbance_m"], "estimated disturbance on each tank, m per period"),
-        "target_levels_m": _keyed(_V["target_levels_m"], "steady-state target levels"),
-        "target_flows_m3s": _keyed(_V["target_flows_m3s"], "steady-state target flows"),
-        "target_clipped": {"type": "boolean"},
-        "qp_status": STR,
-        # minimum 0: Lichtblick types it uint32 as Foxglove does (int32 without it)
-        "qp_iterations": {"type": "integer", "minimum": 0},
-        "qp_solve_s": NUM,
-        "planned_flows_m3s": {"type": "array", "items": _keyed(PUMPS, "the planned flows of one step")},
-        "controller_flows_m3s": _keyed(_V["controller_flows_m3s"], "what the controller asked for"),
-        "pump_flow_m3s": _keyed(_V["pump_flow_m3s"], "what the pumps were given; left out: unknown"),
-        # the flows the controller was told the pumps got in the period before ({}: unknown)
-        "previous_flows_m3s": _keyed(_V["previous_flows_m3s"], "flows of the period before, as the controller "
-                                                                "was told; {}: unknown"),
-        "output_v": _keyed(_V["output_v"], "analog output voltage of each pump"),
-        # safe_unconfirmed: the safe state was asked for and no write was acknowledged
-        "mode": {"type": "string", "enum": ["auto", "manual", "safe", "safe_unconfirmed"]},
-        "fault": {"type": "string", "description": "left out: no fault"},
-        "fallback": {"type": "string", "description": "left out: the controller's own solution was used"},
-        "compute_s": NUM,
-        # The safety layer's view (every run): active alarms and latched trips, and whether
-        # the estimator was reinitialised after this cycle (a replay resets there too).
-        "alarms": {"type": "array", "items": STR},
-        "trips": {"type": "array", "items": STR},
-        "controller_reset": {"type": "boolean"},
-        # Written by the daemon (not by a dry run): the cycle's timing.
-        "cycle": {"type": "integer", "minimum": 0},  # k: the cycle's start deadline is t0 + k * period
-        "start_error_s": NUM,  # how late (+) or early (-) the cycle started against its schedule
-        "cycle_s": NUM,  # wall time of the whole cycle
-        "overrun": {"type": "boolean"},  # this cycle ended after the next cycle's deadline
-        "skipped_deadlines": {"type": "integer", "minimum": 0},  # deadlines skipped just before this cycle
-        "read_s": NUM,  # driver time of the read
-        "write_s": NUM,  # driver time of the write
-    },
-    "required": ["t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s"],
+    "properties": {f.name: f.schema for f in CYCLE_FIELDS},
+    "required": list(CYCLE_REQUIRED),
     "additionalProperties": False,
 }
 

@@ -80,14 +80,7 @@ def _previous_flows(record: dict | None):
 
 def _replayed_record(record: dict, result, compute_s: float) -> dict:
     out = dict(record)
-    out.update(
-        estimate_m=result.estimate_m.tolist(), disturbance_m=result.disturbance_m.tolist(),
-        target_levels_m=result.target_levels_m.tolist(), target_flows_m3s=result.target_flows_m3s.tolist(),
-        target_clipped=bool(result.target_clipped), qp_status=result.qp_status,
-        qp_iterations=int(result.qp_iterations), qp_solve_s=float(result.qp_solve_s),
-        planned_flows_m3s=result.planned_flows_m3s.tolist(), controller_flows_m3s=result.flows_m3s.tolist(),
-        fallback=result.fallback, compute_s=compute_s,
-    )
+    out.update(result.record(), compute_s=compute_s)
     return out
 
 

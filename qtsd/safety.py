@@ -43,6 +43,7 @@ from .blind import BlindLevels
 from .config import Config
 from .physics import level_derivatives
 from .signals import FAILED, OK, ChannelReading, convert_channels
+from .mode import Mode
 
 TANKS = ("T1", "T2", "T3", "T4")
 PUMPS = ("A", "B")
@@ -82,7 +83,7 @@ def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]
 @dataclass
 class Decision:
     flows_m3s: tuple[float, float]  # what the pumps get this cycle
-    mode: str  # auto | manual | safe: what actually decided the outputs (the cycle adds safe_unconfirmed)
+    mode: Mode  # auto | manual | safe: what actually decided the outputs (the cycle adds safe_unconfirmed)
     alarms: list[str]
     trips: list[str]
     events: list[tuple[str, str]] = field(default_factory=list)  # (kind, detail) that happened this cycle
@@ -360,7 +361,7 @@ class SafetyLayer:
                 pumps = ", ".join(PUMPS[j] for j in self.feeders[i])
                 self._pending.append(("trip", f"{t} at {h:.4f} m >= trip level {s.trip_level_m[i]} m: "
                                               f"pump(s) {pumps} stopped until an operator resets the trip"))
-        if forced_safe is None and mode == "safe":
+        if forced_safe is None and mode == Mode.SAFE:
             forced_safe = "operator selected the safe state"
         if forced_safe is None and self._fallbacks >= s.solver_fallback_cycles:
             forced_safe = f"QP failed {self._fallbacks} cycles in a row"
@@ -368,7 +369,7 @@ class SafetyLayer:
             forced_safe = "no level channel is measured"
         self._set("safe_state", forced_safe is not None, forced_safe or "")
         if forced_safe is not None:
-            flows, mode = list(self.safe_flows_m3s), "safe"
+            flows, mode = list(self.safe_flows_m3s), Mode.SAFE
         else:
             flows = [self._clamp(q, j) for j, q in enumerate(requested_m3s)]
         for i in self.trips:

@@ -1,13 +1,12 @@
-"""The dry-run simulator: the control cycle against the simulated plant on a virtual clock.
+"""The dry-run simulator: the runner against the simulated plant on a virtual clock.
 
 The virtual clock jumps from one cycle to the next, so a run goes as fast as
-the CPU allows while the driver, the signal conversion and the controller are
-exactly those of a real run.
+the CPU allows while the driver, the signal conversion, the controller and the
+safety layer are exactly those of a real run (qtsd.runtime.runner).
 """
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 
@@ -15,26 +14,15 @@ import numpy as np
 
 from drivers.sim import SimDriver
 
-from . import __version__
 from .config import Config
 from .control import build_controller
-from .cycle import ControlCycle
 from .recorder import Recorder
+from .runtime.clock import VirtualClock  # noqa: F401 (its old home: tests import it from here)
+from .runtime.metadata import run_metadata
+from .runtime.runner import DRY_RUN_COMMIT_CYCLES, dry_runner  # noqa: F401
 from .scenario import Scenario
 
 SETTLED_WINDOW_S = 100.0  # offsets are judged over the last 100 s of each setpoint segment
-# A dry run commits its log every 75 cycles (5 min of plant time at 4 s), not every cycle as the
-# daemon does: a dry run can be run again from its scenario and seed, so a crash loses nothing
-# that cannot be had back, and larger chunks compress to half the size at less cost per cycle.
-DRY_RUN_COMMIT_CYCLES = 75
-
-
-class VirtualClock:
-    def __init__(self):
-        self.t_s = 0.0
-
-    def __call__(self) -> float:
-        return self.t_s
 
 
 @dataclass
@@ -99,71 +87,58 @@ def _summarise(controller_kind, scenario: Scenario, config: Config, times, level
     )
 
 
-def _event_detail(event) -> str:
-    return json.dumps(event.model_dump(exclude={"kind", "at_s"}))
+class _Collector:
+    """The dry run's observer: what the summary is computed from, cycle by cycle."""
+
+    def __init__(self, n_cycles: int):
+        self.times = np.empty(n_cycles)
+        self.levels = np.empty((n_cycles, 4))
+        self.flows = np.empty((n_cycles, 2))
+        self.setpoints = np.empty((n_cycles, 2))
+        self.failed = self.clipped = self.faults = 0
+
+    def __call__(self, runner, t_s: float, record: dict, truth: dict | None) -> None:
+        k = runner.k
+        self.times[k], self.setpoints[k] = t_s, record["setpoint_m"]
+        self.levels[k] = truth["levels_m"]  # the truth at the moment of the measurement
+        self.flows[k] = record["pump_flow_m3s"]
+        self.failed += record["fallback"] is not None
+        self.clipped += bool(record.get("target_clipped"))
+        self.faults += record["fault"] is not None
 
 
 def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None = None,
                  log_path=None) -> RunSummary:
     kind = controller_kind or config.controller.kind
-    controller = build_controller(config, kind)
-    clock = VirtualClock()
+    period = config.controller.period_s
+    n_cycles = scenario.dry_run_cycles(period)  # refuses 0 cycles and a run too long to hold
+    clock = VirtualClock(period)
     driver = SimDriver(scenario, config, clock)
     recorder = None
     if log_path is not None:
-        metadata = {
-            "version": __version__,
-            "controller": kind,
-            "config": config.model_dump_json(),
-            "scenario": scenario.model_dump_json(),
-        }
-        recorder = Recorder(log_path, time.time_ns(), metadata)
-    period = config.controller.period_s
-    n_cycles = scenario.dry_run_cycles(period)  # refuses 0 cycles and a run too long to hold
-    times = np.empty(n_cycles)
-    levels = np.empty((n_cycles, 4))
-    flows = np.empty((n_cycles, 2))
-    setpoints = np.empty((n_cycles, 2))
-    failed = clipped = faults = 0
-    pending_events = sorted(scenario.event, key=lambda e: e.at_s)
+        recorder = Recorder(log_path, time.time_ns(), run_metadata(config, kind, scenario=scenario))
+    collect = _Collector(n_cycles)
     started = time.perf_counter()
     driver.open()
     try:
-        cycle = ControlCycle(config, driver, controller)
-        if recorder:
-            recorder.event(0.0, "start", f"dry run, controller {kind}")
-        for k in range(n_cycles):
-            t = k * period
-            clock.t_s = t
-            while pending_events and pending_events[0].at_s <= t:
-                e = pending_events.pop(0)
-                if recorder:
-                    recorder.event(e.at_s, e.kind, _event_detail(e))
-            sp = scenario.setpoint_at(t)
-            plant = driver.plant_state()  # the truth at the moment of the measurement
-            record = cycle.run(t, (sp.h2_m, sp.h4_m))
-            times[k], setpoints[k] = t, (sp.h2_m, sp.h4_m)
-            levels[k] = plant["levels_m"]
-            flows[k] = record["pump_flow_m3s"]
-            failed += record["fallback"] is not None
-            clipped += bool(record.get("target_clipped"))
-            faults += record["fault"] is not None
-            if recorder:
-                for event_kind, detail in cycle.events:
-                    recorder.event(t, event_kind, detail)
-                recorder.write("/qtsd/cycle", t, record)
-                recorder.write("/qtsd/sim/plant", t, plant)
-                if (k + 1) % DRY_RUN_COMMIT_CYCLES == 0:
-                    recorder.commit()
-            cycle.events.clear()
-        if recorder:
-            recorder.event(n_cycles * period, "stop", "end of scenario")
+        runner = dry_runner(config, driver, build_controller(config, kind), clock, recorder, scenario,
+                            observers=(collect,), schedule=lambda t: _setpoint(scenario, t))
+        runner.emit("start", f"dry run, controller {kind}", 0.0)
+        runner.run(n_cycles)
+        runner.emit("stop", "end of scenario", n_cycles * period)
     finally:
         driver.close()
         if recorder:
             recorder.close()
     wall = time.perf_counter() - started
-    return _summarise(kind, scenario, config, times, levels, flows, setpoints, failed, clipped, faults, wall)
+    c = collect
+    return _summarise(kind, scenario, config, c.times, c.levels, c.flows, c.setpoints, c.failed, c.clipped,
+                      c.faults, wall)
+
+
+def _setpoint(scenario: Scenario, t_s: float) -> tuple[float, float]:
+    sp = scenario.setpoint_at(t_s)
+    return sp.h2_m, sp.h4_m
 
 
 def format_summary(s: RunSummary) -> str:

@@ -116,7 +116,7 @@ def sim(directory: str, limit_bytes: int | None = None) -> None:
     while limit_bytes is None or k < 150:
         clock.t_s = t = k * PERIOD_S
         sp = DEFAULT_SCENARIO.setpoint_at(t % DEFAULT_SCENARIO.duration_s)
-        record = loop.run(t, (sp.h2_m, sp.h4_m))
+        record = loop.run(t, (sp.h2_m, sp.h4_m)).record
         if k == 60:  # as the safety layer asks on a diverged estimate: reset after this cycle, and say so
             loop.controller.reset()
             record["controller_reset"] = True

@@ -44,11 +44,11 @@ def test_every_adam_input_over_range_is_the_safe_state_in_the_same_cycle(bus):
         cycle = ControlCycle(config, driver, build_controller(config))
         setpoint = (0.0935, 0.0675)
         for k in range(3):
-            record = cycle.run(4.0 * k, setpoint)
+            record = cycle.run(4.0 * k, setpoint).record
         assert record["mode"] == "auto" and record["pump_flow_m3s"][0] > 0
         currents_ma[:4] = [120.0] * 4  # beyond +99.999: the module reports +99.999
         safe_v = list(volts_for_flow(config.safety.safe_flows_m3s, config.pumps))
-        records = [cycle.run(4.0 * k, setpoint) for k in range(3, 15)]
+        records = [cycle.run(4.0 * k, setpoint).record for k in range(3, 15)]
     finally:
         driver.close()
     assert all(r["raw_v"] == pytest.approx([99.999e-3 * 220.0] * 4) for r in records)

@@ -33,26 +33,26 @@ def _cycle(driver_cls=SimDriver, scenario=DEFAULT_SCENARIO):
 
 def test_a_cycle_that_stalls_before_its_write_writes_the_safe_state():
     cycle, clock, driver = _cycle(SlowSimDriver)
-    record = cycle.run(0.0, (0.0935, 0.0675), stall_s=0.01)
+    record = cycle.run(0.0, (0.0935, 0.0675), stall_s=0.01).record
     assert record["mode"] == "safe" and record["pump_flow_m3s"] == [0.0, 0.0]
     assert "stalled" in record["fault"]
     assert driver.plant_state()["flow_m3s"] == [0.0, 0.0]
-    record = cycle.run(4.0, (0.0935, 0.0675), stall_s=1.0)  # the same cycle with time to spare
+    record = cycle.run(4.0, (0.0935, 0.0675), stall_s=1.0).record  # the same cycle with time to spare
     assert record["mode"] == "auto" and record["pump_flow_m3s"][0] > 0
 
 
 def test_a_daq_that_fails_gets_the_safe_state_and_the_estimate_coasts():
     scenario = parse_scenario({"event": [{"kind": "daq_error", "at_s": 4.0, "duration_s": 8.0}]})
     cycle, clock, driver = _cycle(scenario=scenario)
-    first = cycle.run(0.0, (0.0935, 0.0675))
+    first = cycle.run(0.0, (0.0935, 0.0675)).record
     assert first["mode"] == "auto" and first["pump_flow_m3s"][0] > 0
     clock.t_s = 4.0
-    failed = cycle.run(4.0, (0.0935, 0.0675))
+    failed = cycle.run(4.0, (0.0935, 0.0675)).record
     assert failed["mode"] == "safe" and failed["qp_status"] == "not_run"
     assert failed["pump_flow_m3s"] == [0.0, 0.0] and driver.plant_state()["flow_m3s"] == [0.0, 0.0]
     assert cycle.driver_failed and "read failed" in failed["fault"]
     clock.t_s = 12.0
-    back = cycle.run(12.0, (0.0935, 0.0675))
+    back = cycle.run(12.0, (0.0935, 0.0675)).record
     assert back["mode"] == "auto" and not cycle.driver_failed
 
 
@@ -68,7 +68,7 @@ def test_cycles_the_qp_solved_without_piqp_are_not_solver_failures():
     statuses = []
     for k in range(3 * config.safety.solver_fallback_cycles):
         clock.t_s = 4.0 * k
-        record = cycle.run(clock.t_s, (h0[1], h0[3]))
+        record = cycle.run(clock.t_s, (h0[1], h0[3])).record
         statuses.append(record["qp_status"])
         assert record["mode"] == "auto" and "solver_fallback" not in record["alarms"], record
     assert statuses.count("UNCONSTRAINED") > config.safety.solver_fallback_cycles
@@ -101,7 +101,7 @@ def test_a_quiet_tank_at_a_steady_state_is_not_stuck_for_an_hour(adc_bits):
     repeats, longest, last = [0] * 4, [0] * 4, [None] * 4
     for k in range(150 + 900):  # 10 min to settle, then an hour of plant time
         clock.t_s = 4.0 * k
-        record = cycle.run(clock.t_s, setpoint)
+        record = cycle.run(clock.t_s, setpoint).record
         assert record["mode"] == "auto" and not [a for a in record["alarms"] if a.startswith("sensor_")], record
         for i, v in enumerate(record["raw_v"]):
             repeats[i] = repeats[i] + 1 if v == last[i] else 0
@@ -113,7 +113,7 @@ def test_a_quiet_tank_at_a_steady_state_is_not_stuck_for_an_hour(adc_bits):
 def _first_alarm(cycle, clock, setpoint, start_s, end_s, key, **run):
     for k in range(int(start_s / 4.0), int(end_s / 4.0)):
         clock.t_s = 4.0 * k
-        record = cycle.run(clock.t_s, setpoint, **run)
+        record = cycle.run(clock.t_s, setpoint, **run).record
         if key in record["alarms"]:
             return clock.t_s, record
     return None, record

@@ -48,11 +48,13 @@ def test_a_failed_write_is_safe_unconfirmed_with_unknown_outputs_until_a_write_s
     cycle = ControlCycle(config, driver, build_controller(config))
     log = tmp_path / "run.mcap"
     recorder = Recorder(log, time.time_ns(), {"version": "test"})
-    records = []
+    records, events = [], []
     for k in range(9):
         clock.t_s = 4.0 * k
         driver.unplugged = 3 <= k < 6
-        records.append(cycle.run(clock.t_s, SETPOINT_M))
+        outcome = cycle.run(clock.t_s, SETPOINT_M)
+        records.append(outcome.record)
+        events.extend(outcome.events)
         recorder.write("/qtsd/cycle", clock.t_s, records[-1])
     recorder.close()
     before, failed, after = records[:3], records[3:6], records[6:]
@@ -63,7 +65,7 @@ def test_a_failed_write_is_safe_unconfirmed_with_unknown_outputs_until_a_write_s
         assert "outputs_unconfirmed" in r["alarms"]
     assert after[0]["mode"] in ("auto", "safe") and "outputs_unconfirmed" not in after[0]["alarms"]
     assert all(math.isfinite(v) for v in after[0]["output_v"])
-    assert ("alarm_cleared", "outputs_unconfirmed") in cycle.events
+    assert ("alarm_cleared", "outputs_unconfirmed") in events
     # The log leaves the unknown outputs out (no key per pump), and every message still meets the channel's schema.
     with open(log, "rb") as f:
         cycles = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
@@ -121,7 +123,7 @@ def test_outputs_known_to_hold_the_safe_state_stay_safe_while_writes_fail():
                                            ("auto", True), ("auto", False)]):
         clock.t_s = 4.0 * k
         driver.unplugged = unplugged
-        r = cycle.run(clock.t_s, SETPOINT_M, mode)
+        r = cycle.run(clock.t_s, SETPOINT_M, mode).record
         modes.append(r["mode"])
         if k in (2, 3):
             assert r["output_v"] == safe_v and "outputs_unconfirmed" not in r["alarms"] and r["fault"]

@@ -17,6 +17,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from ..config import Config
+from ..record import step_record
 from .model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model
 from .mpc import MpcQp, MpcWeights
 from .observer import Observer, design_observer
@@ -41,6 +42,10 @@ class StepResult:
     # remaining N - Nc rows would repeat it. Empty for the LQR, which plans nothing.
     planned_flows_m3s: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     fallback: str | None = None  # why the flows did not come from this cycle's QP
+
+    def record(self) -> dict:
+        """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
+        return step_record(self)
 
 
 def weights_from_config(config: Config) -> MpcWeights:

@@ -273,8 +273,9 @@ class Daemon:
         if not self._driver_open and t_s >= self._reopen_at_s:
             self._reopen(t_s)
         stall_s = self.config.safety.stall_s or self.period_s
-        record = self.cycle.run(t_s, self.setpoint_m, self.mode, self.manual_flows_m3s,
-                                stall_s=stall_s / self.options.speed)
+        outcome = self.cycle.run(t_s, self.setpoint_m, self.mode, self.manual_flows_m3s,
+                                 stall_s=stall_s / self.options.speed)
+        record = outcome.record
         if self.cycle.driver_failed and self._driver_open:
             self._close_driver(t_s, record["fault"])
         elif not self.cycle.driver_failed:
@@ -287,9 +288,8 @@ class Daemon:
         record.update(self.last_timing, cycle=self.k, skipped_deadlines=self._skipped_before_next)
         self._skipped_before_next = 0
         self.last_record = record
-        for kind, detail in self.cycle.events:
+        for kind, detail in outcome.events:
             self.event(kind, detail, t_s)
-        self.cycle.events.clear()
         self.recorder.write("/qtsd/cycle", t_s, record)
         truth = self.driver.plant_truth()
         if truth is not None:

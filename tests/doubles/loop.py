@@ -41,7 +41,7 @@ def run_closed_loop(config: Config, driver, serve, written_v, cycles: int, setpo
         if before_cycle is not None:
             before_cycle(k)
         serve(plant.read_channels_v())
-        records.append(cycle.run(now[0], setpoint_m))
+        records.append(cycle.run(now[0], setpoint_m).record)
         plant.write_outputs_v(written_v())
     now[0] = cycles * config.controller.period_s
     plant.read_channels_v()  # advance the plant over the last period

@@ -1,0 +1,19 @@
+"""The output modes: who decides what reaches the pumps.
+
+A ``str`` enum, so a mode compares, prints and serialises as its name: the
+log, the status and the control protocol hold the same strings as before.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class Mode(StrEnum):
+    AUTO = "auto"  # the controller
+    MANUAL = "manual"  # the operator's flows
+    SAFE = "safe"  # the safe flows, acknowledged by the driver
+    SAFE_UNCONFIRMED = "safe_unconfirmed"  # the safe state was asked for and the driver did not acknowledge it
+
+
+OPERATOR_MODES = (Mode.AUTO, Mode.MANUAL, Mode.SAFE)  # what `qtsd ctl mode` may ask for

@@ -1,0 +1,138 @@
+"""The operator's state machine: mode, setpoint, manual flows, experiments and trip resets.
+
+Pure: no clock of its own and no I/O. A request (one JSON line of the control
+socket, as a dict) becomes a reply; what the operator asked for is read by
+the runner each cycle (``command``), and an experiment moves on to its next
+step when the runner calls ``advance`` with the cycle's time. Events go to
+``emit(kind, detail, t_s, data)``; a command's event is stamped ``now_s()``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Callable
+
+from ..config import Config
+from ..mode import Mode
+from ..safety import SafetyLayer
+from ..service import commands
+
+Emit = Callable[..., None]  # emit(kind, detail, t_s=None, data=None)
+
+
+class Operator:
+    def __init__(self, config: Config, safety: SafetyLayer, emit: Emit, now_s: Callable[[], float],
+                 applied_flows: Callable[[], tuple[float, float] | None] = lambda: None,
+                 setpoint_m: tuple[float, float] | None = None,
+                 schedule: Callable[[float], tuple[float, float]] | None = None):
+        self.config = config
+        self.safety = safety
+        self.emit = emit
+        self.now_s = now_s
+        self.applied_flows = applied_flows  # what the pumps get now: a bumpless switch to manual holds it
+        self.setpoint_m = tuple(setpoint_m) if setpoint_m is not None else _initial_setpoint(config)
+        self.mode = Mode.AUTO
+        self.manual_flows_m3s: tuple[float, float] | None = None
+        self.experiment: commands.Experiment | None = None
+        self._step = -1
+        self._step_ends_s = 0.0
+        self.t_s = 0.0  # the last cycle's time
+        self.schedule = schedule  # a dry run's setpoints, by plant time (the scenario's [[setpoint]] list)
+
+    # -- what the runner reads -------------------------------------------------
+
+    def command(self) -> tuple[tuple[float, float], Mode, tuple[float, float] | None]:
+        """(setpoint, mode, manual flows) for this cycle."""
+        return self.setpoint_m, self.mode, self.manual_flows_m3s
+
+    def advance(self, t_s: float) -> None:
+        """The cycle at t_s begins: an experiment whose step has ended moves on (or ends)."""
+        self.t_s = t_s
+        if self.schedule is not None:
+            self.setpoint_m = self.schedule(t_s)
+        ex = self.experiment
+        if ex is None or t_s < self._step_ends_s:
+            return
+        self._step += 1
+        if self._step >= len(ex.steps):
+            self.end_experiment("complete", t_s)
+            return
+        flows, hold = ex.steps[self._step]
+        self.manual_flows_m3s, self._step_ends_s = flows, t_s + hold
+        data = {"name": ex.name, "step": self._step, "flows_m3s": list(flows), "hold_s": hold}
+        self.emit("experiment_step", json.dumps(data), t_s)
+
+    # -- requests --------------------------------------------------------------
+
+    def handle(self, request: dict, status: Callable[[], dict] | None = None) -> dict:
+        """The reply to one request; ``status`` answers a status request (default: the operator's part)."""
+        try:
+            cmd = commands.parse(request, self.config)
+        except ValueError as e:
+            return {"ok": False, "error": str(e)}
+        if isinstance(cmd, commands.Status):
+            return (status or self.status)()
+        detail = json.dumps(request, sort_keys=True)
+        if isinstance(cmd, commands.SetSetpoint):
+            self.setpoint_m = cmd.setpoint_m
+            self.emit("command", f"setpoint {detail}")
+            return {"ok": True, "setpoint_m": list(cmd.setpoint_m)}
+        if isinstance(cmd, commands.SetMode):
+            self.end_experiment("cancelled by a mode command")
+            reply = self.set_mode(Mode(cmd.mode), cmd.flows_m3s)
+            self.emit("command", f"mode {detail}")
+            if cmd.warning:
+                reply["warning"] = cmd.warning
+            return reply
+        if isinstance(cmd, commands.ResetTrip):
+            try:
+                done = self.safety.reset_trip(cmd.tank)  # judged on the levels the last cycle judged trips on
+            except ValueError as e:
+                return {"ok": False, "error": str(e)}
+            self.emit("command", f"reset {detail}")
+            return {"ok": True, "done": done}
+        self.start_experiment(cmd)
+        return {"ok": True, "experiment": cmd.name, "steps": len(cmd.steps),
+                "duration_s": sum(h for _, h in cmd.steps)}
+
+    def start_experiment(self, ex: commands.Experiment) -> None:
+        """Manual mode through the experiment's steps; the first begins with the next cycle."""
+        self.end_experiment("replaced by a new experiment")
+        self.experiment, self._step, self._step_ends_s = ex, -1, self.t_s
+        self.set_mode(Mode.MANUAL, ex.steps[0][0])
+        data = {"name": ex.name, "steps": [{"flows_m3s": list(f), "hold_s": h} for f, h in ex.steps]}
+        self.emit("experiment_start", json.dumps(data))
+
+    def set_mode(self, mode: Mode, flows) -> dict:
+        if mode == Mode.MANUAL and flows is None:  # bumpless: hold what the pumps get now
+            applied = self.applied_flows()
+            flows = tuple(applied) if applied and all(map(math.isfinite, applied)) else tuple(
+                self.config.safety.safe_flows_m3s)
+        self.mode = mode
+        self.manual_flows_m3s = flows if mode == Mode.MANUAL else None
+        return {"ok": True, "mode": mode, "flows_m3s": list(flows) if flows else None}
+
+    def end_experiment(self, why: str, t_s: float | None = None) -> None:
+        if self.experiment is None:
+            return
+        self.emit("experiment_end", json.dumps({"name": self.experiment.name, "why": why}), t_s)
+        self.experiment = None  # the pumps stay in manual at the last step's flows
+
+    def status(self) -> dict:
+        return {
+            "ok": True, "mode": self.mode, "t_s": self.t_s, "setpoint_m": list(self.setpoint_m),
+            "manual_flows_m3s": list(self.manual_flows_m3s or []) or None,
+            "alarms": dict(self.safety.alarms), "trips": self.safety.trip_names(),
+            "experiment": self.experiment.name if self.experiment else None,
+        }
+
+
+def _initial_setpoint(config: Config) -> tuple[float, float]:
+    initial = config.service.initial_setpoint_m
+    if initial:
+        return tuple(initial)
+    from ..control import build_linear_model  # the operating point the controller is linearised at
+
+    ops = build_linear_model(config).operating_levels_m
+    return float(ops[1]), float(ops[3])

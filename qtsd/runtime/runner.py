@@ -1,0 +1,191 @@
+"""The one loop: the daemon, the dry run and the rehearsals are this, with other clocks and drivers.
+
+Per cycle, in this order: the operator moves on (an experiment's next step),
+the scenario's events that are due are logged, the cycle runs (read ->
+control -> safety -> write), its timing is added, the record and the plant's
+truth (``driver.plant_truth()``: the simulated plant's, None for a real DAQ)
+are written, the log is committed per the policy, and the observers are told
+(the dry run's summary; the daemon's status, watchdog and recorder alarm).
+A driver that fails is closed and reopened with a back-off when the runner
+has a ``reconnect`` policy (the daemon); a dry run keeps its driver open.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Callable
+
+from drivers import Driver, DriverError
+
+from ..config import Config
+from ..cycle import ControlCycle
+from .clock import MonotonicClock, VirtualClock
+from .operator import Operator
+from .reconnect import Reconnect
+
+# A dry run commits its log every 75 cycles (5 min of plant time at 4 s), not every cycle as the
+# daemon does: a dry run can be run again from its scenario and seed, so a crash loses nothing
+# that cannot be had back, and larger chunks compress to half the size at less cost per cycle.
+DRY_RUN_COMMIT_CYCLES = 75
+
+Observer = Callable[["Runner", float, dict, "dict | None"], None]  # (runner, t_s, record, truth)
+
+
+class NoRecorder:
+    """A run without a log."""
+
+    fault = None
+
+    def write(self, topic, t_s, message) -> None:
+        pass
+
+    def event(self, t_s, kind, detail) -> None:
+        pass
+
+    def commit(self) -> None:
+        pass
+
+    def close(self, wait_s: float = 0.0) -> None:
+        pass
+
+
+def scenario_event_detail(event) -> str:
+    return json.dumps(event.model_dump(exclude={"kind", "at_s"}))
+
+
+class Runner:
+    def __init__(self, config: Config, driver: Driver, cycle: ControlCycle, clock: VirtualClock | MonotonicClock,
+                 operator: Operator, emit, *, recorder=None, scenario=None, commit_every: int = 1,
+                 reconnect: Reconnect | None = None, observers: tuple[Observer, ...] = (),
+                 stall_s: float | None = None):
+        self.config = config
+        self.driver = driver
+        self.cycle = cycle
+        self.safety = cycle.safety
+        self.clock = clock
+        self.operator = operator
+        self.emit = emit  # emit(kind, detail, t_s=None, data=None): the log, and the journal for the daemon
+        self.recorder = recorder or NoRecorder()
+        self.commit_every = commit_every
+        self.reconnect = reconnect
+        self.observers = observers
+        self.stall_s = stall_s
+        self._pending = sorted(scenario.event, key=lambda e: e.at_s) if scenario is not None else []
+        self.stopping = False
+        self.k = 0
+        self.t_s = 0.0
+        self.deadlines_skipped = 0  # in total; a record's skipped_deadlines: just before its cycle
+        self._skipped_before_next = 0
+        self.last_record: dict | None = None
+        self.last_timing = {"start_error_s": 0.0, "cycle_s": 0.0, "overrun": False}
+
+    def run(self, cycles: int | None = None) -> None:
+        """Cycles until ``stopping`` (a signal) or until cycle number ``cycles`` (skipped ones count)."""
+        while not self.stopping:
+            start = self.clock.begin(self.k)
+            if self.stopping:
+                break
+            self.one_cycle(start)
+            missed = self.clock.missed_after(self.k)
+            self.k += 1
+            if missed:
+                self.k += missed
+                self.deadlines_skipped += missed
+                self._skipped_before_next = missed
+                self.safety.set_alarm("cycle_overrun", True, f"{self._overrun_cause(self.k - missed - 1)}; "
+                                                             f"{missed} deadline(s) skipped")
+                self.last_timing["overrun"] = True
+            else:
+                self.safety.set_alarm("cycle_overrun", False, "")
+            if cycles is not None and self.k >= cycles:
+                break
+
+    def one_cycle(self, start) -> None:
+        t_s = self.t_s = start.t_s
+        self.operator.advance(t_s)
+        while self._pending and self._pending[0].at_s <= t_s:
+            e = self._pending.pop(0)
+            self.emit(e.kind, scenario_event_detail(e), e.at_s)
+        rc = self.reconnect
+        if rc is not None and rc.due(t_s):
+            self._reopen(t_s)
+        setpoint_m, mode, manual_flows_m3s = self.operator.command()
+        truth = self.driver.plant_truth()  # the truth at the moment of the measurement
+        outcome = self.cycle.run(t_s, setpoint_m, mode, manual_flows_m3s, stall_s=self.stall_s)
+        record = outcome.record
+        if rc is not None:
+            if outcome.driver_failed and rc.open:
+                self._close_driver(t_s, record["fault"])
+            elif not outcome.driver_failed:
+                rc.healthy()
+        timing = self.clock.timing(self.k, start)
+        if timing is not None:
+            self.last_timing = timing
+            record.update(timing, cycle=self.k, skipped_deadlines=self._skipped_before_next)
+        self._skipped_before_next = 0
+        self.last_record = record
+        for kind, detail in outcome.events:
+            self.emit(kind, detail, t_s)
+        self.recorder.write("/qtsd/cycle", t_s, record)
+        if truth is not None:
+            self.recorder.write("/qtsd/sim/plant", t_s, truth)
+        if (self.k + 1) % self.commit_every == 0:
+            self.recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
+        for observe in self.observers:
+            observe(self, t_s, record, truth)
+
+    def _overrun_cause(self, k: int) -> str:
+        """Why cycle k ended past the next deadline: a long cycle, or a late start (the machine, a serve turn)."""
+        t = self.last_timing
+        period_wall_s = self.clock.period_wall_s
+        if t["cycle_s"] > period_wall_s:
+            return f"cycle {k} took {t['cycle_s']:.3f} s, longer than the {period_wall_s:g} s period"
+        if t["overrun"]:
+            return (f"cycle {k} started {t['start_error_s']:.3f} s late (it took {t['cycle_s']:.3f} s), "
+                    f"so it ended past the next deadline")
+        return (f"cycle {k} started {t['start_error_s']:.3f} s late and took {t['cycle_s']:.3f} s; "
+                f"recording it ended past the next deadline")
+
+    # -- the driver ------------------------------------------------------------
+
+    def _close_driver(self, t_s: float, why: str) -> None:
+        try:
+            self.driver.close()
+        except DriverError:
+            pass
+        wait_s = self.reconnect.closed(t_s)
+        self.emit("driver_closed", f"{why}; reopening in {wait_s:g} s", t_s)
+
+    def _reopen(self, t_s: float) -> None:
+        try:
+            self.driver.open()
+        except DriverError as e:
+            wait_s = self.reconnect.failed(t_s)
+            self.emit("reconnect_failed", f"{e}; next try in {wait_s:g} s", t_s)
+            return
+        self.reconnect.reopened()
+        self.emit("reconnect", f"driver {self.config.driver.kind} reopened", t_s)
+
+
+def recorder_emit(recorder, clock):
+    """The event path of a run without a journal: the log only, stamped with the plant time by default."""
+    recorder = recorder or NoRecorder()
+
+    def emit(kind: str, detail: str, t_s: float | None = None, data=None) -> None:
+        recorder.event(clock.plant_time_s() if t_s is None else t_s, kind, detail)
+
+    return emit
+
+
+def dry_runner(config: Config, driver: Driver, controller, clock: VirtualClock, recorder, scenario, *,
+               observers: tuple[Observer, ...] = (), setpoint_m=None, schedule=None) -> Runner:
+    """The runner of a dry run or a rehearsal: virtual clock, the driver kept open, commits every 75 cycles."""
+    from ..safety import SafetyLayer
+
+    cycle = ControlCycle(config, driver, controller, SafetyLayer(config))
+    emit = recorder_emit(recorder, clock)
+    operator = Operator(config, cycle.safety, emit, clock.plant_time_s, lambda: cycle.applied_flows_m3s,
+                        setpoint_m=setpoint_m if setpoint_m is not None else (schedule(0.0) if schedule else None),
+                        schedule=schedule)
+    return Runner(config, driver, cycle, clock, operator, emit, recorder=recorder, scenario=scenario,
+                  commit_every=DRY_RUN_COMMIT_CYCLES, observers=observers)
