@@ -17,6 +17,7 @@ from qtsd.config import Config, parse_config
 from qtsd.errors import QtsdError
 from qtsd.identify import identify, plan, rehearse, toml_snippet
 from qtsd.identify.rehearse import run_plan
+from qtsd.logs import read_run
 from qtsd.recorder import CYCLE_SCHEMA
 from qtsd.scenario import parse_scenario
 
@@ -119,7 +120,8 @@ def test_a_rehearsal_log_is_a_manual_mode_log_in_the_standard_contract(tmp_path)
             msg = json.loads(message.data)
             validators[channel.topic].validate(msg)
             if channel.topic == "/qtsd/cycle":
-                assert msg["mode"] == "manual" and msg["qp_status"] == "not_run"
+                # the daemon's manual mode: the controller's estimate runs alongside (a bumpless return to auto)
+                assert msg["mode"] == "manual" and "estimate_m" in msg
                 cycles += 1
         meta = {m.name: m.metadata for m in reader.iter_metadata()}["qtsd"]
     assert json.loads(meta["experiment"])["kind"] == "wall-a1"
@@ -168,7 +170,9 @@ def test_a_drain_test_with_every_sensor_failed_is_refused(tmp_path):
     events = [{"kind": "sensor_open", "at_s": 0.0, "channel": c, "duration_s": 1000.0} for c in (1, 2, 3, 4)]
     scenario = truth().model_copy(update={"event": parse_scenario({"event": events}).event})
     rehearse("drain-a2", tmp_path / "x.mcap", scenario, Config())
-    assert "every sensor reading failed" in _identify_error([tmp_path / "x.mcap"])
+    # as on the daemon: with no level measured the safety layer holds the safe state, manual or not
+    message = _identify_error([tmp_path / "x.mcap"])
+    assert "no cycle in manual mode (the log's modes: safe)" in message
 
 
 def test_a_pump_calibration_with_an_outlet_open_is_refused(tmp_path):
@@ -264,3 +268,25 @@ def test_one_daemon_log_holds_several_experiments_named_by_qtsd_ctl_experiment(t
     daemon_log(other, [(tmp_path / "a0.mcap", "drain-T2-T4")])
     message = _identify_error([other])
     assert "(it holds drain-T2-T4)" in message and "qtsd ctl experiment drain-a2" in message
+
+
+def test_a_rehearsal_of_an_experiment_that_overfills_a_tank_trips_as_the_daemon_in_manual_mode(tmp_path):
+    # The mistake: pump A's last flow held to the end of a 600 s run (the pump calibration's set-up:
+    # outlets of T2 and T4 shut). The daemon's safety layer stops pump A when T1 reaches its trip level
+    # (README, "Safety": a trip stops every pump feeding the tank, latched); before, a rehearsal
+    # ran the pumps without the safety layer and the tanks overflowed in the dry run.
+    p = plan("pump-a", truth(), Config())
+    mistake = p.__class__(p.experiment, p.scenario.model_copy(update={"duration_s": 600.0}), p.phases[:-1],
+                          p.period_s)
+    run_plan(mistake, tmp_path / "x.mcap", Config())
+    run = read_run(tmp_path / "x.mcap")
+    trip_m = Config().safety.trip_level_m[0]
+    (trip,) = [e for e in run.events if e["kind"] == "trip"]
+    assert trip["detail"].startswith("T1 at ") and f">= trip level {trip_m} m" in trip["detail"]
+    assert "pump(s) A stopped until an operator resets the trip" in trip["detail"]
+    after = [c for c in run.cycles if c["t_s"] > trip["t_s"]]
+    assert after and all(c["pump_flow_m3s"][0] == 0.0 and c["mode"] == "manual" for c in after)
+    assert all("high_high:T1" in c["trips"] for c in after)
+    # the true T1 stops rising within a cycle of the trip: one period of pump A's flow at most above it
+    true_max = max(s["levels_m"][0] for s in run.plant)
+    assert trip_m <= true_max < trip_m + 0.005

@@ -83,8 +83,9 @@ def series_of(run, where: str, from_s: float | None = None, to_s: float | None =
         raise QtsdError(f"{where}: the log has no cycles" + ("" if from_s is None else " in that experiment"))
     manual = np.array([c.get("mode") == "manual" for c in cycles])
     if not manual.any():
-        raise QtsdError(f"{where}: no cycle in manual mode; the identification experiments run with the pumps "
-                        "set by the operator (qtsd ctl mode manual --flows A B)")
+        seen = ", ".join(sorted({str(c.get("mode")) for c in cycles}))
+        raise QtsdError(f"{where}: no cycle in manual mode (the log's modes: {seen}); the identification "
+                        "experiments run with the pumps set by the operator (qtsd ctl mode manual --flows A B)")
     return Series(where, run.config, np.array([c["t_s"] for c in cycles], float), field_array(cycles, "levels_m", 4),
                   field_array(cycles, "output_v", 2), field_array(cycles, "pump_flow_m3s", 2), manual)
 
