@@ -1,19 +1,21 @@
-"""`qtsd run`: the fixed-period loop, the one place where time and I/O meet.
+"""`qtsd run`: the daemon, the OS shell around the one runner (qtsd.runtime).
 
-The k-th cycle starts at t0 + k * period on the monotonic clock (absolute
-deadlines: no drift over weeks). Between cycles the loop serves the control
-socket. A cycle that overruns is recorded and the next deadline is the next
-one in the future, so there is never a burst of catch-up cycles.
+The loop itself is qtsd.runtime.runner on the monotonic clock with absolute
+deadlines (the k-th cycle starts at t0 + k * period; a cycle that overruns is
+recorded and the next deadline is the next one in the future, so there is
+never a burst of catch-up cycles). What the operator asks for is the state
+machine of qtsd.runtime.operator. This shell holds what only a process has:
+start-up checks, signals, the realtime scheduler, the notify socket, the
+control socket (served while the clock waits for the next deadline), the
+journal check and the shutdown.
 
-A dry run on the simulated plant runs the same loop, in real time or
-``speed`` times faster: then the plant's clock is speed x the wall clock and
-the period on the wall is period_s / speed.
+On the simulated plant the same loop runs in real time or ``speed`` times
+faster: then the plant's clock is speed x the wall clock and the period on
+the wall is period_s / speed.
 """
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import selectors
 import signal
@@ -30,9 +32,13 @@ from ..cycle import ControlCycle
 from ..errors import QtsdError
 from ..recorder import Recorder
 from ..rotating_recorder import RotatingRecorder
+from ..runtime.clock import MonotonicClock
+from ..runtime.metadata import run_metadata
+from ..runtime.operator import Operator
+from ..runtime.reconnect import Reconnect
+from ..runtime.runner import Runner
 from ..safety import SafetyLayer
 from ..signals import OK, convert_channels, volts_for_flow
-from . import commands
 from .control_socket import ControlServer
 from .journal import writer_of
 from .notify import Notifier
@@ -64,7 +70,7 @@ class Options:
 
 class Daemon:
     def __init__(self, config: Config, driver: Driver, options: Options, log, metadata: dict[str, str],
-                 notifier: Notifier | None = None, monotonic=time.monotonic):
+                 notifier: Notifier | None = None, monotonic=time.monotonic, scenario=None):
         self.config = config
         self.driver = driver
         self.options = options
@@ -76,32 +82,42 @@ class Daemon:
         self.monotonic = monotonic
         self.period_s = config.controller.period_s
         self.period_wall_s = self.period_s / options.speed
+        # the clock waits for each deadline in _wait_until, which serves the control socket meanwhile
+        self.clock = MonotonicClock(self.period_s, options.speed, wait=lambda deadline: self._wait_until(deadline),
+                                    monotonic=monotonic)
         self.controller = build_controller(config)
         self.safety = SafetyLayer(config)
         self.cycle = ControlCycle(config, driver, self.controller, self.safety)
-        initial = config.service.initial_setpoint_m
         ops = self.controller.model.operating_levels_m
-        self.setpoint_m = tuple(initial) if initial else (float(ops[1]), float(ops[3]))
-        self.mode = "auto"
-        self.manual_flows_m3s: tuple[float, float] | None = None
-        self.experiment: commands.Experiment | None = None
-        self._experiment_step = -1
-        self._step_ends_s = 0.0
-        self.stopping = False
-        self.k = 0
-        self.deadlines_skipped = 0  # in total; a record's skipped_deadlines: just before its cycle
-        self._skipped_before_next = 0
-        self.t_s = 0.0
-        self.last_record: dict | None = None
-        self.last_timing = {"start_error_s": 0.0, "cycle_s": 0.0, "overrun": False}
-        self.t0 = None
+        self.operator = Operator(config, self.safety, self.event, self.plant_time_s,
+                                 lambda: self.cycle.applied_flows_m3s,
+                                 setpoint_m=config.service.initial_setpoint_m or (float(ops[1]), float(ops[3])))
+        self.reconnect = Reconnect(config.safety.reopen_backoff_s)
+        self.reconnect.open = False  # until start() opens it
+        stall_s = (config.safety.stall_s or self.period_s) / options.speed
+        self.runner = Runner(config, driver, self.cycle, self.clock, self.operator, self.event, scenario=scenario,
+                             commit_every=1, reconnect=self.reconnect, observers=(self._after_cycle,),
+                             stall_s=stall_s)
         self.recorder = None
         self.server = None
         self._sel = selectors.DefaultSelector()
-        self._driver_open = False
-        self._reopen_at_s = 0.0
-        self._backoff_s = config.safety.reopen_backoff_s[0]
         self._wake_r = self._wake_w = None
+
+    # The runner's state, as the status, the tests and the shutdown read it.
+    k = property(lambda self: self.runner.k)
+    t_s = property(lambda self: self.runner.t_s)
+    last_record = property(lambda self: self.runner.last_record)
+    last_timing = property(lambda self: self.runner.last_timing)
+    deadlines_skipped = property(lambda self: self.runner.deadlines_skipped)
+    _driver_open = property(lambda self: self.reconnect.open)
+
+    @property
+    def stopping(self) -> bool:
+        return self.runner.stopping
+
+    @stopping.setter
+    def stopping(self, value: bool) -> None:
+        self.runner.stopping = value
 
     # -- start-up ------------------------------------------------------------
 
@@ -111,7 +127,7 @@ class Daemon:
         safe = volts_for_flow(c.safety.safe_flows_m3s, c.pumps)
         try:
             self.driver.open()
-            self._driver_open = True
+            self.reconnect.reopened()
             self.driver.write_outputs_v(safe)
             raw = self.driver.read_channels_v()
         except DriverError as e:
@@ -123,7 +139,7 @@ class Daemon:
         self.cycle.applied_flows_m3s = tuple(c.safety.safe_flows_m3s)
         self.cycle.outputs_held_v = list(safe)  # acknowledged above
         self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
-        self.recorder = self._open_recorder()
+        self.recorder = self.runner.recorder = self._open_recorder()
         path = self.options.socket_path if self.options.socket_path is not None else (
             os.environ.get("QTSD_SOCKET") or c.service.socket_path)
         s = c.service
@@ -131,7 +147,7 @@ class Daemon:
                                     s.client_idle_s, self.handle, self._sel, self._log_error)
         self._install_signals()
         scheduling = self._realtime(c.service.realtime_priority)
-        self.t0 = self.monotonic()
+        self.clock.start()
         self.event("start", f"qtsd {__version__}, driver {c.driver.kind}, period {self.period_s:g} s, "
                             f"speed {self.options.speed:g}, socket {path}, scheduler {scheduling}")
         self.notifier.ready(self.status_line())
@@ -182,7 +198,7 @@ class Daemon:
 
     def plant_time_s(self) -> float:
         """The loop's time since start in plant seconds (the sim driver's clock)."""
-        return 0.0 if self.t0 is None else (self.monotonic() - self.t0) * self.options.speed
+        return self.clock.plant_time_s()
 
     def _install_signals(self) -> None:
         self._wake_r, self._wake_w = socket.socketpair()
@@ -210,39 +226,7 @@ class Daemon:
 
     def run(self) -> None:
         self._stop_reason = "max_cycles"
-        while not self.stopping:
-            deadline = self.t0 + self.k * self.period_wall_s
-            self._wait_until(deadline)
-            if self.stopping:
-                break
-            started = self.monotonic()
-            self._one_cycle(started, started - deadline)
-            self.k += 1
-            next_deadline = self.t0 + self.k * self.period_wall_s
-            now = self.monotonic()
-            if next_deadline <= now:
-                missed = math.floor((now - next_deadline) / self.period_wall_s) + 1
-                self.k += missed
-                self.deadlines_skipped += missed
-                self._skipped_before_next = missed
-                self.safety.set_alarm("cycle_overrun", True, f"{self._overrun_cause(self.k - missed - 1)}; "
-                                                             f"{missed} deadline(s) skipped")
-                self.last_timing["overrun"] = True
-            else:
-                self.safety.set_alarm("cycle_overrun", False, "")
-            if self.options.max_cycles is not None and self.k >= self.options.max_cycles:
-                break
-
-    def _overrun_cause(self, k: int) -> str:
-        """Why cycle k ended past the next deadline: a long cycle, or a late start (the machine, a serve turn)."""
-        t = self.last_timing
-        if t["cycle_s"] > self.period_wall_s:
-            return f"cycle {k} took {t['cycle_s']:.3f} s, longer than the {self.period_wall_s:g} s period"
-        if t["overrun"]:
-            return (f"cycle {k} started {t['start_error_s']:.3f} s late (it took {t['cycle_s']:.3f} s), "
-                    f"so it ended past the next deadline")
-        return (f"cycle {k} started {t['start_error_s']:.3f} s late and took {t['cycle_s']:.3f} s; "
-                f"recording it ended past the next deadline")
+        self.runner.run(self.options.max_cycles)
 
     def _wait_until(self, deadline: float) -> None:
         """Serve the control socket until the deadline, then sleep the last stretch precisely."""
@@ -267,34 +251,8 @@ class Daemon:
                 self.log.error("control_error", error=repr(e))
             self.server.sweep(self.monotonic())
 
-    def _one_cycle(self, started: float, start_error_s: float) -> None:
-        t_s = self.t_s = (started - self.t0) * self.options.speed
-        self._advance_experiment(t_s)
-        if not self._driver_open and t_s >= self._reopen_at_s:
-            self._reopen(t_s)
-        stall_s = self.config.safety.stall_s or self.period_s
-        outcome = self.cycle.run(t_s, self.setpoint_m, self.mode, self.manual_flows_m3s,
-                                 stall_s=stall_s / self.options.speed)
-        record = outcome.record
-        if self.cycle.driver_failed and self._driver_open:
-            self._close_driver(t_s, record["fault"])
-        elif not self.cycle.driver_failed:
-            self._backoff_s = self.config.safety.reopen_backoff_s[0]
-        ended = self.monotonic()
-        cycle_s = ended - started
-        # overrun: this cycle ended after the next one's deadline (it started late, or took long)
-        overrun = ended >= self.t0 + (self.k + 1) * self.period_wall_s
-        self.last_timing = {"start_error_s": start_error_s, "cycle_s": cycle_s, "overrun": overrun}
-        record.update(self.last_timing, cycle=self.k, skipped_deadlines=self._skipped_before_next)
-        self._skipped_before_next = 0
-        self.last_record = record
-        for kind, detail in outcome.events:
-            self.event(kind, detail, t_s)
-        self.recorder.write("/qtsd/cycle", t_s, record)
-        truth = self.driver.plant_truth()
-        if truth is not None:
-            self.recorder.write("/qtsd/sim/plant", t_s, truth)
-        self.recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
+    def _after_cycle(self, runner: Runner, t_s: float, record: dict, truth) -> None:
+        """The runner's observer: the journal, the recorder alarm, the watchdog and the status."""
         self._check_journal(t_s)
         fault = self.recorder.fault
         self.safety.set_alarm("recorder_fault", fault is not None, f"recording degraded: {fault}")
@@ -314,122 +272,41 @@ class Daemon:
                                            "dropped and counted (status journal_dropped_lines)", t_s)
         self._journal_dropped_seen = j.dropped_lines
 
-    # -- the driver ------------------------------------------------------------
-
-    def _close_driver(self, t_s: float, why: str) -> None:
-        try:
-            self.driver.close()
-        except DriverError:
-            pass
-        self._driver_open = False
-        # Back-off in plant seconds: a simulated DAQ lives on the plant's clock (the same as the wall's at speed 1).
-        self._reopen_at_s = t_s + self._backoff_s
-        self.event("driver_closed", f"{why}; reopening in {self._backoff_s:g} s", t_s)
-        self._backoff_s = min(self._backoff_s * 2, self.config.safety.reopen_backoff_s[1])
-
-    def _reopen(self, t_s: float) -> None:
-        try:
-            self.driver.open()
-        except DriverError as e:
-            self._reopen_at_s = t_s + self._backoff_s
-            self.event("reconnect_failed", f"{e}; next try in {self._backoff_s:g} s", t_s)
-            self._backoff_s = min(self._backoff_s * 2, self.config.safety.reopen_backoff_s[1])
-            return
-        self._driver_open = True
-        self.event("reconnect", f"driver {self.config.driver.kind} reopened", t_s)
-
     # -- operator commands -----------------------------------------------------
 
     def handle(self, request: dict) -> dict:
-        try:
-            cmd = commands.parse(request, self.config)
-        except ValueError as e:
-            return {"ok": False, "error": str(e)}
-        if isinstance(cmd, commands.Status):
-            return self.status()
-        detail = json.dumps(request, sort_keys=True)
-        if isinstance(cmd, commands.SetSetpoint):
-            self.setpoint_m = cmd.setpoint_m
-            self.event("command", f"setpoint {detail}")
-            return {"ok": True, "setpoint_m": list(cmd.setpoint_m)}
-        if isinstance(cmd, commands.SetMode):
-            self._end_experiment("cancelled by a mode command")
-            reply = self._set_mode(cmd.mode, cmd.flows_m3s)
-            self.event("command", f"mode {detail}")
-            if cmd.warning:
-                reply["warning"] = cmd.warning
-            return reply
-        if isinstance(cmd, commands.ResetTrip):
-            try:
-                done = self.safety.reset_trip(cmd.tank)  # judged on the levels the last cycle judged trips on
-            except ValueError as e:
-                return {"ok": False, "error": str(e)}
-            self.event("command", f"reset {detail}")
-            return {"ok": True, "done": done}
-        self._end_experiment("replaced by a new experiment")
-        self.experiment, self._experiment_step, self._step_ends_s = cmd, -1, self.t_s
-        self._set_mode("manual", cmd.steps[0][0])
-        self.event("experiment_start", json.dumps({"name": cmd.name, "steps": [
-            {"flows_m3s": list(f), "hold_s": h} for f, h in cmd.steps]}))
-        return {"ok": True, "experiment": cmd.name, "steps": len(cmd.steps),
-                "duration_s": sum(h for _, h in cmd.steps)}
-
-    def _set_mode(self, mode: str, flows) -> dict:
-        if mode == "manual" and flows is None:  # bumpless: hold what the pumps get now
-            applied = self.cycle.applied_flows_m3s
-            flows = tuple(applied) if applied and all(map(math.isfinite, applied)) else tuple(
-                self.config.safety.safe_flows_m3s)
-        self.mode = mode
-        self.manual_flows_m3s = flows if mode == "manual" else None
-        return {"ok": True, "mode": mode, "flows_m3s": list(flows) if flows else None}
-
-    def _advance_experiment(self, t_s: float) -> None:
-        ex = self.experiment
-        if ex is None or t_s < self._step_ends_s:
-            return
-        self._experiment_step += 1
-        if self._experiment_step >= len(ex.steps):
-            self._end_experiment("complete", t_s)
-            return
-        flows, hold = ex.steps[self._experiment_step]
-        self.manual_flows_m3s, self._step_ends_s = flows, t_s + hold
-        self.event("experiment_step", json.dumps({"name": ex.name, "step": self._experiment_step,
-                                                  "flows_m3s": list(flows), "hold_s": hold}), t_s)
-
-    def _end_experiment(self, why: str, t_s: float | None = None) -> None:
-        if self.experiment is None:
-            return
-        self.event("experiment_end", json.dumps({"name": self.experiment.name, "why": why}), t_s)
-        self.experiment = None  # the pumps stay in manual at the last step's flows
+        return self.operator.handle(request, self.status)
 
     def status(self) -> dict:
         r = self.last_record or {}
+        op = self.operator.status()
         return {
-            "ok": True, "version": __version__, "mode": self.mode, "cycle": self.k, "t_s": self.t_s,
-            "setpoint_m": list(self.setpoint_m), "manual_flows_m3s": list(self.manual_flows_m3s or []) or None,
+            "ok": True, "version": __version__, "mode": op["mode"], "cycle": self.k, "t_s": self.t_s,
+            "setpoint_m": op["setpoint_m"], "manual_flows_m3s": op["manual_flows_m3s"],
             "levels_m": r.get("levels_m"), "estimate_m": r.get("estimate_m"), "pump_flow_m3s": r.get("pump_flow_m3s"),
-            "output_mode": r.get("mode"), "alarms": dict(self.safety.alarms),
-            "trips": self.safety.trip_names(),
+            "output_mode": r.get("mode"), "alarms": op["alarms"], "trips": op["trips"],
             "fault": r.get("fault"), "last_cycle": self.last_timing, "deadlines_skipped": self.deadlines_skipped,
             "journal_dropped_lines": self.journal.dropped_lines if self.journal else 0,
             "driver_open": self._driver_open,
-            "experiment": self.experiment.name if self.experiment else None,
+            "experiment": op["experiment"],
         }
 
     def status_line(self) -> str:
         r = self.last_record
+        setpoint_m = self.operator.setpoint_m
         if not r:
-            return f"{self.mode}: starting, setpoint h2 {self.setpoint_m[0] * 1e3:.1f} mm, h4 {self.setpoint_m[1] * 1e3:.1f} mm"
+            return (f"{self.operator.mode}: starting, setpoint h2 {setpoint_m[0] * 1e3:.1f} mm, "
+                    f"h4 {setpoint_m[1] * 1e3:.1f} mm")
         h, q = r["levels_m"], r["pump_flow_m3s"]
         mm = lambda v: "--" if v is None or v != v else f"{v * 1e3:.1f}"  # noqa: E731
         ml = lambda v: "--" if v is None or v != v else f"{v * 1e6:.2f}"  # noqa: E731
-        return (f"{r['mode']}: h2 {mm(h[1])}/{mm(self.setpoint_m[0])} mm, h4 {mm(h[3])}/{mm(self.setpoint_m[1])} mm, "
+        return (f"{r['mode']}: h2 {mm(h[1])}/{mm(setpoint_m[0])} mm, h4 {mm(h[3])}/{mm(setpoint_m[1])} mm, "
                 f"pumps {ml(q[0])} {ml(q[1])} ml/s, {len(self.safety.alarms)} alarm(s), "
                 f"{len(self.safety.trips)} trip(s)")
 
     # -- events and shutdown ---------------------------------------------------
 
-    def event(self, kind: str, detail: str, t_s: float | None = None) -> None:
+    def event(self, kind: str, detail: str, t_s: float | None = None, data=None) -> None:
         t = self.plant_time_s() if t_s is None else t_s
         if self.recorder is not None:
             self.recorder.event(t, kind, detail)
@@ -460,8 +337,8 @@ class Daemon:
                 self.driver.close()
             except DriverError:
                 pass
-            self._driver_open = False
-        if self.t0 is not None:
+            self.reconnect.open = False
+        if self.clock.t0 is not None:
             cycles = self.k - self.deadlines_skipped
             outputs = ("outputs in the safe state" if confirmed else
                        "safe_unconfirmed: the safe outputs could not be written, the pump outputs are unknown")
@@ -479,14 +356,14 @@ class Daemon:
             self.journal.flush(JOURNAL_FLUSH_S)
 
 
-def make_driver(config: Config, scenario_path: str | None, clock) -> Driver:
-    """The configured driver; the simulated plant follows ``scenario_path`` (default: the paper's Table II plant)."""
+def make_driver(config: Config, scenario=None, clock=None) -> Driver:
+    """The configured driver; the simulated plant follows ``scenario`` (None: the paper's Table II plant)."""
     if config.driver.kind == "sim":
         from drivers.sim import SimDriver
 
-        from ..scenario import load_scenario
+        from ..scenario import DEFAULT_SCENARIO
 
-        return SimDriver(load_scenario(scenario_path), config, clock)
+        return SimDriver(scenario or DEFAULT_SCENARIO, config, clock)
     from drivers import make_driver as make_hardware_driver
 
     return make_hardware_driver(config)
@@ -507,15 +384,16 @@ def serve(config: Config, options: Options, scenario_path: str | None, log) -> i
         raise QtsdError(f"--speed {options.speed:g} gives a wall period of {period_wall_s:.3g} s; the loop keeps "
                         f"periods of {MIN_PERIOD_WALL_S:g} s and longer: with controller.period_s = "
                         f"{config.controller.period_s:g} s, --speed at most {config.controller.period_s / MIN_PERIOD_WALL_S:g}")
-    holder: dict = {}
-    driver = make_driver(config, scenario_path, lambda: holder["daemon"].plant_time_s())
-    metadata = {"version": __version__, "controller": config.controller.kind, "config": config.model_dump_json(),
-                "mode": "daemon"}
+    scenario = None
     if scenario_path is not None or config.driver.kind == "sim":
         from ..scenario import load_scenario
 
-        metadata["scenario"] = load_scenario(scenario_path).model_dump_json()
-    daemon = holder["daemon"] = Daemon(config, driver, options, log, metadata)
+        scenario = load_scenario(scenario_path)
+    holder: dict = {}
+    # The one call of the driver factory (drivers.make_driver at the registry's merge).
+    driver = make_driver(config, scenario, lambda: holder["daemon"].plant_time_s())
+    metadata = run_metadata(config, config.controller.kind, mode="daemon", scenario=scenario)
+    daemon = holder["daemon"] = Daemon(config, driver, options, log, metadata, scenario=scenario)
     try:
         daemon.start()
         daemon.run()
