@@ -23,9 +23,10 @@ from drivers.adam_emulator import INPUT_RANGES, Adam4017, Adam4024, AdamBus, Pty
 from drivers.base import DriverError
 from drivers.sim import SimDriver
 
-from . import __version__
 from .config import AdamDriverSection, Config, DriverSection
 from .errors import QtsdError
+from .runtime.clock import MonotonicClock
+from .runtime.metadata import run_metadata
 from .scenario import Scenario
 
 LOG_PERIOD_S = 1.0  # the plant's true state is logged once a second
@@ -39,7 +40,10 @@ class EmulatedRig:
         self.adam = config.driver if config.driver.kind == "adam" else AdamDriverSection(kind="adam")
         self._clock = clock
         self.speed = speed  # plant seconds per wall second (the modules' watchdog keeps wall time)
-        self.t0 = clock()
+        # The plant's time and its log schedule: the runner's monotonic clock, one "cycle" per logged state.
+        self.time = MonotonicClock(LOG_PERIOD_S, speed, monotonic=clock)
+        self.time.start()
+        self.t0 = self.time.t0
         sim_config = config.model_copy(update={"driver": DriverSection()})
         self.plant = SimDriver(scenario, sim_config, self.t_s)
         self.plant.open()
@@ -57,7 +61,7 @@ class EmulatedRig:
         return {"late_replies_s": late_s, "late_module": late_module, "over_range": over_range}
 
     def t_s(self) -> float:
-        return (self._clock() - self.t0) * self.speed
+        return self.time.plant_time_s()
 
     def _currents_ma(self) -> list[float]:
         volts = self.plant.read_channels_v()  # a scenario daq_error raises: the module goes silent
@@ -115,10 +119,7 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
     if args.log:
         from .recorder import Recorder
 
-        recorder = Recorder(args.log, time.time_ns(), {
-            "version": __version__, "controller": "none (plant side)",
-            "config": config.model_dump_json(), "scenario": scenario.model_dump_json(),
-        })
+        recorder = Recorder(args.log, time.time_ns(), run_metadata(config, "none (plant side)", scenario=scenario))
         recorder.commit()  # as the daemon's: what is committed survives a SIGKILL
     link = Path(args.link) if args.link else None
     stop = {"now": False}
@@ -143,7 +144,7 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
         if recorder:
             recorder.event(0.0, "start", json.dumps({"port": path}))
             recorder.commit()
-        next_log, tripped = 0.0, False
+        logged, tripped = 0, False  # the plant's states logged so far: the next is due at logged * LOG_PERIOD_S
         while not stop["now"] and rig.t_s() < duration_s:
             ready, _, _ = select.select([fd], [], [], 0.02)
             if ready:
@@ -174,10 +175,10 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
                 if recorder:
                     recorder.event(t, "watchdog_tripped" if tripped else "watchdog_cleared", "{}")
                     recorder.commit()
-            if recorder and t >= next_log:
+            if recorder and rig.time.monotonic() >= rig.time.deadline(logged):
                 recorder.write("/qtsd/sim/plant", t, rig.plant.plant_state())
                 recorder.commit()  # once a second: a killed plant loses at most the last second
-                next_log += LOG_PERIOD_S
+                logged += 1 + rig.time.missed_after(logged)  # absolute deadlines: a late state is not caught up
     except KeyboardInterrupt:
         pass
     finally:

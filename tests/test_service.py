@@ -400,3 +400,20 @@ def test_a_client_that_floods_requests_and_never_reads_cannot_delay_a_cycle(daem
     assert not any(c["overrun"] for c in cycles)
     assert max(c["start_error_s"] for c in cycles) < 0.03, max(c["start_error_s"] for c in cycles)
     assert not any(a.startswith("sensor_implausible") for c in cycles for a in c["alarms"])
+
+
+def test_run_with_a_scenario_logs_its_events_as_the_dry_run_does(daemon_factory, tmp_path):
+    # README, "Scenarios": a scenario's events reach /qtsd/event; before, `qtsd sim` and `qtsd rehearse`
+    # logged them and `qtsd run --scenario` did not (the daemon had its own loop).
+    scenario = tmp_path / "events.toml"
+    scenario.write_text('[[event]]\nkind = "sensor_bias"\nat_s = 20.0\nchannel = 2\nbias_m = 0.002\n\n'
+                        '[[event]]\nkind = "leak"\nat_s = 40.0\ntank = 1\narea_m2 = 1e-6\n')
+    d = daemon_factory(scenario=scenario, speed=100)
+    d.wait_ready()
+    d.wait_plant_time(60)
+    d.stop()
+    log = read_log(d.log)
+    (bias,) = events_of(log, "sensor_bias")
+    (leak,) = events_of(log, "leak")
+    assert bias["t_s"] == 20.0 and json.loads(bias["detail"]) == {"channel": 2, "bias_m": 0.002}
+    assert leak["t_s"] == 40.0 and json.loads(leak["detail"])["tank"] == 1
