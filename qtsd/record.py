@@ -65,6 +65,8 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("planned_flows_m3s", {"type": "array", "items": keyed(PUMPS, "the planned flows of one step")},
           rows=PUMPS, from_step=lambda r: _list(r.planned_flows_m3s)),
     _vec("controller_flows_m3s", PUMPS, "what the controller asked for", lambda r: _list(r.flows_m3s)),
+    _vec("level_slack_m", TANKS, "worst planned violation of each tank's level limits; left out: no plan",
+         lambda r: _list(r.level_slack_m)),
     _vec("pump_flow_m3s", PUMPS, "what the pumps were given; left out: unknown"),
     # the flows the controller was told the pumps got in the period before ({}: unknown)
     _vec("previous_flows_m3s", PUMPS, "flows of the period before, as the controller was told; {}: unknown"),

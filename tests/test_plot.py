@@ -83,7 +83,8 @@ def test_a_manual_mode_log_shows_no_setpoint_it_did_not_track(tmp_path):
     rehearse("drain-a2", tmp_path / "d.mcap", parse_scenario({}), Config())
     fig = plot_log(tmp_path / "d.mcap", tmp_path / "d.png")
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
-    assert labels == ["h2 measured", "h4 measured"]
+    # the drain empties the tanks: the safety layer's low-level alarms are marked, as in a daemon's log
+    assert [x for x in labels if not x.startswith("alarm")] == ["h2 measured", "h4 measured"]
 
 
 @pytest.mark.parametrize("name, words", [("x.txt", "the extension .txt is no image format"),

@@ -62,3 +62,17 @@ def test_a_real_cycle_writes_only_declared_fields_with_the_declared_types():
     for key, value in message.items():
         expected = CYCLE_SCHEMA["properties"][key]["type"]
         assert isinstance(value, python_types[expected]), (key, value, expected)
+
+
+def test_a_plan_that_starts_above_a_level_limit_says_how_far_it_accepts_the_violation():
+    # the field added as the "one row" test of qtsd.record: the MPC's soft level limits (control/mpc.py:
+    # s_lo, s_hi) in the record, in metres; a plan at the setpoint keeps every limit
+    config = Config()
+    at_setpoint = build_controller(config).step([0.13, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()
+    assert max(at_setpoint["level_slack_m"]) < 1e-9
+    over = config.limits.level_max_m + 0.02
+    above = build_controller(config).step([over, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()
+    assert 0.001 < above["level_slack_m"][0] <= 0.02 and max(above["level_slack_m"][1:]) < 1e-9
+    assert encode("/qtsd/cycle", above)["level_slack_m"]["h1"] == above["level_slack_m"][0]
+    lqr = build_controller(config, "lqr").step([0.13, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()
+    assert encode("/qtsd/cycle", lqr)["level_slack_m"] == {}  # no plan: unknown, left out

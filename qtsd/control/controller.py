@@ -42,6 +42,9 @@ class StepResult:
     # remaining N - Nc rows would repeat it. Empty for the LQR, which plans nothing.
     planned_flows_m3s: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     fallback: str | None = None  # why the flows did not come from this cycle's QP
+    # Per tank, the worst violation of its level limits (lower or upper) the plan accepts over the
+    # horizon: the QP's soft-limit slacks. NaN: no plan (the LQR, a failed solve).
+    level_slack_m: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -180,6 +183,7 @@ class OffsetFreeMpc:
             qp_solve_s=sol.solve_time_s,
             planned_flows_m3s=planned_flows,
             fallback=fallback,
+            level_slack_m=np.full(4, np.nan) if sol.slack is None else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE,
         )
 
 
