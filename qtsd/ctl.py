@@ -7,6 +7,7 @@ import os
 
 from .config import ServiceSection
 from .errors import QtsdError
+from .mode import OPERATOR_MODES
 from .service.control_socket import request
 
 DEFAULT_SOCKET = ServiceSection().socket_path  # the daemon's default, so the two cannot drift apart
@@ -22,7 +23,7 @@ def add_ctl_parser(sub, func) -> None:
     sp.add_argument("h2_m", type=float)
     sp.add_argument("h4_m", type=float)
     m = ops.add_parser("mode", help="auto | manual [--flows A B] | safe")
-    m.add_argument("mode", choices=["auto", "manual", "safe"])
+    m.add_argument("mode", choices=[str(m) for m in OPERATOR_MODES])
     m.add_argument("--flows", nargs=2, type=float, metavar=("A_M3S", "B_M3S"),
                    help="manual pump flows in m^3/s (0 = off); default: hold the present flows")
     r = ops.add_parser("reset", help="reset a latched high-high trip (all, or one tank)")

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import QtsdError
+from .mode import Mode
 from .logs import field_array, read_run
 
 BAND_COLOURS = {"fault": "tab:red", "trip": "tab:orange", "alarm": "gold"}
@@ -88,7 +89,7 @@ def figure_of_run(run, title: str = ""):
     t = np.array([c["t_s"] for c in cycles], float)
     levels_mm = field_array(cycles, "levels_m", 4) * 1e3
     setpoint_mm = field_array(cycles, "setpoint_m", 2) * 1e3
-    auto = np.array([c.get("mode") == "auto" for c in cycles])
+    auto = np.array([c.get("mode") == Mode.AUTO for c in cycles])
     setpoint_mm[~auto] = np.nan  # a setpoint is tracked only in auto mode
     flows_mls = field_array(cycles, "pump_flow_m3s", 2) * 1e6
     disturbance_mm = field_array(cycles, "disturbance_m", 4) * 1e3

@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from .mode import Mode
+
 TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
 PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump
 SETPOINT = ("h2", "h4")  # the controlled levels
@@ -20,7 +22,7 @@ NUM = {"type": "number"}
 STR = {"type": "string"}
 BOOL = {"type": "boolean"}
 COUNT = {"type": "integer", "minimum": 0}  # minimum 0: Lichtblick types it uint32 as Foxglove does (int32 without it)
-MODES = ("auto", "manual", "safe", "safe_unconfirmed")  # qtsd.mode.Mode; safe_unconfirmed: no write acknowledged
+MODES = tuple(str(m) for m in Mode)  # safe_unconfirmed: the safe state was asked for and no write acknowledged
 
 
 def keyed(keys: tuple[str, ...], what: str) -> dict:

@@ -27,6 +27,7 @@ import numpy as np
 from ..config import Config
 from ..errors import QtsdError
 from ..logs import field_array
+from ..mode import Mode
 from .fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of, shared_slope_fit
 
 DRAIN_MIN_LEVEL_M = 0.010  # below 10 mm the noise of sqrt(h) and the outlet's entry losses dominate
@@ -81,7 +82,7 @@ def series_of(run, where: str, from_s: float | None = None, to_s: float | None =
               if (from_s is None or c["t_s"] >= from_s) and (to_s is None or c["t_s"] <= to_s)]
     if not cycles:
         raise QtsdError(f"{where}: the log has no cycles" + ("" if from_s is None else " in that experiment"))
-    manual = np.array([c.get("mode") == "manual" for c in cycles])
+    manual = np.array([c.get("mode") == Mode.MANUAL for c in cycles])
     if not manual.any():
         seen = ", ".join(sorted({str(c.get("mode")) for c in cycles}))
         raise QtsdError(f"{where}: no cycle in manual mode (the log's modes: {seen}); the identification "

@@ -12,10 +12,11 @@ from dataclasses import dataclass
 
 from ..check import setpoint_feasible
 from ..config import Config
+from ..mode import OPERATOR_MODES, Mode
 from ..physics import steady_state_levels
 from ..safety import TANKS
 
-MODES = ("auto", "manual", "safe")
+MODES = tuple(OPERATOR_MODES)  # what an operator may ask for (qtsd.mode)
 MAX_EXPERIMENT_STEPS = 100
 MAX_HOLD_S = 86400.0
 
@@ -125,7 +126,7 @@ def parse(request: dict, config: Config):
         mode = request.get("mode")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {shown(mode)}")
-        if "flows_m3s" in request and mode != "manual":
+        if "flows_m3s" in request and mode != Mode.MANUAL:
             raise ValueError("flows_m3s goes with mode manual only")
         # absent: hold what the pumps get now; an explicit null is a mistake, not a request to hold
         flows = _pump_flows(request["flows_m3s"], config) if "flows_m3s" in request else None
