@@ -2,7 +2,8 @@
 
 Arrays become numbered columns (``levels_m_1`` .. ``levels_m_4``; the plan's
 rows and columns as ``planned_flows_m3s_1_1``, ``planned_flows_m3s_1_2``,
-...). A missing value (a failed channel, a field that cycle did not have) is
+...). An event's data fields are columns named by their path (``data.name``,
+``data.flows_m3s.pump_a``, ``data.steps_1.hold_s``). A missing value (a failed channel, a field that cycle did not have) is
 an empty cell. Numbers are written in full (Python's shortest round-trip
 form), so a CSV read back gives the logged values exactly.
 """
@@ -16,6 +17,7 @@ from pathlib import Path
 
 from .errors import QtsdError
 from .logs import Run
+from .events import to_logged
 from .recorder import TOPICS
 
 CSV_NAMES = {"/qtsd/cycle": "cycle.csv", "/qtsd/event": "event.csv", "/qtsd/sim/plant": "sim_plant.csv"}
@@ -25,6 +27,9 @@ def _flatten(prefix: str, value, out: dict) -> None:
     if isinstance(value, list):
         for i, v in enumerate(value, start=1):
             _flatten(f"{prefix}_{i}", v, out)
+    elif isinstance(value, dict):  # an event's data: one column per field, named by its path
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}", v, out)
     else:
         out[prefix] = value
 
@@ -41,7 +46,8 @@ def flatten(message: dict, order: list[str] = ()) -> dict:
     """One flat row; keys in ``order`` (the schema's) first, so every file has the same column order."""
     out: dict = {}
     for key in [k for k in order if k in message] + [k for k in message if k not in order]:
-        _flatten(key, message[key], out)
+        # an event's data as logged: flows per pump (data.flows_m3s.pump_a), fields in the schema's order
+        _flatten(key, to_logged(message[key]) if key == "data" else message[key], out)
     return out
 
 

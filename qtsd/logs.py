@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .config import Config, parse_config
+from .events import from_logged, problem
 from .errors import ConfigError, QtsdError
 from .logfile import Loss, regular_file, walk
 from .recorder import (FILE_METADATA, LOG_FORMAT, LOG_FORMAT_KEY, OPTIONAL_NONE, REPAIR_METADATA, ROWS, RUN_METADATA,
@@ -33,7 +34,7 @@ class Run:
     files: list[Path]
     truncated: bool  # a file ended without its footer (the writer was killed) or was torn
     cycles: list[dict] = field(default_factory=list)  # /qtsd/cycle, NaN where the log has null
-    events: list[dict] = field(default_factory=list)  # /qtsd/event: t_s, kind, detail
+    events: list[dict] = field(default_factory=list)  # /qtsd/event: t_s, kind, detail, data (qtsd.events)
     plant: list[dict] = field(default_factory=list)  # /qtsd/sim/plant (dry runs only)
     # Every message in log order as (topic, message): replay needs events and cycles interleaved.
     messages: list[tuple[str, dict]] = field(default_factory=list, repr=False)
@@ -99,6 +100,8 @@ def to_record(topic: str, message: dict) -> dict:
     value is unknown, a field left out for None. Form 1 (qtsd 0.1.0): lists holding null.
     """
     nan = math.nan
+    if topic == "/qtsd/event" and "data" in message:
+        message["data"] = from_logged(message["data"])  # flows per pump as lists
     vectors = VECTORS.get(topic, {})
     form2 = isinstance(message.get("levels_m"), dict)
     for key, keys in vectors.items():
@@ -237,6 +240,10 @@ def check_message(topic: str, message: dict, where: str) -> None:
     for key in _STRINGS.get(topic, ()):
         if key in message and not isinstance(message[key], str):
             raise QtsdError(f"{where}: {key} = {_short(message[key])} is not a string")
+    if topic == "/qtsd/event" and "data" in message:
+        wrong = problem(message["data"])
+        if wrong:
+            raise QtsdError(f"{where}: the data of a {_short(message.get('kind'))} event {wrong}")
 
 
 def log_files(path: str | Path) -> list[Path]:

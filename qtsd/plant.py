@@ -12,7 +12,6 @@ Closing the port (stopping this command) is unplugging the modules.
 
 from __future__ import annotations
 
-import json
 import os
 import select
 import signal
@@ -141,7 +140,7 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
               + (f", linked at {link}" if link else "")
               + f"; running {duration_s:g} s (Ctrl-C stops)", flush=True)
         if recorder:
-            recorder.event(0.0, "start", json.dumps({"port": path}))
+            recorder.event(0.0, "start", f"simulated ADAM plant on {path}", {"port": path})
             recorder.commit()
         next_log, tripped = 0.0, False
         while not stop["now"] and rig.t_s() < duration_s:
@@ -164,7 +163,9 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
                 faults_on = True
                 what = rig.begin_faults(late_s, getattr(args, "late_module", "both"), over_range)
                 if recorder:
-                    recorder.event(t, "faults_on", json.dumps(what))
+                    recorder.event(t, "faults_on", f"faults on: replies of {what['late_module']} late by "
+                                   f"{what['late_replies_s'] or 0:g} s, over-range inputs: {what['over_range'] or 'no'}",
+                                   what)
                 print(f"qtsd plant: t={t:.1f} s: faults on: {what}", flush=True)
             if rig.ao.watchdog_tripped != tripped:
                 tripped = rig.ao.watchdog_tripped
@@ -172,7 +173,7 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
                         else "host back: pumps driven again")
                 print(f"qtsd plant: t={t:.1f} s: {what}", flush=True)
                 if recorder:
-                    recorder.event(t, "watchdog_tripped" if tripped else "watchdog_cleared", "{}")
+                    recorder.event(t, "watchdog_tripped" if tripped else "watchdog_cleared", what)
                     recorder.commit()
             if recorder and t >= next_log:
                 recorder.write("/qtsd/sim/plant", t, rig.plant.plant_state())
@@ -187,5 +188,5 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
         if link is not None and link.is_symlink() and os.readlink(link) == path:
             link.unlink()
         if recorder:
-            recorder.event(rig.t_s(), "stop", "{}")
+            recorder.event(rig.t_s(), "stop", "the plant stopped")
             recorder.close()

@@ -17,6 +17,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from . import __version__
+from .events import DATA_SCHEMA, PUMPS, to_logged
 
 
 # The message form (LOG_FORMAT, in the run's metadata). Form 2 uses only what the JSON Schema
@@ -30,7 +31,7 @@ LOG_FORMAT_KEY = "log_format"
 LOG_FORMAT = "2"
 
 TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
-PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump
+# PUMPS (flows and voltages, per pump) comes from qtsd.events: the event payloads use the same keys
 SETPOINT = ("h2", "h4")  # the controlled levels
 
 
@@ -122,8 +123,10 @@ PLANT_SCHEMA = {
 
 EVENT_SCHEMA = {
     "title": "qtsd.Event",
+    "description": "Something that happened: detail is a sentence for a person; data, where the kind has "
+                   "facts to give, holds them as fields (qtsd.events).",
     "type": "object",
-    "properties": {"t_s": NUM, "kind": STR, "detail": STR},
+    "properties": {"t_s": NUM, "kind": STR, "detail": STR, "data": DATA_SCHEMA},
     "required": ["t_s", "kind", "detail"],
     "additionalProperties": False,
 }
@@ -195,6 +198,8 @@ def encode(topic: str, message: dict) -> dict:
             # a list of numbers that is not a vector above has no way to say "unknown"
             raise ValueError(f"{key} = {value} holds a number JSON cannot hold")
         out[key] = value
+    if topic == "/qtsd/event" and "data" in out:
+        out["data"] = to_logged(out["data"])  # flows per pump, a None left out
     if topic == "/qtsd/cycle" and "previous_flows_m3s" in message and message["previous_flows_m3s"] is None:
         out["previous_flows_m3s"] = {}  # unknown, which is not the same as a record without the field
     return out
@@ -250,8 +255,9 @@ class Recorder:
         self._writer.add_message(self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
                                  sequence=self._sequence)
 
-    def event(self, t_s: float, kind: str, detail: str) -> None:
-        self.write("/qtsd/event", t_s, {"t_s": t_s, "kind": kind, "detail": detail})
+    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
+        """``detail``: a sentence; ``data``: the event's facts as fields (qtsd.events), or None."""
+        self.write("/qtsd/event", t_s, {"t_s": t_s, "kind": kind, "detail": detail, "data": data})
 
     def commit(self) -> None:
         """The cycle is complete: make everything written so far readable after a SIGKILL."""

@@ -223,8 +223,8 @@ class RotatingRecorder:
             if topic != "/qtsd/event":
                 self.event(t_s, "recording_error", f"a {topic} message was dropped: {e}")
 
-    def event(self, t_s: float, kind: str, detail: str) -> None:
-        self.write("/qtsd/event", t_s, {"t_s": t_s, "kind": kind, "detail": detail})
+    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
+        self.write("/qtsd/event", t_s, {"t_s": t_s, "kind": kind, "detail": detail, "data": data})
 
     def commit(self) -> None:
         """The cycle is complete: make it durable; rotate or retry between cycles, never inside one."""

@@ -7,7 +7,6 @@ exactly those of a real run.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 
@@ -19,6 +18,7 @@ from . import __version__
 from .config import Config
 from .control import build_controller
 from .cycle import ControlCycle
+from .events import scenario_event
 from .recorder import Recorder
 from .scenario import Scenario
 
@@ -99,10 +99,6 @@ def _summarise(controller_kind, scenario: Scenario, config: Config, times, level
     )
 
 
-def _event_detail(event) -> str:
-    return json.dumps(event.model_dump(exclude={"kind", "at_s"}))
-
-
 def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None = None,
                  log_path=None) -> RunSummary:
     kind = controller_kind or config.controller.kind
@@ -138,7 +134,7 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
             while pending_events and pending_events[0].at_s <= t:
                 e = pending_events.pop(0)
                 if recorder:
-                    recorder.event(e.at_s, e.kind, _event_detail(e))
+                    recorder.event(e.at_s, e.kind, *scenario_event(e))
             sp = scenario.setpoint_at(t)
             plant = driver.plant_state()  # the truth at the moment of the measurement
             record = cycle.run(t, (sp.h2_m, sp.h4_m))

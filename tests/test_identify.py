@@ -207,10 +207,13 @@ def test_the_cli_rehearses_and_writes_a_snippet(tmp_path, capsys):
     assert "a4 = " in capsys.readouterr().out
 
 
-def daemon_log(dst, parts):
+def daemon_log(dst, parts, form="data"):
     """A log as the daemon writes it: no `experiment` metadata, the cycles of each
     (rehearsal log, experiment name) one after the other, each part marked by the
-    daemon's experiment_start / experiment_end events (name None: not marked)."""
+    daemon's experiment_start / experiment_end events (name None: not marked).
+    form "data": the payload in the event's data (qtsd.events); "json": as the daemon
+    wrote it before, JSON in the detail."""
+    from qtsd import events
     from qtsd.logs import read_run
     from qtsd.recorder import Recorder
 
@@ -220,13 +223,19 @@ def daemon_log(dst, parts):
         for src, name in parts:
             cycles = read_run(src).cycles
             if name:
-                rec.event(offset, "experiment_start", json.dumps({"name": name, "steps": []}))
+                if form == "data":
+                    rec.event(offset, "experiment_start", *events.experiment_start(name, []))
+                else:
+                    rec.event(offset, "experiment_start", json.dumps({"name": name, "steps": []}))
             for c in cycles:
                 c = dict(c, t_s=c["t_s"] + offset)
                 rec.write("/qtsd/cycle", c["t_s"], c)
             end = cycles[-1]["t_s"] + offset
             if name:
-                rec.event(end, "experiment_end", json.dumps({"name": name, "why": "complete"}))
+                if form == "data":
+                    rec.event(end, "experiment_end", *events.experiment_end(name, "complete"))
+                else:
+                    rec.event(end, "experiment_end", json.dumps({"name": name, "why": "complete"}))
             offset = end + 100.0
 
 
@@ -246,21 +255,23 @@ def test_a_log_that_does_not_record_its_experiment_takes_it_from_the_command_lin
     assert "2 --experiment for 1 logs" in _identify_error([a], ["drain-a2", "drain-a4"])
 
 
-def test_one_daemon_log_holds_several_experiments_named_by_qtsd_ctl_experiment(tmp_path):
-    """`qtsd ctl experiment drain-a2 ...` then `... drain-a4 ...` in one run: each is fitted on its own part."""
+@pytest.mark.parametrize("form", ["data", "json"])
+def test_one_daemon_log_holds_several_experiments_named_by_qtsd_ctl_experiment(tmp_path, form):
+    """`qtsd ctl experiment drain-a2 ...` then `... drain-a4 ...` in one run: each is fitted on its own part,
+    whether the events carry the name in their data or (logs before qtsd.events) as JSON in the detail."""
     rehearse("drain-a2", tmp_path / "a0.mcap", truth(seed=1), Config())
     rehearse("drain-a4", tmp_path / "b0.mcap", truth(seed=2), Config())
     rehearse("wall-a1", tmp_path / "c0.mcap", truth(seed=3), Config())
     day = tmp_path / "day.mcap"
     # Between the two drains, an unmarked stretch (the operator refilling, say) that no fit may use.
     daemon_log(day, [(tmp_path / "a0.mcap", "drain-a2"), (tmp_path / "c0.mcap", None),
-                     (tmp_path / "b0.mcap", "drain-a4")])
+                     (tmp_path / "b0.mcap", "drain-a4")], form)
     ident = identify([day])
     assert sorted(ident.results) == ["a2", "a4"]
     assert ident.results["a2"].estimate.value == pytest.approx(TRUTH_AREAS_M2[1], rel=0.02)
     assert ident.results["a4"].estimate.value == pytest.approx(TRUTH_AREAS_M2[3], rel=0.02)
     assert [kind for _, kind in ident.logs] == ["drain-a2", "drain-a4"]
     other = tmp_path / "other.mcap"
-    daemon_log(other, [(tmp_path / "a0.mcap", "drain-T2-T4")])
+    daemon_log(other, [(tmp_path / "a0.mcap", "drain-T2-T4")], form)
     message = _identify_error([other])
     assert "(it holds drain-T2-T4)" in message and "qtsd ctl experiment drain-a2" in message

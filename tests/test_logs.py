@@ -11,6 +11,7 @@ from mcap.writer import Writer
 
 from qtsd.config import Config
 from qtsd.errors import QtsdError
+from qtsd.events import SCENARIO_FIELDS, payload
 from qtsd.logs import read_run
 from qtsd.recorder import Recorder
 from qtsd.scenario import load_scenario
@@ -154,7 +155,12 @@ def test_the_same_run_in_either_form_reads_back_to_the_same_records(tmp_path):
     assert len(old_run.cycles) == len(new_run.cycles) == 60
     assert _comparable(new_run.cycles) == _comparable(old_run.cycles)
     assert _comparable(new_run.plant) == _comparable(old_run.plant)
-    assert new_run.events == old_run.events
+    # the scenario's events: 0.1.0 wrote their fields as JSON in the detail, today's log in data
+    scenario_kinds = set(SCENARIO_FIELDS)
+    old_events = [(e["t_s"], e["kind"], json.loads(e["detail"])) for e in old_run.events if e["kind"] in scenario_kinds]
+    new_events = [(e["t_s"], e["kind"], e["data"]) for e in new_run.events if e["kind"] in scenario_kinds]
+    assert len(new_events) == 4 and new_events == old_events
+    assert [payload(e) for e in old_run.events if e["kind"] in scenario_kinds] == [d for _, _, d in old_events]
     # and the unknowns are there: an open h2 loop, a DAQ that fails (no flows known the cycle after)
     assert any(math.isnan(c["levels_m"][1]) and not math.isnan(c["levels_m"][0]) for c in new_run.cycles)
     assert any(all(math.isnan(v) for v in c["levels_m"]) for c in new_run.cycles)

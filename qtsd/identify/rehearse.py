@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from drivers import DriverError
 from drivers.sim import SimDriver
 
-from .. import __version__
+from .. import __version__, events
 from ..config import Config
 from ..recorder import Recorder
 from ..scenario import Scenario
@@ -83,21 +83,21 @@ def run_plan(p: Plan, log_path, config: Config) -> Rehearsal:
     last_fault, step = None, -1
     # Steps as the daemon's `qtsd ctl experiment` logs them: flows and how long each is held.
     ends = [ph.start_s for ph in p.phases[1:]] + [p.scenario.duration_s]
-    steps = [{"flows_m3s": list(ph.flows_m3s), "hold_s": end - ph.start_s} for ph, end in zip(p.phases, ends)]
+    steps = [(ph.flows_m3s, end - ph.start_s) for ph, end in zip(p.phases, ends)]
     with Recorder(log_path, time.time_ns(), metadata) as recorder:
         driver.open()
         try:
             recorder.event(0.0, "start", f"identification dry run: {kind} ({p.experiment.setup})")
-            recorder.event(0.0, "experiment_start", json.dumps({"name": kind, "steps": steps}))
+            recorder.event(0.0, "experiment_start", *events.experiment_start(kind, steps))
             for k in range(n_cycles):
                 t = k * p.period_s
                 clock.t_s = t
                 while pending and pending[0].at_s <= t:
                     e = pending.pop(0)
-                    recorder.event(e.at_s, e.kind, json.dumps(e.model_dump(exclude={"kind", "at_s"})))
+                    recorder.event(e.at_s, e.kind, *events.scenario_event(e))
                 while step + 1 < len(p.phases) and p.phases[step + 1].start_s <= t:
                     step += 1
-                    recorder.event(t, "experiment_step", json.dumps({"name": kind, "step": step, **steps[step]}))
+                    recorder.event(t, "experiment_step", *events.experiment_step(kind, step, *steps[step]))
                 flows = p.phases[step].flows_m3s
                 plant = driver.plant_state()
                 record = manual_cycle(driver, config, t, flows, (sp.h2_m, sp.h4_m))
@@ -106,7 +106,7 @@ def run_plan(p: Plan, log_path, config: Config) -> Rehearsal:
                 if record["fault"] != last_fault:
                     recorder.event(t, "fault" if record["fault"] else "fault_cleared", record["fault"] or last_fault)
                 last_fault = record["fault"]
-            recorder.event(t, "experiment_end", json.dumps({"name": kind, "why": "complete"}))
+            recorder.event(t, "experiment_end", *events.experiment_end(kind, "complete"))
             recorder.event(t, "stop", "end of experiment")
         finally:
             driver.close()

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from ..config import Config
 from ..errors import QtsdError
+from ..events import payload
 from ..logs import read_run
 from .analyse import Result, fit_drain, fit_gammas, fit_pumps, fit_wall, series_of
 from .experiments import EXPERIMENTS
@@ -54,10 +55,9 @@ def experiments_of(run, where: str, given: str | None) -> list[tuple[str, float 
     for e in run.events:
         if e.get("kind") not in ("experiment_start", "experiment_end"):
             continue
-        try:
-            name = json.loads(e["detail"])["name"]
-        except (ValueError, KeyError, TypeError):
-            raise QtsdError(f"{where}: an {e['kind']} event at t = {e['t_s']:g} s has no experiment name") from None
+        name = (payload(e) or {}).get("name")  # data, or (older logs) JSON in detail
+        if not isinstance(name, str):
+            raise QtsdError(f"{where}: an {e['kind']} event at t = {e['t_s']:g} s has no experiment name")
         if open_name is not None:  # an end, or a start that replaces the running experiment
             windows.append((open_name, open_at, float(e["t_s"])))
             open_name = None

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 from drivers import Driver, DriverError
 
-from .. import __version__
+from .. import __version__, events
 from ..config import Config
 from ..control import build_controller
 from ..cycle import ControlCycle
@@ -369,8 +369,8 @@ class Daemon:
         self._end_experiment("replaced by a new experiment")
         self.experiment, self._experiment_step, self._step_ends_s = cmd, -1, self.t_s
         self._set_mode("manual", cmd.steps[0][0])
-        self.event("experiment_start", json.dumps({"name": cmd.name, "steps": [
-            {"flows_m3s": list(f), "hold_s": h} for f, h in cmd.steps]}))
+        sentence, data = events.experiment_start(cmd.name, cmd.steps)
+        self.event("experiment_start", sentence, data=data)
         return {"ok": True, "experiment": cmd.name, "steps": len(cmd.steps),
                 "duration_s": sum(h for _, h in cmd.steps)}
 
@@ -393,13 +393,14 @@ class Daemon:
             return
         flows, hold = ex.steps[self._experiment_step]
         self.manual_flows_m3s, self._step_ends_s = flows, t_s + hold
-        self.event("experiment_step", json.dumps({"name": ex.name, "step": self._experiment_step,
-                                                  "flows_m3s": list(flows), "hold_s": hold}), t_s)
+        sentence, data = events.experiment_step(ex.name, self._experiment_step, flows, hold)
+        self.event("experiment_step", sentence, t_s, data=data)
 
     def _end_experiment(self, why: str, t_s: float | None = None) -> None:
         if self.experiment is None:
             return
-        self.event("experiment_end", json.dumps({"name": self.experiment.name, "why": why}), t_s)
+        sentence, data = events.experiment_end(self.experiment.name, why)
+        self.event("experiment_end", sentence, t_s, data=data)
         self.experiment = None  # the pumps stay in manual at the last step's flows
 
     def status(self) -> dict:
@@ -429,10 +430,11 @@ class Daemon:
 
     # -- events and shutdown ---------------------------------------------------
 
-    def event(self, kind: str, detail: str, t_s: float | None = None) -> None:
+    def event(self, kind: str, detail: str, t_s: float | None = None, *, data: dict | None = None) -> None:
+        """``detail``: a sentence (also for the journal); ``data``: the facts as fields (qtsd.events)."""
         t = self.plant_time_s() if t_s is None else t_s
         if self.recorder is not None:
-            self.recorder.event(t, kind, detail)
+            self.recorder.event(t, kind, detail, data)
         level = "warning" if kind in ("alarm", "trip", "fault", "driver_closed", "reconnect_failed") else "info"
         getattr(self.log, level)(kind, detail=detail, t_s=round(t, 3))
 
@@ -548,8 +550,8 @@ class _SingleFile:
             if topic != "/qtsd/event":
                 self.event(t_s, "recording_error", f"a {topic} message was dropped: {e}")
 
-    def event(self, t_s: float, kind: str, detail: str) -> None:
-        self._guard(lambda: self._recorder.event(t_s, kind, detail))
+    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
+        self._guard(lambda: self._recorder.event(t_s, kind, detail, data))
 
     def commit(self) -> None:
         self._guard(lambda: self._recorder.commit())
