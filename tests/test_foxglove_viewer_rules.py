@@ -33,7 +33,10 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
+from qtsd.events import PAYLOADS
 from qtsd.logs import log_files
+from qtsd.recorder import EVENT_SCHEMA
+from service_harness import DaemonProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 LAYOUT = ROOT / "config" / "foxglove" / "qtsd-layout.json"
@@ -237,6 +240,25 @@ def logs(tmp_path_factory) -> dict[str, Path]:
 
 
 @pytest.fixture(scope="module")
+def experiment_logs(tmp_path_factory) -> dict[str, Path]:
+    """Logs with experiment events: `qtsd rehearse`, and a daemon driven by `qtsd ctl experiment`."""
+    tmp = tmp_path_factory.mktemp("experiments")
+    _qtsd("rehearse", "drain-a2", "--log", str(tmp / "rehearse.mcap"))
+    d = DaemonProcess(tmp, speed=100)
+    try:
+        d.wait_ready()
+        started = d.ctl({"cmd": "status"})["t_s"]
+        _qtsd("ctl", "--socket", str(d.socket), "experiment", "gamma-steps", "--step", "6e-6", "5e-6", "8",
+              "--step", "0", "8e-6", "8")
+        d.wait_plant_time(started + 40)  # both steps held, and the end
+        d.stop()
+    finally:
+        d.kill()
+    assert d.proc.returncode == 0, d.stderr()
+    return {"rehearse": tmp / "rehearse.mcap", "experiment": d.log}
+
+
+@pytest.fixture(scope="module")
 def layout() -> dict:
     return json.loads(LAYOUT.read_text())
 
@@ -278,9 +300,9 @@ def test_the_rules_drop_what_the_viewer_drops(viewer):
 
 
 @pytest.mark.parametrize("viewer", VIEWERS)
-@pytest.mark.parametrize("which", ["sim", "drill", "daemon"])
-def test_every_channel_parses_and_every_message_fits_its_schema(logs, which, viewer):
-    topics = read_log(logs[which], viewer)
+@pytest.mark.parametrize("which", ["sim", "drill", "daemon", "rehearse", "experiment"])
+def test_every_channel_parses_and_every_message_fits_its_schema(logs, experiment_logs, which, viewer):
+    topics = read_log({**logs, **experiment_logs}[which], viewer)
     assert {"/qtsd/cycle", "/qtsd/event", "/qtsd/sim/plant"} <= set(topics)
     for topic, entry in topics.items():
         assert entry["datatypes"], f"{topic}: no datatypes"
@@ -341,3 +363,42 @@ def test_every_series_that_has_gaps_in_the_fault_drill_is_drawn_as_points(logs, 
             gaps += 1
             assert s.get("showLine", True) is False, f"{s['value']}: a line would join the values around its gap"
     assert gaps >= 10  # the levels during the open loop and the DAQ error, the estimates while it is down
+
+
+@pytest.mark.parametrize("viewer", VIEWERS)
+def test_every_field_of_every_event_payload_is_a_declared_viewer_type(viewer):
+    # Foxglove throws on an object without properties, and neither viewer has a type for a field it
+    # was not told of: every payload field of every kind is declared, objects down to their numbers
+    types = parse_json_schema(EVENT_SCHEMA, "qtsd.Event", viewer)
+    fields = {name: {f["name"]: f for f in flist} for name, flist in types.items()}
+    assert {"t_s", "kind", "detail", "data"} <= set(fields["qtsd.Event"])
+    data = fields["qtsd.Event.data"]
+    for kind, names in PAYLOADS.items():
+        assert set(names) <= set(data), kind
+    for path in ("data.flows_m3s.pump_a", "data.flows_m3s.pump_b", "data.hold_s", "data.step", "data.duration_s",
+                 "data.area_m2", "data.bias_m", "data.channel", "data.tank", "data.pump", "data.steps[0].hold_s",
+                 "data.steps[0].flows_m3s.pump_b"):
+        _, elements = split_path(f"/qtsd/event.{path}")
+        assert resolve_type(types, "qtsd.Event", elements) in NUMERIC, path
+    assert data["name"]["type"] == data["why"]["type"] == "string"
+
+
+@pytest.mark.parametrize("viewer", VIEWERS)
+@pytest.mark.parametrize("which", ["rehearse", "experiment"])
+def test_an_experiments_flows_plot_from_its_events(experiment_logs, which, viewer):
+    topics = read_log(experiment_logs[which], viewer)
+    entry = topics["/qtsd/event"]
+    by_kind = {}
+    for m in entry["messages"]:
+        by_kind.setdefault(m["kind"], []).append(m)
+    assert {"experiment_start", "experiment_step", "experiment_end"} <= set(by_kind), sorted(by_kind)
+    _, elements = split_path("/qtsd/event.data.flows_m3s.pump_b")
+    assert resolve_type(entry["datatypes"], entry["root"], elements) in NUMERIC
+    flows = [value_at(m, elements) for m in by_kind["experiment_step"]]
+    assert all(_is_js_number(q) for q in flows) and len(flows) >= (1 if which == "rehearse" else 2)
+    if which == "experiment":  # the operator's steps, in m^3/s, one per step event
+        assert flows == [5e-6, 8e-6]
+        (start,) = by_kind["experiment_start"]
+        assert start["data"]["steps"] == [{"flows_m3s": {"pump_a": 6e-6, "pump_b": 5e-6}, "hold_s": 8.0},
+                                          {"flows_m3s": {"pump_a": 0.0, "pump_b": 8e-6}, "hold_s": 8.0}]
+        assert by_kind["experiment_end"][0]["data"] == {"name": "gamma-steps", "why": "complete"}
