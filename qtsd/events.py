@@ -167,6 +167,8 @@ def from_logged(data):
 def _flows_memory(flows):
     if isinstance(flows, dict) and set(flows) == set(PUMPS):
         return [flows[k] for k in PUMPS]
+    if isinstance(flows, list):  # the in-memory shape is not the logged one: a tuple, which problem() refuses
+        return tuple(flows)
     return flows  # not the logged shape (or absent): left for problem() to name
 
 

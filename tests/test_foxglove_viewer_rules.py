@@ -402,3 +402,23 @@ def test_an_experiments_flows_plot_from_its_events(experiment_logs, which, viewe
         assert start["data"]["steps"] == [{"flows_m3s": {"pump_a": 6e-6, "pump_b": 5e-6}, "hold_s": 8.0},
                                           {"flows_m3s": {"pump_a": 0.0, "pump_b": 8e-6}, "hold_s": 8.0}]
         assert by_kind["experiment_end"][0]["data"] == {"name": "gamma-steps", "why": "complete"}
+
+
+@pytest.mark.parametrize("which", ["sim", "drill", "daemon", "rehearse", "experiment"])
+def test_no_event_detail_is_json(logs, experiment_logs, which):
+    # a detail is a sentence for a person; what a tool reads is in data (a string field holding JSON
+    # is one a viewer can neither plot nor filter on)
+    events = read_log({**logs, **experiment_logs}[which], "lichtblick")["/qtsd/event"]["messages"]
+    assert events
+    for e in events:
+        assert e["detail"], e
+        try:
+            parsed = json.loads(e["detail"])
+        except ValueError:
+            continue
+        assert not isinstance(parsed, (dict, list)), e
+    with_data = {e["kind"] for e in events if "data" in e}
+    expected = {"sim": set(), "drill": {"sensor_open", "sensor_stuck", "pump_fail", "daq_error", "leak", "sensor_bias"},
+                "daemon": set(), "rehearse": {"experiment_start", "experiment_step", "experiment_end"},
+                "experiment": {"experiment_start", "experiment_step", "experiment_end"}}[which]
+    assert expected <= with_data, (which, with_data)
