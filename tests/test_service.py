@@ -278,9 +278,9 @@ def test_identification_experiment_steps_the_pumps_in_manual_and_marks_the_log(d
     d.stop()
     log = read_log(d.log)
     step_events = events_of(log, "experiment_step")
-    assert [json.loads(e["detail"])["flows_m3s"] for e in step_events] == [[6e-6, 5e-6], [0.0, 0.0]]
+    assert [e["data"]["flows_m3s"] for e in step_events] == [[6e-6, 5e-6], [0.0, 0.0]]
     end = events_of(log, "experiment_end")
-    assert end and json.loads(end[0]["detail"])["why"] == "complete"
+    assert end and end[0]["data"]["why"] == "complete"
     t1, t2 = step_events[0]["t_s"], step_events[1]["t_s"]
     assert 60 - 1 <= t2 - t1 <= 64 + 1  # held for its hold_s, to the next 4 s cycle (plus start jitter)
     first = _cycles_between(log, t1, t2)
