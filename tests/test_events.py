@@ -161,3 +161,16 @@ def test_export_writes_the_data_fields_as_columns(tmp_path):
     for r in rows:
         with pytest.raises(ValueError):
             json.loads(r["detail"])
+
+
+def test_a_replayed_log_keeps_the_events_data(tmp_path):
+    # replay writes the recorded events again from the records (flows as lists): they go back per pump
+    log, again = tmp_path / "pump-a.mcap", tmp_path / "again.mcap"
+    assert _cli("rehearse", "pump-a", "--log", log)[0] == 0
+    code, _, err = _cli("replay", log, "--log", again)
+    assert code == 0, err
+    recorded, replayed = read_run(log).events, read_run(again).events
+    assert [(e["kind"], e["detail"], e.get("data")) for e in replayed] == \
+        [(e["kind"], e["detail"], e.get("data")) for e in recorded]
+    steps = [e["data"] for e in replayed if e["kind"] == "experiment_step"]
+    assert len(steps) == 6 and steps[1]["flows_m3s"][0] > 0 and steps[1]["flows_m3s"][1] == 0.0
