@@ -20,6 +20,9 @@ from typing import get_args
 from .scenario import Event as ScenarioEvent
 
 PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump: the keys of the cycle's form 2 too
+SETPOINT = ("h2", "h4")  # the controlled levels (qtsd.recorder.SETPOINT)
+# The payload fields that are a list in memory and an object per pump or level in the log.
+VECTORS = {"flows_m3s": PUMPS, "setpoint_m": SETPOINT}
 
 NUM = {"type": "number"}
 STR = {"type": "string"}
@@ -53,6 +56,11 @@ DATA_SCHEMA = {
         "area_m2": NUM,
         "bias_m": NUM,
         "duration_s": NUM,
+        # an operator's command (qtsd ctl): setpoint, mode (with its flows_m3s) or reset (tank: 1 to 4)
+        "command": STR,
+        "setpoint_m": {"type": "object", "description": "setpoints of the controlled levels, m",
+                       "properties": {k: NUM for k in SETPOINT}, "additionalProperties": False},
+        "mode": STR,
         # the simulated ADAM plant (qtsd plant)
         "port": STR,
         "late_replies_s": NUM,
@@ -73,6 +81,7 @@ PAYLOADS: dict[str, tuple[str, ...]] = {
     "experiment_end": ("name", "why"),
     **SCENARIO_FIELDS,
     "faults_on": ("late_replies_s", "late_module", "over_range"),
+    "command": ("command", "setpoint_m", "mode", "flows_m3s", "tank"),
 }
 
 # The sentence of each scenario event, from its fields.
@@ -109,6 +118,22 @@ def experiment_end(name: str, why: str) -> tuple[str, dict]:
     return f"experiment {name} ended: {why}", {"name": name, "why": why}
 
 
+def command(cmd) -> tuple[str, dict]:
+    """(detail, data) of an accepted operator command (qtsd.service.commands: setpoint, mode, reset)."""
+    if hasattr(cmd, "setpoint_m"):
+        h2, h4 = cmd.setpoint_m
+        return (f"setpoint h2 {h2 * 1e3:.4g} mm, h4 {h4 * 1e3:.4g} mm",
+                {"command": "setpoint", "setpoint_m": list(cmd.setpoint_m)})
+    if hasattr(cmd, "mode"):
+        flows = list(cmd.flows_m3s) if cmd.flows_m3s is not None else None
+        held = "" if cmd.mode != "manual" else \
+            f", pumps {_ml_s(flows)}" if flows else ", holding the present flows"
+        return f"mode {cmd.mode}{held}", {"command": "mode", "mode": cmd.mode, **({"flows_m3s": flows} if flows else {})}
+    if cmd.tank is None:
+        return "reset every latched trip", {"command": "reset"}
+    return f"reset {cmd.tank}", {"command": "reset", "tank": int(cmd.tank[1])}  # "T2": tank 2
+
+
 def scenario_event(event) -> tuple[str, dict]:
     """(detail, data) of a scenario event (qtsd.scenario) as it happens."""
     data = event.model_dump(exclude={"kind", "at_s"})
@@ -128,10 +153,10 @@ def to_logged(data: dict) -> dict:
         value = data.get(key)
         if value is None:
             continue
-        if key == "flows_m3s":
-            value = _flows_logged(value)
+        if key in VECTORS:
+            value = _keyed(key, value)
         elif key == "steps":
-            value = [{"flows_m3s": _flows_logged(s["flows_m3s"]), "hold_s": _finite(s["hold_s"])} for s in value]
+            value = [{"flows_m3s": _keyed("flows_m3s", s["flows_m3s"]), "hold_s": _finite(s["hold_s"])} for s in value]
         elif isinstance(value, float):
             value = _finite(value)
         out[key] = value
@@ -144,10 +169,11 @@ def _finite(x: float) -> float:
     return x
 
 
-def _flows_logged(flows) -> dict:
-    if len(flows) != len(PUMPS):
-        raise ValueError(f"event flows {list(flows)} are not one per pump")
-    return {k: _finite(q) for k, q in zip(PUMPS, flows)}
+def _keyed(key: str, values) -> dict:
+    keys = VECTORS[key]
+    if len(values) != len(keys):
+        raise ValueError(f"event {key} {list(values)} is not one value for each of {', '.join(keys)}")
+    return {k: _finite(v) for k, v in zip(keys, values)}
 
 
 def from_logged(data):
@@ -156,20 +182,22 @@ def from_logged(data):
     if not isinstance(data, dict):
         return data
     out = dict(data)
-    if "flows_m3s" in data:
-        out["flows_m3s"] = _flows_memory(data["flows_m3s"])
+    for key in VECTORS:
+        if key in data:
+            out[key] = _listed(key, data[key])
     if isinstance(data.get("steps"), list):
-        out["steps"] = [{**s, "flows_m3s": _flows_memory(s.get("flows_m3s"))} if isinstance(s, dict) else s
+        out["steps"] = [{**s, "flows_m3s": _listed("flows_m3s", s.get("flows_m3s"))} if isinstance(s, dict) else s
                         for s in data["steps"]]
     return out
 
 
-def _flows_memory(flows):
-    if isinstance(flows, dict) and set(flows) == set(PUMPS):
-        return [flows[k] for k in PUMPS]
-    if isinstance(flows, list):  # the in-memory shape is not the logged one: a tuple, which problem() refuses
-        return tuple(flows)
-    return flows  # not the logged shape (or absent): left for problem() to name
+def _listed(key: str, value):
+    keys = VECTORS[key]
+    if isinstance(value, dict) and set(value) == set(keys):
+        return [value[k] for k in keys]
+    if isinstance(value, list):  # the in-memory shape is not the logged one: a tuple, which problem() refuses
+        return tuple(value)
+    return value  # not the logged shape (or absent): left for problem() to name
 
 
 def _number(x) -> bool:
@@ -177,8 +205,8 @@ def _number(x) -> bool:
     return type(x) in (int, float) and -MAX_NUMBER <= x <= MAX_NUMBER
 
 
-def _flows_ok(flows) -> bool:
-    return type(flows) is list and len(flows) == len(PUMPS) and all(map(_number, flows))
+def _vector_ok(key: str, values) -> bool:
+    return type(values) is list and len(values) == len(VECTORS[key]) and all(map(_number, values))
 
 
 def problem(data) -> str | None:
@@ -194,15 +222,16 @@ def problem(data) -> str | None:
             return f"{key} is not a string"
         if kind == "number" and not _number(value):
             return f"{key} is not a number within ±{MAX_NUMBER:g}"
-        if kind == "integer" and not (type(value) is int and schema["minimum"] <= value <= schema.get("maximum", 1e9)):
-            return f"{key} is not a whole number from {schema['minimum']} to {schema.get('maximum', 1e9):g}"
-        if key == "flows_m3s" and not _flows_ok(value):
-            return f"flows_m3s is not an object of {' and '.join(PUMPS)} flows"
+        top = schema.get("maximum", MAX_NUMBER)
+        if kind == "integer" and not (type(value) is int and schema["minimum"] <= value <= top):
+            return f"{key} is not a whole number from {schema['minimum']} to {top:g}"
+        if key in VECTORS and not _vector_ok(key, value):
+            return f"{key} is not an object of {' and '.join(VECTORS[key])} values"
         if key == "steps":
             if type(value) is not list:
                 return "steps is not an array"
             for i, s in enumerate(value):
-                if not (isinstance(s, dict) and set(s) == {"flows_m3s", "hold_s"} and _flows_ok(s["flows_m3s"])
+                if not (isinstance(s, dict) and set(s) == {"flows_m3s", "hold_s"} and _vector_ok("flows_m3s", s["flows_m3s"])
                         and _number(s["hold_s"])):
                     return f"steps[{i}] is not an object of flows_m3s (per pump) and hold_s"
     return None

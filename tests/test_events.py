@@ -18,7 +18,7 @@ import pytest
 
 from qtsd.config import Config
 from qtsd.errors import QtsdError
-from qtsd.events import PAYLOADS, experiment_end, experiment_start, experiment_step, payload, scenario_event
+from qtsd.events import PAYLOADS, command, experiment_end, experiment_start, experiment_step, payload, scenario_event
 from qtsd.logs import read_run
 from qtsd.recorder import Recorder
 from qtsd.scenario import Event
@@ -82,6 +82,25 @@ def test_every_payload_reads_back_as_it_was_given(tmp_path):
                                                       for s in SCENARIO_EVENTS]
 
 
+def test_an_operators_command_is_a_sentence_and_its_fields(tmp_path):
+    from qtsd.service.commands import ResetTrip, SetMode, SetSetpoint
+
+    given = [command(c) for c in (SetSetpoint((0.0935, 0.0675)), SetMode("manual", (6e-6, 0.0)),
+                                  SetMode("manual", None), SetMode("auto", None), ResetTrip("T2"), ResetTrip(None))]
+    assert [d for d, _ in given] == ["setpoint h2 93.5 mm, h4 67.5 mm", "mode manual, pumps 6 and 0 ml/s",
+                                     "mode manual, holding the present flows", "mode auto", "reset T2",
+                                     "reset every latched trip"]
+    log = tmp_path / "commands.mcap"
+    with Recorder(log, 0, META) as rec:
+        for detail, data in given:
+            rec.event(0.0, "command", detail, data)
+    assert [e["data"] for e in read_run(log).events] == [
+        {"command": "setpoint", "setpoint_m": [0.0935, 0.0675]},
+        {"command": "mode", "mode": "manual", "flows_m3s": [6e-6, 0.0]},
+        {"command": "mode", "mode": "manual"}, {"command": "mode", "mode": "auto"},
+        {"command": "reset", "tank": 2}, {"command": "reset"}]
+
+
 def test_a_detail_is_a_sentence_that_names_the_numbers():
     detail, _ = experiment_step("drain-a2", 2, (6e-6, 0.0), 300.0)
     assert detail == "experiment drain-a2, step 2: pumps 6 and 0 ml/s for 300 s"
@@ -112,13 +131,14 @@ def _raw_event_log(path: Path, message: dict) -> None:
 @pytest.mark.parametrize("data, words", [
     ("drain-a2", "is not an object"),
     ({"name": 3}, "name is not a string"),
-    ({"flows_m3s": [6e-6, 0.0]}, "flows_m3s is not an object of pump_a and pump_b flows"),
-    ({"flows_m3s": {"pump_a": 6e-6}}, "flows_m3s is not an object of pump_a and pump_b flows"),
+    ({"flows_m3s": [6e-6, 0.0]}, "flows_m3s is not an object of pump_a and pump_b values"),
+    ({"flows_m3s": {"pump_a": 6e-6}}, "flows_m3s is not an object of pump_a and pump_b values"),
     ({"flows_m3s": {"pump_a": 6e-6, "pump_b": "x"}}, "flows_m3s is not an object"),
     ({"step": -1}, "step is not a whole number from 0"),
     ({"step": True}, "step is not a whole number"),
     ({"channel": 5}, "channel is not a whole number from 1 to 4"),
     ({"hold_s": 1e400}, "hold_s is not a number"),
+    ({"setpoint_m": {"h2": 0.1, "h3": 0.1}}, "setpoint_m is not an object of h2 and h4 values"),
     ({"steps": [{"flows_m3s": [0, 0], "hold_s": 1.0}]}, r"steps\[0\] is not an object of flows_m3s"),
     ({"steps": {"hold_s": 1.0}}, "steps is not an array"),
     ({"colour": "red"}, "has the field 'colour', which no event kind has"),

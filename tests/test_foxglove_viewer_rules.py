@@ -251,6 +251,8 @@ def experiment_logs(tmp_path_factory) -> dict[str, Path]:
         _qtsd("ctl", "--socket", str(d.socket), "experiment", "gamma-steps", "--step", "6e-6", "5e-6", "8",
               "--step", "0", "8e-6", "8")
         d.wait_plant_time(started + 40)  # both steps held, and the end
+        for command in (("setpoint", "0.1", "0.075"), ("mode", "manual", "--flows", "6e-6", "0")):
+            _qtsd("ctl", "--socket", str(d.socket), *command)
         d.stop()
     finally:
         d.kill()
@@ -402,6 +404,11 @@ def test_an_experiments_flows_plot_from_its_events(experiment_logs, which, viewe
         assert start["data"]["steps"] == [{"flows_m3s": {"pump_a": 6e-6, "pump_b": 5e-6}, "hold_s": 8.0},
                                           {"flows_m3s": {"pump_a": 0.0, "pump_b": 8e-6}, "hold_s": 8.0}]
         assert by_kind["experiment_end"][0]["data"] == {"name": "gamma-steps", "why": "complete"}
+        assert [c["data"] for c in by_kind["command"]] == [
+            {"command": "setpoint", "setpoint_m": {"h2": 0.1, "h4": 0.075}},
+            {"command": "mode", "mode": "manual", "flows_m3s": {"pump_a": 6e-6, "pump_b": 0.0}}]
+        assert [c["detail"] for c in by_kind["command"]] == [
+            "setpoint h2 100 mm, h4 75 mm", "mode manual, pumps 6 and 0 ml/s"]
 
 
 @pytest.mark.parametrize("which", ["sim", "drill", "daemon", "rehearse", "experiment"])
@@ -420,5 +427,5 @@ def test_no_event_detail_is_json(logs, experiment_logs, which):
     with_data = {e["kind"] for e in events if "data" in e}
     expected = {"sim": set(), "drill": {"sensor_open", "sensor_stuck", "pump_fail", "daq_error", "leak", "sensor_bias"},
                 "daemon": set(), "rehearse": {"experiment_start", "experiment_step", "experiment_end"},
-                "experiment": {"experiment_start", "experiment_step", "experiment_end"}}[which]
+                "experiment": {"experiment_start", "experiment_step", "experiment_end", "command"}}[which]
     assert expected <= with_data, (which, with_data)

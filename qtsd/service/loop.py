@@ -12,7 +12,6 @@ the period on the wall is period_s / speed.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import selectors
@@ -347,15 +346,16 @@ class Daemon:
             return {"ok": False, "error": str(e)}
         if isinstance(cmd, commands.Status):
             return self.status()
-        detail = json.dumps(request, sort_keys=True)
         if isinstance(cmd, commands.SetSetpoint):
             self.setpoint_m = cmd.setpoint_m
-            self.event("command", f"setpoint {detail}")
+            sentence, data = events.command(cmd)
+            self.event("command", sentence, data=data)
             return {"ok": True, "setpoint_m": list(cmd.setpoint_m)}
         if isinstance(cmd, commands.SetMode):
             self._end_experiment("cancelled by a mode command")
             reply = self._set_mode(cmd.mode, cmd.flows_m3s)
-            self.event("command", f"mode {detail}")
+            sentence, data = events.command(cmd)
+            self.event("command", sentence, data=data)
             if cmd.warning:
                 reply["warning"] = cmd.warning
             return reply
@@ -364,7 +364,8 @@ class Daemon:
                 done = self.safety.reset_trip(cmd.tank)  # judged on the levels the last cycle judged trips on
             except ValueError as e:
                 return {"ok": False, "error": str(e)}
-            self.event("command", f"reset {detail}")
+            sentence, data = events.command(cmd)
+            self.event("command", sentence, data=data)
             return {"ok": True, "done": done}
         self._end_experiment("replaced by a new experiment")
         self.experiment, self._experiment_step, self._step_ends_s = cmd, -1, self.t_s
