@@ -9,10 +9,10 @@ step when the runner calls ``advance`` with the cycle's time. Events go to
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Callable
 
+from .. import events
 from ..config import Config
 from ..mode import Mode
 from ..safety import SafetyLayer
@@ -60,8 +60,8 @@ class Operator:
             return
         flows, hold = ex.steps[self._step]
         self.manual_flows_m3s, self._step_ends_s = flows, t_s + hold
-        data = {"name": ex.name, "step": self._step, "flows_m3s": list(flows), "hold_s": hold}
-        self.emit("experiment_step", json.dumps(data), t_s)
+        sentence, data = events.experiment_step(ex.name, self._step, flows, hold)
+        self.emit("experiment_step", sentence, t_s, data=data)
 
     # -- requests --------------------------------------------------------------
 
@@ -73,15 +73,16 @@ class Operator:
             return {"ok": False, "error": str(e)}
         if isinstance(cmd, commands.Status):
             return (status or self.status)()
-        detail = json.dumps(request, sort_keys=True)
         if isinstance(cmd, commands.SetSetpoint):
             self.setpoint_m = cmd.setpoint_m
-            self.emit("command", f"setpoint {detail}")
+            sentence, data = events.command(cmd)
+            self.emit("command", sentence, data=data)
             return {"ok": True, "setpoint_m": list(cmd.setpoint_m)}
         if isinstance(cmd, commands.SetMode):
             self.end_experiment("cancelled by a mode command")
             reply = self.set_mode(Mode(cmd.mode), cmd.flows_m3s)
-            self.emit("command", f"mode {detail}")
+            sentence, data = events.command(cmd)
+            self.emit("command", sentence, data=data)
             if cmd.warning:
                 reply["warning"] = cmd.warning
             return reply
@@ -90,7 +91,8 @@ class Operator:
                 done = self.safety.reset_trip(cmd.tank)  # judged on the levels the last cycle judged trips on
             except ValueError as e:
                 return {"ok": False, "error": str(e)}
-            self.emit("command", f"reset {detail}")
+            sentence, data = events.command(cmd)
+            self.emit("command", sentence, data=data)
             return {"ok": True, "done": done}
         self.start_experiment(cmd)
         return {"ok": True, "experiment": cmd.name, "steps": len(cmd.steps),
@@ -101,8 +103,8 @@ class Operator:
         self.end_experiment("replaced by a new experiment")
         self.experiment, self._step, self._step_ends_s = ex, -1, self.t_s
         self.set_mode(Mode.MANUAL, ex.steps[0][0])
-        data = {"name": ex.name, "steps": [{"flows_m3s": list(f), "hold_s": h} for f, h in ex.steps]}
-        self.emit("experiment_start", json.dumps(data))
+        sentence, data = events.experiment_start(ex.name, ex.steps)
+        self.emit("experiment_start", sentence, data=data)
 
     def set_mode(self, mode: Mode, flows) -> dict:
         if mode == Mode.MANUAL and flows is None:  # bumpless: hold what the pumps get now
@@ -116,7 +118,8 @@ class Operator:
     def end_experiment(self, why: str, t_s: float | None = None) -> None:
         if self.experiment is None:
             return
-        self.emit("experiment_end", json.dumps({"name": self.experiment.name, "why": why}), t_s)
+        sentence, data = events.experiment_end(self.experiment.name, why)
+        self.emit("experiment_end", sentence, t_s, data=data)
         self.experiment = None  # the pumps stay in manual at the last step's flows
 
     def status(self) -> dict:

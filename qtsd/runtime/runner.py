@@ -12,11 +12,11 @@ has a ``reconnect`` policy (the daemon); a dry run keeps its driver open.
 
 from __future__ import annotations
 
-import json
 from typing import Callable
 
 from drivers import Driver, DriverError
 
+from .. import events
 from ..config import Config
 from ..cycle import ControlCycle
 from .clock import MonotonicClock, VirtualClock
@@ -39,7 +39,7 @@ class NoRecorder:
     def write(self, topic, t_s, message) -> None:
         pass
 
-    def event(self, t_s, kind, detail) -> None:
+    def event(self, t_s, kind, detail, data=None) -> None:
         pass
 
     def commit(self) -> None:
@@ -47,10 +47,6 @@ class NoRecorder:
 
     def close(self, wait_s: float = 0.0) -> None:
         pass
-
-
-def scenario_event_detail(event) -> str:
-    return json.dumps(event.model_dump(exclude={"kind", "at_s"}))
 
 
 class Runner:
@@ -105,7 +101,8 @@ class Runner:
         self.operator.advance(t_s)
         while self._pending and self._pending[0].at_s <= t_s:
             e = self._pending.pop(0)
-            self.emit(e.kind, scenario_event_detail(e), e.at_s)
+            sentence, data = events.scenario_event(e)
+            self.emit(e.kind, sentence, e.at_s, data=data)
         rc = self.reconnect
         if rc is not None and rc.due(t_s):
             self._reopen(t_s)
@@ -172,7 +169,7 @@ def recorder_emit(recorder, clock):
     recorder = recorder or NoRecorder()
 
     def emit(kind: str, detail: str, t_s: float | None = None, data=None) -> None:
-        recorder.event(clock.plant_time_s() if t_s is None else t_s, kind, detail)
+        recorder.event(clock.plant_time_s() if t_s is None else t_s, kind, detail, data)
 
     return emit
 

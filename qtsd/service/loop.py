@@ -307,10 +307,11 @@ class Daemon:
 
     # -- events and shutdown ---------------------------------------------------
 
-    def event(self, kind: str, detail: str, t_s: float | None = None, data=None) -> None:
+    def event(self, kind: str, detail: str, t_s: float | None = None, data: dict | None = None) -> None:
+        """``detail``: a sentence (also for the journal); ``data``: the facts as fields (qtsd.events)."""
         t = self.plant_time_s() if t_s is None else t_s
         if self.recorder is not None:
-            self.recorder.event(t, kind, detail)
+            self.recorder.event(t, kind, detail, data)
         level = "warning" if kind in ("alarm", "trip", "fault", "driver_closed", "reconnect_failed") else "info"
         getattr(self.log, level)(kind, detail=detail, t_s=round(t, 3))
 
@@ -409,8 +410,8 @@ class _SingleFile:
             if topic != "/qtsd/event":
                 self.event(t_s, "recording_error", f"a {topic} message was dropped: {e}")
 
-    def event(self, t_s: float, kind: str, detail: str) -> None:
-        self._guard(lambda: self._recorder.event(t_s, kind, detail))
+    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
+        self._guard(lambda: self._recorder.event(t_s, kind, detail, data))
 
     def commit(self) -> None:
         self._guard(lambda: self._recorder.commit())
