@@ -43,7 +43,10 @@ class Run:
 
     @property
     def controller(self) -> str:
-        return self.metadata.get("controller", self.config.controller.kind)
+        """The controller kind that ran. Rehearsal logs before the one runner named it "manual" (no
+        controller ran then, and their cycles coast in a replay): the configured kind stands in."""
+        kind = self.metadata.get("controller", self.config.controller.kind)
+        return kind if kind in ("mpc", "lqr") else self.config.controller.kind
 
 
 @dataclass

@@ -17,6 +17,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from ..config import Config
+from ..errors import DesignError
 from ..record import step_record
 from .model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model
 from .mpc import MpcQp, MpcWeights
@@ -242,4 +243,6 @@ class SaturatedLqr:
 def build_controller(config: Config, kind: str | None = None):
     """The configured controller (or ``kind`` = "mpc" / "lqr"); raises DesignError."""
     kind = kind or config.controller.kind
+    if kind not in ("mpc", "lqr"):  # e.g. a log's metadata naming something that is no controller
+        raise DesignError(f"controller {kind!r}: no such controller (mpc or lqr)")
     return OffsetFreeMpc(config) if kind == "mpc" else SaturatedLqr(config)

@@ -4,8 +4,10 @@ The experiment runs as `qtsd ctl experiment` runs it on the daemon: the
 operator steps the pumps through the plan's flows, and every cycle goes
 through the control cycle and its safety layer, so an experiment that would
 overfill a tank trips here exactly as it would on the rig. The log follows the
-standard contract (mode "manual") and says in its metadata which experiment it
-holds, so ``qtsd identify`` needs no flag for it.
+standard contract (mode "manual"; its metadata names the controller that ran
+beside the experiment, as the daemon's does, so ``qtsd replay`` checks it) and
+says in its metadata which experiment it holds, so ``qtsd identify`` needs no
+flag for it.
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ def run_plan(p: Plan, log_path, config: Config) -> Rehearsal:
     config = config.model_copy(update={"controller": config.controller.model_copy(update={"period_s": p.period_s})})
     clock = VirtualClock(p.period_s)
     driver = make_driver(config, p.scenario, clock, kind="sim")
-    metadata = run_metadata(config, "manual", scenario=p.scenario, experiment={
+    metadata = run_metadata(config, config.controller.kind, scenario=p.scenario, experiment={
         "kind": kind, "period_s": p.period_s, "phases": [[ph.start_s, list(ph.flows_m3s)] for ph in p.phases]})
     n_cycles = int(math.floor(p.scenario.duration_s / p.period_s + 1e-9)) + 1
     sp = p.scenario.setpoint[0]

@@ -10,7 +10,7 @@ from ..config import Config
 
 def run_metadata(config: Config, controller: str, *, mode: str | None = None, scenario=None,
                  experiment: dict | None = None) -> dict[str, str]:
-    """``controller``: its kind, or what stands in for it ("manual" in a rehearsal, the plant side);
+    """``controller``: the kind that ran (`qtsd replay` rebuilds it), or what stands in for it (the plant side);
     ``mode``: "daemon" for `qtsd run`; ``scenario``: the simulated plant's; ``experiment``: a rehearsal's plan."""
     metadata = {"version": __version__, "controller": controller, "config": config.model_dump_json()}
     if mode is not None:
