@@ -38,7 +38,7 @@ class Rig:
         self.clock = VirtualClock(config.controller.period_s)
         self.driver = SimDriver(scenario, config, self.clock)
         self.driver.open()
-        self.events: list[tuple[float, str, str]] = []
+        self.events: list[tuple[float, str, str, dict | None]] = []  # (t_s, kind, detail, data)
         self.records: list[dict] = []
         self.cycle = ControlCycle(config, self.driver, build_controller(config))
         self.operator = Operator(config, self.cycle.safety, self.emit, self.clock.plant_time_s,
@@ -48,7 +48,7 @@ class Rig:
                              reconnect=policy, observers=(lambda r, t, record, truth: self.records.append(record),))
 
     def emit(self, kind, detail, t_s=None, data=None):
-        self.events.append((self.clock.t_s if t_s is None else t_s, kind, detail))
+        self.events.append((self.clock.t_s if t_s is None else t_s, kind, detail, data))
 
     def cycles(self, n: int) -> None:
         self.runner.run(self.runner.k + n)
@@ -56,7 +56,7 @@ class Rig:
     def ask(self, **request) -> dict:
         return self.operator.handle(request)
 
-    def kinds(self, *kinds) -> list[tuple[float, str, str]]:
+    def kinds(self, *kinds) -> list[tuple[float, str, str, dict | None]]:
         return [e for e in self.events if e[1] in kinds]
 
 
@@ -100,10 +100,10 @@ def test_an_experiment_steps_at_the_right_plant_times_and_logs_each_step():
     assert _experiment(rig) == {"ok": True, "experiment": "steps", "steps": 2, "duration_s": 20.0}
     rig.cycles(8)  # t = 8 .. 36
     ex = rig.kinds("experiment_start", "experiment_step", "experiment_end")
-    assert [(t, kind) for t, kind, _ in ex] == [(4.0, "experiment_start"), (8.0, "experiment_step"),
+    assert [(t, kind) for t, kind, *_ in ex] == [(4.0, "experiment_start"), (8.0, "experiment_step"),
                                                 (16.0, "experiment_step"), (28.0, "experiment_end")]
-    assert json.loads(ex[1][2]) == {"name": "steps", "step": 0, "flows_m3s": list(FLOWS_1), "hold_s": 8.0}
-    assert json.loads(ex[2][2])["step"] == 1 and json.loads(ex[3][2]) == {"name": "steps", "why": "complete"}
+    assert ex[1][3] == {"name": "steps", "step": 0, "flows_m3s": list(FLOWS_1), "hold_s": 8.0}
+    assert ex[2][3]["step"] == 1 and ex[3][3] == {"name": "steps", "why": "complete"}
     flows = {r["t_s"]: tuple(r["pump_flow_m3s"]) for r in rig.records}
     assert all(flows[t] == pytest.approx(FLOWS_1, rel=1e-3) for t in (8.0, 12.0))
     assert all(flows[t] == pytest.approx(FLOWS_2, rel=1e-3) for t in (16.0, 20.0, 24.0, 28.0, 32.0))
@@ -117,8 +117,8 @@ def test_a_mode_command_cancels_a_running_experiment():
     rig.cycles(2)
     assert rig.ask(cmd="mode", mode="auto")["mode"] == "auto"
     end = rig.kinds("experiment_end")
-    assert [json.loads(d)["why"] for _, _, d in end] == ["cancelled by a mode command"]
-    assert rig.events[-1][1] == "command" and "mode" in rig.events[-1][2]  # the end first, then the command
+    assert [d["why"] for *_, d in end] == ["cancelled by a mode command"]
+    assert rig.events[-1][1] == "command" and rig.events[-1][3]["command"] == "mode"  # the end first, then the command
     rig.cycles(4)
     assert rig.kinds("experiment_step")[-1][0] == 4.0  # no step after the cancel
     assert rig.records[-1]["mode"] == "auto" and rig.operator.manual_flows_m3s is None
@@ -169,7 +169,7 @@ def test_a_failing_daq_is_closed_and_reopened_on_the_plant_clock():
     failing = parse_scenario({"event": [{"kind": "daq_error", "at_s": 8.0, "duration_s": 10.0}]})
     rig = Rig(failing, reconnect=True)
     rig.cycles(10)  # t = 0 .. 36
-    driver = [(t, kind) for t, kind, _ in rig.kinds("driver_closed", "reconnect", "reconnect_failed")]
+    driver = [(t, kind) for t, kind, *_ in rig.kinds("driver_closed", "reconnect", "reconnect_failed")]
     # read fails at 8 s: closed, 1 s back-off; reopened at 12 s (the next cycle at or after 9 s), the read
     # fails again: closed with 2 s; reopened at 16 s, fails: 4 s; reopened at 20 s: the error is over
     assert driver == [(8.0, "driver_closed"), (12.0, "reconnect"), (12.0, "driver_closed"), (16.0, "reconnect"),

@@ -417,5 +417,5 @@ def test_run_with_a_scenario_logs_its_events_as_the_dry_run_does(daemon_factory,
     log = read_log(d.log)
     (bias,) = events_of(log, "sensor_bias")
     (leak,) = events_of(log, "leak")
-    assert bias["t_s"] == 20.0 and json.loads(bias["detail"]) == {"channel": 2, "bias_m": 0.002}
-    assert leak["t_s"] == 40.0 and json.loads(leak["detail"])["tank"] == 1
+    assert bias["t_s"] == 20.0 and bias["data"] == {"channel": 2, "bias_m": 0.002}
+    assert leak["t_s"] == 40.0 and leak["data"]["tank"] == 1
