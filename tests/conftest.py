@@ -16,3 +16,20 @@ def daqnavi_library(tmp_path_factory):
 @pytest.fixture
 def region(tmp_path):
     return Region(tmp_path / "device-region")
+
+
+@pytest.fixture
+def daemon_factory(tmp_path):
+    """Start `qtsd run` subprocesses (service_harness.DaemonProcess); each is killed after the test."""
+    from service_harness import DaemonProcess
+
+    started = []
+
+    def start(**kwargs):
+        d = DaemonProcess(tmp_path, **kwargs)
+        started.append(d)
+        return d
+
+    yield start
+    for d in started:
+        d.kill()

@@ -18,24 +18,10 @@ import pytest
 
 from qtsd.service.journal import MAX_QUEUED_LINES
 from qtsd.service.loop import MIN_PERIOD_WALL_S
-from service_harness import ROOT, DaemonProcess, events_of, read_log
+from service_harness import ROOT, events_of, read_log
 
 PERIOD_S = 4.0  # the built-in configuration's controller.period_s
 HIGHEST_SPEED = PERIOD_S / MIN_PERIOD_WALL_S
-
-
-@pytest.fixture
-def daemon_factory(tmp_path):
-    started = []
-
-    def start(**kwargs):
-        d = DaemonProcess(tmp_path, **kwargs)
-        started.append(d)
-        return d
-
-    yield start
-    for d in started:
-        d.kill()
 
 
 def _run(*args, tmp_path, timeout=60, **kw):

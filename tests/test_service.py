@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service_harness import ROOT, DaemonProcess, events_of, read_log
+from service_harness import ROOT, events_of, read_log
 
 SCENARIOS = ROOT / "config" / "scenarios"
 FLOW_MAX = 13.85e-6
@@ -39,20 +39,6 @@ def _true_offset_m(log, t0, t1, setpoint):
     plant = [p for p in log["/qtsd/sim/plant"] if t0 <= p["t_s"] < t1]
     h = np.array([p["levels_m"] for p in plant])
     return float(np.abs(h[:, 1] - setpoint[0]).mean()), float(np.abs(h[:, 3] - setpoint[1]).mean())
-
-
-@pytest.fixture
-def daemon_factory(tmp_path):
-    started = []
-
-    def start(**kwargs):
-        d = DaemonProcess(tmp_path, **kwargs)
-        started.append(d)
-        return d
-
-    yield start
-    for d in started:
-        d.kill()
 
 
 def test_setpoint_changes_are_tracked_and_sigterm_leaves_a_clean_log_and_safe_pumps(daemon_factory):
