@@ -174,6 +174,6 @@ def test_a_failing_daq_is_closed_and_reopened_on_the_plant_clock():
     # fails again: closed with 2 s; reopened at 16 s, fails: 4 s; reopened at 20 s: the error is over
     assert driver == [(8.0, "driver_closed"), (12.0, "reconnect"), (12.0, "driver_closed"), (16.0, "reconnect"),
                       (16.0, "driver_closed"), (20.0, "reconnect")]
-    assert [d for t, k, d in rig.kinds("driver_closed")][1].endswith("reopening in 2 s")
+    assert [d for t, k, d, _ in rig.kinds("driver_closed")][1].endswith("reopening in 2 s")
     assert all(r["mode"] == "safe" for r in rig.records if 8.0 <= r["t_s"] < 20.0)
     assert rig.records[-1]["mode"] == "auto" and rig.records[-1]["fault"] is None
