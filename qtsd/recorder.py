@@ -76,9 +76,6 @@ EVENT_SCHEMA = {
 TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/event": EVENT_SCHEMA}
 _REQUIRED = {topic: frozenset(schema["required"]) for topic, schema in TOPICS.items()}
 
-# Form 1 (qtsd 0.1.0): the fields whose arrays held null for NaN.
-NULLABLE = ("raw_v", "currents_a", "levels_m", "estimator_levels_m", "pump_flow_m3s", "previous_flows_m3s")
-
 # The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
 INDEX_BYTES_PER_CHUNK = 128
 RUN_METADATA = "qtsd"  # version, controller, config, scenario, log_format: the same in every file of a run
