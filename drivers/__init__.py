@@ -10,7 +10,7 @@ module keeps beside its driver:
 
 A new driver is one module and one line in REGISTRY (and its entry in
 tests/test_driver_contract.py). qtsd.config builds its ``driver`` union from
-REGISTRY, so a driver module must not import qtsd.config or qtsd.scenario at
+REGISTRY, so a driver module must not import qtsd.config or qtsd.sim.scenario at
 its top (they import it); qtsd.section has what a section needs.
 """
 

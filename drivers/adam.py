@@ -2,7 +2,7 @@
 
 The ADAM-4017+ measures the transmitters' 4-20 mA itself (its range 07);
 this driver reports each as the voltage it would make across the configured
-shunt (sensors.shunt_resistance_ohm), so the same conversion (qtsd.signals)
+shunt (sensors.shunt_resistance_ohm), so the same conversion (qtsd.plant.signals)
 serves every driver.
 
 Every exchange is one command and one reply. A reply that times out, is

@@ -3,7 +3,7 @@
 A driver knows wires and volts: it reads the four level channels as the
 voltage across each transmitter's shunt and writes the two pump outputs as
 voltages. It knows nothing of levels, flows or the controller; the loop
-converts with qtsd.signals.
+converts with qtsd.plant.signals.
 """
 
 from __future__ import annotations

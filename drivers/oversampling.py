@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Sequence
 
-from qtsd.signals import combine_samples_v
+from qtsd.plant.signals import combine_samples_v
 
 from .base import Driver
 

@@ -2,12 +2,12 @@
 
 A program cannot tell this DAQ from a real one except by its name: it reads
 shunt volts quantised by an ADC and takes pump drive volts. Behind it, eq. (1)
-of ``qtsd.physics`` runs with the scenario's *true* plant, and the scenario's
+of ``qtsd.plant.physics`` runs with the scenario's *true* plant, and the scenario's
 events (valves, leaks, sensor and pump faults, DAQ errors) take effect at
 their times.
 
 The hardware (transmitter, ADC, pump) is modelled here in a few lines of its
-own rather than through qtsd.signals: this is the physical world, signals is
+own rather than through qtsd.plant.signals: this is the physical world, signals is
 the controller's calibration of it. Both use the same config numbers, so a
 dry run is calibrated perfectly.
 
@@ -25,14 +25,14 @@ from typing import TYPE_CHECKING, Annotated, Callable, Literal, Sequence
 import numpy as np
 from pydantic import Field, model_validator
 
-from qtsd.physics import TankParameters, integrate, merge_levels
+from qtsd.plant.physics import TankParameters, integrate, merge_levels
 from qtsd.section import BaseDriverSection, Volts
 
 from .base import Driver, DriverError
 
-if TYPE_CHECKING:  # qtsd.config and qtsd.scenario build on this module's section (the driver registry)
+if TYPE_CHECKING:  # qtsd.config and qtsd.sim.scenario build on this module's section (the driver registry)
     from qtsd.config import Config
-    from qtsd.scenario import Scenario
+    from qtsd.sim.scenario import Scenario
 
 
 class SimDriverSection(BaseDriverSection):
@@ -90,7 +90,7 @@ class SimDriver(Driver):
     name = "sim"
 
     def __init__(self, scenario: Scenario, config: Config, clock: Callable[[], float]):
-        from qtsd.scenario import DaqError, Leak, OutletArea, PumpFail, SensorBias, SensorOpen, SensorStuck
+        from qtsd.sim.scenario import DaqError, Leak, OutletArea, PumpFail, SensorBias, SensorOpen, SensorStuck
 
         scenario.check_fits(config)  # a level above the tank top or a hole wider than the tank
         self._clock = clock
@@ -213,7 +213,7 @@ class SimDriver(Driver):
         return t
 
     def _apply_steps(self, t_s: float) -> None:
-        from qtsd.scenario import OutletArea
+        from qtsd.sim.scenario import OutletArea
 
         while self._next_step < len(self._steps) and self._steps[self._next_step].at_s <= t_s:
             e = self._steps[self._next_step]

@@ -18,9 +18,9 @@ from pydantic import Discriminator, Field, Tag, ValidationError, model_validator
 
 from drivers import driver_kinds, driver_section
 
-from .errors import ConfigError
-from .physics import TankParameters
-from .section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts  # also taken from here (qtsd.scenario)
+from qtsd.errors import ConfigError
+from qtsd.plant.physics import TankParameters
+from qtsd.section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts  # also taken from here (qtsd.sim.scenario)
 
 NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (NAMUR NE43)
 
@@ -376,7 +376,7 @@ class Config(Section):
         period_s = self.controller.period_s
         if saf.stall_s is not None and saf.stall_s > period_s:
             raise ValueError(f"safety.stall_s ({saf.stall_s}) must not exceed controller.period_s ({period_s})")
-        from .signals import flow_for_volts  # signals.py builds on this module
+        from qtsd.plant.signals import flow_for_volts  # signals.py builds on this module
 
         pumps = self.pumps
         full_flows_m3s = flow_for_volts((pumps.output_max_v, pumps.output_max_v), pumps)
@@ -389,7 +389,7 @@ class Config(Section):
                 )
         self.driver.check_with(self)  # a driver's own rules against the other sections
         if self.service.initial_setpoint_m is not None:
-            from .check import setpoint_feasible  # check.py builds on this module
+            from qtsd.tools.check import setpoint_feasible  # check.py builds on this module
 
             h2, h4 = self.service.initial_setpoint_m
             why = setpoint_feasible(h2, h4, self.model.tanks(), self)

@@ -1,6 +1,6 @@
 import pytest
 
-from doubles.shared import Region, build_double
+from helpers.shared import Region, build_double
 
 
 @pytest.fixture(scope="session")
@@ -21,7 +21,7 @@ def region(tmp_path):
 @pytest.fixture
 def daemon_factory(tmp_path):
     """Start `qtsd run` subprocesses (service_harness.DaemonProcess); each is killed after the test."""
-    from service_harness import DaemonProcess
+    from helpers.service_harness import DaemonProcess
 
     started = []
 

@@ -1,6 +1,13 @@
-"""The control math: pure functions and small objects, no I/O and no clock."""
+"""The control math: pure functions and small objects, no I/O and no clock.
 
-from .controller import OffsetFreeMpc, SaturatedLqr, StepResult, build_controller
-from .model import LinearModel, build_linear_model
+model.py       the operating point, the scaled discrete model, the offset-free checks
+observer.py    the augmented-model observer (Kalman or pole placement, filter form)
+target.py      the steady-state target (17), and a constrained least-squares target at a limit
+mpc.py         the condensed QP, set up once in PIQP and updated each cycle
+controller.py  OffsetFreeMpc and SaturatedLqr: step(levels, setpoint) -> flows and all it computed
+"""
+
+from qtsd.control.controller import OffsetFreeMpc, SaturatedLqr, StepResult, build_controller
+from qtsd.control.model import LinearModel, build_linear_model
 
 __all__ = ["OffsetFreeMpc", "SaturatedLqr", "StepResult", "build_controller", "LinearModel", "build_linear_model"]

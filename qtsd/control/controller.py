@@ -16,13 +16,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from ..config import Config
-from ..errors import DesignError
-from ..record import step_record
-from .model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model
-from .mpc import MpcQp, MpcWeights
-from .observer import Observer, design_observer
-from .target import TargetCalculator
+from qtsd.config import Config
+from qtsd.errors import DesignError
+from qtsd.runtime.record import step_record
+from qtsd.control.model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model
+from qtsd.control.mpc import MpcQp, MpcWeights
+from qtsd.control.observer import Observer, design_observer
+from qtsd.control.target import TargetCalculator
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class StepResult:
     level_slack_m: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
 
     def record(self) -> dict:
-        """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
+        """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.runtime.record)."""
         return step_record(self)
 
 

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import Config
-from ..errors import DesignError
-from ..physics import discretise, linearise, steady_state_levels
+from qtsd.config import Config
+from qtsd.errors import DesignError
+from qtsd.plant.physics import discretise, linearise, steady_state_levels
 
 LEVEL_SCALE = 1e3  # internal level unit: mm
 FLOW_SCALE = 1e6  # internal flow unit: ml/s

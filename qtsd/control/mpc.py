@@ -35,7 +35,7 @@ import numpy as np
 import piqp
 from scipy.linalg import block_diag, solve_discrete_are
 
-from .model import LinearModel, all_true
+from qtsd.control.model import LinearModel, all_true
 
 SLACK_QUADRATIC = 1.0  # per mm^2, only to make the Hessian definite in s
 UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP was not needed

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from ..config import ObserverSection
-from ..errors import DesignError
-from .model import LEVEL_SCALE, LinearModel, all_true
+from qtsd.config import ObserverSection
+from qtsd.errors import DesignError
+from qtsd.control.model import LEVEL_SCALE, LinearModel, all_true
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import piqp
 
-from .model import LinearModel, all_true
+from qtsd.control.model import LinearModel, all_true
 
 # A target within this much (internal units: mm, ml/s) of a limit counts as inside.
 LIMIT_TOLERANCE = 1e-9

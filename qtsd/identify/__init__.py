@@ -7,8 +7,8 @@ analyse.py      the physics of each fit, and the checks that refuse a bad log
 report.py       `qtsd identify LOG...`: all fits in order, and the TOML snippet
 """
 
-from .experiments import EXPERIMENTS, plan
-from .rehearse import rehearse
-from .report import identify, toml_snippet
+from qtsd.identify.experiments import EXPERIMENTS, plan
+from qtsd.identify.rehearse import rehearse
+from qtsd.identify.report import identify, toml_snippet
 
 __all__ = ["EXPERIMENTS", "plan", "rehearse", "identify", "toml_snippet"]

@@ -24,11 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import Config
-from ..errors import QtsdError
-from ..logs import field_array
-from ..mode import Mode
-from .fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of, shared_slope_fit
+from qtsd.config import Config
+from qtsd.errors import QtsdError
+from qtsd.recording.reader import field_array
+from qtsd.runtime.mode import Mode
+from qtsd.identify.fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of, shared_slope_fit
 
 DRAIN_MIN_LEVEL_M = 0.010  # below 10 mm the noise of sqrt(h) and the outlet's entry losses dominate
 WALL_MIN_DIFF_M = 0.005  # h1 - h2 below 5 mm is within a few sensor noise levels of zero

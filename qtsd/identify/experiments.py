@@ -15,9 +15,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..config import Config
-from ..errors import QtsdError
-from ..scenario import PlantTruth, Scenario
+from qtsd.config import Config
+from qtsd.errors import QtsdError
+from qtsd.sim.scenario import PlantTruth, Scenario
 
 
 @dataclass(frozen=True)

@@ -18,15 +18,15 @@ from dataclasses import dataclass
 
 from drivers import make_driver
 
-from ..config import Config
-from ..control import build_controller
-from ..recorder import Recorder
-from ..runtime.clock import VirtualClock
-from ..runtime.metadata import run_metadata
-from ..runtime.runner import dry_runner
-from ..scenario import Scenario
-from ..service.commands import Experiment
-from .experiments import Plan, plan
+from qtsd.config import Config
+from qtsd.control import build_controller
+from qtsd.recording.writer import Recorder
+from qtsd.runtime.clock import VirtualClock
+from qtsd.runtime.metadata import run_metadata
+from qtsd.runtime.runner import dry_runner
+from qtsd.sim.scenario import Scenario
+from qtsd.service.commands import Experiment
+from qtsd.identify.experiments import Plan, plan
 
 
 @dataclass

@@ -13,13 +13,13 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import Config
-from ..errors import QtsdError
-from ..events import payload
-from ..logs import read_run
-from .analyse import Result, fit_drain, fit_gammas, fit_pumps, fit_wall, series_of
-from .experiments import EXPERIMENTS
-from .fits import CONFIDENCE
+from qtsd.config import Config
+from qtsd.errors import QtsdError
+from qtsd.runtime.events import payload
+from qtsd.recording.reader import read_run
+from qtsd.identify.analyse import Result, fit_drain, fit_gammas, fit_pumps, fit_wall, series_of
+from qtsd.identify.experiments import EXPERIMENTS
+from qtsd.identify.fits import CONFIDENCE
 
 
 @dataclass

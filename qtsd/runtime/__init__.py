@@ -1,5 +1,9 @@
 """The one runner and what it is run with.
 
+cycle.py     one control cycle: read -> convert -> screen -> control -> safety -> write, a typed outcome
+record.py    the /qtsd/cycle record field by field: its schema, its vectors, the controller's part
+events.py    the /qtsd/event payloads as fields
+mode.py      the output modes (Mode)
 clock.py     the virtual clock (dry runs, rehearsals, campaigns) and the monotonic one (the daemon)
 runner.py    the loop: operator -> scenario events -> cycle -> record -> commit -> observers
 operator.py  the operator's state machine: modes, setpoints, experiments, trip resets (pure)

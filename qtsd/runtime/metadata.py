@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from .. import __version__
-from ..config import Config
+from qtsd import __version__
+from qtsd.config import Config
 
 
 def run_metadata(config: Config, controller: str, *, mode: str | None = None, scenario=None,

@@ -12,11 +12,11 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from .. import events
-from ..config import Config
-from ..mode import Mode
-from ..safety import SafetyLayer
-from ..service import commands
+from qtsd.runtime import events
+from qtsd.config import Config
+from qtsd.runtime.mode import Mode
+from qtsd.safety.layer import SafetyLayer
+from qtsd.service import commands
 
 Emit = Callable[..., None]  # emit(kind, detail, t_s=None, data=None)
 
@@ -135,7 +135,7 @@ def _initial_setpoint(config: Config) -> tuple[float, float]:
     initial = config.service.initial_setpoint_m
     if initial:
         return tuple(initial)
-    from ..control import build_linear_model  # the operating point the controller is linearised at
+    from qtsd.control import build_linear_model  # the operating point the controller is linearised at
 
     ops = build_linear_model(config).operating_levels_m
     return float(ops[1]), float(ops[3])

@@ -16,12 +16,12 @@ from typing import Callable
 
 from drivers import Driver, DriverError
 
-from .. import events
-from ..config import Config
-from ..cycle import ControlCycle
-from .clock import MonotonicClock, VirtualClock
-from .operator import Operator
-from .reconnect import Reconnect
+from qtsd.runtime import events
+from qtsd.config import Config
+from qtsd.runtime.cycle import ControlCycle
+from qtsd.runtime.clock import MonotonicClock, VirtualClock
+from qtsd.runtime.operator import Operator
+from qtsd.runtime.reconnect import Reconnect
 
 # A dry run commits its log every 75 cycles (5 min of plant time at 4 s), not every cycle as the
 # daemon does: a dry run can be run again from its scenario and seed, so a crash loses nothing
@@ -177,7 +177,7 @@ def recorder_emit(recorder, clock):
 def dry_runner(config: Config, driver: Driver, controller, clock: VirtualClock, recorder, scenario, *,
                observers: tuple[Observer, ...] = (), setpoint_m=None, schedule=None) -> Runner:
     """The runner of a dry run or a rehearsal: virtual clock, the driver kept open, commits every 75 cycles."""
-    from ..safety import SafetyLayer
+    from qtsd.safety.layer import SafetyLayer
 
     cycle = ControlCycle(config, driver, controller, SafetyLayer(config))
     emit = recorder_emit(recorder, clock)

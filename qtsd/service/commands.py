@@ -10,13 +10,13 @@ import math
 import reprlib
 from dataclasses import dataclass
 
-from ..check import setpoint_feasible
-from ..config import Config
-from ..mode import OPERATOR_MODES, Mode
-from ..physics import steady_state_levels
-from ..safety import TANKS
+from qtsd.tools.check import setpoint_feasible
+from qtsd.config import Config
+from qtsd.runtime.mode import OPERATOR_MODES, Mode
+from qtsd.plant.physics import steady_state_levels
+from qtsd.safety.layer import TANKS
 
-MODES = tuple(OPERATOR_MODES)  # what an operator may ask for (qtsd.mode)
+MODES = tuple(OPERATOR_MODES)  # what an operator may ask for (qtsd.runtime.mode)
 MAX_EXPERIMENT_STEPS = 100
 MAX_HOLD_S = 86400.0
 

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from ..errors import QtsdError
+from qtsd.errors import QtsdError
 
 MAX_PENDING_REPLY_BYTES = 256 * 1024  # a client that does not read its replies is dropped beyond this
 REQUEST_TIMEOUT_S = 5.0  # an incomplete request older than this is dropped (a slow drip holds no slot)

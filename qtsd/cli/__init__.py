@@ -1,0 +1,5 @@
+"""The `qtsd` command line. Every user-facing error is one line on stderr and exit status 2.
+
+main.py  the `qtsd` command: its subcommands, each a thin call into the package that does the work
+ctl.py   `qtsd ctl`: the operator's client for the daemon's control socket
+"""

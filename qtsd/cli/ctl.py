@@ -1,0 +1,100 @@
+"""`qtsd ctl`: the operator's client for the daemon's control socket."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from qtsd.config import ServiceSection
+from qtsd.errors import QtsdError
+from qtsd.runtime.mode import OPERATOR_MODES
+from qtsd.service.control_socket import request
+
+DEFAULT_SOCKET = ServiceSection().socket_path  # the daemon's default, so the two cannot drift apart
+
+
+def add_ctl_parser(sub, func) -> None:
+    c = sub.add_parser("ctl", help="talk to a running daemon: status, setpoint, mode, reset, experiment")
+    c.add_argument("--socket", help=f"control socket (default: $QTSD_SOCKET or {DEFAULT_SOCKET})")
+    c.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
+    ops = c.add_subparsers(dest="op", required=True)
+    ops.add_parser("status", help="levels, setpoints, mode, alarms, trips, last cycle timing")
+    sp = ops.add_parser("setpoint", help="new setpoint for h2 and h4 (checked against the feasible steady states)")
+    sp.add_argument("h2_m", type=float)
+    sp.add_argument("h4_m", type=float)
+    m = ops.add_parser("mode", help="auto | manual [--flows A B] | safe")
+    m.add_argument("mode", choices=[str(m) for m in OPERATOR_MODES])
+    m.add_argument("--flows", nargs=2, type=float, metavar=("A_M3S", "B_M3S"),
+                   help="manual pump flows in m^3/s (0 = off); default: hold the present flows")
+    r = ops.add_parser("reset", help="reset a latched high-high trip (all, or one tank)")
+    r.add_argument("tank", nargs="?", choices=["T1", "T2", "T3", "T4"])
+    e = ops.add_parser("experiment", help="identification experiment: pumps in manual through flow steps")
+    e.add_argument("name", help="what the experiment is, e.g. drain-T2-T4 or gamma-steps (recorded in the log)")
+    e.add_argument("--step", action="append", nargs=3, type=float, required=True, metavar=("A_M3S", "B_M3S", "HOLD_S"),
+                   help="one step: pump flows and how long to hold them; repeat for more steps")
+    c.set_defaults(func=func)
+
+
+def build_request(args) -> dict:
+    if args.op == "status":
+        return {"cmd": "status"}
+    if args.op == "setpoint":
+        return {"cmd": "setpoint", "h2_m": args.h2_m, "h4_m": args.h4_m}
+    if args.op == "mode":
+        req = {"cmd": "mode", "mode": args.mode}
+        if args.flows is not None:
+            req["flows_m3s"] = list(args.flows)
+        return req
+    if args.op == "reset":
+        return {"cmd": "reset", **({"tank": args.tank} if args.tank else {})}
+    return {"cmd": "experiment", "name": args.name,
+            "steps": [{"flows_m3s": [a, b], "hold_s": h} for a, b, h in args.step]}
+
+
+def _mm(v) -> str:
+    return "--" if v is None else f"{v * 1e3:6.1f}"
+
+
+def format_status(s: dict) -> str:
+    lines = [f"qtsd {s['version']}: mode {s['mode']} (outputs {s.get('output_mode')}), cycle {s['cycle']}, "
+             f"t = {s['t_s']:.1f} s"]
+    lv, est = s.get("levels_m") or [None] * 4, s.get("estimate_m") or [None] * 4
+    lines.append("  level [mm]     " + " ".join(f"T{i + 1} {_mm(h)}" for i, h in enumerate(lv)))
+    lines.append("  estimate [mm]  " + " ".join(f"T{i + 1} {_mm(h)}" for i, h in enumerate(est)))
+    lines.append(f"  setpoint [mm]  h2 {_mm(s['setpoint_m'][0])}  h4 {_mm(s['setpoint_m'][1])}")
+    q = s.get("pump_flow_m3s") or [None, None]
+    lines.append("  pumps [ml/s]   " + "  ".join(f"{p} {'--' if v is None else f'{v * 1e6:.2f}'}" for p, v in zip("AB", q)))
+    t = s["last_cycle"]
+    lines.append(f"  last cycle     start error {t['start_error_s'] * 1e3:.2f} ms, took {t['cycle_s'] * 1e3:.2f} ms"
+                 + (", OVERRUN" if t.get("overrun") else ""))
+    if s.get("deadlines_skipped"):
+        lines.append(f"  deadlines      {s['deadlines_skipped']} skipped since start (cycles that overran)")
+    if s.get("journal_dropped_lines"):
+        lines.append(f"  journal        {s['journal_dropped_lines']} line(s) dropped: stderr is broken or stalled; "
+                     "the MCAP log has every event")
+    lines.append(f"  trips          {', '.join(s['trips']) or 'none'}")
+    lines.append("  alarms         " + ("none" if not s["alarms"] else ""))
+    lines += [f"    {k}: {v}" for k, v in sorted(s["alarms"].items())]
+    if s.get("fault"):
+        lines.append(f"  fault          {s['fault']}")
+    if s.get("experiment"):
+        lines.append(f"  experiment     {s['experiment']} running")
+    return "\n".join(lines)
+
+
+def run_ctl(args) -> int:
+    if args.socket == "":
+        raise QtsdError("--socket: an empty path; give the daemon's control socket, e.g. " + DEFAULT_SOCKET)
+    path = args.socket if args.socket is not None else os.environ.get("QTSD_SOCKET") or DEFAULT_SOCKET
+    reply = request(path, build_request(args))
+    if not isinstance(reply, dict) or "ok" not in reply:
+        raise QtsdError(f"{path}: unexpected reply {reply!r}")
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    elif reply["ok"] and args.op == "status":
+        print(format_status(reply))
+    elif reply["ok"]:
+        print("ok: " + ", ".join(f"{k} {v}" for k, v in reply.items() if k != "ok"))
+    if not reply["ok"]:
+        raise QtsdError(reply.get("error", "refused"))
+    return 0

@@ -1,0 +1,377 @@
+"""The `qtsd` command. Every user-facing error is one line on stderr and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import math
+import sys
+
+from qtsd.errors import QtsdError
+
+
+def _positive(text: str) -> float:
+    """An argparse type: a finite number above zero (a speed, a duration)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    """An argparse type: a whole number of at least 1 (cycles)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _cmd_check(args) -> int:
+    from qtsd.tools.check import describe
+    from qtsd.config import load_config
+    from qtsd.control import build_controller
+
+    config = load_config(args.config)
+    print(describe(config, build_controller(config)))
+    return 0
+
+
+def _cmd_sim(args) -> int:
+    from qtsd.config import load_config
+    from qtsd.control.model import build_linear_model
+    from qtsd.sim.scenario import load_scenario
+    from qtsd.sim.dry_run import format_summary, run_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario, config)
+    build_linear_model(config)  # refuse a bad design before anything is written
+    # and a run of no cycles, or of too many to hold
+    scenario.dry_run_cycles(config.controller.period_s, args.scenario or "built-in scenario")
+    summary = run_scenario(scenario, config, args.controller, args.log)
+    print(format_summary(summary))
+    print(f"log written to {args.log}" if args.log else "no log written (add --log OUT.mcap)")
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from qtsd.tools.compare import compare
+
+    compare(args.scenario, args.config, args.out)
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    if args.against:
+        from qtsd.tools.bench.against import run_against_bench
+
+        run_against_bench(args.against, args.rounds, min(args.cycles, 1000))
+    elif args.loop:
+        from qtsd.tools.bench.loop import run_loop_bench
+
+        run_loop_bench(args.loop_cycles, args.service_s)
+    elif args.recorder:
+        from qtsd.tools.bench.recorder import run_recorder_bench
+
+        run_recorder_bench(args.config, args.cycles)
+    elif args.drivers:
+        from qtsd.tools.bench.controller import run_driver_bench
+
+        run_driver_bench(args.cycles)
+    else:
+        from qtsd.tools.bench.controller import run_bench
+
+        run_bench(args.config, args.cycles)
+    return 0
+
+
+def _cmd_rehearse(args) -> int:
+    from qtsd.config import load_config
+    from qtsd.identify import EXPERIMENTS, rehearse
+    from qtsd.sim.scenario import load_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario, config)
+    if args.period_s is not None and not args.period_s > 0:
+        raise QtsdError(f"--period-s must be positive, got {args.period_s}")
+    r = rehearse(args.experiment, args.log, scenario, config, args.period_s)
+    e = EXPERIMENTS[args.experiment]
+    print(f"{e.kind}: {e.setup}")
+    print(f"  identifies {e.identifies}")
+    print(f"  {r.cycles} cycles every {r.plan.period_s:g} s in manual mode; true levels at the end "
+          f"{', '.join(f'{h * 1e3:.1f}' for h in r.final_levels_m)} mm")
+    print(f"log written to {args.log}; fit it with: qtsd identify {args.log}")
+    return 0
+
+
+def _cmd_identify(args) -> int:
+    from qtsd.identify import identify, toml_snippet
+    from qtsd.identify.report import describe
+
+    ident = identify(args.logs, args.experiment)
+    for r in ident.results.values():
+        print(describe(r))
+    snippet = toml_snippet(ident)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(snippet)
+        print(f"configuration snippet written to {args.out}")
+    else:
+        print()
+        print(snippet, end="")
+    return 0
+
+
+def _cmd_plot(args) -> int:
+    from qtsd.tools.plot import plot_log
+
+    plot_log(args.log, args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from qtsd.config import load_config
+    from qtsd.service.journal import configure
+    from qtsd.service.daemon import Options, serve
+
+    config = load_config(args.config)
+    if args.scenario:  # refused here with its path, before the daemon starts
+        from qtsd.sim.scenario import load_scenario
+
+        load_scenario(args.scenario, config)
+    options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket,
+                      max_cycles=args.cycles, hil_dry_run=args.hil_dry_run)
+    return serve(config, options, args.scenario, configure())
+
+
+def _cmd_ctl(args) -> int:
+    from qtsd.cli.ctl import run_ctl
+
+    return run_ctl(args)
+
+
+def _cmd_replay(args) -> int:
+    from qtsd.config import load_config
+    from qtsd.recording.reader import read_run
+    from qtsd.tools.replay import format_report, replay, write_replay_log
+
+    run = read_run(args.log_in)
+    config = load_config(args.config) if args.config else None
+    report = replay(run, config, str(args.log_in))
+    print(format_report(report))
+    if args.log:
+        write_replay_log(args.log, run, report, config or run.config)
+        print(f"replayed log written to {args.log}")
+    # a determinism check that fails is a failure of the command
+    return 1 if report.same_config and report.compared and not report.reproduced else 0
+
+
+def _cmd_export(args) -> int:
+    from qtsd.tools.export import export_csv
+    from qtsd.recording.reader import read_run
+
+    run = read_run(args.log_in)
+    for path in export_csv(run, args.csv):
+        print(path)
+    return 0
+
+
+def _cmd_repair(args) -> int:
+    from qtsd.recording.compaction import repair
+
+    walked = repair(args.log_in, args.output)
+    out = args.output or args.log_in
+    if walked is None:
+        print(f"{args.log_in}: closed and whole, nothing to repair")
+        return 0
+    for loss in walked.losses:
+        print(f"note: {loss.why}")
+    print(f"{out}: {len(walked.messages)} messages kept, with summary and chunk index")
+    return 0
+
+
+def _cmd_plant(args) -> int:
+    from qtsd.config import load_config
+    from qtsd.sim.hil import run_plant
+    from qtsd.sim.scenario import load_scenario
+
+    config = load_config(args.config)
+    scenario = load_scenario(args.scenario, config)
+    run_plant(args, scenario, config)
+    return 0
+
+
+@functools.cache  # parsing does not change a parser; building one costs 30 ms (argparse's gettext look-ups)
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("check", help="validate a configuration and print the model and controller it gives")
+    c.add_argument("config", nargs="?", help="TOML configuration (default: the built-in paper rig)")
+    c.set_defaults(func=_cmd_check)
+
+    s = sub.add_parser("sim", help="dry run: the controller against the simulated plant, as fast as the CPU allows")
+    s.add_argument("scenario", nargs="?", help="scenario TOML (default: the paper's Table II experiment)")
+    s.add_argument("--log", help="write the run to this MCAP file")
+    s.add_argument("--config", help="TOML configuration (default: the built-in paper rig and tuning)")
+    s.add_argument("--controller", choices=["mpc", "lqr"], help="override controller.kind")
+    s.set_defaults(func=_cmd_sim)
+
+    m = sub.add_parser("compare", help="run MPC and LQR on one scenario; write a Markdown table and a figure")
+    m.add_argument("scenario", nargs="?")
+    m.add_argument("--out", required=True, help="output directory")
+    m.add_argument("--config")
+    m.set_defaults(func=_cmd_compare)
+
+    r = sub.add_parser("run", help="the daemon: control the plant every period until stopped (SIGTERM)")
+    r.add_argument("config", nargs="?", help="TOML configuration (default: the built-in paper rig on the simulated plant)")
+    r.add_argument("--scenario", help="simulated driver only: the plant truth and events to follow")
+    r.add_argument("--speed", type=_positive, default=1.0, help="simulated driver only: run this many times faster than real time")
+    r.add_argument("--log", help="write the run to this MCAP file")
+    r.add_argument("--log-dir", help="write the run to a new MCAP file in this directory, named by its start time")
+    r.add_argument("--socket", help="control socket path (default: service.socket_path, or $QTSD_SOCKET)")
+    r.add_argument("--cycles", type=_count, help="stop after this many cycles")
+    r.add_argument("--hil-dry-run", action="store_true",
+                   help="allow --speed with a hardware driver: only against `qtsd plant --speed` on the other end")
+    r.set_defaults(func=_cmd_run)
+
+    from qtsd.cli.ctl import add_ctl_parser
+
+    add_ctl_parser(sub, _cmd_ctl)
+
+    b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
+    b.add_argument("--config")
+    b.add_argument("--cycles", type=_count, default=2000, help="controller steps to time (default 2000)")
+    b.add_argument("--loop", action="store_true", help="time the daemon's loop: start-time error, drift, CPU, memory")
+    b.add_argument("--loop-cycles", type=_count, default=10000, help="cycles per --loop timing run (default 10000)")
+    b.add_argument("--service-s", type=_positive, default=60.0, help="seconds of the 4 s period run of --loop")
+    b.add_argument("--recorder", action="store_true",
+                   help="instead: the recording cost per cycle, the log size per day and the replay speed")
+    b.add_argument("--drivers", action="store_true",
+                   help="instead: time each hardware driver's read and write against its test double or emulator")
+    b.add_argument("--against", metavar="REV",
+                   help="instead: controller step, dry run and recorder of this tree against git revision REV, "
+                        "in alternating rounds, with ratios")
+    b.add_argument("--rounds", type=_count, default=5, help="rounds per tree of --against (default 5)")
+    b.set_defaults(func=_cmd_bench)
+
+    from qtsd.identify.experiments import EXPERIMENTS
+
+    rh = sub.add_parser("rehearse", help="dry run of an identification experiment (Section II.B) in manual mode")
+    rh.add_argument("experiment", choices=list(EXPERIMENTS), help="which experiment")
+    rh.add_argument("--log", required=True, help="write the run to this MCAP file")
+    rh.add_argument("--scenario", help="scenario TOML whose [plant] is the simulated truth (default: Table II's)")
+    rh.add_argument("--config", help="TOML configuration (default: the built-in paper rig)")
+    rh.add_argument("--period-s", type=_positive, help="sampling period (default: the experiment's, else the config's)")
+    rh.set_defaults(func=_cmd_rehearse)
+
+    i = sub.add_parser("identify", help="fit a1..a4, gamma_a, gamma_b and the pump calibration from experiment logs")
+    i.add_argument("logs", nargs="+", metavar="LOG", help="MCAP logs of the experiments")
+    i.add_argument("--experiment", choices=list(EXPERIMENTS), action="append",
+                   help="the experiment of logs that do not record it: once for all logs, or once per LOG in order")
+    i.add_argument("--out", help="write the configuration snippet (TOML) here instead of printing it")
+    i.set_defaults(func=_cmd_identify)
+
+    pt = sub.add_parser("plot", help="draw a log like the paper's figures: levels, pumps, disturbances, faults")
+    pt.add_argument("log", help="MCAP log")
+    pt.add_argument("-o", "--output", required=True, help="PNG file to write")
+    pt.set_defaults(func=_cmd_plot)
+
+    r = sub.add_parser("replay", help="run the controller again on a log's measurements; compare the commands")
+    r.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
+    r.add_argument("--config", help="replay with this configuration instead of the recorded one")
+    r.add_argument("--log", help="write the replayed cycles to this MCAP file")
+    r.set_defaults(func=_cmd_replay)
+
+    e = sub.add_parser("export", help="write a log as one CSV per topic, plus its metadata")
+    e.add_argument("log_in", metavar="LOG", help="an MCAP log, or the directory of one run's rotated files")
+    e.add_argument("--csv", required=True, metavar="DIR", help="output directory")
+    e.set_defaults(func=_cmd_export)
+
+    rp = sub.add_parser("repair", help="finish a log whose writer was killed: summary and index, so viewers open it")
+    rp.add_argument("log_in", metavar="LOG", help="an MCAP log file")
+    rp.add_argument("-o", "--output", help="write the repaired log here (default: replace LOG, via a temporary file)")
+    rp.set_defaults(func=_cmd_repair)
+
+    pl = sub.add_parser("plant", help="the simulated plant in real time behind emulated ADAM modules on a serial line")
+    pl.add_argument("scenario", nargs="?", help="scenario TOML: the plant's truth and events (default: Table II)")
+    line = pl.add_mutually_exclusive_group(required=True)
+    line.add_argument("--port", help="serial port to serve on (e.g. a USB-RS485 adapter)")
+    line.add_argument("--pty", action="store_true", help="make a pseudo-terminal and print its path")
+    pl.add_argument("--link", help="also symlink the port at this stable path (replaced on each start)")
+    pl.add_argument("--baudrate", type=_count, default=9600, help="for --port (default 9600)")
+    pl.add_argument("--config", help="configuration: calibration, and the [driver] adam addresses and checksum")
+    pl.add_argument("--log", help="write the plant's true state to this MCAP file (/qtsd/sim/plant)")
+    pl.add_argument("--duration-s", type=_positive, help="stop after this long (default: the scenario's duration)")
+    pl.add_argument("--speed", type=_positive, default=1.0,
+                    help="run the plant this many times faster than real time (with `qtsd run --speed` the same)")
+    em = pl.add_argument_group("the emulated modules (drivers/adam_emulator.py)")
+    em.add_argument("--watchdog-dialect", choices=("X0X1", "XY"), default="X0X1",
+                    help="the ADAM-4024's watchdog commands: $AAX0nnnn/$AAX1 (default) or $AAXnnnn/$AAY")
+    em.add_argument("--input-range", default="07", metavar="CODE",
+                    help="the ADAM-4017+ range code of every channel (default 07, 4-20 mA; 08 is +-10 V)")
+    em.add_argument("--late-replies-s", type=_positive, metavar="S",
+                    help="once the faults begin, every reply comes this many (wall) seconds late")
+    em.add_argument("--late-module", choices=("both", "4017", "4024"), default="both",
+                    help="whose replies --late-replies-s delays (default both)")
+    em.add_argument("--over-range", choices=("value", "marker"),
+                    help="once the faults begin, every input reads over range: +99.999 (value) or +999999 (marker)")
+    em.add_argument("--faults-from-s", type=float, metavar="T",
+                    help="plant time at which --late-replies-s and --over-range begin (default: on SIGUSR1)")
+    pl.set_defaults(func=_cmd_plant)
+    return p
+
+
+def _one_line(message: str) -> str:
+    """An error message as the single line the CLI promises (a message of several lines is joined)."""
+    return "; ".join(part.strip() for part in message.splitlines() if part.strip())
+
+
+# Per command: the option that writes, and the arguments it reads (an output must not be one of them).
+_OUTPUTS = {"replay": ("log", "--log", ("log_in", "config")), "export": ("csv", "--csv", ("log_in",)),
+            "plot": ("output", "-o", ("log",)), "compare": ("out", "--out", ("scenario", "config")),
+            "sim": ("log", "--log", ("scenario", "config")), "plant": ("log", "--log", ("scenario", "config")),
+            "identify": ("out", "--out", ("logs",)), "rehearse": ("log", "--log", ("scenario", "config")),
+            "run": ("log", "--log", ("config", "scenario"))}
+
+
+def _refuse_overwriting_inputs(args) -> None:
+    from qtsd.recording.logfile import refuse_output_on_input
+
+    if args.command not in _OUTPUTS:
+        return  # `qtsd repair LOG` rewrites LOG on purpose, through a temporary file
+    dest, option, sources = _OUTPUTS[args.command]
+    inputs = []
+    for name in sources:
+        value = getattr(args, name, None)
+        inputs += value if isinstance(value, list) else [value]
+    refuse_output_on_input(getattr(args, dest, None), inputs, option)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from qtsd.recording import reader as logs
+
+    args = build_parser().parse_args(argv)
+    logs.loss_reporter = print  # every tool that reads a log says what it lost and why
+    try:
+        _refuse_overwriting_inputs(args)
+        return args.func(args)
+    except QtsdError as e:
+        print(f"qtsd {args.command}: {_one_line(str(e))}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an output file or directory that cannot be written
+        print(f"qtsd {args.command}: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"qtsd {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""MCAP flight recorder: JSON messages, one JSON Schema per channel, zstd chunks.
+
+Log times are nanoseconds since the Unix epoch (Foxglove's convention): the
+wall-clock time at the start of the run plus the run's own time ``t_s``, so
+a dry run on a virtual clock lays out like a real one.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+from pathlib import Path
+
+import orjson
+from mcap.writer import CompressionType, Writer
+
+from qtsd import __version__
+from qtsd.runtime.events import DATA_SCHEMA, to_logged
+
+
+# The message form (LOG_FORMAT, in the run's metadata). Form 2 uses only what the JSON Schema
+# parser of Foxglove and Lichtblick accepts (packages/mcap-support/src/parseJsonSchema.ts):
+# one `type` per field, never a list of types, no null, no arrays of arrays, no oneOf. So a
+# vector is an object with one number per tank or pump, and an unknown value (NaN in memory:
+# a failed sensor, a failed write) is a key left out: a plot has no point there, not a 0.
+# A None in memory (no fault, no fallback) is a field left out. qtsd 0.1.0 wrote form 1
+# (no log_format key): arrays holding null. qtsd.recording.reader reads both back to the same records.
+LOG_FORMAT_KEY = "log_format"
+LOG_FORMAT = "2"
+
+from qtsd.runtime.record import CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMPS, SETPOINT, STR, TANKS  # noqa: F401 (re-exported)
+from qtsd.runtime.record import keyed as _keyed
+
+# Per channel, the vector fields: the in-memory list's order is the order of the keys.
+VECTORS: dict[str, dict[str, tuple[str, ...]]] = {
+    "/qtsd/cycle": {f.name: f.vector for f in CYCLE_FIELDS if f.vector},
+    "/qtsd/sim/plant": {"levels_m": TANKS, "flow_m3s": PUMPS},
+}
+# Per channel, the fields that are a list of vectors (the plan: one row per step of the horizon).
+ROWS: dict[str, dict[str, tuple[str, ...]]] = {"/qtsd/cycle": {f.name: f.rows for f in CYCLE_FIELDS if f.rows}}
+# Fields that are None in memory when there is nothing to say: left out of the message.
+OPTIONAL_NONE = ("fault", "fallback")
+
+# Built from qtsd.runtime.record.CYCLE_FIELDS: a field of the record is one row there.
+CYCLE_SCHEMA = {
+    "title": "qtsd.Cycle",
+    "description": "One control cycle: what the controller saw, thought and did. Levels in m, flows in m^3/s. "
+                   "A key left out of a per-tank or per-pump object is unknown (a failed sensor, a failed write).",
+    "type": "object",
+    "properties": {f.name: f.schema for f in CYCLE_FIELDS},
+    "required": list(CYCLE_REQUIRED),
+    "additionalProperties": False,
+}
+
+PLANT_SCHEMA = {
+    "title": "qtsd.SimPlant",
+    "description": "True state of the simulated plant (not seen by the controller).",
+    "type": "object",
+    "properties": {"t_s": NUM, "levels_m": _keyed(TANKS, "true levels"), "flow_m3s": _keyed(PUMPS, "true flows")},
+    "required": ["t_s", "levels_m", "flow_m3s"],
+    "additionalProperties": False,
+}
+
+EVENT_SCHEMA = {
+    "title": "qtsd.Event",
+    "description": "Something that happened: detail is a sentence for a person; data, where the kind has "
+                   "facts to give, holds them as fields (qtsd.runtime.events).",
+    "type": "object",
+    "properties": {"t_s": NUM, "kind": STR, "detail": STR, "data": DATA_SCHEMA},
+    "required": ["t_s", "kind", "detail"],
+    "additionalProperties": False,
+}
+
+TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/event": EVENT_SCHEMA}
+_REQUIRED = {topic: frozenset(schema["required"]) for topic, schema in TOPICS.items()}
+
+# The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
+INDEX_BYTES_PER_CHUNK = 128
+RUN_METADATA = "qtsd"  # version, controller, config, scenario, log_format: the same in every file of a run
+FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
+REPAIR_METADATA = "qtsd.repair"  # in a file closed after the fact: what was lost (kind, why, after_ns)
+
+_INF = (math.inf, -math.inf)
+
+
+def _vector(keys: tuple[str, ...], values, key: str) -> dict:
+    """{key: value} for every known value: NaN (unknown) is left out; an infinity is an error."""
+    try:
+        if math.isfinite(math.fsum(values)):  # the usual case: every value known, one C call
+            return dict(zip(keys, values))
+    except TypeError:
+        raise ValueError(f"{key} = {values!r} is not a list of numbers") from None
+    except (ValueError, OverflowError):
+        pass  # +inf and -inf, or a sum too large for a float: look at each value
+    out = {}
+    for k, v in zip(keys, values):
+        if v in _INF:
+            raise ValueError(f"{key} = {list(values)} holds an infinity, which JSON cannot hold")
+        if v == v:
+            out[k] = v
+    return out
+
+
+def _finite(values: list) -> bool:
+    try:
+        return math.isfinite(math.fsum(values))
+    except (TypeError, ValueError, OverflowError):  # not all numbers, or +inf and -inf: a closer look
+        return all(type(v) is not float or math.isfinite(v) for v in values)
+
+
+def encode(topic: str, message: dict) -> dict:
+    """The in-memory record (lists, NaN, None) as the logged message of form 2.
+
+    ValueError for what JSON cannot hold (an infinity, NaN in a required number);
+    the rotating recorder drops such a message with a recording_error event.
+    """
+    vectors = VECTORS.get(topic, {})
+    rows = ROWS.get(topic, {})
+    out = {}
+    for key, value in message.items():
+        if value is None:
+            continue  # no fault, no fallback, flows not known: left out
+        keys = vectors.get(key)
+        if keys is not None:
+            if len(value) != len(keys):
+                raise ValueError(f"{key} has {len(value)} values, not {len(keys)}")
+            value = _vector(keys, value, key)
+        elif key in rows:
+            value = [_vector(rows[key], row, key) for row in value]
+        elif type(value) is float and not math.isfinite(value):
+            if value != value and key not in _REQUIRED.get(topic, ()):
+                continue  # an unknown optional number: left out
+            raise ValueError(f"{key} = {value} is not a JSON number")
+        elif type(value) is list and value and type(value[0]) is float and not _finite(value):
+            # a list of numbers that is not a vector above has no way to say "unknown"
+            raise ValueError(f"{key} = {value} holds a number JSON cannot hold")
+        out[key] = value
+    if topic == "/qtsd/event" and "data" in out:
+        out["data"] = to_logged(out["data"])  # flows per pump, a None left out
+    if topic == "/qtsd/cycle" and "previous_flows_m3s" in message and message["previous_flows_m3s"] is None:
+        out["previous_flows_m3s"] = {}  # unknown, which is not the same as a record without the field
+    return out
+
+
+class Recorder:
+    """One MCAP log file.
+
+    ``write`` adds a message to the chunk being built in memory; ``commit``
+    closes that chunk, writes it and flushes the file, so that what was
+    written so far survives a SIGKILL of the process (the kernel keeps the
+    page cache). With ``fsync`` it also survives a power cut, at the cost of
+    a disk write per commit. Between commits a chunk is also closed when it
+    passes ``chunk_size_bytes``. A killed file has no footer and no summary:
+    qtsd.recording.reader reads it to its last complete chunk.
+
+    Errors of the file (OSError) are raised to the caller; RotatingRecorder
+    is the one that turns them into a fault instead.
+    """
+
+    def __init__(self, path: str | Path, start_epoch_ns: int, metadata: dict[str, str], *,
+                 fsync: bool = False, file_metadata: dict[str, str] | None = None,
+                 chunk_size_bytes: int = 1024 * 1024):
+        self.path = Path(path)
+        self._fsync = fsync
+        self._file = open(self.path, "wb")
+        try:
+            # held until close: `qtsd repair` and the next run's repair leave a file being written alone
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
+            self._writer.start(profile="", library=f"qtsd {__version__}")
+            self._start_ns = start_epoch_ns
+            self._channels: dict[str, int] = {}
+            self._sequence = 0
+            self._chunks = 0
+            for topic, schema in TOPICS.items():
+                sid = self._writer.register_schema(
+                    name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
+                )
+                self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
+                                                                      schema_id=sid)
+            self._writer.add_metadata(RUN_METADATA, {**metadata, LOG_FORMAT_KEY: LOG_FORMAT})
+            if file_metadata:
+                self._writer.add_metadata(FILE_METADATA, file_metadata)
+        except BaseException:
+            self._file.close()
+            raise
+
+    def write(self, topic: str, t_s: float, message: dict) -> None:
+        stamp = self._start_ns + int(round(t_s * 1e9))
+        data = orjson.dumps(encode(topic, message), option=orjson.OPT_SERIALIZE_NUMPY)
+        self._sequence += 1
+        self._writer.add_message(self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
+                                 sequence=self._sequence)
+
+    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
+        """``detail``: a sentence; ``data``: the event's facts as fields (qtsd.runtime.events), or None."""
+        self.write("/qtsd/event", t_s, {"t_s": t_s, "kind": kind, "detail": detail, "data": data})
+
+    def commit(self) -> None:
+        """The cycle is complete: make everything written so far readable after a SIGKILL."""
+        self._writer.flush()  # closes the open chunk (one zstd frame) and flushes the file object
+        self._chunks += 1
+        if self._fsync:
+            os.fsync(self._file.fileno())
+
+    def unlinked(self) -> bool:
+        """The file is no longer reachable by its path (deleted, or its directory removed or moved):
+        what is written to it now is lost the moment it is closed."""
+        st = os.fstat(self._file.fileno())
+        if st.st_nlink == 0:
+            return True
+        try:
+            return os.stat(self.path).st_ino != st.st_ino
+        except OSError:
+            return True
+
+    @property
+    def size_bytes(self) -> int:
+        """What the file will hold once closed: its bytes so far plus the index that close() adds."""
+        return self._file.tell() + INDEX_BYTES_PER_CHUNK * self._chunks
+
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        try:
+            self._writer.finish()
+            self._file.flush()
+            if self._fsync:
+                os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+
+    def abandon(self) -> None:
+        """Close the file after a write error, without the footer; what was committed stays readable."""
+        try:
+            self._file.close()
+        except OSError:
+            pass  # the buffered tail that failed to write fails again: it is lost either way
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

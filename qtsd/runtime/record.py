@@ -1,0 +1,101 @@
+"""The /qtsd/cycle record, field by field: its JSON Schema, its vectors, and the controller's part.
+
+One row per field, in one place: the recorder builds CYCLE_SCHEMA and its
+vector tables from ``CYCLE_FIELDS``, and ``StepResult.record()`` (used by the
+control cycle and by the replay alike) fills the fields that come from the
+controller's step (``from_step``). A new field of the record is one row here,
+plus whatever produces its value.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from qtsd.runtime.mode import Mode
+
+TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
+PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump
+SETPOINT = ("h2", "h4")  # the controlled levels
+
+NUM = {"type": "number"}
+STR = {"type": "string"}
+BOOL = {"type": "boolean"}
+COUNT = {"type": "integer", "minimum": 0}  # minimum 0: Lichtblick types it uint32 as Foxglove does (int32 without it)
+MODES = tuple(str(m) for m in Mode)  # safe_unconfirmed: the safe state was asked for and no write acknowledged
+
+
+def keyed(keys: tuple[str, ...], what: str) -> dict:
+    return {"type": "object", "description": what, "properties": {k: {"type": "number"} for k in keys},
+            "additionalProperties": False}
+
+
+def _list(value) -> list:
+    return value.tolist()
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    schema: dict
+    vector: tuple[str, ...] | None = None  # a list in memory, an object keyed by these in the log
+    rows: tuple[str, ...] | None = None  # a list of such vectors (the plan: one row per step)
+    from_step: Callable[[Any], Any] | None = None  # its value from the controller's StepResult
+
+
+def _vec(name: str, keys: tuple[str, ...], what: str, from_step=None) -> Field:
+    return Field(name, keyed(keys, what), vector=keys, from_step=from_step)
+
+
+CYCLE_FIELDS: tuple[Field, ...] = (
+    Field("t_s", NUM),
+    _vec("raw_v", TANKS, "input voltage of each level transmitter's channel"),
+    _vec("currents_a", TANKS, "loop current of each level transmitter"),
+    Field("sensor_status", {"type": "array", "items": STR, "minItems": 4, "maxItems": 4}),
+    _vec("levels_m", TANKS, "measured levels; a failed sensor's key is left out"),
+    # what the estimator was fed: a level the safety layer did not trust is left out
+    _vec("estimator_levels_m", TANKS, "levels fed to the estimator"),
+    _vec("setpoint_m", SETPOINT, "setpoints of the controlled levels"),
+    _vec("estimate_m", TANKS, "estimated levels", lambda r: _list(r.estimate_m)),
+    _vec("disturbance_m", TANKS, "estimated disturbance on each tank, m per period", lambda r: _list(r.disturbance_m)),
+    _vec("target_levels_m", TANKS, "steady-state target levels", lambda r: _list(r.target_levels_m)),
+    _vec("target_flows_m3s", PUMPS, "steady-state target flows", lambda r: _list(r.target_flows_m3s)),
+    Field("target_clipped", BOOL, from_step=lambda r: bool(r.target_clipped)),
+    Field("qp_status", STR, from_step=lambda r: r.qp_status),
+    Field("qp_iterations", COUNT, from_step=lambda r: int(r.qp_iterations)),
+    Field("qp_solve_s", NUM, from_step=lambda r: float(r.qp_solve_s)),
+    Field("planned_flows_m3s", {"type": "array", "items": keyed(PUMPS, "the planned flows of one step")},
+          rows=PUMPS, from_step=lambda r: _list(r.planned_flows_m3s)),
+    _vec("controller_flows_m3s", PUMPS, "what the controller asked for", lambda r: _list(r.flows_m3s)),
+    _vec("level_slack_m", TANKS, "worst planned violation of each tank's level limits; left out: no plan",
+         lambda r: _list(r.level_slack_m)),
+    _vec("pump_flow_m3s", PUMPS, "what the pumps were given; left out: unknown"),
+    # the flows the controller was told the pumps got in the period before ({}: unknown)
+    _vec("previous_flows_m3s", PUMPS, "flows of the period before, as the controller was told; {}: unknown"),
+    _vec("output_v", PUMPS, "analog output voltage of each pump"),
+    Field("mode", {"type": "string", "enum": list(MODES)}),
+    Field("fault", {"type": "string", "description": "left out: no fault"}),
+    Field("fallback", {"type": "string", "description": "left out: the controller's own solution was used"},
+          from_step=lambda r: r.fallback),
+    Field("compute_s", NUM),
+    # The safety layer's view (every run): active alarms and latched trips, and whether
+    # the estimator was reinitialised after this cycle (a replay resets there too).
+    Field("alarms", {"type": "array", "items": STR}),
+    Field("trips", {"type": "array", "items": STR}),
+    Field("controller_reset", BOOL),
+    # Written by the daemon (not by a dry run): the cycle's timing.
+    Field("cycle", COUNT),  # k: the cycle's start deadline is t0 + k * period
+    Field("start_error_s", NUM),  # how late (+) or early (-) the cycle started against its schedule
+    Field("cycle_s", NUM),  # wall time of the whole cycle
+    Field("overrun", BOOL),  # this cycle ended after the next cycle's deadline
+    Field("skipped_deadlines", COUNT),  # deadlines skipped just before this cycle
+    Field("read_s", NUM),  # driver time of the read
+    Field("write_s", NUM),  # driver time of the write
+)
+CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
+STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)
+
+
+def step_record(result) -> dict:
+    """The controller's part of a cycle record, from its StepResult."""
+    return {f.name: f.from_step(result) for f in STEP_FIELDS}

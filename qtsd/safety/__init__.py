@@ -1,0 +1,5 @@
+"""The safety layer: the last word on what reaches the pumps. Pure: no I/O, no clock.
+
+layer.py  the rules run after the controller every cycle: alarms, trips, fallbacks, the safe state
+blind.py  the blind-time budget: how long a tank no transmitter sees may still be fed
+"""

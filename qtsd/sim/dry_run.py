@@ -1,0 +1,157 @@
+"""The dry-run simulator: the runner against the simulated plant on a virtual clock.
+
+The virtual clock jumps from one cycle to the next, so a run goes as fast as
+the CPU allows while the driver, the signal conversion, the controller and the
+safety layer are exactly those of a real run (qtsd.runtime.runner).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers import make_driver
+
+from qtsd.config import Config
+from qtsd.control import build_controller
+from qtsd.recording.writer import Recorder
+from qtsd.runtime.clock import VirtualClock  # noqa: F401 (its old home: tests import it from here)
+from qtsd.runtime.metadata import run_metadata
+from qtsd.runtime.runner import DRY_RUN_COMMIT_CYCLES, dry_runner  # noqa: F401
+from qtsd.sim.scenario import Scenario
+
+SETTLED_WINDOW_S = 100.0  # offsets are judged over the last 100 s of each setpoint segment
+
+
+@dataclass
+class SegmentSummary:
+    start_s: float
+    end_s: float
+    setpoint_m: tuple[float, float]
+    offset_h2_m: float  # mean |h2 - r2| of the true level over the segment's last 100 s
+    offset_h4_m: float
+    iae_h2_m_s: float  # integral of |h - r| over the whole segment
+    iae_h4_m_s: float
+
+
+@dataclass
+class RunSummary:
+    controller: str
+    segments: list[SegmentSummary]
+    worst_level_violation_m: float  # how far any true level went outside the level limits (0: never)
+    worst_flow_violation_m3s: float  # how far any commanded flow went outside the flow limits
+    failed_solves: int
+    clipped_targets: int
+    faults: int
+    cycles: int
+    wall_s: float
+    duration_s: float
+    true_levels_m: np.ndarray = field(repr=False)  # cycles x 4, for plots
+    times_s: np.ndarray = field(repr=False)
+    setpoints_m: np.ndarray = field(repr=False)
+    flows_m3s: np.ndarray = field(repr=False)
+
+    @property
+    def speed(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def _summarise(controller_kind, scenario: Scenario, config: Config, times, levels, flows, setpoints,
+               failed, clipped, faults, wall_s) -> RunSummary:
+    lim = config.limits
+    period = config.controller.period_s
+    segments = []
+    for start, end, sp in scenario.segments():
+        seg = (times >= start) & (times < end)
+        last = seg & (times >= end - SETTLED_WINDOW_S)
+        err2 = np.abs(levels[:, 1] - sp.h2_m)
+        err4 = np.abs(levels[:, 3] - sp.h4_m)
+        segments.append(SegmentSummary(
+            start_s=start, end_s=end, setpoint_m=(sp.h2_m, sp.h4_m),
+            offset_h2_m=float(err2[last].mean()), offset_h4_m=float(err4[last].mean()),
+            iae_h2_m_s=float(err2[seg].sum() * period), iae_h4_m_s=float(err4[seg].sum() * period),
+        ))
+    level_violation = max(0.0, float(np.max(lim.level_min_m - levels)), float(np.max(levels - lim.level_max_m)))
+    commanded = flows[np.isfinite(flows)]
+    running = commanded[commanded != 0.0]  # a pump stopped by the safe state is not a flow-limit violation
+    flow_violation = max(0.0, float(np.max(lim.flow_min_m3s - running, initial=0.0)),
+                         float(np.max(running - lim.flow_max_m3s, initial=0.0)))
+    return RunSummary(
+        controller=controller_kind, segments=segments, worst_level_violation_m=level_violation,
+        worst_flow_violation_m3s=flow_violation, failed_solves=failed, clipped_targets=clipped, faults=faults,
+        cycles=len(times), wall_s=wall_s, duration_s=scenario.duration_s, true_levels_m=levels,
+        times_s=times, setpoints_m=setpoints, flows_m3s=flows,
+    )
+
+
+class _Collector:
+    """The dry run's observer: what the summary is computed from, cycle by cycle."""
+
+    def __init__(self, n_cycles: int):
+        self.times = np.empty(n_cycles)
+        self.levels = np.empty((n_cycles, 4))
+        self.flows = np.empty((n_cycles, 2))
+        self.setpoints = np.empty((n_cycles, 2))
+        self.failed = self.clipped = self.faults = 0
+
+    def __call__(self, runner, t_s: float, record: dict, truth: dict | None) -> None:
+        k = runner.k
+        self.times[k], self.setpoints[k] = t_s, record["setpoint_m"]
+        self.levels[k] = truth["levels_m"]  # the truth at the moment of the measurement
+        self.flows[k] = record["pump_flow_m3s"]
+        self.failed += record["fallback"] is not None
+        self.clipped += bool(record.get("target_clipped"))
+        self.faults += record["fault"] is not None
+
+
+def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None = None,
+                 log_path=None) -> RunSummary:
+    kind = controller_kind or config.controller.kind
+    period = config.controller.period_s
+    n_cycles = scenario.dry_run_cycles(period)  # refuses 0 cycles and a run too long to hold
+    clock = VirtualClock(period)
+    driver = make_driver(config, scenario, clock, kind="sim")  # a lab's hardware config runs dry too
+    recorder = None
+    if log_path is not None:
+        recorder = Recorder(log_path, time.time_ns(), run_metadata(config, kind, scenario=scenario))
+    collect = _Collector(n_cycles)
+    started = time.perf_counter()
+    driver.open()
+    try:
+        runner = dry_runner(config, driver, build_controller(config, kind), clock, recorder, scenario,
+                            observers=(collect,), schedule=lambda t: _setpoint(scenario, t))
+        runner.emit("start", f"dry run, controller {kind}", 0.0)
+        runner.run(n_cycles)
+        runner.emit("stop", "end of scenario", n_cycles * period)
+    finally:
+        driver.close()
+        if recorder:
+            recorder.close()
+    wall = time.perf_counter() - started
+    c = collect
+    return _summarise(kind, scenario, config, c.times, c.levels, c.flows, c.setpoints, c.failed, c.clipped,
+                      c.faults, wall)
+
+
+def _setpoint(scenario: Scenario, t_s: float) -> tuple[float, float]:
+    sp = scenario.setpoint_at(t_s)
+    return sp.h2_m, sp.h4_m
+
+
+def format_summary(s: RunSummary) -> str:
+    lines = [f"controller {s.controller}: {s.cycles} cycles, {s.duration_s:g} s simulated in {s.wall_s:.3f} s "
+             f"({s.speed:,.0f}x real time)"]
+    lines.append("  segment          setpoint h2/h4 [mm]  offset h2/h4 [mm] (last 100 s)  IAE h2/h4 [mm*s]")
+    for g in s.segments:
+        lines.append(
+            f"  {g.start_s:6.0f}-{g.end_s:<6.0f}  {g.setpoint_m[0]*1e3:7.1f} {g.setpoint_m[1]*1e3:7.1f}"
+            f"        {g.offset_h2_m*1e3:7.3f} {g.offset_h4_m*1e3:7.3f}"
+            f"                 {g.iae_h2_m_s*1e3:9.1f} {g.iae_h4_m_s*1e3:9.1f}"
+        )
+    lines.append(f"  worst level-limit violation {s.worst_level_violation_m*1e3:.3f} mm, "
+                 f"worst flow-limit violation {s.worst_flow_violation_m3s*1e6:.4f} ml/s")
+    lines.append(f"  failed solves {s.failed_solves}, clipped targets {s.clipped_targets}, faulty cycles {s.faults}")
+    return "\n".join(lines)

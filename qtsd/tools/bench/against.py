@@ -1,0 +1,125 @@
+"""`qtsd bench --against REV`: this tree's controller step, dry run and recorder against another revision's.
+
+Figures taken on one shared machine move with its load, so a comparison
+made an hour apart says little. Here both trees are measured in the same
+run, in alternating rounds (old, new, old, new, ...), each round in a fresh
+interpreter, and the ratios new/old are printed. The other revision is
+taken from git (``git archive``), so this runs from a source checkout.
+
+What each round measures, on the paper's Table II scenario:
+- the controller step (observer + target + QP) in a closed loop on eq. (1);
+- the dry-run speed with recording off;
+- the recorder's cost per cycle: the same dry run with a log, minus without.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tarfile
+import tempfile
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+
+from qtsd.errors import QtsdError
+
+# Runs inside each tree's interpreter: the module names moved in the layout of issue 11, so both are tried.
+_ROUND = r"""
+import json, sys, tempfile, time
+from pathlib import Path
+import numpy as np
+try:
+    from qtsd.sim.dry_run import run_scenario
+    from qtsd.sim.scenario import DEFAULT_SCENARIO
+    from qtsd.plant.physics import integrate
+except ImportError:
+    from qtsd.simulate import run_scenario
+    from qtsd.scenario import DEFAULT_SCENARIO
+    from qtsd.physics import integrate
+from qtsd.config import parse_config
+from qtsd.control import OffsetFreeMpc
+
+config = parse_config({})
+steps = int(sys.argv[1])
+sc = DEFAULT_SCENARIO
+ctl = OffsetFreeMpc(config)
+truth = config.model.tanks().with_changes(gamma_a=sc.plant.gamma_a, gamma_b=sc.plant.gamma_b)
+rng = np.random.default_rng(sc.seed)
+period = config.controller.period_s
+h, step_s = tuple(sc.plant.initial_levels_m), []
+for k in range(steps):
+    t = (k * period) % sc.duration_s
+    if t == 0.0:
+        h = tuple(sc.plant.initial_levels_m)
+        ctl.reset()
+    sp = sc.setpoint_at(t)
+    y = np.array(h) + rng.normal(0.0, sc.plant.sensor_noise_std_m, 4)
+    started = time.perf_counter()
+    r = ctl.step(y, (sp.h2_m, sp.h4_m))
+    step_s.append(time.perf_counter() - started)
+    h = integrate(h, r.flows_m3s, truth, period)
+bare, logged = [], []
+with tempfile.TemporaryDirectory() as tmp:
+    for i in range(3):
+        s = run_scenario(sc, config, "mpc")
+        bare.append(s.wall_s / s.cycles)
+        s = run_scenario(sc, config, "mpc", Path(tmp) / f"r{i}.mcap")
+        logged.append(s.wall_s / s.cycles)
+print(json.dumps({"step_s": step_s, "cycle_bare_s": min(bare), "cycle_logged_s": min(logged),
+                  "duration_s": sc.duration_s, "cycles": s.cycles}))
+"""
+
+
+def _extract(rev: str, into: Path) -> Path:
+    root = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parent)
+    if root.returncode != 0:
+        raise QtsdError("qtsd bench --against: needs a git checkout of qtsd (this qtsd is not in one)")
+    archive = subprocess.run(["git", "archive", "--format=tar", rev, "qtsd", "drivers"], capture_output=True,
+                             cwd=root.stdout.strip())
+    if archive.returncode != 0:
+        raise QtsdError(f"qtsd bench --against: git cannot find revision {rev!r}: "
+                        f"{archive.stderr.decode(errors='replace').strip().splitlines()[-1:]}")
+    with tarfile.open(fileobj=BytesIO(archive.stdout)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+def _round(tree: Path, steps: int) -> dict:
+    out = subprocess.run([sys.executable, "-c", _ROUND, str(steps)], capture_output=True, text=True,
+                         env={"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"}, cwd=tree)
+    if out.returncode != 0:
+        raise QtsdError(f"qtsd bench --against: a round in {tree} failed: {out.stderr.strip().splitlines()[-1:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run_against_bench(rev: str, rounds: int, steps: int) -> None:
+    here = Path(__file__).resolve().parents[3]
+    with tempfile.TemporaryDirectory() as tmp:
+        old = _extract(rev, Path(tmp) / "old")
+        print(f"qtsd bench --against {rev}: {rounds} alternating rounds per tree, {steps} controller steps "
+              f"and 3+3 dry runs of the paper's scenario in each; new = {here}")
+        results = {"old": [], "new": []}
+        for i in range(rounds):
+            for name, tree in (("old", old), ("new", here)):
+                results[name].append(_round(tree, steps))
+                print(f"  round {i + 1} {name} done", flush=True)
+    figures = {}
+    for name, rs in results.items():
+        step = np.concatenate([r["step_s"] for r in rs]) * 1e6
+        bare = np.array([r["cycle_bare_s"] for r in rs]) * 1e6
+        logged = np.array([r["cycle_logged_s"] for r in rs]) * 1e6
+        figures[name] = {
+            "step median [us]": np.median(step), "step p99 [us]": np.percentile(step, 99),
+            "dry run [x real time]": rs[0]["duration_s"] / (np.median(bare) * 1e-6 * rs[0]["cycles"]),
+            "dry-run cycle, no log [us]": np.median(bare),
+            "recorder cost [us/cycle]": np.median(logged - bare),
+        }
+    print(f"{'figure':30s} {'old':>12s} {'new':>12s} {'new/old':>8s}")
+    for key in figures["old"]:
+        o, n = figures["old"][key], figures["new"][key]
+        print(f"{key:30s} {o:12.1f} {n:12.1f} {n / o if o else float('nan'):8.2f}")
+    print("(a ratio below 1 is faster, except the dry-run speed, where above 1 is faster)")

@@ -1,0 +1,213 @@
+"""`qtsd bench`: figures, not assertions. Controller step, the same QP in OSQP, dry-run speed."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from qtsd.config import load_config
+from qtsd.control import OffsetFreeMpc
+from qtsd.plant.physics import integrate
+from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.sim.dry_run import run_scenario
+
+
+def _stats(seconds) -> str:
+    a = np.asarray(seconds) * 1e6
+    return f"median {np.median(a):8.1f} us   p99 {np.percentile(a, 99):8.1f} us   max {a.max():8.1f} us"
+
+
+def _closed_loop_problems(config, cycles: int):
+    """Time controller steps on the paper's scenario (nonlinear plant, noise) and keep each QP's data."""
+    ctl = OffsetFreeMpc(config)
+    sc = DEFAULT_SCENARIO
+    truth = config.model.tanks().with_changes(gamma_a=sc.plant.gamma_a, gamma_b=sc.plant.gamma_b)
+    rng = np.random.default_rng(sc.seed)
+    period = config.controller.period_s
+    h, step_s, problems, statuses = tuple(sc.plant.initial_levels_m), [], [], []
+    for k in range(cycles):
+        t = (k * period) % sc.duration_s
+        if t == 0.0:  # restart the scenario so the sample holds transients as well as steady tracking
+            h = tuple(sc.plant.initial_levels_m)
+            ctl.reset()
+        sp = sc.setpoint_at(t)
+        y = np.array(h) + rng.normal(0.0, sc.plant.sensor_noise_std_m, 4)
+        started = time.perf_counter()
+        r = ctl.step(y, (sp.h2_m, sp.h4_m))
+        step_s.append(time.perf_counter() - started)
+        statuses.append(r.qp_status)
+        qp = ctl.qp  # the vectors PIQP was given this step, kept to replay the same QPs
+        problems.append(tuple(np.copy(v) for v in (qp._c, qp._h_l, qp._h_u, qp._x_l, qp._x_u)))
+        h = integrate(h, r.flows_m3s, truth, period)
+    return ctl, step_s, problems, statuses
+
+
+def _time_piqp(ctl, problems):
+    out = []
+    for c, h_l, h_u, x_l, x_u in problems:
+        started = time.perf_counter()
+        ctl.qp._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
+        ctl.qp._solver.solve()
+        out.append(time.perf_counter() - started)
+    return out
+
+
+def _time_osqp(ctl, problems):
+    try:
+        import osqp
+        import scipy.sparse as sp
+    except ImportError:
+        return None
+    qp = ctl.qp
+    nz = qp.Hq.shape[0]
+    A = sp.vstack([sp.csc_matrix(qp.G), sp.identity(nz, format="csc")], format="csc")
+    big = 1e20  # OSQP takes +-inf, but finite sentinels keep it in its documented range
+    c, h_l, h_u, x_l, x_u = problems[0]
+    solver = osqp.OSQP()
+    solver.setup(P=sp.triu(sp.csc_matrix(qp.Hq), format="csc"), q=c, A=A,
+                 l=np.clip(np.concatenate([h_l, x_l]), -big, big), u=np.clip(np.concatenate([h_u, x_u]), -big, big),
+                 verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=True)
+    out, statuses = [], {}
+    for c, h_l, h_u, x_l, x_u in problems:
+        started = time.perf_counter()
+        solver.update(q=c, l=np.clip(np.concatenate([h_l, x_l]), -big, big),
+                      u=np.clip(np.concatenate([h_u, x_u]), -big, big))
+        result = solver.solve(raise_error=False)  # a failed solve is counted, not raised
+        out.append(time.perf_counter() - started)
+        statuses[result.info.status] = statuses.get(result.info.status, 0) + 1
+    print(f"  OSQP outcomes: {statuses}")
+    return out
+
+
+def run_bench(config_path, cycles: int) -> None:
+    config = load_config(config_path)
+    c = config.controller
+    print(f"qtsd bench: horizon {c.horizon}, {c.control_horizon} free moves, period {c.period_s:g} s, "
+          f"{cycles} steps on the paper's Table II scenario")
+    ctl, step_s, problems, statuses = _closed_loop_problems(config, cycles)
+    print(f"controller step (observer + target + QP):  {_stats(step_s)}")
+    # Most steps find the QP's solution without PIQP (no limit active); the ones that need it
+    # set the worst case, so both are printed.
+    for status in sorted(set(statuses)):
+        part = [t for t, s in zip(step_s, statuses) if s == status]
+        print(f"  {len(part):5d} steps {status + ':':15s}        {_stats(part)}")
+    piqp_s = _time_piqp(ctl, problems)
+    print(f"QP alone, PIQP (update + solve, every step's QP): {_stats(piqp_s)}")
+    osqp_s = _time_osqp(ctl, problems)
+    if osqp_s is None:
+        print("QP alone, OSQP: not installed (pip install 'qtsd[bench]')")
+    else:
+        print(f"QP alone, OSQP (update + solve, eps 1e-6): {_stats(osqp_s)}")
+        print(f"  OSQP / PIQP time ratio: median {np.median(osqp_s) / np.median(piqp_s):.2f}, "
+              f"p99 {np.percentile(osqp_s, 99) / np.percentile(piqp_s, 99):.2f}")
+    speeds = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(5):
+            summary = run_scenario(DEFAULT_SCENARIO, config, "mpc", Path(tmp) / f"bench-{i}.mcap")
+            speeds.append(summary.speed)
+    print(f"dry run with logging ({DEFAULT_SCENARIO.duration_s:g} s scenario, 5 runs): "
+          f"median {np.median(speeds):,.0f}x real time, fastest {max(speeds):,.0f}x, slowest {min(speeds):,.0f}x")
+    # Timings on a shared machine move with its load; say what it was.
+    load_1min = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"conditions: load average {load_1min:.2f} over the last minute, {os.cpu_count()} CPUs")
+
+
+def _time_driver(driver, cycles: int):
+    reads, writes = [], []
+    for k in range(cycles):
+        started = time.perf_counter()
+        driver.read_channels_v()
+        reads.append(time.perf_counter() - started)
+        started = time.perf_counter()
+        driver.write_outputs_v([1.0 + (k % 100) * 0.01, 2.0])
+        writes.append(time.perf_counter() - started)
+    return reads, writes
+
+
+def _find_doubles() -> tuple[Path | None, Path, Path]:
+    """tests/helpers of the checkout this qtsd runs from, or else of the checkout the shell is in.
+
+    After `pip install .` the package no longer sits in its checkout, but a
+    bench run from the checkout (or a directory below it) still finds them.
+    """
+    here = Path(__file__).resolve().parents[3]
+    cwd = Path.cwd().resolve()
+    roots = [here, cwd, *cwd.parents]
+    for root in roots:
+        doubles = root / "tests" / "helpers"
+        if (doubles / "shared.py").is_file() and (root / "drivers" / "daqnavi.py").is_file():
+            return doubles, here, cwd
+    return None, here, cwd
+
+
+def _load_double_builder(doubles: Path):
+    """The checkout's tests/helpers/shared.py (the C doubles' builder and shared region), loaded by its path.
+
+    It is the tests' module, not a part of qtsd: loading the one file keeps
+    tests/ off the import path, where its names could shadow installed ones.
+    """
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("qtsd_bench_doubles_shared", doubles / "shared.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_driver_bench(cycles: int) -> None:
+    """Per-cycle read and write time of each hardware driver against its test double or emulator.
+
+    The C doubles are compiled from a source checkout's tests/helpers (gcc
+    needed); the ADAM driver talks to the emulator over a real pty, which
+    is instant where a 9600 baud RS-485 line takes about 1 ms per character.
+    """
+    import shutil
+
+    from drivers import make_driver
+    from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, BusServer, PtyPort
+    from qtsd.config import parse_config
+
+    doubles, here, cwd = _find_doubles()
+    print(f"qtsd bench --drivers: {cycles} cycles of one read (4 inputs) and one write (2 outputs) per driver")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        rows = []
+        if doubles is None:
+            print(f"  daqnavi, comedi: skipped: their C doubles are in a qtsd source checkout's tests/helpers/; "
+                  f"run this from the checkout (looked in {here}, and in {cwd} and above)")
+        elif shutil.which("gcc") is None:
+            print(f"  daqnavi, comedi: skipped: compiling the C doubles in {doubles} needs gcc, not found on PATH")
+        else:
+            shared = _load_double_builder(doubles)
+            Region, build_double = shared.Region, shared.build_double
+            region = Region(tmp / "region")
+            region.set_description("USB-4716,BID#0")
+            region.serve(range(16), [2.64] * 16)
+            os.environ["QTSD_DAQNAVI_REGION"] = str(region.path)
+            for kind, source, soname, extra in [
+                ("daqnavi", "daqnavi_double.c", "libbiodaq.so", {}),
+                ("comedi", "comedi_double.c", "libcomedi.so.0", {"device": str(region.path)}),
+            ]:
+                lib = build_double(source, tmp, soname)
+                for n in (1, 8):
+                    d = make_driver(parse_config({"driver": {"kind": kind, "library": str(lib), "oversampling": n,
+                                                             **extra}}))
+                    d.open()
+                    rows.append((f"{kind} (C double){', oversampling ' + str(n) if n > 1 else ''}",
+                                 *_time_driver(d, cycles)))
+                    d.close()
+        pty = PtyPort()
+        bus = AdamBus([Adam4017(1, lambda: [12.0] * 8), Adam4024(2)], checksum=True)
+        server = BusServer(bus, pty.master_fd).start()
+        d = make_driver(parse_config({"driver": {"kind": "adam", "port": pty.slave_path, "checksum": True}}))
+        d.open()
+        rows.append(("adam (emulator over a pty, checksums)", *_time_driver(d, min(cycles, 1000))))
+        d.close()
+        server.stop()
+        pty.close()
+    for label, reads, writes in rows:
+        print(f"{label}:\n  read  {_stats(reads)}\n  write {_stats(writes)}")

@@ -1,0 +1,254 @@
+"""`qtsd replay`: the estimator, target and MPC run again on the recorded measurements.
+
+Each /qtsd/cycle record is fed to a fresh controller in log order, as the
+loop fed it: a cycle whose read failed (``qp_status`` "not_run") coasts the
+observer; any other steps it with the levels the estimator was fed
+(``estimator_levels_m``: NaN where the safety layer did not trust a channel;
+``levels_m`` in logs older than that field) and the setpoint. Either way the
+controller is told the flows the pumps got the cycle before (the previous
+record's ``pump_flow_m3s``; None when it is missing or failed, and for the
+first cycle). A record with ``controller_reset`` resets it after that cycle,
+as the loop did; in a log without that field, a ``controller_reset`` event
+resets it before the next cycle. With the recorded configuration this is a determinism check: every
+command must come back within ``DETERMINISM_TOLERANCE_M3S``.
+
+A log need not begin where its run began: a later file of a rotated run, a
+run whose first files retention deleted, a killed file's remains. Its first
+cycle's step then depends on cycles it does not hold, so that record is not
+compared: the controller starts from the state it carries (``estimate_m``,
+``disturbance_m``, ``controller_flows_m3s``, ``setpoint_m``) and is checked
+from the next cycle on. A gap in the middle (a full disk, a corrupt chunk, a
+file of the run that is not there: ``Run.losses`` says where) is reported as
+a gap and crossed the same way; it is not a difference.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from qtsd.config import Config
+from qtsd.control import build_controller
+from qtsd.recording.reader import Run
+from qtsd.recording.writer import Recorder
+
+DETERMINISM_TOLERANCE_M3S = 1e-9  # the issue's bound; PIQP at its tolerances repeats to ~1e-15
+
+
+@dataclass
+class ReplayReport:
+    source: str
+    same_config: bool  # replayed with the recorded configuration
+    controller: str
+    cycles: int
+    compared: int  # cycles with a recorded controller command to compare with
+    coasted: int  # cycles whose read had failed
+    resets: int
+    max_abs_diff_m3s: tuple[float, float]  # per pump, |replayed - recorded|
+    mean_abs_diff_m3s: tuple[float, float]
+    mean_diff_m3s: tuple[float, float]  # per pump, replayed - recorded: the offset of the new commands
+    differing_cycles: int  # cycles where a pump differs by more than the tolerance
+    first_difference_s: float | None  # t_s of the first such cycle
+    wall_s: float
+    started_from_s: float | None = None  # t_s of the record whose state the replay started from (None: the run's start)
+    # (after t_s, resumed at t_s, cycles missing, why)
+    gaps: list[tuple[float, float, int, str]] = field(default_factory=list)
+    replayed: list[dict] = field(repr=False, default_factory=list)  # the cycle records as the replay made them
+
+    @property
+    def reproduced(self) -> bool:
+        return self.compared > 0 and self.differing_cycles == 0
+
+    @property
+    def cycles_per_s(self) -> float:
+        return self.cycles / self.wall_s if self.wall_s > 0 else math.inf
+
+
+def _applied(flows):
+    """Flows a controller can be told: None when unknown (missing, or a failed write)."""
+    if flows is None or not all(math.isfinite(v) for v in flows):
+        return None
+    return tuple(flows)
+
+
+def _previous_flows(record: dict | None):
+    return None if record is None else _applied(record.get("pump_flow_m3s"))
+
+
+def _replayed_record(record: dict, result, compute_s: float) -> dict:
+    out = dict(record)
+    out.update(result.record(), compute_s=compute_s)
+    return out
+
+
+def _begins_the_run(record: dict, started: bool, period_s: float) -> bool:
+    """Whether a log's first cycle is its run's first: the daemon's cycle 0; without cycle numbers
+    (a dry run), one after a start event or at t = 0."""
+    if "cycle" in record:
+        return record["cycle"] == 0
+    return started or record["t_s"] < 0.5 * period_s
+
+
+def _gap(previous: dict, record: dict, period_s: float, losses) -> tuple[int, str] | None:
+    """(cycles missing, why) when the log lost cycles between two consecutive records, else None.
+
+    The log says so (a span it could not read, a file of the run that is not there). Without
+    cycle numbers (a dry run, which never skips a period) a jump in t_s says so too. The
+    daemon's cycle numbers alone do not: it skips the numbers of periods it missed, and its
+    controller stepped once per cycle all the same.
+    """
+    for span in losses:
+        if span.kind == "summary" or span.missing_cycles == 0:
+            continue
+        if (span.after_t_s is None or span.after_t_s < record["t_s"]) and \
+                (span.before_t_s is None or span.before_t_s > previous["t_s"]):
+            if isinstance(previous.get("cycle"), int) and isinstance(record.get("cycle"), int):
+                return max(0, record["cycle"] - previous["cycle"] - 1), span.why
+            return max(0, round((record["t_s"] - previous["t_s"]) / period_s) - 1), span.why
+    if "cycle" not in record and record["t_s"] - previous["t_s"] > 1.5 * period_s:
+        return round((record["t_s"] - previous["t_s"]) / period_s) - 1, "the log has no cycles in between"
+    return None
+
+
+def _state_of(record: dict):
+    """What a record says the controller stood at after it, or None when it does not say."""
+    keys = ("estimate_m", "disturbance_m", "controller_flows_m3s", "setpoint_m")
+    if record.get("qp_status") == "not_run" or any(not isinstance(record.get(k), list) for k in keys):
+        return None
+    values = [np.asarray(record[k], dtype=float) for k in keys]
+    return values if all(np.all(np.isfinite(v)) for v in values) else None
+
+
+def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayReport:
+    """Replay ``run`` with ``config`` (None: the recorded configuration)."""
+    same = config is None or config == run.config
+    config = config or run.config
+    kind = run.controller if same else config.controller.kind
+    controller = build_controller(config, kind)
+    period_s = run.config.controller.period_s
+    previous = None
+    replayed, diffs, times = [], [], []
+    coasted = resets = 0
+    flagged = False  # the records carry controller_reset themselves
+    started_event = False  # a start event came before the first cycle: the log begins at the run's start
+    need_state = False  # the next record's step depends on cycles the log does not hold
+    started_from = None
+    gaps = []
+    started = time.perf_counter()
+    for topic, message in run.messages:
+        if topic == "/qtsd/event":
+            if message.get("kind") == "start":
+                started_event = True
+            if message.get("kind") == "controller_reset" and not flagged:
+                controller.reset()
+                resets += 1
+            continue
+        if topic != "/qtsd/cycle":
+            continue
+        if previous is None and not _begins_the_run(message, started_event, period_s):
+            need_state = True
+        elif previous is not None and (gap := _gap(previous, message, period_s, run.losses)):
+            gaps.append((previous["t_s"], message["t_s"], *gap))
+            need_state = True
+        if need_state:
+            state = _state_of(message)
+            replayed.append(dict(message))  # not compared: its step needed what the log lost
+            if state is not None:
+                controller.resume_from(*state)
+                need_state = False
+                if started_from is None and not gaps:
+                    started_from = message["t_s"]
+            previous = message
+            if message.get("controller_reset"):
+                controller.reset()
+                need_state = False
+            if "controller_reset" in message:
+                flagged = True
+            continue
+        # the record says what the controller was told; older logs: the previous record's flows
+        applied = _applied(message["previous_flows_m3s"]) if "previous_flows_m3s" in message else _previous_flows(previous)
+        if message.get("qp_status") == "not_run":
+            controller.coast(applied)
+            coasted += 1
+            replayed.append(dict(message))
+        else:
+            t0 = time.perf_counter()
+            result = controller.step(message.get("estimator_levels_m", message["levels_m"]), message["setpoint_m"],
+                                     applied)
+            replayed.append(_replayed_record(message, result, time.perf_counter() - t0))
+            recorded = message.get("controller_flows_m3s")
+            if recorded is not None:
+                diffs.append(np.asarray(result.flows_m3s, dtype=float) - np.asarray(recorded, dtype=float))
+                times.append(message["t_s"])
+        if "controller_reset" in message:
+            flagged = True
+            if message["controller_reset"]:
+                controller.reset()
+                resets += 1
+        previous = message
+    wall = time.perf_counter() - started
+    d = np.array(diffs).reshape(-1, 2)
+    differs = np.any(np.abs(d) > DETERMINISM_TOLERANCE_M3S, axis=1)
+    if len(d):
+        max_abs, mean_abs, mean = np.abs(d).max(axis=0), np.abs(d).mean(axis=0), d.mean(axis=0)
+    else:
+        max_abs = mean_abs = mean = np.zeros(2)
+    return ReplayReport(
+        source=source, same_config=same, controller=kind, cycles=len(replayed), compared=len(d),
+        coasted=coasted, resets=resets, max_abs_diff_m3s=tuple(max_abs.tolist()),
+        mean_abs_diff_m3s=tuple(mean_abs.tolist()), mean_diff_m3s=tuple(mean.tolist()),
+        differing_cycles=int(differs.sum()),
+        first_difference_s=float(np.asarray(times)[differs][0]) if differs.any() else None,
+        wall_s=wall, replayed=replayed, started_from_s=started_from, gaps=gaps,
+    )
+
+
+def write_replay_log(path, run: Run, report: ReplayReport, config: Config) -> None:
+    """The replayed cycles and the recorded events as a new log, on the recorded time line."""
+    start_ns = run.start_epoch_ns
+    metadata = {**run.metadata, "config": config.model_dump_json(), "controller": report.controller,
+                "replay_of": report.source}
+    replayed = iter(report.replayed)
+    with Recorder(path, start_ns, metadata) as rec:
+        for topic, message in run.messages:
+            if topic == "/qtsd/cycle":
+                message = next(replayed)
+            elif topic != "/qtsd/event":
+                continue
+            rec.write(topic, message["t_s"], message)
+
+
+def _ml_s(v: float) -> str:
+    return f"{v * 1e6:.3g} ml/s"
+
+
+def format_report(r: ReplayReport) -> str:
+    lines = [f"replay of {r.source}: {r.cycles} cycles ({r.coasted} coasted, {r.resets} controller resets), "
+             f"controller {r.controller}, {'the recorded' if r.same_config else 'another'} configuration, "
+             f"{r.cycles_per_s:,.0f} cycles/s"]
+    worst = max(r.max_abs_diff_m3s)
+    if r.started_from_s is not None:
+        lines.append(f"  the log does not begin at its run's start: replayed from the state recorded at "
+                     f"t = {r.started_from_s:g} s")
+    for after_s, resumed_s, missing, why in r.gaps:
+        lines.append(f"  gap: {missing} cycles missing after t = {after_s:g} s ({why}); resumed from the state "
+                     f"recorded at t = {resumed_s:g} s, not compared")
+    if r.compared == 0:
+        lines.append("  no cycle carried a controller command: nothing to compare")
+    elif r.same_config:
+        verdict = "reproduced" if r.reproduced else "NOT reproduced"
+        lines.append(f"  determinism check: {verdict}: {r.compared - r.differing_cycles} of {r.compared} commands "
+                     f"within {DETERMINISM_TOLERANCE_M3S:g} m^3/s, max difference {worst:.3g} m^3/s")
+    else:
+        lines.append(f"  {r.differing_cycles} of {r.compared} commands differ by more than "
+                     f"{DETERMINISM_TOLERANCE_M3S:g} m^3/s" +
+                     (f", the first at t = {r.first_difference_s:g} s" if r.first_difference_s is not None else ""))
+        for i, pump in enumerate("AB"):
+            lines.append(f"  pump {pump}: max |difference| {_ml_s(r.max_abs_diff_m3s[i])}, "
+                         f"mean |difference| {_ml_s(r.mean_abs_diff_m3s[i])}, "
+                         f"offset (mean new - recorded) {_ml_s(r.mean_diff_m3s[i])}")
+    return "\n".join(lines)
+

@@ -1,0 +1,145 @@
+"""A stand-in for the daemon's loop, run by the tests as a subprocess: write a cycle, commit, repeat.
+
+    python recorder_child.py kill DIR          # cycles forever; prints "committed K" after each commit
+    python recorder_child.py diskfull DIR LIMIT  # RLIMIT_FSIZE = LIMIT bytes until a fault, 0 for 5 cycles, then lifted
+    python recorder_child.py sim DIR           # the real control cycle on the simulated plant, files rotated
+                                               # every 200 s; prints "committed K" after each commit
+    python recorder_child.py simfull DIR LIMIT  # that cycle for 150 cycles, with diskfull's disk, then closes
+
+It uses RotatingRecorder exactly as the daemon will: write() the cycle's
+messages, then commit() once per cycle, and never a try/except around them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import resource
+import signal
+import subprocess
+import sys
+import time
+
+from qtsd.config import Config, RecorderSection
+from qtsd.recording.rotation import RotatingRecorder
+
+PERIOD_S = 4.0
+START_NS = 1_800_000_000_000_000_000
+
+
+def kill_after(mode: str, directory, cycles: int, env: dict) -> int:
+    """Run this script's ``mode`` ("kill" or "sim") as a child and SIGKILL it as soon as it has
+    committed cycle ``cycles``; returns the last cycle it said it committed (-1 if none)."""
+    child = subprocess.Popen([sys.executable, __file__, mode, str(directory)], env=env, stdout=subprocess.PIPE,
+                             text=True)
+    last = -1
+    try:
+        for line in child.stdout:
+            last = int(line.split()[1])
+            if last >= cycles:
+                break
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    return last
+
+
+def cycle(k: int) -> dict:
+    # plausible numbers that differ every cycle, so that each cycle can be recognised in the log
+    return {"t_s": k * PERIOD_S, "levels_m": [0.1 + 1e-6 * k, 0.12, 0.09, math.nan], "setpoint_m": [0.12, 0.1],
+            "pump_flow_m3s": [8e-6 + 1e-12 * k, 7.5e-6], "mode": "auto", "qp_status": "solved",
+            "compute_s": 0.001, "alarms": [], "trips": [], "cycle_s": 0.002}
+
+
+def recorder(directory: str, start_offset_s: float = 0.0, **overrides) -> RotatingRecorder:
+    """The daemon's recorder in ``directory``; a later run starts ``start_offset_s`` after the first."""
+    settings = {"directory": directory, "fsync": False, "compact": False, **overrides}
+    return RotatingRecorder(directory, RecorderSection(**settings), START_NS + int(start_offset_s * 1e9),
+                            {"version": "test", "controller": "mpc", "config": Config().model_dump_json()})
+
+
+def kill(directory: str) -> None:
+    rec = recorder(directory)
+    k = 0
+    while True:
+        rec.write("/qtsd/cycle", k * PERIOD_S, cycle(k))
+        rec.commit()
+        print(f"committed {k}", flush=True)
+        k += 1
+        time.sleep(0.002)
+
+
+def diskfull(directory: str, limit_bytes: int) -> None:
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # else the kernel kills us; ignored, write() gets EFBIG
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, hard))
+    rec = recorder(directory)
+    faults = []
+    first_fault = lifted_at = None
+    for k in range(200):
+        rec.write("/qtsd/cycle", k * PERIOD_S, cycle(k))
+        rec.commit()
+        faults.append(rec.fault)
+        if rec.fault and first_fault is None:
+            first_fault = k
+            # the disk is now full for every file, the new ones the recorder will try included
+            resource.setrlimit(resource.RLIMIT_FSIZE, (0, hard))
+        if first_fault is not None and lifted_at is None and k >= first_fault + 5:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))  # space again
+            lifted_at = k
+    rec.close()
+    print(json.dumps({"faults": faults, "first_fault": first_fault, "lifted_at": lifted_at,
+                      "files": [str(f) for f in rec.files]}))
+
+
+def sim(directory: str, limit_bytes: int | None = None) -> None:
+    """The loop the daemon will run, on the simulated plant and a virtual clock, never ending; with
+    ``limit_bytes``, 150 cycles on a disk that fills up as diskfull's does, then a clean close."""
+    from drivers.sim import SimDriver
+    from qtsd.control import build_controller
+    from qtsd.runtime.cycle import ControlCycle
+    from qtsd.sim.scenario import DEFAULT_SCENARIO
+    from qtsd.sim.dry_run import VirtualClock
+
+    config = Config()
+    clock = VirtualClock()
+    driver = SimDriver(DEFAULT_SCENARIO, config, clock)
+    driver.open()
+    loop = ControlCycle(config, driver, build_controller(config))
+    hard = first_fault = None
+    if limit_bytes is not None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, hard))
+    rec = recorder(directory, rotate_interval_s=200.0, compact=True)  # as the daemon: compact closed files
+    k = 0
+    while limit_bytes is None or k < 150:
+        clock.t_s = t = k * PERIOD_S
+        sp = DEFAULT_SCENARIO.setpoint_at(t % DEFAULT_SCENARIO.duration_s)
+        record = loop.run(t, (sp.h2_m, sp.h4_m)).record
+        if k == 60:  # as the safety layer asks on a diverged estimate: reset after this cycle, and say so
+            loop.controller.reset()
+            record["controller_reset"] = True
+            rec.event(t, "controller_reset", "test: estimator reinitialised")
+        rec.write("/qtsd/cycle", t, record)
+        rec.commit()
+        print(f"committed {k}", flush=True)
+        if limit_bytes is not None:
+            if rec.fault and first_fault is None:
+                first_fault = k
+                resource.setrlimit(resource.RLIMIT_FSIZE, (0, hard))  # full for the new files too
+            if first_fault is not None and k == first_fault + 5:
+                resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        k += 1
+    rec.close()
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "kill":
+        kill(sys.argv[2])
+    elif sys.argv[1] == "sim":
+        sim(sys.argv[2])
+    elif sys.argv[1] == "simfull":
+        sim(sys.argv[2], int(sys.argv[3]))
+    else:
+        diskfull(sys.argv[2], int(sys.argv[3]))

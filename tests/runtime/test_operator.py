@@ -1,0 +1,179 @@
+"""The operator's state machine and the reconnect policy, in-process on a virtual clock.
+
+The real runner, control cycle, safety layer and simulated plant, with no
+daemon, no socket and no subprocess: a request is a dict handed to
+Operator.handle (as the control socket hands it one line), the plant time is
+the virtual clock's. The rules are the README's ("Operating it": setpoint,
+mode, experiment, reset) and the control protocol's (qtsd.service.commands).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from drivers.sim import SimDriver
+from qtsd.config import Config
+from qtsd.control import build_controller
+from qtsd.runtime.cycle import ControlCycle
+from qtsd.runtime.mode import Mode
+from qtsd.runtime.clock import VirtualClock
+from qtsd.runtime.operator import Operator
+from qtsd.runtime.reconnect import Reconnect
+from qtsd.runtime.runner import Runner
+from qtsd.sim.scenario import DEFAULT_SCENARIO, parse_scenario
+
+SETPOINT_M = (0.0935, 0.0675)
+FLOWS_1 = (5e-6, 6e-6)
+FLOWS_2 = (7e-6, 4.5e-6)
+
+
+class Rig:
+    """The daemon's loop without its OS shell: runner, operator, cycle and the simulated plant."""
+
+    def __init__(self, scenario=DEFAULT_SCENARIO, reconnect: bool = False):
+        self.config = config = Config()
+        self.clock = VirtualClock(config.controller.period_s)
+        self.driver = SimDriver(scenario, config, self.clock)
+        self.driver.open()
+        self.events: list[tuple[float, str, str, dict | None]] = []  # (t_s, kind, detail, data)
+        self.records: list[dict] = []
+        self.cycle = ControlCycle(config, self.driver, build_controller(config))
+        self.operator = Operator(config, self.cycle.safety, self.emit, self.clock.plant_time_s,
+                                 lambda: self.cycle.applied_flows_m3s, setpoint_m=SETPOINT_M)
+        policy = Reconnect(config.safety.reopen_backoff_s) if reconnect else None
+        self.runner = Runner(config, self.driver, self.cycle, self.clock, self.operator, self.emit,
+                             reconnect=policy, observers=(lambda r, t, record, truth: self.records.append(record),))
+
+    def emit(self, kind, detail, t_s=None, data=None):
+        self.events.append((self.clock.t_s if t_s is None else t_s, kind, detail, data))
+
+    def cycles(self, n: int) -> None:
+        self.runner.run(self.runner.k + n)
+
+    def ask(self, **request) -> dict:
+        return self.operator.handle(request)
+
+    def kinds(self, *kinds) -> list[tuple[float, str, str, dict | None]]:
+        return [e for e in self.events if e[1] in kinds]
+
+
+def test_a_setpoint_reaches_the_next_cycle_and_an_infeasible_one_is_refused_unchanged():
+    rig = Rig()
+    rig.cycles(2)
+    assert rig.ask(cmd="setpoint", h2_m=0.1, h4_m=0.075) == {"ok": True, "setpoint_m": [0.1, 0.075]}
+    assert rig.kinds("command")[-1][:2] == (4.0, "command")  # stamped with the plant time of the request
+    refused = rig.ask(cmd="setpoint", h2_m=0.5, h4_m=0.075)
+    assert refused["ok"] is False and "h2=0.5 m" in refused["error"] and "refused" in refused["error"]
+    rig.cycles(1)
+    assert rig.records[-1]["setpoint_m"] == [0.1, 0.075] and rig.records[-2]["setpoint_m"] == list(SETPOINT_M)
+
+
+def test_manual_without_flows_is_bumpless_it_holds_what_the_pumps_got():
+    rig = Rig()
+    rig.cycles(10)
+    got = rig.records[-1]["pump_flow_m3s"]
+    reply = rig.ask(cmd="mode", mode="manual")
+    assert reply["ok"] and reply["mode"] == "manual" and reply["flows_m3s"] == pytest.approx(got, rel=1e-12)
+    rig.cycles(3)
+    for r in rig.records[-3:]:
+        assert r["mode"] == "manual" and r["pump_flow_m3s"] == pytest.approx(got, rel=1e-9)
+
+
+def test_manual_without_flows_when_the_pumps_are_unknown_holds_the_safe_flows():
+    rig = Rig()
+    rig.cycles(1)
+    rig.cycle.applied_flows_m3s = (math.nan, math.nan)  # a write failed: what the pumps get is not known
+    assert rig.ask(cmd="mode", mode="manual")["flows_m3s"] == list(rig.config.safety.safe_flows_m3s)
+
+
+def _experiment(rig: Rig) -> dict:
+    return rig.ask(cmd="experiment", name="steps", steps=[{"flows_m3s": list(FLOWS_1), "hold_s": 8.0},
+                                                           {"flows_m3s": list(FLOWS_2), "hold_s": 12.0}])
+
+
+def test_an_experiment_steps_at_the_right_plant_times_and_logs_each_step():
+    rig = Rig()
+    rig.cycles(2)  # t = 0, 4: the request comes after the cycle at 4 s
+    assert _experiment(rig) == {"ok": True, "experiment": "steps", "steps": 2, "duration_s": 20.0}
+    rig.cycles(8)  # t = 8 .. 36
+    ex = rig.kinds("experiment_start", "experiment_step", "experiment_end")
+    assert [(t, kind) for t, kind, *_ in ex] == [(4.0, "experiment_start"), (8.0, "experiment_step"),
+                                                (16.0, "experiment_step"), (28.0, "experiment_end")]
+    assert ex[1][3] == {"name": "steps", "step": 0, "flows_m3s": list(FLOWS_1), "hold_s": 8.0}
+    assert ex[2][3]["step"] == 1 and ex[3][3] == {"name": "steps", "why": "complete"}
+    flows = {r["t_s"]: tuple(r["pump_flow_m3s"]) for r in rig.records}
+    assert all(flows[t] == pytest.approx(FLOWS_1, rel=1e-3) for t in (8.0, 12.0))
+    assert all(flows[t] == pytest.approx(FLOWS_2, rel=1e-3) for t in (16.0, 20.0, 24.0, 28.0, 32.0))
+    assert rig.operator.experiment is None and rig.operator.mode == Mode.MANUAL  # held at the last step
+
+
+def test_a_mode_command_cancels_a_running_experiment():
+    rig = Rig()
+    rig.cycles(1)
+    _experiment(rig)
+    rig.cycles(2)
+    assert rig.ask(cmd="mode", mode="auto")["mode"] == "auto"
+    end = rig.kinds("experiment_end")
+    assert [d["why"] for *_, d in end] == ["cancelled by a mode command"]
+    assert rig.events[-1][1] == "command" and rig.events[-1][3]["command"] == "mode"  # the end first, then the command
+    rig.cycles(4)
+    assert rig.kinds("experiment_step")[-1][0] == 4.0  # no step after the cancel
+    assert rig.records[-1]["mode"] == "auto" and rig.operator.manual_flows_m3s is None
+
+
+def test_a_trip_reset_is_refused_while_the_tank_is_high_and_accepted_once_below_the_deadband():
+    high = parse_scenario({"plant": {"initial_levels_m": [0.10, 0.197, 0.05, 0.03]}})
+    rig = Rig(high)
+    rig.cycles(1)
+    assert rig.records[-1]["trips"] == ["high_high:T2"]
+    below = rig.config.safety.trip_level_m[1] - rig.config.safety.trip_deadband_m
+    refused = rig.ask(cmd="reset", tank="T2")
+    assert refused["ok"] is False and f"a trip resets only below {below:.4f} m" in refused["error"]
+    assert not rig.kinds("command")  # a refused request changes nothing and logs no command
+    for _ in range(200):  # the feeding pumps are stopped: T2 drains
+        rig.cycles(1)
+        if rig.records[-1]["levels_m"][1] < below - 0.002:
+            break
+    assert rig.ask(cmd="reset", tank="T2") == {"ok": True, "done": "trip on T2 reset"}
+    rig.cycles(1)
+    assert rig.records[-1]["trips"] == [] and rig.kinds("trip_reset")
+
+
+def test_the_status_says_what_the_operator_asked_for_as_json():
+    rig = Rig()
+    rig.cycles(1)
+    _experiment(rig)
+    rig.cycles(1)
+    status = json.loads(json.dumps(rig.ask(cmd="status")))
+    assert status["ok"] and status["mode"] == "manual" and status["experiment"] == "steps"
+    assert status["manual_flows_m3s"] == list(FLOWS_1) and status["setpoint_m"] == list(SETPOINT_M)
+    assert status["t_s"] == 4.0 and status["trips"] == []
+    assert rig.ask(cmd="nonsense")["error"].startswith("unknown cmd 'nonsense'")
+
+
+def test_the_reconnect_back_off_doubles_to_its_limit_and_starts_again_after_a_healthy_cycle():
+    policy = Reconnect((1.0, 4.0))
+    assert policy.open and not policy.due(100.0)
+    assert policy.closed(10.0) == 1.0 and not policy.due(10.5) and policy.due(11.0)
+    assert [policy.failed(t) for t in (11.0, 13.0, 17.0, 21.0)] == [2.0, 4.0, 4.0, 4.0]
+    assert policy.reopen_at_s == 25.0
+    policy.reopened()
+    policy.healthy()
+    assert policy.open and policy.closed(30.0) == 1.0
+
+
+def test_a_failing_daq_is_closed_and_reopened_on_the_plant_clock():
+    failing = parse_scenario({"event": [{"kind": "daq_error", "at_s": 8.0, "duration_s": 10.0}]})
+    rig = Rig(failing, reconnect=True)
+    rig.cycles(10)  # t = 0 .. 36
+    driver = [(t, kind) for t, kind, *_ in rig.kinds("driver_closed", "reconnect", "reconnect_failed")]
+    # read fails at 8 s: closed, 1 s back-off; reopened at 12 s (the next cycle at or after 9 s), the read
+    # fails again: closed with 2 s; reopened at 16 s, fails: 4 s; reopened at 20 s: the error is over
+    assert driver == [(8.0, "driver_closed"), (12.0, "reconnect"), (12.0, "driver_closed"), (16.0, "reconnect"),
+                      (16.0, "driver_closed"), (20.0, "reconnect")]
+    assert [d for t, k, d, _ in rig.kinds("driver_closed")][1].endswith("reopening in 2 s")
+    assert all(r["mode"] == "safe" for r in rig.records if 8.0 <= r["t_s"] < 20.0)
+    assert rig.records[-1]["mode"] == "auto" and rig.records[-1]["fault"] is None

@@ -1,0 +1,78 @@
+"""The cycle record's one table (qtsd.runtime.record): the schema, the vectors and the controller's part agree.
+
+A field of the record is one row of qtsd.runtime.record.CYCLE_FIELDS; these tests
+fail when a StepResult attribute is not logged, or when the record a real
+cycle writes holds a key the schema does not declare.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from drivers.sim import SimDriver
+from qtsd.config import Config
+from qtsd.control import StepResult, build_controller
+from qtsd.runtime.cycle import ControlCycle
+from qtsd.runtime.record import CYCLE_FIELDS, STEP_FIELDS
+from qtsd.recording.writer import CYCLE_SCHEMA, encode
+from qtsd.runtime.clock import VirtualClock
+from qtsd.sim.scenario import DEFAULT_SCENARIO
+
+
+class _Reads:
+    """Stands in for a StepResult and notes which attributes a row reads."""
+
+    def __init__(self, real: StepResult):
+        self.real, self.read = real, set()
+
+    def __getattr__(self, name):
+        self.read.add(name)
+        return getattr(self.real, name)
+
+
+def _step() -> StepResult:
+    config = Config()
+    controller = build_controller(config)
+    return controller.step([0.13, 0.09, 0.05, 0.06], (0.0935, 0.0675))
+
+
+def test_every_attribute_of_a_step_result_has_a_row_in_the_record():
+    probe = _Reads(_step())
+    for f in STEP_FIELDS:
+        f.from_step(probe)
+    assert probe.read == {f.name for f in dataclasses.fields(StepResult)}
+
+
+def test_the_schema_holds_exactly_the_rows():
+    assert list(CYCLE_SCHEMA["properties"]) == [f.name for f in CYCLE_FIELDS]
+    assert set(CYCLE_SCHEMA["required"]) <= set(CYCLE_SCHEMA["properties"])
+
+
+def test_a_real_cycle_writes_only_declared_fields_with_the_declared_types():
+    config = Config()
+    clock = VirtualClock(config.controller.period_s)
+    driver = SimDriver(DEFAULT_SCENARIO, config, clock)
+    driver.open()
+    cycle = ControlCycle(config, driver, build_controller(config))
+    record = cycle.run(0.0, (0.0935, 0.0675)).record
+    message = encode("/qtsd/cycle", record)
+    assert set(message) <= set(CYCLE_SCHEMA["properties"])
+    python_types = {"number": (int, float), "integer": int, "boolean": bool, "string": str, "array": list,
+                    "object": dict}
+    for key, value in message.items():
+        expected = CYCLE_SCHEMA["properties"][key]["type"]
+        assert isinstance(value, python_types[expected]), (key, value, expected)
+
+
+def test_a_plan_that_starts_above_a_level_limit_says_how_far_it_accepts_the_violation():
+    # the field added as the "one row" test of qtsd.runtime.record: the MPC's soft level limits (control/mpc.py:
+    # s_lo, s_hi) in the record, in metres; a plan at the setpoint keeps every limit
+    config = Config()
+    at_setpoint = build_controller(config).step([0.13, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()
+    assert max(at_setpoint["level_slack_m"]) < 1e-9
+    over = config.limits.level_max_m + 0.02
+    above = build_controller(config).step([over, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()
+    assert 0.001 < above["level_slack_m"][0] <= 0.02 and max(above["level_slack_m"][1:]) < 1e-9
+    assert encode("/qtsd/cycle", above)["level_slack_m"]["h1"] == above["level_slack_m"][0]
+    lqr = build_controller(config, "lqr").step([0.13, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()
+    assert encode("/qtsd/cycle", lqr)["level_slack_m"] == {}  # no plan: unknown, left out

@@ -1,0 +1,118 @@
+"""The loop's own account of its timing: overruns, skipped deadlines and why, in the log and the status.
+
+The daemon runs in-process here (the real loop, recorder, safety layer and
+simulated plant) so that one cycle can be made to take too long, or to
+start too late, exactly once.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from drivers import make_driver
+from qtsd.config import load_config
+from qtsd.cli.ctl import format_status
+from qtsd.service.journal import configure
+from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.service.daemon import Daemon, Options
+from helpers.service_harness import events_of, read_log
+
+SPEED = 100.0  # the 4 s period in 40 ms of wall time
+PERIOD_WALL_S = 4.0 / SPEED
+SLOW_CYCLE = 5
+
+
+class SlowOnce:
+    """The simulated DAQ, whose read in one cycle hangs for ``hang_s`` (a USB retry, a stalled bus)."""
+
+    def __init__(self, driver, hang_s: float):
+        self._driver, self._hang_s, self._reads = driver, hang_s, 0
+
+    def read_channels_v(self):
+        self._reads += 1
+        if self._reads == SLOW_CYCLE + 2:  # the start-up check reads once before cycle 0
+            time.sleep(self._hang_s)
+        return self._driver.read_channels_v()
+
+    def __getattr__(self, name):
+        return getattr(self._driver, name)
+
+
+def _daemon(tmp_path, hang_s: float = 0.0, cycles: int = 12) -> Daemon:
+    config = load_config(None)
+    holder: dict = {}
+    driver = make_driver(config, DEFAULT_SCENARIO, lambda: holder["daemon"].plant_time_s())
+    options = Options(speed=SPEED, log_path=str(tmp_path / "run.mcap"), socket_path=str(tmp_path / "s.sock"),
+                      max_cycles=cycles)
+    journal = open(tmp_path / "journal.jsonl", "w")
+    daemon = holder["daemon"] = Daemon(config, SlowOnce(driver, hang_s), options, configure(journal), {"mode": "test"})
+    daemon._journal_file = journal
+    return daemon
+
+
+def _overrun_alarms(log, k: int) -> list[str]:
+    return [e["detail"] for e in events_of(log, "alarm") if e["detail"].startswith(f"cycle_overrun: cycle {k} ")]
+
+
+def _run(daemon: Daemon) -> dict:
+    try:
+        daemon.start()
+        daemon.run()
+        status = daemon.status()
+    finally:
+        daemon.shutdown()
+        daemon._journal_file.close()
+    return status
+
+
+def test_a_cycle_longer_than_the_period_is_logged_overrun_and_its_skipped_deadlines_counted(tmp_path):
+    hang_s = 2.5 * PERIOD_WALL_S
+    daemon = _daemon(tmp_path, hang_s=hang_s)
+    status = _run(daemon)
+    log = read_log(tmp_path / "run.mcap")
+    cycles = {c["cycle"]: c for c in log["/qtsd/cycle"]}
+    slow = cycles[SLOW_CYCLE]
+    # before: no record ever had overrun = true, even a 1.40 s cycle against a 1 s period
+    assert slow["cycle_s"] >= hang_s and slow["overrun"] is True
+    # it ended 1.5+ periods after the next deadline: deadlines k+1 and k+2 (and a third, if the loaded
+    # machine added 20 ms) are skipped, never caught up
+    after = min(k for k in cycles if k > SLOW_CYCLE)
+    skipped = after - SLOW_CYCLE - 1
+    assert skipped >= 2 and cycles[after]["skipped_deadlines"] == skipped
+    # every gap in the cycle numbers is counted, in the records and in the status (a loaded machine may add some)
+    numbers = sorted(cycles)
+    gaps = {b: b - a - 1 for a, b in zip(numbers, numbers[1:]) if b - a > 1}
+    assert {k: c["skipped_deadlines"] for k, c in cycles.items() if c["skipped_deadlines"]} == gaps
+    total = sum(gaps.values())
+    assert status["deadlines_skipped"] == total
+    assert f"deadlines      {total} skipped since start" in format_status(status)  # what `qtsd ctl status` prints
+    (alarm,) = _overrun_alarms(log, SLOW_CYCLE)
+    assert f"cycle {SLOW_CYCLE} took 0.1" in alarm and f"longer than the {PERIOD_WALL_S:g} s period" in alarm
+    assert f"{skipped} deadline(s) skipped" in alarm
+    assert f"{total} deadline(s) skipped" in events_of(log, "stop")[0]["detail"]
+    journal = (tmp_path / "journal.jsonl").read_text()  # the journal says it too
+    assert "cycle_overrun" in journal
+
+
+def test_a_late_start_is_named_as_such_not_as_a_long_cycle(tmp_path):
+    daemon = _daemon(tmp_path)
+    wait = daemon._wait_until
+    late_s = 1.5 * PERIOD_WALL_S
+
+    def woken_late(deadline):  # the machine wakes the loop late once (a busy core, a blocked page fault)
+        wait(deadline)
+        if daemon.k == SLOW_CYCLE:
+            time.sleep(late_s)
+
+    daemon._wait_until = woken_late
+    _run(daemon)
+    log = read_log(tmp_path / "run.mcap")
+    cycles = {c["cycle"]: c for c in log["/qtsd/cycle"]}
+    late = cycles[SLOW_CYCLE]
+    assert late["start_error_s"] >= late_s and late["cycle_s"] < PERIOD_WALL_S and late["overrun"] is True
+    (alarm,) = _overrun_alarms(log, SLOW_CYCLE)
+    # before: "a cycle took 0.001 s, longer than the period"
+    assert f"cycle {SLOW_CYCLE} started 0.0" in alarm and "s late" in alarm and "longer than" not in alarm, alarm
+    assert float(alarm.split("started ")[1].split(" s late")[0]) == pytest.approx(late["start_error_s"], abs=1e-3)

@@ -1,0 +1,37 @@
+"""qtsd bench prints figures and asserts nothing about them; here only that it runs and says what it measured."""
+
+import re
+
+from qtsd.cli.main import main
+
+
+def test_bench_prints_each_figure(capsys):
+    assert main(["bench", "--cycles", "60"]) in (0, None)
+    out = capsys.readouterr().out
+    # 60 steps of the Table II start: the pumps begin on their limit, so PIQP solves some.
+    assert re.search(r"controller step .*median +[\d.]+ us +p99 +[\d.]+ us", out)
+    assert re.search(r"\d+ steps PIQP_SOLVED:", out)
+    steps = [int(n) for n in re.findall(r"(\d+) steps [A-Z_]+:", out)]
+    assert sum(steps) == 60  # every step is counted in exactly one path
+    assert re.search(r"QP alone, PIQP .*median", out)
+    assert re.search(r"dry run with logging .*median [\d,]+x real time", out)
+    assert re.search(r"conditions: load average [\d.]+", out)
+
+
+def test_bench_against_a_revision_prints_both_trees_figures_and_their_ratios(capsys):
+    # HEAD is in every clone; the issue-11 baseline (920870a) is what the note's figures compare with.
+    assert main(["bench", "--against", "HEAD", "--rounds", "1", "--cycles", "30"]) in (0, None)
+    out = capsys.readouterr().out
+    for figure in ("step median [us]", "step p99 [us]", "dry run [x real time]", "recorder cost [us/cycle]"):
+        row = re.search(re.escape(figure) + r" +(-?[\d.]+) +(-?[\d.]+) +(-?[\d.]+)$", out, re.M)
+        assert row, figure
+        old, new, ratio = map(float, row.groups())
+        assert abs(ratio - new / old) < 0.01 + 0.01 * abs(ratio)  # the ratio is of the figures printed
+        if "recorder" not in figure:  # a cost is a difference of two timings and may come out below zero
+            assert old > 0 and new > 0
+
+
+def test_bench_against_an_unknown_revision_says_so_in_one_line(capsys):
+    assert main(["bench", "--against", "no-such-revision-x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no-such-revision-x" in err[0]
