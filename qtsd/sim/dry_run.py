@@ -30,9 +30,15 @@ class SegmentSummary:
     start_s: float
     end_s: float
     setpoint_m: tuple[float, float]
-    offset_h2_m: float  # mean |h2 - r2| of the true level over the segment's last 100 s
+    # Over the segment's last 100 s (SETTLED_WINDOW_S). The offset is the signed mean of h - r, the
+    # paper's steady-state offset: noise averages out of it. The ripple is what noise and limit cycles leave.
+    offset_h2_m: float  # signed mean of the true h2 - r2
     offset_h4_m: float
-    iae_h2_m_s: float  # integral of |h - r| over the whole segment
+    measured_offset_h2_m: float  # signed mean of the measured h2 - r2 (what a log alone can tell)
+    measured_offset_h4_m: float
+    ripple_h2_m: float  # standard deviation of the true h2
+    ripple_h4_m: float
+    iae_h2_m_s: float  # integral of |h - r| of the true level over the whole segment
     iae_h4_m_s: float
 
 
@@ -59,7 +65,7 @@ class RunSummary:
         return self.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-def _summarise(controller_kind, scenario: Scenario, config: Config, times, levels, flows, setpoints,
+def _summarise(controller_kind, scenario: Scenario, config: Config, times, levels, measured, flows, setpoints,
                failed, clipped, faults, wall_s) -> RunSummary:
     lim = config.limits
     period = config.controller.period_s
@@ -67,12 +73,14 @@ def _summarise(controller_kind, scenario: Scenario, config: Config, times, level
     for start, end, sp in scenario.segments():
         seg = (times >= start) & (times < end)
         last = seg & (times >= end - SETTLED_WINDOW_S)
-        err2 = np.abs(levels[:, 1] - sp.h2_m)
-        err4 = np.abs(levels[:, 3] - sp.h4_m)
+        err2, err4 = levels[:, 1] - sp.h2_m, levels[:, 3] - sp.h4_m
         segments.append(SegmentSummary(
             start_s=start, end_s=end, setpoint_m=(sp.h2_m, sp.h4_m),
             offset_h2_m=float(err2[last].mean()), offset_h4_m=float(err4[last].mean()),
-            iae_h2_m_s=float(err2[seg].sum() * period), iae_h4_m_s=float(err4[seg].sum() * period),
+            measured_offset_h2_m=_mean_known(measured[last, 1] - sp.h2_m),
+            measured_offset_h4_m=_mean_known(measured[last, 3] - sp.h4_m),
+            ripple_h2_m=float(levels[last, 1].std()), ripple_h4_m=float(levels[last, 3].std()),
+            iae_h2_m_s=float(np.abs(err2[seg]).sum() * period), iae_h4_m_s=float(np.abs(err4[seg]).sum() * period),
         ))
     level_violation = max(0.0, float(np.max(lim.level_min_m - levels)), float(np.max(levels - lim.level_max_m)))
     commanded = flows[np.isfinite(flows)]
@@ -87,12 +95,19 @@ def _summarise(controller_kind, scenario: Scenario, config: Config, times, level
     )
 
 
+def _mean_known(values) -> float:
+    """The mean over the cycles whose channel was read (a failed transmitter reads NaN); NaN if none was."""
+    known = values[np.isfinite(values)]
+    return float(known.mean()) if known.size else float("nan")
+
+
 class _Collector:
     """The dry run's observer: what the summary is computed from, cycle by cycle."""
 
     def __init__(self, n_cycles: int):
         self.times = np.empty(n_cycles)
         self.levels = np.empty((n_cycles, 4))
+        self.measured = np.empty((n_cycles, 4))
         self.flows = np.empty((n_cycles, 2))
         self.setpoints = np.empty((n_cycles, 2))
         self.failed = self.clipped = self.faults = 0
@@ -101,6 +116,7 @@ class _Collector:
         k = runner.k
         self.times[k], self.setpoints[k] = t_s, record["setpoint_m"]
         self.levels[k] = truth["levels_m"]  # the truth at the moment of the measurement
+        self.measured[k] = [np.nan if v is None else v for v in record["levels_m"]]
         self.flows[k] = record["pump_flow_m3s"]
         self.failed += record["fallback"] is not None
         self.clipped += bool(record.get("target_clipped"))
@@ -132,8 +148,8 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
             recorder.close()
     wall = time.perf_counter() - started
     c = collect
-    return _summarise(kind, scenario, config, c.times, c.levels, c.flows, c.setpoints, c.failed, c.clipped,
-                      c.faults, wall)
+    return _summarise(kind, scenario, config, c.times, c.levels, c.measured, c.flows, c.setpoints, c.failed,
+                      c.clipped, c.faults, wall)
 
 
 def _setpoint(scenario: Scenario, t_s: float) -> tuple[float, float]:
@@ -144,12 +160,17 @@ def _setpoint(scenario: Scenario, t_s: float) -> tuple[float, float]:
 def format_summary(s: RunSummary) -> str:
     lines = [f"controller {s.controller}: {s.cycles} cycles, {s.duration_s:g} s simulated in {s.wall_s:.3f} s "
              f"({s.speed:,.0f}x real time)"]
-    lines.append("  segment          setpoint h2/h4 [mm]  offset h2/h4 [mm] (last 100 s)  IAE h2/h4 [mm*s]")
+    lines.append("  over each segment's last 100 s: offset = signed mean of h - r (true level; measured),"
+                 " ripple = std of the true level")
+    lines.append("  segment          setpoint h2/h4 [mm]  offset h2/h4 [mm]  measured h2/h4 [mm]  "
+                 "ripple h2/h4 [mm]  IAE h2/h4 [mm*s]")
     for g in s.segments:
         lines.append(
             f"  {g.start_s:6.0f}-{g.end_s:<6.0f}  {g.setpoint_m[0]*1e3:7.1f} {g.setpoint_m[1]*1e3:7.1f}"
-            f"        {g.offset_h2_m*1e3:7.3f} {g.offset_h4_m*1e3:7.3f}"
-            f"                 {g.iae_h2_m_s*1e3:9.1f} {g.iae_h4_m_s*1e3:9.1f}"
+            f"      {g.offset_h2_m*1e3:+7.3f} {g.offset_h4_m*1e3:+7.3f}"
+            f"    {g.measured_offset_h2_m*1e3:+7.3f} {g.measured_offset_h4_m*1e3:+7.3f}"
+            f"      {g.ripple_h2_m*1e3:6.3f} {g.ripple_h4_m*1e3:6.3f}"
+            f"    {g.iae_h2_m_s*1e3:9.1f} {g.iae_h4_m_s*1e3:9.1f}"
         )
     lines.append(f"  worst level-limit violation {s.worst_level_violation_m*1e3:.3f} mm, "
                  f"worst flow-limit violation {s.worst_flow_violation_m3s*1e6:.4f} ml/s")

@@ -40,13 +40,13 @@ def test_mpc_is_offset_free_on_table2(table2_runs):
     run = table2_runs["mpc"]
     assert len(run.segments) == 2  # the setpoint moves at 500 s
     for seg in run.segments:
-        assert seg.offset_h2_m < 0.5e-3, seg
-        assert seg.offset_h4_m < 0.5e-3, seg
+        assert abs(seg.offset_h2_m) < 0.5e-3, seg
+        assert abs(seg.offset_h4_m) < 0.5e-3, seg
     assert run.failed_solves == 0
 
 
 def test_lqr_keeps_an_offset_on_table2(table2_runs):
-    worst = max(max(s.offset_h2_m, s.offset_h4_m) for s in table2_runs["lqr"].segments)
+    worst = max(max(abs(s.offset_h2_m), abs(s.offset_h4_m)) for s in table2_runs["lqr"].segments)
     assert worst > 2e-3
 
 
@@ -117,9 +117,9 @@ def test_other_scenarios_run_to_the_end_and_log_what_happened(tmp_path, name):
     assert running.min() >= LIMITS.flow_min_m3s - 1e-15 and running.max() <= LIMITS.flow_max_m3s + 1e-15
     if name == "unreachable-setpoint":
         assert run.clipped_targets > 0
-        assert run.segments[-1].offset_h2_m < 0.5e-3 and run.segments[-1].offset_h4_m < 0.5e-3
+        assert abs(run.segments[-1].offset_h2_m) < 0.5e-3 and abs(run.segments[-1].offset_h4_m) < 0.5e-3
     if name == "leak-and-valve":
-        assert run.segments[-1].offset_h2_m < 0.5e-3 and run.segments[-1].offset_h4_m < 0.5e-3
+        assert abs(run.segments[-1].offset_h2_m) < 0.5e-3 and abs(run.segments[-1].offset_h4_m) < 0.5e-3
     if name == "sensor-faults":
         cycles = [m for t, m, _ in messages if t == "/qtsd/cycle"]
         daq = [c for c in cycles if 800 <= c["t_s"] < 820]
@@ -135,14 +135,14 @@ def test_other_mismatches_stay_offset_free():
         base["plant"].update(gamma_a=ga, gamma_b=gb)
         run = run_scenario(type(DEFAULT_SCENARIO).model_validate(base), Config(), "mpc")
         for seg in run.segments:
-            assert seg.offset_h2_m < 0.5e-3 and seg.offset_h4_m < 0.5e-3, (ga, gb, seg)
+            assert abs(seg.offset_h2_m) < 0.5e-3 and abs(seg.offset_h4_m) < 0.5e-3, (ga, gb, seg)
 
 
 def test_sim_command_prints_summary_and_writes_log(tmp_path, capsys):
     log = tmp_path / "out.mcap"
     assert main(["sim", str(SCENARIOS / "paper-table2.toml"), "--log", str(log)]) == 0
     out = capsys.readouterr().out
-    assert "offset h2/h4" in out and "failed solves 0" in out
+    assert "offset h2/h4" in out and "ripple h2/h4" in out and "failed solves 0" in out
     assert log.stat().st_size > 0
 
 
@@ -269,3 +269,22 @@ def test_a_dry_run_too_long_to_hold_is_refused_before_it_starts(tmp_path, capsys
     err = capsys.readouterr().err
     assert "10000000 cycles" in err and "2500000" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x.mcap").exists()  # refused before anything was written
+
+
+def test_the_summary_offset_is_signed_and_the_noise_is_in_the_ripple_not_in_it():
+    """The paper's offset is the signed mean of the true level's error; the noise must not show up in it."""
+    base = DEFAULT_SCENARIO.model_dump()
+    base["plant"].update(sensor_noise_std_m=0.0)
+    quiet = run_scenario(type(DEFAULT_SCENARIO).model_validate(base), Config(), "mpc")
+    base["plant"].update(sensor_noise_std_m=2e-3)  # four times the paper's noise
+    noisy = run_scenario(type(DEFAULT_SCENARIO).model_validate(base), Config(), "mpc")
+    for q, n in zip(quiet.segments, noisy.segments):
+        # noise-free: offset and ripple both within 0.1 mm (the first segment still settles at 400-500 s)
+        assert abs(q.offset_h2_m) < 1e-4 and abs(q.offset_h4_m) < 1e-4 and q.ripple_h2_m < 1e-4, q
+        # noisy: the true level wanders (ripple), while its mean stays closer to the setpoint than the ripple
+        assert n.ripple_h2_m > 0.2e-3 and n.ripple_h4_m > 0.2e-3, n
+        assert n.measured_offset_h2_m != n.offset_h2_m  # the measured mean carries the noise the truth does not
+        assert abs(n.offset_h2_m) < n.ripple_h2_m and abs(n.offset_h4_m) < n.ripple_h4_m, n
+    # the LQR of the paper keeps an offset whose sign the summary shows: h2 below its setpoint, h4 above
+    lqr = run_scenario(DEFAULT_SCENARIO, Config(), "lqr").segments[-1]
+    assert lqr.offset_h2_m < -1e-3 and lqr.offset_h4_m > 3e-3, lqr
