@@ -9,7 +9,9 @@ taken from git (``git archive``), so this runs from a source checkout.
 What each round measures, on the paper's Table II scenario:
 - the controller step (observer + target + QP) in a closed loop on eq. (1);
 - the dry-run speed with recording off;
-- the recorder's cost per cycle: the same dry run with a log, minus without.
+- the recorder's cost per cycle: the same dry run with a log, minus without;
+- the Python function calls each of these makes (cProfile): on a loaded machine
+  the times scatter by tens of per cent, the call counts not at all.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from qtsd.config import parse_config
 from qtsd.control import OffsetFreeMpc
 
 config = parse_config({})
-steps = int(sys.argv[1])
+steps, dry_runs = int(sys.argv[1]), int(sys.argv[2])
 sc = DEFAULT_SCENARIO
 ctl = OffsetFreeMpc(config)
 truth = config.model.tanks().with_changes(gamma_a=sc.plant.gamma_a, gamma_b=sc.plant.gamma_b)
@@ -63,13 +65,27 @@ for k in range(steps):
     h = integrate(h, r.flows_m3s, truth, period)
 bare, logged = [], []
 with tempfile.TemporaryDirectory() as tmp:
-    for i in range(3):
+    for i in range(dry_runs):
         s = run_scenario(sc, config, "mpc")
         bare.append(s.wall_s / s.cycles)
         s = run_scenario(sc, config, "mpc", Path(tmp) / f"r{i}.mcap")
         logged.append(s.wall_s / s.cycles)
+# Python calls per unit of work: a figure the machine's load cannot move.
+import cProfile, pstats
+def calls(fn):
+    pr = cProfile.Profile()
+    pr.enable()
+    fn()
+    pr.disable()
+    return pstats.Stats(pr).total_calls
+ctl.reset()
+step_calls = calls(lambda: [ctl.step(np.array(sc.plant.initial_levels_m), (0.0935, 0.0675)) for _ in range(200)]) / 200
+with tempfile.TemporaryDirectory() as tmp:
+    bare_calls = calls(lambda: run_scenario(sc, config, "mpc")) / s.cycles
+    logged_calls = calls(lambda: run_scenario(sc, config, "mpc", Path(tmp) / "c.mcap")) / s.cycles
 print(json.dumps({"step_s": step_s, "cycle_bare_s": min(bare), "cycle_logged_s": min(logged),
-                  "duration_s": sc.duration_s, "cycles": s.cycles}))
+                  "duration_s": sc.duration_s, "cycles": s.cycles, "step_calls": step_calls,
+                  "cycle_bare_calls": bare_calls, "cycle_logged_calls": logged_calls}))
 """
 
 
@@ -89,7 +105,8 @@ def _extract(rev: str, into: Path) -> Path:
 
 
 def _round(tree: Path, steps: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", _ROUND, str(steps)], capture_output=True, text=True,
+    dry_runs = 3 if steps >= 100 else 1  # a short look (a test, a smoke run) takes one dry run each way
+    out = subprocess.run([sys.executable, "-c", _ROUND, str(steps), str(dry_runs)], capture_output=True, text=True,
                          env={"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"}, cwd=tree)
     if out.returncode != 0:
         raise QtsdError(f"qtsd bench --against: a round in {tree} failed: {out.stderr.strip().splitlines()[-1:]}")
@@ -101,7 +118,7 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         old = _extract(rev, Path(tmp) / "old")
         print(f"qtsd bench --against {rev}: {rounds} alternating rounds per tree, {steps} controller steps "
-              f"and 3+3 dry runs of the paper's scenario in each; new = {here}")
+              f"and up to 3+3 dry runs of the paper's scenario in each; new = {here}")
         results = {"old": [], "new": []}
         for i in range(rounds):
             for name, tree in (("old", old), ("new", here)):
@@ -117,9 +134,13 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
             "dry run [x real time]": rs[0]["duration_s"] / (np.median(bare) * 1e-6 * rs[0]["cycles"]),
             "dry-run cycle, no log [us]": np.median(bare),
             "recorder cost [us/cycle]": np.median(logged - bare),
+            "calls per controller step": rs[0]["step_calls"],
+            "calls per dry-run cycle": rs[0]["cycle_bare_calls"],
+            "calls per recorded cycle": rs[0]["cycle_logged_calls"] - rs[0]["cycle_bare_calls"],
         }
     print(f"{'figure':30s} {'old':>12s} {'new':>12s} {'new/old':>8s}")
     for key in figures["old"]:
         o, n = figures["old"][key], figures["new"][key]
         print(f"{key:30s} {o:12.1f} {n:12.1f} {n / o if o else float('nan'):8.2f}")
-    print("(a ratio below 1 is faster, except the dry-run speed, where above 1 is faster)")
+    print("(a ratio below 1 is faster, except the dry-run speed, where above 1 is faster; the Python calls\n"
+          " per unit of work, counted by cProfile, do not move with the machine's load as the times do)")
