@@ -69,8 +69,9 @@ def test_a_failed_write_is_safe_unconfirmed_with_unknown_outputs_until_a_write_s
     # The log leaves the unknown outputs out (no key per pump), and every message still meets the channel's schema.
     with open(log, "rb") as f:
         cycles = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
+    validator = jsonschema.Draft202012Validator(TOPICS["/qtsd/cycle"])
     for c in cycles:
-        jsonschema.validate(c, TOPICS["/qtsd/cycle"])
+        validator.validate(c)
     assert [c["mode"] for c in cycles[3:6]] == ["safe_unconfirmed"] * 3
     assert all(c["output_v"] == {} and c["pump_flow_m3s"] == {} for c in cycles[3:6])
 

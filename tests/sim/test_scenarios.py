@@ -81,8 +81,11 @@ def test_log_contract(table2_runs):
     cycles = [m for t, m, _ in messages if t == "/qtsd/cycle"]
     plant = [m for t, m, _ in messages if t == "/qtsd/sim/plant"]
     assert len(cycles) == len(plant) == table2_runs["mpc"].cycles == 375
+    validators = {topic: jsonschema.Draft202012Validator(schema) for topic, schema in schemas.items()}
+    for schema in schemas.values():
+        jsonschema.Draft202012Validator.check_schema(schema)
     for topic, message, _ in messages:
-        jsonschema.validate(message, schemas[topic])
+        validators[topic].validate(message)  # one validator per channel: validate() would rebuild it per message
     cycles = [to_record("/qtsd/cycle", c) for c in cycles]  # as the qtsd tools read them: lists
     for c in cycles:
         assert len(c["levels_m"]) == 4 and len(c["setpoint_m"]) == 2 and len(c["pump_flow_m3s"]) == 2
