@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,6 +17,10 @@ from qtsd.recording.reader import to_record
 from qtsd.service.control_socket import request
 
 ROOT = Path(__file__).resolve().parents[2]
+# What a stop must beat: systemd kills the service once TimeoutStopSec has passed after SIGTERM
+# (systemd.service(5)), so a daemon that closes its log and sets the pumps safe must be done by then.
+STOP_TIMEOUT_S = float(re.search(r"^TimeoutStopSec=(\d+)s$", (ROOT / "systemd" / "qtsd.service").read_text(),
+                                 re.M).group(1))
 
 
 class DaemonProcess:

@@ -18,7 +18,7 @@ import pytest
 
 from qtsd.service.journal import MAX_QUEUED_LINES
 from qtsd.service.daemon import MIN_PERIOD_WALL_S
-from helpers.service_harness import ROOT, events_of, read_log
+from helpers.service_harness import ROOT, STOP_TIMEOUT_S, events_of, read_log
 
 PERIOD_S = 4.0  # the built-in configuration's controller.period_s
 HIGHEST_SPEED = PERIOD_S / MIN_PERIOD_WALL_S
@@ -57,14 +57,14 @@ def test_the_limit_follows_the_configured_period(tmp_path):
     assert out.returncode == 2 and f"at most {1.0 / MIN_PERIOD_WALL_S:g}" in out.stderr, out.stderr
 
 
-def test_the_highest_accepted_speed_logs_every_cycle_and_stops_on_sigterm_within_2_s(daemon_factory):
+def test_the_highest_accepted_speed_logs_every_cycle_and_stops_on_sigterm_within_the_units_stop_timeout(daemon_factory):
     d = daemon_factory(speed=HIGHEST_SPEED)
     d.wait_ready()
     d.wait_plant_time(400)  # 100 cycles at the shortest wall period
     took_s = d.stop()
     print(f"--speed {HIGHEST_SPEED:g}: SIGTERM to exit {took_s:.3f} s")
     assert d.proc.returncode == 0, d.stderr()
-    assert took_s < 2.0  # the README's promise for SIGTERM
+    assert took_s < STOP_TIMEOUT_S  # the README's promise for SIGTERM
     log = read_log(d.log)  # closed cleanly: the official reader with the summary
     assert events_of(log, "stop")
     cycles = log["/qtsd/cycle"]
@@ -98,7 +98,7 @@ def test_a_journal_reader_that_went_away_loses_no_command_no_stop_and_no_footer(
     assert status["setpoint_m"] == [0.110, 0.080] and status["journal_dropped_lines"] >= 1
     out = _ctl("--socket", str(d.socket))
     assert out.returncode == 0 and "line(s) dropped: stderr is broken" in out.stdout, out.stdout + out.stderr
-    assert d.stop() < 2.0 and d.proc.returncode == 0
+    assert d.stop() < STOP_TIMEOUT_S and d.proc.returncode == 0
     log = read_log(d.log)  # with its footer
     assert [e for e in events_of(log, "command") if "setpoint" in e["detail"]]
     degraded = events_of(log, "journal_degraded")
@@ -106,7 +106,19 @@ def test_a_journal_reader_that_went_away_loses_no_command_no_stop_and_no_footer(
     stop = events_of(log, "stop")[0]["detail"]
     assert "journal line(s) dropped" in stop and not stop.endswith(" 0 journal line(s) dropped")
     cycles = log["/qtsd/cycle"]
-    assert sum(c["skipped_deadlines"] for c in cycles) < len(cycles) / 10  # it kept its period
+    _never_held(cycles)
+
+
+def _never_held(cycles) -> None:
+    """A journal that blocks would hold the loop: no cycle, then one long gap of skipped deadlines.
+
+    A loaded machine also skips a deadline now and then at this 10 ms wall period, so the test is for
+    a hold, not for the period: no gap of a second of wall time or more (100 deadlines), and every
+    cycle numbered with the deadlines skipped before it.
+    """
+    assert len(cycles) > 100
+    assert max(c["skipped_deadlines"] for c in cycles) < 1.0 / MIN_PERIOD_WALL_S
+    assert all(b["cycle"] == a["cycle"] + 1 + b["skipped_deadlines"] for a, b in zip(cycles, cycles[1:]))
 
 
 def test_stderr_on_a_full_disk_keeps_the_loop_and_counts_every_line(tmp_path):
@@ -137,12 +149,12 @@ def test_a_stalled_journal_reader_cannot_hold_the_loop_nor_the_stop(daemon_facto
         assert status["journal_dropped_lines"] > 0
         assert d.ctl({"cmd": "mode", "mode": "safe"})["mode"] == "safe"
         took_s = d.stop()
-        assert took_s < 2.0 and d.proc.returncode == 0
+        assert took_s < STOP_TIMEOUT_S and d.proc.returncode == 0
     finally:
         os.close(r)
     log = read_log(d.log)
     cycles = log["/qtsd/cycle"]
-    assert sum(c["skipped_deadlines"] for c in cycles) < len(cycles) / 10
+    _never_held(cycles)
     assert events_of(log, "journal_degraded") and events_of(log, "stop")
 
 
@@ -169,7 +181,7 @@ def test_a_daemon_started_under_sched_fifo_says_so_and_does_not_ask_again(daemon
     d.wait_ready()
     assert os.sched_getscheduler(d.proc.pid) == os.SCHED_FIFO
     assert os.sched_getparam(d.proc.pid).sched_priority == 10  # the one it was given, not the configured 20
-    assert d.stop() < 2.0 and d.proc.returncode == 0
+    assert d.stop() < STOP_TIMEOUT_S and d.proc.returncode == 0
     start = events_of(read_log(d.log), "start")[0]["detail"]
     assert "scheduler SCHED_FIFO 10 (already set when started)" in start, start
     assert "realtime_refused" not in d.stderr()

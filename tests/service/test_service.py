@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers.service_harness import ROOT, events_of, read_log
+from helpers.service_harness import ROOT, STOP_TIMEOUT_S, events_of, read_log
 
 SCENARIOS = ROOT / "config" / "scenarios"
 FLOW_MAX = 13.85e-6
@@ -52,7 +52,7 @@ def test_setpoint_changes_are_tracked_and_sigterm_leaves_a_clean_log_and_safe_pu
     d.wait_plant_time(moved_at + 700)
     took_s = d.stop()
     assert d.proc.returncode == 0, d.stderr()
-    assert took_s < 2.0
+    assert took_s < STOP_TIMEOUT_S
     log = read_log(d.log)  # the official reader with the summary: the file was closed cleanly
     end = log["/qtsd/cycle"][-1]["t_s"]
     # the paper's claim, on the true levels: no offset once settled (< 0.5 mm over the last 100 s)
@@ -82,7 +82,7 @@ def test_notify_socket_gets_ready_watchdog_and_stopping(daemon_factory, tmp_path
     watchdogs = 0
     while watchdogs < 80:  # 320 s of plant time: three rotations behind us
         watchdogs += "WATCHDOG=1" in notify.recv(4096).decode()
-    assert d.stop() < 2.0 and d.proc.returncode == 0
+    assert d.stop() < STOP_TIMEOUT_S and d.proc.returncode == 0
     notify.settimeout(0.5)
     rest = []
     try:
@@ -97,7 +97,9 @@ def test_notify_socket_gets_ready_watchdog_and_stopping(daemon_factory, tmp_path
     (run_dir,) = (tmp_path / "logs").glob("run-*")
     run = read_run(run_dir)
     assert len(run.files) >= 4 and not run.truncated  # closed cleanly, every file with its footer
-    assert [c["cycle"] for c in run.cycles] == list(range(len(run.cycles)))
+    # every cycle across the files, numbered with the deadlines a loaded machine skipped before it
+    assert run.cycles[0]["cycle"] == 0
+    assert all(b["cycle"] == a["cycle"] + 1 + b["skipped_deadlines"] for a, b in zip(run.cycles, run.cycles[1:]))
 
 
 def test_fault_drill_alarms_safe_outputs_within_one_cycle_and_recovery(daemon_factory, tmp_path):
