@@ -116,11 +116,16 @@ class ControllerSection(Section):
     # whenever the QP can hold them.
     level_limit_penalty_per_m: Annotated[float, Field(ge=1.0, le=1e12)] = 1e7
     solver_max_iter: Annotated[int, Field(ge=5, le=1000)] = 100
+    # When the limits keep both h2 and h4 from their setpoints: the first named is held as
+    # close as the limits allow, the other gives way ([]: traded by the weights above).
+    target_priority: Annotated[list[Literal["h2", "h4"]], Field(max_length=2)] = []
 
     @model_validator(mode="after")
     def _free_moves_within_horizon(self):
         if self.control_horizon > self.horizon:
             raise ValueError(f"control_horizon ({self.control_horizon}) must not exceed horizon ({self.horizon})")
+        if len(set(self.target_priority)) != len(self.target_priority):
+            raise ValueError(f"target_priority {self.target_priority} names an output twice")
         return self
 
 

@@ -46,6 +46,9 @@ class StepResult:
     # Per tank, the worst violation of its level limits (lower or upper) the plan accepts over the
     # horizon: the QP's soft-limit slacks. NaN: no plan (the LQR, a failed solve).
     level_slack_m: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
+    # The controlled outputs ("h2", "h4") whose steady-state target is not their setpoint: the
+    # limits made them give way (target_clipped); () when the target is the setpoint.
+    target_gave_way: tuple[str, ...] = ()
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.runtime.record)."""
@@ -105,7 +108,8 @@ class OffsetFreeMpc:
         self.weights = weights_from_config(config)
         self.observer_design = design_observer(self.model, config.observer)
         self.observer = Observer(self.observer_design)
-        self.targets = TargetCalculator(self.model, np.diag(self.weights.Q)[list(CONTROLLED)])
+        self.targets = TargetCalculator(self.model, np.diag(self.weights.Q)[list(CONTROLLED)],
+                                        tuple(config.controller.target_priority))
         c = config.controller
         self.qp = MpcQp(self.model, c.horizon, c.control_horizon, self.weights, c.solver_max_iter)
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
@@ -179,6 +183,7 @@ class OffsetFreeMpc:
             target_levels_m=m.levels_from_x(target.x),
             target_flows_m3s=m.flows_from_u(target.u),
             target_clipped=target.clipped,
+            target_gave_way=target.gave_way,
             qp_status=sol.status,
             qp_iterations=sol.iterations,
             qp_solve_s=sol.solve_time_s,

@@ -6,6 +6,13 @@ outside the level limits (an unreachable setpoint, a large mismatch, a leak),
 the target becomes the steady state of the model that gets h2, h4 as close to
 r as the limits allow: flows hard, levels soft with an exact penalty, so the
 problem always has a solution. The result says whether it was clipped.
+
+With a priority (``controller.target_priority``, e.g. h2 before h4) the
+constrained target is lexicographic: first the steady state that brings the
+first output as close to its setpoint as the limits allow, then, with that
+output held there by an equality, the one closest for the other. Without one,
+the two errors are traded by the tracking weights. The result names the
+outputs that gave way (a target more than GAVE_WAY_MM from the setpoint).
 """
 
 from __future__ import annotations
@@ -20,6 +27,8 @@ from qtsd.control.model import LinearModel, all_true
 # A target within this much (internal units: mm, ml/s) of a limit counts as inside.
 LIMIT_TOLERANCE = 1e-9
 LEVEL_SLACK_PENALTY = 1e4  # per mm of steady-state level violation; dwarfs any tracking gradient
+GAVE_WAY_MM = 1e-3  # a controlled output whose target is further than this from its setpoint gave way
+OUTPUTS = ("h2", "h4")  # the controlled outputs, in the order of H
 
 
 @dataclass(frozen=True)
@@ -27,11 +36,14 @@ class Target:
     x: np.ndarray  # scaled deviation from h0
     u: np.ndarray  # scaled deviation from q0
     clipped: bool
+    gave_way: tuple[str, ...] = ()  # the controlled outputs (OUTPUTS) whose target is not their setpoint
 
 
 class TargetCalculator:
-    def __init__(self, model: LinearModel, tracking_weight: np.ndarray):
+    def __init__(self, model: LinearModel, tracking_weight: np.ndarray, priority: tuple[str, ...] = ()):
+        """``priority``: output names (OUTPUTS), most important first; () trades them by weight."""
         self.model = model
+        self._first = OUTPUTS.index(priority[0]) if priority else None
         n = 4
         A, B = model.A, model.B
         square = np.block([[A - np.eye(n), B], [model.H @ model.C, np.zeros((2, 2))]])
@@ -48,27 +60,46 @@ class TargetCalculator:
         self._tracking_weight = np.asarray(tracking_weight)  # on (h2, h4) errors
         # The constrained problem's Hessian, G and flow bounds never change: set up at start
         # and again by reset(), updated in between (see MpcQp.reset for why).
-        HG = model.H @ self._G
-        self._HGW = HG.T @ np.diag(self._tracking_weight)
-        P = np.zeros((6, 6))
-        P[:2, :2] = 2 * self._HGW @ HG + 1e-9 * np.eye(2)
-        P[2:, 2:] = 1e-6 * np.eye(4)
+        self._HG = HG = model.H @ self._G
         Gm = np.zeros((8, 6))
         Gm[:4, :2] = self._G
         Gm[:4, 2:] = np.eye(4)  # G u + s >= x_min - g
         Gm[4:, :2] = self._G
         Gm[4:, 2:] = -np.eye(4)  # G u - s <= x_max - g
-        self._problem = (np.asfortranarray(P), np.asfortranarray(Gm),
-                         np.concatenate([model.u_min, np.zeros(4)]), np.concatenate([model.u_max, np.full(4, np.inf)]))
+        self._Gm = np.asfortranarray(Gm)
+        self._bounds = (np.concatenate([model.u_min, np.zeros(4)]), np.concatenate([model.u_max, np.full(4, np.inf)]))
+        if self._first is None:
+            self._stages = (self._stage(self._tracking_weight),)
+        else:  # lexicographic: the first output alone, then the other with the first held by an equality
+            alone = np.zeros(2)
+            alone[self._first] = self._tracking_weight[self._first]
+            other = self._tracking_weight - alone
+            held = np.zeros((1, 6))
+            held[0, :2] = HG[self._first]
+            self._stages = (self._stage(alone), self._stage(other, held))
         self.reset()
 
+    def _stage(self, weight: np.ndarray, equality: np.ndarray | None = None):
+        """One least-squares problem over [u; s]: its P, the linear term per (H g - r), and an equality row."""
+        HGW = self._HG.T @ np.diag(weight)
+        P = np.zeros((6, 6))
+        P[:2, :2] = 2 * HGW @ self._HG + 1e-9 * np.eye(2)
+        P[2:, 2:] = 1e-6 * np.eye(4)
+        return np.asfortranarray(P), HGW, equality
+
     def reset(self) -> None:
-        """A new PIQP solver for the constrained target, set up with neutral vectors."""
-        P, Gm, x_l, x_u = self._problem
-        self._solver = piqp.DenseSolver()
-        self._solver.settings.verbose = False
-        c, h_l, h_u = self._vectors(np.zeros(self.model.n_disturbances), np.zeros(2))
-        self._solver.setup(P, c, None, None, Gm, h_l, h_u, x_l, x_u)
+        """New PIQP solvers for the constrained target, set up with neutral vectors."""
+        self._solvers = []
+        x_l, x_u = self._bounds
+        zero_d = np.zeros(self.model.n_disturbances)
+        for P, HGW, equality in self._stages:
+            solver = piqp.DenseSolver()
+            solver.settings.verbose = False
+            c, h_l, h_u = self._vectors(zero_d, np.zeros(2), HGW)
+            b = None if equality is None else np.zeros(1)
+            solver.setup(P, c, None if equality is None else np.asfortranarray(equality), b,
+                         self._Gm, h_l, h_u, x_l, x_u)
+            self._solvers.append(solver)
 
     def exact(self, d_hat: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sol = self._from_d @ d_hat + self._from_r @ r
@@ -81,26 +112,38 @@ class TargetCalculator:
             return Target(x=sol[:4], u=sol[4:], clipped=False)
         return self._constrained(d_hat, r)
 
-    def _vectors(self, d_hat: np.ndarray, r: np.ndarray):
+    def _vectors(self, d_hat: np.ndarray, r: np.ndarray, HGW: np.ndarray):
         m = self.model
         g = self._steady_inv @ (m.Bd @ d_hat)
-        c = np.concatenate([2 * self._HGW @ (m.H @ g - r), np.full(4, LEVEL_SLACK_PENALTY)])
+        c = np.concatenate([2 * HGW @ (m.H @ g - r), np.full(4, LEVEL_SLACK_PENALTY)])
         h_l = np.concatenate([m.x_min - g, np.full(4, -np.inf)])
         h_u = np.concatenate([np.full(4, np.inf), m.x_max - g])
         return c, h_l, h_u
 
     def _constrained(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
-        """min ||H x - r||_W^2 + rho * sum(s)  s.t.  x = G u + g, u in limits, x_min - s <= x <= x_max + s."""
+        """min ||H x - r||_W^2 + rho * sum(s)  s.t.  x = G u + g, u in limits, x_min - s <= x <= x_max + s.
+
+        With a priority, two such problems: W on the first output alone, then W on the other
+        with the first output's steady state held where the first problem put it.
+        """
         m = self.model
         # variables: u (2), s (4); a tiny quadratic on s keeps the Hessian definite
-        c, h_l, h_u = self._vectors(d_hat, r)
-        self._solver.update(c=c, h_l=h_l, h_u=h_u)
-        status = self._solver.solve()
-        if status == piqp.PIQP_SOLVED:
-            u = np.clip(self._solver.result.x[:2], m.u_min, m.u_max)
-        else:
+        g = self._steady_inv @ (m.Bd @ d_hat)
+        u = None
+        for (_, HGW, equality), solver in zip(self._stages, self._solvers):
+            c, h_l, h_u = self._vectors(d_hat, r, HGW)
+            if equality is None:
+                solver.update(c=c, h_l=h_l, h_u=h_u)
+            else:  # the first output held at what the first stage reached: HG u = H x - H g
+                solver.update(c=c, h_l=h_l, h_u=h_u, b=np.array([self._HG[self._first] @ u]))
+            if solver.solve() != piqp.PIQP_SOLVED:
+                u = None
+                break
+            u = np.clip(solver.result.x[:2], m.u_min, m.u_max)
+        if u is None:
             # Cannot happen for a convex box-constrained problem, but never pass garbage on:
             # hold the flows of the exact target, clipped to the pump limits.
             u = np.clip(self.exact(d_hat, r)[1], m.u_min, m.u_max)
-        g = self._steady_inv @ (m.Bd @ d_hat)
-        return Target(x=self._G @ u + g, u=u, clipped=True)
+        x = self._G @ u + g
+        miss = np.abs(m.H @ x - r) > GAVE_WAY_MM
+        return Target(x=x, u=u, clipped=True, gave_way=tuple(name for name, off in zip(OUTPUTS, miss) if off))

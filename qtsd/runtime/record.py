@@ -61,6 +61,9 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     _vec("target_levels_m", TANKS, "steady-state target levels", lambda r: _list(r.target_levels_m)),
     _vec("target_flows_m3s", PUMPS, "steady-state target flows", lambda r: _list(r.target_flows_m3s)),
     Field("target_clipped", BOOL, from_step=lambda r: bool(r.target_clipped)),
+    Field("target_gave_way", {"type": "string", "description": "the controlled outputs whose target is not "
+                                                             "their setpoint, e.g. h4 or h2,h4; left out: none"},
+          from_step=lambda r: ",".join(r.target_gave_way) or None),
     Field("qp_status", STR, from_step=lambda r: r.qp_status),
     Field("qp_iterations", COUNT, from_step=lambda r: int(r.qp_iterations)),
     Field("qp_solve_s", NUM, from_step=lambda r: float(r.qp_solve_s)),
