@@ -58,6 +58,10 @@ class ModelSection(Section):
     tank_height_m: Annotated[float, Field(gt=0, le=LEVEL_MAX_M)] = 0.20
     # Linearisation point: the pump flows of eq. (10); the levels follow from (5).
     operating_flows_m3s: Annotated[list[Flow], Field(min_length=2, max_length=2)] = [8.33e-6, 7.5e-6]
+    # "fixed": the MPC's model stays linearised there. "target": successive linearisation, re-linearised
+    # at the target's steady state whenever that lies more than relinearise_threshold_m (any tank) away.
+    linearisation: Literal["fixed", "target"] = "fixed"
+    relinearise_threshold_m: Annotated[float, Field(ge=1e-4, le=1.0)] = 0.005
 
     @model_validator(mode="after")
     def _holes_smaller_than_tanks(self):

@@ -79,6 +79,10 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.recorder import run_recorder_bench
 
         run_recorder_bench(args.config, args.cycles)
+    elif args.relinearise:
+        from qtsd.tools.bench.controller import run_relinearise_bench
+
+        run_relinearise_bench(args.config, args.cycles)
     elif args.drivers:
         from qtsd.tools.bench.controller import run_driver_bench
 
@@ -255,6 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
     b.add_argument("--drivers", action="store_true",
                    help="instead: time each hardware driver's read and write against its test double or emulator")
+    b.add_argument("--relinearise", action="store_true",
+                   help="instead: the cycle time of model.linearisation = \"target\" while it re-linearises, and "
+                        "the IAE of a far setpoint step with each linearisation")
     b.add_argument("--against", metavar="REV",
                    help="instead: controller step, dry run and recorder of this tree against git revision REV, "
                         "in alternating rounds, with ratios")

@@ -19,10 +19,13 @@ from scipy.linalg import solve_discrete_are
 from qtsd.config import Config
 from qtsd.errors import DesignError
 from qtsd.runtime.record import step_record
-from qtsd.control.model import CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model
+from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
+                                 linear_model_at)
 from qtsd.control.mpc import MpcQp, MpcWeights
-from qtsd.control.observer import Observer, design_observer
+from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
+from qtsd.control.riccati import dare_stages
 from qtsd.control.target import TargetCalculator
+from qtsd.plant.physics import flows_for_setpoint, steady_state_levels
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,11 @@ class StepResult:
     # The controlled outputs ("h2", "h4") whose steady-state target is not their setpoint: the
     # limits made them give way (target_clipped); () when the target is the setpoint.
     target_gave_way: tuple[str, ...] = ()
+    # Where the model that computed this step is linearised (model.linearisation): the pump flows of
+    # its operating point (the levels follow from eq. (5)); NaN for the LQR, which has no such record.
+    operating_flows_m3s: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    # This step ended by switching to a model re-linearised at operating_flows_m3s of the next step.
+    relinearised: bool = False
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.runtime.record)."""
@@ -97,27 +105,149 @@ class SetpointHold:
         return held, f"setpoint {sp.tolist()} is not finite: held {held.tolist()} m"
 
 
+CACHED_OPERATING_POINTS = 16  # models kept for a return to an operating point (a few hundred kB each)
+
+
 class OffsetFreeMpc:
-    """Observer (14) -> target (17) -> QP (19)-(20), per Section III's algorithm."""
+    """Observer (14) -> target (17) -> QP (19)-(20), per Section III's algorithm.
+
+    With ``model.linearisation = "target"``, successive linearisation: when the steady state of
+    the model at the target's flows lies more than ``model.relinearise_threshold_m`` (any tank)
+    from the operating point, the model is re-linearised there and the observer gain, the
+    terminal weight, the QP and the target calculation are rebuilt. The rebuild is spread over
+    the next cycles, a slice a cycle (``_stages``: about ten cycles), so no cycle carries all of
+    it; Riccati equations are solved by doubling (riccati.py). The last CACHED_OPERATING_POINTS
+    models are kept: a return to one switches in a cycle. The switch is bumpless: the estimate, the
+    flows and the plan move to the new deviation coordinates unchanged in absolute terms, and the
+    disturbance estimate takes up the difference between the two models' one-step predictions,
+    so the next prior is the one the old model would have made.
+    """
 
     kind = "mpc"
 
     def __init__(self, config: Config, model: LinearModel | None = None):
         self.config = config
-        self.model = model or build_linear_model(config)
         self.weights = weights_from_config(config)
-        self.observer_design = design_observer(self.model, config.observer)
+        self._priority = tuple(config.controller.target_priority)
+        self._tanks = config.model.tanks()
+        self._successive = config.model.linearisation == "target"
+        self._threshold_m = config.model.relinearise_threshold_m
+        self._initial = self._parts(model or build_linear_model(config))
+        self._use(*self._initial)
+        # Operating points built before, most recent last: a setpoint that returns switches at once.
+        self._cache = {tuple(np.round(self.model.operating_flows_m3s * FLOW_SCALE, 6)): self._initial}
         self.observer = Observer(self.observer_design)
-        self.targets = TargetCalculator(self.model, np.diag(self.weights.Q)[list(CONTROLLED)],
-                                        tuple(config.controller.target_priority))
-        c = config.controller
-        self.qp = MpcQp(self.model, c.horizon, c.control_horizon, self.weights, c.solver_max_iter)
+        self._rebuild = None  # the rebuild in progress (a generator), or None
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
         self._setpoint = SetpointHold(self.model)
 
+    def _parts(self, model: LinearModel, fast: bool = False):
+        """The model and everything designed on it, at once. ``fast``: Riccati equations by doubling."""
+        if not fast:
+            c = self.config.controller
+            return (model, design_observer(model, self.config.observer),
+                    MpcQp(model, c.horizon, c.control_horizon, self.weights, c.solver_max_iter),
+                    TargetCalculator(model, np.diag(self.weights.Q)[list(CONTROLLED)], self._priority))
+        stages = self._stages(model)
+        while True:
+            try:
+                next(stages)
+            except StopIteration as done:
+                return done.value
+
+    def _use(self, model, design, qp, targets) -> None:
+        self.model, self.observer_design, self.qp, self.targets = model, design, qp, targets
+
+    def _stages(self, model: LinearModel):
+        """The parts designed on ``model``, one slice per cycle (a ``yield`` between slices, each a few
+        hundred microseconds of work): the observer's and the terminal weight's Riccati equations by
+        doubling, the QP's matrices in three slices, PIQP's setup, the target calculation."""
+        c, cfg = self.config.controller, self.config.observer
+        design_P = None
+        if cfg.design == "kalman":
+            Aa, _, Ca = augmented(model)
+            design_P = yield from dare_stages(Aa.T, Ca.T, *kalman_noise(cfg, Aa.shape[0], Ca.shape[0]))
+            yield
+        design = design_observer(model, cfg, riccati_P=design_P)
+        yield
+        w = self.weights
+        terminal_P = yield from dare_stages(model.A, model.B, w.Q, w.R)
+        yield
+        qp = yield from MpcQp.in_stages(model, c.horizon, c.control_horizon, w, c.solver_max_iter, terminal_P)
+        yield
+        return model, design, qp, TargetCalculator(model, np.diag(w.Q)[list(CONTROLLED)], self._priority)
+
+    def _rebuild_at(self, flows_m3s):
+        """The rebuild at ``flows_m3s`` as a generator; a point built before is taken from the cache."""
+        key = tuple(np.round(np.asarray(flows_m3s) * FLOW_SCALE, 6))
+        parts = self._cache.pop(key, None)
+        if parts is None:
+            model = linear_model_at(self.model, self._tanks, self.config.limits, flows_m3s)
+            yield
+            parts = yield from self._stages(model)
+        else:
+            parts[2].reset()  # fresh solvers, as when built: PIQP's last bits depend on what it solved before
+            parts[3].reset()
+        self._cache[key] = parts  # the most recent last
+        while len(self._cache) > CACHED_OPERATING_POINTS:
+            del self._cache[next(iter(self._cache))]
+        return parts
+
+    def _successive_linearisation(self, target_levels_m: np.ndarray) -> bool:
+        """After a step: start, continue or finish a rebuild. True when this step switched models.
+
+        The new operating point is the model's own steady state at the target's h2 and h4 (the
+        inverse of eq. (5)), flows clipped to the limits: there the re-linearised model's target
+        is its operating point, so one rebuild follows a setpoint step, not a chase of the
+        linear model's extrapolated target flows."""
+        if self._rebuild is None:
+            flows, levels = flows_for_setpoint(*target_levels_m[list(CONTROLLED)], self._tanks)
+            lim = self.config.limits
+            clipped = np.minimum(np.maximum(flows, lim.flow_min_m3s), lim.flow_max_m3s)
+            if np.any(clipped != flows):
+                levels = steady_state_levels(clipped, self._tanks)
+            if not np.max(np.abs(levels - self.model.operating_levels_m)) > self._threshold_m:
+                return False
+            self._rebuild = self._rebuild_at(clipped)
+        try:
+            next(self._rebuild)
+            return False
+        except StopIteration as done:
+            self._rebuild = None
+            self._switch(*done.value)
+            return True
+
+    def _switch(self, model: LinearModel, design, qp, targets) -> None:
+        """Bumpless transfer to ``model``: the absolute estimate, flows and plan stay what they were."""
+        old = self.model
+        shift_x = (old.operating_levels_m - model.operating_levels_m) * LEVEL_SCALE
+        shift_u = (old.operating_flows_m3s - model.operating_flows_m3s) * FLOW_SCALE
+        z = self.observer.z
+        if z is not None:
+            x, d = z[:4], z[4:]
+            u = self._u_last if self._u_last is not None else np.zeros(2)
+            predicted = old.A @ x + old.B @ u + old.Bd @ d + shift_x  # the old model's prior, new coordinates
+            x_new, u_new = x + shift_x, u + shift_u
+            d_new = np.linalg.lstsq(model.Bd, predicted - model.A @ x_new - model.B @ u_new, rcond=None)[0]
+
+            self.observer = Observer(design)
+            self.observer.z = np.concatenate([x_new, d_new])
+        else:
+            self.observer = Observer(design)
+        if self._u_last is not None:
+            self._u_last = self._u_last + shift_u
+        if self._plan is not None:
+            self._plan = self._plan + shift_u
+        self._use(model, design, qp, targets)
+
     def reset(self) -> None:
+        """Start again as at start: from the next measurement, on the model linearised where configured."""
+        if self.model is not self._initial[0]:
+            self._use(*self._initial)
+            self.observer = Observer(self.observer_design)
+        self._rebuild = None
         self.observer.z = None
         self.targets.reset()
         self.qp.reset()
@@ -126,15 +256,25 @@ class OffsetFreeMpc:
         self._plan_age = 0
         self._setpoint.reset()
 
-    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m) -> None:
+    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None) -> None:
         """Stand where the controller that logged a cycle stood after it (a replay of part of a log):
-        its estimate and disturbance estimate, the flows it asked for, and its setpoint."""
+        its estimate and disturbance estimate, the flows it asked for, and its setpoint; with a
+        successive linearisation, also the operating point its model had (the record's
+        ``operating_flows_m3s``; None: the configured one)."""
         self.reset()
+        if self._successive and operating_flows_m3s is not None and np.all(np.isfinite(operating_flows_m3s)):
+            self._use(*self._parts(linear_model_at(self.model, self._tanks, self.config.limits,
+                                                   operating_flows_m3s), fast=True))
+            self.observer = Observer(self.observer_design)
         m = self.model
         self.observer.z = np.concatenate([m.x_from_levels(estimate_m),
                                           np.asarray(disturbance_m, dtype=float) * LEVEL_SCALE])
         self._u_last = m.u_from_flows(flows_m3s)
         self._setpoint(setpoint_m)
+
+    def coast(self, applied_flows_m3s=None) -> None:
+        """No measurement this cycle: carry the estimate one period on the model."""
+        self.observer.coast(self._previous_input(applied_flows_m3s))
 
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
@@ -144,10 +284,6 @@ class OffsetFreeMpc:
         if self._u_last is not None:
             return self._u_last
         return np.zeros(2)  # first cycle: the operating point
-
-    def coast(self, applied_flows_m3s=None) -> None:
-        """No measurement this cycle: carry the estimate one period on the model."""
-        self.observer.coast(self._previous_input(applied_flows_m3s))
 
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
         m = self.model
@@ -176,14 +312,19 @@ class OffsetFreeMpc:
         self._u_last = moves[0]
         if setpoint_note:
             fallback = setpoint_note if fallback is None else f"{setpoint_note}; {fallback}"
+        target_levels_m, target_flows_m3s = m.levels_from_x(target.x), m.flows_from_u(target.u)
+        estimate_m, disturbance_m = m.levels_from_x(x_hat), d_hat / LEVEL_SCALE
+        relinearised = self._successive and self._successive_linearisation(target_levels_m)
         return StepResult(
             flows_m3s=planned_flows[0],
-            estimate_m=m.levels_from_x(x_hat),
-            disturbance_m=d_hat / LEVEL_SCALE,
-            target_levels_m=m.levels_from_x(target.x),
-            target_flows_m3s=m.flows_from_u(target.u),
+            estimate_m=estimate_m,
+            disturbance_m=disturbance_m,
+            target_levels_m=target_levels_m,
+            target_flows_m3s=target_flows_m3s,
             target_clipped=target.clipped,
             target_gave_way=target.gave_way,
+            operating_flows_m3s=m.operating_flows_m3s,
+            relinearised=relinearised,
             qp_status=sol.status,
             qp_iterations=sol.iterations,
             qp_solve_s=sol.solve_time_s,

@@ -9,13 +9,13 @@ Proposition 1, Proposition 4) are done here, when the model is built.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from qtsd.config import Config
 from qtsd.errors import DesignError
-from qtsd.plant.physics import discretise, linearise, steady_state_levels
+from qtsd.plant.physics import TankParameters, discretise, linearise, steady_state_levels
 
 LEVEL_SCALE = 1e3  # internal level unit: mm
 FLOW_SCALE = 1e6  # internal flow unit: ml/s
@@ -146,4 +146,51 @@ def build_linear_model(config: Config) -> LinearModel:
         x_max=(lim.level_max_m - h0) * LEVEL_SCALE,
         u_min=(lim.flow_min_m3s - q0) * FLOW_SCALE,
         u_max=(lim.flow_max_m3s - q0) * FLOW_SCALE,
+    )
+
+
+TAYLOR_TERMS = 14  # with ||M|| <= 1/2 after scaling, the series' remainder is below 1e-16 relative
+
+
+def zero_order_hold(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """physics.discretise (the exact ZOH, exp([[A, B], [0, 0]] T)) in numpy alone, for a cycle's budget.
+
+    scipy's expm runs in scipy's own OpenBLAS, whose threads, idle between calls, take 10-15 ms
+    to wake on a loaded machine (measured: 11-15 ms a call against 0.3 ms with one BLAS thread).
+    Here: scaling and squaring with a Taylor series (Moler and Van Loan, "Nineteen dubious ways to
+    compute the exponential of a matrix, twenty-five years later", SIAM Review 45(1), 2003,
+    method 3); tests/control compare it with discretise.
+    """
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A * period_s
+    M[:n, n:] = B * period_s
+    squarings = max(0, int(np.ceil(np.log2(max(np.abs(M).sum(axis=1).max(), 1e-300) / 0.5))))
+    M /= 2.0 ** squarings
+    term, E = np.eye(n + m), np.eye(n + m)
+    for k in range(1, TAYLOR_TERMS + 1):
+        term = term @ M / k
+        E += term
+    for _ in range(squarings):
+        E = E @ E
+    return E[:n, :n], E[:n, n:]
+
+
+def linear_model_at(model: LinearModel, tanks: TankParameters, limits, flows_m3s) -> LinearModel:
+    """``model`` re-linearised at the steady state of eq. (5) for ``flows_m3s`` (clipped to the flow
+    limits), eq. (9) per ERRATA.md, and re-discretised at its period: the successive linearisation.
+
+    Everything but the operating point, (A, B) and the limits in deviation coordinates is
+    ``model``'s own (B_d, C, H). The checks of build_linear_model are not repeated: controllability
+    and the target equations (17) depend on the split ratios, not on where the model is linearised,
+    and every steady state with flows within the limits has h1 > h2 > 0 and h3 > h4 > 0.
+    """
+    q0 = np.minimum(np.maximum(np.asarray(flows_m3s, dtype=float), limits.flow_min_m3s), limits.flow_max_m3s)
+    h0 = steady_state_levels(q0, tanks)
+    Ac, Bc = linearise(h0, tanks)
+    A, B_si = zero_order_hold(Ac, Bc, model.period_s)
+    return replace(
+        model, operating_levels_m=h0, operating_flows_m3s=q0, Ac=Ac, Bc=Bc, A=A, B=B_si * (LEVEL_SCALE / FLOW_SCALE),
+        x_min=(limits.level_min_m - h0) * LEVEL_SCALE, x_max=(limits.level_max_m - h0) * LEVEL_SCALE,
+        u_min=(limits.flow_min_m3s - q0) * FLOW_SCALE, u_max=(limits.flow_max_m3s - q0) * FLOW_SCALE,
     )

@@ -65,7 +65,21 @@ def terminal_weight(A, B, Q, R) -> np.ndarray:
 
 class MpcQp:
     def __init__(self, model: LinearModel, horizon: int, control_horizon: int, weights: MpcWeights,
-                 max_iter: int = 100):
+                 max_iter: int = 100, terminal_P: np.ndarray | None = None):
+        """``terminal_P``: the terminal weight when the caller has solved its Riccati equation
+        (the successive linearisation, qtsd.control.riccati); None: solved here."""
+        for _ in self._build(model, horizon, control_horizon, weights, max_iter, terminal_P):
+            pass
+
+    @classmethod
+    def in_stages(cls, model: LinearModel, horizon: int, control_horizon: int, weights: MpcWeights,
+                  max_iter: int = 100, terminal_P: np.ndarray | None = None):
+        """The same QP built a part at a time: a generator that yields between parts and returns it."""
+        qp = cls.__new__(cls)
+        yield from qp._build(model, horizon, control_horizon, weights, max_iter, terminal_P)
+        return qp
+
+    def _build(self, model, horizon, control_horizon, weights, max_iter, terminal_P):
         A, B = model.A, model.B
         n, m, N = 4, 2, horizon
         Nc = min(control_horizon, horizon)
@@ -76,25 +90,29 @@ class MpcQp:
             j = min(i, Nc - 1)
             T[m * i:m * (i + 1), m * j:m * (j + 1)] = np.eye(m)
         self.T = T
-        P = terminal_weight(A, B, weights.Q, weights.R)
-        # Predictions dx_1..dx_N = Phi dx_0 + Gamma dU
-        powers = [np.eye(n)]
-        for _ in range(N):
-            powers.append(A @ powers[-1])
-        self.Phi = np.vstack(powers[1:])
-        Gamma = np.zeros((n * N, m * N))
-        for i in range(N):
-            for j in range(i + 1):
-                Gamma[n * i:n * (i + 1), m * j:m * (j + 1)] = powers[i - j] @ B
+        P = terminal_weight(A, B, weights.Q, weights.R) if terminal_P is None else terminal_P
+        # Predictions dx_1..dx_N = Phi dx_0 + Gamma dU; block (i, j) of Gamma is A^(i-j) B for j <= i.
+        powers = np.empty((N + 1, n, n))
+        powers[0] = np.eye(n)
+        for k in range(N):
+            powers[k + 1] = A @ powers[k]
+        self.Phi = powers[1:].reshape(n * N, n)
+        rows, cols = np.tril_indices(N)
+        blocks = np.zeros((N, N, n, m))
+        blocks[rows, cols] = powers[rows - cols] @ B
+        Gamma = blocks.transpose(0, 2, 1, 3).reshape(n * N, m * N)
         GammaT = Gamma @ T
-        Qbar = block_diag(*([weights.Q] * (N - 1) + [P]))
-        Rbar = block_diag(*([weights.R] * N))
-        Sbar = block_diag(*([weights.S] * N))
+        yield
+        Qbar = np.kron(np.eye(N), weights.Q)
+        Qbar[-n:, -n:] = P
+        Rbar = np.kron(np.eye(N), weights.R)
+        Sbar = np.kron(np.eye(N), weights.S)
         D = np.eye(m * N) - np.eye(m * N, k=-m)  # Delta u_i = du_i - du_{i-1}
         Huu = T.T @ (Gamma.T @ Qbar @ Gamma + Rbar + D.T @ Sbar @ D) @ T
         # PIQP's c (twice the cost's linear term, see Hq) per unit dx_0 and per unit u_prev - u_target
         self._c_per_x0 = 2 * GammaT.T @ Qbar @ self.Phi
         self._c_per_e0 = -2 * T.T @ D.T @ Sbar[:, :m]
+        yield
         nu, ns = m * Nc, 8
         # PIQP minimises 1/2 z'Pz + c'z: P is twice the Hessian of the cost above.
         self.Hq = 2 * block_diag(Huu, SLACK_QUADRATIC * np.eye(ns))
@@ -133,6 +151,7 @@ class MpcQp:
         self.terminal_P = P
         self.weights = weights
         self._max_iter = max_iter
+        yield
         self.reset()
 
     def reset(self) -> None:

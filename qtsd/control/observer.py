@@ -39,17 +39,24 @@ def augmented(model: LinearModel):
     return Aa, Ba, Ca
 
 
-def design_observer(model: LinearModel, cfg: ObserverSection) -> ObserverDesign:
+def kalman_noise(cfg: ObserverSection, n_aug: int, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Kalman design's process and measurement noise covariances, in the internal unit (mm per cycle)."""
+    qx = (cfg.process_noise_std_m * LEVEL_SCALE) ** 2
+    qd = (cfg.disturbance_noise_std_m * LEVEL_SCALE) ** 2
+    Qn = np.diag([qx] * 4 + [qd] * (n_aug - 4))
+    Rn = np.eye(p) * (cfg.measurement_noise_std_m * LEVEL_SCALE) ** 2
+    return Qn, Rn
+
+
+def design_observer(model: LinearModel, cfg: ObserverSection, riccati_P: np.ndarray | None = None) -> ObserverDesign:
+    """``riccati_P``: the Kalman design's Riccati solution of (Aa', Ca', kalman_noise) when the caller has
+    solved it (the successive linearisation, qtsd.control.riccati); None: solved here."""
     Aa, Ba, Ca = augmented(model)
     n_aug, p = Aa.shape[0], Ca.shape[0]
     if cfg.design == "kalman":
-        # Noise levels in the internal unit (mm per cycle).
-        qx = (cfg.process_noise_std_m * LEVEL_SCALE) ** 2
-        qd = (cfg.disturbance_noise_std_m * LEVEL_SCALE) ** 2
-        Qn = np.diag([qx] * 4 + [qd] * (n_aug - 4))
-        Rn = np.eye(p) * (cfg.measurement_noise_std_m * LEVEL_SCALE) ** 2
+        Qn, Rn = kalman_noise(cfg, n_aug, p)
         try:
-            P = solve_discrete_are(Aa.T, Ca.T, Qn, Rn)
+            P = solve_discrete_are(Aa.T, Ca.T, Qn, Rn) if riccati_P is None else riccati_P
         except (np.linalg.LinAlgError, ValueError) as e:
             raise DesignError(f"observer: the Kalman design has no stabilising solution ({e})") from None
         M = P @ Ca.T @ np.linalg.inv(Ca @ P @ Ca.T + Rn)

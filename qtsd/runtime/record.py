@@ -64,6 +64,10 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("target_gave_way", {"type": "string", "description": "the controlled outputs whose target is not "
                                                              "their setpoint, e.g. h4 or h2,h4; left out: none"},
           from_step=lambda r: ",".join(r.target_gave_way) or None),
+    # Where the controller's model is linearised (model.linearisation), and whether this step re-linearised it.
+    _vec("operating_flows_m3s", PUMPS, "pump flows of the model's operating point; left out: no model (LQR)",
+         lambda r: _list(r.operating_flows_m3s)),
+    Field("relinearised", BOOL, from_step=lambda r: bool(r.relinearised)),
     Field("qp_status", STR, from_step=lambda r: r.qp_status),
     Field("qp_iterations", COUNT, from_step=lambda r: int(r.qp_iterations)),
     Field("qp_solve_s", NUM, from_step=lambda r: float(r.qp_solve_s)),

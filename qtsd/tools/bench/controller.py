@@ -211,3 +211,63 @@ def run_driver_bench(cycles: int) -> None:
         pty.close()
     for label, reads, writes in rows:
         print(f"{label}:\n  read  {_stats(reads)}\n  write {_stats(writes)}")
+
+
+RELINEARISE_SETPOINTS_M = ((0.1425, 0.100), (0.0935, 0.0675), (0.120, 0.085), (0.080, 0.060), (0.130, 0.070))
+
+
+def run_relinearise_bench(config_path, cycles: int) -> None:
+    """`qtsd bench --relinearise`: the cycle time of model.linearisation = "target", and the far step's IAE.
+
+    The perfect-model plant (eq. (1) with the model's parameters) steps between setpoints 100 cycles
+    apart; every cycle that runs part of a rebuild (controller.py spreads it over about ten
+    cycles) is a re-linearising cycle. Then issue 12's step from the operating point to 142.5/100 mm,
+    with each linearisation, noise-free.
+    """
+    from qtsd.config import parse_config
+    from qtsd.sim.scenario import parse_scenario
+
+    config = load_config(config_path)
+    data = config.model_dump()
+    data["model"]["linearisation"] = "target"
+    config = parse_config(data)
+    ctl = OffsetFreeMpc(config)
+    tanks, period = config.model.tanks(), config.controller.period_s
+    h = tuple(ctl.model.operating_levels_m)
+    rebuilding, other, switches = [], [], 0
+    for k in range(cycles):
+        sp = RELINEARISE_SETPOINTS_M[(k // 100) % len(RELINEARISE_SETPOINTS_M)]
+        pending = ctl._rebuild is not None
+        started = time.perf_counter()
+        r = ctl.step(h, sp)
+        took = time.perf_counter() - started
+        switches += r.relinearised
+        (rebuilding if pending or ctl._rebuild is not None or r.relinearised else other).append(took)
+        h = integrate(h, r.flows_m3s, tanks, period)
+    print(f"qtsd bench --relinearise: {cycles} steps on the perfect-model plant, setpoint steps 100 cycles apart, "
+          f"threshold {config.model.relinearise_threshold_m * 1e3:g} mm; {switches} re-linearisations")
+    if rebuilding:
+        print(f"re-linearising cycle (step + one rebuild slice):  {_stats(rebuilding)}")
+    print(f"other cycle:                                     {_stats(other)}")
+    start = [float(x) for x in build_far_start(config)]
+    for lin in ("fixed", "target"):
+        data["model"]["linearisation"] = lin
+        scenario = parse_scenario({
+            "duration_s": 1500.0, "plant": {"gamma_a": config.model.gamma_a, "gamma_b": config.model.gamma_b,
+                                            "initial_levels_m": start, "sensor_noise_std_m": 0.0},
+            "setpoint": [{"at_s": 0.0, "h2_m": start[1], "h4_m": start[3]},
+                         {"at_s": 100.0, "h2_m": 0.1425, "h4_m": 0.100}]})
+        s = run_scenario(scenario, parse_config(data))
+        g = s.segments[1]
+        print(f"step to 142.5/100 mm, linearisation {lin:6s}: IAE h2 {g.iae_h2_m_s * 1e3:7.1f}, "
+              f"h4 {g.iae_h4_m_s * 1e3:7.1f}, sum {(g.iae_h2_m_s + g.iae_h4_m_s) * 1e3:7.1f} mm*s; "
+              f"worst level-limit violation {s.worst_level_violation_m * 1e3:.3f} mm")
+    load_1min = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"conditions: load average {load_1min:.2f} over the last minute, {os.cpu_count()} CPUs")
+
+
+def build_far_start(config):
+    """The configured operating point's steady levels (eq. (5)), where the far step starts."""
+    from qtsd.plant.physics import steady_state_levels
+
+    return steady_state_levels(config.model.operating_flows_m3s, config.model.tanks())

@@ -1,0 +1,178 @@
+"""model.linearisation = "target": successive linearisation, its bumpless switch, and its Riccati solver.
+
+The plant is eq. (1) through qtsd.plant.physics.integrate with the model's own parameters (the
+"perfect-model plant" of issue 12), or qtsd sim's dry run. The step of issue 12 goes from the
+operating point (93.5/67.5 mm) to 142.5/100 mm, where h1 settles at 185 mm, 5 mm under the
+0.19 m level limit of eq. (12). The Riccati solutions are compared with scipy's QZ solver.
+"""
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from qtsd.config import parse_config
+from qtsd.control import OffsetFreeMpc
+from qtsd.control.controller import weights_from_config
+from qtsd.control.model import build_linear_model, linear_model_at
+from qtsd.control.observer import augmented
+from qtsd.control.riccati import solve_dare
+from qtsd.errors import ConfigError
+from qtsd.plant.physics import discretise, integrate, level_derivatives, linearise, steady_state_levels
+from qtsd.sim.dry_run import run_scenario
+from qtsd.sim.scenario import parse_scenario
+
+START = [0.1211, 0.0935, 0.0899, 0.0675]  # eq. (5) at the operating flows (ERRATA.md)
+FAR = (0.1425, 0.100)
+
+
+def far_step(linearisation, noise_m=0.0):
+    config = parse_config({"model": {"linearisation": linearisation}})
+    scenario = parse_scenario({
+        "duration_s": 1500.0, "seed": 1,
+        "plant": {"initial_levels_m": START, "sensor_noise_std_m": noise_m},
+        "setpoint": [{"at_s": 0.0, "h2_m": 0.0935, "h4_m": 0.0675}, {"at_s": 100.0, "h2_m": FAR[0], "h4_m": FAR[1]}]})
+    return run_scenario(scenario, config)
+
+
+@pytest.fixture(scope="module")
+def steps():
+    return {lin: far_step(lin) for lin in ("fixed", "target")}
+
+
+def test_the_far_step_has_a_lower_iae_and_keeps_the_level_limit(steps):
+    fixed, target = steps["fixed"].segments[1], steps["target"].segments[1]
+    iae = {k: s.segments[1].iae_h2_m_s + s.segments[1].iae_h4_m_s for k, s in steps.items()}
+    assert iae["target"] < iae["fixed"]
+    assert target.iae_h4_m_s < fixed.iae_h4_m_s
+    # The fixed model underestimates h1 there and lets it pass 0.19 m; the re-linearised one does not.
+    assert steps["fixed"].worst_level_violation_m > 1e-4
+    assert steps["target"].worst_level_violation_m == 0.0
+    assert abs(target.offset_h2_m) < 1e-5 and abs(target.offset_h4_m) < 1e-5
+
+
+def test_no_slow_oscillation_after_the_far_step(steps):
+    """From 200 s after the step both outputs stay within 0.05 mm; the fixed model is still swinging."""
+    def worst(summary):
+        late = summary.times_s >= 300.0
+        return np.max(np.abs(summary.true_levels_m[late][:, [1, 3]] - np.array(FAR)))
+    assert worst(steps["target"]) < 5e-5
+    assert worst(steps["fixed"]) > 1e-4
+
+
+def ramp(ctl, plant, cycles=320):
+    """A slow setpoint ramp from the operating point (flows never at a limit): what each step did."""
+    h, rows = np.array(START), []
+    for k in range(cycles):
+        sp = (0.0935 + min(k, 250) * 1e-4, 0.0675 + min(k, 250) * 5e-5)
+        res = ctl.step(h, sp)
+        rows.append((res, h))
+        h = np.array(integrate(h, res.flows_m3s, plant, 4.0))
+    return rows
+
+
+def test_the_switch_is_bumpless_in_the_estimate_and_the_flows():
+    config = parse_config({"model": {"linearisation": "target"}})
+    ctl = OffsetFreeMpc(config)
+    rows = ramp(ctl, config.model.tanks())
+    switches = [k for k, (res, _) in enumerate(rows) if res.relinearised]
+    assert len(switches) >= 4  # a 25 mm ramp of h2 with the 5 mm threshold
+    flows = np.array([res.flows_m3s for res, _ in rows])
+    moves = np.abs(np.diff(flows, axis=0)).max(axis=1)
+    for k in switches:
+        # The step after the switch runs on the new model: its move is no larger than the ramp's own.
+        assert moves[k] <= 1.5 * max(moves[k - 3:k].max(), moves[k + 2:k + 5].max())
+        for res, h in rows[k:k + 3]:  # the level estimate stays on the (noise-free) truth
+            assert np.max(np.abs(res.estimate_m - h)) < 1e-5
+        assert np.all(np.isfinite(rows[k + 1][0].operating_flows_m3s))
+        assert not np.allclose(rows[k + 1][0].operating_flows_m3s, rows[k][0].operating_flows_m3s)
+
+
+def test_each_switch_lands_on_the_models_steady_state_at_the_target():
+    """The new operating point is eq. (5) of the model at the target's h2 and h4: there eq. (1) is still."""
+    config = parse_config({"model": {"linearisation": "target"}})
+    ctl = OffsetFreeMpc(config)
+    tanks = config.model.tanks()
+    h = np.array(START)
+    for k in range(100):
+        res = ctl.step(h, (0.0935 + k * 1e-4, 0.0675 + k * 5e-5))
+        if res.relinearised:
+            break
+        h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
+    assert res.relinearised
+    q0, h0 = ctl.model.operating_flows_m3s, ctl.model.operating_levels_m
+    assert np.max(np.abs(level_derivatives(h0, q0, tanks))) < 1e-12
+    # Within a threshold of the targets the rebuild started from (it takes a few cycles).
+    assert abs(h0[1] - res.target_levels_m[1]) < config.model.relinearise_threshold_m
+    # And the model's A, B are eq. (9) there, discretised at the period (physics.py, ERRATA.md rows 2 and 4).
+    A, B = discretise(*linearise(h0, tanks), config.controller.period_s)
+    np.testing.assert_allclose(ctl.model.A, A, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(ctl.model.B, B * 1e-3, rtol=1e-11)
+
+
+def test_fixed_never_relinearises():
+    config = parse_config({})
+    rows = ramp(OffsetFreeMpc(config), config.model.tanks(), cycles=120)
+    assert not any(res.relinearised for res, _ in rows)
+    assert all(np.allclose(res.operating_flows_m3s, config.model.operating_flows_m3s) for res, _ in rows)
+
+
+def test_a_reset_returns_to_the_configured_linearisation():
+    config = parse_config({"model": {"linearisation": "target"}})
+    ctl = OffsetFreeMpc(config)
+    ramp(ctl, config.model.tanks(), cycles=120)
+    assert not np.allclose(ctl.model.operating_flows_m3s, config.model.operating_flows_m3s)
+    ctl.reset()
+    np.testing.assert_allclose(ctl.model.operating_flows_m3s, config.model.operating_flows_m3s)
+
+
+def test_the_linearised_model_matches_a_finite_difference_jacobian_of_eq_1():
+    config = parse_config({})
+    tanks = config.model.tanks()
+    q0 = np.array([10.35e-6, 9.06e-6])
+    m = linear_model_at(build_linear_model(config), tanks, config.limits, q0)
+    h0 = m.operating_levels_m
+    eps = 1e-7
+    J = np.column_stack([(np.array(level_derivatives(h0 + eps * e, q0, tanks))
+                          - np.array(level_derivatives(h0 - eps * e, q0, tanks))) / (2 * eps) for e in np.eye(4)])
+    np.testing.assert_allclose(m.Ac, J, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(m.x_max, (config.limits.level_max_m - h0) * 1e3)
+
+
+@pytest.mark.parametrize("flows_ml_s", [(8.33, 7.5), (13.0, 12.0), (4.5, 5.0), (10.35, 9.06)])
+def test_the_doubling_riccati_solution_is_scipys(flows_ml_s):
+    config = parse_config({})
+    m = linear_model_at(build_linear_model(config), config.model.tanks(), config.limits,
+                        np.array(flows_ml_s) * 1e-6)
+    w = weights_from_config(config)
+    Aa, _, Ca = augmented(m)
+    Qn, Rn = np.diag([0.04] * 4 + [0.01] * 4), np.eye(4)
+    for args in ((m.A, m.B, w.Q, w.R), (Aa.T, Ca.T, Qn, Rn)):
+        expected = solve_discrete_are(*args)
+        np.testing.assert_allclose(solve_dare(*args), expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
+
+
+def test_the_doubling_refuses_an_unstabilisable_pair():
+    with pytest.raises(np.linalg.LinAlgError):
+        solve_dare(np.diag([1.5, 0.5]), np.array([[0.0], [1.0]]), np.eye(2), np.eye(1))
+
+
+@pytest.mark.parametrize("key, value, why", [("linearisation", "nonlinear", "linearisation"),
+                                             ("relinearise_threshold_m", 0.0, "relinearise_threshold_m"),
+                                             ("relinearise_threshold_m", 2.0, "relinearise_threshold_m")])
+def test_bad_linearisation_keys_are_refused_by_name(key, value, why):
+    with pytest.raises(ConfigError, match=why):
+        parse_config({"model": {key: value}})
+
+
+@pytest.mark.parametrize("flows_ml_s, period_s", [((8.33, 7.5), 4.0), ((13.8, 13.8), 4.0), ((4.2, 4.2), 60.0),
+                                                  ((10.0, 5.0), 0.1), ((6.0, 12.0), 3600.0)])
+def test_the_numpy_zero_order_hold_is_the_matrix_exponential(flows_ml_s, period_s):
+    """zero_order_hold against physics.discretise (scipy's expm), over the periods the configuration allows."""
+    from qtsd.control.model import zero_order_hold
+
+    tanks = parse_config({}).model.tanks()
+    Ac, Bc = linearise(steady_state_levels(np.array(flows_ml_s) * 1e-6, tanks), tanks)
+    A, B = zero_order_hold(Ac, Bc, period_s)
+    A_ref, B_ref = discretise(Ac, Bc, period_s)
+    np.testing.assert_allclose(A, A_ref, rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(B, B_ref, rtol=1e-11, atol=1e-13 * np.abs(B_ref).max())
