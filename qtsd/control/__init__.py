@@ -1,9 +1,10 @@
 """The control math: pure functions and small objects, no I/O and no clock.
 
-model.py       the operating point, the scaled discrete model, the offset-free checks
+model.py       the operating point, the scaled discrete model, the offset-free checks, re-linearisation
 observer.py    the augmented-model observer (Kalman or pole placement, filter form)
-target.py      the steady-state target (17), and a constrained least-squares target at a limit
+target.py      the steady-state target (17), and a constrained (lexicographic) least-squares target at a limit
 mpc.py         the condensed QP, set up once in PIQP and updated each cycle
+riccati.py     the discrete Riccati equation by doubling, for a rebuild within a cycle's budget
 controller.py  OffsetFreeMpc and SaturatedLqr: step(levels, setpoint) -> flows and all it computed
 """
 

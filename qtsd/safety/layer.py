@@ -29,6 +29,12 @@ Rules (thresholds in ``[safety]`` of the configuration):
 - Whole-plant safe state (each pump to its configured safe flow): the operator
   asked for it, the driver failed, the cycle stalled, or the solver has failed
   ``solver_fallback_cycles`` cycles in a row.
+- Model validity (qtsd.safety.gain): when the measured levels and pump flows of the
+  last few minutes give the split's determinant 1 - gamma_a - gamma_b, and so the
+  steady-state gain, the opposite sign to the model's, ``model_gain_mismatch`` is
+  raised and latched: in auto the pumps get the safe flows, since the controller
+  would push them the wrong way. Manual mode (the operator's flows, for the
+  identification experiment) clears the latch; the check starts afresh.
 - Every command is clamped to the flow limits; 0 (pump off) is the one value
   outside them that is allowed.
 """
@@ -40,6 +46,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from qtsd.safety.blind import BlindLevels
+from qtsd.safety.gain import GainSignCheck
 from qtsd.config import Config
 from qtsd.plant.physics import level_derivatives
 from qtsd.plant.signals import FAILED, OK, ChannelReading, convert_channels
@@ -130,6 +137,9 @@ class SafetyLayer:
         self.last_levels_m: list[float] | None = None  # what the last cycle judged trips and alarms on
         self._diverged = 0
         self._fallbacks = 0
+        self._gain = GainSignCheck(self.tanks, config.controller.period_s)
+        self._gain_mismatch: str | None = None  # latched: why the model's gain sign is contradicted
+        self._auto = True  # the last decide was in auto: only then is the rig as the model has it
 
     # -- sensors ------------------------------------------------------------
 
@@ -193,7 +203,24 @@ class SafetyLayer:
             out.append(level if usable and not held else math.nan)
             if status == OK and math.isfinite(level):
                 self._history[i].append(level)
+        self._check_gain(t_s, out, applied_flows_m3s if flows_known else None)
         return tuple(out)
+
+    def _check_gain(self, t_s: float, levels_m, flows_m3s) -> None:
+        """The model-validity rule (qtsd.safety.gain) on this cycle's trusted levels. Not in manual
+        mode: the identification experiments shut outlets and take walls out."""
+        if not self._auto or any(self._mismatch) or self._best_m is None:  # also a leak, a valve, a late cycle
+            self._gain.restart()
+            if not self._auto:
+                return
+        if self._gain.add(t_s, levels_m, flows_m3s) and self._gain_mismatch is None:
+            gamma_a, gamma_b, det, _ = self._gain.last
+            self._gain_mismatch = (
+                f"over the last {self._gain.window} cycles the measured levels and flows give the split "
+                f"gamma_a {gamma_a:.2f}, gamma_b {gamma_b:.2f}: 1 - gamma_a - gamma_b = {det:+.2f}, the model's is "
+                f"{self._gain.model_det:+.2f}. The controller would drive the pumps the wrong way: in auto they get "
+                f"the safe flows. Identify gamma (qtsd ctl experiment steady-states, qtsd identify) and restart")
+        self._set("model_gain_mismatch", self._gain_mismatch is not None, lambda: self._gain_mismatch)
 
     def _frozen(self, i: int, same: bool, level: float, flows_m3s, dt: float, step_m) -> float:
         """How far eq. (1) says tank i moved over the last ``stuck_cycles`` cycles of an unchanged reading.
@@ -361,8 +388,15 @@ class SafetyLayer:
                 pumps = ", ".join(PUMPS[j] for j in self.feeders[i])
                 self._pending.append(("trip", f"{t} at {h:.4f} m >= trip level {s.trip_level_m[i]} m: "
                                               f"pump(s) {pumps} stopped until an operator resets the trip"))
+        self._auto = mode == Mode.AUTO
+        if mode == Mode.MANUAL and self._gain_mismatch is not None:
+            self._gain_mismatch = None  # the operator took the pumps: judge afresh when auto returns
+            self._gain.restart()
+            self._set("model_gain_mismatch", False, "")
         if forced_safe is None and mode == Mode.SAFE:
             forced_safe = "operator selected the safe state"
+        if forced_safe is None and mode == Mode.AUTO and self._gain_mismatch is not None:
+            forced_safe = "model_gain_mismatch: the measured gain has the opposite sign to the model's"
         if forced_safe is None and self._fallbacks >= s.solver_fallback_cycles:
             forced_safe = f"QP failed {self._fallbacks} cycles in a row"
         if forced_safe is None and self._tracking and all(b is not None for b in self.blind.bound_m):
