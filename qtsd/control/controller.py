@@ -106,6 +106,7 @@ class SetpointHold:
 
 
 CACHED_OPERATING_POINTS = 16  # models kept for a return to an operating point (a few hundred kB each)
+CACHE_MATCH = 0.2  # a kept model within this fraction of relinearise_threshold_m of the new point serves
 
 
 class OffsetFreeMpc:
@@ -115,7 +116,7 @@ class OffsetFreeMpc:
     the model at the target's flows lies more than ``model.relinearise_threshold_m`` (any tank)
     from the operating point, the model is re-linearised there and the observer gain, the
     terminal weight, the QP and the target calculation are rebuilt. The rebuild is spread over
-    the next cycles, a slice a cycle (``_stages``: about ten cycles), so no cycle carries all of
+    the next cycles, a slice a cycle (``_stages``: nine cycles), so no cycle carries all of
     it; Riccati equations are solved by doubling (riccati.py). The last CACHED_OPERATING_POINTS
     models are kept: a return to one switches in a cycle. The switch is bumpless: the estimate, the
     flows and the plan move to the new deviation coordinates unchanged in absolute terms, and the
@@ -135,7 +136,7 @@ class OffsetFreeMpc:
         self._initial = self._parts(model or build_linear_model(config))
         self._use(*self._initial)
         # Operating points built before, most recent last: a setpoint that returns switches at once.
-        self._cache = {tuple(np.round(self.model.operating_flows_m3s * FLOW_SCALE, 6)): self._initial}
+        self._cache = {tuple(self.model.operating_flows_m3s): self._initial}
         self.observer = Observer(self.observer_design)
         self._rebuild = None  # the rebuild in progress (a generator), or None
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
@@ -179,15 +180,19 @@ class OffsetFreeMpc:
         yield
         return model, design, qp, TargetCalculator(model, np.diag(w.Q)[list(CONTROLLED)], self._priority)
 
-    def _rebuild_at(self, flows_m3s):
-        """The rebuild at ``flows_m3s`` as a generator; a point built before is taken from the cache."""
-        key = tuple(np.round(np.asarray(flows_m3s) * FLOW_SCALE, 6))
-        parts = self._cache.pop(key, None)
-        if parts is None:
+    def _rebuild_at(self, flows_m3s, levels_m):
+        """The rebuild at ``flows_m3s`` (the steady state ``levels_m``) as a generator. An operating point
+        built before and within CACHE_MATCH of the threshold of it (every tank) is taken instead."""
+        near = self._threshold_m * CACHE_MATCH
+        key = next((k for k, parts in self._cache.items()
+                    if np.max(np.abs(parts[0].operating_levels_m - levels_m)) <= near), None)
+        if key is None:
             model = linear_model_at(self.model, self._tanks, self.config.limits, flows_m3s)
             yield
             parts = yield from self._stages(model)
+            key = tuple(model.operating_flows_m3s)
         else:
+            parts = self._cache.pop(key)
             parts[2].reset()  # fresh solvers, as when built: PIQP's last bits depend on what it solved before
             parts[3].reset()
         self._cache[key] = parts  # the most recent last
@@ -210,7 +215,7 @@ class OffsetFreeMpc:
                 levels = steady_state_levels(clipped, self._tanks)
             if not np.max(np.abs(levels - self.model.operating_levels_m)) > self._threshold_m:
                 return False
-            self._rebuild = self._rebuild_at(clipped)
+            self._rebuild = self._rebuild_at(clipped, levels)
         try:
             next(self._rebuild)
             return False
@@ -359,8 +364,8 @@ class SaturatedLqr:
         self._setpoint.reset()
         self.targets.reset()
 
-    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m) -> None:
-        """The LQR has no state but the setpoint it holds."""
+    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None) -> None:
+        """The LQR has no state but the setpoint it holds (and its model is never re-linearised)."""
         self.reset()
         self._setpoint(setpoint_m)
 

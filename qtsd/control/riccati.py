@@ -24,7 +24,7 @@ import numpy as np
 MAX_STEPS = 60  # 2^60 doublings: far beyond any closed loop with a pole inside the unit circle
 
 
-STEPS_PER_SLICE = 2  # doubling steps between two yields of dare_stages (a few hundred microseconds)
+STEPS_PER_SLICE = 8  # doubling steps between two yields of dare_stages: the 8-state observer needs 7 (about 0.8 ms)
 
 
 def solve_dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, rtol: float = 1e-13) -> np.ndarray:

@@ -157,7 +157,9 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
             state = _state_of(message)
             replayed.append(dict(message))  # not compared: its step needed what the log lost
             if state is not None:
-                controller.resume_from(*state)
+                # where its model was linearised (model.linearisation = "target"; older logs: not said)
+                operating = message.get("operating_flows_m3s")
+                controller.resume_from(*state, operating_flows_m3s=operating if isinstance(operating, list) else None)
                 need_state = False
                 if started_from is None and not gaps:
                     started_from = message["t_s"]

@@ -176,3 +176,40 @@ def test_the_numpy_zero_order_hold_is_the_matrix_exponential(flows_ml_s, period_
     A_ref, B_ref = discretise(Ac, Bc, period_s)
     np.testing.assert_allclose(A, A_ref, rtol=1e-11, atol=1e-13)
     np.testing.assert_allclose(B, B_ref, rtol=1e-11, atol=1e-13 * np.abs(B_ref).max())
+
+
+def test_a_replay_of_a_relinearising_run_reproduces_every_command(tmp_path):
+    """qtsd replay runs the controller again on the log: the re-linearisations happen at the same cycles."""
+    from qtsd.recording.reader import read_run
+    from qtsd.tools.replay import replay
+
+    config = parse_config({"model": {"linearisation": "target"}})
+    scenario = parse_scenario({
+        "duration_s": 600.0, "seed": 3, "plant": {"initial_levels_m": START, "sensor_noise_std_m": 0.0005},
+        "setpoint": [{"at_s": 0.0, "h2_m": 0.0935, "h4_m": 0.0675}, {"at_s": 40.0, "h2_m": FAR[0], "h4_m": FAR[1]}]})
+    run_scenario(scenario, config, log_path=tmp_path / "target.mcap")
+    run = read_run(tmp_path / "target.mcap")
+    assert sum(c["relinearised"] for c in run.cycles) >= 1
+    switched = next(c for c in run.cycles if c["relinearised"])
+    assert switched["operating_flows_m3s"] == pytest.approx(list(config.model.operating_flows_m3s))
+    report = replay(run)
+    assert report.compared == len(run.cycles) and report.differing_cycles == 0
+
+
+def test_a_rebuild_takes_nine_cycles_and_a_return_to_a_known_point_one():
+    """The rebuild is spread a slice per cycle; the operating points built before are kept."""
+    config = parse_config({"model": {"linearisation": "target"}})
+    ctl = OffsetFreeMpc(config)
+    tanks = config.model.tanks()
+    h, switched = np.array(START), []
+    for k in range(80):
+        sp = FAR if 5 <= k < 40 else (0.0935, 0.0675)
+        res = ctl.step(h, sp)
+        if res.relinearised:
+            switched.append(k)
+        h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
+    # The far step: the target moves at cycle 5, the new model runs from the ninth cycle on.
+    assert switched[0] == 5 + 8
+    # Back to the configured operating point: known, so the switch is in the cycle the target returns.
+    assert 40 in switched
+    np.testing.assert_allclose(ctl.model.operating_flows_m3s, config.model.operating_flows_m3s, rtol=1e-9)

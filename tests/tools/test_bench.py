@@ -35,3 +35,13 @@ def test_bench_against_an_unknown_revision_says_so_in_one_line(capsys):
     assert main(["bench", "--against", "no-such-revision-x"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no-such-revision-x" in err[0]
+
+
+def test_bench_relinearise_prints_the_cycle_times_and_both_iaes(capsys):
+    assert main(["bench", "--relinearise", "--cycles", "120"]) in (0, None)
+    out = capsys.readouterr().out
+    assert re.search(r"\d+ re-linearisations", out) and not re.search(r" 0 re-linearisations", out)
+    assert re.search(r"re-linearising cycle .*median +[\d.]+ us +p99 +[\d.]+ us", out)
+    assert re.search(r"other cycle: .*median +[\d.]+ us", out)
+    for lin in ("fixed", "target"):
+        assert re.search(rf"linearisation {lin} *: IAE h2 +[\d.]+, h4 +[\d.]+, sum +[\d.]+ mm\*s", out)

@@ -220,7 +220,7 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     """`qtsd bench --relinearise`: the cycle time of model.linearisation = "target", and the far step's IAE.
 
     The perfect-model plant (eq. (1) with the model's parameters) steps between setpoints 100 cycles
-    apart; every cycle that runs part of a rebuild (controller.py spreads it over about ten
+    apart; every cycle that runs part of a rebuild (controller.py spreads it over nine
     cycles) is a re-linearising cycle. Then issue 12's step from the operating point to 142.5/100 mm,
     with each linearisation, noise-free.
     """
