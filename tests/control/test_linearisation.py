@@ -157,11 +157,26 @@ def test_the_doubling_refuses_an_unstabilisable_pair():
 
 
 @pytest.mark.parametrize("key, value, why", [("linearisation", "nonlinear", "linearisation"),
-                                             ("relinearise_threshold_m", 0.0, "relinearise_threshold_m"),
-                                             ("relinearise_threshold_m", 2.0, "relinearise_threshold_m")])
+                                             ("relinearise_threshold_m", 9.9e-5, "relinearise_threshold_m"),
+                                             ("relinearise_threshold_m", 1.01, "relinearise_threshold_m")])
 def test_bad_linearisation_keys_are_refused_by_name(key, value, why):
     with pytest.raises(ConfigError, match=why):
         parse_config({"model": {key: value}})
+
+
+@pytest.mark.parametrize("threshold_m", [1e-4, 1.0])
+def test_the_threshold_bounds_are_accepted(threshold_m):
+    assert parse_config({"model": {"linearisation": "target", "relinearise_threshold_m": threshold_m}})
+
+
+def test_check_refuses_a_bad_linearisation_in_one_line(tmp_path, capsys):
+    from qtsd.cli.main import main
+
+    path = tmp_path / "bad.toml"
+    path.write_text('[model]\nlinearisation = "successive"\n')
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "model.linearisation" in err[0] and "Traceback" not in err[0]
 
 
 @pytest.mark.parametrize("flows_ml_s, period_s", [((8.33, 7.5), 4.0), ((13.8, 13.8), 4.0), ((4.2, 4.2), 60.0),
@@ -213,3 +228,15 @@ def test_a_rebuild_takes_nine_cycles_and_a_return_to_a_known_point_one():
     # Back to the configured operating point: known, so the switch is in the cycle the target returns.
     assert 40 in switched
     np.testing.assert_allclose(ctl.model.operating_flows_m3s, config.model.operating_flows_m3s, rtol=1e-9)
+
+
+def test_a_pole_placement_observer_is_placed_again_at_each_operating_point():
+    poles = [0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85]
+    config = parse_config({"model": {"linearisation": "target"}, "observer": {"design": "poles", "poles": poles}})
+    ctl = OffsetFreeMpc(config)
+    rows = ramp(ctl, config.model.tanks(), cycles=80)
+    assert any(res.relinearised for res, _ in rows)
+    assert not np.allclose(ctl.model.operating_flows_m3s, config.model.operating_flows_m3s)
+    np.testing.assert_allclose(np.sort(ctl.observer_design.poles.real), poles, atol=1e-6)
+    res, h = rows[-1]
+    assert np.max(np.abs(res.estimate_m - h)) < 1e-5

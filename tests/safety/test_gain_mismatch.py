@@ -124,3 +124,22 @@ def test_no_shipped_scenario_raises_it(name, tmp_path):
     run_scenario(scenario, CONFIG, log_path=tmp_path / "run.mcap")
     run = read_run(tmp_path / "run.mcap")
     assert not any("model_gain_mismatch" in c.get("alarms", []) for c in run.cycles)
+
+
+def test_a_level_not_measured_restarts_the_window():
+    """A failed transmitter leaves a pair's balance unknown: the fit starts again once all four read."""
+    plant = CONFIG.model.tanks().with_changes(gamma_a=0.6, gamma_b=0.6)
+
+    def verdicts(lose_h2_every):
+        check = GainSignCheck(CONFIG.model.tanks(), 4.0)
+        h = tuple(steady_state_levels(STEPS_M3S[0], plant))
+        out = []
+        for k in range(150):
+            q = STEPS_M3S[(k // 15) % len(STEPS_M3S)]
+            h = integrate(h, q, plant, 4.0)
+            lost = lose_h2_every and k % lose_h2_every == lose_h2_every - 1
+            out.append(check.add(4.0 * (k + 1), (h[0], float("nan"), h[2], h[3]) if lost else h, q))
+        return out
+
+    assert any(verdicts(0))  # the same plant and flows, every level read: raised
+    assert not any(verdicts(60))  # h2 lost once every 4 minutes: a 300 s window never fills
