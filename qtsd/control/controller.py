@@ -208,7 +208,10 @@ class OffsetFreeMpc:
         is its operating point, so one rebuild follows a setpoint step, not a chase of the
         linear model's extrapolated target flows."""
         if self._rebuild is None:
-            flows, levels = flows_for_setpoint(*target_levels_m[list(CONTROLLED)], self._tanks)
+            h2, h4 = target_levels_m[list(CONTROLLED)]
+            if not (np.isfinite(h2) and np.isfinite(h4)):
+                return False
+            flows, levels = flows_for_setpoint(max(h2, 0.0), max(h4, 0.0), self._tanks)
             lim = self.config.limits
             clipped = np.minimum(np.maximum(flows, lim.flow_min_m3s), lim.flow_max_m3s)
             if np.any(clipped != flows):
@@ -236,7 +239,6 @@ class OffsetFreeMpc:
             predicted = old.A @ x + old.B @ u + old.Bd @ d + shift_x  # the old model's prior, new coordinates
             x_new, u_new = x + shift_x, u + shift_u
             d_new = np.linalg.lstsq(model.Bd, predicted - model.A @ x_new - model.B @ u_new, rcond=None)[0]
-
             self.observer = Observer(design)
             self.observer.z = np.concatenate([x_new, d_new])
         else:

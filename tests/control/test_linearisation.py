@@ -240,3 +240,24 @@ def test_a_pole_placement_observer_is_placed_again_at_each_operating_point():
     np.testing.assert_allclose(np.sort(ctl.observer_design.poles.real), poles, atol=1e-6)
     res, h = rows[-1]
     assert np.max(np.abs(res.estimate_m - h)) < 1e-5
+
+
+def test_hostile_readings_and_setpoints_never_break_a_relinearising_controller():
+    """NaN and inf readings, setpoints outside the tanks, the pumps' extremes: flows stay within the limits."""
+    config = parse_config({"model": {"linearisation": "target", "relinearise_threshold_m": 1e-4}})
+    lim = config.limits
+    ctl = OffsetFreeMpc(config)
+    rng = np.random.default_rng(7)
+    nasty = [np.nan, np.inf, -np.inf, -1.0, 0.0, 0.19, 5.0]
+    relinearised = 0
+    for k in range(150):
+        h = rng.uniform(0.0, 0.2, 4)
+        if k % 3 == 0:
+            h[rng.integers(4)] = rng.choice(nasty)
+        sp = (rng.choice([0.02, 0.19, 0.1425, np.nan, 0.0]), rng.choice([0.02, 0.19, 0.100, np.inf, -0.1]))
+        applied = None if k % 5 == 0 else tuple(rng.choice([0.0, lim.flow_min_m3s, lim.flow_max_m3s, 1e-5], 2))
+        res = ctl.step(h, sp, applied)
+        relinearised += res.relinearised
+        assert np.all(np.isfinite(res.flows_m3s))
+        assert np.all(res.flows_m3s >= lim.flow_min_m3s - 1e-15) and np.all(res.flows_m3s <= lim.flow_max_m3s + 1e-15)
+    assert relinearised >= 3  # the rebuilds ran among it all

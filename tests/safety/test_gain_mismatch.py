@@ -21,7 +21,7 @@ from qtsd.recording.reader import read_run
 from qtsd.safety.gain import GainSignCheck
 from qtsd.safety.layer import SafetyLayer
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario, parse_scenario
+from qtsd.sim.scenario import load_scenario
 
 CONFIG = Config()
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
@@ -102,11 +102,8 @@ def test_in_manual_mode_the_check_does_not_run():
 
 def test_the_dry_run_of_the_gamma_06_plant_raises_it_and_nothing_overflows(tmp_path):
     """The Done-when of issue 12: the default model, a plant with gamma_a = gamma_b = 0.6, 0.5 mm noise."""
-    scenario = parse_scenario({
-        "duration_s": 800.0, "seed": 2,
-        "plant": {"gamma_a": 0.6, "gamma_b": 0.6, "initial_levels_m": [0.1211, 0.0935, 0.0899, 0.0675],
-                  "sensor_noise_std_m": 0.0005},
-        "setpoint": [{"at_s": 0.0, "h2_m": 0.0935, "h4_m": 0.0675}, {"at_s": 500.0, "h2_m": 0.110, "h4_m": 0.080}]})
+    scenario = load_scenario(SCENARIOS / "wrong-gain-sign.toml")
+    assert (scenario.plant.gamma_a, scenario.plant.gamma_b) == (0.6, 0.6)
     summary = run_scenario(scenario, CONFIG, log_path=tmp_path / "g06.mcap")
     run = read_run(tmp_path / "g06.mcap")
     raised = [e["t_s"] for e in run.events if e["kind"] == "alarm" and e["detail"].startswith("model_gain_mismatch")]
