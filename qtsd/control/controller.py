@@ -238,7 +238,10 @@ class OffsetFreeMpc:
             u = self._u_last if self._u_last is not None else np.zeros(2)
             predicted = old.A @ x + old.B @ u + old.Bd @ d + shift_x  # the old model's prior, new coordinates
             x_new, u_new = x + shift_x, u + shift_u
-            d_new = np.linalg.lstsq(model.Bd, predicted - model.A @ x_new - model.B @ u_new, rcond=None)[0]
+            # d moves only as far as B_d lets it explain the difference: a disturbance B_d does not
+            # reach (an output disturbance, if a model has one) keeps its value.
+            gap = predicted - (model.A @ x_new + model.B @ u_new + model.Bd @ d)
+            d_new = d + np.linalg.lstsq(model.Bd, gap, rcond=None)[0]
             self.observer = Observer(design)
             self.observer.z = np.concatenate([x_new, d_new])
         else:
