@@ -124,11 +124,23 @@ class ControllerSection(Section):
         return self
 
 
+DisturbanceMatrix = Annotated[
+    list[Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=8)]], Field(max_length=8)
+]
+DISTURBANCE_MODELS = ("state", "input", "output", "mixed")
+
+
 class ObserverSection(Section):
-    """Observer (14)-(15) on the augmented model (13).
+    """Observer (14)-(15) on the augmented model (13), with its disturbance model.
 
     ``kalman``: steady-state Kalman filter from the noise levels below.
-    ``poles``: pole placement at ``poles`` (8 real values inside the unit circle).
+    ``poles``: pole placement at ``poles`` (4 + n_d real values inside the unit circle).
+
+    ``disturbance_model`` (x+ = A x + B u + B_d d, y = C x + C_d d):
+    ``state``: B_d = ``disturbance_matrix`` (identity by default, the paper's), C_d = 0;
+    ``input``: B_d = B (a disturbance on each pump's flow), C_d = 0, n_d = 2;
+    ``output``: B_d = 0, C_d = I (a disturbance on each measured level), n_d = 4;
+    ``mixed``: B_d = ``disturbance_matrix`` and C_d = ``output_disturbance_matrix``, both given.
     """
 
     design: Literal["kalman", "poles"] = "kalman"
@@ -136,23 +148,48 @@ class ObserverSection(Section):
     disturbance_noise_std_m: Noise = 1e-4
     measurement_noise_std_m: Noise = 1e-3
     poles: Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=16)] | None = None
-    # B_d of (13), 4 x n_d; identity by default (n_d = p = 4).
-    disturbance_matrix: Annotated[
-        list[Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=8)]], Field(max_length=8)
-    ] = Field(default_factory=lambda: [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)])
+    disturbance_model: Literal["state", "input", "output", "mixed"] = "state"
+    # B_d of (13), 4 x n_d (state: identity when not given, n_d = p = 4; mixed: required).
+    disturbance_matrix: DisturbanceMatrix | None = None
+    # C_d, 4 x n_d: only with disturbance_model = "mixed" (required there).
+    output_disturbance_matrix: DisturbanceMatrix | None = None
 
     @model_validator(mode="after")
     def _shapes(self):
-        widths = {len(r) for r in self.disturbance_matrix}
-        if len(self.disturbance_matrix) != 4 or len(widths) != 1 or 0 in widths:
-            raise ValueError("disturbance_matrix must have 4 non-empty rows of equal length")
+        kind = self.disturbance_model
+        if kind in ("input", "output") and self.disturbance_matrix is not None:
+            raise ValueError(f"disturbance_matrix is for disturbance_model = 'state' or 'mixed', not {kind!r}")
+        if kind != "mixed" and self.output_disturbance_matrix is not None:
+            raise ValueError(f"output_disturbance_matrix is for disturbance_model = 'mixed', not {kind!r}")
+        if kind == "mixed" and (self.disturbance_matrix is None or self.output_disturbance_matrix is None):
+            raise ValueError("disturbance_model = 'mixed' needs disturbance_matrix and output_disturbance_matrix")
+        for name in ("disturbance_matrix", "output_disturbance_matrix"):
+            matrix = getattr(self, name)
+            if matrix is None:
+                continue
+            widths = {len(r) for r in matrix}
+            if len(matrix) != 4 or len(widths) != 1 or 0 in widths:
+                raise ValueError(f"{name} must have 4 non-empty rows of equal length")
+        if kind == "mixed" and len(self.disturbance_matrix[0]) != len(self.output_disturbance_matrix[0]):
+            raise ValueError(
+                f"disturbance_matrix has {len(self.disturbance_matrix[0])} columns and output_disturbance_matrix "
+                f"{len(self.output_disturbance_matrix[0])}: both must have n_d columns"
+            )
         if self.design == "poles":
             if self.poles is None:
-                raise ValueError("design = 'poles' needs poles = [... 8 values ...]")
-            n = 4 + len(self.disturbance_matrix[0])
+                raise ValueError("design = 'poles' needs poles = [... 4 + n_d values ...]")
+            n = 4 + self.n_disturbances
             if len(self.poles) != n:
                 raise ValueError(f"poles must have {n} entries (states + disturbances), got {len(self.poles)}")
         return self
+
+    @property
+    def n_disturbances(self) -> int:
+        if self.disturbance_model == "input":
+            return 2
+        if self.disturbance_matrix is not None:
+            return len(self.disturbance_matrix[0])
+        return 4
 
 
 class SensorsSection(Section):

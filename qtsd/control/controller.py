@@ -28,8 +28,8 @@ from qtsd.control.target import TargetCalculator
 @dataclass(frozen=True)
 class StepResult:
     flows_m3s: np.ndarray  # the 2 pump flows this cycle asks for, always within the flow limits
-    estimate_m: np.ndarray  # estimated levels h1..h4
-    disturbance_m: np.ndarray  # d_hat, metres per period entering the state equation
+    estimate_m: np.ndarray  # estimated levels h1..h4 (C x_hat + C_d d_hat)
+    disturbance_m: np.ndarray  # B_d d_hat, metres per period entering each tank's state equation
     target_levels_m: np.ndarray
     target_flows_m3s: np.ndarray
     target_clipped: bool
@@ -46,6 +46,11 @@ class StepResult:
     # Per tank, the worst violation of its level limits (lower or upper) the plan accepts over the
     # horizon: the QP's soft-limit slacks. NaN: no plan (the LQR, a failed solve).
     level_slack_m: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
+    # C_d d_hat, metres on each measured level (zero but for the output and mixed disturbance models)
+    output_disturbance_m: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    # The controller's own demand for this cycle before the clamp to the flow limits (flows_m3s is
+    # the clamped one): the LQR's can leave the limits (the paper's Fig. 8(b)), the MPC's only in a fallback.
+    demand_flows_m3s: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.runtime.record)."""
@@ -122,13 +127,16 @@ class OffsetFreeMpc:
         self._plan_age = 0
         self._setpoint.reset()
 
-    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m) -> None:
+    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, output_disturbance_m=None) -> None:
         """Stand where the controller that logged a cycle stood after it (a replay of part of a log):
         its estimate and disturbance estimate, the flows it asked for, and its setpoint."""
         self.reset()
         m = self.model
-        self.observer.z = np.concatenate([m.x_from_levels(estimate_m),
-                                          np.asarray(disturbance_m, dtype=float) * LEVEL_SCALE])
+        # The record holds B_d d and C_d d; [B_d; C_d] has full column rank (the rank condition), so d is exact.
+        effect = np.concatenate([np.asarray(disturbance_m, dtype=float),
+                                 np.zeros(4) if output_disturbance_m is None else np.asarray(output_disturbance_m, dtype=float)])
+        d = np.linalg.lstsq(np.vstack([m.Bd, m.Cd]), effect * LEVEL_SCALE, rcond=None)[0]
+        self.observer.z = np.concatenate([m.x_from_levels(estimate_m) - m.Cd @ d, d])
         self._u_last = m.u_from_flows(flows_m3s)
         self._setpoint(setpoint_m)
 
@@ -153,7 +161,9 @@ class OffsetFreeMpc:
         z = self.observer.update(y, valid, u_prev)
         x_hat, d_hat = z[:4], z[4:]
         target = self.targets.compute(d_hat, m.r_from_setpoint(setpoint))
-        sol = self.qp.solve(x_hat - target.x, target.x, target.u, u_prev)
+        y_bias = m.Cd @ d_hat  # an output disturbance: the levels are C x + C_d d, and so are their limits
+        # (the QP uses its x_target argument only for the level limits)
+        sol = self.qp.solve(x_hat - target.x, target.x + y_bias, target.u, u_prev)
         fallback = None
         if sol.solved:
             plan = sol.du + target.u
@@ -167,6 +177,7 @@ class OffsetFreeMpc:
             plan = target.u.reshape(1, 2)
             fallback = f"qp {sol.status}: target input"
         # This cycle's move is the first of the (clipped) moves the log shows.
+        demand = plan[0]
         moves = _clip(plan[:self.qp.Nc], m.u_min, m.u_max)
         planned_flows = m.flows_from_u(moves)
         self._u_last = moves[0]
@@ -174,9 +185,11 @@ class OffsetFreeMpc:
             fallback = setpoint_note if fallback is None else f"{setpoint_note}; {fallback}"
         return StepResult(
             flows_m3s=planned_flows[0],
-            estimate_m=m.levels_from_x(x_hat),
-            disturbance_m=d_hat / LEVEL_SCALE,
-            target_levels_m=m.levels_from_x(target.x),
+            estimate_m=m.levels_from_x(x_hat + y_bias),
+            disturbance_m=m.Bd @ d_hat / LEVEL_SCALE,
+            output_disturbance_m=y_bias / LEVEL_SCALE,
+            demand_flows_m3s=m.flows_from_u(demand),
+            target_levels_m=m.levels_from_x(target.x + y_bias),
             target_flows_m3s=m.flows_from_u(target.u),
             target_clipped=target.clipped,
             qp_status=sol.status,
@@ -213,7 +226,7 @@ class SaturatedLqr:
         self._setpoint.reset()
         self.targets.reset()
 
-    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m) -> None:
+    def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, output_disturbance_m=None) -> None:
         """The LQR has no state but the setpoint it holds."""
         self.reset()
         self._setpoint(setpoint_m)
@@ -227,11 +240,13 @@ class SaturatedLqr:
         setpoint, setpoint_note = self._setpoint(setpoint_m)
         x_bar, u_bar = self.targets.exact(self._zero_d, m.r_from_setpoint(setpoint))
         x = np.where(valid, y, x_bar)
-        u = _clip(u_bar - self.K @ (x - x_bar), m.u_min, m.u_max)
+        demand = u_bar - self.K @ (x - x_bar)  # the paper's LQR: its demand may leave the flow limits
+        u = _clip(demand, m.u_min, m.u_max)  # the pumps get the clamped flows
         return StepResult(
             flows_m3s=m.flows_from_u(u),
+            demand_flows_m3s=m.flows_from_u(demand),
             estimate_m=m.levels_from_x(x),
-            disturbance_m=np.zeros(m.n_disturbances),
+            disturbance_m=np.zeros(4),
             target_levels_m=m.levels_from_x(x_bar),
             target_flows_m3s=m.flows_from_u(u_bar),
             target_clipped=False,

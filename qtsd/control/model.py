@@ -29,9 +29,9 @@ class LinearModel:
     operating_flows_m3s: np.ndarray  # q0
     Ac: np.ndarray  # continuous, SI
     Bc: np.ndarray
-    A: np.ndarray  # discrete, scaled: x[mm] = A x + B u[ml/s] + Bd d[mm]
+    A: np.ndarray  # discrete, scaled: x[mm] = A x + B u[ml/s] + Bd d, y = C x + Cd d
     B: np.ndarray
-    Bd: np.ndarray
+    Bd: np.ndarray  # 4 x n_d
     C: np.ndarray
     H: np.ndarray
     # limits in scaled deviation coordinates
@@ -39,6 +39,14 @@ class LinearModel:
     x_max: np.ndarray
     u_min: np.ndarray
     u_max: np.ndarray
+    Cd: np.ndarray = None  # 4 x n_d, the disturbance on the measured levels (zero but for output/mixed)
+    disturbance_model: str = "state"
+    # The levels the observer corrects with: all four when n_d = 4, h2 and h4 when n_d = 2 (n_d = p).
+    observed: tuple[int, ...] = (0, 1, 2, 3)
+
+    def __post_init__(self):
+        if self.Cd is None:
+            object.__setattr__(self, "Cd", np.zeros((4, self.Bd.shape[1])))
 
     def x_from_levels(self, levels_m) -> np.ndarray:
         return (np.asarray(levels_m, dtype=float) - self.operating_levels_m) * LEVEL_SCALE
@@ -96,7 +104,6 @@ def build_linear_model(config: Config) -> LinearModel:
     Ad, Bd_si = discretise(Ac, Bc, config.controller.period_s)
     A = Ad
     B = Bd_si * (LEVEL_SCALE / FLOW_SCALE)
-    Bdist = np.array(config.observer.disturbance_matrix, dtype=float)
     C = np.eye(4)
     H = C[list(CONTROLLED), :]
     n = 4
@@ -104,32 +111,18 @@ def build_linear_model(config: Config) -> LinearModel:
     ctrb = np.hstack([np.linalg.matrix_power(A, i) @ B for i in range(n)])
     if _rank(ctrb) < n:
         raise DesignError("model: (A, B) is not controllable at the operating point (check gamma_a, gamma_b)")
-    obsv = np.vstack([C @ np.linalg.matrix_power(A, i) for i in range(n)])
-    if _rank(obsv) < n:
-        raise DesignError("model: (A, C) is not observable")
-    nd = Bdist.shape[1]
-    if nd > 4:
-        raise DesignError(f"observer.disturbance_matrix has {nd} columns: Proposition 1 needs n_d <= n_x = 4")
-    if _rank(Bdist) < nd:
-        raise DesignError(
-            "observer.disturbance_matrix: B_d has no full column rank, so the augmented model (13) "
-            "is not observable (Proposition 1)"
-        )
-    hautus = np.block([[A - np.eye(n), Bdist], [C, np.zeros((4, nd))]])
-    if _rank(hautus) < n + nd:
-        raise DesignError(
-            "observer.disturbance_matrix: the augmented model (13) is not observable at lambda = 1 (Proposition 1)"
-        )
-    if nd != 4:
-        raise DesignError(
-            f"observer.disturbance_matrix has {nd} columns: offset-free tracking needs n_d = p = 4 (Proposition 3)"
-        )
     target = np.block([[A - np.eye(n), B], [H @ C, np.zeros((2, 2))]])
     if _rank(target) < n + 2:
         raise DesignError(
             "model: the target equations (17) are singular: h2 and h4 cannot be set independently "
             "(gamma_a + gamma_b = 1?)"
         )
+    kind = config.observer.disturbance_model
+    Bdist, Cdist = disturbance_matrices(config.observer, B)
+    observed = observed_levels(Bdist.shape[1])
+    failed = [c for c in offset_free_conditions(A, C, Bdist, Cdist, observed) if not c.passed]
+    if failed:
+        raise DesignError(f"observer.disturbance_model = {kind!r}: {failed[0].message}")
 
     return LinearModel(
         period_s=config.controller.period_s,
@@ -140,6 +133,9 @@ def build_linear_model(config: Config) -> LinearModel:
         A=A,
         B=B,
         Bd=Bdist,
+        Cd=Cdist,
+        disturbance_model=kind,
+        observed=observed if observed is not None else (0, 1, 2, 3),
         C=C,
         H=H,
         x_min=(lim.level_min_m - h0) * LEVEL_SCALE,
@@ -147,3 +143,64 @@ def build_linear_model(config: Config) -> LinearModel:
         u_min=(lim.flow_min_m3s - q0) * FLOW_SCALE,
         u_max=(lim.flow_max_m3s - q0) * FLOW_SCALE,
     )
+
+
+def disturbance_matrices(observer, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """B_d and C_d (scaled: d in mm, or in ml/s for input disturbances) of the configured disturbance model."""
+    kind = observer.disturbance_model
+    if kind == "input":  # a flow added to each pump's: d in ml/s
+        return B.copy(), np.zeros((4, 2))
+    if kind == "output":  # a bias on each measured level: d in mm
+        return np.zeros((4, 4)), np.eye(4)
+    Bd = np.eye(4) if observer.disturbance_matrix is None else np.array(observer.disturbance_matrix, dtype=float)
+    if kind == "state":
+        return Bd, np.zeros_like(Bd)
+    return Bd, np.array(observer.output_disturbance_matrix, dtype=float)
+
+
+def observed_levels(n_d: int) -> tuple[int, ...] | None:
+    """The levels the observer corrects with: p = n_d outputs (offset-free needs n_d = p).
+
+    With four disturbances, all four levels; with two (the input model), h2 and h4, so that the
+    two disturbances make those two innovations zero at steady state. Otherwise None: no p fits.
+    """
+    return {4: (0, 1, 2, 3), 2: CONTROLLED}.get(n_d)
+
+
+@dataclass(frozen=True)
+class Condition:
+    name: str  # the condition, as the literature writes it
+    passed: bool
+    message: str  # when it fails: what that means, in one line
+
+
+def offset_free_conditions(A: np.ndarray, C: np.ndarray, Bd: np.ndarray, Cd: np.ndarray,
+                           observed: tuple[int, ...] | None) -> list[Condition]:
+    """The conditions of Pannocchia & Rawlings (2003) and Maeder, Borrelli & Morari (2009), in order.
+
+    With x+ = A x + B u + B_d d, d+ = d, y = C x + C_d d, measured y_m = C_m x + C_md d (p outputs):
+    (A, C_m) detectable; the augmented model detectable, i.e. rank [[A - I, B_d], [C_m, C_md]] = n + n_d
+    (Lemma 1 of P&R; this needs n_d <= p); and, for offset-free tracking, n_d = p, so that the
+    observer's steady state makes every innovation zero (P&R Corollary, MBM Theorem 4).
+    """
+    n, nd = A.shape[0], Bd.shape[1]
+    rows = list(observed) if observed is not None else list(range(C.shape[0]))
+    Cm, Cmd = C[rows], Cd[rows]
+    p = len(rows)
+    unstable = [lam for lam in np.linalg.eigvals(A) if abs(lam) >= 1.0 - 1e-12]
+    detectable = all(_rank(np.vstack([A - lam * np.eye(n), Cm])) == n for lam in unstable)
+    hautus = np.block([[A - np.eye(n), Bd], [Cm, Cmd]])
+    rank = _rank(hautus)
+    return [
+        Condition("(A, C) detectable", detectable,
+                  "(A, C) is not detectable: no observer can be stable"),
+        Condition("n_d <= p", nd <= 4,
+                  f"n_d = {nd} disturbances, more than the p = 4 measured levels: the augmented model "
+                  "cannot be detectable (Pannocchia & Rawlings 2003, Lemma 1)"),
+        Condition("rank [[A - I, B_d], [C, C_d]] = n + n_d", rank == n + nd,
+                  f"rank [[A - I, B_d], [C, C_d]] = {rank} < n + n_d = {n + nd}: the augmented model (13) is "
+                  "not detectable, the disturbances cannot be told from the states (Proposition 1)"),
+        Condition("n_d = p", observed is not None,
+                  f"n_d = {nd}: offset-free tracking needs n_d = p, four disturbances for the four levels "
+                  "or two for h2 and h4 (Proposition 3; Maeder, Borrelli & Morari 2009)"),
+    ]

@@ -8,6 +8,11 @@ cycle k corrects the prediction before the move of cycle k is computed.
 
 The prior error evolves as e(k+1) = Aa (I - M Ca) e(k) = (Aa - L Ca) e(k)
 with L = Aa M, the predictor gain of (15). Its poles are checked at build.
+
+The augmented model carries the configured disturbance model (model.py):
+x+ = A x + B u + B_d d, y = C x + C_d d. The observer corrects with the
+levels ``model.observed`` (p = n_d of them: all four, or h2 and h4 for the
+two input disturbances), so that at steady state every innovation is zero.
 """
 
 from __future__ import annotations
@@ -29,14 +34,38 @@ class ObserverDesign:
     Ca: np.ndarray
     M: np.ndarray  # filter gain, (n + nd) x p
     poles: np.ndarray  # eigenvalues of Aa - L Ca
+    observed: tuple[int, ...] = (0, 1, 2, 3)  # the levels Ca measures (p = len)
 
 
 def augmented(model: LinearModel):
     n, nd = 4, model.n_disturbances
     Aa = np.block([[model.A, model.Bd], [np.zeros((nd, n)), np.eye(nd)]])
     Ba = np.vstack([model.B, np.zeros((nd, model.B.shape[1]))])
-    Ca = np.hstack([model.C, np.zeros((model.C.shape[0], nd))])
+    rows = list(model.observed)
+    Ca = np.hstack([model.C[rows], model.Cd[rows]])
     return Aa, Ba, Ca
+
+
+def disturbance_covariance(model: LinearModel, qd: float) -> np.ndarray:
+    """The Kalman random walk of d: ``disturbance_noise_std_m`` is per tank's state and period.
+
+    The input and output models get the same noise as it would show in their own d at steady state,
+    with G = (I - A)^-1 the states' steady state per unit state disturbance: an output disturbance
+    moves the levels by C G d, and the input disturbance closest to it in least squares is (G B)^+ G d.
+    Measured on Table II, noise-free: with qd on the output disturbances directly the estimate is
+    about ten times slower than the state model's (-2.5 mm after 500 s); with B^+ for the input model
+    the loop leaves the level limits by 20 mm on the gamma 0.35/0.30 plant.
+    """
+    nd = model.n_disturbances
+    if model.disturbance_model == "input":
+        # least squares: the input disturbance whose steady state is closest to the state disturbance's
+        G = np.linalg.inv(np.eye(4) - model.A)
+        T = np.linalg.pinv(G @ model.B) @ G
+    elif model.disturbance_model == "output":
+        T = model.C @ np.linalg.inv(np.eye(4) - model.A)
+    else:
+        return qd * np.eye(nd)
+    return qd * T @ T.T
 
 
 def design_observer(model: LinearModel, cfg: ObserverSection) -> ObserverDesign:
@@ -46,7 +75,9 @@ def design_observer(model: LinearModel, cfg: ObserverSection) -> ObserverDesign:
         # Noise levels in the internal unit (mm per cycle).
         qx = (cfg.process_noise_std_m * LEVEL_SCALE) ** 2
         qd = (cfg.disturbance_noise_std_m * LEVEL_SCALE) ** 2
-        Qn = np.diag([qx] * 4 + [qd] * (n_aug - 4))
+        Qn = np.zeros((n_aug, n_aug))
+        Qn[:4, :4] = qx * np.eye(4)
+        Qn[4:, 4:] = disturbance_covariance(model, qd)
         Rn = np.eye(p) * (cfg.measurement_noise_std_m * LEVEL_SCALE) ** 2
         try:
             P = solve_discrete_are(Aa.T, Ca.T, Qn, Rn)
@@ -71,7 +102,7 @@ def design_observer(model: LinearModel, cfg: ObserverSection) -> ObserverDesign:
     Ld = (Aa @ M)[4:, :]
     if np.linalg.matrix_rank(Ld) < Ld.shape[0]:
         raise DesignError("observer: L_d has no full row rank (Proposition 2), the design cannot be offset-free")
-    return ObserverDesign(Aa=Aa, Ba=Ba, Ca=Ca, M=M, poles=poles)
+    return ObserverDesign(Aa=Aa, Ba=Ba, Ca=Ca, M=M, poles=poles, observed=tuple(model.observed))
 
 
 class Observer:
@@ -99,6 +130,8 @@ class Observer:
             prior = self.z
         else:
             prior = d.Aa @ self.z + d.Ba @ u_applied
+        if len(d.observed) < 4:
+            x_measured, valid = x_measured[list(d.observed)], valid[list(d.observed)]
         innovation = x_measured - d.Ca @ prior
         if not all_true(valid):
             innovation = np.where(valid, innovation, 0.0)

@@ -1,7 +1,9 @@
 """Steady-state target (17), and a constrained least-squares target when (17) breaks a limit.
 
 (17) is square here (4 + 2 rows and columns): [A - I, B; H C, 0] [x; u] =
-[-B_d d; r]. When its solution needs a flow outside the pump limits or a level
+[-B_d d; r - H C_d d], with the configured disturbance model's B_d and C_d
+(an output disturbance moves the level the target must put at r, and the
+level limits apply to the level C x + C_d d, not to the state). When its solution needs a flow outside the pump limits or a level
 outside the level limits (an unreachable setpoint, a large mismatch, a leak),
 the target becomes the steady state of the model that gets h2, h4 as close to
 r as the limits allow: flows hard, levels soft with an exact penalty, so the
@@ -36,9 +38,11 @@ class TargetCalculator:
         A, B = model.A, model.B
         square = np.block([[A - np.eye(n), B], [model.H @ model.C, np.zeros((2, 2))]])
         square_inv = np.linalg.inv(square)
-        # [x; u] = square_inv [-B_d d; r], split once so a cycle does two small products.
-        self._from_d = -square_inv[:, :n] @ model.Bd
+        # [x; u] = square_inv [-B_d d; r - H C_d d], split once so a cycle does two small products.
+        self._from_d = -square_inv[:, :n] @ model.Bd - square_inv[:, n:] @ model.H @ model.Cd
         self._from_r = square_inv[:, n:]
+        self._Cd = model.Cd
+        self._output_disturbance = bool(np.any(model.Cd))
         # The limits of [x; u] as one vector each, widened by the tolerance.
         self._lower = np.concatenate([model.x_min, model.u_min]) - LIMIT_TOLERANCE
         self._upper = np.concatenate([model.x_max, model.u_max]) + LIMIT_TOLERANCE
@@ -76,21 +80,25 @@ class TargetCalculator:
 
     def compute(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
         sol = self._from_d @ d_hat + self._from_r @ r
+        # The limits are on the levels: C x + C_d d.
+        levels = np.concatenate([sol[:4] + self._Cd @ d_hat, sol[4:]]) if self._output_disturbance else sol
         # NaN compares False, so a non-finite target goes to the constrained problem too.
-        if all_true((sol >= self._lower) & (sol <= self._upper)):
+        if all_true((levels >= self._lower) & (levels <= self._upper)):
             return Target(x=sol[:4], u=sol[4:], clipped=False)
         return self._constrained(d_hat, r)
 
     def _vectors(self, d_hat: np.ndarray, r: np.ndarray):
         m = self.model
-        g = self._steady_inv @ (m.Bd @ d_hat)
+        # g: the steady state of the disturbance alone, as the levels see it (C_d d added).
+        g = self._steady_inv @ (m.Bd @ d_hat) + m.Cd @ d_hat
         c = np.concatenate([2 * self._HGW @ (m.H @ g - r), np.full(4, LEVEL_SLACK_PENALTY)])
         h_l = np.concatenate([m.x_min - g, np.full(4, -np.inf)])
         h_u = np.concatenate([np.full(4, np.inf), m.x_max - g])
         return c, h_l, h_u
 
     def _constrained(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
-        """min ||H x - r||_W^2 + rho * sum(s)  s.t.  x = G u + g, u in limits, x_min - s <= x <= x_max + s."""
+        """min ||H y - r||_W^2 + rho * sum(s)  s.t.  y = G u + g, u in limits, x_min - s <= y <= x_max + s
+        (y = x + C_d d: the levels)."""
         m = self.model
         # variables: u (2), s (4); a tiny quadratic on s keeps the Hessian definite
         c, h_l, h_u = self._vectors(d_hat, r)

@@ -119,6 +119,9 @@ def _state_of(record: dict):
     if record.get("qp_status") == "not_run" or any(not isinstance(record.get(k), list) for k in keys):
         return None
     values = [np.asarray(record[k], dtype=float) for k in keys]
+    # The output disturbance (issue 12) is in logs of 0.2 on; an older log's controller had none.
+    output = record.get("output_disturbance_m")
+    values.append(np.asarray(output, dtype=float) if isinstance(output, list) else np.zeros(4))
     return values if all(np.all(np.isfinite(v)) for v in values) else None
 
 
