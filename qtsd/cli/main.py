@@ -62,7 +62,7 @@ def _cmd_sim(args) -> int:
 def _cmd_compare(args) -> int:
     from qtsd.tools.compare import compare
 
-    compare(args.scenario, args.config, args.out)
+    compare(args.scenario, args.config, args.out, args.disturbance_models)
     return 0
 
 
@@ -227,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("scenario", nargs="?")
     m.add_argument("--out", required=True, help="output directory")
     m.add_argument("--config")
+    m.add_argument("--disturbance-models", metavar="M,M,...",
+                   help="run the MPC once per disturbance model (state, input, output) beside the LQR")
     m.set_defaults(func=_cmd_compare)
 
     r = sub.add_parser("run", help="the daemon: control the plant every period until stopped (SIGTERM)")

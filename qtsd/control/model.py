@@ -194,13 +194,13 @@ def offset_free_conditions(A: np.ndarray, C: np.ndarray, Bd: np.ndarray, Cd: np.
     return [
         Condition("(A, C) detectable", detectable,
                   "(A, C) is not detectable: no observer can be stable"),
-        Condition("n_d <= p", nd <= 4,
-                  f"n_d = {nd} disturbances, more than the p = 4 measured levels: the augmented model "
+        Condition("n_d <= p", nd <= C.shape[0],
+                  f"n_d = {nd} disturbances, more than the p = {C.shape[0]} measured levels: the augmented model "
                   "cannot be detectable (Pannocchia & Rawlings 2003, Lemma 1)"),
         Condition("rank [[A - I, B_d], [C, C_d]] = n + n_d", rank == n + nd,
                   f"rank [[A - I, B_d], [C, C_d]] = {rank} < n + n_d = {n + nd}: the augmented model (13) is "
                   "not detectable, the disturbances cannot be told from the states (Proposition 1)"),
-        Condition("n_d = p", observed is not None,
+        Condition("n_d = p", observed is not None and len(observed) == nd,
                   f"n_d = {nd}: offset-free tracking needs n_d = p, four disturbances for the four levels "
                   "or two for h2 and h4 (Proposition 3; Maeder, Borrelli & Morari 2009)"),
     ]

@@ -58,6 +58,31 @@ class RunSummary:
     times_s: np.ndarray = field(repr=False)
     setpoints_m: np.ndarray = field(repr=False)
     flows_m3s: np.ndarray = field(repr=False)
+    # The controller's own demand before the clamp (the LQR's may leave the flow limits; Fig. 8(b)).
+    demand_flows_m3s: np.ndarray = field(default=None, repr=False)
+    flow_limits_m3s: tuple[float, float] = (0.0, np.inf)
+
+    @property
+    def demand_violations(self) -> int:
+        """Cycles in which the controller's own demand left the flow limits (the pumps got the clamped flows)."""
+        d = self.demand_flows_m3s
+        if d is None:
+            return 0
+        lo, hi = self.flow_limits_m3s
+        # NaN compares False: a cycle without a demand (safe state, failed read) is no violation.
+        return int(np.count_nonzero(np.any((d < lo * (1 - 1e-9)) | (d > hi * (1 + 1e-9)), axis=1)))
+
+    @property
+    def worst_demand_m3s(self) -> float:
+        """The demand farthest outside the flow limits (e.g. 43e-6 above 13.85e-6); NaN: always within."""
+        d = self.demand_flows_m3s
+        if d is None or not np.isfinite(d).any():
+            return float("nan")
+        lo, hi = self.flow_limits_m3s
+        beyond = np.where(d > hi, d - hi, np.where(d < lo, lo - d, 0.0))
+        beyond = np.where(np.isfinite(beyond), beyond, 0.0)
+        k = np.unravel_index(np.argmax(beyond), beyond.shape)
+        return float(d[k]) if beyond[k] > 0 else float("nan")
 
     @property
     def speed(self) -> float:
@@ -66,7 +91,7 @@ class RunSummary:
 
 
 def _summarise(controller_kind, scenario: Scenario, config: Config, times, levels, measured, flows, setpoints,
-               failed, clipped, faults, wall_s) -> RunSummary:
+               failed, clipped, faults, wall_s, demand=None) -> RunSummary:
     lim = config.limits
     period = config.controller.period_s
     segments = []
@@ -91,7 +116,8 @@ def _summarise(controller_kind, scenario: Scenario, config: Config, times, level
         controller=controller_kind, segments=segments, worst_level_violation_m=level_violation,
         worst_flow_violation_m3s=flow_violation, failed_solves=failed, clipped_targets=clipped, faults=faults,
         cycles=len(times), wall_s=wall_s, duration_s=scenario.duration_s, true_levels_m=levels,
-        times_s=times, setpoints_m=setpoints, flows_m3s=flows,
+        times_s=times, setpoints_m=setpoints, flows_m3s=flows, demand_flows_m3s=demand,
+        flow_limits_m3s=(lim.flow_min_m3s, lim.flow_max_m3s),
     )
 
 
@@ -109,6 +135,7 @@ class _Collector:
         self.levels = np.empty((n_cycles, 4))
         self.measured = np.empty((n_cycles, 4))
         self.flows = np.empty((n_cycles, 2))
+        self.demand = np.full((n_cycles, 2), np.nan)
         self.setpoints = np.empty((n_cycles, 2))
         self.failed = self.clipped = self.faults = 0
 
@@ -118,6 +145,8 @@ class _Collector:
         self.levels[k] = truth["levels_m"]  # the truth at the moment of the measurement
         self.measured[k] = [np.nan if v is None else v for v in record["levels_m"]]
         self.flows[k] = record["pump_flow_m3s"]
+        if record.get("demand_flows_m3s") is not None:
+            self.demand[k] = record["demand_flows_m3s"]
         self.failed += record["fallback"] is not None
         self.clipped += bool(record.get("target_clipped"))
         self.faults += record["fault"] is not None
@@ -149,7 +178,7 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
     wall = time.perf_counter() - started
     c = collect
     return _summarise(kind, scenario, config, c.times, c.levels, c.measured, c.flows, c.setpoints, c.failed,
-                      c.clipped, c.faults, wall)
+                      c.clipped, c.faults, wall, c.demand)
 
 
 def _setpoint(scenario: Scenario, t_s: float) -> tuple[float, float]:

@@ -4,9 +4,63 @@ from __future__ import annotations
 
 import numpy as np
 
-from qtsd.config import Config
+from qtsd.config import DISTURBANCE_MODELS, Config
 from qtsd.control import OffsetFreeMpc, SaturatedLqr
+from qtsd.control.model import (FLOW_SCALE, LEVEL_SCALE, LinearModel, disturbance_matrices, observed_levels,
+                                offset_free_conditions)
 from qtsd.plant.physics import TankParameters, flows_for_setpoint
+
+
+def mpc_closed_loop(ctl: OffsetFreeMpc) -> np.ndarray:
+    """The unconstrained closed loop of plant, observer and MPC, as one matrix.
+
+    State [x; z; u_prev]: the plant (the model itself, no disturbance, r = 0), the observer's
+    z = [x_hat; d_hat] after its correction, and the flow applied last cycle (the QP's Delta-u
+    term makes it a state). With no limit active the QP's solution is the linear law
+    u = u_s + K_x (x_hat - x_s) + K_e (u_prev - u_s) with the target (x_s, u_s) linear in d_hat.
+    """
+    m, obs, qp = ctl.model, ctl.observer_design, ctl.qp
+    n, nz = 4, obs.Aa.shape[0]
+    first = qp._unconstrained_per_c[:2]  # the first free move per unit of the QP's linear term
+    Kx, Ke = first @ qp._c_per_x0, first @ qp._c_per_e0
+    from_d = ctl.targets._from_d  # [x_s; u_s] per unit d_hat (r = 0)
+    Fx, Fu = from_d[:n], from_d[n:]
+    Lz = np.hstack([Kx, (np.eye(2) - Ke) @ Fu - Kx @ Fx])  # u = Lz z + Ke u_prev
+    Cm = m.C[list(obs.observed)]
+    J = np.eye(nz) - obs.M @ obs.Ca
+    # x(k) = A x + B u;  z(k) = J (Aa z + Ba u) + M Cm x(k);  u(k) = Lz z(k) + Ke u
+    rows_x = np.hstack([m.A, np.zeros((n, nz)), m.B])
+    rows_z = np.hstack([obs.M @ Cm @ m.A, J @ obs.Aa, J @ obs.Ba + obs.M @ Cm @ m.B])
+    rows_u = np.hstack([Lz @ rows_z[:, :n], Lz @ rows_z[:, n:n + nz], Lz @ rows_z[:, n + nz:] + Ke])
+    return np.vstack([rows_x, rows_z, rows_u])
+
+
+def steady_state_gain(model: LinearModel) -> np.ndarray:
+    """d(h2, h4)/d(q_a, q_b) of the linear model at steady state, in m per m^3/s (s/m^2)."""
+    G = model.H @ np.linalg.solve(np.eye(4) - model.A, model.B)  # mm per ml/s
+    return G * (FLOW_SCALE / LEVEL_SCALE)
+
+
+def condition_lines(config: Config, model: LinearModel) -> list[str]:
+    """For each disturbance model, the offset-free conditions passed or failed."""
+    out = ["offset-free conditions per disturbance model (Pannocchia & Rawlings 2003; "
+           "Maeder, Borrelli & Morari 2009):"]
+    kinds = [k for k in DISTURBANCE_MODELS if k != "mixed" or config.observer.disturbance_model == "mixed"]
+    for kind in kinds:
+        if kind == config.observer.disturbance_model:
+            observer = config.observer
+        else:
+            observer = config.observer.model_copy(update={"disturbance_model": kind, "disturbance_matrix": None,
+                                                          "output_disturbance_matrix": None})
+        Bd, Cd = disturbance_matrices(observer, model.B)
+        observed = observed_levels(Bd.shape[1])
+        conditions = offset_free_conditions(model.A, model.C, Bd, Cd, observed)
+        p = len(observed) if observed is not None else 4
+        mark = " (configured)" if kind == config.observer.disturbance_model else ""
+        out.append(f"  {kind}{mark}: n_d = {Bd.shape[1]}, p = {p} "
+                   f"({', '.join(f'h{i + 1}' for i in (observed or range(4)))} corrected)")
+        out += [f"    {'passed' if c.passed else 'FAILED'}  {c.name}" for c in conditions]
+    return out
 
 
 def setpoint_feasible(h2_m: float, h4_m: float, tanks: TankParameters, config: Config) -> str | None:
@@ -54,19 +108,33 @@ def describe(config: Config, ctl: OffsetFreeMpc | SaturatedLqr) -> str:
     out += _matrix("Ac", m.Ac) + _matrix("Bc", m.Bc)
     out.append(f"discrete model (exact ZOH at {m.period_s:g} s), scaled: x [mm], u [ml/s]")
     out += _matrix("A", m.A, "{:9.5f}") + _matrix("B", m.B, "{:9.5f}")
+    G = steady_state_gain(m)
+    det = float(np.linalg.det(G))
+    out.append("steady-state gain of the model, d(h2, h4)/d(q_a, q_b) [mm per ml/s]:")
+    out += _matrix("G", G * (LEVEL_SCALE / FLOW_SCALE), "{:9.4f}")
+    out.append(f"  det G = {det:.4g} s^2/m^4: sign {'+' if det > 0 else '-'} "
+               f"(1 - gamma_a - gamma_b = {1 - config.model.gamma_a - config.model.gamma_b:+.3f}); a plant whose "
+               "sign differs is driven the wrong way")
     if isinstance(ctl, OffsetFreeMpc):
         poles = np.sort_complex(ctl.observer_design.poles)
-        out.append(f"observer ({config.observer.design}) poles: " + ", ".join(f"{p:.4f}" for p in poles))
+        out.append(f"observer ({config.observer.design}, disturbance model {m.disturbance_model}) poles: "
+                   + ", ".join(f"{p:.4f}" for p in poles))
         out.append(f"  largest modulus {np.max(np.abs(poles)):.4f}")
-        A, B = m.A, m.B
-        K = np.linalg.solve(ctl.weights.R + B.T @ ctl.qp.terminal_P @ B, B.T @ ctl.qp.terminal_P @ A)
-        out.append(f"controller: MPC, horizon {ctl.qp.N}, {ctl.qp.Nc} free moves; "
-                   "unconstrained closed-loop poles (terminal LQR):")
+        cl = np.sort_complex(np.linalg.eigvals(mpc_closed_loop(ctl)))
+        out.append(f"controller: MPC, horizon {ctl.qp.N}, {ctl.qp.Nc} free moves; poles of the unconstrained "
+                   f"closed loop (plant, observer and MPC, with the previous input as a state; {len(cl)}):")
+        out.append("  " + ", ".join(f"{p:.4f}" for p in cl))
+        out.append(f"  largest modulus {np.max(np.abs(cl)):.4f}")
+        P = ctl.qp.terminal_P
+        K = np.linalg.solve(ctl.weights.R + m.B.T @ P @ m.B, m.B.T @ P @ m.A)
+        lqr = np.sort_complex(np.linalg.eigvals(m.A - m.B @ K))
+        out.append("  (the terminal weight's LQR alone, not the MPC's loop: "
+                   + ", ".join(f"{p:.4f}" for p in lqr) + ")")
+        out += condition_lines(config, m)
     else:
-        K = ctl.K
-        out.append("controller: saturated LQR; closed-loop poles:")
-    cl = np.sort_complex(np.linalg.eigvals(m.A - m.B @ K))
-    out.append("  " + ", ".join(f"{p:.4f}" for p in cl))
+        cl = np.sort_complex(np.linalg.eigvals(m.A - m.B @ ctl.K))
+        out.append("controller: saturated LQR; closed-loop poles (unsaturated):")
+        out.append("  " + ", ".join(f"{p:.4f}" for p in cl))
     out.append("feasible setpoints (steady states of the model within the level and flow limits, '#'):")
     out += feasible_region_map(config)
     return "\n".join(out)

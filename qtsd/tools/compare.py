@@ -1,66 +1,144 @@
-"""`qtsd compare`: MPC and LQR on one scenario, a Markdown table and a figure like Figs. 5-8."""
+"""`qtsd compare`: MPC and LQR on one scenario, a Markdown table and a figure like Figs. 5-8.
+
+The figures are those of `qtsd sim` (qtsd.sim.dry_run), printed apart: the
+offset (signed mean of the true h - r over a segment's last 100 s, the
+paper's Table II figure), the measured offset, the ripple (std of the true
+level) and the IAE. The LQR is the paper's: its own demand before the clamp
+to the flow limits is recorded and counted, as its Fig. 8(b) shows it, while
+the pumps get the clamped flows. ``disturbance_models`` runs the MPC once
+per disturbance model (observer.disturbance_model) beside the LQR.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
-from qtsd.config import load_config
-from qtsd.tools.plot import draw_flow_limits, pyplot
-from qtsd.sim.scenario import load_scenario
+import numpy as np
+
+from qtsd.config import Config, ObserverSection, load_config
+from qtsd.errors import ConfigError
 from qtsd.sim.dry_run import RunSummary, run_scenario
+from qtsd.sim.scenario import load_scenario
+from qtsd.tools.plot import draw_flow_limits, pyplot
+
+MODELS = ("state", "input", "output")  # those that need no matrices: `mixed` is run from a configuration
 
 
-def markdown_table(runs: list[RunSummary]) -> str:
+@dataclass
+class LabelledRun:
+    label: str  # "mpc", "mpc (input)", "lqr"
+    summary: RunSummary
+
+
+def parse_models(text: str | None) -> list[str] | None:
+    """``state,input,output`` -> the list; one ConfigError line naming what is not a model."""
+    if text is None:
+        return None
+    models = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in models if m not in MODELS]
+    if bad or not models or len(set(models)) != len(models):
+        raise ConfigError(f"--disturbance-models {text!r}: give distinct models among {', '.join(MODELS)}, "
+                          "separated by commas")
+    return models
+
+
+def with_disturbance_model(config: Config, model: str) -> Config:
+    """The configuration with its observer's disturbance model replaced (validated again)."""
+    observer = config.observer.model_dump(exclude_unset=True)
+    if model != "state":
+        observer.pop("disturbance_matrix", None)  # the configured B_d belongs to the state model
+    observer.pop("output_disturbance_matrix", None)
+    observer["disturbance_model"] = model
+    try:
+        section = ObserverSection.model_validate(observer)
+    except ValueError as e:  # pydantic's ValidationError is a ValueError
+        raise ConfigError(f"--disturbance-models {model}: the configuration's [observer] does not fit it ({e})"
+                          ) from None
+    return config.model_copy(update={"observer": section})
+
+
+def markdown_table(runs: list[LabelledRun]) -> str:
     lines = [
-        "| controller | segment [s] | setpoint h2/h4 [mm] | offset h2 [mm] | offset h4 [mm] | IAE h2 [mm s] "
-        "| IAE h4 [mm s] | worst level violation [mm] | worst flow violation [ml/s] | failed solves |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| controller | segment [s] | setpoint h2/h4 [mm] | offset h2 [mm] | offset h4 [mm] "
+        "| measured offset h2/h4 [mm] | ripple h2/h4 [mm] | IAE h2 [mm s] | IAE h4 [mm s] "
+        "| worst level violation [mm] | worst flow violation [ml/s] | demand outside the flow limits [cycles] "
+        "| worst demand [ml/s] | failed solves |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in runs:
+    for run in runs:
+        r = run.summary
         for g in r.segments:
             lines.append(
-                f"| {r.controller} | {g.start_s:.0f}-{g.end_s:.0f} | {g.setpoint_m[0]*1e3:.1f} / {g.setpoint_m[1]*1e3:.1f} "
-                f"| {g.offset_h2_m*1e3:.3f} | {g.offset_h4_m*1e3:.3f} | {g.iae_h2_m_s*1e3:.0f} | {g.iae_h4_m_s*1e3:.0f} "
-                f"| {r.worst_level_violation_m*1e3:.3f} | {r.worst_flow_violation_m3s*1e6:.4f} | {r.failed_solves} |"
+                f"| {run.label} | {g.start_s:.0f}-{g.end_s:.0f} | {g.setpoint_m[0]*1e3:.1f} / {g.setpoint_m[1]*1e3:.1f} "
+                f"| {g.offset_h2_m*1e3:+.3f} | {g.offset_h4_m*1e3:+.3f} "
+                f"| {g.measured_offset_h2_m*1e3:+.3f} / {g.measured_offset_h4_m*1e3:+.3f} "
+                f"| {g.ripple_h2_m*1e3:.3f} / {g.ripple_h4_m*1e3:.3f} "
+                f"| {g.iae_h2_m_s*1e3:.0f} | {g.iae_h4_m_s*1e3:.0f} "
+                f"| {r.worst_level_violation_m*1e3:.3f} | {r.worst_flow_violation_m3s*1e6:.4f} "
+                f"| {r.demand_violations} of {r.cycles} | {_flow(r.worst_demand_m3s)} | {r.failed_solves} |"
             )
     lines.append("")
-    lines.append("Offsets are the mean |h - r| of the true level over the last 100 s of each segment.")
+    lines.append("Over the last 100 s of each segment: the offset is the signed mean of h - r of the true level "
+                 "(the paper's steady-state offset, Table II), the measured offset the same of the measurement, "
+                 "the ripple the standard deviation of the true level. The IAE is over the whole segment.")
+    lines.append("The flow violation is of what the pumps got; the demand is the controller's own before the "
+                 "clamp to the flow limits (the LQR's, as in the paper's Fig. 8(b)); the worst demand is the one "
+                 "farthest outside them ('-': always within).")
     return "\n".join(lines) + "\n"
 
 
-def plot_runs(runs: list[RunSummary], path: Path, limits) -> None:
+def _flow(value_m3s: float) -> str:
+    return "-" if not np.isfinite(value_m3s) else f"{value_m3s * 1e6:.2f}"
+
+
+def plot_runs(runs: list[LabelledRun], path: Path, limits) -> None:
     plt = pyplot()
     fig, axes = plt.subplots(3, len(runs), figsize=(6 * len(runs), 9), sharex=True, squeeze=False)
-    for col, r in enumerate(runs):
+    for col, run in enumerate(runs):
+        r, name = run.summary, run.label.upper()
         t = r.times_s
         for row, (tank, idx) in enumerate([("T2", 1), ("T4", 3)]):
             ax = axes[row][col]
             ax.plot(t, r.true_levels_m[:, idx] * 1e3, label=f"h{idx + 1}")
             ax.plot(t, r.setpoints_m[:, row] * 1e3, "--", label="reference")
             ax.set_ylabel(f"{tank} level [mm]")
-            ax.set_title(f"{r.controller.upper()}: tank {tank}")
+            ax.set_title(f"{name}: tank {tank}")
             ax.legend(loc="lower right")
             ax.grid(True, alpha=0.3)
         ax = axes[2][col]
-        ax.plot(t, r.flows_m3s[:, 0] * 1e6, label="pump A q1")
-        ax.plot(t, r.flows_m3s[:, 1] * 1e6, label="pump B q2")
+        lines = ax.plot(t, r.flows_m3s[:, 0] * 1e6, label="pump A q1")
+        lines += ax.plot(t, r.flows_m3s[:, 1] * 1e6, label="pump B q2")
+        if r.demand_violations:  # the demand the pumps did not get, in the colour of its pump
+            for i, pump in enumerate("AB"):
+                ax.plot(t, r.demand_flows_m3s[:, i] * 1e6, "--", color=lines[i].get_color(), linewidth=0.8,
+                        label=f"pump {pump} demand before the clamp")
         draw_flow_limits(ax, limits)
         ax.set_ylabel("flow [ml/s]")
         ax.set_xlabel("time [s]")
-        ax.set_title(f"{r.controller.upper()}: pump commands and limits")
-        ax.legend(loc="lower right")
+        ax.set_title(f"{name}: pump commands and limits"
+                     + (f" (demand outside: {r.demand_violations} cycles)" if r.demand_violations else ""))
+        ax.legend(loc="lower right", fontsize="small")
         ax.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
-def compare(scenario_path, config_path, out_dir) -> list[RunSummary]:
+def compare(scenario_path, config_path, out_dir, disturbance_models: str | None = None) -> list[LabelledRun]:
     config = load_config(config_path)
     scenario = load_scenario(scenario_path)
+    models = parse_models(disturbance_models)
+    configs = [("mpc", config)] if models is None else [(f"mpc ({m})", with_disturbance_model(config, m))
+                                                        for m in models]
+    from qtsd.control import build_controller
+
+    for label, c in configs:  # every design is checked before the first run starts
+        build_controller(c, "mpc")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    runs = [run_scenario(scenario, config, kind) for kind in ("mpc", "lqr")]
+    runs = [LabelledRun(label, run_scenario(scenario, c, "mpc")) for label, c in configs]
+    runs.append(LabelledRun("lqr", run_scenario(scenario, config, "lqr")))
     table = markdown_table(runs)
     (out / "comparison.md").write_text(table)
     print(table, end="")
