@@ -1,0 +1,106 @@
+"""`qtsd compare` (issue 12): honest figures, the paper's LQR with its demand beyond the flow limits, and the
+disturbance models side by side.
+
+The LQR's figures are the issue's, measured by its reviewer on the shipped
+Table II scenario with the clamp taken out: "its demand reaches 43 ml/s
+against the 13.85 ml/s limit in 21 of 375 cycles" (the paper's Fig. 8(b)
+shows the same violation; its flow limits are eq. (12)).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qtsd.cli.main import main
+from qtsd.config import Config
+from qtsd.sim.dry_run import run_scenario
+from qtsd.sim.scenario import load_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
+SHORT = """duration_s = 300.0
+seed = 1
+[plant]
+gamma_a = 0.40
+gamma_b = 0.35
+initial_levels_m = [0.06, 0.05, 0.05, 0.04]
+sensor_noise_std_m = 0.0005
+[[setpoint]]
+at_s = 0.0
+h2_m = 0.0935
+h4_m = 0.0675
+"""
+
+
+def test_the_lqr_demands_beyond_the_flow_limits_as_in_fig_8b_while_the_pumps_get_the_clamped_flows():
+    config = Config()
+    run = run_scenario(load_scenario(SCENARIOS / "paper-table2.toml"), config, "lqr")
+    lo, hi = config.limits.flow_min_m3s, config.limits.flow_max_m3s
+    assert run.cycles == 375
+    assert 15 <= run.demand_violations <= 30  # the issue: 21 of 375
+    assert 40e-6 <= run.worst_demand_m3s <= 46e-6  # the issue: 43 ml/s
+    # The pumps never left the limits: they got the demand clamped.
+    assert run.worst_flow_violation_m3s == 0.0
+    np.testing.assert_allclose(run.flows_m3s, np.clip(run.demand_flows_m3s, lo, hi), rtol=0, atol=1e-15)
+    # The MPC plans within the limits: its demand is what the pumps get.
+    mpc = run_scenario(load_scenario(SCENARIOS / "paper-table2.toml"), config, "mpc")
+    assert mpc.demand_violations == 0 and np.isnan(mpc.worst_demand_m3s)
+
+
+def _table_rows(md: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip("|").split("|")] for line in md.splitlines()
+            if line.startswith("| ") and not line.startswith("| controller")]
+
+
+def test_compare_prints_signed_offsets_ripple_and_the_demand_per_model(tmp_path, capsys):
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(SHORT)
+    out = tmp_path / "out"
+    assert main(["compare", str(scenario), "--out", str(out), "--disturbance-models", "state,output"]) == 0
+    md = (out / "comparison.md").read_text()
+    assert md in capsys.readouterr().out
+    assert (out / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = md.splitlines()[0]
+    for column in ("offset h2 [mm]", "measured offset h2/h4 [mm]", "ripple h2/h4 [mm]",
+                   "demand outside the flow limits [cycles]", "worst demand [ml/s]"):
+        assert column in header
+    rows = {r[0]: r for r in _table_rows(md)}
+    assert list(rows) == ["mpc (state)", "mpc (output)", "lqr"]
+    columns = [c.strip() for c in header.strip("|").split("|")]
+    demand = columns.index("demand outside the flow limits [cycles]")
+    assert rows["mpc (state)"][demand] == "0 of 75"
+    assert int(rows["lqr"][demand].split()[0]) > 0
+    assert float(rows["lqr"][columns.index("worst demand [ml/s]")]) > 13.85
+    # The offsets carry their sign (a + or a -), the paper's Table II figure.
+    assert all(re.fullmatch(r"[+-]\d+\.\d{3}", r[columns.index("offset h2 [mm]")]) for r in rows.values())
+
+
+def test_the_printed_offset_and_ripple_are_the_signed_mean_and_std_of_the_true_level(tmp_path):
+    """Recomputed from the run's own trajectory of the true level, over the segment's last 100 s."""
+    from qtsd.tools.compare import LabelledRun, markdown_table, with_disturbance_model
+
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(SHORT)
+    config = with_disturbance_model(Config(), "input")
+    runs = [LabelledRun(kind, run_scenario(load_scenario(scenario), config, kind)) for kind in ("mpc", "lqr")]
+    md = markdown_table(runs)
+    columns = [c.strip() for c in md.splitlines()[0].strip("|").split("|")]
+    for run, row in zip(runs, _table_rows(md)):
+        r = run.summary
+        last = r.times_s >= 300.0 - 100.0
+        h2 = r.true_levels_m[last, 1]
+        assert float(row[columns.index("offset h2 [mm]")]) == pytest.approx((h2 - 0.0935).mean() * 1e3, abs=6e-4)
+        ripple = float(row[columns.index("ripple h2/h4 [mm]")].split("/")[0])
+        assert ripple == pytest.approx(h2.std() * 1e3, abs=6e-4)
+
+
+@pytest.mark.parametrize("value", ["state,bogus", "", "input,input", "mixed"])
+def test_a_bad_disturbance_model_list_is_one_line(tmp_path, capsys, value):
+    status = main(["compare", str(SCENARIOS / "paper-table2.toml"), "--out", str(tmp_path / "o"),
+                   "--disturbance-models", value])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and "--disturbance-models" in err[0], err
+    assert not (tmp_path / "o").exists()
