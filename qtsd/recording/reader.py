@@ -210,6 +210,7 @@ _FIELDS = {
     "/qtsd/cycle": {"t_s": (None, False, True), "levels_m": (4, True, True), "setpoint_m": (2, False, True),
                     "pump_flow_m3s": (2, True, False), "estimator_levels_m": (4, True, False),
                     "estimate_m": (4, True, False), "disturbance_m": (4, True, False),
+                    "output_disturbance_m": (4, True, False),
                     "controller_flows_m3s": (2, True, False), "output_v": (2, True, False),
                     "raw_v": (4, True, False), "currents_a": (4, True, False)},
     "/qtsd/sim/plant": {"t_s": (None, False, True), "levels_m": (4, False, True), "flow_m3s": (2, False, True)},

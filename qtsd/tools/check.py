@@ -117,7 +117,7 @@ def describe(config: Config, ctl: OffsetFreeMpc | SaturatedLqr) -> str:
                "sign differs is driven the wrong way")
     if isinstance(ctl, OffsetFreeMpc):
         poles = np.sort_complex(ctl.observer_design.poles)
-        out.append(f"observer ({config.observer.design}, disturbance model {m.disturbance_model}) poles: "
+        out.append(f"observer ({config.observer.design}) poles (disturbance model {m.disturbance_model}): "
                    + ", ".join(f"{p:.4f}" for p in poles))
         out.append(f"  largest modulus {np.max(np.abs(poles)):.4f}")
         cl = np.sort_complex(np.linalg.eigvals(mpc_closed_loop(ctl)))

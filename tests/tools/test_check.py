@@ -119,7 +119,7 @@ def test_a_mixed_model_is_shown_with_its_own_conditions(capsys, tmp_path):
             "output_disturbance_matrix = [[0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0], [0, 0, 0, 1]]\n")
     out = check_output(capsys, tmp_path, text)
     assert "mixed (configured): n_d = 4, p = 4" in out
-    assert "disturbance model mixed) poles" in out
+    assert "poles (disturbance model mixed)" in out
 
 
 def test_a_refused_model_is_one_line_naming_the_condition(capsys, tmp_path):
