@@ -149,19 +149,22 @@ class ObserverSection(Section):
     measurement_noise_std_m: Noise = 1e-3
     poles: Annotated[list[Annotated[float, Field(ge=-1e3, le=1e3)]], Field(max_length=16)] | None = None
     disturbance_model: Literal["state", "input", "output", "mixed"] = "state"
-    # B_d of (13), 4 x n_d (state: identity when not given, n_d = p = 4; mixed: required).
-    disturbance_matrix: DisturbanceMatrix | None = None
+    # B_d of (13), 4 x n_d (state: identity when not given, n_d = p = 4; mixed: required). The default
+    # stays the identity itself, so that a configuration recorded before 0.2 equals today's default.
+    disturbance_matrix: DisturbanceMatrix | None = Field(
+        default_factory=lambda: [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)])
     # C_d, 4 x n_d: only with disturbance_model = "mixed" (required there).
     output_disturbance_matrix: DisturbanceMatrix | None = None
 
     @model_validator(mode="after")
     def _shapes(self):
         kind = self.disturbance_model
-        if kind in ("input", "output") and self.disturbance_matrix is not None:
+        given = "disturbance_matrix" in self.model_fields_set and self.disturbance_matrix is not None
+        if kind in ("input", "output") and given:
             raise ValueError(f"disturbance_matrix is for disturbance_model = 'state' or 'mixed', not {kind!r}")
         if kind != "mixed" and self.output_disturbance_matrix is not None:
             raise ValueError(f"output_disturbance_matrix is for disturbance_model = 'mixed', not {kind!r}")
-        if kind == "mixed" and (self.disturbance_matrix is None or self.output_disturbance_matrix is None):
+        if kind == "mixed" and (not given or self.output_disturbance_matrix is None):
             raise ValueError("disturbance_model = 'mixed' needs disturbance_matrix and output_disturbance_matrix")
         for name in ("disturbance_matrix", "output_disturbance_matrix"):
             matrix = getattr(self, name)
@@ -187,9 +190,9 @@ class ObserverSection(Section):
     def n_disturbances(self) -> int:
         if self.disturbance_model == "input":
             return 2
-        if self.disturbance_matrix is not None:
-            return len(self.disturbance_matrix[0])
-        return 4
+        if self.disturbance_model == "output" or self.disturbance_matrix is None:
+            return 4
+        return len(self.disturbance_matrix[0])
 
 
 class SensorsSection(Section):
