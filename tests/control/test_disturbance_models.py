@@ -23,7 +23,7 @@ from qtsd.control import build_controller
 from qtsd.control.model import offset_free_conditions
 from qtsd.errors import ConfigError, DesignError
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import Scenario
+from qtsd.sim.scenario import Scenario, load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 
@@ -35,13 +35,8 @@ def table2_noise_free() -> Scenario:
 
 
 # The issue's second mismatch: gamma 0.35/0.30 under the 0.25/0.25 model, three reachable setpoints
-# (each inside `qtsd check`'s feasible map), 800 s each.
-GAMMA_MISMATCH = Scenario.model_validate({
-    "duration_s": 2400.0, "seed": 1,
-    "plant": {"gamma_a": 0.35, "gamma_b": 0.30, "initial_levels_m": [0.06, 0.05, 0.05, 0.04]},
-    "setpoint": [{"at_s": 0.0, "h2_m": 0.0935, "h4_m": 0.0675}, {"at_s": 800.0, "h2_m": 0.110, "h4_m": 0.080},
-                 {"at_s": 1600.0, "h2_m": 0.080, "h4_m": 0.060}],
-})
+# (each inside `qtsd check`'s feasible map), 800 s each, noise-free.
+GAMMA_MISMATCH = load_scenario(SCENARIOS / "gamma-mismatch.toml")
 
 # mixed: state disturbances on T1 and T3 (the tanks no output sees directly), output disturbances on h2, h4.
 MIXED = {"disturbance_model": "mixed",
