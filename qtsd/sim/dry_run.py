@@ -203,5 +203,8 @@ def format_summary(s: RunSummary) -> str:
         )
     lines.append(f"  worst level-limit violation {s.worst_level_violation_m*1e3:.3f} mm, "
                  f"worst flow-limit violation {s.worst_flow_violation_m3s*1e6:.4f} ml/s")
+    if s.demand_violations:  # the LQR's own demand, before the clamp (the paper's Fig. 8(b))
+        lines.append(f"  the controller's demand before the clamp left the flow limits in {s.demand_violations} "
+                     f"cycles (worst {s.worst_demand_m3s*1e6:.2f} ml/s); the pumps got the clamped flows")
     lines.append(f"  failed solves {s.failed_solves}, clipped targets {s.clipped_targets}, faulty cycles {s.faults}")
     return "\n".join(lines)

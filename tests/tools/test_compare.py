@@ -104,3 +104,14 @@ def test_a_bad_disturbance_model_list_is_one_line(tmp_path, capsys, value):
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 2 and len(err) == 1 and "--disturbance-models" in err[0], err
     assert not (tmp_path / "o").exists()
+
+
+def test_sim_of_the_lqr_says_how_often_its_demand_left_the_flow_limits(tmp_path, capsys):
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(SHORT)
+    assert main(["sim", str(scenario), "--controller", "lqr"]) == 0
+    out = capsys.readouterr().out
+    found = re.search(r"demand before the clamp left the flow limits in (\d+) cycles \(worst ([0-9.]+) ml/s\)", out)
+    assert found and int(found.group(1)) > 0 and float(found.group(2)) > 13.85
+    assert main(["sim", str(scenario)]) == 0  # the MPC plans within the limits: no such line
+    assert "demand before the clamp" not in capsys.readouterr().out
