@@ -170,3 +170,15 @@ def test_an_undetectable_plant_fails_detectability():
     names = [c.name for c in offset_free_conditions(A, C, np.array([[0.0], [1.0]]), np.zeros((1, 1)), (0,))
              if not c.passed]
     assert "(A, C) detectable" in names
+
+
+@pytest.mark.parametrize("value, ok", [(1001.0, False), (1000.0, True)])
+def test_the_output_disturbance_matrix_has_the_documented_bounds(value, ok):
+    """README, the bounds table: entries within +-1000, like disturbance_matrix."""
+    section = {"disturbance_model": "mixed", "disturbance_matrix": [[1, 0, 0, 0]] * 4,
+               "output_disturbance_matrix": [[value, 0, 0, 0]] * 4}
+    if ok:
+        assert parse_config({"observer": section}).observer.output_disturbance_matrix[0][0] == value
+    else:
+        with pytest.raises(ConfigError, match=r"observer\.output_disturbance_matrix"):
+            parse_config({"observer": section})
