@@ -121,8 +121,13 @@ def _state_of(record: dict):
     values = [np.asarray(record[k], dtype=float) for k in keys]
     # The output disturbance (issue 12) is in logs of 0.2 on; an older log's controller had none.
     output = record.get("output_disturbance_m")
-    values.append(np.asarray(output, dtype=float) if isinstance(output, list) else np.zeros(4))
-    return values if all(np.all(np.isfinite(v)) for v in values) else None
+    output = np.asarray(output, dtype=float) if isinstance(output, list) else np.zeros(4)
+    if not all(np.all(np.isfinite(v)) for v in (*values, output)):
+        return None
+    # where its model was linearised (model.linearisation = "target"; older logs: not said)
+    operating = record.get("operating_flows_m3s")
+    return values, {"output_disturbance_m": output,
+                    "operating_flows_m3s": operating if isinstance(operating, list) else None}
 
 
 def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayReport:
@@ -160,9 +165,8 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
             state = _state_of(message)
             replayed.append(dict(message))  # not compared: its step needed what the log lost
             if state is not None:
-                # where its model was linearised (model.linearisation = "target"; older logs: not said)
-                operating = message.get("operating_flows_m3s")
-                controller.resume_from(*state, operating_flows_m3s=operating if isinstance(operating, list) else None)
+                positional, keywords = state
+                controller.resume_from(*positional, **keywords)
                 need_state = False
                 if started_from is None and not gaps:
                     started_from = message["t_s"]

@@ -116,7 +116,8 @@ def test_a_controller_resumed_from_a_logged_cycle_continues_bit_for_bit(model):
     levels, setpoint = np.array([0.125, 0.096, 0.088, 0.070]), (0.100, 0.072)
     for k in range(20):
         res = a.step(levels + 1e-4 * k, setpoint)
-    b.resume_from(res.estimate_m, res.disturbance_m, res.flows_m3s, setpoint, res.output_disturbance_m)
+    b.resume_from(res.estimate_m, res.disturbance_m, res.flows_m3s, setpoint,
+                  output_disturbance_m=res.output_disturbance_m)
     np.testing.assert_allclose(b.observer.z, a.observer.z, rtol=0, atol=1e-9)
     np.testing.assert_allclose(b.step(levels, setpoint, res.flows_m3s).flows_m3s,
                                a.step(levels, setpoint, res.flows_m3s).flows_m3s, rtol=0, atol=1e-15)
