@@ -150,6 +150,12 @@ def _cmd_run(args) -> int:
     return serve(config, options, args.scenario, configure())
 
 
+def _cmd_live(args) -> int:
+    from qtsd.live.app import run_live
+
+    return run_live(args)
+
+
 def _cmd_ctl(args) -> int:
     from qtsd.cli.ctl import run_ctl
 
@@ -244,6 +250,19 @@ def build_parser() -> argparse.ArgumentParser:
     from qtsd.cli.ctl import add_ctl_parser
 
     add_ctl_parser(sub, _cmd_ctl)
+
+    lv = sub.add_parser("live", help="a live view of the running plant: a web page, Foxglove live, Prometheus")
+    where = lv.add_mutually_exclusive_group()
+    where.add_argument("--log-dir", help="the daemon's log directory (its run-*/ directories), followed across runs")
+    where.add_argument("--log", help="the daemon's --log FILE")
+    lv.add_argument("--listen", default="127.0.0.1:8765", help="Foxglove WebSocket HOST:PORT (default 127.0.0.1:8765)")
+    lv.add_argument("--http", default="127.0.0.1:8080", help="the page and /metrics, HOST:PORT (default 127.0.0.1:8080)")
+    lv.add_argument("--allow-remote", action="store_true", help="allow a HOST that is not loopback (with a warning)")
+    lv.add_argument("--allow-control", action="store_true", help="let the page change setpoint and mode, reset trips")
+    lv.add_argument("--token-file", help="with --allow-control: the token, readable by the operators' group only")
+    lv.add_argument("--socket", help="the daemon's control socket (default: $QTSD_SOCKET or service.socket_path)")
+    lv.add_argument("--max-clients", type=_count, default=8, help="HTTP connections at a time (default 8)")
+    lv.set_defaults(func=_cmd_live)
 
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")

@@ -5,5 +5,6 @@ writer.py      one MCAP file: JSON messages, one JSON Schema per channel, a chun
 rotation.py    the daemon's run directory: rotated files, retention, a full disk that never stops control
 compaction.py  closed files rewritten with large chunks and a summary; repair of a killed file
 logfile.py     an MCAP file walked record by record, keeping every chunk that can be read
+tail.py        a file still being written, read record by record as it grows (qtsd live follows the log with it)
 reader.py      one file or a run directory read back as one run, in either log form
 """

@@ -1,0 +1,209 @@
+// qtsd live: the page. No build step, no library: the state from /api/state, then one
+// Server-Sent Event per cycle from /api/stream; the mimic and the trends are drawn as SVG.
+"use strict";
+const NS = "http://www.w3.org/2000/svg";
+const TANKS = ["T1", "T2", "T3", "T4"];
+const LOST_S = 5;  // no word from qtsd live (not even a heartbeat) this long: the page says so
+let limits = null, last = null, trend = [], events = [], control = false, lastHeard = 0, fresh = null;
+
+const $ = (id) => document.getElementById(id);
+const mm = (h) => (h === null || h === undefined) ? "--" : (h * 1e3).toFixed(1);
+const mls = (q) => (q === null || q === undefined) ? "--" : (q * 1e6).toFixed(2);
+
+function el(tag, attrs, parent, text) {
+  const e = document.createElementNS(NS, tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  if (text !== undefined) e.textContent = text;
+  if (parent) parent.appendChild(e);
+  return e;
+}
+
+// -- the mimic: T1 and T2 share a wall (hole a1), as do T3 and T4 (a3); pump A feeds T1 and
+// T4 (split gamma_a to T4), pump B feeds T3 and T2 (gamma_b to T2), as in the paper's rig.
+const X = {T1: 30, T2: 150, T3: 330, T4: 450}, W = 100, TOP = 40, BOTTOM = 250;
+function drawMimic() {
+  const svg = $("mimic");
+  svg.replaceChildren();
+  const height = limits ? limits.tank_height_m : 0.2;
+  const y = (h) => BOTTOM - Math.max(0, Math.min(h / height, 1.05)) * (BOTTOM - TOP);
+  TANKS.forEach((t, i) => {
+    const x = X[t], h = last ? last.levels_m[i] : null, est = last ? last.estimate_m[i] : null;
+    el("rect", {x, y: TOP, width: W, height: BOTTOM - TOP, fill: "#eef3f8", stroke: "#445"}, svg);
+    if (h !== null && h !== undefined)
+      el("rect", {id: `water-${t}`, x: x + 1, y: y(h), width: W - 2, height: BOTTOM - y(h), fill: "#3a86d4"}, svg);
+    else el("text", {x: x + 20, y: (TOP + BOTTOM) / 2, fill: "#b3261e"}, svg, "not measured");
+    if (limits) {
+      const line = (v, color, dash, label) => {
+        el("line", {x1: x - 4, x2: x + W + 4, y1: y(v), y2: y(v), stroke: color, "stroke-dasharray": dash,
+                    "stroke-width": 1.5}, svg);
+        el("text", {x: x + W + 6, y: y(v) + 4, fill: color}, svg, label);
+      };
+      line(limits.trip_level_m[i], "#b3261e", "", "trip");
+      line(limits.level_max_m, "#666", "4 3", "max");
+      line(limits.level_min_m, "#666", "4 3", "min");
+    }
+    if (last && (t === "T2" || t === "T4")) {
+      const r = last.setpoint_m[t === "T2" ? 0 : 1];
+      el("line", {x1: x, x2: x + W, y1: y(r), y2: y(r), stroke: "#1f7a3a", "stroke-width": 2.5}, svg);
+      el("text", {x: x + 2, y: y(r) - 4, fill: "#1f7a3a"}, svg, `r ${mm(r)}`);
+    }
+    el("text", {x: x + W / 2, y: TOP - 8, "text-anchor": "middle", "font-weight": 600}, svg, t);
+    el("text", {id: `level-${t}`, x: x + W / 2, y: BOTTOM + 16, "text-anchor": "middle"}, svg,
+       `${mm(h)} mm (est. ${mm(est)})`);
+  });
+  // the wall holes and the outlets
+  el("text", {x: X.T1 + W, y: BOTTOM - 4, fill: "#445"}, svg, "→a1");
+  el("text", {x: X.T3 + W, y: BOTTOM - 4, fill: "#445"}, svg, "→a3");
+  // the pumps and their split
+  const q = last ? last.pump_flow_m3s : [null, null];
+  const ga = limits ? limits.gamma_a : null, gb = limits ? limits.gamma_b : null;
+  const pump = (name, cx, flow, to1, to2, g) => {
+    el("circle", {cx, cy: 310, r: 16, fill: flow ? "#3a86d4" : "#ccc", stroke: "#445"}, svg);
+    el("text", {x: cx, y: 314, "text-anchor": "middle", fill: "#fff", "font-weight": 600}, svg, name);
+    el("text", {id: `flow-${name}`, x: cx, y: 342, "text-anchor": "middle"}, svg, `${mls(flow)} ml/s`);
+    [[to1, g === null ? null : 1 - g], [to2, g]].forEach(([t, share]) => {
+      const tx = X[t] + W / 2;
+      el("polyline", {points: `${cx},294 ${cx},275 ${tx},275 ${tx},${TOP - 20} ${tx},${TOP - 2}`,
+                      fill: "none", stroke: "#3a86d4", "stroke-width": 1.5}, svg);
+      const part = (flow === null || share === null) ? "--" : mls(flow * share);
+      el("text", {x: tx + 4, y: 270, fill: "#245"}, svg, `${t}: ${part} ml/s`);
+    });
+    el("text", {x: cx + 20, y: 300, fill: "#667"}, svg, g === null ? "" : `γ=${g.toFixed(2)}`);
+  };
+  pump("A", 240, q[0], "T1", "T4", ga);
+  pump("B", 420, q[1], "T3", "T2", gb);
+}
+
+// -- the trends --------------------------------------------------------------------
+function drawTrend(id, series, yLimits, unit, scale) {
+  const svg = $(id), w = 1000, h = +svg.getAttribute("viewBox").split(" ")[3], L = 60, B = h - 20;
+  svg.replaceChildren();
+  const windowS = +$("window").value;
+  const tEnd = trend.length ? trend[trend.length - 1].t_s : 0, tStart = tEnd - windowS;
+  const pts = trend.filter((p) => p.t_s >= tStart);
+  const values = [];
+  pts.forEach((p) => series.forEach((s) => { if (p[s.key] !== null) values.push(p[s.key]); }));
+  yLimits.forEach((v) => values.push(v));
+  let lo = Math.min(...values), hi = Math.max(...values);
+  if (!isFinite(lo)) { lo = 0; hi = 1; }
+  if (hi - lo < 1e-9) { hi += 1e-6; lo -= 1e-6; }
+  const pad = (hi - lo) * 0.08; lo -= pad; hi += pad;
+  const X_ = (t) => L + (t - tStart) / windowS * (w - L - 10), Y_ = (v) => B - (v - lo) / (hi - lo) * (B - 10);
+  el("rect", {x: L, y: 10, width: w - L - 10, height: B - 10, fill: "#fafbfc", stroke: "#ccd"}, svg);
+  for (let k = 0; k <= 4; k++) {
+    const v = lo + (hi - lo) * k / 4;
+    el("text", {x: L - 4, y: Y_(v) + 4, "text-anchor": "end", fill: "#556"}, svg, (v * scale).toFixed(1));
+  }
+  el("text", {x: 4, y: 14, fill: "#556"}, svg, unit);
+  el("text", {x: w - 10, y: h - 4, "text-anchor": "end", fill: "#556"}, svg, `t = ${tEnd.toFixed(0)} s`);
+  yLimits.forEach((v) => el("line", {x1: L, x2: w - 10, y1: Y_(v), y2: Y_(v), stroke: "#b3261e",
+                                     "stroke-dasharray": "6 4"}, svg));
+  series.forEach((s, n) => {
+    const d = pts.filter((p) => p[s.key] !== null).map((p) => `${X_(p.t_s).toFixed(1)},${Y_(p[s.key]).toFixed(1)}`);
+    el("polyline", {id: `${id}-${s.key}`, points: d.join(" "), fill: "none", stroke: s.color,
+                    "stroke-width": s.dash ? 1.5 : 2, "stroke-dasharray": s.dash || ""}, svg);
+    el("text", {x: L + 10 + n * 110, y: 24, fill: s.color, "font-weight": 600}, svg, s.label);
+  });
+}
+
+function drawTrends() {
+  drawTrend("trend-levels", [{key: "h2", label: "h2", color: "#1f5fa8"}, {key: "r2", label: "h2 setpoint", color: "#1f5fa8", dash: "5 4"},
+                             {key: "h4", label: "h4", color: "#c0561a"}, {key: "r4", label: "h4 setpoint", color: "#c0561a", dash: "5 4"}],
+            limits ? [limits.level_max_m] : [], "level [mm]", 1e3);
+  drawTrend("trend-flows", [{key: "qa", label: "pump A", color: "#1f5fa8"}, {key: "qb", label: "pump B", color: "#c0561a"}],
+            limits ? [limits.flow_min_m3s, limits.flow_max_m3s] : [], "flow [ml/s]", 1e6);
+}
+
+// -- the state panel ---------------------------------------------------------------------
+function list(id, items, render) {
+  const ul = $(id);
+  ul.replaceChildren();
+  if (!items.length) { const li = document.createElement("li"); li.textContent = "none"; ul.appendChild(li); }
+  items.forEach((x) => { const li = document.createElement("li"); render(li, x); ul.appendChild(li); });
+}
+
+function drawState() {
+  if (last) {
+    $("mode").textContent = last.mode; $("mode").className = `mode ${last.mode}`;
+    $("time").textContent = `cycle ${last.cycle ?? "–"}, t = ${last.t_s.toFixed(1)} s`;
+    const ms = (s) => (s === null || s === undefined) ? "--" : (s * 1e3).toFixed(2);
+    $("timing").textContent = `start error ${ms(last.start_error_s)} ms, took ${ms(last.cycle_s)} ms` +
+      (last.overrun ? ", OVERRUN" : "");
+    $("solver").textContent = `${last.qp_status}, ${last.qp_iterations} iterations, ${ms(last.qp_solve_s)} ms`;
+    $("fault").textContent = last.fault || "none";
+    list("trips", last.trips, (li, t) => { li.textContent = t; });
+    list("alarms", last.alarms, (li, a) => { li.textContent = a; });
+  }
+  list("events", events.slice().reverse(), (li, e) => {
+    const s = document.createElement("span"); s.textContent = `t=${e.t_s.toFixed(0)} s ${e.kind}: `;
+    li.appendChild(s); li.appendChild(document.createTextNode(e.detail));
+  });
+}
+
+function drawBanner() {
+  const b = $("banner"), quiet = (Date.now() - lastHeard) / 1e3;
+  let text, ok = false;
+  if (quiet > LOST_S) text = `NO DATA: qtsd live itself is not answering (for ${quiet.toFixed(0)} s)`;
+  else if (!fresh || fresh.age_s === null) text = `NO DATA yet: ${fresh ? fresh.status : "connecting"}`;
+  else if (fresh.stopped) text = `DAEMON STOPPED: the run ended ${fresh.age_s.toFixed(0)} s ago; waiting for the next run`;
+  else if (fresh.stale) text = `NO DATA: the log has not advanced for ${fresh.age_s.toFixed(0)} s (daemon stopped or stalled?)`;
+  else { text = `live: last cycle ${fresh.age_s.toFixed(1)} s ago`; ok = true; }
+  b.textContent = text;
+  b.className = ok ? "live" : "stale";
+}
+
+function draw() { drawMimic(); drawTrends(); drawState(); drawBanner(); }
+
+// -- data ----------------------------------------------------------------------------------
+async function loadState() {
+  const s = await (await fetch("/api/state", {cache: "no-store"})).json();
+  limits = s.limits; last = s.last; trend = s.trend; events = s.events; fresh = s.freshness;
+  control = s.control; lastHeard = Date.now();
+  $("control").hidden = !control;
+  $("run").textContent = s.run ? `run ${s.run}` : "";
+  draw();
+}
+
+function connect() {
+  const es = new EventSource("/api/stream");
+  es.addEventListener("cycle", (m) => {
+    const d = JSON.parse(m.data);
+    last = d.cycle; trend.push(d.trend);
+    const keep = d.trend.t_s - 3600;
+    while (trend.length && (trend[0].t_s < keep || trend.length > 4000)) trend.shift();
+    lastHeard = Date.now(); draw();
+  });
+  es.addEventListener("event", (m) => {
+    events.push(JSON.parse(m.data)); if (events.length > 30) events.shift();
+    lastHeard = Date.now(); drawState();
+  });
+  es.addEventListener("file", (m) => {
+    const d = JSON.parse(m.data);
+    if (d.new_run) { trend = []; events = []; }
+    limits = d.limits || limits; $("run").textContent = `run ${d.run}`; lastHeard = Date.now();
+  });
+  es.addEventListener("fresh", (m) => { fresh = JSON.parse(m.data); lastHeard = Date.now(); drawBanner(); });
+  es.onerror = () => { drawBanner(); };  // EventSource reconnects by itself
+}
+
+// -- control ---------------------------------------------------------------------------------
+async function send(request) {
+  const reply = $("control-reply");
+  reply.textContent = "…"; reply.className = "";
+  try {
+    const r = await fetch("/api/control", {method: "POST", headers: {"Content-Type": "application/json",
+      "Authorization": `Bearer ${$("token").value}`}, body: JSON.stringify(request)});
+    const body = await r.json();
+    if (r.ok && body.ok) { reply.textContent = `accepted: ${request.cmd}`; reply.className = "accepted"; }
+    else { reply.textContent = `refused (${r.status}): ${body.error}`; reply.className = "refused"; }
+  } catch (e) { reply.textContent = `not sent: ${e}`; reply.className = "refused"; }
+}
+
+$("sp-send").addEventListener("click", () => send({cmd: "setpoint", h2_m: +$("sp-h2").value / 1e3,
+                                                    h4_m: +$("sp-h4").value / 1e3}));
+document.querySelectorAll("[data-mode]").forEach((b) => b.addEventListener("click",
+  () => send({cmd: "mode", mode: b.dataset.mode})));
+$("reset").addEventListener("click", () => send({cmd: "reset"}));
+$("window").addEventListener("change", drawTrends);
+setInterval(drawBanner, 1000);
+loadState().then(connect, (e) => { $("banner").textContent = `cannot load the state: ${e}`; connect(); });
