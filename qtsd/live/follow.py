@@ -76,6 +76,7 @@ class LogFollower:
         self._announced = False
         self._last_growth_s = 0.0
         self._last_scan_s = -1e9
+        self._scanned = False  # the first look at the directory: start from the newest file there
         self.status = "waiting for the log"
         if self.log_dir is not None and self.log_dir.exists() and not self.log_dir.is_dir():
             raise QtsdError(f"--log-dir {self.log_dir}: not a directory")
@@ -107,9 +108,12 @@ class LogFollower:
         """Move on to the next file, when there is one and the present one is done with."""
         self._last_scan_s = now
         files = self._files()
+        first_look, self._scanned = not self._scanned, True
         if self._tail is None:
-            if files:
-                self._open(files[-1])  # the newest: what is being written now
+            if files and first_look:
+                self._open(files[-1])  # at start-up, the newest: what is being written now
+            elif files:  # the first run since we started waiting: from its first file
+                self._open(next(p for p in files if p.parent == files[-1].parent))
             else:
                 self.status = f"waiting for a log in {self.log_dir or self.log_file}"
             return

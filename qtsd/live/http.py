@@ -119,6 +119,8 @@ class Handler(BaseHTTPRequestHandler):
     def send_error(self, code, message=None, explain=None):
         """The stdlib's own refusals (a malformed request line, a header too long) as one JSON line too."""
         self.close_connection = True
+        if self.request_version == "HTTP/0.9":  # a request line that did not parse: still answer with a status
+            self.request_version = "HTTP/1.0"
         try:
             self._error(code, message or self.responses.get(code, ("error",))[0])
         except OSError:

@@ -20,63 +20,65 @@ function el(tag, attrs, parent, text) {
 
 // -- the mimic: T1 and T2 share a wall (hole a1), as do T3 and T4 (a3); pump A feeds T1 and
 // T4 (split gamma_a to T4), pump B feeds T3 and T2 (gamma_b to T2), as in the paper's rig.
-const X = {T1: 30, T2: 150, T3: 330, T4: 450}, W = 100, TOP = 40, BOTTOM = 250;
+const X = {T1: 60, T2: 180, T3: 380, T4: 500}, W = 100, TOP = 70, BOTTOM = 270;
+const SIDE = {T1: 45, T2: 295, T3: 365, T4: 615};  // where each tank's feed pipe rises, beside it
 function drawMimic() {
   const svg = $("mimic");
   svg.replaceChildren();
   const height = limits ? limits.tank_height_m : 0.2;
   const y = (h) => BOTTOM - Math.max(0, Math.min(h / height, 1.05)) * (BOTTOM - TOP);
+  const q = last ? last.pump_flow_m3s : [null, null];
+  const ga = limits ? limits.gamma_a : null, gb = limits ? limits.gamma_b : null;
+  const pump = (name, cx, flow, pipeY, to1, to2, g) => {
+    const color = flow ? "#3a86d4" : "#aab";
+    [[to1, g === null ? null : 1 - g], [to2, g]].forEach(([t, share]) => {
+      const tx = X[t] + W / 2, sx = SIDE[t];
+      el("polyline", {points: `${cx},${318} ${cx},${pipeY} ${sx},${pipeY} ${sx},${TOP - 22} ${tx},${TOP - 22} ${tx},${TOP - 4}`,
+                      fill: "none", stroke: color, "stroke-width": 2}, svg);
+      const part = (flow === null || flow === undefined || share === null) ? "--" : mls(flow * share);
+      el("text", {id: `inflow-${t}`, x: tx, y: TOP - 28, "text-anchor": "middle", fill: "#245"}, svg,
+         `${part} ml/s from ${name}`);
+    });
+    el("circle", {cx, cy: 334, r: 16, fill: color, stroke: "#445"}, svg);
+    el("text", {x: cx, y: 338, "text-anchor": "middle", fill: "#fff", "font-weight": 600}, svg, name);
+    el("text", {id: `flow-${name}`, x: cx, y: 364, "text-anchor": "middle"}, svg, `${mls(flow)} ml/s`);
+    el("text", {x: cx + (name === "A" ? -22 : 22), y: 330, "text-anchor": name === "A" ? "end" : "start",
+                fill: "#667"}, svg, g === null ? "" : `γ${name.toLowerCase()} = ${g.toFixed(2)}`);
+  };
+  pump("A", 250, q[0], 300, "T1", "T4", ga);
+  pump("B", 410, q[1], 290, "T3", "T2", gb);
   TANKS.forEach((t, i) => {
     const x = X[t], h = last ? last.levels_m[i] : null, est = last ? last.estimate_m[i] : null;
     el("rect", {x, y: TOP, width: W, height: BOTTOM - TOP, fill: "#eef3f8", stroke: "#445"}, svg);
     if (h !== null && h !== undefined)
       el("rect", {id: `water-${t}`, x: x + 1, y: y(h), width: W - 2, height: BOTTOM - y(h), fill: "#3a86d4"}, svg);
-    else el("text", {x: x + 20, y: (TOP + BOTTOM) / 2, fill: "#b3261e"}, svg, "not measured");
+    else el("text", {x: x + W / 2, y: (TOP + BOTTOM) / 2, "text-anchor": "middle", fill: "#b3261e"}, svg, "not measured");
     if (limits) {
-      const line = (v, color, dash, label) => {
-        el("line", {x1: x - 4, x2: x + W + 4, y1: y(v), y2: y(v), stroke: color, "stroke-dasharray": dash,
+      const line = (v, color, dash, label, dy) => {
+        el("line", {x1: x, x2: x + W, y1: y(v), y2: y(v), stroke: color, "stroke-dasharray": dash,
                     "stroke-width": 1.5}, svg);
-        el("text", {x: x + W + 6, y: y(v) + 4, fill: color}, svg, label);
+        if (t === "T1") el("text", {x: x - 20, y: y(v) + dy, "text-anchor": "end", fill: color}, svg, label);
       };
-      line(limits.trip_level_m[i], "#b3261e", "", "trip");
-      line(limits.level_max_m, "#666", "4 3", "max");
-      line(limits.level_min_m, "#666", "4 3", "min");
+      line(limits.trip_level_m[i], "#b3261e", "", "trip", -3);
+      line(limits.level_max_m, "#666", "4 3", "max", 11);
+      line(limits.level_min_m, "#666", "4 3", "min", 4);
     }
     if (last && (t === "T2" || t === "T4")) {
       const r = last.setpoint_m[t === "T2" ? 0 : 1];
       el("line", {x1: x, x2: x + W, y1: y(r), y2: y(r), stroke: "#1f7a3a", "stroke-width": 2.5}, svg);
-      el("text", {x: x + 2, y: y(r) - 4, fill: "#1f7a3a"}, svg, `r ${mm(r)}`);
+      el("text", {x: x + 3, y: y(r) - 4, fill: "#1f7a3a", "font-weight": 600}, svg, `r ${mm(r)}`);
     }
-    el("text", {x: x + W / 2, y: TOP - 8, "text-anchor": "middle", "font-weight": 600}, svg, t);
+    el("text", {x: x + W / 2, y: TOP + 16, "text-anchor": "middle", "font-weight": 600}, svg, t);
     el("text", {id: `level-${t}`, x: x + W / 2, y: BOTTOM + 16, "text-anchor": "middle"}, svg,
        `${mm(h)} mm (est. ${mm(est)})`);
   });
-  // the wall holes and the outlets
-  el("text", {x: X.T1 + W, y: BOTTOM - 4, fill: "#445"}, svg, "→a1");
-  el("text", {x: X.T3 + W, y: BOTTOM - 4, fill: "#445"}, svg, "→a3");
-  // the pumps and their split
-  const q = last ? last.pump_flow_m3s : [null, null];
-  const ga = limits ? limits.gamma_a : null, gb = limits ? limits.gamma_b : null;
-  const pump = (name, cx, flow, to1, to2, g) => {
-    el("circle", {cx, cy: 310, r: 16, fill: flow ? "#3a86d4" : "#ccc", stroke: "#445"}, svg);
-    el("text", {x: cx, y: 314, "text-anchor": "middle", fill: "#fff", "font-weight": 600}, svg, name);
-    el("text", {id: `flow-${name}`, x: cx, y: 342, "text-anchor": "middle"}, svg, `${mls(flow)} ml/s`);
-    [[to1, g === null ? null : 1 - g], [to2, g]].forEach(([t, share]) => {
-      const tx = X[t] + W / 2;
-      el("polyline", {points: `${cx},294 ${cx},275 ${tx},275 ${tx},${TOP - 20} ${tx},${TOP - 2}`,
-                      fill: "none", stroke: "#3a86d4", "stroke-width": 1.5}, svg);
-      const part = (flow === null || share === null) ? "--" : mls(flow * share);
-      el("text", {x: tx + 4, y: 270, fill: "#245"}, svg, `${t}: ${part} ml/s`);
-    });
-    el("text", {x: cx + 20, y: 300, fill: "#667"}, svg, g === null ? "" : `γ=${g.toFixed(2)}`);
-  };
-  pump("A", 240, q[0], "T1", "T4", ga);
-  pump("B", 420, q[1], "T3", "T2", gb);
+  el("text", {x: X.T2 - 10, y: BOTTOM - 6, "text-anchor": "middle", fill: "#445"}, svg, "a1→");
+  el("text", {x: X.T4 - 10, y: BOTTOM - 6, "text-anchor": "middle", fill: "#445"}, svg, "a3→");
 }
 
 // -- the trends --------------------------------------------------------------------
 function drawTrend(id, series, yLimits, unit, scale) {
-  const svg = $(id), w = 1000, h = +svg.getAttribute("viewBox").split(" ")[3], L = 60, B = h - 20;
+  const svg = $(id), w = 1000, h = +svg.getAttribute("viewBox").split(" ")[3], L = 60, B = h - 20, T = 26;
   svg.replaceChildren();
   const windowS = +$("window").value;
   const tEnd = trend.length ? trend[trend.length - 1].t_s : 0, tStart = tEnd - windowS;
@@ -88,13 +90,13 @@ function drawTrend(id, series, yLimits, unit, scale) {
   if (!isFinite(lo)) { lo = 0; hi = 1; }
   if (hi - lo < 1e-9) { hi += 1e-6; lo -= 1e-6; }
   const pad = (hi - lo) * 0.08; lo -= pad; hi += pad;
-  const X_ = (t) => L + (t - tStart) / windowS * (w - L - 10), Y_ = (v) => B - (v - lo) / (hi - lo) * (B - 10);
-  el("rect", {x: L, y: 10, width: w - L - 10, height: B - 10, fill: "#fafbfc", stroke: "#ccd"}, svg);
+  const X_ = (t) => L + (t - tStart) / windowS * (w - L - 10), Y_ = (v) => B - (v - lo) / (hi - lo) * (B - T);
+  el("rect", {x: L, y: T, width: w - L - 10, height: B - T, fill: "#fafbfc", stroke: "#ccd"}, svg);
   for (let k = 0; k <= 4; k++) {
     const v = lo + (hi - lo) * k / 4;
     el("text", {x: L - 4, y: Y_(v) + 4, "text-anchor": "end", fill: "#556"}, svg, (v * scale).toFixed(1));
   }
-  el("text", {x: 4, y: 14, fill: "#556"}, svg, unit);
+  el("text", {x: L, y: 16, fill: "#556"}, svg, unit);
   el("text", {x: w - 10, y: h - 4, "text-anchor": "end", fill: "#556"}, svg, `t = ${tEnd.toFixed(0)} s`);
   yLimits.forEach((v) => el("line", {x1: L, x2: w - 10, y1: Y_(v), y2: Y_(v), stroke: "#b3261e",
                                      "stroke-dasharray": "6 4"}, svg));
@@ -102,7 +104,7 @@ function drawTrend(id, series, yLimits, unit, scale) {
     const d = pts.filter((p) => p[s.key] !== null).map((p) => `${X_(p.t_s).toFixed(1)},${Y_(p[s.key]).toFixed(1)}`);
     el("polyline", {id: `${id}-${s.key}`, points: d.join(" "), fill: "none", stroke: s.color,
                     "stroke-width": s.dash ? 1.5 : 2, "stroke-dasharray": s.dash || ""}, svg);
-    el("text", {x: L + 10 + n * 110, y: 24, fill: s.color, "font-weight": 600}, svg, s.label);
+    el("text", {x: L + 100 + n * 110, y: 16, fill: s.color, "font-weight": 600}, svg, s.label);
   });
 }
 

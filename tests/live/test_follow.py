@@ -1,0 +1,95 @@
+"""Following the daemon's log as it is written: no cycle lost at a rotation, a restart followed into the new run.
+
+The record layout the tail walks is the MCAP specification's (github:foxglove/mcap,
+website/docs/spec/index.md: ``<opcode u8><length u64><body>`` after the magic); the
+expected messages come from the mcap library's own reader of the finished file.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+
+from mcap.reader import make_reader
+
+from qtsd.recording.tail import FileTail
+from qtsd.recording.writer import Recorder
+
+from helpers.live_harness import DRILL, StreamReader
+
+QUICK_ROTATION = """
+[recorder]
+rotate_interval_s = 8.0   # two cycles of 4 s per file: a rotation every other cycle
+compact = false           # no compaction child per file at this rate
+"""
+
+
+def test_a_file_read_while_it_grows_gives_every_message_once_and_never_a_torn_one(tmp_path):
+    log = tmp_path / "whole.mcap"
+    with Recorder(log, 1_700_000_000_000_000_000, {"config": "{}"}) as rec:
+        for k in range(60):
+            rec.write("/qtsd/event", k * 4.0, {"t_s": k * 4.0, "kind": "k", "detail": f"cycle {k}"})
+            rec.commit()
+    data = log.read_bytes()
+    with open(log, "rb") as f:
+        expected = [(m.log_time, m.data) for _, _, m in make_reader(f).iter_messages()]
+    growing = tmp_path / "growing.mcap"
+    growing.write_bytes(b"")
+    tail = FileTail(growing)
+    got, pos, rng = [], 0, random.Random(3)
+    with open(growing, "ab") as out:
+        while pos < len(data):  # the writer's bytes arrive in pieces that cut records anywhere
+            step = rng.randint(1, 400)
+            out.write(data[pos:pos + step])
+            out.flush()
+            pos += step
+            got += [(m.log_time, m.data) for m in tail.poll()]
+    assert got == expected
+    assert tail.finished and not tail.losses
+
+
+def _cycle_numbers(stream: StreamReader) -> list[int]:
+    return [p["cycle"]["cycle"] for p in stream.of("cycle")]
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(what)
+
+
+def test_rotations_during_a_live_session_lose_no_cycle(daemon_factory, live_factory, tmp_path):
+    logs = tmp_path / "logs"
+    config = tmp_path / "rotate.toml"
+    config.write_text(QUICK_ROTATION)
+    live = live_factory("--log-dir", str(logs))
+    stream = StreamReader(live.http)
+    d = daemon_factory(config=str(config), scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "40"))
+    assert d.proc.wait(90) == 0, d.stderr()
+    files = sorted(logs.glob("run-*/qtsd-*.mcap"))
+    assert len(files) >= 15  # it did rotate, again and again
+    _wait(lambda: 39 in _cycle_numbers(stream), 30, f"cycle 39 not streamed: {_cycle_numbers(stream)}")
+    stream.close()
+    assert _cycle_numbers(stream) == list(range(40))  # every cycle once, in order, across every rotation
+
+
+def test_a_daemon_restart_is_followed_into_the_next_run_and_the_stop_is_shown(daemon_factory, live_factory, tmp_path):
+    logs = tmp_path / "logs"
+    live = live_factory("--log-dir", str(logs))
+    stream = StreamReader(live.http)
+    first = daemon_factory(scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "5"))
+    assert first.proc.wait(90) == 0, first.stderr()
+    _wait(lambda: any(e["kind"] == "stop" for e in stream.of("event")), 30, "the first run's stop was not streamed")
+    live.wait_for(lambda s: s["freshness"]["stopped"] and s["freshness"]["stale"], 10, "the stopped daemon")
+    second = daemon_factory(scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "5"))
+    assert second.proc.wait(90) == 0, second.stderr()
+    runs = sorted(p.name for p in logs.glob("run-*"))
+    assert len(runs) == 2
+    _wait(lambda: _cycle_numbers(stream) == [0, 1, 2, 3, 4] * 2, 30, f"cycles: {_cycle_numbers(stream)}")
+    new_runs = [p["run"] for p in stream.of("file") if p["new_run"]]
+    assert ["run-" + r for r in new_runs] == runs
+    assert live.state()["run"] == runs[1].removeprefix("run-")
+    stream.close()
