@@ -71,6 +71,10 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.against import run_against_bench
 
         run_against_bench(args.against, args.rounds, min(args.cycles, 1000))
+    elif args.live:
+        from qtsd.tools.bench.live import run_live_bench
+
+        run_live_bench(args.live_cycles, args.live_s)
     elif args.loop:
         from qtsd.tools.bench.loop import run_loop_bench
 
@@ -270,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--loop", action="store_true", help="time the daemon's loop: start-time error, drift, CPU, memory")
     b.add_argument("--loop-cycles", type=_count, default=10000, help="cycles per --loop timing run (default 10000)")
     b.add_argument("--service-s", type=_positive, default=60.0, help="seconds of the 4 s period run of --loop")
+    b.add_argument("--live", action="store_true",
+                   help="instead: qtsd live's latency from a committed cycle to its clients, and its CPU at 4 s")
+    b.add_argument("--live-cycles", type=_count, default=150, help="cycles of the --live latency run (default 150)")
+    b.add_argument("--live-s", type=_positive, default=60.0, help="seconds of the --live 4 s period run (default 60)")
     b.add_argument("--recorder", action="store_true",
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
     b.add_argument("--drivers", action="store_true",

@@ -131,8 +131,7 @@ def run_live(args) -> int:
           f"{' (control allowed)' if control else ' (read-only)'}", flush=True)
 
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         while not stop.is_set():
             started = time.monotonic()
@@ -144,4 +143,6 @@ def run_live(args) -> int:
         http.server_close()
         foxglove.close()
         follower.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0

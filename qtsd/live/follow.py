@@ -73,7 +73,7 @@ class LogFollower:
         self.log_file = Path(log_file) if log_file is not None else None
         self._on_file, self._on_message, self._on_note = on_file, on_message, on_note
         self._tail: FileTail | None = None
-        self._announced = False
+        self._announced: frozenset | None = None
         self._last_growth_s = 0.0
         self._last_scan_s = -1e9
         self._scanned = False  # the first look at the directory: start from the newest file there
@@ -99,7 +99,7 @@ class LogFollower:
             self._tail = None
             self.status = str(e)
             return
-        self._announced = False
+        self._announced: frozenset | None = None  # the topics announced for this file
         self._last_growth_s = time.monotonic()
         self.status = f"following {path}"
         self._on_note(self.status)
@@ -129,9 +129,12 @@ class LogFollower:
 
     # -- reading ---------------------------------------------------------------
     def _announce(self) -> None:
+        """The file's run and channels, once its metadata is read, and again when more channels appear
+        (the metadata record can reach the disk before the chunk that declares the channels)."""
         f = self._tail.file
         metadata = next((dict(m) for name, m in f.metadata if name == RUN_METADATA), None)
-        if metadata is None:
+        topics = frozenset(c[0] for c in f.channels.values())
+        if metadata is None or topics == self._announced:
             return  # the metadata comes with the first commit
         file_meta = next((dict(m) for name, m in f.metadata if name == FILE_METADATA), {})
         try:
@@ -143,15 +146,14 @@ class LogFollower:
         for topic, encoding, sid, _ in f.channels.values():
             name, schema_encoding, data = f.schemas.get(sid, ("", "", b""))
             channels[topic] = Channel(topic, encoding, name, schema_encoding, bytes(data))
-        self._announced = True
+        self._announced = topics
         self._on_file(LogFile(self._tail.path, file_meta.get("run_start_utc", str(self._tail.path)), metadata,
                               config, channels))
 
     def _read(self) -> int:
         tail = self._tail
         raw = tail.poll()
-        if not self._announced:
-            self._announce()
+        self._announce()
         if tail.broken:
             self.status = f"{tail.path}: {tail.broken}"
         topics = {cid: c[0] for cid, c in tail.file.channels.items()} or \

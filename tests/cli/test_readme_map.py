@@ -31,7 +31,7 @@ def test_the_names_the_developer_map_gives_are_defined_where_it_says():
 
 
 PACKAGES = ["plant", "control", "safety", "runtime", "service", "recording", "sim", "tools", "tools/bench",
-            "identify", "cli"]
+            "identify", "cli", "live"]
 
 
 def test_every_package_docstring_lists_every_module_of_its_folder():

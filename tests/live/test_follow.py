@@ -61,34 +61,25 @@ def _wait(predicate, timeout_s: float, what: str):
     raise AssertionError(what)
 
 
-def test_rotations_during_a_live_session_lose_no_cycle(daemon_factory, live_factory, tmp_path):
+def test_rotations_lose_no_cycle_and_a_restart_is_followed_into_the_next_run(daemon_factory, live_factory, tmp_path):
     logs = tmp_path / "logs"
     config = tmp_path / "rotate.toml"
     config.write_text(QUICK_ROTATION)
-    live = live_factory("--log-dir", str(logs))
+    # (served on every address here, with the flag that allows it: it says so)
+    live = live_factory("--log-dir", str(logs), "--http", "0.0.0.0:0", "--allow-remote")
+    assert "warning: --http 0.0.0.0 serves other machines" in live.output()
     stream = StreamReader(live.http)
-    d = daemon_factory(config=str(config), scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "40"))
-    assert d.proc.wait(90) == 0, d.stderr()
-    files = sorted(logs.glob("run-*/qtsd-*.mcap"))
-    assert len(files) >= 15  # it did rotate, again and again
-    _wait(lambda: 39 in _cycle_numbers(stream), 30, f"cycle 39 not streamed: {_cycle_numbers(stream)}")
-    stream.close()
-    assert _cycle_numbers(stream) == list(range(40))  # every cycle once, in order, across every rotation
-
-
-def test_a_daemon_restart_is_followed_into_the_next_run_and_the_stop_is_shown(daemon_factory, live_factory, tmp_path):
-    logs = tmp_path / "logs"
-    live = live_factory("--log-dir", str(logs))
-    stream = StreamReader(live.http)
-    first = daemon_factory(scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "5"))
+    first = daemon_factory(config=str(config), scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "40"))
     assert first.proc.wait(90) == 0, first.stderr()
+    assert len(list(logs.glob("run-*/qtsd-*.mcap"))) >= 15  # it did rotate, again and again
     _wait(lambda: any(e["kind"] == "stop" for e in stream.of("event")), 30, "the first run's stop was not streamed")
+    assert _cycle_numbers(stream) == list(range(40))  # every cycle once, in order, across every rotation
     live.wait_for(lambda s: s["freshness"]["stopped"] and s["freshness"]["stale"], 10, "the stopped daemon")
     second = daemon_factory(scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "5"))
     assert second.proc.wait(90) == 0, second.stderr()
     runs = sorted(p.name for p in logs.glob("run-*"))
     assert len(runs) == 2
-    _wait(lambda: _cycle_numbers(stream) == [0, 1, 2, 3, 4] * 2, 30, f"cycles: {_cycle_numbers(stream)}")
+    _wait(lambda: _cycle_numbers(stream) == list(range(40)) + list(range(5)), 30, f"cycles: {_cycle_numbers(stream)}")
     new_runs = [p["run"] for p in stream.of("file") if p["new_run"]]
     assert ["run-" + r for r in new_runs] == runs
     assert live.state()["run"] == runs[1].removeprefix("run-")
