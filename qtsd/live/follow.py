@@ -118,7 +118,8 @@ class LogFollower:
                 self.status = f"waiting for a log in {self.log_dir or self.log_file}"
             return
         if self.log_file is not None:
-            if self._tail.replaced() or self._tail.truncated():  # the next run rewrote the file
+            tail = self._tail  # the next run rewrote the file: a new one, a shorter one, or a closed one that changed
+            if tail.replaced() or tail.truncated() or (tail.finished and tail.changed()):
                 self._read()
                 self._open(self.log_file)
             return
@@ -187,9 +188,9 @@ class LogFollower:
         since_scan = now - self._last_scan_s
         # closed by its writer: the next file comes at once (a rotation); else only after a silence (a kill)
         if (done and since_scan >= 0.1) or (now - self._last_growth_s >= SCAN_EVERY_S and since_scan >= SCAN_EVERY_S):
-            path = self._tail.path
+            tail = self._tail
             self._next(now)
-            if self._tail.path != path:
+            if self._tail is not tail and self._tail is not None:
                 n += self._read()
         return n
 

@@ -64,8 +64,9 @@ class FileTail:
         """The file shrank below what was read: it was reopened with "wb" (a new run, the same path)."""
         return os.fstat(self._fd).st_size < self._pos
 
-    def grew(self) -> bool:
-        return os.fstat(self._fd).st_size > self._pos
+    def changed(self) -> bool:
+        """Its size is not what was read: for a file whose footer was read, it was written anew."""
+        return os.fstat(self._fd).st_size != self._pos
 
     def poll(self) -> list[RawMessage]:
         """The messages of every record completed since the last poll, in file order."""

@@ -73,7 +73,8 @@ def test_rotations_lose_no_cycle_and_a_restart_is_followed_into_the_next_run(dae
     assert first.proc.wait(90) == 0, first.stderr()
     assert len(list(logs.glob("run-*/qtsd-*.mcap"))) >= 15  # it did rotate, again and again
     _wait(lambda: any(e["kind"] == "stop" for e in stream.of("event")), 30, "the first run's stop was not streamed")
-    assert _cycle_numbers(stream) == list(range(40))  # every cycle once, in order, across every rotation
+    numbers = _cycle_numbers(stream)
+    assert numbers == list(range(40)), numbers  # every cycle once, in order, across every rotation
     live.wait_for(lambda s: s["freshness"]["stopped"] and s["freshness"]["stale"], 10, "the stopped daemon")
     second = daemon_factory(scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "5"))
     assert second.proc.wait(90) == 0, second.stderr()
@@ -83,4 +84,36 @@ def test_rotations_lose_no_cycle_and_a_restart_is_followed_into_the_next_run(dae
     new_runs = [p["run"] for p in stream.of("file") if p["new_run"]]
     assert ["run-" + r for r in new_runs] == runs
     assert live.state()["run"] == runs[1].removeprefix("run-")
+    # it only read: the log directory holds the daemon's files and nothing else
+    assert {p.relative_to(logs).parts[0] for p in logs.iterdir()} == set(runs)
+    assert all(p.name.startswith("qtsd-") and p.suffix == ".mcap" for r in runs for p in (logs / r).iterdir())
     stream.close()
+
+
+def test_with_log_file_a_next_run_that_rewrites_the_file_is_read_from_its_start(tmp_path):
+    from qtsd.live.follow import LogFollower
+
+    log, seen, files = tmp_path / "run.mcap", [], []
+    follower = LogFollower(log_file=log, on_file=files.append, on_message=lambda m: seen.append(m.record["detail"]))
+
+    def run(name: str, cycles: int):
+        with Recorder(log, time.time_ns(), {"config": "{}"}) as rec:  # opened "wb", as `qtsd run --log` does
+            for k in range(cycles):
+                rec.write("/qtsd/event", 4.0 * k, {"t_s": 4.0 * k, "kind": "k", "detail": f"{name} {k}"})
+                rec.commit()
+                follower.poll()
+
+    follower.poll()  # no file yet: it waits
+    run("first", 3)
+    for _ in range(30):  # it looks for a file every half second
+        time.sleep(0.1)
+        follower.poll()
+        if len(seen) == 3:
+            break
+    time.sleep(0.15)
+    follower.poll()  # the footer was read: it watches for the next run
+    run("second", 2)
+    time.sleep(0.15)
+    follower.poll()
+    assert seen == ["first 0", "first 1", "first 2", "second 0", "second 1"]
+    assert len(files) == 2

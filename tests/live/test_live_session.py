@@ -94,6 +94,10 @@ def test_the_page_in_a_browser_shows_the_levels_moving_an_alarm_and_sends_a_setp
     browser.get(live.http + "/")
     wait = WebDriverWait(browser, 40, poll_frequency=0.2)
     wait.until(lambda b: _text(b, "banner").startswith("live"))
+    assert browser.find_element(By.ID, "window").get_attribute("value") == "900"  # 15 min by default
+    assert _text(browser, "mode") == "auto" and "start error" in _text(browser, "timing")
+    assert _text(browser, "solver").split(",")[0] in ("PIQP_SOLVED", "UNCONSTRAINED")
+    assert "start" in _text(browser, "events")  # the run's start event
     first, alarms = _text(browser, "time"), _text(browser, "alarms")
     level = _text(browser, "level-T2")
     assert "mm" in level and "--" not in level
@@ -281,3 +285,5 @@ def test_the_page_says_clearly_when_the_daemon_stops(session, browser):
     wait.until(lambda b: _text(b, "banner").startswith("live"))
     daemon.stop()  # SIGTERM: the run's last event is its stop
     wait.until(lambda b: _text(b, "banner").startswith("DAEMON STOPPED"))
+    live.stop()  # and when qtsd live itself goes away, the page says that too
+    wait.until(lambda b: _text(b, "banner").startswith("NO DATA: qtsd live itself is not answering"))
