@@ -94,8 +94,8 @@ class LiveHTTPServer(ThreadingHTTPServer):
 class Handler(BaseHTTPRequestHandler):
     server: LiveHTTPServer
     timeout = SOCKET_TIMEOUT_S
-    server_version = "qtsd-live"
-    sys_version = ""
+    def version_string(self) -> str:
+        return "qtsd-live"
 
     def log_message(self, format, *args):  # noqa: A002 (the stdlib's name)
         pass  # no line per request: a page polls; errors are answered, not logged
@@ -125,6 +125,14 @@ class Handler(BaseHTTPRequestHandler):
             self._error(code, message or self.responses.get(code, ("error",))[0])
         except OSError:
             pass
+
+    def parse_request(self) -> bool:
+        if not super().parse_request():
+            return False
+        if self.request_version == "HTTP/0.9":  # "GET /path" alone: a reply without a status line
+            self.send_error(400, "a request line needs its HTTP version (HTTP/1.0 or HTTP/1.1)")
+            return False
+        return True
 
     def _path(self) -> str:
         return self.path.split("?", 1)[0]
