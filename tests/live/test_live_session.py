@@ -170,7 +170,7 @@ def test_a_foxglove_client_gets_the_logs_channels_and_cycles_that_validate_again
     cycles = [m["cycle"] for _, m in got]
     assert cycles == sorted(cycles) and len(set(cycles)) == 5  # live, in order
     assert all(abs(stamp / 1e9 - time.time()) < 3600 * 24 * 365 for stamp, _ in got)  # log time: real dates
-    assert all(isinstance(m["levels_m"]["h2"], float) or m["sensor_status"][1] != "ok" for _, m in got)
+    assert all(isinstance(m["levels_m"].get("h2"), float) or m["sensor_status"][1] != "ok" for _, m in got)
 
 
 # -- Prometheus -------------------------------------------------------------------------------------
