@@ -71,6 +71,10 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.against import run_against_bench
 
         run_against_bench(args.against, args.rounds, min(args.cycles, 1000))
+    elif args.live:
+        from qtsd.tools.bench.live import run_live_bench
+
+        run_live_bench(args.live_cycles, args.live_s)
     elif args.loop:
         from qtsd.tools.bench.loop import run_loop_bench
 
@@ -152,6 +156,12 @@ def _cmd_run(args) -> int:
     options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket,
                       max_cycles=args.cycles, hil_dry_run=args.hil_dry_run)
     return serve(config, options, args.scenario, configure())
+
+
+def _cmd_live(args) -> int:
+    from qtsd.live.app import run_live
+
+    return run_live(args)
 
 
 def _cmd_ctl(args) -> int:
@@ -251,12 +261,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_ctl_parser(sub, _cmd_ctl)
 
+    lv = sub.add_parser("live", help="a live view of the running plant: a web page, Foxglove live, Prometheus")
+    where = lv.add_mutually_exclusive_group()
+    where.add_argument("--log-dir", help="the daemon's log directory (its run-*/ directories), followed across runs")
+    where.add_argument("--log", help="the daemon's --log FILE")
+    lv.add_argument("--listen", default="127.0.0.1:8765", help="Foxglove WebSocket HOST:PORT (default 127.0.0.1:8765)")
+    lv.add_argument("--http", default="127.0.0.1:8080", help="the page and /metrics, HOST:PORT (default 127.0.0.1:8080)")
+    lv.add_argument("--allow-remote", action="store_true", help="allow a HOST that is not loopback (with a warning)")
+    lv.add_argument("--allow-control", action="store_true", help="let the page change setpoint and mode, reset trips")
+    lv.add_argument("--token-file", help="with --allow-control: the token, readable by the operators' group only")
+    lv.add_argument("--socket", help="the daemon's control socket (default: $QTSD_SOCKET or service.socket_path)")
+    lv.add_argument("--max-clients", type=_count, default=8, help="HTTP connections at a time (default 8)")
+    lv.set_defaults(func=_cmd_live)
+
     b = sub.add_parser("bench", help="time the controller step, the QP against OSQP, and the dry-run speed")
     b.add_argument("--config")
     b.add_argument("--cycles", type=_count, default=2000, help="controller steps to time (default 2000)")
     b.add_argument("--loop", action="store_true", help="time the daemon's loop: start-time error, drift, CPU, memory")
     b.add_argument("--loop-cycles", type=_count, default=10000, help="cycles per --loop timing run (default 10000)")
     b.add_argument("--service-s", type=_positive, default=60.0, help="seconds of the 4 s period run of --loop")
+    b.add_argument("--live", action="store_true",
+                   help="instead: qtsd live's latency from a committed cycle to its clients, and its CPU at 4 s")
+    b.add_argument("--live-cycles", type=_count, default=150, help="cycles of the --live latency run (default 150)")
+    b.add_argument("--live-s", type=_positive, default=60.0, help="seconds of the --live 4 s period run (default 60)")
     b.add_argument("--recorder", action="store_true",
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
     b.add_argument("--drivers", action="store_true",

@@ -1,0 +1,119 @@
+"""Following the daemon's log as it is written: no cycle lost at a rotation, a restart followed into the new run.
+
+The record layout the tail walks is the MCAP specification's (github:foxglove/mcap,
+website/docs/spec/index.md: ``<opcode u8><length u64><body>`` after the magic); the
+expected messages come from the mcap library's own reader of the finished file.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+
+from mcap.reader import make_reader
+
+from qtsd.recording.tail import FileTail
+from qtsd.recording.writer import Recorder
+
+from helpers.live_harness import DRILL, StreamReader
+
+QUICK_ROTATION = """
+[recorder]
+rotate_interval_s = 8.0   # two cycles of 4 s per file: a rotation every other cycle
+compact = false           # no compaction child per file at this rate
+"""
+
+
+def test_a_file_read_while_it_grows_gives_every_message_once_and_never_a_torn_one(tmp_path):
+    log = tmp_path / "whole.mcap"
+    with Recorder(log, 1_700_000_000_000_000_000, {"config": "{}"}) as rec:
+        for k in range(60):
+            rec.write("/qtsd/event", k * 4.0, {"t_s": k * 4.0, "kind": "k", "detail": f"cycle {k}"})
+            rec.commit()
+    data = log.read_bytes()
+    with open(log, "rb") as f:
+        expected = [(m.log_time, m.data) for _, _, m in make_reader(f).iter_messages()]
+    growing = tmp_path / "growing.mcap"
+    growing.write_bytes(b"")
+    tail = FileTail(growing)
+    got, pos, rng = [], 0, random.Random(3)
+    with open(growing, "ab") as out:
+        while pos < len(data):  # the writer's bytes arrive in pieces that cut records anywhere
+            step = rng.randint(1, 400)
+            out.write(data[pos:pos + step])
+            out.flush()
+            pos += step
+            got += [(m.log_time, m.data) for m in tail.poll()]
+    assert got == expected
+    assert tail.finished and not tail.losses
+
+
+def _cycle_numbers(stream: StreamReader) -> list[int]:
+    return [p["cycle"]["cycle"] for p in stream.of("cycle")]
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(what)
+
+
+def test_rotations_lose_no_cycle_and_a_restart_is_followed_into_the_next_run(daemon_factory, live_factory, tmp_path):
+    logs = tmp_path / "logs"
+    config = tmp_path / "rotate.toml"
+    config.write_text(QUICK_ROTATION)
+    # (served on every address here, with the flag that allows it: it says so)
+    live = live_factory("--log-dir", str(logs), "--http", "0.0.0.0:0", "--allow-remote")
+    assert "warning: --http 0.0.0.0 serves other machines" in live.output()
+    stream = StreamReader(live.http)
+    first = daemon_factory(config=str(config), scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "40"))
+    assert first.proc.wait(90) == 0, first.stderr()
+    assert len(list(logs.glob("run-*/qtsd-*.mcap"))) >= 15  # it did rotate, again and again
+    _wait(lambda: any(e["kind"] == "stop" for e in stream.of("event")), 30, "the first run's stop was not streamed")
+    numbers = _cycle_numbers(stream)
+    assert numbers == list(range(40)), numbers  # every cycle once, in order, across every rotation
+    live.wait_for(lambda s: s["freshness"]["stopped"] and s["freshness"]["stale"], 10, "the stopped daemon")
+    second = daemon_factory(scenario=str(DRILL), speed=25.0, log_dir=logs, args=("--cycles", "5"))
+    assert second.proc.wait(90) == 0, second.stderr()
+    runs = sorted(p.name for p in logs.glob("run-*"))
+    assert len(runs) == 2
+    _wait(lambda: _cycle_numbers(stream) == list(range(40)) + list(range(5)), 30, f"cycles: {_cycle_numbers(stream)}")
+    new_runs = [p["run"] for p in stream.of("file") if p["new_run"]]
+    assert ["run-" + r for r in new_runs] == runs
+    assert live.state()["run"] == runs[1].removeprefix("run-")
+    # it only read: the log directory holds the daemon's files and nothing else
+    assert {p.relative_to(logs).parts[0] for p in logs.iterdir()} == set(runs)
+    assert all(p.name.startswith("qtsd-") and p.suffix == ".mcap" for r in runs for p in (logs / r).iterdir())
+    stream.close()
+
+
+def test_with_log_file_a_next_run_that_rewrites_the_file_is_read_from_its_start(tmp_path):
+    from qtsd.live.follow import LogFollower
+
+    log, seen, files = tmp_path / "run.mcap", [], []
+    follower = LogFollower(log_file=log, on_file=files.append, on_message=lambda m: seen.append(m.record["detail"]))
+
+    def run(name: str, cycles: int):
+        with Recorder(log, time.time_ns(), {"config": "{}"}) as rec:  # opened "wb", as `qtsd run --log` does
+            for k in range(cycles):
+                rec.write("/qtsd/event", 4.0 * k, {"t_s": 4.0 * k, "kind": "k", "detail": f"{name} {k}"})
+                rec.commit()
+                follower.poll()
+
+    follower.poll()  # no file yet: it waits
+    run("first", 3)
+    for _ in range(30):  # it looks for a file every half second
+        time.sleep(0.1)
+        follower.poll()
+        if len(seen) == 3:
+            break
+    time.sleep(0.15)
+    follower.poll()  # the footer was read: it watches for the next run
+    run("second", 2)
+    time.sleep(0.15)
+    follower.poll()
+    assert seen == ["first 0", "first 1", "first 2", "second 0", "second 1"]
+    assert len(files) == 2
