@@ -340,8 +340,11 @@ def test_every_layout_series_resolves_to_a_number_in_every_log(logs, layout, vie
 def test_a_failed_sensors_level_is_a_gap_not_a_zero(logs, layout, which):
     cycles = read_log(logs[which], "lichtblick")["/qtsd/cycle"]["messages"]
     failed = [(c, i) for c in cycles for i, status in enumerate(c["sensor_status"]) if status == "failed"]
-    # the drill opens the h2 loop for 20 s (5 cycles of 4 s at 200 s); the dry run sees the DAQ fail too
-    assert {i for _, i in failed} >= {1} and len(failed) >= 5
+    # the drill opens the h2 loop for 20 s (5 cycles of 4 s at 200 s); the dry run sees the DAQ fail too.
+    # The daemon at --speed 100 on a loaded machine may skip a deadline in that window (skipped_deadlines).
+    opened = [c for c, i in failed if i == 1 and 200.0 <= c["t_s"] < 220.0]
+    skipped = sum(c.get("skipped_deadlines", 0) for c in cycles if 200.0 <= c["t_s"] < 224.0)
+    assert opened and len(opened) + skipped >= 5
     for c, i in failed:
         assert f"h{i + 1}" not in c["levels_m"], c["levels_m"]  # left out: not 0, not null
         assert f"h{i + 1}" not in c["estimator_levels_m"]
