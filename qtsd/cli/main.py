@@ -6,6 +6,7 @@ import argparse
 import functools
 import math
 import sys
+from pathlib import Path
 
 from qtsd.errors import QtsdError
 
@@ -87,6 +88,17 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.controller import run_bench
 
         run_bench(args.config, args.cycles)
+    return 0
+
+
+def _cmd_campaign(args) -> int:
+    from qtsd.campaign.engine import report, run_campaign
+    from qtsd.campaign.spec import load_spec
+    from qtsd.campaign.summary import write_summary
+
+    spec = load_spec(args.spec)
+    outcome = run_campaign(spec, args.out, args.workers, args.scheduler, args.logs, args.force)
+    print(report(outcome, args.out, write_summary(spec, args.out)))
     return 0
 
 
@@ -261,6 +273,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rounds", type=_count, default=5, help="rounds per tree of --against (default 5)")
     b.set_defaults(func=_cmd_bench)
 
+    cp = sub.add_parser("campaign", help="many dry runs over a grid and draws of parameters, on Dask")
+    cp.add_argument("spec", help="campaign spec TOML (see README, Campaigns)")
+    cp.add_argument("--out", required=True, type=Path, help="output directory (the same one resumes)")
+    cp.add_argument("--workers", type=_count, help="workers of the embedded LocalCluster (default: the cores)")
+    cp.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler instead (tcp://host:port)")
+    cp.add_argument("--logs", action="store_true", help="write each run's MCAP log into DIR/runs/")
+    cp.add_argument("--force", action="store_true", help="discard the results of another spec in DIR")
+    cp.set_defaults(func=_cmd_campaign)
+
     from qtsd.identify.experiments import EXPERIMENTS
 
     rh = sub.add_parser("rehearse", help="dry run of an identification experiment (Section II.B) in manual mode")
@@ -338,7 +359,7 @@ _OUTPUTS = {"replay": ("log", "--log", ("log_in", "config")), "export": ("csv", 
             "plot": ("output", "-o", ("log",)), "compare": ("out", "--out", ("scenario", "config")),
             "sim": ("log", "--log", ("scenario", "config")), "plant": ("log", "--log", ("scenario", "config")),
             "identify": ("out", "--out", ("logs",)), "rehearse": ("log", "--log", ("scenario", "config")),
-            "run": ("log", "--log", ("config", "scenario"))}
+            "run": ("log", "--log", ("config", "scenario")), "campaign": ("out", "--out", ("spec",))}
 
 
 def _refuse_overwriting_inputs(args) -> None:

@@ -30,7 +30,7 @@ def test_the_names_the_developer_map_gives_are_defined_where_it_says():
     assert "Adding a driver" in (ROOT / "README.md").read_text()
 
 
-PACKAGES = ["plant", "control", "safety", "runtime", "service", "recording", "sim", "tools", "tools/bench",
+PACKAGES = ["plant", "control", "safety", "runtime", "service", "recording", "sim", "tools", "tools/bench", "campaign",
             "identify", "cli"]
 
 

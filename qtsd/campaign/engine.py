@@ -1,0 +1,202 @@
+"""Running a campaign on Dask: an embedded LocalCluster, or any scheduler by its address.
+
+The client checks every run first (qtsd.campaign.runs.check_all), then keeps at most
+``IN_FLIGHT_PER_WORKER`` runs per worker submitted, and writes each row as its run finishes
+(qtsd.campaign.results). A run already in DIR is not run again. Dask reruns the runs of a
+worker that died (up to ``distributed.scheduler.allowed-failures`` times, then the run is
+recorded as "lost" and run again by the next resume); ``RETRIES`` covers a task that raised
+outside the dry run (the dry run's own errors are rows, see qtsd.campaign.worker).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from qtsd.campaign import runs
+from qtsd.campaign.results import ResultStore, cell
+from qtsd.campaign.spec import CampaignSpec
+from qtsd.errors import QtsdError
+
+IN_FLIGHT_PER_WORKER = 3  # enough that no worker waits for the client; few enough that memory stays flat
+RETRIES = 2
+PROGRESS_EVERY_S = 5.0  # a line this often when stderr is not a terminal
+
+
+@dataclass
+class CampaignOutcome:
+    total: int
+    reused: int
+    computed: int
+    failed: int
+    lost: int
+    wall_s: float
+    workers: int
+
+    @property
+    def runs_per_s(self) -> float:
+        return self.computed / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class Progress:
+    """A bar on a terminal (runs done, runs/s, time left); a line every few seconds otherwise."""
+
+    def __init__(self, total: int, reused: int, stream=None):
+        self.total, self.done, self.started = total, reused, time.perf_counter()
+        self.reused = reused
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self._last = 0.0
+
+    def update(self, n: int = 1, final: bool = False) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if not final and now - self._last < (0.2 if self.tty else PROGRESS_EVERY_S):
+            return
+        self._last = now
+        elapsed = now - self.started
+        rate = (self.done - self.reused) / elapsed if elapsed > 0 else 0.0
+        left = (self.total - self.done) / rate if rate > 0 else float("nan")
+        left_text = time.strftime("%H:%M:%S", time.gmtime(left)) if left == left else "--:--:--"
+        text = f"{self.done}/{self.total} runs  {rate:.1f} runs/s  {left_text} left"
+        if self.tty:
+            width = 30
+            filled = int(width * self.done / max(self.total, 1))
+            self.stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {text}" + ("\n" if final else ""))
+        else:
+            self.stream.write(f"campaign: {text}\n")
+        self.stream.flush()
+
+
+def require_engine() -> None:
+    """QtsdError in one line unless Dask's distributed scheduler and pyarrow (the parquet writer) import."""
+    try:
+        import dask.distributed  # noqa: F401
+        import pyarrow.parquet  # noqa: F401
+    except ImportError as e:
+        raise QtsdError(f"qtsd campaign needs Dask and pyarrow ({e.name} is missing): "
+                        "pip install 'qtsd[campaign]'") from None
+
+
+def _client(workers: int | None, scheduler: str | None):
+    """A distributed Client and the cluster it owns (None for an existing scheduler)."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, TimeoutError, ValueError) as e:
+            raise QtsdError(f"--scheduler {scheduler}: cannot connect: {e}") from None
+    n = workers or len(os.sched_getaffinity(0))
+    # Processes of one thread each: a dry run holds the GIL, so threads would not run side by side.
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def _probe_workers(client) -> int:
+    from qtsd.campaign.worker import probe
+
+    try:
+        client.wait_for_workers(1, timeout=60)
+        client.submit(probe, pure=False).result(timeout=60)
+    except Exception as e:  # a worker that cannot import qtsd answers with that error
+        raise QtsdError(f"the Dask workers cannot run qtsd ({type(e).__name__}: {e}); "
+                        "install qtsd where the workers run") from None
+    return len(client.nthreads()) or 1
+
+
+def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
+                 logs: bool = False, force: bool = False, progress_stream=None) -> CampaignOutcome:
+    require_engine()
+    from distributed import as_completed
+
+    runs.check_all(spec)  # nothing runs unless every run is valid
+    store = ResultStore(out, spec, force)
+    todo = [i for i in range(spec.total_runs) if store.done.get(runs.run_id(spec, i)) not in ("ok", "failed")]
+    reused = spec.total_runs - len(todo)
+    counts = {"ok": 0, "failed": 0, "lost": 0}
+    started = time.perf_counter()
+    client = cluster = None
+    try:
+        if todo:
+            client, cluster = _client(workers, scheduler)
+            n_workers = _probe_workers(client)
+        else:
+            n_workers = 0
+        progress = Progress(spec.total_runs, reused, progress_stream)
+        pending = iter(todo)
+        key_prefix = f"qtsd-campaign-{spec.fingerprint()[:12]}"
+        plans: dict = {}
+
+        def submit():
+            index = next(pending, None)
+            if index is None:
+                return None
+            p = runs.plan(spec, index)
+            _write_run_files(out, p)
+            plans[p.run_id] = p
+            from qtsd.campaign.worker import execute_run
+
+            return client.submit(execute_run, p.run_id, p.scenario_doc, p.config_doc, logs,
+                                 key=f"{key_prefix}-{p.run_id}", retries=RETRIES, pure=False)
+
+        first = [f for f in (submit() for _ in range(IN_FLIGHT_PER_WORKER * max(n_workers, 1))) if f is not None]
+        queue = as_completed(first, with_results=False)
+        for future in queue:
+            row = _row_of(future, spec)
+            p = plans.pop(row["run_id"])
+            log = row.pop("_log", None)
+            if log is not None:
+                (out / "runs" / f"{p.run_id}.mcap").write_bytes(log)
+            store.append({"run_id": p.run_id, "index": p.index, "seed": p.seed,
+                          **{k: cell(v) for k, v in p.params.items()}, **row})
+            counts[row["status"]] += 1
+            future.release()
+            progress.update()
+            nxt = submit()
+            if nxt is not None:
+                queue.add(nxt)
+        progress.update(0, final=True)
+        store.write_tables()
+    finally:
+        store.close()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    return CampaignOutcome(spec.total_runs, reused, len(todo), counts["failed"], counts["lost"],
+                           time.perf_counter() - started, n_workers)
+
+
+def _row_of(future, spec) -> dict:
+    """The worker's row, or a "lost" row when Dask could not run it (its worker died too often, ...)."""
+    run_id = future.key.rsplit("-", 1)[1]
+    try:
+        return future.result()
+    except Exception as e:
+        return {"run_id": run_id, "status": "lost", "error": f"{type(e).__name__}: {e}"}
+
+
+def _write_run_files(out: Path, p: runs.RunPlan) -> None:
+    """runs/<id>.toml, the run's exact scenario, and runs/<id>.config.toml when it has a configuration."""
+    base = out / "runs" / p.run_id
+    cmd = f"qtsd sim {base}.toml" + (f" --config {base}.config.toml" if p.config_doc else "")
+    header = f"campaign run {p.run_id}: reproduce with\n  {cmd}"
+    Path(f"{base}.toml").write_text(runs.to_toml(p.scenario_doc, header))
+    if p.config_doc:
+        Path(f"{base}.config.toml").write_text(runs.to_toml(p.config_doc, f"configuration of campaign run {p.run_id}"))
+
+
+def report(o: CampaignOutcome, out: Path, summary: Path) -> str:
+    where = f"on {o.workers} worker(s)" if o.workers else "nothing to run"
+    lines = [f"campaign: {o.total} runs, {o.reused} reused from {out}, {o.computed} run {where} "
+             f"in {o.wall_s:.1f} s ({o.runs_per_s:.2f} runs/s)"]
+    if o.failed or o.lost:
+        lines.append(f"  {o.failed} failed (their error is in the table), {o.lost} lost (run again by the same command)")
+    lines.append(f"  results: {out / 'results.parquet'}, {out / 'results.csv'}; summary: {summary}")
+    return "\n".join(lines)

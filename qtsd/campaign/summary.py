@@ -1,0 +1,171 @@
+"""DIR/summary.md and its figures, from results.parquet.
+
+The metric is a run's worst offset: the largest |signed mean offset| of the true h2 or h4 over
+the last 100 s of any setpoint segment. The summary gives the share of runs within 0.1 mm,
+the typical and the worst cases, a figure of the metric against each parameter that varies
+(offsets.png) and, for a grid of two axes or more, a heat map over the first two
+(heatmap.png). Runs whose setpoint the true plant cannot hold within the limits, and runs
+whose plant's steady-state gain (sign of 1 - gamma_a - gamma_b) differs from the model's,
+are marked apart: their offset is the physics, not the tuning.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from qtsd.campaign.spec import CampaignSpec
+
+WITHIN_M = 1e-4  # "within 0.1 mm"
+WORST_SHOWN = 10
+FLOOR_MM = 1e-4  # a log axis needs a floor: an offset of 0 is drawn here
+
+
+def _load(out: Path) -> dict:
+    import pyarrow.parquet as pq
+
+    return pq.read_table(out / "results.parquet").to_pydict()
+
+
+def _numeric(values) -> bool:
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+
+
+def varying(spec: CampaignSpec, table: dict) -> list[str]:
+    """The parameters that take more than one value, numeric ones only (those can be an axis)."""
+    keys = [k for k, v in spec.grid.items() if len(v) > 1] + list(spec.random)
+    return [k for k in keys if _numeric(table[k]) and len(set(table[k])) > 1]
+
+
+def write_summary(spec: CampaignSpec, out: Path) -> Path:
+    t = _load(out)
+    n = len(t["run_id"])
+    ok = np.array([s == "ok" for s in t["status"]])
+    worst = np.array([math.nan if v is None else v for v in t["worst_offset_m"]], float)
+    unreach = np.array([bool(u) for u in t["unreachable_setpoints"]]) & ok
+    flipped = np.array([bool(g) for g in t["gain_sign_differs"]]) & ok
+    fair = ok & ~unreach & ~flipped
+    lines = [f"# Campaign {spec.path.name}", "",
+             f"{n} runs: {spec.grid_points} grid point(s) x {spec.samples} sample(s); "
+             f"{int(ok.sum())} ok, {t['status'].count('failed')} failed, {t['status'].count('lost')} lost "
+             "(a lost run's worker died; the next run of the same command runs it again).", "",
+             "Metric: the worst offset, the largest |signed mean offset| of the true h2 or h4 over the last 100 s "
+             "of any setpoint segment.", ""]
+
+    def share(mask) -> str:
+        m = mask & np.isfinite(worst)
+        if not m.any():
+            return "no runs"
+        return f"{100 * np.mean(worst[m] <= WITHIN_M):.1f} % of {int(m.sum())}"
+
+    lines += [f"- within 0.1 mm: {share(ok)} runs; {share(fair)} runs with every setpoint reachable and the "
+              "model's gain sign",
+              f"- setpoint unreachable for the true plant (steady state outside the limits): {int(unreach.sum())} runs",
+              f"- plant's steady-state gain sign differs from the model's (1 - gamma_a - gamma_b): "
+              f"{int(flipped.sum())} runs", ""]
+    finite = ok & np.isfinite(worst)
+    if finite.any():
+        w = worst[finite]
+        p50, p90, p99 = (np.percentile(w, q) * 1e3 for q in (50, 90, 99))
+        typical = np.flatnonzero(finite)[np.argsort(w)[len(w) // 2]]
+        lines += ["## Typical case", "",
+                  f"worst offset median {p50:.4f} mm, 90th percentile {p90:.4f} mm, 99th {p99:.4f} mm; "
+                  f"the median run: {_describe(spec, t, typical)}", "", "## Worst cases", "",
+                  "| run | " + " | ".join(spec.targets) + " | worst offset [mm] | failed solves | marks |",
+                  "|---|" + "---|" * len(spec.targets) + "---|---|---|"]
+        order = np.flatnonzero(finite)[np.argsort(-w, kind="stable")][:WORST_SHOWN]
+        for i in order:
+            lines.append(f"| {t['run_id'][i]} | " + " | ".join(str(t[k][i]) for k in spec.targets)
+                         + f" | {worst[i] * 1e3:.4f} | {t['failed_solves'][i]} | {_marks(unreach[i], flipped[i])} |")
+        lines += ["", f"Reproduce a run: `qtsd sim {out}/runs/RUN.toml` (add `--config {out}/runs/RUN.config.toml` "
+                  "where that file exists).", ""]
+    failed = [i for i in range(n) if t["status"][i] != "ok"]
+    if failed:
+        lines += ["## Failed runs", ""] + [f"- {t['run_id'][i]} ({t['status'][i]}): {t['error'][i]}"
+                                           for i in failed[:WORST_SHOWN]] + [""]
+    lines += _figures(spec, t, out, worst, ok, unreach, flipped)
+    path = out / "summary.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _marks(unreachable: bool, flipped: bool) -> str:
+    return ", ".join(m for m, on in (("unreachable", unreachable), ("gain sign", flipped)) if on) or ""
+
+
+def _describe(spec, t, i) -> str:
+    given = ", ".join(f"{k} = {t[k][i]}" for k in spec.targets)
+    return f"{t['run_id'][i]} ({given}), {t['worst_offset_m'][i] * 1e3:.4f} mm"
+
+
+def _figures(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
+    axes = varying(spec, t)
+    if not axes:
+        return []
+    try:
+        from qtsd.tools.plot import pyplot
+
+        plt = pyplot()
+    except Exception as e:
+        return [f"(no figures: {e})"]
+    shown = np.maximum(worst * 1e3, FLOOR_MM)
+    normal = ok & ~unreach & ~flipped
+    fig, panels = plt.subplots(1, len(axes[:4]), figsize=(4.6 * len(axes[:4]), 3.8), squeeze=False)
+    for ax, key in zip(panels[0], axes[:4]):
+        x = np.array(t[key], float)
+        ax.scatter(x[normal], shown[normal], s=12, color="tab:blue", label="run")
+        ax.scatter(x[unreach], shown[unreach], s=30, marker="x", color="tab:red", label="setpoint unreachable")
+        ax.scatter(x[flipped & ~unreach], shown[flipped & ~unreach], s=26, marker="^", color="tab:orange",
+                   label="gain sign differs")
+        if key in spec.grid:
+            values = sorted(set(x[ok]))
+            medians = [np.nanmedian(shown[ok & (x == v)]) for v in values]
+            ax.plot(values, medians, color="black", lw=1, label="median")
+        ax.axhline(WITHIN_M * 1e3, color="grey", ls="--", lw=0.8, label="0.1 mm")
+        ax.set_yscale("log")
+        ax.set_xlabel(key)
+        ax.set_ylabel("worst offset [mm]")
+    panels[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "offsets.png", dpi=110)
+    plt.close(fig)
+    lines = ["## Figures", "", "![worst offset against each parameter](offsets.png)", ""]
+    grid_axes = [k for k in axes if k in spec.grid]
+    if len(grid_axes) >= 2:
+        lines += _heatmap(plt, spec, t, out, grid_axes[:2], shown, ok, unreach, flipped)
+    return lines
+
+
+def _heatmap(plt, spec, t, out, keys, shown, ok, unreach, flipped) -> list[str]:
+    kx, ky = keys
+    xs, ys = sorted(set(t[kx])), sorted(set(t[ky]))
+    x, y = np.array(t[kx], float), np.array(t[ky], float)
+    cells = np.full((len(ys), len(xs)), np.nan)
+    fig, ax = plt.subplots(figsize=(1.1 * len(xs) + 3, 0.7 * len(ys) + 2.2))
+    for r, vy in enumerate(ys):
+        for c, vx in enumerate(xs):
+            m = ok & (x == vx) & (y == vy)
+            if m.any():
+                cells[r, c] = np.nanmedian(shown[m])
+    image = ax.imshow(np.log10(cells), origin="lower", cmap="viridis", aspect="auto")
+    for r, vy in enumerate(ys):
+        for c, vx in enumerate(xs):
+            m = ok & (x == vx) & (y == vy)
+            mark = ("U" if unreach[m].any() else "") + ("±" if flipped[m].any() else "")
+            if math.isfinite(cells[r, c]):
+                ax.text(c, r, f"{cells[r, c]:.3g}{chr(10) + mark if mark else ''}", ha="center", va="center",
+                        fontsize=7, color="white")
+    ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
+    ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
+    ax.set_xlabel(kx)
+    ax.set_ylabel(ky)
+    ax.set_title("median worst offset [mm]; U: a setpoint unreachable, ±: gain sign differs", fontsize=8)
+    fig.colorbar(image, ax=ax, label="log10 worst offset [mm]")
+    fig.tight_layout()
+    fig.savefig(out / "heatmap.png", dpi=110)
+    plt.close(fig)
+    rest = [k for k in spec.grid if k not in keys and len(spec.grid[k]) > 1]
+    note = f" (the median over {', '.join(rest)} and the samples)" if rest else " (the median over the samples)"
+    return [f"![heat map of {kx} and {ky}](heatmap.png){note}", ""]
