@@ -24,7 +24,8 @@ from qtsd.errors import QtsdError
 
 IN_FLIGHT_PER_WORKER = 3  # enough that no worker waits for the client; few enough that memory stays flat
 RETRIES = 2
-PROGRESS_EVERY_S = 5.0  # a line this often when stderr is not a terminal
+PROGRESS_EVERY_S = 5.0
+WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many workers it has  # a line this often when stderr is not a terminal
 
 
 @dataclass
@@ -112,10 +113,10 @@ def _probe_workers(client) -> int:
 
 def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
                  logs: bool = False, force: bool = False, progress_stream=None) -> CampaignOutcome:
+    runs.check_all(spec)  # nothing runs unless every run is valid
     require_engine()
     from distributed import as_completed
 
-    runs.check_all(spec)  # nothing runs unless every run is valid
     store = ResultStore(out, spec, force)
     todo = [i for i in range(spec.total_runs) if store.done.get(runs.run_id(spec, i)) not in ("ok", "failed")]
     reused = spec.total_runs - len(todo)
@@ -145,9 +146,21 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
             return client.submit(execute_run, p.run_id, p.scenario_doc, p.config_doc, logs,
                                  key=f"{key_prefix}-{p.run_id}", retries=RETRIES, pure=False)
 
-        first = [f for f in (submit() for _ in range(IN_FLIGHT_PER_WORKER * max(n_workers, 1))) if f is not None]
-        queue = as_completed(first, with_results=False)
-        for future in queue:
+        queue = as_completed([], with_results=False, loop=client.loop) if client is not None else None
+        in_flight, checked_at = 0, 0.0
+        while queue is not None:
+            if client is not None and time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
+                n_workers, checked_at = max(n_workers, len(client.nthreads())), time.perf_counter()
+            while in_flight < IN_FLIGHT_PER_WORKER * max(n_workers, 1):
+                future = submit()
+                if future is None:
+                    break
+                queue.add(future)
+                in_flight += 1
+            if in_flight == 0:
+                break
+            future = next(queue)
+            in_flight -= 1
             row = _row_of(future, spec)
             p = plans.pop(row["run_id"])
             log = row.pop("_log", None)
@@ -158,9 +171,6 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
             counts[row["status"]] += 1
             future.release()
             progress.update()
-            nxt = submit()
-            if nxt is not None:
-                queue.add(nxt)
         progress.update(0, final=True)
         store.write_tables()
     finally:

@@ -96,18 +96,22 @@ def shown(value) -> str:
     return json.dumps(value) if isinstance(value, (list, dict, str)) else repr(value)
 
 
-def _validate(scenario_doc: dict, config_doc: dict, where: str):
-    """The run's Scenario and Config as `qtsd sim` would load and check them, or ConfigError."""
+def _validate_config(config_doc: dict, where: str):
     from qtsd.config import parse_config
     from qtsd.control.model import build_linear_model
+
+    config = parse_config(config_doc, f"{where}configuration")
+    build_linear_model(config)  # a design that cannot be offset-free, as `qtsd sim` refuses it
+    return config
+
+
+def _validate_scenario(scenario_doc: dict, config, where: str):
     from qtsd.sim.scenario import parse_scenario
 
-    config = parse_config(config_doc, f"{where}: configuration")
-    scenario = parse_scenario(scenario_doc, f"{where}: scenario")
-    scenario.check_fits(config, f"{where}: scenario")
-    build_linear_model(config)
-    scenario.dry_run_cycles(config.controller.period_s, f"{where}: scenario")
-    return scenario, config
+    scenario = parse_scenario(scenario_doc, f"{where}scenario")
+    scenario.check_fits(config, f"{where}scenario")
+    scenario.dry_run_cycles(config.controller.period_s, f"{where}scenario")
+    return scenario
 
 
 def check_all(spec: CampaignSpec) -> None:
@@ -115,12 +119,10 @@ def check_all(spec: CampaignSpec) -> None:
 
     Each grid value and each end of a distribution's support is first checked alone on the base
     documents, so that the message names the key; then every run's whole documents (a combination,
-    or a draw, that breaks a rule across keys). A document whose parameters repeat is checked once.
+    or a draw, that breaks a rule across keys), each configuration once.
     """
-    from qtsd.errors import DesignError
-
     try:
-        _validate(spec.scenario_doc, spec.config_doc, "base")
+        _validate_scenario(spec.scenario_doc, _validate_config(spec.config_doc, ""), "")
     except ConfigError as e:
         raise ConfigError(f"{spec.path}: the base scenario and configuration: {e}") from None
     alone = [(f'[grid] "{k}" = {shown(v)}', k, v) for k, vs in spec.grid.items() for v in vs]
@@ -129,23 +131,24 @@ def check_all(spec: CampaignSpec) -> None:
     for what, key, value in alone:
         scenario, config = apply(spec, {key: value}, None)
         try:
-            _validate(scenario, config, "")
+            _validate_scenario(scenario, _validate_config(config, ""), "")
         except ConfigError as e:
-            raise ConfigError(f"{spec.path}: {what}: {str(e).removeprefix(': ')}") from None
-    by_document = {d: [k for k, t in spec.targets.items() if t.document == d] for d in ("scenario", "config")}
-    checked: set = set()
-    for index in range(spec.total_runs):
+            raise ConfigError(f"{spec.path}: {what}: {e}") from None
+    config_keys = [k for k, t in spec.targets.items() if t.document == "config"]
+    configs: dict[str, object] = {}
+    # Without [random], the samples of a grid point differ only in their seed: one of them is checked.
+    step = 1 if spec.random else spec.samples
+    for index in range(0, spec.total_runs, step):
         params, _ = run_params(spec, index)
-        known = json.dumps([[params[k] for k in by_document[d]] for d in ("scenario", "config")], default=repr)
-        if known in checked:
-            continue
-        checked.add(known)
+        config_key = json.dumps([params[k] for k in config_keys], default=repr)
         scenario, config = apply(spec, params, None)
         try:
-            _validate(scenario, config, "")
-        except (ConfigError, DesignError) as e:
+            if config_key not in configs:
+                configs[config_key] = _validate_config(config, "")
+            _validate_scenario(scenario, configs[config_key], "")
+        except ConfigError as e:
             given = ", ".join(f'"{k}" = {shown(v)}' for k, v in params.items())
-            raise ConfigError(f"{spec.path}: run {run_id(spec, index)} ({given}): {str(e).removeprefix(': ')}") from None
+            raise ConfigError(f"{spec.path}: run {run_id(spec, index)} ({given}): {e}") from None
 
 
 # -- the run's files ------------------------------------------------------------------------------

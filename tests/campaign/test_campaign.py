@@ -1,0 +1,142 @@
+"""`qtsd campaign` on a real LocalCluster: the table, the run files that reproduce a row, resume, --force, --logs."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import math
+import re
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import cli_env, lines, table, write_spec
+from helpers.fuzz_toml import run_cli
+
+from qtsd.config import load_config
+from qtsd.sim.dry_run import run_scenario
+from qtsd.sim.scenario import load_scenario
+
+RUNS = 12  # GRID_SPEC: 3 x 2 grid points x 2 samples
+
+
+def test_local_cluster_writes_one_row_per_run_in_parquet_and_csv(local_campaign):
+    spec, out, proc = local_campaign
+    rows = table(out, drop=())
+    assert [r["run_id"] for r in rows] == [f"r{i:06d}" for i in range(RUNS)]
+    assert all(r["status"] == "ok" and r["error"] is None for r in rows)
+    # the grid, the last key fastest, each point twice (its samples)
+    points = [(r["plant.gamma_a"], r["controller.horizon"]) for r in rows]
+    assert points == [p for p in itertools.product([0.3, 0.45, 0.7], [20, 30]) for _ in range(2)]
+    draws = [r["event.leak.area_m2"] for r in rows]
+    assert len(set(draws)) == RUNS and all(0.0 <= d < 2e-6 for d in draws)
+    with open(out / "results.csv", newline="") as f:
+        as_csv = list(csv.DictReader(f))
+    assert len(as_csv) == RUNS
+    for r, c in zip(rows, as_csv):  # the CSV holds the same doubles as the parquet file
+        assert float(c["seg2_offset_h4_m"]) == r["seg2_offset_h4_m"] and c["run_id"] == r["run_id"]
+        assert c["gain_sign_differs"] == ("true" if r["gain_sign_differs"] else "false")
+    assert "12 runs, 0 reused" in proc.stdout and "on 2 worker(s)" in proc.stdout
+    assert re.search(r"campaign: 12/12 runs +[\d.]+ runs/s", proc.stderr)  # not a terminal: progress lines
+
+
+def test_the_gain_sign_and_unreachable_setpoints_are_marked(local_campaign):
+    """Johansson, "The quadruple-tank process", IEEE TCST 8(3) 2000: the steady-state gain's determinant
+    has the sign of gamma_1 + gamma_2 - 1 (here 1 - gamma_a - gamma_b, our gammas being the cross-flows);
+    the model's 0.25/0.25 gives 0.5 > 0, so gamma_a = 0.7 with gamma_b = 0.35 flips it."""
+    _, out, _ = local_campaign
+    rows = table(out)
+    for r in rows:
+        assert r["gain_sign_differs"] == (1 - r["plant.gamma_a"] - 0.35 < 0)
+    # Eq. (5): the outflows a2 sqrt(2 g h2), a4 sqrt(2 g h4) come from the split of q1, q2; a negative flow
+    # is no steady state. Solved here on its own for the first setpoint (93.5, 67.5 mm), leak not yet open.
+    g, a2, a4 = 9.8, 6.0e-6, 6.7e-6
+    for gamma_a in (0.3, 0.45, 0.7):
+        split = np.array([[1 - gamma_a, 0.35], [gamma_a, 1 - 0.35]])
+        q = np.linalg.solve(split, [a2 * math.sqrt(2 * g * 0.0935), a4 * math.sqrt(2 * g * 0.0675)])
+        within = bool(np.all((q >= 4.15e-6) & (q <= 13.85e-6)))
+        assert {r["seg1_reachable"] for r in rows if r["plant.gamma_a"] == gamma_a} == {within}, gamma_a
+    assert {r["seg1_reachable"] for r in rows if r["plant.gamma_a"] == 0.7} == {False}
+    summary = (out / "summary.md").read_text()
+    assert "within 0.1 mm:" in summary and "gain sign" in summary and "unreachable" in summary
+    assert (out / "offsets.png").stat().st_size > 0 and (out / "heatmap.png").stat().st_size > 0
+
+
+def test_a_row_is_reproduced_by_qtsd_sim_on_its_run_file(local_campaign):
+    _, out, _ = local_campaign
+    row = table(out)[5]
+    scenario_file, config_file = out / "runs" / "r000005.toml", out / "runs" / "r000005.config.toml"
+    # in this process, bit for bit
+    config = load_config(config_file)
+    again = run_scenario(load_scenario(scenario_file, config), config)
+    for k, seg in enumerate(again.segments, start=1):
+        assert (seg.offset_h2_m, seg.offset_h4_m, seg.ripple_h2_m, seg.iae_h4_m_s) == (
+            row[f"seg{k}_offset_h2_m"], row[f"seg{k}_offset_h4_m"], row[f"seg{k}_ripple_h2_m"], row[f"seg{k}_iae_h4_m_s"])
+    # and what `qtsd sim` prints (mm, 3 decimals) is the row's numbers
+    proc = subprocess.run([sys.executable, "-m", "qtsd.cli", "sim", str(scenario_file), "--config", str(config_file)],
+                          capture_output=True, text=True, env=cli_env(), timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    printed = re.findall(r"^ +\d+-\d+ +[\d.]+ +[\d.]+ +([-+][\d.]+) +([-+][\d.]+)", proc.stdout, re.M)
+    assert printed == [(f"{row[f'seg{k}_offset_h2_m'] * 1e3:+.3f}", f"{row[f'seg{k}_offset_h4_m'] * 1e3:+.3f}")
+                       for k in (1, 2)]
+
+
+def test_a_finished_campaign_run_again_reuses_every_run_without_a_cluster(local_campaign, tmp_path):
+    spec, out, _ = local_campaign
+    copy = tmp_path / "again"
+    shutil.copytree(out, copy)
+    status, stdout, err, escaped = run_cli(["campaign", str(spec), "--out", str(copy)])
+    assert status == 0 and escaped is None, err
+    assert "12 runs, 12 reused" in stdout and "nothing to run" in stdout
+    assert table(copy) == table(out)
+
+
+def test_another_spec_in_the_same_directory_is_refused_unless_force(local_campaign, tmp_path):
+    spec, out, _ = local_campaign
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    other = write_spec(tmp_path / "other", 'scenario = "short.toml"\nseed = 8\n[grid]\n"plant.gamma_a" = [0.3]\n')
+    argv = ["campaign", str(other), "--out", str(copy), "--workers", "1"]
+    status, _, err, _ = run_cli(argv)
+    assert status == 2 and len(err.strip().splitlines()) == 1 and "--force" in err
+    assert table(copy) == table(out)  # untouched
+    status, stdout, err, escaped = run_cli(argv + ["--force", "--logs"])
+    assert status == 0 and escaped is None, err
+    assert "1 runs, 0 reused" in stdout and len(table(copy)) == 1
+    assert sorted(p.name for p in (copy / "runs").iterdir()) == ["r000000.mcap", "r000000.toml"]
+    from qtsd.recording.reader import read_run
+
+    log = read_run(copy / "runs" / "r000000.mcap")
+    assert len(log.cycles) == 100  # 400 s at 4 s: the run's own log
+
+
+def test_an_output_that_is_a_file_or_a_foreign_directory_is_refused(tmp_path):
+    spec = write_spec(tmp_path, 'scenario = "short.toml"\n')
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    for out, words in ((tmp_path / "short.toml", "not a directory"), (tmp_path / "mine", "not a campaign directory")):
+        status, _, err, escaped = run_cli(["campaign", str(spec), "--out", str(out)])
+        assert escaped is None and status == 2 and words in err and len(err.strip().splitlines()) == 1
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+
+
+def test_a_run_that_raises_is_a_failed_row_with_its_error():
+    from qtsd.campaign.worker import execute_run
+
+    row = execute_run("r000009", {"duration_s": 400.0, "plant": {"gamma_a": 2.0}}, {})
+    assert row["status"] == "failed" and "gamma_a" in row["error"] and row["run_id"] == "r000009"
+
+
+def test_without_dask_the_command_says_what_to_install(tmp_path):
+    blocker = tmp_path / "blocked"
+    blocker.mkdir()
+    (blocker / "dask.py").write_text("raise ImportError(\"No module named 'dask'\", name='dask')\n")
+    spec = write_spec(tmp_path, 'scenario = "short.toml"\n')
+    env = cli_env()
+    env["PYTHONPATH"] = f"{blocker}:{env['PYTHONPATH']}"
+    proc = subprocess.run([sys.executable, "-m", "qtsd.cli", "campaign", str(spec), "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.strip() == (
+        "qtsd campaign: qtsd campaign needs Dask and pyarrow (dask is missing): pip install 'qtsd[campaign]'")
