@@ -112,7 +112,9 @@ def _figures(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
         return [f"(no figures: {e})"]
     shown = np.maximum(worst * 1e3, FLOOR_MM)
     normal = ok & ~unreach & ~flipped
-    fig, panels = plt.subplots(1, len(axes[:4]), figsize=(4.6 * len(axes[:4]), 3.8), squeeze=False)
+    # fixed margins rather than tight_layout: measuring every label's extent costs seconds on a busy machine
+    fig, panels = plt.subplots(1, len(axes[:4]), figsize=(4.6 * len(axes[:4]), 3.8), squeeze=False,
+                               gridspec_kw=dict(left=0.1, right=0.97, bottom=0.15, top=0.95, wspace=0.3))
     for ax, key in zip(panels[0], axes[:4]):
         x = np.array(t[key], float)
         ax.scatter(x[normal], shown[normal], s=12, color="tab:blue", label="run")
@@ -128,7 +130,6 @@ def _figures(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
         ax.set_xlabel(key)
         ax.set_ylabel("worst offset [mm]")
     panels[0][0].legend(fontsize=7)
-    fig.tight_layout()
     fig.savefig(out / "offsets.png", dpi=110)
     plt.close(fig)
     lines = ["## Figures", "", "![worst offset against each parameter](offsets.png)", ""]
@@ -143,27 +144,30 @@ def _heatmap(plt, spec, t, out, keys, shown, ok, unreach, flipped) -> list[str]:
     xs, ys = sorted(set(t[kx])), sorted(set(t[ky]))
     x, y = np.array(t[kx], float), np.array(t[ky], float)
     cells = np.full((len(ys), len(xs)), np.nan)
-    fig, ax = plt.subplots(figsize=(1.1 * len(xs) + 3, 0.7 * len(ys) + 2.2))
+    fig, ax = plt.subplots(figsize=(1.1 * len(xs) + 3, 0.7 * len(ys) + 2.2),
+                           gridspec_kw=dict(left=0.15, right=0.98, bottom=0.15, top=0.9))
     for r, vy in enumerate(ys):
         for c, vx in enumerate(xs):
             m = ok & (x == vx) & (y == vy)
             if m.any():
                 cells[r, c] = np.nanmedian(shown[m])
-    image = ax.imshow(np.log10(cells), origin="lower", cmap="viridis", aspect="auto")
+    logs = np.log10(cells)
+    image = ax.imshow(logs, origin="lower", cmap="viridis", aspect="auto")
+    low, high = np.nanmin(logs), np.nanmax(logs)
     for r, vy in enumerate(ys):
         for c, vx in enumerate(xs):
             m = ok & (x == vx) & (y == vy)
             mark = ("U" if unreach[m].any() else "") + ("±" if flipped[m].any() else "")
             if math.isfinite(cells[r, c]):
+                bright = high > low and (logs[r, c] - low) / (high - low) > 0.6  # viridis is light at its top
                 ax.text(c, r, f"{cells[r, c]:.3g}{chr(10) + mark if mark else ''}", ha="center", va="center",
-                        fontsize=7, color="white")
+                        fontsize=7, color="black" if bright else "white")
     ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
     ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
     ax.set_xlabel(kx)
     ax.set_ylabel(ky)
     ax.set_title("median worst offset [mm]; U: a setpoint unreachable, ±: gain sign differs", fontsize=8)
     fig.colorbar(image, ax=ax, label="log10 worst offset [mm]")
-    fig.tight_layout()
     fig.savefig(out / "heatmap.png", dpi=110)
     plt.close(fig)
     rest = [k for k in spec.grid if k not in keys and len(spec.grid[k]) > 1]

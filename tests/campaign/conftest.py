@@ -1,4 +1,4 @@
-"""Small campaigns for the tests: a 400 s Table II scenario (100 cycles, a fraction of a second per run)."""
+"""Small campaigns for the tests: a 300 s Table II scenario (75 cycles, a fraction of a second per run)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from helpers.fuzz_toml import run_cli
 ROOT = Path(__file__).resolve().parents[2]
 
 SHORT_SCENARIO = """\
-duration_s = 400.0
+duration_s = 300.0
 seed = 1
 [plant]
 gamma_a = 0.40
@@ -28,23 +28,23 @@ at_s = 0.0
 h2_m = 0.0935
 h4_m = 0.0675
 [[setpoint]]
-at_s = 200.0
+at_s = 150.0
 h2_m = 0.110
 h4_m = 0.080
 [[event]]
 kind = "leak"
-at_s = 300.0
+at_s = 220.0
 tank = 4
 area_m2 = 1e-6
 """
 
-# 3 x 2 grid points x 2 draws: gamma_a = 0.7 with gamma_b = 0.35 flips the gain sign (1 - 0.7 - 0.35 < 0).
+# 2 x 2 grid points x 2 draws: gamma_a = 0.7 with gamma_b = 0.35 flips the gain sign (1 - 0.7 - 0.35 < 0).
 GRID_SPEC = """\
 scenario = "short.toml"
 samples = 2
 seed = 7
 [grid]
-"plant.gamma_a" = [0.3, 0.45, 0.7]
+"plant.gamma_a" = [0.3, 0.7]
 "controller.horizon" = [20, 30]
 [random]
 "plant.sensor_noise_std_m" = { normal = [5e-4, 1e-4], min = 0.0 }

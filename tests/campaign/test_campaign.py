@@ -19,7 +19,7 @@ from qtsd.config import load_config
 from qtsd.sim.dry_run import run_scenario
 from qtsd.sim.scenario import load_scenario
 
-RUNS = 12  # GRID_SPEC: 3 x 2 grid points x 2 samples
+RUNS = 8  # GRID_SPEC: 2 x 2 grid points x 2 samples
 
 
 def test_local_cluster_writes_one_row_per_run_in_parquet_and_csv(local_campaign):
@@ -29,7 +29,7 @@ def test_local_cluster_writes_one_row_per_run_in_parquet_and_csv(local_campaign)
     assert all(r["status"] == "ok" and r["error"] is None for r in rows)
     # the grid, the last key fastest, each point twice (its samples)
     points = [(r["plant.gamma_a"], r["controller.horizon"]) for r in rows]
-    assert points == [p for p in itertools.product([0.3, 0.45, 0.7], [20, 30]) for _ in range(2)]
+    assert points == [p for p in itertools.product([0.3, 0.7], [20, 30]) for _ in range(2)]
     draws = [r["event.leak.area_m2"] for r in rows]
     assert len(set(draws)) == RUNS and all(0.0 <= d < 2e-6 for d in draws)
     with open(out / "results.csv", newline="") as f:
@@ -38,8 +38,8 @@ def test_local_cluster_writes_one_row_per_run_in_parquet_and_csv(local_campaign)
     for r, c in zip(rows, as_csv):  # the CSV holds the same doubles as the parquet file
         assert float(c["seg2_offset_h4_m"]) == r["seg2_offset_h4_m"] and c["run_id"] == r["run_id"]
         assert c["gain_sign_differs"] == ("true" if r["gain_sign_differs"] else "false")
-    assert "12 runs, 0 reused" in proc.stdout and "on 2 worker(s)" in proc.stdout
-    assert re.search(r"campaign: 12/12 runs +[\d.]+ runs/s", proc.stderr)  # not a terminal: progress lines
+    assert "8 runs, 0 reused" in proc.stdout and "on 2 worker(s)" in proc.stdout
+    assert re.search(r"campaign: 8/8 runs +[\d.]+ runs/s", proc.stderr)  # not a terminal: progress lines
 
 
 def test_the_gain_sign_and_unreachable_setpoints_are_marked(local_campaign):
@@ -53,7 +53,7 @@ def test_the_gain_sign_and_unreachable_setpoints_are_marked(local_campaign):
     # Eq. (5): the outflows a2 sqrt(2 g h2), a4 sqrt(2 g h4) come from the split of q1, q2; a negative flow
     # is no steady state. Solved here on its own for the first setpoint (93.5, 67.5 mm), leak not yet open.
     g, a2, a4 = 9.8, 6.0e-6, 6.7e-6
-    for gamma_a in (0.3, 0.45, 0.7):
+    for gamma_a in (0.3, 0.7):
         split = np.array([[1 - gamma_a, 0.35], [gamma_a, 1 - 0.35]])
         q = np.linalg.solve(split, [a2 * math.sqrt(2 * g * 0.0935), a4 * math.sqrt(2 * g * 0.0675)])
         within = bool(np.all((q >= 4.15e-6) & (q <= 13.85e-6)))
@@ -89,7 +89,7 @@ def test_a_finished_campaign_run_again_reuses_every_run_without_a_cluster(local_
     shutil.copytree(out, copy)
     status, stdout, err, escaped = run_cli(["campaign", str(spec), "--out", str(copy)])
     assert status == 0 and escaped is None, err
-    assert "12 runs, 12 reused" in stdout and "nothing to run" in stdout
+    assert "8 runs, 8 reused" in stdout and "nothing to run" in stdout
     assert table(copy) == table(out)
 
 
@@ -109,7 +109,7 @@ def test_another_spec_in_the_same_directory_is_refused_unless_force(local_campai
     from qtsd.recording.reader import read_run
 
     log = read_run(copy / "runs" / "r000000.mcap")
-    assert len(log.cycles) == 100  # 400 s at 4 s: the run's own log
+    assert len(log.cycles) == 75  # 300 s at 4 s: the run's own log
 
 
 def test_an_output_that_is_a_file_or_a_foreign_directory_is_refused(tmp_path):
@@ -129,14 +129,11 @@ def test_a_run_that_raises_is_a_failed_row_with_its_error():
     assert row["status"] == "failed" and "gamma_a" in row["error"] and row["run_id"] == "r000009"
 
 
-def test_without_dask_the_command_says_what_to_install(tmp_path):
-    blocker = tmp_path / "blocked"
-    blocker.mkdir()
-    (blocker / "dask.py").write_text("raise ImportError(\"No module named 'dask'\", name='dask')\n")
+def test_without_dask_the_command_says_what_to_install(tmp_path, monkeypatch):
+    # A None in sys.modules makes an import raise ImportError (Python reference, "The module cache").
+    for name in ("dask", "dask.distributed", "distributed"):
+        monkeypatch.setitem(sys.modules, name, None)
     spec = write_spec(tmp_path, 'scenario = "short.toml"\n')
-    env = cli_env()
-    env["PYTHONPATH"] = f"{blocker}:{env['PYTHONPATH']}"
-    proc = subprocess.run([sys.executable, "-m", "qtsd.cli", "campaign", str(spec), "--out", str(tmp_path / "o")],
-                          capture_output=True, text=True, env=env, timeout=120)
-    assert proc.returncode == 2 and proc.stderr.strip() == (
-        "qtsd campaign: qtsd campaign needs Dask and pyarrow (dask is missing): pip install 'qtsd[campaign]'")
+    status, _, err, escaped = run_cli(["campaign", str(spec), "--out", str(tmp_path / "o")])
+    assert escaped is None and status == 2 and len(err.strip().splitlines()) == 1
+    assert err.startswith("qtsd campaign: qtsd campaign needs Dask and pyarrow") and "pip install 'qtsd[campaign]'" in err

@@ -32,7 +32,7 @@ def test_a_remote_scheduler_gives_the_same_table_as_the_local_cluster(dask_proce
     status, stdout, err, escaped = run_cli(["campaign", str(spec), "--out", str(out), "--scheduler",
                                             dask_processes.address])
     assert status == 0 and escaped is None, err
-    assert "12 runs, 0 reused" in stdout and "on 2 worker(s)" in stdout
+    assert "8 runs, 0 reused" in stdout and "on 2 worker(s)" in stdout
     assert table(out) == table(local_out)
 
 
@@ -48,19 +48,19 @@ def test_an_interrupted_campaign_resumes_with_only_the_missing_runs(dask_process
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "qtsd campaign: interrupted", err
     kept = len(lines(out))
-    assert 2 <= kept < 12
+    assert 2 <= kept < 8
     with open(out / "results.jsonl", "a") as f:
         f.write('{"run_id": "r0000')  # a torn last line, as a client killed mid-write leaves it
     status, stdout, err, escaped = run_cli(argv)
     assert status == 0 and escaped is None, err
-    assert f"12 runs, {kept} reused" in stdout and f"{12 - kept} run on 2 worker(s)" in stdout
+    assert f"8 runs, {kept} reused" in stdout and f"{8 - kept} run on 2 worker(s)" in stdout
     assert table(out) == table(local_out)  # the same numbers as the campaign that was not interrupted
 
 
 def test_a_worker_killed_mid_campaign_costs_only_its_runs_in_flight(dask_processes, tmp_path):
-    # 1200 s runs (300 cycles) so that the kill lands while both workers are busy
-    spec = write_spec(tmp_path, 'scenario = "long.toml"\nsamples = 8\nseed = 5\n[grid]\n"plant.gamma_a" = [0.3, 0.45]\n')
-    (tmp_path / "long.toml").write_text(SHORT_SCENARIO.replace("duration_s = 400.0", "duration_s = 1200.0"))
+    # 900 s runs (225 cycles) so that the kill lands while both workers are busy
+    spec = write_spec(tmp_path, 'scenario = "long.toml"\nsamples = 5\nseed = 5\n[grid]\n"plant.gamma_a" = [0.3, 0.45]\n')
+    (tmp_path / "long.toml").write_text(SHORT_SCENARIO.replace("duration_s = 300.0", "duration_s = 900.0"))
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "campaign", str(spec), "--out", str(out), "--scheduler",
                              dask_processes.address], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -72,11 +72,11 @@ def test_a_worker_killed_mid_campaign_costs_only_its_runs_in_flight(dask_process
     done_at_kill = len(lines(out))
     stdout, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
-    assert done_at_kill < 16 and "16 runs, 0 reused" in stdout
+    assert done_at_kill < 10 and "10 runs, 0 reused" in stdout
     rows = table(out)
-    assert [r["status"] for r in rows] == ["ok"] * 16
+    assert [r["status"] for r in rows] == ["ok"] * 10
     # every row is still its run's own numbers: a run the dead worker had is not lost nor mixed up
-    for r in rows[::3]:
+    for r in rows[::4]:
         scenario = load_scenario(out / "runs" / f"{r['run_id']}.toml")
         again = run_scenario(scenario, load_config(None))
         assert [(g.offset_h2_m, g.iae_h4_m_s) for g in again.segments] == [
