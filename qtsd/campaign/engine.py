@@ -35,8 +35,9 @@ class CampaignOutcome:
     computed: int
     failed: int
     lost: int
-    wall_s: float
+    wall_s: float  # the whole command: the check, the cluster's start, the runs, the tables
     workers: int
+    compute_s: float = 0.0  # from the first run submitted to the last row written: the cluster's speed
 
     @property
     def runs_per_s(self) -> float:
@@ -148,6 +149,7 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
 
         queue = as_completed([], with_results=False, loop=client.loop) if client is not None else None
         in_flight, checked_at = 0, 0.0
+        first_submit = time.perf_counter()
         while queue is not None:
             if client is not None and time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
                 n_workers, checked_at = max(n_workers, len(client.nthreads())), time.perf_counter()
@@ -171,6 +173,7 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
             counts[row["status"]] += 1
             future.release()
             progress.update()
+        compute_s = time.perf_counter() - first_submit
         progress.update(0, final=True)
         store.write_tables()
     finally:
@@ -180,7 +183,7 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
         if cluster is not None:
             cluster.close()
     return CampaignOutcome(spec.total_runs, reused, len(todo), counts["failed"], counts["lost"],
-                           time.perf_counter() - started, n_workers)
+                           time.perf_counter() - started, n_workers, compute_s)
 
 
 def _row_of(future, spec) -> dict:

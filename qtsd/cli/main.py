@@ -80,6 +80,10 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.recorder import run_recorder_bench
 
         run_recorder_bench(args.config, args.cycles)
+    elif args.campaign:
+        from qtsd.tools.bench.campaign import run_campaign_bench
+
+        run_campaign_bench(args.campaign_runs_per_core, args.campaign_runs)
     elif args.drivers:
         from qtsd.tools.bench.controller import run_driver_bench
 
@@ -267,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
     b.add_argument("--drivers", action="store_true",
                    help="instead: time each hardware driver's read and write against its test double or emulator")
+    b.add_argument("--campaign", action="store_true",
+                   help="instead: a dry run's speed in a campaign against a bare loop, 1 and 2 workers, a large campaign")
+    b.add_argument("--campaign-runs-per-core", type=_count, default=40, help="runs of the --campaign comparisons")
+    b.add_argument("--campaign-runs", type=_count, default=1000, help="runs of the --campaign large campaign")
     b.add_argument("--against", metavar="REV",
                    help="instead: controller step, dry run and recorder of this tree against git revision REV, "
                         "in alternating rounds, with ratios")

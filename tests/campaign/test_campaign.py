@@ -68,6 +68,7 @@ def test_a_row_is_reproduced_by_qtsd_sim_on_its_run_file(local_campaign):
     _, out, _ = local_campaign
     row = table(out)[5]
     scenario_file, config_file = out / "runs" / "r000005.toml", out / "runs" / "r000005.config.toml"
+    assert f"#   qtsd sim {scenario_file} --config {config_file}\n" in scenario_file.read_text()  # says how
     # in this process, bit for bit
     config = load_config(config_file)
     again = run_scenario(load_scenario(scenario_file, config), config)
@@ -137,3 +138,18 @@ def test_without_dask_the_command_says_what_to_install(tmp_path, monkeypatch):
     status, _, err, escaped = run_cli(["campaign", str(spec), "--out", str(tmp_path / "o")])
     assert escaped is None and status == 2 and len(err.strip().splitlines()) == 1
     assert err.startswith("qtsd campaign: qtsd campaign needs Dask and pyarrow") and "pip install 'qtsd[campaign]'" in err
+
+
+def test_progress_is_a_bar_on_a_terminal():
+    import io
+
+    from qtsd.campaign.engine import Progress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    screen = Terminal()
+    bar = Progress(total=10, reused=4, stream=screen)
+    bar.update(3, final=True)
+    assert re.fullmatch(r"\r\[#{21}\.{9}\] 7/10 runs +[\d.]+ runs/s +\d\d:\d\d:\d\d left\n", screen.getvalue())

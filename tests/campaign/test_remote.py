@@ -50,7 +50,8 @@ def test_an_interrupted_campaign_resumes_with_only_the_missing_runs(dask_process
     kept = len(lines(out))
     assert 2 <= kept < 8
     with open(out / "results.jsonl", "a") as f:
-        f.write('{"run_id": "r0000')  # a torn last line, as a client killed mid-write leaves it
+        # a run Dask lost (its worker died too often) is run again; then a torn last line, as a killed client leaves it
+        f.write('{"run_id": "r000007", "status": "lost", "error": "KilledWorker: ..."}\n{"run_id": "r0000')
     status, stdout, err, escaped = run_cli(argv)
     assert status == 0 and escaped is None, err
     assert f"8 runs, {kept} reused" in stdout and f"{8 - kept} run on 2 worker(s)" in stdout

@@ -3,5 +3,6 @@
 controller.py  the controller step, the same QP in OSQP, the dry-run speed; `--drivers` (the C doubles)
 recorder.py    `--recorder`: recording cost, log size per day, replay speed
 loop.py        `--loop`: how well the daemon keeps its period, and its CPU at 4 s
+campaign.py    `--campaign`: a dry run's speed in a campaign against a bare loop, 1 -> 2 workers, 1,000 runs
 against.py     `--against REV`: the controller step, dry run and recorder against another revision, ratios
 """

@@ -1,0 +1,97 @@
+"""`qtsd bench --campaign`: the dry run's speed inside a campaign against a bare loop, 1 -> 2 workers, 1,000 runs.
+
+The runs are the Table II experiment cut to 600 s (150 cycles), over a grid of gamma_a
+with the sensor noise drawn, recording off as in a campaign without --logs.
+- per core: runs/s of a campaign on one LocalCluster worker (from its first run submitted
+  to its last row written) against a bare loop of run_scenario in this process, on the same
+  runs, the loop timed before and after the campaign (the machine's load moves);
+- the same campaign on two workers, and the ratio;
+- a campaign of ``--campaign-runs`` runs (1,000 by default) on every core, with and without
+  the cluster's start and the tables.
+Figures only; nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import time
+from pathlib import Path
+
+SCENARIO = """\
+duration_s = 600.0
+seed = 1
+[plant]
+gamma_a = 0.40
+gamma_b = 0.35
+initial_levels_m = [0.06, 0.05, 0.05, 0.04]
+sensor_noise_std_m = 0.0005
+[[setpoint]]
+at_s = 0.0
+h2_m = 0.0935
+h4_m = 0.0675
+[[setpoint]]
+at_s = 300.0
+h2_m = 0.110
+h4_m = 0.080
+"""
+
+
+def _spec(folder: Path, runs: int, seed: int) -> Path:
+    (folder / "scenario.toml").write_text(SCENARIO)
+    samples = max(1, runs // 4)
+    (folder / f"spec-{seed}.toml").write_text(
+        f'scenario = "scenario.toml"\nsamples = {samples}\nseed = {seed}\n[grid]\n"plant.gamma_a" = [0.3, 0.35, 0.4, 0.45]\n'
+        '[random]\n"plant.sensor_noise_std_m" = { uniform = [2e-4, 8e-4] }\n')
+    return folder / f"spec-{seed}.toml"
+
+
+def _bare_loop_runs_per_s(spec) -> float:
+    """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log."""
+    from qtsd.campaign import runs
+    from qtsd.config import parse_config
+    from qtsd.sim.dry_run import run_scenario
+    from qtsd.sim.scenario import parse_scenario
+
+    started = time.perf_counter()
+    for i in range(spec.total_runs):
+        p = runs.plan(spec, i)
+        run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc))
+    return spec.total_runs / (time.perf_counter() - started)
+
+
+def _campaign(spec, out: Path, workers: int | None):
+    from qtsd.campaign.engine import run_campaign
+
+    return run_campaign(spec, out, workers=workers, progress_stream=io.StringIO())
+
+
+def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
+    from qtsd.campaign.engine import require_engine
+    from qtsd.campaign.spec import load_spec
+
+    require_engine()
+    cores = len(os.sched_getaffinity(0))
+    with tempfile.TemporaryDirectory(prefix="qtsd-bench-campaign-") as tmp:
+        folder = Path(tmp)
+        spec = load_spec(_spec(folder, runs, seed=1))
+        print(f"campaign benchmark: {spec.total_runs} runs of 600 s (150 cycles), recording off; {cores} core(s)")
+        before = _bare_loop_runs_per_s(spec)
+        one = _campaign(spec, folder / "one", 1)
+        after = _bare_loop_runs_per_s(spec)
+        bare = (before + after) / 2
+        rate1 = one.computed / one.compute_s
+        print(f"  bare run_scenario loop       {before:7.2f} runs/s before, {after:.2f} after (mean {bare:.2f})")
+        print(f"  campaign, 1 worker           {rate1:7.2f} runs/s  -> {100 * rate1 / bare:.1f} % of the bare loop "
+              f"per core (the whole command: {one.total / one.wall_s:.2f} runs/s with the cluster's start)")
+        two = _campaign(spec, folder / "two", 2)
+        rate2 = two.computed / two.compute_s
+        print(f"  campaign, 2 workers          {rate2:7.2f} runs/s  -> {rate2 / rate1:.2f}x one worker")
+        big = load_spec(_spec(folder, campaign_runs, seed=2))
+        many = _campaign(big, folder / "big", None)
+        print(f"  campaign of {big.total_runs} runs, {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
+              f"({many.compute_s:.1f} s), {many.total / many.wall_s:.2f} runs/s with the cluster's start and the "
+              f"tables ({many.wall_s:.1f} s)")
+    # Timings on a shared machine move with its load; say what it was.
+    print(f"conditions: load average {os.getloadavg()[0]:.2f} over the last minute, {os.cpu_count()} CPUs")
