@@ -105,7 +105,7 @@ def _probe_workers(client) -> int:
 
     try:
         client.wait_for_workers(1, timeout=60)
-        client.submit(probe, pure=False).result(timeout=60)
+        client.run(probe)  # on every worker there is
     except Exception as e:  # a worker that cannot import qtsd answers with that error
         raise QtsdError(f"the Dask workers cannot run qtsd ({type(e).__name__}: {e}); "
                         "install qtsd where the workers run") from None
@@ -113,7 +113,8 @@ def _probe_workers(client) -> int:
 
 
 def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
-                 logs: bool = False, force: bool = False, progress_stream=None) -> CampaignOutcome:
+                 logs: bool = False, force: bool = False, progress_stream=None, client=None) -> CampaignOutcome:
+    """Run what DIR does not hold yet; ``client``: an existing distributed Client to use (and leave open)."""
     runs.check_all(spec)  # nothing runs unless every run is valid
     require_engine()
     from distributed import as_completed
@@ -123,10 +124,12 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
     reused = spec.total_runs - len(todo)
     counts = {"ok": 0, "failed": 0, "lost": 0}
     started = time.perf_counter()
-    client = cluster = None
+    own = client is None
+    cluster = None
     try:
-        if todo:
+        if todo and own:
             client, cluster = _client(workers, scheduler)
+        if todo:
             n_workers = _probe_workers(client)
         else:
             n_workers = 0
@@ -147,11 +150,11 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
             return client.submit(execute_run, p.run_id, p.scenario_doc, p.config_doc, logs,
                                  key=f"{key_prefix}-{p.run_id}", retries=RETRIES, pure=False)
 
-        queue = as_completed([], with_results=False, loop=client.loop) if client is not None else None
+        queue = as_completed([], with_results=False, loop=client.loop) if todo else None
         in_flight, checked_at = 0, 0.0
         first_submit = time.perf_counter()
         while queue is not None:
-            if client is not None and time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
+            if time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
                 n_workers, checked_at = max(n_workers, len(client.nthreads())), time.perf_counter()
             while in_flight < IN_FLIGHT_PER_WORKER * max(n_workers, 1):
                 future = submit()
@@ -178,7 +181,7 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
         store.write_tables()
     finally:
         store.close()
-        if client is not None:
+        if client is not None and own:
             client.close()
         if cluster is not None:
             cluster.close()

@@ -101,6 +101,14 @@ def _describe(spec, t, i) -> str:
 
 
 def _figures(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
+    import warnings
+
+    with warnings.catch_warnings():  # a cell or a value with no run that finished: an empty median, drawn as none
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _draw(spec, t, out, worst, ok, unreach, flipped)
+
+
+def _draw(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
     axes = varying(spec, t)
     if not axes:
         return []

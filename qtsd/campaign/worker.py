@@ -151,7 +151,11 @@ def execute_run(run_id: str, scenario_doc: dict, config_doc: dict, logs: bool = 
 
 
 def probe() -> str:
-    """What a worker answers before the campaign starts: it can import qtsd, and which version."""
+    """What every worker answers before the campaign starts: it imports what a run needs (then, not in
+    the first run's time), and which qtsd it has."""
     import qtsd
+    import qtsd.config  # noqa: F401
+    import qtsd.sim.dry_run  # noqa: F401
+    import qtsd.sim.scenario  # noqa: F401
 
     return getattr(qtsd, "__version__", "unknown")

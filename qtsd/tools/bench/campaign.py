@@ -6,14 +6,17 @@ with the sensor noise drawn, recording off as in a campaign without --logs.
   to its last row written) against a bare loop of run_scenario in this process, on the same
   runs, the loop timed before and after the campaign (the machine's load moves);
 - the same campaign on two workers, and the ratio;
-- a campaign of ``--campaign-runs`` runs (1,000 by default) on every core, with and without
-  the cluster's start and the tables.
+- a campaign of ``--campaign-runs`` runs (1,000 by default) on every core, from the first run
+  submitted to the last row, and with the check of every run and the tables written.
+One LocalCluster serves all three (grown from 1 worker to 2, then to every core): its start,
+a few seconds, is in none of the figures.
 Figures only; nothing is asserted.
 """
 
 from __future__ import annotations
 
 import io
+import logging
 import os
 import tempfile
 import time
@@ -61,10 +64,10 @@ def _bare_loop_runs_per_s(spec) -> float:
     return spec.total_runs / (time.perf_counter() - started)
 
 
-def _campaign(spec, out: Path, workers: int | None):
+def _campaign(spec, out: Path, client):
     from qtsd.campaign.engine import run_campaign
 
-    return run_campaign(spec, out, workers=workers, progress_stream=io.StringIO())
+    return run_campaign(spec, out, progress_stream=io.StringIO(), client=client)
 
 
 def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
@@ -77,21 +80,34 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         folder = Path(tmp)
         spec = load_spec(_spec(folder, runs, seed=1))
         print(f"campaign benchmark: {spec.total_runs} runs of 600 s (150 cycles), recording off; {cores} core(s)")
+        # One LocalCluster, as `qtsd campaign` starts it (processes of one thread), grown from 1 worker to 2
+        # and then to every core: its start is paid once and is not in these figures.
+        from dask.distributed import Client, LocalCluster
+
+        cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+        client = Client(cluster)
         before = _bare_loop_runs_per_s(spec)
-        one = _campaign(spec, folder / "one", 1)
+        one = _campaign(spec, folder / "one", client)
         after = _bare_loop_runs_per_s(spec)
         bare = (before + after) / 2
         rate1 = one.computed / one.compute_s
         print(f"  bare run_scenario loop       {before:7.2f} runs/s before, {after:.2f} after (mean {bare:.2f})")
         print(f"  campaign, 1 worker           {rate1:7.2f} runs/s  -> {100 * rate1 / bare:.1f} % of the bare loop "
-              f"per core (the whole command: {one.total / one.wall_s:.2f} runs/s with the cluster's start)")
-        two = _campaign(spec, folder / "two", 2)
+              "per core")
+        cluster.scale(2)
+        client.wait_for_workers(2, timeout=120)
+        two = _campaign(spec, folder / "two", client)
         rate2 = two.computed / two.compute_s
         print(f"  campaign, 2 workers          {rate2:7.2f} runs/s  -> {rate2 / rate1:.2f}x one worker")
         big = load_spec(_spec(folder, campaign_runs, seed=2))
-        many = _campaign(big, folder / "big", None)
+        cluster.scale(cores)
+        client.wait_for_workers(cores, timeout=120)
+        many = _campaign(big, folder / "big", client)
+        client.close()
+        cluster.close()
         print(f"  campaign of {big.total_runs} runs, {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
-              f"({many.compute_s:.1f} s), {many.total / many.wall_s:.2f} runs/s with the cluster's start and the "
+              f"({many.compute_s:.1f} s), {many.total / many.wall_s:.2f} runs/s with the check of every run and the "
               f"tables ({many.wall_s:.1f} s)")
     # Timings on a shared machine move with its load; say what it was.
     print(f"conditions: load average {os.getloadavg()[0]:.2f} over the last minute, {os.cpu_count()} CPUs")
