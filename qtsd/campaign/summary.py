@@ -72,7 +72,12 @@ def write_summary(spec: CampaignSpec, out: Path) -> Path:
         typical = np.flatnonzero(finite)[np.argsort(w)[len(w) // 2]]
         lines += ["## Typical case", "",
                   f"worst offset median {p50:.4f} mm, 90th percentile {p90:.4f} mm, 99th {p99:.4f} mm; "
-                  f"the median run: {_describe(spec, t, typical)}", "", "## Worst cases", "",
+                  f"the median run: {_describe(spec, t, typical)}", ""]
+        if 0 < (fair & finite).sum() < finite.sum():  # some runs are marked: the typical case without them too
+            wf = worst[fair & finite]
+            lines += [f"Of the runs with every setpoint reachable and the model's gain sign: median "
+                      f"{np.percentile(wf, 50) * 1e3:.4f} mm, 90th percentile {np.percentile(wf, 90) * 1e3:.4f} mm.", ""]
+        lines += ["## Worst cases", "",
                   "| run | " + " | ".join(spec.targets) + " | worst offset [mm] | failed solves | marks |",
                   "|---|" + "---|" * len(spec.targets) + "---|---|---|"]
         order = np.flatnonzero(finite)[np.argsort(-w, kind="stable")][:WORST_SHOWN]
