@@ -24,8 +24,8 @@ from qtsd.errors import QtsdError
 
 IN_FLIGHT_PER_WORKER = 3  # enough that no worker waits for the client; few enough that memory stays flat
 RETRIES = 2
-PROGRESS_EVERY_S = 5.0
-WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many workers it has  # a line this often when stderr is not a terminal
+PROGRESS_EVERY_S = 5.0  # a line this often when stderr is not a terminal
+WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many workers it has
 
 
 @dataclass
@@ -192,9 +192,11 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
 def _row_of(future, spec) -> dict:
     """The worker's row, or a "lost" row when Dask could not run it (its worker died too often, ...)."""
     run_id = future.key.rsplit("-", 1)[1]
+    from asyncio import CancelledError  # a BaseException: a run the scheduler dropped
+
     try:
         return future.result()
-    except Exception as e:
+    except (Exception, CancelledError) as e:
         return {"run_id": run_id, "status": "lost", "error": f"{type(e).__name__}: {e}"}
 
 

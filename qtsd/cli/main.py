@@ -272,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--drivers", action="store_true",
                    help="instead: time each hardware driver's read and write against its test double or emulator")
     b.add_argument("--campaign", action="store_true",
-                   help="instead: a dry run's speed in a campaign against a bare loop, 1 and 2 workers, a large campaign")
+                   help="instead: a dry run's speed in a campaign against a bare loop, 1 and 2 workers, 1,000 runs")
     b.add_argument("--campaign-runs-per-core", type=_count, default=40, help="runs of the --campaign comparisons")
     b.add_argument("--campaign-runs", type=_count, default=1000, help="runs of the --campaign large campaign")
     b.add_argument("--against", metavar="REV",

@@ -40,12 +40,14 @@ def test_bench_against_an_unknown_revision_says_so_in_one_line(capsys):
 def test_bench_campaign_prints_the_per_core_ratio_the_scaling_and_the_large_campaign(capsys):
     assert main(["bench", "--campaign", "--campaign-runs-per-core", "4", "--campaign-runs", "4"]) in (0, None)
     out = capsys.readouterr().out
-    bare = re.search(r"bare run_scenario loop +([\d.]+) runs/s before, ([\d.]+) after \(mean ([\d.]+)\)", out)
-    one = re.search(r"campaign, 1 worker +([\d.]+) runs/s +-> ([\d.]+) % of the bare loop", out)
-    two = re.search(r"campaign, 2 workers +([\d.]+) runs/s +-> ([\d.]+)x one worker", out)
-    assert bare and one and two, out
-    mean = float(bare[3])
-    assert abs(mean - (float(bare[1]) + float(bare[2])) / 2) < 0.01  # the ratio's base is the figures printed
-    assert abs(float(one[2]) - 100 * float(one[1]) / mean) < 0.2 + 0.01 * float(one[2])
-    assert abs(float(two[2]) - float(two[1]) / float(one[1])) < 0.01 + 0.01 * float(two[2])
+    rounds = re.findall(r"round \d: bare loop ([\d.]+) then ([\d.]+) runs/s \((\d+), (\d+) ms CPU a run\); "
+                        r"campaign on 1 worker ([\d.]+) runs/s \((\d+) ms CPU a run\)", out)
+    assert len(rounds) == 2, out
+    ratios = re.search(r"per core, campaign / bare loop: ([\d.]+) % by wall time, ([\d.]+) % by CPU time", out)
+    two = re.search(r"campaign on 2 workers ([\d.]+) runs/s -> ([\d.]+)x one worker", out)
+    assert ratios and two, out
+    best = max(float(r[4]) for r in rounds)
+    assert abs(float(two[2]) - float(two[1]) / best) < 0.01 + 0.01 * float(two[2])  # the ratio of the figures printed
+    walls = sorted(float(r[4]) / ((float(r[0]) + float(r[1])) / 2) for r in rounds)
+    assert abs(float(ratios[1]) - 100 * sum(walls) / 2) < 0.2 + 0.01 * float(ratios[1])  # median of two: their mean
     assert re.search(r"campaign of 4 runs, \d+ workers: [\d.]+ runs/s", out)

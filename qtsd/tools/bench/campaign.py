@@ -22,6 +22,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+ROUNDS = 2
+
 SCENARIO = """\
 duration_s = 600.0
 seed = 1
@@ -50,18 +54,25 @@ def _spec(folder: Path, runs: int, seed: int) -> Path:
     return folder / f"spec-{seed}.toml"
 
 
-def _bare_loop_runs_per_s(spec) -> float:
-    """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log."""
+def _bare_loop(spec) -> tuple[float, float]:
+    """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log.
+
+    Returns (runs per wall second, CPU seconds per run)."""
     from qtsd.campaign import runs
     from qtsd.config import parse_config
     from qtsd.sim.dry_run import run_scenario
     from qtsd.sim.scenario import parse_scenario
 
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     for i in range(spec.total_runs):
         p = runs.plan(spec, i)
         run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc))
-    return spec.total_runs / (time.perf_counter() - started)
+    return spec.total_runs / (time.perf_counter() - started), (time.process_time() - cpu) / spec.total_runs
+
+
+def _cpu_s() -> float:
+    """On a worker: the CPU time of its whole process (the run, and Dask's threads around it)."""
+    return time.process_time()
 
 
 def _campaign(spec, out: Path, client):
@@ -87,19 +98,30 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
                                silence_logs=logging.ERROR)
         client = Client(cluster)
-        before = _bare_loop_runs_per_s(spec)
-        one = _campaign(spec, folder / "one", client)
-        after = _bare_loop_runs_per_s(spec)
-        bare = (before + after) / 2
-        rate1 = one.computed / one.compute_s
-        print(f"  bare run_scenario loop       {before:7.2f} runs/s before, {after:.2f} after (mean {bare:.2f})")
-        print(f"  campaign, 1 worker           {rate1:7.2f} runs/s  -> {100 * rate1 / bare:.1f} % of the bare loop "
-              "per core")
+        # Rounds of bare loop / campaign, the loop once more at the end: each campaign is set against the
+        # loops around it (wall time, which the other load on the machine moves), and its workers' CPU time
+        # per run against the loop's (which that load moves far less).
+        walls, cpus, rate1 = [], [], 0.0
+        bare_rate, bare_cpu = _bare_loop(spec)
+        for r in range(ROUNDS):
+            cpu0 = sum(client.run(_cpu_s).values())
+            one = _campaign(spec, folder / f"one-{r}", client)
+            cpu_per_run = (sum(client.run(_cpu_s).values()) - cpu0) / one.computed
+            rate = one.computed / one.compute_s
+            next_rate, next_cpu = _bare_loop(spec)
+            walls.append(rate / ((bare_rate + next_rate) / 2))
+            cpus.append(((bare_cpu + next_cpu) / 2) / cpu_per_run)
+            print(f"  round {r + 1}: bare loop {bare_rate:.2f} then {next_rate:.2f} runs/s ({1e3 * bare_cpu:.0f}, "
+                  f"{1e3 * next_cpu:.0f} ms CPU a run); campaign on 1 worker {rate:.2f} runs/s "
+                  f"({1e3 * cpu_per_run:.0f} ms CPU a run)")
+            bare_rate, bare_cpu, rate1 = next_rate, next_cpu, max(rate1, rate)
+        print(f"  per core, campaign / bare loop: {100 * float(np.median(walls)):.1f} % by wall time, "
+              f"{100 * float(np.median(cpus)):.1f} % by CPU time (median of {ROUNDS} rounds)")
         cluster.scale(2)
         client.wait_for_workers(2, timeout=120)
         two = _campaign(spec, folder / "two", client)
         rate2 = two.computed / two.compute_s
-        print(f"  campaign, 2 workers          {rate2:7.2f} runs/s  -> {rate2 / rate1:.2f}x one worker")
+        print(f"  campaign on 2 workers {rate2:.2f} runs/s -> {rate2 / rate1:.2f}x one worker (its best round)")
         big = load_spec(_spec(folder, campaign_runs, seed=2))
         cluster.scale(cores)
         client.wait_for_workers(cores, timeout=120)
