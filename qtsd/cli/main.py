@@ -283,11 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     cp = sub.add_parser("campaign", help="many dry runs over a grid and draws of parameters, on Dask")
     cp.add_argument("spec", help="campaign spec TOML (see README, Campaigns)")
-    cp.add_argument("--out", required=True, type=Path, help="output directory (the same one resumes)")
+    cp.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (the same one resumes)")
     cp.add_argument("--workers", type=_count, help="workers of the embedded LocalCluster (default: the cores)")
     cp.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler instead (tcp://host:port)")
     cp.add_argument("--logs", action="store_true", help="write each run's MCAP log into DIR/runs/")
-    cp.add_argument("--force", action="store_true", help="discard the results of another spec in DIR")
+    cp.add_argument("--force", action="store_true", help="discard the campaign DIR holds (of another spec) and start over")
     cp.set_defaults(func=_cmd_campaign)
 
     from qtsd.identify.experiments import EXPERIMENTS

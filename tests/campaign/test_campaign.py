@@ -7,12 +7,11 @@ import itertools
 import math
 import re
 import shutil
-import subprocess
 import sys
 
 import numpy as np
 
-from conftest import cli_env, lines, table, write_spec
+from conftest import table, write_spec
 from helpers.fuzz_toml import run_cli
 
 from qtsd.config import load_config
@@ -76,10 +75,9 @@ def test_a_row_is_reproduced_by_qtsd_sim_on_its_run_file(local_campaign):
         assert (seg.offset_h2_m, seg.offset_h4_m, seg.ripple_h2_m, seg.iae_h4_m_s) == (
             row[f"seg{k}_offset_h2_m"], row[f"seg{k}_offset_h4_m"], row[f"seg{k}_ripple_h2_m"], row[f"seg{k}_iae_h4_m_s"])
     # and what `qtsd sim` prints (mm, 3 decimals) is the row's numbers
-    proc = subprocess.run([sys.executable, "-m", "qtsd.cli", "sim", str(scenario_file), "--config", str(config_file)],
-                          capture_output=True, text=True, env=cli_env(), timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    printed = re.findall(r"^ +\d+-\d+ +[\d.]+ +[\d.]+ +([-+][\d.]+) +([-+][\d.]+)", proc.stdout, re.M)
+    status, stdout, err, escaped = run_cli(["sim", str(scenario_file), "--config", str(config_file)])
+    assert status == 0 and escaped is None, err
+    printed = re.findall(r"^ +\d+-\d+ +[\d.]+ +[\d.]+ +([-+][\d.]+) +([-+][\d.]+)", stdout, re.M)
     assert printed == [(f"{row[f'seg{k}_offset_h2_m'] * 1e3:+.3f}", f"{row[f'seg{k}_offset_h4_m'] * 1e3:+.3f}")
                        for k in (1, 2)]
 

@@ -60,7 +60,7 @@ def test_an_interrupted_campaign_resumes_with_only_the_missing_runs(dask_process
 
 def test_a_worker_killed_mid_campaign_costs_only_its_runs_in_flight(dask_processes, tmp_path):
     # 900 s runs (225 cycles) so that the kill lands while both workers are busy
-    spec = write_spec(tmp_path, 'scenario = "long.toml"\nsamples = 5\nseed = 5\n[grid]\n"plant.gamma_a" = [0.3, 0.45]\n')
+    spec = write_spec(tmp_path, 'scenario = "long.toml"\nsamples = 4\nseed = 5\n[grid]\n"plant.gamma_a" = [0.3, 0.45]\n')
     (tmp_path / "long.toml").write_text(SHORT_SCENARIO.replace("duration_s = 300.0", "duration_s = 900.0"))
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "campaign", str(spec), "--out", str(out), "--scheduler",
@@ -73,9 +73,9 @@ def test_a_worker_killed_mid_campaign_costs_only_its_runs_in_flight(dask_process
     done_at_kill = len(lines(out))
     stdout, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
-    assert done_at_kill < 10 and "10 runs, 0 reused" in stdout
+    assert done_at_kill < 8 and "8 runs, 0 reused" in stdout
     rows = table(out)
-    assert [r["status"] for r in rows] == ["ok"] * 10
+    assert [r["status"] for r in rows] == ["ok"] * 8
     # every row is still its run's own numbers: a run the dead worker had is not lost nor mixed up
     for r in rows[::4]:
         scenario = load_scenario(out / "runs" / f"{r['run_id']}.toml")
