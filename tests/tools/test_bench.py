@@ -44,10 +44,11 @@ def test_bench_campaign_prints_the_per_core_ratio_the_scaling_and_the_large_camp
                         r"campaign on 1 worker ([\d.]+) runs/s \((\d+) ms CPU a run\)", out)
     assert len(rounds) == 2, out
     ratios = re.search(r"per core, campaign / bare loop: ([\d.]+) % by wall time, ([\d.]+) % by CPU time", out)
-    two = re.search(r"campaign on 2 workers ([\d.]+) runs/s -> ([\d.]+)x one worker", out)
+    two = re.search(r"campaign on 2 workers ([\d.]+) runs/s -> ([\d.]+)x one worker .*inside a run ([\d.]+) %", out)
     assert ratios and two, out
     best = max(float(r[4]) for r in rounds)
     assert abs(float(two[2]) - float(two[1]) / best) < 0.01 + 0.01 * float(two[2])  # the ratio of the figures printed
     walls = sorted(float(r[4]) / ((float(r[0]) + float(r[1])) / 2) for r in rounds)
     assert abs(float(ratios[1]) - 100 * sum(walls) / 2) < 0.2 + 0.01 * float(ratios[1])  # median of two: their mean
-    assert re.search(r"campaign of 4 runs, \d+ workers: [\d.]+ runs/s", out)
+    assert 0 < float(two[3]) <= 100.5  # a share of the workers' time
+    assert re.search(r"campaign of 4 runs, \d+ workers: [\d.]+ runs/s .*inside a run [\d.]+ %", out)

@@ -81,6 +81,14 @@ def _campaign(spec, out: Path, client):
     return run_campaign(spec, out, progress_stream=io.StringIO(), client=client)
 
 
+def _busy(out: Path, outcome) -> float:
+    """The share of the workers' time spent inside runs: what is left for the scaling to lose to Dask."""
+    import json
+
+    inside = sum(json.loads(line)["wall_s"] for line in (out / "results.jsonl").read_text().splitlines())
+    return inside / (outcome.workers * outcome.compute_s)
+
+
 def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
     from qtsd.campaign.engine import require_engine
     from qtsd.campaign.spec import load_spec
@@ -121,7 +129,9 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         client.wait_for_workers(2, timeout=120)
         two = _campaign(spec, folder / "two", client)
         rate2 = two.computed / two.compute_s
-        print(f"  campaign on 2 workers {rate2:.2f} runs/s -> {rate2 / rate1:.2f}x one worker (its best round)")
+        print(f"  campaign on 2 workers {rate2:.2f} runs/s -> {rate2 / rate1:.2f}x one worker (its best round); "
+              f"the workers were inside a run {100 * _busy(folder / 'two', two):.1f} % of the time "
+              f"(1 worker: {100 * _busy(folder / f'one-{ROUNDS - 1}', one):.1f} %)")
         big = load_spec(_spec(folder, campaign_runs, seed=2))
         cluster.scale(cores)
         client.wait_for_workers(cores, timeout=120)
@@ -129,7 +139,7 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         client.close()
         cluster.close()
         print(f"  campaign of {big.total_runs} runs, {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
-              f"({many.compute_s:.1f} s), {many.total / many.wall_s:.2f} runs/s with the check of every run and the "
-              f"tables ({many.wall_s:.1f} s)")
+              f"({many.compute_s:.1f} s, inside a run {100 * _busy(folder / 'big', many):.1f} % of the time), "
+              f"{many.total / many.wall_s:.2f} runs/s with the check of every run and the tables ({many.wall_s:.1f} s)")
     # Timings on a shared machine move with its load; say what it was.
     print(f"conditions: load average {os.getloadavg()[0]:.2f} over the last minute, {os.cpu_count()} CPUs")
