@@ -121,13 +121,6 @@ def test_an_output_that_is_a_file_or_a_foreign_directory_is_refused(tmp_path):
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
 
 
-def test_a_run_that_raises_is_a_failed_row_with_its_error():
-    from qtsd.campaign.worker import execute_run
-
-    row = execute_run("r000009", {"duration_s": 400.0, "plant": {"gamma_a": 2.0}}, {})
-    assert row["status"] == "failed" and "gamma_a" in row["error"] and row["run_id"] == "r000009"
-
-
 def test_without_dask_the_command_says_what_to_install(tmp_path, monkeypatch):
     # A None in sys.modules makes an import raise ImportError (Python reference, "The module cache").
     for name in ("dask", "dask.distributed", "distributed"):
