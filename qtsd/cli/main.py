@@ -6,6 +6,7 @@ import argparse
 import functools
 import math
 import sys
+from pathlib import Path
 
 from qtsd.errors import QtsdError
 
@@ -87,6 +88,10 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.controller import run_relinearise_bench
 
         run_relinearise_bench(args.config, args.cycles)
+    elif args.campaign:
+        from qtsd.tools.bench.campaign import run_campaign_bench
+
+        run_campaign_bench(args.campaign_runs_per_core, args.campaign_runs)
     elif args.drivers:
         from qtsd.tools.bench.controller import run_driver_bench
 
@@ -95,6 +100,17 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.controller import run_bench
 
         run_bench(args.config, args.cycles)
+    return 0
+
+
+def _cmd_campaign(args) -> int:
+    from qtsd.campaign.engine import report, run_campaign
+    from qtsd.campaign.spec import load_spec
+    from qtsd.campaign.summary import write_summary
+
+    spec = load_spec(args.spec)
+    outcome = run_campaign(spec, args.out, args.workers, args.scheduler, args.logs, args.force)
+    print(report(outcome, args.out, write_summary(spec, args.out)))
     return 0
 
 
@@ -291,11 +307,24 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--relinearise", action="store_true",
                    help="instead: the cycle time of model.linearisation = \"target\" while it re-linearises, and "
                         "the IAE of a far setpoint step with each linearisation")
+    b.add_argument("--campaign", action="store_true",
+                   help="instead: a dry run's speed in a campaign against a bare loop, 1 and 2 workers, 1,000 runs")
+    b.add_argument("--campaign-runs-per-core", type=_count, default=40, help="runs of the --campaign comparisons")
+    b.add_argument("--campaign-runs", type=_count, default=1000, help="runs of the --campaign large campaign")
     b.add_argument("--against", metavar="REV",
                    help="instead: controller step, dry run and recorder of this tree against git revision REV, "
                         "in alternating rounds, with ratios")
     b.add_argument("--rounds", type=_count, default=5, help="rounds per tree of --against (default 5)")
     b.set_defaults(func=_cmd_bench)
+
+    cp = sub.add_parser("campaign", help="many dry runs over a grid and draws of parameters, on Dask")
+    cp.add_argument("spec", help="campaign spec TOML (see README, Campaigns)")
+    cp.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (the same one resumes)")
+    cp.add_argument("--workers", type=_count, help="workers of the embedded LocalCluster (default: the cores)")
+    cp.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler instead (tcp://host:port)")
+    cp.add_argument("--logs", action="store_true", help="write each run's MCAP log into DIR/runs/")
+    cp.add_argument("--force", action="store_true", help="discard the campaign DIR holds (of another spec) and start over")
+    cp.set_defaults(func=_cmd_campaign)
 
     from qtsd.identify.experiments import EXPERIMENTS
 
@@ -374,7 +403,7 @@ _OUTPUTS = {"replay": ("log", "--log", ("log_in", "config")), "export": ("csv", 
             "plot": ("output", "-o", ("log",)), "compare": ("out", "--out", ("scenario", "config")),
             "sim": ("log", "--log", ("scenario", "config")), "plant": ("log", "--log", ("scenario", "config")),
             "identify": ("out", "--out", ("logs",)), "rehearse": ("log", "--log", ("scenario", "config")),
-            "run": ("log", "--log", ("config", "scenario"))}
+            "run": ("log", "--log", ("config", "scenario")), "campaign": ("out", "--out", ("spec",))}
 
 
 def _refuse_overwriting_inputs(args) -> None:

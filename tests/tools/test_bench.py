@@ -45,3 +45,20 @@ def test_bench_relinearise_prints_the_cycle_times_and_both_iaes(capsys):
     assert re.search(r"other cycle: .*median +[\d.]+ us", out)
     for lin in ("fixed", "target"):
         assert re.search(rf"linearisation {lin} *: IAE h2 +[\d.]+, h4 +[\d.]+, sum +[\d.]+ mm\*s", out)
+
+
+def test_bench_campaign_prints_the_per_core_ratio_the_scaling_and_the_large_campaign(capsys):
+    assert main(["bench", "--campaign", "--campaign-runs-per-core", "4", "--campaign-runs", "4"]) in (0, None)
+    out = capsys.readouterr().out
+    rounds = re.findall(r"round \d: bare loop ([\d.]+) then ([\d.]+) runs/s \((\d+), (\d+) ms CPU a run\); "
+                        r"campaign on 1 worker ([\d.]+) runs/s \((\d+) ms CPU a run\)", out)
+    assert len(rounds) == 2, out
+    ratios = re.search(r"per core, campaign / bare loop: ([\d.]+) % by wall time, ([\d.]+) % by CPU time", out)
+    two = re.search(r"campaign on 2 workers ([\d.]+) runs/s -> ([\d.]+)x one worker .*inside a run ([\d.]+) %", out)
+    assert ratios and two, out
+    best = max(float(r[4]) for r in rounds)
+    assert abs(float(two[2]) - float(two[1]) / best) < 0.01 + 0.01 * float(two[2])  # the ratio of the figures printed
+    walls = sorted(float(r[4]) / ((float(r[0]) + float(r[1])) / 2) for r in rounds)
+    assert abs(float(ratios[1]) - 100 * sum(walls) / 2) < 0.2 + 0.01 * float(ratios[1])  # median of two: their mean
+    assert 0 < float(two[3]) <= 100.5  # a share of the workers' time
+    assert re.search(r"campaign of 4 runs, \d+ workers: [\d.]+ runs/s .*inside a run [\d.]+ %", out)

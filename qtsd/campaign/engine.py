@@ -1,0 +1,220 @@
+"""Running a campaign on Dask: an embedded LocalCluster, or any scheduler by its address.
+
+The client checks every run first (qtsd.campaign.runs.check_all), then keeps at most
+``IN_FLIGHT_PER_WORKER`` runs per worker submitted, and writes each row as its run finishes
+(qtsd.campaign.results). A run already in DIR is not run again. Dask reruns the runs of a
+worker that died (up to ``distributed.scheduler.allowed-failures`` times, then the run is
+recorded as "lost" and run again by the next resume); ``RETRIES`` covers a task that raised
+outside the dry run (the dry run's own errors are rows, see qtsd.campaign.worker).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from qtsd.campaign import runs
+from qtsd.campaign.results import ResultStore, cell
+from qtsd.campaign.spec import CampaignSpec
+from qtsd.errors import QtsdError
+
+IN_FLIGHT_PER_WORKER = 3  # enough that no worker waits for the client; few enough that memory stays flat
+RETRIES = 2
+PROGRESS_EVERY_S = 5.0  # a line this often when stderr is not a terminal
+WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many workers it has
+
+
+@dataclass
+class CampaignOutcome:
+    total: int
+    reused: int
+    computed: int
+    failed: int
+    lost: int
+    wall_s: float  # the whole command: the check, the cluster's start, the runs, the tables
+    workers: int
+    compute_s: float = 0.0  # from the first run submitted to the last row written: the cluster's speed
+
+    @property
+    def runs_per_s(self) -> float:
+        return self.computed / self.wall_s if self.wall_s > 0 else 0.0
+
+
+class Progress:
+    """A bar on a terminal (runs done, runs/s, time left); a line every few seconds otherwise."""
+
+    def __init__(self, total: int, reused: int, stream=None):
+        self.total, self.done, self.started = total, reused, time.perf_counter()
+        self.reused = reused
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self._last = 0.0
+
+    def update(self, n: int = 1, final: bool = False) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if not final and now - self._last < (0.2 if self.tty else PROGRESS_EVERY_S):
+            return
+        self._last = now
+        elapsed = now - self.started
+        rate = (self.done - self.reused) / elapsed if elapsed > 0 else 0.0
+        left = (self.total - self.done) / rate if rate > 0 else float("nan")
+        left_text = time.strftime("%H:%M:%S", time.gmtime(left)) if left == left else "--:--:--"
+        text = f"{self.done}/{self.total} runs  {rate:.1f} runs/s  {left_text} left"
+        if self.tty:
+            width = 30
+            filled = int(width * self.done / max(self.total, 1))
+            self.stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {text}" + ("\n" if final else ""))
+        else:
+            self.stream.write(f"campaign: {text}\n")
+        self.stream.flush()
+
+
+def require_engine() -> None:
+    """QtsdError in one line unless Dask's distributed scheduler and pyarrow (the parquet writer) import."""
+    try:
+        import dask.distributed  # noqa: F401
+        import pyarrow.parquet  # noqa: F401
+    except ImportError as e:
+        raise QtsdError(f"qtsd campaign needs Dask and pyarrow ({e.name} is missing): "
+                        "pip install 'qtsd[campaign]'") from None
+
+
+def _client(workers: int | None, scheduler: str | None):
+    """A distributed Client and the cluster it owns (None for an existing scheduler)."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, TimeoutError, ValueError) as e:
+            raise QtsdError(f"--scheduler {scheduler}: cannot connect: {e}") from None
+    n = workers or len(os.sched_getaffinity(0))
+    # Processes of one thread each: a dry run holds the GIL, so threads would not run side by side.
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def _probe_workers(client) -> int:
+    from qtsd.campaign.worker import probe
+
+    try:
+        client.wait_for_workers(1, timeout=60)
+        client.run(probe)  # on every worker there is
+    except Exception as e:  # a worker that cannot import qtsd answers with that error
+        raise QtsdError(f"the Dask workers cannot run qtsd ({type(e).__name__}: {e}); "
+                        "install qtsd where the workers run") from None
+    return len(client.nthreads()) or 1
+
+
+def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
+                 logs: bool = False, force: bool = False, progress_stream=None, client=None) -> CampaignOutcome:
+    """Run what DIR does not hold yet; ``client``: an existing distributed Client to use (and leave open)."""
+    runs.check_all(spec)  # nothing runs unless every run is valid
+    require_engine()
+    from distributed import as_completed
+
+    store = ResultStore(out, spec, force)
+    todo = [i for i in range(spec.total_runs) if store.done.get(runs.run_id(spec, i)) not in ("ok", "failed")]
+    reused = spec.total_runs - len(todo)
+    counts = {"ok": 0, "failed": 0, "lost": 0}
+    started = time.perf_counter()
+    own = client is None
+    cluster = None
+    try:
+        if todo and own:
+            client, cluster = _client(workers, scheduler)
+        if todo:
+            n_workers = _probe_workers(client)
+        else:
+            n_workers = 0
+        progress = Progress(spec.total_runs, reused, progress_stream)
+        pending = iter(todo)
+        key_prefix = f"qtsd-campaign-{spec.fingerprint()[:12]}"
+        plans: dict = {}
+
+        def submit():
+            index = next(pending, None)
+            if index is None:
+                return None
+            p = runs.plan(spec, index)
+            _write_run_files(out, p)
+            plans[p.run_id] = p
+            from qtsd.campaign.worker import execute_run
+
+            return client.submit(execute_run, p.run_id, p.scenario_doc, p.config_doc, logs,
+                                 key=f"{key_prefix}-{p.run_id}", retries=RETRIES, pure=False)
+
+        queue = as_completed([], with_results=False, loop=client.loop) if todo else None
+        in_flight, checked_at = 0, 0.0
+        first_submit = time.perf_counter()
+        while queue is not None:
+            if time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
+                n_workers, checked_at = max(n_workers, len(client.nthreads())), time.perf_counter()
+            while in_flight < IN_FLIGHT_PER_WORKER * max(n_workers, 1):
+                future = submit()
+                if future is None:
+                    break
+                queue.add(future)
+                in_flight += 1
+            if in_flight == 0:
+                break
+            future = next(queue)
+            in_flight -= 1
+            row = _row_of(future, spec)
+            p = plans.pop(row["run_id"])
+            log = row.pop("_log", None)
+            if log is not None:
+                (out / "runs" / f"{p.run_id}.mcap").write_bytes(log)
+            store.append({"run_id": p.run_id, "index": p.index, "seed": p.seed,
+                          **{k: cell(v) for k, v in p.params.items()}, **row})
+            counts[row["status"]] += 1
+            future.release()
+            progress.update()
+        compute_s = time.perf_counter() - first_submit
+        progress.update(0, final=True)
+        store.write_tables()
+    finally:
+        store.close()
+        if client is not None and own:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    return CampaignOutcome(spec.total_runs, reused, len(todo), counts["failed"], counts["lost"],
+                           time.perf_counter() - started, n_workers, compute_s)
+
+
+def _row_of(future, spec) -> dict:
+    """The worker's row, or a "lost" row when Dask could not run it (its worker died too often, ...)."""
+    run_id = future.key.rsplit("-", 1)[1]
+    from asyncio import CancelledError  # a BaseException: a run the scheduler dropped
+
+    try:
+        return future.result()
+    except (Exception, CancelledError) as e:
+        return {"run_id": run_id, "status": "lost", "error": f"{type(e).__name__}: {e}"}
+
+
+def _write_run_files(out: Path, p: runs.RunPlan) -> None:
+    """runs/<id>.toml, the run's exact scenario, and runs/<id>.config.toml when it has a configuration."""
+    base = out / "runs" / p.run_id
+    cmd = f"qtsd sim {base}.toml" + (f" --config {base}.config.toml" if p.config_doc else "")
+    header = f"campaign run {p.run_id}: reproduce with\n  {cmd}"
+    Path(f"{base}.toml").write_text(runs.to_toml(p.scenario_doc, header))
+    if p.config_doc:
+        Path(f"{base}.config.toml").write_text(runs.to_toml(p.config_doc, f"configuration of campaign run {p.run_id}"))
+
+
+def report(o: CampaignOutcome, out: Path, summary: Path) -> str:
+    where = f"on {o.workers} worker(s)" if o.workers else "nothing to run"
+    lines = [f"campaign: {o.total} runs, {o.reused} reused from {out}, {o.computed} run {where} "
+             f"in {o.wall_s:.1f} s ({o.runs_per_s:.2f} runs/s)"]
+    if o.failed or o.lost:
+        lines.append(f"  {o.failed} failed (their error is in the table), {o.lost} lost (run again by the same command)")
+    lines.append(f"  results: {out / 'results.parquet'}, {out / 'results.csv'}; summary: {summary}")
+    return "\n".join(lines)
