@@ -25,7 +25,6 @@ late cycle, a tank whose level drifts from the physics (a leak, a valve, a pump:
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 
@@ -46,12 +45,18 @@ class GainSignCheck:
         self.tanks = tanks
         self.model_det = 1.0 - tanks.gamma_a - tanks.gamma_b  # the model's sign of the split
         self.window = max(10, round(WINDOW_S / period_s))
-        self._samples: deque = deque(maxlen=self.window + 1)  # (t_s, water T1+T2, water T3+T4, out2, out4, q)
+        # The window's samples, oldest first, a row each: t_s, water T1+T2, water T3+T4, and since the row
+        # before: the outflows through a2 and a4 (trapezoids) and the pump flows, integrated over the period.
+        # A numpy array shifted in place, the integrals formed as the samples come: the fit runs every
+        # cycle, and from Python tuples it cost more than the rest of the safety layer.
+        self._samples = np.zeros((self.window + 1, 7))
+        self._outflows = (0.0, 0.0)  # the last sample's outflows through a2 and a4
+        self._count = 0
         self._contradicting = 0
         self.last: tuple[float, float, float, float] | None = None  # gamma_a, gamma_b, det, t of the last fit
 
     def restart(self) -> None:
-        self._samples.clear()
+        self._count = 0
         self._contradicting = 0
 
     def add(self, t_s: float, levels_m, flows_m3s) -> bool:
@@ -64,10 +69,22 @@ class GainSignCheck:
         A1, A2, A3, A4 = p.tank_areas_m2
         h1, h2, h3, h4 = (max(float(h), 0.0) for h in levels_m)
         two_g = 2.0 * p.gravity_m_s2
-        sample = (t_s, A1 * h1 + A2 * h2, A3 * h3 + A4 * h4, p.outlet_areas_m2[1] * math.sqrt(two_g * h2),
-                  p.outlet_areas_m2[3] * math.sqrt(two_g * h4), (float(flows_m3s[0]), float(flows_m3s[1])))
-        self._samples.append(sample)
-        if len(self._samples) <= self.window:
+        out2, out4 = p.outlet_areas_m2[1] * math.sqrt(two_g * h2), p.outlet_areas_m2[3] * math.sqrt(two_g * h4)
+        if self._count:
+            dt = t_s - self._samples[self._count - 1, 0]
+            steps = ((out2 + self._outflows[0]) / 2 * dt, (out4 + self._outflows[1]) / 2 * dt,
+                     float(flows_m3s[0]) * dt, float(flows_m3s[1]) * dt)
+        else:
+            steps = (0.0, 0.0, 0.0, 0.0)
+        self._outflows = (out2, out4)
+        sample = (t_s, A1 * h1 + A2 * h2, A3 * h3 + A4 * h4, *steps)
+        if self._count == len(self._samples):
+            self._samples[:-1] = self._samples[1:]  # the oldest sample leaves the window
+            self._samples[-1] = sample
+        else:
+            self._samples[self._count] = sample
+            self._count += 1
+        if self._count <= self.window:
             return False
         self.last = self._fit()
         _, _, det, t = self.last
@@ -76,22 +93,20 @@ class GainSignCheck:
         return self._contradicting >= PERSIST_CYCLES
 
     def _fit(self) -> tuple[float, float, float, float]:
-        samples = list(self._samples)
-        s = np.array([x[:5] for x in samples])
-        q = np.array([x[5] for x in samples[1:]])  # the flows held over each period
-        dt = np.diff(s[:, 0])
-        # Integrated from the window's first sample: trapezoids for the outflows.
-        out = np.vstack([np.zeros(2), np.cumsum((s[1:, 3:5] + s[:-1, 3:5]) / 2 * dt[:, None], axis=0)])
-        Q = np.vstack([np.zeros(2), np.cumsum(q * dt[:, None], axis=0)])
-        Z = (s[:, 1] - s[0, 1] + out[:, 0]) - (s[:, 2] - s[0, 2] + out[:, 1])
-        XtX = Q.T @ Q
-        if abs(np.linalg.det(XtX)) <= 1e-12 * max(np.trace(XtX) ** 2, 1e-300):
+        s = self._samples
+        # Integrated from the window's first sample (its own row's increments reach back before it).
+        integrals = np.cumsum(s[1:, 3:7], axis=0)  # outflow a2, outflow a4, pump A, pump B
+        Z = (s[1:, 1] - s[0, 1] + integrals[:, 0]) - (s[1:, 2] - s[0, 2] + integrals[:, 1])
+        Q = integrals[:, 2:4]
+        (a, b), (_, c) = (Q.T @ Q).tolist()  # the first sample's row would add zeros: left out
+        y1, y2 = (Q.T @ Z).tolist()
+        det_xtx = a * c - b * b
+        if abs(det_xtx) <= 1e-12 * max((a + c) ** 2, 1e-300):
             return math.nan, math.nan, math.nan, 0.0  # the two pumps did not move apart: no verdict
-        inv = np.linalg.inv(XtX)
-        alpha, beta = inv @ (Q.T @ Z)
+        alpha, beta = (c * y1 - b * y2) / det_xtx, (a * y2 - b * y1) / det_xtx
         residual = Z - Q @ np.array([alpha, beta])
-        s2 = float(residual @ residual) / max(len(Z) - 2, 1)
-        c = np.array([1.0, -1.0])
-        se = math.sqrt(max(s2 * float(c @ inv @ c), 1e-300))
+        s2 = float(residual @ residual) / max(len(Z) + 1 - 2, 1)  # n = the window's samples, the first included
+        # var(alpha - beta) = s2 c' (X'X)^-1 c with c = (1, -1): (X'X)^-1 = [[c, -b], [-b, a]] / det
+        se = math.sqrt(max(s2 * (c + a + 2 * b) / det_xtx, 1e-300))
         det = (alpha - beta) / 2.0
         return (1.0 - alpha) / 2.0, (1.0 + beta) / 2.0, det, (alpha - beta) / se
