@@ -6,7 +6,8 @@ from qtsd.cli.main import main
 
 
 def test_bench_live_prints_the_latency_to_each_client_and_the_cpu_share(capsys):
-    assert main(["bench", "--live", "--live-cycles", "40", "--live-s", "4"])  # 8 s: a loaded machine subscribes late in (0, None)
+    # 40 cycles (8 s): a Foxglove client that subscribes late on a loaded machine still sees some
+    assert main(["bench", "--live", "--live-cycles", "40", "--live-s", "4"]) in (0, None)
     out = capsys.readouterr().out
     for client in ("Foxglove client", "page 1", "page 2"):
         assert re.search(rf"commit -> {client}: +median \d+ ms, p99 \d+ ms, worst \d+ ms over \d+ cycles", out), out
