@@ -12,6 +12,7 @@ import time
 
 from mcap.reader import make_reader
 
+from qtsd.recording.compaction import TMP_SUFFIX
 from qtsd.recording.tail import FileTail
 from qtsd.recording.writer import Recorder
 
@@ -86,7 +87,9 @@ def test_rotations_lose_no_cycle_and_a_restart_is_followed_into_the_next_run(dae
     assert live.state()["run"] == runs[1].removeprefix("run-")
     # it only read: the log directory holds the daemon's files and nothing else
     assert {p.relative_to(logs).parts[0] for p in logs.iterdir()} == set(runs)
-    assert all(p.name.startswith("qtsd-") and p.suffix == ".mcap" for r in runs for p in (logs / r).iterdir())
+    # (the daemon's own compaction of a closed file may hold its temporary beside it: qtsd.recording.compaction)
+    daemons = (".mcap", ".mcap" + TMP_SUFFIX)
+    assert all(p.name.startswith("qtsd-") and p.name.endswith(daemons) for r in runs for p in (logs / r).iterdir())
     stream.close()
 
 
