@@ -17,9 +17,9 @@ from drivers import make_driver
 from qtsd.config import Config
 from qtsd.control import build_controller
 from qtsd.recording.writer import Recorder
-from qtsd.runtime.clock import VirtualClock  # noqa: F401 (its old home: tests import it from here)
+from qtsd.runtime.clock import VirtualClock
 from qtsd.runtime.metadata import run_metadata
-from qtsd.runtime.runner import DRY_RUN_COMMIT_CYCLES, dry_runner  # noqa: F401
+from qtsd.runtime.runner import dry_runner
 from qtsd.sim.scenario import Scenario
 
 SETTLED_WINDOW_S = 100.0  # offsets are judged over the last 100 s of each setpoint segment

@@ -99,7 +99,7 @@ def sim(directory: str, limit_bytes: int | None = None) -> None:
     from qtsd.control import build_controller
     from qtsd.runtime.cycle import ControlCycle
     from qtsd.sim.scenario import DEFAULT_SCENARIO
-    from qtsd.sim.dry_run import VirtualClock
+    from qtsd.runtime.clock import VirtualClock
 
     config = Config()
     clock = VirtualClock()

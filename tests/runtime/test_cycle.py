@@ -12,7 +12,7 @@ from qtsd.config import Config, DriverSection
 from qtsd.control import build_controller
 from qtsd.runtime.cycle import ControlCycle
 from qtsd.sim.scenario import DEFAULT_SCENARIO, parse_scenario
-from qtsd.sim.dry_run import VirtualClock
+from qtsd.runtime.clock import VirtualClock
 
 
 class SlowSimDriver(SimDriver):

@@ -21,7 +21,8 @@ from qtsd.recording.writer import Recorder
 from qtsd.tools.replay import replay
 from qtsd.recording.rotation import RotatingRecorder
 from qtsd.sim.scenario import DEFAULT_SCENARIO
-from qtsd.sim.dry_run import DRY_RUN_COMMIT_CYCLES, run_scenario
+from qtsd.runtime.runner import DRY_RUN_COMMIT_CYCLES
+from qtsd.sim.dry_run import run_scenario
 
 DAY_S = 86400.0
 
