@@ -94,7 +94,9 @@ def test_a_journal_reader_that_went_away_loses_no_command_no_stop_and_no_footer(
     assert _sigpipe_ignored(d.proc.pid)  # so EPIPE is an error the journal handles, not a fatal signal
     # before the fix the next event, this command, raised BrokenPipeError and the daemon exited 1
     assert d.ctl({"cmd": "setpoint", "h2_m": 0.110, "h4_m": 0.080})["ok"]
-    status = d.wait_plant_time(before["t_s"] + 80)
+    # 110 cycles, so that _never_held has its 100 whatever the rest of the test takes (it failed with
+    # 80 s of plant time once `qtsd ctl` below started faster: 85 cycles in all)
+    status = d.wait_plant_time(before["t_s"] + PERIOD_S * 110)
     assert status["setpoint_m"] == [0.110, 0.080] and status["journal_dropped_lines"] >= 1
     out = _ctl("--socket", str(d.socket))
     assert out.returncode == 0 and "line(s) dropped: stderr is broken" in out.stdout, out.stdout + out.stderr
