@@ -23,7 +23,7 @@ from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel
                                  linear_model_at)
 from qtsd.control.mpc import MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
-from qtsd.control.riccati import dare_stages
+from qtsd.control.riccati import solve_dare
 from qtsd.control.target import TargetCalculator
 from qtsd.plant.physics import flows_for_setpoint, steady_state_levels
 
@@ -45,7 +45,9 @@ class StepResult:
     # QP holds the input at the last of them to the end of the prediction horizon, so the
     # remaining N - Nc rows would repeat it. Empty for the LQR, which plans nothing.
     planned_flows_m3s: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    fallback: str | None = None  # why the flows did not come from this cycle's QP
+    # why the flows did not come from this cycle's QP, and notes on what the controller held or kept
+    # instead of what it was given or meant to do (a non-finite setpoint, a failed re-linearisation)
+    fallback: str | None = None
     # Per tank, the worst violation of its level limits (lower or upper) the plan accepts over the
     # horizon: the QP's soft-limit slacks. NaN: no plan (the LQR, a failed solve).
     level_slack_m: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))
@@ -55,7 +57,7 @@ class StepResult:
     # Where the model that computed this step is linearised (model.linearisation): the pump flows of
     # its operating point (the levels follow from eq. (5)); NaN for the LQR, which has no such record.
     operating_flows_m3s: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
-    # This step ended by switching to a model re-linearised at operating_flows_m3s of the next step.
+    # This step is the first on a model re-linearised (at operating_flows_m3s) since the step before.
     relinearised: bool = False
     # C_d d_hat, metres on each measured level (zero but for the output and mixed disturbance models)
     output_disturbance_m: np.ndarray = field(default_factory=lambda: np.zeros(4))
@@ -120,13 +122,15 @@ class OffsetFreeMpc:
     With ``model.linearisation = "target"``, successive linearisation: when the steady state of
     the model at the target's flows lies more than ``model.relinearise_threshold_m`` (any tank)
     from the operating point, the model is re-linearised there and the observer gain, the
-    terminal weight, the QP and the target calculation are rebuilt. The rebuild is spread over
-    the next cycles, a slice a cycle (``_stages``: nine cycles), so no cycle carries all of
-    it; Riccati equations are solved by doubling (riccati.py). The last CACHED_OPERATING_POINTS
-    models are kept: a return to one switches in a cycle. The switch is bumpless: the estimate, the
-    flows and the plan move to the new deviation coordinates unchanged in absolute terms, and the
-    disturbance estimate takes up the difference between the two models' one-step predictions,
-    so the next prior is the one the old model would have made.
+    terminal weight, the QP and the target calculation are rebuilt. That work waits until the
+    cycle's outputs are written: the runner calls ``between_cycles()`` then, and the next step
+    runs on the new model. A step that finds it not done (a replay, a bench, a caller that
+    only steps) does it first, so the flows are the same whoever runs it. Riccati equations
+    are solved by doubling (riccati.py). The last CACHED_OPERATING_POINTS designs are kept: a
+    return to one only swaps it in. The switch is bumpless: the estimate, the flows and the
+    plan move to the new deviation coordinates unchanged in absolute terms, and the disturbance
+    estimate takes up the difference between the two models' one-step predictions, so the
+    next prior is the one the old model would have made.
     """
 
     kind = "mpc"
@@ -143,58 +147,42 @@ class OffsetFreeMpc:
         # Operating points built before, most recent last: a setpoint that returns switches at once.
         self._cache = {tuple(self.model.operating_flows_m3s): self._initial}
         self.observer = Observer(self.observer_design)
-        self._rebuild = None  # the rebuild in progress (a generator), or None
+        # The last step's target levels (successive linearisation): the check between cycles is owed.
+        self._owed_target_m: np.ndarray | None = None
+        self._relinearised = False  # the model was switched since the last step
+        self._failed_levels_m: np.ndarray | None = None  # where the last re-linearisation failed
+        self._note: str | None = None  # a failed re-linearisation, for the next step's record
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
         self._setpoint = SetpointHold(self.model)
 
     def _parts(self, model: LinearModel, fast: bool = False):
-        """The model and everything designed on it, at once. ``fast``: Riccati equations by doubling."""
-        if not fast:
-            c = self.config.controller
-            return (model, design_observer(model, self.config.observer),
-                    MpcQp(model, c.horizon, c.control_horizon, self.weights, c.solver_max_iter),
-                    TargetCalculator(model, np.diag(self.weights.Q)[list(CONTROLLED)], self._priority))
-        stages = self._stages(model)
-        while True:
-            try:
-                next(stages)
-            except StopIteration as done:
-                return done.value
+        """The model and everything designed on it. ``fast``: the Riccati equations by doubling
+        (riccati.py), a tenth of scipy's time, for a rebuild between two cycles."""
+        c, cfg, w = self.config.controller, self.config.observer, self.weights
+        observer_P = terminal_P = None
+        if fast:
+            if cfg.design == "kalman":
+                Aa, _, Ca = augmented(model)
+                observer_P = solve_dare(Aa.T, Ca.T, *kalman_noise(cfg, model))
+            terminal_P = solve_dare(model.A, model.B, w.Q, w.R)
+        return (model, design_observer(model, cfg, riccati_P=observer_P),
+                MpcQp(model, c.horizon, c.control_horizon, w, c.solver_max_iter, terminal_P),
+                TargetCalculator(model, np.diag(w.Q)[list(CONTROLLED)], self._priority))
 
     def _use(self, model, design, qp, targets) -> None:
         self.model, self.observer_design, self.qp, self.targets = model, design, qp, targets
 
-    def _stages(self, model: LinearModel):
-        """The parts designed on ``model``, one slice per cycle (a ``yield`` between slices, each a few
-        hundred microseconds of work): the observer's and the terminal weight's Riccati equations by
-        doubling, the QP's matrices in three slices, PIQP's setup, the target calculation."""
-        c, cfg = self.config.controller, self.config.observer
-        design_P = None
-        if cfg.design == "kalman":
-            Aa, _, Ca = augmented(model)
-            design_P = yield from dare_stages(Aa.T, Ca.T, *kalman_noise(cfg, model))
-            yield
-        design = design_observer(model, cfg, riccati_P=design_P)
-        yield
-        w = self.weights
-        terminal_P = yield from dare_stages(model.A, model.B, w.Q, w.R)
-        yield
-        qp = yield from MpcQp.in_stages(model, c.horizon, c.control_horizon, w, c.solver_max_iter, terminal_P)
-        yield
-        return model, design, qp, TargetCalculator(model, np.diag(w.Q)[list(CONTROLLED)], self._priority)
-
-    def _rebuild_at(self, flows_m3s, levels_m):
-        """The rebuild at ``flows_m3s`` (the steady state ``levels_m``) as a generator. An operating point
-        built before and within CACHE_MATCH of the threshold of it (every tank) is taken instead."""
+    def _parts_at(self, flows_m3s, levels_m):
+        """The design at ``flows_m3s`` (the steady state ``levels_m``). An operating point built before
+        and within CACHE_MATCH of the threshold of it (every tank) is taken instead."""
         near = self._threshold_m * CACHE_MATCH
         key = next((k for k, parts in self._cache.items()
                     if np.max(np.abs(parts[0].operating_levels_m - levels_m)) <= near), None)
         if key is None:
             model = linear_model_at(self.model, self._tanks, self.config.limits, flows_m3s)
-            yield
-            parts = yield from self._stages(model)
+            parts = self._parts(model, fast=True)
             key = tuple(model.operating_flows_m3s)
         else:
             parts = self._cache.pop(key)
@@ -205,32 +193,51 @@ class OffsetFreeMpc:
             del self._cache[next(iter(self._cache))]
         return parts
 
-    def _successive_linearisation(self, target_levels_m: np.ndarray) -> bool:
-        """After a step: start, continue or finish a rebuild. True when this step switched models.
+    def _new_operating_point(self, target_levels_m: np.ndarray):
+        """(flows, levels) to re-linearise at for this target, or None while the model serves.
 
         The new operating point is the model's own steady state at the target's h2 and h4 (the
         inverse of eq. (5)), flows clipped to the limits: there the re-linearised model's target
         is its operating point, so one rebuild follows a setpoint step, not a chase of the
         linear model's extrapolated target flows."""
-        if self._rebuild is None:
-            h2, h4 = target_levels_m[list(CONTROLLED)]
-            if not (np.isfinite(h2) and np.isfinite(h4)):
-                return False
-            flows, levels = flows_for_setpoint(max(h2, 0.0), max(h4, 0.0), self._tanks)
-            lim = self.config.limits
-            clipped = np.minimum(np.maximum(flows, lim.flow_min_m3s), lim.flow_max_m3s)
-            if np.any(clipped != flows):
-                levels = steady_state_levels(clipped, self._tanks)
-            if not np.max(np.abs(levels - self.model.operating_levels_m)) > self._threshold_m:
-                return False
-            self._rebuild = self._rebuild_at(clipped, levels)
-        try:
-            next(self._rebuild)
+        h2, h4 = target_levels_m[list(CONTROLLED)]
+        if not (np.isfinite(h2) and np.isfinite(h4)):
+            return None
+        flows, levels = flows_for_setpoint(max(h2, 0.0), max(h4, 0.0), self._tanks)
+        lim = self.config.limits
+        clipped = np.minimum(np.maximum(flows, lim.flow_min_m3s), lim.flow_max_m3s)
+        if np.any(clipped != flows):
+            levels = steady_state_levels(clipped, self._tanks)
+        if not np.max(np.abs(levels - self.model.operating_levels_m)) > self._threshold_m:
+            return None
+        failed = self._failed_levels_m
+        if failed is not None and np.max(np.abs(levels - failed)) <= self._threshold_m * CACHE_MATCH:
+            return None  # not tried again until the target moves away from where it failed
+        return clipped, levels
+
+    def between_cycles(self) -> bool:
+        """The work that can wait until the cycle's outputs are written; True when it switched models.
+
+        With ``model.linearisation = "target"``: the last step's target against the operating
+        point and, beyond the threshold, the design at the new point (6-10 ms on the 2-core
+        VM; a kept point about 1 ms) and the bumpless switch to it. The runner calls it after
+        each cycle; step() and coast() call it first, so it runs once whoever calls it."""
+        target_m, self._owed_target_m = self._owed_target_m, None
+        if target_m is None:
             return False
-        except StopIteration as done:
-            self._rebuild = None
-            self._switch(*done.value)
-            return True
+        point = self._new_operating_point(target_m)
+        if point is None:
+            return False
+        try:
+            parts = self._parts_at(*point)
+        except (np.linalg.LinAlgError, DesignError) as e:  # no design there: the model in use stays
+            self._failed_levels_m = point[1]
+            self._note = (f"re-linearisation at {np.round(point[0] * 1e6, 3).tolist()} ml/s failed ({e}); "
+                          f"the model stays linearised at {np.round(self.model.operating_flows_m3s * 1e6, 3).tolist()} ml/s")
+            return False
+        self._switch(*parts)
+        self._relinearised = True
+        return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
         """Bumpless transfer to ``model``: the absolute estimate, flows and plan stay what they were."""
@@ -262,7 +269,9 @@ class OffsetFreeMpc:
         if self.model is not self._initial[0]:
             self._use(*self._initial)
             self.observer = Observer(self.observer_design)
-        self._rebuild = None
+        self._owed_target_m = None
+        self._relinearised = False
+        self._failed_levels_m = self._note = None
         self.observer.z = None
         self.targets.reset()
         self.qp.reset()
@@ -272,11 +281,12 @@ class OffsetFreeMpc:
         self._setpoint.reset()
 
     def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None,
-                    output_disturbance_m=None) -> None:
+                    output_disturbance_m=None, target_levels_m=None) -> None:
         """Stand where the controller that logged a cycle stood after it (a replay of part of a log):
         its estimate and disturbance estimate, the flows it asked for, and its setpoint; with a
         successive linearisation, also the operating point its model had (the record's
-        ``operating_flows_m3s``; None: the configured one)."""
+        ``operating_flows_m3s``; None: the configured one) and its target (``target_levels_m``),
+        which the check between cycles compares with that point."""
         self.reset()
         if self._successive and operating_flows_m3s is not None and np.all(np.isfinite(operating_flows_m3s)):
             self._use(*self._parts(linear_model_at(self.model, self._tanks, self.config.limits,
@@ -290,9 +300,13 @@ class OffsetFreeMpc:
         self.observer.z = np.concatenate([m.x_from_levels(estimate_m) - m.Cd @ d, d])
         self._u_last = m.u_from_flows(flows_m3s)
         self._setpoint(setpoint_m)
+        if self._successive and target_levels_m is not None:
+            # the record's target is C x + C_d d; the check is on the state's target C x
+            self._owed_target_m = np.asarray(target_levels_m, dtype=float) - m.Cd @ d / LEVEL_SCALE
 
     def coast(self, applied_flows_m3s=None) -> None:
         """No measurement this cycle: carry the estimate one period on the model."""
+        self.between_cycles()
         self.observer.coast(self._previous_input(applied_flows_m3s))
 
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
@@ -305,6 +319,7 @@ class OffsetFreeMpc:
         return np.zeros(2)  # first cycle: the operating point
 
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
+        self.between_cycles()  # if the runner did not run it after the last cycle
         m = self.model
         y, valid = _measurement(m, levels_m)
         setpoint, setpoint_note = self._setpoint(setpoint_m)
@@ -332,10 +347,11 @@ class OffsetFreeMpc:
         moves = _clip(plan[:self.qp.Nc], m.u_min, m.u_max)
         planned_flows = m.flows_from_u(moves)
         self._u_last = moves[0]
-        if setpoint_note:
-            fallback = setpoint_note if fallback is None else f"{setpoint_note}; {fallback}"
-        # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
-        relinearised = self._successive and self._successive_linearisation(m.levels_from_x(target.x))
+        notes = [n for n in (setpoint_note, self._note, fallback) if n]
+        fallback = "; ".join(notes) or None
+        relinearised, self._relinearised, self._note = self._relinearised, False, None
+        if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
+            self._owed_target_m = m.levels_from_x(target.x)
         return StepResult(
             flows_m3s=planned_flows[0],
             estimate_m=m.levels_from_x(x_hat + y_bias),
@@ -383,13 +399,16 @@ class SaturatedLqr:
         self.targets.reset()
 
     def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None,
-                    output_disturbance_m=None) -> None:
+                    output_disturbance_m=None, target_levels_m=None) -> None:
         """The LQR has no state but the setpoint it holds (and its model is never re-linearised)."""
         self.reset()
         self._setpoint(setpoint_m)
 
     def coast(self, applied_flows_m3s=None) -> None:
         pass  # no state
+
+    def between_cycles(self) -> bool:
+        return False  # nothing waits: its model is never re-linearised
 
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None) -> StepResult:
         m = self.model

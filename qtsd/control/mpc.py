@@ -68,18 +68,6 @@ class MpcQp:
                  max_iter: int = 100, terminal_P: np.ndarray | None = None):
         """``terminal_P``: the terminal weight when the caller has solved its Riccati equation
         (the successive linearisation, qtsd.control.riccati); None: solved here."""
-        for _ in self._build(model, horizon, control_horizon, weights, max_iter, terminal_P):
-            pass
-
-    @classmethod
-    def in_stages(cls, model: LinearModel, horizon: int, control_horizon: int, weights: MpcWeights,
-                  max_iter: int = 100, terminal_P: np.ndarray | None = None):
-        """The same QP built a part at a time: a generator that yields between parts and returns it."""
-        qp = cls.__new__(cls)
-        yield from qp._build(model, horizon, control_horizon, weights, max_iter, terminal_P)
-        return qp
-
-    def _build(self, model, horizon, control_horizon, weights, max_iter, terminal_P):
         A, B = model.A, model.B
         n, m, N = 4, 2, horizon
         Nc = min(control_horizon, horizon)
@@ -102,7 +90,6 @@ class MpcQp:
         blocks[rows, cols] = powers[rows - cols] @ B
         Gamma = blocks.transpose(0, 2, 1, 3).reshape(n * N, m * N)
         GammaT = Gamma @ T
-        yield
         Qbar = np.kron(np.eye(N), weights.Q)
         Qbar[-n:, -n:] = P
         Rbar = np.kron(np.eye(N), weights.R)
@@ -112,7 +99,6 @@ class MpcQp:
         # PIQP's c (twice the cost's linear term, see Hq) per unit dx_0 and per unit u_prev - u_target
         self._c_per_x0 = 2 * GammaT.T @ Qbar @ self.Phi
         self._c_per_e0 = -2 * T.T @ D.T @ Sbar[:, :m]
-        yield
         nu, ns = m * Nc, 8
         # PIQP minimises 1/2 z'Pz + c'z: P is twice the Hessian of the cost above.
         self.Hq = 2 * block_diag(Huu, SLACK_QUADRATIC * np.eye(ns))
@@ -151,7 +137,6 @@ class MpcQp:
         self.terminal_P = P
         self.weights = weights
         self._max_iter = max_iter
-        yield
         self.reset()
 
     def reset(self) -> None:

@@ -1,4 +1,4 @@
-"""The discrete algebraic Riccati equation by doubling, fast enough to re-solve inside a cycle.
+"""The discrete algebraic Riccati equation by doubling, fast enough to re-solve between two cycles.
 
 X = A'XA - A'XB (R + B'XB)^-1 B'XA + Q, the same equation as scipy.linalg.solve_discrete_are,
 solved by the structure-preserving doubling algorithm (Chu, Fan, Lin and Wang, "Structure-
@@ -12,9 +12,9 @@ time algebraic Riccati equations", Linear Algebra Appl. 396, 2005, sec. 1):
 
 H_k converges quadratically to the stabilising X when (A, B) is stabilisable and (Q^1/2, A)
 detectable: after k steps the error shrinks like rho^(2^(k+1)), rho the closed loop's spectral
-radius. scipy's QZ method costs 10-20 ms on the 8-state observer; this costs tens of
-microseconds a step, and the successive linearisation (controller.py) solves two of these
-equations within a cycle. Build-time designs keep scipy's; tests/control compare the two.
+radius. scipy's QZ method costs 10-20 ms on the 8-state observer; this costs about 0.1 ms a
+step (7 steps there), and the successive linearisation (controller.py) solves two of these
+equations between two cycles. Build-time designs keep scipy's; tests/control compare the two.
 """
 
 from __future__ import annotations
@@ -24,28 +24,14 @@ import numpy as np
 MAX_STEPS = 60  # 2^60 doublings: far beyond any closed loop with a pole inside the unit circle
 
 
-STEPS_PER_SLICE = 8  # doubling steps between two yields of dare_stages: the 8-state observer needs 7 (about 0.8 ms)
-
-
 def solve_dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, rtol: float = 1e-13) -> np.ndarray:
     """The stabilising solution X; raises np.linalg.LinAlgError when the doubling does not converge."""
-    stages = dare_stages(A, B, Q, R, rtol)
-    while True:
-        try:
-            next(stages)
-        except StopIteration as done:
-            return done.value
-
-
-def dare_stages(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, rtol: float = 1e-13):
-    """solve_dare as a generator: it yields every STEPS_PER_SLICE doubling steps and returns X, so a
-    caller can spread one solution over several control cycles."""
     n = A.shape[0]
     eye = np.eye(n)
     Ak = np.array(A, dtype=float)
     Gk = B @ np.linalg.solve(R, B.T)
     Hk = np.array(Q, dtype=float)
-    for step in range(1, MAX_STEPS + 1):
+    for _ in range(MAX_STEPS):
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging doubling is refused below
             W_inv = np.linalg.inv(eye + Gk @ Hk)
             WA = W_inv @ Ak
@@ -59,6 +45,4 @@ def dare_stages(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, rtol
             break
         if change <= rtol * max(1.0, size):
             return (Hk + Hk.T) / 2
-        if step % STEPS_PER_SLICE == 0:
-            yield
     raise np.linalg.LinAlgError("the Riccati doubling did not converge (no stabilising solution?)")

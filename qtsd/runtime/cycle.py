@@ -101,6 +101,10 @@ class ControlCycle:
             return volts, (math.nan, math.nan), f"write failed: {e}"
         return volts, flow_for_volts(volts, self.config.pumps), None
 
+    def between_cycles(self) -> None:
+        """After the record is written: the controller's work that could wait (a re-linearisation)."""
+        self.controller.between_cycles()
+
     def run(self, t_s: float, setpoint_m, mode: Mode = Mode.AUTO, manual_flows_m3s=None,
             forced_safe: str | None = None, stall_s: float | None = None) -> CycleOutcome:
         """Run one cycle at time t_s: its record and its events.

@@ -100,6 +100,7 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("cycle_s", NUM),  # wall time of the whole cycle
     Field("overrun", BOOL),  # this cycle ended after the next cycle's deadline
     Field("skipped_deadlines", COUNT),  # deadlines skipped just before this cycle
+    Field("between_cycles_s", NUM),  # wall time of the controller's work after the cycle before (a re-linearisation)
     Field("read_s", NUM),  # driver time of the read
     Field("write_s", NUM),  # driver time of the write
 )

@@ -6,12 +6,15 @@ control -> safety -> write), its timing is added, the record and the plant's
 truth (``driver.plant_truth()``: the simulated plant's, None for a real DAQ)
 are written, the log is committed per the policy, and the observers are told
 (the dry run's summary; the daemon's status, watchdog and recorder alarm).
-A driver that fails is closed and reopened with a back-off when the runner
+Last, the controller's work that can wait until the outputs are written
+(``ControlCycle.between_cycles``: a re-linearisation's rebuild) runs, off the
+read-to-write path; its wall time goes into the next record. A driver that fails is closed and reopened with a back-off when the runner
 has a ``reconnect`` policy (the daemon); a dry run keeps its driver open.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 from drivers import Driver, DriverError
@@ -72,6 +75,7 @@ class Runner:
         self.t_s = 0.0
         self.deadlines_skipped = 0  # in total; a record's skipped_deadlines: just before its cycle
         self._skipped_before_next = 0
+        self._between_cycles_s = 0.0  # wall time of the controller's work after the last cycle
         self.last_record: dict | None = None
         self.last_timing = {"start_error_s": 0.0, "cycle_s": 0.0, "overrun": False}
 
@@ -118,7 +122,8 @@ class Runner:
         timing = self.clock.timing(self.k, start)
         if timing is not None:
             self.last_timing = timing
-            record.update(timing, cycle=self.k, skipped_deadlines=self._skipped_before_next)
+            record.update(timing, cycle=self.k, skipped_deadlines=self._skipped_before_next,
+                          between_cycles_s=self._between_cycles_s)
         self._skipped_before_next = 0
         self.last_record = record
         for kind, detail in outcome.events:
@@ -130,6 +135,9 @@ class Runner:
             self.recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
         for observe in self.observers:
             observe(self, t_s, record, truth)
+        started = time.perf_counter()
+        self.cycle.between_cycles()
+        self._between_cycles_s = time.perf_counter() - started
 
     def _overrun_cause(self, k: int) -> str:
         """Why cycle k ended past the next deadline: a long cycle, or a late start (the machine, a serve turn)."""
@@ -140,6 +148,9 @@ class Runner:
         if t["overrun"]:
             return (f"cycle {k} started {t['start_error_s']:.3f} s late (it took {t['cycle_s']:.3f} s), "
                     f"so it ended past the next deadline")
+        if self._between_cycles_s > t["cycle_s"]:
+            return (f"cycle {k} took {t['cycle_s']:.3f} s and the controller's work after its write "
+                    f"(a re-linearisation) {self._between_cycles_s:.3f} s, past the next deadline")
         return (f"cycle {k} started {t['start_error_s']:.3f} s late and took {t['cycle_s']:.3f} s; "
                 f"recording it ended past the next deadline")
 

@@ -113,6 +113,10 @@ def _gap(previous: dict, record: dict, period_s: float, losses) -> tuple[int, st
     return None
 
 
+def _finite_list(value) -> bool:
+    return isinstance(value, list) and all(isinstance(v, (int, float)) and math.isfinite(v) for v in value)
+
+
 def _state_of(record: dict):
     """What a record says the controller stood at after it, or None when it does not say."""
     keys = ("estimate_m", "disturbance_m", "controller_flows_m3s", "setpoint_m")
@@ -126,8 +130,10 @@ def _state_of(record: dict):
         return None
     # where its model was linearised (model.linearisation = "target"; older logs: not said)
     operating = record.get("operating_flows_m3s")
+    target = record.get("target_levels_m")
     return values, {"output_disturbance_m": output,
-                    "operating_flows_m3s": operating if isinstance(operating, list) else None}
+                    "operating_flows_m3s": operating if isinstance(operating, list) else None,
+                    "target_levels_m": target if _finite_list(target) else None}
 
 
 def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayReport:

@@ -79,12 +79,12 @@ def test_the_switch_is_bumpless_in_the_estimate_and_the_flows():
     flows = np.array([res.flows_m3s for res, _ in rows])
     moves = np.abs(np.diff(flows, axis=0)).max(axis=1)
     for k in switches:
-        # The step after the switch runs on the new model: its move is no larger than the ramp's own.
-        assert moves[k] <= 1.5 * max(moves[k - 3:k].max(), moves[k + 2:k + 5].max())
-        for res, h in rows[k:k + 3]:  # the level estimate stays on the (noise-free) truth
+        # Step k is the first on the new model: its move is no larger than the ramp's own.
+        assert moves[k - 1] <= 1.5 * max(moves[k - 4:k - 1].max(), moves[k + 1:k + 4].max())
+        for res, h in rows[k - 1:k + 2]:  # the level estimate stays on the (noise-free) truth
             assert np.max(np.abs(res.estimate_m - h)) < 1e-5
-        assert np.all(np.isfinite(rows[k + 1][0].operating_flows_m3s))
-        assert not np.allclose(rows[k + 1][0].operating_flows_m3s, rows[k][0].operating_flows_m3s)
+        assert np.all(np.isfinite(rows[k][0].operating_flows_m3s))
+        assert not np.allclose(rows[k][0].operating_flows_m3s, rows[k - 1][0].operating_flows_m3s)
 
 
 def test_each_switch_lands_on_the_models_steady_state_at_the_target():
@@ -205,14 +205,19 @@ def test_a_replay_of_a_relinearising_run_reproduces_every_command(tmp_path):
     run_scenario(scenario, config, log_path=tmp_path / "target.mcap")
     run = read_run(tmp_path / "target.mcap")
     assert sum(c["relinearised"] for c in run.cycles) >= 1
-    switched = next(c for c in run.cycles if c["relinearised"])
-    assert switched["operating_flows_m3s"] == pytest.approx(list(config.model.operating_flows_m3s))
+    k = next(k for k, c in enumerate(run.cycles) if c["relinearised"])
+    assert run.cycles[k - 1]["operating_flows_m3s"] == pytest.approx(list(config.model.operating_flows_m3s))
+    assert run.cycles[k]["operating_flows_m3s"] != pytest.approx(list(config.model.operating_flows_m3s))
     report = replay(run)
     assert report.compared == len(run.cycles) and report.differing_cycles == 0
 
 
-def test_a_rebuild_takes_nine_cycles_and_a_return_to_a_known_point_one():
-    """The rebuild is spread a slice per cycle; the operating points built before are kept."""
+def test_the_next_step_runs_on_the_new_model_and_a_return_to_a_known_point_is_not_rebuilt(monkeypatch):
+    """The rebuild runs between two cycles; the operating points built before are kept."""
+    import qtsd.control.controller as controller
+
+    built = []
+    monkeypatch.setattr(controller, "linear_model_at", lambda *a: built.append(a[-1]) or linear_model_at(*a))
     config = parse_config({"model": {"linearisation": "target"}})
     ctl = OffsetFreeMpc(config)
     tanks = config.model.tanks()
@@ -223,10 +228,10 @@ def test_a_rebuild_takes_nine_cycles_and_a_return_to_a_known_point_one():
         if res.relinearised:
             switched.append(k)
         h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
-    # The far step: the target moves at cycle 5, the new model runs from the ninth cycle on.
-    assert switched[0] == 5 + 8
-    # Back to the configured operating point: known, so the switch is in the cycle the target returns.
-    assert 40 in switched
+    # The far step: the target moves at cycle 5, and cycle 6 runs on the model re-linearised there.
+    assert switched == [6, 41]
+    # Back to the configured operating point: known, so it is swapped in, not built again.
+    assert len(built) == 1
     np.testing.assert_allclose(ctl.model.operating_flows_m3s, config.model.operating_flows_m3s, rtol=1e-9)
 
 
@@ -261,3 +266,56 @@ def test_hostile_readings_and_setpoints_never_break_a_relinearising_controller()
         assert np.all(np.isfinite(res.flows_m3s))
         assert np.all(res.flows_m3s >= lim.flow_min_m3s - 1e-15) and np.all(res.flows_m3s <= lim.flow_max_m3s + 1e-15)
     assert relinearised >= 3  # the rebuilds ran among it all
+
+
+def test_a_failed_rebuild_keeps_the_model_in_use_says_so_and_is_not_retried_every_cycle(monkeypatch):
+    """The Riccati doubling failing at the new point (a solver failure): the controller goes on, on its model."""
+    import qtsd.control.controller as controller
+
+    tries = []
+
+    def failing(*args):
+        tries.append(1)
+        raise np.linalg.LinAlgError("the Riccati doubling did not converge (no stabilising solution?)")
+
+    monkeypatch.setattr(controller, "solve_dare", failing)
+    config = parse_config({"model": {"linearisation": "target"}})
+    ctl = OffsetFreeMpc(config)
+    tanks, lim = config.model.tanks(), config.limits
+    h, notes = np.array(START), []
+    for k in range(60):
+        res = ctl.step(h, FAR if k >= 5 else (0.0935, 0.0675))
+        assert not res.relinearised
+        assert np.all(res.flows_m3s >= lim.flow_min_m3s) and np.all(res.flows_m3s <= lim.flow_max_m3s)
+        notes.append(res.fallback)
+        h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
+    np.testing.assert_allclose(ctl.model.operating_flows_m3s, config.model.operating_flows_m3s)
+    failed = [n for n in notes if n and "re-linearisation" in n]
+    assert len(failed) == len(tries) == 1  # the target settles near the point that failed: not tried again
+    assert "did not converge" in failed[0] and "the model stays linearised at [8.33, 7.5] ml/s" in failed[0]
+    # and it still tracks the far setpoint on the fixed model
+    assert np.max(np.abs(h[[1, 3]] - np.array(FAR))) < 2e-3
+
+
+def test_a_controller_resumed_from_the_record_whose_target_moved_switches_as_the_original_did():
+    """qtsd replay of a log that begins mid-run: the state a record carries includes the owed check."""
+    config = parse_config({"model": {"linearisation": "target"}})
+    tanks = config.model.tanks()
+    original = OffsetFreeMpc(config)
+    h, inputs, records = np.array(START), [], []
+    for k in range(30):
+        sp = FAR if k >= 5 else (0.0935, 0.0675)
+        res = original.step(h, sp)
+        inputs.append((h, sp))
+        records.append(res.record())
+        h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
+    k = next(k for k, r in enumerate(records) if r["relinearised"]) - 1  # the record whose target moved
+    r = records[k]
+    resumed = OffsetFreeMpc(config)
+    resumed.resume_from(r["estimate_m"], r["disturbance_m"], r["controller_flows_m3s"], inputs[k][1],
+                        operating_flows_m3s=r["operating_flows_m3s"], output_disturbance_m=r["output_disturbance_m"],
+                        target_levels_m=r["target_levels_m"])
+    for j in range(k + 1, 30):
+        res = resumed.step(*inputs[j])
+        assert res.relinearised == records[j]["relinearised"]
+        np.testing.assert_allclose(res.flows_m3s, records[j]["controller_flows_m3s"], atol=1e-9)

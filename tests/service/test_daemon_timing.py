@@ -40,8 +40,8 @@ class SlowOnce:
         return getattr(self._driver, name)
 
 
-def _daemon(tmp_path, hang_s: float = 0.0, cycles: int = 12) -> Daemon:
-    config = load_config(None)
+def _daemon(tmp_path, hang_s: float = 0.0, cycles: int = 12, config=None) -> Daemon:
+    config = config or load_config(None)
     holder: dict = {}
     driver = make_driver(config, DEFAULT_SCENARIO, lambda: holder["daemon"].plant_time_s())
     options = Options(speed=SPEED, log_path=str(tmp_path / "run.mcap"), socket_path=str(tmp_path / "s.sock"),
@@ -116,3 +116,44 @@ def test_a_late_start_is_named_as_such_not_as_a_long_cycle(tmp_path):
     # before: "a cycle took 0.001 s, longer than the period"
     assert f"cycle {SLOW_CYCLE} started 0.0" in alarm and "s late" in alarm and "longer than" not in alarm, alarm
     assert float(alarm.split("started ")[1].split(" s late")[0]) == pytest.approx(late["start_error_s"], abs=1e-3)
+
+
+def _relinearising_daemon(tmp_path) -> Daemon:
+    """The daemon with model.linearisation = "target", started with the far setpoint of issue 12."""
+    from qtsd.config import parse_config
+
+    data = load_config(None).model_dump()
+    data["model"]["linearisation"] = "target"
+    data["service"]["initial_setpoint_m"] = [0.1425, 0.100]
+    return _daemon(tmp_path, config=parse_config(data))
+
+
+def test_the_daemon_rebuilds_between_cycles_and_logs_how_long_that_took(tmp_path):
+    _run(_relinearising_daemon(tmp_path))
+    cycles = read_log(tmp_path / "run.mcap")["/qtsd/cycle"]
+    assert all(isinstance(c["between_cycles_s"], float) and c["between_cycles_s"] >= 0.0 for c in cycles)
+    switched = [c for c in cycles if c["relinearised"]]
+    assert switched, "the far setpoint re-linearised the model"
+    # the record of the first cycle on the new model says what the rebuild before it cost
+    assert all(c["between_cycles_s"] > 0.0 for c in switched)
+    assert cycles[0]["operating_flows_m3s"] != switched[0]["operating_flows_m3s"]
+
+
+def test_work_between_cycles_that_passes_the_next_deadline_is_named_as_such(tmp_path):
+    daemon = _relinearising_daemon(tmp_path)
+    work = daemon.cycle.between_cycles  # what the runner calls after each cycle's record
+    late_s = 1.5 * PERIOD_WALL_S
+
+    def slow_once():  # a rebuild that takes longer than the period (a --speed far above this machine)
+        work()
+        if daemon.k == SLOW_CYCLE:
+            time.sleep(late_s)
+
+    daemon.cycle.between_cycles = slow_once
+    _run(daemon)
+    log = read_log(tmp_path / "run.mcap")
+    cycles = {c["cycle"]: c for c in log["/qtsd/cycle"]}
+    (alarm,) = _overrun_alarms(log, SLOW_CYCLE)
+    assert "the controller's work after its write (a re-linearisation)" in alarm, alarm
+    after = min(k for k in cycles if k > SLOW_CYCLE)
+    assert cycles[after]["between_cycles_s"] >= late_s and cycles[after]["skipped_deadlines"] >= 1

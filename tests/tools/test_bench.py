@@ -37,12 +37,27 @@ def test_bench_against_an_unknown_revision_says_so_in_one_line(capsys):
     assert len(err) == 1 and "no-such-revision-x" in err[0]
 
 
+def _us(label: str, out: str) -> tuple[float, float]:
+    """(median, p99) in microseconds of the line that starts with ``label``."""
+    found = re.search(rf"{re.escape(label)}.*median +([\d.]+) us +p99 +([\d.]+) us", out)
+    assert found, (label, out)
+    return float(found[1]), float(found[2])
+
+
 def test_bench_relinearise_prints_the_cycle_times_and_both_iaes(capsys):
-    assert main(["bench", "--relinearise", "--cycles", "120"]) in (0, None)
+    assert main(["bench", "--relinearise", "--cycles", "160"]) in (0, None)
     out = capsys.readouterr().out
     assert re.search(r"\d+ re-linearisations", out) and not re.search(r" 0 re-linearisations", out)
-    assert re.search(r"re-linearising cycle .*median +[\d.]+ us +p99 +[\d.]+ us", out)
-    assert re.search(r"other cycle: .*median +[\d.]+ us", out)
+    _us("re-linearising cycle (target moved; first on the new model)", out)
+    _us("other cycle, linearisation target", out)
+    _us("rebuild at a new operating point", out)
+    _us("return to the configured point, kept design", out)  # the fourth setpoint (cycle 150) is that point
+    _us("the threshold check alone", out)
+    target, fixed = _us("every cycle, linearisation target", out), _us("every cycle, linearisation fixed", out)
+    ratio = re.search(r"target / fixed, every cycle: median ([\d.]+), p99 ([\d.]+)", out)
+    assert ratio, out  # the ratios of the figures printed (rounded to 0.1 us and 0.01)
+    assert abs(float(ratio[1]) - target[0] / fixed[0]) < 0.01
+    assert abs(float(ratio[2]) - target[1] / fixed[1]) < 0.01
     for lin in ("fixed", "target"):
         assert re.search(rf"linearisation {lin} *: IAE h2 +[\d.]+, h4 +[\d.]+, sum +[\d.]+ mm\*s", out)
 

@@ -213,16 +213,55 @@ def run_driver_bench(cycles: int) -> None:
         print(f"{label}:\n  read  {_stats(reads)}\n  write {_stats(writes)}")
 
 
-RELINEARISE_SETPOINTS_M = ((0.1425, 0.100), (0.0935, 0.0675), (0.120, 0.085), (0.080, 0.060), (0.130, 0.070))
+RELINEARISE_STEP_CYCLES = 50  # cycles between two setpoint steps of --relinearise
+
+
+def relinearise_setpoints(config, count: int, seed: int = 12):
+    """``count`` reachable setpoints (h2, h4): the model's steady states at random flows within the
+    flow limits whose upper tanks stay 5 mm under the level limit; every fourth is the operating
+    point again, so the kept designs are timed too."""
+    from qtsd.plant.physics import steady_state_levels
+
+    rng, tanks, lim = np.random.default_rng(seed), config.model.tanks(), config.limits
+    home = steady_state_levels(config.model.operating_flows_m3s, tanks)
+    out = []
+    while len(out) < count:
+        if len(out) % 4 == 3:
+            out.append((float(home[1]), float(home[3])))
+            continue
+        h = steady_state_levels(rng.uniform(lim.flow_min_m3s, lim.flow_max_m3s, 2), tanks)
+        if max(h[0], h[2]) < lim.level_max_m - 0.005:
+            out.append((float(h[1]), float(h[3])))
+    return out
+
+
+def _relinearising_run(config, cycles: int):
+    """Steps on the perfect-model plant as the runner makes them: the step (read to write), then the
+    work between cycles, each timed. Per cycle: (step_s, between_s, relinearised, on the configured
+    model: a return there swaps in the design built at start)."""
+    ctl = OffsetFreeMpc(config)
+    tanks, period = config.model.tanks(), config.controller.period_s
+    setpoints = relinearise_setpoints(config, cycles // RELINEARISE_STEP_CYCLES + 1)
+    h, rows = tuple(ctl.model.operating_levels_m), []
+    for k in range(cycles):
+        started = time.perf_counter()
+        r = ctl.step(h, setpoints[k // RELINEARISE_STEP_CYCLES])
+        stepped = time.perf_counter()
+        ctl.between_cycles()
+        home = bool(np.array_equal(r.operating_flows_m3s, config.model.operating_flows_m3s))
+        rows.append((stepped - started, time.perf_counter() - stepped, bool(r.relinearised), home))
+        h = integrate(h, r.flows_m3s, tanks, period)
+    return ctl, rows
 
 
 def run_relinearise_bench(config_path, cycles: int) -> None:
     """`qtsd bench --relinearise`: the cycle time of model.linearisation = "target", and the far step's IAE.
 
-    The perfect-model plant (eq. (1) with the model's parameters) steps between setpoints 100 cycles
-    apart; every cycle that runs part of a rebuild (controller.py spreads it over nine
-    cycles) is a re-linearising cycle. Then issue 12's step from the operating point to 142.5/100 mm,
-    with each linearisation, noise-free.
+    The perfect-model plant (eq. (1) with the model's parameters) steps between random reachable
+    setpoints RELINEARISE_STEP_CYCLES cycles apart, with each linearisation. A re-linearising cycle
+    is the cycle whose target moved beyond the threshold and the first cycle on the new model; the
+    rebuild runs between them, after the first one's write, and is timed on its own. Then issue 12's
+    step from the operating point to 142.5/100 mm, with each linearisation, noise-free.
     """
     from qtsd.config import parse_config
     from qtsd.sim.scenario import parse_scenario
@@ -230,25 +269,37 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     config = load_config(config_path)
     data = config.model_dump()
     data["model"]["linearisation"] = "target"
-    config = parse_config(data)
-    ctl = OffsetFreeMpc(config)
-    tanks, period = config.model.tanks(), config.controller.period_s
-    h = tuple(ctl.model.operating_levels_m)
-    rebuilding, other, switches = [], [], 0
-    for k in range(cycles):
-        sp = RELINEARISE_SETPOINTS_M[(k // 100) % len(RELINEARISE_SETPOINTS_M)]
-        pending = ctl._rebuild is not None
-        started = time.perf_counter()
-        r = ctl.step(h, sp)
-        took = time.perf_counter() - started
-        switches += r.relinearised
-        (rebuilding if pending or ctl._rebuild is not None or r.relinearised else other).append(took)
-        h = integrate(h, r.flows_m3s, tanks, period)
-    print(f"qtsd bench --relinearise: {cycles} steps on the perfect-model plant, setpoint steps 100 cycles apart, "
-          f"threshold {config.model.relinearise_threshold_m * 1e3:g} mm; {switches} re-linearisations")
-    if rebuilding:
-        print(f"re-linearising cycle (step + one rebuild slice):  {_stats(rebuilding)}")
-    print(f"other cycle:                                     {_stats(other)}")
+    target = parse_config(data)
+    data["model"]["linearisation"] = "fixed"
+    fixed = parse_config(data)
+    ctl, rows = _relinearising_run(target, cycles)
+    _, fixed_rows = _relinearising_run(fixed, cycles)
+    switched = [k for k, row in enumerate(rows) if row[2]]
+    around = {j for k in switched for j in (k - 1, k) if j >= 0}
+    relinearising = [rows[k][0] for k in sorted(around)]
+    other = [row[0] for k, row in enumerate(rows) if k not in around]
+    rebuilds = [rows[k - 1][1] for k in switched if k >= 1 and not rows[k][3]]
+    swaps = [rows[k - 1][1] for k in switched if k >= 1 and rows[k][3]]
+    checks = [row[1] for k, row in enumerate(rows) if k + 1 not in switched]
+    print(f"qtsd bench --relinearise: {cycles} cycles on the perfect-model plant, a random reachable setpoint every "
+          f"{RELINEARISE_STEP_CYCLES} cycles (every fourth the operating point), threshold "
+          f"{target.model.relinearise_threshold_m * 1e3:g} mm; {len(switched)} re-linearisations, "
+          f"{len(ctl._cache)} operating points kept")
+    print("the step, read to write (observer, target, QP):")
+    if relinearising:
+        print(f"  re-linearising cycle (target moved; first on the new model): {_stats(relinearising)}")
+    print(f"  other cycle, linearisation target:                          {_stats(other)}")
+    step_t, step_f = np.array([r[0] for r in rows]), np.array([r[0] for r in fixed_rows])
+    print(f"  every cycle, linearisation target:                          {_stats(step_t)}")
+    print(f"  every cycle, linearisation fixed:                           {_stats(step_f)}")
+    print(f"  target / fixed, every cycle: median {np.median(step_t) / np.median(step_f):.2f}, "
+          f"p99 {np.percentile(step_t, 99) / np.percentile(step_f, 99):.2f}")
+    print("the work between cycles, after the write:")
+    if rebuilds:
+        print(f"  rebuild at a new operating point ({len(rebuilds):3d}):                  {_stats(rebuilds)}")
+    if swaps:
+        print(f"  return to the configured point, kept design ({len(swaps):3d}):       {_stats(swaps)}")
+    print(f"  the threshold check alone (every other cycle):              {_stats(checks)}")
     start = [float(x) for x in build_far_start(config)]
     for lin in ("fixed", "target"):
         data["model"]["linearisation"] = lin
