@@ -139,6 +139,10 @@ DisturbanceMatrix = Annotated[
 DISTURBANCE_MODELS = ("state", "input", "output", "mixed")
 
 
+def _identity(n: int) -> list[list[float]]:
+    return [[1.0 if i == j else 0.0 for j in range(n)] for i in range(n)]
+
+
 class ObserverSection(Section):
     """Observer (14)-(15) on the augmented model (13), with its disturbance model.
 
@@ -160,8 +164,7 @@ class ObserverSection(Section):
     disturbance_model: Literal["state", "input", "output", "mixed"] = "state"
     # B_d of (13), 4 x n_d (state: identity when not given, n_d = p = 4; mixed: required). The default
     # stays the identity itself, so that a configuration recorded before 0.2 equals today's default.
-    disturbance_matrix: DisturbanceMatrix | None = Field(
-        default_factory=lambda: [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)])
+    disturbance_matrix: DisturbanceMatrix | None = Field(default_factory=lambda: _identity(4))
     # C_d, 4 x n_d: only with disturbance_model = "mixed" (required there).
     output_disturbance_matrix: DisturbanceMatrix | None = None
 
@@ -169,6 +172,10 @@ class ObserverSection(Section):
     def _shapes(self):
         kind = self.disturbance_model
         given = "disturbance_matrix" in self.model_fields_set and self.disturbance_matrix is not None
+        # A recorded configuration (model_dump, a log's metadata, a campaign's run file) carries the
+        # default identity with every model: for input and output that is no matrix given.
+        if kind in ("input", "output") and given and self.disturbance_matrix == _identity(4):
+            given = False
         if kind in ("input", "output") and given:
             raise ValueError(f"disturbance_matrix is for disturbance_model = 'state' or 'mixed', not {kind!r}")
         if kind != "mixed" and self.output_disturbance_matrix is not None:

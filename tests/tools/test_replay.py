@@ -217,3 +217,31 @@ def test_every_shipped_scenario_replays_exactly(tmp_path, name, kind):
     report = replay(read_run(log))
     assert report.controller == kind and report.compared == report.cycles
     assert report.reproduced, report
+
+
+@pytest.mark.parametrize("model", ["input", "output", "mixed"])
+def test_a_log_of_each_disturbance_model_reads_back_and_replays_exactly(tmp_path, model):
+    """The recorded configuration of an input or output model carries the default disturbance_matrix
+    (model_dump): before, reading it back refused it ("disturbance_matrix is for ... not 'output'"),
+    so replay, export and plot refused every such log."""
+    from qtsd.config import parse_config
+
+    observer = {"disturbance_model": model}
+    if model == "mixed":  # a state disturbance on the lower tanks, an output one on the upper levels
+        observer.update(disturbance_matrix=[[0, 0], [1, 0], [0, 0], [0, 1]],
+                        output_disturbance_matrix=[[1, 0], [0, 0], [0, 1], [0, 0]])
+    log = tmp_path / f"{model}.mcap"
+    run_scenario(load_scenario(SCENARIOS / "paper-table2.toml"), parse_config({"observer": observer}), "mpc", log)
+    run = read_run(log)
+    assert run.config.observer.disturbance_model == model
+    report = replay(run)
+    assert report.compared == report.cycles and report.reproduced, report
+
+
+def test_an_input_or_output_model_still_refuses_a_disturbance_matrix_of_its_own():
+    from qtsd.config import parse_config
+    from qtsd.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="disturbance_matrix is for disturbance_model = 'state' or 'mixed', not 'output'"):
+        parse_config({"observer": {"disturbance_model": "output", "disturbance_matrix": [[2, 0, 0, 0], [0, 1, 0, 0],
+                                                                                         [0, 0, 1, 0], [0, 0, 0, 1]]}})
