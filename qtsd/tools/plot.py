@@ -93,6 +93,9 @@ def figure_of_run(run, title: str = ""):
     setpoint_mm[~auto] = np.nan  # a setpoint is tracked only in auto mode
     flows_mls = field_array(cycles, "pump_flow_m3s", 2) * 1e6
     disturbance_mm = field_array(cycles, "disturbance_m", 4) * 1e3
+    # C_d d: zero but for the output and mixed disturbance models (observer.disturbance_model), whose
+    # estimate sits on the measured levels; older logs have no such field
+    output_mm = field_array(cycles, "output_disturbance_m", 4) * 1e3
 
     fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True)
     ax = axes[0]
@@ -119,11 +122,14 @@ def figure_of_run(run, title: str = ""):
     ax = axes[3]
     if np.isfinite(disturbance_mm).any():
         for i in range(4):
-            ax.plot(t, disturbance_mm[:, i], linewidth=1, label=f"d{i + 1}")
+            line, = ax.plot(t, disturbance_mm[:, i], linewidth=1, label=f"d{i + 1}")
+            if np.nan_to_num(output_mm[:, i]).any():
+                ax.plot(t, output_mm[:, i], "--", color=line.get_color(), linewidth=1, label=f"on h{i + 1}")
     else:
         ax.text(0.5, 0.5, "no disturbance estimate in this log (the controller did not run)",
                 transform=ax.transAxes, ha="center", va="center", color="0.4")
-    ax.set_title("Disturbance estimates of the observer (13)-(15)")
+    ax.set_title("Disturbance estimates of the observer (13)-(15): d on each tank (B_d d), dashed on each level (C_d d)"
+                 if np.nan_to_num(output_mm).any() else "Disturbance estimates of the observer (13)-(15)")
     ax.set_ylabel("disturbance [mm]")
     ax.set_xlabel("time since start [s]")
 

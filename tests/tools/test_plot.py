@@ -102,3 +102,23 @@ def test_the_extension_names_the_format(tmp_path):
     svg = tmp_path / "run.svg"
     assert main(["plot", str(dry_run(tmp_path)), "-o", str(svg)]) == 0
     assert svg.read_text().lstrip().startswith("<?xml") and "<svg" in svg.read_text()[:2000]
+
+
+def test_the_output_models_estimate_is_drawn_on_the_levels_and_the_state_models_alone(tmp_path):
+    """With observer.disturbance_model = "output" the estimate is C_d d (output_disturbance_m): before,
+    the panel drew only B_d d, which is zero for that model, and showed a flat line."""
+    from qtsd.config import parse_config
+
+    scenario = parse_scenario({"duration_s": 300.0, "plant": {"gamma_a": 0.35, "gamma_b": 0.30,
+                                                              "sensor_noise_std_m": 0.0}})
+    for model in ("output", "state"):
+        path = tmp_path / f"{model}.mcap"
+        run_scenario(scenario, parse_config({"observer": {"disturbance_model": model}}), log_path=path)
+        ax = plot_log(path, tmp_path / f"{model}.png").axes[3]
+        dashed = {ln.get_label(): ln for ln in ax.get_lines() if ln.get_linestyle() == "--"}
+        if model == "output":
+            assert set(dashed) == {"on h1", "on h2", "on h3", "on h4"}
+            assert max(abs(ln.get_ydata()).max() for ln in dashed.values()) > 0.5  # mm: the gamma mismatch
+            assert "dashed on each level (C_d d)" in ax.get_title()
+        else:
+            assert not dashed and "C_d d" not in ax.get_title()
