@@ -319,3 +319,24 @@ def test_a_controller_resumed_from_the_record_whose_target_moved_switches_as_the
         res = resumed.step(*inputs[j])
         assert res.relinearised == records[j]["relinearised"]
         np.testing.assert_allclose(res.flows_m3s, records[j]["controller_flows_m3s"], atol=1e-9)
+
+
+def test_a_setpoint_that_needs_a_flow_just_above_its_lower_limit_is_clipped_a_while_and_then_held_exactly():
+    """42.6/74.5 mm needs pump A at 4.18 ml/s, 0.03 ml/s above its 4.15 ml/s lower limit (eq. (5)). Re-linearised
+    there, the target is clipped while the disturbance estimate settles (the README's "Successive
+    linearisation"); it ends on the setpoint, unclipped."""
+    from qtsd.plant.physics import flows_for_setpoint
+
+    sp = (0.0426, 0.0745)
+    config = parse_config({"model": {"linearisation": "target"}})
+    tanks = config.model.tanks()
+    flows, _ = flows_for_setpoint(*sp, tanks)
+    assert 0 < flows[0] - config.limits.flow_min_m3s < 0.05e-6
+    ctl = OffsetFreeMpc(config)
+    h, clipped = np.array(START), []
+    for k in range(600):
+        res = ctl.step(h, sp)
+        clipped.append(res.target_clipped)
+        h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
+    assert 20 <= sum(clipped) <= 150 and not any(clipped[300:])  # within the first 20 minutes only
+    assert np.max(np.abs(h[[1, 3]] - np.array(sp))) < 1e-5

@@ -49,6 +49,7 @@ def test_bench_relinearise_prints_the_cycle_times_and_both_iaes(capsys):
     out = capsys.readouterr().out
     assert re.search(r"\d+ re-linearisations", out) and not re.search(r" 0 re-linearisations", out)
     _us("re-linearising cycle (target moved; first on the new model)", out)
+    _us("the same cycles, linearisation fixed", out)
     _us("other cycle, linearisation target", out)
     _us("rebuild at a new operating point", out)
     _us("return to the configured point, kept design", out)  # the fourth setpoint (cycle 150) is that point

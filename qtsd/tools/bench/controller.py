@@ -288,6 +288,9 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     print("the step, read to write (observer, target, QP):")
     if relinearising:
         print(f"  re-linearising cycle (target moved; first on the new model): {_stats(relinearising)}")
+        # the same setpoint steps' cycles without re-linearisation: what the QP of a transient costs anyway
+        print(f"  the same cycles, linearisation fixed:                       "
+              f"{_stats([fixed_rows[k][0] for k in sorted(around)])}")
     print(f"  other cycle, linearisation target:                          {_stats(other)}")
     step_t, step_f = np.array([r[0] for r in rows]), np.array([r[0] for r in fixed_rows])
     print(f"  every cycle, linearisation target:                          {_stats(step_t)}")
