@@ -4,8 +4,8 @@ model.py       the operating point, the scaled discrete model, the offset-free c
 observer.py    the augmented-model observer (Kalman or pole placement, filter form)
 target.py      the steady-state target (17), and a constrained (lexicographic) least-squares target at a limit
 mpc.py         the condensed QP, set up once in PIQP and updated each cycle
-riccati.py     the discrete Riccati equation by doubling, for a rebuild within a cycle's budget
-controller.py  OffsetFreeMpc and SaturatedLqr: step(levels, setpoint) -> flows and all it computed
+riccati.py     the discrete Riccati equation by doubling, for a rebuild between two cycles
+controller.py  OffsetFreeMpc and SaturatedLqr: step(levels, setpoint) -> flows and all it computed; between_cycles()
 """
 
 from qtsd.control.controller import OffsetFreeMpc, SaturatedLqr, StepResult, build_controller
