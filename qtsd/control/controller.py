@@ -219,7 +219,7 @@ class OffsetFreeMpc:
         """The work that can wait until the cycle's outputs are written; True when it switched models.
 
         With ``model.linearisation = "target"``: the last step's target against the operating
-        point and, beyond the threshold, the design at the new point (6-10 ms on the 2-core
+        point and, beyond the threshold, the design at the new point (5-10 ms on the 2-core
         VM; a kept point about 1 ms) and the bumpless switch to it. The runner calls it after
         each cycle; step() and coast() call it first, so it runs once whoever calls it."""
         target_m, self._owed_target_m = self._owed_target_m, None
@@ -229,13 +229,13 @@ class OffsetFreeMpc:
         if point is None:
             return False
         try:
-            parts = self._parts_at(*point)
+            # _switch raises (a non-finite estimate in its least squares) before it changes anything
+            self._switch(*self._parts_at(*point))
         except (np.linalg.LinAlgError, DesignError) as e:  # no design there: the model in use stays
             self._failed_levels_m = point[1]
             self._note = (f"re-linearisation at {np.round(point[0] * 1e6, 3).tolist()} ml/s failed ({e}); "
                           f"the model stays linearised at {np.round(self.model.operating_flows_m3s * 1e6, 3).tolist()} ml/s")
             return False
-        self._switch(*parts)
         self._relinearised = True
         return True
 

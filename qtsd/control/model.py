@@ -149,7 +149,7 @@ TAYLOR_TERMS = 14  # with ||M|| <= 1/2 after scaling, the series' remainder is b
 
 
 def zero_order_hold(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """physics.discretise (the exact ZOH, exp([[A, B], [0, 0]] T)) in numpy alone, for a cycle's budget.
+    """physics.discretise (the exact ZOH, exp([[A, B], [0, 0]] T)) in numpy alone, for a rebuild between cycles.
 
     scipy's expm runs in scipy's own OpenBLAS, whose threads, idle between calls, take 10-15 ms
     to wake on a loaded machine (measured: 11-15 ms a call against 0.3 ms with one BLAS thread).
@@ -178,12 +178,16 @@ def linear_model_at(model: LinearModel, tanks: TankParameters, limits, flows_m3s
 
     Everything but the operating point, (A, B) and the limits in deviation coordinates is
     ``model``'s own (C, H, C_d, and B_d except for the input model, whose B_d is the new B). The checks of build_linear_model are not repeated: controllability
-    and the target equations (17) depend on the split ratios, not on where the model is linearised,
-    and every steady state with flows within the limits has h1 > h2 > 0 and h3 > h4 > 0.
+    and the target equations (17) depend on the split ratios, not on where the model is linearised.
+    Raises DesignError where eq. (9) has no linearisation: a steady state without h1 > h2 > 0 and
+    h3 > h4 > 0, which a pump at 0 flow gives (limits.flow_min_m3s may be 0).
     """
     q0 = np.minimum(np.maximum(np.asarray(flows_m3s, dtype=float), limits.flow_min_m3s), limits.flow_max_m3s)
     h0 = steady_state_levels(q0, tanks)
-    Ac, Bc = linearise(h0, tanks)
+    try:
+        Ac, Bc = linearise(h0, tanks)
+    except ValueError as e:
+        raise DesignError(f"no linear model at {np.round(q0 * 1e6, 3).tolist()} ml/s: {e}") from None
     A, B_si = zero_order_hold(Ac, Bc, model.period_s)
     B = B_si * (LEVEL_SCALE / FLOW_SCALE)
     # An input disturbance enters where the flows do (B_d = B), so it moves with the model; the state,

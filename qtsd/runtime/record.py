@@ -66,7 +66,8 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("target_gave_way", {"type": "string", "description": "the controlled outputs whose target is not "
                                                              "their setpoint, e.g. h4 or h2,h4; left out: none"},
           from_step=lambda r: ",".join(r.target_gave_way) or None),
-    # Where the controller's model is linearised (model.linearisation), and whether this step re-linearised it.
+    # Where the controller's model is linearised (model.linearisation), and whether this step is the first
+    # on a model re-linearised since the step before (the rebuild runs between the two cycles).
     _vec("operating_flows_m3s", PUMPS, "pump flows of the model's operating point; left out: no model (LQR)",
          lambda r: _list(r.operating_flows_m3s)),
     Field("relinearised", BOOL, from_step=lambda r: bool(r.relinearised)),

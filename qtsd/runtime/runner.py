@@ -140,7 +140,8 @@ class Runner:
         self._between_cycles_s = time.perf_counter() - started
 
     def _overrun_cause(self, k: int) -> str:
-        """Why cycle k ended past the next deadline: a long cycle, or a late start (the machine, a serve turn)."""
+        """Why cycle k ended past the next deadline: a long cycle, a late start (the machine, a serve turn),
+        the controller's work after the write (a re-linearisation), or recording it."""
         t = self.last_timing
         period_wall_s = self.clock.period_wall_s
         if t["cycle_s"] > period_wall_s:
@@ -148,9 +149,11 @@ class Runner:
         if t["overrun"]:
             return (f"cycle {k} started {t['start_error_s']:.3f} s late (it took {t['cycle_s']:.3f} s), "
                     f"so it ended past the next deadline")
-        if self._between_cycles_s > t["cycle_s"]:
-            return (f"cycle {k} took {t['cycle_s']:.3f} s and the controller's work after its write "
-                    f"(a re-linearisation) {self._between_cycles_s:.3f} s, past the next deadline")
+        slack_s = period_wall_s - t["start_error_s"] - t["cycle_s"]  # what the cycle left of its period
+        if self._between_cycles_s >= slack_s:
+            return (f"cycle {k} started {t['start_error_s']:.3f} s late and took {t['cycle_s']:.3f} s, and the "
+                    f"controller's work after its write (a re-linearisation) took {self._between_cycles_s:.3f} s, "
+                    f"past the next deadline")
         return (f"cycle {k} started {t['start_error_s']:.3f} s late and took {t['cycle_s']:.3f} s; "
                 f"recording it ended past the next deadline")
 

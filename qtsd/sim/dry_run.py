@@ -18,6 +18,7 @@ from qtsd.config import Config
 from qtsd.control import build_controller
 from qtsd.recording.writer import Recorder
 from qtsd.runtime.clock import VirtualClock
+from qtsd.runtime.cycle import SOLVED
 from qtsd.runtime.metadata import run_metadata
 from qtsd.runtime.runner import dry_runner
 from qtsd.sim.scenario import Scenario
@@ -147,7 +148,8 @@ class _Collector:
         self.flows[k] = record["pump_flow_m3s"]
         if record.get("demand_flows_m3s") is not None:
             self.demand[k] = record["demand_flows_m3s"]
-        self.failed += record["fallback"] is not None
+        # a QP that failed (its flows came from a fallback); not a note on a held setpoint or a kept model
+        self.failed += record["qp_status"] not in (*SOLVED, "not_run")
         self.clipped += bool(record.get("target_clipped"))
         self.faults += record["fault"] is not None
 

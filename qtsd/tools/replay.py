@@ -203,6 +203,7 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
             if message["controller_reset"]:
                 controller.reset()
                 resets += 1
+        controller.between_cycles()  # where the runner ran it: after the cycle, outside its compute_s
         previous = message
     wall = time.perf_counter() - started
     d = np.array(diffs).reshape(-1, 2)

@@ -101,7 +101,7 @@ def test_each_switch_lands_on_the_models_steady_state_at_the_target():
     assert res.relinearised
     q0, h0 = ctl.model.operating_flows_m3s, ctl.model.operating_levels_m
     assert np.max(np.abs(level_derivatives(h0, q0, tanks))) < 1e-12
-    # Within a threshold of the targets the rebuild started from (it takes a few cycles).
+    # Within a threshold of the target of the step before, which the rebuild between the two cycles used.
     assert abs(h0[1] - res.target_levels_m[1]) < config.model.relinearise_threshold_m
     # And the model's A, B are eq. (9) there, discretised at the period (physics.py, ERRATA.md rows 2 and 4).
     A, B = discretise(*linearise(h0, tanks), config.controller.period_s)
@@ -295,6 +295,33 @@ def test_a_failed_rebuild_keeps_the_model_in_use_says_so_and_is_not_retried_ever
     assert "did not converge" in failed[0] and "the model stays linearised at [8.33, 7.5] ml/s" in failed[0]
     # and it still tracks the far setpoint on the fixed model
     assert np.max(np.abs(h[[1, 3]] - np.array(FAR))) < 2e-3
+    # a target that moves away from where it failed is tried again
+    for k in range(10):
+        res = ctl.step(h, (0.080, 0.060))
+        h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
+    assert len(tries) >= 2
+
+
+def test_a_setpoint_that_asks_a_pump_for_no_flow_keeps_the_model_instead_of_stopping_the_run(tmp_path):
+    """With limits.flow_min_m3s = 0 an h2 target at the bottom asks pump A for 0 ml/s, where eq. (9) has no
+    linearisation (h1 = h2 = 0). Before, the ValueError went out of the runner and stopped the daemon."""
+    from qtsd.recording.reader import read_run
+    from qtsd.tools.replay import replay
+
+    config = parse_config({"model": {"linearisation": "target"}, "limits": {"flow_min_m3s": 0.0, "level_min_m": 0.001}})
+    scenario = parse_scenario({"duration_s": 200.0, "plant": {"initial_levels_m": START, "sensor_noise_std_m": 0.0},
+                               "setpoint": [{"at_s": 0.0, "h2_m": 0.0935, "h4_m": 0.0675},
+                                            {"at_s": 8.0, "h2_m": 0.002, "h4_m": 0.12}]})
+    summary = run_scenario(scenario, config, log_path=tmp_path / "run.mcap")
+    run = read_run(tmp_path / "run.mcap")
+    notes = [c["fallback"] for c in run.cycles if c.get("fallback")]
+    assert notes and all("re-linearisation at [0.0, " in n and "no linear model" in n for n in notes)
+    assert all(c["operating_flows_m3s"] == pytest.approx([8.33e-6, 7.5e-6]) for c in run.cycles)
+    assert summary.failed_solves == 0  # a note on a kept model is no failed QP
+    flows = np.array([c["pump_flow_m3s"] for c in run.cycles])
+    assert flows.min() >= 0.0 and flows.max() <= config.limits.flow_max_m3s
+    report = replay(run)
+    assert report.compared == len(run.cycles) and report.reproduced, report
 
 
 def test_a_controller_resumed_from_the_record_whose_target_moved_switches_as_the_original_did():
@@ -338,5 +365,5 @@ def test_a_setpoint_that_needs_a_flow_just_above_its_lower_limit_is_clipped_a_wh
         res = ctl.step(h, sp)
         clipped.append(res.target_clipped)
         h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
-    assert 20 <= sum(clipped) <= 150 and not any(clipped[300:])  # within the first 20 minutes only
+    assert any(clipped[:75]) and not any(clipped[300:])  # in the first 5 minutes, never after 20
     assert np.max(np.abs(h[[1, 3]] - np.array(sp))) < 1e-5

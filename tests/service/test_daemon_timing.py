@@ -134,9 +134,8 @@ def test_the_daemon_rebuilds_between_cycles_and_logs_how_long_that_took(tmp_path
     assert all(isinstance(c["between_cycles_s"], float) and c["between_cycles_s"] >= 0.0 for c in cycles)
     switched = [c for c in cycles if c["relinearised"]]
     assert switched, "the far setpoint re-linearised the model"
-    # the record of the first cycle on the new model says what the rebuild before it cost
-    assert all(c["between_cycles_s"] > 0.0 for c in switched)
     assert cycles[0]["operating_flows_m3s"] != switched[0]["operating_flows_m3s"]
+    # that the figure is the work's own: the next test, whose work is made to take 60 ms
 
 
 def test_work_between_cycles_that_passes_the_next_deadline_is_named_as_such(tmp_path):

@@ -111,14 +111,18 @@ def test_the_output_models_estimate_is_drawn_on_the_levels_and_the_state_models_
 
     scenario = parse_scenario({"duration_s": 300.0, "plant": {"gamma_a": 0.35, "gamma_b": 0.30,
                                                               "sensor_noise_std_m": 0.0}})
-    for model in ("output", "state"):
+    # mixed: a state disturbance on T2 and T4, an output one on the h1 and h3 readings
+    mixed = {"disturbance_matrix": [[0, 0], [1, 0], [0, 0], [0, 1]], "output_disturbance_matrix": [[1, 0], [0, 0], [0, 1], [0, 0]]}
+    for model, on_levels in (("output", {"on h1", "on h2", "on h3", "on h4"}), ("mixed", {"on h1", "on h3"}),
+                             ("state", set())):
         path = tmp_path / f"{model}.mcap"
-        run_scenario(scenario, parse_config({"observer": {"disturbance_model": model}}), log_path=path)
+        observer = {"disturbance_model": model, **(mixed if model == "mixed" else {})}
+        run_scenario(scenario, parse_config({"observer": observer}), log_path=path)
         ax = plot_log(path, tmp_path / f"{model}.png").axes[3]
         dashed = {ln.get_label(): ln for ln in ax.get_lines() if ln.get_linestyle() == "--"}
-        if model == "output":
-            assert set(dashed) == {"on h1", "on h2", "on h3", "on h4"}
+        assert set(dashed) == on_levels
+        if on_levels:
             assert max(abs(ln.get_ydata()).max() for ln in dashed.values()) > 0.5  # mm: the gamma mismatch
             assert "dashed on each level (C_d d)" in ax.get_title()
         else:
-            assert not dashed and "C_d d" not in ax.get_title()
+            assert "C_d d" not in ax.get_title()

@@ -42,6 +42,7 @@ def _closed_loop_problems(config, cycles: int):
         statuses.append(r.qp_status)
         qp = ctl.qp  # the vectors PIQP was given this step, kept to replay the same QPs
         problems.append(tuple(np.copy(v) for v in (qp._c, qp._h_l, qp._h_u, qp._x_l, qp._x_u)))
+        ctl.between_cycles()  # as the runner does, after the write: a re-linearisation is not the step's
         h = integrate(h, r.flows_m3s, truth, period)
     return ctl, step_s, problems, statuses
 
