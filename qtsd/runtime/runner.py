@@ -8,8 +8,9 @@ are written, the log is committed per the policy, and the observers are told
 (the dry run's summary; the daemon's status, watchdog and recorder alarm).
 Last, the controller's work that can wait until the outputs are written
 (``ControlCycle.between_cycles``: a re-linearisation's rebuild) runs, off the
-read-to-write path; its wall time goes into the next record. A driver that fails is closed and reopened with a back-off when the runner
-has a ``reconnect`` policy (the daemon); a dry run keeps its driver open.
+read-to-write path; its wall time goes into the next record. A driver that
+fails is closed and reopened with a back-off when the runner has a
+``reconnect`` policy (the daemon); a dry run keeps its driver open.
 """
 
 from __future__ import annotations
