@@ -89,7 +89,7 @@ def require_engine() -> None:
         import pyarrow.parquet  # noqa: F401
     except ImportError as e:
         raise QtsdError(f"qtsd campaign needs Dask and pyarrow ({e.name} is missing): "
-                        "pip install 'qtsd[campaign]'") from None
+                        "pip install '.[campaign]' in the qtsd clone") from None
 
 
 def _client(workers: int | None, scheduler: str | None):

@@ -80,7 +80,7 @@ def pyplot():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise QtsdError("plots need matplotlib: pip install 'qtsd[plot]'") from None
+        raise QtsdError("plots need matplotlib: pip install '.[plot]' in the qtsd clone") from None
     return plt
 
 

@@ -139,7 +139,7 @@ def test_without_dask_the_command_says_what_to_install(tmp_path, monkeypatch):
     spec = write_spec(tmp_path, 'scenario = "short.toml"\n')
     status, _, err, escaped = run_cli(["campaign", str(spec), "--out", str(tmp_path / "o")])
     assert escaped is None and status == 2 and len(err.strip().splitlines()) == 1
-    assert err.startswith("qtsd campaign: qtsd campaign needs Dask and pyarrow") and "pip install 'qtsd[campaign]'" in err
+    assert err.startswith("qtsd campaign: qtsd campaign needs Dask and pyarrow") and "pip install '.[campaign]' in the qtsd clone" in err
 
 
 def test_progress_is_a_bar_on_a_terminal():

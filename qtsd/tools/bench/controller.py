@@ -100,7 +100,7 @@ def run_bench(config_path, cycles: int) -> None:
     print(f"QP alone, PIQP (update + solve, every step's QP): {_stats(piqp_s)}")
     osqp_s = _time_osqp(ctl, problems)
     if osqp_s is None:
-        print("QP alone, OSQP: not installed (pip install 'qtsd[bench]')")
+        print("QP alone, OSQP: not installed (pip install '.[bench]' in the qtsd clone)")
     else:
         print(f"QP alone, OSQP (update + solve, eps 1e-6): {_stats(osqp_s)}")
         print(f"  OSQP / PIQP time ratio: median {np.median(osqp_s) / np.median(piqp_s):.2f}, "
