@@ -1,24 +1,70 @@
-"""The README's developer map points at files and names that exist (a map that lies sends a change astray)."""
+"""The developer guide's map points at files and names that exist (a map that lies sends a change astray),
+and no page of the documentation names a path or module that is not there (issue 24: four stale test paths).
+
+The map and the change table are on docs/developer/index.md (they were the README's, before the site)."""
 
 from __future__ import annotations
 
+import ast
+import importlib
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
-HEADING = "## For developers: where a change goes"
+GUIDE = ROOT / "docs" / "developer" / "index.md"
+PAGES = sorted((ROOT / "docs").rglob("*.md")) + [ROOT / "README.md"]
 
 
-def _map() -> str:
-    text = (ROOT / "README.md").read_text()
-    return text.split(HEADING + "\n", 1)[1].split("\n## ", 1)[0]
+def _section(heading: str) -> str:
+    text = GUIDE.read_text()
+    assert f"\n{heading}\n" in text, f"{GUIDE.relative_to(ROOT)} has no section {heading!r}"
+    return text.split(f"\n{heading}\n", 1)[1].split("\n## ", 1)[0]
+
+
+def _code_map() -> dict[str, str]:
+    """The "How it is built" block: each path it names (folder lines, then their indented modules) -> its line."""
+    block = [ln[4:] for ln in _section("## How it is built").splitlines() if ln.startswith("    ")]
+    assert len(block) > 50, "the map's indented block is missing"
+    entries, folder = {}, ""
+    for line in block:
+        name = line.split()[0] if line.strip() else ""
+        if not name or not re.fullmatch(r"[\w./-]+", name):
+            continue
+        if not line.startswith(" "):  # a top-level line: a folder (qtsd/plant/) or a file (qtsd/config.py)
+            folder = name if name.endswith("/") else ""
+            entries[name] = line
+        elif folder and line.startswith("    ") and not line.startswith("     "):
+            entries[folder + name] = line
+    return entries
 
 
 def test_every_path_the_developer_map_names_exists():
-    paths = re.findall(r"`((?:qtsd|drivers|tests|config)/[^`]*)`", _map())
+    paths = re.findall(r"`((?:qtsd|drivers|tests|config)/[^`]*)`", _section("## Where a change goes"))
     assert len(paths) >= 15
     for path in paths:
         assert (ROOT / path).exists(), path
+    entries = _code_map()
+    assert len(entries) >= 60
+    for path in entries:
+        assert (ROOT / path).exists(), f"the code map names {path}, which does not exist"
+
+
+def test_the_code_map_lists_every_module_of_the_tree():
+    """A new module gets its line in the map (GUIDE.md): every module of qtsd/ and drivers/ is named on it."""
+    entries = _code_map()
+    text = _section("## How it is built")
+    modules = [p for p in list((ROOT / "qtsd").rglob("*.py")) + list((ROOT / "drivers").glob("*.py"))
+               if not p.name.startswith("__") and not p.name.startswith("_")]
+    for module in modules:
+        rel = module.relative_to(ROOT).as_posix()
+        folder = rel.rsplit("/", 1)[0] + "/"
+        # listed on its own line, or named on its folder's line (qtsd/cli/ main.py ..., bench/ controller.py ...)
+        on_folder_line = any(module.name in line for path, line in entries.items()
+                             if path.endswith("/") and folder.endswith(path.rstrip("/").rsplit("/", 1)[-1] + "/"))
+        continued = re.search(rf"{re.escape(module.stem)}\.py", text)
+        assert rel in entries or on_folder_line or continued, f"{rel} is not on the developer guide's code map"
 
 
 def test_the_names_the_developer_map_gives_are_defined_where_it_says():
@@ -27,7 +73,7 @@ def test_the_names_the_developer_map_gives_are_defined_where_it_says():
     from qtsd.control.controller import StepResult
 
     assert drivers.REGISTRY and qtsd.cli.main._OUTPUTS and StepResult.record
-    assert "Adding a driver" in (ROOT / "README.md").read_text()
+    assert "\n## Adding a driver\n" in (ROOT / "docs" / "drivers" / "index.md").read_text()
 
 
 PACKAGES = ["plant", "control", "safety", "runtime", "service", "recording", "sim", "tools", "tools/bench", "campaign",
@@ -36,8 +82,6 @@ PACKAGES = ["plant", "control", "safety", "runtime", "service", "recording", "si
 
 def test_every_package_docstring_lists_every_module_of_its_folder():
     """A reader opens a folder's __init__.py and finds each module named, with a line on what it is."""
-    import ast
-
     for package in PACKAGES:
         folder = ROOT / "qtsd" / package
         doc = ast.get_docstring(ast.parse((folder / "__init__.py").read_text())) or ""
@@ -53,3 +97,64 @@ def test_tests_mirror_the_package_folders():
     for package in [p for p in PACKAGES if "/" not in p] + ["drivers"]:
         assert list((ROOT / "tests" / package).glob("test_*.py")), f"tests/{package}/ has no tests"
     assert not list((ROOT / "tests").glob("test_*.py"))
+
+
+# A repository path in a page: qtsd/..., tests/..., drivers/..., config/..., systemd/..., docs/... not inside
+# another path (/etc/qtsd/qtsd.toml, /opt/qtsd/venv, the channel /qtsd/cycle) and not a placeholder (DIR/...).
+PATH = re.compile(r"(?<![\w/.<>$-])((?:qtsd|tests|drivers|config|systemd|docs)/[\w./*-]*[\w/*])")
+# A module path: qtsd.recording.reader.read_run, drivers.make_driver (not the metadata records qtsd.file,
+# qtsd.repair, nor the schema titles qtsd.Cycle, ...: those are names in the log, on the log page).
+MODULE = re.compile(r"(?<![\w/.-])((?:qtsd|drivers)(?:\.\w+)+)")
+LOG_NAMES = {"qtsd.file", "qtsd.repair", "qtsd.Cycle", "qtsd.SimPlant", "qtsd.Event",
+             "drivers.name"}  # the placeholder of "Adding a driver"
+# Paths in another project's tree that a page cites as the source of a fact (Advantech's DAQNavi Linux
+# driver source, on the service page): not paths of this repository.
+ELSEWHERE = {"drivers/driver_base/src/lnx_ko/main.c", "drivers/inc/linux/biosysfshelper.h"}
+
+
+def _named(pattern) -> list[tuple[str, str]]:
+    found = []
+    for page in PAGES:
+        text = page.read_text()
+        text = re.sub(r"\]\([^)]*\)", "]", text)  # a Markdown link's target is checked by mkdocs --strict
+        for match in pattern.finditer(text):
+            found.append((page.relative_to(ROOT).as_posix(), match.group(1).rstrip(".")))
+    return found
+
+
+def test_no_page_names_a_path_that_does_not_exist():
+    named = _named(PATH)
+    assert len(named) > 100
+    missing = sorted({f"{page}: {path}" for page, path in named if path not in ELSEWHERE
+                      and not (list(ROOT.glob(path)) if "*" in path else (ROOT / path).exists())})
+    assert not missing, "pages name paths that do not exist:\n" + "\n".join(missing)
+
+
+def _resolves(dotted: str) -> bool:
+    parts = dotted.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            thing = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        try:
+            for attr in parts[cut:]:
+                thing = getattr(thing, attr)
+        except AttributeError:
+            return False
+        return True
+    return False
+
+
+def test_no_page_names_a_module_or_name_that_does_not_exist():
+    named = [(page, name) for page, name in _named(MODULE) if name not in LOG_NAMES]
+    assert len(named) > 10
+    missing = sorted({f"{page}: {name}" for page, name in named if not _resolves(name)})
+    assert not missing, "pages name modules or names that do not exist:\n" + "\n".join(missing)
+
+
+@pytest.mark.parametrize("stale", ["tests/test_driver_contract.py", "tests/safety_rules.py"])
+def test_the_path_check_finds_a_stale_path(stale, tmp_path):
+    """The check above can fail: a path that is not in the tree is reported."""
+    assert not (ROOT / stale).exists()
+    assert PATH.findall(f"see `{stale}`, not /etc/qtsd/qtsd.toml or /qtsd/cycle") == [stale]

@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 UNIT = ROOT / "systemd" / "qtsd-live.service"
 DAEMON_UNIT = ROOT / "systemd" / "qtsd.service"
-README = ROOT / "README.md"
+PAGE = ROOT / "docs" / "live.md"  # the live view's page (the README's section before the docs site)
 
 
 def _keys(path: Path) -> dict[str, list[str]]:
@@ -66,9 +66,9 @@ def test_the_live_unit_reads_the_daemons_logs_on_loopback_and_the_daemon_keeps_n
 
 
 def test_every_live_unit_line_the_readme_quotes_is_in_the_unit():
-    section = README.read_text().split("## The live view (qtsd live)\n", 1)[1].split("\n## ", 1)[0]
+    section = PAGE.read_text()
     quoted = re.findall(r"`([A-Z][A-Za-z]+)=([^`]+)`", section)
     assert len(quoted) >= 4
     unit = _keys(UNIT)
     for key, value in quoted:
-        assert value in unit.get(key, []), f"README quotes {key}={value}; the unit has {key}={unit.get(key)}"
+        assert value in unit.get(key, []), f"docs/live.md quotes {key}={value}; the unit has {key}={unit.get(key)}"

@@ -1,5 +1,5 @@
-"""The README's "Reading logs in code" holds: its example runs as written, and .cycles, .events and
-.plant are lists of dicts, one per message, checked against the official mcap reader's messages."""
+"""The log page's "Reading logs in code" (docs/log.md; the README's before the docs site) holds: its
+example runs as written, and .cycles, .events and .plant are lists of dicts, one per message, checked against the official mcap reader's messages."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _section() -> str:
-    return (ROOT / "README.md").read_text().split("**Reading logs in code.**", 1)[1].split("\n## ", 1)[0]
+    return (ROOT / "docs" / "log.md").read_text().split("**Reading logs in code.**", 1)[1].split("\n## ", 1)[0]
 
 
 def _example() -> str:

@@ -1,4 +1,4 @@
-"""systemd/qtsd.service: as systemd reads it, and as the README describes it.
+"""systemd/qtsd.service: as systemd reads it, and as the service page (docs/service.md) describes it.
 
 systemd-analyze (Debian's `systemd` package; .ci/run installs it) works
 offline, without systemd as PID 1: `security --offline=yes` rates the sandbox
@@ -25,6 +25,7 @@ from qtsd.config import Config
 ROOT = Path(__file__).resolve().parents[2]
 UNIT = ROOT / "systemd" / "qtsd.service"
 README = ROOT / "README.md"
+PAGE = ROOT / "docs" / "service.md"  # the README's section "Running the plant as a service" before the docs site
 SERVICE_HEADING = "## Running the plant as a service"
 
 
@@ -41,10 +42,7 @@ def _unit() -> dict[str, list[str]]:
 
 
 def _service_section() -> str:
-    text = README.read_text()
-    assert SERVICE_HEADING + "\n" in text, f"README has no section {SERVICE_HEADING!r}"
-    section = text.split(SERVICE_HEADING + "\n", 1)[1]
-    return section.split("\n## ", 1)[0]
+    return PAGE.read_text()
 
 
 def _analyze():
@@ -82,7 +80,7 @@ def test_every_unit_line_the_readme_quotes_is_in_the_unit():
     quoted = re.findall(r"`([A-Z][A-Za-z]+)=([^`]+)`", section)
     assert len(quoted) >= 12
     for key, value in quoted:
-        assert value in unit.get(key, []), f"README quotes {key}={value}; the unit has {key}={unit.get(key)}"
+        assert value in unit.get(key, []), f"docs/service.md quotes {key}={value}; the unit has {key}={unit.get(key)}"
 
 
 def test_readme_and_unit_agree_on_the_user_groups_and_paths():
@@ -121,12 +119,19 @@ def test_readme_and_unit_agree_on_the_device_nodes():
     assert any('SUBSYSTEM=="daq"' in r for r in rules)  # the device class biokernbase creates
 
 
-def test_every_readme_section_the_unit_names_exists():
-    headings = {ln.lstrip("#").strip() for ln in README.read_text().splitlines() if ln.startswith("#")}
-    named = re.findall(r'README(?:\.md)?,\s*"([^"]+)"', UNIT.read_text())
-    assert named
-    for name in named:
-        assert name in headings, f"the unit points to README section {name!r}, which does not exist"
+def test_every_readme_section_the_unit_names_exists_and_leads_to_its_page():
+    # The units' comments name README sections; the README keeps each as a short section that links to
+    # the page holding what the comment promises (accounts, paths, udev rules; the live unit's install).
+    text = README.read_text()
+    headings = {ln.lstrip("#").strip() for ln in text.splitlines() if ln.startswith("#")}
+    pages = {"Running the plant as a service": "docs/service.md", "The live view (qtsd live)": "docs/live.md"}
+    for unit in (UNIT, ROOT / "systemd" / "qtsd-live.service"):
+        named = re.findall(r'README(?:\.md)?,\s*"([^"]+)"', unit.read_text())
+        assert named, unit.name
+        for name in named:
+            assert name in headings, f"{unit.name} points to README section {name!r}, which does not exist"
+            section = text.split(f"## {name}\n", 1)[1].split("\n## ", 1)[0]
+            assert f"]({pages[name]})" in section, f"README section {name!r} does not link to {pages[name]}"
 
 
 def test_restarts_leave_the_adam_4024_watchdog_time_to_act():
@@ -138,4 +143,5 @@ def test_restarts_leave_the_adam_4024_watchdog_time_to_act():
     (restart_sec,) = _unit()["RestartSec"]
     assert restart_sec.endswith("s")
     assert float(restart_sec[:-1]) > AdamDriverSection.model_fields["host_watchdog_s"].default + 1.0
-    assert f"`RestartSec` ({float(restart_sec[:-1]):g} s)" in README.read_text()  # the README says the same
+    adam_page = (ROOT / "docs" / "drivers" / "adam.md").read_text()
+    assert f"`RestartSec` ({float(restart_sec[:-1]):g} s)" in adam_page  # the adam driver's page says the same
