@@ -77,7 +77,7 @@ def test_trip_and_alarm_events_and_fields_give_their_own_bands():
 def test_without_matplotlib_the_error_says_how_to_install_it(tmp_path, monkeypatch):
     path = dry_run(tmp_path)
     monkeypatch.setitem(sys.modules, "matplotlib", None)
-    with pytest.raises(QtsdError, match=r"pip install 'qtsd\[plot\]'"):
+    with pytest.raises(QtsdError, match=r"pip install '\.\[plot\]' in the qtsd clone"):
         plot_log(path, tmp_path / "x.png")
 
 
