@@ -73,3 +73,19 @@ def test_the_readme_s_two_commands_are_the_ones_ci_runs():
     assert test.endswith(".venv/bin/python -m pytest -q")
     ci = (ROOT / ".ci" / "run").read_text()
     assert '.venv/bin/python -m pytest -q -m "not slow"' in ci and ".venv/bin/python -m pytest -q -m slow" in ci
+
+
+def test_qtsd_check_passes_the_input_model_and_refuses_n_d_unequal_p(tmp_path):
+    """The configuration page: `qtsd check` refuses n_d != p, and the input model (n_d = 2) passes
+    (issue 24: the README said it refused n_d != 4)."""
+    from helpers.fuzz_toml import run_cli
+
+    good = tmp_path / "input.toml"
+    good.write_text('[observer]\ndisturbance_model = "input"\n')
+    status, out, err, escaped = run_cli(["check", str(good)])
+    assert escaped is None and status == 0, err
+    assert "n_d = p" in out
+    bad = tmp_path / "three.toml"
+    bad.write_text("[observer]\ndisturbance_matrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]]\n")
+    status, out, err, escaped = run_cli(["check", str(bad)])
+    assert escaped is None and status == 2 and "n_d = p" in err and len(err.strip().splitlines()) == 1, err
