@@ -51,20 +51,36 @@ def test_every_path_the_developer_map_names_exists():
         assert (ROOT / path).exists(), f"the code map names {path}, which does not exist"
 
 
+def _map_blocks() -> dict[str, str]:
+    """Each top-level line of the map (qtsd/plant/, qtsd/config.py, drivers/adam.py) with its indented lines."""
+    blocks, top = {}, None
+    for line in _section("## How it is built").splitlines():
+        if not line.startswith("    ") or not line.strip():
+            continue
+        if not line.startswith("     "):
+            top = line.split()[0]
+            blocks[top] = line
+        elif top:
+            blocks[top] += "\n" + line
+    return blocks
+
+
 def test_the_code_map_lists_every_module_of_the_tree():
-    """A new module gets its line in the map (GUIDE.md): every module of qtsd/ and drivers/ is named on it."""
-    entries = _code_map()
-    text = _section("## How it is built")
+    """A new module gets its line in the map (GUIDE.md): every module of qtsd/ and drivers/ is named in the
+    block of its folder (qtsd/tools/ holds bench/'s modules on its bench/ lines), or has its own line."""
+    blocks = _map_blocks()
     modules = [p for p in list((ROOT / "qtsd").rglob("*.py")) + list((ROOT / "drivers").glob("*.py"))
-               if not p.name.startswith("__") and not p.name.startswith("_")]
+               if not p.name.startswith("_")]
+    assert len(modules) > 60
     for module in modules:
         rel = module.relative_to(ROOT).as_posix()
-        folder = rel.rsplit("/", 1)[0] + "/"
-        # listed on its own line, or named on its folder's line (qtsd/cli/ main.py ..., bench/ controller.py ...)
-        on_folder_line = any(module.name in line for path, line in entries.items()
-                             if path.endswith("/") and folder.endswith(path.rstrip("/").rsplit("/", 1)[-1] + "/"))
-        continued = re.search(rf"{re.escape(module.stem)}\.py", text)
-        assert rel in entries or on_folder_line or continued, f"{rel} is not on the developer guide's code map"
+        if rel in blocks:
+            continue
+        owners = [top for top in blocks if top.endswith("/") and rel.startswith(top)]
+        assert owners, f"{rel}: no folder of the developer guide's code map holds it"
+        block = blocks[max(owners, key=len)]
+        assert re.search(rf"(?<![\w.]){re.escape(module.name)}\b", block), \
+            f"{rel} is not on the developer guide's code map"
 
 
 def test_the_names_the_developer_map_gives_are_defined_where_it_says():
