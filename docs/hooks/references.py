@@ -1,8 +1,9 @@
 """MkDocs hook: the configuration reference and the log contract, generated from the code at build time.
 
-A page holds a marker (``<!-- qtsd:config-reference -->``, ``<!-- qtsd:log-fields -->``) and the hook
+A page holds a marker (``<!-- qtsd:config-reference -->``, ``<!-- qtsd:log-fields -->``,
+``<!-- qtsd:scenario-reference -->``) and the hook
 puts the tables in its place, so the pages cannot drift from qtsd.config's pydantic models and the
-recorder's channels. Units come from the key's name (the project's rule: the unit is in the name);
+recorder's channels and qtsd.sim.scenario's models. Units come from the key's name (the project's rule: the unit is in the name);
 a name with no unit rule, or a key with no description in descriptions.toml, is a warning, which
 ``mkdocs build --strict`` turns into a failed build. A plain hook and not mkdocs-gen-files: the
 tables go inside hand-written pages, and a hook needs no further dependency.
@@ -44,7 +45,7 @@ WORDS = {  # a word, a name, a flag or a number that counts nothing: no unit
     "checksum", "sensor_status", "target_clipped", "target_gave_way", "relinearised", "qp_status", "mode",
     "fault", "fallback", "alarms", "trips", "unacknowledged", "controller_reset", "estimator_restarted",
     "overrun", "detail", "data", "name", "steps", "why", "command", "tank", "channel", "pump", "alarm",
-    "alarm_state", "late_module", "over_range",
+    "alarm_state", "late_module", "over_range", "seed", "wall_removed_t1_t2", "wall_removed_t3_t4",
 }
 
 
@@ -163,6 +164,49 @@ def config_rows() -> list[dict]:
     return rows
 
 
+def scenario_rows() -> list[dict]:
+    """One row per scenario key: the top level, [plant], [[setpoint]] and each [[event]] kind's fields."""
+    import typing as t
+
+    from qtsd.sim.scenario import PlantTruth, Scenario, Setpoint
+
+    event_union = t.get_args(t.get_args(Scenario.model_fields["event"].annotation)[0])[0]
+    sections = [("top level", "", Scenario, ("plant", "setpoint", "event")), ("[plant]", "plant.", PlantTruth, ()),
+                ("[[setpoint]]", "setpoint.", Setpoint, ())]
+    for model in t.get_args(event_union):
+        kind = t.get_args(model.model_fields["kind"].annotation)[0]
+        sections.append((f'[[event]] with kind = "{kind}"', "event.", model, ("kind",)))
+    rows = []
+    for table, prefix, model, skip in sections:
+        for name, field in model.model_fields.items():
+            if name in skip:
+                continue
+            key = f"{prefix}{name}"
+            try:
+                unit = unit_of(name)
+            except NoUnitRule as e:
+                log.warning("scenario key %s: %s", key, e)
+                unit = "?"
+            default = "required" if field.is_required() else toml_value(field.get_default(call_default_factory=True))
+            rows.append({"table": table, "key": key, "unit": unit, "default": default,
+                         "allowed": allowed(field.annotation, field.metadata),
+                         "description": _describe("scenario", key)})
+    return rows
+
+
+def scenario_reference() -> str:
+    out, table = [], None
+    rows = scenario_rows()
+    _stale("scenario", {r["key"] for r in rows})
+    for row in rows:
+        if row["table"] != table:
+            table = row["table"]
+            out += ["", f"### `{table}`", "", "| key | unit | default | allowed | meaning |", "|---|---|---|---|---|"]
+        out.append(f"| `{row['key']}` | {row['unit']} | `{_cell(row['default'])}` | {_cell(row['allowed'])} | "
+                   f"{_cell(row['description'])} |")
+    return "\n".join(out) + "\n"
+
+
 def _cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
@@ -233,7 +277,8 @@ def log_fields() -> str:
     return "\n".join(out) + "\n"
 
 
-MARKERS = {"<!-- qtsd:config-reference -->": config_reference, "<!-- qtsd:log-fields -->": log_fields}
+MARKERS = {"<!-- qtsd:config-reference -->": config_reference, "<!-- qtsd:log-fields -->": log_fields,
+           "<!-- qtsd:scenario-reference -->": scenario_reference}
 
 
 def on_page_markdown(markdown: str, page, config, files) -> str:

@@ -150,3 +150,30 @@ def test_the_site_builds_strict_and_its_pages_hold_the_references(tmp_path):
         assert f"<code>{key}</code>" in config_page, key
     for _, name, _ in _log_fields():
         assert f"<code>{name}</code>" in log_page, name
+
+
+def test_every_scenario_key_is_listed_with_its_unit_and_default():
+    import typing as t
+
+    from qtsd.sim.scenario import PlantTruth, Scenario, Setpoint
+
+    rows = {key: cells for (_, key), cells in _table(_hook().scenario_reference()).items()}
+    events = t.get_args(t.get_args(t.get_args(Scenario.model_fields["event"].annotation)[0])[0])
+    keys = [(name, f) for name, f in Scenario.model_fields.items() if name not in ("plant", "setpoint", "event")]
+    keys += [(f"plant.{name}", f) for name, f in PlantTruth.model_fields.items()]
+    keys += [(f"setpoint.{name}", f) for name, f in Setpoint.model_fields.items()]
+    keys += [(f"event.{name}", f) for model in events for name, f in model.model_fields.items() if name != "kind"]
+    assert len(events) == 7 and len(keys) >= 25
+    for key, field in keys:
+        assert key in rows, f"{key} is not in the scenario reference"
+        _, unit, default, _, meaning = rows[key]
+        name = key.rsplit(".", 1)[-1]
+        assert unit == (_expected_unit(name) or unit) and unit != "?", (key, unit)
+        assert meaning, key
+        cell = default.strip("`")
+        if field.is_required():
+            assert cell == "required", key
+        elif field.get_default() is None:
+            assert cell == "none", key
+        else:
+            assert tomllib.loads(f"v = {cell}")["v"] == field.get_default(), (key, cell)
