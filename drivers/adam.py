@@ -107,6 +107,9 @@ def _name(body: str) -> str:
     return body[3:]
 
 
+ADAM_4017_STEP_A = 1e-6  # +dd.ddd mA: the 4017+'s input step (ADAM-4000/5000 manuals, appendix B.1)
+
+
 class AdamDriver(Driver):
     name = "adam"
 
@@ -290,6 +293,12 @@ class AdamDriver(Driver):
         except DriverError:
             self.close()
             raise
+
+    @property
+    def input_resolution_v(self) -> float:
+        """The ADAM-4017+'s last digit across the shunt: it reports mA as +dd.ddd, so 1 uA at +-20 mA
+        (ADAM-4000/5000 manuals, appendix B.1, analog input data formats), times the configured shunt."""
+        return ADAM_4017_STEP_A * self._shunt_ohm
 
     def read_channels_v(self) -> tuple[float, float, float, float]:
         values = self._exchange(f"#{self._in}", ">", lambda body: parse_readings(body[1:], 8))

@@ -17,7 +17,27 @@ class DriverError(Exception):
 
 
 class Driver(ABC):
+    """A DAQ as the loop sees it: four shunt voltages in, two pump drive voltages out, in volts.
+
+    Every driver registered in drivers.REGISTRY keeps this contract
+    (tests/drivers/test_driver_contract.py): a failure is a DriverError whose
+    message starts with ``name``, a closed driver refuses I/O, ``close`` is
+    safe twice, and a driver opens again after its device comes back.
+    """
+
     name: str = "driver"
+
+    @property
+    def input_resolution_v(self) -> float | None:
+        """The smallest step of a level input, in shunt volts: one ADC code or the module's last digit.
+
+        The safety layer's stuck-sensor check (qtsd.safety) asks whether a
+        reading that repeats could have moved by less than this. A driver
+        gives its own figure from its device's documentation or, where the
+        board says, from the board itself; None: unknown (then any predicted
+        movement counts, the stricter reading).
+        """
+        return None
 
     @abstractmethod
     def open(self) -> None:

@@ -80,10 +80,14 @@ class DeviceInformation(ctypes.Structure):
                 ("Description", ctypes.c_wchar * MAX_DEVICE_DESC_LEN)]
 
 
+USB_4716_BITS = 16  # Advantech USB-4716 datasheet: 16-bit analog inputs
+
+
 class DaqNaviDriver(Driver):
     name = "daqnavi"
 
     def __init__(self, section):
+        """``section``: the DaqNaviDriverSection (device, channels, input and output ranges)."""
         self.cfg = section
         self._f = None
         self._enum_to_string = None
@@ -98,6 +102,11 @@ class DaqNaviDriver(Driver):
         # One WriteAny when the outputs are neighbours; otherwise one per channel, never touching others.
         self._ao_contiguous = sorted(outs) == list(range(min(outs), min(outs) + 2))
         self._ao_buffer = (ctypes.c_double * 2)()
+
+    @property
+    def input_resolution_v(self) -> float:
+        """The configured input range over 2^16: the USB-4716's 16-bit inputs (Advantech's datasheet)."""
+        return (self._ai_hi - self._ai_lo) / 2 ** USB_4716_BITS
 
     def _load(self) -> None:
         if self._f is not None:

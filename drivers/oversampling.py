@@ -33,6 +33,11 @@ class Oversampled(Driver):
             raise AttributeError(name)
         return getattr(self.inner, name)
 
+    @property
+    def input_resolution_v(self) -> float | None:
+        """The wrapped driver's: a mean of N readings is not taken as a finer step (the check stays as strict)."""
+        return self.inner.input_resolution_v
+
     def plant_truth(self) -> dict | None:
         return self.inner.plant_truth()
 

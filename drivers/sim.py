@@ -90,6 +90,9 @@ class SimDriver(Driver):
     """Simulated DAQ: four shunt-voltage inputs, two pump-drive outputs."""
 
     name = "sim"
+    # One code of the simulated ADC (range / 2^bits), set at init: a plain attribute in place of
+    # Driver's property, since the loop reads it every cycle.
+    input_resolution_v: float | None = None
 
     def __init__(self, scenario: Scenario, config: Config, clock: Callable[[], float]):
         from qtsd.sim.scenario import DaqError, Leak, OutletArea, PumpFail, SensorBias, SensorOpen, SensorStuck
@@ -116,7 +119,7 @@ class SimDriver(Driver):
         self._adc_lo_v = lo_v
         self._adc_step_v = (hi_v - lo_v) / 2 ** adc.adc_bits
         self._adc_max_code = 2 ** adc.adc_bits - 1
-        self.input_resolution_v = self._adc_step_v  # one ADC code, for the safety layer's stuck check
+        self.input_resolution_v = self._adc_step_v  # Driver.input_resolution_v: the stuck check's step
         # A DAQ powers up with its outputs at 0 V.
         self._commanded_v = (0.0, 0.0)
 

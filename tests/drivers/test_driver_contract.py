@@ -150,3 +150,17 @@ def test_closed_loop_on_the_simulated_plant_settles_within_half_a_millimetre(rig
     assert all(r["fault"] is None for r in records)
     assert abs(plant.levels_m[1] - SETPOINT_M[0]) < 0.5e-3
     assert abs(plant.levels_m[3] - SETPOINT_M[1]) < 0.5e-3
+
+
+def test_the_input_step_is_positive_or_unknown_and_a_move_of_more_than_it_shows(rig, opened):
+    # The safety layer's stuck-sensor check (qtsd.safety) takes a repeated reading as possibly unmoved
+    # only by less than this step: a move of 1.5 steps at the pins must change every reading, or a
+    # level that moves would be taken for a frozen transmitter.
+    step_v = opened.input_resolution_v
+    assert step_v is None or (math.isfinite(step_v) and step_v > 0), step_v
+    if step_v is None:
+        return
+    before = opened.read_channels_v()
+    rig.serve(tuple(v + 1.5 * step_v for v in CONTRACT_INPUTS_V))
+    after = opened.read_channels_v()
+    assert all(a != b for a, b in zip(before, after)), (step_v, before, after)
