@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class Start:
+    """When a cycle starts: its plant time, and how late it is on the wall."""
+
     t_s: float  # the cycle's time in plant seconds since the run started
     start_error_s: float  # how late (+) the cycle started against its deadline, in wall seconds
     started_wall: float = 0.0  # when it started, on the monotonic clock (a virtual cycle: 0)
@@ -52,26 +54,33 @@ class VirtualClock:
         return self.t_s
 
     def plant_time_s(self) -> float:
+        """The plant time the runner last moved to."""
         return self.t_s
 
     def start(self) -> None:
+        """Back to plant time 0."""
         self.t_s = 0.0
 
     def begin(self, k: int) -> Start:
+        """Jump to cycle k's time, k * period_s: never late."""
         self.t_s = k * self.period_s
         return Start(self.t_s, 0.0)
 
     def timing(self, k: int, started: Start) -> dict | None:
-        return None  # a virtual cycle takes no time: its record has no timing
+        """None: a virtual cycle takes no time, so its record has no timing."""
+        return None
 
     def missed_after(self, k: int) -> int:
+        """0: a virtual clock skips no deadline."""
         return 0
 
     def plant_held_s(self, now: float | None = None) -> float:
+        """0: the virtual plant never waits for the loop."""
         return 0.0
 
 
 def sleep_until(deadline: float, monotonic=time.monotonic) -> None:
+    """Sleep until ``deadline`` on ``monotonic`` (at once if it has passed)."""
     remaining = deadline - monotonic()
     if remaining > 0:
         time.sleep(remaining)
@@ -120,10 +129,12 @@ class MonotonicClock:
         return (now - self.t0) * self.speed - plant_s
 
     def start(self) -> None:
+        """Plant time 0 is now; cycle 0 is due now."""
         self.t0 = self._anchor_wall = self.monotonic()
         self._anchor_s, self._ceiling_s = 0.0, self.period_s
 
     def deadline(self, k: int) -> float:
+        """When cycle k is due, on the monotonic clock."""
         if self.paced:  # when the plant reaches cycle k's time, k * period, at the speed
             return self._anchor_wall + (k * self.period_s - self._anchor_s) / self.speed
         return self.t0 + k * self.period_wall_s
@@ -140,6 +151,7 @@ class MonotonicClock:
         return Start((started - self.t0) * self.speed, started - deadline, started)
 
     def timing(self, k: int, started: Start) -> dict:
+        """The record's timing fields of cycle k: how late it started, how long it took, whether it overran."""
         ended = self.monotonic()
         # overrun: this cycle ended after the next one's deadline (it started late, or took long)
         return {"start_error_s": started.start_error_s, "cycle_s": ended - self._started_wall,
@@ -159,6 +171,8 @@ class MonotonicClock:
 
 @dataclass(frozen=True)
 class Checkpoint:
+    """One moment of the loop, as the gauge compares two of them."""
+
     wall_s: float  # monotonic
     cpu_s: float  # the loop thread's CPU time
     runqueue_s: float  # the loop thread's time runnable but waiting for a CPU
@@ -206,6 +220,7 @@ class LoopGauge:
             return 0.0
 
     def checkpoint(self) -> Checkpoint:
+        """The loop's wall, CPU and run-queue times now, and what the paced plant has waited."""
         # one reading of the wall for the span's end and the plant's: a stop within this call then
         # falls wholly into the next span, with its SIGCONT (CPU time and run-queue delay do not
         # grow while stopped)
@@ -224,6 +239,7 @@ class LoopGauge:
         return min(max(0.0, after.runqueue_s - before.runqueue_s), due_off_cpu_s)
 
     def close(self) -> None:
+        """Close the schedstat file."""
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None

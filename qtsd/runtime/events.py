@@ -120,11 +120,13 @@ def experiment_start(name: str, steps) -> tuple[str, dict]:
 
 
 def experiment_step(name: str, step: int, flows_m3s, hold_s: float) -> tuple[str, dict]:
+    """(detail, data) of an experiment's step beginning: its flows and how long they are held."""
     return (f"experiment {name}, step {step}: pumps {_ml_s(flows_m3s)} for {hold_s:g} s",
             {"name": name, "step": step, "flows_m3s": list(flows_m3s), "hold_s": hold_s})
 
 
 def experiment_end(name: str, why: str) -> tuple[str, dict]:
+    """(detail, data) of an experiment ending, and why."""
     return f"experiment {name} ended: {why}", {"name": name, "why": why}
 
 

@@ -10,6 +10,8 @@ from enum import StrEnum
 
 
 class Mode(StrEnum):
+    """Who decides what reaches the pumps; the value is the name the log and the protocol use."""
+
     AUTO = "auto"  # the controller
     MANUAL = "manual"  # the operator's flows
     SAFE = "safe"  # the safe flows, acknowledged by the driver

@@ -23,6 +23,8 @@ Emit = Callable[..., None]  # emit(kind, detail, t_s=None, data=None)
 
 
 class Operator:
+    """What the operator asked for (mode, setpoint, manual flows, an experiment), and the replies (see the module)."""
+
     def __init__(self, config: Config, safety: SafetyLayer, emit: Emit, now_s: Callable[[], float],
                  applied_flows: Callable[[], tuple[float, float] | None] = lambda: None,
                  setpoint_m: tuple[float, float] | None = None,
@@ -132,6 +134,7 @@ class Operator:
         return replaced
 
     def set_mode(self, mode: Mode, flows) -> dict:
+        """Switch to ``mode``; manual without flows holds what the pumps get now (bumpless). The reply."""
         if mode == Mode.MANUAL and flows is None:  # bumpless: hold what the pumps get now
             applied = self.applied_flows()
             flows = tuple(applied) if applied and all(map(math.isfinite, applied)) else tuple(
@@ -162,6 +165,7 @@ class Operator:
         return f"experiment {ex.name} {why} at step {step + 1} of {len(ex.steps)}"
 
     def status(self) -> dict:
+        """The operator's part of the status reply: mode, setpoint, alarms, trips, experiment."""
         return {
             "ok": True, "mode": self.mode, "t_s": self.t_s, "setpoint_m": list(self.setpoint_m),
             "manual_flows_m3s": list(self.manual_flows_m3s or []) or None,

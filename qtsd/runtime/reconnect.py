@@ -8,6 +8,8 @@ from __future__ import annotations
 
 
 class Reconnect:
+    """The reopen schedule of a failed driver: the first back-off, doubled per failure up to the most."""
+
     def __init__(self, backoff_s: tuple[float, float]):
         self.first_s, self.max_s = float(backoff_s[0]), float(backoff_s[1])
         self.backoff_s = self.first_s
@@ -34,6 +36,7 @@ class Reconnect:
         return self._next_try(t_s)
 
     def reopened(self) -> None:
+        """The driver opened again."""
         self.open = True
 
     def healthy(self) -> None:

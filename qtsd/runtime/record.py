@@ -26,6 +26,7 @@ MODES = tuple(str(m) for m in Mode)  # safe_unconfirmed: the safe state was aske
 
 
 def keyed(keys: tuple[str, ...], what: str) -> dict:
+    """The JSON Schema of a vector logged as an object keyed by ``keys``."""
     return {"type": "object", "description": what, "properties": {k: {"type": "number"} for k in keys},
             "additionalProperties": False}
 
@@ -36,6 +37,8 @@ def _list(value) -> list:
 
 @dataclass(frozen=True)
 class Field:
+    """One field of the cycle record: its name, its schema, and where its value comes from."""
+
     name: str
     schema: dict
     vector: tuple[str, ...] | None = None  # a list in memory, an object keyed by these in the log

@@ -1,8 +1,9 @@
 """The one loop: the daemon, the dry run and the rehearsals are this, with other clocks and drivers.
 
 Per cycle, in this order: the operator moves on (an experiment's next step),
-the scenario's events that are due are logged, the cycle runs (read ->
-control -> safety -> write), its timing is added, the record and the plant's
+the scenario's events that are due are logged, the cycle's three phases run
+(qtsd.runtime.cycle: read, update, write; the write's record takes the
+runner's timing fields), the record and the plant's
 truth (``driver.plant_truth()``: the simulated plant's, None for a real DAQ)
 are written, the log is committed per the policy, and the observers are told
 (the dry run's summary; the daemon's status, watchdog and recorder alarm).
@@ -23,8 +24,9 @@ from drivers import Driver, DriverError
 from qtsd.runtime import events
 from qtsd.config import Config
 from qtsd.runtime.cycle import ControlCycle
-from qtsd.runtime.clock import LoopGauge, MonotonicClock, VirtualClock
+from qtsd.runtime.clock import LoopGauge, Start, VirtualClock
 from qtsd.runtime.operator import Operator
+from qtsd.runtime.protocols import Clock, Controller, Recorder
 from qtsd.runtime.reconnect import Reconnect
 
 # A dry run commits its log every 75 cycles (5 min of plant time at 4 s), not every cycle as the
@@ -38,26 +40,28 @@ Observer = Callable[["Runner", float, dict, "dict | None"], None]  # (runner, t_
 class NoRecorder:
     """A run without a log."""
 
-    fault = None
+    fault: str | None = None
 
-    def write(self, topic, t_s, message) -> None:
-        pass
+    def write(self, topic: str, t_s: float, message: dict) -> None:
+        """Nothing is kept."""
 
-    def event(self, t_s, kind, detail, data=None) -> None:
-        pass
+    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
+        """Nothing is kept."""
 
     def commit(self) -> None:
-        pass
+        """Nothing to commit."""
 
     def close(self, wait_s: float = 0.0) -> None:
-        pass
+        """Nothing to close."""
 
 
 class Runner:
-    def __init__(self, config: Config, driver: Driver, cycle: ControlCycle, clock: VirtualClock | MonotonicClock,
-                 operator: Operator, emit, *, recorder=None, scenario=None, commit_every: int = 1,
+    """The one loop over an injected clock: the daemon's, a dry run's, a rehearsal's (see the module)."""
+
+    def __init__(self, config: Config, driver: Driver, cycle: ControlCycle, clock: Clock,
+                 operator: Operator, emit, *, recorder: Recorder | None = None, scenario=None, commit_every: int = 1,
                  reconnect: Reconnect | None = None, observers: tuple[Observer, ...] = (),
-                 stall_s: float | None = None, stall_clock=None):
+                 stall_s: float | None = None, stall_clock: Callable[[], float] | None = None):
         self.config = config
         self.driver = driver
         self.cycle = cycle
@@ -65,7 +69,7 @@ class Runner:
         self.clock = clock
         self.operator = operator
         self.emit = emit  # emit(kind, detail, t_s=None, data=None): the log, and the journal for the daemon
-        self.recorder = recorder or NoRecorder()
+        self.recorder: Recorder = recorder or NoRecorder()
         self.commit_every = commit_every
         self.reconnect = reconnect
         self.observers = observers
@@ -80,6 +84,7 @@ class Runner:
         self._between_cycles_s = 0.0  # wall time of the controller's work after the last cycle
         self.last_record: dict | None = None
         self.last_timing = {"start_error_s": 0.0, "cycle_s": 0.0, "overrun": False}
+        self._start = Start(0.0, 0.0)  # the cycle being run
         # on the monotonic clock: how long the loop was not running (stopped, not scheduled) between cycles
         self.gauge = LoopGauge(clock) if clock.realtime else None
 
@@ -144,7 +149,9 @@ class Runner:
         self.emit("stall", said + then, self.t_s, data={"wall_s": stalled_s, "plant_s": plant_s, "held_s": held_s})
         return said
 
-    def one_cycle(self, start) -> None:
+    def one_cycle(self, start: Start) -> None:
+        """One cycle at ``start``: the operator and the scenario move on, then read -> update -> write, then
+        the record and the plant's truth go to the log, the observers are told, and the deferred work runs."""
         t_s = self.t_s = start.t_s
         self.operator.advance(t_s)
         while self._pending and self._pending[0].at_s <= t_s:
@@ -156,21 +163,17 @@ class Runner:
             self._reopen(t_s)
         setpoint_m, mode, manual_flows_m3s = self.operator.command()
         truth = self.driver.plant_truth()  # the truth at the moment of the measurement
-        outcome = self.cycle.run(t_s, setpoint_m, mode, manual_flows_m3s, stall_s=self.stall_s,
-                                 stall_clock=self.stall_clock)
-        record = outcome.record
+        cycle, self._start = self.cycle, start
+        reading = cycle.read(t_s, self.stall_clock)
+        decided = cycle.update(reading, setpoint_m, mode, manual_flows_m3s)
+        outcome = cycle.write(decided, self.stall_s, self.stall_clock, self._timing)
         if rc is not None:
             if outcome.driver_failed and rc.open:
-                self._close_driver(t_s, record["fault"])
+                self._close_driver(t_s, outcome.fault)
             elif not outcome.driver_failed:
                 rc.healthy()
-        timing = self.clock.timing(self.k, start)
-        if timing is not None:
-            self.last_timing = timing
-            record.update(timing, cycle=self.k, skipped_deadlines=self._skipped_before_next,
-                          between_cycles_s=self._between_cycles_s)
         self._skipped_before_next = 0
-        self.last_record = record
+        record = self.last_record = outcome.record
         for e in outcome.events:
             self.emit(*e, t_s, data=getattr(e, "data", None))
         self.recorder.write("/qtsd/cycle", t_s, record)
@@ -183,6 +186,16 @@ class Runner:
         started = time.perf_counter()
         self.cycle.between_cycles()
         self._between_cycles_s = time.perf_counter() - started
+
+    def _timing(self) -> dict | None:
+        """The record's timing fields of the cycle being written (None on a virtual clock): the clock's,
+        the cycle number, the deadlines skipped just before it and the deferred work after the last one."""
+        timing = self.clock.timing(self.k, self._start)
+        if timing is None:
+            return None
+        self.last_timing = timing
+        return {**timing, "cycle": self.k, "skipped_deadlines": self._skipped_before_next,
+                "between_cycles_s": self._between_cycles_s}
 
     def _overrun_cause(self, k: int, start, now_wall: float) -> str:
         """Why cycle k ended past the next deadline: a long cycle, a late start (the machine, a serve turn),
@@ -224,7 +237,7 @@ class Runner:
         self.emit("reconnect", f"driver {self.config.driver.kind} reopened", t_s)
 
 
-def recorder_emit(recorder, clock):
+def recorder_emit(recorder: Recorder | None, clock: Clock):
     """The event path of a run without a journal: the log only, stamped with the plant time by default."""
     recorder = recorder or NoRecorder()
 
@@ -234,7 +247,8 @@ def recorder_emit(recorder, clock):
     return emit
 
 
-def dry_runner(config: Config, driver: Driver, controller, clock: VirtualClock, recorder, scenario, *,
+def dry_runner(config: Config, driver: Driver, controller: Controller, clock: VirtualClock, recorder: Recorder | None,
+               scenario, *,
                observers: tuple[Observer, ...] = (), setpoint_m=None, schedule=None) -> Runner:
     """The runner of a dry run or a rehearsal: virtual clock, the driver kept open, commits every 75 cycles."""
     from qtsd.safety.layer import SafetyLayer

@@ -146,28 +146,30 @@ def test_a_transmitter_frozen_while_the_operator_changes_a_pump_is_stuck_within_
     assert flagged_s is not None and flagged_s - 600.0 <= n * 4.0, flagged_s
 
 
-def test_the_input_step_comes_from_the_driver_or_its_documented_format(region, comedi_library):
+def test_the_input_step_is_the_drivers_own_from_its_documented_format(region, comedi_library):
     from drivers import make_driver
     from qtsd.config import parse_config
-    from qtsd.runtime.cycle import input_resolution_v
 
     config = Config()
-    assert input_resolution_v(SimDriver(DEFAULT_SCENARIO, config, VirtualClock()), config) == 5.0 / 2 ** 16
+    assert SimDriver(DEFAULT_SCENARIO, config, VirtualClock()).input_resolution_v == 5.0 / 2 ** 16
     coarse = Config().model_copy(update={"driver": DriverSection(adc_bits=12)})
-    assert input_resolution_v(SimDriver(DEFAULT_SCENARIO, coarse, VirtualClock()), coarse) == 5.0 / 2 ** 12
+    assert SimDriver(DEFAULT_SCENARIO, coarse, VirtualClock()).input_resolution_v == 5.0 / 2 ** 12
     # ADAM-4017+: mA in engineering units, +dd.ddd, so 1 uA at +-20 mA (ADAM-5000/TCP and ADAM-4000
     # manuals, appendix B.1, analog input formats), across the 220 ohm shunt the driver multiplies by.
     adam = parse_config({"driver": {"kind": "adam", "port": "/dev/null"}})
-    assert input_resolution_v(make_driver(adam), adam) == pytest.approx(1e-6 * 220.0)
+    assert make_driver(adam).input_resolution_v == pytest.approx(1e-6 * 220.0)
+    shunt = parse_config({"driver": {"kind": "adam", "port": "/dev/null"}, "sensors": {"shunt_resistance_ohm": 250.0}})
+    assert make_driver(shunt).input_resolution_v == pytest.approx(1e-6 * 250.0)
     # DAQNavi: the USB-4716's 16 bits over the configured range.
     daqnavi = parse_config({"driver": {"kind": "daqnavi", "input_range": "0-10V"}})
-    assert input_resolution_v(make_driver(daqnavi), daqnavi) == pytest.approx(10.0 / 2 ** 16)
+    assert make_driver(daqnavi).input_resolution_v == pytest.approx(10.0 / 2 ** 16)
     # Comedi: the board's own range / maxdata, known once open (the double: 16 bits, 0-5 V picked).
     comedi = parse_config({"driver": {"kind": "comedi", "device": str(region.path), "library": str(comedi_library)}})
     driver = make_driver(comedi)
-    assert input_resolution_v(driver, comedi) is None
+    assert driver.input_resolution_v is None
     driver.open()
     try:
-        assert input_resolution_v(driver, comedi) == pytest.approx(5.0 / 65535)
+        assert driver.input_resolution_v == pytest.approx(5.0 / 65535)
     finally:
         driver.close()
+
