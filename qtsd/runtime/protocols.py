@@ -7,12 +7,13 @@ and NoRecorder are recorders, the virtual and the monotonic clocks are clocks.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, Protocol, Sequence, runtime_checkable
 
 if TYPE_CHECKING:
     from qtsd.runtime.clock import Start
 
 
+@runtime_checkable
 class Controller(Protocol):
     """Levels in, pump flows out (qtsd.control): pure, no I/O, no clock."""
 
@@ -30,10 +31,10 @@ class Controller(Protocol):
         """Work that can wait until the outputs are written (a re-linearisation's rebuild)."""
 
 
+@runtime_checkable
 class Recorder(Protocol):
-    """Where the run goes: one message per topic and time, events, commits. A write error sets ``fault``."""
-
-    fault: str | None
+    """Where the run goes: one message per topic and time, events, commits (the daemon's also says its
+    ``fault``, which its observer reads; closing is the caller's, after the loop)."""
 
     def write(self, topic: str, t_s: float, message: dict) -> None:
         """One message on ``topic`` at plant time ``t_s``."""
@@ -44,10 +45,8 @@ class Recorder(Protocol):
     def commit(self) -> None:
         """Make what was written so far survive a crash."""
 
-    def close(self, wait_s: float = 0.0) -> None:
-        """Finish the log."""
 
-
+@runtime_checkable
 class Clock(Protocol):
     """Where the k-th cycle starts, in plant seconds (qtsd.runtime.clock)."""
 
