@@ -76,3 +76,18 @@ def test_the_runner_calls_the_three_phases_in_order():
                       and isinstance(n.func, ast.Attribute) and isinstance(n.func.value, ast.Name)
                       and n.func.value.id == "cycle")
     assert [name for _, name in on_cycle] == list(PHASES)
+
+
+def test_the_record_is_made_in_the_write_phase_only():
+    # issue 23: the runner used to add its timing fields to the cycle's record afterwards; it now hands
+    # them to the write phase, and nothing in the runtime stores into a record after it is made.
+    stores = []
+    for path, tree in _modules():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Subscript) and isinstance(node.ctx, ast.Store) \
+                    and isinstance(node.value, ast.Name) and node.value.id == "record":
+                stores.append(f"{path.name}:{node.lineno}")
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "update" \
+                    and isinstance(node.func.value, ast.Name) and node.func.value.id == "record":
+                stores.append(f"{path.name}:{node.lineno}")
+    assert not stores, stores
