@@ -10,8 +10,10 @@ module keeps beside its driver:
 
 A new driver is one module and one line in REGISTRY (and its entry in
 tests/test_driver_contract.py). qtsd.config builds its ``driver`` union from
-REGISTRY, so a driver module must not import qtsd.config or qtsd.sim.scenario at
-its top (they import it); qtsd.section has what a section needs.
+REGISTRY, so a driver module must not import qtsd.config or qtsd.scenario, not
+even inside a function (they are above drivers in the layers, docs/developer/layers.md);
+qtsd.section has what a section needs, and the driver reads the configuration
+and scenario it is given by their fields.
 """
 
 from __future__ import annotations

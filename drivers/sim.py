@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Callable, Literal, Sequence
+from typing import Annotated, Callable, Literal, Sequence
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -32,9 +32,11 @@ from qtsd.section import BaseDriverSection, Volts
 
 from .base import Driver, DriverError
 
-if TYPE_CHECKING:  # qtsd.config and qtsd.sim.scenario build on this module's section (the driver registry)
-    from qtsd.config import Config
-    from qtsd.sim.scenario import Scenario
+# The configuration (qtsd.config.Config) and the scenario (qtsd.scenario.Scenario) this driver is given sit
+# above drivers/ in the layers (docs/developer/layers.md): the configuration builds its [driver] union from
+# this module's section. So neither is imported here, not even for annotations: the driver reads their
+# fields, and tells the scenario's events apart by ``kind``, the key each event has in the scenario file.
+_STEPS = ("outlet_area", "leak")  # the events that change the water's physics, applied once at their time
 
 
 class SimDriverSection(BaseDriverSection):
@@ -66,7 +68,7 @@ class SimulatedPlant:
     flows_m3s: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, config: Config) -> "SimulatedPlant":
+    def from_scenario(cls, scenario, config) -> "SimulatedPlant":
         """The controller's geometry with the scenario's true split ratios and holes."""
         truth = scenario.plant
         params = config.model.tanks().with_changes(
@@ -91,9 +93,7 @@ class SimDriver(Driver):
 
     name = "sim"
 
-    def __init__(self, scenario: Scenario, config: Config, clock: Callable[[], float]):
-        from qtsd.sim.scenario import DaqError, Leak, OutletArea, PumpFail, SensorBias, SensorOpen, SensorStuck
-
+    def __init__(self, scenario, config, clock: Callable[[], float]):
         scenario.check_fits(config)  # a level above the tank top or a hole wider than the tank
         self._clock = clock
         self._sensors = config.sensors
@@ -121,14 +121,13 @@ class SimDriver(Driver):
         self._commanded_v = (0.0, 0.0)
 
         events = sorted(scenario.event, key=lambda e: e.at_s)
-        # Events that change the water's physics, applied once at their time.
-        self._steps = [e for e in events if isinstance(e, (OutletArea, Leak))]
+        self._steps = [e for e in events if e.kind in _STEPS]
         self._next_step = 0
-        self._pump_fails = [e for e in events if isinstance(e, PumpFail)]
-        self._daq_errors = [e for e in events if isinstance(e, DaqError)]
-        self._opens = [e for e in events if isinstance(e, SensorOpen)]
-        self._stucks = [e for e in events if isinstance(e, SensorStuck)]
-        self._biases = [e for e in events if isinstance(e, SensorBias)]
+        self._pump_fails = [e for e in events if e.kind == "pump_fail"]
+        self._daq_errors = [e for e in events if e.kind == "daq_error"]
+        self._opens = [e for e in events if e.kind == "sensor_open"]
+        self._stucks = [e for e in events if e.kind == "sensor_stuck"]
+        self._biases = [e for e in events if e.kind == "sensor_bias"]
         # The integration is split wherever the flows or the holes change.
         breaks = {e.at_s for e in self._steps}
         breaks |= {t for e in self._pump_fails for t in (e.at_s, e.at_s + e.duration_s)}
@@ -215,12 +214,10 @@ class SimDriver(Driver):
         return t
 
     def _apply_steps(self, t_s: float) -> None:
-        from qtsd.sim.scenario import OutletArea
-
         while self._next_step < len(self._steps) and self._steps[self._next_step].at_s <= t_s:
             e = self._steps[self._next_step]
             i = e.tank - 1
-            if isinstance(e, OutletArea):
+            if e.kind == "outlet_area":
                 areas = list(self.plant.params.outlet_areas_m2)
                 areas[i] = e.area_m2
                 self.plant.params = self.plant.params.with_changes(outlet_areas_m2=tuple(areas))
@@ -254,7 +251,7 @@ class SimDriver(Driver):
         return self._adc_lo_v + code * self._adc_step_v
 
 
-def build(config: Config, scenario: Scenario | None = None, clock: Callable[[], float] | None = None) -> SimDriver:
+def build(config, scenario=None, clock: Callable[[], float] | None = None) -> SimDriver:
     """The registry's factory (drivers.make_driver): the simulated DAQ on ``scenario``'s plant at ``clock``'s time."""
     missing = [name for name, given in (("scenario", scenario), ("clock", clock)) if given is None]
     if missing:

@@ -18,10 +18,11 @@ from pydantic import Discriminator, Field, Tag, ValidationError, model_validator
 
 from drivers import driver_kinds, driver_section
 
+from qtsd import DEFAULT_SOCKET_PATH
 from qtsd.errors import ConfigError
-from qtsd.plant.physics import TankParameters
-from qtsd.service.control_socket import DEFAULT_SOCKET_PATH
-from qtsd.section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts  # also taken from here (qtsd.sim.scenario)
+from qtsd.plant.physics import TankParameters, setpoint_feasible
+from qtsd.plant.signals import flow_for_volts
+from qtsd.section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts  # also taken from here (qtsd.scenario)
 
 NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (NAMUR NE43)
 
@@ -433,8 +434,6 @@ class Config(Section):
         period_s = self.controller.period_s
         if saf.stall_s is not None and saf.stall_s > period_s:
             raise ValueError(f"safety.stall_s ({saf.stall_s}) must not exceed controller.period_s ({period_s})")
-        from qtsd.plant.signals import flow_for_volts  # signals.py builds on this module
-
         pumps = self.pumps
         full_flows_m3s = flow_for_volts((pumps.output_max_v, pumps.output_max_v), pumps)
         for name, q in zip("AB", full_flows_m3s):
@@ -446,8 +445,6 @@ class Config(Section):
                 )
         self.driver.check_with(self)  # a driver's own rules against the other sections
         if self.service.initial_setpoint_m is not None:
-            from qtsd.tools.check import setpoint_feasible  # check.py builds on this module
-
             h2, h4 = self.service.initial_setpoint_m
             why = setpoint_feasible(h2, h4, self.model.tanks(), self)
             if why is not None:

@@ -106,7 +106,7 @@ def _validate_config(config_doc: dict, where: str):
 
 
 def _validate_scenario(scenario_doc: dict, config, where: str):
-    from qtsd.sim.scenario import parse_scenario
+    from qtsd.scenario import parse_scenario
 
     scenario = parse_scenario(scenario_doc, f"{where}scenario")
     scenario.check_fits(config, f"{where}scenario")

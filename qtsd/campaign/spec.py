@@ -212,7 +212,7 @@ def _path(spec_path: Path, value, key: str) -> Path:
 
 def load_spec(path: str | Path) -> CampaignSpec:
     """The spec of ``path`` with its base documents read, or one ConfigError naming the key."""
-    from qtsd.sim.scenario import DEFAULT_SCENARIO
+    from qtsd.scenario import DEFAULT_SCENARIO
 
     path = Path(path)
     doc = load_toml(path)

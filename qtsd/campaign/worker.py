@@ -48,7 +48,7 @@ def gain_sign(gamma_a: float, gamma_b: float) -> float:
 
 def true_plant_at(scenario, config, t_s: float):
     """The true plant's tanks and leak areas once the events up to ``t_s`` have taken effect."""
-    from qtsd.sim.scenario import Leak, OutletArea
+    from qtsd.scenario import Leak, OutletArea
 
     truth = scenario.plant
     tanks = config.model.tanks().with_changes(gamma_a=truth.gamma_a, gamma_b=truth.gamma_b,
@@ -65,12 +65,11 @@ def true_plant_at(scenario, config, t_s: float):
 def setpoint_reachable(h2_m: float, h4_m: float, scenario, config, t_s: float) -> bool | None:
     """Whether (h2, h4) is a steady state of the true plant at ``t_s`` within the flow and level limits.
 
-    As `qtsd check` judges the model (qtsd.tools.check.setpoint_feasible), on the true split, holes and
+    As `qtsd check` judges the model (qtsd.plant.physics.setpoint_feasible), on the true split, holes and
     leaks. A leak from T2 or T4 drains at the same level as the outlet, so it adds to its area; a leak
     from T1 or T3 needs the balance of eq. (1) solved for the upper level. None: not judged (a wall removed).
     """
-    from qtsd.plant.physics import level_rates
-    from qtsd.tools.check import setpoint_feasible
+    from qtsd.plant.physics import level_rates, setpoint_feasible
 
     if scenario.plant.wall_removed_t1_t2 or scenario.plant.wall_removed_t3_t4:
         return None
@@ -127,7 +126,7 @@ def execute_run(run_id: str, scenario_doc: dict, config_doc: dict, logs: bool = 
     """Run one dry run on this worker; never raises for the run's own failure (the row says it)."""
     from qtsd.config import parse_config
     from qtsd.sim.dry_run import run_scenario
-    from qtsd.sim.scenario import parse_scenario
+    from qtsd.scenario import parse_scenario
 
     started = time.perf_counter()
     row = {"run_id": run_id, "status": "ok", "error": None}
@@ -161,6 +160,6 @@ def probe() -> str:
     import qtsd
     import qtsd.config  # noqa: F401
     import qtsd.sim.dry_run  # noqa: F401
-    import qtsd.sim.scenario  # noqa: F401
+    import qtsd.scenario  # noqa: F401
 
     return getattr(qtsd, "__version__", "unknown")

@@ -6,9 +6,10 @@ import json
 import os
 
 # Only what the client runs: not qtsd.config (pydantic, and scipy through the plant's physics) nor numpy.
+from qtsd import DEFAULT_SOCKET_PATH
 from qtsd.errors import QtsdError
-from qtsd.runtime.mode import OPERATOR_MODES
-from qtsd.service.control_socket import DEFAULT_SOCKET_PATH, request
+from qtsd.mode import OPERATOR_MODES
+from qtsd.service.control_socket import request
 
 DEFAULT_SOCKET = DEFAULT_SOCKET_PATH  # the daemon's default (ServiceSection takes it from there too)
 

@@ -46,7 +46,7 @@ def _cmd_check(args) -> int:
 def _cmd_sim(args) -> int:
     from qtsd.config import load_config
     from qtsd.control.model import build_linear_model
-    from qtsd.sim.scenario import load_scenario
+    from qtsd.scenario import load_scenario
     from qtsd.sim.dry_run import format_summary, run_scenario
 
     config = load_config(args.config)
@@ -121,7 +121,7 @@ def _cmd_campaign(args) -> int:
 def _cmd_rehearse(args) -> int:
     from qtsd.config import load_config
     from qtsd.identify import EXPERIMENTS, rehearse
-    from qtsd.sim.scenario import load_scenario
+    from qtsd.scenario import load_scenario
 
     config = load_config(args.config)
     scenario = load_scenario(args.scenario, config)
@@ -170,7 +170,7 @@ def _cmd_run(args) -> int:
 
     config = load_config(args.config)
     if args.scenario:  # refused here with its path, before the daemon starts
-        from qtsd.sim.scenario import load_scenario
+        from qtsd.scenario import load_scenario
 
         load_scenario(args.scenario, config)
     options = Options(speed=args.speed, log_path=args.log, log_dir=args.log_dir, socket_path=args.socket,
@@ -246,7 +246,7 @@ def _cmd_repair(args) -> int:
 def _cmd_plant(args) -> int:
     from qtsd.config import load_config
     from qtsd.sim.hil import run_plant
-    from qtsd.sim.scenario import load_scenario
+    from qtsd.scenario import load_scenario
 
     config = load_config(args.config)
     scenario = load_scenario(args.scenario, config)

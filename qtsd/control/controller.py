@@ -18,7 +18,7 @@ from scipy.linalg import solve_discrete_are
 
 from qtsd.config import Config
 from qtsd.errors import DesignError
-from qtsd.runtime.record import step_record
+from qtsd.record import step_record
 from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
                                  linear_model_at)
 from qtsd.control.mpc import MpcQp, MpcWeights
@@ -66,7 +66,7 @@ class StepResult:
     demand_flows_m3s: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
 
     def record(self) -> dict:
-        """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.runtime.record)."""
+        """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
         return step_record(self)
 
 

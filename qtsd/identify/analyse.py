@@ -27,7 +27,7 @@ import numpy as np
 from qtsd.config import Config
 from qtsd.errors import QtsdError
 from qtsd.recording.reader import field_array
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.identify.fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of, shared_slope_fit
 
 DRAIN_MIN_LEVEL_M = 0.010  # below 10 mm the noise of sqrt(h) and the outlet's entry losses dominate

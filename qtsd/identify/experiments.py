@@ -20,7 +20,7 @@ from qtsd.errors import QtsdError
 
 if TYPE_CHECKING:  # names for the annotations only: the parser reads EXPERIMENTS without loading these
     from qtsd.config import Config
-    from qtsd.sim.scenario import PlantTruth, Scenario
+    from qtsd.scenario import PlantTruth, Scenario
 
 
 @dataclass(frozen=True)

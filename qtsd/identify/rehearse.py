@@ -24,8 +24,8 @@ from qtsd.recording.writer import Recorder
 from qtsd.runtime.clock import VirtualClock
 from qtsd.runtime.metadata import run_metadata
 from qtsd.runtime.runner import dry_runner
-from qtsd.sim.scenario import Scenario
-from qtsd.service.commands import Experiment
+from qtsd.scenario import Scenario
+from qtsd.runtime.commands import Experiment
 from qtsd.identify.experiments import Plan, plan
 
 

@@ -148,7 +148,7 @@ def run_live(args) -> int:
     if args.allow_control:
         if not args.token_file:
             raise QtsdError("--allow-control needs --token-file FILE (readable by the operators' group only)")
-        from qtsd.cli.ctl import DEFAULT_SOCKET
+        from qtsd import DEFAULT_SOCKET_PATH as DEFAULT_SOCKET
 
         socket_path = args.socket or os.environ.get("QTSD_SOCKET") or DEFAULT_SOCKET
         control = Control(read_token(args.token_file), socket_path)

@@ -18,7 +18,7 @@ from prometheus_client.exposition import generate_latest
 from prometheus_client.registry import CollectorRegistry
 
 from qtsd.live.state import LiveState
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 
 TANKS = ("T1", "T2", "T3", "T4")
 PUMPS = ("A", "B")

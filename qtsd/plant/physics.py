@@ -154,6 +154,26 @@ def flows_for_setpoint(h2_m: float, h4_m: float, p: TankParameters):
     return q, levels
 
 
+def setpoint_feasible(h2_m: float, h4_m: float, tanks: TankParameters, config) -> str | None:
+    """None when (h2, h4) is a steady state within the flow and level limits, else the reason.
+
+    ``config`` is the configuration (qtsd.config.Config); only its ``limits`` are read. Plant logic that
+    the configuration, the control protocol, `qtsd check` and the campaigns all apply, so it lives here.
+    """
+    lim = config.limits
+    if not (lim.level_min_m <= h2_m <= lim.level_max_m and lim.level_min_m <= h4_m <= lim.level_max_m):
+        return f"outside the level limits [{lim.level_min_m}, {lim.level_max_m}] m"
+    try:
+        q, h = flows_for_setpoint(h2_m, h4_m, tanks)
+    except ValueError as e:
+        return str(e)
+    if np.any(q < lim.flow_min_m3s) or np.any(q > lim.flow_max_m3s):
+        return f"needs pump flows {np.round(q * 1e6, 3).tolist()} ml/s, outside the flow limits"
+    if np.any(h < lim.level_min_m) or np.any(h > lim.level_max_m):
+        return f"needs levels {np.round(h, 4).tolist()} m, outside the level limits"
+    return None
+
+
 def linearise(levels_m, p: TankParameters):
     """Continuous model (9), corrected per ERRATA.md, at a steady state h0.
 

@@ -1,7 +1,10 @@
 """Signal conversion between the DAQ's volts and the controller's levels and flows.
 
 Pure functions, no I/O and no clock; every driver (sim, USB-4716, Comedi,
-ADAM) hands its volts to these, so they take config sections, not a driver.
+ADAM) hands its volts to these, so they take the calibrations, not a driver:
+the configuration's [sensors] and [pumps] sections (qtsd.config), as read
+here through the two Protocols below (the plant is below the configuration
+in the layers, docs/developer/layers.md).
 
 Level channels: voltage across the shunt -> loop current -> NAMUR NE43
 status -> level through the two-point calibration of each transmitter.
@@ -18,9 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
-
-from qtsd.config import PumpsSection, SensorsSection
+from typing import Protocol, Sequence
 
 # NAMUR NE43 status of a 4-20 mA loop current.
 OK = "ok"  # 3.8-20.5 mA inclusive: a measurement
@@ -34,6 +35,36 @@ NE43_FAIL_ABOVE_A = 21.0e-3
 
 LOOP_ZERO_A = 4.0e-3  # current at the level_at_4ma_m calibration point
 LOOP_SPAN_A = 16.0e-3  # 4 mA to 20 mA
+
+
+class SensorsSection(Protocol):
+    """The level transmitters' calibration, as [sensors] of the configuration gives it."""
+
+    @property
+    def shunt_resistance_ohm(self) -> float: ...
+    @property
+    def level_at_4ma_m(self) -> Sequence[float]: ...
+    @property
+    def level_at_20ma_m(self) -> Sequence[float]: ...
+    @property
+    def level_polynomial_ma_to_m(self) -> Sequence[Sequence[float]]: ...
+
+
+class PumpsSection(Protocol):
+    """The pumps' drive calibration and the output range, as [pumps] of the configuration gives it."""
+
+    @property
+    def zero_flow_voltage_v(self) -> Sequence[float]: ...
+    @property
+    def flow_per_volt_m3s(self) -> Sequence[float]: ...
+    @property
+    def output_min_v(self) -> float: ...
+    @property
+    def output_max_v(self) -> float: ...
+    @property
+    def flow_table_v(self) -> Sequence[Sequence[float]]: ...
+    @property
+    def flow_table_m3s(self) -> Sequence[Sequence[float]]: ...
 
 
 def shunt_currents_a(volts: Sequence[float], shunt_resistance_ohm: float) -> tuple[float, ...]:

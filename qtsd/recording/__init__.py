@@ -1,8 +1,9 @@
 """The MCAP flight recorder and everything that reads its logs back.
 
-record.py lives in qtsd/runtime (the cycle record is built there); this package writes and reads it.
+The cycle record's table is qtsd/record.py (the controller fills its part); this package writes and reads it.
 writer.py      one MCAP file: JSON messages, one JSON Schema per channel, a chunk per cycle
-rotation.py    the daemon's run directory: rotated files, retention, a full disk that never stops control
+rotation.py    the daemon's run directory: rotated files, retention, a full disk that never stops control;
+               and the daemon's one file of --log FILE with the same promise
 compaction.py  closed files rewritten with large chunks and a summary; repair of a killed file
 logfile.py     an MCAP file walked record by record, keeping every chunk that can be read
 tail.py        a file still being written, read record by record as it grows (qtsd live follows the log with it)

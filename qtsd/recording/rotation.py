@@ -24,6 +24,8 @@ repaired the same way when the next run starts, and those it left before
 their first cycle (a kill as it opened a file) are removed. Every file is
 written under its lock (qtsd.recording.writer.open_held), and retention
 deletes only what no writer holds: a running compaction's temporary stays.
+
+`qtsd run --log FILE` records in one file instead (``SingleFileRecorder``), with the same promise.
 """
 
 from __future__ import annotations
@@ -283,3 +285,38 @@ class RotatingRecorder:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class SingleFileRecorder:
+    """The daemon's recorder in one file (`qtsd run --log FILE`), with the rotating recorder's promise: a write
+    error sets ``fault`` and stops recording, never raises into the loop."""
+
+    def __init__(self, recorder: Recorder):
+        self._recorder: Recorder | None = recorder
+        self.fault: str | None = None
+
+    def _guard(self, call, *args) -> None:
+        if self._recorder is None:
+            return
+        try:
+            call(*args)
+        except OSError as e:
+            self.fault = f"{self._recorder.path}: {e.strerror or e}; recording stopped"
+            self._recorder.abandon()  # what was committed stays readable
+            self._recorder = None
+
+    def write(self, topic: str, t_s: float, message: dict) -> None:
+        try:
+            self._guard(lambda: self._recorder.write(topic, t_s, message))
+        except ValueError as e:  # a number JSON cannot hold: drop that message, say so, keep recording
+            if topic != "/qtsd/event":
+                self.event(t_s, "recording_error", f"a {topic} message was dropped: {e}")
+
+    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
+        self._guard(lambda: self._recorder.event(t_s, kind, detail, data))
+
+    def commit(self) -> None:
+        self._guard(lambda: self._recorder.commit())
+
+    def close(self, wait_s: float = 0.0) -> None:
+        self._guard(lambda: self._recorder.close())

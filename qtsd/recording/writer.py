@@ -33,8 +33,8 @@ from qtsd.runtime.events import DATA_SCHEMA, to_logged
 LOG_FORMAT_KEY = "log_format"
 LOG_FORMAT = "2"
 
-from qtsd.runtime.record import CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMPS, SETPOINT, STR, TANKS  # noqa: F401 (re-exported)
-from qtsd.runtime.record import keyed as _keyed
+from qtsd.record import CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMPS, SETPOINT, STR, TANKS  # noqa: F401 (re-exported)
+from qtsd.record import keyed as _keyed
 
 # Per channel, the vector fields: the in-memory list's order is the order of the keys.
 VECTORS: dict[str, dict[str, tuple[str, ...]]] = {
@@ -46,7 +46,7 @@ ROWS: dict[str, dict[str, tuple[str, ...]]] = {"/qtsd/cycle": {f.name: f.rows fo
 # Fields that are None in memory when there is nothing to say: left out of the message.
 OPTIONAL_NONE = ("fault", "fallback")
 
-# Built from qtsd.runtime.record.CYCLE_FIELDS: a field of the record is one row there.
+# Built from qtsd.record.CYCLE_FIELDS: a field of the record is one row there.
 CYCLE_SCHEMA = {
     "title": "qtsd.Cycle",
     "description": "One control cycle: what the controller saw, thought and did. Levels in m, flows in m^3/s. "

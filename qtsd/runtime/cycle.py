@@ -29,7 +29,7 @@ from drivers import Driver, DriverError
 from qtsd.config import Config
 from qtsd.control.controller import OffsetFreeMpc, SaturatedLqr
 from qtsd.control.mpc import UNCONSTRAINED
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.safety.layer import CHANNELS, SafetyLayer
 from qtsd.plant.signals import convert_channels, flow_for_volts, volts_for_flow
 

@@ -17,9 +17,9 @@ import json
 import math
 from typing import get_args
 
-from qtsd.sim.scenario import Event as ScenarioEvent
+from qtsd.scenario import Event as ScenarioEvent
 
-from qtsd.runtime.record import NUM, PUMPS, SETPOINT, STR  # the keys and types of the cycle's form 2 too
+from qtsd.record import NUM, PUMPS, SETPOINT, STR  # the keys and types of the cycle's form 2 too
 from qtsd.safety.alarms import STATES as ALARM_STATES
 
 # The payload fields that are a list in memory and an object per pump or level in the log.
@@ -48,7 +48,7 @@ DATA_SCHEMA = {
         "flows_m3s": _FLOWS,
         "hold_s": NUM,
         "why": STR,  # experiment_end: complete, cancelled by a mode command, ...
-        # scenario events (qtsd.sim.scenario): which part, how much, how long
+        # scenario events (qtsd.scenario): which part, how much, how long
         "tank": _whole(1, 4),
         "channel": _whole(1, 4),
         "pump": _whole(1, 2),
@@ -129,7 +129,7 @@ def experiment_end(name: str, why: str) -> tuple[str, dict]:
 
 
 def command(cmd) -> tuple[str, dict]:
-    """(detail, data) of an accepted operator command (qtsd.service.commands: setpoint, mode, reset, ack)."""
+    """(detail, data) of an accepted operator command (qtsd.runtime.commands: setpoint, mode, reset, ack)."""
     if hasattr(cmd, "setpoint_m"):
         h2, h4 = cmd.setpoint_m
         return (f"setpoint h2 {h2 * 1e3:.4g} mm, h4 {h4 * 1e3:.4g} mm",
@@ -149,7 +149,7 @@ def command(cmd) -> tuple[str, dict]:
 
 
 def scenario_event(event) -> tuple[str, dict]:
-    """(detail, data) of a scenario event (qtsd.sim.scenario) as it happens."""
+    """(detail, data) of a scenario event (qtsd.scenario) as it happens."""
     data = event.model_dump(exclude={"kind", "at_s"})
     return _SCENARIO_SENTENCES[event.kind].format(**data), data
 

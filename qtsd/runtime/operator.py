@@ -12,12 +12,11 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from qtsd.runtime import events
+from qtsd.runtime import commands, events
 from qtsd.config import Config
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.safety import explain
 from qtsd.safety.layer import PUMPS, SafetyLayer
-from qtsd.service import commands
 
 Emit = Callable[..., None]  # emit(kind, detail, t_s=None, data=None)
 

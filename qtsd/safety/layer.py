@@ -64,7 +64,7 @@ from qtsd.safety.hold import GainMismatchResponse
 from qtsd.config import Config
 from qtsd.plant.physics import level_derivatives
 from qtsd.plant.signals import FAILED, OK, ChannelReading, convert_channels
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 
 TANKS = ("T1", "T2", "T3", "T4")
 PUMPS = ("A", "B")

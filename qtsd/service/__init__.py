@@ -2,7 +2,6 @@
 
 daemon.py          the shell: start-up checks, signals, the realtime scheduler, notify, the socket, stop
 control_socket.py  the operator's Unix socket: line-delimited JSON, bounded, served between cycles
-commands.py        the protocol: a request parsed and checked into a command
 notify.py          sd_notify (READY, WATCHDOG, STATUS, STOPPING)
 journal.py         structlog to stderr through a bounded queue: a broken journal never stops the loop
 """

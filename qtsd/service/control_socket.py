@@ -24,8 +24,6 @@ from typing import Callable
 
 from qtsd.errors import QtsdError
 
-# The daemon's default (service.socket_path), here so that `qtsd ctl` knows it without loading the configuration
-DEFAULT_SOCKET_PATH = "/run/qtsd/control.sock"
 MAX_PENDING_REPLY_BYTES = 256 * 1024  # a client that does not read its replies is dropped beyond this
 REQUEST_TIMEOUT_S = 5.0  # an incomplete request older than this is dropped (a slow drip holds no slot)
 MAX_NESTING = 8  # the deepest request (experiment > steps > step > flows) is 4 levels

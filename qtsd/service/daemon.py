@@ -34,7 +34,7 @@ from qtsd.control import build_controller
 from qtsd.runtime.cycle import ControlCycle
 from qtsd.errors import QtsdError
 from qtsd.recording.writer import Recorder
-from qtsd.recording.rotation import RotatingRecorder
+from qtsd.recording.rotation import RotatingRecorder, SingleFileRecorder
 from qtsd.runtime.clock import MonotonicClock
 from qtsd.runtime.metadata import run_metadata
 from qtsd.runtime.operator import Operator
@@ -42,7 +42,7 @@ from qtsd.runtime.reconnect import Reconnect
 from qtsd.runtime.runner import Runner
 from qtsd.safety import explain
 from qtsd.safety.layer import SafetyLayer
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.plant.signals import OK, convert_channels, volts_for_flow
 from qtsd.service.control_socket import ControlServer
 from qtsd.service.journal import writer_of
@@ -176,7 +176,7 @@ class Daemon:
         """
         if self.options.log_path:
             try:
-                return _SingleFile(Recorder(self.options.log_path, time.time_ns(), self.metadata))
+                return SingleFileRecorder(Recorder(self.options.log_path, time.time_ns(), self.metadata))
             except OSError as e:
                 raise QtsdError(f"log {self.options.log_path}: {e.strerror or e}") from None
         directory = self.options.log_dir or self.config.recorder.directory
@@ -413,37 +413,3 @@ def serve(config: Config, options: Options, scenario_path: str | None, log) -> i
     finally:
         daemon.shutdown()
     return 0
-
-
-class _SingleFile:
-    """One Recorder file with the rotating recorder's promise: a write error sets ``fault``, never raises."""
-
-    def __init__(self, recorder: Recorder):
-        self._recorder: Recorder | None = recorder
-        self.fault: str | None = None
-
-    def _guard(self, call, *args) -> None:
-        if self._recorder is None:
-            return
-        try:
-            call(*args)
-        except OSError as e:
-            self.fault = f"{self._recorder.path}: {e.strerror or e}; recording stopped"
-            self._recorder.abandon()  # what was committed stays readable
-            self._recorder = None
-
-    def write(self, topic: str, t_s: float, message: dict) -> None:
-        try:
-            self._guard(lambda: self._recorder.write(topic, t_s, message))
-        except ValueError as e:  # a number JSON cannot hold: drop that message, say so, keep recording
-            if topic != "/qtsd/event":
-                self.event(t_s, "recording_error", f"a {topic} message was dropped: {e}")
-
-    def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
-        self._guard(lambda: self._recorder.event(t_s, kind, detail, data))
-
-    def commit(self) -> None:
-        self._guard(lambda: self._recorder.commit())
-
-    def close(self, wait_s: float = 0.0) -> None:
-        self._guard(lambda: self._recorder.close())

@@ -20,9 +20,9 @@ from qtsd.recording.writer import Recorder
 from qtsd.runtime.clock import VirtualClock
 from qtsd.runtime.cycle import SOLVED
 from qtsd.runtime.metadata import run_metadata
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.runtime.runner import dry_runner
-from qtsd.sim.scenario import Scenario
+from qtsd.scenario import Scenario
 
 SETTLED_WINDOW_S = 100.0  # offsets are judged over the last 100 s of each setpoint segment
 GAIN_ALARM = "model_gain_mismatch"  # qtsd.safety.gain's alarm: in auto, the safe flows

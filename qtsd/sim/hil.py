@@ -27,7 +27,7 @@ from qtsd.config import Config, DriverSection
 from qtsd.errors import QtsdError
 from qtsd.runtime.clock import MonotonicClock
 from qtsd.runtime.metadata import run_metadata
-from qtsd.sim.scenario import Scenario
+from qtsd.scenario import Scenario
 
 LOG_PERIOD_S = 1.0  # the plant's true state is logged once a second
 

@@ -8,7 +8,7 @@ from qtsd.config import DISTURBANCE_MODELS, Config
 from qtsd.control import OffsetFreeMpc, SaturatedLqr
 from qtsd.control.model import (FLOW_SCALE, LEVEL_SCALE, LinearModel, disturbance_matrices, observed_levels,
                                 offset_free_conditions)
-from qtsd.plant.physics import TankParameters, flows_for_setpoint
+from qtsd.plant.physics import setpoint_feasible
 
 
 def mpc_closed_loop(ctl: OffsetFreeMpc) -> np.ndarray:
@@ -61,22 +61,6 @@ def condition_lines(config: Config, model: LinearModel) -> list[str]:
                    f"({', '.join(f'h{i + 1}' for i in (observed or range(4)))} corrected)")
         out += [f"    {'passed' if c.passed else 'FAILED'}  {c.name}" for c in conditions]
     return out
-
-
-def setpoint_feasible(h2_m: float, h4_m: float, tanks: TankParameters, config: Config) -> str | None:
-    """None when (h2, h4) is a steady state within the flow and level limits, else the reason."""
-    lim = config.limits
-    if not (lim.level_min_m <= h2_m <= lim.level_max_m and lim.level_min_m <= h4_m <= lim.level_max_m):
-        return f"outside the level limits [{lim.level_min_m}, {lim.level_max_m}] m"
-    try:
-        q, h = flows_for_setpoint(h2_m, h4_m, tanks)
-    except ValueError as e:
-        return str(e)
-    if np.any(q < lim.flow_min_m3s) or np.any(q > lim.flow_max_m3s):
-        return f"needs pump flows {np.round(q * 1e6, 3).tolist()} ml/s, outside the flow limits"
-    if np.any(h < lim.level_min_m) or np.any(h > lim.level_max_m):
-        return f"needs levels {np.round(h, 4).tolist()} m, outside the level limits"
-    return None
 
 
 def feasible_region_map(config: Config, columns: int = 34, rows: int = 17) -> list[str]:

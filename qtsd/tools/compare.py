@@ -20,9 +20,9 @@ import numpy as np
 
 from qtsd.config import Config, ObserverSection, load_config
 from qtsd.errors import ConfigError
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.sim.dry_run import SETTLED_WINDOW_S, RunSummary, run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.tools.plot import draw_flow_limits, pyplot
 
 MODELS = ("state", "input", "output")  # those that need no matrices: `mixed` is run from a configuration

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from qtsd.errors import QtsdError
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.recording.reader import field_array, read_run
 
 BAND_COLOURS = {"fault": "tab:red", "trip": "tab:orange", "alarm": "gold"}

@@ -25,10 +25,10 @@ from pathlib import Path
 
 # The rooms, lowest level first. Rooms on one level may import each other only along EDGES.
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("qtsd", "errors", "section"),
+    ("qtsd", "errors", "section", "mode", "record"),
     ("plant",),
     ("drivers",),
-    ("config",),
+    ("config", "scenario"),
     ("control", "safety"),
     ("runtime",),
     ("recording",),
@@ -40,6 +40,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
 # Declared one-way edges between rooms of one level (importer, imported). Each has its reason in
 # docs/developer/layers.md; an edge in both directions would be a cycle, which the test refuses anyway.
 EDGES: frozenset[tuple[str, str]] = frozenset({
+    ("record", "mode"),
+    ("scenario", "config"),
     ("safety", "control"),
     ("tools", "sim"),
     ("identify", "sim"),
@@ -72,6 +74,7 @@ def module_name(relative: Path) -> str:
 def find_modules(root: Path) -> dict[str, Path]:
     """Every module of the covered packages under root: its dotted name -> its path relative to root."""
     modules: dict[str, Path] = {}
+    _PACKAGES.clear()  # the rooms are those of the tree read last
     for package in PACKAGES:
         for path in sorted((root / package).rglob("*.py")):
             relative = path.relative_to(root)
@@ -129,7 +132,7 @@ def room_of(module: str) -> str:
     return "/".join(folders) if folders else parts[1]
 
 
-_PACKAGES: set[str] = set()  # the dotted names of the packages (folders with __init__.py), set by find_modules
+_PACKAGES: set[str] = set()  # the packages (folders with __init__.py) of the tree find_modules read last
 
 
 def level_of(room: str) -> int:

@@ -17,7 +17,7 @@ from helpers.fuzz_toml import run_cli
 
 from qtsd.config import load_config
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 RUNS = 8  # GRID_SPEC: 2 x 2 grid points x 2 samples
 

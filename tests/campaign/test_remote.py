@@ -17,7 +17,7 @@ from helpers.fuzz_toml import run_cli
 
 from qtsd.config import load_config
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 pytestmark = pytest.mark.slow  # starts processes or waits on the wall clock (tests/helpers/lanes.py)
 

@@ -8,7 +8,7 @@ import tomllib
 from qtsd.campaign.worker import execute_run, setpoint_reachable
 from qtsd.config import Config
 from qtsd.recording.reader import read_run
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 from conftest import ROOT
 

@@ -267,9 +267,9 @@ def test_a_long_period_names_period_s_and_its_bound_not_gamma(tmp_path, capsys):
 
 
 def test_the_initial_setpoint_is_refused_by_the_sockets_own_rule(tmp_path, capsys):
-    # The socket's `setpoint` command (qtsd/service/commands.py) refuses through check.setpoint_feasible;
+    # The socket's `setpoint` command (qtsd/runtime/commands.py) refuses through physics.setpoint_feasible;
     # the configuration gives the same reason. (0.18, 0.03) is within the level limits but not a steady state.
-    from qtsd.tools.check import setpoint_feasible
+    from qtsd.plant.physics import setpoint_feasible
 
     config = Config()
     why = setpoint_feasible(0.18, 0.03, config.model.tanks(), config)

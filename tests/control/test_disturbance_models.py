@@ -23,7 +23,7 @@ from qtsd.control import build_controller
 from qtsd.control.model import offset_free_conditions
 from qtsd.errors import ConfigError, DesignError
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import Scenario, load_scenario
+from qtsd.scenario import Scenario, load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 

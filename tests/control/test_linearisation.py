@@ -19,7 +19,7 @@ from qtsd.control.riccati import solve_dare
 from qtsd.errors import ConfigError
 from qtsd.plant.physics import discretise, integrate, level_derivatives, linearise, steady_state_levels
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 START = [0.1211, 0.0935, 0.0899, 0.0675]  # eq. (5) at the operating flows (ERRATA.md)
 FAR = (0.1425, 0.100)

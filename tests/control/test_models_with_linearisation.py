@@ -14,7 +14,7 @@ import pytest
 from qtsd.config import parse_config
 from qtsd.control.model import linear_model_at
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 SCENARIO = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "gamma-mismatch.toml"
 

@@ -16,7 +16,7 @@ from qtsd.control import OffsetFreeMpc
 from qtsd.errors import ConfigError
 from qtsd.plant.physics import integrate, steady_state_levels
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 SCENARIO = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "priority-h2.toml"
 

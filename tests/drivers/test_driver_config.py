@@ -14,7 +14,7 @@ from drivers.daqnavi import DaqNaviDriver
 from drivers.oversampling import Oversampled
 from drivers.sim import SimDriver
 from qtsd.config import DRIVER_KINDS, ConfigError, DriverSection, load_config, parse_config
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.section import BaseDriverSection
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
@@ -98,8 +98,8 @@ def test_every_registered_section_is_a_driver_section_whose_kind_is_its_name():
 @pytest.mark.slow
 def test_the_sections_and_the_drivers_import_in_either_order_without_a_cycle():
     # qtsd.config imports every driver module for its section; a driver module importing qtsd.config
-    # or qtsd.sim.scenario at its top would fail one of these orders.
-    for first in ["drivers.sim", "drivers.adam", "drivers.comedi", "drivers.daqnavi", "qtsd.sim.scenario", "qtsd.config"]:
+    # or qtsd.scenario at its top would fail one of these orders.
+    for first in ["drivers.sim", "drivers.adam", "drivers.comedi", "drivers.daqnavi", "qtsd.scenario", "qtsd.config"]:
         out = subprocess.run([sys.executable, "-c", f"import {first}, qtsd.config, drivers.sim"], capture_output=True,
                              text=True, timeout=60)
         assert out.returncode == 0, (first, out.stderr)

@@ -14,7 +14,7 @@ import pytest
 from drivers.base import DriverError
 from drivers.sim import SimDriver
 from qtsd.config import Config, DriverSection
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 from qtsd.plant.signals import convert_channels
 
 G = 9.8

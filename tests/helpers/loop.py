@@ -13,7 +13,7 @@ from __future__ import annotations
 from qtsd.config import Config, DriverSection
 from qtsd.control import build_controller
 from qtsd.runtime.cycle import ControlCycle
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 # The paper's experiment (Table II): true split ratios 0.40/0.35 against the
 # model's 0.25/0.25, started away from the operating point. No sensor noise,

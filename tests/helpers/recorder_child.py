@@ -123,7 +123,7 @@ def sim(directory: str, limit_bytes: int | None = None, cycles: int | None = Non
     from drivers.sim import SimDriver
     from qtsd.control import build_controller
     from qtsd.runtime.cycle import ControlCycle
-    from qtsd.sim.scenario import DEFAULT_SCENARIO
+    from qtsd.scenario import DEFAULT_SCENARIO
     from qtsd.runtime.clock import VirtualClock
 
     config = Config()

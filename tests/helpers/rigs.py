@@ -26,7 +26,7 @@ from pathlib import Path
 from drivers import make_driver
 from drivers.adam_emulator import Adam4017, Adam4024, AdamBus, BusServer, PtyPort
 from qtsd.config import parse_config
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 SHUNT_OHM = 220.0
 # 4, 12, 16 and 8 mA across 220 ohm; levels 0, 0.125, 0.1875 and 0.0625 m of the default 0-0.25 m span,

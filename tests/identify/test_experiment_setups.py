@@ -10,7 +10,7 @@ import pytest
 
 from drivers.sim import SimDriver
 from qtsd.config import Config
-from qtsd.sim.scenario import load_scenario, parse_scenario
+from qtsd.scenario import load_scenario, parse_scenario
 from qtsd.plant.signals import convert_channels
 
 G, AREA = 9.8, 0.0033

@@ -19,7 +19,7 @@ from qtsd.identify import identify, plan, rehearse, toml_snippet
 from qtsd.identify.rehearse import run_plan
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import CYCLE_SCHEMA
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 TRUTH_AREAS_M2 = [9.3e-6, 5.5e-6, 7.6e-6, 7.4e-6]
 TRUTH_GAMMA_A, TRUTH_GAMMA_B = 0.33, 0.38

@@ -16,7 +16,7 @@ from qtsd.config import Config
 from qtsd.live.follow import LogFollower
 from qtsd.live.state import LiveState
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 OLD_DRILL = ROOT / "tests" / "data" / "qtsd-0.1.0-drill.mcap"

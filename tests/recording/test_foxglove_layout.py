@@ -12,7 +12,7 @@ import pytest
 from qtsd.config import Config
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import TOPICS, VECTORS
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.sim.dry_run import run_scenario
 
 LAYOUT = Path(__file__).resolve().parents[2] / "config" / "foxglove" / "qtsd-layout.json"

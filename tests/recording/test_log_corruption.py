@@ -25,7 +25,7 @@ from mcap.writer import CompressionType, Writer
 from qtsd.cli.main import main
 from qtsd.config import Config
 from qtsd.recording.reader import read_run
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

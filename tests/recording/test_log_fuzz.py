@@ -18,7 +18,7 @@ from mcap.writer import CompressionType, Writer
 from qtsd.cli.main import main
 from qtsd.config import Config
 from qtsd.recording.writer import TOPICS
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

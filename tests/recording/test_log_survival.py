@@ -178,7 +178,7 @@ def _one_line_refusal(capsys, argv, victim: Path):
 @pytest.mark.slow
 def test_no_tool_writes_over_its_input(tmp_path, capsys):
     from qtsd.sim.dry_run import run_scenario
-    from qtsd.sim.scenario import load_scenario
+    from qtsd.scenario import load_scenario
     from qtsd.config import Config
 
     scenario = tmp_path / "s.toml"

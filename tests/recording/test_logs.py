@@ -15,7 +15,7 @@ from qtsd.errors import QtsdError
 from qtsd.runtime.events import SCENARIO_FIELDS, payload
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

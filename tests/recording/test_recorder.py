@@ -19,7 +19,7 @@ from qtsd.errors import ConfigError, QtsdError
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import TOPICS, Recorder, encode
 from qtsd.recording.rotation import RETRY_S, RotatingRecorder, apply_retention
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]

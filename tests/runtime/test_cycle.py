@@ -11,7 +11,7 @@ from drivers.sim import SimDriver
 from qtsd.config import Config, DriverSection
 from qtsd.control import build_controller
 from qtsd.runtime.cycle import ControlCycle
-from qtsd.sim.scenario import DEFAULT_SCENARIO, parse_scenario
+from qtsd.scenario import DEFAULT_SCENARIO, parse_scenario
 from qtsd.runtime.clock import VirtualClock
 
 

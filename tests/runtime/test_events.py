@@ -21,7 +21,7 @@ from qtsd.errors import QtsdError
 from qtsd.runtime.events import PAYLOADS, command, experiment_end, experiment_start, experiment_step, payload, scenario_event
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
-from qtsd.sim.scenario import Event
+from qtsd.scenario import Event
 
 ROOT = Path(__file__).resolve().parents[2]
 META = {"config": Config().model_dump_json()}
@@ -51,7 +51,7 @@ def _scenario_events():
 
 
 def test_every_scenario_event_kind_is_covered():
-    # every kind qtsd.sim.scenario knows has a payload declared and a sample here
+    # every kind qtsd.scenario knows has a payload declared and a sample here
     kinds = {get_args(m.model_fields["kind"].annotation)[0] for m in get_args(get_args(Event)[0])}
     assert kinds == {e["kind"] for e in SCENARIO_EVENTS} and kinds <= set(PAYLOADS)
 
@@ -83,7 +83,7 @@ def test_every_payload_reads_back_as_it_was_given(tmp_path):
 
 
 def test_an_operators_command_is_a_sentence_and_its_fields(tmp_path):
-    from qtsd.service.commands import ResetTrip, SetMode, SetSetpoint
+    from qtsd.runtime.commands import ResetTrip, SetMode, SetSetpoint
 
     given = [command(c) for c in (SetSetpoint((0.0935, 0.0675)), SetMode("manual", (6e-6, 0.0)),
                                   SetMode("manual", None), SetMode("auto", None), ResetTrip("T2"), ResetTrip(None))]
@@ -202,7 +202,7 @@ def test_a_replayed_log_keeps_the_events_data(tmp_path):
 def test_every_alarm_state_change_and_an_ack_read_back_as_fields(tmp_path):
     # ISA-18.2's A -> B -> D -> A (raised, cleared unseen, acknowledged) and A -> B -> C -> A, as the register makes them
     from qtsd.safety.alarms import AlarmRegister
-    from qtsd.service.commands import Acknowledge
+    from qtsd.runtime.commands import Acknowledge
 
     made = []
     register = AlarmRegister(made.append)

@@ -4,7 +4,7 @@ The real runner, control cycle, safety layer and simulated plant, with no
 daemon, no socket and no subprocess: a request is a dict handed to
 Operator.handle (as the control socket hands it one line), the plant time is
 the virtual clock's. The rules are the README's ("Operating it": setpoint,
-mode, experiment, reset) and the control protocol's (qtsd.service.commands).
+mode, experiment, reset) and the control protocol's (qtsd.runtime.commands).
 """
 
 from __future__ import annotations
@@ -18,12 +18,12 @@ from drivers.sim import SimDriver
 from qtsd.config import Config
 from qtsd.control import build_controller
 from qtsd.runtime.cycle import ControlCycle
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.runtime.clock import VirtualClock
 from qtsd.runtime.operator import Operator
 from qtsd.runtime.reconnect import Reconnect
 from qtsd.runtime.runner import Runner
-from qtsd.sim.scenario import DEFAULT_SCENARIO, parse_scenario
+from qtsd.scenario import DEFAULT_SCENARIO, parse_scenario
 
 SETPOINT_M = (0.0935, 0.0675)
 FLOWS_1 = (5e-6, 6e-6)

@@ -1,6 +1,6 @@
-"""The cycle record's one table (qtsd.runtime.record): the schema, the vectors and the controller's part agree.
+"""The cycle record's one table (qtsd.record): the schema, the vectors and the controller's part agree.
 
-A field of the record is one row of qtsd.runtime.record.CYCLE_FIELDS; these tests
+A field of the record is one row of qtsd.record.CYCLE_FIELDS; these tests
 fail when a StepResult attribute is not logged, or when the record a real
 cycle writes holds a key the schema does not declare.
 """
@@ -13,10 +13,10 @@ from drivers.sim import SimDriver
 from qtsd.config import Config
 from qtsd.control import StepResult, build_controller
 from qtsd.runtime.cycle import ControlCycle
-from qtsd.runtime.record import CYCLE_FIELDS, STEP_FIELDS
+from qtsd.record import CYCLE_FIELDS, STEP_FIELDS
 from qtsd.recording.writer import CYCLE_SCHEMA, encode
 from qtsd.runtime.clock import VirtualClock
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 
 
 class _Reads:
@@ -65,7 +65,7 @@ def test_a_real_cycle_writes_only_declared_fields_with_the_declared_types():
 
 
 def test_a_plan_that_starts_above_a_level_limit_says_how_far_it_accepts_the_violation():
-    # the field added as the "one row" test of qtsd.runtime.record: the MPC's soft level limits (control/mpc.py:
+    # the field added as the "one row" test of qtsd.record: the MPC's soft level limits (control/mpc.py:
     # s_lo, s_hi) in the record, in metres; a plan at the setpoint keeps every limit
     config = Config()
     at_setpoint = build_controller(config).step([0.13, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()

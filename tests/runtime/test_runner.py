@@ -14,7 +14,7 @@ from qtsd.config import parse_config
 from qtsd.control import build_controller
 from qtsd.runtime.clock import VirtualClock
 from qtsd.runtime.runner import dry_runner
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 START = [0.1211, 0.0935, 0.0899, 0.0675]  # eq. (5) at the operating flows (ERRATA.md)
 

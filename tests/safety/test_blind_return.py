@@ -18,7 +18,7 @@ import pytest
 from qtsd.cli.main import main
 from qtsd.config import Config
 from qtsd.recording.reader import read_run
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.tools.replay import replay
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"

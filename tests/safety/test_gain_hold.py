@@ -21,7 +21,7 @@ from qtsd.recording.reader import read_run
 from qtsd.safety.hold import STEADY_RATE_M_S, STEADY_WINDOW_S, SteadyStates
 from qtsd.safety.layer import SafetyLayer
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario, parse_scenario
+from qtsd.scenario import load_scenario, parse_scenario
 from qtsd.tools.replay import replay
 
 CONFIG = Config()

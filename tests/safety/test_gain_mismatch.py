@@ -21,7 +21,7 @@ from qtsd.recording.reader import read_run
 from qtsd.safety.gain import GainSignCheck
 from qtsd.safety.layer import SafetyLayer
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 CONFIG = Config()
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"

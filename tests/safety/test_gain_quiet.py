@@ -20,7 +20,7 @@ import pytest
 
 from qtsd.config import Config
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario, parse_scenario
+from qtsd.scenario import load_scenario, parse_scenario
 
 CONFIG = Config()
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"

@@ -23,7 +23,7 @@ from qtsd.config import Config
 from qtsd.control import build_controller
 from qtsd.runtime.cycle import ControlCycle
 from qtsd.recording.writer import TOPICS, Recorder
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.runtime.clock import VirtualClock
 from helpers.service_harness import DaemonProcess, events_of, read_log
 

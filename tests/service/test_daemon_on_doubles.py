@@ -17,7 +17,7 @@ import pytest
 from helpers.loop import PAPER_PLANT
 from drivers.sim import SimDriver
 from qtsd.config import Config, DriverSection
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 from helpers.service_harness import DaemonProcess, read_log
 
 pytestmark = pytest.mark.slow  # starts processes or waits on the wall clock (tests/helpers/lanes.py)

@@ -18,7 +18,7 @@ from drivers import make_driver
 from qtsd.config import load_config
 from qtsd.cli.ctl import format_status
 from qtsd.service.journal import configure
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.service.daemon import Daemon, Options
 from helpers.service_harness import events_of, read_log
 

@@ -13,7 +13,7 @@ import pytest
 
 from helpers.service_harness import read_log
 from qtsd.config import Config
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 PERIOD_S = 4.0

@@ -27,7 +27,7 @@ from qtsd.cli.main import main
 from qtsd.config import Config
 from qtsd.recording.reader import read_run
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 CONFIG = Config()
 TRIP_M = np.array(CONFIG.safety.trip_level_m)

@@ -10,7 +10,7 @@ import pytest
 from drivers.adam_protocol import frame, parse_values, unframe
 from qtsd.config import Config, parse_config
 from qtsd.sim.hil import EmulatedRig
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 
 
 def rig_with(events=(), config=None):

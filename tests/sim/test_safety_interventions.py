@@ -3,7 +3,7 @@
 A researcher must see when the safety layer, not the controller, decided a result: the cycles not in
 auto (the safe state), the high-high trips, the blind stops (trip_blind: a tank not seen for longer
 than its blind-time budget) and the model_gain_mismatch alarms, counted in the segment where they
-came on. The faults are the scenario format's (qtsd.sim.scenario); what they make the safety layer do
+came on. The faults are the scenario format's (qtsd.scenario); what they make the safety layer do
 is the README's "Safety" section.
 """
 
@@ -17,7 +17,7 @@ from qtsd.campaign.worker import RUN_FIELDS, SEGMENT_FIELDS, summary_row
 from qtsd.cli.main import main
 from qtsd.config import Config
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 from qtsd.tools.compare import LabelledRun, _draw_interventions, markdown_table
 from qtsd.tools.plot import pyplot
 

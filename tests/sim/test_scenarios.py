@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 from qtsd.cli.main import main
 from qtsd.config import Config
 from qtsd.recording.reader import to_record
-from qtsd.sim.scenario import DEFAULT_SCENARIO, load_scenario
+from qtsd.scenario import DEFAULT_SCENARIO, load_scenario
 from qtsd.sim.dry_run import run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -250,7 +250,7 @@ SCENARIO_BOUNDS = [
 @pytest.mark.parametrize("outside, inside, named", SCENARIO_BOUNDS, ids=[n for _, _, n in SCENARIO_BOUNDS])
 def test_each_documented_scenario_bound_is_enforced(outside, inside, named):
     from qtsd.errors import ConfigError
-    from qtsd.sim.scenario import parse_scenario
+    from qtsd.scenario import parse_scenario
 
     with pytest.raises(ConfigError, match=named):
         parse_scenario(outside).check_fits(Config())

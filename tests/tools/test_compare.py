@@ -18,7 +18,7 @@ import pytest
 from qtsd.cli.main import main
 from qtsd.config import Config
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 SHORT = """duration_s = 300.0

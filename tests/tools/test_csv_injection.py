@@ -20,7 +20,7 @@ from helpers.spreadsheet_rules import HOSTILE, OWASP_TRIGGERS, TRIGGERS, evaluat
 from qtsd.config import Config
 from qtsd.recording.writer import Recorder
 from qtsd.runtime.events import experiment_end, experiment_start, scenario_event
-from qtsd.sim.scenario import SensorBias
+from qtsd.scenario import SensorBias
 from qtsd.tools import spreadsheet
 
 ROOT = Path(__file__).resolve().parents[2]

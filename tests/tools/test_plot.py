@@ -12,7 +12,7 @@ from qtsd.errors import QtsdError
 from matplotlib.colors import to_rgb
 
 from qtsd.tools.plot import BAND_COLOURS, bands, figure_of_run, plot_log
-from qtsd.sim.scenario import parse_scenario
+from qtsd.scenario import parse_scenario
 from qtsd.sim.dry_run import run_scenario
 
 

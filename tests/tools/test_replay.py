@@ -14,7 +14,7 @@ from qtsd.config import Config
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
 from qtsd.tools.replay import DETERMINISM_TOLERANCE_M3S, replay
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
 from helpers.recorder_child import kill_after
 

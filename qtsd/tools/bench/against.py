@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 try:
     from qtsd.sim.dry_run import run_scenario
-    from qtsd.sim.scenario import DEFAULT_SCENARIO
+    from qtsd.scenario import DEFAULT_SCENARIO
     from qtsd.plant.physics import integrate
 except ImportError:
     from qtsd.simulate import run_scenario

@@ -61,7 +61,7 @@ def _bare_loop(spec) -> tuple[float, float]:
     from qtsd.campaign import runs
     from qtsd.config import parse_config
     from qtsd.sim.dry_run import run_scenario
-    from qtsd.sim.scenario import parse_scenario
+    from qtsd.scenario import parse_scenario
 
     started, cpu = time.perf_counter(), time.process_time()
     for i in range(spec.total_runs):

@@ -12,7 +12,7 @@ import numpy as np
 from qtsd.config import load_config
 from qtsd.control import OffsetFreeMpc
 from qtsd.plant.physics import integrate
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.sim.dry_run import run_scenario
 
 
@@ -265,7 +265,7 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     step from the operating point to 142.5/100 mm, with each linearisation, noise-free.
     """
     from qtsd.config import parse_config
-    from qtsd.sim.scenario import parse_scenario
+    from qtsd.scenario import parse_scenario
 
     config = load_config(config_path)
     data = config.model_dump()

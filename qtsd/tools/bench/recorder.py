@@ -20,7 +20,7 @@ from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
 from qtsd.tools.replay import replay
 from qtsd.recording.rotation import RotatingRecorder
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.runtime.runner import DRY_RUN_COMMIT_CYCLES
 from qtsd.sim.dry_run import run_scenario
 

@@ -5,6 +5,9 @@ vector tables from ``CYCLE_FIELDS``, and ``StepResult.record()`` (used by the
 control cycle and by the replay alike) fills the fields that come from the
 controller's step (``from_step``). A new field of the record is one row here,
 plus whatever produces its value.
+
+A table and nothing more, at the ground of the layers (docs/developer/layers.md): the controller
+(qtsd.control) fills its part, the runtime the rest, the recorder and the readers above both use it.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 
 TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
 PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump

@@ -3,6 +3,10 @@
 A scenario is a TOML file; the built-in default (``DEFAULT_SCENARIO``) is the
 paper's Table II experiment and is spelled out in
 config/scenarios/paper-table2.toml.
+
+A document like the configuration, and beside it in the layers (docs/developer/layers.md): the runtime
+logs its events and the dry run plays it; the simulated driver, below both, reads its plant truth and
+events by their fields and ``kind`` alone.
 """
 
 from __future__ import annotations

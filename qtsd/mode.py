@@ -1,7 +1,8 @@
 """The output modes: who decides what reaches the pumps.
 
 A ``str`` enum, so a mode compares, prints and serialises as its name: the
-log, the status and the control protocol hold the same strings as before.
+log, the status and the control protocol hold the same strings as before. At the ground of the layers:
+the safety layer decides the mode, the runtime and `qtsd ctl` name it.
 """
 
 from __future__ import annotations

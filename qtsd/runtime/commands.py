@@ -11,13 +11,12 @@ import re
 import reprlib
 from dataclasses import dataclass
 
-from qtsd.tools.check import setpoint_feasible
 from qtsd.config import Config
-from qtsd.runtime.mode import OPERATOR_MODES, Mode
-from qtsd.plant.physics import steady_state_levels
+from qtsd.mode import OPERATOR_MODES, Mode
+from qtsd.plant.physics import setpoint_feasible, steady_state_levels
 from qtsd.safety.layer import TANKS
 
-MODES = tuple(OPERATOR_MODES)  # what an operator may ask for (qtsd.runtime.mode)
+MODES = tuple(OPERATOR_MODES)  # what an operator may ask for (qtsd.mode)
 MAX_EXPERIMENT_STEPS = 100
 MAX_HOLD_S = 86400.0
 # An experiment's name goes into the log, the journal and every CSV export: letters, digits, "." "_" "-",
