@@ -37,17 +37,14 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("cli",),
 )
 
-# Declared one-way edges between rooms of one level (importer, imported). Each has its reason in
-# docs/developer/layers.md; an edge in both directions would be a cycle, which the test refuses anyway.
+# Declared one-way edges between rooms of one level (importer, imported), each in use. Each has its reason
+# in docs/developer/layers.md; an edge in both directions would be a cycle, which the test refuses anyway.
 EDGES: frozenset[tuple[str, str]] = frozenset({
     ("record", "mode"),
     ("scenario", "config"),
-    ("safety", "control"),
     ("tools", "sim"),
-    ("identify", "sim"),
     ("campaign", "sim"),
     ("campaign", "tools"),
-    ("service", "sim"),
     ("live", "service"),
 })
 

@@ -40,10 +40,13 @@ def test_every_room_of_the_tree_has_its_layer():
     assert placed - found == set(), "layers name rooms that no longer exist"
 
 
-def test_the_declared_edges_join_rooms_of_one_layer_one_way():
+def test_the_declared_edges_join_rooms_of_one_layer_one_way_and_each_is_used():
     for low, high in graph.EDGES:
         assert graph.level_of(low) == graph.level_of(high), (low, high)
         assert (high, low) not in graph.EDGES, (low, high)
+    rooms = graph.room_graph(graph.all_imports(ROOT))
+    assert {(low, high) for low, high in graph.EDGES if high not in rooms.get(low, ())} == set(), \
+        "edges nothing imports along: take them out of EDGES and docs/developer/layers.md"
 
 
 def test_the_developers_page_names_the_same_order_and_edges():
@@ -105,10 +108,10 @@ def test_a_synthetic_tree_that_obeys_the_order_passes(tmp_path):
     assert _problems(tmp_path) == []
 
 
-@pytest.mark.parametrize("low, high, ok", [("safety", "control", True), ("control", "safety", False),
+@pytest.mark.parametrize("low, high, ok", [("tools", "sim", True), ("sim", "tools", False), ("control", "safety", False),
                                            ("sim", "service", False), ("cli", "runtime", True)])
 def test_rooms_of_one_layer_import_each_other_only_along_a_declared_edge(low, high, ok):
-    imported = {"control": "qtsd.control.model", "safety": "qtsd.safety.layer", "service": "qtsd.service.daemon",
-                "runtime": "qtsd.runtime.cycle"}[high]
+    imported = {"sim": "qtsd.sim.dry_run", "tools": "qtsd.tools.check", "safety": "qtsd.safety.layer",
+                "service": "qtsd.service.daemon", "runtime": "qtsd.runtime.cycle"}[high]
     one = graph.Import(f"qtsd/{low}/x.py", 7, f"qtsd.{low}.x", imported)
     assert (graph.breaches([one]) == []) is ok
