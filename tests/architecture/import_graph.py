@@ -125,7 +125,7 @@ def room_of(module: str) -> str:
         return "drivers"
     if len(parts) == 1:
         return "qtsd"
-    folders = [p for p in parts[1:] if ".".join(parts[: parts.index(p) + 1]) in _PACKAGES]
+    folders = [parts[k] for k in range(1, len(parts)) if ".".join(parts[: k + 1]) in _PACKAGES]
     return "/".join(folders) if folders else parts[1]
 
 
