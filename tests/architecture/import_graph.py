@@ -239,19 +239,38 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return sorted(found, key=lambda part: (-len(part), part))
 
 
+def _shortest_cycle(start: str, graph: dict[str, set[str]], members: set[str]) -> list[str]:
+    """The nodes of a shortest way from start back to itself inside members (breadth first)."""
+    came_from: dict[str, str] = {}
+    frontier = [start]
+    while frontier:
+        following = []
+        for node in frontier:
+            for successor in sorted(graph.get(node, ())):
+                if successor == start:
+                    way = [node]
+                    while way[-1] != start:
+                        way.append(came_from[way[-1]])
+                    return way[::-1]
+                if successor in members and successor not in came_from:
+                    came_from[successor] = node
+                    following.append(successor)
+        frontier = following
+    return [start]
+
+
 def cycle_report(kind: str, graph: dict[str, set[str]], imports: list[Import]) -> list[str]:
-    """One line per cycle: its members, and the imports (file:line) that close it."""
+    """One line per cycle: its members, and the imports (file:line) of one shortest way round it."""
+    node_of = room_of if kind == "room" else (lambda module: module)
     lines = []
     for part in cycles(graph):
-        members = set(part)
-        if kind == "room":
-            inside = [i for i in imports if room_of(i.importer) in members and room_of(i.imported) in members
-                      and room_of(i.importer) != room_of(i.imported)]
-        else:
-            inside = [i for i in imports if i.importer in members and i.imported in members
-                      and i.importer != i.imported]
-        edges = "; ".join(f"{i.path}:{i.line} imports {i.imported}" for i in inside)
-        lines.append(f"a cycle between {len(part)} {kind}s ({', '.join(part)}): {edges}")
+        way = _shortest_cycle(part[0], graph, set(part))
+        steps = []
+        for a, b in zip(way, way[1:] + way[:1]):
+            first = min((i for i in imports if node_of(i.importer) == a and node_of(i.imported) == b),
+                        key=lambda i: (i.path, i.line))
+            steps.append(f"{first.path}:{first.line} imports {first.imported}")
+        lines.append(f"a cycle between {len(part)} {kind}s ({', '.join(part)}): {'; '.join(steps)}")
     return lines
 
 
