@@ -49,4 +49,6 @@ nav:
   - Identification: identification.md
   - The service: service.md
   - Performance: performance.md
-  - Developer guide: developer/index.md
+  - Developer guide:
+      - The map and the lanes: developer/index.md
+      - The layers: developer/layers.md

@@ -3,7 +3,7 @@
 A page holds a marker (``<!-- qtsd:config-reference -->``, ``<!-- qtsd:log-fields -->``,
 ``<!-- qtsd:scenario-reference -->``) and the hook
 puts the tables in its place, so the pages cannot drift from qtsd.config's pydantic models and the
-recorder's channels and qtsd.sim.scenario's models. Units come from the key's name (the project's rule: the unit is in the name);
+recorder's channels and qtsd.scenario's models. Units come from the key's name (the project's rule: the unit is in the name);
 a name with no unit rule, or a key with no description in descriptions.toml, is a warning, which
 ``mkdocs build --strict`` turns into a failed build. A plain hook and not mkdocs-gen-files: the
 tables go inside hand-written pages, and a hook needs no further dependency.
@@ -168,7 +168,7 @@ def scenario_rows() -> list[dict]:
     """One row per scenario key: the top level, [plant], [[setpoint]] and each [[event]] kind's fields."""
     import typing as t
 
-    from qtsd.sim.scenario import PlantTruth, Scenario, Setpoint
+    from qtsd.scenario import PlantTruth, Scenario, Setpoint
 
     event_union = t.get_args(t.get_args(Scenario.model_fields["event"].annotation)[0])[0]
     sections = [("top level", "", Scenario, ("plant", "setpoint", "event")), ("[plant]", "plant.", PlantTruth, ()),

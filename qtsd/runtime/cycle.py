@@ -37,9 +37,9 @@ from drivers import Driver, DriverError
 
 from qtsd.config import Config
 from qtsd.control.mpc import UNCONSTRAINED
+from qtsd.mode import Mode
 from qtsd.plant.signals import ChannelReading, convert_channels, volts_for_flow
 from qtsd.runtime.latch import OutputLatch
-from qtsd.runtime.mode import Mode
 from qtsd.runtime.protocols import Controller
 from qtsd.safety.layer import CHANNELS, Decision, SafetyLayer
 
@@ -203,7 +203,7 @@ class ControlCycle:
 
     def _record(self, decided: Decided, mode: Mode, fault: str | None, compute_s: float, write_s: float,
                 applied, held_v, timing: dict | None) -> dict:
-        """The /qtsd/cycle record, in the one place it is made (field by field: qtsd.runtime.record)."""
+        """The /qtsd/cycle record, in the one place it is made (field by field: qtsd.record)."""
         r, safety = decided.reading, self.safety
         previous = r.previous_flows_m3s
         head = {"t_s": r.t_s, "setpoint_m": list(decided.setpoint_m), "fault": fault, "fallback": None,

@@ -11,7 +11,7 @@ import numpy as np
 
 from qtsd.config import Config
 from qtsd.plant.physics import level_derivatives, linearise, steady_state_levels
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 PAGE = (ROOT / "docs" / "model.md").read_text()

@@ -97,7 +97,7 @@ def test_the_bounds_are_the_models():
 def _log_fields():
     from qtsd.recording.writer import TOPICS
     from qtsd.runtime.events import DATA_SCHEMA
-    from qtsd.runtime.record import CYCLE_FIELDS
+    from qtsd.record import CYCLE_FIELDS
 
     assert set(TOPICS["/qtsd/cycle"]["properties"]) == {f.name for f in CYCLE_FIELDS}  # the record table
     for topic, schema in [*TOPICS.items(), ("/qtsd/event data", DATA_SCHEMA)]:
@@ -155,7 +155,7 @@ def test_the_site_builds_strict_and_its_pages_hold_the_references(tmp_path):
 def test_every_scenario_key_is_listed_with_its_unit_and_default():
     import typing as t
 
-    from qtsd.sim.scenario import PlantTruth, Scenario, Setpoint
+    from qtsd.scenario import PlantTruth, Scenario, Setpoint
 
     rows = {key: cells for (_, key), cells in _table(_hook().scenario_reference()).items()}
     events = t.get_args(t.get_args(t.get_args(Scenario.model_fields["event"].annotation)[0])[0])
