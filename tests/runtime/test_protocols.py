@@ -16,7 +16,7 @@ from qtsd.recording.writer import Recorder as McapRecorder
 from qtsd.runtime.clock import MonotonicClock, VirtualClock
 from qtsd.runtime.protocols import Clock, Controller, Recorder
 from qtsd.runtime.runner import NoRecorder
-from qtsd.service.daemon import _SingleFile
+from qtsd.recording.rotation import SingleFileRecorder
 
 
 def _members(protocol) -> list[str]:
@@ -40,7 +40,7 @@ def test_both_controllers_are_controllers(kind):
     _fits(type(controller), Controller)
 
 
-@pytest.mark.parametrize("recorder", [McapRecorder, RotatingRecorder, _SingleFile, NoRecorder])
+@pytest.mark.parametrize("recorder", [McapRecorder, RotatingRecorder, SingleFileRecorder, NoRecorder])
 def test_every_recorder_the_runner_is_given_is_a_recorder(recorder):
     _fits(recorder, Recorder)
 
