@@ -6,7 +6,8 @@ ADAM) hands its volts to these, so they take config sections, not a driver.
 Level channels: voltage across the shunt -> loop current -> NAMUR NE43
 status -> level through the two-point calibration of each transmitter.
 Pump outputs: flow -> drive voltage and back through the pump's dead zone,
-linear or through a measured monotone table.
+linear or through a measured monotone table. A stopped pump is driven at
+0 V (STOP_V), not at its zero-flow voltage: see volts_for_flow.
 
 Plain Python floats throughout: for 4 values they are about ten times
 faster than numpy (measured: 1.7 us against 17 us per conversion), and
@@ -143,11 +144,14 @@ def _interpolate(x: float, xs: Sequence[float], ys: Sequence[float]) -> float:
     return ys[-1]
 
 
+# The drive of a stopped pump: no drive at all. Within the output range (a DAQ whose range starts
+# above 0 V stops the pump at its lowest output; one that goes negative still gets 0 V, not -10 V).
+STOP_V = 0.0
+
+
 def _table_volts(q: float, table_v: Sequence[float], table_q: Sequence[float]) -> float:
-    """The drive voltage of a measured pump table for flow q (> 0); the start of the dead zone for q <= 0."""
+    """The drive voltage of a measured pump table for flow q > 0."""
     running = [k for k, f in enumerate(table_q) if f > 0.0]
-    if not (math.isfinite(q) and q > 0.0):
-        return table_v[running[0] - 1] if running[0] > 0 else table_v[0]
     first = max(running[0] - 1, 0)  # interpolate from the last zero-flow point up
     return _interpolate(q, table_q[first:], table_v[first:])
 
@@ -155,8 +159,15 @@ def _table_volts(q: float, table_v: Sequence[float], table_q: Sequence[float]) -
 def volts_for_flow(flows_m3s: Sequence[float], pumps: PumpsSection) -> tuple[float, float]:
     """Drive voltages (pump A, pump B) that ask for ``flows_m3s``, within the output range.
 
-    A flow that is negative or not finite stops the pump (zero-flow voltage):
-    an output never receives NaN, and a broken controller never gets full power.
+    A flow of 0, or one that is negative or not finite, stops the pump: its output gets 0 V
+    (STOP_V, clamped to the output range), an output never receives NaN, and a broken controller
+    never gets full power. Not the zero-flow voltage V0: V0 is an estimate of where the dead zone
+    ends, and a pump whose real dead zone ends lower delivers water at V0 (0.45 V against a
+    configured 0.5 V fed T1 and T4 through every "stopped" stretch of an identification experiment
+    and biased every fit; a trip that "stops" a pump at V0 would keep filling the tank it guards).
+    Every zero-flow command follows this rule, not only the safe state: 0 m^3/s means stopped
+    wherever it comes from (an operator's manual 0, a trip, the safe state), and one rule here
+    keeps them from disagreeing. A flow above 0 is driven through the calibration as before.
     """
     if len(flows_m3s) != 2:
         raise ValueError(f"expected 2 pump flows, got {len(flows_m3s)}")
@@ -165,10 +176,12 @@ def volts_for_flow(flows_m3s: Sequence[float], pumps: PumpsSection) -> tuple[flo
     for q, v0, k, tv, tq in zip(flows_m3s, pumps.zero_flow_voltage_v, pumps.flow_per_volt_m3s,
                                 pumps.flow_table_v, pumps.flow_table_m3s):
         q = float(q)
-        if tv:
+        if not (math.isfinite(q) and q > 0.0):
+            v = STOP_V
+        elif tv:
             v = _table_volts(q, tv, tq)
         else:
-            v = v0 + q / k if math.isfinite(q) and q > 0.0 else v0
+            v = v0 + q / k
         out.append(min(max(v, lo), hi))
     return (out[0], out[1])
 

@@ -100,11 +100,23 @@ def test_flow_to_volts_and_back():
     assert flow_for_volts([2.5, 1.0], PUMPS) == pytest.approx((8e-6, 2e-6), rel=1e-12)
 
 
-def test_zero_negative_and_non_finite_flows_stop_the_pump_never_nan():
+def test_zero_negative_and_non_finite_flows_stop_the_pump_at_0_v_never_nan():
+    # Stopped is 0 V, not the configured zero-flow voltage (0.5 V): a pump whose real dead zone
+    # ends at 0.45 V delivers 4e-6 * 0.05 = 2e-7 m^3/s at 0.5 V (issue 22).
     for bad in (0.0, -1e-6, float("nan"), float("inf"), float("-inf")):
         volts = volts_for_flow([bad, bad], PUMPS)
-        assert volts == (0.5, 0.5)
+        assert volts == (0.0, 0.0)
         assert flow_for_volts(volts, PUMPS) == (0.0, 0.0)
+
+
+def test_the_smallest_flow_above_zero_is_still_driven_through_the_dead_zone():
+    # 1e-9 m^3/s: 0.5 + 1e-9 / 4e-6 = 0.50025 V; only a flow of 0 jumps to 0 V.
+    assert volts_for_flow([1e-9, 4e-6], PUMPS) == pytest.approx((0.50025, 1.5), abs=1e-12)
+
+
+def test_a_stop_is_0_v_within_an_output_range_that_spans_it():
+    # A +-10 V output (OUTPUT_MIN_V of qtsd/section.py) stops the pump at 0 V, not at -10 V.
+    assert volts_for_flow([0.0, float("nan")], PumpsSection(output_min_v=-10.0)) == (0.0, 0.0)
 
 
 def test_flow_beyond_output_range_is_clamped_to_output_max():

@@ -65,8 +65,9 @@ def test_measured_pump_table_interpolates_both_ways():
 
 
 def test_measured_pump_table_dead_zone_stop_and_output_clamp():
-    assert volts_for_flow([0.0, 0.0], TABLE)[0] == 0.5  # stopped: the end of the dead zone, no flow
-    assert volts_for_flow([math.nan, 0.0], TABLE)[0] == 0.5
+    assert volts_for_flow([0.0, 0.0], TABLE)[0] == 0.0  # stopped: 0 V, below the table's dead zone, no flow
+    assert volts_for_flow([math.nan, 0.0], TABLE)[0] == 0.0
+    assert volts_for_flow([1e-6, 0.0], TABLE)[0] == pytest.approx(1.0)  # running: half-way from 0.5 to 1.5 V
     assert flow_for_volts([0.3, 0.0], TABLE)[0] == 0.0
     assert volts_for_flow([20e-6, 0.0], TABLE)[0] == 5.0  # beyond the table: held at its end, within 0-5 V
     assert flow_for_volts([7.0, 0.0], TABLE)[0] == pytest.approx(8e-6)  # the DAQ clamps 7 V to 5 V

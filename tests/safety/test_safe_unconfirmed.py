@@ -120,7 +120,7 @@ def test_outputs_known_to_hold_the_safe_state_stay_safe_while_writes_fail():
     driver = UnpluggableSim(DEFAULT_SCENARIO, config, clock)
     driver.open()
     cycle = ControlCycle(config, driver, build_controller(config))
-    safe_v = [config.pumps.zero_flow_voltage_v[0], config.pumps.zero_flow_voltage_v[1]]  # safe flows 0: pumps off
+    safe_v = [0.0, 0.0]  # safe flows 0: pumps off, driven at 0 V (qtsd.plant.signals.volts_for_flow)
     modes = []
     for k, (mode, unplugged) in enumerate([("auto", False), ("safe", False), ("safe", True), ("safe", True),
                                            ("auto", True), ("auto", False)]):
