@@ -144,6 +144,8 @@ def _cmd_identify(args) -> int:
     ident = identify(args.logs, args.experiment)
     for r in ident.results.values():
         print(describe(r))
+    for note in ident.notes:  # what the residuals show that a fit's physics leaves out
+        print(f"note: {note}")
     snippet = toml_snippet(ident)
     if args.out:
         with open(args.out, "w") as f:

@@ -15,6 +15,15 @@ Physics (ERRATA.md):
 - steady state (5): the flow through each hole follows from the levels, and
   the mass balance of each tank gives (1 - ga) q1 = f1, ga q1 = f4 - f3,
   (1 - gb) q2 = f3, gb q2 = f2 - f1: two equations per state for each gamma.
+
+A stopped pump is driven at 0 V (qtsd.plant.signals.volts_for_flow), so it
+delivers nothing whatever its dead zone: the fits need no term for a
+"stopped" pump's flow, and so keep the intervals that such a term would
+widen for every rig. What they do instead is look for that flow: the drain,
+wall and pump fits each test the term an unmodelled constant flow would add
+(fit_drain, fit_wall, fit_pumps) and, when the data show it, say so in the
+Result's note (a log written while pumps were stopped at their zero-flow
+voltage, a DAQ whose range starts above 0 V, water coming in by a valve).
 """
 
 from __future__ import annotations
@@ -28,7 +37,9 @@ from qtsd.config import Config
 from qtsd.errors import QtsdError
 from qtsd.recording.reader import field_array
 from qtsd.runtime.mode import Mode
-from qtsd.identify.fits import Estimate, least_squares, line_fit, proportional_fit, ratio_of, shared_slope_fit
+from qtsd.identify.fits import (NOTE_CONFIDENCE, Estimate, least_squares, line_fit, proportional_fit, ratio_of,
+                                shared_fit, shared_slope_fit, significant)
+from qtsd.plant.signals import STOP_V
 
 DRAIN_MIN_LEVEL_M = 0.010  # below 10 mm the noise of sqrt(h) and the outlet's entry losses dominate
 WALL_MIN_DIFF_M = 0.005  # h1 - h2 below 5 mm is within a few sensor noise levels of zero
@@ -38,6 +49,9 @@ SETTLE_WINDOW_S = 200.0  # a steady state is judged, and averaged, over the last
 SETTLED_DRIFT_M = 0.001  # a level that still moves 1 mm over that window has not settled
 STILL_DRIFT_M = 0.002  # the water of the rig may move this little with both pumps stopped
 OVERFLOW_MARGIN_M = 0.002
+# Below this an unmodelled flow is not worth a note even when the data are sure of it: 1e-8 m^3/s
+# is 0.25 % of the lower flow limit (4.15e-6 m^3/s), and moves a tank by 0.2 mm in a minute.
+UNMODELLED_FLOW_MIN_M3S = 1e-8
 
 
 @dataclass(frozen=True)
@@ -51,6 +65,7 @@ class Result:
     residual_unit: str
     readings: int
     source: str  # the log(s) and the experiment
+    note: str | None = None  # what the residuals show that the fit's physics leaves out (one line)
 
 
 @dataclass
@@ -136,6 +151,35 @@ def _sqrt_fit_result(name, segments, factor, unit, source):
                        fit.samples, source)
 
 
+def _stopped_at_v(s: Series, used: list[Stretch]) -> dict[str, float]:
+    """The highest drive, per pump, of the stretches used in which that pump was stopped."""
+    out = {}
+    for st in used:
+        for j, pump in enumerate("AB"):
+            if st.flows_m3s[j] == 0.0 and math.isfinite(st.output_v[j]):
+                out[pump] = max(out.get(pump, -math.inf), st.output_v[j])
+    return out
+
+
+def _unmodelled_note(kind: str, where: str, flow: Estimate, stopped_v: dict[str, float], biased: str) -> str | None:
+    """One line when ``flow`` (an unmodelled constant flow the fit estimated beside its physics) is
+    there beyond doubt and large enough to matter; None otherwise."""
+    if not (significant(flow) and abs(flow.value) > UNMODELLED_FLOW_MIN_M3S):
+        return None
+    driven = {p: v for p, v in sorted(stopped_v.items()) if v > STOP_V + 1e-9}
+    if flow.value > 0 and driven:
+        at = ", ".join(f"{v:.3g} V ({p})" for p, v in driven.items())
+        why = (f"the stopped pumps were driven at {at}, not 0 V, and a pump whose dead zone ends lower still "
+               "delivers there: repeat it with the pumps stopped at 0 V (pumps.output_min_v = 0)")
+    elif flow.value > 0:
+        why = "with the pumps at 0 V: look for a valve or hose feeding the rig, or a level sensor drifting up"
+    else:
+        why = "water left by a way the fit does not model: a leak, or a level sensor drifting down"
+    way = "inflow" if flow.value > 0 else "outflow"
+    return (f"{where} ({kind}): the residuals show an unmodelled {way} of {abs(flow.value):.2g} m^3/s "
+            f"({NOTE_CONFIDENCE:.1%} sure), so {biased} is biased; {why}.")
+
+
 def fit_drain(series: list[Series], name: str) -> Result:
     """a2 (tanks 1+2) or a4 (tanks 3+4) from a drain of the merged tank, eq. (2)."""
     up, low = (0, 1) if name == "a2" else (2, 3)
@@ -143,9 +187,13 @@ def fit_drain(series: list[Series], name: str) -> Result:
     segments = []
     A, g = series[0].config.model.tank_areas_m2, series[0].config.model.gravity_m_s2  # one rig
     area = A[up] + A[low]
+    stopped_v: dict[str, float] = {}
     for s in series:
         usable, gaps = 0, []
-        for st in _pumps_off(s, f"a drain test ({kind})"):
+        off = _pumps_off(s, f"a drain test ({kind})")
+        for p, v in _stopped_at_v(s, off).items():
+            stopped_v[p] = max(stopped_v.get(p, -math.inf), v)
+        for st in off:
             h = s.levels_m[st.rows][:, [up, low]]
             t = s.t_s[st.rows]
             counts = np.sum(np.isfinite(h), axis=1)
@@ -181,7 +229,26 @@ def fit_drain(series: list[Series], name: str) -> Result:
     if fit.slope.value >= 0:
         raise QtsdError(f"{series[0].where}: the level of T{up + 1}/T{low + 1} does not fall with the pumps off; "
                         "is the outlet open?")
-    return result
+    # A constant inflow q into the merged tank adds q / (2 area sqrt(h)) to d sqrt(h)/dt: a term in
+    # the integral of 1/sqrt(h) dt beside eq. (2)'s straight line.
+    extra = [(np.column_stack([t, _integral(t, 1.0 / y)]), y, w) for t, y, w in segments]
+    inflow = _extra_term(extra, 2.0 * area)
+    note = None if inflow is None else _unmodelled_note(kind, ", ".join(s.where for s in series), inflow,
+                                                        stopped_v, name)
+    return Result(**{**result.__dict__, "note": note})
+
+
+def _integral(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The running integral of y dt from the first reading (trapezoids)."""
+    return np.concatenate([[0.0], np.cumsum(0.5 * (y[1:] + y[:-1]) * np.diff(t))])
+
+
+def _extra_term(segments, factor: float) -> Estimate | None:
+    """The last shared coefficient of a segment fit, times ``factor``; None when the data cannot fit it."""
+    try:
+        return shared_fit(segments).shared[-1].scaled(factor)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
 
 
 def fit_wall(series: list[Series], name: str) -> Result:
@@ -196,10 +263,13 @@ def fit_wall(series: list[Series], name: str) -> Result:
     up, low = (0, 1) if name == "a1" else (2, 3)
     kind, pump = f"wall-{name}", "A" if name == "a1" else "B"
     j = 0 if name == "a1" else 1
-    segments = []
+    segments, times = [], []
+    stopped_v: dict[str, float] = {}
     A, g = series[0].config.model.tank_areas_m2, series[0].config.model.gravity_m_s2  # one rig
     for s in series:
         stopped = [st for st in stretches(s) if st.flows_m3s[j] == 0.0]
+        for p, v in _stopped_at_v(s, stopped).items():
+            stopped_v[p] = max(stopped_v.get(p, -math.inf), v)
         if not stopped:
             raise QtsdError(f"{s.where}: pump {pump} never stops in manual mode; for {kind} fill T{up + 1} with "
                             f"pump {pump}, then stop it and log until h{up + 1} meets h{low + 1}")
@@ -217,9 +287,9 @@ def fit_wall(series: list[Series], name: str) -> Result:
             if end < 3:
                 continue
             t, diff, h_up = t[:end], diff[:end], h_up[:end]
-            speed = np.sqrt(2.0 * g * diff)
-            flowed = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
+            flowed = _integral(t, np.sqrt(2.0 * g * diff))
             segments.append((flowed, h_up, np.ones_like(h_up)))
+            times.append(t - t[0])
         if usable == 0:
             raise QtsdError(f"{s.where}: no usable reading of both T{up + 1} and T{low + 1} with pump {pump} "
                             "stopped (the sensor readings failed)")
@@ -234,8 +304,12 @@ def fit_wall(series: list[Series], name: str) -> Result:
     fit = shared_slope_fit(segments)
     if fit.slope.value >= 0:
         raise QtsdError(f"{series[0].where}: T{up + 1} does not empty into T{low + 1} with pump {pump} stopped")
+    # A constant inflow q into the upper tank adds q / A_up per second to eq. (3): a term in time.
+    inflow = _extra_term([(np.column_stack([x, tau]), y, w) for (x, y, w), tau in zip(segments, times)], A[up])
+    where = ", ".join(s.where for s in series)
+    note = None if inflow is None else _unmodelled_note(kind, where, inflow, stopped_v, name)
     return Result(name, fit.slope.scaled(-A[up]), "m^2", float(np.sqrt(np.mean(fit.residuals**2))), "m",
-                  fit.samples, ", ".join(s.where for s in series) + f" ({kind})")
+                  fit.samples, f"{where} ({kind})", note)
 
 
 def fit_pumps(series: list[Series], pump: str) -> list[Result]:
@@ -249,7 +323,8 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
     """
     j = "AB".index(pump)
     kind = f"pump-{pump.lower()}"
-    steps = []
+    steps, still = [], []
+    stopped_v: dict[str, float] = {}
     A = np.array(series[0].config.model.tank_areas_m2)  # one rig
     for s in series:
         volume = s.levels_m @ A  # NaN where any sensor failed
@@ -267,6 +342,9 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
                 if fall > max(STILL_DRIFT_M, 4 * trend.std_error * np.ptp(t) / A.sum()):
                     raise QtsdError(f"{s.where}: the water in the rig fell by {fall * 1e3:.1f} mm in {np.ptp(t):.0f} s "
                                     f"with both pumps stopped; shut the outlets of T2 and T4 for {kind}")
+                still.append((t - t[0], volume[rows], np.ones(len(rows))))
+                for p, v in _stopped_at_v(s, [st]).items():
+                    stopped_v[p] = max(stopped_v.get(p, -math.inf), v)
             elif st.flows_m3s[j] > 0.0 and st.flows_m3s[1 - j] == 0.0:
                 steps.append((t - t[0], volume[rows], st.output_v[j]))
         if usable == 0:
@@ -294,9 +372,17 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
     minus_c = Estimate(-float(beta[-1]), math.sqrt(cov[-1, -1]), dof)
     v0 = ratio_of(minus_c, k_est, -float(cov[-2, -1]), dof)
     rms_m = float(np.sqrt(np.mean(residuals**2))) / A.sum()  # as a level of the whole rig
-    source = ", ".join(s.where for s in series) + f" ({kind})"
-    return [Result(f"flow_per_volt_{pump}", k_est, "m^3/s per V", rms_m, "m", n, source),
-            Result(f"zero_flow_voltage_{pump}", v0, "V", rms_m, "m", n, source)]
+    where = ", ".join(s.where for s in series)
+    source = f"{where} ({kind})"
+    # With both pumps stopped and the outlets shut the rig's water must stand still: a rise is a flow
+    # the pump law leaves out, and the same flow, there while pump P ran, went into every step.
+    note = None
+    if sum(len(x[0]) for x in still) > len(still) + 1:
+        inflow = _extra_term(still, 1.0)
+        if inflow is not None:
+            note = _unmodelled_note(kind, where, inflow, stopped_v, f"the pump law of pump {pump} (V0 above all)")
+    return [Result(f"flow_per_volt_{pump}", k_est, "m^3/s per V", rms_m, "m", n, source, note),
+            Result(f"zero_flow_voltage_{pump}", v0, "V", rms_m, "m", n, source, note)]
 
 
 def pump_flows(volts, k_m3s_per_v, v0_v) -> np.ndarray:

@@ -38,16 +38,6 @@ class Estimate:
         return Estimate(self.value * factor, self.std_error * abs(factor), self.dof)
 
 
-@dataclass(frozen=True)
-class SharedSlopeFit:
-    """y = intercept_k + slope * t over several segments k (repeats of one experiment)."""
-
-    slope: Estimate
-    intercepts: tuple[float, ...]
-    residuals: np.ndarray  # y - fit, all segments concatenated
-    samples: int
-
-
 def least_squares(X: np.ndarray, y: np.ndarray, w: np.ndarray | None = None):
     """Weighted linear least squares: (beta, covariance, residuals, dof).
 
@@ -67,24 +57,55 @@ def least_squares(X: np.ndarray, y: np.ndarray, w: np.ndarray | None = None):
     return beta, cov, residuals, dof
 
 
-def shared_slope_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> SharedSlopeFit:
-    """Weighted least squares of straight lines that share one slope.
+# How sure a fit must be that a term the physics leaves out is there before it says so: 99.9 %,
+# so that a rig that matches the model hears it about once in a thousand fits.
+NOTE_CONFIDENCE = 0.999
 
-    ``segments`` holds (t, y, weight) per segment. Each segment keeps its own
-    intercept (every repeat of a drain starts at its own level) while the
-    slope, the physical constant, is common.
+
+def significant(e: Estimate, confidence: float = NOTE_CONFIDENCE) -> bool:
+    """Whether ``e`` is away from 0 beyond its two-sided ``confidence`` interval."""
+    return e.std_error > 0.0 and abs(e.value) > float(stats.t.ppf(0.5 + confidence / 2, e.dof)) * e.std_error
+
+
+@dataclass(frozen=True)
+class SharedFit:
+    """y = intercept_k + X @ beta over several segments k (repeats of one experiment)."""
+
+    shared: tuple[Estimate, ...]  # one per column of X
+    intercepts: tuple[float, ...]
+    residuals: np.ndarray  # y - fit, all segments concatenated
+    samples: int
+
+    @property
+    def slope(self) -> Estimate:
+        return self.shared[0]
+
+
+def shared_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> SharedFit:
+    """Weighted least squares over segments that share the coefficients of their regressors.
+
+    ``segments`` holds (X, y, weight) per segment, X with one column per shared coefficient (or
+    one-dimensional: a single column). Each segment keeps its own intercept (every repeat of a
+    drain starts at its own level) while the coefficients, the physical constants, are common.
     """
-    t = np.concatenate([s[0] for s in segments])
+    columns = [np.asarray(s[0], float).reshape(len(s[1]), -1) for s in segments]
+    p = columns[0].shape[1]
     y = np.concatenate([s[1] for s in segments])
     w = np.concatenate([s[2] for s in segments])
-    X = np.zeros((len(t), len(segments) + 1))
-    X[:, 0] = t
+    X = np.zeros((len(y), p + len(segments)))
     start = 0
-    for k, s in enumerate(segments):
-        X[start:start + len(s[0]), k + 1] = 1.0
-        start += len(s[0])
+    for k, c in enumerate(columns):
+        X[start:start + len(c), :p] = c
+        X[start:start + len(c), p + k] = 1.0
+        start += len(c)
     beta, cov, residuals, dof = least_squares(X, y, w)
-    return SharedSlopeFit(Estimate(float(beta[0]), math.sqrt(cov[0, 0]), dof), tuple(beta[1:]), residuals, len(t))
+    shared = tuple(Estimate(float(beta[j]), math.sqrt(cov[j, j]), dof) for j in range(p))
+    return SharedFit(shared, tuple(beta[p:]), residuals, len(y))
+
+
+def shared_slope_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> SharedFit:
+    """Straight lines y = intercept_k + slope * t that share one slope; ``segments``: (t, y, weight)."""
+    return shared_fit(segments)
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,11 @@ class Identification:
     base_source: str
     logs: list[tuple[str, str]]  # (path, experiment kind)
 
+    @property
+    def notes(self) -> list[str]:
+        """What the fits' residuals show that their physics leaves out, one line each, in fit order."""
+        return list(dict.fromkeys(r.note for r in self.results.values() if r.note))
+
 
 def experiments_of(run, where: str, given: str | None) -> list[tuple[str, float | None, float | None]]:
     """(kind, from_s, to_s) of each experiment a log holds; None: the whole log.
@@ -135,6 +140,7 @@ def toml_snippet(ident: Identification) -> str:
     lines = ["# Identified by `qtsd identify` (the paper's Section II.B) from:"]
     lines += [f"#   {path} ({kind})" for path, kind in ident.logs]
     lines.append(f"# Intervals: {CONFIDENCE:.0%} confidence, Student's t on the fit's residual.")
+    lines += [f"# note: {note}" for note in ident.notes]
     kept = f"not identified, kept from the configuration recorded in {ident.base_source}"
     model, pumps = [], []
     areas = outlet_areas(r, base)
