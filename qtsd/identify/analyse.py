@@ -66,6 +66,7 @@ class Result:
     readings: int
     source: str  # the log(s) and the experiment
     note: str | None = None  # what the residuals show that the fit's physics leaves out (one line)
+    covariances: tuple[tuple[str, float], ...] = ()  # with the other numbers of the same fit, by name
 
 
 @dataclass
@@ -263,7 +264,7 @@ def fit_wall(series: list[Series], name: str) -> Result:
     up, low = (0, 1) if name == "a1" else (2, 3)
     kind, pump = f"wall-{name}", "A" if name == "a1" else "B"
     j = 0 if name == "a1" else 1
-    segments, times = [], []
+    segments, times, speeds = [], [], []
     stopped_v: dict[str, float] = {}
     A, g = series[0].config.model.tank_areas_m2, series[0].config.model.gravity_m_s2  # one rig
     for s in series:
@@ -287,9 +288,10 @@ def fit_wall(series: list[Series], name: str) -> Result:
             if end < 3:
                 continue
             t, diff, h_up = t[:end], diff[:end], h_up[:end]
-            flowed = _integral(t, np.sqrt(2.0 * g * diff))
-            segments.append((flowed, h_up, np.ones_like(h_up)))
-            times.append(t - t[0])
+            speed = np.sqrt(2.0 * g * diff)
+            segments.append((_integral(t, speed), h_up, np.ones_like(h_up)))
+            times.append(t)
+            speeds.append(speed)
         if usable == 0:
             raise QtsdError(f"{s.where}: no usable reading of both T{up + 1} and T{low + 1} with pump {pump} "
                             "stopped (the sensor readings failed)")
@@ -304,12 +306,30 @@ def fit_wall(series: list[Series], name: str) -> Result:
     fit = shared_slope_fit(segments)
     if fit.slope.value >= 0:
         raise QtsdError(f"{series[0].where}: T{up + 1} does not empty into T{low + 1} with pump {pump} stopped")
+    # The integral is made of the same noisy readings as h_up: its noise adds up along a segment and
+    # is not in the residual's spread alone, so the interval counts it (least_squares' noise_map).
+    fit = shared_fit(segments, [_wall_noise_map(t, v, fit.slope.value, g) for t, v in zip(times, speeds)])
     # A constant inflow q into the upper tank adds q / A_up per second to eq. (3): a term in time.
-    inflow = _extra_term([(np.column_stack([x, tau]), y, w) for (x, y, w), tau in zip(segments, times)], A[up])
+    inflow = _extra_term([(np.column_stack([x, t - t[0]]), y, w) for (x, y, w), t in zip(segments, times)], A[up])
     where = ", ".join(s.where for s in series)
     note = None if inflow is None else _unmodelled_note(kind, where, inflow, stopped_v, name)
     return Result(name, fit.slope.scaled(-A[up]), "m^2", float(np.sqrt(np.mean(fit.residuals**2))), "m",
                   fit.samples, f"{where} ({kind})", note)
+
+
+def _wall_noise_map(t: np.ndarray, speed: np.ndarray, slope: float, g: float) -> np.ndarray:
+    """How each reading's noise (h_up's, then h_low's; one common variance) reaches the wall fit's
+    residual h_up - slope * integral: directly through h_up, and through the two trapezoids of the
+    integral that hold the reading, from then on, by d sqrt(2 g d) / dd = g / sqrt(2 g d)."""
+    n = len(t)
+    dt = np.diff(t)
+    trapezoid = np.zeros((n, n))  # d integral_i / d speed_j
+    for i in range(1, n):
+        trapezoid[i] = trapezoid[i - 1]
+        trapezoid[i, i - 1] += 0.5 * dt[i - 1]
+        trapezoid[i, i] += 0.5 * dt[i - 1]
+    through_speed = slope * trapezoid * (g / speed)[None, :]
+    return np.hstack([np.eye(n) - through_speed, through_speed])
 
 
 def fit_pumps(series: list[Series], pump: str) -> list[Result]:
@@ -381,8 +401,12 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
         inflow = _extra_term(still, 1.0)
         if inflow is not None:
             note = _unmodelled_note(kind, where, inflow, stopped_v, f"the pump law of pump {pump} (V0 above all)")
+    # V0 = -c / k: cov(k, V0) = var(k) c / k^2 - cov(k, c) / k, for the split ratios' interval
+    c, k = float(beta[-1]), k_est.value
+    k_v0 = float(cov[-2, -2]) * c / k**2 - float(cov[-2, -1]) / k
     return [Result(f"flow_per_volt_{pump}", k_est, "m^3/s per V", rms_m, "m", n, source, note),
-            Result(f"zero_flow_voltage_{pump}", v0, "V", rms_m, "m", n, source, note)]
+            Result(f"zero_flow_voltage_{pump}", v0, "V", rms_m, "m", n, source, note,
+                   ((f"flow_per_volt_{pump}", k_v0),))]
 
 
 def pump_flows(volts, k_m3s_per_v, v0_v) -> np.ndarray:
@@ -396,10 +420,44 @@ def _speed(dh_m: float, two_g: float) -> float:
     return math.copysign(math.sqrt(two_g * abs(dh_m)), dh_m)
 
 
-def fit_gammas(series: list[Series], outlet_areas_m2, k_m3s_per_v, v0_v) -> list[Result]:
-    """gamma_a and gamma_b from settled levels at several pump flow pairs, eq. (5)."""
-    a1, a2, a3, a4 = outlet_areas_m2
-    xa, ya, xb, yb, readings = [], [], [], [], 0
+def fit_gammas(series: list[Series], outlet_areas_m2, k_m3s_per_v, v0_v, covariance=None) -> list[Result]:
+    """gamma_a and gamma_b from settled levels at several pump flow pairs, eq. (5).
+
+    The flows come from the outlet areas and the pump law that the other experiments identified:
+    their errors are the same in every equation, so the residual cannot show them. ``covariance``
+    (8 x 8 over a1..a4, k_A, k_B, V0_A, V0_B; None: taken as exact, as numbers of the configuration
+    are) adds them to each gamma's variance, by the gamma's derivatives in them (delta method).
+    That errs wide: the two balances of each gamma disagree when an area is off, so the scatter
+    already shows part of it. Measured on 16 rehearsals (0.5 mm noise; gamma 0.33/0.38, dead zones
+    0.45/0.55 V): the errors were 0.56 standard errors RMS with it, 1.3-1.5 without (the 95 %
+    interval of gamma_a missed 2 of 16).
+    """
+    states, readings = _settled_states(series)
+    if len(states) < 2:
+        raise QtsdError(f"{series[0].where}: {len(states)} settled flow pair(s) with both pumps running; the split "
+                        f"ratios need two or more, each held {2 * SETTLE_WINDOW_S:.0f} s or longer")
+    theta = np.array([*outlet_areas_m2, *k_m3s_per_v, *v0_v], float)
+    fits = _gamma_fits(states, theta)
+    if covariance is not None:
+        steps = np.maximum(np.abs(theta) * 1e-4, 1e-6 * (np.arange(8) >= 6))  # V0 may be 0: 1 uV at least
+        jacobian = np.zeros((2, 8))
+        for i, h in enumerate(steps):
+            up, down = theta.copy(), theta.copy()
+            up[i] += h
+            down[i] -= h
+            jacobian[:, i] = [(a[0].value - b[0].value) / (2 * h)
+                              for a, b in zip(_gamma_fits(states, up), _gamma_fits(states, down))]
+        added = np.einsum("gi,ij,gj->g", jacobian, np.asarray(covariance, float), jacobian)
+        fits = [(Estimate(e.value, math.sqrt(e.std_error**2 + max(float(v), 0.0)), e.dof), r)
+                for (e, r), v in zip(fits, added)]
+    source = ", ".join(s.where for s in series) + " (steady-states)"
+    return [Result(name, est, "", float(np.sqrt(np.mean(residuals**2))), "m^3/s", readings, source)
+            for name, (est, residuals) in zip(("gamma_a", "gamma_b"), fits)]
+
+
+def _settled_states(series: list[Series]):
+    """(h1..h4 averaged over the end of the hold, drive volts, 2 g) of every settled flow pair."""
+    states, readings = [], 0
     for s in series:
         g2 = 2.0 * s.config.model.gravity_m_s2
         for st in stretches(s):
@@ -421,21 +479,21 @@ def fit_gammas(series: list[Series], outlet_areas_m2, k_m3s_per_v, v0_v) -> list
                                     "until the levels settle (about 25 min)")
                 means.append(float(np.mean(s.levels_m[ok, i])))
                 readings += len(ok)
-            h1, h2, h3, h4 = means
-            q1, q2 = pump_flows(st.output_v, k_m3s_per_v, v0_v)
-            # the flows through the holes, eq. (1) with the sign of ERRATA.md
-            f1, f2 = a1 * _speed(h1 - h2, g2), a2 * _speed(h2, g2)
-            f3, f4 = a3 * _speed(h3 - h4, g2), a4 * _speed(h4, g2)
-            xa += [q1, q1]
-            ya += [q1 - f1, f4 - f3]
-            xb += [q2, q2]
-            yb += [q2 - f3, f2 - f1]
-    if len(xa) < 4:
-        raise QtsdError(f"{series[0].where}: {len(xa) // 2} settled flow pair(s) with both pumps running; the split "
-                        f"ratios need two or more, each held {2 * SETTLE_WINDOW_S:.0f} s or longer")
-    source = ", ".join(s.where for s in series) + " (steady-states)"
-    out = []
-    for name, x, y in (("gamma_a", xa, ya), ("gamma_b", xb, yb)):
-        est, residuals = proportional_fit(np.array(x), np.array(y))
-        out.append(Result(name, est, "", float(np.sqrt(np.mean(residuals**2))), "m^3/s", readings, source))
-    return out
+            states.append((means, st.output_v, g2))
+    return states, readings
+
+
+def _gamma_fits(states, theta):
+    """The proportional fits of gamma_a and gamma_b under the areas and pump law ``theta``."""
+    a1, a2, a3, a4 = theta[:4]
+    xa, ya, xb, yb = [], [], [], []
+    for (h1, h2, h3, h4), volts, g2 in states:
+        q1, q2 = pump_flows(volts, theta[4:6], theta[6:8])
+        # the flows through the holes, eq. (1) with the sign of ERRATA.md
+        f1, f2 = a1 * _speed(h1 - h2, g2), a2 * _speed(h2, g2)
+        f3, f4 = a3 * _speed(h3 - h4, g2), a4 * _speed(h4, g2)
+        xa += [q1, q1]
+        ya += [q1 - f1, f4 - f3]
+        xb += [q2, q2]
+        yb += [q2 - f3, f2 - f1]
+    return [proportional_fit(np.array(x), np.array(y)) for x, y in ((xa, ya), (xb, yb))]

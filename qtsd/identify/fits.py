@@ -38,23 +38,36 @@ class Estimate:
         return Estimate(self.value * factor, self.std_error * abs(factor), self.dof)
 
 
-def least_squares(X: np.ndarray, y: np.ndarray, w: np.ndarray | None = None):
+def least_squares(X: np.ndarray, y: np.ndarray, w: np.ndarray | None = None, noise_map: np.ndarray | None = None):
     """Weighted linear least squares: (beta, covariance, residuals, dof).
 
     Weights are relative (inverse variances up to one common factor); the
     covariance takes that factor from the weighted residuals.
+
+    ``noise_map`` (n x m, ordinary least squares only): the residual is noise_map @ e with e
+    independent readings' noise of one common variance, for a regressor computed from the same
+    noisy readings as y (the wall test's integral). The covariance is then the sandwich
+    (X'X)^-1 X' S X (X'X)^-1 with S = noise_map noise_map' times the variance, which
+    E[r'r] = variance * trace((I - H) S) takes from the residuals.
     """
     n, p = X.shape
     dof = n - p
     if dof < 1:
         raise ValueError(f"{n} samples cannot fit {p} parameters with a residual")
+    if noise_map is not None and w is not None:
+        raise ValueError("a noise map is for ordinary least squares, without weights")
     w = np.ones(n) if w is None else np.asarray(w, float)
     sw = np.sqrt(w)
     beta, *_ = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)
     residuals = y - X @ beta
-    sigma2 = float(np.sum(w * residuals**2) / dof)
-    cov = sigma2 * np.linalg.inv((X * w[:, None]).T @ X)
-    return beta, cov, residuals, dof
+    if noise_map is None:
+        sigma2 = float(np.sum(w * residuals**2) / dof)
+        return beta, sigma2 * np.linalg.inv((X * w[:, None]).T @ X), residuals, dof
+    inv = np.linalg.inv(X.T @ X)
+    S = noise_map @ noise_map.T
+    hat = X @ inv @ X.T
+    sigma2 = float(residuals @ residuals) / float(np.trace(S) - np.trace(hat @ S))
+    return beta, sigma2 * inv @ X.T @ S @ X @ inv, residuals, dof
 
 
 # How sure a fit must be that a term the physics leaves out is there before it says so: 99.9 %,
@@ -81,12 +94,13 @@ class SharedFit:
         return self.shared[0]
 
 
-def shared_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> SharedFit:
+def shared_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]], noise_maps=None) -> SharedFit:
     """Weighted least squares over segments that share the coefficients of their regressors.
 
     ``segments`` holds (X, y, weight) per segment, X with one column per shared coefficient (or
     one-dimensional: a single column). Each segment keeps its own intercept (every repeat of a
     drain starts at its own level) while the coefficients, the physical constants, are common.
+    ``noise_maps``: one per segment, see least_squares (the segments' noise is independent).
     """
     columns = [np.asarray(s[0], float).reshape(len(s[1]), -1) for s in segments]
     p = columns[0].shape[1]
@@ -98,9 +112,21 @@ def shared_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> Sha
         X[start:start + len(c), :p] = c
         X[start:start + len(c), p + k] = 1.0
         start += len(c)
-    beta, cov, residuals, dof = least_squares(X, y, w)
+    if noise_maps is None:
+        beta, cov, residuals, dof = least_squares(X, y, w)
+    else:
+        beta, cov, residuals, dof = least_squares(X, y, None, _block_diagonal(noise_maps))
     shared = tuple(Estimate(float(beta[j]), math.sqrt(cov[j, j]), dof) for j in range(p))
     return SharedFit(shared, tuple(beta[p:]), residuals, len(y))
+
+
+def _block_diagonal(blocks) -> np.ndarray:
+    out = np.zeros((sum(b.shape[0] for b in blocks), sum(b.shape[1] for b in blocks)))
+    r = c = 0
+    for b in blocks:
+        out[r:r + b.shape[0], c:c + b.shape[1]] = b
+        r, c = r + b.shape[0], c + b.shape[1]
+    return out
 
 
 def shared_slope_fit(segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> SharedFit:

@@ -13,6 +13,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from qtsd.config import Config
 from qtsd.errors import QtsdError
 from qtsd.runtime.events import payload
@@ -110,8 +112,25 @@ def identify(paths, experiment: str | list[str] | None = None) -> Identification
     if "steady-states" in by_kind:
         areas = outlet_areas(results, base)
         k, v0 = pump_law(results, base)
-        results.update((r.name, r) for r in fit_gammas(by_kind["steady-states"], areas, k, v0))
+        results.update((r.name, r) for r in fit_gammas(by_kind["steady-states"], areas, k, v0,
+                                                       flow_covariance(results)))
     return Identification(results, base, base_source, logs)
+
+
+FLOW_NUMBERS = ("a1", "a2", "a3", "a4", "flow_per_volt_A", "flow_per_volt_B", "zero_flow_voltage_A",
+                "zero_flow_voltage_B")  # what the steady states' flows are made of, in fit_gammas' order
+
+
+def flow_covariance(results) -> np.ndarray:
+    """The covariance of FLOW_NUMBERS as identified (0 for a number kept from the configuration)."""
+    cov = np.zeros((len(FLOW_NUMBERS), len(FLOW_NUMBERS)))
+    for i, name in enumerate(FLOW_NUMBERS):
+        if name in results:
+            cov[i, i] = results[name].estimate.std_error ** 2
+            for other, c in results[name].covariances:
+                j = FLOW_NUMBERS.index(other)
+                cov[i, j] = cov[j, i] = c
+    return cov
 
 
 def outlet_areas(results, base: Config) -> list[float]:

@@ -49,7 +49,9 @@ def experiment_logs(tmp_path_factory):
 
 @pytest.mark.slow
 def test_identification_recovers_the_simulated_truth_within_the_done_when(experiment_logs):
-    r = identify(experiment_logs).results
+    ident = identify(experiment_logs)
+    r = ident.results
+    assert ident.notes == []  # the rig matches the fits' physics: no unmodelled flow to report
     for i, a in enumerate(TRUTH_AREAS_M2):
         est = r[f"a{i + 1}"].estimate
         assert est.value == pytest.approx(a, rel=0.02), f"a{i + 1}"
@@ -72,7 +74,9 @@ def test_without_noise_every_fit_is_exact(tmp_path):
     for kind in ALL:
         rehearse(kind, tmp_path / f"{kind}.mcap", truth(noise_m=0.0), Config())
         paths.append(tmp_path / f"{kind}.mcap")
-    r = identify(paths).results
+    ident = identify(paths)
+    r = ident.results
+    assert ident.notes == []  # and no flow the physics leaves out, with nothing to hide it
     for i, a in enumerate(TRUTH_AREAS_M2):
         assert r[f"a{i + 1}"].estimate.value == pytest.approx(a, rel=2e-3)
     assert r["gamma_a"].estimate.value == pytest.approx(TRUTH_GAMMA_A, abs=2e-3)
