@@ -3,7 +3,10 @@
 Pure functions on numpy arrays. Every estimate comes with its standard error
 from the regression and a two-sided confidence interval from Student's t with
 the fit's degrees of freedom (scipy.stats), so that a short or noisy
-experiment shows a wide interval instead of a confident wrong number.
+experiment shows a wide interval instead of a confident wrong number. A
+regressor made of the same noisy readings as y (the wall test) gives its
+noise map, and the covariance counts that noise too (least_squares).
+``significant`` judges a term the physics leaves out (issue 22's unmodelled flow).
 """
 
 from __future__ import annotations
