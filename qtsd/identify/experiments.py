@@ -25,7 +25,8 @@ if TYPE_CHECKING:  # names for the annotations only: the parser reads EXPERIMENT
 
 @dataclass(frozen=True)
 class Phase:
-    """From ``start_s`` on, the pumps are held at ``flows_m3s`` (0: stopped)."""
+    """From ``start_s`` on, the pumps are held at ``flows_m3s`` (0: stopped, driven at 0 V whatever the
+    configured zero-flow voltage, so that a pump whose dead zone ends lower gives nothing either)."""
 
     start_s: float
     flows_m3s: tuple[float, float]
