@@ -19,9 +19,9 @@ Physics (ERRATA.md):
 A stopped pump is driven at 0 V (qtsd.plant.signals.volts_for_flow), so it
 delivers nothing whatever its dead zone: the fits need no term for a
 "stopped" pump's flow, and so keep the intervals that such a term would
-widen for every rig. What they do instead is look for that flow: the drain,
-wall and pump fits each test the term an unmodelled constant flow would add
-(fit_drain, fit_wall, fit_pumps) and, when the data show it, say so in the
+widen for every rig. What they do instead is look for that flow: the drain
+and pump fits each test the term an unmodelled constant flow would add
+(fit_drain, fit_pumps; fit_wall says why it does not) and, when the data show it, say so in the
 Result's note (a log written while pumps were stopped at their zero-flow
 voltage, a DAQ whose range starts above 0 V, water coming in by a valve).
 """
@@ -162,10 +162,13 @@ def _stopped_at_v(s: Series, used: list[Stretch]) -> dict[str, float]:
     return out
 
 
-def _unmodelled_note(kind: str, where: str, flow: Estimate, stopped_v: dict[str, float], biased: str) -> str | None:
+def _unmodelled_note(kind: str, where: str, flow: Estimate, moves: float, stopped_v: dict[str, float],
+                     biased: str) -> str | None:
     """One line when ``flow`` (an unmodelled constant flow the fit estimated beside its physics) is
-    there beyond doubt and large enough to matter; None otherwise."""
-    if not (significant(flow) and abs(flow.value) > UNMODELLED_FLOW_MIN_M3S):
+    there beyond doubt and large enough to matter; None otherwise. ``moves``: how far taking the
+    flow in would move the number the fit gives, in half-widths of its interval; below 1 the
+    number stands whatever the flow is, and a note would only alarm."""
+    if not (significant(flow) and abs(flow.value) > UNMODELLED_FLOW_MIN_M3S and moves > 1.0):
         return None
     driven = {p: v for p, v in sorted(stopped_v.items()) if v > STOP_V + 1e-9}
     if flow.value > 0 and driven:
@@ -233,8 +236,8 @@ def fit_drain(series: list[Series], name: str) -> Result:
     # A constant inflow q into the merged tank adds q / (2 area sqrt(h)) to d sqrt(h)/dt: a term in
     # the integral of 1/sqrt(h) dt beside eq. (2)'s straight line.
     extra = [(np.column_stack([t, _integral(t, 1.0 / y)]), y, w) for t, y, w in segments]
-    inflow = _extra_term(extra, 2.0 * area)
-    note = None if inflow is None else _unmodelled_note(kind, ", ".join(s.where for s in series), inflow,
+    inflow = _extra_term(extra, 2.0 * area, main=fit.slope)
+    note = None if inflow is None else _unmodelled_note(kind, ", ".join(s.where for s in series), *inflow,
                                                         stopped_v, name)
     return Result(**{**result.__dict__, "note": note})
 
@@ -244,12 +247,15 @@ def _integral(t: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(0.5 * (y[1:] + y[:-1]) * np.diff(t))])
 
 
-def _extra_term(segments, factor: float) -> Estimate | None:
-    """The last shared coefficient of a segment fit, times ``factor``; None when the data cannot fit it."""
+def _extra_term(segments, factor: float, noise_maps=None, main: Estimate | None = None):
+    """(the last shared coefficient of a segment fit times ``factor``, how far the first one lies from
+    ``main`` in half-widths of main's interval); None when the data cannot fit it."""
     try:
-        return shared_fit(segments).shared[-1].scaled(factor)
+        fit = shared_fit(segments, noise_maps)
     except (ValueError, np.linalg.LinAlgError):
         return None
+    moves = math.inf if main is None else abs(fit.shared[0].value - main.value) / main.half_width
+    return fit.shared[-1].scaled(factor), moves
 
 
 def fit_wall(series: list[Series], name: str) -> Result:
@@ -265,12 +271,9 @@ def fit_wall(series: list[Series], name: str) -> Result:
     kind, pump = f"wall-{name}", "A" if name == "a1" else "B"
     j = 0 if name == "a1" else 1
     segments, times, speeds = [], [], []
-    stopped_v: dict[str, float] = {}
     A, g = series[0].config.model.tank_areas_m2, series[0].config.model.gravity_m_s2  # one rig
     for s in series:
         stopped = [st for st in stretches(s) if st.flows_m3s[j] == 0.0]
-        for p, v in _stopped_at_v(s, stopped).items():
-            stopped_v[p] = max(stopped_v.get(p, -math.inf), v)
         if not stopped:
             raise QtsdError(f"{s.where}: pump {pump} never stops in manual mode; for {kind} fill T{up + 1} with "
                             f"pump {pump}, then stop it and log until h{up + 1} meets h{low + 1}")
@@ -309,12 +312,12 @@ def fit_wall(series: list[Series], name: str) -> Result:
     # The integral is made of the same noisy readings as h_up: its noise adds up along a segment and
     # is not in the residual's spread alone, so the interval counts it (least_squares' noise_map).
     fit = shared_fit(segments, [_wall_noise_map(t, v, fit.slope.value, g) for t, v in zip(times, speeds)])
-    # A constant inflow q into the upper tank adds q / A_up per second to eq. (3): a term in time.
-    inflow = _extra_term([(np.column_stack([x, t - t[0]]), y, w) for (x, y, w), t in zip(segments, times)], A[up])
-    where = ", ".join(s.where for s in series)
-    note = None if inflow is None else _unmodelled_note(kind, where, inflow, stopped_v, name)
+    # No note of an unmodelled inflow here: the term it would add (q / A_up per second) lies close to
+    # the integral, and tried on 32 rehearsals it was biased by half a standard error and told pump
+    # A's 1.5e-7 m^3/s at 0.5 V (dead zone 0.45 V) from nothing no better than t = 2.7-3.4 against
+    # 3.5 once without it. The drain tests of the same day see that flow (fit_drain).
     return Result(name, fit.slope.scaled(-A[up]), "m^2", float(np.sqrt(np.mean(fit.residuals**2))), "m",
-                  fit.samples, f"{where} ({kind})", note)
+                  fit.samples, ", ".join(s.where for s in series) + f" ({kind})")
 
 
 def _wall_noise_map(t: np.ndarray, speed: np.ndarray, slope: float, g: float) -> np.ndarray:
@@ -399,8 +402,10 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
     note = None
     if sum(len(x[0]) for x in still) > len(still) + 1:
         inflow = _extra_term(still, 1.0)
-        if inflow is not None:
-            note = _unmodelled_note(kind, where, inflow, stopped_v, f"the pump law of pump {pump} (V0 above all)")
+        if inflow is not None:  # the flow went into every step too: V0 = -c / k moves by flow / k
+            flow = inflow[0]
+            note = _unmodelled_note(kind, where, flow, abs(flow.value) / k_est.value / v0.half_width, stopped_v,
+                                    f"the pump law of pump {pump} (V0 above all)")
     # V0 = -c / k: cov(k, V0) = var(k) c / k^2 - cov(k, c) / k, for the split ratios' interval
     c, k = float(beta[-1]), k_est.value
     k_v0 = float(cov[-2, -2]) * c / k**2 - float(cov[-2, -1]) / k

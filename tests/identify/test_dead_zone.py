@@ -66,21 +66,22 @@ def test_the_intervals_cover_the_truth_on_pumps_whose_dead_zones_differ_and_no_f
 @pytest.mark.slow  # 4 rehearsals and the CLI: about 20 s
 def test_a_fit_whose_residuals_show_a_stopped_pump_delivering_says_so(tmp_path, capsys):
     # The DAQ's outputs go no lower than 0.5 V: a stop is 0.5 V, as every stop was before issue 22, and
-    # pump A (dead zone 0.45 V) delivers 4e-6 * 0.05 = 2e-7 m^3/s, (1 - gamma_a) = 3/4 of it into T1.
+    # pump A (dead zone 0.45 V) delivers 4e-6 * 0.05 = 2e-7 m^3/s, (1 - gamma_a) = 3/4 of it into T1,
+    # so into the merged T1+T2 of drain-a2. (The wall test does not judge it: see fit_wall.)
     low = parse_config({"pumps": {"output_min_v": 0.5}})
     kinds = ["drain-a2", "wall-a1"]
     paths = rehearse_all(tmp_path, 1, low, kinds)
     assert main(["identify", *map(str, paths), "--out", str(tmp_path / "fit.toml")]) == 0
     notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note: ")]
-    assert len(notes) == 2, notes
-    for note, path, kind, name in zip(notes, paths, kinds, ("a2", "a1")):
-        assert f"{path} ({kind}): the residuals show an unmodelled inflow of " in note
-        assert f"so {name} is biased" in note
-        assert "the stopped pumps were driven at 0.5 V (A), 0.5 V (B), not 0 V" in note
-        assert "repeat it with the pumps stopped at 0 V" in note
-        flow = float(note.split("inflow of ")[1].split(" m^3/s")[0])
-        assert 0.3 * 1.5e-7 < flow < 3 * 1.5e-7  # the order of pump A's 1.5e-7 m^3/s into T1
-    assert (tmp_path / "fit.toml").read_text().count("# note: ") == 2
+    assert len(notes) == 1, notes
+    (note,) = notes
+    assert f"{paths[0]} (drain-a2): the residuals show an unmodelled inflow of " in note
+    assert "so a2 is biased" in note
+    assert "the stopped pumps were driven at 0.5 V (A), 0.5 V (B), not 0 V" in note
+    assert "repeat it with the pumps stopped at 0 V" in note
+    flow = float(note.split("inflow of ")[1].split(" m^3/s")[0])
+    assert 0.3 * 1.5e-7 < flow < 3 * 1.5e-7  # the order of pump A's 1.5e-7 m^3/s into T1
+    assert (tmp_path / "fit.toml").read_text().count("# note: ") == 1
     # The same rig and noise with the pumps stopped at 0 V: the fits see nothing unmodelled.
     assert identify(rehearse_all(tmp_path, 1, Config(), kinds)).notes == []
 
