@@ -56,8 +56,8 @@ def test_the_intervals_cover_the_truth_on_pumps_whose_dead_zones_differ_and_no_f
                 missed.append((seed, name))
         # the rig now matches the model the fits use (a stopped pump gives nothing): nothing to say
         assert ident.notes == [], ident.notes
-    # 95 % intervals: 2 of the 40 miss on average, and 6 or more with a chance of 1.4 %. Before the
-    # pumps stopped at 0 V, 28 of them missed: a1, a2, a4 and V0 of pump B in every seed.
+    # 95 % intervals: 2 of the 40 miss on average, and 6 or more with a chance of 1.4 % (binomial). Before
+    # the pumps stopped at 0 V, 20 of these 40 missed: a1, a2, a4 and pump B's V0 in every seed.
     assert len(missed) <= 5, missed
     by_name = [name for _, name in missed]
     assert all(by_name.count(name) <= 1 for name in by_name), missed  # no number is wrong seed after seed
