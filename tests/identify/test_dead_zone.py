@@ -44,7 +44,7 @@ def rehearse_all(d: Path, seed: int, config: Config, kinds=ALL) -> list[Path]:
     return paths
 
 
-@pytest.mark.slow  # 28 rehearsals: about 60 s on 2 cores under load
+@pytest.mark.slow  # 28 rehearsals: 65-95 s on 2 shared cores (load 4-9)
 def test_the_intervals_cover_the_truth_on_pumps_whose_dead_zones_differ_and_no_fit_complains(tmp_path):
     missed = []
     for seed in SEEDS:
