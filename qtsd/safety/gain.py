@@ -80,67 +80,64 @@ RESIDUAL_FLOOR_M = 1e-4
 _RIDGE = 1e-9
 
 
-class GainSignCheck:
-    def __init__(self, tanks: TankParameters, period_s: float):
-        self.tanks = tanks
-        self.model_det = 1.0 - tanks.gamma_a - tanks.gamma_b  # the model's sign of the split
-        self.window = max(10, round(WINDOW_S / period_s))
-        A1, A2, A3, A4 = tanks.tank_areas_m2
-        self._areas = (A1, A2, A3, A4)
-        self._model_sign = math.copysign(1.0, self.model_det)
+class PairBalances:
+    """The samples of the fit from one cycle's levels and flows: Q1, Q2, S and Z (see above), integrated
+    since the last restart. Pure: the caller gives each sample's time."""
+
+    def __init__(self, tanks: TankParameters):
+        self._areas = tuple(tanks.tank_areas_m2)
         sqrt_2g = math.sqrt(2.0 * tanks.gravity_m_s2)  # the outflows a sqrt(2 g h) through a2 and a4
         self._a2_sqrt_2g, self._a4_sqrt_2g = tanks.outlet_areas_m2[1] * sqrt_2g, tanks.outlet_areas_m2[3] * sqrt_2g
-        self._floor_m3 = RESIDUAL_FLOOR_M * math.sqrt(A1 * A1 + A2 * A2 + A3 * A3 + A4 * A4)
-        self.last: tuple[float, float, float, float] | None = None  # gamma_a, gamma_b, det, t of the last fit
         self.restart()
 
     def restart(self) -> None:
-        self._n = 0  # samples added since the restart
-        self._ring: list[tuple[float, ...]] = []  # the window's samples, a ring: sample k at k % window
+        """Integrals from zero again: the next sample is the first."""
+        self._started = False
         self._t_s = math.nan  # the last sample's time
         self._outflows = (0.0, 0.0)
         # Since the restart: the pump flows and the outflows through a2 and a4, integrated.
         self._q1 = self._q2 = self._o2 = self._o4 = 0.0
-        self._mean = [0.0] * 4
-        self._co = [[0.0] * 4 for _ in range(4)]  # co-moments, upper triangle: sum of (x - mean)(x - mean)'
-        self._contradicting = 0
 
-    def add(self, t_s: float, levels_m, flows_m3s) -> bool:
-        """One cycle: the levels measured now (NaN: not measured) and the flows the pumps had since the
-        sample before. True when the measured sign has contradicted the model's long enough."""
-        h1, h2, h3, h4 = levels_m
-        q1, q2 = flows_m3s if flows_m3s is not None else (math.nan, math.nan)
-        inf = math.inf  # comparisons written out, not all(map(isfinite, ...)): this runs every cycle
-        if not (-inf < h1 < inf and -inf < h2 < inf and -inf < h3 < inf and -inf < h4 < inf
-                and -inf < q1 < inf and -inf < q2 < inf):
-            self.restart()
-            return False
+    def sample(self, t_s: float, h1: float, h2: float, h3: float, h4: float, q1: float, q2: float
+               ) -> tuple[float, float, float, float]:
+        """(Q1, Q2, S, Z) at t_s from finite levels (m, below 0 taken as empty) and the pump flows (m3/s)
+        since the sample before."""
         h1, h2, h3, h4 = (h1 if h1 > 0.0 else 0.0, h2 if h2 > 0.0 else 0.0,  # a reading below 0: an empty tank
                           h3 if h3 > 0.0 else 0.0, h4 if h4 > 0.0 else 0.0)
         A1, A2, A3, A4 = self._areas
         out2, out4 = self._a2_sqrt_2g * math.sqrt(h2), self._a4_sqrt_2g * math.sqrt(h4)
-        if self._n:
+        if self._started:
             dt = t_s - self._t_s
             self._q1 += q1 * dt
             self._q2 += q2 * dt
             self._o2 += (out2 + self._outflows[0]) / 2 * dt  # trapezoids
             self._o4 += (out4 + self._outflows[1]) / 2 * dt
+        self._started = True
         self._t_s, self._outflows = t_s, (out2, out4)
         pair12 = A1 * h1 + A2 * h2 + self._o2
         pair34 = A3 * h3 + A4 * h4 + self._o4
-        self._push((self._q1, self._q2, pair12 + pair34 - self._q1 - self._q2, pair12 - pair34))
-        if self._n < self.window:
-            return False
-        self.last = self._fit()
-        _, _, det, t = self.last
-        wrong_sign = det * self._model_sign < -DET_MARGIN and abs(t) > T_ALARM
-        self._contradicting = self._contradicting + 1 if wrong_sign else 0
-        return self._contradicting >= PERSIST_CYCLES
+        return (self._q1, self._q2, pair12 + pair34 - self._q1 - self._q2, pair12 - pair34)
 
-    def _push(self, x) -> None:
+
+class WindowMoments:
+    """Means and co-moments of the last ``window`` samples of (Q1, Q2, S, Z), kept as samples come and go
+    (O(1) a sample), and formed afresh from the stored samples once a window so rounding cannot build up."""
+
+    def __init__(self, window: int):
+        self.window = window
+        self.restart()
+
+    def restart(self) -> None:
+        """An empty window."""
+        self.n = 0  # samples added since the restart
+        self._ring: list[tuple[float, ...]] = []  # the window's samples, a ring: sample k at k % window
+        self.mean = [0.0] * 4
+        self.co = [[0.0] * 4 for _ in range(4)]  # co-moments, upper triangle: sum of (x - mean)(x - mean)'
+
+    def push(self, x: tuple[float, float, float, float]) -> None:
         """The sample x enters the window's sums; when the window is full, it takes the oldest's place."""
-        n, w = self._n, self.window
-        mean, co = self._mean, self._co
+        n, w = self.n, self.window
+        mean, co = self.mean, self.co
         slot = n % w
         a = [v - mu for v, mu in zip(x, mean)]  # the new sample, from the mean before
         if n >= w:
@@ -162,18 +159,61 @@ class GainSignCheck:
                 for j in range(i, 4):
                     row[j] += fi * a[j]
             self._ring.append(x)
-        self._n = n + 1
-        if self._n % w == 0:  # once a window, the sums afresh from the samples: no rounding builds up
+        self.n = n + 1
+        if self.n % w == 0:  # once a window, the sums afresh from the samples: no rounding builds up
             samples = np.array(self._ring)
             mean_now = samples.mean(axis=0)
             centred = samples - mean_now
-            self._mean = mean_now.tolist()
-            self._co = (centred.T @ centred).tolist()
+            self.mean = mean_now.tolist()
+            self.co = (centred.T @ centred).tolist()
+
+
+class GainSignCheck:
+    """The model-validity rule: True once the measured sign of 1 - gamma_a - gamma_b has contradicted
+    the model's for PERSIST_CYCLES cycles (see the module's docstring for the fit)."""
+
+    def __init__(self, tanks: TankParameters, period_s: float):
+        self.tanks = tanks
+        self.model_det = 1.0 - tanks.gamma_a - tanks.gamma_b  # the model's sign of the split
+        self.window = max(10, round(WINDOW_S / period_s))
+        A1, A2, A3, A4 = tanks.tank_areas_m2
+        self._model_sign = math.copysign(1.0, self.model_det)
+        self._floor_m3 = RESIDUAL_FLOOR_M * math.sqrt(A1 * A1 + A2 * A2 + A3 * A3 + A4 * A4)
+        self.last: tuple[float, float, float, float] | None = None  # gamma_a, gamma_b, det, t of the last fit
+        self._balances = PairBalances(tanks)
+        self._moments = WindowMoments(self.window)
+        self._contradicting = 0
+
+    def restart(self) -> None:
+        """Anything broke the balance: a new window from the next sample."""
+        self._balances.restart()
+        self._moments.restart()
+        self._contradicting = 0
+
+    def add(self, t_s: float, levels_m, flows_m3s) -> bool:
+        """One cycle: the levels measured now (NaN: not measured) and the flows the pumps had since the
+        sample before. True when the measured sign has contradicted the model's long enough."""
+        h1, h2, h3, h4 = levels_m
+        q1, q2 = flows_m3s if flows_m3s is not None else (math.nan, math.nan)
+        inf = math.inf  # comparisons written out, not all(map(isfinite, ...)): this runs every cycle
+        if not (-inf < h1 < inf and -inf < h2 < inf and -inf < h3 < inf and -inf < h4 < inf
+                and -inf < q1 < inf and -inf < q2 < inf):
+            self.restart()
+            return False
+        moments = self._moments
+        moments.push(self._balances.sample(t_s, h1, h2, h3, h4, q1, q2))
+        if moments.n < self.window:
+            return False
+        self.last = self._fit()
+        _, _, det, t = self.last
+        wrong_sign = det * self._model_sign < -DET_MARGIN and abs(t) > T_ALARM
+        self._contradicting = self._contradicting + 1 if wrong_sign else 0
+        return self._contradicting >= PERSIST_CYCLES
 
     def _fit(self) -> tuple[float, float, float, float]:
         """The centred normal equations C theta = c (C of Q1, Q2, S; c against Z), by Cholesky, written
         out for 3 x 3: numpy's calls would cost more than the arithmetic."""
-        (a00, a01, a02, b0), (_, a11, a12, b1), (_, _, a22, b2), (_, _, _, zz) = self._co
+        (a00, a01, a02, b0), (_, a11, a12, b1), (_, _, a22, b2), (_, _, _, zz) = self._moments.co
         a22 += _RIDGE * max(a00, a11, 1e-300)
         if a00 <= 0.0:
             return _NO_VERDICT
