@@ -38,7 +38,7 @@ trusted level at all is taken as full.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 PAIRS = ((0, 1), (2, 3))  # (upper, lower): T1 drains into T2, T3 into T4
 PARTNER = (1, 0, 3, 2)
@@ -51,8 +51,10 @@ def tank_inflows_m3s(flows_m3s, gamma_a: float, gamma_b: float) -> tuple[float, 
     return ((1.0 - gamma_a) * qa, gamma_b * qb, (1.0 - gamma_b) * qb, gamma_a * qa)
 
 
-@dataclass(frozen=True)
-class Anchor:
+class Anchor(NamedTuple):
+    """Where a tank's bound starts from: its last trusted level, and what the pumps had put in by then.
+    A tuple, not a frozen dataclass: four are made every cycle, at a third of the cost."""
+
     level_m: float  # the trusted level at the anchor's time
     inflow_m3: tuple[float, float, float, float]  # the cumulative direct inflow of every tank then
     # For T1/T3: the highest level of the tank below seen since. For T2/T4: an upper bound on the
@@ -113,22 +115,23 @@ class BlindLevels:
             if known[u] is not None and prev_known[u] is not None and dt > 0:
                 self._from_upper_m3s[low] = inflow[u] - self.areas_m2[u] * (known[u] - prev_known[u]) / dt
         level_now = [k if k is not None else b for k, b in zip(known, bound)]
+        inflow_m3 = tuple(self._inflow_m3)
         for i in range(4):
             # keep the highest level the partner reached: for an upper tank, the back-flow clause; for a
             # lower one, the height the tank above can raise it to
             seen = level_now[PARTNER[i]]
-            for anchors in (self._anchor, self._run_anchor):
+            # a measured tank's anchor is made anew below: only its run's anchor is carried on
+            for anchors in (self._run_anchor,) if known[i] is not None else (self._anchor, self._run_anchor):
                 a = anchors[i]
                 if a is None:
                     continue
                 if UPPER[i]:
                     if seen > a.partner_m:
-                        anchors[i] = replace(a, partner_m=seen)
+                        anchors[i] = a._replace(partner_m=seen)
                 elif seen > a.above_max_m:
-                    anchors[i] = replace(a, above_max_m=seen)
-        for i in range(4):
+                    anchors[i] = a._replace(above_max_m=seen)
             if known[i] is not None:
-                self._anchor[i] = Anchor(known[i], tuple(self._inflow_m3), level_now[PARTNER[i]], level_now[PARTNER[i]])
+                self._anchor[i] = Anchor(known[i], inflow_m3, seen, seen)
                 if run_start[i]:
                     self._run_anchor[i] = self._anchor[i]
                 self.since_s[i] = None

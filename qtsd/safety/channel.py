@@ -27,7 +27,7 @@ class ChannelScreen:
     """Channel i's rules, composed: NE43 status, stuck detection, the return checks, the jump check."""
 
     def __init__(self, i: int, stuck_cycles: int, margin_m: float, max_check_s: float, tanks: TankParameters,
-                 set_alarm: SetAlarm, events: list):
+                 set_alarm: SetAlarm, events: list, active: dict):
         self.i = i
         name = CHANNELS[i]
         self.keys = tuple(f"sensor_{what}:{name}" for what in ("failed", "out_of_range", "stuck", "implausible"))
@@ -35,6 +35,8 @@ class ChannelScreen:
         self.jump = JumpCheck(i, margin_m, set_alarm, events)
         self.back = ReturnCheck(i, margin_m, max_check_s, tanks, events)
         self._set = set_alarm
+        # The register's active alarms: a condition that is off and was off needs no call (most, most cycles).
+        self._active = active
 
     def screen(self, t_s: float, raw_v: float, same: bool, status: str, level: float, current_a: float,
                ctx: tuple) -> tuple[float, bool]:
@@ -47,13 +49,17 @@ class ChannelScreen:
         _, best, flows, dt, step_m, predicted, refs = ctx
         i, name, keys, stuck_check = self.i, CHANNELS[self.i], self.keys, self.stuck
         moved_m = stuck_check.read(raw_v, same, level, status == FAILED, best, flows, dt, step_m)
-        current_ma = current_a * 1e3
-        self._set(keys[0], status == FAILED, lambda: f"{name} loop current {current_ma:.2f} mA: NE43 failed sensor or wire")
-        self._set(keys[1], status not in (OK, FAILED), lambda: f"{name} loop current {current_ma:.2f} mA: outside 3.8-20.5 mA")
-        stuck, repeats = stuck_check.stuck, stuck_check.repeats + 1
-        self._set(keys[2], stuck,
-                  lambda: f"{name} has read exactly {raw_v!r} V for {repeats} cycles while eq. (1) says the "
-                          f"level moved by {moved_m * 1e3:.3f} mm (the input resolves {step_m[i] * 1e3:.4f} mm)")
+        active, current_ma = self._active, current_a * 1e3
+        failed, out_of_range, stuck = status == FAILED, status != OK and status != FAILED, stuck_check.stuck
+        if failed or keys[0] in active:
+            self._set(keys[0], failed, lambda: f"{name} loop current {current_ma:.2f} mA: NE43 failed sensor or wire")
+        if out_of_range or keys[1] in active:
+            self._set(keys[1], out_of_range, lambda: f"{name} loop current {current_ma:.2f} mA: outside 3.8-20.5 mA")
+        if stuck or keys[2] in active:
+            repeats = stuck_check.repeats + 1
+            self._set(keys[2], stuck,
+                      lambda: f"{name} has read exactly {raw_v!r} V for {repeats} cycles while eq. (1) says the "
+                              f"level moved by {moved_m * 1e3:.3f} mm (the input resolves {step_m[i] * 1e3:.4f} mm)")
         readable = status == OK and math.isfinite(level)
         usable = readable and not stuck
         if not usable:
@@ -63,15 +69,17 @@ class ChannelScreen:
             trusted = self.back.trusted(t_s, level, not same, refs, flows, self.jump.trend_m)
             if readable:
                 stuck_check.history.append(level)
-            self._set(keys[3], False, "")
+            if keys[3] in active:
+                self._set(keys[3], False, "")
             return (level if trusted else NAN), trusted
         held = False
         if usable and predicted is not None:
             held = self.jump.held(level, predicted[i], best[i], learn=not same)
         else:
             self.jump.jump_ref_m = None
-        expected = predicted[i] if predicted else NAN
-        self._set(keys[3], held, lambda: f"{name} jumped to {level:.4f} m, the physics says {expected:.4f} m")
+        if held or keys[3] in active:
+            expected = predicted[i] if predicted else NAN
+            self._set(keys[3], held, lambda: f"{name} jumped to {level:.4f} m, the physics says {expected:.4f} m")
         if readable:
             stuck_check.history.append(level)
         return (level if usable and not held else NAN), False

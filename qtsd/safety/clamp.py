@@ -27,8 +27,10 @@ class OutputClamp:
         return min(max(q, self.flow_min_m3s), self.flow_max_m3s)
 
     def clamped(self, flows_m3s) -> list[float]:
-        """Both pumps' commands, each clamped."""
-        return [self.clamp(q, j) for j, q in enumerate(flows_m3s)]
+        """Both pumps' commands, each clamped as ``clamp`` does (written out: this runs every cycle)."""
+        lo, hi, safe = self.flow_min_m3s, self.flow_max_m3s, self.safe_flows_m3s
+        return [safe[j] if not -math.inf < q < math.inf else 0.0 if q == 0.0 else min(max(q, lo), hi)
+                for j, q in enumerate(flows_m3s)]
 
     def safe(self) -> list[float]:
         """The whole plant's safe state: each pump's safe flow."""

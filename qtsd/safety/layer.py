@@ -103,12 +103,13 @@ class SafetyLayer:
         self._set = self.register.set
         m, s = config.model, config.safety
         tanks = m.tanks()  # the controller's model: the best physics qtsd knows
-        self._sensors = SensorScreen(config, tanks, self._set, self._pending)
+        self._sensors = SensorScreen(config, tanks, self._set, self._pending, self.register.active)
         self.blind = BlindLevels(m.tank_areas_m2, m.gamma_a, m.gamma_b, m.tank_height_m)
         self._trips = Trips(s, feeding_pumps(m.gamma_a, m.gamma_b), config.controller.period_s, self._set,
-                            self._pending)
+                            self._pending, self.register.active)
         self._validity = ModelValidity(tanks, config.controller.period_s, config.limits.level_min_m,
-                                       config.limits.level_max_m, self._set)
+                                       config.limits.level_max_m, self._set,
+                                       self.register.active)
         self._outputs = OutputClamp(config.limits.flow_min_m3s, config.limits.flow_max_m3s, s.safe_flows_m3s)
         self._tracking = False  # track_blind has run: the blind bounds are current
         self.measured_m: list[float] | None = None  # the levels fed to the estimator last cycle (NaN: not measured)
@@ -245,9 +246,11 @@ class SafetyLayer:
         """What reaches the pumps. ``requested_m3s`` comes from the controller (auto) or the operator
         (manual); ``levels_m`` are the levels to judge trips and alarms on (NaN where unknown)."""
         self._fallbacks = self._fallbacks + 1 if solver_failed else 0
-        self._set("solver_fallback", solver_failed, lambda: f"QP not solved for {self._fallbacks} cycle(s)")
         trips, register = self._trips, self.register
-        trips.judge(levels_m, self._is_measured, register.active)
+        active = register.active
+        if solver_failed or "solver_fallback" in active:  # off and was off: nothing to tell the register
+            self._set("solver_fallback", solver_failed, lambda: f"QP not solved for {self._fallbacks} cycle(s)")
+        trips.judge(levels_m, self._is_measured, active)
         self._validity.mode(mode == Mode.AUTO, mode == Mode.MANUAL)
         if forced_safe is None and mode == Mode.SAFE:
             forced_safe = "operator selected the safe state"
@@ -258,7 +261,8 @@ class SafetyLayer:
             forced_safe = f"QP failed {self._fallbacks} cycles in a row"
         if forced_safe is None and self._tracking and all(b is not None for b in self.blind.bound_m):
             forced_safe = "no level channel is measured"
-        self._set("safe_state", forced_safe is not None, forced_safe or "")
+        if forced_safe is not None or "safe_state" in active:
+            self._set("safe_state", forced_safe is not None, forced_safe or "")
         if forced_safe is not None:
             flows, mode = self._outputs.safe(), Mode.SAFE
         elif held is not None:
@@ -269,7 +273,7 @@ class SafetyLayer:
         if self._tracking:
             trips.spend_blind_budget(flows, self.blind)
         trips.blind_alarms()
-        return Decision((flows[0], flows[1]), mode, sorted(register.active), trips.names(), self.take_events())
+        return Decision((flows[0], flows[1]), mode, sorted(active), trips.names(), self.take_events())
 
     def _is_measured(self, i: int) -> bool:
         """Tank i's level this cycle is a trusted measurement (fed to the estimator). Before any

@@ -18,13 +18,13 @@ from qtsd.safety.plausible import SetAlarm
 class SensorScreen:
     """The four channels' screens and the levels they are checked against."""
 
-    def __init__(self, config, tanks: TankParameters, set_alarm: SetAlarm, events: list):
+    def __init__(self, config, tanks: TankParameters, set_alarm: SetAlarm, events: list, active: dict):
         s = config.safety
         self.sensors = config.sensors  # the calibration, for the input's resolution in metres
         self.tanks = tanks
         self.max_check_s = 1.5 * config.controller.period_s  # the physics check spans one period
         self.channels = [ChannelScreen(i, s.stuck_cycles, s.level_jump_margin_m, self.max_check_s, tanks,
-                                       set_alarm, events) for i in range(4)]
+                                       set_alarm, events, active) for i in range(4)]
         self.best_m: list[float] | None = None  # last good level per tank (measurement, else estimate)
         self.best_t_s = 0.0
         self.restarted: tuple[bool, ...] = (False,) * 4  # this cycle trusts the channel again

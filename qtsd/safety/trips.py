@@ -47,13 +47,14 @@ def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]
 class Trips:
     """The latched trips and blind interlocks, judged each cycle; the level alarms beside them."""
 
-    def __init__(self, rules, feeders, period_s: float, set_alarm: SetAlarm, events: list):
+    def __init__(self, rules, feeders, period_s: float, set_alarm: SetAlarm, events: list, active: dict):
         self.rules = rules  # [safety]: trip levels, deadbands, alarm levels
         self.feeders = feeders  # per tank, the pumps that feed it (feeding_pumps)
         self.period_s = period_s
         self.tripped: set[int] = set()  # tank indices whose feeding pumps are stopped
         self.blind: set[int] = set()  # those of them that are blind interlocks (release by themselves)
         self._set, self._events = set_alarm, events
+        self._active = active  # the register's active alarms: one off that was off needs no call
 
     def _pumps(self, i: int) -> str:
         return ", ".join(PUMPS[j] for j in self.feeders[i])
@@ -72,10 +73,12 @@ class Trips:
             t, hi, lo = TANKS[i], s.high_alarm_m[i], s.low_alarm_m[i]
             hi_key, lo_key = HIGH_KEYS[i], LOW_KEYS[i]
             hi_on, lo_on = hi_key in alarms, lo_key in alarms
-            self._set(hi_key, h >= hi or (hi_on and h > hi - s.alarm_deadband_m),
-                      lambda: f"{t} at {h:.4f} m, high alarm {hi} m")
-            self._set(lo_key, h <= lo or (lo_on and h < lo + s.alarm_deadband_m),
-                      lambda: f"{t} at {h:.4f} m, low alarm {lo} m")
+            high = h >= hi or (hi_on and h > hi - s.alarm_deadband_m)
+            if high or hi_on:  # off and was off: nothing to tell the register
+                self._set(hi_key, high, lambda: f"{t} at {h:.4f} m, high alarm {hi} m")
+            low = h <= lo or (lo_on and h < lo + s.alarm_deadband_m)
+            if low or lo_on:
+                self._set(lo_key, low, lambda: f"{t} at {h:.4f} m, low alarm {lo} m")
             measured = is_measured(i)
             if h >= s.trip_level_m[i] and (i not in self.tripped or (measured and i in self.blind)):
                 self._trip(i, h, measured)
@@ -141,8 +144,11 @@ class Trips:
                                              f"with every inflow and no outflow it may be at {bound:.4f} m, "
                                              f"trip level {s.trip_level_m[i]} m: pump(s) {self._pumps(i)} stopped "
                                              f"until it is measured again below {self._release_level_m(i):.4f} m"))
+        active = self._active
         for i in range(4):
             b, left = bounds[i], budget[i]
+            if b is None and BLIND_KEYS[i] not in active:
+                continue
             self._set(BLIND_KEYS[i], b is not None,
                       lambda: f"{TANKS[i]} not measured: at most {b:.4f} m; "
                               + ("its pumps are stopped by a trip" if left is None else
@@ -151,8 +157,11 @@ class Trips:
 
     def blind_alarms(self) -> None:
         """``trip_blind:Tn`` stands while tank n's blind interlock does."""
+        blind, active = self.blind, self._active
         for i in range(4):
-            self._set(TRIP_BLIND_KEYS[i], i in self.blind,
+            if i not in blind and TRIP_BLIND_KEYS[i] not in active:
+                continue
+            self._set(TRIP_BLIND_KEYS[i], i in blind,
                       lambda: f"{TANKS[i]} was tripped while its level was not measured: its pumps are stopped "
                               f"until it is measured again below {self._release_level_m(i):.4f} m")
 

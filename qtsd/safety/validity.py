@@ -21,13 +21,13 @@ class ModelValidity:
     """The gain check's verdict, latched, and what the pumps get while it stands."""
 
     def __init__(self, tanks: TankParameters, period_s: float, level_min_m: float, level_max_m: float,
-                 set_alarm: SetAlarm):
+                 set_alarm: SetAlarm, active: dict):
         self.check = GainSignCheck(tanks, period_s)
         self.response = GainMismatchResponse(level_min_m, level_max_m)
         self.mismatch: str | None = None  # latched: why the model's gain sign is contradicted
         self.trusted_m: list[float] | None = None  # this cycle's trusted levels (NaN: not), what the hold is judged on
         self.auto = True  # the last decide was in auto: only then is the rig as the model has it
-        self._set = set_alarm
+        self._set, self._active = set_alarm, active  # the alarm register's setter and its active alarms
 
     def add(self, t_s: float, levels_m, flows_m3s, balance_broken: bool) -> None:
         """One cycle's trusted levels (NaN: not trusted) and the applied flows (None: unknown).
@@ -41,7 +41,8 @@ class ModelValidity:
                 return
         if check.add(t_s, levels_m, flows_m3s) and self.mismatch is None:
             self.mismatch = self._why(flows_m3s)
-        self._set(ALARM, self.mismatch is not None, lambda: self.mismatch)
+        if self.mismatch is not None or ALARM in self._active:  # off and was off: nothing to tell the register
+            self._set(ALARM, self.mismatch is not None, lambda: self.mismatch)
 
     def _why(self, flows_m3s) -> str:
         """The contradiction came: begin the hold, and say what was measured and what the pumps get."""
