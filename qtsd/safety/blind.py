@@ -93,6 +93,9 @@ class BlindLevels:
             self._inflow_m3[i] += inflow[i] * dt
         known = [float(h) if math.isfinite(h) and not retract[i] else None for i, h in enumerate(fed_m)]
         prev_known = self._known_m
+        if None not in known:  # every tank measured (most cycles): no bound to form
+            self._all_measured(known, prev_known, inflow, dt, run_start)
+            return
         for i in range(4):
             if retract[i] and self._run_anchor[i] is not None:
                 self._anchor[i] = self._run_anchor[i]
@@ -138,6 +141,29 @@ class BlindLevels:
             elif self.since_s[i] is None:
                 self.since_s[i] = t_s
         self._known_m, self.bound_m = known, bound
+
+    def _all_measured(self, known: list, prev_known: list, inflow, dt: float, run_start) -> None:
+        """update() when every tank is measured: the same steps, with the branches for a blind tank left out."""
+        areas, anchors, run_anchors = self.areas_m2, self._anchor, self._run_anchor
+        self._pair_m[0] = self._pair_m[1] = None
+        for u, low in PAIRS:  # what the tank above passed on last period, by its measured change
+            if prev_known[u] is not None and dt > 0:
+                self._from_upper_m3s[low] = inflow[u] - areas[u] * (known[u] - prev_known[u]) / dt
+        inflow_m3 = tuple(self._inflow_m3)
+        for i in range(4):
+            seen = known[PARTNER[i]]
+            a = run_anchors[i]
+            if a is not None:
+                if UPPER[i]:
+                    if seen > a.partner_m:
+                        run_anchors[i] = a._replace(partner_m=seen)
+                elif seen > a.above_max_m:
+                    run_anchors[i] = a._replace(above_max_m=seen)
+            anchors[i] = Anchor(known[i], inflow_m3, seen, seen)
+            if run_start[i]:
+                run_anchors[i] = anchors[i]
+            self.since_s[i] = None
+        self._known_m, self.bound_m = known, [None] * 4
 
     def _bound_from_anchor(self, i: int, known, bound) -> float:
         a = self._anchor[i]

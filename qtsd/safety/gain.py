@@ -135,29 +135,54 @@ class WindowMoments:
         self.co = [[0.0] * 4 for _ in range(4)]  # co-moments, upper triangle: sum of (x - mean)(x - mean)'
 
     def push(self, x: tuple[float, float, float, float]) -> None:
-        """The sample x enters the window's sums; when the window is full, it takes the oldest's place."""
+        """The sample x enters the window's sums; when the window is full, it takes the oldest's place.
+
+        Written out over the 10 entries of the upper triangle: loops cost more than the arithmetic. Each
+        entry is the same expression, in the same order, as the loop it replaces (the same floats)."""
         n, w = self.n, self.window
         mean, co = self.mean, self.co
+        c0, c1, c2, c3 = co
         slot = n % w
-        a = [v - mu for v, mu in zip(x, mean)]  # the new sample, from the mean before
+        a0, a1, a2, a3 = x[0] - mean[0], x[1] - mean[1], x[2] - mean[2], x[3] - mean[3]  # from the mean before
         if n >= w:
             # With b = old - mean and d = a - b (= x - old): mean += d / w, C += a a' - b b' - d d' / w.
-            b = [o - mu for o, mu in zip(self._ring[slot], mean)]
-            for i in range(4):
-                ai, bi, di = a[i], b[i], (a[i] - b[i]) / w
-                mean[i] += di
-                row = co[i]
-                for j in range(i, 4):
-                    row[j] += ai * a[j] - bi * b[j] - di * (a[j] - b[j])
+            old = self._ring[slot]
+            b0, b1, b2, b3 = old[0] - mean[0], old[1] - mean[1], old[2] - mean[2], old[3] - mean[3]
+            e0, e1, e2, e3 = a0 - b0, a1 - b1, a2 - b2, a3 - b3
+            d0, d1, d2, d3 = e0 / w, e1 / w, e2 / w, e3 / w
+            mean[0] += d0
+            mean[1] += d1
+            mean[2] += d2
+            mean[3] += d3
+            c0[0] += a0 * a0 - b0 * b0 - d0 * e0
+            c0[1] += a0 * a1 - b0 * b1 - d0 * e1
+            c0[2] += a0 * a2 - b0 * b2 - d0 * e2
+            c0[3] += a0 * a3 - b0 * b3 - d0 * e3
+            c1[1] += a1 * a1 - b1 * b1 - d1 * e1
+            c1[2] += a1 * a2 - b1 * b2 - d1 * e2
+            c1[3] += a1 * a3 - b1 * b3 - d1 * e3
+            c2[2] += a2 * a2 - b2 * b2 - d2 * e2
+            c2[3] += a2 * a3 - b2 * b3 - d2 * e3
+            c3[3] += a3 * a3 - b3 * b3 - d3 * e3
             self._ring[slot] = x
         else:
             # One more: mean += a / (n + 1), C += n / (n + 1) a a'.
-            f = n / (n + 1)
-            for i in range(4):
-                mean[i] += a[i] / (n + 1)
-                fi, row = f * a[i], co[i]
-                for j in range(i, 4):
-                    row[j] += fi * a[j]
+            f, m = n / (n + 1), n + 1
+            mean[0] += a0 / m
+            mean[1] += a1 / m
+            mean[2] += a2 / m
+            mean[3] += a3 / m
+            f0, f1, f2, f3 = f * a0, f * a1, f * a2, f * a3
+            c0[0] += f0 * a0
+            c0[1] += f0 * a1
+            c0[2] += f0 * a2
+            c0[3] += f0 * a3
+            c1[1] += f1 * a1
+            c1[2] += f1 * a2
+            c1[3] += f1 * a3
+            c2[2] += f2 * a2
+            c2[3] += f2 * a3
+            c3[3] += f3 * a3
             self._ring.append(x)
         self.n = n + 1
         if self.n % w == 0:  # once a window, the sums afresh from the samples: no rounding builds up

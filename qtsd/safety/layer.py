@@ -88,36 +88,15 @@ class Decision:
     events: list[tuple[str, str]] = field(default_factory=list)  # (kind, detail) that happened this cycle
 
 
-class SafetyLayer:
-    """The facade: the parts of the safety layer composed, in the order of a cycle (see the module's
-    docstring for the rules): screen -> track_blind -> settle -> decide, with set_alarm and
-    take_events for the loop's own alarms."""
+class _PartNames:
+    """What the parts hold, under the names the layer has always given them (cycle.py, the daemon, the
+    operator and the tests read them): read-only views, so the state lives in one place, the part."""
 
-    def __init__(self, config: Config):
-        self.config = config
-        self._pending: list = []  # the events since the last decide; every part appends to this one list
-        self.register = AlarmRegister(self._pending.append)  # each alarm's ISA-18.2 state
-        # _set(key, active, detail): raise or clear alarm ``key``; the register keeps its state and makes
-        # its changes events. ``detail`` (a string, or a function giving one: formatted only when the alarm
-        # is on, since most alarms are off in most cycles) says why. Bound, not wrapped: ~40 calls a cycle.
-        self._set = self.register.set
-        m, s = config.model, config.safety
-        tanks = m.tanks()  # the controller's model: the best physics qtsd knows
-        self._sensors = SensorScreen(config, tanks, self._set, self._pending, self.register.active)
-        self.blind = BlindLevels(m.tank_areas_m2, m.gamma_a, m.gamma_b, m.tank_height_m)
-        self._trips = Trips(s, feeding_pumps(m.gamma_a, m.gamma_b), config.controller.period_s, self._set,
-                            self._pending, self.register.active)
-        self._validity = ModelValidity(tanks, config.controller.period_s, config.limits.level_min_m,
-                                       config.limits.level_max_m, self._set,
-                                       self.register.active)
-        self._outputs = OutputClamp(config.limits.flow_min_m3s, config.limits.flow_max_m3s, s.safe_flows_m3s)
-        self._tracking = False  # track_blind has run: the blind bounds are current
-        self.measured_m: list[float] | None = None  # the levels fed to the estimator last cycle (NaN: not measured)
-        self.last_levels_m: list[float] | None = None  # what the last cycle judged trips and alarms on
-        self._diverged = 0  # cycles in a row the estimate has been far from the measurements
-        self._fallbacks = 0  # cycles in a row the QP has failed
-
-    # -- what the parts hold, under the names the layer has always given them -------------------------
+    config: Config
+    register: AlarmRegister
+    _sensors: SensorScreen
+    _trips: Trips
+    _outputs: OutputClamp
 
     @property
     def rules(self):
@@ -178,6 +157,36 @@ class SafetyLayer:
         """Per channel: its raw reading changed this cycle."""
         return [c.stuck.repeats == 0 for c in self._sensors.channels]
 
+
+class SafetyLayer(_PartNames):
+    """The facade: the parts of the safety layer composed, in the order of a cycle (see the module's
+    docstring for the rules): screen -> track_blind -> settle -> decide, with set_alarm and
+    take_events for the loop's own alarms."""
+
+    def __init__(self, config: Config):
+        self.config = config
+        self._pending: list = []  # the events since the last decide; every part appends to this one list
+        self.register = AlarmRegister(self._pending.append)  # each alarm's ISA-18.2 state
+        # _set(key, active, detail): raise or clear alarm ``key``; the register keeps its state and makes
+        # its changes events. ``detail`` (a string, or a function giving one: formatted only when the alarm
+        # is on, since most alarms are off in most cycles) says why. Bound, not wrapped: ~40 calls a cycle.
+        self._set = self.register.set
+        m, s = config.model, config.safety
+        tanks = m.tanks()  # the controller's model: the best physics qtsd knows
+        self._sensors = SensorScreen(config, tanks, self._set, self._pending, self.register.active)
+        self.blind = BlindLevels(m.tank_areas_m2, m.gamma_a, m.gamma_b, m.tank_height_m)
+        self._trips = Trips(s, feeding_pumps(m.gamma_a, m.gamma_b), config.controller.period_s, self._set,
+                            self._pending, self.register.active)
+        self._validity = ModelValidity(tanks, config.controller.period_s, config.limits.level_min_m,
+                                       config.limits.level_max_m, self._set,
+                                       self.register.active)
+        self._outputs = OutputClamp(config.limits.flow_min_m3s, config.limits.flow_max_m3s, s.safe_flows_m3s)
+        self._tracking = False  # track_blind has run: the blind bounds are current
+        self.measured_m: list[float] | None = None  # the levels fed to the estimator last cycle (NaN: not measured)
+        self.last_levels_m: list[float] | None = None  # what the last cycle judged trips and alarms on
+        self._diverged = 0  # cycles in a row the estimate has been far from the measurements
+        self._fallbacks = 0  # cycles in a row the QP has failed
+
     # -- sensors ------------------------------------------------------------
 
     def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s,
@@ -192,9 +201,10 @@ class SafetyLayer:
         if sensors.best_m is not None and t_s - sensors.best_t_s > sensors.max_check_s:
             self.forget_levels()  # a late cycle: the physics check starts afresh from this reading
         out = sensors.screen(t_s, raw_v, reading, applied_flows_m3s, resolution_v)
-        flows_known = applied_flows_m3s is not None and all(map(math.isfinite, applied_flows_m3s))
-        broken = any(c.jump.mismatch for c in sensors.channels) or sensors.best_m is None
-        self._validity.add(t_s, out, applied_flows_m3s if flows_known else None, broken)
+        c = sensors.channels
+        broken = (c[0].jump.mismatch or c[1].jump.mismatch or c[2].jump.mismatch or c[3].jump.mismatch
+                  or sensors.best_m is None)  # a tank drifts from the physics; a late cycle
+        self._validity.add(t_s, out, sensors.flows_m3s, broken)
         return tuple(out)
 
     def settle(self, t_s: float, screened_m, estimate_m) -> bool:
@@ -208,7 +218,16 @@ class SafetyLayer:
         """
         self.last_levels_m = self._sensors.settle(t_s, screened_m, estimate_m)
         rules = self.config.safety
-        worst = max((abs(h - e) for h, e in zip(screened_m, estimate_m) if math.isfinite(h)), default=0.0)
+        # The largest distance of the estimate from a trusted measurement, 0 with none: max() written out
+        # (the first one, then any larger, as max() takes them), since this runs every cycle.
+        worst = None
+        for h, e in zip(screened_m, estimate_m):
+            if -math.inf < h < math.inf:
+                d = abs(h - e)
+                if worst is None or d > worst:
+                    worst = d
+        if worst is None:
+            worst = 0.0
         self._diverged = self._diverged + 1 if worst > rules.divergence_m else 0
         if self._diverged >= rules.divergence_cycles:
             self._diverged = 0

@@ -28,6 +28,8 @@ class SensorScreen:
         self.best_m: list[float] | None = None  # last good level per tank (measurement, else estimate)
         self.best_t_s = 0.0
         self.restarted: tuple[bool, ...] = (False,) * 4  # this cycle trusts the channel again
+        self.flows_m3s = None  # this cycle's applied flows when all were known, else None
+        self._backs = tuple(c.back for c in self.channels)  # each channel's return check
 
     def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s,
                resolution_v: float | None = None) -> list[float]:
@@ -39,6 +41,7 @@ class SensorScreen:
             self.best_m = None
         best = self.best_m
         flows_known = applied_flows_m3s is not None and all(map(math.isfinite, applied_flows_m3s))
+        self.flows_m3s = flows = applied_flows_m3s if flows_known else None
         predicted = None
         if best is not None and flows_known:
             # One Euler step of eq. (1): within a few tenths of a mm of RK4 over a period, and
@@ -50,8 +53,8 @@ class SensorScreen:
         channels = self.channels
         same = [raw_v[i] == channels[i].stuck.last_raw_v for i in range(4)]
         step_m = self.resolution_m(raw_v, reading, resolution_v) if any(same) else None
-        refs = self.return_levels() if any(c.back.lost for c in channels) else None
-        ctx = (t_s, best, applied_flows_m3s if flows_known else None, max(dt, 0.0), step_m, predicted, refs)
+        refs = self.return_levels() if self.any_lost() else None
+        ctx = (t_s, best, flows, max(dt, 0.0), step_m, predicted, refs)
         out, restarted = [], []
         status, levels, currents = reading.status, reading.levels_m, reading.currents_a
         for i, channel in enumerate(channels):
@@ -80,12 +83,15 @@ class SensorScreen:
         """Keep the levels for next cycle's checks and return them: the measurement where it was trusted,
         else a returning channel's reading (it beats the model's guess), else the estimate."""
         best = [h if math.isfinite(h) else float(e) for h, e in zip(screened_m, estimate_m)]
-        channels = self.channels
-        if any(c.back.lost for c in channels):
-            best = [c.back.ref_m if c.back.lost and math.isfinite(c.back.ref_m) else b
-                    for c, b in zip(channels, best)]
+        if self.any_lost():
+            best = [back.ref_m if back.lost and math.isfinite(back.ref_m) else b for back, b in zip(self._backs, best)]
         self.best_m, self.best_t_s = best, t_s
         return best
+
+    def any_lost(self) -> bool:
+        """A channel is on its way back after a loss (written out: this runs twice a cycle)."""
+        b = self._backs
+        return b[0].lost or b[1].lost or b[2].lost or b[3].lost
 
     def stuck(self) -> list[bool]:
         """Per channel: found stuck (its readings since its run of equal readings began are retracted)."""
