@@ -45,6 +45,8 @@ class DataEvent(tuple):
     Still the pair the cycle's events are everywhere else (``kind, detail = event``, and equal to
     ``(kind, detail)``), so code that reads events as pairs reads these too."""
 
+    data: dict
+
     def __new__(cls, kind: str, detail: str, data: dict):
         self = super().__new__(cls, (kind, detail))
         self.data = data
@@ -53,6 +55,8 @@ class DataEvent(tuple):
 
 @dataclass
 class Alarm:
+    """One alarm that is not normal: its ISA-18.2 state, why, and when it came and went."""
+
     state: str
     detail: str  # why, as it last stood while active (kept after the condition clears: what happened)
     raised_t_s: float  # when it last went to B
@@ -60,6 +64,8 @@ class Alarm:
 
 
 class AlarmRegister:
+    """Every alarm's ISA-18.2 state (the module's A-D), and an event for each change."""
+
     def __init__(self, on_change: Callable[[DataEvent], None]):
         self.alarms: dict[str, Alarm] = {}  # every alarm not in A (normal)
         self.active: dict[str, str] = {}  # the alarms whose condition is true -> why (states B and C)
@@ -67,6 +73,7 @@ class AlarmRegister:
         self.on_change = on_change  # each change of a condition's state, as it happens
 
     def state(self, key: str) -> str:
+        """The state of alarm ``key``: normal when the register does not hold it."""
         a = self.alarms.get(key)
         return a.state if a else NORMAL
 
@@ -94,12 +101,12 @@ class AlarmRegister:
         if callable(detail):
             detail = detail()
         self.active[key] = detail
-        a = self.alarms.get(key)
-        if a is None or a.state == CLEARED_UNACKNOWLEDGED:
+        known = self.alarms.get(key)
+        if known is None or known.state == CLEARED_UNACKNOWLEDGED:
             self.alarms[key] = Alarm(ACTIVE_UNACKNOWLEDGED, detail, self.now_s)
             self.on_change(_event("alarm", key, ACTIVE_UNACKNOWLEDGED, f"{key}: {detail}"))
         else:
-            a.detail = detail
+            known.detail = detail
 
     def acknowledge(self, key: str | None) -> list[DataEvent]:
         """Acknowledge ``key`` (None: every unacknowledged alarm). Returns the events of the

@@ -38,7 +38,7 @@ trusted level at all is taken as full.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 PAIRS = ((0, 1), (2, 3))  # (upper, lower): T1 drains into T2, T3 into T4
 PARTNER = (1, 0, 3, 2)
@@ -76,7 +76,7 @@ class BlindLevels:
         self._anchor: list[Anchor | None] = [None] * 4
         self._run_anchor: list[Anchor | None] = [None] * 4  # the anchor at the start of a run of equal readings
         self._pair_m: list[float | None] = [None, None]  # bound on both levels of a blind pair
-        self._known_m: list[float | None] = [None] * 4
+        self._known_m: list[Any] = [None] * 4  # last cycle's measured levels (None: not measured)
         self._by_height = [False] * 4  # lower tanks: the bound is the one from the tank above's height
         self._from_upper_m3s = [0.0] * 4  # lower tanks: what the tank above passed on last period (measured)
         self._t_s: float | None = None
@@ -91,34 +91,54 @@ class BlindLevels:
         inflow = tank_inflows_m3s(flows_m3s, self.gamma_a, self.gamma_b)
         for i in range(4):
             self._inflow_m3[i] += inflow[i] * dt
-        known = [float(h) if math.isfinite(h) and not retract[i] else None for i, h in enumerate(fed_m)]
-        prev_known = self._known_m
+        # None where not measured. Typed Any: each clause below reads a tank's bound only where it is blind
+        # and its level only where it is measured, which the types cannot say.
+        known: list[Any] = [float(h) if math.isfinite(h) and not retract[i] else None for i, h in enumerate(fed_m)]
+        prev_known: list[Any] = self._known_m
         if None not in known:  # every tank measured (most cycles): no bound to form
-            self._all_measured(known, prev_known, inflow, dt, run_start)
+            self._all_measured(cast(list[float], known), prev_known, inflow, dt, run_start)
             return
         for i in range(4):
             if retract[i] and self._run_anchor[i] is not None:
                 self._anchor[i] = self._run_anchor[i]
-        bound: list[float | None] = [None] * 4
+        bound: list[Any] = [None] * 4
         for i in range(4):  # T1 before T2, T3 before T4: a lower tank's bound uses the upper one's
             if known[i] is None:
                 bound[i] = self._bound_from_anchor(i, known, bound)
         for p, (u, low) in enumerate(PAIRS):
             if known[u] is None and known[low] is None:
-                if self._pair_m[p] is None:
-                    self._pair_m[p] = min(max(bound[u], bound[low]), self._pair_start(u, low))
+                pair = self._pair_m[p]
+                if pair is None:
+                    pair = min(max(bound[u], bound[low]), self._pair_start(u, low))
                 else:
                     a_u, a_l = self.areas_m2[u], self.areas_m2[low]
-                    self._pair_m[p] += max(inflow[u] / a_u, inflow[low] / a_l) * dt
-                bound[u] = min(bound[u], self._pair_m[p])
-                bound[low] = min(bound[low], self._pair_m[p])
+                    pair += max(inflow[u] / a_u, inflow[low] / a_l) * dt
+                self._pair_m[p] = pair
+                bound[u] = min(bound[u], pair)
+                bound[low] = min(bound[low], pair)
             else:
                 self._pair_m[p] = None
             # What the tank above passed on last period, by its measured change (for the look-ahead).
             if known[u] is not None and prev_known[u] is not None and dt > 0:
                 self._from_upper_m3s[low] = inflow[u] - self.areas_m2[u] * (known[u] - prev_known[u]) / dt
-        level_now = [k if k is not None else b for k, b in zip(known, bound)]
-        inflow_m3 = tuple(self._inflow_m3)
+        level_now: list[float] = [k if k is not None else b for k, b in zip(known, bound)]
+        self._carry_anchors(t_s, known, level_now, run_start)
+        self._known_m, self.bound_m = known, bound
+
+    def _all_measured(self, known: list[float], prev_known: list[Any], inflow, dt: float, run_start) -> None:
+        """update() when every tank is measured: the same steps, with the branches for a blind tank left out."""
+        areas = self.areas_m2
+        self._pair_m[0] = self._pair_m[1] = None
+        for u, low in PAIRS:  # what the tank above passed on last period, by its measured change
+            if prev_known[u] is not None and dt > 0:
+                self._from_upper_m3s[low] = inflow[u] - areas[u] * (known[u] - prev_known[u]) / dt
+        self._carry_anchors(0.0, known, known, run_start)
+        self._known_m, self.bound_m = known, [None] * 4
+
+    def _carry_anchors(self, t_s: float, known: list[Any], level_now: list[float], run_start) -> None:
+        """Each anchor carries on the highest level its partner reached; a measured tank gets a new one."""
+        m3 = self._inflow_m3
+        inflow_m3 = (m3[0], m3[1], m3[2], m3[3])
         for i in range(4):
             # keep the highest level the partner reached: for an upper tank, the back-flow clause; for a
             # lower one, the height the tank above can raise it to
@@ -140,30 +160,6 @@ class BlindLevels:
                 self.since_s[i] = None
             elif self.since_s[i] is None:
                 self.since_s[i] = t_s
-        self._known_m, self.bound_m = known, bound
-
-    def _all_measured(self, known: list, prev_known: list, inflow, dt: float, run_start) -> None:
-        """update() when every tank is measured: the same steps, with the branches for a blind tank left out."""
-        areas, anchors, run_anchors = self.areas_m2, self._anchor, self._run_anchor
-        self._pair_m[0] = self._pair_m[1] = None
-        for u, low in PAIRS:  # what the tank above passed on last period, by its measured change
-            if prev_known[u] is not None and dt > 0:
-                self._from_upper_m3s[low] = inflow[u] - areas[u] * (known[u] - prev_known[u]) / dt
-        inflow_m3 = tuple(self._inflow_m3)
-        for i in range(4):
-            seen = known[PARTNER[i]]
-            a = run_anchors[i]
-            if a is not None:
-                if UPPER[i]:
-                    if seen > a.partner_m:
-                        run_anchors[i] = a._replace(partner_m=seen)
-                elif seen > a.above_max_m:
-                    run_anchors[i] = a._replace(above_max_m=seen)
-            anchors[i] = Anchor(known[i], inflow_m3, seen, seen)
-            if run_start[i]:
-                run_anchors[i] = anchors[i]
-            self.since_s[i] = None
-        self._known_m, self.bound_m = known, [None] * 4
 
     def _bound_from_anchor(self, i: int, known, bound) -> float:
         a = self._anchor[i]

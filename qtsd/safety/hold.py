@@ -115,6 +115,7 @@ class GainMismatchResponse:
             self.source = "none: no steady state was confirmed and the pumps' flows are unknown"
 
     def clear(self) -> None:
+        """The operator took the pumps: no hold, no latched end of one."""
         self.held_m3s, self.ended, self.source = None, None, ""
 
     def decide(self, trusted_m) -> tuple[str | None, tuple[float, float] | None]:

@@ -9,7 +9,7 @@ Rules (thresholds in ``[safety]`` of the configuration):
 - Sensor health per channel: NE43 failed or out of range, a raw value that
   repeats ``stuck_cycles`` times while eq. (1) says the level should have
   moved by more than a few steps of the input (a quiet tank at a steady
-  state reads the same value for hours on a fine ADC; see ``_frozen``), or a
+  state reads the same value for hours on a fine ADC; qtsd.safety.stuck), or a
   reading that disagrees with the physics (eq. (1) run one period
   from the last good levels with the flows the pumps really had) by more than
   ``level_jump_margin_m``. Such a channel is never fed to the estimator; a
@@ -49,6 +49,9 @@ Rules (thresholds in ``[safety]`` of the configuration):
 - Every alarm goes through the register (qtsd.safety.alarms): its ISA-18.2 state, so one
   whose cause cleared before anyone acknowledged it stays listed until an operator does.
   ``alarms`` holds the active ones.
+
+Each rule family is a part of its own (qtsd.safety's package docstring lists them); this module
+composes them, in the order of a cycle, behind the one API the loop calls.
 """
 
 from __future__ import annotations
@@ -82,7 +85,7 @@ class Decision:
     """What the safety layer decided for one cycle's outputs."""
 
     flows_m3s: tuple[float, float]  # what the pumps get this cycle
-    mode: Mode  # auto | manual | safe: what actually decided the outputs (the cycle adds safe_unconfirmed)
+    mode: str  # a Mode, auto | manual | safe | hold: what decided the outputs (the cycle adds safe_unconfirmed)
     alarms: list[str]
     trips: list[str]
     events: list[tuple[str, str]] = field(default_factory=list)  # (kind, detail) that happened this cycle

@@ -60,3 +60,21 @@ def test_the_counter_sees_a_class_that_breaks_the_rule():
     source = "class Big:\n    def __init__(self):\n" + "".join(f"        self.a{k} = {k}\n" for k in range(16))
     cls = ast.parse(source).body[0]
     assert len(_attributes(cls)) == 16
+
+
+def test_every_public_class_and_function_of_qtsd_safety_has_a_docstring():
+    """Issue 23: docstrings on every public class and function of the pure packages (public: no leading
+    underscore, at module level or a method of a public class; properties and dunder methods other
+    than __init__'s class are counted as their class's)."""
+    missing = []
+    for name, tree in _trees():
+        for node in tree.body:
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and not node.name.startswith("_"):
+                if ast.get_docstring(node) is None:
+                    missing.append(f"{name}: {node.name}")
+                if isinstance(node, ast.ClassDef):
+                    missing += [f"{name}: {node.name}.{f.name}" for f in node.body
+                                if isinstance(f, ast.FunctionDef) and not f.name.startswith("_")
+                                and ast.get_docstring(f) is None
+                                and not any(isinstance(d, ast.Attribute) and d.attr == "setter" for d in f.decorator_list)]
+    assert not missing, missing
