@@ -16,7 +16,7 @@ import math
 
 from qtsd.plant.physics import TankParameters
 from qtsd.plant.signals import FAILED, OK
-from qtsd.safety.keys import CHANNELS
+from qtsd.safety.keys import CHANNELS, SENSOR_FAILED, SENSOR_IMPLAUSIBLE, SENSOR_OUT_OF_RANGE, SENSOR_STUCK
 from qtsd.safety.plausible import JumpCheck, ReturnCheck, SetAlarm
 from qtsd.safety.stuck import StuckCheck
 
@@ -29,8 +29,7 @@ class ChannelScreen:
     def __init__(self, i: int, stuck_cycles: int, margin_m: float, max_check_s: float, tanks: TankParameters,
                  set_alarm: SetAlarm, events: list, active: dict):
         self.i = i
-        name = CHANNELS[i]
-        self.keys = tuple(f"sensor_{what}:{name}" for what in ("failed", "out_of_range", "stuck", "implausible"))
+        self.keys = (SENSOR_FAILED[i], SENSOR_OUT_OF_RANGE[i], SENSOR_STUCK[i], SENSOR_IMPLAUSIBLE[i])
         self.stuck = StuckCheck(i, stuck_cycles, tanks)
         self.jump = JumpCheck(i, margin_m, set_alarm, events)
         self.back = ReturnCheck(i, margin_m, max_check_s, tanks, events)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+from qtsd.safety.keys import BLIND, AlarmKey
 from qtsd.safety.layer import PUMPS, TANKS, feeding_pumps
 
 # What puts the whole plant in the safe state besides the operator, as the record's alarms name it.
@@ -23,7 +24,7 @@ def stopped_by_trips(trips, gamma_a: float, gamma_b: float) -> dict[int, list[st
     feeders = feeding_pumps(gamma_a, gamma_b)
     out: dict[int, list[str]] = {}
     for name in trips or ():
-        tank = name.rsplit(":", 1)[-1]
+        tank = AlarmKey.parse(name).subject
         if tank in TANKS:
             for j in feeders[TANKS.index(tank)]:
                 out.setdefault(j, []).append(name)
@@ -56,7 +57,7 @@ def pump_story(record: dict, gamma_a: float, gamma_b: float, flow_min_m3s: float
         causes = [c for c in SAFE_CAUSES if c in alarms]
         if record.get("fault"):
             causes.insert(0, str(record["fault"]))
-        if not causes and all(f"blind:{t}" in alarms for t in TANKS):
+        if not causes and all(key in alarms for key in BLIND):
             causes.append("no level channel is measured")
         head = "safe state" + (f" ({'; '.join(causes)})" if causes else "")
     pumps, notes = [], []

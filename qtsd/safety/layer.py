@@ -66,7 +66,8 @@ from qtsd.runtime.mode import Mode
 from qtsd.safety.alarms import AlarmRegister, DataEvent
 from qtsd.safety.blind import BlindLevels
 from qtsd.safety.clamp import OutputClamp
-from qtsd.safety.keys import CHANNELS, PUMPS, TANKS
+from qtsd.safety.keys import (CHANNELS, PUMPS, SAFE_STATE, SENSOR_FAILED, SENSOR_IMPLAUSIBLE, SENSOR_OUT_OF_RANGE,
+                              SENSOR_STUCK, SOLVER_FALLBACK, TANKS, AlarmKey)
 from qtsd.safety.plausible import JUMP_HOLD_CYCLES, RETURN_CHECK_CYCLES, TREND_GAIN
 from qtsd.safety.sensors import SensorScreen
 from qtsd.safety.stuck import STUCK_STEPS
@@ -74,10 +75,10 @@ from qtsd.safety.trips import HIGH_KEYS, LOW_KEYS, Trips, feeding_pumps
 from qtsd.safety.validity import ModelValidity
 
 # The names this module has always given (qtsd.runtime, qtsd.service and the tests import them here).
-__all__ = ["CHANNELS", "Decision", "HIGH_KEYS", "JUMP_HOLD_CYCLES", "LOW_KEYS", "PUMPS", "RETURN_CHECK_CYCLES",
+__all__ = ["AlarmKey", "CHANNELS", "Decision", "HIGH_KEYS", "JUMP_HOLD_CYCLES", "LOW_KEYS", "PUMPS", "RETURN_CHECK_CYCLES",
            "SENSOR_KEYS", "STUCK_STEPS", "SafetyLayer", "TANKS", "TREND_GAIN", "feeding_pumps"]
-SENSOR_KEYS = {what: tuple(f"sensor_{what}:{c}" for c in CHANNELS)
-               for what in ("failed", "out_of_range", "stuck", "implausible")}
+SENSOR_KEYS = {"failed": SENSOR_FAILED, "out_of_range": SENSOR_OUT_OF_RANGE, "stuck": SENSOR_STUCK,
+               "implausible": SENSOR_IMPLAUSIBLE}
 
 
 @dataclass
@@ -270,8 +271,8 @@ class SafetyLayer(_PartNames):
         self._fallbacks = self._fallbacks + 1 if solver_failed else 0
         trips, register = self._trips, self.register
         active = register.active
-        if solver_failed or "solver_fallback" in active:  # off and was off: nothing to tell the register
-            self._set("solver_fallback", solver_failed, lambda: f"QP not solved for {self._fallbacks} cycle(s)")
+        if solver_failed or SOLVER_FALLBACK in active:  # off and was off: nothing to tell the register
+            self._set(SOLVER_FALLBACK, solver_failed, lambda: f"QP not solved for {self._fallbacks} cycle(s)")
         trips.judge(levels_m, self._is_measured, active)
         self._validity.mode(mode == Mode.AUTO, mode == Mode.MANUAL)
         if forced_safe is None and mode == Mode.SAFE:
@@ -283,8 +284,8 @@ class SafetyLayer(_PartNames):
             forced_safe = f"QP failed {self._fallbacks} cycles in a row"
         if forced_safe is None and self._tracking and all(b is not None for b in self.blind.bound_m):
             forced_safe = "no level channel is measured"
-        if forced_safe is not None or "safe_state" in active:
-            self._set("safe_state", forced_safe is not None, forced_safe or "")
+        if forced_safe is not None or SAFE_STATE in active:
+            self._set(SAFE_STATE, forced_safe is not None, forced_safe or "")
         if forced_safe is not None:
             flows, mode = self._outputs.safe(), Mode.SAFE
         elif held is not None:
@@ -317,8 +318,8 @@ class SafetyLayer(_PartNames):
         return self._trips.reset(tank, levels_m)
 
     def set_alarm(self, key: str, active: bool, detail: str) -> None:
-        """Alarms raised by the loop itself (driver, recorder, overrun)."""
-        self._set(key, active, detail)
+        """Alarms raised by the loop itself (driver, recorder, overrun), by the name the loop gives them."""
+        self._set(AlarmKey.parse(key), active, detail)
 
     def take_events(self) -> list[tuple[str, str]]:
         """The events raised since the last decide (by set_alarm after the outputs were written)."""

@@ -17,7 +17,7 @@ import math
 from typing import Callable
 
 from qtsd.plant.physics import TankParameters, level_derivatives
-from qtsd.safety.keys import CHANNELS, PUMPS, TANKS
+from qtsd.safety.keys import CHANNELS, FLOW_MISMATCH, PUMPS, TANKS
 JUMP_HOLD_CYCLES = 1  # a one-cycle spike is rejected; a step that stays is accepted the cycle after
 TREND_GAIN = 0.2  # how fast the physics check learns a tank's steady deviation from eq. (1), per cycle
 # A channel that comes back (its loop current in range again, a stuck reading that moves) is not fed
@@ -63,11 +63,10 @@ class JumpCheck:
         margin = self.margin_m
         predicted = physics + self.trend_m
         off = level - predicted
-        t = TANKS[self.tank]
         if self.mismatch:
             if abs(off) <= margin:
                 self.mismatch = False
-                self._set(f"flow_mismatch:{t}", False, "")
+                self._set(FLOW_MISMATCH[self.tank], False, "")
             return False
         ref = self.jump_ref_m
         if ref is None:
@@ -85,7 +84,7 @@ class JumpCheck:
         if abs(off_ref) > margin and (off_ref > 0) == (off > 0):  # drifting on: a flow, not a sensor
             self.jump_ref_m = None
             self.mismatch = True
-            self._set(f"flow_mismatch:{t}", True, mismatch_cause(self.tank, off_ref))
+            self._set(FLOW_MISMATCH[self.tank], True, mismatch_cause(self.tank, off_ref))
             return False
         self.jump_ref_m, self._held = level, self._held + 1
         if self._held <= JUMP_HOLD_CYCLES:

@@ -18,13 +18,10 @@ import math
 from typing import Callable
 
 from qtsd.safety.blind import BlindLevels
-from qtsd.safety.keys import PUMPS, TANKS
+from qtsd.safety.keys import BLIND, HIGH, HIGH_HIGH, LOW, PUMPS, TANKS, TRIP_BLIND
 from qtsd.safety.plausible import SetAlarm
 
-HIGH_KEYS = tuple(f"high:{t}" for t in TANKS)
-LOW_KEYS = tuple(f"low:{t}" for t in TANKS)
-BLIND_KEYS = tuple(f"blind:{t}" for t in TANKS)
-TRIP_BLIND_KEYS = tuple(f"trip_blind:{t}" for t in TANKS)
+HIGH_KEYS, LOW_KEYS, BLIND_KEYS, TRIP_BLIND_KEYS = HIGH, LOW, BLIND, TRIP_BLIND  # the names layer.py exports
 
 
 def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]:
@@ -167,7 +164,7 @@ class Trips:
 
     def names(self) -> list[str]:
         """The latched trips, as the log and the status reply name them."""
-        return [TRIP_BLIND_KEYS[i] if i in self.blind else f"high_high:{TANKS[i]}" for i in sorted(self.tripped)]
+        return [TRIP_BLIND[i] if i in self.blind else HIGH_HIGH[i] for i in sorted(self.tripped)]
 
     def reset(self, tank: str | None, levels_m) -> str:
         """An operator resets the latched trip of ``tank`` ("T1".."T4", None = all) on ``levels_m`` (NaN or

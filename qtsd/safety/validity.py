@@ -12,9 +12,10 @@ from __future__ import annotations
 from qtsd.plant.physics import TankParameters
 from qtsd.safety.gain import GainSignCheck
 from qtsd.safety.hold import GainMismatchResponse
+from qtsd.safety.keys import MODEL_GAIN_MISMATCH
 from qtsd.safety.plausible import SetAlarm
 
-ALARM = "model_gain_mismatch"
+ALARM = MODEL_GAIN_MISMATCH
 
 
 class ModelValidity:
