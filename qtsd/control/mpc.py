@@ -16,15 +16,26 @@ Flow limits are hard bounds on dU; level limits are soft, so the QP is
 feasible whatever the measurement says. Only c, the constraint bounds and the
 variable bounds change between cycles: the Hessian and G are fixed at setup.
 
-Most cycles no limit is active (at a setpoint, always; in the Table II run
-322 of 375 cycles). Then the unconstrained optimum V = -H^-1 c with zero
-slacks meets every limit, and a point that is optimal without the limits
-and satisfies them is the QP's solution (KKT with all multipliers zero but
-the slacks' bounds). solve() checks that first, in two small products, and
-calls PIQP only when some limit would be broken; status UNCONSTRAINED says
-which way a cycle went. It is the same QP's exact solution; PIQP's agrees
-with it to ~1e-6 ml/s (in the Table II run the flows moved by at most
-1.4e-8 ml/s against PIQP in every cycle), and it saves ~0.35 ms a cycle.
+solve() returns the QP's exact solution by the cheapest of three ways, each
+checked against every constraint (active_set.py):
+  UNCONSTRAINED  no limit active (at a setpoint, always; in the Table II run 322
+                 of 375 cycles): the unconstrained optimum V = -H^-1 c with zero
+                 slacks meets every limit, so it is the QP's solution.
+  ACTIVE_SET     a limit is active, and the active set of the cycle before (or,
+                 first, the limits the unconstrained optimum breaks), corrected a
+                 few times by adding the limits its point breaks and releasing the
+                 ones whose multiplier is negative, gives a KKT point of the whole
+                 QP: that point is its solution. PIQP is not called.
+  PIQP_SOLVED    otherwise PIQP, on the QP reduced to the level-limit rows seen
+                 broken so far (the flow bounds and slacks all kept); every row is
+                 then checked and the broken ones added for another solve (an exact
+                 outer loop: a relaxation's solution that meets the dropped rows is
+                 the full QP's). PIQP's active set is solved exactly (polished) and
+                 certified; the full QP in PIQP is the last resort.
+An interior-point solver cannot start from a previous solution (PIQP has no warm
+start), so the warm start is the active set. The answer is the exact solution in
+every path (tests/control hold it to the full QP's within 1e-9 ml/s), not PIQP's
+1e-4 ml/s approximation of it.
 """
 
 from __future__ import annotations
@@ -35,14 +46,22 @@ import numpy as np
 import piqp
 from scipy.linalg import block_diag, solve_discrete_are
 
+from qtsd.control.active_set import CERTIFY_TOL, ActiveSetQp, Certified
 from qtsd.control.model import LinearModel, all_true
 
 SLACK_QUADRATIC = 1.0  # per mm^2, only to make the Hessian definite in s
 UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP was not needed
+ACTIVE_SET = "ACTIVE_SET"  # qp_status when a guessed active set was certified optimal without PIQP
+PIQP_SOLVED = "PIQP_SOLVED"  # PIQP's own status name
+SOLVED_STATUSES = (PIQP_SOLVED, UNCONSTRAINED, ACTIVE_SET)  # a plan of this cycle's QP came back
+GUESSES = 4  # active sets tried before PIQP: measured on Table II, every constrained cycle certified in <= 4
+REDUCED_ROWS = 16  # level-limit rows of the reduced QP in PIQP (more: the full QP)
+REDUCED_ROUNDS = 3  # reduced solves before the full QP
 
 
 @dataclass(frozen=True)
 class MpcWeights:
+    """The MPC's tuning in internal units (mm, ml/s)."""
     Q: np.ndarray  # 4x4 per mm^2
     R: np.ndarray  # 2x2 per (ml/s)^2
     S: np.ndarray  # 2x2 per (ml/s)^2 of change between cycles
@@ -51,148 +70,329 @@ class MpcWeights:
 
 @dataclass(frozen=True)
 class QpSolution:
-    status: str  # PIQP's status name, e.g. "PIQP_SOLVED", or UNCONSTRAINED
+    """One cycle's plan and how it was found."""
+    status: str  # UNCONSTRAINED, ACTIVE_SET or PIQP's status name, e.g. "PIQP_SOLVED"
     solved: bool
-    iterations: int
+    iterations: int  # PIQP's interior-point iterations, summed over its solves this cycle
     solve_time_s: float  # as measured by PIQP itself; 0 when PIQP was not called
     du: np.ndarray | None  # N x 2 planned moves relative to the target (None when not solved)
     slack: np.ndarray | None
+    piqp_solves: int = 0  # PIQP calls this cycle (reduced and full)
+
+
+@dataclass(frozen=True)
+class QpProblem:
+    """A cycle's QP in PIQP's form (min 1/2 z'Hq z + c'z, h_l <= G z <= h_u, x_l <= z <= x_u): copies."""
+    c: np.ndarray
+    h_l: np.ndarray
+    h_u: np.ndarray
+    x_l: np.ndarray
+    x_u: np.ndarray
 
 
 def terminal_weight(A, B, Q, R) -> np.ndarray:
+    """P of the discrete algebraic Riccati equation: the LQR's cost to go, the terminal weight."""
     return solve_discrete_are(A, B, Q, R)
 
 
+def blocking_matrix(horizon: int, free_moves: int, m: int = 2) -> np.ndarray:
+    """T with dU = T V: step i uses free move min(i, Nc - 1)."""
+    T = np.zeros((m * horizon, m * free_moves))
+    for i in range(horizon):
+        j = min(i, free_moves - 1)
+        T[m * i:m * (i + 1), m * j:m * (j + 1)] = np.eye(m)
+    return T
+
+
+def prediction_matrices(A: np.ndarray, B: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Phi, Gamma of dx_1..dx_N = Phi dx_0 + Gamma dU; block (i, j) of Gamma is A^(i-j) B for j <= i."""
+    n, m, N = A.shape[0], B.shape[1], horizon
+    powers = np.empty((N + 1, n, n))
+    powers[0] = np.eye(n)
+    for k in range(N):
+        powers[k + 1] = A @ powers[k]
+    rows, cols = np.tril_indices(N)
+    blocks = np.zeros((N, N, n, m))
+    blocks[rows, cols] = powers[rows - cols] @ B
+    return powers[1:].reshape(n * N, n), blocks.transpose(0, 2, 1, 3).reshape(n * N, m * N)
+
+
+def checked_steps(horizon: int, free_moves: int) -> list[int]:
+    """Prediction steps (0-based) whose level limits the QP holds.
+
+    Every step while moves are free, then every second step: the held input gives a smooth
+    approach there, and the QP's cost grows with the number of rows far more than with its
+    variables (measured with PIQP: 240 rows 0.42 ms, 120 rows 0.25 ms)."""
+    N, Nc = horizon, free_moves
+    return sorted(set(range(Nc)) | set(range(Nc + 1, N, 2)) | {N - 1})
+
+
 class MpcQp:
+    """The condensed QP of one linear model: set up once, its vectors updated each cycle."""
+
     def __init__(self, model: LinearModel, horizon: int, control_horizon: int, weights: MpcWeights,
                  max_iter: int = 100, terminal_P: np.ndarray | None = None):
         """``terminal_P``: the terminal weight when the caller has solved its Riccati equation
         (the successive linearisation, qtsd.control.riccati); None: solved here."""
-        A, B = model.A, model.B
-        n, m, N = 4, 2, horizon
-        Nc = min(control_horizon, horizon)
-        self.model, self.N, self.Nc = model, N, Nc
-        # Blocking: step i uses free move min(i, Nc - 1).
-        T = np.zeros((m * N, m * Nc))
-        for i in range(N):
-            j = min(i, Nc - 1)
-            T[m * i:m * (i + 1), m * j:m * (j + 1)] = np.eye(m)
-        self.T = T
-        P = terminal_weight(A, B, weights.Q, weights.R) if terminal_P is None else terminal_P
-        # Predictions dx_1..dx_N = Phi dx_0 + Gamma dU; block (i, j) of Gamma is A^(i-j) B for j <= i.
-        powers = np.empty((N + 1, n, n))
-        powers[0] = np.eye(n)
-        for k in range(N):
-            powers[k + 1] = A @ powers[k]
-        self.Phi = powers[1:].reshape(n * N, n)
-        rows, cols = np.tril_indices(N)
-        blocks = np.zeros((N, N, n, m))
-        blocks[rows, cols] = powers[rows - cols] @ B
-        Gamma = blocks.transpose(0, 2, 1, 3).reshape(n * N, m * N)
-        GammaT = Gamma @ T
-        Qbar = np.kron(np.eye(N), weights.Q)
+        N, Nc = horizon, min(control_horizon, horizon)
+        self.model, self.N, self.Nc, self.weights = model, N, Nc, weights
+        self.T = blocking_matrix(N, Nc)
+        P = terminal_weight(model.A, model.B, weights.Q, weights.R) if terminal_P is None else terminal_P
+        self.terminal_P = P
+        self.Phi, Gamma = prediction_matrices(model.A, model.B, N)
+        self._cost(Gamma, P)
+        self.checked_steps = [k + 1 for k in checked_steps(N, Nc)]
+        self._limits(Gamma @ self.T)
+        self._buffers()
+        self._max_iter = max_iter
+        # False: every QP with an active limit goes to PIQP (for tests and the bench's comparison)
+        self.certify_guesses = True
+        self.reset()
+
+    def _cost(self, Gamma: np.ndarray, P: np.ndarray) -> None:
+        """Hq and the linear term's parts (PIQP minimises 1/2 z'Hq z + c'z: Hq is twice the Hessian)."""
+        n, m, N, w, T = 4, 2, self.N, self.weights, self.T
+        Qbar = np.kron(np.eye(N), w.Q)
         Qbar[-n:, -n:] = P
-        Rbar = np.kron(np.eye(N), weights.R)
-        Sbar = np.kron(np.eye(N), weights.S)
+        Rbar = np.kron(np.eye(N), w.R)
+        Sbar = np.kron(np.eye(N), w.S)
         D = np.eye(m * N) - np.eye(m * N, k=-m)  # Delta u_i = du_i - du_{i-1}
         Huu = T.T @ (Gamma.T @ Qbar @ Gamma + Rbar + D.T @ Sbar @ D) @ T
-        # PIQP's c (twice the cost's linear term, see Hq) per unit dx_0 and per unit u_prev - u_target
-        self._c_per_x0 = 2 * GammaT.T @ Qbar @ self.Phi
+        # c per unit dx_0 and per unit u_prev - u_target
+        self._c_per_x0 = 2 * (Gamma @ T).T @ Qbar @ self.Phi
         self._c_per_e0 = -2 * T.T @ D.T @ Sbar[:, :m]
-        nu, ns = m * Nc, 8
-        # PIQP minimises 1/2 z'Pz + c'z: P is twice the Hessian of the cost above.
+        nu, ns = m * self.Nc, 8
         self.Hq = 2 * block_diag(Huu, SLACK_QUADRATIC * np.eye(ns))
-        self._c_slack = np.full(ns, weights.slack_linear)
-        # Level limits are checked at every step while moves are free, then at
-        # every second step: the held input gives a smooth approach there, and
-        # the QP's cost grows with the number of rows far more than with its
-        # variables (measured with PIQP: 240 rows 0.42 ms, 120 rows 0.25 ms).
-        steps = sorted(set(range(Nc)) | set(range(Nc + 1, N, 2)) | {N - 1})
-        self.checked_steps = [k + 1 for k in steps]
+        self._c_slack = np.full(ns, w.slack_linear)
+        # for the unconstrained optimum of the moves (PIQP's c is the linear term of 1/2 z'Hq z)
+        self._unconstrained_per_c = -np.linalg.inv(self.Hq[:nu, :nu])
+        self._H_inv = block_diag(-self._unconstrained_per_c, np.eye(ns) / (2 * SLACK_QUADRATIC))
+        self._slack_free = -self._c_slack / (2 * SLACK_QUADRATIC)  # the slacks' optimum without s >= 0
+
+    def _limits(self, GammaT: np.ndarray) -> None:
+        """G for PIQP, and every constraint as a row of A z >= b for the exact solutions."""
+        n, nu, ns = 4, 2 * self.Nc, 8
+        steps = [k - 1 for k in self.checked_steps]
         rows_idx = np.concatenate([np.arange(n * k, n * (k + 1)) for k in steps])
-        GammaC, PhiC = GammaT[rows_idx], self.Phi[rows_idx]
+        self._GammaC, self._PhiC = GammaT[rows_idx], self.Phi[rows_idx]
         nr = len(rows_idx)
         E = np.tile(np.eye(n), (len(steps), 1))
         G = np.zeros((2 * nr, nu + ns))
-        G[:nr, :nu] = GammaC
+        G[:nr, :nu] = G[nr:, :nu] = self._GammaC
         G[:nr, nu:nu + 4] = E  # Gamma T V + s_lo >= lo
-        G[nr:, :nu] = GammaC
         G[nr:, nu + 4:] = -E  # Gamma T V - s_hi <= hi
-        self._PhiC = PhiC
         self.G = G
-        # For the unconstrained optimum of the moves (PIQP's c is the linear term of 1/2 z'Hq z).
-        self._unconstrained_per_c = -np.linalg.inv(self.Hq[:nu, :nu])
-        self._GammaC = GammaC
+        eye = np.eye(nu + ns)
+        # rows: level lower, level upper (negated), move lower, move upper (negated), slacks >= 0
+        A = np.vstack([G[:nr], -G[nr:], eye[:nu], -eye[:nu], eye[nu:]])
+        self._active = ActiveSetQp(self.Hq, A, self._H_inv)
+        self._A_moves = np.ascontiguousarray(A[:2 * nr + 2 * nu, :nu])  # the moves' part, slacks at 0
+        self._n_rows, self._n_level = A.shape[0], 2 * nr
+
+    def _buffers(self) -> None:
+        """Preallocated vectors with views, filled by broadcasting: numpy's small-array overhead is a
+        large share of a sub-millisecond step."""
+        n, m, nu, ns, nr = 4, 2, 2 * self.Nc, 8, self._n_level // 2
+        k = len(self.checked_steps)
         self._c = np.concatenate([np.zeros(nu), self._c_slack])
+        self._b = np.zeros(self._n_rows)  # A z >= b; the slacks' rows stay 0
+        self._b_moves = self._b[:2 * nr + 2 * nu]
+        self._level_lo = self._b[:nr].reshape(k, n)
+        self._level_hi_neg = self._b[nr:2 * nr].reshape(k, n)
+        self._flow_lo = self._b[2 * nr:2 * nr + nu].reshape(self.Nc, m)
+        self._flow_hi_neg = self._b[2 * nr + nu:2 * nr + 2 * nu].reshape(self.Nc, m)
         self._h_l = np.full(2 * nr, -np.inf)
         self._h_u = np.full(2 * nr, np.inf)
         self._x_l = np.zeros(nu + ns)
         self._x_u = np.full(nu + ns, np.inf)
-        # Views into the buffers above, one row per checked step (levels) or free move (flows),
-        # so that a cycle fills them by broadcasting instead of np.tile.
-        self._level_lo = self._h_l[:nr].reshape(len(steps), n)
-        self._level_hi = self._h_u[nr:].reshape(len(steps), n)
-        self._flow_lo = self._x_l[:nu].reshape(Nc, m)
-        self._flow_hi = self._x_u[:nu].reshape(Nc, m)
-        self.terminal_P = P
-        self.weights = weights
-        self._max_iter = max_iter
-        self.reset()
+        self._reduced_G = np.zeros((REDUCED_ROWS, nu + ns), order="F")
+        self._reduced_h_l = np.full(REDUCED_ROWS, -1.0)  # an unused row: 0 >= -1
+        self._reduced_h_u = np.full(REDUCED_ROWS, np.inf)
 
     def reset(self) -> None:
-        """A new PIQP solver, set up with neutral vectors; every cycle after it only updates.
+        """New PIQP solvers, set up with neutral vectors; every cycle after it only updates.
 
         PIQP's answer depends in its last bits on what the solver solved before (measured:
-        the same QP solved twice in a row differs by ~4e-16). A fresh solver after each
-        reset makes a controller's flows depend only on its inputs since start or reset,
-        so a replay from either point reproduces them bit for bit.
+        the same QP solved twice in a row differs by ~4e-16), and the first active set tried
+        is the last cycle's. A fresh start after each reset makes a controller's flows depend
+        only on its inputs since start or reset, so a replay from either point reproduces them.
         """
         n, m = 4, 2
-        self._solver = piqp.DenseSolver()
-        s = self._solver.settings
-        s.verbose = False
-        s.max_iter = self._max_iter
-        s.compute_timings = True
-        c, h_l, h_u, x_l, x_u = self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
-        self._solver.setup(np.asfortranarray(self.Hq), c, None, None, np.asfortranarray(self.G), h_l, h_u, x_l, x_u)
+        self._last_active: np.ndarray | None = None
+        self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
+        p = self._piqp_vectors()
+        self._solver = self._new_solver()
+        self._solver.setup(np.asfortranarray(self.Hq), p.c, None, None, np.asfortranarray(self.G),
+                           p.h_l, p.h_u, p.x_l, p.x_u)
+        self._reduced = self._new_solver()
+        self._reduced.setup(np.asfortranarray(self.Hq), p.c, None, None, self._reduced_G,
+                            self._reduced_h_l, self._reduced_h_u, p.x_l, p.x_u)
         # PIQP's duality-gap test stays on: without it the solve is two of ~13
         # iterations shorter but moves differ by up to 0.04 ml/s (measured).
 
-    def _vectors(self, dx0, x_target, u_target, u_prev):
-        # Preallocated buffers: this runs every cycle, and numpy's small-array
-        # overhead is a large share of a sub-millisecond step.
+    def _new_solver(self):
+        solver = piqp.DenseSolver()
+        s = solver.settings
+        s.verbose = False
+        s.max_iter = self._max_iter
+        s.compute_timings = True
+        return solver
+
+    @property
+    def max_iter(self) -> int:
+        """PIQP's iteration limit (controller.solver_max_iter)."""
+        return self._max_iter
+
+    @max_iter.setter
+    def max_iter(self, value: int) -> None:
+        self._max_iter = int(value)
+        for solver in (self._solver, self._reduced):
+            solver.settings.max_iter = self._max_iter
+
+    def _vectors(self, dx0, x_target, u_target, u_prev) -> None:
         m, nv = self.model, 2 * self.Nc
         self._c[:nv] = self._c_per_x0 @ dx0 + self._c_per_e0 @ (u_prev - u_target)
         # Level limit of each checked step, less the target and the free response to dx0.
         free = (self._PhiC @ dx0).reshape(self._level_lo.shape)
         np.subtract(m.x_min - x_target, free, out=self._level_lo)
-        np.subtract(m.x_max - x_target, free, out=self._level_hi)
+        np.subtract(free, m.x_max - x_target, out=self._level_hi_neg)
         np.subtract(m.u_min, u_target, out=self._flow_lo)
-        np.subtract(m.u_max, u_target, out=self._flow_hi)
-        return self._c, self._h_l, self._h_u, self._x_l, self._x_u
+        np.subtract(u_target, m.u_max, out=self._flow_hi_neg)
+
+    def _piqp_vectors(self) -> QpProblem:
+        """This cycle's bounds in PIQP's form (views of buffers: copy to keep)."""
+        nr, nv = self._n_level // 2, 2 * self.Nc
+        b = self._b
+        self._h_l[:nr] = b[:nr]
+        np.negative(b[nr:2 * nr], out=self._h_u[nr:])
+        self._x_l[:nv] = b[2 * nr:2 * nr + nv]
+        np.negative(b[2 * nr + nv:2 * nr + 2 * nv], out=self._x_u[:nv])
+        return QpProblem(self._c, self._h_l, self._h_u, self._x_l, self._x_u)
+
+    def problem(self) -> QpProblem:
+        """A copy of the QP of the last solve() in PIQP's form, to solve again elsewhere (the bench)."""
+        p = self._piqp_vectors()
+        return QpProblem(*(np.copy(v) for v in (p.c, p.h_l, p.h_u, p.x_l, p.x_u)))
+
+    def unconstrained_gains(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K_x, K_e): with no limit active, the first move is K_x dx0 + K_e (u_prev - u_target)."""
+        first = self._unconstrained_per_c[:2]
+        return first @ self._c_per_x0, first @ self._c_per_e0
 
     def solve(self, dx0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, u_prev: np.ndarray) -> QpSolution:
         """Plan the moves from dx0 = x_hat - x_target; u_prev is the input applied last cycle."""
-        c, h_l, h_u, x_l, x_u = self._vectors(dx0, x_target, u_target, u_prev)
-        nv, nr = 2 * self.Nc, self._GammaC.shape[0]
-        v = self._unconstrained_per_c @ c[:nv]
-        # Strict tests (NaN fails them): a point on or outside a limit goes to PIQP.
-        if all_true((v > x_l[:nv]) & (v < x_u[:nv])):
-            levels = self._GammaC @ v
-            if all_true((levels > h_l[:nr]) & (levels < h_u[nr:])):
-                return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
-                                  du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(c.shape[0] - nv))
-        self._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
-        status = self._solver.solve()
-        info = self._solver.result.info
-        solved = status == piqp.PIQP_SOLVED
-        z = self._solver.result.x
-        du = (self.T @ z[:nv]).reshape(self.N, 2) if solved and all_true(np.isfinite(z)) else None
-        return QpSolution(
-            status=status.name,
-            solved=du is not None,
-            iterations=int(info.iter),
-            solve_time_s=float(info.run_time),
-            du=du,
-            slack=z[nv:].copy() if du is not None else None,
-        )
+        self._vectors(dx0, x_target, u_target, u_prev)
+        nv = 2 * self.Nc
+        v = self._unconstrained_per_c @ self._c[:nv]
+        # Strict test (NaN fails it): a point on or outside a limit goes on to the constrained paths.
+        if all_true(self._A_moves @ v > self._b_moves):
+            self._last_active = None
+            return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
+                              du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(self._c.shape[0] - nv))
+        z_free = np.concatenate([v, self._slack_free])
+        tried: list[np.ndarray] = []
+        if self.certify_guesses:
+            found = self._guess(z_free, tried)
+            if found is not None:
+                return self._solution(ACTIVE_SET, found.z)
+        return self._piqp(z_free, tried)
+
+    def solve_full(self, problem: QpProblem) -> np.ndarray | None:
+        """``problem`` solved by PIQP on the full QP as it stands (update, solve): z, or None if not solved."""
+        self._solver.update(c=problem.c, h_l=problem.h_l, h_u=problem.h_u, x_l=problem.x_l, x_u=problem.x_u)
+        return self._solver.result.x if self._solver.solve() == piqp.PIQP_SOLVED else None
+
+    def _guess(self, z_free: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
+        """The last cycle's active set (none: the bounds the unconstrained optimum breaks), corrected by
+        adding the rows its point breaks and releasing those with a negative multiplier, GUESSES times."""
+        working = self._last_active
+        if working is None:  # the bounds the unconstrained optimum breaks (the slacks' always)
+            nl = self._n_level
+            working = nl + np.flatnonzero(~(self._active.A[nl:] @ z_free - self._b[nl:] >= 0.0))
+        for _ in range(GUESSES):
+            cert = self._active.certify(z_free, self._b, working)
+            if cert is None:
+                return None
+            tried.append(cert.violated)
+            if cert.optimal:
+                self._last_active = working
+                return cert
+            working = np.union1d(np.setdiff1d(working, cert.released, assume_unique=True), cert.violated)
+            tried.append(working)
+        return None
+
+    def _piqp(self, z_free: np.ndarray, tried: list[np.ndarray]) -> QpSolution:
+        """PIQP on the reduced QP, its active set certified; rows it broke added; last, the full QP."""
+        nl = self._n_level
+        rows = np.flatnonzero(~(self._active.A[:nl] @ z_free - self._b[:nl] >= 0.0))
+        for extra in tried:
+            rows = np.union1d(rows, extra[extra < nl])
+        stats = [0, 0.0, 0]  # iterations, PIQP's time, solves
+        p = self._piqp_vectors()
+        for _ in range(REDUCED_ROUNDS):
+            if rows.size > REDUCED_ROWS:
+                break
+            status, working = self._solve_reduced(rows, p, stats)
+            if status != piqp.PIQP_SOLVED:
+                break
+            cert = self._active.certify(z_free, self._b, working)
+            if cert is not None and cert.optimal:
+                self._last_active = working
+                return self._solution(PIQP_SOLVED, cert.z, stats)
+            broken = np.flatnonzero(~(self._active.A[:nl] @ (cert.z if cert is not None else self._reduced.result.x)
+                                      - self._b[:nl] >= -CERTIFY_TOL))
+            rows = np.union1d(rows, np.union1d(broken, working[working < nl]))
+        return self._solve_whole(z_free, p, stats)
+
+    def _solve_reduced(self, rows: np.ndarray, p: QpProblem, stats: list) -> tuple:
+        """PIQP on the QP with only ``rows`` of the level limits (as A z >= b); its status and active set."""
+        k = rows.size
+        self._reduced_G[:k] = self._active.A[rows]
+        self._reduced_G[k:] = 0.0
+        self._reduced_h_l[:k] = self._b[rows]
+        self._reduced_h_l[k:] = -1.0
+        s = self._reduced
+        s.update(c=p.c, G=self._reduced_G, h_l=self._reduced_h_l, h_u=self._reduced_h_u, x_l=p.x_l, x_u=p.x_u)
+        status = s.solve()
+        self._count(s, stats)
+        r = s.result
+        active_rows = rows[(r.z_l > r.s_l)[:k]]
+        return status, np.union1d(active_rows, self._active_bounds(r))
+
+    def _active_bounds(self, r) -> np.ndarray:
+        """The bound rows (of A z >= b) that PIQP's result holds active: dual above slack."""
+        nl, nv = self._n_level, 2 * self.Nc
+        lower = np.flatnonzero(r.z_bl > r.s_bl)  # z index: moves, then slacks
+        upper = np.flatnonzero((r.z_bu > r.s_bu)[:nv])
+        return np.concatenate([np.where(lower < nv, nl + lower, nl + nv + lower), nl + nv + upper]).astype(int)
+
+    def _solve_whole(self, z_free: np.ndarray, p: QpProblem, stats: list) -> QpSolution:
+        """PIQP on the full QP (the last resort), polished when its active set certifies."""
+        s = self._solver
+        s.update(c=p.c, h_l=p.h_l, h_u=p.h_u, x_l=p.x_l, x_u=p.x_u)
+        status = s.solve()
+        self._count(s, stats)
+        r = s.result
+        if status != piqp.PIQP_SOLVED or not all_true(np.isfinite(r.x)):
+            self._last_active = None
+            return QpSolution(status=status.name, solved=False, iterations=stats[0], solve_time_s=stats[1],
+                              du=None, slack=None, piqp_solves=stats[2])
+        nr = self._n_level // 2
+        working = np.union1d(np.concatenate([np.flatnonzero((r.z_l > r.s_l)[:nr]),
+                                             nr + np.flatnonzero((r.z_u > r.s_u)[nr:])]), self._active_bounds(r))
+        cert = self._active.certify(z_free, self._b, working)
+        optimal = cert is not None and cert.optimal
+        self._last_active = working if optimal else None
+        return self._solution(status.name, cert.z if optimal else r.x.copy(), stats)
+
+    @staticmethod
+    def _count(solver, stats: list) -> None:
+        info = solver.result.info
+        stats[0] += int(info.iter)
+        stats[1] += float(info.run_time)
+        stats[2] += 1
+
+    def _solution(self, status: str, z: np.ndarray, stats=(0, 0.0, 0)) -> QpSolution:
+        nv = 2 * self.Nc
+        return QpSolution(status=status, solved=True, iterations=stats[0], solve_time_s=stats[1],
+                          du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=stats[2])

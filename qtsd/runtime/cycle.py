@@ -28,7 +28,7 @@ from drivers import Driver, DriverError
 
 from qtsd.config import Config
 from qtsd.control.controller import OffsetFreeMpc, SaturatedLqr
-from qtsd.control.mpc import UNCONSTRAINED
+from qtsd.control.mpc import SOLVED_STATUSES
 from qtsd.runtime.mode import Mode
 from qtsd.safety.layer import CHANNELS, SafetyLayer
 from qtsd.plant.signals import convert_channels, flow_for_volts, volts_for_flow
@@ -60,8 +60,8 @@ def input_resolution_v(driver: Driver, config: Config) -> float | None:
         _, lo, hi = VALUE_RANGES[config.driver.input_range]
         return (hi - lo) / 2 ** USB_4716_BITS
     return None
-# Statuses of a step whose flows came from this cycle's own plan (UNCONSTRAINED: see control/mpc.py).
-SOLVED = ("PIQP_SOLVED", UNCONSTRAINED, "not_used")
+# Statuses of a step whose flows came from this cycle's own plan (UNCONSTRAINED, ACTIVE_SET: see control/mpc.py).
+SOLVED = (*SOLVED_STATUSES, "not_used")
 
 
 @dataclass(frozen=True)

@@ -136,18 +136,18 @@ def test_qp_solves_in_normal_operation(ctl):
     h0 = ctl.model.operating_levels_m
     for _ in range(20):
         res = ctl.step(h0 + rng.normal(0.0, 0.003, 4), (0.100, 0.072))
-        assert res.qp_status in ("PIQP_SOLVED", "UNCONSTRAINED")
+        assert res.qp_status in ("PIQP_SOLVED", "UNCONSTRAINED", "ACTIVE_SET")
         assert res.fallback is None
         assert res.planned_flows_m3s.shape == (ctl.qp.Nc, 2)
         np.testing.assert_array_equal(res.flows_m3s, res.planned_flows_m3s[0])
 
 
-def _piqp_reference(qp, vectors):
+def _piqp_reference(qp, problem):
     """The same QP solved by a PIQP solver of its own, set up from scratch on these vectors."""
-    c, h_l, h_u, x_l, x_u = (np.array(v) for v in vectors)
     solver = piqp.DenseSolver()
     solver.settings.verbose = False
-    solver.setup(np.asfortranarray(qp.Hq), c, None, None, np.asfortranarray(qp.G), h_l, h_u, x_l, x_u)
+    solver.setup(np.asfortranarray(qp.Hq), problem.c, None, None, np.asfortranarray(qp.G),
+                 problem.h_l, problem.h_u, problem.x_l, problem.x_u)
     assert solver.solve() == piqp.PIQP_SOLVED
     return solver.result.x
 
@@ -155,7 +155,8 @@ def _piqp_reference(qp, vectors):
 def test_unconstrained_shortcut_gives_the_qps_solution(ctl):
     # States from the operating point to near the level limits, setpoints inside and at the
     # edge of the feasible region: some cycles have no active limit, some a flow bound, some
-    # a level limit. In each, the plan must be PIQP's solution of the same QP.
+    # a level limit. In each, the plan must be PIQP's solution of the same QP (within PIQP's
+    # own accuracy; test_qp_fast_path holds every path to the exact solution within 1e-9 ml/s).
     rng = np.random.default_rng(5)
     m, qp = ctl.model, ctl.qp
     nv, nr = 2 * qp.Nc, qp.G.shape[0] // 2
@@ -170,24 +171,26 @@ def test_unconstrained_shortcut_gives_the_qps_solution(ctl):
         u_prev = u_t + rng.normal(0.0, 0.5, 2)
         sol = qp.solve(dx0, x_t, u_t, u_prev)
         assert sol.solved
-        ref = _piqp_reference(qp, qp._vectors(dx0, x_t, u_t, u_prev))
-        # ml/s: PIQP meets itself (set up afresh) to ~1e-6, and to ~5e-5 when a level limit is
-        # active (1e4 per mm of slack); 2e-4 ml/s is far below what a pump can resolve.
-        np.testing.assert_allclose(sol.du, (qp.T @ ref[:nv]).reshape(qp.N, 2), rtol=0, atol=2e-4)
+        problem = qp.problem()
+        ref = _piqp_reference(qp, problem)
+        # ml/s: the plan is the exact solution; PIQP at its default tolerances is within ~1e-4 of
+        # it, and within 5.5e-3 when a level limit is active (1e4 per mm of slack; measured on
+        # these states). 1e-2 ml/s is far below what a pump can resolve.
+        np.testing.assert_allclose(sol.du, (qp.T @ ref[:nv]).reshape(qp.N, 2), rtol=0, atol=1e-2)
         if sol.status == "UNCONSTRAINED":
             paths["UNCONSTRAINED"] += 1
             v = sol.du[:qp.Nc].ravel()
-            c = qp._c[:nv]
+            c = problem.c[:nv]
             # exact: the cost's gradient in the moves is zero, and PIQP finds no violated level limit
             assert np.abs(qp.Hq[:nv, :nv] @ v + c).max() < 1e-9 * np.abs(c).max()
             assert np.all(ref[nv:] < 1e-6)
         else:
-            assert sol.status == "PIQP_SOLVED"
-            x_l, x_u = qp._x_l[:nv], qp._x_u[:nv]
+            assert sol.status in ("PIQP_SOLVED", "ACTIVE_SET")
+            x_l, x_u = problem.x_l[:nv], problem.x_u[:nv]
             on_bound = np.any(np.isclose(ref[:nv], x_l, atol=1e-6) | np.isclose(ref[:nv], x_u, atol=1e-6))
             rows = qp.G[:nr, :nv] @ ref[:nv]
-            level_active = np.any(rows <= qp._h_l[:nr] + 1e-6) or np.any(rows >= qp._h_u[nr:] - 1e-6)
-            assert on_bound or level_active  # PIQP ran only because some limit is active
+            level_active = np.any(rows <= problem.h_l[:nr] + 1e-6) or np.any(rows >= problem.h_u[nr:] - 1e-6)
+            assert on_bound or level_active  # the shortcut was left only because some limit is active
             paths["flow bound"] += on_bound
             paths["level limit"] += level_active
     assert all(n > 0 for n in paths.values()), paths
@@ -236,7 +239,9 @@ def test_failed_qp_continues_the_last_plan_then_holds_the_target(ctl):
     for _ in range(5):
         prev = ctl.step(h, setpoint)
     assert prev.fallback is None
-    ctl.qp._solver.settings.max_iter = 1
+    # PIQP gets one iteration, and no guessed active set may stand in for it
+    ctl.qp.certify_guesses = False
+    ctl.qp.max_iter = 1
     shifted = held = 0
     for _ in range(40):
         res = ctl.step(h, setpoint)
@@ -251,7 +256,7 @@ def test_failed_qp_continues_the_last_plan_then_holds_the_target(ctl):
             held += 1
         prev = res
     assert shifted > 0 and held > 0
-    ctl.qp._solver.settings.max_iter = CONFIG.controller.solver_max_iter
+    ctl.qp.max_iter = CONFIG.controller.solver_max_iter
     res = ctl.step(h, setpoint)
     assert res.qp_status == "PIQP_SOLVED" and res.fallback is None
 
