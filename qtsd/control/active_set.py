@@ -18,6 +18,7 @@ otherwise. Pure numpy, no I/O, no clock.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,44 +31,61 @@ CERTIFY_TOL = 1e-9
 
 @dataclass(frozen=True)
 class Certified:
-    """The outcome of one guess: the point, its multipliers, and whether it is the QP's optimum."""
-    z: np.ndarray
+    """The outcome of one guess: its multipliers, and whether its point is the QP's optimum."""
     lam: np.ndarray  # one per row of the working set, in its order
     working: np.ndarray  # row indices held as equalities
     optimal: bool
-    violated: np.ndarray  # rows outside the working set that z breaks
+    violated: np.ndarray  # rows outside the working set that the point breaks
     released: np.ndarray  # rows of the working set whose multiplier is negative
+    gap: np.ndarray  # A z - b at the point, every row (0 on the working set)
 
 
 class ActiveSetQp:
-    """The fixed parts of min 1/2 z'Hz + c'z, A z >= b: H^-1 and A H^-1, computed once."""
+    """The fixed parts of min 1/2 z'Hz + c'z, A z >= b: H^-1, A H^-1 and A H^-1 A', computed once.
+
+    One QP at a time: ``start`` takes its c and b, then ``certify`` tests working sets and
+    ``point`` gives the solution of one. With the rows' gaps at z_free kept, a guess costs a
+    |W| x |W| Cholesky solve and one product with A H^-1 A_W' (no product with A itself)."""
 
     def __init__(self, H: np.ndarray, A: np.ndarray, H_inv: np.ndarray | None = None):
         self.A = np.ascontiguousarray(A)
         self.H_inv = np.linalg.inv(H) if H_inv is None else H_inv
         self._AH_inv = self.A @ self.H_inv  # row i: a_i' H^-1
+        self._S = self._AH_inv @ self.A.T  # (A H^-1 A')_ij = a_i' H^-1 a_j
+        self._z_free = np.zeros(self.A.shape[1])
+        self._gap = np.zeros(self.A.shape[0])
 
-    def free_optimum(self, c: np.ndarray) -> np.ndarray:
-        """The minimiser without any constraint, -H^-1 c."""
-        return -(self.H_inv @ c)
+    def start(self, z_free: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """A new QP: its minimiser without constraints (-H^-1 c) and b. Returns each row's gap there, A z_free - b."""
+        self._z_free = z_free
+        self._gap = self.A @ z_free - b
+        return self._gap
 
-    def certify(self, z_free: np.ndarray, b: np.ndarray, working: np.ndarray) -> Certified | None:
-        """The KKT point of ``working`` held as equalities, tested against every row; None when the
-        working set's rows are linearly dependent (no unique multipliers: not a usable guess)."""
+    def certify(self, working: np.ndarray) -> Certified | None:
+        """The KKT point of ``working`` (sorted row indices) held as equalities, tested against every
+        row; None when the working set's rows are linearly dependent (no unique multipliers: not a
+        usable guess) or the point is not finite."""
         if working.size > self.A.shape[1]:
             return None  # more rows than variables: dependent
-        if working.size:
-            AH, A_w = self._AH_inv.take(working, axis=0), self.A.take(working, axis=0)
-            # A_W H^-1 A_W' is positive definite exactly when A_W has full row rank: Cholesky says which
-            _, lam, info = dposv(AH @ A_w.T, b.take(working) - A_w @ z_free, lower=True)
-            if info != 0 or not np.all(np.isfinite(lam)):
-                return None
-            z = z_free + AH.T @ lam
+        if working.size == 0:
+            lam, gap = np.zeros(0), self._gap.copy()
         else:
-            lam, z = np.zeros(0), z_free
-        residual = self.A @ z - b
-        residual[working] = 0.0  # held: what is left there is rounding
-        violated = np.flatnonzero(~(residual >= -CERTIFY_TOL))  # NaN counts as violated
+            S_w = self._S.take(working, axis=1)
+            # A_W H^-1 A_W' is positive definite exactly when A_W has full row rank: Cholesky says which
+            _, lam, info = dposv(S_w.take(working, axis=0), -self._gap.take(working), lower=True)
+            if info != 0:
+                return None
+            gap = self._gap + S_w @ lam  # A z - b at z = z_free + H^-1 A_W' lam
+            gap[working] = 0.0  # held: what is left there is rounding
+        if not math.isfinite(gap.sum() + lam.sum()):  # NaN or inf anywhere (a sum is cheaper than isfinite().all())
+            return None
+        violated = np.flatnonzero(gap < -CERTIFY_TOL)
         released = working[lam < -CERTIFY_TOL]
-        return Certified(z=z, lam=lam, working=working, optimal=violated.size == 0 and released.size == 0,
-                         violated=violated, released=released)
+        return Certified(lam=lam, working=working, optimal=violated.size == 0 and released.size == 0,
+                         violated=violated, released=released, gap=gap)
+
+    def point(self, cert: Certified) -> np.ndarray:
+        """z of a certified working set: z_free + H^-1 A_W' lam."""
+        if cert.working.size == 0:
+            return self._z_free.copy()
+        return self._z_free + self._AH_inv.take(cert.working, axis=0).T @ cert.lam

@@ -39,8 +39,10 @@ class StepResult:
     # PIQP's status name; "UNCONSTRAINED" when no limit was active and the unconstrained optimum,
     # which is then the QP's solution, was used without calling PIQP (mpc.py); "not_used" for the LQR
     qp_status: str
-    qp_iterations: int = 0
+    qp_iterations: int = 0  # PIQP's, summed over its solves this step
     qp_solve_s: float = 0.0
+    qp_solves: int = 0  # PIQP calls this step (0: UNCONSTRAINED, ACTIVE_SET, the LQR)
+    qp_guesses: int = 0  # active sets tried (certified or refused) this step, mpc.py
     # Only the Nc free moves of the plan (control_horizon x 2), clipped to the flow limits; the
     # QP holds the input at the last of them to the end of the prediction horizon, so the
     # remaining N - Nc rows would repeat it. Empty for the LQR, which plans nothing.
@@ -157,6 +159,11 @@ class OffsetFreeMpc:
         self._plan_age = 0
         self._setpoint = SetpointHold(self.model)
 
+    @property
+    def kept_operating_points(self) -> int:
+        """How many designs (operating points) are kept for a return, the one in use included."""
+        return len(self._cache)
+
     def _parts(self, model: LinearModel, fast: bool = False):
         """The model and everything designed on it. ``fast``: the Riccati equations by doubling
         (riccati.py), a tenth of scipy's time, for a rebuild between two cycles."""
@@ -262,6 +269,7 @@ class OffsetFreeMpc:
             self._u_last = self._u_last + shift_u
         if self._plan is not None:
             self._plan = self._plan + shift_u
+        qp.continue_from(self.qp)
         self._use(model, design, qp, targets)
 
     def reset(self) -> None:
@@ -375,6 +383,8 @@ class OffsetFreeMpc:
             qp_status=sol.status,
             qp_iterations=sol.iterations,
             qp_solve_s=sol.solve_time_s,
+            qp_solves=sol.piqp_solves,
+            qp_guesses=sol.guesses,
             planned_flows_m3s=planned_flows,
             fallback=fallback,
             level_slack_m=np.full(4, np.nan) if sol.slack is None else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE,

@@ -78,6 +78,7 @@ class QpSolution:
     du: np.ndarray | None  # N x 2 planned moves relative to the target (None when not solved)
     slack: np.ndarray | None
     piqp_solves: int = 0  # PIQP calls this cycle (reduced and full)
+    guesses: int = 0  # active sets certified or refused before the answer (UNCONSTRAINED: 0)
 
 
 @dataclass(frozen=True)
@@ -208,6 +209,7 @@ class MpcQp:
         self._reduced_G = np.zeros((REDUCED_ROWS, nu + ns), order="F")
         self._reduced_h_l = np.full(REDUCED_ROWS, -1.0)  # an unused row: 0 >= -1
         self._reduced_h_u = np.full(REDUCED_ROWS, np.inf)
+        self._working_mask = np.zeros(self._n_rows, dtype=bool)
 
     def reset(self) -> None:
         """New PIQP solvers, set up with neutral vectors; every cycle after it only updates.
@@ -289,45 +291,58 @@ class MpcQp:
             self._last_active = None
             return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
                               du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(self._c.shape[0] - nv))
-        z_free = np.concatenate([v, self._slack_free])
+        gap = self._active.start(np.concatenate([v, self._slack_free]), self._b)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
-            found = self._guess(z_free, tried)
+            found = self._guess(gap, tried)
             if found is not None:
-                return self._solution(ACTIVE_SET, found.z)
-        return self._piqp(z_free, tried)
+                return self._solution(ACTIVE_SET, self._active.point(found), guesses=len(tried))
+        return self._piqp(gap, tried)
+
+    def continue_from(self, other: "MpcQp") -> None:
+        """Start from ``other``'s last active set (the QP of the model in use before a re-linearisation):
+        the constraints are the same rows, and the first cycle on the new model usually has the same
+        ones active."""
+        if other._last_active is not None and other._n_rows == self._n_rows:
+            self._last_active = other._last_active.copy()
 
     def solve_full(self, problem: QpProblem) -> np.ndarray | None:
         """``problem`` solved by PIQP on the full QP as it stands (update, solve): z, or None if not solved."""
         self._solver.update(c=problem.c, h_l=problem.h_l, h_u=problem.h_u, x_l=problem.x_l, x_u=problem.x_u)
         return self._solver.result.x if self._solver.solve() == piqp.PIQP_SOLVED else None
 
-    def _guess(self, z_free: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
+    def _guess(self, gap: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
         """The last cycle's active set (none: the bounds the unconstrained optimum breaks), corrected by
-        adding the rows its point breaks and releasing those with a negative multiplier, GUESSES times."""
-        working = self._last_active
-        if working is None:  # the bounds the unconstrained optimum breaks (the slacks' always)
+        adding the rows its point breaks and releasing those with a negative multiplier, GUESSES times.
+        ``tried`` gets each working set certified or refused, then the next one it would have tried."""
+        mask = self._working_mask
+        mask[:] = False
+        if self._last_active is None:  # the bounds the unconstrained optimum breaks (the slacks' always)
             nl = self._n_level
-            working = nl + np.flatnonzero(~(self._active.A[nl:] @ z_free - self._b[nl:] >= 0.0))
+            mask[nl:] = gap[nl:] < 0.0
+        else:
+            mask[self._last_active] = True
         for _ in range(GUESSES):
-            cert = self._active.certify(z_free, self._b, working)
+            working = np.flatnonzero(mask)  # sorted: the same set gives the same bits
+            tried.append(working)
+            cert = self._active.certify(working)
             if cert is None:
                 return None
-            tried.append(cert.violated)
             if cert.optimal:
                 self._last_active = working
                 return cert
-            working = np.union1d(np.setdiff1d(working, cert.released, assume_unique=True), cert.violated)
-            tried.append(working)
+            mask[cert.released] = False
+            mask[cert.violated] = True
+        tried.append(np.flatnonzero(mask))
         return None
 
-    def _piqp(self, z_free: np.ndarray, tried: list[np.ndarray]) -> QpSolution:
+    def _piqp(self, gap: np.ndarray, tried: list[np.ndarray]) -> QpSolution:
         """PIQP on the reduced QP, its active set certified; rows it broke added; last, the full QP."""
         nl = self._n_level
-        rows = np.flatnonzero(~(self._active.A[:nl] @ z_free - self._b[:nl] >= 0.0))
-        for extra in tried:
+        rows = np.flatnonzero(~(gap[:nl] >= 0.0))  # broken at the unconstrained optimum (NaN too)
+        for extra in tried:  # and in any working set tried
             rows = np.union1d(rows, extra[extra < nl])
-        stats = [0, 0.0, 0]  # iterations, PIQP's time, solves
+        stats = [0, 0.0, 0, min(len(tried), GUESSES)]  # iterations, PIQP's time, solves, guesses
         p = self._piqp_vectors()
         for _ in range(REDUCED_ROUNDS):
             if rows.size > REDUCED_ROWS:
@@ -335,14 +350,14 @@ class MpcQp:
             status, working = self._solve_reduced(rows, p, stats)
             if status != piqp.PIQP_SOLVED:
                 break
-            cert = self._active.certify(z_free, self._b, working)
+            cert = self._active.certify(working)
             if cert is not None and cert.optimal:
                 self._last_active = working
-                return self._solution(PIQP_SOLVED, cert.z, stats)
-            broken = np.flatnonzero(~(self._active.A[:nl] @ (cert.z if cert is not None else self._reduced.result.x)
-                                      - self._b[:nl] >= -CERTIFY_TOL))
+                return self._solution(PIQP_SOLVED, self._active.point(cert), *stats)
+            z = self._reduced.result.x  # the rows PIQP's own point breaks join the reduced QP
+            broken = np.flatnonzero(~(self._active.A[:nl] @ z - self._b[:nl] >= -CERTIFY_TOL))
             rows = np.union1d(rows, np.union1d(broken, working[working < nl]))
-        return self._solve_whole(z_free, p, stats)
+        return self._solve_whole(p, stats)
 
     def _solve_reduced(self, rows: np.ndarray, p: QpProblem, stats: list) -> tuple:
         """PIQP on the QP with only ``rows`` of the level limits (as A z >= b); its status and active set."""
@@ -366,7 +381,7 @@ class MpcQp:
         upper = np.flatnonzero((r.z_bu > r.s_bu)[:nv])
         return np.concatenate([np.where(lower < nv, nl + lower, nl + nv + lower), nl + nv + upper]).astype(int)
 
-    def _solve_whole(self, z_free: np.ndarray, p: QpProblem, stats: list) -> QpSolution:
+    def _solve_whole(self, p: QpProblem, stats: list) -> QpSolution:
         """PIQP on the full QP (the last resort), polished when its active set certifies."""
         s = self._solver
         s.update(c=p.c, h_l=p.h_l, h_u=p.h_u, x_l=p.x_l, x_u=p.x_u)
@@ -376,14 +391,15 @@ class MpcQp:
         if status != piqp.PIQP_SOLVED or not all_true(np.isfinite(r.x)):
             self._last_active = None
             return QpSolution(status=status.name, solved=False, iterations=stats[0], solve_time_s=stats[1],
-                              du=None, slack=None, piqp_solves=stats[2])
+                              du=None, slack=None, piqp_solves=stats[2], guesses=stats[3])
         nr = self._n_level // 2
         working = np.union1d(np.concatenate([np.flatnonzero((r.z_l > r.s_l)[:nr]),
                                              nr + np.flatnonzero((r.z_u > r.s_u)[nr:])]), self._active_bounds(r))
-        cert = self._active.certify(z_free, self._b, working)
+        cert = self._active.certify(working)
         optimal = cert is not None and cert.optimal
         self._last_active = working if optimal else None
-        return self._solution(status.name, cert.z if optimal else r.x.copy(), stats)
+        return self._solution(status.name, self._active.point(cert) if cert is not None and optimal else r.x.copy(),
+                              *stats)
 
     @staticmethod
     def _count(solver, stats: list) -> None:
@@ -392,7 +408,9 @@ class MpcQp:
         stats[1] += float(info.run_time)
         stats[2] += 1
 
-    def _solution(self, status: str, z: np.ndarray, stats=(0, 0.0, 0)) -> QpSolution:
+    def _solution(self, status: str, z: np.ndarray, iterations: int = 0, solve_time_s: float = 0.0,
+                  piqp_solves: int = 0, guesses: int = 0) -> QpSolution:
         nv = 2 * self.Nc
-        return QpSolution(status=status, solved=True, iterations=stats[0], solve_time_s=stats[1],
-                          du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=stats[2])
+        return QpSolution(status=status, solved=True, iterations=iterations, solve_time_s=solve_time_s,
+                          du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=piqp_solves,
+                          guesses=guesses)

@@ -105,7 +105,13 @@ class TargetCalculator:
                          self._Gm, h_l, h_u, x_l, x_u)
             self._solvers.append(solver)
 
+    @property
+    def per_disturbance(self) -> np.ndarray:
+        """[x; u] of (17) per unit d_hat with r = 0 (6 x n_d): the target's part that moves with d."""
+        return self._from_d
+
     def exact(self, d_hat: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(17) solved: the steady state (x, u) for d_hat and r, limits not considered."""
         sol = self._from_d @ d_hat + self._from_r @ r
         return sol[:4], sol[4:]
 

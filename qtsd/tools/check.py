@@ -21,9 +21,8 @@ def mpc_closed_loop(ctl: OffsetFreeMpc) -> np.ndarray:
     """
     m, obs, qp = ctl.model, ctl.observer_design, ctl.qp
     n, nz = 4, obs.Aa.shape[0]
-    first = qp._unconstrained_per_c[:2]  # the first free move per unit of the QP's linear term
-    Kx, Ke = first @ qp._c_per_x0, first @ qp._c_per_e0
-    from_d = ctl.targets._from_d  # [x_s; u_s] per unit d_hat (r = 0)
+    Kx, Ke = qp.unconstrained_gains()  # the first free move per unit dx0 and per unit u_prev - u_s
+    from_d = ctl.targets.per_disturbance  # [x_s; u_s] per unit d_hat (r = 0)
     Fx, Fu = from_d[:n], from_d[n:]
     Lz = np.hstack([Kx, (np.eye(2) - Ke) @ Fu - Kx @ Fx])  # u = Lz z + Ke u_prev
     Cm = m.C[list(obs.observed)]

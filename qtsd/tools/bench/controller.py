@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,34 @@ def _stats(seconds) -> str:
     return f"median {np.median(a):8.1f} us   p99 {np.percentile(a, 99):8.1f} us   max {a.max():8.1f} us"
 
 
+@dataclass
+class StepTimes:
+    """Per step: wall time, this thread's CPU time (what preemption on a loaded machine does not add),
+    the path the QP took, PIQP's iterations and solves."""
+    wall_s: list = field(default_factory=list)
+    cpu_s: list = field(default_factory=list)
+    statuses: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    piqp_solves: list = field(default_factory=list)
+    guesses: list = field(default_factory=list)
+
+    def add(self, wall_s: float, cpu_s: float, result) -> None:
+        self.wall_s.append(wall_s)
+        self.cpu_s.append(cpu_s)
+        self.statuses.append(result.qp_status)
+        self.iterations.append(result.qp_iterations)
+        self.piqp_solves.append(result.qp_solves)
+        self.guesses.append(result.qp_guesses)
+
+
+def _timed_step(ctl, times: StepTimes, *args):
+    wall, cpu = time.perf_counter(), time.thread_time()
+    r = ctl.step(*args)
+    cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
+    times.add(wall, cpu, r)
+    return r
+
+
 def _closed_loop_problems(config, cycles: int):
     """Time controller steps on the paper's scenario (nonlinear plant, noise) and keep each QP's data."""
     ctl = OffsetFreeMpc(config)
@@ -28,7 +57,7 @@ def _closed_loop_problems(config, cycles: int):
     truth = config.model.tanks().with_changes(gamma_a=sc.plant.gamma_a, gamma_b=sc.plant.gamma_b)
     rng = np.random.default_rng(sc.seed)
     period = config.controller.period_s
-    h, step_s, problems, statuses = tuple(sc.plant.initial_levels_m), [], [], []
+    h, times, problems = tuple(sc.plant.initial_levels_m), StepTimes(), []
     for k in range(cycles):
         t = (k * period) % sc.duration_s
         if t == 0.0:  # restart the scenario so the sample holds transients as well as steady tracking
@@ -36,25 +65,33 @@ def _closed_loop_problems(config, cycles: int):
             ctl.reset()
         sp = sc.setpoint_at(t)
         y = np.array(h) + rng.normal(0.0, sc.plant.sensor_noise_std_m, 4)
-        started = time.perf_counter()
-        r = ctl.step(y, (sp.h2_m, sp.h4_m))
-        step_s.append(time.perf_counter() - started)
-        statuses.append(r.qp_status)
-        qp = ctl.qp  # the vectors PIQP was given this step, kept to replay the same QPs
-        problems.append(tuple(np.copy(v) for v in (qp._c, qp._h_l, qp._h_u, qp._x_l, qp._x_u)))
+        r = _timed_step(ctl, times, y, (sp.h2_m, sp.h4_m))
+        problems.append(ctl.qp.problem())  # the QP this step solved, kept to solve it again in PIQP alone
         ctl.between_cycles()  # as the runner does, after the write: a re-linearisation is not the step's
         h = integrate(h, r.flows_m3s, truth, period)
-    return ctl, step_s, problems, statuses
+    return ctl, times, problems
 
 
 def _time_piqp(ctl, problems):
+    """The full QP (every level-limit row) in PIQP alone, update and solve: what every constrained step cost
+    before the exact paths of mpc.py."""
     out = []
-    for c, h_l, h_u, x_l, x_u in problems:
+    for problem in problems:
         started = time.perf_counter()
-        ctl.qp._solver.update(c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
-        ctl.qp._solver.solve()
+        ctl.qp.solve_full(problem)
         out.append(time.perf_counter() - started)
     return out
+
+
+def _print_paths(times: StepTimes) -> None:
+    """Each path's step times, and PIQP's work per step: figures the machine's load cannot move."""
+    for status in sorted(set(times.statuses)):
+        picked = [i for i, s in enumerate(times.statuses) if s == status]
+        print(f"  {len(picked):5d} steps {status + ':':15s}        {_stats([times.wall_s[i] for i in picked])}")
+    solves, iters = np.array(times.piqp_solves), np.array(times.iterations)
+    print(f"  PIQP per step: {solves.mean():.3f} solves ({np.count_nonzero(solves)} of {solves.size} steps call it, "
+          f"at most {solves.max()}), {iters.mean():.2f} iterations (at most {iters.max()}); "
+          f"active sets tried: {np.mean(times.guesses):.2f} a step, at most {max(times.guesses)}")
 
 
 def _time_osqp(ctl, problems):
@@ -67,13 +104,15 @@ def _time_osqp(ctl, problems):
     nz = qp.Hq.shape[0]
     A = sp.vstack([sp.csc_matrix(qp.G), sp.identity(nz, format="csc")], format="csc")
     big = 1e20  # OSQP takes +-inf, but finite sentinels keep it in its documented range
-    c, h_l, h_u, x_l, x_u = problems[0]
+    p = problems[0]
+    c, h_l, h_u, x_l, x_u = p.c, p.h_l, p.h_u, p.x_l, p.x_u
     solver = osqp.OSQP()
     solver.setup(P=sp.triu(sp.csc_matrix(qp.Hq), format="csc"), q=c, A=A,
                  l=np.clip(np.concatenate([h_l, x_l]), -big, big), u=np.clip(np.concatenate([h_u, x_u]), -big, big),
                  verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=True)
     out, statuses = [], {}
-    for c, h_l, h_u, x_l, x_u in problems:
+    for p in problems:
+        c, h_l, h_u, x_l, x_u = p.c, p.h_l, p.h_u, p.x_l, p.x_u
         started = time.perf_counter()
         solver.update(q=c, l=np.clip(np.concatenate([h_l, x_l]), -big, big),
                       u=np.clip(np.concatenate([h_u, x_u]), -big, big))
@@ -89,15 +128,14 @@ def run_bench(config_path, cycles: int) -> None:
     c = config.controller
     print(f"qtsd bench: horizon {c.horizon}, {c.control_horizon} free moves, period {c.period_s:g} s, "
           f"{cycles} steps on the paper's Table II scenario")
-    ctl, step_s, problems, statuses = _closed_loop_problems(config, cycles)
-    print(f"controller step (observer + target + QP):  {_stats(step_s)}")
-    # Most steps find the QP's solution without PIQP (no limit active); the ones that need it
-    # set the worst case, so both are printed.
-    for status in sorted(set(statuses)):
-        part = [t for t, s in zip(step_s, statuses) if s == status]
-        print(f"  {len(part):5d} steps {status + ':':15s}        {_stats(part)}")
+    ctl, times, problems = _closed_loop_problems(config, cycles)
+    print(f"controller step (observer + target + QP):  {_stats(times.wall_s)}")
+    print(f"  the same steps, this thread's CPU time:  {_stats(times.cpu_s)}")
+    # Most steps find the QP's solution without PIQP (no limit active, or a certified active set);
+    # the ones that need it set the worst case, so each path is printed.
+    _print_paths(times)
     piqp_s = _time_piqp(ctl, problems)
-    print(f"QP alone, PIQP (update + solve, every step's QP): {_stats(piqp_s)}")
+    print(f"QP alone, the full QP in PIQP (update + solve, every step's QP): {_stats(piqp_s)}")
     osqp_s = _time_osqp(ctl, problems)
     if osqp_s is None:
         print("QP alone, OSQP: not installed (pip install 'qtsd[bench]')")
@@ -239,20 +277,19 @@ def relinearise_setpoints(config, count: int, seed: int = 12):
 def _relinearising_run(config, cycles: int):
     """Steps on the perfect-model plant as the runner makes them: the step (read to write), then the
     work between cycles, each timed. Per cycle: (step_s, between_s, relinearised, on the configured
-    model: a return there swaps in the design built at start)."""
+    model: a return there swaps in the design built at start), and the steps' StepTimes."""
     ctl = OffsetFreeMpc(config)
     tanks, period = config.model.tanks(), config.controller.period_s
     setpoints = relinearise_setpoints(config, cycles // RELINEARISE_STEP_CYCLES + 1)
-    h, rows = tuple(ctl.model.operating_levels_m), []
+    h, rows, times = tuple(ctl.model.operating_levels_m), [], StepTimes()
     for k in range(cycles):
-        started = time.perf_counter()
-        r = ctl.step(h, setpoints[k // RELINEARISE_STEP_CYCLES])
+        r = _timed_step(ctl, times, h, setpoints[k // RELINEARISE_STEP_CYCLES])
         stepped = time.perf_counter()
         ctl.between_cycles()
         home = bool(np.array_equal(r.operating_flows_m3s, config.model.operating_flows_m3s))
-        rows.append((stepped - started, time.perf_counter() - stepped, bool(r.relinearised), home))
+        rows.append((times.wall_s[-1], time.perf_counter() - stepped, bool(r.relinearised), home))
         h = integrate(h, r.flows_m3s, tanks, period)
-    return ctl, rows
+    return ctl, rows, times
 
 
 def run_relinearise_bench(config_path, cycles: int) -> None:
@@ -273,8 +310,8 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     target = parse_config(data)
     data["model"]["linearisation"] = "fixed"
     fixed = parse_config(data)
-    ctl, rows = _relinearising_run(target, cycles)
-    _, fixed_rows = _relinearising_run(fixed, cycles)
+    ctl, rows, times = _relinearising_run(target, cycles)
+    _, fixed_rows, fixed_times = _relinearising_run(fixed, cycles)
     switched = [k for k, row in enumerate(rows) if row[2]]
     around = {j for k in switched for j in (k - 1, k) if j >= 0}
     relinearising = [rows[k][0] for k in sorted(around)]
@@ -285,7 +322,7 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     print(f"qtsd bench --relinearise: {cycles} cycles on the perfect-model plant, a random reachable setpoint every "
           f"{RELINEARISE_STEP_CYCLES} cycles (every fourth the operating point), threshold "
           f"{target.model.relinearise_threshold_m * 1e3:g} mm; {len(switched)} re-linearisations, "
-          f"{len(ctl._cache)} operating points kept")
+          f"{ctl.kept_operating_points} operating points kept")
     print("the step, read to write (observer, target, QP):")
     if relinearising:
         print(f"  re-linearising cycle (target moved; first on the new model): {_stats(relinearising)}")
@@ -298,6 +335,14 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     print(f"  every cycle, linearisation fixed:                           {_stats(step_f)}")
     print(f"  target / fixed, every cycle: median {np.median(step_t) / np.median(step_f):.2f}, "
           f"p99 {np.percentile(step_t, 99) / np.percentile(step_f, 99):.2f}")
+    if relinearising:
+        print(f"  re-linearising cycle, this thread's CPU time:               "
+              f"{_stats([times.cpu_s[k] for k in sorted(around)])}")
+    print(f"  every cycle, linearisation target, this thread's CPU time:  {_stats(times.cpu_s)}")
+    print("  linearisation target, each path:")
+    _print_paths(times)
+    print("  linearisation fixed, each path:")
+    _print_paths(fixed_times)
     print("the work between cycles, after the write:")
     if rebuilds:
         print(f"  rebuild at a new operating point ({len(rebuilds):3d}):                  {_stats(rebuilds)}")
