@@ -4,6 +4,7 @@ model.py       the operating point, the scaled discrete model, the offset-free c
 observer.py    the augmented-model observer (Kalman or pole placement, filter form)
 target.py      the steady-state target (17), and a constrained (lexicographic) least-squares target at a limit
 mpc.py         the condensed QP, set up once in PIQP and updated each cycle
+active_set.py  a QP's exact solution from a guessed active set, and its KKT certificate
 riccati.py     the discrete Riccati equation by doubling, for a rebuild between two cycles
 controller.py  OffsetFreeMpc and SaturatedLqr: step(levels, setpoint) -> flows and all it computed; between_cycles()
 """

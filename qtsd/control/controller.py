@@ -30,6 +30,7 @@ from qtsd.plant.physics import flows_for_setpoint, steady_state_levels
 
 @dataclass(frozen=True)
 class StepResult:
+    """One step's outputs: the flows asked for and everything computed on the way (the cycle record's part)."""
     flows_m3s: np.ndarray  # the 2 pump flows this cycle asks for, always within the flow limits
     estimate_m: np.ndarray  # estimated levels h1..h4 (C x_hat + C_d d_hat)
     disturbance_m: np.ndarray  # B_d d_hat, metres per period entering each tank's state equation
@@ -39,10 +40,8 @@ class StepResult:
     # PIQP's status name; "UNCONSTRAINED" when no limit was active and the unconstrained optimum,
     # which is then the QP's solution, was used without calling PIQP (mpc.py); "not_used" for the LQR
     qp_status: str
-    qp_iterations: int = 0  # PIQP's, summed over its solves this step
+    qp_iterations: int = 0  # PIQP's, summed over its solves this step (how many: qp.last.piqp_solves)
     qp_solve_s: float = 0.0
-    qp_solves: int = 0  # PIQP calls this step (0: UNCONSTRAINED, ACTIVE_SET, the LQR)
-    qp_guesses: int = 0  # active sets tried (certified or refused) this step, mpc.py
     # Only the Nc free moves of the plan (control_horizon x 2), clipped to the flow limits; the
     # QP holds the input at the last of them to the end of the prediction horizon, so the
     # remaining N - Nc rows would repeat it. Empty for the LQR, which plans nothing.
@@ -73,6 +72,7 @@ class StepResult:
 
 
 def weights_from_config(config: Config) -> MpcWeights:
+    """The configuration's scales as the MPC's weights in internal units (1 / scale^2)."""
     c = config.controller
     q = (1.0 / (np.array(c.level_error_scale_m) * LEVEL_SCALE)) ** 2
     r = (1.0 / (c.flow_scale_m3s * FLOW_SCALE)) ** 2
@@ -102,6 +102,7 @@ class SetpointHold:
         self._last_m: np.ndarray | None = None
 
     def reset(self) -> None:
+        """Forget the last finite setpoint: h0's is held again until a finite one comes."""
         self._last_m = None
 
     def __call__(self, setpoint_m) -> tuple[np.ndarray, str | None]:
@@ -326,6 +327,17 @@ class OffsetFreeMpc:
             return self._u_last
         return np.zeros(2)  # first cycle: the operating point
 
+    def _plan_after(self, sol, target_u: np.ndarray) -> tuple[np.ndarray, str | None]:
+        """The absolute planned inputs after this cycle's solve, and why they are not its plan if so."""
+        if sol.solved:
+            self._plan, self._plan_age = sol.du + target_u, 0
+            return self._plan, None
+        if self._plan is not None and self._plan_age + 1 < len(self._plan):
+            # A failed solve never reaches the pumps: continue the last good plan.
+            self._plan_age += 1
+            return self._plan[self._plan_age:], f"qp {sol.status}: shifted plan of {self._plan_age} cycle(s) ago"
+        return target_u.reshape(1, 2), f"qp {sol.status}: target input"
+
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None, restart=None) -> StepResult:
         """``restart``: per tank, True when its channel is trusted again this cycle after a loss (the
         safety layer's RETURN_CHECK_CYCLES): its state restarts from the measurement, while the
@@ -346,21 +358,12 @@ class OffsetFreeMpc:
         y_bias = m.Cd @ d_hat  # an output disturbance: the levels are C x + C_d d, and so are their limits
         # (the QP uses its x_target argument only for the level limits)
         sol = self.qp.solve(x_hat - target.x, target.x + y_bias, target.u, u_prev)
-        fallback = None
-        if sol.solved:
-            plan = sol.du + target.u
-            self._plan, self._plan_age = plan, 0
-        elif self._plan is not None and self._plan_age + 1 < len(self._plan):
-            # A failed solve never reaches the pumps: continue the last good plan.
-            self._plan_age += 1
-            plan = self._plan[self._plan_age:]
-            fallback = f"qp {sol.status}: shifted plan of {self._plan_age} cycle(s) ago"
-        else:
-            plan = target.u.reshape(1, 2)
-            fallback = f"qp {sol.status}: target input"
+        plan, fallback = self._plan_after(sol, target.u)
         # This cycle's move is the first of the (clipped) moves the log shows.
-        demand = plan[0]
         moves = _clip(plan[:self.qp.Nc], m.u_min, m.u_max)
+        # A solved plan meets the flow bounds (the QP's exact solution sits on one to the last bit or
+        # two: (u_min - u_target) + u_target): its demand is the clipped move; a fallback's is its own.
+        demand = moves[0] if sol.solved else plan[0]
         planned_flows = m.flows_from_u(moves)
         self._u_last = moves[0]
         notes = [n for n in (setpoint_note, self._note, fallback) if n]
@@ -383,8 +386,6 @@ class OffsetFreeMpc:
             qp_status=sol.status,
             qp_iterations=sol.iterations,
             qp_solve_s=sol.solve_time_s,
-            qp_solves=sol.piqp_solves,
-            qp_guesses=sol.guesses,
             planned_flows_m3s=planned_flows,
             fallback=fallback,
             level_slack_m=np.full(4, np.nan) if sol.slack is None else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE,
@@ -413,6 +414,7 @@ class SaturatedLqr:
         self._setpoint = SetpointHold(m)
 
     def reset(self) -> None:
+        """Start again: forget the held setpoint; fresh target solvers."""
         self._setpoint.reset()
         self.targets.reset()
 
@@ -423,13 +425,15 @@ class SaturatedLqr:
         self._setpoint(setpoint_m)
 
     def coast(self, applied_flows_m3s=None) -> None:
-        pass  # no state
+        """Nothing to carry on: the LQR has no state."""
 
     def between_cycles(self) -> bool:
-        return False  # nothing waits: its model is never re-linearised
+        """False: nothing waits, its model is never re-linearised."""
+        return False
 
     def step(self, levels_m, setpoint_m, applied_flows_m3s=None, restart=None) -> StepResult:
-        m = self.model  # restart: nothing to restart, the LQR has no estimate
+        """u = u_bar - K (y - x_bar), clamped to the pumps' limits; ``restart``: ignored (no estimate)."""
+        m = self.model
         y, valid = _measurement(m, levels_m)
         setpoint, setpoint_note = self._setpoint(setpoint_m)
         x_bar, u_bar = self.targets.exact(self._zero_d, m.r_from_setpoint(setpoint))

@@ -24,6 +24,7 @@ CONTROLLED = (1, 3)  # h2 and h4: z = H y
 
 @dataclass(frozen=True)
 class LinearModel:
+    """The discrete model at an operating point, scaled (mm, ml/s), with its limits in deviation coordinates."""
     period_s: float
     operating_levels_m: np.ndarray  # h0
     operating_flows_m3s: np.ndarray  # q0
@@ -39,7 +40,7 @@ class LinearModel:
     x_max: np.ndarray
     u_min: np.ndarray
     u_max: np.ndarray
-    Cd: np.ndarray = None  # 4 x n_d, the disturbance on the measured levels (zero but for output/mixed)
+    Cd: np.ndarray = None  # type: ignore[assignment]  # set from B_d's shape by __post_init__; 4 x n_d, the disturbance on the measured levels (zero but for output/mixed)
     disturbance_model: str = "state"
     # The levels the observer corrects with: all four when n_d = 4, h2 and h4 when n_d = 2 (n_d = p).
     observed: tuple[int, ...] = (0, 1, 2, 3)
@@ -49,22 +50,28 @@ class LinearModel:
             object.__setattr__(self, "Cd", np.zeros((4, self.Bd.shape[1])))
 
     def x_from_levels(self, levels_m) -> np.ndarray:
+        """Levels (m) as the scaled deviation from h0 (mm)."""
         return (np.asarray(levels_m, dtype=float) - self.operating_levels_m) * LEVEL_SCALE
 
     def levels_from_x(self, x) -> np.ndarray:
+        """A scaled deviation (mm) as levels (m)."""
         return self.operating_levels_m + np.asarray(x) / LEVEL_SCALE
 
     def u_from_flows(self, flows_m3s) -> np.ndarray:
+        """Flows (m^3/s) as the scaled deviation from q0 (ml/s)."""
         return (np.asarray(flows_m3s, dtype=float) - self.operating_flows_m3s) * FLOW_SCALE
 
     def flows_from_u(self, u) -> np.ndarray:
+        """A scaled deviation (ml/s) as flows (m^3/s)."""
         return self.operating_flows_m3s + np.asarray(u) / FLOW_SCALE
 
     def r_from_setpoint(self, setpoint_m) -> np.ndarray:
+        """The (h2, h4) setpoint (m) as the scaled deviation r of (17) (mm)."""
         return (np.asarray(setpoint_m, dtype=float) - self.operating_levels_m[list(CONTROLLED)]) * LEVEL_SCALE
 
     @property
     def n_disturbances(self) -> int:
+        """n_d, the number of disturbance states."""
         return self.Bd.shape[1]
 
 
@@ -76,6 +83,20 @@ def all_true(mask: np.ndarray) -> bool:
 
 def _rank(m: np.ndarray) -> int:
     return int(np.linalg.matrix_rank(m, tol=1e-9 * max(1.0, np.abs(m).max())))
+
+
+def _check_tracking(A: np.ndarray, B: np.ndarray, C: np.ndarray, H: np.ndarray) -> None:
+    """(A, B) controllable and (17) solvable for any (h2, h4); raises DesignError saying which fails."""
+    n = A.shape[0]
+    ctrb = np.hstack([np.linalg.matrix_power(A, i) @ B for i in range(n)])
+    if _rank(ctrb) < n:
+        raise DesignError("model: (A, B) is not controllable at the operating point (check gamma_a, gamma_b)")
+    target = np.block([[A - np.eye(n), B], [H @ C, np.zeros((2, 2))]])
+    if _rank(target) < n + 2:
+        raise DesignError(
+            "model: the target equations (17) are singular: h2 and h4 cannot be set independently "
+            "(gamma_a + gamma_b = 1?)"
+        )
 
 
 def build_linear_model(config: Config) -> LinearModel:
@@ -106,17 +127,7 @@ def build_linear_model(config: Config) -> LinearModel:
     B = Bd_si * (LEVEL_SCALE / FLOW_SCALE)
     C = np.eye(4)
     H = C[list(CONTROLLED), :]
-    n = 4
-
-    ctrb = np.hstack([np.linalg.matrix_power(A, i) @ B for i in range(n)])
-    if _rank(ctrb) < n:
-        raise DesignError("model: (A, B) is not controllable at the operating point (check gamma_a, gamma_b)")
-    target = np.block([[A - np.eye(n), B], [H @ C, np.zeros((2, 2))]])
-    if _rank(target) < n + 2:
-        raise DesignError(
-            "model: the target equations (17) are singular: h2 and h4 cannot be set independently "
-            "(gamma_a + gamma_b = 1?)"
-        )
+    _check_tracking(A, B, C, H)
     kind = config.observer.disturbance_model
     Bdist, Cdist = disturbance_matrices(config.observer, B)
     observed = observed_levels(Bdist.shape[1])
@@ -224,6 +235,7 @@ def observed_levels(n_d: int) -> tuple[int, ...] | None:
 
 @dataclass(frozen=True)
 class Condition:
+    """One offset-free condition, whether it holds, and what its failure means."""
     name: str  # the condition, as the literature writes it
     passed: bool
     message: str  # when it fails: what that means, in one line

@@ -91,6 +91,22 @@ class QpProblem:
     x_u: np.ndarray
 
 
+@dataclass
+class PiqpWork:
+    """What one cycle's solve cost: PIQP's iterations, its own time, its calls, and the guesses before."""
+    iterations: int = 0
+    time_s: float = 0.0
+    solves: int = 0
+    guesses: int = 0
+
+    def count(self, solver) -> None:
+        """Add the solve ``solver`` just made."""
+        info = solver.result.info
+        self.iterations += int(info.iter)
+        self.time_s += float(info.run_time)
+        self.solves += 1
+
+
 def terminal_weight(A, B, Q, R) -> np.ndarray:
     """P of the discrete algebraic Riccati equation: the LQR's cost to go, the terminal weight."""
     return solve_discrete_are(A, B, Q, R)
@@ -148,6 +164,7 @@ class MpcQp:
         self._max_iter = max_iter
         # False: every QP with an active limit goes to PIQP (for tests and the bench's comparison)
         self.certify_guesses = True
+        self.last: QpSolution | None = None  # the last solve()'s answer
         self.reset()
 
     def _cost(self, Gamma: np.ndarray, P: np.ndarray) -> None:
@@ -247,6 +264,7 @@ class MpcQp:
 
     @max_iter.setter
     def max_iter(self, value: int) -> None:
+        """Set the limit on every PIQP solver of this QP."""
         self._max_iter = int(value)
         for solver in (self._solver, self._reduced):
             solver.settings.max_iter = self._max_iter
@@ -282,7 +300,12 @@ class MpcQp:
         return first @ self._c_per_x0, first @ self._c_per_e0
 
     def solve(self, dx0: np.ndarray, x_target: np.ndarray, u_target: np.ndarray, u_prev: np.ndarray) -> QpSolution:
-        """Plan the moves from dx0 = x_hat - x_target; u_prev is the input applied last cycle."""
+        """Plan the moves from dx0 = x_hat - x_target; u_prev is the input applied last cycle.
+        The answer is also kept as ``last`` (the bench reads its PIQP solves and guesses there)."""
+        self.last = self._plan_moves(dx0, x_target, u_target, u_prev)
+        return self.last
+
+    def _plan_moves(self, dx0, x_target, u_target, u_prev) -> QpSolution:
         self._vectors(dx0, x_target, u_target, u_prev)
         nv = 2 * self.Nc
         v = self._unconstrained_per_c @ self._c[:nv]
@@ -342,7 +365,7 @@ class MpcQp:
         rows = np.flatnonzero(~(gap[:nl] >= 0.0))  # broken at the unconstrained optimum (NaN too)
         for extra in tried:  # and in any working set tried
             rows = np.union1d(rows, extra[extra < nl])
-        stats = [0, 0.0, 0, min(len(tried), GUESSES)]  # iterations, PIQP's time, solves, guesses
+        stats = PiqpWork(guesses=min(len(tried), GUESSES))
         p = self._piqp_vectors()
         for _ in range(REDUCED_ROUNDS):
             if rows.size > REDUCED_ROWS:
@@ -353,13 +376,13 @@ class MpcQp:
             cert = self._active.certify(working)
             if cert is not None and cert.optimal:
                 self._last_active = working
-                return self._solution(PIQP_SOLVED, self._active.point(cert), *stats)
+                return self._solution(PIQP_SOLVED, self._active.point(cert), stats)
             z = self._reduced.result.x  # the rows PIQP's own point breaks join the reduced QP
             broken = np.flatnonzero(~(self._active.A[:nl] @ z - self._b[:nl] >= -CERTIFY_TOL))
             rows = np.union1d(rows, np.union1d(broken, working[working < nl]))
         return self._solve_whole(p, stats)
 
-    def _solve_reduced(self, rows: np.ndarray, p: QpProblem, stats: list) -> tuple:
+    def _solve_reduced(self, rows: np.ndarray, p: QpProblem, stats: PiqpWork) -> tuple:
         """PIQP on the QP with only ``rows`` of the level limits (as A z >= b); its status and active set."""
         k = rows.size
         self._reduced_G[:k] = self._active.A[rows]
@@ -369,7 +392,7 @@ class MpcQp:
         s = self._reduced
         s.update(c=p.c, G=self._reduced_G, h_l=self._reduced_h_l, h_u=self._reduced_h_u, x_l=p.x_l, x_u=p.x_u)
         status = s.solve()
-        self._count(s, stats)
+        stats.count(s)
         r = s.result
         active_rows = rows[(r.z_l > r.s_l)[:k]]
         return status, np.union1d(active_rows, self._active_bounds(r))
@@ -381,17 +404,18 @@ class MpcQp:
         upper = np.flatnonzero((r.z_bu > r.s_bu)[:nv])
         return np.concatenate([np.where(lower < nv, nl + lower, nl + nv + lower), nl + nv + upper]).astype(int)
 
-    def _solve_whole(self, p: QpProblem, stats: list) -> QpSolution:
+    def _solve_whole(self, p: QpProblem, stats: PiqpWork) -> QpSolution:
         """PIQP on the full QP (the last resort), polished when its active set certifies."""
         s = self._solver
         s.update(c=p.c, h_l=p.h_l, h_u=p.h_u, x_l=p.x_l, x_u=p.x_u)
         status = s.solve()
-        self._count(s, stats)
+        stats.count(s)
         r = s.result
         if status != piqp.PIQP_SOLVED or not all_true(np.isfinite(r.x)):
             self._last_active = None
-            return QpSolution(status=status.name, solved=False, iterations=stats[0], solve_time_s=stats[1],
-                              du=None, slack=None, piqp_solves=stats[2], guesses=stats[3])
+            return QpSolution(status=status.name, solved=False, iterations=stats.iterations,
+                              solve_time_s=stats.time_s, du=None, slack=None, piqp_solves=stats.solves,
+                              guesses=stats.guesses)
         nr = self._n_level // 2
         working = np.union1d(np.concatenate([np.flatnonzero((r.z_l > r.s_l)[:nr]),
                                              nr + np.flatnonzero((r.z_u > r.s_u)[nr:])]), self._active_bounds(r))
@@ -399,18 +423,11 @@ class MpcQp:
         optimal = cert is not None and cert.optimal
         self._last_active = working if optimal else None
         return self._solution(status.name, self._active.point(cert) if cert is not None and optimal else r.x.copy(),
-                              *stats)
+                              stats)
 
-    @staticmethod
-    def _count(solver, stats: list) -> None:
-        info = solver.result.info
-        stats[0] += int(info.iter)
-        stats[1] += float(info.run_time)
-        stats[2] += 1
 
-    def _solution(self, status: str, z: np.ndarray, iterations: int = 0, solve_time_s: float = 0.0,
-                  piqp_solves: int = 0, guesses: int = 0) -> QpSolution:
-        nv = 2 * self.Nc
-        return QpSolution(status=status, solved=True, iterations=iterations, solve_time_s=solve_time_s,
-                          du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=piqp_solves,
-                          guesses=guesses)
+    def _solution(self, status: str, z: np.ndarray, work: PiqpWork | None = None, guesses: int = 0) -> QpSolution:
+        nv, w = 2 * self.Nc, work or PiqpWork(guesses=guesses)
+        return QpSolution(status=status, solved=True, iterations=w.iterations, solve_time_s=w.time_s,
+                          du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=w.solves,
+                          guesses=w.guesses)

@@ -29,6 +29,7 @@ from qtsd.control.model import LEVEL_SCALE, LinearModel, all_true
 
 @dataclass(frozen=True)
 class ObserverDesign:
+    """The augmented model (13) and the observer's filter gain, fixed at design."""
     Aa: np.ndarray
     Ba: np.ndarray
     Ca: np.ndarray
@@ -38,6 +39,7 @@ class ObserverDesign:
 
 
 def augmented(model: LinearModel):
+    """(Aa, Ba, Ca) of the augmented model (13): the state and the disturbances, Ca on the observed levels."""
     n, nd = 4, model.n_disturbances
     Aa = np.block([[model.A, model.Bd], [np.zeros((nd, n)), np.eye(nd)]])
     Ba = np.vstack([model.B, np.zeros((nd, model.B.shape[1]))])
@@ -159,8 +161,15 @@ class Observer:
 
     @property
     def x_hat(self) -> np.ndarray:
-        return self.z[:4]
+        """The state estimate (scaled)."""
+        return self._estimate()[:4]
 
     @property
     def d_hat(self) -> np.ndarray:
-        return self.z[4:]
+        """The disturbance estimate (scaled)."""
+        return self._estimate()[4:]
+
+    def _estimate(self) -> np.ndarray:
+        if self.z is None:
+            raise ValueError("the observer has no estimate before its first measurement")
+        return self.z

@@ -35,6 +35,7 @@ OUTPUTS = ("h2", "h4")  # the controlled outputs, in the order of H
 
 @dataclass(frozen=True)
 class Target:
+    """A steady-state target (x, u) and whether the limits clipped it."""
     x: np.ndarray  # scaled deviation from h0
     u: np.ndarray  # scaled deviation from q0
     clipped: bool
@@ -42,6 +43,8 @@ class Target:
 
 
 class TargetCalculator:
+    """(17), or the constrained least-squares target when (17) leaves a limit; set up once per model."""
+
     def __init__(self, model: LinearModel, tracking_weight: np.ndarray, priority: tuple[str, ...] = ()):
         """``priority``: output names (OUTPUTS), most important first; () trades them by weight."""
         self.model = model
@@ -72,6 +75,7 @@ class TargetCalculator:
         Gm[4:, 2:] = -np.eye(4)  # G u - s <= x_max - g
         self._Gm = np.asfortranarray(Gm)
         self._bounds = (np.concatenate([model.u_min, np.zeros(4)]), np.concatenate([model.u_max, np.full(4, np.inf)]))
+        self._stages: tuple
         if self._first is None:
             self._stages = (self._stage(self._tracking_weight),)
         else:  # lexicographic: the first output alone, then the other with the first held by an equality
@@ -116,6 +120,7 @@ class TargetCalculator:
         return sol[:4], sol[4:]
 
     def compute(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
+        """The target for d_hat and r: (17) when it keeps every limit, else the constrained one."""
         sol = self._from_d @ d_hat + self._from_r @ r
         # The limits are on the levels: C x + C_d d.
         levels = np.concatenate([sol[:4] + self._Cd @ d_hat, sol[4:]]) if self._output_disturbance else sol

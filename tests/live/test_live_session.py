@@ -99,7 +99,7 @@ def test_the_page_in_a_browser_shows_the_levels_moving_an_alarm_and_sends_a_setp
     wait.until(lambda b: _text(b, "banner").startswith("live"))
     assert browser.find_element(By.ID, "window").get_attribute("value") == "900"  # 15 min by default
     assert _text(browser, "mode") == "auto" and "start error" in _text(browser, "timing")
-    assert _text(browser, "solver").split(",")[0] in ("PIQP_SOLVED", "UNCONSTRAINED")
+    assert _text(browser, "solver").split(",")[0] in ("PIQP_SOLVED", "ACTIVE_SET", "UNCONSTRAINED")
     assert "start" in _text(browser, "events")  # the run's start event
     first, alarms = _text(browser, "time"), _text(browser, "alarms")
     level = _text(browser, "level-T2")

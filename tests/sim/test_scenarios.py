@@ -91,13 +91,14 @@ def test_log_contract(table2_runs):
     cycles = [to_record("/qtsd/cycle", c) for c in cycles]  # as the qtsd tools read them: lists
     for c in cycles:
         assert len(c["levels_m"]) == 4 and len(c["setpoint_m"]) == 2 and len(c["pump_flow_m3s"]) == 2
-        assert c["mode"] == "auto" and c["qp_status"] in ("PIQP_SOLVED", "UNCONSTRAINED")
+        assert c["mode"] == "auto" and c["qp_status"] in ("PIQP_SOLVED", "ACTIVE_SET", "UNCONSTRAINED")
     # The run starts 30-40 mm below the setpoint: the pumps run at their upper limit, a bound is
-    # active and PIQP must solve; a cycle whose flow sits on a pump limit never skips PIQP.
+    # active and the QP's constrained path must solve (PIQP, or an active set certified optimal, mpc.py);
+    # a cycle whose flow sits on a pump limit never takes the unconstrained shortcut.
     limits = (LIMITS.flow_min_m3s, LIMITS.flow_max_m3s)
     on_limit = [c for c in cycles if any(abs(q - lim) < 1e-12 for q in c["controller_flows_m3s"] for lim in limits)]
     assert cycles[0]["controller_flows_m3s"] == pytest.approx([limits[1]] * 2, abs=1e-12)
-    assert on_limit and all(c["qp_status"] == "PIQP_SOLVED" for c in on_limit)
+    assert on_limit and all(c["qp_status"] in ("PIQP_SOLVED", "ACTIVE_SET") for c in on_limit)
     # Settled at the setpoint (the last 100 s), no limit is near: every one of those is unconstrained.
     assert all(c["qp_status"] == "UNCONSTRAINED" for c in cycles if c["t_s"] >= 1400.0)
     times = [lt for t, _, lt in messages if t == "/qtsd/cycle"]

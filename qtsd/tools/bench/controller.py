@@ -33,20 +33,20 @@ class StepTimes:
     piqp_solves: list = field(default_factory=list)
     guesses: list = field(default_factory=list)
 
-    def add(self, wall_s: float, cpu_s: float, result) -> None:
+    def add(self, wall_s: float, cpu_s: float, result, qp) -> None:
         self.wall_s.append(wall_s)
         self.cpu_s.append(cpu_s)
         self.statuses.append(result.qp_status)
         self.iterations.append(result.qp_iterations)
-        self.piqp_solves.append(result.qp_solves)
-        self.guesses.append(result.qp_guesses)
+        self.piqp_solves.append(qp.last.piqp_solves)
+        self.guesses.append(qp.last.guesses)
 
 
 def _timed_step(ctl, times: StepTimes, *args):
     wall, cpu = time.perf_counter(), time.thread_time()
     r = ctl.step(*args)
     cpu, wall = time.thread_time() - cpu, time.perf_counter() - wall
-    times.add(wall, cpu, r)
+    times.add(wall, cpu, r, ctl.qp)
     return r
 
 
