@@ -83,6 +83,17 @@ def _time_piqp(ctl, problems):
     return out
 
 
+MIN_ROUNDS = 5  # runs of the same (deterministic) steps for each step's least time
+
+
+def _least(times: StepTimes, again: list) -> np.ndarray:
+    """Each step's least wall time over the runs: the same steps (checked: the same paths), so a
+    preemption on a loaded machine, which rarely hits one step in every run, drops out."""
+    for other in again:
+        assert other.statuses == times.statuses, "the runs' steps differ: not deterministic"
+    return np.min(np.vstack([times.wall_s] + [other.wall_s for other in again]), axis=0)
+
+
 def _print_paths(times: StepTimes) -> None:
     """Each path's step times, and PIQP's work per step: figures the machine's load cannot move."""
     for status in sorted(set(times.statuses)):
@@ -131,6 +142,8 @@ def run_bench(config_path, cycles: int) -> None:
     ctl, times, problems = _closed_loop_problems(config, cycles)
     print(f"controller step (observer + target + QP):  {_stats(times.wall_s)}")
     print(f"  the same steps, this thread's CPU time:  {_stats(times.cpu_s)}")
+    again = [_closed_loop_problems(config, cycles)[1] for _ in range(MIN_ROUNDS - 1)]
+    print(f"  each step's least of {MIN_ROUNDS} runs:           {_stats(_least(times, again))}")
     # Most steps find the QP's solution without PIQP (no limit active, or a certified active set);
     # the ones that need it set the worst case, so each path is printed.
     _print_paths(times)
@@ -312,6 +325,7 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     fixed = parse_config(data)
     ctl, rows, times = _relinearising_run(target, cycles)
     _, fixed_rows, fixed_times = _relinearising_run(fixed, cycles)
+    least = _least(times, [_relinearising_run(target, cycles)[2] for _ in range(MIN_ROUNDS - 1)])
     switched = [k for k, row in enumerate(rows) if row[2]]
     around = {j for k in switched for j in (k - 1, k) if j >= 0}
     relinearising = [rows[k][0] for k in sorted(around)]
@@ -339,6 +353,10 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
         print(f"  re-linearising cycle, this thread's CPU time:               "
               f"{_stats([times.cpu_s[k] for k in sorted(around)])}")
     print(f"  every cycle, linearisation target, this thread's CPU time:  {_stats(times.cpu_s)}")
+    if relinearising:
+        print(f"  re-linearising cycle, its least of {MIN_ROUNDS} runs:               "
+              f"{_stats([least[k] for k in sorted(around)])}")
+    print(f"  every cycle, linearisation target, its least of {MIN_ROUNDS} runs:  {_stats(least)}")
     print("  linearisation target, each path:")
     _print_paths(times)
     print("  linearisation fixed, each path:")
