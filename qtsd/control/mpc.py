@@ -317,7 +317,7 @@ class MpcQp:
         gap = self._active.start(np.concatenate([v, self._slack_free]), self._b)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
-            found = self._guess(gap, tried)
+            found = self._guess(self._first_guess(gap), tried)
             if found is not None:
                 return self._solution(ACTIVE_SET, self._active.point(found), guesses=len(tried))
         return self._piqp(gap, tried)
@@ -334,17 +334,20 @@ class MpcQp:
         self._solver.update(c=problem.c, h_l=problem.h_l, h_u=problem.h_u, x_l=problem.x_l, x_u=problem.x_u)
         return self._solver.result.x if self._solver.solve() == piqp.PIQP_SOLVED else None
 
-    def _guess(self, gap: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
-        """The last cycle's active set (none: the bounds the unconstrained optimum breaks), corrected by
-        adding the rows its point breaks and releasing those with a negative multiplier, GUESSES times.
-        ``tried`` gets each working set certified or refused, then the next one it would have tried."""
+    def _first_guess(self, gap: np.ndarray) -> np.ndarray:
+        """The last cycle's active set; none: the bounds the unconstrained optimum breaks (the slacks' always)."""
+        if self._last_active is not None:
+            return self._last_active
+        nl = self._n_level
+        return nl + np.flatnonzero(gap[nl:] < 0.0)
+
+    def _guess(self, start: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
+        """The working set ``start``, corrected by adding the rows its point breaks and releasing those
+        with a negative multiplier, GUESSES times. ``tried`` gets each working set certified or refused,
+        then the next one it would have tried."""
         mask = self._working_mask
         mask[:] = False
-        if self._last_active is None:  # the bounds the unconstrained optimum breaks (the slacks' always)
-            nl = self._n_level
-            mask[nl:] = gap[nl:] < 0.0
-        else:
-            mask[self._last_active] = True
+        mask[start] = True
         for _ in range(GUESSES):
             working = np.flatnonzero(mask)  # sorted: the same set gives the same bits
             tried.append(working)
@@ -373,9 +376,8 @@ class MpcQp:
             status, working = self._solve_reduced(rows, p, stats)
             if status != piqp.PIQP_SOLVED:
                 break
-            cert = self._active.certify(working)
-            if cert is not None and cert.optimal:
-                self._last_active = working
+            cert = self._guess(working, [])  # PIQP's active set, corrected if a row is off by rounding
+            if cert is not None:
                 return self._solution(PIQP_SOLVED, self._active.point(cert), stats)
             z = self._reduced.result.x  # the rows PIQP's own point breaks join the reduced QP
             broken = np.flatnonzero(~(self._active.A[:nl] @ z - self._b[:nl] >= -CERTIFY_TOL))
@@ -419,11 +421,11 @@ class MpcQp:
         nr = self._n_level // 2
         working = np.union1d(np.concatenate([np.flatnonzero((r.z_l > r.s_l)[:nr]),
                                              nr + np.flatnonzero((r.z_u > r.s_u)[nr:])]), self._active_bounds(r))
-        cert = self._active.certify(working)
-        optimal = cert is not None and cert.optimal
-        self._last_active = working if optimal else None
-        return self._solution(status.name, self._active.point(cert) if cert is not None and optimal else r.x.copy(),
-                              stats)
+        cert = self._guess(working, [])
+        if cert is None:  # PIQP's own point, to its tolerances
+            self._last_active = None
+            return self._solution(status.name, r.x.copy(), stats)
+        return self._solution(status.name, self._active.point(cert), stats)
 
 
     def _solution(self, status: str, z: np.ndarray, work: PiqpWork | None = None, guesses: int = 0) -> QpSolution:
