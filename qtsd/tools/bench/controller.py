@@ -148,7 +148,7 @@ def run_bench(config_path, cycles: int) -> None:
     # the ones that need it set the worst case, so each path is printed.
     _print_paths(times)
     piqp_s = _time_piqp(ctl, problems)
-    print(f"QP alone, the full QP in PIQP (update + solve, every step's QP): {_stats(piqp_s)}")
+    print(f"QP alone, PIQP on the full QP (update + solve, every step's QP): {_stats(piqp_s)}")
     osqp_s = _time_osqp(ctl, problems)
     if osqp_s is None:
         print("QP alone, OSQP: not installed (pip install 'qtsd[bench]')")
