@@ -34,8 +34,13 @@ checked against every constraint (active_set.py):
                  certified; the full QP in PIQP is the last resort.
 An interior-point solver cannot start from a previous solution (PIQP has no warm
 start), so the warm start is the active set. The answer is the exact solution in
-every path (tests/control hold it to the full QP's within 1e-9 ml/s), not PIQP's
-1e-4 ml/s approximation of it.
+every path (tests/control/test_qp_fast_path holds it to the full QP's within 1e-9
+ml/s), not PIQP's approximation of it (1e-4 ml/s, 5e-3 with a level limit active);
+only when no active set certifies, not even PIQP's corrected, is PIQP's own point used.
+PIQP's dense solver zeroes a row of G for good once both its bounds are infinite
+(piqp/dense/data.hpp, disable_inf_constraints, v0.6.2), so rows are not masked by
+infinite bounds: the reduced QP is its own solver, set up once with REDUCED_ROWS
+slots, its G and bounds updated (an unused slot is the row 0 >= -1).
 """
 
 from __future__ import annotations
