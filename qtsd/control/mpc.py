@@ -364,15 +364,16 @@ class MpcQp:
                 return cert
             mask[cert.released] = False
             mask[cert.violated] = True
-        tried.append(np.flatnonzero(mask))
+        tried.append(np.flatnonzero(mask))  # the last set held and the rows its point broke
         return None
 
     def _piqp(self, gap: np.ndarray, tried: list[np.ndarray]) -> QpSolution:
         """PIQP on the reduced QP, its active set certified; rows it broke added; last, the full QP."""
         nl = self._n_level
-        rows = np.flatnonzero(~(gap[:nl] >= 0.0))  # broken at the unconstrained optimum (NaN too)
-        for extra in tried:  # and in any working set tried
-            rows = np.union1d(rows, extra[extra < nl])
+        if tried:  # the level rows of the next set the guesses would have tried: near the solution
+            rows = tried[-1][tried[-1] < nl]
+        else:  # no guesses: the rows the unconstrained optimum breaks (NaN too)
+            rows = np.flatnonzero(~(gap[:nl] >= 0.0))
         stats = PiqpWork(guesses=min(len(tried), GUESSES))
         p = self._piqp_vectors()
         for _ in range(REDUCED_ROUNDS):
