@@ -36,7 +36,7 @@ from typing import Any, Callable
 from drivers import Driver, DriverError
 
 from qtsd.config import Config
-from qtsd.control.mpc import UNCONSTRAINED
+from qtsd.control.mpc import SOLVED_STATUSES
 from qtsd.mode import Mode
 from qtsd.plant.signals import ChannelReading, convert_channels, volts_for_flow
 from qtsd.runtime.latch import OutputLatch
@@ -47,8 +47,8 @@ NAN4 = [math.nan] * 4
 NAN2 = [math.nan] * 2
 NO_RESTART = (False,) * 4
 SAFE_UNCONFIRMED = Mode.SAFE_UNCONFIRMED  # the safe state was asked for and the driver did not acknowledge it
-# Statuses of a step whose flows came from this cycle's own plan (UNCONSTRAINED: see control/mpc.py).
-SOLVED = ("PIQP_SOLVED", UNCONSTRAINED, "not_used")
+# Statuses of a step whose flows came from this cycle's own plan (UNCONSTRAINED, ACTIVE_SET: see control/mpc.py).
+SOLVED = (*SOLVED_STATUSES, "not_used")
 
 
 @dataclass(frozen=True, slots=True)
