@@ -21,7 +21,7 @@ from qtsd.config import parse_config
 from qtsd.control import OffsetFreeMpc
 from qtsd.control.mpc import ACTIVE_SET, PIQP_SOLVED, UNCONSTRAINED
 from qtsd.plant.physics import integrate
-from qtsd.sim.scenario import DEFAULT_SCENARIO, load_scenario
+from qtsd.scenario import DEFAULT_SCENARIO, load_scenario
 from pathlib import Path
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
@@ -118,7 +118,7 @@ FAR_STEP = {"duration_s": 1200.0, "plant": {"initial_levels_m": [0.1211, 0.0935,
 
 
 def _scenarios():
-    from qtsd.sim.scenario import parse_scenario
+    from qtsd.scenario import parse_scenario
 
     return [DEFAULT_SCENARIO, load_scenario(SCENARIOS / "unreachable-setpoint.toml"), parse_scenario(FAR_STEP)]
 
