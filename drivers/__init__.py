@@ -9,7 +9,7 @@ module keeps beside its driver:
 - ``build(config, scenario, clock) -> Driver``, the driver not yet opened.
 
 A new driver is one module and one line in REGISTRY (and its entry in
-tests/test_driver_contract.py). qtsd.config builds its ``driver`` union from
+tests/drivers/test_driver_contract.py). qtsd.config builds its ``driver`` union from
 REGISTRY, so a driver module must not import qtsd.config or qtsd.scenario, not
 even inside a function (they are above drivers in the layers, docs/developer/layers.md);
 qtsd.section has what a section needs, and the driver reads the configuration

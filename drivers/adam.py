@@ -29,7 +29,7 @@ engineering-unit data format, input ranges, output types), finds which of
 the two watchdog dialects the ADAM-4024 speaks by reading it, sets it and
 reads it back, and writes and reads back the emergency-stop data. The
 manual does not say what the 4024 does when its watchdog expires: see the
-README (adam driver) for what is documented and what is assumed.
+docs/drivers/adam.md for what is documented and what is assumed.
 
 While the outputs are unconfirmed (an exchange with the ADAM-4024 failed),
 a reopen does not address the 4024 until host_watchdog_s plus a margin has
@@ -68,7 +68,7 @@ class AdamDriverSection(HardwareDriverSection):
     checksum: bool = False
     timeout_s: Annotated[float, Field(gt=0, le=5)] = 0.1
     retries: Annotated[int, Field(ge=0, le=10)] = 2
-    # The ADAM-4024's communication watchdog period and emergency-stop data (README: what the manual
+    # The ADAM-4024's communication watchdog period and emergency-stop data (docs/drivers/adam.md: what the manual
     # documents of them, and what is assumed).
     host_watchdog_s: Annotated[float, Field(ge=0.1, le=999.9)] = 10.0
     # Within the pumps' output range (checked across sections); the ADAM-4024 spans +-10 V.

@@ -35,7 +35,7 @@ class DaqNaviDriverSection(HardwareDriverSection):
     output_range: Literal["0-5V", "0-10V"] = "0-5V"
     library: Annotated[str, Field(min_length=1)] = "libbiodaq.so"
     # A digital output line (port = line // 8, bit = line % 8) toggled after every successful write
-    # of the pumps, for a watchdog relay in the pump supply (README "When the DAQ is lost"). None: off.
+    # of the pumps, for a watchdog relay in the pump supply (docs/safety.md, "When the DAQ is lost"). None: off.
     heartbeat_do_channel: Annotated[int, Field(ge=0, le=255)] | None = None
 
 

@@ -34,7 +34,7 @@ checked against every constraint (active_set.py):
                  certified; the full QP in PIQP is the last resort.
 An interior-point solver cannot start from a previous solution (PIQP has no warm
 start), so the warm start is the active set. The answer is the exact solution in
-every path (tests/control/test_qp_fast_path holds it to the full QP's within 1e-9
+every path (tests/control/test_qp_fast_path.py holds it to the full QP's within 1e-9
 ml/s), not PIQP's approximation of it (1e-4 ml/s, 5e-3 with a level limit active);
 only when no active set certifies, not even PIQP's corrected, is PIQP's own point used.
 PIQP's dense solver zeroes a row of G for good once both its bounds are infinite

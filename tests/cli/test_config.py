@@ -349,7 +349,7 @@ def test_replay_with_a_bad_config_is_one_line(tmp_path, capsys):
     assert len(err.strip().splitlines()) == 1 and "level_polynomial_ma_to_m" in err
 
 
-# One value just outside each bound of the README's bounds table ("Configuration reference"),
+# One value just outside each bound of the bounds table (docs/configuration.md, "Configuration reference"),
 # and one just inside, so that the table and the code cannot drift apart.
 BOUNDS = [
     ("model", "tank_areas_m2", [0.0033] * 3 + [9e-6], [0.0033] * 3 + [1.0]),

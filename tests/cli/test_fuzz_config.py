@@ -2,9 +2,9 @@
 
 Every case either runs `qtsd check` cleanly (status 0, nothing on stderr) or
 is refused with status 2 and exactly one "qtsd check:" line; never a traceback
-(README, "Commands": an error in a file prints one message and exits with 2).
+(docs/commands.md, "Commands": an error in a file prints one message and exits with 2).
 Fixed seed, so a failure is the same case on every run; the cases are
-mutations of the shipped config/*.toml (tests/fuzz_toml.py says which).
+mutations of the shipped config/*.toml (tests/helpers/fuzz_toml.py says which).
 """
 
 from __future__ import annotations

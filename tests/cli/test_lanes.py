@@ -1,4 +1,4 @@
-"""The README's word on the two test lanes: an unmarked test that starts a process or sleeps fails, saying so."""
+"""The word of docs/getting-started.md ("The tests") on the two lanes: an unmarked test that starts a process or sleeps fails, saying so."""
 
 import pytest
 

@@ -1,13 +1,15 @@
 """The developer guide's map points at files and names that exist (a map that lies sends a change astray),
 and no page of the documentation names a path or module that is not there (issue 24: four stale test paths).
 
-The map and the change table are on docs/developer/index.md (they were the README's, before the site)."""
+The map and the change table are on docs/developer/index.md (they were README.md's, before the docs site)."""
 
 from __future__ import annotations
 
 import ast
 import importlib
+import io
 import re
+import tokenize
 from pathlib import Path
 
 import pytest
@@ -174,3 +176,96 @@ def test_the_path_check_finds_a_stale_path(stale, tmp_path):
     """The check above can fail: a path that is not in the tree is reported."""
     assert not (ROOT / stale).exists()
     assert PATH.findall(f"see `{stale}`, not /etc/qtsd/qtsd.toml or /qtsd/cycle") == [stale]
+
+
+# The code's own comments and docstrings point at paths and sections too (issue 23: "No stale path anywhere"):
+# a comment that sends a reader to a test file's old place at the top of tests/, or to a section README.md no
+# longer has (its sections moved into the site), is a map that lies.
+TREES = ["qtsd", "drivers", "systemd", "tests"]
+# A page and the section the comment names on it: (docs/safety.md, "When the DAQ is lost").
+PAGE_SECTION = re.compile(r"(docs/[\w/-]+\.md),?\s+\(?\"([^\"]+)\"")
+# README.md named with a section, as the units do (README.md, then the heading in quotes).
+README_SECTION = re.compile(r"README(?:\.md|'s)?,?\s+\(?\"([^\"]+)\"")
+# Lines that name README.md as the file itself, or as history (what it held before the docs site).
+README_AS_FILE = re.compile(r"README\.md\b|before the docs site|/README|README = ")
+
+
+def _comment_lines(path: Path) -> list[tuple[int, str]]:
+    """The lines of a file's comments and docstrings: for Python by its tokens and syntax tree (a string in
+    code, like a test's deliberately stale example, is not a comment); for a unit or a C file every line."""
+    text = path.read_text(errors="replace")
+    if path.suffix != ".py":
+        return list(enumerate(text.splitlines(), 1))
+    lines = []
+    for token in tokenize.generate_tokens(io.StringIO(text).readline):
+        if token.type == tokenize.COMMENT:
+            lines.append((token.start[0], token.string))
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) \
+                    and isinstance(first.value.value, str):
+                lines += [(first.lineno + i, ln) for i, ln in enumerate(first.value.value.splitlines())]
+    return lines
+
+
+def _code_files() -> list[Path]:
+    files = []
+    for tree in TREES:
+        files += [p for p in (ROOT / tree).rglob("*") if p.is_file() and "__pycache__" not in p.parts
+                  and p.suffix in {".py", ".c", ".h", ".service", ".rules", ".socket", ".conf"}]
+    return sorted(files)
+
+
+def _headings(page: Path) -> set[str]:
+    """A page's headings and the bold lead-ins of its paragraphs (**The blind-time budget.**)."""
+    text = page.read_text()
+    found = {ln.lstrip("#").strip() for ln in text.splitlines() if re.match(r"#{1,6} ", ln)}
+    found |= {m.rstrip(".") for m in re.findall(r"^\*\*([^*]+)\*\*", text, flags=re.M)}
+    return found
+
+
+def _stale_in_comments(lines, where: str) -> list[str]:
+    readme_headings = _headings(ROOT / "README.md")
+    stale = []
+    for number, line in lines:
+        at = f"{where}:{number}"
+        for match in PATH.finditer(line):
+            path = match.group(1).rstrip(".")
+            if path in ELSEWHERE or "github:" in line:  # a path in another project's tree, cited as a source
+                continue
+            if not (list(ROOT.glob(path)) if "*" in path else (ROOT / path).exists()):
+                stale.append(f"{at}: names {path}, which does not exist")
+        for page, section in PAGE_SECTION.findall(line):
+            if (ROOT / page).is_file() and not any(section.startswith(h) or h.startswith(section)
+                                                   for h in _headings(ROOT / page)):
+                stale.append(f"{at}: names section {section!r} of {page}, which has none")
+        named = README_SECTION.findall(line)
+        for section in named:
+            if section not in readme_headings:
+                stale.append(f"{at}: names README section {section!r}, which does not exist")
+        if "README" in line and not named and not README_AS_FILE.search(line):
+            stale.append(f"{at}: names the README, whose sections moved to docs/: name the page")
+    return stale
+
+
+def test_no_comment_or_docstring_names_a_path_or_section_that_does_not_exist():
+    files = _code_files()
+    assert len(files) > 200
+    stale = []
+    for path in files:
+        stale += _stale_in_comments(_comment_lines(path), path.relative_to(ROOT).as_posix())
+    assert not stale, "comments and docstrings point at what is not there:\n" + "\n".join(stale)
+
+
+@pytest.mark.parametrize("comment, finding", [
+    ("# see tests/test_driver_contract.py", "names tests/test_driver_contract.py"),
+    ("# (README \"Sensor health\")", "names README section 'Sensor health'"),
+    ("# the README's scenario table", "names the README"),
+    ("# (docs/safety.md, \"Sensor health\")", "names section 'Sensor health' of docs/safety.md"),
+])
+def test_the_comment_check_finds_a_stale_reference(comment, finding):
+    """The check above can fail: each kind of stale reference is reported, and a live one is not."""
+    assert [finding in s for s in _stale_in_comments([(1, comment)], "x.py")] == [True]
+    assert _stale_in_comments([(1, "# docs/safety.md, \"When the DAQ is lost\"; README.md, \"Sources\"")],
+                              "x.py") == []

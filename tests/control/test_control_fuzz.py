@@ -1,6 +1,6 @@
 """Fuzzing the control socket of a real running daemon, and its client slots under a slow-drip attack.
 
-The protocol (README "Operating the plant", qtsd/service/control_socket.py):
+The protocol (docs/operating.md, "Operating the plant", qtsd/service/control_socket.py):
 one JSON object per line, one reply per line. JSON is RFC 8259's, which has
 no NaN or Infinity tokens (section 6: "Numeric values that cannot be
 represented ... such as Infinity and NaN are not permitted"), though
@@ -41,7 +41,7 @@ BAD_VALUES = [None, True, False, "", "0.1", "auto ", [], {}, [0.1], [[1e-6, 1e-6
               1e308, -1e308, 5e-324, 10 ** 300, -(10 ** 300), 2 ** 64, 1e6, "\u0000", "\ud800", "T5", "t2",
               "x" * 100, [None, None], [1e-6], [1e-6, 1e-6, 1e-6], ["1e-6", "1e-6"], [True, False]]
 # Except where a field takes what the list above holds: any 1-64 character name is a name, and any
-# hold in (0, 86400] s a hold (qtsd/runtime/commands.py, README "Operating the plant").
+# hold in (0, 86400] s a hold (qtsd/runtime/commands.py, docs/operating.md).
 BAD_FOR = {"name": [None, True, "", "x" * 65, [], {}, 1, 10 ** 300, ["drain"]],
            "hold_s": [None, True, "60", 0, 0.0, -1, -5e-324, 86400.5, 1e308, 10 ** 300, [], {}, [60.0]]}
 

@@ -65,7 +65,7 @@ def test_each_disturbance_model_ends_within_a_tenth_of_a_millimetre(model, scena
 
 
 def test_the_output_model_settles_slowly_because_its_observer_keeps_the_plants_slow_poles():
-    """Why Table II's first segment is too short for the output model (README, "Disturbance models").
+    """Why Table II's first segment is too short for the output model (docs/model.md, "Design decisions").
 
     With y = C x + d the observer can tell a state from an output disturbance only by the plant's own
     dynamics, so its slowest poles are the plant's open-loop ones (the eigenvalues of A, computed here).
@@ -176,7 +176,7 @@ def test_an_undetectable_plant_fails_detectability():
 
 @pytest.mark.parametrize("value, ok", [(1001.0, False), (1000.0, True)])
 def test_the_output_disturbance_matrix_has_the_documented_bounds(value, ok):
-    """README, the bounds table: entries within +-1000, like disturbance_matrix."""
+    """docs/configuration.md, the bounds: entries within +-1000, like disturbance_matrix."""
     section = {"disturbance_model": "mixed", "disturbance_matrix": [[1, 0, 0, 0]] * 4,
                "output_disturbance_matrix": [[value, 0, 0, 0]] * 4}
     if ok:

@@ -351,7 +351,7 @@ def test_a_controller_resumed_from_the_record_whose_target_moved_switches_as_the
 
 def test_a_setpoint_that_needs_a_flow_just_above_its_lower_limit_is_clipped_a_while_and_then_held_exactly():
     """42.6/74.5 mm needs pump A at 4.18 ml/s, 0.03 ml/s above its 4.15 ml/s lower limit (eq. (5)). Re-linearised
-    there, the target is clipped while the disturbance estimate settles (the README's "Successive
+    there, the target is clipped while the disturbance estimate settles (docs/model.md, "Successive
     linearisation"); it ends on the setpoint, unclipped."""
     from qtsd.plant.physics import flows_for_setpoint
 

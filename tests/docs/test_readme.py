@@ -1,4 +1,4 @@
-"""What the README promises a new user holds (issue 24: seven of its sentences were false).
+"""What README.md promises a new user holds (issue 24: seven of its sentences were false).
 
 Its length (at most 250 lines), its links into the site, the system packages the tests need (as
 .ci/run and tests/helpers install or call them), the extras it names (as pyproject.toml defines them) and
@@ -77,7 +77,7 @@ def test_the_readme_s_two_commands_are_the_ones_ci_runs():
 
 def test_qtsd_check_passes_the_input_model_and_refuses_n_d_unequal_p(tmp_path):
     """The configuration page: `qtsd check` refuses n_d != p, and the input model (n_d = 2) passes
-    (issue 24: the README said it refused n_d != 4)."""
+    (issue 24: README.md said it refused n_d != 4)."""
     from helpers.fuzz_toml import run_cli
 
     good = tmp_path / "input.toml"

@@ -197,7 +197,7 @@ def test_missing_port_is_one_clear_error(tmp_path):
 
 @pytest.mark.slow
 def test_the_emulated_watchdog_puts_the_pumps_at_their_emergency_data_when_the_host_goes_silent(rig):
-    # What the 4024 does on expiry is not in the manual: this is the emulator's assumption (README).
+    # What the 4024 does on expiry is not in the manual: this is the emulator's assumption (docs/drivers/adam.md).
     d = make_driver(config_for(rig.pty.slave_path, host_watchdog_s=1.0, safe_output_v=[0.2, 0.3]))
     d.open()
     d.write_outputs_v([2.5, 2.0])

@@ -3,7 +3,7 @@
 One test per promise, parametrised over every registered driver: sim (the
 simulated tanks), daqnavi and comedi (their C doubles, tests/helpers/*.c),
 adam (the emulated ADAM-4017+ and ADAM-4024 over a real pty). The loop and
-the safety layer rely on exactly these promises (README "When the DAQ is
+the safety layer rely on exactly these promises (docs/safety.md, "When the DAQ is
 lost"): a failure is a DriverError whose message starts with the driver's
 name, a closed driver refuses I/O, close is safe twice, a driver reopens
 after its device comes back. A new driver adds its rig (tests/helpers/rigs.py)
@@ -142,7 +142,7 @@ def test_a_hardware_driver_reports_the_wall_time_of_its_last_read_and_write(rig,
 
 @pytest.mark.parametrize("rig", HARDWARE, indirect=True)
 def test_closed_loop_on_the_simulated_plant_settles_within_half_a_millimetre(rig):
-    # The simulated DAQ's own closed loop is the dry run (tests/test_scenarios.py).
+    # The simulated DAQ's own closed loop is the dry run (tests/sim/test_scenarios.py).
     driver = rig.make()
     driver.open()
     plant, records = run_closed_loop(rig.config, driver, rig.serve, rig.written_v, cycles=150)

@@ -151,7 +151,7 @@ def test_a_warning_code_is_not_a_failure(driver, device):
 
 
 def test_an_unplugged_device_takes_no_safe_state_write_and_its_outputs_hold(driver, device):
-    # README "When the DAQ is lost": no DAQNavi call reaches a vanished device, and nothing in
+    # docs/safety.md, "When the DAQ is lost": no DAQNavi call reaches a vanished device, and nothing in
     # the API (bdaqctrl.h) makes the board drop its outputs; the double's AOs keep their value.
     device.serve([0, 1, 2, 3], [2.64] * 4)
     driver.write_outputs_v([3.0, 2.0])
@@ -176,7 +176,7 @@ def test_wrong_description_missing_library_and_missing_channel(device, daqnavi_l
         d.open()
 
 
-# The heartbeat line for a watchdog relay (README "When the DAQ is lost"). The double has the
+# The heartbeat line for a watchdog relay (docs/safety.md, "When the DAQ is lost"). The double has the
 # USB-4716's 16 digital outputs (two ports of 8) behind TInstantDoCtrl_WriteBit, the function
 # Advantech's Python wrapper binds (bdaqctrl.h: InstantDoCtrl_WriteBit(obj, port, bit, uint8 data)).
 HEARTBEAT_LINE = 10  # port 1, bit 2

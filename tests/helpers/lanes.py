@@ -2,7 +2,7 @@
 
 A test is marked ``slow`` when it starts a process (a daemon, ``qtsd live``, a Dask cluster, a browser,
 an interpreter, gcc), waits on the wall clock, or fuzzes hundreds of cases. ``pytest -m "not slow"`` is
-the developers' lane; the README's test command runs both.
+the developers' lane; the test command of README.md runs both.
 
 The guard: while an unmarked test sets up or runs (gcc building a C double is let through: it runs once a
 session, for both lanes), starting a process or sleeping more than

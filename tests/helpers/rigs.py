@@ -1,4 +1,4 @@
-"""Each driver on its bench, behind one interface, for the driver contract (tests/test_driver_contract.py).
+"""Each driver on its bench, behind one interface, for the driver contract (tests/drivers/test_driver_contract.py).
 
 A rig owns what sits at the driver's pins: the C double's shared region
 (daqnavi, comedi), the emulated ADAM modules behind a real pty (adam), the
@@ -166,7 +166,7 @@ class SimRig:
     kind, hardware = "sim", False
     code_v = 5.0 / 2 ** 16  # the sim section's default ADC: 16 bits over 0-5 V
     DAQ_ERROR_AT_S, DAQ_ERROR_S = 100.0, 10.0
-    fail_next_write = unplug = replug = None  # its daq_error fails reads only (README); it has no cable
+    fail_next_write = unplug = replug = None  # its daq_error fails reads only (docs/scenarios.md); it has no cable
 
     def __init__(self):
         self.config = parse_config({})

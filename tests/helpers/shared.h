@@ -1,6 +1,6 @@
 /* The region a test double shares with the test (a small file both mmap).
  * The test writes the volts to serve and the failures to inject; the double
- * records what the driver wrote. Layout mirrored by tests/doubles/shared.py. */
+ * records what the driver wrote. Layout mirrored by tests/helpers/shared.py. */
 #ifndef QTSD_SHARED_H
 #define QTSD_SHARED_H
 #include <stdint.h>

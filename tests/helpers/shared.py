@@ -33,7 +33,7 @@ class Shared(ctypes.Structure):
 
 
 def build_double(source: str, out_dir: Path, soname: str, defines=()) -> Path:
-    """Compile tests/helpers/SOURCE into OUT_DIR/SONAME (a shared library), with -D for each of DEFINES."""
+    """Compile SOURCE (a C file of tests/helpers/) into OUT_DIR/SONAME (a shared library), with -D for each of DEFINES."""
     out = Path(out_dir) / soname
     subprocess.run(
         ["gcc", "-shared", "-fPIC", "-O1", "-Wall", "-Werror", *(f"-D{d}" for d in defines), "-o", str(out),

@@ -293,7 +293,7 @@ def test_one_daemon_log_holds_several_experiments_named_by_qtsd_ctl_experiment(t
 def test_a_rehearsal_of_an_experiment_that_overfills_a_tank_trips_as_the_daemon_in_manual_mode(tmp_path):
     # The mistake: pump A's last flow held to the end of a 600 s run (the pump calibration's set-up:
     # outlets of T2 and T4 shut). The daemon's safety layer stops pump A when T1 reaches its trip level
-    # (README, "Safety": a trip stops every pump feeding the tank, latched); before, a rehearsal
+    # (docs/safety.md: a trip stops every pump feeding the tank, latched); before, a rehearsal
     # ran the pumps without the safety layer and the tanks overflowed in the dry run.
     p = plan("pump-a", truth(), Config())
     mistake = p.__class__(p.experiment, p.scenario.model_copy(update={"duration_s": 600.0}), p.phases[:-1],

@@ -217,7 +217,7 @@ def test_a_page_of_a_foreign_origin_gets_403(live_factory, tmp_path):
 
 @pytest.mark.slow
 def test_the_foxglove_server_cannot_check_origin_so_it_offers_nothing_but_reading(live_factory, tmp_path):
-    """What the README says of Foxglove live: the SDK (0.30) gives no hook on the handshake, so a WebSocket
+    """What docs/live.md says of Foxglove live: the SDK (0.30) gives no hook on the handshake, so a WebSocket
     opened by any site's page is served; what it is served is read-only (Server Info lists no capability:
     no client publish, parameters, services, assets). If a later SDK checks Origin, this test says so."""
     from websockets.sync.client import connect

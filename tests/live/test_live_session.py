@@ -89,7 +89,7 @@ def _text(browser, element_id: str) -> str:
 
 @pytest.mark.slow
 def test_the_page_in_a_browser_shows_the_levels_moving_an_alarm_and_sends_a_setpoint(session, browser, tmp_path):
-    """The README's screenshot (docs/live-page.png) is this test's: QTSD_LIVE_SCREENSHOT=docs/live-page.png."""
+    """The live page's screenshot (docs/live-page.png, on docs/live.md) is this test's: QTSD_LIVE_SCREENSHOT=docs/live-page.png."""
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 

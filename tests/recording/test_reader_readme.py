@@ -42,7 +42,7 @@ def test_the_readme_s_example_reads_lists_of_dicts_one_per_message(tmp_path):
         for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
             raw.setdefault(channel.topic, []).append(json.loads(message.data))
     cycles = raw["/qtsd/cycle"]
-    last_h2 = cycles[-1]["levels_m"]["h2"]  # the log's form 2: a level per tank by name (README, the log)
+    last_h2 = cycles[-1]["levels_m"]["h2"]  # the log's form 2: a level per tank by name (docs/log.md)
     trips = sum(e["kind"] == "trip" for e in raw["/qtsd/event"])
     assert ran.stdout.strip() == f"{len(cycles)} cycles; h2 at the end {last_h2!r} m; {trips} trips"
 

@@ -1,6 +1,6 @@
 """The output latch (qtsd.runtime.latch): what the pump outputs are known to hold after each write.
 
-The expected flows come from the default pump of the README's configuration table: 4e-6 m3/s
+The expected flows come from the default pump of the configuration reference (docs/configuration.md): 4e-6 m3/s
 (4 ml/s) per volt above the 0.5 V dead zone, so 2.5 V gives 8 ml/s and 1.5 V gives 4 ml/s.
 """
 

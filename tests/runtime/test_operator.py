@@ -3,7 +3,7 @@
 The real runner, control cycle, safety layer and simulated plant, with no
 daemon, no socket and no subprocess: a request is a dict handed to
 Operator.handle (as the control socket hands it one line), the plant time is
-the virtual clock's. The rules are the README's ("Operating it": setpoint,
+the virtual clock's. The rules are docs/operating.md's (setpoint,
 mode, experiment, reset) and the control protocol's (qtsd.runtime.commands).
 """
 
@@ -179,7 +179,7 @@ def test_a_failing_daq_is_closed_and_reopened_on_the_plant_clock():
     assert rig.records[-1]["mode"] == "auto" and rig.records[-1]["fault"] is None
 
 
-# What the README's operator table promises an experiment's name is: letters, digits, . _ -, the first a
+# What docs/commands.md's `qtsd ctl` row promises an experiment's name is: letters, digits, . _ -, the first a
 # letter or a digit, 1-64 of them. Refused: OWASP's formula triggers (CSV Injection) and the red team's two.
 NAMES_REFUSED = ['=HYPERLINK("http://127.0.0.1:1/x?"&A1,"open")', '@SUM(1+1)*cmd|"/C calc"!A0', "+1", "-x",
                  "\tx", "\rx", "x\n", "\uff1dx", "a b", "a;b", "a,b", 'a"b', "x'", "é", "", "a" * 65, 5, None]
@@ -212,7 +212,7 @@ def test_the_readme_s_refusal_of_a_formula_for_a_name_is_the_reply():
 
 
 def test_no_other_request_takes_text_into_the_log():
-    """The README: every request but an experiment's name takes numbers or a fixed word, so a formula in any
+    """docs/operating.md: every request but an experiment's name takes numbers or a fixed word, so a formula in any
     other field is refused and logs nothing."""
     formula = '=HYPERLINK("http://127.0.0.1:1/x?"&A1,"open")'
     rig = Rig()

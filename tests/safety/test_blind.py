@@ -1,7 +1,7 @@
 """Blind pumping (issue 10.1): a tank whose level is not measured is fed only for its blind-time budget.
 
 Run through `qtsd sim` on the shipped scenarios; the truth is the simulated plant's own levels
-(/qtsd/sim/plant in the log), not anything the controller believes. The rule is the README's
+(/qtsd/sim/plant in the log), not anything the controller believes. The rule is docs/safety.md's
 ("What the safety layer does"): with every inflow and no outflow, the last trusted level must not
 reach the trip level; losing every channel is the safe state at once.
 """
@@ -71,7 +71,7 @@ def test_two_blind_tanks_are_fed_for_their_budget_then_tripped_blind(runs):
     # Fed until then (the pumps ran blind for a while), and stopped for good after (latched).
     assert all(c["mode"] == "auto" and c["pump_flow_m3s"][0] > 0 for c in cycles if LOST_S <= c["t_s"] < first["t_s"])
     assert all(c["pump_flow_m3s"] == [0.0, 0.0] for c in cycles if c["t_s"] >= first["t_s"])
-    # The budget, from eq. (1) with the configured split and no outflow (README, "The blind-time
+    # The budget, from eq. (1) with the configured split and no outflow (docs/safety.md, "The blind-time
     # budget"), worked out here from the log's measurements and pump flows: T4 gains gamma_a q_A and
     # what T3 passes on, (1 - gamma_b) q_B minus what T3 kept; and T3 raises T4 no higher than T3's
     # highest level since, so T4 also stays below max(h4, highest h3) + gamma_a Q_A / A4 (T2 alike

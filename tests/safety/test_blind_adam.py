@@ -2,7 +2,7 @@
 
 The ADAM-4017+ (emulated in drivers/adam_emulator.py, behind a real pseudo-terminal) reports each
 channel in engineering units, +dd.ddd mA, and holds a value beyond the format at +99.999
-(drivers/adam_protocol.format_value). 99.999 mA is far above NE43's 21 mA failure limit (NAMUR
+(format_value of drivers/adam_protocol.py). 99.999 mA is far above NE43's 21 mA failure limit (NAMUR
 NE43: above 21 mA is a failed sensor), so no level is measured: the issue saw 12 of 12 cycles in
 auto with the pumps running. Kept in its own file so it can be re-run on the ADAM driver as it
 is rewritten.

@@ -1,6 +1,6 @@
 """Blind and stuck interlocks hand the plant back (issue 19).
 
-The rules are the README's ("What the safety layer does"): a tank cut off because it could not be
+The rules are docs/safety.md's ("What the safety layer does"): a tank cut off because it could not be
 seen gets its pumps back on its own once its channel reads again, the reading has passed the
 plausibility checks 3 cycles in a row after its first reading back, and the measured level is below
 the trip level minus `trip_deadband_m`; a high-high trip on a measured level stays latched until
@@ -27,7 +27,7 @@ CONFIG = Config()
 PERIOD_S = CONFIG.controller.period_s
 TRIP_M = CONFIG.safety.trip_level_m
 RELEASE_BELOW_M = TRIP_M[1] - CONFIG.safety.trip_deadband_m  # T2: 0.185 m
-CHECKS = 3  # the README: 3 checks in a row after the first reading back
+CHECKS = 3  # docs/safety.md: 3 checks in a row after the first reading back
 NAN = math.nan
 TABLE2 = """\
 duration_s = {duration}

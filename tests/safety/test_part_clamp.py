@@ -1,7 +1,7 @@
 """qtsd.safety.clamp alone: every command within the flow limits, 0 (pump off) allowed, NaN to the safe flow.
 
 The rule is the configuration's ([limits] flow_min_m3s .. flow_max_m3s: the range in which the pump's
-curve was identified, README "Configuration"); qtsd.config refuses safe flows outside it (other than 0).
+curve was identified, docs/configuration.md); qtsd.config refuses safe flows outside it (other than 0).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """qtsd.safety.keys: one key type for alarms, which still reads and compares as the text the log,
-the status, `qtsd ctl ack` and the live page have always used (README, "Alarms": e.g. trip_blind:T2)."""
+the status, `qtsd ctl ack` and the live page have always used (docs/safety.md, "Alarms and what the status says": e.g. trip_blind:T2)."""
 
 from __future__ import annotations
 

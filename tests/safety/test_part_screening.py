@@ -5,9 +5,9 @@ Rules and where they come from:
   20.5-21 mA is beyond the measuring range (qtsd.plant.signals gives the status; the channel raises
   sensor_failed / sensor_out_of_range and feeds nothing to the estimator).
 - NAMUR NE107: a frozen reading is a "failure" only when the process says it should have changed; a
-  quiet tank at a steady state reads one value for hours on a fine ADC (README, "Sensor health").
+  quiet tank at a steady state reads one value for hours on a fine ADC (docs/safety.md, "Stuck transmitters").
 - A channel that comes back is trusted only after 3 plausible readings in a row after its first one
-  back (README: "blind:T2 clears when h2 is trusted again, 12 s after it reads"; 3 periods of 4 s).
+  back (docs/safety.md, "When a channel comes back": "After 3 such cycles in a row (12 s at the 4 s period)").
 - Eq. (1) (ERRATA.md) run one period is the physics a reading is checked against, within
   level_jump_margin_m (5 mm by default): a one-cycle spike is rejected, a step that stays is accepted
   the cycle after, a reading that keeps drifting is real water (flow_mismatch).

@@ -1,6 +1,6 @@
 """qtsd.safety.validity alone: the gain check in the loop, latched, auto only, cleared by manual mode.
 
-The rules (README "Model validity", ARCHITECTURE.md "Safety"): a contradiction of the model's gain sign is
+The rules (docs/safety.md, "When the model's gain has the wrong sign"; ARCHITECTURE.md "Safety"): a contradiction of the model's gain sign is
 a diagnostic that latches until the operator takes the pumps (manual mode, for the identification
 experiment); its response is the mildest safe one, hold the flows of the last measured steady state
 (qtsd.safety.hold). Manual mode's experiments shut outlets and take walls out, so the check does not

@@ -1,4 +1,4 @@
-"""The README's weekend case, through `qtsd run` on the simulated plant and `qtsd ctl` as the operator types it.
+"""The weekend case of docs/operating.md, through `qtsd run` on the simulated plant and `qtsd ctl` as the operator types it.
 
 As the fault drill's first fault (config/scenarios/fault-drill.toml), h2's loop opens for 20 s (at 40 s
 here, and nothing else happens), with nobody at the console. Afterwards the plant tracks again and the alarm's cause has cleared, but nobody

@@ -67,7 +67,7 @@ def test_the_highest_accepted_speed_logs_every_cycle_and_stops_on_sigterm_within
     took_s = d.stop()
     print(f"--speed {HIGHEST_SPEED:g}: SIGTERM to exit {took_s:.3f} s")
     assert d.proc.returncode == 0, d.stderr()
-    assert took_s < STOP_TIMEOUT_S  # the README's promise for SIGTERM
+    assert took_s < STOP_TIMEOUT_S  # docs/operating.md's promise for SIGTERM
     log = read_log(d.log)  # closed cleanly: the official reader with the summary
     assert events_of(log, "stop")
     cycles = log["/qtsd/cycle"]

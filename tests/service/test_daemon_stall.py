@@ -1,7 +1,7 @@
 """A `qtsd run` process that loses the CPU: a real SIGSTOP and SIGCONT against the daemon on the simulated plant.
 
 The red team (issue 20, section 3) stopped the daemon for 0.5 s at --speed 400,
-the README's highest speed: 204 s of plant time with the pumps at full flow,
+the highest speed docs/operating.md then named: 204 s of plant time with the pumps at full flow,
 T1 and T3 overflowing at 200 mm and high-high trips latched. In a rehearsal
 that is an artefact of a busy computer, so above speed 1 the simulated plant
 waits for the loop; at speed 1 it follows the wall clock, so a stall there is

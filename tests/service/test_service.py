@@ -399,7 +399,7 @@ def test_a_client_that_floods_requests_and_never_reads_cannot_delay_a_cycle(daem
 
 
 def test_run_with_a_scenario_logs_its_events_as_the_dry_run_does(daemon_factory, tmp_path):
-    # README, "Scenarios": a scenario's events reach /qtsd/event; before, `qtsd sim` and `qtsd rehearse`
+    # docs/scenarios.md: a scenario's events reach /qtsd/event; before, `qtsd sim` and `qtsd rehearse`
     # logged them and `qtsd run --scenario` did not (the daemon had its own loop).
     scenario = tmp_path / "events.toml"
     scenario.write_text('[[event]]\nkind = "sensor_bias"\nat_s = 20.0\nchannel = 2\nbias_m = 0.002\n\n'

@@ -120,7 +120,7 @@ def test_readme_and_unit_agree_on_the_device_nodes():
 
 
 def test_every_readme_section_the_unit_names_exists_and_leads_to_its_page():
-    # The units' comments name README sections; the README keeps each as a short section that links to
+    # The units' comments name README.md sections; README.md keeps each as a short section that links to
     # the page holding what the comment promises (accounts, paths, udev rules; the live unit's install).
     text = README.read_text()
     headings = {ln.lstrip("#").strip() for ln in text.splitlines() if ln.startswith("#")}
@@ -137,7 +137,7 @@ def test_every_readme_section_the_unit_names_exists_and_leads_to_its_page():
 def test_restarts_leave_the_adam_4024_watchdog_time_to_act():
     # A start-up addresses the ADAM-4024, and every frame it receives restarts its host watchdog
     # (ADAM 4000 manual, 4024 command review): restarts closer together than the watchdog period
-    # would keep the pumps at their last output while start-ups keep failing (README, adam driver).
+    # would keep the pumps at their last output while start-ups keep failing (docs/drivers/adam.md).
     from drivers.adam import AdamDriverSection
 
     (restart_sec,) = _unit()["RestartSec"]

@@ -100,7 +100,7 @@ SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 
 @pytest.mark.parametrize("name", ["fault-drill", "sensor-faults"])
 def test_the_shipped_drills_end_tracking_with_no_trip_left(name, tmp_path):
-    # The README's drill walk-through: every blind trip is given back, and both controlled levels end
+    # The drill walk-through of docs/operating.md: every blind trip is given back, and both controlled levels end
     # within 0.5 mm, through `qtsd sim` itself.
     log = tmp_path / "drill.mcap"
     assert main(["sim", str(SCENARIOS / f"{name}.toml"), "--log", str(log)]) == 0

@@ -1,9 +1,9 @@
 """Fuzz: mutated scenarios through `qtsd sim`, as a user runs it.
 
 Every case either runs to the end (status 0, nothing on stderr) or is refused
-with status 2 and exactly one "qtsd sim:" line; never a traceback (README,
+with status 2 and exactly one "qtsd sim:" line; never a traceback (docs/commands.md,
 "Commands"). Fixed seed; the cases are mutations of the shipped
-config/scenarios/*.toml (tests/fuzz_toml.py). The dry runs use a 60 s period
+config/scenarios/*.toml (tests/helpers/fuzz_toml.py). The dry runs use a 60 s period
 (a 1 h one for scenarios longer than 1.4 days) so that a case takes
 milliseconds: the scenario is what is fuzzed, not the controller.
 """

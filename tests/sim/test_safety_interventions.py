@@ -4,7 +4,7 @@ A researcher must see when the safety layer, not the controller, decided a resul
 auto (the safe state), the high-high trips, the blind stops (trip_blind: a tank not seen for longer
 than its blind-time budget) and the model_gain_mismatch alarms, counted in the segment where they
 came on. The faults are the scenario format's (qtsd.scenario); what they make the safety layer do
-is the README's "Safety" section.
+is docs/safety.md's.
 """
 
 from __future__ import annotations

@@ -227,7 +227,7 @@ def test_a_short_scenario_that_holds_one_period_runs(tmp_path, capsys):
     assert "1 cycles" in capsys.readouterr().out
 
 
-# One value just outside each bound of the README's scenario table (and, where given, one inside).
+# One value just outside each bound of the scenario table (docs/scenarios.md) (and, where given, one inside).
 SCENARIO_BOUNDS = [
     ({"plant": {"gamma_a": 1.01}}, {"plant": {"gamma_a": 1.0}}, "plant.gamma_a"),
     ({"plant": {"outlet_areas_m2": [0.11, 6e-6, 8.5e-6, 6.7e-6]}}, None, "plant.outlet_areas_m2"),
@@ -270,7 +270,7 @@ def test_the_daemon_refuses_a_scenario_that_does_not_fit_the_tanks(tmp_path, cap
 
 def test_a_dry_run_too_long_to_hold_is_refused_before_it_starts(tmp_path, capsys):
     # 1e7 s (the longest scenario) at a 1 s period is 10 million cycles: more than the 2.5 million a
-    # dry run keeps in memory (README, "Scenario reference"); before, 1e12 s tried to allocate 1.8 TiB.
+    # dry run keeps in memory (docs/scenarios.md, "Scenario reference"); before, 1e12 s tried to allocate 1.8 TiB.
     path, config = tmp_path / "long.toml", tmp_path / "fast.toml"
     path.write_text("duration_s = 1e7\n")
     config.write_text("[controller]\nperiod_s = 1\n")

@@ -50,7 +50,7 @@ def test_the_reported_experiment_names_are_refused_by_qtsd_ctl_and_the_export_ho
         assert "experiment: name" in lines[0] and "refused" in lines[0] and "A-Z a-z 0-9" in lines[0], lines[0]
         assert "Traceback" not in done.stderr
     ok = _qtsd("ctl", "--socket", d.socket, "experiment", "drain-a2", "--step", "0", "0", "8")
-    assert ok.returncode == 0, ok.stderr  # the README's names still go
+    assert ok.returncode == 0, ok.stderr  # the names docs/commands.md allows still go
     started = d.ctl({"cmd": "status"})["t_s"]
     d.wait_plant_time(started + 12)
     d.stop()
