@@ -1,0 +1,98 @@
+"""What the driver pages (docs/drivers/*.md) state as defaults and figures holds in the code.
+
+The pages' tables and sentences are written by hand (unlike the configuration reference, generated from
+the code), so each figure here is read off the page and computed from the real driver sections and the
+default configuration: a changed default that the page still names fails here."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from qtsd.config import Config
+
+ROOT = Path(__file__).resolve().parents[2]
+DRIVERS = ROOT / "docs" / "drivers"
+
+
+def _page(name: str) -> str:
+    return re.sub(r"\s+", " ", (DRIVERS / name).read_text())
+
+
+def _table(name: str) -> dict[str, list[str]]:
+    """A page's key table: each key of the first column (`a`, `b`) -> the cells after it."""
+    rows = {}
+    for line in (DRIVERS / name).read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| `") and len(cells) >= 2:
+            for key in re.findall(r"`(\w+)`", cells[0]):
+                rows[key] = cells[1:]
+    return rows
+
+
+def test_the_daqnavi_page_s_defaults_are_the_driver_s():
+    """docs/drivers/daqnavi.md's table: `device` `USB-4716,BID#0`; `input_channels`, `output_channels` 0-3, 0-1;
+    `input_range`, `output_range` `0-5V`; `library` `libbiodaq.so`; `heartbeat_do_channel` none; the value
+    ranges `0-5V`, `0-10V`, `+-5V`, `+-10V` (outputs: unipolar only)."""
+    from drivers.daqnavi import VALUE_RANGES, DaqNaviDriverSection
+
+    table, section = _table("daqnavi.md"), DaqNaviDriverSection(kind="daqnavi")
+    assert table["device"][0] == f"`{section.device}`"
+    assert table["input_channels"][0] == (f"{section.input_channels[0]}-{section.input_channels[-1]}, "
+                                          f"{section.output_channels[0]}-{section.output_channels[-1]}")
+    assert table["input_range"][0] == f"`{section.input_range}`" == f"`{section.output_range}`"
+    assert table["library"][0] == f"`{section.library}`"
+    assert table["heartbeat_do_channel"][0] == "none" and section.heartbeat_do_channel is None
+    named = re.findall(r"`([+\-\w]+V)`", table["input_range"][1])
+    assert set(named) == set(VALUE_RANGES) == set(DaqNaviDriverSection.model_fields["input_range"].annotation.__args__)
+    outputs = DaqNaviDriverSection.model_fields["output_range"].annotation.__args__
+    assert "unipolar only" in table["input_range"][1] and all(not r.startswith("+-") for r in outputs)
+
+
+def test_the_daqnavi_page_s_count_of_fallback_error_names_is_the_driver_s():
+    """docs/drivers/daqnavi.md: "falls back to the 53 codes of DAQNavi 4.0's `bdaqctrl.h`, and any other code
+    prints as `unknown error code (0x…)`"; ErrorDeviceNotExist is 0xE0000015, ErrorDeviceIoTimeOut 0xE000001C,
+    ErrorDeviceCommunicationFailed 0xE0000023."""
+    from drivers.daqnavi import ERROR_NAMES
+
+    page = _page("daqnavi.md")
+    count = int(re.search(r"falls back to the (\d+) codes", page).group(1))
+    assert count == len(ERROR_NAMES)
+    for name, code in re.findall(r"`(Error\w+) \((0x[0-9A-F]+)\)`", page):
+        assert ERROR_NAMES[int(code, 16)] == name
+    assert len(re.findall(r"`(Error\w+) \((0x[0-9A-F]+)\)`", page)) == 3
+
+
+def test_the_comedi_page_s_defaults_are_the_driver_s():
+    """docs/drivers/comedi.md: "`input_subdevice` / `output_subdevice` (default -1: find them)", "0..`input_max_v`
+    (0-5 V on a PCI-1716)", "`device` (`/dev/comedi0`)", "`analog_reference` (`ground`, `common` or `diff`)",
+    "`library` (`libcomedi.so.0`)"."""
+    from drivers.comedi import ComediDriverSection
+
+    page, section = _page("comedi.md"), ComediDriverSection(kind="comedi")
+    assert section.input_subdevice == section.output_subdevice == -1 and "(default -1: find them)" in page
+    assert section.input_max_v == 5.0 and "(0-5 V on a PCI-1716)" in page
+    assert f"`device` (`{section.device}`)" in page and f"`library` (`{section.library}`)" in page
+    references = ComediDriverSection.model_fields["analog_reference"].annotation.__args__
+    assert "`analog_reference` (`ground`, `common` or `diff`)" in page and references == ("ground", "common", "diff")
+
+
+def test_the_wiring_the_driver_index_gives_is_the_default_configuration_s():
+    """docs/drivers/index.md: "each across a 220 Ω shunt (`sensors.shunt_resistance_ohm`) into AI0..AI3. 4 mA reads
+    0.88 V, 20 mA reads 4.40 V. An open loop reads 0 V, and NE43 marks it failed." and "The pumps do not run below
+    `pumps.zero_flow_voltage_v` (0.5 V); qtsd drives a stopped pump at 0 V"; "`oversampling` (1)",
+    "`oversampling_filter` (`median` or `mean`)"."""
+    from drivers.hardware import HardwareDriverSection
+    from qtsd.plant.signals import FAILED, classify_current, shunt_currents_a
+
+    page, config = _page("index.md"), Config()
+    shunt = config.sensors.shunt_resistance_ohm
+    assert f"a {shunt:.0f} Ω shunt" in page
+    assert f"4 mA reads {4e-3 * shunt:.2f} V, 20 mA reads {20e-3 * shunt:.2f} V" in page
+    assert [classify_current(i) for i in shunt_currents_a([0.0] * 4, shunt)] == [FAILED] * 4  # an open loop
+    assert f"`pumps.zero_flow_voltage_v` ({config.pumps.zero_flow_voltage_v[0]} V)" in page
+    assert config.pumps.zero_flow_voltage_v[0] == config.pumps.zero_flow_voltage_v[1]
+    fields = HardwareDriverSection.model_fields
+    assert f"`oversampling` ({fields['oversampling'].default})" in page
+    assert set(fields["oversampling_filter"].annotation.__args__) == {"median", "mean"}
+    assert "`oversampling_filter` (`median` or `mean`)" in page

@@ -1,0 +1,76 @@
+"""What docs/safety.md states that no other test held: the order of the status's alarm list, and the figures
+the page computes from the rig (the input steps of the ADCs, how fast a pump at its flow limit fills a tank).
+
+The figures are read off the page and computed from the real drivers and the default configuration, so a
+change of either that the page does not follow fails here."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from qtsd.config import Config
+from qtsd.safety.alarms import (ACTIVE_ACKNOWLEDGED, ACTIVE_UNACKNOWLEDGED, CLEARED_UNACKNOWLEDGED,
+                                AlarmRegister)
+
+ROOT = Path(__file__).resolve().parents[2]
+PAGE = re.sub(r"\s+", " ", (ROOT / "docs" / "safety.md").read_text())
+
+
+def test_the_status_lists_waiting_alarms_first_active_then_cleared_then_acknowledged_latest_first():
+    """"`qtsd ctl status` lists the alarms that wait for the operator first (active, then cleared), then the
+    acknowledged ones, the latest first within each." """
+    assert "lists the alarms that wait for the operator first (active, then cleared), then the acknowledged " \
+           "ones, the latest first within each" in PAGE
+    events = []
+    register = AlarmRegister(events.append)
+    raise_at = {"blind:T2": 10, "sensor_failed:h2": 20, "flow_mismatch:T1": 30, "sensor_stuck:h4": 40,
+                "sensor_failed:h1": 50, "blind:T1": 60, "cycle_overrun": 70}
+    for key, t_s in raise_at.items():
+        register.now_s = t_s
+        register.set(key, True, f"{key} is on")
+    register.now_s = 80
+    register.acknowledge("flow_mismatch:T1")  # acknowledged, still active
+    register.acknowledge("sensor_failed:h1")
+    for key in ("blind:T2", "sensor_stuck:h4"):  # cleared before anyone saw them
+        register.set(key, False, "")
+    listed = [(row["alarm"], row["state"]) for row in register.listed()]
+    assert listed == [
+        ("cycle_overrun", ACTIVE_UNACKNOWLEDGED), ("blind:T1", ACTIVE_UNACKNOWLEDGED),
+        ("sensor_failed:h2", ACTIVE_UNACKNOWLEDGED),
+        ("sensor_stuck:h4", CLEARED_UNACKNOWLEDGED), ("blind:T2", CLEARED_UNACKNOWLEDGED),
+        ("sensor_failed:h1", ACTIVE_ACKNOWLEDGED), ("flow_mismatch:T1", ACTIVE_ACKNOWLEDGED),
+    ]
+
+
+def _level_per_volt_m(config: Config) -> float:
+    """The default two-point calibration: level span over the 16 mA span across the shunt."""
+    s = config.sensors
+    return (s.level_at_20ma_m[0] - s.level_at_4ma_m[0]) / (16e-3 * s.shunt_resistance_ohm)
+
+
+def test_the_adc_steps_the_page_gives_in_mm_of_level_are_the_drivers():
+    """"a 16-bit USB-4716 resolves 0.005 mm of level and an ADAM-4017+ 0.016 mm" (with the default range, shunt
+    and calibration), from each driver's `input_resolution_v`."""
+    from drivers import make_driver
+
+    daqnavi = Config.model_validate({"driver": {"kind": "daqnavi"}})
+    adam = Config.model_validate({"driver": {"kind": "adam"}})
+    usb_mm = make_driver(daqnavi).input_resolution_v * _level_per_volt_m(daqnavi) * 1e3
+    adam_mm = make_driver(adam).input_resolution_v * _level_per_volt_m(adam) * 1e3
+    said = re.search(r"16-bit USB-4716 resolves ([\d.]+) mm of level and an ADAM-4017\+ ([\d.]+) mm", PAGE)
+    assert said, "the sentence moved"
+    assert f"{usb_mm:.3f}" == said.group(1) and f"{adam_mm:.3f}" == said.group(2), (usb_mm, adam_mm)
+
+
+def test_the_overflow_figures_for_the_watchdog_relay_follow_from_the_flow_limit_and_the_tank():
+    """"the flow limit (13.85e-6 m³/s) into one tank of 0.0033 m² raises it 4.2 mm/s, 3.4 cm in two periods
+    (8 s)" """
+    config = Config()
+    flow, area, period = config.limits.flow_max_m3s, config.model.tank_areas_m2[0], config.controller.period_s
+    said = re.search(r"the flow limit \(([\d.e-]+) m³/s\) into one tank of ([\d.]+) m² raises it ([\d.]+) mm/s, "
+                     r"([\d.]+) cm in two periods \((\d+) s\)", PAGE)
+    assert said, "the sentence moved"
+    assert float(said.group(1)) == flow and float(said.group(2)) == area
+    assert f"{flow / area * 1e3:.1f}" == said.group(3)
+    assert f"{flow / area * 2 * period * 1e2:.1f}" == said.group(4) and float(said.group(5)) == 2 * period
