@@ -1,0 +1,33 @@
+"""What docs/commands.md states of the defaults of the commands that no other test held."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from qtsd.cli.main import main
+
+ROOT = Path(__file__).resolve().parents[2]
+PAGE = re.sub(r"\s+", " ", (ROOT / "docs" / "commands.md").read_text())
+
+
+def test_without_a_scenario_qtsd_sim_runs_the_shipped_table2_file(capsys):
+    """"Without SCENARIO, `qtsd sim` runs `config/scenarios/paper-table2.toml`." - the same summary, figure for
+    figure, but for the wall time it took."""
+    assert "Without SCENARIO, `qtsd sim` runs `config/scenarios/paper-table2.toml`." in PAGE
+    assert main(["sim"]) == 0
+    default = capsys.readouterr().out.splitlines()
+    assert main(["sim", str(ROOT / "config" / "scenarios" / "paper-table2.toml")]) == 0
+    shipped = capsys.readouterr().out.splitlines()
+    assert len(default) > 8 and default[1:] == shipped[1:]
+    assert default[0].split(" simulated in ")[0] == shipped[0].split(" simulated in ")[0]
+
+
+def test_without_a_config_qtsd_uses_what_config_sim_toml_spells_out(capsys):
+    """"Without CONFIG, qtsd uses the built-in defaults: the paper's rig and tuning, which `config/sim.toml`
+    spells out." """
+    from qtsd.config import Config, load_config
+
+    assert "Without CONFIG, qtsd uses the built-in defaults: the paper's rig and tuning, which `config/sim.toml` " \
+           "spells out." in PAGE
+    assert load_config(ROOT / "config" / "sim.toml") == Config()
