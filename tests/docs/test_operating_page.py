@@ -79,3 +79,30 @@ def test_an_experiment_leaves_the_pumps_in_manual_at_its_last_step_and_mode_safe
     assert status["mode"] == "safe" and status["output_mode"] == "safe"
     assert status["pump_flow_m3s"] == list(Config().safety.safe_flows_m3s)
     assert d.stop() < 10 and d.proc.returncode == 0
+
+
+def test_the_drill_goes_as_the_page_tells_it(tmp_path, capsys):
+    """"h2's loop is open for 20 s. With the 12 s of checks when it reads again, T2 is blind for 32 s [...] h2 is
+    trusted again at 232 s." and "h4's frozen transmitter is found stuck at 452 s [...] until the reading moves
+    and is trusted again, at 512 s." and "No trip is raised", through `qtsd sim` on the shipped drill."""
+    from qtsd.cli.main import main
+    from qtsd.recording.reader import read_run
+
+    log = tmp_path / "drill.mcap"
+    assert main(["sim", str(ROOT / "config" / "scenarios" / "fault-drill.toml"), "--log", str(log)]) == 0
+    capsys.readouterr()
+    events = read_run(log).events
+
+    def at(kind, alarm=None):
+        return [e["t_s"] for e in events if e["kind"] == kind and (alarm is None or e.get("data", {}).get("alarm") == alarm)]
+
+    (opened,) = [e for e in events if e["kind"] == "sensor_open"]
+    assert opened["data"] == {"channel": 2, "duration_s": 20.0}  # "h2's loop is open for 20 s"
+    t0 = opened["t_s"]
+    # blind for 32 s (the drill's later faults blind it again, later)
+    assert at("alarm", "blind:T2")[0] == t0 and at("alarm_cleared", "blind:T2")[0] == t0 + 32.0
+    assert at("sensor_trusted")[0] == 232.0 == t0 + 20.0 + 12.0
+    (froze,) = [e for e in events if e["kind"] == "sensor_stuck"]
+    assert froze["t_s"] == 400.0 and froze["data"]["channel"] == 4  # "its readings since 400 s"
+    assert at("alarm", "sensor_stuck:h4")[0] == 452.0 and at("sensor_trusted")[1] == 512.0
+    assert at("trip") == []

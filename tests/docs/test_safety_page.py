@@ -9,6 +9,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
+
 from qtsd.config import Config
 from qtsd.safety.alarms import (ACTIVE_ACKNOWLEDGED, ACTIVE_UNACKNOWLEDGED, CLEARED_UNACKNOWLEDGED,
                                 AlarmRegister)
@@ -74,3 +76,24 @@ def test_the_overflow_figures_for_the_watchdog_relay_follow_from_the_flow_limit_
     assert float(said.group(1)) == flow and float(said.group(2)) == area
     assert f"{flow / area * 1e3:.1f}" == said.group(3)
     assert f"{flow / area * 2 * period * 1e2:.1f}" == said.group(4) and float(said.group(5)) == 2 * period
+
+
+@pytest.mark.slow  # three days of plant time: 64,800 cycles, about 35 s on the 2-core sandbox
+def test_the_weekend_gives_the_shares_the_page_states(capsys):
+    """"The weekend gives 98.9 % within 1 mm and 100.0 % in auto: the DAQ's minute is 15 cycles out of 63,900
+    (tests/sim/test_weekend.py)." - the seeded run prints these figures, and the cycles not in auto are the 15."""
+    from qtsd.cli.main import main
+    from qtsd.scenario import load_scenario
+
+    said = re.search(r"The weekend gives ([\d.]+) % within 1 mm and ([\d.]+) % in auto: the DAQ's minute is (\d+) "
+                     r"cycles out of ([\d,]+)", PAGE)
+    assert said, "the sentence moved"
+    weekend = ROOT / "config" / "scenarios" / "weekend.toml"
+    after_first_hour = (load_scenario(weekend).duration_s - 3600.0) / Config().controller.period_s
+    assert int(said.group(4).replace(",", "")) == after_first_hour
+    assert main(["sim", str(weekend)]) == 0
+    printed = capsys.readouterr().out
+    shares = re.search(r"within 1 mm of the setpoint ([\d.]+)% of the time, in auto ([\d.]+)%", printed)
+    assert shares and shares.groups() == (said.group(1), said.group(2)), printed[-400:]
+    not_in_auto = [int(ln.split()[1]) for ln in printed.splitlines() if re.match(r"\s+\d+-\d+\s+\d+\s+\d+\s+\d+", ln)]
+    assert sum(not_in_auto) == int(said.group(3)), printed[-800:]
