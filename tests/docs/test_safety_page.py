@@ -97,3 +97,46 @@ def test_the_weekend_gives_the_shares_the_page_states(capsys):
     assert shares and shares.groups() == (said.group(1), said.group(2)), printed[-400:]
     not_in_auto = [int(ln.split()[1]) for ln in printed.splitlines() if re.match(r"\s+\d+-\d+\s+\d+\s+\d+\s+\d+", ln)]
     assert sum(not_in_auto) == int(said.group(3)), printed[-800:]
+
+
+def test_the_flipped_plant_s_figures_are_those_of_its_four_dry_runs(tmp_path):
+    """"with either controller, with or without noise, the pumps hold 12.8-13.1 / 4.15-4.4 ml/s (no steady state
+    had been confirmed), and over the whole run the levels stay between 67.5 and 121.1 mm, after the alarm between
+    82.4 and 105.3 mm" and "the alarm comes 316 s into a dry run with either controller, with or without noise
+    (γ measured 0.60/0.59 to 0.60/0.60" - the seeded dry runs of wrong-gain-sign.toml, rounded as the page rounds."""
+    import numpy as np
+
+    from qtsd.recording.reader import read_run
+    from qtsd.scenario import load_scenario, parse_scenario
+    from qtsd.sim.dry_run import run_scenario
+
+    held_a, held_b, whole, after, raised_at, gammas = [], [], [], [], set(), set()
+    for kind in ("mpc", "lqr"):
+        for noise_m in (0.0, 0.0005):
+            data = load_scenario(ROOT / "config" / "scenarios" / "wrong-gain-sign.toml").model_dump()
+            data["plant"]["sensor_noise_std_m"] = noise_m
+            log = tmp_path / f"{kind}-{noise_m}.mcap"
+            run_scenario(parse_scenario(data), Config(), kind, log_path=log)
+            run = read_run(log)
+            (alarm,) = [e for e in run.events if e["kind"] == "alarm"
+                        and e.get("data", {}).get("alarm") == "model_gain_mismatch"]
+            raised_at.add(alarm["t_s"])
+            gammas.add(re.search(r"gamma_a (\d\.\d\d), gamma_b (\d\.\d\d)", alarm["detail"]).groups())
+            (held,) = {tuple(c["pump_flow_m3s"]) for c in run.cycles if c["t_s"] >= alarm["t_s"]}
+            held_a.append(held[0] * 1e6)
+            held_b.append(held[1] * 1e6)
+            levels = np.array([p["levels_m"] for p in run.plant]) * 1e3
+            t_s = np.array([p["t_s"] for p in run.plant])
+            whole += [levels.min(), levels.max()]
+            after += [levels[t_s >= alarm["t_s"]].min(), levels[t_s >= alarm["t_s"]].max()]
+    said = re.search(r"the pumps hold ([\d.]+)-([\d.]+) / ([\d.]+)-([\d.]+) ml/s .*? levels stay between ([\d.]+) and "
+                     r"([\d.]+) mm, after the alarm between ([\d.]+) and ([\d.]+) mm", PAGE)
+    assert said, "the sentence moved"
+    a_lo, a_hi, b_lo, b_hi, w_lo, w_hi, x_lo, x_hi = (float(g) for g in said.groups())
+    assert (round(min(held_a), 1), round(max(held_a), 1)) == (a_lo, a_hi), held_a
+    assert (round(min(held_b), 2), round(max(held_b), 1)) == (b_lo, b_hi), held_b
+    assert (round(min(whole), 1), round(max(whole), 1)) == (w_lo, w_hi), whole
+    assert (round(min(after), 1), round(max(after), 1)) == (x_lo, x_hi), after
+    assert f"the alarm comes {raised_at.pop():.0f} s into a dry run" in PAGE and not raised_at
+    shown = sorted(f"{a}/{b}" for a, b in gammas)
+    assert f"(γ measured {shown[0]} to {shown[-1]};" in PAGE, shown
