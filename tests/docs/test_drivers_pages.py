@@ -96,3 +96,20 @@ def test_the_wiring_the_driver_index_gives_is_the_default_configuration_s():
     assert f"`oversampling` ({fields['oversampling'].default})" in page
     assert set(fields["oversampling_filter"].annotation.__args__) == {"median", "mean"}
     assert "`oversampling_filter` (`median` or `mean`)" in page
+
+
+def test_the_adam_page_s_defaults_and_bounds_are_the_driver_s():
+    """docs/drivers/adam.md: "`input_address` (1), `output_address` (2), `input_channels` (0-7), `output_channels`
+    (0-3)" and "`host_watchdog_s` (10), `safe_output_v` ([0, 0])"; the ADAM-4017+ on "its 4-20 mA range (range
+    code 07)"."""
+    from drivers.adam import INPUT_RANGE, INPUT_RANGES, AdamDriverSection
+
+    page, section, fields = _page("adam.md"), AdamDriverSection(kind="adam"), AdamDriverSection.model_fields
+    assert f"`input_address` ({section.input_address}), `output_address` ({section.output_address})" in page
+    for key, said in (("input_channels", "0-7"), ("output_channels", "0-3")):
+        item = fields[key].annotation.__args__[0].__metadata__[0].metadata
+        bounds = {type(m).__name__: m for m in item}
+        assert f"`{key}` ({said})" in page and f"{bounds['Ge'].ge}-{bounds['Le'].le}" == said
+    assert f"`host_watchdog_s` ({section.host_watchdog_s:g})" in page
+    assert f"`safe_output_v` ([{', '.join(f'{v:g}' for v in section.safe_output_v)}])" in page
+    assert f"its {INPUT_RANGES[INPUT_RANGE]} range (range code {INPUT_RANGE})" in page
