@@ -1,0 +1,69 @@
+"""What docs/live.md states as defaults and bounds of `qtsd live` is what the command and its server use, and
+the unit's exposure figure says which systemd and when (and is that systemd's figure)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PAGE = re.sub(r"\s+", " ", (ROOT / "docs" / "live.md").read_text())
+
+
+def test_the_defaults_the_page_gives_are_the_command_s():
+    """"the page on http://127.0.0.1:8080/, Foxglove on ws://127.0.0.1:8765"; "`--max-clients` (default 8) requests
+    in service, and apart from them `--max-streams` (default 16) page streams"."""
+    from qtsd.cli.main import build_parser
+
+    args = build_parser().parse_args(["live"])
+    assert f"the page on http://{args.http}/, Foxglove on ws://{args.listen}" in PAGE
+    assert f"`--max-clients` (default {args.max_clients}) requests in service" in PAGE
+    assert f"`--max-streams` (default {args.max_streams}) page streams" in PAGE
+    assert f"more than `--max-clients` requests (default {args.max_clients}) or `--max-streams` streams " \
+           f"(default {args.max_streams})" in PAGE
+
+
+def test_the_bounds_the_page_gives_are_the_server_s():
+    """"A request must arrive whole, head and body, within 5 s of its connection"; "one gate thread reads every
+    incoming request (at most 64 at a time; beyond that the oldest is dropped)"; "413: a request body over 4096
+    bytes"; "A page whose stream falls 64 updates behind is dropped"."""
+    from qtsd.live.http import MAX_BODY_BYTES, MAX_INCOMING, REQUEST_DEADLINE_S
+    from qtsd.live.state import STREAM_QUEUE
+
+    assert f"within {REQUEST_DEADLINE_S:g} s of its connection, however it drips" in PAGE
+    assert f"(at most {MAX_INCOMING} at a time; beyond that the oldest is dropped)" in PAGE
+    assert f"| 413 | a request body over {MAX_BODY_BYTES} bytes |" in PAGE
+    assert f"A page whose stream falls {STREAM_QUEUE} updates behind is dropped" in PAGE
+
+
+def test_the_trend_spans_are_the_page_s_with_15_minutes_the_default():
+    """"over 5, 15 (the default), 30 or 60 minutes of plant time" - the choices of the page qtsd live serves."""
+    html = (ROOT / "qtsd" / "live" / "page" / "index.html").read_text()
+    options = re.findall(r'<option value="(\d+)"( selected)?>', html)
+    minutes = [int(v) // 60 for v, _ in options]
+    (default,) = [int(v) // 60 for v, chosen in options if chosen]
+    assert minutes == [5, 15, 30, 60] and default == 15
+    assert "over 5, 15 (the default), 30 or 60 minutes of plant time" in PAGE
+
+
+@pytest.mark.slow
+def test_the_live_unit_s_exposure_is_what_that_systemd_version_says():
+    """"`systemd-analyze security --offline=yes` of systemd 252 rates it 1.1, "OK", on the 2-core sandbox on
+    2026-12-21 (its test holds it at 2.0 at most)" """
+    said = re.search(r"`systemd-analyze security --offline=yes` of systemd (\d+) rates it ([\d.]+), \"(\w+)\", "
+                     r"on the [\w -]+ on (\d{4}-\d\d-\d\d)", PAGE)
+    assert said, "the figure lost its version or its date"
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze is not installed here (Debian package systemd; .ci/run installs it)")
+    version = subprocess.run([tool, "--version"], capture_output=True, text=True, timeout=30).stdout.split()[1]
+    if version != said.group(1):
+        pytest.skip(f"systemd {version} here, the page's figure is systemd {said.group(1)}'s")
+    out = subprocess.run([tool, "security", "--offline=yes", str(ROOT / "systemd" / "qtsd-live.service")],
+                         capture_output=True, text=True, timeout=60).stdout
+    level = re.search(r"Overall exposure level for qtsd-live\.service: ([\d.]+) (\w+)", out)
+    assert level and (level.group(1), level.group(2)) == (said.group(2), said.group(3)), out[-500:]
