@@ -178,10 +178,10 @@ def test_the_path_check_finds_a_stale_path(stale, tmp_path):
     assert PATH.findall(f"see `{stale}`, not /etc/qtsd/qtsd.toml or /qtsd/cycle") == [stale]
 
 
-# The code's own comments and docstrings point at paths and sections too (issue 23: "No stale path anywhere"):
+# The code's (and the shipped configurations') own comments and docstrings point at paths and sections too (issue 23: "No stale path anywhere"):
 # a comment that sends a reader to a test file's old place at the top of tests/, or to a section README.md no
 # longer has (its sections moved into the site), is a map that lies.
-TREES = ["qtsd", "drivers", "systemd", "tests"]
+TREES = ["qtsd", "drivers", "systemd", "tests", "config"]
 # A page and the section the comment names on it: (docs/safety.md, "When the DAQ is lost").
 PAGE_SECTION = re.compile(r"(docs/[\w/-]+\.md),?\s+\(?\"([^\"]+)\"")
 # README.md named with a section, as the units do (README.md, then the heading in quotes).
@@ -192,8 +192,11 @@ README_AS_FILE = re.compile(r"README\.md\b|before the docs site|/README|README =
 
 def _comment_lines(path: Path) -> list[tuple[int, str]]:
     """The lines of a file's comments and docstrings: for Python by its tokens and syntax tree (a string in
-    code, like a test's deliberately stale example, is not a comment); for a unit or a C file every line."""
+    code, like a test's deliberately stale example, is not a comment); for TOML what follows a #; for a unit or a
+    C file every line."""
     text = path.read_text(errors="replace")
+    if path.suffix == ".toml":
+        return [(n, line.split("#", 1)[1]) for n, line in enumerate(text.splitlines(), 1) if "#" in line]
     if path.suffix != ".py":
         return list(enumerate(text.splitlines(), 1))
     lines = []
@@ -213,7 +216,7 @@ def _code_files() -> list[Path]:
     files = []
     for tree in TREES:
         files += [p for p in (ROOT / tree).rglob("*") if p.is_file() and "__pycache__" not in p.parts
-                  and p.suffix in {".py", ".c", ".h", ".service", ".rules", ".socket", ".conf"}]
+                  and p.suffix in {".py", ".c", ".h", ".service", ".rules", ".socket", ".conf", ".toml"}]
     return sorted(files)
 
 
