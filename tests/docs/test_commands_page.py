@@ -31,3 +31,14 @@ def test_without_a_config_qtsd_uses_what_config_sim_toml_spells_out(capsys):
     assert "Without CONFIG, qtsd uses the built-in defaults: the paper's rig and tuning, which `config/sim.toml` " \
            "spells out." in PAGE
     assert load_config(ROOT / "config" / "sim.toml") == Config()
+
+
+def test_the_bench_defaults_the_table_gives_are_the_parser_s():
+    """"a campaign of M runs (default 1,000)", "over 10,000 cycles at a 20 ms period", "(median, p99, worst of N
+    fresh processes, default 20)" """
+    from qtsd.cli.main import build_parser
+
+    args = build_parser().parse_args(["bench"])
+    assert f"a campaign of M runs (default {args.campaign_runs:,})" in PAGE
+    assert f"over {args.loop_cycles:,} cycles at a 20 ms period" in PAGE
+    assert f"worst of N fresh processes, default {args.cli_runs})" in PAGE
