@@ -3,7 +3,6 @@ itself, and nothing runs or is written; the spec's defaults are the page's."""
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import pytest

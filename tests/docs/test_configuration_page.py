@@ -4,7 +4,6 @@ and one line that names the keys. One case per rule, each breaking that rule alo
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import pytest
