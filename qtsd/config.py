@@ -12,13 +12,13 @@ import re
 import stat
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal, Union, get_args
 
-from pydantic import Discriminator, Field, Tag, ValidationError, model_validator
+from pydantic import BaseModel, Discriminator, Field, Tag, ValidationError, model_validator
 
 from drivers import driver_kinds, driver_section
 
-from qtsd.errors import ConfigError
+from qtsd.errors import ConfigError, did_you_mean
 from qtsd.plant.physics import TankParameters
 from qtsd.service.control_socket import DEFAULT_SOCKET_PATH
 from qtsd.section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts  # also taken from here (qtsd.sim.scenario)
@@ -461,8 +461,33 @@ def _short(value, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _problem(e: dict) -> str:
-    loc = list(e["loc"])
+def _models_in(annotation) -> list:
+    """The pydantic models an annotation holds (through Annotated, unions, lists and None)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for arg in get_args(annotation) for m in _models_in(arg)]
+
+
+def _keys_at(root, loc) -> list[str]:
+    """The keys the table at pydantic's ``loc`` may have, walked from the model ``root`` (for `did you mean`).
+
+    A part of ``loc`` that no model there has as a field is a union's tag (a driver's or an event's kind).
+    """
+    models = [root]
+    for part in loc:
+        if isinstance(part, int):
+            continue  # a list's index: the models are its items'
+        fields = [m.model_fields[part] for m in models if part in m.model_fields]
+        if fields:
+            models = [m for f in fields for m in _models_in(f.annotation)]
+        else:
+            models = [m for m in models if part in get_args(getattr(m.model_fields.get("kind"), "annotation", None))]
+    return [name for m in models for name in m.model_fields]
+
+
+def _problem(e: dict, root=None, shown=None) -> str:
+    """One problem of a validation error; ``shown`` turns pydantic's ``loc`` into the key the user reads."""
+    loc = list(shown(e["loc"]) if shown else e["loc"])
     if len(loc) >= 2 and loc[0] == "driver" and loc[1] in DRIVER_KINDS:
         del loc[1]  # the union's tag, not a key of the file
     key = ".".join(str(p) for p in loc) or "(top level)"
@@ -470,11 +495,17 @@ def _problem(e: dict) -> str:
     if e["type"] == "union_tag_invalid":
         given = e["input"].get("kind") if isinstance(e["input"], dict) else e["input"]
         if loc and loc[0] == "driver":
-            return f"`{key}.kind` = {_short(given)}: unknown driver kind; use one of {', '.join(DRIVER_KINDS)}"
+            return (f"`{key}.kind` = {_short(given)}: unknown driver kind; use one of {', '.join(DRIVER_KINDS)}"
+                    + did_you_mean(given, DRIVER_KINDS))
         expected = (e.get("ctx") or {}).get("expected_tags", "")
-        return f"`{key}.kind` = {_short(given)}: unknown kind; use one of {expected}"
+        return (f"`{key}.kind` = {_short(given)}: unknown kind; use one of {expected}"
+                + did_you_mean(given, re.findall(r"'([^']*)'", expected)))
     if e["type"] == "extra_forbidden":
-        return f"unknown key `{key}`"
+        hint = ""
+        if root is not None:
+            *table, name = loc
+            hint = did_you_mean(name, _keys_at(root, e["loc"][:-1]), "".join(f"{p}." for p in table))
+        return f"unknown key `{key}`{hint}"
     if e["type"] == "missing":
         return f"missing key `{key}`"
     if e["type"] == "value_error" and isinstance(e["input"], dict):
@@ -483,9 +514,13 @@ def _problem(e: dict) -> str:
     return f"`{key}` = {_short(e['input'])}: {msg}"
 
 
-def format_validation_error(err: ValidationError, where: str) -> str:
-    """One line: the problem, or the count and the first few (a huge file must not make a huge message)."""
-    problems = [_problem(e) for e in err.errors(include_url=False)[:MAX_PROBLEMS_SHOWN]]
+def format_validation_error(err: ValidationError, where: str, root=None, shown=None) -> str:
+    """One line: the problem, or the count and the first few (a huge file must not make a huge message).
+
+    ``root``: the model validated, so that an unknown key gets `did you mean`; ``shown``: pydantic's
+    ``loc`` as the file's key (a scenario numbers its entries from 1, qtsd.sim.scenario).
+    """
+    problems = [_problem(e, root, shown) for e in err.errors(include_url=False)[:MAX_PROBLEMS_SHOWN]]
     n = err.error_count()
     if n == 1:
         return f"{where}: {problems[0]}"
@@ -571,7 +606,7 @@ def parse_config(data: dict, where: str = "configuration") -> Config:
     try:
         return Config.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, where)) from None
+        raise ConfigError(format_validation_error(e, where, Config)) from None
 
 
 def load_config(path: str | Path | None) -> Config:

@@ -11,3 +11,16 @@ class ConfigError(QtsdError):
 
 class DesignError(ConfigError):
     """The configured model cannot give an offset-free controller (observability, controllability, ...)."""
+
+
+def did_you_mean(word: str, choices, prefix: str = "") -> str:
+    """``"; did you mean `x`?"`` for the choice closest to a mistyped ``word``, or "" when none is close.
+
+    ``prefix`` goes before the choice as shown (the table of a key: ``controller.``).
+
+    difflib's ratio at its default cutoff (0.6): a typo or a missing letter matches, a different word does not.
+    """
+    from difflib import get_close_matches  # only on the way to an error message
+
+    close = get_close_matches(str(word), [str(c) for c in choices], n=1)
+    return f"; did you mean `{prefix}{close[0]}`?" if close else ""

@@ -8,7 +8,8 @@ import math
 import sys
 from pathlib import Path
 
-from qtsd.errors import QtsdError
+from qtsd.cli.hints import Parser, misplaced_file, refuse_unknown_arguments
+from qtsd.errors import ConfigError, QtsdError
 
 
 def _positive(text: str) -> float:
@@ -256,7 +257,7 @@ def _cmd_plant(args) -> int:
 
 @functools.cache  # parsing does not change a parser; building one costs 30 ms (argparse's gettext look-ups)
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
+    p = Parser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
 
     c = sub.add_parser("check", help="validate a configuration and print the model and controller it gives")
@@ -444,7 +445,20 @@ def _refuse_overwriting_inputs(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        try:
+            return _main(argv)
+        finally:  # also after --help: a reader that has gone (`| head`) is found here, not at the exit
+            sys.stdout.flush()
+    except BrokenPipeError:
+        return _quiet_on_broken_pipe()
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = build_parser()
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        refuse_unknown_arguments(parser, args, extras)
     if args.command != "ctl":  # the operator's client reads no log, and loads nothing it does not run
         from qtsd.recording import reader as logs
 
@@ -452,6 +466,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _refuse_overwriting_inputs(args)
         return args.func(args)
+    except BrokenPipeError:
+        raise
+    except ConfigError as e:
+        print(f"qtsd {args.command}: {misplaced_file(args) or _one_line(str(e))}", file=sys.stderr)
+        return 2
     except QtsdError as e:
         print(f"qtsd {args.command}: {_one_line(str(e))}", file=sys.stderr)
         return 2
@@ -461,6 +480,23 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"qtsd {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+# `qtsd check | head -1`: the reader left, which is not an error. As a program killed by SIGPIPE (the
+# status a shell reports under `set -o pipefail`, 128 + 13); Python ignores SIGPIPE and raises instead.
+BROKEN_PIPE_STATUS = 141
+
+
+def _quiet_on_broken_pipe() -> int:
+    """Nothing more to say: stdout goes to /dev/null so that the exit's own flush cannot complain either.
+
+    The recipe of Python's documentation (library/signal.html, "Note on SIGPIPE").
+    """
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return BROKEN_PIPE_STATUS
 
 
 if __name__ == "__main__":

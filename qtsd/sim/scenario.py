@@ -213,11 +213,28 @@ DEFAULT_SCENARIO = Scenario(
 )
 
 
+def scenario_key(loc, data: dict) -> list:
+    """Pydantic's ``loc`` in a scenario as the key a campaign sets (qtsd.campaign.spec): entries from 1.
+
+    One numbering everywhere: ``setpoint.2`` is the second ``[[setpoint]]`` of the file, and
+    ``event.leak.1`` the first ``[[event]]`` of kind leak, in errors as in campaign keys and results.
+    From 1 because a TOML file shows no index: its reader counts the tables, first, second.
+    """
+    loc = list(loc)
+    if len(loc) < 2 or not isinstance(loc[1], int) or loc[0] not in ("setpoint", "event"):
+        return loc
+    if loc[0] == "event" and len(loc) >= 3 and isinstance(loc[2], str):  # (event, i, kind, ...): pydantic's tag
+        events = data.get("event") if isinstance(data.get("event"), list) else []
+        n = sum(isinstance(e, dict) and e.get("kind") == loc[2] for e in events[: loc[1]]) + 1
+        return ["event", loc[2], n, *loc[3:]]
+    return [loc[0], loc[1] + 1, *loc[2:]]
+
+
 def parse_scenario(data: dict, where: str = "scenario") -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, where)) from None
+        raise ConfigError(format_validation_error(e, where, Scenario, lambda loc: scenario_key(loc, data))) from None
 
 
 def load_scenario(path: str | Path | None, config: Config | None = None) -> Scenario:
