@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from qtsd.config import SimDriverSection, load_toml
-from qtsd.errors import ConfigError
+from qtsd.errors import ConfigError, did_you_mean
 
 MAX_RUNS = 1_000_000  # a spec that asks for more is a mistake (a million runs is days on a cluster)
 SPEC_KEYS = ("scenario", "config", "samples", "seed", "grid", "random")
@@ -152,6 +152,11 @@ def target_of(key: str, scenario_doc: dict, where, config_doc: dict | None = Non
         return Target("scenario", ("event", of_kind[n - 1], rest[0]), event_kind=kind)
     if head in ("seed", "duration_s") and len(parts) == 1:
         _fail(where, f'"{key}": not a parameter')
+    from qtsd.config import Config
+
+    if head not in Config.model_fields:
+        _fail(where, f'"{key}": `{head}` is neither `plant`, `setpoint`, `event` of the scenario nor a section of '
+                     "the configuration" + did_you_mean(head, ("plant", "setpoint", "event", *Config.model_fields)))
     why = _not_in_a_dry_run(key, config_doc or {})
     if why:
         _fail(where, f'"{key}": a campaign cannot vary it: {why}')
@@ -166,7 +171,7 @@ def _distribution(key: str, value, where) -> Distribution:
     unknown = [k for k in value if k not in DISTRIBUTIONS + ("min", "max")]
     if unknown:
         _fail(where, f"{name}: unknown field `{unknown[0]}`; a distribution is one of {', '.join(DISTRIBUTIONS)} "
-                     f"(normal may have min and max)")
+                     f"(normal may have min and max){did_you_mean(unknown[0], DISTRIBUTIONS + ('min', 'max'))}")
     if len(kinds) != 1:
         _fail(where, f"{name}: give exactly one of {', '.join(DISTRIBUTIONS)}")
     kind = kinds[0]
@@ -210,6 +215,19 @@ def _path(spec_path: Path, value, key: str) -> Path:
     return (spec_path.parent / value).resolve()
 
 
+def _refuse_swapped(path: Path, doc: dict, scenario_doc: dict, config_doc: dict) -> None:
+    """A configuration named as the base scenario, or the reverse, is refused as what it is."""
+    from qtsd.config import Config
+    from qtsd.sim.scenario import Scenario
+
+    scenario, config = set(Scenario.model_fields), set(Config.model_fields)
+    for key, base, kind, keys, other, others in (("scenario", scenario_doc, "scenario", scenario, "config", config),
+                                                 ("config", config_doc, "configuration", config, "scenario", scenario)):
+        if base and set(base) <= others and not set(base) <= keys:
+            _fail(path, f"`{key}` = {doc[key]!r} is a {'configuration' if other == 'config' else 'scenario'}, not a "
+                        f"{kind}; did you mean `{other} = {doc[key]!r}`?")
+
+
 def load_spec(path: str | Path) -> CampaignSpec:
     """The spec of ``path`` with its base documents read, or one ConfigError naming the key."""
     from qtsd.sim.scenario import DEFAULT_SCENARIO
@@ -218,11 +236,12 @@ def load_spec(path: str | Path) -> CampaignSpec:
     doc = load_toml(path)
     for key in doc:
         if key not in SPEC_KEYS:
-            _fail(path, f"unknown key `{key}`; a spec has {', '.join(SPEC_KEYS)}")
+            _fail(path, f"unknown key `{key}`; a spec has {', '.join(SPEC_KEYS)}{did_you_mean(key, SPEC_KEYS)}")
     scenario_path = _path(path, doc["scenario"], "scenario") if "scenario" in doc else None
     config_path = _path(path, doc["config"], "config") if "config" in doc else None
     scenario_doc = load_toml(scenario_path) if scenario_path else DEFAULT_SCENARIO.model_dump(exclude_none=True)
     config_doc = load_toml(config_path) if config_path else {}
+    _refuse_swapped(path, doc, scenario_doc, config_doc)
     samples, seed = doc.get("samples", 1), doc.get("seed", 0)
     if not (isinstance(samples, int) and not isinstance(samples, bool) and samples >= 1):
         _fail(path, f"`samples` = {samples!r}: must be a whole number of at least 1")

@@ -156,6 +156,11 @@ def run_live(args) -> int:
         raise QtsdError("--token-file goes with --allow-control")
     if args.log_dir is None and args.log is None:
         raise QtsdError("give the daemon's log: --log-dir DIR (its recorder.directory) or --log FILE")
+    # Not refused: the live view may start before the daemon's first run makes the directory; but a wrong
+    # path would wait for ever in silence, so it says so here and on the page (the follower's status).
+    if args.log_dir is not None and not Path(args.log_dir).exists():
+        print(f"qtsd live: warning: --log-dir {args.log_dir} does not exist (yet); waiting for the daemon to make "
+              "it (is the path its recorder.directory?)", file=sys.stderr, flush=True)
     for given in (args.log_dir, args.log):
         if given is not None and Path(given).exists() and not os.access(given, os.R_OK):
             raise QtsdError(f"{given}: cannot be read by this user")

@@ -136,12 +136,13 @@ class LogFollower:
                 start = next((p for p in reversed(files) if not self._no_cycles(p)), None)
             else:  # the first run since we started waiting: from its first file
                 start = next((p for p in files if p.parent == files[-1].parent and not self._no_cycles(p)), None)
+            missing = self.log_dir is not None and not self.log_dir.exists()
+            waiting = f"waiting for a log in {self.log_dir or self.log_file}" + (
+                f": {self.log_dir} does not exist (yet)" if missing else "")
             if start is not None:
                 self._open(start)
-            elif self._fresh_skips:
-                self._say(f"waiting for a log in {self.log_dir or self.log_file}")
-            else:
-                self.status = f"waiting for a log in {self.log_dir or self.log_file}"
+            elif self._fresh_skips or waiting != self.status:  # the page says what it waits for, once
+                self._say(waiting)
             return
         if self.log_file is not None:
             tail = self._tail  # the next run rewrote the file: a new one, a shorter one, or a closed one that changed
