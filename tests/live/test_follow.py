@@ -188,3 +188,22 @@ def test_qtsd_live_shows_the_last_cycle_before_a_file_killed_as_it_was_made(live
     assert state["file"] == str(killed)
     status = state["freshness"]["status"]
     assert empty.name in status and cut.name in status and "no cycles" in status, status
+
+
+def test_a_log_directory_that_does_not_exist_is_said_on_the_page_until_it_comes(tmp_path):
+    """Issue 24: `qtsd live --log-dir` on a wrong path waited in silence. The live view may start before the
+    daemon makes its directory, so it waits, saying so in its status (the page's freshness line)."""
+    from qtsd.live.follow import LogFollower
+
+    logs = tmp_path / "logs"
+    notes = []
+    follower = LogFollower(log_dir=logs, on_file=lambda f: None, on_message=lambda m: None, on_note=notes.append)
+    follower.poll()
+    follower._last_scan_s = -1e9  # the next poll looks again (a scan is every SCAN_EVERY_S)
+    follower.poll()
+    assert notes == [f"waiting for a log in {logs}: {logs} does not exist (yet)"]  # said once
+    logs.mkdir()
+    follower._last_scan_s = -1e9
+    follower.poll()
+    assert notes[-1] == f"waiting for a log in {logs}" and follower.status == notes[-1]
+    follower.close()

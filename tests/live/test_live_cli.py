@@ -192,3 +192,12 @@ def test_a_daemon_that_cannot_be_reached_is_a_502_with_the_reason(tmp_path):
     finally:
         server.shutdown()
         server.server_close()
+
+
+@pytest.mark.slow
+def test_live_on_a_log_directory_that_does_not_exist_says_so_and_waits_for_it(live_factory, tmp_path):
+    missing = tmp_path / "no-such-dir"
+    live = live_factory("--log-dir", str(missing))
+    assert f"qtsd live: warning: --log-dir {missing} does not exist (yet)" in live.output()
+    state = live.wait_for(lambda s: "does not exist" in s["freshness"]["status"] and s, 20, "the missing directory")
+    assert state["freshness"]["status"] == f"waiting for a log in {missing}: {missing} does not exist (yet)"
