@@ -120,13 +120,70 @@ def _probe_workers(client) -> int:
     return len(client.nthreads()) or 1
 
 
+class _Dispatch:
+    """The runs still to do, handed to Dask a few per worker at a time, and each finished one stored."""
+
+    def __init__(self, spec: CampaignSpec, out: Path, client, todo: list[int], logs: bool, store: ResultStore):
+        self.spec, self.out, self.client, self.logs, self.store = spec, out, client, logs, store
+        self.pending = iter(todo)
+        self.key_prefix = f"qtsd-campaign-{spec.fingerprint()[:12]}"
+        self.plans: dict = {}
+        self.counts = {"ok": 0, "failed": 0, "lost": 0}
+
+    def submit(self):
+        """The next run's future, or None when every run has been handed out."""
+        index = next(self.pending, None)
+        if index is None:
+            return None
+        p = runs.plan(self.spec, index)
+        _write_run_files(self.out, p)
+        self.plans[p.run_id] = p
+        from qtsd.campaign.worker import execute_run
+
+        return self.client.submit(execute_run, p.run_id, p.scenario_doc, p.config_doc, self.logs,
+                                  key=f"{self.key_prefix}-{p.run_id}", retries=RETRIES, pure=False)
+
+    def collect(self, future) -> None:
+        """A finished run's row (and its log) written, its future let go."""
+        row = _row_of(future, self.spec)
+        p = self.plans.pop(row["run_id"])
+        log = row.pop("_log", None)
+        if log is not None:
+            (self.out / "runs" / f"{p.run_id}.mcap").write_bytes(log)
+        self.store.append({"run_id": p.run_id, "index": p.index, "seed": p.seed,
+                           **{k: cell(v) for k, v in p.params.items()}, **row})
+        self.counts[row["status"]] += 1
+        future.release()
+
+    def run_all(self, n_workers: int, progress: Progress) -> int:
+        """Keep IN_FLIGHT_PER_WORKER runs per worker in flight until all are done; the workers seen at most."""
+        from distributed import as_completed
+
+        client = self.client
+        queue = as_completed([], with_results=False, loop=client.loop)
+        in_flight, checked_at = 0, 0.0
+        while True:
+            if time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
+                n_workers, checked_at = max(n_workers, len(client.nthreads())), time.perf_counter()
+            while in_flight < IN_FLIGHT_PER_WORKER * max(n_workers, 1):
+                future = self.submit()
+                if future is None:
+                    break
+                queue.add(future)
+                in_flight += 1
+            if in_flight == 0:
+                return n_workers
+            future = next(queue)
+            in_flight -= 1
+            self.collect(future)
+            progress.update()
+
+
 def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
                  logs: bool = False, force: bool = False, progress_stream=None, client=None) -> CampaignOutcome:
     """Run what DIR does not hold yet; ``client``: an existing distributed Client to use (and leave open)."""
     runs.check_all(spec)  # nothing runs unless every run is valid
     require_engine()
-    from distributed import as_completed
-
     store = ResultStore(out, spec, force)
     todo = [i for i in range(spec.total_runs) if store.done.get(runs.run_id(spec, i)) not in ("ok", "failed")]
     reused = spec.total_runs - len(todo)
@@ -137,53 +194,13 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
     try:
         if todo and own:
             client, cluster = _client(workers, scheduler)
-        if todo:
-            n_workers = _probe_workers(client)
-        else:
-            n_workers = 0
+        n_workers = _probe_workers(client) if todo else 0
         progress = Progress(spec.total_runs, reused, progress_stream)
-        pending = iter(todo)
-        key_prefix = f"qtsd-campaign-{spec.fingerprint()[:12]}"
-        plans: dict = {}
-
-        def submit():
-            index = next(pending, None)
-            if index is None:
-                return None
-            p = runs.plan(spec, index)
-            _write_run_files(out, p)
-            plans[p.run_id] = p
-            from qtsd.campaign.worker import execute_run
-
-            return client.submit(execute_run, p.run_id, p.scenario_doc, p.config_doc, logs,
-                                 key=f"{key_prefix}-{p.run_id}", retries=RETRIES, pure=False)
-
-        queue = as_completed([], with_results=False, loop=client.loop) if todo else None
-        in_flight, checked_at = 0, 0.0
         first_submit = time.perf_counter()
-        while queue is not None:
-            if time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
-                n_workers, checked_at = max(n_workers, len(client.nthreads())), time.perf_counter()
-            while in_flight < IN_FLIGHT_PER_WORKER * max(n_workers, 1):
-                future = submit()
-                if future is None:
-                    break
-                queue.add(future)
-                in_flight += 1
-            if in_flight == 0:
-                break
-            future = next(queue)
-            in_flight -= 1
-            row = _row_of(future, spec)
-            p = plans.pop(row["run_id"])
-            log = row.pop("_log", None)
-            if log is not None:
-                (out / "runs" / f"{p.run_id}.mcap").write_bytes(log)
-            store.append({"run_id": p.run_id, "index": p.index, "seed": p.seed,
-                          **{k: cell(v) for k, v in p.params.items()}, **row})
-            counts[row["status"]] += 1
-            future.release()
-            progress.update()
+        if todo:
+            dispatch = _Dispatch(spec, out, client, todo, logs, store)
+            n_workers = dispatch.run_all(n_workers, progress)
+            counts = dispatch.counts
         compute_s = time.perf_counter() - first_submit
         progress.update(0, final=True)
         store.write_tables()

@@ -123,16 +123,10 @@ def allowed_hosts(names: list[str] | None) -> tuple[str, ...]:
     return tuple(out)
 
 
-def run_live(args) -> int:
-    from qtsd.live.follow import LogFollower
-    from qtsd.live.foxglove import FoxgloveLive
+def _addresses(args):
+    """(ws_host, ws_port, http_host, http_port, the Host names answered): loopback unless --allow-remote."""
     from qtsd.live.guard import HostPolicy
-    from qtsd.live.http import Control, LiveHTTPServer
-    from qtsd.live.metrics import make_registry
-    from qtsd.live.state import LiveState
 
-    if args.new_token:
-        return write_new_token(args.new_token)
     ws_host, ws_port = parse_address(args.listen, "--listen")
     http_host, http_port = parse_address(args.http, "--http")
     # the address it binds is a name it answers too, if it is an address: a literal address cannot be rebound
@@ -144,16 +138,26 @@ def run_live(args) -> int:
                 raise QtsdError(f"{option} {host}: not a loopback address; add --allow-remote to serve other "
                                 "machines (anyone who reaches it sees the plant)")
             print(f"qtsd live: warning: {option} {host} serves other machines, not only this one", file=sys.stderr)
-    control = None
+    return ws_host, ws_port, http_host, http_port, hosts
+
+
+def _control(args):
+    """The page's control of the daemon (--allow-control, with its token), or None: read-only."""
+    from qtsd.live.http import Control
+
     if args.allow_control:
         if not args.token_file:
             raise QtsdError("--allow-control needs --token-file FILE (readable by the operators' group only)")
         from qtsd.cli.ctl import DEFAULT_SOCKET
 
         socket_path = args.socket or os.environ.get("QTSD_SOCKET") or DEFAULT_SOCKET
-        control = Control(read_token(args.token_file), socket_path)
-    elif args.token_file:
+        return Control(read_token(args.token_file), socket_path)
+    if args.token_file:
         raise QtsdError("--token-file goes with --allow-control")
+    return None
+
+
+def _check_log(args) -> None:
     if args.log_dir is None and args.log is None:
         raise QtsdError("give the daemon's log: --log-dir DIR (its recorder.directory) or --log FILE")
     # Not refused: the live view may start before the daemon's first run makes the directory; but a wrong
@@ -164,6 +168,34 @@ def run_live(args) -> int:
     for given in (args.log_dir, args.log):
         if given is not None and Path(given).exists() and not os.access(given, os.R_OK):
             raise QtsdError(f"{given}: cannot be read by this user")
+
+
+def _follow_until_stopped(follower) -> None:
+    """Poll the log every POLL_S until SIGTERM or SIGINT."""
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while not stop.is_set():
+            started = time.monotonic()
+            follower.poll()
+            stop.wait(max(0.0, POLL_S - (time.monotonic() - started)))
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def run_live(args) -> int:
+    from qtsd.live.follow import LogFollower
+    from qtsd.live.foxglove import FoxgloveLive
+    from qtsd.live.http import LiveHTTPServer
+    from qtsd.live.metrics import make_registry
+    from qtsd.live.state import LiveState
+
+    if args.new_token:
+        return write_new_token(args.new_token)
+    ws_host, ws_port, http_host, http_port, hosts = _addresses(args)
+    control = _control(args)
+    _check_log(args)
 
     state = LiveState(control=control is not None)
     foxglove = FoxgloveLive(ws_host, ws_port)
@@ -189,20 +221,12 @@ def run_live(args) -> int:
     print(f"qtsd live: page http://{host}:{http.server_address[1]}/ metrics http://{host}:{http.server_address[1]}"
           f"/metrics Foxglove ws://{ws_host}:{foxglove.port} following {args.log_dir or args.log}"
           f"{' (control allowed)' if control else ' (read-only)'}", flush=True)
-
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        while not stop.is_set():
-            started = time.monotonic()
-            follower.poll()
-            stop.wait(max(0.0, POLL_S - (time.monotonic() - started)))
+        _follow_until_stopped(follower)
     finally:
         http.stopping.set()
         http.shutdown()
         http.server_close()
         foxglove.close()
         follower.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     return 0

@@ -103,24 +103,93 @@ def _link(target: str, link: Path) -> None:
         raise QtsdError(f"{link}: cannot create the link: {e.strerror or e}") from None
 
 
-def run_plant(args, scenario: Scenario, config: Config) -> None:
+def _rig_of(args, scenario: Scenario, config: Config) -> EmulatedRig:
+    """The emulated rig that the command line asks for, or QtsdError naming the option."""
     if args.speed <= 0:
         raise QtsdError(f"--speed must be > 0, got {args.speed:g}")
     input_range = getattr(args, "input_range", "07").upper()
     if input_range not in INPUT_RANGES:
         raise QtsdError(f"--input-range {input_range!r}: not an ADAM-4017+ range code ({', '.join(INPUT_RANGES)})")
-    rig = EmulatedRig(scenario, config, speed=args.speed, watchdog_dialect=getattr(args, "watchdog_dialect", "X0X1"),
-                      input_range=input_range)
-    late_s, over_range = getattr(args, "late_replies_s", None), getattr(args, "over_range", None)
-    faults_from_s, faults_on = getattr(args, "faults_from_s", None), False
+    return EmulatedRig(scenario, config, speed=args.speed, watchdog_dialect=getattr(args, "watchdog_dialect", "X0X1"),
+                       input_range=input_range)
+
+
+def _plant_log(path: str | None, config: Config, scenario: Scenario):
+    """The recorder of the plant's true state (``--log``), or None."""
+    if not path:
+        return None
+    from qtsd.recording.writer import Recorder
+
+    recorder = Recorder(path, time.time_ns(), run_metadata(config, "none (plant side)", scenario=scenario))
+    recorder.commit()  # as the daemon's: what is committed survives a SIGKILL
+    return recorder
+
+
+class _PlantSide:
+    """One run of the plant on its line: the bus served, the faults begun, the watchdog and the state logged."""
+
+    def __init__(self, rig: EmulatedRig, recorder, fd: int, path: str, args):
+        self.rig, self.recorder, self.fd, self.path = rig, recorder, fd, path
+        self.late_s, self.over_range = getattr(args, "late_replies_s", None), getattr(args, "over_range", None)
+        self.late_module = getattr(args, "late_module", "both")
+        self.faults_from_s, self.faults_on = getattr(args, "faults_from_s", None), False
+        self.logged, self.tripped = 0, False  # the plant's states logged so far: the next is due at logged * LOG_PERIOD_S
+
+    def serve_line(self) -> None:
+        """The modules' turn: a request read and answered, late replies sent, the watchdog's clock moved."""
+        rig, fd = self.rig, self.fd
+        ready, _, _ = select.select([fd], [], [], 0.02)
+        if ready:
+            try:
+                data = os.read(fd, 4096)
+            except OSError as e:
+                raise QtsdError(f"{self.path}: the line failed: {e.strerror or e}") from None
+            reply = rig.bus.feed(data)
+            if reply:
+                os.write(fd, reply)
+        late = rig.bus.take_due()
+        if late:
+            os.write(fd, late)
+        rig.bus.tick()
+
+    def begin_faults_when_due(self, t: float, asked: bool) -> None:
+        """--late-replies-s and --over-range from --faults-from-s on, or from SIGUSR1 (``asked``)."""
+        begin = asked or (self.faults_from_s is not None and t >= self.faults_from_s)
+        if self.faults_on or not (self.late_s or self.over_range) or not begin:
+            return
+        self.faults_on = True
+        what = self.rig.begin_faults(self.late_s, self.late_module, self.over_range)
+        if self.recorder:
+            self.recorder.event(t, "faults_on", f"faults on: replies of {what['late_module']} late by "
+                                f"{what['late_replies_s'] or 0:g} s, over-range inputs: {what['over_range'] or 'no'}",
+                                what)
+        print(f"qtsd plant: t={t:.1f} s: faults on: {what}", flush=True)
+
+    def watch_watchdog(self, t: float) -> None:
+        """Say when the ADAM-4024's watchdog expires (the host went silent) and when the host is back."""
+        if self.rig.ao.watchdog_tripped == self.tripped:
+            return
+        self.tripped = self.rig.ao.watchdog_tripped
+        what = ("host silent: watchdog expired, outputs at their emergency-stop data" if self.tripped
+                else "host back: pumps driven again")
+        print(f"qtsd plant: t={t:.1f} s: {what}", flush=True)
+        if self.recorder:
+            self.recorder.event(t, "watchdog_tripped" if self.tripped else "watchdog_cleared", what)
+            self.recorder.commit()
+
+    def log_state_when_due(self, t: float) -> None:
+        rig = self.rig
+        if self.recorder and rig.time.monotonic() >= rig.time.deadline(self.logged):
+            self.recorder.write("/qtsd/sim/plant", t, rig.plant.plant_state())
+            self.recorder.commit()  # once a second: a killed plant loses at most the last second
+            self.logged += 1 + rig.time.missed_after(self.logged)  # absolute deadlines: a late state is not caught up
+
+
+def run_plant(args, scenario: Scenario, config: Config) -> None:
+    rig = _rig_of(args, scenario, config)
     duration_s = args.duration_s if args.duration_s is not None else scenario.duration_s
     fd, path, close_line = _open_line(args)  # first: a missing port must not leave a log behind
-    recorder = None
-    if args.log:
-        from qtsd.recording.writer import Recorder
-
-        recorder = Recorder(args.log, time.time_ns(), run_metadata(config, "none (plant side)", scenario=scenario))
-        recorder.commit()  # as the daemon's: what is committed survives a SIGKILL
+    recorder = _plant_log(args.log, config, scenario)
     link = Path(args.link) if args.link else None
     stop = {"now": False}
 
@@ -144,43 +213,13 @@ def run_plant(args, scenario: Scenario, config: Config) -> None:
         if recorder:
             recorder.event(0.0, "start", f"simulated ADAM plant on {path}", {"port": path})
             recorder.commit()
-        logged, tripped = 0, False  # the plant's states logged so far: the next is due at logged * LOG_PERIOD_S
+        side = _PlantSide(rig, recorder, fd, path, args)
         while not stop["now"] and rig.t_s() < duration_s:
-            ready, _, _ = select.select([fd], [], [], 0.02)
-            if ready:
-                try:
-                    data = os.read(fd, 4096)
-                except OSError as e:
-                    raise QtsdError(f"{path}: the line failed: {e.strerror or e}") from None
-                reply = rig.bus.feed(data)
-                if reply:
-                    os.write(fd, reply)
-            late = rig.bus.take_due()
-            if late:
-                os.write(fd, late)
-            rig.bus.tick()
+            side.serve_line()
             t = rig.t_s()
-            begin = stop.get("faults") or (faults_from_s is not None and t >= faults_from_s)
-            if not faults_on and (late_s or over_range) and begin:
-                faults_on = True
-                what = rig.begin_faults(late_s, getattr(args, "late_module", "both"), over_range)
-                if recorder:
-                    recorder.event(t, "faults_on", f"faults on: replies of {what['late_module']} late by "
-                                   f"{what['late_replies_s'] or 0:g} s, over-range inputs: {what['over_range'] or 'no'}",
-                                   what)
-                print(f"qtsd plant: t={t:.1f} s: faults on: {what}", flush=True)
-            if rig.ao.watchdog_tripped != tripped:
-                tripped = rig.ao.watchdog_tripped
-                what = ("host silent: watchdog expired, outputs at their emergency-stop data" if tripped
-                        else "host back: pumps driven again")
-                print(f"qtsd plant: t={t:.1f} s: {what}", flush=True)
-                if recorder:
-                    recorder.event(t, "watchdog_tripped" if tripped else "watchdog_cleared", what)
-                    recorder.commit()
-            if recorder and rig.time.monotonic() >= rig.time.deadline(logged):
-                recorder.write("/qtsd/sim/plant", t, rig.plant.plant_state())
-                recorder.commit()  # once a second: a killed plant loses at most the last second
-                logged += 1 + rig.time.missed_after(logged)  # absolute deadlines: a late state is not caught up
+            side.begin_faults_when_due(t, bool(stop.get("faults")))
+            side.watch_watchdog(t)
+            side.log_state_when_due(t)
     except KeyboardInterrupt:
         pass
     finally:

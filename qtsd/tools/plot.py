@@ -91,35 +91,16 @@ def draw_flow_limits(ax, limits) -> None:
     ax.plot([], [], "k:", linewidth=1, label="flow limits (12)")
 
 
-def figure_of_run(run, title: str = ""):
-    """The matplotlib Figure of one run (the caller saves or inspects it)."""
-    plt = pyplot()
-    from matplotlib.patches import Patch
-
-    cycles = run.cycles
-    if not cycles:
-        raise QtsdError(f"{title or 'the log'}: no cycles to plot")
-    lim = run.config.limits
-    t = np.array([c["t_s"] for c in cycles], float)
-    levels_mm = field_array(cycles, "levels_m", 4) * 1e3
-    setpoint_mm = field_array(cycles, "setpoint_m", 2) * 1e3
-    auto = np.array([c.get("mode") == Mode.AUTO for c in cycles])
-    setpoint_mm[~auto] = np.nan  # a setpoint is tracked only in auto mode
-    flows_mls = field_array(cycles, "pump_flow_m3s", 2) * 1e6
-    disturbance_mm = field_array(cycles, "disturbance_m", 4) * 1e3
-    # C_d d: zero but for the output and mixed disturbance models (observer.disturbance_model), whose
-    # estimate sits on the measured levels; older logs have no such field
-    output_mm = field_array(cycles, "output_disturbance_m", 4) * 1e3
-
-    fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True)
-    ax = axes[0]
+def _levels_panel(ax, t, levels_mm, setpoint_mm) -> None:
     for idx, col, colour in ((1, 0, "tab:blue"), (3, 1, "tab:green")):
         ax.plot(t, levels_mm[:, idx], color=colour, linewidth=1, label=f"h{idx + 1} measured")
         if np.isfinite(setpoint_mm[:, col]).any():
             ax.plot(t, setpoint_mm[:, col], "--", color=colour, linewidth=1.5, label=f"h{idx + 1} setpoint")
     ax.set_title("Controlled levels: T2 and T4 against their setpoints")
     ax.set_ylabel("level [mm]")
-    ax = axes[1]
+
+
+def _upper_tanks_panel(ax, t, levels_mm, lim) -> None:
     for idx, colour in ((0, "tab:purple"), (2, "tab:brown")):
         ax.plot(t, levels_mm[:, idx], color=colour, linewidth=1, label=f"h{idx + 1} measured")
     for value in (lim.level_min_m, lim.level_max_m):
@@ -127,13 +108,17 @@ def figure_of_run(run, title: str = ""):
     ax.plot([], [], "k:", linewidth=1, label="level limits")
     ax.set_title("Upper tanks: T1 and T3 against the level limits")
     ax.set_ylabel("level [mm]")
-    ax = axes[2]
+
+
+def _pumps_panel(ax, t, flows_mls, lim) -> None:
     ax.step(t, flows_mls[:, 0], where="post", color="tab:blue", label="pump A q1")
     ax.step(t, flows_mls[:, 1], where="post", color="tab:green", label="pump B q2")
     draw_flow_limits(ax, lim)
     ax.set_title("Pump commands against the flow limits")
     ax.set_ylabel("flow [ml/s]")
-    ax = axes[3]
+
+
+def _disturbance_panel(ax, t, disturbance_mm, output_mm) -> None:
     if np.isfinite(disturbance_mm).any():
         for i in range(4):
             line, = ax.plot(t, disturbance_mm[:, i], linewidth=1, label=f"d{i + 1}")
@@ -147,9 +132,13 @@ def figure_of_run(run, title: str = ""):
     ax.set_ylabel("disturbance [mm]")
     ax.set_xlabel("time since start [s]")
 
-    shaded = bands(run)
+
+def _bands_and_legends(axes, run) -> None:
+    """The fault and mode bands on every panel, and the legends (the bands' in the first panel's)."""
+    from matplotlib.patches import Patch
+
     proxies = []
-    for kind, intervals in shaded.items():
+    for kind, intervals in bands(run).items():
         for a in axes:
             for start, end in intervals:
                 a.axvspan(start, end, color=BAND_COLOURS[kind], alpha=0.25, linewidth=0)
@@ -162,6 +151,30 @@ def figure_of_run(run, title: str = ""):
     if proxies:
         axes[0].legend(handles=axes[0].get_legend_handles_labels()[0] + proxies, loc="best",
                        fontsize="small", ncol=3)
+
+
+def figure_of_run(run, title: str = ""):
+    """The matplotlib Figure of one run (the caller saves or inspects it)."""
+    plt = pyplot()
+    cycles = run.cycles
+    if not cycles:
+        raise QtsdError(f"{title or 'the log'}: no cycles to plot")
+    lim = run.config.limits
+    t = np.array([c["t_s"] for c in cycles], float)
+    levels_mm = field_array(cycles, "levels_m", 4) * 1e3
+    setpoint_mm = field_array(cycles, "setpoint_m", 2) * 1e3
+    auto = np.array([c.get("mode") == Mode.AUTO for c in cycles])
+    setpoint_mm[~auto] = np.nan  # a setpoint is tracked only in auto mode
+    # C_d d: zero but for the output and mixed disturbance models (observer.disturbance_model), whose
+    # estimate sits on the measured levels; older logs have no such field
+    output_mm = field_array(cycles, "output_disturbance_m", 4) * 1e3
+
+    fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True)
+    _levels_panel(axes[0], t, levels_mm, setpoint_mm)
+    _upper_tanks_panel(axes[1], t, levels_mm, lim)
+    _pumps_panel(axes[2], t, field_array(cycles, "pump_flow_m3s", 2) * 1e6, lim)
+    _disturbance_panel(axes[3], t, field_array(cycles, "disturbance_m", 4) * 1e3, output_mm)
+    _bands_and_legends(axes, run)
     duration = t[-1] - t[0] if len(t) > 1 else 0.0
     fig.suptitle(f"{title}  ({len(cycles)} cycles, {duration:.0f} s, controller {run.metadata.get('controller', '?')})")
     fig.tight_layout()

@@ -148,90 +148,112 @@ def _state_of(record: dict):
                     "target_levels_m": target if _finite_list(target) else None}
 
 
+class _Replay:
+    """The controller run again over a log's records in order, and what it takes to compare the commands."""
+
+    def __init__(self, controller, period_s: float, losses):
+        self.controller, self.period_s, self.losses = controller, period_s, losses
+        self.previous = None
+        self.replayed, self.diffs, self.times = [], [], []
+        self.coasted = self.resets = 0
+        self.flagged = False  # the records carry controller_reset themselves
+        self.started_event = False  # a start event came before the first cycle: the log begins at the run's start
+        self.need_state = False  # the next record's step depends on cycles the log does not hold
+        self.started_from = None
+        self.gaps = []
+
+    def event(self, message: dict) -> None:
+        if message.get("kind") == "start":
+            self.started_event = True
+        if message.get("kind") == "controller_reset" and not self.flagged:
+            self.controller.reset()
+            self.resets += 1
+
+    def cycle(self, message: dict) -> None:
+        previous = self.previous
+        if previous is None and not _begins_the_run(message, self.started_event, self.period_s):
+            self.need_state = True
+        elif previous is not None and (gap := _gap(previous, message, self.period_s, self.losses)):
+            self.gaps.append((previous["t_s"], message["t_s"], *gap))
+            self.need_state = True
+        if self.need_state:
+            self._resume(message)
+            return
+        self._step(message)
+        if "controller_reset" in message:
+            self.flagged = True
+            if message["controller_reset"]:
+                self.controller.reset()
+                self.resets += 1
+        self.controller.between_cycles()  # where the runner ran it: after the cycle, outside its compute_s
+        self.previous = message
+
+    def _resume(self, message: dict) -> None:
+        """A record whose step needed what the log lost: kept as recorded, its state resumed when it has one."""
+        state = _state_of(message)
+        self.replayed.append(dict(message))  # not compared
+        if state is not None:
+            positional, keywords = state
+            self.controller.resume_from(*positional, **keywords)
+            self.need_state = False
+            if self.started_from is None and not self.gaps:
+                self.started_from = message["t_s"]
+        self.previous = message
+        if message.get("controller_reset"):
+            self.controller.reset()
+            self.need_state = False
+        if "controller_reset" in message:
+            self.flagged = True
+
+    def _step(self, message: dict) -> None:
+        """The controller's step on the record's measurement, compared with the recorded command."""
+        # the record says what the controller was told; older logs: the previous record's flows
+        applied = _applied(message["previous_flows_m3s"]) if "previous_flows_m3s" in message else \
+            _previous_flows(self.previous)
+        if message.get("qp_status") == "not_run":
+            self.controller.coast(applied)
+            self.coasted += 1
+            self.replayed.append(dict(message))
+            return
+        t0 = time.perf_counter()
+        result = self.controller.step(message.get("estimator_levels_m", message["levels_m"]), message["setpoint_m"],
+                                      applied, _restarted(message))
+        self.replayed.append(_replayed_record(message, result, time.perf_counter() - t0))
+        recorded = message.get("controller_flows_m3s")
+        if recorded is not None:
+            self.diffs.append(np.asarray(result.flows_m3s, dtype=float) - np.asarray(recorded, dtype=float))
+            self.times.append(message["t_s"])
+
+    def report(self, source: str, same: bool, kind: str, wall_s: float) -> ReplayReport:
+        d = np.array(self.diffs).reshape(-1, 2)
+        differs = np.any(np.abs(d) > DETERMINISM_TOLERANCE_M3S, axis=1)
+        if len(d):
+            max_abs, mean_abs, mean = np.abs(d).max(axis=0), np.abs(d).mean(axis=0), d.mean(axis=0)
+        else:
+            max_abs = mean_abs = mean = np.zeros(2)
+        return ReplayReport(
+            source=source, same_config=same, controller=kind, cycles=len(self.replayed), compared=len(d),
+            coasted=self.coasted, resets=self.resets, max_abs_diff_m3s=tuple(max_abs.tolist()),
+            mean_abs_diff_m3s=tuple(mean_abs.tolist()), mean_diff_m3s=tuple(mean.tolist()),
+            differing_cycles=int(differs.sum()),
+            first_difference_s=float(np.asarray(self.times)[differs][0]) if differs.any() else None,
+            wall_s=wall_s, replayed=self.replayed, started_from_s=self.started_from, gaps=self.gaps,
+        )
+
+
 def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayReport:
     """Replay ``run`` with ``config`` (None: the recorded configuration)."""
     same = config is None or config == run.config
     config = config or run.config
     kind = run.controller if same else config.controller.kind
-    controller = build_controller(config, kind)
-    period_s = run.config.controller.period_s
-    previous = None
-    replayed, diffs, times = [], [], []
-    coasted = resets = 0
-    flagged = False  # the records carry controller_reset themselves
-    started_event = False  # a start event came before the first cycle: the log begins at the run's start
-    need_state = False  # the next record's step depends on cycles the log does not hold
-    started_from = None
-    gaps = []
+    replaying = _Replay(build_controller(config, kind), run.config.controller.period_s, run.losses)
     started = time.perf_counter()
     for topic, message in run.messages:
         if topic == "/qtsd/event":
-            if message.get("kind") == "start":
-                started_event = True
-            if message.get("kind") == "controller_reset" and not flagged:
-                controller.reset()
-                resets += 1
-            continue
-        if topic != "/qtsd/cycle":
-            continue
-        if previous is None and not _begins_the_run(message, started_event, period_s):
-            need_state = True
-        elif previous is not None and (gap := _gap(previous, message, period_s, run.losses)):
-            gaps.append((previous["t_s"], message["t_s"], *gap))
-            need_state = True
-        if need_state:
-            state = _state_of(message)
-            replayed.append(dict(message))  # not compared: its step needed what the log lost
-            if state is not None:
-                positional, keywords = state
-                controller.resume_from(*positional, **keywords)
-                need_state = False
-                if started_from is None and not gaps:
-                    started_from = message["t_s"]
-            previous = message
-            if message.get("controller_reset"):
-                controller.reset()
-                need_state = False
-            if "controller_reset" in message:
-                flagged = True
-            continue
-        # the record says what the controller was told; older logs: the previous record's flows
-        applied = _applied(message["previous_flows_m3s"]) if "previous_flows_m3s" in message else _previous_flows(previous)
-        if message.get("qp_status") == "not_run":
-            controller.coast(applied)
-            coasted += 1
-            replayed.append(dict(message))
-        else:
-            t0 = time.perf_counter()
-            result = controller.step(message.get("estimator_levels_m", message["levels_m"]), message["setpoint_m"],
-                                     applied, _restarted(message))
-            replayed.append(_replayed_record(message, result, time.perf_counter() - t0))
-            recorded = message.get("controller_flows_m3s")
-            if recorded is not None:
-                diffs.append(np.asarray(result.flows_m3s, dtype=float) - np.asarray(recorded, dtype=float))
-                times.append(message["t_s"])
-        if "controller_reset" in message:
-            flagged = True
-            if message["controller_reset"]:
-                controller.reset()
-                resets += 1
-        controller.between_cycles()  # where the runner ran it: after the cycle, outside its compute_s
-        previous = message
-    wall = time.perf_counter() - started
-    d = np.array(diffs).reshape(-1, 2)
-    differs = np.any(np.abs(d) > DETERMINISM_TOLERANCE_M3S, axis=1)
-    if len(d):
-        max_abs, mean_abs, mean = np.abs(d).max(axis=0), np.abs(d).mean(axis=0), d.mean(axis=0)
-    else:
-        max_abs = mean_abs = mean = np.zeros(2)
-    return ReplayReport(
-        source=source, same_config=same, controller=kind, cycles=len(replayed), compared=len(d),
-        coasted=coasted, resets=resets, max_abs_diff_m3s=tuple(max_abs.tolist()),
-        mean_abs_diff_m3s=tuple(mean_abs.tolist()), mean_diff_m3s=tuple(mean.tolist()),
-        differing_cycles=int(differs.sum()),
-        first_difference_s=float(np.asarray(times)[differs][0]) if differs.any() else None,
-        wall_s=wall, replayed=replayed, started_from_s=started_from, gaps=gaps,
-    )
+            replaying.event(message)
+        elif topic == "/qtsd/cycle":
+            replaying.cycle(message)
+    return replaying.report(source, same, kind, time.perf_counter() - started)
 
 
 def write_replay_log(path, run: Run, report: ReplayReport, config: Config) -> None:
