@@ -30,6 +30,8 @@ WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many worker
 
 @dataclass
 class CampaignOutcome:
+    """What a campaign command did: runs reused, computed, failed and lost, and how long it took."""
+
     total: int
     reused: int
     computed: int

@@ -41,6 +41,8 @@ def cell(value):
 
 
 class ResultStore:
+    """A campaign directory's results: the rows kept as runs finish, and the tables written from them."""
+
     def __init__(self, out: Path, spec: CampaignSpec, force: bool):
         self.out, self.spec = Path(out), spec
         self.lines_path = self.out / LINES

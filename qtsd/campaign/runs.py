@@ -21,6 +21,8 @@ from qtsd.errors import ConfigError
 
 @dataclass
 class RunPlan:
+    """One run of a campaign: its id, seed and parameters, and the scenario and configuration they make."""
+
     run_id: str
     index: int
     seed: int  # the scenario's seed

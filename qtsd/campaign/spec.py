@@ -53,6 +53,8 @@ class Target:
 
 @dataclass(frozen=True)
 class Distribution:
+    """A ``[random]`` key's distribution: uniform, loguniform, normal (perhaps truncated) or choice."""
+
     kind: str  # one of DISTRIBUTIONS
     args: tuple  # uniform/loguniform: (low, high); normal: (mean, std); choice: the values
     low: float = -math.inf  # normal only: truncated to [low, high]
@@ -69,6 +71,8 @@ class Distribution:
 
 @dataclass
 class CampaignSpec:
+    """A campaign spec as read: its base documents, grid, distributions and where each key writes."""
+
     path: Path
     scenario_path: Path | None
     config_path: Path | None

@@ -45,8 +45,10 @@ def refuse_unknown_arguments(parser: argparse.ArgumentParser, args, extras: list
         outer = {o: a for a in here._actions for o in a.option_strings} if deeper else {}
         option = word if word in outer else (did_you_mean(word, outer).split("`") + ["", ""])[1]
         if not hint and option:
-            given = option if outer[option].nargs == 0 else f"{option} {outer[option].metavar or outer[option].dest.upper()}"
-            hint = f"; `{option}` is an option of `{here.prog}`: give it before {args.op} (`{here.prog} {given} {args.op}`)"
+            action = outer[option]
+            given = option if action.nargs == 0 else f"{option} {action.metavar or action.dest.upper()}"
+            hint = (f"; `{option}` is an option of `{here.prog}`: give it before {args.op} "
+                    f"(`{here.prog} {given} {args.op}`)")
     last.error(f"unrecognized arguments: {' '.join(extras)}{hint}")
 
 

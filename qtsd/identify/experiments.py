@@ -33,6 +33,8 @@ class Phase:
 
 @dataclass(frozen=True)
 class Experiment:
+    """An identification experiment of Section II.B: the set-up, and the keys it identifies."""
+
     kind: str
     identifies: str  # the configuration keys it gives
     setup: str  # what the operator does to the rig before starting, in words
@@ -131,6 +133,8 @@ def _setup(truth: PlantTruth, kind: str) -> PlantTruth:
 
 @dataclass(frozen=True)
 class Plan:
+    """An experiment as it will run: the rig set up, its phases of pump flows, the sampling period."""
+
     experiment: Experiment
     scenario: Scenario  # the rig as set up, with the truth of the simulated plant
     phases: list[Phase]

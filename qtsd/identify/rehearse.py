@@ -31,6 +31,8 @@ from qtsd.identify.experiments import Plan, plan
 
 @dataclass
 class Rehearsal:
+    """What a rehearsal of an experiment did: its plan, cycles and the true levels at the end."""
+
     plan: Plan
     cycles: int
     final_levels_m: tuple[float, float, float, float]  # the true plant at the end

@@ -24,6 +24,8 @@ from qtsd.identify.fits import CONFIDENCE
 
 @dataclass
 class Identification:
+    """The fits of a set of experiment logs, and the configuration and logs they come from."""
+
     results: dict[str, Result]
     base: Config  # the configuration recorded in the first log: where the rest comes from
     base_source: str

@@ -59,6 +59,8 @@ class LogFile:
 
 @dataclass
 class LogMessage:
+    """One message of the followed log, as logged and as decoded, with when the follower read it."""
+
     topic: str
     log_time_ns: int
     data: bytes  # the JSON as logged (the Foxglove server sends it on unchanged)

@@ -21,6 +21,8 @@ BACKLOG = 256  # messages per client; the SDK drops the oldest beyond it
 
 
 class FoxgloveLive:
+    """The Foxglove WebSocket server of ``qtsd live``: the log's channels and messages, passed on as logged."""
+
     def __init__(self, host: str, port: int):
         self._context = foxglove.Context()
         try:

@@ -305,6 +305,8 @@ class _RequestBytes(io.RawIOBase):
 
 
 class Handler(BaseHTTPRequestHandler):
+    """One HTTP request of ``qtsd live``: the page, its stream, /metrics and the control posts."""
+
     server: LiveHTTPServer
     timeout = SOCKET_TIMEOUT_S
 

@@ -71,6 +71,8 @@ class Subscriber:
 
 
 class LiveState:
+    """What ``qtsd live`` knows of the plant from the log: the last cycle, limits, alarms and freshness."""
+
     def __init__(self, control: bool = False):
         self._lock = threading.Lock()
         self.control = control

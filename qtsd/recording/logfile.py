@@ -63,6 +63,8 @@ class Loss:
 
 @dataclass
 class RawMessage:
+    """One MCAP message record as read from the file, not yet decoded."""
+
     channel_id: int
     sequence: int
     log_time: int
@@ -72,6 +74,8 @@ class RawMessage:
 
 @dataclass
 class WalkedFile:
+    """What a walk through an MCAP file found: its schemas, channels, metadata, messages and losses."""
+
     path: Path
     schemas: dict[int, tuple[str, str, bytes]] = field(default_factory=dict)  # id: name, encoding, data
     channels: dict[int, tuple[str, str, int, dict]] = field(default_factory=dict)  # id: topic, enc, schema, meta

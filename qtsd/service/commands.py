@@ -29,16 +29,22 @@ MAX_ALARM_NAME = 64  # the longest alarm key is ~25 characters (sensor_out_of_ra
 
 @dataclass(frozen=True)
 class Status:
+    """``status``: the daemon's levels, setpoints, mode, alarms and trips."""
+
     pass
 
 
 @dataclass(frozen=True)
 class SetSetpoint:
+    """``setpoint``: new levels for h2 and h4, already checked to be a feasible steady state."""
+
     setpoint_m: tuple[float, float]
 
 
 @dataclass(frozen=True)
 class SetMode:
+    """``mode``: auto, manual (with flows, or holding the present ones) or safe."""
+
     mode: str
     flows_m3s: tuple[float, float] | None  # manual only; None = hold what the pumps get now (bumpless)
     warning: str | None = None
@@ -46,11 +52,15 @@ class SetMode:
 
 @dataclass(frozen=True)
 class ResetTrip:
+    """``reset``: an operator's reset of a latched high-high trip, of one tank or of all."""
+
     tank: str | None  # None: every latched trip
 
 
 @dataclass(frozen=True)
 class Acknowledge:
+    """``ack``: an operator's acknowledgement of one alarm, or of every one that waits."""
+
     alarm: str | None  # None: every alarm that waits for an acknowledgement
 
 

@@ -47,6 +47,8 @@ class _Client:
 
 
 class ControlServer:
+    """The daemon's control socket: bounded, non-blocking clients, served from the loop's waits."""
+
     def __init__(self, path: str | Path, mode: str, group: str | None, max_request_bytes: int, max_clients: int,
                  idle_s: float, handle: Callable[[dict], dict], selector: selectors.BaseSelector,
                  log: Callable[..., None]):

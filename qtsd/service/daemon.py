@@ -66,6 +66,8 @@ MIN_PERIOD_WALL_S = 0.01
 
 @dataclass
 class Options:
+    """How ``qtsd run`` was asked to run: speed, log, socket, cycles (the command line's, not the file's)."""
+
     speed: float = 1.0
     log_path: str | None = None  # one MCAP file
     log_dir: str | None = None  # or a directory: a file per run, named by its UTC start time
@@ -77,6 +79,8 @@ class Options:
 
 
 class Daemon:
+    """``qtsd run``: the runner on the monotonic clock, with its start-up checks, socket, signals and shutdown."""
+
     def __init__(self, config: Config, driver: Driver, options: Options, log, metadata: dict[str, str],
                  notifier: Notifier | None = None, monotonic=time.monotonic, scenario=None):
         self.config = config

@@ -12,6 +12,8 @@ import socket
 
 
 class Notifier:
+    """systemd's notify socket: READY, STOPPING, the status line and the watchdog's pings."""
+
     def __init__(self, environ=os.environ):
         address = environ.get("NOTIFY_SOCKET", "")
         self.address = "\0" + address[1:] if address.startswith("@") else address

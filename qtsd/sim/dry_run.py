@@ -35,6 +35,8 @@ AVAILABILITY_BAND_M = 0.001  # both controlled true levels within 1 mm of their 
 
 @dataclass
 class SegmentSummary:
+    """How one setpoint segment of a dry run went: its offset, ripple and IAE, and the safety layer's interventions."""
+
     start_s: float
     end_s: float
     setpoint_m: tuple[float, float]
@@ -62,6 +64,8 @@ class SegmentSummary:
 
 @dataclass
 class RunSummary:
+    """A dry run's figures: each segment's, the worst limit violations, the solver's failures."""
+
     controller: str
     segments: list[SegmentSummary]
     worst_level_violation_m: float  # how far any true level went outside the level limits (0: never)

@@ -133,7 +133,8 @@ class _PlantSide:
         self.late_s, self.over_range = getattr(args, "late_replies_s", None), getattr(args, "over_range", None)
         self.late_module = getattr(args, "late_module", "both")
         self.faults_from_s, self.faults_on = getattr(args, "faults_from_s", None), False
-        self.logged, self.tripped = 0, False  # the plant's states logged so far: the next is due at logged * LOG_PERIOD_S
+        # the plant's states logged so far (the next is due at logged * LOG_PERIOD_S); the watchdog as last seen
+        self.logged, self.tripped = 0, False
 
     def serve_line(self) -> None:
         """The modules' turn: a request read and answered, late replies sent, the watchdog's clock moved."""

@@ -29,6 +29,8 @@ Pump = Annotated[int, Field(ge=1, le=2)]
 
 
 class Strict(BaseModel):
+    """The base of every scenario table: no unknown key, no inf or nan, no text or boolean for a number."""
+
     # As the configuration: no inf or nan, no string or boolean taken for a number.
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
@@ -54,6 +56,8 @@ class PlantTruth(Strict):
 
 
 class Setpoint(Strict):
+    """From ``at_s`` on, the levels of T2 and T4 the controller is asked to hold."""
+
     at_s: Time
     h2_m: Annotated[float, Field(gt=0, le=10.0)]
     h4_m: Annotated[float, Field(gt=0, le=10.0)]
@@ -128,6 +132,8 @@ Event = Annotated[
 
 
 class Scenario(Strict):
+    """A dry run's script: its length and seed, the plant's truth, the setpoints and the events."""
+
     duration_s: Annotated[float, Field(ge=PERIOD_MIN_S, le=DURATION_MAX_S)] = 1500.0
     seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0  # numpy's generators take a non-negative seed
     plant: PlantTruth = PlantTruth()

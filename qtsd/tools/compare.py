@@ -30,6 +30,8 @@ MODELS = ("state", "input", "output")  # those that need no matrices: `mixed` is
 
 @dataclass
 class LabelledRun:
+    """One controller's dry run in a comparison, under the label its table and figure give it."""
+
     label: str  # "mpc", "mpc (input)", "lqr"
     summary: RunSummary
     # per segment: the safety layer decided the pumps in some cycle of its last 100 s (not the controller)

@@ -42,6 +42,8 @@ DETERMINISM_TOLERANCE_M3S = 1e-9  # the issue's bound; PIQP at its tolerances re
 
 @dataclass
 class ReplayReport:
+    """What a replay found: how many commands were compared, and how far they differ from the log's."""
+
     source: str
     same_config: bool  # replayed with the recorded configuration
     controller: str

@@ -155,7 +155,7 @@ def test_sim_command_prints_summary_and_writes_log(tmp_path, capsys):
 
 @pytest.mark.parametrize("body, needle", [
     ("duration_s = 100\n[[setpoint]]\nat_s = 0\nh2_m = 0.09\nh4_m = 0.07\n[[event]]\nkind = 'flood'\nat_s = 1\n",
-     "event.0"),
+     "`event.1.kind` = 'flood'"),  # numbered from 1, as campaign keys are (the first [[event]])
     ("duration_s = -5\n", "duration_s"),
     ("duration_s = 100\n[plant]\ngamma_c = 0.3\n", "gamma_c"),
     ("duration_s = 100\n[[setpoint]]\nat_s = 50\nh2_m = 0.09\nh4_m = 0.07\n", "at_s = 0"),
@@ -238,7 +238,8 @@ SCENARIO_BOUNDS = [
      "tank top"),
     ({"event": [{"kind": "sensor_bias", "at_s": 1, "channel": 1, "bias_m": -1.01}]},
      {"event": [{"kind": "sensor_bias", "at_s": 1, "channel": 1, "bias_m": -1.0}]}, "bias_m"),
-    ({"event": [{"kind": "daq_error", "at_s": 1, "duration_s": 1.1e7}]}, None, "event.0.daq_error.duration_s"),
+    ({"event": [{"kind": "daq_error", "at_s": 1, "duration_s": 1.1e7}]}, None,
+     "event.daq_error.1.duration_s"),  # the campaign key of the first daq_error event
     ({"event": [{"kind": "daq_error", "at_s": 1.1e7, "duration_s": 1}]}, None, "at_s"),
     ({"seed": 2**63}, {"seed": 2**63 - 1}, "seed"),
     ({"duration_s": 0.09}, {"duration_s": 0.1}, "duration_s"),

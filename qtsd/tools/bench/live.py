@@ -117,73 +117,95 @@ def _percentiles(latencies: list[float]) -> str:
             f"worst {a.max() * 1e3:.0f} ms over {len(a)} cycles")
 
 
-def run_live_bench(cycles: int = 150, service_s: float = 60.0) -> None:
-    from qtsd.live.follow import LogFollower
+def _banner(live: subprocess.Popen, out: Path) -> tuple[str, str]:
+    """qtsd live's page and Foxglove addresses, from its first line (QtsdError if it does not start)."""
+    deadline = time.monotonic() + 60
+    while not (m := re.search(r"page (http://\S+)/ .* Foxglove (ws://\S+)", out.read_text())):
+        if live.poll() is not None or time.monotonic() > deadline:
+            raise QtsdError(f"qtsd live did not start: {out.read_text()[-300:]}")
+        time.sleep(0.05)
+    return m.group(1), m.group(2)
 
+
+class _CommitWatch:
+    """When each cycle reached the disk: the log followed from a thread of its own, as qtsd live does."""
+
+    def __init__(self, logs: Path):
+        from qtsd.live.follow import LogFollower
+
+        self.committed: dict[int, float] = {}
+        self._follower = LogFollower(log_dir=logs, on_file=lambda f: None, on_message=self._seen)
+        self.stop = threading.Event()
+        threading.Thread(target=self._watch, daemon=True).start()
+
+    def _seen(self, msg) -> None:
+        if msg.topic == "/qtsd/cycle":
+            self.committed[msg.log_time_ns] = msg.received_s
+
+    def _watch(self) -> None:
+        while not self.stop.is_set():
+            self._follower.poll()
+            time.sleep(WATCH_S)
+
+    def latencies(self, arrived: dict) -> list[float]:
+        return [arrived[k] - t for k, t in self.committed.items() if k in arrived]
+
+
+def _latency_run(work: Path, logs: Path, cycles: int, clients: _Clients, watch: _CommitWatch, started: list) -> None:
+    """A fast run (speed 20): from each committed cycle to the Foxglove client and to each page."""
+    print(f"qtsd live: {cycles} cycles at a 200 ms wall period (speed 20), 1 Foxglove client, 2 pages")
+    daemon = _start(["run", "--speed", "20", "--cycles", str(cycles), "--log-dir", str(logs),
+                     "--socket", str(work / "ctl.sock")], work / "run1.out")
+    started.append(daemon)
+    if daemon.wait(cycles * 0.2 + 120) != 0:
+        raise QtsdError(f"qtsd run exited {daemon.returncode}: {(work / 'run1.out').read_text()[-300:]}")
+    time.sleep(1.0)
+    print("  commit -> Foxglove client: " + _percentiles(watch.latencies(clients.ws_at)))
+    for i in range(2):
+        print(f"  commit -> page {i + 1}:          " + _percentiles(watch.latencies(clients.page_at[i])))
+
+
+def _cpu_run(work: Path, logs: Path, service_s: float, live: subprocess.Popen, watch: _CommitWatch,
+             started: list) -> None:
+    """A run in real time at the 4 s period: the share of a core qtsd live takes."""
+    n = max(2, int(service_s / 4.0) + 1)
+    daemon = _start(["run", "--cycles", str(n), "--log-dir", str(logs), "--socket", str(work / "ctl.sock")],
+                    work / "run2.out")
+    started.append(daemon)
+    while not watch.committed and daemon.poll() is None:
+        time.sleep(0.05)  # from the first cycle on: the start-up of `qtsd run` is not live's cost
+    cpu0, t0 = _cpu_s(live.pid), time.monotonic()
+    daemon.wait(n * 4.0 + 120)
+    cpu1, t1 = _cpu_s(live.pid), time.monotonic()
+    share = (cpu1 - cpu0) / (t1 - t0)
+    print(f"  4 s period, real time, {len(watch.committed)} cycles, 3 clients: qtsd live used "
+          f"{share * 100:.2f} % of one core ({(cpu1 - cpu0) * 1e3:.0f} ms CPU in {t1 - t0:.0f} s)")
+
+
+def run_live_bench(cycles: int = 150, service_s: float = 60.0) -> None:
     with tempfile.TemporaryDirectory(prefix="qtsd-bench-live-") as tmp:
         work = Path(tmp)
         logs = work / "logs"
         live = _start(["live", "--log-dir", str(logs), "--http", "127.0.0.1:0", "--listen", "127.0.0.1:0"],
                       work / "live.out")
-        daemon = None
+        started = [live]  # stopped at the end, whatever happens
         try:
-            deadline = time.monotonic() + 60
-            while not (m := re.search(r"page (http://\S+)/ .* Foxglove (ws://\S+)", (work / "live.out").read_text())):
-                if live.poll() is not None or time.monotonic() > deadline:
-                    raise QtsdError(f"qtsd live did not start: {(work / 'live.out').read_text()[-300:]}")
-                time.sleep(0.05)
-            clients = _Clients(m.group(1), m.group(2))
-            committed: dict[int, float] = {}
-
-            def seen(msg):
-                if msg.topic == "/qtsd/cycle":
-                    committed[msg.log_time_ns] = msg.received_s
-
-            watcher = LogFollower(log_dir=logs, on_file=lambda f: None, on_message=seen)
-            stop_watch = threading.Event()
-
-            def watch():
-                while not stop_watch.is_set():
-                    watcher.poll()
-                    time.sleep(WATCH_S)
-
-            threading.Thread(target=watch, daemon=True).start()
+            clients = _Clients(*_banner(live, work / "live.out"))
+            watch = _CommitWatch(logs)
             for connected in clients.connected:  # every client is there before the first cycle
                 if not connected.wait(60):
                     raise QtsdError("a client of qtsd live could not connect within 60 s")
-            print(f"qtsd live: {cycles} cycles at a 200 ms wall period (speed 20), 1 Foxglove client, 2 pages")
-            daemon = _start(["run", "--speed", "20", "--cycles", str(cycles), "--log-dir", str(logs),
-                             "--socket", str(work / "ctl.sock")], work / "run1.out")
-            if daemon.wait(cycles * 0.2 + 120) != 0:
-                raise QtsdError(f"qtsd run exited {daemon.returncode}: {(work / 'run1.out').read_text()[-300:]}")
-            time.sleep(1.0)
-
-            def latencies(arrived: dict) -> list[float]:
-                return [arrived[k] - t for k, t in committed.items() if k in arrived]
-
-            print("  commit -> Foxglove client: " + _percentiles(latencies(clients.ws_at)))
-            for i in range(2):
-                print(f"  commit -> page {i + 1}:          " + _percentiles(latencies(clients.page_at[i])))
-            committed.clear()
+            _latency_run(work, logs, cycles, clients, watch, started)
+            watch.committed.clear()
             for d in (clients.ws_at, *clients.page_at):
                 d.clear()
-            n = max(2, int(service_s / 4.0) + 1)
-            daemon = _start(["run", "--cycles", str(n), "--log-dir", str(logs), "--socket", str(work / "ctl.sock")],
-                            work / "run2.out")
-            while not committed and daemon.poll() is None:
-                time.sleep(0.05)  # from the first cycle on: the start-up of `qtsd run` is not live's cost
-            cpu0, t0 = _cpu_s(live.pid), time.monotonic()
-            daemon.wait(n * 4.0 + 120)
-            cpu1, t1 = _cpu_s(live.pid), time.monotonic()
-            share = (cpu1 - cpu0) / (t1 - t0)
-            print(f"  4 s period, real time, {len(committed)} cycles, 3 clients: qtsd live used "
-                  f"{share * 100:.2f} % of one core ({(cpu1 - cpu0) * 1e3:.0f} ms CPU in {t1 - t0:.0f} s)")
+            _cpu_run(work, logs, service_s, live, watch, started)
             print("  targets (issue 14): p99 within 500 ms; under 2 % of a core")
-            stop_watch.set()
+            watch.stop.set()
             clients.stop.set()
         finally:
-            for p in (daemon, live):
-                if p is not None and p.poll() is None:
+            for p in reversed(started):
+                if p.poll() is None:
                     p.terminate()
                     try:
                         p.wait(15)
