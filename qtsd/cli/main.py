@@ -466,8 +466,6 @@ def _main(argv: list[str] | None) -> int:
     try:
         _refuse_overwriting_inputs(args)
         return args.func(args)
-    except BrokenPipeError:
-        raise
     except ConfigError as e:
         print(f"qtsd {args.command}: {misplaced_file(args) or _one_line(str(e))}", file=sys.stderr)
         return 2
@@ -475,7 +473,9 @@ def _main(argv: list[str] | None) -> int:
         print(f"qtsd {args.command}: {_one_line(str(e))}", file=sys.stderr)
         return 2
     except OSError as e:  # an output file or directory that cannot be written
-        print(f"qtsd {args.command}: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        if isinstance(e, BrokenPipeError) and _stdout_gone():
+            raise  # the reader of our output left: not an error (main)
+        print(f"qtsd {args.command}: {f'{e.filename}: ' if e.filename else ''}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"qtsd {args.command}: interrupted", file=sys.stderr)
@@ -487,6 +487,20 @@ def _main(argv: list[str] | None) -> int:
 BROKEN_PIPE_STATUS = 141
 
 
+def _stdout_gone() -> bool:
+    """Whether stdout is a pipe that nobody reads any more (Linux's poll says POLLERR for its writer), so that
+    a broken pipe elsewhere (a socket, a child's pipe) stays an error that is said."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):  # not a file (a test's capture)
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(events & select.POLLERR for _, events in poller.poll(0))
+
+
 def _quiet_on_broken_pipe() -> int:
     """Nothing more to say: stdout goes to /dev/null so that the exit's own flush cannot complain either.
 
@@ -494,8 +508,12 @@ def _quiet_on_broken_pipe() -> int:
     """
     import os
 
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        return BROKEN_PIPE_STATUS
     devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, sys.stdout.fileno())
+    os.dup2(devnull, fd)
     return BROKEN_PIPE_STATUS
 
 

@@ -260,6 +260,19 @@ def test_help_into_a_reader_that_has_gone_is_quiet(argv):
     assert r.stderr == "" and r.returncode in (0, 141), r.stderr
 
 
+def test_a_broken_pipe_that_is_not_stdout_is_an_error_that_is_said(capsys, monkeypatch):
+    """Only a reader of stdout that left is quiet: a socket or a child's pipe that breaks is said, exit 2."""
+    import errno
+
+    import qtsd.tools.check
+
+    def breaks(*_):
+        raise BrokenPipeError(errno.EPIPE, "Broken pipe")
+
+    monkeypatch.setattr(qtsd.tools.check, "describe", breaks)
+    assert refused(capsys, ["check", LAB]) == "qtsd check: Broken pipe"
+
+
 # --- a daemon refused for a busy socket ---------------------------------------------------------
 
 
