@@ -150,7 +150,9 @@ def target_of(key: str, scenario_doc: dict, where, config_doc: dict | None = Non
             _fail(where, f'"{key}": an event key is `event.KIND.NAME` (the first event of KIND) or `event.KIND.N.NAME`')
         of_kind = [i for i, e in enumerate(scenario_doc.get("event", [])) if isinstance(e, dict) and e.get("kind") == kind]
         if n > len(of_kind):
-            _fail(where, f'"{key}": the base scenario has {len(of_kind)} event(s) of kind {kind!r}')
+            kinds = {e.get("kind") for e in scenario_doc.get("event", []) if isinstance(e, dict)}
+            _fail(where, f'"{key}": the base scenario has {len(of_kind)} event(s) of kind {kind!r}'
+                         + (did_you_mean(kind, sorted(map(str, kinds)), "event.") if not of_kind else ""))
         if rest[0] == "kind":
             _fail(where, f'"{key}": an event\'s kind is not a parameter')
         return Target("scenario", ("event", of_kind[n - 1], rest[0]), event_kind=kind)

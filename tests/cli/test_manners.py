@@ -202,10 +202,14 @@ def test_the_second_leak_is_event_leak_2_in_a_scenario_error_and_in_a_campaign_k
     ('[random]\n"plant.gamma_a" = { unifrom = [0.1, 0.2] }\n', "unknown field `unifrom`"),
     ('[grid]\n"plant.gama_a" = [0.2]\n', "unknown key `plant.gama_a`; did you mean `plant.gamma_a`?"),
     ('[grid]\n"controller.horizn" = [10]\n', "unknown key `controller.horizn`; did you mean `controller.horizon`?"),
+    ('scenario = "{leaks}"\n[grid]\n"event.laek.area_m2" = [1e-6]\n',
+     "the base scenario has 0 event(s) of kind 'laek'; did you mean `event.leak`?"),
 ])
 def test_a_mistyped_campaign_key_gets_did_you_mean(capsys, tmp_path, spec_text, hint):
+    leaks = tmp_path / "leaks.toml"
+    leaks.write_text(EVENTS.format(field="area_m2"))
     spec = tmp_path / "spec.toml"
-    spec.write_text(spec_text)
+    spec.write_text(spec_text.replace("{leaks}", str(leaks)))
     err = refused(capsys, ["campaign", spec, "--out", tmp_path / "out"])
     assert hint in err, err
     if "unifrom" in spec_text:
