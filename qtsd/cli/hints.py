@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from qtsd.errors import QtsdError, did_you_mean
+from qtsd.errors import QtsdError, closest, did_you_mean
 
 CONFIGURATION, SCENARIO, SPEC = "configuration", "scenario", "campaign spec"
 
@@ -43,7 +43,7 @@ def refuse_unknown_arguments(parser: argparse.ArgumentParser, args, extras: list
     if word.startswith("-"):
         hint = did_you_mean(word, [o for a in last._actions for o in a.option_strings])
         outer = {o: a for a in here._actions for o in a.option_strings} if deeper else {}
-        option = word if word in outer else (did_you_mean(word, outer).split("`") + ["", ""])[1]
+        option = word if word in outer else closest(word, outer)
         if not hint and option:
             action = outer[option]
             given = option if action.nargs == 0 else f"{option} {action.metavar or action.dest.upper()}"
