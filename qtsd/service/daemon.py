@@ -144,6 +144,13 @@ class Daemon:
     def start(self) -> None:
         """Start-up checks, then READY: driver open, outputs safe, every channel read and checked."""
         c = self.config
+        path = self.options.socket_path if self.options.socket_path is not None else (
+            os.environ.get("QTSD_SOCKET") or c.service.socket_path)
+        svc = c.service
+        # The socket first: it is what makes one daemon per plant. A start refused because another qtsd serves
+        # it has touched neither that plant's DAQ (no safe outputs written under the running one) nor its log.
+        self.server = ControlServer(path, svc.socket_mode, svc.socket_group, svc.max_request_bytes, svc.max_clients,
+                                    svc.client_idle_s, self.handle, self._sel, self._log_error)
         safe = volts_for_flow(c.safety.safe_flows_m3s, c.pumps)
         try:
             self.driver.open()
@@ -159,12 +166,6 @@ class Daemon:
         self.cycle.applied_flows_m3s = tuple(c.safety.safe_flows_m3s)
         self.cycle.outputs_held_v = list(safe)  # acknowledged above
         self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
-        path = self.options.socket_path if self.options.socket_path is not None else (
-            os.environ.get("QTSD_SOCKET") or c.service.socket_path)
-        s = c.service
-        # The socket before the log: a start refused because another qtsd serves it leaves no empty log behind.
-        self.server = ControlServer(path, s.socket_mode, s.socket_group, s.max_request_bytes, s.max_clients,
-                                    s.client_idle_s, self.handle, self._sel, self._log_error)
         self.recorder = self.runner.recorder = self._open_recorder()
         self._install_signals()
         scheduling = self._realtime(c.service.realtime_priority)
