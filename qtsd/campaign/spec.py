@@ -224,7 +224,7 @@ def _path(spec_path: Path, value, key: str) -> Path:
 def _refuse_swapped(path: Path, doc: dict, scenario_doc: dict, config_doc: dict) -> None:
     """A configuration named as the base scenario, or the reverse, is refused as what it is."""
     from qtsd.config import Config
-    from qtsd.sim.scenario import Scenario
+    from qtsd.scenario import Scenario
 
     scenario, config = set(Scenario.model_fields), set(Config.model_fields)
     for key, base, kind, keys, other, others in (("scenario", scenario_doc, "scenario", scenario, "config", config),
@@ -236,7 +236,7 @@ def _refuse_swapped(path: Path, doc: dict, scenario_doc: dict, config_doc: dict)
 
 def load_spec(path: str | Path) -> CampaignSpec:
     """The spec of ``path`` with its base documents read, or one ConfigError naming the key."""
-    from qtsd.sim.scenario import DEFAULT_SCENARIO
+    from qtsd.scenario import DEFAULT_SCENARIO
 
     path = Path(path)
     doc = load_toml(path)

@@ -56,7 +56,7 @@ def file_kind(path) -> str | None:
     """Configuration, scenario or campaign spec, by the file's top-level keys; None if it is not plainly one."""
     from qtsd.campaign.spec import SPEC_KEYS
     from qtsd.config import Config, load_toml
-    from qtsd.sim.scenario import Scenario
+    from qtsd.scenario import Scenario
 
     try:
         keys = set(load_toml(path))

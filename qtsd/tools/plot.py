@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from qtsd.errors import QtsdError
-from qtsd.runtime.mode import Mode
+from qtsd.mode import Mode
 from qtsd.recording.reader import field_array, read_run
 
 BAND_COLOURS = {"fault": "tab:red", "trip": "tab:orange", "alarm": "gold"}
@@ -80,7 +80,7 @@ def pyplot():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise QtsdError("plots need matplotlib: pip install 'qtsd[plot]'") from None
+        raise QtsdError("plots need matplotlib: pip install '.[plot]' in the qtsd clone") from None
     return plt
 
 

@@ -17,7 +17,7 @@ from helpers.fuzz_toml import run_cli
 
 from qtsd.config import load_config
 from qtsd.sim.dry_run import run_scenario
-from qtsd.sim.scenario import load_scenario
+from qtsd.scenario import load_scenario
 
 RUNS = 8  # GRID_SPEC: 2 x 2 grid points x 2 samples
 
@@ -139,7 +139,7 @@ def test_without_dask_the_command_says_what_to_install(tmp_path, monkeypatch):
     spec = write_spec(tmp_path, 'scenario = "short.toml"\n')
     status, _, err, escaped = run_cli(["campaign", str(spec), "--out", str(tmp_path / "o")])
     assert escaped is None and status == 2 and len(err.strip().splitlines()) == 1
-    assert err.startswith("qtsd campaign: qtsd campaign needs Dask and pyarrow") and "pip install 'qtsd[campaign]'" in err
+    assert err.startswith("qtsd campaign: qtsd campaign needs Dask and pyarrow") and "pip install '.[campaign]' in the qtsd clone" in err
 
 
 def test_progress_is_a_bar_on_a_terminal():

@@ -14,7 +14,7 @@ from drivers import make_driver
 from qtsd.config import load_config
 from qtsd.errors import QtsdError
 from qtsd.service.daemon import Daemon, Options
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 
 
 class Watched:

@@ -12,7 +12,7 @@ import numpy as np
 from qtsd.config import load_config
 from qtsd.control import OffsetFreeMpc
 from qtsd.plant.physics import integrate
-from qtsd.sim.scenario import DEFAULT_SCENARIO
+from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.sim.dry_run import run_scenario
 
 
@@ -100,7 +100,7 @@ def run_bench(config_path, cycles: int) -> None:
     print(f"QP alone, PIQP (update + solve, every step's QP): {_stats(piqp_s)}")
     osqp_s = _time_osqp(ctl, problems)
     if osqp_s is None:
-        print("QP alone, OSQP: not installed (pip install 'qtsd[bench]')")
+        print("QP alone, OSQP: not installed (pip install '.[bench]' in the qtsd clone)")
     else:
         print(f"QP alone, OSQP (update + solve, eps 1e-6): {_stats(osqp_s)}")
         print(f"  OSQP / PIQP time ratio: median {np.median(osqp_s) / np.median(piqp_s):.2f}, "
@@ -265,7 +265,7 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     step from the operating point to 142.5/100 mm, with each linearisation, noise-free.
     """
     from qtsd.config import parse_config
-    from qtsd.sim.scenario import parse_scenario
+    from qtsd.scenario import parse_scenario
 
     config = load_config(config_path)
     data = config.model_dump()

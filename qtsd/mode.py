@@ -1,7 +1,8 @@
 """The output modes: who decides what reaches the pumps.
 
 A ``str`` enum, so a mode compares, prints and serialises as its name: the
-log, the status and the control protocol hold the same strings as before.
+log, the status and the control protocol hold the same strings as before. At the ground of the layers:
+the safety layer decides the mode, the runtime and `qtsd ctl` name it.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from enum import StrEnum
 
 
 class Mode(StrEnum):
+    """Who decides what reaches the pumps; the value is the name the log and the protocol use."""
+
     AUTO = "auto"  # the controller
     MANUAL = "manual"  # the operator's flows
     SAFE = "safe"  # the safe flows, acknowledged by the driver
