@@ -87,6 +87,7 @@ _SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxdict = 2, 3, 3
 
 
 def shown(value) -> str:
+    """A value of a request as an error message shows it: short, whatever its size."""
     if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 128:
         return f"an integer of {int(value.bit_length() * math.log10(2)) + 1} digits"  # repr() refuses > 4300
     return _SHOWN.repr(value)
@@ -135,6 +136,7 @@ def _name_fault(name) -> str:
 
 
 def parse(request: dict, config: Config):
+    """The typed command of a control-socket request, or ValueError naming what is wrong with it."""
     cmd = request.get("cmd")
     if not isinstance(cmd, str) or cmd not in COMMANDS:
         raise ValueError(f"unknown cmd {shown(cmd)}: expected one of {', '.join(COMMANDS)}")
