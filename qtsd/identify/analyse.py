@@ -335,22 +335,15 @@ def _wall_noise_map(t: np.ndarray, speed: np.ndarray, slope: float, g: float) ->
     return np.hstack([np.eye(n) - through_speed, through_speed])
 
 
-def fit_pumps(series: list[Series], pump: str) -> list[Result]:
-    """The flow per volt and zero-flow voltage of pump A or B from the rise of the rig's water.
-
-    With both outlets shut no water leaves the rig, so sum(A_i h_i) rises at
-    exactly the pump's flow, whatever the splits and the wall holes do. Over
-    the steps at drive voltages V_s: volume = b_s + (k V_s + c) (t - t_s),
-    one intercept per step and one line q(V) = k V + c for all of them:
-    k is the flow per volt, V0 = -c / k the zero-flow voltage.
-    """
+def _pump_stretches(series: list[Series], pump: str, areas_m2: np.ndarray):
+    """The stretches of a pump test: (steps of pump ``pump`` alone, stretches with both stopped, the highest
+    drive of each stopped pump), each checked for an overflow, and a still rig for standing water."""
     j = "AB".index(pump)
     kind = f"pump-{pump.lower()}"
     steps, still = [], []
     stopped_v: dict[str, float] = {}
-    A = np.array(series[0].config.model.tank_areas_m2)  # one rig
     for s in series:
-        volume = s.levels_m @ A  # NaN where any sensor failed
+        volume = s.levels_m @ areas_m2  # NaN where any sensor failed
         usable = 0
         for st in stretches(s):
             rows = st.rows[np.isfinite(volume[st.rows])]
@@ -361,8 +354,8 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
             t = s.t_s[rows]
             if st.flows_m3s == (0.0, 0.0):
                 trend = line_fit(t, volume[rows]).slope
-                fall = -trend.value * np.ptp(t) / A.sum()
-                if fall > max(STILL_DRIFT_M, 4 * trend.std_error * np.ptp(t) / A.sum()):
+                fall = -trend.value * np.ptp(t) / areas_m2.sum()
+                if fall > max(STILL_DRIFT_M, 4 * trend.std_error * np.ptp(t) / areas_m2.sum()):
                     raise QtsdError(f"{s.where}: the water in the rig fell by {fall * 1e3:.1f} mm in {np.ptp(t):.0f} s "
                                     f"with both pumps stopped; shut the outlets of T2 and T4 for {kind}")
                 still.append((t - t[0], volume[rows], np.ones(len(rows))))
@@ -372,10 +365,11 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
                 steps.append((t - t[0], volume[rows], st.output_v[j]))
         if usable == 0:
             raise QtsdError(f"{s.where}: no cycle with all four levels readable; {kind} needs all four sensors")
-    volts = {round(step[2], 9) for step in steps}
-    if len(volts) < 2:
-        raise QtsdError(f"{series[0].where}: pump {pump} ran alone at {len(volts)} drive voltage(s); {kind} needs "
-                        f"pump {pump} alone (the other stopped) at two or more flows, better four")
+    return steps, still, stopped_v
+
+
+def _pump_law_fit(steps: list, where: str, kind: str):
+    """volume = b_s + (k V_s + c) (t - t_s) over the steps: (beta, cov, residuals, dof, rows), k and c last."""
     n = sum(len(x[0]) for x in steps)
     X = np.zeros((n, len(steps) + 2))
     r = 0
@@ -387,7 +381,27 @@ def fit_pumps(series: list[Series], pump: str) -> list[Result]:
     try:
         beta, cov, residuals, dof = least_squares(X, np.concatenate([x[1] for x in steps]))
     except ValueError as e:
-        raise QtsdError(f"{series[0].where}: {kind}: {e}") from None
+        raise QtsdError(f"{where}: {kind}: {e}") from None
+    return beta, cov, residuals, dof, n
+
+
+def fit_pumps(series: list[Series], pump: str) -> list[Result]:
+    """The flow per volt and zero-flow voltage of pump A or B from the rise of the rig's water.
+
+    With both outlets shut no water leaves the rig, so sum(A_i h_i) rises at
+    exactly the pump's flow, whatever the splits and the wall holes do. Over
+    the steps at drive voltages V_s: volume = b_s + (k V_s + c) (t - t_s),
+    one intercept per step and one line q(V) = k V + c for all of them:
+    k is the flow per volt, V0 = -c / k the zero-flow voltage.
+    """
+    kind = f"pump-{pump.lower()}"
+    A = np.array(series[0].config.model.tank_areas_m2)  # one rig
+    steps, still, stopped_v = _pump_stretches(series, pump, A)
+    volts = {round(step[2], 9) for step in steps}
+    if len(volts) < 2:
+        raise QtsdError(f"{series[0].where}: pump {pump} ran alone at {len(volts)} drive voltage(s); {kind} needs "
+                        f"pump {pump} alone (the other stopped) at two or more flows, better four")
+    beta, cov, residuals, dof, n = _pump_law_fit(steps, series[0].where, kind)
     k_est = Estimate(float(beta[-2]), math.sqrt(cov[-2, -2]), dof)
     if k_est.value <= 0:
         raise QtsdError(f"{series[0].where}: the rig's water does not rise faster at a higher drive voltage of "
