@@ -22,7 +22,7 @@ from qtsd import DEFAULT_SOCKET_PATH
 from qtsd.errors import ConfigError, did_you_mean
 from qtsd.plant.physics import TankParameters, setpoint_feasible
 from qtsd.plant.signals import flow_for_volts
-from qtsd.section import OUTPUT_MAX_V, OUTPUT_MIN_V, Section, Volts  # also taken from here (qtsd.scenario)
+from qtsd.section import Section, Volts
 
 NE43_MIN_MA, NE43_MAX_MA = 3.8, 20.5  # the measuring range of a 4-20 mA loop (NAMUR NE43)
 

@@ -122,4 +122,4 @@ STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)
 
 def step_record(result) -> dict:
     """The controller's part of a cycle record, from its StepResult."""
-    return {f.name: f.from_step(result) for f in STEP_FIELDS}
+    return {f.name: f.from_step(result) for f in STEP_FIELDS if f.from_step is not None}

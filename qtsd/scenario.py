@@ -16,7 +16,8 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from qtsd.config import OUTPUT_MAX_V, OUTPUT_MIN_V, PERIOD_MIN_S, Config, format_validation_error, load_toml
+from qtsd.config import PERIOD_MIN_S, Config, format_validation_error, load_toml
+from qtsd.section import OUTPUT_MAX_V, OUTPUT_MIN_V
 from qtsd.errors import ConfigError
 
 # A scenario is at most 116 days (1e7 s): longer than any rehearsal, and every time in it fits.

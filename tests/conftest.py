@@ -1,8 +1,8 @@
-pytest_plugins = ["helpers.lanes"]  # the slow-lane guard
-
 import pytest
 
 from helpers.shared import Region, build_double
+
+pytest_plugins = ["helpers.lanes"]  # the slow-lane guard
 
 
 @pytest.fixture(scope="session")

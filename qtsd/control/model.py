@@ -253,7 +253,6 @@ def offset_free_conditions(A: np.ndarray, C: np.ndarray, Bd: np.ndarray, Cd: np.
     n, nd = A.shape[0], Bd.shape[1]
     rows = list(observed) if observed is not None else list(range(C.shape[0]))
     Cm, Cmd = C[rows], Cd[rows]
-    p = len(rows)
     unstable = [lam for lam in np.linalg.eigvals(A) if abs(lam) >= 1.0 - 1e-12]
     detectable = all(_rank(np.vstack([A - lam * np.eye(n), Cm])) == n for lam in unstable)
     hautus = np.block([[A - np.eye(n), Bd], [Cm, Cmd]])

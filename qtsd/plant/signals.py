@@ -119,12 +119,12 @@ def level_from_polynomial_m(current_a: float, coeffs_ma_to_m: Sequence[float]) -
 class ChannelReading:
     """One cycle's four level channels, in channel order h1..h4."""
 
-    currents_a: tuple[float, float, float, float]
-    status: tuple[str, str, str, str]
-    levels_m: tuple[float, float, float, float]  # NaN where the sensor failed
+    currents_a: tuple[float, ...]  # four, as the three below
+    status: tuple[str, ...]
+    levels_m: tuple[float, ...]  # NaN where the sensor failed
 
     @property
-    def usable(self) -> tuple[bool, bool, bool, bool]:
+    def usable(self) -> tuple[bool, ...]:
         """Channels whose level may be used as a measurement (not failed, finite)."""
         return tuple(s != FAILED and math.isfinite(h) for s, h in zip(self.status, self.levels_m))
 
@@ -151,8 +151,8 @@ def combine_samples_v(samples: Sequence[Sequence[float]], method: str) -> tuple[
     drops out during the burst is a fault, not something to average away.
     """
     out = []
-    for values in zip(*samples):
-        values = sorted(float(v) for v in values)
+    for channel in zip(*samples):
+        values = sorted(float(v) for v in channel)
         if not all(math.isfinite(v) for v in values):
             out.append(math.nan)
         elif method == "mean":

@@ -20,6 +20,8 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from qtsd import __version__
+from qtsd.record import CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMPS, SETPOINT, STR, TANKS  # noqa: F401 (re-exported)
+from qtsd.record import keyed as _keyed
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
 
@@ -32,9 +34,6 @@ from qtsd.runtime.events import DATA_SCHEMA, to_logged
 # (no log_format key): arrays holding null. qtsd.recording.reader reads both back to the same records.
 LOG_FORMAT_KEY = "log_format"
 LOG_FORMAT = "2"
-
-from qtsd.record import CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMPS, SETPOINT, STR, TANKS  # noqa: F401 (re-exported)
-from qtsd.record import keyed as _keyed
 
 # Per channel, the vector fields: the in-memory list's order is the order of the keys.
 VECTORS: dict[str, dict[str, tuple[str, ...]]] = {

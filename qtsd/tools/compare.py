@@ -174,7 +174,7 @@ def _draw_interventions(axes, col: int, r: RunSummary) -> None:
             for start, end in zip(edges[::2], edges[1::2]):
                 axes[a][col].axvspan(t[start], t[end - 1] + period, color="tab:red", alpha=0.15, linewidth=0,
                                      label="not in auto (safety layer)" if a < 2 and start == edges[0] else None)
-    for when, name in r.interventions:
+    for when, _name in r.interventions:
         for a in range(3):
             axes[a][col].axvline(when, color="tab:red", linestyle="-.", linewidth=1)
     if r.interventions or (r.not_auto is not None and r.not_auto.any()):
@@ -194,7 +194,7 @@ def compare(scenario_path, config_path, out_dir, disturbance_models: str | None 
                                                         for m in models]
     from qtsd.control import build_controller
 
-    for label, c in configs:  # every design is checked before the first run starts
+    for _label, c in configs:  # every design is checked before the first run starts
         build_controller(c, "mpc")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -279,7 +279,7 @@ def main(argv: list[str]) -> int:
     imports = all_imports(root)
     graph = room_graph(imports)
     print("room -> rooms it imports")
-    for room in sorted(graph, key=lambda r: (level_of(r) if any(r in l for l in LAYERS) else 99, r)):
+    for room in sorted(graph, key=lambda r: (level_of(r) if any(r in layer for layer in LAYERS) else 99, r)):
         print(f"  {room:10} -> {', '.join(sorted(graph[room])) or '-'}")
     problems = breaches(imports)
     print(f"\nimports against the order: {len(problems)}")

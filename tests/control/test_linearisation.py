@@ -297,7 +297,7 @@ def test_a_failed_rebuild_keeps_the_model_in_use_says_so_and_is_not_retried_ever
     # and it still tracks the far setpoint on the fixed model
     assert np.max(np.abs(h[[1, 3]] - np.array(FAR))) < 2e-3
     # a target that moves away from where it failed is tried again
-    for k in range(10):
+    for _ in range(10):
         res = ctl.step(h, (0.080, 0.060))
         h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))
     assert len(tries) >= 2
@@ -362,7 +362,7 @@ def test_a_setpoint_that_needs_a_flow_just_above_its_lower_limit_is_clipped_a_wh
     assert 0 < flows[0] - config.limits.flow_min_m3s < 0.05e-6
     ctl = OffsetFreeMpc(config)
     h, clipped = np.array(START), []
-    for k in range(600):
+    for _ in range(600):
         res = ctl.step(h, sp)
         clipped.append(res.target_clipped)
         h = np.array(integrate(h, res.flows_m3s, tanks, 4.0))

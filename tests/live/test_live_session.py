@@ -28,7 +28,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from helpers.live_harness import DRILL, LiveProcess, StreamReader, write_token
+from helpers.live_harness import DRILL, LiveProcess, write_token
 from qtsd.live.guard import BACKOFF_FIRST_S
 from helpers.service_harness import DaemonProcess
 from qtsd.recording.logfile import walk

@@ -133,7 +133,7 @@ def test_flows_that_do_not_match_the_levels_raise_a_flow_alarm_not_a_sensor_one(
     tanks = CONFIG.model.tanks()
     true = list(levels)
     accepted = []
-    for k in range(3):
+    for _ in range(3):
         rates = level_derivatives(true, (0.0, OPERATING_FLOWS[1]), tanks)
         true = [h + r * 4.0 for h, r in zip(true, rates)]
         out = screen(s, t, true)

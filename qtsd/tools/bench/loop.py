@@ -57,7 +57,7 @@ def _run_service(workdir: Path, speed: float, cycles: int, sample_proc: bool = F
         raise RuntimeError(f"qtsd run exited {proc.returncode}")
     errors, ks = [], []
     with open(log, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=["/qtsd/cycle"]):
+        for _, _channel, message in make_reader(f).iter_messages(topics=["/qtsd/cycle"]):
             m = json.loads(message.data)
             errors.append(m["start_error_s"])
             ks.append(m["cycle"])
