@@ -111,6 +111,8 @@ ADAM_4017_STEP_A = 1e-6  # +dd.ddd mA: the 4017+'s input step (ADAM-4000/5000 ma
 
 
 class AdamDriver(Driver):
+    """ADAM-4017+ inputs and ADAM-4024 outputs on one RS-485 line, in the modules' ASCII protocol."""
+
     name = "adam"
 
     def __init__(self, section, shunt_resistance_ohm: float):

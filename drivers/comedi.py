@@ -47,6 +47,8 @@ UNIT_VOLT = 0
 
 
 class ComediRange(ctypes.Structure):
+    """comedilib's comedi_range (comedilib.h): a range's min, max and unit."""
+
     _fields_ = [("min", ctypes.c_double), ("max", ctypes.c_double), ("unit", ctypes.c_uint)]
 
 
@@ -54,6 +56,8 @@ lsampl_t = ctypes.c_uint
 
 
 class ComediDriver(Driver):
+    """A Comedi board (a kernel driver of comedi.org) through comedilib (libcomedi.so.0), in volts."""
+
     name = "comedi"
 
     def __init__(self, section, output_range_v: tuple[float, float]):

@@ -76,6 +76,8 @@ def failed(code: int) -> bool:
 
 
 class DeviceInformation(ctypes.Structure):
+    """DAQNavi's DeviceInformation (bdaqctrl.h): the device number, access mode, module index and description."""
+
     _fields_ = [("DeviceNumber", ctypes.c_int32), ("DeviceMode", ctypes.c_int32), ("ModuleIndex", ctypes.c_int32),
                 ("Description", ctypes.c_wchar * MAX_DEVICE_DESC_LEN)]
 
@@ -84,6 +86,8 @@ USB_4716_BITS = 16  # Advantech USB-4716 datasheet: 16-bit analog inputs
 
 
 class DaqNaviDriver(Driver):
+    """The Advantech USB-4716 through DAQNavi's C library (libbiodaq), in volts."""
+
     name = "daqnavi"
 
     def __init__(self, section):

@@ -400,6 +400,8 @@ AnyDriverSection = Annotated[
 
 
 class Config(Section):
+    """The whole configuration of one rig: its sections, checked one by one and against each other."""
+
     model: ModelSection = ModelSection()
     limits: LimitsSection = LimitsSection()
     controller: ControllerSection = ControllerSection()

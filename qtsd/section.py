@@ -17,6 +17,8 @@ Volts = Annotated[float, Field(ge=OUTPUT_MIN_V, le=OUTPUT_MAX_V)]
 
 
 class Section(BaseModel):
+    """The strict base of every configuration section: unknown keys and wrong types are refused by name."""
+
     # inf and nan are valid TOML floats but never a valid plant number. Strict: a string or a
     # boolean is never taken for a number ("4", true), nor a number for a boolean; an integer
     # is still a valid float (TOML writes `period_s = 4`).

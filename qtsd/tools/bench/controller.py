@@ -315,7 +315,6 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     step from the operating point to 142.5/100 mm, with each linearisation, noise-free.
     """
     from qtsd.config import parse_config
-    from qtsd.scenario import parse_scenario
 
     config = load_config(config_path)
     data = config.model_dump()
@@ -327,16 +326,24 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     _, fixed_rows, fixed_times = _relinearising_run(fixed, cycles)
     least = _least(times, [_relinearising_run(target, cycles)[2] for _ in range(MIN_ROUNDS - 1)])
     switched = [k for k, row in enumerate(rows) if row[2]]
+    print(f"qtsd bench --relinearise: {cycles} cycles on the perfect-model plant, a random reachable setpoint every "
+          f"{RELINEARISE_STEP_CYCLES} cycles (every fourth the operating point), threshold "
+          f"{target.model.relinearise_threshold_m * 1e3:g} mm; {len(switched)} re-linearisations, "
+          f"{ctl.kept_operating_points} operating points kept")
+    _print_relinearised_cycles(rows, fixed_rows, times, fixed_times, least, switched)
+    _print_far_step(config, data)
+    load_1min = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"conditions: load average {load_1min:.2f} over the last minute, {os.cpu_count()} CPUs")
+
+
+def _print_relinearised_cycles(rows, fixed_rows, times, fixed_times, least, switched) -> None:
+    """--relinearise's step times: the re-linearising cycles, the others, each path, the work between cycles."""
     around = {j for k in switched for j in (k - 1, k) if j >= 0}
     relinearising = [rows[k][0] for k in sorted(around)]
     other = [row[0] for k, row in enumerate(rows) if k not in around]
     rebuilds = [rows[k - 1][1] for k in switched if k >= 1 and not rows[k][3]]
     swaps = [rows[k - 1][1] for k in switched if k >= 1 and rows[k][3]]
     checks = [row[1] for k, row in enumerate(rows) if k + 1 not in switched]
-    print(f"qtsd bench --relinearise: {cycles} cycles on the perfect-model plant, a random reachable setpoint every "
-          f"{RELINEARISE_STEP_CYCLES} cycles (every fourth the operating point), threshold "
-          f"{target.model.relinearise_threshold_m * 1e3:g} mm; {len(switched)} re-linearisations, "
-          f"{ctl.kept_operating_points} operating points kept")
     print("the step, read to write (observer, target, QP):")
     if relinearising:
         print(f"  re-linearising cycle (target moved; first on the new model): {_stats(relinearising)}")
@@ -367,6 +374,13 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
     if swaps:
         print(f"  return to the configured point, kept design ({len(swaps):3d}):       {_stats(swaps)}")
     print(f"  the threshold check alone (every other cycle):              {_stats(checks)}")
+
+
+def _print_far_step(config, data) -> None:
+    """--relinearise's far step (issue 12): from the operating point to 142.5/100 mm, with each linearisation."""
+    from qtsd.config import parse_config
+    from qtsd.scenario import parse_scenario
+
     start = [float(x) for x in build_far_start(config)]
     for lin in ("fixed", "target"):
         data["model"]["linearisation"] = lin
@@ -380,8 +394,6 @@ def run_relinearise_bench(config_path, cycles: int) -> None:
         print(f"step to 142.5/100 mm, linearisation {lin:6s}: IAE h2 {g.iae_h2_m_s * 1e3:7.1f}, "
               f"h4 {g.iae_h4_m_s * 1e3:7.1f}, sum {(g.iae_h2_m_s + g.iae_h4_m_s) * 1e3:7.1f} mm*s; "
               f"worst level-limit violation {s.worst_level_violation_m * 1e3:.3f} mm")
-    load_1min = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"conditions: load average {load_1min:.2f} over the last minute, {os.cpu_count()} CPUs")
 
 
 def build_far_start(config):
