@@ -19,10 +19,9 @@ from prometheus_client.registry import CollectorRegistry
 
 from qtsd.live.state import LiveState
 from qtsd.mode import Mode
+from qtsd.safety.keys import PUMPS, TANKS  # the plant's names: T1..T4, pumps A and B
 
-TANKS = ("T1", "T2", "T3", "T4")
-PUMPS = ("A", "B")
-SETPOINT_TANKS = ("T2", "T4")
+SETPOINT_TANKS = (TANKS[1], TANKS[3])  # h2 and h4 are controlled
 
 
 def _split(name: str) -> tuple[str, str]:
