@@ -16,7 +16,8 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from qtsd.config import OUTPUT_MAX_V, OUTPUT_MIN_V, PERIOD_MIN_S, Config, format_validation_error, load_toml
+from qtsd.config import PERIOD_MIN_S, Config, format_validation_error, load_toml
+from qtsd.section import OUTPUT_MAX_V, OUTPUT_MIN_V
 from qtsd.errors import ConfigError
 
 # A scenario is at most 116 days (1e7 s): longer than any rehearsal, and every time in it fits.
@@ -33,6 +34,8 @@ Pump = Annotated[int, Field(ge=1, le=2)]
 
 
 class Strict(BaseModel):
+    """The base of every scenario table: no unknown key, no inf or nan, no text or boolean for a number."""
+
     # As the configuration: no inf or nan, no string or boolean taken for a number.
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
@@ -58,6 +61,8 @@ class PlantTruth(Strict):
 
 
 class Setpoint(Strict):
+    """From ``at_s`` on, the levels of T2 and T4 the controller is asked to hold."""
+
     at_s: Time
     h2_m: Annotated[float, Field(gt=0, le=10.0)]
     h4_m: Annotated[float, Field(gt=0, le=10.0)]
@@ -132,6 +137,8 @@ Event = Annotated[
 
 
 class Scenario(Strict):
+    """A dry run's script: its length and seed, the plant's truth, the setpoints and the events."""
+
     duration_s: Annotated[float, Field(ge=PERIOD_MIN_S, le=DURATION_MAX_S)] = 1500.0
     seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0  # numpy's generators take a non-negative seed
     plant: PlantTruth = PlantTruth()
@@ -217,11 +224,28 @@ DEFAULT_SCENARIO = Scenario(
 )
 
 
+def scenario_key(loc, data: dict) -> list:
+    """Pydantic's ``loc`` in a scenario as the key a campaign sets (qtsd.campaign.spec): entries from 1.
+
+    One numbering everywhere: ``setpoint.2`` is the second ``[[setpoint]]`` of the file, and
+    ``event.leak.1`` the first ``[[event]]`` of kind leak, in errors as in campaign keys and results.
+    From 1 because a TOML file shows no index: its reader counts the tables, first, second.
+    """
+    loc = list(loc)
+    if len(loc) < 2 or not isinstance(loc[1], int) or loc[0] not in ("setpoint", "event"):
+        return loc
+    if loc[0] == "event" and len(loc) >= 3 and isinstance(loc[2], str):  # (event, i, kind, ...): pydantic's tag
+        events = data.get("event") if isinstance(data.get("event"), list) else []
+        n = sum(isinstance(e, dict) and e.get("kind") == loc[2] for e in events[: loc[1]]) + 1
+        return ["event", loc[2], n, *loc[3:]]
+    return [loc[0], loc[1] + 1, *loc[2:]]
+
+
 def parse_scenario(data: dict, where: str = "scenario") -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(format_validation_error(e, where)) from None
+        raise ConfigError(format_validation_error(e, where, Scenario, lambda loc: scenario_key(loc, data))) from None
 
 
 def load_scenario(path: str | Path | None, config: Config | None = None) -> Scenario:

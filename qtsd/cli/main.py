@@ -8,7 +8,8 @@ import math
 import sys
 from pathlib import Path
 
-from qtsd.errors import QtsdError
+from qtsd.cli.hints import Parser, misplaced_file, refuse_unknown_arguments
+from qtsd.errors import ConfigError, QtsdError
 
 
 def _positive(text: str) -> float:
@@ -258,7 +259,7 @@ def _cmd_plant(args) -> int:
 
 @functools.cache  # parsing does not change a parser; building one costs 30 ms (argparse's gettext look-ups)
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
+    p = Parser(prog="qtsd", description="Offset-free MPC controller for a quadruple-tank plant")
     sub = p.add_subparsers(dest="command", required=True)
 
     c = sub.add_parser("check", help="validate a configuration and print the model and controller it gives")
@@ -446,7 +447,20 @@ def _refuse_overwriting_inputs(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        try:
+            return _main(argv)
+        finally:  # also after --help: a reader that has gone (`| head`) is found here, not at the exit
+            sys.stdout.flush()
+    except BrokenPipeError:
+        return _quiet_on_broken_pipe()
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = build_parser()
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        refuse_unknown_arguments(parser, args, extras)
     if args.command != "ctl":  # the operator's client reads no log, and loads nothing it does not run
         from qtsd.recording import reader as logs
 
@@ -454,15 +468,55 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _refuse_overwriting_inputs(args)
         return args.func(args)
+    except ConfigError as e:
+        print(f"qtsd {args.command}: {misplaced_file(args) or _one_line(str(e))}", file=sys.stderr)
+        return 2
     except QtsdError as e:
         print(f"qtsd {args.command}: {_one_line(str(e))}", file=sys.stderr)
         return 2
     except OSError as e:  # an output file or directory that cannot be written
-        print(f"qtsd {args.command}: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        if isinstance(e, BrokenPipeError) and _stdout_gone():
+            raise  # the reader of our output left: not an error (main)
+        print(f"qtsd {args.command}: {f'{e.filename}: ' if e.filename else ''}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"qtsd {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+# `qtsd check | head -1`: the reader left, which is not an error. As a program killed by SIGPIPE (the
+# status a shell reports under `set -o pipefail`, 128 + 13); Python ignores SIGPIPE and raises instead.
+BROKEN_PIPE_STATUS = 141
+
+
+def _stdout_gone() -> bool:
+    """Whether stdout is a pipe that nobody reads any more (Linux's poll says POLLERR for its writer), so that
+    a broken pipe elsewhere (a socket, a child's pipe) stays an error that is said."""
+    import select
+
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):  # not a file (a test's capture)
+        return False
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(events & select.POLLERR for _, events in poller.poll(0))
+
+
+def _quiet_on_broken_pipe() -> int:
+    """Nothing more to say: stdout goes to /dev/null so that the exit's own flush cannot complain either.
+
+    The recipe of Python's documentation (library/signal.html, "Note on SIGPIPE").
+    """
+    import os
+
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        return BROKEN_PIPE_STATUS
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    return BROKEN_PIPE_STATUS
 
 
 if __name__ == "__main__":
