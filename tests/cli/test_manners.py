@@ -171,7 +171,7 @@ def test_a_mistyped_scenario_key_gets_did_you_mean_numbered_as_a_campaign_key(ca
 
 
 def test_the_second_setpoint_is_setpoint_2_in_a_scenario_error_and_in_a_campaign_key(capsys, tmp_path):
-    """One numbering: the README's campaign table says `setpoint.N.NAME` is the N-th entry from 1."""
+    """One numbering: the campaign key table (docs/campaigns.md) says `setpoint.N.NAME` is the N-th entry from 1."""
     scenario = tmp_path / "s.toml"
     scenario.write_text(SETPOINTS.format(second="-0.1"))
     assert "`setpoint.2.h2_m` = -0.1: Input should be greater than 0" in refused(capsys, ["sim", scenario])
