@@ -345,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
 
     cp = sub.add_parser("campaign", help="many dry runs over a grid and draws of parameters, on Dask")
-    cp.add_argument("spec", help="campaign spec TOML (see README, Campaigns)")
+    cp.add_argument("spec", help="campaign spec TOML (see docs/campaigns.md)")
     cp.add_argument("--out", required=True, type=Path, metavar="DIR", help="output directory (the same one resumes)")
     cp.add_argument("--workers", type=_count, help="workers of the embedded LocalCluster (default: the cores)")
     cp.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler instead (tcp://host:port)")
