@@ -23,7 +23,7 @@ from qtsd.errors import ConfigError
 from qtsd.mode import Mode
 from qtsd.sim.dry_run import SETTLED_WINDOW_S, RunSummary, run_scenario
 from qtsd.scenario import load_scenario
-from qtsd.tools.plot import draw_flow_limits, pyplot
+from qtsd.tools.plot import draw_flow_limits, legend_beside, pyplot
 
 MODELS = ("state", "input", "output")  # those that need no matrices: `mixed` is run from a configuration
 
@@ -129,9 +129,11 @@ def _flow(value_m3s: float) -> str:
     return "-" if not np.isfinite(value_m3s) else f"{value_m3s * 1e6:.2f}"
 
 
-def plot_runs(runs: list[LabelledRun], path: Path, limits) -> None:
+def plot_runs(runs: list[LabelledRun], limits):
+    """The comparison's figure (the caller saves it): levels and pump commands, a column per controller."""
     plt = pyplot()
-    fig, axes = plt.subplots(3, len(runs), figsize=(6 * len(runs), 9), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(3, len(runs), figsize=(6 * len(runs) + 2, 9), sharex=True, squeeze=False,
+                             layout="constrained")
     for col, run in enumerate(runs):
         r, name = run.summary, run.label.upper()
         t = r.times_s
@@ -141,7 +143,6 @@ def plot_runs(runs: list[LabelledRun], path: Path, limits) -> None:
             ax.plot(t, r.setpoints_m[:, row] * 1e3, "--", label="reference")
             ax.set_ylabel(f"{tank} level [mm]")
             ax.set_title(f"{name}: tank {tank}")
-            ax.legend(loc="lower right")
             ax.grid(True, alpha=0.3)
         _draw_interventions(axes, col, r)
         ax = axes[2][col]
@@ -156,11 +157,19 @@ def plot_runs(runs: list[LabelledRun], path: Path, limits) -> None:
         ax.set_xlabel("time [s]")
         ax.set_title(f"{name}: pump commands and limits"
                      + (f" (demand outside: {r.demand_violations} cycles)" if r.demand_violations else ""))
-        ax.legend(loc="lower right", fontsize="small")
         ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    for row in axes:  # one legend per row, beside its last panel: the columns draw the same traces
+        legend_beside(row[-1], _row_handles(row))
+    return fig
+
+
+def _row_handles(row) -> list:
+    """The legend entries of a row of panels, each label once (the LQR's demand lines only it has)."""
+    seen = {}
+    for ax in row:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(label, handle)
+    return list(seen.values())
 
 
 def _draw_interventions(axes, col: int, r: RunSummary) -> None:
@@ -173,7 +182,7 @@ def _draw_interventions(axes, col: int, r: RunSummary) -> None:
         for a in range(3):
             for start, end in zip(edges[::2], edges[1::2]):
                 axes[a][col].axvspan(t[start], t[end - 1] + period, color="tab:red", alpha=0.15, linewidth=0,
-                                     label="not in auto (safety layer)" if a < 2 and start == edges[0] else None)
+                                     label="not in auto (safety layer)" if start == edges[0] else None)
     for when, name in r.interventions:
         for a in range(3):
             axes[a][col].axvline(when, color="tab:red", linestyle="-.", linewidth=1)
@@ -182,8 +191,6 @@ def _draw_interventions(axes, col: int, r: RunSummary) -> None:
         axes[0][col].set_title(axes[0][col].get_title() + "\nsafety layer intervened: "
                                + (", ".join(names) or f"{int(r.not_auto.sum())} cycles not in auto"),
                                color="tab:red")
-        for a in range(2):
-            axes[a][col].legend(loc="lower right")
 
 
 def compare(scenario_path, config_path, out_dir, disturbance_models: str | None = None) -> list[LabelledRun]:
@@ -203,6 +210,8 @@ def compare(scenario_path, config_path, out_dir, disturbance_models: str | None 
     table = markdown_table(runs)
     (out / "comparison.md").write_text(table)
     print(table, end="")
-    plot_runs(runs, out / "comparison.png", config.limits)
+    fig = plot_runs(runs, config.limits)
+    fig.savefig(out / "comparison.png", dpi=100)
+    pyplot().close(fig)
     print(f"wrote {out / 'comparison.md'} and {out / 'comparison.png'}")
     return runs

@@ -84,6 +84,16 @@ def pyplot():
     return plt
 
 
+def legend_beside(ax, handles=None, **kwargs):
+    """The axes' legend outside it, to the right of its top: it hides no trace, whatever the data do (a
+    legend inside, even matplotlib's "best", covers points when the traces fill the panel). The figure
+    must be made with layout="constrained", which leaves the legend its room."""
+    if handles is None:
+        handles = ax.get_legend_handles_labels()[0]
+    return ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+                     fontsize="small", **kwargs)
+
+
 def draw_flow_limits(ax, limits) -> None:
     """The flow limits (12) as dotted lines on an axes in ml/s, with one legend entry."""
     for value in (limits.flow_min_m3s, limits.flow_max_m3s):
@@ -146,11 +156,9 @@ def _bands_and_legends(axes, run) -> None:
             proxies.append(Patch(color=BAND_COLOURS[kind], alpha=0.25, label=f"{kind} ({len(intervals)})"))
     for a in axes:
         a.grid(True, alpha=0.3)
-        if a.get_legend_handles_labels()[0]:
-            a.legend(loc="best", fontsize="small", ncol=2)
-    if proxies:
-        axes[0].legend(handles=axes[0].get_legend_handles_labels()[0] + proxies, loc="best",
-                       fontsize="small", ncol=3)
+        handles = a.get_legend_handles_labels()[0] + (proxies if a is axes[0] else [])
+        if handles:
+            legend_beside(a, handles)
 
 
 def figure_of_run(run, title: str = ""):
@@ -169,7 +177,7 @@ def figure_of_run(run, title: str = ""):
     # estimate sits on the measured levels; older logs have no such field
     output_mm = field_array(cycles, "output_disturbance_m", 4) * 1e3
 
-    fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True)
+    fig, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True, layout="constrained")
     _levels_panel(axes[0], t, levels_mm, setpoint_mm)
     _upper_tanks_panel(axes[1], t, levels_mm, lim)
     _pumps_panel(axes[2], t, field_array(cycles, "pump_flow_m3s", 2) * 1e6, lim)
@@ -177,7 +185,6 @@ def figure_of_run(run, title: str = ""):
     _bands_and_legends(axes, run)
     duration = t[-1] - t[0] if len(t) > 1 else 0.0
     fig.suptitle(f"{title}  ({len(cycles)} cycles, {duration:.0f} s, controller {run.metadata.get('controller', '?')})")
-    fig.tight_layout()
     return fig
 
 

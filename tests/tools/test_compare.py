@@ -116,3 +116,17 @@ def test_sim_of_the_lqr_says_how_often_its_demand_left_the_flow_limits(tmp_path,
     assert found and int(found.group(1)) > 0 and float(found.group(2)) > 13.85
     assert main(["sim", str(scenario)]) == 0  # the MPC plans within the limits: no such line
     assert "demand before the clamp" not in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_no_legend_of_the_comparison_hides_a_trace(tmp_path):
+    # The Table II scenario: the LQR's demand lines beyond the flow limits add legend entries of their own.
+    from helpers.figures import hidden_points, legends
+    from qtsd.tools.compare import compare, plot_runs
+
+    runs = compare(SCENARIOS / "paper-table2.toml", None, tmp_path / "out")
+    fig = plot_runs(runs, Config().limits)
+    assert len(legends(fig)) == 3  # one a row, beside its last panel
+    labels = [t.get_text() for t in fig.axes[-1].get_legend().get_texts()]
+    assert "pump A demand before the clamp" in labels  # the LQR's entries, though only its column has them
+    assert hidden_points(fig) == []

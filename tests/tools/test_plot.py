@@ -163,3 +163,16 @@ def test_a_trip_band_ends_at_the_operators_reset_not_at_the_end_of_the_log(tmp_p
     trips = bands(run)["trip"]
     assert reset_at >= 76.0 and trips == [(0.0, reset_at + 4.0)]  # the cycle after the reset is the first without it
     assert run.cycles[-1]["t_s"] > trips[0][1] + 150  # and the log went on well past it
+
+
+@pytest.mark.slow
+def test_no_legend_hides_a_trace_of_a_log_whose_traces_fill_their_panels(tmp_path):
+    # A fault, a trip band and alarms: the first panel's legend has the most entries; the levels, the flow
+    # limits and the pumps' steps run across the whole width of their panels.
+    from helpers.figures import hidden_points, legends
+
+    log = dry_run(tmp_path, [{"kind": "daq_error", "at_s": 100.0, "duration_s": 20.0},
+                             {"kind": "sensor_bias", "at_s": 150.0, "channel": 1, "bias_m": 0.015}])
+    fig = plot_log(log, tmp_path / "x.png")
+    assert len(legends(fig)) == 4  # every panel keeps its legend
+    assert hidden_points(fig) == []
