@@ -21,6 +21,18 @@ from qtsd.campaign.spec import CampaignSpec
 WITHIN_M = 1e-4  # "within 0.1 mm"
 WORST_SHOWN = 10
 FLOOR_MM = 1e-4  # a log axis needs a floor: an offset of 0 is drawn here
+# A parameter's axis in the unit a lab reads (a noise of 0.5 mm, not 5e-4 m), by the unit its key ends in
+# (the configuration's and scenario's names are SI with the unit in the name): suffix, unit shown, factor.
+AXIS_UNITS = (("_per_m", "1/m", 1.0), ("_m3s", "ml/s", 1e6), ("_m2", "mm²", 1e6), ("_m", "mm", 1e3), ("_s", "s", 1.0), ("_v", "V", 1.0))
+
+
+def parameter_axis(key: str) -> tuple[str, float]:
+    """The axis label of a campaign key, with its unit, and the factor from the key's SI value to it:
+    ``plant.sensor_noise_std_m`` -> ("plant.sensor_noise_std [mm]", 1e3); a key without a unit as it is."""
+    for suffix, unit, factor in AXIS_UNITS:
+        if key.endswith(suffix):
+            return f"{key.removesuffix(suffix)} [{unit}]", factor
+    return key, 1.0
 
 
 def _load(out: Path) -> dict:
@@ -42,10 +54,7 @@ def varying(spec: CampaignSpec, table: dict) -> list[str]:
 def write_summary(spec: CampaignSpec, out: Path) -> Path:
     t = _load(out)
     n = len(t["run_id"])
-    ok = np.array([s == "ok" for s in t["status"]])
-    worst = np.array([math.nan if v is None else v for v in t["worst_offset_m"]], float)
-    unreach = np.array([bool(u) for u in t["unreachable_setpoints"]]) & ok
-    flipped = np.array([bool(g) for g in t["gain_sign_differs"]]) & ok
+    worst, ok, unreach, flipped = _classes(t)
     fair = ok & ~unreach & ~flipped
     safety = _safety_decided(t, n) & ok
     lines = [f"# Campaign {spec.path.name}", "",
@@ -99,6 +108,15 @@ def write_summary(spec: CampaignSpec, out: Path) -> Path:
     return path
 
 
+def _classes(t: dict):
+    """Per run: its worst offset (m, NaN if none), finished ok, a setpoint unreachable, the gain sign differs."""
+    ok = np.array([s == "ok" for s in t["status"]])
+    worst = np.array([math.nan if v is None else v for v in t["worst_offset_m"]], float)
+    unreach = np.array([bool(u) for u in t["unreachable_setpoints"]]) & ok
+    flipped = np.array([bool(g) for g in t["gain_sign_differs"]]) & ok
+    return worst, ok, unreach, flipped
+
+
 def _marks(unreachable: bool, flipped: bool, safety: bool = False) -> str:
     return ", ".join(m for m, on in (("unreachable", unreachable), ("gain sign", flipped), ("safety layer", safety))
                      if on) or ""
@@ -139,12 +157,29 @@ def _draw(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
     except Exception as e:
         return [f"(no figures: {e})"]
     shown = np.maximum(worst * 1e3, FLOOR_MM)
+    fig = offsets_figure(plt, spec, t)
+    fig.savefig(out / "offsets.png", dpi=110)
+    plt.close(fig)
+    lines = ["## Figures", "", "![worst offset against each parameter](offsets.png)", ""]
+    grid_axes = [k for k in axes if k in spec.grid]
+    if len(grid_axes) >= 2:
+        lines += _heatmap(plt, spec, t, out, grid_axes[:2], shown, ok, unreach, flipped)
+    return lines
+
+
+def offsets_figure(plt, spec, t: dict):
+    """offsets.png's figure of the results ``t``: the worst offset (mm, log) against each varying parameter
+    (the first four), each in its unit."""
+    axes = varying(spec, t)
+    worst, ok, unreach, flipped = _classes(t)
+    shown = np.maximum(worst * 1e3, FLOOR_MM)
     normal = ok & ~unreach & ~flipped
     # fixed margins rather than tight_layout: measuring every label's extent costs seconds on a busy machine
     fig, panels = plt.subplots(1, len(axes[:4]), figsize=(4.6 * len(axes[:4]), 3.8), squeeze=False,
                                gridspec_kw=dict(left=0.1, right=0.97, bottom=0.15, top=0.95, wspace=0.3))
     for ax, key in zip(panels[0], axes[:4]):
-        x = np.array(t[key], float)
+        label, factor = parameter_axis(key)
+        x = np.array(t[key], float) * factor
         ax.scatter(x[normal], shown[normal], s=12, color="tab:blue", label="run")
         ax.scatter(x[unreach], shown[unreach], s=30, marker="x", color="tab:red", label="setpoint unreachable")
         ax.scatter(x[flipped & ~unreach], shown[flipped & ~unreach], s=26, marker="^", color="tab:orange",
@@ -155,16 +190,11 @@ def _draw(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
             ax.plot(values, medians, color="black", lw=1, label="median")
         ax.axhline(WITHIN_M * 1e3, color="grey", ls="--", lw=0.8, label="0.1 mm")
         ax.set_yscale("log")
-        ax.set_xlabel(key)
+        ax.ticklabel_format(axis="x", style="plain", useOffset=False)  # the numbers themselves, no 1e-4 aside
+        ax.set_xlabel(label)
         ax.set_ylabel("worst offset [mm]")
     panels[0][0].legend(fontsize=7)
-    fig.savefig(out / "offsets.png", dpi=110)
-    plt.close(fig)
-    lines = ["## Figures", "", "![worst offset against each parameter](offsets.png)", ""]
-    grid_axes = [k for k in axes if k in spec.grid]
-    if len(grid_axes) >= 2:
-        lines += _heatmap(plt, spec, t, out, grid_axes[:2], shown, ok, unreach, flipped)
-    return lines
+    return fig
 
 
 def _heatmap(plt, spec, t, out, keys, shown, ok, unreach, flipped) -> list[str]:
@@ -190,10 +220,11 @@ def _heatmap(plt, spec, t, out, keys, shown, ok, unreach, flipped) -> list[str]:
                 bright = high > low and (logs[r, c] - low) / (high - low) > 0.6  # viridis is light at its top
                 ax.text(c, r, f"{cells[r, c]:.3g}{chr(10) + mark if mark else ''}", ha="center", va="center",
                         fontsize=7, color="black" if bright else "white")
-    ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
-    ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
-    ax.set_xlabel(kx)
-    ax.set_ylabel(ky)
+    (xlabel, fx), (ylabel, fy) = parameter_axis(kx), parameter_axis(ky)
+    ax.set_xticks(range(len(xs)), [f"{v * fx:g}" for v in xs])
+    ax.set_yticks(range(len(ys)), [f"{v * fy:g}" for v in ys])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_title("median worst offset [mm]; U: a setpoint unreachable, ±: gain sign differs", fontsize=8)
     fig.colorbar(image, ax=ax, label="log10 worst offset [mm]")
     fig.savefig(out / "heatmap.png", dpi=110)

@@ -203,3 +203,34 @@ def test_a_run_the_safety_layer_decided_is_counted_and_marked_in_the_summary(loc
     run_id = t.column("run_id").to_pylist()[3]
     (row,) = [line for line in summary.splitlines() if line.startswith(f"| {run_id} |")]
     assert row.rstrip(" |").endswith("safety layer")
+
+
+@pytest.mark.slow
+def test_the_offsets_figure_reads_the_noise_in_mm_and_the_leak_in_mm2_on_plain_labelled_axes(local_campaign):
+    # GRID_SPEC draws plant.sensor_noise_std_m around 5e-4 m and event.leak.area_m2 in [0, 2e-6] m^2: a lab
+    # reads them as 0.5 mm and 0-2 mm^2, not as ticks of 1e-4 with a multiplier aside.
+    import pyarrow.parquet as pq
+
+    from qtsd.campaign.spec import load_spec
+    from qtsd.campaign.summary import offsets_figure
+    from qtsd.tools.plot import pyplot
+
+    spec_path, out, _ = local_campaign
+    t = pq.read_table(out / "results.parquet").to_pydict()
+    plt = pyplot()
+    fig = offsets_figure(plt, load_spec(spec_path), t)
+    fig.canvas.draw()
+    by_label = {ax.get_xlabel(): ax for ax in fig.axes}
+    assert set(by_label) == {"plant.gamma_a", "controller.horizon", "plant.sensor_noise_std [mm]",
+                             "event.leak.area [mm²]"}
+    for label, key, factor in (("plant.sensor_noise_std [mm]", "plant.sensor_noise_std_m", 1e3),
+                               ("event.leak.area [mm²]", "event.leak.area_m2", 1e6)):
+        ax = by_label[label]
+        assert ax.xaxis.get_offset_text().get_text() == ""  # no "1e-4" beside the axis
+        ticks = [float(x.get_text().replace("−", "-")) for x in ax.get_xticklabels() if x.get_text()]
+        lo, hi = ax.get_xlim()
+        shown = [v for v in ticks if lo <= v <= hi]
+        assert len(shown) >= 3 and all(abs(v) < 100 for v in shown)  # numbers of a few digits
+        drawn = np.concatenate([c.get_offsets()[:, 0] for c in ax.collections])
+        assert sorted(drawn) == pytest.approx(sorted(np.array(t[key]) * factor))  # every run, in the unit shown
+    plt.close(fig)
