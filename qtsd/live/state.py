@@ -124,7 +124,9 @@ class LiveState:
     def _cycle(self, m: LogMessage) -> None:
         c = m.record
         h, r, q = c["levels_m"], c["setpoint_m"], c.get("pump_flow_m3s") or [math.nan, math.nan]
-        trend = clean({"t_s": c["t_s"], "h2": h[1], "h4": h[3], "r2": r[0], "r4": r[1], "qa": q[0], "qb": q[1]})
+        # wall_ms: the record's wall-clock stamp (its MCAP log time), which the page's time axis is drawn in
+        trend = clean({"t_s": c["t_s"], "wall_ms": m.log_time_ns // 1_000_000, "h2": h[1], "h4": h[3], "r2": r[0],
+                       "r4": r[1], "qa": q[0], "qb": q[1]})
         with self._lock:
             if self.last_received_s is not None:
                 self._arrivals.append(m.received_s)

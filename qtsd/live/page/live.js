@@ -47,8 +47,8 @@ function drawMimic() {
     el("text", {x: cx + (name === "A" ? -22 : 22), y: 330, "text-anchor": name === "A" ? "end" : "start",
                 fill: "#667"}, svg, g === null ? "" : `γ${name.toLowerCase()} = ${g.toFixed(2)}`);
   };
-  pump("A", 250, q[0], 300, "T1", "T4", ga);
-  pump("B", 410, q[1], 290, "T3", "T2", gb);
+  pump("A", 250, q[0], 312, "T1", "T4", ga);
+  pump("B", 410, q[1], 304, "T3", "T2", gb);
   TANKS.forEach((t, i) => {
     const x = X[t], h = last ? last.levels_m[i] : null, est = last ? last.estimate_m[i] : null;
     el("rect", {x, y: TOP, width: W, height: BOTTOM - TOP, fill: "#eef3f8", stroke: "#445"}, svg);
@@ -71,51 +71,99 @@ function drawMimic() {
       el("text", {x: x + 3, y: y(r) - 4, fill: "#1f7a3a", "font-weight": 600}, svg, `r ${mm(r)}`);
     }
     el("text", {x: x + W / 2, y: TOP + 16, "text-anchor": "middle", "font-weight": 600}, svg, t);
-    el("text", {id: `level-${t}`, x: x + W / 2, y: BOTTOM + 16, "text-anchor": "middle"}, svg,
-       `${mm(h)} mm (est. ${mm(est)})`);
+    el("text", {id: `level-${t}`, x: x + W / 2, y: BOTTOM + 13, "text-anchor": "middle"}, svg, `${mm(h)} mm`);
+    el("text", {id: `estimate-${t}`, x: x + W / 2, y: BOTTOM + 27, "text-anchor": "middle", fill: "#556"}, svg,
+       `est. ${mm(est)} mm`);
   });
   el("text", {x: X.T2 - 10, y: BOTTOM - 6, "text-anchor": "middle", fill: "#445"}, svg, "a1→");
   el("text", {x: X.T4 - 10, y: BOTTOM - 6, "text-anchor": "middle", fill: "#445"}, svg, "a3→");
 }
 
-// -- the trends --------------------------------------------------------------------
-function drawTrend(id, series, yLimits, unit, scale) {
-  const svg = $(id), w = 1000, h = +svg.getAttribute("viewBox").split(" ")[3], L = 60, B = h - 20, T = 26;
+// -- the trends: along x the records' wall-clock stamps (their log time), ticked in the browser's local
+// time; the limits of the log's configuration as dashed lines, each named beside the plot ------------------
+const TICK_STEPS_S = [10, 15, 30, 60, 120, 300, 600, 900, 1800, 3600];
+const MAX_TICKS = 8, LABEL_GAP = 13;  // limit labels at least a line apart (11 px text)
+const pad2 = (n) => String(n).padStart(2, "0");
+const clock = (ms) => { const d = new Date(ms); return `${pad2(d.getHours())}:${pad2(d.getMinutes())}:${pad2(d.getSeconds())}`; };
+
+function timeTicks(startMs, endMs) {
+  // every whole step of the local clock (so a zone 5:30 or 5:45 off UTC ticks at its own round minutes)
+  const step = (TICK_STEPS_S.find((s) => (endMs - startMs) / 1e3 / s <= MAX_TICKS) || 3600) * 1e3;
+  const local = (ms) => ms - new Date(ms).getTimezoneOffset() * 60e3;
+  const ticks = [];
+  for (let t = startMs + ((step - local(startMs) % step) % step + step) % step; t <= endMs; t += step) ticks.push(t);
+  return ticks;
+}
+
+function limitGroups(limitList) {
+  // limits of the same value share one line and one label ("trip h2, trip h4"), so no two labels lie on each other
+  const groups = [];
+  limitList.forEach(([name, v]) => {
+    if (v === null || v === undefined) return;
+    const g = groups.find((x) => Math.abs(x.value - v) < 1e-12);
+    if (g) g.names.push(name); else groups.push({value: v, names: [name]});
+  });
+  return groups;
+}
+
+function spreadLabels(items, top, bottom) {
+  // each label at its line's height, pushed apart to LABEL_GAP and kept within [top, bottom]
+  items.sort((a, b) => a.y - b.y);
+  items.forEach((it, i) => { it.ly = i ? Math.max(it.y, items[i - 1].ly + LABEL_GAP) : Math.max(it.y, top); });
+  for (let i = items.length - 1; i >= 0; i--)
+    items[i].ly = Math.min(items[i].ly, i === items.length - 1 ? bottom : items[i + 1].ly - LABEL_GAP);
+}
+
+function drawTrend(id, series, limitList, unit, scale, digits) {
+  const svg = $(id), w = 1000, h = +svg.getAttribute("viewBox").split(" ")[3], L = 60, R = 130, B = h - 22, T = 26;
   svg.replaceChildren();
-  const windowS = +$("window").value;
-  const tEnd = trend.length ? trend[trend.length - 1].t_s : 0, tStart = tEnd - windowS;
-  const pts = trend.filter((p) => p.t_s >= tStart);
-  const values = [];
+  const windowMs = +$("window").value * 1e3;
+  const stamped = trend.filter((p) => p.wall_ms !== null && p.wall_ms !== undefined);
+  const tEnd = stamped.length ? stamped[stamped.length - 1].wall_ms : Date.now(), tStart = tEnd - windowMs;
+  const pts = stamped.filter((p) => p.wall_ms >= tStart);
+  const groups = limitGroups(limitList);
+  const values = groups.map((g) => g.value);
   pts.forEach((p) => series.forEach((s) => { if (p[s.key] !== null) values.push(p[s.key]); }));
-  yLimits.forEach((v) => values.push(v));
   let lo = Math.min(...values), hi = Math.max(...values);
   if (!isFinite(lo)) { lo = 0; hi = 1; }
   if (hi - lo < 1e-9) { hi += 1e-6; lo -= 1e-6; }
-  const pad = (hi - lo) * 0.08; lo -= pad; hi += pad;
-  const X_ = (t) => L + (t - tStart) / windowS * (w - L - 10), Y_ = (v) => B - (v - lo) / (hi - lo) * (B - T);
-  el("rect", {x: L, y: T, width: w - L - 10, height: B - T, fill: "#fafbfc", stroke: "#ccd"}, svg);
+  const pad = (hi - lo) * 0.06; lo -= pad; hi += pad;
+  const right = w - R;
+  const X_ = (t) => L + (t - tStart) / windowMs * (right - L), Y_ = (v) => B - (v - lo) / (hi - lo) * (B - T);
+  el("rect", {x: L, y: T, width: right - L, height: B - T, fill: "#fafbfc", stroke: "#ccd"}, svg);
   for (let k = 0; k <= 4; k++) {
     const v = lo + (hi - lo) * k / 4;
-    el("text", {x: L - 4, y: Y_(v) + 4, "text-anchor": "end", fill: "#556"}, svg, (v * scale).toFixed(1));
+    el("text", {class: "tick-value", x: L - 4, y: Y_(v) + 4, "text-anchor": "end", fill: "#556"}, svg, (v * scale).toFixed(1));
   }
-  el("text", {x: L, y: 16, fill: "#556"}, svg, unit);
-  el("text", {x: w - 10, y: h - 4, "text-anchor": "end", fill: "#556"}, svg, `t = ${tEnd.toFixed(0)} s`);
-  yLimits.forEach((v) => el("line", {x1: L, x2: w - 10, y1: Y_(v), y2: Y_(v), stroke: "#b3261e",
-                                     "stroke-dasharray": "6 4"}, svg));
+  const HALF_CLOCK = 26;  // half an HH:MM:SS label: none so near an end that it runs into the value ticks
+  timeTicks(tStart, tEnd).filter((t) => X_(t) >= L + HALF_CLOCK && X_(t) <= right - HALF_CLOCK).forEach((t) => {
+    el("line", {x1: X_(t), x2: X_(t), y1: T, y2: B, stroke: "#e3e6ea"}, svg);
+    el("text", {class: "tick-time", x: X_(t), y: B + 15, "text-anchor": "middle", fill: "#556"}, svg, clock(t));
+  });
+  el("text", {class: "unit", x: L, y: 16, fill: "#556"}, svg, unit);
+  const labels = groups.map((g) => ({...g, y: Y_(g.value)}));
+  spreadLabels(labels, T + 4, B + 4);
+  labels.forEach((g) => {
+    el("line", {class: "limit-line", x1: L, x2: right, y1: g.y, y2: g.y, stroke: "#b3261e", "stroke-dasharray": "6 4"}, svg);
+    el("text", {class: "limit-label", x: right + 6, y: g.ly + 4, fill: "#b3261e"}, svg,
+       `${g.names.join(", ")} ${(g.value * scale).toFixed(digits)}`);
+  });
   series.forEach((s, n) => {
-    const d = pts.filter((p) => p[s.key] !== null).map((p) => `${X_(p.t_s).toFixed(1)},${Y_(p[s.key]).toFixed(1)}`);
+    const d = pts.filter((p) => p[s.key] !== null).map((p) => `${X_(p.wall_ms).toFixed(1)},${Y_(p[s.key]).toFixed(1)}`);
     el("polyline", {id: `${id}-${s.key}`, points: d.join(" "), fill: "none", stroke: s.color,
                     "stroke-width": s.dash ? 1.5 : 2, "stroke-dasharray": s.dash || ""}, svg);
-    el("text", {x: L + 100 + n * 110, y: 16, fill: s.color, "font-weight": 600}, svg, s.label);
+    el("text", {class: "series", x: L + 100 + n * 110, y: 16, fill: s.color, "font-weight": 600}, svg, s.label);
   });
 }
 
 function drawTrends() {
+  const lim = limits || {}, trip = lim.trip_level_m || [];
   drawTrend("trend-levels", [{key: "h2", label: "h2", color: "#1f5fa8"}, {key: "r2", label: "h2 setpoint", color: "#1f5fa8", dash: "5 4"},
                              {key: "h4", label: "h4", color: "#c0561a"}, {key: "r4", label: "h4 setpoint", color: "#c0561a", dash: "5 4"}],
-            limits ? [limits.level_max_m] : [], "level [mm]", 1e3);
+            [["level min", lim.level_min_m], ["level max", lim.level_max_m], ["trip h2", trip[1]], ["trip h4", trip[3]]],
+            "level [mm]", 1e3, 1);
   drawTrend("trend-flows", [{key: "qa", label: "pump A", color: "#1f5fa8"}, {key: "qb", label: "pump B", color: "#c0561a"}],
-            limits ? [limits.flow_min_m3s, limits.flow_max_m3s] : [], "flow [ml/s]", 1e6);
+            [["flow min", lim.flow_min_m3s], ["flow max", lim.flow_max_m3s]], "flow [ml/s]", 1e6, 2);
 }
 
 // -- the state panel ---------------------------------------------------------------------

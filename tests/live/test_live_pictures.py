@@ -1,0 +1,174 @@
+"""The live page's trends as a user reads them, in Debian's chromium (headless, through chromedriver).
+
+- Time ticks: HH:MM:SS of the browser's local time at the records' wall-clock stamps (each record's
+  MCAP log time: the run's start on the wall clock plus its t_s, qtsd.recording.writer). The browser
+  is put in Asia/Kathmandu (UTC+05:45, the IANA tz database) through the DevTools protocol's
+  Emulation.setTimezoneOverride: a page that ticked in UTC, or rounded its ticks in UTC, is off by
+  45 minutes or ticks at odd local minutes.
+- Where the page draws a tick or a limit is checked against the traces it draws: the h2 polyline's
+  points are the log's last cycles, so their x against the cycles' stamps and their y against h2
+  give the page's own axes; a tick's label must be the local time at its x, a limit's line must lie
+  at its value's y.
+- The limits and their names are the log's configuration (the recorded one, which `qtsd live` reads).
+- Readouts that run into each other: the boxes (getBoundingClientRect) of every text of the rig, the
+  trends and the state panel, at 1280x800 and at 800x800.
+"""
+
+from __future__ import annotations
+
+import shutil
+from datetime import datetime
+from pathlib import Path
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import pytest
+
+from helpers.live_harness import LiveProcess
+from qtsd.config import Config
+from qtsd.recording.reader import read_run
+from qtsd.scenario import parse_scenario
+from qtsd.sim.dry_run import run_scenario
+
+ZONE = "Asia/Kathmandu"
+SIZES = ((1280, 800), (800, 800))
+
+
+@pytest.fixture(scope="module")
+def followed_log(tmp_path_factory):
+    """A finished 20-minute dry run (a setpoint step at 600 s) followed by `qtsd live --log`."""
+    tmp = tmp_path_factory.mktemp("pictures")
+    log = tmp / "run.mcap"
+    scenario = parse_scenario({"duration_s": 1200.0, "plant": {"sensor_noise_std_m": 0.0005},
+                               "setpoint": [{"at_s": 0.0, "h2_m": 0.0935, "h4_m": 0.0675},
+                                            {"at_s": 600.0, "h2_m": 0.120, "h4_m": 0.080}]})
+    run_scenario(scenario, Config(), log_path=log)
+    live = LiveProcess(tmp, "--log", str(log))
+    try:
+        run = read_run(log)
+        live.wait_for(lambda s: len(s["trend"]) == len(run.cycles), 60, "every cycle of the log")
+        yield live, run
+    finally:
+        live.stop()
+
+
+def _browser(width: int, height: int):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    chromium = shutil.which("chromium")
+    driver = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+    if chromium is None or not Path(driver).exists():
+        pytest.skip("chromium and chromium-driver (Debian packages; .ci/run installs them) are not installed")
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                f"--window-size={width},{height}"):
+        options.add_argument(arg)
+    b = webdriver.Chrome(service=Service(driver), options=options)
+    b.execute_cdp_cmd("Emulation.setTimezoneOverride", {"timezoneId": ZONE})
+    return b
+
+
+def _open(live, width=1280, height=800):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    b = _browser(width, height)
+    b.get(live.http + "/")
+    WebDriverWait(b, 40, poll_frequency=0.2).until(lambda d: d.execute_script(
+        'const p = document.getElementById("trend-levels-h2"); return p && p.getAttribute("points").length > 0'))
+    return b
+
+
+def _trend(b, svg: str) -> dict:
+    """What the trend shows, read in one go (it is redrawn on every cycle and heartbeat)."""
+    return b.execute_script(f'''
+        const svg = document.getElementById("{svg}"), num = (e, a) => +e.getAttribute(a);
+        const texts = (cls) => Array.from(svg.querySelectorAll("text." + cls)).map((e) =>
+            ({{text: e.textContent, x: num(e, "x"), y: num(e, "y")}}));
+        return {{points: svg.querySelector("polyline").getAttribute("points"),
+                 ticks: texts("tick-time"), labels: texts("limit-label"),
+                 lines: Array.from(svg.querySelectorAll("line.limit-line")).map((e) => num(e, "y1"))}};''')
+
+
+def _xy(points: str) -> np.ndarray:
+    return np.array([[float(v) for v in p.split(",")] for p in points.split()])
+
+
+@pytest.mark.slow
+def test_the_time_ticks_are_the_local_clock_at_the_records_wall_stamps(followed_log):
+    live, run = followed_log
+    b = _open(live)
+    try:
+        shown = _trend(b, "trend-levels")
+    finally:
+        b.quit()
+    xy = _xy(shown["points"])
+    cycles = run.cycles[-len(xy):]  # the window's points: the log's last cycles
+    wall_s = np.array([(run.start_epoch_ns + c["t_s"] * 1e9) / 1e9 for c in cycles])
+    a, b0 = np.polyfit(wall_s, xy[:, 0], 1)
+    assert np.abs(a * wall_s + b0 - xy[:, 0]).max() < 0.2  # x is the wall stamp, linearly
+    ticks = shown["ticks"]
+    assert len(ticks) >= 4, ticks
+    zone = ZoneInfo(ZONE)
+    for tick in ticks:
+        at = datetime.fromtimestamp(round((tick["x"] - b0) / a), zone)
+        assert tick["text"] == at.strftime("%H:%M:%S"), (tick, at)
+    # the 15-minute window ticks every 2 minutes of the local clock (Kathmandu's even minutes are UTC's odd)
+    assert all(t["text"].endswith(":00") and int(t["text"][3:5]) % 2 == 0 for t in ticks), ticks
+    assert len({t["text"] for t in ticks}) == len(ticks)
+
+
+@pytest.mark.slow
+def test_each_limit_of_the_logs_configuration_is_a_line_at_its_value_with_its_name(followed_log):
+    live, run = followed_log
+    lim, trip = run.config.limits, run.config.safety.trip_level_m
+    b = _open(live)
+    try:
+        levels, flows = _trend(b, "trend-levels"), _trend(b, "trend-flows")
+    finally:
+        b.quit()
+    xy = _xy(levels["points"])
+    h2 = np.array([c["levels_m"][1] for c in run.cycles[-len(xy):]])
+    slope, offset = np.polyfit(h2, xy[:, 1], 1)  # the page's own level axis, from the h2 it draws
+    same = trip[1] == trip[3]  # the shipped default: both 0.195 m, one line named for both
+    expected = {f"level min {lim.level_min_m * 1e3:.1f}": lim.level_min_m,
+                f"level max {lim.level_max_m * 1e3:.1f}": lim.level_max_m,
+                **({f"trip h2, trip h4 {trip[1] * 1e3:.1f}": trip[1]} if same else
+                   {f"trip h2 {trip[1] * 1e3:.1f}": trip[1], f"trip h4 {trip[3] * 1e3:.1f}": trip[3]})}
+    assert sorted(lb["text"] for lb in levels["labels"]) == sorted(expected)
+    for label, y_line in zip(sorted(levels["labels"], key=lambda lb: expected[lb["text"]]),
+                             sorted(levels["lines"], reverse=True)):
+        value = expected[label["text"]]
+        assert y_line == pytest.approx(slope * value + offset, abs=1.0)  # the line at its value
+        assert abs(label["y"] - 4 - y_line) <= 2 * 13  # its name beside it (pushed at most two lines apart)
+    assert sorted(lb["text"] for lb in flows["labels"]) == sorted(
+        [f"flow min {lim.flow_min_m3s * 1e6:.2f}", f"flow max {lim.flow_max_m3s * 1e6:.2f}"])
+
+
+_BOXES = '''
+    const boxes = [];
+    document.querySelectorAll("svg text, .kv span, header h1, #banner, #run").forEach((e) => {
+      if (!e.textContent.trim() || e.querySelector("span")) return;  // a wrapper span: its inner one counts
+      const r = e.getBoundingClientRect();
+      if (r.width > 0 && r.height > 0) boxes.push({text: e.textContent, l: r.left, r: r.right, t: r.top, b: r.bottom,
+                                                   where: e.closest("svg") ? e.closest("svg").id : "state"});
+    });
+    return {boxes, overflow: document.documentElement.scrollWidth - window.innerWidth};'''
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("width,height", SIZES)
+def test_no_readout_runs_into_another(followed_log, width, height):
+    live, _ = followed_log
+    b = _open(live, width, height)
+    try:
+        seen = b.execute_script(_BOXES)
+    finally:
+        b.quit()
+    boxes = seen["boxes"]
+    assert len(boxes) > 40  # the rig's readouts, the trends' ticks, labels and legends, the state panel
+    overlaps = [(p["text"], q["text"], p["where"]) for i, p in enumerate(boxes) for q in boxes[i + 1:]
+                if min(p["r"], q["r"]) - max(p["l"], q["l"]) > 0.5 and min(p["b"], q["b"]) - max(p["t"], q["t"]) > 0.5]
+    assert overlaps == [], overlaps
+    assert seen["overflow"] <= 0  # nothing pushed beyond the window's right edge
