@@ -5,9 +5,9 @@
   is put in Asia/Kathmandu (UTC+05:45, the IANA tz database) through the DevTools protocol's
   Emulation.setTimezoneOverride: a page that ticked in UTC, or rounded its ticks in UTC, is off by
   45 minutes or ticks at odd local minutes.
-- Where the page draws a tick or a limit is checked against the traces it draws: the h2 polyline's
+- Where the page draws a tick or a limit is checked against the traces it draws: the h4 polyline's
   points are the log's last cycles, so their x against the cycles' stamps and their y against h2
-  give the page's own axes; a tick's label must be the local time at its x, a limit's line must lie
+  give the page's own axes (h4's: h2's sensor fails at the end); a tick's label must be the local time at its x, a limit's line must lie
   at its value's y.
 - The limits and their names are the log's configuration (the recorded one, which `qtsd live` reads).
 - Readouts that run into each other: the boxes (getBoundingClientRect) of every text of the rig, the
@@ -36,12 +36,14 @@ SIZES = ((1280, 800), (800, 800))
 
 @pytest.fixture(scope="module")
 def followed_log(tmp_path_factory):
-    """A finished 20-minute dry run (a setpoint step at 600 s) followed by `qtsd live --log`."""
+    """A finished 20-minute dry run followed by `qtsd live --log`: a setpoint step at 600 s, and h2's sensor
+    open from 1100 s on, so that the rig ends with a tank "not measured" and the state panel with alarms."""
     tmp = tmp_path_factory.mktemp("pictures")
     log = tmp / "run.mcap"
     scenario = parse_scenario({"duration_s": 1200.0, "plant": {"sensor_noise_std_m": 0.0005},
                                "setpoint": [{"at_s": 0.0, "h2_m": 0.0935, "h4_m": 0.0675},
-                                            {"at_s": 600.0, "h2_m": 0.120, "h4_m": 0.080}]})
+                                            {"at_s": 600.0, "h2_m": 0.120, "h4_m": 0.080}],
+                               "event": [{"kind": "sensor_open", "at_s": 1100.0, "channel": 2, "duration_s": 200.0}]})
     run_scenario(scenario, Config(), log_path=log)
     live = LiveProcess(tmp, "--log", str(log))
     try:
@@ -86,7 +88,7 @@ def _trend(b, svg: str) -> dict:
         const svg = document.getElementById("{svg}"), num = (e, a) => +e.getAttribute(a);
         const texts = (cls) => Array.from(svg.querySelectorAll("text." + cls)).map((e) =>
             ({{text: e.textContent, x: num(e, "x"), y: num(e, "y")}}));
-        return {{points: svg.querySelector("polyline").getAttribute("points"),
+        return {{points: document.getElementById("{svg}-" + ("{svg}" === "trend-levels" ? "h4" : "qa")).getAttribute("points"),
                  ticks: texts("tick-time"), labels: texts("limit-label"),
                  lines: Array.from(svg.querySelectorAll("line.limit-line")).map((e) => num(e, "y1"))}};''')
 
@@ -129,8 +131,8 @@ def test_each_limit_of_the_logs_configuration_is_a_line_at_its_value_with_its_na
     finally:
         b.quit()
     xy = _xy(levels["points"])
-    h2 = np.array([c["levels_m"][1] for c in run.cycles[-len(xy):]])
-    slope, offset = np.polyfit(h2, xy[:, 1], 1)  # the page's own level axis, from the h2 it draws
+    h4 = np.array([c["levels_m"][3] for c in run.cycles[-len(xy):]])
+    slope, offset = np.polyfit(h4, xy[:, 1], 1)  # the page's own level axis, from the h4 it draws
     same = trip[1] == trip[3]  # the shipped default: both 0.195 m, one line named for both
     expected = {f"level min {lim.level_min_m * 1e3:.1f}": lim.level_min_m,
                 f"level max {lim.level_max_m * 1e3:.1f}": lim.level_max_m,
@@ -148,8 +150,8 @@ def test_each_limit_of_the_logs_configuration_is_a_line_at_its_value_with_its_na
 
 _BOXES = '''
     const boxes = [];
-    document.querySelectorAll("svg text, .kv span, header h1, #banner, #run").forEach((e) => {
-      if (!e.textContent.trim() || e.querySelector("span")) return;  // a wrapper span: its inner one counts
+    document.querySelectorAll("svg text, .kv span, header h1, #banner, #run, #alarms li").forEach((e) => {
+      if (!e.textContent.trim() || (e.matches(".kv span") && e.querySelector("span"))) return;  // a wrapper: its inner span counts
       const r = e.getBoundingClientRect();
       if (r.width > 0 && r.height > 0) boxes.push({text: e.textContent, l: r.left, r: r.right, t: r.top, b: r.bottom,
                                                    where: e.closest("svg") ? e.closest("svg").id : "state"});
@@ -168,6 +170,7 @@ def test_no_readout_runs_into_another(followed_log, width, height):
         b.quit()
     boxes = seen["boxes"]
     assert len(boxes) > 40  # the rig's readouts, the trends' ticks, labels and legends, the state panel
+    assert "not measured" in [x["text"] for x in boxes] and any("sensor_failed:h2" in x["text"] for x in boxes)
     overlaps = [(p["text"], q["text"], p["where"]) for i, p in enumerate(boxes) for q in boxes[i + 1:]
                 if min(p["r"], q["r"]) - max(p["l"], q["l"]) > 0.5 and min(p["b"], q["b"]) - max(p["t"], q["t"]) > 0.5]
     assert overlaps == [], overlaps

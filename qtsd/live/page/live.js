@@ -54,7 +54,8 @@ function drawMimic() {
     el("rect", {x, y: TOP, width: W, height: BOTTOM - TOP, fill: "#eef3f8", stroke: "#445"}, svg);
     if (h !== null && h !== undefined)
       el("rect", {id: `water-${t}`, x: x + 1, y: y(h), width: W - 2, height: BOTTOM - y(h), fill: "#3a86d4"}, svg);
-    else el("text", {x: x + W / 2, y: (TOP + BOTTOM) / 2, "text-anchor": "middle", fill: "#b3261e"}, svg, "not measured");
+    // under the tank's name, not mid-tank where the setpoint's label may be
+    else el("text", {x: x + W / 2, y: TOP + 32, "text-anchor": "middle", fill: "#b3261e"}, svg, "not measured");
     if (limits) {
       const line = (v, color, dash, label, dy) => {
         el("line", {x1: x, x2: x + W, y1: y(v), y2: y(v), stroke: color, "stroke-dasharray": dash,
