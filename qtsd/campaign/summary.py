@@ -3,7 +3,7 @@
 The metric is a run's worst offset: the largest |signed mean offset| of the true h2 or h4 over
 the last 100 s of any setpoint segment. The summary gives the share of runs within 0.1 mm,
 the typical and the worst cases, a figure of the metric against each parameter that varies
-(offsets.png) and, for a grid of two axes or more, a heat map over the first two
+(offsets.png, each axis in the unit a lab reads: parameter_axis) and, for a grid of two axes or more, a heat map over the first two
 (heatmap.png). Runs whose setpoint the true plant cannot hold within the limits, and runs
 whose plant's steady-state gain (sign of 1 - gamma_a - gamma_b) differs from the model's,
 are marked apart: their offset is the physics, not the tuning.

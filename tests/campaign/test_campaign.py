@@ -234,3 +234,14 @@ def test_the_offsets_figure_reads_the_noise_in_mm_and_the_leak_in_mm2_on_plain_l
         drawn = np.concatenate([c.get_offsets()[:, 0] for c in ax.collections])
         assert sorted(drawn) == pytest.approx(sorted(np.array(t[key]) * factor))  # every run, in the unit shown
     plt.close(fig)
+
+
+def test_a_parameter_axis_is_in_the_unit_its_key_ends_in_and_a_per_metre_is_not_millimetres():
+    from qtsd.campaign.summary import parameter_axis
+
+    assert parameter_axis("plant.sensor_noise_std_m") == ("plant.sensor_noise_std [mm]", 1e3)
+    assert parameter_axis("limits.flow_max_m3s") == ("limits.flow_max [ml/s]", 1e6)
+    assert parameter_axis("plant.outlet_areas_m2") == ("plant.outlet_areas [mm²]", 1e6)
+    assert parameter_axis("event.leak.at_s") == ("event.leak.at [s]", 1.0)
+    assert parameter_axis("controller.level_limit_penalty_per_m") == ("controller.level_limit_penalty [1/m]", 1.0)
+    assert parameter_axis("plant.gamma_a") == ("plant.gamma_a", 1.0)
