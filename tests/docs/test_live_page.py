@@ -41,13 +41,13 @@ def test_the_bounds_the_page_gives_are_the_server_s():
 
 
 def test_the_trend_spans_are_the_page_s_with_15_minutes_the_default():
-    """"over 5, 15 (the default), 30 or 60 minutes of plant time" - the choices of the page qtsd live serves."""
+    """"over 5, 15 (the default), 30 or 60 minutes" - the choices of the page qtsd live serves."""
     html = (ROOT / "qtsd" / "live" / "page" / "index.html").read_text()
     options = re.findall(r'<option value="(\d+)"( selected)?>', html)
     minutes = [int(v) // 60 for v, _ in options]
     (default,) = [int(v) // 60 for v, chosen in options if chosen]
     assert minutes == [5, 15, 30, 60] and default == 15
-    assert "over 5, 15 (the default), 30 or 60 minutes of plant time" in PAGE
+    assert "over 5, 15 (the default), 30 or 60 minutes" in PAGE
 
 
 @pytest.mark.slow
