@@ -363,6 +363,7 @@ class RecorderSection(Section):
     the oldest go first while all of them together exceed ``retain_total_bytes``.
     ``fsync`` makes each cycle survive a power cut as well as a killed process.
     ``compact`` rewrites each closed file with large chunks (about half the size).
+    ``detail`` also logs the cycle's detail fields (the whole plan) on /qtsd/cycle/detail.
     """
 
     directory: str = "/var/lib/qtsd/logs"
@@ -372,6 +373,7 @@ class RecorderSection(Section):
     retain_total_bytes: Annotated[int, Field(ge=1024 * 1024, le=1 << 50)] = 2 * 1024**3
     fsync: bool = True
     compact: bool = True
+    detail: bool = False
 
     @model_validator(mode="after")
     def _budget_holds_a_file(self):

@@ -47,16 +47,30 @@ class Field:
     vector: tuple[str, ...] | None = None  # a list in memory, an object keyed by these in the log
     rows: tuple[str, ...] | None = None  # a list of such vectors (the plan: one row per step)
     from_step: Callable[[Any], Any] | None = None  # its value from the controller's StepResult
+    # Decimal places kept in the log (None: every digit, as a field replay reads must be). Only where the
+    # unit and what measures it allow: the reason is beside each row that sets it.
+    digits: int | None = None
+    detail: bool = False  # logged on /qtsd/cycle/detail, written only with recorder.detail = true
 
 
-def _vec(name: str, keys: tuple[str, ...], what: str, from_step=None) -> Field:
-    return Field(name, keyed(keys, what), vector=keys, from_step=from_step)
+def _vec(name: str, keys: tuple[str, ...], what: str, from_step=None, digits: int | None = None) -> Field:
+    return Field(name, keyed(keys, what), vector=keys, from_step=from_step, digits=digits)
+
+
+# Decimal places of the rounded fields (each row says why it may be rounded).
+MICRO = 6  # 1 us of a timing; 1 uV of a voltage
+NANO_A = 9  # 1 nA of a loop current
+FLOW = 12  # 1e-12 m^3/s = 1e-6 ml/s, three digits below the pumps' command step (see below)
 
 
 CYCLE_FIELDS: tuple[Field, ...] = (
     Field("t_s", NUM),
-    _vec("raw_v", TANKS, "input voltage of each level transmitter's channel"),
-    _vec("currents_a", TANKS, "loop current of each level transmitter"),
+    # 1 uV: the finest input step qtsd drives is the ADAM-4017+'s 1 uA (+dd.ddd mA, ADAM-4000/5000
+    # manuals, appendix B.1) across its 250 ohm shunt, 250 uV; a 16-bit USB-4716 on +-10 V steps 305 uV.
+    _vec("raw_v", TANKS, "input voltage of each level transmitter's channel", digits=MICRO),
+    # raw_v over the configured shunt (qtsd.plant.signals.shunt_currents_a), so a detail; 1 nA: 1/1000 of 1 uA
+    Field("currents_a", keyed(TANKS, "loop current of each level transmitter"), vector=TANKS, digits=NANO_A,
+          detail=True),
     Field("sensor_status", {"type": "array", "items": STR, "minItems": 4, "maxItems": 4}),
     _vec("levels_m", TANKS, "measured levels; a failed sensor's key is left out"),
     # what the estimator was fed: a level the safety layer did not trust is left out
@@ -67,7 +81,9 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     _vec("output_disturbance_m", TANKS, "estimated disturbance on each measured level, m",
          lambda r: _list(r.output_disturbance_m)),
     _vec("target_levels_m", TANKS, "steady-state target levels", lambda r: _list(r.target_levels_m)),
-    _vec("target_flows_m3s", PUMPS, "steady-state target flows", lambda r: _list(r.target_flows_m3s)),
+    # 1e-12 m^3/s: a pump's command step is its flow_per_volt_m3s (4e-6 by default, qtsd.config) times
+    # the ADAM-4024's 1 mV (+dd.ddd V), 4e-9 m^3/s; no replay reads it (qtsd.tools.replay._state_of)
+    _vec("target_flows_m3s", PUMPS, "steady-state target flows", lambda r: _list(r.target_flows_m3s), digits=FLOW),
     Field("target_clipped", BOOL, from_step=lambda r: bool(r.target_clipped)),
     Field("target_gave_way", {"type": "string", "description": "the controlled outputs whose target is not "
                                                              "their setpoint, e.g. h4 or h2,h4; left out: none"},
@@ -79,9 +95,10 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("relinearised", BOOL, from_step=lambda r: bool(r.relinearised)),
     Field("qp_status", STR, from_step=lambda r: r.qp_status),
     Field("qp_iterations", COUNT, from_step=lambda r: int(r.qp_iterations)),
-    Field("qp_solve_s", NUM, from_step=lambda r: float(r.qp_solve_s)),
+    Field("qp_solve_s", NUM, from_step=lambda r: float(r.qp_solve_s), digits=MICRO),
+    # The whole plan: a third of the log's bytes, and its first row is controller_flows_m3s. A detail.
     Field("planned_flows_m3s", {"type": "array", "items": keyed(PUMPS, "the planned flows of one step")},
-          rows=PUMPS, from_step=lambda r: _list(r.planned_flows_m3s)),
+          rows=PUMPS, from_step=lambda r: _list(r.planned_flows_m3s), detail=True),
     _vec("controller_flows_m3s", PUMPS, "what the controller asked for", lambda r: _list(r.flows_m3s)),
     _vec("demand_flows_m3s", PUMPS, "the controller's own demand before the clamp to the flow limits",
          lambda r: _list(r.demand_flows_m3s)),
@@ -90,12 +107,13 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     _vec("pump_flow_m3s", PUMPS, "what the pumps were given; left out: unknown"),
     # the flows the controller was told the pumps got in the period before ({}: unknown)
     _vec("previous_flows_m3s", PUMPS, "flows of the period before, as the controller was told; {}: unknown"),
-    _vec("output_v", PUMPS, "analog output voltage of each pump"),
+    # 1 uV: the ADAM-4024 is written +dd.ddd V, 1 mV (drivers/adam_protocol.py); a 16-bit output on 10 V steps 153 uV
+    _vec("output_v", PUMPS, "analog output voltage of each pump", digits=MICRO),
     Field("mode", {"type": "string", "enum": list(MODES)}),
     Field("fault", {"type": "string", "description": "left out: no fault"}),
     Field("fallback", {"type": "string", "description": "left out: the controller's own solution was used"},
           from_step=lambda r: r.fallback),
-    Field("compute_s", NUM),
+    Field("compute_s", NUM, digits=MICRO),  # timings to 1 us: perf_counter's own noise is about that
     # The safety layer's view (every run): active alarms and latched trips, and whether
     # the estimator was reinitialised after this cycle (a replay resets there too).
     Field("alarms", {"type": "array", "items": STR}),
@@ -108,16 +126,17 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("estimator_restarted", {"type": "string", "description": "e.g. h2 or h2,h4; left out: none"}),
     # Written by the daemon (not by a dry run): the cycle's timing.
     Field("cycle", COUNT),  # k: the cycle's start deadline is t0 + k * period
-    Field("start_error_s", NUM),  # how late (+) or early (-) the cycle started against its schedule
-    Field("cycle_s", NUM),  # wall time of the whole cycle
+    Field("start_error_s", NUM, digits=MICRO),  # how late (+) or early (-) the cycle started against its schedule
+    Field("cycle_s", NUM, digits=MICRO),  # wall time of the whole cycle
     Field("overrun", BOOL),  # this cycle ended after the next cycle's deadline
     Field("skipped_deadlines", COUNT),  # deadlines skipped just before this cycle
-    Field("between_cycles_s", NUM),  # wall time of the controller's work after the cycle before (a re-linearisation)
-    Field("read_s", NUM),  # driver time of the read
-    Field("write_s", NUM),  # driver time of the write
+    Field("between_cycles_s", NUM, digits=MICRO),  # wall time of the controller's work after the cycle before (a re-linearisation)
+    Field("read_s", NUM, digits=MICRO),  # driver time of the read
+    Field("write_s", NUM, digits=MICRO),  # driver time of the write
 )
 CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
 STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)
+DETAIL_FIELDS = tuple(f.name for f in CYCLE_FIELDS if f.detail)
 
 
 def step_record(result) -> dict:

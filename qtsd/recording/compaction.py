@@ -41,6 +41,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
+import mcap.writer as mcap_writer
 from mcap.writer import CompressionType, Writer
 
 from qtsd import __version__
@@ -49,10 +50,36 @@ from qtsd.recording.logfile import MAGIC, WalkedFile, walk
 from qtsd.recording.writer import BUSY, REPAIR_METADATA, open_held
 
 COMPACT_CHUNK_BYTES = 1024 * 1024
+# zstd's level for a closed file: 19 leaves about 3/4 of level 3's bytes (what mcap's Writer uses, through
+# zstandard.compress's default) on qtsd's cycles, for about 1.5 s of CPU a MiB in a niced child process.
+# Any level reads back the same (RFC 8878: the level is the encoder's choice, not part of the frame format).
+COMPACT_ZSTD_LEVEL = 19
 TMP_SUFFIX = ".compacting"
 
 
+@contextmanager
+def _zstd_level(level: int):
+    """mcap's Writer (1.x) compresses a chunk with ``zstandard.compress(data)`` and takes no level: for the
+    rewrite only, the module it calls is given one that compresses at ``level``."""
+    real = mcap_writer.zstandard
+
+    class AtLevel:
+        @staticmethod
+        def compress(data: bytes) -> bytes:
+            return real.compress(data, level)
+    mcap_writer.zstandard = AtLevel
+    try:
+        yield
+    finally:
+        mcap_writer.zstandard = real
+
+
 def _write(walked: WalkedFile, out: BinaryIO, repair_note: dict[str, str] | None) -> None:
+    with _zstd_level(COMPACT_ZSTD_LEVEL):
+        _write_chunks(walked, out, repair_note)
+
+
+def _write_chunks(walked: WalkedFile, out: BinaryIO, repair_note: dict[str, str] | None) -> None:
     w = Writer(out, compression=CompressionType.ZSTD, chunk_size=COMPACT_CHUNK_BYTES)
     w.start(profile="", library=f"qtsd {__version__}")
     schema_ids = {sid: w.register_schema(name=name, encoding=enc, data=data)

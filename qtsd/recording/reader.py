@@ -20,7 +20,7 @@ from qtsd.config import Config, parse_config
 from qtsd.runtime.events import from_logged, problem
 from qtsd.errors import ConfigError, QtsdError
 from qtsd.recording.logfile import Loss, regular_file, walk
-from qtsd.recording.writer import (FILE_METADATA, LOG_FORMAT, LOG_FORMAT_KEY, OPTIONAL_NONE, REPAIR_METADATA, ROWS, RUN_METADATA,
+from qtsd.recording.writer import (DETAIL_TOPIC, FILE_METADATA, LOG_FORMAT, LOG_FORMAT_KEY, OPTIONAL_NONE, REPAIR_METADATA, ROWS, RUN_METADATA,
                        TOPICS, VECTORS, writer_gone)
 
 
@@ -311,6 +311,10 @@ def read_run(path: str | Path) -> Run:
         for log_time_ns, topic, message in f.messages:
             if not run.messages and isinstance(message.get("t_s"), (int, float)):
                 run.start_epoch_ns = log_time_ns - int(round(message["t_s"] * 1e9))
+            if topic == DETAIL_TOPIC:  # recorder.detail: back into the cycle it belongs to, as it was made
+                if run.cycles and run.cycles[-1].get("t_s") == message.get("t_s"):
+                    run.cycles[-1].update((k, v) for k, v in message.items() if k != "t_s")
+                continue
             run.messages.append((topic, message))
             if topic in per_topic:
                 per_topic[topic].append(message)

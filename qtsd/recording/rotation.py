@@ -146,7 +146,7 @@ class RotatingRecorder:
         try:
             self.run_directory.mkdir(parents=True, exist_ok=True)
             self._recorder = Recorder(
-                path, self._start_ns, self._metadata, fsync=self.config.fsync,
+                path, self._start_ns, self._metadata, fsync=self.config.fsync, detail=self.config.detail,
                 file_metadata={"run_start_utc": utc_stamp(self._start_ns), "part": str(part)},
             )
             self._recorder.commit()  # the header and metadata are on disk before the first cycle

@@ -12,6 +12,7 @@ import fcntl
 import json
 import math
 import os
+from math import fsum, isfinite
 import stat
 import time
 from pathlib import Path
@@ -40,20 +41,36 @@ from qtsd.record import keyed as _keyed
 VECTORS: dict[str, dict[str, tuple[str, ...]]] = {
     "/qtsd/cycle": {f.name: f.vector for f in CYCLE_FIELDS if f.vector},
     "/qtsd/sim/plant": {"levels_m": TANKS, "flow_m3s": PUMPS},
+    "/qtsd/cycle/detail": {f.name: f.vector for f in CYCLE_FIELDS if f.vector and f.detail},
 }
 # Per channel, the fields that are a list of vectors (the plan: one row per step of the horizon).
-ROWS: dict[str, dict[str, tuple[str, ...]]] = {"/qtsd/cycle": {f.name: f.rows for f in CYCLE_FIELDS if f.rows}}
+# (A cycle's detail fields are on their own channel since form 2's recorder.detail; older logs have them in the cycle.)
+ROWS: dict[str, dict[str, tuple[str, ...]]] = {"/qtsd/cycle": {f.name: f.rows for f in CYCLE_FIELDS if f.rows},
+                                               "/qtsd/cycle/detail": {f.name: f.rows for f in CYCLE_FIELDS
+                                                                      if f.rows and f.detail}}
 # Fields that are None in memory when there is nothing to say: left out of the message.
 OPTIONAL_NONE = ("fault", "fallback")
 
-# Built from qtsd.record.CYCLE_FIELDS: a field of the record is one row there.
+# Built from qtsd.record.CYCLE_FIELDS: a field of the record is one row there. The detail fields
+# (Field.detail) have their own channel, written only with recorder.detail = true: what a viewer
+# plots every day stays small, and the cycle's t_s joins the two.
 CYCLE_SCHEMA = {
     "title": "qtsd.Cycle",
     "description": "One control cycle: what the controller saw, thought and did. Levels in m, flows in m^3/s. "
                    "A key left out of a per-tank or per-pump object is unknown (a failed sensor, a failed write).",
     "type": "object",
-    "properties": {f.name: f.schema for f in CYCLE_FIELDS},
+    "properties": {f.name: f.schema for f in CYCLE_FIELDS if not f.detail},
     "required": list(CYCLE_REQUIRED),
+    "additionalProperties": False,
+}
+DETAIL_TOPIC = "/qtsd/cycle/detail"
+DETAIL_SCHEMA = {
+    "title": "qtsd.CycleDetail",
+    "description": "The cycle's details (recorder.detail = true): the fields of /qtsd/cycle at the same t_s "
+                   "that a day's log leaves out, such as the whole plan.",
+    "type": "object",
+    "properties": {"t_s": NUM, **{f.name: f.schema for f in CYCLE_FIELDS if f.detail}},
+    "required": ["t_s"],
     "additionalProperties": False,
 }
 
@@ -76,7 +93,10 @@ EVENT_SCHEMA = {
     "additionalProperties": False,
 }
 
-TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/event": EVENT_SCHEMA}
+# In the order a file declares them (the reader relies on it where a file lost its declarations);
+# the detail channel, last, only in a file written with recorder.detail = true.
+TOPICS = {"/qtsd/cycle": CYCLE_SCHEMA, "/qtsd/sim/plant": PLANT_SCHEMA, "/qtsd/event": EVENT_SCHEMA,
+          DETAIL_TOPIC: DETAIL_SCHEMA}
 _REQUIRED = {topic: frozenset(schema["required"]) for topic, schema in TOPICS.items()}
 
 # The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
@@ -117,10 +137,12 @@ def encode(topic: str, message: dict) -> dict:
     """The in-memory record (lists, NaN, None) as the logged message of form 2.
 
     ValueError for what JSON cannot hold (an infinity, NaN in a required number);
-    the rotating recorder drops such a message with a recording_error event.
+    the rotating recorder drops such a message with a recording_error event. A cycle's
+    detail fields (qtsd.record, Field.detail) are left out here: ``encode_cycle`` gives them.
     """
+    if topic == "/qtsd/cycle":
+        return encode_cycle(message)[0]
     vectors = VECTORS.get(topic, {})
-    rows = ROWS.get(topic, {})
     out = {}
     for key, value in message.items():
         if value is None:
@@ -130,8 +152,6 @@ def encode(topic: str, message: dict) -> dict:
             if len(value) != len(keys):
                 raise ValueError(f"{key} has {len(value)} values, not {len(keys)}")
             value = _vector(keys, value, key)
-        elif key in rows:
-            value = [_vector(rows[key], row, key) for row in value]
         elif type(value) is float and not math.isfinite(value):
             if value != value and key not in _REQUIRED.get(topic, ()):
                 continue  # an unknown optional number: left out
@@ -142,9 +162,108 @@ def encode(topic: str, message: dict) -> dict:
         out[key] = value
     if topic == "/qtsd/event" and "data" in out:
         out["data"] = to_logged(out["data"])  # flows per pump, a None left out
-    if topic == "/qtsd/cycle" and "previous_flows_m3s" in message and message["previous_flows_m3s"] is None:
-        out["previous_flows_m3s"] = {}  # unknown, which is not the same as a record without the field
     return out
+
+
+_LEFT_OUT = object()  # what a field's encoder gives for a value the message leaves out (unknown)
+
+
+def _scale(digits: int | None) -> float | None:
+    """x to ``digits`` decimal places is round(x * scale) / scale: as round(x, digits) gives it, about ten times
+    faster. 10**digits is exact in a double and IEEE 754 division rounds correctly, so n / 10**digits is the
+    double nearest the decimal n * 10**-digits, which JSON prints in its shortest form (2.560577)."""
+    return None if digits is None else float(10 ** digits)
+
+
+def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
+    n, scale = len(keys), _scale(digits)
+
+    def encode_vector(values):
+        if len(values) != n:
+            raise ValueError(f"{key} has {len(values)} values, not {n}")
+        try:
+            if isfinite(fsum(values)):  # the usual case: every value known
+                if scale is None:
+                    return dict(zip(keys, values))
+                return dict(zip(keys, [round(v * scale) / scale for v in values]))
+        except (TypeError, ValueError, OverflowError):
+            pass  # not numbers, or an infinity: _vector says which
+        out = _vector(keys, values, key)
+        return out if scale is None else {k: round(v * scale) / scale for k, v in out.items()}
+    return encode_vector
+
+
+def _rows_encoder(keys: tuple[str, ...], key: str):
+    return lambda rows: [_vector(keys, row, key) for row in rows]
+
+
+class _Number(float):
+    """A number field's encoder, handled in encode_cycle's loop (no call): its scale (0: every digit)."""
+
+    required: bool
+
+
+def _number(f) -> _Number:
+    number = _Number(_scale(f.digits) or 0.0)
+    number.required = f.name in CYCLE_REQUIRED
+    return number
+
+
+_AS_IS = object()  # a field logged as it is: a string, a boolean, a count, a list of strings
+
+
+def _field_encoder(f):
+    """The one function that turns a field's in-memory value into its logged one (or _AS_IS)."""
+    if f.vector:
+        return _vector_encoder(f.vector, f.name, f.digits)
+    if f.rows:
+        return _rows_encoder(f.rows, f.name)
+    if f.schema.get("type") == "number":
+        return _number(f)
+    return _AS_IS
+
+
+# Precomputed once from the table: a cycle's encoding is one dict look-up and at most one call per field.
+_CYCLE_ENCODERS = {f.name: _field_encoder(f) for f in CYCLE_FIELDS}
+_DETAIL = frozenset(f.name for f in CYCLE_FIELDS if f.detail)
+
+
+def encode_cycle(message: dict) -> tuple[dict, dict]:
+    """A cycle record as its logged /qtsd/cycle message and its detail fields (encoded; {}: none).
+
+    ValueError as ``encode``. A field the table does not have is logged as it is (the schema's
+    ``additionalProperties: false`` is the reader's and the viewer's to hold it to).
+    """
+    out, detail = {}, {}
+    encoders, as_is, left_out, details = _CYCLE_ENCODERS, _AS_IS, _LEFT_OUT, _DETAIL
+    for key, value in message.items():
+        if value is None:
+            if key == "previous_flows_m3s":
+                out[key] = {}  # unknown, which is not the same as a record without the field
+            continue  # no fault, no fallback: left out
+        encoder = encoders.get(key)
+        if encoder is as_is:
+            out[key] = value
+            continue
+        if type(encoder) is _Number:
+            if type(value) is float and not isfinite(value):
+                if value != value and not encoder.required:
+                    continue  # an unknown optional number: left out
+                raise ValueError(f"{key} = {value} is not a JSON number")
+            (detail if key in details else out)[key] = round(value * encoder) / encoder if encoder else value
+            continue
+        if encoder is not None:
+            value = encoder(value)
+            if value is left_out:
+                continue
+        elif type(value) is float and not math.isfinite(value):
+            if value == value:
+                raise ValueError(f"{key} = {value} is not a JSON number")
+            continue  # an unknown number of a field the table does not have: left out
+        elif type(value) is list and value and type(value[0]) is float and not _finite(value):
+            raise ValueError(f"{key} = {value} holds a number JSON cannot hold")
+        (detail if key in details else out)[key] = value
+    return out, detail
 
 
 LOCK_WAIT_S = 0.05  # how long a lock is asked for again: a reader's check holds it for microseconds
@@ -255,9 +374,10 @@ class Recorder:
 
     def __init__(self, path: str | Path, start_epoch_ns: int, metadata: dict[str, str], *,
                  fsync: bool = False, file_metadata: dict[str, str] | None = None,
-                 chunk_size_bytes: int = 1024 * 1024):
+                 chunk_size_bytes: int = 1024 * 1024, detail: bool = False):
         self.path = Path(path)
         self._fsync = fsync
+        self.detail = detail  # the cycle's detail fields on their own channel (recorder.detail)
         # held until close: `qtsd repair`, the next run's repair and retention leave a file being written alone
         self._file = open_held(self.path)
         try:
@@ -268,6 +388,8 @@ class Recorder:
             self._sequence = 0
             self._chunks = 0
             for topic, schema in TOPICS.items():
+                if topic == DETAIL_TOPIC and not detail:
+                    continue
                 sid = self._writer.register_schema(
                     name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
                 )
@@ -282,10 +404,18 @@ class Recorder:
 
     def write(self, topic: str, t_s: float, message: dict) -> None:
         stamp = self._start_ns + int(round(t_s * 1e9))
-        data = orjson.dumps(encode(topic, message), option=orjson.OPT_SERIALIZE_NUMPY)
+        if topic == "/qtsd/cycle":
+            logged, detail = encode_cycle(message)
+            self._add(topic, stamp, logged)
+            if detail and self.detail:
+                self._add(DETAIL_TOPIC, stamp, {"t_s": logged["t_s"], **detail})
+        else:
+            self._add(topic, stamp, encode(topic, message))
+
+    def _add(self, topic: str, stamp: int, logged: dict) -> None:
         self._sequence += 1
-        self._writer.add_message(self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
-                                 sequence=self._sequence)
+        self._writer.add_message(self._channels[topic], log_time=stamp, publish_time=stamp, sequence=self._sequence,
+                                 data=orjson.dumps(logged, option=orjson.OPT_SERIALIZE_NUMPY))
 
     def event(self, t_s: float, kind: str, detail: str, data: dict | None = None) -> None:
         """``detail``: a sentence; ``data``: the event's facts as fields (qtsd.runtime.events), or None."""

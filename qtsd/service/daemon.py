@@ -176,7 +176,8 @@ class Daemon:
         """
         if self.options.log_path:
             try:
-                return SingleFileRecorder(Recorder(self.options.log_path, time.time_ns(), self.metadata))
+                return SingleFileRecorder(Recorder(self.options.log_path, time.time_ns(), self.metadata,
+                                                   detail=self.config.recorder.detail))
             except OSError as e:
                 raise QtsdError(f"log {self.options.log_path}: {e.strerror or e}") from None
         directory = self.options.log_dir or self.config.recorder.directory

@@ -99,7 +99,9 @@ def _log_fields():
     from qtsd.runtime.events import DATA_SCHEMA
     from qtsd.record import CYCLE_FIELDS
 
-    assert set(TOPICS["/qtsd/cycle"]["properties"]) == {f.name for f in CYCLE_FIELDS}  # the record table
+    # the record table, in the cycle's channel and its detail one (qtsd.record, Field.detail)
+    assert set(TOPICS["/qtsd/cycle"]["properties"]) | set(TOPICS["/qtsd/cycle/detail"]["properties"]) == \
+        {f.name for f in CYCLE_FIELDS}
     for topic, schema in [*TOPICS.items(), ("/qtsd/event data", DATA_SCHEMA)]:
         for name in schema["properties"]:
             yield topic, name, name in schema.get("required", ())

@@ -129,6 +129,20 @@ OLD_LOG = ROOT / "tests" / "data" / "qtsd-0.1.0-drill.mcap"  # written by qtsd 0
 TIMING = {"read_s", "write_s", "compute_s", "qp_solve_s"}  # wall-clock measurements: differ run to run
 
 
+# What docs/log.md promises to round, and to how many decimal places: voltages to 1 uV, currents to
+# 1 nA, target flows to 1e-12 m^3/s, timings to 1 us.
+ROUNDED = {"raw_v": 6, "output_v": 6, "currents_a": 9, "target_flows_m3s": 12, "compute_s": 6, "qp_solve_s": 6,
+           "start_error_s": 6, "cycle_s": 6, "between_cycles_s": 6, "read_s": 6, "write_s": 6}
+
+
+def _within(new, old, tolerance: float) -> bool:
+    if isinstance(old, list):
+        return len(new) == len(old) and all(_within(n, o, tolerance) for n, o in zip(new, old))
+    if isinstance(old, float) and math.isnan(old):
+        return isinstance(new, float) and math.isnan(new)
+    return abs(new - old) <= tolerance * (1 + 1e-9)
+
+
 def _comparable(x, drop=TIMING):
     if isinstance(x, float) and math.isnan(x):
         return "NaN"
@@ -154,7 +168,7 @@ def test_the_same_run_in_either_form_reads_back_to_the_same_records(tmp_path):
     # behaviour, which has changed since 0.1.0: the blind-time budget, safe_unconfirmed.)
     old_run = read_run(OLD_LOG)
     new = tmp_path / "new.mcap"
-    with Recorder(new, old_run.start_epoch_ns, dict(old_run.metadata)) as recorder:
+    with Recorder(new, old_run.start_epoch_ns, dict(old_run.metadata), detail=True) as recorder:
         for topic, message in old_run.messages:
             if topic == "/qtsd/event":
                 recorder.event(message["t_s"], message["kind"], message["detail"])
@@ -163,7 +177,12 @@ def test_the_same_run_in_either_form_reads_back_to_the_same_records(tmp_path):
     new_run = read_run(new)
     assert "log_format" not in old_run.metadata and new_run.metadata["log_format"] == "2"
     assert len(old_run.cycles) == len(new_run.cycles) == 60
-    assert _comparable(new_run.cycles, drop=()) == _comparable(old_run.cycles, drop=())
+    # every digit, but for the fields docs/log.md ("Digits and details") rounds: to within half their last place
+    assert _comparable(new_run.cycles, drop=ROUNDED) == _comparable(old_run.cycles, drop=ROUNDED)
+    for new_cycle, old_cycle in zip(new_run.cycles, old_run.cycles):
+        for key, places in ROUNDED.items():
+            if key in old_cycle:
+                assert _within(new_cycle[key], old_cycle[key], 0.5 * 10.0 ** -places), key
     assert _comparable(new_run.plant, drop=()) == _comparable(old_run.plant, drop=())
     assert new_run.events == old_run.events
     # the scenario's events: 0.1.0 wrote their fields as JSON in the detail, which qtsd.runtime.events.payload reads
@@ -216,21 +235,23 @@ def test_a_log_of_an_unknown_format_is_refused_by_name(tmp_path):
 
 
 def test_every_unknown_value_is_left_out_and_comes_back_as_nan(tmp_path):
-    from qtsd.recording.writer import encode
+    from qtsd.recording.writer import encode, encode_cycle
 
     nan = math.nan
     record = {"t_s": 8.0, "levels_m": [0.1, nan, 0.1, 0.1], "setpoint_m": [0.1, 0.08], "mode": "safe",
               "qp_status": "not_run", "compute_s": 0.0, "pump_flow_m3s": [nan, nan], "output_v": [nan, 0.5],
               "estimate_m": [nan] * 4, "planned_flows_m3s": [[1e-5, nan], [1e-5, 6e-6]],
               "previous_flows_m3s": None, "fault": "write failed: x", "fallback": None, "qp_solve_s": nan}
-    written = encode("/qtsd/cycle", record)
+    written, detail = encode_cycle(record)
     assert written["levels_m"] == {"h1": 0.1, "h3": 0.1, "h4": 0.1}
     assert written["pump_flow_m3s"] == {} and written["output_v"] == {"pump_b": 0.5}
-    assert written["planned_flows_m3s"] == [{"pump_a": 1e-5}, {"pump_a": 1e-5, "pump_b": 6e-6}]
+    # the plan is a detail (docs/log.md): on /qtsd/cycle/detail, not in the cycle
+    assert "planned_flows_m3s" not in written and encode("/qtsd/cycle", record) == written
+    assert detail["planned_flows_m3s"] == [{"pump_a": 1e-5}, {"pump_a": 1e-5, "pump_b": 6e-6}]
     assert "fallback" not in written and "qp_solve_s" not in written
     assert written["previous_flows_m3s"] == {}  # unknown, not absent: a replay tells the controller so
     log = tmp_path / "nan.mcap"
-    with Recorder(log, 0, {"config": Config().model_dump_json()}) as rec:
+    with Recorder(log, 0, {"config": Config().model_dump_json()}, detail=True) as rec:
         rec.write("/qtsd/cycle", 8.0, record)
     (back,) = read_run(log).cycles
     # the record as it was, but for the unknown qp_solve_s: left out, not made up

@@ -14,7 +14,7 @@ from qtsd.config import Config
 from qtsd.control import StepResult, build_controller
 from qtsd.runtime.cycle import ControlCycle
 from qtsd.record import CYCLE_FIELDS, STEP_FIELDS
-from qtsd.recording.writer import CYCLE_SCHEMA, encode
+from qtsd.recording.writer import CYCLE_SCHEMA, DETAIL_SCHEMA, encode, encode_cycle
 from qtsd.runtime.clock import VirtualClock
 from qtsd.scenario import DEFAULT_SCENARIO
 
@@ -44,8 +44,16 @@ def test_every_attribute_of_a_step_result_has_a_row_in_the_record():
 
 
 def test_the_schema_holds_exactly_the_rows():
-    assert list(CYCLE_SCHEMA["properties"]) == [f.name for f in CYCLE_FIELDS]
+    # every row in one of the two channels, in the table's order; the detail one joins its cycle by t_s
+    assert list(CYCLE_SCHEMA["properties"]) == [f.name for f in CYCLE_FIELDS if not f.detail]
+    assert list(DETAIL_SCHEMA["properties"]) == ["t_s", *(f.name for f in CYCLE_FIELDS if f.detail)]
     assert set(CYCLE_SCHEMA["required"]) <= set(CYCLE_SCHEMA["properties"])
+    # no field a replay reads is a detail (qtsd.tools.replay: its inputs and the state it starts from)
+    replay_reads = {"t_s", "estimator_levels_m", "levels_m", "setpoint_m", "previous_flows_m3s", "pump_flow_m3s",
+                    "controller_reset", "estimator_restarted", "qp_status", "cycle", "controller_flows_m3s",
+                    "estimate_m", "disturbance_m", "output_disturbance_m", "operating_flows_m3s", "target_levels_m"}
+    assert replay_reads <= set(CYCLE_SCHEMA["properties"])
+    assert not any(f.digits is not None for f in CYCLE_FIELDS if f.name in replay_reads)
 
 
 def test_a_real_cycle_writes_only_declared_fields_with_the_declared_types():
@@ -55,13 +63,15 @@ def test_a_real_cycle_writes_only_declared_fields_with_the_declared_types():
     driver.open()
     cycle = ControlCycle(config, driver, build_controller(config))
     record = cycle.run(0.0, (0.0935, 0.0675)).record
-    message = encode("/qtsd/cycle", record)
-    assert set(message) <= set(CYCLE_SCHEMA["properties"])
+    message, detail = encode_cycle(record)
+    assert set(message) <= set(CYCLE_SCHEMA["properties"]) and set(detail) <= set(DETAIL_SCHEMA["properties"])
+    assert "planned_flows_m3s" in detail and "currents_a" in detail
     python_types = {"number": (int, float), "integer": int, "boolean": bool, "string": str, "array": list,
                     "object": dict}
-    for key, value in message.items():
-        expected = CYCLE_SCHEMA["properties"][key]["type"]
-        assert isinstance(value, python_types[expected]), (key, value, expected)
+    for schema, fields in ((CYCLE_SCHEMA, message), (DETAIL_SCHEMA, detail)):
+        for key, value in fields.items():
+            expected = schema["properties"][key]["type"]
+            assert isinstance(value, python_types[expected]), (key, value, expected)
 
 
 def test_a_plan_that_starts_above_a_level_limit_says_how_far_it_accepts_the_violation():
