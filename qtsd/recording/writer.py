@@ -141,7 +141,7 @@ def encode(topic: str, message: dict) -> dict:
     detail fields (qtsd.record, Field.detail) are left out here: ``encode_cycle`` gives them.
     """
     if topic == "/qtsd/cycle":
-        return encode_cycle(message)[0]
+        return encode_cycle(message, detail_too=False)[0]
     vectors = VECTORS.get(topic, {})
     out = {}
     for key, value in message.items():
@@ -179,15 +179,16 @@ def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
     n, scale = len(keys), _scale(digits)
 
     def encode_vector(values):
-        if len(values) != n:
-            raise ValueError(f"{key} has {len(values)} values, not {n}")
-        try:
-            if isfinite(fsum(values)):  # the usual case: every value known
+        try:  # the usual case, every value known, in as few calls as can be (the recorder pays for each)
+            total = fsum(values)
+            if total - total == 0.0 and len(values) == n:  # finite (an infinity or a NaN leaves NaN here)
                 if scale is None:
                     return dict(zip(keys, values))
                 return dict(zip(keys, [round(v * scale) / scale for v in values]))
         except (TypeError, ValueError, OverflowError):
-            pass  # not numbers, or an infinity: _vector says which
+            pass  # not numbers, not one per key, or +inf and -inf: a closer look
+        if len(values) != n:
+            raise ValueError(f"{key} has {len(values)} values, not {n}")
         out = _vector(keys, values, key)
         return out if scale is None else {k: round(v * scale) / scale for k, v in out.items()}
     return encode_vector
@@ -224,12 +225,18 @@ def _field_encoder(f):
 
 
 # Precomputed once from the table: a cycle's encoding is one dict look-up and at most one call per field.
-_CYCLE_ENCODERS = {f.name: _field_encoder(f) for f in CYCLE_FIELDS}
+class _Encoders(dict):
+    def __missing__(self, key):
+        return None  # a field the table does not have
+
+
+_CYCLE_ENCODERS = _Encoders({f.name: _field_encoder(f) for f in CYCLE_FIELDS})
 _DETAIL = frozenset(f.name for f in CYCLE_FIELDS if f.detail)
 
 
-def encode_cycle(message: dict) -> tuple[dict, dict]:
-    """A cycle record as its logged /qtsd/cycle message and its detail fields (encoded; {}: none).
+def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
+    """A cycle record as its logged /qtsd/cycle message and its detail fields (encoded; {}: none, or
+    ``detail_too`` false: they are not logged, so not encoded either, which saves the plan's rows).
 
     ValueError as ``encode``. A field the table does not have is logged as it is (the schema's
     ``additionalProperties: false`` is the reader's and the viewer's to hold it to).
@@ -237,16 +244,18 @@ def encode_cycle(message: dict) -> tuple[dict, dict]:
     out, detail = {}, {}
     encoders, as_is, left_out, details = _CYCLE_ENCODERS, _AS_IS, _LEFT_OUT, _DETAIL
     for key, value in message.items():
+        if not detail_too and key in details:
+            continue
         if value is None:
             if key == "previous_flows_m3s":
                 out[key] = {}  # unknown, which is not the same as a record without the field
             continue  # no fault, no fallback: left out
-        encoder = encoders.get(key)
+        encoder = encoders[key]  # (None for a field the table does not have)
         if encoder is as_is:
             out[key] = value
             continue
         if type(encoder) is _Number:
-            if type(value) is float and not isfinite(value):
+            if type(value) is float and value - value != 0.0:  # not finite (no call: the recorder pays for each)
                 if value != value and not encoder.required:
                     continue  # an unknown optional number: left out
                 raise ValueError(f"{key} = {value} is not a JSON number")
@@ -405,7 +414,7 @@ class Recorder:
     def write(self, topic: str, t_s: float, message: dict) -> None:
         stamp = self._start_ns + int(round(t_s * 1e9))
         if topic == "/qtsd/cycle":
-            logged, detail = encode_cycle(message)
+            logged, detail = encode_cycle(message, self.detail)
             self._add(topic, stamp, logged)
             if detail and self.detail:
                 self._add(DETAIL_TOPIC, stamp, {"t_s": logged["t_s"], **detail})
