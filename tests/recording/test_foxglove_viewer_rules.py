@@ -230,9 +230,10 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("viewer")
     _qtsd("sim", "--log", str(tmp / "sim.mcap"))
     _qtsd("sim", str(DRILL), "--log", str(tmp / "drill.mcap"))
-    # 80 cycles of 4 s, a file every 100 s: the drill's open h2 sensor (200-240 s) falls inside
+    # 80 cycles of 4 s, a file every 100 s: the drill's open h2 sensor (200-240 s) falls inside; with the
+    # cycle's details (recorder.detail, off in the dry runs above), so that their channel meets the rules too
     config = tmp / "qtsd.toml"
-    config.write_text("[recorder]\nrotate_interval_s = 100.0\n")
+    config.write_text("[recorder]\nrotate_interval_s = 100.0\ndetail = true\n")
     _qtsd("run", str(config), "--speed", "100", "--socket", str(tmp / "ctl.sock"), "--log-dir", str(tmp / "daemon"),
           "--scenario", str(DRILL), "--cycles", "80", cwd=tmp)
     assert len(log_files(tmp / "daemon")) >= 3  # rotated: every file is checked
@@ -307,6 +308,7 @@ def test_the_rules_drop_what_the_viewer_drops(viewer):
 def test_every_channel_parses_and_every_message_fits_its_schema(logs, experiment_logs, which, viewer):
     topics = read_log({**logs, **experiment_logs}[which], viewer)
     assert {"/qtsd/cycle", "/qtsd/event", "/qtsd/sim/plant"} <= set(topics)
+    assert ("/qtsd/cycle/detail" in topics) == (which == "daemon")  # off unless recorder.detail
     for topic, entry in topics.items():
         assert entry["datatypes"], f"{topic}: no datatypes"
         (schema,) = entry["schemas"]  # the same schema in every file of a run

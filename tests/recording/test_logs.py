@@ -261,3 +261,40 @@ def test_every_unknown_value_is_left_out_and_comes_back_as_nan(tmp_path):
     # a list of numbers that is no per-tank or per-pump vector cannot leave a value out: refused
     with pytest.raises(ValueError, match="JSON cannot hold"):
         encode("/qtsd/cycle", {**record, "new_field_m": [0.1, nan]})
+
+
+def test_the_details_are_off_by_default_and_with_recorder_detail_come_back_into_their_cycle(tmp_path):
+    # docs/log.md ("Digits and details"): the plan and the loop currents go to /qtsd/cycle/detail only with
+    # recorder.detail = true; the reader folds them back into the cycle of the same t_s; /qtsd/cycle is the same.
+    from drivers.sim import SimDriver
+    from qtsd.control import build_controller
+    from qtsd.runtime.clock import VirtualClock
+    from qtsd.runtime.cycle import ControlCycle
+    from qtsd.scenario import DEFAULT_SCENARIO
+
+    config = Config()
+    clock = VirtualClock(config.controller.period_s)
+    driver = SimDriver(DEFAULT_SCENARIO, config, clock)
+    driver.open()
+    cycle = ControlCycle(config, driver, build_controller(config))
+    records = []
+    for k in range(5):
+        clock.t_s = 4.0 * k
+        records.append(cycle.run(clock.t_s, (0.0935, 0.0675)).record)
+    metadata = {"config": config.model_dump_json()}
+    for detail in (False, True):
+        with Recorder(tmp_path / f"{detail}.mcap", 0, metadata, detail=detail) as rec:
+            for r in records:
+                rec.write("/qtsd/cycle", r["t_s"], r)
+    plain, detailed = read_run(tmp_path / "False.mcap"), read_run(tmp_path / "True.mcap")
+    assert all("planned_flows_m3s" not in c and "currents_a" not in c for c in plain.cycles)
+    for back, made in zip(detailed.cycles, records):
+        assert back["planned_flows_m3s"] == made["planned_flows_m3s"] and len(made["planned_flows_m3s"]) >= 2
+        assert back["currents_a"] == pytest.approx(made["currents_a"], abs=0.5e-9)  # to 1 nA
+    assert [t for t, _ in detailed.messages] == ["/qtsd/cycle"] * 5  # one message per cycle, as the tools read them
+
+    def raw(path, topic):
+        with open(path, "rb") as f:
+            return [m.data for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+    assert raw(tmp_path / "False.mcap", "/qtsd/cycle") == raw(tmp_path / "True.mcap", "/qtsd/cycle")
+    assert raw(tmp_path / "False.mcap", "/qtsd/cycle/detail") == [] and len(raw(tmp_path / "True.mcap", "/qtsd/cycle/detail")) == 5
