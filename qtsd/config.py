@@ -362,7 +362,7 @@ class RecorderSection(Section):
     ``rotate_size_bytes``; files older than ``retain_age_s`` are deleted, and
     the oldest go first while all of them together exceed ``retain_total_bytes``.
     ``fsync`` makes each cycle survive a power cut as well as a killed process.
-    ``compact`` rewrites each closed file with large chunks (about half the size).
+    ``compact`` rewrites each closed file with large chunks (about a quarter of the size).
     ``detail`` also logs the cycle's detail fields (the whole plan) on /qtsd/cycle/detail.
     """
 
