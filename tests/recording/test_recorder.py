@@ -265,3 +265,28 @@ def test_a_message_json_cannot_hold_is_dropped_with_an_event_not_raised(tmp_path
     assert [c["t_s"] for c in run.cycles] == [4.0]
     assert [e["kind"] for e in run.events] == ["recording_error"] and "/qtsd/cycle" in run.events[0]["detail"]
     assert rec.fault is None
+
+
+def test_a_compacted_file_holds_each_chunk_at_zstd_level_19_and_every_message_as_it_was(tmp_path):
+    # mcap's Writer takes no level (it calls zstandard.compress(data)); compaction gives it one. Should a new
+    # mcap stop calling it that way, the level would silently fall back to 3: this test says so. zstd's output
+    # for the same input, level and library is deterministic, so each chunk must equal level 19's frame.
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from qtsd.recording.compaction import COMPACT_ZSTD_LEVEL, compact
+
+    log = tmp_path / "run.mcap"
+    with Recorder(log, 1_800_000_000_000_000_000, {"config": "{}"}) as rec:
+        for k in range(200):
+            rec.write("/qtsd/cycle", k * PERIOD_S, cycle(k))
+            rec.commit()
+    before = read_run(log).cycles
+    assert compact(log)
+    with open(log, "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert COMPACT_ZSTD_LEVEL == 19 and chunks and all(c.compression == "zstd" for c in chunks)
+    for c in chunks:
+        assert c.data == zstandard.compress(zstandard.decompress(c.data, c.uncompressed_size), 19)
+    assert read_run(log).cycles == before
