@@ -12,7 +12,7 @@ import fcntl
 import json
 import math
 import os
-from math import fsum, isfinite
+from math import fsum
 import stat
 import time
 from pathlib import Path
