@@ -64,6 +64,8 @@ def _zstd_level(level: int):
     real = mcap_writer.zstandard
 
     class AtLevel:
+        """zstandard's compress() as mcap calls it, at the given level."""
+
         @staticmethod
         def compress(data: bytes) -> bytes:
             return real.compress(data, level)
