@@ -17,8 +17,11 @@ from typing import Any, Callable
 
 from qtsd.mode import Mode
 
-TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
-PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump
+# The plant's names (one meaning each, everywhere): CHANNELS are the level channels h1..h4, the keys of
+# every per-level vector; the tanks are T1..T4 and the pumps A and B (qtsd.safety.keys). PUMP_KEYS are the
+# keys of every per-pump vector in the log (flows and voltages).
+CHANNELS = ("h1", "h2", "h3", "h4")
+PUMP_KEYS = ("pump_a", "pump_b")
 SETPOINT = ("h2", "h4")  # the controlled levels
 
 NUM = {"type": "number"}
@@ -67,48 +70,48 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("t_s", NUM),
     # 1 uV: the finest input step qtsd drives is the ADAM-4017+'s 1 uA (+dd.ddd mA, ADAM-4000/5000
     # manuals, appendix B.1) across its 250 ohm shunt, 250 uV; a 16-bit USB-4716 on +-10 V steps 305 uV.
-    _vec("raw_v", TANKS, "input voltage of each level transmitter's channel", digits=MICRO),
+    _vec("raw_v", CHANNELS, "input voltage of each level transmitter's channel", digits=MICRO),
     # raw_v over the configured shunt (qtsd.plant.signals.shunt_currents_a), so a detail; 1 nA: 1/1000 of 1 uA
-    Field("currents_a", keyed(TANKS, "loop current of each level transmitter"), vector=TANKS, digits=NANO_A,
+    Field("currents_a", keyed(CHANNELS, "loop current of each level transmitter"), vector=CHANNELS, digits=NANO_A,
           detail=True),
     Field("sensor_status", {"type": "array", "items": STR, "minItems": 4, "maxItems": 4}),
-    _vec("levels_m", TANKS, "measured levels; a failed sensor's key is left out"),
+    _vec("levels_m", CHANNELS, "measured levels; a failed sensor's key is left out"),
     # what the estimator was fed: a level the safety layer did not trust is left out
-    _vec("estimator_levels_m", TANKS, "levels fed to the estimator"),
+    _vec("estimator_levels_m", CHANNELS, "levels fed to the estimator"),
     _vec("setpoint_m", SETPOINT, "setpoints of the controlled levels"),
-    _vec("estimate_m", TANKS, "estimated levels", lambda r: _list(r.estimate_m)),
-    _vec("disturbance_m", TANKS, "estimated disturbance on each tank, m per period", lambda r: _list(r.disturbance_m)),
-    _vec("output_disturbance_m", TANKS, "estimated disturbance on each measured level, m",
+    _vec("estimate_m", CHANNELS, "estimated levels", lambda r: _list(r.estimate_m)),
+    _vec("disturbance_m", CHANNELS, "estimated disturbance on each tank, m per period", lambda r: _list(r.disturbance_m)),
+    _vec("output_disturbance_m", CHANNELS, "estimated disturbance on each measured level, m",
          lambda r: _list(r.output_disturbance_m)),
-    _vec("target_levels_m", TANKS, "steady-state target levels", lambda r: _list(r.target_levels_m)),
+    _vec("target_levels_m", CHANNELS, "steady-state target levels", lambda r: _list(r.target_levels_m)),
     # 1e-12 m^3/s: a pump's command step is its flow_per_volt_m3s (4e-6 by default, qtsd.config) times
     # the ADAM-4024's 1 mV (+dd.ddd V), 4e-9 m^3/s; no replay reads it (qtsd.tools.replay._state_of)
-    _vec("target_flows_m3s", PUMPS, "steady-state target flows", lambda r: _list(r.target_flows_m3s), digits=FLOW),
+    _vec("target_flows_m3s", PUMP_KEYS, "steady-state target flows", lambda r: _list(r.target_flows_m3s), digits=FLOW),
     Field("target_clipped", BOOL, from_step=lambda r: bool(r.target_clipped)),
     Field("target_gave_way", {"type": "string", "description": "the controlled outputs whose target is not "
                                                              "their setpoint, e.g. h4 or h2,h4; left out: none"},
           from_step=lambda r: ",".join(r.target_gave_way) or None),
     # Where the controller's model is linearised (model.linearisation), and whether this step is the first
     # on a model re-linearised since the step before (the rebuild runs between the two cycles).
-    _vec("operating_flows_m3s", PUMPS, "pump flows of the model's operating point; left out: no model (LQR)",
+    _vec("operating_flows_m3s", PUMP_KEYS, "pump flows of the model's operating point; left out: no model (LQR)",
          lambda r: _list(r.operating_flows_m3s)),
     Field("relinearised", BOOL, from_step=lambda r: bool(r.relinearised)),
     Field("qp_status", STR, from_step=lambda r: r.qp_status),
     Field("qp_iterations", COUNT, from_step=lambda r: int(r.qp_iterations)),
     Field("qp_solve_s", NUM, from_step=lambda r: float(r.qp_solve_s), digits=MICRO),
     # The whole plan: a third of the log's bytes, and its first row is controller_flows_m3s. A detail.
-    Field("planned_flows_m3s", {"type": "array", "items": keyed(PUMPS, "the planned flows of one step")},
-          rows=PUMPS, from_step=lambda r: _list(r.planned_flows_m3s), detail=True),
-    _vec("controller_flows_m3s", PUMPS, "what the controller asked for", lambda r: _list(r.flows_m3s)),
-    _vec("demand_flows_m3s", PUMPS, "the controller's own demand before the clamp to the flow limits",
+    Field("planned_flows_m3s", {"type": "array", "items": keyed(PUMP_KEYS, "the planned flows of one step")},
+          rows=PUMP_KEYS, from_step=lambda r: _list(r.planned_flows_m3s), detail=True),
+    _vec("controller_flows_m3s", PUMP_KEYS, "what the controller asked for", lambda r: _list(r.flows_m3s)),
+    _vec("demand_flows_m3s", PUMP_KEYS, "the controller's own demand before the clamp to the flow limits",
          lambda r: _list(r.demand_flows_m3s)),
-    _vec("level_slack_m", TANKS, "worst planned violation of each tank's level limits; left out: no plan",
+    _vec("level_slack_m", CHANNELS, "worst planned violation of each tank's level limits; left out: no plan",
          lambda r: _list(r.level_slack_m)),
-    _vec("pump_flow_m3s", PUMPS, "what the pumps were given; left out: unknown"),
+    _vec("pump_flow_m3s", PUMP_KEYS, "what the pumps were given; left out: unknown"),
     # the flows the controller was told the pumps got in the period before ({}: unknown)
-    _vec("previous_flows_m3s", PUMPS, "flows of the period before, as the controller was told; {}: unknown"),
+    _vec("previous_flows_m3s", PUMP_KEYS, "flows of the period before, as the controller was told; {}: unknown"),
     # 1 uV: the ADAM-4024 is written +dd.ddd V, 1 mV (drivers/adam_protocol.py); a 16-bit output on 10 V steps 153 uV
-    _vec("output_v", PUMPS, "analog output voltage of each pump", digits=MICRO),
+    _vec("output_v", PUMP_KEYS, "analog output voltage of each pump", digits=MICRO),
     Field("mode", {"type": "string", "enum": list(MODES)}),
     Field("fault", {"type": "string", "description": "left out: no fault"}),
     Field("fallback", {"type": "string", "description": "left out: the controller's own solution was used"},

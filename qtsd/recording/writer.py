@@ -21,7 +21,7 @@ import orjson
 from mcap.writer import CompressionType, Writer
 
 from qtsd import __version__
-from qtsd.record import CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMPS, SETPOINT, STR, TANKS  # noqa: F401 (re-exported)
+from qtsd.record import CHANNELS, CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMP_KEYS, SETPOINT, STR  # noqa: F401 (re-exported)
 from qtsd.record import keyed as _keyed
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
@@ -39,7 +39,7 @@ LOG_FORMAT = "2"
 # Per channel, the vector fields: the in-memory list's order is the order of the keys.
 VECTORS: dict[str, dict[str, tuple[str, ...]]] = {
     "/qtsd/cycle": {f.name: f.vector for f in CYCLE_FIELDS if f.vector},
-    "/qtsd/sim/plant": {"levels_m": TANKS, "flow_m3s": PUMPS},
+    "/qtsd/sim/plant": {"levels_m": CHANNELS, "flow_m3s": PUMP_KEYS},
     "/qtsd/cycle/detail": {f.name: f.vector for f in CYCLE_FIELDS if f.vector and f.detail},
 }
 # Per channel, the fields that are a list of vectors (the plan: one row per step of the horizon).
@@ -77,7 +77,7 @@ PLANT_SCHEMA = {
     "title": "qtsd.SimPlant",
     "description": "True state of the simulated plant (not seen by the controller).",
     "type": "object",
-    "properties": {"t_s": NUM, "levels_m": _keyed(TANKS, "true levels"), "flow_m3s": _keyed(PUMPS, "true flows")},
+    "properties": {"t_s": NUM, "levels_m": _keyed(CHANNELS, "true levels"), "flow_m3s": _keyed(PUMP_KEYS, "true flows")},
     "required": ["t_s", "levels_m", "flow_m3s"],
     "additionalProperties": False,
 }

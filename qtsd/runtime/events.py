@@ -19,14 +19,14 @@ from typing import get_args
 
 from qtsd.scenario import Event as ScenarioEvent
 
-from qtsd.record import NUM, PUMPS, SETPOINT, STR  # the keys and types of the cycle's form 2 too
+from qtsd.record import NUM, PUMP_KEYS, SETPOINT, STR  # the keys and types of the cycle's form 2 too
 from qtsd.safety.alarms import STATES as ALARM_STATES
 
 # The payload fields that are a list in memory and an object per pump or level in the log.
-VECTORS = {"flows_m3s": PUMPS, "setpoint_m": SETPOINT}
+VECTORS = {"flows_m3s": PUMP_KEYS, "setpoint_m": SETPOINT}
 
 _FLOWS = {"type": "object", "description": "flow of each pump, m^3/s",
-          "properties": {k: NUM for k in PUMPS}, "additionalProperties": False}
+          "properties": {k: NUM for k in PUMP_KEYS}, "additionalProperties": False}
 _STEP = {"type": "object", "description": "one step of an experiment: the pumps' flows, held for hold_s",
          "properties": {"flows_m3s": _FLOWS, "hold_s": NUM}, "additionalProperties": False}
 

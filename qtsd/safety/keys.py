@@ -1,6 +1,6 @@
 """The names the safety layer gives the plant's parts, and its alarms' keys, in one place.
 
-Pure. Tanks T1..T4, level channels h1..h4 (channel hn measures tank Tn), pumps A and B (ERRATA.md:
+Pure. Tanks T1..T4, level channels h1..h4 (qtsd.record's CHANNELS) (channel hn measures tank Tn), pumps A and B (ERRATA.md:
 pump A feeds T1 and T4, pump B T3 and T2).
 
 An alarm's key is an ``AlarmKey``: its kind, and for an alarm on one tank or channel, which one
@@ -11,8 +11,9 @@ register, the cycle records, the status and every caller that passes a plain nam
 
 from __future__ import annotations
 
+from qtsd.record import CHANNELS  # h1..h4, the keys of the record's per-level vectors
+
 TANKS = ("T1", "T2", "T3", "T4")
-CHANNELS = ("h1", "h2", "h3", "h4")
 PUMPS = ("A", "B")
 
 
