@@ -6,6 +6,7 @@ target.py      the steady-state target (17), and a constrained (lexicographic) l
 mpc.py         the condensed QP, set up once in PIQP and updated each cycle
 active_set.py  a QP's exact solution from a guessed active set, and its KKT certificate
 riccati.py     the discrete Riccati equation by doubling, for a rebuild between two cycles
+adaptation.py  the online estimate of gamma_a and gamma_b (intervals, excitation) and what adopting it would change
 controller.py  OffsetFreeMpc and SaturatedLqr: step(levels, setpoint) -> flows and all it computed; between_cycles()
 """
 

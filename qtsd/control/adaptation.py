@@ -1,0 +1,247 @@
+"""The online estimate of the split ratios gamma_a and gamma_b, and the advice it gives the model.
+
+Pure: no I/O, no clock; the caller gives each sample's time. The physics is the gain check's
+(qtsd/safety/gain.py, which this room may not import: control and safety sit side by side):
+eq. (1) summed over each coupled pair cancels the flow through the wall, and with the outflows
+through a2 and a4 from the measured h2 and h4 (ERRATA.md, eq. (5)) and d12, d34 whatever else
+flows in or out of a pair (a leak, a moved valve, a transmitter's bias: unknown),
+
+    d/dt (A1 h1 + A2 h2) + a2 sqrt(2 g h2) = (1 - gamma_a) q1 + gamma_b q2 + d12
+    d/dt (A3 h3 + A4 h4) + a4 sqrt(2 g h4) = gamma_a q1 + (1 - gamma_b) q2 + d34.
+
+Integrated since the window's start (the levels' noise stays white in the integral), the pairs'
+difference Z and sum S give
+
+    Z = z0 + alpha Q1 + beta Q2 + kappa S,  alpha = 1 - 2 gamma_a,  beta = 2 gamma_b - 1,
+
+where S = D12 + D34 measures the unknown flows outright and kappa is their split between the
+pairs, taken as constant over the window (+1: in T1 or T2, -1: in T3 or T4). So an outflow
+the model does not know (a leak, a valve moved) lands in kappa S, not in gamma_a and gamma_b.
+
+The window: the last WINDOW_S of samples, least squares afresh every FIT_EVERY_S (numpy; a few
+tens of microseconds). A window restarts on anything that breaks the balance: a level not
+measured, a flow not known, a gap in the samples.
+
+The fit: least squares corrected for the noise S carries (S is made of the levels; see _fit).
+The interval: 95 % (Z_95) on each gamma from the least squares' standard errors, the residual's
+variance taken as at least RESIDUAL_FLOOR_M of level per tank (below that a noise-free run would
+rest its verdict on the ADC's step) and inflated for the residuals' lag-1 autocorrelation rho by
+sqrt((1 + rho) / (1 - rho)) (the variance of a mean of an AR(1) series): a mismatch the fit does
+not model drifts in the integral and makes the plain standard errors overconfident.
+
+Measured (tests/control/test_adaptation.py's plant: Table II's gammas 0.40/0.35, 0.5 mm noise, each
+pump stepped at random every 40 s, 4 s period): both intervals held the truth on 94 % of confident
+fits without a leak (20 seeds, 591 fits) and 89 % with a 3 mm^2 leak in one tank from 0 s or 600 s
+(6 seeds x 4 tanks, 693 fits); two independent 95 % intervals hold jointly 90 % of the time.
+
+Excitation: the fit is informative only when each pump's integrated flow moved independently of
+the other's and of S. Its measure is the part of Q1 (and of Q2) the other regressors do not explain,
+as RMS water over the window, in metres of level of one tank; below EXCITATION_MIN_M on either pump
+the data say nothing about the split and the estimate that stands does not move.
+
+What the estimate cannot tell: two unknown flows of opposite split that start in one window, and
+an outlet area the model has wrong (its outflow error follows sqrt(h2), not a constant split); the
+outlets a1..a4 are not estimated here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from qtsd.plant.physics import TankParameters
+
+WINDOW_S = 300.0  # the regression's window (a sliding window, no forgetting factor)
+FIT_EVERY_S = 40.0  # a fit of the window this often once it is full
+Z_95 = 1.96  # the normal quantile of a two-sided 95 % interval; the window holds ~75 samples or more
+RESIDUAL_FLOOR_M = 1e-4  # as the gain check's: 0.1 mm per tank, below a transmitter's accuracy
+MAX_INFLATION = 10.0  # the autocorrelation's inflation of the interval at most this (rho near 1)
+# Each pump's independent water over the window at least this much of one tank's level (RMS): 2 mm,
+# four times the 0.5 mm noise of Table II's readings; a pump held at one flow moves none.
+EXCITATION_MIN_M = 2e-3
+MAX_HALF_WIDTH = 0.03  # confident: both 95 % half-widths at most this
+GAMMA_BOUNDS = (0.05, 0.95)  # an estimate outside is not advised (a valve no rig has)
+CORRECTION_MAX = 0.7  # S's noise comes off its sum of squares at most to this fraction (see _fit)
+GAP_FACTOR = 1.5  # a sample more than this many periods after the one before restarts the window
+
+
+@dataclass(frozen=True)
+class SplitEstimate:
+    """One fit of the window: the split ratios, their 95 % half-widths, and how informative the data were."""
+    t_s: float  # the last sample's time
+    gamma_a: float
+    gamma_b: float
+    half_width_a: float  # 95 %
+    half_width_b: float
+    excitation_m: tuple[float, float]  # per pump: RMS independent water over the window, m of one tank
+    samples: int
+
+    @property
+    def excited(self) -> bool:
+        """The data were informative: both pumps moved independently enough."""
+        return min(self.excitation_m) >= EXCITATION_MIN_M
+
+    @property
+    def confident(self) -> bool:
+        """Informative, and both intervals at most MAX_HALF_WIDTH."""
+        return self.excited and max(self.half_width_a, self.half_width_b) <= MAX_HALF_WIDTH
+
+    def covers(self, gamma_a: float, gamma_b: float) -> bool:
+        """Both intervals hold the given split."""
+        return abs(gamma_a - self.gamma_a) <= self.half_width_a and abs(gamma_b - self.gamma_b) <= self.half_width_b
+
+    def describe(self) -> str:
+        return (f"gamma_a {self.gamma_a:.3f} +- {self.half_width_a:.3f}, gamma_b {self.gamma_b:.3f} +- "
+                f"{self.half_width_b:.3f} (95 %)")
+
+
+class SplitEstimator:
+    """gamma_a and gamma_b from trusted levels and applied flows, over a sliding window (see the module)."""
+
+    def __init__(self, tanks: TankParameters, period_s: float, window_s: float = WINDOW_S,
+                 fit_every_s: float = FIT_EVERY_S):
+        self.period_s = period_s
+        self.window = max(10, round(window_s / period_s))
+        self.fit_every = max(1, round(fit_every_s / period_s))
+        self._areas = np.array(tanks.tank_areas_m2)
+        sqrt_2g = math.sqrt(2.0 * tanks.gravity_m_s2)
+        self._k2, self._k4 = tanks.outlet_areas_m2[1] * sqrt_2g, tanks.outlet_areas_m2[3] * sqrt_2g
+        self._tank_m2 = float(np.mean(self._areas))
+        self._floor_m3 = RESIDUAL_FLOOR_M * float(np.sqrt(np.sum(self._areas ** 2)))
+        self.latest: SplitEstimate | None = None  # the last fit, informative or not
+        self.standing: SplitEstimate | None = None  # the last informative fit: the estimate that stands
+        self.restart()
+
+    def restart(self) -> None:
+        """Anything broke the balance: a new window from the next sample (the standing estimate stays)."""
+        self._samples: deque[tuple[float, float, float, float]] = deque(maxlen=self.window)
+        self._t_s = math.nan
+        self._outflows = (0.0, 0.0)
+        self._q1 = self._q2 = self._o2 = self._o4 = 0.0
+        self._since_fit = 0
+
+    def add(self, t_s: float, levels_m, flows_m3s) -> SplitEstimate | None:
+        """One sample: the levels measured at t_s (NaN: not trusted) and the pump flows since the sample
+        before (None or NaN: unknown). The new fit when this sample made one, else None."""
+        h = [float(v) for v in levels_m]
+        q = (math.nan, math.nan) if flows_m3s is None else (float(flows_m3s[0]), float(flows_m3s[1]))
+        if not all(math.isfinite(v) for v in (*h, *q)):
+            self.restart()
+            return None
+        if self._samples and not (0.0 < t_s - self._t_s <= GAP_FACTOR * self.period_s):
+            self.restart()
+        h = [v if v > 0.0 else 0.0 for v in h]  # a reading below 0: an empty tank
+        out2, out4 = self._k2 * math.sqrt(h[1]), self._k4 * math.sqrt(h[3])
+        if math.isfinite(self._t_s) and self._samples:
+            dt = t_s - self._t_s
+            self._q1 += q[0] * dt
+            self._q2 += q[1] * dt
+            self._o2 += (out2 + self._outflows[0]) / 2.0 * dt  # trapezoids
+            self._o4 += (out4 + self._outflows[1]) / 2.0 * dt
+        self._t_s, self._outflows = t_s, (out2, out4)
+        A = self._areas
+        pair12 = A[0] * h[0] + A[1] * h[1] + self._o2
+        pair34 = A[2] * h[2] + A[3] * h[3] + self._o4
+        self._samples.append((self._q1, self._q2, pair12 + pair34 - self._q1 - self._q2, pair12 - pair34))
+        if len(self._samples) < self.window:
+            return None
+        self._since_fit += 1  # samples since the window was first full
+        if (self._since_fit - 1) % self.fit_every:
+            return None
+        fit = self._fit(t_s)
+        self.latest = fit
+        if fit.excited:
+            self.standing = fit
+        return fit
+
+    def _fit(self, t_s: float) -> SplitEstimate:
+        """Corrected least squares. S is made of the levels, as Z is: its noise is a regressor's noise
+        (errors in variables), and plain least squares would shrink kappa toward 0 and, through S's
+        near-collinearity with Q1 and Q2, move alpha and beta with it (a 3 mm^2 leak in T1 gave
+        gamma_a 0.46 on a 0.40 plant). S's signal, the integral of the unknown flows, is smooth, so
+        its second differences are its noise's: var(noise) = mean((d2 S)^2) / 6 for white noise, and
+        mean(d2 S d2 Z) / 6 its covariance with Z's. Both come off the normal equations (the method
+        of moments), the S entry at most to CORRECTION_MAX of itself."""
+        data = np.array(self._samples)
+        d2 = np.diff(data[:, 2:4], n=2, axis=0)
+        n = len(data)
+        noise_ss = float(d2[:, 0] @ d2[:, 0]) / 6.0 / len(d2)
+        noise_sz = float(d2[:, 0] @ d2[:, 1]) / 6.0 / len(d2)
+        data = data - data.mean(axis=0)  # z0 and the means out
+        X, z = data[:, :3], data[:, 3]
+        scale = np.sqrt(np.sum(X * X, axis=0))
+        scale[scale == 0.0] = 1.0
+        Xs = X / scale
+        gram = Xs.T @ Xs
+        moment = Xs.T @ z
+        gram[2, 2] -= min(n * noise_ss / scale[2] ** 2, CORRECTION_MAX * gram[2, 2])
+        moment[2] -= n * noise_sz / scale[2]
+        try:
+            inv = np.linalg.inv(gram + 1e-12 * np.eye(3))
+        except np.linalg.LinAlgError:
+            inv = np.full((3, 3), np.inf)
+        theta = (inv @ moment) / scale
+        resid = z - X @ theta
+        rr = float(resid @ resid)
+        s2 = max(rr / max(n - 4, 1), self._floor_m3 ** 2)
+        rho = float(resid[1:] @ resid[:-1]) / rr if rr > 0.0 else 0.0
+        rho = min(max(rho, 0.0), 0.98)
+        inflation = min(math.sqrt((1.0 + rho) / (1.0 - rho)), MAX_INFLATION)
+        diag = np.diag(inv @ (Xs.T @ Xs) @ inv) / scale ** 2  # var(theta_j) / s2
+        se = np.sqrt(np.maximum(s2 * diag, 0.0)) * inflation
+        excitation = tuple(_independent_rms(X, j) / self._tank_m2 for j in (0, 1))
+        if min(excitation) < EXCITATION_MIN_M:  # not informative: no estimate to speak of
+            return SplitEstimate(t_s, math.nan, math.nan, math.inf, math.inf, excitation, n)
+        alpha, beta = float(theta[0]), float(theta[1])
+        ok = all(math.isfinite(v) for v in (alpha, beta, *se[:2]))
+        if not ok:
+            return SplitEstimate(t_s, math.nan, math.nan, math.inf, math.inf, excitation, n)
+        return SplitEstimate(t_s, (1.0 - alpha) / 2.0, (1.0 + beta) / 2.0, Z_95 * float(se[0]) / 2.0,
+                             Z_95 * float(se[1]) / 2.0, excitation, n)
+
+
+def _independent_rms(X: np.ndarray, j: int) -> float:
+    """RMS of column j of the centred X less its least-squares fit on the other columns (rank-aware)."""
+    others = np.delete(X, j, axis=1)
+    coef = np.linalg.lstsq(others, X[:, j], rcond=1e-10)[0]
+    rest = X[:, j] - others @ coef
+    return float(np.sqrt(rest @ rest / len(rest)))
+
+
+@dataclass(frozen=True)
+class Advice:
+    """What adopting the standing estimate would do to the model: its verdict and its sentence."""
+    verdict: str  # "none" (no informative fit), "hold" (the model is inside the interval or not confident),
+    # "adopt" (confident, inside the bounds, away from the model), "refuse_sign" (the steady-state gain's
+    # sign would change: the gain alarm's business), "refuse_bounds" (outside GAMMA_BOUNDS)
+    sentence: str
+    gamma_a: float = math.nan  # the split adoption would take (NaN: none)
+    gamma_b: float = math.nan
+
+
+def advise(model_gamma_a: float, model_gamma_b: float, estimate: SplitEstimate | None) -> Advice:
+    """The advice on a model with split (model_gamma_a, model_gamma_b) from the standing estimate."""
+    model = f"gamma_a {model_gamma_a:.3f}, gamma_b {model_gamma_b:.3f}"
+    if estimate is None:
+        return Advice("none", f"no informative window yet: the model keeps {model}")
+    if not estimate.confident:
+        return Advice("hold", f"estimate {estimate.describe()} not confident (half-width above "
+                              f"{MAX_HALF_WIDTH}): the model keeps {model}")
+    if estimate.covers(model_gamma_a, model_gamma_b):
+        return Advice("hold", f"estimate {estimate.describe()} holds the model's {model}: nothing to change")
+    lo, hi = GAMMA_BOUNDS
+    if not (lo <= estimate.gamma_a <= hi and lo <= estimate.gamma_b <= hi):
+        return Advice("refuse_bounds", f"estimate {estimate.describe()} outside the bounds [{lo}, {hi}]: "
+                                       f"not adopted, the model keeps {model}")
+    det_model = 1.0 - model_gamma_a - model_gamma_b
+    det_est = 1.0 - estimate.gamma_a - estimate.gamma_b
+    if det_model * det_est <= 0.0:
+        return Advice("refuse_sign", f"estimate {estimate.describe()} changes the sign of 1 - gamma_a - gamma_b "
+                                     f"({det_model:+.3f} to {det_est:+.3f}), the steady-state gain's: "
+                                     f"never adopted (the gain alarm's business); the model keeps {model}")
+    return Advice("adopt", f"adoption would change the model's {model} to gamma_a {estimate.gamma_a:.3f}, "
+                           f"gamma_b {estimate.gamma_b:.3f} (estimate {estimate.describe()})",
+                  estimate.gamma_a, estimate.gamma_b)
