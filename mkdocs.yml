@@ -32,6 +32,7 @@ nav:
   - Getting started: getting-started.md
   - Commands: commands.md
   - The model and the control method: model.md
+  - Adaptation: adaptation.md
   - Configuration reference: configuration.md
   - Scenarios: scenarios.md
   - Campaigns: campaigns.md

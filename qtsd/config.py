@@ -64,6 +64,9 @@ class ModelSection(Section):
     # at the target's steady state whenever that lies more than relinearise_threshold_m (any tank) away.
     linearisation: Literal["fixed", "target"] = "fixed"
     relinearise_threshold_m: Annotated[float, Field(ge=1e-4, le=1.0)] = 0.005
+    # "off": the split ratios are the configuration's. "advise": the MPC estimates gamma_a and gamma_b
+    # online (qtsd/control/adaptation.py), logs the estimate and an event when its advice changes.
+    adaptation: Literal["off", "advise"] = "off"
 
     @model_validator(mode="after")
     def _holes_smaller_than_tanks(self):

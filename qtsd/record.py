@@ -115,6 +115,19 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("between_cycles_s", NUM),  # wall time of the controller's work after the cycle before (a re-linearisation)
     Field("read_s", NUM),  # driver time of the read
     Field("write_s", NUM),  # driver time of the write
+    # model.adaptation (qtsd/control/adaptation.py): the online estimate of the split ratios, its advice
+    _vec("split_estimate", ("gamma_a", "gamma_b"), "the standing online estimate of the split ratios; "
+         "left out: adaptation off, or no informative window yet", lambda r: _list(r.split_estimate)),
+    _vec("split_half_width", ("gamma_a", "gamma_b"), "95 % half-width of each split ratio's estimate",
+         lambda r: _list(r.split_half_width)),
+    _vec("split_excitation_m", PUMPS, "the last fit's excitation per pump: RMS water it moved independently, "
+         "m of one tank", lambda r: _list(r.split_excitation_m)),
+    Field("adaptation_advice", {"type": "string", "enum": ["none", "hold", "adopt", "refuse_sign", "refuse_bounds"],
+                                "description": "what adopting the estimate would do; left out: adaptation off"},
+          from_step=lambda r: r.adaptation_advice),
+    Field("adaptation_changed", {"type": "string", "description": "the advice's sentence on the cycle it "
+                                                                 "changed; left out: no change"},
+          from_step=lambda r: r.adaptation_changed),
 )
 CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
 STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)

@@ -197,8 +197,8 @@ class SplitEstimator:
             return SplitEstimate(t_s, math.nan, math.nan, math.inf, math.inf, excitation, n)
         alpha, beta = float(theta[0]), float(theta[1])
         ok = all(math.isfinite(v) for v in (alpha, beta, *se[:2]))
-        if not ok:
-            return SplitEstimate(t_s, math.nan, math.nan, math.inf, math.inf, excitation, n)
+        if not ok:  # no solution: nothing informative
+            return SplitEstimate(t_s, math.nan, math.nan, math.inf, math.inf, (0.0, 0.0), n)
         return SplitEstimate(t_s, (1.0 - alpha) / 2.0, (1.0 + beta) / 2.0, Z_95 * float(se[0]) / 2.0,
                              Z_95 * float(se[1]) / 2.0, excitation, n)
 
@@ -220,6 +220,8 @@ class Advice:
     sentence: str
     gamma_a: float = math.nan  # the split adoption would take (NaN: none)
     gamma_b: float = math.nan
+    half_width_a: float = math.nan  # and its 95 % half-widths
+    half_width_b: float = math.nan
 
 
 def advise(model_gamma_a: float, model_gamma_b: float, estimate: SplitEstimate | None) -> Advice:
@@ -244,4 +246,4 @@ def advise(model_gamma_a: float, model_gamma_b: float, estimate: SplitEstimate |
                                      f"never adopted (the gain alarm's business); the model keeps {model}")
     return Advice("adopt", f"adoption would change the model's {model} to gamma_a {estimate.gamma_a:.3f}, "
                            f"gamma_b {estimate.gamma_b:.3f} (estimate {estimate.describe()})",
-                  estimate.gamma_a, estimate.gamma_b)
+                  estimate.gamma_a, estimate.gamma_b, estimate.half_width_a, estimate.half_width_b)

@@ -19,6 +19,7 @@ from scipy.linalg import solve_discrete_are
 from qtsd.config import Config
 from qtsd.errors import DesignError
 from qtsd.record import step_record
+from qtsd.control.adaptation import Advice, SplitEstimator, advise
 from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
                                  linear_model_at)
 from qtsd.control.mpc import MpcQp, MpcWeights
@@ -65,6 +66,14 @@ class StepResult:
     # The controller's own demand for this cycle before the clamp to the flow limits (flows_m3s is
     # the clamped one): the LQR's can leave the limits (the paper's Fig. 8(b)), the MPC's only in a fallback.
     demand_flows_m3s: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    # model.adaptation (qtsd/control/adaptation.py; NaN or None: off, or nothing yet): the standing
+    # estimate of (gamma_a, gamma_b) and its 95 % half-widths, the last fit's excitation per pump (m of
+    # one tank), the advice's verdict, and the advice's sentence on the step where it changed.
+    split_estimate: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    split_half_width: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    split_excitation_m: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    adaptation_advice: str | None = None
+    adaptation_changed: str | None = None
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -159,6 +168,12 @@ class OffsetFreeMpc:
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
         self._setpoint = SetpointHold(self.model)
+        # model.adaptation: the online split estimate, fed every step; its samples' times are the
+        # steps' count times the period (the controller has no clock).
+        self._split = (SplitEstimator(self._tanks, config.controller.period_s)
+                       if config.model.adaptation != "off" else None)
+        self._split_samples = 0
+        self._advice: Advice | None = None  # the advice last announced
 
     @property
     def kept_operating_points(self) -> int:
@@ -288,6 +303,8 @@ class OffsetFreeMpc:
         self._plan = None
         self._plan_age = 0
         self._setpoint.reset()
+        if self._split is not None:  # a new window; the standing estimate is the plant's, and stays
+            self._split.restart()
 
     def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None,
                     output_disturbance_m=None, target_levels_m=None) -> None:
@@ -317,6 +334,9 @@ class OffsetFreeMpc:
         """No measurement this cycle: carry the estimate one period on the model."""
         self.between_cycles()
         self.observer.coast(self._previous_input(applied_flows_m3s))
+        if self._split is not None:  # no measurement: the balance breaks, a new window
+            self._split_samples += 1
+            self._split.restart()
 
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
@@ -371,7 +391,9 @@ class OffsetFreeMpc:
         relinearised, self._relinearised, self._note = self._relinearised, False, None
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
             self._owed_target_m = m.levels_from_x(target.x)
+        adaptation = self._adapt(levels_m, applied_flows_m3s)
         return StepResult(
+            **adaptation,
             flows_m3s=planned_flows[0],
             estimate_m=m.levels_from_x(x_hat + y_bias),
             disturbance_m=m.Bd @ d_hat / LEVEL_SCALE,
@@ -390,6 +412,37 @@ class OffsetFreeMpc:
             fallback=fallback,
             level_slack_m=np.full(4, np.nan) if sol.slack is None else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE,
         )
+
+
+    def _adapt(self, levels_m, applied_flows_m3s) -> dict:
+        """model.adaptation: this step's sample to the split estimate, and its part of the record."""
+        if self._split is None:
+            return {}
+        t_s = self._split_samples * self.config.controller.period_s
+        self._split_samples += 1
+        split = self._split
+        split.add(t_s, levels_m, applied_flows_m3s)
+        standing, latest = split.standing, split.latest
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
+        changed = None
+        if _advice_changed(self._advice, advice):
+            self._advice, changed = advice, advice.sentence
+        return dict(
+            split_estimate=np.full(2, np.nan) if standing is None else np.array([standing.gamma_a, standing.gamma_b]),
+            split_half_width=(np.full(2, np.nan) if standing is None
+                              else np.array([standing.half_width_a, standing.half_width_b])),
+            split_excitation_m=np.full(2, np.nan) if latest is None else np.array(latest.excitation_m),
+            adaptation_advice=advice.verdict,
+            adaptation_changed=changed,
+        )
+
+
+def _advice_changed(before: Advice | None, now: Advice) -> bool:
+    """Worth an event: another verdict, or an adoption proposed that moved beyond its own interval."""
+    if before is None or before.verdict != now.verdict:
+        return True
+    return now.verdict == "adopt" and not (abs(now.gamma_a - before.gamma_a) <= now.half_width_a
+                                           and abs(now.gamma_b - before.gamma_b) <= now.half_width_b)
 
 
 class SaturatedLqr:

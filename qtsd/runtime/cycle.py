@@ -196,6 +196,8 @@ class ControlCycle:
         record = self._record(decided, mode, fault, started - reading.ended, write_s, applied, held_v,
                               None if timing is None else timing())
         events = [*decided.decision.events, *safety.take_events()]
+        if decided.step is not None and decided.step.adaptation_changed:
+            events.append(("adaptation", decided.step.adaptation_changed))  # model.adaptation's advice
         if fault != self._last_fault:
             events.append(("fault", fault) if fault else ("fault_cleared", self._last_fault))
             self._last_fault = fault
