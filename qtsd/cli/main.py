@@ -141,6 +141,11 @@ def _cmd_identify(args) -> int:
     from qtsd.identify import identify, toml_snippet
     from qtsd.identify.report import describe
 
+    if args.online:  # the online split estimator's trace, not the experiments' fits
+        from qtsd.identify.online import online_report
+
+        print("\n".join(online_report(args.logs)))
+        return 0
     ident = identify(args.logs, args.experiment)
     for r in ident.results.values():
         print(describe(r))
@@ -367,6 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--experiment", choices=list(EXPERIMENTS), action="append",
                    help="the experiment of logs that do not record it: once for all logs, or once per LOG in order")
     i.add_argument("--out", help="write the configuration snippet (TOML) here instead of printing it")
+    i.add_argument("--online", action="store_true", help="run the online estimate of gamma_a, gamma_b over each LOG (any run) and print its trace")
     i.set_defaults(func=_cmd_identify)
 
     pt = sub.add_parser("plot", help="draw a log like the paper's figures: levels, pumps, disturbances, faults")

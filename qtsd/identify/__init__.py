@@ -5,6 +5,7 @@ rehearse.py     a dry run of one experiment in manual mode, logged like a real r
 fits.py         least squares with confidence intervals (Student's t)
 analyse.py      the physics of each fit, and the checks that refuse a bad log
 report.py       `qtsd identify LOG...`: all fits in order, and the TOML snippet
+online.py       `qtsd identify --online LOG`: the online split estimator's trace over a log
 """
 
 import sys
