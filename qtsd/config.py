@@ -66,7 +66,9 @@ class ModelSection(Section):
     relinearise_threshold_m: Annotated[float, Field(ge=1e-4, le=1.0)] = 0.005
     # "off": the split ratios are the configuration's. "advise": the MPC estimates gamma_a and gamma_b
     # online (qtsd/control/adaptation.py), logs the estimate and an event when its advice changes.
-    adaptation: Literal["off", "advise"] = "off"
+    # "adopt": and switches its model to a confident estimate, at most once per adaptation_period_s.
+    adaptation: Literal["off", "advise", "adopt"] = "off"
+    adaptation_period_s: Annotated[float, Field(ge=60.0, le=86400.0)] = 300.0
 
     @model_validator(mode="after")
     def _holes_smaller_than_tanks(self):

@@ -128,6 +128,8 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("adaptation_changed", {"type": "string", "description": "the advice's sentence on the cycle it "
                                                                  "changed; left out: no change"},
           from_step=lambda r: r.adaptation_changed),
+    _vec("model_gamma", ("gamma_a", "gamma_b"), "the split ratios of the model that computed this step; "
+         "left out: adaptation off", lambda r: _list(r.model_gamma)),
 )
 CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
 STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)

@@ -36,6 +36,7 @@ NO_UNIT = {
     "baudrate": "bit/s", "retries": "retries", "realtime_priority": "SCHED_FIFO priority",
     "qp_iterations": "iterations", "cycle": "cycles", "skipped_deadlines": "deadlines",
     "step": "steps (from 0)", "split_estimate": "1 (share)", "split_half_width": "1 (share)",
+    "model_gamma": "1 (share)",
 }
 WORDS = {  # a word, a name, a flag or a number that counts nothing: no unit
     "kind", "linearisation", "target_priority", "design", "disturbance_model", "socket_path", "socket_mode",

@@ -21,7 +21,7 @@ from qtsd.errors import DesignError
 from qtsd.record import step_record
 from qtsd.control.adaptation import Advice, SplitEstimator, advise
 from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
-                                 linear_model_at)
+                                 check_design, linear_model_at)
 from qtsd.control.mpc import MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
 from qtsd.control.riccati import solve_dare
@@ -74,6 +74,8 @@ class StepResult:
     split_excitation_m: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
     adaptation_advice: str | None = None
     adaptation_changed: str | None = None
+    # the split ratios of the model that computed this step (NaN: adaptation off, or the LQR)
+    model_gamma: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -174,6 +176,10 @@ class OffsetFreeMpc:
                        if config.model.adaptation != "off" else None)
         self._split_samples = 0
         self._advice: Advice | None = None  # the advice last announced
+        self._adopting = config.model.adaptation == "adopt"
+        self._owed_adoption: Advice | None = None  # an adoption the check between cycles owes
+        self._last_adoption_t_s = -np.inf
+        self._adoption_note: str | None = None  # an adoption (or its failure), for the next step's record
 
     @property
     def kept_operating_points(self) -> int:
@@ -245,12 +251,13 @@ class OffsetFreeMpc:
         point and, beyond the threshold, the design at the new point (5-10 ms on the 2-core
         VM; a kept point about 1 ms) and the bumpless switch to it. The runner calls it after
         each cycle; step() and coast() call it first, so it runs once whoever calls it."""
+        switched = self._adopt_owed()
         target_m, self._owed_target_m = self._owed_target_m, None
         if target_m is None:
-            return False
+            return switched
         point = self._new_operating_point(target_m)
         if point is None:
-            return False
+            return switched
         try:
             # _switch raises (a non-finite estimate in its least squares) before it changes anything
             self._switch(*self._parts_at(*point))
@@ -258,8 +265,43 @@ class OffsetFreeMpc:
             self._failed_levels_m = point[1]
             self._note = (f"re-linearisation at {np.round(point[0] * 1e6, 3).tolist()} ml/s failed ({e}); "
                           f"the model stays linearised at {np.round(self.model.operating_flows_m3s * 1e6, 3).tolist()} ml/s")
-            return False
+            return switched
         self._relinearised = True
+        return True
+
+    def _adopt_owed(self) -> bool:
+        """model.adaptation = "adopt": the owed adoption, if any. The model takes the estimate's split at
+        its own operating point, through the bumpless switch of the re-linearisation; the designs kept for
+        other operating points are the old split's and go; the model a reset returns to takes the split too.
+        True when it switched."""
+        advice, self._owed_adoption = self._owed_adoption, None
+        if advice is None:
+            return False
+        old = self._tanks
+        tanks = old.with_changes(gamma_a=advice.gamma_a, gamma_b=advice.gamma_b)
+        lim = self.config.limits
+        try:
+            model = linear_model_at(self.model, tanks, lim, self.model.operating_flows_m3s)
+            check_design(model)
+            parts = self._parts(model, fast=True)
+            initial = self._initial
+            if np.any(initial[0].operating_flows_m3s != model.operating_flows_m3s):
+                home = linear_model_at(initial[0], tanks, lim, initial[0].operating_flows_m3s)
+                initial = self._parts(home, fast=True)
+            else:
+                initial = parts
+            self._switch(*parts)
+        except (np.linalg.LinAlgError, DesignError) as e:  # no design with that split: the model in use stays
+            self._adoption_note = (f"adoption of gamma_a {advice.gamma_a:.3f}, gamma_b {advice.gamma_b:.3f} failed "
+                                   f"({e}): the model keeps gamma_a {old.gamma_a:.3f}, gamma_b {old.gamma_b:.3f}")
+            return False
+        self._tanks, self._initial = tanks, initial
+        self._cache = {tuple(model.operating_flows_m3s): parts}
+        self._failed_levels_m = None
+        self._relinearised = True
+        self._adoption_note = (f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
+                               f"(+- {advice.half_width_a:.3f}), gamma_b {old.gamma_b:.3f} -> {advice.gamma_b:.3f} "
+                               f"(+- {advice.half_width_b:.3f}), 95 % intervals")
         return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
@@ -424,16 +466,22 @@ class OffsetFreeMpc:
         split.add(t_s, levels_m, applied_flows_m3s)
         standing, latest = split.standing, split.latest
         advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
-        changed = None
+        changed = [self._adoption_note] if self._adoption_note else []
+        self._adoption_note = None
         if _advice_changed(self._advice, advice):
-            self._advice, changed = advice, advice.sentence
+            self._advice = advice
+            changed.append(advice.sentence)
+        if (self._adopting and advice.verdict == "adopt"
+                and t_s - self._last_adoption_t_s >= self.config.model.adaptation_period_s):
+            self._owed_adoption, self._last_adoption_t_s = advice, t_s  # done between cycles
         return dict(
             split_estimate=np.full(2, np.nan) if standing is None else np.array([standing.gamma_a, standing.gamma_b]),
             split_half_width=(np.full(2, np.nan) if standing is None
                               else np.array([standing.half_width_a, standing.half_width_b])),
             split_excitation_m=np.full(2, np.nan) if latest is None else np.array(latest.excitation_m),
             adaptation_advice=advice.verdict,
-            adaptation_changed=changed,
+            adaptation_changed="; ".join(changed) or None,
+            model_gamma=np.array([self._tanks.gamma_a, self._tanks.gamma_b]),
         )
 
 

@@ -156,6 +156,15 @@ def build_linear_model(config: Config) -> LinearModel:
     )
 
 
+def check_design(model: LinearModel) -> None:
+    """build_linear_model's checks on a model whose split ratios changed (an adoption): (A, B)
+    controllable, (17) solvable, the offset-free conditions. Raises DesignError saying which fails."""
+    _check_tracking(model.A, model.B, model.C, model.H)
+    failed = [c for c in offset_free_conditions(model.A, model.C, model.Bd, model.Cd, model.observed) if not c.passed]
+    if failed:
+        raise DesignError(failed[0].message)
+
+
 TAYLOR_TERMS = 14  # with ||M|| <= 1/2 after scaling, the series' remainder is below 1e-16 relative
 
 

@@ -111,3 +111,11 @@ def test_a_lost_level_restarts_the_window():
         est.add(k * PERIOD_S, h, (8e-6, 8e-6))
     est.add((est.window - 1) * PERIOD_S, [h[0], math.nan, h[2], h[3]], (8e-6, 8e-6))
     assert all(est.add((est.window + k) * PERIOD_S, h, (8e-6, 8e-6)) is None for k in range(est.window - 1))
+
+
+def test_an_estimate_outside_the_bounds_is_not_advised():
+    from qtsd.control.adaptation import GAMMA_BOUNDS, SplitEstimate
+
+    beyond = SplitEstimate(0.0, GAMMA_BOUNDS[1] + 0.02, 0.2, 0.01, 0.01, (0.01, 0.01), 75)
+    advice = advise(0.25, 0.25, beyond)
+    assert advice.verdict == "refuse_bounds" and math.isnan(advice.gamma_a)
