@@ -124,13 +124,18 @@ class SplitEstimator:
         self._since_fit = 0
 
     def add(self, t_s: float, levels_m, flows_m3s) -> SplitEstimate | None:
+        """One sample (see sample()), and the window's fit when one is due: the new fit, else None."""
+        return self.fit() if self.sample(t_s, levels_m, flows_m3s) else None
+
+    def sample(self, t_s: float, levels_m, flows_m3s) -> bool:
         """One sample: the levels measured at t_s (NaN: not trusted) and the pump flows since the sample
-        before (None or NaN: unknown). The new fit when this sample made one, else None."""
+        before (None or NaN: unknown). True when a fit of the window is due (fit(); the controller
+        leaves it until the cycle's outputs are written)."""
         h = [float(v) for v in levels_m]
         q = (math.nan, math.nan) if flows_m3s is None else (float(flows_m3s[0]), float(flows_m3s[1]))
         if not all(math.isfinite(v) for v in (*h, *q)):
             self.restart()
-            return None
+            return False
         if self._samples and not (0.0 < t_s - self._t_s <= GAP_FACTOR * self.period_s):
             self.restart()
         h = [v if v > 0.0 else 0.0 for v in h]  # a reading below 0: an empty tank
@@ -147,11 +152,14 @@ class SplitEstimator:
         pair34 = A[2] * h[2] + A[3] * h[3] + self._o4
         self._samples.append((self._q1, self._q2, pair12 + pair34 - self._q1 - self._q2, pair12 - pair34))
         if len(self._samples) < self.window:
-            return None
+            return False
         self._since_fit += 1  # samples since the window was first full
-        if (self._since_fit - 1) % self.fit_every:
-            return None
-        fit = self._fit(t_s)
+        return (self._since_fit - 1) % self.fit_every == 0
+
+    def fit(self) -> SplitEstimate:
+        """The fit of the window as it stands (full: sample() said so); it becomes the latest, and the
+        standing estimate when it is informative."""
+        fit = self._fit(self._t_s)
         self.latest = fit
         if fit.excited:
             self.standing = fit

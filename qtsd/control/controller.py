@@ -179,7 +179,8 @@ class OffsetFreeMpc:
         self._adopting = config.model.adaptation == "adopt"
         self._owed_adoption: Advice | None = None  # an adoption the check between cycles owes
         self._last_adoption_t_s = -np.inf
-        self._adoption_note: str | None = None  # an adoption (or its failure), for the next step's record
+        self._owed_fit_t_s: float | None = None  # the time of the sample that made a fit due
+        self._adaptation_notes: list[str] = []  # adoptions and changes of advice, for the next step's record
 
     @property
     def kept_operating_points(self) -> int:
@@ -251,6 +252,8 @@ class OffsetFreeMpc:
         point and, beyond the threshold, the design at the new point (5-10 ms on the 2-core
         VM; a kept point about 1 ms) and the bumpless switch to it. The runner calls it after
         each cycle; step() and coast() call it first, so it runs once whoever calls it."""
+        if self._split is not None:
+            self._fit_owed()
         switched = self._adopt_owed()
         target_m, self._owed_target_m = self._owed_target_m, None
         if target_m is None:
@@ -292,16 +295,17 @@ class OffsetFreeMpc:
                 initial = parts
             self._switch(*parts)
         except (np.linalg.LinAlgError, DesignError) as e:  # no design with that split: the model in use stays
-            self._adoption_note = (f"adoption of gamma_a {advice.gamma_a:.3f}, gamma_b {advice.gamma_b:.3f} failed "
+            self._adaptation_notes.append(f"adoption of gamma_a {advice.gamma_a:.3f}, gamma_b {advice.gamma_b:.3f} failed "
                                    f"({e}): the model keeps gamma_a {old.gamma_a:.3f}, gamma_b {old.gamma_b:.3f}")
             return False
         self._tanks, self._initial = tanks, initial
         self._cache = {tuple(model.operating_flows_m3s): parts}
         self._failed_levels_m = None
         self._relinearised = True
-        self._adoption_note = (f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
+        self._adaptation_notes.append(f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
                                f"(+- {advice.half_width_a:.3f}), gamma_b {old.gamma_b:.3f} -> {advice.gamma_b:.3f} "
                                f"(+- {advice.half_width_b:.3f}), 95 % intervals")
+        self._announce(advise(tanks.gamma_a, tanks.gamma_b, self._split.standing))  # against the new model
         return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
@@ -347,6 +351,7 @@ class OffsetFreeMpc:
         self._setpoint.reset()
         if self._split is not None:  # a new window; the standing estimate is the plant's, and stays
             self._split.restart()
+            self._owed_fit_t_s = None  # the window it was owed on is gone
 
     def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None,
                     output_disturbance_m=None, target_levels_m=None) -> None:
@@ -457,32 +462,48 @@ class OffsetFreeMpc:
 
 
     def _adapt(self, levels_m, applied_flows_m3s) -> dict:
-        """model.adaptation: this step's sample to the split estimate, and its part of the record."""
+        """model.adaptation: this step's sample to the split estimate (a fit it makes due waits until
+        between_cycles), and the estimate's part of the record as it stands."""
         if self._split is None:
             return {}
         t_s = self._split_samples * self.config.controller.period_s
         self._split_samples += 1
         split = self._split
-        split.add(t_s, levels_m, applied_flows_m3s)
+        self._owed_fit_t_s = t_s if split.sample(t_s, levels_m, applied_flows_m3s) else None
+        if self._advice is None:  # the first step: the advice before any window
+            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None))
         standing, latest = split.standing, split.latest
-        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
-        changed = [self._adoption_note] if self._adoption_note else []
-        self._adoption_note = None
-        if _advice_changed(self._advice, advice):
-            self._advice = advice
-            changed.append(advice.sentence)
-        if (self._adopting and advice.verdict == "adopt"
-                and t_s - self._last_adoption_t_s >= self.config.model.adaptation_period_s):
-            self._owed_adoption, self._last_adoption_t_s = advice, t_s  # done between cycles
+        notes, self._adaptation_notes = self._adaptation_notes, []
         return dict(
             split_estimate=np.full(2, np.nan) if standing is None else np.array([standing.gamma_a, standing.gamma_b]),
             split_half_width=(np.full(2, np.nan) if standing is None
                               else np.array([standing.half_width_a, standing.half_width_b])),
             split_excitation_m=np.full(2, np.nan) if latest is None else np.array(latest.excitation_m),
-            adaptation_advice=advice.verdict,
-            adaptation_changed="; ".join(changed) or None,
+            adaptation_advice=self._advice.verdict,
+            adaptation_changed="; ".join(notes) or None,
             model_gamma=np.array([self._tanks.gamma_a, self._tanks.gamma_b]),
         )
+
+    def _announce(self, advice: Advice) -> None:
+        """The advice as it stands; its sentence for the next record (and event) when it changed."""
+        if _advice_changed(self._advice, advice):
+            self._adaptation_notes.append(advice.sentence)
+        self._advice = advice
+
+    def _fit_owed(self) -> None:
+        """Between cycles: the window's fit the last step made due, the advice from it, and with
+        "adopt" an adoption when the advice is to adopt and the adaptation period has passed."""
+        t_s, self._owed_fit_t_s = self._owed_fit_t_s, None
+        if t_s is None:
+            return
+        self._split.fit()
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
+        if (self._adopting and advice.verdict == "adopt"
+                and t_s - self._last_adoption_t_s >= self.config.model.adaptation_period_s):
+            # adopted at once: the adoption's sentence says it, then the advice against the new model
+            self._advice, self._owed_adoption, self._last_adoption_t_s = advice, advice, t_s
+        else:
+            self._announce(advice)
 
 
 def _advice_changed(before: Advice | None, now: Advice) -> bool:

@@ -7,7 +7,6 @@ traced) and once with advise, whose records hold what the controller itself esti
 
 from __future__ import annotations
 
-import math
 import re
 
 import pytest
@@ -57,16 +56,13 @@ def test_one_line_per_window_with_time_ratios_intervals_and_excitation(logs, cap
 def test_the_trace_is_what_the_controller_estimated_in_the_run(logs, capsys):
     lines = _trace(capsys, logs["advise"])
     traced = [(int(m[1]), float(m[2]), float(m[4])) for m in map(LINE.match, lines) if m]
-    logged = {}
-    for c in read_run(logs["advise"]).cycles:
-        ga, gb = c["split_estimate"]
-        if not math.isnan(ga) and (ga, gb) not in {v for v in logged.values()}:
-            logged[int(c["t_s"])] = (ga, gb)
-    # the controller's fit at each window's time, to the trace's printed digits
+    run = read_run(logs["advise"])
+    # the controller fits a window between cycles, after its sample's cycle: the next record has it
+    period = run.config.controller.period_s
+    logged = {int(c["t_s"] - period): tuple(c["split_estimate"]) for c in run.cycles}
+    assert len(traced) >= 10
     for t, ga, gb in traced:
-        if t in logged:
-            assert (ga, gb) == pytest.approx(logged[t], abs=5e-4), t
-    assert sum(t in logged for t, _, _ in traced) >= 10
+        assert (ga, gb) == pytest.approx(logged[t], abs=5e-4), t
 
 
 def test_a_file_that_is_no_log_gets_one_message(tmp_path, capsys):
