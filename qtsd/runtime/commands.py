@@ -28,16 +28,22 @@ MAX_ALARM_NAME = 64  # the longest alarm key is ~25 characters (sensor_out_of_ra
 
 @dataclass(frozen=True)
 class Status:
+    """``status``: the daemon's levels, setpoints, mode, alarms and trips."""
+
     pass
 
 
 @dataclass(frozen=True)
 class SetSetpoint:
+    """``setpoint``: new levels for h2 and h4, already checked to be a feasible steady state."""
+
     setpoint_m: tuple[float, float]
 
 
 @dataclass(frozen=True)
 class SetMode:
+    """``mode``: auto, manual (with flows, or holding the present ones) or safe."""
+
     mode: str
     flows_m3s: tuple[float, float] | None  # manual only; None = hold what the pumps get now (bumpless)
     warning: str | None = None
@@ -45,11 +51,15 @@ class SetMode:
 
 @dataclass(frozen=True)
 class ResetTrip:
+    """``reset``: an operator's reset of a latched high-high trip, of one tank or of all."""
+
     tank: str | None  # None: every latched trip
 
 
 @dataclass(frozen=True)
 class Acknowledge:
+    """``ack``: an operator's acknowledgement of one alarm, or of every one that waits."""
+
     alarm: str | None  # None: every alarm that waits for an acknowledgement
 
 
@@ -77,6 +87,7 @@ _SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxdict = 2, 3, 3
 
 
 def shown(value) -> str:
+    """A value of a request as an error message shows it: short, whatever its size."""
     if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 128:
         return f"an integer of {int(value.bit_length() * math.log10(2)) + 1} digits"  # repr() refuses > 4300
     return _SHOWN.repr(value)
@@ -125,6 +136,7 @@ def _name_fault(name) -> str:
 
 
 def parse(request: dict, config: Config):
+    """The typed command of a control-socket request, or ValueError naming what is wrong with it."""
     cmd = request.get("cmd")
     if not isinstance(cmd, str) or cmd not in COMMANDS:
         raise ValueError(f"unknown cmd {shown(cmd)}: expected one of {', '.join(COMMANDS)}")

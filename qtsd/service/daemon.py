@@ -66,6 +66,8 @@ MIN_PERIOD_WALL_S = 0.01
 
 @dataclass
 class Options:
+    """How ``qtsd run`` was asked to run: speed, log, socket, cycles (the command line's, not the file's)."""
+
     speed: float = 1.0
     log_path: str | None = None  # one MCAP file
     log_dir: str | None = None  # or a directory: a file per run, named by its UTC start time
@@ -77,6 +79,8 @@ class Options:
 
 
 class Daemon:
+    """``qtsd run``: the runner on the monotonic clock, with its start-up checks, socket, signals and shutdown."""
+
     def __init__(self, config: Config, driver: Driver, options: Options, log, metadata: dict[str, str],
                  notifier: Notifier | None = None, monotonic=time.monotonic, scenario=None):
         self.config = config
@@ -140,6 +144,13 @@ class Daemon:
     def start(self) -> None:
         """Start-up checks, then READY: driver open, outputs safe, every channel read and checked."""
         c = self.config
+        path = self.options.socket_path if self.options.socket_path is not None else (
+            os.environ.get("QTSD_SOCKET") or c.service.socket_path)
+        svc = c.service
+        # The socket first: it is what makes one daemon per plant. A start refused because another qtsd serves
+        # it has touched neither that plant's DAQ (no safe outputs written under the running one) nor its log.
+        self.server = ControlServer(path, svc.socket_mode, svc.socket_group, svc.max_request_bytes, svc.max_clients,
+                                    svc.client_idle_s, self.handle, self._sel, self._log_error)
         safe = volts_for_flow(c.safety.safe_flows_m3s, c.pumps)
         try:
             self.driver.open()
@@ -156,11 +167,6 @@ class Daemon:
         self.cycle.outputs_held_v = list(safe)  # acknowledged above
         self.controller.reset()  # the first cycle starts the estimate from its measurement: no kick
         self.recorder = self.runner.recorder = self._open_recorder()
-        path = self.options.socket_path if self.options.socket_path is not None else (
-            os.environ.get("QTSD_SOCKET") or c.service.socket_path)
-        s = c.service
-        self.server = ControlServer(path, s.socket_mode, s.socket_group, s.max_request_bytes, s.max_clients,
-                                    s.client_idle_s, self.handle, self._sel, self._log_error)
         self._install_signals()
         scheduling = self._realtime(c.service.realtime_priority)
         self.clock.start()
