@@ -200,7 +200,7 @@ class SplitEstimator:
         inflation = min(math.sqrt((1.0 + rho) / (1.0 - rho)), MAX_INFLATION)
         diag = np.diag(inv @ (Xs.T @ Xs) @ inv) / scale ** 2  # var(theta_j) / s2
         se = np.sqrt(np.maximum(s2 * diag, 0.0)) * inflation
-        excitation = tuple(_independent_rms(X, j) / self._tank_m2 for j in (0, 1))
+        excitation = (_independent_rms(X, 0) / self._tank_m2, _independent_rms(X, 1) / self._tank_m2)
         if min(excitation) < EXCITATION_MIN_M:  # not informative: no estimate to speak of
             return SplitEstimate(t_s, math.nan, math.nan, math.inf, math.inf, excitation, n)
         alpha, beta = float(theta[0]), float(theta[1])

@@ -305,7 +305,8 @@ class OffsetFreeMpc:
         self._adaptation_notes.append(f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
                                f"(+- {advice.half_width_a:.3f}), gamma_b {old.gamma_b:.3f} -> {advice.gamma_b:.3f} "
                                f"(+- {advice.half_width_b:.3f}), 95 % intervals")
-        self._announce(advise(tanks.gamma_a, tanks.gamma_b, self._split.standing))  # against the new model
+        standing = self._split.standing if self._split is not None else None
+        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing))  # against the new model
         return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
@@ -479,7 +480,7 @@ class OffsetFreeMpc:
             split_half_width=(np.full(2, np.nan) if standing is None
                               else np.array([standing.half_width_a, standing.half_width_b])),
             split_excitation_m=np.full(2, np.nan) if latest is None else np.array(latest.excitation_m),
-            adaptation_advice=self._advice.verdict,
+            adaptation_advice=self._advice.verdict if self._advice is not None else None,
             adaptation_changed="; ".join(notes) or None,
             model_gamma=np.array([self._tanks.gamma_a, self._tanks.gamma_b]),
         )
@@ -494,7 +495,7 @@ class OffsetFreeMpc:
         """Between cycles: the window's fit the last step made due, the advice from it, and with
         "adopt" an adoption when the advice is to adopt and the adaptation period has passed."""
         t_s, self._owed_fit_t_s = self._owed_fit_t_s, None
-        if t_s is None:
+        if t_s is None or self._split is None:
             return
         self._split.fit()
         advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
