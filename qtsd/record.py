@@ -20,6 +20,7 @@ from qtsd.mode import Mode
 TANKS = ("h1", "h2", "h3", "h4")  # levels, and everything measured or estimated per tank
 PUMPS = ("pump_a", "pump_b")  # flows and voltages, per pump
 SETPOINT = ("h2", "h4")  # the controlled levels
+SPLIT = ("gamma_a", "gamma_b")  # the split ratios (model.adaptation)
 
 NUM = {"type": "number"}
 STR = {"type": "string"}
@@ -36,6 +37,11 @@ def keyed(keys: tuple[str, ...], what: str) -> dict:
 
 def _list(value) -> list:
     return value.tolist()
+
+
+def _known(value) -> list | None:
+    """A vector none of whose entries is known as None: the field is left out of the message."""
+    return None if all(v != v for v in value) else value.tolist()
 
 
 @dataclass(frozen=True)
@@ -115,21 +121,14 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("between_cycles_s", NUM),  # wall time of the controller's work after the cycle before (a re-linearisation)
     Field("read_s", NUM),  # driver time of the read
     Field("write_s", NUM),  # driver time of the write
-    # model.adaptation (qtsd/control/adaptation.py): the online estimate of the split ratios, its advice
-    _vec("split_estimate", ("gamma_a", "gamma_b"), "the standing online estimate of the split ratios; "
-         "left out: adaptation off, or no informative window yet", lambda r: _list(r.split_estimate)),
-    _vec("split_half_width", ("gamma_a", "gamma_b"), "95 % half-width of each split ratio's estimate",
-         lambda r: _list(r.split_half_width)),
-    _vec("split_excitation_m", PUMPS, "the last fit's excitation per pump: RMS water it moved independently, "
-         "m of one tank", lambda r: _list(r.split_excitation_m)),
-    Field("adaptation_advice", {"type": "string", "enum": ["none", "hold", "adopt", "refuse_sign", "refuse_bounds"],
-                                "description": "what adopting the estimate would do; left out: adaptation off"},
-          from_step=lambda r: r.adaptation_advice),
-    Field("adaptation_changed", {"type": "string", "description": "the advice's sentence on the cycle it "
-                                                                 "changed; left out: no change"},
-          from_step=lambda r: r.adaptation_changed),
-    _vec("model_gamma", ("gamma_a", "gamma_b"), "the split ratios of the model that computed this step; "
-         "left out: adaptation off", lambda r: _list(r.model_gamma)),
+    # model.adaptation (qtsd/control/adaptation.py): the online estimate of the split ratios, its advice,
+    # and the split of the model in use; all left out with adaptation off
+    _vec("split_estimate", SPLIT, "online estimate of the split", lambda r: _known(r.split_estimate)),
+    _vec("split_half_width", SPLIT, "its 95 % half-widths", lambda r: _known(r.split_half_width)),
+    _vec("split_excitation_m", PUMPS, "the last window's excitation", lambda r: _known(r.split_excitation_m)),
+    Field("adaptation_advice", STR, from_step=lambda r: r.adaptation_advice),
+    Field("adaptation_changed", STR, from_step=lambda r: r.adaptation_changed),
+    _vec("model_gamma", SPLIT, "split of the model in use", lambda r: _known(r.model_gamma)),
 )
 CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
 STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)

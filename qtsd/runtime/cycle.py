@@ -99,6 +99,12 @@ def _stalled(reading: Reading, stall_s: float, stall_clock: Callable[[], float] 
     return f"cycle stalled {elapsed:.3f} s{of} before its write (limit {stall_s:.3f} s)"
 
 
+def _adaptation_events(step) -> list[tuple[str, str]]:
+    """model.adaptation's event: its advice changed, or the model adopted an estimate (the step says so)."""
+    changed = getattr(step, "adaptation_changed", None)
+    return [("adaptation", changed)] if changed else []
+
+
 class ControlCycle:
     """The cycle's three phases over one driver, controller and safety layer; the runner calls them."""
 
@@ -195,9 +201,7 @@ class ControlCycle:
                          f"the pump outputs are unknown since a write failed: {write_fault}")
         record = self._record(decided, mode, fault, started - reading.ended, write_s, applied, held_v,
                               None if timing is None else timing())
-        events = [*decided.decision.events, *safety.take_events()]
-        if decided.step is not None and decided.step.adaptation_changed:
-            events.append(("adaptation", decided.step.adaptation_changed))  # model.adaptation's advice
+        events = [*decided.decision.events, *safety.take_events(), *_adaptation_events(decided.step)]
         if fault != self._last_fault:
             events.append(("fault", fault) if fault else ("fault_cleared", self._last_fault))
             self._last_fault = fault

@@ -7,7 +7,6 @@ events say what adoption would change, and the pumps get exactly what they get w
 
 from __future__ import annotations
 
-import math
 import re
 
 import pytest
@@ -40,7 +39,7 @@ def test_advice_changes_no_command(runs):
 
 def test_the_logged_estimate_holds_the_true_split_and_is_confident_within_600_s(runs):
     cycles = runs["advise"].cycles
-    estimated = [c for c in cycles if not math.isnan(c["split_estimate"][0])]
+    estimated = [c for c in cycles if "split_estimate" in c]  # left out until the first informative window
     assert estimated and estimated[0]["t_s"] <= 600.0
     # each fit once (the record repeats the standing one); two 95 % intervals hold jointly about 90 % of
     # the time, so a miss now and then is the interval's honesty, a bias would be most of them
@@ -53,7 +52,7 @@ def test_the_logged_estimate_holds_the_true_split_and_is_confident_within_600_s(
     first_adopt = next(c for c in cycles if c["adaptation_advice"] == "adopt")
     assert first_adopt["t_s"] <= 600.0
     # with adaptation off, nothing of it is logged
-    assert all(math.isnan(v) for c in runs["off"].cycles for v in c["split_estimate"])
+    assert not any("split_estimate" in c or "model_gamma" in c for c in runs["off"].cycles)
     assert all(c.get("adaptation_advice") is None for c in runs["off"].cycles)
 
 

@@ -59,7 +59,7 @@ def test_the_trace_is_what_the_controller_estimated_in_the_run(logs, capsys):
     run = read_run(logs["advise"])
     # the controller fits a window between cycles, after its sample's cycle: the next record has it
     period = run.config.controller.period_s
-    logged = {int(c["t_s"] - period): tuple(c["split_estimate"]) for c in run.cycles}
+    logged = {int(c["t_s"] - period): tuple(c["split_estimate"]) for c in run.cycles if "split_estimate" in c}
     assert len(traced) >= 10
     for t, ga, gb in traced:
         assert (ga, gb) == pytest.approx(logged[t], abs=5e-4), t
