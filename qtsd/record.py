@@ -23,6 +23,7 @@ from qtsd.mode import Mode
 CHANNELS = ("h1", "h2", "h3", "h4")
 PUMP_KEYS = ("pump_a", "pump_b")
 SETPOINT = ("h2", "h4")  # the controlled levels
+SPLIT = ("gamma_a", "gamma_b")  # the split ratios (model.adaptation)
 
 NUM = {"type": "number"}
 STR = {"type": "string"}
@@ -39,6 +40,11 @@ def keyed(keys: tuple[str, ...], what: str) -> dict:
 
 def _list(value) -> list:
     return value.tolist()
+
+
+def _known(value) -> list | None:
+    """A vector none of whose entries is known as None: the field is left out of the message."""
+    return None if all(v != v for v in value) else value.tolist()
 
 
 @dataclass(frozen=True)
@@ -136,6 +142,14 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("between_cycles_s", NUM, digits=MICRO),  # wall time of the controller's work after the cycle before (a re-linearisation)
     Field("read_s", NUM, digits=MICRO),  # driver time of the read
     Field("write_s", NUM, digits=MICRO),  # driver time of the write
+    # model.adaptation (qtsd/control/adaptation.py): the online estimate of the split ratios, its advice,
+    # and the split of the model in use; all left out with adaptation off
+    _vec("split_estimate", SPLIT, "online estimate of the split", lambda r: _known(r.split_estimate)),
+    _vec("split_half_width", SPLIT, "its 95 % half-widths", lambda r: _known(r.split_half_width)),
+    _vec("split_excitation_m", PUMPS, "the last window's excitation", lambda r: _known(r.split_excitation_m)),
+    Field("adaptation_advice", STR, from_step=lambda r: r.adaptation_advice),
+    Field("adaptation_changed", STR, from_step=lambda r: r.adaptation_changed),
+    _vec("model_gamma", SPLIT, "split of the model in use", lambda r: _known(r.model_gamma)),
 )
 CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
 STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)

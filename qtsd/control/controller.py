@@ -19,8 +19,9 @@ from scipy.linalg import solve_discrete_are
 from qtsd.config import Config
 from qtsd.errors import DesignError
 from qtsd.record import step_record
+from qtsd.control.adaptation import Advice, SplitEstimator, advise
 from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
-                                 linear_model_at)
+                                 check_design, linear_model_at)
 from qtsd.control.mpc import MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
 from qtsd.control.riccati import solve_dare
@@ -65,6 +66,16 @@ class StepResult:
     # The controller's own demand for this cycle before the clamp to the flow limits (flows_m3s is
     # the clamped one): the LQR's can leave the limits (the paper's Fig. 8(b)), the MPC's only in a fallback.
     demand_flows_m3s: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    # model.adaptation (qtsd/control/adaptation.py; NaN or None: off, or nothing yet): the standing
+    # estimate of (gamma_a, gamma_b) and its 95 % half-widths, the last fit's excitation per pump (m of
+    # one tank), the advice's verdict, and the advice's sentence on the step where it changed.
+    split_estimate: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    split_half_width: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    split_excitation_m: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    adaptation_advice: str | None = None
+    adaptation_changed: str | None = None
+    # the split ratios of the model that computed this step (NaN: adaptation off, or the LQR)
+    model_gamma: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -159,6 +170,17 @@ class OffsetFreeMpc:
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
         self._setpoint = SetpointHold(self.model)
+        # model.adaptation: the online split estimate, fed every step; its samples' times are the
+        # steps' count times the period (the controller has no clock).
+        self._split = (SplitEstimator(self._tanks, config.controller.period_s)
+                       if config.model.adaptation != "off" else None)
+        self._split_samples = 0
+        self._advice: Advice | None = None  # the advice last announced
+        self._adopting = config.model.adaptation == "adopt"
+        self._owed_adoption: Advice | None = None  # an adoption the check between cycles owes
+        self._last_adoption_t_s = -np.inf
+        self._owed_fit_t_s: float | None = None  # the time of the sample that made a fit due
+        self._adaptation_notes: list[str] = []  # adoptions and changes of advice, for the next step's record
 
     @property
     def kept_operating_points(self) -> int:
@@ -230,12 +252,15 @@ class OffsetFreeMpc:
         point and, beyond the threshold, the design at the new point (5-10 ms on the 2-core
         VM; a kept point about 1 ms) and the bumpless switch to it. The runner calls it after
         each cycle; step() and coast() call it first, so it runs once whoever calls it."""
+        if self._split is not None:
+            self._fit_owed()
+        switched = self._adopt_owed()
         target_m, self._owed_target_m = self._owed_target_m, None
         if target_m is None:
-            return False
+            return switched
         point = self._new_operating_point(target_m)
         if point is None:
-            return False
+            return switched
         try:
             # _switch raises (a non-finite estimate in its least squares) before it changes anything
             self._switch(*self._parts_at(*point))
@@ -243,8 +268,45 @@ class OffsetFreeMpc:
             self._failed_levels_m = point[1]
             self._note = (f"re-linearisation at {np.round(point[0] * 1e6, 3).tolist()} ml/s failed ({e}); "
                           f"the model stays linearised at {np.round(self.model.operating_flows_m3s * 1e6, 3).tolist()} ml/s")
-            return False
+            return switched
         self._relinearised = True
+        return True
+
+    def _adopt_owed(self) -> bool:
+        """model.adaptation = "adopt": the owed adoption, if any. The model takes the estimate's split at
+        its own operating point, through the bumpless switch of the re-linearisation; the designs kept for
+        other operating points are the old split's and go; the model a reset returns to takes the split too.
+        True when it switched."""
+        advice, self._owed_adoption = self._owed_adoption, None
+        if advice is None:
+            return False
+        old = self._tanks
+        tanks = old.with_changes(gamma_a=advice.gamma_a, gamma_b=advice.gamma_b)
+        lim = self.config.limits
+        try:
+            model = linear_model_at(self.model, tanks, lim, self.model.operating_flows_m3s)
+            check_design(model)
+            parts = self._parts(model, fast=True)
+            initial = self._initial
+            if np.any(initial[0].operating_flows_m3s != model.operating_flows_m3s):
+                home = linear_model_at(initial[0], tanks, lim, initial[0].operating_flows_m3s)
+                initial = self._parts(home, fast=True)
+            else:
+                initial = parts
+            self._switch(*parts)
+        except (np.linalg.LinAlgError, DesignError) as e:  # no design with that split: the model in use stays
+            self._adaptation_notes.append(f"adoption of gamma_a {advice.gamma_a:.3f}, gamma_b {advice.gamma_b:.3f} failed "
+                                   f"({e}): the model keeps gamma_a {old.gamma_a:.3f}, gamma_b {old.gamma_b:.3f}")
+            return False
+        self._tanks, self._initial = tanks, initial
+        self._cache = {tuple(model.operating_flows_m3s): parts}
+        self._failed_levels_m = None
+        self._relinearised = True
+        self._adaptation_notes.append(f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
+                               f"(+- {advice.half_width_a:.3f}), gamma_b {old.gamma_b:.3f} -> {advice.gamma_b:.3f} "
+                               f"(+- {advice.half_width_b:.3f}), 95 % intervals")
+        standing = self._split.standing if self._split is not None else None
+        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing))  # against the new model
         return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
@@ -288,6 +350,9 @@ class OffsetFreeMpc:
         self._plan = None
         self._plan_age = 0
         self._setpoint.reset()
+        if self._split is not None:  # a new window; the standing estimate is the plant's, and stays
+            self._split.restart()
+            self._owed_fit_t_s = None  # the window it was owed on is gone
 
     def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None,
                     output_disturbance_m=None, target_levels_m=None) -> None:
@@ -317,6 +382,9 @@ class OffsetFreeMpc:
         """No measurement this cycle: carry the estimate one period on the model."""
         self.between_cycles()
         self.observer.coast(self._previous_input(applied_flows_m3s))
+        if self._split is not None:  # no measurement: the balance breaks, a new window
+            self._split_samples += 1
+            self._split.restart()
 
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
@@ -371,7 +439,9 @@ class OffsetFreeMpc:
         relinearised, self._relinearised, self._note = self._relinearised, False, None
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
             self._owed_target_m = m.levels_from_x(target.x)
+        adaptation = self._adapt(levels_m, applied_flows_m3s)
         return StepResult(
+            **adaptation,
             flows_m3s=planned_flows[0],
             estimate_m=m.levels_from_x(x_hat + y_bias),
             disturbance_m=m.Bd @ d_hat / LEVEL_SCALE,
@@ -390,6 +460,59 @@ class OffsetFreeMpc:
             fallback=fallback,
             level_slack_m=np.full(4, np.nan) if sol.slack is None else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE,
         )
+
+
+    def _adapt(self, levels_m, applied_flows_m3s) -> dict:
+        """model.adaptation: this step's sample to the split estimate (a fit it makes due waits until
+        between_cycles), and the estimate's part of the record as it stands."""
+        if self._split is None:
+            return {}
+        t_s = self._split_samples * self.config.controller.period_s
+        self._split_samples += 1
+        split = self._split
+        self._owed_fit_t_s = t_s if split.sample(t_s, levels_m, applied_flows_m3s) else None
+        if self._advice is None:  # the first step: the advice before any window
+            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None))
+        standing, latest = split.standing, split.latest
+        notes, self._adaptation_notes = self._adaptation_notes, []
+        return dict(
+            split_estimate=np.full(2, np.nan) if standing is None else np.array([standing.gamma_a, standing.gamma_b]),
+            split_half_width=(np.full(2, np.nan) if standing is None
+                              else np.array([standing.half_width_a, standing.half_width_b])),
+            split_excitation_m=np.full(2, np.nan) if latest is None else np.array(latest.excitation_m),
+            adaptation_advice=self._advice.verdict if self._advice is not None else None,
+            adaptation_changed="; ".join(notes) or None,
+            model_gamma=np.array([self._tanks.gamma_a, self._tanks.gamma_b]),
+        )
+
+    def _announce(self, advice: Advice) -> None:
+        """The advice as it stands; its sentence for the next record (and event) when it changed."""
+        if _advice_changed(self._advice, advice):
+            self._adaptation_notes.append(advice.sentence)
+        self._advice = advice
+
+    def _fit_owed(self) -> None:
+        """Between cycles: the window's fit the last step made due, the advice from it, and with
+        "adopt" an adoption when the advice is to adopt and the adaptation period has passed."""
+        t_s, self._owed_fit_t_s = self._owed_fit_t_s, None
+        if t_s is None or self._split is None:
+            return
+        self._split.fit()
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
+        if (self._adopting and advice.verdict == "adopt"
+                and t_s - self._last_adoption_t_s >= self.config.model.adaptation_period_s):
+            # adopted at once: the adoption's sentence says it, then the advice against the new model
+            self._advice, self._owed_adoption, self._last_adoption_t_s = advice, advice, t_s
+        else:
+            self._announce(advice)
+
+
+def _advice_changed(before: Advice | None, now: Advice) -> bool:
+    """Worth an event: another verdict, or an adoption proposed that moved beyond its own interval."""
+    if before is None or before.verdict != now.verdict:
+        return True
+    return now.verdict == "adopt" and not (abs(now.gamma_a - before.gamma_a) <= now.half_width_a
+                                           and abs(now.gamma_b - before.gamma_b) <= now.half_width_b)
 
 
 class SaturatedLqr:
