@@ -146,7 +146,7 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     # and the split of the model in use; all left out with adaptation off
     _vec("split_estimate", SPLIT, "online estimate of the split", lambda r: _known(r.split_estimate)),
     _vec("split_half_width", SPLIT, "its 95 % half-widths", lambda r: _known(r.split_half_width)),
-    _vec("split_excitation_m", PUMPS, "the last window's excitation", lambda r: _known(r.split_excitation_m)),
+    _vec("split_excitation_m", PUMP_KEYS, "the last window's excitation", lambda r: _known(r.split_excitation_m)),
     Field("adaptation_advice", STR, from_step=lambda r: r.adaptation_advice),
     Field("adaptation_changed", STR, from_step=lambda r: r.adaptation_changed),
     _vec("model_gamma", SPLIT, "split of the model in use", lambda r: _known(r.model_gamma)),
