@@ -94,6 +94,7 @@ class SplitEstimate:
         return abs(gamma_a - self.gamma_a) <= self.half_width_a and abs(gamma_b - self.gamma_b) <= self.half_width_b
 
     def describe(self) -> str:
+        """The estimate and its 95 % intervals, in words for an event."""
         return (f"gamma_a {self.gamma_a:.3f} +- {self.half_width_a:.3f}, gamma_b {self.gamma_b:.3f} +- "
                 f"{self.half_width_b:.3f} (95 %)")
 

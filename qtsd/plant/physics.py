@@ -37,6 +37,7 @@ class TankParameters:
     walls_removed: tuple[bool, bool] = (False, False)
 
     def with_changes(self, **changes) -> "TankParameters":
+        """These parameters with some replaced (by field name)."""
         values = {f: getattr(self, f) for f in self.__dataclass_fields__}
         values.update(changes)
         return TankParameters(**values)

@@ -42,30 +42,50 @@ class SensorsSection(Protocol):
     """The level transmitters' calibration, as [sensors] of the configuration gives it."""
 
     @property
-    def shunt_resistance_ohm(self) -> float: ...
+    def shunt_resistance_ohm(self) -> float:
+        """The shunt each 4-20 mA loop is read across, ohm."""
+
     @property
-    def level_at_4ma_m(self) -> Sequence[float]: ...
+    def level_at_4ma_m(self) -> Sequence[float]:
+        """Per channel, the level at 4 mA, m."""
+
     @property
-    def level_at_20ma_m(self) -> Sequence[float]: ...
+    def level_at_20ma_m(self) -> Sequence[float]:
+        """Per channel, the level at 20 mA, m."""
+
     @property
-    def level_polynomial_ma_to_m(self) -> Sequence[Sequence[float]]: ...
+    def level_polynomial_ma_to_m(self) -> Sequence[Sequence[float]]:
+        """Per channel, a calibration polynomial from mA to m (empty: the 4/20 mA line)."""
+
 
 
 class PumpsSection(Protocol):
     """The pumps' drive calibration and the output range, as [pumps] of the configuration gives it."""
 
     @property
-    def zero_flow_voltage_v(self) -> Sequence[float]: ...
+    def zero_flow_voltage_v(self) -> Sequence[float]:
+        """Per pump, the drive voltage below which it delivers nothing, V."""
+
     @property
-    def flow_per_volt_m3s(self) -> Sequence[float]: ...
+    def flow_per_volt_m3s(self) -> Sequence[float]:
+        """Per pump, the flow per volt above the dead zone, m^3/s per V."""
+
     @property
-    def output_min_v(self) -> float: ...
+    def output_min_v(self) -> float:
+        """The lowest output voltage, V."""
+
     @property
-    def output_max_v(self) -> float: ...
+    def output_max_v(self) -> float:
+        """The highest output voltage, V."""
+
     @property
-    def flow_table_v(self) -> Sequence[Sequence[float]]: ...
+    def flow_table_v(self) -> Sequence[Sequence[float]]:
+        """Per pump, a measured flow table's voltages (empty: the linear law), V."""
+
     @property
-    def flow_table_m3s(self) -> Sequence[Sequence[float]]: ...
+    def flow_table_m3s(self) -> Sequence[Sequence[float]]:
+        """Per pump, the flow table's flows, m^3/s."""
+
 
 
 def shunt_currents_a(volts: Sequence[float], shunt_resistance_ohm: float) -> tuple[float, ...]:
