@@ -223,9 +223,83 @@ def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_ar
     have a rate of about 2.3 /s; RK4 is stable to dt ~ 1.2 s). Levels are held
     between the tank floor and the top: water above the top overflows and is
     lost; a tank cannot hold less than nothing. Returns the new levels.
+    Its error against a tight reference integrator is bounded in
+    tests/plant/test_integration_error.py (docs/performance.md gives the bound).
     """
     steps = max(1, math.ceil(duration_s / max_step_s - 1e-9))
     dt = duration_s / steps
+    if leak_areas_m2[0] or leak_areas_m2[2] or p.walls_removed[0] or p.walls_removed[1]:
+        return _integrate_general(levels_m, flows_m3s, p, steps, dt, leak_areas_m2)
+    return _integrate_plain(levels_m, flows_m3s, p, steps, dt, leak_areas_m2[1], leak_areas_m2[3])
+
+
+def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: float, leak2_m2: float,
+                     leak4_m2: float):
+    """RK4 of the usual plant (walls in, no hole in T1 or T3) with f written out in each stage.
+
+    The dry run's plant costs a Python call per stage otherwise (32 a 4 s period), as much as the
+    arithmetic. The expressions are level_rates' f term by term, in the same order, so the levels
+    are the same floats as _integrate_general's (tests/plant/test_integration_error.py holds that).
+    """
+    A1, A2, A3, A4 = p.tank_areas_m2
+    a1, a2, a3, a4 = p.outlet_areas_m2
+    q1, q2 = flows_m3s
+    g2 = 2.0 * p.gravity_m_s2
+    band, slope, sqrt = LAMINAR_BAND_M, math.sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M), math.sqrt
+    in1, in2 = (1.0 - p.gamma_a) * q1, p.gamma_b * q2
+    in3, in4 = (1.0 - p.gamma_b) * q2, p.gamma_a * q1
+    out2, out4 = a2 + leak2_m2, a4 + leak4_m2
+    half, sixth, top = 0.5 * dt, dt / 6.0, p.tank_height_m
+    h1, h2, h3, h4 = (float(x) for x in levels_m)
+    for _ in range(steps):
+        # stage 1: the rates at (h)
+        d = h1 - h2
+        q12 = a1 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        d = h3 - h4
+        q34 = a3 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        o2 = out2 * (sqrt(g2 * h2) if h2 >= band else (h2 * slope if h2 > 0 else 0.0))
+        o4 = out4 * (sqrt(g2 * h4) if h4 >= band else (h4 * slope if h4 > 0 else 0.0))
+        a1_, a2_, a3_, a4_ = (in1 - q12) / A1, (in2 + q12 - o2) / A2, (in3 - q34) / A3, (in4 + q34 - o4) / A4
+        x1, x2, x3, x4 = h1 + half * a1_, h2 + half * a2_, h3 + half * a3_, h4 + half * a4_
+        # stage 2: the rates at (x)
+        d = x1 - x2
+        q12 = a1 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        d = x3 - x4
+        q34 = a3 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        o2 = out2 * (sqrt(g2 * x2) if x2 >= band else (x2 * slope if x2 > 0 else 0.0))
+        o4 = out4 * (sqrt(g2 * x4) if x4 >= band else (x4 * slope if x4 > 0 else 0.0))
+        b1, b2, b3, b4 = (in1 - q12) / A1, (in2 + q12 - o2) / A2, (in3 - q34) / A3, (in4 + q34 - o4) / A4
+        x1, x2, x3, x4 = h1 + half * b1, h2 + half * b2, h3 + half * b3, h4 + half * b4
+        # stage 3: the rates at (x)
+        d = x1 - x2
+        q12 = a1 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        d = x3 - x4
+        q34 = a3 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        o2 = out2 * (sqrt(g2 * x2) if x2 >= band else (x2 * slope if x2 > 0 else 0.0))
+        o4 = out4 * (sqrt(g2 * x4) if x4 >= band else (x4 * slope if x4 > 0 else 0.0))
+        c1, c2, c3, c4 = (in1 - q12) / A1, (in2 + q12 - o2) / A2, (in3 - q34) / A3, (in4 + q34 - o4) / A4
+        x1, x2, x3, x4 = h1 + dt * c1, h2 + dt * c2, h3 + dt * c3, h4 + dt * c4
+        # stage 4: the rates at (x)
+        d = x1 - x2
+        q12 = a1 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        d = x3 - x4
+        q34 = a3 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+        o2 = out2 * (sqrt(g2 * x2) if x2 >= band else (x2 * slope if x2 > 0 else 0.0))
+        o4 = out4 * (sqrt(g2 * x4) if x4 >= band else (x4 * slope if x4 > 0 else 0.0))
+        d1, d2, d3, d4 = (in1 - q12) / A1, (in2 + q12 - o2) / A2, (in3 - q34) / A3, (in4 + q34 - o4) / A4
+        h1 = h1 + sixth * (a1_ + 2 * b1 + 2 * c1 + d1)
+        h2 = h2 + sixth * (a2_ + 2 * b2 + 2 * c2 + d2)
+        h3 = h3 + sixth * (a3_ + 2 * b3 + 2 * c3 + d3)
+        h4 = h4 + sixth * (a4_ + 2 * b4 + 2 * c4 + d4)
+        h1 = 0.0 if h1 < 0.0 else (top if h1 > top else h1)
+        h2 = 0.0 if h2 < 0.0 else (top if h2 > top else h2)
+        h3 = 0.0 if h3 < 0.0 else (top if h3 > top else h3)
+        h4 = 0.0 if h4 < 0.0 else (top if h4 > top else h4)
+    return (h1, h2, h3, h4)
+
+
+def _integrate_general(levels_m, flows_m3s, p: TankParameters, steps: int, dt: float, leak_areas_m2):
+    """RK4 on level_rates' f: every plant (holes in any tank, walls removed)."""
     half, sixth, top = 0.5 * dt, dt / 6.0, p.tank_height_m
     f = level_rates(flows_m3s, p, leak_areas_m2)
     h1, h2, h3, h4 = (float(x) for x in levels_m)
