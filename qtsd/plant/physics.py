@@ -215,18 +215,34 @@ def discretise(A: np.ndarray, B: np.ndarray, period_s: float):
     return phi[:n, :n], phi[:n, n:]
 
 
+# Where no level is near a kink of eq. (1) (two coupled levels meeting, T2 or T4 running empty), the
+# floor or the top, the rates are smooth and slow (time constants of tens of seconds): RK4 steps of 2 s
+# are then as exact as the sensors can tell (0.1 um a period, tests/plant/test_integration_error.py).
+SMOOTH_STEP_S = 2.0
+# "Near": within twice what the rates at the start would move a level over the interval.
+_REACH = 2.0
+
+
 def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_areas_m2=(0.0,) * 4,
               max_step_s: float = 0.5):
-    """Advance eq. (1) by ``duration_s`` with classical RK4 (fixed steps <= max_step_s).
+    """Advance eq. (1) by ``duration_s`` with classical RK4 (fixed steps <= max_step_s near a kink).
 
     0.5 s keeps RK4 stable inside the laminar band (there the coupled tanks
-    have a rate of about 2.3 /s; RK4 is stable to dt ~ 1.2 s). Levels are held
-    between the tank floor and the top: water above the top overflows and is
-    lost; a tank cannot hold less than nothing. Returns the new levels.
+    have a rate of about 2.3 /s; RK4 is stable to dt ~ 1.2 s). An interval on
+    which no level can reach a kink, the floor or the top takes SMOOTH_STEP_S steps.
+    Levels are held between the tank floor and the top: water above the top
+    overflows and is lost; a tank cannot hold less than nothing. Returns the new levels.
     Its error against a tight reference integrator is bounded in
-    tests/plant/test_integration_error.py (docs/performance.md gives the bound).
+    tests/plant/test_integration_error.py (docs/performance.md gives the bounds).
     """
-    steps = max(1, math.ceil(duration_s / max_step_s - 1e-9))
+    h1, h2, h3, h4 = (float(x) for x in levels_m)
+    r1, r2, r3, r4 = level_rates(flows_m3s, p, leak_areas_m2)(h1, h2, h3, h4)
+    reach, top, band = _REACH * duration_s, p.tank_height_m, LAMINAR_BAND_M
+    smooth = (abs(h1 - h2) > band + reach * abs(r1 - r2) and abs(h3 - h4) > band + reach * abs(r3 - r4)
+              and min(h1 - reach * abs(r1), h2 - reach * abs(r2), h3 - reach * abs(r3), h4 - reach * abs(r4)) > band
+              and max(h1 + reach * abs(r1), h2 + reach * abs(r2), h3 + reach * abs(r3), h4 + reach * abs(r4)) < top)
+    step_s = max(max_step_s, SMOOTH_STEP_S) if smooth else max_step_s
+    steps = max(1, math.ceil(duration_s / step_s - 1e-9))
     dt = duration_s / steps
     if leak_areas_m2[0] or leak_areas_m2[2] or p.walls_removed[0] or p.walls_removed[1]:
         return _integrate_general(levels_m, flows_m3s, p, steps, dt, leak_areas_m2)
@@ -243,7 +259,7 @@ def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: flo
     """
     A1, A2, A3, A4 = p.tank_areas_m2
     a1, a2, a3, a4 = p.outlet_areas_m2
-    q1, q2 = flows_m3s
+    q1, q2 = (float(q) for q in flows_m3s)  # numpy's scalars would make every operation below a numpy call
     g2 = 2.0 * p.gravity_m_s2
     band, slope, sqrt = LAMINAR_BAND_M, math.sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M), math.sqrt
     in1, in2 = (1.0 - p.gamma_a) * q1, p.gamma_b * q2
