@@ -167,12 +167,17 @@ class SimDriver(Driver):
             if _active(e, t):
                 currents[e.channel - 1] = self._last_current_a[e.channel - 1]
         self._last_current_a = currents
-        currents = list(currents)
-        for e in self._opens:
-            if _active(e, t):
-                currents[e.channel - 1] = 0.0
-        r = self._sensors.shunt_resistance_ohm
-        v = [self._adc_v(i * r) for i in currents]
+        if self._opens:
+            currents = list(currents)
+            for e in self._opens:
+                if _active(e, t):
+                    currents[e.channel - 1] = 0.0
+        # The shunt and the ADC (_adc_v) written out: four method calls a read otherwise.
+        r, lo_v, step_v, top_code = self._sensors.shunt_resistance_ohm, self._adc_lo_v, self._adc_step_v, self._adc_max_code
+        v = []
+        for i in currents:
+            code = round((i * r - lo_v) / step_v)
+            v.append(lo_v + (0 if code < 0 else (top_code if code > top_code else code)) * step_v)
         return (v[0], v[1], v[2], v[3])
 
     def write_outputs_v(self, volts: Sequence[float]) -> None:
@@ -247,11 +252,6 @@ class SimDriver(Driver):
         hi = self._level_hi_m[channel]
         i = 4.0e-3 + 16.0e-3 * (level_m - lo) / (hi - lo)
         return min(max(i, TRANSMITTER_MIN_A), TRANSMITTER_MAX_A)
-
-    def _adc_v(self, volts: float) -> float:
-        code = round((volts - self._adc_lo_v) / self._adc_step_v)
-        code = min(max(code, 0), self._adc_max_code)
-        return self._adc_lo_v + code * self._adc_step_v
 
 
 def build(config, scenario=None, clock: Callable[[], float] | None = None) -> SimDriver:
