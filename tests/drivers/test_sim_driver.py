@@ -203,8 +203,8 @@ def test_events_take_effect_at_their_time_however_often_the_loop_reads():
     now_c[0] = 100.0
     # The two runs split the 100 s differently, so the integrator takes different steps (2 s where no level
     # is near a kink, qtsd.plant.physics.SMOOTH_STEP_S): they agree within its error bound (0.2 um a
-    # period, tests/plant/test_integration_error.py), far below an ADC code (5.4 um: 5 V / 2^16 over 220 ohm x 16 mA for 0.25 m); a leak or a pump
-    # failure taking effect late, or twice, would move T1 by millimetres (the last line).
+    # period, tests/plant/test_integration_error.py), far below an ADC code (LEVEL_STEP_16, 5.4 um); a leak
+    # or a pump failure taking effect late, or twice, would move T1 by millimetres (the last line).
     assert once.plant_state()["levels_m"] == pytest.approx(often.plant_state()["levels_m"], abs=1e-7)
     assert once.plant_state()["levels_m"][0] < clean.plant_state()["levels_m"][0] - 0.01
 

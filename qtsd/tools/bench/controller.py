@@ -15,6 +15,7 @@ from qtsd.control import OffsetFreeMpc
 from qtsd.plant.physics import integrate
 from qtsd.scenario import DEFAULT_SCENARIO
 from qtsd.sim.dry_run import run_scenario
+from qtsd.tools.bench.dry_run import print_dry_run_figures
 
 
 def _stats(seconds) -> str:
@@ -163,6 +164,7 @@ def run_bench(config_path, cycles: int) -> None:
             speeds.append(summary.speed)
     print(f"dry run with logging ({DEFAULT_SCENARIO.duration_s:g} s scenario, 5 runs): "
           f"median {np.median(speeds):,.0f}x real time, fastest {max(speeds):,.0f}x, slowest {min(speeds):,.0f}x")
+    print_dry_run_figures(config)
     # Timings on a shared machine move with its load; say what it was.
     load_1min = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"conditions: load average {load_1min:.2f} over the last minute, {os.cpu_count()} CPUs")
