@@ -26,6 +26,12 @@ IN_FLIGHT_PER_WORKER = 3  # enough that no worker waits for the client; few enou
 RETRIES = 2
 PROGRESS_EVERY_S = 5.0  # a line this often when stderr is not a terminal
 WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many workers it has
+# One BLAS thread per worker process: on the controller's 4x4 to 30x30 matrices OpenBLAS's thread pool
+# costs more than it gives (issue 21: a worker of one BLAS thread spent 90 ms of CPU a run, a bare loop
+# in a process with the default pool 150 ms on the same runs), and a worker per core already fills the
+# machine. Dask's nanny sets the same by default (distributed.nanny.pre-spawn-environ); said here so that
+# a user's Dask configuration cannot undo it. Another scheduler's workers have their own environment.
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @dataclass
@@ -104,7 +110,7 @@ def _client(workers: int | None, scheduler: str | None):
     n = workers or len(os.sched_getaffinity(0))
     # Processes of one thread each: a dry run holds the GIL, so threads would not run side by side.
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=logging.ERROR)
+                           silence_logs=logging.ERROR, env=ONE_BLAS_THREAD)
     return Client(cluster), cluster
 
 

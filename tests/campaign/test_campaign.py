@@ -203,3 +203,28 @@ def test_a_run_the_safety_layer_decided_is_counted_and_marked_in_the_summary(loc
     run_id = t.column("run_id").to_pylist()[3]
     (row,) = [line for line in summary.splitlines() if line.startswith(f"| {run_id} |")]
     assert row.rstrip(" |").endswith("safety layer")
+
+
+def _blas_environment() -> dict:
+    import os
+
+    return {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+
+
+@pytest.mark.slow
+def test_the_embedded_clusters_workers_have_one_blas_thread_whatever_dasks_configuration_says():
+    # A user's Dask configuration may drop the nanny's default; the campaign sets it itself (issue 21's hint:
+    # OpenBLAS's pool costs more than it gives on these sizes). The variables are what OpenBLAS reads at start.
+    import dask
+    import distributed  # noqa: F401  (its defaults enter dask.config on import)
+
+    from qtsd.campaign.engine import _client
+
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": {}}):
+        client, cluster = _client(1, None)
+    try:
+        answers = client.run(_blas_environment)
+    finally:
+        client.close()
+        cluster.close()
+    assert list(answers.values()) == [{"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}]

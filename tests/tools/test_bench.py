@@ -20,6 +20,10 @@ def test_bench_prints_each_figure(capsys):
     assert re.search(r"PIQP per step: [\d.]+ solves .*[\d.]+ iterations", out)
     assert re.search(r"QP alone, PIQP .*median", out)
     assert re.search(r"dry run with logging .*median [\d,]+x real time", out)
+    assert re.search(r"simulated plant a 4 s period .*: +median +[\d.]+ us +p99 +[\d.]+ us", out)
+    assert re.search(r"eq. \(1\)'s integration alone .*: +median +[\d.]+ us", out)
+    assert re.search(r"a short run's fixed cost .*: median [\d.]+ ms +p99 [\d.]+ ms", out)
+    assert re.search(r"dry run with logging, 6 h scenario .*: median [\d,]+x real time", out)
     assert re.search(r"conditions: load average [\d.]+", out)
 
 
@@ -86,7 +90,17 @@ def test_bench_campaign_prints_the_per_core_ratio_the_scaling_and_the_large_camp
     walls = sorted(float(r[4]) / ((float(r[0]) + float(r[1])) / 2) for r in rounds)
     assert abs(float(ratios[1]) - 100 * sum(walls) / 2) < 0.2 + 0.01 * float(ratios[1])  # median of two: their mean
     assert 0 < float(two[3]) <= 100.5  # a share of the workers' time
-    assert re.search(r"campaign of 4 runs, \d+ workers: [\d.]+ runs/s .*inside a run [\d.]+ %", out)
+    assert re.search(r"campaign of 4 Table II runs \(1500 s, 375 cycles\), \d+ workers: [\d.]+ runs/s "
+                     r".*inside a run [\d.]+ %", out)
+
+
+def test_the_campaign_benchmarks_large_campaign_runs_the_papers_table_ii_experiment():
+    import tomllib
+
+    from qtsd.scenario import DEFAULT_SCENARIO, parse_scenario
+    from qtsd.tools.bench.campaign import TABLE_II_SCENARIO
+
+    assert parse_scenario(tomllib.loads(TABLE_II_SCENARIO)) == DEFAULT_SCENARIO
 
 
 @pytest.mark.slow

@@ -6,8 +6,9 @@ with the sensor noise drawn, recording off as in a campaign without --logs.
   to its last row written) against a bare loop of run_scenario in this process, on the same
   runs, the loop timed before and after the campaign (the machine's load moves);
 - the same campaign on two workers, and the ratio;
-- a campaign of ``--campaign-runs`` runs (1,000 by default) on every core, from the first run
-  submitted to the last row, and with the check of every run and the tables written.
+- a campaign of ``--campaign-runs`` runs (1,000 by default) of the paper's Table II experiment (1500 s,
+  375 cycles: qtsd.scenario.DEFAULT_SCENARIO) on every core, from the first run submitted to the last
+  row, and with the check of every run and the tables written.
 One LocalCluster serves all three (grown from 1 worker to 2, then to every core): its start,
 a few seconds, is in none of the figures.
 Figures only; nothing is asserted.
@@ -45,11 +46,15 @@ h4_m = 0.080
 """
 
 
-def _spec(folder: Path, runs: int, seed: int) -> Path:
-    (folder / "scenario.toml").write_text(SCENARIO)
+# The Table II experiment as qtsd.scenario.DEFAULT_SCENARIO has it (its test holds the two equal).
+TABLE_II_SCENARIO = SCENARIO.replace("duration_s = 600.0", "duration_s = 1500.0").replace("at_s = 300.0", "at_s = 500.0")
+
+
+def _spec(folder: Path, runs: int, seed: int, scenario: str = SCENARIO) -> Path:
+    (folder / f"scenario-{seed}.toml").write_text(scenario)
     samples = max(1, runs // 4)
     (folder / f"spec-{seed}.toml").write_text(
-        f'scenario = "scenario.toml"\nsamples = {samples}\nseed = {seed}\n[grid]\n"plant.gamma_a" = [0.3, 0.35, 0.4, 0.45]\n'
+        f'scenario = "scenario-{seed}.toml"\nsamples = {samples}\nseed = {seed}\n[grid]\n"plant.gamma_a" = [0.3, 0.35, 0.4, 0.45]\n'
         '[random]\n"plant.sensor_noise_std_m" = { uniform = [2e-4, 8e-4] }\n')
     return folder / f"spec-{seed}.toml"
 
@@ -103,8 +108,10 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         # and then to every core: its start is paid once and is not in these figures.
         from dask.distributed import Client, LocalCluster
 
+        from qtsd.campaign.engine import ONE_BLAS_THREAD
+
         cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+                               silence_logs=logging.ERROR, env=ONE_BLAS_THREAD)
         client = Client(cluster)
         # Rounds of bare loop / campaign, the loop once more at the end: each campaign is set against the
         # loops around it (wall time, which the other load on the machine moves), and its workers' CPU time
@@ -132,13 +139,13 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         print(f"  campaign on 2 workers {rate2:.2f} runs/s -> {rate2 / rate1:.2f}x one worker (its best round); "
               f"the workers were inside a run {100 * _busy(folder / 'two', two):.1f} % of the time "
               f"(1 worker: {100 * _busy(folder / f'one-{ROUNDS - 1}', one):.1f} %)")
-        big = load_spec(_spec(folder, campaign_runs, seed=2))
+        big = load_spec(_spec(folder, campaign_runs, seed=2, scenario=TABLE_II_SCENARIO))
         cluster.scale(cores)
         client.wait_for_workers(cores, timeout=120)
         many = _campaign(big, folder / "big", client)
         client.close()
         cluster.close()
-        print(f"  campaign of {big.total_runs} runs, {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
+        print(f"  campaign of {big.total_runs} Table II runs (1500 s, 375 cycles), {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
               f"({many.compute_s:.1f} s, inside a run {100 * _busy(folder / 'big', many):.1f} % of the time), "
               f"{many.total / many.wall_s:.2f} runs/s with the check of every run and the tables ({many.wall_s:.1f} s)")
     # Timings on a shared machine move with its load; say what it was.
