@@ -235,18 +235,22 @@ def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_ar
     Its error against a tight reference integrator is bounded in
     tests/plant/test_integration_error.py (docs/performance.md gives the bounds).
     """
-    h1, h2, h3, h4 = (float(x) for x in levels_m)
-    r1, r2, r3, r4 = level_rates(flows_m3s, p, leak_areas_m2)(h1, h2, h3, h4)
+    h1, h2, h3, h4 = levels = (float(levels_m[0]), float(levels_m[1]), float(levels_m[2]), float(levels_m[3]))
+    flows = (float(flows_m3s[0]), float(flows_m3s[1]))  # numpy's scalars would make every operation a numpy call
+    r1, r2, r3, r4 = level_rates(flows, p, leak_areas_m2)(h1, h2, h3, h4)
     reach, top, band = _REACH * duration_s, p.tank_height_m, LAMINAR_BAND_M
-    smooth = (abs(h1 - h2) > band + reach * abs(r1 - r2) and abs(h3 - h4) > band + reach * abs(r3 - r4)
-              and min(h1 - reach * abs(r1), h2 - reach * abs(r2), h3 - reach * abs(r3), h4 - reach * abs(r4)) > band
-              and max(h1 + reach * abs(r1), h2 + reach * abs(r2), h3 + reach * abs(r3), h4 + reach * abs(r4)) < top)
+    # Each level's reach over the interval, r * duration twice over, against the kinks, the floor and the top.
+    m1, m2, m3, m4 = reach * (r1 if r1 > 0 else -r1), reach * (r2 if r2 > 0 else -r2), \
+        reach * (r3 if r3 > 0 else -r3), reach * (r4 if r4 > 0 else -r4)
+    smooth = (abs(h1 - h2) > band + m1 + m2 and abs(h3 - h4) > band + m3 + m4
+              and h1 - m1 > band and h2 - m2 > band and h3 - m3 > band and h4 - m4 > band
+              and h1 + m1 < top and h2 + m2 < top and h3 + m3 < top and h4 + m4 < top)
     step_s = max(max_step_s, SMOOTH_STEP_S) if smooth else max_step_s
     steps = max(1, math.ceil(duration_s / step_s - 1e-9))
     dt = duration_s / steps
     if leak_areas_m2[0] or leak_areas_m2[2] or p.walls_removed[0] or p.walls_removed[1]:
-        return _integrate_general(levels_m, flows_m3s, p, steps, dt, leak_areas_m2)
-    return _integrate_plain(levels_m, flows_m3s, p, steps, dt, leak_areas_m2[1], leak_areas_m2[3])
+        return _integrate_general(levels, flows, p, steps, dt, leak_areas_m2)
+    return _integrate_plain(levels, flows, p, steps, dt, leak_areas_m2[1], leak_areas_m2[3])
 
 
 def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: float, leak2_m2: float,
@@ -259,14 +263,14 @@ def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: flo
     """
     A1, A2, A3, A4 = p.tank_areas_m2
     a1, a2, a3, a4 = p.outlet_areas_m2
-    q1, q2 = (float(q) for q in flows_m3s)  # numpy's scalars would make every operation below a numpy call
+    q1, q2 = float(flows_m3s[0]), float(flows_m3s[1])
     g2 = 2.0 * p.gravity_m_s2
     band, slope, sqrt = LAMINAR_BAND_M, math.sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M), math.sqrt
     in1, in2 = (1.0 - p.gamma_a) * q1, p.gamma_b * q2
     in3, in4 = (1.0 - p.gamma_b) * q2, p.gamma_a * q1
     out2, out4 = a2 + leak2_m2, a4 + leak4_m2
     half, sixth, top = 0.5 * dt, dt / 6.0, p.tank_height_m
-    h1, h2, h3, h4 = (float(x) for x in levels_m)
+    h1, h2, h3, h4 = levels_m  # floats: integrate converted them
     for _ in range(steps):
         # stage 1: the rates at (h)
         d = h1 - h2
@@ -318,7 +322,7 @@ def _integrate_general(levels_m, flows_m3s, p: TankParameters, steps: int, dt: f
     """RK4 on level_rates' f: every plant (holes in any tank, walls removed)."""
     half, sixth, top = 0.5 * dt, dt / 6.0, p.tank_height_m
     f = level_rates(flows_m3s, p, leak_areas_m2)
-    h1, h2, h3, h4 = (float(x) for x in levels_m)
+    h1, h2, h3, h4 = levels_m
     for _ in range(steps):
         # The stages as unpacked floats (indexing tuples costs more than the arithmetic).
         a1, a2, a3, a4 = f(h1, h2, h3, h4)
