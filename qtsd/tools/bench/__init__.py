@@ -1,6 +1,7 @@
 """`qtsd bench`: every benchmark of qtsd, in one place. Figures (median, p99, ratios), never assertions.
 
 controller.py  the controller step, the same QP in OSQP, the dry-run speed; `--drivers` (the C doubles)
+dry_run.py     the simulated plant a period, a short run's fixed cost, a 6 h dry run with logging
 recorder.py    `--recorder`: recording cost, log size per day, replay speed
 loop.py        `--loop`: how well the daemon keeps its period, and its CPU at 4 s
 live.py        `--live`: qtsd live's latency from a committed cycle to a Foxglove client and a page, its CPU at 4 s
