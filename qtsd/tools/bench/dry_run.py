@@ -74,7 +74,7 @@ def print_dry_run_figures(config) -> None:
     daq, alone = _plant_periods(config, 3000)
     print(f"simulated plant a {config.controller.period_s:g} s period (read, truth, write; 3000 periods): "
           f"{_stats_us(daq)}")
-    print(f"  eq. (1)'s integration alone (RK4, 0.5 s steps):                {_stats_us(alone)}")
+    print(f"  eq. (1)'s integration alone, at Table II's operating point:     {_stats_us(alone)}")
     walls = _short_runs(config, 20)
     print(f"a short run's fixed cost (one-cycle dry run with a log: design, QP set-up, recorder; 20 runs): "
           f"median {np.median(walls) * 1e3:.1f} ms   p99 {np.percentile(walls, 99) * 1e3:.1f} ms")
