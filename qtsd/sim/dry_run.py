@@ -165,42 +165,48 @@ def _mean_known(values) -> float:
     return float(known.mean()) if known.size else float("nan")
 
 
+_NAN = float("nan")
+_NO_DEMAND = (_NAN, _NAN)  # a cycle without the controller's demand (safe state, failed read)
+
+
 class _Collector:
-    """The dry run's observer: what the summary is computed from, cycle by cycle."""
+    """The dry run's observer: what the summary is computed from, cycle by cycle.
+
+    Rows are kept as Python lists and made arrays once at the end (``arrays``): a numpy row assignment
+    costs about a microsecond, six of them a cycle."""
 
     def __init__(self, n_cycles: int):
-        self.times = np.empty(n_cycles)
-        self.levels = np.empty((n_cycles, 4))
-        self.measured = np.empty((n_cycles, 4))
-        self.flows = np.empty((n_cycles, 2))
-        self.demand = np.full((n_cycles, 2), np.nan)
-        self.setpoints = np.empty((n_cycles, 2))
-        self.in_auto = np.zeros(n_cycles, dtype=bool)
+        self.n_cycles = n_cycles
+        self.rows: list[tuple] = []  # (t_s, setpoint, true levels, measured, flows, demand, in auto, not auto)
         self.failed = self.clipped = self.faults = 0
-        self.not_auto = np.zeros(n_cycles, bool)
         self.raised: list[tuple[float, str]] = []  # (t_s, trip or gain alarm) as each came on
         self._on: set[str] = set()
 
     def __call__(self, runner, t_s: float, record: dict, truth: dict | None) -> None:
-        k = runner.k
-        self.not_auto[k] = record["mode"] != Mode.AUTO
+        mode = record["mode"]
         on = set(record.get("trips") or ())
         if GAIN_ALARM in (record.get("alarms") or ()):
             on.add(GAIN_ALARM)
         if on != self._on:
             self.raised += [(t_s, name) for name in sorted(on - self._on)]
             self._on = on
-        self.times[k], self.setpoints[k] = t_s, record["setpoint_m"]
-        self.levels[k] = truth["levels_m"]  # the truth at the moment of the measurement
-        self.measured[k] = [np.nan if v is None else v for v in record["levels_m"]]
-        self.flows[k] = record["pump_flow_m3s"]
-        self.in_auto[k] = record["mode"] == "auto"
-        if record.get("demand_flows_m3s") is not None:
-            self.demand[k] = record["demand_flows_m3s"]
+        demand = record.get("demand_flows_m3s")
+        # Copies of the record's sequences (a record may be reused); the truth at the moment of the measurement.
+        self.rows.append((t_s, tuple(record["setpoint_m"]), tuple(truth["levels_m"]),
+                          [_NAN if v is None else v for v in record["levels_m"]], tuple(record["pump_flow_m3s"]),
+                          _NO_DEMAND if demand is None else tuple(demand), mode == "auto", mode != Mode.AUTO))
         # a QP that failed (its flows came from a fallback); not a note on a held setpoint or a kept model
         self.failed += record["qp_status"] not in (*SOLVED, "not_run")
         self.clipped += bool(record.get("target_clipped"))
         self.faults += record["fault"] is not None
+
+    def arrays(self):
+        """(times, setpoints, true levels, measured levels, flows, demand, in auto, not auto) as arrays."""
+        if not self.rows:
+            return (np.empty(0), np.empty((0, 2)), np.empty((0, 4)), np.empty((0, 4)), np.empty((0, 2)),
+                    np.empty((0, 2)), np.zeros(0, bool), np.zeros(0, bool))
+        columns = list(zip(*self.rows))
+        return (*(np.array(col, dtype=float) for col in columns[:6]), *(np.array(col, dtype=bool) for col in columns[6:]))
 
 
 def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None = None,
@@ -229,10 +235,11 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
             recorder.close()
     wall = time.perf_counter() - started
     c = collect
-    summary = _summarise(kind, scenario, config, c.times, c.levels, c.measured, c.flows, c.setpoints, c.failed,
-                         c.clipped, c.faults, wall, c.demand)
-    summary.share_within_1mm, summary.share_in_auto = availability(c.times, c.levels, c.setpoints, c.in_auto)
-    add_interventions(summary, c.not_auto, c.raised)
+    times, setpoints, levels, measured, flows, demand, in_auto, not_auto = c.arrays()
+    summary = _summarise(kind, scenario, config, times, levels, measured, flows, setpoints, c.failed,
+                         c.clipped, c.faults, wall, demand)
+    summary.share_within_1mm, summary.share_in_auto = availability(times, levels, setpoints, in_auto)
+    add_interventions(summary, not_auto, c.raised)
     return summary
 
 
