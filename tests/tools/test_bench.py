@@ -21,7 +21,7 @@ def test_bench_prints_each_figure(capsys):
     assert re.search(r"QP alone, PIQP .*median", out)
     assert re.search(r"dry run with logging .*median [\d,]+x real time", out)
     assert re.search(r"simulated plant a 4 s period .*: +median +[\d.]+ us +p99 +[\d.]+ us", out)
-    assert re.search(r"eq. \(1\)'s integration alone .*: +median +[\d.]+ us", out)
+    assert re.search(r"eq. \(1\)'s integration alone.*: +median +[\d.]+ us", out)
     assert re.search(r"a short run's fixed cost .*: median [\d.]+ ms +p99 [\d.]+ ms", out)
     assert re.search(r"dry run with logging, 6 h scenario .*: median [\d,]+x real time", out)
     assert re.search(r"conditions: load average [\d.]+", out)
