@@ -254,6 +254,15 @@ def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_ar
     return _integrate_plain(levels, flows, p, steps, dt, leak_areas_m2[1], leak_areas_m2[3])
 
 
+def _plain_terms(flows_m3s, p: TankParameters, leak2_m2: float, leak4_m2: float) -> tuple[float, ...]:
+    """_integrate_plain's constants: the tank areas, the wall and outlet areas, and each tank's inflow."""
+    A1, A2, A3, A4 = p.tank_areas_m2
+    a1, a2, a3, a4 = p.outlet_areas_m2
+    q1, q2 = float(flows_m3s[0]), float(flows_m3s[1])
+    return (A1, A2, A3, A4, a1, a3, a2 + leak2_m2, a4 + leak4_m2,
+            (1.0 - p.gamma_a) * q1, p.gamma_b * q2, (1.0 - p.gamma_b) * q2, p.gamma_a * q1)
+
+
 def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: float, leak2_m2: float,
                      leak4_m2: float):
     """RK4 of the usual plant (walls in, no hole in T1 or T3) with f written out in each stage.
@@ -262,14 +271,9 @@ def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: flo
     arithmetic. The expressions are level_rates' f term by term, in the same order, so the levels
     are the same floats as _integrate_general's (tests/plant/test_integration_error.py holds that).
     """
-    A1, A2, A3, A4 = p.tank_areas_m2
-    a1, a2, a3, a4 = p.outlet_areas_m2
-    q1, q2 = float(flows_m3s[0]), float(flows_m3s[1])
-    g2 = 2.0 * p.gravity_m_s2
-    band, slope, sqrt = LAMINAR_BAND_M, math.sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M), math.sqrt
-    in1, in2 = (1.0 - p.gamma_a) * q1, p.gamma_b * q2
-    in3, in4 = (1.0 - p.gamma_b) * q2, p.gamma_a * q1
-    out2, out4 = a2 + leak2_m2, a4 + leak4_m2
+    A1, A2, A3, A4, a1, a3, out2, out4, in1, in2, in3, in4 = _plain_terms(flows_m3s, p, leak2_m2, leak4_m2)
+    g2, sqrt = 2.0 * p.gravity_m_s2, math.sqrt
+    band, slope = LAMINAR_BAND_M, math.sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M)
     half, sixth, top = 0.5 * dt, dt / 6.0, p.tank_height_m
     h1, h2, h3, h4 = levels_m  # floats: integrate converted them
     for _ in range(steps):

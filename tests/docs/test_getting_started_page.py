@@ -19,7 +19,7 @@ NUMBER = re.compile(r"[+-]?\d[\d,]*\.?\d*")
 def _shown_block() -> list[str]:
     """The indented block after "A dry run"'s measured sentence: the lines the page says `qtsd sim` prints."""
     part = PAGE.split("## A dry run", 1)[1]
-    block = part.split("(load average 7):\n\n", 1)[1].split("\n\n", 1)[0]
+    block = re.split(r"\(load average [\d.]+\):\n\n", part, maxsplit=1)[1].split("\n\n", 1)[0]
     return [ln[4:] for ln in block.splitlines()]
 
 
