@@ -79,10 +79,10 @@ def test_the_overflow_figures_for_the_watchdog_relay_follow_from_the_flow_limit_
 
 
 @pytest.mark.slow  # three days of plant time: 64,800 cycles, about 35 s on the 2-core sandbox
-def test_the_weekend_gives_the_shares_the_page_states(capsys):
+def test_the_weekend_gives_the_shares_the_page_states():
     """"The weekend gives 98.9 % within 1 mm and 100.0 % in auto: the DAQ's minute is 15 cycles out of 63,900
     (tests/sim/test_weekend.py)." - the seeded run prints these figures, and the cycles not in auto are the 15."""
-    from qtsd.cli.main import main
+    from helpers.weekend import weekend_run
     from qtsd.scenario import load_scenario
 
     said = re.search(r"The weekend gives ([\d.]+) % within 1 mm and ([\d.]+) % in auto: the DAQ's minute is (\d+) "
@@ -91,8 +91,7 @@ def test_the_weekend_gives_the_shares_the_page_states(capsys):
     weekend = ROOT / "config" / "scenarios" / "weekend.toml"
     after_first_hour = (load_scenario(weekend).duration_s - 3600.0) / Config().controller.period_s
     assert int(said.group(4).replace(",", "")) == after_first_hour
-    assert main(["sim", str(weekend)]) == 0
-    printed = capsys.readouterr().out
+    printed, _ = weekend_run()  # `qtsd sim weekend.toml`, once a session (tests/helpers/weekend.py)
     shares = re.search(r"within 1 mm of the setpoint ([\d.]+)% of the time, in auto ([\d.]+)%", printed)
     assert shares and shares.groups() == (said.group(1), said.group(2)), printed[-400:]
     not_in_auto = [int(ln.split()[1]) for ln in printed.splitlines() if re.match(r"\s+\d+-\d+\s+\d+\s+\d+\s+\d+", ln)]

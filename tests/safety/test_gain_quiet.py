@@ -75,7 +75,16 @@ def with_noise(data: dict, noise_m: float) -> dict:
 @pytest.mark.parametrize("kind", CONTROLLERS)
 @pytest.mark.parametrize("name", SHIPPED)
 def test_no_shipped_scenario_raises_it(name, kind, noise):
-    data = with_noise(load_scenario(SCENARIOS / f"{name}.toml").model_dump(), NOISES[noise])
+    scenario = load_scenario(SCENARIOS / f"{name}.toml")
+    if name == "weekend" and kind == "mpc" and scenario.plant.sensor_noise_std_m == NOISES[noise]:
+        # the scenario as it ships: the session's one run of it (tests/helpers/weekend.py) is this very run
+        from helpers.weekend import weekend_run
+
+        _, run = weekend_run()
+        assert len(run.cycles) == scenario.duration_s / CONFIG.controller.period_s
+        assert [c["t_s"] for c in run.cycles if "model_gain_mismatch" in c["alarms"]] == []
+        return
+    data = with_noise(scenario.model_dump(), NOISES[noise])
     assert gain_alarms(parse_scenario(data), kind) == []
 
 

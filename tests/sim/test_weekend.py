@@ -11,32 +11,23 @@ setpoints, and must be what `qtsd sim` printed. 64,800 cycles: the slowest test 
 
 from __future__ import annotations
 
-import contextlib
-import io
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from qtsd.cli.main import main
-from qtsd.recording.reader import read_run
+from helpers.weekend import weekend_run
 from qtsd.tools.replay import replay
 
 pytestmark = pytest.mark.slow  # three days of plant time, and its replay (tests/helpers/lanes.py)
 
-WEEKEND = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "weekend.toml"
 BAR = 0.97
 FIRST_HOUR_S = 3600.0
 
 
 @pytest.fixture(scope="module")
-def weekend(tmp_path_factory):
-    log = tmp_path_factory.mktemp("weekend") / "weekend.mcap"
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        assert main(["sim", str(WEEKEND), "--log", str(log)]) == 0
-    return out.getvalue(), read_run(log)
+def weekend():
+    return weekend_run()  # one run a session, shared (tests/helpers/weekend.py)
 
 
 def test_three_unattended_days_track_within_1_mm_at_least_97_percent_of_the_time(weekend):
