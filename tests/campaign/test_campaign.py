@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+import os
+
 import pytest
 import csv
 import itertools
@@ -247,12 +250,6 @@ def test_a_parameter_axis_is_in_the_unit_its_key_ends_in_and_a_per_metre_is_not_
     assert parameter_axis("plant.gamma_a") == ("plant.gamma_a", 1.0)
 
 
-def _blas_environment() -> dict:
-    import os
-
-    return {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
-
-
 @pytest.mark.slow
 def test_the_embedded_clusters_workers_have_one_blas_thread_whatever_dasks_configuration_says():
     # A user's Dask configuration may drop the nanny's default; the campaign sets it itself (issue 21's hint:
@@ -264,9 +261,12 @@ def test_the_embedded_clusters_workers_have_one_blas_thread_whatever_dasks_confi
 
     with dask.config.set({"distributed.nanny.pre-spawn-environ": {}}):
         client, cluster = _client(1, None)
+    names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
     try:
-        answers = client.run(_blas_environment)
+        # os.getenv by reference: a function of this module would make the worker import it, and with the whole
+        # suite's sys.path its `from conftest import` finds another folder's conftest
+        answers = {name: list(client.run(functools.partial(os.getenv, name)).values()) for name in names}
     finally:
         client.close()
         cluster.close()
-    assert list(answers.values()) == [{"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}]
+    assert answers == {name: ["1"] for name in names}

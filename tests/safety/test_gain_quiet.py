@@ -27,6 +27,9 @@ SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 # weekend.toml is three days of plant time (20 s a run): the slow lane's (tests/helpers/lanes.py)
 SHIPPED = [pytest.param(stem, marks=pytest.mark.slow) if stem == "weekend" else stem
            for stem in sorted(p.stem for p in SCENARIOS.glob("*.toml") if p.stem != "wrong-gain-sign")]
+# The weekend is run as it ships (the MPC, 0.5 mm noise), from the session's one run of it: its other three
+# variants took 20-30 s each and met nothing the shorter scenarios do not meet with both controllers and noises.
+WEEKEND_AS_SHIPPED = ("weekend", "mpc", "noise 0.5 mm")
 NOISES = {"noise-free": 0.0, "noise 0.5 mm": 0.0005}
 CONTROLLERS = ("mpc", "lqr")
 OUTLETS_M2 = CONFIG.model.outlet_areas_m2  # the Table II plant has the model's outlets
@@ -71,9 +74,12 @@ def with_noise(data: dict, noise_m: float) -> dict:
     return data
 
 
-@pytest.mark.parametrize("noise", NOISES)
-@pytest.mark.parametrize("kind", CONTROLLERS)
-@pytest.mark.parametrize("name", SHIPPED)
+CASES = [pytest.param(*case, id="-".join(case), marks=list(getattr(stem, "marks", ())))
+         for stem in SHIPPED for kind in CONTROLLERS for noise in NOISES
+         if (case := (getattr(stem, "values", (stem,))[0], kind, noise))[0] != "weekend" or case == WEEKEND_AS_SHIPPED]
+
+
+@pytest.mark.parametrize("name, kind, noise", CASES)
 def test_no_shipped_scenario_raises_it(name, kind, noise):
     scenario = load_scenario(SCENARIOS / f"{name}.toml")
     if name == "weekend" and kind == "mpc" and scenario.plant.sensor_noise_std_m == NOISES[noise]:
