@@ -43,8 +43,8 @@ def _list(value) -> list:
 
 
 def _known(value) -> list | None:
-    """A vector none of whose entries is known as None: the field is left out of the message."""
-    return None if all(v != v for v in value) else value.tolist()
+    """A vector none of whose entries is known (or no vector) as None: the field is left out of the message."""
+    return None if value is None or all(v != v for v in value) else value.tolist()
 
 
 @dataclass(frozen=True)

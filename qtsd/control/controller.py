@@ -69,13 +69,14 @@ class StepResult:
     # model.adaptation (qtsd/control/adaptation.py; NaN or None: off, or nothing yet): the standing
     # estimate of (gamma_a, gamma_b) and its 95 % half-widths, the last fit's excitation per pump (m of
     # one tank), the advice's verdict, and the advice's sentence on the step where it changed.
-    split_estimate: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
-    split_half_width: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
-    split_excitation_m: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    # None with adaptation off: no array is built on a step that has no estimate (the record leaves them out).
+    split_estimate: np.ndarray | None = None
+    split_half_width: np.ndarray | None = None
+    split_excitation_m: np.ndarray | None = None
     adaptation_advice: str | None = None
     adaptation_changed: str | None = None
-    # the split ratios of the model that computed this step (NaN: adaptation off, or the LQR)
-    model_gamma: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    # the split ratios of the model that computed this step (None: adaptation off, or the LQR)
+    model_gamma: np.ndarray | None = None
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
