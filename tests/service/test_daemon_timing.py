@@ -165,14 +165,18 @@ def test_work_between_cycles_that_passes_the_next_deadline_is_named_as_such(tmp_
 
 def _stopped_in_commit(daemon: Daemon, stop_s: float) -> None:
     """Once started: cycle SLOW_CYCLE's commit stops this very process (a real SIGSTOP), and a helper
-    process continues it ``stop_s`` later (a real SIGCONT), as `kill -STOP` and `kill -CONT` would."""
+    process continues it ``stop_s`` after it saw it stopped (a real SIGCONT), as `kill -STOP` and `kill -CONT` would."""
     commit = daemon.recorder.commit
 
     def stopping_commit():
         commit()
         if daemon.k == SLOW_CYCLE:
-            subprocess.Popen(["/bin/sh", "-c", f"sleep {stop_s}; kill -CONT {os.getpid()}"])
-            os.kill(os.getpid(), signal.SIGSTOP)
+            # the helper waits until this process is stopped before it counts stop_s: a start of the
+            # helper that takes long (a fork of a large test process) must not eat into the stop
+            pid = os.getpid()
+            subprocess.Popen(["/bin/sh", "-c", f"until grep -q '^State:.*T' /proc/{pid}/status; do sleep 0.002; done;"
+                                               f" sleep {stop_s}; kill -CONT {pid}"])
+            os.kill(pid, signal.SIGSTOP)
 
     daemon.recorder.commit = stopping_commit
 
