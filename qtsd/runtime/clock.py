@@ -187,10 +187,17 @@ class LoopGauge:
     the second per thread (/proc/thread-self/schedstat, its second field:
     run-queue delay in ns; Documentation/scheduler/sched-stats.rst). A stop it
     does not count; the continue is a signal, SIGCONT, which the OS shell
-    notes in ``continued``. A span with a continue in it was stopped for
-    its off-CPU time, less the sleep the loop meant to take (its wait for the
-    deadline). Blocking I/O (a DAQ read, an fsync) is neither, and a span with
-    no continue and no run-queue delay was not stalled.
+    notes in ``continued``, and which ``poll_continued`` (the OS shell's, if
+    set) is asked about before a span is judged. A span with a continue in it
+    was stopped for its off-CPU time, less the sleep the loop meant to take
+    (its wait for the deadline). Blocking I/O (a DAQ read, an fsync) is
+    neither, and a span with no continue and no run-queue delay was not
+    stalled.
+
+    Why a poll: CPython 3.11 may run a Python signal handler late, after the
+    loop's next checkpoint, when another thread (the journal's) runs Python
+    code; the signal's byte on the wakeup fd (signal.set_wakeup_fd) is written
+    when the signal arrives, so the daemon reads that instead.
     """
 
     SCHEDSTAT = "/proc/thread-self/schedstat"
@@ -199,11 +206,12 @@ class LoopGauge:
         self.clock = clock
         self._fd: int | None = None
         self._opened = False
-        self.continued_wall: float | None = None  # the last SIGCONT, on the monotonic clock
+        self._continued = False  # a SIGCONT came since the last span was judged
+        self.poll_continued = None  # the OS shell's: () -> bool, whether a SIGCONT came since it was last asked
 
     def continued(self) -> None:
-        """The OS shell's SIGCONT handler: the process was stopped until now."""
-        self.continued_wall = self.clock.monotonic()
+        """A SIGCONT came: the process was stopped until then, within the span being run."""
+        self._continued = True
 
     def _runqueue_s(self) -> float:
         if not self._opened:  # opened by the loop's own thread: thread-self is the thread that opens it
@@ -232,8 +240,11 @@ class LoopGauge:
         meant to sleep ``asleep_s``."""
         # off the CPU while due to run: the most that can have been a stall
         due_off_cpu_s = max(0.0, (after.wall_s - before.wall_s) - (after.cpu_s - before.cpu_s) - asleep_s)
-        c = self.continued_wall
-        if c is not None and before.wall_s < c <= after.wall_s:
+        poll = self.poll_continued
+        if poll is not None and poll():
+            self._continued = True
+        if self._continued:  # each span is judged once, in order: a continue belongs to the span it came in
+            self._continued = False
             return due_off_cpu_s
         # a wait for a CPU within the planned sleep (woken early to serve the socket) delayed nothing
         return min(max(0.0, after.runqueue_s - before.runqueue_s), due_off_cpu_s)

@@ -231,8 +231,10 @@ class Daemon:
         self._sel.register(self._wake_r, selectors.EVENT_READ, self._drain_wakeup)
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._on_signal)
-        # SIGCONT ends a stop (SIGSTOP, Ctrl-Z): the loop then knows it was stopped, not slow
-        signal.signal(signal.SIGCONT, lambda signum, frame: self.runner.gauge.continued())
+        # SIGCONT ends a stop (SIGSTOP, Ctrl-Z): the loop then knows it was stopped, not slow. A Python handler
+        # must exist for its byte to reach the wakeup fd; the byte, not the handler, tells the loop (LoopGauge)
+        signal.signal(signal.SIGCONT, lambda signum, frame: None)
+        self.runner.gauge.poll_continued = self._read_wakeup
         # A vanished journal reader must be an EPIPE error the journal counts, never a signal that kills
         # the loop (Python ignores SIGPIPE already; say so here, whoever embeds this).
         signal.signal(signal.SIGPIPE, signal.SIG_IGN)
@@ -242,10 +244,20 @@ class Daemon:
         self._stop_reason = signal.Signals(signum).name
 
     def _drain_wakeup(self, now: float) -> None:
-        try:
-            self._wake_r.recv(4096)
-        except BlockingIOError:
-            pass
+        if self._read_wakeup():
+            self.runner.gauge.continued()
+
+    def _read_wakeup(self) -> bool:
+        """Drain the signals' wakeup socket (a byte per signal, its number); whether a SIGCONT was among them."""
+        continued = False
+        while True:
+            try:
+                got = self._wake_r.recv(4096)
+            except (BlockingIOError, InterruptedError):
+                return continued
+            if not got:
+                return continued
+            continued = continued or signal.SIGCONT in got
 
     # -- the loop --------------------------------------------------------------
 

@@ -92,11 +92,14 @@ def test_the_gauge_counts_a_stop_only_when_a_sigcont_came_and_not_the_sleep_the_
     # off the CPU for 5.008 s, of which it meant to sleep 4 s (its wait for the deadline); no SIGCONT:
     # that was blocking I/O (a DAQ read, an fsync), not a stall
     assert gauge.not_running_s(before, after, asleep_s=4.0) == 0.0
-    wall.now = 105.0
-    gauge.continued()  # the OS shell's SIGCONT handler
+    gauge.continued()  # the OS shell read a SIGCONT's byte
     assert gauge.not_running_s(before, after, asleep_s=4.0) == pytest.approx(1.008)
-    # a continue outside the span is not this span's stop
+    # a continue belongs to the span it came in, not to the next
     assert gauge.not_running_s(_point(106.0), _point(107.0), asleep_s=0.0) == 0.0
+    # the OS shell is asked before a span is judged: a SIGCONT whose Python handler has not run yet counts
+    gauge.poll_continued = iter([True, False]).__next__
+    assert gauge.not_running_s(before, after, asleep_s=4.0) == pytest.approx(1.008)
+    assert gauge.not_running_s(before, after, asleep_s=4.0) == 0.0
 
 
 def test_the_gauge_counts_the_run_queue_delay_as_not_scheduled():
