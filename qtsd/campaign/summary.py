@@ -21,6 +21,7 @@ from qtsd.campaign.spec import CampaignSpec
 WITHIN_M = 1e-4  # "within 0.1 mm"
 WORST_SHOWN = 10
 FLOOR_MM = 1e-4  # a log axis needs a floor: an offset of 0 is drawn here
+PANEL_IN, LEGEND_IN = 4.6, 2.0  # offsets.png: a panel's width and the legend's strip beside the last one, inches
 # A parameter's axis in the unit a lab reads (a noise of 0.5 mm, not 5e-4 m), by the unit its key ends in
 # (the configuration's and scenario's names are SI with the unit in the name): suffix, unit shown, factor.
 AXIS_UNITS = (("_per_m", "1/m", 1.0), ("_m3s", "ml/s", 1e6), ("_m2", "mm²", 1e6), ("_m", "mm", 1e3), ("_s", "s", 1.0), ("_v", "V", 1.0))
@@ -169,14 +170,20 @@ def _draw(spec, t, out: Path, worst, ok, unreach, flipped) -> list[str]:
 
 def offsets_figure(plt, spec, t: dict):
     """offsets.png's figure of the results ``t``: the worst offset (mm, log) against each varying parameter
-    (the first four), each in its unit."""
+    (the first four), each in its unit, and the legend beside the last."""
+    from qtsd.tools.plot import legend_beside
+
     axes = varying(spec, t)
     worst, ok, unreach, flipped = _classes(t)
     shown = np.maximum(worst * 1e3, FLOOR_MM)
     normal = ok & ~unreach & ~flipped
-    # fixed margins rather than tight_layout: measuring every label's extent costs seconds on a busy machine
-    fig, panels = plt.subplots(1, len(axes[:4]), figsize=(4.6 * len(axes[:4]), 3.8), squeeze=False,
-                               gridspec_kw=dict(left=0.1, right=0.97, bottom=0.15, top=0.95, wspace=0.3))
+    # fixed margins rather than tight_layout: measuring every label's extent costs seconds on a busy machine;
+    # the legend stands in a strip of its own right of the panels, where no point can be under it
+    n = len(axes[:4])
+    width_in = PANEL_IN * n + LEGEND_IN
+    fig, panels = plt.subplots(1, n, figsize=(width_in, 3.8), squeeze=False,
+                               gridspec_kw=dict(left=0.75 / width_in, right=(width_in - LEGEND_IN) / width_in,
+                                                bottom=0.15, top=0.95, wspace=0.3))
     for ax, key in zip(panels[0], axes[:4]):
         label, factor = parameter_axis(key)
         x = np.array(t[key], float) * factor
@@ -193,7 +200,11 @@ def offsets_figure(plt, spec, t: dict):
         ax.ticklabel_format(axis="x", style="plain", useOffset=False)  # the numbers themselves, no 1e-4 aside
         ax.set_xlabel(label)
         ax.set_ylabel("worst offset [mm]")
-    panels[0][0].legend(fontsize=7)
+    handles = {}
+    for ax in panels[0]:  # every kind of mark once, whichever panel drew it
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    legend_beside(panels[0][-1], list(handles.values()))
     return fig
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from qtsd.cli.main import main
@@ -52,3 +53,54 @@ def test_the_spec_s_defaults_are_the_page_s(tmp_path):
     assert spec.scenario_path is None and spec.config_path is None
     assert parse_scenario(spec.scenario_doc) == DEFAULT_SCENARIO
     assert Config.model_validate(spec.config_doc) == Config()
+
+
+def _results_filling_every_panel(spec, runs: int = 500) -> dict:
+    """A results table of ``spec``'s keys whose worst offsets cover the whole log axis (0.01 to 100 mm) at every
+    grid value and across the drawn noise, with runs of every mark: wherever a legend stood inside a panel it
+    would lie over some of them (in the example it lay over the 0.1 mm line)."""
+    rng = np.random.default_rng(3)
+    t: dict = {}
+    for key, values in spec.grid.items():
+        t[key] = [values[i % len(values)] for i in range(runs)]
+    for key in spec.random:
+        t[key] = list(rng.uniform(0.0, 1.1e-3, runs))
+    t["status"] = ["ok"] * runs
+    t["worst_offset_m"] = list(10 ** rng.uniform(-5, -1, runs))
+    t["unreachable_setpoints"] = [int(i % 5 == 0) for i in range(runs)]
+    t["gain_sign_differs"] = [int(i % 7 == 0) for i in range(runs)]
+    return t
+
+
+@pytest.mark.parametrize("spec_text", [
+    None,  # the page's example, config/campaigns/gamma-noise.toml: two grid axes and a drawn noise
+    '[random]\n"plant.sensor_noise_std_m" = { normal = [5e-4, 2e-4], min = 0.0 }\n',  # one panel, no median line
+])
+def test_the_offsets_figure_s_legend_hides_no_run_and_names_every_mark(spec_text, tmp_path):
+    """"`DIR/offsets.png`: the worst offset against each parameter that varies (the median of each grid value as
+    a line) [...] the runs with an unreachable setpoint and those whose gain sign differs are marked apart": a
+    reader sees every run, so the legend covers none (tests/helpers/figures.py, in display pixels), names each
+    kind of mark, and lies wholly inside the picture."""
+    from helpers.figures import hidden_points, legends
+    from qtsd.campaign.spec import load_spec
+    from qtsd.campaign.summary import offsets_figure
+    from qtsd.tools.plot import pyplot
+
+    if spec_text is None:
+        path = ROOT / "config" / "campaigns" / "gamma-noise.toml"
+    else:
+        path = tmp_path / "spec.toml"
+        path.write_text(spec_text)
+    spec = load_spec(path)
+    plt = pyplot()
+    fig = offsets_figure(plt, spec, _results_filling_every_panel(spec))
+    try:
+        assert hidden_points(fig) == []
+        (legend,) = legends(fig)
+        labels = [text.get_text() for text in legend.get_texts()]
+        marks = ["run", "setpoint unreachable", "gain sign differs"]
+        assert labels == marks + (["median", "0.1 mm"] if spec.grid else ["0.1 mm"])
+        box, canvas = legend.get_window_extent(fig.canvas.get_renderer()), fig.bbox
+        assert canvas.x0 <= box.x0 and box.x1 <= canvas.x1 and canvas.y0 <= box.y0 and box.y1 <= canvas.y1
+    finally:
+        plt.close(fig)
