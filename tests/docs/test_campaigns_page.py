@@ -3,6 +3,7 @@ itself, and nothing runs or is written; the spec's defaults are the page's."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -104,3 +105,115 @@ def test_the_offsets_figure_s_legend_hides_no_run_and_names_every_mark(spec_text
         assert canvas.x0 <= box.x0 and box.x1 <= canvas.x1 and canvas.y0 <= box.y0 and box.y1 <= canvas.y1
     finally:
         plt.close(fig)
+
+
+def _page_columns() -> list[str]:
+    """The columns the page lists for results.parquet, each abbreviation (`_h4_m` after `segk_offset_h2_m`, "and
+    so on" after `segk_cycles_not_auto`) written out, segment k as "segk"."""
+    text = re.sub(r"\s+", " ", PAGE)
+    listed = text[text.index("one row per run: ") + len("one row per run: "):text.index("and `wall_s`") + 12]
+    names: list[str] = []
+    for token in re.findall(r"`([\w.]+)`", listed):
+        if token.startswith("_"):  # the h4 twin of the h2 column before it
+            names.append(names[-1][:names[-1].index("_h2")] + token)
+        elif token not in ("ok", "failed", "lost") and token not in names:  # `status`'s values are no columns
+            names.append(token)
+    from qtsd.campaign.worker import SAFETY_FIELDS
+
+    return names + [f"segk_{f}" for f in SAFETY_FIELDS if f"segk_{f}" not in names]  # "and so on"
+
+
+def test_the_columns_the_page_lists_are_a_run_s_row(tmp_path):
+    """"one row per run: `run_id`, `index`, `seed`, `status` [...], `error`, a column per spec key; per setpoint
+    segment k, [...] and `wall_s`": a real run of a two-setpoint campaign, in this process, has those and no other."""
+    from qtsd.campaign import runs
+    from qtsd.campaign.results import columns
+    from qtsd.campaign.spec import load_spec
+    from qtsd.campaign.worker import execute_run
+
+    (tmp_path / "short.toml").write_text(
+        'duration_s = 240.0\nseed = 1\n[[setpoint]]\nat_s = 0.0\nh2_m = 0.0935\nh4_m = 0.0675\n'
+        '[[setpoint]]\nat_s = 120.0\nh2_m = 0.1\nh4_m = 0.07\n')
+    (tmp_path / "spec.toml").write_text('scenario = "short.toml"\n[grid]\n"plant.gamma_a" = [0.3]\n')
+    spec = load_spec(tmp_path / "spec.toml")
+    plan = runs.plan(spec, 0)
+    row = execute_run(plan.run_id, plan.scenario_doc, plan.config_doc)
+    assert row["status"] == "ok", row["error"]
+    expected = _page_columns()
+    per_run = [c for c in expected if not c.startswith("segk_")]
+    per_segment = [c.replace("segk_", f"seg{k}_") for k in (1, 2) for c in expected if c.startswith("segk_")]
+    assert set(row) == set(per_run + per_segment) - {"index", "seed"}  # the client adds those two
+    assert set(columns(spec)) == set(per_run + per_segment) | {"plant.gamma_a"}  # and the spec's key
+
+
+def test_summary_md_holds_what_the_page_says_it_holds(tmp_path):
+    """"`DIR/summary.md`: the runs, the share of runs within 0.1 mm (of all, and of those with every setpoint
+    reachable and the model's gain sign), the typical case (median, 90th and 99th percentile of the worst offset,
+    and the median run), how many runs the safety layer decided [...], the ten worst runs with their marks
+    (`unreachable`, `gain sign`, `safety layer`), and the failed ones" and "With two grid axes or more,
+    `DIR/heatmap.png`"; from a results table written here, whose figures the test works out itself."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from qtsd.campaign.spec import load_spec
+    from qtsd.campaign.summary import write_summary
+
+    spec_path = tmp_path / "spec.toml"
+    spec_path.write_text('samples = 10\n[grid]\n"plant.gamma_a" = [0.2, 0.3]\n"plant.gamma_b" = [0.2, 0.3]\n')
+    spec = load_spec(spec_path)
+    n = 40
+    worst_mm = np.linspace(0.01, 0.4, n)  # 0.01 mm steps: runs 0-9 within 0.1 mm
+    unreachable, flipped, trips = np.arange(n) % 4 == 1, np.arange(n) == 35, np.arange(n) == 38
+    status = ["ok"] * (n - 1) + ["failed"]
+    t = {"run_id": [f"r{i:06d}" for i in range(n)], "status": status,
+         "error": [None] * (n - 1) + ["RuntimeError: a test's failure"],
+         "plant.gamma_a": [(0.2, 0.3)[i // 20] for i in range(n)], "plant.gamma_b": [(0.2, 0.3)[i // 10 % 2] for i in range(n)],
+         "worst_offset_m": list(worst_mm[:-1] * 1e-3) + [None], "failed_solves": [0] * n,
+         "unreachable_setpoints": [int(u) for u in unreachable], "gain_sign_differs": [bool(g) for g in flipped],
+         "cycles_not_auto": [0] * n, "trips": [int(x) for x in trips], "blind_stops": [0] * n, "gain_alarms": [0] * n}
+    out = tmp_path / "out"
+    out.mkdir()
+    pq.write_table(pa.table(t), out / "results.parquet")
+    summary = write_summary(spec, out).read_text()
+
+    ok = np.array(status) == "ok"
+    fair = ok & ~unreachable & ~flipped
+    share_all = 100 * np.mean(worst_mm[ok] <= 0.1)
+    share_fair = 100 * np.mean(worst_mm[fair] <= 0.1)
+    assert f"{n} runs: 4 grid point(s) x 10 sample(s); {n - 1} ok, 1 failed, 0 lost" in summary
+    assert f"within 0.1 mm: {share_all:.1f} % of {ok.sum()} runs; {share_fair:.1f} % of {fair.sum()} runs with every " \
+           "setpoint reachable and the model's gain sign" in summary
+    p50, p90, p99 = np.percentile(worst_mm[ok], [50, 90, 99])
+    assert f"worst offset median {p50:.4f} mm, 90th percentile {p90:.4f} mm, 99th {p99:.4f} mm" in summary
+    assert "the median run: r000019 (plant.gamma_a = 0.2, plant.gamma_b = 0.3), 0.2000 mm" in summary  # 39 runs: the 20th
+    assert "or gain alarms): 1 runs" in summary  # the run with a trip
+    worst_rows = [line for line in summary.splitlines() if re.match(r"\| r\d{6} \|", line)]
+    assert [r.split("|")[1].strip() for r in worst_rows] == [f"r{i:06d}" for i in range(n - 2, n - 12, -1)]  # ten worst
+    marks = {r.split("|")[1].strip(): r.split("|")[-2].strip() for r in worst_rows}
+    assert (marks["r000038"], marks["r000037"], marks["r000036"], marks["r000035"]) == (
+        "safety layer", "unreachable", "", "gain sign")
+    assert "- r000039 (failed): RuntimeError: a test's failure" in summary
+    assert (out / "offsets.png").stat().st_size > 0 and (out / "heatmap.png").stat().st_size > 0
+
+
+def test_on_a_non_terminal_the_progress_is_a_line_every_5_s(monkeypatch):
+    """"on a non-terminal, a line every 5 s": a run finishing every second for 12 s gives three lines (at the first
+    run, 5 s and 10 s later), each a line of its own with no carriage return, and the last run its line."""
+    import io
+    import types
+
+    from qtsd.campaign import engine
+
+    clock = [100.0]
+    monkeypatch.setattr(engine, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+    log = io.StringIO()  # not a terminal
+    progress = engine.Progress(total=13, reused=0, stream=log)
+    for _ in range(12):
+        clock[0] += 1.0
+        progress.update()
+    lines = log.getvalue().splitlines()
+    assert [ln.split("  ")[0] for ln in lines] == ["campaign: 1/13 runs", "campaign: 6/13 runs", "campaign: 11/13 runs"]
+    assert "\r" not in log.getvalue()
+    clock[0] += 1.0
+    progress.update(final=True)
+    assert log.getvalue().splitlines()[-1].startswith("campaign: 13/13 runs  1.0 runs/s  00:00:00 left")
