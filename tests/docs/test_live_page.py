@@ -67,3 +67,27 @@ def test_the_live_unit_s_exposure_is_what_that_systemd_version_says():
                          capture_output=True, text=True, timeout=60).stdout
     level = re.search(r"Overall exposure level for qtsd-live\.service: ([\d.]+) (\w+)", out)
     assert level and (level.group(1), level.group(2)) == (said.group(2), said.group(3)), out[-500:]
+
+
+def test_the_page_loads_nothing_from_elsewhere_and_is_one_html_page_and_one_script():
+    """"The page needs nothing installed on the viewing side and loads nothing from elsewhere (no CDN, no build
+    step): one HTML page and one script, served by `qtsd live` itself." Every address the page's files name is a
+    path of qtsd live's own server (a browser resolves "/x" against the page's origin; "//host/x" or "https://"
+    would be another's), and the server serves those two files and no other."""
+    from qtsd.live.http import PAGE_FILES, SECURITY_HEADERS
+
+    page = ROOT / "qtsd" / "live" / "page"
+    html, script = (page / "index.html").read_text(), (page / "live.js").read_text()
+    assert sorted(name for name, _ in PAGE_FILES.values()) == ["index.html", "live.js"]
+    assert sorted(p.name for p in page.iterdir()) == ["index.html", "live.js"]
+    named = re.findall(r'(?:src|href|action)\s*=\s*"([^"]*)"', html) + re.findall(r"url\(([^)]*)\)", html + script)
+    named += re.findall(r'(?:fetch|EventSource|import)\s*\(\s*["`]([^"`]*)', script)
+    assert "/live.js" in named and "/api/stream" in named and "/api/state" in named
+    assert all(u.startswith("/") and not u.startswith("//") for u in named), named
+    assert not re.search(r"<script[^>]*>\s*[^<\s]", html) and html.count("<script") == 1  # the one script, no inline code
+    assert not re.search(r"\bimport\b[^;]*\bfrom\b|\bimportScripts\b|@import", html + script)
+    # the one absolute address in them is the SVG namespace, a name and no request
+    assert re.findall(r"https?://[^\s\"'`)]+", html + script) == ["http://www.w3.org/2000/svg"]
+    # and the browser is told so: a Content-Security-Policy of default-src 'self' (W3C CSP Level 3) blocks
+    # any load from another origin should a later change add one
+    assert SECURITY_HEADERS["Content-Security-Policy"].split(";")[0] == "default-src 'self'"
