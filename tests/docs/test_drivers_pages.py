@@ -9,6 +9,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
+
 from qtsd.config import Config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -113,3 +115,47 @@ def test_the_adam_page_s_defaults_and_bounds_are_the_driver_s():
     assert f"`host_watchdog_s` ({section.host_watchdog_s:g})" in page
     assert f"`safe_output_v` ([{', '.join(f'{v:g}' for v in section.safe_output_v)}])" in page
     assert f"its {INPUT_RANGES[INPUT_RANGE]} range (range code {INPUT_RANGE})" in page
+
+
+def test_the_hil_page_s_option_defaults_are_qtsd_plant_s():
+    """docs/drivers/hil.md: "`--watchdog-dialect X0X1|XY`: the ADAM-4024's watchdog commands (default `X0X1`:
+    `$AAX0nnnn`/`$AAX1`)", "`--input-range CODE`: the ADAM-4017+ range of every channel (default 07)", "`--late-module
+    both|4017|4024`", "`--over-range value|marker`"; 07 is the 4-20 mA range code (ADAM 4000 Series User's Manual,
+    the 4017+ command set table, p. 4-16)."""
+    from drivers.adam import INPUT_RANGES
+    from qtsd.cli.main import build_parser
+
+    page = _page("hil.md")
+    args = build_parser().parse_args(["plant", "--pty"])
+    assert f"(default `{args.watchdog_dialect}`: `$AAX0nnnn`/`$AAX1`)" in page
+    assert f"the ADAM-4017+ range of every channel (default {args.input_range})" in page
+    assert INPUT_RANGES[args.input_range] == "4-20 mA"
+    assert args.late_module == "both"
+    for option in ("--watchdog-dialect", "--late-module", "--over-range"):
+        (named,) = re.findall(rf"`{option} ([\w|]+)`", page)
+        for choice in named.split("|"):  # each choice the page names is taken, and no other
+            assert getattr(build_parser().parse_args(["plant", "--pty", option, choice]),
+                           option[2:].replace("-", "_")) == choice
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["plant", "--pty", option, "none-of-them"])
+
+
+@pytest.mark.slow
+def test_qtsd_plant_logs_the_true_state_once_a_second_of_plant_time(tmp_path):
+    """docs/drivers/hil.md: "`--log` records the plant's true state once a second of plant time on `/qtsd/sim/plant`
+    (50 a wall second at `--speed 50`)" and "The first line `qtsd plant` prints is the port's path"."""
+    import subprocess
+    import sys
+
+    from qtsd.recording.reader import read_run
+
+    log = tmp_path / "plant.mcap"
+    run = subprocess.run([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--speed", "50", "--duration-s", "40",
+                          "--log", str(log)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.splitlines()[0].startswith("/dev/pts/")
+    t_s = [p["t_s"] for p in read_run(log).plant]
+    assert "levels_m" in read_run(log).plant[0]
+    # at most one a plant second (a state late under load is not caught up), and not one an exchange
+    steps = [b - a for a, b in zip(t_s, t_s[1:])]
+    assert 20 <= len(t_s) <= 40 and min(steps) > 0.9, t_s
