@@ -42,8 +42,9 @@ class AlarmCounter:
 
 
 def gain_sign(gamma_a: float, gamma_b: float) -> float:
-    """Sign of the steady-state gain's determinant, 1 - gamma_a - gamma_b (0: h2 and h4 not independent)."""
-    return float(np.sign(1.0 - gamma_a - gamma_b))
+    """Sign of the steady-state gain's determinant, 1 - gamma_a - gamma_b (0: h2 and h4 not independent).
+    Rounded first: 1 - 0.55 - 0.45 is -5.6e-17 in doubles, which would call a singular gain negative."""
+    return float(np.sign(round(1.0 - gamma_a - gamma_b, 12)))
 
 
 def true_plant_at(scenario, config, t_s: float):

@@ -217,3 +217,34 @@ def test_on_a_non_terminal_the_progress_is_a_line_every_5_s(monkeypatch):
     clock[0] += 1.0
     progress.update(final=True)
     assert log.getvalue().splitlines()[-1].startswith("campaign: 13/13 runs  1.0 runs/s  00:00:00 left")
+
+
+def test_a_plant_whose_gain_is_singular_is_marked_whichever_split_is_larger():
+    """"`gain_sign_differs`: the plant's steady-state gain has the other sign than the model's [...], or it has none
+    (γa + γb = 1: the gain is singular)". Johansson, "The quadruple-tank process" (IEEE TCST 8(3), 2000): the
+    determinant of the steady-state gain has the sign of 1 - γa - γb here (our γ being the cross-flows), zero at
+    γa + γb = 1; the example's grid has that sum in both orders (0.45 + 0.55, 0.55 + 0.45)."""
+    from qtsd.campaign.worker import gain_sign
+
+    assert gain_sign(0.45, 0.55) == gain_sign(0.55, 0.45) == 0.0  # in doubles 1 - 0.55 - 0.45 is -5.6e-17
+    assert gain_sign(0.25, 0.25) == 1.0 and gain_sign(0.55, 0.55) == -1.0 and gain_sign(0.45, 0.45) == 1.0
+
+
+@pytest.mark.slow
+def test_the_example_s_nearly_singular_cell_is_unmarked_and_its_median_is_the_page_s():
+    """"γa = γb = 0.45 (2.8 mm, nearly singular gain, 1 − γa − γb = 0.1) is the one unmarked cell that is not
+    offset-free in the 1000 s it has": that cell's 20 runs of config/campaigns/gamma-noise.toml, run here as a
+    worker runs them, with neither mark and the page's median worst offset."""
+    from qtsd.campaign import runs
+    from qtsd.campaign.spec import load_spec
+    from qtsd.campaign.worker import execute_run
+
+    said = float(re.search(r"γa = γb = 0\.45 \(([\d.]+) mm, nearly singular", re.sub(r"\s+", " ", PAGE)).group(1))
+    spec = load_spec(ROOT / "config" / "campaigns" / "gamma-noise.toml")
+    cell = [i for i in range(spec.total_runs)
+            if runs.run_params(spec, i)[0]["plant.gamma_a"] == runs.run_params(spec, i)[0]["plant.gamma_b"] == 0.45]
+    assert len(cell) == spec.samples == 20
+    rows = [execute_run(p.run_id, p.scenario_doc, p.config_doc) for p in (runs.plan(spec, i) for i in cell)]
+    assert all(r["status"] == "ok" and not r["unreachable_setpoints"] and not r["gain_sign_differs"] for r in rows)
+    median_mm = float(np.median([r["worst_offset_m"] for r in rows])) * 1e3
+    assert round(median_mm, 1) == said, median_mm
