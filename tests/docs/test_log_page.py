@@ -100,3 +100,21 @@ def test_the_daemon_s_files_also_carry_which_run_and_part_they_are(tmp_path):
     assert set(records["qtsd.file"]) == {"run_start_utc", "part"}
     start, part = records["qtsd.file"]["run_start_utc"], records["qtsd.file"]["part"]
     assert daemon_file.parent.name == f"run-{start}" and daemon_file.name.endswith(f"-{int(part):04d}.mcap") and part == "1"
+
+
+def test_the_layout_draws_points_where_a_series_can_have_a_gap_and_lines_where_it_cannot(drill_log):
+    """"A plot has no point there. A line would join the points around the gap, so the layout draws every cycle
+    series that can have one as points (the setpoints and the simulated truth, always known, stay lines)." The
+    layout's plot paths (Foxglove's Plot panel: `showLine` false draws points only), and the drill's raw messages,
+    where a failed sensor's level is a key left out of `levels_m`."""
+    import json
+
+    layout = json.loads((ROOT / "config" / "foxglove" / "qtsd-layout.json").read_text())
+    paths = [p for cfg in layout["configById"].values() for p in cfg.get("paths", []) if p["value"].startswith("/")]
+    assert paths
+    for p in paths:
+        always_known = p["value"].startswith(("/qtsd/cycle.setpoint_m.", "/qtsd/sim/plant."))
+        assert p["showLine"] is always_known, p
+    with open(drill_log, "rb") as f:
+        levels = [json.loads(m.data)["levels_m"] for _, _, m in make_reader(f).iter_messages(topics=["/qtsd/cycle"])]
+    assert any(len(v) < 4 for v in levels) and all(set(v) <= {"h1", "h2", "h3", "h4"} for v in levels)
