@@ -170,3 +170,21 @@ def test_the_far_step_s_figures_are_the_page_s():
     assert (round(sum(iae["target"]), 1), round(sum(iae["fixed"]), 1)) == (iae_target, iae_fixed)
     assert (round(iae["target"][1]), round(iae["fixed"][1])) == (h4_target, h4_fixed)
     assert (round(iae["target"][0]), round(iae["fixed"][0])) == (h2_target, h2_fixed)
+
+
+def test_the_qp_has_the_page_s_free_moves_horizon_and_checked_steps():
+    """"There are 8 free moves over the 30-step horizon. The level limits are checked at every step while the moves
+    are free, and at every second step after that.": the default configuration's QP, whose level rows are 4 tanks x
+    2 sides at each checked prediction step (1-based: step k is x(k))."""
+    from qtsd.control import OffsetFreeMpc
+
+    free, horizon = (int(v) for v in _said(r"There are (\d+) free moves over the (\d+)-step horizon"))
+    config = Config()
+    assert (config.controller.control_horizon, config.controller.horizon) == (free, horizon)
+    qp = OffsetFreeMpc(config).qp
+    assert (qp.Nc, qp.N) == (free, horizon)
+    steps = qp.checked_steps
+    assert steps[:free] == list(range(1, free + 1))  # every step while the moves are free
+    after = steps[free - 1:]  # from the last free step on
+    assert all(b - a == 2 for a, b in zip(after, after[1:])) and after[-1] == horizon  # then every second, to N
+    assert qp.G.shape[0] == 2 * 4 * len(steps)
