@@ -248,3 +248,23 @@ def test_the_example_s_nearly_singular_cell_is_unmarked_and_its_median_is_the_pa
     assert all(r["status"] == "ok" and not r["unreachable_setpoints"] and not r["gain_sign_differs"] for r in rows)
     median_mm = float(np.median([r["worst_offset_m"] for r in rows])) * 1e3
     assert round(median_mm, 1) == said, median_mm
+
+
+def test_the_benchmark_s_runs_are_the_page_s():
+    """"on 600 s runs of the Table II experiment (150 cycles), per core, [...]" and "a campaign of `--campaign-runs`
+    runs (1,000 by default) of the whole Table II experiment (1500 s, 375 cycles) on every core"."""
+    import tomllib
+
+    from qtsd.cli.main import build_parser
+    from qtsd.config import Config
+    from qtsd.scenario import DEFAULT_SCENARIO, parse_scenario
+    from qtsd.tools.bench.campaign import SCENARIO, TABLE_II_SCENARIO
+
+    text = re.sub(r"\s+", " ", PAGE)
+    period = Config().controller.period_s
+    short, whole = parse_scenario(tomllib.loads(SCENARIO)), parse_scenario(tomllib.loads(TABLE_II_SCENARIO))
+    assert f"on {short.duration_s:g} s runs of the Table II experiment ({short.duration_s / period:g} cycles)" in text
+    default = build_parser().parse_args(["bench"]).campaign_runs
+    assert whole == DEFAULT_SCENARIO and default == 1000
+    assert (f"`--campaign-runs` runs (1,000 by default) of the whole Table II experiment ({whole.duration_s:g} s, "
+            f"{whole.duration_s / period:g} cycles)") in text
