@@ -91,3 +91,42 @@ def test_the_page_loads_nothing_from_elsewhere_and_is_one_html_page_and_one_scri
     # and the browser is told so: a Content-Security-Policy of default-src 'self' (W3C CSP Level 3) blocks
     # any load from another origin should a later change add one
     assert SECURITY_HEADERS["Content-Security-Policy"].split(";")[0] == "default-src 'self'"
+
+
+def test_every_metric_of_the_page_s_table_is_served_and_none_else(tmp_path):
+    """The page's table of Prometheus metrics ("`qtsd_level_meters`, `qtsd_estimate_meters` [...] `qtsd_daemon_stopped`
+    | | cycles read, how old the last one is, its `t_s`, 1 after the run's stop"): the families /metrics serves for a
+    fault drill's log followed to its end, parsed with prometheus_client's own text parser. A dry run's records
+    have no daemon timing (`start_error_s`, `cycle_s`), so those two gauges are the daemon's only; the rest are here,
+    `qtsd_daemon_stopped` 1 after the stop and `qtsd_qp_solve_seconds` the last cycle's."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from qtsd.config import Config
+    from qtsd.live.follow import LogFollower
+    from qtsd.live.metrics import make_registry, render
+    from qtsd.live.state import LiveState
+    from qtsd.recording.reader import read_run
+    from qtsd.scenario import load_scenario
+    from qtsd.sim.dry_run import run_scenario
+
+    table = PAGE[PAGE.index("| metric | labels | what |"):PAGE.index("**Control from the page.**")]
+    listed = set(re.findall(r"`(qtsd_[a-z_]+)`", table))
+    log = tmp_path / "drill.mcap"
+    run_scenario(load_scenario(ROOT / "config" / "scenarios" / "fault-drill.toml"), Config(), log_path=log)
+    state = LiveState()
+    follower = LogFollower(log_file=log, on_file=state.on_file, on_message=state.on_message)
+    try:
+        while follower.poll():
+            pass
+    finally:
+        follower.close()
+    families = {f.name: f for f in text_string_to_metric_families(render(make_registry(state)).decode())}
+    counters = {f"{name}_total" for name, f in families.items() if f.type == "counter"}
+    served = {name for name, f in families.items() if f.type != "counter"} | counters
+    daemon_timing = {"qtsd_cycle_start_error_seconds", "qtsd_cycle_duration_seconds"}
+    assert served == listed - daemon_timing, (served ^ (listed - daemon_timing))
+    last = read_run(log).cycles[-1]
+    assert "start_error_s" not in last and "cycle_s" not in last
+    value = {name: f.samples[0].value for name, f in families.items() if len(f.samples) == 1}
+    assert value["qtsd_daemon_stopped"] == 1.0 and value["qtsd_run_time_seconds"] == last["t_s"]
+    assert value["qtsd_qp_solve_seconds"] == last["qp_solve_s"] and value["qtsd_cycles"] == 450
