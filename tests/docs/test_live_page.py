@@ -130,3 +130,65 @@ def test_every_metric_of_the_page_s_table_is_served_and_none_else(tmp_path):
     value = {name: f.samples[0].value for name, f in families.items() if len(f.samples) == 1}
     assert value["qtsd_daemon_stopped"] == 1.0 and value["qtsd_run_time_seconds"] == last["t_s"]
     assert value["qtsd_qp_solve_seconds"] == last["qp_solve_s"] and value["qtsd_cycles"] == 450
+
+
+@pytest.mark.slow
+def test_a_foxglove_client_that_does_not_keep_up_loses_its_oldest_messages_and_the_follower_never_waits(tmp_path):
+    """"A client that does not keep up loses its oldest messages (the SDK's per-client backlog, 256 messages here);
+    the follower never waits for one." A real WebSocket client (the websockets library, its receive queue held to
+    one message, so it stops reading the socket: a stalled viewer) subscribes to /qtsd/cycle while 5,400 cycles
+    are committed to the log as fast as the recorder writes them. The page's state reaches the last cycle all the
+    same; when the client reads again, it has what the socket held, then a gap, then the newest messages, in order,
+    up to the last."""
+    import json
+    import time
+
+    from websockets.sync.client import connect
+
+    from helpers.live_harness import LiveProcess
+
+    from qtsd.config import Config
+    from qtsd.recording.reader import read_run
+    from qtsd.recording.writer import Recorder
+    from qtsd.scenario import parse_scenario
+    from qtsd.sim.dry_run import run_scenario
+
+    (said,) = re.findall(r"the SDK's per-client backlog, (\d+) messages here", PAGE)
+    hour = tmp_path / "hour.mcap"
+    run_scenario(parse_scenario({"duration_s": 3600.0}), Config(), log_path=hour)
+    source = read_run(hour)
+    cycles = [dict(c, t_s=c["t_s"] + 3600.0 * k) for k in range(6) for c in source.cycles]  # 6 h of cycles
+    log = tmp_path / "growing.mcap"
+    live = LiveProcess(tmp_path, "--log", str(log))
+    try:
+        with Recorder(log, time.time_ns(), dict(source.metadata)) as rec:
+            rec.write("/qtsd/cycle", cycles[0]["t_s"], cycles[0])
+            rec.commit()
+            with connect(live.ws, subprotocols=["foxglove.sdk.v1"], open_timeout=20, max_queue=1) as ws:
+                channels: dict = {}
+                while "/qtsd/cycle" not in channels:
+                    msg = json.loads(ws.recv(timeout=20))
+                    channels.update({c["topic"]: c["id"] for c in msg.get("channels", ())})
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channels["/qtsd/cycle"]}]}))
+                time.sleep(0.5)
+                for c in cycles[1:]:  # as the daemon does: write, commit
+                    rec.write("/qtsd/cycle", c["t_s"], c)
+                    rec.commit()
+                last_s = cycles[-1]["t_s"]
+                live.wait_for(lambda s: s["last"] and s["last"]["t_s"] == last_s, 60, "the last cycle on the page")
+                time.sleep(1.0)
+                got = []
+                while True:
+                    try:
+                        frame = ws.recv(timeout=3)
+                    except TimeoutError:
+                        break
+                    if isinstance(frame, bytes):
+                        got.append(json.loads(frame[13:])["t_s"])
+    finally:
+        live.stop()
+    assert got == sorted(got) and got[-1] == last_s and len(got) < len(cycles)  # in order, the newest, not all
+    place = {c["t_s"]: k for k, c in enumerate(cycles)}
+    gaps = [i for i in range(len(got) - 1) if place[got[i + 1]] != place[got[i]] + 1]
+    assert len(gaps) == 1, gaps  # one run of lost messages: the oldest of the backlog's
+    assert len(got) - 1 - gaps[0] >= int(said)  # the backlog's newest, all of them
