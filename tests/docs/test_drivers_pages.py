@@ -159,3 +159,40 @@ def test_qtsd_plant_logs_the_true_state_once_a_second_of_plant_time(tmp_path):
     # at most one a plant second (a state late under load is not caught up), and not one an exchange
     steps = [b - a for a, b in zip(t_s, t_s[1:])]
     assert 20 <= len(t_s) <= 40 and min(steps) > 0.9, t_s
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stop", ["SIGINT", "SIGTERM"])
+def test_stopping_the_plant_closes_its_pty_as_an_unplug(stop, tmp_path):
+    """docs/drivers/hil.md: "Stopping the plant (Ctrl-C or SIGTERM) closes the pty: this is unplugging the modules":
+    a port held open on the pty's far end reads EOF or EIO once `qtsd plant` has stopped (the master side is gone,
+    as a USB-RS485 adapter pulled out), and the plant exits 0 without a traceback. Ctrl-C is SIGINT (POSIX's
+    terminal interrupt character, INTR)."""
+    import errno
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--speed", "10"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as a terminal's job
+    try:
+        port = proc.stdout.readline().strip()
+        assert port.startswith("/dev/pts/"), proc.stderr.read()
+        fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)  # a plant still serving: EAGAIN, no hang
+        proc.send_signal(getattr(signal, stop))
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    try:
+        assert proc.returncode == 0 and "Traceback" not in err, err
+        try:
+            unplugged = os.read(fd, 1) == b""
+        except OSError as e:  # Linux: EIO on a pty whose master is closed
+            unplugged = e.errno == errno.EIO
+        assert unplugged
+    finally:
+        os.close(fd)
