@@ -192,3 +192,27 @@ def test_a_foxglove_client_that_does_not_keep_up_loses_its_oldest_messages_and_t
     gaps = [i for i in range(len(got) - 1) if place[got[i + 1]] != place[got[i]] + 1]
     assert len(gaps) == 1, gaps  # one run of lost messages: the oldest of the backlog's
     assert len(got) - 1 - gaps[0] >= int(said)  # the backlog's newest, all of them
+
+
+def test_the_rig_s_split_is_the_recorded_configuration_s(tmp_path):
+    """"the two pumps with their flows and the split of each to its two tanks (γa, γb of the recorded
+    configuration)": a log whose configuration's model has γa 0.30, γb 0.35 gives the page those, not the
+    defaults (the page draws pump A's (1 − γa) q1 to T1 and γa q1 to T4 from them, qtsd/live/page/live.js)."""
+    from qtsd.config import parse_config
+    from qtsd.live.follow import LogFollower
+    from qtsd.live.state import LiveState
+    from qtsd.scenario import parse_scenario
+    from qtsd.sim.dry_run import run_scenario
+
+    log = tmp_path / "run.mcap"
+    run_scenario(parse_scenario({"duration_s": 40.0}), parse_config({"model": {"gamma_a": 0.30, "gamma_b": 0.35}}),
+                 log_path=log)
+    state = LiveState()
+    follower = LogFollower(log_file=log, on_file=state.on_file, on_message=state.on_message)
+    try:
+        while follower.poll():
+            pass
+    finally:
+        follower.close()
+    limits = state.snapshot()["limits"]
+    assert (limits["gamma_a"], limits["gamma_b"]) == (0.30, 0.35)
