@@ -146,12 +146,14 @@ def test_the_columns_the_page_lists_are_a_run_s_row(tmp_path):
     assert set(columns(spec)) == set(per_run + per_segment) | {"plant.gamma_a"}  # and the spec's key
 
 
-def test_summary_md_holds_what_the_page_says_it_holds(tmp_path):
+def test_summary_md_holds_what_the_page_says_it_holds(tmp_path, monkeypatch):
     """"`DIR/summary.md`: the runs, the share of runs within 0.1 mm (of all, and of those with every setpoint
     reachable and the model's gain sign), the typical case (median, 90th and 99th percentile of the worst offset,
     and the median run), how many runs the safety layer decided [...], the ten worst runs with their marks
     (`unreachable`, `gain sign`, `safety layer`), and the failed ones" and "With two grid axes or more,
-    `DIR/heatmap.png`"; from a results table written here, whose figures the test works out itself."""
+    `DIR/heatmap.png`: the median worst offset over the first two, its cells marked U (a setpoint unreachable) and ±
+    (gain sign)"; from a results table written here, whose figures the test works out itself."""
+    import matplotlib.pyplot
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -174,7 +176,15 @@ def test_summary_md_holds_what_the_page_says_it_holds(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     pq.write_table(pa.table(t), out / "results.parquet")
-    summary = write_summary(spec, out).read_text()
+    close = matplotlib.pyplot.close
+    monkeypatch.setattr(matplotlib.pyplot, "close", lambda *a: None)  # keep the figures to read them
+    try:
+        summary = write_summary(spec, out).read_text()
+        heatmaps = [matplotlib.pyplot.figure(n) for n in matplotlib.pyplot.get_fignums()
+                    if matplotlib.pyplot.figure(n).axes[0].get_title().startswith("median worst offset")]
+        texts = [(t.get_position(), t.get_text()) for fig in heatmaps for t in fig.axes[0].texts]
+    finally:
+        close("all")
 
     ok = np.array(status) == "ok"
     fair = ok & ~unreachable & ~flipped
@@ -194,6 +204,17 @@ def test_summary_md_holds_what_the_page_says_it_holds(tmp_path):
         "safety layer", "unreachable", "", "gain sign")
     assert "- r000039 (failed): RuntimeError: a test's failure" in summary
     assert (out / "offsets.png").stat().st_size > 0 and (out / "heatmap.png").stat().st_size > 0
+    assert len(heatmaps) == 1
+    cells = {}
+    for (c, r), text in texts:
+        value = text.split("\n")
+        cells[(("0.2", "0.3")[round(c)], ("0.2", "0.3")[round(r)])] = value
+    for (ga, gb), value in cells.items():
+        runs = [i for i in range(n - 1) if (t["plant.gamma_a"][i], t["plant.gamma_b"][i]) == (float(ga), float(gb))]
+        assert float(value[0]) == pytest.approx(np.median(worst_mm[runs]), rel=1e-2)  # shown to 3 digits
+        marks = ("U" if unreachable[runs].any() else "") + ("±" if flipped[runs].any() else "")
+        assert (value[1] if len(value) > 1 else "") == marks
+    assert len(cells) == 4 and cells[("0.3", "0.3")][1] == "U±" and cells[("0.2", "0.2")][1] == "U"
 
 
 def test_on_a_non_terminal_the_progress_is_a_line_every_5_s(monkeypatch):
