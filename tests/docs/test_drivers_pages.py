@@ -143,7 +143,7 @@ def test_the_hil_page_s_option_defaults_are_qtsd_plant_s():
 @pytest.mark.slow
 def test_qtsd_plant_logs_the_true_state_once_a_second_of_plant_time(tmp_path):
     """docs/drivers/hil.md: "`--log` records the plant's true state once a second of plant time on `/qtsd/sim/plant`
-    (50 a wall second at `--speed 50`)" and "The first line `qtsd plant` prints is the port's path"."""
+    (50 states a wall second at `--speed 50`)" and "The first line `qtsd plant` prints is the port's path"."""
     import subprocess
     import sys
 
