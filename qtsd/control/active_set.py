@@ -13,7 +13,9 @@ Optimization, 2nd ed., Theorem 16.4 and section 16.5, the active-set method's op
 
 So a guess is never trusted: ``certify`` accepts it only with those conditions met to CERTIFY_TOL,
 far below anything a pump or a level sensor resolves, and returns the rows that broke them
-otherwise. Pure numpy, no I/O, no clock.
+otherwise. When guesses go round, ``dual_solve`` walks from one to the optimum by the dual
+active-set method, whose every step keeps lam >= 0 and whose end is certified the same way.
+Pure numpy, no I/O, no clock.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from scipy.linalg.lapack import dposv  # LAPACK's Cholesky solve, without scipy.
 # Rounding in a 24-variable KKT solve stays near 1e-13 (mm, ml/s, and the cost's gradient in the
 # same units); a row violated or a multiplier negative by more than this is a wrong guess.
 CERTIFY_TOL = 1e-9
+DUAL_STEPS = 60  # dual steps (a row joins or leaves) before giving up; `qtsd bench --relinearise` needs at most 10
 
 
 @dataclass(frozen=True)
@@ -51,9 +54,11 @@ class ActiveSetQp:
         self.A = np.ascontiguousarray(A)
         self.H_inv = np.linalg.inv(H) if H_inv is None else H_inv
         self._AH_inv = self.A @ self.H_inv  # row i: a_i' H^-1
-        self._S = self._AH_inv @ self.A.T  # (A H^-1 A')_ij = a_i' H^-1 a_j
+        S = self._AH_inv @ self.A.T  # (A H^-1 A')_ij = a_i' H^-1 a_j
+        self._S = (S + S.T) / 2  # symmetric to the bit, so its rows serve as its columns
         self._z_free = np.zeros(self.A.shape[1])
         self._gap = np.zeros(self.A.shape[0])
+        self.dual_steps = 0  # the last dual_solve's steps (a row joined or left), for the bench
 
     def start(self, z_free: np.ndarray, b: np.ndarray) -> np.ndarray:
         """A new QP: its minimiser without constraints (-H^-1 c) and b. Returns each row's gap there, A z_free - b."""
@@ -70,16 +75,16 @@ class ActiveSetQp:
         if working.size == 0:
             lam, gap = np.zeros(0), self._gap.copy()
         else:
-            S_w = self._S.take(working, axis=1)
+            S_w = self._S.take(working, axis=0)  # rows W of the symmetric S: its columns W, read contiguously
             # A_W H^-1 A_W' is positive definite exactly when A_W has full row rank: Cholesky says which
-            _, lam, info = dposv(S_w.take(working, axis=0), -self._gap.take(working), lower=True)
+            _, lam, info = dposv(S_w.take(working, axis=1), -self._gap.take(working), lower=True)
             if info != 0:
                 return None
-            gap = self._gap + S_w @ lam  # A z - b at z = z_free + H^-1 A_W' lam
+            gap = self._gap + lam @ S_w  # A z - b at z = z_free + H^-1 A_W' lam
             gap[working] = 0.0  # held: what is left there is rounding
         if not math.isfinite(gap.sum() + lam.sum()):  # NaN or inf anywhere (a sum is cheaper than isfinite().all())
             return None
-        violated = np.flatnonzero(gap < -CERTIFY_TOL)
+        violated = (gap < -CERTIFY_TOL).nonzero()[0]  # np.flatnonzero's Python wrapper costs ~3 us more
         released = working[lam < -CERTIFY_TOL]
         return Certified(lam=lam, working=working, optimal=violated.size == 0 and released.size == 0,
                          violated=violated, released=released, gap=gap)
@@ -89,3 +94,68 @@ class ActiveSetQp:
         if cert.working.size == 0:
             return self._z_free.copy()
         return self._z_free + self._AH_inv.take(cert.working, axis=0).T @ cert.lam
+
+    def dual_solve(self, start: "Certified | np.ndarray", max_steps: int = 0) -> Certified | None:
+        """The QP's optimum by the dual active-set method, warm-started from ``start`` (a working set, or
+        certify()'s outcome for one); None when it does not end within ``max_steps`` (0: DUAL_STEPS).
+
+        Goldfarb and Idnani's method ("A numerically stable dual method for solving strictly convex
+        quadratic programs", Math. Programming 27, 1983, sec. 3), written on the multipliers: every
+        iterate is the KKT point of a working set W with lam >= 0 (dual feasible). The most violated
+        row p joins by raising its multiplier while W's rows stay held (d lam_W = -S_WW^-1 S_Wp); a
+        row of W whose multiplier reaches zero first leaves (a partial step), and p goes on rising.
+        The dual objective grows with every step, so no working set comes back, and the method ends
+        at the QP's optimum. The start is ``start`` less its rows with a negative multiplier (again
+        until none has one). The answer is certify()'s for the last working set, the same test a
+        guess passes."""
+        cert = start if isinstance(start, Certified) else self.certify(start)
+        while cert is not None and cert.released.size:
+            cert = self.certify(np.setdiff1d(cert.working, cert.released, assume_unique=True))
+        if cert is None:
+            cert = self.certify(np.zeros(0, dtype=int))
+        self.dual_steps = 0
+        if cert is None or cert.optimal:
+            return cert
+        S, steps, limit = self._S, 0, max_steps or DUAL_STEPS
+        working, lam, gap = cert.working.tolist(), cert.lam, cert.gap.copy()
+        while True:
+            p = int(gap.argmin())
+            if gap[p] >= -0.1 * CERTIFY_TOL:
+                break
+            lam_p = 0.0
+            while True:  # p's multiplier rises until its row is held; rows of W may leave on the way
+                steps += 1
+                if steps > limit:
+                    return None
+                if working:
+                    rows = S.take(working, axis=0)  # S is symmetric: these rows are also its columns W
+                    _, d_lam, info = dposv(rows.take(working, axis=1), -rows[:, p], lower=True)
+                    if info != 0:
+                        return None
+                    d_gap = d_lam @ rows
+                    d_gap += S[p]
+                else:
+                    d_lam, d_gap = lam, S[p]
+                full = -gap[p] / d_gap[p] if d_gap[p] > 1e-12 * S[p, p] else math.inf
+                shrinking = (d_lam < 0.0).nonzero()[0]
+                partial, leaving = math.inf, -1
+                if shrinking.size:
+                    ratios = lam[shrinking] / d_lam[shrinking]
+                    k = int(ratios.argmax())  # the least of lam / -d_lam
+                    partial, leaving = -float(ratios[k]), int(shrinking[k])
+                t = min(full, partial)
+                if not math.isfinite(t):
+                    return None  # no multipliers meet row p: the QP has no feasible point
+                gap = gap + t * d_gap
+                lam = lam + t * d_lam
+                lam_p += t
+                if full <= partial:
+                    working.append(p)
+                    lam = np.concatenate([lam, [lam_p]])
+                    gap[working] = 0.0  # held: what is left there is rounding
+                    break
+                del working[leaving]
+                lam = np.delete(lam, leaving)
+        self.dual_steps = steps
+        final = self.certify(np.array(sorted(working), dtype=int))
+        return final if final is not None and final.optimal else None

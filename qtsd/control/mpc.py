@@ -25,8 +25,12 @@ checked against every constraint (active_set.py):
                  first, the limits the unconstrained optimum breaks), corrected a
                  few times by adding the limits its point breaks and releasing the
                  ones whose multiplier is negative, gives a KKT point of the whole
-                 QP: that point is its solution. PIQP is not called.
-  PIQP_SOLVED    otherwise PIQP, on the QP reduced to the level-limit rows seen
+                 QP: that point is its solution. When those guesses go round (a
+                 setpoint step with the pumps on their limits), the dual active-set
+                 method (active_set.py) goes on from the last of them to the
+                 optimum, in 1-10 steps of a row joining or leaving. PIQP is not called.
+  PIQP_SOLVED    otherwise (the dual method out of steps: not met on any test or bench
+                 run) PIQP, on the QP reduced to the level-limit rows seen
                  broken so far (the flow bounds and slacks all kept); every row is
                  then checked and the broken ones added for another solve (an exact
                  outer loop: a relaxation's solution that meets the dropped rows is
@@ -84,6 +88,7 @@ class QpSolution:
     slack: np.ndarray | None
     piqp_solves: int = 0  # PIQP calls this cycle (reduced and full)
     guesses: int = 0  # active sets certified or refused before the answer (UNCONSTRAINED: 0)
+    dual_steps: int = 0  # steps of the dual active-set method after the guesses (0: not needed)
 
 
 @dataclass(frozen=True)
@@ -322,9 +327,15 @@ class MpcQp:
         gap = self._active.start(np.concatenate([v, self._slack_free]), self._b)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
-            found = self._guess(self._first_guess(gap), tried)
+            found, dual_steps = self._guess(self._first_guess(gap), tried), 0
+            if found is None:  # the guesses went round: the dual active-set method from the last one usable
+                found = self._active.dual_solve(self._usable)
+                dual_steps = self._active.dual_steps
+                if found is not None:
+                    self._last_active = found.working
             if found is not None:
-                return self._solution(ACTIVE_SET, self._active.point(found), guesses=len(tried))
+                return self._solution(ACTIVE_SET, self._active.point(found), guesses=min(len(tried), GUESSES),
+                                      dual_steps=dual_steps)
         return self._piqp(gap, tried)
 
     def continue_from(self, other: "MpcQp") -> None:
@@ -353,12 +364,14 @@ class MpcQp:
         mask = self._working_mask
         mask[:] = False
         mask[start] = True
+        self._usable: np.ndarray | Certified = start[:0]  # the last set with a KKT point: the dual method's start
         for _ in range(GUESSES):
             working = np.flatnonzero(mask)  # sorted: the same set gives the same bits
             tried.append(working)
             cert = self._active.certify(working)
             if cert is None:
                 return None
+            self._usable = cert
             if cert.optimal:
                 self._last_active = working
                 return cert
@@ -434,8 +447,9 @@ class MpcQp:
         return self._solution(status.name, self._active.point(cert), stats)
 
 
-    def _solution(self, status: str, z: np.ndarray, work: PiqpWork | None = None, guesses: int = 0) -> QpSolution:
+    def _solution(self, status: str, z: np.ndarray, work: PiqpWork | None = None, guesses: int = 0,
+                  dual_steps: int = 0) -> QpSolution:
         nv, w = 2 * self.Nc, work or PiqpWork(guesses=guesses)
         return QpSolution(status=status, solved=True, iterations=w.iterations, solve_time_s=w.time_s,
                           du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=w.solves,
-                          guesses=w.guesses)
+                          guesses=w.guesses, dual_steps=dual_steps)

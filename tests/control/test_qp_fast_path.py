@@ -1,4 +1,5 @@
-"""The QP's fast paths (mpc.py: UNCONSTRAINED, ACTIVE_SET, the reduced QP in PIQP) give the full QP's solution.
+"""The QP's fast paths (mpc.py: UNCONSTRAINED, ACTIVE_SET by a guess or the dual active-set method, the
+reduced QP in PIQP) give the full QP's solution.
 
 The reference is built here, apart from the code under test: PIQP solves the full QP (G with all its
 level-limit rows) at tolerances of 1e-12, and its active set (a dual above its slack) is then solved
@@ -10,7 +11,9 @@ States: closed loops on the nonlinear plant (eq. (1), qtsd.plant.physics.integra
 noise and the setpoint steps of shipped scenarios, for every disturbance model and both
 linearisations (model.linearisation "fixed" and "target"), including the far step of issue 12
 where h1 runs along its 0.19 m limit; and random states from the operating point to beyond the
-level limits, with random targets. A few hundred in the fast lane, thousands in the slow lane.
+level limits, with random targets; and the cycles of `qtsd bench --relinearise` (random reachable
+setpoints, a re-linearisation after most), where the guesses go round. A few hundred in the fast
+lane, thousands in the slow lane.
 """
 
 import numpy as np
@@ -106,7 +109,7 @@ def closed_loop(config, scenario, cycles: int, rng_seed: int):
         r = ctl.step(np.array(h) + rng.normal(0.0, 1e-3, 4), (sp.h2_m, sp.h4_m))
         del qp.solve
         sol = recording.solutions[0]
-        out.append((sol.status, sol.du, qp, qp.problem()))
+        out.append((sol, qp, qp.problem()))
         ctl.between_cycles()
         h = integrate(h, r.flows_m3s, truth, period)
     return out
@@ -123,15 +126,21 @@ def _scenarios():
     return [DEFAULT_SCENARIO, load_scenario(SCENARIOS / "unreachable-setpoint.toml"), parse_scenario(FAR_STEP)]
 
 
+def _count(seen: dict, sol) -> None:
+    """The paths seen: each status, and "dual" for the ACTIVE_SET answers the dual active-set method found."""
+    assert sol.status in seen, sol.status
+    seen[sol.status] += 1
+    seen["dual"] += sol.dual_steps > 0
+
+
 def _check_loops(models, linearisations, cycles):
-    seen = {UNCONSTRAINED: 0, ACTIVE_SET: 0, PIQP_SOLVED: 0}
+    seen = {UNCONSTRAINED: 0, ACTIVE_SET: 0, PIQP_SOLVED: 0, "dual": 0}
     for model in models:
         for lin in linearisations:
             for i, scenario in enumerate(_scenarios()):
-                for status, du, qp, problem in closed_loop(config_for(model, lin), scenario, cycles, 7 + i):
-                    assert status in seen, status
-                    seen[status] += 1
-                    assert_exact(qp, du, problem)
+                for sol, qp, problem in closed_loop(config_for(model, lin), scenario, cycles, 7 + i):
+                    _count(seen, sol)
+                    assert_exact(qp, sol.du, problem)
     return seen
 
 
@@ -148,9 +157,53 @@ def test_closed_loop_plans_are_the_full_qps_solution_with_successive_linearisati
 
 @pytest.mark.slow
 def test_thousands_of_closed_loop_plans_are_the_full_qps_solution():
-    # every disturbance model, both linearisations, three scenarios, 300 cycles each: 7,200 QPs
+    # every disturbance model, both linearisations, three scenarios, 300 cycles each: 7,200 QPs. Since
+    # the dual active-set method, none of them goes to PIQP (test_without_guesses... covers that path).
     seen = _check_loops(MODELS, LINEARISATIONS, 300)
-    assert all(seen.values()), seen
+    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["dual"], seen
+
+
+def relinearising_loop(config, cycles: int):
+    """The QP's answer per cycle of `qtsd bench --relinearise`'s run: the perfect-model plant stepping
+    between random reachable setpoints every RELINEARISE_STEP_CYCLES cycles, a re-linearisation after
+    most steps; the cycles where the guessed active sets went round and PIQP used to be called."""
+    from qtsd.tools.bench.controller import RELINEARISE_STEP_CYCLES, relinearise_setpoints
+
+    ctl = OffsetFreeMpc(config)
+    tanks, period = config.model.tanks(), config.controller.period_s
+    setpoints = relinearise_setpoints(config, cycles // RELINEARISE_STEP_CYCLES + 1)
+    h, out = tuple(ctl.model.operating_levels_m), []
+    for k in range(cycles):
+        qp = ctl.qp
+        r = ctl.step(h, setpoints[k // RELINEARISE_STEP_CYCLES])
+        out.append((qp.last, qp, qp.problem(), r.relinearised))
+        ctl.between_cycles()
+        h = integrate(h, r.flows_m3s, tanks, period)
+    return out
+
+
+def _check_relinearising(cycles: int):
+    dual = relinearised = 0
+    for sol, qp, problem, switched in relinearising_loop(config_for("state", "target"), cycles):
+        assert sol.solved and sol.piqp_solves == 0, sol.status
+        if sol.status != UNCONSTRAINED:
+            assert_exact(qp, sol.du, problem)
+        dual += sol.dual_steps > 0
+        relinearised += switched
+    return dual, relinearised
+
+
+def test_relinearising_cycles_plans_are_the_full_qps_solution_without_piqp():
+    # 750 cycles: 15 setpoint steps, the re-linearisations after them, and (at cycle 700) the guesses
+    # going round, where PIQP was called before the dual active-set method
+    dual, relinearised = _check_relinearising(750)
+    assert dual >= 1 and relinearised >= 15, (dual, relinearised)
+
+
+@pytest.mark.slow
+def test_the_relinearise_benchs_2000_cycles_plans_are_the_full_qps_solution_without_piqp():
+    dual, relinearised = _check_relinearising(2000)
+    assert dual >= 10 and relinearised >= 50, (dual, relinearised)
 
 
 def random_states(ctl, count: int, seed: int):
@@ -169,11 +222,11 @@ def random_states(ctl, count: int, seed: int):
 
 def _check_random(model: str, count: int, seed: int):
     ctl = OffsetFreeMpc(config_for(model, "fixed"))
-    qp, seen = ctl.qp, {UNCONSTRAINED: 0, ACTIVE_SET: 0, PIQP_SOLVED: 0}
+    qp, seen = ctl.qp, {UNCONSTRAINED: 0, ACTIVE_SET: 0, PIQP_SOLVED: 0, "dual": 0}
     for state in random_states(ctl, count, seed):
         sol = qp.solve(*state)
-        assert sol.solved and sol.status in seen
-        seen[sol.status] += 1
+        assert sol.solved
+        _count(seen, sol)
         assert_exact(qp, sol.du, qp.problem())
     return seen
 
@@ -188,7 +241,7 @@ def test_random_states_plans_are_the_full_qps_solution(model):
 @pytest.mark.parametrize("model", MODELS)
 def test_thousands_of_random_states_plans_are_the_full_qps_solution(model):
     seen = _check_random(model, 1000, 11)
-    assert all(seen.values()), seen
+    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["dual"], seen
 
 
 def test_without_guesses_every_constrained_qp_goes_to_piqp_and_gives_the_same_plan():
