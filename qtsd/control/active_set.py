@@ -56,6 +56,9 @@ class ActiveSetQp:
         self._AH_inv = self.A @ self.H_inv  # row i: a_i' H^-1
         S = self._AH_inv @ self.A.T  # (A H^-1 A')_ij = a_i' H^-1 a_j
         self._S = (S + S.T) / 2  # symmetric to the bit, so its rows serve as its columns
+        # 1 / ||a_i||_{H^-1}: a row's gap times this is its distance in the dual method's metric
+        diagonal = np.diag(self._S)
+        self._row_scale = np.where(diagonal > 0.0, 1.0 / np.sqrt(np.maximum(diagonal, 1e-300)), 0.0)
         self._z_free = np.zeros(self.A.shape[1])
         self._gap = np.zeros(self.A.shape[0])
         self.dual_steps = 0  # the last dual_solve's steps (a row joined or left), for the bench
@@ -100,14 +103,14 @@ class ActiveSetQp:
         certify()'s outcome for one); None when it does not end within ``max_steps`` (0: DUAL_STEPS).
 
         Goldfarb and Idnani's method ("A numerically stable dual method for solving strictly convex
-        quadratic programs", Math. Programming 27, 1983, sec. 3), written on the multipliers: every
+        quadratic programs", Math. Programming 27, 1983, 1-33), written on the multipliers: every
         iterate is the KKT point of a working set W with lam >= 0 (dual feasible). The most violated
-        row p joins by raising its multiplier while W's rows stay held (d lam_W = -S_WW^-1 S_Wp); a
-        row of W whose multiplier reaches zero first leaves (a partial step), and p goes on rising.
-        The dual objective grows with every step, so no working set comes back, and the method ends
-        at the QP's optimum. The start is ``start`` less its rows with a negative multiplier (again
-        until none has one). The answer is certify()'s for the last working set, the same test a
-        guess passes."""
+        row p (its gap over the row's norm in H^-1's metric) joins by raising its multiplier while
+        W's rows stay held (d lam_W = -S_WW^-1 S_Wp); a row of W whose multiplier reaches zero first
+        leaves (a partial step), and p goes on rising. The dual objective grows with every step, so
+        no working set comes back, and the method ends at the QP's optimum. The start is ``start``
+        less its rows with a negative multiplier (again until none has one). The answer is
+        certify()'s for the last working set, the same test a guess passes."""
         cert = start if isinstance(start, Certified) else self.certify(start)
         while cert is not None and cert.released.size:
             cert = self.certify(np.setdiff1d(cert.working, cert.released, assume_unique=True))
@@ -116,10 +119,10 @@ class ActiveSetQp:
         self.dual_steps = 0
         if cert is None or cert.optimal:
             return cert
-        S, steps, limit = self._S, 0, max_steps or DUAL_STEPS
+        S, scale, steps, limit = self._S, self._row_scale, 0, max_steps or DUAL_STEPS
         working, lam, gap = cert.working.tolist(), cert.lam, cert.gap.copy()
         while True:
-            p = int(gap.argmin())
+            p = int((gap * scale).argmin())  # the row most violated in H^-1's metric: fewer steps (measured)
             if gap[p] >= -0.1 * CERTIFY_TOL:
                 break
             lam_p = 0.0
@@ -129,32 +132,32 @@ class ActiveSetQp:
                     return None
                 if working:
                     rows = S.take(working, axis=0)  # S is symmetric: these rows are also its columns W
-                    _, d_lam, info = dposv(rows.take(working, axis=1), -rows[:, p], lower=True)
+                    # e = S_WW^-1 S_Wp: per unit of lam_p, W's multipliers fall by e (d lam_W = -e)
+                    _, e, info = dposv(rows.take(working, axis=1), rows[:, p], lower=True)
                     if info != 0:
                         return None
-                    d_gap = d_lam @ rows
-                    d_gap += S[p]
+                    d_gap = S[p] - e @ rows
                 else:
-                    d_lam, d_gap = lam, S[p]
+                    e, d_gap = lam, S[p]
                 full = -gap[p] / d_gap[p] if d_gap[p] > 1e-12 * S[p, p] else math.inf
-                shrinking = (d_lam < 0.0).nonzero()[0]
+                falling = (e > 0.0).nonzero()[0]
                 partial, leaving = math.inf, -1
-                if shrinking.size:
-                    ratios = lam[shrinking] / d_lam[shrinking]
-                    k = int(ratios.argmax())  # the least of lam / -d_lam
-                    partial, leaving = -float(ratios[k]), int(shrinking[k])
+                if falling.size:
+                    ratios = lam[falling] / e[falling]
+                    k = int(ratios.argmin())
+                    partial, leaving = float(ratios[k]), int(falling[k])
                 t = min(full, partial)
                 if not math.isfinite(t):
                     return None  # no multipliers meet row p: the QP has no feasible point
                 gap = gap + t * d_gap
-                lam = lam + t * d_lam
+                lam = lam - t * e
                 lam_p += t
                 if full <= partial:
                     working.append(p)
                     lam = np.concatenate([lam, [lam_p]])
-                    gap[working] = 0.0  # held: what is left there is rounding
+                    gap[p] = 0.0  # held: what is left there is rounding
                     break
-                del working[leaving]
+                del working[leaving]  # a partial step: the row leaves W, p's multiplier so far is kept
                 lam = np.delete(lam, leaving)
         self.dual_steps = steps
         final = self.certify(np.array(sorted(working), dtype=int))
