@@ -334,6 +334,7 @@ class OffsetFreeMpc:
         if self._plan is not None:
             self._plan = self._plan + shift_u
         qp.continue_from(self.qp)
+        targets.continue_from(self.targets)
         self._use(model, design, qp, targets)
 
     def reset(self) -> None:

@@ -8,6 +8,11 @@ outside the level limits (an unreachable setpoint, a large mismatch, a leak),
 the target becomes the steady state of the model that gets h2, h4 as close to
 r as the limits allow: flows hard, levels soft with an exact penalty, so the
 problem always has a solution. The result says whether it was clipped.
+Without a priority, that problem's exact solution comes from the last cycle's active set when its
+KKT point passes the optimality test (152 of the 158 clipped targets of `qtsd bench --relinearise`:
+the limits that clip a target stay for many cycles, and across a re-linearisation), else from
+PIQP's active set solved the same way; PIQP's own point only when neither passes. A clipped cycle
+so pays one 12 x 12 product instead of PIQP's 11 iterations.
 
 With a priority (``controller.target_priority``, e.g. h2 before h4) the
 constrained target is lexicographic: first the steady state that brings the
@@ -19,6 +24,7 @@ outputs that gave way (a target more than GAVE_WAY_MM from the setpoint).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +34,10 @@ from qtsd.control.model import LinearModel, all_true
 
 # A target within this much (internal units: mm, ml/s) of a limit counts as inside.
 LIMIT_TOLERANCE = 1e-9
+# A multiplier above this (negative) still counts as >= 0 in the exact target's test: rounding, at
+# 1e-9 of the level-slack penalty that sets the multipliers' scale.
+MULTIPLIER_TOLERANCE = 1e-5
+KKT_KEPT = 32  # KKT systems (one per active set and stage) kept inverted; the plant meets a handful
 LEVEL_SLACK_PENALTY = 1e4  # per mm of steady-state level violation; dwarfs any tracking gradient
 GAVE_WAY_MM = 1e-3  # a controlled output whose target is further than this from its setpoint gave way
 OUTPUTS = ("h2", "h4")  # the controlled outputs, in the order of H
@@ -75,6 +85,11 @@ class TargetCalculator:
         Gm[4:, 2:] = -np.eye(4)  # G u - s <= x_max - g
         self._Gm = np.asfortranarray(Gm)
         self._bounds = (np.concatenate([model.u_min, np.zeros(4)]), np.concatenate([model.u_max, np.full(4, np.inf)]))
+        # Every constraint as a row of A z >= b over z = [u; s]: level lower, level upper (negated), flow
+        # lower, flow upper (negated), s >= 0. Only b's first 8 entries move with d.
+        eye = np.eye(6)
+        self._A = np.vstack([Gm[:4], -Gm[4:], eye[:2], -eye[:2], eye[2:]])
+        self._b = np.concatenate([np.zeros(8), model.u_min, -model.u_max, np.zeros(4)])
         self._stages: tuple
         if self._first is None:
             self._stages = (self._stage(self._tracking_weight),)
@@ -96,7 +111,9 @@ class TargetCalculator:
         return np.asfortranarray(P), HGW, equality
 
     def reset(self) -> None:
-        """New PIQP solvers for the constrained target, set up with neutral vectors."""
+        """New PIQP solvers for the constrained target, set up with neutral vectors; no active set known."""
+        self._working: list[np.ndarray | None] = [None] * len(self._stages)  # per stage, the last one
+        self._kkt_inverses: dict[tuple, np.ndarray] = {}
         self._solvers = []
         x_l, x_u = self._bounds
         zero_d = np.zeros(self.model.n_disturbances)
@@ -108,6 +125,12 @@ class TargetCalculator:
             solver.setup(P, c, None if equality is None else np.asfortranarray(equality), b,
                          self._Gm, h_l, h_u, x_l, x_u)
             self._solvers.append(solver)
+
+    def continue_from(self, other: "TargetCalculator") -> None:
+        """Start from ``other``'s last active sets (the calculator of the model in use before a
+        re-linearisation): the rows are the same, and the limits that clipped the target still do."""
+        if len(other._working) == len(self._working):
+            self._working = list(other._working)
 
     @property
     def per_disturbance(self) -> np.ndarray:
@@ -149,16 +172,31 @@ class TargetCalculator:
         # variables: u (2), s (4); a tiny quadratic on s keeps the Hessian definite
         g = self._steady_inv @ (m.Bd @ d_hat)  # the states' part; the levels add C_d d
         u = None
-        for (_, HGW, equality), solver in zip(self._stages, self._solvers):
+        for stage, ((P, HGW, equality), solver) in enumerate(zip(self._stages, self._solvers)):
             c, h_l, h_u = self._vectors(d_hat, r, HGW)
-            if equality is None:
-                solver.update(c=c, h_l=h_l, h_u=h_u)
-            else:  # the first output held at what the first stage reached: HG u = H x - H g
-                solver.update(c=c, h_l=h_l, h_u=h_u, b=np.array([self._HG[self._first] @ u]))
-            if solver.solve() != piqp.PIQP_SOLVED:
-                u = None
-                break
-            u = np.clip(solver.result.x[:2], m.u_min, m.u_max)
+            # the first output held at what the first stage reached: HG u = H x - H g
+            held = None if equality is None else np.array([self._HG[self._first] @ u])
+            self._b[:4], self._b[4:8] = h_l[:4], -h_u[4:]
+            # Without a priority, the last cycle's active set first. A priority's first stage weighs one
+            # output only: its flows are loose along the other (a 1e-9 curvature) and its KKT systems
+            # too ill-conditioned to beat PIQP; and PIQP's second stage, called only when a guess fails,
+            # was measured to fail on a degenerate equality (a random test's setpoint) that it solves
+            # when called every cycle (its answer depends on what it solved before: MpcQp.reset). So
+            # with a priority every stage stays PIQP's, as before.
+            loose = self._first is not None
+            z = None if loose else self._exact(stage, P, c, equality, held, self._working[stage])
+            if z is None:  # the last cycle's active set does not hold: PIQP, then its active set exactly
+                if held is None:
+                    solver.update(c=c, h_l=h_l, h_u=h_u)
+                else:
+                    solver.update(c=c, h_l=h_l, h_u=h_u, b=held)
+                if solver.solve() != piqp.PIQP_SOLVED:
+                    u = None
+                    break
+                z = None if loose else self._exact(stage, P, c, equality, held, _active_rows(solver.result))
+                if z is None:
+                    z = solver.result.x  # PIQP's own point, to its tolerances
+            u = np.clip(z[:2], m.u_min, m.u_max)
         if u is None:
             # Cannot happen for a convex box-constrained problem, but never pass garbage on:
             # hold the flows of the exact target, clipped to the pump limits.
@@ -166,3 +204,40 @@ class TargetCalculator:
         x = self._G @ u + g
         miss = np.abs(m.H @ (x + m.Cd @ d_hat) - r) > GAVE_WAY_MM  # on the levels, C_d d included
         return Target(x=x, u=u, clipped=True, gave_way=tuple(name for name, off in zip(OUTPUTS, miss) if off))
+
+    def _exact(self, stage: int, P, c, equality, held, working) -> np.ndarray | None:
+        """The stage's exact optimum when ``working`` (rows of A z >= b held as equalities, with the
+        priority's equality) is its active set: the KKT system solved, then its multipliers >= 0 and
+        every row held tested (Nocedal & Wright, Numerical Optimization, 2nd ed., Theorem 16.4).
+        None when it is not; the active set is kept for the next cycle when it is."""
+        if working is None or working.size > 6:
+            return None
+        k, n_eq = working.size, 0 if equality is None else 1
+        key = (stage, working.tobytes())
+        K_inv = self._kkt_inverses.get(key)
+        if K_inv is None:
+            A_w = self._A[working] if equality is None else np.vstack([self._A[working], equality])
+            K = np.zeros((6 + k + n_eq, 6 + k + n_eq))
+            K[:6, :6], K[:6, 6:], K[6:, :6] = P, -A_w.T, A_w
+            try:
+                K_inv = np.linalg.inv(K)
+            except np.linalg.LinAlgError:  # rows dependent: not a usable active set
+                return None
+            if len(self._kkt_inverses) >= KKT_KEPT:
+                self._kkt_inverses.clear()
+            self._kkt_inverses[key] = K_inv
+        rhs = np.concatenate([-c, self._b[working]] if held is None else [-c, self._b[working], held])
+        solution = K_inv @ rhs
+        z, lam = solution[:6], solution[6:6 + k]
+        if not (math.isfinite(solution.sum()) and (k == 0 or lam.min() >= -MULTIPLIER_TOLERANCE)
+                and (self._A @ z - self._b).min() >= -LIMIT_TOLERANCE):
+            return None
+        self._working[stage] = working
+        return z
+
+
+def _active_rows(result) -> np.ndarray:
+    """The rows of A z >= b (TargetCalculator._A) that PIQP's result holds active: dual above slack."""
+    level = np.concatenate([(result.z_l > result.s_l)[:4], (result.z_u > result.s_u)[4:]])
+    lower, upper = result.z_bl > result.s_bl, result.z_bu > result.s_bu
+    return np.flatnonzero(np.concatenate([level, lower[:2], upper[:2], lower[2:]]))
