@@ -66,6 +66,7 @@ SOLVED_STATUSES = (PIQP_SOLVED, UNCONSTRAINED, ACTIVE_SET)  # a plan of this cyc
 GUESSES = 4  # active sets tried before PIQP: measured on Table II, every constrained cycle certified in <= 4
 REDUCED_ROWS = 16  # level-limit rows of the reduced QP in PIQP (more: the full QP)
 REDUCED_ROUNDS = 3  # reduced solves before the full QP
+ON_LIMIT = 1e-12  # mm, ml/s: a move or level this close to its limit's wrong side is on it (rounding)
 
 
 @dataclass(frozen=True)
@@ -319,8 +320,10 @@ class MpcQp:
         self._vectors(dx0, x_target, u_target, u_prev)
         nv = 2 * self.Nc
         v = self._unconstrained_per_c @ self._c[:nv]
-        # Strict test (NaN fails it): a point on or outside a limit goes on to the constrained paths.
-        if all_true(self._A_moves @ v > self._b_moves):
+        # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
+        # one on a limit too: the exact target puts the flows of an unreachable setpoint on their
+        # limit to the last bit, and the steady moves there are 0 to rounding. NaN fails the test.
+        if all_true(self._A_moves @ v - self._b_moves > -ON_LIMIT):
             self._last_active = None
             return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
                               du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(self._c.shape[0] - nv))

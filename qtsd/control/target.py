@@ -91,6 +91,8 @@ class TargetCalculator:
         self._A = np.vstack([Gm[:4], -Gm[4:], eye[:2], -eye[:2], eye[2:]])
         self._b = np.concatenate([np.zeros(8), model.u_min, -model.u_max, np.zeros(4)])
         self._stages: tuple
+        # c, h_l, h_u: the slack penalty and the one-sided rows' infinite bounds never change
+        self._stage_vectors = (np.full(6, LEVEL_SLACK_PENALTY), np.full(8, -np.inf), np.full(8, np.inf))
         if self._first is None:
             self._stages = (self._stage(self._tracking_weight),)
         else:  # lexicographic: the first output alone, then the other with the first held by an equality
@@ -153,12 +155,14 @@ class TargetCalculator:
         return self._constrained(d_hat, r)
 
     def _vectors(self, d_hat: np.ndarray, r: np.ndarray, HGW: np.ndarray):
+        """c, h_l and h_u of a stage in PIQP's form: buffers, overwritten by the next call (PIQP copies them)."""
         m = self.model
         # g: the steady state of the disturbance alone, as the levels see it (C_d d added).
         g = self._steady_inv @ (m.Bd @ d_hat) + m.Cd @ d_hat
-        c = np.concatenate([2 * HGW @ (m.H @ g - r), np.full(4, LEVEL_SLACK_PENALTY)])
-        h_l = np.concatenate([m.x_min - g, np.full(4, -np.inf)])
-        h_u = np.concatenate([np.full(4, np.inf), m.x_max - g])
+        c, h_l, h_u = self._stage_vectors
+        c[:2] = 2 * HGW @ (m.H @ g - r)
+        h_l[:4] = m.x_min - g
+        h_u[4:] = m.x_max - g
         return c, h_l, h_u
 
     def _constrained(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
@@ -196,14 +200,15 @@ class TargetCalculator:
                 z = None if loose else self._exact(stage, P, c, equality, held, _active_rows(solver.result))
                 if z is None:
                     z = solver.result.x  # PIQP's own point, to its tolerances
-            u = np.clip(z[:2], m.u_min, m.u_max)
+            u = np.minimum(np.maximum(z[:2], m.u_min), m.u_max)  # np.clip's wrapper: 4 Python calls more
         if u is None:
             # Cannot happen for a convex box-constrained problem, but never pass garbage on:
             # hold the flows of the exact target, clipped to the pump limits.
             u = np.clip(self.exact(d_hat, r)[1], m.u_min, m.u_max)
         x = self._G @ u + g
         miss = np.abs(m.H @ (x + m.Cd @ d_hat) - r) > GAVE_WAY_MM  # on the levels, C_d d included
-        return Target(x=x, u=u, clipped=True, gave_way=tuple(name for name, off in zip(OUTPUTS, miss) if off))
+        gave_way = (OUTPUTS[:1] if miss[0] else ()) + (OUTPUTS[1:] if miss[1] else ())
+        return Target(x=x, u=u, clipped=True, gave_way=gave_way)
 
     def _exact(self, stage: int, P, c, equality, held, working) -> np.ndarray | None:
         """The stage's exact optimum when ``working`` (rows of A z >= b held as equalities, with the
