@@ -8,11 +8,11 @@ outside the level limits (an unreachable setpoint, a large mismatch, a leak),
 the target becomes the steady state of the model that gets h2, h4 as close to
 r as the limits allow: flows hard, levels soft with an exact penalty, so the
 problem always has a solution. The result says whether it was clipped.
-Without a priority, that problem's exact solution comes from the last cycle's active set when its
-KKT point passes the optimality test (152 of the 158 clipped targets of `qtsd bench --relinearise`:
-the limits that clip a target stay for many cycles, and across a re-linearisation), else from
-PIQP's active set solved the same way; PIQP's own point only when neither passes. A clipped cycle
-so pays one 12 x 12 product instead of PIQP's 11 iterations.
+Without a priority, that problem's exact solution comes from an active set whose KKT point passes
+the optimality test: the last clipped cycle's (the limits that clip a target stay for many cycles,
+and across a re-linearisation), else the limits (17)'s target breaks (the first clip after a
+setpoint step), else PIQP's; PIQP's own point only when none passes. In `qtsd bench
+--relinearise`, 156 of 158 clipped targets need no PIQP solve; each pays a 12 x 12 product instead.
 
 With a priority (``controller.target_priority``, e.g. h2 before h4) the
 constrained target is lexicographic: first the steady state that brings the
@@ -152,7 +152,7 @@ class TargetCalculator:
         # NaN compares False, so a non-finite target goes to the constrained problem too.
         if all_true((levels >= self._lower) & (levels <= self._upper)):
             return Target(x=sol[:4], u=sol[4:], clipped=False)
-        return self._constrained(d_hat, r)
+        return self._constrained(d_hat, r, levels)
 
     def _vectors(self, d_hat: np.ndarray, r: np.ndarray, HGW: np.ndarray):
         """c, h_l and h_u of a stage in PIQP's form: buffers, overwritten by the next call (PIQP copies them)."""
@@ -165,7 +165,7 @@ class TargetCalculator:
         h_u[4:] = m.x_max - g
         return c, h_l, h_u
 
-    def _constrained(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
+    def _constrained(self, d_hat: np.ndarray, r: np.ndarray, exact_levels: np.ndarray | None = None) -> Target:
         """min ||H y - r||_W^2 + rho * sum(s)  s.t.  y = G u + g, u in limits, x_min - s <= y <= x_max + s
         (y = x + C_d d: the levels).
 
@@ -189,6 +189,8 @@ class TargetCalculator:
             # with a priority every stage stays PIQP's, as before.
             loose = self._first is not None
             z = None if loose else self._exact(stage, P, c, equality, held, self._working[stage])
+            if z is None and not loose and exact_levels is not None:  # e.g. the first clip after a setpoint step
+                z = self._exact(stage, P, c, equality, held, self._broken_by(exact_levels))
             if z is None:  # the last cycle's active set does not hold: PIQP, then its active set exactly
                 if held is None:
                     solver.update(c=c, h_l=h_l, h_u=h_u)
@@ -209,6 +211,14 @@ class TargetCalculator:
         miss = np.abs(m.H @ (x + m.Cd @ d_hat) - r) > GAVE_WAY_MM  # on the levels, C_d d included
         gave_way = (OUTPUTS[:1] if miss[0] else ()) + (OUTPUTS[1:] if miss[1] else ())
         return Target(x=x, u=u, clipped=True, gave_way=gave_way)
+
+    def _broken_by(self, exact_levels: np.ndarray) -> np.ndarray:
+        """A guess of the active set from (17)'s target ([levels; flows]): the limits it breaks held, and
+        the slacks of the tanks whose level it leaves within limits at 0."""
+        low, high = exact_levels < self._lower, exact_levels > self._upper
+        level = low[:4] | high[:4]
+        rows = np.concatenate([low[:4], high[:4], low[4:], high[4:], ~level])
+        return np.flatnonzero(rows)
 
     def _exact(self, stage: int, P, c, equality, held, working) -> np.ndarray | None:
         """The stage's exact optimum when ``working`` (rows of A z >= b held as equalities, with the
