@@ -29,6 +29,7 @@ from scipy.linalg.lapack import dposv  # LAPACK's Cholesky solve, without scipy.
 # Rounding in a 24-variable KKT solve stays near 1e-13 (mm, ml/s, and the cost's gradient in the
 # same units); a row violated or a multiplier negative by more than this is a wrong guess.
 CERTIFY_TOL = 1e-9
+_SUM = np.add.reduce  # the ufunc's own method: ndarray.sum() goes through a Python wrapper first
 DUAL_STEPS = 60  # dual steps (a row joins or leaves) before giving up; `qtsd bench --relinearise` needs at most 10
 
 
@@ -85,7 +86,7 @@ class ActiveSetQp:
                 return None
             gap = self._gap + lam @ S_w  # A z - b at z = z_free + H^-1 A_W' lam
             gap[working] = 0.0  # held: what is left there is rounding
-        if not math.isfinite(gap.sum() + lam.sum()):  # NaN or inf anywhere (a sum is cheaper than isfinite().all())
+        if not math.isfinite(_SUM(gap) + _SUM(lam)):  # NaN or inf anywhere (a sum is cheaper than isfinite().all())
             return None
         violated = (gap < -CERTIFY_TOL).nonzero()[0]  # np.flatnonzero's Python wrapper costs ~3 us more
         released = working[lam < -CERTIFY_TOL]
@@ -112,8 +113,8 @@ class ActiveSetQp:
         less its rows with a negative multiplier (again until none has one). The answer is
         certify()'s for the last working set, the same test a guess passes."""
         cert = start if isinstance(start, Certified) else self.certify(start)
-        while cert is not None and cert.released.size:
-            cert = self.certify(np.setdiff1d(cert.working, cert.released, assume_unique=True))
+        while cert is not None and cert.released.size:  # the released rows are those with lam < -CERTIFY_TOL
+            cert = self.certify(cert.working[cert.lam >= -CERTIFY_TOL])
         if cert is None:
             cert = self.certify(np.zeros(0, dtype=int))
         self.dual_steps = 0
@@ -158,7 +159,7 @@ class ActiveSetQp:
                     gap[p] = 0.0  # held: what is left there is rounding
                     break
                 del working[leaving]  # a partial step: the row leaves W, p's multiplier so far is kept
-                lam = np.delete(lam, leaving)
+                lam = np.concatenate((lam[:leaving], lam[leaving + 1:]))  # np.delete's wrapper: ~5 us
         self.dual_steps = steps
         final = self.certify(np.array(sorted(working), dtype=int))
         return final if final is not None and final.optimal else None

@@ -358,7 +358,7 @@ class MpcQp:
         if self._last_active is not None:
             return self._last_active
         nl = self._n_level
-        return nl + np.flatnonzero(gap[nl:] < 0.0)
+        return nl + (gap[nl:] < 0.0).nonzero()[0]
 
     def _guess(self, start: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
         """The working set ``start``, corrected by adding the rows its point breaks and releasing those
@@ -369,7 +369,7 @@ class MpcQp:
         mask[start] = True
         self._usable: np.ndarray | Certified = start[:0]  # the last set with a KKT point: the dual method's start
         for _ in range(GUESSES):
-            working = np.flatnonzero(mask)  # sorted: the same set gives the same bits
+            working = mask.nonzero()[0]  # sorted: the same set gives the same bits (np.flatnonzero: 8 Python calls)
             tried.append(working)
             cert = self._active.certify(working)
             if cert is None:
@@ -380,7 +380,7 @@ class MpcQp:
                 return cert
             mask[cert.released] = False
             mask[cert.violated] = True
-        tried.append(np.flatnonzero(mask))  # the last set held and the rows its point broke
+        tried.append(mask.nonzero()[0])  # the last set held and the rows its point broke
         return None
 
     def _piqp(self, gap: np.ndarray, tried: list[np.ndarray]) -> QpSolution:

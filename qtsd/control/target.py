@@ -218,7 +218,7 @@ class TargetCalculator:
         low, high = exact_levels < self._lower, exact_levels > self._upper
         level = low[:4] | high[:4]
         rows = np.concatenate([low[:4], high[:4], low[4:], high[4:], ~level])
-        return np.flatnonzero(rows)
+        return rows.nonzero()[0]
 
     def _exact(self, stage: int, P, c, equality, held, working) -> np.ndarray | None:
         """The stage's exact optimum when ``working`` (rows of A z >= b held as equalities, with the
