@@ -66,6 +66,7 @@ def test_bench_relinearise_prints_the_cycle_times_and_both_iaes(capsys):
     _us("rebuild at a new operating point", out)
     _us("return to the configured point, kept design", out)  # the fourth setpoint (cycle 150) is that point
     _us("the threshold check alone", out)
+    assert re.search(r"dual active-set method \(the guesses went round\): \d+ steps need it, \d+ of its steps", out)
     target, fixed = _us("every cycle, linearisation target", out), _us("every cycle, linearisation fixed", out)
     ratio = re.search(r"target / fixed, every cycle: median ([\d.]+), p99 ([\d.]+)", out)
     assert ratio, out  # the ratios of the figures printed (rounded to 0.1 us and 0.01)

@@ -33,6 +33,7 @@ class StepTimes:
     iterations: list = field(default_factory=list)
     piqp_solves: list = field(default_factory=list)
     guesses: list = field(default_factory=list)
+    dual_steps: list = field(default_factory=list)
 
     def add(self, wall_s: float, cpu_s: float, result, qp) -> None:
         self.wall_s.append(wall_s)
@@ -41,6 +42,7 @@ class StepTimes:
         self.iterations.append(result.qp_iterations)
         self.piqp_solves.append(qp.last.piqp_solves)
         self.guesses.append(qp.last.guesses)
+        self.dual_steps.append(qp.last.dual_steps)
 
 
 def _timed_step(ctl, times: StepTimes, *args):
@@ -104,6 +106,9 @@ def _print_paths(times: StepTimes) -> None:
     print(f"  PIQP per step: {solves.mean():.3f} solves ({np.count_nonzero(solves)} of {solves.size} steps call it, "
           f"at most {solves.max()}), {iters.mean():.2f} iterations (at most {iters.max()}); "
           f"active sets tried: {np.mean(times.guesses):.2f} a step, at most {max(times.guesses)}")
+    dual = [n for n in times.dual_steps if n]
+    print(f"  dual active-set method (the guesses went round): {len(dual)} steps need it, "
+          f"{sum(dual)} of its steps in all, at most {max(dual, default=0)} in one")
 
 
 def _time_osqp(ctl, problems):
