@@ -173,7 +173,7 @@ class OffsetFreeMpc:
         self._setpoint = SetpointHold(self.model)
         # model.adaptation: the online split estimate, fed every step; its samples' times are the
         # steps' count times the period (the controller has no clock).
-        self._split = (SplitEstimator(self._tanks, config.controller.period_s)
+        self._split = (SplitEstimator(self._tanks, config.controller.period_s, outlets=True)
                        if config.model.adaptation != "off" else None)
         self._split_samples = 0
         self._advice: Advice | None = None  # the advice last announced
@@ -282,7 +282,7 @@ class OffsetFreeMpc:
         if advice is None:
             return False
         old = self._tanks
-        tanks = old.with_changes(gamma_a=advice.gamma_a, gamma_b=advice.gamma_b)
+        tanks = old.with_changes(**advice.tank_changes(old))
         lim = self.config.limits
         try:
             model = linear_model_at(self.model, tanks, lim, self.model.operating_flows_m3s)
@@ -303,11 +303,9 @@ class OffsetFreeMpc:
         self._cache = {tuple(model.operating_flows_m3s): parts}
         self._failed_levels_m = None
         self._relinearised = True
-        self._adaptation_notes.append(f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
-                               f"(+- {advice.half_width_a:.3f}), gamma_b {old.gamma_b:.3f} -> {advice.gamma_b:.3f} "
-                               f"(+- {advice.half_width_b:.3f}), 95 % intervals")
+        self._adaptation_notes.append(advice.adopted(old))
         standing = self._split.standing if self._split is not None else None
-        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing))  # against the new model
+        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing, tanks.outlet_areas_m2))  # against the new model
         return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
@@ -473,7 +471,7 @@ class OffsetFreeMpc:
         split = self._split
         self._owed_fit_t_s = t_s if split.sample(t_s, levels_m, applied_flows_m3s) else None
         if self._advice is None:  # the first step: the advice before any window
-            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None))
+            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None, self._tanks.outlet_areas_m2))
         standing, latest = split.standing, split.latest
         notes, self._adaptation_notes = self._adaptation_notes, []
         return dict(
@@ -499,7 +497,7 @@ class OffsetFreeMpc:
         if t_s is None or self._split is None:
             return
         self._split.fit()
-        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing, self._tanks.outlet_areas_m2)
         if (self._adopting and advice.verdict == "adopt"
                 and t_s - self._last_adoption_t_s >= self.config.model.adaptation_period_s):
             # adopted at once: the adoption's sentence says it, then the advice against the new model

@@ -18,7 +18,7 @@ from qtsd.recording.reader import read_run
 def trace(path) -> tuple[list[SplitEstimate], object]:
     """Every window's fit over the log at ``path``, and the run."""
     run = read_run(path)
-    estimator = SplitEstimator(run.config.model.tanks(), run.config.controller.period_s)
+    estimator = SplitEstimator(run.config.model.tanks(), run.config.controller.period_s, outlets=True)
     fits = []
     for c in run.cycles:
         levels = c.get("estimator_levels_m") or [math.nan] * 4
@@ -34,7 +34,10 @@ def describe_fit(fit: SplitEstimate) -> str:
     """One line of the trace: time, the ratios with their intervals, the excitation."""
     ex = "/".join(f"{v * 1e3:.1f}" for v in fit.excitation_m)
     if not fit.excited:
-        return f"{fit.t_s:8.0f} s  not informative: excitation {ex} mm (pump A/B), below {EXCITATION_MIN_M * 1e3:g} mm"
+        outflow = "" if fit.outlet_excitation_m is None else (
+            ", outflow " + "/".join(f"{v * 1e3:.1f}" for v in fit.outlet_excitation_m) + " mm (a2/a4)")
+        return (f"{fit.t_s:8.0f} s  not informative: excitation {ex} mm (pump A/B){outflow}, "
+                f"below {EXCITATION_MIN_M * 1e3:g} mm")
     mark = "confident" if fit.confident else "wide"
     return (f"{fit.t_s:8.0f} s  gamma_a {fit.gamma_a:.3f} +- {fit.half_width_a:.3f}  gamma_b {fit.gamma_b:.3f} +- "
             f"{fit.half_width_b:.3f}  excitation {ex} mm  {mark}")
@@ -54,5 +57,5 @@ def online_report(paths) -> list[str]:
             continue
         lines.extend("  " + describe_fit(f) for f in fits)
         standing = next((f for f in reversed(fits) if f.excited), None)
-        lines.append("  " + advise(model.gamma_a, model.gamma_b, standing).sentence)
+        lines.append("  " + advise(model.gamma_a, model.gamma_b, standing, model.outlet_areas_m2).sentence)
     return lines

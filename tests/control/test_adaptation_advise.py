@@ -1,5 +1,6 @@
 """model.adaptation = "advise" in the closed loop: the paper's Table II experiment
-(config/scenarios/paper-table2.toml: plant gammas 0.40/0.35, the model's 0.25/0.25, 0.5 mm noise).
+(config/scenarios/paper-table2.toml: plant gammas 0.40/0.35, the model's 0.25/0.25, Table I's outlets
+for both, 0.5 mm noise).
 
 What a user notices: the log carries an estimate whose interval holds the plant's true split, the
 events say what adoption would change, and the pumps get exactly what they get with adaptation off.
@@ -62,11 +63,14 @@ def test_each_change_of_advice_is_an_event_saying_what_adoption_would_change(run
     assert [e["detail"] for e in events] == [c["adaptation_changed"] for c in changed]
     adopt = next(e["detail"] for e in events if e["detail"].startswith("adoption would change"))
     # from the model's split to one near the truth
-    found = re.match(r"adoption would change the model's gamma_a 0\.250, gamma_b 0\.250 to gamma_a ([0-9.]+), "
-                     r"gamma_b ([0-9.]+) \(estimate", adopt)
+    found = re.match(r"adoption would change the model's gamma_a 0\.250, gamma_b 0\.250, a2 6\.000 mm\^2, "
+                     r"a4 6\.700 mm\^2 to gamma_a ([0-9.]+), gamma_b ([0-9.]+), a2 ([0-9.]+) mm\^2, a4 ([0-9.]+) mm\^2 "
+                     r"\(estimate", adopt)
     assert found, adopt
     assert float(found[1]) == pytest.approx(TRUE_GAMMA[0], abs=0.02)
     assert float(found[2]) == pytest.approx(TRUE_GAMMA[1], abs=0.02)
+    # the plant's outlets are the model's (Table I): the estimate says so within 3 %
+    assert float(found[3]) == pytest.approx(6.0, rel=0.03) and float(found[4]) == pytest.approx(6.7, rel=0.03)
     assert not any(e["kind"] == "adaptation" for e in runs["off"].events)
 
 
