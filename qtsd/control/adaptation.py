@@ -122,7 +122,8 @@ class SplitEstimate:
             return False
         if self.outlet_areas_m2 is None:
             return True
-        return all(w <= MAX_OUTLET_HALF_WIDTH * a for a, w in zip(self.outlet_areas_m2, self.outlet_half_widths_m2))
+        widths = self.outlet_half_widths_m2 or (math.inf, math.inf)
+        return all(w <= MAX_OUTLET_HALF_WIDTH * a for a, w in zip(self.outlet_areas_m2, widths))
 
     def covers(self, gamma_a: float, gamma_b: float, outlet_areas_m2=None) -> bool:
         """Both intervals hold the given split (and, given a1..a4 and estimated, a2 and a4 theirs)."""
@@ -130,14 +131,15 @@ class SplitEstimate:
         if outlet_areas_m2 is None or self.outlet_areas_m2 is None:
             return split
         given = (outlet_areas_m2[1], outlet_areas_m2[3])
-        return split and all(abs(g - a) <= w for g, a, w in zip(given, self.outlet_areas_m2, self.outlet_half_widths_m2))
+        widths = self.outlet_half_widths_m2 or (math.inf, math.inf)
+        return split and all(abs(g - a) <= w for g, a, w in zip(given, self.outlet_areas_m2, widths))
 
     def describe(self) -> str:
         """The estimate and its 95 % intervals, in words for an event."""
         text = (f"gamma_a {self.gamma_a:.3f} +- {self.half_width_a:.3f}, gamma_b {self.gamma_b:.3f} +- "
                 f"{self.half_width_b:.3f}")
         if self.outlet_areas_m2 is not None:
-            (a2, a4), (w2, w4) = self.outlet_areas_m2, self.outlet_half_widths_m2
+            (a2, a4), (w2, w4) = self.outlet_areas_m2, self.outlet_half_widths_m2 or (math.inf, math.inf)
             text += f", a2 {a2 * 1e6:.3f} +- {w2 * 1e6:.3f} mm^2, a4 {a4 * 1e6:.3f} +- {w4 * 1e6:.3f} mm^2"
         return text + " (95 %)"
 
@@ -327,7 +329,7 @@ class Advice:
 
     def tank_changes(self, tanks: TankParameters) -> dict:
         """The changes adoption makes to the model's ``tanks`` (TankParameters.with_changes)."""
-        changes = {"gamma_a": self.gamma_a, "gamma_b": self.gamma_b}
+        changes: dict[str, object] = {"gamma_a": self.gamma_a, "gamma_b": self.gamma_b}
         if self.outlet_areas_m2 is not None:
             a1, _, a3, _ = tanks.outlet_areas_m2
             changes["outlet_areas_m2"] = (a1, self.outlet_areas_m2[0], a3, self.outlet_areas_m2[1])
@@ -340,7 +342,7 @@ class Advice:
         if self.outlet_areas_m2 is not None:
             olds = (old.outlet_areas_m2[1], old.outlet_areas_m2[3])
             text += "".join(f", {name} {o * 1e6:.3f} -> {a * 1e6:.3f} (+- {w * 1e6:.3f}) mm^2" for name, o, a, w
-                            in zip(("a2", "a4"), olds, self.outlet_areas_m2, self.outlet_half_widths_m2))
+                            in zip(("a2", "a4"), olds, self.outlet_areas_m2, self.outlet_half_widths_m2 or (math.nan,) * 2))
         return text + ", 95 % intervals"
 
 
@@ -349,23 +351,24 @@ def advise(model_gamma_a: float, model_gamma_b: float, estimate: SplitEstimate |
     """The advice on a model with split (model_gamma_a, model_gamma_b) from the standing estimate; given
     the model's outlet areas a1..a4 and an estimate of a2 and a4, on those too."""
     model = f"gamma_a {model_gamma_a:.3f}, gamma_b {model_gamma_b:.3f}"
-    outlets = model_outlet_areas_m2 is not None and estimate is not None and estimate.outlet_areas_m2 is not None
-    if outlets:
+    # the estimate's a2 and a4, when there is one and the model's outlets are given: then they count
+    outlets = estimate.outlet_areas_m2 if estimate is not None and model_outlet_areas_m2 is not None else None
+    if outlets is not None:
         model += f", a2 {model_outlet_areas_m2[1] * 1e6:.3f} mm^2, a4 {model_outlet_areas_m2[3] * 1e6:.3f} mm^2"
     if estimate is None:
         return Advice("none", f"no informative window yet: the model keeps {model}")
     if not estimate.confident:
         return Advice("hold", f"estimate {estimate.describe()} not confident (half-width above "
-                              f"{MAX_HALF_WIDTH}{f' or {MAX_OUTLET_HALF_WIDTH:.0%} of an outlet' if outlets else ''}): "
+                              f"{MAX_HALF_WIDTH}{f' or {MAX_OUTLET_HALF_WIDTH:.0%} of an outlet' if outlets is not None else ''}): "
                               f"the model keeps {model}")
-    if estimate.covers(model_gamma_a, model_gamma_b, model_outlet_areas_m2 if outlets else None):
+    if estimate.covers(model_gamma_a, model_gamma_b, model_outlet_areas_m2 if outlets is not None else None):
         return Advice("hold", f"estimate {estimate.describe()} holds the model's {model}: nothing to change")
     lo, hi = GAMMA_BOUNDS
     if not (lo <= estimate.gamma_a <= hi and lo <= estimate.gamma_b <= hi):
         return Advice("refuse_bounds", f"estimate {estimate.describe()} outside the bounds [{lo}, {hi}]: "
                                        f"not adopted, the model keeps {model}")
     lo, hi = OUTLET_BOUNDS_M2
-    if outlets and not all(lo <= a <= hi for a in estimate.outlet_areas_m2):
+    if outlets is not None and not all(lo <= a <= hi for a in outlets):
         return Advice("refuse_bounds", f"estimate {estimate.describe()} outside the outlets' bounds [{lo * 1e6:g}, "
                                        f"{hi * 1e6:g}] mm^2: not adopted, the model keeps {model}")
     det_model = 1.0 - model_gamma_a - model_gamma_b
@@ -375,8 +378,8 @@ def advise(model_gamma_a: float, model_gamma_b: float, estimate: SplitEstimate |
                                      f"({det_model:+.3f} to {det_est:+.3f}), the steady-state gain's: "
                                      f"never adopted (the gain alarm's business); the model keeps {model}")
     new = f"gamma_a {estimate.gamma_a:.3f}, gamma_b {estimate.gamma_b:.3f}"
-    if outlets:
-        new += f", a2 {estimate.outlet_areas_m2[0] * 1e6:.3f} mm^2, a4 {estimate.outlet_areas_m2[1] * 1e6:.3f} mm^2"
+    if outlets is not None:
+        new += f", a2 {outlets[0] * 1e6:.3f} mm^2, a4 {outlets[1] * 1e6:.3f} mm^2"
     return Advice("adopt", f"adoption would change the model's {model} to {new} (estimate {estimate.describe()})",
                   estimate.gamma_a, estimate.gamma_b, estimate.half_width_a, estimate.half_width_b,
-                  estimate.outlet_areas_m2 if outlets else None, estimate.outlet_half_widths_m2 if outlets else None)
+                  outlets, estimate.outlet_half_widths_m2 if outlets is not None else None)
