@@ -64,8 +64,8 @@ class ModelSection(Section):
     # at the target's steady state whenever that lies more than relinearise_threshold_m (any tank) away.
     linearisation: Literal["fixed", "target"] = "fixed"
     relinearise_threshold_m: Annotated[float, Field(ge=1e-4, le=1.0)] = 0.005
-    # "off": the split ratios are the configuration's. "advise": the MPC estimates gamma_a and gamma_b
-    # online (qtsd/control/adaptation.py), logs the estimate and an event when its advice changes.
+    # "off": the split ratios are the configuration's. "advise": the MPC estimates gamma_a, gamma_b and the
+    # outlets a2, a4 online (qtsd/control/adaptation.py), logs the estimate and an event when its advice changes.
     # "adopt": and switches its model to a confident estimate, at most once per adaptation_period_s.
     adaptation: Literal["off", "advise", "adopt"] = "off"
     adaptation_period_s: Annotated[float, Field(ge=60.0, le=86400.0)] = 300.0
