@@ -395,12 +395,13 @@ class Recorder:
             self._channels: dict[str, int] = {}
             self._sequence = 0
             self._chunks = 0
+            self._schema_bytes = 0  # the summary that close() adds repeats every schema
             for topic, schema in TOPICS.items():
                 if topic == DETAIL_TOPIC and not detail:
                     continue
-                sid = self._writer.register_schema(
-                    name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-                )
+                data = json.dumps(schema).encode()
+                self._schema_bytes += len(data)
+                sid = self._writer.register_schema(name=schema["title"], encoding="jsonschema", data=data)
                 self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
                                                                       schema_id=sid)
             self._writer.add_metadata(RUN_METADATA, {**metadata, LOG_FORMAT_KEY: LOG_FORMAT})
@@ -449,8 +450,9 @@ class Recorder:
 
     @property
     def size_bytes(self) -> int:
-        """What the file will hold once closed: its bytes so far plus the index that close() adds."""
-        return self._file.tell() + INDEX_BYTES_PER_CHUNK * self._chunks
+        """What the file will hold once closed: its bytes so far plus the summary that close() adds (the
+        schemas again and an index per chunk)."""
+        return self._file.tell() + self._schema_bytes + INDEX_BYTES_PER_CHUNK * self._chunks
 
 
     def close(self) -> None:
