@@ -24,6 +24,7 @@ CHANNELS = ("h1", "h2", "h3", "h4")
 PUMP_KEYS = ("pump_a", "pump_b")
 SETPOINT = ("h2", "h4")  # the controlled levels
 SPLIT = ("gamma_a", "gamma_b")  # the split ratios (model.adaptation)
+OUTLETS = ("a2", "a4")  # the outlets to the reservoir (model.adaptation)
 
 NUM = {"type": "number"}
 STR = {"type": "string"}
@@ -143,13 +144,16 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("read_s", NUM, digits=MICRO),  # driver time of the read
     Field("write_s", NUM, digits=MICRO),  # driver time of the write
     # model.adaptation (qtsd/control/adaptation.py): the online estimate of the split ratios, its advice,
-    # and the split of the model in use; all left out with adaptation off
+    # the split of the model in use, then the outlets' estimate and the model's; all left out with adaptation off
     _vec("split_estimate", SPLIT, "online estimate of the split", lambda r: _known(r.split_estimate)),
     _vec("split_half_width", SPLIT, "its 95 % half-widths", lambda r: _known(r.split_half_width)),
     _vec("split_excitation_m", PUMP_KEYS, "the last window's excitation", lambda r: _known(r.split_excitation_m)),
     Field("adaptation_advice", STR, from_step=lambda r: r.adaptation_advice),
     Field("adaptation_changed", STR, from_step=lambda r: r.adaptation_changed),
     _vec("model_gamma", SPLIT, "split of the model in use", lambda r: _known(r.model_gamma)),
+    _vec("outlet_estimate_m2", OUTLETS, "online estimate of the outlets", lambda r: _known(r.outlet_estimate_m2)),
+    _vec("outlet_half_width_m2", OUTLETS, "its 95 % half-widths", lambda r: _known(r.outlet_half_width_m2)),
+    _vec("model_outlets_m2", OUTLETS, "outlets of the model in use", lambda r: _known(r.model_outlets_m2)),
 )
 CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
 STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)

@@ -77,6 +77,10 @@ class StepResult:
     adaptation_changed: str | None = None
     # the split ratios of the model that computed this step (None: adaptation off, or the LQR)
     model_gamma: np.ndarray | None = None
+    # the standing estimate of the outlets (a2, a4), its 95 % half-widths, and the model's, m^2
+    outlet_estimate_m2: np.ndarray | None = None
+    outlet_half_width_m2: np.ndarray | None = None
+    model_outlets_m2: np.ndarray | None = None
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -482,6 +486,9 @@ class OffsetFreeMpc:
             adaptation_advice=self._advice.verdict if self._advice is not None else None,
             adaptation_changed="; ".join(notes) or None,
             model_gamma=np.array([self._tanks.gamma_a, self._tanks.gamma_b]),
+            outlet_estimate_m2=None if standing is None else _known_pair(standing.outlet_areas_m2),
+            outlet_half_width_m2=None if standing is None else _known_pair(standing.outlet_half_widths_m2),
+            model_outlets_m2=np.array(self._tanks.outlet_areas_m2)[[1, 3]],
         )
 
     def _announce(self, advice: Advice) -> None:
@@ -504,6 +511,11 @@ class OffsetFreeMpc:
             self._advice, self._owed_adoption, self._last_adoption_t_s = advice, advice, t_s
         else:
             self._announce(advice)
+
+
+def _known_pair(values) -> np.ndarray | None:
+    """An estimate's (a2, a4) as an array; None when not estimated."""
+    return None if values is None else np.array(values)
 
 
 def _advice_changed(before: Advice | None, now: Advice) -> bool:

@@ -128,6 +128,11 @@ def test_the_first_adoption_comes_within_600_s_and_takes_the_plant_near(runs, ca
     used = [c["model_gamma"] for c in run.cycles if c["t_s"] > found[0]["t_s"]]
     assert all(g == pytest.approx([truth["gamma_a"], truth["gamma_b"]], abs=0.05) for g in used)
     assert all(o == pytest.approx((plant_outlets[1], plant_outlets[3]), rel=0.05) for o in map(adopted_outlets_m2, found))
+    # every record carries the outlets of the model in use: the configured ones, then each adoption's
+    for c in run.cycles:
+        before = [e for e in found if e["t_s"] < c["t_s"]]
+        expected = adopted_outlets_m2(before[-1]) if before else (6.0e-6, 6.7e-6)
+        assert c["model_outlets_m2"] == pytest.approx(expected, abs=1e-9), c["t_s"]  # the event's 3 decimals of mm^2
     # at most one adoption per adaptation period
     times = [e["t_s"] for e in found]
     assert all(b - a >= run.config.model.adaptation_period_s for a, b in zip(times, times[1:]))

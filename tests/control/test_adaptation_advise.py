@@ -50,10 +50,16 @@ def test_the_logged_estimate_holds_the_true_split_and_is_confident_within_600_s(
     assert len(holds) >= 10 and sum(holds) >= 0.8 * len(holds), holds
     assert all(abs(c["split_estimate"][i] - TRUE_GAMMA[i]) <= 2.0 * c["split_half_width"][i]
                for c in fits for i in (0, 1))
+    # the outlets' estimate rides along (the plant's are Table I's, the model's): its intervals hold them as often
+    outlets = [c["outlet_estimate_m2"] + c["outlet_half_width_m2"] for c in fits]
+    held = [abs(a2 - 6.0e-6) <= w2 and abs(a4 - 6.7e-6) <= w4 for a2, a4, w2, w4 in outlets]
+    assert len(held) == len(holds) and sum(held) >= 0.8 * len(held), held
+    assert all(c["model_outlets_m2"] == [6.0e-6, 6.7e-6] for c in cycles)  # advise never changes the model
     first_adopt = next(c for c in cycles if c["adaptation_advice"] == "adopt")
     assert first_adopt["t_s"] <= 600.0
     # with adaptation off, nothing of it is logged
-    assert not any("split_estimate" in c or "model_gamma" in c for c in runs["off"].cycles)
+    assert not any(k in c for c in runs["off"].cycles
+                   for k in ("split_estimate", "model_gamma", "outlet_estimate_m2", "model_outlets_m2"))
     assert all(c.get("adaptation_advice") is None for c in runs["off"].cycles)
 
 
