@@ -130,7 +130,7 @@ def test_the_first_adoption_comes_within_600_s_and_takes_the_plant_near(runs, ca
     assert all(o == pytest.approx((plant_outlets[1], plant_outlets[3]), rel=0.05) for o in map(adopted_outlets_m2, found))
     # every record carries the outlets of the model in use: the configured ones, then each adoption's
     for c in run.cycles:
-        before = [e for e in found if e["t_s"] < c["t_s"]]
+        before = [e for e in found if e["t_s"] <= c["t_s"]]  # the event is the record's that first runs on it
         expected = adopted_outlets_m2(before[-1]) if before else (6.0e-6, 6.7e-6)
         assert c["model_outlets_m2"] == pytest.approx(expected, abs=1e-9), c["t_s"]  # the event's 3 decimals of mm^2
     # at most one adoption per adaptation period
