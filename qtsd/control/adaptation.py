@@ -86,7 +86,9 @@ GAMMA_BOUNDS = (0.05, 0.95)  # an estimate outside is not advised (a valve no ri
 CORRECTION_MAX = 0.7  # S's noise comes off its sum of squares at most to this fraction (see _fit)
 GAP_FACTOR = 1.5  # a sample more than this many periods after the one before restarts the window
 # The outlets a2, a4 (see _fit_outlets): each one's independent outflow over the window at least this much
-# of one tank's level (RMS), as the pumps' EXCITATION_MIN_M; confident: each 95 % half-width at most this
+# of one tank's level (RMS): 1 mm, twice the noise, half the pumps' EXCITATION_MIN_M (the tanks smooth the
+# outflow the pumps' water drives: a window of 2 mm of pump excitation moved the outflows by 1.5 mm in
+# the closed loop of Table II); confident: each 95 % half-width at most this
 # fraction of the estimate; an estimate outside OUTLET_BOUNDS_M2 is not advised (a third to three times
 # Table I's outlets, 6.0 and 6.7 mm^2: a hole no valve of the rig makes).
 OUTLET_EXCITATION_MIN_M = 1e-3
@@ -262,7 +264,6 @@ class SplitEstimator:
             return SplitEstimate(t_s, math.nan, math.nan, math.inf, math.inf, (0.0, 0.0), n)
         return SplitEstimate(t_s, (1.0 - alpha) / 2.0, (1.0 + beta) / 2.0, Z_95 * float(se[0]) / 2.0,
                              Z_95 * float(se[1]) / 2.0, excitation, n)
-
 
     def _fit_outlets(self, t_s: float) -> SplitEstimate:
         """gamma_a, gamma_b, a2 and a4 from the two pairs' balances, each on its own, stacked with the
