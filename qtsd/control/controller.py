@@ -77,6 +77,10 @@ class StepResult:
     adaptation_changed: str | None = None
     # the split ratios of the model that computed this step (None: adaptation off, or the LQR)
     model_gamma: np.ndarray | None = None
+    # the standing estimate of the outlets (a2, a4), its 95 % half-widths, and the model's, m^2
+    outlet_estimate_m2: np.ndarray | None = None
+    outlet_half_width_m2: np.ndarray | None = None
+    model_outlets_m2: np.ndarray | None = None
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -173,7 +177,7 @@ class OffsetFreeMpc:
         self._setpoint = SetpointHold(self.model)
         # model.adaptation: the online split estimate, fed every step; its samples' times are the
         # steps' count times the period (the controller has no clock).
-        self._split = (SplitEstimator(self._tanks, config.controller.period_s)
+        self._split = (SplitEstimator(self._tanks, config.controller.period_s, outlets=True)
                        if config.model.adaptation != "off" else None)
         self._split_samples = 0
         self._advice: Advice | None = None  # the advice last announced
@@ -282,7 +286,7 @@ class OffsetFreeMpc:
         if advice is None:
             return False
         old = self._tanks
-        tanks = old.with_changes(gamma_a=advice.gamma_a, gamma_b=advice.gamma_b)
+        tanks = old.with_changes(**advice.tank_changes(old))
         lim = self.config.limits
         try:
             model = linear_model_at(self.model, tanks, lim, self.model.operating_flows_m3s)
@@ -303,11 +307,9 @@ class OffsetFreeMpc:
         self._cache = {tuple(model.operating_flows_m3s): parts}
         self._failed_levels_m = None
         self._relinearised = True
-        self._adaptation_notes.append(f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
-                               f"(+- {advice.half_width_a:.3f}), gamma_b {old.gamma_b:.3f} -> {advice.gamma_b:.3f} "
-                               f"(+- {advice.half_width_b:.3f}), 95 % intervals")
+        self._adaptation_notes.append(advice.adopted(old))
         standing = self._split.standing if self._split is not None else None
-        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing))  # against the new model
+        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing, tanks.outlet_areas_m2))  # against the new model
         return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
@@ -474,7 +476,7 @@ class OffsetFreeMpc:
         split = self._split
         self._owed_fit_t_s = t_s if split.sample(t_s, levels_m, applied_flows_m3s) else None
         if self._advice is None:  # the first step: the advice before any window
-            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None))
+            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None, self._tanks.outlet_areas_m2))
         standing, latest = split.standing, split.latest
         notes, self._adaptation_notes = self._adaptation_notes, []
         return dict(
@@ -485,6 +487,9 @@ class OffsetFreeMpc:
             adaptation_advice=self._advice.verdict if self._advice is not None else None,
             adaptation_changed="; ".join(notes) or None,
             model_gamma=np.array([self._tanks.gamma_a, self._tanks.gamma_b]),
+            outlet_estimate_m2=None if standing is None else _known_pair(standing.outlet_areas_m2),
+            outlet_half_width_m2=None if standing is None else _known_pair(standing.outlet_half_widths_m2),
+            model_outlets_m2=np.array(self._tanks.outlet_areas_m2)[[1, 3]],
         )
 
     def _announce(self, advice: Advice) -> None:
@@ -500,13 +505,18 @@ class OffsetFreeMpc:
         if t_s is None or self._split is None:
             return
         self._split.fit()
-        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing, self._tanks.outlet_areas_m2)
         if (self._adopting and advice.verdict == "adopt"
                 and t_s - self._last_adoption_t_s >= self.config.model.adaptation_period_s):
             # adopted at once: the adoption's sentence says it, then the advice against the new model
             self._advice, self._owed_adoption, self._last_adoption_t_s = advice, advice, t_s
         else:
             self._announce(advice)
+
+
+def _known_pair(values) -> np.ndarray | None:
+    """An estimate's (a2, a4) as an array; None when not estimated."""
+    return None if values is None else np.array(values)
 
 
 def _advice_changed(before: Advice | None, now: Advice) -> bool:
