@@ -97,6 +97,10 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.cli import run_cli_bench
 
         run_cli_bench(args.cli_runs)
+    elif args.safety:
+        from qtsd.tools.bench.safety import run_safety_bench
+
+        run_safety_bench(args.safety_cycles)
     elif args.drivers:
         from qtsd.tools.bench.controller import run_driver_bench
 
@@ -331,6 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--live-s", type=_positive, default=60.0, help="seconds of the --live 4 s period run (default 60)")
     b.add_argument("--recorder", action="store_true",
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
+    b.add_argument("--safety", action="store_true",
+                   help="instead: the safety layer alone a cycle, replaying the weekend dry run's calls to it")
+    b.add_argument("--safety-cycles", type=_count, default=3600, help="cycles of the --safety replay (default 3600)")
     b.add_argument("--drivers", action="store_true",
                    help="instead: time each hardware driver's read and write against its test double or emulator")
     b.add_argument("--relinearise", action="store_true",

@@ -115,3 +115,15 @@ def test_bench_cli_prints_each_commands_wall_time_and_memory(capsys):
         assert 0 < median <= p99 <= top and memory > 0
     assert re.search(r"conditions at start: load average [\d.]+", out)
     assert re.search(r"conditions at end: load average [\d.]+", out)
+
+
+@pytest.mark.slow
+def test_bench_safety_prints_the_layer_s_cycle_its_calls_and_that_the_replay_answered_as_the_dry_run(capsys):
+    assert main(["bench", "--safety", "--safety-cycles", "40"]) in (0, None)
+    out = capsys.readouterr().out
+    assert re.search(r"safety layer a cycle \(40 cycles\): median +[\d.]+ us +p99 +[\d.]+ us", out)
+    calls = float(re.search(r"Python calls a cycle \(cProfile\): ([\d.]+)", out)[1])
+    assert 10 < calls < 1000  # a count of the layer's calls, not of the replay's loop
+    # the replay gives the layer what the dry run gave it, so it answers the same (a replay that did not
+    # would time something else)
+    assert "every replay answered as the dry run's layer did: yes" in out
