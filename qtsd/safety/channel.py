@@ -59,7 +59,7 @@ class ChannelScreen:
             self._set(keys[2], stuck,
                       lambda: f"{name} has read exactly {raw_v!r} V for {repeats} cycles while eq. (1) says the "
                               f"level moved by {moved_m * 1e3:.3f} mm (the input resolves {step_m[i] * 1e3:.4f} mm)")
-        readable = status == OK and math.isfinite(level)
+        readable = status == OK and -math.inf < level < math.inf  # isfinite, without a call
         usable = readable and not stuck
         if not usable:
             self.back.lose(stuck)

@@ -77,6 +77,7 @@ from qtsd.safety.validity import ModelValidity
 # The names this module has always given (qtsd.runtime, qtsd.service and the tests import them here).
 __all__ = ["AlarmKey", "CHANNELS", "Decision", "HIGH_KEYS", "JUMP_HOLD_CYCLES", "LOW_KEYS", "PUMPS", "RETURN_CHECK_CYCLES",
            "SENSOR_KEYS", "STUCK_STEPS", "SafetyLayer", "TANKS", "TREND_GAIN", "feeding_pumps"]
+NOT_ANY = (False,) * 4  # per channel: after a failed read, no reading changed and none is retracted
 SENSOR_KEYS = {"failed": SENSOR_FAILED, "out_of_range": SENSOR_OUT_OF_RANGE, "stuck": SENSOR_STUCK,
                "implausible": SENSOR_IMPLAUSIBLE}
 
@@ -159,7 +160,7 @@ class _PartNames:
     @property
     def run_start(self) -> list[bool]:
         """Per channel: its raw reading changed this cycle."""
-        return [c.stuck.repeats == 0 for c in self._sensors.channels]
+        return list(self._sensors.run_start)
 
 
 class SafetyLayer(_PartNames):
@@ -209,7 +210,7 @@ class SafetyLayer(_PartNames):
         broken = (c[0].jump.mismatch or c[1].jump.mismatch or c[2].jump.mismatch or c[3].jump.mismatch
                   or sensors.best_m is None)  # a tank drifts from the physics; a late cycle
         self._validity.add(t_s, out, sensors.flows_m3s, broken)
-        return tuple(out)
+        return out  # a tuple already
 
     def settle(self, t_s: float, screened_m, estimate_m) -> bool:
         """After the controller: keep the levels for next cycle's physics check.
@@ -220,14 +221,17 @@ class SafetyLayer(_PartNames):
         Returns True when the estimate has diverged from the measurements for
         ``divergence_cycles`` cycles: the loop then reinitialises the estimator.
         """
+        # The estimate as floats, once (the controller's is a numpy array, whose scalars cost more per operation)
+        estimate_m = estimate_m.tolist() if hasattr(estimate_m, "tolist") else [float(e) for e in estimate_m]
         self.last_levels_m = self._sensors.settle(t_s, screened_m, estimate_m)
         rules = self.config.safety
-        # The largest distance of the estimate from a trusted measurement, 0 with none: max() written out
-        # (the first one, then any larger, as max() takes them), since this runs every cycle.
+        # The largest distance of the estimate from a trusted measurement, 0 with none: max() and abs()
+        # written out (the first one, then any larger, as max() takes them; |h - e| is h - e or e - h,
+        # exactly), since this runs every cycle.
         worst = None
         for h, e in zip(screened_m, estimate_m):
             if -math.inf < h < math.inf:
-                d = abs(h - e)
+                d = h - e if h >= e else e - h
                 if worst is None or d > worst:
                     worst = d
         if worst is None:
@@ -250,10 +254,11 @@ class SafetyLayer(_PartNames):
             # A failed read is the DAQ's, not the transmitters': their readings when it answers again
             # are taken as after a late cycle (the physics check starts afresh from them), not confirmed.
             self._sensors.restarted = (False,) * 4
-        run_start = self.run_start if fresh else [False] * 4
-        retract = self._sensors.stuck() if fresh else [False] * 4
-        self.blind.update(t_s, fed_m, run_start, retract, flows_m3s)
-        self.measured_m = [float(h) for h in fed_m]
+        sensors = self._sensors
+        run_start = sensors.run_start if fresh else NOT_ANY
+        retract = sensors.stuck_now if fresh else NOT_ANY
+        self.measured_m = measured = list(map(float, fed_m))
+        self.blind.update(t_s, measured, run_start, retract, flows_m3s)
         self._tracking = True
 
     def forget_levels(self) -> None:
@@ -273,7 +278,7 @@ class SafetyLayer(_PartNames):
         active = register.active
         if solver_failed or SOLVER_FALLBACK in active:  # off and was off: nothing to tell the register
             self._set(SOLVER_FALLBACK, solver_failed, lambda: f"QP not solved for {self._fallbacks} cycle(s)")
-        trips.judge(levels_m, self._is_measured, active)
+        trips.judge(levels_m, self._is_measured, active)  # asks _is_measured only of a tank near its trip
         self._validity.mode(mode == Mode.AUTO, mode == Mode.MANUAL)
         if forced_safe is None and mode == Mode.SAFE:
             forced_safe = "operator selected the safe state"
@@ -282,7 +287,7 @@ class SafetyLayer(_PartNames):
             forced_safe, held = self._validity.hold()
         if forced_safe is None and held is None and self._fallbacks >= self.config.safety.solver_fallback_cycles:
             forced_safe = f"QP failed {self._fallbacks} cycles in a row"
-        if forced_safe is None and self._tracking and all(b is not None for b in self.blind.bound_m):
+        if forced_safe is None and self._tracking and None not in self.blind.bound_m:  # every tank blind
             forced_safe = "no level channel is measured"
         if forced_safe is not None or SAFE_STATE in active:
             self._set(SAFE_STATE, forced_safe is not None, forced_safe or "")
@@ -292,7 +297,8 @@ class SafetyLayer(_PartNames):
             flows, mode = self._outputs.clamped(held), Mode.HOLD
         else:
             flows = self._outputs.clamped(requested_m3s)
-        trips.stop_fed(flows)
+        if trips.tripped:
+            trips.stop_fed(flows)
         if self._tracking:
             trips.spend_blind_budget(flows, self.blind)
         trips.blind_alarms()
@@ -319,13 +325,17 @@ class SafetyLayer(_PartNames):
 
     def set_alarm(self, key: str, active: bool, detail: str) -> None:
         """Alarms raised by the loop itself (driver, recorder, overrun), by the name the loop gives them."""
-        self._set(AlarmKey.parse(key), active, detail)
+        if active or key in self.register.active:  # off and was off (twice a cycle): nothing to tell the register
+            self._set(AlarmKey.parse(key), active, detail)
 
     def take_events(self) -> list[tuple[str, str]]:
         """The events raised since the last decide (by set_alarm after the outputs were written)."""
-        events = self._pending[:]
-        self._pending.clear()
-        return events
+        events = self._pending
+        if not events:  # most cycles: nothing happened
+            return []
+        taken = events[:]
+        events.clear()  # the parts append to this very list
+        return taken
 
     def acknowledge(self, alarm: str | None) -> list[DataEvent]:
         """An operator acknowledges ``alarm`` (None: all): the events of the changes, for the caller to

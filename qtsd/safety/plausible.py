@@ -60,17 +60,19 @@ class JumpCheck:
         (and the trend is not learnt while it lasts, so the alarm clears when the flow comes back). Nor
         is it learnt from a reading that did not change (``learn``): that may be a frozen transmitter.
         """
+        # |x| <= margin written as -margin <= x <= margin (the same for every float, NaN included): this
+        # runs for every channel every cycle
         margin = self.margin_m
         predicted = physics + self.trend_m
         off = level - predicted
         if self.mismatch:
-            if abs(off) <= margin:
+            if -margin <= off <= margin:
                 self.mismatch = False
                 self._set(FLOW_MISMATCH[self.tank], False, "")
             return False
         ref = self.jump_ref_m
         if ref is None:
-            if abs(off) <= margin:
+            if -margin <= off <= margin:
                 if learn:
                     self.trend_m += TREND_GAIN * off
                 return False
@@ -78,7 +80,7 @@ class JumpCheck:
             return True
         step = physics - best_m  # what the physics moved the tank by this period
         off_ref = level - (ref + step + self.trend_m)
-        if abs(off) <= margin:  # a one-cycle glitch
+        if -margin <= off <= margin:  # a one-cycle glitch
             self.jump_ref_m = None
             return False
         if abs(off_ref) > margin and (off_ref > 0) == (off > 0):  # drifting on: a flow, not a sensor

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from qtsd.plant.physics import TankParameters, level_derivatives
+from qtsd.plant.physics import TankParameters, level_rates
 from qtsd.plant.signals import ChannelReading, convert_channels
 from qtsd.safety.channel import ChannelScreen
 from qtsd.safety.plausible import SetAlarm
@@ -30,39 +30,56 @@ class SensorScreen:
         self.restarted: tuple[bool, ...] = (False,) * 4  # this cycle trusts the channel again
         self.flows_m3s = None  # this cycle's applied flows when all were known, else None
         self._backs = tuple(c.back for c in self.channels)  # each channel's return check
+        self._stucks = tuple(c.stuck for c in self.channels)  # each channel's stuck check
+        # Per channel, as the last screen left them: its raw reading changed (a run of equal ones starts),
+        # and found stuck. Before any screen: no reading yet, so none repeats and none is stuck.
+        self.run_start: tuple[bool, ...] = (True,) * 4
+        self.stuck_now: tuple[bool, ...] = (False,) * 4
 
     def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s,
-               resolution_v: float | None = None) -> list[float]:
-        """The levels the estimator may use this cycle: NaN for a channel that is not a measurement."""
+               resolution_v: float | None = None) -> tuple[float, ...]:
+        """The levels the estimator may use this cycle: NaN for a channel that is not a measurement.
+
+        Written out for the two pumps and the four channels, not as loops, any() and all(): this runs every
+        cycle, and a Python call costs as much as the arithmetic."""
         dt = t_s - self.best_t_s
         if self.best_m is not None and dt > self.max_check_s:
             # A late cycle (an overrun, a stalled machine): one Euler step over that long is no
             # prediction. Start the check afresh from this reading instead of calling it a jump.
             self.best_m = None
-        best = self.best_m
-        flows_known = applied_flows_m3s is not None and all(map(math.isfinite, applied_flows_m3s))
+        if dt < 0.0:
+            dt = 0.0
+        best, inf = self.best_m, math.inf
+        flows_known = False
+        if applied_flows_m3s is not None:
+            q_a, q_b = applied_flows_m3s
+            flows_known = -inf < q_a < inf and -inf < q_b < inf
         self.flows_m3s = flows = applied_flows_m3s if flows_known else None
         predicted = None
         if best is not None and flows_known:
-            # One Euler step of eq. (1): within a few tenths of a mm of RK4 over a period, and
-            # bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
-            dt = max(dt, 0.0)
+            # One Euler step of eq. (1), within 0 and the top: within a few tenths of a mm of RK4 over a
+            # period, and bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
             top = self.tanks.tank_height_m
-            rates = level_derivatives(best, applied_flows_m3s, self.tanks)
-            predicted = [min(max(h + r * dt, 0.0), top) for h, r in zip(best, rates)]
-        channels = self.channels
-        same = [raw_v[i] == channels[i].stuck.last_raw_v for i in range(4)]
-        step_m = self.resolution_m(raw_v, reading, resolution_v) if any(same) else None
-        refs = self.return_levels() if self.any_lost() else None
-        ctx = (t_s, best, flows, max(dt, 0.0), step_m, predicted, refs)
-        out, restarted = [], []
+            rates = level_rates(applied_flows_m3s, self.tanks)(*best)
+            predicted = [0.0 if (h := b + r * dt) < 0.0 else top if h > top else h for b, r in zip(best, rates)]
+        s1, s2, s3, s4 = self._stucks
+        same = (raw_v[0] == s1.last_raw_v, raw_v[1] == s2.last_raw_v, raw_v[2] == s3.last_raw_v,
+                raw_v[3] == s4.last_raw_v)
+        step_m = self.resolution_m(raw_v, reading, resolution_v) if same[0] or same[1] or same[2] or same[3] else None
+        b1, b2, b3, b4 = self._backs
+        refs = self.return_levels() if b1.lost or b2.lost or b3.lost or b4.lost else None
+        ctx = (t_s, best, flows, dt, step_m, predicted, refs)
         status, levels, currents = reading.status, reading.levels_m, reading.currents_a
-        for i, channel in enumerate(channels):
-            level, trusted = channel.screen(t_s, raw_v[i], same[i], status[i], levels[i], currents[i], ctx)
-            out.append(level)
-            restarted.append(trusted)
-        self.restarted = tuple(restarted)
-        return out
+        c1, c2, c3, c4 = self.channels
+        h1, back1 = c1.screen(t_s, raw_v[0], same[0], status[0], levels[0], currents[0], ctx)
+        h2, back2 = c2.screen(t_s, raw_v[1], same[1], status[1], levels[1], currents[1], ctx)
+        h3, back3 = c3.screen(t_s, raw_v[2], same[2], status[2], levels[2], currents[2], ctx)
+        h4, back4 = c4.screen(t_s, raw_v[3], same[3], status[3], levels[3], currents[3], ctx)
+        self.restarted = (back1, back2, back3, back4)
+        # a reading that differs from the last starts a run of equal ones (StuckCheck.repeats is 0)
+        self.run_start = (not same[0], not same[1], not same[2], not same[3])
+        self.stuck_now = (s1.stuck, s2.stuck, s3.stuck, s4.stuck)
+        return (h1, h2, h3, h4)
 
     def return_levels(self) -> list[float]:
         """The levels a returning channel's check predicts from: each returning channel's reading before,
@@ -82,17 +99,10 @@ class SensorScreen:
     def settle(self, t_s: float, screened_m, estimate_m) -> list[float]:
         """Keep the levels for next cycle's checks and return them: the measurement where it was trusted,
         else a returning channel's reading (it beats the model's guess), else the estimate."""
-        best = [h if math.isfinite(h) else float(e) for h, e in zip(screened_m, estimate_m)]
-        if self.any_lost():
-            best = [back.ref_m if back.lost and math.isfinite(back.ref_m) else b for back, b in zip(self._backs, best)]
+        inf = math.inf
+        best = [h if -inf < h < inf else float(e) for h, e in zip(screened_m, estimate_m)]
+        backs = self._backs
+        if backs[0].lost or backs[1].lost or backs[2].lost or backs[3].lost:  # a channel on its way back after a loss
+            best = [back.ref_m if back.lost and math.isfinite(back.ref_m) else h for back, h in zip(backs, best)]
         self.best_m, self.best_t_s = best, t_s
         return best
-
-    def any_lost(self) -> bool:
-        """A channel is on its way back after a loss (written out: this runs twice a cycle)."""
-        b = self._backs
-        return b[0].lost or b[1].lost or b[2].lost or b[3].lost
-
-    def stuck(self) -> list[bool]:
-        """Per channel: found stuck (its readings since its run of equal readings began are retracted)."""
-        return [c.stuck.stuck for c in self.channels]

@@ -38,7 +38,7 @@ class StuckCheck:
         # While the raw reading repeats: where eq. (1) says the level went since it last changed (a window
         # of stuck_cycles values), the levels and rate it started from, the rate the readings showed before,
         # and the cycles with a prediction.
-        self._path: deque[float] = deque([0.0], maxlen=stuck_cycles)
+        self._path: deque[float] | None = deque([0.0], maxlen=stuck_cycles)  # None: 0.0 alone, made when needed
         self._frozen_ref: tuple[list[float], float] | None = None
         self._ramp_m = 0.0
         self._predicted_cycles = 0
@@ -50,18 +50,26 @@ class StuckCheck:
         eq. (1) says the tank moved over the unchanged readings (m). ``best_m``: the last good levels of
         every tank (None: none); ``flows_m3s``: the applied flows (None: unknown); ``step_m``: each
         channel's level step of one input step (None when no reading repeated)."""
-        self.repeats = self.repeats + 1 if same else 0
         self.last_raw_v = raw_v
-        moved_m = self._moved(same, level_m, best_m, flows_m3s, dt_s, step_m)
         if not same:
+            # The reading changed (most cycles, on a noisy transmitter): a new run of equal readings, over
+            # which nothing has moved yet. The rate the readings showed before it, for a freeze in mid-ramp.
+            self.repeats = 0
             self.stuck = False
-        elif not failed and self.repeats + 1 >= self.stuck_cycles:
+            hist = self.history
+            self._ramp_m = (level_m - hist[0]) / len(hist) if hist and -math.inf < level_m < math.inf else 0.0
+            self._frozen_ref, self._predicted_cycles = None, 0
+            self._path = None  # starts again at 0.0 when the reading next repeats
+            return 0.0
+        self.repeats += 1
+        moved_m = self._moved(level_m, best_m, flows_m3s, dt_s, step_m)
+        if not failed and self.repeats + 1 >= self.stuck_cycles:
             # Stuck only if the physics says it should have moved (or it cannot say: no prediction).
             limit_m = STUCK_STEPS * step_m[self.channel]
             self.stuck = self.stuck or moved_m > limit_m or self._predicted_cycles == 0
         return moved_m
 
-    def _moved(self, same: bool, level: float, best, flows_m3s, dt: float, step_m) -> float:
+    def _moved(self, level: float, best, flows_m3s, dt: float, step_m) -> float:
         """How far eq. (1) says the tank moved over the last ``stuck_cycles`` cycles of an unchanged reading.
 
         Not from the model's absolute rate, which carries the model's mismatch (a tank at a true
@@ -73,13 +81,8 @@ class StuckCheck:
         readings showed over the cycles before the freeze is added (a freeze in mid-ramp).
         """
         i, path = self.channel, self._path
-        if not same:
-            path.clear()
-            path.append(0.0)
-            hist = self.history
-            self._ramp_m = (level - hist[0]) / len(hist) if hist and math.isfinite(level) else 0.0
-            self._frozen_ref, self._predicted_cycles = None, 0
-            return 0.0
+        if path is None:  # the first repeat of a new reading: the path from 0.0
+            path = self._path = deque((0.0,), maxlen=self.stuck_cycles)
         partner = PARTNER[i]
         if flows_m3s is None or best is None or not math.isfinite(level) or not math.isfinite(best[partner]):
             return max(path) - min(path)  # no prediction this cycle
