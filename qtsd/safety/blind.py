@@ -38,11 +38,12 @@ trusted level at all is taken as full.
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple, cast
+from typing import Any, NamedTuple
 
 PAIRS = ((0, 1), (2, 3))  # (upper, lower): T1 drains into T2, T3 into T4
 PARTNER = (1, 0, 3, 2)
 UPPER = (True, False, True, False)
+TANK_INDICES = (0, 1, 2, 3)  # a loop over the tanks without range()'s call
 
 
 def tank_inflows_m3s(flows_m3s, gamma_a: float, gamma_b: float) -> tuple[float, float, float, float]:
@@ -64,12 +65,19 @@ class Anchor(NamedTuple):
     above_max_m: float = 0.0
 
 
+# Anchor(level_m, inflow_m3, partner_m, above_max_m) as the NamedTuple's own __new__ makes it (tuple.__new__
+# of the class and the four fields, all given), without the Python call around it: four are made every cycle.
+new_anchor = tuple.__new__
+
+
 class BlindLevels:
     """Upper bounds on the true levels of the tanks that are not measured; pure, no clock."""
 
     def __init__(self, areas_m2, gamma_a: float, gamma_b: float, top_m: float):
         self.areas_m2 = tuple(areas_m2)
         self.gamma_a, self.gamma_b, self.top_m = gamma_a, gamma_b, top_m
+        # each tank's share of its pump (eq. (1)), once: the same floats tank_inflows_m3s computes
+        self._split = (1.0 - gamma_a, gamma_b, 1.0 - gamma_b, gamma_a)
         self.bound_m: list[float | None] = [None] * 4  # None: measured this cycle
         self.since_s: list[float | None] = [None] * 4  # when each tank's bound started
         self._inflow_m3 = [0.0] * 4  # cumulative direct inflow of each tank
@@ -82,22 +90,33 @@ class BlindLevels:
         self._t_s: float | None = None
 
     def update(self, t_s: float, fed_m, run_start, retract, flows_m3s) -> None:
-        """One cycle. ``fed_m``: the levels fed to the estimator (NaN: not measured); ``run_start[i]``:
+        """One cycle. ``fed_m``: the levels (floats) fed to the estimator (NaN: not measured); ``run_start[i]``:
         channel i's raw reading changed this cycle; ``retract[i]``: channel i is stuck, so its readings
         since its run started are not trusted; ``flows_m3s``: the pump flows (upper bounds) since the
-        last cycle."""
-        dt = 0.0 if self._t_s is None else max(t_s - self._t_s, 0.0)
+        last cycle. Written out for the four tanks where it runs every cycle (a call costs as much as the
+        arithmetic)."""
+        dt = 0.0 if self._t_s is None else t_s - self._t_s
+        if dt < 0.0:  # max(dt, 0.0)
+            dt = 0.0
         self._t_s = t_s
-        inflow = tank_inflows_m3s(flows_m3s, self.gamma_a, self.gamma_b)
-        for i in range(4):
-            self._inflow_m3[i] += inflow[i] * dt
+        s1, s2, s3, s4 = self._split
+        q_a, q_b = flows_m3s
+        inflow = (s1 * q_a, s2 * q_b, s3 * q_b, s4 * q_a)  # tank_inflows_m3s
+        m3 = self._inflow_m3
+        m3[0] += inflow[0] * dt
+        m3[1] += inflow[1] * dt
+        m3[2] += inflow[2] * dt
+        m3[3] += inflow[3] * dt
+        prev_known: list[Any] = self._known_m
+        h1, h2, h3, h4 = fed_m
+        inf = math.inf
+        if (-inf < h1 < inf and -inf < h2 < inf and -inf < h3 < inf and -inf < h4 < inf
+                and not (retract[0] or retract[1] or retract[2] or retract[3])):
+            self._all_measured([h1, h2, h3, h4], prev_known, inflow, dt, run_start)  # most cycles: no bound
+            return
         # None where not measured. Typed Any: each clause below reads a tank's bound only where it is blind
         # and its level only where it is measured, which the types cannot say.
-        known: list[Any] = [float(h) if math.isfinite(h) and not retract[i] else None for i, h in enumerate(fed_m)]
-        prev_known: list[Any] = self._known_m
-        if None not in known:  # every tank measured (most cycles): no bound to form
-            self._all_measured(cast(list[float], known), prev_known, inflow, dt, run_start)
-            return
+        known: list[Any] = [h if -inf < h < inf and not retract[i] else None for i, h in enumerate(fed_m)]
         for i in range(4):
             if retract[i] and self._run_anchor[i] is not None:
                 self._anchor[i] = self._run_anchor[i]
@@ -139,27 +158,30 @@ class BlindLevels:
         """Each anchor carries on the highest level its partner reached; a measured tank gets a new one."""
         m3 = self._inflow_m3
         inflow_m3 = (m3[0], m3[1], m3[2], m3[3])
-        for i in range(4):
+        anchor, run_anchor, since_s = self._anchor, self._run_anchor, self.since_s
+        for i in TANK_INDICES:
             # keep the highest level the partner reached: for an upper tank, the back-flow clause; for a
             # lower one, the height the tank above can raise it to
-            seen = level_now[PARTNER[i]]
+            seen, level = level_now[PARTNER[i]], known[i]
+            if level is not None and run_start[i]:  # a new anchor, which starts its run too: nothing to carry
+                anchor[i] = run_anchor[i] = new_anchor(Anchor, (level, inflow_m3, seen, seen))
+                since_s[i] = None
+                continue
             # a measured tank's anchor is made anew below: only its run's anchor is carried on
-            for anchors in (self._run_anchor,) if known[i] is not None else (self._anchor, self._run_anchor):
+            for anchors in (run_anchor,) if level is not None else (anchor, run_anchor):
                 a = anchors[i]
                 if a is None:
                     continue
                 if UPPER[i]:
                     if seen > a.partner_m:
-                        anchors[i] = a._replace(partner_m=seen)
+                        anchors[i] = Anchor(a.level_m, a.inflow_m3, seen, a.above_max_m)
                 elif seen > a.above_max_m:
-                    anchors[i] = a._replace(above_max_m=seen)
-            if known[i] is not None:
-                self._anchor[i] = Anchor(known[i], inflow_m3, seen, seen)
-                if run_start[i]:
-                    self._run_anchor[i] = self._anchor[i]
-                self.since_s[i] = None
-            elif self.since_s[i] is None:
-                self.since_s[i] = t_s
+                    anchors[i] = Anchor(a.level_m, a.inflow_m3, a.partner_m, seen)
+            if level is not None:
+                anchor[i] = new_anchor(Anchor, (level, inflow_m3, seen, seen))
+                since_s[i] = None
+            elif since_s[i] is None:
+                since_s[i] = t_s
 
     def _bound_from_anchor(self, i: int, known, bound) -> float:
         a = self._anchor[i]
