@@ -27,10 +27,12 @@ class OutputClamp:
         return min(max(q, self.flow_min_m3s), self.flow_max_m3s)
 
     def clamped(self, flows_m3s) -> list[float]:
-        """Both pumps' commands, each clamped as ``clamp`` does (written out: this runs every cycle)."""
-        lo, hi, safe = self.flow_min_m3s, self.flow_max_m3s, self.safe_flows_m3s
-        return [safe[j] if not -math.inf < q < math.inf else 0.0 if q == 0.0 else min(max(q, lo), hi)
-                for j, q in enumerate(flows_m3s)]
+        """Both pumps' commands, each clamped as ``clamp`` does. Written out for the two pumps, min() and max()
+        as the comparisons they make (the same value, the same object): this runs every cycle."""
+        lo, hi, safe, inf = self.flow_min_m3s, self.flow_max_m3s, self.safe_flows_m3s, math.inf
+        q_a, q_b = flows_m3s
+        return [safe[0] if not -inf < q_a < inf else 0.0 if q_a == 0.0 else lo if lo > q_a else hi if hi < q_a else q_a,
+                safe[1] if not -inf < q_b < inf else 0.0 if q_b == 0.0 else lo if lo > q_b else hi if hi < q_b else q_b]
 
     def safe(self) -> list[float]:
         """The whole plant's safe state: each pump's safe flow."""

@@ -22,6 +22,7 @@ from qtsd.safety.keys import BLIND, HIGH, HIGH_HIGH, LOW, PUMPS, TANKS, TRIP_BLI
 from qtsd.safety.plausible import SetAlarm
 
 HIGH_KEYS, LOW_KEYS, BLIND_KEYS, TRIP_BLIND_KEYS = HIGH, LOW, BLIND, TRIP_BLIND  # the names layer.py exports
+TANK_INDICES = (0, 1, 2, 3)  # a loop over the tanks without range()'s call
 
 
 def feeding_pumps(gamma_a: float, gamma_b: float) -> tuple[tuple[int, ...], ...]:
@@ -52,6 +53,13 @@ class Trips:
         self.blind: set[int] = set()  # those of them that are blind interlocks (release by themselves)
         self._set, self._events = set_alarm, events
         self._active = active  # the register's active alarms: one off that was off needs no call
+        # Per tank, from the configuration alone (frozen): its name, the high alarm and where it clears
+        # (its level minus the deadband), the low alarm and where it clears, the trip level and the level
+        # a blind interlock releases below. Each the same float the rules give, computed once.
+        s = rules
+        self._levels = tuple((TANKS[i], s.high_alarm_m[i], s.high_alarm_m[i] - s.alarm_deadband_m, s.low_alarm_m[i],
+                              s.low_alarm_m[i] + s.alarm_deadband_m, s.trip_level_m[i],
+                              s.trip_level_m[i] - s.trip_deadband_m) for i in range(4))
 
     def _pumps(self, i: int) -> str:
         return ", ".join(PUMPS[j] for j in self.feeders[i])
@@ -61,25 +69,28 @@ class Trips:
 
     def judge(self, levels_m, is_measured: Callable[[int], bool], alarms: dict) -> None:
         """The level alarms and trips on this cycle's levels (NaN: unknown, judged on nothing).
-        ``is_measured(i)``: tank i's level is a trusted measurement, not an estimate; ``alarms``: the
-        active alarms (the hysteresis needs to know which are on)."""
-        s = self.rules
+        ``is_measured(i)``: tank i's level is a trusted measurement, not an estimate (asked only of a tank
+        at its trip level or under a blind interlock: it decides nothing else); ``alarms``: the active
+        alarms (the hysteresis needs to know which are on)."""
+        tripped, blind, inf = self.tripped, self.blind, math.inf
         for i, h in enumerate(levels_m):
-            if not math.isfinite(h):
+            if not -inf < h < inf:  # isfinite, without a call
                 continue
-            t, hi, lo = TANKS[i], s.high_alarm_m[i], s.low_alarm_m[i]
+            t, hi, hi_off, lo, lo_off, trip, release = self._levels[i]
             hi_key, lo_key = HIGH_KEYS[i], LOW_KEYS[i]
             hi_on, lo_on = hi_key in alarms, lo_key in alarms
-            high = h >= hi or (hi_on and h > hi - s.alarm_deadband_m)
+            high = h >= hi or (hi_on and h > hi_off)
             if high or hi_on:  # off and was off: nothing to tell the register
                 self._set(hi_key, high, lambda: f"{t} at {h:.4f} m, high alarm {hi} m")
-            low = h <= lo or (lo_on and h < lo + s.alarm_deadband_m)
+            low = h <= lo or (lo_on and h < lo_off)
             if low or lo_on:
                 self._set(lo_key, low, lambda: f"{t} at {h:.4f} m, low alarm {lo} m")
+            if h < trip and i not in blind:
+                continue  # below its trip level and no blind interlock to release: nothing to judge
             measured = is_measured(i)
-            if h >= s.trip_level_m[i] and (i not in self.tripped or (measured and i in self.blind)):
+            if h >= trip and (i not in tripped or (measured and i in blind)):
                 self._trip(i, h, measured)
-            elif i in self.blind and measured and h < self._release_level_m(i):
+            elif i in blind and measured and h < release:
                 self._release(i, h)
 
     def _trip(self, i: int, h: float, measured: bool) -> None:
@@ -119,7 +130,7 @@ class Trips:
         changed in place; ``blind:Tn`` says each blind tank's bound and budget."""
         bounds, s = blind.bound_m, self.rules
         budget: list[float | None] = [None] * 4
-        tripped = True
+        tripped = bounds != [None] * 4  # every tank measured (most cycles): no budget to spend
         while tripped:  # a trip stops pumps, which only slows the other tanks: repeat until none trips
             tripped = False
             for i in range(4):
@@ -142,7 +153,7 @@ class Trips:
                                              f"trip level {s.trip_level_m[i]} m: pump(s) {self._pumps(i)} stopped "
                                              f"until it is measured again below {self._release_level_m(i):.4f} m"))
         active = self._active
-        for i in range(4):
+        for i in TANK_INDICES:
             b, left = bounds[i], budget[i]
             if b is None and BLIND_KEYS[i] not in active:
                 continue
@@ -155,7 +166,7 @@ class Trips:
     def blind_alarms(self) -> None:
         """``trip_blind:Tn`` stands while tank n's blind interlock does."""
         blind, active = self.blind, self._active
-        for i in range(4):
+        for i in TANK_INDICES:
             if i not in blind and TRIP_BLIND_KEYS[i] not in active:
                 continue
             self._set(TRIP_BLIND_KEYS[i], i in blind,
@@ -164,6 +175,8 @@ class Trips:
 
     def names(self) -> list[str]:
         """The latched trips, as the log and the status reply name them."""
+        if not self.tripped:  # most cycles
+            return []
         return [TRIP_BLIND[i] if i in self.blind else HIGH_HIGH[i] for i in sorted(self.tripped)]
 
     def reset(self, tank: str | None, levels_m) -> str:
