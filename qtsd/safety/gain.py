@@ -204,6 +204,9 @@ class GainSignCheck:
         A1, A2, A3, A4 = tanks.tank_areas_m2
         self._model_sign = math.copysign(1.0, self.model_det)
         self._floor_m3 = RESIDUAL_FLOOR_M * math.sqrt(A1 * A1 + A2 * A2 + A3 * A3 + A4 * A4)
+        # The fit's constants, once: the residual's floor squared, and its degrees of freedom (3 regressors and z0)
+        self._floor2_m6 = self._floor_m3 ** 2
+        self._dof = max(self.window - 4, 1)
         self.last: tuple[float, float, float, float] | None = None  # gamma_a, gamma_b, det, t of the last fit
         self._balances = PairBalances(tanks)
         self._moments = WindowMoments(self.window)
@@ -239,7 +242,9 @@ class GainSignCheck:
         """The centred normal equations C theta = c (C of Q1, Q2, S; c against Z), by Cholesky, written
         out for 3 x 3: numpy's calls would cost more than the arithmetic."""
         (a00, a01, a02, b0), (_, a11, a12, b1), (_, _, a22, b2), (_, _, _, zz) = self._moments.co
-        a22 += _RIDGE * max(a00, a11, 1e-300)
+        # max() written out as the comparisons it makes (the first of the largest; NaN stays NaN)
+        largest = a11 if a11 > a00 else a00
+        a22 += _RIDGE * (1e-300 if 1e-300 > largest else largest)
         if a00 <= 0.0:
             return _NO_VERDICT
         l00 = math.sqrt(a00)
@@ -260,11 +265,14 @@ class GainSignCheck:
         beta = (y1 - l21 * kappa) / l11
         alpha = (y0 - l10 * beta - l20 * kappa) / l00
         rss = zz - (y0 * y0 + y1 * y1 + y2 * y2)  # z'z - c' C^-1 c
-        s2 = max(rss / max(self.window - 4, 1), self._floor_m3 ** 2)  # 3 regressors and z0
+        s2 = rss / self._dof
+        if self._floor2_m6 > s2:  # max(s2, the floor's), as max() takes them
+            s2 = self._floor2_m6
         u0 = 1.0 / l00  # var(alpha - beta) = s2 |L^-1 v|^2, v = (1, -1, 0)
         u1 = (-1.0 - l10 * u0) / l11
         u2 = (-l20 * u0 - l21 * u1) / l22
-        se = math.sqrt(max(s2 * (u0 * u0 + u1 * u1 + u2 * u2), 1e-300))
+        var = s2 * (u0 * u0 + u1 * u1 + u2 * u2)
+        se = math.sqrt(1e-300 if 1e-300 > var else var)
         return (1.0 - alpha) / 2.0, (1.0 + beta) / 2.0, (alpha - beta) / 2.0, (alpha - beta) / se
 
 

@@ -66,10 +66,15 @@ class SteadyStates:
         self._n += 1
         self._st += t
         self._stt += t * t
-        for i in range(4):
-            h = levels_m[i]
-            self._sh[i] += h
-            self._sth[i] += t * h
+        sh, sth = self._sh, self._sth  # written out for the four tanks: the loop cost more than the sums
+        sh[0] += h1
+        sh[1] += h2
+        sh[2] += h3
+        sh[3] += h4
+        sth[0] += t * h1
+        sth[1] += t * h2
+        sth[2] += t * h3
+        sth[3] += t * h4
         self._sq[0] += q1
         self._sq[1] += q2
         if t >= STEADY_WINDOW_S - 1e-9:
