@@ -56,6 +56,7 @@ are kept as samples come and go; every window they are formed afresh from the st
 from __future__ import annotations
 
 import math
+from itertools import chain
 
 import numpy as np
 
@@ -186,7 +187,9 @@ class WindowMoments:
             self._ring.append(x)
         self.n = n + 1
         if self.n % w == 0:  # once a window, the sums afresh from the samples: no rounding builds up
-            samples = np.array(self._ring)
+            # the window's samples as one array, from a flat iterator: the same array as np.array(self._ring),
+            # at half its cost (np.array looks at each of the 75 tuples for its shape and type)
+            samples = np.fromiter(chain.from_iterable(self._ring), np.float64, count=4 * w).reshape(w, 4)
             mean_now = samples.mean(axis=0)
             centred = samples - mean_now
             self.mean = mean_now.tolist()

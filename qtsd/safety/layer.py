@@ -77,6 +77,7 @@ from qtsd.safety.validity import ModelValidity
 # The names this module has always given (qtsd.runtime, qtsd.service and the tests import them here).
 __all__ = ["AlarmKey", "CHANNELS", "Decision", "HIGH_KEYS", "JUMP_HOLD_CYCLES", "LOW_KEYS", "PUMPS", "RETURN_CHECK_CYCLES",
            "SENSOR_KEYS", "STUCK_STEPS", "SafetyLayer", "TANKS", "TREND_GAIN", "feeding_pumps"]
+ALL_MEASURED = [None] * 4  # the blind bounds when every tank is measured (BlindLevels.bound_m); never changed
 NOT_ANY = (False,) * 4  # per channel: after a failed read, no reading changed and none is retracted
 SENSOR_KEYS = {"failed": SENSOR_FAILED, "out_of_range": SENSOR_OUT_OF_RANGE, "stuck": SENSOR_STUCK,
                "implausible": SENSOR_IMPLAUSIBLE}
@@ -299,10 +300,14 @@ class SafetyLayer(_PartNames):
             flows = self._outputs.clamped(requested_m3s)
         if trips.tripped:
             trips.stop_fed(flows)
-        if self._tracking:
+        # No alarm on and every tank measured (most cycles): no budget to spend, no blind alarm to raise or
+        # clear, nothing to sort; each call would find nothing to do.
+        if self._tracking and (active or self.blind.bound_m != ALL_MEASURED):
             trips.spend_blind_budget(flows, self.blind)
-        trips.blind_alarms()
-        return Decision((flows[0], flows[1]), mode, sorted(active), trips.names(), self.take_events())
+        if active or trips.blind:
+            trips.blind_alarms()
+        return Decision((flows[0], flows[1]), mode, sorted(active) if active else [], trips.names(),
+                        self.take_events() if self._pending else [])
 
     def _is_measured(self, i: int) -> bool:
         """Tank i's level this cycle is a trusted measurement (fed to the estimator). Before any
