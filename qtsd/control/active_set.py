@@ -99,6 +99,15 @@ class ActiveSetQp:
             return self._z_free.copy()
         return self._z_free + self._AH_inv.take(cert.working, axis=0).T @ cert.lam
 
+    def _dual_direction(self, working: list, p: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per unit of row p's multiplier: how far W's multipliers fall (e = S_WW^-1 S_Wp, d lam_W = -e)
+        and how every row's gap moves; None when S_WW is not positive definite."""
+        rows = self._S.take(working, axis=0)  # S is symmetric: these rows are also its columns W
+        _, e, info = dposv(rows.take(working, axis=1), rows[:, p], lower=True)
+        if info != 0:
+            return None
+        return e, self._S[p] - e @ rows
+
     def dual_solve(self, start: "Certified | np.ndarray", max_steps: int = 0) -> Certified | None:
         """The QP's optimum by the dual active-set method, warm-started from ``start`` (a working set, or
         certify()'s outcome for one); None when it does not end within ``max_steps`` (0: DUAL_STEPS).
@@ -131,15 +140,10 @@ class ActiveSetQp:
                 steps += 1
                 if steps > limit:
                     return None
-                if working:
-                    rows = S.take(working, axis=0)  # S is symmetric: these rows are also its columns W
-                    # e = S_WW^-1 S_Wp: per unit of lam_p, W's multipliers fall by e (d lam_W = -e)
-                    _, e, info = dposv(rows.take(working, axis=1), rows[:, p], lower=True)
-                    if info != 0:
-                        return None
-                    d_gap = S[p] - e @ rows
-                else:
-                    e, d_gap = lam, S[p]
+                step = self._dual_direction(working, p) if working else (lam, S[p])
+                if step is None:
+                    return None
+                e, d_gap = step
                 full = -gap[p] / d_gap[p] if d_gap[p] > 1e-12 * S[p, p] else math.inf
                 falling = (e > 0.0).nonzero()[0]
                 partial, leaving = math.inf, -1
