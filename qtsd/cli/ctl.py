@@ -11,11 +11,13 @@ from qtsd.errors import QtsdError
 from qtsd.mode import OPERATOR_MODES
 from qtsd.service.control_socket import request
 
+# as qtsd.runtime.commands.MODEL_ACTIONS (the client does not import the runtime: numpy, pydantic)
+MODEL_ACTIONS = ("status", "freeze", "resume", "adopt", "revert")
 DEFAULT_SOCKET = DEFAULT_SOCKET_PATH  # the daemon's default (ServiceSection takes it from there too)
 
 
 def add_ctl_parser(sub, func) -> None:
-    c = sub.add_parser("ctl", help="talk to a running daemon: status, setpoint, mode, reset, ack, experiment")
+    c = sub.add_parser("ctl", help="talk to a running daemon: status, setpoint, mode, reset, ack, experiment, model")
     c.add_argument("--socket", help=f"control socket (default: $QTSD_SOCKET or {DEFAULT_SOCKET})")
     c.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
     ops = c.add_subparsers(dest="op", required=True)
@@ -36,6 +38,10 @@ def add_ctl_parser(sub, func) -> None:
     e.add_argument("name", help="what the experiment is, e.g. drain-T2-T4 or gamma-steps (recorded in the log)")
     e.add_argument("--step", action="append", nargs=3, type=float, required=True, metavar=("A_M3S", "B_M3S", "HOLD_S"),
                    help="one step: pump flows and how long to hold them; repeat for more steps")
+    md = ops.add_parser("model", help="model.adaptation: status | freeze | resume | adopt | revert")
+    md.add_argument("action", choices=MODEL_ACTIONS,
+                    help="status: the split in use, the estimate, its advice; freeze/resume: automatic adoption "
+                         "stops/starts again; adopt: the confident estimate now; revert: the configured split")
     c.set_defaults(func=func)
 
 
@@ -53,6 +59,8 @@ def build_request(args) -> dict:
         return {"cmd": "reset", **({"tank": args.tank} if args.tank else {})}
     if args.op == "ack":
         return {"cmd": "ack", **({"alarm": args.alarm} if args.alarm != "all" else {})}
+    if args.op == "model":
+        return {"cmd": "model", "action": args.action}
     return {"cmd": "experiment", "name": args.name,
             "steps": [{"flows_m3s": [a, b], "hold_s": h} for a, b, h in args.step]}
 
@@ -93,6 +101,26 @@ def format_status(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _split(pair) -> str:
+    return "--" if not pair else f"gamma_a {pair[0]:.3f}, gamma_b {pair[1]:.3f}"
+
+
+def format_model(s: dict) -> str:
+    """A model reply: what the command did (if anything), then the adaptation as it stands."""
+    lines = [f"ok: {s['done']}"] if s.get("done") else []
+    adopting = "frozen by the operator (qtsd ctl model resume)" if s["frozen"] else (
+        "adopting" if s["adaptation"] == "adopt" else "advising only")
+    lines.append(f"model.adaptation {s['adaptation']}: {adopting}")
+    lines.append(f"  model in use   {_split(s['model_gamma'])} (configured: {_split(s['configured_gamma'])})")
+    est, hw = s.get("estimate"), s.get("half_width")
+    lines.append("  estimate       " + ("no informative window yet" if not est else
+                                      f"gamma_a {est[0]:.3f} +- {hw[0]:.3f}, gamma_b {est[1]:.3f} +- {hw[1]:.3f} (95 %)"))
+    lines.append(f"  advice         {s['advice']}: {s['advice_sentence']}")
+    if s["adaptation"] == "adopt" and not s["frozen"] and s.get("period_left_s"):
+        lines.append(f"  next adoption  not before {s['period_left_s']:.0f} s from now (model.adaptation_period_s)")
+    return "\n".join(lines)
+
+
 STATE_WORDS = {"active_unacknowledged": "ACTIVE, UNACKNOWLEDGED", "cleared_unacknowledged": "CLEARED, UNACKNOWLEDGED",
                "active_acknowledged": "active, acknowledged"}
 
@@ -125,6 +153,8 @@ def run_ctl(args) -> int:
         print(json.dumps(reply, indent=2))
     elif reply["ok"] and args.op == "status":
         print(format_status(reply))
+    elif reply["ok"] and args.op == "model":
+        print(format_model(reply))
     elif reply["ok"] and args.op == "ack":
         print("acknowledged: " + ", ".join(reply["acknowledged"]) if reply["acknowledged"] else f"ok: {reply.get('note')}")
     elif reply["ok"]:

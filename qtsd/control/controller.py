@@ -507,6 +507,92 @@ class OffsetFreeMpc:
         else:
             self._announce(advice)
 
+    # -- the operator's hands on model.adaptation (qtsd ctl model; qtsd.runtime.operator) ---------------
+    # Each raises ValueError with the refusal's sentence and changes nothing then. The model changes
+    # through _adopt_owed, the automatic adoption's bumpless switch; freezing clears _adopting, the one
+    # flag automatic adoption reads, so the estimator still fits and advises.
+    _frozen = False  # the operator froze automatic adoption (qtsd ctl model freeze, or revert)
+
+    def adaptation_status(self) -> dict:
+        """model.adaptation as it stands: the split in use and the configured one, frozen or not, the
+        standing estimate, the advice, and how long until an automatic adoption may come again."""
+        self._adaptation_on("status")
+        cfg, standing = self.config.model, self._split.standing
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
+        left_s = self.config.model.adaptation_period_s - (self._sample_t_s() - self._last_adoption_t_s)
+        return {"adaptation": cfg.adaptation, "frozen": self._frozen,
+                "model_gamma": [self._tanks.gamma_a, self._tanks.gamma_b],
+                "configured_gamma": [cfg.gamma_a, cfg.gamma_b],
+                "estimate": None if standing is None else [standing.gamma_a, standing.gamma_b],
+                "half_width": None if standing is None else [standing.half_width_a, standing.half_width_b],
+                "advice": advice.verdict, "advice_sentence": advice.sentence,
+                "period_left_s": max(0.0, left_s)}
+
+    def freeze_adaptation(self, frozen: bool) -> str:
+        """Freeze (True) or resume (False) automatic adoption; the model in use stays. The sentence."""
+        self._adaptation_on("freeze" if frozen else "resume")
+        if self.config.model.adaptation != "adopt":
+            raise ValueError('model.adaptation is "advise": nothing is adopted automatically, so there is nothing '
+                             f"to {'freeze' if frozen else 'resume'} (qtsd ctl model adopt adopts the estimate)")
+        was, self._frozen = self._frozen, frozen
+        self._adopting = not frozen
+        split = f"gamma_a {self._tanks.gamma_a:.3f}, gamma_b {self._tanks.gamma_b:.3f}"
+        if was == frozen:
+            return f"already {'frozen' if frozen else 'adopting'}: the model keeps {split}"
+        if frozen:
+            return f"frozen: the model keeps {split}; the estimator runs on and advises, nothing is adopted"
+        return f"adopting again: the model ({split}) takes a confident estimate at most once per adaptation period"
+
+    def adopt_now(self) -> tuple[tuple[float, float], Advice]:
+        """The standing estimate adopted now, if it passes every rule automatic adoption checks but the
+        period: confident, inside the bounds, away from the model, the gain's sign kept. Returns the old
+        split and the advice adopted."""
+        self._adaptation_on("adopt")
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
+        if advice.verdict != "adopt":
+            raise ValueError(f"model adopt refused: {advice.sentence}")
+        return self._operator_switch(advice, "adopt", "adopted by the operator (qtsd ctl model adopt)")
+
+    def revert_model(self) -> tuple[tuple[float, float], Advice]:
+        """Back to the configured split, bumplessly; with "adopt", automatic adoption is frozen (else the
+        next fit would adopt the same estimate again). Returns the old split and the configured one."""
+        self._adaptation_on("revert")
+        cfg = self.config.model
+        if (self._tanks.gamma_a, self._tanks.gamma_b) == (cfg.gamma_a, cfg.gamma_b):
+            raise ValueError(f"model revert refused: nothing adopted, the model has the configured split "
+                             f"gamma_a {cfg.gamma_a:.3f}, gamma_b {cfg.gamma_b:.3f}")
+        configured = Advice("adopt", "the configured split", cfg.gamma_a, cfg.gamma_b, np.nan, np.nan)
+        old = self._operator_switch(configured, "revert", "reverted by the operator (qtsd ctl model revert) to the configured "
+                                                "split")
+        if cfg.adaptation == "adopt":
+            self._frozen, self._adopting = True, False
+        return old
+
+    def _adaptation_on(self, action: str) -> None:
+        if self._split is None:
+            raise ValueError(f'model {action} refused: model.adaptation is "off": nothing is estimated and the model '
+                             'keeps the configured split (set model.adaptation = "advise" or "adopt" and restart)')
+
+    def _sample_t_s(self) -> float:
+        """The time of the last sample the estimator was given, on its own count of periods."""
+        return (self._split_samples - 1) * self.config.controller.period_s
+
+    def _operator_switch(self, advice: Advice, action: str, said: str):
+        """The bumpless switch of an automatic adoption to ``advice``'s split; its note says who asked.
+        The adaptation period starts again from it."""
+        old, first = (self._tanks.gamma_a, self._tanks.gamma_b), len(self._adaptation_notes)
+        self._owed_adoption = advice
+        switched = self._adopt_owed()
+        note = self._adaptation_notes[first]  # _adopt_owed's first note: the adoption's, or why it failed
+        if not switched:
+            raise ValueError(f"model {action} failed: {note}")
+        self._adaptation_notes[first] = (f"{said}: the model's gamma_a {old[0]:.3f} -> {advice.gamma_a:.3f}, "
+                                         f"gamma_b {old[1]:.3f} -> {advice.gamma_b:.3f}"
+                                         + ("" if np.isnan(advice.half_width_a) else
+                                            f" (+- {advice.half_width_a:.3f}, +- {advice.half_width_b:.3f}, 95 %)"))
+        self._last_adoption_t_s = self._sample_t_s()
+        return old, advice
+
 
 def _advice_changed(before: Advice | None, now: Advice) -> bool:
     """Worth an event: another verdict, or an adoption proposed that moved beyond its own interval."""

@@ -71,6 +71,18 @@ class Experiment:
     steps: tuple[tuple[tuple[float, float], float], ...]
 
 
+@dataclass(frozen=True)
+class Model:
+    """``model``: the operator's hands on model.adaptation: status, freeze, resume, adopt or revert."""
+
+    action: str  # one of MODEL_ACTIONS
+
+
+# status: the split in use, the estimate and its advice; freeze / resume: automatic adoption stops /
+# starts again (the estimator runs on); adopt: the standing estimate now, if confident, within the bounds,
+# away from the model and of the gain's sign; revert: back to the configured split (and frozen)
+MODEL_ACTIONS = ("status", "freeze", "resume", "adopt", "revert")
+
 COMMANDS = {
     "status": (),
     "setpoint": ("h2_m", "h4_m"),
@@ -78,6 +90,7 @@ COMMANDS = {
     "reset": ("tank",),
     "ack": ("alarm",),
     "experiment": ("name", "steps"),
+    "model": ("action",),
 }
 
 
@@ -174,6 +187,8 @@ def parse(request: dict, config: Config):
             raise ValueError(f"ack: alarm must be an alarm's name (as qtsd ctl status lists it) or \"all\", "
                              f"got {shown(alarm)}")
         return Acknowledge(None if alarm in (None, "all") else alarm)
+    if cmd == "model":
+        return _model(request, config)
     name, steps = request.get("name"), request.get("steps")
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise ValueError(f"experiment: name {shown(name)} refused: {_name_fault(name)}; a name is {NAME_RULE}")
@@ -189,3 +204,18 @@ def parse(request: dict, config: Config):
             raise ValueError(f"experiment: step {n} hold_s must be in (0, {MAX_HOLD_S:g}] s, got {hold:g}")
         parsed.append((_pump_flows(step["flows_m3s"], config, f"step {n} flows_m3s"), hold))
     return Experiment(name, tuple(parsed))
+
+
+def _model(request: dict, config: Config) -> Model:
+    """A ``model`` request, refused when this daemon's controller estimates nothing."""
+    action = request.get("action")
+    if action not in MODEL_ACTIONS:
+        raise ValueError(f"model: action must be one of {', '.join(MODEL_ACTIONS)}, got {shown(action)}")
+    if config.controller.kind != "mpc":
+        raise ValueError(f"model {action} refused: controller.kind is {config.controller.kind!r}; the LQR estimates "
+                         "nothing and has no model to adapt")
+    if config.model.adaptation == "off":
+        raise ValueError(f'model {action} refused: model.adaptation is "off": nothing is estimated and the model keeps '
+                         f"the configured split gamma_a {config.model.gamma_a:g}, gamma_b {config.model.gamma_b:g} "
+                         '(set model.adaptation = "advise" or "adopt" and restart)')
+    return Model(action)

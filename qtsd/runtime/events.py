@@ -60,6 +60,15 @@ DATA_SCHEMA = {
         "setpoint_m": {"type": "object", "description": "setpoints of the controlled levels, m",
                        "properties": {k: NUM for k in SETPOINT}, "additionalProperties": False},
         "mode": STR,
+        # an operator's model command (qtsd ctl model): the action, and the split before and after it
+        # (adopt, revert) with the adopted estimate's 95 % half-widths (adopt)
+        "action": STR,
+        "gamma_a_before": NUM,
+        "gamma_b_before": NUM,
+        "gamma_a": NUM,
+        "gamma_b": NUM,
+        "half_width_a": NUM,
+        "half_width_b": NUM,
         # a stall of the loop (qtsd.runtime.runner): how long it was not running, that in plant
         # seconds at the speed, and how long the simulated plant waited for it (0: it ran on)
         "wall_s": NUM,
@@ -88,7 +97,8 @@ PAYLOADS: dict[str, tuple[str, ...]] = {
     "experiment_end": ("name", "why"),
     **SCENARIO_FIELDS,
     "faults_on": ("late_replies_s", "late_module", "over_range"),
-    "command": ("command", "setpoint_m", "mode", "flows_m3s", "tank", "alarm"),
+    "command": ("command", "setpoint_m", "mode", "flows_m3s", "tank", "alarm", "action", "gamma_a_before",
+                "gamma_b_before", "gamma_a", "gamma_b", "half_width_a", "half_width_b"),
     "stall": ("wall_s", "plant_s", "held_s"),
     **{kind: ("alarm", "alarm_state") for kind in ("alarm", "alarm_cleared", "alarm_acknowledged")},
     "stop": ("mode", "flows_m3s"),  # the daemon's stop: what it wrote to the pumps on the way out
@@ -128,6 +138,21 @@ def experiment_step(name: str, step: int, flows_m3s, hold_s: float) -> tuple[str
 def experiment_end(name: str, why: str) -> tuple[str, dict]:
     """(detail, data) of an experiment ending, and why."""
     return f"experiment {name} ended: {why}", {"name": name, "why": why}
+
+
+def model_command(action: str, said: str, before=None, after=None) -> tuple[str, dict]:
+    """(detail, data) of an accepted ``model`` command: ``said`` is the controller's sentence (freeze,
+    resume); ``before`` the split it left and ``after`` the adopted Advice (adopt, revert)."""
+    data: dict = {"command": "model", "action": action}
+    if after is None:
+        return f"model {action}: {said}", data
+    data.update(gamma_a_before=before[0], gamma_b_before=before[1], gamma_a=after.gamma_a, gamma_b=after.gamma_b)
+    interval = ""
+    if math.isfinite(after.half_width_a):
+        data.update(half_width_a=after.half_width_a, half_width_b=after.half_width_b)
+        interval = f" (+- {after.half_width_a:.3f}, +- {after.half_width_b:.3f}, 95 %)"
+    return (f"model {action}: the model's gamma_a {before[0]:.3f} -> {after.gamma_a:.3f}, gamma_b {before[1]:.3f} -> "
+            f"{after.gamma_b:.3f}{interval}" + (f"; {said}" if said else ""), data)
 
 
 def command(cmd) -> tuple[str, dict]:

@@ -1,4 +1,5 @@
-"""The operator's state machine: mode, setpoint, manual flows, experiments, trip resets and alarm acks.
+"""The operator's state machine: mode, setpoint, manual flows, experiments, trip resets, alarm acks and
+the model's adaptation (``model``: handed to the controller, whose state it is).
 
 Pure: no clock of its own and no I/O. A request (one JSON line of the control
 socket, as a dict) becomes a reply; what the operator asked for is read by
@@ -27,7 +28,7 @@ class Operator:
     def __init__(self, config: Config, safety: SafetyLayer, emit: Emit, now_s: Callable[[], float],
                  applied_flows: Callable[[], tuple[float, float] | None] = lambda: None,
                  setpoint_m: tuple[float, float] | None = None,
-                 schedule: Callable[[float], tuple[float, float]] | None = None):
+                 schedule: Callable[[float], tuple[float, float]] | None = None, controller=None):
         self.config = config
         self.safety = safety
         self.emit = emit
@@ -41,6 +42,7 @@ class Operator:
         self._step_ends_s = 0.0
         self.t_s = 0.0  # the last cycle's time
         self.schedule = schedule  # a dry run's setpoints, by plant time (the scenario's [[setpoint]] list)
+        self.controller = controller  # the model commands' (qtsd.control.controller.OffsetFreeMpc); None: refused
 
     # -- what the runner reads -------------------------------------------------
 
@@ -92,6 +94,8 @@ class Operator:
             return reply
         if isinstance(cmd, commands.Acknowledge):
             return self.acknowledge(cmd)
+        if isinstance(cmd, commands.Model):
+            return self.model(cmd.action)
         if isinstance(cmd, commands.ResetTrip):
             try:
                 done = self.safety.reset_trip(cmd.tank)  # judged on the levels the last cycle judged trips on
@@ -121,6 +125,27 @@ class Operator:
         done = [e.data["alarm"] for e in changes]
         return {"ok": True, "acknowledged": done,
                 **({} if done else {"note": "no alarm was waiting for an acknowledgement"})}
+
+    def model(self, action: str) -> dict:
+        """``model``: the controller's adaptation as it stands (status) or changed (freeze, resume, adopt,
+        revert; each an event with the split before and after). The controller refuses with a sentence."""
+        c = self.controller
+        if c is None or not hasattr(c, "adaptation_status"):
+            return {"ok": False, "error": f"model {action} refused: this controller has no model to adapt"}
+        try:
+            if action == "status":
+                return {"ok": True, **c.adaptation_status()}
+            if action in ("freeze", "resume"):
+                said, before, after = c.freeze_adaptation(action == "freeze"), None, None
+            else:
+                before, after = c.adopt_now() if action == "adopt" else c.revert_model()
+                said = "automatic adoption frozen (qtsd ctl model resume)" if (
+                    action == "revert" and self.config.model.adaptation == "adopt") else ""
+        except ValueError as e:
+            return {"ok": False, "error": str(e)}
+        sentence, data = events.model_command(action, said, before, after)
+        self.emit("command", sentence, data=data)
+        return {"ok": True, "done": sentence, **c.adaptation_status()}
 
     def start_experiment(self, ex: commands.Experiment) -> str | None:
         """Manual mode through the experiment's steps; the first begins with the next cycle. Returns what

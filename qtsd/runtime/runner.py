@@ -257,6 +257,6 @@ def dry_runner(config: Config, driver: Driver, controller: Controller, clock: Vi
     emit = recorder_emit(recorder, clock)
     operator = Operator(config, cycle.safety, emit, clock.plant_time_s, lambda: cycle.applied_flows_m3s,
                         setpoint_m=setpoint_m if setpoint_m is not None else (schedule(0.0) if schedule else None),
-                        schedule=schedule)
+                        schedule=schedule, controller=controller)
     return Runner(config, driver, cycle, clock, operator, emit, recorder=recorder, scenario=scenario,
                   commit_every=DRY_RUN_COMMIT_CYCLES, observers=observers)

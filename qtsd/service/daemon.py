@@ -108,7 +108,8 @@ class Daemon:
         ops = self.controller.model.operating_levels_m
         self.operator = Operator(config, self.safety, self.event, self.plant_time_s,
                                  lambda: self.cycle.applied_flows_m3s,
-                                 setpoint_m=config.service.initial_setpoint_m or (float(ops[1]), float(ops[3])))
+                                 setpoint_m=config.service.initial_setpoint_m or (float(ops[1]), float(ops[3])),
+                                 controller=self.controller)
         self.reconnect = Reconnect(config.safety.reopen_backoff_s)
         self.reconnect.open = False  # until start() opens it
         # A cycle stalled before its write: judged by how old its measurement is for the plant. Paced, that

@@ -11,8 +11,10 @@ first cycle). A record with ``estimator_restarted`` (a channel trusted again aft
 tanks' estimates from the measurement in that step, as the loop did. A record with
 ``controller_reset`` resets it after that cycle,
 as the loop did; in a log without that field, a ``controller_reset`` event
-resets it before the next cycle. With the recorded configuration this is a determinism check: every
-command must come back within ``DETERMINISM_TOLERANCE_M3S``.
+resets it before the next cycle. An operator's model command (a ``command`` event whose ``command`` is
+``model``: freeze, resume, adopt, revert) is given to the controller where the log has it, between the
+cycle before and the cycle after, as the daemon served it. With the recorded configuration this is a
+determinism check: every command must come back within ``DETERMINISM_TOLERANCE_M3S``.
 
 A log need not begin where its run began: a later file of a rotated run, a
 run whose first files retention deleted, a killed file's remains. Its first
@@ -36,6 +38,7 @@ from qtsd.config import Config
 from qtsd.control import build_controller
 from qtsd.recording.reader import Run
 from qtsd.recording.writer import Recorder
+from qtsd.runtime.events import payload
 
 DETERMINISM_TOLERANCE_M3S = 1e-9  # the issue's bound; PIQP at its tolerances repeats to ~1e-15
 
@@ -61,10 +64,13 @@ class ReplayReport:
     # (after t_s, resumed at t_s, cycles missing, why)
     gaps: list[tuple[float, float, int, str]] = field(default_factory=list)
     replayed: list[dict] = field(repr=False, default_factory=list)  # the cycle records as the replay made them
+    model_commands: int = 0  # the operator's model commands given to the controller again
+    # (t_s, action, why) of each the replayed controller refused though the daemon had accepted it
+    model_refusals: list[tuple[float, str, str]] = field(default_factory=list)
 
     @property
     def reproduced(self) -> bool:
-        return self.compared > 0 and self.differing_cycles == 0
+        return self.compared > 0 and self.differing_cycles == 0 and not self.model_refusals
 
     @property
     def cycles_per_s(self) -> float:
@@ -163,13 +169,37 @@ class _Replay:
         self.need_state = False  # the next record's step depends on cycles the log does not hold
         self.started_from = None
         self.gaps = []
+        self.model_commands = 0
+        self.model_refusals: list[tuple[float, str, str]] = []
 
     def event(self, message: dict) -> None:
         if message.get("kind") == "start":
             self.started_event = True
+        if message.get("kind") == "command":
+            self._model_command(message)
         if message.get("kind") == "controller_reset" and not self.flagged:
             self.controller.reset()
             self.resets += 1
+
+    def _model_command(self, message: dict) -> None:
+        """An operator's model command, given to the controller as the daemon gave it (between cycles)."""
+        data = payload(message) or {}
+        action = data.get("action")
+        if data.get("command") != "model" or action not in ("freeze", "resume", "adopt", "revert"):
+            return
+        c = self.controller
+        self.model_commands += 1
+        try:
+            if not hasattr(c, "adopt_now"):
+                raise ValueError("this controller has no model to adapt")
+            if action in ("freeze", "resume"):
+                c.freeze_adaptation(action == "freeze")
+            elif action == "adopt":
+                c.adopt_now()
+            else:
+                c.revert_model()
+        except ValueError as e:
+            self.model_refusals.append((message.get("t_s", math.nan), action, str(e)))
 
     def cycle(self, message: dict) -> None:
         previous = self.previous
@@ -240,6 +270,7 @@ class _Replay:
             differing_cycles=int(differs.sum()),
             first_difference_s=float(np.asarray(self.times)[differs][0]) if differs.any() else None,
             wall_s=wall_s, replayed=self.replayed, started_from_s=self.started_from, gaps=self.gaps,
+            model_commands=self.model_commands, model_refusals=self.model_refusals,
         )
 
 
@@ -288,6 +319,10 @@ def format_report(r: ReplayReport) -> str:
     for after_s, resumed_s, missing, why in r.gaps:
         lines.append(f"  gap: {missing} cycles missing after t = {after_s:g} s ({why}); resumed from the state "
                      f"recorded at t = {resumed_s:g} s, not compared")
+    if r.model_commands:
+        lines.append(f"  {r.model_commands} operator model command(s) given to the controller again")
+    for t_s, action, why in r.model_refusals:
+        lines.append(f"  model {action} at t = {t_s:g} s: accepted by the daemon, refused in the replay ({why})")
     if r.compared == 0:
         lines.append("  no cycle carried a controller command: nothing to compare")
     elif r.same_config:

@@ -1,0 +1,215 @@
+"""The operator's model commands (control protocol ``model``: status, freeze, resume, adopt, revert), in-process.
+
+The real runner, control cycle, controller and simulated plant of a dry run, on a virtual clock, driven
+cycle by cycle as the daemon drives them: a request is handed to Operator.handle between two cycles (after
+the controller's work between cycles), where the daemon serves its control socket. The plant is the
+paper's Table II experiment (config/scenarios/paper-table2.toml: plant gammas 0.40/0.35, the model's
+0.25/0.25, 0.5 mm noise); its first confident estimate comes at about 300 s (docs/adaptation.md).
+The rules are docs/adaptation.md's "Operator control"; the log is read back with the official reader and
+replayed (qtsd.tools.replay), which must give every command again.
+"""
+
+from __future__ import annotations
+
+import time
+import tomllib
+
+import pytest
+
+from drivers import make_driver
+from qtsd.config import parse_config
+from qtsd.control import build_controller
+from qtsd.recording.reader import read_run
+from qtsd.recording.writer import Recorder
+from qtsd.runtime import commands
+from qtsd.runtime.clock import VirtualClock
+from qtsd.runtime.metadata import run_metadata
+from qtsd.runtime.runner import dry_runner
+from qtsd.scenario import parse_scenario
+from qtsd.tools.replay import replay
+
+with open("config/scenarios/paper-table2.toml", "rb") as f:
+    TABLE_II = parse_scenario(tomllib.load(f))
+CONFIGURED = [0.25, 0.25]  # the default model's split (qtsd.config.ModelSection)
+PLANT = [0.40, 0.35]
+
+
+class Loop:
+    """A dry run's runner, one cycle at a time, with requests between cycles; its log on disk."""
+
+    def __init__(self, path, model: dict, controller: dict | None = None):
+        self.config = parse_config({"model": model, **({"controller": controller} if controller else {})})
+        self.clock = VirtualClock(self.config.controller.period_s)
+        self.driver = make_driver(self.config, TABLE_II, self.clock, kind="sim")
+        self.driver.open()
+        self.path = path
+        self.recorder = Recorder(path, time.time_ns(), run_metadata(self.config, self.config.controller.kind,
+                                                                    scenario=TABLE_II))
+        self.runner = dry_runner(self.config, self.driver, build_controller(self.config), self.clock, self.recorder,
+                                 TABLE_II)
+        self.runner.emit("start", "test", 0.0)
+        self.records: list[dict] = []
+
+    def until(self, t_s: float) -> None:
+        r = self.runner
+        while r.k * self.config.controller.period_s <= t_s:
+            r.one_cycle(self.clock.begin(r.k))
+            self.records.append(r.last_record)
+            r.k += 1
+
+    def ask(self, action: str) -> dict:
+        return self.runner.operator.handle({"cmd": "model", "action": action})
+
+    def close(self):
+        self.recorder.close()
+        self.driver.close()
+        return read_run(self.path)
+
+
+def _model_events(run) -> list[dict]:
+    return [e for e in run.events if e["kind"] == "command" and e["data"].get("command") == "model"]
+
+
+def test_every_model_action_is_refused_with_adaptation_off_naming_the_setting():
+    config = parse_config({})
+    for action in commands.MODEL_ACTIONS:
+        with pytest.raises(ValueError, match=rf'model {action} refused: model.adaptation is "off"'):
+            commands.parse({"cmd": "model", "action": action}, config)
+
+
+def test_the_lqr_refuses_the_model_commands_it_has_no_model_for():
+    config = parse_config({"model": {"adaptation": "adopt"}, "controller": {"kind": "lqr"}})
+    with pytest.raises(ValueError, match="the LQR estimates nothing"):
+        commands.parse({"cmd": "model", "action": "adopt"}, config)
+
+
+@pytest.mark.parametrize("request_", [{"cmd": "model"}, {"cmd": "model", "action": "adpot"},
+                                      {"cmd": "model", "action": "adopt", "now": True}])
+def test_a_malformed_model_request_gets_one_sentence_naming_what_is_wrong(request_):
+    config = parse_config({"model": {"adaptation": "adopt"}})
+    with pytest.raises(ValueError, match="model: (action must be one of status, freeze, resume, adopt, revert|unknown key)"):
+        commands.parse(request_, config)
+
+
+def test_before_an_informative_window_adopt_revert_and_freeze_are_refused_each_with_its_reason(tmp_path):
+    loop = Loop(tmp_path / "a.mcap", {"adaptation": "advise"})
+    loop.until(8.0)
+    assert loop.ask("adopt") == {"ok": False, "error": "model adopt refused: no informative window yet: the model "
+                                                      "keeps gamma_a 0.250, gamma_b 0.250"}
+    assert "model revert refused: nothing adopted" in loop.ask("revert")["error"]
+    assert 'model.adaptation is "advise": nothing is adopted automatically' in loop.ask("freeze")["error"]
+    status = loop.ask("status")
+    assert status["ok"] and status["advice"] == "none" and status["model_gamma"] == CONFIGURED
+    run = loop.close()
+    assert _model_events(run) == []  # a refusal changes nothing and logs nothing
+
+
+@pytest.fixture(scope="module")
+def advised(tmp_path_factory):
+    """advise: the operator adopts the confident estimate at 320 s, tries again at 360 s, reverts at 600 s."""
+    loop = Loop(tmp_path_factory.mktemp("advise") / "advise.mcap", {"adaptation": "advise"})
+    replies = {}
+    for t_s, action in ((320.0, "adopt"), (360.0, "adopt"), (600.0, "revert")):
+        loop.until(t_s)
+        replies[t_s] = loop.ask(action)
+    loop.until(800.0)
+    return replies, loop.close()
+
+
+def test_adopt_takes_the_confident_estimate_into_the_model_from_the_next_cycle(advised):
+    replies, run = advised
+    reply = replies[320.0]
+    assert reply["ok"], reply
+    adopted = reply["model_gamma"]
+    assert adopted == pytest.approx(PLANT, abs=0.02) and adopted == reply["estimate"]
+    after = [c["model_gamma"] for c in run.cycles if 320.0 < c["t_s"] <= 600.0]
+    assert after and all(g == adopted for g in after)
+    assert all(c["model_gamma"] == CONFIGURED for c in run.cycles if c["t_s"] <= 320.0)
+
+
+def test_adopt_is_refused_while_the_estimate_holds_the_model_in_use(advised):
+    replies, _ = advised
+    assert not replies[360.0]["ok"]
+    assert replies[360.0]["error"].startswith("model adopt refused: estimate gamma_a")
+    assert "holds the model's" in replies[360.0]["error"]
+
+
+def test_revert_goes_back_to_the_configured_split(advised):
+    replies, run = advised
+    assert replies[600.0]["ok"] and replies[600.0]["model_gamma"] == CONFIGURED
+    assert all(c["model_gamma"] == CONFIGURED for c in run.cycles if c["t_s"] > 600.0)
+
+
+def test_each_accepted_model_command_is_an_event_with_the_split_before_and_after(advised):
+    replies, run = advised
+    adopt, revert = _model_events(run)
+    a = replies[320.0]["model_gamma"]
+    assert adopt["t_s"] == 320.0 and adopt["data"]["action"] == "adopt"
+    assert (adopt["data"]["gamma_a_before"], adopt["data"]["gamma_b_before"]) == (0.25, 0.25)
+    assert [adopt["data"]["gamma_a"], adopt["data"]["gamma_b"]] == a
+    assert adopt["data"]["half_width_a"] == replies[320.0]["half_width"][0]
+    assert revert["data"]["action"] == "revert" and [revert["data"]["gamma_a"], revert["data"]["gamma_b"]] == CONFIGURED
+    assert [revert["data"]["gamma_a_before"], revert["data"]["gamma_b_before"]] == a
+    assert adopt["detail"].startswith("model adopt: the model's gamma_a 0.250 -> ")
+
+
+def test_a_replay_of_the_log_gives_every_command_again_with_the_operators_model_commands(advised):
+    _, run = advised
+    report = replay(run)
+    assert report.model_commands == 2 and report.reproduced, report
+    # and the model commands are what makes it so: without their events the replay's commands differ
+    run.messages = [(topic, m) for topic, m in run.messages
+                    if not (topic == "/qtsd/event" and m["kind"] == "command")]
+    assert replay(run).differing_cycles > 0
+
+
+@pytest.fixture(scope="module")
+def adopting(tmp_path_factory):
+    """adopt: frozen from the start, resumed at 404 s, reverted at 800 s; statuses along the way (the
+    estimate is confident from ~300 s to ~440 s, then the loop on the configured model moves too little)."""
+    loop = Loop(tmp_path_factory.mktemp("adopt") / "adopt.mcap", {"adaptation": "adopt"})
+    replies = {}
+    for t_s, action in ((0.0, "freeze"), (0.0, "freeze"), (400.0, "status"), (404.0, "resume"), (800.0, "revert"),
+                        (804.0, "status"), (1200.0, "status")):
+        loop.until(t_s)
+        replies[(t_s, action)] = loop.ask(action)
+    return replies, loop.close()
+
+
+def test_frozen_nothing_is_adopted_while_the_estimator_runs_on_and_advises(adopting):
+    replies, run = adopting
+    assert replies[(0.0, "freeze")]["ok"] and replies[(0.0, "freeze")]["frozen"]
+    status = replies[(400.0, "status")]
+    assert status["frozen"] and status["advice"] == "adopt" and status["model_gamma"] == CONFIGURED
+    frozen = [c for c in run.cycles if c["t_s"] <= 404.0]
+    assert all(c["model_gamma"] == CONFIGURED for c in frozen)
+    assert any(c["adaptation_advice"] == "adopt" for c in frozen)
+
+
+def test_resume_lets_the_next_fit_adopt(adopting):
+    replies, run = adopting
+    assert replies[(404.0, "resume")]["ok"] and not replies[(404.0, "resume")]["frozen"]
+    changed = next(c["t_s"] for c in run.cycles if c["t_s"] > 404.0 and c["model_gamma"] != CONFIGURED)
+    assert changed <= 404.0 + 44.0  # a fit every 40 s: the first after the resume adopts
+    assert [c["model_gamma"] for c in run.cycles if c["t_s"] == changed][0] == pytest.approx(PLANT, abs=0.02)
+
+
+def test_revert_with_adopt_freezes_so_the_same_estimate_is_not_adopted_again(adopting):
+    replies, run = adopting
+    assert replies[(800.0, "revert")]["ok"] and replies[(804.0, "status")]["frozen"]
+    assert "automatic adoption frozen" in replies[(800.0, "revert")]["done"]
+    assert replies[(1200.0, "status")]["model_gamma"] == CONFIGURED
+    assert all(c["model_gamma"] == CONFIGURED for c in run.cycles if c["t_s"] > 800.0)
+
+
+def test_freeze_twice_says_so_and_every_accepted_command_is_an_event(adopting):
+    replies, run = adopting
+    assert replies[(0.0, "freeze")]["done"].startswith("model freeze: already frozen")
+    actions = [e["data"]["action"] for e in _model_events(run)]
+    assert actions == ["freeze", "freeze", "resume", "revert"]
+
+
+def test_a_replay_of_an_adopting_run_with_freeze_resume_and_revert_gives_every_command_again(adopting):
+    _, run = adopting
+    report = replay(run)
+    assert report.model_commands == 4 and report.reproduced, report
