@@ -213,3 +213,9 @@ def test_a_replay_of_an_adopting_run_with_freeze_resume_and_revert_gives_every_c
     _, run = adopting
     report = replay(run)
     assert report.model_commands == 4 and report.reproduced, report
+
+
+def test_qtsd_ctl_offers_the_actions_the_protocol_takes():
+    from qtsd.cli.ctl import MODEL_ACTIONS  # the client's own copy: it loads neither numpy nor pydantic
+
+    assert MODEL_ACTIONS == commands.MODEL_ACTIONS
