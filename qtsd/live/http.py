@@ -4,7 +4,7 @@
 draws, ``GET /api/stream`` Server-Sent Events (one ``cycle`` per cycle, each
 ``event``, and a ``fresh`` heartbeat every second that says how old the data
 are), ``GET /metrics`` Prometheus, ``POST /api/control`` (with
-``--allow-control``) a setpoint, mode, trip reset or alarm acknowledgement forwarded to the
+``--allow-control``) a setpoint, mode, trip reset, alarm acknowledgement or model command forwarded to the
 daemon's control socket.
 
 The front door (the rules and their sources: qtsd.live.guard): a request
@@ -49,7 +49,9 @@ MAX_INCOMING = 64  # connections whose request is still arriving; beyond it the 
 MAX_HEAD_BYTES = 128 * 1024  # the gate stops waiting for a head this long; the handler says what is too long
 SOCKET_TIMEOUT_S = 10.0  # a client that reads nothing this long is dropped
 HEARTBEAT_S = 1.0
-CONTROL_COMMANDS = ("setpoint", "mode", "reset", "ack")  # what the page may ask; experiments stay with qtsd ctl
+# what the page may ask (model: model.adaptation's status, freeze, resume, adopt, revert); experiments stay
+# with qtsd ctl
+CONTROL_COMMANDS = ("setpoint", "mode", "reset", "ack", "model")
 PAGE_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
               "/live.js": ("live.js", "text/javascript; charset=utf-8")}
 SECURITY_HEADERS = {"Content-Security-Policy": "default-src 'self'; style-src 'self' 'unsafe-inline'",

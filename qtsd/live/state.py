@@ -41,7 +41,7 @@ def clean(value):
 CYCLE_KEYS = ("t_s", "cycle", "levels_m", "estimate_m", "setpoint_m", "pump_flow_m3s", "controller_flows_m3s",
               "target_flows_m3s", "sensor_status", "mode", "alarms", "trips", "fault", "fallback", "qp_status",
               "qp_iterations", "qp_solve_s", "start_error_s", "cycle_s", "compute_s", "overrun", "skipped_deadlines",
-              "unacknowledged")
+              "unacknowledged", "model_gamma", "split_estimate", "split_half_width", "adaptation_advice")
 ALARM_EVENTS = ("alarm", "alarm_cleared", "alarm_acknowledged")
 
 
@@ -53,7 +53,8 @@ def _limits(config) -> dict | None:
             "level_min_m": lim.level_min_m, "level_max_m": lim.level_max_m,
             "flow_min_m3s": lim.flow_min_m3s, "flow_max_m3s": lim.flow_max_m3s,
             "trip_level_m": list(s.trip_level_m), "high_alarm_m": list(s.high_alarm_m),
-            "low_alarm_m": list(s.low_alarm_m), "gamma_a": m.gamma_a, "gamma_b": m.gamma_b}
+            "low_alarm_m": list(s.low_alarm_m), "gamma_a": m.gamma_a, "gamma_b": m.gamma_b,
+            "adaptation": m.adaptation}
 
 
 class Subscriber:
@@ -91,6 +92,8 @@ class LiveState:
         self.trips_seen: set[str] = set()
         # Per alarm, from its events: why it was raised and when (bounded: the alarm keys are a fixed set).
         self._alarm_facts: dict[str, dict] = {}
+        # the operator froze automatic adoption (model freeze, or revert with adopt), from this run's events
+        self.adaptation_frozen = False
         self.status = "waiting for the log"
         self._subscribers: set[Subscriber] = set()
 
@@ -105,6 +108,7 @@ class LiveState:
                 self.stopped = False
                 self.alarms_seen, self.trips_seen = set(), set()
                 self._alarm_facts = {}
+                self.adaptation_frozen = False
         self._publish("file", {"file": str(f.path), "run": f.run, "new_run": new_run, "limits": self.limits})
 
     def on_message(self, m: LogMessage) -> None:
@@ -118,6 +122,8 @@ class LiveState:
                 self.stopped = e["kind"] == "stop"
                 if e["kind"] in ALARM_EVENTS and isinstance(data.get("alarm"), str):
                     self._alarm_fact(e, data)
+                if e["kind"] == "command" and data.get("command") == "model":
+                    self._model_command(data.get("action"))
                 stop = self._stopped_outputs(data) if self.stopped and self.last else None
             self._publish("event", {**e, **({"last": stop} if stop else {})})
 
@@ -151,6 +157,15 @@ class LiveState:
         elif e["kind"] == "alarm_cleared":
             facts["cleared_t_s"] = e["t_s"]
 
+    def _model_command(self, action) -> None:
+        """Automatic adoption frozen or not, as the daemon's controller has it (qtsd.control.controller):
+        freeze and, with adopt, revert freeze it; resume lets it go on."""
+        adopting = (self.limits or {}).get("adaptation") == "adopt"
+        if action == "freeze" or (action == "revert" and adopting):
+            self.adaptation_frozen = True
+        elif action == "resume":
+            self.adaptation_frozen = False
+
     def _stopped_outputs(self, data: dict) -> dict | None:
         """The daemon stopped: what its stop wrote to the pumps (its event's fields) replaces the last
         cycle's flows, so the page shows the safe state it left, not flows no pump has any more."""
@@ -166,6 +181,7 @@ class LiveState:
         pumps run as they do (qtsd.safety.explain: the same words as qtsd ctl status)."""
         point = clean({k: c.get(k) for k in CYCLE_KEYS})
         point["alarm_list"] = self._alarm_list(c)
+        point["adaptation_frozen"] = self.adaptation_frozen
         lim = self.limits
         if lim:
             story = pump_story(c, lim["gamma_a"], lim["gamma_b"], lim["flow_min_m3s"], lim["flow_max_m3s"])

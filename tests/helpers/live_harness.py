@@ -120,3 +120,22 @@ def write_token(path: Path, mode: int = 0o640, token: str | None = None) -> str:
     path.write_text(token + "\n")
     os.chmod(path, mode)
     return token
+
+
+def start_browser():
+    """Debian's chromium, headless, through selenium; the test is skipped where it is not installed."""
+    import shutil
+
+    import pytest
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    chromium = shutil.which("chromium")
+    driver = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+    if chromium is None or not Path(driver).exists():
+        pytest.skip("chromium and chromium-driver (Debian packages; .ci/run installs them) are not installed")
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,1250"):
+        options.add_argument(arg)
+    return webdriver.Chrome(service=Service(driver), options=options)

@@ -28,7 +28,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from helpers.live_harness import DRILL, LiveProcess, write_token
+from helpers.live_harness import DRILL, LiveProcess, start_browser as _start_browser, write_token
 from qtsd.live.guard import BACKOFF_FIRST_S
 from helpers.service_harness import DaemonProcess
 from qtsd.recording.logfile import walk
@@ -62,23 +62,6 @@ def browser():
     b = _start_browser()
     yield b
     b.quit()
-
-
-def _start_browser():
-    import shutil
-
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    chromium = shutil.which("chromium")
-    driver = shutil.which("chromedriver") or "/usr/bin/chromedriver"
-    if chromium is None or not Path(driver).exists():
-        pytest.skip("chromium and chromium-driver (Debian packages; .ci/run installs them) are not installed")
-    options = webdriver.ChromeOptions()
-    options.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,1250"):
-        options.add_argument(arg)
-    return webdriver.Chrome(service=Service(driver), options=options)
 
 
 def _text(browser, element_id: str) -> str:
@@ -326,6 +309,23 @@ def test_the_page_keeps_an_alarm_whose_cause_cleared_until_its_ack_button_is_pre
     wait.until(lambda b: _text(b, "control-reply") == "accepted: ack")
     assert not any(r["alarm"] == key for r in daemon.ctl({"cmd": "status"})["alarm_list"])
     wait.until(lambda b: not any(key in r["text"] for r in _alarm_rows(b)))  # the next cycle's record says so
+
+
+@pytest.mark.slow
+def test_a_run_without_adaptation_says_so_and_its_page_offers_no_model_buttons(session, browser):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    _, live, token = session
+    browser.get(live.http + "/")
+    wait = WebDriverWait(browser, 40, poll_frequency=0.2)
+    wait.until(lambda b: _text(b, "model").startswith("adaptation off: γa 0.250, γb 0.250 (configured)"))
+    hidden = 'return document.getElementById("%s").offsetParent === null'
+    assert not browser.execute_script(hidden % "control") and browser.execute_script(hidden % "model-control")
+    code, reply = _post(live, {"cmd": "model", "action": "adopt"}, token)
+    if code == 429:  # still backed off after another test's wrong token (qtsd.live.guard)
+        time.sleep(BACKOFF_FIRST_S)
+        code, reply = _post(live, {"cmd": "model", "action": "adopt"}, token)
+    assert code == 409 and 'model adopt refused: model.adaptation is "off"' in reply["error"]
 
 
 @pytest.mark.slow

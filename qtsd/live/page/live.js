@@ -28,7 +28,9 @@ function drawMimic() {
   const height = limits ? limits.tank_height_m : 0.2;
   const y = (h) => BOTTOM - Math.max(0, Math.min(h / height, 1.05)) * (BOTTOM - TOP);
   const q = last ? last.pump_flow_m3s : [null, null];
-  const ga = limits ? limits.gamma_a : null, gb = limits ? limits.gamma_b : null;
+  // the split of the model in use (model.adaptation may have adopted an estimate), else the configured one
+  const inUse = last && last.model_gamma ? last.model_gamma : null;
+  const ga = inUse ? inUse[0] : limits ? limits.gamma_a : null, gb = inUse ? inUse[1] : limits ? limits.gamma_b : null;
   const pump = (name, cx, flow, pipeY, to1, to2, g) => {
     const color = flow ? "#3a86d4" : "#aab";
     [[to1, g === null ? null : 1 - g], [to2, g]].forEach(([t, share]) => {
@@ -184,6 +186,7 @@ function drawState() {
       (last.overrun ? ", OVERRUN" : "");
     $("solver").textContent = `${last.qp_status}, ${last.qp_iterations} iterations, ${ms(last.qp_solve_s)} ms`;
     $("fault").textContent = last.fault || "none";
+    $("model").textContent = modelText();
     list("trips", last.trips, (li, t) => { li.textContent = t; });
     $("pumps-why").textContent = last.pumps ? last.pumps.summary : last.mode;
     const rows = last.alarm_list || [];
@@ -209,6 +212,20 @@ function drawState() {
   });
 }
 
+function modelText() {
+  // model.adaptation as the last record and this run's model commands have it (the words of qtsd ctl model status)
+  const adaptation = limits ? limits.adaptation : undefined;
+  const split = (g) => `γa ${g[0].toFixed(3)}, γb ${g[1].toFixed(3)}`;
+  if (!adaptation || adaptation === "off" || !last.model_gamma)
+    return limits ? `adaptation off: ${split([limits.gamma_a, limits.gamma_b])} (configured)` : "–";
+  const est = last.split_estimate, hw = last.split_half_width;
+  const estimate = est && est[0] !== null ? `estimate γa ${est[0].toFixed(3)} ± ${hw[0].toFixed(3)}, γb ` +
+    `${est[1].toFixed(3)} ± ${hw[1].toFixed(3)}` : "no informative window yet";
+  const adopting = last.adaptation_frozen ? "adoption FROZEN by the operator" :
+    adaptation === "adopt" ? "adopting" : "advising only";
+  return `${split(last.model_gamma)} in use; ${estimate}; advice ${last.adaptation_advice}; ${adopting}`;
+}
+
 function drawBanner() {
   const b = $("banner"), quiet = (Date.now() - lastHeard) / 1e3;
   let text, ok = false;
@@ -223,12 +240,18 @@ function drawBanner() {
 
 function draw() { drawMimic(); drawTrends(); drawState(); drawBanner(); }
 
+// the model's buttons: with control allowed, and only where the run's model.adaptation estimates something
+function gateModel() {
+  $("model-control").hidden = !control || !limits || !limits.adaptation || limits.adaptation === "off";
+}
+
 // -- data ----------------------------------------------------------------------------------
 async function loadState() {
   const s = await (await fetch("/api/state", {cache: "no-store"})).json();
   limits = s.limits; last = s.last; trend = s.trend; events = s.events; fresh = s.freshness;
   control = s.control; lastHeard = Date.now();
   $("control").hidden = !control;
+  gateModel();
   $("run").textContent = s.run ? `run ${s.run}` : "";
   draw();
 }
@@ -251,7 +274,7 @@ function connect() {
   es.addEventListener("file", (m) => {
     const d = JSON.parse(m.data);
     if (d.new_run) { trend = []; events = []; }
-    limits = d.limits || limits; $("run").textContent = `run ${d.run}`; lastHeard = Date.now();
+    limits = d.limits || limits; $("run").textContent = `run ${d.run}`; lastHeard = Date.now(); gateModel();
   });
   es.addEventListener("fresh", (m) => { fresh = JSON.parse(m.data); lastHeard = Date.now(); drawBanner(); });
   es.onerror = () => { drawBanner(); };  // EventSource reconnects by itself
@@ -265,7 +288,11 @@ async function send(request) {
     const r = await fetch("/api/control", {method: "POST", headers: {"Content-Type": "application/json",
       "Authorization": `Bearer ${$("token").value}`}, body: JSON.stringify(request)});
     const body = await r.json();
-    if (r.ok && body.ok) { reply.textContent = `accepted: ${request.cmd}`; reply.className = "accepted"; }
+    if (r.ok && body.ok) {
+      // a model command's reply says what it did: the split before and after
+      reply.textContent = request.cmd === "model" && body.done ? `accepted: ${body.done}` : `accepted: ${request.cmd}`;
+      reply.className = "accepted";
+    }
     else { reply.textContent = `refused (${r.status}): ${body.error}`; reply.className = "refused"; }
   } catch (e) { reply.textContent = `not sent: ${e}`; reply.className = "refused"; }
 }
@@ -275,6 +302,8 @@ $("sp-send").addEventListener("click", () => send({cmd: "setpoint", h2_m: +$("sp
 document.querySelectorAll("[data-mode]").forEach((b) => b.addEventListener("click",
   () => send({cmd: "mode", mode: b.dataset.mode})));
 $("reset").addEventListener("click", () => send({cmd: "reset"}));
+document.querySelectorAll("[data-model]").forEach((b) => b.addEventListener("click",
+  () => send({cmd: "model", action: b.dataset.model})));
 $("ack-all").addEventListener("click", () => send({cmd: "ack"}));
 $("window").addEventListener("change", drawTrends);
 setInterval(drawBanner, 1000);

@@ -1,0 +1,108 @@
+"""The model's adaptation on the live page, in Debian's chromium: what the page shows and its model buttons.
+
+A daemon on the paper's Table II plant (config/scenarios/paper-table2.toml: gammas 0.40/0.35 against the
+model's 0.25/0.25, 0.5 mm noise) with ``model.adaptation = "advise"``; `qtsd live --allow-control` beside
+it. The buttons send the control protocol's ``model`` command through the daemon's socket, as `qtsd ctl
+model` does (docs/adaptation.md, "Operator control"). An identification experiment keeps the pumps stepping
+(their flows changed every 40 s), so the estimate stays confident and away from the model for as long as
+the test needs it: on the closed loop alone it is so for ~140 s of plant time only. A refusal shows the
+daemon's own reason; a page without --allow-control has no buttons.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from helpers.live_harness import LiveProcess, start_browser, write_token
+from helpers.service_harness import ROOT, DaemonProcess
+
+SCENARIO = ROOT / "config" / "scenarios" / "paper-table2.toml"
+FLOWS = [(5e-6, 6e-6), (7e-6, 4.5e-6), (4.5e-6, 5e-6), (6e-6, 7e-6), (7e-6, 6e-6), (5e-6, 4.5e-6)]
+# 70 steps of 40 s (a request is at most 4096 bytes): 2800 s of plant time, 56 s at speed 50
+STEPS = [{"flows_m3s": list(FLOWS[(5 * i) % 6] if i % 2 else FLOWS[i % 6]), "hold_s": 40.0} for i in range(70)]
+
+
+@pytest.fixture(scope="module")
+def advising(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("live-model")
+    token = write_token(tmp / "token")
+    config = tmp / "advise.toml"
+    config.write_text('[model]\nadaptation = "advise"\n')
+    daemon = DaemonProcess(tmp, config=str(config), scenario=str(SCENARIO), speed=50.0, log_dir=tmp / "logs")
+    lives = []
+    try:
+        daemon.wait_ready(60)
+        started = daemon.ctl({"cmd": "experiment", "name": "gamma-steps", "steps": STEPS})
+        assert started["ok"], started
+        lives.append(LiveProcess(tmp, "--log-dir", str(tmp / "logs"), "--allow-control", "--token-file",
+                                 str(tmp / "token"), "--socket", str(daemon.socket)))
+        lives.append(LiveProcess(tmp, "--log-dir", str(tmp / "logs")))  # read-only
+        for live in lives:
+            live.wait_for(lambda s: s["last"], 60, "a first cycle")
+        yield daemon, lives[0], lives[1], token
+    finally:
+        for live in lives:
+            live.stop()
+        daemon.kill()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    b = start_browser()
+    yield b
+    b.quit()
+
+
+def _text(browser, element_id: str) -> str:
+    return browser.execute_script(f'const e = document.getElementById("{element_id}"); return e ? e.textContent : ""')
+
+
+def _hidden(browser, element_id: str) -> bool:
+    """Not shown: the element or a parent has the hidden attribute (the page's stylesheet hides them)."""
+    return browser.execute_script(f'return document.getElementById("{element_id}").offsetParent === null')
+
+
+def _click(browser, selector: str) -> None:
+    browser.execute_script(f"document.querySelector('{selector}').click()")
+
+
+@pytest.mark.slow
+def test_the_page_shows_the_estimate_and_its_buttons_adopt_and_revert_it_through_the_daemon(browser, advising):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    daemon, live, _, token = advising
+    browser.get(live.http + "/")
+    wait = WebDriverWait(browser, 60, poll_frequency=0.2)
+    wait.until(lambda b: _text(b, "banner").startswith("live"))
+    assert not _hidden(browser, "model-control")
+    assert _text(browser, "model").endswith("advising only")
+    wait.until(lambda b: "; advice adopt;" in _text(b, "model"))  # a confident estimate away from the model
+    assert " in use; estimate γa 0." in _text(browser, "model")
+    browser.find_element(By.ID, "token").send_keys(token)
+    _click(browser, 'button[data-model="adopt"]')
+    wait.until(lambda b: _text(b, "control-reply") != "…" and _text(b, "control-reply"))
+    assert _text(browser, "control-reply").startswith("accepted: model adopt: the model's gamma_a 0.250 -> 0.")
+    status = daemon.ctl({"cmd": "model", "action": "status"})
+    adopted = status["model_gamma"]
+    assert adopted != [0.25, 0.25] and abs(adopted[0] - 0.40) < 0.02 and abs(adopted[1] - 0.35) < 0.02
+    # the next cycle's record carries the split in use, and so does the page
+    wait.until(lambda b: _text(b, "model").startswith(f"γa {adopted[0]:.3f}, γb {adopted[1]:.3f} in use"))
+    _click(browser, 'button[data-model="freeze"]')  # advise adopts nothing by itself: nothing to freeze
+    wait.until(lambda b: _text(b, "control-reply").startswith("refused (409)"))
+    assert 'model.adaptation is "advise": nothing is adopted automatically' in _text(browser, "control-reply")
+    _click(browser, 'button[data-model="revert"]')
+    wait.until(lambda b: _text(b, "control-reply").startswith("accepted: model revert"))
+    assert daemon.ctl({"cmd": "model", "action": "status"})["model_gamma"] == [0.25, 0.25]
+    wait.until(lambda b: _text(b, "model").startswith("γa 0.250, γb 0.250 in use"))
+
+
+@pytest.mark.slow
+def test_a_read_only_page_shows_the_model_but_has_no_model_buttons(browser, advising):
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    _, _, read_only, _ = advising
+    browser.get(read_only.http + "/")
+    wait = WebDriverWait(browser, 60, poll_frequency=0.2)
+    wait.until(lambda b: " in use; " in _text(b, "model"))
+    assert _hidden(browser, "model-control") and _hidden(browser, "control")
