@@ -64,7 +64,7 @@ def _cmd_sim(args) -> int:
 def _cmd_compare(args) -> int:
     from qtsd.tools.compare import compare
 
-    compare(args.scenario, args.config, args.out, args.disturbance_models)
+    compare(args.scenario, args.config, args.out, args.disturbance_models, args.adaptation)
     return 0
 
 
@@ -284,6 +284,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--config")
     m.add_argument("--disturbance-models", metavar="M,M,...",
                    help="run the MPC once per disturbance model (state, input, output) beside the LQR")
+    m.add_argument("--adaptation", metavar="A,A,...",
+                   help="run the MPC once per model.adaptation (off, advise, adopt), e.g. off,adopt")
     m.set_defaults(func=_cmd_compare)
 
     r = sub.add_parser("run", help="the daemon: control the plant every period until stopped (SIGTERM)")

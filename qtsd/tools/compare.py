@@ -6,7 +6,9 @@ paper's Table II figure), the measured offset, the ripple (std of the true
 level) and the IAE. The LQR is the paper's: its own demand before the clamp
 to the flow limits is recorded and counted, as its Fig. 8(b) shows it, while
 the pumps get the clamped flows. ``disturbance_models`` runs the MPC once
-per disturbance model (observer.disturbance_model) beside the LQR. An offset over 100 s in which
+per disturbance model (observer.disturbance_model) beside the LQR, and ``adaptations`` once per
+model.adaptation (off, advise, adopt: the adoptions are listed under the table and drawn as lines in the
+figure). An offset over 100 s in which
 the safety layer, not the controller, decided the pumps in some cycle (the record's mode not
 ``auto``: a trip, a hold, the safe state) is marked with a dagger: it is not the controller's.
 """
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qtsd.config import Config, ObserverSection, load_config
+from qtsd.config import Config, ModelSection, ObserverSection, load_config
 from qtsd.errors import ConfigError
 from qtsd.mode import Mode
 from qtsd.sim.dry_run import SETTLED_WINDOW_S, RunSummary, run_scenario
@@ -26,6 +28,7 @@ from qtsd.scenario import load_scenario
 from qtsd.tools.plot import draw_flow_limits, legend_beside, pyplot
 
 MODELS = ("state", "input", "output")  # those that need no matrices: `mixed` is run from a configuration
+ADAPTATIONS = ("off", "advise", "adopt")  # model.adaptation's values (qtsd.config.ModelSection)
 
 
 @dataclass
@@ -36,20 +39,27 @@ class LabelledRun:
     summary: RunSummary
     # per segment: the safety layer decided the pumps in some cycle of its last 100 s (not the controller)
     safety_decided: list[bool] = field(default_factory=list)
+    adaptation: str = "off"  # model.adaptation of its configuration
+    # (t_s, split after) of each cycle that ran on a newly adopted split (the adoption's record)
+    adoptions: list[tuple[float, tuple[float, float]]] = field(default_factory=list)
 
 
 def _run(label: str, scenario, config: Config, kind: str) -> LabelledRun:
-    """One dry run, and per segment whether the controller alone decided the pumps over its last 100 s."""
-    not_auto = []
+    """One dry run, and per segment whether the controller alone decided the pumps over its last 100 s;
+    with model.adaptation, where the model adopted a split."""
+    not_auto, adoptions = [], []
 
     def watch(runner, t_s, record, truth):
         if record["mode"] != Mode.AUTO:
             not_auto.append(t_s)
+        if (record.get("adaptation_changed") or "").startswith("adopted"):
+            adoptions.append((t_s, tuple(record["model_gamma"])))
 
     summary = run_scenario(scenario, config, kind, observers=(watch,))
     decided = [any(max(g.start_s, g.end_s - SETTLED_WINDOW_S) <= t < g.end_s for t in not_auto)
                for g in summary.segments]
-    return LabelledRun(label, summary, decided)
+    adaptation = config.model.adaptation if kind == "mpc" else "off"
+    return LabelledRun(label, summary, decided, adaptation, adoptions)
 
 
 def parse_models(text: str | None) -> list[str] | None:
@@ -62,6 +72,33 @@ def parse_models(text: str | None) -> list[str] | None:
         raise ConfigError(f"--disturbance-models {text!r}: give distinct models among {', '.join(MODELS)}, "
                           "separated by commas")
     return models
+
+
+def parse_adaptations(text: str | None) -> list[str] | None:
+    """``off,adopt`` -> the list; one ConfigError line naming what is not a model.adaptation."""
+    if text is None:
+        return None
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in modes if m not in ADAPTATIONS]
+    if bad or not modes or len(set(modes)) != len(modes):
+        raise ConfigError(f"--adaptation {text!r}: give distinct values among {', '.join(ADAPTATIONS)} "
+                          "(model.adaptation), separated by commas")
+    return modes
+
+
+def with_adaptation(config: Config, adaptation: str) -> Config:
+    """The configuration with model.adaptation replaced (validated again)."""
+    model = ModelSection.model_validate({**config.model.model_dump(exclude_unset=True), "adaptation": adaptation})
+    return config.model_copy(update={"model": model})
+
+
+def _variants(config: Config, models: list[str] | None, adaptations: list[str] | None) -> list[tuple[str, Config]]:
+    """(label, configuration) of each MPC run: per disturbance model, per model.adaptation."""
+    variants = [("", config)] if models is None else [(m, with_disturbance_model(config, m)) for m in models]
+    if adaptations is not None:
+        variants = [((f"{name}, " if name else "") + f"adaptation {a}", with_adaptation(c, a))
+                    for name, c in variants for a in adaptations]
+    return [("mpc" if not name else f"mpc ({name})", c) for name, c in variants]
 
 
 def with_disturbance_model(config: Config, model: str) -> Config:
@@ -108,6 +145,7 @@ def markdown_table(runs: list[LabelledRun]) -> str:
     lines.append("The flow violation is of what the pumps got; the demand is the controller's own before the "
                  "clamp to the flow limits (the LQR's, as in the paper's Fig. 8(b)); the worst demand is the one "
                  "farthest outside them ('-': always within).")
+    lines += _adoption_lines(runs)
     if any(any(run.safety_decided) for run in runs):
         lines.append("† In some cycle of these 100 s the safety layer, not the controller, decided the pumps (a trip, "
                      "a hold, the safe state): the offset is not the controller's.")
@@ -118,6 +156,20 @@ def markdown_table(runs: list[LabelledRun]) -> str:
                  + (f"**The safety layer, not the controller, decided these rows: {', '.join(decided)}.**" if decided
                     else "It did not intervene in any row."))
     return "\n".join(lines) + "\n"
+
+
+def _adoption_lines(runs: list[LabelledRun]) -> list[str]:
+    """Under the table: what each adapting run's model adopted, and when (model.adaptation)."""
+    lines = []
+    for run in runs:
+        if run.adaptation == "off":
+            continue
+        if not run.adoptions:
+            lines.append(f"{run.label}: nothing adopted (model.adaptation {run.adaptation}).")
+            continue
+        said = ", ".join(f"{t:.0f} s (gamma_a {g[0]:.3f}, gamma_b {g[1]:.3f})" for t, g in run.adoptions)
+        lines.append(f"{run.label}: {len(run.adoptions)} adoption(s), the model ran on the new split from {said}.")
+    return lines
 
 
 def _safety(g) -> str:
@@ -145,6 +197,10 @@ def plot_runs(runs: list[LabelledRun], limits):
             ax.set_title(f"{name}: tank {tank}")
             ax.grid(True, alpha=0.3)
         _draw_interventions(axes, col, r)
+        for n, (when, _split) in enumerate(run.adoptions):  # where the model took an adopted split
+            for a in range(3):
+                axes[a][col].axvline(when, color="tab:green", linestyle=":", linewidth=1.2,
+                                     label="model adopted a split" if n == 0 else None)
         ax = axes[2][col]
         lines = ax.plot(t, r.flows_m3s[:, 0] * 1e6, label="pump A q1")
         lines += ax.plot(t, r.flows_m3s[:, 1] * 1e6, label="pump B q2")
@@ -193,12 +249,11 @@ def _draw_interventions(axes, col: int, r: RunSummary) -> None:
                                color="tab:red")
 
 
-def compare(scenario_path, config_path, out_dir, disturbance_models: str | None = None) -> list[LabelledRun]:
+def compare(scenario_path, config_path, out_dir, disturbance_models: str | None = None,
+            adaptations: str | None = None) -> list[LabelledRun]:
     config = load_config(config_path)
     scenario = load_scenario(scenario_path)
-    models = parse_models(disturbance_models)
-    configs = [("mpc", config)] if models is None else [(f"mpc ({m})", with_disturbance_model(config, m))
-                                                        for m in models]
+    configs = _variants(config, parse_models(disturbance_models), parse_adaptations(adaptations))
     from qtsd.control import build_controller
 
     for _label, c in configs:  # every design is checked before the first run starts

@@ -130,3 +130,45 @@ def test_no_legend_of_the_comparison_hides_a_trace(tmp_path):
     labels = [t.get_text() for t in fig.axes[-1].get_legend().get_texts()]
     assert "pump A demand before the clamp" in labels  # the LQR's entries, though only its column has them
     assert hidden_points(fig) == []
+
+
+@pytest.mark.slow
+def test_compare_runs_adaptation_off_and_adopt_side_by_side_with_the_adoptions_in_table_and_figure(tmp_path, capsys):
+    # The Table II experiment (plant 0.40/0.35, model 0.25/0.25): docs/adaptation.md's measured table, seed 1.
+    out = tmp_path / "out"
+    assert main(["compare", str(SCENARIOS / "paper-table2.toml"), "--out", str(out), "--adaptation", "off,adopt"]) == 0
+    md = (out / "comparison.md").read_text()
+    assert md in capsys.readouterr().out
+    assert (out / "comparison.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = _table_rows(md)
+    assert [r[0] for r in rows] == ["mpc (adaptation off)"] * 2 + ["mpc (adaptation adopt)"] * 2 + ["lqr"] * 2
+    columns = [c.strip() for c in md.splitlines()[0].strip("|").split("|")]
+    iae = [columns.index("IAE h2 [mm s]"), columns.index("IAE h4 [mm s]")]
+    off, adopt = rows[1], rows[3]  # the second segment, after the adoption
+    assert all(float(adopt[i]) < float(off[i]) for i in iae), (off, adopt)
+    said = re.search(r"^mpc \(adaptation adopt\): (\d+) adoption\(s\), the model ran on the new split from (\d+) s "
+                     r"\(gamma_a (0\.\d+), gamma_b (0\.\d+)\)", md, re.M)
+    assert said and int(said.group(2)) <= 600, md
+    assert abs(float(said.group(3)) - 0.40) < 0.02 and abs(float(said.group(4)) - 0.35) < 0.02
+    assert "mpc (adaptation off): nothing adopted" not in md  # off estimates nothing: no line for it
+
+
+@pytest.mark.parametrize("value", ["off,bogus", "", "adopt,adopt", "on"])
+def test_a_bad_adaptation_list_is_one_line(tmp_path, capsys, value):
+    status = main(["compare", str(SCENARIOS / "paper-table2.toml"), "--out", str(tmp_path / "o"),
+                   "--adaptation", value])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and "--adaptation" in err[0] and "off, advise, adopt" in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_figure_marks_each_adoption_in_the_adopting_column_only():
+    from qtsd.tools.compare import LabelledRun, plot_runs
+
+    run = run_scenario(load_scenario(SCENARIOS / "paper-table2.toml"), Config(), "mpc")
+    runs = [LabelledRun("mpc (adaptation off)", run), LabelledRun("mpc (adaptation adopt)", run, [], "adopt",
+                                                                   [(304.0, (0.4, 0.35))])]
+    fig = plot_runs(runs, Config().limits)
+    marked = [[line.get_xdata()[0] for line in ax.get_lines() if line.get_label() == "model adopted a split"]
+              for ax in fig.axes if ax.get_title().startswith("MPC")]
+    assert marked == [[], [304.0]] * 3  # row by row: the off column, then the adopting one
