@@ -100,6 +100,9 @@ _REQUIRED = {topic: frozenset(schema["required"]) for topic, schema in TOPICS.it
 
 # The summary written at close holds a chunk index per chunk: 85 B + 10 B per channel in it.
 INDEX_BYTES_PER_CHUNK = 128
+# and again each schema and channel (the MCAP spec's summary section): its data and a record's fields,
+# name and topic (at most ~70 B, the longest name is 29 characters)
+SUMMARY_BYTES_PER_TOPIC = 128
 RUN_METADATA = "qtsd"  # version, controller, config, scenario, log_format: the same in every file of a run
 FILE_METADATA = "qtsd.file"  # which run a file belongs to, and its place in it
 REPAIR_METADATA = "qtsd.repair"  # in a file closed after the fact: what was lost (kind, why, after_ns)
@@ -395,12 +398,13 @@ class Recorder:
             self._channels: dict[str, int] = {}
             self._sequence = 0
             self._chunks = 0
+            self._summary_bytes = 0  # the schemas and channels the summary repeats at close
             for topic, schema in TOPICS.items():
                 if topic == DETAIL_TOPIC and not detail:
                     continue
-                sid = self._writer.register_schema(
-                    name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-                )
+                data = json.dumps(schema).encode()
+                self._summary_bytes += len(data) + SUMMARY_BYTES_PER_TOPIC
+                sid = self._writer.register_schema(name=schema["title"], encoding="jsonschema", data=data)
                 self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
                                                                       schema_id=sid)
             self._writer.add_metadata(RUN_METADATA, {**metadata, LOG_FORMAT_KEY: LOG_FORMAT})
@@ -449,8 +453,9 @@ class Recorder:
 
     @property
     def size_bytes(self) -> int:
-        """What the file will hold once closed: its bytes so far plus the index that close() adds."""
-        return self._file.tell() + INDEX_BYTES_PER_CHUNK * self._chunks
+        """What the file will hold once closed: its bytes so far plus the summary that close() adds (the
+        chunk indexes, and the schemas and channels again)."""
+        return self._file.tell() + INDEX_BYTES_PER_CHUNK * self._chunks + self._summary_bytes
 
 
     def close(self) -> None:
