@@ -36,7 +36,8 @@ NO_UNIT = {
     "baudrate": "bit/s", "retries": "retries", "realtime_priority": "SCHED_FIFO priority",
     "qp_iterations": "iterations", "cycle": "cycles", "skipped_deadlines": "deadlines",
     "step": "steps (from 0)", "split_estimate": "1 (share)", "split_half_width": "1 (share)",
-    "model_gamma": "1 (share)",
+    "model_gamma": "1 (share)", "gamma_a_before": "1 (share)", "gamma_b_before": "1 (share)",
+    "gamma_a_half_width": "1 (share)", "gamma_b_half_width": "1 (share)",
 }
 WORDS = {  # a word, a name, a flag or a number that counts nothing: no unit
     "kind", "linearisation", "target_priority", "design", "disturbance_model", "socket_path", "socket_mode",
@@ -47,7 +48,7 @@ WORDS = {  # a word, a name, a flag or a number that counts nothing: no unit
     "fault", "fallback", "alarms", "trips", "unacknowledged", "controller_reset", "estimator_restarted",
     "overrun", "detail", "data", "name", "steps", "why", "command", "tank", "channel", "pump", "alarm",
     "alarm_state", "late_module", "over_range", "seed", "wall_removed_t1_t2", "wall_removed_t3_t4",
-    "adaptation", "adaptation_advice", "adaptation_changed",
+    "adaptation", "adaptation_advice", "adaptation_changed", "action",
 }
 
 

@@ -516,8 +516,7 @@ class OffsetFreeMpc:
     def adaptation_status(self) -> dict:
         """model.adaptation as it stands: the split in use and the configured one, frozen or not, the
         standing estimate, the advice, and how long until an automatic adoption may come again."""
-        self._adaptation_on("status")
-        cfg, standing = self.config.model, self._split.standing
+        cfg, standing = self.config.model, self._adaptation_on("status").standing
         advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
         left_s = self.config.model.adaptation_period_s - (self._sample_t_s() - self._last_adoption_t_s)
         return {"adaptation": cfg.adaptation, "frozen": self._frozen,
@@ -547,8 +546,8 @@ class OffsetFreeMpc:
         """The standing estimate adopted now, if it passes every rule automatic adoption checks but the
         period: confident, inside the bounds, away from the model, the gain's sign kept. Returns the old
         split and the advice adopted."""
-        self._adaptation_on("adopt")
-        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
+        standing = self._adaptation_on("adopt").standing
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
         if advice.verdict != "adopt":
             raise ValueError(f"model adopt refused: {advice.sentence}")
         return self._operator_switch(advice, "adopt", "adopted by the operator (qtsd ctl model adopt)")
@@ -568,10 +567,12 @@ class OffsetFreeMpc:
             self._frozen, self._adopting = True, False
         return old
 
-    def _adaptation_on(self, action: str) -> None:
+    def _adaptation_on(self, action: str) -> SplitEstimator:
+        """The estimator; ValueError for ``action`` when model.adaptation is off."""
         if self._split is None:
             raise ValueError(f'model {action} refused: model.adaptation is "off": nothing is estimated and the model '
                              'keeps the configured split (set model.adaptation = "advise" or "adopt" and restart)')
+        return self._split
 
     def _sample_t_s(self) -> float:
         """The time of the last sample the estimator was given, on its own count of periods."""

@@ -67,8 +67,8 @@ DATA_SCHEMA = {
         "gamma_b_before": NUM,
         "gamma_a": NUM,
         "gamma_b": NUM,
-        "half_width_a": NUM,
-        "half_width_b": NUM,
+        "gamma_a_half_width": NUM,
+        "gamma_b_half_width": NUM,
         # a stall of the loop (qtsd.runtime.runner): how long it was not running, that in plant
         # seconds at the speed, and how long the simulated plant waited for it (0: it ran on)
         "wall_s": NUM,
@@ -98,7 +98,7 @@ PAYLOADS: dict[str, tuple[str, ...]] = {
     **SCENARIO_FIELDS,
     "faults_on": ("late_replies_s", "late_module", "over_range"),
     "command": ("command", "setpoint_m", "mode", "flows_m3s", "tank", "alarm", "action", "gamma_a_before",
-                "gamma_b_before", "gamma_a", "gamma_b", "half_width_a", "half_width_b"),
+                "gamma_b_before", "gamma_a", "gamma_b", "gamma_a_half_width", "gamma_b_half_width"),
     "stall": ("wall_s", "plant_s", "held_s"),
     **{kind: ("alarm", "alarm_state") for kind in ("alarm", "alarm_cleared", "alarm_acknowledged")},
     "stop": ("mode", "flows_m3s"),  # the daemon's stop: what it wrote to the pumps on the way out
@@ -149,7 +149,7 @@ def model_command(action: str, said: str, before=None, after=None) -> tuple[str,
     data.update(gamma_a_before=before[0], gamma_b_before=before[1], gamma_a=after.gamma_a, gamma_b=after.gamma_b)
     interval = ""
     if math.isfinite(after.half_width_a):
-        data.update(half_width_a=after.half_width_a, half_width_b=after.half_width_b)
+        data.update(gamma_a_half_width=after.half_width_a, gamma_b_half_width=after.half_width_b)
         interval = f" (+- {after.half_width_a:.3f}, +- {after.half_width_b:.3f}, 95 %)"
     return (f"model {action}: the model's gamma_a {before[0]:.3f} -> {after.gamma_a:.3f}, gamma_b {before[1]:.3f} -> "
             f"{after.gamma_b:.3f}{interval}" + (f"; {said}" if said else ""), data)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from qtsd.config import Config
+from qtsd.config import Config, parse_config
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCS = ROOT / "docs"
@@ -67,4 +67,6 @@ def test_every_command_the_pages_tell_the_operator_to_type_is_accepted(page, lin
         del words[1:3]
     args = build_parser().parse_args(words)
     request = build_request(args)
-    parse(request, Config())  # raises ValueError with the daemon's reason if it would refuse it
+    # a model command is for a daemon whose model adapts (docs/adaptation.md); with adaptation off it is refused
+    config = parse_config({"model": {"adaptation": "adopt"}}) if request["cmd"] == "model" else Config()
+    parse(request, config)  # raises ValueError with the daemon's reason if it would refuse it

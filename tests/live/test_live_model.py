@@ -1,8 +1,8 @@
 """The model's adaptation on the live page, in Debian's chromium: what the page shows and its model buttons.
 
 A daemon on the paper's Table II plant (config/scenarios/paper-table2.toml: gammas 0.40/0.35 against the
-model's 0.25/0.25, 0.5 mm noise) with ``model.adaptation = "advise"``; `qtsd live --allow-control` beside
-it. The buttons send the control protocol's ``model`` command through the daemon's socket, as `qtsd ctl
+model's 0.25/0.25, 0.5 mm noise) with ``model.adaptation = "adopt"``, frozen by the operator from the
+start (so nothing is adopted but what the page adopts); `qtsd live --allow-control` beside it. The buttons send the control protocol's ``model`` command through the daemon's socket, as `qtsd ctl
 model` does (docs/adaptation.md, "Operator control"). An identification experiment keeps the pumps stepping
 (their flows changed every 40 s), so the estimate stays confident and away from the model for as long as
 the test needs it: on the closed loop alone it is so for ~140 s of plant time only. A refusal shows the
@@ -23,15 +23,16 @@ STEPS = [{"flows_m3s": list(FLOWS[(5 * i) % 6] if i % 2 else FLOWS[i % 6]), "hol
 
 
 @pytest.fixture(scope="module")
-def advising(tmp_path_factory):
+def frozen_adopting(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("live-model")
     token = write_token(tmp / "token")
-    config = tmp / "advise.toml"
-    config.write_text('[model]\nadaptation = "advise"\n')
+    config = tmp / "adopt.toml"
+    config.write_text('[model]\nadaptation = "adopt"\n')
     daemon = DaemonProcess(tmp, config=str(config), scenario=str(SCENARIO), speed=50.0, log_dir=tmp / "logs")
     lives = []
     try:
         daemon.wait_ready(60)
+        assert daemon.ctl({"cmd": "model", "action": "freeze"})["ok"]
         started = daemon.ctl({"cmd": "experiment", "name": "gamma-steps", "steps": STEPS})
         assert started["ok"], started
         lives.append(LiveProcess(tmp, "--log-dir", str(tmp / "logs"), "--allow-control", "--token-file",
@@ -67,16 +68,16 @@ def _click(browser, selector: str) -> None:
 
 
 @pytest.mark.slow
-def test_the_page_shows_the_estimate_and_its_buttons_adopt_and_revert_it_through_the_daemon(browser, advising):
+def test_the_page_shows_the_estimate_and_its_buttons_adopt_revert_and_resume_through_the_daemon(browser, frozen_adopting):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
-    daemon, live, _, token = advising
+    daemon, live, _, token = frozen_adopting
     browser.get(live.http + "/")
     wait = WebDriverWait(browser, 60, poll_frequency=0.2)
     wait.until(lambda b: _text(b, "banner").startswith("live"))
     assert not _hidden(browser, "model-control")
-    assert _text(browser, "model").endswith("advising only")
+    assert _text(browser, "model").endswith("; adoption FROZEN by the operator")
     wait.until(lambda b: "; advice adopt;" in _text(b, "model"))  # a confident estimate away from the model
     assert " in use; estimate γa 0." in _text(browser, "model")
     browser.find_element(By.ID, "token").send_keys(token)
@@ -88,21 +89,64 @@ def test_the_page_shows_the_estimate_and_its_buttons_adopt_and_revert_it_through
     assert adopted != [0.25, 0.25] and abs(adopted[0] - 0.40) < 0.02 and abs(adopted[1] - 0.35) < 0.02
     # the next cycle's record carries the split in use, and so does the page
     wait.until(lambda b: _text(b, "model").startswith(f"γa {adopted[0]:.3f}, γb {adopted[1]:.3f} in use"))
-    _click(browser, 'button[data-model="freeze"]')  # advise adopts nothing by itself: nothing to freeze
-    wait.until(lambda b: _text(b, "control-reply").startswith("refused (409)"))
-    assert 'model.adaptation is "advise": nothing is adopted automatically' in _text(browser, "control-reply")
     _click(browser, 'button[data-model="revert"]')
     wait.until(lambda b: _text(b, "control-reply").startswith("accepted: model revert"))
     assert daemon.ctl({"cmd": "model", "action": "status"})["model_gamma"] == [0.25, 0.25]
     wait.until(lambda b: _text(b, "model").startswith("γa 0.250, γb 0.250 in use"))
+    _click(browser, 'button[data-model="revert"]')  # nothing adopted now: the daemon's reason, on the page
+    wait.until(lambda b: _text(b, "control-reply").startswith("refused (409)"))
+    assert "model revert refused: nothing adopted" in _text(browser, "control-reply")
+    _click(browser, 'button[data-model="resume"]')
+    wait.until(lambda b: _text(b, "control-reply").startswith("accepted: model resume: adopting again"))
+    wait.until(lambda b: _text(b, "model").endswith("; adopting"))
+    assert not daemon.ctl({"cmd": "model", "action": "status"})["frozen"]
 
 
 @pytest.mark.slow
-def test_a_read_only_page_shows_the_model_but_has_no_model_buttons(browser, advising):
+def test_a_read_only_page_shows_the_model_but_has_no_model_buttons(browser, frozen_adopting):
     from selenium.webdriver.support.ui import WebDriverWait
 
-    _, _, read_only, _ = advising
+    _, _, read_only, _ = frozen_adopting
     browser.get(read_only.http + "/")
     wait = WebDriverWait(browser, 60, poll_frequency=0.2)
     wait.until(lambda b: " in use; " in _text(b, "model"))
     assert _hidden(browser, "model-control") and _hidden(browser, "control")
+
+
+def test_the_pages_state_follows_the_operators_freeze_resume_and_revert_in_the_log(tmp_path):
+    """The record does not say whether adoption is frozen: the page's state has it from the run's model
+    commands, as the controller has it (a revert freezes with adopt, not with advise; a new run starts
+    unfrozen)."""
+    import time
+
+    from qtsd.config import parse_config
+    from qtsd.live.follow import LogFile, LogMessage
+    from qtsd.live.state import LiveState
+    from qtsd.recording.reader import read_run
+    from qtsd.scenario import parse_scenario
+    from qtsd.sim.dry_run import run_scenario
+
+    config = parse_config({"model": {"adaptation": "adopt"}})
+    run_scenario(parse_scenario({"duration_s": 8.0}), config, log_path=tmp_path / "r.mcap")
+    record = read_run(tmp_path / "r.mcap").cycles[-1]
+    state = LiveState(control=True)
+
+    def message(topic, record):
+        return LogMessage(topic, time.time_ns(), b"{}", record, time.time())
+
+    def frozen_after(action):
+        state.on_message(message("/qtsd/event", {"t_s": 1.0, "kind": "command", "detail": f"model {action}",
+                                                 "data": {"command": "model", "action": action}}))
+        state.on_message(message("/qtsd/cycle", dict(record)))
+        return state.snapshot()["last"]["adaptation_frozen"]
+
+    for run, adaptation in (("a", "adopt"), ("b", "advise")):
+        c = config.model_copy(update={"model": config.model.model_copy(update={"adaptation": adaptation})})
+        state.on_file(LogFile(tmp_path / "r.mcap", run, {}, c, {}))
+        state.on_message(message("/qtsd/cycle", dict(record)))
+        assert state.snapshot()["last"]["adaptation_frozen"] is False  # a new run: not frozen
+        if adaptation == "adopt":
+            assert [frozen_after(a) for a in ("freeze", "resume", "adopt", "revert", "resume")] == \
+                [True, False, False, True, False]
+        else:
+            assert frozen_after("revert") is False

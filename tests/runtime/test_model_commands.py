@@ -147,7 +147,7 @@ def test_each_accepted_model_command_is_an_event_with_the_split_before_and_after
     assert adopt["t_s"] == 320.0 and adopt["data"]["action"] == "adopt"
     assert (adopt["data"]["gamma_a_before"], adopt["data"]["gamma_b_before"]) == (0.25, 0.25)
     assert [adopt["data"]["gamma_a"], adopt["data"]["gamma_b"]] == a
-    assert adopt["data"]["half_width_a"] == replies[320.0]["half_width"][0]
+    assert adopt["data"]["gamma_a_half_width"] == replies[320.0]["half_width"][0]
     assert revert["data"]["action"] == "revert" and [revert["data"]["gamma_a"], revert["data"]["gamma_b"]] == CONFIGURED
     assert [revert["data"]["gamma_a_before"], revert["data"]["gamma_b_before"]] == a
     assert adopt["detail"].startswith("model adopt: the model's gamma_a 0.250 -> ")
@@ -219,3 +219,20 @@ def test_qtsd_ctl_offers_the_actions_the_protocol_takes():
     from qtsd.cli.ctl import MODEL_ACTIONS  # the client's own copy: it loads neither numpy nor pydantic
 
     assert MODEL_ACTIONS == commands.MODEL_ACTIONS
+
+
+def test_an_operators_adoption_starts_the_adaptation_period_again(tmp_path):
+    """adopt, frozen; the operator adopts at 320 s and resumes at 324 s. The fits after it advise adopting
+    again (the estimate moved past its interval, as in the advise run), and nothing is adopted until
+    model.adaptation_period_s (300 s) after the operator's adoption."""
+    loop = Loop(tmp_path / "p.mcap", {"adaptation": "adopt"})
+    loop.until(0.0)
+    loop.ask("freeze")
+    loop.until(320.0)
+    adopted = loop.ask("adopt")["model_gamma"]
+    assert loop.ask("resume")["period_left_s"] == pytest.approx(300.0 - 4.0, abs=4.0)
+    loop.until(700.0)
+    run = loop.close()
+    waiting = [c for c in run.cycles if 324.0 < c["t_s"] < 620.0]
+    assert any(c["adaptation_advice"] == "adopt" for c in waiting)  # automatic adoption would, but for the period
+    assert all(c["model_gamma"] == adopted for c in waiting)
