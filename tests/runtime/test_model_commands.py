@@ -236,3 +236,16 @@ def test_an_operators_adoption_starts_the_adaptation_period_again(tmp_path):
     waiting = [c for c in run.cycles if 324.0 < c["t_s"] < 620.0]
     assert any(c["adaptation_advice"] == "adopt" for c in waiting)  # automatic adoption would, but for the period
     assert all(c["model_gamma"] == adopted for c in waiting)
+
+
+def test_a_daemon_that_starts_again_starts_on_the_configured_split_not_frozen(tmp_path):
+    """What the operator did lives in the running controller (docs/adaptation.md): a new one, as a restarted
+    daemon builds, has none of it."""
+    loop = Loop(tmp_path / "a.mcap", {"adaptation": "adopt"})
+    loop.until(0.0)
+    assert loop.ask("freeze")["frozen"]
+    loop.close()
+    again = Loop(tmp_path / "b.mcap", {"adaptation": "adopt"})
+    status = again.ask("status")
+    again.close()
+    assert status["frozen"] is False and status["model_gamma"] == CONFIGURED
