@@ -523,7 +523,7 @@ class OffsetFreeMpc:
         """model.adaptation as it stands: the split in use and the configured one, frozen or not, the
         standing estimate, the advice, and how long until an automatic adoption may come again."""
         cfg, standing = self.config.model, self._adaptation_on("status").standing
-        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing, self._tanks.outlet_areas_m2)
         left_s = self.config.model.adaptation_period_s - (self._sample_t_s() - self._last_adoption_t_s)
         return {"adaptation": cfg.adaptation, "frozen": self._frozen,
                 "model_gamma": [self._tanks.gamma_a, self._tanks.gamma_b],
@@ -553,20 +553,22 @@ class OffsetFreeMpc:
         period: confident, inside the bounds, away from the model, the gain's sign kept. Returns the old
         split and the advice adopted."""
         standing = self._adaptation_on("adopt").standing
-        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing, self._tanks.outlet_areas_m2)
         if advice.verdict != "adopt":
             raise ValueError(f"model adopt refused: {advice.sentence}")
         return self._operator_switch(advice, "adopt", "adopted by the operator (qtsd ctl model adopt)")
 
     def revert_model(self) -> tuple[tuple[float, float], Advice]:
-        """Back to the configured split, bumplessly; with "adopt", automatic adoption is frozen (else the
-        next fit would adopt the same estimate again). Returns the old split and the configured one."""
+        """Back to the configured split and outlets, bumplessly; with "adopt", automatic adoption is frozen
+        (else the next fit would adopt the same estimate again). Returns the old split and the configured one."""
         self._adaptation_on("revert")
-        cfg = self.config.model
-        if (self._tanks.gamma_a, self._tanks.gamma_b) == (cfg.gamma_a, cfg.gamma_b):
+        cfg, tanks = self.config.model, self._tanks
+        a2, a4 = cfg.outlet_areas_m2[1], cfg.outlet_areas_m2[3]
+        if ((tanks.gamma_a, tanks.gamma_b) == (cfg.gamma_a, cfg.gamma_b)
+                and (tanks.outlet_areas_m2[1], tanks.outlet_areas_m2[3]) == (a2, a4)):
             raise ValueError(f"model revert refused: nothing adopted, the model has the configured split "
-                             f"gamma_a {cfg.gamma_a:.3f}, gamma_b {cfg.gamma_b:.3f}")
-        configured = Advice("adopt", "the configured split", cfg.gamma_a, cfg.gamma_b, np.nan, np.nan)
+                             f"gamma_a {cfg.gamma_a:.3f}, gamma_b {cfg.gamma_b:.3f} and outlets")
+        configured = Advice("adopt", "the configured model", cfg.gamma_a, cfg.gamma_b, np.nan, np.nan, (a2, a4))
         old = self._operator_switch(configured, "revert", "reverted by the operator (qtsd ctl model revert) to the configured "
                                                 "split")
         if cfg.adaptation == "adopt":
@@ -593,8 +595,10 @@ class OffsetFreeMpc:
         note = self._adaptation_notes[first]  # _adopt_owed's first note: the adoption's, or why it failed
         if not switched:
             raise ValueError(f"model {action} failed: {note}")
+        outlets = ("" if advice.outlet_areas_m2 is None else
+                   ", a2 {:.3f}, a4 {:.3f} mm^2".format(*(a * 1e6 for a in advice.outlet_areas_m2)))
         self._adaptation_notes[first] = (f"{said}: the model's gamma_a {old[0]:.3f} -> {advice.gamma_a:.3f}, "
-                                         f"gamma_b {old[1]:.3f} -> {advice.gamma_b:.3f}"
+                                         f"gamma_b {old[1]:.3f} -> {advice.gamma_b:.3f}{outlets}"
                                          + ("" if np.isnan(advice.half_width_a) else
                                             f" (+- {advice.half_width_a:.3f}, +- {advice.half_width_b:.3f}, 95 %)"))
         self._last_adoption_t_s = self._sample_t_s()

@@ -165,11 +165,11 @@ def test_a_replay_of_the_log_gives_every_command_again_with_the_operators_model_
 
 @pytest.fixture(scope="module")
 def adopting(tmp_path_factory):
-    """adopt: frozen from the start, resumed at 404 s, reverted at 800 s; statuses along the way (the
-    estimate is confident from ~300 s to ~440 s, then the loop on the configured model moves too little)."""
+    """adopt: frozen from the start, resumed at 336 s, reverted at 800 s; statuses along the way (the
+    estimate is confident from the fit at 300 s to the one at 380 s (a fit every 40 s), then the loop on the configured model moves too little)."""
     loop = Loop(tmp_path_factory.mktemp("adopt") / "adopt.mcap", {"adaptation": "adopt"})
     replies = {}
-    for t_s, action in ((0.0, "freeze"), (0.0, "freeze"), (400.0, "status"), (404.0, "resume"), (800.0, "revert"),
+    for t_s, action in ((0.0, "freeze"), (0.0, "freeze"), (332.0, "status"), (336.0, "resume"), (800.0, "revert"),
                         (804.0, "status"), (1200.0, "status")):
         loop.until(t_s)
         replies[(t_s, action)] = loop.ask(action)
@@ -179,18 +179,18 @@ def adopting(tmp_path_factory):
 def test_frozen_nothing_is_adopted_while_the_estimator_runs_on_and_advises(adopting):
     replies, run = adopting
     assert replies[(0.0, "freeze")]["ok"] and replies[(0.0, "freeze")]["frozen"]
-    status = replies[(400.0, "status")]
+    status = replies[(332.0, "status")]
     assert status["frozen"] and status["advice"] == "adopt" and status["model_gamma"] == CONFIGURED
-    frozen = [c for c in run.cycles if c["t_s"] <= 404.0]
+    frozen = [c for c in run.cycles if c["t_s"] <= 336.0]
     assert all(c["model_gamma"] == CONFIGURED for c in frozen)
     assert any(c["adaptation_advice"] == "adopt" for c in frozen)
 
 
 def test_resume_lets_the_next_fit_adopt(adopting):
     replies, run = adopting
-    assert replies[(404.0, "resume")]["ok"] and not replies[(404.0, "resume")]["frozen"]
-    changed = next(c["t_s"] for c in run.cycles if c["t_s"] > 404.0 and c["model_gamma"] != CONFIGURED)
-    assert changed <= 404.0 + 44.0  # a fit every 40 s: the first after the resume adopts
+    assert replies[(336.0, "resume")]["ok"] and not replies[(336.0, "resume")]["frozen"]
+    changed = next(c["t_s"] for c in run.cycles if c["t_s"] > 336.0 and c["model_gamma"] != CONFIGURED)
+    assert changed <= 336.0 + 44.0  # a fit every 40 s: the first after the resume adopts
     assert [c["model_gamma"] for c in run.cycles if c["t_s"] == changed][0] == pytest.approx(PLANT, abs=0.02)
 
 
@@ -222,20 +222,23 @@ def test_qtsd_ctl_offers_the_actions_the_protocol_takes():
 
 
 def test_an_operators_adoption_starts_the_adaptation_period_again(tmp_path):
-    """adopt, frozen; the operator adopts at 320 s and resumes at 324 s. The fits after it advise adopting
-    again (the estimate moved past its interval, as in the advise run), and nothing is adopted until
-    model.adaptation_period_s (300 s) after the operator's adoption."""
+    """adopt, frozen; the operator adopts at 308 s, reverts at 312 s and resumes at 316 s. The fits after it
+    advise adopting (the model is the configured one again, the estimate still confident), and nothing is
+    adopted until model.adaptation_period_s (300 s) after the operator's last switch."""
     loop = Loop(tmp_path / "p.mcap", {"adaptation": "adopt"})
     loop.until(0.0)
     loop.ask("freeze")
-    loop.until(320.0)
-    adopted = loop.ask("adopt")["model_gamma"]
+    loop.until(308.0)
+    assert loop.ask("adopt")["model_gamma"] != CONFIGURED
+    loop.until(312.0)
+    assert loop.ask("revert")["model_gamma"] == CONFIGURED
+    loop.until(316.0)
     assert loop.ask("resume")["period_left_s"] == pytest.approx(300.0 - 4.0, abs=4.0)
     loop.until(700.0)
     run = loop.close()
-    waiting = [c for c in run.cycles if 324.0 < c["t_s"] < 620.0]
+    waiting = [c for c in run.cycles if 316.0 < c["t_s"] < 608.0]
     assert any(c["adaptation_advice"] == "adopt" for c in waiting)  # automatic adoption would, but for the period
-    assert all(c["model_gamma"] == adopted for c in waiting)
+    assert all(c["model_gamma"] == CONFIGURED for c in waiting)
 
 
 def test_a_daemon_that_starts_again_starts_on_the_configured_split_not_frozen(tmp_path):
