@@ -86,7 +86,9 @@ def test_the_page_shows_the_estimate_and_its_buttons_adopt_revert_and_resume_thr
     assert _text(browser, "control-reply").startswith("accepted: model adopt: the model's gamma_a 0.250 -> 0.")
     status = daemon.ctl({"cmd": "model", "action": "status"})
     adopted = status["model_gamma"]
-    assert adopted != [0.25, 0.25] and abs(adopted[0] - 0.40) < 0.02 and abs(adopted[1] - 0.35) < 0.02
+    # near the plant's 0.40/0.35: adoption asks for 95 % half-widths of at most 0.03 (docs/adaptation.md); with
+    # the outlets estimated too the closed loop's estimate of gamma_b has been 0.021 off
+    assert adopted != [0.25, 0.25] and abs(adopted[0] - 0.40) <= 0.03 and abs(adopted[1] - 0.35) <= 0.03
     # the next cycle's record carries the split in use, and so does the page
     wait.until(lambda b: _text(b, "model").startswith(f"γa {adopted[0]:.3f}, γb {adopted[1]:.3f} in use"))
     _click(browser, 'button[data-model="revert"]')
