@@ -23,6 +23,7 @@ from mcap.writer import CompressionType, Writer
 from qtsd import __version__
 from qtsd.record import CHANNELS, CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMP_KEYS, SETPOINT, STR  # noqa: F401 (re-exported)
 from qtsd.record import keyed as _keyed
+from qtsd.recording.summary import keep_chunk_indexes_on_disk
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
 
@@ -288,7 +289,8 @@ def open_held(path: Path, wait_s: float = LOCK_WAIT_S):
     """
     deadline = time.monotonic() + wait_s
     while True:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        # read as well as written: the recorder reads its chunk indexes back as it closes (qtsd.recording.summary)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -374,7 +376,9 @@ class Recorder:
     page cache). With ``fsync`` it also survives a power cut, at the cost of
     a disk write per commit. Between commits a chunk is also closed when it
     passes ``chunk_size_bytes``. A killed file has no footer and no summary:
-    qtsd.recording.reader reads it to its last complete chunk.
+    qtsd.recording.reader reads it to its last complete chunk. Memory does not grow
+    with the chunks: their indexes are read back from the file as it is closed
+    (qtsd.recording.summary).
 
     Errors of the file (OSError) are raised to the caller; RotatingRecorder
     is the one that turns them into a fault instead.
@@ -390,6 +394,7 @@ class Recorder:
         self._file = open_held(self.path)
         try:
             self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
+            keep_chunk_indexes_on_disk(self._writer, self._file)  # a chunk a cycle, and memory that does not grow
             self._writer.start(profile="", library=f"qtsd {__version__}")
             self._start_ns = start_epoch_ns
             self._channels: dict[str, int] = {}
