@@ -70,6 +70,12 @@ def _vec(name: str, keys: tuple[str, ...], what: str, from_step=None, digits: in
 MICRO = 6  # 1 us of a timing; 1 uV of a voltage
 NANO_A = 9  # 1 nA of a loop current
 FLOW = 12  # 1e-12 m^3/s = 1e-6 ml/s, three digits below the pumps' command step (see below)
+# 1e-10 m (0.1 nm) of a level: the finest level step qtsd reads is 1 uA of the transmitters' 16 mA span
+# (ADAM-4017+, +dd.ddd mA) over 0.25 m, 16 um, five orders above it. The fields a replay reads keep this
+# many: a replay resumes from them, and half a place moves its command by the controller's gain times
+# 5e-11 m, some 1e-13 m^3/s, against the 1e-9 m^3/s a replay allows (qtsd.tools.replay; measured in
+# tests/tools/test_replay.py). Issue 21: these digits were a third of a compacted day's bytes.
+LEVEL = 10
 
 
 CYCLE_FIELDS: tuple[Field, ...] = (
@@ -81,15 +87,16 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     Field("currents_a", keyed(CHANNELS, "loop current of each level transmitter"), vector=CHANNELS, digits=NANO_A,
           detail=True),
     Field("sensor_status", {"type": "array", "items": STR, "minItems": 4, "maxItems": 4}),
-    _vec("levels_m", CHANNELS, "measured levels; a failed sensor's key is left out"),
+    _vec("levels_m", CHANNELS, "measured levels; a failed sensor's key is left out", digits=LEVEL),
     # what the estimator was fed: a level the safety layer did not trust is left out
-    _vec("estimator_levels_m", CHANNELS, "levels fed to the estimator"),
+    _vec("estimator_levels_m", CHANNELS, "levels fed to the estimator", digits=LEVEL),
     _vec("setpoint_m", SETPOINT, "setpoints of the controlled levels"),
-    _vec("estimate_m", CHANNELS, "estimated levels", lambda r: _list(r.estimate_m)),
-    _vec("disturbance_m", CHANNELS, "estimated disturbance on each tank, m per period", lambda r: _list(r.disturbance_m)),
+    _vec("estimate_m", CHANNELS, "estimated levels", lambda r: _list(r.estimate_m), digits=LEVEL),
+    _vec("disturbance_m", CHANNELS, "estimated disturbance on each tank, m per period", lambda r: _list(r.disturbance_m),
+         digits=LEVEL),
     _vec("output_disturbance_m", CHANNELS, "estimated disturbance on each measured level, m",
-         lambda r: _list(r.output_disturbance_m)),
-    _vec("target_levels_m", CHANNELS, "steady-state target levels", lambda r: _list(r.target_levels_m)),
+         lambda r: _list(r.output_disturbance_m), digits=LEVEL),
+    _vec("target_levels_m", CHANNELS, "steady-state target levels", lambda r: _list(r.target_levels_m), digits=LEVEL),
     # 1e-12 m^3/s: a pump's command step is its flow_per_volt_m3s (4e-6 by default, qtsd.config) times
     # the ADAM-4024's 1 mV (+dd.ddd V), 4e-9 m^3/s; no replay reads it (qtsd.tools.replay._state_of)
     _vec("target_flows_m3s", PUMP_KEYS, "steady-state target flows", lambda r: _list(r.target_flows_m3s), digits=FLOW),
@@ -108,14 +115,16 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     # The whole plan: a third of the log's bytes, and its first row is controller_flows_m3s. A detail.
     Field("planned_flows_m3s", {"type": "array", "items": keyed(PUMP_KEYS, "the planned flows of one step")},
           rows=PUMP_KEYS, from_step=lambda r: _list(r.planned_flows_m3s), detail=True),
-    _vec("controller_flows_m3s", PUMP_KEYS, "what the controller asked for", lambda r: _list(r.flows_m3s)),
+    # the flows to 1e-12 m^3/s as the target's: a replay compares its command with this one to 1e-9
+    _vec("controller_flows_m3s", PUMP_KEYS, "what the controller asked for", lambda r: _list(r.flows_m3s), digits=FLOW),
     _vec("demand_flows_m3s", PUMP_KEYS, "the controller's own demand before the clamp to the flow limits",
-         lambda r: _list(r.demand_flows_m3s)),
+         lambda r: _list(r.demand_flows_m3s), digits=FLOW),
     _vec("level_slack_m", CHANNELS, "worst planned violation of each tank's level limits; left out: no plan",
          lambda r: _list(r.level_slack_m)),
-    _vec("pump_flow_m3s", PUMP_KEYS, "what the pumps were given; left out: unknown"),
+    _vec("pump_flow_m3s", PUMP_KEYS, "what the pumps were given; left out: unknown", digits=FLOW),
     # the flows the controller was told the pumps got in the period before ({}: unknown)
-    _vec("previous_flows_m3s", PUMP_KEYS, "flows of the period before, as the controller was told; {}: unknown"),
+    _vec("previous_flows_m3s", PUMP_KEYS, "flows of the period before, as the controller was told; {}: unknown",
+         digits=FLOW),
     # 1 uV: the ADAM-4024 is written +dd.ddd V, 1 mV (drivers/adam_protocol.py); a 16-bit output on 10 V steps 153 uV
     _vec("output_v", PUMP_KEYS, "analog output voltage of each pump", digits=MICRO),
     Field("mode", {"type": "string", "enum": list(MODES)}),

@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -43,8 +44,9 @@ def test_a_dry_run_log_reads_back_whole(sensor_fault_log):
     assert run.config == Config()
     assert run.controller == "mpc"
     assert not run.truncated and run.files == [log]
-    # the flows the summary saw are the ones the log holds
-    assert [c["pump_flow_m3s"] for c in run.cycles] == summary.flows_m3s.tolist()
+    # the flows the summary saw are the ones the log holds, to the 1e-12 m^3/s it keeps (docs/log.md)
+    logged = np.array([c["pump_flow_m3s"] for c in run.cycles])
+    assert logged.shape == summary.flows_m3s.shape and np.all(np.abs(logged - summary.flows_m3s) <= 0.5e-12 * (1 + 1e-9))
 
 
 def test_null_in_the_log_is_nan_again(sensor_fault_log):
@@ -132,7 +134,11 @@ TIMING = {"read_s", "write_s", "compute_s", "qp_solve_s"}  # wall-clock measurem
 # What docs/log.md promises to round, and to how many decimal places: voltages to 1 uV, currents to
 # 1 nA, target flows to 1e-12 m^3/s, timings to 1 us.
 ROUNDED = {"raw_v": 6, "output_v": 6, "currents_a": 9, "target_flows_m3s": 12, "compute_s": 6, "qp_solve_s": 6,
-           "start_error_s": 6, "cycle_s": 6, "between_cycles_s": 6, "read_s": 6, "write_s": 6}
+           "start_error_s": 6, "cycle_s": 6, "between_cycles_s": 6, "read_s": 6, "write_s": 6,
+           # levels to 0.1 nm and flows to 1e-12 m^3/s, what a replay reads among them (issue 21)
+           **dict.fromkeys(("levels_m", "estimator_levels_m", "estimate_m", "disturbance_m", "output_disturbance_m",
+                            "target_levels_m"), 10),
+           **dict.fromkeys(("controller_flows_m3s", "demand_flows_m3s", "pump_flow_m3s", "previous_flows_m3s"), 12)}
 
 
 def _within(new, old, tolerance: float) -> bool:
@@ -140,6 +146,8 @@ def _within(new, old, tolerance: float) -> bool:
         return len(new) == len(old) and all(_within(n, o, tolerance) for n, o in zip(new, old))
     if isinstance(old, float) and math.isnan(old):
         return isinstance(new, float) and math.isnan(new)
+    if old is None:  # (previous_flows_m3s: not known)
+        return new is None
     return abs(new - old) <= tolerance * (1 + 1e-9)
 
 
@@ -298,3 +306,19 @@ def test_the_details_are_off_by_default_and_with_recorder_detail_come_back_into_
             return [m.data for _, _, m in make_reader(f).iter_messages(topics=[topic])]
     assert raw(tmp_path / "False.mcap", "/qtsd/cycle") == raw(tmp_path / "True.mcap", "/qtsd/cycle")
     assert raw(tmp_path / "False.mcap", "/qtsd/cycle/detail") == [] and len(raw(tmp_path / "True.mcap", "/qtsd/cycle/detail")) == 5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper-table2", "leak-and-valve"])
+def test_a_log_that_keeps_levels_to_0_1_nm_and_flows_to_1e_12_replays_every_command_far_inside_the_bound(
+        tmp_path, name):
+    """docs/log.md ("Digits and details"): the fields a replay reads keep 1e-10 m and 1e-12 m^3/s, so a
+    replay reproduces every command within qtsd replay's 1e-9 m^3/s; a hundredth of it is the margin held."""
+    from qtsd.tools.replay import replay
+
+    log = tmp_path / f"{name}.mcap"
+    run_scenario(load_scenario(Path(__file__).resolve().parents[2] / "config" / "scenarios" / f"{name}.toml"),
+                 Config(), "mpc", log)
+    report = replay(read_run(log))
+    assert report.reproduced and report.compared == report.cycles > 100
+    assert max(report.max_abs_diff_m3s) < 1e-11, report.max_abs_diff_m3s

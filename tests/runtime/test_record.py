@@ -53,7 +53,10 @@ def test_the_schema_holds_exactly_the_rows():
                     "controller_reset", "estimator_restarted", "qp_status", "cycle", "controller_flows_m3s",
                     "estimate_m", "disturbance_m", "output_disturbance_m", "operating_flows_m3s", "target_levels_m"}
     assert replay_reads <= set(CYCLE_SCHEMA["properties"])
-    assert not any(f.digits is not None for f in CYCLE_FIELDS if f.name in replay_reads)
+    # and keeps at least 0.1 nm of a level and 1e-12 m^3/s of a flow (docs/log.md, "Digits and details")
+    for f in CYCLE_FIELDS:
+        if f.name in replay_reads and f.digits is not None:
+            assert f.digits >= (10 if f.name.endswith("_m") else 12), f.name
 
 
 def test_a_real_cycle_writes_only_declared_fields_with_the_declared_types():

@@ -67,7 +67,8 @@ def test_a_command_that_the_controller_would_not_give_is_caught(logs, tmp_path, 
     _rewrite(logs["paper-table2"], tampered, nudge)
     report = replay(read_run(tampered))
     assert report.differing_cycles == 1 and report.first_difference_s == 400.0
-    assert report.max_abs_diff_m3s[0] == pytest.approx(2e-9, rel=1e-3) and report.max_abs_diff_m3s[1] == 0.0
+    # pump B as recorded: the log keeps flows to 1e-12 m^3/s and levels to 1e-10 m (docs/log.md, "Digits and details")
+    assert report.max_abs_diff_m3s[0] == pytest.approx(2e-9, rel=1e-3) and report.max_abs_diff_m3s[1] < 1e-11
     assert main(["replay", str(tampered)]) == 1
     assert "NOT reproduced" in capsys.readouterr().out
 
@@ -93,7 +94,9 @@ def test_another_config_reports_how_the_commands_differ(logs, tmp_path, capsys):
     assert replayed.config.limits.flow_max_m3s == 10e-6 and replayed.metadata["replay_of"] == str(logs["paper-table2"])
     assert [c["t_s"] for c in replayed.cycles] == [c["t_s"] for c in run.cycles]
     assert [c["levels_m"] for c in replayed.cycles] == [c["levels_m"] for c in run.cycles]
-    assert [c["controller_flows_m3s"] for c in replayed.cycles] == [c["controller_flows_m3s"] for c in report.replayed]
+    # (to the 1e-12 m^3/s the log keeps of a flow: docs/log.md, "Digits and details")
+    assert all(abs(logged - replayed_flow) <= 0.5e-12 for c, r in zip(replayed.cycles, report.replayed)
+               for logged, replayed_flow in zip(c["controller_flows_m3s"], r["controller_flows_m3s"]))
 
 
 @pytest.mark.slow
