@@ -32,7 +32,8 @@ def test_bench_against_a_revision_prints_both_trees_figures_and_their_ratios(cap
     # HEAD is in every clone; the issue-11 baseline (920870a) is what the note's figures compare with.
     assert main(["bench", "--against", "HEAD", "--rounds", "1", "--cycles", "30"]) in (0, None)
     out = capsys.readouterr().out
-    for figure in ("step median [us]", "step p99 [us]", "dry run [x real time]", "recorder cost [us/cycle]"):
+    for figure in ("step median [us]", "step p99 [us]", "dry run [x real time]", "recorder cost [us/cycle]",
+                   "daemon memory, serving [MB]", "daemon memory, cycle 200 [MB]", "log a day, compacted [MB]"):
         row = re.search(re.escape(figure) + r" +(-?[\d.]+) +(-?[\d.]+) +(-?[\d.]+)$", out, re.M)
         assert row, figure
         old, new, ratio = map(float, row.groups())

@@ -12,15 +12,21 @@ What each round measures, on the paper's Table II scenario:
 - the recorder's cost per cycle: the same dry run with a log, minus without;
 - the Python function calls each of these makes (cProfile): on a loaded machine
   the times scatter by tens of per cent, the call counts not at all.
+Once per tree, after the rounds: the daemon itself (``qtsd run`` on the simulated plant at
+``--speed 400`` with ``--log-dir``, as the service records), its resident memory once it serves its
+socket and at its last cycle, and its log a day: the run's files once closed and compacted, scaled
+to the 21,600 cycles of a day at 4 s.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tarfile
 import tempfile
+import time
 from io import BytesIO
 from pathlib import Path
 
@@ -113,6 +119,47 @@ def _round(tree: Path, steps: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+DAEMON_SPEED = 400.0  # a 10 ms wall period, the shortest `qtsd run --speed` keeps (qtsd.service.daemon)
+DAY_CYCLES = 86400 / 4.0
+
+
+def _resident_mb(pid: int) -> float | None:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    line = next((ln for ln in status.splitlines() if ln.startswith("VmRSS:")), None)
+    return None if line is None else int(line.split()[1]) / 1024
+
+
+def _daemon(tree: Path, cycles: int) -> dict:
+    """One `qtsd run` of ``tree``: resident MB once it serves its socket and at its end, and its log's bytes."""
+    with tempfile.TemporaryDirectory(prefix="qtsd-bench-daemon-") as tmp:
+        socket, logs = Path(tmp) / "control.sock", Path(tmp) / "logs"
+        env = {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin",
+               "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+        proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "run", "--speed", f"{DAEMON_SPEED:g}", "--cycles",
+                                 str(cycles), "--log-dir", str(logs), "--socket", str(socket)], env=env, cwd=tree,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        serving, last = None, None
+        try:
+            while proc.poll() is None:
+                rss = _resident_mb(proc.pid)
+                if rss is not None:
+                    last = rss
+                    if serving is None and socket.exists():
+                        serving = rss
+                time.sleep(0.2)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            err = proc.communicate()[1]
+        if proc.returncode != 0 or serving is None:
+            raise QtsdError(f"qtsd bench --against: the daemon of {tree} failed: {err.strip().splitlines()[-1:]}")
+        log_bytes = sum(f.stat().st_size for f in logs.rglob("*.mcap"))  # closed, compacted before it exits
+    return {"start_mb": serving, "end_mb": last, "log_day_mb": log_bytes / cycles * DAY_CYCLES / 1e6}
+
+
 def run_against_bench(rev: str, rounds: int, steps: int) -> None:
     here = Path(__file__).resolve().parents[3]
     with tempfile.TemporaryDirectory() as tmp:
@@ -124,6 +171,11 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
             for name, tree in (("old", old), ("new", here)):
                 results[name].append(_round(tree, steps))
                 print(f"  round {i + 1} {name} done", flush=True)
+        daemon_cycles = max(200, 4 * steps)  # 2,000 steps: 8,000 cycles, 80 s of wall time, 9 h of plant time
+        daemons = {}
+        for name, tree in (("old", old), ("new", here)):
+            daemons[name] = _daemon(tree, daemon_cycles)
+            print(f"  daemon {name} done ({daemon_cycles} cycles at --speed {DAEMON_SPEED:g})", flush=True)
     figures = {}
     for name, rs in results.items():
         step = np.concatenate([r["step_s"] for r in rs]) * 1e6
@@ -137,6 +189,9 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
             "calls per controller step": rs[0]["step_calls"],
             "calls per dry-run cycle": rs[0]["cycle_bare_calls"],
             "calls per recorded cycle": rs[0]["cycle_logged_calls"] - rs[0]["cycle_bare_calls"],
+            "daemon memory, serving [MB]": daemons[name]["start_mb"],
+            f"daemon memory, cycle {daemon_cycles} [MB]": daemons[name]["end_mb"],
+            "log a day, compacted [MB]": daemons[name]["log_day_mb"],
         }
     print(f"{'figure':30s} {'old':>12s} {'new':>12s} {'new/old':>8s}")
     for key in figures["old"]:
