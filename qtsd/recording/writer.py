@@ -175,8 +175,22 @@ def _scale(digits: int | None) -> float | None:
     return None if digits is None else float(10 ** digits)
 
 
+# round() without a call, where the recorder rounds every cycle: for |y| <= 2**51, y + 1.5 * 2**52 lies where
+# doubles are the integers, so IEEE 754's addition rounds y to an integer there, half to even as round() does,
+# and taking 1.5 * 2**52 away again is exact. Beyond it a value has no more than a binary digit below the last
+# place kept, so it is logged as it is (no level or flow comes near; round() would overflow on 1e300).
+_TO_INTEGER = 1.5 * 2.0 ** 52
+_EXACT_UP_TO = 2.0 ** 51
+
+
+def _limit(scale: float | None) -> float:
+    """The largest |x| whose x * scale rounds through _TO_INTEGER."""
+    return 0.0 if not scale else _EXACT_UP_TO / scale
+
+
 def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
     n, scale = len(keys), _scale(digits)
+    limit, to_integer = _limit(scale), _TO_INTEGER
 
     def encode_vector(values):
         try:  # the usual case, every value known, in as few calls as can be (the recorder pays for each)
@@ -184,13 +198,15 @@ def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
             if total - total == 0.0 and len(values) == n:  # finite (an infinity or a NaN leaves NaN here)
                 if scale is None:
                     return dict(zip(keys, values))
-                return dict(zip(keys, [round(v * scale) / scale for v in values]))
+                return dict(zip(keys, [((v * scale + to_integer) - to_integer) / scale if -limit < v < limit
+                                       else v for v in values]))
         except (TypeError, ValueError, OverflowError):
             pass  # not numbers, not one per key, or +inf and -inf: a closer look
         if len(values) != n:
             raise ValueError(f"{key} has {len(values)} values, not {n}")
         out = _vector(keys, values, key)
-        return out if scale is None else {k: round(v * scale) / scale for k, v in out.items()}
+        return out if scale is None else {k: ((v * scale + to_integer) - to_integer) / scale if -limit < v < limit
+                                          else v for k, v in out.items()}
     return encode_vector
 
 
@@ -202,11 +218,13 @@ class _Number(float):
     """A number field's encoder, handled in encode_cycle's loop (no call): its scale (0: every digit)."""
 
     required: bool
+    limit: float  # |x| below it rounds through _TO_INTEGER (0.0: every digit kept)
 
 
 def _number(f) -> _Number:
     number = _Number(_scale(f.digits) or 0.0)
     number.required = f.name in CYCLE_REQUIRED
+    number.limit = _limit(_scale(f.digits))
     return number
 
 
@@ -259,7 +277,9 @@ def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
                 if value != value and not encoder.required:
                     continue  # an unknown optional number: left out
                 raise ValueError(f"{key} = {value} is not a JSON number")
-            (detail if key in details else out)[key] = round(value * encoder) / encoder if encoder else value
+            if -encoder.limit < value < encoder.limit:
+                value = ((value * encoder + _TO_INTEGER) - _TO_INTEGER) / encoder
+            (detail if key in details else out)[key] = value
             continue
         if encoder is not None:
             value = encoder(value)

@@ -94,3 +94,29 @@ def test_an_unsupported_writer_is_left_as_it_is():
     class Other:
         """A Writer of another mcap version, without the list."""
     assert not keep_chunk_indexes_on_disk(Other(), io.BytesIO())
+
+
+def test_the_recorders_rounding_without_a_call_is_pythons_round_to_the_bit():
+    """qtsd.recording.writer rounds a field's value by adding and taking away 1.5 * 2**52 (IEEE 754
+    round-to-nearest-even, where doubles are the integers): it must give round(x * 10**d) / 10**d, ties,
+    negatives and zeros included, in the messages as written; a value too large to hold a digit below the
+    last place kept (2**51 / 10**d and up, where round would overflow at 1e300) is logged as it is."""
+    import random
+
+    from qtsd.recording.writer import encode_cycle
+
+    rng = random.Random(21)
+    values = [0.0, -0.0, 0.5e-10, -0.5e-10, 1.5e-10, 2.5e-10, 2.0 ** 51 / 1e10, -(2.0 ** 51) / 1e10, 1e300, -1e300,
+              5e-324, 0.14, 9.30181370173225e-06]
+    values += [rng.uniform(-1, 1) * 10.0 ** rng.randint(-15, 20) for _ in range(20000)]
+    for k in range(0, len(values), 4):
+        four = (values[k:k + 4] + [0.25] * 4)[:4]
+        message, _ = encode_cycle({"t_s": 0.0, "estimate_m": four, "controller_flows_m3s": four[:2],
+                                   "compute_s": four[0]}, detail_too=False)
+        assert list(message["estimate_m"].values()) == [_rounded(v, 10) for v in four]
+        assert list(message["controller_flows_m3s"].values()) == [_rounded(v, 12) for v in four[:2]]
+        assert message["compute_s"] == _rounded(four[0], 6)
+
+
+def _rounded(v: float, places: int) -> float:
+    return v if abs(v) >= 2.0 ** 51 / 10 ** places else round(v * 10 ** places) / 10 ** places
