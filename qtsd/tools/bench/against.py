@@ -132,6 +132,21 @@ def _resident_mb(pid: int) -> float | None:
     return None if line is None else int(line.split()[1]) / 1024
 
 
+def _compacted_bytes(logs: Path, wait_s: float = 600.0) -> int:
+    """The run's bytes once its compactions are done: the daemon waits 30 s for the last ones and leaves them
+    to finish alone. Done: no temporary ``*.compacting`` and no file under a lock (qtsd.recording.writer:
+    a compaction holds its file's), twice 0.5 s apart."""
+    from qtsd.recording.writer import writer_gone
+
+    deadline, quiet = time.monotonic() + wait_s, 0
+    while quiet < 2 and time.monotonic() < deadline:
+        files = list(logs.rglob("*.mcap"))
+        busy = any(logs.rglob("*.compacting")) or not all(writer_gone(f) for f in files)
+        quiet = 0 if busy else quiet + 1
+        time.sleep(0.5)
+    return sum(f.stat().st_size for f in logs.rglob("*.mcap"))
+
+
 def _daemon(tree: Path, cycles: int) -> dict:
     """One `qtsd run` of ``tree``: resident MB once it serves its socket and at its end, and its log's bytes."""
     with tempfile.TemporaryDirectory(prefix="qtsd-bench-daemon-") as tmp:
@@ -156,7 +171,7 @@ def _daemon(tree: Path, cycles: int) -> dict:
             err = proc.communicate()[1]
         if proc.returncode != 0 or serving is None:
             raise QtsdError(f"qtsd bench --against: the daemon of {tree} failed: {err.strip().splitlines()[-1:]}")
-        log_bytes = sum(f.stat().st_size for f in logs.rglob("*.mcap"))  # closed, compacted before it exits
+        log_bytes = _compacted_bytes(logs)
     return {"start_mb": serving, "end_mb": last, "log_day_mb": log_bytes / cycles * DAY_CYCLES / 1e6}
 
 

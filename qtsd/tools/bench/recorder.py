@@ -37,6 +37,9 @@ from qtsd.runtime.runner import DRY_RUN_COMMIT_CYCLES
 from qtsd.sim.dry_run import run_scenario
 
 DAY_S = 86400.0
+# The daemon waits 30 s for its last compactions (qtsd.recording.rotation.COMPACT_WAIT_S) and lets them finish
+# alone; the figure of the compacted files waits for them (on a loaded machine a niced one took over 30 s).
+COMPACTION_WAIT_S = 600.0
 
 
 def _stats(seconds) -> str:
@@ -74,7 +77,7 @@ def _record_daemon(directory: Path, cycles: list[dict], settings: RecorderSectio
             per_message.append(written - started)
         else:
             rotations.append(time.perf_counter() - started)
-    rec.close()
+    rec.close(wait_s=COMPACTION_WAIT_S)
     if rec.fault:
         raise RuntimeError(rec.fault)
     return per_cycle, per_message, rotations, sum(f.stat().st_size for f in rec.files)
