@@ -77,7 +77,8 @@ def test_a_killed_writer_loses_at_most_the_cycle_in_progress(tmp_path):
     # every cycle committed before the kill is there, in order, and nothing else
     assert ts == [k * PERIOD_S for k in range(len(ts))]
     assert len(ts) >= last + 1
-    assert run.cycles[last]["pump_flow_m3s"][0] == cycle(last)["pump_flow_m3s"][0]
+    # (to the 1e-12 m^3/s the log keeps of a flow: docs/log.md, "Digits and details")
+    assert abs(run.cycles[last]["pump_flow_m3s"][0] - cycle(last)["pump_flow_m3s"][0]) <= 0.5e-12
     # the official mcap reader reads the killed file front to back (make_reader would seek to a
     # footer that is not there, which is why qtsd.recording.reader reads records in order)
     (file,) = run.files

@@ -12,10 +12,12 @@ What each round measures, on the paper's Table II scenario:
 - the recorder's cost per cycle: the same dry run with a log, minus without;
 - the Python function calls each of these makes (cProfile): on a loaded machine
   the times scatter by tens of per cent, the call counts not at all.
-Once per tree, after the rounds: the daemon itself (``qtsd run`` on the simulated plant at
-``--speed 400`` with ``--log-dir``, as the service records), its resident memory once it serves its
-socket and at its last cycle, and its log a day: the run's files once closed and compacted, scaled
-to the 21,600 cycles of a day at 4 s.
+Once per tree, after the rounds: the daemon itself with the hardware driver loaded (``qtsd run`` with
+the tree's config/lab-adam.toml, the ADAM driver, against the tree's own ``qtsd plant --pty``, both at
+``--speed 100`` with ``--hil-dry-run``; ``--log-dir``, as the service records), its resident memory once
+it serves its socket and at its last cycle, and its log a day: the run's files once closed and
+compacted, scaled to the 21,600 cycles of a day at 4 s. (On the simulated driver today's daemon also
+logs the plant's truth, which 0.1.0's did not and a real plant has not.)
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from io import BytesIO
 from pathlib import Path
 
 import numpy as np
+from mcap.reader import make_reader
 
 from qtsd.errors import QtsdError
 
@@ -100,7 +103,7 @@ def _extract(rev: str, into: Path) -> Path:
                           cwd=Path(__file__).resolve().parent)
     if root.returncode != 0:
         raise QtsdError("qtsd bench --against: needs a git checkout of qtsd (this qtsd is not in one)")
-    archive = subprocess.run(["git", "archive", "--format=tar", rev, "qtsd", "drivers"], capture_output=True,
+    archive = subprocess.run(["git", "archive", "--format=tar", rev, "qtsd", "drivers", "config"], capture_output=True,
                              cwd=root.stdout.strip())
     if archive.returncode != 0:
         raise QtsdError(f"qtsd bench --against: git cannot find revision {rev!r}: "
@@ -119,7 +122,7 @@ def _round(tree: Path, steps: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-DAEMON_SPEED = 400.0  # a 10 ms wall period, the shortest `qtsd run --speed` keeps (qtsd.service.daemon)
+DAEMON_SPEED = 100.0  # a 40 ms wall period: the emulated ADAM modules answer over the pty in time
 DAY_CYCLES = 86400 / 4.0
 
 
@@ -132,47 +135,86 @@ def _resident_mb(pid: int) -> float | None:
     return None if line is None else int(line.split()[1]) / 1024
 
 
-def _compacted_bytes(logs: Path, wait_s: float = 600.0) -> int:
-    """The run's bytes once its compactions are done: the daemon waits 30 s for the last ones and leaves them
-    to finish alone. Done: no temporary ``*.compacting`` and no file under a lock (qtsd.recording.writer:
-    a compaction holds its file's), twice 0.5 s apart."""
-    from qtsd.recording.writer import writer_gone
+def _compacted(f: Path) -> bool:
+    """Rewritten with large chunks (qtsd.recording.compaction): far fewer chunks than messages, where the
+    file being written has one a cycle."""
+    try:
+        with f.open("rb") as stream:
+            statistics = make_reader(stream).get_summary().statistics
+        return statistics.chunk_count * 20 <= statistics.message_count
+    except Exception:  # noqa: BLE001 - being replaced, or not yet closed: not done
+        return False
 
-    deadline, quiet = time.monotonic() + wait_s, 0
-    while quiet < 2 and time.monotonic() < deadline:
-        files = list(logs.rglob("*.mcap"))
-        busy = any(logs.rglob("*.compacting")) or not all(writer_gone(f) for f in files)
-        quiet = 0 if busy else quiet + 1
+
+def _compacted_bytes(logs: Path, wait_s: float = 300.0) -> tuple[int, bool]:
+    """The run's bytes once every file is compacted (the daemon waits 30 s for its last compactions and leaves
+    them to finish alone), and whether they all were within ``wait_s``."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        files = sorted(logs.rglob("*.mcap"))
+        done = bool(files) and not any(logs.rglob("*.compacting")) and all(map(_compacted, files))
+        if done or time.monotonic() > deadline:
+            return sum(f.stat().st_size for f in files), done
         time.sleep(0.5)
-    return sum(f.stat().st_size for f in logs.rglob("*.mcap"))
+
+
+def _hardware_config(tree: Path, link: Path, into: Path) -> Path:
+    """The tree's ADAM rig configuration with its port at ``link``, where ``qtsd plant`` serves."""
+    lab = (tree / "config" / "lab-adam.toml").read_text().replace('port = "/dev/ttyUSB0"', f'port = "{link}"')
+    config = into / "hil.toml"
+    config.write_text(lab + "\n[service]\ninitial_setpoint_m = [0.0935, 0.0675]\n")
+    return config
 
 
 def _daemon(tree: Path, cycles: int) -> dict:
-    """One `qtsd run` of ``tree``: resident MB once it serves its socket and at its end, and its log's bytes."""
+    """One `qtsd run` of ``tree`` with the ADAM driver against its `qtsd plant`: resident MB once it serves its
+    socket and at its end, and its log's bytes once compacted."""
     with tempfile.TemporaryDirectory(prefix="qtsd-bench-daemon-") as tmp:
-        socket, logs = Path(tmp) / "control.sock", Path(tmp) / "logs"
+        tmp = Path(tmp)
+        socket, logs, link = tmp / "control.sock", tmp / "logs", tmp / "ttyQTSD"
         env = {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin",
                "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
-        proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "run", "--speed", f"{DAEMON_SPEED:g}", "--cycles",
-                                 str(cycles), "--log-dir", str(logs), "--socket", str(socket)], env=env, cwd=tree,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        serving, last = None, None
+        config = _hardware_config(tree, link, tmp)
+        plant = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--link", str(link), "--config",
+                                  str(config), "--speed", f"{DAEMON_SPEED:g}", "--duration-s", "100000000"],
+                                 env=env, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            while proc.poll() is None:
-                rss = _resident_mb(proc.pid)
-                if rss is not None:
-                    last = rss
-                    if serving is None and socket.exists():
-                        serving = rss
-                time.sleep(0.2)
+            deadline = time.monotonic() + 60
+            while not link.is_symlink():
+                if plant.poll() is not None or time.monotonic() > deadline:
+                    raise QtsdError(f"qtsd bench --against: `qtsd plant` of {tree} did not open its port")
+                time.sleep(0.05)
+            serving, last, err, code = _run_daemon(tree, env, config, cycles, socket, logs)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-            err = proc.communicate()[1]
-        if proc.returncode != 0 or serving is None:
+            plant.terminate()
+            plant.wait(10)
+        if code != 0 or serving is None:
             raise QtsdError(f"qtsd bench --against: the daemon of {tree} failed: {err.strip().splitlines()[-1:]}")
-        log_bytes = _compacted_bytes(logs)
-    return {"start_mb": serving, "end_mb": last, "log_day_mb": log_bytes / cycles * DAY_CYCLES / 1e6}
+        log_bytes, compacted = _compacted_bytes(logs)
+    return {"start_mb": serving, "end_mb": last, "log_day_mb": log_bytes / cycles * DAY_CYCLES / 1e6,
+            "compacted": compacted}
+
+
+def _run_daemon(tree: Path, env: dict, config: Path, cycles: int, socket: Path, logs: Path):
+    """`qtsd run` to its last cycle, its VmRSS sampled every 0.2 s: (once serving, last, stderr, exit code)."""
+    proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "run", str(config), "--hil-dry-run", "--speed",
+                             f"{DAEMON_SPEED:g}", "--cycles", str(cycles), "--log-dir", str(logs), "--socket",
+                             str(socket)], env=env, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    serving, last = None, None
+    try:
+        while proc.poll() is None:
+            rss = _resident_mb(proc.pid)
+            if rss is not None:
+                last = rss
+                if serving is None and socket.exists():
+                    serving = rss
+            time.sleep(0.2)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        err = proc.communicate()[1]
+    return serving, last, err, proc.returncode
 
 
 def run_against_bench(rev: str, rounds: int, steps: int) -> None:
@@ -186,11 +228,12 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
             for name, tree in (("old", old), ("new", here)):
                 results[name].append(_round(tree, steps))
                 print(f"  round {i + 1} {name} done", flush=True)
-        daemon_cycles = max(200, 4 * steps)  # 2,000 steps: 8,000 cycles, 80 s of wall time, 9 h of plant time
+        daemon_cycles = max(200, 2 * steps)  # 1,000 steps (the most): 2,000 cycles, 80 s of wall time, 2.2 h of plant
         daemons = {}
         for name, tree in (("old", old), ("new", here)):
             daemons[name] = _daemon(tree, daemon_cycles)
-            print(f"  daemon {name} done ({daemon_cycles} cycles at --speed {DAEMON_SPEED:g})", flush=True)
+            print(f"  daemon {name} done ({daemon_cycles} cycles at --speed {DAEMON_SPEED:g}, the ADAM driver"
+                  f"{'' if daemons[name]['compacted'] else '; its files were not all compacted in 300 s'})", flush=True)
     figures = {}
     for name, rs in results.items():
         step = np.concatenate([r["step_s"] for r in rs]) * 1e6
