@@ -116,3 +116,15 @@ def test_bench_cli_prints_each_commands_wall_time_and_memory(capsys):
         assert 0 < median <= p99 <= top and memory > 0
     assert re.search(r"conditions at start: load average [\d.]+", out)
     assert re.search(r"conditions at end: load average [\d.]+", out)
+
+
+@pytest.mark.slow
+def test_bench_recorder_prints_a_message_s_cost_its_calls_and_the_log_a_day_once_compacted(capsys):
+    assert main(["bench", "--recorder", "--cycles", "300"]) in (0, None)
+    out = capsys.readouterr().out
+    assert re.search(r"a message \(write\) median +[\d.]+ us +p99 +[\d.]+ us", out)
+    assert re.search(r"calls per recorded daemon cycle \(write \+ commit\): [\d.]+", out)
+    per_cycle = re.search(r"log size: (\d+) B per cycle in the file being written .*, (\d+) B once closed and compacted",
+                          out)
+    assert per_cycle and int(per_cycle[2]) < int(per_cycle[1])  # the compaction was waited for, not skipped
+    assert re.search(r"-> [\d.]+ MB per day of operation at 4 s", out)
