@@ -192,21 +192,67 @@ def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
     n, scale = len(keys), _scale(digits)
     limit, to_integer = _limit(scale), _TO_INTEGER
 
+    def closer_look(values):
+        """Not every value a known number within the limit: NaN left out, an infinity or a wrong length refused."""
+        if len(values) != n:
+            raise ValueError(f"{key} has {len(values)} values, not {n}")
+        out = _vector(keys, values, key)
+        return out if scale is None else {k: ((v * scale + to_integer) - to_integer) / scale if -limit < v < limit
+                                          else v for k, v in out.items()}
+
+    # The usual case, every value known, with no call at all (the recorder pays for each, every cycle): the
+    # per-tank and per-pump vectors (four and two values) as dict displays. A NaN or an infinity in the sum
+    # times 0 leaves NaN; a list of another length, or of what is not a number, raises.
+    if n == 4:
+        k0, k1, k2, k3 = keys
+
+        def encode_four(values):
+            try:
+                a, b, c, d = values
+                finite = (a + b + c + d) * 0.0 == 0.0
+            except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
+                return closer_look(values)
+            if not finite:
+                return closer_look(values)
+            if scale is None:
+                return {k0: a, k1: b, k2: c, k3: d}
+            if -limit < a < limit and -limit < b < limit and -limit < c < limit and -limit < d < limit:
+                return {k0: ((a * scale + to_integer) - to_integer) / scale,
+                        k1: ((b * scale + to_integer) - to_integer) / scale,
+                        k2: ((c * scale + to_integer) - to_integer) / scale,
+                        k3: ((d * scale + to_integer) - to_integer) / scale}
+            return closer_look(values)
+        return encode_four
+    if n == 2:
+        k0, k1 = keys
+
+        def encode_two(values):
+            try:
+                a, b = values
+                finite = (a + b) * 0.0 == 0.0
+            except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
+                return closer_look(values)
+            if not finite:
+                return closer_look(values)
+            if scale is None:
+                return {k0: a, k1: b}
+            if -limit < a < limit and -limit < b < limit:
+                return {k0: ((a * scale + to_integer) - to_integer) / scale,
+                        k1: ((b * scale + to_integer) - to_integer) / scale}
+            return closer_look(values)
+        return encode_two
+
     def encode_vector(values):
-        try:  # the usual case, every value known, in as few calls as can be (the recorder pays for each)
+        try:
             total = fsum(values)
-            if total - total == 0.0 and len(values) == n:  # finite (an infinity or a NaN leaves NaN here)
+            if total - total == 0.0 and len(values) == n:
                 if scale is None:
                     return dict(zip(keys, values))
                 return dict(zip(keys, [((v * scale + to_integer) - to_integer) / scale if -limit < v < limit
                                        else v for v in values]))
         except (TypeError, ValueError, OverflowError):
             pass  # not numbers, not one per key, or +inf and -inf: a closer look
-        if len(values) != n:
-            raise ValueError(f"{key} has {len(values)} values, not {n}")
-        out = _vector(keys, values, key)
-        return out if scale is None else {k: ((v * scale + to_integer) - to_integer) / scale if -limit < v < limit
-                                          else v for k, v in out.items()}
+        return closer_look(values)
     return encode_vector
 
 
