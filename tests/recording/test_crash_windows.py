@@ -226,7 +226,10 @@ def test_retention_at_a_rotation_leaves_a_running_compaction_alone(tmp_path):
     child = _compaction_at_work(f)
     # what the recorder does at each rotation, while the compaction writes its temporary
     apply_retention(logs, 86400.0, 1 << 30, time.time())
-    assert f.with_name(f.name + TMP_SUFFIX).exists(), "retention deleted a compaction at work"
+    # its temporary still there, or already renamed into place: the compaction of the smaller messages of
+    # issue 21 may finish first (the child's exit and stderr below say whether retention took its temporary)
+    assert f.with_name(f.name + TMP_SUFFIX).exists() or f.stat().st_size < size / 2, \
+        "retention deleted a compaction at work"
     assert child.wait(120) == 0 and child.stderr.read() == ""  # was: No such file or directory: '...compacting'
     assert f.stat().st_size < size / 2, "left uncompacted"
     assert read_run(f).cycles == before
