@@ -23,6 +23,7 @@ from mcap.writer import CompressionType, Writer
 from qtsd import __version__
 from qtsd.record import CHANNELS, CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMP_KEYS, SETPOINT, STR  # noqa: F401 (re-exported)
 from qtsd.record import keyed as _keyed
+from qtsd.recording.summary import keep_chunk_indexes_on_disk
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
 
@@ -177,22 +178,84 @@ def _scale(digits: int | None) -> float | None:
     return None if digits is None else float(10 ** digits)
 
 
+# round() without a call, where the recorder rounds every cycle: for |y| <= 2**51, y + 1.5 * 2**52 lies where
+# doubles are the integers, so IEEE 754's addition rounds y to an integer there, half to even as round() does,
+# and taking 1.5 * 2**52 away again is exact. Beyond it a value has no more than a binary digit below the last
+# place kept, so it is logged as it is (no level or flow comes near; round() would overflow on 1e300).
+_TO_INTEGER = 1.5 * 2.0 ** 52
+_EXACT_UP_TO = 2.0 ** 51
+
+
+def _limit(scale: float | None) -> float:
+    """The largest |x| whose x * scale rounds through _TO_INTEGER."""
+    return 0.0 if not scale else _EXACT_UP_TO / scale
+
+
 def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
     n, scale = len(keys), _scale(digits)
+    limit, to_integer = _limit(scale), _TO_INTEGER
 
-    def encode_vector(values):
-        try:  # the usual case, every value known, in as few calls as can be (the recorder pays for each)
-            total = fsum(values)
-            if total - total == 0.0 and len(values) == n:  # finite (an infinity or a NaN leaves NaN here)
-                if scale is None:
-                    return dict(zip(keys, values))
-                return dict(zip(keys, [round(v * scale) / scale for v in values]))
-        except (TypeError, ValueError, OverflowError):
-            pass  # not numbers, not one per key, or +inf and -inf: a closer look
+    def closer_look(values):
+        """Not every value a known number within the limit: NaN left out, an infinity or a wrong length refused."""
         if len(values) != n:
             raise ValueError(f"{key} has {len(values)} values, not {n}")
         out = _vector(keys, values, key)
-        return out if scale is None else {k: round(v * scale) / scale for k, v in out.items()}
+        return out if scale is None else {k: ((v * scale + to_integer) - to_integer) / scale if -limit < v < limit
+                                          else v for k, v in out.items()}
+
+    # The usual case, every value known, with no call at all (the recorder pays for each, every cycle): the
+    # per-tank and per-pump vectors (four and two values) as dict displays. A NaN or an infinity in the sum
+    # times 0 leaves NaN; a list of another length, or of what is not a number, raises.
+    if n == 4:
+        k0, k1, k2, k3 = keys
+
+        def encode_four(values):
+            try:
+                a, b, c, d = values
+                finite = (a + b + c + d) * 0.0 == 0.0
+            except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
+                return closer_look(values)
+            if not finite:
+                return closer_look(values)
+            if scale is None:
+                return {k0: a, k1: b, k2: c, k3: d}
+            if -limit < a < limit and -limit < b < limit and -limit < c < limit and -limit < d < limit:
+                return {k0: ((a * scale + to_integer) - to_integer) / scale,
+                        k1: ((b * scale + to_integer) - to_integer) / scale,
+                        k2: ((c * scale + to_integer) - to_integer) / scale,
+                        k3: ((d * scale + to_integer) - to_integer) / scale}
+            return closer_look(values)
+        return encode_four
+    if n == 2:
+        k0, k1 = keys
+
+        def encode_two(values):
+            try:
+                a, b = values
+                finite = (a + b) * 0.0 == 0.0
+            except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
+                return closer_look(values)
+            if not finite:
+                return closer_look(values)
+            if scale is None:
+                return {k0: a, k1: b}
+            if -limit < a < limit and -limit < b < limit:
+                return {k0: ((a * scale + to_integer) - to_integer) / scale,
+                        k1: ((b * scale + to_integer) - to_integer) / scale}
+            return closer_look(values)
+        return encode_two
+
+    def encode_vector(values):
+        try:
+            total = fsum(values)
+            if total - total == 0.0 and len(values) == n:
+                if scale is None:
+                    return dict(zip(keys, values))
+                return dict(zip(keys, [((v * scale + to_integer) - to_integer) / scale if -limit < v < limit
+                                       else v for v in values]))
+        except (TypeError, ValueError, OverflowError):
+            pass  # not numbers, not one per key, or +inf and -inf: a closer look
+        return closer_look(values)
     return encode_vector
 
 
@@ -204,11 +267,13 @@ class _Number(float):
     """A number field's encoder, handled in encode_cycle's loop (no call): its scale (0: every digit)."""
 
     required: bool
+    limit: float  # |x| below it rounds through _TO_INTEGER (0.0: every digit kept)
 
 
 def _number(f) -> _Number:
     number = _Number(_scale(f.digits) or 0.0)
     number.required = f.name in CYCLE_REQUIRED
+    number.limit = _limit(_scale(f.digits))
     return number
 
 
@@ -261,7 +326,9 @@ def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
                 if value != value and not encoder.required:
                     continue  # an unknown optional number: left out
                 raise ValueError(f"{key} = {value} is not a JSON number")
-            (detail if key in details else out)[key] = round(value * encoder) / encoder if encoder else value
+            if -encoder.limit < value < encoder.limit:
+                value = ((value * encoder + _TO_INTEGER) - _TO_INTEGER) / encoder
+            (detail if key in details else out)[key] = value
             continue
         if encoder is not None:
             value = encoder(value)
@@ -291,7 +358,8 @@ def open_held(path: Path, wait_s: float = LOCK_WAIT_S):
     """
     deadline = time.monotonic() + wait_s
     while True:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        # read as well as written: the recorder reads its chunk indexes back as it closes (qtsd.recording.summary)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -377,7 +445,9 @@ class Recorder:
     page cache). With ``fsync`` it also survives a power cut, at the cost of
     a disk write per commit. Between commits a chunk is also closed when it
     passes ``chunk_size_bytes``. A killed file has no footer and no summary:
-    qtsd.recording.reader reads it to its last complete chunk.
+    qtsd.recording.reader reads it to its last complete chunk. Memory does not grow
+    with the chunks: their indexes are read back from the file as it is closed
+    (qtsd.recording.summary).
 
     Errors of the file (OSError) are raised to the caller; RotatingRecorder
     is the one that turns them into a fault instead.
@@ -393,6 +463,7 @@ class Recorder:
         self._file = open_held(self.path)
         try:
             self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
+            keep_chunk_indexes_on_disk(self._writer, self._file)  # a chunk a cycle, and memory that does not grow
             self._writer.start(profile="", library=f"qtsd {__version__}")
             self._start_ns = start_epoch_ns
             self._channels: dict[str, int] = {}

@@ -32,7 +32,8 @@ def test_bench_against_a_revision_prints_both_trees_figures_and_their_ratios(cap
     # HEAD is in every clone; the issue-11 baseline (920870a) is what the note's figures compare with.
     assert main(["bench", "--against", "HEAD", "--rounds", "1", "--cycles", "30"]) in (0, None)
     out = capsys.readouterr().out
-    for figure in ("step median [us]", "step p99 [us]", "dry run [x real time]", "recorder cost [us/cycle]"):
+    for figure in ("step median [us]", "step p99 [us]", "dry run [x real time]", "recorder cost [us/cycle]",
+                   "daemon memory, serving [MB]", "daemon memory, cycle 200 [MB]", "log a day, compacted [MB]"):
         row = re.search(re.escape(figure) + r" +(-?[\d.]+) +(-?[\d.]+) +(-?[\d.]+)$", out, re.M)
         assert row, figure
         old, new, ratio = map(float, row.groups())
@@ -128,3 +129,15 @@ def test_bench_safety_prints_the_layer_s_cycle_its_calls_and_that_the_replay_ans
     # the replay gives the layer what the dry run gave it, so it answers the same (a replay that did not
     # would time something else)
     assert "every replay answered as the dry run's layer did: yes" in out
+
+
+@pytest.mark.slow
+def test_bench_recorder_prints_a_message_s_cost_its_calls_and_the_log_a_day_once_compacted(capsys):
+    assert main(["bench", "--recorder", "--cycles", "300"]) in (0, None)
+    out = capsys.readouterr().out
+    assert re.search(r"a message \(write\) median +[\d.]+ us +p99 +[\d.]+ us", out)
+    assert re.search(r"calls per recorded daemon cycle \(write \+ commit\): [\d.]+", out)
+    per_cycle = re.search(r"log size: (\d+) B per cycle in the file being written .*, (\d+) B once closed and compacted",
+                          out)
+    assert per_cycle and int(per_cycle[2]) < int(per_cycle[1])  # the compaction was waited for, not skipped
+    assert re.search(r"-> [\d.]+ MB per day of operation at 4 s", out)
