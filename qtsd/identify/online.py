@@ -31,16 +31,22 @@ def trace(path) -> tuple[list[SplitEstimate], object]:
 
 
 def describe_fit(fit: SplitEstimate) -> str:
-    """One line of the trace: time, the ratios with their intervals, the excitation."""
+    """One line of the trace: time, the ratios (and, when the estimator had them, the outlets a2 and a4) with
+    their intervals, the excitation."""
     ex = "/".join(f"{v * 1e3:.1f}" for v in fit.excitation_m)
+    outflow = "" if fit.outlet_excitation_m is None else "/".join(f"{v * 1e3:.1f}" for v in fit.outlet_excitation_m)
     if not fit.excited:
-        outflow = "" if fit.outlet_excitation_m is None else (
-            ", outflow " + "/".join(f"{v * 1e3:.1f}" for v in fit.outlet_excitation_m) + " mm (a2/a4)")
+        outflow = outflow and f", outflow {outflow} mm (a2/a4)"
         return (f"{fit.t_s:8.0f} s  not informative: excitation {ex} mm (pump A/B){outflow}, "
                 f"below {EXCITATION_MIN_M * 1e3:g} mm")
     mark = "confident" if fit.confident else "wide"
+    outlets = ""
+    if fit.outlet_areas_m2 is not None:
+        (a2, a4), (w2, w4) = fit.outlet_areas_m2, fit.outlet_half_widths_m2 or (math.inf, math.inf)
+        outlets = f"  a2 {a2 * 1e6:.3f} +- {w2 * 1e6:.3f}  a4 {a4 * 1e6:.3f} +- {w4 * 1e6:.3f} mm^2"
+        outflow = outflow and f"  outflow {outflow} mm"
     return (f"{fit.t_s:8.0f} s  gamma_a {fit.gamma_a:.3f} +- {fit.half_width_a:.3f}  gamma_b {fit.gamma_b:.3f} +- "
-            f"{fit.half_width_b:.3f}  excitation {ex} mm  {mark}")
+            f"{fit.half_width_b:.3f}{outlets}  excitation {ex} mm{outflow}  {mark}")
 
 
 def online_report(paths) -> list[str]:
