@@ -188,3 +188,124 @@ def test_the_qp_has_the_page_s_free_moves_horizon_and_checked_steps():
     after = steps[free - 1:]  # from the last free step on
     assert all(b - a == 2 for a, b in zip(after, after[1:])) and after[-1] == horizon  # then every second, to N
     assert qp.G.shape[0] == 2 * 4 * len(steps)
+
+
+def _steady_state_at(h2_m: float, h4_m: float, config: Config) -> np.ndarray:
+    """All four levels of eq. (5) at the setpoint (h2, h4): where a plant sits that holds it."""
+    from qtsd.plant.physics import flows_for_setpoint
+
+    return np.asarray(flows_for_setpoint(h2_m, h4_m, config.model.tanks())[1], dtype=float)
+
+
+def test_a_relinearising_run_keeps_the_page_s_operating_points_and_swaps_them_in_within_a_fifth():
+    """"The last 16 operating points are kept: a target that returns to within a fifth of the threshold of one of
+    them swaps that design in": with `model.linearisation = "target"`, a run that visits 17 setpoints more than the
+    threshold apart builds 17 models; returning to the last 16 builds none (each return runs on the design built
+    there), the first is gone and is built again; a target half a fifth of the threshold from a kept point takes
+    that point's design, one at 1.5 fifths gets its own. Builds are counted at the linearisation
+    (controller.linear_model_at), the real one underneath."""
+    import qtsd.control.controller as controller
+    from qtsd.config import parse_config
+    from qtsd.control import OffsetFreeMpc
+    from qtsd.control.model import linear_model_at
+
+    (kept,) = (int(v) for v in _said(r"The last (\d+) operating points are kept"))
+    fraction = {"a fifth": 0.2, "a quarter": 0.25, "a tenth": 0.1, "half": 0.5}[
+        re.search(r"returns to within (a fifth|a quarter|a tenth|half) of the threshold", re.sub(r"\s+", " ", PAGE))[1]]
+    config = parse_config({"model": {"linearisation": "target"}})
+    threshold_m, limits = config.model.relinearise_threshold_m, config.limits
+    built = []
+    mp = pytest.MonkeyPatch()
+    mp.setattr(controller, "linear_model_at", lambda *a: built.append(a[-1]) or linear_model_at(*a))
+    ctl = OffsetFreeMpc(config)
+
+    def visit(setpoint):
+        """From a controller reset (the configured model, a fresh estimate), one cycle at ``setpoint`` measuring its
+        steady state, then the work between cycles: the operating point the next cycle runs on. The reset makes
+        the cycle's target the setpoint itself (the estimate has no transient to clip it) and leaves the kept
+        designs alone."""
+        ctl.reset()
+        ctl.step(_steady_state_at(*setpoint, config), setpoint)
+        ctl.between_cycles()
+        return ctl.model.operating_levels_m.copy()
+
+    home = ctl.model.operating_levels_m.copy()
+    points, levels = [], [home]
+    for h2 in (0.080, 0.090, 0.100, 0.110, 0.120):
+        for h4 in (0.050, 0.060, 0.070, 0.080):
+            h = _steady_state_at(h2, h4, config)
+            far = all(np.max(np.abs(h - other)) > 1.5 * threshold_m for other in levels)
+            if far and h.max() < limits.level_max_m - 0.01:
+                points.append((h2, h4))
+                levels.append(h)
+    points = points[:kept + 1]
+    assert len(points) == kept + 1
+    try:
+        first_visit = [visit(p) for p in points]
+        assert len(built) == kept + 1  # each new point is built
+        assert ctl.kept_operating_points == kept
+        for p, was in zip(points, first_visit):
+            assert np.allclose(was, _steady_state_at(*p, config), atol=1e-9)  # linearised where the target is
+        for p, was in reversed(list(zip(points[1:], first_visit[1:]))):  # the last `kept`, newest first
+            assert np.array_equal(visit(p), was)  # that point's own design, not a new one
+        assert len(built) == kept + 1
+        visit(points[0])  # the oldest one went when the 17th came
+        assert len(built) == kept + 2
+        # near a kept point (points[5]), from the configured point (more than the threshold away)
+        base_levels = _steady_state_at(*points[5], config)
+        offset = lambda dh2: np.max(np.abs(_steady_state_at(points[5][0] + dh2, points[5][1], config) - base_levels))
+        per_m = offset(1e-4) / 1e-4  # how far the levels' steady state moves per metre of h2
+        inside, outside = 0.5 * fraction * threshold_m / per_m, 1.5 * fraction * threshold_m / per_m
+        assert offset(inside) < fraction * threshold_m < offset(outside) < threshold_m
+        assert np.array_equal(visit((points[5][0] + inside, points[5][1])), first_visit[5])
+        assert len(built) == kept + 2  # swapped in
+        moved = visit((points[5][0] + outside, points[5][1]))
+        assert len(built) == kept + 3 and not np.array_equal(moved, first_visit[5])  # built where it was asked
+    finally:
+        mp.undo()
+
+
+def _constrained_states(model, count: int = 150, seed: int = 5):
+    """The states of tests/control/test_controller.py's PIQP comparison (the page's figures were measured on
+    them): from the operating point to about 50 mm away, targets inside the limits, and every tenth with h1
+    0.5-3 mm above its level limit and its target 5 mm below it. Scaled units (mm, ml/s)."""
+    rng = np.random.default_rng(seed)
+    for k in range(count):
+        dx0 = rng.normal(0.0, [2.0, 1.0, 2.0, 1.0]) * (1 + k % 5 * 6)
+        x_t = rng.uniform(model.x_min + 2, model.x_max - 2) * (k % 3 != 0)
+        u_t = rng.uniform(model.u_min + 0.5, model.u_max - 0.5) * (k % 3 != 0)
+        if k % 10 == 0:
+            x_t[0] = model.x_max[0] - 5.0
+            dx0[0] = 5.0 + rng.uniform(0.5, 3.0)
+        yield dx0, x_t, u_t, u_t + rng.normal(0.0, 0.5, 2)
+
+
+def test_piqp_at_its_defaults_is_within_the_page_s_distance_of_the_exact_plan():
+    """"PIQP at its defaults is within 5e-5 ml/s of it with no level limit active, 5.5e-3 ml/s with one": each
+    plan (the QP's exact solution) against a PIQP DenseSolver set up from scratch on the same QP with its default
+    settings, on the states of the PIQP comparison in tests/control/test_controller.py. The figures must be the
+    worst case seen, and not more than twice it (a figure that far above the error would promise nothing)."""
+    import piqp
+
+    from qtsd.control import OffsetFreeMpc
+
+    free, active = _said(r"PIQP at its defaults is within ([\d.e-]+) ml/s of it with no level limit active, "
+                         r"([\d.e-]+) ml/s with one")
+    qp = OffsetFreeMpc(Config()).qp
+    nv, nr = 2 * qp.Nc, qp.G.shape[0] // 2
+    worst = {False: 0.0, True: 0.0}
+    for dx0, x_t, u_t, u_prev in _constrained_states(qp.model):
+        plan = qp.solve(dx0, x_t, u_t, u_prev)
+        problem = qp.problem()
+        solver = piqp.DenseSolver()
+        solver.settings.verbose = False
+        solver.setup(np.asfortranarray(qp.Hq), problem.c, None, None, np.asfortranarray(qp.G),
+                     problem.h_l, problem.h_u, problem.x_l, problem.x_u)
+        assert solver.solve() == piqp.PIQP_SOLVED
+        piqp_du = (qp.T @ solver.result.x[:nv]).reshape(qp.N, 2)
+        moves = np.linalg.lstsq(qp.T, plan.du.ravel(), rcond=None)[0]  # the plan's free moves
+        rows = qp.G[:nr, :nv] @ moves
+        level_active = bool(np.any(rows <= problem.h_l[:nr] + 1e-6) or np.any(rows >= problem.h_u[nr:] - 1e-6))
+        worst[level_active] = max(worst[level_active], float(np.abs(plan.du - piqp_du).max()))
+    assert free / 2 < worst[False] <= free, worst
+    assert active / 2 < worst[True] <= active, worst
