@@ -204,46 +204,11 @@ def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
                                           else v for k, v in out.items()}
 
     # The usual case, every value known, with no call at all (the recorder pays for each, every cycle): the
-    # per-tank and per-pump vectors (four and two values) as dict displays. A NaN or an infinity in the sum
-    # times 0 leaves NaN; a list of another length, or of what is not a number, raises.
+    # per-tank and per-pump vectors (four and two values) as dict displays (_four_encoder, _two_encoder).
     if n == 4:
-        k0, k1, k2, k3 = keys
-
-        def encode_four(values):
-            try:
-                a, b, c, d = values
-                finite = (a + b + c + d) * 0.0 == 0.0
-            except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
-                return closer_look(values)
-            if not finite:
-                return closer_look(values)
-            if scale is None:
-                return {k0: a, k1: b, k2: c, k3: d}
-            if -limit < a < limit and -limit < b < limit and -limit < c < limit and -limit < d < limit:
-                return {k0: ((a * scale + to_integer) - to_integer) / scale,
-                        k1: ((b * scale + to_integer) - to_integer) / scale,
-                        k2: ((c * scale + to_integer) - to_integer) / scale,
-                        k3: ((d * scale + to_integer) - to_integer) / scale}
-            return closer_look(values)
-        return encode_four
+        return _four_encoder(keys, scale, closer_look)
     if n == 2:
-        k0, k1 = keys
-
-        def encode_two(values):
-            try:
-                a, b = values
-                finite = (a + b) * 0.0 == 0.0
-            except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
-                return closer_look(values)
-            if not finite:
-                return closer_look(values)
-            if scale is None:
-                return {k0: a, k1: b}
-            if -limit < a < limit and -limit < b < limit:
-                return {k0: ((a * scale + to_integer) - to_integer) / scale,
-                        k1: ((b * scale + to_integer) - to_integer) / scale}
-            return closer_look(values)
-        return encode_two
+        return _two_encoder(keys, scale, closer_look)
 
     def encode_vector(values):
         try:
@@ -257,6 +222,54 @@ def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
             pass  # not numbers, not one per key, or +inf and -inf: a closer look
         return closer_look(values)
     return encode_vector
+
+
+def _four_encoder(keys: tuple[str, ...], scale: float | None, closer_look):
+    """A per-tank vector's encoder: four known values within the limit as a dict display, else closer_look.
+    A NaN or an infinity in the sum times 0 leaves NaN; a list of another length, or of what is not a
+    number, raises."""
+    k0, k1, k2, k3 = keys
+    limit, to_integer = _limit(scale), _TO_INTEGER
+
+    def encode_four(values):
+        try:
+            a, b, c, d = values
+            finite = (a + b + c + d) * 0.0 == 0.0
+        except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
+            return closer_look(values)
+        if not finite:
+            return closer_look(values)
+        if scale is None:
+            return {k0: a, k1: b, k2: c, k3: d}
+        if -limit < a < limit and -limit < b < limit and -limit < c < limit and -limit < d < limit:
+            return {k0: ((a * scale + to_integer) - to_integer) / scale,
+                    k1: ((b * scale + to_integer) - to_integer) / scale,
+                    k2: ((c * scale + to_integer) - to_integer) / scale,
+                    k3: ((d * scale + to_integer) - to_integer) / scale}
+        return closer_look(values)
+    return encode_four
+
+
+def _two_encoder(keys: tuple[str, ...], scale: float | None, closer_look):
+    """A per-pump vector's encoder: two known values within the limit as a dict display, else closer_look."""
+    k0, k1 = keys
+    limit, to_integer = _limit(scale), _TO_INTEGER
+
+    def encode_two(values):
+        try:
+            a, b = values
+            finite = (a + b) * 0.0 == 0.0
+        except (TypeError, ValueError):  # (strings add up, and then do not multiply by a float)
+            return closer_look(values)
+        if not finite:
+            return closer_look(values)
+        if scale is None:
+            return {k0: a, k1: b}
+        if -limit < a < limit and -limit < b < limit:
+            return {k0: ((a * scale + to_integer) - to_integer) / scale,
+                    k1: ((b * scale + to_integer) - to_integer) / scale}
+        return closer_look(values)
+    return encode_two
 
 
 def _rows_encoder(keys: tuple[str, ...], key: str):

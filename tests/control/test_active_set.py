@@ -91,7 +91,7 @@ def test_a_start_at_the_optimum_takes_no_step():
 
 def test_an_infeasible_qp_gives_no_answer():
     # z_0 >= 1 and -z_0 >= 0 (z_0 <= 0): no point meets both
-    H, c = np.eye(2), np.zeros(2)
+    H, _c = np.eye(2), np.zeros(2)
     A = np.array([[1.0, 0.0], [-1.0, 0.0]])
     b = np.array([1.0, 0.0])
     qp = ActiveSetQp(H, A)

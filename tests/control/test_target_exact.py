@@ -12,7 +12,6 @@ stage is still PIQP's (target.py says why).
 
 import numpy as np
 import piqp
-import pytest
 
 from qtsd.config import parse_config
 from qtsd.control import OffsetFreeMpc

@@ -151,7 +151,7 @@ def test_the_far_step_s_figures_are_the_page_s():
             "setpoint": [{"at_s": 0.0, "h2_m": start[1], "h4_m": start[3]},
                          {"at_s": 100.0, "h2_m": far[0], "h4_m": far[1]}]})
         runs[lin] = run_scenario(scenario, parse_config({"model": {"linearisation": lin}}))
-    for lin, s in runs.items():
+    for _lin, s in runs.items():
         t, h = s.times_s, s.true_levels_m * 1e3
         assert round(h[-1, 0]) == settle and round(limit_mm - h[-1, 0]) == 5
     fixed, target = runs["fixed"], runs["target"]
@@ -253,7 +253,8 @@ def test_a_relinearising_run_keeps_the_page_s_operating_points_and_swaps_them_in
         assert len(built) == kept + 2
         # near a kept point (points[5]), from the configured point (more than the threshold away)
         base_levels = _steady_state_at(*points[5], config)
-        offset = lambda dh2: np.max(np.abs(_steady_state_at(points[5][0] + dh2, points[5][1], config) - base_levels))
+        def offset(dh2):
+            return np.max(np.abs(_steady_state_at(points[5][0] + dh2, points[5][1], config) - base_levels))
         per_m = offset(1e-4) / 1e-4  # how far the levels' steady state moves per metre of h2
         inside, outside = 0.5 * fraction * threshold_m / per_m, 1.5 * fraction * threshold_m / per_m
         assert offset(inside) < fraction * threshold_m < offset(outside) < threshold_m
