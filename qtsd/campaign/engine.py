@@ -1,11 +1,12 @@
 """Running a campaign on Dask: an embedded LocalCluster, or any scheduler by its address.
 
 The client checks every run first (qtsd.campaign.runs.check_all), then keeps at most
-``IN_FLIGHT_PER_WORKER`` runs per worker submitted, and writes each row as its run finishes
-(qtsd.campaign.results). A run already in DIR is not run again. Dask reruns the runs of a
-worker that died (up to ``distributed.scheduler.allowed-failures`` times, then the run is
-recorded as "lost" and run again by the next resume); ``RETRIES`` covers a task that raised
-outside the dry run (the dry run's own errors are rows, see qtsd.campaign.worker).
+``IN_FLIGHT_PER_WORKER`` tasks per worker submitted, each of up to ``RUNS_PER_TASK`` runs, and
+writes each row as its task finishes (qtsd.campaign.results). A run already in DIR is not run
+again. Dask reruns the tasks of a worker that died (up to ``distributed.scheduler.allowed-failures``
+times, then their runs are recorded as "lost" and run again by the next resume); ``RETRIES``
+covers a task that raised outside the dry run (the dry run's own errors are rows, see
+qtsd.campaign.worker).
 """
 
 from __future__ import annotations
@@ -22,7 +23,14 @@ from qtsd.campaign.results import ResultStore, cell
 from qtsd.campaign.spec import CampaignSpec
 from qtsd.errors import QtsdError
 
-IN_FLIGHT_PER_WORKER = 3  # enough that no worker waits for the client; few enough that memory stays flat
+IN_FLIGHT_PER_WORKER = 3  # tasks: enough that no worker waits for the client; few enough that memory stays flat
+# Runs a task holds at most. Dask costs each task about 5 ms of CPU in the client's process (its scheduler
+# and nannies) and 3 ms on the worker, measured on the 2-core sandbox (2026-12-21, load ~25): beside a
+# Table II run of ~150 ms that is 5 %, on the same cores as the runs. Eight runs a task make it under 1 %
+# and lose at most eight runs to a killed worker or client. Towards the end the tasks get smaller
+# (_Dispatch.batch_size), so that no worker waits for another's last task; with --logs a task is one run
+# (a log is the large part of a row, and the client holds what is in flight).
+RUNS_PER_TASK = 8
 RETRIES = 2
 PROGRESS_EVERY_S = 5.0  # a line this often when stderr is not a terminal
 WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many workers it has
@@ -129,42 +137,56 @@ def _probe_workers(client) -> int:
 
 
 class _Dispatch:
-    """The runs still to do, handed to Dask a few per worker at a time, and each finished one stored."""
+    """The runs still to do, handed to Dask in tasks of a few runs, a few tasks per worker at a time, and
+    each finished run stored."""
 
     def __init__(self, spec: CampaignSpec, out: Path, client, todo: list[int], logs: bool, store: ResultStore):
         self.spec, self.out, self.client, self.logs, self.store = spec, out, client, logs, store
-        self.pending = iter(todo)
+        self.todo = list(todo)
+        self.next = 0  # the first run of self.todo not handed out yet
         self.key_prefix = f"qtsd-campaign-{spec.fingerprint()[:12]}"
-        self.plans: dict = {}
+        self.plans: dict[str, list[runs.RunPlan]] = {}  # task key -> its runs
         self.counts = {"ok": 0, "failed": 0, "lost": 0}
 
-    def submit(self):
-        """The next run's future, or None when every run has been handed out."""
-        index = next(self.pending, None)
-        if index is None:
+    def batch_size(self, n_workers: int) -> int:
+        """Runs in the next task: RUNS_PER_TASK, fewer once the runs left would not give every worker two
+        full rounds of tasks in flight (down to one run a task at the end), one with --logs."""
+        if self.logs:
+            return 1
+        left = len(self.todo) - self.next
+        return max(1, min(RUNS_PER_TASK, left // (2 * IN_FLIGHT_PER_WORKER * max(n_workers, 1))))
+
+    def submit(self, n_workers: int):
+        """The next task's future, or None when every run has been handed out."""
+        indices = self.todo[self.next:self.next + self.batch_size(n_workers)]
+        if not indices:
             return None
-        p = runs.plan(self.spec, index)
-        _write_run_files(self.out, p)
-        self.plans[p.run_id] = p
-        from qtsd.campaign.worker import execute_run
+        self.next += len(indices)
+        plans = [runs.plan(self.spec, i) for i in indices]
+        for p in plans:
+            _write_run_files(self.out, p)
+        key = f"{self.key_prefix}-{plans[0].run_id}-{len(plans)}"
+        self.plans[key] = plans
+        from qtsd.campaign.worker import execute_runs
 
-        return self.client.submit(execute_run, p.run_id, p.scenario_doc, p.config_doc, self.logs,
-                                  key=f"{self.key_prefix}-{p.run_id}", retries=RETRIES, pure=False)
+        return self.client.submit(execute_runs, [(p.run_id, p.scenario_doc, p.config_doc) for p in plans], self.logs,
+                                  key=key, retries=RETRIES, pure=False)
 
-    def collect(self, future) -> None:
-        """A finished run's row (and its log) written, its future let go."""
-        row = _row_of(future, self.spec)
-        p = self.plans.pop(row["run_id"])
-        log = row.pop("_log", None)
-        if log is not None:
-            (self.out / "runs" / f"{p.run_id}.mcap").write_bytes(log)
-        self.store.append({"run_id": p.run_id, "index": p.index, "seed": p.seed,
-                           **{k: cell(v) for k, v in p.params.items()}, **row})
-        self.counts[row["status"]] += 1
+    def collect(self, future) -> int:
+        """A finished task's rows (and logs) written, its future let go; how many runs it held."""
+        plans = self.plans.pop(future.key)
+        for p, row in zip(plans, _rows_of(future, plans)):
+            log = row.pop("_log", None)
+            if log is not None:
+                (self.out / "runs" / f"{p.run_id}.mcap").write_bytes(log)
+            self.store.append({"run_id": p.run_id, "index": p.index, "seed": p.seed,
+                               **{k: cell(v) for k, v in p.params.items()}, **row})
+            self.counts[row["status"]] += 1
         future.release()
+        return len(plans)
 
     def run_all(self, n_workers: int, progress: Progress) -> int:
-        """Keep IN_FLIGHT_PER_WORKER runs per worker in flight until all are done; the workers seen at most."""
+        """Keep IN_FLIGHT_PER_WORKER tasks per worker in flight until all are done; the workers seen at most."""
         from distributed import as_completed
 
         client = self.client
@@ -174,7 +196,7 @@ class _Dispatch:
             if time.perf_counter() - checked_at > WORKERS_EVERY_S:  # a cluster may grow
                 n_workers, checked_at = max(n_workers, len(client.nthreads())), time.perf_counter()
             while in_flight < IN_FLIGHT_PER_WORKER * max(n_workers, 1):
-                future = self.submit()
+                future = self.submit(n_workers)
                 if future is None:
                     break
                 queue.add(future)
@@ -183,8 +205,7 @@ class _Dispatch:
                 return n_workers
             future = next(queue)
             in_flight -= 1
-            self.collect(future)
-            progress.update()
+            progress.update(self.collect(future))
 
 
 def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
@@ -222,15 +243,15 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
                            time.perf_counter() - started, n_workers, compute_s)
 
 
-def _row_of(future, spec) -> dict:
-    """The worker's row, or a "lost" row when Dask could not run it (its worker died too often, ...)."""
-    run_id = future.key.rsplit("-", 1)[1]
-    from asyncio import CancelledError  # a BaseException: a run the scheduler dropped
+def _rows_of(future, plans: list[runs.RunPlan]) -> list[dict]:
+    """The worker's rows, or a "lost" row for each run when Dask could not run the task (its worker died
+    too often, ...)."""
+    from asyncio import CancelledError  # a BaseException: a task the scheduler dropped
 
     try:
         return future.result()
     except (Exception, CancelledError) as e:
-        return {"run_id": run_id, "status": "lost", "error": f"{type(e).__name__}: {e}"}
+        return [{"run_id": p.run_id, "status": "lost", "error": f"{type(e).__name__}: {e}"} for p in plans]
 
 
 def _write_run_files(out: Path, p: runs.RunPlan) -> None:

@@ -1,4 +1,5 @@
-"""What a Dask worker does with one run: the dry run (qtsd.sim.dry_run.run_scenario) and its results row.
+"""What a Dask worker does with a task's runs, each on its own: the dry run (qtsd.sim.dry_run.run_scenario)
+and its results row.
 
 The row holds the run's parameters, per setpoint segment the signed offset, the ripple and
 the IAE of the true h2 and h4 (from the dry run's own summary), the safety layer's
@@ -152,6 +153,12 @@ def execute_run(run_id: str, scenario_doc: dict, config_doc: dict, logs: bool = 
             os.unlink(log_path)
     row["wall_s"] = time.perf_counter() - started
     return row
+
+
+def execute_runs(batch: list[tuple[str, dict, dict]], logs: bool = False) -> list[dict]:
+    """The rows of a Dask task's runs, (run_id, scenario_doc, config_doc) each, one after the other: the
+    same rows as one run a task, with Dask's cost per task paid once (qtsd.campaign.engine.RUNS_PER_TASK)."""
+    return [execute_run(run_id, scenario_doc, config_doc, logs) for run_id, scenario_doc, config_doc in batch]
 
 
 def probe() -> str:

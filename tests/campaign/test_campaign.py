@@ -125,6 +125,43 @@ def test_another_spec_in_the_same_directory_is_refused_unless_force(local_campai
     assert len(log.cycles) == 75  # 300 s at 4 s: the run's own log
 
 
+@pytest.mark.slow
+def test_runs_batched_into_fewer_tasks_give_the_table_of_one_run_a_task(local_campaign, tmp_path, monkeypatch):
+    """Dask's cost is paid per task (engine.RUNS_PER_TASK): the 8 runs on one worker, with one task in flight, go
+    as tasks of 4, 2, 1 and 1 runs; every row is its run's own, as on two workers with a run a task."""
+    from qtsd.campaign import engine
+
+    spec, local_out, _ = local_campaign
+    monkeypatch.setattr(engine, "IN_FLIGHT_PER_WORKER", 1)
+    sizes = []
+    collect = engine._Dispatch.collect
+    monkeypatch.setattr(engine._Dispatch, "collect", lambda self, future: sizes.append(collect(self, future)) or sizes[-1])
+    out = tmp_path / "batched"
+    status, stdout, err, escaped = run_cli(["campaign", str(spec), "--out", str(out), "--workers", "1"])
+    assert status == 0 and escaped is None, err
+    assert sizes == [4, 2, 1, 1] and "8 runs, 0 reused" in stdout and "8 run on 1 worker(s)" in stdout
+    assert table(out) == table(local_out)
+
+
+def test_tasks_hold_up_to_eight_runs_and_fewer_at_the_end_so_no_worker_waits_for_another():
+    from qtsd.campaign.engine import IN_FLIGHT_PER_WORKER, RUNS_PER_TASK, _Dispatch
+
+    def sizes(total, workers, logs=False):
+        d = _Dispatch.__new__(_Dispatch)  # only the counting: no spec, client or store
+        d.todo, d.next, d.logs, taken = list(range(total)), 0, logs, []
+        while d.next < total:
+            taken.append(d.batch_size(workers))
+            d.next += taken[-1]
+        return taken
+
+    thousand = sizes(1000, 2)
+    assert sum(thousand) == 1000 and thousand[0] == RUNS_PER_TASK == 8 and len(thousand) < 1000 / 6
+    # the last rounds: every worker's tasks in flight are of one run
+    assert thousand[-2 * IN_FLIGHT_PER_WORKER:] == [1] * (2 * IN_FLIGHT_PER_WORKER)
+    assert sizes(8, 2) == [1] * 8  # the tests' small campaign: a run a task, as before
+    assert sizes(100, 2, logs=True) == [1] * 100  # a log is the large part of a row: one a task
+
+
 def test_an_output_that_is_a_file_or_a_foreign_directory_is_refused(tmp_path):
     spec = write_spec(tmp_path, 'scenario = "short.toml"\n')
     (tmp_path / "mine").mkdir()

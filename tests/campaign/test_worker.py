@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import tomllib
 
-from qtsd.campaign.worker import execute_run, setpoint_reachable
+from qtsd.campaign.worker import execute_run, execute_runs, setpoint_reachable
 from qtsd.config import Config
 from qtsd.recording.reader import read_run
 from qtsd.scenario import parse_scenario
@@ -27,6 +27,23 @@ def test_alarms_raised_are_the_alarm_events_of_the_runs_own_log(tmp_path):
 def test_a_run_that_raises_is_a_failed_row_with_its_error():
     row = execute_run("r000009", {"duration_s": 400.0, "plant": {"gamma_a": 2.0}}, {})
     assert row["status"] == "failed" and "gamma_a" in row["error"] and row["run_id"] == "r000009"
+
+
+def test_a_tasks_runs_are_each_the_row_of_that_run_alone_and_a_failed_one_stops_none():
+    from conftest import SHORT_SCENARIO
+
+    base = tomllib.loads(SHORT_SCENARIO)
+    noisy = {**base, "seed": 3, "plant": {**base["plant"], "gamma_a": 0.3}}
+    bad = {"duration_s": 400.0, "plant": {"gamma_a": 2.0}}
+    batch = [("r000000", base, {}), ("r000001", bad, {}), ("r000002", noisy, {"controller": {"horizon": 20}}),
+             ("r000003", base, {})]
+    rows = execute_runs(batch)
+    alone = [execute_run(*run) for run in batch]
+    for row in (*rows, *alone):
+        assert row.pop("wall_s") > 0
+    assert rows == alone and [r["status"] for r in rows] == ["ok", "failed", "ok", "ok"]
+    # the same run twice in a task: the same figures (nothing of a run is left over for the next)
+    assert {**rows[0], "run_id": None} == {**rows[3], "run_id": None} != {**rows[2], "run_id": None}
 
 
 def test_reachability_with_a_leak_from_an_upper_tank():
