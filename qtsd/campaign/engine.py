@@ -40,6 +40,11 @@ WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many worker
 # machine. Dask's nanny sets the same by default (distributed.nanny.pre-spawn-environ); said here so that
 # a user's Dask configuration cannot undo it. Another scheduler's workers have their own environment.
 ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# The embedded cluster's housekeeping: Dask checks each event loop's health every 20 ms and samples the
+# system (CPU, memory, I/O) every 500 ms, for warnings and dashboards a campaign does not show. In this
+# process (the scheduler and a nanny per worker) that cost 29-42 ms of CPU a second, 14 with these
+# intervals (2-core sandbox, load ~25, 2026-12-21): CPU the runs on the same cores do not get.
+QUIET_HOUSEKEEPING = {"distributed.admin.tick.interval": "1s", "distributed.admin.system-monitor.interval": "2s"}
 
 
 @dataclass
@@ -110,7 +115,7 @@ def require_engine() -> None:
 
 def _client(workers: int | None, scheduler: str | None):
     """A distributed Client and the cluster it owns (None for an existing scheduler)."""
-    from dask.distributed import Client, LocalCluster
+    from dask.distributed import Client
 
     if scheduler:
         try:
@@ -119,8 +124,20 @@ def _client(workers: int | None, scheduler: str | None):
             raise QtsdError(f"--scheduler {scheduler}: cannot connect: {e}") from None
     n = workers or len(os.sched_getaffinity(0))
     # Processes of one thread each: a dry run holds the GIL, so threads would not run side by side.
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=logging.ERROR, env=ONE_BLAS_THREAD)
+    return embedded_cluster(n)
+
+
+def embedded_cluster(n_workers: int):
+    """A LocalCluster of ``n_workers`` processes of one thread and one BLAS thread, quiet housekeeping; its Client."""
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    # the workers read Dask's configuration from their environment (DASK_ and the key, "__" for ".")
+    env = {**ONE_BLAS_THREAD, **{"DASK_" + k.upper().replace(".", "__").replace("-", "_"): v
+                                 for k, v in QUIET_HOUSEKEEPING.items()}}
+    with dask.config.set(QUIET_HOUSEKEEPING):  # the scheduler and the nannies read it as they start
+        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR, env=env)
     return Client(cluster), cluster
 
 

@@ -288,7 +288,7 @@ def test_a_parameter_axis_is_in_the_unit_its_key_ends_in_and_a_per_metre_is_not_
 
 
 @pytest.mark.slow
-def test_the_embedded_clusters_workers_have_one_blas_thread_whatever_dasks_configuration_says():
+def test_the_embedded_clusters_workers_have_one_blas_thread_whatever_dasks_configuration_says_and_quiet_housekeeping():
     # A user's Dask configuration may drop the nanny's default; the campaign sets it itself (issue 21's hint:
     # OpenBLAS's pool costs more than it gives on these sizes). The variables are what OpenBLAS reads at start.
     import dask
@@ -303,7 +303,14 @@ def test_the_embedded_clusters_workers_have_one_blas_thread_whatever_dasks_confi
         # os.getenv by reference: a function of this module would make the worker import it, and with the whole
         # suite's sys.path its `from conftest import` finds another folder's conftest
         answers = {name: list(client.run(functools.partial(os.getenv, name)).values()) for name in names}
+        # and its housekeeping at the quiet intervals (Dask's defaults: the loop's health every 20 ms, the system
+        # monitor every 500 ms): the scheduler's and the nanny's in this process, the worker's in its own
+        keys = ("distributed.admin.tick.interval", "distributed.admin.system-monitor.interval")
+        workers = [list(client.run(functools.partial(dask.config.get, key)).values()) for key in keys]
+        here = [{k: cb.callback_time for k, cb in server.periodic_callbacks.items() if k in ("tick", "monitor")}
+                for server in (cluster.scheduler, *cluster.workers.values())]
     finally:
         client.close()
         cluster.close()
     assert answers == {name: ["1"] for name in names}
+    assert workers == [["1s"], ["2s"]] and here == [{"tick": 1000, "monitor": 2000}] * 2

@@ -90,8 +90,13 @@ def test_bench_campaign_prints_the_per_core_ratio_the_scaling_and_the_large_camp
     walls = sorted(float(r[4]) / ((float(r[0]) + float(r[1])) / 2) for r in rounds)
     assert abs(float(ratios[1]) - 100 * sum(walls) / 2) < 0.2 + 0.01 * float(ratios[1])  # median of two: their mean
     assert 0 < float(two[3]) <= 100.5  # a share of the workers' time
-    assert re.search(r"campaign of 4 Table II runs \(1500 s, 375 cycles\), \d+ workers: [\d.]+ runs/s "
-                     r".*inside a run [\d.]+ %", out)
+    big = re.search(r"campaign of 4 Table II runs \(1500 s, 375 cycles\), (\d+) workers: [\d.]+ runs/s "
+                    r".*inside a run [\d.]+ %", out)
+    cpu = re.search(r"its CPU a run: the workers ([\d.]+) ms, this process .*?\) ([\d.]+) ms; with a core to each "
+                    r"worker, 4 runs would take ([\d.]+) s", out)
+    assert big and cpu, out
+    # a Table II run is 375 cycles of the dry run: tens of milliseconds of a worker's CPU at the least
+    assert float(cpu[1]) > 10 and abs(float(cpu[3]) - 4 * float(cpu[1]) / 1e3 / int(big[1])) < 0.06
 
 
 def test_the_campaign_benchmarks_large_campaign_runs_the_papers_table_ii_experiment():

@@ -8,7 +8,10 @@ with the sensor noise drawn, recording off as in a campaign without --logs.
 - the same campaign on two workers, and the ratio;
 - a campaign of ``--campaign-runs`` runs (1,000 by default) of the paper's Table II experiment (1500 s,
   375 cycles: qtsd.scenario.DEFAULT_SCENARIO) on every core, from the first run submitted to the last
-  row, and with the check of every run and the tables written.
+  row, and with the check of every run and the tables written; and its CPU time a run, of the workers'
+  processes and of this one (the client, the scheduler and the nannies), which the load of other
+  programs moves far less than the wall time: with a core to each worker, 1,000 runs would take
+  1,000 x the workers' CPU a run / the workers.
 One LocalCluster serves all three (grown from 1 worker to 2, then to every core): its start,
 a few seconds, is in none of the figures.
 Figures only; nothing is asserted.
@@ -17,7 +20,6 @@ Figures only; nothing is asserted.
 from __future__ import annotations
 
 import io
-import logging
 import os
 import tempfile
 import time
@@ -106,13 +108,9 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         print(f"campaign benchmark: {spec.total_runs} runs of 600 s (150 cycles), recording off; {cores} core(s)")
         # One LocalCluster, as `qtsd campaign` starts it (processes of one thread), grown from 1 worker to 2
         # and then to every core: its start is paid once and is not in these figures.
-        from dask.distributed import Client, LocalCluster
+        from qtsd.campaign.engine import embedded_cluster
 
-        from qtsd.campaign.engine import ONE_BLAS_THREAD
-
-        cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR, env=ONE_BLAS_THREAD)
-        client = Client(cluster)
+        client, cluster = embedded_cluster(1)
         # Rounds of bare loop / campaign, the loop once more at the end: each campaign is set against the
         # loops around it (wall time, which the other load on the machine moves), and its workers' CPU time
         # per run against the loop's (which that load moves far less).
@@ -142,11 +140,17 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         big = load_spec(_spec(folder, campaign_runs, seed=2, scenario=TABLE_II_SCENARIO))
         cluster.scale(cores)
         client.wait_for_workers(cores, timeout=120)
+        cpu0, own0 = sum(client.run(_cpu_s).values()), time.process_time()
         many = _campaign(big, folder / "big", client)
+        workers_cpu = (sum(client.run(_cpu_s).values()) - cpu0) / many.computed
+        own_cpu = (time.process_time() - own0) / many.computed
         client.close()
         cluster.close()
         print(f"  campaign of {big.total_runs} Table II runs (1500 s, 375 cycles), {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
               f"({many.compute_s:.1f} s, inside a run {100 * _busy(folder / 'big', many):.1f} % of the time), "
               f"{many.total / many.wall_s:.2f} runs/s with the check of every run and the tables ({many.wall_s:.1f} s)")
+        print(f"  its CPU a run: the workers {1e3 * workers_cpu:.1f} ms, this process (client, scheduler, nannies, the "
+              f"check, the tables) {1e3 * own_cpu:.1f} ms; with a core to each worker, {big.total_runs} runs would take "
+              f"{big.total_runs * workers_cpu / many.workers:.1f} s")
     # Timings on a shared machine move with its load; say what it was.
     print(f"conditions: load average {os.getloadavg()[0]:.2f} over the last minute, {os.cpu_count()} CPUs")
