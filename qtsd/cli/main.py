@@ -64,7 +64,7 @@ def _cmd_sim(args) -> int:
 def _cmd_compare(args) -> int:
     from qtsd.tools.compare import compare
 
-    compare(args.scenario, args.config, args.out, args.disturbance_models)
+    compare(args.scenario, args.config, args.out, args.disturbance_models, args.adaptation)
     return 0
 
 
@@ -97,6 +97,10 @@ def _cmd_bench(args) -> int:
         from qtsd.tools.bench.cli import run_cli_bench
 
         run_cli_bench(args.cli_runs)
+    elif args.safety:
+        from qtsd.tools.bench.safety import run_safety_bench
+
+        run_safety_bench(args.safety_cycles)
     elif args.drivers:
         from qtsd.tools.bench.controller import run_driver_bench
 
@@ -284,6 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--config")
     m.add_argument("--disturbance-models", metavar="M,M,...",
                    help="run the MPC once per disturbance model (state, input, output) beside the LQR")
+    m.add_argument("--adaptation", metavar="A,A,...",
+                   help="run the MPC once per model.adaptation (off, advise, adopt), e.g. off,adopt")
     m.set_defaults(func=_cmd_compare)
 
     r = sub.add_parser("run", help="the daemon: control the plant every period until stopped (SIGTERM)")
@@ -331,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--live-s", type=_positive, default=60.0, help="seconds of the --live 4 s period run (default 60)")
     b.add_argument("--recorder", action="store_true",
                    help="instead: the recording cost per cycle, the log size per day and the replay speed")
+    b.add_argument("--safety", action="store_true",
+                   help="instead: the safety layer alone a cycle, replaying the weekend dry run's calls to it")
+    b.add_argument("--safety-cycles", type=_count, default=3600, help="cycles of the --safety replay (default 3600)")
     b.add_argument("--drivers", action="store_true",
                    help="instead: time each hardware driver's read and write against its test double or emulator")
     b.add_argument("--relinearise", action="store_true",

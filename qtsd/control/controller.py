@@ -77,6 +77,10 @@ class StepResult:
     adaptation_changed: str | None = None
     # the split ratios of the model that computed this step (None: adaptation off, or the LQR)
     model_gamma: np.ndarray | None = None
+    # the standing estimate of the outlets (a2, a4), its 95 % half-widths, and the model's, m^2
+    outlet_estimate_m2: np.ndarray | None = None
+    outlet_half_width_m2: np.ndarray | None = None
+    model_outlets_m2: np.ndarray | None = None
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -173,7 +177,7 @@ class OffsetFreeMpc:
         self._setpoint = SetpointHold(self.model)
         # model.adaptation: the online split estimate, fed every step; its samples' times are the
         # steps' count times the period (the controller has no clock).
-        self._split = (SplitEstimator(self._tanks, config.controller.period_s)
+        self._split = (SplitEstimator(self._tanks, config.controller.period_s, outlets=True)
                        if config.model.adaptation != "off" else None)
         self._split_samples = 0
         self._advice: Advice | None = None  # the advice last announced
@@ -282,7 +286,7 @@ class OffsetFreeMpc:
         if advice is None:
             return False
         old = self._tanks
-        tanks = old.with_changes(gamma_a=advice.gamma_a, gamma_b=advice.gamma_b)
+        tanks = old.with_changes(**advice.tank_changes(old))
         lim = self.config.limits
         try:
             model = linear_model_at(self.model, tanks, lim, self.model.operating_flows_m3s)
@@ -303,11 +307,9 @@ class OffsetFreeMpc:
         self._cache = {tuple(model.operating_flows_m3s): parts}
         self._failed_levels_m = None
         self._relinearised = True
-        self._adaptation_notes.append(f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {advice.gamma_a:.3f} "
-                               f"(+- {advice.half_width_a:.3f}), gamma_b {old.gamma_b:.3f} -> {advice.gamma_b:.3f} "
-                               f"(+- {advice.half_width_b:.3f}), 95 % intervals")
+        self._adaptation_notes.append(advice.adopted(old))
         standing = self._split.standing if self._split is not None else None
-        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing))  # against the new model
+        self._announce(advise(tanks.gamma_a, tanks.gamma_b, standing, tanks.outlet_areas_m2))  # against the new model
         return True
 
     def _switch(self, model: LinearModel, design, qp, targets) -> None:
@@ -334,6 +336,7 @@ class OffsetFreeMpc:
         if self._plan is not None:
             self._plan = self._plan + shift_u
         qp.continue_from(self.qp)
+        targets.continue_from(self.targets)
         self._use(model, design, qp, targets)
 
     def reset(self) -> None:
@@ -473,7 +476,7 @@ class OffsetFreeMpc:
         split = self._split
         self._owed_fit_t_s = t_s if split.sample(t_s, levels_m, applied_flows_m3s) else None
         if self._advice is None:  # the first step: the advice before any window
-            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None))
+            self._announce(advise(self._tanks.gamma_a, self._tanks.gamma_b, None, self._tanks.outlet_areas_m2))
         standing, latest = split.standing, split.latest
         notes, self._adaptation_notes = self._adaptation_notes, []
         return dict(
@@ -484,6 +487,9 @@ class OffsetFreeMpc:
             adaptation_advice=self._advice.verdict if self._advice is not None else None,
             adaptation_changed="; ".join(notes) or None,
             model_gamma=np.array([self._tanks.gamma_a, self._tanks.gamma_b]),
+            outlet_estimate_m2=None if standing is None else _known_pair(standing.outlet_areas_m2),
+            outlet_half_width_m2=None if standing is None else _known_pair(standing.outlet_half_widths_m2),
+            model_outlets_m2=np.array(self._tanks.outlet_areas_m2)[[1, 3]],
         )
 
     def _announce(self, advice: Advice) -> None:
@@ -499,13 +505,105 @@ class OffsetFreeMpc:
         if t_s is None or self._split is None:
             return
         self._split.fit()
-        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing)
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, self._split.standing, self._tanks.outlet_areas_m2)
         if (self._adopting and advice.verdict == "adopt"
                 and t_s - self._last_adoption_t_s >= self.config.model.adaptation_period_s):
             # adopted at once: the adoption's sentence says it, then the advice against the new model
             self._advice, self._owed_adoption, self._last_adoption_t_s = advice, advice, t_s
         else:
             self._announce(advice)
+
+    # -- the operator's hands on model.adaptation (qtsd ctl model; qtsd.runtime.operator) ---------------
+    # Each raises ValueError with the refusal's sentence and changes nothing then. The model changes
+    # through _adopt_owed, the automatic adoption's bumpless switch; freezing clears _adopting, the one
+    # flag automatic adoption reads, so the estimator still fits and advises.
+    _frozen = False  # the operator froze automatic adoption (qtsd ctl model freeze, or revert)
+
+    def adaptation_status(self) -> dict:
+        """model.adaptation as it stands: the split in use and the configured one, frozen or not, the
+        standing estimate, the advice, and how long until an automatic adoption may come again."""
+        cfg, standing = self.config.model, self._adaptation_on("status").standing
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
+        left_s = self.config.model.adaptation_period_s - (self._sample_t_s() - self._last_adoption_t_s)
+        return {"adaptation": cfg.adaptation, "frozen": self._frozen,
+                "model_gamma": [self._tanks.gamma_a, self._tanks.gamma_b],
+                "configured_gamma": [cfg.gamma_a, cfg.gamma_b],
+                "estimate": None if standing is None else [standing.gamma_a, standing.gamma_b],
+                "half_width": None if standing is None else [standing.half_width_a, standing.half_width_b],
+                "advice": advice.verdict, "advice_sentence": advice.sentence,
+                "period_left_s": max(0.0, left_s)}
+
+    def freeze_adaptation(self, frozen: bool) -> str:
+        """Freeze (True) or resume (False) automatic adoption; the model in use stays. The sentence."""
+        self._adaptation_on("freeze" if frozen else "resume")
+        if self.config.model.adaptation != "adopt":
+            raise ValueError('model.adaptation is "advise": nothing is adopted automatically, so there is nothing '
+                             f"to {'freeze' if frozen else 'resume'} (qtsd ctl model adopt adopts the estimate)")
+        was, self._frozen = self._frozen, frozen
+        self._adopting = not frozen
+        split = f"gamma_a {self._tanks.gamma_a:.3f}, gamma_b {self._tanks.gamma_b:.3f}"
+        if was == frozen:
+            return f"already {'frozen' if frozen else 'adopting'}: the model keeps {split}"
+        if frozen:
+            return f"frozen: the model keeps {split}; the estimator runs on and advises, nothing is adopted"
+        return f"adopting again: the model ({split}) takes a confident estimate at most once per adaptation period"
+
+    def adopt_now(self) -> tuple[tuple[float, float], Advice]:
+        """The standing estimate adopted now, if it passes every rule automatic adoption checks but the
+        period: confident, inside the bounds, away from the model, the gain's sign kept. Returns the old
+        split and the advice adopted."""
+        standing = self._adaptation_on("adopt").standing
+        advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing)
+        if advice.verdict != "adopt":
+            raise ValueError(f"model adopt refused: {advice.sentence}")
+        return self._operator_switch(advice, "adopt", "adopted by the operator (qtsd ctl model adopt)")
+
+    def revert_model(self) -> tuple[tuple[float, float], Advice]:
+        """Back to the configured split, bumplessly; with "adopt", automatic adoption is frozen (else the
+        next fit would adopt the same estimate again). Returns the old split and the configured one."""
+        self._adaptation_on("revert")
+        cfg = self.config.model
+        if (self._tanks.gamma_a, self._tanks.gamma_b) == (cfg.gamma_a, cfg.gamma_b):
+            raise ValueError(f"model revert refused: nothing adopted, the model has the configured split "
+                             f"gamma_a {cfg.gamma_a:.3f}, gamma_b {cfg.gamma_b:.3f}")
+        configured = Advice("adopt", "the configured split", cfg.gamma_a, cfg.gamma_b, np.nan, np.nan)
+        old = self._operator_switch(configured, "revert", "reverted by the operator (qtsd ctl model revert) to the configured "
+                                                "split")
+        if cfg.adaptation == "adopt":
+            self._frozen, self._adopting = True, False
+        return old
+
+    def _adaptation_on(self, action: str) -> SplitEstimator:
+        """The estimator; ValueError for ``action`` when model.adaptation is off."""
+        if self._split is None:
+            raise ValueError(f'model {action} refused: model.adaptation is "off": nothing is estimated and the model '
+                             'keeps the configured split (set model.adaptation = "advise" or "adopt" and restart)')
+        return self._split
+
+    def _sample_t_s(self) -> float:
+        """The time of the last sample the estimator was given, on its own count of periods."""
+        return (self._split_samples - 1) * self.config.controller.period_s
+
+    def _operator_switch(self, advice: Advice, action: str, said: str):
+        """The bumpless switch of an automatic adoption to ``advice``'s split; its note says who asked.
+        The adaptation period starts again from it."""
+        old, first = (self._tanks.gamma_a, self._tanks.gamma_b), len(self._adaptation_notes)
+        self._owed_adoption = advice
+        switched = self._adopt_owed()
+        note = self._adaptation_notes[first]  # _adopt_owed's first note: the adoption's, or why it failed
+        if not switched:
+            raise ValueError(f"model {action} failed: {note}")
+        self._adaptation_notes[first] = (f"{said}: the model's gamma_a {old[0]:.3f} -> {advice.gamma_a:.3f}, "
+                                         f"gamma_b {old[1]:.3f} -> {advice.gamma_b:.3f}"
+                                         + ("" if np.isnan(advice.half_width_a) else
+                                            f" (+- {advice.half_width_a:.3f}, +- {advice.half_width_b:.3f}, 95 %)"))
+        self._last_adoption_t_s = self._sample_t_s()
+        return old, advice
+
+
+def _known_pair(values) -> np.ndarray | None:
+    """An estimate's (a2, a4) as an array; None when not estimated."""
+    return None if values is None else np.array(values)
 
 
 def _advice_changed(before: Advice | None, now: Advice) -> bool:

@@ -25,8 +25,12 @@ checked against every constraint (active_set.py):
                  first, the limits the unconstrained optimum breaks), corrected a
                  few times by adding the limits its point breaks and releasing the
                  ones whose multiplier is negative, gives a KKT point of the whole
-                 QP: that point is its solution. PIQP is not called.
-  PIQP_SOLVED    otherwise PIQP, on the QP reduced to the level-limit rows seen
+                 QP: that point is its solution. When those guesses go round (a
+                 setpoint step with the pumps on their limits), the dual active-set
+                 method (active_set.py) goes on from the last of them to the
+                 optimum, in 1-10 steps of a row joining or leaving. PIQP is not called.
+  PIQP_SOLVED    otherwise (the dual method out of steps: not met on any test or bench
+                 run) PIQP, on the QP reduced to the level-limit rows seen
                  broken so far (the flow bounds and slacks all kept); every row is
                  then checked and the broken ones added for another solve (an exact
                  outer loop: a relaxation's solution that meets the dropped rows is
@@ -62,6 +66,7 @@ SOLVED_STATUSES = (PIQP_SOLVED, UNCONSTRAINED, ACTIVE_SET)  # a plan of this cyc
 GUESSES = 4  # active sets tried before PIQP: measured on Table II, every constrained cycle certified in <= 4
 REDUCED_ROWS = 16  # level-limit rows of the reduced QP in PIQP (more: the full QP)
 REDUCED_ROUNDS = 3  # reduced solves before the full QP
+ON_LIMIT = 1e-12  # mm, ml/s: a move or level this close to its limit's wrong side is on it (rounding)
 
 
 @dataclass(frozen=True)
@@ -84,6 +89,7 @@ class QpSolution:
     slack: np.ndarray | None
     piqp_solves: int = 0  # PIQP calls this cycle (reduced and full)
     guesses: int = 0  # active sets certified or refused before the answer (UNCONSTRAINED: 0)
+    dual_steps: int = 0  # steps of the dual active-set method after the guesses (0: not needed)
 
 
 @dataclass(frozen=True)
@@ -314,17 +320,25 @@ class MpcQp:
         self._vectors(dx0, x_target, u_target, u_prev)
         nv = 2 * self.Nc
         v = self._unconstrained_per_c @ self._c[:nv]
-        # Strict test (NaN fails it): a point on or outside a limit goes on to the constrained paths.
-        if all_true(self._A_moves @ v > self._b_moves):
+        # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
+        # one on a limit too: the exact target puts the flows of an unreachable setpoint on their
+        # limit to the last bit, and the steady moves there are 0 to rounding. NaN fails the test.
+        if all_true(self._A_moves @ v - self._b_moves > -ON_LIMIT):
             self._last_active = None
             return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
                               du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(self._c.shape[0] - nv))
         gap = self._active.start(np.concatenate([v, self._slack_free]), self._b)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
-            found = self._guess(self._first_guess(gap), tried)
+            found, dual_steps = self._guess(self._first_guess(gap), tried), 0
+            if found is None:  # the guesses went round: the dual active-set method from the last one usable
+                found = self._active.dual_solve(self._usable)
+                dual_steps = self._active.dual_steps
+                if found is not None:
+                    self._last_active = found.working
             if found is not None:
-                return self._solution(ACTIVE_SET, self._active.point(found), guesses=len(tried))
+                return self._solution(ACTIVE_SET, self._active.point(found), guesses=min(len(tried), GUESSES),
+                                      dual_steps=dual_steps)
         return self._piqp(gap, tried)
 
     def continue_from(self, other: "MpcQp") -> None:
@@ -344,7 +358,7 @@ class MpcQp:
         if self._last_active is not None:
             return self._last_active
         nl = self._n_level
-        return nl + np.flatnonzero(gap[nl:] < 0.0)
+        return nl + (gap[nl:] < 0.0).nonzero()[0]
 
     def _guess(self, start: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
         """The working set ``start``, corrected by adding the rows its point breaks and releasing those
@@ -353,18 +367,20 @@ class MpcQp:
         mask = self._working_mask
         mask[:] = False
         mask[start] = True
+        self._usable: np.ndarray | Certified = start[:0]  # the last set with a KKT point: the dual method's start
         for _ in range(GUESSES):
-            working = np.flatnonzero(mask)  # sorted: the same set gives the same bits
+            working = mask.nonzero()[0]  # sorted: the same set gives the same bits (np.flatnonzero: 8 Python calls)
             tried.append(working)
             cert = self._active.certify(working)
             if cert is None:
                 return None
+            self._usable = cert
             if cert.optimal:
                 self._last_active = working
                 return cert
             mask[cert.released] = False
             mask[cert.violated] = True
-        tried.append(np.flatnonzero(mask))  # the last set held and the rows its point broke
+        tried.append(mask.nonzero()[0])  # the last set held and the rows its point broke
         return None
 
     def _piqp(self, gap: np.ndarray, tried: list[np.ndarray]) -> QpSolution:
@@ -434,8 +450,9 @@ class MpcQp:
         return self._solution(status.name, self._active.point(cert), stats)
 
 
-    def _solution(self, status: str, z: np.ndarray, work: PiqpWork | None = None, guesses: int = 0) -> QpSolution:
+    def _solution(self, status: str, z: np.ndarray, work: PiqpWork | None = None, guesses: int = 0,
+                  dual_steps: int = 0) -> QpSolution:
         nv, w = 2 * self.Nc, work or PiqpWork(guesses=guesses)
         return QpSolution(status=status, solved=True, iterations=w.iterations, solve_time_s=w.time_s,
                           du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=w.solves,
-                          guesses=w.guesses)
+                          guesses=w.guesses, dual_steps=dual_steps)

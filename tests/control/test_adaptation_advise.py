@@ -1,5 +1,6 @@
 """model.adaptation = "advise" in the closed loop: the paper's Table II experiment
-(config/scenarios/paper-table2.toml: plant gammas 0.40/0.35, the model's 0.25/0.25, 0.5 mm noise).
+(config/scenarios/paper-table2.toml: plant gammas 0.40/0.35, the model's 0.25/0.25, Table I's outlets
+for both, 0.5 mm noise).
 
 What a user notices: the log carries an estimate whose interval holds the plant's true split, the
 events say what adoption would change, and the pumps get exactly what they get with adaptation off.
@@ -49,10 +50,16 @@ def test_the_logged_estimate_holds_the_true_split_and_is_confident_within_600_s(
     assert len(holds) >= 10 and sum(holds) >= 0.8 * len(holds), holds
     assert all(abs(c["split_estimate"][i] - TRUE_GAMMA[i]) <= 2.0 * c["split_half_width"][i]
                for c in fits for i in (0, 1))
+    # the outlets' estimate rides along (the plant's are Table I's, the model's): its intervals hold them as often
+    outlets = [c["outlet_estimate_m2"] + c["outlet_half_width_m2"] for c in fits]
+    held = [abs(a2 - 6.0e-6) <= w2 and abs(a4 - 6.7e-6) <= w4 for a2, a4, w2, w4 in outlets]
+    assert len(held) == len(holds) and sum(held) >= 0.8 * len(held), held
+    assert all(c["model_outlets_m2"] == [6.0e-6, 6.7e-6] for c in cycles)  # advise never changes the model
     first_adopt = next(c for c in cycles if c["adaptation_advice"] == "adopt")
     assert first_adopt["t_s"] <= 600.0
     # with adaptation off, nothing of it is logged
-    assert not any("split_estimate" in c or "model_gamma" in c for c in runs["off"].cycles)
+    assert not any(k in c for c in runs["off"].cycles
+                   for k in ("split_estimate", "model_gamma", "outlet_estimate_m2", "model_outlets_m2"))
     assert all(c.get("adaptation_advice") is None for c in runs["off"].cycles)
 
 
@@ -62,11 +69,14 @@ def test_each_change_of_advice_is_an_event_saying_what_adoption_would_change(run
     assert [e["detail"] for e in events] == [c["adaptation_changed"] for c in changed]
     adopt = next(e["detail"] for e in events if e["detail"].startswith("adoption would change"))
     # from the model's split to one near the truth
-    found = re.match(r"adoption would change the model's gamma_a 0\.250, gamma_b 0\.250 to gamma_a ([0-9.]+), "
-                     r"gamma_b ([0-9.]+) \(estimate", adopt)
+    found = re.match(r"adoption would change the model's gamma_a 0\.250, gamma_b 0\.250, a2 6\.000 mm\^2, "
+                     r"a4 6\.700 mm\^2 to gamma_a ([0-9.]+), gamma_b ([0-9.]+), a2 ([0-9.]+) mm\^2, a4 ([0-9.]+) mm\^2 "
+                     r"\(estimate", adopt)
     assert found, adopt
     assert float(found[1]) == pytest.approx(TRUE_GAMMA[0], abs=0.02)
     assert float(found[2]) == pytest.approx(TRUE_GAMMA[1], abs=0.02)
+    # the plant's outlets are the model's (Table I): the estimate says so within 3 %
+    assert float(found[3]) == pytest.approx(6.0, rel=0.03) and float(found[4]) == pytest.approx(6.7, rel=0.03)
     assert not any(e["kind"] == "adaptation" for e in runs["off"].events)
 
 
