@@ -254,9 +254,9 @@ class OffsetFreeMpc:
         """The work that can wait until the cycle's outputs are written; True when it switched models.
 
         With ``model.linearisation = "target"``: the last step's target against the operating
-        point and, beyond the threshold, the design at the new point (5-10 ms on the 2-core
-        VM; a kept point about 1 ms) and the bumpless switch to it. The runner calls it after
-        each cycle; step() and coast() call it first, so it runs once whoever calls it."""
+        point and, beyond the threshold, the design at the new point (2.4-4.0 ms median on the 2-core
+        VM at load 4-9, 2026-12-21; a kept point 0.35-0.59 ms: docs/model.md) and the bumpless switch
+        to it. The runner calls it after each cycle; step() and coast() call it first, so it runs once whoever calls it."""
         if self._split is not None:
             self._fit_owed()
         switched = self._adopt_owed()

@@ -39,7 +39,7 @@ checked against every constraint (active_set.py):
 An interior-point solver cannot start from a previous solution (PIQP has no warm
 start), so the warm start is the active set. The answer is the exact solution in
 every path (tests/control/test_qp_fast_path.py holds it to the full QP's within 1e-9
-ml/s), not PIQP's approximation of it (1e-4 ml/s, 5e-3 with a level limit active);
+ml/s), not PIQP's approximation of it (5e-5 ml/s, 5.5e-3 with a level limit active: docs/model.md);
 only when no active set certifies, not even PIQP's corrected, is PIQP's own point used.
 PIQP's dense solver zeroes a row of G for good once both its bounds are infinite
 (piqp/dense/data.hpp, disable_inf_constraints, v0.6.2), so rows are not masked by
@@ -150,7 +150,7 @@ def checked_steps(horizon: int, free_moves: int) -> list[int]:
 
     Every step while moves are free, then every second step: the held input gives a smooth
     approach there, and the QP's cost grows with the number of rows far more than with its
-    variables (measured with PIQP: 240 rows 0.42 ms, 120 rows 0.25 ms)."""
+    variables (docs/model.md gives the measured times per row count, with date and load)."""
     N, Nc = horizon, free_moves
     return sorted(set(range(Nc)) | set(range(Nc + 1, N, 2)) | {N - 1})
 

@@ -173,7 +173,7 @@ def test_unconstrained_shortcut_gives_the_qps_solution(ctl):
         assert sol.solved
         problem = qp.problem()
         ref = _piqp_reference(qp, problem)
-        # ml/s: the plan is the exact solution; PIQP at its default tolerances is within ~1e-4 of
+        # ml/s: the plan is the exact solution; PIQP at its default tolerances is within ~5e-5 of
         # it, and within 5.5e-3 when a level limit is active (1e4 per mm of slack; measured on
         # these states). 1e-2 ml/s is far below what a pump can resolve.
         np.testing.assert_allclose(sol.du, (qp.T @ ref[:nv]).reshape(qp.N, 2), rtol=0, atol=1e-2)
