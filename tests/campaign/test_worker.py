@@ -10,7 +10,7 @@ from qtsd.config import Config
 from qtsd.recording.reader import read_run
 from qtsd.scenario import parse_scenario
 
-from conftest import ROOT
+from conftest import ROOT, SHORT_SCENARIO  # at collection: later, `conftest` is the last folder's
 
 
 @pytest.mark.slow
@@ -30,8 +30,6 @@ def test_a_run_that_raises_is_a_failed_row_with_its_error():
 
 
 def test_a_tasks_runs_are_each_the_row_of_that_run_alone_and_a_failed_one_stops_none():
-    from conftest import SHORT_SCENARIO
-
     base = tomllib.loads(SHORT_SCENARIO)
     noisy = {**base, "seed": 3, "plant": {**base["plant"], "gamma_a": 0.3}}
     bad = {"duration_s": 400.0, "plant": {"gamma_a": 2.0}}
