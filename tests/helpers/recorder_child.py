@@ -8,7 +8,9 @@
     python recorder_child.py rotate DIR OFFSET  # as the daemon's recorder: a file every ROTATE_CYCLES, a RETAIN_BYTES
                                                # budget, compaction; prints "rotating K" before a commit that
                                                # rotates, "committed K" after each, "rotated K S" after a rotation;
-                                               # ends by itself after ROTATE_CYCLES * 10 cycles
+                                               # ends by itself after ROTATE_CYCLES * 10 cycles; can stop
+                                               # at a point of a rotation for its SIGKILL (rotate's pause)
+    python recorder_child.py forks FD          # rotate's children, forked from this one process (RotationForks)
 
 It uses RotatingRecorder exactly as the daemon will: write() the cycle's
 messages, then commit() once per cycle, and never a try/except around them.
@@ -18,8 +20,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import resource
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -76,7 +80,33 @@ def kill(directory: str) -> None:
         time.sleep(0.002)
 
 
-def rotate(directory: str, start_offset_s: float) -> None:
+def rotate(directory: str, start_offset_s: float, pause: str | None = None, rotation: int = 1) -> None:
+    """With ``pause``, it stops in its ``rotation``-th rotation, prints "paused WHERE" and waits for its SIGKILL:
+    "closed" once the last file is closed (footer, compaction started, retention applied) and before the next is
+    made, "made" once the next file is open and before its header is committed, "first" once the next file
+    holds its first cycle. The recorder's code runs as it is; the pause only says where the kill lands."""
+    import qtsd.recording.rotation as rotation_module
+
+    rotations, rotated_at = 0, -1
+
+    def paused(where: str) -> None:
+        if where == pause and rotations == rotation:
+            print(f"paused {where}", flush=True)
+            time.sleep(600)
+
+    if pause == "closed":
+        retention = rotation_module.apply_retention
+
+        def retention_then_pause(*args, **kwargs):
+            retention(*args, **kwargs)
+            paused("closed")
+        rotation_module.apply_retention = retention_then_pause  # (this process's own: a forked child's)
+    elif pause == "made":
+        class PausedRecorder(rotation_module.Recorder):
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, **kwargs)
+                paused("made")
+        rotation_module.Recorder = PausedRecorder
     rec = recorder(directory, start_offset_s, rotate_interval_s=ROTATE_CYCLES * PERIOD_S,
                    rotate_size_bytes=ROTATE_BYTES, retain_total_bytes=RETAIN_BYTES, compact=True)
     for k in range(ROTATE_CYCLES * 10):  # (each rotation starts a compaction child: not without end)
@@ -84,13 +114,87 @@ def rotate(directory: str, start_offset_s: float) -> None:
         rec.write("/qtsd/cycle", t_s, cycle(k))
         rotating = rec._rotate_due(t_s)  # a peek, for the test to time its SIGKILL: the commit below rotates
         if rotating:
+            rotations += 1
+            time.sleep(0.01)  # the reader has read every line before this one: it times its kill from the next
             print(f"rotating {k}", flush=True)
             started = time.perf_counter()
         rec.commit()
         print(f"committed {k}", flush=True)
         if rotating:
             print(f"rotated {k} {time.perf_counter() - started:.6f}", flush=True)
-        time.sleep(0.001)
+            rotated_at = k
+        elif rotations and k == rotated_at + 1:  # the next file's first cycle is committed
+            paused("first")
+
+
+class RotationForks:
+    """``rotate`` children, each a process of its own forked from one server that imported qtsd once.
+
+    A fresh interpreter pays ~0.8 s of CPU importing qtsd before its first cycle; a kill in rotation needs
+    none of that, only a process of its own with the recorder's files open. The server forks one child per
+    ``start`` with the child's stdout on a pipe of the caller's (passed over a Unix socket, SCM_RIGHTS), and
+    reaps it only when told to, so that its pid cannot be reused before the caller's SIGKILL."""
+
+    def __init__(self, env: dict, stderr):
+        self._sock, theirs = socket.socketpair()
+        # one BLAS thread: the children fork from a process without threads
+        env = {**env, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        self._server = subprocess.Popen([sys.executable, __file__, "forks", str(theirs.fileno())], env=env,
+                                        pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, stderr=stderr)
+        theirs.close()
+        self._replies = self._sock.makefile("r")
+
+    def _ask(self, message: dict, fds: list[int] = ()) -> str:
+        socket.send_fds(self._sock, [json.dumps(message).encode() + b"\n"], list(fds))
+        reply = self._replies.readline()
+        assert reply, f"the fork server died (exit {self._server.wait()})"
+        return reply.strip()
+
+    def start(self, directory, start_offset_s: float, pause: str | None = None, rotation: int = 1):
+        """(pid, its stdout as text) of a new ``rotate`` child (``pause`` and ``rotation``: see rotate)."""
+        read, write = os.pipe()
+        try:
+            pid = int(self._ask({"rotate": [str(directory), start_offset_s, pause, rotation]}, [write]))
+        finally:
+            os.close(write)
+        return pid, os.fdopen(read, "r")
+
+    def reap(self, pid: int) -> None:
+        """Wait for the child ``pid`` (killed, or ended by itself)."""
+        assert self._ask({"reap": pid}) == f"reaped {pid}"
+
+    def close(self) -> None:
+        self._replies.close()
+        self._sock.close()  # the server sees its socket closed and ends
+        self._server.wait(30)
+
+
+def _forks(fd: int) -> None:
+    sock = socket.socket(fileno=fd)
+    while True:
+        message, fds, _, _ = socket.recv_fds(sock, 4096, 1)
+        if not message:
+            return
+        message = json.loads(message)
+        if "reap" in message:
+            os.waitpid(message["reap"], 0)
+            sock.sendall(f"reaped {message['reap']}\n".encode())
+            continue
+        directory, start_offset_s, pause, rotation = message["rotate"]
+        pid = os.fork()
+        if pid == 0:  # the child: its stdout on the caller's pipe, then the recorder as the daemon runs it
+            code = 1
+            try:
+                sock.close()
+                os.dup2(fds[0], 1)
+                os.close(fds[0])
+                rotate(directory, start_offset_s, pause, rotation)
+                code = 0
+            finally:
+                sys.stdout.flush()
+                os._exit(code)
+        os.close(fds[0])
+        sock.sendall(f"{pid}\n".encode())
 
 
 def diskfull(directory: str, limit_bytes: int) -> None:
@@ -170,5 +274,7 @@ if __name__ == "__main__":
         sim(sys.argv[2], int(sys.argv[3]))
     elif sys.argv[1] == "rotate":
         rotate(sys.argv[2], float(sys.argv[3]))
+    elif sys.argv[1] == "forks":
+        _forks(int(sys.argv[2]))
     else:
         diskfull(sys.argv[2], int(sys.argv[3]))

@@ -37,12 +37,16 @@ from qtsd.recording.rotation import apply_retention
 from qtsd.recording.writer import Recorder
 
 ROOT = Path(__file__).resolve().parents[2]
-CHILD = Path(__file__).resolve().parents[1] / "helpers" / "recorder_child.py"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-KILLS = int(os.environ.get("QTSD_TEST_KILLS", "50"))  # (fewer, to try the test itself)
+# SIGKILLs in rotation: HITS stopped in each window of it, and AIMED at random times in it (as the red team did)
+HITS = int(os.environ.get("QTSD_TEST_HITS", "3"))
+AIMED = int(os.environ.get("QTSD_TEST_AIMED", "6"))
+# each window of a rotation, in the order a rotation passes them, and the pause of rotate that stops in it
+WINDOWS = {"before the next file": "closed", "as the next file was made": "made", "after": "first"}
 MAGIC = bytes([0x89]) + b"MCAP" + bytes([0x30]) + b"\r\n"  # the spec's "Magic", byte by byte
 # tests/helpers is on sys.path (pyproject: pythonpath)
-from helpers.recorder_child import PERIOD_S, RETAIN_BYTES, ROTATE_BYTES, ROTATE_CYCLES, cycle, recorder  # noqa: E402
+from helpers.recorder_child import (PERIOD_S, RETAIN_BYTES, ROTATE_BYTES, ROTATE_CYCLES, RotationForks,  # noqa: E402
+                                    cycle, recorder)
 
 
 def _header_end(data: bytes) -> int:
@@ -277,57 +281,70 @@ def _compactions_of(directory: Path) -> list[int]:
 
 
 @pytest.mark.slow
-def test_50_sigkills_during_rotation_lose_no_committed_cycle_and_leave_every_file_indexed(tmp_path, capfd):
+def test_sigkills_in_each_window_of_a_rotation_lose_no_committed_cycle_and_leave_every_file_indexed(
+        tmp_path, capfd):
     """The red team's run: SIGKILL while the recorder rotates (closes a file, starts its compaction,
-    applies retention, opens the next), 50 times, in one log directory with a 1 MiB budget."""
+    applies retention, opens the next), in one log directory with a 1 MiB budget. HITS kills stop in each
+    window of the rotation (before the next file is made, as it is made, once it has a cycle: a timed kill
+    seldom lands in the second, 1 in 50 on a loaded machine), AIMED more land at random times in it."""
     logs = tmp_path / "logs"
     journal = tmp_path / "journal.txt"  # the recorder's stderr, which its compaction children share
     rng = random.Random(20)
     durations = [0.004]  # how long a rotation takes, as the child measures it: where to aim
-    landed = {"before the next file": 0, "as the next file was made": 0, "after": 0}
+    plan = [pause for pause in WINDOWS.values() for _ in range(HITS)] + [None] * AIMED
+    rng.shuffle(plan)
+    landed = dict.fromkeys(WINDOWS, 0)
     with open(journal, "a") as err:
-        for i in range(KILLS):
-            child = subprocess.Popen([sys.executable, str(CHILD), "rotate", str(logs), str(3600 * i)], env=ENV,
-                                     stdout=subprocess.PIPE, stderr=err, text=True)
-            rotations, committed = rng.choice((1, 2)), -1
-            for line in child.stdout:
-                word, k = line.split()[:2]
-                if word == "committed":
-                    committed = int(k)
-                elif word == "rotated":
-                    durations.append(float(line.split()[2]))
-                elif word == "rotating":
-                    rotations -= 1
-                    if rotations == 0:
-                        time.sleep(rng.uniform(0.0, 1.5 * sorted(durations)[len(durations) // 2]))
-                        break
-            child.send_signal(signal.SIGKILL)
-            child.wait()
-            for line in child.stdout:  # what it printed before it died
-                word, k = line.split()[:2]
-                committed = int(k) if word == "committed" else committed
-                if word == "rotated":
-                    durations.append(float(line.split()[2]))
-            assert committed > 0, "the child never got going"
-            run_dir = sorted(logs.glob("run-*"))[-1]
-            run = read_run(run_dir)  # every cycle it committed, in order, and nothing else
-            t = [c["t_s"] for c in run.cycles]
-            assert t == [k * PERIOD_S for k in range(len(t))] and len(t) in (committed + 1, committed + 2), \
-                (i, committed, t[-3:])
-            # where it landed: before the next file was made (the last file closed), as it was made (a file
-            # with no cycles), or once the next file had its first cycle
-            newest = sorted(run_dir.glob("*.mcap"))[-1]
-            if any(s.kind == "headless" for s in run.losses):
-                landed["as the next file was made"] += 1
-            elif newest.read_bytes().endswith(MAGIC):
-                landed["before the next file"] += 1
-            else:
-                landed["after"] += 1
+        forks = RotationForks(ENV, err)  # each child a process of its own, without a fresh interpreter's imports
+        try:
+            for i, pause in enumerate(plan):
+                rotations, committed = rng.choice((1, 2)), -1
+                pid, out = forks.start(logs, 3600 * i, pause, rotations)
+                with out:
+                    for line in out:
+                        word, k = line.split()[:2]
+                        if word == "committed":
+                            committed = int(k)
+                        elif word == "rotated":
+                            durations.append(float(line.split()[2]))
+                        elif word == "paused":
+                            break
+                        elif word == "rotating" and pause is None:
+                            rotations -= 1
+                            if rotations == 0:
+                                time.sleep(rng.uniform(0.0, 1.5 * sorted(durations)[len(durations) // 2]))
+                                break
+                    os.kill(pid, signal.SIGKILL)
+                    forks.reap(pid)
+                    for line in out:  # what it printed before it died
+                        word, k = line.split()[:2]
+                        committed = int(k) if word == "committed" else committed
+                        if word == "rotated":
+                            durations.append(float(line.split()[2]))
+                assert committed > 0, "the child never got going"
+                run_dir = sorted(logs.glob("run-*"))[-1]
+                run = read_run(run_dir)  # every cycle it committed, in order, and nothing else
+                t = [c["t_s"] for c in run.cycles]
+                assert t == [k * PERIOD_S for k in range(len(t))] and len(t) in (committed + 1, committed + 2), \
+                    (i, committed, t[-3:])
+                # where it landed: before the next file was made (the last file closed), as it was made (a file
+                # with no cycles), or once the next file had its first cycle
+                newest = sorted(run_dir.glob("*.mcap"))[-1]
+                if any(s.kind == "headless" for s in run.losses):
+                    window = "as the next file was made"
+                elif newest.read_bytes().endswith(MAGIC):
+                    window = "before the next file"
+                else:
+                    window = "after"
+                assert pause is None or WINDOWS[window] == pause, (i, pause, window)
+                landed[window] += 1
+        finally:
+            forks.close()
     with capfd.disabled():
-        print(f"\n{KILLS} SIGKILLs in rotation, landed: {landed}; a rotation took "
+        print(f"\n{len(plan)} SIGKILLs in rotation ({AIMED} at random times), landed: {landed}; a rotation took "
               f"{1e3 * sorted(durations)[len(durations) // 2]:.1f} ms (median of {len(durations) - 1})")
     capfd.readouterr()
-    rec = recorder(str(logs), start_offset_s=3600 * KILLS, rotate_interval_s=ROTATE_CYCLES * PERIOD_S,
+    rec = recorder(str(logs), start_offset_s=3600 * len(plan), rotate_interval_s=ROTATE_CYCLES * PERIOD_S,
                    rotate_size_bytes=ROTATE_BYTES, retain_total_bytes=RETAIN_BYTES, compact=True)  # the next start
     rec.write("/qtsd/cycle", 0.0, cycle(0))
     rec.commit()
