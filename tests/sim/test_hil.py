@@ -55,8 +55,40 @@ def _config(tmp_path: Path, link: Path, **driver) -> Path:
     return config
 
 
-@pytest.mark.parametrize("dialect", ["X0X1", "XY"])
-def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(tmp_path, dialect):
+def _unplug_and_plug_back(tmp_path: Path, config: Path, link: Path, d: DaemonProcess, plant: subprocess.Popen,
+                          dialect: str) -> subprocess.Popen:
+    """Stop the plant (the modules vanish), check the daemon goes safe and keeps running, start it again and
+    wait for the daemon to control again; returns the new plant."""
+    _stop(plant)  # unplugged: the modules vanish
+    unplugged = time.monotonic()
+    # The modules are gone, so no write of the safe state can be acknowledged: the daemon says so.
+    while d.ctl({"cmd": "status"})["output_mode"] != "safe_unconfirmed":
+        assert time.monotonic() - unplugged < 1.0, "safe not asked for within a cycle or so of the unplug"
+        time.sleep(0.01)
+    status = d.ctl({"cmd": "status"})
+    assert status["fault"] and "adam" in status["fault"] and "outputs_unconfirmed" in status["alarms"]
+    time.sleep(1.0)  # 50 s of plant time without the plant: the loop keeps its period
+    assert d.proc.poll() is None
+    plant = _plant(tmp_path, config, link, tmp_path / "plant2.mcap", "--watchdog-dialect", dialect)  # back in
+    back = time.monotonic()
+    while d.ctl({"cmd": "status"})["output_mode"] != "auto":
+        assert time.monotonic() - back < 10.0, d.stderr()
+        time.sleep(0.05)
+    return plant
+
+
+def _check_the_unplug_in_the_log(log: dict) -> None:
+    cycles = log["/qtsd/cycle"]
+    failed = [c for c in cycles if c["fault"]]
+    assert failed and all(c["mode"] == "safe_unconfirmed" and all(map(math.isnan, c["output_v"])) for c in failed), \
+        [(c["t_s"], c["mode"], c["output_v"], c["fault"][:60]) for c in failed
+         if not (c["mode"] == "safe_unconfirmed" and all(map(math.isnan, c["output_v"])))]
+    assert events_of(log, "driver_closed") and events_of(log, "reconnect")
+    assert cycles[-1]["mode"] == "auto" and cycles[-1]["fault"] is None
+
+
+def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(tmp_path):
+    dialect = "X0X1"  # the emulator's default; the other one: the next test
     link = tmp_path / "ttyQTSD"
     config = _config(tmp_path, link)
     plant_log = tmp_path / "plant.mcap"
@@ -68,21 +100,7 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
         assert d.ctl({"cmd": "setpoint", "h2_m": 0.110, "h4_m": 0.080})["ok"]
         moved = d.ctl({"cmd": "status"})["t_s"]
         d.wait_plant_time(moved + 600)
-        _stop(plant)  # unplugged: the modules vanish
-        unplugged = time.monotonic()
-        # The modules are gone, so no write of the safe state can be acknowledged: the daemon says so.
-        while d.ctl({"cmd": "status"})["output_mode"] != "safe_unconfirmed":
-            assert time.monotonic() - unplugged < 1.0, "safe not asked for within a cycle or so of the unplug"
-            time.sleep(0.01)
-        status = d.ctl({"cmd": "status"})
-        assert status["fault"] and "adam" in status["fault"] and "outputs_unconfirmed" in status["alarms"]
-        time.sleep(1.0)  # 50 s of plant time without the plant: the loop keeps its period
-        assert d.proc.poll() is None
-        plant = _plant(tmp_path, config, link, tmp_path / "plant2.mcap", "--watchdog-dialect", dialect)  # back in
-        back = time.monotonic()
-        while d.ctl({"cmd": "status"})["output_mode"] != "auto":
-            assert time.monotonic() - back < 10.0, d.stderr()
-            time.sleep(0.05)
+        plant = _unplug_and_plug_back(tmp_path, config, link, d, plant, dialect)
         d.stop()
     finally:
         d.kill()
@@ -96,13 +114,39 @@ def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(
     print(f"HIL, watchdog dialect {dialect}: mean |h2 - r2| = {offsets_mm[0]:.3f} mm, "
           f"|h4 - r4| = {offsets_mm[1]:.3f} mm")
     assert offsets_mm[0] < 0.5 and offsets_mm[1] < 0.5
-    cycles = log["/qtsd/cycle"]
-    failed = [c for c in cycles if c["fault"]]
-    assert failed and all(c["mode"] == "safe_unconfirmed" and all(map(math.isnan, c["output_v"])) for c in failed)
-    assert events_of(log, "driver_closed") and events_of(log, "reconnect")
-    assert cycles[-1]["mode"] == "auto" and cycles[-1]["fault"] is None
+    _check_the_unplug_in_the_log(log)
     # A figure, not a test (timings on a shared machine are not): the exchanges against the 80 ms period.
+    cycles = log["/qtsd/cycle"]
     print(f"HIL, watchdog dialect {dialect}: longest read {max(c['read_s'] for c in cycles if not c['fault']):.3f} s")
+
+
+def test_in_the_other_watchdog_dialect_the_pumps_stay_fed_until_an_unplug_and_again_after_it(tmp_path):
+    """The dialect is used where the driver arms the 4024's watchdog, at its open and at each reopen (frame by
+    frame: tests/drivers/test_adam_protocol.py); here, over the pty, no watchdog trip stops the pumps before
+    the unplug, and the daemon controls again after it. The setpoint change is the test above's."""
+    dialect = "XY"
+    link = tmp_path / "ttyQTSD"
+    config = _config(tmp_path, link)
+    plant_log = tmp_path / "plant.mcap"
+    plant = _plant(tmp_path, config, link, plant_log, "--watchdog-dialect", dialect)
+    d = DaemonProcess(tmp_path, config=str(config), speed=SPEED, args=("--hil-dry-run",))
+    try:
+        d.wait_ready()
+        d.wait_plant_time(200)
+        plant = _unplug_and_plug_back(tmp_path, config, link, d, plant, dialect)
+        d.wait_plant_time(d.ctl({"cmd": "status"})["t_s"] + 100)
+        d.stop()
+    finally:
+        d.kill()
+        _stop(plant)
+    for n, side in enumerate((read_log(plant_log), read_log(tmp_path / "plant2.mcap"))):  # before the unplug, after
+        states = side["/qtsd/sim/plant"]
+        # the plant side's own record (its clock, not the daemon's): while the daemon drove both pumps, no trip
+        driven = [p["t_s"] for p in states if min(p["flow_m3s"]) > 0]
+        assert driven and not [e for e in events_of(side, "watchdog_tripped") if e["t_s"] <= driven[-1]], n
+        if n == 0:  # and the pumps ran until the unplug (the plant's last state); the second plant outlives the daemon
+            assert states[-1]["t_s"] - driven[-1] < 10.0, (states[-1]["t_s"], driven[-1])
+    _check_the_unplug_in_the_log(read_log(d.log))
 
 
 def test_against_a_4017_left_on_the_10_v_range_qtsd_run_refuses_to_start_with_one_line(tmp_path):
