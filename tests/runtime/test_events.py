@@ -16,6 +16,7 @@ from typing import get_args
 import orjson
 import pytest
 
+from helpers.fuzz_toml import run_cli
 from qtsd.config import Config
 from qtsd.errors import QtsdError
 from qtsd.runtime.events import PAYLOADS, command, experiment_end, experiment_start, experiment_step, payload, scenario_event
@@ -128,7 +129,6 @@ def _raw_event_log(path: Path, message: dict) -> None:
                                 data=orjson.dumps(message))
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("data, words", [
     ("drain-a2", "is not an object"),
     ({"name": 3}, "name is not a string"),
@@ -150,8 +150,10 @@ def test_a_malformed_payload_is_one_error_that_names_it(tmp_path, data, words):
     with pytest.raises(QtsdError, match=rf"the /qtsd/event message at 0 ns: the data of a \"experiment_step\" "
                                         rf"event {words}"):
         read_run(log)
-    code, out, err = _cli("export", log, "--csv", tmp_path / "csv")
-    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    # the command's own code, in this process (as tests/helpers/fuzz_toml.py runs it): a process a case was 2 s
+    code, out, err, escaped = run_cli(["export", str(log), "--csv", str(tmp_path / "csv")])
+    assert escaped is None and code == 2 and err.count("\n") == 1 and "Traceback" not in err, escaped or err
+    assert err.startswith("qtsd export: ") and "experiment_step" in err, err
 
 
 @pytest.mark.slow
