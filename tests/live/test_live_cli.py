@@ -22,28 +22,27 @@ def _refused(capsys, argv: list[str]) -> str:
     return err
 
 
-def _token_refusal(capsys, tmp_path, mode: int = 0o640, token: str | None = None) -> str:
-    """A real `qtsd live` given the token file: one that takes it starts serving, and the test fails at once."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
+def _token_refusal(tmp_path, mode: int = 0o640, token: str | None = None) -> str:
+    """`qtsd live` given the token file, its own code in this process: one that takes it starts serving (in
+    a thread of its own here, so the test fails within 30 s instead of hanging)."""
+    from helpers.fuzz_toml import run_cli
 
     path = tmp_path / "token"
     path.unlink(missing_ok=True)
     write_token(path, mode=mode, token=token)
-    root = Path(__file__).resolve().parents[2]
-    try:
-        out = subprocess.run([sys.executable, "-m", "qtsd.cli", "live", "--log-dir", str(tmp_path), "--http",
-                              "127.0.0.1:0", "--listen", "127.0.0.1:0", "--allow-control", "--token-file", str(path)],
-                             capture_output=True, text=True, timeout=30, env=dict(os.environ, PYTHONPATH=str(root)))
-    except subprocess.TimeoutExpired as e:
-        raise AssertionError(f"qtsd live took the token file and served: {e.stdout}") from None
-    assert out.returncode == 2 and out.stderr.startswith("qtsd live: ") and out.stderr.count("\n") == 1, out
-    return out.stderr
+    argv = ["live", "--log-dir", str(tmp_path), "--http", "127.0.0.1:0", "--listen", "127.0.0.1:0",
+            "--allow-control", "--token-file", str(path)]
+    done: list = []
+    refusal = threading.Thread(target=lambda: done.append(run_cli(argv)), daemon=True)
+    refusal.start()
+    refusal.join(30)
+    assert done, "qtsd live took the token file and served"
+    status, out, err, escaped = done[0]
+    assert escaped is None and status == 2 and err.startswith("qtsd live: ") and err.count("\n") == 1, \
+        (status, out, err, escaped)
+    return err
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("mode, why", [
     (0o644, "mode 0644 lets every other user read it;"),
     (0o602, "mode 0602 lets every other user write it;"),  # the red team's: it was refused "for reading"
@@ -51,18 +50,17 @@ def _token_refusal(capsys, tmp_path, mode: int = 0o640, token: str | None = None
     (0o660, "mode 0660 lets its group write it;"),
     (0o666, "mode 0666 lets every other user read and write it, and lets its group write it;"),
 ])
-def test_a_token_file_others_may_read_or_write_is_refused_saying_exactly_what_they_may(capsys, tmp_path, mode, why):
-    err = _token_refusal(capsys, tmp_path, mode)
+def test_a_token_file_others_may_read_or_write_is_refused_saying_exactly_what_they_may(tmp_path, mode, why):
+    err = _token_refusal(tmp_path, mode)
     assert why in err and "operators' group" in err and "chmod 0640" in err
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("token", ["aaaaaaaaaaaaaaaa", "a-token-of-the-operators-0123456789",
                                    "3q2+7wAAAAAAAAAAAAAAAAAAAAAAAAAA",  # head -c 24 /dev/urandom | base64: no check
                                    "qtsd-live-" + "a" * 43 + ".aaaaaa",  # the form, by hand: its check is wrong
                                    "short"])
-def test_a_token_qtsd_did_not_make_is_refused_however_long(capsys, tmp_path, token):
-    err = _token_refusal(capsys, tmp_path, token=token)
+def test_a_token_qtsd_did_not_make_is_refused_however_long(tmp_path, token):
+    err = _token_refusal(tmp_path, token=token)
     assert "not a token made by qtsd live --new-token FILE" in err
 
 
