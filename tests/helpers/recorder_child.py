@@ -27,6 +27,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from qtsd.config import Config, RecorderSection
 from qtsd.recording.rotation import RotatingRecorder
@@ -53,6 +54,19 @@ def kill_after(mode: str, directory, cycles: int, env: dict) -> int:
         child.send_signal(signal.SIGKILL)
         child.wait()
     return last
+
+
+def compactions_of(directory) -> list[int]:
+    """The pids of compaction and repair children (the recorder's) still at work on files of ``directory``."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"qtsd.recording.compaction" in args and any(str(directory).encode() in a for a in args):
+            pids.append(int(proc.name))
+    return pids
 
 
 def cycle(k: int) -> dict:

@@ -46,7 +46,7 @@ WINDOWS = {"before the next file": "closed", "as the next file was made": "made"
 MAGIC = bytes([0x89]) + b"MCAP" + bytes([0x30]) + b"\r\n"  # the spec's "Magic", byte by byte
 # tests/helpers is on sys.path (pyproject: pythonpath)
 from helpers.recorder_child import (PERIOD_S, RETAIN_BYTES, ROTATE_BYTES, ROTATE_CYCLES, RotationForks,  # noqa: E402
-                                    cycle, recorder)
+                                    compactions_of, cycle, recorder)
 
 
 def _header_end(data: bytes) -> int:
@@ -267,19 +267,6 @@ def test_a_second_writer_is_refused_and_the_log_being_written_stays_whole(tmp_pa
     assert [c["t_s"] for c in read_run(log).cycles] == [k * PERIOD_S for k in range(6)]
 
 
-def _compactions_of(directory: Path) -> list[int]:
-    """The pids of compaction and repair children still at work on files of ``directory``."""
-    pids = []
-    for proc in Path("/proc").iterdir():
-        try:
-            args = (proc / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"qtsd.recording.compaction" in args and any(str(directory).encode() in a for a in args):
-            pids.append(int(proc.name))
-    return pids
-
-
 @pytest.mark.slow
 def test_sigkills_in_each_window_of_a_rotation_lose_no_committed_cycle_and_leave_every_file_indexed(
         tmp_path, capfd):
@@ -350,9 +337,9 @@ def test_sigkills_in_each_window_of_a_rotation_lose_no_committed_cycle_and_leave
     rec.commit()
     rec.close()
     deadline = time.monotonic() + 120
-    while _compactions_of(logs) and time.monotonic() < deadline:  # the killed recorders' children
+    while compactions_of(logs) and time.monotonic() < deadline:  # the killed recorders' children
         time.sleep(0.1)
-    assert not _compactions_of(logs)
+    assert not compactions_of(logs)
     errors = [line for line in journal.read_text().splitlines() + capfd.readouterr().err.splitlines()
               if "qtsd compact:" in line or "Traceback" in line]
     assert errors == []

@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -16,7 +18,7 @@ from qtsd.recording.writer import Recorder
 from qtsd.tools.replay import DETERMINISM_TOLERANCE_M3S, replay
 from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
-from helpers.recorder_child import kill_after
+from helpers.recorder_child import compactions_of, kill_after
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "config" / "scenarios"
@@ -96,25 +98,44 @@ def test_another_config_reports_how_the_commands_differ(logs, tmp_path, capsys):
     assert [c["controller_flows_m3s"] for c in replayed.cycles] == [c["controller_flows_m3s"] for c in report.replayed]
 
 
+@pytest.fixture(scope="module")
+def killed_run(tmp_path_factory):
+    """One run of the real loop (recorder_child.py sim: rotated every 200 s, the controller reset at cycle 60)
+    SIGKILLed once it committed cycle 170: files started at 0, 200, 400 and 600 s. Made once for the tests
+    that read it (each reads its own copy); returns (its log directory, the last cycle it said it committed)."""
+    where = tmp_path_factory.mktemp("killed")
+    last = kill_after("sim", where, 170, ENV)
+    deadline = time.monotonic() + 60
+    while compactions_of(where) and time.monotonic() < deadline:  # the closed files it was compacting
+        time.sleep(0.05)
+    return where, last
+
+
+def _copy(killed_run, tmp_path: Path) -> tuple[Path, int]:
+    where, last = killed_run
+    shutil.copytree(where, tmp_path / "logs")
+    return tmp_path / "logs", last
+
+
 @pytest.mark.slow
-def test_a_killed_rotated_run_of_the_real_loop_replays(tmp_path, capsys):
-    last = kill_after("sim", tmp_path, 130, ENV)  # 520 s: files started at 0, 200 and 400 s
-    run = read_run(tmp_path)
+def test_a_killed_rotated_run_of_the_real_loop_replays(killed_run, tmp_path, capsys):
+    logs, last = _copy(killed_run, tmp_path)
+    run = read_run(logs)
     assert run.truncated and len(run.files) >= 3
     assert len(run.cycles) >= last + 1
     assert [e["kind"] for e in run.events] == ["controller_reset"]
     report = replay(run)
     assert report.resets == 1 and report.compared == len(run.cycles)
     assert report.reproduced, report
-    assert main(["replay", str(tmp_path)]) == 0
+    assert main(["replay", str(logs)]) == 0
     out = capsys.readouterr().out
     assert "writer was killed" in out and "reproduced" in out
 
 
 @pytest.mark.slow
-def test_any_part_of_a_rotated_run_replays_from_the_state_its_first_record_carries(tmp_path, capsys):
-    kill_after("sim", tmp_path, 170, ENV)  # files started at 0, 200, 400 and 600 s
-    files = sorted(next(tmp_path.glob("run-*")).glob("*.mcap"))
+def test_any_part_of_a_rotated_run_replays_from_the_state_its_first_record_carries(killed_run, tmp_path, capsys):
+    logs, _ = _copy(killed_run, tmp_path)  # files started at 0, 200, 400 and 600 s
+    files = sorted(next(logs.glob("run-*")).glob("*.mcap"))
     assert len(files) >= 4
     for part in files[1:]:  # a later file on its own: its first step needed cycles it does not hold
         run = read_run(part)
@@ -159,11 +180,10 @@ def test_a_full_disk_gap_is_reported_as_a_gap_not_as_non_determinism(tmp_path, c
 
 
 @pytest.mark.slow
-def test_cycle_numbers_the_daemon_skipped_are_no_gap(tmp_path):
+def test_cycle_numbers_the_daemon_skipped_are_no_gap(killed_run):
     # a late daemon skips the numbers of the periods it missed (service/loop.py), but its controller
     # stepped once per cycle: nothing is missing, and every command must still be compared
-    kill_after("sim", tmp_path, 60, ENV)
-    run = read_run(tmp_path)
+    run = read_run(killed_run[0])  # (the messages are changed in memory only)
     numbered = iter(range(10_000))
     run.messages = [(t, {**m, "cycle": (k := next(numbered)) + (3 if k >= 20 else 0)} if t == "/qtsd/cycle" else m)
                     for t, m in run.messages]
@@ -173,10 +193,9 @@ def test_cycle_numbers_the_daemon_skipped_are_no_gap(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_reset_left_out_of_the_replay_is_noticed(tmp_path):
-    # the same killed-run layout, but the reset is taken out of the log: replay must then disagree after it
-    kill_after("sim", tmp_path, 80, ENV)
-    run = read_run(tmp_path)
+def test_a_reset_left_out_of_the_replay_is_noticed(killed_run):
+    # the same killed run, but the reset is taken out of the log: replay must then disagree after it
+    run = read_run(killed_run[0])
     run.messages = [(t, {**m, "controller_reset": False} if t == "/qtsd/cycle" else m)
                     for t, m in run.messages if t != "/qtsd/event"]
     report = replay(run)
