@@ -24,9 +24,7 @@ import pytest
 
 from helpers.live_harness import StreamReader, write_token
 
-# How long the drippers are at it: four of their 5 s deadlines (each dripper cut off and back at least 3 times,
-# 24 cut-offs or more against 8 slots); longer only to try things out (issue 20 asked 60 s, a byte every 5 s)
-DRIP_S = float(os.environ.get("QTSD_FRONT_DOOR_S", "20"))
+MINUTE_S = float(os.environ.get("QTSD_FRONT_DOOR_S", "60"))  # the issue's 60 s; shorter only to try things out
 
 
 def _port(url: str) -> int:
@@ -60,7 +58,7 @@ def _post(port: int, body: bytes, headers: dict, source: str = "127.0.0.1"):
 class Dripper(threading.Thread):
     """The red team's slow client: a request head, one byte every ``every_s``; connects again when dropped."""
 
-    def __init__(self, port: int, every_s: float = 1.0):
+    def __init__(self, port: int, every_s: float = 5.0):
         super().__init__(daemon=True)
         self.port, self.every_s = port, every_s
         self.stop = threading.Event()
@@ -82,10 +80,8 @@ class Dripper(threading.Thread):
 
 
 @pytest.mark.slow
-def test_slow_drippers_and_open_streams_do_not_keep_prometheus_out(live_factory, tmp_path):
-    """Runs DRIP_S (20 s): 8 drippers (a byte a second) and 8 open page streams, /metrics and /api/state each
-    second. A byte a second, not every 5 s: what a bound on the time between bytes would let through, and a
-    deadline per request does not."""
+def test_slow_drippers_and_open_streams_do_not_keep_prometheus_out_for_a_minute(live_factory, tmp_path):
+    """Runs MINUTE_S (60 s): 8 drippers and 8 open page streams, /metrics and /api/state each second."""
     live = live_factory("--log-dir", str(tmp_path))  # --max-clients 8, as the default unit runs it
     port = _port(live.http)
     drippers = [Dripper(port) for _ in range(8)]
@@ -95,7 +91,7 @@ def test_slow_drippers_and_open_streams_do_not_keep_prometheus_out(live_factory,
     slowest_s, answers = 0.0, []
     try:
         time.sleep(1.0)  # every dripper and stream is connected
-        end = time.monotonic() + DRIP_S
+        end = time.monotonic() + MINUTE_S
         while time.monotonic() < end:
             tick = time.monotonic()
             for path in ("/metrics", "/api/state"):
@@ -115,10 +111,9 @@ def test_slow_drippers_and_open_streams_do_not_keep_prometheus_out(live_factory,
               f"p99 {took[int(len(took) * 0.99)] * 1e3:.1f} ms, slowest {slowest_s * 1e3:.1f} ms")
         assert slowest_s < 1.0
         # the streams stayed open all along: each had its heartbeat every second
-        assert all(len(s.of("fresh")) >= DRIP_S * 0.8 for s in streams), [len(s.of("fresh")) for s in streams]
+        assert all(len(s.of("fresh")) >= MINUTE_S * 0.8 for s in streams), [len(s.of("fresh")) for s in streams]
         # and the drippers were cut off at the deadline (a 408), not served: each came back again and again
-        print(f"connections of each dripper: {[d.connections for d in drippers]}")
-        assert all(d.connections >= max(2, DRIP_S / 7) for d in drippers), [d.connections for d in drippers]
+        assert all(d.connections >= max(2, MINUTE_S / 15) for d in drippers), [d.connections for d in drippers]
     finally:
         for d in drippers:
             d.stop.set()

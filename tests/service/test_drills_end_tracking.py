@@ -1,6 +1,5 @@
-"""Issue 19's word on the shipped drills under the daemon: `qtsd run --scenario ... --speed 100` on the
-simulated plant (issue 19 said 50: the speed only paces the wall clock, and 100, a 40 ms period for a cycle
-of a few ms, is what the other daemon tests run at), with the operator setting the drill's setpoint (the daemon ignores a scenario's
+"""Issue 19's word on the shipped drills under the daemon: `qtsd run --scenario ... --speed 50` on the
+simulated plant, with the operator setting the drill's setpoint (the daemon ignores a scenario's
 setpoints: see the drill's own comment), ends within 0.5 mm of it (signed mean of the true level over
 the last 100 s), with no trip and no tank past its trip level, and with nobody acknowledging or
 resetting anything. The dry runs of the same drills: tests/sim/test_faults_that_end.py."""
@@ -18,28 +17,25 @@ from qtsd.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 PERIOD_S = 4.0
-SPEED = 100.0
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["fault-drill", "sensor-faults"])
-def test_a_shipped_drill_ends_tracking_under_the_daemon(daemon_factory, tmp_path, name):
+def test_a_shipped_drill_ends_tracking_under_the_daemon_at_speed_50(daemon_factory, tmp_path, name):
     path = SCENARIOS / f"{name}.toml"
     scenario = load_scenario(path)
     (setpoint,) = scenario.setpoint  # each drill holds one setpoint
     cycles = int(scenario.duration_s / PERIOD_S)
-    d = daemon_factory(scenario=path, speed=SPEED, args=("--cycles", str(cycles)))
+    d = daemon_factory(scenario=path, speed=50.0, args=("--cycles", str(cycles)))
     d.wait_ready()
     assert d.ctl({"cmd": "setpoint", "h2_m": setpoint.h2_m, "h4_m": setpoint.h4_m})["ok"]
-    d.proc.wait(timeout=scenario.duration_s / SPEED * 4 + 60)  # --cycles: it stops by itself
+    d.proc.wait(timeout=scenario.duration_s / 50.0 * 4 + 60)  # --cycles: it stops by itself
     log = read_log(d.log)
     plant, cycles_logged = log["/qtsd/sim/plant"], log["/qtsd/cycle"]
     t = np.array([p["t_s"] for p in plant])
     levels = np.array([p["levels_m"] for p in plant])
     last = t >= t[-1] - 100.0
     offsets_m = levels[last][:, [1, 3]].mean(axis=0) - [setpoint.h2_m, setpoint.h4_m]
-    print(f"{name} under the daemon: h2, h4 end {offsets_m[0] * 1e3:+.2f}, {offsets_m[1] * 1e3:+.2f} mm off, "
-          f"{sum(c['skipped_deadlines'] for c in cycles_logged)} deadlines skipped")
     assert np.all(np.abs(offsets_m) <= 0.0005), offsets_m
     trip_m = np.array(Config().safety.trip_level_m)
     assert np.all(levels.max(axis=0) < trip_m), levels.max(axis=0)
