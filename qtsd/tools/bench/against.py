@@ -187,7 +187,11 @@ def _daemon(tree: Path, cycles: int) -> dict:
             serving, last, err, code = _run_daemon(tree, env, config, cycles, socket, logs)
         finally:
             plant.terminate()
-            plant.wait(10)
+            try:
+                plant.wait(10)
+            except subprocess.TimeoutExpired:  # never leave a plant behind the bench
+                plant.kill()
+                plant.wait()
         if code != 0 or serving is None:
             raise QtsdError(f"qtsd bench --against: the daemon of {tree} failed: {err.strip().splitlines()[-1:]}")
         log_bytes, compacted = _compacted_bytes(logs)
@@ -197,23 +201,26 @@ def _daemon(tree: Path, cycles: int) -> dict:
 
 def _run_daemon(tree: Path, env: dict, config: Path, cycles: int, socket: Path, logs: Path):
     """`qtsd run` to its last cycle, its VmRSS sampled every 0.2 s: (once serving, last, stderr, exit code)."""
-    proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "run", str(config), "--hil-dry-run", "--speed",
-                             f"{DAEMON_SPEED:g}", "--cycles", str(cycles), "--log-dir", str(logs), "--socket",
-                             str(socket)], env=env, cwd=tree, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
-    serving, last = None, None
-    try:
-        while proc.poll() is None:
-            rss = _resident_mb(proc.pid)
-            if rss is not None:
-                last = rss
-                if serving is None and socket.exists():
-                    serving = rss
-            time.sleep(0.2)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        err = proc.communicate()[1]
+    # stderr to a file, not a pipe: a pipe read only at the end would stop a daemon that says more than 64 kB
+    with tempfile.TemporaryFile("w+") as stderr:
+        proc = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "run", str(config), "--hil-dry-run", "--speed",
+                                 f"{DAEMON_SPEED:g}", "--cycles", str(cycles), "--log-dir", str(logs), "--socket",
+                                 str(socket)], env=env, cwd=tree, stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+        serving, last = None, None
+        try:
+            while proc.poll() is None:
+                rss = _resident_mb(proc.pid)
+                if rss is not None:
+                    last = rss
+                    if serving is None and socket.exists():
+                        serving = rss
+                time.sleep(0.2)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+        stderr.seek(0)
+        err = stderr.read()
     return serving, last, err, proc.returncode
 
 
