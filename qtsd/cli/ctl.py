@@ -41,7 +41,8 @@ def add_ctl_parser(sub, func) -> None:
     md = ops.add_parser("model", help="model.adaptation: status | freeze | resume | adopt | revert")
     md.add_argument("action", choices=MODEL_ACTIONS,
                     help="status: the split in use, the estimate, its advice; freeze/resume: automatic adoption "
-                         "stops/starts again; adopt: the confident estimate now; revert: the configured split")
+                         "stops/starts again; adopt: the confident estimate now; revert: the configured split and "
+                         "outlets (frozen with model.adaptation = adopt)")
     c.set_defaults(func=func)
 
 
@@ -105,6 +106,11 @@ def _split(pair) -> str:
     return "--" if not pair else f"gamma_a {pair[0]:.3f}, gamma_b {pair[1]:.3f}"
 
 
+def _outlets(pair) -> str:
+    """The outlets a2, a4 (m^2) in mm^2, as the operator reads them off the rig's drawings."""
+    return f"a2 {pair[0] * 1e6:.3f}, a4 {pair[1] * 1e6:.3f} mm^2"
+
+
 def format_model(s: dict) -> str:
     """A model reply: what the command did (if anything), then the adaptation as it stands."""
     lines = [f"ok: {s['done']}"] if s.get("done") else []
@@ -112,9 +118,16 @@ def format_model(s: dict) -> str:
         "adopting" if s["adaptation"] == "adopt" else "advising only")
     lines.append(f"model.adaptation {s['adaptation']}: {adopting}")
     lines.append(f"  model in use   {_split(s['model_gamma'])} (configured: {_split(s['configured_gamma'])})")
+    if s.get("model_outlets_m2"):  # a daemon from before the outlets were adopted has none
+        lines.append(f"  outlets in use {_outlets(s['model_outlets_m2'])} (configured: "
+                     f"{_outlets(s['configured_outlets_m2'])})")
     est, hw = s.get("estimate"), s.get("half_width")
     lines.append("  estimate       " + ("no informative window yet" if not est else
                                       f"gamma_a {est[0]:.3f} +- {hw[0]:.3f}, gamma_b {est[1]:.3f} +- {hw[1]:.3f} (95 %)"))
+    oe, ow = s.get("outlet_estimate_m2"), s.get("outlet_half_width_m2") or [float("nan")] * 2
+    if oe:
+        lines.append(f"  outlets est.   a2 {oe[0] * 1e6:.3f} +- {ow[0] * 1e6:.3f}, a4 {oe[1] * 1e6:.3f} +- "
+                     f"{ow[1] * 1e6:.3f} mm^2 (95 %)")
     lines.append(f"  advice         {s['advice']}: {s['advice_sentence']}")
     if s["adaptation"] == "adopt" and not s["frozen"] and s.get("period_left_s"):
         lines.append(f"  next adoption  not before {s['period_left_s']:.0f} s from now (model.adaptation_period_s)")

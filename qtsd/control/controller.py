@@ -278,9 +278,10 @@ class OffsetFreeMpc:
         return True
 
     def _adopt_owed(self) -> bool:
-        """model.adaptation = "adopt": the owed adoption, if any. The model takes the estimate's split at
-        its own operating point, through the bumpless switch of the re-linearisation; the designs kept for
-        other operating points are the old split's and go; the model a reset returns to takes the split too.
+        """The owed adoption, if any (model.adaptation = "adopt", or the operator's adopt and revert). The
+        model takes the advice's split and outlets a2, a4 (the estimate's, or the configured ones on a revert)
+        at its own operating point, through the bumpless switch of the re-linearisation; the designs kept for
+        other operating points are the old model's and go; the model a reset returns to takes them too.
         True when it switched."""
         advice, self._owed_adoption = self._owed_adoption, None
         if advice is None:
@@ -520,16 +521,22 @@ class OffsetFreeMpc:
     _frozen = False  # the operator froze automatic adoption (qtsd ctl model freeze, or revert)
 
     def adaptation_status(self) -> dict:
-        """model.adaptation as it stands: the split in use and the configured one, frozen or not, the
-        standing estimate, the advice, and how long until an automatic adoption may come again."""
+        """model.adaptation as it stands: the split and outlets (a2, a4) in use and the configured ones, frozen
+        or not, the standing estimate, the advice, and how long until an automatic adoption may come again."""
         cfg, standing = self.config.model, self._adaptation_on("status").standing
         advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing, self._tanks.outlet_areas_m2)
         left_s = self.config.model.adaptation_period_s - (self._sample_t_s() - self._last_adoption_t_s)
+        outlets = None if standing is None else standing.outlet_areas_m2  # None: not estimated
+        widths = None if outlets is None else standing.outlet_half_widths_m2
         return {"adaptation": cfg.adaptation, "frozen": self._frozen,
                 "model_gamma": [self._tanks.gamma_a, self._tanks.gamma_b],
                 "configured_gamma": [cfg.gamma_a, cfg.gamma_b],
+                "model_outlets_m2": list(_outlets(self._tanks.outlet_areas_m2)),
+                "configured_outlets_m2": list(_outlets(cfg.outlet_areas_m2)),
                 "estimate": None if standing is None else [standing.gamma_a, standing.gamma_b],
                 "half_width": None if standing is None else [standing.half_width_a, standing.half_width_b],
+                "outlet_estimate_m2": None if outlets is None else list(outlets),
+                "outlet_half_width_m2": None if widths is None else list(widths),
                 "advice": advice.verdict, "advice_sentence": advice.sentence,
                 "period_left_s": max(0.0, left_s)}
 
@@ -548,29 +555,31 @@ class OffsetFreeMpc:
             return f"frozen: the model keeps {split}; the estimator runs on and advises, nothing is adopted"
         return f"adopting again: the model ({split}) takes a confident estimate at most once per adaptation period"
 
-    def adopt_now(self) -> tuple[tuple[float, float], Advice]:
+    def adopt_now(self) -> tuple[tuple[float, float, float, float], Advice]:
         """The standing estimate adopted now, if it passes every rule automatic adoption checks but the
         period: confident, inside the bounds, away from the model, the gain's sign kept. Returns the old
-        split and the advice adopted."""
+        (gamma_a, gamma_b, a2, a4) and the advice adopted."""
         standing = self._adaptation_on("adopt").standing
         advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing, self._tanks.outlet_areas_m2)
         if advice.verdict != "adopt":
             raise ValueError(f"model adopt refused: {advice.sentence}")
         return self._operator_switch(advice, "adopt", "adopted by the operator (qtsd ctl model adopt)")
 
-    def revert_model(self) -> tuple[tuple[float, float], Advice]:
+    def revert_model(self) -> tuple[tuple[float, float, float, float], Advice]:
         """Back to the configured split and outlets, bumplessly; with "adopt", automatic adoption is frozen
-        (else the next fit would adopt the same estimate again). Returns the old split and the configured one."""
+        (else the next fit would adopt the same estimate again). Returns the old (gamma_a, gamma_b, a2, a4)
+        and the configured ones."""
         self._adaptation_on("revert")
         cfg, tanks = self.config.model, self._tanks
-        a2, a4 = cfg.outlet_areas_m2[1], cfg.outlet_areas_m2[3]
+        a2, a4 = _outlets(cfg.outlet_areas_m2)
         if ((tanks.gamma_a, tanks.gamma_b) == (cfg.gamma_a, cfg.gamma_b)
-                and (tanks.outlet_areas_m2[1], tanks.outlet_areas_m2[3]) == (a2, a4)):
+                and _outlets(tanks.outlet_areas_m2) == (a2, a4)):
             raise ValueError(f"model revert refused: nothing adopted, the model has the configured split "
-                             f"gamma_a {cfg.gamma_a:.3f}, gamma_b {cfg.gamma_b:.3f} and outlets")
+                             f"gamma_a {cfg.gamma_a:.3f}, gamma_b {cfg.gamma_b:.3f} and outlets "
+                             f"a2 {a2 * 1e6:.3f}, a4 {a4 * 1e6:.3f} mm^2")
         configured = Advice("adopt", "the configured model", cfg.gamma_a, cfg.gamma_b, np.nan, np.nan, (a2, a4))
         old = self._operator_switch(configured, "revert", "reverted by the operator (qtsd ctl model revert) to the configured "
-                                                "split")
+                                                "split and outlets")
         if cfg.adaptation == "adopt":
             self._frozen, self._adopting = True, False
         return old
@@ -587,22 +596,29 @@ class OffsetFreeMpc:
         return (self._split_samples - 1) * self.config.controller.period_s
 
     def _operator_switch(self, advice: Advice, action: str, said: str):
-        """The bumpless switch of an automatic adoption to ``advice``'s split; its note says who asked.
-        The adaptation period starts again from it."""
-        old, first = (self._tanks.gamma_a, self._tanks.gamma_b), len(self._adaptation_notes)
+        """The bumpless switch of an automatic adoption to ``advice``'s split and outlets; its note says who
+        asked. The adaptation period starts again from it. Returns the old (gamma_a, gamma_b, a2, a4)."""
+        old = (self._tanks.gamma_a, self._tanks.gamma_b, *_outlets(self._tanks.outlet_areas_m2))
+        first = len(self._adaptation_notes)
         self._owed_adoption = advice
         switched = self._adopt_owed()
         note = self._adaptation_notes[first]  # _adopt_owed's first note: the adoption's, or why it failed
         if not switched:
             raise ValueError(f"model {action} failed: {note}")
         outlets = ("" if advice.outlet_areas_m2 is None else
-                   ", a2 {:.3f}, a4 {:.3f} mm^2".format(*(a * 1e6 for a in advice.outlet_areas_m2)))
+                   ", a2 {:.3f} -> {:.3f}, a4 {:.3f} -> {:.3f} mm^2".format(
+                       old[2] * 1e6, advice.outlet_areas_m2[0] * 1e6, old[3] * 1e6, advice.outlet_areas_m2[1] * 1e6))
         self._adaptation_notes[first] = (f"{said}: the model's gamma_a {old[0]:.3f} -> {advice.gamma_a:.3f}, "
                                          f"gamma_b {old[1]:.3f} -> {advice.gamma_b:.3f}{outlets}"
                                          + ("" if np.isnan(advice.half_width_a) else
                                             f" (+- {advice.half_width_a:.3f}, +- {advice.half_width_b:.3f}, 95 %)"))
         self._last_adoption_t_s = self._sample_t_s()
         return old, advice
+
+
+def _outlets(areas_m2) -> tuple[float, float]:
+    """(a2, a4), the outlets the estimator learns, of the four outlet areas a1..a4."""
+    return float(areas_m2[1]), float(areas_m2[3])
 
 
 def _known_pair(values) -> np.ndarray | None:

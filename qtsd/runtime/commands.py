@@ -78,9 +78,10 @@ class Model:
     action: str  # one of MODEL_ACTIONS
 
 
-# status: the split in use, the estimate and its advice; freeze / resume: automatic adoption stops /
-# starts again (the estimator runs on); adopt: the standing estimate now, if confident, within the bounds,
-# away from the model and of the gain's sign; revert: back to the configured split (and frozen)
+# status: the split and outlets in use, the estimate and its advice; freeze / resume: automatic adoption
+# stops / starts again (the estimator runs on); adopt: the standing estimate now, if confident, within the
+# bounds, away from the model and of the gain's sign; revert: back to the configured split and outlets
+# (and, with model.adaptation = "adopt", frozen)
 MODEL_ACTIONS = ("status", "freeze", "resume", "adopt", "revert")
 
 COMMANDS = {

@@ -60,8 +60,8 @@ DATA_SCHEMA = {
         "setpoint_m": {"type": "object", "description": "setpoints of the controlled levels, m",
                        "properties": {k: NUM for k in SETPOINT}, "additionalProperties": False},
         "mode": STR,
-        # an operator's model command (qtsd ctl model): the action, and the split before and after it
-        # (adopt, revert) with the adopted estimate's 95 % half-widths (adopt)
+        # an operator's model command (qtsd ctl model): the action, and the split and outlets a2, a4
+        # before and after it (adopt, revert) with the adopted estimate's 95 % half-widths (adopt)
         "action": STR,
         "gamma_a_before": NUM,
         "gamma_b_before": NUM,
@@ -69,6 +69,12 @@ DATA_SCHEMA = {
         "gamma_b": NUM,
         "gamma_a_half_width": NUM,
         "gamma_b_half_width": NUM,
+        "a2_before_m2": NUM,
+        "a4_before_m2": NUM,
+        "a2_m2": NUM,
+        "a4_m2": NUM,
+        "a2_half_width_m2": NUM,
+        "a4_half_width_m2": NUM,
         # a stall of the loop (qtsd.runtime.runner): how long it was not running, that in plant
         # seconds at the speed, and how long the simulated plant waited for it (0: it ran on)
         "wall_s": NUM,
@@ -98,7 +104,8 @@ PAYLOADS: dict[str, tuple[str, ...]] = {
     **SCENARIO_FIELDS,
     "faults_on": ("late_replies_s", "late_module", "over_range"),
     "command": ("command", "setpoint_m", "mode", "flows_m3s", "tank", "alarm", "action", "gamma_a_before",
-                "gamma_b_before", "gamma_a", "gamma_b", "gamma_a_half_width", "gamma_b_half_width"),
+                "gamma_b_before", "gamma_a", "gamma_b", "gamma_a_half_width", "gamma_b_half_width", "a2_before_m2",
+                "a4_before_m2", "a2_m2", "a4_m2", "a2_half_width_m2", "a4_half_width_m2"),
     "stall": ("wall_s", "plant_s", "held_s"),
     **{kind: ("alarm", "alarm_state") for kind in ("alarm", "alarm_cleared", "alarm_acknowledged")},
     "stop": ("mode", "flows_m3s"),  # the daemon's stop: what it wrote to the pumps on the way out
@@ -142,17 +149,27 @@ def experiment_end(name: str, why: str) -> tuple[str, dict]:
 
 def model_command(action: str, said: str, before=None, after=None) -> tuple[str, dict]:
     """(detail, data) of an accepted ``model`` command: ``said`` is the controller's sentence (freeze,
-    resume); ``before`` the split it left and ``after`` the adopted Advice (adopt, revert)."""
+    resume); ``before`` the (gamma_a, gamma_b, a2, a4) it left and ``after`` the adopted Advice (adopt,
+    revert). The sentence names the outlets when they change."""
     data: dict = {"command": "model", "action": action}
     if after is None:
         return f"model {action}: {said}", data
     data.update(gamma_a_before=before[0], gamma_b_before=before[1], gamma_a=after.gamma_a, gamma_b=after.gamma_b)
+    a2, a4 = after.outlet_areas_m2 if after.outlet_areas_m2 is not None else before[2:4]
+    data.update(a2_before_m2=before[2], a4_before_m2=before[3], a2_m2=a2, a4_m2=a4)
     interval = ""
     if math.isfinite(after.half_width_a):
         data.update(gamma_a_half_width=after.half_width_a, gamma_b_half_width=after.half_width_b)
         interval = f" (+- {after.half_width_a:.3f}, +- {after.half_width_b:.3f}, 95 %)"
+    outlets = ""
+    if (a2, a4) != tuple(before[2:4]):
+        outlets = f"; a2 {before[2] * 1e6:.3f} -> {a2 * 1e6:.3f}, a4 {before[3] * 1e6:.3f} -> {a4 * 1e6:.3f} mm^2"
+    if after.outlet_half_widths_m2 is not None:  # an adoption of estimated outlets
+        w2, w4 = after.outlet_half_widths_m2
+        data.update(a2_half_width_m2=w2, a4_half_width_m2=w4)
+        outlets += f" (+- {w2 * 1e6:.3f}, +- {w4 * 1e6:.3f} mm^2, 95 %)" if outlets else ""
     return (f"model {action}: the model's gamma_a {before[0]:.3f} -> {after.gamma_a:.3f}, gamma_b {before[1]:.3f} -> "
-            f"{after.gamma_b:.3f}{interval}" + (f"; {said}" if said else ""), data)
+            f"{after.gamma_b:.3f}{interval}{outlets}" + (f"; {said}" if said else ""), data)
 
 
 def command(cmd) -> tuple[str, dict]:

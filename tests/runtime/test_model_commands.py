@@ -11,6 +11,7 @@ replayed (qtsd.tools.replay), which must give every command again.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 import tomllib
 
@@ -32,6 +33,7 @@ with open("config/scenarios/paper-table2.toml", "rb") as f:
     TABLE_II = parse_scenario(tomllib.load(f))
 CONFIGURED = [0.25, 0.25]  # the default model's split (qtsd.config.ModelSection)
 PLANT = [0.40, 0.35]
+CONFIGURED_OUTLETS = [6.0e-6, 6.7e-6]  # the default model's a2, a4 (Table I; the scenario's plant has them too)
 
 
 class Loop:
@@ -138,6 +140,115 @@ def test_revert_goes_back_to_the_configured_split(advised):
     replies, run = advised
     assert replies[600.0]["ok"] and replies[600.0]["model_gamma"] == CONFIGURED
     assert all(c["model_gamma"] == CONFIGURED for c in run.cycles if c["t_s"] > 600.0)
+
+
+def test_status_after_an_adoption_shows_the_outlets_in_use_the_configured_ones_and_the_estimate(advised):
+    replies, run = advised
+    reply = replies[320.0]
+    # the adoption took the estimate's outlets with its split: the model's a2, a4 are the estimate's, which
+    # the fit gives near the plant's (Table I's, the configured ones) but not on them
+    assert reply["model_outlets_m2"] == reply["outlet_estimate_m2"] != CONFIGURED_OUTLETS
+    assert reply["model_outlets_m2"] == pytest.approx(CONFIGURED_OUTLETS, rel=0.05)
+    assert reply["configured_outlets_m2"] == CONFIGURED_OUTLETS
+    assert all(0.0 < w <= 0.05 * a for w, a in zip(reply["outlet_half_width_m2"], reply["outlet_estimate_m2"]))
+    after = [c["model_outlets_m2"] for c in run.cycles if 320.0 < c["t_s"] <= 600.0]
+    assert after and all(o == reply["model_outlets_m2"] for o in after)  # what the records say the model used
+
+
+def test_status_before_any_estimate_has_the_configured_outlets_and_no_outlet_estimate(tmp_path):
+    loop = Loop(tmp_path / "s.mcap", {"adaptation": "advise"})
+    loop.until(8.0)
+    status = loop.ask("status")
+    loop.close()
+    assert status["model_outlets_m2"] == status["configured_outlets_m2"] == CONFIGURED_OUTLETS
+    assert status["outlet_estimate_m2"] is None and status["outlet_half_width_m2"] is None
+
+
+def test_revert_puts_the_configured_outlets_back_and_a_second_revert_is_refused(advised):
+    replies, run = advised
+    assert replies[600.0]["model_outlets_m2"] == CONFIGURED_OUTLETS
+    assert all(c["model_outlets_m2"] == CONFIGURED_OUTLETS for c in run.cycles if c["t_s"] > 600.0)
+
+
+def test_qtsd_ctl_model_prints_the_outlets_in_use_the_configured_ones_and_the_estimate_in_mm2(advised):
+    from qtsd.cli.ctl import format_model
+
+    replies, _ = advised
+    reply = replies[320.0]
+    (a2, a4), (e2, e4) = ([v * 1e6 for v in reply[k]] for k in ("model_outlets_m2", "outlet_estimate_m2"))
+    w2, w4 = (w * 1e6 for w in reply["outlet_half_width_m2"])
+    lines = format_model(reply).splitlines()
+    assert f"  outlets in use a2 {a2:.3f}, a4 {a4:.3f} mm^2 (configured: a2 6.000, a4 6.700 mm^2)" in lines
+    assert f"  outlets est.   a2 {e2:.3f} +- {w2:.3f}, a4 {e4:.3f} +- {w4:.3f} mm^2 (95 %)" in lines
+    assert "  outlets in use a2 6.000, a4 6.700 mm^2 (configured: a2 6.000, a4 6.700 mm^2)" in \
+        format_model(replies[600.0]).splitlines()
+
+
+def test_the_model_command_events_carry_the_outlets_before_and_after(advised):
+    replies, run = advised
+    adopt, revert = _model_events(run)
+    outlets = replies[320.0]["model_outlets_m2"]
+    d = adopt["data"]
+    assert [d["a2_before_m2"], d["a4_before_m2"]] == CONFIGURED_OUTLETS and [d["a2_m2"], d["a4_m2"]] == outlets
+    assert [d["a2_half_width_m2"], d["a4_half_width_m2"]] == replies[320.0]["outlet_half_width_m2"]
+    r = revert["data"]
+    assert [r["a2_before_m2"], r["a4_before_m2"]] == outlets and [r["a2_m2"], r["a4_m2"]] == CONFIGURED_OUTLETS
+    assert "a2_half_width_m2" not in r  # the configured outlets have no interval
+    # the sentence names the outlets that changed, in mm^2
+    a2, a4 = (a * 1e6 for a in outlets)
+    assert f"; a2 6.000 -> {a2:.3f}, a4 6.700 -> {a4:.3f} mm^2 (+- " in adopt["detail"]
+    assert f"; a2 {a2:.3f} -> 6.000, a4 {a4:.3f} -> 6.700 mm^2" in revert["detail"]
+
+
+@pytest.fixture(scope="module")
+def outlets_only(tmp_path_factory):
+    """advise, the model's split the plant's own (0.40/0.35) and its a2 wrong (8.0 mm^2 against 6.0): the
+    reviewer's case, an adoption that changes the outlets only. The closed loop on the right split moves
+    too little for a confident estimate (its fits stay at gamma_a +- 0.036, above 0.03, up to 960 s), so the
+    estimator's standing estimate is made the one it would give with the split exactly right: its own fit,
+    with the configured split and its outlets. Adopt at 320 s, status at 324 s, revert at 328 s, revert
+    again at 332 s."""
+    model = {"adaptation": "advise", "gamma_a": 0.40, "gamma_b": 0.35, "outlet_areas_m2": [8.5e-6, 8.0e-6, 8.5e-6, 6.7e-6]}
+    loop = Loop(tmp_path_factory.mktemp("outlets") / "outlets.mcap", model)
+    loop.until(320.0)
+    estimator = loop.runner.operator.controller._split
+    fit = estimator.standing
+    assert fit is not None and fit.outlet_areas_m2 is not None
+    estimator.standing = dataclasses.replace(fit, gamma_a=0.40, gamma_b=0.35, half_width_a=0.01, half_width_b=0.01,
+                                             outlet_half_widths_m2=(0.1e-6, 0.1e-6))
+    replies = {}
+    for t_s, action in ((320.0, "adopt"), (324.0, "status"), (328.0, "revert"), (332.0, "revert")):
+        loop.until(t_s)
+        replies[(t_s, action)] = loop.ask(action)
+    return replies, estimator.standing, loop.close()
+
+
+def test_after_an_adoption_of_the_outlets_only_status_shows_them_and_revert_puts_them_back(outlets_only):
+    replies, estimate, run = outlets_only
+    adopted = replies[(320.0, "adopt")]
+    assert adopted["ok"], adopted
+    status = replies[(324.0, "status")]
+    assert status["model_gamma"] == status["configured_gamma"] == [0.40, 0.35]  # the split did not change
+    assert status["model_outlets_m2"] == list(estimate.outlet_areas_m2) != status["configured_outlets_m2"]
+    assert status["configured_outlets_m2"] == [8.0e-6, 6.7e-6]
+    reverted = replies[(328.0, "revert")]
+    assert reverted["ok"], reverted  # the split is the configured one, the outlets are not: revert is due
+    assert reverted["model_outlets_m2"] == [8.0e-6, 6.7e-6] and reverted["model_gamma"] == [0.40, 0.35]
+    assert all(c["model_outlets_m2"] == [8.0e-6, 6.7e-6] for c in run.cycles if c["t_s"] > 328.0)
+    again = replies[(332.0, "revert")]  # now both are the configured ones
+    assert again == {"ok": False, "error": "model revert refused: nothing adopted, the model has the configured "
+                                           "split gamma_a 0.400, gamma_b 0.350 and outlets a2 8.000, a4 6.700 mm^2"}
+
+
+def test_an_outlets_only_adoption_s_events_name_the_outlets(outlets_only):
+    _, estimate, run = outlets_only
+    adopt, revert = _model_events(run)
+    a2, a4 = (a * 1e6 for a in estimate.outlet_areas_m2)
+    assert adopt["detail"].startswith("model adopt: the model's gamma_a 0.400 -> 0.400, gamma_b 0.350 -> 0.350 "
+                                      f"(+- 0.010, +- 0.010, 95 %); a2 8.000 -> {a2:.3f}, a4 6.700 -> {a4:.3f} mm^2")
+    assert revert["detail"].startswith(f"model revert: the model's gamma_a 0.400 -> 0.400, gamma_b 0.350 -> 0.350; "
+                                       f"a2 {a2:.3f} -> 8.000, a4 {a4:.3f} -> 6.700 mm^2")
+    assert [revert["data"]["a2_m2"], revert["data"]["a4_m2"]] == [8.0e-6, 6.7e-6]
 
 
 def test_each_accepted_model_command_is_an_event_with_the_split_before_and_after(advised):

@@ -66,11 +66,16 @@ def test_the_operator_adopts_and_reverts_the_estimate_through_qtsd_ctl_and_the_r
     in_use = lines[1].split()
     assert in_use[:3] == ["model", "in", "use"] and abs(float(in_use[4].rstrip(",")) - 0.40) < 0.02
     assert abs(float(in_use[6]) - 0.35) < 0.02 and lines[1].endswith("(configured: gamma_a 0.250, gamma_b 0.250)")
+    # the adoption took the estimate's outlets too (the plant's are Table I's, the configured ones): in mm^2
+    assert lines[2].startswith("  outlets in use a2 ") and lines[2].endswith("(configured: a2 6.000, a4 6.700 mm^2)")
+    outlets = lines[2].split()
+    assert abs(float(outlets[4].rstrip(",")) - 6.0) < 0.3 and abs(float(outlets[6]) - 6.7) < 0.3
     adopted_at = d.ctl({"cmd": "status"})["t_s"]
     d.wait_plant_time(adopted_at + 40)
     out = _qtsd("ctl", "--socket", d.socket, "model", "revert")
     assert out.returncode == 0 and "model revert: the model's gamma_a 0." in out.stdout, out.stderr
     assert "model in use   gamma_a 0.250, gamma_b 0.250" in out.stdout
+    assert "outlets in use a2 6.000, a4 6.700 mm^2 (configured: a2 6.000, a4 6.700 mm^2)" in out.stdout
     d.wait_plant_time(d.ctl({"cmd": "status"})["t_s"] + 40)
     assert d.stop() < 2.0
 
@@ -80,6 +85,9 @@ def test_the_operator_adopts_and_reverts_the_estimate_through_qtsd_ctl_and_the_r
     assert adopt["data"]["action"] == "adopt" and [adopt["data"]["gamma_a_before"], adopt["data"]["gamma_b_before"]] \
         == [0.25, 0.25]
     assert revert["data"]["action"] == "revert" and [revert["data"]["gamma_a"], revert["data"]["gamma_b"]] == [0.25, 0.25]
+    assert [revert["data"]["a2_m2"], revert["data"]["a4_m2"]] == [6.0e-6, 6.7e-6]
+    assert [revert["data"]["a2_before_m2"], revert["data"]["a4_before_m2"]] == [adopt["data"]["a2_m2"],
+                                                                                adopt["data"]["a4_m2"]]
     cycles = log["/qtsd/cycle"]
     assert {tuple(c["model_gamma"]) for c in cycles if adopt["t_s"] < c["t_s"] < revert["t_s"]} == {tuple(new)}
     assert {tuple(c["model_gamma"]) for c in cycles if c["t_s"] < adopt["t_s"] or c["t_s"] > revert["t_s"]} \
