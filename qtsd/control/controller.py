@@ -526,8 +526,9 @@ class OffsetFreeMpc:
         cfg, standing = self.config.model, self._adaptation_on("status").standing
         advice = advise(self._tanks.gamma_a, self._tanks.gamma_b, standing, self._tanks.outlet_areas_m2)
         left_s = self.config.model.adaptation_period_s - (self._sample_t_s() - self._last_adoption_t_s)
-        outlets = None if standing is None else standing.outlet_areas_m2  # None: not estimated
-        widths = None if outlets is None else standing.outlet_half_widths_m2
+        outlets = widths = None  # not estimated (no estimate yet, or one without outlets)
+        if standing is not None and standing.outlet_areas_m2 is not None:
+            outlets, widths = standing.outlet_areas_m2, standing.outlet_half_widths_m2
         return {"adaptation": cfg.adaptation, "frozen": self._frozen,
                 "model_gamma": [self._tanks.gamma_a, self._tanks.gamma_b],
                 "configured_gamma": [cfg.gamma_a, cfg.gamma_b],
