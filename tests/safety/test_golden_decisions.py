@@ -10,6 +10,12 @@ screened levels, settle's reset, the events taken, and the state the cycle reads
 Floats are compared exactly: both sides are written as JSON with Python's float repr, the shortest
 string that reads back as the same double, so two values are equal strings only when they are the same
 double (0.0 and -0.0 differ; NaN equals NaN).
+
+It can fail (run by hand on a scratch copy of the tree, 2026-12-21): the flow limit the clamp applies
+1e-9 m^3/s lower (qtsd/safety/clamp.py, flow_max_m3s - 1e-9) fails six of the seven scenarios (the
+decisions' flows), and the low alarm level 1e-9 m off (qtsd/safety/trips.py) fails two (the alarm and
+its detail). A threshold that no recorded value comes within 1e-9 of cannot be seen by any recording:
+1e-9 on the trip level, TREND_GAIN, DET_MARGIN, STEADY_RATE_M_S or STUCK_STEPS changes no answer here.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import pytest
 from helpers.safety_golden import GOLDEN, SCENARIOS, as_line, decode, read, replay
 
 FILES = sorted(GOLDEN.glob("*.jsonl.gz"))
+TIMED = ("screen", "track_blind", "settle")  # the calls given the cycle's time first
 
 
 def test_every_scenario_of_the_brief_has_its_golden_file():
@@ -31,20 +38,16 @@ def test_every_scenario_of_the_brief_has_its_golden_file():
 def test_the_layer_answers_as_e3d6390_did(path: Path):
     header, calls = read(path)
     assert header["commit"] == "e3d6390" and calls, f"{path.name}: not e3d6390's calls, or none"
-    differences = []
+    differences, t_s = [], None
     for index, call, answer, state in replay(header, calls):
+        if call["call"] in TIMED:  # the cycle's time, to find the cycle in a dry run of the scenario
+            t_s = call["args"][0]
         for what, now, then in (("answer", answer, as_line(call["answer"])), ("state", state, as_line(call["state"]))):
             if now != then:
-                differences.append(f"call {index} ({call['call']}, t={_time(call)}): {what} now {now}, "
+                differences.append(f"call {index} ({call['call']}, cycle at t = {t_s} s): {what} now {now}, "
                                    f"e3d6390 gave {then}")
     assert not differences, (f"{path.name}: {len(differences)} of {len(calls)} calls answered otherwise; "
                              f"the first: {differences[0]}")
-
-
-def _time(call) -> str:
-    """The cycle's time, for a call given one first (screen, track_blind, settle)."""
-    args = call["args"]
-    return f"{args[0]} s" if args and isinstance(args[0], float) else "-"
 
 
 def test_the_golden_calls_reach_every_kind_of_decision():
