@@ -31,8 +31,8 @@ from pathlib import Path
 
 CALLED = ("screen", "track_blind", "settle", "decide", "set_alarm", "take_events", "forget_levels")
 GOLDEN = Path(__file__).resolve().parents[1] / "data" / "safety-golden"
-# the brief's fault scenarios; durations shortened where the full run would make the file large, each
-# still past its last fault's start (see the scenario files' [[event]] at_s)
+# the fault scenarios, each -> the duration to record (s), None: its full length (all seven are short
+# enough: 55-151 kB gzipped, 20,465 calls in all)
 SCENARIOS = {"blind-every-channel": None, "blind-t2-t4": None, "fault-drill": None, "sensor-faults": None,
              "leak-and-valve": None, "wrong-gain-sign": None, "t4-valve-opened": None}
 
@@ -207,6 +207,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=GOLDEN)
     args = parser.parse_args(argv)
     tree = args.tree.resolve()
+    if not (tree / "qtsd" / "safety" / "layer.py").is_file() or not (tree / "config" / "scenarios").is_dir():
+        parser.error(f"{tree} has no qtsd/safety/layer.py or config/scenarios/: extract qtsd, drivers and config")
     sys.path.insert(0, str(tree))
     import qtsd
     if Path(qtsd.__file__).resolve().parents[1] != tree:
