@@ -20,11 +20,14 @@ its detail). A threshold that no recorded value comes within 1e-9 of cannot be s
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import pytest
 
 from helpers.safety_golden import GOLDEN, SCENARIOS, as_line, decode, read, replay
+
+read = functools.cache(read)  # each file decompressed and parsed once for the module's tests (none changes it)
 
 FILES = sorted(GOLDEN.glob("*.jsonl.gz"))
 TIMED = ("screen", "track_blind", "settle")  # the calls given the cycle's time first
