@@ -150,18 +150,33 @@ class ChannelReading:
 
 
 def convert_channels(volts: Sequence[float], sensors: SensorsSection) -> ChannelReading:
-    """The four shunt voltages of one read as currents, NE43 status and levels."""
+    """The four shunt voltages of one read as currents, NE43 status and levels.
+
+    The same arithmetic as shunt_currents_a, classify_current and level_from_current_m, written out
+    in one loop: it runs every cycle, and the three helpers cost some 25 calls a read (issue 21).
+    """
     if len(volts) != 4:
         raise ValueError(f"expected 4 channel voltages, got {len(volts)}")
-    currents = shunt_currents_a(volts, sensors.shunt_resistance_ohm)
-    status = tuple(classify_current(i) for i in currents)
-    levels = tuple(
-        level_from_polynomial_m(i, poly) if poly else level_from_current_m(i, lo, hi)
-        for i, lo, hi, poly in zip(
-            currents, sensors.level_at_4ma_m, sensors.level_at_20ma_m, sensors.level_polynomial_ma_to_m
-        )
-    )
-    return ChannelReading(currents, status, levels)
+    r = sensors.shunt_resistance_ohm
+    currents, status, levels = [], [], []
+    for v, lo, hi, poly in zip(volts, sensors.level_at_4ma_m, sensors.level_at_20ma_m,
+                               sensors.level_polynomial_ma_to_m):
+        i = float(v) / r
+        if NE43_MEASURE_MIN_A <= i <= NE43_MEASURE_MAX_A:  # False for NaN: classified below
+            s = OK
+        else:
+            s = classify_current(i)
+        currents.append(i)
+        status.append(s)
+        if poly:
+            levels.append(level_from_polynomial_m(i, poly))
+        elif s == FAILED:
+            levels.append(math.nan)
+        else:
+            if s == OUT_OF_RANGE:
+                i = min(max(i, NE43_MEASURE_MIN_A), NE43_MEASURE_MAX_A)
+            levels.append(lo + (i - LOOP_ZERO_A) / LOOP_SPAN_A * (hi - lo))
+    return ChannelReading(tuple(currents), tuple(status), tuple(levels))
 
 
 def combine_samples_v(samples: Sequence[Sequence[float]], method: str) -> tuple[float, ...]:

@@ -17,6 +17,8 @@ from qtsd.plant.signals import (
     classify_current,
     convert_channels,
     flow_for_volts,
+    level_from_current_m,
+    level_from_polynomial_m,
     shunt_currents_a,
     volts_for_flow,
 )
@@ -87,6 +89,31 @@ def test_out_of_range_is_usable_and_clamped_where_the_transmitter_saturates():
     assert r.status[:2] == (OUT_OF_RANGE, OUT_OF_RANGE)
     assert r.levels_m == pytest.approx([-0.003125, 0.2578125, -0.003125, 0.2578125], abs=1e-9)
     assert r.usable == (True, True, True, True)
+
+
+def _same(a, b) -> bool:
+    return all(x == y or (x != x and y != y) for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("poly", [[], [-0.0625, 0.015625]])  # the 4/20 mA line; the same line as a polynomial
+def test_the_conversion_of_a_read_is_the_helpers_digit_for_digit(poly):
+    # issue 21: convert_channels writes shunt_currents_a, classify_current and level_from_current_m out in one
+    # loop; every NE43 boundary (3.6, 3.8, 20.5, 21 mA: NAMUR NE43 via the module's constants), each side of
+    # them, NaN, the infinities and a negative voltage must give the very same floats and status.
+    r = SENSORS.shunt_resistance_ohm
+    edges_ma = [3.6, 3.8, 20.5, 21.0]
+    currents_a = [e * 1e-3 + d for e in edges_ma for d in (-1e-9, 0.0, 1e-9)] + [12e-3, 4e-3, 20e-3, 0.0, -1e-3]
+    volts = [i * r for i in currents_a] + [math.nan, math.inf, -math.inf, 2.64]
+    sensors = SENSORS.model_copy(update={"level_polynomial_ma_to_m": [poly] * 4})
+    for k in range(0, len(volts), 4):
+        read = (volts + volts[:4])[k:k + 4]
+        got = convert_channels(read, sensors)
+        currents = shunt_currents_a(read, r)
+        levels = [level_from_polynomial_m(i, poly) if poly else level_from_current_m(i, lo, hi)
+                  for i, lo, hi in zip(currents, sensors.level_at_4ma_m, sensors.level_at_20ma_m)]
+        assert _same(got.currents_a, currents)
+        assert got.status == tuple(classify_current(i) for i in currents)
+        assert _same(got.levels_m, levels), (read, got.levels_m, levels)
 
 
 def test_wrong_channel_count_is_refused():
