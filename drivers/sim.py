@@ -147,7 +147,8 @@ class SimDriver(Driver):
         self._open = False
 
     def read_channels_v(self) -> tuple[float, float, float, float]:
-        self._require_open("read")
+        if not self._open:
+            self._require_open("read")
         t = self._advance_to_clock()
         for e in self._daq_errors:
             if _active(e, t):
@@ -162,7 +163,9 @@ class SimDriver(Driver):
             if not self._noise:
                 self._noise = self._rng.standard_normal(1024).tolist()[::-1]
             levels = [h + self._noise_std_m * self._noise.pop() for h in levels]
-        currents = [self._transmitter_a(i, h) for i, h in enumerate(levels)]
+        # _transmitter_a written out (four method calls a read otherwise)
+        currents = [min(max(4.0e-3 + 16.0e-3 * (h - lo) / (hi - lo), TRANSMITTER_MIN_A), TRANSMITTER_MAX_A)
+                    for h, lo, hi in zip(levels, self._level_lo_m, self._level_hi_m)]
         for e in self._stucks:
             if _active(e, t):
                 currents[e.channel - 1] = self._last_current_a[e.channel - 1]
@@ -181,11 +184,12 @@ class SimDriver(Driver):
         return (v[0], v[1], v[2], v[3])
 
     def write_outputs_v(self, volts: Sequence[float]) -> None:
-        self._require_open("write")
+        if not self._open:
+            self._require_open("write")
         if len(volts) != 2:
             raise ValueError(f"sim: expected 2 output voltages, got {len(volts)}")
-        volts = tuple(float(v) for v in volts)
-        if not all(math.isfinite(v) for v in volts):
+        volts = (float(volts[0]), float(volts[1]))
+        if not (math.isfinite(volts[0]) and math.isfinite(volts[1])):
             raise DriverError(f"sim: refused to write non-finite output voltages {volts}")
         t = self._advance_to_clock()
         self._commanded_v = volts
@@ -217,8 +221,9 @@ class SimDriver(Driver):
             self._apply_steps(tb)
             self._set_flows(tb)
             self._next_break += 1
-        self.plant.advance(t - self._t_s)
-        self._t_s = t
+        if t > self._t_s:  # the loop asks three times a cycle at one time: advance only once
+            self.plant.advance(t - self._t_s)
+            self._t_s = t
         return t
 
     def _apply_steps(self, t_s: float) -> None:
@@ -242,7 +247,7 @@ class SimDriver(Driver):
             v = min(max(v, p.output_min_v), p.output_max_v)  # what the output stage can drive
             k, v0 = self._pump_k_m3s[j], self._pump_v0_v[j]  # the real pump, not the calibration
             q = k * (v - v0) if v > v0 else 0.0
-            if any(e.pump == j + 1 and _active(e, t_s) for e in self._pump_fails):
+            if self._pump_fails and any(e.pump == j + 1 and _active(e, t_s) for e in self._pump_fails):
                 q = 0.0
             flows.append(q)
         self.plant.flows_m3s = (flows[0], flows[1])
