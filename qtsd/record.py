@@ -39,10 +39,6 @@ def keyed(keys: tuple[str, ...], what: str) -> dict:
             "additionalProperties": False}
 
 
-def _list(value) -> list:
-    return value.tolist()
-
-
 def _known(value) -> list | None:
     """A vector none of whose entries is known (or no vector) as None: the field is left out of the message."""
     return None if value is None or all(v != v for v in value) else value.tolist()
@@ -92,15 +88,15 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     # what the estimator was fed: a level the safety layer did not trust is left out
     _vec("estimator_levels_m", CHANNELS, "levels fed to the estimator", digits=LEVEL),
     _vec("setpoint_m", SETPOINT, "setpoints of the controlled levels"),
-    _vec("estimate_m", CHANNELS, "estimated levels", lambda r: _list(r.estimate_m), digits=LEVEL),
-    _vec("disturbance_m", CHANNELS, "estimated disturbance on each tank, m per period", lambda r: _list(r.disturbance_m),
+    _vec("estimate_m", CHANNELS, "estimated levels", lambda r: r.estimate_m.tolist(), digits=LEVEL),
+    _vec("disturbance_m", CHANNELS, "estimated disturbance on each tank, m per period", lambda r: r.disturbance_m.tolist(),
          digits=LEVEL),
     _vec("output_disturbance_m", CHANNELS, "estimated disturbance on each measured level, m",
-         lambda r: _list(r.output_disturbance_m), digits=LEVEL),
-    _vec("target_levels_m", CHANNELS, "steady-state target levels", lambda r: _list(r.target_levels_m), digits=LEVEL),
+         lambda r: r.output_disturbance_m.tolist(), digits=LEVEL),
+    _vec("target_levels_m", CHANNELS, "steady-state target levels", lambda r: r.target_levels_m.tolist(), digits=LEVEL),
     # 1e-12 m^3/s: a pump's command step is its flow_per_volt_m3s (4e-6 by default, qtsd.config) times
     # the ADAM-4024's 1 mV (+dd.ddd V), 4e-9 m^3/s; no replay reads it (qtsd.tools.replay._state_of)
-    _vec("target_flows_m3s", PUMP_KEYS, "steady-state target flows", lambda r: _list(r.target_flows_m3s), digits=FLOW),
+    _vec("target_flows_m3s", PUMP_KEYS, "steady-state target flows", lambda r: r.target_flows_m3s.tolist(), digits=FLOW),
     Field("target_clipped", BOOL, from_step=lambda r: bool(r.target_clipped)),
     Field("target_gave_way", {"type": "string", "description": "the controlled outputs whose target is not "
                                                              "their setpoint, e.g. h4 or h2,h4; left out: none"},
@@ -108,20 +104,20 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     # Where the controller's model is linearised (model.linearisation), and whether this step is the first
     # on a model re-linearised since the step before (the rebuild runs between the two cycles).
     _vec("operating_flows_m3s", PUMP_KEYS, "pump flows of the model's operating point; left out: no model (LQR)",
-         lambda r: _list(r.operating_flows_m3s)),
+         lambda r: r.operating_flows_m3s.tolist()),
     Field("relinearised", BOOL, from_step=lambda r: bool(r.relinearised)),
     Field("qp_status", STR, from_step=lambda r: r.qp_status),
     Field("qp_iterations", COUNT, from_step=lambda r: int(r.qp_iterations)),
     Field("qp_solve_s", NUM, from_step=lambda r: float(r.qp_solve_s), digits=MICRO),
     # The whole plan: a third of the log's bytes, and its first row is controller_flows_m3s. A detail.
     Field("planned_flows_m3s", {"type": "array", "items": keyed(PUMP_KEYS, "the planned flows of one step")},
-          rows=PUMP_KEYS, from_step=lambda r: _list(r.planned_flows_m3s), detail=True),
+          rows=PUMP_KEYS, from_step=lambda r: r.planned_flows_m3s.tolist(), detail=True),
     # the flows to 1e-12 m^3/s as the target's: a replay compares its command with this one to 1e-9
-    _vec("controller_flows_m3s", PUMP_KEYS, "what the controller asked for", lambda r: _list(r.flows_m3s), digits=FLOW),
+    _vec("controller_flows_m3s", PUMP_KEYS, "what the controller asked for", lambda r: r.flows_m3s.tolist(), digits=FLOW),
     _vec("demand_flows_m3s", PUMP_KEYS, "the controller's own demand before the clamp to the flow limits",
-         lambda r: _list(r.demand_flows_m3s), digits=FLOW),
+         lambda r: r.demand_flows_m3s.tolist(), digits=FLOW),
     _vec("level_slack_m", CHANNELS, "worst planned violation of each tank's level limits; left out: no plan",
-         lambda r: _list(r.level_slack_m)),
+         lambda r: r.level_slack_m.tolist()),
     _vec("pump_flow_m3s", PUMP_KEYS, "what the pumps were given; left out: unknown", digits=FLOW),
     # the flows the controller was told the pumps got in the period before ({}: unknown)
     _vec("previous_flows_m3s", PUMP_KEYS, "flows of the period before, as the controller was told; {}: unknown",
@@ -169,6 +165,10 @@ STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)
 DETAIL_FIELDS = tuple(f.name for f in CYCLE_FIELDS if f.detail)
 
 
+# (name, getter) of the controller's fields, made once: step_record runs every cycle
+_STEP_GETTERS = tuple((f.name, f.from_step) for f in STEP_FIELDS)
+
+
 def step_record(result) -> dict:
     """The controller's part of a cycle record, from its StepResult."""
-    return {f.name: f.from_step(result) for f in STEP_FIELDS if f.from_step is not None}
+    return {name: value_of(result) for name, value_of in _STEP_GETTERS}
