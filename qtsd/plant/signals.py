@@ -242,13 +242,14 @@ def volts_for_flow(flows_m3s: Sequence[float], pumps: PumpsSection) -> tuple[flo
     for q, v0, k, tv, tq in zip(flows_m3s, pumps.zero_flow_voltage_v, pumps.flow_per_volt_m3s,
                                 pumps.flow_table_v, pumps.flow_table_m3s):
         q = float(q)
-        if not (math.isfinite(q) and q > 0.0):
+        if not 0.0 < q < math.inf:  # not finite and positive (NaN compares False): stopped
             v = STOP_V
         elif tv:
             v = _table_volts(q, tv, tq)
         else:
             v = v0 + q / k
-        out.append(min(max(v, lo), hi))
+        # min(max(v, lo), hi) as comparisons, NaN and ties alike: four builtin calls a cycle fewer
+        out.append(lo if v < lo else hi if v > hi else v)
     return (out[0], out[1])
 
 
@@ -265,10 +266,10 @@ def flow_for_volts(volts: Sequence[float], pumps: PumpsSection) -> tuple[float, 
     for v, v0, k, tv, tq in zip(volts, pumps.zero_flow_voltage_v, pumps.flow_per_volt_m3s,
                                 pumps.flow_table_v, pumps.flow_table_m3s):
         v = float(v)
-        if not math.isfinite(v):
+        if not -math.inf < v < math.inf:  # NaN compares False
             out.append(math.nan)
             continue
-        v = min(max(v, lo), hi)
+        v = lo if v < lo else hi if v > hi else v  # min(max(v, lo), hi), as in volts_for_flow
         if tv:
             out.append(_interpolate(v, tv, tq))
         else:

@@ -166,3 +166,5 @@ def test_output_min_above_dead_zone_is_respected():
 def test_flow_of_a_non_number_voltage_is_unknown():
     q = flow_for_volts([float("nan"), 2.5], PUMPS)
     assert math.isnan(q[0]) and q[1] == pytest.approx(8e-6)
+    # nor an infinite one (no DAQ drives it): unknown, not the clamped 18e-6 m^3/s at 5 V
+    assert all(math.isnan(f) for f in flow_for_volts([math.inf, -math.inf], PUMPS))
