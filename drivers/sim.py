@@ -136,6 +136,7 @@ class SimDriver(Driver):
         breaks |= {t for e in self._pump_fails for t in (e.at_s, e.at_s + e.duration_s)}
         self._breaks = sorted(breaks)
         self._next_break = 0
+        self._n_breaks = len(self._breaks)
         self._last_current_a = [self._transmitter_a(i, h) for i, h in enumerate(self.plant.levels_m)]
 
     # -- Driver interface -------------------------------------------------
@@ -163,9 +164,10 @@ class SimDriver(Driver):
             if not self._noise:
                 self._noise = self._rng.standard_normal(1024).tolist()[::-1]
             levels = [h + self._noise_std_m * self._noise.pop() for h in levels]
-        # _transmitter_a written out (four method calls a read otherwise)
-        currents = [min(max(4.0e-3 + 16.0e-3 * (h - lo) / (hi - lo), TRANSMITTER_MIN_A), TRANSMITTER_MAX_A)
-                    for h, lo, hi in zip(levels, self._level_lo_m, self._level_hi_m)]
+        # _transmitter_a written out, its clamp as comparisons (NaN and ties alike): 12 calls a read otherwise
+        currents = [TRANSMITTER_MIN_A if i < TRANSMITTER_MIN_A else TRANSMITTER_MAX_A if i > TRANSMITTER_MAX_A else i
+                    for i in [4.0e-3 + 16.0e-3 * (h - lo) / (hi - lo)
+                              for h, lo, hi in zip(levels, self._level_lo_m, self._level_hi_m)]]
         for e in self._stucks:
             if _active(e, t):
                 currents[e.channel - 1] = self._last_current_a[e.channel - 1]
@@ -189,7 +191,7 @@ class SimDriver(Driver):
         if len(volts) != 2:
             raise ValueError(f"sim: expected 2 output voltages, got {len(volts)}")
         volts = (float(volts[0]), float(volts[1]))
-        if not (math.isfinite(volts[0]) and math.isfinite(volts[1])):
+        if not (-math.inf < volts[0] < math.inf and -math.inf < volts[1] < math.inf):  # NaN compares False
             raise DriverError(f"sim: refused to write non-finite output voltages {volts}")
         t = self._advance_to_clock()
         self._commanded_v = volts
@@ -214,7 +216,7 @@ class SimDriver(Driver):
         t = float(self._clock())
         if t < self._t_s:
             raise DriverError(f"sim: clock went backwards from t={self._t_s:g} s to t={t:g} s")
-        while self._next_break < len(self._breaks) and self._breaks[self._next_break] <= t:
+        while self._next_break < self._n_breaks and self._breaks[self._next_break] <= t:
             tb = self._breaks[self._next_break]
             self.plant.advance(tb - self._t_s)
             self._t_s = tb
@@ -244,7 +246,8 @@ class SimDriver(Driver):
         p = self._pumps
         flows = []
         for j, v in enumerate(self._commanded_v):
-            v = min(max(v, p.output_min_v), p.output_max_v)  # what the output stage can drive
+            lo, hi = p.output_min_v, p.output_max_v  # what the output stage can drive: min(max(v, lo), hi)
+            v = lo if v < lo else hi if v > hi else v
             k, v0 = self._pump_k_m3s[j], self._pump_v0_v[j]  # the real pump, not the calibration
             q = k * (v - v0) if v > v0 else 0.0
             if self._pump_fails and any(e.pump == j + 1 and _active(e, t_s) for e in self._pump_fails):
