@@ -166,7 +166,8 @@ class Runner:
         cycle, self._start = self.cycle, start
         reading = cycle.read(t_s, self.stall_clock)
         decided = cycle.update(reading, setpoint_m, mode, manual_flows_m3s)
-        outcome = cycle.write(decided, self.stall_s, self.stall_clock, self._timing)
+        # a virtual clock's cycle takes no time (VirtualClock.timing is None): no timing to ask it for
+        outcome = cycle.write(decided, self.stall_s, self.stall_clock, self._timing if self.gauge is not None else None)
         if rc is not None:
             if outcome.driver_failed and rc.open:
                 self._close_driver(t_s, outcome.fault)

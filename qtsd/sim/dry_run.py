@@ -188,8 +188,8 @@ class _Collector:
 
     def __call__(self, runner, t_s: float, record: dict, truth: dict | None) -> None:
         mode = record["mode"]
-        on = set(record.get("trips") or ())
-        if GAIN_ALARM in (record.get("alarms") or ()):
+        on = set(record["trips"] or ())  # every cycle's record has both (qtsd.runtime.cycle)
+        if GAIN_ALARM in (record["alarms"] or ()):
             on.add(GAIN_ALARM)
         if on != self._on:
             self.raised += [(t_s, name) for name in sorted(on - self._on)]
