@@ -166,7 +166,7 @@ DETAIL_FIELDS = tuple(f.name for f in CYCLE_FIELDS if f.detail)
 
 
 # (name, getter) of the controller's fields, made once: step_record runs every cycle
-_STEP_GETTERS = tuple((f.name, f.from_step) for f in STEP_FIELDS)
+_STEP_GETTERS = tuple((f.name, f.from_step) for f in STEP_FIELDS if f.from_step is not None)
 
 
 def step_record(result) -> dict:
