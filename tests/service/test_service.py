@@ -358,8 +358,9 @@ def test_mode_transfers_are_bumpless(daemon_factory, tmp_path):
     last_manual = max(i for i, c in enumerate(cycles) if c["mode"] == "manual")
     last_auto, back = cycles[first_manual - 1], cycles[last_manual + 1:]
     # auto -> manual: the pumps keep exactly the flows they had
-    assert held["flows_m3s"] == last_auto["pump_flow_m3s"]
-    assert cycles[first_manual]["pump_flow_m3s"] == pytest.approx(held["flows_m3s"], abs=1e-12)
+    # (the log keeps flows to 1e-12 m^3/s, docs/log.md; the reply has every digit)
+    assert held["flows_m3s"] == pytest.approx(last_auto["pump_flow_m3s"], abs=5e-13)
+    assert cycles[first_manual]["pump_flow_m3s"] == last_auto["pump_flow_m3s"]  # to the log's last digit
     # manual -> auto: what makes the transfer bumpless is that the controller takes over from where
     # the plant is. It was told every cycle the flows the pumps really had (its move penalty starts
     # from the manual flows, not from its own command before manual), and its estimate followed the
