@@ -122,8 +122,9 @@ def write_token(path: Path, mode: int = 0o640, token: str | None = None) -> str:
     return token
 
 
-def start_browser():
-    """Debian's chromium, headless, through selenium; the test is skipped where it is not installed."""
+def start_browser(width: int = 1280, height: int = 1250):
+    """Debian's chromium, headless, through selenium, its window width x height pixels; the test is skipped
+    where it is not installed."""
     import shutil
 
     import pytest
@@ -136,6 +137,7 @@ def start_browser():
         pytest.skip("chromium and chromium-driver (Debian packages; .ci/run installs them) are not installed")
     options = webdriver.ChromeOptions()
     options.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,1250"):
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                f"--window-size={width},{height}"):
         options.add_argument(arg)
     return webdriver.Chrome(service=Service(driver), options=options)

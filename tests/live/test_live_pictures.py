@@ -16,15 +16,13 @@
 
 from __future__ import annotations
 
-import shutil
 from datetime import datetime
-from pathlib import Path
 from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
 
-from helpers.live_harness import LiveProcess
+from helpers.live_harness import LiveProcess, start_browser
 from qtsd.config import Config
 from qtsd.recording.reader import read_run
 from qtsd.scenario import parse_scenario
@@ -55,19 +53,7 @@ def followed_log(tmp_path_factory):
 
 
 def _browser(width: int, height: int):
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    chromium = shutil.which("chromium")
-    driver = shutil.which("chromedriver") or "/usr/bin/chromedriver"
-    if chromium is None or not Path(driver).exists():
-        pytest.skip("chromium and chromium-driver (Debian packages; .ci/run installs them) are not installed")
-    options = webdriver.ChromeOptions()
-    options.binary_location = chromium
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                f"--window-size={width},{height}"):
-        options.add_argument(arg)
-    b = webdriver.Chrome(service=Service(driver), options=options)
+    b = start_browser(width, height)
     b.execute_cdp_cmd("Emulation.setTimezoneOverride", {"timezoneId": ZONE})
     return b
 
