@@ -64,26 +64,24 @@ def _run(label: str, scenario, config: Config, kind: str) -> LabelledRun:
 
 def parse_models(text: str | None) -> list[str] | None:
     """``state,input,output`` -> the list; one ConfigError line naming what is not a model."""
-    if text is None:
-        return None
-    models = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in models if m not in MODELS]
-    if bad or not models or len(set(models)) != len(models):
-        raise ConfigError(f"--disturbance-models {text!r}: give distinct models among {', '.join(MODELS)}, "
-                          "separated by commas")
-    return models
+    return _distinct_choices(text, "--disturbance-models", MODELS, "models", "")
 
 
 def parse_adaptations(text: str | None) -> list[str] | None:
     """``off,adopt`` -> the list; one ConfigError line naming what is not a model.adaptation."""
+    return _distinct_choices(text, "--adaptation", ADAPTATIONS, "values", " (model.adaptation)")
+
+
+def _distinct_choices(text: str | None, option: str, allowed, noun: str, of: str) -> list[str] | None:
+    """A comma-separated list of distinct members of ``allowed`` (None when the option is not given)."""
     if text is None:
         return None
-    modes = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in modes if m not in ADAPTATIONS]
-    if bad or not modes or len(set(modes)) != len(modes):
-        raise ConfigError(f"--adaptation {text!r}: give distinct values among {', '.join(ADAPTATIONS)} "
-                          "(model.adaptation), separated by commas")
-    return modes
+    chosen = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in chosen if m not in allowed]
+    if bad or not chosen or len(set(chosen)) != len(chosen):
+        raise ConfigError(f"{option} {text!r}: give distinct {noun} among {', '.join(allowed)}{of}, "
+                          "separated by commas")
+    return chosen
 
 
 def with_adaptation(config: Config, adaptation: str) -> Config:
