@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from qtsd.control.adaptation import EXCITATION_MIN_M, SplitEstimate, SplitEstimator, advise
+from qtsd.control.adaptation import EXCITATION_MIN_M, OUTLET_EXCITATION_MIN_M, SplitEstimate, SplitEstimator, advise
 from qtsd.recording.reader import read_run
 
 
@@ -36,9 +36,10 @@ def describe_fit(fit: SplitEstimate) -> str:
     ex = "/".join(f"{v * 1e3:.1f}" for v in fit.excitation_m)
     outflow = "" if fit.outlet_excitation_m is None else "/".join(f"{v * 1e3:.1f}" for v in fit.outlet_excitation_m)
     if not fit.excited:
-        outflow = outflow and f", outflow {outflow} mm (a2/a4)"
-        return (f"{fit.t_s:8.0f} s  not informative: excitation {ex} mm (pump A/B){outflow}, "
-                f"below {EXCITATION_MIN_M * 1e3:g} mm")
+        # each figure against its own floor: the pumps' 2 mm, the outflows' 1 mm (adaptation.py)
+        outflow = outflow and f", outflow {outflow} mm (a2/a4, floor {OUTLET_EXCITATION_MIN_M * 1e3:g} mm)"
+        return (f"{fit.t_s:8.0f} s  not informative: excitation {ex} mm (pump A/B, floor "
+                f"{EXCITATION_MIN_M * 1e3:g} mm){outflow}")
     mark = "confident" if fit.confident else "wide"
     outlets = ""
     if fit.outlet_areas_m2 is not None:

@@ -102,3 +102,18 @@ def test_a_file_that_is_no_log_gets_one_message(tmp_path, capsys):
     assert main(["identify", "--online", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "not an MCAP file" in err and "Traceback" not in err
+
+
+def test_a_window_that_is_not_informative_names_the_floor_each_figure_missed():
+    """The pumps' excitation is held to 2 mm and the outflows' to 1 mm (qtsd/control/adaptation.py): a window
+    whose pumps moved 3 mm but whose outflow through a4 moved 0.4 mm is not informative because of a4, and the
+    line must not say the 3 mm were below 2 mm."""
+    from qtsd.identify.online import describe_fit
+
+    fit = SplitEstimate(t_s=600.0, gamma_a=0.4, gamma_b=0.35, half_width_a=0.01, half_width_b=0.01,
+                        excitation_m=(3e-3, 3.2e-3), samples=75, outlet_areas_m2=(6e-6, 6.7e-6),
+                        outlet_half_widths_m2=(1e-7, 1e-7), outlet_excitation_m=(1.5e-3, 0.4e-3))
+    line = describe_fit(fit)
+    assert "not informative" in line
+    assert "excitation 3.0/3.2 mm (pump A/B, floor 2 mm)" in line
+    assert "outflow 1.5/0.4 mm (a2/a4, floor 1 mm)" in line
