@@ -156,9 +156,13 @@ def test_qtsd_plant_logs_the_true_state_once_a_second_of_plant_time(tmp_path):
     assert run.stdout.splitlines()[0].startswith("/dev/pts/")
     t_s = [p["t_s"] for p in read_run(log).plant]
     assert "levels_m" in read_run(log).plant[0]
-    # at most one a plant second (a state late under load is not caught up), and not one an exchange
+    # at most one a plant second (a state late under load is not caught up), and not one an exchange: on a quiet
+    # machine the steps were 1.02-1.23 s (38 states, 2026-12-21). The states cover the whole run, with no gap a
+    # user would read as a stopped plant: at --speed 50 a 5 s gap is 100 ms of wall time, far above a quiet
+    # machine's scheduling delays.
     steps = [b - a for a, b in zip(t_s, t_s[1:])]
     assert 20 <= len(t_s) <= 40 and min(steps) > 0.9, t_s
+    assert t_s[0] <= 3.0 and t_s[-1] >= 36.0 and max(steps) <= 5.0, t_s
 
 
 @pytest.mark.slow
