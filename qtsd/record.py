@@ -159,6 +159,8 @@ CYCLE_FIELDS: tuple[Field, ...] = (
     _vec("outlet_estimate_m2", OUTLETS, "online estimate of the outlets", lambda r: _known(r.outlet_estimate_m2)),
     _vec("outlet_half_width_m2", OUTLETS, "its 95 % half-widths", lambda r: _known(r.outlet_half_width_m2)),
     _vec("model_outlets_m2", OUTLETS, "outlets of the model in use", lambda r: _known(r.model_outlets_m2)),
+    # whether the operator froze automatic adoption: a replay that starts at a later file resumes it from here
+    Field("adaptation_frozen", BOOL, from_step=lambda r: r.adaptation_frozen),
 )
 CYCLE_REQUIRED = ("t_s", "levels_m", "setpoint_m", "pump_flow_m3s", "mode", "qp_status", "compute_s")
 STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)

@@ -341,14 +341,18 @@ class Advice:
         return changes
 
     def adopted(self, old: TankParameters) -> str:
-        """The adoption's event: the old and new parameters and the intervals."""
-        text = (f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {self.gamma_a:.3f} (+- {self.half_width_a:.3f}), "
-                f"gamma_b {old.gamma_b:.3f} -> {self.gamma_b:.3f} (+- {self.half_width_b:.3f})")
+        """The adoption's event: the old and new parameters and the intervals (a model without them, as a
+        replay takes the log's: its sentence instead)."""
+        def pm(width: float, scale: float = 1.0) -> str:
+            return "" if math.isnan(width) else f" (+- {width * scale:.3f})"
+
+        text = (f"adopted: the model's gamma_a {old.gamma_a:.3f} -> {self.gamma_a:.3f}{pm(self.half_width_a)}, "
+                f"gamma_b {old.gamma_b:.3f} -> {self.gamma_b:.3f}{pm(self.half_width_b)}")
         if self.outlet_areas_m2 is not None:
             olds = (old.outlet_areas_m2[1], old.outlet_areas_m2[3])
-            text += "".join(f", {name} {o * 1e6:.3f} -> {a * 1e6:.3f} (+- {w * 1e6:.3f}) mm^2" for name, o, a, w
+            text += "".join(f", {name} {o * 1e6:.3f} -> {a * 1e6:.3f}{pm(w, 1e6)} mm^2" for name, o, a, w
                             in zip(("a2", "a4"), olds, self.outlet_areas_m2, self.outlet_half_widths_m2 or (math.nan,) * 2))
-        return text + ", 95 % intervals"
+        return text + (f" ({self.sentence})" if math.isnan(self.half_width_a) else ", 95 % intervals")
 
 
 def advise(model_gamma_a: float, model_gamma_b: float, estimate: SplitEstimate | None,

@@ -81,6 +81,8 @@ class StepResult:
     outlet_estimate_m2: np.ndarray | None = None
     outlet_half_width_m2: np.ndarray | None = None
     model_outlets_m2: np.ndarray | None = None
+    # the operator froze automatic adoption (qtsd ctl model freeze, or revert with adopt); None: adaptation off
+    adaptation_frozen: bool | None = None
 
     def record(self) -> dict:
         """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
@@ -360,12 +362,24 @@ class OffsetFreeMpc:
             self._owed_fit_t_s = None  # the window it was owed on is gone
 
     def resume_from(self, estimate_m, disturbance_m, flows_m3s, setpoint_m, operating_flows_m3s=None,
-                    output_disturbance_m=None, target_levels_m=None) -> None:
+                    output_disturbance_m=None, target_levels_m=None, model_gamma=None, model_outlets_m2=None,
+                    adaptation_frozen=None) -> None:
         """Stand where the controller that logged a cycle stood after it (a replay of part of a log):
         its estimate and disturbance estimate, the flows it asked for, and its setpoint; with a
         successive linearisation, also the operating point its model had (the record's
         ``operating_flows_m3s``; None: the configured one) and its target (``target_levels_m``),
-        which the check between cycles compares with that point."""
+        which the check between cycles compares with that point; with model.adaptation, the split and
+        outlets (a2, a4) of its model (``model_gamma``, ``model_outlets_m2``; None: the model's stay) and
+        whether the operator had frozen adoption (``adaptation_frozen``). The estimator's window is not
+        in a record: it starts empty."""
+        if self._split is not None and model_gamma is not None:
+            notes = len(self._adaptation_notes)
+            self._owed_adoption = _logged_model(model_gamma, model_outlets_m2)
+            self._adopt_owed()  # the switch as an adoption makes it; the state is the record's below
+            del self._adaptation_notes[notes:]  # no adoption to announce: the model was the log's already
+        if self._split is not None and adaptation_frozen is not None:
+            self._frozen = bool(adaptation_frozen)
+            self._adopting = self.config.model.adaptation == "adopt" and not self._frozen and not self._following
         self.reset()
         if self._successive and operating_flows_m3s is not None and np.all(np.isfinite(operating_flows_m3s)):
             self._use(*self._parts(linear_model_at(self.model, self._tanks, self.config.limits,
@@ -491,6 +505,7 @@ class OffsetFreeMpc:
             outlet_estimate_m2=None if standing is None else _known_pair(standing.outlet_areas_m2),
             outlet_half_width_m2=None if standing is None else _known_pair(standing.outlet_half_widths_m2),
             model_outlets_m2=np.array(self._tanks.outlet_areas_m2)[[1, 3]],
+            adaptation_frozen=self._frozen,
         )
 
     def _announce(self, advice: Advice) -> None:
@@ -519,6 +534,7 @@ class OffsetFreeMpc:
     # through _adopt_owed, the automatic adoption's bumpless switch; freezing clears _adopting, the one
     # flag automatic adoption reads, so the estimator still fits and advises.
     _frozen = False  # the operator froze automatic adoption (qtsd ctl model freeze, or revert)
+    _following = False  # a replay that resumed from a record: the model is the log's (follow_log)
 
     def adaptation_status(self) -> dict:
         """model.adaptation as it stands: the split and outlets (a2, a4) in use and the configured ones, frozen
@@ -548,7 +564,7 @@ class OffsetFreeMpc:
             raise ValueError('model.adaptation is "advise": nothing is adopted automatically, so there is nothing '
                              f"to {'freeze' if frozen else 'resume'} (qtsd ctl model adopt adopts the estimate)")
         was, self._frozen = self._frozen, frozen
-        self._adopting = not frozen
+        self._adopting = not frozen and not self._following
         split = f"gamma_a {self._tanks.gamma_a:.3f}, gamma_b {self._tanks.gamma_b:.3f}"
         if was == frozen:
             return f"already {'frozen' if frozen else 'adopting'}: the model keeps {split}"
@@ -585,6 +601,31 @@ class OffsetFreeMpc:
             self._frozen, self._adopting = True, False
         return old
 
+    def adopt_logged(self, gamma, outlets_m2, half_widths=(np.nan, np.nan), outlet_half_widths_m2=None):
+        """The operator's adoption of the split ``gamma`` and outlets (a2, a4) a log says the daemon's
+        controller made (a replay: its estimator's window may not be the daemon's), bumplessly, as adopt_now
+        switches. Returns what adopt_now returns."""
+        self._adaptation_on("adopt")
+        advice = _logged_model(gamma, outlets_m2)
+        advice = Advice("adopt", advice.sentence, advice.gamma_a, advice.gamma_b, *half_widths,
+                        advice.outlet_areas_m2, outlet_half_widths_m2)
+        return self._operator_switch(advice, "adopt", "adopted by the operator (qtsd ctl model adopt), as the log has it")
+
+    def follow_log(self, model_gamma, model_outlets_m2) -> None:
+        """A replay that resumed from a record, whose estimator has not the daemon's window (nor its fits'
+        times): automatic adoption stops for good, and the model takes the log's split and outlets, through
+        the adoption's switch between cycles, where they differ from the model's (None: the model's stay)."""
+        if self._split is None:
+            return
+        self._following, self._adopting = True, False
+        if model_gamma is None:
+            return
+        logged = _logged_model(model_gamma, model_outlets_m2)
+        tanks = self._tanks
+        if (logged.gamma_a, logged.gamma_b) != (tanks.gamma_a, tanks.gamma_b) or (
+                logged.outlet_areas_m2 is not None and logged.outlet_areas_m2 != _outlets(tanks.outlet_areas_m2)):
+            self._owed_adoption = logged
+
     def _adaptation_on(self, action: str) -> SplitEstimator:
         """The estimator; ValueError for ``action`` when model.adaptation is off."""
         if self._split is None:
@@ -620,6 +661,13 @@ class OffsetFreeMpc:
 def _outlets(areas_m2) -> tuple[float, float]:
     """(a2, a4), the outlets the estimator learns, of the four outlet areas a1..a4."""
     return float(areas_m2[1]), float(areas_m2[3])
+
+
+def _logged_model(model_gamma, model_outlets_m2) -> Advice:
+    """The split (gamma_a, gamma_b) and outlets (a2, a4; None: the model's) a log gives, as an adoption's advice
+    without an interval."""
+    outlets = None if model_outlets_m2 is None else (float(model_outlets_m2[0]), float(model_outlets_m2[1]))
+    return Advice("adopt", "the log's model", float(model_gamma[0]), float(model_gamma[1]), np.nan, np.nan, outlets)
 
 
 def _known_pair(values) -> np.ndarray | None:

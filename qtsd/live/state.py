@@ -41,7 +41,8 @@ def clean(value):
 CYCLE_KEYS = ("t_s", "cycle", "levels_m", "estimate_m", "setpoint_m", "pump_flow_m3s", "controller_flows_m3s",
               "target_flows_m3s", "sensor_status", "mode", "alarms", "trips", "fault", "fallback", "qp_status",
               "qp_iterations", "qp_solve_s", "start_error_s", "cycle_s", "compute_s", "overrun", "skipped_deadlines",
-              "unacknowledged", "model_gamma", "split_estimate", "split_half_width", "adaptation_advice")
+              "unacknowledged", "model_gamma", "split_estimate", "split_half_width", "adaptation_advice",
+              "model_outlets_m2", "outlet_estimate_m2", "outlet_half_width_m2")
 ALARM_EVENTS = ("alarm", "alarm_cleared", "alarm_acknowledged")
 
 
@@ -92,7 +93,8 @@ class LiveState:
         self.trips_seen: set[str] = set()
         # Per alarm, from its events: why it was raised and when (bounded: the alarm keys are a fixed set).
         self._alarm_facts: dict[str, dict] = {}
-        # the operator froze automatic adoption (model freeze, or revert with adopt), from this run's events
+        # the operator froze automatic adoption (model freeze, or revert with adopt), from this run's events:
+        # for a log whose records do not say it (adaptation_frozen, which the page takes where it is)
         self.adaptation_frozen = False
         self.status = "waiting for the log"
         self._subscribers: set[Subscriber] = set()
@@ -181,7 +183,8 @@ class LiveState:
         pumps run as they do (qtsd.safety.explain: the same words as qtsd ctl status)."""
         point = clean({k: c.get(k) for k in CYCLE_KEYS})
         point["alarm_list"] = self._alarm_list(c)
-        point["adaptation_frozen"] = self.adaptation_frozen
+        frozen = c.get("adaptation_frozen")  # the record's word, whichever file of the run the page began with
+        point["adaptation_frozen"] = frozen if isinstance(frozen, bool) else self.adaptation_frozen
         lim = self.limits
         if lim:
             story = pump_story(c, lim["gamma_a"], lim["gamma_b"], lim["flow_min_m3s"], lim["flow_max_m3s"])

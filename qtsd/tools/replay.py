@@ -151,16 +151,53 @@ def _state_of(record: dict):
     # where its model was linearised (model.linearisation = "target"; older logs: not said)
     operating = record.get("operating_flows_m3s")
     target = record.get("target_levels_m")
+    frozen = record.get("adaptation_frozen")
     return values, {"output_disturbance_m": output,
                     "operating_flows_m3s": operating if isinstance(operating, list) else None,
-                    "target_levels_m": target if _finite_list(target) else None}
+                    "target_levels_m": target if _finite_list(target) else None,
+                    **_logged_model(record),
+                    # with model.adaptation: frozen or not (older logs: not said)
+                    **({"adaptation_frozen": frozen} if isinstance(frozen, bool) else {})}
+
+
+def _logged_model(record: dict) -> dict:
+    """The split and outlets of the model that computed a record (model.adaptation; {}: not said), as
+    resume_from and follow_log take them."""
+    gamma, outlets = record.get("model_gamma"), record.get("model_outlets_m2")
+    if not (_finite_list(gamma) and len(gamma) == 2):
+        return {}
+    return {"model_gamma": gamma, "model_outlets_m2": outlets if _finite_list(outlets) and len(outlets) == 2 else None}
+
+
+def _models_after(messages) -> list[dict]:
+    """Per cycle record, in order: the model the daemon's controller had after the work between that
+    cycle and the next (an automatic adoption's), as the log says it: the split and outlets before the
+    first operator's adopt or revert between the two, else those of the next record ({}: not said)."""
+    after: list[dict] = []
+    upcoming: dict = {}
+    for topic, message in reversed(messages):
+        if topic == "/qtsd/cycle":
+            after.append(upcoming)
+            upcoming = _logged_model(message)
+        elif topic == "/qtsd/event" and message.get("kind") == "command":
+            data = payload(message) or {}
+            if data.get("command") == "model" and data.get("action") in ("adopt", "revert") \
+                    and "gamma_a_before" in data:
+                outlets = [data.get("a2_before_m2"), data.get("a4_before_m2")]
+                upcoming = {"model_gamma": [data["gamma_a_before"], data["gamma_b_before"]],
+                            "model_outlets_m2": outlets if _finite_list(outlets) else None}
+    after.reverse()
+    return after
 
 
 class _Replay:
     """The controller run again over a log's records in order, and what it takes to compare the commands."""
 
-    def __init__(self, controller, period_s: float, losses):
+    def __init__(self, controller, period_s: float, losses, models_after: list[dict] | None = None):
         self.controller, self.period_s, self.losses = controller, period_s, losses
+        self.models_after = models_after or []  # per cycle record: the log's model after it (_models_after)
+        self.following = False  # resumed from a record: the model is the log's from then on (follow_log)
+        self._index = -1  # the cycle record being replayed
         self.previous = None
         self.replayed, self.diffs, self.times = [], [], []
         self.coasted = self.resets = 0
@@ -189,19 +226,44 @@ class _Replay:
             return
         c = self.controller
         self.model_commands += 1
+        t_s = message.get("t_s", math.nan)
         try:
             if not hasattr(c, "adopt_now"):
                 raise ValueError("this controller has no model to adapt")
             if action in ("freeze", "resume"):
                 c.freeze_adaptation(action == "freeze")
             elif action == "adopt":
-                c.adopt_now()
+                self._adopt(c, data, t_s)
             else:
                 c.revert_model()
         except ValueError as e:
-            self.model_refusals.append((message.get("t_s", math.nan), action, str(e)))
+            self.model_refusals.append((t_s, action, str(e)))
+
+    def _adopt(self, c, data: dict, t_s: float) -> None:
+        """The operator's adopt: the replay's own estimate, which must be the log's; after a resume (the
+        estimator has not the daemon's window), or when it is refused or other, the log's adopted split and
+        outlets, so that the commands after it are compared on the daemon's model."""
+        logged = _adopted_in(data)
+        if not self.following:
+            try:
+                _, advice = c.adopt_now()
+            except ValueError as e:
+                if logged is None:
+                    raise
+                self.model_refusals.append((t_s, "adopt", f"{e}; the log's adoption taken"))
+            else:
+                if logged is None or _same_model(advice, logged):
+                    return
+                self.model_refusals.append((t_s, "adopt", f"the replay's estimate adopted gamma_a {advice.gamma_a:.6f}, "
+                                                          f"gamma_b {advice.gamma_b:.6f}, not the log's "
+                                                          f"{logged['gamma'][0]:.6f}, {logged['gamma'][1]:.6f}"))
+                return
+        if logged is None:
+            raise ValueError("the log's model adopt names no split: a replay that resumed cannot give it again")
+        c.adopt_logged(logged["gamma"], logged["outlets"], logged["half_widths"], logged["outlet_half_widths"])
 
     def cycle(self, message: dict) -> None:
+        self._index += 1
         previous = self.previous
         if previous is None and not _begins_the_run(message, self.started_event, self.period_s):
             self.need_state = True
@@ -217,8 +279,17 @@ class _Replay:
             if message["controller_reset"]:
                 self.controller.reset()
                 self.resets += 1
+        self._follow()
         self.controller.between_cycles()  # where the runner ran it: after the cycle, outside its compute_s
         self.previous = message
+
+    def _follow(self) -> None:
+        """After a resume: the model the log says the daemon's had after this cycle's work between cycles,
+        owed to that work (an automatic adoption the replay's estimator, its window not the daemon's, cannot
+        decide as the daemon's did)."""
+        if self.following and hasattr(self.controller, "follow_log") and self._index < len(self.models_after):
+            model = self.models_after[self._index]
+            self.controller.follow_log(model.get("model_gamma"), model.get("model_outlets_m2"))
 
     def _resume(self, message: dict) -> None:
         """A record whose step needed what the log lost: kept as recorded, its state resumed when it has one."""
@@ -228,6 +299,8 @@ class _Replay:
             positional, keywords = state
             self.controller.resume_from(*positional, **keywords)
             self.need_state = False
+            self.following = True
+            self._follow()  # the work between this cycle and the next runs at the next step
             if self.started_from is None and not self.gaps:
                 self.started_from = message["t_s"]
         self.previous = message
@@ -279,7 +352,8 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
     same = config is None or config == run.config
     config = config or run.config
     kind = run.controller if same else config.controller.kind
-    replaying = _Replay(build_controller(config, kind), run.config.controller.period_s, run.losses)
+    replaying = _Replay(build_controller(config, kind), run.config.controller.period_s, run.losses,
+                        _models_after(run.messages))
     started = time.perf_counter()
     for topic, message in run.messages:
         if topic == "/qtsd/event":
@@ -287,6 +361,30 @@ def replay(run: Run, config: Config | None = None, source: str = "") -> ReplayRe
         elif topic == "/qtsd/cycle":
             replaying.cycle(message)
     return replaying.report(source, same, kind, time.perf_counter() - started)
+
+
+def _adopted_in(data: dict) -> dict | None:
+    """The split, outlets and intervals a model adopt event says were adopted (None: it does not say)."""
+    gamma = [data.get("gamma_a"), data.get("gamma_b")]
+    if not _finite_list(gamma):
+        return None
+    outlets = [data.get("a2_m2"), data.get("a4_m2")]
+    widths = [data.get("gamma_a_half_width", math.nan), data.get("gamma_b_half_width", math.nan)]
+    outlet_widths = [data.get("a2_half_width_m2"), data.get("a4_half_width_m2")]
+    return {"gamma": gamma, "outlets": outlets if _finite_list(outlets) else None, "half_widths": tuple(widths),
+            "outlet_half_widths": tuple(outlet_widths) if _finite_list(outlet_widths) else None}
+
+
+ADOPTION_TOLERANCE = 1e-6  # relative; the estimator's levels, kept to 1e-10 m (qtsd.record), move its estimate ~1e-8
+
+
+def _same_model(advice, logged: dict) -> bool:
+    """The replay's adoption is the log's: the same split and outlets to ADOPTION_TOLERANCE of each (the
+    estimator ran on the levels as the log keeps them, to 1e-10 m: on the Table II run its split came back
+    1e-8 of itself off the daemon's, tests/runtime/test_model_commands.py)."""
+    ours = [advice.gamma_a, advice.gamma_b, *(advice.outlet_areas_m2 or ())]
+    theirs = [*logged["gamma"], *((logged["outlets"] or ()) if advice.outlet_areas_m2 is not None else ())]
+    return len(ours) == len(theirs) and all(math.isclose(a, b, rel_tol=ADOPTION_TOLERANCE) for a, b in zip(ours, theirs))
 
 
 def write_replay_log(path, run: Run, report: ReplayReport, config: Config) -> None:

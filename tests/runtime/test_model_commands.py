@@ -12,60 +12,17 @@ replayed (qtsd.tools.replay), which must give every command again.
 from __future__ import annotations
 
 import dataclasses
-import time
-import tomllib
 
 import pytest
 
-from drivers import make_driver
+from helpers.operator_loop import Loop
 from qtsd.config import parse_config
-from qtsd.control import build_controller
-from qtsd.recording.reader import read_run
-from qtsd.recording.writer import Recorder
 from qtsd.runtime import commands
-from qtsd.runtime.clock import VirtualClock
-from qtsd.runtime.metadata import run_metadata
-from qtsd.runtime.runner import dry_runner
-from qtsd.scenario import parse_scenario
 from qtsd.tools.replay import replay
 
-with open("config/scenarios/paper-table2.toml", "rb") as f:
-    TABLE_II = parse_scenario(tomllib.load(f))
 CONFIGURED = [0.25, 0.25]  # the default model's split (qtsd.config.ModelSection)
 PLANT = [0.40, 0.35]
 CONFIGURED_OUTLETS = [6.0e-6, 6.7e-6]  # the default model's a2, a4 (Table I; the scenario's plant has them too)
-
-
-class Loop:
-    """A dry run's runner, one cycle at a time, with requests between cycles; its log on disk."""
-
-    def __init__(self, path, model: dict, controller: dict | None = None):
-        self.config = parse_config({"model": model, **({"controller": controller} if controller else {})})
-        self.clock = VirtualClock(self.config.controller.period_s)
-        self.driver = make_driver(self.config, TABLE_II, self.clock, kind="sim")
-        self.driver.open()
-        self.path = path
-        self.recorder = Recorder(path, time.time_ns(), run_metadata(self.config, self.config.controller.kind,
-                                                                    scenario=TABLE_II))
-        self.runner = dry_runner(self.config, self.driver, build_controller(self.config), self.clock, self.recorder,
-                                 TABLE_II)
-        self.runner.emit("start", "test", 0.0)
-        self.records: list[dict] = []
-
-    def until(self, t_s: float) -> None:
-        r = self.runner
-        while r.k * self.config.controller.period_s <= t_s:
-            r.one_cycle(self.clock.begin(r.k))
-            self.records.append(r.last_record)
-            r.k += 1
-
-    def ask(self, action: str) -> dict:
-        return self.runner.operator.handle({"cmd": "model", "action": action})
-
-    def close(self):
-        self.recorder.close()
-        self.driver.close()
-        return read_run(self.path)
 
 
 def _model_events(run) -> list[dict]:
