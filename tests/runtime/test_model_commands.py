@@ -208,6 +208,28 @@ def test_an_outlets_only_adoption_s_events_name_the_outlets(outlets_only):
     assert [revert["data"]["a2_m2"], revert["data"]["a4_m2"]] == [8.0e-6, 6.7e-6]
 
 
+def test_a_replay_of_the_outlets_only_run_gives_every_command_and_names_the_adoption_its_estimate_refuses(outlets_only):
+    """The log holds the operator's adoption of an estimate the test set by hand: the replay's own estimator
+    (on the same levels) is not confident, so the replay says the daemon accepted what it refuses, and takes
+    the log's adopted outlets so that every command after it is compared on the daemon's model."""
+    from qtsd.tools.replay import format_report
+
+    _, estimate, run = outlets_only
+    report = replay(run)
+    assert report.model_commands == 2  # the adopt and the first revert (a refusal logs nothing)
+    assert report.compared == len(run.cycles) and report.differing_cycles == 0, report
+    ((t_s, action, why),) = report.model_refusals
+    assert (t_s, action) == (320.0, "adopt") and why.startswith("model adopt refused: estimate gamma_a ")
+    assert "not confident" in why and why.endswith("; the log's adoption taken")
+    assert not report.reproduced  # the commands are, the estimator's decision is not: the verdict says NOT
+    replayed = {r["t_s"]: r["model_outlets_m2"] for r in report.replayed}
+    assert all(replayed[c["t_s"]] == c["model_outlets_m2"] for c in run.cycles)  # the adopted outlets, then back
+    assert {tuple(replayed[t]) for t in replayed if 320.0 < t <= 328.0} == {tuple(estimate.outlet_areas_m2)}
+    text = format_report(report)
+    assert "model adopt at t = 320 s: accepted by the daemon, refused in the replay" in text
+    assert f"determinism check: NOT reproduced: {len(run.cycles)} of {len(run.cycles)} commands within" in text
+
+
 def test_each_accepted_model_command_is_an_event_with_the_split_before_and_after(advised):
     replies, run = advised
     adopt, revert = _model_events(run)
