@@ -71,3 +71,22 @@ class Loop:
     def files(self) -> list[Path]:
         """The rotated run's files, in time order."""
         return sorted(Path(self.path).glob("run-*/qtsd-*.mcap"))
+
+
+# The operator's model commands of rotated_adapting_run, at these plant times (s)
+ROTATED_COMMANDS = ((440.0, "revert"), (700.0, "resume"), (1000.0, "freeze"))
+
+
+def rotated_adapting_run(directory) -> Loop:
+    """Table II with ``model.adaptation = "adopt"`` to 1400 s, its files rotated every 200 s (each new file's
+    first cycle at 204, 404, ... s): the first fit adopts at 304 s; the operator reverts at 440 s (frozen
+    with adopt), resumes at 700 s (the next fit adopts at 744 s, the adaptation period after the revert
+    passed), freezes at 1000 s. Closed, its log read back: ``loop.run``."""
+    loop = Loop(directory, {"adaptation": "adopt"}, rotate_s=200.0)
+    for t_s, action in ROTATED_COMMANDS:
+        loop.until(t_s)
+        reply = loop.ask(action)
+        assert reply["ok"], reply
+    loop.until(1400.0)
+    loop.run = loop.close()
+    return loop
