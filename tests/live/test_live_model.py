@@ -11,9 +11,13 @@ daemon's own reason; a page without --allow-control has no buttons.
 
 from __future__ import annotations
 
+import re
+import shutil
+
 import pytest
 
 from helpers.live_harness import LiveProcess, start_browser, write_token
+from helpers.operator_loop import rotated_adapting_run
 from helpers.service_harness import ROOT, DaemonProcess
 
 SCENARIO = ROOT / "config" / "scenarios" / "paper-table2.toml"
@@ -89,12 +93,18 @@ def test_the_page_shows_the_estimate_and_its_buttons_adopt_revert_and_resume_thr
     # near the plant's 0.40/0.35: adoption asks for 95 % half-widths of at most 0.03 (docs/adaptation.md); with
     # the outlets estimated too the closed loop's estimate of gamma_b has been 0.021 off
     assert adopted != [0.25, 0.25] and abs(adopted[0] - 0.40) <= 0.03 and abs(adopted[1] - 0.35) <= 0.03
-    # the next cycle's record carries the split in use, and so does the page
-    wait.until(lambda b: _text(b, "model").startswith(f"γa {adopted[0]:.3f}, γb {adopted[1]:.3f} in use"))
+    # the next cycle's record carries the split and outlets in use, and so does the page, in mm² as qtsd ctl
+    # model status prints them (a2 6.042, a4 6.657 mm^2); the estimate's outlets with their 95 % half-widths
+    a2, a4 = (a * 1e6 for a in status["model_outlets_m2"])
+    assert status["model_outlets_m2"] != [6.0e-6, 6.7e-6]  # the adoption took the estimate's outlets too
+    wait.until(lambda b: _text(b, "model").startswith(f"γa {adopted[0]:.3f}, γb {adopted[1]:.3f}, outlets a2 {a2:.3f}, "
+                                                      f"a4 {a4:.3f} mm² in use; "))
+    assert re.search(r"; estimate γa 0\.\d{3} ± 0\.\d{3}, γb 0\.\d{3} ± 0\.\d{3}, outlets a2 \d\.\d{3} ± 0\.\d{3}, "
+                     r"a4 \d\.\d{3} ± 0\.\d{3} mm²; advice ", _text(browser, "model")), _text(browser, "model")
     _click(browser, 'button[data-model="revert"]')
     wait.until(lambda b: _text(b, "control-reply").startswith("accepted: model revert"))
     assert daemon.ctl({"cmd": "model", "action": "status"})["model_gamma"] == [0.25, 0.25]
-    wait.until(lambda b: _text(b, "model").startswith("γa 0.250, γb 0.250 in use"))
+    wait.until(lambda b: _text(b, "model").startswith("γa 0.250, γb 0.250, outlets a2 6.000, a4 6.700 mm² in use"))
     _click(browser, 'button[data-model="revert"]')  # nothing adopted now: the daemon's reason, on the page
     wait.until(lambda b: _text(b, "control-reply").startswith("refused (409)"))
     assert "model revert refused: nothing adopted" in _text(browser, "control-reply")
@@ -115,8 +125,8 @@ def test_a_read_only_page_shows_the_model_but_has_no_model_buttons(browser, froz
     assert _hidden(browser, "model-control") and _hidden(browser, "control")
 
 
-def test_the_pages_state_follows_the_operators_freeze_resume_and_revert_in_the_log(tmp_path):
-    """The record does not say whether adoption is frozen: the page's state has it from the run's model
+def test_the_pages_state_follows_the_operators_freeze_resume_and_revert_in_a_log_whose_records_do_not_say_it(tmp_path):
+    """A log from before the record's ``adaptation_frozen``: the page's state has it from the run's model
     commands, as the controller has it (a revert freezes with adopt, not with advise; a new run starts
     unfrozen)."""
     import time
@@ -131,6 +141,7 @@ def test_the_pages_state_follows_the_operators_freeze_resume_and_revert_in_the_l
     config = parse_config({"model": {"adaptation": "adopt"}})
     run_scenario(parse_scenario({"duration_s": 8.0}), config, log_path=tmp_path / "r.mcap")
     record = read_run(tmp_path / "r.mcap").cycles[-1]
+    assert record.pop("adaptation_frozen") is False  # as such a log has it: not said
     state = LiveState(control=True)
 
     def message(topic, record):
@@ -152,3 +163,72 @@ def test_the_pages_state_follows_the_operators_freeze_resume_and_revert_in_the_l
                 [True, False, False, True, False]
         else:
             assert frozen_after("revert") is False
+
+
+@pytest.fixture(scope="module")
+def rotated(tmp_path_factory):
+    """An adapting run rotated every 200 s (tests/helpers/operator_loop.py): adopted at 304 s, reverted (frozen)
+    at 440 s, resumed at 700 s, adopted again at 744 s, frozen at 1000 s; its last file, with cycles from 1204 s,
+    holds no model command."""
+    return rotated_adapting_run(tmp_path_factory.mktemp("rotated") / "logs")
+
+
+def _attached_to(path):
+    """The page's state after following ``path`` from its start, as qtsd live does one file (LogFollower)."""
+    from qtsd.live.follow import LogFollower
+    from qtsd.live.state import LiveState
+
+    state = LiveState()
+    follower = LogFollower(log_file=path, on_file=state.on_file, on_message=state.on_message)
+    try:
+        while follower.poll():
+            pass
+    finally:
+        follower.close()
+    return state.snapshot()
+
+
+def test_a_page_that_attaches_to_a_later_file_has_the_freeze_and_the_model_from_the_records(rotated):
+    files = rotated.files()
+    frozen = _attached_to(files[6])  # 1204-1400 s: frozen at 1000 s, in an earlier file
+    assert not [e for e in frozen["events"] if e["kind"] == "command"]
+    last, logged = frozen["last"], rotated.run.cycles[-1]
+    assert last["adaptation_frozen"] is True
+    assert last["model_gamma"] == logged["model_gamma"] != [0.25, 0.25]
+    assert last["model_outlets_m2"] == logged["model_outlets_m2"]
+    assert last["outlet_estimate_m2"] == logged["outlet_estimate_m2"] and last["outlet_half_width_m2"]
+    resumed = _attached_to(files[3])  # 604-800 s: frozen by the revert at 440 s, resumed at 700 s in this one
+    assert resumed["last"]["adaptation_frozen"] is False
+    reverted = _attached_to(files[2])  # 404-600 s: its last record frozen (the revert at 440 s froze adoption)
+    assert reverted["last"]["adaptation_frozen"] is True and reverted["last"]["model_gamma"] == [0.25, 0.25]
+
+
+@pytest.mark.slow
+def test_the_page_on_a_later_file_says_frozen_shows_the_outlets_and_splits_the_pumps_by_the_configured_split(
+        browser, rotated, tmp_path):
+    """qtsd live attached to the run while its seventh file (from 1204 s) is the newest: the freeze (at 1000 s)
+    is in no message it reads. The rig splits each pump's flow by the configured split (γa 0.25 to T4, docs/live.md),
+    as the pump story does, while the model line says the adopted one."""
+    logs = tmp_path / "logs"
+    shutil.copytree(rotated.path, logs)
+    for f in sorted(logs.glob("run-*/qtsd-*.mcap"))[7:]:  # the file the run's close began: not yet written
+        f.unlink()
+    live = LiveProcess(tmp_path, "--log-dir", str(logs))
+    try:
+        state = live.wait_for(lambda s: s if s["last"] and s["last"]["t_s"] == 1400.0 else None, 60, "the last cycle")
+        browser.get(live.http + "/")
+        from selenium.webdriver.support.ui import WebDriverWait
+
+        WebDriverWait(browser, 60, poll_frequency=0.2).until(lambda b: " in use; " in _text(b, "model"))
+        text = _text(browser, "model")
+        last = state["last"]
+        (g_a, g_b), (a2, a4) = last["model_gamma"], (a * 1e6 for a in last["model_outlets_m2"])
+        assert text.startswith(f"γa {g_a:.3f}, γb {g_b:.3f}, outlets a2 {a2:.3f}, a4 {a4:.3f} mm² in use; "), text
+        assert text.endswith("; adoption FROZEN by the operator"), text
+        q_a, q_b = last["pump_flow_m3s"]
+        assert _text(browser, "inflow-T4") == f"{q_a * 0.25 * 1e6:.2f} ml/s from A"
+        assert _text(browser, "inflow-T1") == f"{q_a * 0.75 * 1e6:.2f} ml/s from A"
+        assert _text(browser, "inflow-T2") == f"{q_b * 0.25 * 1e6:.2f} ml/s from B"
+        assert f"{q_a * g_a * 1e6:.2f}" != f"{q_a * 0.25 * 1e6:.2f}"  # the adopted split would say otherwise
+    finally:
+        live.stop()

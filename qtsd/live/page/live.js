@@ -28,9 +28,9 @@ function drawMimic() {
   const height = limits ? limits.tank_height_m : 0.2;
   const y = (h) => BOTTOM - Math.max(0, Math.min(h / height, 1.05)) * (BOTTOM - TOP);
   const q = last ? last.pump_flow_m3s : [null, null];
-  // the split of the model in use (model.adaptation may have adopted an estimate), else the configured one
-  const inUse = last && last.model_gamma ? last.model_gamma : null;
-  const ga = inUse ? inUse[0] : limits ? limits.gamma_a : null, gb = inUse ? inUse[1] : limits ? limits.gamma_b : null;
+  // the configured split (docs/live.md), as the pump story and the safety layer's blind-time budget reckon
+  // each tank's inflow; the split an adaptation's model uses is on the model line (docs/adaptation.md)
+  const ga = limits ? limits.gamma_a : null, gb = limits ? limits.gamma_b : null;
   const pump = (name, cx, flow, pipeY, to1, to2, g) => {
     const color = flow ? "#3a86d4" : "#aab";
     [[to1, g === null ? null : 1 - g], [to2, g]].forEach(([t, share]) => {
@@ -213,17 +213,21 @@ function drawState() {
 }
 
 function modelText() {
-  // model.adaptation as the last record and this run's model commands have it (the words of qtsd ctl model status)
+  // model.adaptation as the last record has it (the words of qtsd ctl model status; the outlets a2, a4 in mm²)
   const adaptation = limits ? limits.adaptation : undefined;
   const split = (g) => `γa ${g[0].toFixed(3)}, γb ${g[1].toFixed(3)}`;
   if (!adaptation || adaptation === "off" || !last.model_gamma)
     return limits ? `adaptation off: ${split([limits.gamma_a, limits.gamma_b])} (configured)` : "–";
-  const est = last.split_estimate, hw = last.split_half_width;
+  const mm2 = (a) => (a * 1e6).toFixed(3);
+  const outlets = (a, w) => `a2 ${mm2(a[0])}${w ? " ± " + mm2(w[0]) : ""}, a4 ${mm2(a[1])}${w ? " ± " + mm2(w[1]) : ""} mm²`;
+  const inUse = last.model_outlets_m2 ? `, outlets ${outlets(last.model_outlets_m2)}` : "";
+  const est = last.split_estimate, hw = last.split_half_width, oe = last.outlet_estimate_m2;
   const estimate = est && est[0] !== null ? `estimate γa ${est[0].toFixed(3)} ± ${hw[0].toFixed(3)}, γb ` +
-    `${est[1].toFixed(3)} ± ${hw[1].toFixed(3)}` : "no informative window yet";
+    `${est[1].toFixed(3)} ± ${hw[1].toFixed(3)}` + (oe && oe[0] !== null ?
+      `, outlets ${outlets(oe, last.outlet_half_width_m2)}` : "") : "no informative window yet";
   const adopting = last.adaptation_frozen ? "adoption FROZEN by the operator" :
     adaptation === "adopt" ? "adopting" : "advising only";
-  return `${split(last.model_gamma)} in use; ${estimate}; advice ${last.adaptation_advice}; ${adopting}`;
+  return `${split(last.model_gamma)}${inUse} in use; ${estimate}; advice ${last.adaptation_advice}; ${adopting}`;
 }
 
 function drawBanner() {
