@@ -48,7 +48,7 @@ WORDS = {  # a word, a name, a flag or a number that counts nothing: no unit
     "fault", "fallback", "alarms", "trips", "unacknowledged", "controller_reset", "estimator_restarted",
     "overrun", "detail", "data", "name", "steps", "why", "command", "tank", "channel", "pump", "alarm",
     "alarm_state", "late_module", "over_range", "seed", "wall_removed_t1_t2", "wall_removed_t3_t4",
-    "adaptation", "adaptation_advice", "adaptation_changed", "action",
+    "adaptation", "adaptation_advice", "adaptation_changed", "adaptation_frozen", "action",
 }
 
 

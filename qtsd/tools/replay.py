@@ -13,8 +13,10 @@ tanks' estimates from the measurement in that step, as the loop did. A record wi
 as the loop did; in a log without that field, a ``controller_reset`` event
 resets it before the next cycle. An operator's model command (a ``command`` event whose ``command`` is
 ``model``: freeze, resume, adopt, revert) is given to the controller where the log has it, between the
-cycle before and the cycle after, as the daemon served it. With the recorded configuration this is a
-determinism check: every command must come back within ``DETERMINISM_TOLERANCE_M3S``.
+cycle before and the cycle after, as the daemon served it; an adopt whose estimate the replayed controller
+would not make is named (``model_refusals``) and the adopted split and outlets its event gives are taken. With
+the recorded configuration this is a determinism check: every command must come back within
+``DETERMINISM_TOLERANCE_M3S``.
 
 A log need not begin where its run began: a later file of a rotated run, a
 run whose first files retention deleted, a killed file's remains. Its first
@@ -23,7 +25,10 @@ compared: the controller starts from the state it carries (``estimate_m``,
 ``disturbance_m``, ``controller_flows_m3s``, ``setpoint_m``) and is checked
 from the next cycle on. A gap in the middle (a full disk, a corrupt chunk, a
 file of the run that is not there: ``Run.losses`` says where) is reported as
-a gap and crossed the same way; it is not a difference.
+a gap and crossed the same way; it is not a difference. With model.adaptation the state includes the
+model in use (``model_gamma``, ``model_outlets_m2``) and the freeze (``adaptation_frozen``); the
+estimator's window is in no record, so from a resume on the model follows the log's (``follow_log``):
+each adoption where the records show it, at the work between the two cycles (docs/adaptation.md, "Replay").
 """
 
 from __future__ import annotations
