@@ -70,7 +70,8 @@ class ReplayReport:
     gaps: list[tuple[float, float, int, str]] = field(default_factory=list)
     replayed: list[dict] = field(repr=False, default_factory=list)  # the cycle records as the replay made them
     model_commands: int = 0  # the operator's model commands given to the controller again
-    # (t_s, action, why) of each the replayed controller refused though the daemon had accepted it
+    # (t_s, action, why) of each the replayed controller refused though the daemon had accepted it (a refused
+    # adopt then takes the log's adopted split and outlets), and each adopt its estimate made otherwise
     model_refusals: list[tuple[float, str, str]] = field(default_factory=list)
 
     @property
