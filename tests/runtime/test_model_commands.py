@@ -12,60 +12,17 @@ replayed (qtsd.tools.replay), which must give every command again.
 from __future__ import annotations
 
 import dataclasses
-import time
-import tomllib
 
 import pytest
 
-from drivers import make_driver
+from helpers.operator_loop import Loop
 from qtsd.config import parse_config
-from qtsd.control import build_controller
-from qtsd.recording.reader import read_run
-from qtsd.recording.writer import Recorder
 from qtsd.runtime import commands
-from qtsd.runtime.clock import VirtualClock
-from qtsd.runtime.metadata import run_metadata
-from qtsd.runtime.runner import dry_runner
-from qtsd.scenario import parse_scenario
 from qtsd.tools.replay import replay
 
-with open("config/scenarios/paper-table2.toml", "rb") as f:
-    TABLE_II = parse_scenario(tomllib.load(f))
 CONFIGURED = [0.25, 0.25]  # the default model's split (qtsd.config.ModelSection)
 PLANT = [0.40, 0.35]
 CONFIGURED_OUTLETS = [6.0e-6, 6.7e-6]  # the default model's a2, a4 (Table I; the scenario's plant has them too)
-
-
-class Loop:
-    """A dry run's runner, one cycle at a time, with requests between cycles; its log on disk."""
-
-    def __init__(self, path, model: dict, controller: dict | None = None):
-        self.config = parse_config({"model": model, **({"controller": controller} if controller else {})})
-        self.clock = VirtualClock(self.config.controller.period_s)
-        self.driver = make_driver(self.config, TABLE_II, self.clock, kind="sim")
-        self.driver.open()
-        self.path = path
-        self.recorder = Recorder(path, time.time_ns(), run_metadata(self.config, self.config.controller.kind,
-                                                                    scenario=TABLE_II))
-        self.runner = dry_runner(self.config, self.driver, build_controller(self.config), self.clock, self.recorder,
-                                 TABLE_II)
-        self.runner.emit("start", "test", 0.0)
-        self.records: list[dict] = []
-
-    def until(self, t_s: float) -> None:
-        r = self.runner
-        while r.k * self.config.controller.period_s <= t_s:
-            r.one_cycle(self.clock.begin(r.k))
-            self.records.append(r.last_record)
-            r.k += 1
-
-    def ask(self, action: str) -> dict:
-        return self.runner.operator.handle({"cmd": "model", "action": action})
-
-    def close(self):
-        self.recorder.close()
-        self.driver.close()
-        return read_run(self.path)
 
 
 def _model_events(run) -> list[dict]:
@@ -249,6 +206,28 @@ def test_an_outlets_only_adoption_s_events_name_the_outlets(outlets_only):
     assert revert["detail"].startswith(f"model revert: the model's gamma_a 0.400 -> 0.400, gamma_b 0.350 -> 0.350; "
                                        f"a2 {a2:.3f} -> 8.000, a4 {a4:.3f} -> 6.700 mm^2")
     assert [revert["data"]["a2_m2"], revert["data"]["a4_m2"]] == [8.0e-6, 6.7e-6]
+
+
+def test_a_replay_of_the_outlets_only_run_gives_every_command_and_names_the_adoption_its_estimate_refuses(outlets_only):
+    """The log holds the operator's adoption of an estimate the test set by hand: the replay's own estimator
+    (on the same levels) is not confident, so the replay says the daemon accepted what it refuses, and takes
+    the log's adopted outlets so that every command after it is compared on the daemon's model."""
+    from qtsd.tools.replay import format_report
+
+    _, estimate, run = outlets_only
+    report = replay(run)
+    assert report.model_commands == 2  # the adopt and the first revert (a refusal logs nothing)
+    assert report.compared == len(run.cycles) and report.differing_cycles == 0, report
+    ((t_s, action, why),) = report.model_refusals
+    assert (t_s, action) == (320.0, "adopt") and why.startswith("model adopt refused: estimate gamma_a ")
+    assert "not confident" in why and why.endswith("; the log's adoption taken")
+    assert not report.reproduced  # the commands are, the estimator's decision is not: the verdict says NOT
+    replayed = {r["t_s"]: r["model_outlets_m2"] for r in report.replayed}
+    assert all(replayed[c["t_s"]] == c["model_outlets_m2"] for c in run.cycles)  # the adopted outlets, then back
+    assert {tuple(replayed[t]) for t in replayed if 320.0 < t <= 328.0} == {tuple(estimate.outlet_areas_m2)}
+    text = format_report(report)
+    assert "model adopt at t = 320 s: accepted by the daemon, refused in the replay" in text
+    assert f"determinism check: NOT reproduced: {len(run.cycles)} of {len(run.cycles)} commands within" in text
 
 
 def test_each_accepted_model_command_is_an_event_with_the_split_before_and_after(advised):
