@@ -11,7 +11,10 @@
   at its value's y.
 - The limits and their names are the log's configuration (the recorded one, which `qtsd live` reads).
 - Readouts that run into each other: the boxes (getBoundingClientRect) of every text of the rig, the
-  trends and the state panel, at 1280x800 and at 800x800.
+  trends and the state panel, at 1280x800, at 800x800 and at 1920x1080.
+- The trends' text as large as the page's own (11 px): each label's and tick's font size as drawn, its
+  computed font size times the scale of its svg on the screen (getScreenCTM), and the height of its box,
+  at 800 and at 1920 px wide.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ from qtsd.scenario import parse_scenario
 from qtsd.sim.dry_run import run_scenario
 
 ZONE = "Asia/Kathmandu"
-SIZES = ((1280, 800), (800, 800))
+SIZES = ((1280, 800), (800, 800), (1920, 1080))
+TREND_TEXT_PX = 11  # the page's svg text (index.html: `svg text { font: 11px ... }`), at least
 
 
 @pytest.fixture(scope="module")
@@ -161,3 +165,30 @@ def test_no_readout_runs_into_another(followed_log, width, height):
                 if min(p["r"], q["r"]) - max(p["l"], q["l"]) > 0.5 and min(p["b"], q["b"]) - max(p["t"], q["t"]) > 0.5]
     assert overlaps == [], overlaps
     assert seen["overflow"] <= 0  # nothing pushed beyond the window's right edge
+
+
+_TREND_TEXT = '''
+    return Array.from(document.querySelectorAll("#trend-levels text, #trend-flows text")).map((e) => {
+      const r = e.getBoundingClientRect(), scale = e.getScreenCTM().a;
+      return {text: e.textContent, cls: e.getAttribute("class"), drawn_px: parseFloat(getComputedStyle(e).fontSize) * scale,
+              height: r.height};
+    });'''
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("width,height", ((800, 800), (1920, 1080)))
+def test_the_trends_labels_and_ticks_are_drawn_at_11_px_at_least(followed_log, width, height):
+    """In an 800 px window the trends' svgs are about 750 px wide: drawn from a 1000-unit viewBox their 11 px
+    text came out at 8 px. Every text of both trends (the unit, the legends, the value and time ticks, the
+    limits' names) is measured as the browser drew it."""
+    live, _ = followed_log
+    b = _open(live, width, height)
+    try:
+        texts = b.execute_script(_TREND_TEXT)
+    finally:
+        b.quit()
+    kinds = {t["cls"] for t in texts}
+    assert {"tick-value", "tick-time", "limit-label", "series", "unit"} <= kinds, kinds
+    small = [(t["text"], round(t["drawn_px"], 1), round(t["height"], 1)) for t in texts
+             if t["drawn_px"] < TREND_TEXT_PX - 0.01 or t["height"] < TREND_TEXT_PX]
+    assert small == [], small

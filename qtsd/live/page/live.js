@@ -83,15 +83,18 @@ function drawMimic() {
 }
 
 // -- the trends: along x the records' wall-clock stamps (their log time), ticked in the browser's local
-// time; the limits of the log's configuration as dashed lines, each named beside the plot ------------------
+// time; the limits of the log's configuration as dashed lines, each named beside the plot. Each trend is
+// drawn at its own width in CSS pixels (its viewBox follows the window), so that its 11 px text stays
+// 11 px however wide the window: a fixed 1000-unit viewBox shrank it to 8 px in an 800 px window ---------
 const TICK_STEPS_S = [10, 15, 30, 60, 120, 300, 600, 900, 1800, 3600];
 const MAX_TICKS = 8, LABEL_GAP = 13;  // limit labels at least a line apart (11 px text)
+const TICK_SPACING = 70;  // px from one HH:MM:SS label (about 50 px at 11 px) to the next, at least
 const pad2 = (n) => String(n).padStart(2, "0");
 const clock = (ms) => { const d = new Date(ms); return `${pad2(d.getHours())}:${pad2(d.getMinutes())}:${pad2(d.getSeconds())}`; };
 
-function timeTicks(startMs, endMs) {
+function timeTicks(startMs, endMs, maxTicks) {
   // every whole step of the local clock (so a zone 5:30 or 5:45 off UTC ticks at its own round minutes)
-  const step = (TICK_STEPS_S.find((s) => (endMs - startMs) / 1e3 / s <= MAX_TICKS) || 3600) * 1e3;
+  const step = (TICK_STEPS_S.find((s) => (endMs - startMs) / 1e3 / s <= maxTicks) || 3600) * 1e3;
   const local = (ms) => ms - new Date(ms).getTimezoneOffset() * 60e3;
   const ticks = [];
   for (let t = startMs + ((step - local(startMs) % step) % step + step) % step; t <= endMs; t += step) ticks.push(t);
@@ -118,7 +121,9 @@ function spreadLabels(items, top, bottom) {
 }
 
 function drawTrend(id, series, limitList, unit, scale, digits) {
-  const svg = $(id), w = 1000, h = +svg.getAttribute("viewBox").split(" ")[3], L = 60, R = 130, B = h - 22, T = 26;
+  const svg = $(id), h = +svg.getAttribute("viewBox").split(" ")[3], L = 60, R = 130, B = h - 22, T = 26;
+  const w = Math.max(L + R + 2 * TICK_SPACING, Math.round(svg.getBoundingClientRect().width) || 1000);
+  svg.setAttribute("viewBox", `0 0 ${w} ${h}`);  // one unit a CSS pixel (the svg is as wide as its section)
   svg.replaceChildren();
   const windowMs = +$("window").value * 1e3;
   const stamped = trend.filter((p) => p.wall_ms !== null && p.wall_ms !== undefined);
@@ -139,7 +144,7 @@ function drawTrend(id, series, limitList, unit, scale, digits) {
     el("text", {class: "tick-value", x: L - 4, y: Y_(v) + 4, "text-anchor": "end", fill: "#556"}, svg, (v * scale).toFixed(1));
   }
   const HALF_CLOCK = 26;  // half an HH:MM:SS label: none so near an end that it runs into the value ticks
-  timeTicks(tStart, tEnd).filter((t) => X_(t) >= L + HALF_CLOCK && X_(t) <= right - HALF_CLOCK).forEach((t) => {
+  timeTicks(tStart, tEnd, Math.min(MAX_TICKS, Math.floor((right - L) / TICK_SPACING))).filter((t) => X_(t) >= L + HALF_CLOCK && X_(t) <= right - HALF_CLOCK).forEach((t) => {
     el("line", {x1: X_(t), x2: X_(t), y1: T, y2: B, stroke: "#e3e6ea"}, svg);
     el("text", {class: "tick-time", x: X_(t), y: B + 15, "text-anchor": "middle", fill: "#556"}, svg, clock(t));
   });
@@ -306,5 +311,6 @@ document.querySelectorAll("[data-model]").forEach((b) => b.addEventListener("cli
   () => send({cmd: "model", action: b.dataset.model})));
 $("ack-all").addEventListener("click", () => send({cmd: "ack"}));
 $("window").addEventListener("change", drawTrends);
+window.addEventListener("resize", drawTrends);  // each trend's viewBox follows its width
 setInterval(drawBanner, 1000);
 loadState().then(connect, (e) => { $("banner").textContent = `cannot load the state: ${e}`; connect(); });
