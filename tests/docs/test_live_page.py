@@ -216,3 +216,16 @@ def test_the_rig_s_split_is_the_recorded_configuration_s(tmp_path):
         follower.close()
     limits = state.snapshot()["limits"]
     assert (limits["gamma_a"], limits["gamma_b"]) == (0.30, 0.35)
+
+
+def test_the_stopped_viewer_s_figures_are_its_test_s():
+    """"with `qtsd live` stopped (SIGSTOP) for 12 cycles, a daemon on the wall clock (`--speed 10`) had no overrun"
+    - the cycles and the speed of tests/live/test_live_stopped.py, which shows it."""
+    shown = (ROOT / "tests" / "live" / "test_live_stopped.py").read_text()
+    cycles = int(re.search(r"^STOPPED_CYCLES = (\d+)$", shown, re.M).group(1))
+    speed = float(re.search(r"^SPEED = ([\d.]+)", shown, re.M).group(1))
+    said = re.search(r"with `qtsd live` stopped \(SIGSTOP\) for (\d+) cycles, a daemon on the wall clock "
+                     r"\(`--speed ([\d.]+)`\) had no overrun, no skipped deadline", PAGE)
+    assert said, "the page lost the stopped viewer's figures"
+    assert (int(said.group(1)), float(said.group(2))) == (cycles, speed)
+    assert "(tests/live/test_live_stopped.py)" in PAGE
