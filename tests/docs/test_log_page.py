@@ -118,3 +118,11 @@ def test_the_layout_draws_points_where_a_series_can_have_a_gap_and_lines_where_i
     with open(drill_log, "rb") as f:
         levels = [json.loads(m.data)["levels_m"] for _, _, m in make_reader(f).iter_messages(topics=["/qtsd/cycle"])]
     assert any(len(v) < 4 for v in levels) and all(set(v) <= {"h1", "h2", "h3", "h4"} for v in levels)
+
+
+def test_fsync_is_the_default_the_page_says_and_its_test_is_the_one_it_names():
+    """"with `recorder.fsync` (the default) each commit ends with fsync(2) of the file ...
+    (tests/recording/test_fsync.py)"."""
+    assert "with `recorder.fsync` (the default) each commit ends with fsync(2) of the file" in PAGE
+    assert RecorderSection().fsync is True
+    assert "(tests/recording/test_fsync.py)" in PAGE and (ROOT / "tests" / "recording" / "test_fsync.py").exists()
