@@ -310,3 +310,60 @@ def test_piqp_at_its_defaults_is_within_the_page_s_distance_of_the_exact_plan():
         worst[level_active] = max(worst[level_active], float(np.abs(plan.du - piqp_du).max()))
     assert free / 2 < worst[False] <= free, worst
     assert active / 2 < worst[True] <= active, worst
+
+
+# -- Propositions 1 and 2 (the paper's, on the augmented model (13) and the observer (14)) ---------------
+MIXED = {"disturbance_model": "mixed",  # state disturbances on T1 and T3, output disturbances on h2 and h4
+         "disturbance_matrix": [[1, 0, 0, 0], [0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0]],
+         "output_disturbance_matrix": [[0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0], [0, 0, 0, 1]]}
+
+
+def _observer_config(disturbances: str, design: str) -> Config:
+    from qtsd.config import parse_config
+
+    observer = dict(MIXED) if disturbances == "mixed" else {"disturbance_model": disturbances}
+    if design == "poles":
+        n = 4 + (2 if disturbances == "input" else 4)
+        observer |= {"design": "poles", "poles": [0.5 + 0.04 * i for i in range(n)]}
+    return parse_config({"observer": observer})
+
+
+@pytest.mark.parametrize("design", ["kalman", "poles"])
+@pytest.mark.parametrize("disturbances", ["state", "input", "output", "mixed"])
+def test_proposition_2_every_stable_observer_qtsd_designs_has_l_d_of_full_row_rank(disturbances, design):
+    """"Proposition 2 (a stable observer has L_d of full row rank)": on each disturbance model and design, the
+    observer is stable and L_d = (A_a M)'s disturbance rows is far from rank-deficient (its singular values)."""
+    from qtsd.control.model import build_linear_model
+    from qtsd.control.observer import design_observer
+
+    config = _observer_config(disturbances, design)
+    model = build_linear_model(config)
+    observer = design_observer(model, config.observer)
+    assert np.max(np.abs(observer.poles)) < 1
+    l_d = (observer.Aa @ observer.M)[4:, :]
+    singular = np.linalg.svd(l_d, compute_uv=False)
+    assert l_d.shape[0] == model.n_disturbances and singular.min() > 1e-6 * singular.max()
+
+
+@pytest.mark.parametrize("uncorrected", [[4, 5, 6, 7], [7]], ids=["l_d-zero", "l_d-rank-3"])
+def test_an_observer_whose_l_d_is_rank_deficient_is_refused_as_unstable(uncorrected):
+    """The other side of Proposition 2, which the page states as what qtsd checks: an L_d without full row rank
+    leaves a direction of d uncorrected, a pole at 1, and the design is refused. The Kalman design's Riccati
+    solution with the rows and columns of some disturbances zeroed gives such an L_d (those rows of M zero)."""
+    from scipy.linalg import solve_discrete_are
+
+    from qtsd.control.model import build_linear_model
+    from qtsd.control.observer import augmented, design_observer, kalman_noise
+    from qtsd.errors import DesignError
+
+    config = Config()
+    model = build_linear_model(config)
+    Aa, _, Ca = augmented(model)
+    P = solve_discrete_are(Aa.T, Ca.T, *kalman_noise(config.observer, model))
+    P[uncorrected, :] = 0.0
+    P[:, uncorrected] = 0.0
+    M = P @ Ca.T @ np.linalg.inv(Ca @ P @ Ca.T + kalman_noise(config.observer, model)[1])
+    assert np.linalg.matrix_rank((Aa @ M)[4:, :]) == 4 - len(uncorrected)  # the L_d this design has
+    with pytest.raises(DesignError, match=r"observer: unstable, largest pole modulus 1\.000000 >= 1"):
+        design_observer(model, config.observer, riccati_P=P)
+    assert "an observer whose L_d has not full row rank leaves a disturbance uncorrected" in re.sub(r"\s+", " ", PAGE)
