@@ -86,7 +86,7 @@ def test_the_bench_set_ups_the_page_gives_are_the_commands():
 
 def test_the_loop_s_limits_are_the_daemon_s_and_the_unit_s():
     """"`--speed` refuses a wall period below 10 ms (qtsd.service.daemon.MIN_PERIOD_WALL_S)"; "The unit allows
-    10 s (`TimeoutStopSec`)"."""
+    10 s (`TimeoutStopSec`)"; the loop's real-time row is the unit's scheduling."""
     from qtsd.service.daemon import MIN_PERIOD_WALL_S
 
     assert f"`--speed` refuses a wall period below {MIN_PERIOD_WALL_S * 1e3:g} ms" in PAGE
@@ -94,6 +94,10 @@ def test_the_loop_s_limits_are_the_daemon_s_and_the_unit_s():
     unit = (ROOT / "systemd" / "qtsd.service").read_text()
     stop_s = re.search(r"^TimeoutStopSec=(\d+)s$", unit, re.M).group(1)
     assert f"The unit allows {stop_s} s (`TimeoutStopSec`)" in PAGE
+    # "one busy process, `SCHED_FIFO` 20 (as the unit file runs it)"
+    policy = re.search(r"^CPUSchedulingPolicy=(\w+)$", unit, re.M).group(1)
+    priority = re.search(r"^CPUSchedulingPriority=(\d+)$", unit, re.M).group(1)
+    assert f"`SCHED_{policy.upper()}` {priority} (as the unit file runs it)" in PAGE
 
 
 def test_the_commits_and_windows_the_page_names_are_the_code_s():
