@@ -144,7 +144,8 @@ function drawTrend(id, series, limitList, unit, scale, digits) {
     el("text", {class: "tick-value", x: L - 4, y: Y_(v) + 4, "text-anchor": "end", fill: "#556"}, svg, (v * scale).toFixed(1));
   }
   const HALF_CLOCK = 26;  // half an HH:MM:SS label: none so near an end that it runs into the value ticks
-  timeTicks(tStart, tEnd, Math.min(MAX_TICKS, Math.floor((right - L) / TICK_SPACING))).filter((t) => X_(t) >= L + HALF_CLOCK && X_(t) <= right - HALF_CLOCK).forEach((t) => {
+  const maxTicks = Math.min(MAX_TICKS, Math.floor((right - L) / TICK_SPACING));  // fewer in a narrow window
+  timeTicks(tStart, tEnd, maxTicks).filter((t) => X_(t) >= L + HALF_CLOCK && X_(t) <= right - HALF_CLOCK).forEach((t) => {
     el("line", {x1: X_(t), x2: X_(t), y1: T, y2: B, stroke: "#e3e6ea"}, svg);
     el("text", {class: "tick-time", x: X_(t), y: B + 15, "text-anchor": "middle", fill: "#556"}, svg, clock(t));
   });
