@@ -366,7 +366,9 @@ class RecorderSection(Section):
     A new file every ``rotate_interval_s`` or when a file passes
     ``rotate_size_bytes``; files older than ``retain_age_s`` are deleted, and
     the oldest go first while all of them together exceed ``retain_total_bytes``.
-    ``fsync`` makes each cycle survive a power cut as well as a killed process.
+    ``fsync``: fsync(2) of the file after every cycle and of the directory once a file is made, so a
+    committed cycle is on the storage device (a power cut loses at most the cycle in progress, if the
+    device keeps what it acknowledged), not only in the page cache that survives a killed process.
     ``compact`` rewrites each closed file with large chunks (about a quarter of the size).
     ``detail`` also logs the cycle's detail fields (the whole plan) on /qtsd/cycle/detail.
     """

@@ -47,7 +47,7 @@ from mcap.writer import CompressionType, Writer
 from qtsd import __version__
 from qtsd.errors import QtsdError
 from qtsd.recording.logfile import MAGIC, WalkedFile, walk
-from qtsd.recording.writer import BUSY, REPAIR_METADATA, open_held
+from qtsd.recording.writer import BUSY, REPAIR_METADATA, open_held, sync_directory
 
 COMPACT_CHUNK_BYTES = 1024 * 1024
 # zstd's level for a closed file: 19 leaves about 3/4 of level 3's bytes (what mcap's Writer uses, through
@@ -153,6 +153,7 @@ def _replace(walked: WalkedFile, path: Path, note: dict[str, str] | None) -> Non
         try:
             _write(walked, stream, note)
             os.replace(tmp, path)
+            sync_directory(path.parent)  # the rename too survives a power cut (the data were fsynced before it)
         except BaseException:
             if _names(tmp, stream):
                 tmp.unlink()

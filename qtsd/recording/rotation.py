@@ -39,7 +39,7 @@ from pathlib import Path
 
 from qtsd.recording.compaction import TMP_SUFFIX, needs_repair
 from qtsd.config import RecorderSection
-from qtsd.recording.writer import Recorder, remove_if_abandoned
+from qtsd.recording.writer import Recorder, remove_if_abandoned, sync_directory
 
 RETRY_S = 10.0  # after a write error, how long (run time) before a new file is tried
 COMPACT_WAIT_S = 30.0  # close() waits this long for the compaction of the last files
@@ -145,6 +145,8 @@ class RotatingRecorder:
         path = self.run_directory / f"qtsd-{utc_stamp(self._start_ns + int(round(t_s * 1e9)))}-{part:04d}.mcap"
         try:
             self.run_directory.mkdir(parents=True, exist_ok=True)
+            if self.config.fsync and part == 1:
+                sync_directory(self.directory)  # the run's directory, new in it, keeps its name after a power cut
             self._recorder = Recorder(
                 path, self._start_ns, self._metadata, fsync=self.config.fsync, detail=self.config.detail,
                 file_metadata={"run_start_utc": utc_stamp(self._start_ns), "part": str(part)},

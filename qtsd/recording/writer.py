@@ -357,6 +357,18 @@ def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
     return out, detail
 
 
+def sync_directory(directory: Path) -> None:
+    """fsync(2) ``directory``, so that a file just created, renamed or replaced in it keeps its name after a
+    power cut: the file's own fsync "does not necessarily ensure that the entry in the directory containing
+    the file has also reached disk; for that an explicit fsync() on a file descriptor for the directory is
+    also needed" (Linux's fsync(2), NOTES)."""
+    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 LOCK_WAIT_S = 0.05  # how long a lock is asked for again: a reader's check holds it for microseconds
 BUSY = "another qtsd is writing this log"
 
@@ -456,7 +468,7 @@ class Recorder:
     closes that chunk, writes it and flushes the file, so that what was
     written so far survives a SIGKILL of the process (the kernel keeps the
     page cache). With ``fsync`` it also survives a power cut, at the cost of
-    a disk write per commit. Between commits a chunk is also closed when it
+    a disk write per commit (and the directory is fsynced once the file is made). Between commits a chunk is also closed when it
     passes ``chunk_size_bytes``. A killed file has no footer and no summary:
     qtsd.recording.reader reads it to its last complete chunk. Memory does not grow
     with the chunks: their indexes are read back from the file as it is closed
@@ -475,6 +487,8 @@ class Recorder:
         # held until close: `qtsd repair`, the next run's repair and retention leave a file being written alone
         self._file = open_held(self.path)
         try:
+            if fsync:
+                sync_directory(self.path.parent)  # the new file's name too survives a power cut, once an hour
             self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
             keep_chunk_indexes_on_disk(self._writer, self._file)  # a chunk a cycle, and memory that does not grow
             self._writer.start(profile="", library=f"qtsd {__version__}")
