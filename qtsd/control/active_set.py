@@ -64,10 +64,12 @@ class ActiveSetQp:
         self._gap = np.zeros(self.A.shape[0])
         self.dual_steps = 0  # the last dual_solve's steps (a row joined or left), for the bench
 
-    def start(self, z_free: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """A new QP: its minimiser without constraints (-H^-1 c) and b. Returns each row's gap there, A z_free - b."""
+    def start(self, z_free: np.ndarray, b: np.ndarray | None = None, gap: np.ndarray | None = None) -> np.ndarray:
+        """A new QP: its minimiser without constraints (-H^-1 c) and b, or instead of b the rows' gaps at
+        z_free when the caller has them (mpc.py: an affine map of the cycle's inputs). Returns each row's
+        gap there, A z_free - b."""
         self._z_free = z_free
-        self._gap = self.A @ z_free - b
+        self._gap = self.A @ z_free - b if gap is None else gap
         return self._gap
 
     def certify(self, working: np.ndarray) -> Certified | None:

@@ -172,6 +172,7 @@ class MpcQp:
         self.checked_steps = [k + 1 for k in checked_steps(N, Nc)]
         self._limits(Gamma @ self.T)
         self._buffers()
+        self._affine()
         self._max_iter = max_iter
         # False: every QP with an active limit goes to PIQP (for tests and the bench's comparison)
         self.certify_guesses = True
@@ -215,8 +216,8 @@ class MpcQp:
         # rows: level lower, level upper (negated), move lower, move upper (negated), slacks >= 0
         A = np.vstack([G[:nr], -G[nr:], eye[:nu], -eye[:nu], eye[nu:]])
         self._active = ActiveSetQp(self.Hq, A, self._H_inv)
-        self._A_moves = np.ascontiguousarray(A[:2 * nr + 2 * nu, :nu])  # the moves' part, slacks at 0
         self._n_rows, self._n_level = A.shape[0], 2 * nr
+        self._n_moves_rows = 2 * nr + 2 * nu  # the level and flow rows: what the moves alone must meet
 
     def _buffers(self) -> None:
         """Preallocated vectors with views, filled by broadcasting: numpy's small-array overhead is a
@@ -225,7 +226,6 @@ class MpcQp:
         k = len(self.checked_steps)
         self._c = np.concatenate([np.zeros(nu), self._c_slack])
         self._b = np.zeros(self._n_rows)  # A z >= b; the slacks' rows stay 0
-        self._b_moves = self._b[:2 * nr + 2 * nu]
         self._level_lo = self._b[:nr].reshape(k, n)
         self._level_hi_neg = self._b[nr:2 * nr].reshape(k, n)
         self._flow_lo = self._b[2 * nr:2 * nr + nu].reshape(self.Nc, m)
@@ -239,6 +239,31 @@ class MpcQp:
         self._reduced_h_u = np.full(REDUCED_ROWS, np.inf)
         self._working_mask = np.zeros(self._n_rows, dtype=bool)
 
+    def _affine(self) -> None:
+        """The cycle's unconstrained plan and every row's gap there as one affine map of its inputs.
+
+        c and b (_vectors), so the unconstrained optimum v = -H^-1 c and A [v; 0] - b, are linear in
+        w = [dx0, x_target, u_target, u_prev] plus the limits: one product with a fixed matrix replaces
+        a dozen small products and subtractions each cycle (numpy's cost per call is most of a step)."""
+        n, m, nv, nr = 4, 2, 2 * self.Nc, self._n_level // 2
+        k, model = len(self.checked_steps), self.model
+        E, E_u, zero = np.tile(np.eye(n), (k, 1)), np.tile(np.eye(m), (self.Nc, 1)), np.zeros
+        # c's moves part and b's level and flow rows per unit of w (columns dx0, x_target, u_target, u_prev)
+        c_per_w = np.hstack([self._c_per_x0, zero((nv, n)), -self._c_per_e0, self._c_per_e0])
+        b_per_w = np.vstack([np.hstack([-self._PhiC, -E, zero((nr, 2 * m))]),
+                             np.hstack([self._PhiC, E, zero((nr, 2 * m))]),
+                             np.hstack([zero((nv, 2 * n)), -E_u, zero((nv, m))]),
+                             np.hstack([zero((nv, 2 * n)), E_u, zero((nv, m))]),
+                             zero((8, 2 * n + 2 * m))])
+        b_limits = np.concatenate([np.tile(model.x_min, k), -np.tile(model.x_max, k), np.tile(model.u_min, self.Nc),
+                                   -np.tile(model.u_max, self.Nc), zero(8)])
+        v_per_w = self._unconstrained_per_c @ c_per_w
+        self._plan_gap_per_w = np.vstack([self.T @ v_per_w, self._active.A[:, :nv] @ v_per_w - b_per_w])
+        self._plan_gap_limits = np.concatenate([zero(2 * self.N), -b_limits])  # [dU; A [v; 0] - b] = this @ w + that
+        self._w = zero(2 * n + 2 * m)  # the last solve's inputs, for the vectors of PIQP's paths
+        # the slacks at their own unconstrained optimum: what they add to every row's gap
+        self._gap_of_free_slacks = self._active.A[:, nv:] @ self._slack_free
+
     def reset(self) -> None:
         """New PIQP solvers, set up with neutral vectors; every cycle after it only updates.
 
@@ -250,6 +275,7 @@ class MpcQp:
         n, m = 4, 2
         self._last_active: np.ndarray | None = None
         self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
+        self._w[:], self._vectors_stale = 0.0, False
         p = self._piqp_vectors()
         self._solver = self._new_solver()
         self._solver.setup(np.asfortranarray(self.Hq), p.c, None, None, np.asfortranarray(self.G),
@@ -293,6 +319,10 @@ class MpcQp:
     def _piqp_vectors(self) -> QpProblem:
         """This cycle's bounds in PIQP's form (views of buffers: copy to keep)."""
         nr, nv = self._n_level // 2, 2 * self.Nc
+        if self._vectors_stale:  # the last solve found its plan from the affine map alone
+            w = self._w
+            self._vectors(w[:4], w[4:8], w[8:10], w[10:])
+            self._vectors_stale = False
         b = self._b
         self._h_l[:nr] = b[:nr]
         np.negative(b[nr:2 * nr], out=self._h_u[nr:])
@@ -317,17 +347,20 @@ class MpcQp:
         return self.last
 
     def _plan_moves(self, dx0, x_target, u_target, u_prev) -> QpSolution:
-        self._vectors(dx0, x_target, u_target, u_prev)
-        nv = 2 * self.Nc
-        v = self._unconstrained_per_c @ self._c[:nv]
+        w = self._w
+        w[:4], w[4:8], w[8:10], w[10:] = dx0, x_target, u_target, u_prev
+        self._vectors_stale = True  # c and b are filled only for PIQP's paths (_fill_vectors)
+        nv, nd = 2 * self.Nc, 2 * self.N
+        plan_gap = self._plan_gap_per_w @ w + self._plan_gap_limits
+        du, gap = plan_gap[:nd], plan_gap[nd:]
         # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
         # one on a limit too: the exact target puts the flows of an unreachable setpoint on their
         # limit to the last bit, and the steady moves there are 0 to rounding. NaN fails the test.
-        if all_true(self._A_moves @ v - self._b_moves > -ON_LIMIT):
+        if all_true(gap[:self._n_moves_rows] > -ON_LIMIT):
             self._last_active = None
             return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
-                              du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(self._c.shape[0] - nv))
-        gap = self._active.start(np.concatenate([v, self._slack_free]), self._b)
+                              du=du.reshape(self.N, 2), slack=np.zeros(8))
+        gap = self._active.start(np.concatenate([du[:nv], self._slack_free]), gap=gap + self._gap_of_free_slacks)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
             found, dual_steps = self._guess(self._first_guess(gap), tried), 0
