@@ -37,7 +37,7 @@ LIMIT_TOLERANCE = 1e-9
 # A multiplier above this (negative) still counts as >= 0 in the exact target's test: rounding, at
 # 1e-9 of the level-slack penalty that sets the multipliers' scale.
 MULTIPLIER_TOLERANCE = 1e-5
-KKT_KEPT = 32  # KKT systems (one per active set and stage) kept inverted; the plant meets a handful
+KKT_KEPT = 32  # KKT systems (one per active set) kept solved as affine maps; the plant meets a handful
 LEVEL_SLACK_PENALTY = 1e4  # per mm of steady-state level violation; dwarfs any tracking gradient
 GAVE_WAY_MM = 1e-3  # a controlled output whose target is further than this from its setpoint gave way
 OUTPUTS = ("h2", "h4")  # the controlled outputs, in the order of H
@@ -86,11 +86,15 @@ class TargetCalculator:
         self._Gm = np.asfortranarray(Gm)
         self._bounds = (np.concatenate([model.u_min, np.zeros(4)]), np.concatenate([model.u_max, np.full(4, np.inf)]))
         # Every constraint as a row of A z >= b over z = [u; s]: level lower, level upper (negated), flow
-        # lower, flow upper (negated), s >= 0. Only b's first 8 entries move with d.
+        # lower, flow upper (negated), s >= 0. Only b's first 8 entries move with d (b_per_q below).
         eye = np.eye(6)
         self._A = np.vstack([Gm[:4], -Gm[4:], eye[:2], -eye[:2], eye[2:]])
-        self._b = np.concatenate([np.zeros(8), model.u_min, -model.u_max, np.zeros(4)])
         self._stages: tuple
+        # c's flow part and b per unit of q = [d_hat; r] (the exact target's affine maps, _solved_by)
+        self._levels_per_d = self._steady_inv @ model.Bd + model.Cd  # g, the levels' steady part
+        self._b_per_q = np.zeros((16, model.n_disturbances + 2))
+        self._b_per_q[:4, :-2], self._b_per_q[4:8, :-2] = -self._levels_per_d, self._levels_per_d
+        self._b_limits = np.concatenate([model.x_min, -model.x_max, model.u_min, -model.u_max, np.zeros(4)])
         # c, h_l, h_u: the slack penalty and the one-sided rows' infinite bounds never change
         self._stage_vectors = (np.full(6, LEVEL_SLACK_PENALTY), np.full(8, -np.inf), np.full(8, np.inf))
         if self._first is None:
@@ -115,7 +119,7 @@ class TargetCalculator:
     def reset(self) -> None:
         """New PIQP solvers for the constrained target, set up with neutral vectors; no active set known."""
         self._working: list[np.ndarray | None] = [None] * len(self._stages)  # per stage, the last one
-        self._kkt_inverses: dict[tuple, np.ndarray] = {}
+        self._kkt_maps: dict[bytes, tuple] = {}  # per working set, its KKT point's affine map (_solved_by)
         self._solvers = []
         x_l, x_u = self._bounds
         zero_d = np.zeros(self.model.n_disturbances)
@@ -133,6 +137,12 @@ class TargetCalculator:
         re-linearisation): the rows are the same, and the limits that clipped the target still do."""
         if len(other._working) == len(self._working):
             self._working = list(other._working)
+            working = self._working[0]
+            if self._first is None and working is not None and working.size <= 6:
+                # solved now, between cycles, so the first step on this model finds it kept
+                affine = self._kkt_map(working)
+                if affine is not None:
+                    self._kkt_maps[working.tobytes()] = affine
 
     @property
     def per_disturbance(self) -> np.ndarray:
@@ -175,34 +185,7 @@ class TargetCalculator:
         m = self.model
         # variables: u (2), s (4); a tiny quadratic on s keeps the Hessian definite
         g = self._steady_inv @ (m.Bd @ d_hat)  # the states' part; the levels add C_d d
-        u = None
-        for stage, ((P, HGW, equality), solver) in enumerate(zip(self._stages, self._solvers)):
-            c, h_l, h_u = self._vectors(d_hat, r, HGW)
-            # the first output held at what the first stage reached: HG u = H x - H g
-            held = None if equality is None else np.array([self._HG[self._first] @ u])
-            self._b[:4], self._b[4:8] = h_l[:4], -h_u[4:]
-            # Without a priority, the last cycle's active set first. A priority's first stage weighs one
-            # output only: its flows are loose along the other (a 1e-9 curvature) and its KKT systems
-            # too ill-conditioned to beat PIQP; and PIQP's second stage, called only when a guess fails,
-            # was measured to fail on a degenerate equality (a random test's setpoint) that it solves
-            # when called every cycle (its answer depends on what it solved before: MpcQp.reset). So
-            # with a priority every stage stays PIQP's, as before.
-            loose = self._first is not None
-            z = None if loose else self._exact(stage, P, c, equality, held, self._working[stage])
-            if z is None and not loose and exact_levels is not None:  # e.g. the first clip after a setpoint step
-                z = self._exact(stage, P, c, equality, held, self._broken_by(exact_levels))
-            if z is None:  # the last cycle's active set does not hold: PIQP, then its active set exactly
-                if held is None:
-                    solver.update(c=c, h_l=h_l, h_u=h_u)
-                else:
-                    solver.update(c=c, h_l=h_l, h_u=h_u, b=held)
-                if solver.solve() != piqp.PIQP_SOLVED:
-                    u = None
-                    break
-                z = None if loose else self._exact(stage, P, c, equality, held, _active_rows(solver.result))
-                if z is None:
-                    z = solver.result.x  # PIQP's own point, to its tolerances
-            u = np.minimum(np.maximum(z[:2], m.u_min), m.u_max)  # np.clip's wrapper: 4 Python calls more
+        u = self._one_stage(d_hat, r, exact_levels) if self._first is None else self._lexicographic(d_hat, r)
         if u is None:
             # Cannot happen for a convex box-constrained problem, but never pass garbage on:
             # hold the flows of the exact target, clipped to the pump limits.
@@ -212,6 +195,38 @@ class TargetCalculator:
         gave_way = (OUTPUTS[:1] if miss[0] else ()) + (OUTPUTS[1:] if miss[1] else ())
         return Target(x=x, u=u, clipped=True, gave_way=gave_way)
 
+    def _one_stage(self, d_hat: np.ndarray, r: np.ndarray, exact_levels) -> np.ndarray | None:
+        """Without a priority: the flows of the exact optimum by the last clipped cycle's active set, else
+        by the limits (17)'s target breaks (e.g. the first clip after a setpoint step), else by PIQP's."""
+        q = np.concatenate([d_hat, r])
+        z = self._solved_by(q, self._working[0])
+        if z is None and exact_levels is not None:
+            z = self._solved_by(q, self._broken_by(exact_levels))
+        if z is None:
+            z = self._piqp_stage(d_hat, r, q)
+        m = self.model
+        return None if z is None else np.minimum(np.maximum(z[:2], m.u_min), m.u_max)  # np.clip's wrapper: 4 calls more
+
+    def _lexicographic(self, d_hat: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+        """With a priority, each stage by PIQP: the first output alone, then the other with the first held.
+
+        A priority's first stage weighs one output only: its flows are loose along the other (a 1e-9
+        curvature) and its KKT systems too ill-conditioned to beat PIQP; and PIQP's second stage, called
+        only when a guess fails, was measured to fail on a degenerate equality (a random test's setpoint)
+        that it solves when called every cycle (its answer depends on what it solved before:
+        MpcQp.reset). So with a priority every stage stays PIQP's."""
+        m, u = self.model, None
+        for (_, HGW, equality), solver in zip(self._stages, self._solvers):
+            c, h_l, h_u = self._vectors(d_hat, r, HGW)
+            if equality is None:
+                solver.update(c=c, h_l=h_l, h_u=h_u)
+            else:  # the first output held at what the first stage reached: HG u = H x - H g
+                solver.update(c=c, h_l=h_l, h_u=h_u, b=np.array([self._HG[self._first] @ u]))
+            if solver.solve() != piqp.PIQP_SOLVED:
+                return None
+            u = np.minimum(np.maximum(solver.result.x[:2], m.u_min), m.u_max)
+        return u
+
     def _broken_by(self, exact_levels: np.ndarray) -> np.ndarray:
         """A guess of the active set from (17)'s target ([levels; flows]): the limits it breaks held, and
         the slacks of the tanks whose level it leaves within limits at 0."""
@@ -220,35 +235,70 @@ class TargetCalculator:
         rows = np.concatenate([low[:4], high[:4], low[4:], high[4:], ~level])
         return rows.nonzero()[0]
 
-    def _exact(self, stage: int, P, c, equality, held, working) -> np.ndarray | None:
-        """The stage's exact optimum when ``working`` (rows of A z >= b held as equalities, with the
-        priority's equality) is its active set: the KKT system solved, then its multipliers >= 0 and
-        every row held tested (Nocedal & Wright, Numerical Optimization, 2nd ed., Theorem 16.4).
-        None when it is not; the active set is kept for the next cycle when it is."""
+    def _piqp_stage(self, d_hat: np.ndarray, r: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """The one stage by PIQP, then its active set solved exactly; PIQP's own point when that one is
+        not optimal; None when PIQP fails."""
+        P, HGW, _ = self._stages[0]
+        c, h_l, h_u = self._vectors(d_hat, r, HGW)
+        solver = self._solvers[0]
+        solver.update(c=c, h_l=h_l, h_u=h_u)
+        if solver.solve() != piqp.PIQP_SOLVED:
+            return None
+        z = self._solved_by(q, _active_rows(solver.result))
+        return solver.result.x if z is None else z  # PIQP's own point, to its tolerances
+
+    def _solved_by(self, q: np.ndarray, working) -> np.ndarray | None:
+        """The one stage's exact optimum when ``working`` (rows of A z >= b held as equalities) is its
+        active set: the KKT system solved, then its multipliers >= 0 and every row held tested (Nocedal
+        & Wright, Numerical Optimization, 2nd ed., Theorem 16.4). None when it is not; the active set is
+        kept for the next cycle when it is.
+
+        For a given working set the KKT point, its multipliers and every row's gap are affine in
+        q = [d_hat; r], so the system is solved once per working set (KKT_KEPT kept): a cycle then pays
+        one product and two tests."""
         if working is None or working.size > 6:
             return None
-        k, n_eq = working.size, 0 if equality is None else 1
-        key = (stage, working.tobytes())
-        K_inv = self._kkt_inverses.get(key)
-        if K_inv is None:
-            A_w = self._A[working] if equality is None else np.vstack([self._A[working], equality])
-            K = np.zeros((6 + k + n_eq, 6 + k + n_eq))
-            K[:6, :6], K[:6, 6:], K[6:, :6] = P, -A_w.T, A_w
-            try:
-                K_inv = np.linalg.inv(K)
-            except np.linalg.LinAlgError:  # rows dependent: not a usable active set
+        key = working.tobytes()
+        affine = self._kkt_maps.get(key)
+        if affine is None:
+            affine = self._kkt_map(working)
+            if affine is None:
                 return None
-            if len(self._kkt_inverses) >= KKT_KEPT:
-                self._kkt_inverses.clear()
-            self._kkt_inverses[key] = K_inv
-        rhs = np.concatenate([-c, self._b[working]] if held is None else [-c, self._b[working], held])
-        solution = K_inv @ rhs
-        z, lam = solution[:6], solution[6:6 + k]
-        if not (math.isfinite(solution.sum()) and (k == 0 or lam.min() >= -MULTIPLIER_TOLERANCE)
-                and (self._A @ z - self._b).min() >= -LIMIT_TOLERANCE):
+            if len(self._kkt_maps) >= KKT_KEPT:
+                self._kkt_maps.clear()
+            self._kkt_maps[key] = affine
+        per_q, at_zero, k = affine
+        solution = per_q @ q + at_zero  # [z (6); lam (k); A z - b (16 rows)]
+        if not (math.isfinite(solution.sum()) and (k == 0 or solution[6:6 + k].min() >= -MULTIPLIER_TOLERANCE)
+                and solution[6 + k:].min() >= -LIMIT_TOLERANCE):
             return None
-        self._working[stage] = working
-        return z
+        self._working[0] = working
+        return solution[:6]
+
+    def _kkt_map(self, working: np.ndarray):
+        """(per_q, at_zero, k): [z; lam; A z - b] = per_q @ q + at_zero for the working set's KKT point;
+        None when its rows are dependent (not a usable active set)."""
+        P, HGW, _ = self._stages[0]
+        k = working.size
+        A_w = self._A[working]
+        K = np.zeros((6 + k, 6 + k))
+        K[:6, :6], K[:6, 6:], K[6:, :6] = P, -A_w.T, A_w
+        try:
+            K_inv = np.linalg.inv(K)
+        except np.linalg.LinAlgError:
+            return None
+        # rhs = [-c; b_W]: c = [2 HGW (H g - r); rho] with g = levels_per_d d, b = b_per_q q + b_limits
+        n_q = self._b_per_q.shape[1]
+        rhs_per_q = np.zeros((6 + k, n_q))
+        rhs_per_q[:2, :-2] = -2 * HGW @ self.model.H @ self._levels_per_d
+        rhs_per_q[:2, -2:] = 2 * HGW
+        rhs_per_q[6:] = self._b_per_q[working]
+        rhs_at_zero = np.concatenate([-self._stage_vectors[0], self._b_limits[working]])
+        rhs_at_zero[:2] = 0.0
+        sol_per_q, sol_at_zero = K_inv @ rhs_per_q, K_inv @ rhs_at_zero
+        z_per_q, z_at_zero = sol_per_q[:6], sol_at_zero[:6]
+        return (np.vstack([sol_per_q, self._A @ z_per_q - self._b_per_q]),
+                np.concatenate([sol_at_zero, self._A @ z_at_zero - self._b_limits]), k)
 
 
 def _active_rows(result) -> np.ndarray:
