@@ -12,7 +12,9 @@ Without a priority, that problem's exact solution comes from an active set whose
 the optimality test: the last clipped cycle's (the limits that clip a target stay for many cycles,
 and across a re-linearisation), else the limits (17)'s target breaks (the first clip after a
 setpoint step), else PIQP's; PIQP's own point only when none passes. In `qtsd bench
---relinearise`, 156 of 158 clipped targets need no PIQP solve; each pays a 12 x 12 product instead.
+--relinearise`, 156 of 158 clipped targets need no PIQP solve. For one active set the KKT point,
+its multipliers and every row's gap are affine in [d_hat; r]: that map is solved once per active set
+and kept, so a clipped cycle pays one product and two tests.
 
 With a priority (``controller.target_priority``, e.g. h2 before h4) the
 constrained target is lexicographic: first the steady state that brings the
