@@ -95,6 +95,19 @@ class ActiveSetQp:
         return Certified(lam=lam, working=working, optimal=violated.size == 0 and released.size == 0,
                          violated=violated, released=released, gap=gap)
 
+    def affine_kkt(self, working: np.ndarray, z_free: np.ndarray, gap: np.ndarray):
+        """``working``'s KKT point, multipliers and rows' gaps as maps of the inputs, when z_free and the
+        gaps there are themselves maps (columns: one per input, the constant last). The same equations as
+        certify(), solved for every column at once: (z, lam, gap) as matrices, or None when the working
+        set's rows are dependent. Between cycles this pays for a cycle that then needs one product."""
+        S_w = self._S.take(working, axis=0)
+        _, lam, info = dposv(S_w.take(working, axis=1), -gap.take(working, axis=0), lower=True)
+        if info != 0:
+            return None
+        gap_w = gap + S_w.T @ lam
+        gap_w[working] = 0.0  # held: exactly, whatever the inputs
+        return z_free + self._AH_inv.take(working, axis=0).T @ lam, lam, gap_w
+
     def point(self, cert: Certified) -> np.ndarray:
         """z of a certified working set: z_free + H^-1 A_W' lam."""
         if cert.working.size == 0:

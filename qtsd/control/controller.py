@@ -256,7 +256,14 @@ class OffsetFreeMpc:
         With ``model.linearisation = "target"``: the last step's target against the operating
         point and, beyond the threshold, the design at the new point (2.4-4.0 ms median on the 2-core
         VM at load 4-9, 2026-12-21; a kept point 0.35-0.59 ms: docs/model.md) and the bumpless switch
-        to it. The runner calls it after each cycle; step() and coast() call it first, so it runs once whoever calls it."""
+        to it. The runner calls it after each cycle; step() and coast() call it first, so it runs once whoever calls it.
+        Last, the QP keeps its last active set's solution as a map of the next cycle's inputs (MpcQp.prepare)."""
+        switched = self._owed_work()
+        self.qp.prepare()
+        return switched
+
+    def _owed_work(self) -> bool:
+        """between_cycles' adaptation and re-linearisation; True when it switched models."""
         if self._split is not None:
             self._fit_owed()
         switched = self._adopt_owed()

@@ -49,6 +49,7 @@ slots, its G and bounds updated (an unused slot is the row 0 >= -1).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +68,8 @@ GUESSES = 4  # active sets tried before PIQP: measured on Table II, every constr
 REDUCED_ROWS = 16  # level-limit rows of the reduced QP in PIQP (more: the full QP)
 REDUCED_ROUNDS = 3  # reduced solves before the full QP
 ON_LIMIT = 1e-12  # mm, ml/s: a move or level this close to its limit's wrong side is on it (rounding)
+KEPT_MAPS = 4  # active sets whose KKT point is kept as a map of the inputs (prepare), about 20 kB each
+_SUM = np.add.reduce  # the ufunc's own method: ndarray.sum() goes through a Python wrapper first
 
 
 @dataclass(frozen=True)
@@ -90,6 +93,7 @@ class QpSolution:
     piqp_solves: int = 0  # PIQP calls this cycle (reduced and full)
     guesses: int = 0  # active sets certified or refused before the answer (UNCONSTRAINED: 0)
     dual_steps: int = 0  # steps of the dual active-set method after the guesses (0: not needed)
+    kept_map: bool = False  # ACTIVE_SET by the last active set's map, kept between cycles (MpcQp.prepare)
 
 
 @dataclass(frozen=True)
@@ -258,11 +262,18 @@ class MpcQp:
         b_limits = np.concatenate([np.tile(model.x_min, k), -np.tile(model.x_max, k), np.tile(model.u_min, self.Nc),
                                    -np.tile(model.u_max, self.Nc), zero(8)])
         v_per_w = self._unconstrained_per_c @ c_per_w
-        self._plan_gap_per_w = np.vstack([self.T @ v_per_w, self._active.A[:, :nv] @ v_per_w - b_per_w])
-        self._plan_gap_limits = np.concatenate([zero(2 * self.N), -b_limits])  # [dU; A [v; 0] - b] = this @ w + that
-        self._w = zero(2 * n + 2 * m)  # the last solve's inputs, for the vectors of PIQP's paths
+        # [dU; A [v; 0] - b] = plan_gap @ [w; 1]: the limits in the last column
+        self._plan_gap = np.vstack([np.hstack([self.T @ v_per_w, zero((2 * self.N, 1))]),
+                                    np.hstack([self._active.A[:, :nv] @ v_per_w - b_per_w, -b_limits[:, None]])])
+        self._w = np.concatenate([zero(2 * n + 2 * m), [1.0]])  # [w; 1] of the last solve (PIQP's paths read it)
         # the slacks at their own unconstrained optimum: what they add to every row's gap
         self._gap_of_free_slacks = self._active.A[:, nv:] @ self._slack_free
+        # z_free = [v; the slacks' optimum] and A z_free - b as maps of [w; 1], for the kept active sets
+        self._z_free_map = zero((nv + 8, 2 * n + 2 * m + 1))
+        self._z_free_map[:nv, :-1], self._z_free_map[nv:, -1] = v_per_w, self._slack_free
+        self._gap_free_map = self._plan_gap[2 * self.N:].copy()
+        self._gap_free_map[:, -1] += self._gap_of_free_slacks
+        self._kept: dict[bytes, np.ndarray] = {}  # per active set: [dU; s; lam; A z - b] = this @ [w; 1] (prepare)
 
     def reset(self) -> None:
         """New PIQP solvers, set up with neutral vectors; every cycle after it only updates.
@@ -275,7 +286,8 @@ class MpcQp:
         n, m = 4, 2
         self._last_active: np.ndarray | None = None
         self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
-        self._w[:], self._vectors_stale = 0.0, False
+        self._w[:-1], self._vectors_stale = 0.0, False
+        self._kept.clear()  # the maps give the same plan to rounding, but a replay from here must give the same bits
         p = self._piqp_vectors()
         self._solver = self._new_solver()
         self._solver.setup(np.asfortranarray(self.Hq), p.c, None, None, np.asfortranarray(self.G),
@@ -321,7 +333,7 @@ class MpcQp:
         nr, nv = self._n_level // 2, 2 * self.Nc
         if self._vectors_stale:  # the last solve found its plan from the affine map alone
             w = self._w
-            self._vectors(w[:4], w[4:8], w[8:10], w[10:])
+            self._vectors(w[:4], w[4:8], w[8:10], w[10:12])
             self._vectors_stale = False
         b = self._b
         self._h_l[:nr] = b[:nr]
@@ -346,12 +358,45 @@ class MpcQp:
         self.last = self._plan_moves(dx0, x_target, u_target, u_prev)
         return self.last
 
+    def prepare(self) -> None:
+        """Between cycles: the last active set's KKT point as a map of the next cycle's inputs, so a cycle
+        whose active set is the last one's (a limit held for many cycles, the first cycle after a
+        re-linearisation) pays one product and one test. KEPT_MAPS kept; reset() drops them."""
+        working = self._last_active
+        if working is None or not self.certify_guesses:
+            return
+        key = working.tobytes()
+        if key in self._kept:
+            return
+        solved = self._active.affine_kkt(working, self._z_free_map, self._gap_free_map)
+        if solved is None:
+            return
+        z, lam, gap = solved
+        if len(self._kept) >= KEPT_MAPS:
+            self._kept.clear()
+        self._kept[key] = np.vstack([self.T @ z[:2 * self.Nc], z[2 * self.Nc:], lam, gap])
+
+    def _kept_solution(self, w: np.ndarray) -> QpSolution | None:
+        """The plan by the last active set's kept map (prepare), when its KKT point passes the optimality
+        test (multipliers and every row's gap >= -CERTIFY_TOL, as certify()'s): the QP's solution."""
+        kept = self._kept.get(self._last_active.tobytes()) if self._last_active is not None else None
+        if kept is None:
+            return None
+        out, nd = kept @ w, 2 * self.N
+        if not (math.isfinite(_SUM(out)) and all_true(out[nd + 8:] >= -CERTIFY_TOL)):
+            return None
+        return QpSolution(status=ACTIVE_SET, solved=True, iterations=0, solve_time_s=0.0, du=out[:nd].reshape(self.N, 2),
+                          slack=out[nd:nd + 8], guesses=1, kept_map=True)
+
     def _plan_moves(self, dx0, x_target, u_target, u_prev) -> QpSolution:
         w = self._w
-        w[:4], w[4:8], w[8:10], w[10:] = dx0, x_target, u_target, u_prev
-        self._vectors_stale = True  # c and b are filled only for PIQP's paths (_fill_vectors)
+        w[:4], w[4:8], w[8:10], w[10:12] = dx0, x_target, u_target, u_prev
+        self._vectors_stale = True  # c and b are filled only for PIQP's paths (_piqp_vectors)
+        kept = self._kept_solution(w)
+        if kept is not None:
+            return kept
         nv, nd = 2 * self.Nc, 2 * self.N
-        plan_gap = self._plan_gap_per_w @ w + self._plan_gap_limits
+        plan_gap = self._plan_gap @ w
         du, gap = plan_gap[:nd], plan_gap[nd:]
         # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
         # one on a limit too: the exact target puts the flows of an unreachable setpoint on their
