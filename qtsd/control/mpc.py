@@ -64,7 +64,7 @@ UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP w
 ACTIVE_SET = "ACTIVE_SET"  # qp_status when a guessed active set was certified optimal without PIQP
 PIQP_SOLVED = "PIQP_SOLVED"  # PIQP's own status name
 SOLVED_STATUSES = (PIQP_SOLVED, UNCONSTRAINED, ACTIVE_SET)  # a plan of this cycle's QP came back
-GUESSES = 4  # active sets tried before PIQP: measured on Table II, every constrained cycle certified in <= 4
+GUESSES = 5  # active sets tried before the dual method: on --relinearise, 5 leave it 1 of 2,000 cycles (4: 5)
 REDUCED_ROWS = 16  # level-limit rows of the reduced QP in PIQP (more: the full QP)
 REDUCED_ROUNDS = 3  # reduced solves before the full QP
 ON_LIMIT = 1e-12  # mm, ml/s: a move or level this close to its limit's wrong side is on it (rounding)
@@ -457,7 +457,12 @@ class MpcQp:
                 self._last_active = working
                 return cert
             mask[cert.released] = False
-            mask[cert.violated] = True
+            # Flow bounds before level rows: the active sets met are nearly all flow bounds (and the slacks),
+            # while a point short of its bounds breaks a flood of level rows that its bounds would meet
+            # (measured on --relinearise: fewer guesses and dual steps). The level rows come when no bound is broken.
+            violated = cert.violated
+            bounds = violated[violated >= self._n_level]
+            mask[bounds if bounds.size else violated] = True
         tried.append(mask.nonzero()[0])  # the last set held and the rows its point broke
         return None
 

@@ -39,6 +39,7 @@ LIMIT_TOLERANCE = 1e-9
 # A multiplier above this (negative) still counts as >= 0 in the exact target's test: rounding, at
 # 1e-9 of the level-slack penalty that sets the multipliers' scale.
 MULTIPLIER_TOLERANCE = 1e-5
+TARGET_GUESSES = 4  # active sets tried before PIQP (--relinearise: every clipped target found in <= 3)
 KKT_KEPT = 32  # KKT systems (one per active set) kept solved as affine maps; the plant meets a handful
 LEVEL_SLACK_PENALTY = 1e4  # per mm of steady-state level violation; dwarfs any tracking gradient
 GAVE_WAY_MM = 1e-3  # a controlled output whose target is further than this from its setpoint gave way
@@ -108,6 +109,16 @@ class TargetCalculator:
             held = np.zeros((1, 6))
             held[0, :2] = HG[self._first]
             self._stages = (self._stage(alone), self._stage(other, held))
+        self._kkt_maps: dict[bytes, tuple] = {}  # per working set, its KKT point's affine map (_solved_by)
+        if self._first is None:
+            # The clipped targets met are nearly all a flow on its limit with every level inside (all slacks
+            # 0): those 9 active sets are solved now, at the design, not in the first cycle that needs one.
+            for lower_or_upper_0 in ((), (8,), (10,)):
+                for lower_or_upper_1 in ((), (9,), (11,)):
+                    working = np.array(lower_or_upper_0 + lower_or_upper_1 + (12, 13, 14, 15))
+                    affine = self._kkt_map(working)
+                    if affine is not None:
+                        self._kkt_maps[working.tobytes()] = affine
         self.reset()
 
     def _stage(self, weight: np.ndarray, equality: np.ndarray | None = None):
@@ -121,7 +132,8 @@ class TargetCalculator:
     def reset(self) -> None:
         """New PIQP solvers for the constrained target, set up with neutral vectors; no active set known."""
         self._working: list[np.ndarray | None] = [None] * len(self._stages)  # per stage, the last one
-        self._kkt_maps: dict[bytes, tuple] = {}  # per working set, its KKT point's affine map (_solved_by)
+        # the kept KKT maps stay: a map is the same whenever it is solved, so the target's bits do not
+        # depend on which were kept
         self._solvers = []
         x_l, x_u = self._bounds
         zero_d = np.zeros(self.model.n_disturbances)
@@ -198,12 +210,20 @@ class TargetCalculator:
         return Target(x=x, u=u, clipped=True, gave_way=gave_way)
 
     def _one_stage(self, d_hat: np.ndarray, r: np.ndarray, exact_levels) -> np.ndarray | None:
-        """Without a priority: the flows of the exact optimum by the last clipped cycle's active set, else
-        by the limits (17)'s target breaks (e.g. the first clip after a setpoint step), else by PIQP's."""
+        """Without a priority: the flows of the exact optimum by an active set, starting from the last
+        clipped cycle's, then from the limits (17)'s target breaks (e.g. the first clip after a setpoint
+        step), each corrected by the rows its point breaks and its negative multipliers (TARGET_GUESSES
+        in all), else by PIQP's."""
         q = np.concatenate([d_hat, r])
-        z = self._solved_by(q, self._working[0])
-        if z is None and exact_levels is not None:
-            z = self._solved_by(q, self._broken_by(exact_levels))
+        z, tries, working = None, 0, self._working[0]
+        for start in range(2):
+            if start == 1:  # the last cycle's did not lead to it
+                working = None if exact_levels is None else self._broken_by(exact_levels)
+            while z is None and working is not None and tries < TARGET_GUESSES:
+                tries += 1
+                z, working = self._solved_by(q, working)
+            if z is not None:
+                break
         if z is None:
             z = self._piqp_stage(d_hat, r, q)
         m = self.model
@@ -246,36 +266,49 @@ class TargetCalculator:
         solver.update(c=c, h_l=h_l, h_u=h_u)
         if solver.solve() != piqp.PIQP_SOLVED:
             return None
-        z = self._solved_by(q, _active_rows(solver.result))
+        z, _ = self._solved_by(q, _active_rows(solver.result))
         return solver.result.x if z is None else z  # PIQP's own point, to its tolerances
 
-    def _solved_by(self, q: np.ndarray, working) -> np.ndarray | None:
-        """The one stage's exact optimum when ``working`` (rows of A z >= b held as equalities) is its
-        active set: the KKT system solved, then its multipliers >= 0 and every row held tested (Nocedal
-        & Wright, Numerical Optimization, 2nd ed., Theorem 16.4). None when it is not; the active set is
-        kept for the next cycle when it is.
+    def _solved_by(self, q: np.ndarray, working) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(z, None): the one stage's exact optimum, when ``working`` (rows of A z >= b held as equalities)
+        is its active set: the KKT system solved, then its multipliers >= 0 and every row held tested
+        (Nocedal & Wright, Numerical Optimization, 2nd ed., Theorem 16.4); the active set is kept for the
+        next cycle. Else (None, the next working set to try: less the rows with a negative multiplier,
+        with the rows the point breaks), or (None, None) when there is none.
 
         For a given working set the KKT point, its multipliers and every row's gap are affine in
         q = [d_hat; r], so the system is solved once per working set (KKT_KEPT kept): a cycle then pays
         one product and two tests."""
-        if working is None or working.size > 6:
-            return None
+        if working.size > 6:
+            return None, None
         key = working.tobytes()
         affine = self._kkt_maps.get(key)
         if affine is None:
             affine = self._kkt_map(working)
             if affine is None:
-                return None
+                return None, None
             if len(self._kkt_maps) >= KKT_KEPT:
                 self._kkt_maps.clear()
             self._kkt_maps[key] = affine
         per_q, at_zero, k = affine
         solution = per_q @ q + at_zero  # [z (6); lam (k); A z - b (16 rows)]
-        if not (math.isfinite(solution.sum()) and (k == 0 or solution[6:6 + k].min() >= -MULTIPLIER_TOLERANCE)
-                and solution[6 + k:].min() >= -LIMIT_TOLERANCE):
-            return None
-        self._working[0] = working
-        return solution[:6]
+        if not math.isfinite(solution.sum()):
+            return None, None
+        lam, gap = solution[6:6 + k], solution[6 + k:]
+        if (k == 0 or lam.min() >= -MULTIPLIER_TOLERANCE) and gap.min() >= -LIMIT_TOLERANCE:
+            self._working[0] = working
+            return solution[:6], None
+        mask = np.zeros(16, dtype=bool)
+        mask[working[lam >= -MULTIPLIER_TOLERANCE]] = True
+        broken = gap < -LIMIT_TOLERANCE
+        # flow bounds (rows 8-11) before level rows, as in MpcQp._guess: a flow past its limit breaks
+        # level rows that the flow on its limit meets
+        if broken[8:12].any():
+            mask[8:12] |= broken[8:12]
+        else:
+            mask |= broken
+        following = mask.nonzero()[0]
+        return None, (None if np.array_equal(following, working) else following)
 
     def _kkt_map(self, working: np.ndarray):
         """(per_q, at_zero, k): [z; lam; A z - b] = per_q @ q + at_zero for the working set's KKT point;

@@ -21,7 +21,7 @@ import piqp
 import pytest
 
 from qtsd.config import parse_config
-from qtsd.control import OffsetFreeMpc
+from qtsd.control import OffsetFreeMpc, mpc
 from qtsd.control.mpc import ACTIVE_SET, PIQP_SOLVED, UNCONSTRAINED
 from qtsd.plant.physics import integrate
 from qtsd.scenario import DEFAULT_SCENARIO, load_scenario
@@ -127,10 +127,12 @@ def _scenarios():
 
 
 def _count(seen: dict, sol) -> None:
-    """The paths seen: each status, and "dual" for the ACTIVE_SET answers the dual active-set method found."""
+    """The paths seen: each status, "dual" for the ACTIVE_SET answers the dual active-set method found,
+    "kept" for those the last active set's map (kept between cycles) gave."""
     assert sol.status in seen, sol.status
     seen[sol.status] += 1
     seen["dual"] += sol.dual_steps > 0
+    seen["kept"] = seen.get("kept", 0) + sol.kept_map
 
 
 def _check_loops(models, linearisations, cycles):
@@ -147,12 +149,12 @@ def _check_loops(models, linearisations, cycles):
 def test_closed_loop_plans_are_the_full_qps_solution_for_each_disturbance_model():
     # 80 cycles of each scenario from its start: the first setpoint steps, the pumps on their limits
     seen = _check_loops(MODELS, ("fixed",), 80)
-    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET], seen
+    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["kept"], seen
 
 
 def test_closed_loop_plans_are_the_full_qps_solution_with_successive_linearisation():
     seen = _check_loops(("state",), ("target",), 160)
-    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET], seen
+    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["kept"], seen
 
 
 @pytest.mark.slow
@@ -194,16 +196,24 @@ def _check_relinearising(cycles: int):
 
 
 def test_relinearising_cycles_plans_are_the_full_qps_solution_without_piqp():
-    # 750 cycles: 15 setpoint steps, the re-linearisations after them, and (at cycle 700) the guesses
-    # going round, where PIQP was called before the dual active-set method
-    dual, relinearised = _check_relinearising(750)
-    assert dual >= 1 and relinearised >= 15, (dual, relinearised)
+    # 750 cycles: 15 setpoint steps and the re-linearisations after them, where PIQP was called
+    # before the dual active-set method
+    _, relinearised = _check_relinearising(750)
+    assert relinearised >= 15, relinearised
+
+
+def test_with_one_guess_the_dual_method_ends_the_relinearising_cycles_at_the_full_qps_solution(monkeypatch):
+    # The guesses (flow bounds first) now find the active set of all but one of the bench's 2,000 cycles;
+    # with a single guess the dual active-set method walks from it on the same cycles' QPs.
+    monkeypatch.setattr(mpc, "GUESSES", 1)
+    dual, relinearised = _check_relinearising(300)
+    assert dual >= 5 and relinearised >= 5, (dual, relinearised)
 
 
 @pytest.mark.slow
 def test_the_relinearise_benchs_2000_cycles_plans_are_the_full_qps_solution_without_piqp():
     dual, relinearised = _check_relinearising(2000)
-    assert dual >= 10 and relinearised >= 50, (dual, relinearised)
+    assert dual >= 1 and relinearised >= 50, (dual, relinearised)
 
 
 def random_states(ctl, count: int, seed: int):
