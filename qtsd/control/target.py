@@ -201,8 +201,11 @@ class TargetCalculator:
         g = self._steady_inv @ (m.Bd @ d_hat)  # the states' part; the levels add C_d d
         u = self._one_stage(d_hat, r, exact_levels) if self._first is None else self._lexicographic(d_hat, r)
         if u is None:
-            # Cannot happen for a convex box-constrained problem, but never pass garbage on:
-            # hold the flows of the exact target, clipped to the pump limits.
+            # PIQP failed a stage: the problem always has a solution, but the solver can stop short of it
+            # (its iteration limit; a priority's second stage, whose equality can be degenerate, was
+            # measured to in a random case). Never pass garbage on: hold the flows of the exact target,
+            # clipped to the pump limits, which can be far from the constrained optimum (4.5 ml/s in
+            # that case) but are within the limits and finite.
             u = np.clip(self.exact(d_hat, r)[1], m.u_min, m.u_max)
         x = self._G @ u + g
         miss = np.abs(m.H @ (x + m.Cd @ d_hat) - r) > GAVE_WAY_MM  # on the levels, C_d d included
