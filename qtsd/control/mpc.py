@@ -181,6 +181,7 @@ class MpcQp:
         # False: every QP with an active limit goes to PIQP (for tests and the bench's comparison)
         self.certify_guesses = True
         self.last: QpSolution | None = None  # the last solve()'s answer
+        self._kept_refusal: Certified | None = None  # the last active set's kept map refused this cycle
         self.reset()
 
     def _cost(self, Gamma: np.ndarray, P: np.ndarray) -> None:
@@ -379,11 +380,19 @@ class MpcQp:
     def _kept_solution(self, w: np.ndarray) -> QpSolution | None:
         """The plan by the last active set's kept map (prepare), when its KKT point passes the optimality
         test (multipliers and every row's gap >= -CERTIFY_TOL, as certify()'s): the QP's solution."""
-        kept = self._kept.get(self._last_active.tobytes()) if self._last_active is not None else None
+        self._kept_refusal = None
+        working = self._last_active
+        kept = self._kept.get(working.tobytes()) if working is not None else None
         if kept is None:
             return None
         out, nd = kept @ w, 2 * self.N
-        if not (math.isfinite(_SUM(out)) and all_true(out[nd + 8:] >= -CERTIFY_TOL)):
+        if not math.isfinite(_SUM(out)):
+            return None
+        if not all_true(out[nd + 8:] >= -CERTIFY_TOL):  # certify()'s refusal of it, for the first guess
+            lam, gap = out[nd + 8:nd + 8 + working.size], out[nd + 8 + working.size:]
+            self._kept_refusal = Certified(lam=lam, working=working, optimal=False,
+                                           violated=(gap < -CERTIFY_TOL).nonzero()[0],
+                                           released=working[lam < -CERTIFY_TOL], gap=gap)
             return None
         return QpSolution(status=ACTIVE_SET, solved=True, iterations=0, solve_time_s=0.0, du=out[:nd].reshape(self.N, 2),
                           slack=out[nd:nd + 8], guesses=1, kept_map=True)
@@ -392,7 +401,7 @@ class MpcQp:
         w = self._w
         w[:4], w[4:8], w[8:10], w[10:12] = dx0, x_target, u_target, u_prev
         self._vectors_stale = True  # c and b are filled only for PIQP's paths (_piqp_vectors)
-        kept = self._kept_solution(w)
+        kept = self._kept_solution(w) if self.certify_guesses else None
         if kept is not None:
             return kept
         nv, nd = 2 * self.Nc, 2 * self.N
@@ -408,7 +417,7 @@ class MpcQp:
         gap = self._active.start(np.concatenate([du[:nv], self._slack_free]), gap=gap + self._gap_of_free_slacks)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
-            found, dual_steps = self._guess(self._first_guess(gap), tried), 0
+            found, dual_steps = self._guess(self._first_guess(gap), tried, self._kept_refusal), 0
             if found is None:  # the guesses went round: the dual active-set method from the last one usable
                 found = self._active.dual_solve(self._usable)
                 dual_steps = self._active.dual_steps
@@ -438,10 +447,10 @@ class MpcQp:
         nl = self._n_level
         return nl + (gap[nl:] < 0.0).nonzero()[0]
 
-    def _guess(self, start: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
+    def _guess(self, start: np.ndarray, tried: list[np.ndarray], refused: Certified | None = None) -> Certified | None:
         """The working set ``start``, corrected by adding the rows its point breaks and releasing those
         with a negative multiplier, GUESSES times. ``tried`` gets each working set certified or refused,
-        then the next one it would have tried."""
+        then the next one it would have tried. ``refused``: start's own refusal, when its kept map made it."""
         mask = self._working_mask
         mask[:] = False
         mask[start] = True
@@ -449,7 +458,7 @@ class MpcQp:
         for _ in range(GUESSES):
             working = mask.nonzero()[0]  # sorted: the same set gives the same bits (np.flatnonzero: 8 Python calls)
             tried.append(working)
-            cert = self._active.certify(working)
+            cert, refused = (refused, None) if refused is not None else (self._active.certify(working), None)
             if cert is None:
                 return None
             self._usable = cert
