@@ -9,7 +9,7 @@ Proposition 1, Proposition 4) are done here, when the model is built.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -44,10 +44,13 @@ class LinearModel:
     disturbance_model: str = "state"
     # The levels the observer corrects with: all four when n_d = 4, h2 and h4 when n_d = 2 (n_d = p).
     observed: tuple[int, ...] = (0, 1, 2, 3)
+    _controlled_levels_m: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.Cd is None:
             object.__setattr__(self, "Cd", np.zeros((4, self.Bd.shape[1])))
+        # h2 and h4 of h0, for r_from_setpoint every cycle (a list index costs ~3 us a call)
+        object.__setattr__(self, "_controlled_levels_m", self.operating_levels_m[list(CONTROLLED)])
 
     def x_from_levels(self, levels_m) -> np.ndarray:
         """Levels (m) as the scaled deviation from h0 (mm)."""
@@ -67,7 +70,7 @@ class LinearModel:
 
     def r_from_setpoint(self, setpoint_m) -> np.ndarray:
         """The (h2, h4) setpoint (m) as the scaled deviation r of (17) (mm)."""
-        return (np.asarray(setpoint_m, dtype=float) - self.operating_levels_m[list(CONTROLLED)]) * LEVEL_SCALE
+        return (np.asarray(setpoint_m, dtype=float) - self._controlled_levels_m) * LEVEL_SCALE
 
     @property
     def n_disturbances(self) -> int:
