@@ -382,7 +382,9 @@ class MpcQp:
         test (multipliers and every row's gap >= -CERTIFY_TOL, as certify()'s): the QP's solution."""
         self._kept_refusal = None
         working = self._last_active
-        kept = self._kept.get(working.tobytes()) if working is not None else None
+        if working is None:
+            return None
+        kept = self._kept.get(working.tobytes())
         if kept is None:
             return None
         out, nd = kept @ w, 2 * self.N

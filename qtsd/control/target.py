@@ -111,15 +111,18 @@ class TargetCalculator:
             self._stages = (self._stage(alone), self._stage(other, held))
         self._kkt_maps: dict[bytes, tuple] = {}  # per working set, its KKT point's affine map (_solved_by)
         if self._first is None:
-            # The clipped targets met are nearly all a flow on its limit with every level inside (all slacks
-            # 0): those 9 active sets are solved now, at the design, not in the first cycle that needs one.
-            for lower_or_upper_0 in ((), (8,), (10,)):
-                for lower_or_upper_1 in ((), (9,), (11,)):
-                    working = np.array(lower_or_upper_0 + lower_or_upper_1 + (12, 13, 14, 15))
-                    affine = self._kkt_map(working)
-                    if affine is not None:
-                        self._kkt_maps[working.tobytes()] = affine
+            self._solve_flow_bound_sets()
         self.reset()
+
+    def _solve_flow_bound_sets(self) -> None:
+        """The clipped targets met are nearly all a flow on its limit with every level inside (all slacks
+        0): those 9 active sets are solved now, at the design, not in the first cycle that needs one."""
+        for lower_or_upper_0 in ((), (8,), (10,)):
+            for lower_or_upper_1 in ((), (9,), (11,)):
+                working = np.array(lower_or_upper_0 + lower_or_upper_1 + (12, 13, 14, 15))
+                affine = self._kkt_map(working)
+                if affine is not None:
+                    self._kkt_maps[working.tobytes()] = affine
 
     def _stage(self, weight: np.ndarray, equality: np.ndarray | None = None):
         """One least-squares problem over [u; s]: its P, the linear term per (H g - r), and an equality row."""
