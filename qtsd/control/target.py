@@ -44,6 +44,7 @@ KKT_KEPT = 32  # KKT systems (one per active set) kept solved as affine maps; th
 LEVEL_SLACK_PENALTY = 1e4  # per mm of steady-state level violation; dwarfs any tracking gradient
 GAVE_WAY_MM = 1e-3  # a controlled output whose target is further than this from its setpoint gave way
 OUTPUTS = ("h2", "h4")  # the controlled outputs, in the order of H
+_ONE = np.ones(1)  # the last entry of [d_hat; r; 1], the affine maps' constant column
 
 
 @dataclass(frozen=True)
@@ -220,7 +221,7 @@ class TargetCalculator:
         clipped cycle's, then from the limits (17)'s target breaks (e.g. the first clip after a setpoint
         step), each corrected by the rows its point breaks and its negative multipliers (TARGET_GUESSES
         in all), else by PIQP's."""
-        q = np.concatenate([d_hat, r])
+        q = np.concatenate([d_hat, r, _ONE])  # [q; 1]
         z, tries, working = None, 0, self._working[0]
         for start in range(2):
             if start == 1:  # the last cycle's did not lead to it
@@ -283,8 +284,8 @@ class TargetCalculator:
         with the rows the point breaks), or (None, None) when there is none.
 
         For a given working set the KKT point, its multipliers and every row's gap are affine in
-        q = [d_hat; r], so the system is solved once per working set (KKT_KEPT kept): a cycle then pays
-        one product and two tests."""
+        [d_hat; r] (``q`` is [d_hat; r; 1]), so the system is solved once per working set (KKT_KEPT
+        kept): a cycle pays one product and two tests."""
         if working.size > 6:
             return None, None
         key = working.tobytes()
@@ -296,8 +297,8 @@ class TargetCalculator:
             if len(self._kkt_maps) >= KKT_KEPT:
                 self._kkt_maps.clear()
             self._kkt_maps[key] = affine
-        per_q, at_zero, k = affine
-        solution = per_q @ q + at_zero  # [z (6); lam (k); A z - b (16 rows)]
+        per_q1, k = affine
+        solution = per_q1 @ q  # [z (6); lam (k); A z - b (16 rows)]
         if not math.isfinite(solution.sum()):
             return None, None
         lam, gap = solution[6:6 + k], solution[6 + k:]
@@ -317,29 +318,27 @@ class TargetCalculator:
         return None, (None if np.array_equal(following, working) else following)
 
     def _kkt_map(self, working: np.ndarray):
-        """(per_q, at_zero, k): [z; lam; A z - b] = per_q @ q + at_zero for the working set's KKT point;
-        None when its rows are dependent (not a usable active set)."""
+        """(per_q1, k): [z; lam; A z - b] = per_q1 @ [q; 1] for the working set's KKT point; None when its
+        rows are dependent (not a usable active set)."""
         P, HGW, _ = self._stages[0]
         k = working.size
         A_w = self._A[working]
         K = np.zeros((6 + k, 6 + k))
         K[:6, :6], K[:6, 6:], K[6:, :6] = P, -A_w.T, A_w
-        try:
-            K_inv = np.linalg.inv(K)
-        except np.linalg.LinAlgError:
-            return None
-        # rhs = [-c; b_W]: c = [2 HGW (H g - r); rho] with g = levels_per_d d, b = b_per_q q + b_limits
+        # rhs = [-c; b_W] per unit of [q; 1]: c = [2 HGW (H g - r); rho] with g = levels_per_d d,
+        # b = b_per_q q + b_limits
         n_q = self._b_per_q.shape[1]
-        rhs_per_q = np.zeros((6 + k, n_q))
-        rhs_per_q[:2, :-2] = -2 * HGW @ self.model.H @ self._levels_per_d
-        rhs_per_q[:2, -2:] = 2 * HGW
-        rhs_per_q[6:] = self._b_per_q[working]
-        rhs_at_zero = np.concatenate([-self._stage_vectors[0], self._b_limits[working]])
-        rhs_at_zero[:2] = 0.0
-        sol_per_q, sol_at_zero = K_inv @ rhs_per_q, K_inv @ rhs_at_zero
-        z_per_q, z_at_zero = sol_per_q[:6], sol_at_zero[:6]
-        return (np.vstack([sol_per_q, self._A @ z_per_q - self._b_per_q]),
-                np.concatenate([sol_at_zero, self._A @ z_at_zero - self._b_limits]), k)
+        rhs = np.zeros((6 + k, n_q + 1))
+        rhs[:2, :-3] = -2 * HGW @ self.model.H @ self._levels_per_d
+        rhs[:2, -3:-1] = 2 * HGW
+        rhs[2:6, -1] = -self._stage_vectors[0][2:]
+        rhs[6:, :-1], rhs[6:, -1] = self._b_per_q[working], self._b_limits[working]
+        try:
+            solution = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:  # rows dependent
+            return None
+        b = np.column_stack([self._b_per_q, self._b_limits])
+        return np.vstack([solution, self._A @ solution[:6] - b]), k
 
 
 def _active_rows(result) -> np.ndarray:
