@@ -444,23 +444,27 @@ class OffsetFreeMpc:
         # A solved plan meets the flow bounds (the QP's exact solution sits on one to the last bit or
         # two: (u_min - u_target) + u_target): its demand is the clipped move; a fallback's is its own.
         demand = moves[0] if sol.solved else plan[0]
-        planned_flows = m.flows_from_u(moves)
+        # the moves, the demand and the target's flows in m^3/s by one conversion, the same per element as
+        # flows_from_u (and the levels as levels_from_x): a third of the small numpy calls of the record
+        flows = m.flows_from_u(np.vstack([moves, demand, target.u]))
+        planned_flows, nc = flows[:-2], len(moves)
+        levels = m.levels_from_x(np.vstack([x_hat + y_bias, target.x + y_bias, target.x]))
         self._u_last = moves[0]
         notes = [n for n in (setpoint_note, self._note, fallback) if n]
         fallback = "; ".join(notes) or None
         relinearised, self._relinearised, self._note = self._relinearised, False, None
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
-            self._owed_target_m = m.levels_from_x(target.x)
+            self._owed_target_m = levels[2]
         adaptation = self._adapt(levels_m, applied_flows_m3s)
         return StepResult(
             **adaptation,
             flows_m3s=planned_flows[0],
-            estimate_m=m.levels_from_x(x_hat + y_bias),
+            estimate_m=levels[0],
             disturbance_m=m.Bd @ d_hat / LEVEL_SCALE,
             output_disturbance_m=y_bias / LEVEL_SCALE,
-            demand_flows_m3s=m.flows_from_u(demand),
-            target_levels_m=m.levels_from_x(target.x + y_bias),
-            target_flows_m3s=m.flows_from_u(target.u),
+            demand_flows_m3s=flows[nc],
+            target_levels_m=levels[1],
+            target_flows_m3s=flows[nc + 1],
             target_clipped=target.clipped,
             target_gave_way=target.gave_way,
             operating_flows_m3s=m.operating_flows_m3s,
