@@ -221,7 +221,7 @@ class MpcQp:
         # rows: level lower, level upper (negated), move lower, move upper (negated), slacks >= 0
         A = np.vstack([G[:nr], -G[nr:], eye[:nu], -eye[:nu], eye[nu:]])
         self._active = ActiveSetQp(self.Hq, A, self._H_inv)
-        self._n_rows, self._n_level = A.shape[0], 2 * nr
+        self._n_rows, self._n_level, self._n_vars = A.shape[0], 2 * nr, nu + ns
         self._n_moves_rows = 2 * nr + 2 * nu  # the level and flow rows: what the moves alone must meet
 
     def _buffers(self) -> None:
@@ -474,6 +474,8 @@ class MpcQp:
             violated = cert.violated
             bounds = violated[violated >= self._n_level]
             mask[bounds if bounds.size else violated] = True
+            if bounds.size and np.count_nonzero(mask) > self._n_vars:  # dependent: the bounds stay, the level rows go
+                mask[:self._n_level] = False
         tried.append(mask.nonzero()[0])  # the last set held and the rows its point broke
         return None
 
