@@ -23,12 +23,15 @@ checked against every constraint (active_set.py):
                  slacks meets every limit, so it is the QP's solution.
   ACTIVE_SET     a limit is active, and the active set of the cycle before (or,
                  first, the limits the unconstrained optimum breaks), corrected a
-                 few times by adding the limits its point breaks and releasing the
-                 ones whose multiplier is negative, gives a KKT point of the whole
-                 QP: that point is its solution. When those guesses go round (a
-                 setpoint step with the pumps on their limits), the dual active-set
-                 method (active_set.py) goes on from the last of them to the
-                 optimum, in 1-10 steps of a row joining or leaving. PIQP is not called.
+                 few times by adding the limits its point breaks (flow bounds
+                 before level rows) and releasing the ones whose multiplier is
+                 negative, gives a KKT point of the whole QP: that point is its
+                 solution. The last active set's point is kept between cycles as a
+                 map of the next cycle's inputs (prepare), so a cycle that keeps its
+                 active set pays one product and the same test. When the guesses go
+                 round, the dual active-set method (active_set.py) goes on from the
+                 last of them to the optimum, one row joining or leaving a step (on
+                 --relinearise, 1 cycle of 2,000, 2 steps). PIQP is not called.
   PIQP_SOLVED    otherwise (the dual method out of steps: not met on any test or bench
                  run) PIQP, on the QP reduced to the level-limit rows seen
                  broken so far (the flow bounds and slacks all kept); every row is
