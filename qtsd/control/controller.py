@@ -446,9 +446,9 @@ class OffsetFreeMpc:
         demand = moves[0] if sol.solved else plan[0]
         # the moves, the demand and the target's flows in m^3/s by one conversion, the same per element as
         # flows_from_u (and the levels as levels_from_x): a third of the small numpy calls of the record
-        flows = m.flows_from_u(np.vstack([moves, demand, target.u]))
+        flows = m.flows_from_u(np.concatenate([moves, demand[None], target.u[None]]))  # np.vstack: 11 Python calls
         planned_flows, nc = flows[:-2], len(moves)
-        levels = m.levels_from_x(np.vstack([x_hat + y_bias, target.x + y_bias, target.x]))
+        levels = m.levels_from_x(np.concatenate([x_hat + y_bias, target.x + y_bias, target.x]).reshape(3, 4))
         self._u_last = moves[0]
         notes = [n for n in (setpoint_note, self._note, fallback) if n]
         fallback = "; ".join(notes) or None

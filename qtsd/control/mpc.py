@@ -406,23 +406,25 @@ class MpcQp:
         w = self._w
         w[:4], w[4:8], w[8:10], w[10:12] = dx0, x_target, u_target, u_prev
         self._vectors_stale = True  # c and b are filled only for PIQP's paths (_piqp_vectors)
-        kept = self._kept_solution(w) if self.certify_guesses else None
-        if kept is not None:
-            return kept
         nv, nd = 2 * self.Nc, 2 * self.N
         plan_gap = self._plan_gap @ w
         du, gap = plan_gap[:nd], plan_gap[nd:]
         # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
         # one on a limit too: the exact target puts the flows of an unreachable setpoint on their
         # limit to the last bit, and the steady moves there are 0 to rounding. NaN fails the test.
+        # (Tested before the kept map, whose point is then the same: the status says which.)
         if all_true(gap[:self._n_moves_rows] > -ON_LIMIT):
             self._last_active = None
             return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
                               du=du.reshape(self.N, 2), slack=np.zeros(8))
+        kept = self._kept_solution(w) if self.certify_guesses else None
+        if kept is not None:
+            return kept
         gap = self._active.start(np.concatenate([du[:nv], self._slack_free]), gap=gap + self._gap_of_free_slacks)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
             found, dual_steps = self._guess(self._first_guess(gap), tried, self._kept_refusal), 0
+            self._kept_refusal = None
             if found is None:  # the guesses went round: the dual active-set method from the last one usable
                 found = self._active.dual_solve(self._usable)
                 dual_steps = self._active.dual_steps

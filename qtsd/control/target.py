@@ -45,6 +45,7 @@ LEVEL_SLACK_PENALTY = 1e4  # per mm of steady-state level violation; dwarfs any 
 GAVE_WAY_MM = 1e-3  # a controlled output whose target is further than this from its setpoint gave way
 OUTPUTS = ("h2", "h4")  # the controlled outputs, in the order of H
 _ONE = np.ones(1)  # the last entry of [d_hat; r; 1], the affine maps' constant column
+_SUM, _MIN = np.add.reduce, np.minimum.reduce  # the ufuncs' own methods: ndarray.sum() and .min() are Python wrappers
 
 
 @dataclass(frozen=True)
@@ -299,10 +300,10 @@ class TargetCalculator:
             self._kkt_maps[key] = affine
         per_q1, k = affine
         solution = per_q1 @ q  # [z (6); lam (k); A z - b (16 rows)]
-        if not math.isfinite(solution.sum()):
+        if not math.isfinite(_SUM(solution)):
             return None, None
         lam, gap = solution[6:6 + k], solution[6 + k:]
-        if (k == 0 or lam.min() >= -MULTIPLIER_TOLERANCE) and gap.min() >= -LIMIT_TOLERANCE:
+        if (k == 0 or _MIN(lam) >= -MULTIPLIER_TOLERANCE) and _MIN(gap) >= -LIMIT_TOLERANCE:
             self._working[0] = working
             return solution[:6], None
         mask = np.zeros(16, dtype=bool)
