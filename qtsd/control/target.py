@@ -157,7 +157,8 @@ class TargetCalculator:
         if len(other._working) == len(self._working):
             self._working = list(other._working)
             working = self._working[0]
-            if self._first is None and working is not None and working.size <= 6:
+            if (self._first is None and working is not None and working.size <= 6
+                    and working.tobytes() not in self._kkt_maps):
                 # solved now, between cycles, so the first step on this model finds it kept
                 affine = self._kkt_map(working)
                 if affine is not None:
