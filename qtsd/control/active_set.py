@@ -64,10 +64,12 @@ class ActiveSetQp:
         self._gap = np.zeros(self.A.shape[0])
         self.dual_steps = 0  # the last dual_solve's steps (a row joined or left), for the bench
 
-    def start(self, z_free: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """A new QP: its minimiser without constraints (-H^-1 c) and b. Returns each row's gap there, A z_free - b."""
+    def start(self, z_free: np.ndarray, b: np.ndarray | None = None, gap: np.ndarray | None = None) -> np.ndarray:
+        """A new QP: its minimiser without constraints (-H^-1 c) and b, or instead of b the rows' gaps at
+        z_free when the caller has them (mpc.py: an affine map of the cycle's inputs). Returns each row's
+        gap there, A z_free - b."""
         self._z_free = z_free
-        self._gap = self.A @ z_free - b
+        self._gap = self.A @ z_free - b if gap is None else gap
         return self._gap
 
     def certify(self, working: np.ndarray) -> Certified | None:
@@ -92,6 +94,19 @@ class ActiveSetQp:
         released = working[lam < -CERTIFY_TOL]
         return Certified(lam=lam, working=working, optimal=violated.size == 0 and released.size == 0,
                          violated=violated, released=released, gap=gap)
+
+    def affine_kkt(self, working: np.ndarray, z_free: np.ndarray, gap: np.ndarray):
+        """``working``'s KKT point, multipliers and rows' gaps as maps of the inputs, when z_free and the
+        gaps there are themselves maps (columns: one per input, the constant last). The same equations as
+        certify(), solved for every column at once: (z, lam, gap) as matrices, or None when the working
+        set's rows are dependent. Between cycles this pays for a cycle that then needs one product."""
+        S_w = self._S.take(working, axis=0)
+        _, lam, info = dposv(S_w.take(working, axis=1), -gap.take(working, axis=0), lower=True)
+        if info != 0:
+            return None
+        gap_w = gap + S_w.T @ lam
+        gap_w[working] = 0.0  # held: exactly, whatever the inputs
+        return z_free + self._AH_inv.take(working, axis=0).T @ lam, lam, gap_w
 
     def point(self, cert: Certified) -> np.ndarray:
         """z of a certified working set: z_free + H^-1 A_W' lam."""

@@ -23,12 +23,15 @@ checked against every constraint (active_set.py):
                  slacks meets every limit, so it is the QP's solution.
   ACTIVE_SET     a limit is active, and the active set of the cycle before (or,
                  first, the limits the unconstrained optimum breaks), corrected a
-                 few times by adding the limits its point breaks and releasing the
-                 ones whose multiplier is negative, gives a KKT point of the whole
-                 QP: that point is its solution. When those guesses go round (a
-                 setpoint step with the pumps on their limits), the dual active-set
-                 method (active_set.py) goes on from the last of them to the
-                 optimum, in 1-10 steps of a row joining or leaving. PIQP is not called.
+                 few times by adding the limits its point breaks (flow bounds
+                 before level rows) and releasing the ones whose multiplier is
+                 negative, gives a KKT point of the whole QP: that point is its
+                 solution. The last active set's point is kept between cycles as a
+                 map of the next cycle's inputs (prepare), so a cycle that keeps its
+                 active set pays one product and the same test. When the guesses go
+                 round, the dual active-set method (active_set.py) goes on from the
+                 last of them to the optimum, one row joining or leaving a step (on
+                 --relinearise, 1 cycle of 2,000, 2 steps). PIQP is not called.
   PIQP_SOLVED    otherwise (the dual method out of steps: not met on any test or bench
                  run) PIQP, on the QP reduced to the level-limit rows seen
                  broken so far (the flow bounds and slacks all kept); every row is
@@ -49,6 +52,7 @@ slots, its G and bounds updated (an unused slot is the row 0 >= -1).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,10 +67,12 @@ UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP w
 ACTIVE_SET = "ACTIVE_SET"  # qp_status when a guessed active set was certified optimal without PIQP
 PIQP_SOLVED = "PIQP_SOLVED"  # PIQP's own status name
 SOLVED_STATUSES = (PIQP_SOLVED, UNCONSTRAINED, ACTIVE_SET)  # a plan of this cycle's QP came back
-GUESSES = 4  # active sets tried before PIQP: measured on Table II, every constrained cycle certified in <= 4
+GUESSES = 5  # active sets tried before the dual method: on --relinearise, 5 leave it 1 of 2,000 cycles (4: 5)
 REDUCED_ROWS = 16  # level-limit rows of the reduced QP in PIQP (more: the full QP)
 REDUCED_ROUNDS = 3  # reduced solves before the full QP
 ON_LIMIT = 1e-12  # mm, ml/s: a move or level this close to its limit's wrong side is on it (rounding)
+KEPT_MAPS = 4  # active sets whose KKT point is kept as a map of the inputs (prepare), about 20 kB each
+_SUM = np.add.reduce  # the ufunc's own method: ndarray.sum() goes through a Python wrapper first
 
 
 @dataclass(frozen=True)
@@ -90,6 +96,7 @@ class QpSolution:
     piqp_solves: int = 0  # PIQP calls this cycle (reduced and full)
     guesses: int = 0  # active sets certified or refused before the answer (UNCONSTRAINED: 0)
     dual_steps: int = 0  # steps of the dual active-set method after the guesses (0: not needed)
+    kept_map: bool = False  # ACTIVE_SET by the last active set's map, kept between cycles (MpcQp.prepare)
 
 
 @dataclass(frozen=True)
@@ -172,10 +179,12 @@ class MpcQp:
         self.checked_steps = [k + 1 for k in checked_steps(N, Nc)]
         self._limits(Gamma @ self.T)
         self._buffers()
+        self._affine()
         self._max_iter = max_iter
         # False: every QP with an active limit goes to PIQP (for tests and the bench's comparison)
         self.certify_guesses = True
         self.last: QpSolution | None = None  # the last solve()'s answer
+        self._kept_refusal: Certified | None = None  # the last active set's kept map refused this cycle
         self.reset()
 
     def _cost(self, Gamma: np.ndarray, P: np.ndarray) -> None:
@@ -215,8 +224,8 @@ class MpcQp:
         # rows: level lower, level upper (negated), move lower, move upper (negated), slacks >= 0
         A = np.vstack([G[:nr], -G[nr:], eye[:nu], -eye[:nu], eye[nu:]])
         self._active = ActiveSetQp(self.Hq, A, self._H_inv)
-        self._A_moves = np.ascontiguousarray(A[:2 * nr + 2 * nu, :nu])  # the moves' part, slacks at 0
-        self._n_rows, self._n_level = A.shape[0], 2 * nr
+        self._n_rows, self._n_level, self._n_vars = A.shape[0], 2 * nr, nu + ns
+        self._n_moves_rows = 2 * nr + 2 * nu  # the level and flow rows: what the moves alone must meet
 
     def _buffers(self) -> None:
         """Preallocated vectors with views, filled by broadcasting: numpy's small-array overhead is a
@@ -225,7 +234,6 @@ class MpcQp:
         k = len(self.checked_steps)
         self._c = np.concatenate([np.zeros(nu), self._c_slack])
         self._b = np.zeros(self._n_rows)  # A z >= b; the slacks' rows stay 0
-        self._b_moves = self._b[:2 * nr + 2 * nu]
         self._level_lo = self._b[:nr].reshape(k, n)
         self._level_hi_neg = self._b[nr:2 * nr].reshape(k, n)
         self._flow_lo = self._b[2 * nr:2 * nr + nu].reshape(self.Nc, m)
@@ -239,6 +247,38 @@ class MpcQp:
         self._reduced_h_u = np.full(REDUCED_ROWS, np.inf)
         self._working_mask = np.zeros(self._n_rows, dtype=bool)
 
+    def _affine(self) -> None:
+        """The cycle's unconstrained plan and every row's gap there as one affine map of its inputs.
+
+        c and b (_vectors), so the unconstrained optimum v = -H^-1 c and A [v; 0] - b, are linear in
+        w = [dx0, x_target, u_target, u_prev] plus the limits: one product with a fixed matrix replaces
+        a dozen small products and subtractions each cycle (numpy's cost per call is most of a step)."""
+        n, m, nv, nr = 4, 2, 2 * self.Nc, self._n_level // 2
+        k, model = len(self.checked_steps), self.model
+        E, E_u, zero = np.tile(np.eye(n), (k, 1)), np.tile(np.eye(m), (self.Nc, 1)), np.zeros
+        # c's moves part and b's level and flow rows per unit of w (columns dx0, x_target, u_target, u_prev)
+        c_per_w = np.hstack([self._c_per_x0, zero((nv, n)), -self._c_per_e0, self._c_per_e0])
+        b_per_w = np.vstack([np.hstack([-self._PhiC, -E, zero((nr, 2 * m))]),
+                             np.hstack([self._PhiC, E, zero((nr, 2 * m))]),
+                             np.hstack([zero((nv, 2 * n)), -E_u, zero((nv, m))]),
+                             np.hstack([zero((nv, 2 * n)), E_u, zero((nv, m))]),
+                             zero((8, 2 * n + 2 * m))])
+        b_limits = np.concatenate([np.tile(model.x_min, k), -np.tile(model.x_max, k), np.tile(model.u_min, self.Nc),
+                                   -np.tile(model.u_max, self.Nc), zero(8)])
+        v_per_w = self._unconstrained_per_c @ c_per_w
+        # [dU; A [v; 0] - b] = plan_gap @ [w; 1]: the limits in the last column
+        self._plan_gap = np.vstack([np.hstack([self.T @ v_per_w, zero((2 * self.N, 1))]),
+                                    np.hstack([self._active.A[:, :nv] @ v_per_w - b_per_w, -b_limits[:, None]])])
+        self._w = np.concatenate([zero(2 * n + 2 * m), [1.0]])  # [w; 1] of the last solve (PIQP's paths read it)
+        # the slacks at their own unconstrained optimum: what they add to every row's gap
+        self._gap_of_free_slacks = self._active.A[:, nv:] @ self._slack_free
+        # z_free = [v; the slacks' optimum] and A z_free - b as maps of [w; 1], for the kept active sets
+        self._z_free_map = zero((nv + 8, 2 * n + 2 * m + 1))
+        self._z_free_map[:nv, :-1], self._z_free_map[nv:, -1] = v_per_w, self._slack_free
+        self._gap_free_map = self._plan_gap[2 * self.N:].copy()
+        self._gap_free_map[:, -1] += self._gap_of_free_slacks
+        self._kept: dict[bytes, np.ndarray] = {}  # per active set: [dU; s; lam; A z - b] = this @ [w; 1] (prepare)
+
     def reset(self) -> None:
         """New PIQP solvers, set up with neutral vectors; every cycle after it only updates.
 
@@ -250,6 +290,8 @@ class MpcQp:
         n, m = 4, 2
         self._last_active: np.ndarray | None = None
         self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
+        self._w[:-1], self._vectors_stale = 0.0, False
+        self._kept.clear()  # the maps give the same plan to rounding, but a replay from here must give the same bits
         p = self._piqp_vectors()
         self._solver = self._new_solver()
         self._solver.setup(np.asfortranarray(self.Hq), p.c, None, None, np.asfortranarray(self.G),
@@ -293,6 +335,10 @@ class MpcQp:
     def _piqp_vectors(self) -> QpProblem:
         """This cycle's bounds in PIQP's form (views of buffers: copy to keep)."""
         nr, nv = self._n_level // 2, 2 * self.Nc
+        if self._vectors_stale:  # the last solve found its plan from the affine map alone
+            w = self._w
+            self._vectors(w[:4], w[4:8], w[8:10], w[10:12])
+            self._vectors_stale = False
         b = self._b
         self._h_l[:nr] = b[:nr]
         np.negative(b[nr:2 * nr], out=self._h_u[nr:])
@@ -316,21 +362,69 @@ class MpcQp:
         self.last = self._plan_moves(dx0, x_target, u_target, u_prev)
         return self.last
 
+    def prepare(self) -> None:
+        """Between cycles: the last active set's KKT point as a map of the next cycle's inputs, so a cycle
+        whose active set is the last one's (a limit held for many cycles, the first cycle after a
+        re-linearisation) pays one product and one test. KEPT_MAPS kept; reset() drops them."""
+        working = self._last_active
+        if working is None or not self.certify_guesses:
+            return
+        key = working.tobytes()
+        if key in self._kept:
+            return
+        solved = self._active.affine_kkt(working, self._z_free_map, self._gap_free_map)
+        if solved is None:
+            return
+        z, lam, gap = solved
+        if len(self._kept) >= KEPT_MAPS:
+            self._kept.clear()
+        self._kept[key] = np.vstack([self.T @ z[:2 * self.Nc], z[2 * self.Nc:], lam, gap])
+
+    def _kept_solution(self, w: np.ndarray) -> QpSolution | None:
+        """The plan by the last active set's kept map (prepare), when its KKT point passes the optimality
+        test (multipliers and every row's gap >= -CERTIFY_TOL, as certify()'s): the QP's solution."""
+        self._kept_refusal = None
+        working = self._last_active
+        if working is None:
+            return None
+        kept = self._kept.get(working.tobytes())
+        if kept is None:
+            return None
+        out, nd = kept @ w, 2 * self.N
+        if not math.isfinite(_SUM(out)):
+            return None
+        if not all_true(out[nd + 8:] >= -CERTIFY_TOL):  # certify()'s refusal of it, for the first guess
+            lam, gap = out[nd + 8:nd + 8 + working.size], out[nd + 8 + working.size:]
+            self._kept_refusal = Certified(lam=lam, working=working, optimal=False,
+                                           violated=(gap < -CERTIFY_TOL).nonzero()[0],
+                                           released=working[lam < -CERTIFY_TOL], gap=gap)
+            return None
+        return QpSolution(status=ACTIVE_SET, solved=True, iterations=0, solve_time_s=0.0, du=out[:nd].reshape(self.N, 2),
+                          slack=out[nd:nd + 8], guesses=1, kept_map=True)
+
     def _plan_moves(self, dx0, x_target, u_target, u_prev) -> QpSolution:
-        self._vectors(dx0, x_target, u_target, u_prev)
-        nv = 2 * self.Nc
-        v = self._unconstrained_per_c @ self._c[:nv]
+        w = self._w
+        w[:4], w[4:8], w[8:10], w[10:12] = dx0, x_target, u_target, u_prev
+        self._vectors_stale = True  # c and b are filled only for PIQP's paths (_piqp_vectors)
+        nv, nd = 2 * self.Nc, 2 * self.N
+        plan_gap = self._plan_gap @ w
+        du, gap = plan_gap[:nd], plan_gap[nd:]
         # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
         # one on a limit too: the exact target puts the flows of an unreachable setpoint on their
         # limit to the last bit, and the steady moves there are 0 to rounding. NaN fails the test.
-        if all_true(self._A_moves @ v - self._b_moves > -ON_LIMIT):
+        # (Tested before the kept map, whose point is then the same: the status says which.)
+        if all_true(gap[:self._n_moves_rows] > -ON_LIMIT):
             self._last_active = None
             return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
-                              du=(self.T @ v).reshape(self.N, 2), slack=np.zeros(self._c.shape[0] - nv))
-        gap = self._active.start(np.concatenate([v, self._slack_free]), self._b)
+                              du=du.reshape(self.N, 2), slack=np.zeros(8))
+        kept = self._kept_solution(w) if self.certify_guesses else None
+        if kept is not None:
+            return kept
+        gap = self._active.start(np.concatenate([du[:nv], self._slack_free]), gap=gap + self._gap_of_free_slacks)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
-            found, dual_steps = self._guess(self._first_guess(gap), tried), 0
+            found, dual_steps = self._guess(self._first_guess(gap), tried, self._kept_refusal), 0
+            self._kept_refusal = None
             if found is None:  # the guesses went round: the dual active-set method from the last one usable
                 found = self._active.dual_solve(self._usable)
                 dual_steps = self._active.dual_steps
@@ -360,10 +454,10 @@ class MpcQp:
         nl = self._n_level
         return nl + (gap[nl:] < 0.0).nonzero()[0]
 
-    def _guess(self, start: np.ndarray, tried: list[np.ndarray]) -> Certified | None:
+    def _guess(self, start: np.ndarray, tried: list[np.ndarray], refused: Certified | None = None) -> Certified | None:
         """The working set ``start``, corrected by adding the rows its point breaks and releasing those
         with a negative multiplier, GUESSES times. ``tried`` gets each working set certified or refused,
-        then the next one it would have tried."""
+        then the next one it would have tried. ``refused``: start's own refusal, when its kept map made it."""
         mask = self._working_mask
         mask[:] = False
         mask[start] = True
@@ -371,7 +465,7 @@ class MpcQp:
         for _ in range(GUESSES):
             working = mask.nonzero()[0]  # sorted: the same set gives the same bits (np.flatnonzero: 8 Python calls)
             tried.append(working)
-            cert = self._active.certify(working)
+            cert, refused = (refused, None) if refused is not None else (self._active.certify(working), None)
             if cert is None:
                 return None
             self._usable = cert
@@ -379,7 +473,14 @@ class MpcQp:
                 self._last_active = working
                 return cert
             mask[cert.released] = False
-            mask[cert.violated] = True
+            # Flow bounds before level rows: the active sets met are nearly all flow bounds (and the slacks),
+            # while a point short of its bounds breaks a flood of level rows that its bounds would meet
+            # (measured on --relinearise: fewer guesses and dual steps). The level rows come when no bound is broken.
+            violated = cert.violated
+            bounds = violated[violated >= self._n_level]
+            mask[bounds if bounds.size else violated] = True
+            if bounds.size and np.count_nonzero(mask) > self._n_vars:  # dependent: the bounds stay, the level rows go
+                mask[:self._n_level] = False
         tried.append(mask.nonzero()[0])  # the last set held and the rows its point broke
         return None
 

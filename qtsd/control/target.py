@@ -12,7 +12,9 @@ Without a priority, that problem's exact solution comes from an active set whose
 the optimality test: the last clipped cycle's (the limits that clip a target stay for many cycles,
 and across a re-linearisation), else the limits (17)'s target breaks (the first clip after a
 setpoint step), else PIQP's; PIQP's own point only when none passes. In `qtsd bench
---relinearise`, 156 of 158 clipped targets need no PIQP solve; each pays a 12 x 12 product instead.
+--relinearise`, 156 of 158 clipped targets need no PIQP solve. For one active set the KKT point,
+its multipliers and every row's gap are affine in [d_hat; r]: that map is solved once per active set
+and kept, so a clipped cycle pays one product and two tests.
 
 With a priority (``controller.target_priority``, e.g. h2 before h4) the
 constrained target is lexicographic: first the steady state that brings the
@@ -37,10 +39,13 @@ LIMIT_TOLERANCE = 1e-9
 # A multiplier above this (negative) still counts as >= 0 in the exact target's test: rounding, at
 # 1e-9 of the level-slack penalty that sets the multipliers' scale.
 MULTIPLIER_TOLERANCE = 1e-5
-KKT_KEPT = 32  # KKT systems (one per active set and stage) kept inverted; the plant meets a handful
+TARGET_GUESSES = 4  # active sets tried before PIQP (--relinearise: every clipped target found in <= 3)
+KKT_KEPT = 32  # KKT systems (one per active set) kept solved as affine maps; the plant meets a handful
 LEVEL_SLACK_PENALTY = 1e4  # per mm of steady-state level violation; dwarfs any tracking gradient
 GAVE_WAY_MM = 1e-3  # a controlled output whose target is further than this from its setpoint gave way
 OUTPUTS = ("h2", "h4")  # the controlled outputs, in the order of H
+_ONE = np.ones(1)  # the last entry of [d_hat; r; 1], the affine maps' constant column
+_SUM, _MIN = np.add.reduce, np.minimum.reduce  # the ufuncs' own methods: ndarray.sum() and .min() are Python wrappers
 
 
 @dataclass(frozen=True)
@@ -86,11 +91,15 @@ class TargetCalculator:
         self._Gm = np.asfortranarray(Gm)
         self._bounds = (np.concatenate([model.u_min, np.zeros(4)]), np.concatenate([model.u_max, np.full(4, np.inf)]))
         # Every constraint as a row of A z >= b over z = [u; s]: level lower, level upper (negated), flow
-        # lower, flow upper (negated), s >= 0. Only b's first 8 entries move with d.
+        # lower, flow upper (negated), s >= 0. Only b's first 8 entries move with d (b_per_q below).
         eye = np.eye(6)
         self._A = np.vstack([Gm[:4], -Gm[4:], eye[:2], -eye[:2], eye[2:]])
-        self._b = np.concatenate([np.zeros(8), model.u_min, -model.u_max, np.zeros(4)])
         self._stages: tuple
+        # c's flow part and b per unit of q = [d_hat; r] (the exact target's affine maps, _solved_by)
+        self._levels_per_d = self._steady_inv @ model.Bd + model.Cd  # g, the levels' steady part
+        self._b_per_q = np.zeros((16, model.n_disturbances + 2))
+        self._b_per_q[:4, :-2], self._b_per_q[4:8, :-2] = -self._levels_per_d, self._levels_per_d
+        self._b_limits = np.concatenate([model.x_min, -model.x_max, model.u_min, -model.u_max, np.zeros(4)])
         # c, h_l, h_u: the slack penalty and the one-sided rows' infinite bounds never change
         self._stage_vectors = (np.full(6, LEVEL_SLACK_PENALTY), np.full(8, -np.inf), np.full(8, np.inf))
         if self._first is None:
@@ -102,7 +111,20 @@ class TargetCalculator:
             held = np.zeros((1, 6))
             held[0, :2] = HG[self._first]
             self._stages = (self._stage(alone), self._stage(other, held))
+        self._kkt_maps: dict[bytes, tuple] = {}  # per working set, its KKT point's affine map (_solved_by)
+        if self._first is None:
+            self._solve_flow_bound_sets()
         self.reset()
+
+    def _solve_flow_bound_sets(self) -> None:
+        """The clipped targets met are nearly all a flow on its limit with every level inside (all slacks
+        0): those 9 active sets are solved now, at the design, not in the first cycle that needs one."""
+        for lower_or_upper_0 in ((), (8,), (10,)):
+            for lower_or_upper_1 in ((), (9,), (11,)):
+                working = np.array(lower_or_upper_0 + lower_or_upper_1 + (12, 13, 14, 15))
+                affine = self._kkt_map(working)
+                if affine is not None:
+                    self._kkt_maps[working.tobytes()] = affine
 
     def _stage(self, weight: np.ndarray, equality: np.ndarray | None = None):
         """One least-squares problem over [u; s]: its P, the linear term per (H g - r), and an equality row."""
@@ -115,7 +137,8 @@ class TargetCalculator:
     def reset(self) -> None:
         """New PIQP solvers for the constrained target, set up with neutral vectors; no active set known."""
         self._working: list[np.ndarray | None] = [None] * len(self._stages)  # per stage, the last one
-        self._kkt_inverses: dict[tuple, np.ndarray] = {}
+        # the kept KKT maps stay: a map is the same whenever it is solved, so the target's bits do not
+        # depend on which were kept
         self._solvers = []
         x_l, x_u = self._bounds
         zero_d = np.zeros(self.model.n_disturbances)
@@ -133,6 +156,13 @@ class TargetCalculator:
         re-linearisation): the rows are the same, and the limits that clipped the target still do."""
         if len(other._working) == len(self._working):
             self._working = list(other._working)
+            working = self._working[0]
+            if (self._first is None and working is not None and working.size <= 6
+                    and working.tobytes() not in self._kkt_maps):
+                # solved now, between cycles, so the first step on this model finds it kept
+                affine = self._kkt_map(working)
+                if affine is not None:
+                    self._kkt_maps[working.tobytes()] = affine
 
     @property
     def per_disturbance(self) -> np.ndarray:
@@ -175,42 +205,58 @@ class TargetCalculator:
         m = self.model
         # variables: u (2), s (4); a tiny quadratic on s keeps the Hessian definite
         g = self._steady_inv @ (m.Bd @ d_hat)  # the states' part; the levels add C_d d
-        u = None
-        for stage, ((P, HGW, equality), solver) in enumerate(zip(self._stages, self._solvers)):
-            c, h_l, h_u = self._vectors(d_hat, r, HGW)
-            # the first output held at what the first stage reached: HG u = H x - H g
-            held = None if equality is None else np.array([self._HG[self._first] @ u])
-            self._b[:4], self._b[4:8] = h_l[:4], -h_u[4:]
-            # Without a priority, the last cycle's active set first. A priority's first stage weighs one
-            # output only: its flows are loose along the other (a 1e-9 curvature) and its KKT systems
-            # too ill-conditioned to beat PIQP; and PIQP's second stage, called only when a guess fails,
-            # was measured to fail on a degenerate equality (a random test's setpoint) that it solves
-            # when called every cycle (its answer depends on what it solved before: MpcQp.reset). So
-            # with a priority every stage stays PIQP's, as before.
-            loose = self._first is not None
-            z = None if loose else self._exact(stage, P, c, equality, held, self._working[stage])
-            if z is None and not loose and exact_levels is not None:  # e.g. the first clip after a setpoint step
-                z = self._exact(stage, P, c, equality, held, self._broken_by(exact_levels))
-            if z is None:  # the last cycle's active set does not hold: PIQP, then its active set exactly
-                if held is None:
-                    solver.update(c=c, h_l=h_l, h_u=h_u)
-                else:
-                    solver.update(c=c, h_l=h_l, h_u=h_u, b=held)
-                if solver.solve() != piqp.PIQP_SOLVED:
-                    u = None
-                    break
-                z = None if loose else self._exact(stage, P, c, equality, held, _active_rows(solver.result))
-                if z is None:
-                    z = solver.result.x  # PIQP's own point, to its tolerances
-            u = np.minimum(np.maximum(z[:2], m.u_min), m.u_max)  # np.clip's wrapper: 4 Python calls more
+        u = self._one_stage(d_hat, r, exact_levels) if self._first is None else self._lexicographic(d_hat, r)
         if u is None:
-            # Cannot happen for a convex box-constrained problem, but never pass garbage on:
-            # hold the flows of the exact target, clipped to the pump limits.
+            # PIQP failed a stage: the problem always has a solution, but the solver can stop short of it
+            # (its iteration limit; a priority's second stage, whose equality can be degenerate, was
+            # measured to in a random case). Never pass garbage on: hold the flows of the exact target,
+            # clipped to the pump limits, which can be far from the constrained optimum (4.5 ml/s in
+            # that case) but are within the limits and finite.
             u = np.clip(self.exact(d_hat, r)[1], m.u_min, m.u_max)
         x = self._G @ u + g
         miss = np.abs(m.H @ (x + m.Cd @ d_hat) - r) > GAVE_WAY_MM  # on the levels, C_d d included
         gave_way = (OUTPUTS[:1] if miss[0] else ()) + (OUTPUTS[1:] if miss[1] else ())
         return Target(x=x, u=u, clipped=True, gave_way=gave_way)
+
+    def _one_stage(self, d_hat: np.ndarray, r: np.ndarray, exact_levels) -> np.ndarray | None:
+        """Without a priority: the flows of the exact optimum by an active set, starting from the last
+        clipped cycle's, then from the limits (17)'s target breaks (e.g. the first clip after a setpoint
+        step), each corrected by the rows its point breaks and its negative multipliers (TARGET_GUESSES
+        in all), else by PIQP's."""
+        q = np.concatenate([d_hat, r, _ONE])  # [q; 1]
+        z, tries, working = None, 0, self._working[0]
+        for start in range(2):
+            if start == 1:  # the last cycle's did not lead to it
+                working = None if exact_levels is None else self._broken_by(exact_levels)
+            while z is None and working is not None and tries < TARGET_GUESSES:
+                tries += 1
+                z, working = self._solved_by(q, working)
+            if z is not None:
+                break
+        if z is None:
+            z = self._piqp_stage(d_hat, r, q)
+        m = self.model
+        return None if z is None else np.minimum(np.maximum(z[:2], m.u_min), m.u_max)  # np.clip's wrapper: 4 calls more
+
+    def _lexicographic(self, d_hat: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+        """With a priority, each stage by PIQP: the first output alone, then the other with the first held.
+
+        A priority's first stage weighs one output only: its flows are loose along the other (a 1e-9
+        curvature) and its KKT systems too ill-conditioned to beat PIQP; and PIQP's second stage, called
+        only when a guess fails, was measured to fail on a degenerate equality (a random test's setpoint)
+        that it solves when called every cycle (its answer depends on what it solved before:
+        MpcQp.reset). So with a priority every stage stays PIQP's."""
+        m, u = self.model, None
+        for (_, HGW, equality), solver in zip(self._stages, self._solvers):
+            c, h_l, h_u = self._vectors(d_hat, r, HGW)
+            if equality is None:
+                solver.update(c=c, h_l=h_l, h_u=h_u)
+            else:  # the first output held at what the first stage reached: HG u = H x - H g
+                solver.update(c=c, h_l=h_l, h_u=h_u, b=np.array([self._HG[self._first] @ u]))
+            if solver.solve() != piqp.PIQP_SOLVED:
+                return None
+            u = np.minimum(np.maximum(solver.result.x[:2], m.u_min), m.u_max)
+        return u
 
     def _broken_by(self, exact_levels: np.ndarray) -> np.ndarray:
         """A guess of the active set from (17)'s target ([levels; flows]): the limits it breaks held, and
@@ -220,35 +266,81 @@ class TargetCalculator:
         rows = np.concatenate([low[:4], high[:4], low[4:], high[4:], ~level])
         return rows.nonzero()[0]
 
-    def _exact(self, stage: int, P, c, equality, held, working) -> np.ndarray | None:
-        """The stage's exact optimum when ``working`` (rows of A z >= b held as equalities, with the
-        priority's equality) is its active set: the KKT system solved, then its multipliers >= 0 and
-        every row held tested (Nocedal & Wright, Numerical Optimization, 2nd ed., Theorem 16.4).
-        None when it is not; the active set is kept for the next cycle when it is."""
-        if working is None or working.size > 6:
+    def _piqp_stage(self, d_hat: np.ndarray, r: np.ndarray, q: np.ndarray) -> np.ndarray | None:
+        """The one stage by PIQP, then its active set solved exactly; PIQP's own point when that one is
+        not optimal; None when PIQP fails."""
+        P, HGW, _ = self._stages[0]
+        c, h_l, h_u = self._vectors(d_hat, r, HGW)
+        solver = self._solvers[0]
+        solver.update(c=c, h_l=h_l, h_u=h_u)
+        if solver.solve() != piqp.PIQP_SOLVED:
             return None
-        k, n_eq = working.size, 0 if equality is None else 1
-        key = (stage, working.tobytes())
-        K_inv = self._kkt_inverses.get(key)
-        if K_inv is None:
-            A_w = self._A[working] if equality is None else np.vstack([self._A[working], equality])
-            K = np.zeros((6 + k + n_eq, 6 + k + n_eq))
-            K[:6, :6], K[:6, 6:], K[6:, :6] = P, -A_w.T, A_w
-            try:
-                K_inv = np.linalg.inv(K)
-            except np.linalg.LinAlgError:  # rows dependent: not a usable active set
-                return None
-            if len(self._kkt_inverses) >= KKT_KEPT:
-                self._kkt_inverses.clear()
-            self._kkt_inverses[key] = K_inv
-        rhs = np.concatenate([-c, self._b[working]] if held is None else [-c, self._b[working], held])
-        solution = K_inv @ rhs
-        z, lam = solution[:6], solution[6:6 + k]
-        if not (math.isfinite(solution.sum()) and (k == 0 or lam.min() >= -MULTIPLIER_TOLERANCE)
-                and (self._A @ z - self._b).min() >= -LIMIT_TOLERANCE):
+        z, _ = self._solved_by(q, _active_rows(solver.result))
+        return solver.result.x if z is None else z  # PIQP's own point, to its tolerances
+
+    def _solved_by(self, q: np.ndarray, working) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(z, None): the one stage's exact optimum, when ``working`` (rows of A z >= b held as equalities)
+        is its active set: the KKT system solved, then its multipliers >= 0 and every row held tested
+        (Nocedal & Wright, Numerical Optimization, 2nd ed., Theorem 16.4); the active set is kept for the
+        next cycle. Else (None, the next working set to try: less the rows with a negative multiplier,
+        with the rows the point breaks), or (None, None) when there is none.
+
+        For a given working set the KKT point, its multipliers and every row's gap are affine in
+        [d_hat; r] (``q`` is [d_hat; r; 1]), so the system is solved once per working set (KKT_KEPT
+        kept): a cycle pays one product and two tests."""
+        if working.size > 6:
+            return None, None
+        key = working.tobytes()
+        affine = self._kkt_maps.get(key)
+        if affine is None:
+            affine = self._kkt_map(working)
+            if affine is None:
+                return None, None
+            if len(self._kkt_maps) >= KKT_KEPT:
+                self._kkt_maps.clear()
+            self._kkt_maps[key] = affine
+        per_q1, k = affine
+        solution = per_q1 @ q  # [z (6); lam (k); A z - b (16 rows)]
+        if not math.isfinite(_SUM(solution)):
+            return None, None
+        lam, gap = solution[6:6 + k], solution[6 + k:]
+        if (k == 0 or _MIN(lam) >= -MULTIPLIER_TOLERANCE) and _MIN(gap) >= -LIMIT_TOLERANCE:
+            self._working[0] = working
+            return solution[:6], None
+        mask = np.zeros(16, dtype=bool)
+        mask[working[lam >= -MULTIPLIER_TOLERANCE]] = True
+        broken = gap < -LIMIT_TOLERANCE
+        # flow bounds (rows 8-11) before level rows, as in MpcQp._guess: a flow past its limit breaks
+        # level rows that the flow on its limit meets
+        if broken[8:12].any():
+            mask[8:12] |= broken[8:12]
+        else:
+            mask |= broken
+        following = mask.nonzero()[0]
+        return None, (None if np.array_equal(following, working) else following)
+
+    def _kkt_map(self, working: np.ndarray):
+        """(per_q1, k): [z; lam; A z - b] = per_q1 @ [q; 1] for the working set's KKT point; None when its
+        rows are dependent (not a usable active set)."""
+        P, HGW, _ = self._stages[0]
+        k = working.size
+        A_w = self._A[working]
+        K = np.zeros((6 + k, 6 + k))
+        K[:6, :6], K[:6, 6:], K[6:, :6] = P, -A_w.T, A_w
+        # rhs = [-c; b_W] per unit of [q; 1]: c = [2 HGW (H g - r); rho] with g = levels_per_d d,
+        # b = b_per_q q + b_limits
+        n_q = self._b_per_q.shape[1]
+        rhs = np.zeros((6 + k, n_q + 1))
+        rhs[:2, :-3] = -2 * HGW @ self.model.H @ self._levels_per_d
+        rhs[:2, -3:-1] = 2 * HGW
+        rhs[2:6, -1] = -self._stage_vectors[0][2:]
+        rhs[6:, :-1], rhs[6:, -1] = self._b_per_q[working], self._b_limits[working]
+        try:
+            solution = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:  # rows dependent
             return None
-        self._working[stage] = working
-        return z
+        b = np.column_stack([self._b_per_q, self._b_limits])
+        return np.vstack([solution, self._A @ solution[:6] - b]), k
 
 
 def _active_rows(result) -> np.ndarray:
