@@ -141,6 +141,37 @@ def embedded_cluster(n_workers: int):
     return Client(cluster), cluster
 
 
+def _quiet_distributed_log() -> None:
+    """On a worker about to be closed: Dask's log says nothing more (see close_cluster)."""
+    logging.getLogger("distributed").setLevel(logging.CRITICAL + 1)
+
+
+def close_cluster(client, cluster) -> None:
+    """Close the Client and the embedded cluster it owns, without a word from Dask.
+
+    A worker's heartbeat that is in flight as the cluster closes fails, and the worker logs "Failed to
+    communicate with scheduler during heartbeat" with a traceback (dask/distributed#7105; seen at the
+    end of a `qtsd bench --campaign`): the end of the campaign, not a fault, and no user may see a
+    traceback. So Dask's loggers are silenced first, on every worker and in this process (the scheduler,
+    the nannies), for the close only: a heartbeat that fails while the runs go on is still logged. Another
+    scheduler's workers (``cluster`` None) are left as they are: they serve on."""
+    if cluster is None:  # another scheduler's workers are not ours to silence: they serve on
+        client.close()
+        return
+    root = logging.getLogger("distributed")
+    level = root.level
+    try:
+        client.run(_quiet_distributed_log, on_error="ignore")  # a worker that is gone has nothing to say
+    except Exception:  # noqa: BLE001 - a client cut off (Ctrl-C, a lost scheduler) closes all the same
+        pass
+    root.setLevel(logging.CRITICAL + 1)
+    try:
+        client.close()
+        cluster.close()
+    finally:
+        root.setLevel(level)
+
+
 def _probe_workers(client) -> int:
     from qtsd.campaign.worker import probe
 
@@ -253,9 +284,7 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
     finally:
         store.close()
         if client is not None and own:
-            client.close()
-        if cluster is not None:
-            cluster.close()
+            close_cluster(client, cluster)
     return CampaignOutcome(spec.total_runs, reused, len(todo), counts["failed"], counts["lost"],
                            time.perf_counter() - started, n_workers, compute_s)
 

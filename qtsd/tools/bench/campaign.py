@@ -108,7 +108,7 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         print(f"campaign benchmark: {spec.total_runs} runs of 600 s (150 cycles), recording off; {cores} core(s)")
         # One LocalCluster, as `qtsd campaign` starts it (processes of one thread), grown from 1 worker to 2
         # and then to every core: its start is paid once and is not in these figures.
-        from qtsd.campaign.engine import embedded_cluster
+        from qtsd.campaign.engine import close_cluster, embedded_cluster
 
         client, cluster = embedded_cluster(1)
         # Rounds of bare loop / campaign, the loop once more at the end: each campaign is set against the
@@ -144,8 +144,7 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         many = _campaign(big, folder / "big", client)
         workers_cpu = (sum(client.run(_cpu_s).values()) - cpu0) / many.computed
         own_cpu = (time.process_time() - own0) / many.computed
-        client.close()
-        cluster.close()
+        close_cluster(client, cluster)
         print(f"  campaign of {big.total_runs} Table II runs (1500 s, 375 cycles), {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
               f"({many.compute_s:.1f} s, inside a run {100 * _busy(folder / 'big', many):.1f} % of the time), "
               f"{many.total / many.wall_s:.2f} runs/s with the check of every run and the tables ({many.wall_s:.1f} s)")
