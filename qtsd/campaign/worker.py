@@ -140,7 +140,8 @@ def execute_run(run_id: str, scenario_doc: dict, config_doc: dict, logs: bool = 
         if logs:
             fd, log_path = tempfile.mkstemp(prefix=f"qtsd-{run_id}-", suffix=".mcap")
             os.close(fd)
-        summary = run_scenario(scenario, config, log_path=log_path, observers=(alarms,))
+        # without a log the cycles assemble only the record's fields the summary and AlarmCounter read
+        summary = run_scenario(scenario, config, log_path=log_path, observers=(alarms,), summary_only=not logs)
         row.update(summary_row(summary, scenario, config), alarms_raised=alarms.raised)
         if log_path:
             with open(log_path, "rb") as f:

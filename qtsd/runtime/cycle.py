@@ -39,6 +39,7 @@ from qtsd.config import Config
 from qtsd.control.mpc import SOLVED_STATUSES
 from qtsd.mode import Mode
 from qtsd.plant.signals import ChannelReading, convert_channels, volts_for_flow
+from qtsd.record import STEP_FIELDS
 from qtsd.runtime.latch import OutputLatch
 from qtsd.runtime.protocols import Controller
 from qtsd.safety.layer import CHANNELS, Decision, SafetyLayer
@@ -49,6 +50,14 @@ NO_RESTART = (False,) * 4
 SAFE_UNCONFIRMED = Mode.SAFE_UNCONFIRMED  # the safe state was asked for and the driver did not acknowledge it
 # Statuses of a step whose flows came from this cycle's own plan (UNCONSTRAINED, ACTIVE_SET: see control/mpc.py).
 SOLVED = (*SOLVED_STATUSES, "not_used")
+# The record's fields a dry run's summary reads (qtsd.sim.dry_run._Collector; a campaign's alarm count
+# reads ``alarms``): all a cycle assembles when nothing is logged and no other observer reads the record
+# (ControlCycle's ``summary_only``). The rest of the record, the controller's part above all, is most of
+# its cost (issue 21).
+SUMMARY_FIELDS = ("t_s", "setpoint_m", "fault", "levels_m", "pump_flow_m3s", "mode", "alarms", "trips",
+                  "qp_status", "target_clipped", "demand_flows_m3s")
+_SUMMARY_STEP_GETTERS = tuple((f.name, f.from_step) for f in STEP_FIELDS
+                              if f.name in SUMMARY_FIELDS and f.from_step is not None)
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,8 +117,11 @@ def _adaptation_events(step) -> list[tuple[str, str]]:
 class ControlCycle:
     """The cycle's three phases over one driver, controller and safety layer; the runner calls them."""
 
-    def __init__(self, config: Config, driver: Driver, controller: Controller, safety: SafetyLayer | None = None):
+    def __init__(self, config: Config, driver: Driver, controller: Controller, safety: SafetyLayer | None = None,
+                 summary_only: bool = False):
         self.config = config
+        # True: the record holds SUMMARY_FIELDS only (a dry run that logs nothing, for its summary)
+        self.summary_only = summary_only
         self.driver = driver
         self.controller = controller
         self.safety = safety or SafetyLayer(config)
@@ -210,6 +222,8 @@ class ControlCycle:
     def _record(self, decided: Decided, mode: Mode, fault: str | None, compute_s: float, write_s: float,
                 applied, held_v, timing: dict | None) -> dict:
         """The /qtsd/cycle record, in the one place it is made (field by field: qtsd.record)."""
+        if self.summary_only:
+            return self._summary_record(decided, mode, fault, applied)
         r, safety = decided.reading, self.safety
         previous = r.previous_flows_m3s
         head = {"t_s": r.t_s, "setpoint_m": list(decided.setpoint_m), "fault": fault, "fallback": None,
@@ -228,6 +242,19 @@ class ControlCycle:
         return {**head, "raw_v": list(r.raw_v), "currents_a": list(s.currents_a), "sensor_status": list(s.status),
                 "levels_m": list(s.levels_m), "estimator_levels_m": list(r.screened_m), "compute_s": compute_s,
                 **decided.step.record(), **tail}
+
+    def _summary_record(self, decided: Decided, mode: Mode, fault: str | None, applied) -> dict:
+        """SUMMARY_FIELDS of the record, each the value the whole record (_record) gives it."""
+        r, step = decided.reading, decided.step
+        record = {"t_s": r.t_s, "setpoint_m": list(decided.setpoint_m), "fault": fault, "pump_flow_m3s": list(applied),
+                  "mode": mode, "alarms": sorted(self.safety.alarms), "trips": decided.decision.trips}
+        if step is None:  # as _record has it: nothing measured, the controller coasted, no step fields
+            record.update(levels_m=NAN4, qp_status="not_run")
+            return record
+        record["levels_m"] = list(r.signals.levels_m)
+        for name, value_of in _SUMMARY_STEP_GETTERS:
+            record[name] = value_of(step)
+        return record
 
     def between_cycles(self) -> None:
         """After the record is written: the controller's work that could wait (a re-linearisation)."""

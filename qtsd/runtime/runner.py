@@ -250,11 +250,15 @@ def recorder_emit(recorder: Recorder | None, clock: Clock):
 
 def dry_runner(config: Config, driver: Driver, controller: Controller, clock: VirtualClock, recorder: Recorder | None,
                scenario, *,
-               observers: tuple[Observer, ...] = (), setpoint_m=None, schedule=None) -> Runner:
-    """The runner of a dry run or a rehearsal: virtual clock, the driver kept open, commits every 75 cycles."""
+               observers: tuple[Observer, ...] = (), setpoint_m=None, schedule=None,
+               summary_only: bool = False) -> Runner:
+    """The runner of a dry run or a rehearsal: virtual clock, the driver kept open, commits every 75 cycles.
+    ``summary_only``: no log, and the observers read only the record's SUMMARY_FIELDS (ControlCycle)."""
     from qtsd.safety.layer import SafetyLayer
 
-    cycle = ControlCycle(config, driver, controller, SafetyLayer(config))
+    if summary_only and recorder is not None:
+        raise ValueError("a logged run writes the whole record: summary_only needs recorder None")
+    cycle = ControlCycle(config, driver, controller, SafetyLayer(config), summary_only=summary_only)
     emit = recorder_emit(recorder, clock)
     operator = Operator(config, cycle.safety, emit, clock.plant_time_s, lambda: cycle.applied_flows_m3s,
                         setpoint_m=setpoint_m if setpoint_m is not None else (schedule(0.0) if schedule else None),

@@ -214,8 +214,11 @@ class _Collector:
 
 
 def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None = None,
-                 log_path=None, observers=()) -> RunSummary:
-    """One dry run; ``observers`` are told every cycle too (a campaign counts the alarms raised)."""
+                 log_path=None, observers=(), summary_only: bool = False) -> RunSummary:
+    """One dry run; ``observers`` are told every cycle too (a campaign counts the alarms raised).
+
+    ``summary_only`` (no log): the cycle's record holds only what the summary reads
+    (qtsd.runtime.cycle.SUMMARY_FIELDS), and so may the observers read no more; the same summary."""
     kind = controller_kind or config.controller.kind
     period = config.controller.period_s
     n_cycles = scenario.dry_run_cycles(period)  # refuses 0 cycles and a run too long to hold
@@ -229,7 +232,8 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
     driver.open()
     try:
         runner = dry_runner(config, driver, build_controller(config, kind), clock, recorder, scenario,
-                            observers=(collect, *observers), schedule=lambda t: _setpoint(scenario, t))
+                            observers=(collect, *observers), schedule=lambda t: _setpoint(scenario, t),
+                            summary_only=summary_only)
         runner.emit("start", f"dry run, controller {kind}", 0.0)
         runner.run(n_cycles)
         runner.emit("stop", "end of scenario", n_cycles * period)

@@ -1,0 +1,63 @@
+"""A dry run that logs nothing and is read only for its summary (a campaign's run): its cycles assemble
+only the record's SUMMARY_FIELDS, each with the value the whole record gives it, so the summary and a
+campaign's row are the same as those of a run that assembles every field.
+
+On the shipped sensor-faults scenario: a channel open, one stuck, a pump failed, a DAQ read failed
+(cycles without a controller step, the record's other branch) and a bias, with sensor noise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qtsd.config import Config
+from qtsd.runtime.cycle import SUMMARY_FIELDS
+from qtsd.scenario import load_scenario
+from qtsd.sim.dry_run import run_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _run(summary_only: bool):
+    records = []
+    scenario = load_scenario(ROOT / "config" / "scenarios" / "sensor-faults.toml")
+    summary = run_scenario(scenario, Config(), observers=(lambda r, t, record, truth: records.append(record),),
+                           summary_only=summary_only)
+    return summary, records
+
+
+def _same(a, b) -> bool:
+    """Equal, NaN equal to NaN (a failed read's levels), numpy arrays by their elements."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True)
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (a != a and b != b)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and a == b
+
+
+def test_a_summary_only_run_records_the_summarys_fields_as_the_whole_record_has_them_and_the_same_summary():
+    whole_summary, whole = _run(False)
+    lean_summary, lean = _run(True)
+    assert len(whole) == len(lean) == whole_summary.cycles
+    failed_reads = [r for r in whole if r["qp_status"] == "not_run"]
+    assert failed_reads, "the scenario's DAQ error gives cycles without a step"
+    for full, part in zip(whole, lean):
+        assert set(part) <= set(SUMMARY_FIELDS)
+        assert all(_same(part[k], full[k]) for k in part), {k: (part[k], full.get(k)) for k in part}
+        # every summary field the whole record has is there (a step's fields only with a step)
+        assert set(SUMMARY_FIELDS) & set(full) == set(part)
+    for field in dataclasses.fields(whole_summary):
+        if field.name != "wall_s":
+            assert _same(getattr(lean_summary, field.name), getattr(whole_summary, field.name)), field.name
+
+
+def test_a_logged_run_cannot_be_summary_only(tmp_path):
+    scenario = load_scenario(ROOT / "config" / "scenarios" / "sensor-faults.toml")
+    with pytest.raises(ValueError, match="whole record"):
+        run_scenario(scenario, Config(), log_path=tmp_path / "run.mcap", summary_only=True)
