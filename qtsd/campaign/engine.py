@@ -44,7 +44,14 @@ ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM
 # system (CPU, memory, I/O) every 500 ms, for warnings and dashboards a campaign does not show. In this
 # process (the scheduler and a nanny per worker) that cost 29-42 ms of CPU a second, 14 with these
 # intervals (2-core sandbox, load ~25, 2026-12-21): CPU the runs on the same cores do not get.
-QUIET_HOUSEKEEPING = {"distributed.admin.tick.interval": "1s", "distributed.admin.system-monitor.interval": "2s"}
+# A worker also samples the stack of its running task every 10 ms for the dashboard's profile, and
+# reads its own memory every 100 ms: an idle worker spent 33-38 ms of CPU a second, busy ones 8-13 ms
+# a Table II run beside the run's own thread; with no profile and the memory read every second,
+# 3-4 ms a second and 1.6-2.3 ms a run (2-core sandbox, load 15-50, 2026-12-21). A second is still
+# soon enough for the memory limit (the worker pauses at 80 %, its nanny restarts it at 95 %): a run
+# holds a few MB.
+QUIET_HOUSEKEEPING = {"distributed.admin.tick.interval": "1s", "distributed.admin.system-monitor.interval": "2s",
+                      "distributed.worker.profile.enabled": False, "distributed.worker.memory.monitor-interval": "1s"}
 
 
 @dataclass
@@ -133,7 +140,7 @@ def embedded_cluster(n_workers: int):
     from dask.distributed import Client, LocalCluster
 
     # the workers read Dask's configuration from their environment (DASK_ and the key, "__" for ".")
-    env = {**ONE_BLAS_THREAD, **{"DASK_" + k.upper().replace(".", "__").replace("-", "_"): v
+    env = {**ONE_BLAS_THREAD, **{"DASK_" + k.upper().replace(".", "__").replace("-", "_"): str(v)
                                  for k, v in QUIET_HOUSEKEEPING.items()}}
     with dask.config.set(QUIET_HOUSEKEEPING):  # the scheduler and the nannies read it as they start
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,

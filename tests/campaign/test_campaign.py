@@ -309,8 +309,35 @@ def test_the_embedded_clusters_workers_have_one_blas_thread_whatever_dasks_confi
         workers = [list(client.run(functools.partial(dask.config.get, key)).values()) for key in keys]
         here = [{k: cb.callback_time for k, cb in server.periodic_callbacks.items() if k in ("tick", "monitor")}
                 for server in (cluster.scheduler, *cluster.workers.values())]
+        # the worker's own: no stack sample of its task every 10 ms (the dashboard's profile), its memory read
+        # every second, not every 100 ms (a function of this test, sent by value: see os.getenv above)
+        def intervals(dask_worker) -> dict:
+            keep = ("tick", "monitor", "memory_monitor", "profile")
+            return {k: cb.callback_time for k, cb in dask_worker.periodic_callbacks.items() if k in keep}
+
+        worker_callbacks = list(client.run(intervals).values())
+
+        def blas_threads() -> dict:
+            # what each OpenBLAS the worker has loaded (numpy's and scipy's) says it runs, by its own call
+            import ctypes
+            import scipy.linalg  # noqa: F401  (loads scipy's OpenBLAS, as a run's design does)
+
+            libs = sorted({line.split()[-1] for line in open("/proc/self/maps") if "openblas" in line})
+            answers = {}
+            for path in libs:
+                lib = ctypes.CDLL(path)
+                for name in ("openblas_get_num_threads", "scipy_openblas_get_num_threads64_",
+                             "scipy_openblas_get_num_threads"):
+                    if hasattr(lib, name):
+                        answers[os.path.basename(path)] = getattr(lib, name)()
+                        break
+            return answers
+
+        blas = list(client.run(blas_threads).values())
     finally:
         client.close()
         cluster.close()
     assert answers == {name: ["1"] for name in names}
+    assert len(blas) == 1 and len(blas[0]) >= 1 and set(blas[0].values()) == {1}, blas
     assert workers == [["1s"], ["2s"]] and here == [{"tick": 1000, "monitor": 2000}] * 2
+    assert worker_callbacks == [{"tick": 1000, "monitor": 2000, "memory_monitor": 1000}]
