@@ -62,7 +62,8 @@ def _spec(folder: Path, runs: int, seed: int, scenario: str = SCENARIO) -> Path:
 
 
 def _bare_loop(spec) -> tuple[float, float]:
-    """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log.
+    """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log
+    and the record's summary fields only (as qtsd.campaign.worker runs it without --logs).
 
     Returns (runs per wall second, CPU seconds per run)."""
     from qtsd.campaign import runs
@@ -73,7 +74,7 @@ def _bare_loop(spec) -> tuple[float, float]:
     started, cpu = time.perf_counter(), time.process_time()
     for i in range(spec.total_runs):
         p = runs.plan(spec, i)
-        run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc))
+        run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc), summary_only=True)
     return spec.total_runs / (time.perf_counter() - started), (time.process_time() - cpu) / spec.total_runs
 
 
