@@ -246,15 +246,12 @@ class ControlCycle:
     def _summary_record(self, decided: Decided, mode: Mode, fault: str | None, applied) -> dict:
         """SUMMARY_FIELDS of the record, each the value the whole record (_record) gives it."""
         r, step = decided.reading, decided.step
-        record = {"t_s": r.t_s, "setpoint_m": list(decided.setpoint_m), "fault": fault, "pump_flow_m3s": list(applied),
+        common = {"t_s": r.t_s, "setpoint_m": list(decided.setpoint_m), "fault": fault, "pump_flow_m3s": list(applied),
                   "mode": mode, "alarms": sorted(self.safety.alarms), "trips": decided.decision.trips}
         if step is None:  # as _record has it: nothing measured, the controller coasted, no step fields
-            record.update(levels_m=NAN4, qp_status="not_run")
-            return record
-        record["levels_m"] = list(r.signals.levels_m)
-        for name, value_of in _SUMMARY_STEP_GETTERS:
-            record[name] = value_of(step)
-        return record
+            return {**common, "levels_m": NAN4, "qp_status": "not_run"}
+        return {**common, "levels_m": list(r.signals.levels_m),
+                **{name: value_of(step) for name, value_of in _SUMMARY_STEP_GETTERS}}
 
     def between_cycles(self) -> None:
         """After the record is written: the controller's work that could wait (a re-linearisation)."""
