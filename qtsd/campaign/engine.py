@@ -148,11 +148,6 @@ def embedded_cluster(n_workers: int):
     return Client(cluster), cluster
 
 
-def _quiet_distributed_log() -> None:
-    """On a worker about to be closed: Dask's log says nothing more (see close_cluster)."""
-    logging.getLogger("distributed").setLevel(logging.CRITICAL + 1)
-
-
 def close_cluster(client, cluster) -> None:
     """Close the Client and the embedded cluster it owns, without a word from Dask.
 
@@ -168,7 +163,9 @@ def close_cluster(client, cluster) -> None:
     root = logging.getLogger("distributed")
     level = root.level
     try:
-        client.run(_quiet_distributed_log, on_error="ignore")  # a worker that is gone has nothing to say
+        from qtsd.campaign.worker import quiet_dask_log  # a module the workers have imported already
+
+        client.run(quiet_dask_log, on_error="ignore")  # a worker that is gone has nothing to say
     except Exception:  # noqa: BLE001 - a client cut off (Ctrl-C, a lost scheduler) closes all the same
         pass
     root.setLevel(logging.CRITICAL + 1)

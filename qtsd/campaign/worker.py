@@ -163,6 +163,14 @@ def execute_runs(batch: list[tuple[str, dict, dict]], logs: bool = False) -> lis
     return [execute_run(run_id, scenario_doc, config_doc, logs) for run_id, scenario_doc, config_doc in batch]
 
 
+def quiet_dask_log() -> None:
+    """On a worker of the embedded cluster about to be closed: Dask's log says nothing more
+    (qtsd.campaign.engine.close_cluster)."""
+    import logging
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL + 1)
+
+
 def probe() -> str:
     """What every worker answers before the campaign starts: it imports what a run needs (then, not in
     the first run's time), and which qtsd it has."""
