@@ -140,7 +140,8 @@ def execute_run(run_id: str, scenario_doc: dict, config_doc: dict, logs: bool = 
         if logs:
             fd, log_path = tempfile.mkstemp(prefix=f"qtsd-{run_id}-", suffix=".mcap")
             os.close(fd)
-        summary = run_scenario(scenario, config, log_path=log_path, observers=(alarms,))
+        # without a log the cycles assemble only the record's fields the summary and AlarmCounter read
+        summary = run_scenario(scenario, config, log_path=log_path, observers=(alarms,), summary_only=not logs)
         row.update(summary_row(summary, scenario, config), alarms_raised=alarms.raised)
         if log_path:
             with open(log_path, "rb") as f:
@@ -160,6 +161,14 @@ def execute_runs(batch: list[tuple[str, dict, dict]], logs: bool = False) -> lis
     """The rows of a Dask task's runs, (run_id, scenario_doc, config_doc) each, one after the other: the
     same rows as one run a task, with Dask's cost per task paid once (qtsd.campaign.engine.RUNS_PER_TASK)."""
     return [execute_run(run_id, scenario_doc, config_doc, logs) for run_id, scenario_doc, config_doc in batch]
+
+
+def quiet_dask_log() -> None:
+    """On a worker of the embedded cluster about to be closed: Dask's log says nothing more
+    (qtsd.campaign.engine.close_cluster)."""
+    import logging
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL + 1)
 
 
 def probe() -> str:

@@ -62,7 +62,8 @@ def _spec(folder: Path, runs: int, seed: int, scenario: str = SCENARIO) -> Path:
 
 
 def _bare_loop(spec) -> tuple[float, float]:
-    """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log.
+    """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log
+    and the record's summary fields only (as qtsd.campaign.worker runs it without --logs).
 
     Returns (runs per wall second, CPU seconds per run)."""
     from qtsd.campaign import runs
@@ -73,7 +74,7 @@ def _bare_loop(spec) -> tuple[float, float]:
     started, cpu = time.perf_counter(), time.process_time()
     for i in range(spec.total_runs):
         p = runs.plan(spec, i)
-        run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc))
+        run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc), summary_only=True)
     return spec.total_runs / (time.perf_counter() - started), (time.process_time() - cpu) / spec.total_runs
 
 
@@ -108,7 +109,7 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         print(f"campaign benchmark: {spec.total_runs} runs of 600 s (150 cycles), recording off; {cores} core(s)")
         # One LocalCluster, as `qtsd campaign` starts it (processes of one thread), grown from 1 worker to 2
         # and then to every core: its start is paid once and is not in these figures.
-        from qtsd.campaign.engine import embedded_cluster
+        from qtsd.campaign.engine import close_cluster, embedded_cluster
 
         client, cluster = embedded_cluster(1)
         # Rounds of bare loop / campaign, the loop once more at the end: each campaign is set against the
@@ -144,8 +145,7 @@ def run_campaign_bench(runs: int = 40, campaign_runs: int = 1000) -> None:
         many = _campaign(big, folder / "big", client)
         workers_cpu = (sum(client.run(_cpu_s).values()) - cpu0) / many.computed
         own_cpu = (time.process_time() - own0) / many.computed
-        client.close()
-        cluster.close()
+        close_cluster(client, cluster)
         print(f"  campaign of {big.total_runs} Table II runs (1500 s, 375 cycles), {many.workers} workers: {many.computed / many.compute_s:.2f} runs/s "
               f"({many.compute_s:.1f} s, inside a run {100 * _busy(folder / 'big', many):.1f} % of the time), "
               f"{many.total / many.wall_s:.2f} runs/s with the check of every run and the tables ({many.wall_s:.1f} s)")
