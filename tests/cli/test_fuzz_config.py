@@ -10,11 +10,11 @@ mutations of the shipped config/*.toml (tests/helpers/fuzz_toml.py says which).
 from __future__ import annotations
 
 import random
-import subprocess
 import sys
 import warnings
 
 import pytest
+from helpers import warm
 from helpers.fuzz_toml import ROOT, cases, judge, run_cli
 
 pytestmark = pytest.mark.slow  # starts processes or waits on the wall clock (tests/helpers/lanes.py)
@@ -56,6 +56,6 @@ def test_a_few_cases_through_a_real_process(tmp_path, k):
     what, data = list(cases(rng, CONFIGS, 2))[k]
     path = tmp_path / "fuzz.toml"
     path.write_bytes(data)
-    r = subprocess.run([sys.executable, "-m", "qtsd.cli", "check", str(path)], capture_output=True, text=True,
+    r = warm.run([sys.executable, "-m", "qtsd.cli", "check", str(path)], capture_output=True, text=True,
                        timeout=120)
     assert judge(what, r.returncode, r.stdout, r.stderr, None, "check") is None, r.stderr

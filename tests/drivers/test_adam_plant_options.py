@@ -16,13 +16,14 @@ import pytest
 
 from drivers import make_driver
 from qtsd.config import parse_config
+from helpers import warm
 from helpers.service_harness import ROOT
 
 pytestmark = pytest.mark.slow  # starts processes or waits on the wall clock (tests/helpers/lanes.py)
 
 
 def _plant(*options: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--duration-s", "100000", *options],
+    return warm.popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--duration-s", "100000", *options],
                             env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
 

@@ -13,6 +13,7 @@ import time
 import urllib.error
 import urllib.request
 from pathlib import Path
+from helpers import warm
 
 ROOT = Path(__file__).resolve().parents[2]
 DRILL = ROOT / "config" / "scenarios" / "fault-drill.toml"
@@ -24,7 +25,7 @@ class LiveProcess:
         self.out_path = tmp_path / f"live-{time.monotonic_ns()}.out"
         self._out = open(self.out_path, "wb")
         cmd = [sys.executable, "-m", "qtsd.cli", "live", "--http", "127.0.0.1:0", "--listen", "127.0.0.1:0", *args]
-        self.proc = subprocess.Popen(cmd, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=self._out,
+        self.proc = warm.popen(cmd, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=self._out,
                                      stderr=subprocess.STDOUT, cwd=tmp_path)
         self.http, self.ws = self._wait_banner()
 

@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 
 from qtsd.recording.reader import to_record
 from qtsd.service.control_socket import request
+from helpers import warm
 
 ROOT = Path(__file__).resolve().parents[2]
 # What a stop must beat: systemd kills the service once TimeoutStopSec has passed after SIGTERM
@@ -41,7 +42,7 @@ class DaemonProcess:
         env = dict(os.environ, PYTHONPATH=str(ROOT), **(extra_env or {}))
         self.stderr_path = tmp_path / "stderr.log"
         self._stderr = open(self.stderr_path, "wb")
-        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+        self.proc = warm.popen(cmd, env=env, stdout=subprocess.DEVNULL,
                                      stderr=self._stderr if stderr is None else stderr, cwd=tmp_path)
 
     def wait_ready(self, timeout_s: float = 20.0) -> dict:

@@ -45,6 +45,7 @@ AIMED = int(os.environ.get("QTSD_TEST_AIMED", "6"))
 WINDOWS = {"before the next file": "closed", "as the next file was made": "made", "after": "first"}
 MAGIC = bytes([0x89]) + b"MCAP" + bytes([0x30]) + b"\r\n"  # the spec's "Magic", byte by byte
 # tests/helpers is on sys.path (pyproject: pythonpath)
+from helpers import warm  # noqa: E402
 from helpers.recorder_child import (PERIOD_S, RETAIN_BYTES, ROTATE_BYTES, ROTATE_CYCLES, RotationForks,  # noqa: E402
                                     compactions_of, cycle, recorder)
 
@@ -64,7 +65,7 @@ def _header_end(data: bytes) -> int:
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], env=ENV, capture_output=True,
+    return warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], env=ENV, capture_output=True,
                           text=True, timeout=120)
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from mcap.reader import make_reader
 from qtsd.runtime.events import PAYLOADS
 from qtsd.recording.reader import log_files
 from qtsd.recording.writer import EVENT_SCHEMA
+from helpers import warm
 from helpers.service_harness import DaemonProcess
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -219,7 +219,7 @@ def read_log(path: Path, viewer: str) -> dict:
 
 def _qtsd(*args, cwd=None) -> None:
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
-    done = subprocess.run([sys.executable, "-m", "qtsd.cli", *args], env=env, cwd=cwd, capture_output=True,
+    done = warm.run([sys.executable, "-m", "qtsd.cli", *args], env=env, cwd=cwd, capture_output=True,
                           text=True, timeout=300)
     assert done.returncode == 0, done.stderr
 

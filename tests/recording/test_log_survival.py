@@ -31,6 +31,7 @@ from qtsd.tools.replay import replay
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 # tests/helpers is on sys.path (pyproject: pythonpath)
+from helpers import warm  # noqa: E402
 from helpers.recorder_child import PERIOD_S, cycle, kill_after, recorder  # noqa: E402
 from helpers.service_harness import DaemonProcess  # noqa: E402
 
@@ -51,7 +52,7 @@ def _indexed_summary(path: Path):
 
 
 def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], env=ENV, capture_output=True,
+    return warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], env=ENV, capture_output=True,
                           text=True, timeout=60, cwd=cwd)
 
 
@@ -209,7 +210,7 @@ def test_a_killed_plant_leaves_a_log_of_what_it_committed(tmp_path):
     import signal
 
     log = tmp_path / "plant.mcap"
-    plant = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--log", str(log), "--speed", "20"],
+    plant = warm.popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--log", str(log), "--speed", "20"],
                              env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert plant.stdout.readline().startswith("/dev/pts/")

@@ -18,6 +18,7 @@ from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
 from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
+from helpers import warm
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "config" / "scenarios"
@@ -162,10 +163,9 @@ def _comparable(x, drop=TIMING):
 
 
 def _cli(*args, cwd=None):
-    import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
+    done = warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
                           env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, cwd=cwd, timeout=300)
     return done.returncode, done.stdout, done.stderr
 

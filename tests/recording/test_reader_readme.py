@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from mcap.reader import make_reader
+from helpers import warm
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -31,7 +32,7 @@ def _example() -> str:
 def test_the_readme_s_example_reads_lists_of_dicts_one_per_message(tmp_path):
     drill = ROOT / "config" / "scenarios" / "fault-drill.toml"
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
-    done = subprocess.run([sys.executable, "-m", "qtsd.cli", "sim", str(drill), "--log", str(tmp_path / "drill.mcap")],
+    done = warm.run([sys.executable, "-m", "qtsd.cli", "sim", str(drill), "--log", str(tmp_path / "drill.mcap")],
                           env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     ran = subprocess.run([sys.executable, "-c", _example()], env=env, cwd=tmp_path, capture_output=True, text=True,

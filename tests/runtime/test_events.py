@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
 from typing import get_args
@@ -16,6 +15,7 @@ from typing import get_args
 import orjson
 import pytest
 
+from helpers import warm
 from helpers.fuzz_toml import run_cli
 from qtsd.config import Config
 from qtsd.errors import QtsdError
@@ -39,7 +39,7 @@ SCENARIO_EVENTS = [
 
 
 def _cli(*args):
-    done = subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
+    done = warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
                           env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=120)
     return done.returncode, done.stdout, done.stderr
 

@@ -10,11 +10,11 @@ normal (state A). The log holds every change and the operator's command, and sti
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 
 import pytest
 
+from helpers import warm
 from helpers.service_harness import ROOT, read_log, events_of
 from qtsd.safety.alarms import states_from_record
 
@@ -36,7 +36,7 @@ duration_s = 20.0
 
 
 def _ctl(socket_path, *args):
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", "ctl", "--socket", str(socket_path), *args],
+    return warm.run([sys.executable, "-m", "qtsd.cli", "ctl", "--socket", str(socket_path), *args],
                           capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=30)
 
 

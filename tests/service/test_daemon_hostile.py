@@ -18,6 +18,7 @@ import pytest
 
 from qtsd.service.journal import MAX_QUEUED_LINES
 from qtsd.service.daemon import MIN_PERIOD_WALL_S
+from helpers import warm
 from helpers.service_harness import ROOT, STOP_TIMEOUT_S, events_of, read_log
 
 PERIOD_S = 4.0  # the built-in configuration's controller.period_s
@@ -26,7 +27,7 @@ HIGHEST_SPEED = PERIOD_S / MIN_PERIOD_WALL_S
 
 def _run(*args, tmp_path, timeout=60, **kw):
     kw = kw or {"capture_output": True}
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", "run", "--socket", str(tmp_path / "s.sock"),
+    return warm.run([sys.executable, "-m", "qtsd.cli", "run", "--socket", str(tmp_path / "s.sock"),
                            "--log", str(tmp_path / "x.mcap"), *args], text=True,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=timeout, **kw)
 
@@ -200,7 +201,7 @@ def test_a_daemon_started_under_sched_fifo_says_so_and_does_not_ask_again(daemon
 
 
 def _ctl(*args):
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", "ctl", *args, "status"], capture_output=True, text=True,
+    return warm.run([sys.executable, "-m", "qtsd.cli", "ctl", *args, "status"], capture_output=True, text=True,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=30)
 
 

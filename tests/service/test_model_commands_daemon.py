@@ -10,19 +10,19 @@ after, and `qtsd replay` of the log giving every command again, the operator's m
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import time
 
 import pytest
 
+from helpers import warm
 from helpers.service_harness import ROOT, events_of, read_log
 
 SCENARIO = ROOT / "config" / "scenarios" / "paper-table2.toml"
 
 
 def _qtsd(*args):
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
+    return warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=60)
 
 

@@ -11,7 +11,6 @@ import json
 import math
 import os
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import warm
 from helpers.service_harness import ROOT, STOP_TIMEOUT_S, events_of, read_log
 
 pytestmark = pytest.mark.slow  # starts processes or waits on the wall clock (tests/helpers/lanes.py)
@@ -250,7 +250,7 @@ def test_malformed_and_stalled_clients_change_nothing(daemon_factory):
 def test_start_up_refuses_a_failed_sensor_with_one_clear_message(tmp_path):
     scenario = tmp_path / "open.toml"
     scenario.write_text('[[event]]\nkind = "sensor_open"\nat_s = 0.0\nchannel = 3\nduration_s = 100.0\n')
-    out = subprocess.run([sys.executable, "-m", "qtsd.cli", "run", "--scenario", str(scenario), "--socket",
+    out = warm.run([sys.executable, "-m", "qtsd.cli", "run", "--scenario", str(scenario), "--socket",
                           str(tmp_path / "s.sock"), "--cycles", "3"], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=60)
     assert out.returncode == 2
@@ -284,7 +284,7 @@ def test_identification_experiment_steps_the_pumps_in_manual_and_marks_the_log(d
 
 
 def _ctl(*args, socket_path):
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", "ctl", "--socket", str(socket_path), *args],
+    return warm.run([sys.executable, "-m", "qtsd.cli", "ctl", "--socket", str(socket_path), *args],
                           capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=30)
 
 
@@ -332,7 +332,7 @@ def test_a_sigkilled_daemon_leaves_every_cycle_but_the_last_and_its_log_replays(
 
 
 def test_speed_on_a_hardware_driver_is_refused_without_the_hil_flag(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "qtsd.cli", "run", str(ROOT / "config" / "lab-adam.toml"),
+    out = warm.run([sys.executable, "-m", "qtsd.cli", "run", str(ROOT / "config" / "lab-adam.toml"),
                           "--speed", "10", "--socket", str(tmp_path / "s.sock")], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=60)
     assert out.returncode == 2 and "--hil-dry-run" in out.stderr and "Traceback" not in out.stderr

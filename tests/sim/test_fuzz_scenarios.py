@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import pytest
 import random
-import subprocess
 import sys
 import tomllib
 import warnings
 
+from helpers import warm
 from helpers.fuzz_toml import ROOT, cases, judge, run_cli
 
 pytestmark = pytest.mark.slow  # starts processes or waits on the wall clock (tests/helpers/lanes.py)
@@ -66,6 +66,6 @@ def test_a_few_cases_through_a_real_process(tmp_path):
         path.write_bytes(data)
         if _duration(data) > 120_000:
             continue
-        r = subprocess.run([sys.executable, "-m", "qtsd.cli", "sim", str(path), "--config", str(config)],
+        r = warm.run([sys.executable, "-m", "qtsd.cli", "sim", str(path), "--config", str(config)],
                            capture_output=True, text=True, timeout=120)
         assert judge(what, r.returncode, r.stdout, r.stderr, None, "sim") is None, r.stderr

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import warm
 from helpers.service_harness import ROOT, DaemonProcess, events_of, read_log
 
 pytestmark = pytest.mark.slow  # starts processes or waits on the wall clock (tests/helpers/lanes.py)
@@ -27,7 +28,7 @@ SPEED = 50.0
 
 
 def _plant(tmp_path: Path, config: Path, link: Path, log: Path, *options: str) -> subprocess.Popen:
-    proc = subprocess.Popen(
+    proc = warm.popen(
         [sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--link", str(link), "--config", str(config),
          "--speed", str(SPEED), "--log", str(log), "--duration-s", "100000", *options,
          str(ROOT / "config" / "scenarios" / "paper-table2.toml")],
@@ -154,7 +155,7 @@ def test_against_a_4017_left_on_the_10_v_range_qtsd_run_refuses_to_start_with_on
     config = _config(tmp_path, link)
     plant = _plant(tmp_path, config, link, tmp_path / "plant.mcap", "--input-range", "08")
     try:
-        run = subprocess.run([sys.executable, "-m", "qtsd.cli", "run", str(config), "--speed", str(SPEED),
+        run = warm.run([sys.executable, "-m", "qtsd.cli", "run", str(config), "--speed", str(SPEED),
                               "--hil-dry-run", "--socket", str(tmp_path / "ctl.sock"),
                               "--log", str(tmp_path / "r.mcap")],
                              env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=60)

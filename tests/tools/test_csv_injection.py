@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from helpers import warm
 from helpers.spreadsheet_rules import HOSTILE, OWASP_TRIGGERS, TRIGGERS, evaluated_cells, libreoffice_formulas
 from qtsd.config import Config
 from qtsd.recording.writer import Recorder
@@ -28,7 +29,7 @@ REPORTED = ['=HYPERLINK("http://127.0.0.1:1/x?"&A1,"open")', '@SUM(1+1)*cmd|"/C 
 
 
 def _qtsd(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
+    return warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
                           env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=120)
 
 

@@ -1,0 +1,347 @@
+"""`python -m qtsd.cli ...` forked from an interpreter that has already imported qtsd, for the tests.
+
+Most of a `qtsd` subprocess's start is imports (numpy, scipy, pydantic, PIQP, mcap: 1-2 s on the 2-core
+machine); the slow lane starts hundreds of them. So a test session starts one interpreter that imports
+qtsd's commands once (the "warm" interpreter, ``python tests/helpers/warm.py``) and, for each command,
+forks it: the child takes the command's stdin, stdout, stderr (passed over a Unix socket, SCM_RIGHTS),
+environment and directory and runs ``qtsd.cli`` as ``python -m`` does (runpy, ``__main__``, sys.argv),
+then exits as that interpreter would (SystemExit, a traceback on stderr, atexit). It is a separate
+process with its own pid, signals and exit status, like the one it stands for.
+
+What a fork cannot stand for runs as before, a fresh interpreter (``subprocess``): any command but
+``python -m qtsd.cli``, a ``preexec_fn`` or ``pass_fds``, and an environment that differs from the warm
+interpreter's in what an interpreter reads once at its start (PYTHON*, LD_*, the BLAS threads, the locale).
+tests/cli/test_imports.py and tests/cli/test_manners.py keep fresh interpreters on purpose: what a
+command imports, and how it behaves as a command of its own.
+
+``popen`` and ``run`` take subprocess's arguments and return a Popen-like ``Forked`` or a
+CompletedProcess. ``QTSD_TEST_WARM=0`` turns forking off (every command a fresh interpreter).
+"""
+
+from __future__ import annotations
+
+import atexit
+import io
+import json
+import os
+import select
+import selectors
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+COMMAND = [sys.executable, "-m", "qtsd.cli"]
+# What an interpreter or the libraries it loads read once, at its start: a child with other values of
+# these cannot be a fork of the warm interpreter.
+AT_START = ("PYTHON", "LD_", "OPENBLAS", "OMP_", "MKL_", "LC_", "LANG", "TZ", "MPL")
+# qtsd's commands' imports (qtsd/cli/main.py imports each inside its command)
+PRELOAD = ("qtsd.cli.main", "qtsd.cli.ctl", "qtsd.config", "qtsd.scenario", "qtsd.control", "qtsd.service.daemon",
+           "qtsd.service.journal", "qtsd.recording.reader", "qtsd.recording.compaction", "qtsd.tools.replay",
+           "qtsd.tools.export", "qtsd.tools.check", "qtsd.sim.dry_run", "qtsd.sim.hil")
+
+
+def _at_start(env) -> dict:
+    return {k: v for k, v in env.items() if k.startswith(AT_START)}
+
+
+# ---- the test's side -------------------------------------------------------------------------------
+
+class _Warm:
+    """A warm interpreter, started with ``env``: it forks the commands whose AT_START variables are its own."""
+
+    def __init__(self, env: dict):
+        self.env = env
+        self.dir = tempfile.mkdtemp(prefix="qtsd-warm-")
+        self.address = os.path.join(self.dir, "warm.sock")
+        errors = Path(self.dir) / "stderr"
+        # its stdin is a pipe held here: at its EOF (this session ended, however) it exits
+        with open(errors, "wb") as stderr:
+            self.proc = subprocess.Popen([sys.executable, str(Path(__file__)), self.address], env=self.env,
+                                         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=stderr)
+        atexit.register(self.close)
+        deadline = time.monotonic() + 120
+        while not os.path.exists(self.address):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the warm interpreter did not start: {errors.read_text()}")
+            time.sleep(0.02)
+        # A warning its imports printed would have been each command's, on the command's stderr: say so
+        # rather than hide it from the tests that read that stderr.
+        if errors.read_text():
+            self.close()
+            raise RuntimeError(f"importing qtsd's commands printed to stderr: {errors.read_text()}")
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+_warm: dict[tuple, _Warm] = {}  # one per environment at start (most tests give one of two or three)
+_lock = threading.Lock()
+
+
+def _the_warm(env: dict) -> _Warm:
+    key = tuple(sorted(_at_start(env).items()))
+    with _lock:
+        if key not in _warm or _warm[key].proc.poll() is not None:
+            _warm[key] = _Warm(env)
+        return _warm[key]
+
+
+def forkable(args, kwargs) -> bool:
+    """Whether this command can be a fork of a warm interpreter: ``python -m qtsd.cli``, with nothing
+    subprocess does between fork and exec but the session."""
+    if os.environ.get("QTSD_TEST_WARM", "1") == "0":
+        return False
+    if [os.fspath(a) for a in args[:3]] != COMMAND or set(kwargs) - {"text", "universal_newlines", "encoding",
+                                                                      "errors", "start_new_session", "bufsize"}:
+        return False
+    return kwargs.get("encoding") in (None, "utf-8") and kwargs.get("errors") in (None, "strict")
+
+
+class Forked:
+    """A command forked from the warm interpreter, with subprocess.Popen's interface as the tests use it."""
+
+    def __init__(self, args, stdin=None, stdout=None, stderr=None, env=None, cwd=None, text=False,
+                 universal_newlines=False, encoding=None, errors=None, start_new_session=False, bufsize=-1):
+        self.args = args
+        self.returncode: int | None = None
+        self.text = bool(text or universal_newlines or encoding or errors)
+        mine, theirs, close_after = {}, [], []
+        for fd, spec in enumerate((stdin, stdout, stderr)):
+            if spec is None:
+                theirs.append(fd)
+            elif spec == subprocess.PIPE:
+                r, w = os.pipe()
+                parent, child = (w, r) if fd == 0 else (r, w)
+                mine[fd] = parent
+                theirs.append(child)
+                close_after.append(child)
+            elif spec == subprocess.DEVNULL:
+                n = os.open(os.devnull, os.O_RDWR)
+                theirs.append(n)
+                close_after.append(n)
+            elif spec == subprocess.STDOUT and fd == 2:
+                theirs.append(theirs[1])
+            else:
+                theirs.append(spec if isinstance(spec, int) else spec.fileno())
+        env = dict(os.environ if env is None else env)
+        request = {"argv": [os.fspath(a) for a in args[3:]], "cwd": os.fspath(cwd) if cwd else os.getcwd(),
+                   "env": env, "session": bool(start_new_session)}
+        data = json.dumps(request).encode()
+        self._conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self._buffer = b""
+        try:
+            self._conn.connect(_the_warm(env).address)
+            socket.send_fds(self._conn, [struct.pack("<I", len(data)) + data], theirs)
+            line = self._line(60.0)
+            if not line.startswith("pid "):
+                raise RuntimeError(f"the warm interpreter did not fork: {line!r}")
+            self.pid = int(line.split()[1])
+        finally:
+            for n in close_after:
+                os.close(n)
+
+        def wrap(fd, mode):
+            if fd not in mine:
+                return None
+            f = open(mine[fd], mode + "b", buffering=bufsize if bufsize != 1 else -1)
+            return io.TextIOWrapper(f, encoding="utf-8", write_through=(fd == 0), line_buffering=(bufsize == 1)) \
+                if self.text else f
+        self.stdin, self.stdout, self.stderr = wrap(0, "w"), wrap(1, "r"), wrap(2, "r")
+
+    def _line(self, timeout) -> str:
+        """The warm interpreter's next line about this command; TimeoutExpired after ``timeout`` s."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while b"\n" not in self._buffer:
+            left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+            if not select.select([self._conn], [], [], left)[0]:
+                raise subprocess.TimeoutExpired(self.args, timeout)
+            chunk = self._conn.recv(4096)
+            if not chunk:
+                raise RuntimeError(f"the warm interpreter ended before {self.args} did")
+            self._buffer += chunk
+        line, self._buffer = self._buffer.split(b"\n", 1)
+        return line.decode()
+
+    def _collect(self, timeout):
+        if self.returncode is not None:
+            return
+        line = self._line(timeout)
+        if not line.startswith("status "):
+            raise RuntimeError(f"the warm interpreter lost the command: {line!r}")
+        self.returncode = os.waitstatus_to_exitcode(int(line.split()[1]))
+        self._conn.close()
+
+    def poll(self):
+        try:
+            self._collect(0.0)
+        except subprocess.TimeoutExpired:
+            pass
+        return self.returncode
+
+    def wait(self, timeout=None):
+        self._collect(timeout)
+        return self.returncode
+
+    def send_signal(self, sig):
+        if self.poll() is None:  # not to a pid that may since be another process's
+            os.kill(self.pid, sig)
+
+    def terminate(self):
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self):
+        self.send_signal(signal.SIGKILL)
+
+    def communicate(self, input=None, timeout=None):
+        results = {}
+
+        def read(name):
+            stream = getattr(self, name)
+            results[name] = stream.read()
+            stream.close()
+        readers = [threading.Thread(target=read, args=(n,), daemon=True) for n in ("stdout", "stderr")
+                   if getattr(self, n) is not None]
+        for t in readers:
+            t.start()
+        if self.stdin is not None:
+            try:
+                if input:
+                    self.stdin.write(input)
+                self.stdin.close()
+            except BrokenPipeError:
+                pass
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for t in readers:
+            t.join(None if deadline is None else max(deadline - time.monotonic(), 0.0))
+            if t.is_alive():
+                raise subprocess.TimeoutExpired(self.args, timeout)
+        self.wait(None if deadline is None else max(deadline - time.monotonic(), 0.0))
+        return results.get("stdout"), results.get("stderr")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for stream in (self.stdout, self.stderr, self.stdin):
+            if stream is not None:
+                stream.close()
+        self.wait()
+
+
+def popen(args, **kwargs):
+    """subprocess.Popen(args, **kwargs), or a Forked when the command can be a fork (see forkable)."""
+    rest = {k: v for k, v in kwargs.items() if k not in ("stdin", "stdout", "stderr", "env", "cwd")}
+    if forkable(args, rest):
+        return Forked(args, **kwargs)
+    return subprocess.Popen(args, **kwargs)
+
+
+def run(args, *, input=None, capture_output=False, timeout=None, check=False, **kwargs):
+    """subprocess.run(args, ...), forked from the warm interpreter when it can be (see forkable)."""
+    if capture_output:
+        kwargs.update(stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    if input is not None:
+        kwargs["stdin"] = subprocess.PIPE
+    proc = popen(args, **kwargs)
+    try:
+        out, err = proc.communicate(input, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise
+    if check and proc.returncode:
+        raise subprocess.CalledProcessError(proc.returncode, args, out, err)
+    return subprocess.CompletedProcess(args, proc.returncode, out, err)
+
+
+# ---- the warm interpreter's side ---------------------------------------------------------------------
+
+def _serve(address: str) -> dict:
+    """Fork a child for each request; returns only in a child, with its request."""
+    import importlib
+
+    for name in PRELOAD:
+        importlib.import_module(name)
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(address + ".tmp")
+    listener.listen(64)
+    os.rename(address + ".tmp", address)  # the test side waits for this name: it is listening by then
+    sel = selectors.DefaultSelector()
+    sel.register(listener, selectors.EVENT_READ, "accept")
+    sel.register(sys.stdin.fileno(), selectors.EVENT_READ, "parent")
+    while True:
+        for key, _ in sel.select():
+            if key.data == "parent":  # the test session ended
+                sys.exit(0)
+            if key.data == "accept":
+                conn, _ = listener.accept()
+                request, fds = _receive(conn)
+                sys.stdout.flush()
+                sys.stderr.flush()
+                pid = os.fork()
+                if pid == 0:
+                    return {**request, "fds": fds}
+                for n in fds:
+                    os.close(n)
+                conn.sendall(f"pid {pid}\n".encode())
+                sel.register(os.pidfd_open(pid), selectors.EVENT_READ, (pid, conn))
+            else:  # a child ended: its status to whoever started it
+                pid, conn = key.data
+                sel.unregister(key.fd)
+                os.close(key.fd)
+                _, status = os.waitpid(pid, 0)
+                try:
+                    conn.sendall(f"status {status}\n".encode())
+                except OSError:
+                    pass  # nobody waits for it any more
+                conn.close()
+
+
+def _receive(conn: socket.socket) -> tuple[dict, list[int]]:
+    data, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
+    (length,) = struct.unpack_from("<I", data)
+    while len(data) < 4 + length:
+        more = conn.recv(1 << 20)
+        if not more:
+            raise RuntimeError("a request cut short")
+        data += more
+    return json.loads(data[4:4 + length]), fds
+
+
+def _become(request: dict) -> None:
+    """In the child: the command's stdio, directory, environment and argv, nothing of the server's."""
+    for target, fd in enumerate(request["fds"]):
+        os.dup2(fd, target, inheritable=True)
+    os.closerange(3, os.sysconf("SC_OPEN_MAX"))  # close_range(2): one call
+    if request["session"]:
+        os.setsid()
+    os.chdir(request["cwd"])
+    # the command's environment, and what this interpreter's start added to it (the C locale's coercion to
+    # C.UTF-8, PEP 538), as the command's own start would have
+    added = {k: v for k, v in os.environ.items() if k.startswith(AT_START) and k not in request["env"]}
+    os.environ.clear()
+    os.environ.update(request["env"], **added)
+    sys.path[0] = os.getcwd()  # as `python -m` puts it, not this file's folder
+    sys.argv = ["-m", *request["argv"]]
+
+
+if __name__ == "__main__":
+    _request = _serve(sys.argv[1])
+    _become(_request)
+    del _request
+    import runpy
+
+    runpy.run_module("qtsd.cli", run_name="__main__", alter_sys=True)
