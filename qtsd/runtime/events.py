@@ -13,11 +13,10 @@ payloads as JSON in ``detail``; ``payload`` reads both forms.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from typing import get_args
-
-from qtsd.scenario import Event as ScenarioEvent
 
 from qtsd.record import NUM, PUMP_KEYS, SETPOINT, STR  # the keys and types of the cycle's form 2 too
 from qtsd.safety.alarms import STATES as ALARM_STATES
@@ -93,15 +92,10 @@ DATA_SCHEMA = {
 }
 FIELDS = tuple(DATA_SCHEMA["properties"])
 
-# Which fields each kind with a payload has (a scenario event: its model's fields but kind and at_s).
-SCENARIO_FIELDS = {get_args(m.model_fields["kind"].annotation)[0]: tuple(f for f in m.model_fields
-                                                                        if f not in ("kind", "at_s"))
-                   for m in get_args(get_args(ScenarioEvent)[0])}
-PAYLOADS: dict[str, tuple[str, ...]] = {
+_PAYLOADS: dict[str, tuple[str, ...]] = {  # besides the scenario's events: see payloads()
     "experiment_start": ("name", "steps"),
     "experiment_step": ("name", "step", "flows_m3s", "hold_s"),
     "experiment_end": ("name", "why"),
-    **SCENARIO_FIELDS,
     "faults_on": ("late_replies_s", "late_module", "over_range"),
     "command": ("command", "setpoint_m", "mode", "flows_m3s", "tank", "alarm", "action", "gamma_a_before",
                 "gamma_b_before", "gamma_a", "gamma_b", "gamma_a_half_width", "gamma_b_half_width", "a2_before_m2",
@@ -110,6 +104,26 @@ PAYLOADS: dict[str, tuple[str, ...]] = {
     **{kind: ("alarm", "alarm_state") for kind in ("alarm", "alarm_cleared", "alarm_acknowledged")},
     "stop": ("mode", "flows_m3s"),  # the daemon's stop: what it wrote to the pumps on the way out
 }
+
+
+@functools.cache
+def scenario_fields() -> dict[str, tuple[str, ...]]:
+    """Which fields each scenario event kind has: its model's fields but kind and at_s (qtsd.scenario).
+
+    Read from the models when asked, not at import: the recorder's compaction child and the log readers
+    import this module, and the scenario's models bring pydantic and the configuration (about 1.4 s).
+    """
+    from qtsd.scenario import Event as ScenarioEvent
+
+    return {get_args(m.model_fields["kind"].annotation)[0]: tuple(f for f in m.model_fields if f not in ("kind", "at_s"))
+            for m in get_args(get_args(ScenarioEvent)[0])}
+
+
+@functools.cache
+def payloads() -> dict[str, tuple[str, ...]]:
+    """Which fields each kind with a payload has."""
+    return {**_PAYLOADS, **scenario_fields()}
+
 
 # The sentence of each scenario event, from its fields.
 _SCENARIO_SENTENCES = {

@@ -32,7 +32,7 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from qtsd.runtime.events import PAYLOADS
+from qtsd.runtime.events import payloads
 from qtsd.recording.reader import log_files
 from qtsd.recording.writer import EVENT_SCHEMA
 from helpers import warm
@@ -384,7 +384,7 @@ def test_every_field_of_every_event_payload_is_a_declared_viewer_type(viewer):
     fields = {name: {f["name"]: f for f in flist} for name, flist in types.items()}
     assert {"t_s", "kind", "detail", "data"} <= set(fields["qtsd.Event"])
     data = fields["qtsd.Event.data"]
-    for kind, names in PAYLOADS.items():
+    for kind, names in payloads().items():
         assert set(names) <= set(data), kind
     for path in ("data.flows_m3s.pump_a", "data.flows_m3s.pump_b", "data.hold_s", "data.step", "data.duration_s",
                  "data.area_m2", "data.bias_m", "data.channel", "data.tank", "data.pump", "data.steps[0].hold_s",

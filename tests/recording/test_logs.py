@@ -13,7 +13,7 @@ from mcap.writer import Writer
 
 from qtsd.config import Config
 from qtsd.errors import QtsdError
-from qtsd.runtime.events import SCENARIO_FIELDS, payload
+from qtsd.runtime.events import payload, scenario_fields
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
 from qtsd.scenario import load_scenario
@@ -194,7 +194,7 @@ def test_the_same_run_in_either_form_reads_back_to_the_same_records(tmp_path):
     assert _comparable(new_run.plant, drop=()) == _comparable(old_run.plant, drop=())
     assert new_run.events == old_run.events
     # the scenario's events: 0.1.0 wrote their fields as JSON in the detail, which qtsd.runtime.events.payload reads
-    scenario_kinds = set(SCENARIO_FIELDS)
+    scenario_kinds = set(scenario_fields())
     old_events = [json.loads(e["detail"]) for e in old_run.events if e["kind"] in scenario_kinds]
     assert len(old_events) == 4 and [payload(e) for e in new_run.events if e["kind"] in scenario_kinds] == old_events
     # and the unknowns are there: an open h2 loop, a DAQ that fails (no flows known the cycle after)

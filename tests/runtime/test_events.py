@@ -19,7 +19,7 @@ from helpers import warm
 from helpers.fuzz_toml import run_cli
 from qtsd.config import Config
 from qtsd.errors import QtsdError
-from qtsd.runtime.events import PAYLOADS, command, experiment_end, experiment_start, experiment_step, payload, scenario_event
+from qtsd.runtime.events import command, experiment_end, experiment_start, experiment_step, payload, payloads, scenario_event
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
 from qtsd.scenario import Event
@@ -54,7 +54,7 @@ def _scenario_events():
 def test_every_scenario_event_kind_is_covered():
     # every kind qtsd.scenario knows has a payload declared and a sample here
     kinds = {get_args(m.model_fields["kind"].annotation)[0] for m in get_args(get_args(Event)[0])}
-    assert kinds == {e["kind"] for e in SCENARIO_EVENTS} and kinds <= set(PAYLOADS)
+    assert kinds == {e["kind"] for e in SCENARIO_EVENTS} and kinds <= set(payloads())
 
 
 def test_every_payload_reads_back_as_it_was_given(tmp_path):
