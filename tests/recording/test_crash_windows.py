@@ -211,16 +211,36 @@ def _closed_file(directory: Path, cycles: int) -> Path:
 
 
 def _compaction_at_work(f: Path) -> subprocess.Popen:
-    """`python -m qtsd.recording.compaction FILE`, as the recorder starts it, once its temporary exists."""
-    child = subprocess.Popen([sys.executable, "-m", "qtsd.recording.compaction", str(f)], env=ENV,
-                             stderr=subprocess.PIPE, text=True)
+    """`python -m qtsd.recording.compaction FILE`, as the recorder starts it, stopped (SIGSTOP) while it
+    writes its temporary: whatever the machine's speed, the test acts on a compaction at work.
+
+    A compaction can finish between the look at its temporary and the stop; then the file is put back
+    and a new one started, so that no test passes on a compaction that had already ended."""
+    original = f.read_bytes()
     tmp = f.with_name(f.name + TMP_SUFFIX)
-    deadline = time.monotonic() + 120
-    while not tmp.exists():
-        assert child.poll() is None, child.stderr.read()
-        assert time.monotonic() < deadline
-        time.sleep(0.0005)
-    return child
+    for _ in range(20):
+        child = subprocess.Popen([sys.executable, "-m", "qtsd.recording.compaction", str(f)], env=ENV,
+                                 stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while not tmp.exists():
+            assert child.poll() is None, child.stderr.read()
+            assert time.monotonic() < deadline
+            time.sleep(0.0005)
+        child.send_signal(signal.SIGSTOP)
+        while _state(child.pid) not in ("T", "Z"):  # stopped, or it had exited already
+            time.sleep(0.0005)
+        if _state(child.pid) == "T" and tmp.exists():
+            return child
+        child.send_signal(signal.SIGCONT)
+        assert child.wait(120) == 0, child.stderr.read()
+        f.write_bytes(original)
+    raise AssertionError("every compaction ended before it could be stopped at work")
+
+
+def _state(pid: int) -> str:
+    """The process's state letter (proc(5), /proc/PID/stat field 3: R, S, D, T stopped, Z zombie...)."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return stat[stat.rindex(")") + 2]
 
 
 @pytest.mark.slow
@@ -229,12 +249,10 @@ def test_retention_at_a_rotation_leaves_a_running_compaction_alone(tmp_path):
     f = _closed_file(logs, 3000)  # about 1 MB: its compaction writes for a while
     before, size = read_run(f).cycles, f.stat().st_size
     child = _compaction_at_work(f)
-    # what the recorder does at each rotation, while the compaction writes its temporary
+    # what the recorder does at each rotation, while the compaction holds its temporary
     apply_retention(logs, 86400.0, 1 << 30, time.time())
-    # its temporary still there, or already renamed into place: the compaction of the smaller messages of
-    # issue 21 may finish first (the child's exit and stderr below say whether retention took its temporary)
-    assert f.with_name(f.name + TMP_SUFFIX).exists() or f.stat().st_size < size / 2, \
-        "retention deleted a compaction at work"
+    assert f.with_name(f.name + TMP_SUFFIX).exists(), "retention deleted a compaction at work"
+    child.send_signal(signal.SIGCONT)
     assert child.wait(120) == 0 and child.stderr.read() == ""  # was: No such file or directory: '...compacting'
     assert f.stat().st_size < size / 2, "left uncompacted"
     assert read_run(f).cycles == before
