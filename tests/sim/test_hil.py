@@ -7,6 +7,7 @@ ADAM-4017+ range codes are those of p. 4-16 (07 = 4-20 mA, 08 = +-10 V). Checksu
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -15,6 +16,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -56,11 +58,31 @@ def _config(tmp_path: Path, link: Path, **driver) -> Path:
     return config
 
 
-def _unplug_and_plug_back(tmp_path: Path, config: Path, link: Path, d: DaemonProcess, plant: subprocess.Popen,
-                          dialect: str) -> subprocess.Popen:
-    """Stop the plant (the modules vanish), check the daemon goes safe and keeps running, start it again and
-    wait for the daemon to control again; returns the new plant."""
-    _stop(plant)  # unplugged: the modules vanish
+@contextlib.contextmanager
+def _rig(tmp_path: Path, *plant_options: str, **driver):
+    """`qtsd plant --pty` with ``plant_options`` and `qtsd run --hil-dry-run` on its pty (``driver``: keys of
+    lab-adam.toml's [driver] to change), the daemon ready; both stopped at the end, whatever happened.
+    Yields the rig: link, config, plant_log, plant (the one running) and d (the daemon)."""
+    link = tmp_path / "ttyQTSD"
+    config = _config(tmp_path, link, **driver)
+    rig = SimpleNamespace(link=link, config=config, plant_log=tmp_path / "plant.mcap")
+    rig.plant = _plant(tmp_path, config, link, rig.plant_log, *plant_options)
+    try:
+        rig.d = DaemonProcess(tmp_path, config=str(config), speed=SPEED, args=("--hil-dry-run",))
+        try:
+            rig.d.wait_ready()
+            yield rig
+        finally:
+            rig.d.kill()
+    finally:
+        _stop(rig.plant)
+
+
+def _unplug_and_plug_back(tmp_path: Path, rig: SimpleNamespace, dialect: str) -> None:
+    """Stop the rig's plant (the modules vanish), check the daemon goes safe and keeps running, start the
+    plant again (rig.plant) and wait for the daemon to control again."""
+    d = rig.d
+    _stop(rig.plant)  # unplugged: the modules vanish
     unplugged = time.monotonic()
     # The modules are gone, so no write of the safe state can be acknowledged: the daemon says so.
     while d.ctl({"cmd": "status"})["output_mode"] != "safe_unconfirmed":
@@ -70,12 +92,11 @@ def _unplug_and_plug_back(tmp_path: Path, config: Path, link: Path, d: DaemonPro
     assert status["fault"] and "adam" in status["fault"] and "outputs_unconfirmed" in status["alarms"]
     time.sleep(1.0)  # 50 s of plant time without the plant: the loop keeps its period
     assert d.proc.poll() is None
-    plant = _plant(tmp_path, config, link, tmp_path / "plant2.mcap", "--watchdog-dialect", dialect)  # back in
+    rig.plant = _plant(tmp_path, rig.config, rig.link, tmp_path / "plant2.mcap", "--watchdog-dialect", dialect)  # in
     back = time.monotonic()
     while d.ctl({"cmd": "status"})["output_mode"] != "auto":
         assert time.monotonic() - back < 10.0, d.stderr()
         time.sleep(0.05)
-    return plant
 
 
 def _check_the_unplug_in_the_log(log: dict) -> None:
@@ -90,24 +111,16 @@ def _check_the_unplug_in_the_log(log: dict) -> None:
 
 def test_adam_driver_over_a_pty_tracks_a_setpoint_change_and_survives_an_unplug(tmp_path):
     dialect = "X0X1"  # the emulator's default; the other one: the next test
-    link = tmp_path / "ttyQTSD"
-    config = _config(tmp_path, link)
-    plant_log = tmp_path / "plant.mcap"
-    plant = _plant(tmp_path, config, link, plant_log, "--watchdog-dialect", dialect)
-    d = DaemonProcess(tmp_path, config=str(config), speed=SPEED, args=("--hil-dry-run",))
-    try:
-        d.wait_ready()
+    with _rig(tmp_path, "--watchdog-dialect", dialect) as rig:
+        d = rig.d
         d.wait_plant_time(500)
         assert d.ctl({"cmd": "setpoint", "h2_m": 0.110, "h4_m": 0.080})["ok"]
         moved = d.ctl({"cmd": "status"})["t_s"]
         d.wait_plant_time(moved + 600)
-        plant = _unplug_and_plug_back(tmp_path, config, link, d, plant, dialect)
+        _unplug_and_plug_back(tmp_path, rig, dialect)
         d.stop()
-    finally:
-        d.kill()
-        _stop(plant)
     log = read_log(d.log)
-    plant_states = read_log(plant_log)["/qtsd/sim/plant"]
+    plant_states = read_log(rig.plant_log)["/qtsd/sim/plant"]
     # tracking, judged on the plant side's true levels over the last 100 s before the unplug
     t_end = plant_states[-1]["t_s"]
     last = np.array([p["levels_m"] for p in plant_states if t_end - 100 <= p["t_s"] <= t_end])
@@ -126,21 +139,13 @@ def test_in_the_other_watchdog_dialect_the_pumps_stay_fed_until_an_unplug_and_ag
     frame: tests/drivers/test_adam_protocol.py); here, over the pty, no watchdog trip stops the pumps before
     the unplug, and the daemon controls again after it. The setpoint change is the test above's."""
     dialect = "XY"
-    link = tmp_path / "ttyQTSD"
-    config = _config(tmp_path, link)
-    plant_log = tmp_path / "plant.mcap"
-    plant = _plant(tmp_path, config, link, plant_log, "--watchdog-dialect", dialect)
-    d = DaemonProcess(tmp_path, config=str(config), speed=SPEED, args=("--hil-dry-run",))
-    try:
-        d.wait_ready()
+    with _rig(tmp_path, "--watchdog-dialect", dialect) as rig:
+        d = rig.d
         d.wait_plant_time(200)
-        plant = _unplug_and_plug_back(tmp_path, config, link, d, plant, dialect)
+        _unplug_and_plug_back(tmp_path, rig, dialect)
         d.wait_plant_time(d.ctl({"cmd": "status"})["t_s"] + 100)
         d.stop()
-    finally:
-        d.kill()
-        _stop(plant)
-    for n, side in enumerate((read_log(plant_log), read_log(tmp_path / "plant2.mcap"))):  # before the unplug, after
+    for n, side in enumerate((read_log(rig.plant_log), read_log(tmp_path / "plant2.mcap"))):  # before the unplug, after
         states = side["/qtsd/sim/plant"]
         # the plant side's own record (its clock, not the daemon's): while the daemon drove both pumps, no trip
         driven = [p["t_s"] for p in states if min(p["flow_m3s"]) > 0]
@@ -172,23 +177,14 @@ def test_with_late_replies_the_pumps_reach_their_safe_value_within_the_4024_watc
     # while the last output it holds is unconfirmed. 1.0 s is later than all three tries of an exchange.
     # With only the 4024 late, a reopen's probe of the 4017+ succeeds, and the next would address the 4024.
     late_s = 1.0
-    link = tmp_path / "ttyQTSD"
     watchdog_s, timeout_s, retries = 1.0, 0.2, 2  # lab-adam.toml's timeout_s and retries
-    config = _config(tmp_path, link, host_watchdog_s=watchdog_s)
-    plant_log = tmp_path / "plant.mcap"
-    plant = _plant(tmp_path, config, link, plant_log, "--late-replies-s", str(late_s),
-                   "--late-module", late_module)
-    d = DaemonProcess(tmp_path, config=str(config), speed=SPEED, args=("--hil-dry-run",))
-    try:
-        d.wait_ready()
-        d.wait_plant_time(100)
-        plant.send_signal(signal.SIGUSR1)  # the faults begin
+    with _rig(tmp_path, "--late-replies-s", str(late_s), "--late-module", late_module,
+              host_watchdog_s=watchdog_s) as rig:
+        rig.d.wait_plant_time(100)
+        rig.plant.send_signal(signal.SIGUSR1)  # the faults begin
         time.sleep(6.0)  # 300 s of plant time with every reply late
-        d.stop()
-    finally:
-        d.kill()
-        _stop(plant)
-    plant_side = read_log(plant_log)
+        rig.d.stop()
+    plant_side = read_log(rig.plant_log)
     faults_from_s = events_of(plant_side, "faults_on")[0]["t_s"]
     # The last frame the 4024 hears before the driver holds off is at most one failing cycle after the
     # faults began: a read and a write, each (retries + 1) x timeout_s of wall time. Then its watchdog.
