@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers.service_harness import read_log
+from helpers.service_harness import DaemonProcess, read_log
 from qtsd.config import Config
 from qtsd.scenario import load_scenario
 
@@ -19,16 +19,38 @@ SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 PERIOD_S = 4.0
 
 
+DRILLS = ["fault-drill", "sensor-faults"]
+
+
+@pytest.fixture(scope="module")
+def drills(tmp_path_factory):
+    """Both drills' daemons, started together: each waits on the wall clock (duration_s / 50) with the
+    machine mostly idle, so the two runs overlap instead of following each other. Each is its own
+    `qtsd run` with its own socket and log; the operator sets each drill's setpoint as soon as it is up."""
+    started = {}
+    try:
+        for name in DRILLS:
+            path = SCENARIOS / f"{name}.toml"
+            scenario = load_scenario(path)
+            cycles = int(scenario.duration_s / PERIOD_S)
+            d = DaemonProcess(tmp_path_factory.mktemp(name), scenario=str(path), speed=50.0,
+                              args=("--cycles", str(cycles)))
+            started[name] = (d, scenario)
+        for d, scenario in started.values():
+            d.wait_ready()
+            (setpoint,) = scenario.setpoint  # each drill holds one setpoint
+            assert d.ctl({"cmd": "setpoint", "h2_m": setpoint.h2_m, "h4_m": setpoint.h4_m})["ok"]
+        yield started
+    finally:
+        for d, _ in started.values():
+            d.kill()
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["fault-drill", "sensor-faults"])
-def test_a_shipped_drill_ends_tracking_under_the_daemon_at_speed_50(daemon_factory, tmp_path, name):
-    path = SCENARIOS / f"{name}.toml"
-    scenario = load_scenario(path)
-    (setpoint,) = scenario.setpoint  # each drill holds one setpoint
-    cycles = int(scenario.duration_s / PERIOD_S)
-    d = daemon_factory(scenario=path, speed=50.0, args=("--cycles", str(cycles)))
-    d.wait_ready()
-    assert d.ctl({"cmd": "setpoint", "h2_m": setpoint.h2_m, "h4_m": setpoint.h4_m})["ok"]
+@pytest.mark.parametrize("name", DRILLS)
+def test_a_shipped_drill_ends_tracking_under_the_daemon_at_speed_50(drills, name):
+    d, scenario = drills[name]
+    (setpoint,) = scenario.setpoint
     d.proc.wait(timeout=scenario.duration_s / 50.0 * 4 + 60)  # --cycles: it stops by itself
     log = read_log(d.log)
     plant, cycles_logged = log["/qtsd/sim/plant"], log["/qtsd/cycle"]
