@@ -35,3 +35,27 @@ def test_an_unmarked_test_that_starts_a_process_or_sleeps_fails_and_says_to_mark
                                  "*test_sleeps_on_the_wall_clock sleeps 1.2 s on the wall clock: mark it*"])
     fast = pytester.runpytest_inprocess("-q", "-p", "no:cacheprovider", "-m", "not slow")
     fast.assert_outcomes(passed=1, failed=2, deselected=1)
+
+
+WARM_CASES = '''
+import pytest
+from helpers import warm
+
+@pytest.mark.slow
+def test_marked_starts_the_warm_interpreter():
+    assert warm.run(warm.COMMAND + ["--help"], capture_output=True, env=warm.default_env()).returncode == 0
+
+def test_forks_from_the_running_warm_interpreter():
+    warm.run(warm.COMMAND + ["--help"], capture_output=True, env=warm.default_env())
+'''
+
+
+@pytest.mark.slow  # its inner tests start the warm interpreter (tests/helpers/warm.py)
+def test_a_command_forked_from_the_warm_interpreter_is_a_process_the_guard_sees(pytester):
+    """Once the warm interpreter runs, a command forked from it needs no Popen in the test: still flagged."""
+    pytester.makeconftest('pytest_plugins = ["helpers.lanes"]')
+    pytester.makeini('[pytest]\nmarkers = slow: slow\n')
+    pytester.makepyfile(test_warm_cases=WARM_CASES)
+    result = pytester.runpytest_inprocess("-q", "-p", "no:cacheprovider")
+    result.assert_outcomes(passed=1, failed=1)
+    result.stdout.fnmatch_lines(["*test_forks_from_the_running_warm_interpreter starts a process: mark it*"])

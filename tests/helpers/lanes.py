@@ -5,7 +5,8 @@ an interpreter, gcc), waits on the wall clock, or fuzzes hundreds of cases. ``py
 the developers' lane; the test command of README.md runs both.
 
 The guard: while an unmarked test sets up or runs (gcc building a C double is let through: it runs once a
-session, for both lanes), starting a process or sleeping more than
+session, for both lanes), starting a process (a subprocess, a fork, or a command forked from the warm
+interpreter of tests/helpers/warm.py) or sleeping more than
 ``SLEEP_BUDGET_S`` on the wall clock fails it with a message that says to mark it. So a slow test
 cannot slip into the fast lane unnoticed. ``QTSD_LANES_REPORT=FILE`` records such tests in FILE
 instead of failing them (used once to find them).
@@ -20,6 +21,8 @@ import threading
 import time
 
 import pytest
+
+from helpers import warm
 
 SLEEP_BUDGET_S = 1.0  # literal sleeps an unmarked test may add up to, in the test's own thread
 
@@ -66,7 +69,7 @@ def _guarded(item):
     # subprocess binds fork_exec at import, multiprocessing looks it up in _posixsubprocess: patch both
     patched = {(subprocess, "_fork_exec"): "starts a process", (_posixsubprocess, "fork_exec"): "starts a process",
                (os, "posix_spawn"): "starts a process", (os, "posix_spawnp"): "starts a process",
-               (os, "fork"): "forks"}
+               (os, "fork"): "forks", (warm, "ask_for_fork"): "starts a process"}
     originals = {key: getattr(*key) for key in patched}
 
     def guarded(key):

@@ -47,6 +47,11 @@ PRELOAD = ("qtsd.cli.main", "qtsd.cli.ctl", "qtsd.config", "qtsd.scenario", "qts
            "qtsd.tools.export", "qtsd.tools.check", "qtsd.sim.dry_run", "qtsd.sim.hil")
 
 
+def default_env() -> dict:
+    """The environment most tests give a qtsd command: this one, with the checkout on PYTHONPATH."""
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
 def _at_start(env) -> dict:
     return {k: v for k, v in env.items() if k.startswith(AT_START)}
 
@@ -110,6 +115,12 @@ def forkable(args, kwargs) -> bool:
     return kwargs.get("encoding") in (None, "utf-8") and kwargs.get("errors") in (None, "strict")
 
 
+def ask_for_fork(conn: socket.socket, request: bytes, fds: list[int]) -> None:
+    """Send a warm interpreter a command to fork: the one place a test starts a process through it, which
+    tests/helpers/lanes.py watches as it watches subprocess (once the warm interpreter runs, no Popen does)."""
+    socket.send_fds(conn, [request], fds)
+
+
 class Forked:
     """A command forked from the warm interpreter, with subprocess.Popen's interface as the tests use it."""
 
@@ -144,7 +155,7 @@ class Forked:
         self._buffer = b""
         try:
             self._conn.connect(_the_warm(env).address)
-            socket.send_fds(self._conn, [struct.pack("<I", len(data)) + data], theirs)
+            ask_for_fork(self._conn, struct.pack("<I", len(data)) + data, theirs)
             line = self._line(60.0)
             if not line.startswith("pid "):
                 raise RuntimeError(f"the warm interpreter did not fork: {line!r}")
