@@ -112,6 +112,10 @@ def forkable(args, kwargs) -> bool:
     if [os.fspath(a) for a in args[:3]] != COMMAND or set(kwargs) - {"text", "universal_newlines", "encoding",
                                                                       "errors", "start_new_session", "bufsize"}:
         return False
+    if [os.fspath(a) for a in args[3:4]] in (["ctl"], ["--help"]):
+        # `qtsd ctl` imports neither numpy nor pydantic (tests/cli/test_imports.py): a fresh one starts in
+        # 0.1 s, and a fork of the warm interpreter takes longer, tearing down what it had imported
+        return False
     return kwargs.get("encoding") in (None, "utf-8") and kwargs.get("errors") in (None, "strict")
 
 
