@@ -38,15 +38,20 @@ def test_an_unmarked_test_that_starts_a_process_or_sleeps_fails_and_says_to_mark
 
 
 WARM_CASES = '''
+import subprocess
 import pytest
 from helpers import warm
 
+HELP = warm.COMMAND + ["check", "--help"]
+
 @pytest.mark.slow
 def test_marked_starts_the_warm_interpreter():
-    assert warm.run(warm.COMMAND + ["--help"], capture_output=True, env=warm.default_env()).returncode == 0
+    with warm.popen(HELP, stdout=subprocess.DEVNULL, env=warm.default_env()) as forked:
+        assert isinstance(forked, warm.Forked)
+    assert forked.returncode == 0
 
 def test_forks_from_the_running_warm_interpreter():
-    warm.run(warm.COMMAND + ["--help"], capture_output=True, env=warm.default_env())
+    warm.run(HELP, capture_output=True, env=warm.default_env())
 '''
 
 
