@@ -9,8 +9,10 @@ then exits as that interpreter would (SystemExit, a traceback on stderr, atexit)
 process with its own pid, signals and exit status, like the one it stands for.
 
 What a fork cannot stand for runs as before, a fresh interpreter (``subprocess``): any command but
-``python -m qtsd.cli``, a ``preexec_fn`` or ``pass_fds``, and an environment that differs from the warm
-interpreter's in what an interpreter reads once at its start (PYTHON*, LD_*, the BLAS threads, the locale).
+``python -m qtsd.cli``, a ``preexec_fn`` or ``pass_fds``. `qtsd ctl` and `qtsd --help` run fresh too: they
+import little, and a fresh interpreter starts them sooner than a fork ends. There is one warm interpreter
+for each environment of what an interpreter reads once at its start (PYTHON*, LD_*, the BLAS threads,
+the locale) that the tests give.
 tests/cli/test_imports.py and tests/cli/test_manners.py keep fresh interpreters on purpose: what a
 command imports, and how it behaves as a command of its own.
 
