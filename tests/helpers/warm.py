@@ -121,10 +121,19 @@ def forkable(args, kwargs) -> bool:
     return kwargs.get("encoding") in (None, "utf-8") and kwargs.get("errors") in (None, "strict")
 
 
-def ask_for_fork(conn: socket.socket, request: bytes, fds: list[int]) -> None:
-    """Send a warm interpreter a command to fork: the one place a test starts a process through it, which
-    tests/helpers/lanes.py watches as it watches subprocess (once the warm interpreter runs, no Popen does)."""
-    socket.send_fds(conn, [request], fds)
+def ask_for_fork(address: str, request: bytes, fds: list[int]) -> socket.socket:
+    """Send the warm interpreter at ``address`` a command to fork; the connection its replies come on.
+
+    The one place a test starts a process through it, which tests/helpers/lanes.py watches as it watches
+    subprocess (once the warm interpreter runs, no Popen does): so it connects only once it is let through."""
+    conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        conn.connect(address)
+        socket.send_fds(conn, [request], fds)
+    except BaseException:
+        conn.close()
+        raise
+    return conn
 
 
 class Forked:
@@ -157,15 +166,21 @@ class Forked:
         request = {"argv": [os.fspath(a) for a in args[3:]], "cwd": os.fspath(cwd) if cwd else os.getcwd(),
                    "env": env, "session": bool(start_new_session)}
         data = json.dumps(request).encode()
-        self._conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         self._buffer = b""
         try:
-            self._conn.connect(_the_warm(env).address)
-            ask_for_fork(self._conn, struct.pack("<I", len(data)) + data, theirs)
-            line = self._line(60.0)
-            if not line.startswith("pid "):
-                raise RuntimeError(f"the warm interpreter did not fork: {line!r}")
-            self.pid = int(line.split()[1])
+            self._conn = ask_for_fork(_the_warm(env).address, struct.pack("<I", len(data)) + data, theirs)
+            try:
+                line = self._line(60.0)
+                if not line.startswith("pid "):
+                    raise RuntimeError(f"the warm interpreter did not fork: {line!r}")
+                self.pid = int(line.split()[1])
+            except BaseException:
+                self._conn.close()
+                raise
+        except BaseException:
+            for n in mine.values():
+                os.close(n)
+            raise
         finally:
             for n in close_after:
                 os.close(n)
@@ -305,7 +320,12 @@ def _serve(address: str) -> dict:
                 sys.exit(0)
             if key.data == "accept":
                 conn, _ = listener.accept()
-                request, fds = _receive(conn)
+                try:
+                    request, fds = _receive(conn)
+                except (OSError, ValueError, struct.error) as e:  # cut short, or never sent: the next one
+                    print(f"warm: a request not read: {e}", file=sys.stderr)
+                    conn.close()
+                    continue
                 sys.stdout.flush()
                 sys.stderr.flush()
                 pid = os.fork()
@@ -328,14 +348,26 @@ def _serve(address: str) -> dict:
 
 
 def _receive(conn: socket.socket) -> tuple[dict, list[int]]:
+    """A request and its three fds; ValueError or OSError (a timeout) for one cut short or never sent, so
+    that no client can hold the server (the test side sends the whole request as it connects)."""
+    conn.settimeout(10.0)
     data, fds, _, _ = socket.recv_fds(conn, 1 << 20, 3)
-    (length,) = struct.unpack_from("<I", data)
-    while len(data) < 4 + length:
-        more = conn.recv(1 << 20)
-        if not more:
-            raise RuntimeError("a request cut short")
-        data += more
-    return json.loads(data[4:4 + length]), fds
+    try:
+        if len(data) < 4 or len(fds) != 3:
+            raise ValueError(f"{len(data)} bytes and {len(fds)} fds")
+        (length,) = struct.unpack_from("<I", data)
+        while len(data) < 4 + length:
+            more = conn.recv(1 << 20)
+            if not more:
+                raise ValueError("a request cut short")
+            data += more
+        request = json.loads(data[4:4 + length])  # json.JSONDecodeError is a ValueError
+    except BaseException:
+        for n in fds:
+            os.close(n)
+        raise
+    conn.settimeout(None)
+    return request, fds
 
 
 def _become(request: dict) -> None:
