@@ -330,10 +330,22 @@ def _serve(address: str) -> dict:
                 sys.stderr.flush()
                 pid = os.fork()
                 if pid == 0:
+                    # Close the server's objects by their own close(), not by closerange alone: the selector
+                    # and its keys hold a reference cycle, and a socket or epoll object the collector frees
+                    # later closes its fd number again, by then a file of the command's.
+                    for other in sel.get_map().values():
+                        if isinstance(other.data, tuple):
+                            other.data[1].close()
+                    sel.close()
+                    listener.close()
+                    conn.close()
                     return {**request, "fds": fds}
                 for n in fds:
                     os.close(n)
-                conn.sendall(f"pid {pid}\n".encode())
+                try:
+                    conn.sendall(f"pid {pid}\n".encode())
+                except OSError:
+                    pass  # its caller went away; the child's status is still collected below
                 sel.register(os.pidfd_open(pid), selectors.EVENT_READ, (pid, conn))
             else:  # a child ended: its status to whoever started it
                 pid, conn = key.data
