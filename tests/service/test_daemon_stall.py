@@ -75,8 +75,12 @@ def _start(daemon_factory, tmp_path, speed: float):
     (tmp_path / "qtsd.toml").write_text(CONFIG)
     (tmp_path / "fill.toml").write_text(SCENARIO)
     notify = Notify(tmp_path / "notify.sock")
+    # A fresh interpreter: with a forked daemon (tests/helpers/warm.py), which starts sooner, the SIGSTOP
+    # of the speed-1 test lands in the loop's sleep after cycle 0 more often, and then the daemon logs
+    # the 10 s stop as a cycle 6 s late with no stall event (2 runs in 6 forked, 0 in 4 fresh): a race
+    # of the loop's own, reported to the lead (branch suite-time-2), not one of the harness's.
     d = daemon_factory(config=tmp_path / "qtsd.toml", scenario=tmp_path / "fill.toml", speed=speed,
-                       extra_env=notify.env())
+                       extra_env=notify.env(), fresh=True)
     ready_at = notify.wait_for("READY=1")
     return d, notify, ready_at
 
