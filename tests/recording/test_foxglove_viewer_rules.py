@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,9 +32,10 @@ import jsonschema
 import pytest
 from mcap.reader import make_reader
 
-from qtsd.runtime.events import PAYLOADS
+from qtsd.runtime.events import payloads
 from qtsd.recording.reader import log_files
 from qtsd.recording.writer import EVENT_SCHEMA
+from helpers import warm
 from helpers.service_harness import DaemonProcess
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -219,7 +219,7 @@ def read_log(path: Path, viewer: str) -> dict:
 
 def _qtsd(*args, cwd=None) -> None:
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}
-    done = subprocess.run([sys.executable, "-m", "qtsd.cli", *args], env=env, cwd=cwd, capture_output=True,
+    done = warm.run([sys.executable, "-m", "qtsd.cli", *args], env=env, cwd=cwd, capture_output=True,
                           text=True, timeout=300)
     assert done.returncode == 0, done.stderr
 
@@ -384,7 +384,7 @@ def test_every_field_of_every_event_payload_is_a_declared_viewer_type(viewer):
     fields = {name: {f["name"]: f for f in flist} for name, flist in types.items()}
     assert {"t_s", "kind", "detail", "data"} <= set(fields["qtsd.Event"])
     data = fields["qtsd.Event.data"]
-    for kind, names in PAYLOADS.items():
+    for kind, names in payloads().items():
         assert set(names) <= set(data), kind
     for path in ("data.flows_m3s.pump_a", "data.flows_m3s.pump_b", "data.hold_s", "data.step", "data.duration_s",
                  "data.area_m2", "data.bias_m", "data.channel", "data.tank", "data.pump", "data.steps[0].hold_s",

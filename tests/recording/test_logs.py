@@ -13,11 +13,12 @@ from mcap.writer import Writer
 
 from qtsd.config import Config
 from qtsd.errors import QtsdError
-from qtsd.runtime.events import SCENARIO_FIELDS, payload
+from qtsd.runtime.events import payload, scenario_fields
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
 from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
+from helpers import warm
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIOS = ROOT / "config" / "scenarios"
@@ -162,10 +163,9 @@ def _comparable(x, drop=TIMING):
 
 
 def _cli(*args, cwd=None):
-    import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
+    done = warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
                           env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, cwd=cwd, timeout=300)
     return done.returncode, done.stdout, done.stderr
 
@@ -194,7 +194,7 @@ def test_the_same_run_in_either_form_reads_back_to_the_same_records(tmp_path):
     assert _comparable(new_run.plant, drop=()) == _comparable(old_run.plant, drop=())
     assert new_run.events == old_run.events
     # the scenario's events: 0.1.0 wrote their fields as JSON in the detail, which qtsd.runtime.events.payload reads
-    scenario_kinds = set(SCENARIO_FIELDS)
+    scenario_kinds = set(scenario_fields())
     old_events = [json.loads(e["detail"]) for e in old_run.events if e["kind"] in scenario_kinds]
     assert len(old_events) == 4 and [payload(e) for e in new_run.events if e["kind"] in scenario_kinds] == old_events
     # and the unknowns are there: an open h2 loop, a DAQ that fails (no flows known the cycle after)

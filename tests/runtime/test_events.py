@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
 from typing import get_args
@@ -16,10 +15,11 @@ from typing import get_args
 import orjson
 import pytest
 
+from helpers import warm
 from helpers.fuzz_toml import run_cli
 from qtsd.config import Config
 from qtsd.errors import QtsdError
-from qtsd.runtime.events import PAYLOADS, command, experiment_end, experiment_start, experiment_step, payload, scenario_event
+from qtsd.runtime.events import command, experiment_end, experiment_start, experiment_step, payload, payloads, scenario_event
 from qtsd.recording.reader import read_run
 from qtsd.recording.writer import Recorder
 from qtsd.scenario import Event
@@ -39,7 +39,7 @@ SCENARIO_EVENTS = [
 
 
 def _cli(*args):
-    done = subprocess.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
+    done = warm.run([sys.executable, "-m", "qtsd.cli", *map(str, args)], capture_output=True, text=True,
                           env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, timeout=120)
     return done.returncode, done.stdout, done.stderr
 
@@ -54,7 +54,7 @@ def _scenario_events():
 def test_every_scenario_event_kind_is_covered():
     # every kind qtsd.scenario knows has a payload declared and a sample here
     kinds = {get_args(m.model_fields["kind"].annotation)[0] for m in get_args(get_args(Event)[0])}
-    assert kinds == {e["kind"] for e in SCENARIO_EVENTS} and kinds <= set(PAYLOADS)
+    assert kinds == {e["kind"] for e in SCENARIO_EVENTS} and kinds <= set(payloads())
 
 
 def test_every_payload_reads_back_as_it_was_given(tmp_path):
