@@ -77,8 +77,9 @@ def _start(daemon_factory, tmp_path, speed: float):
     notify = Notify(tmp_path / "notify.sock")
     # A fresh interpreter: with a forked daemon (tests/helpers/warm.py), which starts sooner, the SIGSTOP
     # of the speed-1 test lands in the loop's sleep after cycle 0 more often, and then the daemon logs
-    # the 10 s stop as a cycle 6 s late with no stall event (2 runs in 6 forked, 0 in 4 fresh): a race
-    # of the loop's own, reported to the lead (branch suite-time-2), not one of the harness's.
+    # the 10 s stop as a cycle 6 s late with no stall event (2 runs in 6 forked at some load, 0 in 4 fresh;
+    # 6 of 6 forked passed on a quiet machine later). Its cause is not found: a race of the loop's, or of
+    # the fork (an fd of the warm interpreter's closed again in the child would lose SIGCONT's byte).
     d = daemon_factory(config=tmp_path / "qtsd.toml", scenario=tmp_path / "fill.toml", speed=speed,
                        extra_env=notify.env(), fresh=True)
     ready_at = notify.wait_for("READY=1")
