@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from helpers.live_harness import followed_to_end
+
 ROOT = Path(__file__).resolve().parents[2]
 PAGE = re.sub(r"\s+", " ", (ROOT / "docs" / "live.md").read_text())
 
@@ -102,9 +104,7 @@ def test_every_metric_of_the_page_s_table_is_served_and_none_else(tmp_path):
     from prometheus_client.parser import text_string_to_metric_families
 
     from qtsd.config import Config
-    from qtsd.live.follow import LogFollower
     from qtsd.live.metrics import make_registry, render
-    from qtsd.live.state import LiveState
     from qtsd.recording.reader import read_run
     from qtsd.scenario import load_scenario
     from qtsd.sim.dry_run import run_scenario
@@ -113,13 +113,7 @@ def test_every_metric_of_the_page_s_table_is_served_and_none_else(tmp_path):
     listed = set(re.findall(r"`(qtsd_[a-z_]+)`", table))
     log = tmp_path / "drill.mcap"
     run_scenario(load_scenario(ROOT / "config" / "scenarios" / "fault-drill.toml"), Config(), log_path=log)
-    state = LiveState()
-    follower = LogFollower(log_file=log, on_file=state.on_file, on_message=state.on_message)
-    try:
-        while follower.poll():
-            pass
-    finally:
-        follower.close()
+    state = followed_to_end(log)
     families = {f.name: f for f in text_string_to_metric_families(render(make_registry(state)).decode())}
     counters = {f"{name}_total" for name, f in families.items() if f.type == "counter"}
     served = {name for name, f in families.items() if f.type != "counter"} | counters
@@ -199,21 +193,13 @@ def test_the_rig_s_split_is_the_recorded_configuration_s(tmp_path):
     configuration)": a log whose configuration's model has γa 0.30, γb 0.35 gives the page those, not the
     defaults (the page draws pump A's (1 − γa) q1 to T1 and γa q1 to T4 from them, qtsd/live/page/live.js)."""
     from qtsd.config import parse_config
-    from qtsd.live.follow import LogFollower
-    from qtsd.live.state import LiveState
     from qtsd.scenario import parse_scenario
     from qtsd.sim.dry_run import run_scenario
 
     log = tmp_path / "run.mcap"
     run_scenario(parse_scenario({"duration_s": 40.0}), parse_config({"model": {"gamma_a": 0.30, "gamma_b": 0.35}}),
                  log_path=log)
-    state = LiveState()
-    follower = LogFollower(log_file=log, on_file=state.on_file, on_message=state.on_message)
-    try:
-        while follower.poll():
-            pass
-    finally:
-        follower.close()
+    state = followed_to_end(log)
     limits = state.snapshot()["limits"]
     assert (limits["gamma_a"], limits["gamma_b"]) == (0.30, 0.35)
 

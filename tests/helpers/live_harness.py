@@ -113,6 +113,22 @@ class StreamReader:
             pass
 
 
+def followed_to_end(log: Path):
+    """The page's state (qtsd.live.state.LiveState) once it has followed the file ``log`` from its start to its
+    end, as `qtsd live` follows one file (qtsd.live.follow.LogFollower), in this process."""
+    from qtsd.live.follow import LogFollower
+    from qtsd.live.state import LiveState
+
+    state = LiveState()
+    follower = LogFollower(log_file=log, on_file=state.on_file, on_message=state.on_message)
+    try:
+        while follower.poll():
+            pass
+    finally:
+        follower.close()
+    return state
+
+
 def write_token(path: Path, mode: int = 0o640, token: str | None = None) -> str:
     """A token file as an operator makes one: `qtsd live --new-token`'s form unless ``token`` says otherwise."""
     from qtsd.live.guard import new_token

@@ -16,7 +16,7 @@ import shutil
 
 import pytest
 
-from helpers.live_harness import LiveProcess, start_browser, write_token
+from helpers.live_harness import LiveProcess, followed_to_end, start_browser, write_token
 from helpers.operator_loop import rotated_adapting_run
 from helpers.service_harness import ROOT, DaemonProcess
 
@@ -175,17 +175,7 @@ def rotated(tmp_path_factory):
 
 def _attached_to(path):
     """The page's state after following ``path`` from its start, as qtsd live does one file (LogFollower)."""
-    from qtsd.live.follow import LogFollower
-    from qtsd.live.state import LiveState
-
-    state = LiveState()
-    follower = LogFollower(log_file=path, on_file=state.on_file, on_message=state.on_message)
-    try:
-        while follower.poll():
-            pass
-    finally:
-        follower.close()
-    return state.snapshot()
+    return followed_to_end(path).snapshot()
 
 
 def test_a_page_that_attaches_to_a_later_file_has_the_freeze_and_the_model_from_the_records(rotated):
