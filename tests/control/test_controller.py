@@ -11,6 +11,7 @@ import numpy as np
 import piqp
 import pytest
 
+from helpers.qp_states import constrained_states
 from qtsd.config import Config
 from qtsd.control import OffsetFreeMpc, SaturatedLqr, build_controller
 from qtsd.plant.physics import integrate
@@ -157,18 +158,10 @@ def test_unconstrained_shortcut_gives_the_qps_solution(ctl):
     # edge of the feasible region: some cycles have no active limit, some a flow bound, some
     # a level limit. In each, the plan must be PIQP's solution of the same QP (within PIQP's
     # own accuracy; test_qp_fast_path holds every path to the exact solution within 1e-9 ml/s).
-    rng = np.random.default_rng(5)
-    m, qp = ctl.model, ctl.qp
+    qp = ctl.qp
     nv, nr = 2 * qp.Nc, qp.G.shape[0] // 2
     paths = {"UNCONSTRAINED": 0, "flow bound": 0, "level limit": 0}
-    for k in range(150):
-        dx0 = rng.normal(0.0, [2.0, 1.0, 2.0, 1.0]) * (1 + k % 5 * 6)  # mm, up to ~50 mm away
-        x_t = rng.uniform(m.x_min + 2, m.x_max - 2) * (k % 3 != 0)
-        u_t = rng.uniform(m.u_min + 0.5, m.u_max - 0.5) * (k % 3 != 0)
-        if k % 10 == 0:  # h1 starts 0.5-3 mm above its 0.19 m limit, its target 5 mm below it
-            x_t[0] = m.x_max[0] - 5.0
-            dx0[0] = 5.0 + rng.uniform(0.5, 3.0)
-        u_prev = u_t + rng.normal(0.0, 0.5, 2)
+    for dx0, x_t, u_t, u_prev in constrained_states(ctl.model, 150, seed=5):
         sol = qp.solve(dx0, x_t, u_t, u_prev)
         assert sol.solved
         problem = qp.problem()

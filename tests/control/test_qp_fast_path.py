@@ -20,6 +20,7 @@ import numpy as np
 import piqp
 import pytest
 
+from helpers.qp_states import constrained_states
 from qtsd.config import parse_config
 from qtsd.control import OffsetFreeMpc, mpc
 from qtsd.control.mpc import ACTIVE_SET, PIQP_SOLVED, UNCONSTRAINED
@@ -216,24 +217,10 @@ def test_the_relinearise_benchs_2000_cycles_plans_are_the_full_qps_solution_with
     assert dual >= 1 and relinearised >= 50, (dual, relinearised)
 
 
-def random_states(ctl, count: int, seed: int):
-    """(dx0, x_target, u_target, u_prev): from the operating point to ~50 mm away, a tenth of them with
-    h1 above its upper limit, targets anywhere inside the limits."""
-    rng, m = np.random.default_rng(seed), ctl.model
-    for k in range(count):
-        dx0 = rng.normal(0.0, [2.0, 1.0, 2.0, 1.0]) * (1 + k % 5 * 6)
-        x_t = rng.uniform(m.x_min + 2, m.x_max - 2) * (k % 3 != 0)
-        u_t = rng.uniform(m.u_min + 0.5, m.u_max - 0.5) * (k % 3 != 0)
-        if k % 10 == 0:
-            x_t[0] = m.x_max[0] - 5.0
-            dx0[0] = 5.0 + rng.uniform(0.5, 3.0)
-        yield dx0, x_t, u_t, u_t + rng.normal(0.0, 0.5, 2)
-
-
 def _check_random(model: str, count: int, seed: int):
     ctl = OffsetFreeMpc(config_for(model, "fixed"))
     qp, seen = ctl.qp, {UNCONSTRAINED: 0, ACTIVE_SET: 0, PIQP_SOLVED: 0, "dual": 0}
-    for state in random_states(ctl, count, seed):
+    for state in constrained_states(ctl.model, count, seed):
         sol = qp.solve(*state)
         assert sol.solved
         _count(seen, sol)
@@ -257,7 +244,7 @@ def test_thousands_of_random_states_plans_are_the_full_qps_solution(model):
 def test_without_guesses_every_constrained_qp_goes_to_piqp_and_gives_the_same_plan():
     ctl = OffsetFreeMpc(config_for("state", "fixed"))
     qp = ctl.qp
-    states = list(random_states(ctl, 40, 21))
+    states = list(constrained_states(ctl.model, 40, 21))
     guessed = [qp.solve(*s) for s in states]
     qp.certify_guesses = False
     direct = [qp.solve(*s) for s in states]

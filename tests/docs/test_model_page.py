@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers.qp_states import constrained_states
 from qtsd.config import Config
 from qtsd.plant.physics import level_derivatives, linearise, steady_state_levels
 from qtsd.scenario import load_scenario
@@ -266,21 +267,6 @@ def test_a_relinearising_run_keeps_the_page_s_operating_points_and_swaps_them_in
         mp.undo()
 
 
-def _constrained_states(model, count: int = 150, seed: int = 5):
-    """The states of tests/control/test_controller.py's PIQP comparison (the page's figures were measured on
-    them): from the operating point to about 50 mm away, targets inside the limits, and every tenth with h1
-    0.5-3 mm above its level limit and its target 5 mm below it. Scaled units (mm, ml/s)."""
-    rng = np.random.default_rng(seed)
-    for k in range(count):
-        dx0 = rng.normal(0.0, [2.0, 1.0, 2.0, 1.0]) * (1 + k % 5 * 6)
-        x_t = rng.uniform(model.x_min + 2, model.x_max - 2) * (k % 3 != 0)
-        u_t = rng.uniform(model.u_min + 0.5, model.u_max - 0.5) * (k % 3 != 0)
-        if k % 10 == 0:
-            x_t[0] = model.x_max[0] - 5.0
-            dx0[0] = 5.0 + rng.uniform(0.5, 3.0)
-        yield dx0, x_t, u_t, u_t + rng.normal(0.0, 0.5, 2)
-
-
 def test_piqp_at_its_defaults_is_within_the_page_s_distance_of_the_exact_plan():
     """"PIQP at its defaults is within 5e-5 ml/s of it with no level limit active, 5.5e-3 ml/s with one": each
     plan (the QP's exact solution) against a PIQP DenseSolver set up from scratch on the same QP with its default
@@ -295,7 +281,7 @@ def test_piqp_at_its_defaults_is_within_the_page_s_distance_of_the_exact_plan():
     qp = OffsetFreeMpc(Config()).qp
     nv, nr = 2 * qp.Nc, qp.G.shape[0] // 2
     worst = {False: 0.0, True: 0.0}
-    for dx0, x_t, u_t, u_prev in _constrained_states(qp.model):
+    for dx0, x_t, u_t, u_prev in constrained_states(qp.model, 150, seed=5):
         plan = qp.solve(dx0, x_t, u_t, u_prev)
         problem = qp.problem()
         solver = piqp.DenseSolver()
