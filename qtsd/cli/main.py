@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import functools
 import math
+import os
 import sys
 from pathlib import Path
 
+from qtsd import ONE_BLAS_THREAD
 from qtsd.cli.hints import Parser, misplaced_file, refuse_unknown_arguments
 from qtsd.errors import ConfigError, QtsdError
 
@@ -462,6 +464,7 @@ def _refuse_overwriting_inputs(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    _one_blas_thread_unless_set()
     try:
         try:
             return _main(argv)
@@ -469,6 +472,16 @@ def main(argv: list[str] | None = None) -> int:
             sys.stdout.flush()
     except BrokenPipeError:
         return _quiet_on_broken_pipe()
+
+
+def _one_blas_thread_unless_set() -> None:
+    """One BLAS thread for every command (qtsd.ONE_BLAS_THREAD says why), unless the user chose otherwise.
+
+    Only an environment variable set before numpy is first imported takes effect, and no command has
+    imported it yet here (tests/cli/test_imports.py). A variable the user set, even to another count, is
+    left as it is."""
+    for name, value in ONE_BLAS_THREAD.items():
+        os.environ.setdefault(name, value)
 
 
 def _main(argv: list[str] | None) -> int:

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
+from qtsd import ONE_BLAS_THREAD
 from qtsd.errors import QtsdError
 
 # Runs inside each tree's interpreter: the module names moved in the layout of issue 11, so both are tried.
@@ -113,10 +114,18 @@ def _extract(rev: str, into: Path) -> Path:
     return into
 
 
+def _tree_env(tree: Path) -> dict:
+    """The environment both trees run in: the tree's qtsd first on the path, and the BLAS threads of this
+    command (one unless the user set them: qtsd.ONE_BLAS_THREAD), so that the trees differ only by their code.
+    0.1.0 set no thread count of its own, so its rounds ran on OpenBLAS's default pool until 2026-12-21."""
+    blas = {name: os.environ.get(name, value) for name, value in ONE_BLAS_THREAD.items()}
+    return {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin", **blas}
+
+
 def _round(tree: Path, steps: int) -> dict:
     dry_runs = 3 if steps >= 100 else 1  # a short look (a test, a smoke run) takes one dry run each way
     out = subprocess.run([sys.executable, "-c", _ROUND, str(steps), str(dry_runs)], capture_output=True, text=True,
-                         env={"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"}, cwd=tree)
+                         env=_tree_env(tree), cwd=tree)
     if out.returncode != 0:
         raise QtsdError(f"qtsd bench --against: a round in {tree} failed: {out.stderr.strip().splitlines()[-1:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -172,8 +181,7 @@ def _daemon(tree: Path, cycles: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="qtsd-bench-daemon-") as tmp:
         tmp = Path(tmp)
         socket, logs, link = tmp / "control.sock", tmp / "logs", tmp / "ttyQTSD"
-        env = {"PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin",
-               "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+        env = _tree_env(tree)
         config = _hardware_config(tree, link, tmp)
         plant = subprocess.Popen([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--link", str(link), "--config",
                                   str(config), "--speed", f"{DAEMON_SPEED:g}", "--duration-s", "100000000"],
@@ -229,7 +237,8 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         old = _extract(rev, Path(tmp) / "old")
         print(f"qtsd bench --against {rev}: {rounds} alternating rounds per tree, {steps} controller steps "
-              f"and up to 3+3 dry runs of the paper's scenario in each; new = {here}")
+              f"and up to 3+3 dry runs of the paper's scenario in each; new = {here}; both trees with "
+              f"OPENBLAS_NUM_THREADS={_tree_env(here)['OPENBLAS_NUM_THREADS']}")
         results = {"old": [], "new": []}
         for i in range(rounds):
             for name, tree in (("old", old), ("new", here)):
