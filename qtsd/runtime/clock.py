@@ -70,7 +70,7 @@ class VirtualClock:
         """None: a virtual cycle takes no time, so its record has no timing."""
         return None
 
-    def missed_after(self, k: int) -> int:
+    def missed_after(self, k: int, now: float | None = None) -> int:
         """0: a virtual clock skips no deadline."""
         return 0
 
@@ -157,12 +157,12 @@ class MonotonicClock:
         return {"start_error_s": started.start_error_s, "cycle_s": ended - self._started_wall,
                 "overrun": ended >= self.deadline(k + 1)}
 
-    def missed_after(self, k: int) -> int:
-        """How many deadlines after cycle k have already passed: skipped, never caught up.
-        Paced, none: the plant waits for the next cycle instead."""
+    def missed_after(self, k: int, now: float | None = None) -> int:
+        """How many deadlines after cycle k have passed by ``now`` (default: now): skipped, never caught
+        up. Paced, none: the plant waits for the next cycle instead."""
         if self.paced:
             return 0
-        now = self.monotonic()
+        now = self.monotonic() if now is None else now
         next_deadline = self.deadline(k + 1)
         if next_deadline > now:
             return 0
@@ -177,6 +177,7 @@ class Checkpoint:
     cpu_s: float  # the loop thread's CPU time
     runqueue_s: float  # the loop thread's time runnable but waiting for a CPU
     held_s: float  # plant seconds the paced plant has waited in total
+    continues: int = 0  # SIGCONTs the OS shell had noted by then, in total
 
 
 class LoopGauge:
@@ -187,17 +188,21 @@ class LoopGauge:
     the second per thread (/proc/thread-self/schedstat, its second field:
     run-queue delay in ns; Documentation/scheduler/sched-stats.rst). A stop it
     does not count; the continue is a signal, SIGCONT, which the OS shell
-    notes in ``continued``, and which ``poll_continued`` (the OS shell's, if
-    set) is asked about before a span is judged. A span with a continue in it
-    was stopped for its off-CPU time, less the sleep the loop meant to take
-    (its wait for the deadline). Blocking I/O (a DAQ read, an fsync) is
-    neither, and a span with no continue and no run-queue delay was not
-    stalled.
+    notes in ``continued`` (read while the loop waits for a deadline), and
+    which ``poll_continued`` (the OS shell's, if set) is asked about at each
+    checkpoint. A span with a continue in it was stopped for its off-CPU time,
+    less the sleep the loop meant to take (its wait for the deadline). Blocking
+    I/O (a DAQ read, an fsync) is neither, and a span with no continue and no
+    run-queue delay was not stalled.
 
     Why a poll: CPython 3.11 may run a Python signal handler late, after the
     loop's next checkpoint, when another thread (the journal's) runs Python
     code; the signal's byte on the wakeup fd (signal.set_wakeup_fd) is written
-    when the signal arrives, so the daemon reads that instead.
+    when the signal arrives, so the daemon reads that instead. Linux gives a
+    SIGCONT sent to the process to the thread its pid names first, the main
+    thread, the loop's (kernel/signal.c, complete_signal), and a stopped thread
+    runs the handler, which writes the byte, before its own code: so a byte not
+    there when the loop asks is of a stop after it asked.
     """
 
     SCHEDSTAT = "/proc/thread-self/schedstat"
@@ -206,12 +211,19 @@ class LoopGauge:
         self.clock = clock
         self._fd: int | None = None
         self._opened = False
-        self._continued = False  # a SIGCONT came since the last span was judged
+        self._continues = 0  # SIGCONTs noted so far
         self.poll_continued = None  # the OS shell's: () -> bool, whether a SIGCONT came since it was last asked
 
     def continued(self) -> None:
         """A SIGCONT came: the process was stopped until then, within the span being run."""
-        self._continued = True
+        self._continues += 1
+
+    def _poll(self) -> bool:
+        poll = self.poll_continued
+        if poll is not None and poll():
+            self._continues += 1
+            return True
+        return False
 
     def _runqueue_s(self) -> float:
         if not self._opened:  # opened by the loop's own thread: thread-self is the thread that opens it
@@ -228,23 +240,26 @@ class LoopGauge:
             return 0.0
 
     def checkpoint(self) -> Checkpoint:
-        """The loop's wall, CPU and run-queue times now, and what the paced plant has waited."""
-        # one reading of the wall for the span's end and the plant's: a stop within this call then
-        # falls wholly into the next span, with its SIGCONT (CPU time and run-queue delay do not
-        # grow while stopped)
-        now = self.clock.monotonic()
-        return Checkpoint(now, time.thread_time(), self._runqueue_s(), self.clock.plant_held_s(now))
+        """The loop's wall, CPU and run-queue times now, what the paced plant has waited, and the
+        SIGCONTs so far."""
+        # A stop and its SIGCONT must fall into the same span. A stop before this reading of the wall
+        # has its SIGCONT's byte waiting by the poll after it; a byte found there may also be of a stop
+        # between the two, so the wall is read again, after it. The first poll that finds nothing
+        # closes the span: a stop after it is the next span's, and so is its SIGCONT. (CPU time and
+        # run-queue delay do not grow while stopped.)
+        while True:
+            now = self.clock.monotonic()
+            point = Checkpoint(now, time.thread_time(), self._runqueue_s(), self.clock.plant_held_s(now),
+                               self._continues)
+            if not self._poll():
+                return point
 
     def not_running_s(self, before: Checkpoint, after: Checkpoint, asleep_s: float) -> float:
         """Wall seconds the loop was not running between ``before`` and ``after``, of which it
         meant to sleep ``asleep_s``."""
         # off the CPU while due to run: the most that can have been a stall
         due_off_cpu_s = max(0.0, (after.wall_s - before.wall_s) - (after.cpu_s - before.cpu_s) - asleep_s)
-        poll = self.poll_continued
-        if poll is not None and poll():
-            self._continued = True
-        if self._continued:  # each span is judged once, in order: a continue belongs to the span it came in
-            self._continued = False
+        if after.continues > before.continues:  # stopped within the span
             return due_off_cpu_s
         # a wait for a CPU within the planned sleep (woken early to serve the socket) delayed nothing
         return min(max(0.0, after.runqueue_s - before.runqueue_s), due_off_cpu_s)

@@ -63,8 +63,8 @@ class Clock(Protocol):
     def timing(self, k: int, started: Start) -> dict | None:
         """The record's timing fields of cycle k; None on a virtual clock."""
 
-    def missed_after(self, k: int) -> int:
-        """Deadlines after cycle k that have passed already (skipped)."""
+    def missed_after(self, k: int, now: float | None = None) -> int:
+        """Deadlines after cycle k that have passed by ``now`` (monotonic; default: now), skipped."""
 
     def plant_held_s(self, now: float | None = None) -> float:
         """Plant seconds a paced plant has waited for the loop."""

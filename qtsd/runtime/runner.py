@@ -87,18 +87,30 @@ class Runner:
         self._start = Start(0.0, 0.0)  # the cycle being run
         # on the monotonic clock: how long the loop was not running (stopped, not scheduled) between cycles
         self.gauge = LoopGauge(clock) if clock.realtime else None
+        self._first_mark = None  # where the loop's first span began, when start() began it
+
+    def start(self) -> None:
+        """Plant time 0 is now (the clock starts), and so is the loop's first span: a stop between this
+        and the first cycle is that cycle's stall, not only its late start."""
+        self._first_mark = self.gauge.checkpoint() if self.gauge is not None else None
+        self.clock.start()
 
     def run(self, cycles: int | None = None) -> None:
         """Cycles until ``stopping`` (a signal) or until cycle number ``cycles`` (skipped ones count)."""
         gauge = self.gauge
-        mark = gauge.checkpoint() if gauge is not None else None
+        mark, self._first_mark = self._first_mark, None
+        if mark is None and gauge is not None:
+            mark = gauge.checkpoint()
         while not self.stopping:
             start = self.clock.begin(self.k)
             if self.stopping:
                 break
             self.one_cycle(start)
             k = self.k
-            missed = self.clock.missed_after(k)
+            # the deadlines skipped are those passed by the checkpoint that closes the cycle's span: a stop
+            # before it is judged with them, one after it with the next cycle's
+            now = gauge.checkpoint() if gauge is not None else None
+            missed = self.clock.missed_after(k, now.wall_s if now is not None else None)
             self.k += 1 + missed
             if missed:
                 self.deadlines_skipped += missed
@@ -106,7 +118,6 @@ class Runner:
             if gauge is None:  # a virtual clock: no cycle is ever late
                 self.safety.set_alarm("cycle_overrun", False, "")
             else:
-                now = gauge.checkpoint()
                 self._judge_timing(k, start, missed, mark, now)
                 mark = now
             if cycles is not None and self.k >= cycles:

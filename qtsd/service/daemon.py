@@ -170,7 +170,7 @@ class Daemon:
         self.recorder = self.runner.recorder = self._open_recorder()
         self._install_signals()
         scheduling = self._realtime(c.service.realtime_priority)
-        self.clock.start()
+        self.runner.start()  # the clock, and the loop's first span: a stop from here on is a stall
         self.event("start", f"qtsd {__version__}, driver {c.driver.kind}, period {self.period_s:g} s, "
                             f"speed {self.options.speed:g}, socket {path}, scheduler {scheduling}")
         self.notifier.ready(self.status_line())

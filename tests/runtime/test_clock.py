@@ -81,25 +81,70 @@ def test_unpaced_at_a_speed_the_plant_follows_the_wall_clock_times_the_speed():
     assert clock.plant_time_s() == pytest.approx(200.2) and clock.missed_after(0) == 50
 
 
-def _point(wall_s, cpu_s=0.0, runqueue_s=0.0) -> Checkpoint:
-    return Checkpoint(wall_s, cpu_s, runqueue_s, 0.0)
+def _point(wall_s, cpu_s=0.0, runqueue_s=0.0, continues=0) -> Checkpoint:
+    return Checkpoint(wall_s, cpu_s, runqueue_s, 0.0, continues)
 
 
 def test_the_gauge_counts_a_stop_only_when_a_sigcont_came_and_not_the_sleep_the_loop_meant_to_take():
-    wall = Wall()
-    gauge = LoopGauge(MonotonicClock(PERIOD_S, monotonic=wall))
+    gauge = LoopGauge(MonotonicClock(PERIOD_S))
     before, after = _point(100.0, cpu_s=1.0), _point(105.01, cpu_s=1.002)
     # off the CPU for 5.008 s, of which it meant to sleep 4 s (its wait for the deadline); no SIGCONT:
     # that was blocking I/O (a DAQ read, an fsync), not a stall
     assert gauge.not_running_s(before, after, asleep_s=4.0) == 0.0
-    gauge.continued()  # the OS shell read a SIGCONT's byte
-    assert gauge.not_running_s(before, after, asleep_s=4.0) == pytest.approx(1.008)
+    continued = _point(105.01, cpu_s=1.002, continues=1)  # a SIGCONT noted within the span
+    assert gauge.not_running_s(before, continued, asleep_s=4.0) == pytest.approx(1.008)
     # a continue belongs to the span it came in, not to the next
-    assert gauge.not_running_s(_point(106.0), _point(107.0), asleep_s=0.0) == 0.0
-    # the OS shell is asked before a span is judged: a SIGCONT whose Python handler has not run yet counts
+    assert gauge.not_running_s(continued, _point(107.0, continues=1), asleep_s=0.0) == 0.0
+
+
+class StoppedOnce(Wall):
+    """A monotonic clock whose process is stopped for ``stop_s`` right after its reading number ``at``
+    (SIGSTOP), then continued: the SIGCONT's byte waits for the OS shell to read it (``poll``)."""
+
+    def __init__(self, at: int, stop_s: float):
+        super().__init__()
+        self.at, self.stop_s, self.readings, self.byte = at, stop_s, 0, False
+
+    def __call__(self) -> float:
+        self.readings += 1
+        now = self.now
+        if self.readings == self.at:
+            self.now += self.stop_s
+            self.byte = True
+        return now
+
+    def poll(self) -> bool:
+        """The daemon's read of its wakeup socket: whether a SIGCONT's byte was there."""
+        was, self.byte = self.byte, False
+        return was
+
+
+def test_a_sigcont_noted_in_the_wait_or_waiting_at_a_checkpoint_is_counted_by_that_checkpoint():
+    wall = Wall()
+    gauge = LoopGauge(MonotonicClock(PERIOD_S, monotonic=wall))
+    first = gauge.checkpoint()
+    gauge.continued()  # the OS shell read a SIGCONT's byte while the loop waited for its deadline
+    second = gauge.checkpoint()
+    # a byte not read yet (the stop was in the last stretch of the sleep, or in the cycle): the
+    # checkpoint asks the OS shell
     gauge.poll_continued = iter([True, False]).__next__
-    assert gauge.not_running_s(before, after, asleep_s=4.0) == pytest.approx(1.008)
-    assert gauge.not_running_s(before, after, asleep_s=4.0) == 0.0
+    third = gauge.checkpoint()
+    assert (first.continues, second.continues, third.continues) == (0, 1, 2)
+
+
+def test_a_stop_right_after_a_checkpoint_reads_the_wall_is_in_the_span_that_checkpoint_ends_with_its_sigcont():
+    # Issue 23's forked stall test: the SIGSTOP landed between the checkpoint's reading of the wall and
+    # its look for a SIGCONT; the loop gave the continue to the span before (no stop in it) and the
+    # 10 s to the next (no continue in it): no stall, only "cycle 1 started 6.011 s late".
+    wall = StoppedOnce(at=2, stop_s=10.0)
+    gauge = LoopGauge(MonotonicClock(PERIOD_S, monotonic=wall))
+    gauge.poll_continued = wall.poll
+    before = gauge.checkpoint()
+    after = gauge.checkpoint()  # stopped right after its reading of the wall
+    later = gauge.checkpoint()
+    assert after.wall_s == 110.0 and after.continues == 1
+    assert gauge.not_running_s(before, after, asleep_s=0.0) == pytest.approx(10.0, abs=0.01)
+    assert gauge.not_running_s(after, later, asleep_s=0.0) == 0.0
 
 
 def test_the_gauge_counts_the_run_queue_delay_as_not_scheduled():
