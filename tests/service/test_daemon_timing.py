@@ -211,6 +211,53 @@ def test_a_stop_while_a_cycle_is_recorded_is_named_as_a_stall_not_as_recording(t
         assert cycles[after]["skipped_deadlines"] >= int(stop_s / PERIOD_WALL_S) - 1
 
 
+def _stopped_as_the_span_closes(daemon: Daemon, stop_s: float) -> None:
+    """Once started: after cycle SLOW_CYCLE is recorded, the loop's next look for a SIGCONT stops this very
+    process (a real SIGSTOP, continued ``stop_s`` later as in _stopped_in_commit). The loop looks at the
+    checkpoint that closes the cycle's span, just after it read the wall: where issue 23's forked stall test
+    was stopped when it logged a 10 s stop as a late start with no stall."""
+    commit, poll = daemon.recorder.commit, daemon.runner.gauge.poll_continued
+    armed = []
+
+    def noting_commit():
+        commit()
+        if daemon.k == SLOW_CYCLE:
+            armed.append(True)
+
+    def stopping_poll():
+        if armed:
+            armed.clear()
+            pid = os.getpid()
+            subprocess.Popen(["/bin/sh", "-c", f"until grep -q '^State:.*T' /proc/{pid}/status; do sleep 0.002; done;"
+                                               f" sleep {stop_s}; kill -CONT {pid}"])
+            os.kill(pid, signal.SIGSTOP)
+        return poll()  # the daemon's own read of its wakeup socket
+
+    daemon.recorder.commit = noting_commit
+    daemon.runner.gauge.poll_continued = stopping_poll
+
+
+@pytest.mark.slow
+def test_a_stop_just_after_the_loop_reads_the_wall_at_the_end_of_a_cycle_is_that_cycles_stall(tmp_path):
+    stop_s = 0.3
+    daemon = _daemon(tmp_path, cycles=30)
+    try:
+        daemon.start()
+        _stopped_as_the_span_closes(daemon, stop_s)
+        daemon.run()
+    finally:
+        daemon.shutdown()
+        daemon._journal_file.close()
+    log = read_log(tmp_path / "run.mcap")
+    # before: no stall, and "cycle 6 started 0.309 s late (it took 0.002 s), so it ended past the next
+    # deadline; 7 deadline(s) skipped"
+    (stall,) = events_of(log, "stall")
+    assert stall["data"]["wall_s"] >= stop_s and "(by the end of cycle 5)" in stall["detail"], stall["detail"]
+    (alarm,) = _overrun_alarms_after(log, SLOW_CYCLE)
+    assert "the process was stopped or not scheduled for 0.3" in alarm and "deadline(s) skipped" in alarm, alarm
+    assert not [e for e in events_of(log, "alarm") if "started" in e["detail"] and "late" in e["detail"]]
+
+
 def _overrun_alarms_after(log, k: int) -> list[str]:
     """The cycle_overrun alarms raised about cycle k (the alarm event is logged in the cycle after)."""
     return [e["detail"] for e in events_of(log, "alarm") if e["detail"].startswith("cycle_overrun")
