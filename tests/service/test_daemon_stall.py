@@ -75,13 +75,14 @@ def _start(daemon_factory, tmp_path, speed: float):
     (tmp_path / "qtsd.toml").write_text(CONFIG)
     (tmp_path / "fill.toml").write_text(SCENARIO)
     notify = Notify(tmp_path / "notify.sock")
-    # A fresh interpreter: with a forked daemon (tests/helpers/warm.py), which starts sooner, the SIGSTOP
-    # of the speed-1 test lands in the loop's sleep after cycle 0 more often, and then the daemon logs
-    # the 10 s stop as a cycle 6 s late with no stall event (2 runs in 6 forked at some load, 0 in 4 fresh;
-    # 6 of 6 forked passed on a quiet machine later). Its cause is not found: a race of the loop's, or of
-    # the fork (an fd of the warm interpreter's closed again in the child would lose SIGCONT's byte).
+    # A forked daemon (tests/helpers/warm.py), as elsewhere. Issue 23: the speed-1 test failed forked (3 runs
+    # in 40) and fresh (8 in 40) at load 2.6-13.5: traced, each time the SIGSTOP landed just after the loop's
+    # checkpoint read the wall at the end of cycle 0, so its SIGCONT went to the span before and the 10 s to
+    # the next: "cycle 1 started 6.011 s late" and no stall (the wakeup socket was the same in every run).
+    # The loop's race, fixed in LoopGauge.checkpoint: 30 of 30 passed forked and 30 of 30 fresh (load 3.8-13.5,
+    # 2-core sandbox, 2026-12-21); tests/runtime/test_runner_stall.py stops the loop at every point of a cycle.
     d = daemon_factory(config=tmp_path / "qtsd.toml", scenario=tmp_path / "fill.toml", speed=speed,
-                       extra_env=notify.env(), fresh=True)
+                       extra_env=notify.env())
     ready_at = notify.wait_for("READY=1")
     return d, notify, ready_at
 
