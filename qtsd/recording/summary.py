@@ -1,7 +1,8 @@
 """The summary's chunk indexes read back from the file as it is closed: the recorder keeps none in memory.
 
 mcap's Writer (1.x) keeps a ChunkIndex object for every chunk it writes, about 570 B with its dict
-and integers, until ``finish`` writes them into the summary. The daemon closes a chunk every cycle
+and integers, until ``finish`` writes them into the summary; so did the recorder while it wrote through
+that Writer (qtsd.recording.mcap_writer has taken its place). The daemon closes a chunk every cycle
 (so that a SIGKILL loses no committed cycle), so a file of 100 h at the 4 s period held 90,000 of
 them, 50 MB (`qtsd run --log FILE`; the hourly files of `--log-dir` held up to 900, 0.5 MB).
 
@@ -15,15 +16,14 @@ specification (github:foxglove/mcap, website/docs/spec/index.md; mcap.dev/spec):
   length), message_index_offsets (each channel's Message Index record, from the start of the file),
   message_index_length (all of them together), compression, compressed_size (the length of ``records``)
   and uncompressed_size.
-``ChunkIndexesOnDisk`` takes the place of the Writer's list: ``append`` only counts, and the
-iteration ``finish`` makes reads each chunk's index back from the file, one at a time, so the summary is
-byte for byte what the Writer writes from its list (tests/recording/test_recorder_memory.py).
+``ChunkIndexesOnDisk`` is the recorder's list of them: ``append`` only counts, and the iteration
+``finish`` makes reads each chunk's index back from the file, one at a time, so the summary is byte for
+byte what mcap's Writer writes from its own list (tests/recording/test_mcap_writer.py).
 """
 
 from __future__ import annotations
 
 import os
-import stat
 import struct
 from typing import BinaryIO, Iterator
 
@@ -57,8 +57,8 @@ class ChunkIndexesOnDisk:
         self._file = file
         self._count = 0
 
-    def append(self, _index: ChunkIndex) -> None:
-        self._count += 1  # the Writer's own, let go at once: the file holds every field of it
+    def append(self, _index: ChunkIndex | None = None) -> None:
+        self._count += 1  # (the writer's own index, if it made one, let go at once: the file holds every field of it)
 
     def __len__(self) -> int:
         return self._count
@@ -99,18 +99,3 @@ class ChunkIndexesOnDisk:
         return ChunkIndex(message_start_time=start, message_end_time=end, chunk_start_offset=offset,
                           chunk_length=_RECORD.size + length, message_index_offsets={}, message_index_length=0,
                           compression=compression, compressed_size=records_bytes, uncompressed_size=uncompressed)
-
-
-def keep_chunk_indexes_on_disk(writer, file: BinaryIO) -> bool:
-    """Make mcap ``writer`` (writing ``file``, opened for reading too) keep no chunk index in memory.
-
-    The list is the Writer's private ``__chunk_indices`` (mcap 1.x, mcap/writer.py): it is only appended to
-    and iterated in ``finish``. False, and the Writer left as it is, where a version of mcap has no such list
-    or the file is not a regular file.
-    """
-    if type(getattr(writer, "_Writer__chunk_indices", None)) is not list:
-        return False
-    if not stat.S_ISREG(os.fstat(file.fileno()).st_mode):
-        return False  # (a device such as /dev/null reads nothing back: the Writer keeps its list)
-    writer._Writer__chunk_indices = ChunkIndexesOnDisk(file)
-    return True

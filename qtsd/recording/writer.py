@@ -18,12 +18,11 @@ import time
 from pathlib import Path
 
 import orjson
-from mcap.writer import CompressionType, Writer
 
 from qtsd import __version__
 from qtsd.record import CHANNELS, CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMP_KEYS, SETPOINT, STR  # noqa: F401 (re-exported)
 from qtsd.record import keyed as _keyed
-from qtsd.recording.summary import keep_chunk_indexes_on_disk
+from qtsd.recording.mcap_writer import McapWriter
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
 
@@ -489,8 +488,8 @@ class Recorder:
         try:
             if fsync:
                 sync_directory(self.path.parent)  # the new file's name too survives a power cut, once an hour
-            self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
-            keep_chunk_indexes_on_disk(self._writer, self._file)  # a chunk a cycle, and memory that does not grow
+            # mcap Writer's bytes with less Python a message, and no chunk index kept in memory (a chunk a cycle)
+            self._writer = McapWriter(self._file, chunk_size=chunk_size_bytes)
             self._writer.start(profile="", library=f"qtsd {__version__}")
             self._start_ns = start_epoch_ns
             self._channels: dict[str, int] = {}

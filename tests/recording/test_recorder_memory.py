@@ -1,4 +1,4 @@
-"""The recorder's memory does not grow with its chunks, and the summary it writes is the one mcap's Writer writes.
+"""The recorder's memory does not grow with its chunks (its summary is mcap Writer's: tests/recording/test_mcap_writer.py).
 
 The daemon closes a chunk every cycle. mcap's Writer (1.6) kept an index object per chunk until the file
 closed, about 570 B each: a `qtsd run --log FILE` of 100 h at 4 s (90,000 cycles) grew by 50 MB
@@ -10,50 +10,15 @@ given the same records without qtsd.recording.summary, and the reference reader 
 from __future__ import annotations
 
 import gc
-import io
 import time
 import tracemalloc
 from pathlib import Path
 
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
 
 from qtsd.recording.reader import read_run
-from qtsd.recording.summary import keep_chunk_indexes_on_disk
 from qtsd.recording.writer import Recorder
 from helpers.recorder_child import cycle
-
-
-def _write(stream, on_disk: bool, chunks: int) -> None:
-    """A file of three channels, metadata and ``chunks`` chunks of one to three messages, some of two channels."""
-    w = Writer(stream, compression=CompressionType.ZSTD)
-    if on_disk:
-        assert keep_chunk_indexes_on_disk(w, stream)
-    w.start(profile="", library="test")
-    sid = w.register_schema(name="s", encoding="jsonschema", data=b'{"type": "object"}')
-    channels = [w.register_channel(topic=f"/t{k}", message_encoding="json", schema_id=sid) for k in range(3)]
-    w.add_metadata("qtsd", {"log_format": "2"})
-    for k in range(chunks):
-        for j in range(1 + k % 3):
-            w.add_message(channels[(k + j) % 3], log_time=10**18 + k * 4 * 10**9 + j, publish_time=10**18 + k,
-                          sequence=k * 3 + j, data=b'{"t_s": %d, "x": %d}' % (k, j * k))
-        w.flush()  # a chunk per cycle, as Recorder.commit closes it
-    w.finish()
-    stream.flush()
-
-
-def test_the_summary_read_back_from_the_file_is_byte_for_byte_the_writers_own(tmp_path):
-    plain, ours = tmp_path / "plain.mcap", tmp_path / "ours.mcap"
-    with plain.open("wb") as f:
-        _write(f, on_disk=False, chunks=500)
-    with ours.open("w+b") as f:
-        _write(f, on_disk=True, chunks=500)
-    assert ours.read_bytes() == plain.read_bytes()
-    with ours.open("rb") as f:  # and the reference reader finds every chunk and message through it
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert len(summary.chunk_indexes) == summary.statistics.chunk_count == 500
-        assert sum(1 for _ in reader.iter_messages()) == sum(1 + k % 3 for k in range(500))
 
 
 def test_a_recorder_that_commits_every_cycle_keeps_no_memory_per_cycle(tmp_path):
@@ -82,18 +47,12 @@ def test_a_recorder_that_commits_every_cycle_keeps_no_memory_per_cycle(tmp_path)
 
 
 def test_a_recorder_writing_to_a_device_keeps_its_indexes_as_mcap_does(tmp_path):
-    """/dev/null reads nothing back: there the Writer keeps its own list, and close still works."""
+    """/dev/null reads nothing back: there the writer keeps its chunk indexes in memory, and close still works."""
     rec = Recorder(Path("/dev/null"), time.time_ns(), {"config": "{}"})
     for k in range(3):
         rec.write("/qtsd/cycle", k * 4.0, cycle(k))
         rec.commit()
     rec.close()
-
-
-def test_an_unsupported_writer_is_left_as_it_is():
-    class Other:
-        """A Writer of another mcap version, without the list."""
-    assert not keep_chunk_indexes_on_disk(Other(), io.BytesIO())
 
 
 def test_the_recorders_rounding_without_a_call_is_pythons_round_to_the_bit():
