@@ -3,6 +3,7 @@
 The cycle record's table is qtsd/record.py (the controller fills its part); this package writes and reads it.
 writer.py      one MCAP file: JSON messages, one JSON Schema per channel, a chunk per cycle
 mcap_writer.py its records packed from the MCAP specification: mcap Writer's bytes with less Python a message
+compiled_encoder.py  a cycle record's encoding as straight-line code compiled for its keys (regular cycles)
 summary.py     the summary's chunk indexes read back from the file as it closes: no memory kept per chunk
 rotation.py    the daemon's run directory: rotated files, retention, a full disk that never stops control;
                and the daemon's one file of --log FILE with the same promise

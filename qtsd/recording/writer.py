@@ -22,6 +22,7 @@ import orjson
 from qtsd import __version__
 from qtsd.record import CHANNELS, CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMP_KEYS, SETPOINT, STR  # noqa: F401 (re-exported)
 from qtsd.record import keyed as _keyed
+from qtsd.recording.compiled_encoder import NOT_TAKEN, TO_INTEGER, encoder_for, limit, scale
 from qtsd.recording.mcap_writer import McapWriter
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
@@ -170,24 +171,8 @@ def encode(topic: str, message: dict) -> dict:
 _LEFT_OUT = object()  # what a field's encoder gives for a value the message leaves out (unknown)
 
 
-def _scale(digits: int | None) -> float | None:
-    """x to ``digits`` decimal places is round(x * scale) / scale: as round(x, digits) gives it, about ten times
-    faster. 10**digits is exact in a double and IEEE 754 division rounds correctly, so n / 10**digits is the
-    double nearest the decimal n * 10**-digits, which JSON prints in its shortest form (2.560577)."""
-    return None if digits is None else float(10 ** digits)
-
-
-# round() without a call, where the recorder rounds every cycle: for |y| <= 2**51, y + 1.5 * 2**52 lies where
-# doubles are the integers, so IEEE 754's addition rounds y to an integer there, half to even as round() does,
-# and taking 1.5 * 2**52 away again is exact. Beyond it a value has no more than a binary digit below the last
-# place kept, so it is logged as it is (no level or flow comes near; round() would overflow on 1e300).
-_TO_INTEGER = 1.5 * 2.0 ** 52
-_EXACT_UP_TO = 2.0 ** 51
-
-
-def _limit(scale: float | None) -> float:
-    """The largest |x| whose x * scale rounds through _TO_INTEGER."""
-    return 0.0 if not scale else _EXACT_UP_TO / scale
+# (rounding without a call: qtsd.recording.compiled_encoder says how, and why it is round()'s to the bit)
+_scale, _limit, _TO_INTEGER = scale, limit, TO_INTEGER
 
 
 def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
@@ -318,8 +303,25 @@ def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
     ``detail_too`` false: they are not logged, so not encoded either, which saves the plan's rows).
 
     ValueError as ``encode``. A field the table does not have is logged as it is (the schema's
-    ``additionalProperties: false`` is the reader's and the viewer's to hold it to).
+    ``additionalProperties: false`` is the reader's and the viewer's to hold it to). A regular cycle goes
+    through the code compiled for its keys (qtsd.recording.compiled_encoder), any other through
+    ``encode_each_field``: the same message either way.
     """
+    encoder = encoder_for(tuple(message), detail_too, _rows_of)
+    if encoder is not None:
+        try:
+            return encoder(message)
+        except NOT_TAKEN:
+            pass  # a value only the field-by-field encoder takes, or refuses saying why
+    return encode_each_field(message, detail_too)
+
+
+def _rows_of(field) -> object:
+    return _CYCLE_ENCODERS[field.name]
+
+
+def encode_each_field(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
+    """``encode_cycle`` field by field: every rule for every value, an irregular one included."""
     out, detail = {}, {}
     encoders, as_is, left_out, details = _CYCLE_ENCODERS, _AS_IS, _LEFT_OUT, _DETAIL
     for key, value in message.items():
