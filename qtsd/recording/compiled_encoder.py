@@ -1,4 +1,4 @@
-"""A cycle record's encoding as straight-line code, compiled once for each set of keys a record has.
+"""A record's encoding (a cycle's, the simulated plant's) as straight-line code, compiled once for each set of keys.
 
 qtsd.recording.writer's ``encode_cycle`` goes field by field: for each of a record's 38 or so fields a
 look-up, a dispatch on the field's kind and a call, some 20 us a cycle, the largest part of recording
@@ -7,7 +7,8 @@ each key tuple this module writes the source of one function from the table (qts
 as the standard library's dataclasses and namedtuple write their methods, and compiles it. The function
 copies the record, then overwrites each vector and number with its logged form in place (a dict keeps
 a key's place when its value is replaced, so the message's key order is the record's, as before) and
-deletes what is left out.
+deletes what is left out. The simulated plant's message (qtsd.recording.writer.PLANT_FIELDS) is compiled the
+same way, against ``encode_each_key``.
 
 It takes the values of a regular cycle only: each vector of its length with every value known and
 within the rounding's range, each number so. Anything else (a NaN, an infinity, a string, a field the
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from qtsd.record import CYCLE_FIELDS, Field
+from qtsd.record import Field
 
 # round() without a call: for |y| <= 2**51, y + 1.5 * 2**52 lies where doubles are the integers, so IEEE
 # 754's addition rounds y to an integer there, half to even as round() does, and taking 1.5 * 2**52 away
@@ -48,32 +49,41 @@ class Irregular(Exception):
 
 # What a compiled encoder may raise on a value it does not take (a wrong length, a string, an int too large).
 NOT_TAKEN = (Irregular, TypeError, ValueError, OverflowError)
-_FIELDS = {f.name: f for f in CYCLE_FIELDS}
-_SHAPES_KEPT = 64  # key tuples compiled at most (a daemon has a handful; a fuzzer must not grow memory)
-_compiled: dict[tuple[tuple[str, ...], bool], Callable | None] = {}
+_SHAPES_KEPT = 64  # key tuples compiled at most, a table (a daemon has a handful; a fuzzer must not grow memory)
 
 
-def encoder_for(keys: tuple[str, ...], detail_too: bool, rows_encoder: Callable[[Field], Callable]):
-    """The compiled encoder of records with these keys, in this order: record -> (message, detail). None: the
-    table does not have one of the keys, or too many shapes are compiled already (the field-by-field encoder).
-    ``rows_encoder(field)`` is the encoder of a list of vectors (the plan), called from the compiled code."""
-    shape = (keys, detail_too)
-    try:
-        return _compiled[shape]
-    except KeyError:
-        pass
-    if len(_compiled) >= _SHAPES_KEPT:
-        return None
-    encoder = _compile(keys, detail_too, rows_encoder) if all(k in _FIELDS for k in keys) else None
-    _compiled[shape] = encoder
-    return encoder
+class CompiledEncoders:
+    """The compiled encoders of one table's records (the cycle's, the plant's), one per key tuple.
+
+    ``rows_encoder(field)``: the encoder of a list of vectors (the plan), called from the compiled code."""
+
+    def __init__(self, fields: tuple[Field, ...], rows_encoder: Callable[[Field], Callable] | None = None):
+        self._fields = {f.name: f for f in fields}
+        self._rows_encoder = rows_encoder
+        self._compiled: dict[tuple[tuple[str, ...], bool], Callable | None] = {}
+
+    def for_keys(self, keys: tuple[str, ...], detail_too: bool):
+        """The encoder of records with these keys, in this order: record -> (message, detail). None: the table
+        does not have one of the keys, or too many shapes are compiled already (the field-by-field encoder)."""
+        shape = (keys, detail_too)
+        try:
+            return self._compiled[shape]
+        except KeyError:
+            pass
+        if len(self._compiled) >= _SHAPES_KEPT:
+            return None
+        fields = self._fields
+        encoder = _compile([fields[k] for k in keys], detail_too, self._rows_encoder) \
+            if all(k in fields for k in keys) else None
+        self._compiled[shape] = encoder
+        return encoder
 
 
-def _compile(keys: tuple[str, ...], detail_too: bool, rows_encoder) -> Callable:
+def _compile(fields: list[Field], detail_too: bool, rows_encoder) -> Callable:
     names: dict[str, object] = {"Irregular": Irregular, "T": TO_INTEGER}
     lines = ["def encode(m):", "    out = m.copy()", "    detail = {}"]
-    for n, key in enumerate(keys):
-        f = _FIELDS[key]
+    for n, f in enumerate(fields):
+        key = f.name
         if f.detail and not detail_too:
             lines.append(f"    del out[{key!r}]")  # (not logged: not looked at either)
             continue
@@ -88,6 +98,8 @@ def _compile(keys: tuple[str, ...], detail_too: bool, rows_encoder) -> Callable:
         s, lim = scale(f.digits), limit(scale(f.digits))
         names[f"S{n}"], names[f"L{n}"] = s, lim
         if f.rows is not None:
+            if rows_encoder is None:
+                raise TypeError(f"{key} is a list of vectors, and the table has no rows encoder")
             names[f"rows{n}"] = rows_encoder(f)
             lines.append(f"        {into}[{key!r}] = rows{n}(v)")
         elif f.vector is not None:
@@ -105,5 +117,5 @@ def _compile(keys: tuple[str, ...], detail_too: bool, rows_encoder) -> Callable:
         else:
             lines += [f"        if not -L{n} < v < L{n}: raise Irregular", f"        {into}[{key!r}] = ((v * S{n} + T) - T) / S{n}"]
     lines.append("    return out, detail")
-    exec(compile("\n".join(lines), f"<qtsd cycle encoder of {len(keys)} fields>", "exec"), names)
+    exec(compile("\n".join(lines), f"<qtsd encoder of {len(fields)} fields>", "exec"), names)
     return names["encode"]  # type: ignore[return-value]

@@ -21,8 +21,8 @@ import orjson
 
 from qtsd import __version__
 from qtsd.record import CHANNELS, CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMP_KEYS, SETPOINT, STR  # noqa: F401 (re-exported)
-from qtsd.record import keyed as _keyed
-from qtsd.recording.compiled_encoder import NOT_TAKEN, TO_INTEGER, encoder_for, limit, scale
+from qtsd.record import Field, keyed as _keyed
+from qtsd.recording.compiled_encoder import NOT_TAKEN, TO_INTEGER, CompiledEncoders, limit, scale
 from qtsd.recording.mcap_writer import McapWriter
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
@@ -74,11 +74,13 @@ DETAIL_SCHEMA = {
     "additionalProperties": False,
 }
 
+PLANT_FIELDS = (Field("t_s", NUM), Field("levels_m", _keyed(CHANNELS, "true levels"), vector=CHANNELS),
+                Field("flow_m3s", _keyed(PUMP_KEYS, "true flows"), vector=PUMP_KEYS))
 PLANT_SCHEMA = {
     "title": "qtsd.SimPlant",
     "description": "True state of the simulated plant (not seen by the controller).",
     "type": "object",
-    "properties": {"t_s": NUM, "levels_m": _keyed(CHANNELS, "true levels"), "flow_m3s": _keyed(PUMP_KEYS, "true flows")},
+    "properties": {f.name: f.schema for f in PLANT_FIELDS},
     "required": ["t_s", "levels_m", "flow_m3s"],
     "additionalProperties": False,
 }
@@ -145,6 +147,18 @@ def encode(topic: str, message: dict) -> dict:
     """
     if topic == "/qtsd/cycle":
         return encode_cycle(message, detail_too=False)[0]
+    if topic == "/qtsd/sim/plant":  # every dry-run cycle: the code compiled for its keys, as a cycle's
+        encoder = _PLANT_COMPILED.for_keys(tuple(message), False)
+        if encoder is not None:
+            try:
+                return encoder(message)[0]
+            except NOT_TAKEN:
+                pass  # a NaN or an infinity: encode_each_key says what is left out or refused
+    return encode_each_key(topic, message)
+
+
+def encode_each_key(topic: str, message: dict) -> dict:
+    """``encode`` of a message of another topic than the cycle's, key by key: every rule for every value."""
     vectors = VECTORS.get(topic, {})
     out = {}
     for key, value in message.items():
@@ -307,7 +321,7 @@ def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
     through the code compiled for its keys (qtsd.recording.compiled_encoder), any other through
     ``encode_each_field``: the same message either way.
     """
-    encoder = encoder_for(tuple(message), detail_too, _rows_of)
+    encoder = _CYCLE_COMPILED.for_keys(tuple(message), detail_too)
     if encoder is not None:
         try:
             return encoder(message)
@@ -316,8 +330,8 @@ def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
     return encode_each_field(message, detail_too)
 
 
-def _rows_of(field) -> object:
-    return _CYCLE_ENCODERS[field.name]
+_CYCLE_COMPILED = CompiledEncoders(CYCLE_FIELDS, lambda field: _CYCLE_ENCODERS[field.name])
+_PLANT_COMPILED = CompiledEncoders(PLANT_FIELDS)
 
 
 def encode_each_field(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
