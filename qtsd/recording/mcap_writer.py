@@ -34,13 +34,13 @@ import os
 import stat
 import struct
 import zlib
-from typing import BinaryIO
+from typing import BinaryIO, Iterable
 
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import (Channel, ChunkIndex, DataEnd, Footer, Header, Metadata, MetadataIndex, Schema, Statistics,
-                          SummaryOffset)
+from mcap.records import (Channel, ChunkIndex, DataEnd, Footer, Header, McapRecord, Metadata, MetadataIndex, Schema,
+                          Statistics, SummaryOffset)
 from mcap.writer import MCAP0_MAGIC
 
 from qtsd.recording.summary import ChunkIndexesOnDisk
@@ -177,9 +177,10 @@ class McapWriter:
                                 metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
                                 message_start_time=self._start_time, message_end_time=self._end_time,
                                 channel_message_counts=self._channel_counts)
-        groups = ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels), (Opcode.STATISTICS, [statistics]),
-                  (Opcode.CHUNK_INDEX, self._chunk_indexes), (Opcode.ATTACHMENT_INDEX, []),
-                  (Opcode.METADATA_INDEX, self._metadata_indexes))
+        groups: tuple[tuple[Opcode, Iterable[McapRecord]], ...] = (
+            (Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels), (Opcode.STATISTICS, [statistics]),
+            (Opcode.CHUNK_INDEX, self._chunk_indexes), (Opcode.ATTACHMENT_INDEX, []),
+            (Opcode.METADATA_INDEX, self._metadata_indexes))
         for opcode, records in groups:
             group_start = builder.count
             for record in records:

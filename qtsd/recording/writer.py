@@ -517,7 +517,7 @@ class Recorder:
                     continue
                 data = json.dumps(schema).encode()
                 self._summary_bytes += len(data) + SUMMARY_BYTES_PER_TOPIC
-                sid = self._writer.register_schema(name=schema["title"], encoding="jsonschema", data=data)
+                sid = self._writer.register_schema(name=str(schema["title"]), encoding="jsonschema", data=data)
                 self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
                                                                       schema_id=sid)
             self._writer.add_metadata(RUN_METADATA, {**metadata, LOG_FORMAT_KEY: LOG_FORMAT})
