@@ -142,6 +142,7 @@ def test_bench_recorder_prints_a_message_s_cost_its_calls_and_the_log_a_day_once
     out = capsys.readouterr().out
     assert re.search(r"a message \(write\) median +[\d.]+ us +p99 +[\d.]+ us", out)
     assert re.search(r"calls per recorded daemon cycle \(write \+ commit\): [\d.]+", out)
+    assert re.search(r"a message's parts \(medians\): encoding [\d.]+ us, JSON [\d.]+ us, MCAP record [\d.]+ us", out)
     per_cycle = re.search(r"log size: (\d+) B per cycle in the file being written .*, (\d+) B once closed and compacted",
                           out)
     assert per_cycle and int(per_cycle[2]) < int(per_cycle[1])  # the compaction was waited for, not skipped

@@ -8,7 +8,7 @@ as the daemon will use it: write the cycle, then commit, every cycle, through
 RotatingRecorder. Then where the bytes go: per topic, and per field of the
 cycle (what the compacted messages lose without it), at the compaction's
 zstd level; and the Python calls a recorded cycle makes (cProfile), the
-figure the machine's load cannot move.
+figure the machine's load cannot move, and where a message's time goes.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ from qtsd import __version__
 from qtsd.config import RecorderSection, load_config
 from qtsd.recording.compaction import COMPACT_CHUNK_BYTES, COMPACT_ZSTD_LEVEL
 from qtsd.recording.reader import read_run
-from qtsd.recording.writer import Recorder
+from qtsd.recording.mcap_writer import McapWriter
+from qtsd.recording.writer import Recorder, encode_cycle
 from qtsd.tools.replay import replay
 from qtsd.recording.rotation import RotatingRecorder
 from qtsd.scenario import DEFAULT_SCENARIO
@@ -118,6 +119,30 @@ def _daemon_calls(directory: Path, cycles: list[dict], metadata) -> float:
     return pstats.Stats(profile).total_calls / len(cycles)
 
 
+def _message_parts(cycles: list[dict]) -> str:
+    """Where a daemon message's time goes (medians): its encoding (qtsd.recording.writer.encode_cycle), its JSON
+    (orjson) and its MCAP record into the chunk (qtsd.recording.mcap_writer), with a chunk closed each cycle."""
+    encoding, json, record = [], [], []
+    with open(os.devnull, "wb") as sink:
+        writer = McapWriter(sink)
+        writer.start()
+        channel = writer.register_channel("/qtsd/cycle", "json", writer.register_schema("s", "jsonschema", b"{}"))
+        for k, c in enumerate(cycles):
+            started = time.perf_counter()
+            logged, _ = encode_cycle(c, False)
+            encoded = time.perf_counter()
+            data = orjson.dumps(logged, option=orjson.OPT_SERIALIZE_NUMPY)
+            dumped = time.perf_counter()
+            writer.add_message(channel, k, data, k, k)
+            added = time.perf_counter()
+            writer.flush()
+            encoding.append(encoded - started)
+            json.append(dumped - encoded)
+            record.append(added - dumped)
+    return (f"encoding {np.median(encoding) * 1e6:.1f} us, JSON {np.median(json) * 1e6:.1f} us, "
+            f"MCAP record {np.median(record) * 1e6:.1f} us")
+
+
 def _compressed(messages: list[bytes]) -> int:
     """zstd bytes of these messages as compaction packs them: 1 MiB chunks at its level."""
     total, chunk, size = 0, [], 0
@@ -184,7 +209,8 @@ def run_recorder_bench(config_path, cycles: int) -> None:
             open_size, packed_size = (size, packed_size) if not compact else (open_size, size)
             if compact:
                 compacted = sorted((tmp / f"daemon-{fsync}").glob("run-*/*.mcap"))
-        print(f"calls per recorded daemon cycle (write + commit): {_daemon_calls(tmp, records[:500], metadata):.1f}")
+        print(f"calls per recorded daemon cycle (write + commit): {_daemon_calls(tmp, records[:500], metadata):.1f}; "
+              f"a message's parts (medians): {_message_parts(records)}")
         interval = config.recorder.rotate_interval_s
         per_day = ((DAY_S - interval) * packed_size + interval * open_size) / cycles / period
         print(f"log size: {open_size / cycles:.0f} B per cycle in the file being written (a chunk per cycle), "
