@@ -1,6 +1,6 @@
 """A record's encoding (a cycle's, the simulated plant's) as straight-line code, compiled once for each set of keys.
 
-qtsd.recording.writer's ``encode_cycle`` goes field by field: for each of a record's 38 or so fields a
+qtsd.recording.writer's ``encode_cycle`` goes field by field: for each of a record's 38 to 46 fields a
 look-up, a dispatch on the field's kind and a call, some 20 us a cycle, the largest part of recording
 one. A record has the same keys, in the same order, every cycle, so the dispatch can be done once: for
 each key tuple this module writes the source of one function from the table (qtsd.record.CYCLE_FIELDS),
