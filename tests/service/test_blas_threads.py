@@ -1,7 +1,7 @@
 """The daemon runs numpy's BLAS on one thread unless the user says otherwise (qtsd.ONE_BLAS_THREAD says why).
 
 OpenBLAS starts its worker threads when numpy loads, one per core beyond the first unless
-OPENBLAS_NUM_THREADS says how many (OpenBLAS's README, "Setting the number of threads using environment
+OPENBLAS_NUM_THREADS says how many (OpenBLAS's user manual, "Setting the number of threads using environment
 variables"). So a daemon that loaded numpy with the default pool has more threads than one told to use
 one. (numpy's and scipy's wheels each bundle their own OpenBLAS, and each reads the variable.) Each daemon here is a fresh interpreter (a fork of the tests' warm one would inherit its numpy).
 """
