@@ -3,7 +3,8 @@
 OpenBLAS starts its worker threads when numpy loads, one per core beyond the first unless
 OPENBLAS_NUM_THREADS says how many (OpenBLAS's user manual, "Setting the number of threads using environment
 variables"). So a daemon that loaded numpy with the default pool has more threads than one told to use
-one. (numpy's and scipy's wheels each bundle their own OpenBLAS, and each reads the variable.) Each daemon here is a fresh interpreter (a fork of the tests' warm one would inherit its numpy).
+one. (numpy's and scipy's wheels each bundle their own OpenBLAS, and each reads the variable.) Each
+daemon here is a fresh interpreter (a fork of the tests' warm one would inherit its numpy).
 """
 
 from __future__ import annotations
