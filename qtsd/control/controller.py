@@ -11,6 +11,7 @@ command); the observer must predict with that, not with what it asked for.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,7 +22,7 @@ from qtsd.errors import DesignError
 from qtsd.record import step_record
 from qtsd.control.adaptation import Advice, SplitEstimator, advise
 from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
-                                 check_design, linear_model_at)
+                                 check_design, frozen_made, linear_model_at, plain_defaults)
 from qtsd.control.mpc import MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
 from qtsd.control.riccati import solve_dare
@@ -89,6 +90,10 @@ class StepResult:
         return step_record(self)
 
 
+_STEP_DEFAULTS = plain_defaults(StepResult)  # the split's fields: None with adaptation off
+_SUM = np.add.reduce  # the ufunc's own method: ndarray.sum() goes through a Python wrapper first
+
+
 def weights_from_config(config: Config) -> MpcWeights:
     """The configuration's scales as the MPC's weights in internal units (1 / scale^2)."""
     c = config.controller
@@ -126,7 +131,10 @@ class SetpointHold:
     def __call__(self, setpoint_m) -> tuple[np.ndarray, str | None]:
         """The setpoint to use and, when the given one was not finite, a note saying what was held."""
         sp = np.array(setpoint_m, dtype=float)
-        if all_true(np.isfinite(sp)):
+        for value in sp.tolist():  # in floats: np.isfinite and a count, two calls of about 0.7 us, otherwise
+            if not -math.inf < value < math.inf:  # NaN compares False
+                break
+        else:
             self._last_m = sp
             return sp, None
         held = self._last_m if self._last_m is not None else self._initial_m
@@ -260,7 +268,9 @@ class OffsetFreeMpc:
         VM at load 4-9, 2026-12-21; a kept point 0.35-0.59 ms: docs/model.md) and the bumpless switch
         to it. The runner calls it after each cycle; step() and coast() call it first, so it runs once whoever calls it.
         Last, the QP keeps its last active set's solution as a map of the next cycle's inputs (MpcQp.prepare)."""
-        switched = self._owed_work()
+        # nothing owed (most cycles): what _owed_work would find, without its two calls
+        nothing_owed = self._split is None and self._owed_adoption is None and self._owed_target_m is None
+        switched = False if nothing_owed else self._owed_work()
         self.qp.prepare()
         return switched
 
@@ -415,7 +425,7 @@ class OffsetFreeMpc:
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
             u = self.model.u_from_flows(applied_flows_m3s)
-            if all_true(np.isfinite(u)):
+            if math.isfinite(_SUM(u)) or all_true(np.isfinite(u)):  # a finite sum: every flow finite (one call)
                 return u
         if self._u_last is not None:
             return self._u_last
@@ -438,18 +448,20 @@ class OffsetFreeMpc:
         disturbance estimate and the other states are kept (a bumpless return; reset() would lose d)."""
         self.between_cycles()  # if the runner did not run it after the last cycle
         m = self.model
-        y, valid = _measurement(m, levels_m)
+        y = m.x_from_levels(levels_m)
+        # every channel holds a number (a finite sum says so in one call); else which do (NaN, inf: not)
+        valid = None if math.isfinite(_SUM(y)) else np.isfinite(y)
         setpoint, setpoint_note = self._setpoint(setpoint_m)
         u_prev = self._previous_input(applied_flows_m3s)
         restart_x = None
         if restart is not None and any(restart) and self.observer.z is not None:
             # the levels are C x + C_d d: the state that gives the measured level with d as it stands
-            x_measured = y - m.Cd @ self.observer.z[4:]
-            restart_x = np.where(np.asarray(restart, dtype=bool) & valid, x_measured, np.nan)
+            x_measured = y - m.Cd_times(self.observer.z[4:])
+            restart_x = np.where(np.asarray(restart, dtype=bool) & np.isfinite(y), x_measured, np.nan)
         z = self.observer.update(y, valid, u_prev, restart_x)
         x_hat, d_hat = z[:4], z[4:]
         target = self.targets.compute(d_hat, m.r_from_setpoint(setpoint))
-        y_bias = m.Cd @ d_hat  # an output disturbance: the levels are C x + C_d d, and so are their limits
+        y_bias = m.Cd_times(d_hat)  # an output disturbance: the levels are C x + C_d d, and so are their limits
         # (the QP uses its x_target argument only for the level limits)
         sol = self.qp.solve(x_hat - target.x, target.x + y_bias, target.u, u_prev)
         plan, fallback = self._plan_after(sol, target.u)
@@ -469,28 +481,30 @@ class OffsetFreeMpc:
         relinearised, self._relinearised, self._note = self._relinearised, False, None
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
             self._owed_target_m = levels[2]
-        adaptation = self._adapt(levels_m, applied_flows_m3s)
-        return StepResult(
-            **adaptation,
-            flows_m3s=planned_flows[0],
-            estimate_m=levels[0],
-            disturbance_m=m.Bd @ d_hat / LEVEL_SCALE,
-            output_disturbance_m=y_bias / LEVEL_SCALE,
-            demand_flows_m3s=flows[nc],
-            target_levels_m=levels[1],
-            target_flows_m3s=flows[nc + 1],
-            target_clipped=target.clipped,
-            target_gave_way=target.gave_way,
-            operating_flows_m3s=m.operating_flows_m3s,
-            relinearised=relinearised,
-            qp_status=sol.status,
-            qp_iterations=sol.iterations,
-            qp_solve_s=sol.solve_time_s,
-            planned_flows_m3s=planned_flows,
-            fallback=fallback,
-            level_slack_m=np.full(4, np.nan) if sol.slack is None else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE,
-        )
-
+        values = {
+            "flows_m3s": planned_flows[0],
+            "estimate_m": levels[0],
+            "disturbance_m": m.Bd_times(d_hat) / LEVEL_SCALE,
+            "output_disturbance_m": y_bias / LEVEL_SCALE,
+            "demand_flows_m3s": flows[nc],
+            "target_levels_m": levels[1],
+            "target_flows_m3s": flows[nc + 1],
+            "target_clipped": target.clipped,
+            "target_gave_way": target.gave_way,
+            "operating_flows_m3s": m.operating_flows_m3s,
+            "relinearised": relinearised,
+            "qp_status": sol.status,
+            "qp_iterations": sol.iterations,
+            "qp_solve_s": sol.solve_time_s,
+            "planned_flows_m3s": planned_flows,
+            "fallback": fallback,
+            "level_slack_m": (np.full(4, np.nan) if sol.slack is None
+                              else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE),
+        }
+        if self._split is not None:
+            values.update(self._adapt(levels_m, applied_flows_m3s))
+        # every field given or plainly defaulted (the split's, None with adaptation off): StepResult(**values)
+        return frozen_made(StepResult, _STEP_DEFAULTS, values)
 
     def _adapt(self, levels_m, applied_flows_m3s) -> dict:
         """model.adaptation: this step's sample to the split estimate (a fit it makes due waits until

@@ -9,7 +9,8 @@ Proposition 1, Proposition 4) are done here, when the model is built.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
+from typing import Callable
 
 import numpy as np
 
@@ -45,12 +46,17 @@ class LinearModel:
     # The levels the observer corrects with: all four when n_d = 4, h2 and h4 when n_d = 2 (n_d = p).
     observed: tuple[int, ...] = (0, 1, 2, 3)
     _controlled_levels_m: np.ndarray = field(init=False, repr=False, compare=False)
+    # B_d d and C_d d of every step, as ``@`` computes them (mat_vec)
+    Bd_times: Callable[[np.ndarray], np.ndarray] = field(init=False, repr=False, compare=False)
+    Cd_times: Callable[[np.ndarray], np.ndarray] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.Cd is None:
             object.__setattr__(self, "Cd", np.zeros((4, self.Bd.shape[1])))
         # h2 and h4 of h0, for r_from_setpoint every cycle (a list index costs ~3 us a call)
         object.__setattr__(self, "_controlled_levels_m", self.operating_levels_m[list(CONTROLLED)])
+        object.__setattr__(self, "Bd_times", mat_vec(self.Bd))
+        object.__setattr__(self, "Cd_times", mat_vec(self.Cd))
 
     def x_from_levels(self, levels_m) -> np.ndarray:
         """Levels (m) as the scaled deviation from h0 (mm)."""
@@ -76,6 +82,32 @@ class LinearModel:
     def n_disturbances(self) -> int:
         """n_d, the number of disturbance states."""
         return self.Bd.shape[1]
+
+
+def mat_vec(matrix: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``v -> matrix @ v`` by the cheapest call that gives the same floats.
+
+    For a C-contiguous matrix, ndarray.dot makes the same BLAS call as ``@`` for a vector (the same
+    bits: tests/control/test_products.py) at half the cost: ``@`` goes through numpy's ufunc
+    machinery, about 1 us a product, and a cycle makes nine or more. Any other layout keeps ``@``,
+    whose BLAS call for a strided matrix is another one (its sums round otherwise)."""
+    return matrix.dot if matrix.flags.c_contiguous else matrix.__matmul__
+
+
+def frozen_made(cls, defaults: dict, values: dict):
+    """An instance of the frozen dataclass ``cls`` with ``values``, the fields not given taking ``defaults``
+    (every field not in ``values`` must be there): what ``cls(**values)`` makes, without its __init__, which
+    sets each field by object.__setattr__ (about 0.25 us a field; 7 us for a StepResult's 30). For the
+    controller's per-step results only; tests/control/test_products.py holds it to the constructor."""
+    made = object.__new__(cls)
+    made.__dict__.update(defaults)
+    made.__dict__.update(values)
+    return made
+
+
+def plain_defaults(cls) -> dict:
+    """The fields of dataclass ``cls`` that have a plain default, with it (frozen_made's ``defaults``)."""
+    return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
 
 
 def all_true(mask: np.ndarray) -> bool:

@@ -60,7 +60,7 @@ import piqp
 from scipy.linalg import block_diag, solve_discrete_are
 
 from qtsd.control.active_set import CERTIFY_TOL, ActiveSetQp, Certified
-from qtsd.control.model import LinearModel, all_true
+from qtsd.control.model import LinearModel, all_true, frozen_made, mat_vec, plain_defaults
 
 SLACK_QUADRATIC = 1.0  # per mm^2, only to make the Hessian definite in s
 UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP was not needed
@@ -73,6 +73,7 @@ REDUCED_ROUNDS = 3  # reduced solves before the full QP
 ON_LIMIT = 1e-12  # mm, ml/s: a move or level this close to its limit's wrong side is on it (rounding)
 KEPT_MAPS = 4  # active sets whose KKT point is kept as a map of the inputs (prepare), about 20 kB each
 _SUM = np.add.reduce  # the ufunc's own method: ndarray.sum() goes through a Python wrapper first
+_MIN = np.minimum.reduce  # NaN propagates: the least of gaps with a NaN among them is NaN
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,9 @@ class QpSolution:
     guesses: int = 0  # active sets certified or refused before the answer (UNCONSTRAINED: 0)
     dual_steps: int = 0  # steps of the dual active-set method after the guesses (0: not needed)
     kept_map: bool = False  # ACTIVE_SET by the last active set's map, kept between cycles (MpcQp.prepare)
+
+
+_QP_DEFAULTS = plain_defaults(QpSolution)
 
 
 @dataclass(frozen=True)
@@ -270,6 +274,8 @@ class MpcQp:
         self._plan_gap = np.vstack([np.hstack([self.T @ v_per_w, zero((2 * self.N, 1))]),
                                     np.hstack([self._active.A[:, :nv] @ v_per_w - b_per_w, -b_limits[:, None]])])
         self._w = np.concatenate([zero(2 * n + 2 * m), [1.0]])  # [w; 1] of the last solve (PIQP's paths read it)
+        self._w_inputs = self._w[:-1]  # the view a solve fills
+        self._plan_gap_times = mat_vec(self._plan_gap)
         # the slacks at their own unconstrained optimum: what they add to every row's gap
         self._gap_of_free_slacks = self._active.A[:, nv:] @ self._slack_free
         # z_free = [v; the slacks' optimum] and A z_free - b as maps of [w; 1], for the kept active sets
@@ -390,7 +396,7 @@ class MpcQp:
         kept = self._kept.get(working.tobytes())
         if kept is None:
             return None
-        out, nd = kept @ w, 2 * self.N
+        out, nd = kept.dot(w), 2 * self.N  # kept is np.vstack's, C-contiguous: as @ (model.mat_vec)
         if not math.isfinite(_SUM(out)):
             return None
         if not all_true(out[nd + 8:] >= -CERTIFY_TOL):  # certify()'s refusal of it, for the first guess
@@ -399,24 +405,27 @@ class MpcQp:
                                            violated=(gap < -CERTIFY_TOL).nonzero()[0],
                                            released=working[lam < -CERTIFY_TOL], gap=gap)
             return None
-        return QpSolution(status=ACTIVE_SET, solved=True, iterations=0, solve_time_s=0.0, du=out[:nd].reshape(self.N, 2),
-                          slack=out[nd:nd + 8], guesses=1, kept_map=True)
+        return frozen_made(QpSolution, _QP_DEFAULTS, {
+            "status": ACTIVE_SET, "solved": True, "iterations": 0, "solve_time_s": 0.0,
+            "du": out[:nd].reshape(self.N, 2), "slack": out[nd:nd + 8], "guesses": 1, "kept_map": True})
 
     def _plan_moves(self, dx0, x_target, u_target, u_prev) -> QpSolution:
         w = self._w
-        w[:4], w[4:8], w[8:10], w[10:12] = dx0, x_target, u_target, u_prev
+        np.concatenate((dx0, x_target, u_target, u_prev), out=self._w_inputs)  # w[:12]: one call, not four
         self._vectors_stale = True  # c and b are filled only for PIQP's paths (_piqp_vectors)
         nv, nd = 2 * self.Nc, 2 * self.N
-        plan_gap = self._plan_gap @ w
+        plan_gap = self._plan_gap_times(w)
         du, gap = plan_gap[:nd], plan_gap[nd:]
         # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
         # one on a limit too: the exact target puts the flows of an unreachable setpoint on their
-        # limit to the last bit, and the steady moves there are 0 to rounding. NaN fails the test.
+        # limit to the last bit, and the steady moves there are 0 to rounding. NaN fails the test
+        # (the least of the gaps is NaN then: every row > -ON_LIMIT in one reduction, not three calls).
         # (Tested before the kept map, whose point is then the same: the status says which.)
-        if all_true(gap[:self._n_moves_rows] > -ON_LIMIT):
+        if _MIN(gap[:self._n_moves_rows]) > -ON_LIMIT:
             self._last_active = None
-            return QpSolution(status=UNCONSTRAINED, solved=True, iterations=0, solve_time_s=0.0,
-                              du=du.reshape(self.N, 2), slack=np.zeros(8))
+            return frozen_made(QpSolution, _QP_DEFAULTS, {
+                "status": UNCONSTRAINED, "solved": True, "iterations": 0, "solve_time_s": 0.0,
+                "du": du.reshape(self.N, 2), "slack": np.zeros(8)})
         kept = self._kept_solution(w) if self.certify_guesses else None
         if kept is not None:
             return kept

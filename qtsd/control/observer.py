@@ -24,7 +24,7 @@ from scipy.linalg import solve_discrete_are
 
 from qtsd.config import ObserverSection
 from qtsd.errors import DesignError
-from qtsd.control.model import LEVEL_SCALE, LinearModel, all_true
+from qtsd.control.model import LEVEL_SCALE, LinearModel, all_true, mat_vec
 
 
 @dataclass(frozen=True)
@@ -120,6 +120,10 @@ class Observer:
     def __init__(self, design: ObserverDesign):
         self.design = design
         self.z: np.ndarray | None = None
+        # the four products of a step, as ``@`` computes them (model.mat_vec)
+        self._Aa, self._Ba, self._Ca, self._M = (mat_vec(design.Aa), mat_vec(design.Ba), mat_vec(design.Ca),
+                                                 mat_vec(design.M))
+        self._observed = list(design.observed) if len(design.observed) < 4 else None
 
     def reset(self, x_measured: np.ndarray) -> None:
         """Start from the measurement (zero disturbance) so the first move does not kick."""
@@ -127,37 +131,40 @@ class Observer:
         self.z = np.zeros(n_aug)
         self.z[:4] = np.where(np.isfinite(x_measured), x_measured, 0.0)
 
-    def update(self, x_measured: np.ndarray, valid: np.ndarray, u_applied: np.ndarray | None,
+    def update(self, x_measured: np.ndarray, valid: np.ndarray | None, u_applied: np.ndarray | None,
                restart_x: np.ndarray | None = None) -> np.ndarray:
         """Predict with the input applied last period, then correct with the valid channels.
 
         A channel that is not valid (failed sensor) contributes no innovation:
-        its state runs on the model until the sensor is back. ``restart_x``: per
+        its state runs on the model until the sensor is back. ``valid`` None: every
+        channel is. ``restart_x``: per
         state, the value its prediction is replaced by before the correction (NaN:
         kept): a channel trusted again after a loss restarts its tank from the
         measurement, so its innovation is zero and does not move the disturbance
         estimate or the other states.
         """
-        d = self.design
         if self.z is None:
             self.reset(x_measured)
             prior = self.z
         else:
-            prior = d.Aa @ self.z + d.Ba @ u_applied
+            prior = self._Aa(self.z) + self._Ba(u_applied)
             if restart_x is not None:
                 prior[:4] = np.where(np.isfinite(restart_x), restart_x, prior[:4])
-        if len(d.observed) < 4:
-            x_measured, valid = x_measured[list(d.observed)], valid[list(d.observed)]
-        innovation = x_measured - d.Ca @ prior
-        if not all_true(valid):
+        observed = self._observed
+        if observed is not None:
+            x_measured = x_measured[observed]
+            if valid is not None:
+                valid = valid[observed]
+        innovation = x_measured - self._Ca(prior)
+        if valid is not None and not all_true(valid):
             innovation = np.where(valid, innovation, 0.0)
-        self.z = prior + d.M @ innovation
+        self.z = prior + self._M(innovation)
         return self.z
 
     def coast(self, u_applied: np.ndarray) -> None:
         """A cycle with no measurement (DAQ read failed): predict only, so no period is lost."""
         if self.z is not None:
-            self.z = self.design.Aa @ self.z + self.design.Ba @ u_applied
+            self.z = self._Aa(self.z) + self._Ba(u_applied)
 
     @property
     def x_hat(self) -> np.ndarray:

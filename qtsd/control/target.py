@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import piqp
 
-from qtsd.control.model import LinearModel, all_true
+from qtsd.control.model import LinearModel, frozen_made, mat_vec, plain_defaults
 
 # A target within this much (internal units: mm, ml/s) of a limit counts as inside.
 LIMIT_TOLERANCE = 1e-9
@@ -57,6 +57,9 @@ class Target:
     gave_way: tuple[str, ...] = ()  # the controlled outputs (OUTPUTS) whose target is not their setpoint
 
 
+_TARGET_DEFAULTS = plain_defaults(Target)
+
+
 class TargetCalculator:
     """(17), or the constrained least-squares target when (17) leaves a limit; set up once per model."""
 
@@ -71,11 +74,13 @@ class TargetCalculator:
         # [x; u] = square_inv [-B_d d; r - H C_d d], split once so a cycle does two small products.
         self._from_d = -square_inv[:, :n] @ model.Bd - square_inv[:, n:] @ model.H @ model.Cd
         self._from_r = square_inv[:, n:]
+        self._from_d_times, self._from_r_times = mat_vec(self._from_d), mat_vec(self._from_r)
         self._Cd = model.Cd
         self._output_disturbance = bool(np.any(model.Cd))
         # The limits of [x; u] as one vector each, widened by the tolerance.
         self._lower = np.concatenate([model.x_min, model.u_min]) - LIMIT_TOLERANCE
         self._upper = np.concatenate([model.x_max, model.u_max]) + LIMIT_TOLERANCE
+        self._bounds_of_xu = tuple(zip(self._lower.tolist(), self._upper.tolist()))  # compute's test, in floats
         # Steady state as a function of the flows alone: x = G u + g(d).
         self._steady_inv = np.linalg.inv(np.eye(n) - A)
         self._G = self._steady_inv @ B
@@ -176,13 +181,15 @@ class TargetCalculator:
 
     def compute(self, d_hat: np.ndarray, r: np.ndarray) -> Target:
         """The target for d_hat and r: (17) when it keeps every limit, else the constrained one."""
-        sol = self._from_d @ d_hat + self._from_r @ r
+        sol = self._from_d_times(d_hat) + self._from_r_times(r)
         # The limits are on the levels: C x + C_d d.
         levels = np.concatenate([sol[:4] + self._Cd @ d_hat, sol[4:]]) if self._output_disturbance else sol
-        # NaN compares False, so a non-finite target goes to the constrained problem too.
-        if all_true((levels >= self._lower) & (levels <= self._upper)):
-            return Target(x=sol[:4], u=sol[4:], clipped=False)
-        return self._constrained(d_hat, r, levels)
+        # NaN compares False, so a non-finite target goes to the constrained problem too. The six tests
+        # in floats: four ufunc calls otherwise.
+        for value, (lower, upper) in zip(levels.tolist(), self._bounds_of_xu):
+            if not lower <= value <= upper:
+                return self._constrained(d_hat, r, levels)
+        return frozen_made(Target, _TARGET_DEFAULTS, {"x": sol[:4], "u": sol[4:], "clipped": False})
 
     def _vectors(self, d_hat: np.ndarray, r: np.ndarray, HGW: np.ndarray):
         """c, h_l and h_u of a stage in PIQP's form: buffers, overwritten by the next call (PIQP copies them)."""

@@ -1,0 +1,109 @@
+"""The controller's cheaper calls give the very floats and results of the ones they replace (issue 21).
+
+- ``mat_vec(M)``: ndarray.dot in place of ``@`` for a C-contiguous matrix. Both make the same BLAS
+  call for a matrix and a vector, so they must agree to the bit on the matrices a step multiplies by,
+  for every design kind, on vectors of every scale, with zeros of both signs, NaN and infinities. A
+  matrix that is not C-contiguous keeps ``@``: for a strided matrix ndarray.dot makes another BLAS call,
+  whose sums round otherwise (numpy 2.4: about nine in ten random products differ in their last bits).
+- ``frozen_made``: a StepResult, QpSolution or Target made without the dataclass's __init__ is the one
+  __init__ makes from the same values, and as frozen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from qtsd.config import parse_config
+from qtsd.control import build_controller
+from qtsd.control.controller import StepResult
+from qtsd.control.model import frozen_made, mat_vec, plain_defaults
+from qtsd.control.mpc import QpSolution
+from qtsd.control.target import Target
+
+DESIGNS = {
+    "state": {},
+    "input": {"observer": {"disturbance_model": "input"}},
+    "output": {"observer": {"disturbance_model": "output"}},
+    "poles": {"observer": {"design": "poles", "poles": [0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85]}},
+}
+
+
+def _vectors(n: int, rng) -> list[np.ndarray]:
+    """Random vectors over twelve decades, and the awkward ones: zeros of both signs, NaN, infinities."""
+    out = [rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 6, n) for _ in range(300)]
+    special = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 1e308, -1e-308, 5e-324])
+    out += [rng.choice(special, n) for _ in range(50)]
+    out += [np.where(rng.random(n) < 0.3, rng.choice(special, n), rng.standard_normal(n)) for _ in range(50)]
+    return out
+
+
+def _step_matrices(config_data: dict) -> dict[str, np.ndarray]:
+    ctl = build_controller(parse_config(config_data), "mpc")
+    d, m, t, q = ctl.observer_design, ctl.model, ctl.targets, ctl.qp
+    return {"Aa": d.Aa, "Ba": d.Ba, "Ca": d.Ca, "M": d.M, "Bd": m.Bd, "Cd": m.Cd, "from_d": t._from_d,
+            "from_r": t._from_r, "plan_gap": q._plan_gap}
+
+
+@pytest.mark.parametrize("design", DESIGNS)
+def test_mat_vec_gives_the_bits_of_matmul_on_every_matrix_a_step_multiplies_by(design):
+    rng = np.random.default_rng(21)
+    differ = []
+    for name, matrix in _step_matrices(DESIGNS[design]).items():
+        times = mat_vec(matrix)
+        for v in _vectors(matrix.shape[1], rng):
+            with np.errstate(all="ignore"):
+                if times(v).tobytes() != (matrix @ v).tobytes():
+                    differ.append(name)
+                    break
+    assert not differ, f"{design}: mat_vec differs from @ for {differ}"
+
+
+def test_mat_vec_keeps_matmul_for_a_strided_matrix():
+    """The one layout whose ndarray.dot rounds otherwise (the module's docstring): mat_vec gives @'s bits there."""
+    rng = np.random.default_rng(4)
+    big = rng.standard_normal((24, 24)) * 10.0 ** rng.uniform(-5, 5, (24, 24))
+    strided = big[:12, :12].T  # not C-contiguous
+    vectors = _vectors(12, rng)
+    with np.errstate(all="ignore"):
+        dot_differs = sum(strided.dot(v).tobytes() != (strided @ v).tobytes() for v in vectors)
+        kept = all(mat_vec(strided)(v).tobytes() == (strided @ v).tobytes() for v in vectors)
+    assert dot_differs > 0, "ndarray.dot rounds as @ does here too: the fallback would not be needed"
+    assert kept
+
+
+def _values(cls) -> dict:
+    """A value of the right kind for every field of ``cls``, none of them the default."""
+    rng = np.random.default_rng(7)
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.type in ("bool", "bool | None"):
+            values[f.name] = True
+        elif f.type in ("int",):
+            values[f.name] = 3
+        elif f.type in ("float",):
+            values[f.name] = 0.25
+        elif "str" in f.type and "tuple" not in f.type:
+            values[f.name] = f"{f.name} given"
+        elif "tuple" in f.type:
+            values[f.name] = ("h2",)
+        else:
+            values[f.name] = rng.standard_normal(3)
+    return values
+
+
+@pytest.mark.parametrize("cls", [StepResult, QpSolution, Target], ids=lambda c: c.__name__)
+def test_frozen_made_is_what_the_constructor_makes(cls):
+    values = _values(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    # every field given; and only those without a plain default (the rest from frozen_made's defaults)
+    minimal = {k: v for k, v in values.items() if fields[k].default is dataclasses.MISSING}
+    for given in (values, minimal):
+        made, built = frozen_made(cls, plain_defaults(cls), given), cls(**given)
+        for f in dataclasses.fields(cls):
+            a, b = getattr(made, f.name), getattr(built, f.name)
+            assert type(a) is type(b) and repr(a) == repr(b), f"{cls.__name__}.{f.name}: {a!r} against {b!r}"
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(made, dataclasses.fields(cls)[0].name, None)
