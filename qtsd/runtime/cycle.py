@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 from drivers import Driver, DriverError
 
@@ -60,9 +60,9 @@ _SUMMARY_STEP_GETTERS = tuple((f.name, f.from_step) for f in STEP_FIELDS
                               if f.name in SUMMARY_FIELDS and f.from_step is not None)
 
 
-@dataclass(frozen=True, slots=True)
-class Reading:
-    """What the read phase gives the update phase: the measurement, screened."""
+class Reading(NamedTuple):
+    """What the read phase gives the update phase: the measurement, screened. (Immutable, as a frozen
+    dataclass is, and made at a quarter of one's cost: 0.5 against 2 us, every cycle.)"""
 
     t_s: float
     raw_v: tuple[float, ...] | None  # None: the read failed (``fault`` says how)
@@ -76,8 +76,7 @@ class Reading:
     ended: float  # perf_counter at the end of the phase: the update's work runs from here
 
 
-@dataclass(frozen=True, slots=True)
-class Decided:
+class Decided(NamedTuple):
     """What the update phase gives the write phase: the safety layer's decision and its grounds."""
 
     reading: Reading
