@@ -8,6 +8,7 @@ safety layer are exactly those of a real run (qtsd.runtime.runner).
 from __future__ import annotations
 
 import time
+from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -232,7 +233,7 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
     driver.open()
     try:
         runner = dry_runner(config, driver, build_controller(config, kind), clock, recorder, scenario,
-                            observers=(collect, *observers), schedule=lambda t: _setpoint(scenario, t),
+                            observers=(collect, *observers), schedule=setpoint_schedule(scenario),
                             summary_only=summary_only)
         runner.emit("start", f"dry run, controller {kind}", 0.0)
         runner.run(n_cycles)
@@ -277,9 +278,18 @@ def format_interventions(s: RunSummary) -> list[str]:
     return lines
 
 
-def _setpoint(scenario: Scenario, t_s: float) -> tuple[float, float]:
-    sp = scenario.setpoint_at(t_s)
-    return sp.h2_m, sp.h4_m
+def setpoint_schedule(scenario: Scenario):
+    """t_s -> the scenario's (h2, h4) setpoint at t_s, as Scenario.setpoint_at gives it: the last entry
+    whose at_s <= t_s, the first before any (the entries are in order of at_s, the first at 0). Found by
+    bisection over tuples made once, not by a walk over every entry in two calls each cycle."""
+    times = [s.at_s for s in scenario.setpoint]
+    pairs = [(s.h2_m, s.h4_m) for s in scenario.setpoint]
+    first = pairs[0]
+
+    def setpoint_at(t_s: float) -> tuple[float, float]:
+        return pairs[bisect_right(times, t_s) - 1] if t_s >= 0.0 else first  # NaN: the first, as setpoint_at
+
+    return setpoint_at
 
 
 def format_summary(s: RunSummary) -> str:
