@@ -94,6 +94,28 @@ def level_rates(flows_m3s, p: TankParameters, leak_areas_m2=(0.0, 0.0, 0.0, 0.0)
     return f
 
 
+def plain_rates(h1: float, h2: float, h3: float, h4: float, q1: float, q2: float, p: TankParameters):
+    """Eq. (1)'s dh/dt at one point of the usual plant (walls in, no extra hole): level_rates' f with no
+    leak, term by term in the same order, so the same floats, without building f and its constants,
+    which cost more than one evaluation (the safety layer's prediction and the integrator's first
+    look each make one a cycle). The walls must be in: level_rates otherwise."""
+    A1, A2, A3, A4 = p.tank_areas_m2
+    a1, a2, a3, a4 = p.outlet_areas_m2
+    g2, band, sqrt = 2.0 * p.gravity_m_s2, LAMINAR_BAND_M, math.sqrt
+    slope = sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M)
+    in1, in2 = (1.0 - p.gamma_a) * q1, p.gamma_b * q2
+    in3, in4 = (1.0 - p.gamma_b) * q2, p.gamma_a * q1
+    out2, out4 = a2 + 0.0, a4 + 0.0  # f's a2 + l2, a4 + l4
+    drain2 = out2 * (sqrt(g2 * h2) if h2 >= band else (h2 * slope if h2 > 0 else 0.0))
+    drain4 = out4 * (sqrt(g2 * h4) if h4 >= band else (h4 * slope if h4 > 0 else 0.0))
+    dh = h1 - h2
+    q12 = a1 * (sqrt(g2 * dh) if dh >= band else (-sqrt(-g2 * dh) if dh <= -band else dh * slope))
+    dh = h3 - h4
+    q34 = a3 * (sqrt(g2 * dh) if dh >= band else (-sqrt(-g2 * dh) if dh <= -band else dh * slope))
+    # f's leak1 and leak3 are 0.0 here: x - 0.0 is x
+    return ((in1 - q12 - 0.0) / A1, (in2 + q12 - drain2) / A2, (in3 - q34 - 0.0) / A3, (in4 + q34 - drain4) / A4)
+
+
 def merge_levels(levels_m, p: TankParameters) -> tuple[float, float, float, float]:
     """The levels once the water of a pair with its wall removed has evened out (volume kept)."""
     A1, A2, A3, A4 = p.tank_areas_m2
@@ -238,7 +260,10 @@ def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_ar
     """
     h1, h2, h3, h4 = levels = (float(levels_m[0]), float(levels_m[1]), float(levels_m[2]), float(levels_m[3]))
     flows = (float(flows_m3s[0]), float(flows_m3s[1]))  # numpy's scalars would make every operation a numpy call
-    r1, r2, r3, r4 = level_rates(flows, p, leak_areas_m2)(h1, h2, h3, h4)
+    plain = not (leak_areas_m2[0] or leak_areas_m2[1] or leak_areas_m2[2] or leak_areas_m2[3]
+                 or p.walls_removed[0] or p.walls_removed[1])
+    r1, r2, r3, r4 = (plain_rates(h1, h2, h3, h4, flows[0], flows[1], p) if plain
+                      else level_rates(flows, p, leak_areas_m2)(h1, h2, h3, h4))
     reach, top, band = _REACH * duration_s, p.tank_height_m, LAMINAR_BAND_M
     # Each level's reach over the interval, r * duration twice over, against the kinks, the floor and the top.
     m1, m2, m3, m4 = reach * (r1 if r1 > 0 else -r1), reach * (r2 if r2 > 0 else -r2), \

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from qtsd.plant.physics import TankParameters, level_rates
+from qtsd.plant.physics import TankParameters, level_rates, plain_rates
 from qtsd.plant.signals import ChannelReading, convert_channels
 from qtsd.safety.channel import ChannelScreen
 from qtsd.safety.plausible import SetAlarm
@@ -22,6 +22,7 @@ class SensorScreen:
         s = config.safety
         self.sensors = config.sensors  # the calibration, for the input's resolution in metres
         self.tanks = tanks
+        self._walls_in = not (tanks.walls_removed[0] or tanks.walls_removed[1])  # eq. (1) by plain_rates
         self.max_check_s = 1.5 * config.controller.period_s  # the physics check spans one period
         self.channels = [ChannelScreen(i, s.stuck_cycles, s.level_jump_margin_m, self.max_check_s, tanks,
                                        set_alarm, events, active) for i in range(4)]
@@ -60,7 +61,9 @@ class SensorScreen:
             # One Euler step of eq. (1), within 0 and the top: within a few tenths of a mm of RK4 over a
             # period, and bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
             top = self.tanks.tank_height_m
-            rates = level_rates(applied_flows_m3s, self.tanks)(*best)
+            tanks = self.tanks
+            rates = (plain_rates(best[0], best[1], best[2], best[3], q_a, q_b, tanks) if self._walls_in
+                     else level_rates(applied_flows_m3s, tanks)(*best))
             predicted = [0.0 if (h := b + r * dt) < 0.0 else top if h > top else h for b, r in zip(best, rates)]
         s1, s2, s3, s4 = self._stucks
         same = (raw_v[0] == s1.last_raw_v, raw_v[1] == s2.last_raw_v, raw_v[2] == s3.last_raw_v,
