@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 from qtsd.config import Config
 from qtsd.errors import DesignError
@@ -25,7 +24,7 @@ from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel
                                  check_design, frozen_made, linear_model_at, plain_defaults)
 from qtsd.control.mpc import MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
-from qtsd.control.riccati import solve_dare
+from qtsd.control.riccati import scipy_dare, solve_dare
 from qtsd.control.target import TargetCalculator
 from qtsd.plant.physics import flows_for_setpoint, steady_state_levels
 
@@ -723,7 +722,7 @@ class SaturatedLqr:
         self.model = model or build_linear_model(config)
         self.weights = weights_from_config(config)
         m, w = self.model, self.weights
-        P = solve_discrete_are(m.A, m.B, w.Q, w.R)
+        P = scipy_dare(m.A, m.B, w.Q, w.R)
         self.K = np.linalg.solve(w.R + m.B.T @ P @ m.B, m.B.T @ P @ m.A)
         self.targets = TargetCalculator(m, np.diag(w.Q)[list(CONTROLLED)])
         self._zero_d = np.zeros(m.n_disturbances)

@@ -57,10 +57,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import piqp
-from scipy.linalg import block_diag, solve_discrete_are
+from scipy.linalg import block_diag
 
 from qtsd.control.active_set import CERTIFY_TOL, ActiveSetQp, Certified
 from qtsd.control.model import LinearModel, all_true, frozen_made, mat_vec, plain_defaults
+from qtsd.control.riccati import scipy_dare
 
 SLACK_QUADRATIC = 1.0  # per mm^2, only to make the Hessian definite in s
 UNCONSTRAINED = "UNCONSTRAINED"  # qp_status when no limit was active and PIQP was not needed
@@ -131,7 +132,7 @@ class PiqpWork:
 
 def terminal_weight(A, B, Q, R) -> np.ndarray:
     """P of the discrete algebraic Riccati equation: the LQR's cost to go, the terminal weight."""
-    return solve_discrete_are(A, B, Q, R)
+    return scipy_dare(A, B, Q, R)
 
 
 def blocking_matrix(horizon: int, free_moves: int, m: int = 2) -> np.ndarray:

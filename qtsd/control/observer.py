@@ -20,11 +20,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 from qtsd.config import ObserverSection
 from qtsd.errors import DesignError
 from qtsd.control.model import LEVEL_SCALE, LinearModel, all_true, mat_vec
+from qtsd.control.riccati import scipy_dare
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,7 @@ def design_observer(model: LinearModel, cfg: ObserverSection, riccati_P: np.ndar
     if cfg.design == "kalman":
         Qn, Rn = kalman_noise(cfg, model)
         try:
-            P = solve_discrete_are(Aa.T, Ca.T, Qn, Rn) if riccati_P is None else riccati_P
+            P = scipy_dare(Aa.T, Ca.T, Qn, Rn) if riccati_P is None else riccati_P
         except (np.linalg.LinAlgError, ValueError) as e:
             raise DesignError(f"observer: the Kalman design has no stabilising solution ({e})") from None
         M = P @ Ca.T @ np.linalg.inv(Ca @ P @ Ca.T + Rn)

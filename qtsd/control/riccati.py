@@ -20,8 +20,27 @@ equations between two cycles. Build-time designs keep scipy's; tests/control com
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import solve_discrete_are
 
 MAX_STEPS = 60  # 2^60 doublings: far beyond any closed loop with a pole inside the unit circle
+KEPT_SOLUTIONS = 64  # scipy's solutions kept per process (a campaign's designs: about 1 kB each)
+_kept: dict[tuple, np.ndarray] = {}
+
+
+def scipy_dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """scipy.linalg.solve_discrete_are(A, B, Q, R), kept per exact arguments: a process that designs the
+    same controller again (a campaign's worker, a bench, the tests) gets the very solution again, a copy,
+    without scipy's QZ method (about 1.5 ms of a dry run's 6 ms set-up, two solutions a design). The key is
+    each argument's values, shape and layout, so only a call scipy would answer the same hits; what it
+    refuses (LinAlgError, ValueError) is raised every time."""
+    key = tuple((a.shape, a.strides, a.dtype.str, a.tobytes()) for a in map(np.asarray, (A, B, Q, R)))
+    solution = _kept.get(key)
+    if solution is None:
+        solution = solve_discrete_are(A, B, Q, R)
+        if len(_kept) >= KEPT_SOLUTIONS:
+            del _kept[next(iter(_kept))]  # the oldest
+        _kept[key] = solution
+    return solution.copy()
 
 
 def solve_dare(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, rtol: float = 1e-13) -> np.ndarray:

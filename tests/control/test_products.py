@@ -7,6 +7,8 @@
   whose sums round otherwise (numpy 2.4: about nine in ten random products differ in their last bits).
 - ``frozen_made``: a StepResult, QpSolution or Target made without the dataclass's __init__ is the one
   __init__ makes from the same values, and as frozen.
+- ``scipy_dare``: scipy's Riccati solution kept per exact arguments is scipy's, to the bit, a fresh copy
+  each time, and another argument (one value, or only its layout) is solved again.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from qtsd.control import build_controller
 from qtsd.control.controller import StepResult
 from qtsd.control.model import frozen_made, mat_vec, plain_defaults
 from qtsd.control.mpc import QpSolution
+from qtsd.control import riccati
 from qtsd.control.target import Target
 
 DESIGNS = {
@@ -107,3 +110,26 @@ def test_frozen_made_is_what_the_constructor_makes(cls):
             assert type(a) is type(b) and repr(a) == repr(b), f"{cls.__name__}.{f.name}: {a!r} against {b!r}"
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(made, dataclasses.fields(cls)[0].name, None)
+
+
+def test_scipy_dare_keeps_scipys_solution_per_exact_arguments(monkeypatch):
+    from scipy.linalg import solve_discrete_are
+
+    calls = []
+    monkeypatch.setattr(riccati, "_kept", {})
+    monkeypatch.setattr(riccati, "solve_discrete_are", lambda *a: calls.append(a) or solve_discrete_are(*a))
+    ctl = build_controller(parse_config({}), "mpc")
+    m, w = ctl.model, ctl.weights
+    riccati._kept.clear()  # the design's own two
+    calls.clear()
+    first = riccati.scipy_dare(m.A, m.B, w.Q, w.R)
+    again = riccati.scipy_dare(m.A, m.B, w.Q, w.R)
+    assert len(calls) == 1 and again is not first and again.tobytes() == first.tobytes()
+    assert first.tobytes() == solve_discrete_are(m.A, m.B, w.Q, w.R).tobytes()
+    again[0, 0] = 1e9  # a caller's copy: the kept one stays
+    assert riccati.scipy_dare(m.A, m.B, w.Q, w.R).tobytes() == first.tobytes()
+    R = w.R.copy()
+    R[0, 0] *= 1.0 + 1e-15
+    riccati.scipy_dare(m.A, m.B, w.Q, R)
+    riccati.scipy_dare(np.asfortranarray(m.A), m.B, w.Q, w.R)  # the same values in another layout
+    assert len(calls) == 3
