@@ -11,7 +11,6 @@ command); the observer must predict with that, not with what it asked for.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,7 +19,7 @@ from qtsd.config import Config
 from qtsd.errors import DesignError
 from qtsd.record import step_record
 from qtsd.control.adaptation import Advice, SplitEstimator, advise
-from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
+from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_finite, build_linear_model,
                                  check_design, frozen_made, linear_model_at, plain_defaults)
 from qtsd.control.mpc import MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
@@ -90,7 +89,6 @@ class StepResult:
 
 
 _STEP_DEFAULTS = plain_defaults(StepResult)  # the split's fields: None with adaptation off
-_SUM = np.add.reduce  # the ufunc's own method: ndarray.sum() goes through a Python wrapper first
 
 
 def weights_from_config(config: Config) -> MpcWeights:
@@ -130,10 +128,7 @@ class SetpointHold:
     def __call__(self, setpoint_m) -> tuple[np.ndarray, str | None]:
         """The setpoint to use and, when the given one was not finite, a note saying what was held."""
         sp = np.array(setpoint_m, dtype=float)
-        for value in sp.tolist():  # in floats: np.isfinite and a count, two calls of about 0.7 us, otherwise
-            if not -math.inf < value < math.inf:  # NaN compares False
-                break
-        else:
+        if all_finite(sp):
             self._last_m = sp
             return sp, None
         held = self._last_m if self._last_m is not None else self._initial_m
@@ -424,7 +419,7 @@ class OffsetFreeMpc:
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
             u = self.model.u_from_flows(applied_flows_m3s)
-            if math.isfinite(_SUM(u)) or all_true(np.isfinite(u)):  # a finite sum: every flow finite (one call)
+            if all_finite(u):
                 return u
         if self._u_last is not None:
             return self._u_last
@@ -448,8 +443,8 @@ class OffsetFreeMpc:
         self.between_cycles()  # if the runner did not run it after the last cycle
         m = self.model
         y = m.x_from_levels(levels_m)
-        # every channel holds a number (a finite sum says so in one call); else which do (NaN, inf: not)
-        valid = None if math.isfinite(_SUM(y)) else np.isfinite(y)
+        # every channel holds a number (most cycles: the observer skips the mask); else which do
+        valid = None if all_finite(y) else np.isfinite(y)
         setpoint, setpoint_note = self._setpoint(setpoint_m)
         u_prev = self._previous_input(applied_flows_m3s)
         restart_x = None

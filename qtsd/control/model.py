@@ -9,6 +9,7 @@ Proposition 1, Proposition 4) are done here, when the model is built.
 
 from __future__ import annotations
 
+import math
 from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Callable
 
@@ -108,6 +109,15 @@ def frozen_made(cls, defaults: dict, values: dict):
 def plain_defaults(cls) -> dict:
     """The fields of dataclass ``cls`` that have a plain default, with it (frozen_made's ``defaults``)."""
     return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
+
+
+def all_finite(vector: np.ndarray) -> bool:
+    """Every entry of a short vector finite, tested in floats: 0.4 us, where np.isfinite and a count or
+    a sum's reduction cost 1.5-2 us (numpy's overhead, not the work, on four values)."""
+    for value in vector.tolist():
+        if not -math.inf < value < math.inf:  # NaN compares False
+            return False
+    return True
 
 
 def all_true(mask: np.ndarray) -> bool:
