@@ -177,11 +177,13 @@ class Runner:
         record = self.last_record = outcome.record
         for e in outcome.events:
             self.emit(*e, t_s, data=getattr(e, "data", None))
-        self.recorder.write("/qtsd/cycle", t_s, record)
-        if truth is not None:
-            self.recorder.write("/qtsd/sim/plant", t_s, truth)
-        if (self.k + 1) % self.commit_every == 0:
-            self.recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
+        recorder = self.recorder
+        if recorder.__class__ is not NoRecorder:  # a run without a log: three calls that keep nothing
+            recorder.write("/qtsd/cycle", t_s, record)
+            if truth is not None:
+                recorder.write("/qtsd/sim/plant", t_s, truth)
+            if (self.k + 1) % self.commit_every == 0:
+                recorder.commit()  # after the outputs: a SIGKILL from here on loses nothing of this cycle
         for observe in self.observers:
             observe(self, t_s, record, truth)
         started = time.perf_counter()
