@@ -172,6 +172,7 @@ def _mean_known(values) -> float:
 
 _NAN = float("nan")
 _NO_DEMAND = (_NAN, _NAN)  # a cycle without the controller's demand (safe state, failed read)
+_NOT_FAILED = frozenset((*SOLVED, "not_run"))  # the statuses of a QP that did not fail (or did not run)
 
 
 class _Collector:
@@ -188,20 +189,22 @@ class _Collector:
         self._on: set[str] = set()
 
     def __call__(self, runner, t_s: float, record: dict, truth: dict | None) -> None:
-        mode = record["mode"]
-        on = set(record["trips"] or ())  # every cycle's record has both (qtsd.runtime.cycle)
-        if GAIN_ALARM in (record["alarms"] or ()):
-            on.add(GAIN_ALARM)
-        if on != self._on:
-            self.raised += [(t_s, name) for name in sorted(on - self._on)]
-            self._on = on
+        mode, trips = record["mode"], record["trips"]  # every cycle's record has both (qtsd.runtime.cycle)
+        gain = GAIN_ALARM in (record["alarms"] or ())
+        if trips or gain or self._on:  # most cycles: nothing on, and nothing was
+            on = set(trips or ())
+            if gain:
+                on.add(GAIN_ALARM)
+            if on != self._on:
+                self.raised += [(t_s, name) for name in sorted(on - self._on)]
+                self._on = on
         demand = record.get("demand_flows_m3s")
         # Copies of the record's sequences (a record may be reused); the truth at the moment of the measurement.
         self.rows.append((t_s, tuple(record["setpoint_m"]), tuple(truth["levels_m"]),
                           [_NAN if v is None else v for v in record["levels_m"]], tuple(record["pump_flow_m3s"]),
                           _NO_DEMAND if demand is None else tuple(demand), mode == "auto", mode != Mode.AUTO))
         # a QP that failed (its flows came from a fallback); not a note on a held setpoint or a kept model
-        self.failed += record["qp_status"] not in (*SOLVED, "not_run")
+        self.failed += record["qp_status"] not in _NOT_FAILED
         self.clipped += bool(record.get("target_clipped"))
         self.faults += record["fault"] is not None
 
