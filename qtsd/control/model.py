@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, dataclass, field, fields, replace
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -48,8 +48,8 @@ class LinearModel:
     observed: tuple[int, ...] = (0, 1, 2, 3)
     _controlled_levels_m: np.ndarray = field(init=False, repr=False, compare=False)
     # B_d d and C_d d of every step, as ``@`` computes them (mat_vec)
-    Bd_times: Callable[[np.ndarray], np.ndarray] = field(init=False, repr=False, compare=False)
-    Cd_times: Callable[[np.ndarray], np.ndarray] = field(init=False, repr=False, compare=False)
+    Bd_times: Callable[[Any], np.ndarray] = field(init=False, repr=False, compare=False)
+    Cd_times: Callable[[Any], np.ndarray] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         if self.Cd is None:
@@ -85,7 +85,7 @@ class LinearModel:
         return self.Bd.shape[1]
 
 
-def mat_vec(matrix: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+def mat_vec(matrix: np.ndarray) -> Callable[[Any], np.ndarray]:
     """``v -> matrix @ v`` by the cheapest call that gives the same floats.
 
     For a C-contiguous matrix, ndarray.dot makes the same BLAS call as ``@`` for a vector (the same
