@@ -476,21 +476,11 @@ class OffsetFreeMpc:
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
             self._owed_target_m = levels[2]
         values = {
-            "flows_m3s": planned_flows[0],
-            "estimate_m": levels[0],
-            "disturbance_m": m.Bd_times(d_hat) / LEVEL_SCALE,
-            "output_disturbance_m": y_bias / LEVEL_SCALE,
-            "demand_flows_m3s": flows[nc],
-            "target_levels_m": levels[1],
-            "target_flows_m3s": flows[nc + 1],
-            "target_clipped": target.clipped,
-            "target_gave_way": target.gave_way,
-            "operating_flows_m3s": m.operating_flows_m3s,
-            "relinearised": relinearised,
-            "qp_status": sol.status,
-            "qp_iterations": sol.iterations,
-            "qp_solve_s": sol.solve_time_s,
-            "planned_flows_m3s": planned_flows,
+            "flows_m3s": planned_flows[0], "estimate_m": levels[0], "disturbance_m": m.Bd_times(d_hat) / LEVEL_SCALE,
+            "output_disturbance_m": y_bias / LEVEL_SCALE, "demand_flows_m3s": flows[nc], "target_levels_m": levels[1],
+            "target_flows_m3s": flows[nc + 1], "target_clipped": target.clipped, "target_gave_way": target.gave_way,
+            "operating_flows_m3s": m.operating_flows_m3s, "relinearised": relinearised, "qp_status": sol.status,
+            "qp_iterations": sol.iterations, "qp_solve_s": sol.solve_time_s, "planned_flows_m3s": planned_flows,
             "fallback": fallback,
             "level_slack_m": (np.full(4, np.nan) if sol.slack is None
                               else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE),
