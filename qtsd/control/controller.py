@@ -21,7 +21,7 @@ from qtsd.record import step_record
 from qtsd.control.adaptation import Advice, SplitEstimator, advise
 from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_finite, build_linear_model,
                                  check_design, frozen_made, linear_model_at, plain_defaults)
-from qtsd.control.mpc import MpcQp, MpcWeights
+from qtsd.control.mpc import UNCONSTRAINED, MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
 from qtsd.control.riccati import scipy_dare, solve_dare
 from qtsd.control.target import TargetCalculator
@@ -120,16 +120,23 @@ class SetpointHold:
     def __init__(self, model: LinearModel):
         self._initial_m = model.operating_levels_m[list(CONTROLLED)]
         self._last_m: np.ndarray | None = None
+        self._given: tuple | None = None  # the tuple _last_m was made from (a tuple cannot change)
 
     def reset(self) -> None:
         """Forget the last finite setpoint: h0's is held again until a finite one comes."""
-        self._last_m = None
+        self._last_m = self._given = None
 
     def __call__(self, setpoint_m) -> tuple[np.ndarray, str | None]:
-        """The setpoint to use and, when the given one was not finite, a note saying what was held."""
+        """The setpoint to use and, when the given one was not finite, a note saying what was held.
+        The very tuple of the last call again (the operator's, most cycles): its array again."""
+        if setpoint_m is self._given:
+            return self._last_m, None  # type: ignore[return-value]  # set with _given
         sp = np.array(setpoint_m, dtype=float)
+        self._given = None
         if all_finite(sp):
             self._last_m = sp
+            if type(setpoint_m) is tuple:
+                self._given = setpoint_m
             return sp, None
         held = self._last_m if self._last_m is not None else self._initial_m
         return held, f"setpoint {sp.tolist()} is not finite: held {held.tolist()} m"
@@ -179,6 +186,7 @@ class OffsetFreeMpc:
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
         self._setpoint = SetpointHold(self.model)
+        self._r_of: tuple = (None, None, None)  # (setpoint array, model, its r of (17)) of the last step
         # model.adaptation: the online split estimate, fed every step; its samples' times are the
         # steps' count times the period (the controller has no clock).
         self._split = (SplitEstimator(self._tanks, config.controller.period_s, outlets=True)
@@ -454,7 +462,9 @@ class OffsetFreeMpc:
             restart_x = np.where(np.asarray(restart, dtype=bool) & np.isfinite(y), x_measured, np.nan)
         z = self.observer.update(y, valid, u_prev, restart_x)
         x_hat, d_hat = z[:4], z[4:]
-        target = self.targets.compute(d_hat, m.r_from_setpoint(setpoint))
+        if setpoint is not self._r_of[0] or m is not self._r_of[1]:  # the same array on the same model: its r
+            self._r_of = (setpoint, m, m.r_from_setpoint(setpoint))
+        target = self.targets.compute(d_hat, self._r_of[2])
         y_bias = m.Cd_times(d_hat)  # an output disturbance: the levels are C x + C_d d, and so are their limits
         # (the QP uses its x_target argument only for the level limits)
         sol = self.qp.solve(x_hat - target.x, target.x + y_bias, target.u, u_prev)
@@ -483,6 +493,8 @@ class OffsetFreeMpc:
             "qp_iterations": sol.iterations, "qp_solve_s": sol.solve_time_s, "planned_flows_m3s": planned_flows,
             "fallback": fallback,
             "level_slack_m": (np.full(4, np.nan) if sol.slack is None
+                              # no limit active: its slacks are 0 (mpc.py), and max(0, 0) / 1e3 is 0
+                              else np.zeros(4) if sol.status is UNCONSTRAINED
                               else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE),
         }
         if self._split is not None:

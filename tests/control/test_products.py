@@ -133,3 +133,31 @@ def test_scipy_dare_keeps_scipys_solution_per_exact_arguments(monkeypatch):
     riccati.scipy_dare(m.A, m.B, w.Q, R)
     riccati.scipy_dare(np.asfortranarray(m.A), m.B, w.Q, w.R)  # the same values in another layout
     assert len(calls) == 3
+
+
+def test_a_setpoint_passed_again_as_the_same_tuple_steps_as_a_fresh_one():
+    """The step keeps the setpoint's array and r of (17) while it is given the very same tuple (the
+    operator's, most cycles): its flows and record are those of a step given a new tuple each time,
+    through a setpoint step, a NaN setpoint (held), a reset and a list (a replay's record)."""
+    from qtsd.plant.physics import integrate
+
+    config = parse_config({})
+    kept, fresh = build_controller(config, "mpc"), build_controller(config, "mpc")
+    truth = config.model.tanks().with_changes(gamma_a=0.40, gamma_b=0.35)
+    first, second, odd = (0.0935, 0.0675), (0.11, 0.05), (float("nan"), 0.06)
+    script = [first] * 40 + [second] * 40 + [odd] * 5 + [second] * 20 + ["reset"] + [first] * 20 + [[0.1, 0.07]] * 5
+    h, held = (0.06, 0.05, 0.05, 0.04), first
+    for k, sp in enumerate(script):
+        if sp == "reset":
+            kept.reset()
+            fresh.reset()
+            continue
+        a = kept.step(np.array(h), sp)
+        fresh._r_of, fresh._setpoint._given = (None, None, None), None  # the reference keeps nothing
+        b = fresh.step(np.array(h), (sp[0], sp[1]) if isinstance(sp, tuple) else list(sp))  # a new object each step
+        assert repr(a.record()) == repr(b.record()), f"step {k} (setpoint {sp}) differs"
+        if all(np.isfinite(sp)):
+            held = sp
+        if not a.target_clipped:  # (17)'s target is the setpoint in force (a NaN one: the last finite one)
+            assert np.allclose(a.target_levels_m[[1, 3]], held, rtol=0, atol=1e-12), f"step {k}: {a.target_levels_m}"
+        h = integrate(h, a.flows_m3s, truth, config.controller.period_s)
