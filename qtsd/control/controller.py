@@ -14,17 +14,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
 from qtsd.config import Config
 from qtsd.errors import DesignError
 from qtsd.record import step_record
 from qtsd.control.adaptation import Advice, SplitEstimator, advise
-from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_true, build_linear_model,
-                                 check_design, linear_model_at)
-from qtsd.control.mpc import MpcQp, MpcWeights
+from qtsd.control.model import (CONTROLLED, FLOW_SCALE, LEVEL_SCALE, LinearModel, all_finite, build_linear_model,
+                                 check_design, frozen_made, linear_model_at, plain_defaults)
+from qtsd.control.mpc import UNCONSTRAINED, MpcQp, MpcWeights
 from qtsd.control.observer import Observer, augmented, design_observer, kalman_noise
-from qtsd.control.riccati import solve_dare
+from qtsd.control.riccati import scipy_dare, solve_dare
 from qtsd.control.target import TargetCalculator
 from qtsd.plant.physics import flows_for_setpoint, steady_state_levels
 
@@ -89,6 +88,9 @@ class StepResult:
         return step_record(self)
 
 
+_STEP_DEFAULTS = plain_defaults(StepResult)  # the split's fields: None with adaptation off
+
+
 def weights_from_config(config: Config) -> MpcWeights:
     """The configuration's scales as the MPC's weights in internal units (1 / scale^2)."""
     c = config.controller
@@ -118,16 +120,23 @@ class SetpointHold:
     def __init__(self, model: LinearModel):
         self._initial_m = model.operating_levels_m[list(CONTROLLED)]
         self._last_m: np.ndarray | None = None
+        self._given: tuple | None = None  # the tuple _last_m was made from (a tuple cannot change)
 
     def reset(self) -> None:
         """Forget the last finite setpoint: h0's is held again until a finite one comes."""
-        self._last_m = None
+        self._last_m = self._given = None
 
     def __call__(self, setpoint_m) -> tuple[np.ndarray, str | None]:
-        """The setpoint to use and, when the given one was not finite, a note saying what was held."""
+        """The setpoint to use and, when the given one was not finite, a note saying what was held.
+        The very tuple of the last call again (the operator's, most cycles): its array again."""
+        if setpoint_m is self._given:
+            return self._last_m, None  # type: ignore[return-value]  # set with _given
         sp = np.array(setpoint_m, dtype=float)
-        if all_true(np.isfinite(sp)):
+        self._given = None
+        if all_finite(sp):
             self._last_m = sp
+            if type(setpoint_m) is tuple:
+                self._given = setpoint_m
             return sp, None
         held = self._last_m if self._last_m is not None else self._initial_m
         return held, f"setpoint {sp.tolist()} is not finite: held {held.tolist()} m"
@@ -177,6 +186,7 @@ class OffsetFreeMpc:
         self._plan: np.ndarray | None = None  # absolute planned inputs (scaled) of the last good solve
         self._plan_age = 0
         self._setpoint = SetpointHold(self.model)
+        self._r_of: tuple = (None, None, None)  # (setpoint array, model, its r of (17)) of the last step
         # model.adaptation: the online split estimate, fed every step; its samples' times are the
         # steps' count times the period (the controller has no clock).
         self._split = (SplitEstimator(self._tanks, config.controller.period_s, outlets=True)
@@ -260,7 +270,9 @@ class OffsetFreeMpc:
         VM at load 4-9, 2026-12-21; a kept point 0.35-0.59 ms: docs/model.md) and the bumpless switch
         to it. The runner calls it after each cycle; step() and coast() call it first, so it runs once whoever calls it.
         Last, the QP keeps its last active set's solution as a map of the next cycle's inputs (MpcQp.prepare)."""
-        switched = self._owed_work()
+        # nothing owed (most cycles): what _owed_work would find, without its two calls
+        nothing_owed = self._split is None and self._owed_adoption is None and self._owed_target_m is None
+        switched = False if nothing_owed else self._owed_work()
         self.qp.prepare()
         return switched
 
@@ -415,7 +427,7 @@ class OffsetFreeMpc:
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
             u = self.model.u_from_flows(applied_flows_m3s)
-            if all_true(np.isfinite(u)):
+            if all_finite(u):
                 return u
         if self._u_last is not None:
             return self._u_last
@@ -438,18 +450,22 @@ class OffsetFreeMpc:
         disturbance estimate and the other states are kept (a bumpless return; reset() would lose d)."""
         self.between_cycles()  # if the runner did not run it after the last cycle
         m = self.model
-        y, valid = _measurement(m, levels_m)
+        y = m.x_from_levels(levels_m)
+        # every channel holds a number (most cycles: the observer skips the mask); else which do
+        valid = None if all_finite(y) else np.isfinite(y)
         setpoint, setpoint_note = self._setpoint(setpoint_m)
         u_prev = self._previous_input(applied_flows_m3s)
         restart_x = None
         if restart is not None and any(restart) and self.observer.z is not None:
             # the levels are C x + C_d d: the state that gives the measured level with d as it stands
-            x_measured = y - m.Cd @ self.observer.z[4:]
-            restart_x = np.where(np.asarray(restart, dtype=bool) & valid, x_measured, np.nan)
+            x_measured = y - m.Cd_times(self.observer.z[4:])
+            restart_x = np.where(np.asarray(restart, dtype=bool) & np.isfinite(y), x_measured, np.nan)
         z = self.observer.update(y, valid, u_prev, restart_x)
         x_hat, d_hat = z[:4], z[4:]
-        target = self.targets.compute(d_hat, m.r_from_setpoint(setpoint))
-        y_bias = m.Cd @ d_hat  # an output disturbance: the levels are C x + C_d d, and so are their limits
+        if setpoint is not self._r_of[0] or m is not self._r_of[1]:  # the same array on the same model: its r
+            self._r_of = (setpoint, m, m.r_from_setpoint(setpoint))
+        target = self.targets.compute(d_hat, self._r_of[2])
+        y_bias = m.Cd_times(d_hat)  # an output disturbance: the levels are C x + C_d d, and so are their limits
         # (the QP uses its x_target argument only for the level limits)
         sol = self.qp.solve(x_hat - target.x, target.x + y_bias, target.u, u_prev)
         plan, fallback = self._plan_after(sol, target.u)
@@ -469,28 +485,22 @@ class OffsetFreeMpc:
         relinearised, self._relinearised, self._note = self._relinearised, False, None
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
             self._owed_target_m = levels[2]
-        adaptation = self._adapt(levels_m, applied_flows_m3s)
-        return StepResult(
-            **adaptation,
-            flows_m3s=planned_flows[0],
-            estimate_m=levels[0],
-            disturbance_m=m.Bd @ d_hat / LEVEL_SCALE,
-            output_disturbance_m=y_bias / LEVEL_SCALE,
-            demand_flows_m3s=flows[nc],
-            target_levels_m=levels[1],
-            target_flows_m3s=flows[nc + 1],
-            target_clipped=target.clipped,
-            target_gave_way=target.gave_way,
-            operating_flows_m3s=m.operating_flows_m3s,
-            relinearised=relinearised,
-            qp_status=sol.status,
-            qp_iterations=sol.iterations,
-            qp_solve_s=sol.solve_time_s,
-            planned_flows_m3s=planned_flows,
-            fallback=fallback,
-            level_slack_m=np.full(4, np.nan) if sol.slack is None else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE,
-        )
-
+        values = {
+            "flows_m3s": planned_flows[0], "estimate_m": levels[0], "disturbance_m": m.Bd_times(d_hat) / LEVEL_SCALE,
+            "output_disturbance_m": y_bias / LEVEL_SCALE, "demand_flows_m3s": flows[nc], "target_levels_m": levels[1],
+            "target_flows_m3s": flows[nc + 1], "target_clipped": target.clipped, "target_gave_way": target.gave_way,
+            "operating_flows_m3s": m.operating_flows_m3s, "relinearised": relinearised, "qp_status": sol.status,
+            "qp_iterations": sol.iterations, "qp_solve_s": sol.solve_time_s, "planned_flows_m3s": planned_flows,
+            "fallback": fallback,
+            "level_slack_m": (np.full(4, np.nan) if sol.slack is None
+                              # no limit active: its slacks are 0 (mpc.py), and max(0, 0) / 1e3 is 0
+                              else np.zeros(4) if sol.status is UNCONSTRAINED
+                              else np.maximum(sol.slack[:4], sol.slack[4:]) / LEVEL_SCALE),
+        }
+        if self._split is not None:
+            values.update(self._adapt(levels_m, applied_flows_m3s))
+        # every field given or plainly defaulted (the split's, None with adaptation off): StepResult(**values)
+        return frozen_made(StepResult, _STEP_DEFAULTS, values)
 
     def _adapt(self, levels_m, applied_flows_m3s) -> dict:
         """model.adaptation: this step's sample to the split estimate (a fit it makes due waits until
@@ -709,7 +719,7 @@ class SaturatedLqr:
         self.model = model or build_linear_model(config)
         self.weights = weights_from_config(config)
         m, w = self.model, self.weights
-        P = solve_discrete_are(m.A, m.B, w.Q, w.R)
+        P = scipy_dare(m.A, m.B, w.Q, w.R)
         self.K = np.linalg.solve(w.R + m.B.T @ P @ m.B, m.B.T @ P @ m.A)
         self.targets = TargetCalculator(m, np.diag(w.Q)[list(CONTROLLED)])
         self._zero_d = np.zeros(m.n_disturbances)

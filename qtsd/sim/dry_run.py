@@ -8,6 +8,7 @@ safety layer are exactly those of a real run (qtsd.runtime.runner).
 from __future__ import annotations
 
 import time
+from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -171,6 +172,7 @@ def _mean_known(values) -> float:
 
 _NAN = float("nan")
 _NO_DEMAND = (_NAN, _NAN)  # a cycle without the controller's demand (safe state, failed read)
+_NOT_FAILED = frozenset((*SOLVED, "not_run"))  # the statuses of a QP that did not fail (or did not run)
 
 
 class _Collector:
@@ -187,20 +189,22 @@ class _Collector:
         self._on: set[str] = set()
 
     def __call__(self, runner, t_s: float, record: dict, truth: dict | None) -> None:
-        mode = record["mode"]
-        on = set(record["trips"] or ())  # every cycle's record has both (qtsd.runtime.cycle)
-        if GAIN_ALARM in (record["alarms"] or ()):
-            on.add(GAIN_ALARM)
-        if on != self._on:
-            self.raised += [(t_s, name) for name in sorted(on - self._on)]
-            self._on = on
+        mode, trips = record["mode"], record["trips"]  # every cycle's record has both (qtsd.runtime.cycle)
+        gain = GAIN_ALARM in (record["alarms"] or ())
+        if trips or gain or self._on:  # most cycles: nothing on, and nothing was
+            on = set(trips or ())
+            if gain:
+                on.add(GAIN_ALARM)
+            if on != self._on:
+                self.raised += [(t_s, name) for name in sorted(on - self._on)]
+                self._on = on
         demand = record.get("demand_flows_m3s")
         # Copies of the record's sequences (a record may be reused); the truth at the moment of the measurement.
         self.rows.append((t_s, tuple(record["setpoint_m"]), tuple(truth["levels_m"]),
                           [_NAN if v is None else v for v in record["levels_m"]], tuple(record["pump_flow_m3s"]),
                           _NO_DEMAND if demand is None else tuple(demand), mode == "auto", mode != Mode.AUTO))
         # a QP that failed (its flows came from a fallback); not a note on a held setpoint or a kept model
-        self.failed += record["qp_status"] not in (*SOLVED, "not_run")
+        self.failed += record["qp_status"] not in _NOT_FAILED
         self.clipped += bool(record.get("target_clipped"))
         self.faults += record["fault"] is not None
 
@@ -232,7 +236,7 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
     driver.open()
     try:
         runner = dry_runner(config, driver, build_controller(config, kind), clock, recorder, scenario,
-                            observers=(collect, *observers), schedule=lambda t: _setpoint(scenario, t),
+                            observers=(collect, *observers), schedule=setpoint_schedule(scenario),
                             summary_only=summary_only)
         runner.emit("start", f"dry run, controller {kind}", 0.0)
         runner.run(n_cycles)
@@ -277,9 +281,18 @@ def format_interventions(s: RunSummary) -> list[str]:
     return lines
 
 
-def _setpoint(scenario: Scenario, t_s: float) -> tuple[float, float]:
-    sp = scenario.setpoint_at(t_s)
-    return sp.h2_m, sp.h4_m
+def setpoint_schedule(scenario: Scenario):
+    """t_s -> the scenario's (h2, h4) setpoint at t_s, as Scenario.setpoint_at gives it: the last entry
+    whose at_s <= t_s, the first before any (the entries are in order of at_s, the first at 0). Found by
+    bisection over tuples made once, not by a walk over every entry in two calls each cycle."""
+    times = [s.at_s for s in scenario.setpoint]
+    pairs = [(s.h2_m, s.h4_m) for s in scenario.setpoint]
+    first = pairs[0]
+
+    def setpoint_at(t_s: float) -> tuple[float, float]:
+        return pairs[bisect_right(times, t_s) - 1] if t_s >= 0.0 else first  # NaN: the first, as setpoint_at
+
+    return setpoint_at
 
 
 def format_summary(s: RunSummary) -> str:
