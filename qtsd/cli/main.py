@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from qtsd.cli.hints import Parser, misplaced_file, refuse_unknown_arguments
+from qtsd.cli.lean import defer_unused_modules
 from qtsd.errors import ConfigError, QtsdError
 
 
@@ -477,6 +478,7 @@ def _main(argv: list[str] | None) -> int:
     if extras:
         refuse_unknown_arguments(parser, args, extras)
     if args.command != "ctl":  # the operator's client reads no log, and loads nothing it does not run
+        defer_unused_modules()  # before numpy and scipy: what scipy loads and no command uses waits (qtsd.cli.lean)
         from qtsd.recording import reader as logs
 
         logs.loss_reporter = print  # every tool that reads a log says what it lost and why
