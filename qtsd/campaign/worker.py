@@ -11,9 +11,11 @@ model's sign. A run that raises gives a row with status "failed" and the error.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import tempfile
+import threading
 import time
 import traceback
 
@@ -124,6 +126,59 @@ def summary_row(summary, scenario, config) -> dict:
     return row
 
 
+class Designs:
+    """The MPC designs of the configurations a worker's thread ran, the most recent last (at most KEPT).
+
+    A campaign's runs mostly share their configuration (a grid over the plant and the noise), and the
+    controller's design (the linear model, two Riccati equations, the QP's matrices and solvers, the
+    target's maps) was 4.4 ms of CPU in every run (about 3 % of a Table II run; 2026-12-21). A run on a
+    kept design takes it as built (qtsd.control.build_controller's ``design``): its row is the row of a
+    fresh design to the bit (tests/campaign/test_design_reuse.py). Keyed by the configuration's document:
+    two equal documents are the same configuration."""
+
+    KEPT = 4
+
+    def __init__(self):
+        self._by_key: dict[str, tuple] = {}
+
+    @staticmethod
+    def _key(config_doc: dict) -> str:
+        return json.dumps(config_doc, sort_keys=True, default=repr)
+
+    def design_of(self, config_doc: dict) -> tuple | None:
+        """The design kept for ``config_doc``, if any."""
+        return self._by_key.get(self._key(config_doc))
+
+    def maker(self, config_doc: dict):
+        """qtsd.sim.dry_run.run_scenario's ``make_controller`` for a run of ``config_doc``."""
+        key = self._key(config_doc)
+
+        def make(config, kind):
+            from qtsd.control import build_controller
+
+            if kind != "mpc":  # the LQR's design is two small matrices
+                return build_controller(config, kind)
+            controller = build_controller(config, kind, self._by_key.pop(key, None))
+            self._by_key[key] = controller.design  # kept only once it is built: a design that fails is not
+            while len(self._by_key) > self.KEPT:
+                del self._by_key[next(iter(self._by_key))]
+            return controller
+
+        return make
+
+
+# Per thread: a design serves one run at a time (a worker of the embedded cluster has one thread; a remote
+# worker may have more).
+_designs = threading.local()
+
+
+def designs() -> Designs:
+    """This thread's kept designs."""
+    if not hasattr(_designs, "kept"):
+        _designs.kept = Designs()
+    return _designs.kept
+
+
 def execute_run(run_id: str, scenario_doc: dict, config_doc: dict, logs: bool = False) -> dict:
     """Run one dry run on this worker; never raises for the run's own failure (the row says it)."""
     from qtsd.config import parse_config
@@ -141,7 +196,8 @@ def execute_run(run_id: str, scenario_doc: dict, config_doc: dict, logs: bool = 
             fd, log_path = tempfile.mkstemp(prefix=f"qtsd-{run_id}-", suffix=".mcap")
             os.close(fd)
         # without a log the cycles assemble only the record's fields the summary and AlarmCounter read
-        summary = run_scenario(scenario, config, log_path=log_path, observers=(alarms,), summary_only=not logs)
+        summary = run_scenario(scenario, config, log_path=log_path, observers=(alarms,), summary_only=not logs,
+                               make_controller=designs().maker(config_doc))
         row.update(summary_row(summary, scenario, config), alarms_raised=alarms.raised)
         if log_path:
             with open(log_path, "rb") as f:

@@ -156,14 +156,24 @@ class OffsetFreeMpc:
 
     kind = "mpc"
 
-    def __init__(self, config: Config, model: LinearModel | None = None):
+    def __init__(self, config: Config, model: LinearModel | None = None, design: tuple | None = None):
+        """``design``: the ``design`` of a controller built before on an equal configuration, whose run is
+        over (a campaign's worker keeps one per configuration, qtsd.campaign.worker): taken as built
+        (MpcQp.as_built, TargetCalculator.reset) instead of designed again; the model, the observer
+        design and every matrix of the QP and the target are only read by a run."""
         self.config = config
         self.weights = weights_from_config(config)
         self._priority = tuple(config.controller.target_priority)
         self._tanks = config.model.tanks()
         self._successive = config.model.linearisation == "target"
         self._threshold_m = config.model.relinearise_threshold_m
-        self._initial = self._parts(model or build_linear_model(config))
+        if design is None:
+            self._initial = self._parts(model or build_linear_model(config))
+        else:
+            design[2].as_built()
+            design[3].reset()
+            self._initial = design
+        self.design = self._initial  # (model, observer design, QP, target) as built, whatever the run switches to
         self._use(*self._initial)
         # Operating points built before, most recent last: a setpoint that returns switches at once.
         self._cache = {tuple(self.model.operating_flows_m3s): self._initial}
@@ -755,9 +765,10 @@ class SaturatedLqr:
         )
 
 
-def build_controller(config: Config, kind: str | None = None):
-    """The configured controller (or ``kind`` = "mpc" / "lqr"); raises DesignError."""
+def build_controller(config: Config, kind: str | None = None, design: tuple | None = None):
+    """The configured controller (or ``kind`` = "mpc" / "lqr"); raises DesignError. ``design``: an earlier
+    MPC's ``design`` on an equal configuration, whose run is over (OffsetFreeMpc); the LQR designs anew."""
     kind = kind or config.controller.kind
     if kind not in ("mpc", "lqr"):  # e.g. a log's metadata naming something that is no controller
         raise DesignError(f"controller {kind!r}: no such controller (mpc or lqr)")
-    return OffsetFreeMpc(config) if kind == "mpc" else SaturatedLqr(config)
+    return OffsetFreeMpc(config, design=design) if kind == "mpc" else SaturatedLqr(config)

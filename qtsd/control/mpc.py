@@ -178,14 +178,30 @@ class MpcQp:
         self._cost(Gamma, P)
         self.checked_steps = [k + 1 for k in checked_steps(N, Nc)]
         self._limits(Gamma @ self.T)
-        self._buffers()
         self._affine()
-        self._max_iter = max_iter
+        self._built_max_iter = self._max_iter = max_iter
+        self._run_state()
+
+    def _run_state(self) -> None:
+        """What a run changes, as the design leaves it: the vectors, the last answer, fresh solvers."""
+        self._buffers()
+        self._max_iter = self._built_max_iter
         # False: every QP with an active limit goes to PIQP (for tests and the bench's comparison)
         self.certify_guesses = True
         self.last: QpSolution | None = None  # the last solve()'s answer
         self._kept_refusal: Certified | None = None  # the last active set's kept map refused this cycle
+        self._active.start(np.zeros(self._n_vars), gap=np.zeros(self._n_rows))
+        self._active.dual_steps = 0
         self.reset()
+
+    def as_built(self) -> None:
+        """This QP as its constructor left it, for a new run on the same design (a campaign's worker keeps
+        the design of its runs' configuration: qtsd.campaign.worker). Beyond reset(), which a running
+        controller calls on a kept operating point: the buffers that reset() sets up the solvers from (the
+        reduced QP's rows), the last answer and refusal, the iteration limit; every matrix of the design
+        is computed once and only read by a run. tests/campaign/test_design_reuse.py holds a run on a
+        used design to a fresh design's, bit for bit."""
+        self._run_state()
 
     def _cost(self, Gamma: np.ndarray, P: np.ndarray) -> None:
         """Hq and the linear term's parts (PIQP minimises 1/2 z'Hq z + c'z: Hq is twice the Hessian)."""

@@ -214,11 +214,13 @@ class _Collector:
 
 
 def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None = None,
-                 log_path=None, observers=(), summary_only: bool = False) -> RunSummary:
+                 log_path=None, observers=(), summary_only: bool = False, make_controller=build_controller) -> RunSummary:
     """One dry run; ``observers`` are told every cycle too (a campaign counts the alarms raised).
 
     ``summary_only`` (no log): the cycle's record holds only what the summary reads
-    (qtsd.runtime.cycle.SUMMARY_FIELDS), and so may the observers read no more; the same summary."""
+    (qtsd.runtime.cycle.SUMMARY_FIELDS), and so may the observers read no more; the same summary.
+    ``make_controller(config, kind)``: the controller, as build_controller makes it (a campaign's worker
+    takes an earlier run's design of the same configuration: qtsd.campaign.worker.Designs)."""
     kind = controller_kind or config.controller.kind
     period = config.controller.period_s
     n_cycles = scenario.dry_run_cycles(period)  # refuses 0 cycles and a run too long to hold
@@ -231,7 +233,7 @@ def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None
     started = time.perf_counter()
     driver.open()
     try:
-        runner = dry_runner(config, driver, build_controller(config, kind), clock, recorder, scenario,
+        runner = dry_runner(config, driver, make_controller(config, kind), clock, recorder, scenario,
                             observers=(collect, *observers), schedule=lambda t: _setpoint(scenario, t),
                             summary_only=summary_only)
         runner.emit("start", f"dry run, controller {kind}", 0.0)
