@@ -63,18 +63,22 @@ def _spec(folder: Path, runs: int, seed: int, scenario: str = SCENARIO) -> Path:
 
 def _bare_loop(spec) -> tuple[float, float]:
     """What the campaign's workers do, in a plain loop here: parse the run's documents, run_scenario, no log
-    and the record's summary fields only (as qtsd.campaign.worker runs it without --logs).
+    and the record's summary fields only, the design of each configuration kept (as qtsd.campaign.worker
+    runs it without --logs).
 
     Returns (runs per wall second, CPU seconds per run)."""
     from qtsd.campaign import runs
+    from qtsd.campaign.worker import Designs
     from qtsd.config import parse_config
     from qtsd.sim.dry_run import run_scenario
     from qtsd.scenario import parse_scenario
 
+    kept = Designs()
     started, cpu = time.perf_counter(), time.process_time()
     for i in range(spec.total_runs):
         p = runs.plan(spec, i)
-        run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc), summary_only=True)
+        run_scenario(parse_scenario(p.scenario_doc), parse_config(p.config_doc), summary_only=True,
+                     make_controller=kept.maker(p.config_doc))
     return spec.total_runs / (time.perf_counter() - started), (time.process_time() - cpu) / spec.total_runs
 
 
