@@ -18,12 +18,12 @@ import time
 from pathlib import Path
 
 import orjson
-from mcap.writer import CompressionType, Writer
 
 from qtsd import __version__
 from qtsd.record import CHANNELS, CYCLE_FIELDS, CYCLE_REQUIRED, NUM, PUMP_KEYS, SETPOINT, STR  # noqa: F401 (re-exported)
-from qtsd.record import keyed as _keyed
-from qtsd.recording.summary import keep_chunk_indexes_on_disk
+from qtsd.record import Field, keyed as _keyed
+from qtsd.recording.compiled_encoder import NOT_TAKEN, TO_INTEGER, CompiledEncoders, limit, scale
+from qtsd.recording.mcap_writer import McapWriter
 from qtsd.runtime.events import DATA_SCHEMA, to_logged
 
 
@@ -74,11 +74,13 @@ DETAIL_SCHEMA = {
     "additionalProperties": False,
 }
 
+PLANT_FIELDS = (Field("t_s", NUM), Field("levels_m", _keyed(CHANNELS, "true levels"), vector=CHANNELS),
+                Field("flow_m3s", _keyed(PUMP_KEYS, "true flows"), vector=PUMP_KEYS))
 PLANT_SCHEMA = {
     "title": "qtsd.SimPlant",
     "description": "True state of the simulated plant (not seen by the controller).",
     "type": "object",
-    "properties": {"t_s": NUM, "levels_m": _keyed(CHANNELS, "true levels"), "flow_m3s": _keyed(PUMP_KEYS, "true flows")},
+    "properties": {f.name: f.schema for f in PLANT_FIELDS},
     "required": ["t_s", "levels_m", "flow_m3s"],
     "additionalProperties": False,
 }
@@ -145,6 +147,18 @@ def encode(topic: str, message: dict) -> dict:
     """
     if topic == "/qtsd/cycle":
         return encode_cycle(message, detail_too=False)[0]
+    if topic == "/qtsd/sim/plant":  # every dry-run cycle: the code compiled for its keys, as a cycle's
+        encoder = _PLANT_COMPILED.for_keys(tuple(message), False)
+        if encoder is not None:
+            try:
+                return encoder(message)[0]
+            except NOT_TAKEN:
+                pass  # a NaN or an infinity: encode_each_key says what is left out or refused
+    return encode_each_key(topic, message)
+
+
+def encode_each_key(topic: str, message: dict) -> dict:
+    """``encode`` of a message of another topic than the cycle's, key by key: every rule for every value."""
     vectors = VECTORS.get(topic, {})
     out = {}
     for key, value in message.items():
@@ -171,24 +185,8 @@ def encode(topic: str, message: dict) -> dict:
 _LEFT_OUT = object()  # what a field's encoder gives for a value the message leaves out (unknown)
 
 
-def _scale(digits: int | None) -> float | None:
-    """x to ``digits`` decimal places is round(x * scale) / scale: as round(x, digits) gives it, about ten times
-    faster. 10**digits is exact in a double and IEEE 754 division rounds correctly, so n / 10**digits is the
-    double nearest the decimal n * 10**-digits, which JSON prints in its shortest form (2.560577)."""
-    return None if digits is None else float(10 ** digits)
-
-
-# round() without a call, where the recorder rounds every cycle: for |y| <= 2**51, y + 1.5 * 2**52 lies where
-# doubles are the integers, so IEEE 754's addition rounds y to an integer there, half to even as round() does,
-# and taking 1.5 * 2**52 away again is exact. Beyond it a value has no more than a binary digit below the last
-# place kept, so it is logged as it is (no level or flow comes near; round() would overflow on 1e300).
-_TO_INTEGER = 1.5 * 2.0 ** 52
-_EXACT_UP_TO = 2.0 ** 51
-
-
-def _limit(scale: float | None) -> float:
-    """The largest |x| whose x * scale rounds through _TO_INTEGER."""
-    return 0.0 if not scale else _EXACT_UP_TO / scale
+# (rounding without a call: qtsd.recording.compiled_encoder says how, and why it is round()'s to the bit)
+_scale, _limit, _TO_INTEGER = scale, limit, TO_INTEGER
 
 
 def _vector_encoder(keys: tuple[str, ...], key: str, digits: int | None):
@@ -319,8 +317,25 @@ def encode_cycle(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
     ``detail_too`` false: they are not logged, so not encoded either, which saves the plan's rows).
 
     ValueError as ``encode``. A field the table does not have is logged as it is (the schema's
-    ``additionalProperties: false`` is the reader's and the viewer's to hold it to).
+    ``additionalProperties: false`` is the reader's and the viewer's to hold it to). A regular cycle goes
+    through the code compiled for its keys (qtsd.recording.compiled_encoder), any other through
+    ``encode_each_field``: the same message either way.
     """
+    encoder = _CYCLE_COMPILED.for_keys(tuple(message), detail_too)
+    if encoder is not None:
+        try:
+            return encoder(message)
+        except NOT_TAKEN:
+            pass  # a value only the field-by-field encoder takes, or refuses saying why
+    return encode_each_field(message, detail_too)
+
+
+_CYCLE_COMPILED = CompiledEncoders(CYCLE_FIELDS, lambda field: _CYCLE_ENCODERS[field.name])
+_PLANT_COMPILED = CompiledEncoders(PLANT_FIELDS)
+
+
+def encode_each_field(message: dict, detail_too: bool = True) -> tuple[dict, dict]:
+    """``encode_cycle`` field by field: every rule for every value, an irregular one included."""
     out, detail = {}, {}
     encoders, as_is, left_out, details = _CYCLE_ENCODERS, _AS_IS, _LEFT_OUT, _DETAIL
     for key, value in message.items():
@@ -489,8 +504,8 @@ class Recorder:
         try:
             if fsync:
                 sync_directory(self.path.parent)  # the new file's name too survives a power cut, once an hour
-            self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=chunk_size_bytes)
-            keep_chunk_indexes_on_disk(self._writer, self._file)  # a chunk a cycle, and memory that does not grow
+            # mcap Writer's bytes with less Python a message, and no chunk index kept in memory (a chunk a cycle)
+            self._writer = McapWriter(self._file, chunk_size=chunk_size_bytes)
             self._writer.start(profile="", library=f"qtsd {__version__}")
             self._start_ns = start_epoch_ns
             self._channels: dict[str, int] = {}
@@ -502,7 +517,7 @@ class Recorder:
                     continue
                 data = json.dumps(schema).encode()
                 self._summary_bytes += len(data) + SUMMARY_BYTES_PER_TOPIC
-                sid = self._writer.register_schema(name=schema["title"], encoding="jsonschema", data=data)
+                sid = self._writer.register_schema(name=str(schema["title"]), encoding="jsonschema", data=data)
                 self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
                                                                       schema_id=sid)
             self._writer.add_metadata(RUN_METADATA, {**metadata, LOG_FORMAT_KEY: LOG_FORMAT})
