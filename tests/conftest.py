@@ -35,3 +35,13 @@ def daemon_factory(tmp_path):
     yield start
     for d in started:
         d.kill()
+
+
+@pytest.fixture(scope="session")
+def shipped_drills(tmp_path_factory):
+    """The shipped drills under `qtsd run --speed 50`, once a session (tests/helpers/drills.py)."""
+    from helpers.drills import start_drills, stop_drills
+
+    drills = start_drills(tmp_path_factory.mktemp)
+    yield drills
+    stop_drills(drills)

@@ -2,57 +2,24 @@
 simulated plant, with the operator setting the drill's setpoint (the daemon ignores a scenario's
 setpoints: see the drill's own comment), ends within 0.5 mm of it (signed mean of the true level over
 the last 100 s), with no trip and no tank past its trip level, and with nobody acknowledging or
-resetting anything. The dry runs of the same drills: tests/sim/test_faults_that_end.py."""
+resetting anything. The runs are the session's one run of each drill (tests/helpers/drills.py), which
+tests/service/test_service.py reads too. The dry runs of the same drills: tests/sim/test_faults_that_end.py."""
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from helpers.service_harness import DaemonProcess, read_log
+from helpers.drills import DRILLS
 from qtsd.config import Config
-from qtsd.scenario import load_scenario
-
-SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
-PERIOD_S = 4.0
-
-
-DRILLS = ["fault-drill", "sensor-faults"]
-
-
-@pytest.fixture(scope="module")
-def drills(tmp_path_factory):
-    """Both drills' daemons, started together: each waits on the wall clock (duration_s / 50) with the
-    machine mostly idle, so the two runs overlap instead of following each other. Each is its own
-    `qtsd run` with its own socket and log; the operator sets each drill's setpoint as soon as it is up."""
-    started = {}
-    try:
-        for name in DRILLS:
-            path = SCENARIOS / f"{name}.toml"
-            scenario = load_scenario(path)
-            cycles = int(scenario.duration_s / PERIOD_S)
-            d = DaemonProcess(tmp_path_factory.mktemp(name), scenario=str(path), speed=50.0,
-                              args=("--cycles", str(cycles)))
-            started[name] = (d, scenario)
-        for d, scenario in started.values():
-            d.wait_ready()
-            (setpoint,) = scenario.setpoint  # each drill holds one setpoint
-            assert d.ctl({"cmd": "setpoint", "h2_m": setpoint.h2_m, "h4_m": setpoint.h4_m})["ok"]
-        yield started
-    finally:
-        for d, _ in started.values():
-            d.kill()
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", DRILLS)
-def test_a_shipped_drill_ends_tracking_under_the_daemon_at_speed_50(drills, name):
-    d, scenario = drills[name]
-    (setpoint,) = scenario.setpoint
-    d.proc.wait(timeout=scenario.duration_s / 50.0 * 4 + 60)  # --cycles: it stops by itself
-    log = read_log(d.log)
+def test_a_shipped_drill_ends_tracking_under_the_daemon_at_speed_50(shipped_drills, name):
+    drill = shipped_drills[name]
+    (setpoint,) = drill.scenario.setpoint
+    log = drill.finished_log()  # --cycles: it stops by itself
     plant, cycles_logged = log["/qtsd/sim/plant"], log["/qtsd/cycle"]
     t = np.array([p["t_s"] for p in plant])
     levels = np.array([p["levels_m"] for p in plant])

@@ -104,17 +104,18 @@ def test_notify_socket_gets_ready_watchdog_and_stopping(daemon_factory, tmp_path
     assert all(b["cycle"] == a["cycle"] + 1 + b["skipped_deadlines"] for a, b in zip(run.cycles, run.cycles[1:]))
 
 
-def test_fault_drill_alarms_safe_outputs_within_one_cycle_and_recovery(daemon_factory, tmp_path):
-    config = _config(tmp_path, "[service]\ninitial_setpoint_m = [0.100, 0.075]\n")
-    d = daemon_factory(config=config, scenario=SCENARIOS / "fault-drill.toml", speed=100)
-    d.wait_ready()
+def test_fault_drill_alarms_safe_outputs_within_one_cycle_and_recovery(shipped_drills):
+    # The session's one run of config/scenarios/fault-drill.toml under the daemon (tests/helpers/drills.py,
+    # the run tests/service/test_drills_end_tracking.py reads too): `qtsd run --speed 50` (an 80 ms period),
+    # the drill's setpoint given by the operator as the daemon comes up, and its 1800 s to the end (--cycles).
     # h4's transmitter freezes at 400 s: its readings since are retracted and T4 is fed for its blind-time
     # budget (T3 is measured, and raises T4 no higher than itself). Once h4 reads again (500 s) and has
     # passed its checks, it is trusted again; any blind trip gives the pumps back on its own: nobody
     # resets anything.
-    d.wait_plant_time(1800)
-    d.stop()
-    log = read_log(d.log)
+    drill = shipped_drills["fault-drill"]
+    assert [(s.h2_m, s.h4_m) for s in drill.scenario.setpoint] == [(0.100, 0.075)]  # the setpoint below
+    log = drill.finished_log()
+    assert log["/qtsd/cycle"][-1]["t_s"] >= 1800 - 4.0  # the whole drill ran
     alarms = [(e["t_s"], e["detail"].split(":")[0] + ":" + e["detail"].split(":")[1]) for e in events_of(log, "alarm")]
 
     def raised(name, t0, t1):
