@@ -47,7 +47,9 @@ def test_over_range_on_every_channel_from_the_start(form, expected_v):
             d.open()
             volts = d.read_channels_v()
             d.close()
-            if volts[0] == expected_v or time.monotonic() > deadline:
+            # approx, as asserted below: the value form reads 21.999779999999998 V, not 99.999e-3 * 220.0,
+            # and an exact == waited out the whole deadline each time
+            if volts[0] == pytest.approx(expected_v) or time.monotonic() > deadline:
                 break
             time.sleep(0.05)
         assert volts == pytest.approx([expected_v] * 4)
