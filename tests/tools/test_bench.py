@@ -138,7 +138,10 @@ def test_bench_safety_prints_the_layer_s_cycle_its_calls_and_that_the_replay_ans
 
 @pytest.mark.slow
 def test_bench_recorder_prints_a_message_s_cost_its_calls_and_the_log_a_day_once_compacted(capsys):
-    assert main(["bench", "--recorder", "--cycles", "300"]) in (0, None)
+    # 100 cycles, not 300: this asserts the printout's shape and that the compaction was waited for, no figure
+    # (compacted 318 B a cycle against 1026 B open at 100 cycles, 214 against 920 at 300); the per-field
+    # table's zstd calls cost most of the run, and fewer cycles make each of them cheaper
+    assert main(["bench", "--recorder", "--cycles", "100"]) in (0, None)
     out = capsys.readouterr().out
     assert re.search(r"a message \(write\) median +[\d.]+ us +p99 +[\d.]+ us", out)
     assert re.search(r"calls per recorded daemon cycle \(write \+ commit\): [\d.]+", out)
