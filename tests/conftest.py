@@ -38,10 +38,9 @@ def daemon_factory(tmp_path):
 
 
 @pytest.fixture(scope="session")
-def shipped_drills(tmp_path_factory):
+def shipped_drills():
     """The shipped drills under `qtsd run --speed 50`, once a session (tests/helpers/drills.py)."""
-    from helpers.drills import start_drills, stop_drills
+    from helpers import drills
 
-    drills = start_drills(tmp_path_factory.mktemp)
-    yield drills
-    stop_drills(drills)
+    yield drills.shipped_drills()
+    drills.stop_drills(drills.shipped_drills())

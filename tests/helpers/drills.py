@@ -10,10 +10,18 @@ Each is its own `qtsd run` with its own socket and log.
 Read by tests/service/test_drills_end_tracking.py (each drill ends tracking) and tests/service/test_service.py
 (the fault drill's alarms, safe outputs and recoveries): one run of the fault drill, where each test used to
 start its own (18 s of wall time at --speed 100).
+
+The daemons spend their 36 s waiting on the wall clock, a few per cent of a core each, so the session's other
+long run is made while they wait: tests/helpers/weekend.py starts them (shipped_drills()) before its three
+days' dry run, which keeps this process's core busy for about as long, and the drills' tests later find them
+done. Neither run's result depends on the other: the dry run is on a virtual clock and seeded, and the
+drills are judged on plant time (a deadline a daemon skipped is in its log, and the next cycle counts it).
 """
 
 from __future__ import annotations
 
+import atexit
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +45,18 @@ class Drill:
             self.daemon.proc.wait(timeout=self.scenario.duration_s / SPEED * 4 + 60)
             self._log = read_log(self.daemon.log)
         return self._log
+
+
+_started: dict[str, Drill] = {}
+
+
+def shipped_drills() -> dict[str, Drill]:
+    """Both drills' daemons, started once a session (the first call) and given their setpoints; killed at the
+    session's end (the conftest's shipped_drills fixture, or atexit) if still running."""
+    if not _started:
+        _started.update(start_drills(lambda name: Path(tempfile.mkdtemp(prefix=f"qtsd-{name}-"))))
+        atexit.register(stop_drills, _started)
+    return _started
 
 
 def start_drills(mktemp) -> dict[str, Drill]:

@@ -16,9 +16,13 @@ WEEKEND = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "weeken
 @functools.cache
 def weekend_run():
     """(what `qtsd sim weekend.toml --log L` printed, the run read back from L) - the MPC, the scenario's noise."""
+    from helpers.drills import shipped_drills
     from qtsd.cli.main import main
     from qtsd.recording.reader import read_run
 
+    # the drills' daemons wait on the wall clock for about as long as this computes: they run meanwhile
+    # (tests/helpers/drills.py), and their tests later find them done
+    shipped_drills()
     log = Path(tempfile.mkdtemp(prefix="qtsd-weekend-")) / "weekend.mcap"
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
