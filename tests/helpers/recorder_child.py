@@ -42,8 +42,12 @@ RETAIN_BYTES = 1024 * 1024  # the least recorder.retain_total_bytes allows
 def kill_after(mode: str, directory, cycles: int, env: dict) -> int:
     """Run this script's ``mode`` ("kill" or "sim") as a child and SIGKILL it as soon as it has
     committed cycle ``cycles``; returns the last cycle it said it committed (-1 if none)."""
-    child = subprocess.Popen([sys.executable, __file__, mode, str(directory)], env=env, stdout=subprocess.PIPE,
-                             text=True)
+    from helpers import warm  # (the test's side only: this file, run as a script, has no `helpers` to import)
+
+    # forked from the warm interpreter (tests/helpers/warm.py's SCRIPTS): a process of its own, without a fresh
+    # interpreter's imports before its first cycle
+    child = warm.popen([sys.executable, __file__, mode, str(directory)], env=env, stdout=subprocess.PIPE,
+                       text=True)
     last = -1
     try:
         for line in child.stdout:

@@ -8,8 +8,9 @@ environment and directory and runs ``qtsd.cli`` as ``python -m`` does (runpy, ``
 then exits as that interpreter would (SystemExit, a traceback on stderr, atexit). It is a separate
 process with its own pid, signals and exit status, like the one it stands for.
 
-What a fork cannot stand for runs as before, a fresh interpreter (``subprocess``): any command but
-``python -m qtsd.cli``, a ``preexec_fn`` or ``pass_fds``. `qtsd ctl` and `qtsd --help` run fresh too: they
+A helper script of the tests' own (SCRIPTS: ``python SCRIPT ...``) is forked as ``python SCRIPT`` runs it
+(runpy.run_path, sys.path[0] its folder). What a fork cannot stand for runs as before, a fresh interpreter
+(``subprocess``): any other command, a ``preexec_fn`` or ``pass_fds``. `qtsd ctl` and `qtsd --help` run fresh too: they
 import little, and a fresh interpreter starts them sooner than a fork ends. There is one warm interpreter
 for each environment of what an interpreter reads once at its start (PYTHON*, LD_*, the BLAS threads,
 the locale) that the tests give.
@@ -47,6 +48,9 @@ AT_START = ("PYTHON", "LD_", "OPENBLAS", "OMP_", "MKL_", "LC_", "LANG", "TZ", "M
 PRELOAD = ("qtsd.cli.main", "qtsd.cli.ctl", "qtsd.config", "qtsd.scenario", "qtsd.control", "qtsd.service.daemon",
            "qtsd.service.journal", "qtsd.recording.reader", "qtsd.recording.compaction", "qtsd.tools.replay",
            "qtsd.tools.export", "qtsd.tools.check", "qtsd.sim.dry_run", "qtsd.sim.hil")
+# Scripts of the tests' that import only qtsd's modules: a fork runs them too (the recorder's stand-in, which
+# the recording tests start and SIGKILL a dozen times a session)
+SCRIPTS = (str(ROOT / "tests" / "helpers" / "recorder_child.py"),)
 
 
 def default_env() -> dict:
@@ -106,15 +110,27 @@ def _the_warm(env: dict) -> _Warm:
         return _warm[key]
 
 
+def _what_to_run(args) -> tuple[str | None, list[str]] | None:
+    """(None, its arguments) for ``python -m qtsd.cli ...``, (SCRIPT, its arguments) for ``python SCRIPT ...``
+    of SCRIPTS, None for any other command."""
+    args = [os.fspath(a) for a in args]
+    if args[:3] == COMMAND:
+        return None, args[3:]
+    if args[:1] == COMMAND[:1] and len(args) > 1 and os.path.realpath(args[1]) in SCRIPTS:
+        return os.path.realpath(args[1]), args[2:]
+    return None
+
+
 def forkable(args, kwargs) -> bool:
-    """Whether this command can be a fork of a warm interpreter: ``python -m qtsd.cli``, with nothing
-    subprocess does between fork and exec but the session."""
+    """Whether this command can be a fork of a warm interpreter: ``python -m qtsd.cli`` or a script of SCRIPTS,
+    with nothing subprocess does between fork and exec but the session."""
     if os.environ.get("QTSD_TEST_WARM", "1") == "0":
         return False
-    if [os.fspath(a) for a in args[:3]] != COMMAND or set(kwargs) - {"text", "universal_newlines", "encoding",
-                                                                      "errors", "start_new_session", "bufsize"}:
+    what = _what_to_run(args)
+    if what is None or set(kwargs) - {"text", "universal_newlines", "encoding", "errors", "start_new_session",
+                                      "bufsize"}:
         return False
-    if [os.fspath(a) for a in args[3:4]] in (["ctl"], ["--help"]):
+    if what[0] is None and what[1][:1] in (["ctl"], ["--help"]):
         # `qtsd ctl` imports neither numpy nor pydantic (tests/cli/test_imports.py): a fresh one starts in
         # 0.1 s, and a fork of the warm interpreter takes longer, tearing down what it had imported
         return False
@@ -163,7 +179,8 @@ class Forked:
             else:
                 theirs.append(spec if isinstance(spec, int) else spec.fileno())
         env = dict(os.environ if env is None else env)
-        request = {"argv": [os.fspath(a) for a in args[3:]], "cwd": os.fspath(cwd) if cwd else os.getcwd(),
+        script, argv = _what_to_run(args)
+        request = {"script": script, "argv": argv, "cwd": os.fspath(cwd) if cwd else os.getcwd(),
                    "env": env, "session": bool(start_new_session)}
         data = json.dumps(request).encode()
         self._buffer = b""
@@ -395,14 +412,19 @@ def _become(request: dict) -> None:
     added = {k: v for k, v in os.environ.items() if k.startswith(AT_START) and k not in request["env"]}
     os.environ.clear()
     os.environ.update(request["env"], **added)
-    sys.path[0] = os.getcwd()  # as `python -m` puts it, not this file's folder
-    sys.argv = ["-m", *request["argv"]]
+    script = request["script"]
+    sys.path[0] = os.path.dirname(script) if script else os.getcwd()  # as `python SCRIPT` or `python -m` puts it
+    sys.argv = [script or "-m", *request["argv"]]
 
 
 if __name__ == "__main__":
     _request = _serve(sys.argv[1])
     _become(_request)
+    _script = _request["script"]
     del _request
     import runpy
 
-    runpy.run_module("qtsd.cli", run_name="__main__", alter_sys=True)
+    if _script:
+        runpy.run_path(_script, run_name="__main__")
+    else:
+        runpy.run_module("qtsd.cli", run_name="__main__", alter_sys=True)

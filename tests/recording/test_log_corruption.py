@@ -30,6 +30,7 @@ from qtsd.sim.dry_run import run_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 # tests/helpers is on sys.path (pyproject: pythonpath)
+from helpers import warm  # noqa: E402
 from helpers.recorder_child import PERIOD_S, kill_after  # noqa: E402
 
 CYCLES = 400  # sensor-faults.toml: 1600 s at 4 s
@@ -165,11 +166,9 @@ def test_a_flip_in_a_killed_daemon_file_loses_one_cycle(tmp_path):
 
 @pytest.mark.slow
 def test_a_file_abandoned_on_a_full_disk_says_so_not_that_its_writer_was_killed(tmp_path):
-    import subprocess
-
     child = Path(__file__).resolve().parents[1] / "helpers" / "recorder_child.py"
-    out = subprocess.run([sys.executable, str(child), "diskfull", str(tmp_path), "20000"], capture_output=True,
-                         text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
+    out = warm.run([sys.executable, str(child), "diskfull", str(tmp_path), "20000"], capture_output=True,
+                   text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
     result = json.loads(out.stdout)
     run = read_run(tmp_path)
     (span,) = [s for s in run.losses if s.kind != "corrupt"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 CHILD = Path(__file__).resolve().parents[1] / "helpers" / "recorder_child.py"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 # tests/helpers is on sys.path (pyproject: pythonpath)
+from helpers import warm  # noqa: E402
 from helpers.recorder_child import PERIOD_S, cycle, kill_after, recorder  # noqa: E402
 
 
@@ -180,8 +180,8 @@ def test_retention_by_total_size_deletes_the_oldest_first(tmp_path):
 @pytest.mark.slow
 def test_a_full_disk_degrades_the_recording_and_recovers(tmp_path):
     # RLIMIT_FSIZE makes the kernel refuse writes past the limit (EFBIG): a real OSError from write()
-    out = subprocess.run([sys.executable, str(CHILD), "diskfull", str(tmp_path), str(40 * 1024)], env=ENV,
-                         capture_output=True, text=True, timeout=120)
+    out = warm.run([sys.executable, str(CHILD), "diskfull", str(tmp_path), str(40 * 1024)], env=ENV,
+                   capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr  # no exception ever reached the loop
     report = json.loads(out.stdout)
     faults, first, lifted = report["faults"], report["first_fault"], report["lifted_at"]

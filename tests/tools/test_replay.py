@@ -18,6 +18,7 @@ from qtsd.recording.writer import Recorder
 from qtsd.tools.replay import DETERMINISM_TOLERANCE_M3S, replay
 from qtsd.scenario import load_scenario
 from qtsd.sim.dry_run import run_scenario
+from helpers import warm
 from helpers.recorder_child import compactions_of, kill_after
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -169,8 +170,8 @@ def test_a_full_disk_gap_is_reported_as_a_gap_not_as_non_determinism(tmp_path, c
     import sys
 
     child = Path(__file__).resolve().parents[1] / "helpers" / "recorder_child.py"
-    subprocess.run([sys.executable, str(child), "simfull", str(tmp_path), "25000"], env=ENV, check=True,
-                   stdout=subprocess.DEVNULL, timeout=120)
+    warm.run([sys.executable, str(child), "simfull", str(tmp_path), "25000"], env=ENV, check=True,
+             stdout=subprocess.DEVNULL, timeout=120)
     run = read_run(tmp_path)
     assert len(run.cycles) < 150  # the disk was full for a while: cycles were dropped
     report = replay(run)
