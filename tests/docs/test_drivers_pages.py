@@ -144,14 +144,15 @@ def test_the_hil_page_s_option_defaults_are_qtsd_plant_s():
 def test_qtsd_plant_logs_the_true_state_once_a_second_of_plant_time(tmp_path):
     """docs/drivers/hil.md: "`--log` records the plant's true state once a second of plant time on `/qtsd/sim/plant`
     (50 states a wall second at `--speed 50`)" and "The first line `qtsd plant` prints is the port's path"."""
-    import subprocess
     import sys
 
+    from helpers import warm
     from qtsd.recording.reader import read_run
 
     log = tmp_path / "plant.mcap"
-    run = subprocess.run([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--speed", "50", "--duration-s", "40",
-                          "--log", str(log)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    run = warm.run([sys.executable, "-m", "qtsd.cli", "plant", "--pty", "--speed", "50", "--duration-s", "40",
+                    "--log", str(log)], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                   env=warm.default_env())  # forked from the warm interpreter (tests/helpers/warm.py)
     assert run.returncode == 0, run.stderr
     assert run.stdout.splitlines()[0].startswith("/dev/pts/")
     t_s = [p["t_s"] for p in read_run(log).plant]

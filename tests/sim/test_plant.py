@@ -16,6 +16,7 @@ import pytest
 from mcap.reader import make_reader
 
 from drivers import DriverError, make_driver
+from helpers import warm
 from qtsd.config import Config, parse_config
 from qtsd.recording.reader import to_record
 from qtsd.plant.signals import convert_channels
@@ -38,10 +39,9 @@ h4_m = 0.0675
 def start_plant(tmp_path, *extra):
     scenario = tmp_path / "scenario.toml"
     scenario.write_text(SCENARIO)
-    proc = subprocess.Popen(
+    proc = warm.popen(  # forked from the warm interpreter (tests/helpers/warm.py)
         [sys.executable, "-m", "qtsd.cli", "plant", "--pty", str(scenario), *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)},
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=warm.default_env(),
     )
     path = proc.stdout.readline().strip()
     assert path.startswith("/dev/pts/"), proc.stderr.read()
@@ -83,7 +83,7 @@ def test_plant_serves_true_levels_takes_pump_drives_logs_and_unplugs(tmp_path):
 def test_plant_refuses_a_missing_port_with_one_line(tmp_path):
     scenario = tmp_path / "scenario.toml"
     scenario.write_text(SCENARIO)
-    r = subprocess.run([sys.executable, "-m", "qtsd.cli", "plant", "--port", str(tmp_path / "ttyNONE"), str(scenario)],
-                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    r = warm.run([sys.executable, "-m", "qtsd.cli", "plant", "--port", str(tmp_path / "ttyNONE"), str(scenario)],
+                 capture_output=True, text=True, env=warm.default_env(), timeout=60)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "ttyNONE: cannot open the serial port" in r.stderr
