@@ -51,9 +51,10 @@ def evaluated_cells(path: Path) -> list[tuple[str, int, str]]:
     return found
 
 
-def libreoffice_formulas(path: Path, profile: Path) -> dict[str, list[str]]:
+def libreoffice_formulas(path: Path, profile: Path, separators: str = ",;\t") -> dict[str, list[str]]:
     """A real spreadsheet's word: LibreOffice Calc (Debian's libreoffice-calc-nogui) opens the CSV with
-    ',', ';' and a tab as the separator and saves it as flat ODF; {separator: the formulas it found}.
+    each of ``separators`` (',', ';' and a tab unless told) as the separator and saves it as flat ODF;
+    {separator: the formulas it found}. Each separator is a start of Calc of its own (2-3 s).
 
     The import filter's options are the tokens of the CSV filter (OpenOffice Developer's Guide,
     "Spreadsheets / Filter Options"): the separator as a character code, '"' (34) as the text
@@ -66,7 +67,7 @@ def libreoffice_formulas(path: Path, profile: Path) -> dict[str, list[str]]:
 
     soffice = shutil.which("soffice")
     found = {}
-    for sep in (",", ";", "\t"):
+    for sep in separators:
         out = profile / f"out-{ord(sep)}"
         out.mkdir(parents=True, exist_ok=True)
         done = subprocess.run([soffice, f"-env:UserInstallation={(profile / 'user').as_uri()}", "--headless",

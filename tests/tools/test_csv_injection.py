@@ -120,4 +120,5 @@ def test_libreoffice_calc_finds_no_formula_in_an_export_of_hostile_text(tmp_path
     plain = tmp_path / "plain.csv"
     with open(plain, "w", newline="", encoding="utf-8") as f:
         csv.writer(f).writerows([[k, text] for k, text in enumerate(HOSTILE)])
-    assert libreoffice_formulas(plain, tmp_path / "lo")[","]  # the check can fail: Calc does evaluate these
+    # the check can fail: Calc does evaluate these (asked with ',' alone, the separator this asserts on)
+    assert libreoffice_formulas(plain, tmp_path / "lo", ",")[","]
