@@ -47,18 +47,30 @@ if __name__ == "__main__":
 """
 
 
-def _close(how: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", CLOSE, how], capture_output=True, text=True, env=cli_env(),
-                          timeout=240)
+def _close(*hows: str) -> list[subprocess.CompletedProcess]:
+    """Each way of closing in a child of its own, the children side by side: each spends most of its time
+    waiting (the heartbeats held 3 s, its sleeps), and each has its own cluster, ports and stderr."""
+    children = [subprocess.Popen([sys.executable, "-c", CLOSE, how], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True, env=cli_env()) for how in hows]
+    done = []
+    try:
+        for child in children:
+            out, err = child.communicate(timeout=240)
+            done.append(subprocess.CompletedProcess(child.args, child.returncode, out, err))
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
+    return done
 
 
 @pytest.mark.slow
 def test_closing_the_embedded_cluster_with_heartbeats_in_flight_prints_no_traceback():
-    done = _close("qtsd")
+    done, before = _close("qtsd", "client-then-cluster")
     assert done.returncode == 0 and done.stdout.strip() == "closed", done.stderr
     assert "Traceback" not in done.stderr and "heartbeat" not in done.stderr, done.stderr
     # the same race closed as before shows what a user saw: the harness does make the heartbeats fail
-    before = _close("client-then-cluster")
     assert before.returncode == 0, before.stderr
     assert "Failed to communicate with scheduler during heartbeat" in before.stderr
     assert "Traceback" in before.stderr
