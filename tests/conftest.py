@@ -35,3 +35,12 @@ def daemon_factory(tmp_path):
     yield start
     for d in started:
         d.kill()
+
+
+@pytest.fixture(scope="session")
+def shipped_drills():
+    """The shipped drills under `qtsd run --speed 50`, once a session (tests/helpers/drills.py)."""
+    from helpers import drills
+
+    yield drills.shipped_drills()
+    drills.stop_drills(drills.shipped_drills())
