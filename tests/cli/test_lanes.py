@@ -24,12 +24,17 @@ def test_marked_may_start_one():
 '''
 
 
-@pytest.mark.slow  # its inner tests start a process inside this one
-def test_an_unmarked_test_that_starts_a_process_or_sleeps_fails_and_says_to_mark_it(pytester):
+def _inner_session(pytester, **test_files):
+    """A pytest session of its own over these test files, with the lanes guard (helpers.lanes) on."""
     pytester.makeconftest('pytest_plugins = ["helpers.lanes"]')
     pytester.makeini('[pytest]\nmarkers = slow: slow\n')
-    pytester.makepyfile(test_cases=CASES)
-    result = pytester.runpytest_inprocess("-q", "-p", "no:cacheprovider")
+    pytester.makepyfile(**test_files)
+    return pytester.runpytest_inprocess("-q", "-p", "no:cacheprovider")
+
+
+@pytest.mark.slow  # its inner tests start a process inside this one
+def test_an_unmarked_test_that_starts_a_process_or_sleeps_fails_and_says_to_mark_it(pytester):
+    result = _inner_session(pytester, test_cases=CASES)
     result.assert_outcomes(passed=2, failed=2)
     result.stdout.fnmatch_lines(["*test_starts_a_process starts a process: mark it @pytest.mark.slow*",
                                  "*test_sleeps_on_the_wall_clock sleeps 1.2 s on the wall clock: mark it*"])
@@ -58,9 +63,6 @@ def test_forks_from_the_running_warm_interpreter():
 @pytest.mark.slow  # its inner tests start the warm interpreter (tests/helpers/warm.py)
 def test_a_command_forked_from_the_warm_interpreter_is_a_process_the_guard_sees(pytester):
     """Once the warm interpreter runs, a command forked from it needs no Popen in the test: still flagged."""
-    pytester.makeconftest('pytest_plugins = ["helpers.lanes"]')
-    pytester.makeini('[pytest]\nmarkers = slow: slow\n')
-    pytester.makepyfile(test_warm_cases=WARM_CASES)
-    result = pytester.runpytest_inprocess("-q", "-p", "no:cacheprovider")
+    result = _inner_session(pytester, test_warm_cases=WARM_CASES)
     result.assert_outcomes(passed=1, failed=1)
     result.stdout.fnmatch_lines(["*test_forks_from_the_running_warm_interpreter starts a process: mark it*"])

@@ -72,6 +72,15 @@ def _open(live, width=1280, height=800):
     return b
 
 
+def _read_page(live, read, width=1280, height=800):
+    """What ``read(browser)`` returns from the page opened at this size; the browser is closed whatever happens."""
+    b = _open(live, width, height)
+    try:
+        return read(b)
+    finally:
+        b.quit()
+
+
 def _trend(b, svg: str) -> dict:
     """What the trend shows, read in one go (it is redrawn on every cycle and heartbeat)."""
     return b.execute_script(f'''
@@ -90,11 +99,7 @@ def _xy(points: str) -> np.ndarray:
 @pytest.mark.slow
 def test_the_time_ticks_are_the_local_clock_at_the_records_wall_stamps(followed_log):
     live, run = followed_log
-    b = _open(live)
-    try:
-        shown = _trend(b, "trend-levels")
-    finally:
-        b.quit()
+    shown = _read_page(live, lambda b: _trend(b, "trend-levels"))
     xy = _xy(shown["points"])
     cycles = run.cycles[-len(xy):]  # the window's points: the log's last cycles
     wall_s = np.array([(run.start_epoch_ns + c["t_s"] * 1e9) / 1e9 for c in cycles])
@@ -115,11 +120,7 @@ def test_the_time_ticks_are_the_local_clock_at_the_records_wall_stamps(followed_
 def test_each_limit_of_the_logs_configuration_is_a_line_at_its_value_with_its_name(followed_log):
     live, run = followed_log
     lim, trip = run.config.limits, run.config.safety.trip_level_m
-    b = _open(live)
-    try:
-        levels, flows = _trend(b, "trend-levels"), _trend(b, "trend-flows")
-    finally:
-        b.quit()
+    levels, flows = _read_page(live, lambda b: (_trend(b, "trend-levels"), _trend(b, "trend-flows")))
     xy = _xy(levels["points"])
     h4 = np.array([c["levels_m"][3] for c in run.cycles[-len(xy):]])
     slope, offset = np.polyfit(h4, xy[:, 1], 1)  # the page's own level axis, from the h4 it draws
@@ -153,11 +154,7 @@ _BOXES = '''
 @pytest.mark.parametrize("width,height", SIZES)
 def test_no_readout_runs_into_another(followed_log, width, height):
     live, _ = followed_log
-    b = _open(live, width, height)
-    try:
-        seen = b.execute_script(_BOXES)
-    finally:
-        b.quit()
+    seen = _read_page(live, lambda b: b.execute_script(_BOXES), width, height)
     boxes = seen["boxes"]
     assert len(boxes) > 40  # the rig's readouts, the trends' ticks, labels and legends, the state panel
     assert "not measured" in [x["text"] for x in boxes] and any("sensor_failed:h2" in x["text"] for x in boxes)
@@ -182,11 +179,7 @@ def test_the_trends_labels_and_ticks_are_drawn_at_11_px_at_least(followed_log, w
     text came out at 8 px. Every text of both trends (the unit, the legends, the value and time ticks, the
     limits' names) is measured as the browser drew it."""
     live, _ = followed_log
-    b = _open(live, width, height)
-    try:
-        texts = b.execute_script(_TREND_TEXT)
-    finally:
-        b.quit()
+    texts = _read_page(live, lambda b: b.execute_script(_TREND_TEXT), width, height)
     kinds = {t["cls"] for t in texts}
     assert {"tick-value", "tick-time", "limit-label", "series", "unit"} <= kinds, kinds
     small = [(t["text"], round(t["drawn_px"], 1), round(t["height"], 1)) for t in texts
