@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from qtsd import ONE_BLAS_THREAD
 from qtsd.campaign import runs
 from qtsd.campaign.results import ResultStore, cell
 from qtsd.campaign.spec import CampaignSpec
@@ -34,12 +35,12 @@ RUNS_PER_TASK = 8
 RETRIES = 2
 PROGRESS_EVERY_S = 5.0  # a line this often when stderr is not a terminal
 WORKERS_EVERY_S = 2.0  # how often the client asks the scheduler how many workers it has
-# One BLAS thread per worker process: on the controller's 4x4 to 30x30 matrices OpenBLAS's thread pool
-# costs more than it gives (issue 21: a worker of one BLAS thread spent 90 ms of CPU a run, a bare loop
-# in a process with the default pool 150 ms on the same runs), and a worker per core already fills the
-# machine. Dask's nanny sets the same by default (distributed.nanny.pre-spawn-environ); said here so that
-# a user's Dask configuration cannot undo it. Another scheduler's workers have their own environment.
-ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+# One BLAS thread per worker process (qtsd.ONE_BLAS_THREAD, which every command also takes unless the user
+# set a count): on the controller's 4x4 to 30x30 matrices OpenBLAS's thread pool costs more than it gives
+# (issue 21: a worker of one BLAS thread spent 90 ms of CPU a run, a bare loop in a process with the
+# default pool 150 ms on the same runs), and a worker per core already fills the machine. Dask's nanny sets
+# the same by default (distributed.nanny.pre-spawn-environ); said here so that a user's Dask configuration
+# cannot undo it. Another scheduler's workers have their own environment.
 # The embedded cluster's housekeeping: Dask checks each event loop's health every 20 ms and samples the
 # system (CPU, memory, I/O) every 500 ms, for warnings and dashboards a campaign does not show. In this
 # process (the scheduler and a nanny per worker) that cost 29-42 ms of CPU a second, 14 with these
