@@ -176,6 +176,7 @@ class OffsetFreeMpc:
         self._tanks = config.model.tanks()
         self._successive = config.model.linearisation == "target"
         self._threshold_m = config.model.relinearise_threshold_m
+        self._frame = None if design is None else design[2].frame  # the QP's model-free parts, for every rebuild
         if design is None:
             self._initial = self._parts(model or build_linear_model(config))
         else:
@@ -224,8 +225,9 @@ class OffsetFreeMpc:
                 Aa, _, Ca = augmented(model)
                 observer_P = solve_dare(Aa.T, Ca.T, *kalman_noise(cfg, model))
             terminal_P = solve_dare(model.A, model.B, w.Q, w.R)
-        return (model, design_observer(model, cfg, riccati_P=observer_P),
-                MpcQp(model, c.horizon, c.control_horizon, w, c.solver_max_iter, terminal_P),
+        qp = MpcQp(model, c.horizon, c.control_horizon, w, c.solver_max_iter, terminal_P, frame=self._frame)
+        self._frame = qp.frame  # the same at every operating point: built with the first design only
+        return (model, design_observer(model, cfg, riccati_P=observer_P), qp,
                 TargetCalculator(model, np.diag(w.Q)[list(CONTROLLED)], self._priority))
 
     def _use(self, model, design, qp, targets) -> None:

@@ -54,10 +54,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import piqp
-from scipy.linalg import block_diag
 
 from qtsd.control.active_set import CERTIFY_TOL, ActiveSetQp, Certified
 from qtsd.control.model import LinearModel, all_true, frozen_made, mat_vec, plain_defaults
@@ -138,10 +138,56 @@ def terminal_weight(A, B, Q, R) -> np.ndarray:
 def blocking_matrix(horizon: int, free_moves: int, m: int = 2) -> np.ndarray:
     """T with dU = T V: step i uses free move min(i, Nc - 1)."""
     T = np.zeros((m * horizon, m * free_moves))
-    for i in range(horizon):
-        j = min(i, free_moves - 1)
-        T[m * i:m * (i + 1), m * j:m * (j + 1)] = np.eye(m)
+    rows = np.arange(m * horizon)
+    T[rows, m * np.minimum(rows // m, free_moves - 1) + rows % m] = 1.0  # one 1 a row, as an identity block
     return T
+
+
+def block_diagonal(block: np.ndarray, count: int) -> np.ndarray:
+    """``count`` copies of ``block`` on the diagonal, zeros elsewhere: np.kron(np.eye(count), block) for a block
+    without negative entries (kron's 0 * x is -0.0 for x < 0), by one assignment instead of kron's products."""
+    n = block.shape[0]
+    out = np.zeros((count * n, count * n))
+    out.reshape(count, n, count, n)[np.arange(count), :, np.arange(count), :] = block
+    return out
+
+
+@dataclass(frozen=True)
+class HorizonFrame:
+    """The parts of the condensed QP that the horizons and weights fix, the same at every operating point: the
+    blocking matrix, the stacked weights, the cost of the moves' changes, the limits' rows on the moves and
+    slacks. Built once per controller; a re-linearisation's QP takes its design's (MpcQp's ``frame``)."""
+    N: int
+    Nc: int
+    weights: MpcWeights
+    T: np.ndarray
+    Qbar: np.ndarray  # the stage weights on dx_1..dx_N; the model's terminal weight replaces the last block
+    Rbar: np.ndarray
+    moves_change_cost: np.ndarray  # D' Sbar D: the cost of u_i - u_{i-1} over the horizon
+    c_per_e0: np.ndarray  # c's moves part per unit of u_prev - u_target
+    checked_steps: list  # 1-based prediction steps whose level limits are rows
+    level_rows: np.ndarray  # the rows of dx_1..dx_N (stacked) at those steps
+    bound_rows: np.ndarray  # the rows of A z >= b after the level rows: move lower, move upper (negated), slacks
+    E: np.ndarray  # the checked steps' identity blocks, stacked (levels)
+    E_u: np.ndarray  # the free moves' identity blocks, stacked (flows)
+
+
+def horizon_frame(horizon: int, control_horizon: int, weights: MpcWeights) -> HorizonFrame:
+    """The QP's parts that do not depend on the model (HorizonFrame), for horizon N and Nc free moves."""
+    n, m, N, w = 4, 2, horizon, weights
+    Nc = min(control_horizon, horizon)
+    T = blocking_matrix(N, Nc)
+    Sbar = block_diagonal(w.S, N)
+    D = np.eye(m * N) - np.eye(m * N, k=-m)  # Delta u_i = du_i - du_{i-1}
+    steps = [k + 1 for k in checked_steps(N, Nc)]
+    nu, ns = m * Nc, 8
+    eye = np.eye(nu + ns)
+    return HorizonFrame(
+        N=N, Nc=Nc, weights=w, T=T, Qbar=block_diagonal(w.Q, N), Rbar=block_diagonal(w.R, N),
+        moves_change_cost=D.T @ Sbar @ D, c_per_e0=-2 * T.T @ D.T @ Sbar[:, :m], checked_steps=steps,
+        level_rows=(n * (np.array(steps) - 1)[:, None] + np.arange(n)).ravel(),
+        bound_rows=np.vstack([eye[:nu], -eye[:nu], eye[nu:]]),
+        E=np.tile(np.eye(n), (len(steps), 1)), E_u=np.tile(np.eye(m), (Nc, 1)))
 
 
 def prediction_matrices(A: np.ndarray, B: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -171,18 +217,23 @@ class MpcQp:
     """The condensed QP of one linear model: set up once, its vectors updated each cycle."""
 
     def __init__(self, model: LinearModel, horizon: int, control_horizon: int, weights: MpcWeights,
-                 max_iter: int = 100, terminal_P: np.ndarray | None = None):
+                 max_iter: int = 100, terminal_P: np.ndarray | None = None, frame: HorizonFrame | None = None):
         """``terminal_P``: the terminal weight when the caller has solved its Riccati equation
-        (the successive linearisation, qtsd.control.riccati); None: solved here."""
+        (the successive linearisation, qtsd.control.riccati); None: solved here. ``frame``: the model-free
+        parts of a QP of the same horizons and weights (another MpcQp's ``frame``); None: built here."""
         N, Nc = horizon, min(control_horizon, horizon)
+        if frame is None or (frame.N, frame.Nc) != (N, Nc) or frame.weights is not weights:
+            frame = horizon_frame(N, Nc, weights)
+        self.frame = frame
         self.model, self.N, self.Nc, self.weights = model, N, Nc, weights
-        self.T = blocking_matrix(N, Nc)
+        self.T = frame.T
         P = terminal_weight(model.A, model.B, weights.Q, weights.R) if terminal_P is None else terminal_P
         self.terminal_P = P
         self.Phi, Gamma = prediction_matrices(model.A, model.B, N)
-        self._cost(Gamma, P)
-        self.checked_steps = [k + 1 for k in checked_steps(N, Nc)]
-        self._limits(Gamma @ self.T)
+        GammaT = Gamma @ self.T
+        self._cost(Gamma, GammaT, P)
+        self.checked_steps = frame.checked_steps
+        self._limits(GammaT)
         self._affine()
         self._built_max_iter = self._max_iter = max_iter
         self._run_state()
@@ -208,42 +259,39 @@ class MpcQp:
         used design to a fresh design's, bit for bit."""
         self._run_state()
 
-    def _cost(self, Gamma: np.ndarray, P: np.ndarray) -> None:
+    def _cost(self, Gamma: np.ndarray, GammaT: np.ndarray, P: np.ndarray) -> None:
         """Hq and the linear term's parts (PIQP minimises 1/2 z'Hq z + c'z: Hq is twice the Hessian)."""
-        n, m, N, w, T = 4, 2, self.N, self.weights, self.T
-        Qbar = np.kron(np.eye(N), w.Q)
+        n, m, w, T, frame = 4, 2, self.weights, self.T, self.frame
+        Qbar = frame.Qbar.copy()
         Qbar[-n:, -n:] = P
-        Rbar = np.kron(np.eye(N), w.R)
-        Sbar = np.kron(np.eye(N), w.S)
-        D = np.eye(m * N) - np.eye(m * N, k=-m)  # Delta u_i = du_i - du_{i-1}
-        Huu = T.T @ (Gamma.T @ Qbar @ Gamma + Rbar + D.T @ Sbar @ D) @ T
+        Huu = T.T @ (Gamma.T @ Qbar @ Gamma + frame.Rbar + frame.moves_change_cost) @ T
         # c per unit dx_0 and per unit u_prev - u_target
-        self._c_per_x0 = 2 * (Gamma @ T).T @ Qbar @ self.Phi
-        self._c_per_e0 = -2 * T.T @ D.T @ Sbar[:, :m]
+        self._c_per_x0 = 2 * GammaT.T @ Qbar @ self.Phi
+        self._c_per_e0 = frame.c_per_e0
         nu, ns = m * self.Nc, 8
-        self.Hq = 2 * block_diag(Huu, SLACK_QUADRATIC * np.eye(ns))
+        H = np.zeros((nu + ns, nu + ns))  # [Huu, 0; 0, SLACK_QUADRATIC I]
+        H[:nu, :nu], H[nu:, nu:] = Huu, SLACK_QUADRATIC * np.eye(ns)
+        self.Hq = 2 * H
         self._c_slack = np.full(ns, w.slack_linear)
         # for the unconstrained optimum of the moves (PIQP's c is the linear term of 1/2 z'Hq z)
         self._unconstrained_per_c = -np.linalg.inv(self.Hq[:nu, :nu])
-        self._H_inv = block_diag(-self._unconstrained_per_c, np.eye(ns) / (2 * SLACK_QUADRATIC))
+        self._H_inv = np.zeros((nu + ns, nu + ns))
+        self._H_inv[:nu, :nu], self._H_inv[nu:, nu:] = -self._unconstrained_per_c, np.eye(ns) / (2 * SLACK_QUADRATIC)
         self._slack_free = -self._c_slack / (2 * SLACK_QUADRATIC)  # the slacks' optimum without s >= 0
 
     def _limits(self, GammaT: np.ndarray) -> None:
         """G for PIQP, and every constraint as a row of A z >= b for the exact solutions."""
-        n, nu, ns = 4, 2 * self.Nc, 8
-        steps = [k - 1 for k in self.checked_steps]
-        rows_idx = np.concatenate([np.arange(n * k, n * (k + 1)) for k in steps])
+        nu, ns, frame = 2 * self.Nc, 8, self.frame
+        rows_idx = frame.level_rows
         self._GammaC, self._PhiC = GammaT[rows_idx], self.Phi[rows_idx]
-        nr = len(rows_idx)
-        E = np.tile(np.eye(n), (len(steps), 1))
+        nr, E = len(rows_idx), frame.E
         G = np.zeros((2 * nr, nu + ns))
         G[:nr, :nu] = G[nr:, :nu] = self._GammaC
         G[:nr, nu:nu + 4] = E  # Gamma T V + s_lo >= lo
         G[nr:, nu + 4:] = -E  # Gamma T V - s_hi <= hi
         self.G = G
-        eye = np.eye(nu + ns)
         # rows: level lower, level upper (negated), move lower, move upper (negated), slacks >= 0
-        A = np.vstack([G[:nr], -G[nr:], eye[:nu], -eye[:nu], eye[nu:]])
+        A = np.vstack([G[:nr], -G[nr:], frame.bound_rows])
         self._active = ActiveSetQp(self.Hq, A, self._H_inv)
         self._n_rows, self._n_level, self._n_vars = A.shape[0], 2 * nr, nu + ns
         self._n_moves_rows = 2 * nr + 2 * nu  # the level and flow rows: what the moves alone must meet
@@ -276,7 +324,7 @@ class MpcQp:
         a dozen small products and subtractions each cycle (numpy's cost per call is most of a step)."""
         n, m, nv, nr = 4, 2, 2 * self.Nc, self._n_level // 2
         k, model = len(self.checked_steps), self.model
-        E, E_u, zero = np.tile(np.eye(n), (k, 1)), np.tile(np.eye(m), (self.Nc, 1)), np.zeros
+        E, E_u, zero = self.frame.E, self.frame.E_u, np.zeros
         # c's moves part and b's level and flow rows per unit of w (columns dx0, x_target, u_target, u_prev)
         c_per_w = np.hstack([self._c_per_x0, zero((nv, n)), -self._c_per_e0, self._c_per_e0])
         b_per_w = np.vstack([np.hstack([-self._PhiC, -E, zero((nr, 2 * m))]),
@@ -303,7 +351,8 @@ class MpcQp:
         self._kept: dict[bytes, np.ndarray] = {}  # per active set: [dU; s; lam; A z - b] = this @ [w; 1] (prepare)
 
     def reset(self) -> None:
-        """New PIQP solvers, set up with neutral vectors; every cycle after it only updates.
+        """New PIQP solvers, set up with neutral vectors when first needed (_piqp_solvers); every cycle after
+        that only updates.
 
         PIQP's answer depends in its last bits on what the solver solved before (measured:
         the same QP solved twice in a row differs by ~4e-16), and the first active set tried
@@ -315,6 +364,18 @@ class MpcQp:
         self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
         self._w[:-1], self._vectors_stale = 0.0, False
         self._kept.clear()  # the maps give the same plan to rounding, but a replay from here must give the same bits
+        self._solver: Any = None  # set up when a cycle first needs PIQP (_piqp_solvers): most runs never do
+        self._reduced: Any = None
+
+    def _piqp_solvers(self) -> None:
+        """PIQP's solvers of the full and the reduced QP, set up with the neutral vectors (those of reset()) the
+        first time a cycle needs one after reset(): the same set-up, then the same updates and solves, as when
+        they were set up by reset() itself, so the same bits; a run that never calls PIQP does not pay it."""
+        if self._solver is not None:
+            return
+        n, m = 4, 2
+        self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
+        self._vectors_stale = False
         p = self._piqp_vectors()
         self._solver = self._new_solver()
         self._solver.setup(np.asfortranarray(self.Hq), p.c, None, None, np.asfortranarray(self.G),
@@ -324,6 +385,7 @@ class MpcQp:
                             self._reduced_h_l, self._reduced_h_u, p.x_l, p.x_u)
         # PIQP's duality-gap test stays on: without it the solve is two of ~13
         # iterations shorter but moves differ by up to 0.04 ml/s (measured).
+        self._vectors_stale = True  # the buffers hold the neutral vectors: this cycle's come back from [w; 1]
 
     def _new_solver(self):
         solver = piqp.DenseSolver()
@@ -343,7 +405,8 @@ class MpcQp:
         """Set the limit on every PIQP solver of this QP."""
         self._max_iter = int(value)
         for solver in (self._solver, self._reduced):
-            solver.settings.max_iter = self._max_iter
+            if solver is not None:  # else set up with it (_new_solver)
+                solver.settings.max_iter = self._max_iter
 
     def _vectors(self, dx0, x_target, u_target, u_prev) -> None:
         m, nv = self.model, 2 * self.Nc
@@ -470,6 +533,7 @@ class MpcQp:
 
     def solve_full(self, problem: QpProblem) -> np.ndarray | None:
         """``problem`` solved by PIQP on the full QP as it stands (update, solve): z, or None if not solved."""
+        self._piqp_solvers()
         self._solver.update(c=problem.c, h_l=problem.h_l, h_u=problem.h_u, x_l=problem.x_l, x_u=problem.x_u)
         return self._solver.result.x if self._solver.solve() == piqp.PIQP_SOLVED else None
 
@@ -518,6 +582,7 @@ class MpcQp:
         else:  # no guesses: the rows the unconstrained optimum breaks (NaN too)
             rows = np.flatnonzero(~(gap[:nl] >= 0.0))
         stats = PiqpWork(guesses=min(len(tried), GUESSES))
+        self._piqp_solvers()
         p = self._piqp_vectors()
         for _ in range(REDUCED_ROUNDS):
             if rows.size > REDUCED_ROWS:

@@ -105,6 +105,7 @@ class TargetCalculator:
         self._b_per_q = np.zeros((16, model.n_disturbances + 2))
         self._b_per_q[:4, :-2], self._b_per_q[4:8, :-2] = -self._levels_per_d, self._levels_per_d
         self._b_limits = np.concatenate([model.x_min, -model.x_max, model.u_min, -model.u_max, np.zeros(4)])
+        self._b_per_q1 = np.column_stack([self._b_per_q, self._b_limits])  # b = this @ [q; 1]
         # c, h_l, h_u: the slack penalty and the one-sided rows' infinite bounds never change
         self._stage_vectors = (np.full(6, LEVEL_SLACK_PENALTY), np.full(8, -np.inf), np.full(8, np.inf))
         if self._first is None:
@@ -117,19 +118,32 @@ class TargetCalculator:
             held[0, :2] = HG[self._first]
             self._stages = (self._stage(alone), self._stage(other, held))
         self._kkt_maps: dict[bytes, tuple] = {}  # per working set, its KKT point's affine map (_solved_by)
+        self._rhs_top: np.ndarray | None = None  # _kkt_rhs_top's, made on first use
         if self._first is None:
             self._solve_flow_bound_sets()
         self.reset()
 
     def _solve_flow_bound_sets(self) -> None:
         """The clipped targets met are nearly all a flow on its limit with every level inside (all slacks
-        0): those 9 active sets are solved now, at the design, not in the first cycle that needs one."""
-        for lower_or_upper_0 in ((), (8,), (10,)):
-            for lower_or_upper_1 in ((), (9,), (11,)):
-                working = np.array(lower_or_upper_0 + lower_or_upper_1 + (12, 13, 14, 15))
-                affine = self._kkt_map(working)
-                if affine is not None:
-                    self._kkt_maps[working.tobytes()] = affine
+        0): those 9 active sets are solved now, at the design, not in the first cycle that needs one. The
+        systems of one size are solved by one np.linalg.solve on their stack (LAPACK's dgesv on each, as
+        one at a time: the same bits); a stack with a singular system is solved one at a time."""
+        sets = [np.array(lower_or_upper_0 + lower_or_upper_1 + (12, 13, 14, 15))
+                for lower_or_upper_0 in ((), (8,), (10,)) for lower_or_upper_1 in ((), (9,), (11,))]
+        solved: dict[bytes, tuple] = {}
+        for size in sorted({w.size for w in sets}):
+            group = [w for w in sets if w.size == size]
+            systems = [self._kkt_system(w) for w in group]
+            try:
+                solutions = list(np.linalg.solve(np.stack([K for K, _ in systems]), np.stack([r for _, r in systems])))
+            except np.linalg.LinAlgError:  # rows dependent in one of them: each alone
+                solutions = [self._kkt_solved(*system) for system in systems]
+            for working, solution in zip(group, solutions):
+                if solution is not None:
+                    solved[working.tobytes()] = self._kkt_affine(solution, size)
+        for working in sets:  # in the order of the sets, as solved one at a time
+            if working.tobytes() in solved:
+                self._kkt_maps[working.tobytes()] = solved[working.tobytes()]
 
     def _stage(self, weight: np.ndarray, equality: np.ndarray | None = None):
         """One least-squares problem over [u; s]: its P, the linear term per (H g - r), and an equality row."""
@@ -140,11 +154,19 @@ class TargetCalculator:
         return np.asfortranarray(P), HGW, equality
 
     def reset(self) -> None:
-        """New PIQP solvers for the constrained target, set up with neutral vectors; no active set known."""
+        """New PIQP solvers for the constrained target, set up with neutral vectors when first needed
+        (_stage_solvers); no active set known."""
         self._working: list[np.ndarray | None] = [None] * len(self._stages)  # per stage, the last one
         # the kept KKT maps stay: a map is the same whenever it is solved, so the target's bits do not
         # depend on which were kept
-        self._solvers = []
+        self._solvers: list = []
+
+    def _stage_solvers(self) -> list:
+        """PIQP's solver of each stage, set up with neutral vectors the first time a cycle needs one after
+        reset() (without a priority, rarely: the exact target's active sets come first): the same set-up as
+        reset() made before, so the same bits. Call it before the cycle's _vectors (they share buffers)."""
+        if self._solvers:
+            return self._solvers
         x_l, x_u = self._bounds
         zero_d = np.zeros(self.model.n_disturbances)
         for P, HGW, equality in self._stages:
@@ -155,6 +177,7 @@ class TargetCalculator:
             solver.setup(P, c, None if equality is None else np.asfortranarray(equality), b,
                          self._Gm, h_l, h_u, x_l, x_u)
             self._solvers.append(solver)
+        return self._solvers
 
     def continue_from(self, other: "TargetCalculator") -> None:
         """Start from ``other``'s last active sets (the calculator of the model in use before a
@@ -254,7 +277,7 @@ class TargetCalculator:
         that it solves when called every cycle (its answer depends on what it solved before:
         MpcQp.reset). So with a priority every stage stays PIQP's."""
         m, u = self.model, None
-        for (_, HGW, equality), solver in zip(self._stages, self._solvers):
+        for (_, HGW, equality), solver in zip(self._stages, self._stage_solvers()):
             c, h_l, h_u = self._vectors(d_hat, r, HGW)
             if equality is None:
                 solver.update(c=c, h_l=h_l, h_u=h_u)
@@ -277,8 +300,8 @@ class TargetCalculator:
         """The one stage by PIQP, then its active set solved exactly; PIQP's own point when that one is
         not optimal; None when PIQP fails."""
         P, HGW, _ = self._stages[0]
+        solver = self._stage_solvers()[0]
         c, h_l, h_u = self._vectors(d_hat, r, HGW)
-        solver = self._solvers[0]
         solver.update(c=c, h_l=h_l, h_u=h_u)
         if solver.solve() != piqp.PIQP_SOLVED:
             return None
@@ -329,25 +352,43 @@ class TargetCalculator:
     def _kkt_map(self, working: np.ndarray):
         """(per_q1, k): [z; lam; A z - b] = per_q1 @ [q; 1] for the working set's KKT point; None when its
         rows are dependent (not a usable active set)."""
-        P, HGW, _ = self._stages[0]
+        solution = self._kkt_solved(*self._kkt_system(working))
+        return None if solution is None else self._kkt_affine(solution, working.size)
+
+    @staticmethod
+    def _kkt_solved(K: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+        try:
+            return np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:  # rows dependent
+            return None
+
+    def _kkt_affine(self, solution: np.ndarray, k: int) -> tuple:
+        """(per_q1, k) of a working set of k rows from its KKT system's solution per unit of [q; 1]."""
+        return np.vstack([solution, self._A @ solution[:6] - self._b_per_q1]), k
+
+    def _kkt_system(self, working: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The KKT matrix of ``working`` held as equalities and its right-hand side per unit of [q; 1]."""
+        P = self._stages[0][0]
         k = working.size
         A_w = self._A[working]
         K = np.zeros((6 + k, 6 + k))
         K[:6, :6], K[:6, 6:], K[6:, :6] = P, -A_w.T, A_w
-        # rhs = [-c; b_W] per unit of [q; 1]: c = [2 HGW (H g - r); rho] with g = levels_per_d d,
-        # b = b_per_q q + b_limits
-        n_q = self._b_per_q.shape[1]
-        rhs = np.zeros((6 + k, n_q + 1))
-        rhs[:2, :-3] = -2 * HGW @ self.model.H @ self._levels_per_d
-        rhs[:2, -3:-1] = 2 * HGW
-        rhs[2:6, -1] = -self._stage_vectors[0][2:]
+        rhs = np.empty((6 + k, self._b_per_q.shape[1] + 1))
+        rhs[:6] = self._kkt_rhs_top()
         rhs[6:, :-1], rhs[6:, -1] = self._b_per_q[working], self._b_limits[working]
-        try:
-            solution = np.linalg.solve(K, rhs)
-        except np.linalg.LinAlgError:  # rows dependent
-            return None
-        b = np.column_stack([self._b_per_q, self._b_limits])
-        return np.vstack([solution, self._A @ solution[:6] - b]), k
+        return K, rhs
+
+    def _kkt_rhs_top(self) -> np.ndarray:
+        """The KKT right-hand side's first 6 rows per unit of [q; 1], the same for every working set: -c, with
+        c = [2 HGW (H g - r); rho] and g = levels_per_d d (the rows below are b_W = b_per_q q + b_limits)."""
+        if self._rhs_top is None:
+            _, HGW, _ = self._stages[0]
+            top = np.zeros((6, self._b_per_q.shape[1] + 1))
+            top[:2, :-3] = -2 * HGW @ self.model.H @ self._levels_per_d
+            top[:2, -3:-1] = 2 * HGW
+            top[2:6, -1] = -self._stage_vectors[0][2:]
+            self._rhs_top = top
+        return self._rhs_top
 
 
 def _active_rows(result) -> np.ndarray:
