@@ -8,7 +8,8 @@ taken from git (``git archive``), so this runs from a source checkout.
 
 What each round measures, on the paper's Table II scenario:
 - the controller step (observer + target + QP) in a closed loop on eq. (1);
-- the dry-run speed with recording off;
+- the dry-run speed with recording off, the controller's design included (each run designs it as a fresh
+  process does: the Riccati solutions a tree keeps per process are dropped before each run);
 - the recorder's cost per cycle: the same dry run with a log, minus without;
 - the Python function calls each of these makes (cProfile): on a loaded machine
   the times scatter by tens of per cent, the call counts not at all.
@@ -53,6 +54,13 @@ except ImportError:
     from qtsd.physics import integrate
 from qtsd.config import parse_config
 from qtsd.control import OffsetFreeMpc
+try:  # the Riccati solutions a tree keeps per process (qtsd.control.riccati, since 2026-12-21): dropped before
+    # each dry run, so that every run designs its controller as a fresh `qtsd dry-run` process does
+    from qtsd.control.riccati import _kept as _kept_riccati
+    fresh_design = _kept_riccati.clear
+except ImportError:  # a tree that keeps none
+    def fresh_design():
+        pass
 
 config = parse_config({})
 steps, dry_runs = int(sys.argv[1]), int(sys.argv[2])
@@ -76,8 +84,10 @@ for k in range(steps):
 bare, logged = [], []
 with tempfile.TemporaryDirectory() as tmp:
     for i in range(dry_runs):
+        fresh_design()
         s = run_scenario(sc, config, "mpc")
         bare.append(s.wall_s / s.cycles)
+        fresh_design()
         s = run_scenario(sc, config, "mpc", Path(tmp) / f"r{i}.mcap")
         logged.append(s.wall_s / s.cycles)
 # Python calls per unit of work: a figure the machine's load cannot move.
@@ -91,7 +101,9 @@ def calls(fn):
 ctl.reset()
 step_calls = calls(lambda: [ctl.step(np.array(sc.plant.initial_levels_m), (0.0935, 0.0675)) for _ in range(200)]) / 200
 with tempfile.TemporaryDirectory() as tmp:
+    fresh_design()
     bare_calls = calls(lambda: run_scenario(sc, config, "mpc")) / s.cycles
+    fresh_design()
     logged_calls = calls(lambda: run_scenario(sc, config, "mpc", Path(tmp) / "c.mcap")) / s.cycles
 print(json.dumps({"step_s": step_s, "cycle_bare_s": min(bare), "cycle_logged_s": min(logged),
                   "duration_s": sc.duration_s, "cycles": s.cycles, "step_calls": step_calls,
