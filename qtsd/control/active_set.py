@@ -108,6 +108,14 @@ class ActiveSetQp:
         gap_w[working] = 0.0  # held: exactly, whatever the inputs
         return z_free + self._AH_inv.take(working, axis=0).T @ lam, lam, gap_w
 
+    def exact_point(self, working: np.ndarray) -> np.ndarray | None:
+        """z of ``working`` as certify() and point() make it (the same system and sums: the same bits), without
+        certify()'s test, for a set that has passed it already (a kept map's); None when its rows are dependent."""
+        _, lam, info = dposv(self._S.take(working, axis=0).take(working, axis=1), -self._gap.take(working), lower=True)
+        if info != 0:
+            return None
+        return self._z_free + self._AH_inv.take(working, axis=0).T @ lam
+
     def point(self, cert: Certified) -> np.ndarray:
         """z of a certified working set: z_free + H^-1 A_W' lam."""
         if cert.working.size == 0:

@@ -98,7 +98,8 @@ class QpSolution:
     piqp_solves: int = 0  # PIQP calls this cycle (reduced and full)
     guesses: int = 0  # active sets certified or refused before the answer (UNCONSTRAINED: 0)
     dual_steps: int = 0  # steps of the dual active-set method after the guesses (0: not needed)
-    kept_map: bool = False  # ACTIVE_SET by the last active set's map, kept between cycles (MpcQp.prepare)
+    kept_map: bool = False  # ACTIVE_SET by a map kept between cycles (MpcQp.prepare): the last active set's, or
+    shifted_map: bool = False  # (True) that set shifted one cycle on (shifted_rows), its point solved exactly
 
 
 _QP_DEFAULTS = plain_defaults(QpSolution)
@@ -213,6 +214,32 @@ def checked_steps(horizon: int, free_moves: int) -> list[int]:
     return sorted(set(range(Nc)) | set(range(Nc + 1, N, 2)) | {N - 1})
 
 
+def shifted_rows(steps: list, free_moves: int, n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where each row of A z >= b (mpc.py's order) goes when a plan moves one cycle on: (to, also), -1 for none.
+
+    A free move's bounds become the move before's (move 0's were applied: gone); the held last move's stay,
+    and also become the move before's (the new last move and the one before are both the old last). A level
+    row of a step within the free moves becomes the step before's (step 1's: gone); the later checked steps,
+    every second one, keep theirs (the held input's approach is smooth). The slacks' rows stay. A guess
+    only: a map of the set it gives is kept between cycles, and used only when its point passes the test."""
+    n_level = 8 * len(steps)
+    nr, nv, eye4 = n_level // 2, 2 * free_moves, np.arange(4)
+    to, also = np.arange(n_rows), np.full(n_rows, -1)
+    position = {step: i for i, step in enumerate(steps)}
+    for i, step in enumerate(steps):
+        if step <= free_moves:
+            for side in (0, nr):
+                to[side + 4 * i + eye4] = side + 4 * position[step - 1] + eye4 if step - 1 in position else -1
+    moves = np.arange(nv)
+    for side in (n_level, n_level + nv):
+        to[side + moves] = np.where(moves >= 2, side + moves - 2, -1)
+        held = side + nv - 2 + np.arange(2)
+        to[held] = held
+        if free_moves >= 2:
+            also[held] = held - 2
+    return to, also
+
+
 class MpcQp:
     """The condensed QP of one linear model: set up once, its vectors updated each cycle."""
 
@@ -295,6 +322,7 @@ class MpcQp:
         self._active = ActiveSetQp(self.Hq, A, self._H_inv)
         self._n_rows, self._n_level, self._n_vars = A.shape[0], 2 * nr, nu + ns
         self._n_moves_rows = 2 * nr + 2 * nu  # the level and flow rows: what the moves alone must meet
+        self._shift_to, self._shift_also = shifted_rows(self.frame.checked_steps, self.Nc, self._n_rows)
 
     def _buffers(self) -> None:
         """Preallocated vectors with views, filled by broadcasting: numpy's small-array overhead is a
@@ -364,6 +392,7 @@ class MpcQp:
         self._vectors(np.zeros(n), np.zeros(n), np.zeros(m), np.zeros(m))
         self._w[:-1], self._vectors_stale = 0.0, False
         self._kept.clear()  # the maps give the same plan to rounding, but a replay from here must give the same bits
+        self._shift: tuple | None = None  # (the last active set's bytes, its shifted set or None), prepare's
         self._solver: Any = None  # set up when a cycle first needs PIQP (_piqp_solvers): most runs never do
         self._reduced: Any = None
 
@@ -451,10 +480,24 @@ class MpcQp:
     def prepare(self) -> None:
         """Between cycles: the last active set's KKT point as a map of the next cycle's inputs, so a cycle
         whose active set is the last one's (a limit held for many cycles, the first cycle after a
-        re-linearisation) pays one product and one test. KEPT_MAPS kept; reset() drops them."""
+        re-linearisation) pays one product and one test; and the same for that set shifted one cycle on
+        (shifted_rows): in a transient the moves on a limit move one move earlier every cycle, and that set
+        is the next cycle's more often than the last one is. KEPT_MAPS kept; reset() drops them."""
         working = self._last_active
         if working is None or not self.certify_guesses:
             return
+        key = working.tobytes()
+        self._keep_map(working, key)
+        if self._shift is None or self._shift[0] != key:
+            to, also = self._shift_to[working], self._shift_also[working]
+            shifted = np.unique(np.concatenate((to[to >= 0], also[also >= 0])))
+            self._shift = (key, shifted if 0 < shifted.size <= self._n_vars and shifted.tobytes() != key else None)
+        if self._shift[1] is not None:
+            self._keep_map(self._shift[1], key)
+
+    def _keep_map(self, working: np.ndarray, protected: bytes) -> None:
+        """``working``'s KKT point, multipliers and gaps kept as one map of [w; 1] (none when its rows are
+        dependent); when KEPT_MAPS are kept, all but the ``protected`` one go first."""
         key = working.tobytes()
         if key in self._kept:
             return
@@ -463,12 +506,18 @@ class MpcQp:
             return
         z, lam, gap = solved
         if len(self._kept) >= KEPT_MAPS:
+            kept = self._kept.get(protected)
             self._kept.clear()
+            if kept is not None:
+                self._kept[protected] = kept
         self._kept[key] = np.vstack([self.T @ z[:2 * self.Nc], z[2 * self.Nc:], lam, gap])
 
-    def _kept_solution(self, w: np.ndarray) -> QpSolution | None:
-        """The plan by the last active set's kept map (prepare), when its KKT point passes the optimality
-        test (multipliers and every row's gap >= -CERTIFY_TOL, as certify()'s): the QP's solution."""
+    def _kept_solution(self, w: np.ndarray, start: tuple) -> QpSolution | None:
+        """The plan by the last active set's kept map (prepare) when its KKT point passes the optimality test
+        (multipliers and every row's gap >= -CERTIFY_TOL, as certify()'s): the QP's solution. Else, when the
+        last set shifted one cycle on passes it by its map, that set's point solved as certify() solves it
+        (the same bits as the guesses give when they end there, at a fraction of their cost). The last set's
+        refusal is kept as the first guess's certificate. ``start``: ActiveSetQp.start's arguments."""
         self._kept_refusal = None
         working = self._last_active
         if working is None:
@@ -479,15 +528,37 @@ class MpcQp:
         out, nd = kept.dot(w), 2 * self.N  # kept is np.vstack's, C-contiguous: as @ (model.mat_vec)
         if not math.isfinite(_SUM(out)):
             return None
-        if not all_true(out[nd + 8:] >= -CERTIFY_TOL):  # certify()'s refusal of it, for the first guess
+        if all_true(out[nd + 8:] >= -CERTIFY_TOL):
+            return frozen_made(QpSolution, _QP_DEFAULTS, {
+                "status": ACTIVE_SET, "solved": True, "iterations": 0, "solve_time_s": 0.0,
+                "du": out[:nd].reshape(self.N, 2), "slack": out[nd:nd + 8], "guesses": 1, "kept_map": True})
+        found = self._by_shifted_map(w, working, start)
+        if found is None:  # certify()'s refusal of the last set, for the first guess
             lam, gap = out[nd + 8:nd + 8 + working.size], out[nd + 8 + working.size:]
             self._kept_refusal = Certified(lam=lam, working=working, optimal=False,
                                            violated=(gap < -CERTIFY_TOL).nonzero()[0],
                                            released=working[lam < -CERTIFY_TOL], gap=gap)
+        return found
+
+    def _by_shifted_map(self, w: np.ndarray, working: np.ndarray, start: tuple) -> QpSolution | None:
+        """The plan of ``working`` shifted one cycle on (prepare), when its kept map passes the optimality test:
+        its point by ActiveSetQp.exact_point, as certify() and point() make it for the guesses."""
+        shift = self._shift
+        if shift is None or shift[1] is None or shift[0] != working.tobytes():
             return None
-        return frozen_made(QpSolution, _QP_DEFAULTS, {
-            "status": ACTIVE_SET, "solved": True, "iterations": 0, "solve_time_s": 0.0,
-            "du": out[:nd].reshape(self.N, 2), "slack": out[nd:nd + 8], "guesses": 1, "kept_map": True})
+        shifted = shift[1]
+        kept = self._kept.get(shifted.tobytes())
+        if kept is None:
+            return None
+        test = kept[2 * self.N + 8:].dot(w)  # the multipliers and gaps: the test alone
+        if not (math.isfinite(_SUM(test)) and all_true(test >= -CERTIFY_TOL)):
+            return None
+        self._active.start(*start)
+        z = self._active.exact_point(shifted)
+        if z is None:
+            return None
+        self._last_active = shifted
+        return self._solution(ACTIVE_SET, z, guesses=2, kept_map=True, shifted_map=True)
 
     def _plan_moves(self, dx0, x_target, u_target, u_prev) -> QpSolution:
         w = self._w
@@ -506,10 +577,11 @@ class MpcQp:
             return frozen_made(QpSolution, _QP_DEFAULTS, {
                 "status": UNCONSTRAINED, "solved": True, "iterations": 0, "solve_time_s": 0.0,
                 "du": du.reshape(self.N, 2), "slack": np.zeros(8)})
-        kept = self._kept_solution(w) if self.certify_guesses else None
+        start = (np.concatenate([du[:nv], self._slack_free]), None, gap + self._gap_of_free_slacks)
+        kept = self._kept_solution(w, start) if self.certify_guesses else None
         if kept is not None:
             return kept
-        gap = self._active.start(np.concatenate([du[:nv], self._slack_free]), gap=gap + self._gap_of_free_slacks)
+        gap = self._active.start(*start)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
             found, dual_steps = self._guess(self._first_guess(gap), tried, self._kept_refusal), 0
@@ -643,8 +715,8 @@ class MpcQp:
 
 
     def _solution(self, status: str, z: np.ndarray, work: PiqpWork | None = None, guesses: int = 0,
-                  dual_steps: int = 0) -> QpSolution:
+                  dual_steps: int = 0, kept_map: bool = False, shifted_map: bool = False) -> QpSolution:
         nv, w = 2 * self.Nc, work or PiqpWork(guesses=guesses)
         return QpSolution(status=status, solved=True, iterations=w.iterations, solve_time_s=w.time_s,
                           du=(self.T @ z[:nv]).reshape(self.N, 2), slack=z[nv:].copy(), piqp_solves=w.solves,
-                          guesses=w.guesses, dual_steps=dual_steps)
+                          guesses=w.guesses, dual_steps=dual_steps, kept_map=kept_map, shifted_map=shifted_map)

@@ -129,11 +129,13 @@ def _scenarios():
 
 def _count(seen: dict, sol) -> None:
     """The paths seen: each status, "dual" for the ACTIVE_SET answers the dual active-set method found,
-    "kept" for those the last active set's map (kept between cycles) gave."""
+    "kept" for those the last active set's map (kept between cycles) gave, "shifted" for those of that set
+    shifted one cycle on (its map's test, then its point solved as a guess's)."""
     assert sol.status in seen, sol.status
     seen[sol.status] += 1
     seen["dual"] += sol.dual_steps > 0
-    seen["kept"] = seen.get("kept", 0) + sol.kept_map
+    seen["kept"] = seen.get("kept", 0) + (sol.kept_map and not sol.shifted_map)
+    seen["shifted"] = seen.get("shifted", 0) + sol.shifted_map
 
 
 def _check_loops(models, linearisations, cycles):
@@ -150,12 +152,12 @@ def _check_loops(models, linearisations, cycles):
 def test_closed_loop_plans_are_the_full_qps_solution_for_each_disturbance_model():
     # 80 cycles of each scenario from its start: the first setpoint steps, the pumps on their limits
     seen = _check_loops(MODELS, ("fixed",), 80)
-    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["kept"], seen
+    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["kept"] and seen["shifted"], seen
 
 
 def test_closed_loop_plans_are_the_full_qps_solution_with_successive_linearisation():
     seen = _check_loops(("state",), ("target",), 160)
-    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["kept"], seen
+    assert seen[UNCONSTRAINED] and seen[ACTIVE_SET] and seen["kept"] and seen["shifted"], seen
 
 
 @pytest.mark.slow
@@ -186,13 +188,15 @@ def relinearising_loop(config, cycles: int):
 
 
 def _check_relinearising(cycles: int):
-    dual = relinearised = 0
+    dual = relinearised = shifted = 0
     for sol, qp, problem, switched in relinearising_loop(config_for("state", "target"), cycles):
         assert sol.solved and sol.piqp_solves == 0, sol.status
         if sol.status != UNCONSTRAINED:
             assert_exact(qp, sol.du, problem)
         dual += sol.dual_steps > 0
         relinearised += switched
+        shifted += sol.shifted_map
+    assert shifted, "no cycle found its active set by the shifted set's kept map"
     return dual, relinearised
 
 

@@ -35,6 +35,7 @@ class StepTimes:
     guesses: list = field(default_factory=list)
     dual_steps: list = field(default_factory=list)
     kept_maps: list = field(default_factory=list)
+    shifted_maps: list = field(default_factory=list)
 
     def add(self, wall_s: float, cpu_s: float, result, qp) -> None:
         self.wall_s.append(wall_s)
@@ -44,7 +45,8 @@ class StepTimes:
         self.piqp_solves.append(qp.last.piqp_solves)
         self.guesses.append(qp.last.guesses)
         self.dual_steps.append(qp.last.dual_steps)
-        self.kept_maps.append(qp.last.kept_map)
+        self.kept_maps.append(qp.last.kept_map and not qp.last.shifted_map)
+        self.shifted_maps.append(qp.last.shifted_map)
 
 
 def _timed_step(ctl, times: StepTimes, *args):
@@ -111,7 +113,8 @@ def _print_paths(times: StepTimes) -> None:
     dual = [n for n in times.dual_steps if n]
     print(f"  dual active-set method (the guesses went round): {len(dual)} steps need it, "
           f"{sum(dual)} of its steps in all, at most {max(dual, default=0)} in one")
-    print(f"  the last active set's map, kept between cycles, certified: {sum(times.kept_maps)} steps")
+    print(f"  the last active set's map, kept between cycles, certified: {sum(times.kept_maps)} steps; "
+          f"that set shifted one cycle on: {sum(times.shifted_maps)} steps")
 
 
 def _time_osqp(ctl, problems):
