@@ -491,7 +491,9 @@ class MpcQp:
         if self._shift is None or self._shift[0] != key:
             to, also = self._shift_to[working], self._shift_also[working]
             shifted = np.unique(np.concatenate((to[to >= 0], also[also >= 0])))
-            self._shift = (key, shifted if 0 < shifted.size <= self._n_vars and shifted.tobytes() != key else None)
+            # a set of the slacks' rows alone is the unconstrained optimum's, which the cycle tests first
+            useful = 0 < shifted.size <= self._n_vars and shifted[0] < self._n_moves_rows and shifted.tobytes() != key
+            self._shift = (key, shifted if useful else None)
         if self._shift[1] is not None:
             self._keep_map(self._shift[1], key)
 
