@@ -512,7 +512,7 @@ class MpcQp:
             self._kept.clear()
             if kept is not None:
                 self._kept[protected] = kept
-        self._kept[key] = np.vstack([self.T @ z[:2 * self.Nc], z[2 * self.Nc:], lam, gap])
+        self._kept[key] = np.concatenate((self.T @ z[:2 * self.Nc], z[2 * self.Nc:], lam, gap))  # C-contiguous
 
     def _kept_solution(self, w: np.ndarray, start: tuple) -> QpSolution | None:
         """The plan by the last active set's kept map (prepare) when its KKT point passes the optimality test
@@ -527,7 +527,7 @@ class MpcQp:
         kept = self._kept.get(working.tobytes())
         if kept is None:
             return None
-        out, nd = kept.dot(w), 2 * self.N  # kept is np.vstack's, C-contiguous: as @ (model.mat_vec)
+        out, nd = kept.dot(w), 2 * self.N  # kept is np.concatenate's, C-contiguous: as @ (model.mat_vec)
         if not math.isfinite(_SUM(out)):
             return None
         if all_true(out[nd + 8:] >= -CERTIFY_TOL):

@@ -364,7 +364,7 @@ class TargetCalculator:
 
     def _kkt_affine(self, solution: np.ndarray, k: int) -> tuple:
         """(per_q1, k) of a working set of k rows from its KKT system's solution per unit of [q; 1]."""
-        return np.vstack([solution, self._A @ solution[:6] - self._b_per_q1]), k
+        return np.concatenate((solution, self._A @ solution[:6] - self._b_per_q1)), k
 
     def _kkt_system(self, working: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The KKT matrix of ``working`` held as equalities and its right-hand side per unit of [q; 1]."""
