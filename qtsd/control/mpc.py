@@ -514,12 +514,12 @@ class MpcQp:
                 self._kept[protected] = kept
         self._kept[key] = np.concatenate((self.T @ z[:2 * self.Nc], z[2 * self.Nc:], lam, gap))  # C-contiguous
 
-    def _kept_solution(self, w: np.ndarray, start: tuple) -> QpSolution | None:
+    def _kept_solution(self, w: np.ndarray, du: np.ndarray, gap: np.ndarray) -> QpSolution | None:
         """The plan by the last active set's kept map (prepare) when its KKT point passes the optimality test
         (multipliers and every row's gap >= -CERTIFY_TOL, as certify()'s): the QP's solution. Else, when the
         last set shifted one cycle on passes it by its map, that set's point solved as certify() solves it
         (the same bits as the guesses give when they end there, at a fraction of their cost). The last set's
-        refusal is kept as the first guess's certificate. ``start``: ActiveSetQp.start's arguments."""
+        refusal is kept as the first guess's certificate. ``du``, ``gap``: the unconstrained plan and gaps."""
         self._kept_refusal = None
         working = self._last_active
         if working is None:
@@ -534,7 +534,7 @@ class MpcQp:
             return frozen_made(QpSolution, _QP_DEFAULTS, {
                 "status": ACTIVE_SET, "solved": True, "iterations": 0, "solve_time_s": 0.0,
                 "du": out[:nd].reshape(self.N, 2), "slack": out[nd:nd + 8], "guesses": 1, "kept_map": True})
-        found = self._by_shifted_map(w, working, start)
+        found = self._by_shifted_map(w, working, du, gap)
         if found is None:  # certify()'s refusal of the last set, for the first guess
             lam, gap = out[nd + 8:nd + 8 + working.size], out[nd + 8 + working.size:]
             self._kept_refusal = Certified(lam=lam, working=working, optimal=False,
@@ -542,7 +542,7 @@ class MpcQp:
                                            released=working[lam < -CERTIFY_TOL], gap=gap)
         return found
 
-    def _by_shifted_map(self, w: np.ndarray, working: np.ndarray, start: tuple) -> QpSolution | None:
+    def _by_shifted_map(self, w: np.ndarray, working: np.ndarray, du: np.ndarray, gap: np.ndarray) -> QpSolution | None:
         """The plan of ``working`` shifted one cycle on (prepare), when its kept map passes the optimality test:
         its point by ActiveSetQp.exact_point, as certify() and point() make it for the guesses."""
         shift = self._shift
@@ -555,7 +555,7 @@ class MpcQp:
         test = kept[2 * self.N + 8:].dot(w)  # the multipliers and gaps: the test alone
         if not (math.isfinite(_SUM(test)) and all_true(test >= -CERTIFY_TOL)):
             return None
-        self._active.start(*start)
+        self._active.start(np.concatenate([du[:2 * self.Nc], self._slack_free]), gap=gap + self._gap_of_free_slacks)
         z = self._active.exact_point(shifted)
         if z is None:
             return None
@@ -579,11 +579,10 @@ class MpcQp:
             return frozen_made(QpSolution, _QP_DEFAULTS, {
                 "status": UNCONSTRAINED, "solved": True, "iterations": 0, "solve_time_s": 0.0,
                 "du": du.reshape(self.N, 2), "slack": np.zeros(8)})
-        start = (np.concatenate([du[:nv], self._slack_free]), None, gap + self._gap_of_free_slacks)
-        kept = self._kept_solution(w, start) if self.certify_guesses else None
+        kept = self._kept_solution(w, du, gap) if self.certify_guesses else None
         if kept is not None:
             return kept
-        gap = self._active.start(*start)
+        gap = self._active.start(np.concatenate([du[:nv], self._slack_free]), gap=gap + self._gap_of_free_slacks)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
             found, dual_steps = self._guess(self._first_guess(gap), tried, self._kept_refusal), 0
