@@ -27,10 +27,10 @@ STOP_TIMEOUT_S = float(re.search(r"^TimeoutStopSec=(\d+)s$", (ROOT / "systemd" /
 class DaemonProcess:
     def __init__(self, tmp_path: Path, config: str | None = None, scenario: str | None = None, speed: float = 50.0,
                  extra_env: dict | None = None, args: tuple = (), log_dir: Path | None = None, stderr=None,
-                 prefix: tuple = (), fresh: bool = False):
+                 prefix: tuple = ()):
         """``stderr``: where the daemon's journal goes (default: a file, see stderr());
-        ``prefix``: a command line to run it under (e.g. chrt); ``fresh``: a fresh interpreter, not a fork
-        of the warm one (tests/helpers/warm.py)."""
+        ``prefix``: a command line to run it under (e.g. chrt). The daemon is a fork of the warm
+        interpreter (tests/helpers/warm.py)."""
         self.socket = tmp_path / "ctl.sock"
         self.log = tmp_path / "run.mcap"
         log_args = ["--log-dir", str(log_dir)] if log_dir else ["--log", str(self.log)]
@@ -43,8 +43,8 @@ class DaemonProcess:
         env = dict(os.environ, PYTHONPATH=str(ROOT), **(extra_env or {}))
         self.stderr_path = tmp_path / "stderr.log"
         self._stderr = open(self.stderr_path, "wb")
-        self.proc = (subprocess.Popen if fresh else warm.popen)(cmd, env=env, stdout=subprocess.DEVNULL,
-                                     stderr=self._stderr if stderr is None else stderr, cwd=tmp_path)
+        self.proc = warm.popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                               stderr=self._stderr if stderr is None else stderr, cwd=tmp_path)
 
     def wait_ready(self, timeout_s: float = 20.0) -> dict:
         deadline = time.monotonic() + timeout_s

@@ -119,7 +119,8 @@ def test_a_late_start_is_named_as_such_not_as_a_long_cycle(tmp_path):
     assert late["start_error_s"] >= late_s and late["cycle_s"] < PERIOD_WALL_S and late["overrun"] is True
     (alarm,) = _overrun_alarms(log, SLOW_CYCLE)
     # before: "a cycle took 0.001 s, longer than the period"
-    assert f"cycle {SLOW_CYCLE} started 0.0" in alarm and "s late" in alarm and "longer than" not in alarm, alarm
+    # the figure is the record's own (below), not a digit pattern: a loaded machine may wake it 0.1 s late
+    assert f"cycle {SLOW_CYCLE} started " in alarm and "s late" in alarm and "longer than" not in alarm, alarm
     assert float(alarm.split("started ")[1].split(" s late")[0]) == pytest.approx(late["start_error_s"], abs=1e-3)
 
 
