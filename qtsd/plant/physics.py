@@ -276,7 +276,9 @@ def integrate(levels_m, flows_m3s, p: TankParameters, duration_s: float, leak_ar
     dt = duration_s / steps
     if leak_areas_m2[0] or leak_areas_m2[2] or p.walls_removed[0] or p.walls_removed[1]:
         return _integrate_general(levels, flows, p, steps, dt, leak_areas_m2)
-    return _integrate_plain(levels, flows, p, steps, dt, leak_areas_m2[1], leak_areas_m2[3])
+    # The rates at the start are the first step's first stage, to the bit (the same expressions): given, not
+    # computed again (4 of a period's 36 square roots).
+    return _integrate_plain(levels, flows, p, steps, dt, leak_areas_m2[1], leak_areas_m2[3], (r1, r2, r3, r4))
 
 
 def _plain_terms(flows_m3s, p: TankParameters, leak2_m2: float, leak4_m2: float) -> tuple[float, ...]:
@@ -289,12 +291,13 @@ def _plain_terms(flows_m3s, p: TankParameters, leak2_m2: float, leak4_m2: float)
 
 
 def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: float, leak2_m2: float,
-                     leak4_m2: float):
+                     leak4_m2: float, rates_m_s: tuple[float, float, float, float] | None = None):
     """RK4 of the usual plant (walls in, no hole in T1 or T3) with f written out in each stage.
 
     The dry run's plant costs a Python call per stage otherwise (32 a 4 s period), as much as the
     arithmetic. The expressions are level_rates' f term by term, in the same order, so the levels
     are the same floats as _integrate_general's (tests/plant/test_integration_error.py holds that).
+    ``rates_m_s``: f at ``levels_m``, when the caller has it (the first step's first stage); None: computed.
     """
     A1, A2, A3, A4, a1, a3, out2, out4, in1, in2, in3, in4 = _plain_terms(flows_m3s, p, leak2_m2, leak4_m2)
     g2, sqrt = 2.0 * p.gravity_m_s2, math.sqrt
@@ -302,14 +305,16 @@ def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: flo
     half, sixth, top = 0.5 * dt, dt / 6.0, p.tank_height_m
     h1, h2, h3, h4 = levels_m  # floats: integrate converted them
     for _ in range(steps):
-        # stage 1: the rates at (h)
-        d = h1 - h2
-        q12 = a1 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
-        d = h3 - h4
-        q34 = a3 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
-        o2 = out2 * (sqrt(g2 * h2) if h2 >= band else (h2 * slope if h2 > 0 else 0.0))
-        o4 = out4 * (sqrt(g2 * h4) if h4 >= band else (h4 * slope if h4 > 0 else 0.0))
-        a1_, a2_, a3_, a4_ = (in1 - q12) / A1, (in2 + q12 - o2) / A2, (in3 - q34) / A3, (in4 + q34 - o4) / A4
+        if rates_m_s is not None:  # the first step, its stage 1 given
+            (a1_, a2_, a3_, a4_), rates_m_s = rates_m_s, None
+        else:  # stage 1: the rates at (h)
+            d = h1 - h2
+            q12 = a1 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+            d = h3 - h4
+            q34 = a3 * (sqrt(g2 * d) if d >= band else (-sqrt(-g2 * d) if d <= -band else d * slope))
+            o2 = out2 * (sqrt(g2 * h2) if h2 >= band else (h2 * slope if h2 > 0 else 0.0))
+            o4 = out4 * (sqrt(g2 * h4) if h4 >= band else (h4 * slope if h4 > 0 else 0.0))
+            a1_, a2_, a3_, a4_ = (in1 - q12) / A1, (in2 + q12 - o2) / A2, (in3 - q34) / A3, (in4 + q34 - o4) / A4
         x1, x2, x3, x4 = h1 + half * a1_, h2 + half * a2_, h3 + half * a3_, h4 + half * a4_
         # stage 2: the rates at (x)
         d = x1 - x2
@@ -337,10 +342,11 @@ def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: flo
         o2 = out2 * (sqrt(g2 * x2) if x2 >= band else (x2 * slope if x2 > 0 else 0.0))
         o4 = out4 * (sqrt(g2 * x4) if x4 >= band else (x4 * slope if x4 > 0 else 0.0))
         d1, d2, d3, d4 = (in1 - q12) / A1, (in2 + q12 - o2) / A2, (in3 - q34) / A3, (in4 + q34 - o4) / A4
-        h1 = h1 + sixth * (a1_ + 2 * b1 + 2 * c1 + d1)
-        h2 = h2 + sixth * (a2_ + 2 * b2 + 2 * c2 + d2)
-        h3 = h3 + sixth * (a3_ + 2 * b3 + 2 * c3 + d3)
-        h4 = h4 + sixth * (a4_ + 2 * b4 + 2 * c4 + d4)
+        # 2.0, not 2: the same product (2 is exact as a float), without int-by-float's slower path
+        h1 = h1 + sixth * (a1_ + 2.0 * b1 + 2.0 * c1 + d1)
+        h2 = h2 + sixth * (a2_ + 2.0 * b2 + 2.0 * c2 + d2)
+        h3 = h3 + sixth * (a3_ + 2.0 * b3 + 2.0 * c3 + d3)
+        h4 = h4 + sixth * (a4_ + 2.0 * b4 + 2.0 * c4 + d4)
         h1 = 0.0 if h1 < 0.0 else (top if h1 > top else h1)
         h2 = 0.0 if h2 < 0.0 else (top if h2 > top else h2)
         h3 = 0.0 if h3 < 0.0 else (top if h3 > top else h3)

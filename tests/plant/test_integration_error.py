@@ -133,3 +133,24 @@ def test_the_written_out_stages_are_eq_1s_rates_to_the_last_bit(leaks):
             x = [min(max(xi + dt / 6.0 * (ai + 2 * bi + 2 * ci + di), 0.0), TOP_M)
                  for xi, ai, bi, ci, di in zip(x, a, b, c, d)]
         assert list(physics._integrate_plain(h, q, PLANT, 8, dt, leaks[1], leaks[3])) == x
+
+
+@pytest.mark.parametrize("leaks", [(0.0, 0.0, 0.0, 0.0), (0.0, 1e-6, 0.0, 2e-6)])
+def test_a_period_is_rk4_on_eq_1_to_the_last_bit_with_its_first_stage_taken_from_the_step_choice(leaks, monkeypatch):
+    # integrate hands _integrate_plain the rates it chose the step by as the first stage: the levels must be
+    # those of RK4 on level_rates' f from scratch (_integrate_general), at the step integrate chose.
+    chosen = []
+    plain = physics._integrate_plain
+
+    def spy(h, q, p, steps, dt, *rest):
+        chosen.append((steps, dt))
+        return plain(h, q, p, steps, dt, *rest)
+
+    monkeypatch.setattr(physics, "_integrate_plain", spy)
+    rng = np.random.default_rng(6)
+    states = _near_operating_points(rng, 40) + _states(rng, 160, (-1e-3, TOP_M + 1e-3), (0.0, PUMP_MAX_M3S))
+    for h, q in states:
+        got = integrate(h, q, PLANT, PERIOD_S, leaks)
+        steps, dt = chosen.pop()
+        assert got == physics._integrate_general(tuple(h), tuple(q), PLANT, steps, dt, leaks)
+    assert not chosen
