@@ -138,6 +138,10 @@ class SimDriver(Driver):
         self._next_break = 0
         self._n_breaks = len(self._breaks)
         self._last_current_a = [self._transmitter_a(i, h) for i, h in enumerate(self.plant.levels_m)]
+        # No sensor event in the scenario (most runs): a read is the levels -> mA -> ADC chain alone, in one
+        # pass (_read_plain); each channel's span hi - lo once, the same float the chain subtracts each read.
+        self._plain_read = not (self._biases or self._stucks or self._opens)
+        self._span_m = tuple(hi - lo for lo, hi in zip(self._level_lo_m, self._level_hi_m))
 
     # -- Driver interface -------------------------------------------------
 
@@ -156,6 +160,8 @@ class SimDriver(Driver):
                 raise DriverError(
                     f"sim: DAQ read failed (injected daq_error until t={e.at_s + e.duration_s:g} s)"
                 )
+        if self._plain_read:
+            return self._read_plain()
         levels = list(self.plant.levels_m)
         for e in self._biases:
             if e.at_s <= t:
@@ -184,6 +190,35 @@ class SimDriver(Driver):
             code = round((i * r - lo_v) / step_v)
             v.append(lo_v + (0 if code < 0 else (top_code if code > top_code else code)) * step_v)
         return (v[0], v[1], v[2], v[3])
+
+    def _read_plain(self) -> tuple[float, float, float, float]:
+        """read_channels_v's chain when the scenario has no sensor event: the noise, the transmitter (its
+        clamp as comparisons), the shunt and the ADC, written out for the four channels in one pass. The same
+        expressions in the same order (the noise drawn h1 first), so the same volts to the bit; a read
+        otherwise makes two list comprehensions and a loop of appends, a third of its cost."""
+        h1, h2, h3, h4 = self.plant.levels_m
+        std = self._noise_std_m
+        if std > 0.0:
+            if not self._noise:
+                self._noise = self._rng.standard_normal(1024).tolist()[::-1]
+            pop = self._noise.pop
+            h1, h2, h3, h4 = h1 + std * pop(), h2 + std * pop(), h3 + std * pop(), h4 + std * pop()
+        (lo1, lo2, lo3, lo4), (s1, s2, s3, s4) = self._level_lo_m, self._span_m
+        i_min, i_max = TRANSMITTER_MIN_A, TRANSMITTER_MAX_A
+        i1, i2 = 4.0e-3 + 16.0e-3 * (h1 - lo1) / s1, 4.0e-3 + 16.0e-3 * (h2 - lo2) / s2
+        i3, i4 = 4.0e-3 + 16.0e-3 * (h3 - lo3) / s3, 4.0e-3 + 16.0e-3 * (h4 - lo4) / s4
+        i1 = i_min if i1 < i_min else i_max if i1 > i_max else i1
+        i2 = i_min if i2 < i_min else i_max if i2 > i_max else i2
+        i3 = i_min if i3 < i_min else i_max if i3 > i_max else i3
+        i4 = i_min if i4 < i_min else i_max if i4 > i_max else i4
+        self._last_current_a = [i1, i2, i3, i4]
+        r, lo_v, step_v, top = self._sensors.shunt_resistance_ohm, self._adc_lo_v, self._adc_step_v, self._adc_max_code
+        c1, c2 = round((i1 * r - lo_v) / step_v), round((i2 * r - lo_v) / step_v)
+        c3, c4 = round((i3 * r - lo_v) / step_v), round((i4 * r - lo_v) / step_v)
+        return (lo_v + (0 if c1 < 0 else (top if c1 > top else c1)) * step_v,
+                lo_v + (0 if c2 < 0 else (top if c2 > top else c2)) * step_v,
+                lo_v + (0 if c3 < 0 else (top if c3 > top else c3)) * step_v,
+                lo_v + (0 if c4 < 0 else (top if c4 > top else c4)) * step_v)
 
     def write_outputs_v(self, volts: Sequence[float]) -> None:
         if not self._open:

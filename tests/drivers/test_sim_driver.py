@@ -327,3 +327,30 @@ def test_on_a_paced_clock_a_stalled_loop_leaves_the_plant_one_period_on_not_the_
     assert paced["t_s"] == 4.0 and paced["levels_m"] == pytest.approx(one_period_m, abs=1e-12)
     unpaced = after_stall(paced=False)
     assert unpaced["t_s"] == pytest.approx(200.0) and unpaced["levels_m"][0] == pytest.approx(0.20, abs=1e-9)
+
+
+@pytest.mark.parametrize("noise_m", [0.0, 0.0005, 0.05])
+def test_a_read_without_sensor_events_gives_the_volts_of_the_general_chain_to_the_bit(noise_m):
+    # A scenario with no sensor event reads through one pass written out for the four channels; it must
+    # be the general chain (noise, transmitter clamp, shunt, ADC clamp) exactly, the noise stream included.
+    # 0.05 m of noise and a plant filled past the calibration's top reach both clamps of the transmitter
+    # (3.8 and 20.5 mA); a 2.5 V range with a 300 ohm shunt puts the ADC's top code below 20.5 mA.
+    config = Config(sensors={"shunt_resistance_ohm": 300.0}, driver={"kind": "sim", "adc_range_v": [0.0, 5.0]})
+    plant = {**TRUE, "sensor_noise_std_m": noise_m, "initial_levels_m": [0.2, 0.0, 0.19, 0.001]}
+    written, general = make(plant, seed=3, config=config), make(plant, seed=3, config=config)
+    general[0]._plain_read = False
+    assert written[0]._plain_read
+    volts = [(5.0, 0.0), (0.0, 5.0), (2.5, 2.0), (0.0, 0.0)]
+    codes, currents = set(), set()
+    for k in range(1, 400):  # past 256 reads: the noise's second block
+        for driver, now in (written, general):
+            now[0] = 4.0 * k
+            if k % 50 == 0:
+                driver.write_outputs_v(volts[k // 50 % 4])
+        a, b = written[0].read_channels_v(), general[0].read_channels_v()
+        assert repr(a) == repr(b), f"read {k}: {a} against {b}"
+        assert written[0]._last_current_a == general[0]._last_current_a
+        codes |= {round(v / (5.0 / 2**16)) for v in a}
+        currents |= set(written[0]._last_current_a)
+    if noise_m == 0.05:  # the clamps were reached: the transmitter's both ends, the ADC's top code
+        assert {3.8e-3, 20.5e-3} <= currents and 2**16 - 1 in codes
