@@ -158,6 +158,12 @@ def convert_channels(volts: Sequence[float], sensors: SensorsSection) -> Channel
     if len(volts) != 4:
         raise ValueError(f"expected 4 channel voltages, got {len(volts)}")
     r = sensors.shunt_resistance_ohm
+    p1, p2, p3, p4 = sensors.level_polynomial_ma_to_m
+    if not (p1 or p2 or p3 or p4):
+        i1, i2, i3, i4 = float(volts[0]) / r, float(volts[1]) / r, float(volts[2]) / r, float(volts[3]) / r
+        lo, hi = NE43_MEASURE_MIN_A, NE43_MEASURE_MAX_A
+        if lo <= i1 <= hi and lo <= i2 <= hi and lo <= i3 <= hi and lo <= i4 <= hi:  # every channel OK
+            return _every_channel_ok((i1, i2, i3, i4), sensors.level_at_4ma_m, sensors.level_at_20ma_m)
     currents, status, levels = [], [], []
     for v, lo, hi, poly in zip(volts, sensors.level_at_4ma_m, sensors.level_at_20ma_m,
                                sensors.level_polynomial_ma_to_m):
@@ -177,6 +183,25 @@ def convert_channels(volts: Sequence[float], sensors: SensorsSection) -> Channel
                 i = min(max(i, NE43_MEASURE_MIN_A), NE43_MEASURE_MAX_A)
             levels.append(lo + (i - LOOP_ZERO_A) / LOOP_SPAN_A * (hi - lo))
     return ChannelReading(tuple(currents), tuple(status), tuple(levels))
+
+
+_ALL_OK = (OK, OK, OK, OK)
+
+
+def _every_channel_ok(currents_a: tuple[float, float, float, float], lo_m, hi_m) -> ChannelReading:
+    """convert_channels when every current is within the measuring range and every channel has the two-point
+    calibration (most reads): the loop's expression for each level, written out, and the reading made
+    without the frozen dataclass's __init__ (three object.__setattr__ calls): the same fields, the same floats."""
+    i1, i2, i3, i4 = currents_a
+    lo1, lo2, lo3, lo4 = lo_m
+    hi1, hi2, hi3, hi4 = hi_m
+    made = object.__new__(ChannelReading)
+    made.__dict__.update(currents_a=currents_a, status=_ALL_OK,
+                         levels_m=(lo1 + (i1 - LOOP_ZERO_A) / LOOP_SPAN_A * (hi1 - lo1),
+                                   lo2 + (i2 - LOOP_ZERO_A) / LOOP_SPAN_A * (hi2 - lo2),
+                                   lo3 + (i3 - LOOP_ZERO_A) / LOOP_SPAN_A * (hi3 - lo3),
+                                   lo4 + (i4 - LOOP_ZERO_A) / LOOP_SPAN_A * (hi4 - lo4)))
+    return made
 
 
 def combine_samples_v(samples: Sequence[Sequence[float]], method: str) -> tuple[float, ...]:

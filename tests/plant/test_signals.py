@@ -6,12 +6,14 @@ a 0.5 V dead zone, outputs 0-5 V.
 """
 
 import math
+import random
 
 import pytest
 
 from qtsd.config import PumpsSection, SensorsSection
 from qtsd.plant.signals import (
     FAILED,
+    ChannelReading,
     OK,
     OUT_OF_RANGE,
     classify_current,
@@ -114,6 +116,28 @@ def test_the_conversion_of_a_read_is_the_helpers_digit_for_digit(poly):
         assert _same(got.currents_a, currents)
         assert got.status == tuple(classify_current(i) for i in currents)
         assert _same(got.levels_m, levels), (read, got.levels_m, levels)
+
+
+def test_a_read_with_every_channel_in_range_is_the_helpers_digit_for_digit():
+    # convert_channels writes the read with four OK channels out on its own: random currents across the
+    # measuring range, its two ends (3.8 and 20.5 mA, NAMUR NE43) and the step just outside them (the general
+    # path), through a calibration of its own for each channel, must give the helpers' floats, the OK status
+    # and a reading equal to one the dataclass's own constructor makes.
+    rng = random.Random(7)
+    sensors = SENSORS.model_copy(update={"level_at_4ma_m": [0.0, 0.01, -0.002, 0.005],
+                                         "level_at_20ma_m": [0.25, 0.24, 0.3, 0.251]})
+    r = sensors.shunt_resistance_ohm
+    edges = [3.8e-3, 20.5e-3, 3.8e-3 - 1e-12, 20.5e-3 + 1e-12]
+    for _ in range(2000):
+        currents_a = [rng.choice(edges) if rng.random() < 0.1 else rng.uniform(3.8e-3, 20.5e-3) for _ in range(4)]
+        read = [i * r for i in currents_a]
+        got = convert_channels(read, sensors)
+        currents = shunt_currents_a(read, r)
+        status = tuple(classify_current(i) for i in currents)
+        levels = tuple(level_from_current_m(i, lo, hi)
+                       for i, lo, hi in zip(currents, sensors.level_at_4ma_m, sensors.level_at_20ma_m))
+        assert got == ChannelReading(currents, status, levels), (read, got)
+        assert repr(got) == repr(ChannelReading(currents, status, levels))
 
 
 def test_wrong_channel_count_is_refused():
