@@ -292,13 +292,10 @@ def _plain_terms(flows_m3s, p: TankParameters, leak2_m2: float, leak4_m2: float)
 
 def _integrate_plain(levels_m, flows_m3s, p: TankParameters, steps: int, dt: float, leak2_m2: float,
                      leak4_m2: float, rates_m_s: tuple[float, float, float, float] | None = None):
-    """RK4 of the usual plant (walls in, no hole in T1 or T3) with f written out in each stage.
-
-    The dry run's plant costs a Python call per stage otherwise (32 a 4 s period), as much as the
-    arithmetic. The expressions are level_rates' f term by term, in the same order, so the levels
-    are the same floats as _integrate_general's (tests/plant/test_integration_error.py holds that).
-    ``rates_m_s``: f at ``levels_m``, when the caller has it (the first step's first stage); None: computed.
-    """
+    """RK4 of the usual plant (walls in, no hole in T1 or T3) with f written out in each stage (a Python call
+    per stage otherwise, 32 a 4 s period, as much as the arithmetic). The expressions are level_rates' f term
+    by term, in the same order, so the levels are the same floats as _integrate_general's
+    (tests/plant/test_integration_error.py holds that). ``rates_m_s``: f at ``levels_m`` (None: computed)."""
     A1, A2, A3, A4, a1, a3, out2, out4, in1, in2, in3, in4 = _plain_terms(flows_m3s, p, leak2_m2, leak4_m2)
     g2, sqrt = 2.0 * p.gravity_m_s2, math.sqrt
     band, slope = LAMINAR_BAND_M, math.sqrt(2.0 * p.gravity_m_s2 / LAMINAR_BAND_M)
