@@ -21,6 +21,9 @@ from qtsd.safety.plausible import JumpCheck, ReturnCheck, SetAlarm
 from qtsd.safety.stuck import StuckCheck
 
 NAN = math.nan
+# The alarms of every channel's own rules (ChannelScreen.keys): while none is on, a cycle whose four readings
+# are all quiet takes screen_quiet.
+CHANNEL_KEYS = frozenset((*SENSOR_FAILED, *SENSOR_OUT_OF_RANGE, *SENSOR_STUCK, *SENSOR_IMPLAUSIBLE))
 
 
 class ChannelScreen:
@@ -82,3 +85,22 @@ class ChannelScreen:
         if readable:
             stuck_check.history.append(level)
         return (level if usable and not held else NAN), False
+
+
+def screen_quiet(channels, raw_v, levels_m, predicted_m, best_m) -> tuple[float, float, float, float]:
+    """ChannelScreen.screen of the four channels at once in the cycle most cycles are: every reading NE43 OK,
+    finite and changed since the last, no channel on its way back, none of the channels' alarms on
+    (CHANNEL_KEYS) and eq. (1)'s prediction at hand (the caller checks). Each channel's rules then come down
+    to a new run of the stuck check (StuckCheck.changed), the jump check, and the reading kept for the rate
+    before a freeze: the same calls in the same order as screen makes them, channel after channel, so the
+    same state, alarms and events, without the four calls' checks that find nothing to do."""
+    out = []
+    for c, raw, level, expected, best in zip(channels, raw_v, levels_m, predicted_m, best_m):
+        stuck = c.stuck
+        stuck.changed(raw, level)
+        held = c.jump.held(level, expected, best, True)  # learns: the reading changed
+        if held:
+            c._set(c.keys[3], True, f"{CHANNELS[c.i]} jumped to {level:.4f} m, the physics says {expected:.4f} m")
+        stuck.history.append(level)
+        out.append(NAN if held else level)
+    return (out[0], out[1], out[2], out[3])

@@ -11,8 +11,12 @@ import math
 
 from qtsd.plant.physics import TankParameters, level_rates, plain_rates
 from qtsd.plant.signals import ChannelReading, convert_channels
-from qtsd.safety.channel import ChannelScreen
+from qtsd.plant.signals import OK
+from qtsd.safety.channel import CHANNEL_KEYS, ChannelScreen, screen_quiet
 from qtsd.safety.plausible import SetAlarm
+
+
+NOT_ANY, EVERY = (False,) * 4, (True,) * 4  # per channel: none, all
 
 
 class SensorScreen:
@@ -34,8 +38,9 @@ class SensorScreen:
         self._stucks = tuple(c.stuck for c in self.channels)  # each channel's stuck check
         # Per channel, as the last screen left them: its raw reading changed (a run of equal ones starts),
         # and found stuck. Before any screen: no reading yet, so none repeats and none is stuck.
-        self.run_start: tuple[bool, ...] = (True,) * 4
-        self.stuck_now: tuple[bool, ...] = (False,) * 4
+        self.run_start: tuple[bool, ...] = EVERY
+        self.stuck_now: tuple[bool, ...] = NOT_ANY
+        self._active = active  # the register's active alarms (screen_quiet's cycle has none of the channels')
 
     def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s,
                resolution_v: float | None = None) -> tuple[float, ...]:
@@ -70,9 +75,13 @@ class SensorScreen:
                 raw_v[3] == s4.last_raw_v)
         step_m = self.resolution_m(raw_v, reading, resolution_v) if same[0] or same[1] or same[2] or same[3] else None
         b1, b2, b3, b4 = self._backs
-        refs = self.return_levels() if b1.lost or b2.lost or b3.lost or b4.lost else None
-        ctx = (t_s, best, flows, dt, step_m, predicted, refs)
+        lost = b1.lost or b2.lost or b3.lost or b4.lost
         status, levels, currents = reading.status, reading.levels_m, reading.currents_a
+        if not (lost or same[0] or same[1] or same[2] or same[3]) and predicted is not None and self._quiet(reading):
+            self.restarted, self.run_start, self.stuck_now = NOT_ANY, EVERY, NOT_ANY
+            return screen_quiet(self.channels, raw_v, levels, predicted, best)
+        refs = self.return_levels() if lost else None
+        ctx = (t_s, best, flows, dt, step_m, predicted, refs)
         c1, c2, c3, c4 = self.channels
         h1, back1 = c1.screen(t_s, raw_v[0], same[0], status[0], levels[0], currents[0], ctx)
         h2, back2 = c2.screen(t_s, raw_v[1], same[1], status[1], levels[1], currents[1], ctx)
@@ -83,6 +92,15 @@ class SensorScreen:
         self.run_start = (not same[0], not same[1], not same[2], not same[3])
         self.stuck_now = (s1.stuck, s2.stuck, s3.stuck, s4.stuck)
         return (h1, h2, h3, h4)
+
+    def _quiet(self, reading: ChannelReading) -> bool:
+        """Every reading NE43 OK and finite, and none of the channels' alarms on: with every reading changed,
+        no channel on its way back and a prediction, the cycle screen_quiet screens."""
+        s1, s2, s3, s4 = reading.status
+        h1, h2, h3, h4 = reading.levels_m
+        inf = math.inf
+        return (s1 == OK and s2 == OK and s3 == OK and s4 == OK and -inf < h1 < inf and -inf < h2 < inf
+                and -inf < h3 < inf and -inf < h4 < inf and CHANNEL_KEYS.isdisjoint(self._active))
 
     def return_levels(self) -> list[float]:
         """The levels a returning channel's check predicts from: each returning channel's reading before,

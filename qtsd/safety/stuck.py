@@ -50,17 +50,9 @@ class StuckCheck:
         eq. (1) says the tank moved over the unchanged readings (m). ``best_m``: the last good levels of
         every tank (None: none); ``flows_m3s``: the applied flows (None: unknown); ``step_m``: each
         channel's level step of one input step (None when no reading repeated)."""
-        self.last_raw_v = raw_v
         if not same:
-            # The reading changed (most cycles, on a noisy transmitter): a new run of equal readings, over
-            # which nothing has moved yet. The rate the readings showed before it, for a freeze in mid-ramp.
-            self.repeats = 0
-            self.stuck = False
-            hist = self.history
-            self._ramp_m = (level_m - hist[0]) / len(hist) if hist and -math.inf < level_m < math.inf else 0.0
-            self._frozen_ref, self._predicted_cycles = None, 0
-            self._path = None  # starts again at 0.0 when the reading next repeats
-            return 0.0
+            return self.changed(raw_v, level_m)
+        self.last_raw_v = raw_v
         self.repeats += 1
         moved_m = self._moved(level_m, best_m, flows_m3s, dt_s, step_m)
         if not failed and self.repeats + 1 >= self.stuck_cycles:
@@ -68,6 +60,19 @@ class StuckCheck:
             limit_m = STUCK_STEPS * step_m[self.channel]
             self.stuck = self.stuck or moved_m > limit_m or self._predicted_cycles == 0
         return moved_m
+
+    def changed(self, raw_v: float, level_m: float) -> float:
+        """read() of a reading that differs from the last (most cycles, on a noisy transmitter): a new run
+        of equal readings, over which nothing has moved yet (0.0, returned). Kept: the rate the readings
+        showed before it, for a freeze in mid-ramp."""
+        self.last_raw_v = raw_v
+        self.repeats = 0
+        self.stuck = False
+        hist = self.history
+        self._ramp_m = (level_m - hist[0]) / len(hist) if hist and -math.inf < level_m < math.inf else 0.0
+        self._frozen_ref, self._predicted_cycles = None, 0
+        self._path = None  # starts again at 0.0 when the reading next repeats
+        return 0.0
 
     def _moved(self, level: float, best, flows_m3s, dt: float, step_m) -> float:
         """How far eq. (1) says the tank moved over the last ``stuck_cycles`` cycles of an unchanged reading.
