@@ -60,6 +60,9 @@ class Trips:
         self._levels = tuple((TANKS[i], s.high_alarm_m[i], s.high_alarm_m[i] - s.alarm_deadband_m, s.low_alarm_m[i],
                               s.low_alarm_m[i] + s.alarm_deadband_m, s.trip_level_m[i],
                               s.trip_level_m[i] - s.trip_deadband_m) for i in range(4))
+        # Per tank, (low alarm, high alarm): strictly between, with no alarm on and no blind interlock, a level
+        # raises nothing and trips nothing (the configuration holds high_alarm_m <= trip_level_m).
+        self._quiet_m = tuple((lo, hi) for _, hi, _, lo, _, _, _ in self._levels)
 
     def _pumps(self, i: int) -> str:
         return ", ".join(PUMPS[j] for j in self.feeders[i])
@@ -73,6 +76,11 @@ class Trips:
         at its trip level or under a blind interlock: it decides nothing else); ``alarms``: the active
         alarms (the hysteresis needs to know which are on)."""
         tripped, blind, inf = self.tripped, self.blind, math.inf
+        if not alarms and not blind:  # no alarm on: a level between its low and high alarm has nothing to judge
+            (lo1, hi1), (lo2, hi2), (lo3, hi3), (lo4, hi4) = self._quiet_m
+            h1, h2, h3, h4 = levels_m
+            if lo1 < h1 < hi1 and lo2 < h2 < hi2 and lo3 < h3 < hi3 and lo4 < h4 < hi4:  # (most cycles)
+                return
         for i, h in enumerate(levels_m):
             if not -inf < h < inf:  # isfinite, without a call
                 continue

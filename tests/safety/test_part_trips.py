@@ -146,3 +146,36 @@ def test_the_piping_gives_the_feeding_pumps():
     assert feeding_pumps(0.25, 0.25) == ((0,), (0, 1), (1,), (0, 1))
     # gamma_a 0: all of A to T1 (and on to T2); gamma_b 1: all of B to T2: T3 gets nothing, T4 only via T3
     assert feeding_pumps(0.0, 1.0) == ((0,), (0, 1), (), ())
+
+
+def test_a_cycle_with_every_level_between_its_alarms_and_none_on_is_judged_as_tank_by_tank():
+    # judge returns at once when no alarm is on, no interlock stands and every level lies strictly between
+    # its low and high alarm (most cycles); any other cycle goes tank by tank. Random walks over the whole
+    # range, the alarm, clear and trip levels themselves, NaN and blind tanks: the same alarms, events and
+    # trips as a judge that always goes tank by tank.
+    import random
+
+    rng = random.Random(11)
+    marks = [0.015, 0.017, 0.188, 0.19, 0.185, 0.195, NAN, 0.0, 0.2]
+    for run in range(60):
+        (quick, quick_register, quick_events), (full, full_register, full_events) = make(), make()
+        full._quiet_m = ((math.inf, -math.inf),) * 4  # no level is ever between: tank by tank
+        levels = [rng.uniform(0.02, 0.18) for _ in range(4)]
+        for _ in range(200):
+            for i in range(4):
+                r = rng.random()
+                levels[i] = rng.choice(marks) if r < 0.03 else min(max(levels[i] + rng.gauss(0, 0.004), -0.01), 0.21)
+                if levels[i] != levels[i] and rng.random() < 0.7:
+                    levels[i] = rng.uniform(0.02, 0.18)
+            measured = rng.choice([MEASURED, BLIND]) if run % 3 == 0 else MEASURED
+            quick.judge(list(levels), measured, quick_register.active)
+            full.judge(list(levels), measured, full_register.active)
+            assert quick_register.active == full_register.active
+            assert (quick.tripped, quick.blind) == (full.tripped, full.blind)
+            if rng.random() < 0.05 and quick.tripped:  # an operator resets every trip, where it may
+                for trips in (quick, full):
+                    try:
+                        trips.reset(None, levels)
+                    except ValueError:
+                        pass
+        assert quick_events == full_events
