@@ -151,7 +151,20 @@ class BlindLevels:
         for u, low in PAIRS:  # what the tank above passed on last period, by its measured change
             if prev_known[u] is not None and dt > 0:
                 self._from_upper_m3s[low] = inflow[u] - areas[u] * (known[u] - prev_known[u]) / dt
-        self._carry_anchors(0.0, known, known, run_start)
+        if run_start[0] and run_start[1] and run_start[2] and run_start[3]:
+            # Every reading changed too (most cycles, on noisy transmitters): _carry_anchors gives each tank
+            # a new anchor, its run's too, from its level and its partner's, and clears its since_s; written out.
+            m3 = self._inflow_m3
+            inflow_m3 = (m3[0], m3[1], m3[2], m3[3])
+            h1, h2, h3, h4 = known
+            anchors = [new_anchor(Anchor, (h1, inflow_m3, h2, h2)), new_anchor(Anchor, (h2, inflow_m3, h1, h1)),
+                       new_anchor(Anchor, (h3, inflow_m3, h4, h4)), new_anchor(Anchor, (h4, inflow_m3, h3, h3))]
+            self._anchor[:] = anchors
+            self._run_anchor[:] = anchors
+            since_s = self.since_s
+            since_s[0] = since_s[1] = since_s[2] = since_s[3] = None
+        else:
+            self._carry_anchors(0.0, known, known, run_start)
         self._known_m, self.bound_m = known, [None] * 4
 
     def _carry_anchors(self, t_s: float, known: list[Any], level_now: list[float], run_start) -> None:
