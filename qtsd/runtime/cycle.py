@@ -76,6 +76,9 @@ class Reading(NamedTuple):
     ended: float  # perf_counter at the end of the phase: the update's work runs from here
 
 
+new_reading = tuple.__new__  # a Reading from its ten fields in order (qtsd.safety.blind's new_anchor does the same)
+
+
 class Decided(NamedTuple):
     """What the update phase gives the write phase: the safety layer's decision and its grounds."""
 
@@ -155,8 +158,9 @@ class ControlCycle:
         signals = convert_channels(raw, self.config.sensors)
         screened = safety.screen(t_s, raw, signals, previous, self.driver.input_resolution_v)
         safety.track_blind(t_s, screened, self.latch.delivered_at_most_m3s())
-        return Reading(t_s, raw, signals, screened, safety.restarted, previous, None, read_s, stall_from,
-                       time.perf_counter())
+        # Reading(...) as the NamedTuple's own __new__ makes it (every field given), without its Python frame
+        return new_reading(Reading, (t_s, raw, signals, screened, safety.restarted, previous, None, read_s, stall_from,
+                                     time.perf_counter()))
 
     def update(self, reading: Reading, setpoint_m, mode: Mode = Mode.AUTO, manual_flows_m3s=None,
                forced_safe: str | None = None) -> Decided:

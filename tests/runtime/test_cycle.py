@@ -10,7 +10,7 @@ import pytest
 from drivers.sim import SimDriver
 from qtsd.config import Config, DriverSection
 from qtsd.control import build_controller
-from qtsd.runtime.cycle import ControlCycle
+from qtsd.runtime.cycle import ControlCycle, Reading
 from qtsd.scenario import DEFAULT_SCENARIO, parse_scenario
 from qtsd.runtime.clock import VirtualClock
 
@@ -39,6 +39,19 @@ def test_a_cycle_that_stalls_before_its_write_writes_the_safe_state():
     assert driver.plant_state()["flow_m3s"] == [0.0, 0.0]
     record = cycle.run(4.0, (0.0935, 0.0675), stall_s=1.0).record  # the same cycle with time to spare
     assert record["mode"] == "auto" and record["pump_flow_m3s"][0] > 0
+
+
+def test_a_read_gives_a_whole_reading_as_its_constructor_makes_it():
+    # read() makes its Reading by tuple.__new__, past the NamedTuple's __new__: every field must be there, in
+    # order (a field added to Reading and not to read() would leave the reading short).
+    cycle, clock, driver = _cycle()
+    for k in range(3):
+        clock.t_s = 4.0 * k
+        reading = cycle.read(clock.t_s)
+        assert type(reading) is Reading and len(reading) == len(Reading._fields)
+        assert reading == Reading(**reading._asdict()) and reading.t_s == clock.t_s and reading.fault is None
+        assert reading.signals.levels_m and reading.ended >= reading.stall_from
+        cycle.write(cycle.update(reading, (0.0935, 0.0675)))
 
 
 def test_a_daq_that_fails_gets_the_safe_state_and_the_estimate_coasts():
