@@ -94,13 +94,12 @@ def screen_quiet(channels, raw_v, levels_m, predicted_m, best_m) -> tuple[float,
     to a new run of the stuck check (StuckCheck.changed), the jump check, and the reading kept for the rate
     before a freeze: the same calls in the same order as screen makes them, channel after channel, so the
     same state, alarms and events, without the four calls' checks that find nothing to do."""
-    out = []
+    out = list(levels_m)
     for c, raw, level, expected, best in zip(channels, raw_v, levels_m, predicted_m, best_m):
         stuck = c.stuck
         stuck.changed(raw, level)
-        held = c.jump.held(level, expected, best, True)  # learns: the reading changed
-        if held:
+        if c.jump.held(level, expected, best, True):  # learns: the reading changed
+            out[c.i] = NAN
             c._set(c.keys[3], True, f"{CHANNELS[c.i]} jumped to {level:.4f} m, the physics says {expected:.4f} m")
         stuck.history.append(level)
-        out.append(NAN if held else level)
     return (out[0], out[1], out[2], out[3])

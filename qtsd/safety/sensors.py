@@ -67,9 +67,12 @@ class SensorScreen:
             # period, and bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
             top = self.tanks.tank_height_m
             tanks = self.tanks
-            rates = (plain_rates(best[0], best[1], best[2], best[3], q_a, q_b, tanks) if self._walls_in
-                     else level_rates(applied_flows_m3s, tanks)(*best))
-            predicted = [0.0 if (h := b + r * dt) < 0.0 else top if h > top else h for b, r in zip(best, rates)]
+            r1, r2, r3, r4 = (plain_rates(best[0], best[1], best[2], best[3], q_a, q_b, tanks) if self._walls_in
+                              else level_rates(applied_flows_m3s, tanks)(*best))
+            # each b + r dt within [0, top], written out for the four tanks (a comprehension is a call)
+            p1, p2, p3, p4 = best[0] + r1 * dt, best[1] + r2 * dt, best[2] + r3 * dt, best[3] + r4 * dt
+            predicted = [0.0 if p1 < 0.0 else top if p1 > top else p1, 0.0 if p2 < 0.0 else top if p2 > top else p2,
+                         0.0 if p3 < 0.0 else top if p3 > top else p3, 0.0 if p4 < 0.0 else top if p4 > top else p4]
         s1, s2, s3, s4 = self._stucks
         same = (raw_v[0] == s1.last_raw_v, raw_v[1] == s2.last_raw_v, raw_v[2] == s3.last_raw_v,
                 raw_v[3] == s4.last_raw_v)
@@ -100,7 +103,7 @@ class SensorScreen:
         h1, h2, h3, h4 = reading.levels_m
         inf = math.inf
         return (s1 == OK and s2 == OK and s3 == OK and s4 == OK and -inf < h1 < inf and -inf < h2 < inf
-                and -inf < h3 < inf and -inf < h4 < inf and CHANNEL_KEYS.isdisjoint(self._active))
+                and -inf < h3 < inf and -inf < h4 < inf and (not self._active or CHANNEL_KEYS.isdisjoint(self._active)))
 
     def return_levels(self) -> list[float]:
         """The levels a returning channel's check predicts from: each returning channel's reading before,
