@@ -190,6 +190,10 @@ class OffsetFreeMpc:
         # The last step's target levels (successive linearisation): the check between cycles is owed.
         self._owed_target_m: np.ndarray | None = None
         self._relinearised = False  # the model was switched since the last step
+        # between_cycles ran since the last step and nothing it reads changed since, so the step need not run
+        # it again (the QP's prepare of the same active set would find its map kept). False after a step,
+        # another QP (_use), a reset, a log to follow.
+        self._prepared = False
         self._failed_levels_m: np.ndarray | None = None  # where the last re-linearisation failed
         self._note: str | None = None  # a failed re-linearisation, for the next step's record
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
@@ -230,6 +234,7 @@ class OffsetFreeMpc:
 
     def _use(self, model, design, qp, targets) -> None:
         self.model, self.observer_design, self.qp, self.targets = model, design, qp, targets
+        self._prepared = False  # another QP: its prepare is owed
 
     def _parts_at(self, flows_m3s, levels_m):
         """The design at ``flows_m3s`` (the steady state ``levels_m``). An operating point built before
@@ -278,12 +283,14 @@ class OffsetFreeMpc:
         With ``model.linearisation = "target"``: the last step's target against the operating
         point and, beyond the threshold, the design at the new point (2.4-4.0 ms median on the 2-core
         VM at load 4-9, 2026-12-21; a kept point 0.35-0.59 ms: docs/model.md) and the bumpless switch
-        to it. The runner calls it after each cycle; step() and coast() call it first, so it runs once whoever calls it.
+        to it. The runner calls it after each cycle; step() and coast() call it first when it has not run since
+        the last step, so it runs once whoever calls it.
         Last, the QP keeps its last active set's solution as a map of the next cycle's inputs (MpcQp.prepare)."""
         # nothing owed (most cycles): what _owed_work would find, without its two calls
         nothing_owed = self._split is None and self._owed_adoption is None and self._owed_target_m is None
         switched = False if nothing_owed else self._owed_work()
         self.qp.prepare()
+        self._prepared = True
         return switched
 
     def _owed_work(self) -> bool:
@@ -379,6 +386,7 @@ class OffsetFreeMpc:
         self._owed_target_m = None
         self._relinearised = False
         self._failed_levels_m = self._note = None
+        self._prepared = False
         self.observer.z = None
         self.targets.reset()
         self.qp.reset()
@@ -428,7 +436,8 @@ class OffsetFreeMpc:
 
     def coast(self, applied_flows_m3s=None) -> None:
         """No measurement this cycle: carry the estimate one period on the model."""
-        self.between_cycles()
+        if not self._prepared:
+            self.between_cycles()
         self.observer.coast(self._previous_input(applied_flows_m3s))
         if self._split is not None:  # no measurement: the balance breaks, a new window
             self._split_samples += 1
@@ -436,8 +445,8 @@ class OffsetFreeMpc:
 
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
-            u = self.model.u_from_flows(applied_flows_m3s)
-            if all_finite(u):
+            u, finite = self.model.applied_u(applied_flows_m3s)
+            if finite or all_finite(u):
                 return u
         if self._u_last is not None:
             return self._u_last
@@ -458,11 +467,13 @@ class OffsetFreeMpc:
         """``restart``: per tank, True when its channel is trusted again this cycle after a loss (the
         safety layer's RETURN_CHECK_CYCLES): its state restarts from the measurement, while the
         disturbance estimate and the other states are kept (a bumpless return; reset() would lose d)."""
-        self.between_cycles()  # if the runner did not run it after the last cycle
+        if not self._prepared:  # the runner did not run between_cycles after the last step (or anything since)
+            self.between_cycles()
+        self._prepared = False  # this step's target and active set: the next between_cycles has work
         m = self.model
-        y = m.x_from_levels(levels_m)
+        y, finite = m.measured_x(levels_m)
         # every channel holds a number (most cycles: the observer skips the mask); else which do
-        valid = None if all_finite(y) else np.isfinite(y)
+        valid = None if finite else np.isfinite(y)
         setpoint, setpoint_note = self._setpoint(setpoint_m)
         u_prev = self._previous_input(applied_flows_m3s)
         restart_x = None
@@ -649,6 +660,7 @@ class OffsetFreeMpc:
         if self._split is None:
             return
         self._following, self._adopting = True, False
+        self._prepared = False
         if model_gamma is None:
             return
         logged = _logged_model(model_gamma, model_outlets_m2)

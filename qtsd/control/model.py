@@ -47,6 +47,9 @@ class LinearModel:
     # The levels the observer corrects with: all four when n_d = 4, h2 and h4 when n_d = 2 (n_d = p).
     observed: tuple[int, ...] = (0, 1, 2, 3)
     _controlled_levels_m: np.ndarray = field(init=False, repr=False, compare=False)
+    # h0 and q0 as floats, for the step's two conversions (scaled_deviation)
+    _levels_list_m: list = field(init=False, repr=False, compare=False)
+    _flows_list_m3s: list = field(init=False, repr=False, compare=False)
     # B_d d and C_d d of every step, as ``@`` computes them (mat_vec)
     Bd_times: Callable[[Any], np.ndarray] = field(init=False, repr=False, compare=False)
     Cd_times: Callable[[Any], np.ndarray] = field(init=False, repr=False, compare=False)
@@ -56,6 +59,8 @@ class LinearModel:
             object.__setattr__(self, "Cd", np.zeros((4, self.Bd.shape[1])))
         # h2 and h4 of h0, for r_from_setpoint every cycle (a list index costs ~3 us a call)
         object.__setattr__(self, "_controlled_levels_m", self.operating_levels_m[list(CONTROLLED)])
+        object.__setattr__(self, "_levels_list_m", self.operating_levels_m.tolist())
+        object.__setattr__(self, "_flows_list_m3s", self.operating_flows_m3s.tolist())
         object.__setattr__(self, "Bd_times", mat_vec(self.Bd))
         object.__setattr__(self, "Cd_times", mat_vec(self.Cd))
 
@@ -75,6 +80,15 @@ class LinearModel:
         """A scaled deviation (ml/s) as flows (m^3/s)."""
         return self.operating_flows_m3s + np.asarray(u) / FLOW_SCALE
 
+    def measured_x(self, levels_m) -> tuple[np.ndarray, bool]:
+        """x_from_levels of the four measured levels, and whether every entry is finite (False may also
+        mean a sum of them overflowed: the caller then tests each entry)."""
+        return scaled_deviation(levels_m, self._levels_list_m, LEVEL_SCALE, self.x_from_levels)
+
+    def applied_u(self, flows_m3s) -> tuple[np.ndarray, bool]:
+        """u_from_flows of the two applied flows, and whether both are finite (as measured_x)."""
+        return scaled_deviation(flows_m3s, self._flows_list_m3s, FLOW_SCALE, self.u_from_flows)
+
     def r_from_setpoint(self, setpoint_m) -> np.ndarray:
         """The (h2, h4) setpoint (m) as the scaled deviation r of (17) (mm)."""
         return (np.asarray(setpoint_m, dtype=float) - self._controlled_levels_m) * LEVEL_SCALE
@@ -83,6 +97,24 @@ class LinearModel:
     def n_disturbances(self) -> int:
         """n_d, the number of disturbance states."""
         return self.Bd.shape[1]
+
+
+def scaled_deviation(values, origin: list, scale: float, convert: Callable) -> tuple[np.ndarray, bool]:
+    """(values - origin) * scale per entry in floats, and whether the entries' sum is finite (every entry
+    is then finite). The same floats as numpy's ``(np.asarray(values, dtype=float) - origin) * scale``: the
+    same conversion to a double, one IEEE subtraction and one product each, at a third of its cost on four
+    values (numpy's overhead, not the work; tests/control/test_products.py). Anything but a sequence of
+    len(origin) numbers (None for a lost level, a matrix) goes to ``convert``, numpy's way."""
+    if values.__class__ is np.ndarray:
+        values = values.tolist()
+    try:
+        scaled = [(float(v) - o) * scale for v, o in zip(values, origin)]
+    except (TypeError, ValueError):
+        scaled = None
+    if scaled is None or len(scaled) != len(origin) or len(values) != len(origin):
+        array = convert(values)
+        return array, all_finite(array) if array.shape == (len(origin),) else False
+    return np.array(scaled), -math.inf < sum(scaled) < math.inf
 
 
 def mat_vec(matrix: np.ndarray) -> Callable[[Any], np.ndarray]:

@@ -7,6 +7,12 @@
   whose sums round otherwise (numpy 2.4: about nine in ten random products differ in their last bits).
 - ``frozen_made``: a StepResult, QpSolution or Target made without the dataclass's __init__ is the one
   __init__ makes from the same values, and as frozen.
+- ``scaled_deviation`` (LinearModel.measured_x, applied_u): the step's two conversions in floats are
+  numpy's ``(np.asarray(v, dtype=float) - origin) * scale`` to the bit, on tuples, lists and arrays, with
+  NaN, infinities, zeros of both signs, integers, float32 and None (a lost level: numpy's way), and say
+  "finite" only when every entry is.
+- ``between_cycles`` run by the runner after a step and not again by the next step: the records of a
+  controller stepped so are those of one only stepped (as a replay steps), through re-linearisations.
 - ``scipy_dare``: scipy's Riccati solution kept per exact arguments is scipy's, to the bit, a fresh copy
   each time, and another argument (one value, or only its layout) is solved again.
 """
@@ -161,3 +167,55 @@ def test_a_setpoint_passed_again_as_the_same_tuple_steps_as_a_fresh_one():
         if not a.target_clipped:  # (17)'s target is the setpoint in force (a NaN one: the last finite one)
             assert np.allclose(a.target_levels_m[[1, 3]], held, rtol=0, atol=1e-12), f"step {k}: {a.target_levels_m}"
         h = integrate(h, a.flows_m3s, truth, config.controller.period_s)
+
+
+def test_scaled_deviation_is_numpys_conversion_to_the_bit():
+    model = build_controller(parse_config({}), "mpc").model
+    rng = np.random.default_rng(7)
+    for convert, ours, n in ((model.x_from_levels, model.measured_x, 4), (model.u_from_flows, model.applied_u, 2)):
+        cases = []
+        for v in _vectors(n, rng):
+            cases += [tuple(v.tolist()), v.tolist(), v, [np.float64(x) for x in v], v.astype(np.float32)]
+        cases += [(1, 0, 2, -3)[:n], (True, 0.1, 0.1, 0.1)[:n], [None, 0.1, 0.1, 0.1][:n], ("0.1", 0.1, 0.1, 0.1)[:n]]
+        for values in cases:
+            with np.errstate(all="ignore"):
+                expected = convert(values)  # (np.asarray(values, dtype=float) - origin) * scale
+                got, finite = ours(values)
+            assert got.dtype == np.float64 and got.tobytes() == expected.tobytes(), values
+            assert not finite or np.isfinite(expected).all(), values
+            if np.isfinite(expected).all() and np.abs(expected).max() < 1e300:
+                assert finite, values
+        for other in ([0.1] * (n - 1), [0.1] * (n + 1), np.ones((2, n + 1)), np.ones((3, n))):  # numpy's way
+            try:
+                expected = convert(other)
+            except ValueError:
+                with pytest.raises(ValueError):
+                    ours(other)
+            else:
+                assert ours(other)[0].tobytes() == expected.tobytes()
+    # a lost level (None) is numpy's NaN, and not finite
+    got, finite = model.measured_x([None, 0.1, 0.1, 0.1])
+    assert np.isnan(got[0]) and not finite
+
+
+def test_a_step_after_the_runners_between_cycles_is_a_step_that_runs_them_itself():
+    """The runner calls between_cycles after each cycle; the next step then does not run it again. Its flows
+    and records are those of a controller only stepped (a replay's, a bench's), which runs it in each step:
+    through setpoint steps that re-linearise the model, a reset and a failed channel."""
+    from qtsd.plant.physics import integrate
+
+    config = parse_config({"model": {"linearisation": "target"}})
+    runner_like, stepped = build_controller(config, "mpc"), build_controller(config, "mpc")
+    truth = config.model.tanks().with_changes(gamma_a=0.40, gamma_b=0.35)
+    h, switched = (0.06, 0.05, 0.05, 0.04), 0
+    for k in range(160):
+        sp = (0.0935, 0.0675) if k < 50 else (0.13, 0.05) if k < 100 else (0.07, 0.09)
+        if k == 120:
+            runner_like.reset()
+            stepped.reset()
+        levels = [h[0], h[1], float("nan") if 130 <= k < 134 else h[2], h[3]]
+        a, b = runner_like.step(levels, sp), stepped.step(levels, sp)
+        assert repr(a.record()) == repr(b.record()), f"step {k} differs"
+        switched += runner_like.between_cycles()
+        h = integrate(h, a.flows_m3s, truth, config.controller.period_s)
+    assert switched >= 2  # the setpoint steps re-linearised the model between cycles
