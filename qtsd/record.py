@@ -167,10 +167,25 @@ STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)
 DETAIL_FIELDS = tuple(f.name for f in CYCLE_FIELDS if f.detail)
 
 
-# (name, getter) of the controller's fields, made once: step_record runs every cycle
-_STEP_GETTERS = tuple((f.name, f.from_step) for f in STEP_FIELDS if f.from_step is not None)
 
 
-def step_record(result) -> dict:
-    """The controller's part of a cycle record, from its StepResult."""
-    return {name: value_of(result) for name, value_of in _STEP_GETTERS}
+def step_record(r) -> dict:
+    """The controller's part of a cycle record, from its StepResult ``r``: each STEP_FIELDS row's ``from_step``,
+    written out in the rows' order: every cycle makes one, and a dict comprehension over the 27 getters was
+    the cycle's costliest (3.8 against 2.4 us; issue 21). tests/runtime/test_record.py holds this to the rows,
+    key for key and bit for bit, on steps of every kind. A new row from the step: its line here too."""
+    return {
+        "estimate_m": r.estimate_m.tolist(), "disturbance_m": r.disturbance_m.tolist(),
+        "output_disturbance_m": r.output_disturbance_m.tolist(), "target_levels_m": r.target_levels_m.tolist(),
+        "target_flows_m3s": r.target_flows_m3s.tolist(), "target_clipped": bool(r.target_clipped),
+        "target_gave_way": ",".join(r.target_gave_way) or None, "operating_flows_m3s": r.operating_flows_m3s.tolist(),
+        "relinearised": bool(r.relinearised), "qp_status": r.qp_status, "qp_iterations": int(r.qp_iterations),
+        "qp_solve_s": float(r.qp_solve_s), "planned_flows_m3s": r.planned_flows_m3s.tolist(),
+        "controller_flows_m3s": r.flows_m3s.tolist(), "demand_flows_m3s": r.demand_flows_m3s.tolist(),
+        "level_slack_m": r.level_slack_m.tolist(), "fallback": r.fallback,
+        "split_estimate": _known(r.split_estimate), "split_half_width": _known(r.split_half_width),
+        "split_excitation_m": _known(r.split_excitation_m), "adaptation_advice": r.adaptation_advice,
+        "adaptation_changed": r.adaptation_changed, "model_gamma": _known(r.model_gamma),
+        "outlet_estimate_m2": _known(r.outlet_estimate_m2), "outlet_half_width_m2": _known(r.outlet_half_width_m2),
+        "model_outlets_m2": _known(r.model_outlets_m2), "adaptation_frozen": r.adaptation_frozen,
+    }

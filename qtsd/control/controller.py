@@ -83,9 +83,8 @@ class StepResult:
     # the operator froze automatic adoption (qtsd ctl model freeze, or revert with adopt); None: adaptation off
     adaptation_frozen: bool | None = None
 
-    def record(self) -> dict:
-        """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
-        return step_record(self)
+    # This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record), r.record().
+    record = step_record
 
 
 _STEP_DEFAULTS = plain_defaults(StepResult)  # the split's fields: None with adaptation off

@@ -89,3 +89,47 @@ def test_a_plan_that_starts_above_a_level_limit_says_how_far_it_accepts_the_viol
     assert encode("/qtsd/cycle", above)["level_slack_m"]["h1"] == above["level_slack_m"][0]
     lqr = build_controller(config, "lqr").step([0.13, 0.09, 0.05, 0.06], (0.0935, 0.0675)).record()
     assert encode("/qtsd/cycle", lqr)["level_slack_m"] == {}  # no plan: unknown, left out
+
+
+def _steps_of_every_kind():
+    """StepResults of the MPC (unconstrained, on a limit, a NaN setpoint held, a failed channel, a
+    re-linearised model, adaptation on, each disturbance model) and of the LQR."""
+    from qtsd.config import parse_config
+    from qtsd.plant.physics import integrate
+
+    designs = [{}, {"model": {"linearisation": "target"}}, {"model": {"adaptation": "adopt"}},
+               {"observer": {"disturbance_model": "input"}}, {"observer": {"disturbance_model": "output"}}]
+    for data in designs:
+        config = parse_config(data)
+        for kind in ("mpc", "lqr") if not data else ("mpc",):
+            ctl = build_controller(config, kind)
+            h, applied = (0.06, 0.05, 0.05, 0.04), None
+            for k in range(90):
+                sp = (0.0935, 0.0675) if k < 40 else (float("nan"), 0.06) if k < 45 else (0.12, 0.05)
+                levels = list(h)
+                if 60 <= k < 65:
+                    levels[2] = float("nan")  # a lost channel
+                r = ctl.step(levels, sp, applied)
+                yield r
+                applied = r.flows_m3s
+                h = integrate(h, applied, config.model.tanks(), config.controller.period_s)
+        yield build_controller(config).step([config.limits.level_max_m + 0.02, 0.09, 0.05, 0.06], (0.0935, 0.0675))
+
+
+def test_the_step_record_is_every_row_s_getter_in_the_rows_order():
+    """qtsd.record.step_record writes the rows' getters out: the same keys in the same order, the same values
+    (by repr: to the bit, NaN and -0.0 included), on steps of every kind, so a row's getter is what the log gets."""
+    from qtsd.record import step_record
+
+    kinds = set()
+    for r in _steps_of_every_kind():
+        by_rows = {f.name: f.from_step(r) for f in STEP_FIELDS}
+        made = step_record(r)
+        assert list(made) == list(by_rows)
+        assert repr(made) == repr(by_rows)
+        assert repr(r.record()) == repr(by_rows)
+        kinds.add((r.qp_status, r.fallback is not None, r.split_estimate is not None, r.relinearised))
+    # the kinds the steps above were meant to have: a plan, the LQR, a held setpoint, adaptation, a rebuild
+    statuses = {k[0] for k in kinds}
+    assert {"UNCONSTRAINED", "not_used"} <= statuses and len(statuses) >= 3
+    assert any(k[1] for k in kinds) and any(k[2] for k in kinds) and any(k[3] for k in kinds)
