@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
 from drivers import Driver, DriverError
@@ -86,9 +85,9 @@ class Decided(NamedTuple):
     controller_reset: bool  # the estimate diverged: the next step starts it from the measurement
 
 
-@dataclass(frozen=True)
-class CycleOutcome:
-    """What one cycle gives the runner: its record, its events, and whether the driver failed."""
+class CycleOutcome(NamedTuple):
+    """What one cycle gives the runner: its record, its events, and whether the driver failed. (A NamedTuple,
+    as Reading is: made every cycle.)"""
 
     record: dict  # the /qtsd/cycle message
     # (kind, detail) of what happened in this cycle, in order; an alarm's change also carries its
@@ -208,8 +207,9 @@ class ControlCycle:
             mode = Mode.SAFE if held_v == self._safe_v else SAFE_UNCONFIRMED
         if write_fault is not None:
             fault = write_fault if fault is None else f"{fault}; {write_fault}"
+        # the sentence only when the alarm is on: set_alarm reads no detail of an alarm that is off
         safety.set_alarm("outputs_unconfirmed", held_v is None,
-                         f"the pump outputs are unknown since a write failed: {write_fault}")
+                         "" if held_v is not None else f"the pump outputs are unknown since a write failed: {write_fault}")
         record = self._record(decided, mode, fault, started - reading.ended, write_s, applied, held_v,
                               None if timing is None else timing())
         events = [*decided.decision.events, *safety.take_events(), *_adaptation_events(decided.step)]
