@@ -292,6 +292,13 @@ class OffsetFreeMpc:
         self._prepared = True
         return switched
 
+    def _catch_up(self) -> None:
+        """A step's (or a coast's) first: between_cycles if the runner did not run it since the last step or
+        something it reads changed since (a replay, a bench, a caller that only steps); then it is owed again."""
+        if not self._prepared:
+            self.between_cycles()
+        self._prepared = False
+
     def _owed_work(self) -> bool:
         """between_cycles' adaptation and re-linearisation; True when it switched models."""
         if self._split is not None:
@@ -435,8 +442,7 @@ class OffsetFreeMpc:
 
     def coast(self, applied_flows_m3s=None) -> None:
         """No measurement this cycle: carry the estimate one period on the model."""
-        if not self._prepared:
-            self.between_cycles()
+        self._catch_up()
         self.observer.coast(self._previous_input(applied_flows_m3s))
         if self._split is not None:  # no measurement: the balance breaks, a new window
             self._split_samples += 1
@@ -466,9 +472,7 @@ class OffsetFreeMpc:
         """``restart``: per tank, True when its channel is trusted again this cycle after a loss (the
         safety layer's RETURN_CHECK_CYCLES): its state restarts from the measurement, while the
         disturbance estimate and the other states are kept (a bumpless return; reset() would lose d)."""
-        if not self._prepared:  # the runner did not run between_cycles after the last step (or anything since)
-            self.between_cycles()
-        self._prepared = False  # this step's target and active set: the next between_cycles has work
+        self._catch_up()
         m = self.model
         y, finite = m.measured_x(levels_m)
         # every channel holds a number (most cycles: the observer skips the mask); else which do
@@ -486,8 +490,8 @@ class OffsetFreeMpc:
             self._r_of = (setpoint, m, m.r_from_setpoint(setpoint))
         target = self.targets.compute(d_hat, self._r_of[2])
         y_bias = m.Cd_times(d_hat)  # an output disturbance: the levels are C x + C_d d, and so are their limits
-        # (the QP uses its x_target argument only for the level limits)
-        sol = self.qp.solve(x_hat - target.x, target.x + y_bias, target.u, u_prev)
+        target_y = target.x + y_bias  # (the QP uses its x_target argument only for the level limits)
+        sol = self.qp.solve(x_hat - target.x, target_y, target.u, u_prev)
         plan, fallback = self._plan_after(sol, target.u)
         # This cycle's move is the first of the (clipped) moves the log shows.
         moves = _clip(plan[:self.qp.Nc], m.u_min, m.u_max)
@@ -498,16 +502,19 @@ class OffsetFreeMpc:
         # flows_from_u (and the levels as levels_from_x): a third of the small numpy calls of the record
         flows = m.flows_from_u(np.concatenate([moves, demand[None], target.u[None]]))  # np.vstack: 11 Python calls
         planned_flows, nc = flows[:-2], len(moves)
-        levels = m.levels_from_x(np.concatenate([x_hat + y_bias, target.x + y_bias, target.x]).reshape(3, 4))
+        # the levels (as levels_from_x: h0 + x / LEVEL_SCALE) and the disturbances' effects in metres, by one
+        # division: each element's the same as its own conversion's
+        metres = np.concatenate([x_hat + y_bias, target_y, target.x, m.Bd_times(d_hat), y_bias]).reshape(5, 4) / LEVEL_SCALE
+        levels = m.operating_levels_m + metres[:3]
         self._u_last = moves[0]
-        notes = [n for n in (setpoint_note, self._note, fallback) if n]
-        fallback = "; ".join(notes) or None
+        notes = (setpoint_note, self._note, fallback)
+        fallback = ("; ".join([n for n in notes if n]) or None) if any(notes) else None
         relinearised, self._relinearised, self._note = self._relinearised, False, None
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
             self._owed_target_m = levels[2]
         values = {
-            "flows_m3s": planned_flows[0], "estimate_m": levels[0], "disturbance_m": m.Bd_times(d_hat) / LEVEL_SCALE,
-            "output_disturbance_m": y_bias / LEVEL_SCALE, "demand_flows_m3s": flows[nc], "target_levels_m": levels[1],
+            "flows_m3s": planned_flows[0], "estimate_m": levels[0], "disturbance_m": metres[3],
+            "output_disturbance_m": metres[4], "demand_flows_m3s": flows[nc], "target_levels_m": levels[1],
             "target_flows_m3s": flows[nc + 1], "target_clipped": target.clipped, "target_gave_way": target.gave_way,
             "operating_flows_m3s": m.operating_flows_m3s, "relinearised": relinearised, "qp_status": sol.status,
             "qp_iterations": sol.iterations, "qp_solve_s": sol.solve_time_s, "planned_flows_m3s": planned_flows,
