@@ -218,14 +218,19 @@ class _Collector:
 
 
 def run_scenario(scenario: Scenario, config: Config, controller_kind: str | None = None,
-                 log_path=None, observers=(), summary_only: bool = False, make_controller=build_controller) -> RunSummary:
+                 log_path=None, observers=(), summary_only: bool | None = None,
+                 make_controller=build_controller) -> RunSummary:
     """One dry run; ``observers`` are told every cycle too (a campaign counts the alarms raised).
 
     ``summary_only`` (no log): the cycle's record holds only what the summary reads
     (qtsd.runtime.cycle.SUMMARY_FIELDS), and so may the observers read no more; the same summary.
+    None (the default): so when nothing but the summary reads the records (no log, no observer): a
+    dry run without a log does not assemble the whole record (46 fields a cycle) that nobody reads.
     ``make_controller(config, kind)``: the controller, as build_controller makes it (a campaign's worker
     takes an earlier run's design of the same configuration: qtsd.campaign.worker.Designs)."""
     kind = controller_kind or config.controller.kind
+    if summary_only is None:
+        summary_only = log_path is None and not observers
     period = config.controller.period_s
     n_cycles = scenario.dry_run_cycles(period)  # refuses 0 cycles and a run too long to hold
     clock = VirtualClock(period)

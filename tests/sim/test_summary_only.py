@@ -61,3 +61,28 @@ def test_a_logged_run_cannot_be_summary_only(tmp_path):
     scenario = load_scenario(ROOT / "config" / "scenarios" / "sensor-faults.toml")
     with pytest.raises(ValueError, match="whole record"):
         run_scenario(scenario, Config(), log_path=tmp_path / "run.mcap", summary_only=True)
+
+
+def test_a_run_without_a_log_or_an_observer_assembles_the_summarys_fields_only_with_the_same_summary(monkeypatch):
+    """Nothing but the summary reads such a run's records (``qtsd dry-run`` without --log, a bench): its cycles
+    assemble the summary's fields only, and the summary is that of a run that assembles every field."""
+    from qtsd.runtime import cycle
+
+    scenario = load_scenario(ROOT / "config" / "scenarios" / "sensor-faults.toml")
+    whole = run_scenario(scenario, Config(), summary_only=False)
+    made = {"whole": 0, "summary": 0}
+    for name, key in (("_summary_record", "summary"), ("_record", "whole")):
+        real = getattr(cycle.ControlCycle, name)
+
+        def counted(self, *args, real=real, key=key):
+            made[key] += 1
+            return real(self, *args)
+        monkeypatch.setattr(cycle.ControlCycle, name, counted)
+    lean = run_scenario(scenario, Config())
+    assert made["summary"] == lean.cycles and made["whole"] == lean.cycles  # _record hands over to the summary's
+    for field in dataclasses.fields(whole):
+        if field.name != "wall_s":
+            assert _same(getattr(lean, field.name), getattr(whole, field.name)), field.name
+    made.update(whole=0, summary=0)
+    run_scenario(scenario, Config(), observers=(lambda *a: None,))  # an observer may read any field: the whole record
+    assert made["summary"] == 0 and made["whole"] == lean.cycles
