@@ -249,8 +249,10 @@ class ControlCycle:
                   "mode": mode, "alarms": sorted(self.safety.alarms), "trips": decided.decision.trips}
         if step is None:  # as _record has it: nothing measured, the controller coasted, no step fields
             return {**common, "levels_m": NAN4, "qp_status": "not_run"}
-        return {**common, "levels_m": list(r.signals.levels_m),
-                **{name: value_of(step) for name, value_of in _SUMMARY_STEP_GETTERS}}
+        common["levels_m"] = list(r.signals.levels_m)
+        for name, value_of in _SUMMARY_STEP_GETTERS:  # into this dict: no comprehension's dict to merge
+            common[name] = value_of(step)
+        return common
 
     def between_cycles(self) -> None:
         """After the record is written: the controller's work that could wait (a re-linearisation)."""

@@ -198,10 +198,11 @@ class _Collector:
             if on != self._on:
                 self.raised += [(t_s, name) for name in sorted(on - self._on)]
                 self._on = on
-        demand = record.get("demand_flows_m3s")
+        demand, measured = record.get("demand_flows_m3s"), record["levels_m"]
         # Copies of the record's sequences (a record may be reused); the truth at the moment of the measurement.
         self.rows.append((t_s, tuple(record["setpoint_m"]), tuple(truth["levels_m"]),
-                          [_NAN if v is None else v for v in record["levels_m"]], tuple(record["pump_flow_m3s"]),
+                          tuple(measured) if None not in measured else [_NAN if v is None else v for v in measured],
+                          tuple(record["pump_flow_m3s"]),
                           _NO_DEMAND if demand is None else tuple(demand), mode == "auto", mode != Mode.AUTO))
         # a QP that failed (its flows came from a fallback); not a note on a held setpoint or a kept model
         self.failed += record["qp_status"] not in _NOT_FAILED
