@@ -108,13 +108,13 @@ def scaled_deviation(values, origin: list, scale: float, convert: Callable) -> t
     if values.__class__ is np.ndarray:
         values = values.tolist()
     try:
-        scaled = [(float(v) - o) * scale for v, o in zip(values, origin)]
+        if len(values) == len(origin):
+            scaled = [(float(v) - o) * scale for v, o in zip(values, origin)]
+            return np.array(scaled), -math.inf < sum(scaled) < math.inf
     except (TypeError, ValueError):
-        scaled = None
-    if scaled is None or len(scaled) != len(origin) or len(values) != len(origin):
-        array = convert(values)
-        return array, all_finite(array) if array.shape == (len(origin),) else False
-    return np.array(scaled), -math.inf < sum(scaled) < math.inf
+        pass
+    array = convert(values)
+    return array, all_finite(array) if array.shape == (len(origin),) else False
 
 
 def mat_vec(matrix: np.ndarray) -> Callable[[Any], np.ndarray]:
