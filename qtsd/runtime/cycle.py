@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
 from drivers import Driver, DriverError
@@ -89,9 +88,9 @@ class Decided(NamedTuple):
     controller_reset: bool  # the estimate diverged: the next step starts it from the measurement
 
 
-@dataclass(frozen=True)
-class CycleOutcome:
-    """What one cycle gives the runner: its record, its events, and whether the driver failed."""
+class CycleOutcome(NamedTuple):
+    """What one cycle gives the runner: its record, its events, and whether the driver failed. (A NamedTuple,
+    as Reading is: made every cycle.)"""
 
     record: dict  # the /qtsd/cycle message
     # (kind, detail) of what happened in this cycle, in order; an alarm's change also carries its
@@ -212,8 +211,9 @@ class ControlCycle:
             mode = Mode.SAFE if held_v == self._safe_v else SAFE_UNCONFIRMED
         if write_fault is not None:
             fault = write_fault if fault is None else f"{fault}; {write_fault}"
+        # the sentence only when the alarm is on: set_alarm reads no detail of an alarm that is off
         safety.set_alarm("outputs_unconfirmed", held_v is None,
-                         f"the pump outputs are unknown since a write failed: {write_fault}")
+                         "" if held_v is not None else f"the pump outputs are unknown since a write failed: {write_fault}")
         record = self._record(decided, mode, fault, started - reading.ended, write_s, applied, held_v,
                               None if timing is None else timing())
         events = [*decided.decision.events, *safety.take_events(), *_adaptation_events(decided.step)]
@@ -253,8 +253,10 @@ class ControlCycle:
                   "mode": mode, "alarms": sorted(self.safety.alarms), "trips": decided.decision.trips}
         if step is None:  # as _record has it: nothing measured, the controller coasted, no step fields
             return {**common, "levels_m": NAN4, "qp_status": "not_run"}
-        return {**common, "levels_m": list(r.signals.levels_m),
-                **{name: value_of(step) for name, value_of in _SUMMARY_STEP_GETTERS}}
+        common["levels_m"] = list(r.signals.levels_m)
+        for name, value_of in _SUMMARY_STEP_GETTERS:  # into this dict: no comprehension's dict to merge
+            common[name] = value_of(step)
+        return common
 
     def between_cycles(self) -> None:
         """After the record is written: the controller's work that could wait (a re-linearisation)."""
