@@ -83,9 +83,8 @@ class StepResult:
     # the operator froze automatic adoption (qtsd ctl model freeze, or revert with adopt); None: adaptation off
     adaptation_frozen: bool | None = None
 
-    def record(self) -> dict:
-        """This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record)."""
-        return step_record(self)
+    # This step's part of the /qtsd/cycle record (the fields and their names: qtsd.record), r.record().
+    record = step_record
 
 
 _STEP_DEFAULTS = plain_defaults(StepResult)  # the split's fields: None with adaptation off
@@ -191,6 +190,10 @@ class OffsetFreeMpc:
         # The last step's target levels (successive linearisation): the check between cycles is owed.
         self._owed_target_m: np.ndarray | None = None
         self._relinearised = False  # the model was switched since the last step
+        # between_cycles ran since the last step and nothing it reads changed since, so the step need not run
+        # it again (the QP's prepare of the same active set would find its map kept). False after a step,
+        # another QP (_use), a reset, a log to follow.
+        self._prepared = False
         self._failed_levels_m: np.ndarray | None = None  # where the last re-linearisation failed
         self._note: str | None = None  # a failed re-linearisation, for the next step's record
         self._u_last: np.ndarray | None = None  # what this controller last asked for (scaled)
@@ -232,6 +235,7 @@ class OffsetFreeMpc:
 
     def _use(self, model, design, qp, targets) -> None:
         self.model, self.observer_design, self.qp, self.targets = model, design, qp, targets
+        self._prepared = False  # another QP: its prepare is owed
 
     def _parts_at(self, flows_m3s, levels_m):
         """The design at ``flows_m3s`` (the steady state ``levels_m``). An operating point built before
@@ -280,13 +284,22 @@ class OffsetFreeMpc:
         With ``model.linearisation = "target"``: the last step's target against the operating
         point and, beyond the threshold, the design at the new point (2.4-4.0 ms median on the 2-core
         VM at load 4-9, 2026-12-21; a kept point 0.35-0.59 ms: docs/model.md) and the bumpless switch
-        to it. The runner calls it after each cycle; step() and coast() call it first, so it runs once whoever calls it.
+        to it. The runner calls it after each cycle; step() and coast() call it first when it has not run since
+        the last step, so it runs once whoever calls it.
         Last, the QP keeps its last active set's solution as a map of the next cycle's inputs (MpcQp.prepare)."""
         # nothing owed (most cycles): what _owed_work would find, without its two calls
         nothing_owed = self._split is None and self._owed_adoption is None and self._owed_target_m is None
         switched = False if nothing_owed else self._owed_work()
         self.qp.prepare()
+        self._prepared = True
         return switched
+
+    def _catch_up(self) -> None:
+        """A step's (or a coast's) first: between_cycles if the runner did not run it since the last step or
+        something it reads changed since (a replay, a bench, a caller that only steps); then it is owed again."""
+        if not self._prepared:
+            self.between_cycles()
+        self._prepared = False
 
     def _owed_work(self) -> bool:
         """between_cycles' adaptation and re-linearisation; True when it switched models."""
@@ -381,6 +394,7 @@ class OffsetFreeMpc:
         self._owed_target_m = None
         self._relinearised = False
         self._failed_levels_m = self._note = None
+        self._prepared = False
         self.observer.z = None
         self.targets.reset()
         self.qp.reset()
@@ -430,7 +444,7 @@ class OffsetFreeMpc:
 
     def coast(self, applied_flows_m3s=None) -> None:
         """No measurement this cycle: carry the estimate one period on the model."""
-        self.between_cycles()
+        self._catch_up()
         self.observer.coast(self._previous_input(applied_flows_m3s))
         if self._split is not None:  # no measurement: the balance breaks, a new window
             self._split_samples += 1
@@ -438,8 +452,8 @@ class OffsetFreeMpc:
 
     def _previous_input(self, applied_flows_m3s) -> np.ndarray:
         if applied_flows_m3s is not None:
-            u = self.model.u_from_flows(applied_flows_m3s)
-            if all_finite(u):
+            u, finite = self.model.applied_u(applied_flows_m3s)
+            if finite or all_finite(u):
                 return u
         if self._u_last is not None:
             return self._u_last
@@ -460,11 +474,11 @@ class OffsetFreeMpc:
         """``restart``: per tank, True when its channel is trusted again this cycle after a loss (the
         safety layer's RETURN_CHECK_CYCLES): its state restarts from the measurement, while the
         disturbance estimate and the other states are kept (a bumpless return; reset() would lose d)."""
-        self.between_cycles()  # if the runner did not run it after the last cycle
+        self._catch_up()
         m = self.model
-        y = m.x_from_levels(levels_m)
+        y, finite = m.measured_x(levels_m)
         # every channel holds a number (most cycles: the observer skips the mask); else which do
-        valid = None if all_finite(y) else np.isfinite(y)
+        valid = None if finite else np.isfinite(y)
         setpoint, setpoint_note = self._setpoint(setpoint_m)
         u_prev = self._previous_input(applied_flows_m3s)
         restart_x = None
@@ -478,8 +492,8 @@ class OffsetFreeMpc:
             self._r_of = (setpoint, m, m.r_from_setpoint(setpoint))
         target = self.targets.compute(d_hat, self._r_of[2])
         y_bias = m.Cd_times(d_hat)  # an output disturbance: the levels are C x + C_d d, and so are their limits
-        # (the QP uses its x_target argument only for the level limits)
-        sol = self.qp.solve(x_hat - target.x, target.x + y_bias, target.u, u_prev)
+        target_y = target.x + y_bias  # (the QP uses its x_target argument only for the level limits)
+        sol = self.qp.solve(x_hat - target.x, target_y, target.u, u_prev)
         plan, fallback = self._plan_after(sol, target.u)
         # This cycle's move is the first of the (clipped) moves the log shows.
         moves = _clip(plan[:self.qp.Nc], m.u_min, m.u_max)
@@ -490,16 +504,19 @@ class OffsetFreeMpc:
         # flows_from_u (and the levels as levels_from_x): a third of the small numpy calls of the record
         flows = m.flows_from_u(np.concatenate([moves, demand[None], target.u[None]]))  # np.vstack: 11 Python calls
         planned_flows, nc = flows[:-2], len(moves)
-        levels = m.levels_from_x(np.concatenate([x_hat + y_bias, target.x + y_bias, target.x]).reshape(3, 4))
+        # the levels (as levels_from_x: h0 + x / LEVEL_SCALE) and the disturbances' effects in metres, by one
+        # division: each element's the same as its own conversion's
+        metres = np.concatenate([x_hat + y_bias, target_y, target.x, m.Bd_times(d_hat), y_bias]).reshape(5, 4) / LEVEL_SCALE
+        levels = m.operating_levels_m + metres[:3]
         self._u_last = moves[0]
-        notes = [n for n in (setpoint_note, self._note, fallback) if n]
-        fallback = "; ".join(notes) or None
+        notes = (setpoint_note, self._note, fallback)
+        fallback = ("; ".join([n for n in notes if n]) or None) if any(notes) else None
         relinearised, self._relinearised, self._note = self._relinearised, False, None
         if self._successive:  # re-linearised where the plant's levels will be: the state's target (C_d d is on the sensors)
             self._owed_target_m = levels[2]
         values = {
-            "flows_m3s": planned_flows[0], "estimate_m": levels[0], "disturbance_m": m.Bd_times(d_hat) / LEVEL_SCALE,
-            "output_disturbance_m": y_bias / LEVEL_SCALE, "demand_flows_m3s": flows[nc], "target_levels_m": levels[1],
+            "flows_m3s": planned_flows[0], "estimate_m": levels[0], "disturbance_m": metres[3],
+            "output_disturbance_m": metres[4], "demand_flows_m3s": flows[nc], "target_levels_m": levels[1],
             "target_flows_m3s": flows[nc + 1], "target_clipped": target.clipped, "target_gave_way": target.gave_way,
             "operating_flows_m3s": m.operating_flows_m3s, "relinearised": relinearised, "qp_status": sol.status,
             "qp_iterations": sol.iterations, "qp_solve_s": sol.solve_time_s, "planned_flows_m3s": planned_flows,
@@ -651,6 +668,7 @@ class OffsetFreeMpc:
         if self._split is None:
             return
         self._following, self._adopting = True, False
+        self._prepared = False
         if model_gamma is None:
             return
         logged = _logged_model(model_gamma, model_outlets_m2)

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
 from drivers import Driver, DriverError
@@ -76,6 +75,9 @@ class Reading(NamedTuple):
     ended: float  # perf_counter at the end of the phase: the update's work runs from here
 
 
+new_reading = tuple.__new__  # a Reading from its ten fields in order (qtsd.safety.blind's new_anchor does the same)
+
+
 class Decided(NamedTuple):
     """What the update phase gives the write phase: the safety layer's decision and its grounds."""
 
@@ -86,9 +88,9 @@ class Decided(NamedTuple):
     controller_reset: bool  # the estimate diverged: the next step starts it from the measurement
 
 
-@dataclass(frozen=True)
-class CycleOutcome:
-    """What one cycle gives the runner: its record, its events, and whether the driver failed."""
+class CycleOutcome(NamedTuple):
+    """What one cycle gives the runner: its record, its events, and whether the driver failed. (A NamedTuple,
+    as Reading is: made every cycle.)"""
 
     record: dict  # the /qtsd/cycle message
     # (kind, detail) of what happened in this cycle, in order; an alarm's change also carries its
@@ -155,8 +157,9 @@ class ControlCycle:
         signals = convert_channels(raw, self.config.sensors)
         screened = safety.screen(t_s, raw, signals, previous, self.driver.input_resolution_v)
         safety.track_blind(t_s, screened, self.latch.delivered_at_most_m3s())
-        return Reading(t_s, raw, signals, screened, safety.restarted, previous, None, read_s, stall_from,
-                       time.perf_counter())
+        # Reading(...) as the NamedTuple's own __new__ makes it (every field given), without its Python frame
+        return new_reading(Reading, (t_s, raw, signals, screened, safety.restarted, previous, None, read_s, stall_from,
+                                     time.perf_counter()))
 
     def update(self, reading: Reading, setpoint_m, mode: Mode = Mode.AUTO, manual_flows_m3s=None,
                forced_safe: str | None = None) -> Decided:
@@ -208,8 +211,9 @@ class ControlCycle:
             mode = Mode.SAFE if held_v == self._safe_v else SAFE_UNCONFIRMED
         if write_fault is not None:
             fault = write_fault if fault is None else f"{fault}; {write_fault}"
+        # the sentence only when the alarm is on: set_alarm reads no detail of an alarm that is off
         safety.set_alarm("outputs_unconfirmed", held_v is None,
-                         f"the pump outputs are unknown since a write failed: {write_fault}")
+                         "" if held_v is not None else f"the pump outputs are unknown since a write failed: {write_fault}")
         record = self._record(decided, mode, fault, started - reading.ended, write_s, applied, held_v,
                               None if timing is None else timing())
         events = [*decided.decision.events, *safety.take_events(), *_adaptation_events(decided.step)]
@@ -249,8 +253,10 @@ class ControlCycle:
                   "mode": mode, "alarms": sorted(self.safety.alarms), "trips": decided.decision.trips}
         if step is None:  # as _record has it: nothing measured, the controller coasted, no step fields
             return {**common, "levels_m": NAN4, "qp_status": "not_run"}
-        return {**common, "levels_m": list(r.signals.levels_m),
-                **{name: value_of(step) for name, value_of in _SUMMARY_STEP_GETTERS}}
+        common["levels_m"] = list(r.signals.levels_m)
+        for name, value_of in _SUMMARY_STEP_GETTERS:  # into this dict: no comprehension's dict to merge
+            common[name] = value_of(step)
+        return common
 
     def between_cycles(self) -> None:
         """After the record is written: the controller's work that could wait (a re-linearisation)."""

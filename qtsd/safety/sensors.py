@@ -11,8 +11,12 @@ import math
 
 from qtsd.plant.physics import TankParameters, level_rates, plain_rates
 from qtsd.plant.signals import ChannelReading, convert_channels
-from qtsd.safety.channel import ChannelScreen
+from qtsd.plant.signals import OK
+from qtsd.safety.channel import CHANNEL_KEYS, ChannelScreen, screen_quiet
 from qtsd.safety.plausible import SetAlarm
+
+
+NOT_ANY, EVERY = (False,) * 4, (True,) * 4  # per channel: none, all
 
 
 class SensorScreen:
@@ -34,8 +38,9 @@ class SensorScreen:
         self._stucks = tuple(c.stuck for c in self.channels)  # each channel's stuck check
         # Per channel, as the last screen left them: its raw reading changed (a run of equal ones starts),
         # and found stuck. Before any screen: no reading yet, so none repeats and none is stuck.
-        self.run_start: tuple[bool, ...] = (True,) * 4
-        self.stuck_now: tuple[bool, ...] = (False,) * 4
+        self.run_start: tuple[bool, ...] = EVERY
+        self.stuck_now: tuple[bool, ...] = NOT_ANY
+        self._active = active  # the register's active alarms (screen_quiet's cycle has none of the channels')
 
     def screen(self, t_s: float, raw_v, reading: ChannelReading, applied_flows_m3s,
                resolution_v: float | None = None) -> tuple[float, ...]:
@@ -62,17 +67,24 @@ class SensorScreen:
             # period, and bounded where RK4 with a 4 s step is not (the laminar band between coupled tanks).
             top = self.tanks.tank_height_m
             tanks = self.tanks
-            rates = (plain_rates(best[0], best[1], best[2], best[3], q_a, q_b, tanks) if self._walls_in
-                     else level_rates(applied_flows_m3s, tanks)(*best))
-            predicted = [0.0 if (h := b + r * dt) < 0.0 else top if h > top else h for b, r in zip(best, rates)]
+            r1, r2, r3, r4 = (plain_rates(best[0], best[1], best[2], best[3], q_a, q_b, tanks) if self._walls_in
+                              else level_rates(applied_flows_m3s, tanks)(*best))
+            # each b + r dt within [0, top], written out for the four tanks (a comprehension is a call)
+            p1, p2, p3, p4 = best[0] + r1 * dt, best[1] + r2 * dt, best[2] + r3 * dt, best[3] + r4 * dt
+            predicted = [0.0 if p1 < 0.0 else top if p1 > top else p1, 0.0 if p2 < 0.0 else top if p2 > top else p2,
+                         0.0 if p3 < 0.0 else top if p3 > top else p3, 0.0 if p4 < 0.0 else top if p4 > top else p4]
         s1, s2, s3, s4 = self._stucks
         same = (raw_v[0] == s1.last_raw_v, raw_v[1] == s2.last_raw_v, raw_v[2] == s3.last_raw_v,
                 raw_v[3] == s4.last_raw_v)
         step_m = self.resolution_m(raw_v, reading, resolution_v) if same[0] or same[1] or same[2] or same[3] else None
         b1, b2, b3, b4 = self._backs
-        refs = self.return_levels() if b1.lost or b2.lost or b3.lost or b4.lost else None
-        ctx = (t_s, best, flows, dt, step_m, predicted, refs)
+        lost = b1.lost or b2.lost or b3.lost or b4.lost
         status, levels, currents = reading.status, reading.levels_m, reading.currents_a
+        if not (lost or same[0] or same[1] or same[2] or same[3]) and predicted is not None and self._quiet(reading):
+            self.restarted, self.run_start, self.stuck_now = NOT_ANY, EVERY, NOT_ANY
+            return screen_quiet(self.channels, raw_v, levels, predicted, best)
+        refs = self.return_levels() if lost else None
+        ctx = (t_s, best, flows, dt, step_m, predicted, refs)
         c1, c2, c3, c4 = self.channels
         h1, back1 = c1.screen(t_s, raw_v[0], same[0], status[0], levels[0], currents[0], ctx)
         h2, back2 = c2.screen(t_s, raw_v[1], same[1], status[1], levels[1], currents[1], ctx)
@@ -83,6 +95,15 @@ class SensorScreen:
         self.run_start = (not same[0], not same[1], not same[2], not same[3])
         self.stuck_now = (s1.stuck, s2.stuck, s3.stuck, s4.stuck)
         return (h1, h2, h3, h4)
+
+    def _quiet(self, reading: ChannelReading) -> bool:
+        """Every reading NE43 OK and finite, and none of the channels' alarms on: with every reading changed,
+        no channel on its way back and a prediction, the cycle screen_quiet screens."""
+        s1, s2, s3, s4 = reading.status
+        h1, h2, h3, h4 = reading.levels_m
+        inf = math.inf
+        return (s1 == OK and s2 == OK and s3 == OK and s4 == OK and -inf < h1 < inf and -inf < h2 < inf
+                and -inf < h3 < inf and -inf < h4 < inf and (not self._active or CHANNEL_KEYS.isdisjoint(self._active)))
 
     def return_levels(self) -> list[float]:
         """The levels a returning channel's check predicts from: each returning channel's reading before,
