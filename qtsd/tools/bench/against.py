@@ -81,15 +81,20 @@ for k in range(steps):
     r = ctl.step(y, (sp.h2_m, sp.h4_m))
     step_s.append(time.perf_counter() - started)
     h = integrate(h, r.flows_m3s, truth, period)
+def whole_run(*log):
+    # timed from outside, the same span in both trees: the design, the recorder, the cycles and the
+    # summary (the summary's wall_s began after the design in 0.1.0, before it since issue 11)
+    fresh_design()
+    started = time.perf_counter()
+    s = run_scenario(sc, config, "mpc", *log)
+    return s, (time.perf_counter() - started) / s.cycles
 bare, logged = [], []
 with tempfile.TemporaryDirectory() as tmp:
     for i in range(dry_runs):
-        fresh_design()
-        s = run_scenario(sc, config, "mpc")
-        bare.append(s.wall_s / s.cycles)
-        fresh_design()
-        s = run_scenario(sc, config, "mpc", Path(tmp) / f"r{i}.mcap")
-        logged.append(s.wall_s / s.cycles)
+        s, per_cycle = whole_run()
+        bare.append(per_cycle)
+        s, per_cycle = whole_run(Path(tmp) / f"r{i}.mcap")
+        logged.append(per_cycle)
 # Python calls per unit of work: a figure the machine's load cannot move.
 import cProfile, pstats
 def calls(fn):
