@@ -32,13 +32,13 @@ def test_bench_against_a_revision_prints_both_trees_figures_and_their_ratios(cap
     # HEAD is in every clone; the issue-11 baseline (920870a) is what the note's figures compare with.
     assert main(["bench", "--against", "HEAD", "--rounds", "1", "--cycles", "30"]) in (0, None)
     out = capsys.readouterr().out
-    for figure in ("step median [us]", "step p99 [us]", "dry run [x real time]", "recorder cost [us/cycle]",
+    for figure in ("step median [us]", "step p99 [us]", "dry run [x real time]", "logging cost [us/cycle]",
                    "daemon memory, serving [MB]", "daemon memory, cycle 200 [MB]", "log a day, compacted [MB]"):
         row = re.search(re.escape(figure) + r" +(-?[\d.]+) +(-?[\d.]+) +(-?[\d.]+)$", out, re.M)
         assert row, figure
         old, new, ratio = map(float, row.groups())
         assert abs(ratio - new / old) < 0.01 + 0.01 * abs(ratio)  # the ratio is of the figures printed
-        if "recorder" not in figure:  # a cost is a difference of two timings and may come out below zero
+        if "logging" not in figure:  # a cost is a difference of two timings and may come out below zero
             assert old > 0 and new > 0
 
 

@@ -276,7 +276,7 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
             "step median [us]": np.median(step), "step p99 [us]": np.percentile(step, 99),
             "dry run [x real time]": rs[0]["duration_s"] / (np.median(bare) * 1e-6 * rs[0]["cycles"]),
             "dry-run cycle, no log [us]": np.median(bare),
-            "recorder cost [us/cycle]": np.median(logged - bare),
+            "logging cost [us/cycle]": np.median(logged - bare),
             "calls per controller step": rs[0]["step_calls"],
             "calls per dry-run cycle": rs[0]["cycle_bare_calls"],
             "calls per recorded cycle": rs[0]["cycle_logged_calls"] - rs[0]["cycle_bare_calls"],
@@ -289,4 +289,6 @@ def run_against_bench(rev: str, rounds: int, steps: int) -> None:
         o, n = figures["old"][key], figures["new"][key]
         print(f"{key:30s} {o:12.1f} {n:12.1f} {n / o if o else float('nan'):8.2f}")
     print("(a ratio below 1 is faster, except the dry-run speed, where above 1 is faster; the Python calls\n"
-          " per unit of work, counted by cProfile, do not move with the machine's load as the times do)")
+          " per unit of work, counted by cProfile, do not move with the machine's load as the times do;\n"
+          " the logging cost is a logged dry run's cycle less an unlogged one's: since 2026-12-22 a run without a\n"
+          " log assembles only the summary's fields of a record, so a tree since then pays the whole record there)")
