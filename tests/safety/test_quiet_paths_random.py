@@ -1,0 +1,175 @@
+"""The safety layer's fast paths against its general ones, on random and edge cycles (issue 21, review-29).
+
+Three fast paths decide most cycles of the layer: the sensor screen's quiet cycle
+(qtsd.safety.channel.screen_quiet, taken by SensorScreen.screen), the trips' early return (Trips.judge) and
+the blind bounds' written-out anchors (BlindLevels._all_measured). Each must decide exactly what the general
+path decides. Two layers are fed the same cycles, in the order a cycle calls them (screen, track_blind,
+settle, decide: qtsd.runtime.cycle); one has every fast path forced off by the simplest means (the quiet
+test always False, no level ever between its alarms, every anchor through _carry_anchors). After every
+cycle both must have screened the same levels, decided the same flows, mode and trips, and hold the same
+alarms (with their ISA-18.2 states), events, blind bounds and per-channel state.
+
+The cycles are what the layer's rules are about at their edges (docs/safety.md; NAMUR NE43's 3.6, 3.8, 20.5
+and 21 mA; the configuration's alarm, clear and trip levels): readings exactly at an alarm or trip level,
+at NE43's limits and one step past them, NaN and inf, a reading that repeats (a stuck transmitter while
+the pumps move the tank), a one-cycle spike and a step that stays (the jump check), a channel that fails and
+comes back (the return checks), a late cycle, unknown flows, and an operator who acknowledges alarms and
+resets trips between cycles.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+
+from qtsd.config import Config
+from qtsd.mode import Mode
+from qtsd.plant.physics import level_derivatives, steady_state_levels
+from qtsd.plant.signals import convert_channels
+from qtsd.safety import sensors
+from qtsd.safety.layer import SafetyLayer
+from qtsd.safety.trips import Trips
+
+CONFIG = Config()
+SENSORS = CONFIG.sensors
+R = SENSORS.shunt_resistance_ohm
+LO_M, HI_M = SENSORS.level_at_4ma_m, SENSORS.level_at_20ma_m
+S = CONFIG.safety
+# levels the rules turn on (alarm, clear, trip, release), each exactly and a hair either side
+MARKS_M = sorted({x + d for i in range(4) for x in (S.high_alarm_m[i], S.high_alarm_m[i] - S.alarm_deadband_m,
+                                                  S.low_alarm_m[i], S.low_alarm_m[i] + S.alarm_deadband_m,
+                                                  S.trip_level_m[i], S.trip_level_m[i] - S.trip_deadband_m)
+                  for d in (0.0, 1e-12, -1e-12)})
+# loop currents at NAMUR NE43's limits and one step past them, and a failed wire
+MARKS_A = [3.6e-3, 3.8e-3, 20.5e-3, 21e-3, 3.8e-3 - 1e-9, 20.5e-3 + 1e-9, 3.6e-3 - 1e-9, 21e-3 + 1e-9, 2e-3, 0.0]
+TANKS = CONFIG.model.tanks()
+TABLE_II_M3S = (8.33e-6, 7.5e-6)  # the paper's Table II operating point's pump flows
+ADC_V = 5.0 / 65536  # the raw readings quantised, so that quiet readings repeat as a real ADC's do
+
+
+def _general(layer: SafetyLayer) -> SafetyLayer:
+    """The layer with every fast path off: each cycle through the general path."""
+    layer._sensors._quiet = lambda reading: False
+    layer._trips._quiet_m = ((math.inf, -math.inf),) * 4
+    blind = layer.blind
+
+    def all_measured(known, prev_known, inflow, dt, run_start):  # BlindLevels._all_measured before 3c484a4
+        areas = blind.areas_m2
+        blind._pair_m[0] = blind._pair_m[1] = None
+        for u, low in ((0, 1), (2, 3)):
+            if prev_known[u] is not None and dt > 0:
+                blind._from_upper_m3s[low] = inflow[u] - areas[u] * (known[u] - prev_known[u]) / dt
+        blind._carry_anchors(0.0, known, known, run_start)
+        blind._known_m, blind.bound_m = known, [None] * 4
+
+    blind._all_measured = all_measured
+    return layer
+
+
+def _state(layer: SafetyLayer) -> str:
+    s, b = layer._sensors, layer.blind
+    channels = [(c.stuck.last_raw_v, c.stuck.repeats, c.stuck.stuck, list(c.stuck.history), c.stuck._ramp_m,
+                 c.stuck._frozen_ref, c.stuck._predicted_cycles, None if c.stuck._path is None else list(c.stuck._path),
+                 c.jump.trend_m, c.jump.mismatch, c.jump.jump_ref_m, c.jump._held,
+                 c.back.lost, c.back.ref_m, c.back._checks, c.back._t_s, c.back._step_m, c.back._was_stuck)
+                for c in s.channels]
+    alarms = {k: (a.state, a.detail, a.raised_t_s, a.cleared_t_s) for k, a in layer.register.alarms.items()}
+    return repr((channels, s.best_m, s.best_t_s, s.restarted, s.run_start, s.stuck_now, s.flows_m3s,
+                 dict(layer.register.active), alarms, sorted(layer._trips.tripped), sorted(layer._trips.blind),
+                 b._anchor, b._run_anchor, b.since_s, b.bound_m, b._known_m, b._from_upper_m3s,
+                 layer.last_levels_m, layer.measured_m))
+
+
+def _volts(level_m: float, i: int) -> float:
+    current = 4e-3 + (level_m - LO_M[i]) / (HI_M[i] - LO_M[i]) * 16e-3
+    return round(current * R / ADC_V) * ADC_V
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general_paths(seed, monkeypatch):
+    rng = random.Random(seed)
+    fast, full = SafetyLayer(CONFIG), _general(SafetyLayer(CONFIG))
+    taken = {"quiet": 0, "judged": 0, "at_mark": 0}
+    quiet, judge = sensors.screen_quiet, Trips.judge
+
+    def counted_quiet(*args):
+        taken["quiet"] += 1
+        return quiet(*args)
+
+    def counted_judge(self, levels_m, is_measured, alarms):
+        if self is fast._trips and not alarms and not self.blind:
+            between = all(lo < h < hi for (lo, hi), h in zip(self._quiet_m, levels_m))
+            taken["judged"] += between  # the early return's cycle
+            taken["at_mark"] += not between and all(lo <= h <= hi for (lo, hi), h in zip(self._quiet_m, levels_m))
+        return judge(self, levels_m, is_measured, alarms)
+
+    monkeypatch.setattr(sensors, "screen_quiet", counted_quiet)
+    monkeypatch.setattr(Trips, "judge", counted_judge)
+    levels = list(steady_state_levels(TABLE_II_M3S, TANKS))
+    raw = [_volts(h, i) for i, h in enumerate(levels)]
+    pumped = TABLE_II_M3S
+    frozen = [0] * 4  # cycles a channel's raw reading stays as it is (a stuck transmitter)
+    t = 0.0
+    for k in range(700):
+        calm = (k // 60) % 2 == 0  # stretches of quiet cycles, in turn with stretches of faults
+        dt = 4.0 if rng.random() > 0.01 or calm else rng.choice([6.0, 10.0, 0.0])  # now and then late, or no time
+        t += dt
+        # the tanks follow eq. (1) at the flows the pumps had; the flows are those of Table II's point with a
+        # little movement in a calm stretch, anything in a stretch of faults, and now and then unknown
+        rates = level_derivatives(levels, pumped, TANKS)
+        levels = [min(max(h + r * dt + rng.gauss(0, 1e-4), 0.0), 0.21) for h, r in zip(levels, rates)]
+        pumped = ((pumped[0] + rng.gauss(0, 2e-8), pumped[1] + rng.gauss(0, 2e-8)) if calm else
+                  (rng.uniform(0, 1.385e-5), rng.uniform(0, 1.385e-5)))
+        flows = pumped if calm or rng.random() > 0.02 else rng.choice([None, (math.nan, 5e-6), (math.inf, 0.0)])
+        for i in range(4):
+            r = rng.random() + 0.1 * calm
+            if frozen[i]:
+                frozen[i] -= 1  # raw[i] repeats
+            elif r < 0.01:
+                frozen[i] = rng.randrange(2, 25)
+            elif r < 0.03:
+                raw[i] = rng.choice(MARKS_A) * R  # NE43's limits, past them, a failed wire
+            elif r < 0.04:
+                raw[i] = rng.choice([math.nan, math.inf, -math.inf])
+            elif r < 0.07:
+                levels[i] = rng.choice(MARKS_M)
+                raw[i] = _volts(levels[i], i)
+            elif r < 0.09:
+                raw[i] = _volts(levels[i] + rng.choice([-0.03, 0.03, 0.012]), i)  # a spike, or a step if it stays
+            elif r < 0.12:
+                pass  # the same raw reading as the last cycle's
+            else:
+                raw[i] = _volts(levels[i] + rng.gauss(0, 3e-4), i)  # a noisy transmitter
+        reading = convert_channels(raw, SENSORS)
+        estimate = [h + rng.gauss(0, 0.002) for h in levels]  # the controller's estimate, near the tanks
+        if rng.random() < 0.01 and not calm:
+            estimate[rng.randrange(4)] = math.nan
+        requested = (rng.uniform(0, 1.5e-5), rng.uniform(0, 1.5e-5))
+        # now and then a level judged exactly at (or a hair from) an alarm, clear or trip level, in a quiet cycle
+        # too (a real one that reached it: the screened levels come from quantised volts and rarely hit one)
+        at_mark = (rng.randrange(4), rng.choice(MARKS_M)) if rng.random() < 0.05 else None
+        answers = []
+        for layer in (fast, full):
+            screened = layer.screen(t, list(raw), reading, flows, ADC_V)
+            # what the pumps delivered at most (the latch's: the limit where the flows are unknown)
+            layer.track_blind(t, screened, flows if flows is not None and all(map(math.isfinite, flows))
+                              else (CONFIG.limits.flow_max_m3s,) * 2)
+            reset = layer.settle(t, screened, list(estimate))
+            judged_m = list(layer.last_levels_m)
+            if at_mark is not None:
+                judged_m[at_mark[0]] = at_mark[1]
+            decision = layer.decide(Mode.AUTO, requested, judged_m, False)
+            answers.append(repr((screened, reset, decision, layer.take_events(), layer.trip_names(), _state(layer))))
+        assert answers[0] == answers[1], f"seed {seed}, cycle {k}: the fast paths decided otherwise"
+        if rng.random() < 0.05:  # the operator, between cycles: acknowledge, reset what may be reset
+            for layer in (fast, full):
+                layer.acknowledge(None)
+                try:
+                    layer.reset_trip(None, layer.last_levels_m)
+                except ValueError:
+                    pass
+            assert _state(fast) == _state(full)
+    # both fast paths were taken, and often; and a quiet cycle's level at an alarm's edge went the general way
+    assert taken["quiet"] > 100 and taken["judged"] > 100 and taken["at_mark"] >= 1, taken
