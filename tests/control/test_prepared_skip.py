@@ -54,7 +54,7 @@ def test_a_step_that_skips_between_cycles_gives_what_a_step_that_runs_it_gives()
     truth = config.model.tanks().with_changes(**TRUTH)
     period = config.controller.period_s
     rng = np.random.default_rng(5)
-    h = (0.06, 0.05, 0.05, 0.04)
+    h, pumped = (0.06, 0.05, 0.05, 0.04), None
     switched = adopted = 0
     saw = set()
     records, switches = {}, []
@@ -63,8 +63,8 @@ def test_a_step_that_skips_between_cycles_gives_what_a_step_that_runs_it_gives()
         noisy = [x + rng.normal(0, 5e-4) for x in h]
         if 300 <= k < 303:  # no measurement: the estimate coasts
             for c in (fast, full):
-                c.coast(a.flows_m3s)
-            h = integrate(h, a.flows_m3s, truth, period)
+                c.coast(pumped)
+            h = integrate(h, pumped, truth, period)
             saw.add("coast")
             continue
         if 400 <= k < 404:
@@ -110,7 +110,8 @@ def test_a_step_that_skips_between_cycles_gives_what_a_step_that_runs_it_gives()
             for c in (fast, full):
                 c.follow_log([0.38, 0.33], None)
             saw.add("follow")
-        h = integrate(h, a.flows_m3s, truth, period)
+        pumped = a.flows_m3s
+        h = integrate(h, pumped, truth, period)
     assert switched >= 3 and adopted >= 1, (switched, adopted)  # re-linearisations and an adoption between cycles
     assert {"coast", "reset", "resume", "follow", "freeze", "revert"} <= saw, saw
 
