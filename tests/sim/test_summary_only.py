@@ -86,3 +86,20 @@ def test_a_run_without_a_log_or_an_observer_assembles_the_summarys_fields_only_w
     made.update(whole=0, summary=0)
     run_scenario(scenario, Config(), observers=(lambda *a: None,))  # an observer may read any field: the whole record
     assert made["summary"] == 0 and made["whole"] == lean.cycles
+
+
+@pytest.mark.parametrize("kind, model", [("lqr", {}), ("mpc", {"linearisation": "target"}),
+                                         ("mpc", {"adaptation": "adopt", "adaptation_period_s": 60.0})])
+def test_the_default_summary_is_the_whole_records_for_every_controller_and_model(kind, model):
+    """The default (no log, no observer: summary fields only) gives the summary of a run that assembles every
+    field, for the LQR (no QP, no plan), a re-linearising MPC and one that adopts a split (Table II's mismatch,
+    whose setpoint steps re-linearise and whose plant's split differs from the model's)."""
+    from qtsd.config import parse_config
+
+    scenario = load_scenario(ROOT / "config" / "scenarios" / "paper-table2.toml")
+    config = parse_config({"model": model})
+    whole = run_scenario(scenario, config, kind, summary_only=False)
+    lean = run_scenario(scenario, config, kind)
+    for field in dataclasses.fields(whole):
+        if field.name != "wall_s":
+            assert _same(getattr(lean, field.name), getattr(whole, field.name)), field.name
