@@ -24,7 +24,7 @@ import random
 
 import pytest
 
-from qtsd.config import Config
+from qtsd.config import Config, parse_config
 from qtsd.mode import Mode
 from qtsd.plant.physics import level_derivatives, steady_state_levels
 from qtsd.plant.signals import convert_channels
@@ -32,16 +32,15 @@ from qtsd.safety import sensors
 from qtsd.safety.layer import SafetyLayer
 from qtsd.safety.trips import Trips
 
-CONFIG = Config()
-SENSORS = CONFIG.sensors
-R = SENSORS.shunt_resistance_ohm
-LO_M, HI_M = SENSORS.level_at_4ma_m, SENSORS.level_at_20ma_m
-S = CONFIG.safety
-# levels the rules turn on (alarm, clear, trip, release), each exactly and a hair either side
-MARKS_M = sorted({x + d for i in range(4) for x in (S.high_alarm_m[i], S.high_alarm_m[i] - S.alarm_deadband_m,
-                                                  S.low_alarm_m[i], S.low_alarm_m[i] + S.alarm_deadband_m,
-                                                  S.trip_level_m[i], S.trip_level_m[i] - S.trip_deadband_m)
-                  for d in (0.0, 1e-12, -1e-12)})
+CONFIGS = {
+    "shipped": Config(),
+    # each channel its own calibration, each tank its own alarm and trip levels
+    "per-tank": parse_config({"sensors": {"level_at_4ma_m": [0.0, 0.01, -0.002, 0.005],
+                                          "level_at_20ma_m": [0.25, 0.24, 0.3, 0.251]},
+                              "safety": {"high_alarm_m": [0.18, 0.19, 0.17, 0.185], "low_alarm_m": [0.02, 0.015, 0.03, 0.01],
+                                         "trip_level_m": [0.192, 0.195, 0.191, 0.1905]}}),
+}
+CONFIG = CONFIGS["shipped"]
 # loop currents at NAMUR NE43's limits and one step past them, and a failed wire
 MARKS_A = [3.6e-3, 3.8e-3, 20.5e-3, 21e-3, 3.8e-3 - 1e-9, 20.5e-3 + 1e-9, 3.6e-3 - 1e-9, 21e-3 + 1e-9, 2e-3, 0.0]
 TANKS = CONFIG.model.tanks()
@@ -82,15 +81,28 @@ def _state(layer: SafetyLayer) -> str:
                  layer.last_levels_m, layer.measured_m))
 
 
-def _volts(level_m: float, i: int) -> float:
-    current = 4e-3 + (level_m - LO_M[i]) / (HI_M[i] - LO_M[i]) * 16e-3
-    return round(current * R / ADC_V) * ADC_V
+def _marks_m(config) -> list[list[float]]:
+    """Per tank, the levels its rules turn on (alarm, clear, trip, release), each exactly and a hair either side."""
+    s = config.safety
+    return [sorted({x + d for x in (s.high_alarm_m[i], s.high_alarm_m[i] - s.alarm_deadband_m, s.low_alarm_m[i],
+                                    s.low_alarm_m[i] + s.alarm_deadband_m, s.trip_level_m[i],
+                                    s.trip_level_m[i] - s.trip_deadband_m)
+                    for d in (0.0, 1e-12, -1e-12)}) for i in range(4)]
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general_paths(seed, monkeypatch):
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general_paths(name, seed, monkeypatch):
+    config = CONFIGS[name]
+    sensors_cfg, marks_m = config.sensors, _marks_m(config)
+    r_ohm, lo_m, hi_m = sensors_cfg.shunt_resistance_ohm, sensors_cfg.level_at_4ma_m, sensors_cfg.level_at_20ma_m
+
+    def _volts(level_m: float, i: int) -> float:
+        current = 4e-3 + (level_m - lo_m[i]) / (hi_m[i] - lo_m[i]) * 16e-3
+        return round(current * r_ohm / ADC_V) * ADC_V
+
     rng = random.Random(seed)
-    fast, full = SafetyLayer(CONFIG), _general(SafetyLayer(CONFIG))
+    fast, full = SafetyLayer(config), _general(SafetyLayer(config))
     taken = {"quiet": 0, "judged": 0, "at_mark": 0}
     quiet, judge = sensors.screen_quiet, Trips.judge
 
@@ -130,11 +142,11 @@ def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general
             elif r < 0.01:
                 frozen[i] = rng.randrange(2, 25)
             elif r < 0.03:
-                raw[i] = rng.choice(MARKS_A) * R  # NE43's limits, past them, a failed wire
+                raw[i] = rng.choice(MARKS_A) * r_ohm  # NE43's limits, past them, a failed wire
             elif r < 0.04:
                 raw[i] = rng.choice([math.nan, math.inf, -math.inf])
             elif r < 0.07:
-                levels[i] = rng.choice(MARKS_M)
+                levels[i] = rng.choice(marks_m[i])
                 raw[i] = _volts(levels[i], i)
             elif r < 0.09:
                 raw[i] = _volts(levels[i] + rng.choice([-0.03, 0.03, 0.012]), i)  # a spike, or a step if it stays
@@ -142,20 +154,22 @@ def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general
                 pass  # the same raw reading as the last cycle's
             else:
                 raw[i] = _volts(levels[i] + rng.gauss(0, 3e-4), i)  # a noisy transmitter
-        reading = convert_channels(raw, SENSORS)
+        reading = convert_channels(raw, sensors_cfg)
         estimate = [h + rng.gauss(0, 0.002) for h in levels]  # the controller's estimate, near the tanks
         if rng.random() < 0.01 and not calm:
             estimate[rng.randrange(4)] = math.nan
         requested = (rng.uniform(0, 1.5e-5), rng.uniform(0, 1.5e-5))
         # now and then a level judged exactly at (or a hair from) an alarm, clear or trip level, in a quiet cycle
         # too (a real one that reached it: the screened levels come from quantised volts and rarely hit one)
-        at_mark = (rng.randrange(4), rng.choice(MARKS_M)) if rng.random() < 0.05 else None
+        j = rng.randrange(4)
+        edge_m = (config.safety.high_alarm_m[j], config.safety.low_alarm_m[j])  # the early return's own edges
+        at_mark = (j, rng.choice(edge_m if rng.random() < 0.5 else marks_m[j])) if rng.random() < 0.05 else None
         answers = []
         for layer in (fast, full):
             screened = layer.screen(t, list(raw), reading, flows, ADC_V)
             # what the pumps delivered at most (the latch's: the limit where the flows are unknown)
             layer.track_blind(t, screened, flows if flows is not None and all(map(math.isfinite, flows))
-                              else (CONFIG.limits.flow_max_m3s,) * 2)
+                              else (config.limits.flow_max_m3s,) * 2)
             reset = layer.settle(t, screened, list(estimate))
             judged_m = list(layer.last_levels_m)
             if at_mark is not None:
