@@ -90,7 +90,8 @@ def _marks_m(config) -> list[list[float]]:
                     for d in (0.0, 1e-12, -1e-12)}) for i in range(4)]
 
 
-@pytest.mark.parametrize("seed", range(4))
+# one seed a configuration in the fast lane; three more in the slow lane (a fuzz of thousands of cycles)
+@pytest.mark.parametrize("seed", [0, *(pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2, 3))])
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general_paths(name, seed, monkeypatch):
     config = CONFIGS[name]
