@@ -13,7 +13,7 @@ The cycles are what the layer's rules are about at their edges (docs/safety.md; 
 and 21 mA; the configuration's alarm, clear and trip levels): readings exactly at an alarm or trip level,
 at NE43's limits and one step past them, NaN and inf, a reading that repeats (a stuck transmitter while
 the pumps move the tank), a one-cycle spike and a step that stays (the jump check), a channel that fails and
-comes back (the return checks), a late cycle, unknown flows, and an operator who acknowledges alarms and
+comes back (the return checks), a late cycle, a failed read of the DAQ, unknown flows, and an operator who acknowledges alarms and
 resets trips between cycles.
 """
 
@@ -166,6 +166,14 @@ def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general
         edge_m = (config.safety.high_alarm_m[j], config.safety.low_alarm_m[j])  # the early return's own edges
         at_mark = (j, rng.choice(edge_m if rng.random() < 0.5 else marks_m[j])) if rng.random() < 0.05 else None
         answers = []
+        if not calm and rng.random() < 0.015:  # the DAQ's read failed (qtsd.runtime.cycle.read's failure path)
+            for layer in (fast, full):
+                layer.forget_levels()
+                layer.track_blind(t, [math.nan] * 4, (config.limits.flow_max_m3s,) * 2, fresh=False)
+                decision = layer.decide(Mode.AUTO, (0.0, 0.0), [math.nan] * 4, False, "read failed: injected")
+                answers.append(repr((decision, layer.take_events(), layer.trip_names(), _state(layer))))
+            assert answers[0] == answers[1], f"seed {seed}, cycle {k} (a failed read): the fast paths decided otherwise"
+            continue
         for layer in (fast, full):
             screened = layer.screen(t, list(raw), reading, flows, ADC_V)
             # what the pumps delivered at most (the latch's: the limit where the flows are unknown)
