@@ -13,7 +13,7 @@ The cycles are what the layer's rules are about at their edges (docs/safety.md; 
 and 21 mA; the configuration's alarm, clear and trip levels): readings exactly at an alarm or trip level,
 at NE43's limits and one step past them, NaN and inf, a reading that repeats (a stuck transmitter while
 the pumps move the tank), a one-cycle spike and a step that stays (the jump check), a channel that fails and
-comes back (the return checks), a late cycle, a failed read of the DAQ, unknown flows, and an operator who acknowledges alarms and
+comes back (the return checks), a late cycle, a failed read of the DAQ, a restart, unknown flows, and an operator who acknowledges alarms and
 resets trips between cycles.
 """
 
@@ -186,7 +186,9 @@ def test_the_layers_fast_paths_decide_every_random_and_edge_cycle_as_its_general
             decision = layer.decide(Mode.AUTO, requested, judged_m, False)
             answers.append(repr((screened, reset, decision, layer.take_events(), layer.trip_names(), _state(layer))))
         assert answers[0] == answers[1], f"seed {seed}, cycle {k}: the fast paths decided otherwise"
-        if rng.random() < 0.05:  # the operator, between cycles: acknowledge, reset what may be reset
+        if rng.random() < 0.004:  # the daemon restarts: a fresh layer (nothing latched, no levels yet)
+            fast, full = SafetyLayer(config), _general(SafetyLayer(config))
+        elif rng.random() < 0.05:  # the operator, between cycles: acknowledge, reset what may be reset
             for layer in (fast, full):
                 layer.acknowledge(None)
                 try:
