@@ -12,6 +12,7 @@ import random
 
 from qtsd.config import Config
 from qtsd.safety.blind import BlindLevels
+from helpers.blind_reference import all_measured_by_carry
 
 MODEL = Config().model
 
@@ -20,13 +21,7 @@ class Reference(BlindLevels):
     """_all_measured with every cycle's anchors through _carry_anchors."""
 
     def _all_measured(self, known, prev_known, inflow, dt, run_start) -> None:
-        areas = self.areas_m2
-        self._pair_m[0] = self._pair_m[1] = None
-        for u, low in ((0, 1), (2, 3)):
-            if prev_known[u] is not None and dt > 0:
-                self._from_upper_m3s[low] = inflow[u] - areas[u] * (known[u] - prev_known[u]) / dt
-        self._carry_anchors(0.0, known, known, run_start)
-        self._known_m, self.bound_m = known, [None] * 4
+        all_measured_by_carry(self, known, prev_known, inflow, dt, run_start)
 
 
 def _state(b: BlindLevels) -> str:

@@ -31,6 +31,7 @@ from qtsd.plant.signals import convert_channels
 from qtsd.safety import sensors
 from qtsd.safety.layer import SafetyLayer
 from qtsd.safety.trips import Trips
+from helpers.blind_reference import all_measured_by_carry
 
 CONFIGS = {
     "shipped": Config(),
@@ -54,16 +55,7 @@ def _general(layer: SafetyLayer) -> SafetyLayer:
     layer._trips._quiet_m = ((math.inf, -math.inf),) * 4
     blind = layer.blind
 
-    def all_measured(known, prev_known, inflow, dt, run_start):  # BlindLevels._all_measured before 3c484a4
-        areas = blind.areas_m2
-        blind._pair_m[0] = blind._pair_m[1] = None
-        for u, low in ((0, 1), (2, 3)):
-            if prev_known[u] is not None and dt > 0:
-                blind._from_upper_m3s[low] = inflow[u] - areas[u] * (known[u] - prev_known[u]) / dt
-        blind._carry_anchors(0.0, known, known, run_start)
-        blind._known_m, blind.bound_m = known, [None] * 4
-
-    blind._all_measured = all_measured
+    blind._all_measured = lambda *args: all_measured_by_carry(blind, *args)  # BlindLevels._all_measured before 3c484a4
     return layer
 
 
