@@ -171,7 +171,7 @@ def test_a_foxglove_client_that_does_not_keep_up_loses_its_oldest_messages_and_t
                 last_s = cycles[-1]["t_s"]
                 live.wait_for(lambda s: s["last"] and s["last"]["t_s"] == last_s, 60, "the last cycle on the page")
                 time.sleep(1.0)
-                got = []
+                got, texts = [], []  # texts: the server's text frames, to name what came instead (it failed once)
                 while True:
                     try:
                         frame = ws.recv(timeout=3)
@@ -179,8 +179,11 @@ def test_a_foxglove_client_that_does_not_keep_up_loses_its_oldest_messages_and_t
                         break
                     if isinstance(frame, bytes):
                         got.append(json.loads(frame[13:])["t_s"])
+                    else:
+                        texts.append(frame[:200])
     finally:
         live.stop()
+    assert got, f"no /qtsd/cycle message after the page had the last cycle; the server's text frames: {texts[-5:]}"
     assert got == sorted(got) and got[-1] == last_s and len(got) < len(cycles)  # in order, the newest, not all
     place = {c["t_s"]: k for k, c in enumerate(cycles)}
     gaps = [i for i in range(len(got) - 1) if place[got[i + 1]] != place[got[i]] + 1]
