@@ -167,8 +167,6 @@ STEP_FIELDS = tuple(f for f in CYCLE_FIELDS if f.from_step is not None)
 DETAIL_FIELDS = tuple(f.name for f in CYCLE_FIELDS if f.detail)
 
 
-
-
 def step_record(r) -> dict:
     """The controller's part of a cycle record, from its StepResult ``r``: each STEP_FIELDS row's ``from_step``,
     written out in the rows' order: every cycle makes one, and a dict comprehension over the 27 getters was

@@ -40,4 +40,3 @@ def defer_unused_modules() -> None:
     """Install the finder once, before numpy or scipy is first imported; a module loaded already stays."""
     if not any(isinstance(f, _DeferredFinder) for f in sys.meta_path):
         sys.meta_path.insert(0, _DeferredFinder())
-

@@ -555,18 +555,23 @@ class MpcQp:
         test = kept[2 * self.N + 8:].dot(w)  # the multipliers and gaps: the test alone
         if not (math.isfinite(_SUM(test)) and all_true(test >= -CERTIFY_TOL)):
             return None
-        self._active.start(np.concatenate([du[:2 * self.Nc], self._slack_free]), gap=gap + self._gap_of_free_slacks)
+        self._start_guesses(du, gap)
         z = self._active.exact_point(shifted)
         if z is None:
             return None
         self._last_active = shifted
         return self._solution(ACTIVE_SET, z, guesses=2, kept_map=True, shifted_map=True)
 
+    def _start_guesses(self, du: np.ndarray, gap: np.ndarray) -> np.ndarray:
+        """The active-set solver's start from the unconstrained plan ``du`` and its rows' gaps: the moves' free
+        optimum with the slacks' (_slack_free), and the gaps with those slacks; returns the gaps."""
+        return self._active.start(np.concatenate([du[:2 * self.Nc], self._slack_free]), gap=gap + self._gap_of_free_slacks)
+
     def _plan_moves(self, dx0, x_target, u_target, u_prev) -> QpSolution:
         w = self._w
         np.concatenate((dx0, x_target, u_target, u_prev), out=self._w_inputs)  # w[:12]: one call, not four
         self._vectors_stale = True  # c and b are filled only for PIQP's paths (_piqp_vectors)
-        nv, nd = 2 * self.Nc, 2 * self.N
+        nd = 2 * self.N
         plan_gap = self._plan_gap_times(w)
         du, gap = plan_gap[:nd], plan_gap[nd:]
         # The unconstrained optimum that meets every limit is the QP's optimum (its multipliers all 0),
@@ -582,7 +587,7 @@ class MpcQp:
         kept = self._kept_solution(w, du, gap) if self.certify_guesses else None
         if kept is not None:
             return kept
-        gap = self._active.start(np.concatenate([du[:nv], self._slack_free]), gap=gap + self._gap_of_free_slacks)
+        gap = self._start_guesses(du, gap)
         tried: list[np.ndarray] = []
         if self.certify_guesses:
             found, dual_steps = self._guess(self._first_guess(gap), tried, self._kept_refusal), 0

@@ -10,8 +10,7 @@ from __future__ import annotations
 import math
 
 from qtsd.plant.physics import TankParameters, level_rates, plain_rates
-from qtsd.plant.signals import ChannelReading, convert_channels
-from qtsd.plant.signals import OK
+from qtsd.plant.signals import OK, ChannelReading, convert_channels
 from qtsd.safety.channel import CHANNEL_KEYS, ChannelScreen, screen_quiet
 from qtsd.safety.plausible import SetAlarm
 
